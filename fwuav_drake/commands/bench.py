@@ -1,0 +1,27 @@
+"""``fwuav bench NAME``: benchmarks that print one JSON object on standard output."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+
+#: benchmark name -> "module:function"; each function takes the parsed args, returns a dict.
+BENCHMARKS = {
+    "dynamics": "fwuav_drake.benchmarks:bench_dynamics",
+}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="run a benchmark and print JSON",
+                       description="Benchmarks; each prints one JSON object.")
+    p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+    p.add_argument("--variant", choices=("reference", "consistent"), default="reference")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    module, func = BENCHMARKS[args.name].split(":")
+    result = getattr(importlib.import_module(module), func)(args)
+    print(json.dumps(result))
+    return 0

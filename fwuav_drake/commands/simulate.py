@@ -1,0 +1,71 @@
+"""``fwuav simulate``: open-loop (and, with the Drake systems, closed-loop) hover simulation."""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="simulate the hover from an orbit file",
+                       description="Simulate the flapping-wing model from an orbit's phase-0 state.")
+    p.add_argument("--orbit", default=None,
+                   help="orbit file (this project's format or the reference hover_orbit.json); "
+                        "default: the shipped orbit of --variant")
+    p.add_argument("--variant", choices=("reference", "consistent"), default=None,
+                   help="model variant (default: the orbit's own)")
+    p.add_argument("--periods", type=int, default=3, help="flapping periods to simulate (default 3)")
+    p.add_argument("--steps-per-period", type=int, default=100, help="CG4 steps per period (default 100)")
+    p.add_argument("--perturb-seed", type=int, default=None,
+                   help="seed of the MATLAB-compatible stream for one initial perturbation")
+    p.add_argument("--perturb-scale", type=float, default=1.0,
+                   help="scale s of the perturbation s * PV * block (default 1)")
+    p.add_argument("--method", choices=("cg4", "rk4"), default="cg4", help="integrator (default cg4)")
+    p.add_argument("--out", default=None, help="write t, X and metadata to this .npz")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..orbit import default_orbit, load_orbit
+    from ..integrators import simulate
+    from ..tracking import perturb_states, sample_unit_blocks, weighted_error_norm
+
+    if args.periods < 1 or args.steps_per_period < 1:
+        raise ValueError("--periods and --steps-per-period must be positive")
+    orbit = load_orbit(args.orbit) if args.orbit else default_orbit(args.variant or "consistent")
+    variant = args.variant or orbit.variant
+    model = orbit.model(variant=variant, morphology=None) if variant != orbit.variant else orbit.model()
+    X0 = np.asarray(orbit.X0)
+    if args.perturb_seed is not None:
+        block = sample_unit_blocks(np.random.RandomState(args.perturb_seed), 1)
+        X0 = perturb_states(orbit.X0, args.perturb_scale * orbit.scales * block)[0]
+    t0 = time.perf_counter()
+    traj = simulate(model, X0, periods=args.periods, steps_per_period=args.steps_per_period, method=args.method)
+    wall = time.perf_counter() - t0
+    K = args.steps_per_period
+    period_ends = traj.X[::K]
+    err = weighted_error_norm(period_ends, orbit.X0, orbit.scales)
+    meta = {
+        "variant": variant,
+        "orbit": str(args.orbit or f"packaged:{orbit.variant}"),
+        "orbit_variant": orbit.variant,
+        "periods": args.periods,
+        "steps_per_period": K,
+        "method": args.method,
+        "seed": args.perturb_seed,
+        "perturb_scale": args.perturb_scale if args.perturb_seed is not None else 0.0,
+    }
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(out, t=traj.t, X=traj.X, metadata=json.dumps(meta))
+    summary = dict(meta, wall_s=round(wall, 3),
+                   period_end_weighted_error=[float(e) for e in err],
+                   final_position_m=traj.X[-1, 0:3].tolist(),
+                   closure_position_m=float(np.linalg.norm(traj.X[K, 0:3] - orbit.X0[0:3])),
+                   out=str(args.out) if args.out else None)
+    print(json.dumps(summary))
+    return 0

@@ -1,0 +1,225 @@
+"""Hover orbits: the periodic reference motion every controller tracks, and its files.
+
+An orbit file is JSON (``format: "fwuav-orbit"``) holding the model variant, the full model
+parameters (morphology, abdomen mode, wind), the wing and abdomen kinematics, the frequency, the
+initial state ``X0`` (18-vector, phase 0), the perturbation scales ``PV`` and, when it was
+solved, the residuals, objective, solver, status and wall time. :func:`load_orbit` also reads the
+reference implementation's hover-orbit JSON (``../shared/reference/hover_orbit.json``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from functools import cached_property
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .kinematics import WingKinematics
+from .model import ABDOMEN_MODES, FlappingWingModel
+from .morphology import VARIANTS, Morphology
+from .state import validate_state
+from .tracking import perturbation_scales
+
+__all__ = ["HoverOrbit", "load_orbit", "save_orbit", "default_orbit", "ORBIT_FORMAT", "packaged_orbit_path"]
+
+ORBIT_FORMAT = "fwuav-orbit"
+ORBIT_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True, eq=False)
+class HoverOrbit:
+    """A periodic hover orbit of the flapping-wing model.
+
+    Attributes:
+        variant: model variant the orbit is periodic under.
+        kinematics: nominal wing and abdomen kinematics (frequency included).
+        X0: state at phase 0 (18,).
+        morphology: the morphology the orbit was made with.
+        abdomen: abdomen mode of the model.
+        scales: perturbation scales ``PV`` (12,) [m, rad, m/s, rad/s]; computed from one
+            sampled period by the reference rule when not given.
+        steps_per_period: CG4 steps per period used to sample the orbit and compute ``PV``.
+        info: provenance, residuals, objective, solver and status, wall time (JSON-ready).
+    """
+
+    variant: str
+    kinematics: WingKinematics
+    X0: np.ndarray
+    morphology: Morphology
+    abdomen: str = "oscillating"
+    scales: np.ndarray | None = None
+    steps_per_period: int = 100
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"orbit variant {self.variant!r} is not one of {VARIANTS}")
+        if self.abdomen not in ABDOMEN_MODES:
+            raise ValueError(f"orbit abdomen mode {self.abdomen!r} is not one of {ABDOMEN_MODES}")
+        X0 = validate_state(np.asarray(self.X0, dtype=float), name="orbit X0")[0].copy()
+        X0.setflags(write=False)
+        object.__setattr__(self, "X0", X0)
+        if self.scales is None:
+            object.__setattr__(self, "scales", perturbation_scales(self.samples.X))
+        pv = np.array(self.scales, dtype=float)
+        if pv.shape != (12,) or np.any(~np.isfinite(pv)) or np.any(pv <= 0):
+            raise ValueError(f"orbit perturbation scales must be 12 positive numbers, got {self.scales!r}")
+        pv.setflags(write=False)
+        object.__setattr__(self, "scales", pv)
+
+    @property
+    def frequency(self) -> float:
+        """Flapping frequency [Hz]."""
+        return float(self.kinematics.f)
+
+    @property
+    def period(self) -> float:
+        """Flapping period [s]."""
+        return 1.0 / self.frequency
+
+    def model(self, **overrides: Any) -> FlappingWingModel:
+        """The model this orbit belongs to (``overrides`` e.g. ``wind=...``)."""
+        kw = dict(kinematics=self.kinematics, variant=self.variant, abdomen=self.abdomen, morphology=self.morphology)
+        kw.update(overrides)
+        return FlappingWingModel(**kw)
+
+    @cached_property
+    def samples(self):
+        """One period sampled at ``steps_per_period`` CG4 steps (a :class:`Trajectory`, K+1 rows)."""
+        from .integrators import simulate
+
+        return simulate(self.model(), self.X0, periods=1, steps_per_period=self.steps_per_period)
+
+    def reference_states(self, steps_per_period: int | None = None, periods: int = 1) -> np.ndarray:
+        """The orbit tiled over ``periods``: (periods K + 1, 18), row ``K`` is ``X0`` again."""
+        K = steps_per_period or self.steps_per_period
+        one = self.samples.X if K == self.steps_per_period else _sample(self, K)
+        rows = [np.asarray(self.X0)[None]]
+        for _ in range(periods):
+            rows.append(one[1:-1])
+            rows.append(np.asarray(self.X0)[None])
+        return np.concatenate(rows, 0)
+
+    def fingerprint(self) -> dict[str, Any]:
+        """What identifies the orbit in saved artefacts (variant, frequency, X0, PV)."""
+        return {
+            "variant": self.variant,
+            "abdomen": self.abdomen,
+            "frequency": self.frequency,
+            "X0": self.X0.tolist(),
+            "scales": self.scales.tolist(),
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        """The orbit file content."""
+        return {
+            "format": ORBIT_FORMAT,
+            "format_version": ORBIT_FORMAT_VERSION,
+            "variant": self.variant,
+            "model": {"variant": self.variant, "abdomen": self.abdomen, "wind": [0.0, 0.0, 0.0],
+                      "morphology": self.morphology.to_dict()},
+            "kinematics": self.kinematics.to_dict(),
+            "frequency": self.frequency,
+            "X0": self.X0.tolist(),
+            "perturbation_scales": self.scales.tolist(),
+            "steps_per_period": int(self.steps_per_period),
+            **self.info,
+        }  # fmt: skip
+
+
+def _sample(orbit: HoverOrbit, K: int) -> np.ndarray:
+    from .integrators import simulate
+
+    return simulate(orbit.model(), orbit.X0, periods=1, steps_per_period=K).X
+
+
+def _from_reference_json(data: dict[str, Any], path: str) -> HoverOrbit:
+    return HoverOrbit(
+        variant="reference",
+        kinematics=WingKinematics.from_dict(data["wing_kinematics"]),
+        X0=np.asarray(data["X0"], dtype=float),
+        morphology=Morphology.from_dict(data["morphology"], source=str(data.get("source", path))),
+        info={"provenance": str(data.get("source", path)), "converted_from": str(path)},
+    )
+
+
+def load_orbit(path: str | os.PathLike[str]) -> HoverOrbit:
+    """Read an orbit file (this project's format or the reference hover-orbit JSON).
+
+    Raises ``ValueError`` naming the file for unreadable, corrupt or incomplete content.
+    """
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"orbit file not found: {p}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"orbit file {p} is not valid JSON: {err}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"orbit file {p} does not hold a JSON object")
+    try:
+        if data.get("format") == ORBIT_FORMAT:
+            if int(data.get("format_version", 0)) > ORBIT_FORMAT_VERSION:
+                raise ValueError(f"format_version {data['format_version']} is newer than this package reads")
+            m = data["model"]
+            if m["variant"] != data["variant"]:
+                raise ValueError("model.variant and variant disagree")
+            info = {k: v for k, v in data.items() if k not in _CORE_KEYS}
+            return HoverOrbit(
+                variant=data["variant"],
+                kinematics=WingKinematics.from_dict(data["kinematics"]),
+                X0=np.asarray(data["X0"], dtype=float),
+                morphology=Morphology.from_dict(m["morphology"]),
+                abdomen=m.get("abdomen", "oscillating"),
+                scales=np.asarray(data["perturbation_scales"], dtype=float),
+                steps_per_period=int(data.get("steps_per_period", 100)),
+                info=info,
+            )
+        if "wing_kinematics" in data and "morphology" in data and "X0" in data:
+            return _from_reference_json(data, str(p))
+        raise ValueError("it is neither an fwuav orbit file nor a reference hover-orbit JSON")
+    except (KeyError, TypeError, ValueError) as err:
+        msg = f"missing field {err}" if isinstance(err, KeyError) else str(err)
+        raise ValueError(f"orbit file {p} is invalid: {msg}") from None
+
+
+_CORE_KEYS = {"format", "format_version", "variant", "model", "kinematics", "frequency", "X0",
+              "perturbation_scales", "steps_per_period"}  # fmt: skip
+
+
+def save_orbit(orbit: HoverOrbit, path: str | os.PathLike[str]) -> Path:
+    """Write ``orbit`` atomically (temporary file, then rename) and return the path."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(orbit.to_dict(), indent=1)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return p
+
+
+def packaged_orbit_path(variant: str) -> Path:
+    """Path of the orbit shipped with the package for ``variant``."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown model variant {variant!r}; expected one of {VARIANTS}")
+    return Path(str(resources.files("fwuav_drake.data").joinpath("orbits", f"{variant}.json")))
+
+
+def default_orbit(variant: str = "consistent") -> HoverOrbit:
+    """The shipped hover orbit of ``variant``."""
+    p = packaged_orbit_path(variant)
+    if not p.exists():
+        raise FileNotFoundError(f"no orbit is shipped for the {variant!r} variant yet ({p})")
+    return load_orbit(p)

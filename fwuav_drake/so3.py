@@ -1,0 +1,120 @@
+"""Rotations: ``hat``, ``vee``, the exponential map and validation, batched over leading axes.
+
+All functions take arrays whose last axis (vectors, length 3) or last two axes (matrices, 3x3)
+carry the geometry; any leading axes are batch axes.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "hat",
+    "vee",
+    "cross",
+    "expm_so3",
+    "rot_x",
+    "rot_y",
+    "rot_z",
+    "orthogonality_error",
+    "validate_rotation",
+]
+
+
+def hat(v: np.ndarray) -> np.ndarray:
+    """Skew matrix ``hat(v)`` with ``hat(v) @ w = v x w``; ``v`` has shape (..., 3)."""
+    v = np.asarray(v, dtype=float)
+    z = np.zeros_like(v[..., 0])
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], -1),
+            np.stack([v[..., 2], z, -v[..., 0]], -1),
+            np.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
+
+
+def vee(M: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`hat` (reads the skew part's lower-left entries); ``M`` is (..., 3, 3)."""
+    M = np.asarray(M, dtype=float)
+    return np.stack([M[..., 2, 1], M[..., 0, 2], M[..., 1, 0]], -1)
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis, broadcasting the leading axes (faster than ``np.cross``)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
+def expm_so3(w: np.ndarray) -> np.ndarray:
+    """Rodrigues formula ``exp(hat(w))`` for ``w`` of shape (..., 3) [rad].
+
+    Uses the Taylor series of ``sin(t)/t`` and ``(1 - cos t)/t^2`` for small angles, so it is
+    accurate to round-off for every angle, zero included.
+    """
+    w = np.asarray(w, dtype=float)
+    t2 = np.einsum("...i,...i->...", w, w)
+    t = np.sqrt(t2)
+    small = t2 < 1e-8
+    ts = np.where(small, 1.0, t)
+    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(ts) / ts)
+    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(ts)) / (ts * ts))
+    W = hat(w)
+    eye = np.eye(3)
+    return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)
+
+
+def _elementary(angle: np.ndarray, i: int, j: int) -> np.ndarray:
+    angle = np.asarray(angle, dtype=float)
+    c, s = np.cos(angle), np.sin(angle)
+    out = np.zeros(angle.shape + (3, 3))
+    k = 3 - i - j
+    out[..., k, k] = 1.0
+    out[..., i, i] = c
+    out[..., j, j] = c
+    out[..., i, j] = -s
+    out[..., j, i] = s
+    return out
+
+
+def rot_x(angle: np.ndarray) -> np.ndarray:
+    """``exp(angle hat(e1))``, batched over the shape of ``angle``."""
+    return _elementary(angle, 1, 2)
+
+
+def rot_y(angle: np.ndarray) -> np.ndarray:
+    """``exp(angle hat(e2))``, batched over the shape of ``angle``."""
+    return _elementary(angle, 2, 0)
+
+
+def rot_z(angle: np.ndarray) -> np.ndarray:
+    """``exp(angle hat(e3))``, batched over the shape of ``angle``."""
+    return _elementary(angle, 0, 1)
+
+
+def orthogonality_error(R: np.ndarray) -> np.ndarray:
+    """Frobenius norm ``||R^T R - I||`` per matrix, shape (...)."""
+    R = np.asarray(R, dtype=float)
+    E = np.swapaxes(R, -1, -2) @ R - np.eye(3)
+    return np.sqrt(np.einsum("...ij,...ij->...", E, E))
+
+
+def validate_rotation(R: np.ndarray, *, tol: float = 1e-6, name: str = "R") -> None:
+    """Raise ``ValueError`` unless every matrix in ``R`` is a rotation to within ``tol``.
+
+    Checks shape (..., 3, 3), finiteness, ``||R^T R - I||_F <= tol`` and ``det R > 0``.
+    """
+    R = np.asarray(R)
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"{name} must have shape (..., 3, 3), got {R.shape}")
+    if not np.all(np.isfinite(R)):
+        raise ValueError(f"{name} contains non-finite entries")
+    err = orthogonality_error(R)
+    worst = float(np.max(err)) if err.size else 0.0
+    if worst > tol:
+        raise ValueError(
+            f"{name} is not a rotation matrix: ||R^T R - I|| = {worst:.3e} exceeds {tol:.1e}"
+        )
+    if np.any(np.linalg.det(R) <= 0):
+        raise ValueError(f"{name} is not a rotation matrix: det(R) <= 0 (a reflection)")
