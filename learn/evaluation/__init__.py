@@ -1,0 +1,43 @@
+"""Closed-loop Monte-Carlo evaluation of hover policies (the paper's comparison).
+
+* :mod:`.initial_conditions`: the 19500-candidate / 12291-kept evaluation set.
+* :mod:`.closed_loop`: the batched evaluator, resumable chunked runs on a process pool, one recorded
+  closed-loop trajectory.
+* :mod:`.metrics`: ultimate bound ``b``, ``t_T``, the envelope ``e0 exp(-gamma k)``, divergence
+  fraction, noise-test distribution; pure functions of the error matrix.
+* :mod:`.noise`: measurement noise on the policy input.
+* :mod:`.control`: policies (zero, linear) and the slope conditioning (zero-sum projection, clipping).
+"""
+from .closed_loop import (
+    STATUS_NAMES,
+    BatchResult,
+    ClosedLoopConfig,
+    ClosedLoopTrajectory,
+    EvaluationResult,
+    evaluate_batch,
+    run_evaluation,
+    simulate_closed_loop,
+)
+from .control import LinearPolicy, ZeroPolicy, clip_slopes, condition_slopes, slope_bound, zero_sum_projection
+from .initial_conditions import EVALUATION_SCALES, InitialConditions, evaluation_initial_conditions
+from .metrics import (
+    Envelope,
+    UltimateBound,
+    divergence_fraction,
+    error_distribution,
+    fit_envelope,
+    summarise_errors,
+    time_to_bound,
+    ultimate_bound,
+)
+from .noise import MeasurementNoise, oplus
+
+__all__ = [
+    "STATUS_NAMES", "BatchResult", "ClosedLoopConfig", "ClosedLoopTrajectory", "EvaluationResult",
+    "evaluate_batch", "run_evaluation", "simulate_closed_loop",
+    "LinearPolicy", "ZeroPolicy", "clip_slopes", "condition_slopes", "slope_bound", "zero_sum_projection",
+    "EVALUATION_SCALES", "InitialConditions", "evaluation_initial_conditions",
+    "Envelope", "UltimateBound", "divergence_fraction", "error_distribution", "fit_envelope",
+    "summarise_errors", "time_to_bound", "ultimate_bound",
+    "MeasurementNoise", "oplus",
+]  # fmt: skip

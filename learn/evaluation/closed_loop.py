@@ -1,0 +1,528 @@
+"""Batched closed-loop Monte-Carlo evaluation of a policy (``reference_learning.md`` section 5.2).
+
+Each period ``k`` (time ``t = kT``), for every run still alive:
+
+1. the policy sees the normalised error ``e = tracking_error(X_meas, X_d) / PV`` of the measured
+   state (the true state, or ``X (+) noise``) against the orbit's phase-0 state ``X_d``;
+2. its 60 slopes are conditioned (zero-sum projection and clipping to ``|slope| <= 0.5 f``, both
+   switchable) and integrated over one period with the carried deviation ``Delta``
+   (100 Crouch-Grossman steps by default, :func:`fwuav_drake.integrators.integrate`);
+3. ``Delta <- Delta + (T/10) sum_s slope_s`` (zero up to round-off with the projection);
+4. ``e_i(k+1) = ||X((k+1)T) - X_d||_W`` is recorded.
+
+Divergence: a run whose state becomes non-finite, or whose weighted error exceeds
+``divergence_threshold`` (default 1e3, i.e. a thousand perturbation scales: 0.8 m or 14 m/s off
+the reference orbit), is marked diverged at that period and no longer integrated. Its error is
+recorded at that period when finite, and ``inf`` afterwards, so every row stays in the matrix and
+any metric sees it. A policy that returns non-finite slopes is marked the same way with its own
+status. Nothing raises mid-run except a policy returning the wrong shape (a programming error).
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import json
+import multiprocessing
+import os
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from fwuav_drake.integrators import deviation_from_slopes, integrate
+from fwuav_drake.model import FlappingWingModel
+from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.tracking import normalised_error, tracking_error, weighted_error_norm
+
+from .control import N_CHANNELS, N_SLOPES, clip_slopes, condition_slopes, slope_bound
+from .initial_conditions import InitialConditions
+from .noise import MeasurementNoise, oplus, run_generators
+
+__all__ = [
+    "ClosedLoopConfig",
+    "BatchResult",
+    "EvaluationResult",
+    "ClosedLoopTrajectory",
+    "evaluate_batch",
+    "run_evaluation",
+    "simulate_closed_loop",
+    "STATUS_NAMES",
+    "DEFAULT_DIVERGENCE_THRESHOLD",
+]
+
+#: Weighted error above which a run counts as diverged and stops being integrated.
+DEFAULT_DIVERGENCE_THRESHOLD = 1e3
+#: Run status codes.
+OK, DIVERGED_THRESHOLD, DIVERGED_NONFINITE, POLICY_NONFINITE = 0, 1, 2, 3
+STATUS_NAMES = {OK: "ok", DIVERGED_THRESHOLD: "diverged (error above threshold)",
+                DIVERGED_NONFINITE: "diverged (non-finite state)", POLICY_NONFINITE: "policy returned non-finite slopes"}  # fmt: skip
+RESULT_FORMAT = "fwuav-evaluation"
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """Settings of the closed loop (identical for every method evaluated).
+
+    Attributes:
+        periods: flapping periods per run (200 in the reference).
+        steps_per_period: integration steps per period (multiple of 10).
+        zero_sum_projection: subtract each channel's mean slope before applying (``decisions.md``);
+            False reproduces the reference's drifting deviation.
+        clip: clip applied slopes to ``|slope| <= slope_bound``.
+        slope_bound: the bound [rad/s]; None means ``0.5 f`` of the model.
+        divergence_threshold: weighted error above which a run is marked diverged; None: only
+            non-finite states count as diverged.
+        method: ``"cg4"`` (Crouch-Grossman, default) or ``"rk4"``.
+        noise: measurement noise on the policy input, or None.
+    """
+
+    periods: int = 200
+    steps_per_period: int = 100
+    zero_sum_projection: bool = True
+    clip: bool = True
+    slope_bound: float | None = None
+    divergence_threshold: float | None = DEFAULT_DIVERGENCE_THRESHOLD
+    method: str = "cg4"
+    noise: MeasurementNoise | None = None
+
+    def __post_init__(self) -> None:
+        if int(self.periods) != self.periods or self.periods < 0:
+            raise ValueError(f"periods must be a non-negative integer, got {self.periods}")
+        if self.steps_per_period <= 0 or self.steps_per_period % 10:
+            raise ValueError(f"steps_per_period must be a positive multiple of 10, got {self.steps_per_period}")
+        if self.slope_bound is not None and not (self.slope_bound > 0):
+            raise ValueError(f"slope_bound must be positive, got {self.slope_bound}")
+        if self.divergence_threshold is not None and not (self.divergence_threshold > 0):
+            raise ValueError(f"divergence_threshold must be positive, got {self.divergence_threshold}")
+
+    def bound_for(self, model: FlappingWingModel) -> float | None:
+        """The clipping bound used with ``model`` (None when clipping is off)."""
+        if not self.clip:
+            return None
+        return float(self.slope_bound) if self.slope_bound is not None else slope_bound(model.frequency)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["noise"] = None if self.noise is None else self.noise.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ClosedLoopConfig":
+        d = dict(d)
+        if d.get("noise") is not None:
+            d["noise"] = MeasurementNoise(**d["noise"])
+        return cls(**d)
+
+
+@dataclass(frozen=True, eq=False)
+class BatchResult:
+    """Closed-loop errors of a batch of runs.
+
+    Attributes:
+        errors: ``||X(kT) - X_d||_W`` (B, periods+1), k = 0..periods; ``inf`` after divergence.
+        status: run status code (B,) (see ``STATUS_NAMES``).
+        diverged_period: period index at which the run was marked diverged, -1 if never (B,).
+        clipped_periods: number of periods in which at least one slope was clipped (B,).
+    """
+
+    errors: np.ndarray
+    status: np.ndarray
+    diverged_period: np.ndarray
+    clipped_periods: np.ndarray
+
+
+def _check_slopes(slopes: Any, n: int, k: int, policy: Any) -> np.ndarray:
+    s = np.asarray(slopes, dtype=float)
+    if s.shape != (n, N_SLOPES):
+        raise ValueError(f"policy {policy!r} returned shape {s.shape} at period {k}; expected ({n}, {N_SLOPES})")
+    return s
+
+
+def _advance(model: FlappingWingModel, X: np.ndarray, delta: np.ndarray, slopes: np.ndarray, t0: float,
+             config: ClosedLoopConfig, record_every: int):
+    """Integrate one period of every row; returns (recorded states (B, n_rec, 18), times, per-step
+    deviation (K, B, 6), deviation at the period end (B, 6))."""
+    K = config.steps_per_period
+    T = model.period
+    d_steps, rates, d_end = deviation_from_slopes(slopes[:, None, :], K, T, delta)
+    traj = integrate(model, X, h=T / K, n_steps=K, t0=t0, delta=d_steps, delta_rate=rates,
+                     method=config.method, record_every=record_every, validate=False)  # fmt: skip
+    return traj, d_steps, d_end
+
+
+def evaluate_batch(
+    policy: Callable[[np.ndarray], np.ndarray],
+    orbit: HoverOrbit,
+    X0: np.ndarray,
+    config: ClosedLoopConfig = ClosedLoopConfig(),
+    *,
+    model: FlappingWingModel | None = None,
+    run_index: np.ndarray | None = None,
+    noise_seed: int | None = None,
+) -> BatchResult:
+    """Close the loop with ``policy`` from every state of ``X0`` (B,18) for ``config.periods`` periods.
+
+    Args:
+        policy: (b,12) normalised errors -> (b,60) slopes [rad/s]; called once per period with the
+            rows still alive.
+        orbit: the reference orbit (``X_d`` = its phase-0 state, ``PV`` = its scales).
+        X0: initial states (B,18).
+        config: closed-loop settings.
+        model: the plant (default ``orbit.model()``).
+        run_index: global index of each run (B,), which seeds its measurement noise.
+        noise_seed: base seed of the measurement noise (needed when ``config.noise`` is set).
+    """
+    model = orbit.model() if model is None else model
+    X = np.array(X0, dtype=float, copy=True)
+    if X.ndim != 2 or X.shape[1] != 18:
+        raise ValueError(f"initial states must have shape (B, 18), got {X.shape}")
+    B, P = X.shape[0], int(config.periods)
+    Xd, pv = np.asarray(orbit.X0), np.asarray(orbit.scales)
+    run_index = np.arange(B) if run_index is None else np.asarray(run_index)
+    gens = None
+    if config.noise is not None:
+        if noise_seed is None:
+            raise ValueError("measurement noise needs a noise_seed")
+        gens = run_generators(noise_seed, run_index)
+    bound = config.bound_for(model)
+    thr = np.inf if config.divergence_threshold is None else float(config.divergence_threshold)
+
+    errors = np.full((B, P + 1), np.inf)
+    status = np.zeros(B, dtype=np.int8)
+    diverged_period = np.full(B, -1, dtype=np.int32)
+    clipped = np.zeros(B, dtype=np.int32)
+    delta = np.zeros((B, N_CHANNELS))
+    e0 = weighted_error_norm(X, Xd, pv)
+    errors[:, 0] = np.where(np.isfinite(e0), e0, np.inf)
+    bad0 = ~np.isfinite(e0)
+    status[bad0], diverged_period[bad0] = DIVERGED_NONFINITE, 0
+    over0 = np.isfinite(e0) & (e0 > thr)
+    status[over0], diverged_period[over0] = DIVERGED_THRESHOLD, 0
+    T = model.period
+    with np.errstate(all="ignore"):
+        for k in range(P):
+            alive = np.flatnonzero(status == OK)
+            if alive.size == 0:
+                break
+            Xa = X[alive]
+            Xm = Xa
+            if gens is not None:
+                dn = np.concatenate([config.noise.draw_normalised(gens[i]) for i in alive], 0)
+                Xm = oplus(Xa, dn * pv)
+            raw = _check_slopes(policy(normalised_error(Xm, Xd, pv)), alive.size, k, policy)
+            finite = np.all(np.isfinite(raw), axis=1)
+            if not np.all(finite):
+                bad = alive[~finite]
+                status[bad], diverged_period[bad] = POLICY_NONFINITE, k
+                alive, Xa, raw = alive[finite], Xa[finite], raw[finite]
+                if alive.size == 0:
+                    break
+            projected = condition_slopes(raw, project=config.zero_sum_projection, bound=None)
+            applied = projected if bound is None else clip_slopes(projected, bound)
+            if bound is not None:
+                clipped[alive] += np.any(np.abs(projected) > bound, axis=1)
+            traj, _, d_end = _advance(model, Xa, delta[alive], applied, k * T, config, config.steps_per_period)
+            Xn = traj.X[:, -1, :]
+            e = weighted_error_norm(Xn, Xd, pv)
+            X[alive], delta[alive] = Xn, d_end
+            nonfinite = ~(np.all(np.isfinite(Xn), axis=1) & np.isfinite(e))
+            errors[alive, k + 1] = np.where(nonfinite, np.inf, e)
+            over = ~nonfinite & (e > thr)
+            status[alive[nonfinite]], diverged_period[alive[nonfinite]] = DIVERGED_NONFINITE, k + 1
+            status[alive[over]], diverged_period[alive[over]] = DIVERGED_THRESHOLD, k + 1
+    return BatchResult(errors=errors, status=status, diverged_period=diverged_period, clipped_periods=clipped)
+
+
+# --------------------------------------------------------------------------------------------
+# Whole evaluation sets: chunks, worker processes, resumable partial files.
+
+
+@dataclass(frozen=True, eq=False)
+class EvaluationResult:
+    """The error matrix of one policy over a set of initial conditions, with provenance.
+
+    Attributes:
+        errors: (n, periods+1) weighted errors at the period ends, ``inf`` after divergence.
+        status, diverged_period, clipped_periods: per run, see :class:`BatchResult`.
+        run_index, scale, initial_error: per run, from the :class:`InitialConditions`.
+        metadata: policy, orbit fingerprint, variant, config, noise seed, wall time, workers, chunks.
+    """
+
+    errors: np.ndarray
+    status: np.ndarray
+    diverged_period: np.ndarray
+    clipped_periods: np.ndarray
+    run_index: np.ndarray
+    scale: np.ndarray
+    initial_error: np.ndarray
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def diverged(self) -> np.ndarray:
+        """Runs marked diverged (any reason), (n,) bool."""
+        return self.status != OK
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write an ``.npz`` atomically (metadata as a JSON string)."""
+        arrays = {k: getattr(self, k) for k in _ARRAY_FIELDS}
+        meta = dict(self.metadata, format=RESULT_FORMAT)
+        return _atomic_savez(Path(path), metadata=np.array(json.dumps(meta)), **arrays)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> "EvaluationResult":
+        """Read a file written by :meth:`save`; a corrupt or foreign file raises ``ValueError``."""
+        p = Path(path)
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                meta = json.loads(str(z["metadata"]))
+                arrays = {k: z[k] for k in _ARRAY_FIELDS}
+        except FileNotFoundError:
+            raise FileNotFoundError(f"evaluation file not found: {p}") from None
+        except Exception as err:  # zipfile/KeyError/JSON errors: all mean a bad file
+            raise ValueError(f"evaluation file {p} is unreadable or incomplete: {err}") from None
+        if meta.get("format") != RESULT_FORMAT:
+            raise ValueError(f"{p} is not an fwuav evaluation file (format {meta.get('format')!r})")
+        return cls(metadata=meta, **arrays)
+
+
+_ARRAY_FIELDS = ("errors", "status", "diverged_period", "clipped_periods", "run_index", "scale", "initial_error")
+
+
+def _atomic_savez(path: Path, **arrays: Any) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _chunk_worker(policy, orbit, model, X0, run_index, config, noise_seed) -> tuple[BatchResult, float]:
+    t0 = time.perf_counter()
+    res = evaluate_batch(policy, orbit, X0, config, model=model, run_index=run_index, noise_seed=noise_seed)
+    return res, time.perf_counter() - t0
+
+
+def _init_worker() -> None:
+    # One process per core: keep torch (if a learned policy brings it) single-threaded.
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
+def run_evaluation(
+    policy: Callable[[np.ndarray], np.ndarray],
+    orbit: HoverOrbit,
+    initial_conditions: InitialConditions,
+    config: ClosedLoopConfig = ClosedLoopConfig(),
+    *,
+    policy_id: str | dict[str, Any] = "unnamed",
+    model: FlappingWingModel | None = None,
+    chunk_size: int = 512,
+    workers: int = 1,
+    parts_dir: str | os.PathLike[str] | None = None,
+    rng: np.random.Generator | None = None,
+    progress: bool = True,
+) -> EvaluationResult:
+    """Evaluate ``policy`` from every initial condition, in chunks, optionally on a process pool.
+
+    Args:
+        policy: the closed-loop policy; must be picklable when ``workers > 1``.
+        orbit: reference orbit.
+        initial_conditions: the runs (e.g. ``evaluation_initial_conditions(orbit).kept_only()``).
+        config: closed-loop settings.
+        policy_id: what identifies the policy in the metadata and in the resume check (a name, a
+            checkpoint path and hash, ...).
+        model: the plant (default ``orbit.model()``).
+        chunk_size: runs per batch (memory ~ 10 kB per run).
+        workers: processes; 1 runs in this process, more use a ``spawn`` process pool (one chunk per
+            task, so use ``chunk_size <= n / workers`` to keep every worker busy).
+        parts_dir: if given, every finished chunk is written there atomically and a restarted call
+            with the same settings reuses it (resume); a directory made with other settings is refused.
+        rng: generator for the measurement-noise seed (required when ``config.noise`` is set).
+        progress: show a progress bar on standard error.
+    """
+    if chunk_size <= 0:
+        raise ValueError(f"chunk_size must be positive, got {chunk_size}")
+    if workers <= 0:
+        raise ValueError(f"workers must be positive, got {workers}")
+    model = orbit.model() if model is None else model
+    noise_seed = None
+    if config.noise is not None:
+        if rng is None:
+            raise ValueError("measurement noise needs rng (a numpy Generator)")
+        noise_seed = int(rng.integers(0, 2**63 - 1))
+    ics = initial_conditions
+    n = len(ics)
+    metadata = {
+        "policy": policy_id,
+        "orbit": orbit.fingerprint(),
+        "variant": model.variant,
+        "model": model.describe(),
+        "config": config.to_dict(),
+        "noise_seed": noise_seed,
+        "initial_conditions": ics.info,
+        "n_runs": n,
+    }
+    digest = _digest({k: metadata[k] for k in ("policy", "orbit", "model", "config", "noise_seed")}
+                     | {"run_index": ics.run_index.tolist()})  # fmt: skip
+    metadata["digest"] = digest
+    starts = list(range(0, n, chunk_size))
+    results: dict[int, BatchResult] = {}
+    parts = None if parts_dir is None else Path(parts_dir)
+    if parts is not None:
+        parts.mkdir(parents=True, exist_ok=True)
+        manifest = parts / "manifest.json"
+        if manifest.exists():
+            old = json.loads(manifest.read_text())
+            if old.get("digest") != digest or old.get("chunk_size") != chunk_size:
+                raise ValueError(f"{parts} holds partial results made with other settings "
+                                 f"(policy, orbit, config, runs or chunk size differ); remove it or choose another output")
+        else:
+            manifest.write_text(json.dumps({"digest": digest, "chunk_size": chunk_size, "n_runs": n}))
+        for s in starts:
+            f = parts / f"chunk_{s:06d}.npz"
+            if f.exists():
+                try:
+                    with np.load(f) as z:
+                        results[s] = BatchResult(**{k: z[k] for k in ("errors", "status", "diverged_period", "clipped_periods")})
+                except Exception:
+                    f.unlink()  # a torn file from an interrupted write: redo that chunk
+    todo = [s for s in starts if s not in results]
+    t_wall = time.perf_counter()
+    chunk_time = 0.0
+    bar = _progress(total=n, initial=sum(len(results[s].status) for s in results), enabled=progress)
+
+    def finish(s: int, res: BatchResult) -> None:
+        results[s] = res
+        if parts is not None:
+            _atomic_savez(parts / f"chunk_{s:06d}.npz", **asdict(res))
+        bar.update(len(res.status))
+
+    args = lambda s: (policy, orbit, model, ics.X0[s:s + chunk_size], ics.run_index[s:s + chunk_size], config, noise_seed)  # noqa: E731
+    try:
+        if workers == 1 or len(todo) <= 1:
+            for s in todo:
+                res, dt = _chunk_worker(*args(s))
+                chunk_time += dt
+                finish(s, res)
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
+                futures = {pool.submit(_chunk_worker, *args(s)): s for s in todo}
+                for fut in cf.as_completed(futures):
+                    res, dt = fut.result()
+                    chunk_time += dt
+                    finish(futures[fut], res)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t_wall
+    cat = lambda name: np.concatenate([getattr(results[s], name) for s in starts], 0)  # noqa: E731
+    metadata.update({"wall_s": wall, "chunk_compute_s": chunk_time, "workers": workers, "chunk_size": chunk_size,
+                     "chunks_reused": len(starts) - len(todo)})  # fmt: skip
+    return EvaluationResult(
+        errors=cat("errors"), status=cat("status"), diverged_period=cat("diverged_period"),
+        clipped_periods=cat("clipped_periods"), run_index=ics.run_index.copy(), scale=ics.scale.copy(),
+        initial_error=ics.initial_error.copy(), metadata=metadata,
+    )  # fmt: skip
+
+
+class _NoBar:
+    def update(self, n: int) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def _progress(*, total: int, initial: int, enabled: bool):
+    if not enabled:
+        return _NoBar()
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        return _NoBar()
+    return tqdm(total=total, initial=initial, unit="run", desc="evaluate", file=sys.stderr, smoothing=0.1)
+
+
+# --------------------------------------------------------------------------------------------
+# One recorded closed-loop trajectory (for the hover-control figure).
+
+
+@dataclass(frozen=True, eq=False)
+class ClosedLoopTrajectory:
+    """A closed-loop run recorded at every integration step.
+
+    Attributes:
+        t: times [s] (N,).
+        X: states (N,18).
+        delta: wing deviations [rad] at the sample times (N,6) (channel order of ``DEVIATION_CHANNELS``).
+        slopes: applied slopes per period [rad/s] (P,60).
+        tracking_error: the 12-dim error against the orbit sampled at the same phase (N,12)
+            [m, rad, m/s, rad/s].
+        period_errors: ``||X(kT) - X_d||_W`` (P+1,).
+    """
+
+    t: np.ndarray
+    X: np.ndarray
+    delta: np.ndarray
+    slopes: np.ndarray
+    tracking_error: np.ndarray
+    period_errors: np.ndarray
+
+
+def simulate_closed_loop(
+    policy: Callable[[np.ndarray], np.ndarray],
+    orbit: HoverOrbit,
+    X0: np.ndarray,
+    config: ClosedLoopConfig = ClosedLoopConfig(),
+    *,
+    model: FlappingWingModel | None = None,
+    rng: np.random.Generator | None = None,
+) -> ClosedLoopTrajectory:
+    """One closed-loop run from ``X0`` (18,), recorded at every step, with the same loop as
+    :func:`evaluate_batch` (stops early if the run diverges)."""
+    model = orbit.model() if model is None else model
+    X = np.asarray(X0, dtype=float).reshape(1, 18)
+    K, T = config.steps_per_period, model.period
+    Xd, pv = np.asarray(orbit.X0), np.asarray(orbit.scales)
+    orbit_steps = orbit.reference_states(K, 1)[:-1]  # phase samples 0..K-1
+    if config.noise is not None and rng is None:
+        raise ValueError("measurement noise needs rng (a numpy Generator)")
+    bound = config.bound_for(model)
+    thr = np.inf if config.divergence_threshold is None else config.divergence_threshold
+    ts, Xs, Ds, S, E = [0.0], [X[0]], [np.zeros(N_CHANNELS)], [], [float(weighted_error_norm(X[0], Xd, pv))]
+    delta = np.zeros((1, N_CHANNELS))
+    with np.errstate(all="ignore"):
+        for k in range(config.periods):
+            Xm = X if config.noise is None else oplus(X, config.noise.draw_normalised(rng) * pv)
+            raw = _check_slopes(policy(normalised_error(Xm, Xd, pv)), 1, k, policy)
+            if not np.all(np.isfinite(raw)):
+                break
+            applied = condition_slopes(raw, project=config.zero_sum_projection, bound=bound)
+            traj, d_steps, d_end = _advance(model, X, delta, applied, k * T, config, 1)
+            ts.extend(traj.t[1:])
+            Xs.extend(traj.X[0, 1:])
+            Ds.extend(list(d_steps[1:, 0]) + [d_end[0]])
+            S.append(applied[0])
+            X, delta = traj.X[:, -1], d_end
+            E.append(float(weighted_error_norm(X[0], Xd, pv)))
+            if not np.isfinite(E[-1]) or E[-1] > thr:
+                break
+    Xs = np.asarray(Xs)
+    phase = np.arange(len(Xs)) % K
+    return ClosedLoopTrajectory(
+        t=np.asarray(ts), X=Xs, delta=np.asarray(Ds), slopes=np.asarray(S).reshape(-1, N_SLOPES),
+        tracking_error=tracking_error(Xs, orbit_steps[phase]), period_errors=np.asarray(E),
+    )  # fmt: skip
