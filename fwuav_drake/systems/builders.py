@@ -1,0 +1,230 @@
+"""Builders for the usual diagrams: plant + deviation schedule + (policy controller | open-loop
+slopes), with loggers and an optional Meshcat visualiser; and :func:`simulate`, which runs one for
+N periods and returns the physics core's :class:`~fwuav_drake.integrators.Trajectory`."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import Diagram, DiagramBuilder, TriggerType
+from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
+
+from ..integrators import Trajectory
+from ..model import FlappingWingModel
+from ..policies import Policy, load_policy
+from ..state import validate_state
+from .controller import PeriodicPolicyController
+from .plant import FlappingWingPlant
+from .schedule import SlopeSequenceSource, WingDeviationSchedule
+
+__all__ = ["ClosedLoop", "build_closed_loop", "simulate"]
+
+
+@dataclass(frozen=True, eq=False)
+class ClosedLoop:
+    """A built diagram and handles to its parts (None where absent).
+
+    Attributes:
+        diagram: the Drake ``Diagram``.
+        plant, schedule: the plant and its wing-deviation schedule.
+        controller: the policy controller (closed loop), or None.
+        slope_source: the open-loop slope source, or None.
+        state_logger, deviation_logger: per-step loggers of the plant state (18) and of the
+            schedule's ``[Delta, slope]`` (12), or None.
+        visualizer: the Meshcat visualiser, or None.
+        orbit: the orbit tracked (None for an orbit-less open loop).
+    """
+
+    diagram: Diagram
+    plant: FlappingWingPlant
+    schedule: WingDeviationSchedule
+    controller: PeriodicPolicyController | None = None
+    slope_source: SlopeSequenceSource | None = None
+    state_logger: VectorLogSink | None = None
+    deviation_logger: VectorLogSink | None = None
+    visualizer: Any = None
+    orbit: Any = None
+
+    @property
+    def model(self) -> FlappingWingModel:
+        return self.plant.model
+
+    @property
+    def steps_per_period(self) -> int:
+        return self.plant.steps_per_period
+
+
+def build_closed_loop(
+    *,
+    orbit: Any = None,
+    model: FlappingWingModel | None = None,
+    policy: Policy | str | None = "zero",
+    open_loop_slopes: np.ndarray | None = None,
+    steps_per_period: int | None = None,
+    variant: str | None = None,
+    abdomen: str | None = None,
+    wind: Any = None,
+    delta0: np.ndarray | None = None,
+    meshcat: Any = None,
+    visualizer_options: dict[str, Any] | None = None,
+    log: bool = True,
+    **controller_options: Any,
+) -> ClosedLoop:
+    """Build plant -> (controller | open-loop slopes) -> schedule -> plant.
+
+    Args:
+        orbit: the hover orbit (reference state, scales, model); needed for a policy.
+        model: the plant's model; by default the orbit's (with ``variant``/``abdomen``/``wind``
+            overrides).
+        policy: a policy callable, a spec for :func:`fwuav_drake.policies.load_policy`
+            (``"zero"``, a ``.pt``/``.npy``/``.json`` path), or None with ``open_loop_slopes``.
+        open_loop_slopes: (P, 60) [rad/s] per-period slopes instead of a controller.
+        steps_per_period: plant steps per period (default the orbit's, else 100).
+        delta0: the schedule's deviation at ``t = 0`` [rad] (6,).
+        meshcat: a ``pydrake.geometry.Meshcat`` to draw into (adds a ``FlappingWingVisualizer``).
+        visualizer_options: keyword arguments of the visualiser.
+        log: add per-step loggers of the state and the deviation.
+        **controller_options: passed to :class:`PeriodicPolicyController` (``zero_sum_projection``,
+            ``clip_slopes``, ``slope_bound``, ``noise``, ``noise_scale``, ``rng``).
+    """
+    if open_loop_slopes is not None and policy not in (None, "zero"):
+        raise ValueError("give either a policy or open_loop_slopes, not both")
+    if open_loop_slopes is not None:
+        policy = None
+    if open_loop_slopes is None and policy is None:
+        raise ValueError("give a policy (e.g. 'zero') or open_loop_slopes")
+    if controller_options and policy is None:
+        raise ValueError(f"controller options {sorted(controller_options)} need a policy")
+    if model is None:
+        if orbit is None:
+            raise ValueError("give an orbit or a model")
+        overrides: dict[str, Any] = {}
+        if variant is not None and variant != orbit.variant:
+            overrides.update(variant=variant, morphology=None)
+        if abdomen is not None:
+            overrides["abdomen"] = abdomen
+        if wind is not None:
+            overrides["wind"] = wind
+        model = orbit.model(**overrides)
+    elif variant is not None or abdomen is not None or wind is not None:
+        raise ValueError("variant/abdomen/wind override the orbit's model; with an explicit model set them there")
+    if policy is not None and orbit is None:
+        raise ValueError("a policy controller needs the orbit (its phase-0 state and scales)")
+    K = int(steps_per_period or (orbit.steps_per_period if orbit is not None else 100))
+    if orbit is not None and abs(orbit.period - model.period) > 1e-15 * orbit.period:
+        raise ValueError(f"model period {model.period} s differs from the orbit's {orbit.period} s")
+
+    builder = DiagramBuilder()
+    plant = builder.AddNamedSystem(
+        "plant", FlappingWingPlant(model, steps_per_period=K, initial_state=None if orbit is None else orbit.X0))
+    schedule = builder.AddNamedSystem(
+        "schedule", WingDeviationSchedule(period=model.period, steps_per_period=K, delta0=delta0))
+    builder.Connect(schedule.wing_deviation_output, plant.wing_deviation_input)
+    controller = source = None
+    if policy is not None:
+        pol = load_policy(policy) if isinstance(policy, str) else policy
+        controller = builder.AddNamedSystem(
+            "controller", PeriodicPolicyController.from_orbit(orbit, policy=pol, steps_per_period=K, **controller_options))
+        builder.Connect(plant.state_output, controller.state_input)
+        builder.Connect(controller.slopes_output, schedule.slopes_input)
+    else:
+        source = builder.AddNamedSystem(
+            "open_loop_slopes", SlopeSequenceSource(open_loop_slopes, period=model.period, steps_per_period=K))
+        builder.Connect(source.slopes_output, schedule.slopes_input)
+    state_logger = deviation_logger = None
+    if log:
+        per_step = {TriggerType.kPerStep}
+        state_logger = LogVectorOutput(plant.state_output, builder, publish_triggers=per_step)
+        state_logger.set_name("state_logger")
+        deviation_logger = LogVectorOutput(schedule.wing_deviation_output, builder, publish_triggers=per_step)
+        deviation_logger.set_name("deviation_logger")
+    visualizer = None
+    if meshcat is not None:
+        from ..visualization import FlappingWingVisualizer
+
+        visualizer = builder.AddNamedSystem(
+            "visualizer", FlappingWingVisualizer(meshcat, model, steps_per_period=K, **(visualizer_options or {})))
+        visualizer.connect_to(builder, plant)
+    diagram = builder.Build()
+    diagram.set_name("flapping_wing_closed_loop")
+    return ClosedLoop(diagram, plant, schedule, controller, source, state_logger, deviation_logger, visualizer, orbit)
+
+
+def simulate(
+    closed_loop: ClosedLoop,
+    X0: np.ndarray | None = None,
+    *,
+    periods: int,
+    record_every: int = 1,
+    progress: Any = None,
+) -> Trajectory:
+    """Run ``closed_loop`` for ``periods`` flapping periods from ``X0`` (18,) (the orbit's ``X0``
+    by default) at ``t = 0`` and return the trajectory.
+
+    The returned :class:`Trajectory` has ``t`` (N,), ``X`` (N,18), ``delta`` (N,6) sampled every
+    ``record_every`` steps (and at the end); ``parameters`` records the model, the engine, the
+    policy and, with a controller, the per-period ``applied_slopes`` (P,60), ``raw_slopes`` and
+    ``policy_errors`` (P,12). ``progress``: optional callable ``progress(period_done, periods)``.
+    A diverging run carries NaN from that point on; it never raises mid-run.
+    """
+    cl = closed_loop
+    P = int(periods)
+    if P != periods or P < 1:
+        raise ValueError(f"periods must be a positive integer, got {periods}")
+    if cl.state_logger is None:
+        raise ValueError("simulate needs a closed loop built with log=True")
+    if X0 is None:
+        if cl.orbit is None:
+            raise ValueError("give X0 (there is no orbit to start from)")
+        X0 = cl.orbit.X0
+    X0 = validate_state(X0, name="initial state")[0]
+    simulator = Simulator(cl.diagram)
+    context = simulator.get_mutable_context()
+    context.SetTime(0.0)
+    cl.plant.SetState(cl.plant.GetMyContextFromRoot(context), X0)
+    simulator.Initialize()
+    K, h = cl.plant.steps_per_period, cl.plant.time_step
+    applied, raw, errors = [], [], []
+    ctrl_context = None if cl.controller is None else cl.controller.GetMyContextFromRoot(context)
+    for p in range(P):
+        # Event times are (step index) * h exactly; stop at the next period start before its events.
+        simulator.AdvanceTo(float((p + 1) * K) * h)
+        if ctrl_context is not None:
+            applied.append(np.array(ctrl_context.get_discrete_state(cl.controller.slopes_index).get_value()))
+            raw.append(np.array(ctrl_context.get_discrete_state(cl.controller.raw_slopes_index).get_value()))
+            errors.append(np.array(ctrl_context.get_discrete_state(cl.controller.policy_error_index).get_value()))
+        if progress is not None:
+            progress(p + 1, P)
+    slog = cl.state_logger.FindLog(context)
+    dlog = cl.deviation_logger.FindLog(context)
+    t = slog.sample_times()
+    X = slog.data().T
+    D = dlog.data().T[:, 0:6]
+    n = P * K
+    if len(t) != n + 1 or np.max(np.abs(t - h * np.arange(n + 1))) > 1e-9 * max(h, 1.0):
+        raise RuntimeError(f"the state log has {len(t)} samples, expected {n + 1} on the step grid")
+    t = h * np.arange(n + 1)  # the exact grid (the logged times equal it)
+    keep = np.unique(np.r_[np.arange(0, n + 1, int(record_every)), n])
+    params: dict[str, Any] = {
+        "engine": "drake-diagram",
+        "method": "cg4",
+        "h": h,
+        "n_steps": n,
+        "t0": 0.0,
+        "periods": P,
+        "steps_per_period": K,
+        "model": cl.model.describe(),
+    }
+    if cl.controller is not None:
+        c = cl.controller
+        params.update(
+            policy=c.policy_label, zero_sum_projection=c.zero_sum_projection, clip_slopes=c.clip_slopes,
+            slope_bound=c.slope_bound, noise=c.noise, noise_scale=c.noise_scale if c.noise else 0.0,
+            noise_seed=c.noise_seed, applied_slopes=np.array(applied).tolist(),
+            raw_slopes=np.array(raw).tolist(), policy_errors=np.array(errors).tolist(),
+        )  # fmt: skip
+    else:
+        params["policy"] = "open-loop-slopes"
+    return Trajectory(t=t[keep], X=X[keep], variant=cl.model.variant, parameters=params, delta=D[keep])

@@ -1,0 +1,189 @@
+"""``PeriodicPolicyController``: decides the 60 slopes once per flapping period from the measured
+state, with any policy callable (zero, constant schedule, MPC expert, learned network)."""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, Context, EventStatus, LeafSystem, State
+
+from ..integrators import N_SEGMENTS
+from ..policies import N_SLOPES, Policy, policy_name, postprocess_slopes, slope_bound as default_slope_bound
+from ..state import STATE_SIZE
+from ..tracking import normalised_error, perturb_states, sample_unit_blocks
+from .schedule import step_index
+
+__all__ = ["PeriodicPolicyController", "NOISE_KINDS"]
+
+#: Measurement-noise models on the policy input (``decisions.md``, "Evaluation").
+NOISE_KINDS = ("radial", "gaussian")
+
+
+def _seed_from(rng: np.random.Generator | int | None) -> int | None:
+    if rng is None:
+        return None
+    if isinstance(rng, np.random.Generator):
+        return int(rng.integers(2**63 - 1))
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
+        return int(rng)
+    raise TypeError(f"rng must be a numpy Generator, an int seed or None, got {type(rng).__name__}")
+
+
+class PeriodicPolicyController(LeafSystem):
+    """Once per period, at its first step, measures the state and calls a policy for 60 slopes.
+
+    Args:
+        policy: callable mapping normalised errors (B,12) to slopes (B,60) [rad/s]; a policy
+            with ``wants_state = True`` receives measured states (B,18) instead.
+        reference_state: the orbit's phase-0 state ``X_d`` (18,).
+        scales: perturbation scales ``PV`` (12,) [m, rad, m/s, rad/s].
+        period: flapping period ``T`` [s]; steps_per_period: the plant's steps per period.
+        zero_sum_projection: project the slopes onto per-channel zero sum before applying.
+        clip_slopes: clip the applied slopes to ``|slope| <= slope_bound``.
+        slope_bound: [rad/s]; ``0.5 f`` by default.
+        noise: None, ``"radial"`` (bounded radial-uniform per 3-block, the reference's noise test)
+            or ``"gaussian"`` (independent normal per component); drawn in normalised units,
+            scaled by ``noise_scale * PV`` and applied to the *measured* state only
+            (``x, xdot, Omega`` additively, ``R exp(hat(dtheta))``).
+        noise_scale: noise size in normalised units (1e-3 by default).
+        rng: numpy ``Generator`` or int seed for the noise. The noise of period ``p`` is drawn from
+            ``default_rng((seed, p))``, so a run is reproducible and independent of restarts.
+
+    Ports: input ``state`` (18); outputs ``slopes`` (60, applied, segment-major) [rad/s],
+    ``raw_slopes`` (60, the policy's output) and ``policy_error`` (12, the normalised error the
+    decision was made from, noise included). All outputs come from discrete state.
+
+    The decision is an *unrestricted* periodic update at the plant's step times (gated to the
+    first step of each period). Drake's simulator runs unrestricted updates before the discrete
+    updates of the same instant, so the slopes decided from ``X(t_pK)`` drive the step from
+    ``t_pK`` itself: no one-period delay.
+    """
+
+    def __init__(
+        self,
+        *,
+        policy: Policy,
+        reference_state: np.ndarray,
+        scales: np.ndarray,
+        period: float,
+        steps_per_period: int = 100,
+        zero_sum_projection: bool = True,
+        clip_slopes: bool = True,
+        slope_bound: float | None = None,
+        noise: str | None = None,
+        noise_scale: float = 1e-3,
+        rng: np.random.Generator | int | None = None,
+    ) -> None:
+        super().__init__()
+        if not callable(policy):
+            raise TypeError(f"policy must be callable, got {type(policy).__name__}")
+        self.policy = policy
+        self.policy_label = policy_name(policy)
+        self.wants_state = bool(getattr(policy, "wants_state", False))
+        X_d = np.asarray(reference_state, dtype=float)
+        if X_d.shape != (STATE_SIZE,) or not np.all(np.isfinite(X_d)):
+            raise ValueError(f"reference_state must be a finite 18-vector, got shape {X_d.shape}")
+        self.reference_state = X_d
+        normalised_error(X_d, X_d, scales)  # validates the scales
+        self.scales = np.asarray(scales, dtype=float)
+        T = float(period)
+        K = int(steps_per_period)
+        if not (np.isfinite(T) and T > 0) or K != steps_per_period or K <= 0 or K % N_SEGMENTS:
+            raise ValueError(f"need a positive period and steps_per_period a multiple of {N_SEGMENTS}, "
+                             f"got {period!r}, {steps_per_period!r}")
+        self.period, self.steps_per_period = T, K
+        self.time_step = T / K
+        self.zero_sum_projection = bool(zero_sum_projection)
+        self.clip_slopes = bool(clip_slopes)
+        self.slope_bound = default_slope_bound(1.0 / T) if slope_bound is None else float(slope_bound)
+        if not (np.isfinite(self.slope_bound) and self.slope_bound > 0):
+            raise ValueError(f"slope_bound must be positive, got {slope_bound!r}")
+        if noise is not None and noise not in NOISE_KINDS:
+            raise ValueError(f"unknown noise model {noise!r}; expected None or one of {NOISE_KINDS}")
+        if noise is not None and not (np.isfinite(noise_scale) and noise_scale >= 0):
+            raise ValueError(f"noise_scale must be non-negative, got {noise_scale!r}")
+        self.noise, self.noise_scale = noise, float(noise_scale)
+        self.noise_seed = _seed_from(rng)
+        if noise is not None and self.noise_seed is None:
+            raise ValueError("measurement noise needs an explicit rng (numpy Generator or int seed)")
+
+        self.slopes_index = self.DeclareDiscreteState(N_SLOPES)
+        self.raw_slopes_index = self.DeclareDiscreteState(N_SLOPES)
+        self.policy_error_index = self.DeclareDiscreteState(12)
+        self.state_input = self.DeclareVectorInputPort("state", STATE_SIZE)
+        xd = {self.xd_ticket()}
+        self.slopes_output = self.DeclareVectorOutputPort(
+            "slopes", N_SLOPES, lambda c, o: self._copy(c, o, self.slopes_index), prerequisites_of_calc=xd)
+        self.raw_slopes_output = self.DeclareVectorOutputPort(
+            "raw_slopes", N_SLOPES, lambda c, o: self._copy(c, o, self.raw_slopes_index), prerequisites_of_calc=xd)
+        self.policy_error_output = self.DeclareVectorOutputPort(
+            "policy_error", 12, lambda c, o: self._copy(c, o, self.policy_error_index), prerequisites_of_calc=xd)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.time_step, 0.0, self.DoCalcPolicyDecision)
+
+    @classmethod
+    def from_orbit(cls, orbit: Any, *, policy: Policy, steps_per_period: int | None = None,
+                   **options: Any) -> "PeriodicPolicyController":
+        """A controller tracking ``orbit`` (its ``X0`` and ``scales``); ``options`` as in the constructor."""
+        return cls(policy=policy, reference_state=orbit.X0, scales=orbit.scales, period=orbit.period,
+                   steps_per_period=steps_per_period or orbit.steps_per_period, **options)
+
+    @staticmethod
+    def _copy(context: Context, output: BasicVector, index: int) -> None:
+        output.SetFromVector(context.get_discrete_state(index).get_value())
+
+    # ------------------------------------------------------------------ the decision
+    def measurement_noise(self, period_index: int) -> np.ndarray:
+        """The normalised noise (12,) added to the measurement of period ``period_index``."""
+        if self.noise is None:
+            return np.zeros(12)
+        g = np.random.default_rng((self.noise_seed, int(period_index)))
+        if self.noise == "radial":
+            return self.noise_scale * sample_unit_blocks(g, 1)[0]
+        return self.noise_scale * g.standard_normal(12)
+
+    def decide(self, X: np.ndarray, period_index: int, time: float = float("nan")) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(normalised error (12,), raw slopes (60,), applied slopes (60,))`` for the measured
+        state ``X`` (18,) at the start of period ``period_index``; raises ``ValueError`` naming the
+        period and the policy if the policy's output is malformed."""
+        X = np.asarray(X, dtype=float)
+        if not np.all(np.isfinite(X)):  # diverged: no decision; NaN propagates as in the integrator
+            nan = np.full(N_SLOPES, np.nan)
+            return np.full(12, np.nan), nan, nan
+        if self.noise is not None:
+            X = perturb_states(X, self.measurement_noise(period_index) * self.scales)[0]
+        err = normalised_error(X, self.reference_state, self.scales)
+        inp = X[None, :] if self.wants_state else err[None, :]
+        where = f"at period {period_index} (t = {time:.6g} s)"
+        try:
+            out = self.policy(inp)
+        except Exception as exc:
+            raise RuntimeError(f"policy {self.policy_label!r} failed {where}: {exc}") from exc
+        if hasattr(out, "detach"):  # a torch tensor
+            out = out.detach().cpu().numpy()
+        try:
+            raw = np.asarray(out, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"policy {self.policy_label!r} returned a non-numeric {type(out).__name__} {where}") from None
+        if raw.shape not in ((1, N_SLOPES), (N_SLOPES,)):
+            raise ValueError(f"policy {self.policy_label!r} returned shape {raw.shape} {where}; "
+                             f"expected (1, {N_SLOPES}) for an input of shape {inp.shape}")
+        raw = raw.reshape(N_SLOPES)
+        if not np.all(np.isfinite(raw)):
+            bad = np.flatnonzero(~np.isfinite(raw))
+            raise ValueError(f"policy {self.policy_label!r} returned non-finite slopes {where} "
+                             f"(entries {bad.tolist()[:10]})")
+        applied = postprocess_slopes(raw, bound=self.slope_bound, zero_sum_projection=self.zero_sum_projection,
+                                     clip=self.clip_slopes)
+        return err, raw, applied
+
+    def DoCalcPolicyDecision(self, context: Context, state: State) -> EventStatus:
+        """At the first step of each period: measure, call the policy, store the slopes."""
+        k = step_index(context.get_time(), self.time_step)
+        if k % self.steps_per_period:
+            return EventStatus.DidNothing()
+        X = self.state_input.Eval(context)
+        err, raw, applied = self.decide(X, k // self.steps_per_period, context.get_time())
+        state.get_mutable_discrete_state(self.policy_error_index).SetFromVector(err)
+        state.get_mutable_discrete_state(self.raw_slopes_index).SetFromVector(raw)
+        state.get_mutable_discrete_state(self.slopes_index).SetFromVector(applied)
+        return EventStatus.Succeeded()

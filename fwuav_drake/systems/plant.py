@@ -1,0 +1,217 @@
+"""``FlappingWingPlant``: the flapping-wing model as a discrete-time Drake ``LeafSystem``.
+
+One periodic discrete update per integration step performs one Crouch-Grossman step of
+:func:`fwuav_drake.integrators.crouch_grossman_step`; no equation lives here.
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem
+
+from ..integrators import N_SEGMENTS, crouch_grossman_step
+from ..kinematics import abdomen_motion, wing_motion
+from ..model import FlappingWingModel
+from ..state import STATE_SIZE, validate_state
+
+__all__ = ["FlappingWingPlant", "AppendagePoses", "appendage_poses", "WING_DEVIATION_SIZE"]
+
+#: Size of the ``wing_deviation`` input: six deviations [rad] then their six slopes [rad/s].
+WING_DEVIATION_SIZE = 12
+
+
+class AppendagePoses(NamedTuple):
+    """World poses in the model's inertial frame (``e3`` down), each batched over (N,).
+
+    ``*_R`` are rotations (N,3,3) from the part's frame to the inertial frame, ``*_p`` the
+    positions (N,3) [m] of the part frame's origin: the thorax centre of mass for the body, the
+    wing roots ``x + R mu_R``/``x + R mu_L`` and the abdomen joint ``x + R mu_A``.
+    """
+
+    body_R: np.ndarray
+    body_p: np.ndarray
+    right_R: np.ndarray
+    right_p: np.ndarray
+    left_R: np.ndarray
+    left_p: np.ndarray
+    abdomen_R: np.ndarray
+    abdomen_p: np.ndarray
+
+
+def appendage_poses(model: FlappingWingModel, t: np.ndarray, X: np.ndarray,
+                    delta: np.ndarray | None = None) -> AppendagePoses:
+    """Poses of thorax, wings and abdomen at times ``t`` (N,) [s], states ``X`` (N,18) and wing
+    deviations ``delta`` (N,6) [rad] (None: nominal), from the core kinematics."""
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    X = np.atleast_2d(np.asarray(X, dtype=float))
+    N = X.shape[0]
+    t = np.broadcast_to(t, (N,))
+    x = X[:, 0:3]
+    R = X[:, 3:12].reshape(N, 3, 3).swapaxes(1, 2)
+    kin_R, kin_L = model.kinematics.deviated(None if delta is None else np.atleast_2d(delta))
+    Q_R = np.broadcast_to(wing_motion(kin_R, t, "right").Q, (N, 3, 3))
+    Q_L = np.broadcast_to(wing_motion(kin_L, t, "left").Q, (N, 3, 3))
+    if model.abdomen == "absent":
+        Q_A = np.broadcast_to(np.eye(3), (N, 3, 3))
+    else:
+        Q_A = np.broadcast_to(abdomen_motion(model.kinematics, t, fixed=model.abdomen == "fixed").Q, (N, 3, 3))
+    m = model.morphology
+
+    def world(mu: np.ndarray) -> np.ndarray:
+        return x + R @ np.asarray(mu)
+
+    return AppendagePoses(R, x.copy(), R @ Q_R, world(m.mu_R), R @ Q_L, world(m.mu_L), R @ Q_A, world(m.mu_A))
+
+
+def _rigid_transform(R: np.ndarray, p: np.ndarray) -> RigidTransform:
+    # The core keeps R orthogonal to round-off; skip Drake's (debug-build) validity check.
+    return RigidTransform(RotationMatrix.MakeUnchecked(np.asarray(R)), np.asarray(p))
+
+
+class FlappingWingPlant(LeafSystem):
+    """The flapping-wing MAV as a discrete-time system stepped by the Crouch-Grossman method.
+
+    Args:
+        model: the physics (variant, abdomen mode, wind, morphology, nominal kinematics).
+        steps_per_period: integration steps per flapping period, a multiple of 10
+            (``dt = T / steps_per_period``).
+        initial_state: default discrete state (18,); the identity attitude at rest by default.
+
+    Discrete state: the 18-vector ``[x, vec(R), xdot, Omega]`` of :mod:`fwuav_drake.state`.
+    Updates occur at ``t_k = k dt`` (Drake's periodic event times); the step from ``t_k`` reads
+    the ``wing_deviation`` input at ``t_k`` as ``(Delta(t_k), slope)`` and every stage ``i`` sees
+    ``Delta + slope c_i dt``.
+
+    Ports (handles kept as attributes):
+
+    * input ``wing_deviation`` (12): six deviations [rad] at the step start, then six slopes
+      [rad/s]. Unconnected means zero deviation (the nominal kinematics).
+    * output ``state`` (18): the discrete state (no feedthrough).
+    * output ``body_pose``: ``RigidTransform`` of the thorax in the inertial frame (``e3`` down).
+    * outputs ``right_wing_pose``, ``left_wing_pose``: ``RigidTransform`` of each wing frame (origin
+      at the wing root) in the inertial frame, with the deviated kinematics at the current time.
+    * output ``abdomen_pose``: ``RigidTransform`` of the abdomen frame (origin at its joint); the
+      body's joint frame when the model has no abdomen.
+    * output ``aerodynamic_forces`` (12): ``[F_R, F_L, M_R, M_L]`` [N, N m], each wing's
+      aerodynamic force and moment about its root in its own wing frame.
+    * output ``generalised_aerodynamic_forces`` (15): ``f_a`` of the model over
+      ``(xdot, Omega, Omega_R, Omega_L, Omega_A)``.
+    """
+
+    def __init__(self, model: FlappingWingModel, *, steps_per_period: int = 100,
+                 initial_state: np.ndarray | None = None) -> None:
+        super().__init__()
+        if not isinstance(model, FlappingWingModel):
+            raise TypeError(f"model must be a FlappingWingModel, got {type(model).__name__}")
+        K = int(steps_per_period)
+        if K != steps_per_period or K <= 0 or K % N_SEGMENTS:
+            raise ValueError(f"steps_per_period must be a positive multiple of {N_SEGMENTS}, got {steps_per_period}")
+        self.model = model
+        self.steps_per_period = K
+        self.period = model.period
+        self.time_step = model.period / K
+        if initial_state is None:
+            X0 = np.zeros(STATE_SIZE)
+            X0[3:12] = np.eye(3).reshape(9)
+        else:
+            X0 = validate_state(initial_state, name="initial state")[0]
+        self.state_index = self.DeclareDiscreteState(BasicVector(np.array(X0, dtype=float)))
+        self.wing_deviation_input = self.DeclareVectorInputPort("wing_deviation", WING_DEVIATION_SIZE)
+        xd = {self.xd_ticket()}
+        self.state_output = self.DeclareVectorOutputPort(
+            "state", STATE_SIZE, self.CalcStateOutput, prerequisites_of_calc=xd)
+        self.body_pose_output = self.DeclareAbstractOutputPort(
+            "body_pose", lambda: AbstractValue.Make(RigidTransform()), self.CalcBodyPose,
+            prerequisites_of_calc=xd)
+        everything = {self.all_sources_ticket()}
+        self.right_wing_pose_output = self.DeclareAbstractOutputPort(
+            "right_wing_pose", lambda: AbstractValue.Make(RigidTransform()),
+            lambda c, v: self._calc_pose(c, v, "right"), prerequisites_of_calc=everything)
+        self.left_wing_pose_output = self.DeclareAbstractOutputPort(
+            "left_wing_pose", lambda: AbstractValue.Make(RigidTransform()),
+            lambda c, v: self._calc_pose(c, v, "left"), prerequisites_of_calc=everything)
+        self.abdomen_pose_output = self.DeclareAbstractOutputPort(
+            "abdomen_pose", lambda: AbstractValue.Make(RigidTransform()),
+            lambda c, v: self._calc_pose(c, v, "abdomen"),
+            prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
+        self.aerodynamic_forces_output = self.DeclareVectorOutputPort(
+            "aerodynamic_forces", 12, self.CalcAerodynamicForces, prerequisites_of_calc=everything)
+        self.generalised_aerodynamic_forces_output = self.DeclareVectorOutputPort(
+            "generalised_aerodynamic_forces", 15, self.CalcGeneralisedAerodynamicForces,
+            prerequisites_of_calc=everything)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.time_step, 0.0, self.DoCalcCrouchGrossmanStep)
+
+    # ------------------------------------------------------------------ construction helpers
+    @classmethod
+    def from_orbit(cls, orbit: Any, *, steps_per_period: int | None = None, variant: str | None = None,
+                   abdomen: str | None = None, wind: Any = None) -> "FlappingWingPlant":
+        """The plant of a :class:`~fwuav_drake.orbit.HoverOrbit`, starting at its ``X0``.
+
+        ``variant`` other than the orbit's uses that variant's default morphology; ``abdomen``
+        and ``wind`` override the orbit's model; ``steps_per_period`` defaults to the orbit's.
+        """
+        overrides: dict[str, Any] = {}
+        if variant is not None and variant != orbit.variant:
+            overrides.update(variant=variant, morphology=None)
+        if abdomen is not None:
+            overrides["abdomen"] = abdomen
+        if wind is not None:
+            overrides["wind"] = wind
+        return cls(orbit.model(**overrides), steps_per_period=steps_per_period or orbit.steps_per_period,
+                   initial_state=orbit.X0)
+
+    def SetState(self, context: Context, X: np.ndarray) -> None:
+        """Set the plant's 18-vector state in its ``context`` (validated: finite, R a rotation)."""
+        Xv = validate_state(X, name="plant state")[0]
+        context.SetDiscreteState(self.state_index, Xv)
+
+    def GetState(self, context: Context) -> np.ndarray:
+        """The plant's 18-vector state (a copy)."""
+        return np.array(context.get_discrete_state(self.state_index).get_value())
+
+    # ------------------------------------------------------------------ helpers
+    def _deviation(self, context: Context) -> tuple[np.ndarray | None, np.ndarray | None]:
+        if not self.wing_deviation_input.HasValue(context):
+            return None, None
+        u = self.wing_deviation_input.Eval(context)
+        return u[None, 0:6], u[None, 6:12]
+
+    def _state(self, context: Context) -> np.ndarray:
+        return context.get_discrete_state(self.state_index).get_value()
+
+    # ------------------------------------------------------------------ callbacks
+    def DoCalcCrouchGrossmanStep(self, context: Context, discrete_state: DiscreteValues) -> None:
+        """One CG4 step from ``t_k = context time`` with the deviation read at ``t_k``."""
+        X = self._state(context)[None, :]
+        delta, rate = self._deviation(context)
+        with np.errstate(all="ignore"):  # divergence shows as NaN, as in the plain integrator
+            X1 = crouch_grossman_step(self.model, context.get_time(), X, self.time_step, delta, rate)
+        discrete_state.get_mutable_vector(self.state_index).SetFromVector(X1[0])
+
+    def CalcStateOutput(self, context: Context, output: BasicVector) -> None:
+        output.SetFromVector(self._state(context))
+
+    def CalcBodyPose(self, context: Context, value: AbstractValue) -> None:
+        X = self._state(context)
+        value.set_value(_rigid_transform(X[3:12].reshape(3, 3).T, X[0:3]))
+
+    def _calc_pose(self, context: Context, value: AbstractValue, part: str) -> None:
+        delta = None if part == "abdomen" else self._deviation(context)[0]
+        poses = appendage_poses(self.model, context.get_time(), self._state(context)[None], delta)
+        R, p = {"right": (poses.right_R, poses.right_p), "left": (poses.left_R, poses.left_p),
+                "abdomen": (poses.abdomen_R, poses.abdomen_p)}[part]
+        value.set_value(_rigid_transform(R[0], p[0]))
+
+    def _terms(self, context: Context):
+        delta, _ = self._deviation(context)
+        return self.model.terms(context.get_time(), self._state(context)[None], delta, validate=False)
+
+    def CalcAerodynamicForces(self, context: Context, output: BasicVector) -> None:
+        tr = self._terms(context)
+        output.SetFromVector(np.concatenate([tr.F_R[0], tr.F_L[0], tr.M_R[0], tr.M_L[0]]))
+
+    def CalcGeneralisedAerodynamicForces(self, context: Context, output: BasicVector) -> None:
+        output.SetFromVector(self._terms(context).f_a[0])

@@ -1,0 +1,139 @@
+"""``WingDeviationSchedule``: the continuous, piecewise-linear deviation ``Delta(t)`` of
+``model.md`` section 8, from 60 slopes per flapping period; and ``SlopeSequenceSource``, an
+open-loop source of per-period slopes.
+
+Timing (the subtle part). All systems here update at Drake's periodic event times
+``t_k = k dt`` (``dt = T / K``, offset 0), the plant's step times. Drake computes all discrete
+updates at one time from the pre-update state of all systems, so what the plant reads at
+``t_k`` must be a function of the schedule's state *before* its own update at ``t_k``. The
+schedule's state therefore describes step ``k``:
+
+* ``slope_sum`` (6): the sum of the slopes of all segments completed before step ``k`` (since
+  ``t = 0``), so ``Delta`` at the start of the current segment is ``delta0 + (T/10) slope_sum``;
+* ``held_slopes`` (60): the slopes of the current period, latched at its first step.
+
+At the first step of a period (``k mod K == 0``) the output reads the ``slopes`` input directly
+(feedthrough) and the update latches it: a controller that decides at the period start with an
+*unrestricted* update (which Drake's simulator runs before the discrete updates of the same
+instant) thus drives the very step that starts the period. The output at ``t_k`` is
+``[Delta(t_k), slope]`` with ``Delta(t_k) = delta0 + (T/10) slope_sum + slope (j dt)``, ``j`` the
+step within the segment: exactly the arithmetic of
+:func:`fwuav_drake.integrators.deviation_from_slopes`.
+"""
+from __future__ import annotations
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem
+
+from ..integrators import N_SEGMENTS
+from ..policies import N_CHANNELS, N_SLOPES
+from .plant import WING_DEVIATION_SIZE
+
+__all__ = ["WingDeviationSchedule", "SlopeSequenceSource", "step_index"]
+
+
+def step_index(time: float, time_step: float) -> int:
+    """The integration step ``k`` of an event time ``t_k = k dt`` (robust to round-off)."""
+    return int(round(time / time_step))
+
+
+def _check_grid(period: float, steps_per_period: int) -> tuple[float, int]:
+    T = float(period)
+    if not (np.isfinite(T) and T > 0):
+        raise ValueError(f"period must be positive and finite, got {period!r}")
+    K = int(steps_per_period)
+    if K != steps_per_period or K <= 0 or K % N_SEGMENTS:
+        raise ValueError(f"steps_per_period must be a positive multiple of {N_SEGMENTS}, got {steps_per_period}")
+    return T, K
+
+
+class WingDeviationSchedule(LeafSystem):
+    """Holds the 60 slopes of the current period and outputs ``[Delta(t), slope(t)]``.
+
+    Args:
+        period: flapping period ``T`` [s] (the plant's ``model.period``).
+        steps_per_period: the plant's steps per period ``K`` (a multiple of 10).
+        delta0: deviation at ``t = 0`` [rad] (6,), zero by default.
+
+    Ports:
+
+    * input ``slopes`` (60) [rad/s], segment-major; sampled at each period's first step and held
+      for the period. Unconnected means zero slopes.
+    * output ``wing_deviation`` (12): ``Delta(t_k)`` [rad] (6) and the slope of the segment
+      containing ``t_k`` [rad/s] (6); connect it to the plant's ``wing_deviation`` input.
+
+    With zero-sum slopes per channel, ``Delta`` returns to ``delta0`` at every period end.
+    """
+
+    def __init__(self, *, period: float, steps_per_period: int = 100, delta0: np.ndarray | None = None) -> None:
+        super().__init__()
+        self.period, self.steps_per_period = _check_grid(period, steps_per_period)
+        self.time_step = self.period / self.steps_per_period
+        self.segment_duration = self.period / N_SEGMENTS
+        self.steps_per_segment = self.steps_per_period // N_SEGMENTS
+        d0 = np.zeros(N_CHANNELS) if delta0 is None else np.array(delta0, dtype=float)
+        if d0.shape != (N_CHANNELS,) or not np.all(np.isfinite(d0)):
+            raise ValueError(f"delta0 must be {N_CHANNELS} finite deviations [rad], got {delta0!r}")
+        self.delta0 = d0
+        self.slope_sum_index = self.DeclareDiscreteState(N_CHANNELS)
+        self.held_slopes_index = self.DeclareDiscreteState(N_SLOPES)
+        self.slopes_input = self.DeclareVectorInputPort("slopes", N_SLOPES)
+        self.wing_deviation_output = self.DeclareVectorOutputPort(
+            "wing_deviation", WING_DEVIATION_SIZE, self.CalcWingDeviation,
+            prerequisites_of_calc={self.time_ticket(), self.xd_ticket(), self.all_input_ports_ticket()})
+        self.DeclarePeriodicDiscreteUpdateEvent(self.time_step, 0.0, self.DoCalcScheduleUpdate)
+
+    def _current(self, context: Context) -> tuple[int, np.ndarray]:
+        """(step index k, slopes (10,6) of the period containing t_k)."""
+        k = step_index(context.get_time(), self.time_step)
+        if k % self.steps_per_period == 0:
+            s = self.slopes_input.Eval(context) if self.slopes_input.HasValue(context) else np.zeros(N_SLOPES)
+        else:
+            s = context.get_discrete_state(self.held_slopes_index).get_value()
+        return k, np.asarray(s).reshape(N_SEGMENTS, N_CHANNELS)
+
+    def CalcWingDeviation(self, context: Context, output: BasicVector) -> None:
+        k, s = self._current(context)
+        kk = k % self.steps_per_period
+        seg, j = divmod(kk, self.steps_per_segment)
+        rate = s[seg]
+        knot = self.delta0 + self.segment_duration * context.get_discrete_state(self.slope_sum_index).get_value()
+        output.SetFromVector(np.concatenate([knot + rate * (j * self.time_step), rate]))
+
+    def DoCalcScheduleUpdate(self, context: Context, discrete_state: DiscreteValues) -> None:
+        k, s = self._current(context)
+        kk = k % self.steps_per_period
+        seg, j = divmod(kk, self.steps_per_segment)
+        if kk == 0:
+            discrete_state.get_mutable_vector(self.held_slopes_index).SetFromVector(s.reshape(N_SLOPES))
+        if j == self.steps_per_segment - 1:  # the step ends the segment: its slope joins the sum
+            S = context.get_discrete_state(self.slope_sum_index).get_value()
+            discrete_state.get_mutable_vector(self.slope_sum_index).SetFromVector(S + s[seg])
+
+
+class SlopeSequenceSource(LeafSystem):
+    """Open-loop slopes: outputs ``slopes[p]`` (60) [rad/s] during period ``p`` (zeros after the
+    last one). The period is read from the step index of the current time, so the value at each
+    period's first step is exact.
+
+    Args:
+        slopes: (P, 60) segment-major slopes [rad/s].
+        period: flapping period [s]; steps_per_period: the plant's steps per period.
+    """
+
+    def __init__(self, slopes: np.ndarray, *, period: float, steps_per_period: int = 100) -> None:
+        super().__init__()
+        s = np.array(slopes, dtype=float)
+        if s.ndim == 1:
+            s = s[None]
+        if s.ndim != 2 or s.shape[1] != N_SLOPES or not np.all(np.isfinite(s)):
+            raise ValueError(f"slopes must be finite with shape (P, {N_SLOPES}), got {np.shape(slopes)}")
+        self.slopes = s
+        self.period, self.steps_per_period = _check_grid(period, steps_per_period)
+        self.time_step = self.period / self.steps_per_period
+        self.slopes_output = self.DeclareVectorOutputPort(
+            "slopes", N_SLOPES, self.CalcSlopes, prerequisites_of_calc={self.time_ticket()})
+
+    def CalcSlopes(self, context: Context, output: BasicVector) -> None:
+        p = step_index(context.get_time(), self.time_step) // self.steps_per_period
+        output.SetFromVector(self.slopes[p] if 0 <= p < len(self.slopes) else np.zeros(N_SLOPES))
