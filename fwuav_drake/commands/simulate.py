@@ -25,6 +25,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="scale s of the perturbation s * PV * block (default 1)")
     p.add_argument("--method", choices=("cg4", "rk4"), default="cg4", help="integrator (default cg4)")
     p.add_argument("--out", default=None, help="write t, X and metadata to this .npz")
+    p.add_argument("--policy", default=None,
+                   help="run the Drake closed-loop diagram with this policy: 'zero', a learned-policy "
+                        "checkpoint (.pt), or 60 constant slopes (.npy/.json); default: the plain "
+                        "open-loop integrator")
+    p.add_argument("--no-zero-sum", action="store_true",
+                   help="with --policy: do not project the slopes onto per-channel zero sum")
+    p.add_argument("--html", default=None,
+                   help="write a standalone Meshcat replay (HTML) of the run to this file")
+    p.add_argument("--slowdown", type=float, default=50.0,
+                   help="with --html: playback slow-down factor (default 50: one wing beat ~4 s)")
     p.set_defaults(func=run)
 
 
@@ -43,7 +53,18 @@ def run(args: argparse.Namespace) -> int:
         block = sample_unit_blocks(np.random.RandomState(args.perturb_seed), 1)
         X0 = perturb_states(orbit.X0, args.perturb_scale * orbit.scales * block)[0]
     t0 = time.perf_counter()
-    traj = simulate(model, X0, periods=args.periods, steps_per_period=args.steps_per_period, method=args.method)
+    if args.policy is not None:
+        if args.method != "cg4":
+            raise ValueError("--policy runs the Drake diagram, which integrates with cg4 only")
+        from ..systems import build_closed_loop, simulate as simulate_diagram
+
+        model_kw = {"variant": variant} if variant != orbit.variant else {}
+        closed_loop = build_closed_loop(orbit=orbit, policy=args.policy, steps_per_period=args.steps_per_period,
+                                        zero_sum_projection=not args.no_zero_sum, **model_kw)
+        model = closed_loop.model
+        traj = simulate_diagram(closed_loop, X0, periods=args.periods)
+    else:
+        traj = simulate(model, X0, periods=args.periods, steps_per_period=args.steps_per_period, method=args.method)
     wall = time.perf_counter() - t0
     K = args.steps_per_period
     period_ends = traj.X[::K]
@@ -57,15 +78,30 @@ def run(args: argparse.Namespace) -> int:
         "method": args.method,
         "seed": args.perturb_seed,
         "perturb_scale": args.perturb_scale if args.perturb_seed is not None else 0.0,
+        "engine": "drake-diagram" if args.policy is not None else "integrator",
+        "policy": traj.parameters.get("policy") if args.policy is not None else None,
     }
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(out, t=traj.t, X=traj.X, metadata=json.dumps(meta))
+        arrays = {"t": traj.t, "X": traj.X}
+        if traj.delta is not None:
+            arrays["delta"] = traj.delta
+        if "applied_slopes" in traj.parameters:
+            arrays["applied_slopes"] = np.asarray(traj.parameters["applied_slopes"])
+            arrays["policy_errors"] = np.asarray(traj.parameters["policy_errors"])
+        np.savez(out, **arrays, metadata=json.dumps(meta))
+    if args.html:
+        from ..visualization import make_meshcat, replay_trajectory, save_html
+
+        meshcat = make_meshcat()
+        replay_trajectory(meshcat, model, traj, playback_slowdown=args.slowdown)
+        save_html(meshcat, args.html)
     summary = dict(meta, wall_s=round(wall, 3),
                    period_end_weighted_error=[float(e) for e in err],
                    final_position_m=traj.X[-1, 0:3].tolist(),
                    closure_position_m=float(np.linalg.norm(traj.X[K, 0:3] - orbit.X0[0:3])),
-                   out=str(args.out) if args.out else None)
+                   out=str(args.out) if args.out else None,
+                   html=str(args.html) if args.html else None)
     print(json.dumps(summary))
     return 0

@@ -1,0 +1,246 @@
+"""Meshcat view of the flapping-wing MAV: geometry from the morphology, a visualiser system,
+offline replay of a :class:`~fwuav_drake.integrators.Trajectory`, recording and standalone HTML.
+
+Scene tree (``prefix`` = ``"fwuav"`` by default)::
+
+    /fwuav                 display transform: model inertial frame (e3 down) -> Meshcat (z up),
+                           times a zoom factor (the insect is 12 cm across)
+    /fwuav/body            thorax pose; child "thorax": ellipsoid (h_B/2, w_B/2, w_B/2)
+    /fwuav/right_wing      right-wing frame (origin at the root); child "planform": triangle mesh
+    /fwuav/left_wing       left-wing frame;  child "planform"
+    /fwuav/abdomen         abdomen frame (origin at its joint); child "shape": ellipsoid
+                           (h_A/2, w_A/2, w_A/2) centred at nu_A
+
+Only the four frames move, so a recording holds one animated track per frame. Meshcat binds to
+``localhost`` (:func:`make_meshcat`).
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import Ellipsoid, Meshcat, MeshcatAnimation, MeshcatParams, Rgba
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import Context, DiagramBuilder, EventStatus, LeafSystem
+
+from .integrators import Trajectory
+from .model import FlappingWingModel
+from .morphology import Morphology
+from .systems.plant import FlappingWingPlant, appendage_poses
+
+__all__ = [
+    "make_meshcat",
+    "wing_mesh",
+    "add_flapping_wing_geometry",
+    "FlappingWingVisualizer",
+    "replay_trajectory",
+    "publish_recording",
+    "save_html",
+    "FRAME_NAMES",
+    "MODEL_TO_DISPLAY",
+]
+
+#: The moving frames under the prefix, in the order body, right wing, left wing, abdomen.
+FRAME_NAMES = ("body", "right_wing", "left_wing", "abdomen")
+
+#: Model inertial frame (x forward, y right, z down) -> Meshcat world (z up): rotation by pi about x.
+MODEL_TO_DISPLAY = np.diag([1.0, -1.0, -1.0])
+
+_COLOURS = {
+    "thorax": Rgba(0.25, 0.15, 0.08, 1.0),
+    "abdomen": Rgba(0.35, 0.22, 0.10, 1.0),
+    "wing": Rgba(0.95, 0.50, 0.05, 0.85),
+}
+
+
+def make_meshcat(port: int | None = None) -> Meshcat:
+    """A ``Meshcat`` server bound to ``localhost`` (``port`` None: the first free from 7000)."""
+    params = MeshcatParams()
+    params.host = "localhost"
+    if port is not None:
+        params.port = int(port)
+    return Meshcat(params)
+
+
+def wing_mesh(morphology: Morphology, side: str, *, stations: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """The wing planform as a triangle mesh in its wing frame [m].
+
+    The outline is the leading- and trailing-edge polynomials ``c_LE(r)``, ``c_TE(r)`` (cm units,
+    highest power first, times ``morphology.scale``) over the span ``0 <= r <= l``: chordwise along
+    the wing ``x``, spanwise along ``+y`` (right wing) or ``-y`` (left wing), flat in ``z = 0``.
+
+    Returns ``(vertices (3, 2 n), faces (3, 2 (n - 1)))`` for ``n = stations``.
+    """
+    if side not in ("right", "left"):
+        raise ValueError(f"side must be 'right' or 'left', got {side!r}")
+    if stations < 2:
+        raise ValueError("a wing mesh needs at least 2 stations")
+    sc = morphology.scale
+    r_cm = np.linspace(0.0, morphology.l / sc, stations)
+    le = np.polyval(morphology.cr_LE_poly, r_cm) * sc
+    te = np.polyval(morphology.cr_TE_poly, r_cm) * sc
+    y = (1.0 if side == "right" else -1.0) * r_cm * sc
+    verts = np.zeros((3, 2 * stations))
+    verts[0, 0::2], verts[1, 0::2] = le, y
+    verts[0, 1::2], verts[1, 1::2] = te, y
+    i = np.arange(stations - 1)
+    a, b, c, d = 2 * i, 2 * i + 1, 2 * i + 2, 2 * i + 3
+    faces = np.concatenate([np.stack([a, b, c]), np.stack([b, d, c])], axis=1).astype(np.int32)
+    return verts, faces
+
+
+def add_flapping_wing_geometry(meshcat: Meshcat, model: FlappingWingModel, *, prefix: str = "fwuav",
+                               zoom: float = 10.0) -> None:
+    """Draw thorax, wings and (unless absent) abdomen under ``/prefix`` and set the display
+    transform (model frame -> z-up, scaled by ``zoom``) on ``/prefix``."""
+    m = model.morphology
+    root = f"/{prefix}"
+    M = np.eye(4)
+    M[:3, :3] = float(zoom) * MODEL_TO_DISPLAY
+    meshcat.SetTransform(root, M)
+    meshcat.SetObject(f"{root}/body/thorax", Ellipsoid(m.h_B / 2, m.w_B / 2, m.w_B / 2), _COLOURS["thorax"])
+    for side in ("right", "left"):
+        v, f = wing_mesh(m, side)
+        meshcat.SetTriangleMesh(f"{root}/{side}_wing/planform", v, f, _COLOURS["wing"])
+    if model.abdomen != "absent":
+        meshcat.SetObject(f"{root}/abdomen/shape", Ellipsoid(m.h_A / 2, m.w_A / 2, m.w_A / 2), _COLOURS["abdomen"])
+        meshcat.SetTransform(f"{root}/abdomen/shape", RigidTransform(np.asarray(m.nu_A)))
+
+
+def _transform(R: np.ndarray, p: np.ndarray) -> RigidTransform:
+    return RigidTransform(RotationMatrix.MakeUnchecked(np.asarray(R)), np.asarray(p))
+
+
+class FlappingWingVisualizer(LeafSystem):
+    """Publishes the plant's body, wing and abdomen poses to Meshcat.
+
+    Args:
+        meshcat: the ``Meshcat`` instance.
+        model: the plant's model (for the geometry).
+        steps_per_period: the plant's steps per period (publishing is aligned with its steps).
+        publish_every: publish every this many steps.
+        prefix: scene-tree prefix.
+        playback_slowdown: recorded time = simulated time times this (e.g. 50 makes one
+            11.76 Hz wing beat last 4.25 s in the replay).
+        zoom: display scale factor.
+
+    Input ports (abstract ``RigidTransform``, model inertial frame): ``body_pose``,
+    ``right_wing_pose``, ``left_wing_pose``, ``abdomen_pose``; :meth:`connect_to` wires them to
+    a :class:`FlappingWingPlant`. To record: ``meshcat.StartRecording(...)`` before simulating,
+    then :func:`save_html`.
+    """
+
+    def __init__(self, meshcat: Meshcat, model: FlappingWingModel, *, steps_per_period: int = 100,
+                 publish_every: int = 1, prefix: str = "fwuav", playback_slowdown: float = 1.0,
+                 zoom: float = 10.0) -> None:
+        super().__init__()
+        if publish_every < 1:
+            raise ValueError(f"publish_every must be >= 1, got {publish_every}")
+        if not (np.isfinite(playback_slowdown) and playback_slowdown > 0):
+            raise ValueError(f"playback_slowdown must be positive, got {playback_slowdown}")
+        self.meshcat = meshcat
+        self.prefix = prefix
+        self.playback_slowdown = float(playback_slowdown)
+        self.has_abdomen = model.abdomen != "absent"
+        add_flapping_wing_geometry(meshcat, model, prefix=prefix, zoom=zoom)
+        self.pose_inputs = {
+            name: self.DeclareAbstractInputPort(f"{name}_pose", AbstractValue.Make(RigidTransform()))
+            for name in FRAME_NAMES
+        }
+        period = model.period / steps_per_period * publish_every
+        self.DeclarePeriodicPublishEvent(period, 0.0, self.DoPublishPoses)
+
+    def connect_to(self, builder: DiagramBuilder, plant: FlappingWingPlant) -> None:
+        """Connect the plant's four pose outputs to this visualiser's inputs."""
+        builder.Connect(plant.body_pose_output, self.pose_inputs["body"])
+        builder.Connect(plant.right_wing_pose_output, self.pose_inputs["right_wing"])
+        builder.Connect(plant.left_wing_pose_output, self.pose_inputs["left_wing"])
+        builder.Connect(plant.abdomen_pose_output, self.pose_inputs["abdomen"])
+
+    def DoPublishPoses(self, context: Context) -> EventStatus:
+        t_rec = context.get_time() * self.playback_slowdown
+        for name in FRAME_NAMES:
+            if name == "abdomen" and not self.has_abdomen:
+                continue
+            X = self.pose_inputs[name].Eval(context)
+            self.meshcat.SetTransform(f"/{self.prefix}/{name}", X, time_in_recording=t_rec)
+        return EventStatus.Succeeded()
+
+
+def replay_trajectory(
+    meshcat: Meshcat,
+    model: FlappingWingModel,
+    trajectory: Trajectory,
+    *,
+    prefix: str = "fwuav",
+    playback_slowdown: float = 50.0,
+    frames_per_second: float = 64.0,
+    zoom: float = 10.0,
+    loop: bool = True,
+) -> MeshcatAnimation:
+    """Record a finished single trajectory as a Meshcat animation (one keyframe per sample).
+
+    ``trajectory.delta`` (if any) deviates the wings. The previous recording of ``meshcat`` is
+    replaced. Returns the published animation.
+    """
+    X = np.asarray(trajectory.X)
+    if X.ndim != 2:
+        raise ValueError(f"replay needs one trajectory (N, 18), got shape {X.shape}")
+    if not (np.isfinite(playback_slowdown) and playback_slowdown > 0):
+        raise ValueError(f"playback_slowdown must be positive, got {playback_slowdown}")
+    finite = np.all(np.isfinite(X), axis=1)
+    if not np.all(finite):
+        n_ok = int(np.argmin(finite))
+        if n_ok < 1:
+            raise ValueError("the trajectory is not finite at its first sample")
+        X = X[:n_ok]
+    t = np.asarray(trajectory.t)[: len(X)]
+    delta = None if trajectory.delta is None else np.asarray(trajectory.delta)[: len(X)]
+    poses = appendage_poses(model, t, X, delta)
+    add_flapping_wing_geometry(meshcat, model, prefix=prefix, zoom=zoom)
+    meshcat.DeleteRecording()
+    meshcat.StartRecording(frames_per_second=frames_per_second, set_visualizations_while_recording=False)
+    tracks = {
+        "body": (poses.body_R, poses.body_p),
+        "right_wing": (poses.right_R, poses.right_p),
+        "left_wing": (poses.left_R, poses.left_p),
+    }
+    if model.abdomen != "absent":
+        tracks["abdomen"] = (poses.abdomen_R, poses.abdomen_p)
+    t_rec = (t - t[0]) * playback_slowdown
+    for i in range(len(t)):
+        for name, (R, p) in tracks.items():
+            meshcat.SetTransform(f"/{prefix}/{name}", _transform(R[i], p[i]), time_in_recording=float(t_rec[i]))
+    return publish_recording(meshcat, loop=loop)
+
+
+def publish_recording(meshcat: Meshcat, *, loop: bool = True) -> MeshcatAnimation:
+    """Stop recording, set the animation to repeat (``loop``) and publish it to the browsers and
+    to :meth:`Meshcat.StaticHtml`. Returns the animation."""
+    meshcat.StopRecording()
+    anim = meshcat.get_mutable_recording()
+    if loop:
+        anim.set_loop_mode(MeshcatAnimation.LoopMode.kLoopRepeat)
+        anim.set_repetitions(1000)
+    meshcat.PublishRecording()
+    return anim
+
+
+def save_html(meshcat: Meshcat, path: str | os.PathLike[str]) -> Path:
+    """Write ``meshcat.StaticHtml()`` (scene and recorded animation, viewable offline) to
+    ``path`` atomically and return the path."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    html = meshcat.StaticHtml()
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(html)
+        os.chmod(tmp, 0o644)  # a page for people to open, not a private temporary
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return p
