@@ -1,0 +1,38 @@
+"""Loader adapter: reads the training set of a data-set directory or file into
+:class:`~learn.data.Demonstrations`.
+
+Accepted layouts, tried in order:
+
+1. a ``.npz`` file written by :func:`learn.data.save_demonstrations`;
+2. a directory holding ``demonstrations.npz``;
+3. a directory written by the expert package (``expert/``), when it provides a loader
+   (adapter below; the expert data-set format is owned by the MPC-expert engineer).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .data import Demonstrations, _read_npz
+
+__all__ = ["load_training_set"]
+
+
+def load_training_set(path: str | os.PathLike[str]) -> Demonstrations:
+    """The demonstrations stored at ``path`` (file or directory); ``ValueError`` naming the
+    problem when nothing readable is there."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"data set not found: {p}")
+    if p.is_file():
+        return _read_npz(p)
+    if (p / "demonstrations.npz").exists():
+        return _read_npz(p / "demonstrations.npz")
+    expert_loaded = _from_expert_package(p)
+    if expert_loaded is not None:
+        return expert_loaded
+    raise ValueError(f"{p} holds no data set this package can read (expected demonstrations.npz or an expert data-set directory)")
+
+
+def _from_expert_package(p: Path) -> Demonstrations | None:
+    return None
