@@ -1,0 +1,539 @@
+"""The hover-orbit problem: decision variables, the batched one-period map, periodicity defects,
+objectives, and their derivatives by batched central differences.
+
+Decision variables (the reference's 20, in this order; angles in rad, ``f`` in Hz):
+``beta, phi_m, phi_K, phi_0, theta_m, theta_C, theta_0, theta_a, psi_m, psi_a, psi_0,
+xdot0_x, xdot0_y, xdot0_z (m/s), theta_A_m, theta_A_0, theta_A_a, f, theta_B0, W (rad/s)``.
+The initial state is ``x0 = 0``, ``R0 = exp(theta_B0 hat(e2))``, ``xdot0``, ``Omega0 = [0, W, 0]``.
+
+Multiple shooting adds, for each interior node ``k = 1..K-1`` at ``t_k = k T / K``, the 12 node
+variables ``(x_k, eta_k, xdot_k, Omega_k)`` with the node attitude ``R_k = R_ref,k exp(hat(eta_k))``.
+``R_ref,k`` is fixed for one solve (the initial guess's attitude at ``t_k``), so ``eta`` stays
+small, the chart is regular (singular only at ``|eta| = pi``) and no orthogonality constraints are
+needed. Defects are measured in the 12-dim error coordinates of ``decisions.md`` divided by the
+fixed residual scales :data:`RESIDUAL_SCALES` (the reference orbit's perturbation scales ``PV``):
+one unit of scaled residual is one perturbation scale of the tracking problem.
+
+Derivatives. The one-period map has small jumps (a blade station's ``sgn(U1 U3)`` flips at a
+stage when parameters move; ``model.md`` section 4): at 100 steps per period they are ~1e-5 rad/s
+in ``Omega`` and occur every ~1e-6 rad in a wing angle. Forward differences with small steps are
+therefore useless; this module uses central differences with steps well above the jump scale
+(:data:`FD_STEPS`, ~1e-4 of each variable's natural size). All ``2 n + 1`` copies of a segment are
+stacked into one batch and integrated together by the core's Crouch-Grossman step; copies with a
+different frequency (the ``f`` columns) need their own step length and run as separate groups.
+Value, Jacobian, objective and its gradient all come from the same batch and are cached per
+``x`` (:class:`OrbitProblem.evaluate`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from fwuav_drake.integrators import crouch_grossman_step
+from fwuav_drake.kinematics import WingKinematics
+from fwuav_drake.model import FlappingWingModel
+from fwuav_drake.morphology import Morphology
+from fwuav_drake.so3 import expm_so3, rot_y
+from fwuav_drake.state import pack_state, unpack_state
+from fwuav_drake.tracking import tracking_error
+
+__all__ = [
+    "VARIABLE_NAMES",
+    "KINEMATIC_VARIABLES",
+    "NODE_VARIABLE_NAMES",
+    "RESIDUAL_NAMES",
+    "RESIDUAL_SCALES",
+    "F0",
+    "FD_STEPS",
+    "OBJECTIVES",
+    "default_bounds",
+    "variables_from_orbit",
+    "kinematics_from_variables",
+    "initial_state_from_variables",
+    "OrbitProblem",
+    "Evaluation",
+    "unscaled_residuals",
+]
+
+#: Reference nominal frequency of the bound set [Hz] (the bounds on ``f`` are 0.85 and 1.15 of it).
+F0 = 10.2247
+
+VARIABLE_NAMES = (
+    "beta", "phi_m", "phi_K", "phi_0", "theta_m", "theta_C", "theta_0", "theta_a",
+    "psi_m", "psi_a", "psi_0", "xdot0_x", "xdot0_y", "xdot0_z",
+    "theta_A_m", "theta_A_0", "theta_A_a", "f", "theta_B0", "W",
+)  # fmt: skip
+_IDX = {n: i for i, n in enumerate(VARIABLE_NAMES)}
+
+#: Variables that are wing/abdomen kinematics parameters (WingKinematics field names).
+KINEMATIC_VARIABLES = (
+    "beta", "phi_m", "phi_K", "phi_0", "theta_m", "theta_C", "theta_0", "theta_a",
+    "psi_m", "psi_a", "psi_0", "theta_A_m", "theta_A_0", "theta_A_a", "f",
+)  # fmt: skip
+_KIN_IDX = np.array([_IDX[n] for n in KINEMATIC_VARIABLES])
+_START_IDX = np.array([_IDX[n] for n in ("xdot0_x", "xdot0_y", "xdot0_z", "theta_B0", "W")])
+_F_IDX = _IDX["f"]
+
+NODE_VARIABLE_NAMES = ("x_1", "x_2", "x_3", "eta_1", "eta_2", "eta_3",
+                       "xdot_1", "xdot_2", "xdot_3", "Omega_1", "Omega_2", "Omega_3")  # fmt: skip
+#: Names of the 12 periodicity / defect rows (decisions.md error coordinates).
+RESIDUAL_NAMES = ("x", "y", "z", "R_roll", "R_pitch", "R_yaw", "xdot_x", "xdot_y", "xdot_z",
+                  "Omega_x", "Omega_y", "Omega_z")  # fmt: skip
+
+#: Residual scaling [m, rad, m/s, rad/s]: the reference orbit's perturbation scales PV
+#: (decisions.md). A scaled residual of 1 is one perturbation scale.
+RESIDUAL_SCALES = np.repeat([8.0475e-4, 0.0499164, 0.0143063, 0.536427], 3)
+
+#: Central-difference half-steps per orbit variable (units of the variable). ~1e-4 of each
+#: variable's natural size: far above the jump scale of the map, far below its curvature scale.
+FD_STEPS = np.array([
+    1e-4, 1e-4, 2e-5, 1e-4, 1e-4, 2e-4, 1e-4, 1e-4,      # beta .. theta_a
+    2e-5, 1e-3, 2e-5,                                    # psi_m, psi_a, psi_0
+    3e-5, 3e-5, 3e-5,                                    # xdot0
+    1e-4, 1e-4, 1e-3,                                    # abdomen
+    1e-3, 1e-4, 1e-3,                                    # f [Hz], theta_B0, W
+])  # fmt: skip
+#: Central-difference half-steps of the 12 node variables (x, eta, xdot, Omega).
+NODE_FD_STEPS = np.repeat([1e-6, 1e-4, 3e-5, 1e-3], 3)
+
+#: Margins that keep the singular bound values out (WingKinematics refuses phi_K in {0, 1},
+#: theta_C <= 0): phi_K in [1e-3, 1 - 1e-3], theta_C >= 1e-3.
+SINGULAR_MARGIN = 1e-3
+
+OBJECTIVES = ("energy", "power", "none")
+
+
+def default_bounds(f0: float = F0, *, strict: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The reference's bounds ``(lb, ub)`` on the 20 variables.
+
+    ``strict`` moves the singular ends of ``phi_K`` (0 and 1) and ``theta_C`` (0) inside by
+    :data:`SINGULAR_MARGIN`.
+    """
+    d = np.pi / 180.0
+    lb = np.array([-np.pi / 8, 0, 0, -np.pi / 2, 0, 0, -np.pi / 6, -np.pi / 2, 0, -np.pi, -5 * d,
+                   -2, -2, -2, 0, np.pi / 15, -np.pi, 0.85 * f0, 0, -5], dtype=float)  # fmt: skip
+    ub = np.array([np.pi / 5, np.pi / 2, 1, np.pi / 2, 40 * d, 3, np.pi / 6, np.pi / 2, 5 * d, np.pi, 5 * d,
+                   2, 2, 2, np.pi / 12, np.pi / 4, np.pi, 1.15 * f0, 45 * d, 5], dtype=float)  # fmt: skip
+    if strict:
+        lb[_IDX["phi_K"]] = SINGULAR_MARGIN
+        ub[_IDX["phi_K"]] = 1.0 - SINGULAR_MARGIN
+        lb[_IDX["theta_C"]] = SINGULAR_MARGIN
+    return lb, ub
+
+
+#: Linear inequalities ``A z <= b``: ``|phi_0| + phi_m <= 75 deg`` and ``|psi_0| + psi_m <= 5 deg``.
+def linear_inequalities() -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """``(A, b, names)`` of the four linear inequalities ``A z <= b``."""
+    d = np.pi / 180.0
+    A = np.zeros((4, 20))
+    A[0, [_IDX["phi_m"], _IDX["phi_0"]]] = [1, 1]
+    A[1, [_IDX["phi_m"], _IDX["phi_0"]]] = [1, -1]
+    A[2, [_IDX["psi_m"], _IDX["psi_0"]]] = [1, 1]
+    A[3, [_IDX["psi_m"], _IDX["psi_0"]]] = [1, -1]
+    b = np.array([75 * d, 75 * d, 5 * d, 5 * d])
+    names = ("phi_m + phi_0 <= 75 deg", "phi_m - phi_0 <= 75 deg", "psi_m + psi_0 <= 5 deg", "psi_m - psi_0 <= 5 deg")
+    return A, b, names
+
+
+def variables_from_orbit(kinematics: WingKinematics, X0: np.ndarray, *, tol: float = 1e-9) -> np.ndarray:
+    """The 20 variables of an orbit's kinematics and phase-0 state.
+
+    Raises ``ValueError`` if ``X0`` is not of the orbit-finder form (``x0 = 0``, pure pitch
+    attitude, ``Omega0 = [0, W, 0]``) to ``tol``.
+    """
+    s = unpack_state(np.asarray(X0, float))
+    if np.max(np.abs(s.x)) > tol:
+        raise ValueError(f"orbit X0 position must be 0 for the orbit finder, got {s.x.tolist()}")
+    R = s.R
+    theta = float(np.arctan2(R[0, 2], R[0, 0]))
+    if np.max(np.abs(R - rot_y(theta))) > 1e-6:
+        raise ValueError("orbit X0 attitude is not a pure pitch rotation exp(theta hat e2)")
+    if abs(s.Omega[0]) > tol or abs(s.Omega[2]) > tol:
+        raise ValueError(f"orbit X0 angular velocity must be [0, W, 0], got {s.Omega.tolist()}")
+    k = kinematics.to_dict()
+    z = np.empty(20)
+    for n in KINEMATIC_VARIABLES:
+        z[_IDX[n]] = k[n]
+    z[_IDX["xdot0_x"] : _IDX["xdot0_z"] + 1] = s.xdot
+    z[_IDX["theta_B0"]] = theta
+    z[_IDX["W"]] = s.Omega[1]
+    return z
+
+
+def kinematics_from_variables(z: np.ndarray, psi_N: float = 2.0) -> WingKinematics:
+    """``WingKinematics`` of variables ``z`` (20,) or a batch (B,20) (array-valued fields)."""
+    z = np.asarray(z, dtype=float)
+    kw = {n: (float(z[_IDX[n]]) if z.ndim == 1 else z[:, _IDX[n]]) for n in KINEMATIC_VARIABLES}
+    return WingKinematics(psi_N=psi_N, **kw)
+
+
+def initial_state_from_variables(z: np.ndarray) -> np.ndarray:
+    """Phase-0 state (18,) or (B,18): ``x0 = 0``, ``R0 = exp(theta_B0 hat e2)``, ``xdot0``, ``[0, W, 0]``."""
+    z = np.asarray(z, dtype=float)
+    zb = np.atleast_2d(z)
+    B = zb.shape[0]
+    Om = np.zeros((B, 3))
+    Om[:, 1] = zb[:, _IDX["W"]]
+    X = pack_state(np.zeros((B, 3)), rot_y(zb[:, _IDX["theta_B0"]]), zb[:, _IDX["xdot0_x"] : _IDX["xdot0_z"] + 1], Om)
+    return X[0] if z.ndim == 1 else X
+
+
+def node_states(node_vars: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
+    """States (B,18) of node variables (B,12) with reference attitudes (B,3,3)."""
+    v = np.atleast_2d(node_vars)
+    return pack_state(v[:, 0:3], R_ref @ expm_so3(v[:, 3:6]), v[:, 6:9], v[:, 9:12])
+
+
+def unscaled_residuals(X_end: np.ndarray, X_target: np.ndarray) -> dict[str, float]:
+    """Per-block maxima of the one-period closure ``X(T)`` vs ``X0`` (JSON-ready, SI units).
+
+    Both the 12-dim error coordinates (``position_m``, ``attitude_rad``, ``velocity_m_s``,
+    ``angular_velocity_rad_s``) and the raw 18-vector difference (``state_max_abs``, ``R_max_abs``).
+    """
+    e = tracking_error(X_end, X_target)
+    d = np.asarray(X_end, float) - np.asarray(X_target, float)
+    return {
+        "position_m": float(np.max(np.abs(e[0:3]))),
+        "attitude_rad": float(np.max(np.abs(e[3:6]))),
+        "velocity_m_s": float(np.max(np.abs(e[6:9]))),
+        "angular_velocity_rad_s": float(np.max(np.abs(e[9:12]))),
+        "R_max_abs": float(np.max(np.abs(d[3:12]))),
+        "state_max_abs": float(np.max(np.abs(d))),
+        "error_coordinates": e.tolist(),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Evaluation:
+    """Value and derivatives of the problem at one ``x`` (all from one batched simulation).
+
+    Attributes:
+        x: the full decision vector (20 orbit variables, then the node variables).
+        residual: scaled defects (12 K,), segment-major; the last block is the periodicity defect.
+        jacobian: d residual / d x (12 K, n).
+        objective: objective value; ``objective_gradient`` (n,).
+        X_end: (K,18) segment end states; ``X_start`` (K,18) segment start states.
+        samples: (K, n_seg + 1, 18) nominal states along each segment.
+        wall_s: time spent on this evaluation [s].
+    """
+
+    x: np.ndarray
+    residual: np.ndarray
+    jacobian: np.ndarray | None
+    objective: float
+    objective_gradient: np.ndarray | None
+    X_start: np.ndarray
+    X_end: np.ndarray
+    samples: np.ndarray
+    wall_s: float = 0.0
+
+
+@dataclass
+class OrbitProblem:
+    """The periodic-orbit problem for one model variant.
+
+    Args:
+        variant: ``"consistent"`` or ``"reference"``.
+        abdomen: abdomen mode; for ``"fixed"``/``"absent"`` the abdomen variables have no effect
+            and should be held (:meth:`fixed_variables`).
+        morphology: overrides the variant's morphology.
+        steps_per_period: CG4 steps per period (100, the project default); a multiple of ``nodes``.
+        nodes: shooting nodes per period ``K`` (1 = single shooting).
+        objective: ``"energy"`` (reference: ``1e3 int|dE/dt| dt + 1e4 int|E| dt``), ``"power"``
+            (mean aerodynamic power of the wings [W]) or ``"none"``.
+        R_ref: (K,3,3) node reference attitudes (row 0 unused); set by :meth:`initial_guess`.
+        fd_steps: central-difference half-steps of the 20 orbit variables (default
+            :data:`FD_STEPS`).
+    """
+
+    variant: str = "consistent"
+    abdomen: str = "oscillating"
+    morphology: Morphology | None = None
+    steps_per_period: int = 100
+    nodes: int = 1
+    objective: str = "energy"
+    R_ref: np.ndarray | None = None
+    fd_steps: np.ndarray | None = None
+    psi_N: float = 2.0
+    progress: Callable[[Evaluation, int], None] | None = None
+    _cache: dict = field(default_factory=dict, repr=False)
+    _count: int = field(default=0, repr=False)
+    _template: FlappingWingModel | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"unknown objective {self.objective!r}; expected one of {OBJECTIVES}")
+        if self.nodes < 1 or self.steps_per_period % self.nodes:
+            raise ValueError(f"steps_per_period {self.steps_per_period} must be a multiple of nodes {self.nodes}")
+        self.fd_steps = FD_STEPS.copy() if self.fd_steps is None else np.asarray(self.fd_steps, float)
+        ref = WingKinematics(f=F0, beta=0, phi_m=1, phi_K=0.5, phi_0=0, theta_m=0.5, theta_C=1, theta_0=0,
+                             theta_a=0, psi_m=0, psi_a=0, psi_0=0)  # fmt: skip
+        self._template = FlappingWingModel(kinematics=ref, variant=self.variant, abdomen=self.abdomen,
+                                           morphology=self.morphology)  # fmt: skip
+        self.morphology = self._template.morphology
+        if self.R_ref is None:
+            self.R_ref = np.tile(np.eye(3), (self.nodes, 1, 1))
+
+    # ------------------------------------------------------------------ sizes and names
+    @property
+    def n_variables(self) -> int:
+        return 20 + 12 * (self.nodes - 1)
+
+    @property
+    def n_residuals(self) -> int:
+        return 12 * self.nodes
+
+    @property
+    def variable_names(self) -> list[str]:
+        names = list(VARIABLE_NAMES)
+        for k in range(1, self.nodes):
+            names += [f"node{k}.{n}" for n in NODE_VARIABLE_NAMES]
+        return names
+
+    @property
+    def residual_names(self) -> list[str]:
+        if self.nodes == 1:
+            return [f"periodicity[{n}]" for n in RESIDUAL_NAMES]
+        out = []
+        for k in range(self.nodes):
+            tag = "periodicity" if k == self.nodes - 1 else f"defect{k}->{k + 1}"
+            out += [f"{tag}[{n}]" for n in RESIDUAL_NAMES]
+        return out
+
+    def bounds(self, f0: float = F0) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds on the full decision vector (node variables get wide boxes)."""
+        lb, ub = default_bounds(f0)
+        nb = np.repeat([1.0, 1.0, 5.0, 100.0], 3)
+        lbs = [lb] + [-nb] * (self.nodes - 1)
+        ubs = [ub] + [nb] * (self.nodes - 1)
+        return np.concatenate(lbs), np.concatenate(ubs)
+
+    def fixed_variables(self) -> list[str]:
+        """Variables without effect in this model (held at their guess)."""
+        return ["theta_A_m", "theta_A_0", "theta_A_a"] if self.abdomen != "oscillating" else []
+
+    def model(self, z: np.ndarray) -> FlappingWingModel:
+        """The model at orbit variables ``z`` (first 20 entries used)."""
+        return self._template.replace(kinematics=kinematics_from_variables(np.asarray(z)[:20], self.psi_N))
+
+    # ------------------------------------------------------------------ guesses
+    def initial_guess(self, z: np.ndarray) -> np.ndarray:
+        """Full decision vector from orbit variables ``z``: nodes from simulating ``z`` one period.
+
+        Also fixes the node reference attitudes ``R_ref`` (node ``eta = 0`` at the guess).
+        """
+        z = np.asarray(z, dtype=float)[:20]
+        if self.nodes == 1:
+            return z.copy()
+        X0 = initial_state_from_variables(z)
+        traj = _simulate_copies(self._template, self.psi_N, z[None, _KIN_IDX], X0[None], np.zeros(1, int),
+                                self.steps_per_period, self.steps_per_period)  # fmt: skip
+        n_seg = self.steps_per_period // self.nodes
+        parts = [z]
+        R_ref = np.tile(np.eye(3), (self.nodes, 1, 1))
+        for k in range(1, self.nodes):
+            s = unpack_state(traj[0, k * n_seg])
+            R_ref[k] = s.R
+            parts.append(np.concatenate([s.x, np.zeros(3), s.xdot, s.Omega]))
+        self.R_ref = R_ref
+        self._cache.clear()
+        return np.concatenate(parts)
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, x: np.ndarray, *, derivatives: bool = True) -> Evaluation:
+        """Residuals, objective and (with ``derivatives``) their Jacobians at ``x``; cached."""
+        import time
+
+        x = np.asarray(x, dtype=float).ravel()
+        if x.shape != (self.n_variables,):
+            raise ValueError(f"decision vector must have {self.n_variables} entries, got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            bad = [self.variable_names[i] for i in np.flatnonzero(~np.isfinite(x))]
+            raise ValueError(f"decision vector is not finite in: {', '.join(bad)}")
+        key = x.tobytes()
+        hit = self._cache.get(key)
+        if hit is not None and (hit.jacobian is not None or not derivatives):
+            return hit
+        t0 = time.perf_counter()
+        ev = self._evaluate(x, derivatives)
+        ev.wall_s = time.perf_counter() - t0
+        if len(self._cache) > 8:
+            self._cache.clear()
+        self._cache[key] = ev
+        self._count += 1
+        if self.progress is not None:
+            self.progress(ev, self._count)
+        return ev
+
+    def _segment_start_states(self, x: np.ndarray) -> np.ndarray:
+        z = x[:20]
+        starts = [initial_state_from_variables(z)[None]]
+        for k in range(1, self.nodes):
+            v = x[20 + 12 * (k - 1) : 20 + 12 * k]
+            starts.append(node_states(v[None], self.R_ref[k][None]))
+        return np.concatenate(starts, 0)
+
+    def _evaluate(self, x: np.ndarray, derivatives: bool) -> Evaluation:
+        K, n = self.nodes, self.n_variables
+        n_seg = self.steps_per_period // K
+        z = x[:20]
+        # Copies: (segment, orbit variables z', start state, column index, sign)
+        zs, X0s, segs, cols, signs = [], [], [], [], []
+        starts = self._segment_start_states(x)
+
+        def add(seg, zc, Xc, col, sign):
+            zs.append(zc)
+            X0s.append(Xc)
+            segs.append(seg)
+            cols.append(col)
+            signs.append(sign)
+
+        for k in range(K):
+            add(k, z, starts[k], -1, 0)
+            if not derivatives:
+                continue
+            for j in _KIN_IDX:
+                for sgn in (1, -1):
+                    zc = z.copy()
+                    zc[j] += sgn * self.fd_steps[j]
+                    add(k, zc, starts[k], j, sgn)
+            if k == 0:
+                for j in _START_IDX:
+                    for sgn in (1, -1):
+                        zc = z.copy()
+                        zc[j] += sgn * self.fd_steps[j]
+                        add(k, zc, initial_state_from_variables(zc), j, sgn)
+            else:
+                base = 20 + 12 * (k - 1)
+                for i in range(12):
+                    for sgn in (1, -1):
+                        v = x[base : base + 12].copy()
+                        v[i] += sgn * NODE_FD_STEPS[i]
+                        add(k, z, node_states(v[None], self.R_ref[k][None])[0], base + i, sgn)
+        Z = np.array(zs)
+        X0 = np.array(X0s)
+        seg = np.array(segs)
+        traj = _simulate_copies(self._template, self.psi_N, Z[:, _KIN_IDX], X0, seg * n_seg, n_seg,
+                                self.steps_per_period)  # fmt: skip
+        obj = self._objective_of_copies(Z, traj, seg * n_seg)
+        X_end = traj[:, -1]
+
+        # Targets of each segment: next node (or node 0 for the periodicity defect).
+        target_idx = [(k + 1) % K for k in range(K)]
+        residual = np.empty(12 * K)
+        J = np.zeros((12 * K, n)) if derivatives else None
+        g = np.zeros(n) if derivatives else None
+        nominal = {k: i for i, (k, c) in enumerate(zip(segs, cols)) if c == -1}
+        for k in range(K):
+            tgt = starts[target_idx[k]]
+            rows = slice(12 * k, 12 * k + 12)
+            residual[rows] = tracking_error(X_end[nominal[k]], tgt) / RESIDUAL_SCALES
+        objective = float(sum(obj[nominal[k]] for k in range(K)))
+        if derivatives:
+            col_arr, sign_arr = np.array(cols), np.array(signs)
+            for k in range(K):
+                tgt = starts[target_idx[k]]
+                rows = slice(12 * k, 12 * k + 12)
+                mine = seg == k
+                for c in np.unique(col_arr[mine & (col_arr >= 0)]):
+                    ip = np.flatnonzero(mine & (col_arr == c) & (sign_arr == 1))[0]
+                    im = np.flatnonzero(mine & (col_arr == c) & (sign_arr == -1))[0]
+                    step = self.fd_steps[c] if c < 20 else NODE_FD_STEPS[(c - 20) % 12]
+                    ep = tracking_error(X_end[ip], tgt)
+                    em = tracking_error(X_end[im], tgt)
+                    J[rows, c] += (ep - em) / (2 * step) / RESIDUAL_SCALES
+                    g[c] += (obj[ip] - obj[im]) / (2 * step)
+                # Dependence on the target node (no simulation: the error function only).
+                J[rows] += self._target_jacobian(x, target_idx[k], X_end[nominal[k]])
+        return Evaluation(x=x.copy(), residual=residual, jacobian=J, objective=objective, objective_gradient=g,
+                          X_start=starts, X_end=X_end[[nominal[k] for k in range(K)]],
+                          samples=traj[[nominal[k] for k in range(K)]])  # fmt: skip
+
+    def _target_jacobian(self, x: np.ndarray, node: int, X_end: np.ndarray) -> np.ndarray:
+        """d (scaled error of ``X_end`` against node ``node``'s state) / dx, central differences
+        of the (smooth) error function only."""
+        J = np.zeros((12, self.n_variables))
+        if node == 0:
+            cols = list(_START_IDX)
+            steps = [1e-6] * len(cols)
+        else:
+            base = 20 + 12 * (node - 1)
+            cols = list(range(base, base + 12))
+            steps = [1e-6] * 12
+        xs = []
+        for c, h in zip(cols, steps):
+            for sgn in (1, -1):
+                xc = x.copy()
+                xc[c] += sgn * h
+                xs.append(xc)
+        tg = np.array([self._segment_start_states(xc)[node] for xc in xs])
+        E = tracking_error(np.broadcast_to(X_end, tg.shape), tg) / RESIDUAL_SCALES
+        for i, (c, h) in enumerate(zip(cols, steps)):
+            J[:, c] = (E[2 * i] - E[2 * i + 1]) / (2 * h)
+        return J
+
+    # ------------------------------------------------------------------ objectives
+    def _objective_of_copies(self, Z: np.ndarray, traj: np.ndarray, start_step: np.ndarray) -> np.ndarray:
+        """Objective contribution of each copy's segment (trapezoid over its samples)."""
+        C, N1 = traj.shape[:2]
+        if self.objective == "none":
+            return np.zeros(C)
+        f = Z[:, _F_IDX]
+        h = 1.0 / (f * self.steps_per_period)
+        t = (start_step[:, None] + np.arange(N1)[None, :]) * h[:, None]  # (C, N1)
+        kin = kinematics_from_variables(np.repeat(Z, N1, axis=0), self.psi_N)
+        model = self._template.replace(kinematics=kin)
+        Xf = traj.reshape(C * N1, 18)
+        terms = model.terms(t.ravel(), Xf, validate=False)
+        s = unpack_state(Xf)
+        if self.objective == "energy":
+            m, g0 = model.mass, self.morphology.g
+            v, a = s.xdot, terms.acceleration[:, 0:3]
+            E = 0.5 * m * np.sum(v * v, -1) - m * g0 * s.x[:, 2]
+            dE = m * np.sum(v * a, -1) - m * g0 * v[:, 2]
+            integrand = (1e3 * np.abs(dE) + 1e4 * np.abs(E)).reshape(C, N1)
+            return _trapezoid(integrand, h)
+        # power: the power of the aerodynamic generalised force on the whole vehicle,
+        # f_a . xi plus the wing moments carried by the body rotation (the -C f_a2 term of model.md 6).
+        fa = terms.f_a
+        P = np.sum(fa[:, 0:3] * s.xdot, -1) + np.sum(fa[:, 3:6] * s.Omega, -1)
+        for i, M in enumerate((terms.M_R, terms.M_L)):
+            QM = (terms.Q[i] @ M[..., None])[..., 0]
+            P = P + np.sum(QM * s.Omega, -1) + np.sum(M * terms.W[i], -1)
+        integrand = (-P).reshape(C, N1)
+        return _trapezoid(integrand, h) * f  # mean power over the period [W]
+
+
+def _trapezoid(y: np.ndarray, h: np.ndarray) -> np.ndarray:
+    return h * (np.sum(y, -1) - 0.5 * (y[:, 0] + y[:, -1]))
+
+
+def _simulate_copies(template: FlappingWingModel, psi_N: float, kin_vars: np.ndarray, X0: np.ndarray,
+                     start_step: np.ndarray, n_steps: int, steps_per_period: int) -> np.ndarray:
+    """Integrate copies with their own kinematics (C,15) from ``X0`` (C,18), each starting at step
+    ``start_step`` (C,) of its own period grid, for ``n_steps`` CG4 steps of ``1/(f steps_per_period)``.
+
+    Copies sharing a frequency are integrated as one batch (the core's step takes one ``h``).
+    Returns all states (C, n_steps + 1, 18).
+    """
+    C = X0.shape[0]
+    out = np.empty((C, n_steps + 1, 18))
+    f_col = KINEMATIC_VARIABLES.index("f")
+    freqs = kin_vars[:, f_col]
+    with np.errstate(all="ignore"):
+        for fval in np.unique(freqs):
+            idx = np.flatnonzero(freqs == fval)
+            zk = np.zeros((len(idx), 20))
+            zk[:, _KIN_IDX] = kin_vars[idx]
+            model = template.replace(kinematics=kinematics_from_variables(zk, psi_N))
+            h = 1.0 / (fval * steps_per_period)
+            X = X0[idx]
+            out[idx, 0] = X
+            t0 = start_step[idx] * h
+            for i in range(n_steps):
+                X = crouch_grossman_step(model, t0 + i * h, X, h)
+                out[idx, i + 1] = X
+    return out
