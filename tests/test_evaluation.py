@@ -1,0 +1,244 @@
+"""The closed-loop evaluator: evaluation set, loop semantics against the plain integrator,
+divergence handling, measurement noise, resumable chunked runs."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from fwuav_drake.integrators import simulate
+from fwuav_drake.tracking import normalised_error, weighted_error_norm
+from learn.evaluation import (
+    ClosedLoopConfig,
+    EvaluationResult,
+    LinearPolicy,
+    MeasurementNoise,
+    ZeroPolicy,
+    evaluate_batch,
+    evaluation_initial_conditions,
+    run_evaluation,
+    simulate_closed_loop,
+    zero_sum_projection,
+)
+from learn.evaluation.closed_loop import DIVERGED_NONFINITE, DIVERGED_THRESHOLD, OK, POLICY_NONFINITE
+from learn.evaluation.noise import oplus
+
+
+@pytest.fixture(scope="module")
+def ics(reference_orbit):
+    return evaluation_initial_conditions(reference_orbit)
+
+
+@pytest.fixture(scope="module")
+def few(ics):
+    return ics.kept_only().subsample(3)  # scales 5.6, 0.1 and 0.01
+
+
+def test_matlab_stream_first_number():
+    assert np.random.RandomState(1).random_sample() == 0.417022004702574
+
+
+def test_unit_blocks_follow_the_reference_draw_order():
+    from fwuav_drake.tracking import sample_unit_blocks
+
+    u = np.random.RandomState(1).random_sample(16 * 5)
+    expected = []
+    for i in range(5):  # per sample: blocks x, theta, xdot, Omega; each 3 numbers c then r
+        row = []
+        for b in range(4):
+            c = 2 * u[16 * i + 4 * b: 16 * i + 4 * b + 3] - 1
+            r = u[16 * i + 4 * b + 3]
+            row.extend(r * c / np.linalg.norm(c))
+        expected.append(row)
+    np.testing.assert_allclose(sample_unit_blocks(np.random.RandomState(1), 5), np.array(expected), rtol=1e-14, atol=1e-16)
+
+
+def test_evaluation_set_is_12291_on_the_reference_orbit(ics, reference_orbit):
+    assert len(ics) == 19500
+    assert int(ics.kept.sum()) == 12291
+    assert ics.per_scale_counts() == [0, 1, 3, 35, 320, 1432] + [1500] * 7
+    np.testing.assert_allclose(ics.info["scales"], np.logspace(1, -2, 13))
+    # the stored error is the weighted norm of the stored state, recomputed independently
+    i = 7 * 1500 + 42
+    pv = reference_orbit.scales
+    W = np.concatenate([1 / pv[0:3], np.full(9, 1 / pv[3]), 1 / pv[6:9], 1 / pv[9:12]])
+    assert ics.initial_error[i] == pytest.approx(np.linalg.norm(W * (ics.X0[i] - reference_orbit.X0)), rel=1e-12)
+    assert ics.scale[i] == pytest.approx(np.logspace(1, -2, 13)[7]) and ics.base_index[i] == 42
+
+
+def test_subsample_spreads_over_scales(ics):
+    sub = ics.kept_only().subsample(50)
+    assert len(sub) == 50 and len(set(sub.scale_index.tolist())) >= 7
+    assert np.all(np.diff(sub.run_index) > 0)
+
+
+def test_zero_policy_loop_equals_open_loop_integration(reference_orbit, reference_model, few):
+    cfg = ClosedLoopConfig(periods=2)
+    res = evaluate_batch(ZeroPolicy(), reference_orbit, few.X0, cfg)
+    traj = simulate(reference_model, few.X0, periods=2, record_every=100)
+    expected = weighted_error_norm(traj.X, reference_orbit.X0, reference_orbit.scales)
+    np.testing.assert_allclose(res.errors, expected, rtol=1e-12, atol=0)
+    assert np.all(res.status == OK) and np.all(res.diverged_period == -1)
+
+
+def test_deviation_carries_over_without_projection_and_resets_with_it(reference_orbit, reference_model, few):
+    X0 = few.X0[1:2]
+    offset = np.tile([0.8, -0.5, 0.3, 0.0, 0.2, -0.4], 10)  # constant, non-zero-sum slopes
+    policy = LinearPolicy(gain=np.zeros((60, 12)), offset=offset)
+    raw = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=2, zero_sum_projection=False))
+    plain = simulate(reference_model, X0, periods=2, slopes=np.tile(offset, (1, 2, 1)), record_every=100)
+    np.testing.assert_allclose(raw.errors[0], weighted_error_norm(plain.X[0], reference_orbit.X0,
+                                                                  reference_orbit.scales), rtol=1e-11)
+    proj = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=2))
+    zero = evaluate_batch(ZeroPolicy(), reference_orbit, X0, ClosedLoopConfig(periods=2))
+    np.testing.assert_allclose(proj.errors, zero.errors, rtol=1e-12)  # constant per channel projects to zero
+    assert abs(raw.errors[0, 2] - zero.errors[0, 2]) > 1e-3
+
+
+def test_clipping_to_half_the_frequency(reference_orbit, reference_model, few):
+    X0 = few.X0[2:3]
+    rng = np.random.default_rng(5)
+    offset = zero_sum_projection(rng.normal(0, 8.0, 60)[None])[0]  # many entries beyond 0.5 f = 5.88
+    policy = LinearPolicy(gain=np.zeros((60, 12)), offset=offset)
+    res = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=1))
+    f = reference_model.frequency
+    clipped = np.clip(offset, -0.5 * f, 0.5 * f)
+    assert np.any(np.abs(offset) > 0.5 * f)
+    plain = simulate(reference_model, X0, periods=1, slopes=clipped[None, None, :], record_every=100)
+    np.testing.assert_allclose(res.errors[0], weighted_error_norm(plain.X[0], reference_orbit.X0,
+                                                                  reference_orbit.scales), rtol=1e-11)
+    assert res.clipped_periods[0] == 1
+    unclipped = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=1, clip=False))
+    assert unclipped.clipped_periods[0] == 0 and abs(unclipped.errors[0, 1] - res.errors[0, 1]) > 1e-6
+
+
+class RecordingPolicy:
+    """Records its inputs; returns NaN for rows whose first input is above ``nan_above``."""
+
+    def __init__(self, nan_above: float = np.inf):
+        self.inputs: list[np.ndarray] = []
+        self.nan_above = nan_above
+
+    def __call__(self, e: np.ndarray) -> np.ndarray:
+        self.inputs.append(np.array(e))
+        out = np.zeros((e.shape[0], 60))
+        out[np.abs(e[:, 0]) > self.nan_above] = np.nan
+        return out
+
+
+def test_policy_sees_the_normalised_error_each_period(reference_orbit, few):
+    pol = RecordingPolicy()
+    evaluate_batch(pol, reference_orbit, few.X0, ClosedLoopConfig(periods=1))
+    assert len(pol.inputs) == 1
+    np.testing.assert_allclose(pol.inputs[0], normalised_error(few.X0, reference_orbit.X0, reference_orbit.scales))
+
+
+def test_divergence_is_recorded_never_dropped(reference_orbit, few):
+    X0 = np.array(few.X0)
+    X0[0, 12] = np.nan  # a broken initial state
+    pol = RecordingPolicy(nan_above=1.0)  # the 5.6-scale run has |e_x| > 1 at some point
+    res = evaluate_batch(pol, reference_orbit, X0, ClosedLoopConfig(periods=3, divergence_threshold=2.0))
+    assert res.errors.shape == (3, 4)
+    assert res.status[0] == DIVERGED_NONFINITE and res.diverged_period[0] == 0 and np.all(np.isinf(res.errors[0]))
+    # remaining runs: either the policy returned NaN or the open-loop error passed the threshold 2
+    for i in (1, 2):
+        assert res.status[i] in (POLICY_NONFINITE, DIVERGED_THRESHOLD), res.status
+        k = res.diverged_period[i]
+        assert np.all(np.isfinite(res.errors[i, :k + 1])) and np.all(np.isinf(res.errors[i, k + 2:]))
+        if res.status[i] == DIVERGED_THRESHOLD:
+            assert res.errors[i, k] > 2.0 and np.all(res.errors[i, :k] <= 2.0)
+    assert all(len(x) <= 3 for x in pol.inputs)  # diverged rows are not asked again
+
+
+def test_wrong_policy_shape_is_a_clear_error(reference_orbit, few):
+    with pytest.raises(ValueError, match="period 0"):
+        evaluate_batch(lambda e: np.zeros((e.shape[0], 59)), reference_orbit, few.X0[:1], ClosedLoopConfig(periods=1))
+
+
+def test_noise_is_on_the_policy_input_only(reference_orbit, few):
+    cfg = ClosedLoopConfig(periods=2, noise=MeasurementNoise(scale=1e-3))
+    pol = RecordingPolicy()
+    noisy = evaluate_batch(pol, reference_orbit, few.X0, cfg, run_index=few.run_index, noise_seed=7)
+    clean = evaluate_batch(ZeroPolicy(), reference_orbit, few.X0, ClosedLoopConfig(periods=2))
+    np.testing.assert_array_equal(noisy.errors, clean.errors)  # the true state is not touched
+    d = pol.inputs[0] - normalised_error(few.X0, reference_orbit.X0, reference_orbit.scales)
+    for b in (0, 2):  # position and velocity blocks are additive: norm <= 1e-3 exactly
+        n = np.linalg.norm(d[:, 3 * b:3 * b + 3], axis=1)
+        assert np.all(n <= 1e-3 + 1e-12) and np.all(n > 0)
+    assert np.all(np.linalg.norm(d, axis=1) < 5e-3)
+    again = RecordingPolicy()
+    evaluate_batch(again, reference_orbit, few.X0, cfg, run_index=few.run_index, noise_seed=7)
+    np.testing.assert_array_equal(again.inputs[1], pol.inputs[1])  # seeded
+    other = RecordingPolicy()
+    evaluate_batch(other, reference_orbit, few.X0, cfg, run_index=few.run_index, noise_seed=8)
+    assert not np.array_equal(other.inputs[0], pol.inputs[0])
+
+
+def test_noise_kinds_and_oplus():
+    rng = np.random.default_rng(0)
+    u = MeasurementNoise(kind="radial_uniform", scale=1e-3).draw_normalised(rng, 4000).reshape(4000, 4, 3)
+    assert np.all(np.linalg.norm(u, axis=-1) <= 1e-3)
+    g = MeasurementNoise(kind="gaussian", scale=1e-3).draw_normalised(rng, 4000)
+    assert np.std(g) == pytest.approx(1e-3, rel=0.03)
+    with pytest.raises(ValueError):
+        MeasurementNoise(kind="laplace")
+    from fwuav_drake.so3 import expm_so3
+
+    X = np.concatenate([[1, 2, 3], np.eye(3).ravel(), [4, 5, 6], [7, 8, 9]])[None]
+    dX = np.array([[0.1, 0, 0, 0, 0, 0.2, 0, 0.3, 0, 0, 0, 0.4]])
+    Y = oplus(X, dX)[0]
+    np.testing.assert_allclose(Y[3:12].reshape(3, 3).T, expm_so3(np.array([0, 0, 0.2])))
+    np.testing.assert_allclose(Y[[0, 13, 17]], [1.1, 5.3, 9.4])
+
+
+def test_chunked_resumable_run_is_chunk_invariant(reference_orbit, few, tmp_path):
+    cfg = ClosedLoopConfig(periods=1, noise=MeasurementNoise(scale=1e-2))
+    policy = LinearPolicy(gain=np.random.default_rng(1).normal(0, 0.05, (60, 12)))
+    a = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=3, rng=np.random.default_rng(3), progress=False)
+    parts = tmp_path / "parts"
+    b = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=1, rng=np.random.default_rng(3),
+                       parts_dir=parts, progress=False)
+    np.testing.assert_allclose(a.errors, b.errors, rtol=1e-12)  # batch size changes only round-off
+    assert sorted(p.name for p in parts.glob("chunk_*.npz")) == ["chunk_000000.npz", "chunk_000001.npz", "chunk_000002.npz"]
+    (parts / "chunk_000001.npz").unlink()
+    (parts / "chunk_000002.npz").write_bytes(b"torn")  # an interrupted write
+    c = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=1, rng=np.random.default_rng(3),
+                       parts_dir=parts, progress=False)
+    assert c.metadata["chunks_reused"] == 1
+    np.testing.assert_array_equal(c.errors, b.errors)
+    with pytest.raises(ValueError, match="other settings"):
+        run_evaluation(policy, reference_orbit, few, ClosedLoopConfig(periods=2), chunk_size=1, parts_dir=parts,
+                       progress=False)
+    path = c.save(tmp_path / "res.npz")
+    d = EvaluationResult.load(path)
+    np.testing.assert_array_equal(d.errors, c.errors)
+    assert d.metadata["digest"] == c.metadata["digest"] and d.metadata["config"]["noise"]["scale"] == 1e-2
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="unreadable"):
+        EvaluationResult.load(tmp_path / "bad.npz")
+
+
+def test_recorded_trajectory_matches_the_batched_errors(reference_orbit, few):
+    X0 = few.X0[2]
+    policy = LinearPolicy(gain=np.random.default_rng(2).normal(0, 0.2, (60, 12)))
+    cfg = ClosedLoopConfig(periods=2)
+    tr = simulate_closed_loop(policy, reference_orbit, X0, cfg)
+    res = evaluate_batch(policy, reference_orbit, X0[None], cfg)
+    np.testing.assert_allclose(tr.period_errors, res.errors[0], rtol=1e-12)
+    assert tr.X.shape == (201, 18) and tr.delta.shape == (201, 6) and tr.slopes.shape == (2, 60)
+    np.testing.assert_allclose(tr.delta[100], 0.0, atol=1e-14)  # zero-sum projection
+    np.testing.assert_allclose(tr.tracking_error[0] / reference_orbit.scales,
+                               normalised_error(X0, reference_orbit.X0, reference_orbit.scales), rtol=1e-12)
+    # Delta is continuous and its knot increments are the applied slopes times T/10
+    T = reference_orbit.period
+    np.testing.assert_allclose(tr.delta[10] - tr.delta[0], tr.slopes[0, 0:6] * T / 10, atol=1e-15)
+
+
+def test_process_pool_gives_the_same_errors(reference_orbit, few):
+    cfg = ClosedLoopConfig(periods=1)
+    policy = LinearPolicy(gain=np.random.default_rng(1).normal(0, 0.05, (60, 12)))
+    serial = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, progress=False)
+    pooled = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, workers=2, progress=False)
+    np.testing.assert_allclose(serial.errors, pooled.errors, rtol=1e-13)
+    assert pooled.metadata["workers"] == 2 and json.dumps(pooled.metadata)
