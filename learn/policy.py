@@ -1,0 +1,124 @@
+"""A learned policy: the trained network plus what it belongs to (orbit, variant, scales).
+
+:class:`Policy` is the callable the Drake ``PeriodicPolicyController`` and the batched evaluators
+take (``fwuav_drake.policies``): normalised errors ``(B,12)`` -> raw slopes ``(B,60)`` [rad/s],
+NumPy in and out. The controller applies the zero-sum projection and clipping of
+``decisions.md``; :meth:`Policy.applied_slopes` does the same for code that integrates directly.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fwuav_drake.policies import postprocess_slopes
+from fwuav_drake.tracking import normalised_error
+
+from .network import CascadeForwardNet
+from .trainers import DEFAULT_THREADS, torch_threads
+
+__all__ = ["Policy"]
+
+
+class Policy:
+    """A trained cascade network with its metadata.
+
+    Args:
+        network: the trained, configured network (it is put in eval mode and not copied).
+        scales: perturbation scales ``PV`` (12,) [m, rad, m/s, rad/s] of the training data.
+        variant: model variant of the expert data.
+        orbit: orbit fingerprint (``HoverOrbit.fingerprint()``) of the expert data, or None.
+        algorithm: ``"bc"``, ``"dagger"``, ``"dart"``, ``"coil"`` (or any label).
+        hyperparameters: JSON-ready settings of the algorithm and trainer.
+        dataset_fingerprint: SHA-256 of the final training set.
+        history: JSON-ready training history.
+    """
+
+    wants_state = False
+
+    def __init__(self, network: CascadeForwardNet, *, scales: np.ndarray | None, variant: str | None,
+                 orbit: dict[str, Any] | None = None, algorithm: str = "bc",
+                 hyperparameters: dict[str, Any] | None = None, dataset_fingerprint: str | None = None,
+                 history: dict[str, Any] | None = None) -> None:
+        if not isinstance(network, CascadeForwardNet):
+            raise TypeError(f"network must be a CascadeForwardNet, got {type(network).__name__}")
+        if not bool(network.configured):
+            raise ValueError("the network's scalings are not configured")
+        self.network = network.eval()
+        self.scales = None if scales is None else np.array(scales, dtype=float)
+        if self.scales is not None and (self.scales.shape != (12,) or np.any(self.scales <= 0)):
+            raise ValueError(f"scales must be 12 positive numbers, got {scales!r}")
+        self.variant = variant
+        self.orbit = orbit
+        self.algorithm = algorithm
+        self.hyperparameters = dict(hyperparameters or {})
+        self.dataset_fingerprint = dataset_fingerprint
+        self.history = history
+
+    @property
+    def name(self) -> str:
+        return f"{self.algorithm}-H{self.network.hidden}"
+
+    def __repr__(self) -> str:
+        return f"Policy(algorithm={self.algorithm!r}, hidden={self.network.hidden}, variant={self.variant!r})"
+
+    def __call__(self, errors: np.ndarray) -> np.ndarray:
+        """Raw slopes (B,60) [rad/s] for normalised errors (B,12) (``tracking_error / PV``)."""
+        e = np.asarray(errors, dtype=float)
+        single = e.ndim == 1
+        e = np.atleast_2d(e)
+        if e.shape[-1] != 12:
+            raise ValueError(f"policy input must be normalised errors with 12 entries, got shape {np.shape(errors)}")
+        if not np.all(np.isfinite(e)):
+            raise ValueError("policy input contains non-finite errors")
+        with torch.no_grad(), torch_threads(DEFAULT_THREADS):
+            y = self.network(torch.from_numpy(np.array(e, dtype=np.float64))).numpy()
+        return y[0] if single else y
+
+    def from_tracking_error(self, errors: np.ndarray) -> np.ndarray:
+        """Raw slopes for physical 12-dim errors [m, rad, m/s, rad/s] (divided by ``PV`` here)."""
+        if self.scales is None:
+            raise ValueError("this policy has no perturbation scales; pass normalised errors")
+        return self(np.asarray(errors, dtype=float) / self.scales)
+
+    def from_states(self, X: np.ndarray, X_d: np.ndarray) -> np.ndarray:
+        """Raw slopes for states (B,18) against the desired state ``X_d`` (18,)."""
+        if self.scales is None:
+            raise ValueError("this policy has no perturbation scales")
+        return self(normalised_error(X, X_d, self.scales))
+
+    def applied_slopes(self, errors: np.ndarray, *, bound: float | None, zero_sum_projection: bool = True,
+                       clip: bool = True) -> np.ndarray:
+        """The slopes actually applied: raw output, then the zero-sum projection and clipping."""
+        return postprocess_slopes(self(errors), bound=bound, zero_sum_projection=zero_sum_projection, clip=clip)
+
+    def f0_norm(self) -> float:
+        """``||f(0; theta)||_2`` [rad/s], the raw output at zero error."""
+        return float(np.linalg.norm(self(np.zeros((1, 12)))))
+
+    def metadata(self) -> dict[str, Any]:
+        """JSON-ready description (what ``fwuav policy info`` prints)."""
+        from fwuav_drake import __version__
+
+        return {
+            "algorithm": self.algorithm,
+            "architecture": self.network.architecture.to_dict(),
+            "n_parameters": self.network.n_parameters,
+            "variant": self.variant,
+            "orbit": self.orbit,
+            "scales": None if self.scales is None else self.scales.tolist(),
+            "hyperparameters": self.hyperparameters,
+            "dataset_fingerprint": self.dataset_fingerprint,
+            "f0_norm": self.f0_norm(),
+            "package_version": __version__,
+        }
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the checkpoint (see :func:`learn.policy_io.save_policy`)."""
+        from .policy_io import save_policy
+
+        return save_policy(self, path)
+

@@ -1,0 +1,183 @@
+"""Policy checkpoints: one ``.pt`` file per policy.
+
+The file is a ``torch.save`` of a plain dictionary (loaded with ``weights_only=True``, so no
+code runs on load)::
+
+    format: "fwuav-policy", format_version: 1,
+    state_dict: weights and scalings (input min/gain/PCA rotation, output min/gain) as float64,
+    architecture, algorithm, hyperparameters, variant, orbit (fingerprint), scales (PV),
+    dataset_fingerprint, package_version, history, checksum (SHA-256 of the state_dict bytes).
+
+:func:`load_policy` verifies the format, the checksum and, when asked, that the policy belongs
+to the given orbit and model variant, and names what does not match.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .network import Architecture, CascadeForwardNet
+from .policy import Policy
+
+__all__ = ["save_policy", "load_policy", "read_policy_metadata", "POLICY_FORMAT", "POLICY_FORMAT_VERSION"]
+
+POLICY_FORMAT = "fwuav-policy"
+POLICY_FORMAT_VERSION = 1
+
+
+def _checksum(state_dict: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(state_dict):
+        t = state_dict[k].detach().contiguous().cpu()
+        h.update(k.encode())
+        h.update(str(t.dtype).encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.numpy().tobytes() if t.dtype != torch.bool else t.to(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def save_policy(policy: Policy, path: str | os.PathLike[str]) -> Path:
+    """Write ``policy`` atomically (temporary file in the same folder, then rename)."""
+    from fwuav_drake import __version__
+
+    sd = {k: v.detach().clone() for k, v in policy.network.state_dict().items()}
+    payload = {
+        "format": POLICY_FORMAT,
+        "format_version": POLICY_FORMAT_VERSION,
+        "state_dict": sd,
+        "architecture": policy.network.architecture.to_dict(),
+        "algorithm": policy.algorithm,
+        "hyperparameters": json.dumps(policy.hyperparameters),
+        "variant": policy.variant,
+        "orbit": json.dumps(policy.orbit),
+        "scales": None if policy.scales is None else [float(s) for s in policy.scales],
+        "dataset_fingerprint": policy.dataset_fingerprint,
+        "package_version": __version__,
+        "history": json.dumps(policy.history),
+        "checksum": _checksum(sd),
+    }
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(buf.getvalue())
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return p
+
+
+def _read(path: Path) -> dict[str, Any]:
+    if not path.exists():
+        raise FileNotFoundError(f"policy file not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises RuntimeError/EOFError/UnpicklingError/zip errors
+        raise ValueError(f"policy file {path} is corrupt or truncated ({type(err).__name__}: {err})") from None
+    if not isinstance(payload, dict) or payload.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{path} is not an fwuav policy checkpoint (format {payload.get('format') if isinstance(payload, dict) else None!r})")
+    if int(payload.get("format_version", 0)) > POLICY_FORMAT_VERSION:
+        raise ValueError(f"policy file {path} has format_version {payload['format_version']}, newer than this package reads ({POLICY_FORMAT_VERSION})")
+    missing = [k for k in ("state_dict", "architecture", "algorithm", "variant", "orbit", "scales", "checksum") if k not in payload]
+    if missing:
+        raise ValueError(f"policy file {path} is incomplete: missing {', '.join(missing)}")
+    if _checksum(payload["state_dict"]) != payload["checksum"]:
+        raise ValueError(f"policy file {path} is corrupt: the weights do not match the stored checksum")
+    return payload
+
+
+def read_policy_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The checkpoint's metadata as JSON-ready data (without the weights)."""
+    payload = _read(Path(path))
+    return _metadata(payload)
+
+
+def _metadata(payload: dict[str, Any]) -> dict[str, Any]:
+    arch = payload["architecture"]
+    net_size = Architecture.from_dict(arch)
+    from .network import parameter_count
+
+    return {
+        "format": payload["format"],
+        "format_version": payload["format_version"],
+        "algorithm": payload["algorithm"],
+        "architecture": arch,
+        "n_parameters": parameter_count(net_size.hidden, net_size.n_inputs, net_size.n_outputs),
+        "variant": payload["variant"],
+        "orbit": json.loads(payload["orbit"]),
+        "scales": payload["scales"],
+        "hyperparameters": json.loads(payload.get("hyperparameters", "{}")),
+        "dataset_fingerprint": payload.get("dataset_fingerprint"),
+        "package_version": payload.get("package_version"),
+        "checksum": payload["checksum"],
+        "history": json.loads(payload.get("history", "null")),
+    }
+
+
+def _orbit_fingerprint(orbit: Any) -> dict[str, Any]:
+    if hasattr(orbit, "fingerprint"):
+        return orbit.fingerprint()
+    if isinstance(orbit, dict):
+        return orbit
+    raise TypeError(f"orbit must be a HoverOrbit or its fingerprint dict, got {type(orbit).__name__}")
+
+
+def _compare_orbits(stored: dict[str, Any] | None, given: dict[str, Any], path: Path) -> None:
+    if stored is None:
+        raise ValueError(f"policy file {path} records no orbit, so it cannot be checked against the given orbit")
+    for key in sorted(set(stored) | set(given)):
+        a, b = stored.get(key), given.get(key)
+        if isinstance(a, (list, float, int)) and isinstance(b, (list, float, int)) and not isinstance(a, bool):
+            aa, bb = np.asarray(a, float), np.asarray(b, float)
+            same = aa.shape == bb.shape and np.allclose(aa, bb, rtol=1e-12, atol=0.0)
+        else:
+            same = a == b
+        if not same:
+            raise ValueError(f"policy file {path} belongs to another orbit: its orbit {key} is {a!r}, the given orbit's is {b!r}")
+
+
+def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str | None = None) -> Policy:
+    """Read a checkpoint into a :class:`~learn.policy.Policy`.
+
+    Args:
+        path: the ``.pt`` file.
+        orbit: a ``HoverOrbit`` (or its fingerprint dict); when given, the policy's orbit must match.
+        variant: when given, the policy's model variant must equal it.
+
+    Raises ``ValueError`` naming the problem for a corrupt/truncated file, a foreign format, a
+    checksum mismatch, or a variant/orbit mismatch; ``FileNotFoundError`` for a missing file.
+    """
+    p = Path(path)
+    payload = _read(p)
+    if variant is not None and payload["variant"] != variant:
+        raise ValueError(f"policy file {p} was trained for the {payload['variant']!r} model variant, not {variant!r}")
+    stored_orbit = json.loads(payload["orbit"])
+    if orbit is not None:
+        given = _orbit_fingerprint(orbit)
+        if variant is None and given.get("variant") is not None and payload["variant"] not in (None, given["variant"]):
+            raise ValueError(f"policy file {p} was trained for the {payload['variant']!r} model variant, "
+                             f"the given orbit is {given['variant']!r}")
+        _compare_orbits(stored_orbit, given, p)
+    try:
+        net = CascadeForwardNet(Architecture.from_dict(payload["architecture"]))
+        net.load_state_dict(payload["state_dict"], strict=True)
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"policy file {p} has weights that do not fit its architecture: {err}") from None
+    meta = _metadata(payload)
+    return Policy(net, scales=payload["scales"], variant=payload["variant"], orbit=stored_orbit,
+                  algorithm=payload["algorithm"], hyperparameters=meta["hyperparameters"],
+                  dataset_fingerprint=payload.get("dataset_fingerprint"), history=meta["history"])
