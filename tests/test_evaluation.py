@@ -19,7 +19,8 @@ from learn.evaluation import (
     evaluation_initial_conditions,
     run_evaluation,
     simulate_closed_loop,
-    zero_sum_projection,
+    postprocess_slopes,
+    project_zero_sum,
 )
 from learn.evaluation.closed_loop import DIVERGED_NONFINITE, DIVERGED_THRESHOLD, OK, POLICY_NONFINITE
 from learn.evaluation.noise import oplus
@@ -99,17 +100,26 @@ def test_deviation_carries_over_without_projection_and_resets_with_it(reference_
 def test_clipping_to_half_the_frequency(reference_orbit, reference_model, few):
     X0 = few.X0[2:3]
     rng = np.random.default_rng(5)
-    offset = zero_sum_projection(rng.normal(0, 8.0, 60)[None])[0]  # many entries beyond 0.5 f = 5.88
+    offset = rng.normal(0, 8.0, 60)  # many entries beyond 0.5 f = 5.88, not zero-sum
     policy = LinearPolicy(gain=np.zeros((60, 12)), offset=offset)
-    res = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=1))
     f = reference_model.frequency
-    clipped = np.clip(offset, -0.5 * f, 0.5 * f)
     assert np.any(np.abs(offset) > 0.5 * f)
-    plain = simulate(reference_model, X0, periods=1, slopes=clipped[None, None, :], record_every=100)
+    res = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=1, zero_sum_projection=False))
+    plain = simulate(reference_model, X0, periods=1, slopes=np.clip(offset, -0.5 * f, 0.5 * f)[None, None, :],
+                     record_every=100)
     np.testing.assert_allclose(res.errors[0], weighted_error_norm(plain.X[0], reference_orbit.X0,
                                                                   reference_orbit.scales), rtol=1e-11)
     assert res.clipped_periods[0] == 1
-    unclipped = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=1, clip=False))
+    # with the projection too, the applied slopes are the shared post-processing: zero-sum and in the box
+    both = postprocess_slopes(offset, bound=0.5 * f)
+    assert np.all(np.abs(both) <= 0.5 * f + 1e-12)
+    np.testing.assert_allclose(both.reshape(10, 6).sum(0), 0.0, atol=1e-12)
+    res2 = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=1))
+    plain2 = simulate(reference_model, X0, periods=1, slopes=both[None, None, :], record_every=100)
+    np.testing.assert_allclose(res2.errors[0], weighted_error_norm(plain2.X[0], reference_orbit.X0,
+                                                                   reference_orbit.scales), rtol=1e-11)
+    unclipped = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=1, clip=False,
+                                                                             zero_sum_projection=False))
     assert unclipped.clipped_periods[0] == 0 and abs(unclipped.errors[0, 1] - res.errors[0, 1]) > 1e-6
 
 
@@ -177,7 +187,7 @@ def test_noise_is_on_the_policy_input_only(reference_orbit, few):
 
 def test_noise_kinds_and_oplus():
     rng = np.random.default_rng(0)
-    u = MeasurementNoise(kind="radial_uniform", scale=1e-3).draw_normalised(rng, 4000).reshape(4000, 4, 3)
+    u = MeasurementNoise(kind="radial", scale=1e-3).draw_normalised(rng, 4000).reshape(4000, 4, 3)
     assert np.all(np.linalg.norm(u, axis=-1) <= 1e-3)
     g = MeasurementNoise(kind="gaussian", scale=1e-3).draw_normalised(rng, 4000)
     assert np.std(g) == pytest.approx(1e-3, rel=0.03)

@@ -6,7 +6,7 @@
 * :mod:`.metrics`: ultimate bound ``b``, ``t_T``, the envelope ``e0 exp(-gamma k)``, divergence
   fraction, noise-test distribution; pure functions of the error matrix.
 * :mod:`.noise`: measurement noise on the policy input.
-* :mod:`.control`: policies (zero, linear) and the slope conditioning (zero-sum projection, clipping).
+* :mod:`.control`: policies (zero, linear); the slope post-processing is :mod:`fwuav_drake.policies`'.
 """
 from .closed_loop import (
     STATUS_NAMES,
@@ -18,7 +18,7 @@ from .closed_loop import (
     run_evaluation,
     simulate_closed_loop,
 )
-from .control import LinearPolicy, ZeroPolicy, clip_slopes, condition_slopes, slope_bound, zero_sum_projection
+from .control import LinearPolicy, ZeroPolicy, clip_slopes, postprocess_slopes, project_zero_sum, slope_bound
 from .initial_conditions import EVALUATION_SCALES, InitialConditions, evaluation_initial_conditions
 from .metrics import (
     Envelope,
@@ -35,7 +35,7 @@ from .noise import MeasurementNoise, oplus
 __all__ = [
     "STATUS_NAMES", "BatchResult", "ClosedLoopConfig", "ClosedLoopTrajectory", "EvaluationResult",
     "evaluate_batch", "run_evaluation", "simulate_closed_loop",
-    "LinearPolicy", "ZeroPolicy", "clip_slopes", "condition_slopes", "slope_bound", "zero_sum_projection",
+    "LinearPolicy", "ZeroPolicy", "clip_slopes", "postprocess_slopes", "project_zero_sum", "slope_bound",
     "EVALUATION_SCALES", "InitialConditions", "evaluation_initial_conditions",
     "Envelope", "UltimateBound", "divergence_fraction", "error_distribution", "fit_envelope",
     "summarise_errors", "time_to_bound", "ultimate_bound",

@@ -3,9 +3,11 @@
 Each period ``k`` (time ``t = kT``), for every run still alive:
 
 1. the policy sees the normalised error ``e = tracking_error(X_meas, X_d) / PV`` of the measured
-   state (the true state, or ``X (+) noise``) against the orbit's phase-0 state ``X_d``;
-2. its 60 slopes are conditioned (zero-sum projection and clipping to ``|slope| <= 0.5 f``, both
-   switchable) and integrated over one period with the carried deviation ``Delta``
+   state (the true state, or ``X (+) noise``) against the orbit's phase-0 state ``X_d`` (or the
+   measured state itself for a policy with ``wants_state = True``);
+2. its 60 slopes are post-processed exactly as the Drake ``PeriodicPolicyController`` does
+   (:func:`fwuav_drake.policies.postprocess_slopes`: zero-sum projection and the bound
+   ``|slope| <= 0.5 f``, both switchable) and integrated over one period with the carried deviation ``Delta``
    (100 Crouch-Grossman steps by default, :func:`fwuav_drake.integrators.integrate`);
 3. ``Delta <- Delta + (T/10) sum_s slope_s`` (zero up to round-off with the projection);
 4. ``e_i(k+1) = ||X((k+1)T) - X_d||_W`` is recorded.
@@ -38,9 +40,9 @@ from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import normalised_error, tracking_error, weighted_error_norm
 
-from .control import N_CHANNELS, N_SLOPES, clip_slopes, condition_slopes, slope_bound
+from .control import N_CHANNELS, N_SLOPES, policy_name, postprocess_slopes, project_zero_sum, slope_bound
 from .initial_conditions import InitialConditions
-from .noise import MeasurementNoise, oplus, run_generators
+from .noise import MeasurementNoise, oplus, period_noise, run_noise_seed
 
 __all__ = [
     "ClosedLoopConfig",
@@ -135,11 +137,28 @@ class BatchResult:
     clipped_periods: np.ndarray
 
 
-def _check_slopes(slopes: Any, n: int, k: int, policy: Any) -> np.ndarray:
-    s = np.asarray(slopes, dtype=float)
+def _call_policy(policy: Any, X_meas: np.ndarray, X_d: np.ndarray, pv: np.ndarray, k: int) -> np.ndarray:
+    """The policy's raw slopes (n,60) for measured states (n,18) at the start of period ``k``."""
+    inp = X_meas if getattr(policy, "wants_state", False) else normalised_error(X_meas, X_d, pv)
+    out = policy(inp)
+    if hasattr(out, "detach"):  # a torch tensor
+        out = out.detach().cpu().numpy()
+    s = np.asarray(out, dtype=float)
+    n = X_meas.shape[0]
     if s.shape != (n, N_SLOPES):
-        raise ValueError(f"policy {policy!r} returned shape {s.shape} at period {k}; expected ({n}, {N_SLOPES})")
+        raise ValueError(f"policy {policy_name(policy)!r} returned shape {s.shape} at period {k}; "
+                         f"expected ({n}, {N_SLOPES})")
     return s
+
+
+def _apply(raw: np.ndarray, config: "ClosedLoopConfig", bound: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """(applied slopes, whether the bound was active) for finite raw slopes (n,60)."""
+    applied = postprocess_slopes(raw, bound=bound, zero_sum_projection=config.zero_sum_projection,
+                                 clip=bound is not None)  # fmt: skip
+    if bound is None:
+        return applied, np.zeros(raw.shape[0], bool)
+    centred = project_zero_sum(raw) if config.zero_sum_projection else raw
+    return applied, np.any(np.abs(centred) > bound, axis=1)
 
 
 def _advance(model: FlappingWingModel, X: np.ndarray, delta: np.ndarray, slopes: np.ndarray, t0: float,
@@ -183,11 +202,11 @@ def evaluate_batch(
     B, P = X.shape[0], int(config.periods)
     Xd, pv = np.asarray(orbit.X0), np.asarray(orbit.scales)
     run_index = np.arange(B) if run_index is None else np.asarray(run_index)
-    gens = None
+    run_seeds = None
     if config.noise is not None:
         if noise_seed is None:
             raise ValueError("measurement noise needs a noise_seed")
-        gens = run_generators(noise_seed, run_index)
+        run_seeds = [run_noise_seed(noise_seed, i) for i in run_index]
     bound = config.bound_for(model)
     thr = np.inf if config.divergence_threshold is None else float(config.divergence_threshold)
 
@@ -210,10 +229,10 @@ def evaluate_batch(
                 break
             Xa = X[alive]
             Xm = Xa
-            if gens is not None:
-                dn = np.concatenate([config.noise.draw_normalised(gens[i]) for i in alive], 0)
+            if run_seeds is not None:
+                dn = np.stack([period_noise(config.noise, run_seeds[i], k) for i in alive])
                 Xm = oplus(Xa, dn * pv)
-            raw = _check_slopes(policy(normalised_error(Xm, Xd, pv)), alive.size, k, policy)
+            raw = _call_policy(policy, Xm, Xd, pv, k)
             finite = np.all(np.isfinite(raw), axis=1)
             if not np.all(finite):
                 bad = alive[~finite]
@@ -221,10 +240,8 @@ def evaluate_batch(
                 alive, Xa, raw = alive[finite], Xa[finite], raw[finite]
                 if alive.size == 0:
                     break
-            projected = condition_slopes(raw, project=config.zero_sum_projection, bound=None)
-            applied = projected if bound is None else clip_slopes(projected, bound)
-            if bound is not None:
-                clipped[alive] += np.any(np.abs(projected) > bound, axis=1)
+            applied, active = _apply(raw, config, bound)
+            clipped[alive] += active
             traj, _, d_end = _advance(model, Xa, delta[alive], applied, k * T, config, config.steps_per_period)
             Xn = traj.X[:, -1, :]
             e = weighted_error_norm(Xn, Xd, pv)
@@ -498,19 +515,22 @@ def simulate_closed_loop(
     K, T = config.steps_per_period, model.period
     Xd, pv = np.asarray(orbit.X0), np.asarray(orbit.scales)
     orbit_steps = orbit.reference_states(K, 1)[:-1]  # phase samples 0..K-1
-    if config.noise is not None and rng is None:
-        raise ValueError("measurement noise needs rng (a numpy Generator)")
+    run_seed = None
+    if config.noise is not None:
+        if rng is None:
+            raise ValueError("measurement noise needs rng (a numpy Generator)")
+        run_seed = int(rng.integers(0, 2**63 - 1))
     bound = config.bound_for(model)
     thr = np.inf if config.divergence_threshold is None else config.divergence_threshold
     ts, Xs, Ds, S, E = [0.0], [X[0]], [np.zeros(N_CHANNELS)], [], [float(weighted_error_norm(X[0], Xd, pv))]
     delta = np.zeros((1, N_CHANNELS))
     with np.errstate(all="ignore"):
         for k in range(config.periods):
-            Xm = X if config.noise is None else oplus(X, config.noise.draw_normalised(rng) * pv)
-            raw = _check_slopes(policy(normalised_error(Xm, Xd, pv)), 1, k, policy)
+            Xm = X if run_seed is None else oplus(X, period_noise(config.noise, run_seed, k)[None] * pv)
+            raw = _call_policy(policy, Xm, Xd, pv, k)
             if not np.all(np.isfinite(raw)):
                 break
-            applied = condition_slopes(raw, project=config.zero_sum_projection, bound=bound)
+            applied, _ = _apply(raw, config, bound)
             traj, d_steps, d_end = _advance(model, X, delta, applied, k * T, config, 1)
             ts.extend(traj.t[1:])
             Xs.extend(traj.X[0, 1:])

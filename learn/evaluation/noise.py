@@ -16,9 +16,10 @@ from fwuav_drake.so3 import expm_so3
 from fwuav_drake.state import pack_state, unpack_state
 from fwuav_drake.tracking import sample_unit_blocks
 
-__all__ = ["MeasurementNoise", "oplus", "run_generators", "NOISE_KINDS"]
+__all__ = ["MeasurementNoise", "oplus", "run_noise_seed", "period_noise", "NOISE_KINDS"]
 
-NOISE_KINDS = ("radial_uniform", "gaussian")
+#: Same names as ``fwuav_drake.systems.PeriodicPolicyController``'s ``noise`` option.
+NOISE_KINDS = ("radial", "gaussian")
 
 
 @dataclass(frozen=True)
@@ -26,12 +27,12 @@ class MeasurementNoise:
     """Noise on the measured state that the policy sees.
 
     Attributes:
-        kind: ``"radial_uniform"`` (reference; every normalised block has norm <= ``scale``) or
+        kind: ``"radial"`` (bounded radial-uniform, the reference; every normalised block has norm <= ``scale``) or
             ``"gaussian"`` (every normalised component has standard deviation ``scale``).
         scale: size in normalised units (multiples of ``PV``); 1e-3 in the reference.
     """
 
-    kind: str = "radial_uniform"
+    kind: str = "radial"
     scale: float = 1e-3
 
     def __post_init__(self) -> None:
@@ -42,7 +43,7 @@ class MeasurementNoise:
 
     def draw_normalised(self, rng: np.random.Generator, n: int = 1) -> np.ndarray:
         """``n`` normalised perturbations (n,12) (multiply by ``PV`` for physical units)."""
-        if self.kind == "radial_uniform":
+        if self.kind == "radial":
             return self.scale * sample_unit_blocks(rng, n)
         return self.scale * rng.standard_normal((n, 12))
 
@@ -58,8 +59,14 @@ def oplus(X: np.ndarray, dX: np.ndarray) -> np.ndarray:
     return pack_state(s.x + d[:, 0:3], s.R @ expm_so3(d[:, 3:6]), s.xdot + d[:, 6:9], s.Omega + d[:, 9:12])
 
 
-def run_generators(seed: int, run_index: np.ndarray) -> list[np.random.Generator]:
-    """One independent generator per run, derived from ``(seed, run index)``: the noise a run sees does
-    not depend on how the runs are split into chunks or workers, so results are reproducible and
-    resumable."""
-    return [np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(i),))) for i in run_index]
+def run_noise_seed(seed: int, run_index: int) -> int:
+    """The noise seed of one run, derived from the evaluation's ``seed`` and the run's index: the
+    noise a run sees does not depend on how runs are split into chunks or workers."""
+    return int(np.random.SeedSequence([int(seed), int(run_index)]).generate_state(1, np.uint64)[0])
+
+
+def period_noise(noise: MeasurementNoise, run_seed: int, period_index: int) -> np.ndarray:
+    """The normalised noise (12,) of period ``period_index`` of the run seeded ``run_seed``; drawn from
+    ``default_rng((run_seed, period_index))`` exactly as ``PeriodicPolicyController`` does with
+    ``rng=run_seed``, so a batched run and a Diagram run see the same noise."""
+    return noise.draw_normalised(np.random.default_rng((int(run_seed), int(period_index))), 1)[0]
