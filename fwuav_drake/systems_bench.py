@@ -1,0 +1,94 @@
+"""``fwuav bench diagram``: the cost of running the model as a Drake Diagram.
+
+Simulates the same periods of one trajectory (a constant zero-sum slope schedule, so the
+deviation path of the core is exercised) through the closed-loop Diagram (plant, schedule,
+policy controller, two per-step loggers) and through the plain integrator, interleaved in the
+same run, and reports the ratio and the absolute times per period.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from .benchmarks import machine_info
+from .integrators import simulate as integrate_periods
+from .orbit import default_orbit
+from .policies import ConstantSchedulePolicy
+
+
+def bench_diagram(args: Any) -> dict[str, Any]:
+    """Diagram vs plain single-trajectory integrator, 10 periods at 100 steps (2 with --quick)."""
+    from .systems import build_closed_loop, simulate
+
+    quick = bool(getattr(args, "quick", False))
+    periods, K, repeats = (2, 100, 1) if quick else (10, 100, 3)
+    orbit = default_orbit(getattr(args, "variant", "reference") or "reference")
+    rng = np.random.default_rng(0)
+    s = rng.uniform(-0.01, 0.01, (10, 6))  # small: the open-loop hover is unstable, keep runs finite
+    slopes = (s - s.mean(0)).reshape(60)
+    t0 = time.perf_counter()
+    closed_loop = build_closed_loop(orbit=orbit, policy=ConstantSchedulePolicy(slopes), steps_per_period=K)
+    build_s = time.perf_counter() - t0
+    model = closed_loop.model
+    tiled = np.tile(slopes, (periods, 1))
+    # Interleaved, so that load from other processes hits both engines alike; CPU time of this
+    # process is the primary figure (robust on a shared machine), wall time is reported too.
+    cpu = {"diagram": [], "plain": []}
+    wall = {"diagram": [], "plain": []}
+    max_diff = 0.0
+    runs = {
+        "diagram": lambda: simulate(closed_loop, periods=periods),
+        "plain": lambda: integrate_periods(model, orbit.X0, periods=periods, steps_per_period=K, slopes=tiled),
+    }
+    for _ in range(repeats):
+        out = {}
+        for name, fn in runs.items():
+            c0, w0 = time.process_time(), time.perf_counter()
+            out[name] = fn()
+            cpu[name].append(time.process_time() - c0)
+            wall[name].append(time.perf_counter() - w0)
+        max_diff = max(max_diff, float(np.max(np.abs(out["diagram"].X - out["plain"].X))))
+    ref = out["plain"]
+    overhead = _framework_overhead_per_step(closed_loop, periods)
+    d, p = min(cpu["diagram"]), min(cpu["plain"])
+    dw, pw = min(wall["diagram"]), min(wall["plain"])
+    return {
+        "benchmark": "diagram",
+        "variant": model.variant,
+        "periods": periods,
+        "steps_per_period": K,
+        "repeats": repeats,
+        "diagram_cpu_s_per_period": round(d / periods, 5),
+        "plain_integrator_cpu_s_per_period": round(p / periods, 5),
+        "ratio_diagram_over_plain_cpu": round(d / p, 4),
+        "diagram_wall_s_per_period": round(dw / periods, 5),
+        "plain_integrator_wall_s_per_period": round(pw / periods, 5),
+        "ratio_diagram_over_plain_wall": round(dw / pw, 4),
+        "overhead_cpu_us_per_step": round((d - p) / (periods * K) * 1e6, 2),
+        "framework_cpu_us_per_step_noop_physics": round(overhead * 1e6, 2),
+        "plain_cpu_us_per_step": round(p / (periods * K) * 1e6, 2),
+        "ratio_from_framework_overhead": round(1.0 + overhead / (p / (periods * K)), 4),
+        "diagram_build_s": round(build_s, 4),
+        "max_abs_state_difference": max_diff,
+        "max_abs_state": float(np.max(np.abs(ref.X))),
+        "targets": {"ratio_max": 1.5, "s_per_period_max": 0.05},
+        "machine": machine_info(),
+    }
+
+
+def _framework_overhead_per_step(closed_loop: Any, periods: int) -> float:
+    """CPU time per step [s] of the Diagram with the CG4 step replaced by a copy: what Drake,
+    the schedule, the controller and the loggers cost on top of the physics (noise-robust)."""
+    from .systems import plant as plant_module, simulate
+
+    real_step = plant_module.crouch_grossman_step
+    plant_module.crouch_grossman_step = lambda model, t0, X, h, delta=None, rate=None: X.copy()
+    try:
+        simulate(closed_loop, periods=1)
+        c0 = time.process_time()
+        simulate(closed_loop, periods=periods)
+        return (time.process_time() - c0) / (periods * closed_loop.steps_per_period)
+    finally:
+        plant_module.crouch_grossman_step = real_step
