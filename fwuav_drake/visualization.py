@@ -4,7 +4,8 @@ offline replay of a :class:`~fwuav_drake.integrators.Trajectory`, recording and 
 Scene tree (``prefix`` = ``"fwuav"`` by default)::
 
     /fwuav                 display transform: model inertial frame (e3 down) -> Meshcat (z up),
-                           times a zoom factor (the insect is 12 cm across)
+                           times a zoom factor (the insect is 12 cm across), lifted 8 cm
+                           (model scale) above the ground grid
     /fwuav/body            thorax pose; child "thorax": ellipsoid (h_B/2, w_B/2, w_B/2)
     /fwuav/right_wing      right-wing frame (origin at the root); child "planform": triangle mesh
     /fwuav/left_wing       left-wing frame;  child "planform"
@@ -99,6 +100,7 @@ def add_flapping_wing_geometry(meshcat: Meshcat, model: FlappingWingModel, *, pr
     root = f"/{prefix}"
     M = np.eye(4)
     M[:3, :3] = float(zoom) * MODEL_TO_DISPLAY
+    M[2, 3] = float(zoom) * 0.08  # hover 8 cm (model scale) above Meshcat's ground grid
     meshcat.SetTransform(root, M)
     meshcat.SetObject(f"{root}/body/thorax", Ellipsoid(m.h_B / 2, m.w_B / 2, m.w_B / 2), _COLOURS["thorax"])
     for side in ("right", "left"):

@@ -373,3 +373,31 @@ def test_hand_composed_diagram_with_a_constant_source(reference_orbit, reference
     X = plant.GetState(plant.GetMyContextFromRoot(sim.get_context()))
     plain = integrate_periods(reference_model, reference_orbit.X0, periods=2, steps_per_period=K, slopes=np.tile(s, (2, 1)))
     np.testing.assert_allclose(X, plain.X[-1], atol=1e-12)
+
+
+def test_model_configuration_passes_through_the_builder(reference_orbit):
+    wind = np.array([0.2, 0.0, -0.1])
+    cl = build_closed_loop(orbit=reference_orbit, policy="zero", steps_per_period=K, abdomen="absent", wind=wind)
+    assert cl.model.abdomen == "absent" and np.array_equal(cl.model.wind, wind)
+    traj = simulate(cl, periods=1)
+    plain = integrate_periods(reference_orbit.model(abdomen="absent", wind=wind), reference_orbit.X0,
+                              periods=1, steps_per_period=K)
+    np.testing.assert_allclose(traj.X, plain.X, atol=1e-12)
+    windless = integrate_periods(reference_orbit.model(abdomen="absent"), reference_orbit.X0, periods=1,
+                                 steps_per_period=K)
+    assert np.max(np.abs(windless.X[-1] - traj.X[-1])) > 1e-6
+    plant = FlappingWingPlant.from_configuration(variant="reference", abdomen="fixed", steps_per_period=K)
+    assert plant.model.abdomen == "fixed" and plant.steps_per_period == K
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["reference", "consistent"])
+def test_open_loop_equivalence_at_the_default_100_steps(reference_orbit, variant):
+    P = 2
+    slopes = zero_sum_slopes(np.random.default_rng(21), P, 0.3)
+    cl = build_closed_loop(orbit=reference_orbit, variant=variant, policy=None, open_loop_slopes=slopes,
+                           steps_per_period=100)
+    diagram = simulate(cl, periods=P)
+    plain = integrate_periods(cl.model, reference_orbit.X0, periods=P, steps_per_period=100, slopes=slopes)
+    assert np.all(np.isfinite(plain.X))
+    np.testing.assert_allclose(diagram.X, plain.X, rtol=0, atol=1e-12)

@@ -163,6 +163,15 @@ class FlappingWingPlant(LeafSystem):
         return cls(orbit.model(**overrides), steps_per_period=steps_per_period or orbit.steps_per_period,
                    initial_state=orbit.X0)
 
+    @classmethod
+    def from_configuration(cls, *, variant: str = "consistent", abdomen: str | None = None, wind: Any = None,
+                           steps_per_period: int = 100) -> "FlappingWingPlant":
+        """The plant of the shipped hover orbit of ``variant`` (see ``default_orbit``), with
+        optional abdomen mode and wind [m/s] overrides, starting at the orbit's ``X0``."""
+        from ..orbit import default_orbit
+
+        return cls.from_orbit(default_orbit(variant), steps_per_period=steps_per_period, abdomen=abdomen, wind=wind)
+
     def SetState(self, context: Context, X: np.ndarray) -> None:
         """Set the plant's 18-vector state in its ``context`` (validated: finite, R a rotation)."""
         Xv = validate_state(X, name="plant state")[0]
