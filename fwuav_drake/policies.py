@@ -193,11 +193,12 @@ class ConstantSchedulePolicy:
         return f"ConstantSchedulePolicy(name={self.name!r})"
 
 
-def load_policy(spec: str | Path) -> Policy:
+def load_policy(spec: str | Path, *, orbit: Any = None, variant: str | None = None) -> Policy:
     """A policy from a command-line style specification.
 
     * ``"zero"``: :class:`ZeroPolicy`.
-    * ``PATH.pt``: a learned-policy checkpoint, read by ``learn.policy_io.load_policy``.
+    * ``PATH.pt``: a learned-policy checkpoint, read by ``learn.policy_io.load_policy``, which
+      refuses a checkpoint made for another ``orbit`` or model ``variant`` (when given).
     * ``PATH.npy`` or ``PATH.json`` holding 60 numbers: a :class:`ConstantSchedulePolicy`.
     """
     text = str(spec)
@@ -215,7 +216,8 @@ def load_policy(spec: str | Path) -> Policy:
             ) from None
         if not hasattr(policy_io, "load_policy"):
             raise RuntimeError(f"cannot load the checkpoint {p}: learn.policy_io has no load_policy()")
-        return policy_io.load_policy(p)
+        kwargs = {k: v for k, v in (("orbit", orbit), ("variant", variant)) if v is not None}
+        return policy_io.load_policy(p, **kwargs)
     if p.suffix in (".npy", ".json"):
         if p.suffix == ".npy":
             data = np.load(p)

@@ -124,7 +124,7 @@ def build_closed_loop(
     builder.Connect(schedule.wing_deviation_output, plant.wing_deviation_input)
     controller = source = None
     if policy is not None:
-        pol = load_policy(policy) if isinstance(policy, str) else policy
+        pol = load_policy(policy, orbit=orbit, variant=model.variant) if isinstance(policy, str) else policy
         controller = builder.AddNamedSystem(
             "controller", PeriodicPolicyController.from_orbit(orbit, policy=pol, steps_per_period=K, **controller_options))
         builder.Connect(plant.state_output, controller.state_input)
