@@ -7,19 +7,38 @@ The equation of ``model.md`` section 6,
     (J11 - C J21) xi1dot = [ad J xi - L xi - J (0, xi2dot) + f]_1 - C [ . ]_2 ,
 
 is evaluated without forming any 15x15 matrix: every product ``J xi``, ``K xi``, ``K^T xi`` is
-written block by block as cross products and rotations of 3-vectors, and the 6x6 system is
-reduced to a 3x3 Schur complement (its ``(xdot, xdot)`` block is ``m I``). The appendages are
+written block by block as cross products of 3-vectors in the body frame, and the 6x6 system is
+reduced to a 3x3 Schur complement (its ``(xdot, xdot)`` block is ``m I``), solved in closed form.
+
+Written out block by block, the right-hand side simplifies a lot (``docs/performance.md``):
+with, per appendage, the body-frame offsets ``nu_b = Q nu``, ``p = mu + nu_b``, the rates
+``W_b = Q W``, ``Wd_b = Q W_dot``, the inertia ``J_b = Q J Q^T``, ``n = nu_b x W_b``,
+``c = p x Omega`` and ``a = (2 Omega + W_b) x n + nu_b x Wd_b``,
+
+* the body velocity ``v = R^T xdot`` drops out of every inertial term (it enters only the
+  aerodynamics), as Galilean invariance demands;
+* linear row: ``g_x = f_x - R sum m (c x Omega - a)``;
+* angular row plus ``-C`` times the appendage rows:
+  ``sum m [Omega x (mu x c + nu_b x (mu x Omega)) + nu_b x (Omega x (mu x Omega)) + mu x a]
+  + 2 [(J_b w) x w - J_b (Omega x W_b + Wd_b)] - Omega x J_B Omega - g s_g x s_12
+  + sum_wings (mu x Q F + Q M)`` with ``w = Omega + W_b`` and ``s_g = R^T e_3``.
+
+The equations are written once on components (``_fast_ops``): Python floats for one state
+(call overhead dominates there) and batch-last NumPy rows for batches, with the appendages
 stacked on a leading axis so that one array operation serves all three.
 """
 from __future__ import annotations
 
 from typing import NamedTuple
 
+from types import SimpleNamespace
+from typing import Any
+
 import numpy as np
 
-from .aerodynamics import blade_element_loads
-from .kinematics import abdomen_motion, wing_motion
-from .so3 import cross, hat
+from ._fast_ops import ARRAY, SCALAR, cross, dot, mtv, mv, sym_sandwich, symv
+from .aerodynamics import _loads, station_weights
+from .kinematics import _abdomen, _stroke_shapes, _wing_side
 
 __all__ = ["DynamicsTerms", "evaluate_dynamics", "evaluate_dynamics_parts"]
 
@@ -48,159 +67,420 @@ class DynamicsTerms(NamedTuple):
     euler_L: np.ndarray
 
 
-def _mv(M: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return (M @ v[..., None])[..., 0]
+_KIN_FIELDS = (
+    "f", "beta", "phi_m", "phi_K", "phi_0", "theta_m", "theta_C", "theta_0", "theta_a",
+    "psi_m", "psi_a", "psi_0", "psi_N", "theta_A_m", "theta_A_0", "theta_A_a",
+)  # fmt: skip
 
 
-def _mtv(M: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return (v[..., None, :] @ M)[..., 0, :]
+def _sym6(J: np.ndarray) -> tuple:
+    J = np.asarray(J, dtype=float)
+    return (J[0, 0], J[0, 1], J[0, 2], J[1, 1], J[1, 2], J[2, 2])
+
+
+def fast_constants(model) -> SimpleNamespace:
+    """Per-model constants of the component core, built once and kept in ``model._constants``.
+
+    ``.scalar`` (one state, floats; None if a kinematics parameter is an array of size > 1) and
+    ``.array`` (batches) each carry the namespace ``ops``, the kinematics parameters ``P``, the
+    appendage constants and the blade-station tables laid out for that path.
+    """
+    c = model._constants
+    fast = getattr(c, "fast", None)
+    if fast is not None:
+        return fast
+    morph = model.morphology
+    n = len(c.names)
+    apps = []
+    for k, name in enumerate(c.names):
+        apps.append((float(c.m_i[k, 0, 0]), tuple(map(float, c.mu[k, 0])), tuple(map(float, c.nu[k, 0])),
+                     tuple(map(float, _sym6(c.J[k, 0])))))  # fmt: skip
+    J_B = tuple(map(float, _sym6(c.J_B)))
+    # constant part of the Schur block: J_B + sum m (|mu|^2 I - mu mu^T)
+    A0 = np.array(c.J_B, dtype=float).copy()
+    for m_i, mu, _, _ in apps:
+        mu = np.array(mu)
+        A0 += -m_i * (np.outer(mu, mu) - np.dot(mu, mu) * np.eye(3))
+    st = c.stations
+    WM = station_weights(st)
+    sgn = np.array([1.0, -1.0])
+    kin = model.kinematics
+    P_arr = SimpleNamespace(**{k: np.asarray(getattr(kin, k), dtype=float) for k in _KIN_FIELDS})
+    scalar_ok = all(getattr(P_arr, k).size == 1 for k in _KIN_FIELDS)
+    wind = model.wind
+    common = dict(
+        n=n, has_abdomen=c.has_abdomen, abdomen_fixed=c.abdomen_fixed,
+        consistent=model.variant == "consistent", m=float(c.m), g=float(c.g), mg=float(c.m) * float(c.g),
+        J_B=J_B, A0=tuple(A0.ravel().tolist()), WM=WM,
+        wind=None if model._wind_is_zero else wind,
+        wind_const=None if (model._wind_is_zero or callable(wind)) else tuple(map(float, wind)),
+        model=model,
+    )  # fmt: skip
+
+    def stacked(vals):  # per-appendage constants -> (n, 1) columns
+        return np.array(vals, dtype=float).reshape(len(vals), 1)
+
+    arr_apps = (
+        stacked([a[0] for a in apps]),
+        tuple(stacked([a[1][j] for a in apps]) for j in range(3)),
+        tuple(stacked([a[2][j] for a in apps]) for j in range(3)),
+        tuple(stacked([a[3][j] for a in apps]) for j in range(6)),
+    )
+    scalar = None
+    if scalar_ok:
+        P_s = SimpleNamespace(**{k: float(getattr(P_arr, k).reshape(-1)[0]) for k in _KIN_FIELDS})
+        scalar = SimpleNamespace(
+            ops=SCALAR, P=P_s, groups=apps, wing_mu=[apps[0][1], apps[1][1]],
+            r_signed=sgn[:, None] * st.r, sgn=sgn, side_sign=(1.0, -1.0), **common,
+        )  # fmt: skip
+    array = SimpleNamespace(
+        ops=ARRAY, P=P_arr, groups=[arr_apps],
+        wing_mu=[tuple(x[:2] for x in arr_apps[1])],
+        r_signed=(sgn[:, None] * st.r)[:, None, :], sgn=sgn[:, None], side_sign=sgn[:, None], **common,
+    )  # fmt: skip
+    fast = SimpleNamespace(scalar=scalar, array=array)
+    c.fast = fast
+    return fast
+
+
+def _appendage(k, Om, Om2, Q, W, Wd) -> tuple:
+    """Contributions of one appendage (or a stack of them) to the reduced equations.
+
+    Returns ``(m inner, angular-row term, m p, m nu_b, Schur-block term (9), p, nu_b)``.
+    """
+    m, mu, nu, J = k
+    nb = mv(Q, nu)  # appendage CoM offset from its joint, body frame
+    Wb = mv(Q, W)
+    Wdb = mv(Q, Wd)
+    Jb = sym_sandwich(Q, J)
+    p = (mu[0] + nb[0], mu[1] + nb[1], mu[2] + nb[2])
+    n = cross(nb, Wb)
+    muO = cross(mu, Om)
+    c = cross(p, Om)
+    a1 = cross((Om2[0] + Wb[0], Om2[1] + Wb[1], Om2[2] + Wb[2]), n)
+    a2 = cross(nb, Wdb)
+    a = (a1[0] + a2[0], a1[1] + a2[1], a1[2] + a2[2])
+    cO = cross(c, Om)
+    inner = (m * (cO[0] - a[0]), m * (cO[1] - a[1]), m * (cO[2] - a[2]))
+    t1 = cross(mu, c)
+    t2 = cross(nb, muO)
+    t3 = cross(Om, (t1[0] + t2[0], t1[1] + t2[1], t1[2] + t2[2]))
+    t4 = cross(nb, cross(Om, muO))
+    t5 = cross(mu, a)
+    w = (Om[0] + Wb[0], Om[1] + Wb[1], Om[2] + Wb[2])
+    h = symv(Jb, w)
+    hw = cross(h, w)
+    OW = cross(Om, Wb)
+    jd = symv(Jb, (OW[0] + Wdb[0], OW[1] + Wdb[1], OW[2] + Wdb[2]))
+    ang = tuple(m * (t3[j] + t4[j] + t5[j]) + 2.0 * (hw[j] - jd[j]) for j in range(3))
+    d3 = 3.0 * dot(mu, nb)
+    # m (-nb mu^T - 2 mu nb^T + 3 (mu . nb) I) + 2 J_b
+    Jxx, Jxy, Jxz, Jyy, Jyz, Jzz = Jb
+    Jfull = (Jxx, Jxy, Jxz, Jxy, Jyy, Jyz, Jxz, Jyz, Jzz)
+    A = tuple(
+        m * ((d3 if i == j else 0.0) - nb[i] * mu[j] - 2.0 * mu[i] * nb[j]) + 2.0 * Jfull[3 * i + j]
+        for i in range(3)
+        for j in range(3)
+    )
+    return inner, ang, (m * p[0], m * p[1], m * p[2]), (m * nb[0], m * nb[1], m * nb[2]), A, p, nb
+
+
+#: States per blade-element pass: its (2, chunk, 50) temporaries then stay in the L2 cache.
+AERO_CHUNK = 256
+
+
+def _chunked_loads(K, u0, u2, w0, w2) -> tuple:
+    """:func:`aerodynamics._loads` over (2, B) wing inputs, ``AERO_CHUNK`` states at a time."""
+    shape = np.broadcast_shapes(np.shape(u0), np.shape(u2), np.shape(w0), np.shape(w2))
+    u0, u2, w0, w2 = (np.broadcast_to(x, shape) for x in (u0, u2, w0, w2))
+    B = shape[-1]
+    if B <= AERO_CHUNK:
+        return _loads(K.r_signed, K.WM, K.sgn, u0, u2, w0, w2)
+    out = [np.empty(shape) for _ in range(4)]
+    for i in range(0, B, AERO_CHUNK):
+        s = slice(i, i + AERO_CHUNK)
+        part = _loads(K.r_signed, K.WM, K.sgn, u0[:, s], u2[:, s], w0[:, s], w2[:, s])
+        for o, p in zip(out, part):
+            o[:, s] = p
+    return tuple(out)
+
+
+def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool = False):
+    """Thorax acceleration ``(xddot, Omegadot)`` (6-tuple of components) at one time/state set.
+
+    ``K`` is ``fast_constants(model).scalar`` or ``.array``; ``R`` a row-major 9-tuple, ``xdot``
+    and ``Omega`` 3-tuples, ``d`` the six deviations (tuple) or None. With ``want`` the
+    intermediates for :class:`DynamicsTerms` are returned too.
+    """
+    ops, P = K.ops, K.P
+    scalar = ops is SCALAR
+    v = mtv(R, xdot)
+    s_g = (R[6], R[7], R[8])  # R^T e3
+    if K.wind is None:
+        v_air = v
+    else:
+        wv = K.wind_const
+        if wv is None:
+            wv = np.asarray(K.model.wind_velocity(np.broadcast_to(np.asarray(t, float), np.shape(xdot[0]) or (1,))))
+            wv = tuple(wv[0].tolist()) if scalar else (wv[..., 0], wv[..., 1], wv[..., 2])
+        v_air = mtv(R, (xdot[0] - wv[0], xdot[1] - wv[1], xdot[2] - wv[2]))
+
+    # ---------------------------------------------------------------- appendage motion
+    sh = _stroke_shapes(ops, P.f, P.beta, P.phi_K, P.theta_m, P.theta_C, P.theta_a, P.psi_N, P.psi_a, t)
+    if d is None:
+        right = left = (P.phi_m, P.phi_0, P.theta_0, P.psi_m)
+    else:
+        d1, d2, d3, d4, d5, d6 = d
+        right = (P.phi_m + d1 + d3, P.phi_0 + d4, P.theta_0 + d2 + d5, P.psi_m + d6)
+        left = (P.phi_m + d1 - d3, P.phi_0 + d4, P.theta_0 + d2 - d5, P.psi_m - d6)
+    if scalar:
+        sides = [_wing_side(ops, sh, *right[:3], right[3], P.psi_0, 1.0),
+                 _wing_side(ops, sh, *left[:3], left[3], P.psi_0, -1.0)]  # fmt: skip
+    else:
+        both = right if d is None else tuple(np.stack((a, b)) for a, b in zip(right, left))
+        sides = [_wing_side(ops, sh, both[0], both[1], both[2], both[3], P.psi_0, K.sgn)]
+    ab = None
+    if K.has_abdomen:
+        amp = 0.0 if K.abdomen_fixed else P.theta_A_m
+        ab = _abdomen(ops, P.f, amp, P.theta_A_0, P.theta_A_a, t)
+    if scalar:
+        groups = [(s[3], s[4], s[5]) for s in sides] + ([] if ab is None else [ab[1:]])
+        wing_groups = groups[:2]
+    else:
+        B = np.shape(xdot[0])[0]
+        n = K.n
+        parts = [sides[0][3:]] + ([] if ab is None else [ab[1:]])
+        stacked = []
+        for kind in range(3):  # Q, W, W_dot, each component an (n, B) row block
+            comps = []
+            for j in range(9 if kind == 0 else 3):
+                out = np.empty((n, B))
+                out[:2] = parts[0][kind][j]
+                if ab is not None:
+                    out[2] = parts[1][kind][j]
+                comps.append(out)
+            stacked.append(tuple(comps))
+        groups = [tuple(stacked)]
+        wing_groups = [tuple(tuple(x[:2] for x in q) for q in stacked)]
+
+    # ---------------------------------------------------------------- aerodynamics (wing frames)
+    u0s, u2s, w0s, w2s = [], [], [], []
+    for (Q, W, _), mu in zip(wing_groups, K.wing_mu):
+        Oxm = cross(Om, mu)
+        ua = (v_air[0] + Oxm[0], v_air[1] + Oxm[1], v_air[2] + Oxm[2])
+        # only the e1 and e3 components enter the blade velocity
+        u0s.append(Q[0] * ua[0] + Q[3] * ua[1] + Q[6] * ua[2])
+        u2s.append(Q[2] * ua[0] + Q[5] * ua[1] + Q[8] * ua[2])
+        if K.consistent:  # Q^T Omega
+            w0 = Q[0] * Om[0] + Q[3] * Om[1] + Q[6] * Om[2]
+            w2 = Q[2] * Om[0] + Q[5] * Om[1] + Q[8] * Om[2]
+        else:  # the reference's Q Omega
+            w0 = Q[0] * Om[0] + Q[1] * Om[1] + Q[2] * Om[2]
+            w2 = Q[6] * Om[0] + Q[7] * Om[1] + Q[8] * Om[2]
+        w0s.append(w0 + W[0])
+        w2s.append(w2 + W[2])
+    if scalar:
+        loads = _loads(K.r_signed, K.WM, K.sgn, np.array(u0s), np.array(u2s), np.array(w0s), np.array(w2s))
+        Fx, Fz, Mx, Mz = (x.tolist() for x in loads)
+        wing_loads = list(zip(Fx, Fz, Mx, Mz))
+    else:
+        wing_loads = [_chunked_loads(K, u0s[0], u2s[0], w0s[0], w2s[0])]
+    red = ops.red
+    F_b = [0.0, 0.0, 0.0]
+    aero_W = [0.0, 0.0, 0.0]
+    muQF = [0.0, 0.0, 0.0]
+    for (Q, _, _), mu, (fx, fz, mx, mz) in zip(wing_groups, K.wing_mu, wing_loads):
+        QF = (Q[0] * fx + Q[2] * fz, Q[3] * fx + Q[5] * fz, Q[6] * fx + Q[8] * fz)
+        QM = (Q[0] * mx + Q[2] * mz, Q[3] * mx + Q[5] * mz, Q[6] * mx + Q[8] * mz)
+        mQ = cross(mu, QF)
+        for j in range(3):
+            F_b[j] += red(QF[j])
+            aero_W[j] += red(mQ[j] + QM[j])
+            if want:
+                muQF[j] += red(mQ[j])
+
+    # ---------------------------------------------------------------- inertial terms
+    Om2 = (2.0 * Om[0], 2.0 * Om[1], 2.0 * Om[2])
+    inner = [0.0, 0.0, 0.0]
+    ang = [0.0, 0.0, 0.0]
+    s1 = [0.0, 0.0, 0.0]
+    snb = [0.0, 0.0, 0.0]
+    A22 = list(K.A0)
+    extras = []
+    for k, (Q, W, Wd) in zip(K.groups, groups):
+        i_in, i_ang, i_s1, i_snb, i_A, p, nb = _appendage(k, Om, Om2, Q, W, Wd)
+        for j in range(3):
+            inner[j] += red(i_in[j])
+            ang[j] += red(i_ang[j])
+            s1[j] += red(i_s1[j])
+            snb[j] += red(i_snb[j])
+        for j in range(9):
+            A22[j] += red(i_A[j])
+        if want:
+            extras.append((p, nb))
+    s12 = (s1[0] + snb[0], s1[1] + snb[1], s1[2] + snb[2])
+    g = K.g
+    gs = cross(s_g, s12)
+    JO = cross(Om, symv(K.J_B, Om))
+    rhs_W = tuple(ang[j] + aero_W[j] - g * gs[j] - JO[j] for j in range(3))
+    y = (F_b[0] - inner[0], F_b[1] - inner[1], F_b[2] - inner[2])
+    Ry = mv(R, y)
+    rhs_x = (Ry[0], Ry[1], Ry[2] + K.mg)
+
+    # ---------------------------------------------------------------- 3x3 Schur complement
+    m = K.m
+    # R^T R kept literal: stored reference states are orthogonal only to ~3e-7
+    S00 = R[0] * R[0] + R[3] * R[3] + R[6] * R[6]
+    S01 = R[0] * R[1] + R[3] * R[4] + R[6] * R[7]
+    S02 = R[0] * R[2] + R[3] * R[5] + R[6] * R[8]
+    S11 = R[1] * R[1] + R[4] * R[4] + R[7] * R[7]
+    S12 = R[1] * R[2] + R[4] * R[5] + R[7] * R[8]
+    S22 = R[2] * R[2] + R[5] * R[5] + R[8] * R[8]
+    # hat(s12) S hat(s1) / m: rows of S hat(s1) are (S_i x s1), then columns get s12 x
+    T0 = cross((S00, S01, S02), s1)
+    T1 = cross((S01, S11, S12), s1)
+    T2 = cross((S02, S12, S22), s1)
+    C0 = cross(s12, (T0[0], T1[0], T2[0]))
+    C1 = cross(s12, (T0[1], T1[1], T2[1]))
+    C2 = cross(s12, (T0[2], T1[2], T2[2]))
+    r0 = (A22[0] + C0[0] / m, A22[1] + C1[0] / m, A22[2] + C2[0] / m)
+    r1 = (A22[3] + C0[1] / m, A22[4] + C1[1] / m, A22[5] + C2[1] / m)
+    r2 = (A22[6] + C0[2] / m, A22[7] + C1[2] / m, A22[8] + C2[2] / m)
+    rtx = mtv(R, rhs_x)
+    sx = cross(s12, rtx)
+    b = (rhs_W[0] - sx[0] / m, rhs_W[1] - sx[1] / m, rhs_W[2] - sx[2] / m)
+    c0, c1, c2 = cross(r1, r2), cross(r2, r0), cross(r0, r1)
+    inv_det = ops.recip(r0[0] * c0[0] + r0[1] * c0[1] + r0[2] * c0[2])
+    a_W = tuple((c0[j] * b[0] + c1[j] * b[1] + c2[j] * b[2]) * inv_det for j in range(3))
+    Rs = mv(R, cross(s1, a_W))
+    acc = ((rhs_x[0] + Rs[0]) / m, (rhs_x[1] + Rs[1]) / m, (rhs_x[2] + Rs[2]) / m) + a_W
+    if not want:
+        return acc
+    return acc, SimpleNamespace(
+        groups=groups, sides=sides, wing_loads=wing_loads, F_b=F_b, muQF=muQF, s_g=s_g, s1=s1,
+        extras=extras,
+    )  # fmt: skip
+
+
+# --------------------------------------------------------------------------- array plumbing
+
+
+def state_components(X: np.ndarray, model) -> tuple:
+    """Split (B,18) states for :func:`_core`: ``(K, x, R, xdot, Omega)`` as floats for B = 1
+    (when the kinematics allows it) and as contiguous (B,) rows otherwise."""
+    fast = fast_constants(model)
+    if X.shape[0] == 1 and fast.scalar is not None:
+        c = X[0].tolist()
+        K = fast.scalar
+    else:
+        c = np.ascontiguousarray(X.T)
+        K = fast.array
+    return K, (c[0], c[1], c[2]), (c[3], c[6], c[9], c[4], c[7], c[10], c[5], c[8], c[11]), \
+        (c[12], c[13], c[14]), (c[15], c[16], c[17])  # fmt: skip
+
+
+def time_component(K, t, B: int):
+    """``t`` as a float (scalar path) or a (B,) array."""
+    if K.ops is SCALAR:
+        return float(np.asarray(t, dtype=float).reshape(-1)[0])
+    return np.broadcast_to(np.asarray(t, dtype=float), (B,))
+
+
+def deviation_components(K, delta, B: int):
+    """``delta`` ((6,), (B,6) or None) as a 6-tuple of floats or (B,) rows, or None."""
+    if delta is None:
+        return None
+    d = np.asarray(delta, dtype=float)
+    if K.ops is SCALAR:
+        return tuple(d.reshape(-1)[:6].tolist())
+    d = np.broadcast_to(d, (B, 6))
+    return tuple(np.ascontiguousarray(d.T))
+
+
+def to_batch(comps, B: int) -> np.ndarray:
+    """Components (floats or (B,) rows) -> a (B, k) array."""
+    if isinstance(comps[0], float) and all(isinstance(c, float) for c in comps):
+        return np.array(comps, dtype=float)[None, :]
+    out = np.empty((len(comps), B))
+    for j, c in enumerate(comps):
+        out[j] = c
+    return out.T
+
+
+def evaluate_acceleration(model, t, X: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
+    """Only the acceleration (B,6) of :func:`evaluate_dynamics` (no intermediates, no checks)."""
+    K, _, R, xdot, Om = state_components(X, model)
+    B = X.shape[0]
+    acc = _core(K, time_component(K, t, B), R, xdot, Om, deviation_components(K, delta, B))
+    return to_batch(acc, B)
 
 
 def evaluate_dynamics(model, t, X: np.ndarray, delta: np.ndarray | None = None) -> DynamicsTerms:
     """Right-hand side at states ``X`` (B,18), times ``t`` (scalar or (B,)) [s] and deviations
     ``delta`` ((6,), (B,6) or None) [rad]. No input validation (see ``FlappingWingModel``)."""
-    B = X.shape[0]
-    R = X[:, 3:12].reshape(B, 3, 3).swapaxes(1, 2)
-    return evaluate_dynamics_parts(model, t, R, X[:, 12:15], X[:, 15:18], delta)
+    K, _, R, xdot, Om = state_components(X, model)
+    return _terms(K, X.shape[0], t, R, xdot, Om, delta)
 
 
 def evaluate_dynamics_parts(model, t, R: np.ndarray, xdot: np.ndarray, Om: np.ndarray,
                             delta: np.ndarray | None = None) -> DynamicsTerms:
     """:func:`evaluate_dynamics` on an unpacked state: ``R`` (B,3,3), ``xdot`` and ``Omega``
     (B,3). The position does not enter the dynamics."""
-    c = model._constants
     B = R.shape[0]
-    t = np.broadcast_to(np.asarray(t, dtype=float), (B,))
-    x_R = R.swapaxes(1, 2)  # R^T
-    v = _mv(x_R, xdot)  # R^T xdot
-    RtR = x_R @ R  # kept literal: stored reference states are orthogonal only to ~3e-7
-    s_g = x_R[:, :, 2]  # R^T e3
+    fast = fast_constants(model)
+    if B == 1 and fast.scalar is not None:
+        K = fast.scalar
+        Rc, xd, om = tuple(R[0].ravel().tolist()), tuple(xdot[0].tolist()), tuple(Om[0].tolist())
+    else:
+        K = fast.array
+        Rc = tuple(np.ascontiguousarray(R.reshape(B, 9).T))
+        xd, om = tuple(np.ascontiguousarray(xdot.T)), tuple(np.ascontiguousarray(Om.T))
+    return _terms(K, B, t, Rc, xd, om, delta)
 
-    # ---------------------------------------------------------------- appendage motion
-    kin = model.kinematics
-    if delta is not None:
-        delta = np.broadcast_to(np.asarray(delta, dtype=float), (B, 6))
-    k_right, k_left = kin.deviated(delta)
-    right = wing_motion(k_right, t, "right")
-    left = wing_motion(k_left, t, "left")
-    Qs = [right.Q, left.Q]
-    Ws = [right.W, left.W]
-    Wds = [right.W_dot, left.W_dot]
-    if c.has_abdomen:
-        ab = abdomen_motion(kin, t, fixed=c.abdomen_fixed)
-        Qs.append(ab.Q)
-        Ws.append(ab.W)
-        Wds.append(ab.W_dot)
-    Q = np.stack(Qs)  # (n,B,3,3)
-    Wi = np.stack(Ws)  # (n,B,3)
-    Wid = np.stack(Wds)
-    Qt = Q.swapaxes(-1, -2)
-    m_i, mu, nu, J = c.m_i, c.mu, c.nu, c.J  # (n,1,1), (n,1,3), (n,1,3), (n,1,3,3)
 
-    # ---------------------------------------------------------------- aerodynamics
-    v_air = v if model._wind_is_zero else _mv(x_R, xdot - model.wind_velocity(t))
-    Qw, Qwt = Q[:2], Qt[:2]
-    u_root = _mv(Qwt, v_air[None] + cross(Om[None], c.mu[:2]))
-    w_body = _mv(Qwt if model.variant == "consistent" else Qw, np.broadcast_to(Om, (2, B, 3)))
-    loads = blade_element_loads(c.stations, u_root, w_body + Wi[:2], c.side_sign)
-    QF = _mv(Qw, loads.F)  # wing forces in the body frame (2,B,3)
+def _terms(K, B: int, t, R, xdot, Om, delta) -> DynamicsTerms:
+    tc = time_component(K, t, B)
+    acc, T = _core(K, tc, R, xdot, Om, deviation_components(K, delta, B), want=True)
+    scalar = K.ops is SCALAR
 
-    # ---------------------------------------------------------------- common vectors
-    Qnu = _mv(Q, nu)  # appendage CoM offset from the joint, body frame
-    p = mu + Qnu
-    Omq = _mv(Qt, Om[None])  # Q^T Omega
-    sn = cross(nu, Wi)  # nu x Omega_i
-    n = _mv(Q, sn)  # Q (nu x Omega_i)
-    q = cross(p, Om[None]) + n
-    muO = cross(mu, Om[None])  # mu x Omega
-    sn_W = cross(sn, Wi)  # (nu x Omega_i) x Omega_i
-    Q_snW = _mv(Q, sn_W)
-    nu_Wd = cross(nu, Wid)
-    Q_nuWd = _mv(Q, nu_Wd)
-    JOi = _mv(J, Omq + Wi)  # J (Q^T Omega + Omega_i)
-    vxO = cross(v, Om)
-    c_i = _mv(Qt, v[None] - muO)  # Q^T (v - mu x Omega)
+    def per_group(index: int, size: int) -> np.ndarray:  # (n, B, size)
+        blocks = [to_batch(grp[index], B)[None] if scalar else
+                  np.stack(np.broadcast_arrays(*grp[index], np.zeros((K.n, B))), -1)[..., :size]
+                  for grp in T.groups]  # fmt: skip
+        return np.concatenate(blocks, 0)
 
-    # ---------------------------------------------------------------- gravity
-    g = c.g
-    fg_x = np.zeros((B, 3))
-    fg_x[:, 2] = c.m * g
-    fg_W = -g * np.sum(m_i * cross(s_g[None], p), 0)
-    fg_i = -g * m_i * cross(_mv(Qt, s_g[None]), nu)
-
-    # ---------------------------------------------------------------- generalised forces
-    fa_x = _mv(R, QF[0] + QF[1])
-    fa_W = cross(c.mu[0], QF[0]) + cross(c.mu[1], QF[1])
-    f_x = fa_x + fg_x
-    f_W = fa_W + fg_W
-    f_i = fg_i.copy()
-    f_i[0] += loads.M[0]
-    f_i[1] += loads.M[1]
-
-    # ---------------------------------------------------------------- linear row (ad_x = 0)
-    # g_x = -(K xi)_x - (J (0, xi2dot))_x + f_x ; (K^T xi)_x = 0
-    inner = np.sum(m_i * (cross(q, Om[None]) - cross(Om[None], n) + Q_snW - Q_nuWd), 0)
-    g_x = f_x - _mv(R, inner)
-
-    # ---------------------------------------------------------------- angular row
-    QJ = Q @ J
-    Jxi_W = _mv(c.J_B, Om) + np.sum(
-        m_i * (cross(p, v[None]) - cross(mu, cross(p, Om[None])) - cross(Qnu, muO) - cross(mu, n))
-        + _mv(QJ, Omq + Wi),
-        0,
-    )
-    Kxi_W = np.sum(
-        m_i * (cross(p, vxO[None]) + cross(v[None], n) - cross(mu, cross(Om[None], n)) - cross(muO, n)
-               + cross(mu, Q_snW))
-        + _mv(Q, -cross(JOi, Wi) + _mv(J, cross(Omq, Wi))),
-        0,
-    )  # fmt: skip
-    KTxi_W = np.sum(m_i * (-cross(q, v[None]) + cross(v[None], cross(p, Om[None])) + cross(v[None], n)), 0)
-    Jdd_W = np.sum(_mv(QJ, Wid) - m_i * cross(mu, Q_nuWd), 0)
-    g_W = -cross(Om, Jxi_W) - Kxi_W + 0.5 * KTxi_W - Jdd_W + f_W
-
-    # ---------------------------------------------------------------- appendage rows
-    Jxi_i = m_i * cross(nu, c_i) + JOi
-    Kxi_i = m_i * (cross(nu, _mv(Qt, vxO[None])) + cross(nu, cross(c_i, Wi))) + _mv(J, cross(Omq, Wi))
-    half_KTxi_i = (
-        m_i * (cross(nu, _mv(Qt, vxO[None] + cross(Om[None], muO))) - cross(sn, c_i)) + cross(JOi, Omq)
-    )
-    g_i = -cross(Wi, Jxi_i) - Kxi_i + half_KTxi_i - _mv(J, Wid) + f_i
-
-    # ---------------------------------------------------------------- solve (J11 - C J21) a = rhs
-    rhs_x = g_x
-    rhs_W = g_W + np.sum(_mv(Q, g_i), 0)  # -C g_2 = +sum Q_i g_i
-    s1 = np.sum(m_i * p, 0)
-    s12 = s1 + np.sum(m_i * Qnu, 0)
-    A22 = c.J_B + np.sum(
-        -m_i[..., None] * (_outer(p, mu) - _dot(mu, p)[..., None, None] * np.eye(3))
-        - 2.0 * m_i[..., None] * (_outer(mu, Qnu) - _dot(Qnu, mu)[..., None, None] * np.eye(3))
-        + 2.0 * QJ @ Qt,
-        0,
-    )
-    H12, H1 = hat(s12), hat(s1)
-    M3 = A22 + (H12 @ RtR @ H1) / c.m
-    b3 = rhs_W - cross(s12, _mtv(R, rhs_x)) / c.m
-    a_W = np.linalg.solve(M3, b3[..., None])[..., 0]
-    a_x = (rhs_x + _mv(R, cross(s1, a_W))) / c.m
-    acc = np.concatenate([a_x, a_W], -1)
-
+    Q = per_group(0, 9).reshape(K.n, B, 3, 3)
+    W, Wd = per_group(1, 3), per_group(2, 3)
+    if scalar:
+        (FxR, FzR, MxR, MzR), (FxL, FzL, MxL, MzL) = T.wing_loads
+        euler_R, euler_L = to_batch(T.sides[0][0], B), to_batch(T.sides[1][0], B)
+    else:
+        (Fx, Fz, Mx, Mz), = T.wing_loads
+        FxR, FzR, MxR, MzR = (np.broadcast_to(a[0], (B,)) for a in (Fx, Fz, Mx, Mz))
+        FxL, FzL, MxL, MzL = (np.broadcast_to(a[1], (B,)) for a in (Fx, Fz, Mx, Mz))
+        E = np.stack(np.broadcast_arrays(*T.sides[0][0], np.zeros((2, B))), -1)[..., :3]
+        euler_R, euler_L = E[0], E[1]
+    z = 0.0 if scalar else np.zeros(B)
+    F_R, F_L = to_batch((FxR, z, FzR), B), to_batch((FxL, z, FzL), B)
+    M_R, M_L = to_batch((MxR, z, MzR), B), to_batch((MxL, z, MzL), B)
     f_a = np.zeros((B, 15))
-    f_a[:, 0:3], f_a[:, 3:6], f_a[:, 6:9], f_a[:, 9:12] = fa_x, fa_W, loads.M[0], loads.M[1]
+    f_a[:, 0:3] = to_batch(mv(R, T.F_b), B)
+    f_a[:, 3:6] = to_batch(T.muQF, B)
+    f_a[:, 6:9], f_a[:, 9:12] = M_R, M_L
+    g = K.g
     f_g = np.zeros((B, 15))
-    f_g[:, 0:3], f_g[:, 3:6] = fg_x, fg_W
-    for k in range(len(Qs)):
-        f_g[:, 6 + 3 * k : 9 + 3 * k] = fg_i[k]
-    return DynamicsTerms(
-        acc, Q, Wi, Wid, loads.F[0], loads.F[1], loads.M[0], loads.M[1], f_a, f_g,
-        right.angles.E, left.angles.E,
-    )  # fmt: skip
-
-
-def _outer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[..., :, None] * b[..., None, :]
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.sum(a * b, -1)
-
+    f_g[:, 2] = K.mg
+    f_g[:, 3:6] = to_batch(tuple(-g * x for x in cross(T.s_g, T.s1)), B)
+    # appendage gravity moments in their own frames: -g m (Q^T s_g) x nu
+    s_g = np.stack(np.broadcast_arrays(*T.s_g), -1).reshape(B, 3)
+    sQ = np.einsum("nbji,bj->nbi", Q, s_g)
+    k = 0
+    for grp in K.groups:
+        m_i, nu = np.asarray(grp[0], float).reshape(-1, 1, 1), np.stack([np.asarray(x, float).reshape(-1) for x in grp[2]], -1)
+        nn = m_i.shape[0]
+        nu = nu.reshape(nn, 1, 3)
+        fg = -g * m_i * np.cross(sQ[k:k + nn], nu)
+        for i in range(nn):
+            f_g[:, 6 + 3 * (k + i): 9 + 3 * (k + i)] = fg[i]
+        k += nn
+    return DynamicsTerms(to_batch(acc, B), Q, W, Wd, F_R, F_L, M_R, M_L, f_a, f_g, euler_R, euler_L)

@@ -9,12 +9,13 @@ the angles, but its ``dDelta/dt`` terms are dropped from the rates, as in the re
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
-from .so3 import rot_x, rot_y, rot_z
+from ._fast_ops import ARRAY
 
 __all__ = [
     "WingKinematics",
@@ -136,37 +137,129 @@ class WingAngles(NamedTuple):
     E_ddot: np.ndarray
 
 
+# --------------------------------------------------------------------------- component core
+# Written once on components (floats for one state, arrays for batches; see ``_fast_ops``) and
+# shared by the public functions below and by the right-hand side in ``dynamics``.
+
+
+class _StrokeShapes(NamedTuple):
+    """The parts of the wing angles shared by both wings at one time (deviations excluded)."""
+
+    inv_asin_K: Any  # 1 / asin(phi_K)
+    asin_Kc: Any  # asin(phi_K cos(w t))
+    Pd: Any  # d/dt asin(phi_K cos(w t))
+    Pdd: Any  # d2/dt2 asin(phi_K cos(w t))
+    theta_shape: Any  # theta_m / tanh(theta_C) tanh(theta_C sin(w t + theta_a))
+    theta_d: Any
+    theta_dd: Any
+    psi_cos: Any  # cos(psi_N w t + psi_a)
+    psi_sd: Any  # d/dt of psi_cos
+    psi_sdd: Any  # d2/dt2 of psi_cos
+    cos_beta: Any
+    sin_beta: Any
+
+
+def _stroke_shapes(ops, f, beta, phi_K, theta_m, theta_C, theta_a, psi_N, psi_a, t) -> _StrokeShapes:
+    w = 2.0 * math.pi * f
+    wt = w * t
+    c, s = ops.cos(wt), ops.sin(wt)
+    K = phi_K
+    D = 1.0 - K * K * c * c
+    sqD = ops.sqrt(D)
+    Pd = -K * w * s / sqD
+    Pdd = -K * w * w * c * (1.0 - K * K) / (D * sqD)
+    ph = wt + theta_a
+    sp, cp = ops.sin(ph), ops.cos(ph)
+    th = ops.tanh(theta_C * sp)
+    sech2 = 1.0 - th * th
+    Bt = theta_m / ops.tanh(theta_C)
+    BCw = Bt * theta_C * w
+    pn = psi_N * w
+    pa = pn * t + psi_a
+    cpa, spa = ops.cos(pa), ops.sin(pa)
+    return _StrokeShapes(
+        1.0 / ops.asin(K), ops.asin(K * c), Pd, Pdd,
+        Bt * th, BCw * cp * sech2, BCw * w * sech2 * (-sp - 2.0 * theta_C * cp * cp * th),
+        cpa, -pn * spa, -pn * pn * cpa, ops.cos(beta), ops.sin(beta),
+    )  # fmt: skip
+
+
+def _wing_side(ops, sh: _StrokeShapes, phi_m, phi_0, theta_0, psi_m, psi_0, sgn) -> tuple:
+    """Angles, attitude and rates of one wing (``sgn`` = +1 right, -1 left; may be stacked).
+
+    Returns ``(E, E_dot, E_ddot, Q, W, W_dot)``: 3-tuples, ``Q`` a row-major 9-tuple.
+    """
+    A = phi_m * sh.inv_asin_K
+    phi = A * sh.asin_Kc + phi_0
+    pd = A * sh.Pd
+    pdd = A * sh.Pdd
+    theta = sh.theta_shape + theta_0
+    td, tdd = sh.theta_d, sh.theta_dd
+    psi = psi_m * sh.psi_cos + psi_0
+    sd = psi_m * sh.psi_sd
+    sdd = psi_m * sh.psi_sdd
+    cf, sf = ops.cos(phi), ops.sin(phi)
+    ct, st = ops.cos(theta), ops.sin(theta)
+    cs, ss = ops.cos(psi), ops.sin(psi)
+    # Q = exp(beta e2^) exp(sgn phi e1^) exp(-sgn psi e3^) exp(theta e2^)
+    sa = sgn * sf
+    sb = -sgn * ss
+    m00, m01, m02 = cs * ct, -sb, cs * st
+    m10, m11, m12 = cf * sb * ct + sa * st, cf * cs, cf * sb * st - sa * ct
+    m20, m21, m22 = sa * sb * ct - cf * st, sa * cs, sa * sb * st + cf * ct
+    cB, sB = sh.cos_beta, sh.sin_beta
+    Q = (
+        cB * m00 + sB * m20, cB * m01 + sB * m21, cB * m02 + sB * m22,
+        m10, m11, m12,
+        cB * m20 - sB * m00, cB * m21 - sB * m01, cB * m22 - sB * m02,
+    )  # fmt: skip
+    # Right-wing T applied to E_dot and E_ddot, with the dT/dtheta and dT/dpsi terms; the
+    # left wing's T has its first and third rows negated (factor sgn).
+    csct, csst = cs * ct, cs * st
+    W = (sgn * (csct * pd + st * sd), ss * pd + td, sgn * (csst * pd - ct * sd))
+    W_dot = (
+        sgn * (csct * pdd + st * sdd + (ct * sd - csst * pd) * td - ss * ct * pd * sd),
+        ss * pdd + tdd + cs * pd * sd,
+        sgn * (csst * pdd - ct * sdd + (csct * pd + st * sd) * td - ss * st * pd * sd),
+    )
+    return (phi, theta, psi), (pd, td, sd), (pdd, tdd, sdd), Q, W, W_dot
+
+
+def _abdomen(ops, f, theta_A_m, theta_A_0, theta_A_a, t) -> tuple:
+    """Abdomen pitch ``theta_A``, attitude ``Q_A`` (9-tuple), ``W_A`` and ``W_A_dot`` (3-tuples)."""
+    w = 2.0 * math.pi * f
+    ph = w * t + theta_A_a
+    c, s = ops.cos(ph), ops.sin(ph)
+    theta = theta_A_m * c + theta_A_0
+    theta_d = -theta_A_m * w * s
+    theta_dd = -theta_A_m * w * w * c
+    ca, sa = ops.cos(theta), ops.sin(theta)
+    Q = (ca, 0.0, sa, 0.0, 1.0, 0.0, -sa, 0.0, ca)
+    return theta, Q, (0.0, theta_d, 0.0), (0.0, theta_dd, 0.0)
+
+
+def _arr(x: Any) -> np.ndarray:
+    return np.asarray(x, dtype=float)
+
+
+def _shapes_of(k: WingKinematics, t: np.ndarray) -> _StrokeShapes:
+    return _stroke_shapes(
+        ARRAY, _arr(k.f), _arr(k.beta), _arr(k.phi_K), _arr(k.theta_m), _arr(k.theta_C),
+        _arr(k.theta_a), _arr(k.psi_N), _arr(k.psi_a), t,
+    )  # fmt: skip
+
+
+def _stack(comps) -> np.ndarray:
+    return np.stack(np.broadcast_arrays(*comps), -1)
+
+
 def wing_angles(k: WingKinematics, t: np.ndarray) -> WingAngles:
     """Flapping, pitch and deviation angles and their analytic derivatives at time ``t`` [s]."""
-    t = np.asarray(t, dtype=float)
-    w = 2.0 * np.pi * np.asarray(k.f, dtype=float)
-    # flapping
-    c, s = np.cos(w * t), np.sin(w * t)
-    K = np.asarray(k.phi_K, dtype=float)
-    A = k.phi_m / np.arcsin(K)
-    D = 1.0 - K * K * c * c
-    sqD = np.sqrt(D)
-    phi = A * np.arcsin(K * c) + k.phi_0
-    phi_d = -A * K * w * s / sqD
-    phi_dd = -A * K * w * w * c * (1.0 - K * K) / (D * sqD)
-    # pitch
-    ph = w * t + k.theta_a
-    C = np.asarray(k.theta_C, dtype=float)
-    Bt = k.theta_m / np.tanh(C)
-    sp, cp = np.sin(ph), np.cos(ph)
-    th = np.tanh(C * sp)
-    sech2 = 1.0 - th * th
-    theta = Bt * th + k.theta_0
-    theta_d = Bt * C * w * cp * sech2
-    theta_dd = Bt * C * w * w * sech2 * (-sp - 2.0 * C * cp * cp * th)
-    # deviation
-    pn = k.psi_N * w
-    pa = pn * t + k.psi_a
-    psi = k.psi_m * np.cos(pa) + k.psi_0
-    psi_d = -k.psi_m * pn * np.sin(pa)
-    psi_dd = -k.psi_m * pn * pn * np.cos(pa)
-    stack = lambda *a: np.stack(np.broadcast_arrays(*a), -1)  # noqa: E731
-    return WingAngles(stack(phi, theta, psi), stack(phi_d, theta_d, psi_d), stack(phi_dd, theta_dd, psi_dd))
+    t = _arr(t)
+    E, Ed, Edd, _, _, _ = _wing_side(
+        ARRAY, _shapes_of(k, t), _arr(k.phi_m), _arr(k.phi_0), _arr(k.theta_0), _arr(k.psi_m), _arr(k.psi_0), 1.0
+    )
+    return WingAngles(_stack(E), _stack(Ed), _stack(Edd))
 
 
 class WingMotion(NamedTuple):
@@ -187,27 +280,14 @@ def wing_motion(k: WingKinematics, t: np.ndarray, side: str) -> WingMotion:
     """
     if side not in ("right", "left"):
         raise ValueError(f"side must be 'right' or 'left', got {side!r}")
-    ang = wing_angles(k, t)
-    phi, theta, psi = ang.E[..., 0], ang.E[..., 1], ang.E[..., 2]
+    t = _arr(t)
     sgn = 1.0 if side == "right" else -1.0
-    Q = rot_y(np.broadcast_to(k.beta, phi.shape)) @ rot_x(sgn * phi) @ rot_z(-sgn * psi) @ rot_y(theta)
-    ct, st, cs, ss = np.cos(theta), np.sin(theta), np.cos(psi), np.sin(psi)
-    pd, td, sd = ang.E_dot[..., 0], ang.E_dot[..., 1], ang.E_dot[..., 2]
-    pdd, tdd, sdd = ang.E_ddot[..., 0], ang.E_ddot[..., 1], ang.E_ddot[..., 2]
-    # Right-wing T applied to E_dot and E_ddot, with the dT/dtheta and dT/dpsi terms.
-    W = np.stack([cs * ct * pd + st * sd, ss * pd + td, cs * st * pd - ct * sd], -1)
-    W_dot = np.stack(
-        [
-            cs * ct * pdd + st * sdd + (-cs * st * pd + ct * sd) * td - ss * ct * pd * sd,
-            ss * pdd + tdd + cs * pd * sd,
-            cs * st * pdd - ct * sdd + (cs * ct * pd + st * sd) * td - ss * st * pd * sd,
-        ],
-        -1,
+    E, Ed, Edd, Q, W, Wd = _wing_side(
+        ARRAY, _shapes_of(k, t), _arr(k.phi_m), _arr(k.phi_0), _arr(k.theta_0), _arr(k.psi_m), _arr(k.psi_0), sgn
     )
-    if side == "left":  # T_L is T_R with its first and third rows negated
-        flip = np.array([-1.0, 1.0, -1.0])
-        W, W_dot = W * flip, W_dot * flip
-    return WingMotion(Q, W, W_dot, ang)
+    Qa = _stack(Q)
+    return WingMotion(Qa.reshape(Qa.shape[:-1] + (3, 3)), _stack(W), _stack(Wd),
+                      WingAngles(_stack(E), _stack(Ed), _stack(Edd)))  # fmt: skip
 
 
 class AbdomenMotion(NamedTuple):
@@ -224,15 +304,12 @@ def abdomen_motion(k: WingKinematics, t: np.ndarray, *, fixed: bool = False) -> 
 
     ``fixed=True`` is the case ``theta_A_m = 0`` (held at ``theta_A_0``).
     """
-    t = np.asarray(t, dtype=float)
-    w = 2.0 * np.pi * np.asarray(k.f, dtype=float)
-    amp = 0.0 if fixed else k.theta_A_m
-    ph = w * t + k.theta_A_a
-    theta = np.asarray(amp * np.cos(ph) + k.theta_A_0, dtype=float)
-    theta_d = -amp * w * np.sin(ph)
-    theta_dd = -amp * w * w * np.cos(ph)
-    theta, theta_d, theta_dd = np.broadcast_arrays(theta, theta_d, theta_dd)
-    z = np.zeros_like(theta)
-    return AbdomenMotion(
-        theta, rot_y(theta), np.stack([z, theta_d, z], -1), np.stack([z, theta_dd, z], -1)
-    )
+    t = _arr(t)
+    amp = 0.0 if fixed else _arr(k.theta_A_m)
+    theta, Q, W, Wd = _abdomen(ARRAY, _arr(k.f), amp, _arr(k.theta_A_0), _arr(k.theta_A_a), t)
+    theta = np.broadcast_arrays(theta, *W, *Wd)[0]
+    shape = theta.shape
+    Qa = np.stack(np.broadcast_arrays(*Q, np.zeros(shape)), -1)[..., :9]
+    return AbdomenMotion(np.array(theta, dtype=float), Qa.reshape(shape + (3, 3)),
+                         np.stack(np.broadcast_arrays(*W, np.zeros(shape)), -1)[..., :3].copy(),
+                         np.stack(np.broadcast_arrays(*Wd, np.zeros(shape)), -1)[..., :3].copy())  # fmt: skip

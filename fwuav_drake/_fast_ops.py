@@ -1,0 +1,152 @@
+"""Array namespaces and 3-vector algebra on *components* (private).
+
+The physics core is written once, against these helpers, on vectors stored as tuples of their
+three components and 3x3 matrices as 9-tuples in row-major order. A component is either
+
+* a Python ``float`` (one state: :data:`SCALAR`, where CPython float arithmetic is ~20x cheaper
+  than a NumPy call on a 1-element array), or
+* a NumPy array whose shape is the batch shape, e.g. ``(B,)`` or ``(n_appendages, B)``
+  (:data:`ARRAY`; batch-last, so every operation streams over a contiguous row).
+
+Both give the same IEEE-754 double results for ``+ - * /`` and ``sqrt``; the transcendental
+functions (``math`` versus NumPy) may differ in the last bit.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+__all__ = ["SCALAR", "ARRAY", "cross", "dot", "mv", "mtv", "mm", "symv", "sym_sandwich"]
+
+
+class _ScalarOps:
+    """Operations on Python floats (one state)."""
+
+    kind = "scalar"
+    sin = staticmethod(math.sin)
+    cos = staticmethod(math.cos)
+    sqrt = staticmethod(math.sqrt)
+    asin = staticmethod(math.asin)
+    tanh = staticmethod(math.tanh)
+
+    @staticmethod
+    def sin_any(x: float) -> float:
+        """``sin`` that returns NaN for non-finite input (``math.sin(inf)`` raises)."""
+        return math.sin(x) if math.isfinite(x) else math.nan
+
+    @staticmethod
+    def cos_any(x: float) -> float:
+        return math.cos(x) if math.isfinite(x) else math.nan
+
+    @staticmethod
+    def where(cond: bool, a: float, b: float) -> float:
+        return a if cond else b
+
+    @staticmethod
+    def recip(x: float) -> float:
+        """``1/x`` with IEEE semantics at zero (a diverged state gives inf/NaN, never raises)."""
+        return 1.0 / x if x != 0.0 else math.copysign(math.inf, x)
+
+    @staticmethod
+    def red(x: float) -> float:
+        """Sum over the appendage axis: a float is one appendage already."""
+        return x
+
+
+class _ArrayOps:
+    """Operations on NumPy arrays (batches, appendages stacked on a leading axis)."""
+
+    kind = "array"
+    sin = staticmethod(np.sin)
+    cos = staticmethod(np.cos)
+    sin_any = staticmethod(np.sin)
+    cos_any = staticmethod(np.cos)
+    sqrt = staticmethod(np.sqrt)
+    asin = staticmethod(np.arcsin)
+    tanh = staticmethod(np.tanh)
+    where = staticmethod(np.where)
+
+    @staticmethod
+    def recip(x: np.ndarray) -> np.ndarray:
+        return 1.0 / x
+
+    @staticmethod
+    def red(x: Any) -> Any:
+        """Sum over the leading (appendage) axis."""
+        return x.sum(0) if np.ndim(x) > 1 else x
+
+
+SCALAR = _ScalarOps()
+ARRAY = _ArrayOps()
+
+Vec = Sequence[Any]
+Mat = Sequence[Any]
+
+
+def cross(a: Vec, b: Vec) -> tuple:
+    """``a x b``."""
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return (a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0)
+
+
+def dot(a: Vec, b: Vec) -> Any:
+    """``a . b``."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def mv(M: Mat, v: Vec) -> tuple:
+    """``M v`` for a row-major 9-tuple ``M``."""
+    v0, v1, v2 = v
+    return (
+        M[0] * v0 + M[1] * v1 + M[2] * v2,
+        M[3] * v0 + M[4] * v1 + M[5] * v2,
+        M[6] * v0 + M[7] * v1 + M[8] * v2,
+    )
+
+
+def mtv(M: Mat, v: Vec) -> tuple:
+    """``M^T v`` for a row-major 9-tuple ``M``."""
+    v0, v1, v2 = v
+    return (
+        M[0] * v0 + M[3] * v1 + M[6] * v2,
+        M[1] * v0 + M[4] * v1 + M[7] * v2,
+        M[2] * v0 + M[5] * v1 + M[8] * v2,
+    )
+
+
+def mm(A: Mat, B: Mat) -> tuple:
+    """``A B`` for row-major 9-tuples."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
+    return (
+        a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+        a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+        a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8,
+    )  # fmt: skip
+
+
+def symv(S: Sequence[Any], v: Vec) -> tuple:
+    """``S v`` for a symmetric matrix stored as ``(xx, xy, xz, yy, yz, zz)``."""
+    sxx, sxy, sxz, syy, syz, szz = S
+    v0, v1, v2 = v
+    return (sxx * v0 + sxy * v1 + sxz * v2, sxy * v0 + syy * v1 + syz * v2, sxz * v0 + syz * v1 + szz * v2)
+
+
+def sym_sandwich(Q: Mat, J: Sequence[Any]) -> tuple:
+    """``Q J Q^T`` (symmetric, 6-tuple) for row-major ``Q`` and symmetric 6-tuple ``J``."""
+    q0, q1, q2, q3, q4, q5, q6, q7, q8 = Q
+    # rows of Q J
+    r0 = symv(J, (q0, q1, q2))
+    r1 = symv(J, (q3, q4, q5))
+    r2 = symv(J, (q6, q7, q8))
+    return (
+        r0[0] * q0 + r0[1] * q1 + r0[2] * q2,
+        r0[0] * q3 + r0[1] * q4 + r0[2] * q5,
+        r0[0] * q6 + r0[1] * q7 + r0[2] * q8,
+        r1[0] * q3 + r1[1] * q4 + r1[2] * q5,
+        r1[0] * q6 + r1[1] * q7 + r1[2] * q8,
+        r2[0] * q6 + r2[1] * q7 + r2[2] * q8,
+    )
