@@ -1,7 +1,7 @@
 """``fwuav bench diagram``: the cost of running the model as a Drake Diagram.
 
-Simulates the same periods of one trajectory (a constant zero-sum slope schedule, so the
-deviation path of the core is exercised) through the closed-loop Diagram (plant, schedule,
+Simulates the same periods of one trajectory (a constant slope schedule given explicitly, so
+the deviation path of the core is exercised) through the closed-loop Diagram (plant, schedule,
 policy controller, two per-step loggers) and through the plain integrator, interleaved in the
 same run, and reports the ratio and the absolute times per period.
 """
@@ -25,9 +25,10 @@ def bench_diagram(args: Any) -> dict[str, Any]:
     quick = bool(getattr(args, "quick", False))
     periods, K, repeats = (2, 100, 1) if quick else (10, 100, 3)
     orbit = default_orbit(getattr(args, "variant", "reference") or "reference")
-    rng = np.random.default_rng(0)
-    s = rng.uniform(-0.01, 0.01, (10, 6))  # small: the open-loop hover is unstable, keep runs finite
-    slopes = (s - s.mean(0)).reshape(60)
+    # Zero slopes given explicitly: both engines take the deviation code path (Delta and its rate
+    # at every stage) while the run stays finite (the open-loop hover is unstable: the reference
+    # variant diverges within 10 periods under slopes of 0.01 rad/s).
+    slopes = np.zeros(60)
     t0 = time.perf_counter()
     closed_loop = build_closed_loop(orbit=orbit, policy=ConstantSchedulePolicy(slopes), steps_per_period=K)
     build_s = time.perf_counter() - t0
