@@ -12,6 +12,8 @@ from typing import Sequence
 COMMAND_MODULES = (
     "fwuav_drake.commands.simulate",
     "fwuav_drake.commands.bench",
+    "fwuav_drake.commands.orbit",
+    "fwuav_drake.commands.evaluate",
 )
 
 

@@ -1,0 +1,156 @@
+"""``fwuav evaluate``: the closed-loop Monte-Carlo evaluation of a hover policy.
+
+* ``fwuav evaluate ics --orbit PATH``: the evaluation set (JSON: ``n_total``, ``n_kept``, ``per_scale``).
+* ``fwuav evaluate policy --policy zero|PATH --out RESULT.npz``: run the Monte Carlo (resumable:
+  finished chunks are kept in ``RESULT.npz.parts/`` until the result is written), print the metrics.
+* ``fwuav evaluate summary RESULT.npz``: the metrics of a saved result.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="closed-loop Monte-Carlo evaluation of a policy",
+                       description="Closed-loop Monte-Carlo evaluation (the paper's 12291 x 200-period test).")
+    esub = p.add_subparsers(dest="evaluate_command", metavar="WHAT")
+    esub.required = True
+
+    def orbit_args(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--orbit", default=None, help="orbit file (default: the shipped orbit of --variant)")
+        q.add_argument("--variant", choices=("reference", "consistent"), default=None,
+                       help="shipped orbit to use when --orbit is not given (default consistent)")
+        q.add_argument("--n-base", type=int, default=1500, help="base perturbation draws (default 1500)")
+        q.add_argument("--ic-seed", type=int, default=1, help="seed of the MATLAB-compatible stream (default 1)")
+
+    q = esub.add_parser("ics", help="count the evaluation initial conditions")
+    orbit_args(q)
+    q.set_defaults(func=run_ics)
+
+    q = esub.add_parser("policy", help="evaluate a policy from the evaluation set")
+    orbit_args(q)
+    q.add_argument("--policy", required=True,
+                   help="'zero', a learned-policy checkpoint (.pt) or a constant schedule (.npy/.json, 60 slopes)")
+    q.add_argument("--out", required=True, help="result file (.npz); partial chunks go to OUT.parts/")
+    q.add_argument("--n-ics", type=int, default=None,
+                   help="evaluate only this many kept initial conditions, spread evenly over the set (reduced run)")
+    q.add_argument("--periods", type=int, default=200, help="flapping periods per run (default 200)")
+    q.add_argument("--steps-per-period", type=int, default=100, help="integration steps per period (default 100)")
+    q.add_argument("--no-projection", action="store_true", help="do not project slopes onto zero sum (reference behaviour)")
+    q.add_argument("--no-clip", action="store_true", help="do not clip slopes to 0.5 f")
+    q.add_argument("--divergence-threshold", type=float, default=1e3,
+                   help="weighted error above which a run counts as diverged and stops (default 1e3; 0 = none)")
+    q.add_argument("--noise", choices=("radial", "gaussian"), default=None, help="measurement noise on the policy input")
+    q.add_argument("--noise-scale", type=float, default=1e-3, help="noise size in normalised units (default 1e-3)")
+    q.add_argument("--seed", type=int, default=0, help="seed of the measurement noise (default 0)")
+    q.add_argument("--chunk-size", type=int, default=512, help="runs per batch (default 512)")
+    q.add_argument("--workers", type=int, default=1, help="worker processes (default 1; 2 uses both cores)")
+    q.add_argument("--no-progress", action="store_true", help="no progress bar")
+    q.set_defaults(func=run_policy)
+
+    q = esub.add_parser("summary", help="metrics of a saved evaluation result")
+    q.add_argument("result", help="result file written by 'fwuav evaluate policy'")
+    q.set_defaults(func=run_summary)
+
+
+def _orbit(args: argparse.Namespace):
+    from ..orbit import default_orbit, load_orbit
+
+    return load_orbit(args.orbit) if args.orbit else default_orbit(args.variant or "consistent")
+
+
+def run_ics(args: argparse.Namespace) -> int:
+    from learn.evaluation import evaluation_initial_conditions
+
+    orbit = _orbit(args)
+    ics = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed)
+    print(json.dumps({
+        "n_total": len(ics),
+        "n_kept": int(ics.kept.sum()),
+        "per_scale": ics.per_scale_counts(),
+        "scales": ics.info["scales"],
+        "keep_below": ics.info["keep_below"],
+        "orbit": str(args.orbit or f"packaged:{orbit.variant}"),
+        "variant": orbit.variant,
+    }))  # fmt: skip
+    return 0
+
+
+def resolve_policy(spec: str, orbit: Any) -> tuple[Any, dict[str, Any]]:
+    """The policy callable and its identity (spec, file hash) for ``spec``."""
+    from ..policies import load_policy
+
+    p = Path(spec)
+    ident: dict[str, Any] = {"spec": spec}
+    if spec != "zero" and p.exists():
+        ident["sha256"] = hashlib.sha256(p.read_bytes()).hexdigest()
+    if p.suffix == ".pt" and p.exists():
+        from learn.policy_io import load_policy as load_checkpoint
+
+        policy = load_checkpoint(p, orbit=orbit)  # refuses another orbit or variant by name
+        ident["algorithm"] = getattr(policy, "algorithm", None)
+        return policy, ident
+    return load_policy(spec), ident
+
+
+def run_policy(args: argparse.Namespace) -> int:
+    from learn.evaluation import (
+        ClosedLoopConfig, MeasurementNoise, evaluation_initial_conditions, run_evaluation, summarise_errors,
+    )  # fmt: skip
+
+    if args.periods < 1:
+        raise ValueError("--periods must be positive")
+    if args.workers < 1 or args.chunk_size < 1:
+        raise ValueError("--workers and --chunk-size must be positive")
+    orbit = _orbit(args)
+    policy, ident = resolve_policy(args.policy, orbit)
+    ics = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed).kept_only()
+    if args.n_ics is not None:
+        ics = ics.subsample(args.n_ics)
+    config = ClosedLoopConfig(
+        periods=args.periods, steps_per_period=args.steps_per_period, zero_sum_projection=not args.no_projection,
+        clip=not args.no_clip, divergence_threshold=args.divergence_threshold or None,
+        noise=None if args.noise is None else MeasurementNoise(kind=args.noise, scale=args.noise_scale),
+    )  # fmt: skip
+    out = Path(args.out)
+    parts = out.with_name(out.name + ".parts")
+    result = run_evaluation(policy, orbit, ics, config, policy_id=ident, chunk_size=args.chunk_size,
+                            workers=args.workers, parts_dir=parts, rng=np.random.default_rng(args.seed),
+                            progress=not args.no_progress)  # fmt: skip
+    result.metadata["seed"] = args.seed
+    result.metadata["orbit_path"] = str(args.orbit or f"packaged:{orbit.variant}")
+    result.save(out)
+    shutil.rmtree(parts, ignore_errors=True)  # the result file now holds every chunk
+    summary = summarise_errors(result.errors, frequency=orbit.frequency,
+                               divergence_threshold=config.divergence_threshold)  # fmt: skip
+    meta = result.metadata
+    n_period = int(result.errors.shape[0]) * config.periods
+    print(json.dumps({
+        "out": str(out), "policy": ident, "variant": meta["variant"], "n_runs": meta["n_runs"],
+        "periods": config.periods, "wall_s": round(meta["wall_s"], 3), "workers": meta["workers"],
+        "chunks_reused": meta["chunks_reused"],
+        "trajectory_periods_per_s_upper": round(n_period / meta["wall_s"], 2) if meta["wall_s"] > 0 else None,
+        "status_counts": {str(k): int(v) for k, v in zip(*np.unique(result.status, return_counts=True))},
+        "metrics": summary,
+    }, default=float))  # fmt: skip
+    return 0
+
+
+def run_summary(args: argparse.Namespace) -> int:
+    from learn.evaluation import EvaluationResult, summarise_errors
+
+    res = EvaluationResult.load(args.result)
+    meta = res.metadata
+    freq = meta.get("orbit", {}).get("frequency")
+    thr = meta.get("config", {}).get("divergence_threshold")
+    print(json.dumps({"result": args.result, "policy": meta.get("policy"), "variant": meta.get("variant"),
+                      "n_runs": meta.get("n_runs"), "wall_s": meta.get("wall_s"),
+                      "metrics": summarise_errors(res.errors, frequency=freq, divergence_threshold=thr)}))  # fmt: skip
+    return 0

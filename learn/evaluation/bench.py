@@ -1,0 +1,100 @@
+"""``fwuav bench evaluate``: closed-loop evaluator throughput (trajectory-periods per second) by batch
+size, against one trajectory through the Drake Diagram in the same run, and the projected wall time
+of the full 12291 x 200-period evaluation."""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing
+import time
+from typing import Any
+
+import numpy as np
+
+from fwuav_drake.benchmarks import machine_info
+from fwuav_drake.orbit import default_orbit
+
+from .closed_loop import ClosedLoopConfig, _chunk_worker, _init_worker, evaluate_batch
+from .control import ZeroPolicy
+from .initial_conditions import evaluation_initial_conditions
+
+FULL_RUN_TRAJECTORY_PERIODS = 12291 * 200
+
+
+def _states(orbit: Any, n: int) -> np.ndarray:
+    """``n`` kept evaluation states of small scale (they stay finite for the few periods timed)."""
+    ics = evaluation_initial_conditions(orbit).kept_only()
+    small = ics.select(ics.scale <= 0.1 + 1e-12)
+    return np.resize(small.X0, (n, 18)) if n > len(small) else small.X0[:n]
+
+
+def _rate(fn, n_traj_periods: int) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    fn()
+    dt = time.perf_counter() - t0
+    return n_traj_periods / dt, dt
+
+
+def bench_evaluate(args: Any) -> dict[str, Any]:
+    """Trajectory-periods per second of :func:`evaluate_batch` (zero policy, 100 CG4 steps per period,
+    projection and clipping on) for batches of 1, 256 and 4096 runs; one run through the Drake Diagram;
+    and (without ``--quick``) two worker processes on two chunks of 512."""
+    quick = bool(getattr(args, "quick", False))
+    orbit = default_orbit(getattr(args, "variant", None) or "reference")
+    model = orbit.model()
+    policy = ZeroPolicy()
+    X = _states(orbit, 4096)
+    rates, seconds = {}, {}
+    for B, periods in ((1, 2), (256, 1), (4096, 1)):
+        cfg = ClosedLoopConfig(periods=periods, divergence_threshold=None)
+        if B == 1:
+            evaluate_batch(policy, orbit, X[:1], ClosedLoopConfig(periods=1), model=model)  # warm-up
+        r, dt = _rate(lambda: evaluate_batch(policy, orbit, X[:B], cfg, model=model), B * periods)
+        rates[str(B)], seconds[str(B)] = round(r, 2), round(dt, 3)
+    diagram, reason = None, None
+    try:
+        from fwuav_drake.systems import build_closed_loop, simulate as simulate_diagram
+
+        cl = build_closed_loop(orbit=orbit, policy=policy)
+        simulate_diagram(cl, X[0], periods=1, record_every=100)  # warm-up (also builds caches)
+        P = 2
+        cl = build_closed_loop(orbit=orbit, policy=policy)
+        diagram, _ = _rate(lambda: simulate_diagram(cl, X[0], periods=P, record_every=100), P)
+        diagram = round(diagram, 2)
+    except ImportError as err:  # pragma: no cover - depends on the Drake systems being present
+        reason = f"fwuav_drake.systems is not available: {err}"
+    best = max(rates.values())
+    out: dict[str, Any] = {
+        "benchmark": "evaluate",
+        "variant": model.variant,
+        "policy": "zero (projection and clipping on)",
+        "steps_per_period": 100,
+        "trajectory_periods_per_s": rates,
+        "wall_s": seconds,
+        "diagram_periods_per_s": diagram,
+        "diagram_unavailable_reason": reason,
+        "batched_4096_vs_diagram": None if diagram is None else round(rates["4096"] / diagram, 1),
+        "batched_1_vs_diagram": None if diagram is None else round(rates["1"] / diagram, 2),
+        "full_run_trajectory_periods": FULL_RUN_TRAJECTORY_PERIODS,
+        "full_run_min_one_process": round(FULL_RUN_TRAJECTORY_PERIODS / best / 60, 1),
+        "target_trajectory_periods_per_s": round(FULL_RUN_TRAJECTORY_PERIODS / 3600, 1),
+    }
+    if not quick:
+        ctx = multiprocessing.get_context("spawn")
+        cfg = ClosedLoopConfig(periods=1, divergence_threshold=None)
+        chunk = 512
+        with cf.ProcessPoolExecutor(max_workers=2, mp_context=ctx, initializer=_init_worker) as pool:
+            warm = [pool.submit(_chunk_worker, policy, orbit, model, X[:1], np.arange(1), cfg, None) for _ in range(2)]
+            for w in warm:
+                w.result()
+            t0 = time.perf_counter()
+            futs = [pool.submit(_chunk_worker, policy, orbit, model, X[i * chunk:(i + 1) * chunk],
+                                np.arange(chunk), cfg, None) for i in range(2)]  # fmt: skip
+            for f in futs:
+                f.result()
+            dt = time.perf_counter() - t0
+        pool_rate = 2 * chunk / dt
+        out["two_workers_trajectory_periods_per_s"] = round(pool_rate, 2)
+        out["two_workers_vs_one_process"] = round(pool_rate / best, 2)
+        out["full_run_min_two_workers"] = round(FULL_RUN_TRAJECTORY_PERIODS / pool_rate / 60, 1)
+    out["machine"] = machine_info()
+    return out

@@ -1,0 +1,298 @@
+"""The comparison report: figures (matplotlib, Agg, PNG) and the Markdown table in the layout of the
+paper's Table 1.
+
+* :func:`plot_performance`: per method, the envelope of all runs' errors ``||X(kT) - X_d||_W``
+  (min-max band, median, worst case) on a log scale, the ultimate bound ``b`` dashed and the fitted
+  envelope ``e0 exp(-gamma k)`` dotted.
+* :func:`plot_noise_boxes`: the noise test's box plot (min, quartiles, max per method).
+* :func:`plot_closed_loop`: one closed-loop run: position, velocity and attitude errors and the six
+  wing-deviation channels.
+* :func:`comparison_table`: the Markdown table (time split into training / expert / roll-out; ``b``;
+  ``t_T``; decay ``e0``, ``gamma``; ``||f(0)||``; MSE; N; diverged fraction).
+* :func:`write_report`: all of the above into a folder, with ``report.md`` and ``results.json``.
+
+Inputs are plain dicts and arrays so the writer does not depend on how the results were produced.
+A method entry (``methods[name]``) may hold:
+
+``errors`` (runs, periods+1) array; ``metrics`` (the dict of
+:func:`learn.evaluation.summarise_errors`, computed from ``errors`` when absent);
+``time_s`` = ``{"training", "expert", "rollout"}`` [s]; ``f0_norm``; ``mse``; ``n_pairs``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = ["plot_performance", "plot_noise_boxes", "plot_closed_loop", "comparison_table", "write_report",
+           "PAPER_BOUNDS", "TABLE_COLUMNS"]  # fmt: skip
+
+#: Ultimate bounds reported in the paper (BC: no bound).
+PAPER_BOUNDS: dict[str, float | None] = {"BC": None, "DAgger": 0.0204, "DART": 0.0076, "COIL": 0.0074}
+
+TABLE_COLUMNS = ("Method", "Training [min]", "Expert [min]", "Roll-out [min]", "Total [min]", "b", "b (paper)",
+                 "t_T [periods]", "e0", "gamma [1/period]", "gamma [1/s]", "‖f(0)‖", "MSE", "N", "Diverged")  # fmt: skip
+
+_COLOURS = ("tab:red", "tab:orange", "tab:green", "tab:blue", "tab:purple", "tab:brown", "tab:gray")
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.stem, suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=120, bbox_inches="tight")
+        os.replace(tmp, p)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+        _plt().close(fig)
+    return p
+
+
+def _metrics(entry: Mapping[str, Any], frequency: float | None) -> dict[str, Any]:
+    if entry.get("metrics") is not None:
+        return dict(entry["metrics"])
+    if entry.get("errors") is None:
+        return {}
+    from learn.evaluation import summarise_errors
+
+    return summarise_errors(np.asarray(entry["errors"]), frequency=frequency)
+
+
+def plot_performance(
+    methods: Mapping[str, Mapping[str, Any]],
+    path: str | os.PathLike[str],
+    *,
+    frequency: float | None = None,
+    title: str | None = None,
+) -> Path:
+    """The performance comparison: one panel per method (shared log axis) with the band of all runs,
+    their median and worst case, ``b`` dashed and the fitted envelope dotted. Diverged entries
+    (non-finite) are left out of the band; the panel title gives the diverged fraction."""
+    plt = _plt()
+    names = [n for n in methods if methods[n].get("errors") is not None]
+    if not names:
+        raise ValueError("plot_performance needs at least one method with an error matrix")
+    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4), sharey=True, squeeze=False)
+    for ax, name, colour in zip(axes[0], names, _COLOURS * 3):
+        E = np.asarray(methods[name]["errors"], dtype=float)
+        m = _metrics(methods[name], frequency)
+        k = np.arange(E.shape[1])
+        F = np.where(np.isfinite(E), E, np.nan)
+        with np.errstate(all="ignore"), _quiet():
+            lo, hi, med = np.nanmin(F, 0), np.nanmax(F, 0), np.nanmedian(F, 0)
+        ax.fill_between(k, lo, hi, color=colour, alpha=0.25, lw=0, label="all runs")
+        ax.plot(k, med, color=colour, lw=1.0, label="median")
+        ax.plot(k, hi, color="k", lw=0.8, label="worst case")
+        b = m.get("bound")
+        if b is not None:
+            ax.axhline(b, color=colour, ls="--", lw=1.2, label=f"b = {b:.3g}")
+        env = m.get("envelope") or {}
+        if env.get("gamma_per_period") is not None and env.get("e0") is not None:
+            kk = np.arange(0, int(env["fit_periods"]) + 1)
+            ax.plot(kk, env["e0"] * np.exp(-env["gamma_per_period"] * kk), color="k", ls=":", lw=1.2,
+                    label=f"{env['e0']:.2f} exp(-{env['gamma_per_period']:.3g} k)")
+        div = m.get("divergence_fraction", float(np.mean(~np.all(np.isfinite(E), axis=1))))
+        ax.set_yscale("log")
+        ax.set_title(f"{name}" + (f"  (diverged {100 * div:.1f}%)" if div else ""), fontsize=10)
+        ax.set_xlabel("flapping periods k")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    axes[0][0].set_ylabel(r"$\|X(kT) - X_d\|_W$")
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return _save(fig, path)
+
+
+class _quiet:
+    def __enter__(self):
+        import warnings
+
+        self._w = warnings.catch_warnings()
+        self._w.__enter__()
+        warnings.simplefilter("ignore", RuntimeWarning)
+
+    def __exit__(self, *exc):
+        self._w.__exit__(*exc)
+
+
+def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str | os.PathLike[str], *,
+                     title: str | None = None) -> Path:
+    """Box plot of the noise test from summary statistics (``min, q1, median, q3, max`` per method,
+    as returned by :func:`learn.evaluation.error_distribution`); whiskers are min and max. Infinite
+    (diverged) statistics are drawn at ten times the largest finite one and the label says how many
+    entries diverged."""
+    plt = _plt()
+    if not distributions:
+        raise ValueError("plot_noise_boxes needs at least one method")
+    stats = []
+    for name, d in distributions.items():
+        vals = [d["min"], d["q1"], d["median"], d["q3"], d["max"]]
+        finite = [v for v in vals if np.isfinite(v)]
+        cap = max(finite) if finite else 1.0
+        lo, q1, med, q3, hi = (v if np.isfinite(v) else 10 * cap for v in vals)  # diverged: drawn off the top
+        nf = float(d.get("nonfinite_fraction", 0.0))
+        label = f"{name}\n({100 * nf:.0f}% diverged)" if nf > 0 else name
+        stats.append({"label": label, "whislo": lo, "q1": q1, "med": med, "q3": q3, "whishi": hi, "fliers": []})
+    fig, ax = plt.subplots(figsize=(1.4 * len(stats) + 2.0, 3.4))
+    ax.bxp(stats, showfliers=False)
+    ax.set_yscale("log")
+    ax.set_ylabel(r"$\|X(kT) - X_d\|_W$, $k \geq 10$")
+    ax.grid(True, axis="y", which="both", alpha=0.3)
+    ax.set_title(title or "measurement noise 1e-3 on the policy input", fontsize=10)
+    return _save(fig, path)
+
+
+def plot_closed_loop(traj: Any, path: str | os.PathLike[str], *, period: float,
+                     channel_names: tuple[str, ...] | None = None, title: str | None = None) -> Path:
+    """One closed-loop run (a :class:`learn.evaluation.ClosedLoopTrajectory`): position [mm],
+    velocity [mm/s] and attitude [deg] errors against the orbit, and the six deviations [deg]."""
+    plt = _plt()
+    if channel_names is None:
+        channel_names = ("d_phi_m_sym", "d_theta_0_sym", "d_phi_m_asym", "d_phi_0_sym", "d_theta_0_asym", "d_psi_m_asym")
+    t = np.asarray(traj.t) / period
+    e = np.asarray(traj.tracking_error)
+    fig, axes = plt.subplots(4, 1, figsize=(7.0, 8.0), sharex=True)
+    panels = ((e[:, 0:3] * 1e3, "position error [mm]", ("x", "y", "z")),
+              (e[:, 6:9] * 1e3, "velocity error [mm/s]", ("x", "y", "z")),
+              (np.degrees(e[:, 3:6]), "attitude error [deg]", ("1", "2", "3")),
+              (np.degrees(np.asarray(traj.delta)), "wing deviation [deg]", channel_names))  # fmt: skip
+    for ax, (y, label, names) in zip(axes, panels):
+        for j in range(y.shape[1]):
+            ax.plot(t, y[:, j], lw=0.8, label=names[j])
+        ax.set_ylabel(label, fontsize=9)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, ncol=min(6, y.shape[1]), loc="upper right")
+    axes[-1].set_xlabel("time [flapping periods]")
+    if title:
+        axes[0].set_title(title, fontsize=10)
+    return _save(fig, path)
+
+
+def _fmt(v: Any, spec: str = ".3g", none: str = "-") -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return none
+    return format(v, spec)
+
+
+def comparison_table(methods: Mapping[str, Mapping[str, Any]], *, frequency: float | None = None,
+                     paper_bounds: Mapping[str, float | None] = PAPER_BOUNDS) -> str:
+    """The Markdown table of the comparison (columns :data:`TABLE_COLUMNS`, one row per method).
+
+    Times are minutes; "-" marks a value that was not given; ``b`` is "none" when no bound exists."""
+    rows = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "|".join("---" for _ in TABLE_COLUMNS) + "|"]
+    for name, entry in methods.items():
+        m = _metrics(entry, frequency)
+        ts = entry.get("time_s") or {}
+        parts = [ts.get(k) for k in ("training", "expert", "rollout")]
+        total = sum(p for p in parts if p is not None) if any(p is not None for p in parts) else None
+        env = m.get("envelope") or {}
+        has_errors = bool(m)
+        b = m.get("bound") if has_errors else None
+        pb = paper_bounds.get(name, "n/a") if paper_bounds else "n/a"
+        cells = [
+            name,
+            *(_fmt(None if p is None else p / 60, ".2f") for p in parts),
+            _fmt(None if total is None else total / 60, ".2f"),
+            ("none" if b is None else f"{b:.4g}") if has_errors else "-",
+            "-" if pb == "n/a" else ("none" if pb is None else f"{pb:g}"),
+            _fmt(m.get("t_T_periods"), "d"),
+            _fmt(env.get("e0"), ".3g"),
+            _fmt(env.get("gamma_per_period"), ".3g"),
+            _fmt(env.get("gamma_per_second"), ".3g"),
+            _fmt(entry.get("f0_norm"), ".2e"),
+            _fmt(entry.get("mse"), ".4g"),
+            _fmt(entry.get("n_pairs"), "d"),
+            _fmt(None if "divergence_fraction" not in m else 100 * m["divergence_fraction"], ".1f") + ("%" if "divergence_fraction" in m else ""),
+        ]  # fmt: skip
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return None  # arrays stay in the .npz files
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if math.isfinite(f) else (None if math.isnan(f) else ("inf" if f > 0 else "-inf"))
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def write_report(
+    out_dir: str | os.PathLike[str],
+    *,
+    methods: Mapping[str, Mapping[str, Any]],
+    noise: Mapping[str, Mapping[str, float]] | None = None,
+    trajectory: Any = None,
+    trajectory_label: str = "COIL",
+    frequency: float | None = None,
+    variant: str | None = None,
+    notes: str = "",
+) -> dict[str, Path]:
+    """Write the figures, ``report.md`` (table + figures + notes) and ``results.json`` to ``out_dir``.
+
+    Returns the paths written, keyed ``performance``, ``noise``, ``trajectory``, ``report``, ``results``
+    (figures whose inputs were not given are skipped)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    full = {n: dict(e, metrics=_metrics(e, frequency)) for n, e in methods.items()}
+    tag = f" ({variant} model)" if variant else ""
+    paths: dict[str, Path] = {}
+    if any(e.get("errors") is not None for e in full.values()):
+        paths["performance"] = plot_performance(full, out / "performance.png", frequency=frequency,
+                                                title=f"Closed-loop errors{tag}")  # fmt: skip
+    if noise:
+        paths["noise"] = plot_noise_boxes(noise, out / "noise_boxplot.png", title=f"Measurement noise test{tag}")
+    if trajectory is not None:
+        if frequency is None:
+            raise ValueError("plotting a trajectory needs the flapping frequency")
+        paths["trajectory"] = plot_closed_loop(trajectory, out / "closed_loop.png", period=1.0 / frequency,
+                                               title=f"{trajectory_label} closed loop{tag}")  # fmt: skip
+    lines = [f"# Comparison of the imitation-learning methods{tag}", "", comparison_table(full, frequency=frequency), ""]
+    if "performance" in paths:
+        lines += ["![performance](performance.png)", ""]
+    if noise:
+        lines += ["## Noise test", "", "| Method | min | q1 | median | q3 | max |", "|---|---|---|---|---|---|"]
+        lines += [f"| {n} | " + " | ".join(_fmt(d[k], ".3g") for k in ("min", "q1", "median", "q3", "max")) + " |"
+                  for n, d in noise.items()]  # fmt: skip
+        lines += ["", "![noise](noise_boxplot.png)", ""]
+    if "trajectory" in paths:
+        lines += ["## Closed-loop trajectory", "", "![closed loop](closed_loop.png)", ""]
+    if notes:
+        lines += ["## Notes", "", notes.strip(), ""]
+    paths["report"] = out / "report.md"
+    _atomic_text(paths["report"], "\n".join(lines))
+    results = {"variant": variant, "frequency": frequency,
+               "methods": {n: {k: v for k, v in e.items() if k != "errors"} for n, e in full.items()},
+               "noise": dict(noise or {})}  # fmt: skip
+    paths["results"] = out / "results.json"
+    _atomic_text(paths["results"], json.dumps(_jsonable(results), indent=1))
+    return paths
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)

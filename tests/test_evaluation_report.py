@@ -1,0 +1,84 @@
+"""The report writer on synthetic inputs: figures exist and are PNGs, the table has the paper's
+layout and the right values."""
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from learn.evaluation import error_distribution, summarise_errors
+from learn.report import TABLE_COLUMNS, comparison_table, write_report
+
+F = 11.7575
+
+
+def synthetic_methods():
+    rng = np.random.default_rng(0)
+    k = np.arange(41)
+    a = rng.uniform(0.1, 0.9, (30, 1))
+
+    def decay(rate, floor):
+        return np.maximum(a * np.exp(-rate * k), floor * rng.uniform(0.5, 1.0, (30, 1)))
+
+    bc = a * np.exp(0.3 * k - 2)
+    bc[bc > 1e3] = np.inf  # BC diverges
+    return {
+        "BC": {"errors": bc, "time_s": {"training": 228.0, "expert": None, "rollout": None}, "f0_norm": 0.05,
+               "mse": 0.0062, "n_pairs": 1587},
+        "DAgger": {"errors": decay(0.3, 0.02), "time_s": {"training": 300.0, "expert": 5400.0, "rollout": 120.0},
+                   "f0_norm": 0.01, "mse": 0.007, "n_pairs": 1900},
+        "DART": {"errors": decay(0.35, 0.008), "time_s": {"training": 200.0, "expert": 4000.0, "rollout": 90.0}},
+        "COIL": {"errors": decay(0.4, 0.007), "time_s": {"training": 2670.0, "expert": 0.0, "rollout": 0.0},
+                 "f0_norm": 7e-4, "mse": 0.0083, "n_pairs": 1587},
+    }
+
+
+def test_table_layout_and_values():
+    methods = synthetic_methods()
+    table = comparison_table(methods, frequency=F)
+    lines = table.strip().splitlines()
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    assert header == list(TABLE_COLUMNS)
+    assert len(lines) == 2 + 4
+    rows = {r.strip("|").split("|")[0].strip(): [c.strip() for c in r.strip("|").split("|")] for r in lines[2:]}
+    col = {c: i for i, c in enumerate(TABLE_COLUMNS)}
+    assert rows["BC"][col["b"]] == "none" and rows["BC"][col["b (paper)"]] == "none"
+    assert rows["BC"][col["Expert [min]"]] == "-" and rows["BC"][col["Training [min]"]] == "3.80"
+    assert rows["COIL"][col["b (paper)"]] == "0.0074"
+    coil = summarise_errors(methods["COIL"]["errors"], frequency=F)
+    assert float(rows["COIL"][col["b"]]) == pytest.approx(coil["bound"], rel=1e-3)
+    assert rows["COIL"][col["t_T [periods]"]] == str(coil["t_T_periods"])
+    assert float(rows["COIL"][col["gamma [1/s]"]]) == pytest.approx(coil["envelope"]["gamma_per_period"] * F, rel=1e-2)
+    assert rows["DAgger"][col["Total [min]"]] == f"{(300 + 5400 + 120) / 60:.2f}"
+    assert rows["DART"][col["N"]] == "-" and rows["COIL"][col["N"]] == "1587"
+    assert rows["BC"][col["Diverged"]].endswith("%") and float(rows["BC"][col["Diverged"]][:-1]) > 0
+
+
+def test_write_report_files(tmp_path):
+    methods = synthetic_methods()
+    noise = {n: error_distribution(m["errors"], start_period=10) for n, m in methods.items()}
+    n = 301
+    t = np.linspace(0, 3 / F, n)
+    traj = SimpleNamespace(t=t, tracking_error=1e-3 * np.sin(np.outer(t, np.arange(1, 13))),
+                           delta=1e-2 * np.cos(np.outer(t, np.arange(1, 7))))
+    paths = write_report(tmp_path / "report", methods=methods, noise=noise, trajectory=traj, frequency=F,
+                         variant="consistent", notes="synthetic inputs")
+    for key in ("performance", "noise", "trajectory"):
+        data = paths[key].read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, key
+    md = paths["report"].read_text()
+    assert "| Method |" in md and "performance.png" in md and "noise_boxplot.png" in md and "closed_loop.png" in md
+    res = json.loads(paths["results"].read_text())
+    assert res["methods"]["BC"]["metrics"]["bound"] is None
+    assert res["methods"]["COIL"]["metrics"]["bound"] > 0 and "errors" not in res["methods"]["COIL"]
+    assert res["noise"]["BC"]["max"] == "inf"
+    assert not list((tmp_path / "report").glob("*.tmp"))
+
+
+def test_report_without_errors_or_frequency():
+    with pytest.raises(ValueError, match="frequency"):
+        write_report("/tmp/unused-report", methods={}, trajectory=SimpleNamespace())
+    table = comparison_table({"COIL": {"f0_norm": 7e-4}})
+    assert "| COIL | - | - | - | - | - |" in table
