@@ -225,18 +225,12 @@ def comparison_table(methods: Mapping[str, Mapping[str, Any]], *, frequency: flo
 
 
 def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
+    from learn.evaluation.metrics import json_ready
+
+    if isinstance(obj, dict):  # error matrices stay in their .npz files
+        obj = {k: v for k, v in obj.items() if not isinstance(v, np.ndarray) or v.ndim < 2}
         return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return None  # arrays stay in the .npz files
-    if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        return f if math.isfinite(f) else (None if math.isnan(f) else ("inf" if f > 0 else "-inf"))
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
+    return json_ready(obj)
 
 
 def write_report(

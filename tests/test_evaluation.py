@@ -252,3 +252,26 @@ def test_process_pool_gives_the_same_errors(reference_orbit, few):
     pooled = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, workers=2, progress=False)
     np.testing.assert_allclose(serial.errors, pooled.errors, rtol=1e-13)
     assert pooled.metadata["workers"] == 2 and json.dumps(pooled.metadata)
+
+
+def test_cli_ics_and_policy_run(tmp_path, capsys, reference_dir):
+    from fwuav_drake.cli import main
+
+    assert main(["evaluate", "ics", "--orbit", str(reference_dir / "hover_orbit.json")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (out["n_total"], out["n_kept"]) == (19500, 12291)
+    assert out["per_scale"] == [0, 1, 3, 35, 320, 1432] + [1500] * 7
+    res = tmp_path / "zero.npz"
+    args = ["evaluate", "policy", "--policy", "zero", "--variant", "reference", "--n-ics", "2", "--periods", "1",
+            "--chunk-size", "1", "--out", str(res), "--no-progress"]
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["n_runs"] == 2 and summary["periods"] == 1 and summary["status_counts"] == {"ok": 2}
+    assert res.exists() and not (tmp_path / "zero.npz.parts").exists()
+    saved = EvaluationResult.load(res)
+    assert saved.errors.shape == (2, 2) and saved.metadata["policy"] == {"spec": "zero"}
+    assert main(["evaluate", "summary", str(res)]) == 0
+    assert json.loads(capsys.readouterr().out)["metrics"]["n_runs"] == 2
+    assert main(["evaluate", "policy", "--policy", str(tmp_path / "missing.pt"), "--variant", "reference",
+                 "--out", str(tmp_path / "x.npz")]) == 2
+    assert "not found" in capsys.readouterr().err

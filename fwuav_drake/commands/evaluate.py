@@ -102,7 +102,7 @@ def resolve_policy(spec: str, orbit: Any) -> tuple[Any, dict[str, Any]]:
 
 def run_policy(args: argparse.Namespace) -> int:
     from learn.evaluation import (
-        ClosedLoopConfig, MeasurementNoise, evaluation_initial_conditions, run_evaluation, summarise_errors,
+        ClosedLoopConfig, MeasurementNoise, evaluation_initial_conditions, json_ready, run_evaluation, summarise_errors,
     )  # fmt: skip
 
     if args.periods < 1:
@@ -132,25 +132,34 @@ def run_policy(args: argparse.Namespace) -> int:
                                divergence_threshold=config.divergence_threshold)  # fmt: skip
     meta = result.metadata
     n_period = int(result.errors.shape[0]) * config.periods
-    print(json.dumps({
+    print(json.dumps(json_ready({
         "out": str(out), "policy": ident, "variant": meta["variant"], "n_runs": meta["n_runs"],
         "periods": config.periods, "wall_s": round(meta["wall_s"], 3), "workers": meta["workers"],
         "chunks_reused": meta["chunks_reused"],
         "trajectory_periods_per_s_upper": round(n_period / meta["wall_s"], 2) if meta["wall_s"] > 0 else None,
-        "status_counts": {str(k): int(v) for k, v in zip(*np.unique(result.status, return_counts=True))},
+        "status_counts": _status_counts(result.status),
         "metrics": summary,
-    }, default=float))  # fmt: skip
+    })))  # fmt: skip
     return 0
 
 
 def run_summary(args: argparse.Namespace) -> int:
-    from learn.evaluation import EvaluationResult, summarise_errors
+    from learn.evaluation import EvaluationResult, json_ready, summarise_errors
 
     res = EvaluationResult.load(args.result)
     meta = res.metadata
     freq = meta.get("orbit", {}).get("frequency")
     thr = meta.get("config", {}).get("divergence_threshold")
-    print(json.dumps({"result": args.result, "policy": meta.get("policy"), "variant": meta.get("variant"),
-                      "n_runs": meta.get("n_runs"), "wall_s": meta.get("wall_s"),
-                      "metrics": summarise_errors(res.errors, frequency=freq, divergence_threshold=thr)}))  # fmt: skip
+    print(json.dumps(json_ready({
+        "result": args.result, "policy": meta.get("policy"), "variant": meta.get("variant"),
+        "n_runs": meta.get("n_runs"), "wall_s": meta.get("wall_s"),
+        "status_counts": _status_counts(res.status),
+        "metrics": summarise_errors(res.errors, frequency=freq, divergence_threshold=thr),
+    })))  # fmt: skip
     return 0
+
+
+def _status_counts(status: np.ndarray) -> dict[str, int]:
+    from learn.evaluation import STATUS_NAMES
+
+    return {STATUS_NAMES.get(int(k), str(k)): int(v) for k, v in zip(*np.unique(status, return_counts=True))}

@@ -26,6 +26,7 @@ from .metrics import (
     divergence_fraction,
     error_distribution,
     fit_envelope,
+    json_ready,
     summarise_errors,
     time_to_bound,
     ultimate_bound,
@@ -37,7 +38,7 @@ __all__ = [
     "evaluate_batch", "run_evaluation", "simulate_closed_loop",
     "LinearPolicy", "ZeroPolicy", "clip_slopes", "postprocess_slopes", "project_zero_sum", "slope_bound",
     "EVALUATION_SCALES", "InitialConditions", "evaluation_initial_conditions",
-    "Envelope", "UltimateBound", "divergence_fraction", "error_distribution", "fit_envelope",
+    "Envelope", "UltimateBound", "divergence_fraction", "error_distribution", "fit_envelope", "json_ready",
     "summarise_errors", "time_to_bound", "ultimate_bound",
     "MeasurementNoise", "oplus",
 ]  # fmt: skip
