@@ -399,20 +399,27 @@ class OrbitProblem:
                 for sgn in (1, -1):
                     zc = z.copy()
                     zc[j] += sgn * self.fd_steps[j]
-                    add(k, zc, starts[k], j, sgn)
+                    add(k, zc, None, j, sgn)
             if k == 0:
+                zp = []
                 for j in _START_IDX:
                     for sgn in (1, -1):
                         zc = z.copy()
                         zc[j] += sgn * self.fd_steps[j]
-                        add(k, zc, initial_state_from_variables(zc), j, sgn)
+                        zp.append(zc)
+                Xp = initial_state_from_variables(np.array(zp))
+                for i, j in enumerate(_START_IDX):
+                    add(k, zp[2 * i], Xp[2 * i], j, 1)
+                    add(k, zp[2 * i + 1], Xp[2 * i + 1], j, -1)
             else:
                 base = 20 + 12 * (k - 1)
+                V = np.repeat(x[None, base : base + 12], 24, axis=0)
+                V[np.arange(24), np.repeat(np.arange(12), 2)] += np.tile([1.0, -1.0], 12) * np.repeat(NODE_FD_STEPS, 2)
+                Xp = node_states(V, np.broadcast_to(self.R_ref[k], (24, 3, 3)))
                 for i in range(12):
-                    for sgn in (1, -1):
-                        v = x[base : base + 12].copy()
-                        v[i] += sgn * NODE_FD_STEPS[i]
-                        add(k, z, node_states(v[None], self.R_ref[k][None])[0], base + i, sgn)
+                    add(k, z, Xp[2 * i], base + i, 1)
+                    add(k, z, Xp[2 * i + 1], base + i, -1)
+        X0s = [starts[sg] if Xc is None else Xc for sg, Xc in zip(segs, X0s)]
         Z = np.array(zs)
         X0 = np.array(X0s)
         seg = np.array(segs)
@@ -463,13 +470,15 @@ class OrbitProblem:
             base = 20 + 12 * (node - 1)
             cols = list(range(base, base + 12))
             steps = [1e-6] * 12
-        xs = []
-        for c, h in zip(cols, steps):
-            for sgn in (1, -1):
-                xc = x.copy()
-                xc[c] += sgn * h
-                xs.append(xc)
-        tg = np.array([self._segment_start_states(xc)[node] for xc in xs])
+        xs = np.repeat(x[None], 2 * len(cols), axis=0)
+        for i, (c, h) in enumerate(zip(cols, steps)):
+            xs[2 * i, c] += h
+            xs[2 * i + 1, c] -= h
+        if node == 0:
+            tg = initial_state_from_variables(xs[:, :20])
+        else:
+            base = 20 + 12 * (node - 1)
+            tg = node_states(xs[:, base : base + 12], np.broadcast_to(self.R_ref[node], (len(xs), 3, 3)))
         E = tracking_error(np.broadcast_to(X_end, tg.shape), tg) / RESIDUAL_SCALES
         for i, (c, h) in enumerate(zip(cols, steps)):
             J[:, c] = (E[2 * i] - E[2 * i + 1]) / (2 * h)

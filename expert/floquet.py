@@ -1,0 +1,104 @@
+"""Floquet analysis of a hover orbit: the monodromy matrix of the one-period map in the 12-dim error
+coordinates of ``decisions.md`` and its multipliers.
+
+The map is ``X0 + dX -> X(T)`` at ``steps_per_period`` CG4 steps, with the perturbation applied on
+the manifold (``x + dx``, ``R0 exp(hat(d))``, ``xdot + dv``, ``Omega + dw``) and the image measured
+by :func:`fwuav_drake.tracking.tracking_error` against ``X0``. Columns are central differences with
+steps ``rel_step * PV`` (PV = the orbit's perturbation scales), all 24 perturbed copies integrated
+as one batch. The one-period map has small jumps (``model.md`` section 4), so the steps are kept
+well above the jump scale; a second batch at a 4x smaller step gives a consistency check.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fwuav_drake.integrators import simulate
+from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.tracking import perturb_states, tracking_error
+
+__all__ = ["FloquetResult", "monodromy_matrix", "floquet_analysis"]
+
+COORDINATES = ("x", "y", "z", "R_roll", "R_pitch", "R_yaw", "xdot_x", "xdot_y", "xdot_z",
+               "Omega_x", "Omega_y", "Omega_z")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class FloquetResult:
+    """Monodromy matrix (12,12) of the one-period map and its eigenvalues (the multipliers).
+
+    Attributes:
+        monodromy: d e(X(T)) / d e(X0) in error coordinates [m, rad, m/s, rad/s].
+        multipliers: eigenvalues, sorted by decreasing modulus (complex).
+        multipliers_check: the same from steps 4x smaller (agreement shows the jumps do not matter).
+        period: T [s]; steps_per_period; rel_step: steps as a fraction of PV.
+    """
+
+    monodromy: np.ndarray
+    multipliers: np.ndarray
+    multipliers_check: np.ndarray
+    period: float
+    steps_per_period: int
+    rel_step: float
+
+    @property
+    def spectral_radius(self) -> float:
+        return float(np.max(np.abs(self.multipliers)))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary: moduli, the complex multipliers, how unstable."""
+        mods = np.abs(self.multipliers)
+        rho = float(mods[0])
+        return {
+            "steps_per_period": self.steps_per_period,
+            "coordinates": list(COORDINATES),
+            "rel_step_of_PV": self.rel_step,
+            "multiplier_moduli": mods.tolist(),
+            "multipliers_re_im": [[float(m.real), float(m.imag)] for m in self.multipliers],
+            "multiplier_moduli_check": np.abs(self.multipliers_check).tolist(),
+            "n_unstable": int(np.sum(mods > 1 + 1e-6)),
+            "spectral_radius": rho,
+            "growth_per_second": float(np.log(rho) / self.period) if rho > 0 else None,
+            "e_folding_time_s": float(self.period / np.log(rho)) if rho > 1 else None,
+            "monodromy": self.monodromy.tolist(),
+        }
+
+
+def _columns(orbit: HoverOrbit, steps: np.ndarray, steps_per_period: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    X0 = np.asarray(orbit.X0)
+    dX = []
+    for s in steps:
+        for j in range(12):
+            for sgn in (1.0, -1.0):
+                d = np.zeros(12)
+                d[j] = sgn * s[j]
+                dX.append(d)
+    Xp = perturb_states(X0, np.array(dX))
+    traj = simulate(orbit.model(), Xp, periods=1, steps_per_period=steps_per_period)
+    E = tracking_error(traj.X[:, -1], X0)
+    mats = []
+    for b, s in enumerate(steps):
+        Eb = E[24 * b : 24 * (b + 1)]
+        mats.append(((Eb[0::2] - Eb[1::2]) / (2.0 * s[:, None])).T)
+    return E, mats
+
+
+def monodromy_matrix(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step: float = 4e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Monodromy matrices at steps ``rel_step * PV`` and ``rel_step/4 * PV`` (one batch of 48)."""
+    pv = np.asarray(orbit.scales)
+    _, (M, M_check) = _columns(orbit, [rel_step * pv, 0.25 * rel_step * pv], steps_per_period)
+    return M, M_check
+
+
+def floquet_analysis(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step: float = 4e-3) -> FloquetResult:
+    """Monodromy matrix and Floquet multipliers of ``orbit`` (see the module docstring)."""
+    M, M_check = monodromy_matrix(orbit, steps_per_period=steps_per_period, rel_step=rel_step)
+
+    def eig_sorted(A: np.ndarray) -> np.ndarray:
+        w = np.linalg.eigvals(A)
+        return w[np.argsort(-np.abs(w), kind="stable")]
+
+    return FloquetResult(monodromy=M, multipliers=eig_sorted(M), multipliers_check=eig_sorted(M_check),
+                         period=orbit.period, steps_per_period=steps_per_period, rel_step=rel_step)  # fmt: skip

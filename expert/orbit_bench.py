@@ -1,0 +1,58 @@
+"""``fwuav bench orbit``: orbit-solve wall time per variant, formulation and solver, from the
+reference initial guess (the shipped reference orbit), with iteration counts."""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+
+def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
+    """Solve from the reference orbit for each case; ``--quick`` runs only the ``--variant`` with
+    the Newton method and SNOPT on multiple shooting (10 major iterations)."""
+    from fwuav_drake.orbit import default_orbit
+
+    from .orbit_finder import OrbitSolveError, OrbitSolveOptions, solve_orbit
+    from .orbit_problem import VARIABLE_NAMES, OrbitProblem, variables_from_orbit
+
+    init = default_orbit("reference")
+    z0 = variables_from_orbit(init.kinematics, init.X0)
+    quick = bool(getattr(args, "quick", False))
+    variants = [getattr(args, "variant", "reference")] if quick else ["reference", "consistent"]
+    cases = [("newton", "single", 1)]
+    if quick:
+        cases += [("snopt", "multiple", 10)]
+    else:
+        cases += [("snopt", "single", 1), ("snopt", "multiple", 10), ("ipopt", "single", 1), ("ipopt", "multiple", 10)]
+    # Baseline measured in the same run: one value + Jacobian evaluation of single shooting.
+    p = OrbitProblem(variant="reference", morphology=init.morphology)
+    t = time.perf_counter()
+    p.evaluate(z0)
+    t_eval = time.perf_counter() - t
+    out: dict[str, Any] = {"benchmark": "orbit", "initial_guess": "shipped reference orbit",
+                           "steps_per_period": 100, "cpu_count": os.cpu_count(),
+                           "baseline_single_shooting_value_and_jacobian_s": round(t_eval, 3), "cases": []}  # fmt: skip
+    for variant in variants:
+        for solver, formulation, nodes in cases:
+            opts = OrbitSolveOptions(solver=solver, formulation=formulation, nodes=max(nodes, 2) if formulation == "multiple" else 5,
+                                     max_iterations=10 if (quick and solver != "newton") else 60, verbose=0)  # fmt: skip
+            t = time.perf_counter()
+            row: dict[str, Any] = {"variant": variant, "solver": solver, "formulation": formulation,
+                                   "nodes": nodes}  # fmt: skip
+            try:
+                sol = solve_orbit(init, variant=variant, options=opts)
+                row.update(success=True, status=sol.status, objective=sol.objective,
+                           max_scaled_residual=float(np.max(np.abs(sol.residual_scaled))),
+                           iterations={k: v for k, v in sol.iterations.items() if k != "solver_log"},
+                           max_parameter_change=dict(zip(VARIABLE_NAMES, np.round(sol.z - z0, 8).tolist())))  # fmt: skip
+            except OrbitSolveError as err:
+                s = err.solution
+                row.update(success=False, status=s.status, violated=s.violated[:6],
+                           iterations={k: v for k, v in s.iterations.items() if k != "solver_log"})  # fmt: skip
+            row["wall_s"] = round(time.perf_counter() - t, 2)
+            row["wall_over_baseline_eval"] = round(row["wall_s"] / t_eval, 1)
+            out["cases"].append(row)
+    return out

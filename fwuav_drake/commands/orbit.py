@@ -1,0 +1,148 @@
+"""``fwuav orbit solve|show|floquet``: find, plot and analyse periodic hover orbits."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("orbit", help="find, plot and analyse hover orbits",
+                       description="Periodic hover orbits: solve with MathematicalProgram (SNOPT/IPOPT) or "
+                                   "Gauss-Newton, plot one period, Floquet multipliers.")  # fmt: skip
+    osub = p.add_subparsers(dest="orbit_command", metavar="ACTION")
+    osub.required = True
+
+    s = osub.add_parser("solve", help="solve for a periodic orbit and write an orbit file")
+    s.add_argument("--variant", choices=("reference", "consistent"), default=None,
+                   help="model variant (default: the initial orbit's)")
+    s.add_argument("--init", default=None,
+                   help="initial-guess orbit file (default: the shipped reference orbit)")
+    s.add_argument("--out", required=True, help="orbit file to write (JSON); written only on success")
+    s.add_argument("--solver", choices=("snopt", "ipopt", "newton"), default="snopt")
+    s.add_argument("--formulation", choices=("single", "multiple"), default="multiple")
+    s.add_argument("--nodes", type=int, default=10, help="shooting nodes per period for --formulation multiple")
+    s.add_argument("--objective", choices=("energy", "power", "none"), default="energy",
+                   help="energy: the reference's 1e3 int|dE/dt| + 1e4 int|E| (default); power: mean "
+                        "aerodynamic power of the wings")  # fmt: skip
+    s.add_argument("--steps-per-period", type=int, default=100)
+    s.add_argument("--tolerance", type=float, default=1e-8, help="max |scaled residual| (default 1e-8)")
+    s.add_argument("--max-iterations", type=int, default=60, help="major iteration limit")
+    s.add_argument("--optimality-tolerance", type=float, default=1e-3)
+    s.add_argument("--no-warm-start", action="store_true", help="skip the Gauss-Newton warm start")
+    s.add_argument("--no-polish", action="store_true", help="skip the Gauss-Newton polish after the optimiser")
+    s.add_argument("--perturb", type=float, default=0.0,
+                   help="move every free variable of the guess by this fraction of its range (random sign)")
+    s.add_argument("--seed", type=int, default=0, help="seed of --perturb")
+    s.add_argument("--solver-option", action="append", default=[], metavar="NAME=VALUE",
+                   help="extra solver option by the solver's own name, e.g. 'Major feasibility tolerance=1e-10'")
+    s.add_argument("--floquet", action="store_true", help="also compute and store the Floquet multipliers")
+    s.add_argument("-v", "--verbose", type=int, default=1, help="0 silent, 1 progress lines, 2 solver output")
+    s.set_defaults(func=run_solve)
+
+    sh = osub.add_parser("show", help="plot the wing angles and body motion over one period (PNG)")
+    sh.add_argument("path", help="orbit file")
+    sh.add_argument("--out", default=None, help="PNG path (default: next to the orbit file)")
+    sh.set_defaults(func=run_show)
+
+    fl = osub.add_parser("floquet", help="Floquet multipliers of the one-period map")
+    fl.add_argument("path", help="orbit file")
+    fl.add_argument("--steps-per-period", type=int, default=100)
+    fl.add_argument("--write", action="store_true", help="store the multipliers in the orbit file")
+    fl.set_defaults(func=run_floquet)
+
+
+def _parse_value(text: str):
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def run_solve(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from expert.orbit_finder import OrbitSolveError, OrbitSolveOptions, solve_orbit
+    from expert.orbit_problem import VARIABLE_NAMES, default_bounds, variables_from_orbit
+
+    from ..orbit import default_orbit, load_orbit, save_orbit
+
+    init = load_orbit(args.init) if args.init else default_orbit("reference")
+    extra = {}
+    for item in args.solver_option:
+        if "=" not in item:
+            raise ValueError(f"--solver-option needs NAME=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        extra[k.strip()] = _parse_value(v.strip())
+    opts = OrbitSolveOptions(solver=args.solver, formulation=args.formulation, nodes=args.nodes,
+                             objective=args.objective, steps_per_period=args.steps_per_period,
+                             tolerance=args.tolerance, max_iterations=args.max_iterations,
+                             optimality_tolerance=args.optimality_tolerance, warm_start=not args.no_warm_start,
+                             polish=not args.no_polish, solver_options=extra, verbose=args.verbose)  # fmt: skip
+    guess = None
+    if args.perturb:
+        from expert.orbit_finder import perturbed_guess
+
+        guess = perturbed_guess(variables_from_orbit(init.kinematics, init.X0), args.perturb,
+                                np.random.default_rng(args.seed), *default_bounds())  # fmt: skip
+    try:
+        sol = solve_orbit(init, variant=args.variant, options=opts, guess=guess)
+    except OrbitSolveError as err:
+        s = err.solution
+        print(json.dumps({"success": False, "status": s.status, "violated": s.violated,
+                          "max_scaled_residual": float(np.max(np.abs(s.residual_scaled))),
+                          "out": None}), flush=True)  # fmt: skip
+        print(f"fwuav orbit solve: error: {err}", file=sys.stderr)
+        return 3
+    orbit = _with_info(sol.orbit, command="fwuav " + " ".join(sys.argv[1:]))
+    if args.floquet:
+        from expert.floquet import floquet_analysis
+
+        orbit = _with_info(orbit, floquet=floquet_analysis(orbit).to_dict())
+    out = save_orbit(orbit, args.out)
+    z0 = variables_from_orbit(init.kinematics, init.X0)
+    print(json.dumps({"success": True, "out": str(out), "variant": sol.variant, "status": sol.status,
+                      "objective": sol.objective, "wall_s": round(sol.wall_s, 2), "iterations": sol.iterations,
+                      "max_scaled_residual": float(np.max(np.abs(sol.residual_scaled))),
+                      "residuals": {k: v for k, v in sol.residuals.items() if k != "error_coordinates"},
+                      "change_from_init": dict(zip(VARIABLE_NAMES, (sol.z - z0).tolist()))}))  # fmt: skip
+    return 0
+
+
+def _with_info(orbit, **info):
+    from ..orbit import HoverOrbit
+
+    merged = dict(orbit.info)
+    merged.update(info)
+    return HoverOrbit(variant=orbit.variant, kinematics=orbit.kinematics, X0=orbit.X0, morphology=orbit.morphology,
+                      abdomen=orbit.abdomen, scales=orbit.scales, steps_per_period=orbit.steps_per_period,
+                      info=merged)  # fmt: skip
+
+
+def run_show(args: argparse.Namespace) -> int:
+    from expert.orbit_plot import plot_orbit
+
+    from ..orbit import load_orbit
+
+    orbit = load_orbit(args.path)
+    out = Path(args.out) if args.out else Path(args.path).with_suffix(".png")
+    plot_orbit(orbit, out)
+    print(json.dumps({"png": str(out), "variant": orbit.variant, "frequency_hz": orbit.frequency}))
+    return 0
+
+
+def run_floquet(args: argparse.Namespace) -> int:
+    from expert.floquet import floquet_analysis
+
+    from ..orbit import load_orbit, save_orbit
+
+    orbit = load_orbit(args.path)
+    res = floquet_analysis(orbit, steps_per_period=args.steps_per_period)
+    d = res.to_dict()
+    if args.write:
+        save_orbit(_with_info(orbit, floquet=d), args.path)
+    print(json.dumps(d))
+    return 0

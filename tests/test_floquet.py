@@ -1,0 +1,55 @@
+"""Floquet multipliers of the shipped orbits: structure, step-size consistency, stored values."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from expert.floquet import floquet_analysis, monodromy_matrix
+from fwuav_drake.orbit import default_orbit
+
+
+@pytest.fixture(scope="module", params=["reference", "consistent"])
+def analysed(request):
+    orbit = default_orbit(request.param)
+    return orbit, floquet_analysis(orbit)
+
+
+def test_position_is_neutral(analysed):
+    """The dynamics do not depend on the position: its three columns of the monodromy matrix are
+    the identity columns, and 1 is a multiplier three times."""
+    _, res = analysed
+    np.testing.assert_allclose(res.monodromy[:, 0:3], np.eye(12)[:, 0:3], atol=1e-6)
+    assert np.sum(np.abs(np.abs(res.multipliers) - 1.0) < 1e-6) >= 3
+
+
+def test_hover_is_open_loop_unstable_and_step_independent(analysed):
+    orbit, res = analysed
+    assert res.spectral_radius > 1.2
+    # the 4x smaller step gives the same dominant multipliers (the jumps do not matter at this step)
+    top = np.abs(res.multipliers[:3])
+    top_check = np.abs(res.multipliers_check[:3])
+    np.testing.assert_allclose(top, top_check, rtol=2e-2)
+    d = res.to_dict()
+    assert d["n_unstable"] >= 1 and d["e_folding_time_s"] > 0
+
+
+def test_lateral_and_longitudinal_decouple(analysed):
+    """A symmetric hover: longitudinal errors (x, z, pitch, xdot_x, xdot_z, Omega_y) do not excite
+    the lateral ones to first order."""
+    _, res = analysed
+    lon = [0, 2, 4, 6, 8, 10]
+    lat = [1, 3, 5, 7, 9, 11]
+    assert np.max(np.abs(res.monodromy[np.ix_(lat, lon)])) < 1e-6 * np.max(np.abs(res.monodromy))
+
+
+def test_stored_multipliers_match(analysed):
+    orbit, res = analysed
+    stored = orbit.info["floquet"]
+    assert stored["steps_per_period"] == 100
+    np.testing.assert_allclose(stored["multiplier_moduli"], np.abs(res.multipliers), rtol=1e-6)
+
+
+def test_monodromy_shapes_and_finite():
+    orbit = default_orbit("consistent")
+    M, M_check = monodromy_matrix(orbit, rel_step=4e-3)
+    assert M.shape == (12, 12) and np.all(np.isfinite(M)) and np.all(np.isfinite(M_check))
