@@ -38,7 +38,7 @@ import torch
 
 from .network import DTYPE, CascadeForwardNet
 
-__all__ = ["fisher_samples", "fisher_matrix", "constraint_value", "constraint_jacobian", "fisher_projection",
+__all__ = ["fisher_samples", "fisher_matrix", "fisher_factor", "constraint_value", "constraint_jacobian", "fisher_projection",
            "ProjectionResult", "ProjectionError"]
 
 
@@ -123,80 +123,176 @@ class ProjectionError(RuntimeError):
         self.result = result
 
 
+class _SpectralMetric:
+    """``M = F + lam I`` with ``F = W diag(s) W^T`` (W orthonormal, P x r): solves with
+    ``M + mu I`` for any ``mu`` in ``O(P r)`` per column."""
+
+    def __init__(self, W: torch.Tensor, s: torch.Tensor, lam: float) -> None:
+        self.W, self.s, self.lam = W, s, lam
+
+    @classmethod
+    def from_factor(cls, G: torch.Tensor, lam_rel: float, metric: str) -> "_SpectralMetric":
+        P = G.shape[1]
+        if metric == "euclidean":
+            return cls(torch.zeros(P, 0, dtype=DTYPE), torch.zeros(0, dtype=DTYPE), 1.0)
+        s, U = torch.linalg.eigh(G @ G.T)  # G G^T = U diag(s) U^T, s = eigenvalues of F
+        keep = s > s.max().clamp_min(0) * 1e-13
+        s, U = s[keep], U[:, keep]
+        W = (G.T @ U) / torch.sqrt(s)
+        lam = float(lam_rel * s.sum() / P)
+        if not lam > 0:
+            raise ValueError("the Fisher matrix is zero: the projection metric is undefined")
+        return cls(W, s, lam)
+
+    @classmethod
+    def from_dense(cls, F: torch.Tensor, lam_rel: float, metric: str) -> "_SpectralMetric":
+        if metric == "euclidean":
+            return cls(torch.zeros(F.shape[0], 0, dtype=DTYPE), torch.zeros(0, dtype=DTYPE), 1.0)
+        s, V = torch.linalg.eigh(F)
+        keep = s > s.max().clamp_min(0) * 1e-13
+        lam = float(lam_rel * torch.trace(F) / F.shape[0])
+        if not lam > 0:
+            raise ValueError("the Fisher matrix is zero: the projection metric is undefined")
+        return cls(V[:, keep], s[keep], lam)
+
+    def solve(self, B: torch.Tensor, mu: float = 0.0) -> torch.Tensor:
+        """``(M + mu I)^-1 B`` for B (P,) or (P,k)."""
+        tau = self.lam + mu
+        WtB = self.W.T @ B
+        scale = 1.0 / (self.s + tau)
+        inner = WtB * (scale[:, None] if B.ndim == 2 else scale)
+        return self.W @ inner + (B - self.W @ WtB) / tau
+
+    def quad(self, d: torch.Tensor) -> float:
+        """``d^T M d``."""
+        Wd = self.W.T @ d
+        return float(torch.sum(self.s * Wd * Wd) + self.lam * (d @ d))
+
+    def fisher_quad(self, d: torch.Tensor) -> float:
+        Wd = self.W.T @ d
+        return float(torch.sum(self.s * Wd * Wd))
+
+
 @torch.no_grad()
-def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None, *, metric: str = "fisher",
-                      damping: float = 1e-6, tol: float = 1e-10, max_iterations: int = 50,
-                      max_backtracks: int = 30) -> ProjectionResult:
+def fisher_factor(network: CascadeForwardNet, inputs: np.ndarray | torch.Tensor, targets: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """``G`` (|S|, N_theta) with ``F = G^T G``: rows ``g_k / sqrt(|S|)`` (see :func:`fisher_matrix`)."""
+    x = torch.as_tensor(np.array(inputs, dtype=float), dtype=DTYPE)
+    y = torch.as_tensor(np.array(targets, dtype=float), dtype=DTYPE)
+    if x.shape[0] == 0:
+        raise ValueError("the Fisher sample set is empty (no expert sample with ||X|| > radius)")
+    g = network.vjp(x, (network(x) - y) / network.architecture.n_outputs)
+    return g / np.sqrt(x.shape[0])
+
+
+@torch.no_grad()
+def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None = None, *,
+                      fisher_factor: torch.Tensor | None = None, metric: str = "fisher",
+                      damping: float = 1e-6, tol: float = 1e-10, max_iterations: int = 100) -> ProjectionResult:
     """Project the network's weights onto ``f(0; theta) = 0`` (see the module docstring).
 
     Args:
         network: its current weights are ``theta_0``; on return it holds ``theta_z``.
-        fisher: ``F`` (N_theta, N_theta), needed for the reported Fisher distance in both metrics.
+        fisher: ``F`` (N_theta, N_theta), or give ``fisher_factor`` ``G`` with ``F = G^T G``
+            (:func:`fisher_factor`; much cheaper: no N_theta^2 matrix and an |S|-size eigenproblem).
         metric: ``"fisher"`` (``M = F + lambda I``) or ``"euclidean"`` (``M = I``, the commented-out
             alternative of the reference, kept for comparison).
         damping: ``lambda`` relative to the mean eigenvalue ``tr(F) / N_theta``.
         tol: required ``||f(0; theta_z)||_2`` [rad/s].
 
-    Raises :class:`ProjectionError` (naming the reached norm) when ``tol`` is not met within
-    ``max_iterations``; the network then keeps the best weights found.
+    Globalisation: SQP steps on the exact penalty ``1/2 d^T M d + rho ||c||`` (``rho`` above twice
+    the multiplier norm); a rejected step is retried with a proximal term ``mu ||theta - theta_j||^2``
+    (``mu`` x10, Levenberg-style), an accepted one divides ``mu`` by 10. Stops when
+    ``||c|| <= tol`` and the step is negligible, then polishes feasibility with minimum-``M``-norm
+    corrections.
+
+    Raises :class:`ProjectionError` (naming the reached norm) when ``tol`` is not met; the
+    network then keeps the best weights found.
     """
     if metric not in ("fisher", "euclidean"):
         raise ValueError(f"metric must be 'fisher' or 'euclidean', got {metric!r}")
+    if metric == "fisher" and not (damping > 0):
+        raise ValueError(f"damping must be positive (F is rank-deficient), got {damping}")
     t0 = time.perf_counter()
     theta0 = network.get_theta()
     P = theta0.numel()
-    if fisher is not None and fisher.shape != (P, P):
-        raise ValueError(f"Fisher matrix must be ({P}, {P}), got {tuple(fisher.shape)}")
-    if metric == "fisher":
-        if fisher is None:
-            raise ValueError("the Fisher metric needs the Fisher matrix")
-        if not (damping > 0):
-            raise ValueError(f"damping must be positive (F is rank-deficient), got {damping}")
-        lam = float(damping * torch.trace(fisher) / P)
-        if not lam > 0:
-            raise ValueError("the Fisher matrix is zero: the projection metric is undefined")
-        M = fisher.clone()
-        M.diagonal().add_(lam)
-        L = torch.linalg.cholesky(M)
-        solve_M = lambda B: torch.cholesky_solve(B, L)  # noqa: E731
+    if fisher is None and fisher_factor is None and metric == "fisher":
+        raise ValueError("the Fisher metric needs the Fisher matrix or its factor")
+    if fisher_factor is not None:
+        if fisher_factor.ndim != 2 or fisher_factor.shape[1] != P:
+            raise ValueError(f"Fisher factor must be (n, {P}), got {tuple(fisher_factor.shape)}")
+        Mx = _SpectralMetric.from_factor(fisher_factor, damping, metric)
+        Fm = _SpectralMetric.from_factor(fisher_factor, 1.0, "fisher")
     else:
-        lam = 0.0
-        solve_M = lambda B: B  # noqa: E731
+        if fisher is not None and fisher.shape != (P, P):
+            raise ValueError(f"Fisher matrix must be ({P}, {P}), got {tuple(fisher.shape)}")
+        Mx = _SpectralMetric.from_dense(fisher, damping, metric) if metric == "fisher" else \
+            _SpectralMetric.from_factor(torch.zeros(1, P, dtype=DTYPE), damping, "euclidean")
+        Fm = _SpectralMetric.from_dense(fisher, 1.0, "fisher") if fisher is not None else None
 
     theta = theta0.clone()
     c = constraint_value(network, theta)
     cn = float(torch.linalg.norm(c))
+    J = 0.0
+    rho = 0.0
+    mu = 0.0
+    mu_floor = 1e-4 * (Mx.lam if metric == "fisher" else 1.0)
     history = [cn]
     it = 0
-    while cn > tol and it < max_iterations:
+    rejected_when_feasible = 0
+    C = constraint_jacobian(network)
+    while it < max_iterations:
         it += 1
-        C = constraint_jacobian(network)  # (60,P) at theta
-        MiCt = solve_M(C.T.contiguous())  # (P,60)
-        S = C @ MiCt
-        rhs = C @ (theta - theta0) - c
-        nu = torch.linalg.solve(S, rhs[:, None])[:, 0]
-        target = theta0 + MiCt @ nu
-        step = target - theta
-        s = 1.0
-        for _ in range(max_backtracks):
-            trial = theta + s * step
-            c_trial = constraint_value(network, trial)
-            cn_trial = float(torch.linalg.norm(c_trial))
-            if np.isfinite(cn_trial) and cn_trial < cn:
+        r = theta - theta0
+        Z = Mx.solve(C.T.contiguous(), mu)  # (P,60)
+        q = Mx.solve(r, mu) if mu > 0 else torch.zeros_like(r)
+        nu = torch.linalg.solve(C @ Z, (c - C @ r + mu * (C @ q))[:, None])[:, 0]
+        d = -r + mu * q - Z @ nu
+        rho = max(rho, 2.0 * float(torch.linalg.norm(nu)))
+        trial = theta + d
+        c_t = constraint_value(network, trial)
+        cn_t = float(torch.linalg.norm(c_t))
+        J_t = 0.5 * Mx.quad(trial - theta0)
+        phi, phi_t = J + rho * cn, J_t + rho * cn_t
+        if np.isfinite(phi_t) and (phi_t < phi or (cn_t <= tol and cn_t < cn)):
+            small = float(torch.linalg.norm(d)) <= 1e-9 * (1.0 + float(torch.linalg.norm(r)))
+            theta, c, cn, J = trial, c_t, cn_t, J_t
+            history.append(cn)
+            pure = mu == 0.0
+            mu = 0.0 if mu <= mu_floor else mu / 10.0
+            C = constraint_jacobian(network)
+            rejected_when_feasible = 0
+            if cn <= tol and (small or (pure and abs(phi - phi_t) <= 1e-6 * max(phi, 1e-300))):
                 break
-            s *= 0.5
         else:
             network.set_theta(theta)
+            if cn <= tol:  # feasible and no further decrease of the penalty: done
+                rejected_when_feasible += 1
+                if rejected_when_feasible >= 3:
+                    break
+            mu = mu_floor if mu == 0.0 else mu * 10.0
+            if mu > 1e12 * max(Mx.lam, 1.0) * max(float(Mx.s.max()) if Mx.s.numel() else 1.0, 1.0):
+                break
+    # feasibility polishing: minimum-M-norm corrections
+    for _ in range(10):
+        if cn <= tol:
             break
-        theta, c, cn = trial, c_trial, cn_trial
+        Z = Mx.solve(C.T.contiguous())
+        d = -Z @ torch.linalg.solve(C @ Z, c[:, None])[:, 0]
+        c_t = constraint_value(network, theta + d)
+        cn_t = float(torch.linalg.norm(c_t))
+        if not cn_t < cn:
+            network.set_theta(theta)
+            break
+        theta, c, cn = theta + d, c_t, cn_t
         history.append(cn)
+        C = constraint_jacobian(network)
     network.set_theta(theta)
     d = theta - theta0
-    fd = float(torch.sqrt(torch.clamp(d @ (fisher @ d), min=0.0))) if fisher is not None else float("nan")
+    fd = float(np.sqrt(max(Fm.fisher_quad(d), 0.0))) if Fm is not None else float("nan")
     result = ProjectionResult(theta=theta, constraint_norm=cn, fisher_distance=fd,
                               euclidean_distance=float(torch.linalg.norm(d)), iterations=it,
-                              converged=cn <= tol, damping=lam, wall_s=time.perf_counter() - t0, metric=metric,
-                              history=tuple(history))
+                              converged=cn <= tol, damping=Mx.lam if metric == "fisher" else 0.0,
+                              wall_s=time.perf_counter() - t0, metric=metric, history=tuple(history))
     if not result.converged:
         raise ProjectionError(f"the COIL projection reached ||f(0)|| = {cn:.3e} after {it} iterations, "
                               f"not the required {tol:.1e}", result)

@@ -173,12 +173,13 @@ class CascadeForwardNet(nn.Module):
     # ------------------------------------------------------------------ weights
     @torch.no_grad()
     def initialise(self, generator: torch.Generator) -> "CascadeForwardNet":
-        """Fresh random weights, uniform in ``[-1, 1] / sqrt(fan_in)`` per layer (MATLAB falls
-        back to random weights for leaky-ReLU/linear layers; the fan-in scaling is our choice)."""
-        H, ni = self.hidden, self.architecture.n_inputs
-        for p, fan_in in ((self.W1, ni), (self.b1, ni), (self.Wd, ni + H), (self.W2, ni + H), (self.b2, ni + H)):
+        """Fresh random weights, every weight and bias uniform in [-1, 1]: MATLAB's ``rands``
+        fallback of ``initnw`` for layers without a finite active range (leaky ReLU, purelin).
+        (A fan-in-scaled start made ``trainbr``'s first evidence update over-regularise: larger
+        final errors and stalled ``mu`` on our benchmarks.)"""
+        for p in self._ordered():
             u = torch.rand(p.shape, generator=generator, dtype=DTYPE)
-            p.copy_((2.0 * u - 1.0) / np.sqrt(fan_in))
+            p.copy_(2.0 * u - 1.0)
         return self
 
     def get_theta(self) -> torch.Tensor:

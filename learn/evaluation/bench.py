@@ -83,11 +83,12 @@ def bench_evaluate(args: Any) -> dict[str, Any]:
         cfg = ClosedLoopConfig(periods=1, divergence_threshold=None)
         chunk = 512
         with cf.ProcessPoolExecutor(max_workers=2, mp_context=ctx, initializer=_init_worker) as pool:
-            warm = [pool.submit(_chunk_worker, policy, orbit, model, X[:1], np.arange(1), cfg, None) for _ in range(2)]
+            fresh = model.replace()  # see run_evaluation: do not pickle a used model
+            warm = [pool.submit(_chunk_worker, policy, orbit, fresh, X[:1], np.arange(1), cfg, None) for _ in range(2)]
             for w in warm:
                 w.result()
             t0 = time.perf_counter()
-            futs = [pool.submit(_chunk_worker, policy, orbit, model, X[i * chunk:(i + 1) * chunk],
+            futs = [pool.submit(_chunk_worker, policy, orbit, fresh, X[i * chunk:(i + 1) * chunk],
                                 np.arange(chunk), cfg, None) for i in range(2)]  # fmt: skip
             for f in futs:
                 f.result()

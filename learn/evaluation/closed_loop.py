@@ -429,7 +429,10 @@ def run_evaluation(
             _atomic_savez(parts / f"chunk_{s:06d}.npz", **asdict(res))
         bar.update(len(res.status))
 
-    args = lambda s: (policy, orbit, model, ics.X0[s:s + chunk_size], ics.run_index[s:s + chunk_size], config, noise_seed)  # noqa: E731
+    # Workers get a fresh copy of the model: caches the core adds lazily to a used model do not
+    # survive pickling (seen with the core of 2026-12-12: a pickled, used model failed on B = 1).
+    sent_model = model.replace() if workers > 1 else model
+    args = lambda s: (policy, orbit, sent_model, ics.X0[s:s + chunk_size], ics.run_index[s:s + chunk_size], config, noise_seed)  # noqa: E731
     try:
         if workers == 1 or len(todo) <= 1:
             for s in todo:

@@ -1,0 +1,150 @@
+"""Batched closed-loop roll-outs for DAgger and DART, and the expert interface.
+
+A roll-out advances ``B`` runs one flapping period at a time through the batched integrator
+(``fwuav_drake.integrators.simulate``): at each period start ``t = p T`` the controller sees the
+states, returns 60 slopes per run, those are post-processed (``fwuav_drake.policies.postprocess_slopes``:
+per-channel zero-sum projection and clipping to ``0.5 f``, ``decisions.md``) and integrated over
+the period, carrying the wing deviation across periods. A run that diverges (NaN) is frozen and
+reported; it never raises mid-batch.
+
+Experts. Anything callable works (see :func:`query_expert`): it is given the measured states
+(B,18) if it has ``wants_state = True`` (the MPC expert), else the normalised errors (B,12), and
+returns the slopes (B,60) [rad/s]; rows that are not finite count as rejected solves. An object
+with a ``label(states)`` method returning ``(slopes, accepted)`` or an object with ``.slopes`` and
+``.accepted`` is used through that method instead.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from fwuav_drake.integrators import simulate
+from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.policies import postprocess_slopes, slope_bound
+from fwuav_drake.tracking import normalised_error, perturb_states, sample_unit_blocks
+
+__all__ = ["query_expert", "initial_states", "simulate_period", "RolloutResult", "rollout"]
+
+
+def query_expert(expert: Any, states: np.ndarray, errors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ask ``expert`` for labels of ``states`` (B,18) with normalised errors ``errors`` (B,12).
+
+    Returns ``(slopes (B,60), accepted (B,) bool)``; rejected rows may hold anything."""
+    B = states.shape[0]
+    if B == 0:
+        return np.zeros((0, 60)), np.zeros(0, bool)
+    if hasattr(expert, "label"):
+        out = expert.label(states)
+    elif callable(expert):
+        out = expert(states if getattr(expert, "wants_state", False) else errors)
+    else:
+        raise TypeError(f"the expert must be callable or have a label() method, got {type(expert).__name__}")
+    accepted = None
+    if isinstance(out, tuple) and len(out) == 2:
+        out, accepted = out
+    elif hasattr(out, "slopes"):
+        accepted = getattr(out, "accepted", None)
+        out = out.slopes
+    slopes = np.asarray(out, dtype=float)
+    if slopes.shape != (B, 60):
+        raise ValueError(f"the expert returned slopes of shape {slopes.shape}, expected ({B}, 60)")
+    ok = np.all(np.isfinite(slopes), axis=1)
+    if accepted is not None:
+        acc = np.asarray(accepted, dtype=bool).reshape(-1)
+        if acc.shape != (B,):
+            raise ValueError(f"the expert returned {acc.shape[0]} acceptance flags for {B} states")
+        ok &= acc
+    return np.where(ok[:, None], slopes, 0.0), ok
+
+
+def initial_states(orbit: HoverOrbit, rng: np.random.Generator | np.random.RandomState, *, n_directions: int,
+                   scales: tuple[float, ...]) -> np.ndarray:
+    """The reference's roll-out initial states: ``n_directions`` radial-uniform directions
+    (``sample_unit_blocks``) times each scale, times ``PV``, applied to ``X0``; (n_dir * n_scales, 18),
+    scale-major (all directions at scale 1 first)."""
+    u = sample_unit_blocks(rng, n_directions)
+    dX = np.concatenate([s * u * orbit.scales for s in scales])
+    return perturb_states(orbit.X0, dX)
+
+
+def simulate_period(model, X: np.ndarray, slopes: np.ndarray, *, t0: float, delta0: np.ndarray,
+                    steps_per_period: int) -> tuple[np.ndarray, np.ndarray]:
+    """Integrate one period from ``X`` (B,18) with slopes (B,60); returns ``(X_end, delta_end)``."""
+    traj = simulate(model, X, periods=1, steps_per_period=steps_per_period, slopes=slopes[:, None, :],
+                    delta0=delta0, t0=t0, record_every=steps_per_period, validate=False)
+    delta_end = delta0 + (model.period / 10) * slopes.reshape(-1, 10, 6).sum(1)
+    return traj.X[:, -1, :], delta_end
+
+
+@dataclass(frozen=True)
+class RolloutResult:
+    """Closed-loop roll-outs.
+
+    Attributes:
+        states: (B, P+1, 18) states at the period starts (NaN after a divergence).
+        errors: (B, P+1, 12) normalised errors at the period starts.
+        applied: (B, P, 60) slopes applied [rad/s]. decided: (B, P, 60) the controller's output.
+        alive: (B, P+1) bool, finite state at that period start.
+        wall_simulation_s, wall_controller_s: wall times [s].
+    """
+
+    states: np.ndarray
+    errors: np.ndarray
+    applied: np.ndarray
+    decided: np.ndarray
+    alive: np.ndarray
+    wall_simulation_s: float
+    wall_controller_s: float
+
+
+def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.ndarray, int], np.ndarray],
+            X0: np.ndarray, periods: int, steps_per_period: int | None = None, zero_sum_projection: bool = True,
+            clip: bool = True, bound: float | None = None) -> RolloutResult:
+    """Run ``controller(states (b,18), errors (b,12), period) -> slopes (b,60)`` in closed loop for
+    ``periods`` periods from ``X0`` (B,18), batched over the runs still alive."""
+    K = steps_per_period or orbit.steps_per_period
+    b = slope_bound(model.frequency) if bound is None else float(bound)
+    X = np.array(X0, dtype=float).reshape(-1, 18)
+    B = X.shape[0]
+    states = np.full((B, periods + 1, 18), np.nan)
+    errors = np.full((B, periods + 1, 12), np.nan)
+    applied = np.zeros((B, periods, 60))
+    decided = np.zeros((B, periods, 60))
+    alive = np.zeros((B, periods + 1), bool)
+    delta = np.zeros((B, 6))
+    t_sim = t_ctl = 0.0
+    T = model.period
+    for p in range(periods + 1):
+        ok = np.all(np.isfinite(X), axis=1)
+        alive[:, p] = ok
+        states[ok, p] = X[ok]
+        if np.any(ok):
+            errors[ok, p] = normalised_error(X[ok], orbit.X0, orbit.scales)
+        # a run whose error is not finite is frozen
+        ok &= np.all(np.isfinite(errors[:, p]), axis=1)
+        alive[:, p] = ok
+        if p == periods or not np.any(ok):
+            break
+        tic = time.perf_counter()
+        raw = np.asarray(controller(X[ok], errors[ok, p], p), dtype=float)
+        t_ctl += time.perf_counter() - tic
+        if raw.shape != (int(ok.sum()), 60):
+            raise ValueError(f"controller returned shape {raw.shape}, expected ({int(ok.sum())}, 60)")
+        good = np.all(np.isfinite(raw), 1)
+        raw = np.where(good[:, None], raw, 0.0)
+        u = postprocess_slopes(raw, bound=b, zero_sum_projection=zero_sum_projection, clip=clip) \
+            if (zero_sum_projection or clip) else raw
+        decided[ok, p] = raw
+        applied[ok, p] = u
+        tic = time.perf_counter()
+        X_end, d_end = simulate_period(model, X[ok], u, t0=p * T, delta0=delta[ok], steps_per_period=K)
+        t_sim += time.perf_counter() - tic
+        Xn = np.full_like(X, np.nan)
+        Xn[ok] = X_end
+        delta[ok] = d_end
+        X = Xn
+    return RolloutResult(states=states, errors=errors, applied=applied, decided=decided, alive=alive,
+                         wall_simulation_s=t_sim, wall_controller_s=t_ctl)
