@@ -2,8 +2,10 @@
 coordinates of ``decisions.md`` and its multipliers.
 
 The map is ``X0 + dX -> X(T)`` at ``steps_per_period`` CG4 steps, with the perturbation applied on
-the manifold (``x + dx``, ``R0 exp(hat(d))``, ``xdot + dv``, ``Omega + dw``) and the image measured
-by :func:`fwuav_drake.tracking.tracking_error` against ``X0``. Columns are central differences with
+the manifold (``x + dx``, ``R0 exp(hat(d))``, ``xdot + dv``, ``Omega + dw``); both the perturbed
+start and its image are measured by :func:`fwuav_drake.tracking.tracking_error` against ``X0``, and
+the monodromy matrix is ``D_out D_in^-1`` (so it maps error coordinates to error coordinates; the
+input chart differs from them in ``e_Omega = dw + d x Omega0``). Columns are central differences with
 steps ``rel_step * PV`` (PV = the orbit's perturbation scales), all 24 perturbed copies integrated
 as one batch. The one-period map has small jumps (``model.md`` section 4), so the steps are kept
 well above the jump scale; a second batch at a 4x smaller step gives a consistency check.
@@ -66,7 +68,7 @@ class FloquetResult:
         }
 
 
-def _columns(orbit: HoverOrbit, steps: np.ndarray, steps_per_period: int) -> tuple[np.ndarray, list[np.ndarray]]:
+def _columns(orbit: HoverOrbit, steps: list[np.ndarray], steps_per_period: int) -> list[np.ndarray]:
     X0 = np.asarray(orbit.X0)
     dX = []
     for s in steps:
@@ -77,18 +79,23 @@ def _columns(orbit: HoverOrbit, steps: np.ndarray, steps_per_period: int) -> tup
                 dX.append(d)
     Xp = perturb_states(X0, np.array(dX))
     traj = simulate(orbit.model(), Xp, periods=1, steps_per_period=steps_per_period)
-    E = tracking_error(traj.X[:, -1], X0)
+    E_out = tracking_error(traj.X[:, -1], X0)
+    # The perturbation is applied on the manifold (additive Omega), so measure it in the same
+    # error coordinates as the image (e_Omega = Omega - R^T R0 Omega0) and map one to the other.
+    E_in = tracking_error(Xp, X0)
     mats = []
     for b, s in enumerate(steps):
-        Eb = E[24 * b : 24 * (b + 1)]
-        mats.append(((Eb[0::2] - Eb[1::2]) / (2.0 * s[:, None])).T)
-    return E, mats
+        sl = slice(24 * b, 24 * (b + 1))
+        D_out = ((E_out[sl][0::2] - E_out[sl][1::2]) / (2.0 * s[:, None])).T
+        D_in = ((E_in[sl][0::2] - E_in[sl][1::2]) / (2.0 * s[:, None])).T
+        mats.append(np.linalg.solve(D_in.T, D_out.T).T)  # D_out D_in^-1
+    return mats
 
 
 def monodromy_matrix(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step: float = 4e-3) -> tuple[np.ndarray, np.ndarray]:
     """Monodromy matrices at steps ``rel_step * PV`` and ``rel_step/4 * PV`` (one batch of 48)."""
     pv = np.asarray(orbit.scales)
-    _, (M, M_check) = _columns(orbit, [rel_step * pv, 0.25 * rel_step * pv], steps_per_period)
+    M, M_check = _columns(orbit, [rel_step * pv, 0.25 * rel_step * pv], steps_per_period)
     return M, M_check
 
 

@@ -520,6 +520,9 @@ def _trapezoid(y: np.ndarray, h: np.ndarray) -> np.ndarray:
     return h * (np.sum(y, -1) - 0.5 * (y[:, 0] + y[:, -1]))
 
 
+_CHUNK = 1024
+
+
 def _simulate_copies(template: FlappingWingModel, psi_N: float, kin_vars: np.ndarray, X0: np.ndarray,
                      start_step: np.ndarray, n_steps: int, steps_per_period: int) -> np.ndarray:
     """Integrate copies with their own kinematics (C,15) from ``X0`` (C,18), each starting at step
@@ -533,8 +536,10 @@ def _simulate_copies(template: FlappingWingModel, psi_N: float, kin_vars: np.nda
     f_col = KINEMATIC_VARIABLES.index("f")
     freqs = kin_vars[:, f_col]
     with np.errstate(all="ignore"):
-        for fval in np.unique(freqs):
-            idx = np.flatnonzero(freqs == fval)
+        groups = [np.flatnonzero(freqs == fval) for fval in np.unique(freqs)]
+        # one batch per frequency, in chunks of at most _CHUNK copies (per-copy start times)
+        for idx in [g[i : i + _CHUNK] for g in groups for i in range(0, len(g), _CHUNK)]:
+            fval = freqs[idx[0]]
             zk = np.zeros((len(idx), 20))
             zk[:, _KIN_IDX] = kin_vars[idx]
             model = template.replace(kinematics=kinematics_from_variables(zk, psi_N))

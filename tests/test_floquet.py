@@ -53,3 +53,10 @@ def test_monodromy_shapes_and_finite():
     orbit = default_orbit("consistent")
     M, M_check = monodromy_matrix(orbit, rel_step=4e-3)
     assert M.shape == (12, 12) and np.all(np.isfinite(M)) and np.all(np.isfinite(M_check))
+
+
+def test_heading_symmetry_gives_a_fourth_unit_multiplier():
+    """Rotating the whole hover about the gravity axis gives another periodic orbit, so besides
+    the three position multipliers a fourth multiplier is 1 (exactly periodic consistent orbit)."""
+    res = floquet_analysis(default_orbit("consistent"))
+    assert np.sum(np.abs(res.multipliers - 1.0) < 1e-4) == 4

@@ -273,3 +273,20 @@ def test_orbit_file_round_trip(tmp_path):
     again = load_orbit(p)
     np.testing.assert_array_equal(again.X0, orbit.X0)
     assert again.info["solver"] == orbit.info["solver"]
+
+
+def test_cli_show_and_floquet(tmp_path):
+    import shutil
+
+    from fwuav_drake.orbit import packaged_orbit_path
+
+    src = tmp_path / "consistent.json"
+    shutil.copy(packaged_orbit_path("consistent"), src)
+    png = tmp_path / "orbit.png"
+    subprocess.run([sys.executable, "-m", "fwuav_drake.cli", "orbit", "show", str(src), "--out", str(png)],
+                   check=True, capture_output=True)  # fmt: skip
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    proc = subprocess.run([sys.executable, "-m", "fwuav_drake.cli", "orbit", "floquet", str(src)],
+                          check=True, capture_output=True, text=True)  # fmt: skip
+    d = json.loads(proc.stdout)
+    assert len(d["multiplier_moduli"]) == 12 and d["spectral_radius"] > 1
