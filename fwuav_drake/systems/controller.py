@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, Context, EventStatus, LeafSystem, State
+from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
 
 from ..integrators import N_SEGMENTS
 from ..policies import N_SLOPES, Policy, policy_name, postprocess_slopes, slope_bound as default_slope_bound
@@ -111,13 +111,10 @@ class PeriodicPolicyController(LeafSystem):
         self.raw_slopes_index = self.DeclareDiscreteState(N_SLOPES)
         self.policy_error_index = self.DeclareDiscreteState(12)
         self.state_input = self.DeclareVectorInputPort("state", STATE_SIZE)
-        xd = {self.xd_ticket()}
-        self.slopes_output = self.DeclareVectorOutputPort(
-            "slopes", N_SLOPES, lambda c, o: self._copy(c, o, self.slopes_index), prerequisites_of_calc=xd)
-        self.raw_slopes_output = self.DeclareVectorOutputPort(
-            "raw_slopes", N_SLOPES, lambda c, o: self._copy(c, o, self.raw_slopes_index), prerequisites_of_calc=xd)
-        self.policy_error_output = self.DeclareVectorOutputPort(
-            "policy_error", 12, lambda c, o: self._copy(c, o, self.policy_error_index), prerequisites_of_calc=xd)
+        # State output ports are computed in C++ (no Python callback per evaluation).
+        self.slopes_output = self.DeclareStateOutputPort("slopes", self.slopes_index)
+        self.raw_slopes_output = self.DeclareStateOutputPort("raw_slopes", self.raw_slopes_index)
+        self.policy_error_output = self.DeclareStateOutputPort("policy_error", self.policy_error_index)
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.time_step, 0.0, self.DoCalcPolicyDecision)
 
     @classmethod
@@ -126,10 +123,6 @@ class PeriodicPolicyController(LeafSystem):
         """A controller tracking ``orbit`` (its ``X0`` and ``scales``); ``options`` as in the constructor."""
         return cls(policy=policy, reference_state=orbit.X0, scales=orbit.scales, period=orbit.period,
                    steps_per_period=steps_per_period or orbit.steps_per_period, **options)
-
-    @staticmethod
-    def _copy(context: Context, output: BasicVector, index: int) -> None:
-        output.SetFromVector(context.get_discrete_state(index).get_value())
 
     # ------------------------------------------------------------------ the decision
     def measurement_noise(self, period_index: int) -> np.ndarray:

@@ -121,8 +121,8 @@ class FlappingWingPlant(LeafSystem):
         self.state_index = self.DeclareDiscreteState(BasicVector(np.array(X0, dtype=float)))
         self.wing_deviation_input = self.DeclareVectorInputPort("wing_deviation", WING_DEVIATION_SIZE)
         xd = {self.xd_ticket()}
-        self.state_output = self.DeclareVectorOutputPort(
-            "state", STATE_SIZE, self.CalcStateOutput, prerequisites_of_calc=xd)
+        # A state output port is computed in C++ (no Python callback per evaluation).
+        self.state_output = self.DeclareStateOutputPort("state", self.state_index)
         self.body_pose_output = self.DeclareAbstractOutputPort(
             "body_pose", lambda: AbstractValue.Make(RigidTransform()), self.CalcBodyPose,
             prerequisites_of_calc=xd)
@@ -199,9 +199,6 @@ class FlappingWingPlant(LeafSystem):
         with np.errstate(all="ignore"):  # divergence shows as NaN, as in the plain integrator
             X1 = crouch_grossman_step(self.model, context.get_time(), X, self.time_step, delta, rate)
         discrete_state.get_mutable_vector(self.state_index).SetFromVector(X1[0])
-
-    def CalcStateOutput(self, context: Context, output: BasicVector) -> None:
-        output.SetFromVector(self._state(context))
 
     def CalcBodyPose(self, context: Context, value: AbstractValue) -> None:
         X = self._state(context)
