@@ -13,8 +13,8 @@ COMMAND_MODULES = (
     "fwuav_drake.commands.simulate",
     "fwuav_drake.commands.bench",
     "fwuav_drake.commands.orbit",
-    "fwuav_drake.commands.orbit",
     "fwuav_drake.commands.evaluate",
+    "fwuav_drake.commands.expert",
 )
 
 

@@ -8,9 +8,9 @@ import json
 #: benchmark name -> "module:function"; each function takes the parsed args, returns a dict.
 BENCHMARKS = {
     "orbit": "expert.orbit_bench:bench_orbit",
-    "orbit": "expert.orbit_bench:bench_orbit",
     "evaluate": "learn.evaluation.bench:bench_evaluate",
     "dynamics": "fwuav_drake.benchmarks:bench_dynamics",
+    "expert": "expert.bench:bench_expert",
     "diagram": "fwuav_drake.systems_bench:bench_diagram",
 }
 

@@ -1,0 +1,654 @@
+"""The MPC expert: a two-period horizon, one applied period, solved by multiple shooting in Drake.
+
+Problem (``reference_expert.md`` sections 2-4, ``decisions.md`` "Expert")
+-------------------------------------------------------------------------
+* Decision variables ``u`` (120): the slopes [rad/s] of the piecewise-linear wing deviation on the
+  20 segments (10 per period) of the horizon, segment-major: ``u[6 s + c]`` is channel ``c`` on
+  segment ``s``. Per period and channel the slopes sum to zero (12 linear equalities), and
+  ``|u| <= 0.5 f`` (bounds). The deviation starts at 0 at the window start (prediction).
+* Objective ``sum_j w_j sqrt(||W (X(t_j) - X_ref(t_j))||^2 + ||W_x I(t_j)||^2)`` over the 20 segment
+  ends ``t_j``; ``w = logspace(-0.5, 1, 20)`` normalised, ``W`` the 18 state weights (default
+  ``1/PV``), ``I`` the position-error integral as a left Riemann sum on the integration grid,
+  restarted at the window start. The reference is the orbit tiled over two periods.
+
+Multiple shooting
+-----------------
+The shooting nodes are the 20 segment ends. Why segment ends: the slope is constant on a segment,
+so each segment map depends on only 24 numbers (12 node coordinates, the 6 deviations at the
+segment start, the 6 slopes); a central-difference Jacobian of all 20 segment maps then costs
+``(2*24+1) * 200`` state-steps in ONE batch of ~940 states (period nodes would need
+``(2*72+1) * 200``), and the objective, evaluated at exactly these instants, becomes an analytic
+function of the node variables. Node ``k`` holds 12 chart coordinates in units of ``PV``:
+``x = x_ref + PV_x n_x``, ``R = R_ref exp(hat(PV_theta n_theta))`` (so nodes live on SO(3)),
+``xdot = xdot_ref + PV_v n_v``, ``Omega = Omega_ref + PV_w n_w``, around the reference state at the
+node's time, and 3 integral coordinates ``q = W_x I``. Defects: ``n_{k+1} - chart(F_k(...))`` and
+``q_{k+1} - q_k - W_x dI_k`` (300 rows).
+
+Derivatives are supplied by the project through Drake's custom-gradient pattern (a Python
+function receiving ``AutoDiffXd`` and returning ``InitializeAutoDiff(value, J @ ExtractGradient(x))``):
+the defect Jacobian by batched central differences through the vectorised core (steps well above
+the size of the small jumps of the map, ``model.md`` section 4), the objective gradient
+analytically. The solver never differences anything itself. Values and Jacobians are cached per
+``x`` so repeated evaluations at one point cost one batched simulation.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from fwuav_drake.integrators import N_SEGMENTS, crouch_grossman_step, deviation_from_slopes, simulate
+from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.so3 import expm_so3, hat, vee
+from fwuav_drake.state import pack_state, unpack_state, validate_state
+from fwuav_drake.tracking import normalised_error, state_weights, weighted_error_norm
+
+__all__ = [
+    "MPCConfig",
+    "MPCProblem",
+    "MPCSolution",
+    "MPCRun",
+    "time_weights",
+    "run_mpc",
+    "so3_log",
+    "right_jacobian_so3",
+    "REFERENCE_OLD_WEIGHTS",
+]
+
+HORIZON_PERIODS = 2
+N_CHANNELS = 6
+N_SLOPES = HORIZON_PERIODS * N_SEGMENTS * N_CHANNELS  # 120
+N_NODES = HORIZON_PERIODS * N_SEGMENTS  # 20
+NODE_DIM = 12
+INTEGRAL_DIM = 3
+
+#: The reference's hand-tuned weights of the stored run: 15 (x), 1.5 (R entries), 5 (xdot), 1 (Omega).
+REFERENCE_OLD_WEIGHTS = np.concatenate([np.full(3, 15.0), np.full(9, 1.5), np.full(3, 5.0), np.full(3, 1.0)])
+
+# SNOPT exit codes (``info``) that can give a usable label: 1 optimality conditions satisfied;
+# 3 requested accuracy could not be achieved (finite-difference noise limits the attainable
+# optimality); 32 major iterations limit (the reference accepts fmincon's iteration-limit exit
+# too, as long as the objective is below the threshold). Feasibility is checked separately.
+SNOPT_ACCEPTED_INFO = (1, 3, 32)
+
+
+def time_weights(n: int = N_NODES) -> np.ndarray:
+    """``logspace(-0.5, 1, n)`` normalised to sum to one."""
+    w = np.logspace(-0.5, 1.0, n)
+    return w / w.sum()
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """``vee(log R)`` [rad] for rotations ``R`` (..., 3, 3) with angle below pi."""
+    R = np.asarray(R, dtype=float)
+    tr = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(tr)
+    small = th < 1e-4
+    ths = np.where(small, 1.0, th)
+    k = np.where(small, 0.5 + th * th / 12.0, ths / (2.0 * np.sin(ths)))
+    return k[..., None] * vee(R - np.swapaxes(R, -1, -2))
+
+
+def right_jacobian_so3(phi: np.ndarray) -> np.ndarray:
+    """Right Jacobian ``J_r`` with ``exp(hat(phi + e)) = exp(hat(phi)) exp(hat(J_r(phi) e)) + O(e^2)``."""
+    phi = np.asarray(phi, dtype=float)
+    t2 = np.einsum("...i,...i->...", phi, phi)
+    t = np.sqrt(t2)
+    small = t2 < 1e-8
+    ts = np.where(small, 1.0, t)
+    a = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
+    b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - np.sin(ts)) / (ts ** 3))
+    P = hat(phi)
+    return np.eye(3) - a[..., None, None] * P + b[..., None, None] * (P @ P)
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Settings of the MPC expert.
+
+    Attributes:
+        solver: ``"snopt"`` (default) or ``"ipopt"``.
+        weights: 18 state weights ``W`` on the raw state; None means ``1/PV`` of the orbit.
+        slope_bound_factor: bound ``|u| <= factor * f`` [rad/s] (0.5 by ``decisions.md``).
+        major_iterations_limit: SNOPT "Major iterations limit" (IPOPT ``max_iter``).
+        major_optimality_tolerance: SNOPT "Major optimality tolerance" (IPOPT ``tol``).
+        major_feasibility_tolerance: SNOPT "Major feasibility tolerance" (IPOPT
+            ``constr_viol_tol``); defects are in units of ``PV``.
+        fd_step_node: central-difference step on node coordinates [units of ``PV``].
+        fd_step_slope: central-difference step on a slope [rad/s].
+        attempts: solves per MPC period before it is flagged as failed (first guess + retries).
+        cost_threshold: acceptance requires a finite objective below this value.
+        min_evaluations: acceptance requires at least this many problem evaluations (the analogue
+            of the reference's minimum iteration count: the solver really moved).
+        max_defect: acceptance requires the largest shooting defect below this [units of PV].
+        retry_scale: retries perturb the guess by ``retry_scale * U(-1, 1) * bound`` (period 1,
+            all slopes) or half of it on the second half (later periods), as the reference does.
+        steps_per_period: CG4 steps per period (a multiple of 10).
+    """
+
+    solver: str = "snopt"
+    weights: tuple[float, ...] | None = None
+    slope_bound_factor: float = 0.5
+    major_iterations_limit: int = 50
+    major_optimality_tolerance: float = 1e-5
+    major_feasibility_tolerance: float = 1e-7
+    fd_step_node: float = 1e-3
+    fd_step_slope: float = 1e-2
+    attempts: int = 3
+    cost_threshold: float = 2.0
+    min_evaluations: int = 2
+    max_defect: float = 1e-2
+    retry_scale: float = 1e-2
+    steps_per_period: int = 100
+
+    def __post_init__(self) -> None:
+        if self.solver not in ("snopt", "ipopt"):
+            raise ValueError(f"unknown MPC solver {self.solver!r}; expected 'snopt' or 'ipopt'")
+        if self.weights is not None:
+            w = np.asarray(self.weights, dtype=float)
+            if w.shape != (18,) or not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise ValueError(f"MPC weights must be 18 non-negative finite numbers, got {self.weights!r}")
+            object.__setattr__(self, "weights", tuple(float(v) for v in w))
+        if self.steps_per_period <= 0 or self.steps_per_period % N_SEGMENTS:
+            raise ValueError(f"steps_per_period must be a positive multiple of {N_SEGMENTS}")
+        for name in ("slope_bound_factor", "major_optimality_tolerance", "major_feasibility_tolerance",
+                     "fd_step_node", "fd_step_slope", "cost_threshold", "max_defect"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"MPC setting {name} must be positive and finite, got {v}")
+        if self.attempts < 1 or self.major_iterations_limit < 1:
+            raise ValueError("attempts and major_iterations_limit must be at least 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dict(self.__dict__)
+        d["weights"] = None if self.weights is None else list(self.weights)
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class MPCSolution:
+    """One MPC solve.
+
+    Attributes:
+        slopes: (120,) optimal slopes [rad/s] of the horizon (the first 60 are applied).
+        nodes: (20, 12) chart coordinates of the predicted states at the segment ends.
+        integrals: (20, 3) ``W_x I`` at the segment ends.
+        cost: objective at the solution (the simulated one, recomputed by single shooting).
+        accepted: passed the acceptance rule (status, finite cost below threshold, evaluations).
+        status: solver status text (e.g. ``"snopt info 1"``).
+        solve_s: wall time of all attempts [s].
+        attempts: attempts made.
+        evaluations: problem evaluations (batched simulations) of the accepted/last attempt.
+        max_defect: largest defect at the solution [units of PV].
+    """
+
+    slopes: np.ndarray
+    nodes: np.ndarray
+    integrals: np.ndarray
+    cost: float
+    accepted: bool
+    status: str
+    solve_s: float
+    attempts: int
+    evaluations: int
+    max_defect: float
+
+
+class MPCProblem:
+    """The horizon problem of one orbit; :meth:`solve` optimises from a period-start state.
+
+    Args:
+        orbit: the hover orbit (reference motion, model, ``PV``).
+        config: solver and problem settings.
+    """
+
+    def __init__(self, orbit: HoverOrbit, config: MPCConfig | None = None) -> None:
+        self.orbit = orbit
+        self.config = config or MPCConfig()
+        self.model = orbit.model()
+        K = self.config.steps_per_period
+        self.K = K
+        self.per_seg = K // N_SEGMENTS
+        self.T = orbit.period
+        self.dt = self.T / K
+        self.h = self.T / N_SEGMENTS
+        self.X_ref = orbit.reference_states(K, periods=HORIZON_PERIODS)  # (2K+1, 18)
+        ref = unpack_state(self.X_ref)
+        self._ref_x, self._ref_R, self._ref_v, self._ref_w = ref
+        self.scales = np.asarray(orbit.scales, dtype=float)
+        self.weights = state_weights(self.scales) if self.config.weights is None else np.asarray(self.config.weights)
+        self.w_time = time_weights(N_NODES)
+        self.bound = self.config.slope_bound_factor * orbit.frequency
+        self.node_rows = self.per_seg * np.arange(1, N_NODES + 1)  # reference rows of the nodes
+        self.n_vars = N_SLOPES + N_NODES * (NODE_DIM + INTEGRAL_DIM)
+        self._pv_node = np.concatenate([self.scales[0:3], self.scales[3:6], self.scales[6:9], self.scales[9:12]])
+        self.evaluations = 0
+        self.extra_snopt: dict[str, Any] = {}
+
+    # -- charts -------------------------------------------------------------------------------
+    def chart_to_state(self, n: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """States (B,18) from chart coordinates ``n`` (B,12) around reference rows ``rows`` (B,)."""
+        pv = self.scales
+        x = self._ref_x[rows] + pv[0:3] * n[:, 0:3]
+        R = self._ref_R[rows] @ expm_so3(pv[3:6] * n[:, 3:6])
+        v = self._ref_v[rows] + pv[6:9] * n[:, 6:9]
+        w = self._ref_w[rows] + pv[9:12] * n[:, 9:12]
+        return pack_state(x, R, v, w)
+
+    def state_to_chart(self, X: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Chart coordinates (B,12) of states ``X`` (B,18) around reference rows ``rows`` (B,)."""
+        s = unpack_state(X)
+        pv = self.scales
+        eta = so3_log(np.swapaxes(self._ref_R[rows], -1, -2) @ s.R)
+        return np.concatenate([(s.x - self._ref_x[rows]) / pv[0:3], eta / pv[3:6],
+                               (s.xdot - self._ref_v[rows]) / pv[6:9], (s.Omega - self._ref_w[rows]) / pv[9:12]], -1)
+
+    # -- segment maps with batched central differences -----------------------------------------
+    def _fd_steps(self, with_state: bool) -> np.ndarray:
+        c = self.config
+        # The deviation step is h times the slope step, so the chained Jacobian column of a slope
+        # equals the central difference of the whole defect vector in that slope exactly.
+        parts = ([np.full(NODE_DIM, c.fd_step_node), np.full(N_CHANNELS, self.h * c.fd_step_slope)]
+                 if with_state else [])
+        return np.concatenate(parts + [np.full(N_CHANNELS, c.fd_step_slope)])
+
+    def segment_maps(self, X0: np.ndarray, t0: float, slopes: np.ndarray, nodes: np.ndarray,
+                     jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Evaluate the 20 segment maps (and their Jacobians) in one batched simulation.
+
+        Segment 0 starts at ``X0``; segment ``k >= 1`` at ``chart_to_state(nodes[k-1])``. The
+        deviation at segment ``k``'s start is ``h * sum_{j<k} slopes[j]``.
+
+        Returns ``(Y, J0, J)``: ``Y`` (20, 15) the chart coordinates of each segment's end state
+        (around the next node's reference) and ``W_x dI``; ``J0`` (15, 6) d Y_0 / d slopes_0;
+        ``J`` (19, 15, 24) d Y_k / d (node_{k-1}, delta_k, slopes_k) for k >= 1.
+        """
+        a = slopes.reshape(N_NODES, N_CHANNELS)
+        delta0 = self.h * np.concatenate([np.zeros((1, N_CHANNELS)), np.cumsum(a, 0)[:-1]], 0)
+        # Stack the inputs of every segment; row 0 of each block is the nominal point.
+        blocks, seg_index = [], []
+        eye0 = self._fd_steps(False)
+        eye1 = self._fd_steps(True)
+        n0 = 1 + 2 * len(eye0) if jacobian else 1
+        n1 = 1 + 2 * len(eye1) if jacobian else 1
+        # segment 0: inputs (slopes_0) only
+        u0 = np.tile(a[0], (n0, 1))
+        if jacobian:
+            P = np.diag(eye0)
+            u0[1::2] += P
+            u0[2::2] -= P
+        starts = [np.repeat(np.asarray(X0, float)[None], n0, 0)]
+        dels = [np.zeros((n0, N_CHANNELS))]
+        rates = [u0]
+        seg_index.append(np.zeros(n0, int))
+        for k in range(1, N_NODES):
+            u = np.tile(np.concatenate([nodes[k - 1], delta0[k], a[k]]), (n1, 1))
+            if jacobian:
+                P = np.diag(eye1)
+                u[1::2] += P
+                u[2::2] -= P
+            starts.append(self.chart_to_state(u[:, :NODE_DIM], np.full(n1, self.node_rows[k - 1])))
+            dels.append(u[:, NODE_DIM:NODE_DIM + N_CHANNELS])
+            rates.append(u[:, NODE_DIM + N_CHANNELS:])
+            seg_index.append(np.full(n1, k))
+        X = np.concatenate(starts)
+        d = np.concatenate(dels)
+        r = np.concatenate(rates)
+        seg = np.concatenate(seg_index)
+        t_start = t0 + seg * self.h
+        row0 = seg * self.per_seg
+        integ = np.zeros((len(X), 3))
+        with np.errstate(all="ignore"):
+            for i in range(self.per_seg):
+                integ += self.dt * (X[:, 0:3] - self._ref_x[row0 + i])  # left Riemann sum
+                X = crouch_grossman_step(self.model, t_start + i * self.dt, X, self.dt, d + r * (i * self.dt), r)
+            Yall = np.concatenate([self.state_to_chart(X, row0 + self.per_seg), integ * self.weights[0:3]], -1)
+        self.evaluations += 1
+        # Nominal rows and central differences.
+        first = np.concatenate([[0], np.cumsum([n0] + [n1] * (N_NODES - 1))[:-1]])
+        Y = Yall[first]
+        if not jacobian:
+            return Y, None, None
+        B0 = Yall[0:n0]
+        J0 = ((B0[1::2] - B0[2::2]) / (2 * eye0[:, None])).T
+        B1 = Yall[n0:].reshape(N_NODES - 1, n1, -1)
+        J = np.swapaxes((B1[:, 1::2] - B1[:, 2::2]) / (2 * eye1[None, :, None]), 1, 2)
+        return Y, J0, J
+
+    # -- the NLP pieces -----------------------------------------------------------------------
+    def split(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Decision vector -> (slopes (120,), nodes (20,12), integrals (20,3))."""
+        s = v[:N_SLOPES]
+        n = v[N_SLOPES:N_SLOPES + N_NODES * NODE_DIM].reshape(N_NODES, NODE_DIM)
+        q = v[N_SLOPES + N_NODES * NODE_DIM:].reshape(N_NODES, INTEGRAL_DIM)
+        return s, n, q
+
+    def defects(self, v: np.ndarray, X0: np.ndarray, t0: float, jacobian: bool = True
+                ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Defects (300,) and their Jacobian (300, n_vars) w.r.t. the decision vector."""
+        s, n, q = self.split(v)
+        Y, J0, J = self.segment_maps(X0, t0, s, n, jacobian)
+        q_prev = np.concatenate([np.zeros((1, 3)), q[:-1]], 0)
+        c = np.concatenate([n - Y[:, :NODE_DIM], q - q_prev - Y[:, NODE_DIM:]], -1)  # (20, 15)
+        if not jacobian:
+            return c.ravel(), None
+        D = np.zeros((N_NODES, NODE_DIM + INTEGRAL_DIM, self.n_vars))
+        node0 = N_SLOPES
+        q0 = N_SLOPES + N_NODES * NODE_DIM
+        for k in range(N_NODES):
+            rows = slice(None)
+            D[k, :NODE_DIM, node0 + k * NODE_DIM: node0 + (k + 1) * NODE_DIM] += np.eye(NODE_DIM)
+            D[k, NODE_DIM:, q0 + 3 * k: q0 + 3 * k + 3] += np.eye(3)
+            if k > 0:
+                D[k, NODE_DIM:, q0 + 3 * (k - 1): q0 + 3 * k] -= np.eye(3)
+                Jk = J[k - 1]
+                D[k, rows, node0 + (k - 1) * NODE_DIM: node0 + k * NODE_DIM] -= Jk[:, :NODE_DIM]
+                Jd = Jk[:, NODE_DIM:NODE_DIM + N_CHANNELS]
+                for j in range(k):  # delta_k = h * sum_{j<k} slopes_j
+                    D[k, rows, 6 * j: 6 * j + 6] -= self.h * Jd
+                D[k, rows, 6 * k: 6 * k + 6] -= Jk[:, NODE_DIM + N_CHANNELS:]
+            else:
+                D[0, rows, 0:6] -= J0
+        return c.ravel(), D.reshape(N_NODES * (NODE_DIM + INTEGRAL_DIM), self.n_vars)
+
+    def objective(self, v: np.ndarray) -> tuple[float, np.ndarray]:
+        """Objective and its analytic gradient (n_vars,) in terms of the node variables."""
+        _, n, q = self.split(v)
+        pv, W = self.scales, self.weights
+        rows = self.node_rows
+        phi = pv[3:6] * n[:, 3:6]
+        E = expm_so3(phi)
+        Rr = self._ref_R[rows]
+        dR = Rr @ E - Rr  # (20,3,3)
+        WR = W[3:12].reshape(3, 3).T  # weights of R entries as a matrix (column-major storage)
+        DR = WR * dR
+        Dx = W[0:3] * pv[0:3] * n[:, 0:3]
+        Dv = W[12:15] * pv[6:9] * n[:, 6:9]
+        Dw = W[15:18] * pv[9:12] * n[:, 9:12]
+        s2 = (Dx ** 2).sum(-1) + (DR ** 2).sum((-1, -2)) + (Dv ** 2).sum(-1) + (Dw ** 2).sum(-1) + (q ** 2).sum(-1)
+        phi_j = np.sqrt(s2 + 1e-300)
+        J = float(self.w_time @ phi_j)
+        g = np.zeros(self.n_vars)
+        c = self.w_time / phi_j  # d sqrt(s2)/d s2 * 2 = 1/phi ; times 1/2*2
+        gn = np.zeros((N_NODES, NODE_DIM))
+        gn[:, 0:3] = (c[:, None] * Dx * W[0:3] * pv[0:3])
+        gn[:, 6:9] = (c[:, None] * Dv * W[12:15] * pv[6:9])
+        gn[:, 9:12] = (c[:, None] * Dw * W[15:18] * pv[9:12])
+        Jr = right_jacobian_so3(phi)  # (20,3,3)
+        RE = Rr @ E
+        for k in range(3):
+            dRk = RE @ hat(Jr[:, :, k]) * pv[3 + k]  # d(R_ref E)/d n_theta_k
+            gn[:, 3 + k] = c * np.einsum("bij,bij->b", DR, WR * dRk)
+        g[N_SLOPES:N_SLOPES + N_NODES * NODE_DIM] = gn.ravel()
+        g[N_SLOPES + N_NODES * NODE_DIM:] = (c[:, None] * q).ravel()
+        return J, g
+
+    def horizon_cost(self, X0: np.ndarray, slopes: np.ndarray, t0: float = 0.0) -> float:
+        """The objective by single shooting: simulate the 2-period horizon from ``X0`` with
+        ``slopes`` (120,) (deviation 0 at the start) and evaluate it. Non-finite runs give inf."""
+        return float(self.horizon_costs(np.asarray(X0)[None], np.asarray(slopes)[None], t0)[0])
+
+    def horizon_costs(self, X0: np.ndarray, slopes: np.ndarray, t0: float = 0.0) -> np.ndarray:
+        """Batched :meth:`horizon_cost`: ``X0`` (B,18), ``slopes`` (B,120) -> (B,)."""
+        B = len(X0)
+        traj = simulate(self.model, X0, periods=HORIZON_PERIODS, steps_per_period=self.K,
+                        slopes=np.asarray(slopes, float).reshape(B, HORIZON_PERIODS, 60), t0=t0, validate=False)
+        X = traj.X  # (B, 2K+1, 18)
+        pos_err = X[:, :-1, 0:3] - self._ref_x[None, :-1]
+        I = self.dt * np.cumsum(pos_err, 1)  # I at rows 1..2K (left sum)
+        rows = self.node_rows
+        D = (X[:, rows] - self.X_ref[rows][None]) * self.weights
+        Iq = I[:, rows - 1] * self.weights[0:3]
+        phi = np.sqrt((D ** 2).sum(-1) + (Iq ** 2).sum(-1))
+        J = phi @ self.w_time
+        return np.where(np.isfinite(J), J, np.inf)
+
+    # -- building and solving ------------------------------------------------------------------
+    def initial_guess(self, X0: np.ndarray, slopes: np.ndarray, nodes: np.ndarray | None = None,
+                      integrals: np.ndarray | None = None) -> np.ndarray:
+        """Decision vector from slopes (120,), nodes (20,12) and integrals (20,3); missing parts
+        are the reference (0)."""
+        v = np.zeros(self.n_vars)
+        v[:N_SLOPES] = slopes
+        if nodes is not None:
+            v[N_SLOPES:N_SLOPES + N_NODES * NODE_DIM] = np.asarray(nodes, float).ravel()
+        if integrals is not None:
+            v[N_SLOPES + N_NODES * NODE_DIM:] = np.asarray(integrals, float).ravel()
+        return v
+
+    def rollout_guess(self, X0: np.ndarray, slopes: np.ndarray, t0: float = 0.0) -> np.ndarray:
+        """Node and integral guess by simulating ``slopes`` from ``X0`` segment by segment
+        (reuses the batched segment maps, 20 sequential batch-of-one evaluations are avoided by
+        one horizon simulation)."""
+        traj = simulate(self.model, np.asarray(X0)[None], periods=HORIZON_PERIODS, steps_per_period=self.K,
+                        slopes=np.asarray(slopes, float).reshape(1, HORIZON_PERIODS, 60), t0=t0, validate=False)
+        X = traj.X[0]
+        rows = self.node_rows
+        nodes = self.state_to_chart(X[rows], rows)
+        I = self.dt * np.cumsum(X[:-1, 0:3] - self._ref_x[:-1], 0)
+        q = I[rows - 1] * self.weights[0:3]
+        v = self.initial_guess(X0, slopes, nodes)
+        v[N_SLOPES + N_NODES * NODE_DIM:] = q.ravel()
+        if not np.all(np.isfinite(v)):
+            return self.initial_guess(X0, slopes)
+        return v
+
+    def _build(self, X0: np.ndarray, t0: float):
+        from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+        from pydrake.solvers import MathematicalProgram
+
+        prog = MathematicalProgram()
+        v = prog.NewContinuousVariables(self.n_vars, "v")
+        cache: dict[str, Any] = {"key": None}
+
+        def values(x: np.ndarray):
+            key = x.tobytes()
+            if cache["key"] != key:
+                c, Dc = self.defects(x, X0, t0, jacobian=True)
+                cache.update(key=key, c=c, Dc=Dc)
+            return cache["c"], cache["Dc"]
+
+        def CalcDefects(x):
+            if x.dtype == float:
+                return values(np.asarray(x, float))[0]
+            xv = ExtractValue(x).ravel()
+            c, Dc = values(xv)
+            return InitializeAutoDiff(c, Dc @ ExtractGradient(x)).ravel()
+
+        def CalcObjective(x):
+            if x.dtype == float:
+                return self.objective(np.asarray(x, float))[0]
+            xv = ExtractValue(x).ravel()
+            J, g = self.objective(xv)
+            return InitializeAutoDiff(np.array([J]), g[None] @ ExtractGradient(x))[0, 0]
+
+        n_def = N_NODES * (NODE_DIM + INTEGRAL_DIM)
+        prog.AddConstraint(CalcDefects, np.zeros(n_def), np.zeros(n_def), v, description="shooting defects")
+        prog.AddCost(CalcObjective, v, description="MPC objective")
+        A = np.zeros((12, self.n_vars))
+        for p in range(HORIZON_PERIODS):
+            for s in range(N_SEGMENTS):
+                A[6 * p: 6 * p + 6, 6 * (p * N_SEGMENTS + s): 6 * (p * N_SEGMENTS + s) + 6] = np.eye(6)
+        prog.AddLinearEqualityConstraint(A, np.zeros(12), v)
+        prog.AddBoundingBoxConstraint(-self.bound * np.ones(N_SLOPES), self.bound * np.ones(N_SLOPES), v[:N_SLOPES])
+        return prog, v
+
+    def _solver_and_options(self):
+        from pydrake.solvers import IpoptSolver, SnoptSolver, SolverOptions
+
+        c = self.config
+        opts = SolverOptions()
+        if c.solver == "snopt":
+            solver = SnoptSolver()
+            sid = solver.solver_id()
+            opts.SetOption(sid, "Major iterations limit", int(c.major_iterations_limit))
+            opts.SetOption(sid, "Major optimality tolerance", float(c.major_optimality_tolerance))
+            opts.SetOption(sid, "Major feasibility tolerance", float(c.major_feasibility_tolerance))
+            opts.SetOption(sid, "Minor feasibility tolerance", float(c.major_feasibility_tolerance))
+            opts.SetOption(sid, "Iterations limit", 100000)
+            for k, val in self.extra_snopt.items():
+                opts.SetOption(sid, k, val)
+        else:
+            solver = IpoptSolver()
+            sid = solver.solver_id()
+            opts.SetOption(sid, "max_iter", int(c.major_iterations_limit))
+            opts.SetOption(sid, "tol", float(c.major_optimality_tolerance))
+            opts.SetOption(sid, "constr_viol_tol", float(c.major_feasibility_tolerance))
+            opts.SetOption(sid, "hessian_approximation", "limited-memory")
+            opts.SetOption(sid, "print_level", 0)
+        if not solver.available() or not solver.enabled():
+            raise RuntimeError(f"the {c.solver} solver is not available in this Drake build")
+        return solver, opts
+
+    def solve_once(self, X0: np.ndarray, guess: np.ndarray, t0: float = 0.0) -> tuple[np.ndarray, str, bool, int]:
+        """One solver run from the decision-vector ``guess``; returns (solution, status, ok, evals)."""
+        prog, v = self._build(X0, t0)
+        solver, opts = self._solver_and_options()
+        e0 = self.evaluations
+        res = solver.Solve(prog, guess, opts)
+        x = res.GetSolution(v)
+        if self.config.solver == "snopt":
+            info = int(res.get_solver_details().info)
+            status = f"snopt info {info}"
+            ok = info in SNOPT_ACCEPTED_INFO
+        else:
+            status = f"ipopt {res.get_solution_result().name}"
+            ok = bool(res.is_success())
+        return np.asarray(x, float), status, ok, self.evaluations - e0
+
+    def solve(self, X0: np.ndarray, *, guess_slopes: np.ndarray | None = None, guess_nodes: np.ndarray | None = None,
+              guess_integrals: np.ndarray | None = None, t0: float = 0.0, rng: np.random.Generator | None = None, first_period: bool = True) -> MPCSolution:
+        """Solve the horizon problem from the period-start state ``X0`` (18,).
+
+        ``guess_slopes`` (120,) warm-starts the slopes (zero by default); the nodes start from a
+        roll-out of the guess (or ``guess_nodes``). A failed attempt is retried from a perturbed
+        guess drawn from ``rng`` (seeded by the caller for reproducibility). The returned solution
+        has ``accepted=False`` if every attempt failed the acceptance rule.
+        """
+        X0 = validate_state(np.asarray(X0, dtype=float), name="MPC initial state")[0]
+        c = self.config
+        rng = np.random.default_rng(0) if rng is None else rng
+        base = np.zeros(N_SLOPES) if guess_slopes is None else np.asarray(guess_slopes, float).copy()
+        if base.shape != (N_SLOPES,) or not np.all(np.isfinite(base)):
+            raise ValueError(f"guess_slopes must be 120 finite numbers, got shape {base.shape}")
+        base = _project_zero_sum(np.clip(base, -self.bound, self.bound))
+        t_start = time.perf_counter()
+        best = None
+        for attempt in range(1, c.attempts + 1):
+            slopes = base.copy()
+            if attempt > 1:
+                noise = rng.uniform(-1.0, 1.0, N_SLOPES) * self.bound
+                if first_period:
+                    slopes = c.retry_scale * noise
+                else:
+                    slopes[60:] = 0.5 * c.retry_scale * noise[60:]
+                slopes = _project_zero_sum(slopes)
+            if guess_nodes is not None and attempt == 1:
+                guess = self.initial_guess(X0, slopes, guess_nodes, guess_integrals)
+            else:
+                guess = self.rollout_guess(X0, slopes, t0)
+            x, status, ok, n_eval = self.solve_once(X0, guess, t0)
+            s, n, q = self.split(x)
+            s = _project_zero_sum(np.clip(s, -self.bound, self.bound))
+            cost = self.horizon_cost(X0, s, t0) if np.all(np.isfinite(s)) else np.inf
+            max_def = float(np.max(np.abs(self.defects(x, X0, t0, jacobian=False)[0]))) if np.all(np.isfinite(x)) else np.inf
+            accepted = bool(ok and np.isfinite(cost) and cost < c.cost_threshold and n_eval >= c.min_evaluations
+                            and max_def <= c.max_defect)
+            sol = dict(slopes=s, nodes=n, integrals=q, cost=float(cost), accepted=accepted, status=status,
+                       attempts=attempt, evaluations=n_eval, max_defect=max_def)
+            if best is None or (accepted and not best["accepted"]) or (
+                    accepted == best["accepted"] and sol["cost"] < best["cost"]):
+                best = sol
+            if accepted:
+                break
+        best["attempts"] = attempt
+        return MPCSolution(solve_s=time.perf_counter() - t_start, **best)
+
+
+def _project_zero_sum(slopes: np.ndarray) -> np.ndarray:
+    """Subtract each channel's mean slope per period (120,) so that each period sums to zero."""
+    s = np.asarray(slopes, float).reshape(HORIZON_PERIODS, N_SEGMENTS, N_CHANNELS)
+    return (s - s.mean(1, keepdims=True)).ravel()
+
+
+@dataclass(frozen=True, eq=False)
+class MPCRun:
+    """A receding-horizon run.
+
+    Attributes:
+        slopes: (P, 60) applied slopes [rad/s] per period.
+        states: (P K + 1, 18) applied trajectory on the integration grid.
+        period_start_states: (P + 1, 18) states at the period boundaries.
+        period_errors: (P + 1,) weighted 18-dim error ``||W (X - X_d)||`` (no integral term) at
+            t = 0 and each period end (with the MPC's weights).
+        normalised_errors: (P + 1, 12) normalised 12-dim error at the period boundaries.
+        solutions: the P :class:`MPCSolution` (status, time, cost, acceptance of every solve).
+    """
+
+    slopes: np.ndarray
+    states: np.ndarray
+    period_start_states: np.ndarray
+    period_errors: np.ndarray
+    normalised_errors: np.ndarray
+    solutions: tuple[MPCSolution, ...] = field(default_factory=tuple)
+
+    @property
+    def accepted(self) -> np.ndarray:
+        return np.array([s.accepted for s in self.solutions])
+
+    @property
+    def solve_times(self) -> np.ndarray:
+        return np.array([s.solve_s for s in self.solutions])
+
+    @property
+    def statuses(self) -> list[str]:
+        return [s.status for s in self.solutions]
+
+
+def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None, config: MPCConfig | None = None,
+            problem: MPCProblem | None = None, rng: np.random.Generator | None = None) -> MPCRun:
+    """Receding-horizon MPC from the period-start state ``x0`` (18,).
+
+    Each period: solve the 2-period problem, apply its first 60 slopes open loop for one period
+    from the true state, warm-start the next solve by shifting the solution one period (second
+    half forward, zeros after; nodes likewise). ``rng`` seeds the retries (default seed 0).
+    """
+    if problem is None:
+        if orbit is None:
+            raise ValueError("run_mpc needs an orbit or a problem")
+        problem = MPCProblem(orbit, config)
+    p = problem
+    X = validate_state(np.asarray(x0, dtype=float), name="MPC initial state")[0]
+    if int(periods) != periods or periods < 1:
+        raise ValueError(f"periods must be a positive integer, got {periods}")
+    rng = np.random.default_rng(0) if rng is None else rng
+    T = p.T
+    guess_s = guess_n = guess_q = None
+    states, starts, applied, sols = [X[None]], [X], [], []
+    delta = np.zeros(N_CHANNELS)
+    for P in range(int(periods)):
+        t0 = P * T
+        sol = p.solve(X, guess_slopes=guess_s, guess_nodes=guess_n, guess_integrals=guess_q, t0=t0, rng=rng,
+                      first_period=(P == 0))
+        sols.append(sol)
+        u = sol.slopes[:60]
+        traj = simulate(p.model, X, periods=1, steps_per_period=p.K, slopes=u[None], delta0=delta, t0=t0)
+        delta = deviation_from_slopes(u[None], p.K, T, delta)[2][0]
+        X = traj.X[-1]
+        states.append(traj.X[1:])
+        starts.append(X)
+        applied.append(u)
+        guess_s = np.concatenate([sol.slopes[60:], np.zeros(60)])
+        guess_n = np.concatenate([sol.nodes[N_SEGMENTS:], np.repeat(sol.nodes[-1:], N_SEGMENTS, 0)])
+        q = sol.integrals[N_SEGMENTS:] - sol.integrals[N_SEGMENTS - 1]  # the integral restarts each window
+        guess_q = np.concatenate([q, np.repeat(q[-1:], N_SEGMENTS, 0)])
+        if not np.all(np.isfinite(X)):
+            raise RuntimeError(f"the applied simulation diverged in period {P + 1}")
+    starts_a = np.asarray(starts)
+    X_d0 = p.orbit.X0
+    errs = weighted_error_norm(starts_a, X_d0[None], weights=p.weights)
+    return MPCRun(slopes=np.asarray(applied), states=np.concatenate(states), period_start_states=starts_a,
+                  period_errors=errs, normalised_errors=normalised_error(starts_a, X_d0[None], p.scales),
+                  solutions=tuple(sols))

@@ -1,0 +1,134 @@
+"""The MPC expert as a policy: period-start states (or normalised errors) -> 60 slopes.
+
+It follows the policy convention of :mod:`fwuav_drake.policies`: ``wants_state = True``, so the
+Drake ``PeriodicPolicyController`` and the evaluators pass measured 18-vector states (B,18) at the
+period start. Normalised 12-dim errors (B,12) are accepted too; they are turned into the state at
+phase 0 they describe (``x = x_d + PV e_x``, ``R = R_d exp(hat(phi))`` with
+``sin|phi| phi/|phi| = PV e_R``, ``xdot = xdot_d + PV e_v``, ``Omega = PV e_W + R^T R_d Omega_d``).
+
+Labels of a batch are solved in parallel through any ``concurrent.futures`` executor (a process
+pool, or a Dask ``Client.get_executor()``); each state's retries are seeded from
+``(seed, index)`` so a batch gives the same labels in any executor and any order.
+"""
+from __future__ import annotations
+
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.so3 import expm_so3
+from fwuav_drake.state import pack_state, unpack_state, validate_state
+
+from .mpc import MPCConfig, MPCProblem, MPCSolution
+
+__all__ = ["ExpertPolicy", "ExpertLabels", "states_from_errors", "solve_label"]
+
+
+def states_from_errors(errors: np.ndarray, orbit: HoverOrbit) -> np.ndarray:
+    """Phase-0 states (B,18) whose normalised 12-dim error against ``orbit.X0`` is ``errors`` (B,12)."""
+    e = np.atleast_2d(np.asarray(errors, dtype=float))
+    if e.shape[-1] != 12 or e.ndim != 2:
+        raise ValueError(f"normalised errors must have shape (B, 12), got {np.shape(errors)}")
+    if not np.all(np.isfinite(e)):
+        raise ValueError("normalised errors contain non-finite values")
+    pv = np.asarray(orbit.scales, float)
+    d = unpack_state(orbit.X0[None])
+    eR = e[:, 3:6] * pv[3:6]
+    s = np.linalg.norm(eR, axis=-1, keepdims=True)
+    if np.any(s >= 1.0):
+        raise ValueError("attitude error |e_R| >= 1 does not correspond to a rotation within 90 deg")
+    k = np.where(s > 1e-12, np.arcsin(np.minimum(s, 1.0)) / np.where(s > 1e-12, s, 1.0), 1.0)
+    R = d.R @ expm_so3(k * eR)
+    Om_d = (np.swapaxes(R, -1, -2) @ d.R @ d.Omega[..., None])[..., 0]
+    return pack_state(d.x + pv[0:3] * e[:, 0:3], R, d.xdot + pv[6:9] * e[:, 6:9], pv[9:12] * e[:, 9:12] + Om_d)
+
+
+@dataclass(frozen=True, eq=False)
+class ExpertLabels:
+    """Labels of a batch: ``slopes`` (B,60), ``accepted`` (B,), ``status`` list, ``solve_s`` (B,),
+    ``cost`` (B,). A rejected label must not be used for training."""
+
+    slopes: np.ndarray
+    accepted: np.ndarray
+    status: list[str]
+    solve_s: np.ndarray
+    cost: np.ndarray
+
+
+_PROBLEMS: dict[str, MPCProblem] = {}
+
+
+def _problem(orbit: HoverOrbit, config: dict[str, Any]) -> MPCProblem:
+    """One cached :class:`MPCProblem` per (orbit, config) in each worker process."""
+    import json
+
+    key = json.dumps([orbit.fingerprint(), config], sort_keys=True)
+    if key not in _PROBLEMS:
+        _PROBLEMS.clear()
+        _PROBLEMS[key] = MPCProblem(orbit, MPCConfig(**config))
+    return _PROBLEMS[key]
+
+
+def solve_label(orbit: HoverOrbit, config: dict[str, Any], state: np.ndarray, seed: int,
+                index: int) -> dict[str, Any]:
+    """Solve one MPC problem from ``state`` (picklable worker function); retries seeded by (seed, index)."""
+    p = _problem(orbit, config)
+    sol: MPCSolution = p.solve(state, rng=np.random.default_rng([int(seed), int(index)]), first_period=True)
+    return {"slopes": sol.slopes[:60], "accepted": sol.accepted, "status": sol.status, "solve_s": sol.solve_s,
+            "cost": sol.cost}
+
+
+class ExpertPolicy:
+    """The MPC expert as a policy callable.
+
+    Args:
+        orbit: hover orbit the expert tracks.
+        config: MPC settings.
+        executor: optional ``concurrent.futures`` executor to label batches in parallel.
+        seed: base seed of the retries.
+        strict: raise ``RuntimeError`` from :meth:`__call__` when a solve fails every attempt
+            (default); with ``strict=False`` the failed label is returned as zeros.
+    """
+
+    wants_state = True
+    name = "mpc-expert"
+
+    def __init__(self, *, orbit: HoverOrbit, config: MPCConfig | None = None, executor: Executor | None = None,
+                 seed: int = 0, strict: bool = True) -> None:
+        self.orbit = orbit
+        self.config = config or MPCConfig()
+        self.executor = executor
+        self.seed = int(seed)
+        self.strict = bool(strict)
+        self._config_dict = self.config.to_dict()
+        self._calls = 0
+
+    def label(self, states: np.ndarray, *, seed: int | None = None) -> ExpertLabels:
+        """Solve the MPC from each period-start state (B,18) (or normalised errors (B,12))."""
+        X = np.atleast_2d(np.asarray(states, dtype=float))
+        if X.ndim == 2 and X.shape[1] == 12:
+            X = states_from_errors(X, self.orbit)
+        X = validate_state(X, name="expert input state")
+        seed = self.seed if seed is None else int(seed)
+        args = [(self.orbit, self._config_dict, X[i], seed, i) for i in range(len(X))]
+        if self.executor is None:
+            out = [solve_label(*a) for a in args]
+        else:
+            futs = [self.executor.submit(solve_label, *a) for a in args]
+            out = [f.result() for f in futs]
+        return ExpertLabels(slopes=np.array([o["slopes"] for o in out]).reshape(len(X), 60),
+                            accepted=np.array([o["accepted"] for o in out], bool),
+                            status=[o["status"] for o in out], solve_s=np.array([o["solve_s"] for o in out]),
+                            cost=np.array([o["cost"] for o in out]))
+
+    def __call__(self, inputs: np.ndarray) -> np.ndarray:
+        """Slopes (B,60) [rad/s] for states (B,18) or normalised errors (B,12)."""
+        self._calls += 1
+        lab = self.label(inputs, seed=self.seed + 100003 * self._calls)
+        if self.strict and not np.all(lab.accepted):
+            bad = int(np.flatnonzero(~lab.accepted)[0])
+            raise RuntimeError(f"MPC expert failed every attempt for batch element {bad} ({lab.status[bad]})")
+        return np.where(lab.accepted[:, None], lab.slopes, 0.0)

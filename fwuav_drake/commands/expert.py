@@ -1,0 +1,106 @@
+"""``fwuav expert``: the MPC expert's data sets (``dataset``, ``info``) and one closed-loop run (``run``)."""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("expert", help="MPC expert: demonstration data sets and runs",
+                       description="The MPC expert (expert/): generate/resume data sets, summarise them, run it.")
+    esub = p.add_subparsers(dest="expert_command", metavar="SUBCOMMAND")
+    esub.required = True
+
+    d = esub.add_parser("dataset", help="generate or resume a demonstration data set (kill-safe)",
+                        description="Sample initial conditions (decisions.md), run 3 MPC periods each, store the "
+                                    "accepted pairs in atomic shards with a manifest. Re-running with the same "
+                                    "arguments resumes and ends with the same data set.")
+    d.add_argument("--orbit", default=None, help="orbit file (default: the shipped orbit of --variant)")
+    d.add_argument("--variant", choices=("reference", "consistent"), default="consistent",
+                   help="with no --orbit: which shipped orbit (default consistent)")
+    d.add_argument("--n-ics", type=int, required=True, help="initial conditions (upper bound with --target-pairs)")
+    d.add_argument("--seed", type=int, required=True, help="seed of the initial conditions and retries")
+    d.add_argument("--out", required=True, help="data-set directory")
+    d.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    d.add_argument("--scheduler", default=None, help="Dask scheduler address (e.g. tcp://host:8786)")
+    d.add_argument("--periods", type=int, default=3, help="MPC periods per initial condition (default 3)")
+    d.add_argument("--target-pairs", type=int, default=None,
+                   help="stop when the runs in IC order give this many expert pairs (the paper's 1287)")
+    d.add_argument("--n-zero", type=int, default=300, help="zero pairs appended (default 300)")
+    d.add_argument("--solver", choices=("snopt", "ipopt"), default="snopt")
+    d.add_argument("--major-iterations", type=int, default=None, help="SNOPT 'Major iterations limit'")
+    d.add_argument("--steps-per-period", type=int, default=100, help="CG4 steps per period (default 100)")
+    d.add_argument("--no-progress", action="store_true", help="no progress bar")
+    d.set_defaults(func=run_dataset)
+
+    i = esub.add_parser("info", help="print a JSON summary of a data set")
+    i.add_argument("dir", help="data-set directory")
+    i.set_defaults(func=run_info)
+
+    r = esub.add_parser("run", help="closed-loop MPC from one perturbed state; prints JSON")
+    r.add_argument("--orbit", default=None)
+    r.add_argument("--variant", choices=("reference", "consistent"), default="consistent")
+    r.add_argument("--state", default=None, help="18 comma-separated numbers (default: a seeded perturbation)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--periods", type=int, default=3)
+    r.add_argument("--weights", choices=("default", "reference-old"), default="default",
+                   help="W = 1/PV (default) or the reference's [15 x3, 1.5 x9, 5 x3, 1 x3]")
+    r.add_argument("--solver", choices=("snopt", "ipopt"), default="snopt")
+    r.set_defaults(func=run_single)
+
+
+def _orbit(args: argparse.Namespace):
+    from ..orbit import default_orbit, load_orbit
+
+    return load_orbit(args.orbit) if args.orbit else default_orbit(args.variant)
+
+
+def _config(args: argparse.Namespace, **kw):
+    from expert.mpc import MPCConfig
+
+    if getattr(args, "major_iterations", None):
+        kw["major_iterations_limit"] = args.major_iterations
+    if getattr(args, "steps_per_period", None):
+        kw["steps_per_period"] = args.steps_per_period
+    return MPCConfig(solver=args.solver, **kw)
+
+
+def run_dataset(args: argparse.Namespace) -> int:
+    from expert.dataset import dataset_info, generate_dataset
+
+    if args.n_ics < 1 or args.workers < 1 or args.periods < 1:
+        raise ValueError("--n-ics, --workers and --periods must be positive")
+    out = generate_dataset(orbit=_orbit(args), n_ics=args.n_ics, seed=args.seed, out=args.out,
+                           config=_config(args), periods=args.periods, target_pairs=args.target_pairs,
+                           n_zero=args.n_zero, workers=args.workers, scheduler=args.scheduler,
+                           progress=not args.no_progress)
+    print(json.dumps(dataset_info(out)))
+    return 0
+
+
+def run_info(args: argparse.Namespace) -> int:
+    from expert.dataset import dataset_info
+
+    print(json.dumps(dataset_info(args.dir)))
+    return 0
+
+
+def run_single(args: argparse.Namespace) -> int:
+    from expert.mpc import REFERENCE_OLD_WEIGHTS, run_mpc
+    from ..tracking import perturb_states, sample_unit_blocks
+
+    orbit = _orbit(args)
+    if args.state:
+        x0 = np.array([float(v) for v in args.state.split(",")])
+    else:
+        dX = sample_unit_blocks(np.random.default_rng(args.seed), 1) * orbit.scales
+        x0 = perturb_states(orbit.X0, dX)[0]
+    kw = {"weights": tuple(REFERENCE_OLD_WEIGHTS)} if args.weights == "reference-old" else {}
+    run = run_mpc(x0, args.periods, orbit=orbit, config=_config(args, **kw), rng=np.random.default_rng(args.seed))
+    print(json.dumps({"variant": orbit.variant, "weights": args.weights,
+                      "period_errors": run.period_errors.tolist(), "accepted": run.accepted.tolist(),
+                      "status": run.statuses, "solve_s": run.solve_times.tolist(),
+                      "cost": [s.cost for s in run.solutions]}))
+    return 0
