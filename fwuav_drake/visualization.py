@@ -106,6 +106,10 @@ def add_flapping_wing_geometry(meshcat: Meshcat, model: FlappingWingModel, *, pr
     for side in ("right", "left"):
         v, f = wing_mesh(m, side)
         meshcat.SetTriangleMesh(f"{root}/{side}_wing/planform", v, f, _COLOURS["wing"])
+    lift = M[2, 3]
+    # Look from behind, above and to the left, so both wings' strokes are visible.
+    meshcat.SetCameraPose(np.array([-1.2, 1.0, lift + 0.9]) * max(float(zoom) / 10.0, 1e-3),
+                          np.array([0.0, 0.0, lift]))
     if model.abdomen != "absent":
         meshcat.SetObject(f"{root}/abdomen/shape", Ellipsoid(m.h_A / 2, m.w_A / 2, m.w_A / 2), _COLOURS["abdomen"])
         meshcat.SetTransform(f"{root}/abdomen/shape", RigidTransform(np.asarray(m.nu_A)))

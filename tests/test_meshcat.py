@@ -115,15 +115,35 @@ def test_cli_simulate_with_policy_writes_html_and_npz(tmp_path):
     assert len(animation_tracks(html_commands(page))["/fwuav/right_wing"][".quaternion"]) == K + 1
 
 
-def test_headless_chromium_screenshot(tmp_path, meshcat, reference_orbit):
-    browser = next((shutil.which(b) for b in ("chromium", "chromium-browser", "google-chrome") if shutil.which(b)), None)
+def _browser() -> str | None:
+    names = ("chromium-headless-shell", "chromium", "chromium-browser", "google-chrome")
+    return next((shutil.which(b) for b in names if shutil.which(b)), None)
+
+
+def _screenshot(browser: str, page: Path, png: Path, virtual_ms: int) -> np.ndarray:
+    import matplotlib.image as mpimg
+
+    subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader",
+                    "--enable-unsafe-swiftshader", f"--screenshot={png}", "--window-size=600,450",
+                    f"--virtual-time-budget={virtual_ms}", page.as_uri()],
+                   check=True, timeout=120, capture_output=True)
+    return mpimg.imread(png)[..., :3]
+
+
+def test_headless_chromium_screenshot_shows_flapping_wings(tmp_path, meshcat, reference_orbit):
+    browser = _browser()
     if browser is None:
         pytest.skip("no headless Chromium on this machine")
     cl = build_closed_loop(orbit=reference_orbit, steps_per_period=K)
     replay_trajectory(meshcat, cl.model, simulate(cl, periods=1))
     page = save_html(meshcat, tmp_path / "shot.html")
-    png = tmp_path / "shot.png"
-    subprocess.run([browser, "--headless", "--disable-gpu", "--no-sandbox", f"--screenshot={png}",
-                    "--window-size=800,600", "--virtual-time-budget=3000", page.as_uri()],
-                   check=True, timeout=120, capture_output=True)
-    assert png.exists() and png.stat().st_size > 10_000
+    early = _screenshot(browser, page, tmp_path / "early.png", 1200)
+    late = _screenshot(browser, page, tmp_path / "late.png", 3300)
+
+    def wing_pixels(img):  # the wings are drawn orange
+        r, g, b = img[..., 0], img[..., 1], img[..., 2]
+        return np.sum((r > 0.7) & (g > 0.3) & (g < 0.75) & (b < 0.35))
+
+    assert wing_pixels(early) > 500 and wing_pixels(late) > 500
+    # 2.1 s apart in the page's clock: the wings have moved (the animation plays)
+    assert np.mean(np.any(np.abs(early - late) > 0.1, axis=-1)) > 0.005
