@@ -19,11 +19,12 @@ from .policies import ConstantSchedulePolicy
 
 
 def bench_diagram(args: Any) -> dict[str, Any]:
-    """Diagram vs plain single-trajectory integrator, 10 periods at 100 steps (2 with --quick)."""
+    """Diagram vs plain single-trajectory integrator, 10 periods at 100 steps, 5 interleaved
+    repeats (2 periods, 1 repeat with --quick); best times and the median ratio of the pairs."""
     from .systems import build_closed_loop, simulate
 
     quick = bool(getattr(args, "quick", False))
-    periods, K, repeats = (2, 100, 1) if quick else (10, 100, 3)
+    periods, K, repeats = (2, 100, 1) if quick else (10, 100, 5)
     orbit = default_orbit(getattr(args, "variant", "reference") or "reference")
     # Zero slopes given explicitly: both engines take the deviation code path (Delta and its rate
     # at every stage) while the run stays finite (the open-loop hover is unstable: the reference
@@ -43,9 +44,11 @@ def bench_diagram(args: Any) -> dict[str, Any]:
         "diagram": lambda: simulate(closed_loop, periods=periods),
         "plain": lambda: integrate_periods(model, orbit.X0, periods=periods, steps_per_period=K, slopes=tiled),
     }
-    for _ in range(repeats):
+    for rep in range(repeats):
         out = {}
-        for name, fn in runs.items():
+        order = ("diagram", "plain") if rep % 2 == 0 else ("plain", "diagram")  # cancel order effects
+        for name in order:
+            fn = runs[name]
             c0, w0 = time.process_time(), time.perf_counter()
             out[name] = fn()
             cpu[name].append(time.process_time() - c0)
@@ -64,9 +67,11 @@ def bench_diagram(args: Any) -> dict[str, Any]:
         "diagram_cpu_s_per_period": round(d / periods, 5),
         "plain_integrator_cpu_s_per_period": round(p / periods, 5),
         "ratio_diagram_over_plain_cpu": round(d / p, 4),
+        "ratio_cpu_median_of_pairs": round(float(np.median(np.divide(cpu["diagram"], cpu["plain"]))), 4),
         "diagram_wall_s_per_period": round(dw / periods, 5),
         "plain_integrator_wall_s_per_period": round(pw / periods, 5),
         "ratio_diagram_over_plain_wall": round(dw / pw, 4),
+        "ratio_wall_median_of_pairs": round(float(np.median(np.divide(wall["diagram"], wall["plain"]))), 4),
         "overhead_cpu_us_per_step": round((d - p) / (periods * K) * 1e6, 2),
         "framework_cpu_us_per_step_noop_physics": round(overhead * 1e6, 2),
         "plain_cpu_us_per_step": round(p / (periods * K) * 1e6, 2),
