@@ -401,3 +401,13 @@ def test_open_loop_equivalence_at_the_default_100_steps(reference_orbit, variant
     plain = integrate_periods(cl.model, reference_orbit.X0, periods=P, steps_per_period=100, slopes=slopes)
     assert np.all(np.isfinite(plain.X))
     np.testing.assert_allclose(diagram.X, plain.X, rtol=0, atol=1e-12)
+
+
+def test_policy_raising_is_reported_with_period_and_policy(reference_orbit):
+    def failing(errors):
+        raise KeyError("no such gain")
+
+    failing.name = "failing-policy"
+    cl = build_closed_loop(orbit=reference_orbit, policy=failing, steps_per_period=K)
+    with pytest.raises(RuntimeError, match=r"policy 'failing-policy' failed at period 0 .*no such gain"):
+        simulate(cl, periods=1)

@@ -129,14 +129,13 @@ class FlappingWingPlant(LeafSystem):
         everything = {self.all_sources_ticket()}
         self.right_wing_pose_output = self.DeclareAbstractOutputPort(
             "right_wing_pose", lambda: AbstractValue.Make(RigidTransform()),
-            lambda c, v: self._calc_pose(c, v, "right"), prerequisites_of_calc=everything)
+            self.CalcRightWingPose, prerequisites_of_calc=everything)
         self.left_wing_pose_output = self.DeclareAbstractOutputPort(
             "left_wing_pose", lambda: AbstractValue.Make(RigidTransform()),
-            lambda c, v: self._calc_pose(c, v, "left"), prerequisites_of_calc=everything)
+            self.CalcLeftWingPose, prerequisites_of_calc=everything)
         self.abdomen_pose_output = self.DeclareAbstractOutputPort(
             "abdomen_pose", lambda: AbstractValue.Make(RigidTransform()),
-            lambda c, v: self._calc_pose(c, v, "abdomen"),
-            prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
+            self.CalcAbdomenPose, prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
         self.aerodynamic_forces_output = self.DeclareVectorOutputPort(
             "aerodynamic_forces", 12, self.CalcAerodynamicForces, prerequisites_of_calc=everything)
         self.generalised_aerodynamic_forces_output = self.DeclareVectorOutputPort(
@@ -210,6 +209,15 @@ class FlappingWingPlant(LeafSystem):
         R, p = {"right": (poses.right_R, poses.right_p), "left": (poses.left_R, poses.left_p),
                 "abdomen": (poses.abdomen_R, poses.abdomen_p)}[part]
         value.set_value(_rigid_transform(R[0], p[0]))
+
+    def CalcRightWingPose(self, context: Context, value: AbstractValue) -> None:
+        self._calc_pose(context, value, "right")
+
+    def CalcLeftWingPose(self, context: Context, value: AbstractValue) -> None:
+        self._calc_pose(context, value, "left")
+
+    def CalcAbdomenPose(self, context: Context, value: AbstractValue) -> None:
+        self._calc_pose(context, value, "abdomen")
 
     def _terms(self, context: Context):
         delta, _ = self._deviation(context)
