@@ -187,7 +187,8 @@ def fisher_factor(network: CascadeForwardNet, inputs: np.ndarray | torch.Tensor,
 @torch.no_grad()
 def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None = None, *,
                       fisher_factor: torch.Tensor | None = None, metric: str = "fisher",
-                      damping: float = 1e-6, tol: float = 1e-10, max_iterations: int = 100) -> ProjectionResult:
+                      damping: float = 1e-6, tol: float = 1e-10, max_iterations: int = 100,
+                      polish_iterations: int = 10) -> ProjectionResult:
     """Project the network's weights onto ``f(0; theta) = 0`` (see the module docstring).
 
     Args:
@@ -208,6 +209,15 @@ def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None = 
     Raises :class:`ProjectionError` (naming the reached norm) when ``tol`` is not met; the
     network then keeps the best weights found.
     """
+    from .trainers import DEFAULT_THREADS, torch_threads
+
+    with torch_threads(DEFAULT_THREADS):
+        return _fisher_projection(network, fisher, fisher_factor=fisher_factor, metric=metric, damping=damping,
+                                  tol=tol, max_iterations=max_iterations, polish_iterations=polish_iterations)
+
+
+def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, max_iterations,
+                       polish_iterations) -> ProjectionResult:
     if metric not in ("fisher", "euclidean"):
         raise ValueError(f"metric must be 'fisher' or 'euclidean', got {metric!r}")
     if metric == "fisher" and not (damping > 0):
@@ -221,13 +231,13 @@ def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None = 
         if fisher_factor.ndim != 2 or fisher_factor.shape[1] != P:
             raise ValueError(f"Fisher factor must be (n, {P}), got {tuple(fisher_factor.shape)}")
         Mx = _SpectralMetric.from_factor(fisher_factor, damping, metric)
-        Fm = _SpectralMetric.from_factor(fisher_factor, 1.0, "fisher")
+        Fm = Mx if metric == "fisher" else _SpectralMetric.from_factor(fisher_factor, 1.0, "fisher")
     else:
         if fisher is not None and fisher.shape != (P, P):
             raise ValueError(f"Fisher matrix must be ({P}, {P}), got {tuple(fisher.shape)}")
         Mx = _SpectralMetric.from_dense(fisher, damping, metric) if metric == "fisher" else \
             _SpectralMetric.from_factor(torch.zeros(1, P, dtype=DTYPE), damping, "euclidean")
-        Fm = _SpectralMetric.from_dense(fisher, 1.0, "fisher") if fisher is not None else None
+        Fm = Mx if metric == "fisher" else (_SpectralMetric.from_dense(fisher, 1.0, "fisher") if fisher is not None else None)
 
     theta = theta0.clone()
     c = constraint_value(network, theta)
@@ -273,7 +283,7 @@ def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None = 
             if mu > 1e12 * max(Mx.lam, 1.0) * max(float(Mx.s.max()) if Mx.s.numel() else 1.0, 1.0):
                 break
     # feasibility polishing: minimum-M-norm corrections
-    for _ in range(10):
+    for _ in range(polish_iterations):
         if cn <= tol:
             break
         Z = Mx.solve(C.T.contiguous())
