@@ -55,6 +55,7 @@ __all__ = [
     "OrbitProblem",
     "Evaluation",
     "unscaled_residuals",
+    "aerodynamic_power",
 ]
 
 #: Reference nominal frequency of the bound set [Hz] (the bounds on ``f`` are 0.85 and 1.15 of it).
@@ -505,15 +506,25 @@ class OrbitProblem:
             dE = m * np.sum(v * a, -1) - m * g0 * v[:, 2]
             integrand = (1e3 * np.abs(dE) + 1e4 * np.abs(E)).reshape(C, N1)
             return _trapezoid(integrand, h)
-        # power: the power of the aerodynamic generalised force on the whole vehicle,
-        # f_a . xi plus the wing moments carried by the body rotation (the -C f_a2 term of model.md 6).
-        fa = terms.f_a
-        P = np.sum(fa[:, 0:3] * s.xdot, -1) + np.sum(fa[:, 3:6] * s.Omega, -1)
-        for i, M in enumerate((terms.M_R, terms.M_L)):
-            QM = (terms.Q[i] @ M[..., None])[..., 0]
-            P = P + np.sum(QM * s.Omega, -1) + np.sum(M * terms.W[i], -1)
+        P = aerodynamic_power(terms, s.xdot, s.Omega)
         integrand = (-P).reshape(C, N1)
         return _trapezoid(integrand, h) * f  # mean power over the period [W]
+
+
+def aerodynamic_power(terms: Any, xdot: np.ndarray, Omega: np.ndarray) -> np.ndarray:
+    """Power [W] of the aerodynamic forces on the vehicle, (B,), from the model's ``DynamicsTerms``.
+
+    ``f_a . xi`` over ``(xdot, Omega, Omega_R, Omega_L)`` plus the wing moments carried by the body
+    rotation (the ``-C f_a2`` term of ``model.md`` section 6, ``Omega . (Q_R M_R + Q_L M_L)``). Under
+    the consistent variant it equals ``sum dF . U`` over the blade elements, ``-sum (rho/2) c C_D |U|^3 dr``
+    (lift is normal to ``U``), so it is never positive.
+    """
+    fa = terms.f_a
+    P = np.sum(fa[:, 0:3] * xdot, -1) + np.sum(fa[:, 3:6] * Omega, -1)
+    for i, M in enumerate((terms.M_R, terms.M_L)):
+        QM = (terms.Q[i] @ M[..., None])[..., 0]
+        P = P + np.sum(QM * Omega, -1) + np.sum(M * terms.W[i], -1)
+    return P
 
 
 def _trapezoid(y: np.ndarray, h: np.ndarray) -> np.ndarray:

@@ -89,7 +89,8 @@ def test_consistent_orbit_is_periodic_and_complete():
     np.testing.assert_allclose(orbit.scales, perturbation_scales(traj.X), rtol=1e-12)
     info = orbit.info
     assert info["residuals"]["steps_per_period"] == 100
-    assert info["residuals"]["position_m"] == pytest.approx(res["position_m"], rel=1e-6, abs=1e-15)
+    for k in ("position_m", "attitude_rad", "velocity_m_s", "angular_velocity_rad_s"):
+        assert info["residuals"][k] <= 1e-12  # stored values: round-off level, like the recomputed ones
     assert info["solver"]["success"] is True
     assert len(info["floquet"]["multiplier_moduli"]) == 12
     # the orbit differs from the reference orbit (which does not close under this variant)
@@ -290,3 +291,21 @@ def test_cli_show_and_floquet(tmp_path):
                           check=True, capture_output=True, text=True)  # fmt: skip
     d = json.loads(proc.stdout)
     assert len(d["multiplier_moduli"]) == 12 and d["spectral_radius"] > 1
+
+
+def test_power_objective_is_dissipation(reference_orbit):
+    """Under the consistent variant the aerodynamic power is sum dF.U = -sum rho/2 c C_D |U|^3 dr
+    (lift is normal to U), so it is never positive along the orbit; the objective is its mean."""
+    from expert.orbit_problem import aerodynamic_power
+    from fwuav_drake.state import unpack_state
+
+    orbit = default_orbit("consistent")
+    traj = simulate(orbit.model(), orbit.X0, periods=1)
+    terms = orbit.model().terms(traj.t, traj.X, validate=False)
+    s = unpack_state(traj.X)
+    P = aerodynamic_power(terms, s.xdot, s.Omega)
+    assert np.max(P) <= 1e-12 * np.max(np.abs(P)) and np.min(P) < 0
+    p = OrbitProblem(variant="consistent", objective="power")
+    ev = p.evaluate(variables_from_orbit(orbit.kinematics, orbit.X0), derivatives=False)
+    h = orbit.period / 100
+    assert ev.objective == pytest.approx(-(np.sum(P) - 0.5 * (P[0] + P[-1])) * h / orbit.period, rel=1e-12)
