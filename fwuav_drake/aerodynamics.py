@@ -43,14 +43,14 @@ def blade_stations(morph: Morphology, n: int = N_STATIONS) -> BladeStations:
 
 def lift_drag_coefficients(alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``C_L, C_D`` at angle of attack ``alpha`` [rad] (fit in degrees of the reference)."""
-    alpha = np.array(alpha, dtype=float)
-    CL = np.empty_like(alpha)
-    _coefficients_into(alpha, CL)
-    return CL, alpha
+    CD = np.array(alpha, dtype=float)
+    CL = np.empty_like(CD)
+    _coefficients_into(CD, CL)
+    return CL, CD
 
 
 def _coefficients_into(alpha: np.ndarray, CL: np.ndarray) -> None:
-    """The fit of :func:`lift_drag_coefficients`, in place: ``CL <- C_L``, ``alpha <- C_D``."""
+    """The fit of :func:`lift_drag_coefficients` in place: ``CL <- C_L``, ``alpha <- C_D``."""
     np.multiply(alpha, 2.13, out=CL)
     CL -= _CL_PHASE
     np.sin(CL, out=CL)
@@ -80,14 +80,15 @@ def blade_element_loads(
     ``Omega_i``); ``side_sign`` is +1 for a right wing (span along +e2) and -1 for a left wing.
     The element velocity is ``U(r) = P u_root + sign r omega x e2`` with ``P = I - e2 e2^T``.
     """
-    sgn = np.asarray(side_sign, dtype=float)
     u_root, omega = np.asarray(u_root, dtype=float), np.asarray(omega, dtype=float)
-    Fx, Fz, Mx, Mz = _loads(
-        sgn[..., None] * stations.r, station_weights(stations), sgn,
-        u_root[..., 0], u_root[..., 2], omega[..., 0], omega[..., 2],
-    )  # fmt: skip
-    zero = np.zeros(np.shape(Fx))
-    return WingLoads(np.stack(np.broadcast_arrays(Fx, zero, Fz), -1), np.stack(np.broadcast_arrays(Mx, zero, Mz), -1))
+    S = np.broadcast_shapes(u_root.shape[:-1], omega.shape[:-1], np.shape(side_sign))
+    sgn = np.broadcast_to(np.asarray(side_sign, dtype=float), S)
+    L = _loads(sgn[..., None] * stations.r, station_weights(stations), load_signs(sgn),
+               np.broadcast_to(u_root[..., 0], S), np.broadcast_to(u_root[..., 2], S),
+               np.broadcast_to(omega[..., 0], S), np.broadcast_to(omega[..., 2], S))  # fmt: skip
+    L = np.moveaxis(L, -1, 1)  # (component pair, (force, moment)) + S
+    zero = np.zeros(S)
+    return WingLoads(np.stack([L[0, 0], zero, L[1, 0]], -1), np.stack([L[1, 1], zero, L[0, 1]], -1))
 
 
 def station_weights(stations: BladeStations) -> np.ndarray:
@@ -95,40 +96,57 @@ def station_weights(stations: BladeStations) -> np.ndarray:
     return np.stack([stations.weight, stations.moment_weight], -1)
 
 
-def _loads(r_signed, WM, sgn, u0, u2, w0, w2) -> tuple:
-    """Blade-element sums for wings stacked on the leading axes of ``u0 .. w2`` (shape S).
+def load_signs(sgn: np.ndarray) -> np.ndarray:
+    """Signs (2,) + shape(sgn) + (2,) that turn the station sums of :func:`_loads` into
+    ``[[F_x, M_z], [F_z, M_x]]`` for wings of side signs ``sgn``."""
+    sgn = np.asarray(sgn, dtype=float)
+    one = np.ones_like(sgn)
+    return np.stack([np.stack([one, -sgn], -1), np.stack([-one, -sgn], -1)])
 
-    ``r_signed`` = ``side_sign r`` broadcastable to ``S + (N_r,)``; ``WM`` from
-    :func:`station_weights`; ``sgn`` broadcastable to ``S``. Returns ``(F_x, F_z, M_x, M_z)``
-    in the wing frame, each of shape S (``F_y = M_y = 0``). In-place arithmetic: every
-    temporary is one (S, N_r) buffer, reused (callers keep S small enough for the cache).
+
+def _loads(r_signed, WM, signs, u0, u2, w0, w2, work: tuple | None = None) -> np.ndarray:
+    """Blade-element loads of wings stacked on the leading axes S of ``u0 .. w2``.
+
+    ``u0, u2`` are the root velocity's e1 and e3 components and ``w0, w2`` the angular
+    velocity's (wing frame, shape S); the element velocity is ``U1 = u0 - side_sign r w2``,
+    ``U3 = u2 + side_sign r w0`` (U has no e2 component: ``omega x e2 = (-omega_3, 0, omega_1)``).
+    ``r_signed = side_sign r`` broadcastable to ``S + (N_r,)`` (stations last: the span is smooth,
+    which keeps the branches of libm's ``sin``/``cos`` predictable); ``WM`` from
+    :func:`station_weights`; ``signs`` from :func:`load_signs`, broadcastable to ``(2,) + S + (2,)``;
+    ``work``: optional scratch, 7 arrays of shape ``S + (N_r,)`` and one of ``(2,) + S + (N_r,)``
+    (no allocation then: large temporaries cost page faults).
+
+    Returns ``L`` of shape ``(2,) + S + (2,)``: ``L[0] = (F_x, M_z)``, ``L[1] = (F_z, M_x)``,
+    forces [N] and root moments [N m] in the wing frame (``F_y = M_y = 0``).
     """
-    # U has no e2 component: omega x e2 = (-omega_3, 0, omega_1), so
-    # U1 = u_1 - sign r omega_3 and U3 = u_3 + sign r omega_1.
-    U1 = np.multiply(w2[..., None], r_signed)
+    if work is None:
+        shape = np.broadcast_shapes(np.shape(u0), np.shape(w2)) + (np.shape(r_signed)[-1],)
+        work = tuple(np.empty(shape) for _ in range(7)) + (np.empty((2,) + shape),)
+    U1, U3, a1, a3, speed, CL, CD, G = work
+    np.multiply(w2[..., None], r_signed, out=U1)
     np.subtract(u0[..., None], U1, out=U1)
-    U3 = np.multiply(w0[..., None], r_signed)
+    np.multiply(w0[..., None], r_signed, out=U3)
     U3 += u2[..., None]
-    a1 = np.abs(U1)
-    a3 = np.abs(U3)
-    speed = np.multiply(a1, a1)
-    CL = np.multiply(a3, a3)
+    np.abs(U1, out=a1)
+    np.abs(U3, out=a3)
+    np.multiply(a1, a1, out=speed)
+    np.multiply(a3, a3, out=CL)
     speed += CL
     np.sqrt(speed, out=speed)
     # acos(|U1|/|U|) written as atan2 (exact at |U| = 0, where it gives 0)
-    CD = np.arctan2(a3, a1)
+    np.arctan2(a3, a1, out=CD)
     _coefficients_into(CD, CL)  # CL <- C_L(alpha), CD <- C_D(alpha)
     np.multiply(U1, U3, out=a1)
     np.sign(a1, out=a1)
-    CL *= a1  # signed lift coefficient
-    CL *= speed  # |U| C_L sign(U1 U3)
-    CD *= speed  # |U| C_D
-    np.multiply(CL, U3, out=a1)
+    CL *= a1  # signed lift coefficient C_L sign(U1 U3)
+    CL *= speed  # |U| times both
+    CD *= speed
+    np.multiply(CL, U3, out=G[0])
     np.multiply(CD, U1, out=a3)
-    a1 -= a3  # g_x = |U| (lift U3 - C_D U1)
+    G[0] -= a3  # g_x = |U| (lift U3 - C_D U1)
     U1 *= CL
     U3 *= CD
-    U1 += U3  # -g_z = |U| (lift U1 + C_D U3)
-    Gx = a1 @ WM
-    Gz = U1 @ WM
-    return Gx[..., 0], -Gz[..., 0], -(sgn * Gz[..., 1]), -(sgn * Gx[..., 1])
+    np.add(U1, U3, out=G[1])  # -g_z = |U| (lift U1 + C_D U3)
+    L = G @ WM  # sums over the stations
+    L *= signs
+    return L

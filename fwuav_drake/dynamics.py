@@ -31,13 +31,14 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import threading
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from ._fast_ops import ARRAY, SCALAR, cross, dot, mtv, mv, sym_sandwich, symv
-from .aerodynamics import _loads, station_weights
+from .aerodynamics import _loads, load_signs, station_weights
 from .kinematics import _abdomen, _stroke_shapes, _wing_side
 
 __all__ = ["DynamicsTerms", "evaluate_dynamics", "evaluate_dynamics_parts"]
@@ -131,12 +132,12 @@ def fast_constants(model) -> SimpleNamespace:
         P_s = SimpleNamespace(**{k: float(getattr(P_arr, k).reshape(-1)[0]) for k in _KIN_FIELDS})
         scalar = SimpleNamespace(
             ops=SCALAR, P=P_s, groups=apps, wing_mu=[apps[0][1], apps[1][1]],
-            r_signed=sgn[:, None] * st.r, sgn=sgn, side_sign=(1.0, -1.0), **common,
+            r_signed=sgn[:, None] * st.r, signs=load_signs(sgn), **common,
         )  # fmt: skip
     array = SimpleNamespace(
         ops=ARRAY, P=P_arr, groups=[arr_apps],
         wing_mu=[tuple(x[:2] for x in arr_apps[1])],
-        r_signed=(sgn[:, None] * st.r)[:, None, :], sgn=sgn[:, None], side_sign=sgn[:, None], **common,
+        r_signed=(sgn[:, None] * st.r)[:, None, :], signs=load_signs(sgn)[:, :, None, :], sgn=sgn[:, None], **common,
     )  # fmt: skip
     fast = SimpleNamespace(scalar=scalar, array=array)
     c.fast = fast
@@ -146,7 +147,8 @@ def fast_constants(model) -> SimpleNamespace:
 def _appendage(k, Om, Om2, Q, W, Wd) -> tuple:
     """Contributions of one appendage (or a stack of them) to the reduced equations.
 
-    Returns ``(m inner, angular-row term, m p, m nu_b, Schur-block term (9), p, nu_b)``.
+    Returns a flat 21-tuple: ``m inner`` (3), the angular-row term (3), ``m p`` (3), ``m nu_b``
+    (3) and the Schur-block term (9, row-major); then ``p`` and ``nu_b`` (for the terms).
     """
     m, mu, nu, J = k
     nb = mv(Q, nu)  # appendage CoM offset from its joint, body frame
@@ -161,48 +163,85 @@ def _appendage(k, Om, Om2, Q, W, Wd) -> tuple:
     a2 = cross(nb, Wdb)
     a = (a1[0] + a2[0], a1[1] + a2[1], a1[2] + a2[2])
     cO = cross(c, Om)
-    inner = (m * (cO[0] - a[0]), m * (cO[1] - a[1]), m * (cO[2] - a[2]))
     t1 = cross(mu, c)
     t2 = cross(nb, muO)
     t3 = cross(Om, (t1[0] + t2[0], t1[1] + t2[1], t1[2] + t2[2]))
     t4 = cross(nb, cross(Om, muO))
     t5 = cross(mu, a)
     w = (Om[0] + Wb[0], Om[1] + Wb[1], Om[2] + Wb[2])
-    h = symv(Jb, w)
-    hw = cross(h, w)
+    hw = cross(symv(Jb, w), w)
     OW = cross(Om, Wb)
     jd = symv(Jb, (OW[0] + Wdb[0], OW[1] + Wdb[1], OW[2] + Wdb[2]))
-    ang = tuple(m * (t3[j] + t4[j] + t5[j]) + 2.0 * (hw[j] - jd[j]) for j in range(3))
-    d3 = 3.0 * dot(mu, nb)
-    # m (-nb mu^T - 2 mu nb^T + 3 (mu . nb) I) + 2 J_b
+    # Schur block: m (-nb mu^T - 2 mu nb^T + 3 (mu . nb) I) + 2 J_b
+    d3 = 3.0 * (mu[0] * nb[0] + mu[1] * nb[1] + mu[2] * nb[2])
+    n0, n1, n2 = nb
+    u0, u1, u2 = mu
     Jxx, Jxy, Jxz, Jyy, Jyz, Jzz = Jb
-    Jfull = (Jxx, Jxy, Jxz, Jxy, Jyy, Jyz, Jxz, Jyz, Jzz)
-    A = tuple(
-        m * ((d3 if i == j else 0.0) - nb[i] * mu[j] - 2.0 * mu[i] * nb[j]) + 2.0 * Jfull[3 * i + j]
-        for i in range(3)
-        for j in range(3)
-    )
-    return inner, ang, (m * p[0], m * p[1], m * p[2]), (m * nb[0], m * nb[1], m * nb[2]), A, p, nb
+    return (
+        m * (cO[0] - a[0]), m * (cO[1] - a[1]), m * (cO[2] - a[2]),
+        m * (t3[0] + t4[0] + t5[0]) + 2.0 * (hw[0] - jd[0]),
+        m * (t3[1] + t4[1] + t5[1]) + 2.0 * (hw[1] - jd[1]),
+        m * (t3[2] + t4[2] + t5[2]) + 2.0 * (hw[2] - jd[2]),
+        m * p[0], m * p[1], m * p[2], m * n0, m * n1, m * n2,
+        m * (d3 - n0 * u0 - 2.0 * u0 * n0) + 2.0 * Jxx,
+        m * (-n0 * u1 - 2.0 * u0 * n1) + 2.0 * Jxy,
+        m * (-n0 * u2 - 2.0 * u0 * n2) + 2.0 * Jxz,
+        m * (-n1 * u0 - 2.0 * u1 * n0) + 2.0 * Jxy,
+        m * (d3 - n1 * u1 - 2.0 * u1 * n1) + 2.0 * Jyy,
+        m * (-n1 * u2 - 2.0 * u1 * n2) + 2.0 * Jyz,
+        m * (-n2 * u0 - 2.0 * u2 * n0) + 2.0 * Jxz,
+        m * (-n2 * u1 - 2.0 * u2 * n1) + 2.0 * Jyz,
+        m * (d3 - n2 * u2 - 2.0 * u2 * n2) + 2.0 * Jzz,
+    ), p, nb  # fmt: skip
+
+
+def _group_sum(ops, parts: list) -> list:
+    """Sum per-appendage contributions: a list of equal-length tuples, one per group (floats
+    per appendage on the scalar path; one group of (n, B) rows, summed over n, on arrays)."""
+    if ops is SCALAR:
+        if len(parts) == 3:
+            return [x + y + z for x, y, z in zip(*parts)]
+        if len(parts) == 2:
+            return [x + y for x, y in zip(*parts)]
+        return list(parts[0])
+    out = None
+    for part in parts:
+        s = [x.sum(0) if np.ndim(x) > 1 else x for x in part]
+        out = s if out is None else [a + b for a, b in zip(out, s)]
+    return out
 
 
 #: States per blade-element pass: its (2, chunk, 50) temporaries then stay in the L2 cache.
-AERO_CHUNK = 256
+AERO_CHUNK = 128
 
 
-def _chunked_loads(K, u0, u2, w0, w2) -> tuple:
-    """:func:`aerodynamics._loads` over (2, B) wing inputs, ``AERO_CHUNK`` states at a time."""
-    shape = np.broadcast_shapes(np.shape(u0), np.shape(u2), np.shape(w0), np.shape(w2))
-    u0, u2, w0, w2 = (np.broadcast_to(x, shape) for x in (u0, u2, w0, w2))
-    B = shape[-1]
-    if B <= AERO_CHUNK:
-        return _loads(K.r_signed, K.WM, K.sgn, u0, u2, w0, w2)
-    out = [np.empty(shape) for _ in range(4)]
+_SCRATCH = threading.local()
+
+
+def _scratch(shape: tuple) -> tuple:
+    """Per-thread scratch buffers of :func:`aerodynamics._loads` for wing inputs of ``shape``
+    (stations last)."""
+    cache = getattr(_SCRATCH, "work", None)
+    if cache is None:
+        cache = _SCRATCH.work = {}
+    work = cache.get(shape)
+    if work is None:
+        work = cache[shape] = tuple(np.empty(shape) for _ in range(7)) + (np.empty((2,) + shape),)
+    return work
+
+
+def _chunked_loads(K, u0, u2, w0, w2) -> np.ndarray:
+    """:func:`aerodynamics._loads` over (2, B) wing inputs, ``AERO_CHUNK`` states at a time,
+    in reused scratch buffers."""
+    B = u0.shape[-1]
+    work = _scratch((2, AERO_CHUNK, K.WM.shape[0]))
+    out = np.empty((2, 2, B, 2))
     for i in range(0, B, AERO_CHUNK):
         s = slice(i, i + AERO_CHUNK)
-        part = _loads(K.r_signed, K.WM, K.sgn, u0[:, s], u2[:, s], w0[:, s], w2[:, s])
-        for o, p in zip(out, part):
-            o[:, s] = p
-    return tuple(out)
+        n = min(B, i + AERO_CHUNK) - i
+        w = tuple(x[:, :n] for x in work[:7]) + (work[7][:, :, :n],)
+        out[:, :, s] = _loads(K.r_signed, K.WM, K.signs, u0[:, s], u2[:, s], w0[:, s], w2[:, s], w)
+    return out
 
 
 def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool = False):
@@ -280,44 +319,34 @@ def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool
         w0s.append(w0 + W[0])
         w2s.append(w2 + W[2])
     if scalar:
-        loads = _loads(K.r_signed, K.WM, K.sgn, np.array(u0s), np.array(u2s), np.array(w0s), np.array(w2s))
-        Fx, Fz, Mx, Mz = (x.tolist() for x in loads)
-        wing_loads = list(zip(Fx, Fz, Mx, Mz))
+        u = np.array((u0s, u2s, w0s, w2s))
+        L = _loads(K.r_signed, K.WM, K.signs, u[0], u[1], u[2], u[3], _scratch(K.r_signed.shape)).tolist()
+        wing_loads = [(L[0][w][0], L[1][w][0], L[1][w][1], L[0][w][1]) for w in range(2)]
     else:
-        wing_loads = [_chunked_loads(K, u0s[0], u2s[0], w0s[0], w2s[0])]
-    red = ops.red
-    F_b = [0.0, 0.0, 0.0]
-    aero_W = [0.0, 0.0, 0.0]
-    muQF = [0.0, 0.0, 0.0]
+        B = np.shape(xdot[0])[0]
+        u = [np.broadcast_to(x, (2, B)) for x in (u0s[0], u2s[0], w0s[0], w2s[0])]
+        L = _chunked_loads(K, *u)
+        wing_loads = [(L[0, :, :, 0], L[1, :, :, 0], L[1, :, :, 1], L[0, :, :, 1])]
+    wing_parts = []
     for (Q, _, _), mu, (fx, fz, mx, mz) in zip(wing_groups, K.wing_mu, wing_loads):
         QF = (Q[0] * fx + Q[2] * fz, Q[3] * fx + Q[5] * fz, Q[6] * fx + Q[8] * fz)
         QM = (Q[0] * mx + Q[2] * mz, Q[3] * mx + Q[5] * mz, Q[6] * mx + Q[8] * mz)
         mQ = cross(mu, QF)
-        for j in range(3):
-            F_b[j] += red(QF[j])
-            aero_W[j] += red(mQ[j] + QM[j])
-            if want:
-                muQF[j] += red(mQ[j])
+        wing_parts.append((*QF, mQ[0] + QM[0], mQ[1] + QM[1], mQ[2] + QM[2], *mQ))
+    wsum = _group_sum(ops, wing_parts)
+    F_b, aero_W, muQF = wsum[0:3], wsum[3:6], wsum[6:9]
 
     # ---------------------------------------------------------------- inertial terms
     Om2 = (2.0 * Om[0], 2.0 * Om[1], 2.0 * Om[2])
-    inner = [0.0, 0.0, 0.0]
-    ang = [0.0, 0.0, 0.0]
-    s1 = [0.0, 0.0, 0.0]
-    snb = [0.0, 0.0, 0.0]
-    A22 = list(K.A0)
-    extras = []
+    parts, extras = [], []
     for k, (Q, W, Wd) in zip(K.groups, groups):
-        i_in, i_ang, i_s1, i_snb, i_A, p, nb = _appendage(k, Om, Om2, Q, W, Wd)
-        for j in range(3):
-            inner[j] += red(i_in[j])
-            ang[j] += red(i_ang[j])
-            s1[j] += red(i_s1[j])
-            snb[j] += red(i_snb[j])
-        for j in range(9):
-            A22[j] += red(i_A[j])
+        contrib, p, nb = _appendage(k, Om, Om2, Q, W, Wd)
+        parts.append(contrib)
         if want:
             extras.append((p, nb))
+    tot = _group_sum(ops, parts)
+    inner, ang, s1, snb = tot[0:3], tot[3:6], tot[6:9], tot[9:12]
+    A22 = [a + b for a, b in zip(K.A0, tot[12:21])]
     s12 = (s1[0] + snb[0], s1[1] + snb[1], s1[2] + snb[2])
     g = K.g
     gs = cross(s_g, s12)

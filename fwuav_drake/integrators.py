@@ -16,10 +16,11 @@ from typing import Any
 
 import numpy as np
 
-from .dynamics import evaluate_dynamics_parts
+from ._fast_ops import SCALAR, cross, mm
+from .dynamics import _core, deviation_components, state_components, time_component
 from .model import FlappingWingModel
-from .so3 import expm_so3, hat
-from .state import as_state_batch, pack_state, validate_state
+from .so3 import _expm_components
+from .state import as_state_batch, validate_state
 
 __all__ = [
     "CG4_A",
@@ -76,10 +77,50 @@ class Trajectory:
         return self.X[..., -1, :]
 
 
-def _stage_deviation(delta, rate, tau):
-    if delta is None:
+#: Batches larger than this are stepped in slices of this many states (cache-sized rows).
+STEP_CHUNK = 1024
+
+
+def _in_slices(step, model, t0, X, h, delta, delta_rate) -> np.ndarray:
+    """Apply ``step`` to slices of at most ``STEP_CHUNK`` states (every state is independent)."""
+    B = X.shape[0]
+    out = np.empty((B, X.shape[1]))
+    for i in range(0, B, STEP_CHUNK):
+        s = slice(i, i + STEP_CHUNK)
+        d = None if delta is None or np.ndim(delta) < 2 else delta[s]
+        r = None if delta_rate is None or np.ndim(delta_rate) < 2 else delta_rate[s]
+        out[s] = step(model, t0, X[s], h, delta if d is None else d, delta_rate if r is None else r)
+    return out
+
+
+def _stage_deviation(d, rate, tau):
+    """Deviation components ``d + rate tau`` at a stage ``tau`` [s] into the step."""
+    if d is None:
         return None
-    return delta if rate is None else delta + rate * tau
+    if rate is None:
+        return d
+    return tuple(d[k] + rate[k] * tau for k in range(6))
+
+
+def _step_inputs(model, t0, X, delta, delta_rate):
+    X = np.asarray(X, dtype=float)
+    B = X.shape[0]
+    K, x, R, xdot, Om = state_components(X, model)
+    d = deviation_components(K, delta, B)
+    r = deviation_components(K, delta_rate, B)
+    t = float(t0) if np.ndim(t0) == 0 else time_component(K, t0, B)
+    return K, B, t, x, R, xdot, Om, d, r
+
+
+def _packed(K, B: int, x, R, xdot, Om) -> np.ndarray:
+    """State components -> (B,18) in the layout of :mod:`fwuav_drake.state` (``R`` column-major)."""
+    comps = (*x, R[0], R[3], R[6], R[1], R[4], R[7], R[2], R[5], R[8], *xdot, *Om)
+    if K.ops is SCALAR:
+        return np.array(comps, dtype=float)[None, :]
+    out = np.empty((18, B))
+    for j, c in enumerate(comps):
+        out[j] = c
+    return out.T.copy()
 
 
 def crouch_grossman_step(
@@ -95,35 +136,47 @@ def crouch_grossman_step(
     ``delta`` (B,6) [rad] and ``delta_rate`` (B,6) [rad/s] give the deviation at the step start
     and its slope; the stage ``i`` sees ``delta + delta_rate c_i h``. No input validation.
     """
-    B = X.shape[0]
-    x0 = X[:, 0:3]
-    R0 = X[:, 3:12].reshape(B, 3, 3).swapaxes(1, 2)
-    xi0 = X[:, 12:18]
+    if X.shape[0] > STEP_CHUNK:
+        return _in_slices(crouch_grossman_step, model, t0, X, h, delta, delta_rate)
+    K, B, t0, x0, R0, xdot0, Om0, d, r = _step_inputs(model, t0, X, delta, delta_rate)
+    ops = K.ops
+    xi0 = (*xdot0, *Om0)
     xis, zetas = [], []
-    R = R0
     for i in range(5):
         if i == 0:
-            xi = xi0
-            R = R0
+            xi, R = xi0, R0
         else:
-            a = CG4_A[i, :i]
-            xi = xi0 + h * np.tensordot(a, np.stack(zetas), 1)
-            E = expm_so3((h * a)[:, None, None] * np.stack([z[:, 3:6] for z in xis]))
+            xi = tuple(xi0[k] + h * _lincomb(_A[i], [z[k] for z in zetas]) for k in range(6))
             R = R0
-            for j in range(i):
-                R = R @ E[j]
-        d = _stage_deviation(delta, delta_rate, CG4_C[i] * h)
-        zeta = evaluate_dynamics_parts(model, t0 + CG4_C[i] * h, R, xi[:, 0:3], xi[:, 3:6], d).acceleration
+            for j in range(i):  # R0 exp(h a_i0 Omega_0) ... exp(h a_i,i-1 Omega_i-1)
+                ha = h * _A[i][j]
+                Omj = xis[j]
+                R = mm(R, _expm_components(ops, ha * Omj[3], ha * Omj[4], ha * Omj[5]))
+        tau = _C[i] * h
+        zetas.append(_core(K, t0 + tau, R, xi[0:3], xi[3:6], _stage_deviation(d, r, tau)))
         xis.append(xi)
-        zetas.append(zeta)
-    xi_stack = np.stack(xis)
-    x1 = x0 + h * np.tensordot(CG4_B, xi_stack[:, :, 0:3], 1)
-    E = expm_so3((h * CG4_B)[:, None, None] * xi_stack[:, :, 3:6])
+    x1 = tuple(x0[k] + h * _lincomb(_B, [q[k] for q in xis]) for k in range(3))
     R1 = R0
     for j in range(5):
-        R1 = R1 @ E[j]
-    xi1 = xi0 + h * np.tensordot(CG4_B, np.stack(zetas), 1)
-    return pack_state(x1, R1, xi1[:, 0:3], xi1[:, 3:6])
+        hb = h * _B[j]
+        Omj = xis[j]
+        R1 = mm(R1, _expm_components(ops, hb * Omj[3], hb * Omj[4], hb * Omj[5]))
+    xi1 = tuple(xi0[k] + h * _lincomb(_B, [z[k] for z in zetas]) for k in range(6))
+    return _packed(K, B, x1, R1, xi1[0:3], xi1[3:6])
+
+
+# The tableau as Python floats (cheaper than NumPy scalars on the one-state path).
+_A = [[float(a) for a in row[:i]] for i, row in enumerate(CG4_A)]
+_B = [float(b) for b in CG4_B]
+_C = [float(c) for c in CG4_C]
+
+
+def _lincomb(coeffs, terms):
+    """``sum_j coeffs[j] terms[j]`` (components)."""
+    acc = coeffs[0] * terms[0]
+    for j in range(1, len(terms)):
+        acc = acc + coeffs[j] * terms[j]
+    return acc
 
 
 def rk4_step(
@@ -135,22 +188,33 @@ def rk4_step(
     delta_rate: np.ndarray | None = None,
 ) -> np.ndarray:
     """One classical RK4 step on the flattened 18-vector (``R`` is not kept on SO(3))."""
+    if X.shape[0] > STEP_CHUNK:
+        return _in_slices(rk4_step, model, t0, X, h, delta, delta_rate)
+    K, B, t0, _, _, _, _, d, r = _step_inputs(model, t0, X, delta, delta_rate)
+    scalar = K.ops is SCALAR
+    X0 = np.asarray(X, dtype=float)[0] if scalar else np.ascontiguousarray(np.asarray(X, dtype=float).T)
 
     def f(tau: float, Y: np.ndarray) -> np.ndarray:
-        B = Y.shape[0]
-        R = Y[:, 3:12].reshape(B, 3, 3).swapaxes(1, 2)
-        Om = Y[:, 15:18]
-        acc = evaluate_dynamics_parts(
-            model, t0 + tau, R, Y[:, 12:15], Om, _stage_deviation(delta, delta_rate, tau)
-        ).acceleration
-        Rdot = R @ hat(Om)
-        return np.concatenate([Y[:, 12:15], Rdot.swapaxes(1, 2).reshape(B, 9), acc], -1)
+        c = Y.tolist() if scalar else Y
+        R = (c[3], c[6], c[9], c[4], c[7], c[10], c[5], c[8], c[11])
+        Om = (c[15], c[16], c[17])
+        acc = _core(K, t0 + tau, R, (c[12], c[13], c[14]), Om, _stage_deviation(d, r, tau))
+        # rows of R hat(Omega) are (row of R) x Omega; stored column-major
+        r0, r1, r2 = cross(R[0:3], Om), cross(R[3:6], Om), cross(R[6:9], Om)
+        comps = (c[12], c[13], c[14], r0[0], r1[0], r2[0], r0[1], r1[1], r2[1], r0[2], r1[2], r2[2], *acc)
+        if scalar:
+            return np.array(comps, dtype=float)
+        out = np.empty((18, B))
+        for j, v in enumerate(comps):
+            out[j] = v
+        return out
 
-    k1 = f(0.0, X)
-    k2 = f(0.5 * h, X + 0.5 * h * k1)
-    k3 = f(0.5 * h, X + 0.5 * h * k2)
-    k4 = f(h, X + h * k3)
-    return X + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    k1 = f(0.0, X0)
+    k2 = f(0.5 * h, X0 + 0.5 * h * k1)
+    k3 = f(0.5 * h, X0 + 0.5 * h * k2)
+    k4 = f(h, X0 + h * k3)
+    X1 = X0 + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return X1[None, :] if scalar else X1.T.copy()
 
 
 _STEPPERS = {"cg4": crouch_grossman_step, "rk4": rk4_step}

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._fast_ops import ARRAY
+
 __all__ = [
     "hat",
     "vee",
@@ -54,15 +56,26 @@ def expm_so3(w: np.ndarray) -> np.ndarray:
     accurate to round-off for every angle, zero included.
     """
     w = np.asarray(w, dtype=float)
-    t2 = np.einsum("...i,...i->...", w, w)
-    t = np.sqrt(t2)
+    E = _expm_components(ARRAY, w[..., 0], w[..., 1], w[..., 2])
+    return np.stack(np.broadcast_arrays(*E), -1).reshape(w.shape[:-1] + (3, 3))
+
+
+def _expm_components(ops, w0, w1, w2) -> tuple:
+    """:func:`expm_so3` on components (floats or arrays, see ``_fast_ops``): row-major 9-tuple."""
+    q00, q11, q22 = w0 * w0, w1 * w1, w2 * w2
+    t2 = q00 + q11 + q22
     small = t2 < 1e-8
-    ts = np.where(small, 1.0, t)
-    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(ts) / ts)
-    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(ts)) / (ts * ts))
-    W = hat(w)
-    eye = np.eye(3)
-    return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)
+    ts = ops.where(small, 1.0, ops.sqrt(t2))
+    a = ops.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, ops.sin_any(ts) / ts)
+    b = ops.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - ops.cos_any(ts)) / (ts * ts))
+    # I + a hat(w) + b hat(w)^2, hat(w)^2 = w w^T - |w|^2 I
+    b01, b02, b12 = b * (w0 * w1), b * (w0 * w2), b * (w1 * w2)
+    a0, a1, a2 = a * w0, a * w1, a * w2
+    return (
+        1.0 + b * -(q11 + q22), b01 - a2, a1 + b02,
+        a2 + b01, 1.0 + b * -(q00 + q22), b12 - a0,
+        b02 - a1, a0 + b12, 1.0 + b * -(q00 + q11),
+    )  # fmt: skip
 
 
 def _elementary(angle: np.ndarray, i: int, j: int) -> np.ndarray:
