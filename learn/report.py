@@ -177,7 +177,7 @@ def plot_closed_loop(traj: Any, path: str | os.PathLike[str], *, period: float,
             ax.plot(t, y[:, j], lw=0.8, label=names[j])
         ax.set_ylabel(label, fontsize=9)
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7, ncol=min(6, y.shape[1]), loc="upper right")
+        ax.legend(fontsize=6 if y.shape[1] > 3 else 7, ncol=3, loc="upper right", framealpha=0.7)
     axes[-1].set_xlabel("time [flapping periods]")
     if title:
         axes[0].set_title(title, fontsize=10)
