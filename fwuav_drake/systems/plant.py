@@ -17,7 +17,7 @@ from ..kinematics import abdomen_motion, wing_motion
 from ..model import FlappingWingModel
 from ..state import STATE_SIZE, validate_state
 
-__all__ = ["FlappingWingPlant", "AppendagePoses", "appendage_poses", "WING_DEVIATION_SIZE"]
+__all__ = ["FlappingWingPlant", "AppendagePoses", "appendage_poses", "part_attitudes", "WING_DEVIATION_SIZE"]
 
 #: Size of the ``wing_deviation`` input: six deviations [rad] then their six slopes [rad/s].
 WING_DEVIATION_SIZE = 12
@@ -41,29 +41,37 @@ class AppendagePoses(NamedTuple):
     abdomen_p: np.ndarray
 
 
+def part_attitudes(model: FlappingWingModel, part: str, t: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
+    """Attitude ``Q`` (N,3,3) of ``part`` (``"right"``, ``"left"`` wing or ``"abdomen"``) relative
+    to the body at times ``t`` (N,) [s], from the core kinematics (deviated wings)."""
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    if part in ("right", "left"):
+        kin_R, kin_L = model.kinematics.deviated(None if delta is None else np.atleast_2d(delta))
+        return wing_motion(kin_R if part == "right" else kin_L, t, part).Q
+    if part != "abdomen":
+        raise ValueError(f"part must be 'right', 'left' or 'abdomen', got {part!r}")
+    if model.abdomen == "absent":
+        return np.broadcast_to(np.eye(3), t.shape + (3, 3))
+    return abdomen_motion(model.kinematics, t, fixed=model.abdomen == "fixed").Q
+
+
+_JOINTS = {"right": "mu_R", "left": "mu_L", "abdomen": "mu_A"}
+
+
 def appendage_poses(model: FlappingWingModel, t: np.ndarray, X: np.ndarray,
                     delta: np.ndarray | None = None) -> AppendagePoses:
     """Poses of thorax, wings and abdomen at times ``t`` (N,) [s], states ``X`` (N,18) and wing
     deviations ``delta`` (N,6) [rad] (None: nominal), from the core kinematics."""
-    t = np.atleast_1d(np.asarray(t, dtype=float))
     X = np.atleast_2d(np.asarray(X, dtype=float))
     N = X.shape[0]
-    t = np.broadcast_to(t, (N,))
+    t = np.broadcast_to(np.atleast_1d(np.asarray(t, dtype=float)), (N,))
     x = X[:, 0:3]
     R = X[:, 3:12].reshape(N, 3, 3).swapaxes(1, 2)
-    kin_R, kin_L = model.kinematics.deviated(None if delta is None else np.atleast_2d(delta))
-    Q_R = np.broadcast_to(wing_motion(kin_R, t, "right").Q, (N, 3, 3))
-    Q_L = np.broadcast_to(wing_motion(kin_L, t, "left").Q, (N, 3, 3))
-    if model.abdomen == "absent":
-        Q_A = np.broadcast_to(np.eye(3), (N, 3, 3))
-    else:
-        Q_A = np.broadcast_to(abdomen_motion(model.kinematics, t, fixed=model.abdomen == "fixed").Q, (N, 3, 3))
-    m = model.morphology
-
-    def world(mu: np.ndarray) -> np.ndarray:
-        return x + R @ np.asarray(mu)
-
-    return AppendagePoses(R, x.copy(), R @ Q_R, world(m.mu_R), R @ Q_L, world(m.mu_L), R @ Q_A, world(m.mu_A))
+    out = [R, x.copy()]
+    for part in ("right", "left", "abdomen"):
+        Q = np.broadcast_to(part_attitudes(model, part, t, None if part == "abdomen" else delta), (N, 3, 3))
+        out += [R @ Q, x + R @ np.asarray(getattr(model.morphology, _JOINTS[part]))]
+    return AppendagePoses(*out)
 
 
 def _rigid_transform(R: np.ndarray, p: np.ndarray) -> RigidTransform:
@@ -205,10 +213,11 @@ class FlappingWingPlant(LeafSystem):
 
     def _calc_pose(self, context: Context, value: AbstractValue, part: str) -> None:
         delta = None if part == "abdomen" else self._deviation(context)[0]
-        poses = appendage_poses(self.model, context.get_time(), self._state(context)[None], delta)
-        R, p = {"right": (poses.right_R, poses.right_p), "left": (poses.left_R, poses.left_p),
-                "abdomen": (poses.abdomen_R, poses.abdomen_p)}[part]
-        value.set_value(_rigid_transform(R[0], p[0]))
+        X = self._state(context)
+        R = X[3:12].reshape(3, 3).T
+        Q = part_attitudes(self.model, part, context.get_time(), delta)[0]
+        mu = np.asarray(getattr(self.model.morphology, _JOINTS[part]))
+        value.set_value(_rigid_transform(R @ Q, X[0:3] + R @ mu))
 
     def CalcRightWingPose(self, context: Context, value: AbstractValue) -> None:
         self._calc_pose(context, value, "right")
