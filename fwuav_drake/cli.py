@@ -15,6 +15,8 @@ COMMAND_MODULES = (
     "fwuav_drake.commands.orbit",
     "fwuav_drake.commands.evaluate",
     "fwuav_drake.commands.expert",
+    "fwuav_drake.commands.train",
+    "fwuav_drake.commands.policy",
 )
 
 

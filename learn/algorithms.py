@@ -405,16 +405,12 @@ class DART(_Interactive):
 
 
 def _default_expert(orbit: HoverOrbit) -> Any:
-    """The MPC expert of the ``expert`` package for ``orbit``."""
+    """The MPC expert of the ``expert`` package (``expert.policy.ExpertPolicy``) for ``orbit``."""
     try:
-        from expert import mpc  # noqa: F401
+        from expert.policy import ExpertPolicy
     except ImportError as err:
-        raise RuntimeError(f"no expert given and the MPC expert is not importable ({err})") from None
-    for name in ("MPCExpert", "ExpertPolicy", "MPCPolicy"):
-        cls = getattr(mpc, name, None)
-        if cls is not None:
-            return cls(orbit) if not hasattr(cls, "from_orbit") else cls.from_orbit(orbit)
-    raise RuntimeError("no expert given and expert.mpc provides no expert callable yet (MPCExpert)")
+        raise RuntimeError(f"no expert given and the MPC expert (expert.policy.ExpertPolicy) is not importable ({err})") from None
+    return ExpertPolicy(orbit=orbit)
 
 
 ALGORITHMS = {"bc": BC, "dagger": DAgger, "dart": DART, "coil": COIL}

@@ -35,4 +35,18 @@ def load_training_set(path: str | os.PathLike[str]) -> Demonstrations:
 
 
 def _from_expert_package(p: Path) -> Demonstrations | None:
-    return None
+    """An ``expert.dataset`` directory (``manifest.json``) through the expert package's loader,
+    which verifies every shard."""
+    if not (p / "manifest.json").exists():
+        return None
+    try:
+        from expert.dataset import load_dataset
+    except ImportError as err:  # pragma: no cover - the expert package ships with this one
+        raise ValueError(f"{p} is an expert data set but expert.dataset is not importable ({err})") from None
+    ds = load_dataset(p)
+    m = ds.manifest
+    orbit = m.get("orbit")
+    meta = {"variant": m.get("variant"), "orbit": orbit, "scales": None if orbit is None else orbit.get("scales"),
+            "source": str(p), "expert_dataset": {k: m.get(k) for k in ("format", "format_version", "seed", "n_ics",
+                                                                       "periods", "target_pairs", "complete")}}
+    return Demonstrations(inputs=ds.inputs, targets=ds.targets, is_zero_pair=ds.is_zero, metadata=meta)

@@ -1,0 +1,99 @@
+"""``fwuav train bc|dagger|dart|coil``: imitation learning from an expert data set (``learn``).
+
+The last line of standard output is a JSON summary (``f0_norm``, ``train_mse``, ``n_pairs``,
+``wall_s``, the wall-time split and the output path); progress bars go to standard error.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a policy by BC, DAgger, DART or COIL",
+                       description="Imitation learning of the wing-deviation policy (learn/).")
+    p.add_argument("algorithm", choices=("bc", "dagger", "dart", "coil"))
+    p.add_argument("--data", required=True, help="data set: an expert data-set directory or a demonstrations .npz")
+    p.add_argument("--orbit", default=None, help="orbit file (default: the packaged orbit of the data set's variant)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--out", required=True, help="policy checkpoint to write (.pt)")
+    p.add_argument("--hidden", type=int, default=None, help="hidden units (default 36; DAgger 60)")
+    p.add_argument("--epochs", type=int, default=25, help="trainer epochs per fit (default 25)")
+    p.add_argument("--trainer", choices=("lm", "adam", "lbfgs"), default="lm",
+                   help="lm: Bayesian-regularised Levenberg-Marquardt (trainbr, default); adam/lbfgs with weight decay")
+    p.add_argument("--iterations", type=int, default=5, help="algorithm iterations (COIL, DAgger, DART; default 5)")
+    p.add_argument("--alpha", type=float, default=0.75, help="COIL blending weight (default 0.75)")
+    p.add_argument("--periods", type=int, default=5, help="DAgger/DART roll-out periods (default 5)")
+    p.add_argument("--directions", type=int, default=None, help="DAgger/DART initial directions (default 10 / 15)")
+    p.add_argument("--steps-per-period", type=int, default=None, help="roll-out integration steps per period")
+    p.add_argument("--workers", type=int, default=0, help="processes for expert labels (DAgger/DART; 0: in-process)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _trainer(args):
+    from learn.trainers import BayesianLMTrainer, FirstOrderTrainer
+
+    if args.trainer == "lm":
+        return BayesianLMTrainer(epochs=args.epochs)
+    return FirstOrderTrainer(optimizer=args.trainer, epochs=args.epochs)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from fwuav_drake.orbit import default_orbit, load_orbit
+    from learn.algorithms import ALGORITHMS
+    from learn.data import Demonstrations
+    from learn.datasets import load_training_set
+    from learn.policy_io import _compare_orbits
+
+    t0 = time.perf_counter()
+    demos = load_training_set(args.data)
+    if args.orbit is not None:
+        orbit = load_orbit(args.orbit)
+    else:
+        orbit = default_orbit(demos.variant or "consistent")
+    if demos.variant is not None and demos.variant != orbit.variant:
+        raise ValueError(f"the data set {args.data} was made with the {demos.variant!r} variant, the orbit is {orbit.variant!r}")
+    if demos.metadata.get("orbit") is not None:
+        from pathlib import Path
+
+        _compare_orbits(demos.metadata["orbit"], orbit.fingerprint(), Path(args.data))
+    meta = dict(demos.metadata, variant=orbit.variant, orbit=orbit.fingerprint(), scales=orbit.scales.tolist())
+    demos = Demonstrations(inputs=demos.inputs, targets=demos.targets, is_zero_pair=demos.is_zero_pair, metadata=meta)
+    cls = ALGORITHMS[args.algorithm]
+    kw = {"trainer": _trainer(args)}
+    if args.hidden is not None:
+        kw["hidden"] = args.hidden
+    executor = None
+    if args.algorithm == "coil":
+        kw.update(iterations=args.iterations, alpha=args.alpha)
+    elif args.algorithm in ("dagger", "dart"):
+        from concurrent.futures import ProcessPoolExecutor
+
+        from expert.policy import ExpertPolicy
+
+        if args.workers > 0:
+            executor = ProcessPoolExecutor(max_workers=args.workers)
+        kw.update(expert=ExpertPolicy(orbit=orbit, executor=executor, seed=args.seed, strict=False), orbit=orbit,
+                  iterations=args.iterations, periods=args.periods, steps_per_period=args.steps_per_period)
+        if args.directions is not None:
+            kw["n_directions"] = args.directions
+    try:
+        policy, history = cls(**kw).train(demos, rng=np.random.default_rng(args.seed), progress=not args.no_progress)
+    finally:
+        if executor is not None:
+            executor.shutdown()
+    path = policy.save(args.out)
+    final = history.final
+    summary = {
+        "algorithm": args.algorithm, "out": str(path), "seed": args.seed,
+        "f0_norm": final["f0_norm"], "train_mse": final["train_mse"],
+        "n_pairs": int(final.get("n_pairs_after", final["n_pairs"])), "n_parameters": policy.network.n_parameters,
+        "wall_s": time.perf_counter() - t0,
+        **{k: v for k, v in history.totals.items() if k != "wall_s"},
+    }
+    print(json.dumps(summary))
+    return 0
