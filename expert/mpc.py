@@ -57,6 +57,8 @@ __all__ = [
     "REFERENCE_OLD_WEIGHTS",
 ]
 
+SOLVERS = ("snopt", "ipopt", "sqp")
+_DEBUG = bool(int(__import__("os").environ.get("FWUAV_MPC_DEBUG", "0")))
 HORIZON_PERIODS = 2
 N_CHANNELS = 6
 N_SLOPES = HORIZON_PERIODS * N_SEGMENTS * N_CHANNELS  # 120
@@ -126,26 +128,34 @@ class MPCConfig:
         retry_scale: retries perturb the guess by ``retry_scale * U(-1, 1) * bound`` (period 1,
             all slopes) or half of it on the second half (later periods), as the reference does.
         steps_per_period: CG4 steps per period (a multiple of 10).
+        sqp_trust_slope: largest slope change per Gauss-Newton SQP iteration [rad/s].
+        sqp_step_tolerance: SQP convergence: largest slope change of a lightly damped full step [rad/s].
+        sqp_regularisation: initial Levenberg-Marquardt damping on the slopes in the SQP's QP.
+        sqp_warm_start_iterations: SQP iterations run before SNOPT/IPOPT (0: none).
     """
 
     solver: str = "snopt"
     weights: tuple[float, ...] | None = None
     slope_bound_factor: float = 0.5
-    major_iterations_limit: int = 50
+    major_iterations_limit: int = 30
     major_optimality_tolerance: float = 1e-5
-    major_feasibility_tolerance: float = 1e-7
-    fd_step_node: float = 1e-3
-    fd_step_slope: float = 1e-2
+    major_feasibility_tolerance: float = 1e-3
+    fd_step_node: float = 1e-2
+    fd_step_slope: float = 3e-2
     attempts: int = 3
     cost_threshold: float = 2.0
     min_evaluations: int = 2
     max_defect: float = 1e-2
     retry_scale: float = 1e-2
     steps_per_period: int = 100
+    sqp_trust_slope: float = 2.0
+    sqp_step_tolerance: float = 1e-3
+    sqp_regularisation: float = 1e-3
+    sqp_warm_start_iterations: int = 10
 
     def __post_init__(self) -> None:
-        if self.solver not in ("snopt", "ipopt"):
-            raise ValueError(f"unknown MPC solver {self.solver!r}; expected 'snopt' or 'ipopt'")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"unknown MPC solver {self.solver!r}; expected one of {SOLVERS}")
         if self.weights is not None:
             w = np.asarray(self.weights, dtype=float)
             if w.shape != (18,) or not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -385,6 +395,40 @@ class MPCProblem:
         g[N_SLOPES + N_NODES * NODE_DIM:] = (c[:, None] * q).ravel()
         return J, g
 
+    def objective_hessian(self, v: np.ndarray) -> np.ndarray:
+        """Convex majoriser Hessian of the objective at ``v`` (n_vars, n_vars): per node
+        ``w_j / ||r_j|| J_j^T J_j`` with ``J_j = d r_j / d (n_j, q_j)`` (the rotation part
+        linearised at the node), the Hessian of the quadratic upper bound
+        ``||r|| <= ||r_0|| / 2 + ||r||^2 / (2 ||r_0||)`` that is tight at ``v``."""
+        _, n, q = self.split(v)
+        pv, W = self.scales, self.weights
+        rows = self.node_rows
+        phi = pv[3:6] * n[:, 3:6]
+        E = expm_so3(phi)
+        Rr = self._ref_R[rows]
+        WR = W[3:12].reshape(3, 3).T
+        DR = WR * (Rr @ E - Rr)
+        Dx = W[0:3] * pv[0:3] * n[:, 0:3]
+        Dv = W[12:15] * pv[6:9] * n[:, 6:9]
+        Dw = W[15:18] * pv[9:12] * n[:, 9:12]
+        s2 = (Dx ** 2).sum(-1) + (DR ** 2).sum((-1, -2)) + (Dv ** 2).sum(-1) + (Dw ** 2).sum(-1) + (q ** 2).sum(-1)
+        c = self.w_time / np.sqrt(s2 + 1e-300)
+        Jr = right_jacobian_so3(phi)
+        RE = Rr @ E
+        H = np.zeros((self.n_vars, self.n_vars))
+        n0 = N_SLOPES
+        q0 = N_SLOPES + N_NODES * NODE_DIM
+        for j in range(N_NODES):
+            Jx = np.zeros((24, 12))  # residual rows: x(3), R(9), v(3), w(3), ... only 18 used
+            Jx[0:3, 0:3] = np.diag(W[0:3] * pv[0:3])
+            for k in range(3):
+                Jx[3:12, 3 + k] = (WR * (RE[j] @ hat(Jr[j][:, k]) * pv[3 + k])).T.ravel()
+            Jx[12:15, 6:9] = np.diag(W[12:15] * pv[6:9])
+            Jx[15:18, 9:12] = np.diag(W[15:18] * pv[9:12])
+            H[n0 + 12 * j: n0 + 12 * j + 12, n0 + 12 * j: n0 + 12 * j + 12] = c[j] * Jx.T @ Jx
+            H[q0 + 3 * j: q0 + 3 * j + 3, q0 + 3 * j: q0 + 3 * j + 3] = c[j] * np.eye(3)
+        return H
+
     def horizon_cost(self, X0: np.ndarray, slopes: np.ndarray, t0: float = 0.0) -> float:
         """The objective by single shooting: simulate the 2-period horizon from ``X0`` with
         ``slopes`` (120,) (deviation 0 at the start) and evaluate it. Non-finite runs give inf."""
@@ -502,8 +546,123 @@ class MPCProblem:
             raise RuntimeError(f"the {c.solver} solver is not available in this Drake build")
         return solver, opts
 
+    def solve_sqp(self, X0: np.ndarray, guess: np.ndarray, t0: float = 0.0) -> tuple[np.ndarray, str, bool, int]:
+        """Gauss-Newton SQP on the same NLP (the project's fast solver): each iteration linearises
+        the defects (batched central differences), takes the convex majoriser Hessian of the
+        objective, solves the QP (Clarabel through ``MathematicalProgram``) with the zero-sum and
+        bound constraints, and backtracks on the l1 merit ``J + mu ||c||_1``."""
+        from pydrake.solvers import ClarabelSolver, MathematicalProgram
+
+        c_cfg = self.config
+        v = np.asarray(guess, float).copy()
+        e0 = self.evaluations
+        A = self._zero_sum_matrix()
+        qp_solver = ClarabelSolver()
+        mu = 1.0
+        status, ok = "sqp iteration limit", False
+        reg = np.full(self.n_vars, 1e-8)
+        reg[:N_SLOPES] = 1e-6
+        rho = c_cfg.sqp_regularisation
+        c, C = self.defects(v, X0, t0, jacobian=True)
+        J, g = self.objective(v)
+        for it in range(c_cfg.major_iterations_limit):
+            if not (np.all(np.isfinite(c)) and np.all(np.isfinite(C))):
+                status = "sqp non-finite defects"
+                break
+            H0 = self.objective_hessian(v)
+            h0 = float(np.sum(np.abs(c)))
+            accepted_step = False
+            step = None
+            for _damping in range(4):
+                reg = np.full(self.n_vars, 1e-8)
+                reg[:N_SLOPES] = rho
+                step, lam, qp_status = self._sqp_qp(H0 + np.diag(reg), g, C, c, A, v, qp_solver)
+                if step is None:
+                    status = f"sqp QP failed ({qp_status})"
+                    break
+                mu = max(mu, 2.0 * float(np.max(np.abs(lam))) if lam.size else mu)
+                merit0 = J + mu * h0
+                alpha = 1.0
+                for _ in range(5):  # backtracking on the l1 merit
+                    vt = v + alpha * step
+                    ct = self.defects(vt, X0, t0, jacobian=False)[0]
+                    Jt = self.objective(vt)[0]
+                    mt = Jt + mu * np.sum(np.abs(ct))
+                    if _DEBUG:
+                        print(f"   rho {rho:.1e} alpha {alpha}: max|c| {np.max(np.abs(ct)):.2e} (from "
+                              f"{np.max(np.abs(c)):.2e}), J {Jt:.6f} merit {mt:.6f} (from {merit0:.6f}) "
+                              f"|da| {np.max(np.abs(step[:N_SLOPES])):.2e}")
+                    if np.isfinite(mt) and mt < merit0:
+                        accepted_step = True
+                        break
+                    alpha *= 0.5
+                if accepted_step:
+                    break
+                rho = min(rho * 100.0, 1e4)  # no descent: damp the slopes much more and re-solve the QP
+            if accepted_step:
+                # Damp the slope step more after a shortened step, less after a full one.
+                rho = max(rho / 3.0, 1e-7) if alpha == 1.0 else min(rho * 10.0, 1e4)
+            if step is None:
+                break
+            if not accepted_step:
+                # No merit descent left: converged if feasible to the tolerance (the defects cannot
+                # go much below the size of the map's small jumps).
+                ok = bool(np.max(np.abs(c)) <= c_cfg.major_feasibility_tolerance)
+                status = "sqp converged (no further descent)" if ok else "sqp no descent step"
+                break
+            v = vt
+            # Converged: a lightly damped full step that changes the slopes by less than the
+            # tolerance, at a feasible point (a heavily damped short step proves nothing).
+            small = (rho <= 1e-2 and alpha == 1.0 and np.max(np.abs(step[:N_SLOPES])) <= c_cfg.sqp_step_tolerance
+                     and np.max(np.abs(ct)) <= c_cfg.major_feasibility_tolerance)
+            if small:
+                status, ok = "sqp converged", True
+                break
+            c, C = self.defects(v, X0, t0, jacobian=True)
+            J, g = self.objective(v)
+        return v, status, ok, self.evaluations - e0
+
+    def _sqp_qp(self, H, g, C, c, A, v, qp_solver):
+        from pydrake.solvers import MathematicalProgram
+
+        prog = MathematicalProgram()
+        d = prog.NewContinuousVariables(self.n_vars, "d")
+        prog.AddQuadraticCost(H, g, d, is_convex=True)
+        lin = prog.AddLinearEqualityConstraint(C, -c, d)
+        prog.AddLinearEqualityConstraint(A, -A @ v, d)
+        lb = np.full(self.n_vars, -np.inf)
+        ub = np.full(self.n_vars, np.inf)
+        t = self.config.sqp_trust_slope
+        lb[:N_SLOPES] = np.maximum(-self.bound - v[:N_SLOPES], -t)
+        ub[:N_SLOPES] = np.minimum(self.bound - v[:N_SLOPES], t)
+        prog.AddBoundingBoxConstraint(lb, ub, d)
+        res = qp_solver.Solve(prog)
+        if not res.is_success():
+            return None, None, res.get_solution_result().name
+        return res.GetSolution(d), res.GetDualSolution(lin), "ok"
+
+    def _zero_sum_matrix(self) -> np.ndarray:
+        A = np.zeros((12, self.n_vars))
+        for p in range(HORIZON_PERIODS):
+            for s in range(N_SEGMENTS):
+                A[6 * p: 6 * p + 6, 6 * (p * N_SEGMENTS + s): 6 * (p * N_SEGMENTS + s) + 6] = np.eye(6)
+        return A
+
     def solve_once(self, X0: np.ndarray, guess: np.ndarray, t0: float = 0.0) -> tuple[np.ndarray, str, bool, int]:
         """One solver run from the decision-vector ``guess``; returns (solution, status, ok, evals)."""
+        if self.config.solver == "sqp":
+            return self.solve_sqp(X0, guess, t0)
+        e_start = self.evaluations
+        if self.config.sqp_warm_start_iterations > 0:
+            # A few Gauss-Newton SQP iterations bring the guess close to feasibility and optimality
+            # cheaply; SNOPT/IPOPT then finish (their quasi-Newton Hessian needs many iterations
+            # from a poor point).
+            sqp_cfg = replace(self.config, major_iterations_limit=self.config.sqp_warm_start_iterations)
+            saved, self.config = self.config, sqp_cfg
+            try:
+                guess, _, _, _ = self.solve_sqp(X0, guess, t0)
+            finally:
+                self.config = saved
         prog, v = self._build(X0, t0)
         solver, opts = self._solver_and_options()
         e0 = self.evaluations
@@ -516,7 +675,7 @@ class MPCProblem:
         else:
             status = f"ipopt {res.get_solution_result().name}"
             ok = bool(res.is_success())
-        return np.asarray(x, float), status, ok, self.evaluations - e0
+        return np.asarray(x, float), status, ok, self.evaluations - e_start
 
     def solve(self, X0: np.ndarray, *, guess_slopes: np.ndarray | None = None, guess_nodes: np.ndarray | None = None,
               guess_integrals: np.ndarray | None = None, t0: float = 0.0, rng: np.random.Generator | None = None, first_period: bool = True) -> MPCSolution:

@@ -1,0 +1,157 @@
+"""The MPC expert: supplied derivatives vs central differences, objective vs single shooting,
+time weights, bad input, the reference case (slow)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from expert.mpc import (N_SLOPES, MPCConfig, MPCProblem, REFERENCE_OLD_WEIGHTS, right_jacobian_so3, run_mpc,
+                        so3_log, time_weights)
+from fwuav_drake.so3 import expm_so3
+
+REFERENCE_CASE = np.array([
+    -3.1317992893656744e-04, 3.6775957009925865e-04, -3.9440628208955222e-04, 7.3646466905999430e-01,
+    -1.2960984719971636e-02, -6.7635183455169379e-01, 1.6340944866072266e-02, 9.9986554309258968e-01,
+    -1.3672077547370052e-03, 6.7627861473451689e-01, -1.0045327831847415e-02, 7.3657744103489442e-01,
+    -2.4119963338588060e-01, 1.0013732386000703e-02, -7.8693592035200557e-02, -4.3679478358124219e-02,
+    -2.2906877470109390e+00, -4.8664239571593507e-02])
+
+
+@pytest.fixture(scope="module")
+def problem(reference_orbit):
+    return MPCProblem(reference_orbit, MPCConfig())
+
+
+@pytest.fixture(scope="module")
+def point(problem):
+    """A generic decision vector: random slopes, nodes from their roll-out plus noise."""
+    rng = np.random.default_rng(3)
+    s = rng.uniform(-0.3, 0.3, N_SLOPES)
+    v = problem.rollout_guess(REFERENCE_CASE, s)
+    v[N_SLOPES:] += 0.05 * rng.standard_normal(len(v) - N_SLOPES)
+    return v
+
+
+def test_time_weights_match_the_reference_values():
+    w = time_weights()
+    assert w.sum() == pytest.approx(1.0)
+    assert w[0] == pytest.approx(0.005399, abs=1e-6) and w[-1] == pytest.approx(0.170719, abs=1e-6)
+    assert w[:10].sum() == pytest.approx(0.1397, abs=1e-4)
+
+
+def test_so3_log_inverts_exp_and_right_jacobian_matches_differences():
+    rng = np.random.default_rng(0)
+    phi = rng.normal(size=(5, 3)) * 0.4
+    np.testing.assert_allclose(so3_log(expm_so3(phi)), phi, atol=1e-12)
+    e = 1e-6
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = e
+        lhs = so3_log(np.swapaxes(expm_so3(phi), -1, -2) @ expm_so3(phi + d)) / e
+        np.testing.assert_allclose(lhs, right_jacobian_so3(phi)[:, :, k], atol=1e-6)
+
+
+def test_defect_jacobian_through_drake_matches_central_differences(problem, point):
+    """The Jacobian SNOPT receives (through the AutoDiffXd custom-gradient pattern) equals the
+    central difference of the defect function with the configured steps, to 1e-6 relative."""
+    from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+
+    prog, v = problem._build(REFERENCE_CASE, 0.0)
+    binding = prog.generic_constraints()[0]
+    ad = binding.evaluator().Eval(InitializeAutoDiff(point))
+    value, J = ExtractValue(ad).ravel(), ExtractGradient(ad)
+    c_ref, _ = problem.defects(point, REFERENCE_CASE, 0.0, jacobian=False)
+    np.testing.assert_allclose(value, c_ref, rtol=0, atol=1e-12)
+    cfg = problem.config
+    cols = [0, 5, 33, 59, 60, 65, 119] + [120, 127, 131, 250, 359] + [360, 400, 419]
+    for col in cols:
+        eps = cfg.fd_step_slope if col < N_SLOPES else (cfg.fd_step_node if col < 360 else 1e-3)
+        vp, vm = point.copy(), point.copy()
+        vp[col] += eps
+        vm[col] -= eps
+        fd = (problem.defects(vp, REFERENCE_CASE, 0.0, False)[0] - problem.defects(vm, REFERENCE_CASE, 0.0, False)[0]) / (2 * eps)
+        scale = max(np.max(np.abs(fd)), 1e-12)
+        assert np.max(np.abs(J[:, col] - fd)) / scale < 1e-6, f"column {col}"
+
+
+def test_defect_jacobian_is_stable_under_step_changes_near_the_orbit(reference_orbit):
+    """Physics check of the difference steps: halving them changes the Jacobian little (the
+    map's small jumps stay well below the steps)."""
+    X0 = reference_orbit.X0.copy()
+    X0[15:18] += [0.05, -0.1, 0.05]
+    a = MPCProblem(reference_orbit, MPCConfig())
+    b = MPCProblem(reference_orbit, MPCConfig(fd_step_node=a.config.fd_step_node / 2,
+                                              fd_step_slope=a.config.fd_step_slope / 2))
+    v = a.rollout_guess(X0, np.zeros(N_SLOPES))
+    Ja = a.defects(v, X0, 0.0)[1]
+    Jb = b.defects(v, X0, 0.0)[1]
+    rel = np.linalg.norm(Ja - Jb) / np.linalg.norm(Ja)
+    assert rel < 2e-2
+
+
+def test_objective_gradient_matches_central_differences(problem, point):
+    J, g = problem.objective(point)
+    rng = np.random.default_rng(1)
+    scale = np.max(np.abs(g))
+    for col in list(rng.choice(np.arange(N_SLOPES, problem.n_vars), 25, replace=False)):
+        e = 1e-5
+        vp, vm = point.copy(), point.copy()
+        vp[col] += e
+        vm[col] -= e
+        fd = (problem.objective(vp)[0] - problem.objective(vm)[0]) / (2 * e)
+        assert abs(fd - g[col]) <= 1e-6 * scale, f"column {col}"
+    assert np.all(g[:N_SLOPES] == 0)  # slopes enter only through the defects
+
+
+def test_multiple_shooting_objective_equals_single_shooting_at_a_rollout(problem):
+    """At nodes taken from a roll-out (zero defects), the analytic node objective equals the cost
+    computed independently by simulating the whole horizon (cumulative left Riemann integral)."""
+    rng = np.random.default_rng(5)
+    s = rng.uniform(-0.2, 0.2, N_SLOPES)
+    s = (s.reshape(2, 10, 6) - s.reshape(2, 10, 6).mean(1, keepdims=True)).ravel()
+    v = problem.rollout_guess(REFERENCE_CASE, s)
+    c, _ = problem.defects(v, REFERENCE_CASE, 0.0, jacobian=False)
+    assert np.max(np.abs(c)) < 1e-8
+    assert problem.objective(v)[0] == pytest.approx(problem.horizon_cost(REFERENCE_CASE, s), rel=1e-9)
+
+
+def test_orbit_with_zero_slopes_has_a_small_cost(problem, reference_orbit):
+    assert problem.horizon_cost(reference_orbit.X0, np.zeros(N_SLOPES)) < 0.05
+
+
+def test_bad_inputs_give_clear_errors(problem, reference_orbit):
+    X = REFERENCE_CASE.copy()
+    X[4] = np.nan
+    with pytest.raises(ValueError, match="not finite"):
+        problem.solve(X)
+    X = REFERENCE_CASE.copy()
+    X[3:12] = 2 * X[3:12]
+    with pytest.raises(ValueError, match="rotation"):
+        run_mpc(X, 1, problem=problem)
+    with pytest.raises(ValueError, match="solver"):
+        MPCConfig(solver="fmincon")
+    with pytest.raises(ValueError, match="weights"):
+        MPCConfig(weights=(1.0, 2.0))
+    with pytest.raises(ValueError, match="guess_slopes"):
+        problem.solve(REFERENCE_CASE, guess_slopes=np.zeros(7))
+
+
+def test_one_solve_reduces_the_horizon_cost_and_respects_constraints(reference_orbit):
+    p = MPCProblem(reference_orbit, MPCConfig(solver="sqp", major_iterations_limit=6))
+    sol = p.solve(REFERENCE_CASE)
+    s = sol.slopes.reshape(2, 10, 6)
+    assert np.max(np.abs(s.sum(1))) < 1e-9
+    assert np.max(np.abs(sol.slopes)) <= p.bound + 1e-12
+    assert sol.cost < 0.1 * p.horizon_cost(REFERENCE_CASE, np.zeros(N_SLOPES))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("weights", ["reference-old", "default"])
+def test_reference_case_error_falls_every_period(reference_orbit, weights):
+    cfg = MPCConfig(weights=tuple(REFERENCE_OLD_WEIGHTS)) if weights == "reference-old" else MPCConfig()
+    run = run_mpc(REFERENCE_CASE, 3, orbit=reference_orbit, config=cfg)
+    e = run.period_errors
+    assert np.all(np.diff(e) < 0), e
+    assert run.slopes.shape == (3, 60) and run.states.shape == (301, 18)
+    # The deviation returns to zero every period: each applied period's slopes sum to zero.
+    assert np.max(np.abs(run.slopes.reshape(3, 10, 6).sum(1))) < 1e-9
