@@ -5,17 +5,16 @@ geometric CG4 method (``R`` updated by exponentials, so it stays on SO(3)) and w
 flattened 18-vector (``R`` drifts off SO(3)), and ``||R^T R - I||_F`` is plotted against time on a
 log scale.
 
-The open-loop hover is unstable: from the orbit's ``X0`` it leaves the orbit after about 12
-periods and the state overflows to NaN after about 13-14 (at 100 steps per period). The script
-integrates period by period, stops a trajectory at the first non-finite state, plots up to that
-point and records where it diverged. ``--scenario no-air`` gives a bounded long run instead: the
-same flapping MAV with the air density set to 1e-300 kg/m^3 (no aerodynamic loads; free fall with
-the wings and abdomen moving), which stays finite for 1000 periods.
+The open-loop reference hover (the paper's orbit, the default) is unstable: from its ``X0`` it
+leaves the orbit after about 11 periods and the state overflows to NaN in period 14 (at 100 steps
+per period). The script integrates period by period, stops a trajectory at its first non-finite
+state, plots up to that point and records where it diverged. The packaged ``consistent`` orbit
+(``--variant consistent``) stays finite for the full 1000 periods.
 
 Outputs: the PNG at ``--out`` and a JSON summary next to it (same name, ``.json``).
 
-    python examples/orthogonality_error.py --periods 1000 --out runs/orthogonality.png
-    python examples/orthogonality_error.py --scenario no-air --periods 1000 --out runs/orthogonality_no_air.png
+    python examples/orthogonality_error.py --out runs/orthogonality.png
+    python examples/orthogonality_error.py --variant consistent --out runs/orthogonality_consistent.png
 """
 from __future__ import annotations
 
@@ -37,9 +36,6 @@ from fwuav_drake.so3 import orthogonality_error
 from fwuav_drake.tracking import perturb_states, sample_unit_blocks
 
 METHODS = ("cg4", "rk4")
-SCENARIOS = ("hover", "no-air")
-#: Air density of the ``no-air`` scenario [kg/m^3]: the morphology requires rho > 0.
-NO_AIR_DENSITY = 1e-300
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,9 +52,9 @@ class ErrorHistory:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--orbit", type=Path, default=None,
-                   help="orbit file (our format or the reference hover_orbit.json); default: the packaged reference orbit")
-    p.add_argument("--scenario", choices=SCENARIOS, default="hover",
-                   help="'hover': the open-loop hover (diverges after ~13 periods); 'no-air': no air loads, bounded")
+                   help="orbit file (our format or the reference hover_orbit.json); default: the packaged orbit of --variant")
+    p.add_argument("--variant", choices=("reference", "consistent"), default="reference",
+                   help="packaged orbit to use when --orbit is not given (default: reference, the paper's)")
     p.add_argument("--periods", type=int, default=1000, help="flapping periods to simulate (default 1000)")
     p.add_argument("--steps-per-period", type=int, default=100, help="fixed steps per period (default 100)")
     p.add_argument("--samples-per-period", type=int, default=10,
@@ -214,10 +210,8 @@ def _atomic_write(path: Path, write) -> None:
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run the comparison, write the PNG and JSON, and return the JSON summary."""
     args = build_parser().parse_args(argv)
-    orbit = load_orbit(args.orbit) if args.orbit is not None else default_orbit("reference")
+    orbit = load_orbit(args.orbit) if args.orbit is not None else default_orbit(args.variant)
     model = orbit.model()
-    if args.scenario == "no-air":
-        model = model.replace(morphology=dataclasses.replace(model.morphology, rho=NO_AIR_DENSITY))
     X0 = initial_states(orbit, batch=args.batch, scale=args.perturb_scale, rng=np.random.default_rng(args.seed))
     histories = {}
     for m in METHODS:
@@ -227,12 +221,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     T = model.period
     summary = {
         "quantity": "||R^T R - I||_F",
-        "scenario": args.scenario,
-        "orbit": str(args.orbit) if args.orbit is not None else "packaged reference orbit",
+        "orbit": str(args.orbit) if args.orbit is not None else f"packaged {args.variant} orbit",
         "orbit_fingerprint": orbit.fingerprint(),
         "variant": model.variant,
         "abdomen": model.abdomen,
-        "air_density": float(model.morphology.rho),
         "periods_requested": args.periods,
         "steps_per_period": args.steps_per_period,
         "samples_per_period": args.samples_per_period,
@@ -241,8 +233,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "seed": args.seed,
         "methods": {m: summarise(h, T, args.samples_per_period) for m, h in histories.items()},
     }
-    what = "open-loop reference hover" if args.scenario == "hover" else "flapping MAV without air loads (free fall)"
-    title = (f"Orthogonality error, {what}\n{model.variant} variant, {args.steps_per_period} steps per period, "
+    title = (f"Orthogonality error, open-loop hover\n{model.variant} variant, {args.steps_per_period} steps per period, "
              f"{args.batch} {'trajectory' if args.batch == 1 else 'trajectories'}")  # fmt: skip
     plot(histories, T, title, args.out)
     json_path = args.out.with_suffix(".json")

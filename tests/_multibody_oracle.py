@@ -30,6 +30,7 @@ checked against the model's body velocities.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
@@ -45,7 +46,7 @@ from pydrake.multibody.tree import (
     UnitInertia,
 )
 
-__all__ = ["AppendageMotion", "MultibodyOracle", "APPLIED_LOADS"]
+__all__ = ["AppendageMotion", "MultibodyOracle", "OracleSolution", "APPLIED_LOADS"]
 
 #: How the wing aerodynamic loads ``(F_i, M_i)`` (wing frame, ``M_i`` about the wing root) are applied.
 #: ``"spatial"``: a spatial force on the wing body about its joint origin (force ``R Q F``, torque
@@ -64,6 +65,14 @@ class AppendageMotion:
     Q: np.ndarray
     W: np.ndarray
     W_dot: np.ndarray
+
+
+class OracleSolution(NamedTuple):
+    """Result of :meth:`MultibodyOracle.solve`."""
+
+    acceleration: np.ndarray  # (6,) thorax (xddot [m/s^2] world, Omegadot [rad/s^2] body)
+    joint_torque: np.ndarray  # (n, 3) torque on each appendage [N m], appendage frame
+    vdot: np.ndarray  # (nv,) Drake's generalized accelerations
 
 
 def _unit_inertia(J: np.ndarray, m: float) -> UnitInertia:
@@ -160,7 +169,7 @@ class MultibodyOracle:
         return plant.CalcGeneralizedForces(ctx, forces)
 
     def solve(self, motions: list[AppendageMotion], tau_applied: np.ndarray, *,
-              reaction_factor: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+              reaction_factor: float = 1.0) -> OracleSolution:
         """Thorax acceleration and the joint torques that enforce the prescribed appendage motion.
 
         Unknowns: Drake's generalized accelerations ``vdot`` and one torque ``tau_i`` (appendage
@@ -169,8 +178,7 @@ class MultibodyOracle:
         reaction ``-reaction_factor Q_i tau_i`` on the thorax: 1 is Newton's third law; 2 is the
         loading implied by ``model.md`` section 6 (its ``C`` matrix), kept to characterise the core.
 
-        Returns:
-            ``(xddot [m/s^2] world, Omegadot [rad/s^2] body)`` (6,), and ``tau`` (n,3) [N m].
+        The prescribed ``W, W_dot`` enter the constraint; the plant's current state gives the rest.
         """
         plant, ctx = self.plant, self.context
         Wf, kV, o = plant.world_frame(), JacobianWrtVariable.kV, np.zeros(3)
@@ -197,4 +205,4 @@ class MultibodyOracle:
             b[cols] = R @ (np.cross(Omega, mo.Q @ mo.W) + mo.Q @ mo.W_dot) - ba + bb[:3]
         z = np.linalg.solve(A, b)
         acc = Jb @ z[:nv] + bb  # thorax spatial acceleration in world at its origin (the CoM)
-        return np.concatenate([acc[3:], R.T @ acc[:3]]), z[nv:].reshape(n, 3)
+        return OracleSolution(np.concatenate([acc[3:], R.T @ acc[:3]]), z[nv:].reshape(n, 3), z[:nv])

@@ -18,6 +18,8 @@ Findings (see ``docs/oracle_and_orthogonality.md``):
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -77,7 +79,7 @@ def _compare(model, *, applied: str, reaction_factor: float, seed: int = 7) -> n
         motions = _prescribed_motion(model, t[b], delta[b])
         oracle.set_state(R, X[b, :3], X[b, 12:15], X[b, 15:18], motions)
         tau = oracle.wing_loads([core.F_R[b], core.F_L[b]], [core.M_R[b], core.M_L[b]], applied=applied)
-        acc, _ = oracle.solve(motions, tau, reaction_factor=reaction_factor)
+        acc = oracle.solve(motions, tau, reaction_factor=reaction_factor).acceleration
         a = core.acceleration[b]
         scale = np.repeat([np.abs(a[:3]).max(), np.abs(a[3:]).max()], 3)
         errors.append(np.max(np.abs(acc - a) / scale))
@@ -127,8 +129,79 @@ def test_oracle_matches_composite_rigid_body(reference_orbit, abdomen):
 
     oracle = MultibodyOracle(morphology=morph, with_abdomen=abdomen != "absent")
     oracle.set_state(R, np.zeros(3), xdot, Omega, motions)
-    acc, _ = oracle.solve(motions, np.zeros(oracle.nv))
+    acc = oracle.solve(motions, np.zeros(oracle.nv)).acceleration
     np.testing.assert_allclose(acc, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+
+
+def _vacuum_model(reference_orbit):
+    """No air loads (the morphology needs rho > 0, so 1e-300) and no gravity: only internal forces."""
+    model = _model(reference_orbit, "consistent", "oscillating")
+    return model.replace(morphology=dataclasses.replace(model.morphology, rho=1e-300, g=0.0))
+
+
+def _angular_momentum_about_com(oracle: MultibodyOracle) -> np.ndarray:
+    plant, ctx = oracle.plant, oracle.context
+    return plant.CalcSpatialMomentumInWorldAboutPoint(ctx, plant.CalcCenterOfMassPositionInWorld(ctx)).rotational()
+
+
+def test_oracle_follows_the_prescribed_joints_and_conserves_momentum(reference_orbit):
+    """Drake's full generalized state, integrated with vdot from the oracle (scipy DOP853), keeps
+    each appendage on its prescribed attitude Q(t) and, with no external loads, conserves the
+    system's linear and angular momentum. This checks the acceleration constraint with moving wings."""
+    from scipy.integrate import solve_ivp
+
+    model = _vacuum_model(reference_orbit)
+    oracle = MultibodyOracle(morphology=model.morphology, with_abdomen=True)
+    plant, ctx = oracle.plant, oracle.context
+    X0 = np.asarray(reference_orbit.X0, dtype=float)
+    oracle.set_state(X0[3:12].reshape(3, 3).T, X0[:3], X0[12:15], X0[15:18], _prescribed_motion(model, 0.0, np.zeros(6)))
+    nq, quat = plant.num_positions(), slice(oracle.floating.position_start(), oracle.floating.position_start() + 4)
+    zero = np.zeros(oracle.nv)
+
+    def set_y(y):
+        q = y[:nq].copy()
+        q[quat] /= np.linalg.norm(q[quat])
+        plant.SetPositions(ctx, q)
+        plant.SetVelocities(ctx, y[nq:])
+
+    def rhs(t, y):
+        set_y(y)
+        vdot = oracle.solve(_prescribed_motion(model, t, np.zeros(6)), zero).vdot
+        return np.concatenate([plant.MapVelocityToQDot(ctx, y[nq:]), vdot])
+
+    y0 = np.concatenate([plant.GetPositions(ctx), plant.GetVelocities(ctx)])
+    L0 = _angular_momentum_about_com(oracle)
+    p0 = plant.CalcSpatialMomentumInWorldAboutPoint(ctx, np.zeros(3)).translational()
+    t_eval = np.linspace(0.0, 0.3 * model.period, 7)
+    sol = solve_ivp(rhs, (0.0, t_eval[-1]), y0, method="DOP853", t_eval=t_eval, rtol=1e-11, atol=1e-13)
+    assert sol.success, sol.message
+    for t, y in zip(sol.t, sol.y.T):
+        set_y(y)
+        R_WB = plant.EvalBodyPoseInWorld(ctx, oracle.thorax).rotation().matrix()
+        for body, mo in zip(oracle.bodies, _prescribed_motion(model, t, np.zeros(6))):
+            Q = R_WB.T @ plant.EvalBodyPoseInWorld(ctx, body).rotation().matrix()
+            assert np.abs(Q - mo.Q).max() < 1e-8
+        assert np.abs(_angular_momentum_about_com(oracle) - L0).max() < 1e-8 * np.abs(L0).max()
+        p = plant.CalcSpatialMomentumInWorldAboutPoint(ctx, np.zeros(3)).translational()
+        assert np.abs(p - p0).max() < 1e-8 * np.abs(p0).max()
+
+
+@pytest.mark.xfail(strict=True, reason="the core's doubled joint reaction does not conserve angular momentum")
+def test_core_conserves_angular_momentum_without_external_loads(reference_orbit):
+    """Conservation law on the core: no air, no gravity, the wings and abdomen flapping. The
+    system's angular momentum about its centre of mass (computed by Drake from the core's states)
+    must stay constant up to the CG4 error (about 1e-5 relative per period at 100 steps)."""
+    from fwuav_drake.integrators import simulate
+
+    model = _vacuum_model(reference_orbit)
+    traj = simulate(model, reference_orbit.X0, periods=1, steps_per_period=100, record_every=10)
+    oracle = MultibodyOracle(morphology=model.morphology, with_abdomen=True)
+    L = []
+    for t, X in zip(traj.t, traj.X):
+        oracle.set_state(X[3:12].reshape(3, 3).T, X[:3], X[12:15], X[15:18], _prescribed_motion(model, t, np.zeros(6)))
+        L.append(_angular_momentum_about_com(oracle))
+    L = np.array(L)
+    assert np.abs(L - L[0]).max() <= 1e-3 * np.abs(L[0]).max()
 
 
 @pytest.mark.xfail(
@@ -139,9 +212,12 @@ def test_oracle_matches_composite_rigid_body(reference_orbit, abdomen):
 )
 @pytest.mark.parametrize("variant,abdomen", CASES)
 def test_reduced_equations_match_multibody_oracle(reference_orbit, variant, abdomen):
-    """Issue 2 'must show': core (xddot, Omegadot) == Drake multibody with prescribed joints, 1e-9."""
+    """Issue 2 'must show': core (xddot, Omegadot) == Drake multibody with prescribed joints, 1e-9.
+
+    Physical loading: the wing air loads are a spatial force on the wing about its joint, and the
+    joint torques obey Newton's third law."""
     model = _model(reference_orbit, variant, abdomen)
-    errors = _compare(model, applied="joint_moment", reaction_factor=1.0)
+    errors = _compare(model, applied="spatial", reaction_factor=1.0)
     assert errors.max() <= RTOL, f"max relative disagreement {errors.max():.3e}"
 
 
