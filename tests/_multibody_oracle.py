@@ -99,7 +99,6 @@ class MultibodyOracle:
             QuaternionFloatingJoint("floating", plant.world_frame(), thorax.body_frame())
         )
         names = ["R", "L"] + (["A"] if with_abdomen else [])
-        self.names = names
         self.bodies, self.joints = [], []
         for k in names:
             m = float(getattr(morph, f"m_{k}"))

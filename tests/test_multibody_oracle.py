@@ -7,14 +7,17 @@ kinematics and the aerodynamic loads are taken from the core; the mechanics are 
 
 Findings (see ``docs/oracle_and_orthogonality.md``):
 
-* The oracle reproduces an analytic composite rigid body (wings frozen) to round-off.
+* The oracle reproduces an analytic composite rigid body (wings frozen) to round-off and, with
+  moving appendages and no external loads, integrates to the prescribed joint attitudes while
+  conserving momentum.
 * The reduced equations of ``model.md`` section 6, which the core implements and which reproduce
   the reference data, do **not** agree with Newton-Euler multibody mechanics. They equal, to
   round-off, a multibody in which the reaction of each appendage's joint torque is applied to the
   thorax twice (the ``C`` matrix adds ``Q_i`` times each appendage's equation to the thorax's
   angular equation, which already contains it). The test of the issue's "must show" (1e-9
   agreement with the physical multibody) is therefore a strict ``xfail`` until the physics is
-  decided; the characterisation test pins what the core computes.
+  decided; the characterisation test pins what the core computes. The same defect shows as a
+  violated conservation law (angular momentum in vacuum), also a strict ``xfail``.
 """
 from __future__ import annotations
 
