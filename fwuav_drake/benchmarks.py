@@ -1,67 +1,167 @@
-"""Benchmarks of the physics core (``fwuav bench dynamics``)."""
+"""Benchmarks of the physics core (``fwuav bench dynamics``).
+
+The measurement runs in a child process started with one BLAS/OpenMP thread (the variables are
+read when NumPy loads, so they must be set before its import), so the figures are single-core
+figures whatever the parent's settings. It is not pinned to a CPU: on a shared machine pinning
+makes the wall time depend on what else runs on that CPU. Every time is the best of
+several repeats, as wall time and as CPU time of the process (``time.process_time``); on a
+shared machine the CPU time is the steadier of the two. Ratios are taken within the same run.
+"""
 from __future__ import annotations
 
+import json
 import os
 import platform
+import subprocess
+import sys
 import time
 from typing import Any, Callable
 
 import numpy as np
 
-from .dynamics import evaluate_dynamics
-from .integrators import simulate
-from .orbit import default_orbit
-from .tracking import perturb_states, sample_unit_blocks
+#: Targets of issue 2 (one core).
+TARGETS = {"rhs_us_per_state_1024": 5.0, "rhs_us_per_state_1": 100.0, "cg4_period_s_1": 0.05}
+
+_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+_CHILD_FLAG = "FWUAV_BENCH_CHILD"
 
 
-def _best_time(fn: Callable[[], Any], *, repeats: int, min_time: float) -> float:
-    """Best-of-``repeats`` wall time [s] of ``fn``, each repeat looping for at least ``min_time``."""
-    fn()  # warm-up
-    best = np.inf
+def _best_time(fn: Callable[[], Any], *, repeats: int, min_time: float) -> tuple[float, float]:
+    """Best-of-``repeats`` (wall, CPU) time [s] per call of ``fn``; each repeat loops for at least
+    ``min_time`` of wall time."""
+    fn()  # warm-up (caches, lazily built constants)
+    best_wall = best_cpu = np.inf
     for _ in range(repeats):
-        n, t0 = 0, time.perf_counter()
+        n, w0, c0 = 0, time.perf_counter(), time.process_time()
         while True:
             fn()
             n += 1
-            el = time.perf_counter() - t0
-            if el >= min_time:
+            wall = time.perf_counter() - w0
+            if wall >= min_time:
                 break
-        best = min(best, el / n)
-    return best
+        best_wall = min(best_wall, wall / n)
+        best_cpu = min(best_cpu, (time.process_time() - c0) / n)
+    return best_wall, best_cpu
 
 
 def machine_info() -> dict[str, Any]:
-    """What the numbers were measured on."""
-    return {"python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count(),
-            "machine": platform.machine()}  # fmt: skip
+    """What the numbers were measured on, including the thread settings and the machine load."""
+    try:
+        affinity = sorted(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        affinity = None
+    try:
+        import threadpoolctl  # noqa: F401
+
+        pools = [
+            {k: p.get(k) for k in ("internal_api", "num_threads")}
+            for p in threadpoolctl.threadpool_info()
+        ]
+    except ImportError:
+        pools = "threadpoolctl not installed"
+    return {
+        "python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count(),
+        "machine": platform.machine(), "cpu_affinity": affinity,
+        "thread_env": {k: os.environ.get(k) for k in _THREAD_VARS}, "threadpools": pools,
+        "load_average_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+    }  # fmt: skip
 
 
 def bench_dynamics(args: Any) -> dict[str, Any]:
-    """Right-hand side cost per state and CG4 period wall time, for batches of states."""
+    """Right-hand side cost per state, CG4 and RK4 period wall times, ratios, on one core."""
     quick = bool(getattr(args, "quick", False))
-    orbit = default_orbit(getattr(args, "variant", "reference") or "reference")
+    variant = getattr(args, "variant", "reference") or "reference"
+    if os.environ.get(_CHILD_FLAG) == "1":
+        return _measure(variant=variant, quick=quick)
+    env = dict(os.environ, **{k: "1" for k in _THREAD_VARS}, **{_CHILD_FLAG: "1"})
+    code = (
+        "import json, sys; from fwuav_drake.benchmarks import _measure; "
+        f"print(json.dumps(_measure(variant={variant!r}, quick={quick!r})))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"benchmark child process failed:\n{out.stderr}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
+    """The measurements (run in the single-threaded child)."""
+    from .dynamics import evaluate_acceleration, evaluate_dynamics
+    from .integrators import simulate
+    from .orbit import default_orbit
+    from .tracking import perturb_states, sample_unit_blocks
+
+    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    orbit = default_orbit(variant)
     model = orbit.model()
     rng = np.random.default_rng(0)
     states = perturb_states(orbit.X0, orbit.scales * sample_unit_blocks(rng, 8192))
     times = rng.uniform(0, orbit.period, 8192)
-    rhs = {}
-    for B in (1, 64, 1024, 8192):
+    repeats, min_time = (3, 0.1) if quick else (7, 0.3)
+
+    def per_state(fn, B):
         X, t = states[:B], times[:B]
-        dt = _best_time(lambda: evaluate_dynamics(model, t, X), repeats=2 if quick else 5,
-                        min_time=0.05 if quick else 0.3)
-        rhs[str(B)] = round(dt / B * 1e6, 3)
-    cg4 = {}
-    for B in (1, 1024):
+        wall, cpu = _best_time(lambda: fn(t, X), repeats=repeats, min_time=min_time)
+        return round(wall / B * 1e6, 3), round(cpu / B * 1e6, 3)
+
+    rhs, rhs_cpu = {}, {}
+    for B in (1, 64, 1024, 8192):
+        rhs[str(B)], rhs_cpu[str(B)] = per_state(lambda t, X: evaluate_acceleration(model, t, X), B)
+    public = {}
+    for name, fn in {
+        "model_acceleration": lambda t, X: model.acceleration(t, X, validate=False),
+        "model_acceleration_validated": lambda t, X: model.acceleration(t, X),
+        "model_terms": lambda t, X: evaluate_dynamics(model, t, X),
+    }.items():
+        public[name] = {str(B): per_state(fn, B)[0] for B in (1, 1024)}
+
+    def period(method: str, B: int, reps: int) -> tuple[float, float]:
         X = states[:B]
-        t0 = time.perf_counter()
-        simulate(model, X, periods=1, steps_per_period=100, validate=False)
-        cg4[str(B)] = round(time.perf_counter() - t0, 4)
+        best_wall = best_cpu = np.inf
+        for _ in range(reps):
+            w0, c0 = time.perf_counter(), time.process_time()
+            simulate(model, X, periods=1, steps_per_period=100, method=method, validate=False)
+            best_wall = min(best_wall, time.perf_counter() - w0)
+            best_cpu = min(best_cpu, time.process_time() - c0)
+        return round(best_wall, 4), round(best_cpu, 4)
+
+    cg4, cg4_cpu, rk4, rk4_cpu = {}, {}, {}, {}
+    for B, reps in ((1, 3 if quick else 5), (1024, 1 if quick else 2)):
+        cg4[str(B)], cg4_cpu[str(B)] = period("cg4", B, reps)
+        rk4[str(B)], rk4_cpu[str(B)] = period("rk4", B, reps)
+    cg4_step_1 = cg4["1"] / 100
+    ratios = {
+        "rhs_batch_speedup_64_vs_1": round(rhs["1"] / rhs["64"], 2),
+        "rhs_batch_speedup_1024_vs_1": round(rhs["1"] / rhs["1024"], 2),
+        "rhs_batch_speedup_8192_vs_1": round(rhs["1"] / rhs["8192"], 2),
+        "rk4_over_cg4_period_1": round(rk4["1"] / cg4["1"], 3),
+        "rk4_over_cg4_period_1024": round(rk4["1024"] / cg4["1024"], 3),
+        # a CG4 step is 5 right-hand sides; the rest is exponentials, products and packing
+        "cg4_step_over_5_rhs_1": round(cg4_step_1 / (5 * rhs["1"] * 1e-6), 3),
+        "cg4_step_over_5_rhs_1024": round(cg4["1024"] / 100 / (5 * 1024 * rhs["1024"] * 1e-6), 3),
+        "model_acceleration_over_core_1": round(public["model_acceleration"]["1"] / rhs["1"], 3),
+        "validated_over_unvalidated_1": round(
+            public["model_acceleration_validated"]["1"] / public["model_acceleration"]["1"], 3
+        ),
+    }
+    measured = {"rhs_us_per_state_1024": rhs["1024"], "rhs_us_per_state_1": rhs["1"], "cg4_period_s_1": cg4["1"]}
+    info = machine_info()
+    info["load_average_1min_before"] = round(load_before, 2) if load_before is not None else None
     return {
         "benchmark": "dynamics",
         "variant": model.variant,
+        "quick": quick,
         "rhs_us_per_state": rhs,
+        "rhs_cpu_us_per_state": rhs_cpu,
         "cg4_period_s": cg4,
-        "batch_speedup_1024_vs_1": round(rhs["1"] / rhs["1024"], 2),
-        "cg4_us_per_state_step_1024": round(cg4["1024"] / (1024 * 100) * 1e6, 3),
-        "machine": machine_info(),
-    }
+        "cg4_period_cpu_s": cg4_cpu,
+        "rk4_period_s": rk4,
+        "rk4_period_cpu_s": rk4_cpu,
+        "public_api_us_per_state": public,
+        "ratios": ratios,
+        "targets": {k: {"target": v, "measured": measured[k], "met": bool(measured[k] <= v)} for k, v in TARGETS.items()},
+        "notes": "rhs = fwuav_drake.dynamics.evaluate_acceleration, the right-hand side the integrators "
+                 "(and so the Drake plant) call; model.acceleration adds the DynamicsTerms assembly. "
+                 "Times are best-of-repeats wall time; *_cpu_* are process CPU times of the same runs.",
+        "machine": info,
+    }  # fmt: skip

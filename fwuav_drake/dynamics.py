@@ -428,7 +428,7 @@ def deviation_components(K, delta, B: int):
 
 def to_batch(comps, B: int) -> np.ndarray:
     """Components (floats or (B,) rows) -> a (B, k) array."""
-    if isinstance(comps[0], float) and all(isinstance(c, float) for c in comps):
+    if all(type(c) is float for c in comps):
         return np.array(comps, dtype=float)[None, :]
     out = np.empty((len(comps), B))
     for j, c in enumerate(comps):
@@ -467,49 +467,45 @@ def evaluate_dynamics_parts(model, t, R: np.ndarray, xdot: np.ndarray, Om: np.nd
     return _terms(K, B, t, Rc, xd, om, delta)
 
 
+#: columns of the flat terms row that make f_a[:, 0:12]: (f_x, f_Omega, M_R, M_L)
+_FA_COLUMNS = np.r_[18:24, 12:18]
+
+
 def _terms(K, B: int, t, R, xdot, Om, delta) -> DynamicsTerms:
     tc = time_component(K, t, B)
     acc, T = _core(K, tc, R, xdot, Om, deviation_components(K, delta, B), want=True)
     scalar = K.ops is SCALAR
-
-    def per_group(index: int, size: int) -> np.ndarray:  # (n, B, size)
-        blocks = [to_batch(grp[index], B)[None] if scalar else
-                  np.stack(np.broadcast_arrays(*grp[index], np.zeros((K.n, B))), -1)[..., :size]
-                  for grp in T.groups]  # fmt: skip
-        return np.concatenate(blocks, 0)
-
-    Q = per_group(0, 9).reshape(K.n, B, 3, 3)
-    W, Wd = per_group(1, 3), per_group(2, 3)
+    g, n = K.g, K.n
+    # per appendage: Q (9), W (3), W_dot (3) and the gravity moment -g m (Q^T s_g) x nu (3)
+    per = []
+    for k, (Q, W, Wd) in zip(K.groups, T.groups):
+        m, _, nu, _ = k
+        c = cross(mtv(Q, T.s_g), nu)
+        gm = -g * m
+        per.append((*Q, *W, *Wd, gm * c[0], gm * c[1], gm * c[2]))
     if scalar:
+        A = np.array(per, dtype=float)[:, None, :]
         (FxR, FzR, MxR, MzR), (FxL, FzL, MxL, MzL) = T.wing_loads
-        euler_R, euler_L = to_batch(T.sides[0][0], B), to_batch(T.sides[1][0], B)
+        E_R, E_L = T.sides[0][0], T.sides[1][0]
     else:
-        (Fx, Fz, Mx, Mz), = T.wing_loads
-        FxR, FzR, MxR, MzR = (np.broadcast_to(a[0], (B,)) for a in (Fx, Fz, Mx, Mz))
-        FxL, FzL, MxL, MzL = (np.broadcast_to(a[1], (B,)) for a in (Fx, Fz, Mx, Mz))
-        E = np.stack(np.broadcast_arrays(*T.sides[0][0], np.zeros((2, B))), -1)[..., :3]
-        euler_R, euler_L = E[0], E[1]
-    z = 0.0 if scalar else np.zeros(B)
-    F_R, F_L = to_batch((FxR, z, FzR), B), to_batch((FxL, z, FzL), B)
-    M_R, M_L = to_batch((MxR, z, MzR), B), to_batch((MxL, z, MzL), B)
+        A = np.empty((n, B, 18))
+        for j, comp in enumerate(per[0]):
+            A[:, :, j] = comp
+        two = [np.broadcast_to(x, (2, B)) for x in (*T.wing_loads[0], *T.sides[0][0])]
+        (FxR, FzR, MxR, MzR, *E_R), (FxL, FzL, MxL, MzL, *E_L) = [x[0] for x in two], [x[1] for x in two]
+    z = 0.0
+    fg_W = cross(T.s_g, T.s1)
+    flat = to_batch((
+        *acc, FxR, z, FzR, FxL, z, FzL, MxR, z, MzR, MxL, z, MzL, *mv(R, T.F_b), *T.muQF,
+        -g * fg_W[0], -g * fg_W[1], -g * fg_W[2], *E_R, *E_L,
+    ), B)  # fmt: skip
     f_a = np.zeros((B, 15))
-    f_a[:, 0:3] = to_batch(mv(R, T.F_b), B)
-    f_a[:, 3:6] = to_batch(T.muQF, B)
-    f_a[:, 6:9], f_a[:, 9:12] = M_R, M_L
-    g = K.g
+    f_a[:, 0:12] = flat[:, _FA_COLUMNS]
     f_g = np.zeros((B, 15))
     f_g[:, 2] = K.mg
-    f_g[:, 3:6] = to_batch(tuple(-g * x for x in cross(T.s_g, T.s1)), B)
-    # appendage gravity moments in their own frames: -g m (Q^T s_g) x nu
-    s_g = np.stack(np.broadcast_arrays(*T.s_g), -1).reshape(B, 3)
-    sQ = np.einsum("nbji,bj->nbi", Q, s_g)
-    k = 0
-    for grp in K.groups:
-        m_i, nu = np.asarray(grp[0], float).reshape(-1, 1, 1), np.stack([np.asarray(x, float).reshape(-1) for x in grp[2]], -1)
-        nn = m_i.shape[0]
-        nu = nu.reshape(nn, 1, 3)
-        fg = -g * m_i * np.cross(sQ[k:k + nn], nu)
-        for i in range(nn):
-            f_g[:, 6 + 3 * (k + i): 9 + 3 * (k + i)] = fg[i]
-        k += nn
-    return DynamicsTerms(to_batch(acc, B), Q, W, Wd, F_R, F_L, M_R, M_L, f_a, f_g, euler_R, euler_L)
+    f_g[:, 3:6] = flat[:, 24:27]
+    f_g[:, 6 : 6 + 3 * n] = A[..., 15:18].transpose(1, 0, 2).reshape(B, 3 * n)
+    return DynamicsTerms(
+        flat[:, 0:6], A[..., 0:9].reshape(n, B, 3, 3), A[..., 9:12], A[..., 12:15],
+        flat[:, 6:9], flat[:, 9:12], flat[:, 12:15], flat[:, 15:18], f_a, f_g, flat[:, 27:30], flat[:, 30:33],
+    )  # fmt: skip

@@ -110,7 +110,8 @@ def orthogonality_error(R: np.ndarray) -> np.ndarray:
     """Frobenius norm ``||R^T R - I||`` per matrix, shape (...)."""
     R = np.asarray(R, dtype=float)
     E = np.swapaxes(R, -1, -2) @ R - np.eye(3)
-    return np.sqrt(np.einsum("...ij,...ij->...", E, E))
+    E *= E
+    return np.sqrt(E.sum((-1, -2)))
 
 
 def validate_rotation(R: np.ndarray, *, tol: float = 1e-6, name: str = "R") -> None:
@@ -129,5 +130,6 @@ def validate_rotation(R: np.ndarray, *, tol: float = 1e-6, name: str = "R") -> N
         raise ValueError(
             f"{name} is not a rotation matrix: ||R^T R - I|| = {worst:.3e} exceeds {tol:.1e}"
         )
-    if np.any(np.linalg.det(R) <= 0):
+    # det R as the triple product of the rows (cheaper than LU for 3x3 stacks)
+    if np.any(np.sum(R[..., 0, :] * cross(R[..., 1, :], R[..., 2, :]), -1) <= 0):
         raise ValueError(f"{name} is not a rotation matrix: det(R) <= 0 (a reflection)")
