@@ -244,6 +244,19 @@ def _chunked_loads(K, u0, u2, w0, w2) -> np.ndarray:
     return out
 
 
+def _full_constants(K, B: int) -> tuple:
+    """The stacked appendage constants of ``K.groups[0]`` broadcast to full (n, B) rows (cached)."""
+    cache = K.__dict__.setdefault("_full", {})
+    full = cache.get(B)
+    if full is None:
+        if len(cache) > 8:
+            cache.clear()
+        m, mu, nu, J = K.groups[0]
+        row = lambda x: np.broadcast_to(x, (K.n, B)).copy()  # noqa: E731
+        full = cache[B] = (row(m), tuple(map(row, mu)), tuple(map(row, nu)), tuple(map(row, J)))
+    return full
+
+
 def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool = False):
     """Thorax acceleration ``(xddot, Omegadot)`` (6-tuple of components) at one time/state set.
 
@@ -337,10 +350,14 @@ def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool
     F_b, aero_W, muQF = wsum[0:3], wsum[3:6], wsum[6:9]
 
     # ---------------------------------------------------------------- inertial terms
-    Om2 = (2.0 * Om[0], 2.0 * Om[1], 2.0 * Om[2])
+    kgroups, OmG = K.groups, Om
+    if not scalar:  # full (n, B) rows: same-shape NumPy operations are faster than broadcasting
+        kgroups = [_full_constants(K, B)]
+        OmG = tuple(np.broadcast_to(o, (K.n, B)).copy() for o in Om)
+    Om2 = (2.0 * OmG[0], 2.0 * OmG[1], 2.0 * OmG[2])
     parts, extras = [], []
-    for k, (Q, W, Wd) in zip(K.groups, groups):
-        contrib, p, nb = _appendage(k, Om, Om2, Q, W, Wd)
+    for k, (Q, W, Wd) in zip(kgroups, groups):
+        contrib, p, nb = _appendage(k, OmG, Om2, Q, W, Wd)
         parts.append(contrib)
         if want:
             extras.append((p, nb))
@@ -409,8 +426,8 @@ def state_components(X: np.ndarray, model) -> tuple:
 
 
 def time_component(K, t, B: int):
-    """``t`` as a float (scalar path) or a (B,) array."""
-    if K.ops is SCALAR:
+    """``t`` as a float (scalar path, or one time for the whole batch) or a (B,) array."""
+    if K.ops is SCALAR or np.ndim(t) == 0:
         return float(np.asarray(t, dtype=float).reshape(-1)[0])
     return np.broadcast_to(np.asarray(t, dtype=float), (B,))
 
@@ -436,10 +453,22 @@ def to_batch(comps, B: int) -> np.ndarray:
     return out.T
 
 
+#: Larger batches are evaluated in slices of this many states (their rows stay in the L2 cache).
+BATCH_CHUNK = 1024
+
+
 def evaluate_acceleration(model, t, X: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
     """Only the acceleration (B,6) of :func:`evaluate_dynamics` (no intermediates, no checks)."""
-    K, _, R, xdot, Om = state_components(X, model)
     B = X.shape[0]
+    if B > BATCH_CHUNK:
+        out = np.empty((B, 6))
+        tb = np.broadcast_to(np.asarray(t, dtype=float), (B,))
+        db = None if delta is None else np.broadcast_to(np.asarray(delta, dtype=float), (B, 6))
+        for i in range(0, B, BATCH_CHUNK):
+            s = slice(i, i + BATCH_CHUNK)
+            out[s] = evaluate_acceleration(model, tb[s], X[s], None if db is None else db[s])
+        return out
+    K, _, R, xdot, Om = state_components(X, model)
     acc = _core(K, time_component(K, t, B), R, xdot, Om, deviation_components(K, delta, B))
     return to_batch(acc, B)
 
