@@ -182,6 +182,7 @@ def evaluate_batch(
     model: FlappingWingModel | None = None,
     run_index: np.ndarray | None = None,
     noise_seed: int | None = None,
+    on_period: Callable[[int], None] | None = None,
 ) -> BatchResult:
     """Close the loop with ``policy`` from every state of ``X0`` (B,18) for ``config.periods`` periods.
 
@@ -194,6 +195,7 @@ def evaluate_batch(
         model: the plant (default ``orbit.model()``).
         run_index: global index of each run (B,), which seeds its measurement noise.
         noise_seed: base seed of the measurement noise (needed when ``config.noise`` is set).
+        on_period: called with the number of periods done after each period (progress reporting).
     """
     model = orbit.model() if model is None else model
     X = np.array(X0, dtype=float, copy=True)
@@ -251,6 +253,8 @@ def evaluate_batch(
             over = ~nonfinite & (e > thr)
             status[alive[nonfinite]], diverged_period[alive[nonfinite]] = DIVERGED_NONFINITE, k + 1
             status[alive[over]], diverged_period[alive[over]] = DIVERGED_THRESHOLD, k + 1
+            if on_period is not None:
+                on_period(k + 1)
     return BatchResult(errors=errors, status=status, diverged_period=diverged_period, clipped_periods=clipped)
 
 
@@ -328,9 +332,10 @@ def _digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _chunk_worker(policy, orbit, model, X0, run_index, config, noise_seed) -> tuple[BatchResult, float]:
+def _chunk_worker(policy, orbit, model, X0, run_index, config, noise_seed, on_period=None) -> tuple[BatchResult, float]:
     t0 = time.perf_counter()
-    res = evaluate_batch(policy, orbit, X0, config, model=model, run_index=run_index, noise_seed=noise_seed)
+    res = evaluate_batch(policy, orbit, X0, config, model=model, run_index=run_index, noise_seed=noise_seed,
+                         on_period=on_period)
     return res, time.perf_counter() - t0
 
 
@@ -421,13 +426,16 @@ def run_evaluation(
     todo = [s for s in starts if s not in results]
     t_wall = time.perf_counter()
     chunk_time = 0.0
-    bar = _progress(total=n, initial=sum(len(results[s].status) for s in results), enabled=progress)
+    P = int(config.periods)
+    bar = _progress(total=n * P, initial=P * sum(len(results[s].status) for s in results), enabled=progress)
+    shown = {"n": 0}  # run-periods of the current chunk already shown (single-process mode)
 
     def finish(s: int, res: BatchResult) -> None:
         results[s] = res
         if parts is not None:
             _atomic_savez(parts / f"chunk_{s:06d}.npz", **asdict(res))
-        bar.update(len(res.status))
+        bar.update(len(res.status) * P - shown["n"])
+        shown["n"] = 0
 
     # Workers get a fresh copy of the model: caches the core adds lazily to a used model do not
     # survive pickling (seen with the core of 2026-12-12: a pickled, used model failed on B = 1).
@@ -436,7 +444,13 @@ def run_evaluation(
     try:
         if workers == 1 or len(todo) <= 1:
             for s in todo:
-                res, dt = _chunk_worker(*args(s))
+                b = len(ics.X0[s:s + chunk_size])
+
+                def tick(k: int, b: int = b) -> None:
+                    bar.update(b)
+                    shown["n"] += b
+
+                res, dt = _chunk_worker(*args(s), tick)
                 chunk_time += dt
                 finish(s, res)
         else:
@@ -473,7 +487,8 @@ def _progress(*, total: int, initial: int, enabled: bool):
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         return _NoBar()
-    return tqdm(total=total, initial=initial, unit="run", desc="evaluate", file=sys.stderr, smoothing=0.1)
+    return tqdm(total=total, initial=initial, unit=" run-period", unit_scale=True, desc="evaluate", file=sys.stderr,
+                smoothing=0.1)
 
 
 # --------------------------------------------------------------------------------------------
