@@ -102,7 +102,8 @@ def resolve_policy(spec: str, orbit: Any) -> tuple[Any, dict[str, Any]]:
 
 def run_policy(args: argparse.Namespace) -> int:
     from learn.evaluation import (
-        ClosedLoopConfig, MeasurementNoise, evaluation_initial_conditions, json_ready, run_evaluation, summarise_errors,
+        ClosedLoopConfig, MeasurementNoise, error_distribution, evaluation_initial_conditions, json_ready,
+        run_evaluation, summarise_errors,
     )  # fmt: skip
 
     if args.periods < 1:
@@ -138,7 +139,10 @@ def run_policy(args: argparse.Namespace) -> int:
         "chunks_reused": meta["chunks_reused"],
         "trajectory_periods_per_s_upper": round(n_period / meta["wall_s"], 2) if meta["wall_s"] > 0 else None,
         "status_counts": _status_counts(result.status),
+        "noise": config.to_dict()["noise"],
         "metrics": summary,
+        # the noise test's box plot: every e_i(k), k >= 10 (or the last period of a shorter run)
+        "error_distribution_after_10": error_distribution(result.errors, start_period=min(10, config.periods)),
     })))  # fmt: skip
     return 0
 
