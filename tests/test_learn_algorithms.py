@@ -222,3 +222,34 @@ def test_cli_train_and_policy_info(demos, orbit, tmp_path, capsys):
     info = json.loads(capsys.readouterr().out)
     assert rc == 0 and info["algorithm"] == "bc" and info["variant"] == "reference"
     assert info["dataset_fingerprint"] == demos.fingerprint
+
+
+@pytest.fixture(scope="module")
+def fast_mpc_expert(orbit):
+    """The real MPC expert with a reduced budget (20 steps per period, 5 major iterations, one attempt)."""
+    mpc = pytest.importorskip("expert.policy")
+    from expert.mpc import MPCConfig
+
+    return mpc.ExpertPolicy(orbit=orbit, config=MPCConfig(steps_per_period=20, major_iterations_limit=5, attempts=1),
+                            strict=False)
+
+
+@pytest.mark.slow
+def test_dagger_with_the_mpc_expert(demos, orbit, fast_mpc_expert):
+    dagger = DAgger(expert=fast_mpc_expert, orbit=orbit, hidden=6, trainer=BayesianLMTrainer(epochs=3), iterations=1,
+                    periods=1, n_directions=1, perturbation_scales=(0.01,), steps_per_period=20, label_radius=1e3)
+    policy, hist = dagger.train(demos, rng=np.random.default_rng(0), progress=False)
+    rec = hist.final
+    assert rec["in_ball"] == 1 and rec["labelled"] in (0, 1)
+    assert rec["wall_expert_s"] > rec["wall_train_s"]  # expert time is reported on its own
+    assert rec["n_pairs_after"] == len(demos) + rec["labelled"]
+
+
+@pytest.mark.slow
+def test_dart_with_the_mpc_expert(demos, orbit, fast_mpc_expert):
+    dart = DART(expert=fast_mpc_expert, orbit=orbit, hidden=5, trainer=BayesianLMTrainer(epochs=3), iterations=1,
+                periods=1, n_directions=1, perturbation_scales=(0.1,), steps_per_period=20)
+    policy, hist = dart.train(demos, rng=np.random.default_rng(0), progress=False)
+    rec = hist.final
+    assert rec["candidates"] == 1 and rec["labelled"] in (0, 1) and rec["wall_expert_s"] > 0
+    assert rec["n_pairs"] == len(demos) + rec["labelled"]

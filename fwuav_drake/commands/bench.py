@@ -7,6 +7,7 @@ import json
 
 #: benchmark name -> "module:function"; each function takes the parsed args, returns a dict.
 BENCHMARKS = {
+    "coil": "learn.benchmarks:bench_coil",
     "orbit": "expert.orbit_bench:bench_orbit",
     "evaluate": "learn.evaluation.bench:bench_evaluate",
     "dynamics": "fwuav_drake.benchmarks:bench_dynamics",
