@@ -50,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--noise", choices=("radial", "gaussian"), default=None, help="measurement noise on the policy input")
     q.add_argument("--noise-scale", type=float, default=1e-3, help="noise size in normalised units (default 1e-3)")
     q.add_argument("--seed", type=int, default=0, help="seed of the measurement noise (default 0)")
-    q.add_argument("--chunk-size", type=int, default=512, help="runs per batch (default 512)")
+    q.add_argument("--chunk-size", type=int, default=None,
+                   help="runs per batch (default: at most 2048, about three chunks per worker)")
     q.add_argument("--workers", type=int, default=1, help="worker processes (default 1; 2 uses both cores)")
     q.add_argument("--no-progress", action="store_true", help="no progress bar")
     q.set_defaults(func=run_policy)
@@ -108,7 +109,7 @@ def run_policy(args: argparse.Namespace) -> int:
 
     if args.periods < 1:
         raise ValueError("--periods must be positive")
-    if args.workers < 1 or args.chunk_size < 1:
+    if args.workers < 1 or (args.chunk_size is not None and args.chunk_size < 1):
         raise ValueError("--workers and --chunk-size must be positive")
     orbit = _orbit(args)
     policy, ident = resolve_policy(args.policy, orbit)

@@ -27,11 +27,12 @@ def _states(orbit: Any, n: int) -> np.ndarray:
     return np.resize(small.X0, (n, 18)) if n > len(small) else small.X0[:n]
 
 
-def _rate(fn, n_traj_periods: int) -> tuple[float, float]:
-    t0 = time.perf_counter()
+def _rate(fn, n_traj_periods: int) -> tuple[float, float, float]:
+    """(trajectory-periods per wall second, wall seconds, trajectory-periods per CPU second of this process)."""
+    t0, c0 = time.perf_counter(), time.process_time()
     fn()
-    dt = time.perf_counter() - t0
-    return n_traj_periods / dt, dt
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    return n_traj_periods / dt, dt, n_traj_periods / max(dc, 1e-9)
 
 
 def bench_evaluate(args: Any) -> dict[str, Any]:
@@ -43,13 +44,13 @@ def bench_evaluate(args: Any) -> dict[str, Any]:
     model = orbit.model()
     policy = ZeroPolicy()
     X = _states(orbit, 4096)
-    rates, seconds = {}, {}
+    rates, seconds, cpu_rates = {}, {}, {}
     for B, periods in ((1, 2), (256, 1), (4096, 1)):
         cfg = ClosedLoopConfig(periods=periods, divergence_threshold=None)
         if B == 1:
             evaluate_batch(policy, orbit, X[:1], ClosedLoopConfig(periods=1), model=model)  # warm-up
-        r, dt = _rate(lambda: evaluate_batch(policy, orbit, X[:B], cfg, model=model), B * periods)
-        rates[str(B)], seconds[str(B)] = round(r, 2), round(dt, 3)
+        r, dt, rc = _rate(lambda: evaluate_batch(policy, orbit, X[:B], cfg, model=model), B * periods)
+        rates[str(B)], seconds[str(B)], cpu_rates[str(B)] = round(r, 2), round(dt, 3), round(rc, 2)
     diagram, reason = None, None
     try:
         from fwuav_drake.systems import build_closed_loop, simulate as simulate_diagram
@@ -58,7 +59,7 @@ def bench_evaluate(args: Any) -> dict[str, Any]:
         simulate_diagram(cl, X[0], periods=1, record_every=100)  # warm-up (also builds caches)
         P = 2
         cl = build_closed_loop(orbit=orbit, policy=policy)
-        diagram, _ = _rate(lambda: simulate_diagram(cl, X[0], periods=P, record_every=100), P)
+        diagram = _rate(lambda: simulate_diagram(cl, X[0], periods=P, record_every=100), P)[0]
         diagram = round(diagram, 2)
     except ImportError as err:  # pragma: no cover - depends on the Drake systems being present
         reason = f"fwuav_drake.systems is not available: {err}"
@@ -70,6 +71,9 @@ def bench_evaluate(args: Any) -> dict[str, Any]:
         "steps_per_period": 100,
         "trajectory_periods_per_s": rates,
         "wall_s": seconds,
+        # CPU time of this process only: robust to other jobs on the machine (wall rates are not)
+        "trajectory_periods_per_cpu_s": cpu_rates,
+        "full_run_min_two_idle_cores_from_cpu_time": round(FULL_RUN_TRAJECTORY_PERIODS / (2 * max(cpu_rates.values())) / 60, 1),
         "diagram_periods_per_s": diagram,
         "diagram_unavailable_reason": reason,
         "batched_4096_vs_diagram": None if diagram is None else round(rates["4096"] / diagram, 1),

@@ -332,6 +332,17 @@ def _digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+#: Largest automatic chunk: the batched core's cost per run flattens out near a few thousand.
+MAX_AUTO_CHUNK = 2048
+
+
+def auto_chunk_size(n_runs: int, workers: int) -> int:
+    """The default chunk size: ``min(2048, n)`` for one process, else about three chunks per worker."""
+    if workers <= 1:
+        return max(1, min(MAX_AUTO_CHUNK, n_runs))
+    return max(1, min(MAX_AUTO_CHUNK, -(-n_runs // (3 * workers))))
+
+
 def _chunk_worker(policy, orbit, model, X0, run_index, config, noise_seed, on_period=None) -> tuple[BatchResult, float]:
     t0 = time.perf_counter()
     res = evaluate_batch(policy, orbit, X0, config, model=model, run_index=run_index, noise_seed=noise_seed,
@@ -353,7 +364,7 @@ def run_evaluation(
     *,
     policy_id: str | dict[str, Any] = "unnamed",
     model: FlappingWingModel | None = None,
-    chunk_size: int = 512,
+    chunk_size: int | None = None,
     workers: int = 1,
     parts_dir: str | os.PathLike[str] | None = None,
     rng: np.random.Generator | None = None,
@@ -369,18 +380,22 @@ def run_evaluation(
         policy_id: what identifies the policy in the metadata and in the resume check (a name, a
             checkpoint path and hash, ...).
         model: the plant (default ``orbit.model()``).
-        chunk_size: runs per batch (memory ~ 10 kB per run).
+        chunk_size: runs per batch (memory about 10 kB per run; larger batches are faster per run up to
+            a few thousand). None: at most ``MAX_AUTO_CHUNK`` runs, and with several workers small
+            enough for about three chunks per worker.
         workers: processes; 1 runs in this process, more use a ``spawn`` process pool (one chunk per
-            task, so use ``chunk_size <= n / workers`` to keep every worker busy).
+            task).
         parts_dir: if given, every finished chunk is written there atomically and a restarted call
             with the same settings reuses it (resume); a directory made with other settings is refused.
         rng: generator for the measurement-noise seed (required when ``config.noise`` is set).
         progress: show a progress bar on standard error.
     """
-    if chunk_size <= 0:
-        raise ValueError(f"chunk_size must be positive, got {chunk_size}")
     if workers <= 0:
         raise ValueError(f"workers must be positive, got {workers}")
+    if chunk_size is None:
+        chunk_size = auto_chunk_size(len(initial_conditions), workers)
+    if chunk_size <= 0:
+        raise ValueError(f"chunk_size must be positive, got {chunk_size}")
     model = orbit.model() if model is None else model
     noise_seed = None
     if config.noise is not None:
