@@ -129,22 +129,31 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
     for B, reps in ((1, 3 if quick else 5), (1024, 1 if quick else 2)):
         cg4[str(B)], cg4_cpu[str(B)] = period("cg4", B, reps)
         rk4[str(B)], rk4_cpu[str(B)] = period("rk4", B, reps)
-    cg4_step_1 = cg4["1"] / 100
+    # ratios from CPU times: on a shared machine they are steadier than wall-time ratios
     ratios = {
-        "rhs_batch_speedup_64_vs_1": round(rhs["1"] / rhs["64"], 2),
-        "rhs_batch_speedup_1024_vs_1": round(rhs["1"] / rhs["1024"], 2),
-        "rhs_batch_speedup_8192_vs_1": round(rhs["1"] / rhs["8192"], 2),
-        "rk4_over_cg4_period_1": round(rk4["1"] / cg4["1"], 3),
-        "rk4_over_cg4_period_1024": round(rk4["1024"] / cg4["1024"], 3),
+        "rhs_batch_speedup_64_vs_1": round(rhs_cpu["1"] / rhs_cpu["64"], 2),
+        "rhs_batch_speedup_1024_vs_1": round(rhs_cpu["1"] / rhs_cpu["1024"], 2),
+        "rhs_batch_speedup_8192_vs_1": round(rhs_cpu["1"] / rhs_cpu["8192"], 2),
+        "rk4_over_cg4_period_1": round(rk4_cpu["1"] / cg4_cpu["1"], 3),
+        "rk4_over_cg4_period_1024": round(rk4_cpu["1024"] / cg4_cpu["1024"], 3),
         # a CG4 step is 5 right-hand sides; the rest is exponentials, products and packing
-        "cg4_step_over_5_rhs_1": round(cg4_step_1 / (5 * rhs["1"] * 1e-6), 3),
-        "cg4_step_over_5_rhs_1024": round(cg4["1024"] / 100 / (5 * 1024 * rhs["1024"] * 1e-6), 3),
+        "cg4_step_over_5_rhs_1": round(cg4_cpu["1"] / 100 / (5 * rhs_cpu["1"] * 1e-6), 3),
+        "cg4_step_over_5_rhs_1024": round(cg4_cpu["1024"] / 100 / (5 * 1024 * rhs_cpu["1024"] * 1e-6), 3),
         "model_acceleration_over_core_1": round(public["model_acceleration"]["1"] / rhs["1"], 3),
         "validated_over_unvalidated_1": round(
             public["model_acceleration_validated"]["1"] / public["model_acceleration"]["1"], 3
         ),
     }
-    measured = {"rhs_us_per_state_1024": rhs["1024"], "rhs_us_per_state_1": rhs["1"], "cg4_period_s_1": cg4["1"]}
+    measured = {
+        "rhs_us_per_state_1024": (rhs["1024"], rhs_cpu["1024"]),
+        "rhs_us_per_state_1": (rhs["1"], rhs_cpu["1"]),
+        "cg4_period_s_1": (cg4["1"], cg4_cpu["1"]),
+    }
+    targets = {
+        k: {"target": v, "wall": measured[k][0], "cpu": measured[k][1],
+            "met_wall": bool(measured[k][0] <= v), "met_cpu": bool(measured[k][1] <= v)}
+        for k, v in TARGETS.items()
+    }  # fmt: skip
     info = machine_info()
     info["load_average_1min_before"] = round(load_before, 2) if load_before is not None else None
     return {
@@ -159,9 +168,10 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
         "rk4_period_cpu_s": rk4_cpu,
         "public_api_us_per_state": public,
         "ratios": ratios,
-        "targets": {k: {"target": v, "measured": measured[k], "met": bool(measured[k] <= v)} for k, v in TARGETS.items()},
+        "targets": targets,
         "notes": "rhs = fwuav_drake.dynamics.evaluate_acceleration, the right-hand side the integrators "
                  "(and so the Drake plant) call; model.acceleration adds the DynamicsTerms assembly. "
-                 "Times are best-of-repeats wall time; *_cpu_* are process CPU times of the same runs.",
+                 "Times are best-of-repeats wall time; *_cpu_* are process CPU times of the same runs "
+                 "(ratios use these). Compare the load average with the number of CPUs.",
         "machine": info,
     }  # fmt: skip
