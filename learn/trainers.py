@@ -280,22 +280,38 @@ class _GaussNewtonSystem:
         self.W2 = V[:, ni:ni + H]
         self.H, self.m, self.no = H, ni + 1, no
         self.Q, self.nU = phi.shape[1], A.shape[1]
-        self.lam_phi, self.E = torch.linalg.eigh(phi.T @ phi)
-        self.lam_phi = self.lam_phi.clamp_min(0.0)
+        # phi = U diag(sig) E^T (thin SVD): Phi = E diag(sig^2) E^T, and the hidden-block Jacobian
+        # splits into its part outside span(phi) (A_perp) and its coordinates inside (UA), so that
+        # the Schur complement is assembled from PSD pieces (no cancellation; the Hadamard product
+        # with W2^T W2 keeps it PSD by the Schur product theorem).
+        Uphi, sig, Eh = torch.linalg.svd(phi, full_matrices=False)
+        self.E = Eh.T
+        self.lam_phi = sig * sig
+        UA = Uphi.T @ A  # (Q, nU)
+        A_perp = A - Uphi @ UA
+        self.N_perp = A_perp.T @ A_perp
+        self.UA = UA
         G = self.W2.T @ self.W2
         self.Gk = G.repeat_interleave(self.m, 0).repeat_interleave(self.m, 1)  # (nU,nU)
         self.JJ_UU = (A.T @ A) * self.Gk
         self.C = (phi.T @ A).reshape(self.Q, H, self.m)
-        self.Ct = (self.E.T @ self.C.reshape(self.Q, -1))  # (Q, nU) in the eigenbasis of Phi
+        self.Ct = sig[:, None] * UA  # E^T C, (Q, nU) in the eigenbasis of Phi
         self.gV = e.T @ phi  # (60,Q)
         self.gU = ((e @ self.W2) * slope).T @ psi  # (H,13)
 
     def _schur(self, beta: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
         w = 1.0 / (beta * self.lam_phi + lam)
-        BtAiB = beta * beta * self.Gk * ((self.Ct.T * w) @ self.Ct)
-        S = beta * self.JJ_UU - BtAiB
+        eps = lam / beta
+        Nmat = self.N_perp + (self.UA.T * (eps / (self.lam_phi + eps))) @ self.UA
+        S = beta * self.Gk * Nmat
         S.diagonal().add_(lam)
-        return w, torch.linalg.cholesky(S)
+        L, info = torch.linalg.cholesky_ex(S)
+        jitter = 1e-15 * float(S.diagonal().mean())
+        while int(info) != 0:  # round-off only (S is PD analytically): add a tiny diagonal
+            S.diagonal().add_(jitter)
+            jitter *= 10.0
+            L, info = torch.linalg.cholesky_ex(S)
+        return w, L
 
     def _apply_Ainv(self, r: torch.Tensor, w: torch.Tensor) -> torch.Tensor:  # r (60,Q)
         return ((r @ self.E) * w) @ self.E.T
