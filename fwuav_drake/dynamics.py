@@ -32,6 +32,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import threading
+import weakref
 from types import SimpleNamespace
 from typing import Any
 
@@ -79,17 +80,22 @@ def _sym6(J: np.ndarray) -> tuple:
     return (J[0, 0], J[0, 1], J[0, 2], J[1, 1], J[1, 2], J[2, 2])
 
 
+#: model -> its component-core constants (kept out of the model so that pickling a model, e.g.
+#: to send it to a dask worker, does not carry caches).
+_FAST: "weakref.WeakKeyDictionary[Any, SimpleNamespace]" = weakref.WeakKeyDictionary()
+
+
 def fast_constants(model) -> SimpleNamespace:
-    """Per-model constants of the component core, built once and kept in ``model._constants``.
+    """Per-model constants of the component core (built from ``model._constants`` once).
 
     ``.scalar`` (one state, floats; None if a kinematics parameter is an array of size > 1) and
     ``.array`` (batches) each carry the namespace ``ops``, the kinematics parameters ``P``, the
     appendage constants and the blade-station tables laid out for that path.
     """
-    c = model._constants
-    fast = getattr(c, "fast", None)
+    fast = _FAST.get(model)
     if fast is not None:
         return fast
+    c = model._constants
     morph = model.morphology
     n = len(c.names)
     apps = []
@@ -115,7 +121,7 @@ def fast_constants(model) -> SimpleNamespace:
         J_B=J_B, A0=tuple(A0.ravel().tolist()), WM=WM,
         wind=None if model._wind_is_zero else wind,
         wind_const=None if (model._wind_is_zero or callable(wind)) else tuple(map(float, wind)),
-        model=model,
+        model=weakref.ref(model),  # no cycle: the cache must not keep the model alive
     )  # fmt: skip
 
     def stacked(vals):  # per-appendage constants -> (n, 1) columns
@@ -140,7 +146,7 @@ def fast_constants(model) -> SimpleNamespace:
         r_signed=(sgn[:, None] * st.r)[:, None, :], signs=load_signs(sgn)[:, :, None, :], sgn=sgn[:, None], **common,
     )  # fmt: skip
     fast = SimpleNamespace(scalar=scalar, array=array)
-    c.fast = fast
+    _FAST[model] = fast
     return fast
 
 
@@ -273,7 +279,7 @@ def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool
     else:
         wv = K.wind_const
         if wv is None:
-            wv = np.asarray(K.model.wind_velocity(np.broadcast_to(np.asarray(t, float), np.shape(xdot[0]) or (1,))))
+            wv = np.asarray(K.model().wind_velocity(np.broadcast_to(np.asarray(t, float), np.shape(xdot[0]) or (1,))))
             wv = tuple(wv[0].tolist()) if scalar else (wv[..., 0], wv[..., 1], wv[..., 2])
         v_air = mtv(R, (xdot[0] - wv[0], xdot[1] - wv[1], xdot[2] - wv[2]))
 
