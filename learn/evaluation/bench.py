@@ -38,14 +38,14 @@ def _rate(fn, n_traj_periods: int) -> tuple[float, float, float]:
 def bench_evaluate(args: Any) -> dict[str, Any]:
     """Trajectory-periods per second of :func:`evaluate_batch` (zero policy, 100 CG4 steps per period,
     projection and clipping on) for batches of 1, 256 and 4096 runs; one run through the Drake Diagram;
-    and (without ``--quick``) two worker processes on two chunks of 512."""
+    and (without ``--quick``) two worker processes on two chunks of 1024 against one process on one."""
     quick = bool(getattr(args, "quick", False))
     orbit = default_orbit(getattr(args, "variant", None) or "reference")
     model = orbit.model()
     policy = ZeroPolicy()
     X = _states(orbit, 4096)
     rates, seconds, cpu_rates = {}, {}, {}
-    for B, periods in ((1, 2), (256, 1), (4096, 1)):
+    for B, periods in ((1, 2), (256, 1), (1024, 1), (4096, 1)):
         cfg = ClosedLoopConfig(periods=periods, divergence_threshold=None)
         if B == 1:
             evaluate_batch(policy, orbit, X[:1], ClosedLoopConfig(periods=1), model=model)  # warm-up
@@ -85,7 +85,7 @@ def bench_evaluate(args: Any) -> dict[str, Any]:
     if not quick:
         ctx = multiprocessing.get_context("spawn")
         cfg = ClosedLoopConfig(periods=1, divergence_threshold=None)
-        chunk = 512
+        chunk = 1024  # compared with one process on one batch of 1024
         with cf.ProcessPoolExecutor(max_workers=2, mp_context=ctx, initializer=_init_worker) as pool:
             fresh = model.replace()  # see run_evaluation: do not pickle a used model
             warm = [pool.submit(_chunk_worker, policy, orbit, fresh, X[:1], np.arange(1), cfg, None) for _ in range(2)]
@@ -99,7 +99,9 @@ def bench_evaluate(args: Any) -> dict[str, Any]:
             dt = time.perf_counter() - t0
         pool_rate = 2 * chunk / dt
         out["two_workers_trajectory_periods_per_s"] = round(pool_rate, 2)
-        out["two_workers_vs_one_process"] = round(pool_rate / best, 2)
-        out["full_run_min_two_workers"] = round(FULL_RUN_TRAJECTORY_PERIODS / pool_rate / 60, 1)
+        speedup = pool_rate / rates["1024"]
+        out["two_workers_vs_one_process_1024"] = round(speedup, 2)
+        # chunks of 2048 (the automatic size for the full run) at the measured pool speed-up
+        out["full_run_min_two_workers"] = round(FULL_RUN_TRAJECTORY_PERIODS / (best * speedup) / 60, 1)
     out["machine"] = machine_info()
     return out
