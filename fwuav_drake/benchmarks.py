@@ -78,10 +78,53 @@ def bench_dynamics(args: Any) -> dict[str, Any]:
         "import json, sys; from fwuav_drake.benchmarks import _measure; "
         f"print(json.dumps(_measure(variant={variant!r}, quick={quick!r})))"
     )
+    result = _run_child(code, env)
+    # The same batched right-hand side with glibc's heap trimming off (environment only): the
+    # many short-lived (B,) temporaries otherwise keep returning pages to the OS and faulting
+    # them back in.
+    env_tuned = dict(env, **MALLOC_TUNING)
+    tuned = _run_child(
+        "import json; from fwuav_drake.benchmarks import _measure_rhs; "
+        f"print(json.dumps(_measure_rhs(variant={variant!r}, quick={quick!r})))",
+        env_tuned,
+    )
+    result["rhs_cpu_us_per_state_malloc_tuned"] = tuned
+    result["ratios"]["rhs_1024_default_over_malloc_tuned"] = round(
+        result["rhs_cpu_us_per_state"]["1024"] / tuned["1024"], 3
+    )
+    result["malloc_tuning_env"] = MALLOC_TUNING
+    return result
+
+
+#: glibc settings that keep freed heap memory (``mallopt`` M_TRIM_THRESHOLD / M_MMAP_THRESHOLD).
+MALLOC_TUNING = {"MALLOC_TRIM_THRESHOLD_": "268435456", "MALLOC_MMAP_THRESHOLD_": "67108864"}
+
+
+def _run_child(code: str, env: dict) -> dict[str, Any]:
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"benchmark child process failed:\n{out.stderr}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _measure_rhs(*, variant: str, quick: bool) -> dict[str, float]:
+    """CPU µs per state of the batched right-hand side (B = 1024, 8192) only."""
+    from .dynamics import evaluate_acceleration
+    from .orbit import default_orbit
+    from .tracking import perturb_states, sample_unit_blocks
+
+    orbit = default_orbit(variant)
+    model = orbit.model()
+    rng = np.random.default_rng(0)
+    states = perturb_states(orbit.X0, orbit.scales * sample_unit_blocks(rng, 8192))
+    times = rng.uniform(0, orbit.period, 8192)
+    repeats, min_time = (3, 0.1) if quick else (7, 0.3)
+    out = {}
+    for B in (1024, 8192):
+        X, t = states[:B], times[:B]
+        _, cpu = _best_time(lambda: evaluate_acceleration(model, t, X), repeats=repeats, min_time=min_time)
+        out[str(B)] = round(cpu / B * 1e6, 3)
+    return out
 
 
 def _measure(*, variant: str, quick: bool) -> dict[str, Any]:

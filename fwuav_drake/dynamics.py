@@ -460,7 +460,7 @@ def to_batch(comps, B: int) -> np.ndarray:
 
 
 #: Larger batches are evaluated in slices of this many states (their rows stay in the L2 cache).
-BATCH_CHUNK = 1024
+BATCH_CHUNK = 2048
 
 
 def evaluate_acceleration(model, t, X: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
