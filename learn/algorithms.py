@@ -50,6 +50,67 @@ class History:
         return self.records[-1]
 
 
+def _save_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, Any], iteration: int,
+                   demos: Demonstrations, records: list[dict[str, Any]], rng: np.random.Generator,
+                   initial_fingerprint: str, last_fit: dict[str, Any]) -> None:
+    """Atomically write the state after a finished iteration (aggregated data, records, rng)."""
+    import json
+    import os
+    from pathlib import Path
+
+    from .data import save_demonstrations
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    save_demonstrations(demos, d / "aggregated.npz")
+    state = {"format": "fwuav-learning-progress", "algorithm": algorithm, "hyperparameters": hyperparameters,
+             "initial_dataset_fingerprint": initial_fingerprint, "iteration": iteration,
+             "aggregated_fingerprint": demos.fingerprint, "records": records, "rng_state": rng.bit_generator.state,
+             "last_fit": last_fit}
+    tmp = d / "progress.json.tmp"
+    tmp.write_text(json.dumps(state, default=float))
+    os.replace(tmp, d / "progress.json")
+
+
+def _load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, Any], initial_fingerprint: str,
+                   rng: np.random.Generator) -> tuple[int, Demonstrations | None, list[dict[str, Any]], dict[str, Any]]:
+    """Resume point: ``(iterations done, aggregated data, records, last fit)``; ``rng`` is restored
+    in place. ``last fit`` holds the rng state and data size of the last network fit, to redo it.
+    A progress file of another run (algorithm, settings or initial data) is refused by name."""
+    import json
+    from pathlib import Path
+
+    from .data import _read_npz
+
+    if directory is None or not (Path(directory) / "progress.json").exists():
+        return 0, None, [], {}
+    p = Path(directory) / "progress.json"
+    try:
+        state = json.loads(p.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"progress file {p} is corrupt: {err}") from None
+    for key, mine in (("algorithm", algorithm), ("initial_dataset_fingerprint", initial_fingerprint),
+                      ("hyperparameters", json.loads(json.dumps(hyperparameters, default=float)))):
+        if state.get(key) != mine:
+            raise ValueError(f"progress in {directory} belongs to another run: its {key} differs "
+                             f"(use another directory or delete it)")
+    demos = _read_npz(Path(directory) / "aggregated.npz")
+    if demos.fingerprint != state["aggregated_fingerprint"]:
+        raise ValueError(f"progress in {directory} is inconsistent: aggregated.npz does not match progress.json")
+    rng.bit_generator.state = state["rng_state"]
+    return int(state["iteration"]), demos, list(state["records"]), dict(state["last_fit"])
+
+
+def _redo_fit(trainer: Any, net: CascadeForwardNet, demos: Demonstrations, rng: np.random.Generator,
+              last_fit: dict[str, Any]) -> None:
+    """Re-run a saved fit bit-exactly (same rng state, same data prefix), leaving ``rng`` as it is."""
+    after = rng.bit_generator.state
+    rng.bit_generator.state = last_fit["rng_state"]
+    n = int(last_fit["n_pairs"])
+    trainer.fit(net, demos.inputs[:n], demos.targets[:n], rng=rng)
+    rng.bit_generator.state = after
+
+
 def _check_rng(rng: Any) -> np.random.Generator:
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator (e.g. numpy.random.default_rng(seed)), got {type(rng).__name__}")
@@ -282,16 +343,27 @@ class DAgger(_Interactive):
     def hyperparameters(self) -> dict[str, Any]:
         return {**super().hyperparameters(), "label_radius": self.label_radius, "final_fit": self.final_fit}
 
-    def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator,
-              progress: bool = True) -> tuple[Policy, History]:
+    def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator, progress: bool = True,
+              checkpoint_dir: Any = None) -> tuple[Policy, History]:
+        """Run DAgger. With ``checkpoint_dir``, the aggregated data, the records and the rng state
+        are written after every iteration, and a rerun with the same arguments resumes after the
+        last finished iteration (its expert labels are kept) and ends with the same policy."""
         rng = _check_rng(rng)
         self._check_data(demonstrations)
         t_start = time.perf_counter()
         D = self._metadata_demos(demonstrations)
-        net = self._network(D)
-        records = []
-        bar = tqdm(range(1, self.iterations + 1), desc="dagger", unit="iter", disable=not progress)
+        net = self._network(D)  # scalings from the initial data, also on resume
+        initial_fp = D.fingerprint
+        done, D_saved, records, last_fit = _load_progress(checkpoint_dir, algorithm=self.name, rng=rng,
+                                                          hyperparameters=self.hyperparameters(), initial_fingerprint=initial_fp)
+        if D_saved is not None:
+            D = D_saved
+            if done == self.iterations:
+                _redo_fit(self.trainer, net, D, rng, last_fit)
+        bar = tqdm(range(done + 1, self.iterations + 1), desc="dagger", unit="iter", disable=not progress,
+                   initial=done, total=self.iterations)
         for it in bar:
+            last_fit = {"rng_state": rng.bit_generator.state, "n_pairs": len(D)}
             rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
             policy = Policy(net, scales=self.orbit.scales, variant=self.orbit.variant)
             X0 = initial_states(self.orbit, rng, n_directions=self.n_directions, scales=self.perturbation_scales)
@@ -315,6 +387,9 @@ class DAgger(_Interactive):
             rec["n_pairs_after"] = len(D)
             records.append(rec)
             bar.set_postfix(n=len(D), mse=f"{rec['train_mse']:.4g}")
+            if checkpoint_dir is not None:
+                _save_progress(checkpoint_dir, algorithm=self.name, hyperparameters=self.hyperparameters(), iteration=it,
+                               demos=D, records=records, rng=rng, initial_fingerprint=initial_fp, last_fit=last_fit)
         if self.final_fit:
             rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
             records.append(self._record(net, D, iteration=self.iterations + 1, stage="final-fit", wall_train_s=rep.wall_s))
@@ -352,16 +427,25 @@ class DART(_Interactive):
     def hyperparameters(self) -> dict[str, Any]:
         return {**super().hyperparameters(), "noise_scale": self.noise_scale}
 
-    def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator,
-              progress: bool = True) -> tuple[Policy, History]:
+    def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator, progress: bool = True,
+              checkpoint_dir: Any = None) -> tuple[Policy, History]:
+        """Run DART; ``checkpoint_dir`` makes it resumable after every iteration (see :meth:`DAgger.train`)."""
         rng = _check_rng(rng)
         self._check_data(demonstrations)
         t_start = time.perf_counter()
         D = self._metadata_demos(demonstrations)
         net = self._network(D)
-        rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
-        records = [self._record(net, D, iteration=0, stage="bc", wall_train_s=rep.wall_s)]
-        bar = tqdm(range(1, self.iterations + 1), desc="dart", unit="iter", disable=not progress)
+        initial_fp = D.fingerprint
+        done, D_saved, records, last_fit = _load_progress(checkpoint_dir, algorithm=self.name, rng=rng,
+                                                          hyperparameters=self.hyperparameters(), initial_fingerprint=initial_fp)
+        if D_saved is None:
+            rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
+            records = [self._record(net, D, iteration=0, stage="bc", wall_train_s=rep.wall_s)]
+        else:  # the network of the last finished iteration: redo its fit
+            D = D_saved
+            _redo_fit(self.trainer, net, D, rng, last_fit)
+        bar = tqdm(range(done + 1, self.iterations + 1), desc="dart", unit="iter", disable=not progress,
+                   initial=done, total=self.iterations)
         for it in bar:
             tic = time.perf_counter()
             with torch.no_grad():
@@ -393,6 +477,7 @@ class DART(_Interactive):
             new_x = np.concatenate(pairs_x) if pairs_x else np.zeros((0, 12))
             new_y = np.concatenate(pairs_y) if pairs_y else np.zeros((0, 60))
             D = D.append(new_x, new_y, source=f"dart-{it}")
+            last_fit = {"rng_state": rng.bit_generator.state, "n_pairs": len(D)}
             rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
             rec = self._record(net, D, iteration=it, stage="dart", wall_train_s=rep.wall_s, wall_rollout_s=t_roll,
                                wall_expert_s=expert_time[0], wall_covariance_s=t_cov,
@@ -400,6 +485,9 @@ class DART(_Interactive):
                                noise_trace=float(np.trace(sigma)), diverged_rollouts=int((~ro.alive[:, -1]).sum()))
             records.append(rec)
             bar.set_postfix(n=len(D), mse=f"{rec['train_mse']:.4g}")
+            if checkpoint_dir is not None:
+                _save_progress(checkpoint_dir, algorithm=self.name, hyperparameters=self.hyperparameters(), iteration=it,
+                               demos=D, records=records, rng=rng, initial_fingerprint=initial_fp, last_fit=last_fit)
         history = History(self.name, tuple(records), self._totals(records, t_start))
         return self._policy(net, D, history), history
 

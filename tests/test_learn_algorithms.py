@@ -253,3 +253,46 @@ def test_dart_with_the_mpc_expert(demos, orbit, fast_mpc_expert):
     rec = hist.final
     assert rec["candidates"] == 1 and rec["labelled"] in (0, 1) and rec["wall_expert_s"] > 0
     assert rec["n_pairs"] == len(demos) + rec["labelled"]
+
+
+@pytest.mark.parametrize("cls", [DAgger, DART], ids=["dagger", "dart"])
+def test_interrupted_run_resumes_to_the_same_policy(cls, demos, orbit, stand_in_expert, tmp_path):
+    class FlakyExpert:
+        """The stand-in expert, interrupted (like a killed job) at its ``fail_at``-th call."""
+
+        name = "stand-in"
+        wants_state = False
+
+        def __init__(self, fail_at=None):
+            self.calls, self.fail_at = 0, fail_at
+
+        def __call__(self, e):
+            self.calls += 1
+            if self.calls == self.fail_at:
+                raise KeyboardInterrupt
+            return stand_in_expert(e)
+
+    kw = dict(orbit=orbit, hidden=5, trainer=BayesianLMTrainer(epochs=2), iterations=2, periods=1,
+              n_directions=2, perturbation_scales=(0.05,), steps_per_period=20)
+    if cls is DAgger:
+        kw["label_radius"] = 50.0
+    ref, ref_hist = cls(expert=FlakyExpert(), **kw).train(demos, rng=np.random.default_rng(5), progress=False)
+    ckpt = tmp_path / "progress"
+    with pytest.raises(KeyboardInterrupt):  # killed during the second iteration's expert calls
+        cls(expert=FlakyExpert(fail_at=2), **kw).train(demos, rng=np.random.default_rng(5), progress=False,
+                                                      checkpoint_dir=ckpt)
+    assert json.loads((ckpt / "progress.json").read_text())["iteration"] == 1
+    resumed_expert = FlakyExpert()
+    pol, hist = cls(expert=resumed_expert, **kw).train(demos, rng=np.random.default_rng(5), progress=False,
+                                                       checkpoint_dir=ckpt)
+    assert resumed_expert.calls == 1  # only the unfinished iteration asked the expert again
+    assert torch.equal(pol.network.get_theta(), ref.network.get_theta())
+    assert hist.final["n_pairs"] == ref_hist.final["n_pairs"]
+    # a finished run resumes to the same policy without any expert call
+    again = FlakyExpert(fail_at=1)
+    pol2, _ = cls(expert=again, **kw).train(demos, rng=np.random.default_rng(5), progress=False, checkpoint_dir=ckpt)
+    assert torch.equal(pol2.network.get_theta(), ref.network.get_theta())
+    # another run's settings are refused
+    with pytest.raises(ValueError, match="another run"):
+        cls(expert=FlakyExpert(), **dict(kw, periods=2)).train(demos, rng=np.random.default_rng(5), progress=False,
+                                                               checkpoint_dir=ckpt)

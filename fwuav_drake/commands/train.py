@@ -1,6 +1,8 @@
 """``fwuav train bc|dagger|dart|coil``: imitation learning from an expert data set (``learn``).
 
-The last line of standard output is a JSON summary (``f0_norm``, ``train_mse``, ``n_pairs``,
+DAgger and DART write their progress after every iteration (``--progress-dir``, default
+``OUT.progress``): an interrupted run restarted with the same arguments keeps every finished
+iteration's expert labels. The last line of standard output is a JSON summary (``f0_norm``, ``train_mse``, ``n_pairs``,
 ``wall_s``, the wall-time split and the output path); progress bars go to standard error.
 """
 from __future__ import annotations
@@ -28,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--directions", type=int, default=None, help="DAgger/DART initial directions (default 10 / 15)")
     p.add_argument("--steps-per-period", type=int, default=None, help="roll-out integration steps per period")
     p.add_argument("--workers", type=int, default=0, help="processes for expert labels (DAgger/DART; 0: in-process)")
+    p.add_argument("--progress-dir", default=None,
+                   help="DAgger/DART: directory for per-iteration progress; a rerun with the same arguments "
+                        "resumes there (default: OUT.progress)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -81,8 +86,12 @@ def run(args: argparse.Namespace) -> int:
                   iterations=args.iterations, periods=args.periods, steps_per_period=args.steps_per_period)
         if args.directions is not None:
             kw["n_directions"] = args.directions
+    train_kw = {}
+    if args.algorithm in ("dagger", "dart"):
+        train_kw["checkpoint_dir"] = args.progress_dir or (str(args.out) + ".progress")
     try:
-        policy, history = cls(**kw).train(demos, rng=np.random.default_rng(args.seed), progress=not args.no_progress)
+        policy, history = cls(**kw).train(demos, rng=np.random.default_rng(args.seed), progress=not args.no_progress,
+                                          **train_kw)
     finally:
         if executor is not None:
             executor.shutdown()
