@@ -275,3 +275,27 @@ def test_cli_ics_and_policy_run(tmp_path, capsys, reference_dir):
     assert main(["evaluate", "policy", "--policy", str(tmp_path / "missing.pt"), "--variant", "reference",
                  "--out", str(tmp_path / "x.npz")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_learned_checkpoint_through_cli_and_pool(tmp_path, capsys, reference_orbit, few):
+    """A torch policy (BC on a small synthetic set tagged with the orbit) evaluates from its
+    checkpoint through the CLI, and pickles to worker processes."""
+    from fwuav_drake.cli import main
+    from learn.algorithms import BC
+    from learn.data import synthetic_demonstrations
+    from learn.policy_io import save_policy
+
+    demos = synthetic_demonstrations(np.random.default_rng(0), n_expert=120, n_zero=30, metadata={
+        "variant": "reference", "orbit": reference_orbit.fingerprint(), "scales": reference_orbit.scales.tolist()})
+    policy, _ = BC(hidden=6).train(demos, rng=np.random.default_rng(0), progress=False)
+    path = save_policy(policy, tmp_path / "bc.pt")
+    cfg = ClosedLoopConfig(periods=1)
+    direct = evaluate_batch(policy, reference_orbit, few.X0, cfg)
+    pooled = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, workers=2, progress=False)
+    np.testing.assert_allclose(pooled.errors, direct.errors, rtol=1e-12)
+    out = tmp_path / "bc_eval.npz"
+    assert main(["evaluate", "policy", "--policy", str(path), "--variant", "reference", "--n-ics", "3",
+                 "--periods", "1", "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["policy"]["algorithm"] == "bc" and len(summary["policy"]["sha256"]) == 64
+    np.testing.assert_allclose(EvaluationResult.load(out).errors, direct.errors, rtol=1e-12)
