@@ -296,3 +296,21 @@ def test_interrupted_run_resumes_to_the_same_policy(cls, demos, orbit, stand_in_
     with pytest.raises(ValueError, match="another run"):
         cls(expert=FlakyExpert(), **dict(kw, periods=2)).train(demos, rng=np.random.default_rng(5), progress=False,
                                                                checkpoint_dir=ckpt)
+
+
+def test_saved_policy_flies_in_the_drake_diagram_like_the_batched_rollout(demos, orbit, tmp_path):
+    """The checkpoint plugs into PeriodicPolicyController unchanged, and the Drake closed loop
+    applies the same slopes and reaches the same states as the batched roll-out."""
+    from fwuav_drake.systems import build_closed_loop, simulate
+
+    policy, _ = BC(hidden=5, trainer=BayesianLMTrainer(epochs=3)).train(demos, rng=np.random.default_rng(8), progress=False)
+    path = policy.save(tmp_path / "bc.pt")
+    X0 = initial_states(orbit, np.random.default_rng(1), n_directions=1, scales=(0.05,))
+    K, P = 20, 2
+    traj = simulate(build_closed_loop(orbit=orbit, policy=str(path), steps_per_period=K), X0[0], periods=P,
+                    record_every=K)
+    loaded = load_policy(path, orbit=orbit)
+    ro = rollout(model=orbit.model(), orbit=orbit, controller=lambda X, e, p: loaded(e), X0=X0, periods=P,
+                 steps_per_period=K)
+    assert np.allclose(np.array(traj.parameters["applied_slopes"]), ro.applied[0], rtol=0, atol=1e-9)
+    assert np.allclose(traj.X, ro.states[0], rtol=0, atol=1e-9)
