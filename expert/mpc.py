@@ -560,14 +560,14 @@ class MPCProblem:
         qp_solver = ClarabelSolver()
         mu = 1.0
         status, ok = "sqp iteration limit", False
-        reg = np.full(self.n_vars, 1e-8)
-        reg[:N_SLOPES] = 1e-6
+        it_limit = True
         rho = c_cfg.sqp_regularisation
         c, C = self.defects(v, X0, t0, jacobian=True)
         J, g = self.objective(v)
         for it in range(c_cfg.major_iterations_limit):
             if not (np.all(np.isfinite(c)) and np.all(np.isfinite(C))):
                 status = "sqp non-finite defects"
+                it_limit = False
                 break
             H0 = self.objective_hessian(v)
             h0 = float(np.sum(np.abs(c)))
@@ -579,6 +579,7 @@ class MPCProblem:
                 step, lam, qp_status = self._sqp_qp(H0 + np.diag(reg), g, C, c, A, v, qp_solver)
                 if step is None:
                     status = f"sqp QP failed ({qp_status})"
+                    it_limit = False
                     break
                 mu = max(mu, 2.0 * float(np.max(np.abs(lam))) if lam.size else mu)
                 merit0 = J + mu * h0
@@ -609,6 +610,7 @@ class MPCProblem:
                 # go much below the size of the map's small jumps).
                 ok = bool(np.max(np.abs(c)) <= c_cfg.major_feasibility_tolerance)
                 status = "sqp converged (no further descent)" if ok else "sqp no descent step"
+                it_limit = False
                 break
             v = vt
             # Converged: a lightly damped full step that changes the slopes by less than the
@@ -617,9 +619,12 @@ class MPCProblem:
                      and np.max(np.abs(ct)) <= c_cfg.major_feasibility_tolerance)
             if small:
                 status, ok = "sqp converged", True
+                it_limit = False
                 break
             c, C = self.defects(v, X0, t0, jacobian=True)
             J, g = self.objective(v)
+        if it_limit:  # like SNOPT's iteration-limit exit: usable if feasible (cost is checked by the caller)
+            ok = bool(np.all(np.isfinite(c)) and np.max(np.abs(c)) <= c_cfg.major_feasibility_tolerance)
         return v, status, ok, self.evaluations - e0
 
     def _sqp_qp(self, H, g, C, c, A, v, qp_solver):

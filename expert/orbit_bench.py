@@ -29,17 +29,19 @@ def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
         cases += [("snopt", "single", 1), ("snopt", "multiple", 10), ("ipopt", "single", 1), ("ipopt", "multiple", 10)]
     # Baseline measured in the same run: one value + Jacobian evaluation of single shooting.
     p = OrbitProblem(variant="reference", morphology=init.morphology)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     p.evaluate(z0)
     t_eval = time.perf_counter() - t
+    c_eval = time.process_time() - c
     out: dict[str, Any] = {"benchmark": "orbit", "initial_guess": "shipped reference orbit",
                            "steps_per_period": 100, "cpu_count": os.cpu_count(),
-                           "baseline_single_shooting_value_and_jacobian_s": round(t_eval, 3), "cases": []}  # fmt: skip
+                           "baseline_single_shooting_value_and_jacobian_s": round(t_eval, 3),
+                           "baseline_cpu_s": round(c_eval, 3), "cases": []}  # fmt: skip
     for variant in variants:
         for solver, formulation, nodes in cases:
             opts = OrbitSolveOptions(solver=solver, formulation=formulation, nodes=max(nodes, 2) if formulation == "multiple" else 5,
                                      max_iterations=10 if (quick and solver != "newton") else 60, verbose=0)  # fmt: skip
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             row: dict[str, Any] = {"variant": variant, "solver": solver, "formulation": formulation,
                                    "nodes": nodes}  # fmt: skip
             try:
@@ -53,6 +55,7 @@ def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
                 row.update(success=False, status=s.status, violated=s.violated[:6],
                            iterations={k: v for k, v in s.iterations.items() if k != "solver_log"})  # fmt: skip
             row["wall_s"] = round(time.perf_counter() - t, 2)
+            row["cpu_s"] = round(time.process_time() - c, 2)  # this process only (the machine is shared)
             row["wall_over_baseline_eval"] = round(row["wall_s"] / t_eval, 1)
             out["cases"].append(row)
     return out

@@ -241,6 +241,21 @@ def perturbed_guess(z: np.ndarray, fraction: float, rng: np.random.Generator, lo
     return out
 
 
+def _project_feasible(x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, float]:
+    """Clip to the box and pull the amplitudes ``phi_m``/``psi_m`` in until ``|offset| + amplitude``
+    meets its limit; returns the point and the largest move."""
+    y = np.clip(x, lower, upper)
+    A, b, _ = linear_inequalities()
+    for amp, off, limit in (("phi_m", "phi_0", 75.0), ("psi_m", "psi_0", 5.0)):
+        ia, io = VARIABLE_NAMES.index(amp), VARIABLE_NAMES.index(off)
+        excess = y[ia] + abs(y[io]) - np.radians(limit)
+        if excess > 0:
+            take = min(excess, y[ia] - lower[ia])
+            y[ia] -= take
+            y[io] -= np.sign(y[io]) * (excess - take)
+    return y, float(np.max(np.abs(y - x)))
+
+
 def _violations(problem: OrbitProblem, ev: Evaluation, lower: np.ndarray, upper: np.ndarray,
                 tol: float) -> list[str]:
     names = problem.residual_names
@@ -313,7 +328,8 @@ def solve_orbit(
                           psi_N=float(init.kinematics.psi_N), progress=problem.progress)  # fmt: skip
         lb1, ub1 = p1.bounds()
         lb1[:20], ub1[:20] = lb20, ub20
-        warm = newton_solve(p1, z, lower=lb1, upper=ub1, free=opts.newton_free, tol=1e-6, max_iterations=8, log=say)
+        warm = newton_solve(p1, z, lower=lb1, upper=ub1, free=opts.newton_free, tol=1e-6, max_iterations=8,
+                            inequalities=linear_inequalities()[:2], log=say)  # fmt: skip
         z = warm.x
         iterations["warm_start_newton"] = warm.iterations
         status_parts.append(f"warm start: newton {warm.message}")
@@ -323,7 +339,8 @@ def solve_orbit(
 
     if opts.solver == "newton":
         res = newton_solve(problem, x0, lower=lower, upper=upper, free=opts.newton_free,
-                           tol=opts.tolerance * 1e-2, max_iterations=opts.max_iterations, log=say)  # fmt: skip
+                           tol=opts.tolerance * 1e-2, max_iterations=opts.max_iterations,
+                           inequalities=linear_inequalities()[:2], log=say)  # fmt: skip
         x = res.x
         iterations["newton"] = res.iterations
         status_parts.append(f"newton: {res.message}")
@@ -333,12 +350,23 @@ def solve_orbit(
         iterations.update(its)
         status_parts.append(solver_status)
 
+    # The solvers keep bounds and linear rows to their own feasibility tolerances (~1e-9..1e-7):
+    # project onto them (reported, never silent) and let the polish restore periodicity.
+    x, moved = _project_feasible(x, lower, upper)
+    if moved > 0:
+        status_parts.append(f"projected onto bounds and inequalities (max move {moved:.1e})")
     ev = problem.evaluate(x, derivatives=False)
+    ineq = linear_inequalities()[:2]
     if opts.polish and np.max(np.abs(ev.residual)) > opts.tolerance:
-        pol = newton_solve(problem, x, lower=lower, upper=upper, free=None, tol=opts.tolerance * 1e-2,
-                           max_iterations=8, log=say)  # fmt: skip
-        x = pol.x
-        iterations["polish_newton"] = pol.iterations
+        polish_its = 0
+        for free in ((opts.newton_free, None) if opts.newton_free is not None else (None,)):
+            pol = newton_solve(problem, x, lower=lower, upper=upper, free=free, tol=opts.tolerance * 1e-2,
+                               max_iterations=8, inequalities=ineq, log=say)  # fmt: skip
+            x = pol.x
+            polish_its += pol.iterations
+            if pol.converged:
+                break
+        iterations["polish_newton"] = polish_its
         status_parts.append(f"polished by newton: {pol.message}")
         ev = problem.evaluate(x, derivatives=False)
 
@@ -435,7 +463,8 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
         so.SetOption(CommonSolverOption.kPrintFileName, str(print_file))
         settings = {"Major iterations limit": int(opts.max_iterations),
                     "Major optimality tolerance": float(opts.optimality_tolerance),
-                    "Major feasibility tolerance": 1e-7, "Iterations limit": 100000,
+                    "Major feasibility tolerance": 1e-7, "Minor feasibility tolerance": 1e-9,
+                    "Iterations limit": 100000,
                     "Major print level": 1}  # fmt: skip
         settings.update(extra)
         for k, v in settings.items():
@@ -451,7 +480,9 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
             ipopt_out = tmp.name
         settings = {"max_iter": int(opts.max_iterations), "tol": float(opts.optimality_tolerance),
                     "constr_viol_tol": 1e-7, "print_level": 5 if opts.verbose >= 2 else 0,
-                    "output_file": str(ipopt_out), "file_print_level": 5}  # fmt: skip
+                    "output_file": str(ipopt_out), "file_print_level": 5,
+                    # start from the (Newton-)periodic guess: do not push it far into the interior
+                    "bound_push": 1e-8, "bound_frac": 1e-8, "mu_init": 1e-4}  # fmt: skip
         settings.update(extra)
         for k, v in settings.items():
             so.SetOption(sid, k, v)

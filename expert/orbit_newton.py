@@ -48,6 +48,7 @@ def newton_solve(
     tol: float = 1e-10,
     max_iterations: int = 20,
     rcond: float = 1e-9,
+    inequalities: tuple[np.ndarray, np.ndarray] | None = None,
     log: Callable[[str], None] | None = None,
 ) -> NewtonResult:
     """Drive the scaled residual of ``problem`` to ``max|r| <= tol`` from ``x0``.
@@ -56,6 +57,8 @@ def newton_solve(
         free: names of the orbit variables to move (None: all 20); node variables always move.
         lower, upper: bounds on the full decision vector; steps are clipped to them and variables
             held at a bound with an outward step are frozen for that iteration.
+        inequalities: ``(A, b)`` with ``A z[:20] <= b``; rows within 1e-9 of active (or violated)
+            are added to the step equations as ``A_i dz = b_i - A_i z`` (held on their boundary).
     """
     t_start = time.perf_counter()
     x = np.asarray(x0, dtype=float).copy()
@@ -75,10 +78,20 @@ def newton_solve(
         it += 1
         J = ev.jacobian
         active = mask.copy()
+        rows, rhs = J, -ev.residual
+        if inequalities is not None:
+            Ai, bi = inequalities
+            slack = bi - Ai @ x[:20]
+            act = slack < 1e-9
+            if np.any(act):
+                Ax = np.zeros((int(act.sum()), n))
+                Ax[:, :20] = Ai[act]
+                w = 1e3  # rows of the same order as the scaled residual rows
+                rows, rhs = np.vstack([J, w * Ax]), np.concatenate([-ev.residual, w * slack[act]])
         for _ in range(3):
-            A = J[:, active] * scale[active]
+            A = rows[:, active] * scale[active]
             dz = np.zeros(n)
-            dz[active] = np.linalg.lstsq(A, -ev.residual, rcond=rcond)[0] * scale[active]
+            dz[active] = np.linalg.lstsq(A, rhs, rcond=rcond)[0] * scale[active]
             out = ((x + dz < lower) & (dz < 0)) | ((x + dz > upper) & (dz > 0))
             at_bound = out & ((x <= lower + 1e-15) | (x >= upper - 1e-15))
             if not np.any(at_bound):

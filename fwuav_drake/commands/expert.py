@@ -29,9 +29,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--target-pairs", type=int, default=None,
                    help="stop when the runs in IC order give this many expert pairs (the paper's 1287)")
     d.add_argument("--n-zero", type=int, default=300, help="zero pairs appended (default 300)")
-    d.add_argument("--solver", choices=("snopt", "ipopt"), default="snopt")
+    d.add_argument("--solver", choices=("snopt", "ipopt", "sqp"), default="snopt",
+                   help="snopt (default; after a Gauss-Newton SQP warm start), ipopt, or sqp alone")
     d.add_argument("--major-iterations", type=int, default=None, help="SNOPT 'Major iterations limit'")
     d.add_argument("--steps-per-period", type=int, default=100, help="CG4 steps per period (default 100)")
+    d.add_argument("--feasibility-tolerance", type=float, default=None,
+                   help="largest accepted shooting defect [units of PV] (default 1e-3)")
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.set_defaults(func=run_dataset)
 
@@ -47,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--periods", type=int, default=3)
     r.add_argument("--weights", choices=("default", "reference-old"), default="default",
                    help="W = 1/PV (default) or the reference's [15 x3, 1.5 x9, 5 x3, 1 x3]")
-    r.add_argument("--solver", choices=("snopt", "ipopt"), default="snopt")
+    r.add_argument("--solver", choices=("snopt", "ipopt", "sqp"), default="snopt",
+                   help="snopt (default; after a Gauss-Newton SQP warm start), ipopt, or sqp alone")
     r.set_defaults(func=run_single)
 
 
@@ -62,6 +66,9 @@ def _config(args: argparse.Namespace, **kw):
 
     if getattr(args, "major_iterations", None):
         kw["major_iterations_limit"] = args.major_iterations
+    if getattr(args, "feasibility_tolerance", None):
+        kw["major_feasibility_tolerance"] = args.feasibility_tolerance
+        kw["max_defect"] = max(args.feasibility_tolerance, 1e-2)
     if getattr(args, "steps_per_period", None):
         kw["steps_per_period"] = args.steps_per_period
     return MPCConfig(solver=args.solver, **kw)

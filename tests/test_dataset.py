@@ -1,0 +1,179 @@
+"""Expert data sets: reproducibility, filtering, kill-safety (SIGKILL + resume), Dask = process pool,
+corrupt shards and mismatched orbits. A reduced MPC (20 steps per period, 8 SQP iterations,
+2 periods, 4 initial conditions) keeps the runs short; the machinery is the same."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from expert.dataset import generate_dataset, load_dataset, sample_initial_conditions
+from expert.mpc import MPCConfig
+
+FAST = MPCConfig(solver="sqp", major_iterations_limit=8, steps_per_period=20, major_feasibility_tolerance=0.05)
+ARGS = dict(n_ics=3, seed=11, periods=2, n_zero=5, progress=False)
+CLI = ["--variant", "reference", "--n-ics", "3", "--seed", "11", "--periods", "2", "--n-zero", "5",
+       "--solver", "sqp", "--major-iterations", "8", "--steps-per-period", "20", "--feasibility-tolerance", "0.05",
+       "--no-progress"]
+
+
+def _same(a, b) -> None:
+    for k in ("inputs", "targets", "states", "ic_index", "period", "cost", "error_start", "error_end", "is_zero"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
+    np.testing.assert_array_equal(a.run_accepted, b.run_accepted)
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory, reference_orbit):
+    out = tmp_path_factory.mktemp("ds") / "ref"
+    generate_dataset(orbit=reference_orbit, out=out, config=FAST, workers=1, **ARGS)
+    return out
+
+
+def test_same_seed_gives_the_same_initial_conditions(reference_orbit):
+    a = sample_initial_conditions(reference_orbit, 6, 3)
+    b = sample_initial_conditions(reference_orbit, 9, 3)
+    np.testing.assert_array_equal(a, b[:6])  # IC i does not depend on n_ics
+    assert not np.array_equal(a, sample_initial_conditions(reference_orbit, 6, 4))
+    with pytest.raises(ValueError, match="n_ics"):
+        sample_initial_conditions(reference_orbit, 0, 3)
+
+
+def test_dataset_content_follows_the_pair_rule(made, reference_orbit):
+    ds = load_dataset(made, orbit=reference_orbit, variant="reference", allow_incomplete=False)
+    assert ds.manifest["complete"] is True
+    assert sorted(os.listdir(made / "shards")) == [f"ic_{i:06d}.npz" for i in range(3)]
+    assert ds.inputs.shape == (ds.n_pairs, 12) and ds.targets.shape == (ds.n_pairs, 60)
+    assert int(ds.is_zero.sum()) == 5 and np.all(ds.inputs[ds.is_zero] == 0) and np.all(ds.targets[ds.is_zero] == 0)
+    e = ~ds.is_zero
+    assert e.sum() > 0
+    assert np.all(ds.error_end[e] < ds.error_start[e])
+    assert np.all(np.isfinite(ds.inputs)) and np.all(np.isfinite(ds.targets))
+    # Inputs are the normalised errors of the stored states.
+    from fwuav_drake.tracking import normalised_error
+
+    np.testing.assert_allclose(normalised_error(ds.states[e], reference_orbit.X0[None], reference_orbit.scales),
+                               ds.inputs[e], atol=1e-12)
+    info = json.loads(subprocess.run([sys.executable, "-m", "fwuav_drake.cli", "expert", "info", str(made)],
+                                     capture_output=True, text=True, check=True).stdout)
+    for k in ("n_pairs", "n_zero_pairs", "variant", "acceptance_rate", "median_solve_s"):
+        assert k in info
+    assert info["n_pairs"] == ds.n_pairs and info["n_zero_pairs"] == 5 and info["variant"] == "reference"
+    assert json.loads((made / "summary.json").read_text())["n_pairs"] == ds.n_pairs
+
+
+def test_rerun_with_same_arguments_redoes_nothing(made, reference_orbit, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(made, out)
+    before = {p.name: p.read_bytes() for p in (out / "shards").iterdir()}
+    calls = []
+    generate_dataset(orbit=reference_orbit, out=out, config=FAST, workers=1, on_shard=calls.append, **ARGS)
+    assert calls == []
+    assert {p.name: p.read_bytes() for p in (out / "shards").iterdir()} == before
+
+
+@pytest.mark.slow
+def test_interrupted_run_is_incomplete_then_resumes_to_the_same_data_set(made, reference_orbit, tmp_path):
+    out = tmp_path / "partial"
+
+    def stop(i):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(orbit=reference_orbit, out=out, config=FAST, workers=1, on_shard=stop, **ARGS)
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["complete"] is False and len(man["shards"]) == 1
+    assert json.loads(subprocess.run([sys.executable, "-m", "fwuav_drake.cli", "expert", "info", str(out)],
+                                     capture_output=True, text=True, check=True).stdout)["complete"] is False
+    generate_dataset(orbit=reference_orbit, out=out, config=FAST, workers=1, **ARGS)
+    _same(load_dataset(out), load_dataset(made))
+
+
+@pytest.mark.slow
+def test_sigkill_mid_run_then_resume_equals_uninterrupted(made, tmp_path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "fwuav_drake.cli", "expert", "dataset", "--out", str(out), "--workers", "1", *CLI]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (out / "shards").exists() or len(list((out / "shards").glob("*.npz"))) < 1:
+        time.sleep(0.05)
+        if time.time() > deadline:
+            break
+    os.killpg(proc.pid, signal.SIGKILL)  # the whole process group of this test's own child
+    proc.wait()
+    n_before = len(list((out / "shards").glob("ic_*.npz")))
+    assert 1 <= n_before < 3
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    names = sorted(p.name for p in (out / "shards").glob("ic_*.npz"))
+    assert names == [f"ic_{i:06d}.npz" for i in range(3)]  # nothing lost, nothing duplicated
+    assert not list((out / "shards").glob("*.tmp")) and not list((out / "shards").glob("*.corrupt"))
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["complete"] is True and sorted(man["shards"]) == names
+    _same(load_dataset(out), load_dataset(made))
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_equals_process_pool(made, reference_orbit, tmp_path):
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+                      host="127.0.0.1") as cluster:
+        out = tmp_path / "dask"
+        generate_dataset(orbit=reference_orbit, out=out, config=FAST, scheduler=cluster.scheduler_address, **ARGS)
+    _same(load_dataset(out), load_dataset(made))
+
+
+def test_corrupt_shard_gives_a_clear_error_and_the_rest_stays_intact(made, reference_orbit, tmp_path):
+    out = tmp_path / "corrupt"
+    shutil.copytree(made, out)
+    bad = out / "shards" / "ic_000002.npz"
+    bad.write_bytes(bad.read_bytes()[:100])
+    others = {p.name: p.read_bytes() for p in (out / "shards").iterdir() if p.name != bad.name}
+    with pytest.raises(ValueError, match="ic_000002.npz is corrupt"):
+        load_dataset(out)
+    assert {p.name: p.read_bytes() for p in (out / "shards").iterdir() if p.name != bad.name} == others
+    # Resuming sets the corrupt shard aside and recomputes only it.
+    calls = []
+    generate_dataset(orbit=reference_orbit, out=out, config=FAST, workers=1, on_shard=calls.append, **ARGS)
+    assert calls == [2] and (out / "shards" / "ic_000002.npz.corrupt").exists()
+    _same(load_dataset(out), load_dataset(made))
+
+
+def test_other_orbit_or_variant_is_refused_by_name(made, reference_orbit, tmp_path):
+    from fwuav_drake.orbit import default_orbit
+
+    try:
+        consistent = default_orbit("consistent")
+    except FileNotFoundError:
+        pytest.skip("no consistent orbit shipped")
+    with pytest.raises(ValueError, match="variant"):
+        load_dataset(made, orbit=consistent)
+    with pytest.raises(ValueError, match="variant"):
+        load_dataset(made, variant="consistent")
+    out = tmp_path / "copy"
+    shutil.copytree(made, out)
+    with pytest.raises(ValueError, match="variant"):
+        generate_dataset(orbit=consistent, out=out, config=FAST, workers=1, **ARGS)
+    with pytest.raises(ValueError, match="seed"):
+        generate_dataset(orbit=reference_orbit, out=out, config=FAST, workers=1, **dict(ARGS, seed=12))
+
+
+def test_expert_policy_reconstructs_states_from_errors(reference_orbit):
+    from expert.policy import ExpertPolicy, states_from_errors
+    from fwuav_drake.tracking import normalised_error
+
+    e = np.random.default_rng(0).uniform(-1, 1, (4, 12))
+    X = states_from_errors(e, reference_orbit)
+    np.testing.assert_allclose(normalised_error(X, reference_orbit.X0[None], reference_orbit.scales), e, atol=1e-12)
+    pol = ExpertPolicy(orbit=reference_orbit, config=FAST)
+    assert pol.wants_state is True
+    with pytest.raises(ValueError, match="not finite"):
+        pol.label(np.full((1, 18), np.nan))
