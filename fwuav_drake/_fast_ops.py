@@ -10,15 +10,51 @@ three components and 3x3 matrices as 9-tuples in row-major order. A component is
 
 Both give the same IEEE-754 double results for ``+ - * /`` and ``sqrt``; the transcendental
 functions (``math`` versus NumPy) may differ in the last bit.
+
+Large-array ``sin``/``cos`` are the single most expensive operations of a batched right-hand
+side (libm, ~5-11 ns per element). Setting the environment variable
+``FWUAV_TRANSCENDENTALS=torch`` before the import evaluates them with PyTorch's vectorised
+float64 kernels instead (~1 ns per element, within 1 ulp of libm). NumPy stays the default; the
+switch changes only which library evaluates ``sin``/``cos`` of arrays, never an equation.
 """
 from __future__ import annotations
 
 import math
+import os
 from typing import Any, Sequence
 
 import numpy as np
 
-__all__ = ["SCALAR", "ARRAY", "cross", "dot", "mv", "mtv", "mm", "symv", "sym_sandwich"]
+#: Which library evaluates ``sin``/``cos`` of arrays: ``"numpy"`` (default) or ``"torch"``.
+TRANSCENDENTALS = os.environ.get("FWUAV_TRANSCENDENTALS", "numpy").strip().lower() or "numpy"
+if TRANSCENDENTALS not in ("numpy", "torch"):
+    raise ValueError(f"FWUAV_TRANSCENDENTALS must be 'numpy' or 'torch', got {TRANSCENDENTALS!r}")
+
+#: Arrays smaller than this stay with NumPy (conversion overhead).
+_TORCH_MIN_SIZE = 256
+
+if TRANSCENDENTALS == "torch":
+    import torch
+
+    def _torch_unary(np_fn, torch_fn):
+        def apply(x, out=None):
+            x = np.asarray(x, dtype=float)
+            if x.size < _TORCH_MIN_SIZE:
+                return np_fn(x, out=out) if out is not None else np_fn(x)
+            if out is None:
+                out = np.empty_like(x)
+            torch_fn(torch.from_numpy(x), out=torch.from_numpy(out))
+            return out
+
+        return apply
+
+    array_sin = _torch_unary(np.sin, torch.sin)
+    array_cos = _torch_unary(np.cos, torch.cos)
+else:
+    array_sin = np.sin
+    array_cos = np.cos
+
+__all__ = ["SCALAR", "ARRAY", "TRANSCENDENTALS", "array_sin", "array_cos", "cross", "dot", "mv", "mtv", "mm", "symv", "sym_sandwich"]
 
 
 class _ScalarOps:
@@ -59,10 +95,10 @@ class _ArrayOps:
     """Operations on NumPy arrays (batches, appendages stacked on a leading axis)."""
 
     kind = "array"
-    sin = staticmethod(np.sin)
-    cos = staticmethod(np.cos)
-    sin_any = staticmethod(np.sin)
-    cos_any = staticmethod(np.cos)
+    sin = staticmethod(array_sin)
+    cos = staticmethod(array_cos)
+    sin_any = staticmethod(array_sin)
+    cos_any = staticmethod(array_cos)
     sqrt = staticmethod(np.sqrt)
     asin = staticmethod(np.arcsin)
     tanh = staticmethod(np.tanh)

@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ._fast_ops import array_cos, array_sin
 from .morphology import Morphology
 
 __all__ = [
@@ -53,12 +54,12 @@ def _coefficients_into(alpha: np.ndarray, CL: np.ndarray) -> None:
     """The fit of :func:`lift_drag_coefficients` in place: ``CL <- C_L``, ``alpha <- C_D``."""
     np.multiply(alpha, 2.13, out=CL)
     CL -= _CL_PHASE
-    np.sin(CL, out=CL)
+    array_sin(CL, out=CL)
     CL *= 1.58
     CL += 0.225
     alpha *= 2.04
     alpha -= _CD_PHASE
-    np.cos(alpha, out=alpha)
+    array_cos(alpha, out=alpha)
     alpha *= -1.55
     alpha += 1.92
 

@@ -9,6 +9,7 @@ shared machine the CPU time is the steadier of the two. Ratios are taken within 
 """
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import platform
@@ -59,8 +60,11 @@ def machine_info() -> dict[str, Any]:
         ]
     except ImportError:
         pools = "threadpoolctl not installed"
+    from ._fast_ops import TRANSCENDENTALS
+
     return {
         "python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count(),
+        "transcendentals": TRANSCENDENTALS,
         "machine": platform.machine(), "cpu_affinity": affinity,
         "thread_env": {k: os.environ.get(k) for k in _THREAD_VARS}, "threadpools": pools,
         "load_average_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
@@ -79,20 +83,23 @@ def bench_dynamics(args: Any) -> dict[str, Any]:
         f"print(json.dumps(_measure(variant={variant!r}, quick={quick!r})))"
     )
     result = _run_child(code, env)
-    # The same batched right-hand side with glibc's heap trimming off (environment only): the
-    # many short-lived (B,) temporaries otherwise keep returning pages to the OS and faulting
-    # them back in.
-    env_tuned = dict(env, **MALLOC_TUNING)
-    tuned = _run_child(
-        "import json; from fwuav_drake.benchmarks import _measure_rhs; "
-        f"print(json.dumps(_measure_rhs(variant={variant!r}, quick={quick!r})))",
-        env_tuned,
-    )
-    result["rhs_cpu_us_per_state_malloc_tuned"] = tuned
-    result["ratios"]["rhs_1024_default_over_malloc_tuned"] = round(
-        result["rhs_cpu_us_per_state"]["1024"] / tuned["1024"], 3
-    )
-    result["malloc_tuning_env"] = MALLOC_TUNING
+    # The batched right-hand side again under two opt-in settings (environment only):
+    # glibc's heap trimming off (the many short-lived (B,) temporaries otherwise keep returning
+    # pages to the OS and faulting them back in), and PyTorch evaluating sin/cos of arrays.
+    options = {"malloc_tuned": MALLOC_TUNING}
+    if importlib.util.find_spec("torch") is not None:
+        options["torch_transcendentals"] = {"FWUAV_TRANSCENDENTALS": "torch"}
+    result["rhs_cpu_us_per_state_options"] = {}
+    for name, extra in options.items():
+        tuned = _run_child(
+            "import json; from fwuav_drake.benchmarks import _measure_rhs; "
+            f"print(json.dumps(_measure_rhs(variant={variant!r}, quick={quick!r})))",
+            dict(env, **extra),
+        )
+        result["rhs_cpu_us_per_state_options"][name] = {"env": extra, **tuned}
+        result["ratios"][f"rhs_1024_default_over_{name}"] = round(
+            result["rhs_cpu_us_per_state"]["1024"] / tuned["1024"], 3
+        )
     return result
 
 
@@ -156,7 +163,7 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
         "model_acceleration_validated": lambda t, X: model.acceleration(t, X),
         "model_terms": lambda t, X: evaluate_dynamics(model, t, X),
     }.items():
-        public[name] = {str(B): per_state(fn, B)[0] for B in (1, 1024)}
+        public[name] = {str(B): per_state(fn, B)[1] for B in (1, 1024)}  # CPU
 
     def period(method: str, B: int, reps: int) -> tuple[float, float]:
         X = states[:B]
@@ -182,7 +189,7 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
         # a CG4 step is 5 right-hand sides; the rest is exponentials, products and packing
         "cg4_step_over_5_rhs_1": round(cg4_cpu["1"] / 100 / (5 * rhs_cpu["1"] * 1e-6), 3),
         "cg4_step_over_5_rhs_1024": round(cg4_cpu["1024"] / 100 / (5 * 1024 * rhs_cpu["1024"] * 1e-6), 3),
-        "model_acceleration_over_core_1": round(public["model_acceleration"]["1"] / rhs["1"], 3),
+        "model_acceleration_over_core_1": round(public["model_acceleration"]["1"] / rhs_cpu["1"], 3),
         "validated_over_unvalidated_1": round(
             public["model_acceleration_validated"]["1"] / public["model_acceleration"]["1"], 3
         ),
@@ -209,7 +216,7 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
         "cg4_period_cpu_s": cg4_cpu,
         "rk4_period_s": rk4,
         "rk4_period_cpu_s": rk4_cpu,
-        "public_api_us_per_state": public,
+        "public_api_cpu_us_per_state": public,
         "ratios": ratios,
         "targets": targets,
         "notes": "rhs = fwuav_drake.dynamics.evaluate_acceleration, the right-hand side the integrators "
