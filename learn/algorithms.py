@@ -22,7 +22,7 @@ import torch
 from tqdm.auto import tqdm
 
 from fwuav_drake.orbit import HoverOrbit
-from fwuav_drake.policies import postprocess_slopes, slope_bound
+from fwuav_drake.policies import slope_bound
 
 from .coil import ProjectionError, constraint_value, fisher_factor, fisher_projection, fisher_samples
 from .data import Demonstrations

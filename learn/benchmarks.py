@@ -1,7 +1,7 @@
 """Benchmarks of the learning stack (``fwuav bench coil``): one JSON object each.
 
 ``bench_coil``: BC and COIL (paper settings: H = 36, ``trainbr`` 25 epochs, 5 iterations) on the
-committed expert data set ``data/expert/<variant>/`` when it exists, else on a synthetic set of
+committed expert data set ``data/expert/<variant>/`` when it is complete, else on a synthetic set of
 the paper's size (1287 expert + 300 zero pairs, :func:`learn.data.synthetic_demonstrations`).
 Reports wall times (COIL total and per stage; BC in the same run as the baseline), ``||f(0)||``
 and the training MSE of both, and the Levenberg-Marquardt cost per epoch.
@@ -26,9 +26,11 @@ def _data(variant: str) -> tuple[Demonstrations, str]:
     from .datasets import load_training_set
 
     d = REPO / "data" / "expert" / variant
-    if d.exists():
-        return load_training_set(d), str(d.relative_to(REPO))
-    return synthetic_demonstrations(np.random.default_rng(0)), "synthetic (1287 + 300 pairs)"
+    if (d / "manifest.json").exists():
+        demos = load_training_set(d)
+        if demos.metadata.get("expert_dataset", {}).get("complete"):
+            return demos, str(d.relative_to(REPO))
+    return synthetic_demonstrations(np.random.default_rng(0)), "synthetic (1287 + 300 pairs; no complete committed expert set)"
 
 
 def bench_coil(args: argparse.Namespace) -> dict[str, Any]:

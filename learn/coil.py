@@ -163,6 +163,18 @@ class _SpectralMetric:
         inner = WtB * (scale[:, None] if B.ndim == 2 else scale)
         return self.W @ inner + (B - self.W @ WtB) / tau
 
+    def gram(self, WtC: torch.Tensor, CCt: torch.Tensor, mu: float = 0.0) -> torch.Tensor:
+        """``C (M + mu I)^-1 C^T`` from ``W^T C^T`` (r,k) and ``C C^T`` (k,k)."""
+        tau = self.lam + mu
+        scale = 1.0 / (self.s + tau)
+        return WtC.T @ (WtC * scale[:, None]) + (CCt - WtC.T @ WtC) / tau
+
+    def apply_transpose(self, C: torch.Tensor, WtC: torch.Tensor, nu: torch.Tensor, mu: float = 0.0) -> torch.Tensor:
+        """``(M + mu I)^-1 C^T nu`` (P,) by matrix-vector products."""
+        tau = self.lam + mu
+        y = WtC @ nu
+        return self.W @ (y / (self.s + tau)) + (C.T @ nu - self.W @ y) / tau
+
     def quad(self, d: torch.Tensor) -> float:
         """``d^T M d``."""
         Wd = self.W.T @ d
@@ -250,13 +262,13 @@ def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, 
     it = 0
     rejected_when_feasible = 0
     C = constraint_jacobian(network)
+    WtC, CCt = Mx.W.T @ C.T, C @ C.T  # per Jacobian; each mu then costs matrix-vector products
     while it < max_iterations:
         it += 1
         r = theta - theta0
-        Z = Mx.solve(C.T.contiguous(), mu)  # (P,60)
         q = Mx.solve(r, mu) if mu > 0 else torch.zeros_like(r)
-        nu = torch.linalg.solve(C @ Z, (c - C @ r + mu * (C @ q))[:, None])[:, 0]
-        d = -r + mu * q - Z @ nu
+        nu = torch.linalg.solve(Mx.gram(WtC, CCt, mu), (c - C @ r + mu * (C @ q))[:, None])[:, 0]
+        d = -r + mu * q - Mx.apply_transpose(C, WtC, nu, mu)
         rho = max(rho, 2.0 * float(torch.linalg.norm(nu)))
         trial = theta + d
         c_t = constraint_value(network, trial)
@@ -270,6 +282,7 @@ def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, 
             pure = mu == 0.0
             mu = 0.0 if mu <= mu_floor else mu / 10.0
             C = constraint_jacobian(network)
+            WtC, CCt = Mx.W.T @ C.T, C @ C.T
             rejected_when_feasible = 0
             if cn <= tol and (small or (pure and abs(phi - phi_t) <= 1e-6 * max(phi, 1e-300))):
                 break

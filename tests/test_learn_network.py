@@ -9,7 +9,7 @@ from learn.coil import (ProjectionError, constraint_value, fisher_factor, fisher
                         fisher_samples)
 from learn.data import Demonstrations, synthetic_demonstrations
 from learn.network import CascadeForwardNet, parameter_count
-from learn.trainers import BayesianLMTrainer, FirstOrderTrainer, _GaussNewtonSystem, normalised_mse, random_split
+from learn.trainers import BayesianLMTrainer, FirstOrderTrainer, _GaussNewtonSystem, random_split
 
 D64 = torch.float64
 

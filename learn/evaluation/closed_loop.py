@@ -470,12 +470,21 @@ def run_evaluation(
                 finish(s, res)
         else:
             ctx = multiprocessing.get_context("spawn")
-            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
+            pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker)
+            try:
                 futures = {pool.submit(_chunk_worker, *args(s)): s for s in todo}
                 for fut in cf.as_completed(futures):
                     res, dt = fut.result()
                     chunk_time += dt
                     finish(futures[fut], res)
+            except BaseException:
+                # Interrupted or failed: stop our workers now instead of waiting for every queued
+                # chunk (finished chunks are already on disk when parts_dir is given).
+                for proc in list(getattr(pool, "_processes", {}).values()):
+                    proc.terminate()
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+            pool.shutdown()
     finally:
         bar.close()
     wall = time.perf_counter() - t_wall
