@@ -99,6 +99,15 @@ class Policy:
         """``||f(0; theta)||_2`` [rad/s], the raw output at zero error."""
         return float(np.linalg.norm(self(np.zeros((1, 12)))))
 
+    def as_controller(self, orbit: Any, **controller_options: Any) -> Any:
+        """This policy in a Drake ``PeriodicPolicyController`` for ``orbit`` (options: ``steps_per_period``,
+        ``zero_sum_projection``, ``clip_slopes``, ``noise``, ...). Refuses an orbit of another variant."""
+        from fwuav_drake.systems import PeriodicPolicyController
+
+        if self.variant is not None and orbit.variant != self.variant:
+            raise ValueError(f"this policy was trained for the {self.variant!r} variant, the orbit is {orbit.variant!r}")
+        return PeriodicPolicyController.from_orbit(orbit, policy=self, **controller_options)
+
     def metadata(self) -> dict[str, Any]:
         """JSON-ready description (what ``fwuav policy info`` prints)."""
         from fwuav_drake import __version__

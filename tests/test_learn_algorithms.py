@@ -314,3 +314,13 @@ def test_saved_policy_flies_in_the_drake_diagram_like_the_batched_rollout(demos,
                  steps_per_period=K)
     assert np.allclose(np.array(traj.parameters["applied_slopes"]), ro.applied[0], rtol=0, atol=1e-9)
     assert np.allclose(traj.X, ro.states[0], rtol=0, atol=1e-9)
+
+
+def test_policy_as_controller(demos, orbit):
+    from fwuav_drake.systems import PeriodicPolicyController
+
+    policy, _ = BC(hidden=3, trainer=BayesianLMTrainer(epochs=1)).train(demos, rng=np.random.default_rng(0), progress=False)
+    assert isinstance(policy.as_controller(orbit, steps_per_period=20), PeriodicPolicyController)
+    policy.variant = "consistent"
+    with pytest.raises(ValueError, match="'consistent' variant"):
+        policy.as_controller(orbit)

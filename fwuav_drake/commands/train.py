@@ -54,8 +54,14 @@ def run(args: argparse.Namespace) -> int:
     from learn.datasets import load_training_set
     from learn.policy_io import _compare_orbits
 
+    import sys
+
     t0 = time.perf_counter()
     demos = load_training_set(args.data)
+    complete = demos.metadata.get("expert_dataset", {}).get("complete", True)
+    if not complete:
+        print(f"fwuav train: warning: {args.data} is an unfinished expert data set ({len(demos)} pairs, "
+              "no zero pairs yet)", file=sys.stderr)
     if args.orbit is not None:
         orbit = load_orbit(args.orbit)
     else:
@@ -101,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         "algorithm": args.algorithm, "out": str(path), "seed": args.seed,
         "f0_norm": final["f0_norm"], "train_mse": final["train_mse"],
         "n_pairs": int(final.get("n_pairs_after", final["n_pairs"])), "n_parameters": policy.network.n_parameters,
-        "wall_s": time.perf_counter() - t0,
+        "data_complete": bool(complete), "wall_s": time.perf_counter() - t0,
         **{k: v for k, v in history.totals.items() if k != "wall_s"},
     }
     print(json.dumps(summary))
