@@ -89,6 +89,7 @@ def bench_dynamics(args: Any) -> dict[str, Any]:
     options = {"malloc_tuned": MALLOC_TUNING}
     if importlib.util.find_spec("torch") is not None:
         options["torch_transcendentals"] = {"FWUAV_TRANSCENDENTALS": "torch"}
+        options["both"] = {**MALLOC_TUNING, "FWUAV_TRANSCENDENTALS": "torch"}
     result["rhs_cpu_us_per_state_options"] = {}
     for name, extra in options.items():
         tuned = _run_child(

@@ -29,20 +29,18 @@ stacked on a leading axis so that one array operation serves all three.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import threading
 import weakref
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from ._fast_ops import ARRAY, SCALAR, cross, dot, mtv, mv, sym_sandwich, symv
+from ._fast_ops import ARRAY, SCALAR, cross, mtv, mv, sym_sandwich, symv
 from .aerodynamics import _loads, load_signs, station_weights
 from .kinematics import _abdomen, _stroke_shapes, _wing_side
 
-__all__ = ["DynamicsTerms", "evaluate_dynamics", "evaluate_dynamics_parts"]
+__all__ = ["DynamicsTerms", "evaluate_acceleration", "evaluate_dynamics", "evaluate_dynamics_parts"]
 
 
 class DynamicsTerms(NamedTuple):
