@@ -324,3 +324,34 @@ def test_policy_as_controller(demos, orbit):
     policy.variant = "consistent"
     with pytest.raises(ValueError, match="'consistent' variant"):
         policy.as_controller(orbit)
+
+
+@pytest.mark.slow
+def test_coil_paper_sized_synthetic():
+    """Paper settings (H = 36, 25 trainbr epochs, 5 iterations) on a paper-sized synthetic set."""
+    data = synthetic_demonstrations(np.random.default_rng(0))
+    _, bc = BC().train(data, rng=np.random.default_rng(0), progress=False)
+    _, coil = COIL().train(data, rng=np.random.default_rng(0), progress=False)
+    assert all(r["f0_norm_projected"] <= 1e-10 for r in coil.records[1:])
+    assert coil.final["f0_norm"] < 0.25 * bc.final["f0_norm"]
+    assert coil.final["train_mse"] < 2.0 * bc.final["train_mse"]
+
+
+@pytest.mark.slow
+def test_coil_on_the_committed_consistent_data_set():
+    """The must-show figure: ||f(0)|| <= 1e-3 on the committed paper-sized `consistent` set."""
+    from pathlib import Path
+
+    from learn.datasets import load_training_set
+
+    d = Path(__file__).resolve().parents[1] / "data" / "expert" / "consistent"
+    if not (d / "manifest.json").exists():
+        pytest.skip("data/expert/consistent is not committed yet")
+    data = load_training_set(d)
+    if not data.metadata.get("expert_dataset", {}).get("complete"):
+        pytest.skip("data/expert/consistent is not complete yet")
+    _, bc = BC().train(data, rng=np.random.default_rng(0), progress=False)
+    _, coil = COIL().train(data, rng=np.random.default_rng(0), progress=False)
+    print(f"COIL ||f(0)|| = {coil.final['f0_norm']:.3g} (paper 7e-4), MSE {coil.final['train_mse']:.4g} "
+          f"vs BC {bc.final['train_mse']:.4g} (paper 0.0083 vs 0.0062), COIL wall {coil.totals['wall_s']:.1f} s")
+    assert coil.final["f0_norm"] <= 1e-3  # (time is measured by `fwuav bench coil`, not asserted)
