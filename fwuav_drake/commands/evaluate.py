@@ -123,6 +123,7 @@ def run_policy(args: argparse.Namespace) -> int:
     )  # fmt: skip
     out = Path(args.out)
     parts = out.with_name(out.name + ".parts")
+    _terminate_as_interrupt()
     result = run_evaluation(policy, orbit, ics, config, policy_id=ident, chunk_size=args.chunk_size,
                             workers=args.workers, parts_dir=parts, rng=np.random.default_rng(args.seed),
                             progress=not args.no_progress)  # fmt: skip
@@ -168,3 +169,16 @@ def _status_counts(status: np.ndarray) -> dict[str, int]:
     from learn.evaluation import STATUS_NAMES
 
     return {STATUS_NAMES.get(int(k), str(k)): int(v) for k, v in zip(*np.unique(status, return_counts=True))}
+
+
+def _terminate_as_interrupt() -> None:
+    """Treat SIGTERM like Ctrl-C, so a killed run stops its worker processes and keeps its finished chunks."""
+    import signal
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not in the main thread (e.g. called from a library thread): leave it
+        pass
