@@ -70,7 +70,7 @@ def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
     quick = bool(getattr(args, "quick", False))
     n = int(getattr(args, "problems", None) or (3 if quick else 20))
     n_base = int(getattr(args, "baseline_problems", None) or 1)
-    cap = float(getattr(args, "baseline_cap_s", None) or (120.0 if quick else 1800.0))
+    cap = float(getattr(args, "baseline_cap_s", None) or (120.0 if quick else 900.0))
     orbit = default_orbit(getattr(args, "variant", "reference") or "reference")
     p = MPCProblem(orbit, MPCConfig())
     X0s = sample_initial_conditions(orbit, n, 2026)

@@ -473,8 +473,14 @@ class MPCProblem:
         nodes = self.state_to_chart(X[rows], rows)
         I = self.dt * np.cumsum(X[:-1, 0:3] - self._ref_x[:-1], 0)
         q = I[rows - 1] * self.weights[0:3]
-        v = self.initial_guess(X0, slopes, nodes)
-        v[N_SLOPES + N_NODES * NODE_DIM:] = q.ravel()
+        # Beyond an attitude error of 1 rad the chart's log map nears its singularity at pi (the
+        # open-loop roll-out of a poor guess can tumble): from there on, start at the reference.
+        far = ~np.all(np.isfinite(nodes), axis=1) | (np.linalg.norm(self.scales[3:6] * nodes[:, 3:6], axis=1) > 1.0)
+        if np.any(far):
+            k = int(np.flatnonzero(far)[0])
+            nodes[k:] = 0.0
+            q[k:] = q[k - 1] if k > 0 else 0.0
+        v = self.initial_guess(X0, slopes, nodes, q)
         if not np.all(np.isfinite(v)):
             return self.initial_guess(X0, slopes)
         return v
@@ -542,6 +548,11 @@ class MPCProblem:
             opts.SetOption(sid, "constr_viol_tol", float(c.major_feasibility_tolerance))
             opts.SetOption(sid, "hessian_approximation", "limited-memory")
             opts.SetOption(sid, "print_level", 0)
+            if c.sqp_warm_start_iterations > 0:  # start close to the SQP point, not far inside the bounds
+                opts.SetOption(sid, "mu_init", 1e-6)
+                opts.SetOption(sid, "warm_start_init_point", "yes")
+                opts.SetOption(sid, "bound_push", 1e-8)
+                opts.SetOption(sid, "bound_frac", 1e-8)
         if not solver.available() or not solver.enabled():
             raise RuntimeError(f"the {c.solver} solver is not available in this Drake build")
         return solver, opts
@@ -608,7 +619,7 @@ class MPCProblem:
             if not accepted_step:
                 # No merit descent left: converged if feasible to the tolerance (the defects cannot
                 # go much below the size of the map's small jumps).
-                ok = bool(np.max(np.abs(c)) <= c_cfg.major_feasibility_tolerance)
+                ok = bool(it > 0 and np.max(np.abs(c)) <= c_cfg.major_feasibility_tolerance)
                 status = "sqp converged (no further descent)" if ok else "sqp no descent step"
                 it_limit = False
                 break

@@ -328,7 +328,7 @@ def solve_orbit(
                           psi_N=float(init.kinematics.psi_N), progress=problem.progress)  # fmt: skip
         lb1, ub1 = p1.bounds()
         lb1[:20], ub1[:20] = lb20, ub20
-        warm = newton_solve(p1, z, lower=lb1, upper=ub1, free=opts.newton_free, tol=1e-6, max_iterations=8,
+        warm = newton_solve(p1, z, lower=lb1, upper=ub1, free=opts.newton_free, tol=1e-6, max_iterations=15,
                             inequalities=linear_inequalities()[:2], log=say)  # fmt: skip
         z = warm.x
         iterations["warm_start_newton"] = warm.iterations

@@ -5,7 +5,10 @@ Each iteration takes the minimum-norm step (in variables scaled by their natural
 the linearised scaled residual, over the free variables not held at an active bound, truncating
 singular values below ``rcond`` times the largest (the lateral rows of a symmetric hover are zero to
 round-off and carry no information). The step is halved while it does not reduce the residual norm.
-It does not look at the objective: it finds the periodic orbit nearest the guess.
+Near the jump scale of the map (max |scaled residual| below ``JUMP_REGIME``) a step that does not
+decrease the residual is taken anyway, a few times: it lands in a neighbouring smooth cell, where
+the next steps usually converge. It does not look at the objective: it finds the periodic orbit
+nearest the guess.
 """
 from __future__ import annotations
 
@@ -19,10 +22,15 @@ from .orbit_problem import FD_STEPS, NODE_FD_STEPS, VARIABLE_NAMES, Evaluation, 
 
 __all__ = ["NewtonResult", "newton_solve", "NEWTON_FREE_VARIABLES"]
 
-#: The 13 parameters the warm-up moves by default: the abdomen (3), the wing-deviation
-#: parameters (psi_m, psi_a, psi_0) and the lateral velocity stay at the guess.
+#: The parameters the warm-up moves by default: all but the abdomen (3) and the wing-deviation
+#: parameters (psi_m, psi_a, psi_0). These are the hint's 13 plus the lateral velocity xdot0_y,
+#: which alone closes the lateral rows when the guess is not symmetric (it stays ~1e-14 otherwise).
 NEWTON_FREE_VARIABLES = ("beta", "phi_m", "phi_K", "phi_0", "theta_m", "theta_C", "theta_0", "theta_a",
-                         "xdot0_x", "xdot0_z", "f", "theta_B0", "W")  # fmt: skip
+                         "xdot0_x", "xdot0_y", "xdot0_z", "f", "theta_B0", "W")  # fmt: skip
+
+#: Below this max |scaled residual| the map's jumps (~2e-5 per crossing) dominate: a full step
+#: that does not decrease the residual is taken anyway (it lands in a neighbouring smooth cell).
+JUMP_REGIME = 1e-3
 
 
 @dataclass
@@ -74,6 +82,7 @@ def newton_solve(
     say(f"newton it 0: max|r| {history[-1]:.3e}  objective {ev.objective:.6g}  ({ev.wall_s:.1f} s)")
     converged = history[-1] <= tol
     it = 0
+    forced, max_forced = 0, 6
     while not converged and it < max_iterations:
         it += 1
         J = ev.jacobian
@@ -107,8 +116,14 @@ def newton_solve(
                 break
             step *= 0.5
         if not accepted:
-            say(f"newton it {it}: no decrease along the step; stopping")
-            break
+            if history[-1] < JUMP_REGIME and forced < max_forced:
+                forced += 1
+                step = 1.0
+                x_try = np.clip(x + dz, lower, upper)
+                say(f"newton it {it}: no decrease (jump regime); full step taken ({forced}/{max_forced})")
+            else:
+                say(f"newton it {it}: no decrease along the step; stopping")
+                break
         x = x_try
         ev = problem.evaluate(x)
         history.append(float(np.max(np.abs(ev.residual))))
