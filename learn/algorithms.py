@@ -194,14 +194,18 @@ class COIL(_Base):
         projection_metric: ``"fisher"`` (default) or ``"euclidean"`` (the reference's commented-out variant).
         projection_damping: relative damping of the rank-deficient Fisher metric (1e-6).
         projection_tol: ``||f(0; theta_z)||`` to reach [rad/s] (1e-10).
+        refit_from_projection: start the step-8 re-fit from ``theta_z`` instead of fresh random
+            weights (the reference re-initialises before every fit; off by default).
     """
 
     name = "coil"
 
     def __init__(self, *, hidden: int = 36, alpha: float = 0.75, iterations: int = 5, trainer: Any = None,
                  fisher_radius: float = 1.0, projection_metric: str = "fisher", projection_damping: float = 1e-6,
-                 projection_tol: float = 1e-10, projection_max_iterations: int = 50, input_pca: bool = True) -> None:
+                 projection_tol: float = 1e-10, projection_max_iterations: int = 100, input_pca: bool = True,
+                 refit_from_projection: bool = False) -> None:
         super().__init__(hidden=hidden, trainer=trainer, input_pca=input_pca)
+        self.refit_from_projection = bool(refit_from_projection)
         if not 0.0 <= alpha <= 1.0:
             raise ValueError(f"alpha must be in [0, 1], got {alpha}")
         if int(iterations) < 1:
@@ -217,7 +221,8 @@ class COIL(_Base):
         return {**super().hyperparameters(), "alpha": self.alpha, "iterations": self.iterations,
                 "fisher_radius": self.fisher_radius, "projection_metric": self.projection_metric,
                 "projection_damping": self.projection_damping, "projection_tol": self.projection_tol,
-                "projection_max_iterations": self.projection_max_iterations}
+                "projection_max_iterations": self.projection_max_iterations,
+                "refit_from_projection": self.refit_from_projection}
 
     def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator,
               progress: bool = True) -> tuple[Policy, History]:
@@ -256,7 +261,7 @@ class COIL(_Base):
                 Z = net(torch.as_tensor(np.array(X))).numpy()
             mse_z = normalised_mse(net, X, Y)
             # (8) unconstrained re-fit on Z
-            rep_fit = self.trainer.fit(net, X, Z, rng=rng)
+            rep_fit = self.trainer.fit(net, X, Z, rng=rng, initialise=not self.refit_from_projection)
             bar.update(1)
             with torch.no_grad():
                 Y_hat = net(torch.as_tensor(np.array(X))).numpy()
