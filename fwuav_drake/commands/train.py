@@ -30,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--directions", type=int, default=None, help="DAgger/DART initial directions (default 10 / 15)")
     p.add_argument("--steps-per-period", type=int, default=None, help="roll-out integration steps per period")
     p.add_argument("--workers", type=int, default=0, help="processes for expert labels (DAgger/DART; 0: in-process)")
+    p.add_argument("--mpc-steps-per-period", type=int, default=None,
+                   help="DAgger/DART: the MPC expert's integration steps per period (default: its own, 100)")
+    p.add_argument("--mpc-iterations", type=int, default=None,
+                   help="DAgger/DART: the MPC expert's SNOPT 'Major iterations limit' (default: its own)")
     p.add_argument("--progress-dir", default=None,
                    help="DAgger/DART: directory for per-iteration progress; a rerun with the same arguments "
                         "resumes there (default: OUT.progress)")
@@ -84,11 +88,20 @@ def run(args: argparse.Namespace) -> int:
     elif args.algorithm in ("dagger", "dart"):
         from concurrent.futures import ProcessPoolExecutor
 
+        from dataclasses import replace
+
+        from expert.mpc import MPCConfig
         from expert.policy import ExpertPolicy
 
+        config = MPCConfig()
+        if args.mpc_steps_per_period is not None:
+            config = replace(config, steps_per_period=args.mpc_steps_per_period)
+        if args.mpc_iterations is not None:
+            config = replace(config, major_iterations_limit=args.mpc_iterations)
         if args.workers > 0:
             executor = ProcessPoolExecutor(max_workers=args.workers)
-        kw.update(expert=ExpertPolicy(orbit=orbit, executor=executor, seed=args.seed, strict=False), orbit=orbit,
+        kw.update(expert=ExpertPolicy(orbit=orbit, config=config, executor=executor, seed=args.seed, strict=False),
+                  orbit=orbit,
                   iterations=args.iterations, periods=args.periods, steps_per_period=args.steps_per_period)
         if args.directions is not None:
             kw["n_directions"] = args.directions
