@@ -133,8 +133,8 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
         t_ctl += time.perf_counter() - tic
         if raw.shape != (int(ok.sum()), 60):
             raise ValueError(f"controller returned shape {raw.shape}, expected ({int(ok.sum())}, 60)")
-        good = np.all(np.isfinite(raw), 1)
-        raw = np.where(good[:, None], raw, 0.0)
+        if not np.all(np.isfinite(raw)):
+            raise ValueError(f"the controller returned non-finite slopes in period {p}")
         u = postprocess_slopes(raw, bound=b, zero_sum_projection=zero_sum_projection, clip=clip) \
             if (zero_sum_projection or clip) else raw
         decided[ok, p] = raw
