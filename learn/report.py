@@ -10,6 +10,8 @@ paper's Table 1.
 * :func:`comparison_table`: the Markdown table (time split into training / expert / roll-out; ``b``;
   ``t_T``; decay ``e0``, ``gamma``; ``||f(0)||``; MSE; N; diverged fraction).
 * :func:`write_report`: all of the above into a folder, with ``report.md`` and ``results.json``.
+* :func:`build_report`: the same from files (evaluation results, policy checkpoints, noise results);
+  ``fwuav evaluate report`` on the command line.
 
 Inputs are plain dicts and arrays so the writer does not depend on how the results were produced.
 A method entry (``methods[name]``) may hold:
@@ -30,7 +32,7 @@ from typing import Any, Mapping
 import numpy as np
 
 __all__ = ["plot_performance", "plot_noise_boxes", "plot_closed_loop", "comparison_table", "write_report",
-           "PAPER_BOUNDS", "TABLE_COLUMNS"]  # fmt: skip
+           "build_report", "method_entry_from_policy", "PAPER_BOUNDS", "TABLE_COLUMNS"]  # fmt: skip
 
 #: Ultimate bounds reported in the paper (BC: no bound).
 PAPER_BOUNDS: dict[str, float | None] = {"BC": None, "DAgger": 0.0204, "DART": 0.0076, "COIL": 0.0074}
@@ -290,3 +292,69 @@ def _atomic_text(path: Path, text: str) -> None:
     with os.fdopen(fd, "w") as fh:
         fh.write(text)
     os.replace(tmp, path)
+
+
+def method_entry_from_policy(metadata: Mapping[str, Any]) -> dict[str, Any]:
+    """Table inputs from a policy checkpoint's metadata (``learn.policy_io.read_policy_metadata``):
+    ``time_s`` (expert = ``wall_expert_s``, roll-out = ``wall_rollout_s``, training = the rest of
+    the algorithm's wall time: fits, Fisher matrix, projection, covariance), and the final record's
+    ``f0_norm``, ``train_mse`` (as ``mse``) and ``n_pairs``."""
+    hist = metadata.get("history") or {}
+    totals = hist.get("totals") or {}
+    records = hist.get("records") or [{}]
+    final = records[-1] if records else {}
+    expert = totals.get("wall_expert_s")
+    rollout = totals.get("wall_rollout_s")
+    total = totals.get("wall_s")
+    training = None if total is None else total - (expert or 0.0) - (rollout or 0.0)
+    return {"time_s": {"training": training, "expert": expert, "rollout": rollout},
+            "f0_norm": final.get("f0_norm"), "mse": final.get("train_mse"), "n_pairs": final.get("n_pairs"),
+            "algorithm": metadata.get("algorithm")}  # fmt: skip
+
+
+def build_report(
+    out_dir: str | os.PathLike[str],
+    *,
+    evaluations: Mapping[str, str | os.PathLike[str]],
+    policies: Mapping[str, str | os.PathLike[str]] | None = None,
+    noise: Mapping[str, str | os.PathLike[str]] | None = None,
+    trajectory: tuple[str, int] | None = None,
+    orbit: Any = None,
+    noise_start_period: int = 10,
+) -> dict[str, Path]:
+    """The report from files: evaluation results (``fwuav evaluate policy`` outputs) per method,
+    optional policy checkpoints (times, ``||f(0)||``, MSE, N) and noise-test results, and
+    optionally one closed-loop trajectory ``(method, run_index)`` of that method's policy from the
+    evaluation set's run ``run_index`` (needs ``policies[method]`` and ``orbit``)."""
+    from learn.evaluation import (ClosedLoopConfig, EvaluationResult, error_distribution,
+                                  evaluation_initial_conditions, simulate_closed_loop)  # fmt: skip
+
+    methods: dict[str, dict[str, Any]] = {}
+    frequency = variant = None
+    for name, path in evaluations.items():
+        res = EvaluationResult.load(path)
+        frequency = res.metadata.get("orbit", {}).get("frequency", frequency)
+        variant = res.metadata.get("variant", variant)
+        methods[name] = {"errors": res.errors}
+    loaded: dict[str, Any] = {}
+    for name, path in (policies or {}).items():
+        from learn.policy_io import load_policy, read_policy_metadata
+
+        methods.setdefault(name, {}).update(method_entry_from_policy(read_policy_metadata(path)))
+        if trajectory is not None and trajectory[0] == name:
+            loaded[name] = load_policy(path, orbit=orbit)
+    dists = {}
+    for name, p in (noise or {}).items():
+        E = EvaluationResult.load(p).errors
+        dists[name] = error_distribution(E, start_period=min(noise_start_period, E.shape[1] - 1))
+    traj = None
+    if trajectory is not None:
+        name, run = trajectory
+        if name not in loaded or orbit is None:
+            raise ValueError(f"the trajectory of {name!r} needs its policy checkpoint and the orbit")
+        X0 = evaluation_initial_conditions(orbit).X0[int(run)]
+        traj = simulate_closed_loop(loaded[name], orbit, X0, ClosedLoopConfig(periods=20))
+        frequency = frequency or orbit.frequency
+    return write_report(out_dir, methods=methods, noise=dists or None, trajectory=traj,
+                        trajectory_label=trajectory[0] if trajectory else "COIL", frequency=frequency,
+                        variant=variant)  # fmt: skip

@@ -277,25 +277,45 @@ def test_cli_ics_and_policy_run(tmp_path, capsys, reference_dir):
     assert "not found" in capsys.readouterr().err
 
 
-def test_learned_checkpoint_through_cli_and_pool(tmp_path, capsys, reference_orbit, few):
-    """A torch policy (BC on a small synthetic set tagged with the orbit) evaluates from its
-    checkpoint through the CLI, and pickles to worker processes."""
-    from fwuav_drake.cli import main
+def small_bc_policy(orbit):
+    """BC on a small synthetic set tagged with the orbit (a real torch policy, trained in < 1 s)."""
     from learn.algorithms import BC
     from learn.data import synthetic_demonstrations
-    from learn.policy_io import save_policy
 
     demos = synthetic_demonstrations(np.random.default_rng(0), n_expert=120, n_zero=30, metadata={
-        "variant": "reference", "orbit": reference_orbit.fingerprint(), "scales": reference_orbit.scales.tolist()})
+        "variant": "reference", "orbit": orbit.fingerprint(), "scales": orbit.scales.tolist()})
     policy, _ = BC(hidden=6).train(demos, rng=np.random.default_rng(0), progress=False)
-    path = save_policy(policy, tmp_path / "bc.pt")
+    return policy, demos
+
+
+@pytest.mark.slow
+def test_torch_policy_pickles_to_worker_processes(reference_orbit, few):
+    policy, _ = small_bc_policy(reference_orbit)
     cfg = ClosedLoopConfig(periods=1)
     direct = evaluate_batch(policy, reference_orbit, few.X0, cfg)
     pooled = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, workers=2, progress=False)
     np.testing.assert_allclose(pooled.errors, direct.errors, rtol=1e-12)
+
+
+def test_learned_checkpoint_through_cli_and_report(tmp_path, capsys, reference_orbit, few):
+    """A torch policy evaluates from its checkpoint through the CLI, and the report is built from the files."""
+    from fwuav_drake.cli import main
+    from learn.policy_io import save_policy
+
+    policy, demos = small_bc_policy(reference_orbit)
+    path = save_policy(policy, tmp_path / "bc.pt")
+    direct = evaluate_batch(policy, reference_orbit, few.X0, ClosedLoopConfig(periods=1))
     out = tmp_path / "bc_eval.npz"
     assert main(["evaluate", "policy", "--policy", str(path), "--variant", "reference", "--n-ics", "3",
                  "--periods", "1", "--out", str(out), "--no-progress"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["policy"]["algorithm"] == "bc" and len(summary["policy"]["sha256"]) == 64
     np.testing.assert_allclose(EvaluationResult.load(out).errors, direct.errors, rtol=1e-12)
+    # the report from those files: table row from the checkpoint, trajectory from the policy
+    rep = tmp_path / "report"
+    assert main(["evaluate", "report", "--eval", f"BC={out}", "--policy-file", f"BC={path}", "--noise-result",
+                 f"BC={out}", "--trajectory", f"BC:{few.run_index[2]}", "--variant", "reference", "--out", str(rep)]) == 0
+    written = json.loads(capsys.readouterr().out)
+    assert {"performance", "noise", "trajectory", "report", "results"} <= set(written)
+    row = [r for r in (rep / "report.md").read_text().splitlines() if r.startswith("| BC |")][0]
+    assert f"| {len(demos)} |" in row  # N from the checkpoint's history

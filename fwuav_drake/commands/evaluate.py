@@ -3,6 +3,7 @@
 * ``fwuav evaluate ics --orbit PATH``: the evaluation set (JSON: ``n_total``, ``n_kept``, ``per_scale``).
 * ``fwuav evaluate policy --policy zero|PATH --out RESULT.npz``: run the Monte Carlo (resumable:
   finished chunks are kept in ``RESULT.npz.parts/`` until the result is written), print the metrics.
+* ``fwuav evaluate report --eval NAME=RESULT.npz ... --out DIR``: figures and the comparison table.
 * ``fwuav evaluate summary RESULT.npz``: the metrics of a saved result.
 """
 from __future__ import annotations
@@ -56,9 +57,53 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--no-progress", action="store_true", help="no progress bar")
     q.set_defaults(func=run_policy)
 
+    q = esub.add_parser("report", help="figures and the comparison table from saved results")
+    q.add_argument("--eval", dest="evals", action="append", default=[], metavar="NAME=RESULT.npz", required=True,
+                   help="an evaluation result per method (repeat), e.g. COIL=runs/coil_eval.npz")
+    q.add_argument("--policy-file", dest="policy_files", action="append", default=[], metavar="NAME=POLICY.pt",
+                   help="the method's checkpoint: times, ||f(0)||, MSE, N for the table (repeat)")
+    q.add_argument("--noise-result", dest="noise_results", action="append", default=[], metavar="NAME=RESULT.npz",
+                   help="the method's noise-test result for the box plot (repeat)")
+    q.add_argument("--trajectory", default=None, metavar="NAME[:RUN]",
+                   help=f"plot one closed-loop run of NAME's policy from evaluation run RUN (default {DEFAULT_TRAJECTORY_RUN})")
+    q.add_argument("--orbit", default=None, help="orbit file for --trajectory (default: the shipped orbit of --variant)")
+    q.add_argument("--variant", choices=("reference", "consistent"), default=None)
+    q.add_argument("--out", required=True, help="report folder")
+    q.set_defaults(func=run_report)
+
     q = esub.add_parser("summary", help="metrics of a saved evaluation result")
     q.add_argument("result", help="result file written by 'fwuav evaluate policy'")
     q.set_defaults(func=run_summary)
+
+
+#: Evaluation run plotted by ``evaluate report --trajectory NAME``: base draw 0 at scale 0.1.
+DEFAULT_TRAJECTORY_RUN = 8 * 1500
+
+
+def _pairs(items: list[str], flag: str) -> dict[str, str]:
+    out = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"{flag} expects NAME=PATH, got {item!r}")
+        out[name] = path
+    return out
+
+
+def run_report(args: argparse.Namespace) -> int:
+    from learn.evaluation import json_ready
+    from learn.report import build_report
+
+    trajectory, orbit = None, None
+    if args.trajectory:
+        name, _, run = args.trajectory.partition(":")
+        trajectory = (name, int(run) if run else DEFAULT_TRAJECTORY_RUN)
+        orbit = _orbit(args)
+    paths = build_report(args.out, evaluations=_pairs(args.evals, "--eval"),
+                         policies=_pairs(args.policy_files, "--policy-file"),
+                         noise=_pairs(args.noise_results, "--noise-result"), trajectory=trajectory, orbit=orbit)
+    print(json.dumps(json_ready({k: str(v) for k, v in paths.items()})))
+    return 0
 
 
 def _orbit(args: argparse.Namespace):
