@@ -20,7 +20,6 @@ from learn.evaluation import (
     run_evaluation,
     simulate_closed_loop,
     postprocess_slopes,
-    project_zero_sum,
 )
 from learn.evaluation.closed_loop import DIVERGED_NONFINITE, DIVERGED_THRESHOLD, OK, POLICY_NONFINITE
 from learn.evaluation.noise import oplus
