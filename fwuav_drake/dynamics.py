@@ -96,16 +96,20 @@ def fast_constants(model) -> SimpleNamespace:
     c = model._constants
     morph = model.morphology
     n = len(c.names)
+    multibody = model.mechanics == "multibody"
     apps = []
     for k, name in enumerate(c.names):
-        apps.append((float(c.m_i[k, 0, 0]), tuple(map(float, c.mu[k, 0])), tuple(map(float, c.nu[k, 0])),
-                     tuple(map(float, _sym6(c.J[k, 0])))))  # fmt: skip
+        m_k, nu_k, J_k = float(c.m_i[k, 0, 0]), np.asarray(c.nu[k, 0], float), np.asarray(c.J[k, 0], float)
+        if multibody:  # inertia about the appendage's centre of mass (J is about its joint)
+            J_k = J_k - m_k * (np.dot(nu_k, nu_k) * np.eye(3) - np.outer(nu_k, nu_k))
+        apps.append((m_k, tuple(map(float, c.mu[k, 0])), tuple(map(float, nu_k)), tuple(map(float, _sym6(J_k)))))
     J_B = tuple(map(float, _sym6(c.J_B)))
-    # constant part of the Schur block: J_B + sum m (|mu|^2 I - mu mu^T)
+    # constant part of the Schur block: J_B (+ sum m (|mu|^2 I - mu mu^T) for the published form)
     A0 = np.array(c.J_B, dtype=float).copy()
-    for m_i, mu, _, _ in apps:
-        mu = np.array(mu)
-        A0 += -m_i * (np.outer(mu, mu) - np.dot(mu, mu) * np.eye(3))
+    if not multibody:
+        for m_i, mu, _, _ in apps:
+            mu = np.array(mu)
+            A0 += -m_i * (np.outer(mu, mu) - np.dot(mu, mu) * np.eye(3))
     st = c.stations
     WM = station_weights(st)
     sgn = np.array([1.0, -1.0])
@@ -115,7 +119,7 @@ def fast_constants(model) -> SimpleNamespace:
     wind = model.wind
     common = dict(
         n=n, has_abdomen=c.has_abdomen, abdomen_fixed=c.abdomen_fixed,
-        consistent=model.variant == "consistent", m=float(c.m), g=float(c.g), mg=float(c.m) * float(c.g),
+        consistent=model.variant == "consistent", multibody=multibody, m=float(c.m), g=float(c.g), mg=float(c.m) * float(c.g),
         J_B=J_B, A0=tuple(A0.ravel().tolist()), WM=WM,
         wind=None if model._wind_is_zero else wind,
         wind_const=None if (model._wind_is_zero or callable(wind)) else tuple(map(float, wind)),
@@ -196,6 +200,46 @@ def _appendage(k, Om, Om2, Q, W, Wd) -> tuple:
         m * (-n2 * u0 - 2.0 * u2 * n0) + 2.0 * Jxz,
         m * (-n2 * u1 - 2.0 * u2 * n1) + 2.0 * Jyz,
         m * (d3 - n2 * u2 - 2.0 * u2 * n2) + 2.0 * Jzz,
+    ), p, nb  # fmt: skip
+
+
+def _appendage_multibody(k, Om, Om2, Q, W, Wd) -> tuple:
+    """Newton-Euler contributions of one appendage (or a stack) about the thorax centre of mass.
+
+    Same layout as :func:`_appendage`; here ``J`` of ``k`` is the inertia about the appendage's
+    centre of mass (appendage frame). The angular row is ``-(J_c (Omega x W_b + Wd_b) + w x J_c w
+    + m p x (Omega x (Omega x p) - a))`` with ``w = Omega + W_b``, and the Schur-block term is
+    ``J_c + m (|p|^2 I - p p^T)``: the free-part rows of the Euler-Lagrange equations, in which
+    the joint torques do no work.
+    """
+    m, mu, nu, Jc = k
+    nb = mv(Q, nu)
+    Wb = mv(Q, W)
+    Wdb = mv(Q, Wd)
+    Jb = sym_sandwich(Q, Jc)
+    p = (mu[0] + nb[0], mu[1] + nb[1], mu[2] + nb[2])
+    n = cross(nb, Wb)
+    c = cross(p, Om)
+    a1 = cross((Om2[0] + Wb[0], Om2[1] + Wb[1], Om2[2] + Wb[2]), n)
+    a2 = cross(nb, Wdb)
+    a = (a1[0] + a2[0], a1[1] + a2[1], a1[2] + a2[2])
+    cO = cross(c, Om)  # Omega x (Omega x p)
+    w = (Om[0] + Wb[0], Om[1] + Wb[1], Om[2] + Wb[2])
+    hw = cross(w, symv(Jb, w))
+    OW = cross(Om, Wb)
+    jd = symv(Jb, (OW[0] + Wdb[0], OW[1] + Wdb[1], OW[2] + Wdb[2]))
+    pa = cross(p, (cO[0] - a[0], cO[1] - a[1], cO[2] - a[2]))
+    pp = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
+    p0, p1, p2 = p
+    n0, n1, n2 = nb
+    Jxx, Jxy, Jxz, Jyy, Jyz, Jzz = Jb
+    return (
+        m * (cO[0] - a[0]), m * (cO[1] - a[1]), m * (cO[2] - a[2]),
+        -(jd[0] + hw[0] + m * pa[0]), -(jd[1] + hw[1] + m * pa[1]), -(jd[2] + hw[2] + m * pa[2]),
+        m * p0, m * p1, m * p2, m * n0, m * n1, m * n2,
+        Jxx + m * (pp - p0 * p0), Jxy - m * p0 * p1, Jxz - m * p0 * p2,
+        Jxy - m * p1 * p0, Jyy + m * (pp - p1 * p1), Jyz - m * p1 * p2,
+        Jxz - m * p2 * p0, Jyz - m * p2 * p1, Jzz + m * (pp - p2 * p2),
     ), p, nb  # fmt: skip
 
 
@@ -361,14 +405,15 @@ def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool
     Om2 = (2.0 * OmG[0], 2.0 * OmG[1], 2.0 * OmG[2])
     parts, extras = [], []
     for k, (Q, W, Wd) in zip(kgroups, groups):
-        contrib, p, nb = _appendage(k, OmG, Om2, Q, W, Wd)
+        contrib, p, nb = (_appendage_multibody if K.multibody else _appendage)(k, OmG, Om2, Q, W, Wd)
         parts.append(contrib)
         if want:
             extras.append((p, nb))
     tot = _group_sum(ops, parts)
     inner, ang, s1, snb = tot[0:3], tot[3:6], tot[6:9], tot[9:12]
     A22 = [a + b for a, b in zip(K.A0, tot[12:21])]
-    s12 = (s1[0] + snb[0], s1[1] + snb[1], s1[2] + snb[2])
+    # published form: row 1 - C row 2 couples through s1 + sum m nu_b; multibody: s1 only
+    s12 = s1 if K.multibody else (s1[0] + snb[0], s1[1] + snb[1], s1[2] + snb[2])
     g = K.g
     gs = cross(s_g, s12)
     JO = cross(Om, symv(K.J_B, Om))

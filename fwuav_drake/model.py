@@ -78,6 +78,13 @@ class FlappingWingModel:
         return 1.0 / float(self.kinematics.f)
 
     @property
+    def mechanics(self) -> str:
+        """``"multibody"`` (consistent variant: the free-part Euler-Lagrange rows, equal to Newton-Euler
+        multibody mechanics) or ``"published"`` (reference variant: ``model.md`` section 6, whose
+        ``- C`` elimination applies each appendage's joint-torque reaction to the thorax twice)."""
+        return "multibody" if self.variant == "consistent" else "published"
+
+    @property
     def mass(self) -> float:
         """Total mass of the bodies present [kg]."""
         return float(self._constants.m)
@@ -98,6 +105,7 @@ class FlappingWingModel:
         return {
             "variant": self.variant,
             "abdomen": self.abdomen,
+            "mechanics": self.mechanics,
             "wind": "callable" if callable(self.wind) else np.asarray(self.wind).tolist(),
             "morphology": self.morphology.to_dict(),
             "kinematics": self.kinematics.to_dict(),

@@ -10,14 +10,15 @@ Findings (see ``docs/oracle_and_orthogonality.md``):
 * The oracle reproduces an analytic composite rigid body (wings frozen) to round-off and, with
   moving appendages and no external loads, integrates to the prescribed joint attitudes while
   conserving momentum.
-* The reduced equations of ``model.md`` section 6, which the core implements and which reproduce
-  the reference data, do **not** agree with Newton-Euler multibody mechanics. They equal, to
-  round-off, a multibody in which the reaction of each appendage's joint torque is applied to the
-  thorax twice (the ``C`` matrix adds ``Q_i`` times each appendage's equation to the thorax's
-  angular equation, which already contains it). The test of the issue's "must show" (1e-9
-  agreement with the physical multibody) is therefore a strict ``xfail`` until the physics is
-  decided; the characterisation test pins what the core computes. The same defect shows as a
-  violated conservation law (angular momentum in vacuum), also a strict ``xfail``.
+* The published reduced equations of ``model.md`` section 6 (the ``reference`` variant, which
+  reproduces the reference data) do **not** agree with Newton-Euler multibody mechanics. They
+  equal, to round-off, a multibody in which the reaction of each appendage's joint torque is
+  applied to the thorax twice (the ``C`` matrix adds ``Q_i`` times each appendage's equation to
+  the thorax's angular equation, which already contains it); the same defect shows as angular
+  momentum that is not conserved in vacuum. Those tests pin what the ``reference`` variant computes.
+* The ``consistent`` variant uses the free-part Euler-Lagrange rows (``mechanics ==
+  "multibody"``) and must agree with the physical multibody to 1e-9 (the issue's "must show")
+  and conserve angular momentum.
 """
 from __future__ import annotations
 
@@ -35,13 +36,8 @@ pytest.importorskip("pydrake")
 
 N_STATES = 24
 RTOL = 1e-9
-CASES = [
-    ("reference", "oscillating"),
-    ("reference", "absent"),
-    ("consistent", "oscillating"),
-    ("consistent", "absent"),
-    ("consistent", "fixed"),
-]
+REFERENCE_CASES = [("reference", "oscillating"), ("reference", "absent"), ("reference", "fixed")]
+CONSISTENT_CASES = [("consistent", "oscillating"), ("consistent", "absent"), ("consistent", "fixed")]
 
 
 def _model(reference_orbit, variant: str, abdomen: str):
@@ -136,9 +132,9 @@ def test_oracle_matches_composite_rigid_body(reference_orbit, abdomen):
     np.testing.assert_allclose(acc, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
 
 
-def _vacuum_model(reference_orbit):
+def _vacuum_model(reference_orbit, variant: str = "consistent"):
     """No air loads (the morphology needs rho > 0, so 1e-300) and no gravity: only internal forces."""
-    model = _model(reference_orbit, "consistent", "oscillating")
+    model = _model(reference_orbit, variant, "oscillating")
     return model.replace(morphology=dataclasses.replace(model.morphology, rho=1e-300, g=0.0))
 
 
@@ -189,14 +185,15 @@ def test_oracle_follows_the_prescribed_joints_and_conserves_momentum(reference_o
         assert np.abs(p - p0).max() < 1e-8 * np.abs(p0).max()
 
 
-@pytest.mark.xfail(strict=True, reason="the core's doubled joint reaction does not conserve angular momentum")
-def test_core_conserves_angular_momentum_without_external_loads(reference_orbit):
+@pytest.mark.parametrize("variant", ["consistent", "reference"])
+def test_core_conserves_angular_momentum_without_external_loads(reference_orbit, variant):
     """Conservation law on the core: no air, no gravity, the wings and abdomen flapping. The
     system's angular momentum about its centre of mass (computed by Drake from the core's states)
-    must stay constant up to the CG4 error (about 1e-5 relative per period at 100 steps)."""
+    must stay constant up to the CG4 error (about 1e-5 relative per period at 100 steps) with the
+    multibody mechanics; the published equations (``reference``) change it by O(1)."""
     from fwuav_drake.integrators import simulate
 
-    model = _vacuum_model(reference_orbit)
+    model = _vacuum_model(reference_orbit, variant)
     traj = simulate(model, reference_orbit.X0, periods=1, steps_per_period=100, record_every=10)
     oracle = MultibodyOracle(morphology=model.morphology, with_abdomen=True)
     L = []
@@ -204,18 +201,17 @@ def test_core_conserves_angular_momentum_without_external_loads(reference_orbit)
         oracle.set_state(X[3:12].reshape(3, 3).T, X[:3], X[12:15], X[15:18], _prescribed_motion(model, t, np.zeros(6)))
         L.append(_angular_momentum_about_com(oracle))
     L = np.array(L)
-    assert np.abs(L - L[0]).max() <= 1e-3 * np.abs(L[0]).max()
+    drift = np.abs(L - L[0]).max() / np.abs(L[0]).max()
+    if variant == "consistent":
+        assert drift <= 1e-3
+    else:
+        assert drift > 0.1, f"published equations unexpectedly conserve angular momentum ({drift:.2e})"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="model.md section 6 (and so the core and the reference data) counts each appendage's "
-    "joint-torque reaction on the thorax twice; Newton-Euler multibody mechanics disagree by O(1). "
-    "See docs/oracle_and_orthogonality.md.",
-)
-@pytest.mark.parametrize("variant,abdomen", CASES)
+@pytest.mark.parametrize("variant,abdomen", CONSISTENT_CASES)
 def test_reduced_equations_match_multibody_oracle(reference_orbit, variant, abdomen):
-    """Issue 2 'must show': core (xddot, Omegadot) == Drake multibody with prescribed joints, 1e-9.
+    """Issue 2 'must show': core (xddot, Omegadot) == Drake multibody with prescribed joints, 1e-9
+    (the ``consistent`` variant, whose mechanics are the multibody's).
 
     Physical loading: the wing air loads are a spatial force on the wing about its joint, and the
     joint torques obey Newton's third law."""
@@ -224,9 +220,9 @@ def test_reduced_equations_match_multibody_oracle(reference_orbit, variant, abdo
     assert errors.max() <= RTOL, f"max relative disagreement {errors.max():.3e}"
 
 
-@pytest.mark.parametrize("variant,abdomen", CASES)
+@pytest.mark.parametrize("variant,abdomen", REFERENCE_CASES)
 def test_reduced_equations_equal_multibody_with_doubled_joint_reaction(reference_orbit, variant, abdomen):
-    """What the core computes, pinned by the oracle: the multibody in which the wing loads are the
+    """What the ``reference`` variant computes, pinned by the oracle: the multibody in which the wing loads are the
     generalized force ``f_a`` of ``model.md`` (force at the wing joint, ``M_i`` as a joint moment)
     and each joint torque ``tau_i`` acts on its appendage with the reaction ``-2 Q_i tau_i`` on
     the thorax."""
