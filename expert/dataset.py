@@ -10,7 +10,8 @@ Layout of a data-set directory
   ``periods`` MPC periods): period-start states (P+1,18), normalised errors (P+1,12), weighted
   errors (P+1,), applied slopes (P,60), and per solve the acceptance, status, time, cost,
   attempts. Written atomically, so a shard is either complete or absent.
-* ``summary.json`` (when complete): acceptance rate, median solve time, error reduction per period.
+* ``summary.json``: acceptance rate, median solve time, error reduction per period (rewritten after
+  every shard; its ``complete`` flag is the manifest's).
 
 Kill-safety and determinism: the work unit is one initial condition, its shard name is its index,
 and its retries are seeded from ``(seed, index)``; a run killed at any moment (SIGKILL included)
@@ -384,6 +385,7 @@ def generate_dataset(
                 manifest["shards"][name] = {"ic_index": i, "sha256": _sha256(data)}
                 _atomic_write_json(man_path, manifest)
                 done[i] = arrays
+                _atomic_write_json(out / "summary.json", load_dataset(out).summary())  # says complete: false
                 if bar is not None:
                     n_acc = sum(int(np.sum(d["accepted"])) for d in done.values())
                     bar.set_postfix(pairs=sum(_n_expert_pairs(d) for d in done.values()),
