@@ -417,7 +417,11 @@ def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool
     g = K.g
     gs = cross(s_g, s12)
     JO = cross(Om, symv(K.J_B, Om))
-    rhs_W = tuple(ang[j] + aero_W[j] - g * gs[j] - JO[j] for j in range(3))
+    rhs_W = (
+        ang[0] + aero_W[0] - g * gs[0] - JO[0],
+        ang[1] + aero_W[1] - g * gs[1] - JO[1],
+        ang[2] + aero_W[2] - g * gs[2] - JO[2],
+    )
     y = (F_b[0] - inner[0], F_b[1] - inner[1], F_b[2] - inner[2])
     Ry = mv(R, y)
     rhs_x = (Ry[0], Ry[1], Ry[2] + K.mg)
@@ -446,7 +450,12 @@ def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool
     b = (rhs_W[0] - sx[0] / m, rhs_W[1] - sx[1] / m, rhs_W[2] - sx[2] / m)
     c0, c1, c2 = cross(r1, r2), cross(r2, r0), cross(r0, r1)
     inv_det = ops.recip(r0[0] * c0[0] + r0[1] * c0[1] + r0[2] * c0[2])
-    a_W = tuple((c0[j] * b[0] + c1[j] * b[1] + c2[j] * b[2]) * inv_det for j in range(3))
+    b0, b1, b2 = b
+    a_W = (
+        (c0[0] * b0 + c1[0] * b1 + c2[0] * b2) * inv_det,
+        (c0[1] * b0 + c1[1] * b1 + c2[1] * b2) * inv_det,
+        (c0[2] * b0 + c1[2] * b1 + c2[2] * b2) * inv_det,
+    )
     Rs = mv(R, cross(s1, a_W))
     acc = ((rhs_x[0] + Rs[0]) / m, (rhs_x[1] + Rs[1]) / m, (rhs_x[2] + Rs[2]) / m) + a_W
     if not want:

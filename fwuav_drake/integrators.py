@@ -99,7 +99,7 @@ def _stage_deviation(d, rate, tau):
         return None
     if rate is None:
         return d
-    return tuple(d[k] + rate[k] * tau for k in range(6))
+    return tuple([x + r * tau for x, r in zip(d, rate)])
 
 
 def _step_inputs(model, t0, X, delta, delta_rate):
@@ -146,7 +146,7 @@ def crouch_grossman_step(
         if i == 0:
             xi, R = xi0, R0
         else:
-            xi = tuple(xi0[k] + h * _lincomb(_A[i], [z[k] for z in zetas]) for k in range(6))
+            xi = _stage_sum(xi0, h, _A[i], zetas)
             R = R0
             for j in range(i):  # R0 exp(h a_i0 Omega_0) ... exp(h a_i,i-1 Omega_i-1)
                 ha = h * _A[i][j]
@@ -155,13 +155,13 @@ def crouch_grossman_step(
         tau = _C[i] * h
         zetas.append(_core(K, t0 + tau, R, xi[0:3], xi[3:6], _stage_deviation(d, r, tau)))
         xis.append(xi)
-    x1 = tuple(x0[k] + h * _lincomb(_B, [q[k] for q in xis]) for k in range(3))
+    x1 = _stage_sum(x0, h, _B, [q[0:3] for q in xis])
     R1 = R0
     for j in range(5):
         hb = h * _B[j]
         Omj = xis[j]
         R1 = mm(R1, _expm_components(ops, hb * Omj[3], hb * Omj[4], hb * Omj[5]))
-    xi1 = tuple(xi0[k] + h * _lincomb(_B, [z[k] for z in zetas]) for k in range(6))
+    xi1 = _stage_sum(xi0, h, _B, zetas)
     return _packed(K, B, x1, R1, xi1[0:3], xi1[3:6])
 
 
@@ -171,12 +171,11 @@ _B = [float(b) for b in CG4_B]
 _C = [float(c) for c in CG4_C]
 
 
-def _lincomb(coeffs, terms):
-    """``sum_j coeffs[j] terms[j]`` (components)."""
-    acc = coeffs[0] * terms[0]
-    for j in range(1, len(terms)):
-        acc = acc + coeffs[j] * terms[j]
-    return acc
+def _stage_sum(y0, h: float, coeffs, stages) -> tuple:
+    """``y0 + h sum_j coeffs[j] stages[j]`` per component (``stages``: tuples of components)."""
+    return tuple(
+        y + h * sum([c * z for c, z in zip(coeffs, zs)]) for y, zs in zip(y0, zip(*stages))
+    )
 
 
 def rk4_step(
