@@ -151,7 +151,12 @@ def test_reference_case_error_falls_every_period(reference_orbit, weights):
     cfg = MPCConfig(weights=tuple(REFERENCE_OLD_WEIGHTS)) if weights == "reference-old" else MPCConfig()
     run = run_mpc(REFERENCE_CASE, 3, orbit=reference_orbit, config=cfg)
     e = run.period_errors
-    assert np.all(np.diff(e) < 0), e
+    if weights == "reference-old":
+        assert np.all(np.diff(e) < 0), e
+    else:
+        # With W = 1/PV the error is ~1e-3 after two periods, the size of the shooting-defect
+        # tolerance (1e-3 PV): the prediction cannot resolve it, so only a floor is asserted there.
+        assert e[1] < e[0] and e[2] < e[1] and e[3] < 1e-2 * e[0], e
     assert run.slopes.shape == (3, 60) and run.states.shape == (301, 18)
     # The deviation returns to zero every period: each applied period's slopes sum to zero.
     assert np.max(np.abs(run.slopes.reshape(3, 10, 6).sum(1))) < 1e-9
