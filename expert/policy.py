@@ -105,6 +105,8 @@ class ExpertPolicy:
         self.strict = bool(strict)
         self._config_dict = self.config.to_dict()
         self._calls = 0
+        #: The :class:`ExpertLabels` of the last ``__call__`` (acceptance flags of every label).
+        self.last_labels: ExpertLabels | None = None
 
     def label(self, states: np.ndarray, *, seed: int | None = None) -> ExpertLabels:
         """Solve the MPC from each period-start state (B,18) (or normalised errors (B,12))."""
@@ -128,6 +130,7 @@ class ExpertPolicy:
         """Slopes (B,60) [rad/s] for states (B,18) or normalised errors (B,12)."""
         self._calls += 1
         lab = self.label(inputs, seed=self.seed + 100003 * self._calls)
+        self.last_labels = lab
         if self.strict and not np.all(lab.accepted):
             bad = int(np.flatnonzero(~lab.accepted)[0])
             raise RuntimeError(f"MPC expert failed every attempt for batch element {bad} ({lab.status[bad]})")
