@@ -177,3 +177,18 @@ def test_expert_policy_reconstructs_states_from_errors(reference_orbit):
     assert pol.wants_state is True
     with pytest.raises(ValueError, match="not finite"):
         pol.label(np.full((1, 18), np.nan))
+
+
+@pytest.mark.slow
+def test_expert_policy_labels_a_batch_in_parallel_like_serially(reference_orbit):
+    from concurrent.futures import ProcessPoolExecutor
+
+    from expert.policy import ExpertPolicy
+
+    X = sample_initial_conditions(reference_orbit, 2, 5)
+    serial = ExpertPolicy(orbit=reference_orbit, config=FAST, seed=3).label(X)
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        parallel = ExpertPolicy(orbit=reference_orbit, config=FAST, seed=3, executor=pool).label(X)
+    np.testing.assert_array_equal(serial.slopes, parallel.slopes)
+    np.testing.assert_array_equal(serial.accepted, parallel.accepted)
+    assert serial.slopes.shape == (2, 60)
