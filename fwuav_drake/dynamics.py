@@ -554,10 +554,6 @@ def evaluate_dynamics_parts(model, t, R: np.ndarray, xdot: np.ndarray, Om: np.nd
     return _terms(K, B, t, Rc, xd, om, delta)
 
 
-#: columns of the flat terms row that make f_a[:, 0:12]: (f_x, f_Omega, M_R, M_L)
-_FA_COLUMNS = np.r_[18:24, 12:18]
-
-
 def _terms(K, B: int, t, R, xdot, Om, delta) -> DynamicsTerms:
     tc = time_component(K, t, B)
     acc, T = _core(K, tc, R, xdot, Om, deviation_components(K, delta, B), want=True)
@@ -574,25 +570,26 @@ def _terms(K, B: int, t, R, xdot, Om, delta) -> DynamicsTerms:
         A = np.array(per, dtype=float)[:, None, :]
         (FxR, FzR, MxR, MzR), (FxL, FzL, MxL, MzL) = T.wing_loads
         E_R, E_L = T.sides[0][0], T.sides[1][0]
+        fg_i = [x for grp in per for x in grp[15:18]]
     else:
         A = np.empty((n, B, 18))
         for j, comp in enumerate(per[0]):
             A[:, :, j] = comp
         two = [np.broadcast_to(x, (2, B)) for x in (*T.wing_loads[0], *T.sides[0][0])]
         (FxR, FzR, MxR, MzR, *E_R), (FxL, FzL, MxL, MzL, *E_L) = [x[0] for x in two], [x[1] for x in two]
+        fg_i = [A[i, :, j] for i in range(n) for j in (15, 16, 17)]
     z = 0.0
     fg_W = cross(T.s_g, T.s1)
+    # one (B, 54) block; every output below is a column view of it
     flat = to_batch((
-        *acc, FxR, z, FzR, FxL, z, FzL, MxR, z, MzR, MxL, z, MzL, *mv(R, T.F_b), *T.muQF,
-        -g * fg_W[0], -g * fg_W[1], -g * fg_W[2], *E_R, *E_L,
+        *acc,  # 0:6
+        FxR, z, FzR, FxL, z, FzL, MxR, z, MzR, MxL, z, MzL,  # 6:18 F_R, F_L, M_R, M_L
+        *mv(R, T.F_b), *T.muQF, MxR, z, MzR, MxL, z, MzL, z, z, z,  # 18:33 f_a
+        z, z, K.mg, -g * fg_W[0], -g * fg_W[1], -g * fg_W[2], *fg_i, *([z] * (9 - 3 * n)),  # 33:48 f_g
+        *E_R, *E_L,  # 48:54
     ), B)  # fmt: skip
-    f_a = np.zeros((B, 15))
-    f_a[:, 0:12] = flat[:, _FA_COLUMNS]
-    f_g = np.zeros((B, 15))
-    f_g[:, 2] = K.mg
-    f_g[:, 3:6] = flat[:, 24:27]
-    f_g[:, 6 : 6 + 3 * n] = A[..., 15:18].transpose(1, 0, 2).reshape(B, 3 * n)
     return DynamicsTerms(
         flat[:, 0:6], A[..., 0:9].reshape(n, B, 3, 3), A[..., 9:12], A[..., 12:15],
-        flat[:, 6:9], flat[:, 9:12], flat[:, 12:15], flat[:, 15:18], f_a, f_g, flat[:, 27:30], flat[:, 30:33],
+        flat[:, 6:9], flat[:, 9:12], flat[:, 12:15], flat[:, 15:18], flat[:, 18:33], flat[:, 33:48],
+        flat[:, 48:51], flat[:, 51:54],
     )  # fmt: skip
