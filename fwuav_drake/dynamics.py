@@ -83,6 +83,25 @@ def _sym6(J: np.ndarray) -> tuple:
 _FAST: "weakref.WeakKeyDictionary[Any, SimpleNamespace]" = weakref.WeakKeyDictionary()
 
 
+_ALLOCATOR_WARMED = False
+
+
+def _warm_allocator() -> None:
+    """Allocate and free one 16 MB array, once per process.
+
+    glibc's malloc returns freed heap memory to the OS beyond a 128 kB "trim threshold", so the
+    hundreds of short-lived (B,) temporaries of a batched evaluation keep faulting fresh pages
+    in (~12 % of its time). Freeing an mmapped block raises the thresholds dynamically (to that
+    block's size, and twice it for trimming; glibc's documented behaviour, the same as after
+    any large temporary), which ends the churn. Nothing else changes; elsewhere it is a no-op.
+    """
+    global _ALLOCATOR_WARMED
+    if not _ALLOCATOR_WARMED:
+        _ALLOCATOR_WARMED = True
+        block = np.ones(2 * 1024 * 1024)  # touched, so really mapped
+        del block
+
+
 def fast_constants(model) -> SimpleNamespace:
     """Per-model constants of the component core (built from ``model._constants`` once).
 
@@ -93,6 +112,7 @@ def fast_constants(model) -> SimpleNamespace:
     fast = _FAST.get(model)
     if fast is not None:
         return fast
+    _warm_allocator()
     c = model._constants
     morph = model.morphology
     n = len(c.names)
