@@ -14,7 +14,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .aerodynamics import blade_stations
-from .dynamics import DynamicsTerms, evaluate_dynamics
+from .dynamics import DynamicsTerms, evaluate_acceleration, evaluate_dynamics
 from .kinematics import WingKinematics
 from .morphology import VARIANTS, Morphology, monarch_morphology
 from .state import as_state_batch, validate_state
@@ -129,7 +129,7 @@ class FlappingWingModel:
         Xb, single = as_state_batch(X)
         if validate:
             self._check(Xb, delta)
-        acc = evaluate_dynamics(self, t, Xb, delta).acceleration
+        acc = evaluate_acceleration(self, t, Xb, delta)
         return acc[0] if single else acc
 
     def state_derivative(self, t: Any, X: np.ndarray, delta: np.ndarray | None = None, *, validate: bool = True) -> np.ndarray:

@@ -71,10 +71,22 @@ def test_rotation_stays_orthogonal_cg4_vs_rk4(reference_orbit):
 
 
 @pytest.mark.slow
-def test_cg4_orthogonality_over_1000_periods(reference_orbit):
-    model = reference_orbit.model()
-    traj = simulate(model, reference_orbit.X0, periods=1000, steps_per_period=100, record_every=100)
-    assert orthogonality_error(unpack_state(traj.X).R).max() <= 1e-12
+def test_cg4_orthogonality_over_1000_periods():
+    """1000 periods at 100 steps with CG4 keep ``||R^T R - I|| <= 1e-12``.
+
+    The open-loop hover is unstable (it leaves the orbit within tens of periods), so the hover is
+    held by an LQR feedback on the linearised period map (``learn.experts``); the attitude still
+    sweeps the flapping-induced pitch oscillation every period."""
+    from fwuav_drake.orbit import default_orbit
+    from learn.experts import lqr_expert
+    from learn.rollout import rollout
+
+    orbit = default_orbit("consistent")
+    expert = lqr_expert(orbit)
+    X0 = orbit.X0 + np.concatenate([np.zeros(12), 0.5 * orbit.scales[6:12]])  # a kick in the velocities
+    res = rollout(model=orbit.model(), orbit=orbit, controller=lambda X, e, p: expert(e), X0=X0[None], periods=1000)
+    assert res.alive.all()
+    assert orthogonality_error(unpack_state(res.states[0]).R).max() <= 1e-12
 
 
 @pytest.mark.parametrize("step", [crouch_grossman_step, rk4_step])
