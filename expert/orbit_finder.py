@@ -350,6 +350,7 @@ def solve_orbit(
         iterations.update(its)
         status_parts.append(solver_status)
 
+    iterations["solver_converged"] = bool(solver_ok)
     # The solvers keep bounds and linear rows to their own feasibility tolerances (~1e-9..1e-7):
     # project onto them (reported, never silent) and let the polish restore periodicity.
     x, moved = _project_feasible(x, lower, upper)

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from expert.orbit_finder import (
-    OrbitSolveError,
     OrbitSolveOptions,
     check_guess,
     perturbed_guess,
