@@ -114,7 +114,6 @@ def fast_constants(model) -> SimpleNamespace:
         return fast
     _warm_allocator()
     c = model._constants
-    morph = model.morphology
     n = len(c.names)
     multibody = model.mechanics == "multibody"
     apps = []

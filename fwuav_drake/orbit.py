@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from functools import cached_property
 from importlib import resources
@@ -19,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from .fileio import atomic_write_text
 from .kinematics import WingKinematics
 from .model import ABDOMEN_MODES, FlappingWingModel
 from .morphology import VARIANTS, Morphology
@@ -194,20 +194,7 @@ _CORE_KEYS = {"format", "format_version", "variant", "model", "kinematics", "fre
 
 def save_orbit(orbit: HoverOrbit, path: str | os.PathLike[str]) -> Path:
     """Write ``orbit`` atomically (temporary file, then rename) and return the path."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(orbit.to_dict(), indent=1)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+    return atomic_write_text(path, json.dumps(orbit.to_dict(), indent=1))
 
 
 def packaged_orbit_path(variant: str) -> Path:

@@ -17,12 +17,13 @@ import hashlib
 import io
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from fwuav_drake.fileio import atomic_write_bytes
 
 from .network import Architecture, CascadeForwardNet
 from .policy import Policy
@@ -64,21 +65,9 @@ def save_policy(policy: Policy, path: str | os.PathLike[str]) -> Path:
         "history": json.dumps(policy.history),
         "checksum": _checksum(sd),
     }
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     torch.save(payload, buf)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(buf.getvalue())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def _read(path: Path) -> dict[str, Any]:

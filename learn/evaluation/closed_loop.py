@@ -27,7 +27,6 @@ import json
 import multiprocessing
 import os
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,6 +34,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from fwuav_drake.fileio import atomic_savez
 from fwuav_drake.integrators import deviation_from_slopes, integrate
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
@@ -291,7 +291,7 @@ class EvaluationResult:
         """Write an ``.npz`` atomically (metadata as a JSON string)."""
         arrays = {k: getattr(self, k) for k in _ARRAY_FIELDS}
         meta = dict(self.metadata, format=RESULT_FORMAT)
-        return _atomic_savez(Path(path), metadata=np.array(json.dumps(meta)), **arrays)
+        return atomic_savez(Path(path), metadata=np.array(json.dumps(meta)), **arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> "EvaluationResult":
@@ -311,21 +311,6 @@ class EvaluationResult:
 
 
 _ARRAY_FIELDS = ("errors", "status", "diverged_period", "clipped_periods", "run_index", "scale", "initial_error")
-
-
-def _atomic_savez(path: Path, **arrays: Any) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def _digest(obj: Any) -> str:
@@ -448,7 +433,7 @@ def run_evaluation(
     def finish(s: int, res: BatchResult) -> None:
         results[s] = res
         if parts is not None:
-            _atomic_savez(parts / f"chunk_{s:06d}.npz", **asdict(res))
+            atomic_savez(parts / f"chunk_{s:06d}.npz", **asdict(res))
         bar.update(len(res.status) * P - shown["n"])
         shown["n"] = 0
 
