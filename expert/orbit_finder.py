@@ -483,7 +483,7 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
                     "constr_viol_tol": 1e-7, "print_level": 5 if opts.verbose >= 2 else 0,
                     "output_file": str(ipopt_out), "file_print_level": 5,
                     # start from the (Newton-)periodic guess: do not push it far into the interior
-                    "bound_push": 1e-8, "bound_frac": 1e-8, "mu_init": 1e-4}  # fmt: skip
+                    "bound_push": 1e-8, "bound_frac": 1e-8, "mu_init": 1e-4, "mu_strategy": "monotone"}  # fmt: skip
         settings.update(extra)
         for k, v in settings.items():
             so.SetOption(sid, k, v)
@@ -509,7 +509,7 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
         m = re.findall(r"Number of Iterations\.+:\s+(\d+)", text)
         its["ipopt_iterations"] = int(m[-1]) if m else None
         status = f"ipopt status {st}: {details.ConvertStatusToString()}"
-        ok = st in (0, 1)
+        ok = st in (0, 4)  # Ipopt SolverReturn: SUCCESS, STOP_AT_ACCEPTABLE_POINT
     its["solver_log"] = str(print_file)
     say(f"{opts.solver}: {status} after {its['evaluations']} evaluations (log: {print_file})")
     if not np.all(np.isfinite(xs)):
