@@ -103,16 +103,18 @@ def test_objective_gradient_matches_central_differences(problem, point):
     assert np.all(g[:N_SLOPES] == 0)  # slopes enter only through the defects
 
 
-def test_multiple_shooting_objective_equals_single_shooting_at_a_rollout(problem):
+def test_multiple_shooting_objective_equals_single_shooting_at_a_rollout(problem, reference_orbit):
     """At nodes taken from a roll-out (zero defects), the analytic node objective equals the cost
     computed independently by simulating the whole horizon (cumulative left Riemann integral)."""
     rng = np.random.default_rng(5)
-    s = rng.uniform(-0.2, 0.2, N_SLOPES)
+    s = rng.uniform(-0.05, 0.05, N_SLOPES)
     s = (s.reshape(2, 10, 6) - s.reshape(2, 10, 6).mean(1, keepdims=True)).ravel()
-    v = problem.rollout_guess(REFERENCE_CASE, s)
-    c, _ = problem.defects(v, REFERENCE_CASE, 0.0, jacobian=False)
+    X0 = reference_orbit.X0.copy()
+    X0[15:18] += [0.01, -0.02, 0.01]  # small: the open-loop roll-out must stay within 1 rad
+    v = problem.rollout_guess(X0, s)
+    c, _ = problem.defects(v, X0, 0.0, jacobian=False)
     assert np.max(np.abs(c)) < 1e-8
-    assert problem.objective(v)[0] == pytest.approx(problem.horizon_cost(REFERENCE_CASE, s), rel=1e-9)
+    assert problem.objective(v)[0] == pytest.approx(problem.horizon_cost(X0, s), rel=1e-9)
 
 
 def test_orbit_with_zero_slopes_has_a_small_cost(problem, reference_orbit):
