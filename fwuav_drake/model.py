@@ -19,7 +19,10 @@ from .kinematics import WingKinematics
 from .morphology import VARIANTS, Morphology, monarch_morphology
 from .state import as_state_batch, validate_state
 
-__all__ = ["FlappingWingModel", "ABDOMEN_MODES"]
+__all__ = ["FlappingWingModel", "ABDOMEN_MODES", "MECHANICS"]
+
+#: Equations of motion of each variant (see ``FlappingWingModel.mechanics``).
+MECHANICS = {"consistent": "multibody", "reference": "published"}
 
 ABDOMEN_MODES = ("oscillating", "fixed", "absent")
 
@@ -82,7 +85,7 @@ class FlappingWingModel:
         """``"multibody"`` (consistent variant: the free-part Euler-Lagrange rows, equal to Newton-Euler
         multibody mechanics) or ``"published"`` (reference variant: ``model.md`` section 6, whose
         ``- C`` elimination applies each appendage's joint-torque reaction to the thorax twice)."""
-        return "multibody" if self.variant == "consistent" else "published"
+        return MECHANICS[self.variant]
 
     @property
     def mass(self) -> float:

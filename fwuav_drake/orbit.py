@@ -20,7 +20,7 @@ import numpy as np
 
 from .fileio import atomic_write_text
 from .kinematics import WingKinematics
-from .model import ABDOMEN_MODES, FlappingWingModel
+from .model import ABDOMEN_MODES, MECHANICS, FlappingWingModel
 from .morphology import VARIANTS, Morphology
 from .state import validate_state
 from .tracking import perturbation_scales
@@ -121,8 +121,8 @@ class HoverOrbit:
             "format": ORBIT_FORMAT,
             "format_version": ORBIT_FORMAT_VERSION,
             "variant": self.variant,
-            "model": {"variant": self.variant, "abdomen": self.abdomen, "wind": [0.0, 0.0, 0.0],
-                      "morphology": self.morphology.to_dict()},
+            "model": {"variant": self.variant, "mechanics": MECHANICS[self.variant], "abdomen": self.abdomen,
+                      "wind": [0.0, 0.0, 0.0], "morphology": self.morphology.to_dict()},
             "kinematics": self.kinematics.to_dict(),
             "frequency": self.frequency,
             "X0": self.X0.tolist(),
@@ -169,6 +169,13 @@ def load_orbit(path: str | os.PathLike[str]) -> HoverOrbit:
             m = data["model"]
             if m["variant"] != data["variant"]:
                 raise ValueError("model.variant and variant disagree")
+            mech = m.get("mechanics")
+            if mech != MECHANICS[data["variant"]]:
+                raise ValueError(
+                    f"it was made with {mech or 'unrecorded'} mechanics, but the {data['variant']!r} variant "
+                    f"now uses {MECHANICS[data['variant']]!r} mechanics (docs/decisions.md); re-solve it with "
+                    "`fwuav orbit solve`"
+                )
             info = {k: v for k, v in data.items() if k not in _CORE_KEYS}
             return HoverOrbit(
                 variant=data["variant"],
