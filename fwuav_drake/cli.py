@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "fwuav_drake.commands.expert",
     "fwuav_drake.commands.train",
     "fwuav_drake.commands.policy",
+    "fwuav_drake.commands.pipeline",
 )
 
 

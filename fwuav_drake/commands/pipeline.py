@@ -1,0 +1,113 @@
+"""``fwuav pipeline`` (orbit -> expert data -> BC, DAgger, DART, COIL -> evaluation -> report, resumable)
+and ``fwuav report --workdir DIR`` (rebuild the reports from the finished stages).
+
+Progress goes to standard error, one line per stage plus the library's progress bars; the last
+line of standard output is a JSON summary (stages run/skipped with wall times, report paths,
+warnings). See ``docs/pipeline.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pipeline", help="run (or resume) the whole pipeline: data, training, evaluation, report",
+                       description="orbit -> expert data -> BC, DAgger, DART, COIL -> evaluation -> report. "
+                                   "Finished stages are skipped; re-run the same command to resume.")
+    p.add_argument("--variant", choices=("consistent", "reference", "both"), default="consistent",
+                   help="model variant (default consistent)")
+    p.add_argument("--workdir", default="runs/pipeline", help="work directory (default runs/pipeline)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true",
+                      help="reduced budgets (partial data, reduced MPC, 300 ICs x 40 periods): about 15 minutes")
+    mode.add_argument("--tiny", action="store_true",
+                      help="smoke test: stand-in LQR expert, a few pairs, runs and periods (about a minute)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="processes for the evaluation and the MPC labels (default 1)")
+    p.add_argument("--solve-orbit", action="store_true", help="re-solve the orbit instead of using the shipped one")
+    p.add_argument("--data-dir", default=None, help="expert data-set directory (default data/expert/<variant>)")
+    p.add_argument("--data-source", choices=("auto", "lqr"), default=None,
+                   help="auto: the committed MPC data set; lqr: a set labelled by the stand-in LQR expert")
+    p.add_argument("--expert", choices=("mpc", "lqr"), default=None, help="DAgger/DART expert (default mpc)")
+    p.add_argument("--methods", default=None, help="comma-separated subset of bc,dagger,dart,coil")
+    budgets = p.add_argument_group("budgets (override the preset of the mode)")
+    for flag, help_ in (("--epochs", "trainbr epochs per fit"), ("--coil-iterations", "COIL iterations"),
+                        ("--dagger-iterations", "DAgger iterations"), ("--dart-iterations", "DART iterations"),
+                        ("--rollout-directions", "DAgger/DART initial directions"),
+                        ("--rollout-periods", "DAgger/DART roll-out periods"),
+                        ("--mpc-steps-per-period", "MPC expert: CG4 steps per period"),
+                        ("--mpc-iterations", "MPC expert: SNOPT major iterations limit"),
+                        ("--eval-ics", "evaluation runs (spread over the 12291)"), ("--eval-periods", "evaluation periods"),
+                        ("--noise-ics", "noise-test runs"), ("--noise-periods", "noise-test periods"),
+                        ("--standin-ics", "initial conditions of the stand-in LQR data set"),
+                        ("--min-partial-pairs", "fewest usable pairs of a partial data set before the stand-in is used")):
+        budgets.add_argument(flag, type=int, default=None, help=help_)
+    p.add_argument("--no-trajectory", action="store_true", help="skip the closed-loop trajectory figure")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines are still printed)")
+    p.set_defaults(func=run_pipeline_command)
+
+    r = sub.add_parser("report", help="rebuild the pipeline's report from its finished stages",
+                       description="Regenerate <workdir>/report/<variant>/ (figures, report.md, results.json).")
+    r.add_argument("--workdir", default="runs/pipeline", help="work directory of a pipeline run (default runs/pipeline)")
+    r.add_argument("--no-progress", action="store_true")
+    r.set_defaults(func=run_report_command)
+
+
+def config_from_args(args: argparse.Namespace) -> Any:
+    """The :class:`learn.pipeline.PipelineConfig` of the command-line arguments (preset + overrides)."""
+    from learn.pipeline import PRESETS, PipelineConfig
+
+    mode = "tiny" if args.tiny else "quick" if args.quick else "full"
+    kw: dict[str, Any] = dict(PRESETS[mode])
+    kw["variants"] = ("consistent", "reference") if args.variant == "both" else (args.variant,)
+    kw.update(seed=args.seed, workers=args.workers, solve_orbit=args.solve_orbit, data_dir=args.data_dir)
+    if args.data_source is not None:
+        kw["data_source"] = args.data_source
+    if args.expert is not None:
+        kw["expert"] = args.expert
+    if args.methods is not None:
+        kw["methods"] = tuple(m.strip().lower() for m in args.methods.split(",") if m.strip())
+    for name in ("epochs", "coil_iterations", "dagger_iterations", "dart_iterations", "rollout_directions",
+                 "rollout_periods", "mpc_steps_per_period", "mpc_iterations", "eval_ics", "eval_periods", "noise_ics",
+                 "noise_periods", "standin_ics", "min_partial_pairs"):
+        v = getattr(args, name)
+        if v is not None:
+            kw[name] = v
+    if args.no_trajectory:
+        kw["trajectory"] = False
+    return PipelineConfig(**kw)
+
+
+def _terminate_as_interrupt() -> None:
+    """SIGTERM behaves like Ctrl-C: the running stage stops, finished stages stay."""
+    import signal
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not in the main thread
+        pass
+
+
+def run_pipeline_command(args: argparse.Namespace) -> int:
+    from learn.evaluation import json_ready
+    from learn.pipeline import run_pipeline
+
+    config = config_from_args(args)
+    _terminate_as_interrupt()
+    summary = run_pipeline(config, args.workdir, progress=not args.no_progress)
+    print(json.dumps(json_ready(summary)))
+    return 0
+
+
+def run_report_command(args: argparse.Namespace) -> int:
+    from learn.evaluation import json_ready
+    from learn.pipeline import regenerate_report
+
+    summary = regenerate_report(args.workdir, progress=not args.no_progress)
+    print(json.dumps(json_ready(summary)))
+    return 0
