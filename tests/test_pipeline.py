@@ -1,0 +1,184 @@
+"""The one-command pipeline (``fwuav pipeline``, ``fwuav report``; ``learn/pipeline.py``).
+
+The end-to-end test runs the ``--tiny`` preset (stand-in LQR expert, a few pairs, runs and
+periods) through the real command line into ``tmp_path``: first everything runs, then everything
+is skipped, then a changed setting re-runs exactly the stages that depend on it.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fwuav_drake.cli import main
+
+STAGES_PER_VARIANT = 15  # orbit, data, 4 x train, 4 x eval, 4 x noise, report
+METHOD_NAMES = ("BC", "DAgger", "DART", "COIL")
+
+
+def _run(capsys, *argv: str) -> dict:
+    rc = main(list(argv))
+    out = capsys.readouterr().out.strip().splitlines()
+    assert rc == 0
+    return json.loads(out[-1])
+
+
+def _status(summary: dict) -> dict[str, str]:
+    return {s["name"]: s["status"] for s in summary["stages"]}
+
+
+def test_tiny_pipeline_end_to_end_resumes_and_reruns_changed_stages(tmp_path: Path, capsys) -> None:
+    work = tmp_path / "work"
+    args = ("pipeline", "--tiny", "--variant", "reference", "--workdir", str(work), "--no-progress")
+
+    first = _run(capsys, *args)
+    assert first["stages_run"] == STAGES_PER_VARIANT and first["stages_skipped"] == 0
+    assert first["mode"] == "tiny" and first["variants"] == ["reference"]
+    assert all(s["wall_s"] >= 0 for s in first["stages"])
+    report_md = Path(first["report"]["reference"])
+    assert report_md == work / "report" / "reference" / "report.md"
+    rep = report_md.parent
+    for f in ("report.md", "results.json", "performance.png", "noise_boxplot.png"):
+        assert (rep / f).stat().st_size > 0, f
+    text = report_md.read_text()
+    # the table has every method, and the stand-in expert is said loudly at the top
+    for name in METHOD_NAMES:
+        assert f"| {name} |" in text
+    head = text.split("| Method |")[0]
+    assert "WARNING" in head and "stand-in LQR expert" in head and "NOT the MPC" in head
+    assert any("stand-in LQR" in w for w in first["warnings"])
+    results = json.loads((rep / "results.json").read_text())
+    assert set(results["methods"]) == set(METHOD_NAMES)
+    assert results["variant"] == "reference"
+    for name in METHOD_NAMES:
+        m = results["methods"][name]["metrics"]
+        assert m["n_runs"] == 6 and m["periods"] == 4
+        assert results["methods"][name]["n_pairs"] >= 1
+    # the policies are real checkpoints of the right algorithm, evaluated on the saved orbit
+    from learn.evaluation import EvaluationResult
+    from learn.policy_io import read_policy_metadata
+
+    for key in ("bc", "dagger", "dart", "coil"):
+        meta = read_policy_metadata(work / "reference" / f"train-{key}" / "policy.pt")
+        assert meta["algorithm"] == key and meta["variant"] == "reference"
+        res = EvaluationResult.load(work / "reference" / f"eval-{key}" / "eval.npz")
+        assert res.errors.shape == (6, 5) and res.metadata["config"]["periods"] == 4
+        noisy = EvaluationResult.load(work / "reference" / f"noise-{key}" / "noise.npz")
+        assert noisy.metadata["config"]["noise"]["kind"] == "radial"
+
+    # second invocation: every stage is up to date
+    second = _run(capsys, *args)
+    assert second["stages_run"] == 0 and second["stages_skipped"] == STAGES_PER_VARIANT
+    assert report_md.read_text() == text
+
+    # a changed evaluation setting re-runs the evaluations and the report only
+    third = _run(capsys, *args, "--eval-periods", "5")
+    st = _status(third)
+    rerun = {k for k, v in st.items() if v == "run"}
+    assert rerun == {"eval-bc", "eval-dagger", "eval-dart", "eval-coil", "report"}, st
+    results = json.loads((rep / "results.json").read_text())
+    assert all(results["methods"][n]["metrics"]["periods"] == 5 for n in METHOD_NAMES)
+
+    # a lost stage manifest (as after an interruption) re-runs that stage and what reads it
+    (work / "reference" / "noise-coil" / "stage.json").unlink()
+    fourth = _run(capsys, *args, "--eval-periods", "5")
+    assert {k for k, v in _status(fourth).items() if v == "run"} == {"noise-coil", "report"}
+
+    # a changed training budget re-runs COIL and everything downstream of it, nothing else
+    fifth = _run(capsys, *args, "--eval-periods", "5", "--coil-iterations", "2")
+    assert {k for k, v in _status(fifth).items() if v == "run"} == {"train-coil", "eval-coil", "noise-coil", "report"}
+
+    # fwuav report rebuilds the report from the finished stages
+    report_md.unlink()
+    regen = _run(capsys, "report", "--workdir", str(work), "--no-progress")
+    assert regen["report"]["reference"] == str(report_md) and report_md.exists()
+    assert "stand-in LQR expert" in report_md.read_text().split("| Method |")[0]
+
+
+def test_report_needs_a_pipeline_run(tmp_path: Path, capsys) -> None:
+    assert main(["report", "--workdir", str(tmp_path)]) == 2
+    assert "pipeline.json is missing" in capsys.readouterr().err
+
+
+def _copy_dataset(src: Path, dst: Path) -> None:
+    """Copy a data set that another process may still be extending (manifest first)."""
+    dst.mkdir(parents=True)
+    shutil.copy2(src / "manifest.json", dst / "manifest.json")
+    shutil.copytree(src / "shards", dst / "shards")
+
+
+@pytest.fixture()
+def partial_reference_set(tmp_path: Path) -> Path:
+    from learn.pipeline import REPO_DATA
+
+    src = REPO_DATA / "reference"
+    if not (src / "manifest.json").exists():
+        pytest.skip("no committed reference data set in this checkout")
+    dst = tmp_path / "reference_set"
+    _copy_dataset(src, dst)
+    if json.loads((dst / "manifest.json").read_text()).get("complete"):
+        pytest.skip("the committed reference data set is complete: no partial-data path to test")
+    return dst
+
+
+def test_quick_uses_the_finished_part_of_an_incomplete_data_set(partial_reference_set: Path) -> None:
+    from expert.dataset import load_dataset
+    from fwuav_drake.orbit import default_orbit
+    from learn.pipeline import PRESETS, PipelineConfig, prepare_demonstrations
+
+    orbit = default_orbit("reference")
+    ds = load_dataset(partial_reference_set, orbit=orbit)
+    n_expert = int(np.sum(~ds.is_zero))
+    config = PipelineConfig(**dict(PRESETS["quick"], variants=("reference",), min_partial_pairs=1))
+    demos, info = prepare_demonstrations(orbit, config, data_dir=partial_reference_set, log=lambda m: None)
+    assert info["source"] == "committed-partial"
+    n_full = ds.manifest["target_pairs"] + ds.manifest["n_zero_pairs"]
+    assert any(f"data set incomplete: {n_expert} pairs of {n_full}" in w for w in info["warnings"])
+    # the real MPC pairs, in order, plus zero pairs in the paper's ratio
+    assert demos.n_expert == n_expert
+    np.testing.assert_array_equal(demos.inputs[:n_expert], ds.inputs[:n_expert])
+    np.testing.assert_array_equal(demos.targets[:n_expert], ds.targets[:n_expert])
+    assert len(demos) - n_expert == max(1, round(n_expert * 300 / 1287))
+
+
+def test_quick_falls_back_to_the_labelled_stand_in_when_too_few_pairs(partial_reference_set: Path) -> None:
+    from fwuav_drake.orbit import default_orbit
+    from learn.experts import lqr_expert
+    from learn.pipeline import PRESETS, PipelineConfig, prepare_demonstrations
+
+    orbit = default_orbit("reference")
+    config = PipelineConfig(**dict(PRESETS["quick"], variants=("reference",), min_partial_pairs=10**6,
+                                   standin_ics=4, standin_periods=2))
+    demos, info = prepare_demonstrations(orbit, config, data_dir=partial_reference_set, log=lambda m: None)
+    assert info["source"] == "lqr-standin"
+    assert any("data set incomplete" in w and "stand-in LQR expert" in w and "NOT the MPC" in w
+               for w in info["warnings"])
+    # the labels are the LQR feedback's (projection/clipping inactive at these small errors)
+    x = demos.inputs[~demos.is_zero_pair]
+    assert len(x) >= 1
+    np.testing.assert_allclose(demos.targets[~demos.is_zero_pair], lqr_expert(orbit)(x), rtol=1e-9, atol=1e-12)
+
+
+def test_full_mode_without_a_data_set_names_the_generator_command(tmp_path: Path) -> None:
+    from fwuav_drake.orbit import default_orbit
+    from learn.pipeline import PRESETS, PipelineConfig, prepare_demonstrations
+
+    config = PipelineConfig(**dict(PRESETS["full"], variants=("reference",)))
+    with pytest.raises(FileNotFoundError, match="fwuav expert dataset"):
+        prepare_demonstrations(default_orbit("reference"), config, data_dir=tmp_path / "none", log=lambda m: None)
+
+
+def test_config_rejects_bad_settings() -> None:
+    from learn.pipeline import PipelineConfig
+
+    with pytest.raises(ValueError, match="variant"):
+        PipelineConfig(variants=("other",))
+    with pytest.raises(ValueError, match="methods"):
+        PipelineConfig(methods=("bc", "gail"))
+    with pytest.raises(ValueError, match="eval_ics"):
+        PipelineConfig(eval_ics=0)
+    c = PipelineConfig(variants=("reference",), eval_ics=10)
+    assert PipelineConfig.from_dict(json.loads(json.dumps(c.to_dict()))) == c
