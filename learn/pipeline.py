@@ -81,7 +81,9 @@ class PipelineConfig:
         min_partial_pairs: fewest usable expert pairs of a partial set before the LQR stand-in is used.
         standin_ics, standin_periods: initial conditions (the data-set rule of
             :func:`expert.dataset.sample_initial_conditions`) and periods per run of the stand-in set.
-        expert: the DAgger/DART expert: ``"mpc"`` (:class:`expert.policy.ExpertPolicy`) or ``"lqr"``.
+        expert: the DAgger/DART expert: ``"mpc"`` (:class:`expert.policy.ExpertPolicy`), ``"lqr"``
+            (the stand-in) or ``"auto"``: the kind that labelled the training data (the stand-in
+            when the data are stand-in labels, else the MPC), so one teacher labels all of a set.
         mpc_steps_per_period, mpc_iterations: reduced MPC settings (None: the MPC's defaults).
         epochs: trainer epochs per fit (trainbr).
         coil_iterations: COIL outer iterations.
@@ -136,8 +138,8 @@ class PipelineConfig:
             raise ValueError(f"unknown or missing methods {bad} (expected a subset of {sorted(known)})")
         if self.data_source not in ("auto", "lqr"):
             raise ValueError(f"data_source must be 'auto' or 'lqr', got {self.data_source!r}")
-        if self.expert not in ("mpc", "lqr"):
-            raise ValueError(f"expert must be 'mpc' or 'lqr', got {self.expert!r}")
+        if self.expert not in ("mpc", "lqr", "auto"):
+            raise ValueError(f"expert must be 'mpc', 'lqr' or 'auto', got {self.expert!r}")
         for name in ("workers", "epochs", "coil_iterations", "eval_periods", "noise_periods", "standin_ics",
                      "standin_periods", "min_partial_pairs"):
             if int(getattr(self, name)) < 1:
@@ -166,7 +168,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                  eval_ics=None, eval_periods=200, noise_ics=None, noise_periods=200),
     # a few minutes per variant: partial data, a reduced MPC for a handful of DAgger/DART labels,
     # a few hundred evaluation runs of 40 periods
-    "quick": dict(mode="quick", allow_partial_data=True, expert="mpc", mpc_steps_per_period=20, mpc_iterations=5,
+    "quick": dict(mode="quick", allow_partial_data=True, expert="auto", mpc_steps_per_period=20, mpc_iterations=5,
                   epochs=25, coil_iterations=3, dagger_iterations=2, dart_iterations=1, rollout_directions=1,
                   rollout_periods=2, eval_ics=300, eval_periods=40, noise_ics=100, noise_periods=20,
                   standin_ics=60),
@@ -331,6 +333,7 @@ class Pipeline:
         self.warnings: list[str] = []
         self._n_stages = len(config.variants) * (3 + 3 * len(config.methods))
         self._orbits: dict[str, Any] = {}
+        self._data_sources: dict[str, str | None] = {}
 
     # -------------------------------------------------------------------------- plumbing ----
     def log(self, msg: str) -> None:
@@ -448,14 +451,21 @@ class Pipeline:
             return info
 
         rec = self._stage(variant, "data", settings, {"orbit": orbit_rec}, ("demonstrations.npz", "data.json"), run)
+        self._data_sources[variant] = rec.get("info", {}).get("source")
         for w in rec.get("info", {}).get("warnings", []):
             self._warn(f"{variant}: {w}")
         return rec
 
-    def _expert(self, orbit: Any) -> tuple[Any, Any]:
+    def _expert_kind(self, variant: str) -> str:
+        """``"mpc"`` or ``"lqr"``: the DAgger/DART expert of ``variant`` (``"auto"`` resolved by the data source)."""
+        if self.config.expert != "auto":
+            return self.config.expert
+        return "lqr" if self._data_sources.get(variant) == "lqr-standin" else "mpc"
+
+    def _expert(self, orbit: Any, kind: str) -> tuple[Any, Any]:
         """The DAgger/DART expert and the executor to shut down afterwards (or None)."""
         c = self.config
-        if c.expert == "lqr":
+        if kind == "lqr":
             from learn.experts import lqr_expert
 
             return lqr_expert(orbit), None
@@ -474,9 +484,9 @@ class Pipeline:
             executor = ProcessPoolExecutor(max_workers=c.workers)
         return ExpertPolicy(orbit=orbit, config=mpc, executor=executor, seed=c.seed, strict=False), executor
 
-    def _expert_label(self) -> str:
+    def _expert_label(self, kind: str) -> str:
         c = self.config
-        if c.expert == "lqr":
+        if kind == "lqr":
             return "stand-in LQR expert (learn.experts.lqr_expert), NOT the MPC"
         if c.mpc_steps_per_period is None and c.mpc_iterations is None:
             return "MPC expert (default settings)"
@@ -490,7 +500,8 @@ class Pipeline:
             settings["iterations"] = c.coil_iterations
         interactive = method in ("dagger", "dart")
         if interactive:
-            settings.update(expert=c.expert, mpc_steps_per_period=c.mpc_steps_per_period, mpc_iterations=c.mpc_iterations,
+            kind = self._expert_kind(variant)
+            settings.update(expert=kind, mpc_steps_per_period=c.mpc_steps_per_period, mpc_iterations=c.mpc_iterations,
                             iterations=c.dagger_iterations if method == "dagger" else c.dart_iterations,
                             directions=c.rollout_directions, periods=c.rollout_periods)
 
@@ -506,7 +517,7 @@ class Pipeline:
             if method == "coil":
                 kw["iterations"] = c.coil_iterations
             if interactive:
-                expert, executor = self._expert(orbit)
+                expert, executor = self._expert(orbit, kind)
                 kw.update(expert=expert, orbit=orbit)
                 its = settings["iterations"]
                 if its is not None:
@@ -526,7 +537,7 @@ class Pipeline:
             final = history.final
             return {"f0_norm": final["f0_norm"], "train_mse": final["train_mse"],
                     "n_pairs": int(final.get("n_pairs_after", final["n_pairs"])), "totals": history.totals,
-                    "expert": self._expert_label() if interactive else None}
+                    "expert": self._expert_label(kind) if interactive else None}
 
         return self._stage(variant, f"train-{method}", settings, {"orbit": orbit_rec, "data": data_rec},
                            ("policy.pt",), run)
@@ -619,7 +630,7 @@ class Pipeline:
                  f"- Orbit: {recs.get('orbit', {}).get('info', {}).get('source', '?')}.",
                  f"- Training data: {data_info.get('source', '?')}, {data_info.get('n_pairs', '?')} pairs "
                  f"({data_info.get('n_expert_pairs', '?')} expert + {data_info.get('n_zero_pairs', '?')} zero).",
-                 f"- DAgger/DART expert: {self._expert_label()}.",
+                 f"- DAgger/DART expert: {self._expert_label(self._expert_kind(variant))}.",
                  f"- Budgets: trainbr {c.epochs} epochs per fit; COIL {c.coil_iterations} iterations; DAgger "
                  f"{c.dagger_iterations or 'default (5)'} / DART {c.dart_iterations or 'default (5)'} iterations, "
                  f"{c.rollout_directions or 'default'} directions, {c.rollout_periods or 'default (5)'} roll-out periods.",
@@ -627,6 +638,16 @@ class Pipeline:
                  f"(radial, 1e-3) {c.noise_ics or 'all 12291'} x {c.noise_periods} periods.",
                  "- Stage wall times [s]: " + ", ".join(f"{k} {v.get('wall_s', 0):.1f}" for k, v in recs.items()) + "."]
         atomic_write_text(report_md, head + "\n" + warn + rest.rstrip("\n") + "\n" + "\n".join(lines) + "\n")
+
+    def _expert_warning(self, variant: str) -> None:
+        c = self.config
+        if not any(m in c.methods for m in ("dagger", "dart")):
+            return
+        kind = self._expert_kind(variant)
+        if kind == "lqr":
+            self._warn(f"{variant}: DAgger and DART query the stand-in LQR expert (learn.experts.lqr_expert), NOT the MPC")
+        elif c.mpc_steps_per_period is not None or c.mpc_iterations is not None:
+            self._warn(f"{variant}: DAgger and DART query the {self._expert_label(kind)}")
 
     def _warn(self, msg: str) -> None:
         if msg not in self.warnings:
@@ -642,13 +663,10 @@ class Pipeline:
         reports: dict[str, str] = {}
         c = self.config
         for variant in c.variants:
-            if c.expert == "lqr" and any(m in c.methods for m in ("dagger", "dart")):
-                self._warn(f"{variant}: DAgger and DART query the stand-in LQR expert, NOT the MPC")
-            elif c.mpc_steps_per_period is not None or c.mpc_iterations is not None:
-                self._warn(f"{variant}: DAgger and DART query the {self._expert_label()}")
             recs: dict[str, dict[str, Any]] = {}
             recs["orbit"] = self._orbit_stage(variant)
             recs["data"] = self._data_stage(variant, recs["orbit"])
+            self._expert_warning(variant)
             for _, k in METHODS:
                 if k in c.methods:
                     recs[f"train-{k}"] = self._train_stage(variant, k, recs["orbit"], recs["data"])
@@ -703,6 +721,8 @@ class Pipeline:
                 raise RuntimeError(f"{self.workdir} has no finished orbit stage for {variant}: run 'fwuav pipeline' first")
             for w in recs.get("data", {}).get("info", {}).get("warnings", []):
                 self._warn(f"{variant}: {w}")
+            self._data_sources[variant] = recs.get("data", {}).get("info", {}).get("source")
+            self._expert_warning(variant)
             i = len(self.records) + 1
             self.log(f"({i}/{self._n_stages}) {variant}/report: running")
             r = self._report_stage(variant, recs, force=True)

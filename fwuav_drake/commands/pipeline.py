@@ -30,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data-dir", default=None, help="expert data-set directory (default data/expert/<variant>)")
     p.add_argument("--data-source", choices=("auto", "lqr"), default=None,
                    help="auto: the committed MPC data set; lqr: a set labelled by the stand-in LQR expert")
-    p.add_argument("--expert", choices=("mpc", "lqr"), default=None, help="DAgger/DART expert (default mpc)")
+    p.add_argument("--expert", choices=("mpc", "lqr", "auto"), default=None,
+                   help="DAgger/DART expert: mpc, lqr (stand-in) or auto (the one that labelled the data; quick default)")
     p.add_argument("--methods", default=None, help="comma-separated subset of bc,dagger,dart,coil")
     budgets = p.add_argument_group("budgets (override the preset of the mode)")
     for flag, help_ in (("--epochs", "trainbr epochs per fit"), ("--coil-iterations", "COIL iterations"),
