@@ -18,7 +18,8 @@ import pytest
 from expert.dataset import generate_dataset, load_dataset, sample_initial_conditions
 from expert.mpc import MPCConfig
 
-FAST = MPCConfig(solver="sqp", major_iterations_limit=8, steps_per_period=20, major_feasibility_tolerance=0.05)
+FAST = MPCConfig(solver="sqp", major_iterations_limit=8, steps_per_period=20, major_feasibility_tolerance=0.05,
+                 max_defect=0.05)  # what the CLI flags below give
 ARGS = dict(n_ics=3, seed=11, periods=2, n_zero=5, progress=False)
 CLI = ["--variant", "reference", "--n-ics", "3", "--seed", "11", "--periods", "2", "--n-zero", "5",
        "--solver", "sqp", "--major-iterations", "8", "--steps-per-period", "20", "--feasibility-tolerance", "0.05",
@@ -117,6 +118,7 @@ def test_sigkill_mid_run_then_resume_equals_uninterrupted(made, tmp_path):
     assert not list((out / "shards").glob("*.tmp")) and not list((out / "shards").glob("*.corrupt"))
     man = json.loads((out / "manifest.json").read_text())
     assert man["complete"] is True and sorted(man["shards"]) == names
+    assert man["mpc"] == json.loads((made / "manifest.json").read_text())["mpc"]  # same settings via the CLI
     _same(load_dataset(out), load_dataset(made))
 
 
