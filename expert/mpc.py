@@ -538,6 +538,7 @@ class MPCProblem:
             opts.SetOption(sid, "Major feasibility tolerance", float(c.major_feasibility_tolerance))
             opts.SetOption(sid, "Minor feasibility tolerance", float(c.major_feasibility_tolerance))
             opts.SetOption(sid, "Iterations limit", 100000)
+            opts.SetOption(sid, "Verify level", -1)  # no derivative check by differences in the solver
             for k, val in self.extra_snopt.items():
                 opts.SetOption(sid, k, val)
         else:
