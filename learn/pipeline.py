@@ -298,7 +298,8 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, data_dir: Path
         demos = demos.with_zero_pairs(nz)
         info.update(source="committed-partial", n_expert_pairs=n_have, n_zero_pairs=nz, n_full=n_full)
         info["warnings"].append(f"{incomplete} ({data_dir} is still being generated); trained on the {n_have} finished "
-                                f"MPC expert pairs plus {nz} zero pairs in the paper's ratio (300 per 1287)")
+                                f"MPC expert pairs plus {nz} zero pairs in the paper's ratio (300 per 1287); with so few pairs the "
+                                f"policies are not expected to stabilise: this report checks the chain, it is not a result")
         return demos, info
     demos, counts = standin()
     info.update(counts, source="lqr-standin", n_full=n_full, n_committed_pairs=n_have)

@@ -1,8 +1,9 @@
 """The one-command pipeline (``fwuav pipeline``, ``fwuav report``; ``learn/pipeline.py``).
 
 The end-to-end test runs the ``--tiny`` preset (stand-in LQR expert, a few pairs, runs and
-periods) through the real command line into ``tmp_path``: first everything runs, then everything
-is skipped, then a changed setting re-runs exactly the stages that depend on it.
+periods) through the real command line into ``tmp_path``: an interrupted first run keeps its
+finished stages, the resumed run does the rest, then everything is skipped, then a changed setting
+re-runs exactly the stages that depend on it.
 """
 from __future__ import annotations
 
@@ -30,12 +31,33 @@ def _status(summary: dict) -> dict[str, str]:
     return {s["name"]: s["status"] for s in summary["stages"]}
 
 
-def test_tiny_pipeline_end_to_end_resumes_and_reruns_changed_stages(tmp_path: Path, capsys) -> None:
+def test_tiny_pipeline_end_to_end_resumes_and_reruns_changed_stages(tmp_path: Path, capsys, monkeypatch) -> None:
+    import learn.evaluation
+
     work = tmp_path / "work"
     args = ("pipeline", "--tiny", "--variant", "reference", "--workdir", str(work), "--no-progress")
 
+    # an interruption (Ctrl-C) in the second evaluation keeps every finished stage
+    real_run_evaluation, calls = learn.evaluation.run_evaluation, []
+
+    def interrupted(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_run_evaluation(*a, **kw)
+
+    monkeypatch.setattr(learn.evaluation, "run_evaluation", interrupted)
+    assert main(list(args)) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert (work / "reference" / "eval-bc" / "stage.json").exists()
+    assert (work / "reference" / "eval-dagger" / "pending.json").exists()
+    assert not (work / "reference" / "eval-dagger" / "stage.json").exists()
+    monkeypatch.setattr(learn.evaluation, "run_evaluation", real_run_evaluation)
+
     first = _run(capsys, *args)
-    assert first["stages_run"] == STAGES_PER_VARIANT and first["stages_skipped"] == 0
+    before = {"orbit", "data", "train-bc", "train-dagger", "train-dart", "train-coil", "eval-bc"}
+    assert {k for k, v in _status(first).items() if v == "skipped"} == before
+    assert first["stages_run"] == STAGES_PER_VARIANT - len(before)
     assert first["mode"] == "tiny" and first["variants"] == ["reference"]
     assert all(s["wall_s"] >= 0 for s in first["stages"])
     report_md = Path(first["report"]["reference"])

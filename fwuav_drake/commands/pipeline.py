@@ -81,17 +81,25 @@ def config_from_args(args: argparse.Namespace) -> Any:
     return PipelineConfig(**kw)
 
 
-def _terminate_as_interrupt() -> None:
-    """SIGTERM behaves like Ctrl-C: the running stage stops, finished stages stay."""
+def _terminate_as_interrupt() -> Any:
+    """SIGTERM behaves like Ctrl-C: the running stage stops, finished stages stay. Returns the
+    previous handler (None when it could not be set)."""
     import signal
 
     def handler(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
 
     try:
-        signal.signal(signal.SIGTERM, handler)
+        return signal.signal(signal.SIGTERM, handler)
     except ValueError:  # not in the main thread
-        pass
+        return None
+
+
+def _restore(previous: Any) -> None:
+    import signal
+
+    if previous is not None:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run_pipeline_command(args: argparse.Namespace) -> int:
@@ -99,8 +107,11 @@ def run_pipeline_command(args: argparse.Namespace) -> int:
     from learn.pipeline import run_pipeline
 
     config = config_from_args(args)
-    _terminate_as_interrupt()
-    summary = run_pipeline(config, args.workdir, progress=not args.no_progress)
+    previous = _terminate_as_interrupt()
+    try:
+        summary = run_pipeline(config, args.workdir, progress=not args.no_progress)
+    finally:
+        _restore(previous)
     print(json.dumps(json_ready(summary)))
     return 0
 
