@@ -372,8 +372,11 @@ class Pipeline:
             return old
         pending = d / "pending.json"
         if d.exists():
-            stale = (old is not None) or (pending.exists() and json.loads(pending.read_text() or "{}").get("key") != key)
-            if stale or not pending.exists():
+            try:
+                same = pending.exists() and json.loads(pending.read_text()).get("key") == key
+            except (json.JSONDecodeError, AttributeError):
+                same = False
+            if old is not None or not same:
                 shutil.rmtree(d)  # results or partial work of other settings
         d.mkdir(parents=True, exist_ok=True)
         if not pending.exists():
