@@ -46,3 +46,17 @@ def test_corrupt_and_incomplete_files(tmp_path):
         load_orbit(tmp_path / "rot.json")
     with pytest.raises(FileNotFoundError):
         load_orbit(tmp_path / "missing.json")
+
+
+def test_atomic_writes_make_ordinary_files(tmp_path):
+    """Saved artefacts get the usual permissions (not mkstemp's 0600) and no temporary is left."""
+    import os
+
+    from fwuav_drake.fileio import atomic_write_json
+
+    path = atomic_write_json(tmp_path / "sub" / "a.json", {"a": 1})
+    mask = os.umask(0)
+    os.umask(mask)
+    assert os.stat(path).st_mode & 0o777 == 0o666 & ~mask
+    assert json.loads(path.read_text()) == {"a": 1}
+    assert [p.name for p in path.parent.iterdir()] == ["a.json"]
