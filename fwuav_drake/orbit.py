@@ -82,9 +82,22 @@ class HoverOrbit:
         """Flapping period [s]."""
         return 1.0 / self.frequency
 
-    def model(self, **overrides: Any) -> FlappingWingModel:
-        """The model this orbit belongs to (``overrides`` e.g. ``wind=...``)."""
-        kw = dict(kinematics=self.kinematics, variant=self.variant, abdomen=self.abdomen, morphology=self.morphology)
+    def model(self, *, variant: str | None = None, abdomen: str | None = None, wind: Any = None,
+              **overrides: Any) -> FlappingWingModel:
+        """The model this orbit belongs to, with optional changes.
+
+        ``variant`` other than the orbit's brings that variant's own morphology (unless
+        ``morphology=`` is given too); ``abdomen``, ``wind`` and any other ``FlappingWingModel``
+        field (``kinematics``, ``morphology``) override the orbit's. None means "the orbit's".
+        """
+        kw: dict[str, Any] = dict(kinematics=self.kinematics, variant=self.variant, abdomen=self.abdomen,
+                                  morphology=self.morphology)
+        if variant is not None and variant != self.variant:
+            kw.update(variant=variant, morphology=None)
+        if abdomen is not None:
+            kw["abdomen"] = abdomen
+        if wind is not None:
+            kw["wind"] = wind
         kw.update(overrides)
         return FlappingWingModel(**kw)
 

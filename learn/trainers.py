@@ -141,7 +141,31 @@ def _subset_mse(network, xt, tt, idx) -> float:
     return float(torch.mean(e * e))
 
 
-class BayesianLMTrainer:
+class _Trainer:
+    """What every trainer shares: the ``fit`` entry point (torch threads) and the start of a fit
+    (prepared tensors, the random 80/10/10 split, fresh weights, scaled training data)."""
+
+    threads: int | None
+
+    def fit(self, network: CascadeForwardNet, inputs: np.ndarray | torch.Tensor, targets: np.ndarray | torch.Tensor, *,
+            rng: np.random.Generator, initialise: bool = True,
+            callback: Callable[[int, dict[str, float]], None] | None = None) -> TrainingReport:
+        """Train ``network`` in place on ``inputs`` (N,12) -> ``targets`` (N,60) [rad/s]."""
+        with torch_threads(self.threads):
+            return self._fit(network, inputs, targets, rng=rng, initialise=initialise, callback=callback)
+
+    def _start(self, network, inputs, targets, *, rng, initialise):
+        x, t = _prepare(network, inputs, targets)
+        gen = torch_generator(rng)
+        tr, va, te = random_split(x.shape[0], self.split, rng)
+        if initialise:
+            network.initialise(gen)
+        with torch.no_grad():
+            xt_all, tt_all = network.scale_inputs(x), network.scale_targets(t)
+        return x, t, gen, (tr, va, te), xt_all, tt_all
+
+
+class BayesianLMTrainer(_Trainer):
     """Bayesian-regularised Levenberg-Marquardt (MATLAB ``trainbr``), see the module docstring.
 
     Args:
@@ -171,22 +195,9 @@ class BayesianLMTrainer:
         return {"trainer": self.name, "epochs": self.epochs, "mu": self.mu, "mu_dec": self.mu_dec, "mu_inc": self.mu_inc,
                 "mu_max": self.mu_max, "min_grad": self.min_grad, "split": list(self.split), "bayesian": self.bayesian}
 
-    def fit(self, network: CascadeForwardNet, inputs: np.ndarray | torch.Tensor, targets: np.ndarray | torch.Tensor, *,
-            rng: np.random.Generator, initialise: bool = True,
-            callback: Callable[[int, dict[str, float]], None] | None = None) -> TrainingReport:
-        """Train ``network`` in place on ``inputs`` (N,12) -> ``targets`` (N,60) [rad/s]."""
-        with torch_threads(self.threads):
-            return self._fit(network, inputs, targets, rng=rng, initialise=initialise, callback=callback)
-
     def _fit(self, network, inputs, targets, *, rng, initialise, callback) -> TrainingReport:
         t_start = time.perf_counter()
-        x, t = _prepare(network, inputs, targets)
-        gen = torch_generator(rng)
-        tr, va, te = random_split(x.shape[0], self.split, rng)
-        if initialise:
-            network.initialise(gen)
-        with torch.no_grad():
-            xt_all, tt_all = network.scale_inputs(x), network.scale_targets(t)
+        x, t, gen, (tr, va, te), xt_all, tt_all = self._start(network, inputs, targets, rng=rng, initialise=initialise)
         xt, tt = xt_all[tr], tt_all[tr]
         ni, H, no = network.architecture.n_inputs, network.hidden, network.architecture.n_outputs
         P = network.n_parameters
@@ -333,7 +344,7 @@ class _GaussNewtonSystem:
         return float(self.no * torch.sum(w) + torch.sum(Sinv * BtA2B) + torch.trace(Sinv))
 
 
-class FirstOrderTrainer:
+class FirstOrderTrainer(_Trainer):
     """Adam (mini-batches, decoupled weight decay) or L-BFGS (full batch, L2 penalty) on the
     'standard'-normalised MSE of the training subset.
 
@@ -359,21 +370,9 @@ class FirstOrderTrainer:
         return {"trainer": self.name, "epochs": self.epochs, "lr": self.lr, "weight_decay": self.weight_decay,
                 "batch_size": self.batch_size, "lbfgs_iterations": self.lbfgs_iterations, "split": list(self.split)}
 
-    def fit(self, network: CascadeForwardNet, inputs, targets, *, rng: np.random.Generator, initialise: bool = True,
-            callback: Callable[[int, dict[str, float]], None] | None = None) -> TrainingReport:
-        """Train ``network`` in place; see :meth:`BayesianLMTrainer.fit`."""
-        with torch_threads(self.threads):
-            return self._fit(network, inputs, targets, rng=rng, initialise=initialise, callback=callback)
-
     def _fit(self, network, inputs, targets, *, rng, initialise, callback) -> TrainingReport:
         t_start = time.perf_counter()
-        x, t = _prepare(network, inputs, targets)
-        gen = torch_generator(rng)
-        tr, va, te = random_split(x.shape[0], self.split, rng)
-        if initialise:
-            network.initialise(gen)
-        with torch.no_grad():
-            xt_all, tt_all = network.scale_inputs(x), network.scale_targets(t)
+        x, t, gen, (tr, va, te), xt_all, tt_all = self._start(network, inputs, targets, rng=rng, initialise=initialise)
         xt, tt = xt_all[tr], tt_all[tr]
         params = list(network.parameters())
         records = []

@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--periods and --steps-per-period must be positive")
     orbit = load_orbit(args.orbit) if args.orbit else default_orbit(args.variant or "consistent")
     variant = args.variant or orbit.variant
-    model = orbit.model(variant=variant, morphology=None) if variant != orbit.variant else orbit.model()
+    model = orbit.model(variant=variant)
     X0 = np.asarray(orbit.X0)
     if args.perturb_seed is not None:
         block = sample_unit_blocks(np.random.RandomState(args.perturb_seed), 1)

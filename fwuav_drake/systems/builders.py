@@ -100,14 +100,7 @@ def build_closed_loop(
     if model is None:
         if orbit is None:
             raise ValueError("give an orbit or a model")
-        overrides: dict[str, Any] = {}
-        if variant is not None and variant != orbit.variant:
-            overrides.update(variant=variant, morphology=None)
-        if abdomen is not None:
-            overrides["abdomen"] = abdomen
-        if wind is not None:
-            overrides["wind"] = wind
-        model = orbit.model(**overrides)
+        model = orbit.model(variant=variant, abdomen=abdomen, wind=wind)
     elif variant is not None or abdomen is not None or wind is not None:
         raise ValueError("variant/abdomen/wind override the orbit's model; with an explicit model set them there")
     if policy is not None and orbit is None:

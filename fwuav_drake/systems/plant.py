@@ -160,14 +160,7 @@ class FlappingWingPlant(LeafSystem):
         ``variant`` other than the orbit's uses that variant's default morphology; ``abdomen``
         and ``wind`` override the orbit's model; ``steps_per_period`` defaults to the orbit's.
         """
-        overrides: dict[str, Any] = {}
-        if variant is not None and variant != orbit.variant:
-            overrides.update(variant=variant, morphology=None)
-        if abdomen is not None:
-            overrides["abdomen"] = abdomen
-        if wind is not None:
-            overrides["wind"] = wind
-        return cls(orbit.model(**overrides), steps_per_period=steps_per_period or orbit.steps_per_period,
+        return cls(orbit.model(variant=variant, abdomen=abdomen, wind=wind), steps_per_period=steps_per_period or orbit.steps_per_period,
                    initial_state=orbit.X0)
 
     @classmethod
