@@ -30,8 +30,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
-import time
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, wait, FIRST_COMPLETED
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +37,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from fwuav_drake.fileio import atomic_write_bytes, atomic_write_json
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import perturb_states, sample_unit_blocks
 
@@ -64,25 +63,7 @@ SHARD_KEYS = {
 }
 
 
-# --------------------------------------------------------------------------- atomic files ----
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _atomic_write_json(path: Path, obj: Any) -> None:
-    _atomic_write_bytes(path, (json.dumps(obj, indent=1) + "\n").encode())
-
-
+# --------------------------------------------------------------------------- shard bytes -----
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     import io
 
@@ -331,7 +312,7 @@ def generate_dataset(
     for name in list(manifest["shards"]):
         if not (shard_dir / name).exists():
             manifest["shards"].pop(name)
-    _atomic_write_json(man_path, manifest)
+    atomic_write_json(man_path, manifest)
 
     def enough() -> bool:
         if target_pairs is None:
@@ -381,11 +362,11 @@ def generate_dataset(
                 arrays = f.result()
                 data = _npz_bytes(arrays)
                 name = _shard_name(i)
-                _atomic_write_bytes(shard_dir / name, data)
+                atomic_write_bytes(shard_dir / name, data)
                 manifest["shards"][name] = {"ic_index": i, "sha256": _sha256(data)}
-                _atomic_write_json(man_path, manifest)
+                atomic_write_json(man_path, manifest)
                 done[i] = arrays
-                _atomic_write_json(out / "summary.json", load_dataset(out).summary())  # says complete: false
+                atomic_write_json(out / "summary.json", load_dataset(out).summary())  # says complete: false
                 if bar is not None:
                     n_acc = sum(int(np.sum(d["accepted"])) for d in done.values())
                     bar.set_postfix(pairs=sum(_n_expert_pairs(d) for d in done.values()),
@@ -409,10 +390,10 @@ def generate_dataset(
             manifest["note"] = f"all {n_ics} initial conditions done but only {total} < {target_pairs} pairs"
         else:
             manifest["complete"] = True
-        _atomic_write_json(man_path, manifest)
+        atomic_write_json(man_path, manifest)
         if manifest["complete"]:
             ds = load_dataset(out)
-            _atomic_write_json(out / "summary.json", ds.summary())
+            atomic_write_json(out / "summary.json", ds.summary())
     return out
 
 
