@@ -115,17 +115,22 @@ def _run_child(code: str, env: dict) -> dict[str, Any]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _measure_rhs(*, variant: str, quick: bool) -> dict[str, float]:
-    """CPU µs per state of the batched right-hand side (B = 1024, 8192) only."""
-    from .dynamics import evaluate_acceleration
+def _bench_inputs(variant: str, n: int = 8192):
+    """The benchmark's orbit, model, ``n`` seeded perturbed states and phases."""
     from .orbit import default_orbit
     from .tracking import perturb_states, sample_unit_blocks
 
     orbit = default_orbit(variant)
-    model = orbit.model()
     rng = np.random.default_rng(0)
-    states = perturb_states(orbit.X0, orbit.scales * sample_unit_blocks(rng, 8192))
-    times = rng.uniform(0, orbit.period, 8192)
+    states = perturb_states(orbit.X0, orbit.scales * sample_unit_blocks(rng, n))
+    return orbit, orbit.model(), states, rng.uniform(0, orbit.period, n)
+
+
+def _measure_rhs(*, variant: str, quick: bool) -> dict[str, float]:
+    """CPU µs per state of the batched right-hand side (B = 1024, 8192) only."""
+    from .dynamics import evaluate_acceleration
+
+    orbit, model, states, times = _bench_inputs(variant)
     repeats, min_time = (3, 0.1) if quick else (7, 0.3)
     out = {}
     for B in (1024, 8192):
@@ -139,15 +144,9 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
     """The measurements (run in the single-threaded child)."""
     from .dynamics import evaluate_acceleration, evaluate_dynamics
     from .integrators import simulate
-    from .orbit import default_orbit
-    from .tracking import perturb_states, sample_unit_blocks
 
     load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    orbit = default_orbit(variant)
-    model = orbit.model()
-    rng = np.random.default_rng(0)
-    states = perturb_states(orbit.X0, orbit.scales * sample_unit_blocks(rng, 8192))
-    times = rng.uniform(0, orbit.period, 8192)
+    orbit, model, states, times = _bench_inputs(variant)
     repeats, min_time = (3, 0.1) if quick else (7, 0.3)
 
     def per_state(fn, B):
