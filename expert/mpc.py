@@ -278,7 +278,7 @@ class MPCProblem:
         a = slopes.reshape(N_NODES, N_CHANNELS)
         delta0 = self.h * np.concatenate([np.zeros((1, N_CHANNELS)), np.cumsum(a, 0)[:-1]], 0)
         # Stack the inputs of every segment; row 0 of each block is the nominal point.
-        blocks, seg_index = [], []
+        seg_index = []
         eye0 = self._fd_steps(False)
         eye1 = self._fd_steps(True)
         n0 = 1 + 2 * len(eye0) if jacobian else 1
@@ -363,22 +363,26 @@ class MPCProblem:
                 D[0, rows, 0:6] -= J0
         return c.ravel(), D.reshape(N_NODES * (NODE_DIM + INTEGRAL_DIM), self.n_vars)
 
-    def objective(self, v: np.ndarray) -> tuple[float, np.ndarray]:
-        """Objective and its analytic gradient (n_vars,) in terms of the node variables."""
+    def _node_residuals(self, v: np.ndarray) -> tuple:
+        """The weighted error at each of the 20 nodes, in parts: the integral coordinates ``q``,
+        the scales and weights, the attitude chart (``phi``, ``E = exp(hat(phi))``, ``R_ref``),
+        the weighted residual blocks ``DR`` (3x3), ``Dx``, ``Dv``, ``Dw`` and their norms."""
         _, n, q = self.split(v)
         pv, W = self.scales, self.weights
-        rows = self.node_rows
         phi = pv[3:6] * n[:, 3:6]
         E = expm_so3(phi)
-        Rr = self._ref_R[rows]
-        dR = Rr @ E - Rr  # (20,3,3)
+        Rr = self._ref_R[self.node_rows]
         WR = W[3:12].reshape(3, 3).T  # weights of R entries as a matrix (column-major storage)
-        DR = WR * dR
+        DR = WR * (Rr @ E - Rr)  # (20,3,3)
         Dx = W[0:3] * pv[0:3] * n[:, 0:3]
         Dv = W[12:15] * pv[6:9] * n[:, 6:9]
         Dw = W[15:18] * pv[9:12] * n[:, 9:12]
         s2 = (Dx ** 2).sum(-1) + (DR ** 2).sum((-1, -2)) + (Dv ** 2).sum(-1) + (Dw ** 2).sum(-1) + (q ** 2).sum(-1)
-        phi_j = np.sqrt(s2 + 1e-300)
+        return q, pv, W, phi, E, Rr, WR, DR, Dx, Dv, Dw, np.sqrt(s2 + 1e-300)
+
+    def objective(self, v: np.ndarray) -> tuple[float, np.ndarray]:
+        """Objective and its analytic gradient (n_vars,) in terms of the node variables."""
+        q, pv, W, phi, E, Rr, WR, DR, Dx, Dv, Dw, phi_j = self._node_residuals(v)
         J = float(self.w_time @ phi_j)
         g = np.zeros(self.n_vars)
         c = self.w_time / phi_j  # d sqrt(s2)/d s2 * 2 = 1/phi ; times 1/2*2
@@ -400,19 +404,8 @@ class MPCProblem:
         ``w_j / ||r_j|| J_j^T J_j`` with ``J_j = d r_j / d (n_j, q_j)`` (the rotation part
         linearised at the node), the Hessian of the quadratic upper bound
         ``||r|| <= ||r_0|| / 2 + ||r||^2 / (2 ||r_0||)`` that is tight at ``v``."""
-        _, n, q = self.split(v)
-        pv, W = self.scales, self.weights
-        rows = self.node_rows
-        phi = pv[3:6] * n[:, 3:6]
-        E = expm_so3(phi)
-        Rr = self._ref_R[rows]
-        WR = W[3:12].reshape(3, 3).T
-        DR = WR * (Rr @ E - Rr)
-        Dx = W[0:3] * pv[0:3] * n[:, 0:3]
-        Dv = W[12:15] * pv[6:9] * n[:, 6:9]
-        Dw = W[15:18] * pv[9:12] * n[:, 9:12]
-        s2 = (Dx ** 2).sum(-1) + (DR ** 2).sum((-1, -2)) + (Dv ** 2).sum(-1) + (Dw ** 2).sum(-1) + (q ** 2).sum(-1)
-        c = self.w_time / np.sqrt(s2 + 1e-300)
+        q, pv, W, phi, E, Rr, WR, DR, Dx, Dv, Dw, phi_j = self._node_residuals(v)
+        c = self.w_time / phi_j
         Jr = right_jacobian_so3(phi)
         RE = Rr @ E
         H = np.zeros((self.n_vars, self.n_vars))
@@ -563,7 +556,7 @@ class MPCProblem:
         the defects (batched central differences), takes the convex majoriser Hessian of the
         objective, solves the QP (Clarabel through ``MathematicalProgram``) with the zero-sum and
         bound constraints, and backtracks on the l1 merit ``J + mu ||c||_1``."""
-        from pydrake.solvers import ClarabelSolver, MathematicalProgram
+        from pydrake.solvers import ClarabelSolver
 
         c_cfg = self.config
         v = np.asarray(guess, float).copy()
@@ -682,7 +675,6 @@ class MPCProblem:
                 self.config = saved
         prog, v = self._build(X0, t0)
         solver, opts = self._solver_and_options()
-        e0 = self.evaluations
         res = solver.Solve(prog, guess, opts)
         x = res.GetSolution(v)
         if self.config.solver == "snopt":
