@@ -255,7 +255,7 @@ class CascadeForwardNet(nn.Module):
         """
         xt = self.scale_inputs(torch.as_tensor(x, dtype=DTYPE).reshape(-1, self.architecture.n_inputs))
         _, slope, phi, psi = self.hidden_terms(xt)
-        B, no = xt.shape[0], self.architecture.n_outputs
+        no = self.architecture.n_outputs
         eye = torch.eye(no, dtype=DTYPE)
         # dV[n, o, o', q] = delta_oo' phi_nq ; dU[n, o, k, m] = W2[o,k] slope_nk psi_nm
         dV = eye[None, :, :, None] * phi[:, None, None, :]

@@ -199,7 +199,7 @@ class BayesianLMTrainer(_Trainer):
         t_start = time.perf_counter()
         x, t, gen, (tr, va, te), xt_all, tt_all = self._start(network, inputs, targets, rng=rng, initialise=initialise)
         xt, tt = xt_all[tr], tt_all[tr]
-        ni, H, no = network.architecture.n_inputs, network.hidden, network.architecture.n_outputs
+        ni, H = network.architecture.n_inputs, network.hidden
         P = network.n_parameters
         n_err = tt.numel()
         U, V = network.structured_from_theta(network.get_theta())
