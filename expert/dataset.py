@@ -27,6 +27,7 @@ first ``target_pairs`` in IC order (runs are computed in index order until enoug
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -281,6 +282,37 @@ def generate_dataset(
     out = Path(out)
     shard_dir = out / "shards"
     shard_dir.mkdir(parents=True, exist_ok=True)
+    with _writer_lock(out):
+        return _generate_locked(out, shard_dir, orbit=orbit, n_ics=n_ics, seed=seed, config=config,
+                                periods=periods, target_pairs=target_pairs, n_zero=n_zero, workers=workers,
+                                scheduler=scheduler, executor=executor, progress=progress, on_shard=on_shard)
+
+
+@contextlib.contextmanager
+def _writer_lock(out: Path):
+    """One writer per data-set directory: an advisory ``flock`` on ``out/.lock``, released when
+    the writer ends (also when it is killed), so two generators never interleave shards."""
+    import fcntl
+
+    fh = open(out / ".lock", "a+")
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            owner = fh.read().strip() or "another process"
+            raise RuntimeError(f"data set {out} is being written by {owner}; wait for it or stop it") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}\n")
+        fh.flush()
+        yield
+    finally:
+        fh.close()
+
+
+def _generate_locked(out: Path, shard_dir: Path, *, orbit, n_ics, seed, config, periods, target_pairs, n_zero,
+                     workers, scheduler, executor, progress, on_shard) -> Path:
     header = _manifest_header(orbit, config, n_ics, seed, periods, target_pairs, n_zero)
     man_path = out / "manifest.json"
     manifest = dict(header, shards={}, complete=False)

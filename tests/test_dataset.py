@@ -193,3 +193,21 @@ def test_expert_policy_labels_a_batch_in_parallel_like_serially(reference_orbit)
     np.testing.assert_array_equal(serial.slopes, parallel.slopes)
     np.testing.assert_array_equal(serial.accepted, parallel.accepted)
     assert serial.slopes.shape == (2, 60)
+
+
+def test_a_second_writer_is_refused_while_the_first_holds_the_directory(reference_orbit, tmp_path):
+    """Two generators never interleave shards in one directory: the second one is refused by name,
+    and the directory is writable again once the first is gone."""
+    import fcntl
+
+    out = tmp_path / "ds"
+    (out / "shards").mkdir(parents=True)
+    with open(out / ".lock", "a+") as held:
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held.write("pid 12345\n")
+        held.flush()
+        with pytest.raises(RuntimeError, match=r"being written by pid 12345"):
+            generate_dataset(orbit=reference_orbit, n_ics=1, seed=0, out=out, config=FAST, progress=False)
+    assert not list((out / "shards").glob("ic_*.npz"))
+    generate_dataset(orbit=reference_orbit, n_ics=1, seed=0, out=out, config=FAST, periods=1, n_zero=1, progress=False)
+    assert len(list((out / "shards").glob("ic_*.npz"))) == 1
