@@ -443,6 +443,16 @@ def _build_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray | No
     return prog, x, defect_binding, cost_binding
 
 
+
+def _solver_log_path(given: Any, solver: str) -> str:
+    """The solver's log file: the user's, or a new temporary ``fwuav_<solver>_*.out`` kept after the
+    solve (its path goes into the result, for inspection)."""
+    if given is not None:
+        return str(given)
+    tmp = tempfile.NamedTemporaryFile(prefix=f"fwuav_{solver}_", suffix=".out", delete=False)
+    tmp.close()
+    return tmp.name
+
 def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                    opts: OrbitSolveOptions, say: Callable[[str], None]) -> tuple[np.ndarray, str, bool, dict]:
     from pydrake.solvers import CommonSolverOption, IpoptSolver, SnoptSolver, SolverOptions
@@ -455,12 +465,7 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
     if opts.solver == "snopt":
         solver = SnoptSolver()
         sid = solver.solver_id()
-        print_file = extra.pop("Print file", None)
-        tmp = None
-        if print_file is None:
-            tmp = tempfile.NamedTemporaryFile(prefix="fwuav_snopt_", suffix=".out", delete=False)
-            tmp.close()
-            print_file = tmp.name
+        print_file = _solver_log_path(extra.pop("Print file", None), "snopt")
         so.SetOption(CommonSolverOption.kPrintFileName, str(print_file))
         settings = {"Major iterations limit": int(opts.max_iterations),
                     "Major optimality tolerance": float(opts.optimality_tolerance),
@@ -473,12 +478,7 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
     else:
         solver = IpoptSolver()
         sid = solver.solver_id()
-        ipopt_out = extra.pop("output_file", None)
-        tmp = None
-        if ipopt_out is None:
-            tmp = tempfile.NamedTemporaryFile(prefix="fwuav_ipopt_", suffix=".out", delete=False)
-            tmp.close()
-            ipopt_out = tmp.name
+        ipopt_out = _solver_log_path(extra.pop("output_file", None), "ipopt")
         settings = {"max_iter": int(opts.max_iterations), "tol": float(opts.optimality_tolerance),
                     "constr_viol_tol": 1e-7, "print_level": 5 if opts.verbose >= 2 else 0,
                     "output_file": str(ipopt_out), "file_print_level": 5,
