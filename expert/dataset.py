@@ -290,15 +290,17 @@ def generate_dataset(
 
 @contextlib.contextmanager
 def _writer_lock(out: Path):
-    """One writer per data-set directory: an advisory ``flock`` on ``out/.lock``, released when
-    the writer ends (also when it is killed), so two generators never interleave shards."""
+    """One writer per data-set directory: an advisory POSIX record lock (``lockf``) on
+    ``out/.lock``, released when the writer ends (also when it is killed), so two generators never
+    interleave shards. A record lock, unlike ``flock``, is not inherited by forked pool workers,
+    which may outlive an interrupted writer for a moment."""
     import fcntl
 
     fh = open(out / ".lock", "a+")
     try:
         try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+            fcntl.lockf(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # EAGAIN/EACCES: held by another process
             fh.seek(0)
             owner = fh.read().strip() or "another process"
             raise RuntimeError(f"data set {out} is being written by {owner}; wait for it or stop it") from None

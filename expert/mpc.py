@@ -111,10 +111,12 @@ class MPCConfig:
     """Settings of the MPC expert.
 
     Attributes:
-        solver: ``"snopt"`` (default) or ``"ipopt"``.
+        solver: ``"sqp"`` (default: the project's Gauss-Newton SQP, see :meth:`MPCProblem.solve_sqp`),
+            ``"snopt"`` or ``"ipopt"`` (each started from the SQP point, see ``sqp_warm_start_iterations``).
         weights: 18 state weights ``W`` on the raw state; None means ``1/PV`` of the orbit.
         slope_bound_factor: bound ``|u| <= factor * f`` [rad/s] (0.5 by ``decisions.md``).
-        major_iterations_limit: SNOPT "Major iterations limit" (IPOPT ``max_iter``).
+        major_iterations_limit: SQP iteration limit (solver "sqp"); SNOPT "Major iterations limit" and
+            IPOPT ``max_iter`` for those solvers.
         major_optimality_tolerance: SNOPT "Major optimality tolerance" (IPOPT ``tol``).
         major_feasibility_tolerance: SNOPT "Major feasibility tolerance" (IPOPT
             ``constr_viol_tol``); defects are in units of ``PV``.
@@ -132,14 +134,18 @@ class MPCConfig:
         sqp_step_tolerance: SQP convergence: largest slope change of a lightly damped full step [rad/s].
         sqp_regularisation: initial Levenberg-Marquardt damping on the slopes in the SQP's QP.
         sqp_warm_start_iterations: SQP iterations run before SNOPT/IPOPT (0: none).
+        sqp_cost_tolerance: SQP convergence: relative change of the objective in a full step at a
+            feasible point.
+        sqp_chord_slope: after a full SQP step that moved no slope by more than this [rad/s], the
+            next iteration keeps the defect Jacobian (a chord step); 0 recomputes it every time.
     """
 
-    solver: str = "snopt"
+    solver: str = "sqp"
     weights: tuple[float, ...] | None = None
     slope_bound_factor: float = 0.5
     major_iterations_limit: int = 30
     major_optimality_tolerance: float = 1e-5
-    major_feasibility_tolerance: float = 1e-3
+    major_feasibility_tolerance: float = 1e-4
     fd_step_node: float = 1e-2
     fd_step_slope: float = 3e-2
     attempts: int = 3
@@ -151,7 +157,9 @@ class MPCConfig:
     sqp_trust_slope: float = 2.0
     sqp_step_tolerance: float = 1e-3
     sqp_regularisation: float = 1e-3
-    sqp_warm_start_iterations: int = 10
+    sqp_warm_start_iterations: int = 30
+    sqp_cost_tolerance: float = 1e-4
+    sqp_chord_slope: float = 0.3
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
@@ -344,23 +352,23 @@ class MPCProblem:
         c = np.concatenate([n - Y[:, :NODE_DIM], q - q_prev - Y[:, NODE_DIM:]], -1)  # (20, 15)
         if not jacobian:
             return c.ravel(), None
-        D = np.zeros((N_NODES, NODE_DIM + INTEGRAL_DIM, self.n_vars))
-        node0 = N_SLOPES
-        q0 = N_SLOPES + N_NODES * NODE_DIM
-        for k in range(N_NODES):
-            rows = slice(None)
-            D[k, :NODE_DIM, node0 + k * NODE_DIM: node0 + (k + 1) * NODE_DIM] += np.eye(NODE_DIM)
-            D[k, NODE_DIM:, q0 + 3 * k: q0 + 3 * k + 3] += np.eye(3)
-            if k > 0:
-                D[k, NODE_DIM:, q0 + 3 * (k - 1): q0 + 3 * k] -= np.eye(3)
-                Jk = J[k - 1]
-                D[k, rows, node0 + (k - 1) * NODE_DIM: node0 + k * NODE_DIM] -= Jk[:, :NODE_DIM]
-                Jd = Jk[:, NODE_DIM:NODE_DIM + N_CHANNELS]
-                for j in range(k):  # delta_k = h * sum_{j<k} slopes_j
-                    D[k, rows, 6 * j: 6 * j + 6] -= self.h * Jd
-                D[k, rows, 6 * k: 6 * k + 6] -= Jk[:, NODE_DIM + N_CHANNELS:]
-            else:
-                D[0, rows, 0:6] -= J0
+        m = NODE_DIM + INTEGRAL_DIM
+        # Slope columns: segment k's map sees its own slopes directly and every earlier slope
+        # through its start deviation delta_k = h * sum_{j<k} slopes_j.
+        Jd = np.concatenate([np.zeros((1, m, N_CHANNELS)), J[:, :, NODE_DIM:NODE_DIM + N_CHANNELS]], 0)  # (20,15,6)
+        Ju = np.concatenate([J0[None], J[:, :, NODE_DIM + N_CHANNELS:]], 0)  # (20,15,6)
+        earlier = np.tril(np.ones((N_NODES, N_NODES)), -1)  # [k, j] = j < k
+        Ds = -self.h * Jd[:, :, None, :] * earlier[:, None, :, None]
+        Ds[np.arange(N_NODES), :, np.arange(N_NODES), :] -= Ju
+        # Node columns: +I on node k, -d chart / d node_{k-1} on the previous node.
+        Dn = np.zeros((N_NODES, m, N_NODES, NODE_DIM))
+        Dn[np.arange(N_NODES), :NODE_DIM, np.arange(N_NODES), :] = np.eye(NODE_DIM)
+        Dn[np.arange(1, N_NODES), :, np.arange(N_NODES - 1), :] -= J[:, :, :NODE_DIM]
+        # Integral columns: q_k - q_{k-1}.
+        Dq = np.zeros((N_NODES, m, N_NODES, INTEGRAL_DIM))
+        Dq[np.arange(N_NODES), NODE_DIM:, np.arange(N_NODES), :] = np.eye(INTEGRAL_DIM)
+        Dq[np.arange(1, N_NODES), NODE_DIM:, np.arange(N_NODES - 1), :] -= np.eye(INTEGRAL_DIM)
+        D = np.concatenate([Ds.reshape(N_NODES, m, -1), Dn.reshape(N_NODES, m, -1), Dq.reshape(N_NODES, m, -1)], -1)
         return c.ravel(), D.reshape(N_NODES * (NODE_DIM + INTEGRAL_DIM), self.n_vars)
 
     def _node_residuals(self, v: np.ndarray) -> tuple:
@@ -552,10 +560,18 @@ class MPCProblem:
         return solver, opts
 
     def solve_sqp(self, X0: np.ndarray, guess: np.ndarray, t0: float = 0.0) -> tuple[np.ndarray, str, bool, int]:
-        """Gauss-Newton SQP on the same NLP (the project's fast solver): each iteration linearises
-        the defects (batched central differences), takes the convex majoriser Hessian of the
-        objective, solves the QP (Clarabel through ``MathematicalProgram``) with the zero-sum and
-        bound constraints, and backtracks on the l1 merit ``J + mu ||c||_1``."""
+        """Gauss-Newton SQP on the same NLP (the project's fast solver).
+
+        Each iteration takes the objective's Hessian model (:meth:`objective_hessian`), solves the
+        QP (Clarabel through ``MathematicalProgram``) with the linearised defects, the zero-sum and
+        the bound constraints, and backtracks on the l1 merit ``J + mu ||c||_1``. The defect
+        Jacobian (batched central differences, the expensive part) is recomputed only when the
+        last step was long or shortened by the line search; after a full short step the previous
+        Jacobian is kept (a chord step, one cheap nominal evaluation), and it is refreshed as soon
+        as a chord step fails to descend. Converged: feasible to the tolerance and the objective
+        changed by less than ``sqp_cost_tolerance`` (relative) in a full step, or a lightly damped
+        full step moves no slope by more than ``sqp_step_tolerance``, or no descent is left.
+        """
         from pydrake.solvers import ClarabelSolver
 
         c_cfg = self.config
@@ -568,6 +584,7 @@ class MPCProblem:
         it_limit = True
         rho = c_cfg.sqp_regularisation
         c, C = self.defects(v, X0, t0, jacobian=True)
+        fresh = True  # C was computed at v
         J, g = self.objective(v)
         for it in range(c_cfg.major_iterations_limit):
             if not (np.all(np.isfinite(c)) and np.all(np.isfinite(C))):
@@ -578,7 +595,8 @@ class MPCProblem:
             h0 = float(np.sum(np.abs(c)))
             accepted_step = False
             step = None
-            for _damping in range(4):
+            tries = 0
+            while tries < 4:
                 reg = np.full(self.n_vars, 1e-8)
                 reg[:N_SLOPES] = rho
                 step, lam, qp_status = self._sqp_qp(H0 + np.diag(reg), g, C, c, A, v, qp_solver)
@@ -595,15 +613,20 @@ class MPCProblem:
                     Jt = self.objective(vt)[0]
                     mt = Jt + mu * np.sum(np.abs(ct))
                     if _DEBUG:
-                        print(f"   rho {rho:.1e} alpha {alpha}: max|c| {np.max(np.abs(ct)):.2e} (from "
-                              f"{np.max(np.abs(c)):.2e}), J {Jt:.6f} merit {mt:.6f} (from {merit0:.6f}) "
-                              f"|da| {np.max(np.abs(step[:N_SLOPES])):.2e}")
+                        print(f"   it {it} {'fresh' if fresh else 'chord'} rho {rho:.1e} alpha {alpha}: "
+                              f"max|c| {np.max(np.abs(ct)):.2e} (from {np.max(np.abs(c)):.2e}), J {Jt:.6f} "
+                              f"merit {mt:.6f} (from {merit0:.6f}) |da| {np.max(np.abs(step[:N_SLOPES])):.2e}")
                     if np.isfinite(mt) and mt < merit0:
                         accepted_step = True
                         break
                     alpha *= 0.5
                 if accepted_step:
                     break
+                if not fresh:  # a stale Jacobian may be the reason: refresh it before damping more
+                    c, C = self.defects(v, X0, t0, jacobian=True)
+                    fresh = True
+                    continue
+                tries += 1
                 rho = min(rho * 100.0, 1e4)  # no descent: damp the slopes much more and re-solve the QP
             if accepted_step:
                 # Damp the slope step more after a shortened step, less after a full one.
@@ -618,15 +641,22 @@ class MPCProblem:
                 it_limit = False
                 break
             v = vt
-            # Converged: a lightly damped full step that changes the slopes by less than the
-            # tolerance, at a feasible point (a heavily damped short step proves nothing).
-            small = (rho <= 1e-2 and alpha == 1.0 and np.max(np.abs(step[:N_SLOPES])) <= c_cfg.sqp_step_tolerance
-                     and np.max(np.abs(ct)) <= c_cfg.major_feasibility_tolerance)
-            if small:
+            if _DEBUG:
+                print(f"  accepted it {it}: J {Jt:.6f} max|c| {np.max(np.abs(ct)):.2e} horizon cost "
+                      f"{self.horizon_cost(X0, _project_zero_sum(np.clip(v[:N_SLOPES], -self.bound, self.bound)), t0):.6f}")
+            da = float(np.max(np.abs(step[:N_SLOPES])))
+            feasible = bool(np.max(np.abs(ct)) <= c_cfg.major_feasibility_tolerance)
+            small = rho <= 1e-2 and alpha == 1.0 and da <= c_cfg.sqp_step_tolerance and feasible
+            flat = alpha == 1.0 and feasible and abs(Jt - J) <= c_cfg.sqp_cost_tolerance * max(abs(Jt), 1e-12)
+            if small or flat:
                 status, ok = "sqp converged", True
                 it_limit = False
                 break
-            c, C = self.defects(v, X0, t0, jacobian=True)
+            if alpha == 1.0 and da <= c_cfg.sqp_chord_slope:
+                c, fresh = ct, False  # chord step next: keep C
+            else:
+                c, C = self.defects(v, X0, t0, jacobian=True)
+                fresh = True
             J, g = self.objective(v)
         if it_limit:  # like SNOPT's iteration-limit exit: usable if feasible (cost is checked by the caller)
             ok = bool(np.all(np.isfinite(c)) and np.max(np.abs(c)) <= c_cfg.major_feasibility_tolerance)

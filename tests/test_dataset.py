@@ -198,16 +198,25 @@ def test_expert_policy_labels_a_batch_in_parallel_like_serially(reference_orbit)
 def test_a_second_writer_is_refused_while_the_first_holds_the_directory(reference_orbit, tmp_path):
     """Two generators never interleave shards in one directory: the second one is refused by name,
     and the directory is writable again once the first is gone."""
-    import fcntl
-
     out = tmp_path / "ds"
     (out / "shards").mkdir(parents=True)
-    with open(out / ".lock", "a+") as held:
-        fcntl.flock(held.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        held.write("pid 12345\n")
-        held.flush()
+    # The first writer is another process holding the directory's lock (as a running generator does).
+    holder = subprocess.Popen(
+        [sys.executable, "-c",
+         "import fcntl, sys, time\n"
+         f"fh = open({str(out / '.lock')!r}, 'a+')\n"
+         "fcntl.lockf(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)\n"
+         "fh.write('pid 12345\\n'); fh.flush()\n"
+         "print('locked', flush=True)\n"
+         "sys.stdin.read()\n"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
         with pytest.raises(RuntimeError, match=r"being written by pid 12345"):
             generate_dataset(orbit=reference_orbit, n_ics=1, seed=0, out=out, config=FAST, progress=False)
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
     assert not list((out / "shards").glob("ic_*.npz"))
     generate_dataset(orbit=reference_orbit, n_ics=1, seed=0, out=out, config=FAST, periods=1, n_zero=1, progress=False)
     assert len(list((out / "shards").glob("ic_*.npz"))) == 1

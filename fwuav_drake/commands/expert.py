@@ -29,8 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--target-pairs", type=int, default=None,
                    help="stop when the runs in IC order give this many expert pairs (the paper's 1287)")
     d.add_argument("--n-zero", type=int, default=300, help="zero pairs appended (default 300)")
-    d.add_argument("--solver", choices=("snopt", "ipopt", "sqp"), default="snopt",
-                   help="snopt (default; after a Gauss-Newton SQP warm start), ipopt, or sqp alone")
+    d.add_argument("--solver", choices=("snopt", "ipopt", "sqp"), default="sqp",
+                   help="sqp (default: the project's Gauss-Newton SQP), or snopt/ipopt started from the SQP point")
     d.add_argument("--major-iterations", type=int, default=None, help="SNOPT 'Major iterations limit'")
     d.add_argument("--steps-per-period", type=int, default=100, help="CG4 steps per period (default 100)")
     d.add_argument("--feasibility-tolerance", type=float, default=None,
@@ -50,8 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--periods", type=int, default=3)
     r.add_argument("--weights", choices=("default", "reference-old"), default="default",
                    help="W = 1/PV (default) or the reference's [15 x3, 1.5 x9, 5 x3, 1 x3]")
-    r.add_argument("--solver", choices=("snopt", "ipopt", "sqp"), default="snopt",
-                   help="snopt (default; after a Gauss-Newton SQP warm start), ipopt, or sqp alone")
+    r.add_argument("--solver", choices=("snopt", "ipopt", "sqp"), default="sqp",
+                   help="sqp (default: the project's Gauss-Newton SQP), or snopt/ipopt started from the SQP point")
     r.set_defaults(func=run_single)
 
 
