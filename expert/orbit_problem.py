@@ -20,7 +20,7 @@ in ``Omega`` and occur every ~1e-6 rad in a wing angle. Forward differences with
 therefore useless; this module uses central differences with steps well above the jump scale
 (:data:`FD_STEPS`, ~1e-4 of each variable's natural size). All ``2 n + 1`` copies of a segment are
 stacked into one batch and integrated together by the core's Crouch-Grossman step; copies with a
-different frequency (the ``f`` columns) need their own step length and run as separate groups.
+different frequency (the ``f`` columns) have their own step length, given per copy to the core's step.
 Value, Jacobian, objective and its gradient all come from the same batch and are cached per
 ``x`` (:class:`OrbitProblem.evaluate`).
 """
@@ -539,22 +539,20 @@ def _simulate_copies(template: FlappingWingModel, psi_N: float, kin_vars: np.nda
     """Integrate copies with their own kinematics (C,15) from ``X0`` (C,18), each starting at step
     ``start_step`` (C,) of its own period grid, for ``n_steps`` CG4 steps of ``1/(f steps_per_period)``.
 
-    Copies sharing a frequency are integrated as one batch (the core's step takes one ``h``).
+    All copies run in one batch (chunks of at most ``_CHUNK``): the core's step takes a step length
+    per copy, so copies with another frequency need no batch of their own.
     Returns all states (C, n_steps + 1, 18).
     """
     C = X0.shape[0]
     out = np.empty((C, n_steps + 1, 18))
     f_col = KINEMATIC_VARIABLES.index("f")
-    freqs = kin_vars[:, f_col]
     with np.errstate(all="ignore"):
-        groups = [np.flatnonzero(freqs == fval) for fval in np.unique(freqs)]
-        # one batch per frequency, in chunks of at most _CHUNK copies (per-copy start times)
-        for idx in [g[i : i + _CHUNK] for g in groups for i in range(0, len(g), _CHUNK)]:
-            fval = freqs[idx[0]]
+        for lo in range(0, C, _CHUNK):
+            idx = np.arange(lo, min(lo + _CHUNK, C))
             zk = np.zeros((len(idx), 20))
             zk[:, _KIN_IDX] = kin_vars[idx]
             model = template.replace(kinematics=kinematics_from_variables(zk, psi_N))
-            h = 1.0 / (fval * steps_per_period)
+            h = 1.0 / (kin_vars[idx, f_col] * steps_per_period)
             X = X0[idx]
             out[idx, 0] = X
             t0 = start_step[idx] * h

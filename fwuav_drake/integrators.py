@@ -11,6 +11,7 @@ whole periods from the 60 slopes per period of ``model.md`` section 8.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -82,15 +83,40 @@ STEP_CHUNK = 1024
 
 
 def _in_slices(step, model, t0, X, h, delta, delta_rate) -> np.ndarray:
-    """Apply ``step`` to slices of at most ``STEP_CHUNK`` states (every state is independent)."""
+    """Apply ``step`` to slices of at most ``STEP_CHUNK`` states (every state is independent).
+
+    Per-state times ``t0`` and step lengths ``h`` ((B,) arrays) are sliced with the states; a model
+    whose kinematics holds per-state parameters cannot be sliced and is refused."""
     B = X.shape[0]
+    copies = _kinematics_copies(model)
+    if copies > 1:
+        raise ValueError(f"a model with per-state kinematics ({copies} copies) takes at most {STEP_CHUNK} "
+                         f"states per step, got {B}; split the batch")
     out = np.empty((B, X.shape[1]))
     for i in range(0, B, STEP_CHUNK):
         s = slice(i, i + STEP_CHUNK)
         d = None if delta is None or np.ndim(delta) < 2 else delta[s]
         r = None if delta_rate is None or np.ndim(delta_rate) < 2 else delta_rate[s]
-        out[s] = step(model, t0, X[s], h, delta if d is None else d, delta_rate if r is None else r)
+        ts = t0[s] if np.ndim(t0) == 1 else t0
+        hs = h[s] if np.ndim(h) == 1 else h
+        out[s] = step(model, ts, X[s], hs, delta if d is None else d, delta_rate if r is None else r)
     return out
+
+
+def _kinematics_copies(model) -> int:
+    """How many per-state parameter sets the model's kinematics holds (1: one shared set)."""
+    k = model.kinematics
+    return max([int(np.size(getattr(k, f.name))) for f in dataclasses.fields(k)] + [1])
+
+
+def _step_length(K, h, B: int):
+    """``h`` [s] as a float (one length for the batch, or the one-state path) or a (B,) array."""
+    if np.ndim(h) == 0:
+        return float(h)
+    h = np.asarray(h, dtype=float)
+    if h.shape != (B,):
+        raise ValueError(f"step lengths h must be a scalar or have shape ({B},), got {h.shape}")
+    return float(h[0]) if K.ops is SCALAR else h
 
 
 def _stage_deviation(d, rate, tau):
@@ -125,20 +151,23 @@ def _packed(K, B: int, x, R, xdot, Om) -> np.ndarray:
 
 def crouch_grossman_step(
     model: FlappingWingModel,
-    t0: float,
+    t0: float | np.ndarray,
     X: np.ndarray,
-    h: float,
+    h: float | np.ndarray,
     delta: np.ndarray | None = None,
     delta_rate: np.ndarray | None = None,
 ) -> np.ndarray:
     """One CG4 step of length ``h`` [s] from states ``X`` (B,18) at time ``t0`` [s].
 
-    ``delta`` (B,6) [rad] and ``delta_rate`` (B,6) [rad/s] give the deviation at the step start
-    and its slope; the stage ``i`` sees ``delta + delta_rate c_i h``. No input validation.
+    ``t0`` and ``h`` are scalars or (B,) arrays (each state its own time and step length, e.g.
+    copies with different flapping frequencies in one batch). ``delta`` (B,6) [rad] and
+    ``delta_rate`` (B,6) [rad/s] give the deviation at the step start and its slope; the stage
+    ``i`` sees ``delta + delta_rate c_i h``. No input validation beyond the shapes.
     """
     if X.shape[0] > STEP_CHUNK:
         return _in_slices(crouch_grossman_step, model, t0, X, h, delta, delta_rate)
     K, B, t0, x0, R0, xdot0, Om0, d, r = _step_inputs(model, t0, X, delta, delta_rate)
+    h = _step_length(K, h, B)
     ops = K.ops
     xi0 = (*xdot0, *Om0)
     xis, zetas = [], []
@@ -180,16 +209,18 @@ def _stage_sum(y0, h: float, coeffs, stages) -> tuple:
 
 def rk4_step(
     model: FlappingWingModel,
-    t0: float,
+    t0: float | np.ndarray,
     X: np.ndarray,
-    h: float,
+    h: float | np.ndarray,
     delta: np.ndarray | None = None,
     delta_rate: np.ndarray | None = None,
 ) -> np.ndarray:
-    """One classical RK4 step on the flattened 18-vector (``R`` is not kept on SO(3))."""
+    """One classical RK4 step on the flattened 18-vector (``R`` is not kept on SO(3)); the same
+    arguments as :func:`crouch_grossman_step` (``t0`` and ``h`` scalars or (B,) arrays)."""
     if X.shape[0] > STEP_CHUNK:
         return _in_slices(rk4_step, model, t0, X, h, delta, delta_rate)
     K, B, t0, _, _, _, _, d, r = _step_inputs(model, t0, X, delta, delta_rate)
+    h = _step_length(K, h, B)
     scalar = K.ops is SCALAR
     X0 = np.asarray(X, dtype=float)[0] if scalar else np.ascontiguousarray(np.asarray(X, dtype=float).T)
 

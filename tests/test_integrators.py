@@ -103,6 +103,31 @@ def test_batch_step_equals_single_steps(reference_orbit, step):
     np.testing.assert_allclose(batch, single, rtol=1e-14, atol=1e-14)
 
 
+@pytest.mark.parametrize("step", [crouch_grossman_step, rk4_step])
+def test_per_state_times_and_step_lengths_equal_separate_steps(reference_orbit, step):
+    """A batch whose states have their own time and step length (copies of another flapping
+    frequency) steps each state exactly as a batch of one with that time and length, including
+    past the core's slicing size."""
+    from fwuav_drake.integrators import STEP_CHUNK
+    from fwuav_drake.tracking import perturb_states, sample_unit_blocks
+
+    model = reference_orbit.model()
+    rng = np.random.default_rng(4)
+    n = STEP_CHUNK + 3
+    X = perturb_states(reference_orbit.X0, reference_orbit.scales * sample_unit_blocks(rng, n))
+    h = reference_orbit.period / 100 * rng.uniform(0.8, 1.2, n)
+    t = rng.uniform(0.0, reference_orbit.period, n)
+    d, r = rng.normal(0, 0.01, (n, 6)), rng.normal(0, 1.0, (n, 6))
+    batch = step(model, t, X, h, d, r)
+    pick = [0, 1, STEP_CHUNK - 1, STEP_CHUNK, n - 1]
+    single = np.concatenate([step(model, t[i], X[i : i + 1], h[i], d[i : i + 1], r[i : i + 1]) for i in pick])
+    np.testing.assert_allclose(batch[pick], single, rtol=1e-13, atol=1e-13)
+    # One shared length given as an array equals the scalar form.
+    np.testing.assert_array_equal(step(model, t[:4], X[:4], np.full(4, h[0])), step(model, t[:4], X[:4], h[0]))
+    with pytest.raises(ValueError, match="step lengths h"):
+        step(model, t[:4], X[:4], h[:3])
+
+
 def test_piecewise_linear_deviation(reference_orbit):
     T = reference_orbit.period
     rng = np.random.default_rng(0)
