@@ -148,6 +148,24 @@ def test_one_solve_reduces_the_horizon_cost_and_respects_constraints(reference_o
 
 
 @pytest.mark.slow
+def test_default_solve_converges_to_a_feasible_point_whose_simulation_has_its_cost(reference_orbit):
+    """The default SQP ends feasible to its tolerance, so the multiple-shooting objective and the
+    cost of simulating the returned slopes (what the plant sees) agree; reusing the defect
+    Jacobian after short steps (chord steps) reaches the same cost as recomputing it every time."""
+    from dataclasses import replace
+
+    cfg = MPCConfig()
+    p = MPCProblem(reference_orbit, cfg)
+    sol = p.solve(REFERENCE_CASE)
+    assert sol.accepted and sol.status == "sqp converged", sol.status
+    assert sol.max_defect <= cfg.major_feasibility_tolerance
+    v = p.initial_guess(REFERENCE_CASE, sol.slopes, sol.nodes, sol.integrals)
+    assert abs(p.objective(v)[0] - sol.cost) <= 1e-2 * sol.cost
+    fresh = MPCProblem(reference_orbit, replace(cfg, sqp_chord_slope=0.0)).solve(REFERENCE_CASE)
+    assert fresh.accepted and abs(fresh.cost - sol.cost) <= 2e-2 * fresh.cost, (fresh.cost, sol.cost)
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("weights", ["reference-old", "default"])
 def test_reference_case_error_falls_every_period(reference_orbit, weights):
     cfg = MPCConfig(weights=tuple(REFERENCE_OLD_WEIGHTS)) if weights == "reference-old" else MPCConfig()
