@@ -495,7 +495,7 @@ class Pipeline:
         if c.mpc_steps_per_period is None and c.mpc_iterations is None:
             return "MPC expert (default settings)"
         return (f"MPC expert at REDUCED settings ({c.mpc_steps_per_period or 100} CG4 steps per period, "
-                f"SNOPT major iterations {c.mpc_iterations or 30})")
+                f"{c.mpc_iterations or 30} SQP iterations)")
 
     def _train_stage(self, variant: str, method: str, orbit_rec: dict[str, Any], data_rec: dict[str, Any]) -> dict[str, Any]:
         c = self.config
