@@ -163,9 +163,10 @@ class PipelineConfig:
 
 #: Budgets of the three modes (CLI flags override single entries).
 PRESETS: dict[str, dict[str, Any]] = {
-    # the paper's budgets: every class default, the committed data set (generation resumed), the MPC expert
+    # the paper's budgets: every class default, the committed data set (generation resumed), the MPC expert;
+    # the noise test runs 40 periods (its box plot pools periods 10..40), a fifth of a full evaluation
     "full": dict(mode="full", allow_partial_data=False, expert="mpc", epochs=25, coil_iterations=5,
-                 eval_ics=None, eval_periods=200, noise_ics=None, noise_periods=200),
+                 eval_ics=None, eval_periods=200, noise_ics=None, noise_periods=40),
     # a few minutes per variant: partial data, a reduced MPC for a handful of DAgger/DART labels,
     # a few hundred evaluation runs of 40 periods
     "quick": dict(mode="quick", allow_partial_data=True, expert="auto", mpc_steps_per_period=20, mpc_iterations=5,
