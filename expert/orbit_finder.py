@@ -93,9 +93,22 @@ class OrbitSolveOptions:
         max_iterations: major-iteration limit (SNOPT "Major iterations limit", IPOPT ``max_iter``,
             Newton iterations).
         optimality_tolerance: SNOPT "Major optimality tolerance" / IPOPT ``tol``.
+        feasibility_tolerance: SNOPT "Major feasibility tolerance" / IPOPT ``constr_viol_tol`` on
+            the scaled defects (1e-5: above the ~3e-6 a jump of the map moves them; the Newton
+            polish and the verification then hold the answer to ``tolerance``).
+        stall_window, stall_tolerance: stall rule of SNOPT/IPOPT (None: off). The solve ends when
+            the last ``stall_window`` evaluations hold at least two near-feasible points (max
+            |scaled defect| <= 10 ``feasibility_tolerance``) and none improves the best
+            near-feasible objective seen before them by more than ``stall_tolerance`` (relative);
+            the best near-feasible point is the answer. Why: the solvers' optimality measures
+            sit at the noise floor of the Jacobians (1e-3..1e-2) for tens of iterations while
+            the objective no longer moves (docs/orbits.md).
         warm_start: first run Gauss-Newton on the periodicity (13 parameters) from the guess.
         polish: Gauss-Newton on the periodicity after the optimiser if its answer is above tolerance.
         newton_free: orbit variables the Newton method moves (None = all free variables).
+        independent_defects: give SNOPT/IPOPT only a linearly independent set of defect rows
+            (:func:`independent_rows`: the dependent lateral rows of a symmetric hover are left
+            out); the verification checks all rows.
         bounds: ``(lb, ub)`` over the 20 orbit variables, default :func:`default_bounds`.
         solver_options: extra options by the solver's own names (e.g. SNOPT
             ``{"Major feasibility tolerance": 1e-10}``, IPOPT ``{"mu_strategy": "adaptive"}``);
@@ -112,9 +125,13 @@ class OrbitSolveOptions:
     tolerance: float = 1e-8
     max_iterations: int = 60
     optimality_tolerance: float = 1e-3
+    feasibility_tolerance: float = 1e-5
+    stall_window: int | None = 20
+    stall_tolerance: float = 1e-4
     warm_start: bool = True
     polish: bool = True
     newton_free: tuple[str, ...] | None = NEWTON_FREE_VARIABLES
+    independent_defects: bool = True
     bounds: tuple[np.ndarray, np.ndarray] | None = None
     solver_options: Mapping[str, Any] = field(default_factory=dict)
     verbose: int = 1
@@ -403,9 +420,39 @@ def solve_orbit(
 
 
 # ---------------------------------------------------------------------------------------------
+def independent_rows(jacobian: np.ndarray, residual: np.ndarray, *, rcond: float = 1e-8,
+                     satisfied: float = 1e-10) -> np.ndarray:
+    """Indices of a maximal set of linearly independent defect rows; a row is left out only if it
+    is linearly dependent on the kept ones (pivoted QR of ``J^T``, relative tolerance ``rcond``)
+    and its residual is already at most ``satisfied``.
+
+    Why: the lateral rows of a mirror-symmetric hover (y, roll, yaw, their rates) depend on the
+    lateral start state only through ``xdot0_y`` (the reference's parametrisation has no lateral
+    attitude or rate variables), so 5 of the 6 lateral periodicity rows are dependent (rank 7 of 12
+    in single shooting, 115 of 120 with 10 nodes) and zero to round-off. Redundant equality
+    constraints violate LICQ: the multipliers are not unique and IPOPT's grow without bound
+    (dual infeasibility 1e7-1e10 in its log). Every row, kept or not, is checked when the answer
+    is verified.
+    """
+    from scipy.linalg import qr
+
+    J = np.asarray(jacobian, float)
+    if J.shape[0] == 0:
+        return np.arange(0)
+    _, R, piv = qr(J.T, mode="economic", pivoting=True)
+    d = np.abs(np.diag(R))
+    rank = int(np.sum(d > rcond * d[0])) if d.size and d[0] > 0 else 0
+    keep = set(piv[:rank].tolist())
+    keep |= {i for i in piv[rank:] if abs(residual[i]) > satisfied}  # unsatisfied rows always stay
+    return np.array(sorted(keep), dtype=int)
+
+
 def _build_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray | None = None,
-                   upper: np.ndarray | None = None):
-    """The MathematicalProgram: ``(prog, x, defect binding, cost binding or None)``."""
+                   upper: np.ndarray | None = None, rows: np.ndarray | None = None):
+    """The MathematicalProgram: ``(prog, x, defect binding, cost binding or None)``.
+
+    ``rows`` selects the defect rows put into the program (default all; see :func:`independent_rows`).
+    """
     from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
     from pydrake.solvers import MathematicalProgram
 
@@ -419,12 +466,14 @@ def _build_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray | No
     for i in range(4):
         prog.AddLinearConstraint(A[i : i + 1], [-np.inf], [b[i]], x[:20]).evaluator().set_description(inames[i])
 
+    sel = np.arange(problem.n_residuals) if rows is None else np.asarray(rows, dtype=int)
+
     def defects(xv: np.ndarray) -> np.ndarray:
         if xv.dtype == object:  # AutoDiffXd: value and the project's Jacobian, chained to dx
             val = ExtractValue(xv).ravel()
             ev = problem.evaluate(val)
-            return InitializeAutoDiff(ev.residual, ev.jacobian @ ExtractGradient(xv)).ravel()
-        return problem.evaluate(xv, derivatives=False).residual
+            return InitializeAutoDiff(ev.residual[sel], ev.jacobian[sel] @ ExtractGradient(xv)).ravel()
+        return problem.evaluate(xv, derivatives=False).residual[sel]
 
     def cost(xv: np.ndarray):
         if xv.dtype == object:
@@ -433,7 +482,7 @@ def _build_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray | No
             return InitializeAutoDiff(np.array([ev.objective]), ev.objective_gradient[None] @ ExtractGradient(xv))[0, 0]
         return problem.evaluate(xv, derivatives=False).objective
 
-    zeros = np.zeros(problem.n_residuals)
+    zeros = np.zeros(len(sel))
     defect_binding = prog.AddConstraint(defects, zeros, zeros, x,
                                         description="periodicity" if problem.nodes == 1 else "defects")
     cost_binding = None
@@ -457,61 +506,156 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
                    opts: OrbitSolveOptions, say: Callable[[str], None]) -> tuple[np.ndarray, str, bool, dict]:
     from pydrake.solvers import CommonSolverOption, IpoptSolver, SnoptSolver, SolverOptions
 
-    prog, x, _, _ = _build_program(problem, x0, lower, upper)
-    so = SolverOptions()
-    extra = dict(opts.solver_options)
-    print_file = None
+    rows = None
     its: dict[str, Any] = {}
+    if opts.independent_defects:
+        ev0 = problem.evaluate(x0)
+        rows = independent_rows(ev0.jacobian, ev0.residual)
+        dropped = [problem.residual_names[i] for i in sorted(set(range(problem.n_residuals)) - set(rows.tolist()))]
+        its["dependent_rows_left_out"] = dropped
+        if dropped:
+            say(f"{len(dropped)} dependent, satisfied defect rows left out of the program: {', '.join(dropped)}")
+    prog, x, _, _ = _build_program(problem, x0, lower, upper, rows)
+    extra = dict(opts.solver_options)
     if opts.solver == "snopt":
         solver = SnoptSolver()
-        sid = solver.solver_id()
         print_file = _solver_log_path(extra.pop("Print file", None), "snopt")
-        so.SetOption(CommonSolverOption.kPrintFileName, str(print_file))
-        settings = {"Major iterations limit": int(opts.max_iterations),
-                    "Major optimality tolerance": float(opts.optimality_tolerance),
-                    "Major feasibility tolerance": 1e-7, "Minor feasibility tolerance": 1e-9,
+        limit_name = "Major iterations limit"
+        # Tolerances at the measured noise floor of the functions (docs/orbits.md, "Solvers"):
+        # a CG4 stage crossing a jump of the map moves the scaled residual by ~3e-6 and the
+        # objective by ~3e-8 relative; the Newton polish makes the answer periodic to 1e-8.
+        settings = {"Major optimality tolerance": float(opts.optimality_tolerance),
+                    "Major feasibility tolerance": float(opts.feasibility_tolerance),
+                    "Minor feasibility tolerance": 1e-9,
+                    "Function precision": 1e-7,
                     "Iterations limit": 100000,
                     "Major print level": 1}  # fmt: skip
-        settings.update(extra)
-        for k, v in settings.items():
-            so.SetOption(sid, k, v)
     else:
         solver = IpoptSolver()
-        sid = solver.solver_id()
-        ipopt_out = _solver_log_path(extra.pop("output_file", None), "ipopt")
-        settings = {"max_iter": int(opts.max_iterations), "tol": float(opts.optimality_tolerance),
-                    "constr_viol_tol": 1e-7, "print_level": 5 if opts.verbose >= 2 else 0,
-                    "output_file": str(ipopt_out), "file_print_level": 5,
+        print_file = _solver_log_path(extra.pop("output_file", None), "ipopt")
+        limit_name = "max_iter"
+        settings = {"tol": float(opts.optimality_tolerance),
+                    "constr_viol_tol": float(opts.feasibility_tolerance),
+                    "print_level": 5 if opts.verbose >= 2 else 0,
+                    "output_file": str(print_file), "file_print_level": 5,
                     # start from the (Newton-)periodic guess: do not push it far into the interior
-                    "bound_push": 1e-8, "bound_frac": 1e-8, "mu_init": 1e-4, "mu_strategy": "monotone"}  # fmt: skip
-        settings.update(extra)
-        for k, v in settings.items():
-            so.SetOption(sid, k, v)
-        print_file = ipopt_out
-    if opts.verbose >= 2 and opts.solver == "snopt":
-        so.SetOption(CommonSolverOption.kPrintToConsole, 1)
+                    "bound_push": 1e-8, "bound_frac": 1e-8, "mu_init": 1e-5, "mu_strategy": "monotone"}  # fmt: skip
+    budget = int(extra.pop(limit_name, opts.max_iterations))  # a limit given by name is the total budget
+    settings.update(extra)
     if not solver.available() or not solver.enabled():
         raise RuntimeError(f"{opts.solver} is not available in this Drake build")
-    n_before = problem._count
-    result = solver.Solve(prog, x0, so)
-    xs = result.GetSolution(x)
-    details = result.get_solver_details()
-    its["evaluations"] = problem._count - n_before
-    text = Path(print_file).read_text(errors="replace") if print_file and Path(print_file).exists() else ""
+    sid = solver.solver_id()
+    so = SolverOptions()
     if opts.solver == "snopt":
-        info = int(details.info)
+        so.SetOption(CommonSolverOption.kPrintFileName, str(print_file))
+        if opts.verbose >= 2:
+            so.SetOption(CommonSolverOption.kPrintToConsole, 1)
+    for k, v in settings.items():
+        so.SetOption(sid, k, v)
+    so.SetOption(sid, limit_name, budget)
+    monitor = _StallMonitor(window=opts.stall_window, tolerance=opts.stall_tolerance,
+                            near_feasible=10 * opts.feasibility_tolerance,
+                            start=problem.evaluate(x0, derivatives=False))  # fmt: skip
+    printer = problem.progress
+    problem.progress = monitor.chain(printer)
+    n_before = problem._count
+    stalled = None
+    try:
+        result = solver.Solve(prog, x0, so)
+    except _Stalled as err:
+        stalled, result = err, None
+    except RuntimeError as err:  # SNOPT wraps exceptions raised in the functions
+        if "_Stalled" not in str(err) and "stall rule" not in str(err):
+            raise
+        stalled, result = err, None
+    finally:
+        problem.progress = printer
+    its["evaluations"] = problem._count - n_before
+    text = Path(print_file).read_text(errors="replace") if Path(print_file).exists() else ""
+    if opts.solver == "snopt":
         m = re.findall(r"No\. of major iterations\s+(\d+)", text)
+        if not m:  # terminated from a function evaluation: count the rows of the major-iteration table
+            m = re.findall(r"^\s+\d+\s+(\d+)\s+\d+\s", text, flags=re.M)
         its["snopt_major_iterations"] = int(m[-1]) if m else None
-        status = f"snopt info {info}: {SNOPT_INFO.get(info, 'unknown')}"
-        ok = info in (1, 2)
     else:
-        st = int(details.status)
-        m = re.findall(r"Number of Iterations\.+:\s+(\d+)", text)
+        m = re.findall(r"Number of Iterations\.+:\s+(\d+)", text) or re.findall(r"^\s*(\d+)r?\s+-?\d\.\d+e[-+]\d+\s", text, flags=re.M)
         its["ipopt_iterations"] = int(m[-1]) if m else None
-        status = f"ipopt status {st}: {details.ConvertStatusToString()}"
-        ok = st in (0, 4)  # Ipopt SolverReturn: SUCCESS, STOP_AT_ACCEPTABLE_POINT
+    if stalled is not None:
+        ok = True
+        status = f"{opts.solver} stopped by the stall rule: {monitor.reason}"
+        xs = monitor.best_x
+    else:
+        xs = result.GetSolution(x)
+        details = result.get_solver_details()
+        if opts.solver == "snopt":
+            info = int(details.info)
+            status = f"snopt info {info}: {SNOPT_INFO.get(info, 'unknown')}"
+            ok = info in (1, 2)
+        else:
+            st = int(details.status)
+            status = f"ipopt status {st}: {details.ConvertStatusToString()}"
+            ok = st in (0, 4)  # Ipopt SolverReturn: SUCCESS, STOP_AT_ACCEPTABLE_POINT
+        if not np.all(np.isfinite(xs)):
+            xs = x0
+        final = problem.evaluate(xs, derivatives=False)
+        if monitor.best_x is not None and monitor.best_objective < final.objective:
+            status += (f"; answer: the best near-feasible point it evaluated (objective {monitor.best_objective:.6g} "
+                       f"< {final.objective:.6g} at its last point)")  # fmt: skip
+            xs = monitor.best_x
     its["solver_log"] = str(print_file)
-    say(f"{opts.solver}: {status} after {its['evaluations']} evaluations (log: {print_file})")
-    if not np.all(np.isfinite(xs)):
-        xs = x0
-    return xs, status, ok, its
+    say(f"{opts.solver}: {status}; {its['evaluations']} evaluations (log: {print_file})")
+    return np.asarray(xs, float).copy(), status, ok, its
+
+
+class _Stalled(Exception):
+    """Raised from a function evaluation to end a solve whose objective has stopped improving."""
+
+
+class _StallMonitor:
+    """Watches every point the solver asks for. A point is near-feasible when its max |scaled
+    defect| is at most ``near_feasible``. The solve is stopped (by raising :class:`_Stalled` from
+    the evaluation) when the last ``window`` evaluations hold at least two near-feasible points
+    and none of them improves the best near-feasible objective seen before the window by more than
+    ``tolerance`` (relative). ``best_x`` is the best near-feasible point evaluated (the start
+    point, periodic after the warm start, counts)."""
+
+    def __init__(self, *, window: int | None, tolerance: float, near_feasible: float, start: Evaluation) -> None:
+        self.window, self.tolerance, self.near_feasible = window, tolerance, near_feasible
+        self.history: list[tuple[float, bool]] = []  # (objective, near-feasible) per evaluation
+        self.best_x: np.ndarray | None = None
+        self.best_objective = np.inf
+        self.reason = ""
+        self._observe(start)
+
+    def _observe(self, ev: Evaluation) -> None:
+        feasible = bool(np.max(np.abs(ev.residual)) <= self.near_feasible)
+        self.history.append((float(ev.objective), feasible))
+        if feasible and ev.objective < self.best_objective:
+            self.best_objective, self.best_x = float(ev.objective), ev.x.copy()
+
+    def chain(self, printer: Callable[[Evaluation, int], None] | None) -> Callable[[Evaluation, int], None]:
+        def observe(ev: Evaluation, count: int) -> None:
+            if printer is not None:
+                printer(ev, count)
+            self._observe(ev)
+            if self.window and self._stalled():
+                raise _Stalled(f"stall rule: {self.reason}")
+
+        return observe
+
+    def _stalled(self) -> bool:
+        w = int(self.window)
+        if len(self.history) <= w:
+            return False
+        before = [f for f, ok in self.history[:-w] if ok]
+        recent = [f for f, ok in self.history[-w:] if ok]
+        if not before or len(recent) < 2:
+            return False
+        ref = min(before)
+        gain = (ref - min(recent)) / max(abs(ref), 1e-12)
+        if gain < self.tolerance:
+            self.reason = (f"the last {w} evaluations ({len(recent)} near-feasible, max|r| <= "
+                           f"{self.near_feasible:g}) improved the objective by {gain:.1e} relative "
+                           f"(< {self.tolerance:g}); best {min(ref, min(recent)):.8g}")  # fmt: skip
+            return True
+        return False

@@ -162,6 +162,59 @@ def test_jacobian_steps_are_above_the_jump_scale(reference_orbit):
     assert rel < 3e-2
 
 
+@pytest.mark.parametrize("nodes", [1, 4])
+def test_program_gets_linearly_independent_defect_rows(reference_orbit, nodes):
+    """The symmetric hover's lateral rows depend on the lateral start state only through xdot0_y:
+    exactly 5 rows are dependent (rank 12 K - 5). Those, and only those, are left out of the
+    program; they are lateral and satisfied to round-off, and the kept rows have full rank."""
+    from expert.orbit_finder import independent_rows
+
+    p = OrbitProblem(variant="reference", morphology=reference_orbit.morphology, nodes=nodes)
+    x = p.initial_guess(variables_from_orbit(reference_orbit.kinematics, reference_orbit.X0))
+    ev = p.evaluate(x)
+    rows = independent_rows(ev.jacobian, ev.residual)
+    assert len(rows) == 12 * nodes - 5 == np.linalg.matrix_rank(ev.jacobian, tol=1e-8 * np.abs(ev.jacobian).max())
+    assert np.linalg.matrix_rank(ev.jacobian[rows]) == len(rows)
+    dropped = sorted(set(range(12 * nodes)) - set(rows.tolist()))
+    lateral = {"y", "R_roll", "R_yaw", "xdot_y", "Omega_x", "Omega_z"}
+    assert all(p.residual_names[i].split("[")[1].rstrip("]") in lateral for i in dropped)
+    assert np.max(np.abs(ev.residual[dropped])) <= 1e-10
+    # a dependent row that is not satisfied is never left out
+    J = np.array([[1.0, 0.0], [2.0, 0.0], [0.0, 1.0]])
+    np.testing.assert_array_equal(independent_rows(J, np.zeros(3)), [1, 2])
+    np.testing.assert_array_equal(independent_rows(J, np.array([1e-3, 0.0, 0.0])), [0, 1, 2])
+
+
+def test_stall_rule_stops_only_when_near_feasible_points_stop_improving():
+    """The stall monitor never stops a walk through infeasible points, stops once the recent
+    near-feasible points no longer beat the earlier ones by the relative tolerance, and keeps the
+    best near-feasible point it saw."""
+    from expert.orbit_finder import _Stalled, _StallMonitor
+    from expert.orbit_problem import Evaluation
+
+    def ev(objective, defect, tag):
+        x = np.full(3, float(tag))
+        return Evaluation(x=x, residual=np.array([defect]), jacobian=None, objective=objective,
+                          objective_gradient=None, X_start=np.zeros((1, 18)), X_end=np.zeros((1, 18)),
+                          samples=np.zeros((1, 2, 18)))  # fmt: skip
+
+    mon = _StallMonitor(window=4, tolerance=1e-4, near_feasible=1e-4, start=ev(1.0, 0.0, 0))
+    observe = mon.chain(None)
+    for i in range(1, 20):  # a long walk far from feasibility, objective falling: never stopped
+        observe(ev(1.0 - 0.01 * i, 1e-1, i), i)
+    observe(ev(0.5, 1e-5, 20), 20)  # first near-feasible point after the walk: a big gain
+    observe(ev(0.49, 1e-3, 21), 21)
+    assert mon.best_objective == 0.5 and mon.best_x[0] == 20
+    with pytest.raises(_Stalled):
+        for i in range(22, 40):  # near-feasible points that improve by < 1e-4 relative
+            observe(ev(0.5 - 1e-6 * (i - 21), 5e-5, i), i)
+    assert 0.5 - 1e-5 < mon.best_objective < 0.5 and mon.best_x[0] > 21
+    assert "improved the objective" in mon.reason
+    off = _StallMonitor(window=None, tolerance=1e-4, near_feasible=1e-4, start=ev(1.0, 0.0, 0)).chain(None)
+    for i in range(1, 40):
+        off(ev(1.0, 0.0, i), i)  # window None: the rule is off
+
+
 # --------------------------------------------------------------------------------- bad input
 def test_bad_guesses_and_bounds_give_clear_errors(reference_orbit):
     z = variables_from_orbit(reference_orbit.kinematics, reference_orbit.X0)
@@ -263,6 +316,16 @@ def test_ipopt_multiple_shooting_reaches_a_periodic_orbit(reference_orbit):
                                                                  nodes=10, max_iterations=30, verbose=0))  # fmt: skip
     assert np.max(np.abs(sol.residual_scaled)) <= 1e-8
     assert "ipopt" in sol.status and sol.iterations.get("ipopt_iterations") is not None
+    # With only independent defect rows in the program (LICQ), IPOPT's multipliers stay bounded:
+    # its dual infeasibility is O(1e-2) (it was 1e7-1e10 with the 5 dependent lateral rows), and
+    # it lowers the objective well below the reference orbit's.
+    import re
+    from pathlib import Path
+
+    text = Path(sol.iterations["solver_log"]).read_text()
+    inf_du = [float(m) for m in re.findall(r"^\s*\d+r?\s+\S+\s+\S+\s+(\S+)\s", text, flags=re.M)[1:]]
+    assert inf_du and max(inf_du) < 10.0, max(inf_du)
+    assert sol.objective < 0.9 * REFERENCE_OBJECTIVE
 
 
 def test_orbit_file_round_trip(tmp_path):
