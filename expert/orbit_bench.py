@@ -35,6 +35,7 @@ def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
     c_eval = time.process_time() - c
     out: dict[str, Any] = {"benchmark": "orbit", "initial_guess": "shipped reference orbit",
                            "steps_per_period": 100, "cpu_count": os.cpu_count(),
+                           "load_average_1_5_15_min": [round(a, 2) for a in os.getloadavg()],
                            "baseline_single_shooting_value_and_jacobian_s": round(t_eval, 3),
                            "baseline_cpu_s": round(c_eval, 3), "cases": []}  # fmt: skip
     for variant in variants:
@@ -57,5 +58,8 @@ def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
             row["wall_s"] = round(time.perf_counter() - t, 2)
             row["cpu_s"] = round(time.process_time() - c, 2)  # this process only (the machine is shared)
             row["wall_over_baseline_eval"] = round(row["wall_s"] / t_eval, 1)
+            row["cpu_over_baseline_eval"] = round(row["cpu_s"] / c_eval, 1)
+            row["meets_60_s_cpu_target"] = bool(row["cpu_s"] <= 60.0)
             out["cases"].append(row)
+    out["load_average_at_end"] = [round(a, 2) for a in os.getloadavg()]
     return out

@@ -38,6 +38,8 @@ from fwuav_drake.orbit import HoverOrbit
 from .orbit_newton import NEWTON_FREE_VARIABLES, newton_solve
 from .orbit_problem import (
     F0,
+    FD_STEPS,
+    NODE_FD_STEPS,
     RESIDUAL_SCALES,
     VARIABLE_NAMES,
     Evaluation,
@@ -109,6 +111,8 @@ class OrbitSolveOptions:
         independent_defects: give SNOPT/IPOPT only a linearly independent set of defect rows
             (:func:`independent_rows`: the dependent lateral rows of a symmetric hover are left
             out); the verification checks all rows.
+        scale_variables: give SNOPT/IPOPT the variables divided by their natural sizes
+            (:func:`variable_scales`).
         bounds: ``(lb, ub)`` over the 20 orbit variables, default :func:`default_bounds`.
         solver_options: extra options by the solver's own names (e.g. SNOPT
             ``{"Major feasibility tolerance": 1e-10}``, IPOPT ``{"mu_strategy": "adaptive"}``);
@@ -132,6 +136,7 @@ class OrbitSolveOptions:
     polish: bool = True
     newton_free: tuple[str, ...] | None = NEWTON_FREE_VARIABLES
     independent_defects: bool = True
+    scale_variables: bool = False
     bounds: tuple[np.ndarray, np.ndarray] | None = None
     solver_options: Mapping[str, Any] = field(default_factory=dict)
     verbose: int = 1
@@ -448,49 +453,51 @@ def independent_rows(jacobian: np.ndarray, residual: np.ndarray, *, rcond: float
 
 
 def _build_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray | None = None,
-                   upper: np.ndarray | None = None, rows: np.ndarray | None = None):
-    """The MathematicalProgram: ``(prog, x, defect binding, cost binding or None)``.
+                   upper: np.ndarray | None = None, rows: np.ndarray | None = None,
+                   scale: np.ndarray | None = None):
+    """The MathematicalProgram: ``(prog, v, defect binding, cost binding or None)``.
 
     ``rows`` selects the defect rows put into the program (default all; see :func:`independent_rows`).
+    ``scale`` (n,) makes the program's variables ``v = x / scale`` (default 1: ``v = x``).
     """
     from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
     from pydrake.solvers import MathematicalProgram
 
     if lower is None or upper is None:
         lower, upper = problem.bounds(F0)
+    s = np.ones(problem.n_variables) if scale is None else np.asarray(scale, dtype=float)
+    if s.shape != (problem.n_variables,) or not np.all(s > 0):
+        raise ValueError(f"variable scales must be {problem.n_variables} positive numbers")
     prog = MathematicalProgram()
     names = problem.variable_names
-    x = np.concatenate([prog.NewContinuousVariables(1, nm) for nm in names])
-    prog.AddBoundingBoxConstraint(lower, upper, x).evaluator().set_description("bounds")
+    v = np.concatenate([prog.NewContinuousVariables(1, nm) for nm in names])
+    prog.AddBoundingBoxConstraint(np.asarray(lower) / s, np.asarray(upper) / s, v).evaluator().set_description("bounds")
     A, b, inames = linear_inequalities()
     for i in range(4):
-        prog.AddLinearConstraint(A[i : i + 1], [-np.inf], [b[i]], x[:20]).evaluator().set_description(inames[i])
+        prog.AddLinearConstraint(A[i : i + 1] * s[:20], [-np.inf], [b[i]], v[:20]).evaluator().set_description(inames[i])
 
     sel = np.arange(problem.n_residuals) if rows is None else np.asarray(rows, dtype=int)
 
-    def defects(xv: np.ndarray) -> np.ndarray:
-        if xv.dtype == object:  # AutoDiffXd: value and the project's Jacobian, chained to dx
-            val = ExtractValue(xv).ravel()
-            ev = problem.evaluate(val)
-            return InitializeAutoDiff(ev.residual[sel], ev.jacobian[sel] @ ExtractGradient(xv)).ravel()
-        return problem.evaluate(xv, derivatives=False).residual[sel]
+    def defects(vv: np.ndarray) -> np.ndarray:
+        if vv.dtype == object:  # AutoDiffXd: value and the project's Jacobian, chained to dv
+            ev = problem.evaluate(ExtractValue(vv).ravel() * s)
+            return InitializeAutoDiff(ev.residual[sel], (ev.jacobian[sel] * s) @ ExtractGradient(vv)).ravel()
+        return problem.evaluate(np.asarray(vv, float) * s, derivatives=False).residual[sel]
 
-    def cost(xv: np.ndarray):
-        if xv.dtype == object:
-            val = ExtractValue(xv).ravel()
-            ev = problem.evaluate(val)
-            return InitializeAutoDiff(np.array([ev.objective]), ev.objective_gradient[None] @ ExtractGradient(xv))[0, 0]
-        return problem.evaluate(xv, derivatives=False).objective
+    def cost(vv: np.ndarray):
+        if vv.dtype == object:
+            ev = problem.evaluate(ExtractValue(vv).ravel() * s)
+            return InitializeAutoDiff(np.array([ev.objective]), (ev.objective_gradient * s)[None] @ ExtractGradient(vv))[0, 0]
+        return problem.evaluate(np.asarray(vv, float) * s, derivatives=False).objective
 
     zeros = np.zeros(len(sel))
-    defect_binding = prog.AddConstraint(defects, zeros, zeros, x,
+    defect_binding = prog.AddConstraint(defects, zeros, zeros, v,
                                         description="periodicity" if problem.nodes == 1 else "defects")
     cost_binding = None
     if problem.objective != "none":
-        cost_binding = prog.AddCost(cost, x, description=f"{problem.objective} objective")
-    prog.SetInitialGuess(x, x0)
-    return prog, x, defect_binding, cost_binding
-
+        cost_binding = prog.AddCost(cost, v, description=f"{problem.objective} objective")
+    prog.SetInitialGuess(v, np.asarray(x0) / s)
+    return prog, v, defect_binding, cost_binding
 
 
 def _solver_log_path(given: Any, solver: str) -> str:
@@ -515,7 +522,9 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
         its["dependent_rows_left_out"] = dropped
         if dropped:
             say(f"{len(dropped)} dependent, satisfied defect rows left out of the program: {', '.join(dropped)}")
-    prog, x, _, _ = _build_program(problem, x0, lower, upper, rows)
+    scale = variable_scales(problem.nodes) if opts.scale_variables else None
+    prog, pvars, _, _ = _build_program(problem, x0, lower, upper, rows, scale)
+    vs = np.ones(problem.n_variables) if scale is None else scale
     extra = dict(opts.solver_options)
     if opts.solver == "snopt":
         solver = SnoptSolver()
@@ -561,7 +570,7 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
     n_before = problem._count
     stalled = None
     try:
-        result = solver.Solve(prog, x0, so)
+        result = solver.Solve(prog, x0 / vs, so)
     except _Stalled as err:
         stalled, result = err, None
     except RuntimeError as err:  # SNOPT wraps exceptions raised in the functions
@@ -585,7 +594,7 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
         status = f"{opts.solver} stopped by the stall rule: {monitor.reason}"
         xs = monitor.best_x
     else:
-        xs = result.GetSolution(x)
+        xs = result.GetSolution(pvars) * vs
         details = result.get_solver_details()
         if opts.solver == "snopt":
             info = int(details.info)
@@ -605,6 +614,13 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
     its["solver_log"] = str(print_file)
     say(f"{opts.solver}: {status}; {its['evaluations']} evaluations (log: {print_file})")
     return np.asarray(xs, float).copy(), status, ok, its
+
+
+def variable_scales(nodes: int) -> np.ndarray:
+    """Natural sizes of the decision variables (the Newton method's, ``1e4 x`` the central-difference
+    half-steps): 1 rad for most angles, 0.2 for ``phi_K``/``psi``, 0.3 m/s, 10 Hz, 10 rad/s; nodes
+    1 cm, 1 rad, 0.3 m/s, 10 rad/s. The program's variables are ``x / scale`` (O(1) moves)."""
+    return np.concatenate([FD_STEPS * 1e4, np.tile(NODE_FD_STEPS * 1e4, nodes - 1)])
 
 
 class _Stalled(Exception):
