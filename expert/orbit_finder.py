@@ -7,13 +7,19 @@ Program (see :mod:`expert.orbit_problem` for the variables, scaling and derivati
 * bounds: the reference's box (:func:`default_bounds`), singular ends moved inside by 1e-3;
 * linear inequalities ``|phi_0| + phi_m <= 75 deg``, ``|psi_0| + psi_m <= 5 deg`` (two rows each);
 * equality constraints: the scaled periodicity defect (single shooting) or the ``K`` scaled
-  node defects, the last one being the periodicity defect (multiple shooting), all ``= 0``;
+  node defects, the last one being the periodicity defect (multiple shooting), all ``= 0``; only a
+  linearly independent subset goes to the solver (:func:`independent_rows`: the symmetric hover
+  has 5 dependent lateral rows, which break LICQ);
 * cost: the reference's energy objective (default) or the mean aerodynamic power.
 
 Constraints and cost are Python functions that receive ``AutoDiffXd`` arrays: they evaluate the
 value and the project's Jacobian (batched central differences, cached per ``x`` so cost and
 constraints share one batched simulation) and return ``InitializeAutoDiff(value, J @ dx)``.
 The solver never differences anything itself.
+
+Every point the solver asks for is watched; a solve whose near-feasible objective stops improving
+is ended by the stall rule (:class:`OrbitSolveOptions` ``stall_window``, ``stall_tolerance``), since
+the solvers' optimality measures sit at the noise floor of the Jacobians long before that.
 
 After the solver, the answer is checked on the exact model at the requested step count. If the
 residual is above the tolerance (the map has small jumps, so an SQP line search can stall a little
@@ -589,8 +595,9 @@ def _solve_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upp
     else:
         m = re.findall(r"Number of Iterations\.+:\s+(\d+)", text) or re.findall(r"^\s*(\d+)r?\s+-?\d\.\d+e[-+]\d+\s", text, flags=re.M)
         its["ipopt_iterations"] = int(m[-1]) if m else None
+    its["stopped_by"] = "stall rule" if stalled is not None else "solver"
     if stalled is not None:
-        ok = True
+        ok = False  # the solver's own test was not met (the record says what stopped it)
         status = f"{opts.solver} stopped by the stall rule: {monitor.reason}"
         xs = monitor.best_x
     else:
