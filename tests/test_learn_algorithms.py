@@ -67,6 +67,17 @@ def test_coil_history_and_projection(demos):
     assert torch.equal(policy.network.get_theta(), policy2.network.get_theta())
 
 
+def test_coil_refit_from_the_projection_keeps_the_constraint_random_refit_does_not(demos):
+    """Default re-fit starts at theta_z, where it fits Z exactly, so the returned network keeps
+    f(0) = 0; the reference's random restart re-learns Z only approximately and loses it."""
+    kw = dict(hidden=6, iterations=1, trainer=BayesianLMTrainer(epochs=6))
+    _, warm = COIL(**kw).train(demos, rng=np.random.default_rng(1), progress=False)
+    _, cold = COIL(refit_from_projection=False, **kw).train(demos, rng=np.random.default_rng(1), progress=False)
+    assert warm.final["f0_norm"] <= 1e-8 and warm.records[-1]["mse_to_projected_targets"] <= 1e-12
+    assert cold.final["f0_norm"] > 100 * warm.final["f0_norm"]
+    assert cold.records[-1]["mse_to_projected_targets"] > 1e-8
+
+
 def test_policy_save_load_roundtrip_bit_exact(demos, orbit, tmp_path):
     policy, _ = BC(hidden=5, trainer=BayesianLMTrainer(epochs=2)).train(demos, rng=np.random.default_rng(2), progress=False)
     path = policy.save(tmp_path / "bc.pt")

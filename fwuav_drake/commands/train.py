@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="lm: Bayesian-regularised Levenberg-Marquardt (trainbr, default); adam/lbfgs with weight decay")
     p.add_argument("--iterations", type=int, default=5, help="algorithm iterations (COIL, DAgger, DART; default 5)")
     p.add_argument("--alpha", type=float, default=0.75, help="COIL blending weight (default 0.75)")
+    p.add_argument("--refit-init", choices=("projection", "random"), default="projection",
+                   help="COIL step-8 re-fit starts from the projected network (default) or from fresh random "
+                        "weights (the reference; its ||f(0)|| is then ~1e-2, see docs/learning.md)")
     p.add_argument("--periods", type=int, default=5, help="DAgger/DART roll-out periods (default 5)")
     p.add_argument("--directions", type=int, default=None, help="DAgger/DART initial directions (default 10 / 15)")
     p.add_argument("--steps-per-period", type=int, default=None, help="roll-out integration steps per period")
@@ -84,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         kw["hidden"] = args.hidden
     executor = None
     if args.algorithm == "coil":
-        kw.update(iterations=args.iterations, alpha=args.alpha)
+        kw.update(iterations=args.iterations, alpha=args.alpha, refit_from_projection=args.refit_init == "projection")
     elif args.algorithm in ("dagger", "dart"):
         from concurrent.futures import ProcessPoolExecutor
 
