@@ -30,6 +30,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--tolerance", type=float, default=1e-8, help="max |scaled residual| (default 1e-8)")
     s.add_argument("--max-iterations", type=int, default=60, help="major iteration limit")
     s.add_argument("--optimality-tolerance", type=float, default=1e-3)
+    s.add_argument("--feasibility-tolerance", type=float, default=1e-5,
+                   help="SNOPT 'Major feasibility tolerance' / IPOPT constr_viol_tol (default 1e-5, above the map's noise)")
+    s.add_argument("--stall-window", type=int, default=20,
+                   help="stall rule: evaluations without near-feasible improvement before stopping (0: off; default 20)")
+    s.add_argument("--stall-tolerance", type=float, default=1e-4, help="stall rule's relative improvement (default 1e-4)")
     s.add_argument("--no-warm-start", action="store_true", help="skip the Gauss-Newton warm start")
     s.add_argument("--no-polish", action="store_true", help="skip the Gauss-Newton polish after the optimiser")
     s.add_argument("--perturb", type=float, default=0.0,
@@ -80,7 +85,10 @@ def run_solve(args: argparse.Namespace) -> int:
     opts = OrbitSolveOptions(solver=args.solver, formulation=args.formulation, nodes=args.nodes,
                              objective=args.objective, steps_per_period=args.steps_per_period,
                              tolerance=args.tolerance, max_iterations=args.max_iterations,
-                             optimality_tolerance=args.optimality_tolerance, warm_start=not args.no_warm_start,
+                             optimality_tolerance=args.optimality_tolerance,
+                             feasibility_tolerance=args.feasibility_tolerance,
+                             stall_window=args.stall_window or None, stall_tolerance=args.stall_tolerance,
+                             warm_start=not args.no_warm_start,
                              polish=not args.no_polish, solver_options=extra, verbose=args.verbose)  # fmt: skip
     guess = None
     if args.perturb:
