@@ -21,7 +21,7 @@ def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
     init = default_orbit("reference")
     z0 = variables_from_orbit(init.kinematics, init.X0)
     quick = bool(getattr(args, "quick", False))
-    variants = [getattr(args, "variant", "reference")] if quick else ["reference", "consistent"]
+    variants = [getattr(args, "variant", None) or "reference"] if quick else ["reference", "consistent"]
     cases = [("newton", "single", 1)]
     if quick:
         cases += [("snopt", "multiple", 10)]

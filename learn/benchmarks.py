@@ -35,7 +35,7 @@ def _data(variant: str) -> tuple[Demonstrations, str]:
 
 def bench_coil(args: argparse.Namespace) -> dict[str, Any]:
     quick = bool(getattr(args, "quick", False))
-    demos, source = _data(getattr(args, "variant", "consistent"))
+    demos, source = _data(getattr(args, "variant", None) or "consistent")
     epochs, iterations = (10, 2) if quick else (25, 5)
     trainer = BayesianLMTrainer(epochs=epochs)
     t = time.perf_counter()

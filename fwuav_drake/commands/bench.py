@@ -21,7 +21,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Benchmarks; each prints one JSON object.")
     p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
-    p.add_argument("--variant", choices=("reference", "consistent"), default="reference")
+    p.add_argument("--variant", choices=("reference", "consistent"), default=None,
+                   help="model variant (default: the benchmark's own; consistent for coil, reference otherwise)")
+    p.add_argument("--problems", type=int, default=None, help="expert: MPC problems to solve (default 20)")
+    p.add_argument("--baseline-problems", type=int, default=None,
+                   help="expert: problems also solved by the baseline (default 1)")
+    p.add_argument("--baseline-cap-s", type=float, default=None,
+                   help="expert: time cap per baseline solve [s] (default 900; a capped time is a lower bound)")
     p.set_defaults(func=run)
 
 
