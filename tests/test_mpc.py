@@ -175,7 +175,7 @@ def test_reference_case_error_falls_every_period(reference_orbit, weights):
         assert np.all(np.diff(e) < 0), e
     else:
         # With W = 1/PV the error is ~1e-3 after two periods, below the reference orbit's own
-        # one-period closure under this integrator (9.7e-3 PV scaled): the tiled reference is not
+        # one-period closure under this integrator (0.0149 in this norm): the tiled reference is not
         # exactly periodic, so only a floor is asserted there.
         assert e[1] < e[0] and e[2] < e[1] and e[3] < 1e-2 * e[0], e
     assert run.slopes.shape == (3, 60) and run.states.shape == (301, 18)

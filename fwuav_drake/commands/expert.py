@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--n-zero", type=int, default=300, help="zero pairs appended (default 300)")
     d.add_argument("--solver", choices=("snopt", "ipopt", "sqp"), default="sqp",
                    help="sqp (default: the project's Gauss-Newton SQP), or snopt/ipopt started from the SQP point")
-    d.add_argument("--major-iterations", type=int, default=None, help="SNOPT 'Major iterations limit'")
+    d.add_argument("--major-iterations", type=int, default=None, help="MPC iteration limit: SQP iterations (default solver) or SNOPT 'Major iterations limit' / IPOPT max_iter")
     d.add_argument("--steps-per-period", type=int, default=100, help="CG4 steps per period (default 100)")
     d.add_argument("--feasibility-tolerance", type=float, default=None,
                    help="largest accepted shooting defect [units of PV] (default 1e-3)")

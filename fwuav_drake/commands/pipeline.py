@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         ("--rollout-directions", "DAgger/DART initial directions"),
                         ("--rollout-periods", "DAgger/DART roll-out periods"),
                         ("--mpc-steps-per-period", "MPC expert: CG4 steps per period"),
-                        ("--mpc-iterations", "MPC expert: SNOPT major iterations limit"),
+                        ("--mpc-iterations", "MPC expert: iteration limit (SQP iterations of the default solver)"),
                         ("--eval-ics", "evaluation runs (spread over the 12291)"), ("--eval-periods", "evaluation periods"),
                         ("--noise-ics", "noise-test runs"), ("--noise-periods", "noise-test periods"),
                         ("--standin-ics", "initial conditions of the stand-in LQR data set"),

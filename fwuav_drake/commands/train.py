@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mpc-steps-per-period", type=int, default=None,
                    help="DAgger/DART: the MPC expert's integration steps per period (default: its own, 100)")
     p.add_argument("--mpc-iterations", type=int, default=None,
-                   help="DAgger/DART: the MPC expert's SNOPT 'Major iterations limit' (default: its own)")
+                   help="DAgger/DART: the MPC expert's iteration limit (SQP iterations of its default solver; default: its own)")
     p.add_argument("--progress-dir", default=None,
                    help="DAgger/DART: directory for per-iteration progress; a rerun with the same arguments "
                         "resumes there (default: OUT.progress)")
