@@ -20,16 +20,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
+from fwuav_drake.fileio import atomic_write_bytes
 from fwuav_drake.integrators import simulate
 from fwuav_drake.orbit import HoverOrbit, default_orbit, load_orbit
 from fwuav_drake.so3 import orthogonality_error
@@ -191,20 +191,10 @@ def plot(histories: dict[str, ErrorHistory], period: float, title: str, path: Pa
     top = ax.secondary_xaxis("top", functions=(lambda t: t / period, lambda k: k * period))
     top.set_xlabel("flapping periods")
     fig.tight_layout()
-    _atomic_write(path, lambda f: fig.savefig(f, format="png"))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
     plt.close(fig)
-
-
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -237,7 +227,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
              f"{args.batch} {'trajectory' if args.batch == 1 else 'trajectories'}")  # fmt: skip
     plot(histories, T, title, args.out)
     json_path = args.out.with_suffix(".json")
-    _atomic_write(json_path, lambda f: f.write((json.dumps(summary, indent=2) + "\n").encode()))
+    atomic_write_bytes(json_path, (json.dumps(summary, indent=2) + "\n").encode())
     if not args.quiet:
         for m in METHODS:
             s = summary["methods"][m]

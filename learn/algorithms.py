@@ -55,8 +55,9 @@ def _save_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str,
                    initial_fingerprint: str, last_fit: dict[str, Any]) -> None:
     """Atomically write the state after a finished iteration (aggregated data, records, rng)."""
     import json
-    import os
     from pathlib import Path
+
+    from fwuav_drake.fileio import atomic_write_text
 
     from .data import save_demonstrations
 
@@ -67,9 +68,7 @@ def _save_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str,
              "initial_dataset_fingerprint": initial_fingerprint, "iteration": iteration,
              "aggregated_fingerprint": demos.fingerprint, "records": records, "rng_state": rng.bit_generator.state,
              "last_fit": last_fit}
-    tmp = d / "progress.json.tmp"
-    tmp.write_text(json.dumps(state, default=float))
-    os.replace(tmp, d / "progress.json")
+    atomic_write_text(d / "progress.json", json.dumps(state, default=float))
 
 
 def _load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, Any], initial_fingerprint: str,

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from fwuav_drake.fileio import atomic_savez
+
 __all__ = ["Demonstrations", "load_demonstrations", "save_demonstrations", "synthetic_demonstrations",
            "DEMONSTRATIONS_FORMAT"]
 
@@ -106,14 +108,9 @@ class Demonstrations:
 
 def save_demonstrations(demos: Demonstrations, path: str | os.PathLike[str]) -> Path:
     """Write ``demos`` as one ``.npz`` (atomic): arrays plus a JSON ``metadata`` string."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp.npz")
     meta = dict(demos.metadata, format=DEMONSTRATIONS_FORMAT, fingerprint=demos.fingerprint)
-    np.savez(tmp, inputs=demos.inputs, targets=demos.targets, is_zero_pair=demos.is_zero_pair,
-             metadata=np.array(json.dumps(meta)))
-    os.replace(tmp, p)
-    return p
+    return atomic_savez(path, inputs=demos.inputs, targets=demos.targets, is_zero_pair=demos.is_zero_pair,
+                        metadata=np.array(json.dumps(meta)))
 
 
 def load_demonstrations(path: str | os.PathLike[str]) -> Demonstrations:

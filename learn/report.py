@@ -22,14 +22,16 @@ A method entry (``methods[name]``) may hold:
 """
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+
+from fwuav_drake.fileio import atomic_write_bytes, atomic_write_text
 
 __all__ = ["plot_performance", "plot_noise_boxes", "plot_closed_loop", "comparison_table", "write_report",
            "build_report", "method_entry_from_policy", "PAPER_BOUNDS", "TABLE_COLUMNS"]  # fmt: skip
@@ -53,17 +55,12 @@ def _plt():
 
 
 def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.stem, suffix=".png")
-    os.close(fd)
+    buf = io.BytesIO()
     try:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight")
-        os.replace(tmp, p)
+        fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
     finally:
-        Path(tmp).unlink(missing_ok=True)
         _plt().close(fig)
-    return p
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def _metrics(entry: Mapping[str, Any], frequency: float | None) -> dict[str, Any]:
@@ -278,20 +275,13 @@ def write_report(
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     paths["report"] = out / "report.md"
-    _atomic_text(paths["report"], "\n".join(lines))
+    atomic_write_text(paths["report"], "\n".join(lines))
     results = {"variant": variant, "frequency": frequency,
                "methods": {n: {k: v for k, v in e.items() if k != "errors"} for n, e in full.items()},
                "noise": dict(noise or {})}  # fmt: skip
     paths["results"] = out / "results.json"
-    _atomic_text(paths["results"], json.dumps(_jsonable(results), indent=1))
+    atomic_write_text(paths["results"], json.dumps(_jsonable(results), indent=1))
     return paths
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
 
 
 def method_entry_from_policy(metadata: Mapping[str, Any]) -> dict[str, Any]:
