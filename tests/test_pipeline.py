@@ -141,8 +141,16 @@ def partial_reference_set(tmp_path: Path) -> Path:
         pytest.skip("no committed reference data set in this checkout")
     dst = tmp_path / "reference_set"
     _copy_dataset(src, dst)
-    if json.loads((dst / "manifest.json").read_text()).get("complete"):
-        pytest.skip("the committed reference data set is complete: no partial-data path to test")
+    man = json.loads((dst / "manifest.json").read_text())
+    if man.get("complete"):
+        # The committed set is finished: make the state a killed generator leaves behind, the
+        # first shards in IC order listed and the manifest not complete.
+        keep = sorted(man["shards"], key=lambda n: man["shards"][n]["ic_index"])[:12]
+        for path in (dst / "shards").glob("ic_*.npz"):
+            if path.name not in keep:
+                path.unlink()
+        man.update(shards={n: man["shards"][n] for n in keep}, complete=False)
+        (dst / "manifest.json").write_text(json.dumps(man, indent=1))
     return dst
 
 
