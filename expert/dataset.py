@@ -158,7 +158,13 @@ def _json_norm(obj: Any) -> Any:
     return json.loads(json.dumps(obj))
 
 
+#: MPC settings added after data sets were made, with the value that every earlier run used.
+_MPC_SETTINGS_ADDED = {"fd_scheme": "central", "sqp_min_regularisation": 1e-7}
+
+
 def _check_same_run(old: dict[str, Any], new: dict[str, Any], where: Path) -> None:
+    if isinstance(old.get("mpc"), dict):  # a manifest from before a setting existed ran its default
+        old = {**old, "mpc": {**_MPC_SETTINGS_ADDED, **old["mpc"]}}
     for k in _IDENTITY_KEYS:
         if _json_norm(old.get(k)) != _json_norm(new.get(k)):
             if k == "variant":

@@ -58,6 +58,9 @@ __all__ = [
 ]
 
 SOLVERS = ("snopt", "ipopt", "sqp")
+FD_SCHEMES = ("central", "forward")
+#: Trial step lengths 1, 1/2, ..., 1/16 of the SQP's backtracking line search.
+N_LINE_SEARCH_TRIALS = 5
 _DEBUG = bool(int(__import__("os").environ.get("FWUAV_MPC_DEBUG", "0")))
 HORIZON_PERIODS = 2
 N_CHANNELS = 6
@@ -122,6 +125,9 @@ class MPCConfig:
             ``constr_viol_tol``); defects are in units of ``PV``.
         fd_step_node: central-difference step on node coordinates [units of ``PV``].
         fd_step_slope: central-difference step on a slope [rad/s].
+        fd_scheme: defect Jacobian by ``"central"`` differences (default: two simulations per
+            column) or ``"forward"`` ones (one; first-order error at these large steps: on 20 bench
+            problems ~10 % less time, more SQP iterations, costs +0.4 % median, up to +14 %).
         attempts: solves per MPC period before it is flagged as failed (first guess + retries).
         cost_threshold: acceptance requires a finite objective below this value.
         min_evaluations: acceptance requires at least this many problem evaluations (the analogue
@@ -133,6 +139,7 @@ class MPCConfig:
         sqp_trust_slope: largest slope change per Gauss-Newton SQP iteration [rad/s].
         sqp_step_tolerance: SQP convergence: largest slope change of a lightly damped full step [rad/s].
         sqp_regularisation: initial Levenberg-Marquardt damping on the slopes in the SQP's QP.
+        sqp_min_regularisation: the smallest slope damping the SQP relaxes to after full steps.
         sqp_warm_start_iterations: SQP iterations run before SNOPT/IPOPT (0: none).
         sqp_cost_tolerance: SQP convergence: relative change of the objective in a full step at a
             feasible point.
@@ -148,6 +155,7 @@ class MPCConfig:
     major_feasibility_tolerance: float = 1e-4
     fd_step_node: float = 1e-2
     fd_step_slope: float = 3e-2
+    fd_scheme: str = "central"
     attempts: int = 3
     cost_threshold: float = 2.0
     min_evaluations: int = 2
@@ -157,6 +165,7 @@ class MPCConfig:
     sqp_trust_slope: float = 2.0
     sqp_step_tolerance: float = 1e-3
     sqp_regularisation: float = 1e-3
+    sqp_min_regularisation: float = 1e-7
     sqp_warm_start_iterations: int = 30
     sqp_cost_tolerance: float = 1e-4
     sqp_chord_slope: float = 0.3
@@ -164,6 +173,8 @@ class MPCConfig:
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown MPC solver {self.solver!r}; expected one of {SOLVERS}")
+        if self.fd_scheme not in FD_SCHEMES:
+            raise ValueError(f"unknown finite-difference scheme {self.fd_scheme!r}; expected one of {FD_SCHEMES}")
         if self.weights is not None:
             w = np.asarray(self.weights, dtype=float)
             if w.shape != (18,) or not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -244,6 +255,7 @@ class MPCProblem:
         self._pv_node = np.concatenate([self.scales[0:3], self.scales[3:6], self.scales[6:9], self.scales[9:12]])
         self.evaluations = 0
         self.extra_snopt: dict[str, Any] = {}
+        self._defect_cache: dict = {}
 
     # -- charts -------------------------------------------------------------------------------
     def chart_to_state(self, n: np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -272,8 +284,60 @@ class MPCProblem:
                  if with_state else [])
         return np.concatenate(parts + [np.full(N_CHANNELS, c.fd_step_slope)])
 
+    def _integrate_segments(self, X: np.ndarray, d: np.ndarray, r: np.ndarray, seg: np.ndarray,
+                            t0: float) -> np.ndarray:
+        """One batched simulation of segment starts ``X`` (B,18) with start deviations ``d`` (B,6)
+        and slopes ``r`` (B,6) over their segments ``seg`` (B,); returns (B,15): the chart
+        coordinates of each end state (around the next node's reference) and ``W_x dI``."""
+        t_start = t0 + seg * self.h
+        row0 = seg * self.per_seg
+        integ = np.zeros((len(X), 3))
+        with np.errstate(all="ignore"):
+            for i in range(self.per_seg):
+                integ += self.dt * (X[:, 0:3] - self._ref_x[row0 + i])  # left Riemann sum
+                X = crouch_grossman_step(self.model, t_start + i * self.dt, X, self.dt, d + r * (i * self.dt), r)
+            Y = np.concatenate([self.state_to_chart(X, row0 + self.per_seg), integ * self.weights[0:3]], -1)
+        self.evaluations += 1
+        return Y
+
+    def nominal_segment_maps(self, X0: np.ndarray, t0: float, slopes: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+        """The segment maps ``Y`` (m, 20, 15) of ``m`` decision points at once (one batched
+        simulation of ``20 m`` states): ``slopes`` (m, 120), ``nodes`` (m, 20, 12)."""
+        m = slopes.shape[0]
+        a = slopes.reshape(m, N_NODES, N_CHANNELS)
+        delta0 = self.h * np.concatenate([np.zeros((m, 1, N_CHANNELS)), np.cumsum(a, 1)[:, :-1]], 1)
+        seg = np.tile(np.arange(N_NODES), m)
+        starts = np.empty((m, N_NODES, 18))
+        starts[:, 0] = np.asarray(X0, float)
+        prev = nodes[:, :-1].reshape(-1, NODE_DIM)
+        starts[:, 1:] = self.chart_to_state(prev, np.tile(self.node_rows[:-1], m)).reshape(m, N_NODES - 1, 18)
+        Y = self._integrate_segments(starts.reshape(-1, 18), delta0.reshape(-1, N_CHANNELS),
+                                     a.reshape(-1, N_CHANNELS), seg, t0)
+        return Y.reshape(m, N_NODES, -1)
+
+    def _fd_plan(self, n_cols: int, scheme: str | None) -> tuple[np.ndarray, np.ndarray]:
+        """The rows of one segment's difference batch: ``signs`` (n_rows, n_cols), row 0 the
+        nominal point and each other row one column perturbed by +-1 step; and ``weights``
+        (n_cols, n_rows) with ``column = weights @ rows / step``: ``(f+ - f-)/2`` (central) or
+        ``f+ - f0`` (forward)."""
+        two_sided = np.full(n_cols, self._scheme(scheme) == "central")
+        n_rows = 1 + n_cols + int(np.sum(two_sided))
+        signs = np.zeros((n_rows, n_cols))
+        weights = np.zeros((n_cols, n_rows))
+        r = 1
+        for j in range(n_cols):
+            signs[r, j] = 1.0
+            if two_sided[j]:
+                signs[r + 1, j] = -1.0
+                weights[j, r], weights[j, r + 1] = 0.5, -0.5
+                r += 2
+            else:
+                weights[j, r], weights[j, 0] = 1.0, -1.0
+                r += 1
+        return signs, weights
+
     def segment_maps(self, X0: np.ndarray, t0: float, slopes: np.ndarray, nodes: np.ndarray,
-                     jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+                     jacobian: bool = True, scheme: str | None = None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Evaluate the 20 segment maps (and their Jacobians) in one batched simulation.
 
         Segment 0 starts at ``X0``; segment ``k >= 1`` at ``chart_to_state(nodes[k-1])``. The
@@ -283,56 +347,37 @@ class MPCProblem:
         (around the next node's reference) and ``W_x dI``; ``J0`` (15, 6) d Y_0 / d slopes_0;
         ``J`` (19, 15, 24) d Y_k / d (node_{k-1}, delta_k, slopes_k) for k >= 1.
         """
+        if not jacobian:
+            return self.nominal_segment_maps(X0, t0, slopes[None], nodes[None])[0], None, None
         a = slopes.reshape(N_NODES, N_CHANNELS)
         delta0 = self.h * np.concatenate([np.zeros((1, N_CHANNELS)), np.cumsum(a, 0)[:-1]], 0)
         # Stack the inputs of every segment; row 0 of each block is the nominal point.
         seg_index = []
         eye0 = self._fd_steps(False)
         eye1 = self._fd_steps(True)
-        n0 = 1 + 2 * len(eye0) if jacobian else 1
-        n1 = 1 + 2 * len(eye1) if jacobian else 1
+        plan0, plan1 = self._fd_plan(len(eye0), scheme), self._fd_plan(len(eye1), scheme)
+        n0, n1 = len(plan0[0]), len(plan1[0])
         # segment 0: inputs (slopes_0) only
-        u0 = np.tile(a[0], (n0, 1))
-        if jacobian:
-            P = np.diag(eye0)
-            u0[1::2] += P
-            u0[2::2] -= P
+        u0 = np.tile(a[0], (n0, 1)) + plan0[0] * eye0
         starts = [np.repeat(np.asarray(X0, float)[None], n0, 0)]
         dels = [np.zeros((n0, N_CHANNELS))]
         rates = [u0]
-        seg_index.append(np.zeros(n0, int))
+        seg_index = [np.zeros(n0, int)]
         for k in range(1, N_NODES):
-            u = np.tile(np.concatenate([nodes[k - 1], delta0[k], a[k]]), (n1, 1))
-            if jacobian:
-                P = np.diag(eye1)
-                u[1::2] += P
-                u[2::2] -= P
+            u = np.tile(np.concatenate([nodes[k - 1], delta0[k], a[k]]), (n1, 1)) + plan1[0] * eye1
             starts.append(self.chart_to_state(u[:, :NODE_DIM], np.full(n1, self.node_rows[k - 1])))
             dels.append(u[:, NODE_DIM:NODE_DIM + N_CHANNELS])
             rates.append(u[:, NODE_DIM + N_CHANNELS:])
             seg_index.append(np.full(n1, k))
-        X = np.concatenate(starts)
-        d = np.concatenate(dels)
-        r = np.concatenate(rates)
-        seg = np.concatenate(seg_index)
-        t_start = t0 + seg * self.h
-        row0 = seg * self.per_seg
-        integ = np.zeros((len(X), 3))
-        with np.errstate(all="ignore"):
-            for i in range(self.per_seg):
-                integ += self.dt * (X[:, 0:3] - self._ref_x[row0 + i])  # left Riemann sum
-                X = crouch_grossman_step(self.model, t_start + i * self.dt, X, self.dt, d + r * (i * self.dt), r)
-            Yall = np.concatenate([self.state_to_chart(X, row0 + self.per_seg), integ * self.weights[0:3]], -1)
-        self.evaluations += 1
-        # Nominal rows and central differences.
-        first = np.concatenate([[0], np.cumsum([n0] + [n1] * (N_NODES - 1))[:-1]])
-        Y = Yall[first]
-        if not jacobian:
-            return Y, None, None
+        Yall = self._integrate_segments(np.concatenate(starts), np.concatenate(dels), np.concatenate(rates),
+                                        np.concatenate(seg_index), t0)
+        # Nominal rows (row 0 of each block) and the differences.
         B0 = Yall[0:n0]
-        J0 = ((B0[1::2] - B0[2::2]) / (2 * eye0[:, None])).T
         B1 = Yall[n0:].reshape(N_NODES - 1, n1, -1)
-        J = np.swapaxes((B1[:, 1::2] - B1[:, 2::2]) / (2 * eye1[None, :, None]), 1, 2)
+        Y = np.concatenate([B0[:1], B1[:, 0]], 0)
+        J0 = (plan0[1] / eye0[:, None]) @ B0  # (6, 15)
+        J = np.swapaxes(np.einsum("cr,krm->kcm", plan1[1] / eye1[:, None], B1), 1, 2)  # (19, 15, 24)
+        J0 = J0.T
         return Y, J0, J
 
     # -- the NLP pieces -----------------------------------------------------------------------
@@ -343,15 +388,49 @@ class MPCProblem:
         q = v[N_SLOPES + N_NODES * NODE_DIM:].reshape(N_NODES, INTEGRAL_DIM)
         return s, n, q
 
-    def defects(self, v: np.ndarray, X0: np.ndarray, t0: float, jacobian: bool = True
-                ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Defects (300,) and their Jacobian (300, n_vars) w.r.t. the decision vector."""
-        s, n, q = self.split(v)
-        Y, J0, J = self.segment_maps(X0, t0, s, n, jacobian)
+    def _defects_from_maps(self, v: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        """Defects (300,) of decision vector ``v`` from its segment maps ``Y`` (20, 15)."""
+        _, n, q = self.split(v)
         q_prev = np.concatenate([np.zeros((1, 3)), q[:-1]], 0)
-        c = np.concatenate([n - Y[:, :NODE_DIM], q - q_prev - Y[:, NODE_DIM:]], -1)  # (20, 15)
+        return np.concatenate([n - Y[:, :NODE_DIM], q - q_prev - Y[:, NODE_DIM:]], -1).ravel()
+
+    def defects_many(self, V: np.ndarray, X0: np.ndarray, t0: float) -> np.ndarray:
+        """Defects (m, 300) of ``m`` decision vectors ``V`` (m, n_vars) in one batched simulation."""
+        V = np.atleast_2d(np.asarray(V, float))
+        parts = [self.split(v) for v in V]
+        Y = self.nominal_segment_maps(X0, t0, np.stack([p[0] for p in parts]), np.stack([p[1] for p in parts]))
+        C = np.stack([self._defects_from_maps(v, y) for v, y in zip(V, Y)])
+        self._remember_defects(V, C, X0, t0)
+        return C
+
+    def _remember_defects(self, V: np.ndarray, C: np.ndarray, X0: np.ndarray, t0: float) -> None:
+        """Keep the defects of the last evaluation's points (exact-match cache: the final check
+        of a solve re-asks for the SQP's last trial point)."""
+        ctx = (np.asarray(X0, float).tobytes(), float(t0))
+        self._defect_cache = {(ctx, v.tobytes()): c.copy() for v, c in zip(V, C)}
+
+    def _scheme(self, scheme: str | None) -> str:
+        """The difference scheme of one Jacobian: ``scheme`` or the configured one."""
+        scheme = self.config.fd_scheme if scheme is None else scheme
+        if scheme not in FD_SCHEMES:
+            raise ValueError(f"unknown finite-difference scheme {scheme!r}; expected one of {FD_SCHEMES}")
+        return scheme
+
+    def defects(self, v: np.ndarray, X0: np.ndarray, t0: float, jacobian: bool = True,
+                scheme: str | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Defects (300,) and their Jacobian (300, n_vars) w.r.t. the decision vector
+        (``scheme`` overrides ``config.fd_scheme`` for this Jacobian)."""
+        v = np.asarray(v, float)
         if not jacobian:
-            return c.ravel(), None
+            key = ((np.asarray(X0, float).tobytes(), float(t0)), v.tobytes())
+            cached = self._defect_cache.get(key)
+            if cached is not None:
+                return cached.copy(), None
+            return self.defects_many(v[None], X0, t0)[0], None
+        s, n, q = self.split(v)
+        Y, J0, J = self.segment_maps(X0, t0, s, n, True, scheme)
+        c = self._defects_from_maps(v, Y)
+        self._remember_defects(v[None], c[None], X0, t0)
         m = NODE_DIM + INTEGRAL_DIM
         # Slope columns: segment k's map sees its own slopes directly and every earlier slope
         # through its start deviation delta_k = h * sum_{j<k} slopes_j.
@@ -606,10 +685,13 @@ class MPCProblem:
                     break
                 mu = max(mu, 2.0 * float(np.max(np.abs(lam))) if lam.size else mu)
                 merit0 = J + mu * h0
-                alpha = 1.0
-                for _ in range(5):  # backtracking on the l1 merit
-                    vt = v + alpha * step
-                    ct = self.defects(vt, X0, t0, jacobian=False)[0]
+                # Backtracking on the l1 merit, every trial length in ONE batched simulation (the
+                # batched core costs about the same for 20 and 100 states); the longest trial that
+                # descends is taken, as a sequential backtracking would.
+                alphas = 0.5 ** np.arange(N_LINE_SEARCH_TRIALS)
+                trials = v[None] + alphas[:, None] * step[None]
+                cts = self.defects_many(trials, X0, t0)
+                for alpha, vt, ct in zip(alphas, trials, cts):
                     Jt = self.objective(vt)[0]
                     mt = Jt + mu * np.sum(np.abs(ct))
                     if _DEBUG:
@@ -619,7 +701,6 @@ class MPCProblem:
                     if np.isfinite(mt) and mt < merit0:
                         accepted_step = True
                         break
-                    alpha *= 0.5
                 if accepted_step:
                     break
                 if not fresh:  # a stale Jacobian may be the reason: refresh it before damping more
@@ -630,7 +711,7 @@ class MPCProblem:
                 rho = min(rho * 100.0, 1e4)  # no descent: damp the slopes much more and re-solve the QP
             if accepted_step:
                 # Damp the slope step more after a shortened step, less after a full one.
-                rho = max(rho / 3.0, 1e-7) if alpha == 1.0 else min(rho * 10.0, 1e4)
+                rho = max(rho / 3.0, c_cfg.sqp_min_regularisation) if alpha == 1.0 else min(rho * 10.0, 1e4)
             if step is None:
                 break
             if not accepted_step:
@@ -640,7 +721,7 @@ class MPCProblem:
                 status = "sqp converged (no further descent)" if ok else "sqp no descent step"
                 it_limit = False
                 break
-            v = vt
+            v = vt.copy()
             if _DEBUG:
                 print(f"  accepted it {it}: J {Jt:.6f} max|c| {np.max(np.abs(ct)):.2e} horizon cost "
                       f"{self.horizon_cost(X0, _project_zero_sum(np.clip(v[:N_SLOPES], -self.bound, self.bound)), t0):.6f}")
@@ -665,6 +746,9 @@ class MPCProblem:
     def _sqp_qp(self, H, g, C, c, A, v, qp_solver):
         from pydrake.solvers import MathematicalProgram
 
+        t = self.config.sqp_trust_slope
+        lo = np.maximum(-self.bound - v[:N_SLOPES], -t)
+        hi = np.minimum(self.bound - v[:N_SLOPES], t)
         prog = MathematicalProgram()
         d = prog.NewContinuousVariables(self.n_vars, "d")
         prog.AddQuadraticCost(H, g, d, is_convex=True)
@@ -672,9 +756,7 @@ class MPCProblem:
         prog.AddLinearEqualityConstraint(A, -A @ v, d)
         lb = np.full(self.n_vars, -np.inf)
         ub = np.full(self.n_vars, np.inf)
-        t = self.config.sqp_trust_slope
-        lb[:N_SLOPES] = np.maximum(-self.bound - v[:N_SLOPES], -t)
-        ub[:N_SLOPES] = np.minimum(self.bound - v[:N_SLOPES], t)
+        lb[:N_SLOPES], ub[:N_SLOPES] = lo, hi
         prog.AddBoundingBoxConstraint(lb, ub, d)
         res = qp_solver.Solve(prog)
         if not res.is_success():

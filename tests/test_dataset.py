@@ -220,3 +220,17 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_directory(referenc
     assert not list((out / "shards").glob("ic_*.npz"))
     generate_dataset(orbit=reference_orbit, n_ics=1, seed=0, out=out, config=FAST, periods=1, n_zero=1, progress=False)
     assert len(list((out / "shards").glob("ic_*.npz"))) == 1
+
+
+def test_manifest_from_before_a_new_mpc_setting_counts_as_the_same_run(tmp_path):
+    """A manifest written before `fd_scheme`/`sqp_min_regularisation` existed ran with their
+    defaults, so resuming it with the default settings is allowed; another value is refused."""
+    from expert.dataset import _check_same_run
+    from expert.mpc import MPCConfig
+
+    new = {"format": "x", "variant": "reference", "mpc": MPCConfig().to_dict(), "seed": 0}
+    old_mpc = {k: v for k, v in new["mpc"].items() if k not in ("fd_scheme", "sqp_min_regularisation")}
+    _check_same_run({**new, "mpc": old_mpc}, new, tmp_path)
+    other = {**new, "mpc": MPCConfig(fd_scheme="forward").to_dict()}
+    with pytest.raises(ValueError, match="different 'mpc'"):
+        _check_same_run({**new, "mpc": old_mpc}, other, tmp_path)

@@ -74,6 +74,42 @@ def test_defect_jacobian_through_drake_matches_central_differences(problem, poin
         assert np.max(np.abs(J[:, col] - fd)) / scale < 1e-6, f"column {col}"
 
 
+def test_forward_difference_jacobian_matches_one_sided_differences(reference_orbit, point):
+    """fd_scheme="forward": each supplied column equals the one-sided difference of the defect
+    function with the configured step, and it agrees with the central Jacobian to first order."""
+    fwd = MPCProblem(reference_orbit, MPCConfig(fd_scheme="forward"))
+    cen = MPCProblem(reference_orbit, MPCConfig())
+    c0, J = fwd.defects(point, REFERENCE_CASE, 0.0)
+    c_cen, J_cen = cen.defects(point, REFERENCE_CASE, 0.0)
+    np.testing.assert_allclose(c0, c_cen, rtol=0, atol=1e-12)  # same nominal defects
+    cfg = fwd.config
+    for col in [0, 7, 59, 64, 119, 120, 133, 250, 359]:
+        eps = cfg.fd_step_slope if col < N_SLOPES else cfg.fd_step_node
+        vp = point.copy()
+        vp[col] += eps
+        fd = (fwd.defects(vp, REFERENCE_CASE, 0.0, False)[0] - c0) / eps
+        scale = max(np.max(np.abs(fd)), 1e-12)
+        assert np.max(np.abs(J[:, col] - fd)) / scale < 1e-6, f"column {col}"
+    rel = np.linalg.norm(J - J_cen) / np.linalg.norm(J_cen)
+    assert 1e-6 < rel < 5e-2  # different schemes (not the same numbers), same derivative
+
+
+def test_batched_nominal_defects_equal_single_point_evaluations(problem, point):
+    """defects_many (the SQP's batched line search) gives, row by row, the defects that the
+    Jacobian evaluation computes for each point on its own (a different batch composition)."""
+    rng = np.random.default_rng(11)
+    V = point[None] + 0.02 * rng.standard_normal((3, len(point)))
+    many = problem.defects_many(V, REFERENCE_CASE, 0.0)
+    assert many.shape == (3, 300)
+    for v, row in zip(V, many):
+        np.testing.assert_allclose(row, problem.defects(v, REFERENCE_CASE, 0.0, jacobian=True)[0], rtol=0, atol=1e-12)
+
+
+def test_unknown_difference_scheme_is_refused(reference_orbit):
+    with pytest.raises(ValueError, match="finite-difference scheme"):
+        MPCConfig(fd_scheme="backward")
+
+
 def test_defect_jacobian_is_stable_under_step_changes_near_the_orbit(reference_orbit):
     """Physics check of the difference steps: halving them changes the Jacobian little (the
     map's small jumps stay well below the steps)."""
