@@ -12,10 +12,12 @@ Both give the same IEEE-754 double results for ``+ - * /`` and ``sqrt``; the tra
 functions (``math`` versus NumPy) may differ in the last bit.
 
 Large-array ``sin``/``cos`` are the single most expensive operations of a batched right-hand
-side (libm, ~5-11 ns per element). Setting the environment variable
-``FWUAV_TRANSCENDENTALS=torch`` before the import evaluates them with PyTorch's vectorised
-float64 kernels instead (~1 ns per element, within 1 ulp of libm). NumPy stays the default; the
-switch changes only which library evaluates ``sin``/``cos`` of arrays, never an equation.
+side (libm, ~5-11 ns per element). By default they are evaluated by PyTorch's vectorised float64
+kernels (SLEEF, ~1-4 ns per element, within 1 ulp of libm; torch is imported on first use), in
+pieces small enough that ATen runs them on the calling thread. ``FWUAV_TRANSCENDENTALS=numpy``
+(set before the import) restores NumPy/libm, bit for bit the results of artifacts made before
+2026-12-12 (the committed data sets). The switch changes only which library evaluates
+``sin``/``cos`` of arrays, never an equation.
 """
 from __future__ import annotations
 
@@ -25,31 +27,54 @@ from typing import Any, Sequence
 
 import numpy as np
 
-#: Which library evaluates ``sin``/``cos`` of arrays: ``"numpy"`` (default) or ``"torch"``.
-TRANSCENDENTALS = os.environ.get("FWUAV_TRANSCENDENTALS", "numpy").strip().lower() or "numpy"
+#: Which library evaluates ``sin``/``cos`` of arrays: ``"torch"`` (default) or ``"numpy"``.
+TRANSCENDENTALS = os.environ.get("FWUAV_TRANSCENDENTALS", "torch").strip().lower() or "torch"
 if TRANSCENDENTALS not in ("numpy", "torch"):
     raise ValueError(f"FWUAV_TRANSCENDENTALS must be 'numpy' or 'torch', got {TRANSCENDENTALS!r}")
 
 #: Arrays smaller than this stay with NumPy (conversion overhead).
 _TORCH_MIN_SIZE = 256
+#: ATen parallelises element-wise kernels above this many elements (``at::internal::GRAIN_SIZE``).
+_TORCH_GRAIN = 32768
 
 if TRANSCENDENTALS == "torch":
-    import torch
+    _torch = None
 
-    def _torch_unary(np_fn, torch_fn):
+    def _torch_module():
+        global _torch
+        if _torch is None:  # lazily: a physics-only session never pays torch's import
+            import torch
+
+            _torch = torch
+        return _torch
+
+    def _torch_unary(np_fn, name):
         def apply(x, out=None):
             x = np.asarray(x, dtype=float)
             if x.size < _TORCH_MIN_SIZE:
                 return np_fn(x, out=out) if out is not None else np_fn(x)
+            torch = _torch_module()
+            torch_fn = getattr(torch, name)
             if out is None:
                 out = np.empty_like(x)
-            torch_fn(torch.from_numpy(x), out=torch.from_numpy(out))
+            xs, os_ = np.ascontiguousarray(x).reshape(-1), out.reshape(-1)
+            if not np.shares_memory(os_, out):  # out not contiguous: compute into a flat copy
+                flat = np.empty(x.size)
+                apply(x, flat)
+                out[...] = flat.reshape(x.shape)
+                return out
+            tx, to = torch.from_numpy(xs), torch.from_numpy(os_)
+            # Pieces of at most ATen's grain size run on the calling thread: no intra-op thread
+            # pool (it oversubscribes a loaded machine or one process per core) and no change
+            # to the process-wide torch thread setting.
+            for i in range(0, xs.size, _TORCH_GRAIN):
+                torch_fn(tx[i:i + _TORCH_GRAIN], out=to[i:i + _TORCH_GRAIN])
             return out
 
         return apply
 
-    array_sin = _torch_unary(np.sin, torch.sin)
-    array_cos = _torch_unary(np.cos, torch.cos)
+    array_sin = _torch_unary(np.sin, "sin")
+    array_cos = _torch_unary(np.cos, "cos")
 else:
     array_sin = np.sin
     array_cos = np.cos

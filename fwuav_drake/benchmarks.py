@@ -83,10 +83,10 @@ def bench_dynamics(args: Any) -> dict[str, Any]:
         f"print(json.dumps(_measure(variant={variant!r}, quick={quick!r})))"
     )
     result = _run_child(code, env)
-    # The batched right-hand side again under two opt-in settings (environment only):
-    # glibc's heap trimming off (the many short-lived (B,) temporaries otherwise keep returning
-    # pages to the OS and faulting them back in), and PyTorch evaluating sin/cos of arrays.
-    options = {"malloc_tuned": MALLOC_TUNING}
+    # The batched right-hand side again under other settings (environment only): glibc's heap
+    # trimming off (the many short-lived (B,) temporaries otherwise keep returning pages to the
+    # OS and faulting them back in), and each library for sin/cos of arrays.
+    options = {"malloc_tuned": MALLOC_TUNING, "numpy_transcendentals": {"FWUAV_TRANSCENDENTALS": "numpy"}}
     if importlib.util.find_spec("torch") is not None:
         options["torch_transcendentals"] = {"FWUAV_TRANSCENDENTALS": "torch"}
         options["both"] = {**MALLOC_TUNING, "FWUAV_TRANSCENDENTALS": "torch"}

@@ -1,6 +1,8 @@
 """Right-hand side: batching, variants, abdomen modes, wind and bad input."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -109,3 +111,30 @@ class TestBadInput:
             FlappingWingModel(kinematics=reference_orbit.kinematics, variant="exact")
         with pytest.raises(ValueError, match="unknown abdomen mode"):
             FlappingWingModel(kinematics=reference_orbit.kinematics, abdomen="wagging")
+
+
+def test_both_transcendental_backends_give_the_same_batched_dynamics():
+    """FWUAV_TRANSCENDENTALS=torch (default) and =numpy differ only in the last bit of sin/cos:
+    one CG4 period of a batch of perturbed hover states agrees to 1e-12 relative."""
+    import json
+    import subprocess
+    import sys
+
+    code = (
+        "import json, numpy as np; from fwuav_drake import _fast_ops; from fwuav_drake.orbit import default_orbit; "
+        "from fwuav_drake.integrators import simulate; o = default_orbit('reference'); "
+        "rng = np.random.default_rng(4); X = np.repeat(o.X0[None], 300, 0); X[:, 12:18] += 0.05 * rng.standard_normal((300, 6)); "
+        "t = simulate(o.model(), X, periods=1, steps_per_period=100); "
+        "print(json.dumps({'backend': _fast_ops.TRANSCENDENTALS, 'X': t.X[:, -1].tolist()}))"
+    )
+    out = {}
+    for backend in ("torch", "numpy"):
+        env = dict(os.environ, FWUAV_TRANSCENDENTALS=backend)
+        res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr[-2000:]
+        d = json.loads(res.stdout.strip().splitlines()[-1])
+        assert d["backend"] == backend
+        out[backend] = np.array(d["X"])
+    scale = np.max(np.abs(out["numpy"]), axis=0)
+    assert np.max(np.abs(out["torch"] - out["numpy"]) / scale) < 1e-12
+    assert np.any(out["torch"] != out["numpy"])  # really two libraries, not one

@@ -46,7 +46,9 @@ def test_stored_multipliers_match(analysed):
     orbit, res = analysed
     stored = orbit.info["floquet"]
     assert stored["steps_per_period"] == 100
-    np.testing.assert_allclose(stored["multiplier_moduli"], np.abs(res.multipliers), rtol=1e-6)
+    # rtol 1e-6, or 1e-10 absolute for the smallest (~9e-8: the finite-difference monodromy fixes
+    # it only to roundoff, which moves with the last bit of sin/cos, see FWUAV_TRANSCENDENTALS)
+    np.testing.assert_allclose(stored["multiplier_moduli"], np.abs(res.multipliers), rtol=1e-6, atol=1e-10)
 
 
 def test_monodromy_shapes_and_finite():
