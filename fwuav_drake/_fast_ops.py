@@ -13,8 +13,8 @@ functions (``math`` versus NumPy) may differ in the last bit.
 
 Large-array ``sin``/``cos`` are the single most expensive operations of a batched right-hand
 side (libm, ~5-11 ns per element). By default they are evaluated by PyTorch's vectorised float64
-kernels (SLEEF, ~1-4 ns per element, within 1 ulp of libm; torch is imported on first use), in
-pieces small enough that ATen runs them on the calling thread. ``FWUAV_TRANSCENDENTALS=numpy``
+kernels (SLEEF, ~1-4 ns per element, within 1 ulp of libm; torch is imported on first use), on
+the calling thread (torch's thread count is set to 1 for the call and restored). ``FWUAV_TRANSCENDENTALS=numpy``
 (set before the import) restores NumPy/libm, bit for bit the results of artifacts made before
 2026-12-12 (the committed data sets). The switch changes only which library evaluates
 ``sin``/``cos`` of arrays, never an equation.
@@ -34,8 +34,6 @@ if TRANSCENDENTALS not in ("numpy", "torch"):
 
 #: Arrays smaller than this stay with NumPy (conversion overhead).
 _TORCH_MIN_SIZE = 256
-#: ATen parallelises element-wise kernels above this many elements (``at::internal::GRAIN_SIZE``).
-_TORCH_GRAIN = 32768
 
 if TRANSCENDENTALS == "torch":
     _torch = None
@@ -63,12 +61,17 @@ if TRANSCENDENTALS == "torch":
                 apply(x, flat)
                 out[...] = flat.reshape(x.shape)
                 return out
-            tx, to = torch.from_numpy(xs), torch.from_numpy(os_)
-            # Pieces of at most ATen's grain size run on the calling thread: no intra-op thread
-            # pool (it oversubscribes a loaded machine or one process per core) and no change
-            # to the process-wide torch thread setting.
-            for i in range(0, xs.size, _TORCH_GRAIN):
-                torch_fn(tx[i:i + _TORCH_GRAIN], out=to[i:i + _TORCH_GRAIN])
+            # On the calling thread only: ATen splits these kernels over its OpenMP pool from
+            # 2048 elements on, and the pool's spinning threads oversubscribe a loaded machine or
+            # one process per core (measured 25x slower per element). The setting is restored.
+            n_threads = torch.get_num_threads()
+            if n_threads != 1:
+                torch.set_num_threads(1)
+            try:
+                torch_fn(torch.from_numpy(xs), out=torch.from_numpy(os_))
+            finally:
+                if n_threads != 1:
+                    torch.set_num_threads(n_threads)
             return out
 
         return apply
