@@ -352,7 +352,6 @@ class MPCProblem:
         a = slopes.reshape(N_NODES, N_CHANNELS)
         delta0 = self.h * np.concatenate([np.zeros((1, N_CHANNELS)), np.cumsum(a, 0)[:-1]], 0)
         # Stack the inputs of every segment; row 0 of each block is the nominal point.
-        seg_index = []
         eye0 = self._fd_steps(False)
         eye1 = self._fd_steps(True)
         plan0, plan1 = self._fd_plan(len(eye0), scheme), self._fd_plan(len(eye1), scheme)
