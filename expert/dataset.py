@@ -159,7 +159,7 @@ def _json_norm(obj: Any) -> Any:
 
 
 #: MPC settings added after data sets were made, with the value that every earlier run used.
-_MPC_SETTINGS_ADDED = {"fd_scheme": "central", "sqp_min_regularisation": 1e-7}
+_MPC_SETTINGS_ADDED = {"fd_scheme": "central"}
 
 
 def _check_same_run(old: dict[str, Any], new: dict[str, Any], where: Path) -> None:

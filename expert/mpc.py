@@ -139,7 +139,6 @@ class MPCConfig:
         sqp_trust_slope: largest slope change per Gauss-Newton SQP iteration [rad/s].
         sqp_step_tolerance: SQP convergence: largest slope change of a lightly damped full step [rad/s].
         sqp_regularisation: initial Levenberg-Marquardt damping on the slopes in the SQP's QP.
-        sqp_min_regularisation: the smallest slope damping the SQP relaxes to after full steps.
         sqp_warm_start_iterations: SQP iterations run before SNOPT/IPOPT (0: none).
         sqp_cost_tolerance: SQP convergence: relative change of the objective in a full step at a
             feasible point.
@@ -165,7 +164,6 @@ class MPCConfig:
     sqp_trust_slope: float = 2.0
     sqp_step_tolerance: float = 1e-3
     sqp_regularisation: float = 1e-3
-    sqp_min_regularisation: float = 1e-7
     sqp_warm_start_iterations: int = 30
     sqp_cost_tolerance: float = 1e-4
     sqp_chord_slope: float = 0.3
@@ -315,12 +313,12 @@ class MPCProblem:
                                      a.reshape(-1, N_CHANNELS), seg, t0)
         return Y.reshape(m, N_NODES, -1)
 
-    def _fd_plan(self, n_cols: int, scheme: str | None) -> tuple[np.ndarray, np.ndarray]:
+    def _fd_plan(self, n_cols: int) -> tuple[np.ndarray, np.ndarray]:
         """The rows of one segment's difference batch: ``signs`` (n_rows, n_cols), row 0 the
         nominal point and each other row one column perturbed by +-1 step; and ``weights``
         (n_cols, n_rows) with ``column = weights @ rows / step``: ``(f+ - f-)/2`` (central) or
         ``f+ - f0`` (forward)."""
-        two_sided = np.full(n_cols, self._scheme(scheme) == "central")
+        two_sided = np.full(n_cols, self.config.fd_scheme == "central")
         n_rows = 1 + n_cols + int(np.sum(two_sided))
         signs = np.zeros((n_rows, n_cols))
         weights = np.zeros((n_cols, n_rows))
@@ -337,7 +335,7 @@ class MPCProblem:
         return signs, weights
 
     def segment_maps(self, X0: np.ndarray, t0: float, slopes: np.ndarray, nodes: np.ndarray,
-                     jacobian: bool = True, scheme: str | None = None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+                     jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Evaluate the 20 segment maps (and their Jacobians) in one batched simulation.
 
         Segment 0 starts at ``X0``; segment ``k >= 1`` at ``chart_to_state(nodes[k-1])``. The
@@ -354,7 +352,7 @@ class MPCProblem:
         # Stack the inputs of every segment; row 0 of each block is the nominal point.
         eye0 = self._fd_steps(False)
         eye1 = self._fd_steps(True)
-        plan0, plan1 = self._fd_plan(len(eye0), scheme), self._fd_plan(len(eye1), scheme)
+        plan0, plan1 = self._fd_plan(len(eye0)), self._fd_plan(len(eye1))
         n0, n1 = len(plan0[0]), len(plan1[0])
         # segment 0: inputs (slopes_0) only
         u0 = np.tile(a[0], (n0, 1)) + plan0[0] * eye0
@@ -408,17 +406,9 @@ class MPCProblem:
         ctx = (np.asarray(X0, float).tobytes(), float(t0))
         self._defect_cache = {(ctx, v.tobytes()): c.copy() for v, c in zip(V, C)}
 
-    def _scheme(self, scheme: str | None) -> str:
-        """The difference scheme of one Jacobian: ``scheme`` or the configured one."""
-        scheme = self.config.fd_scheme if scheme is None else scheme
-        if scheme not in FD_SCHEMES:
-            raise ValueError(f"unknown finite-difference scheme {scheme!r}; expected one of {FD_SCHEMES}")
-        return scheme
-
-    def defects(self, v: np.ndarray, X0: np.ndarray, t0: float, jacobian: bool = True,
-                scheme: str | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-        """Defects (300,) and their Jacobian (300, n_vars) w.r.t. the decision vector
-        (``scheme`` overrides ``config.fd_scheme`` for this Jacobian)."""
+    def defects(self, v: np.ndarray, X0: np.ndarray, t0: float, jacobian: bool = True
+                ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Defects (300,) and their Jacobian (300, n_vars) w.r.t. the decision vector."""
         v = np.asarray(v, float)
         if not jacobian:
             key = ((np.asarray(X0, float).tobytes(), float(t0)), v.tobytes())
@@ -427,7 +417,7 @@ class MPCProblem:
                 return cached.copy(), None
             return self.defects_many(v[None], X0, t0)[0], None
         s, n, q = self.split(v)
-        Y, J0, J = self.segment_maps(X0, t0, s, n, True, scheme)
+        Y, J0, J = self.segment_maps(X0, t0, s, n, True)
         c = self._defects_from_maps(v, Y)
         self._remember_defects(v[None], c[None], X0, t0)
         m = NODE_DIM + INTEGRAL_DIM
@@ -710,7 +700,7 @@ class MPCProblem:
                 rho = min(rho * 100.0, 1e4)  # no descent: damp the slopes much more and re-solve the QP
             if accepted_step:
                 # Damp the slope step more after a shortened step, less after a full one.
-                rho = max(rho / 3.0, c_cfg.sqp_min_regularisation) if alpha == 1.0 else min(rho * 10.0, 1e4)
+                rho = max(rho / 3.0, 1e-7) if alpha == 1.0 else min(rho * 10.0, 1e4)
             if step is None:
                 break
             if not accepted_step:

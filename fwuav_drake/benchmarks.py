@@ -9,7 +9,6 @@ shared machine the CPU time is the steadier of the two. Ratios are taken within 
 """
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import platform
@@ -85,11 +84,11 @@ def bench_dynamics(args: Any) -> dict[str, Any]:
     result = _run_child(code, env)
     # The batched right-hand side again under other settings (environment only): glibc's heap
     # trimming off (the many short-lived (B,) temporaries otherwise keep returning pages to the
-    # OS and faulting them back in), and each library for sin/cos of arrays.
-    options = {"malloc_tuned": MALLOC_TUNING, "numpy_transcendentals": {"FWUAV_TRANSCENDENTALS": "numpy"}}
-    if importlib.util.find_spec("torch") is not None:
-        options["torch_transcendentals"] = {"FWUAV_TRANSCENDENTALS": "torch"}
-        options["both"] = {**MALLOC_TUNING, "FWUAV_TRANSCENDENTALS": "torch"}
+    # OS and faulting them back in), and the sin/cos library the main run did not use.
+    from ._fast_ops import TRANSCENDENTALS
+
+    other = "numpy" if TRANSCENDENTALS == "torch" else "torch"
+    options = {"malloc_tuned": MALLOC_TUNING, f"{other}_transcendentals": {"FWUAV_TRANSCENDENTALS": other}}
     result["rhs_cpu_us_per_state_options"] = {}
     for name, extra in options.items():
         tuned = _run_child(

@@ -223,13 +223,13 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_directory(referenc
 
 
 def test_manifest_from_before_a_new_mpc_setting_counts_as_the_same_run(tmp_path):
-    """A manifest written before `fd_scheme`/`sqp_min_regularisation` existed ran with their
-    defaults, so resuming it with the default settings is allowed; another value is refused."""
+    """A manifest written before `fd_scheme` existed ran with its default (central), so
+    resuming it with the default settings is allowed; another value is refused."""
     from expert.dataset import _check_same_run
     from expert.mpc import MPCConfig
 
     new = {"format": "x", "variant": "reference", "mpc": MPCConfig().to_dict(), "seed": 0}
-    old_mpc = {k: v for k, v in new["mpc"].items() if k not in ("fd_scheme", "sqp_min_regularisation")}
+    old_mpc = {k: v for k, v in new["mpc"].items() if k != "fd_scheme"}
     _check_same_run({**new, "mpc": old_mpc}, new, tmp_path)
     other = {**new, "mpc": MPCConfig(fd_scheme="forward").to_dict()}
     with pytest.raises(ValueError, match="different 'mpc'"):
