@@ -123,15 +123,16 @@ def test_clipping_to_half_the_frequency(reference_orbit, reference_model, few):
 
 
 class RecordingPolicy:
-    """Records its inputs; returns NaN for rows whose first input is above ``nan_above``."""
+    """Records its inputs; returns the inner policy's slopes (or zeros), NaN for rows whose first input is above ``nan_above``."""
 
-    def __init__(self, nan_above: float = np.inf):
+    def __init__(self, nan_above: float = np.inf, inner=None):
         self.inputs: list[np.ndarray] = []
         self.nan_above = nan_above
+        self.inner = inner  # a policy whose slopes are returned (zeros if None)
 
     def __call__(self, e: np.ndarray) -> np.ndarray:
         self.inputs.append(np.array(e))
-        out = np.zeros((e.shape[0], 60))
+        out = np.zeros((e.shape[0], 60)) if self.inner is None else np.array(self.inner(e), dtype=float)
         out[np.abs(e[:, 0]) > self.nan_above] = np.nan
         return out
 
@@ -228,6 +229,75 @@ def test_chunked_resumable_run_is_chunk_invariant(reference_orbit, few, tmp_path
         EvaluationResult.load(tmp_path / "bad.npz")
 
 
+class _Interrupt(Exception):
+    pass
+
+
+def _interrupt_at(period):
+    def on_period(k):
+        if k == period:
+            raise _Interrupt
+    return on_period
+
+
+def test_interrupted_batch_resumes_from_its_checkpoint_bit_for_bit(reference_orbit, few, tmp_path):
+    cfg = ClosedLoopConfig(periods=5, divergence_threshold=20.0, noise=MeasurementNoise(scale=1e-2))
+    policy = LinearPolicy(gain=np.random.default_rng(4).normal(0, 0.05, (60, 12)))
+    kw = dict(run_index=np.array([7, 8, 9]), noise_seed=11)
+    seen = RecordingPolicy(inner=policy)
+    whole = evaluate_batch(seen, reference_orbit, few.X0, cfg, **kw)
+    assert whole.status[0] == DIVERGED_THRESHOLD and whole.diverged_period[0] <= 2  # dies before the checkpoint
+    ck = tmp_path / "batch.partial.npz"
+    with pytest.raises(_Interrupt):
+        evaluate_batch(policy, reference_orbit, few.X0, cfg, checkpoint=ck, checkpoint_every=2,
+                       on_period=_interrupt_at(3), **kw)
+    with np.load(ck) as z:
+        assert int(z["periods_done"]) == 2
+    counting = RecordingPolicy(inner=policy)
+    resumed = evaluate_batch(counting, reference_orbit, few.X0, cfg, checkpoint=ck, checkpoint_every=2, **kw)
+    assert len(seen.inputs) > 3 and len(counting.inputs) == len(seen.inputs) - 2  # periods 0 and 1 skipped
+    for a, b in zip(counting.inputs, seen.inputs[2:]):
+        np.testing.assert_array_equal(a, b)
+    for name in ("errors", "status", "diverged_period", "clipped_periods"):
+        np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))
+    # the checkpoint names what it belongs to
+    with pytest.raises(ValueError, match="other initial states"):
+        evaluate_batch(policy, reference_orbit, few.X0[::-1], cfg, checkpoint=ck, **kw)
+    ck.write_bytes(b"torn")
+    with pytest.warns(UserWarning, match="starts over"):
+        again = evaluate_batch(policy, reference_orbit, few.X0, cfg, checkpoint=ck, checkpoint_every=2, **kw)
+    np.testing.assert_array_equal(again.errors, whole.errors)
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        evaluate_batch(policy, reference_orbit, few.X0, cfg, checkpoint=ck, checkpoint_every=0, **kw)
+
+
+def test_run_evaluation_resumes_a_chunk_in_progress(reference_orbit, few, tmp_path, monkeypatch):
+    from learn.evaluation import closed_loop
+
+    cfg = ClosedLoopConfig(periods=4)
+    policy = LinearPolicy(gain=np.random.default_rng(5).normal(0, 0.05, (60, 12)))
+    fresh = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, progress=False)
+    parts = tmp_path / "parts"
+    original = closed_loop._chunk_worker
+
+    def interrupted_last_chunk(*args, **kwargs):
+        if args[3].shape[0] == 1:  # chunk 2 (one run): stop it after 3 periods
+            kwargs["on_period"] = _interrupt_at(3)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(closed_loop, "_chunk_worker", interrupted_last_chunk)
+    with pytest.raises(_Interrupt):
+        run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, parts_dir=parts, checkpoint_every=1,
+                       progress=False)
+    monkeypatch.setattr(closed_loop, "_chunk_worker", original)
+    assert (parts / "chunk_000000.npz").exists() and (parts / "chunk_000002.partial.npz").exists()
+    counting = RecordingPolicy(inner=policy)
+    resumed = run_evaluation(counting, reference_orbit, few, cfg, chunk_size=2, parts_dir=parts, progress=False)
+    assert len(counting.inputs) == 1  # only the last period of the interrupted chunk ran again
+    np.testing.assert_array_equal(resumed.errors, fresh.errors)
+    assert resumed.metadata["chunks_reused"] == 1 and not list(parts.glob("*.partial.npz"))
+
+
 def test_recorded_trajectory_matches_the_batched_errors(reference_orbit, few):
     X0 = few.X0[2]
     policy = LinearPolicy(gain=np.random.default_rng(2).normal(0, 0.2, (60, 12)))
@@ -244,12 +314,14 @@ def test_recorded_trajectory_matches_the_batched_errors(reference_orbit, few):
     np.testing.assert_allclose(tr.delta[10] - tr.delta[0], tr.slopes[0, 0:6] * T / 10, atol=1e-15)
 
 
-def test_process_pool_gives_the_same_errors(reference_orbit, few):
-    cfg = ClosedLoopConfig(periods=1)
+def test_process_pool_gives_the_same_errors(reference_orbit, few, tmp_path):
+    cfg = ClosedLoopConfig(periods=2)
     policy = LinearPolicy(gain=np.random.default_rng(1).normal(0, 0.05, (60, 12)))
     serial = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, progress=False)
-    pooled = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, workers=2, progress=False)
+    pooled = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, workers=2, progress=False,
+                            parts_dir=tmp_path, checkpoint_every=1)  # fmt: skip
     np.testing.assert_allclose(serial.errors, pooled.errors, rtol=1e-13)
+    assert sorted(p.name for p in tmp_path.glob("chunk_*")) == ["chunk_000000.npz", "chunk_000002.npz"]
     assert pooled.metadata["workers"] == 2 and json.dumps(pooled.metadata)
 
 

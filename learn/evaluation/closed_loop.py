@@ -28,6 +28,7 @@ import multiprocessing
 import os
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -183,6 +184,8 @@ def evaluate_batch(
     run_index: np.ndarray | None = None,
     noise_seed: int | None = None,
     on_period: Callable[[int], None] | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    checkpoint_every: int = 10,
 ) -> BatchResult:
     """Close the loop with ``policy`` from every state of ``X0`` (B,18) for ``config.periods`` periods.
 
@@ -196,6 +199,14 @@ def evaluate_batch(
         run_index: global index of each run (B,), which seeds its measurement noise.
         noise_seed: base seed of the measurement noise (needed when ``config.noise`` is set).
         on_period: called with the number of periods done after each period (progress reporting).
+        checkpoint: file for the loop state (states, deviations, errors, status) every
+            ``checkpoint_every`` periods, written atomically; when it exists, the batch resumes from it
+            and gives the errors of an uninterrupted run bit for bit (the noise depends only on the
+            run index and the period). It is checked against ``X0``, ``run_index`` and ``config``;
+            the caller keeps the policy the same (:func:`run_evaluation` does, through its parts
+            manifest). It is left in place after the last period: the caller deletes it once the
+            result is saved.
+        checkpoint_every: periods between two checkpoint writes.
     """
     model = orbit.model() if model is None else model
     X = np.array(X0, dtype=float, copy=True)
@@ -224,8 +235,19 @@ def evaluate_batch(
     over0 = np.isfinite(e0) & (e0 > thr)
     status[over0], diverged_period[over0] = DIVERGED_THRESHOLD, 0
     T = model.period
+    start = 0
+    if checkpoint is not None:
+        if int(checkpoint_every) != checkpoint_every or checkpoint_every <= 0:
+            raise ValueError(f"checkpoint_every must be a positive integer, got {checkpoint_every}")
+        fingerprint = _digest({"X0": hashlib.sha256(np.ascontiguousarray(X0, dtype=float).tobytes()).hexdigest(),
+                               "run_index": run_index.tolist(), "config": config.to_dict()})  # fmt: skip
+        state = _read_batch_checkpoint(Path(checkpoint), fingerprint, B, P)
+        if state is not None:
+            start = state.pop("periods_done")
+            X, delta, errors = state["X"], state["delta"], state["errors"]
+            status, diverged_period, clipped = state["status"], state["diverged_period"], state["clipped"]
     with np.errstate(all="ignore"):
-        for k in range(P):
+        for k in range(start, P):
             alive = np.flatnonzero(status == OK)
             if alive.size == 0:
                 break
@@ -253,9 +275,38 @@ def evaluate_batch(
             over = ~nonfinite & (e > thr)
             status[alive[nonfinite]], diverged_period[alive[nonfinite]] = DIVERGED_NONFINITE, k + 1
             status[alive[over]], diverged_period[alive[over]] = DIVERGED_THRESHOLD, k + 1
+            if checkpoint is not None and (k + 1) % checkpoint_every == 0 and k + 1 < P:
+                atomic_savez(Path(checkpoint), fingerprint=np.array(fingerprint), periods_done=np.array(k + 1),
+                             X=X, delta=delta, errors=errors, status=status, diverged_period=diverged_period,
+                             clipped=clipped)  # fmt: skip
             if on_period is not None:
                 on_period(k + 1)
     return BatchResult(errors=errors, status=status, diverged_period=diverged_period, clipped_periods=clipped)
+
+
+_CHECKPOINT_FIELDS = ("X", "delta", "errors", "status", "diverged_period", "clipped")
+
+
+def _read_batch_checkpoint(path: Path, fingerprint: str, B: int, P: int) -> dict[str, Any] | None:
+    """The loop state saved in ``path``, or None when there is none (or it is torn: the batch starts
+    over, with a warning). A readable checkpoint of another batch is an error."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as z:
+            state = {k: z[k].copy() for k in _CHECKPOINT_FIELDS}
+            stored, done = str(z["fingerprint"]), int(z["periods_done"])
+    except Exception as exc:  # an interrupted write (atomic writes make this unlikely)
+        warnings.warn(f"unreadable evaluation checkpoint {path} ({exc}); the batch starts over")
+        return None
+    if stored != fingerprint:
+        raise ValueError(f"evaluation checkpoint {path} was made for other initial states, run indices or "
+                         f"closed-loop settings; remove it or choose another checkpoint file")
+    if not (0 < done <= P) or state["X"].shape != (B, 18) or state["errors"].shape != (B, P + 1):
+        raise ValueError(f"evaluation checkpoint {path} is inconsistent: {done} periods done of {P}, "
+                         f"states {state['X'].shape} for a batch of {B}")
+    state["periods_done"] = done
+    return state
 
 
 # --------------------------------------------------------------------------------------------
@@ -328,10 +379,11 @@ def auto_chunk_size(n_runs: int, workers: int) -> int:
     return max(1, min(MAX_AUTO_CHUNK, -(-n_runs // (3 * workers))))
 
 
-def _chunk_worker(policy, orbit, model, X0, run_index, config, noise_seed, on_period=None) -> tuple[BatchResult, float]:
+def _chunk_worker(policy, orbit, model, X0, run_index, config, noise_seed, on_period=None,
+                  checkpoint=None, checkpoint_every=10) -> tuple[BatchResult, float]:
     t0 = time.perf_counter()
     res = evaluate_batch(policy, orbit, X0, config, model=model, run_index=run_index, noise_seed=noise_seed,
-                         on_period=on_period)
+                         on_period=on_period, checkpoint=checkpoint, checkpoint_every=checkpoint_every)
     return res, time.perf_counter() - t0
 
 
@@ -354,6 +406,7 @@ def run_evaluation(
     parts_dir: str | os.PathLike[str] | None = None,
     rng: np.random.Generator | None = None,
     progress: bool = True,
+    checkpoint_every: int = 10,
 ) -> EvaluationResult:
     """Evaluate ``policy`` from every initial condition, in chunks, optionally on a process pool.
 
@@ -374,6 +427,9 @@ def run_evaluation(
             with the same settings reuses it (resume); a directory made with other settings is refused.
         rng: generator for the measurement-noise seed (required when ``config.noise`` is set).
         progress: show a progress bar on standard error.
+        checkpoint_every: with ``parts_dir``, a chunk in progress saves its loop state
+            (``chunk_<start>.partial.npz``) every this many periods and a restarted call continues
+            it from there, bit for bit (see :func:`evaluate_batch`).
     """
     if workers <= 0:
         raise ValueError(f"workers must be positive, got {workers}")
@@ -423,6 +479,8 @@ def run_evaluation(
                         results[s] = BatchResult(**{k: z[k] for k in ("errors", "status", "diverged_period", "clipped_periods")})
                 except Exception:
                     f.unlink()  # a torn file from an interrupted write: redo that chunk
+                else:
+                    (parts / f"chunk_{s:06d}.partial.npz").unlink(missing_ok=True)  # stale
     todo = [s for s in starts if s not in results]
     t_wall = time.perf_counter()
     chunk_time = 0.0
@@ -434,6 +492,7 @@ def run_evaluation(
         results[s] = res
         if parts is not None:
             atomic_savez(parts / f"chunk_{s:06d}.npz", **asdict(res))
+            _partial(s).unlink(missing_ok=True)  # only once the chunk itself is on disk
         bar.update(len(res.status) * P - shown["n"])
         shown["n"] = 0
 
@@ -441,6 +500,9 @@ def run_evaluation(
     # survive pickling (seen with the core of 2026-12-12: a pickled, used model failed on B = 1).
     sent_model = model.replace() if workers > 1 else model
     args = lambda s: (policy, orbit, sent_model, ics.X0[s:s + chunk_size], ics.run_index[s:s + chunk_size], config, noise_seed)  # noqa: E731
+    # A chunk in progress keeps its loop state next to the chunks, so an interrupted run loses at
+    # most a few periods of it (a full chunk is ~20 min of a core at the paper's budgets).
+    _partial = lambda s: None if parts is None else parts / f"chunk_{s:06d}.partial.npz"  # noqa: E731
     try:
         if workers == 1 or len(todo) <= 1:
             for s in todo:
@@ -450,14 +512,16 @@ def run_evaluation(
                     bar.update(b)
                     shown["n"] += b
 
-                res, dt = _chunk_worker(*args(s), tick)
+                res, dt = _chunk_worker(*args(s), on_period=tick, checkpoint=_partial(s),
+                                        checkpoint_every=checkpoint_every)
                 chunk_time += dt
                 finish(s, res)
         else:
             ctx = multiprocessing.get_context("spawn")
             pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker)
             try:
-                futures = {pool.submit(_chunk_worker, *args(s)): s for s in todo}
+                futures = {pool.submit(_chunk_worker, *args(s), checkpoint=_partial(s),
+                                       checkpoint_every=checkpoint_every): s for s in todo}
                 for fut in cf.as_completed(futures):
                     res, dt = fut.result()
                     chunk_time += dt
