@@ -94,6 +94,7 @@ class PipelineConfig:
         eval_periods: periods per evaluation run (200).
         noise_ics, noise_periods: the same for the measurement-noise test (radial, 1e-3).
         trajectory: draw the COIL closed-loop figure (20 periods of evaluation run 12000).
+        orthogonality_periods: open-loop periods of the CG4-against-RK4 orthogonality figure (1000).
         methods: subset of ``("bc", "dagger", "dart", "coil")``.
     """
 
@@ -122,6 +123,7 @@ class PipelineConfig:
     noise_ics: int | None = None
     noise_periods: int = 200
     trajectory: bool = True
+    orthogonality_periods: int = 1000
     methods: tuple[str, ...] = ("bc", "dagger", "dart", "coil")
 
     def __post_init__(self) -> None:
@@ -141,7 +143,7 @@ class PipelineConfig:
         if self.expert not in ("mpc", "lqr", "auto"):
             raise ValueError(f"expert must be 'mpc', 'lqr' or 'auto', got {self.expert!r}")
         for name in ("workers", "epochs", "coil_iterations", "eval_periods", "noise_periods", "standin_ics",
-                     "standin_periods", "min_partial_pairs"):
+                     "standin_periods", "min_partial_pairs", "orthogonality_periods"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
         for name in ("dagger_iterations", "dart_iterations", "rollout_directions", "rollout_periods", "eval_ics",
@@ -172,11 +174,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": dict(mode="quick", allow_partial_data=True, expert="auto", mpc_steps_per_period=20, mpc_iterations=5,
                   epochs=25, coil_iterations=3, dagger_iterations=2, dart_iterations=1, rollout_directions=1,
                   rollout_periods=2, eval_ics=300, eval_periods=40, noise_ics=100, noise_periods=20,
-                  standin_ics=60),
+                  standin_ics=60, orthogonality_periods=100),
     # the test's reduced end-to-end run: the stand-in expert everywhere, a few pairs, ICs and periods
     "tiny": dict(mode="tiny", allow_partial_data=True, data_source="lqr", expert="lqr", epochs=3, coil_iterations=1,
                  dagger_iterations=1, dart_iterations=1, rollout_directions=1, rollout_periods=1, eval_ics=6,
-                 eval_periods=4, noise_ics=4, noise_periods=3, standin_ics=6, standin_periods=2, trajectory=False),
+                 eval_periods=4, noise_ics=4, noise_periods=3, standin_ics=6, standin_periods=2, trajectory=False,
+                 orthogonality_periods=2),
 }
 
 
@@ -333,7 +336,7 @@ class Pipeline:
         self.stream = stream if stream is not None else sys.stderr
         self.records: list[StageRecord] = []
         self.warnings: list[str] = []
-        self._n_stages = len(config.variants) * (3 + 3 * len(config.methods))
+        self._n_stages = len(config.variants) * (4 + 3 * len(config.methods))
         self._orbits: dict[str, Any] = {}
         self._data_sources: dict[str, str | None] = {}
 
@@ -423,6 +426,26 @@ class Pipeline:
             return {"source": "re-solved (Newton, single shooting, from the shipped reference orbit)", "status": sol.status}
 
         return self._stage(variant, "orbit", settings, {}, ("orbit.json",), run)
+
+    def _orthogonality_stage(self, variant: str, orbit_rec: dict[str, Any]) -> dict[str, Any]:
+        """The CG4-against-RK4 orthogonality comparison on the variant's orbit (open loop, from its ``X0``)."""
+        from fwuav_drake.orthogonality import compare_orthogonality, save_histories
+
+        c = self.config
+        settings = {"periods": c.orthogonality_periods, "steps_per_period": 100, "samples_per_period": 10}
+
+        def run(d: Path) -> dict[str, Any]:
+            orbit = self._orbit(variant)
+            hist, summary = compare_orthogonality(orbit, periods=c.orthogonality_periods, steps_per_period=100,
+                                                  samples_per_period=10)  # fmt: skip
+            save_histories(hist, d / "orthogonality.npz", period=orbit.period, steps_per_period=100, samples_per_period=10)
+            atomic_write_json(d / "orthogonality.json", _json_ready(summary))
+            cg4, rk4 = summary["methods"]["cg4"]["nominal"], summary["methods"]["rk4"]["nominal"]
+            return {"cg4_max": cg4["max_error"], "rk4_final": rk4["final_error"],
+                    "diverged_in_period": cg4["diverged_in_period"]}
+
+        return self._stage(variant, "orthogonality", settings, {"orbit": orbit_rec},
+                           ("orthogonality.npz", "orthogonality.json"), run)
 
     def _orbit(self, variant: str) -> Any:
         from fwuav_drake.orbit import load_orbit
@@ -599,6 +622,7 @@ class Pipeline:
                 policies[n] = base / f"train-{k}" / "policy.pt"
             if f"noise-{k}" in recs:
                 noise[n] = base / f"noise-{k}" / "noise.npz"
+        orth = self.workdir / variant / "orthogonality" / "orthogonality.npz" if "orthogonality" in recs else None
         if not evaluations:
             raise RuntimeError(f"no finished evaluation for the {variant} variant in {self.workdir}: run 'fwuav pipeline' first")
         out = self.workdir / "report" / variant
@@ -612,7 +636,7 @@ class Pipeline:
         paths = build_report(out, evaluations={k: str(v) for k, v in evaluations.items()},
                              policies={k: str(v) for k, v in policies.items()},
                              noise={k: str(v) for k, v in noise.items()} or None, trajectory=trajectory,
-                             orbit=self._orbit(variant))
+                             orbit=self._orbit(variant), orthogonality=orth)
         self._annotate(paths["report"], variant, data_info, warnings, recs, names)
         wall = time.perf_counter() - t0
         atomic_write_json(out / "pipeline_stages.json", _json_ready({
@@ -681,6 +705,7 @@ class Pipeline:
             for _, k in METHODS:
                 if k in c.methods:
                     recs[f"noise-{k}"] = self._eval_stage(variant, k, recs["orbit"], recs[f"train-{k}"], noise=True)
+            recs["orthogonality"] = self._orthogonality_stage(variant, recs["orbit"])
             reports[variant] = self._report_with_stage(variant, recs)
         return self._summary(t0, reports)
 
@@ -716,7 +741,7 @@ class Pipeline:
         for variant in self.config.variants:
             recs = {}
             for name in ["orbit", "data"] + [f"{s}-{k}" for s in ("train", "eval", "noise") for _, k in METHODS
-                                             if k in self.config.methods]:
+                                             if k in self.config.methods] + ["orthogonality"]:
                 rec = self._finished(variant, name)
                 if rec is not None:
                     recs[name] = rec

@@ -33,14 +33,14 @@ import numpy as np
 
 from fwuav_drake.fileio import atomic_write_bytes, atomic_write_text
 
-__all__ = ["plot_performance", "plot_noise_boxes", "plot_closed_loop", "comparison_table", "write_report",
+__all__ = ["plot_performance", "plot_noise_boxes", "plot_closed_loop", "plot_orthogonality", "comparison_table", "write_report",
            "build_report", "method_entry_from_policy", "PAPER_BOUNDS", "TABLE_COLUMNS"]  # fmt: skip
 
 #: Ultimate bounds reported in the paper (BC: no bound).
 PAPER_BOUNDS: dict[str, float | None] = {"BC": None, "DAgger": 0.0204, "DART": 0.0076, "COIL": 0.0074}
 
 TABLE_COLUMNS = ("Method", "Training [min]", "Expert [min]", "Roll-out [min]", "Total [min]", "b", "b (paper)",
-                 "t_T [periods]", "e0", "gamma [1/period]", "gamma [1/s]", "‖f(0)‖", "MSE", "N", "Diverged")  # fmt: skip
+                 "b (non-diverged runs)", "t_T [periods]", "e0", "gamma [1/period]", "gamma [1/s]", "‖f(0)‖", "MSE", "N", "Diverged")  # fmt: skip
 
 _COLOURS = ("tab:red", "tab:orange", "tab:green", "tab:blue", "tab:purple", "tab:brown", "tab:gray")
 
@@ -157,6 +157,54 @@ def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str
     return _save(fig, path)
 
 
+def plot_orthogonality(histories: Mapping[str, Any], path: str | os.PathLike[str], *, period: float,
+                       title: str = "Orthogonality error") -> Path:
+    """``||R^T R - I||_F`` against time on a log axis, CG4 and RK4 (the paper's orthogonality
+    figure), flapping periods on the top axis; ``histories`` from
+    :func:`fwuav_drake.orthogonality.compare_orthogonality`. The first trajectory is drawn bold;
+    a trajectory that diverged is marked with the period."""
+    plt = _plt()
+    colours = {"cg4": "tab:blue", "rk4": "tab:red"}
+    labels = {"cg4": "Crouch-Grossman CG4 (on SO(3))", "rk4": "RK4 on the 18-vector"}
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for m, h in histories.items():
+        for b in range(h.error.shape[0]):
+            e = h.error[b]
+            keep = np.isfinite(e) & (e > 0)  # log axis: the exact zeros of an orthogonal X0 are not drawn
+            ax.semilogy(h.t[keep], e[keep], color=colours.get(m, "tab:gray"), lw=1.6 if b == 0 else 0.6,
+                        alpha=1.0 if b == 0 else 0.5, label=labels.get(m, m) if b == 0 else None)  # fmt: skip
+        if h.diverged_in_period[0] is not None:
+            t_div = h.diverged_in_period[0] * period
+            ax.axvline(t_div, color=colours.get(m, "tab:gray"), ls="--", lw=0.8)
+            ax.annotate(f"{m.upper()}: state non-finite in period {h.diverged_in_period[0]} ",
+                        (t_div, 0.62 if m == "cg4" else 0.38), xycoords=("data", "axes fraction"),
+                        color=colours.get(m, "tab:gray"), fontsize=8, ha="right", va="center")  # fmt: skip
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(r"$\|R^T R - I\|_F$")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="lower right", fontsize=9)
+    top = ax.secondary_xaxis("top", functions=(lambda t: t / period, lambda k: k * period))
+    top.set_xlabel("flapping periods")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _orthogonality_table(summary: Mapping[str, Any]) -> list[str]:
+    """Markdown lines: the nominal trajectory's error at periods 1, 10, 100, ... per method."""
+    methods = summary["methods"]
+    periods = sorted({int(k) for s in methods.values() for k in s["nominal"]["error_at_period"]})
+    head = "| method | " + " | ".join(f"period {k}" for k in periods) + " | largest | diverged in period |"
+    lines = [head, "|" + "---|" * (len(periods) + 3)]
+    for m, s in methods.items():
+        n = s["nominal"]
+        at = n["error_at_period"]
+        cells = [_fmt(at.get(str(k)), ".2g") for k in periods]
+        lines.append(f"| {m.upper()} | " + " | ".join(cells) + f" | {n['max_error']:.2g} | "
+                     + ("-" if n["diverged_in_period"] is None else str(n["diverged_in_period"])) + " |")
+    return lines
+
+
 def plot_closed_loop(traj: Any, path: str | os.PathLike[str], *, period: float,
                      channel_names: tuple[str, ...] | None = None, title: str | None = None) -> Path:
     """One closed-loop run (a :class:`learn.evaluation.ClosedLoopTrajectory`): position [mm],
@@ -189,11 +237,23 @@ def _fmt(v: Any, spec: str = ".3g", none: str = "-") -> str:
     return format(v, spec)
 
 
+def _kept_bound(m: Mapping[str, Any]) -> str:
+    """``b`` over the runs that did not diverge, with their count when some did."""
+    w = m.get("without_diverged")
+    if not w:
+        return "-"
+    b = w.get("bound")
+    text = "none" if b is None else f"{b:.4g}"
+    return text if w.get("n_runs") == m.get("n_runs") else f"{text} ({w['n_runs']} runs)"
+
+
 def comparison_table(methods: Mapping[str, Mapping[str, Any]], *, frequency: float | None = None,
                      paper_bounds: Mapping[str, float | None] = PAPER_BOUNDS) -> str:
     """The Markdown table of the comparison (columns :data:`TABLE_COLUMNS`, one row per method).
 
-    Times are minutes; "-" marks a value that was not given; ``b`` is "none" when no bound exists."""
+    Times are minutes; "-" marks a value that was not given; ``b`` is "none" when no bound exists
+    (one diverged run suffices); "b (non-diverged runs)" is the same rule over the runs that did not
+    diverge, with their number when that is not all of them."""
     rows = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "|".join("---" for _ in TABLE_COLUMNS) + "|"]
     for name, entry in methods.items():
         m = _metrics(entry, frequency)
@@ -210,6 +270,7 @@ def comparison_table(methods: Mapping[str, Mapping[str, Any]], *, frequency: flo
             _fmt(None if total is None else total / 60, ".2f"),
             ("none" if b is None else f"{b:.4g}") if has_errors else "-",
             "-" if pb == "n/a" else ("none" if pb is None else f"{pb:g}"),
+            _kept_bound(m) if has_errors else "-",
             _fmt(m.get("t_T_periods"), "d"),
             _fmt(env.get("e0"), ".3g"),
             _fmt(env.get("gamma_per_period"), ".3g"),
@@ -242,11 +303,14 @@ def write_report(
     frequency: float | None = None,
     variant: str | None = None,
     notes: str = "",
+    orthogonality: tuple[Mapping[str, Any], Mapping[str, Any]] | None = None,
 ) -> dict[str, Path]:
     """Write the figures, ``report.md`` (table + figures + notes) and ``results.json`` to ``out_dir``.
 
-    Returns the paths written, keyed ``performance``, ``noise``, ``trajectory``, ``report``, ``results``
-    (figures whose inputs were not given are skipped)."""
+    ``orthogonality`` is ``(histories, summary)`` of
+    :func:`fwuav_drake.orthogonality.compare_orthogonality`. Returns the paths written, keyed
+    ``performance``, ``noise``, ``trajectory``, ``orthogonality``, ``report``, ``results`` (figures
+    whose inputs were not given are skipped)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     full = {n: dict(e, metrics=_metrics(e, frequency)) for n, e in methods.items()}
@@ -272,13 +336,22 @@ def write_report(
         lines += ["", "![noise](noise_boxplot.png)", ""]
     if "trajectory" in paths:
         lines += ["## Closed-loop trajectory", "", "![closed loop](closed_loop.png)", ""]
+    if orthogonality is not None:
+        hist, summ = orthogonality
+        paths["orthogonality"] = plot_orthogonality(
+            hist, out / "orthogonality.png", period=float(summ["period_s"]),
+            title=f"Orthogonality error, open-loop hover{tag}, {summ['steps_per_period']} steps per period")  # fmt: skip
+        lines += ["## Orthogonality error (CG4 against RK4)", "",
+                  f"`||R^T R - I||_F` from the orbit's `X0`, open loop, {summ['periods_requested']} periods requested.", "",
+                  *_orthogonality_table(summ), "", "![orthogonality](orthogonality.png)", ""]  # fmt: skip
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     paths["report"] = out / "report.md"
     atomic_write_text(paths["report"], "\n".join(lines))
     results = {"variant": variant, "frequency": frequency,
                "methods": {n: {k: v for k, v in e.items() if k != "errors"} for n, e in full.items()},
-               "noise": dict(noise or {})}  # fmt: skip
+               "noise": dict(noise or {}),
+               "orthogonality": None if orthogonality is None else dict(orthogonality[1])}  # fmt: skip
     paths["results"] = out / "results.json"
     atomic_write_text(paths["results"], json.dumps(_jsonable(results), indent=1))
     return paths
@@ -311,11 +384,13 @@ def build_report(
     trajectory: tuple[str, int] | None = None,
     orbit: Any = None,
     noise_start_period: int = 10,
+    orthogonality: str | os.PathLike[str] | None = None,
 ) -> dict[str, Path]:
     """The report from files: evaluation results (``fwuav evaluate policy`` outputs) per method,
     optional policy checkpoints (times, ``||f(0)||``, MSE, N) and noise-test results, and
     optionally one closed-loop trajectory ``(method, run_index)`` of that method's policy from the
-    evaluation set's run ``run_index`` (needs ``policies[method]`` and ``orbit``)."""
+    evaluation set's run ``run_index`` (needs ``policies[method]`` and ``orbit``), and the
+    orthogonality histories written by :func:`fwuav_drake.orthogonality.save_histories`."""
     from learn.evaluation import (ClosedLoopConfig, EvaluationResult, error_distribution,
                                   evaluation_initial_conditions, simulate_closed_loop)  # fmt: skip
 
@@ -345,6 +420,16 @@ def build_report(
         X0 = evaluation_initial_conditions(orbit).X0[int(run)]
         traj = simulate_closed_loop(loaded[name], orbit, X0, ClosedLoopConfig(periods=20))
         frequency = frequency or orbit.frequency
+    orth = None
+    if orthogonality is not None:
+        from fwuav_drake.orthogonality import load_histories, summarise_orthogonality
+
+        hist, grid = load_histories(orthogonality)
+        summ = {"period_s": grid["period_s"], "steps_per_period": grid["steps_per_period"],
+                "samples_per_period": grid["samples_per_period"], "periods_requested": grid["periods"],
+                "methods": {m: summarise_orthogonality(h, grid["period_s"], grid["samples_per_period"])
+                            for m, h in hist.items()}}  # fmt: skip
+        orth = (hist, summ)
     return write_report(out_dir, methods=methods, noise=dists or None, trajectory=traj,
                         trajectory_label=trajectory[0] if trajectory else "COIL", frequency=frequency,
-                        variant=variant)  # fmt: skip
+                        variant=variant, orthogonality=orth)  # fmt: skip

@@ -54,6 +54,14 @@ def test_table_layout_and_values():
     assert rows["DAgger"][col["Total [min]"]] == f"{(300 + 5400 + 120) / 60:.2f}"
     assert rows["DART"][col["N"]] == "-" and rows["COIL"][col["N"]] == "1587"
     assert rows["BC"][col["Diverged"]].endswith("%") and float(rows["BC"][col["Diverged"]][:-1]) > 0
+    # every BC run diverges; the others diverge nowhere, so the column repeats b
+    assert rows["BC"][col["b (non-diverged runs)"]] == "none (0 runs)"
+    assert rows["COIL"][col["b (non-diverged runs)"]] == rows["COIL"][col["b"]]
+    one_bad = dict(methods["DART"], errors=np.vstack([methods["DART"]["errors"], np.full(41, np.inf)]))
+    row = comparison_table({"DART": one_bad}, frequency=F).strip().splitlines()[2]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    kept = summarise_errors(methods["DART"]["errors"])["bound"]
+    assert cells[col["b"]] == "none" and cells[col["b (non-diverged runs)"]] == f"{kept:.4g} (30 runs)"
 
 
 def test_write_report_files(tmp_path):

@@ -1,4 +1,5 @@
-"""``examples/orthogonality_error.py``: runs, writes its outputs, and RK4 leaves SO(3) while CG4 does not."""
+"""The orthogonality comparison (``fwuav_drake.orthogonality``) and its front end
+``examples/orthogonality_error.py``: runs, writes its outputs, and RK4 leaves SO(3) while CG4 does not."""
 from __future__ import annotations
 
 import importlib.util
@@ -8,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from fwuav_drake import orthogonality
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "orthogonality_error.py"
 
@@ -45,8 +48,8 @@ def test_divergence_is_recorded_not_raised(example):
     model = orbit.model()
     X0 = np.array(orbit.X0, dtype=float)[None].repeat(2, 0)
     X0[1, 15:18] = 1e200  # overflows within the first period
-    h = example.error_history(model, X0, method="rk4", periods=2, steps_per_period=20,
-                              samples_per_period=2, progress=False)  # fmt: skip
+    h = orthogonality.orthogonality_history(model, X0, method="rk4", periods=2, steps_per_period=20,
+                                            samples_per_period=2)  # fmt: skip
     assert h.diverged_in_period == [None, 1]
     assert np.all(np.isfinite(h.error[0])) and np.all(np.isnan(h.error[1, 1:]))
 
@@ -61,18 +64,38 @@ def test_bad_arguments_are_refused(example, tmp_path):
 def test_a_core_exception_isolates_the_failing_trajectory(example, monkeypatch):
     """The core can raise LinAlgError on an overflowed batch member (seen with RK4 near blow-up);
     the example then re-runs that period one trajectory at a time and marks only that one."""
-    real = example.simulate
+    real = orthogonality.simulate
 
     def flaky(model, X, **kw):
         if np.any(np.abs(X[:, 15:18]) > 1e100):
             raise np.linalg.LinAlgError("Singular matrix")
         return real(model, X, **kw)
 
-    monkeypatch.setattr(example, "simulate", flaky)
+    monkeypatch.setattr(orthogonality, "simulate", flaky)
     orbit = example.default_orbit("reference")
     X0 = np.array(orbit.X0, dtype=float)[None].repeat(3, 0)
     X0[2, 15] = 1e150
-    h = example.error_history(orbit.model(), X0, method="cg4", periods=1, steps_per_period=20,
-                              samples_per_period=2, progress=False)  # fmt: skip
+    h = orthogonality.orthogonality_history(orbit.model(), X0, method="cg4", periods=1, steps_per_period=20,
+                                            samples_per_period=2)  # fmt: skip
     assert h.diverged_in_period == [None, None, 1]
     np.testing.assert_array_equal(h.error[0], h.error[1])
+
+
+def test_histories_round_trip_and_a_corrupt_file_is_named(tmp_path):
+    from fwuav_drake.orbit import default_orbit
+
+    orbit = default_orbit("consistent")
+    hist, summary = orthogonality.compare_orthogonality(orbit, periods=1, steps_per_period=20, samples_per_period=2)
+    path = orthogonality.save_histories(hist, tmp_path / "o.npz", period=orbit.period, steps_per_period=20,
+                                        samples_per_period=2)  # fmt: skip
+    back, grid = orthogonality.load_histories(path)
+    assert grid == {"period_s": orbit.period, "steps_per_period": 20, "samples_per_period": 2, "periods": 1}
+    for m in orthogonality.METHODS:
+        np.testing.assert_array_equal(back[m].error, hist[m].error)
+        assert back[m].diverged_in_period == hist[m].diverged_in_period == [None]
+    assert summary["methods"]["cg4"]["max_error"] < 1e-13 < summary["methods"]["rk4"]["max_error"]
+    (tmp_path / "bad.npz").write_bytes(b"no")
+    with pytest.raises(ValueError, match="bad.npz: unreadable orthogonality"):
+        orthogonality.load_histories(tmp_path / "bad.npz")
+    with pytest.raises(ValueError, match="need rng"):
+        orthogonality.compare_orthogonality(orbit, periods=1, batch=2)

@@ -187,3 +187,20 @@ def test_summary_uses_argmin_rule_without_bound():
     good = summarise_errors(decaying(20, 40, np.random.default_rng(4)), frequency=11.7575)
     assert good["bound"] is not None and good["envelope"]["fit_periods"] == good["t_T_periods"]
     assert good["envelope"]["gamma_per_second"] == pytest.approx(good["envelope"]["gamma_per_period"] * 11.7575)
+
+
+def test_bound_without_diverged_runs_is_the_bound_of_the_others():
+    E = decaying(12, 40, np.random.default_rng(5))
+    with_bad = np.vstack([E, np.r_[0.5 * np.exp(0.3 * np.arange(30)), np.full(11, np.inf)]])  # diverges
+    s = summarise_errors(with_bad)
+    assert s["bound"] is None and s["divergence_fraction"] == pytest.approx(1 / 13)
+    w = s["without_diverged"]
+    b, n = literal_bound(E)
+    assert w["n_runs"] == 12 and w["bound"] == pytest.approx(b, rel=1e-12) and w["bound_detail"]["inflations"] == n
+    assert w["t_T_periods"] == time_to_bound(E, b)
+    clean = summarise_errors(E)  # nothing diverged: the same numbers as the main bound
+    assert clean["without_diverged"]["bound"] == clean["bound"] and clean["without_diverged"]["n_runs"] == 12
+    dead = summarise_errors(np.full((3, 12), np.inf))
+    assert dead["without_diverged"] == {"n_runs": 0, "bound": None, "t_T_periods": None,
+                                        "bound_detail": dead["without_diverged"]["bound_detail"]}
+    assert dead["without_diverged"]["bound_detail"]["reason"] == "every run diverged"

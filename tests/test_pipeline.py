@@ -16,7 +16,7 @@ import pytest
 
 from fwuav_drake.cli import main
 
-STAGES_PER_VARIANT = 15  # orbit, data, 4 x train, 4 x eval, 4 x noise, report
+STAGES_PER_VARIANT = 16  # orbit, data, 4 x train, 4 x eval, 4 x noise, orthogonality, report
 METHOD_NAMES = ("BC", "DAgger", "DART", "COIL")
 
 
@@ -63,9 +63,14 @@ def test_tiny_pipeline_end_to_end_resumes_and_reruns_changed_stages(tmp_path: Pa
     report_md = Path(first["report"]["reference"])
     assert report_md == work / "report" / "reference" / "report.md"
     rep = report_md.parent
-    for f in ("report.md", "results.json", "performance.png", "noise_boxplot.png"):
+    for f in ("report.md", "results.json", "performance.png", "noise_boxplot.png", "orthogonality.png"):
         assert (rep / f).stat().st_size > 0, f
     text = report_md.read_text()
+    # the orthogonality figure and its table: CG4 on SO(3) to round-off, RK4 drifting (2 periods, tiny)
+    assert "## Orthogonality error (CG4 against RK4)" in text and "orthogonality.png" in text
+    orth = json.loads((work / "reference" / "orthogonality" / "orthogonality.json").read_text())
+    assert orth["periods_requested"] == 2 and orth["methods"]["cg4"]["max_error"] < 1e-13
+    assert orth["methods"]["rk4"]["nominal"]["final_error"] > 1e3 * orth["methods"]["cg4"]["nominal"]["final_error"]
     # the table has every method, and the stand-in expert is said loudly at the top
     for name in METHOD_NAMES:
         assert f"| {name} |" in text
@@ -115,8 +120,10 @@ def test_tiny_pipeline_end_to_end_resumes_and_reruns_changed_stages(tmp_path: Pa
 
     # fwuav report rebuilds the report from the finished stages
     report_md.unlink()
+    (rep / "orthogonality.png").unlink()
     regen = _run(capsys, "report", "--workdir", str(work), "--no-progress")
     assert regen["report"]["reference"] == str(report_md) and report_md.exists()
+    assert (rep / "orthogonality.png").exists() and "orthogonality.png" in report_md.read_text()
     assert "stand-in LQR expert" in report_md.read_text().split("| Method |")[0]
 
 

@@ -43,7 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         ("--eval-ics", "evaluation runs (spread over the 12291)"), ("--eval-periods", "evaluation periods"),
                         ("--noise-ics", "noise-test runs"), ("--noise-periods", "noise-test periods"),
                         ("--standin-ics", "initial conditions of the stand-in LQR data set"),
-                        ("--min-partial-pairs", "fewest usable pairs of a partial data set before the stand-in is used")):
+                        ("--min-partial-pairs", "fewest usable pairs of a partial data set before the stand-in is used"),
+                        ("--orthogonality-periods", "open-loop periods of the CG4/RK4 orthogonality figure")):
         budgets.add_argument(flag, type=int, default=None, help=help_)
     p.add_argument("--no-trajectory", action="store_true", help="skip the closed-loop trajectory figure")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines are still printed)")
@@ -72,7 +73,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
         kw["methods"] = tuple(m.strip().lower() for m in args.methods.split(",") if m.strip())
     for name in ("epochs", "coil_iterations", "dagger_iterations", "dart_iterations", "rollout_directions",
                  "rollout_periods", "mpc_steps_per_period", "mpc_iterations", "eval_ics", "eval_periods", "noise_ics",
-                 "noise_periods", "standin_ics", "min_partial_pairs"):
+                 "noise_periods", "standin_ics", "min_partial_pairs", "orthogonality_periods"):
         v = getattr(args, name)
         if v is not None:
             kw[name] = v

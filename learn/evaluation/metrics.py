@@ -12,6 +12,9 @@ The error matrix ``E`` has one row per run and one column per period end, ``E[i,
   envelope being above ``M``, ``e0 >= 1`` and ``gamma >= 0``: a linear programme in
   ``(ln e0, gamma)``, solved exactly (HiGHS through ``scipy.optimize.linprog``).
 * :func:`divergence_fraction`, :func:`error_distribution` (the noise-test box plot).
+
+:func:`summarise_errors` also reports ``b`` and ``t_T`` over the runs that did not diverge
+(``"without_diverged"``), since a single diverged run leaves ``b`` undefined.
 """
 from __future__ import annotations
 
@@ -224,6 +227,15 @@ def summarise_errors(
         k_fit, rule = int(np.argmin(col)), "argmin_k sum_i e_i(k)"
     env = fit_envelope(M, k_fit, frequency=frequency)
     T = None if frequency is None else 1.0 / frequency
+    # The same bound over the runs that did not diverge: one diverged run makes b "none", and this
+    # says how the rest behave (applied to every method alike; never a replacement for "bound").
+    kept = np.all(np.isfinite(E), axis=1)
+    if kept.all():
+        ub_kept = ub
+    elif kept.any():
+        ub_kept = ultimate_bound(E[kept], cap=bound_cap)
+    else:
+        ub_kept = UltimateBound(None, None, 0, None, None, "every run diverged")
     return {
         "n_runs": int(E.shape[0]),
         "periods": int(E.shape[1] - 1),
@@ -233,6 +245,8 @@ def summarise_errors(
         "t_T_s": None if (tT is None or T is None) else tT * T,
         "envelope": asdict(env) | {"fit_rule": rule},
         "divergence_fraction": divergence_fraction(E, threshold=divergence_threshold),
+        "without_diverged": {"n_runs": int(kept.sum()), "bound": ub_kept.value, "bound_detail": asdict(ub_kept),
+                             "t_T_periods": time_to_bound(E[kept], ub_kept.value) if kept.any() else None},
         "worst_case_final": float(M[-1]),
         "final_error": error_distribution(E, start_period=E.shape[1] - 1, pooled=False),
     }
