@@ -42,6 +42,9 @@ PAPER_BOUNDS: dict[str, float | None] = {"BC": None, "DAgger": 0.0204, "DART": 0
 TABLE_COLUMNS = ("Method", "Training [min]", "Expert [min]", "Roll-out [min]", "Total [min]", "b", "b (paper)",
                  "b (non-diverged runs)", "t_T [periods]", "e0", "gamma [1/period]", "gamma [1/s]", "‖f(0)‖", "MSE", "N", "Diverged")  # fmt: skip
 
+#: Diverged runs drawn one by one in the performance figure (evenly chosen when there are more).
+MAX_DIVERGED_LINES = 200
+
 _COLOURS = ("tab:red", "tab:orange", "tab:green", "tab:blue", "tab:purple", "tab:brown", "tab:gray")
 
 
@@ -80,9 +83,11 @@ def plot_performance(
     frequency: float | None = None,
     title: str | None = None,
 ) -> Path:
-    """The performance comparison: one panel per method (shared log axis) with the band of all runs,
-    their median and worst case, ``b`` dashed and the fitted envelope dotted. Diverged entries
-    (non-finite) are left out of the band; the panel title gives the diverged fraction."""
+    """The performance comparison: one panel per method (shared log axis) with the band of the runs
+    that did not diverge, their median and worst case, ``b`` dashed and the fitted envelope dotted.
+    Diverged runs are drawn one by one in grey up to their last finite error (at most
+    ``MAX_DIVERGED_LINES``, evenly chosen); the panel title gives the diverged fraction. Without a
+    bound, the bound over the non-diverged runs is drawn dash-dotted when it exists."""
     plt = _plt()
     names = [n for n in methods if methods[n].get("errors") is not None]
     if not names:
@@ -92,15 +97,26 @@ def plot_performance(
         E = np.asarray(methods[name]["errors"], dtype=float)
         m = _metrics(methods[name], frequency)
         k = np.arange(E.shape[1])
-        F = np.where(np.isfinite(E), E, np.nan)
-        with np.errstate(all="ignore"), _quiet():
-            lo, hi, med = np.nanmin(F, 0), np.nanmax(F, 0), np.nanmedian(F, 0)
-        ax.fill_between(k, lo, hi, color=colour, alpha=0.25, lw=0, label="all runs")
-        ax.plot(k, med, color=colour, lw=1.0, label="median")
-        ax.plot(k, hi, color="k", lw=0.8, label="worst case")
+        kept = np.all(np.isfinite(E), axis=1)
+        bad = np.flatnonzero(~kept)
+        if bad.size:
+            shown = bad[np.unique(np.linspace(0, bad.size - 1, min(bad.size, MAX_DIVERGED_LINES)).round().astype(int))]
+            for j, i in enumerate(shown):
+                ax.plot(k, np.where(np.isfinite(E[i]), E[i], np.nan), color="0.45", lw=0.4, alpha=0.6,
+                        label=f"diverged runs ({bad.size})" if j == 0 else None)  # fmt: skip
+        if kept.any():
+            with np.errstate(all="ignore"), _quiet():
+                lo, hi, med = E[kept].min(0), E[kept].max(0), np.median(E[kept], 0)
+            label = "all runs" if kept.all() else "runs that did not diverge"
+            ax.fill_between(k, lo, hi, color=colour, alpha=0.25, lw=0, label=label)
+            ax.plot(k, med, color=colour, lw=1.0, label="median")
+            ax.plot(k, hi, color="k", lw=0.8, label="worst case")
         b = m.get("bound")
+        b_kept = (m.get("without_diverged") or {}).get("bound")
         if b is not None:
             ax.axhline(b, color=colour, ls="--", lw=1.2, label=f"b = {b:.3g}")
+        elif b_kept is not None:
+            ax.axhline(b_kept, color=colour, ls="-.", lw=1.2, label=f"b, non-diverged = {b_kept:.3g}")
         env = m.get("envelope") or {}
         if env.get("gamma_per_period") is not None and env.get("e0") is not None:
             kk = np.arange(0, int(env["fit_periods"]) + 1)
