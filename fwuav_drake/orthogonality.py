@@ -198,7 +198,7 @@ def load_histories(path: str | Path) -> tuple[dict[str, OrthogonalityHistory], d
                 div = [None if d < 0 else int(d) for d in z[f"{m}_diverged"]]
                 out[m] = OrthogonalityHistory(m, z[f"{m}_t"].copy(), z[f"{m}_error"].copy(), div)
             grid = {k: (float if k == "period_s" else int)(z[k]) for k in ("period_s", "steps_per_period", "samples_per_period")}
-    except (OSError, ValueError, KeyError) as exc:
+    except Exception as exc:  # a torn or foreign file: zipfile, pickle and key errors alike
         raise ValueError(f"{path}: unreadable orthogonality histories ({exc})") from exc
     if not out:
         raise ValueError(f"{path}: no orthogonality histories in the file")

@@ -705,7 +705,11 @@ class Pipeline:
             for _, k in METHODS:
                 if k in c.methods:
                     recs[f"noise-{k}"] = self._eval_stage(variant, k, recs["orbit"], recs[f"train-{k}"], noise=True)
-            recs["orthogonality"] = self._orthogonality_stage(variant, recs["orbit"])
+            try:  # a side figure: its failure must not hold back the comparison report
+                recs["orthogonality"] = self._orthogonality_stage(variant, recs["orbit"])
+            except Exception as exc:
+                self._warn(f"{variant}: the orthogonality stage failed ({type(exc).__name__}: {exc}); "
+                           f"the report has no orthogonality figure")
             reports[variant] = self._report_with_stage(variant, recs)
         return self._summary(t0, reports)
 

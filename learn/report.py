@@ -1,24 +1,28 @@
 """The comparison report: figures (matplotlib, Agg, PNG) and the Markdown table in the layout of the
 paper's Table 1.
 
-* :func:`plot_performance`: per method, the envelope of all runs' errors ``||X(kT) - X_d||_W``
-  (min-max band, median, worst case) on a log scale, the ultimate bound ``b`` dashed and the fitted
-  envelope ``e0 exp(-gamma k)`` dotted.
+* :func:`plot_performance`: per method, the errors ``||X(kT) - X_d||_W`` on a log scale: the
+  min-max band, median and worst case of the runs that did not diverge, the diverged runs one by
+  one in grey (at most ``MAX_DIVERGED_LINES``), the ultimate bound ``b`` dashed (without a bound,
+  the bound over the non-diverged runs dash-dotted) and the fitted envelope ``e0 exp(-gamma k)`` dotted.
 * :func:`plot_noise_boxes`: the noise test's box plot (min, quartiles, max per method).
 * :func:`plot_closed_loop`: one closed-loop run: position, velocity and attitude errors and the six
   wing-deviation channels.
+* :func:`plot_orthogonality`: ``||R^T R - I||_F`` of CG4 and RK4 against time (the paper's
+  orthogonality figure).
 * :func:`comparison_table`: the Markdown table (time split into training / expert / roll-out; ``b``;
-  ``t_T``; decay ``e0``, ``gamma``; ``||f(0)||``; MSE; N; diverged fraction).
+  ``b`` over the non-diverged runs; ``t_T``; decay ``e0``, ``gamma``; ``||f(0)||``; MSE; N; diverged fraction).
 * :func:`write_report`: all of the above into a folder, with ``report.md`` and ``results.json``.
-* :func:`build_report`: the same from files (evaluation results, policy checkpoints, noise results);
-  ``fwuav evaluate report`` on the command line.
+* :func:`build_report`: the same from files (evaluation results, policy checkpoints, noise results,
+  orthogonality histories); ``fwuav evaluate report`` on the command line.
 
 Inputs are plain dicts and arrays so the writer does not depend on how the results were produced.
 A method entry (``methods[name]``) may hold:
 
-``errors`` (runs, periods+1) array; ``metrics`` (the dict of
-:func:`learn.evaluation.summarise_errors`, computed from ``errors`` when absent);
-``time_s`` = ``{"training", "expert", "rollout"}`` [s]; ``f0_norm``; ``mse``; ``n_pairs``.
+``errors`` (runs, periods+1) array; ``divergence_threshold`` (entries above it count as diverged;
+the evaluation's setting); ``metrics`` (the dict of :func:`learn.evaluation.summarise_errors`,
+computed from ``errors`` when absent); ``time_s`` = ``{"training", "expert", "rollout"}`` [s];
+``f0_norm``; ``mse``; ``n_pairs``.
 """
 from __future__ import annotations
 
@@ -27,11 +31,14 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
 from fwuav_drake.fileio import atomic_write_bytes, atomic_write_text
+
+if TYPE_CHECKING:
+    from fwuav_drake.orthogonality import OrthogonalityHistory
 
 __all__ = ["plot_performance", "plot_noise_boxes", "plot_closed_loop", "plot_orthogonality", "comparison_table", "write_report",
            "build_report", "method_entry_from_policy", "PAPER_BOUNDS", "TABLE_COLUMNS"]  # fmt: skip
@@ -73,7 +80,8 @@ def _metrics(entry: Mapping[str, Any], frequency: float | None) -> dict[str, Any
         return {}
     from learn.evaluation import summarise_errors
 
-    return summarise_errors(np.asarray(entry["errors"]), frequency=frequency)
+    return summarise_errors(np.asarray(entry["errors"]), frequency=frequency,
+                            divergence_threshold=entry.get("divergence_threshold"))  # fmt: skip
 
 
 def plot_performance(
@@ -94,7 +102,9 @@ def plot_performance(
         raise ValueError("plot_performance needs at least one method with an error matrix")
     fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4), sharey=True, squeeze=False)
     for ax, name, colour in zip(axes[0], names, _COLOURS * 3):
-        E = np.asarray(methods[name]["errors"], dtype=float)
+        from learn.evaluation.metrics import mark_diverged
+
+        E = mark_diverged(methods[name]["errors"], methods[name].get("divergence_threshold"))
         m = _metrics(methods[name], frequency)
         k = np.arange(E.shape[1])
         kept = np.all(np.isfinite(E), axis=1)
@@ -110,7 +120,7 @@ def plot_performance(
             label = "all runs" if kept.all() else "runs that did not diverge"
             ax.fill_between(k, lo, hi, color=colour, alpha=0.25, lw=0, label=label)
             ax.plot(k, med, color=colour, lw=1.0, label="median")
-            ax.plot(k, hi, color="k", lw=0.8, label="worst case")
+            ax.plot(k, hi, color="k", lw=0.8, label="worst case" if kept.all() else "worst case (non-diverged)")
         b = m.get("bound")
         b_kept = (m.get("without_diverged") or {}).get("bound")
         if b is not None:
@@ -173,7 +183,7 @@ def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str
     return _save(fig, path)
 
 
-def plot_orthogonality(histories: Mapping[str, Any], path: str | os.PathLike[str], *, period: float,
+def plot_orthogonality(histories: Mapping[str, "OrthogonalityHistory"], path: str | os.PathLike[str], *, period: float,
                        title: str = "Orthogonality error") -> Path:
     """``||R^T R - I||_F`` against time on a log axis, CG4 and RK4 (the paper's orthogonality
     figure), flapping periods on the top axis; ``histories`` from
@@ -416,7 +426,8 @@ def build_report(
         res = EvaluationResult.load(path)
         frequency = res.metadata.get("orbit", {}).get("frequency", frequency)
         variant = res.metadata.get("variant", variant)
-        methods[name] = {"errors": res.errors}
+        methods[name] = {"errors": res.errors,
+                         "divergence_threshold": res.metadata.get("config", {}).get("divergence_threshold")}
     loaded: dict[str, Any] = {}
     for name, path in (policies or {}).items():
         from learn.policy_io import load_policy, read_policy_metadata

@@ -271,6 +271,33 @@ def test_interrupted_batch_resumes_from_its_checkpoint_bit_for_bit(reference_orb
         evaluate_batch(policy, reference_orbit, few.X0, cfg, checkpoint=ck, checkpoint_every=0, **kw)
 
 
+def test_checkpoint_restores_the_carried_deviation_and_names_its_batch(reference_orbit, few, tmp_path):
+    from learn.evaluation import closed_loop
+
+    # without the zero-sum projection the deviation carried between periods is not zero
+    cfg = ClosedLoopConfig(periods=3, zero_sum_projection=False, noise=MeasurementNoise(scale=1e-3))
+    policy = LinearPolicy(gain=np.random.default_rng(7).normal(0, 0.05, (60, 12)), offset=np.full(60, 0.3))
+    X0, kw = few.X0[1:], dict(run_index=np.array([4, 5]), noise_seed=2)
+    whole = evaluate_batch(policy, reference_orbit, X0, cfg, **kw)
+    ck = tmp_path / "b.partial.npz"
+    with pytest.raises(_Interrupt):
+        evaluate_batch(policy, reference_orbit, X0, cfg, checkpoint=ck, checkpoint_every=1, on_period=_interrupt_at(1), **kw)
+    with np.load(ck) as z:
+        assert np.abs(z["delta"]).max() > 1e-3  # a real deviation is carried over
+        saved = {k: z[k] for k in z.files}
+    resumed = evaluate_batch(policy, reference_orbit, X0, cfg, checkpoint=ck, **kw)
+    np.testing.assert_array_equal(resumed.errors, whole.errors)
+    # another noise seed is another batch
+    closed_loop.atomic_savez(ck, **saved)
+    with pytest.raises(ValueError, match="noise seed"):
+        evaluate_batch(policy, reference_orbit, X0, cfg, checkpoint=ck, run_index=kw["run_index"], noise_seed=3)
+    # a checkpoint of the first version (fingerprint of the batch only) is still resumed
+    legacy = closed_loop._digest({"X0": closed_loop._array_sha256(X0), "run_index": [4, 5], "config": cfg.to_dict()})
+    closed_loop.atomic_savez(ck, **(saved | {"fingerprint": np.array(legacy)}))
+    again = evaluate_batch(policy, reference_orbit, X0, cfg, checkpoint=ck, **kw)
+    np.testing.assert_array_equal(again.errors, whole.errors)
+
+
 def test_run_evaluation_resumes_a_chunk_in_progress(reference_orbit, few, tmp_path, monkeypatch):
     from learn.evaluation import closed_loop
 
@@ -296,6 +323,19 @@ def test_run_evaluation_resumes_a_chunk_in_progress(reference_orbit, few, tmp_pa
     assert len(counting.inputs) == 1  # only the last period of the interrupted chunk ran again
     np.testing.assert_array_equal(resumed.errors, fresh.errors)
     assert resumed.metadata["chunks_reused"] == 1 and not list(parts.glob("*.partial.npz"))
+    # a partial left next to a finished chunk (killed between the two writes) is removed
+    (parts / "chunk_000002.partial.npz").write_bytes(b"stale")
+    run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, parts_dir=parts, progress=False)
+    assert not list(parts.glob("*.partial.npz"))
+    # the manifest knows the initial states (a manifest without the hash, older, is accepted)
+    manifest = json.loads((parts / "manifest.json").read_text())
+    (parts / "manifest.json").write_text(json.dumps(manifest | {"initial_states_sha256": "0" * 64}))
+    with pytest.raises(ValueError, match="initial states"):
+        run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, parts_dir=parts, progress=False)
+    del manifest["initial_states_sha256"]
+    (parts / "manifest.json").write_text(json.dumps(manifest))
+    assert run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, parts_dir=parts,
+                          progress=False).metadata["chunks_reused"] == 2
 
 
 def test_recorded_trajectory_matches_the_batched_errors(reference_orbit, few):

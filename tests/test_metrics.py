@@ -204,3 +204,16 @@ def test_bound_without_diverged_runs_is_the_bound_of_the_others():
     assert dead["without_diverged"] == {"n_runs": 0, "bound": None, "t_T_periods": None,
                                         "bound_detail": dead["without_diverged"]["bound_detail"]}
     assert dead["without_diverged"]["bound_detail"]["reason"] == "every run diverged"
+
+
+def test_a_crossing_of_the_divergence_threshold_in_the_last_period_counts_as_diverged():
+    from learn.evaluation.metrics import mark_diverged
+
+    E = decaying(10, 12, np.random.default_rng(6))
+    late = np.vstack([E, np.r_[np.full(12, 0.5), 2e3]])  # crossed 1e3 at the last period: finite there
+    s = summarise_errors(late, divergence_threshold=1e3)
+    assert s["divergence_fraction"] == pytest.approx(1 / 11) and s["bound"] is None
+    assert s["without_diverged"]["n_runs"] == 10
+    assert s["without_diverged"]["bound"] == pytest.approx(literal_bound(E)[0], rel=1e-12)
+    assert np.isinf(mark_diverged(late, 1e3)[-1, -1]) and np.array_equal(mark_diverged(late, None), late)
+    assert summarise_errors(late)["without_diverged"]["n_runs"] == 11  # no threshold: only non-finite entries

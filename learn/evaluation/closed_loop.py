@@ -202,9 +202,9 @@ def evaluate_batch(
         checkpoint: file for the loop state (states, deviations, errors, status) every
             ``checkpoint_every`` periods, written atomically; when it exists, the batch resumes from it
             and gives the errors of an uninterrupted run bit for bit (the noise depends only on the
-            run index and the period). It is checked against ``X0``, ``run_index`` and ``config``;
-            the caller keeps the policy the same (:func:`run_evaluation` does, through its parts
-            manifest). It is left in place after the last period: the caller deletes it once the
+            run index and the period). It is checked against ``X0``, ``run_index``, ``config``,
+            ``noise_seed``, the orbit and the model; the caller keeps the policy the same
+            (:func:`run_evaluation` does, through its parts manifest). It is left in place after the last period: the caller deletes it once the
             result is saved.
         checkpoint_every: periods between two checkpoint writes.
     """
@@ -239,9 +239,10 @@ def evaluate_batch(
     if checkpoint is not None:
         if int(checkpoint_every) != checkpoint_every or checkpoint_every <= 0:
             raise ValueError(f"checkpoint_every must be a positive integer, got {checkpoint_every}")
-        fingerprint = _digest({"X0": hashlib.sha256(np.ascontiguousarray(X0, dtype=float).tobytes()).hexdigest(),
-                               "run_index": run_index.tolist(), "config": config.to_dict()})  # fmt: skip
-        state = _read_batch_checkpoint(Path(checkpoint), fingerprint, B, P)
+        batch_id = {"X0": _array_sha256(X0), "run_index": run_index.tolist(), "config": config.to_dict()}
+        fingerprint = _digest(batch_id | {"noise_seed": noise_seed, "orbit": orbit.fingerprint(), "model": model.describe()})
+        # checkpoints of the first version (2026-12-12, before 17:00 UTC) hashed the batch only
+        state = _read_batch_checkpoint(Path(checkpoint), (fingerprint, _digest(batch_id)), B, P)
         if state is not None:
             start = state.pop("periods_done")
             X, delta, errors = state["X"], state["delta"], state["errors"]
@@ -287,9 +288,14 @@ def evaluate_batch(
 _CHECKPOINT_FIELDS = ("X", "delta", "errors", "status", "diverged_period", "clipped")
 
 
-def _read_batch_checkpoint(path: Path, fingerprint: str, B: int, P: int) -> dict[str, Any] | None:
+def _array_sha256(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a, dtype=float).tobytes()).hexdigest()
+
+
+def _read_batch_checkpoint(path: Path, accepted: tuple[str, ...], B: int, P: int) -> dict[str, Any] | None:
     """The loop state saved in ``path``, or None when there is none (or it is torn: the batch starts
-    over, with a warning). A readable checkpoint of another batch is an error."""
+    over, with a warning). A readable checkpoint whose fingerprint is not in ``accepted`` (made for
+    another batch) is an error."""
     if not path.exists():
         return None
     try:
@@ -299,9 +305,10 @@ def _read_batch_checkpoint(path: Path, fingerprint: str, B: int, P: int) -> dict
     except Exception as exc:  # an interrupted write (atomic writes make this unlikely)
         warnings.warn(f"unreadable evaluation checkpoint {path} ({exc}); the batch starts over")
         return None
-    if stored != fingerprint:
-        raise ValueError(f"evaluation checkpoint {path} was made for other initial states, run indices or "
-                         f"closed-loop settings; remove it or choose another checkpoint file")
+    if stored not in accepted:
+        raise ValueError(f"evaluation checkpoint {path} was made for other initial states, run indices, "
+                         f"closed-loop settings, noise seed, orbit or model; remove it (or, under "
+                         f"run_evaluation, its parts folder {path.parent}) to start that batch over")
     if not (0 < done <= P) or state["X"].shape != (B, 18) or state["errors"].shape != (B, P + 1):
         raise ValueError(f"evaluation checkpoint {path} is inconsistent: {done} periods done of {P}, "
                          f"states {state['X'].shape} for a batch of {B}")
@@ -464,13 +471,17 @@ def run_evaluation(
     if parts is not None:
         parts.mkdir(parents=True, exist_ok=True)
         manifest = parts / "manifest.json"
+        x0_sha = _array_sha256(ics.X0)
         if manifest.exists():
             old = json.loads(manifest.read_text())
-            if old.get("digest") != digest or old.get("chunk_size") != chunk_size:
-                raise ValueError(f"{parts} holds partial results made with other settings "
-                                 f"(policy, orbit, config, runs or chunk size differ); remove it or choose another output")
+            # (manifests written before 2026-12-12 17:00 UTC have no initial-state hash: not checked)
+            if (old.get("digest") != digest or old.get("chunk_size") != chunk_size
+                    or old.get("initial_states_sha256", x0_sha) != x0_sha):
+                raise ValueError(f"{parts} holds partial results made with other settings (policy, orbit, config, "
+                                 f"runs, initial states or chunk size differ); remove it or choose another output")
         else:
-            manifest.write_text(json.dumps({"digest": digest, "chunk_size": chunk_size, "n_runs": n}))
+            manifest.write_text(json.dumps({"digest": digest, "chunk_size": chunk_size, "n_runs": n,
+                                            "initial_states_sha256": x0_sha}))  # fmt: skip
         for s in starts:
             f = parts / f"chunk_{s:06d}.npz"
             if f.exists():

@@ -25,7 +25,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 __all__ = ["UltimateBound", "Envelope", "ultimate_bound", "time_to_bound", "fit_envelope", "worst_case_curve",
-           "divergence_fraction", "error_distribution", "summarise_errors", "json_ready", "BOUND_START_PERIOD"]  # fmt: skip
+           "mark_diverged", "divergence_fraction", "error_distribution", "summarise_errors", "json_ready", "BOUND_START_PERIOD"]  # fmt: skip
 
 #: ``b0`` is the maximum error over periods ``k >= 9`` (MATLAB columns 10..201).
 BOUND_START_PERIOD = 9
@@ -173,6 +173,17 @@ def fit_envelope(worst_curve: np.ndarray, fit_periods: int, *, frequency: float 
     return Envelope(float(np.exp(a)), g, None if frequency is None else g * float(frequency), K, obj, "")
 
 
+def mark_diverged(errors: np.ndarray, threshold: float | None) -> np.ndarray:
+    """A copy of ``errors`` with every entry above ``threshold`` (the evaluator's divergence
+    threshold; None: none) set to ``inf``, so that a run that crossed it counts as diverged even
+    when it did so in the last recorded period (its entry there is finite)."""
+    E = np.array(_matrix(errors), dtype=float)
+    if threshold is not None:
+        with np.errstate(invalid="ignore"):
+            E[E > threshold] = np.inf
+    return E
+
+
 def divergence_fraction(errors: np.ndarray, *, threshold: float | None = None) -> float:
     """Fraction of runs with a non-finite entry, or an entry above ``threshold`` when given."""
     E = _matrix(errors)
@@ -213,10 +224,11 @@ def summarise_errors(
 ) -> dict[str, Any]:
     """All metrics of one error matrix, JSON-ready.
 
-    The envelope is fitted up to ``t_T`` when a bound exists; otherwise (as the reference does for
-    BC) up to the period with the smallest summed error over the runs.
+    Entries above ``divergence_threshold`` count as diverged (:func:`mark_diverged`). The envelope
+    is fitted up to ``t_T`` when a bound exists; otherwise (as the reference does for BC) up to the
+    period with the smallest summed error over the runs.
     """
-    E = _matrix(errors)
+    E = mark_diverged(errors, divergence_threshold)
     ub = ultimate_bound(E, cap=bound_cap)
     tT = time_to_bound(E, ub.value)
     M = worst_case_curve(E)
@@ -244,7 +256,7 @@ def summarise_errors(
         "t_T_periods": tT,
         "t_T_s": None if (tT is None or T is None) else tT * T,
         "envelope": asdict(env) | {"fit_rule": rule},
-        "divergence_fraction": divergence_fraction(E, threshold=divergence_threshold),
+        "divergence_fraction": divergence_fraction(E),
         "without_diverged": {"n_runs": int(kept.sum()), "bound": ub_kept.value, "bound_detail": asdict(ub_kept),
                              "t_T_periods": time_to_bound(E[kept], ub_kept.value) if kept.any() else None},
         "worst_case_final": float(M[-1]),
