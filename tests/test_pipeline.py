@@ -219,3 +219,19 @@ def test_config_rejects_bad_settings() -> None:
         PipelineConfig(eval_ics=0)
     c = PipelineConfig(variants=("reference",), eval_ics=10)
     assert PipelineConfig.from_dict(json.loads(json.dumps(c.to_dict()))) == c
+
+
+def test_a_failed_orthogonality_stage_warns_and_the_report_is_still_written(tmp_path: Path, capsys, monkeypatch) -> None:
+    import fwuav_drake.orthogonality
+
+    def broken(*a, **kw):
+        raise RuntimeError("synthetic failure")
+
+    monkeypatch.setattr(fwuav_drake.orthogonality, "compare_orthogonality", broken)
+    work = tmp_path / "work"
+    summary = _run(capsys, "pipeline", "--tiny", "--variant", "reference", "--methods", "bc", "--workdir", str(work),
+                   "--no-progress")
+    assert any("orthogonality stage failed (RuntimeError: synthetic failure)" in w for w in summary["warnings"])
+    text = Path(summary["report"]["reference"]).read_text()
+    assert "| BC |" in text and "orthogonality.png" not in text
+    assert "orthogonality stage failed" in text.split("| Method |")[0]  # said at the top of the report
