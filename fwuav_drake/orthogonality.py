@@ -27,7 +27,7 @@ from .so3 import orthogonality_error
 from .tracking import perturb_states, sample_unit_blocks
 
 __all__ = ["METHODS", "OrthogonalityHistory", "orthogonality_history", "orthogonality_initial_states",
-           "summarise_orthogonality", "compare_orthogonality", "save_histories", "load_histories"]  # fmt: skip
+           "summarise_orthogonality", "summarise_histories", "compare_orthogonality", "save_histories", "load_histories"]  # fmt: skip
 
 #: The two integrators compared.
 METHODS = ("cg4", "rk4")
@@ -164,15 +164,25 @@ def compare_orthogonality(orbit: HoverOrbit, *, periods: int, steps_per_period: 
         "orbit_fingerprint": orbit.fingerprint(),
         "variant": model.variant,
         "abdomen": model.abdomen,
-        "period_s": model.period,
+        "batch": int(batch),
+        "perturb_scale": float(perturb_scale),
+        **summarise_histories(histories, period=model.period, steps_per_period=steps_per_period,
+                              samples_per_period=samples_per_period, periods=periods),
+    }
+    return histories, summary
+
+
+def summarise_histories(histories: dict[str, OrthogonalityHistory], *, period: float, steps_per_period: int,
+                        samples_per_period: int, periods: int) -> dict[str, Any]:
+    """The time grid (``period_s``, ``periods_requested``, steps and samples per period) and
+    :func:`summarise_orthogonality` of every method, JSON-ready."""
+    return {
+        "period_s": float(period),
         "periods_requested": int(periods),
         "steps_per_period": int(steps_per_period),
         "samples_per_period": int(samples_per_period),
-        "batch": int(batch),
-        "perturb_scale": float(perturb_scale),
-        "methods": {m: summarise_orthogonality(h, model.period, samples_per_period) for m, h in histories.items()},
+        "methods": {m: summarise_orthogonality(h, period, samples_per_period) for m, h in histories.items()},
     }
-    return histories, summary
 
 
 def save_histories(histories: dict[str, OrthogonalityHistory], path: str | Path, *, period: float,

@@ -436,9 +436,9 @@ class Pipeline:
 
         def run(d: Path) -> dict[str, Any]:
             orbit = self._orbit(variant)
-            hist, summary = compare_orthogonality(orbit, periods=c.orthogonality_periods, steps_per_period=100,
-                                                  samples_per_period=10)  # fmt: skip
-            save_histories(hist, d / "orthogonality.npz", period=orbit.period, steps_per_period=100, samples_per_period=10)
+            hist, summary = compare_orthogonality(orbit, **settings)
+            save_histories(hist, d / "orthogonality.npz", period=orbit.period,
+                           steps_per_period=settings["steps_per_period"], samples_per_period=settings["samples_per_period"])
             atomic_write_json(d / "orthogonality.json", _json_ready(summary))
             cg4, rk4 = summary["methods"]["cg4"]["nominal"], summary["methods"]["rk4"]["nominal"]
             return {"cg4_max": cg4["max_error"], "rk4_final": rk4["final_error"],

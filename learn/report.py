@@ -449,14 +449,11 @@ def build_report(
         frequency = frequency or orbit.frequency
     orth = None
     if orthogonality is not None:
-        from fwuav_drake.orthogonality import load_histories, summarise_orthogonality
+        from fwuav_drake.orthogonality import load_histories, summarise_histories
 
         hist, grid = load_histories(orthogonality)
-        summ = {"period_s": grid["period_s"], "steps_per_period": grid["steps_per_period"],
-                "samples_per_period": grid["samples_per_period"], "periods_requested": grid["periods"],
-                "methods": {m: summarise_orthogonality(h, grid["period_s"], grid["samples_per_period"])
-                            for m, h in hist.items()}}  # fmt: skip
-        orth = (hist, summ)
+        orth = (hist, summarise_histories(hist, period=grid["period_s"], steps_per_period=grid["steps_per_period"],
+                                          samples_per_period=grid["samples_per_period"], periods=grid["periods"]))
     return write_report(out_dir, methods=methods, noise=dists or None, trajectory=traj,
                         trajectory_label=trajectory[0] if trajectory else "COIL", frequency=frequency,
                         variant=variant, orthogonality=orth)  # fmt: skip

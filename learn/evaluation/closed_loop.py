@@ -468,6 +468,9 @@ def run_evaluation(
     starts = list(range(0, n, chunk_size))
     results: dict[int, BatchResult] = {}
     parts = None if parts_dir is None else Path(parts_dir)
+    # A chunk in progress keeps its loop state next to the chunks, so an interrupted run loses at
+    # most a few periods of it (a full chunk is ~20 min of a core at the paper's budgets).
+    _partial = lambda s: None if parts is None else parts / f"chunk_{s:06d}.partial.npz"  # noqa: E731
     if parts is not None:
         parts.mkdir(parents=True, exist_ok=True)
         manifest = parts / "manifest.json"
@@ -491,7 +494,7 @@ def run_evaluation(
                 except Exception:
                     f.unlink()  # a torn file from an interrupted write: redo that chunk
                 else:
-                    (parts / f"chunk_{s:06d}.partial.npz").unlink(missing_ok=True)  # stale
+                    _partial(s).unlink(missing_ok=True)  # stale
     todo = [s for s in starts if s not in results]
     t_wall = time.perf_counter()
     chunk_time = 0.0
@@ -511,9 +514,6 @@ def run_evaluation(
     # survive pickling (seen with the core of 2026-12-12: a pickled, used model failed on B = 1).
     sent_model = model.replace() if workers > 1 else model
     args = lambda s: (policy, orbit, sent_model, ics.X0[s:s + chunk_size], ics.run_index[s:s + chunk_size], config, noise_seed)  # noqa: E731
-    # A chunk in progress keeps its loop state next to the chunks, so an interrupted run loses at
-    # most a few periods of it (a full chunk is ~20 min of a core at the paper's budgets).
-    _partial = lambda s: None if parts is None else parts / f"chunk_{s:06d}.partial.npz"  # noqa: E731
     try:
         if workers == 1 or len(todo) <= 1:
             for s in todo:
