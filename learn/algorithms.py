@@ -52,8 +52,9 @@ class History:
 
 def _save_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, Any], iteration: int,
                    demos: Demonstrations, records: list[dict[str, Any]], rng: np.random.Generator,
-                   initial_fingerprint: str, last_fit: dict[str, Any]) -> None:
-    """Atomically write the state after a finished iteration (aggregated data, records, rng)."""
+                   initial_fingerprint: str, last_fit: dict[str, Any], elapsed_s: float) -> None:
+    """Atomically write the state after a finished iteration (aggregated data, records, rng, and
+    ``elapsed_s``, the wall time [s] of the run so far over all its processes)."""
     import json
     from pathlib import Path
 
@@ -67,14 +68,16 @@ def _save_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str,
     state = {"format": "fwuav-learning-progress", "algorithm": algorithm, "hyperparameters": hyperparameters,
              "initial_dataset_fingerprint": initial_fingerprint, "iteration": iteration,
              "aggregated_fingerprint": demos.fingerprint, "records": records, "rng_state": rng.bit_generator.state,
-             "last_fit": last_fit}
+             "last_fit": last_fit, "elapsed_s": float(elapsed_s)}
     atomic_write_text(d / "progress.json", json.dumps(state, default=float))
 
 
 def _load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, Any], initial_fingerprint: str,
-                   rng: np.random.Generator) -> tuple[int, Demonstrations | None, list[dict[str, Any]], dict[str, Any]]:
-    """Resume point: ``(iterations done, aggregated data, records, last fit)``; ``rng`` is restored
-    in place. ``last fit`` holds the rng state and data size of the last network fit, to redo it.
+                   rng: np.random.Generator) -> tuple[int, Demonstrations | None, list[dict[str, Any]], dict[str, Any], float]:
+    """Resume point: ``(iterations done, aggregated data, records, last fit, elapsed [s])``; ``rng``
+    is restored in place. ``last fit`` holds the rng state and data size of the last network fit, to
+    redo it; ``elapsed`` is the wall time of the finished iterations in earlier processes (a progress
+    file from before this field was recorded gives the sum of its records' phase times).
     A progress file of another run (algorithm, settings or initial data) is refused by name."""
     import json
     from pathlib import Path
@@ -82,7 +85,7 @@ def _load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str,
     from .data import _read_npz
 
     if directory is None or not (Path(directory) / "progress.json").exists():
-        return 0, None, [], {}
+        return 0, None, [], {}, 0.0
     p = Path(directory) / "progress.json"
     try:
         state = json.loads(p.read_text())
@@ -97,7 +100,11 @@ def _load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str,
     if demos.fingerprint != state["aggregated_fingerprint"]:
         raise ValueError(f"progress in {directory} is inconsistent: aggregated.npz does not match progress.json")
     rng.bit_generator.state = state["rng_state"]
-    return int(state["iteration"]), demos, list(state["records"]), dict(state["last_fit"])
+    records = list(state["records"])
+    elapsed = state.get("elapsed_s")
+    if elapsed is None:
+        elapsed = sum(v for r in records for k, v in r.items() if k.startswith("wall_"))
+    return int(state["iteration"]), demos, records, dict(state["last_fit"]), float(elapsed)
 
 
 def _redo_fit(trainer: Any, net: CascadeForwardNet, demos: Demonstrations, rng: np.random.Generator,
@@ -147,10 +154,12 @@ class _Base:
                       dataset_fingerprint=demos.fingerprint, history=history.to_dict())
 
     @staticmethod
-    def _totals(records: list[dict[str, Any]], t0: float) -> dict[str, float]:
+    def _totals(records: list[dict[str, Any]], t0: float, earlier_s: float = 0.0) -> dict[str, float]:
+        """Phase times summed over the records, and ``wall_s``: this process's wall time since ``t0``
+        plus ``earlier_s``, the finished iterations of earlier processes (a resumed run)."""
         keys = sorted({k for r in records for k in r if k.startswith("wall_")})
         out = {k: float(sum(r.get(k, 0.0) for r in records)) for k in keys}
-        out["wall_s"] = time.perf_counter() - t0
+        out["wall_s"] = earlier_s + time.perf_counter() - t0
         return out
 
 
@@ -362,7 +371,7 @@ class DAgger(_Interactive):
         D = self._metadata_demos(demonstrations)
         net = self._network(D)  # scalings from the initial data, also on resume
         initial_fp = D.fingerprint
-        done, D_saved, records, last_fit = _load_progress(checkpoint_dir, algorithm=self.name, rng=rng,
+        done, D_saved, records, last_fit, earlier_s = _load_progress(checkpoint_dir, algorithm=self.name, rng=rng,
                                                           hyperparameters=self.hyperparameters(), initial_fingerprint=initial_fp)
         if D_saved is not None:
             D = D_saved
@@ -397,11 +406,12 @@ class DAgger(_Interactive):
             bar.set_postfix(n=len(D), mse=f"{rec['train_mse']:.4g}")
             if checkpoint_dir is not None:
                 _save_progress(checkpoint_dir, algorithm=self.name, hyperparameters=self.hyperparameters(), iteration=it,
-                               demos=D, records=records, rng=rng, initial_fingerprint=initial_fp, last_fit=last_fit)
+                               demos=D, records=records, rng=rng, initial_fingerprint=initial_fp, last_fit=last_fit,
+                               elapsed_s=earlier_s + time.perf_counter() - t_start)
         if self.final_fit:
             rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
             records.append(self._record(net, D, iteration=self.iterations + 1, stage="final-fit", wall_train_s=rep.wall_s))
-        history = History(self.name, tuple(records), self._totals(records, t_start))
+        history = History(self.name, tuple(records), self._totals(records, t_start, earlier_s))
         return self._policy(net, D, history), history
 
 
@@ -444,7 +454,7 @@ class DART(_Interactive):
         D = self._metadata_demos(demonstrations)
         net = self._network(D)
         initial_fp = D.fingerprint
-        done, D_saved, records, last_fit = _load_progress(checkpoint_dir, algorithm=self.name, rng=rng,
+        done, D_saved, records, last_fit, earlier_s = _load_progress(checkpoint_dir, algorithm=self.name, rng=rng,
                                                           hyperparameters=self.hyperparameters(), initial_fingerprint=initial_fp)
         if D_saved is None:
             rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
@@ -495,8 +505,9 @@ class DART(_Interactive):
             bar.set_postfix(n=len(D), mse=f"{rec['train_mse']:.4g}")
             if checkpoint_dir is not None:
                 _save_progress(checkpoint_dir, algorithm=self.name, hyperparameters=self.hyperparameters(), iteration=it,
-                               demos=D, records=records, rng=rng, initial_fingerprint=initial_fp, last_fit=last_fit)
-        history = History(self.name, tuple(records), self._totals(records, t_start))
+                               demos=D, records=records, rng=rng, initial_fingerprint=initial_fp, last_fit=last_fit,
+                               elapsed_s=earlier_s + time.perf_counter() - t_start)
+        history = History(self.name, tuple(records), self._totals(records, t_start, earlier_s))
         return self._policy(net, D, history), history
 
 

@@ -738,7 +738,9 @@ class Pipeline:
         return r["paths"]["report"]
 
     def report(self) -> dict[str, Any]:
-        """Regenerate every variant's report from the finished stages (``fwuav report``)."""
+        """Regenerate every variant's report from the finished stages (``fwuav report``). A variant
+        without a finished evaluation (a study still running) is skipped with a warning; none at all
+        is an error."""
         t0 = time.perf_counter()
         reports = {}
         self._n_stages = len(self.config.variants)
@@ -751,8 +753,11 @@ class Pipeline:
                     recs[name] = rec
                 elif name.startswith(("eval", "train")):
                     self._warn(f"{variant}: stage {name} is not finished; the report leaves it out")
-            if "orbit" not in recs:
-                raise RuntimeError(f"{self.workdir} has no finished orbit stage for {variant}: run 'fwuav pipeline' first")
+            if "orbit" not in recs or not any(k.startswith("eval-") for k in recs):
+                # a study in progress: report the variants that have results, say which have none
+                self._warn(f"{variant}: no finished {'orbit' if 'orbit' not in recs else 'evaluation'} stage "
+                           f"in {self.workdir}; no report for this variant")
+                continue
             for w in recs.get("data", {}).get("info", {}).get("warnings", []):
                 self._warn(f"{variant}: {w}")
             self._data_sources[variant] = recs.get("data", {}).get("info", {}).get("source")
@@ -764,6 +769,9 @@ class Pipeline:
             self.records.append(StageRecord("report", variant, "run", r["wall_s"], r["paths"]))
             self.log(f"({i}/{self._n_stages}) {variant}/report: done in {r['wall_s']:.1f} s -> {r['paths']['report']}")
             reports[variant] = r["paths"]["report"]
+        if not reports:
+            raise RuntimeError(f"{self.workdir} has no finished evaluation for any of {list(self.config.variants)}: "
+                               f"run 'fwuav pipeline' first")
         return self._summary(t0, reports)
 
     def _summary(self, t0: float, reports: dict[str, str]) -> dict[str, Any]:

@@ -156,12 +156,26 @@ class _quiet:
         self._w.__exit__(*exc)
 
 
+def _diverged(d: Mapping[str, Any]) -> bool:
+    return bool(d.get("diverged_runs", 0) or d.get("nonfinite_fraction", 0.0) > 0)
+
+
+def _diverged_runs(d: Mapping[str, Any]) -> str:
+    """"k of N (p %)" runs with a non-finite error in the noise window; the entry fraction for
+    distributions saved before the run counts were recorded."""
+    if "diverged_runs" not in d:
+        nf = float(d.get("nonfinite_fraction", 0.0))
+        return f"{100 * nf:.2g} % of entries"
+    k, n = int(d["diverged_runs"]), int(d["n_runs"])
+    return f"{k} of {n} ({100 * k / n:.2g} %)" if k else f"0 of {n}"
+
+
 def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str | os.PathLike[str], *,
                      title: str | None = None) -> Path:
     """Box plot of the noise test from summary statistics (``min, q1, median, q3, max`` per method,
     as returned by :func:`learn.evaluation.error_distribution`); whiskers are min and max. Infinite
     (diverged) statistics are drawn at ten times the largest finite one and the label says how many
-    entries diverged."""
+    runs diverged."""
     plt = _plt()
     if not distributions:
         raise ValueError("plot_noise_boxes needs at least one method")
@@ -171,8 +185,7 @@ def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str
         finite = [v for v in vals if np.isfinite(v)]
         cap = max(finite) if finite else 1.0
         lo, q1, med, q3, hi = (v if np.isfinite(v) else 10 * cap for v in vals)  # diverged: drawn off the top
-        nf = float(d.get("nonfinite_fraction", 0.0))
-        label = f"{name}\n({100 * nf:.0f}% diverged)" if nf > 0 else name
+        label = f"{name}\n({_diverged_runs(d)} diverged)" if _diverged(d) else name
         stats.append({"label": label, "whislo": lo, "q1": q1, "med": med, "q3": q3, "whishi": hi, "fliers": []})
     fig, ax = plt.subplots(figsize=(1.4 * len(stats) + 2.0, 3.4))
     ax.bxp(stats, showfliers=False)
@@ -356,9 +369,9 @@ def write_report(
     if "performance" in paths:
         lines += ["![performance](performance.png)", ""]
     if noise:
-        lines += ["## Noise test", "", "| Method | min | q1 | median | q3 | max |", "|---|---|---|---|---|---|"]
-        lines += [f"| {n} | " + " | ".join(_fmt(d[k], ".3g") for k in ("min", "q1", "median", "q3", "max")) + " |"
-                  for n, d in noise.items()]  # fmt: skip
+        lines += ["## Noise test", "", "| Method | min | q1 | median | q3 | max | diverged runs |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {n} | " + " | ".join(_fmt(d[k], ".3g") for k in ("min", "q1", "median", "q3", "max"))
+                  + f" | {_diverged_runs(d)} |" for n, d in noise.items()]  # fmt: skip
         lines += ["", "![noise](noise_boxplot.png)", ""]
     if "trajectory" in paths:
         lines += ["## Closed-loop trajectory", "", "![closed loop](closed_loop.png)", ""]
@@ -385,17 +398,21 @@ def write_report(
 
 def method_entry_from_policy(metadata: Mapping[str, Any]) -> dict[str, Any]:
     """Table inputs from a policy checkpoint's metadata (``learn.policy_io.read_policy_metadata``):
-    ``time_s`` (expert = ``wall_expert_s``, roll-out = ``wall_rollout_s``, training = the rest of
-    the algorithm's wall time: fits, Fisher matrix, projection, covariance), and the final record's
-    ``f0_norm``, ``train_mse`` (as ``mse``) and ``n_pairs``."""
+    ``time_s`` (expert = ``wall_expert_s``, roll-out = ``wall_rollout_s``, training = the sum of
+    the other phase times: fits, Fisher matrix, projection, covariance), and the final record's
+    ``f0_norm``, ``train_mse`` (as ``mse``) and ``n_pairs``.
+
+    Training is summed from the phases, not taken as the total wall time minus the other two: a
+    run resumed in another process has a total that does not cover its earlier iterations (before
+    the progress file recorded them), and the difference went negative."""
     hist = metadata.get("history") or {}
     totals = hist.get("totals") or {}
     records = hist.get("records") or [{}]
     final = records[-1] if records else {}
     expert = totals.get("wall_expert_s")
     rollout = totals.get("wall_rollout_s")
-    total = totals.get("wall_s")
-    training = None if total is None else total - (expert or 0.0) - (rollout or 0.0)
+    phases = [v for k, v in totals.items() if k.startswith("wall_") and k not in ("wall_s", "wall_expert_s", "wall_rollout_s")]
+    training = float(sum(phases)) if phases else None
     return {"time_s": {"training": training, "expert": expert, "rollout": rollout},
             "f0_norm": final.get("f0_norm"), "mse": final.get("train_mse"), "n_pairs": final.get("n_pairs"),
             "algorithm": metadata.get("algorithm")}  # fmt: skip

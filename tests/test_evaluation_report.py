@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from learn.evaluation import error_distribution, summarise_errors
-from learn.report import TABLE_COLUMNS, comparison_table, write_report
+from learn.report import TABLE_COLUMNS, comparison_table, method_entry_from_policy, write_report
 
 F = 11.7575
 
@@ -82,6 +82,8 @@ def test_write_report_files(tmp_path):
     assert res["methods"]["BC"]["metrics"]["bound"] is None
     assert res["methods"]["COIL"]["metrics"]["bound"] > 0 and "errors" not in res["methods"]["COIL"]
     assert res["noise"]["BC"]["max"] == "inf"
+    n_bc = int(np.sum(~np.all(np.isfinite(methods["BC"]["errors"][:, 10:]), axis=1)))
+    assert n_bc > 0 and f"| {n_bc} of 30 (" in md and "| 0 of 30 |" in md
     assert not list((tmp_path / "report").glob("*.tmp"))
 
 
@@ -90,3 +92,19 @@ def test_report_without_errors_or_frequency():
         write_report("/tmp/unused-report", methods={}, trajectory=SimpleNamespace())
     table = comparison_table({"COIL": {"f0_norm": 7e-4}})
     assert "| COIL | - | - | - | - | - |" in table
+
+
+def test_method_entry_times_of_a_resumed_run():
+    """Training time is the sum of the training phases, also for a run resumed in a new process
+    whose recorded total covers only its own iterations (it used to come out negative)."""
+    records = [{"wall_train_s": 3.0, "wall_expert_s": 400.0, "wall_rollout_s": 2.0, "n_pairs": 1587},
+               {"wall_train_s": 4.0, "wall_expert_s": 500.0, "wall_rollout_s": 2.5, "wall_covariance_s": 0.5,
+                "n_pairs": 1700, "f0_norm": 0.1, "train_mse": 0.01}]
+    totals = {"wall_train_s": 7.0, "wall_expert_s": 900.0, "wall_rollout_s": 4.5, "wall_covariance_s": 0.5,
+              "wall_s": 520.0}  # the second process only
+    entry = method_entry_from_policy({"algorithm": "dart", "history": {"records": records, "totals": totals}})
+    assert entry["time_s"] == {"training": 7.5, "expert": 900.0, "rollout": 4.5}
+    assert (entry["n_pairs"], entry["f0_norm"], entry["mse"]) == (1700, 0.1, 0.01)
+    bc = method_entry_from_policy({"algorithm": "bc", "history": {"records": [{"wall_train_s": 2.0}],
+                                                                  "totals": {"wall_train_s": 2.0, "wall_s": 2.1}}})
+    assert bc["time_s"] == {"training": 2.0, "expert": None, "rollout": None}

@@ -292,11 +292,15 @@ def test_interrupted_run_resumes_to_the_same_policy(cls, demos, orbit, stand_in_
     with pytest.raises(KeyboardInterrupt):  # killed during the second iteration's expert calls
         cls(expert=FlakyExpert(fail_at=2), **kw).train(demos, rng=np.random.default_rng(5), progress=False,
                                                       checkpoint_dir=ckpt)
-    assert json.loads((ckpt / "progress.json").read_text())["iteration"] == 1
+    saved = json.loads((ckpt / "progress.json").read_text())
+    assert saved["iteration"] == 1 and saved["elapsed_s"] > 0
     resumed_expert = FlakyExpert()
     pol, hist = cls(expert=resumed_expert, **kw).train(demos, rng=np.random.default_rng(5), progress=False,
                                                        checkpoint_dir=ckpt)
     assert resumed_expert.calls == 1  # only the unfinished iteration asked the expert again
+    # the total wall time covers the first process's finished iteration too, so it bounds the phases
+    phases = sum(v for k, v in hist.totals.items() if k.startswith("wall_") and k != "wall_s")
+    assert hist.totals["wall_s"] > saved["elapsed_s"] and hist.totals["wall_s"] >= phases
     assert torch.equal(pol.network.get_theta(), ref.network.get_theta())
     assert hist.final["n_pairs"] == ref_hist.final["n_pairs"]
     # a finished run resumes to the same policy without any expert call

@@ -171,7 +171,11 @@ def test_error_distribution_quartiles():
     single = error_distribution(E, start_period=10, pooled=False)
     assert single["n"] == 4 and single["max"] == 7.0
     E[0, 11] = np.nan
-    assert error_distribution(E, start_period=10)["nonfinite_fraction"] == pytest.approx(1 / 8)
+    E[2, 3] = np.inf  # before the window: not counted
+    d = error_distribution(E, start_period=10)
+    assert d["nonfinite_fraction"] == pytest.approx(1 / 8)
+    assert (d["n_runs"], d["diverged_runs"]) == (4, 1)
+    assert error_distribution(E, start_period=10, pooled=False)["diverged_runs"] == 0  # only period 10
 
 
 def test_summary_uses_argmin_rule_without_bound():

@@ -123,6 +123,13 @@ def test_tiny_pipeline_end_to_end_resumes_and_reruns_changed_stages(tmp_path: Pa
     (rep / "orthogonality.png").unlink()
     regen = _run(capsys, "report", "--workdir", str(work), "--no-progress")
     assert regen["report"]["reference"] == str(report_md) and report_md.exists()
+    # mid-study (a variant with no finished evaluation yet) it reports the others and names the gap
+    cfg = json.loads((work / "pipeline.json").read_text())
+    cfg["config"]["variants"] = ["consistent", "reference"]
+    (work / "pipeline.json").write_text(json.dumps(cfg))
+    partial = _run(capsys, "report", "--workdir", str(work), "--no-progress")
+    assert set(partial["report"]) == {"reference"}
+    assert any(w.startswith("consistent: no finished orbit stage") for w in partial["warnings"])
     assert (rep / "orthogonality.png").exists() and "orthogonality.png" in report_md.read_text()
     assert "stand-in LQR expert" in report_md.read_text().split("| Method |")[0]
 
