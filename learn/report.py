@@ -173,23 +173,35 @@ def _diverged_runs(d: Mapping[str, Any]) -> str:
 def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str | os.PathLike[str], *,
                      title: str | None = None) -> Path:
     """Box plot of the noise test from summary statistics (``min, q1, median, q3, max`` per method,
-    as returned by :func:`learn.evaluation.error_distribution`); whiskers are min and max. Infinite
-    (diverged) statistics are drawn at ten times the largest finite one and the label says how many
-    runs diverged."""
+    as returned by :func:`learn.evaluation.error_distribution`); whiskers are min and max. With
+    diverged runs the upper whisker ends at the largest error of the other runs, a red triangle above it marks
+    the infinite max, and the label says how many runs diverged; infinite quartiles are drawn at
+    ten times the largest finite statistic."""
     plt = _plt()
     if not distributions:
         raise ValueError("plot_noise_boxes needs at least one method")
-    stats = []
+    stats, infinite_max = [], []
     for name, d in distributions.items():
         vals = [d["min"], d["q1"], d["median"], d["q3"], d["max"]]
         finite = [v for v in vals if np.isfinite(v)]
         cap = max(finite) if finite else 1.0
-        lo, q1, med, q3, hi = (v if np.isfinite(v) else 10 * cap for v in vals)  # diverged: drawn off the top
-        label = f"{name}\n({_diverged_runs(d)} diverged)" if _diverged(d) else name
+        lo, q1, med, q3, hi = (v if np.isfinite(v) else 10 * cap for v in vals)  # diverged quartiles: off the top
+        if not np.isfinite(d["max"]) and np.isfinite(d.get("max_non_diverged", np.nan)):
+            hi = max(d["max_non_diverged"], q3)  # whisker: the runs that did not diverge; the others are marked
+        infinite_max.append(not np.isfinite(d["max"]))
+        short = f"{d['diverged_runs']} runs" if "diverged_runs" in d else f"{100 * d.get('nonfinite_fraction', 0.0):.2g} %"
+        label = f"{name}\n({short}\ndiverged)" if _diverged(d) else name  # the table gives "k of N (p %)"
         stats.append({"label": label, "whislo": lo, "q1": q1, "med": med, "q3": q3, "whishi": hi, "fliers": []})
     fig, ax = plt.subplots(figsize=(1.4 * len(stats) + 2.0, 3.4))
     ax.bxp(stats, showfliers=False)
     ax.set_yscale("log")
+    tops = [3 * st["whishi"] for st, inf in zip(stats, infinite_max) if inf]
+    for i, (st, inf) in enumerate(zip(stats, infinite_max), start=1):
+        if inf:  # diverged runs: an arrow above the whisker, not a finite-looking whisker end
+            ax.plot([i], [3 * st["whishi"]], marker="^", color="tab:red", ls="none",
+                    label="diverged runs (error inf)" if 3 * st["whishi"] == tops[0] else None)
+    if tops:
+        ax.legend(loc="lower left", fontsize=7)
     ax.set_ylabel(r"$\|X(kT) - X_d\|_W$, $k \geq 10$")
     ax.grid(True, axis="y", which="both", alpha=0.3)
     ax.set_title(title or "measurement noise 1e-3 on the policy input", fontsize=10)
@@ -369,8 +381,9 @@ def write_report(
     if "performance" in paths:
         lines += ["![performance](performance.png)", ""]
     if noise:
-        lines += ["## Noise test", "", "| Method | min | q1 | median | q3 | max | diverged runs |", "|---|---|---|---|---|---|---|"]
-        lines += [f"| {n} | " + " | ".join(_fmt(d[k], ".3g") for k in ("min", "q1", "median", "q3", "max"))
+        lines += ["## Noise test", "", "| Method | min | q1 | median | q3 | max | max (non-diverged runs) | diverged runs |",
+                  "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {n} | " + " | ".join(_fmt(d.get(k), ".3g") for k in ("min", "q1", "median", "q3", "max", "max_non_diverged"))
                   + f" | {_diverged_runs(d)} |" for n, d in noise.items()]  # fmt: skip
         lines += ["", "![noise](noise_boxplot.png)", ""]
     if "trajectory" in paths:

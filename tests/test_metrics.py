@@ -175,6 +175,9 @@ def test_error_distribution_quartiles():
     d = error_distribution(E, start_period=10)
     assert d["nonfinite_fraction"] == pytest.approx(1 / 8)
     assert (d["n_runs"], d["diverged_runs"]) == (4, 1)
+    assert d["max"] == np.inf and d["max_non_diverged"] == 8.0
+    E[0, 10] = 50.0  # a finite entry of the diverged run does not count
+    assert error_distribution(E, start_period=10)["max_non_diverged"] == 8.0
     assert error_distribution(E, start_period=10, pooled=False)["diverged_runs"] == 0  # only period 10
 
 

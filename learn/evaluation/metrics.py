@@ -195,8 +195,9 @@ def divergence_fraction(errors: np.ndarray, *, threshold: float | None = None) -
 
 def error_distribution(errors: np.ndarray, *, start_period: int = 10, pooled: bool = True) -> dict[str, float]:
     """Distribution of the errors after ``start_period`` (the noise test's box plot): min, quartiles,
-    max, mean of the finite values, the fraction of non-finite entries, and ``n_runs`` and
-    ``diverged_runs`` (runs with a non-finite entry from ``start_period`` on).
+    max, mean of the finite values, the fraction of non-finite entries, ``n_runs`` and
+    ``diverged_runs`` (runs with a non-finite entry from ``start_period`` on), and
+    ``max_non_diverged``, the largest error of the other runs.
 
     ``pooled=True`` takes every ``E[i, k]`` with ``k >= start_period``; ``False`` only ``E[:, start_period]``.
     Non-finite entries count as ``+inf`` in the quantiles.
@@ -205,14 +206,16 @@ def error_distribution(errors: np.ndarray, *, start_period: int = 10, pooled: bo
     if start_period >= E.shape[1]:
         raise ValueError(f"start_period {start_period} is beyond the {E.shape[1] - 1} recorded periods")
     window = E[:, start_period:] if pooled else E[:, start_period:start_period + 1]
-    diverged_runs = int(np.sum(~np.all(np.isfinite(window), axis=1)))
+    ok = np.all(np.isfinite(window), axis=1)
+    diverged_runs = int(np.sum(~ok))
     v = np.where(np.isnan(window), np.inf, window).ravel()
     with np.errstate(invalid="ignore"):  # inf - inf between two diverged entries: the quantile is inf
         q = np.quantile(v, [0.0, 0.25, 0.5, 0.75, 1.0])
     q = np.where(np.isnan(q), np.inf, q)
     fin = v[np.isfinite(v)]
     return {"min": float(q[0]), "q1": float(q[1]), "median": float(q[2]), "q3": float(q[3]), "max": float(q[4]),
-            "mean": float(fin.mean()) if fin.size else float("nan"), "n": int(v.size),
+            "mean": float(fin.mean()) if fin.size else float("nan"),
+            "max_non_diverged": float(window[ok].max()) if ok.any() and window.size else float("nan"), "n": int(v.size),
             "nonfinite_fraction": float(np.mean(~np.isfinite(v))), "n_runs": int(E.shape[0]),
             "diverged_runs": diverged_runs, "start_period": int(start_period),
             "pooled": bool(pooled)}  # fmt: skip
