@@ -161,8 +161,8 @@ def _diverged(d: Mapping[str, Any]) -> bool:
 
 
 def _diverged_runs(d: Mapping[str, Any]) -> str:
-    """"k of N (p %)" runs with a non-finite error in the noise window; the entry fraction for
-    distributions saved before the run counts were recorded."""
+    """The runs with a non-finite error in the noise window as "k of N (p %)"; the fraction of
+    entries for distributions saved before the run counts were recorded."""
     if "diverged_runs" not in d:
         nf = float(d.get("nonfinite_fraction", 0.0))
         return f"{100 * nf:.2g} % of entries"
@@ -195,12 +195,11 @@ def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str
     fig, ax = plt.subplots(figsize=(1.4 * len(stats) + 2.0, 3.4))
     ax.bxp(stats, showfliers=False)
     ax.set_yscale("log")
-    tops = [3 * st["whishi"] for st, inf in zip(stats, infinite_max) if inf]
-    for i, (st, inf) in enumerate(zip(stats, infinite_max), start=1):
-        if inf:  # diverged runs: an arrow above the whisker, not a finite-looking whisker end
-            ax.plot([i], [3 * st["whishi"]], marker="^", color="tab:red", ls="none",
-                    label="diverged runs (error inf)" if 3 * st["whishi"] == tops[0] else None)
-    if tops:
+    marked = [i for i, inf in enumerate(infinite_max) if inf]
+    for j, i in enumerate(marked):  # diverged runs: a marker above the whisker, not a finite-looking end
+        ax.plot([i + 1], [3 * stats[i]["whishi"]], marker="^", color="tab:red", ls="none",
+                label="diverged runs (error inf)" if j == 0 else None)
+    if marked:
         ax.legend(loc="lower left", fontsize=7)
     ax.set_ylabel(r"$\|X(kT) - X_d\|_W$, $k \geq 10$")
     ax.grid(True, axis="y", which="both", alpha=0.3)
