@@ -167,7 +167,7 @@ def _diverged_runs(d: Mapping[str, Any]) -> str:
         nf = float(d.get("nonfinite_fraction", 0.0))
         return f"{100 * nf:.2g} % of entries"
     k, n = int(d["diverged_runs"]), int(d["n_runs"])
-    return f"{k} of {n} ({100 * k / n:.2g} %)" if k else f"0 of {n}"
+    return f"{k} of {n} ({100 * k / n:.3g} %)" if k else f"0 of {n}"  # .3g: 100 %, not 1e+02
 
 
 def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str | os.PathLike[str], *,
