@@ -745,19 +745,22 @@ class Pipeline:
         reports = {}
         self._n_stages = len(self.config.variants)
         for variant in self.config.variants:
-            recs = {}
+            recs, unfinished = {}, []
             for name in ["orbit", "data"] + [f"{s}-{k}" for s in ("train", "eval", "noise") for _, k in METHODS
                                              if k in self.config.methods] + ["orthogonality"]:
                 rec = self._finished(variant, name)
                 if rec is not None:
                     recs[name] = rec
                 elif name.startswith(("eval", "train")):
-                    self._warn(f"{variant}: stage {name} is not finished; the report leaves it out")
+                    unfinished.append(name)
             if "orbit" not in recs or not any(k.startswith("eval-") for k in recs):
                 # a study in progress: report the variants that have results, say which have none
+                # (one warning for the variant, not one per stage of a report that is not written)
                 self._warn(f"{variant}: no finished {'orbit' if 'orbit' not in recs else 'evaluation'} stage "
                            f"in {self.workdir}; no report for this variant")
                 continue
+            for name in unfinished:
+                self._warn(f"{variant}: stage {name} is not finished; the report leaves it out")
             for w in recs.get("data", {}).get("info", {}).get("warnings", []):
                 self._warn(f"{variant}: {w}")
             self._data_sources[variant] = recs.get("data", {}).get("info", {}).get("source")

@@ -160,13 +160,15 @@ def _diverged(d: Mapping[str, Any]) -> bool:
     return bool(d.get("diverged_runs", 0) or d.get("nonfinite_fraction", 0.0) > 0)
 
 
-def _diverged_runs(d: Mapping[str, Any]) -> str:
-    """The runs with a non-finite error in the noise window as "k of N (p %)"; the fraction of
-    entries for distributions saved before the run counts were recorded."""
+def _diverged_runs(d: Mapping[str, Any], *, compact: bool = False) -> str:
+    """The runs with a non-finite error in the noise window as "k of N (p %)" ("k runs" when
+    ``compact``); the fraction of entries for distributions without the run counts."""
     if "diverged_runs" not in d:
         nf = float(d.get("nonfinite_fraction", 0.0))
         return f"{100 * nf:.2g} % of entries"
     k, n = int(d["diverged_runs"]), int(d["n_runs"])
+    if compact:
+        return f"{k} runs"
     return f"{k} of {n} ({100 * k / n:.3g} %)" if k else f"0 of {n}"  # .3g: 100 %, not 1e+02
 
 
@@ -189,8 +191,7 @@ def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str
         if not np.isfinite(d["max"]) and np.isfinite(d.get("max_non_diverged", np.nan)):
             hi = max(d["max_non_diverged"], q3)  # whisker: the runs that did not diverge; the others are marked
         infinite_max.append(not np.isfinite(d["max"]))
-        short = f"{d['diverged_runs']} runs" if "diverged_runs" in d else f"{100 * d.get('nonfinite_fraction', 0.0):.2g} %"
-        label = f"{name}\n({short}\ndiverged)" if _diverged(d) else name  # the table gives "k of N (p %)"
+        label = f"{name}\n({_diverged_runs(d, compact=True)}\ndiverged)" if _diverged(d) else name
         stats.append({"label": label, "whislo": lo, "q1": q1, "med": med, "q3": q3, "whishi": hi, "fliers": []})
     fig, ax = plt.subplots(figsize=(1.4 * len(stats) + 2.0, 3.4))
     ax.bxp(stats, showfliers=False)

@@ -130,6 +130,7 @@ def test_tiny_pipeline_end_to_end_resumes_and_reruns_changed_stages(tmp_path: Pa
     partial = _run(capsys, "report", "--workdir", str(work), "--no-progress")
     assert set(partial["report"]) == {"reference"}
     assert any(w.startswith("consistent: no finished orbit stage") for w in partial["warnings"])
+    assert not any(w.startswith("consistent: stage ") for w in partial["warnings"])  # one warning, not one per stage
     assert (rep / "orthogonality.png").exists() and "orthogonality.png" in report_md.read_text()
     assert "stand-in LQR expert" in report_md.read_text().split("| Method |")[0]
 

@@ -215,7 +215,7 @@ def error_distribution(errors: np.ndarray, *, start_period: int = 10, pooled: bo
     fin = v[np.isfinite(v)]
     return {"min": float(q[0]), "q1": float(q[1]), "median": float(q[2]), "q3": float(q[3]), "max": float(q[4]),
             "mean": float(fin.mean()) if fin.size else float("nan"),
-            "max_non_diverged": float(window[ok].max()) if ok.any() and window.size else float("nan"), "n": int(v.size),
+            "max_non_diverged": float(window[ok].max()) if ok.any() else float("nan"), "n": int(v.size),
             "nonfinite_fraction": float(np.mean(~np.isfinite(v))), "n_runs": int(E.shape[0]),
             "diverged_runs": diverged_runs, "start_period": int(start_period),
             "pooled": bool(pooled)}  # fmt: skip
