@@ -17,7 +17,7 @@ from pydrake.systems.framework import DiagramBuilder, TriggerType
 from pydrake.systems.primitives import LogVectorOutput
 
 from fwuav_drake.orbit import default_orbit
-from fwuav_drake.policies import ConstantSchedulePolicy
+from fwuav_drake.slope_policies import ConstantSchedulePolicy
 from fwuav_drake.systems import FlappingWingPlant, PeriodicPolicyController, WingDeviationSchedule
 from fwuav_drake.tracking import weighted_error_norm
 

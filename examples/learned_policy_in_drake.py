@@ -1,6 +1,6 @@
 """Load a learned policy and fly it in the closed-loop Drake Diagram, with a Meshcat replay.
 
-With ``--policy PATH.pt`` the checkpoint is loaded (``learn.policy_io.load_policy`` refuses one
+With ``--policy PATH.pt`` the checkpoint is loaded (``learn.checkpoints.load_policy`` refuses one
 made for another orbit or model variant). Without it, a policy is trained on the spot so the
 script runs anywhere: demonstrations of the LQR period-map expert (``learn.experts.lqr_expert``,
 a cheap stand-in for the MPC) at random perturbations, cloned by COIL (or ``--algorithm bc``),
@@ -24,9 +24,9 @@ from fwuav_drake.systems import build_closed_loop, simulate
 from fwuav_drake.tracking import perturb_states, sample_unit_blocks, weighted_error_norm
 from fwuav_drake.visualization import make_meshcat, publish_recording, save_html
 from learn.algorithms import BC, COIL
-from learn.data import Demonstrations
+from learn.demonstrations import Demonstrations
 from learn.experts import lqr_expert
-from learn.policy_io import load_policy
+from learn.checkpoints import load_policy, save_policy
 
 
 def train_stand_in_policy(orbit, algorithm: str, path: Path, seed: int) -> Path:
@@ -40,7 +40,7 @@ def train_stand_in_policy(orbit, algorithm: str, path: Path, seed: int) -> Path:
     learner = COIL(iterations=2) if algorithm == "coil" else BC()
     policy, history = learner.train(demos, rng=rng)
     print(f"trained {algorithm}: train MSE {history.final['train_mse']:.3g}, ||f(0)|| {history.final['f0_norm']:.2e}")
-    return policy.save(path)
+    return save_policy(policy, path)
 
 
 def main() -> None:

@@ -64,7 +64,7 @@ def solve_baseline(problem, X0: np.ndarray, *, cap_s: float, maxiter: int = 400)
 def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
     from fwuav_drake.orbit import default_orbit
 
-    from .dataset import sample_initial_conditions
+    from .mpc_dataset import sample_initial_conditions
     from .mpc import MPCConfig, MPCProblem
 
     quick = bool(getattr(args, "quick", False))

@@ -1,24 +1,34 @@
-"""The ``fwuav`` command line. Each subcommand lives in its own module that exposes
-``register(subparsers)``; modules of other packages (``expert``, ``learn``) are imported lazily
-only when present, so ``fwuav --help`` stays fast."""
+"""The ``fwuav`` command line.
+
+Each subcommand lives in the package that owns its work and exposes ``register(subparsers)``;
+it is found through the ``fwuav.commands`` entry-point group of the installed distributions
+(``pyproject.toml``), so this core package never imports the ``expert`` or ``learn`` layers
+above it. A command module imports its heavy dependencies inside its handlers, so
+``fwuav --help`` stays fast.
+"""
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
+from importlib.metadata import EntryPoint, entry_points
 from typing import Sequence
 
-#: Modules that add subcommands, in ``--help`` order.
-COMMAND_MODULES = (
-    "fwuav_drake.commands.simulate",
-    "fwuav_drake.commands.bench",
-    "fwuav_drake.commands.orbit",
-    "fwuav_drake.commands.evaluate",
-    "fwuav_drake.commands.expert",
-    "fwuav_drake.commands.train",
-    "fwuav_drake.commands.policy",
-    "fwuav_drake.commands.pipeline",
-)
+COMMAND_GROUP = "fwuav.commands"
+#: ``--help`` order of the commands this distribution registers; others follow by name.
+COMMAND_ORDER = ("simulate", "bench", "orbit", "evaluate", "expert", "train", "policy", "pipeline")
+
+
+def registered(group: str) -> dict[str, EntryPoint]:
+    """The entry points of ``group`` by name; ``RuntimeError`` when none is installed."""
+    found = {ep.name: ep for ep in entry_points(group=group)}
+    if not found:
+        raise RuntimeError(f"no '{group}' entry points installed: reinstall the package (pip install -e .)")
+    return found
+
+
+def _ordered(names: Sequence[str]) -> list[str]:
+    rank = {n: i for i, n in enumerate(COMMAND_ORDER)}
+    return sorted(names, key=lambda n: (rank.get(n, len(rank)), n))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,8 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"fwuav-drake {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    commands = registered(COMMAND_GROUP)
+    for name in _ordered(list(commands)):
+        commands[name].load()(sub)
     return parser
 
 

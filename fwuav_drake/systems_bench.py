@@ -15,7 +15,7 @@ import numpy as np
 from .benchmarks import machine_info
 from .integrators import simulate as integrate_periods
 from .orbit import default_orbit
-from .policies import ConstantSchedulePolicy
+from .slope_policies import ConstantSchedulePolicy
 
 
 def bench_diagram(args: Any) -> dict[str, Any]:

@@ -1,7 +1,7 @@
 """Imitation-learning algorithms: behaviour cloning, DAgger, DART and COIL.
 
 Each is a small class with a keyword-only constructor and ``train(demonstrations, *, rng,
-progress=True) -> (Policy, History)``. ``rng`` (``numpy.random.Generator``) drives every random
+progress=True) -> (LearnedPolicy, History)``. ``rng`` (``numpy.random.Generator``) drives every random
 choice (weight initialisation, data splits, roll-out initial states, DART noise), so the same
 seed gives the same policy. Paper-era settings (``reference_learning.md`` sections 3-4,
 ``decisions.md`` "Learning") are the defaults.
@@ -22,12 +22,12 @@ import torch
 from tqdm.auto import tqdm
 
 from fwuav_drake.orbit import HoverOrbit
-from fwuav_drake.policies import slope_bound
+from fwuav_drake.slope_policies import slope_bound
 
 from .coil import ProjectionError, constraint_value, fisher_factor, fisher_projection, fisher_samples
-from .data import Demonstrations
+from .demonstrations import Demonstrations
 from .network import Architecture, CascadeForwardNet
-from .policy import Policy
+from .learned_policy import LearnedPolicy
 from .rollout import initial_states, query_expert, rollout
 from .trainers import DEFAULT_THREADS, BayesianLMTrainer, normalised_mse, torch_threads
 
@@ -60,7 +60,7 @@ def _save_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str,
 
     from fwuav_drake.fileio import atomic_write_text
 
-    from .data import save_demonstrations
+    from .demonstrations import save_demonstrations
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
@@ -82,7 +82,7 @@ def _load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str,
     import json
     from pathlib import Path
 
-    from .data import _read_npz
+    from .demonstrations import _read_npz
 
     if directory is None or not (Path(directory) / "progress.json").exists():
         return 0, None, [], {}, 0.0
@@ -147,9 +147,9 @@ class _Base:
         rec.update(kw)
         return rec
 
-    def _policy(self, net: CascadeForwardNet, demos: Demonstrations, history: History) -> Policy:
+    def _policy(self, net: CascadeForwardNet, demos: Demonstrations, history: History) -> LearnedPolicy:
         meta = demos.metadata
-        return Policy(net, scales=meta.get("scales"), variant=meta.get("variant"), orbit=meta.get("orbit"),
+        return LearnedPolicy(net, scales=meta.get("scales"), variant=meta.get("variant"), orbit=meta.get("orbit"),
                       algorithm=self.name, hyperparameters=self.hyperparameters(),
                       dataset_fingerprint=demos.fingerprint, history=history.to_dict())
 
@@ -172,7 +172,7 @@ class BC(_Base):
         super().__init__(hidden=hidden, trainer=trainer, input_pca=input_pca)
 
     def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator,
-              progress: bool = True) -> tuple[Policy, History]:
+              progress: bool = True) -> tuple[LearnedPolicy, History]:
         rng = _check_rng(rng)
         t0 = time.perf_counter()
         net = self._network(demonstrations)
@@ -237,7 +237,7 @@ class COIL(_Base):
                 "refit_from_projection": self.refit_from_projection}
 
     def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator,
-              progress: bool = True) -> tuple[Policy, History]:
+              progress: bool = True) -> tuple[LearnedPolicy, History]:
         rng = _check_rng(rng)
         t_start = time.perf_counter()
         D = demonstrations
@@ -361,7 +361,7 @@ class DAgger(_Interactive):
         return {**super().hyperparameters(), "label_radius": self.label_radius, "final_fit": self.final_fit}
 
     def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator, progress: bool = True,
-              checkpoint_dir: Any = None) -> tuple[Policy, History]:
+              checkpoint_dir: Any = None) -> tuple[LearnedPolicy, History]:
         """Run DAgger. With ``checkpoint_dir``, the aggregated data, the records and the rng state
         are written after every iteration, and a rerun with the same arguments resumes after the
         last finished iteration (its expert labels are kept) and ends with the same policy."""
@@ -382,7 +382,7 @@ class DAgger(_Interactive):
         for it in bar:
             last_fit = {"rng_state": rng.bit_generator.state, "n_pairs": len(D)}
             rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
-            policy = Policy(net, scales=self.orbit.scales, variant=self.orbit.variant)
+            policy = LearnedPolicy(net, scales=self.orbit.scales, variant=self.orbit.variant)
             X0 = initial_states(self.orbit, rng, n_directions=self.n_directions, scales=self.perturbation_scales)
             tic = time.perf_counter()
             ro = rollout(model=self.model, orbit=self.orbit, controller=lambda X, e, p: policy(e), X0=X0,
@@ -446,7 +446,7 @@ class DART(_Interactive):
         return {**super().hyperparameters(), "noise_scale": self.noise_scale}
 
     def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator, progress: bool = True,
-              checkpoint_dir: Any = None) -> tuple[Policy, History]:
+              checkpoint_dir: Any = None) -> tuple[LearnedPolicy, History]:
         """Run DART; ``checkpoint_dir`` makes it resumable after every iteration (see :meth:`DAgger.train`)."""
         rng = _check_rng(rng)
         self._check_data(demonstrations)
@@ -512,11 +512,11 @@ class DART(_Interactive):
 
 
 def _default_expert(orbit: HoverOrbit) -> Any:
-    """The MPC expert of the ``expert`` package (``expert.policy.ExpertPolicy``) for ``orbit``."""
+    """The MPC expert of the ``expert`` package (``expert.expert_policy.ExpertPolicy``) for ``orbit``."""
     try:
-        from expert.policy import ExpertPolicy
+        from expert.expert_policy import ExpertPolicy
     except ImportError as err:
-        raise RuntimeError(f"no expert given and the MPC expert (expert.policy.ExpertPolicy) is not importable ({err})") from None
+        raise RuntimeError(f"no expert given and the MPC expert (expert.expert_policy.ExpertPolicy) is not importable ({err})") from None
     return ExpertPolicy(orbit=orbit)
 
 

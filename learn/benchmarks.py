@@ -2,7 +2,7 @@
 
 ``bench_coil``: BC and COIL (paper settings: H = 36, ``trainbr`` 25 epochs, 5 iterations) on the
 committed expert data set ``data/expert/<variant>/`` when it is complete, else on a synthetic set of
-the paper's size (1287 expert + 300 zero pairs, :func:`learn.data.synthetic_demonstrations`).
+the paper's size (1287 expert + 300 zero pairs, :func:`learn.demonstrations.synthetic_demonstrations`).
 Reports wall times (COIL total and per stage; BC in the same run as the baseline), ``||f(0)||``
 and the training MSE of both, and the Levenberg-Marquardt cost per epoch.
 """
@@ -16,14 +16,14 @@ from typing import Any
 import numpy as np
 
 from .algorithms import BC, COIL
-from .data import Demonstrations, synthetic_demonstrations
+from .demonstrations import Demonstrations, synthetic_demonstrations
 from .trainers import BayesianLMTrainer
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _data(variant: str) -> tuple[Demonstrations, str]:
-    from .datasets import load_training_set
+    from .demonstrations import load_training_set
 
     d = REPO / "data" / "expert" / variant
     if (d / "manifest.json").exists():

@@ -1,8 +1,8 @@
 """The one-command pipeline: orbit -> expert data -> BC, DAgger, DART, COIL -> evaluation -> report.
 
 A thin orchestrator over the library: the orbit comes from :mod:`fwuav_drake.orbit` (or
-:func:`expert.orbit_finder.solve_orbit` on request), the data from :mod:`expert.dataset` /
-:mod:`learn.datasets`, training from :mod:`learn.algorithms`, the Monte Carlo from
+:func:`expert.orbit_finder.solve_orbit` on request), the data from :mod:`expert.mpc_dataset` /
+:mod:`learn.demonstrations`, training from :mod:`learn.algorithms`, the Monte Carlo from
 :mod:`learn.evaluation` and the figures and Table 1 from :func:`learn.report.build_report`.
 Nothing here re-implements any of them.
 
@@ -26,7 +26,7 @@ moment keeps every finished stage, and the DAgger/DART iterations and evaluation
 finished inside the interrupted stage.
 
 Expert data. The committed data set ``data/expert/<variant>/`` is used when complete. When it is
-not: the full pipeline resumes generating it (:func:`expert.dataset.generate_dataset` with the
+not: the full pipeline resumes generating it (:func:`expert.mpc_dataset.generate_dataset` with the
 arguments recorded in its manifest); ``--quick`` uses the expert pairs finished so far (with a loud
 warning in the output and the report) plus zero pairs in the paper's ratio (300 per 1287), or, if
 fewer than ``min_partial_pairs`` usable pairs exist, a small data set labelled by the stand-in LQR
@@ -47,6 +47,7 @@ from typing import Any, Callable, Mapping, TextIO
 import numpy as np
 
 from fwuav_drake.fileio import atomic_write_json, atomic_write_text
+from .checkpoints import load_policy, save_policy
 
 __all__ = ["PipelineConfig", "Pipeline", "run_pipeline", "regenerate_report", "METHODS", "PRESETS",
            "prepare_demonstrations", "standin_demonstrations", "REPO_DATA"]
@@ -80,8 +81,8 @@ class PipelineConfig:
             resumes its generation instead (full).
         min_partial_pairs: fewest usable expert pairs of a partial set before the LQR stand-in is used.
         standin_ics, standin_periods: initial conditions (the data-set rule of
-            :func:`expert.dataset.sample_initial_conditions`) and periods per run of the stand-in set.
-        expert: the DAgger/DART expert: ``"mpc"`` (:class:`expert.policy.ExpertPolicy`), ``"lqr"``
+            :func:`expert.mpc_dataset.sample_initial_conditions`) and periods per run of the stand-in set.
+        expert: the DAgger/DART expert: ``"mpc"`` (:class:`expert.expert_policy.ExpertPolicy`), ``"lqr"``
             (the stand-in) or ``"auto"``: the kind that labelled the training data (the stand-in
             when the data are stand-in labels, else the MPC), so one teacher labels all of a set.
         mpc_steps_per_period, mpc_iterations: reduced MPC settings (None: the MPC's defaults).
@@ -218,13 +219,13 @@ def _zero_pairs_for(n_expert: int) -> int:
 def standin_demonstrations(orbit: Any, *, n_ics: int, periods: int, seed: int) -> tuple[Any, dict[str, Any]]:
     """A small data set labelled by the stand-in LQR expert (adapter; the MPC data set is the real one).
 
-    The initial conditions follow the expert data-set rule (:func:`expert.dataset.sample_initial_conditions`);
+    The initial conditions follow the expert data-set rule (:func:`expert.mpc_dataset.sample_initial_conditions`);
     each runs ``periods`` periods under the LQR feedback through :func:`learn.rollout.rollout`,
     and a pair (normalised error at the period start, applied slopes) is kept when the error
     norm fell over the period (the data-set rule); zero pairs are appended in the paper's ratio.
     """
-    from expert.dataset import sample_initial_conditions
-    from learn.data import Demonstrations
+    from expert.mpc_dataset import sample_initial_conditions
+    from learn.demonstrations import Demonstrations
     from learn.experts import lqr_expert
     from learn.rollout import rollout
 
@@ -250,7 +251,7 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, data_dir: Path
                            progress: bool = True, log: Callable[[str], None] = print) -> tuple[Any, dict[str, Any]]:
     """The training set of one variant and a JSON record of where it came from (``source``,
     ``warnings``, pair counts). See the module docstring for the rules."""
-    from learn.datasets import load_training_set
+    from learn.demonstrations import load_training_set
 
     variant = orbit.variant
     data_dir = _data_dir(config, variant) if data_dir is None else Path(data_dir)
@@ -263,7 +264,7 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, data_dir: Path
         info["warnings"].append(f"the training data were labelled by the stand-in LQR expert (learn.experts.lqr_expert), "
                                 f"NOT the MPC expert: {counts['n_expert_pairs']} expert pairs + {counts['n_zero_pairs']} zero pairs")
         return demos, info
-    from expert.dataset import generate_dataset, load_dataset
+    from expert.mpc_dataset import generate_dataset, load_dataset
     from expert.mpc import MPCConfig
 
     if not (data_dir / "manifest.json").exists():
@@ -455,7 +456,7 @@ class Pipeline:
         return self._orbits[variant]
 
     def _data_stage(self, variant: str, orbit_rec: dict[str, Any]) -> dict[str, Any]:
-        from learn.data import save_demonstrations
+        from learn.demonstrations import save_demonstrations
 
         c = self.config
         data_dir = _data_dir(c, variant)
@@ -498,7 +499,7 @@ class Pipeline:
 
             return lqr_expert(orbit), None
         from expert.mpc import MPCConfig
-        from expert.policy import ExpertPolicy
+        from expert.expert_policy import ExpertPolicy
 
         mpc = MPCConfig()
         if c.mpc_steps_per_period is not None:
@@ -535,7 +536,7 @@ class Pipeline:
 
         def run(d: Path) -> dict[str, Any]:
             from learn.algorithms import ALGORITHMS
-            from learn.data import load_demonstrations
+            from learn.demonstrations import load_demonstrations
             from learn.trainers import BayesianLMTrainer
 
             orbit = self._orbit(variant)
@@ -561,7 +562,7 @@ class Pipeline:
             finally:
                 if executor is not None:
                     executor.shutdown(cancel_futures=True)
-            policy.save(d / "policy.pt")
+            save_policy(policy, d / "policy.pt")
             final = history.final
             return {"f0_norm": final["f0_norm"], "train_mse": final["train_mse"],
                     "n_pairs": int(final.get("n_pairs_after", final["n_pairs"])), "totals": history.totals,
@@ -581,7 +582,6 @@ class Pipeline:
         def run(d: Path) -> dict[str, Any]:
             from learn.evaluation import (ClosedLoopConfig, MeasurementNoise, evaluation_initial_conditions,
                                           run_evaluation, summarise_errors)
-            from learn.policy_io import load_policy
 
             orbit = self._orbit(variant)
             policy_path = d.parent / f"train-{method}" / "policy.pt"

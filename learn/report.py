@@ -410,7 +410,7 @@ def write_report(
 
 
 def method_entry_from_policy(metadata: Mapping[str, Any]) -> dict[str, Any]:
-    """Table inputs from a policy checkpoint's metadata (``learn.policy_io.read_policy_metadata``):
+    """Table inputs from a policy checkpoint's metadata (``learn.checkpoints.read_policy_metadata``):
     ``time_s`` (expert = ``wall_expert_s``, roll-out = ``wall_rollout_s``, training = the sum of
     the other phase times: fits, Fisher matrix, projection, covariance), and the final record's
     ``f0_norm``, ``train_mse`` (as ``mse``) and ``n_pairs``.
@@ -460,7 +460,7 @@ def build_report(
                          "divergence_threshold": res.metadata.get("config", {}).get("divergence_threshold")}
     loaded: dict[str, Any] = {}
     for name, path in (policies or {}).items():
-        from learn.policy_io import load_policy, read_policy_metadata
+        from learn.checkpoints import load_policy, read_policy_metadata
 
         methods.setdefault(name, {}).update(method_entry_from_policy(read_policy_metadata(path)))
         if trajectory is not None and trajectory[0] == name:

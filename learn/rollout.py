@@ -2,7 +2,7 @@
 
 A roll-out advances ``B`` runs one flapping period at a time through the batched integrator
 (``fwuav_drake.integrators.simulate``): at each period start ``t = p T`` the controller sees the
-states, returns 60 slopes per run, those are post-processed (``fwuav_drake.policies.postprocess_slopes``:
+states, returns 60 slopes per run, those are post-processed (``fwuav_drake.slope_policies.postprocess_slopes``:
 per-channel zero-sum projection and clipping to ``0.5 f``, ``decisions.md``) and integrated over
 the period, carrying the wing deviation across periods. A run that diverges (NaN) is frozen and
 reported; it never raises mid-batch.
@@ -23,7 +23,7 @@ import numpy as np
 
 from fwuav_drake.integrators import simulate
 from fwuav_drake.orbit import HoverOrbit
-from fwuav_drake.policies import postprocess_slopes, slope_bound
+from fwuav_drake.slope_policies import postprocess_slopes, slope_bound
 from fwuav_drake.tracking import normalised_error, perturb_states, sample_unit_blocks
 
 __all__ = ["query_expert", "initial_states", "simulate_period", "RolloutResult", "rollout"]

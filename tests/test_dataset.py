@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from expert.dataset import generate_dataset, load_dataset, sample_initial_conditions
+from expert.mpc_dataset import generate_dataset, load_dataset, sample_initial_conditions
 from expert.mpc import MPCConfig
 
 FAST = MPCConfig(solver="sqp", major_iterations_limit=8, steps_per_period=20, major_feasibility_tolerance=0.05,
@@ -168,7 +168,7 @@ def test_other_orbit_or_variant_is_refused_by_name(made, reference_orbit, tmp_pa
 
 
 def test_expert_policy_reconstructs_states_from_errors(reference_orbit):
-    from expert.policy import ExpertPolicy, states_from_errors
+    from expert.expert_policy import ExpertPolicy, states_from_errors
     from fwuav_drake.tracking import normalised_error
 
     e = np.random.default_rng(0).uniform(-1, 1, (4, 12))
@@ -184,7 +184,7 @@ def test_expert_policy_reconstructs_states_from_errors(reference_orbit):
 def test_expert_policy_labels_a_batch_in_parallel_like_serially(reference_orbit):
     from concurrent.futures import ProcessPoolExecutor
 
-    from expert.policy import ExpertPolicy
+    from expert.expert_policy import ExpertPolicy
 
     X = sample_initial_conditions(reference_orbit, 2, 5)
     serial = ExpertPolicy(orbit=reference_orbit, config=FAST, seed=3).label(X)
@@ -225,7 +225,7 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_directory(referenc
 def test_manifest_from_before_a_new_mpc_setting_counts_as_the_same_run(tmp_path):
     """A manifest written before `fd_scheme` existed ran with its default (central), so
     resuming it with the default settings is allowed; another value is refused."""
-    from expert.dataset import _check_same_run
+    from expert.mpc_dataset import _check_same_run
     from expert.mpc import MPCConfig
 
     new = {"format": "x", "variant": "reference", "mpc": MPCConfig().to_dict(), "seed": 0}

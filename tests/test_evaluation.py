@@ -391,7 +391,7 @@ def test_cli_ics_and_policy_run(tmp_path, capsys, reference_dir):
 def small_bc_policy(orbit):
     """BC on a small synthetic set tagged with the orbit (a real torch policy, trained in < 1 s)."""
     from learn.algorithms import BC
-    from learn.data import synthetic_demonstrations
+    from learn.demonstrations import synthetic_demonstrations
 
     demos = synthetic_demonstrations(np.random.default_rng(0), n_expert=120, n_zero=30, metadata={
         "variant": "reference", "orbit": orbit.fingerprint(), "scales": orbit.scales.tolist()})
@@ -411,7 +411,7 @@ def test_torch_policy_pickles_to_worker_processes(reference_orbit, few):
 def test_learned_checkpoint_through_cli_and_report(tmp_path, capsys, reference_orbit, few):
     """A torch policy evaluates from its checkpoint through the CLI, and the report is built from the files."""
     from fwuav_drake.cli import main
-    from learn.policy_io import save_policy
+    from learn.checkpoints import save_policy
 
     policy, demos = small_bc_policy(reference_orbit)
     path = save_policy(policy, tmp_path / "bc.pt")

@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from learn.algorithms import BC, COIL, DART, DAgger
-from learn.data import Demonstrations, load_demonstrations, save_demonstrations, synthetic_demonstrations
+from learn.demonstrations import Demonstrations, load_demonstrations, save_demonstrations, synthetic_demonstrations
 from learn.experts import LinearFeedbackExpert
-from learn.policy import Policy
-from learn.policy_io import load_policy, read_policy_metadata
+from learn.learned_policy import LearnedPolicy
+from learn.checkpoints import load_policy, read_policy_metadata, save_policy
 from learn.rollout import initial_states, query_expert, rollout
 from learn.trainers import BayesianLMTrainer, torch_threads
 
@@ -44,7 +44,7 @@ def stand_in_expert():
 
 def test_bc_returns_policy_with_history(demos):
     policy, hist = BC(hidden=6, trainer=BayesianLMTrainer(epochs=4)).train(demos, rng=np.random.default_rng(0), progress=False)
-    assert isinstance(policy, Policy) and policy.algorithm == "bc"
+    assert isinstance(policy, LearnedPolicy) and policy.algorithm == "bc"
     rec = hist.final
     assert rec["n_pairs"] == len(demos) and rec["f0_norm"] == pytest.approx(policy.f0_norm())
     assert rec["train_mse"] > 0 and rec["wall_train_s"] > 0 and hist.totals["wall_s"] >= rec["wall_train_s"]
@@ -80,7 +80,7 @@ def test_coil_refit_from_the_projection_keeps_the_constraint_random_refit_does_n
 
 def test_policy_save_load_roundtrip_bit_exact(demos, orbit, tmp_path):
     policy, _ = BC(hidden=5, trainer=BayesianLMTrainer(epochs=2)).train(demos, rng=np.random.default_rng(2), progress=False)
-    path = policy.save(tmp_path / "bc.pt")
+    path = save_policy(policy, tmp_path / "bc.pt")
     loaded = load_policy(path, orbit=orbit, variant="reference")
     for k, v in policy.network.state_dict().items():
         assert torch.equal(v, loaded.network.state_dict()[k]), k
@@ -89,15 +89,15 @@ def test_policy_save_load_roundtrip_bit_exact(demos, orbit, tmp_path):
     assert meta["algorithm"] == "bc" and meta["variant"] == "reference" and meta["n_parameters"] == 73 * 5 + 780
     assert meta["dataset_fingerprint"] == demos.fingerprint and meta["package_version"]
     assert meta["orbit"] == orbit.fingerprint() and meta["hyperparameters"]["trainer"]["epochs"] == 2
-    # through the Drake-side loader
-    from fwuav_drake.policies import load_policy as load_any
+    # through the command-line spec loader
+    from learn.checkpoints import load_any_policy as load_any
 
     assert np.array_equal(load_any(path)(demos.inputs[:3]), policy(demos.inputs[:3]))
 
 
 def test_policy_load_refuses_mismatch_and_corruption(demos, orbit, tmp_path):
     policy, _ = BC(hidden=4, trainer=BayesianLMTrainer(epochs=1)).train(demos, rng=np.random.default_rng(3), progress=False)
-    path = policy.save(tmp_path / "p.pt")
+    path = save_policy(policy, tmp_path / "p.pt")
     with pytest.raises(ValueError, match="'reference' model variant, not 'consistent'"):
         load_policy(path, variant="consistent")
     other = dict(orbit.fingerprint(), frequency=orbit.frequency * 1.01)
@@ -238,7 +238,7 @@ def test_cli_train_and_policy_info(demos, orbit, tmp_path, capsys):
 @pytest.fixture(scope="module")
 def fast_mpc_expert(orbit):
     """The real MPC expert with a reduced budget (20 steps per period, 5 major iterations, one attempt)."""
-    mpc = pytest.importorskip("expert.policy")
+    mpc = pytest.importorskip("expert.expert_policy")
     from expert.mpc import MPCConfig
 
     return mpc.ExpertPolicy(orbit=orbit, config=MPCConfig(steps_per_period=20, major_iterations_limit=5, attempts=1),
@@ -319,12 +319,12 @@ def test_saved_policy_flies_in_the_drake_diagram_like_the_batched_rollout(demos,
     from fwuav_drake.systems import build_closed_loop, simulate
 
     policy, _ = BC(hidden=5, trainer=BayesianLMTrainer(epochs=3)).train(demos, rng=np.random.default_rng(8), progress=False)
-    path = policy.save(tmp_path / "bc.pt")
+    path = save_policy(policy, tmp_path / "bc.pt")
     X0 = initial_states(orbit, np.random.default_rng(1), n_directions=1, scales=(0.05,))
     K, P = 20, 2
-    traj = simulate(build_closed_loop(orbit=orbit, policy=str(path), steps_per_period=K), X0[0], periods=P,
-                    record_every=K)
     loaded = load_policy(path, orbit=orbit)
+    traj = simulate(build_closed_loop(orbit=orbit, policy=loaded, steps_per_period=K), X0[0], periods=P,
+                    record_every=K)
     ro = rollout(model=orbit.model(), orbit=orbit, controller=lambda X, e, p: loaded(e), X0=X0, periods=P,
                  steps_per_period=K)
     assert np.allclose(np.array(traj.parameters["applied_slopes"]), ro.applied[0], rtol=0, atol=1e-9)
@@ -357,7 +357,7 @@ def test_coil_on_the_committed_consistent_data_set():
     """The must-show figure: ||f(0)|| <= 1e-3 on the committed paper-sized `consistent` set."""
     from pathlib import Path
 
-    from learn.datasets import load_training_set
+    from learn.demonstrations import load_training_set
 
     d = Path(__file__).resolve().parents[1] / "data" / "expert" / "consistent"
     if not (d / "manifest.json").exists():

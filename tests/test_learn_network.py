@@ -7,7 +7,7 @@ import torch
 
 from learn.coil import (ProjectionError, constraint_value, fisher_factor, fisher_matrix, fisher_projection,
                         fisher_samples)
-from learn.data import Demonstrations, synthetic_demonstrations
+from learn.demonstrations import Demonstrations, synthetic_demonstrations
 from learn.network import CascadeForwardNet, parameter_count
 from learn.trainers import BayesianLMTrainer, FirstOrderTrainer, _GaussNewtonSystem, random_split
 

@@ -86,7 +86,7 @@ def test_tiny_pipeline_end_to_end_resumes_and_reruns_changed_stages(tmp_path: Pa
         assert results["methods"][name]["n_pairs"] >= 1
     # the policies are real checkpoints of the right algorithm, evaluated on the saved orbit
     from learn.evaluation import EvaluationResult
-    from learn.policy_io import read_policy_metadata
+    from learn.checkpoints import read_policy_metadata
 
     for key in ("bc", "dagger", "dart", "coil"):
         meta = read_policy_metadata(work / "reference" / f"train-{key}" / "policy.pt")
@@ -170,7 +170,7 @@ def partial_reference_set(tmp_path: Path) -> Path:
 
 
 def test_quick_uses_the_finished_part_of_an_incomplete_data_set(partial_reference_set: Path) -> None:
-    from expert.dataset import load_dataset
+    from expert.mpc_dataset import load_dataset
     from fwuav_drake.orbit import default_orbit
     from learn.pipeline import PRESETS, PipelineConfig, prepare_demonstrations
 

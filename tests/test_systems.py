@@ -8,7 +8,7 @@ from pydrake.systems.framework import DiagramBuilder, TriggerType
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
 from fwuav_drake.integrators import simulate as integrate_periods
-from fwuav_drake.policies import ConstantSchedulePolicy, ZeroPolicy, postprocess_slopes, slope_bound
+from fwuav_drake.slope_policies import ConstantSchedulePolicy, ZeroPolicy, postprocess_slopes, slope_bound
 from fwuav_drake.systems import (
     FlappingWingPlant,
     PeriodicPolicyController,

@@ -2,24 +2,18 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 
-#: benchmark name -> "module:function"; each function takes the parsed args, returns a dict.
-BENCHMARKS = {
-    "coil": "learn.benchmarks:bench_coil",
-    "orbit": "expert.orbit_bench:bench_orbit",
-    "evaluate": "learn.evaluation.bench:bench_evaluate",
-    "dynamics": "fwuav_drake.benchmarks:bench_dynamics",
-    "expert": "expert.bench:bench_expert",
-    "diagram": "fwuav_drake.systems_bench:bench_diagram",
-}
+from ..cli import registered
+
+#: Entry-point group of the benchmarks: name -> function(parsed args) -> JSON-ready dict.
+BENCHMARK_GROUP = "fwuav.benchmarks"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="run a benchmark and print JSON",
                        description="Benchmarks; each prints one JSON object.")
-    p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")
+    p.add_argument("name", choices=sorted(registered(BENCHMARK_GROUP)), help="which benchmark")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
     p.add_argument("--variant", choices=("reference", "consistent"), default=None,
                    help="model variant (default: the benchmark's own; consistent for coil, reference otherwise)")
@@ -32,7 +26,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    module, func = BENCHMARKS[args.name].split(":")
-    result = getattr(importlib.import_module(module), func)(args)
+    result = registered(BENCHMARK_GROUP)[args.name].load()(args)
     print(json.dumps(result))
     return 0

@@ -13,7 +13,7 @@ from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
 
 from ..integrators import Trajectory
 from ..model import FlappingWingModel
-from ..policies import Policy, load_policy
+from ..slope_policies import SlopePolicy, load_slope_policy, policy_name
 from ..state import validate_state
 from .controller import PeriodicPolicyController
 from .plant import FlappingWingPlant
@@ -60,7 +60,7 @@ def build_closed_loop(
     *,
     orbit: Any = None,
     model: FlappingWingModel | None = None,
-    policy: Policy | str | None = "zero",
+    policy: SlopePolicy | str | None = "zero",
     open_loop_slopes: np.ndarray | None = None,
     steps_per_period: int | None = None,
     variant: str | None = None,
@@ -78,7 +78,7 @@ def build_closed_loop(
         orbit: the hover orbit (reference state, scales, model); needed for a policy.
         model: the plant's model; by default the orbit's (with ``variant``/``abdomen``/``wind``
             overrides).
-        policy: a policy callable, a spec for :func:`fwuav_drake.policies.load_policy`
+        policy: a policy callable, a spec for :func:`fwuav_drake.slope_policies.load_slope_policy`
             (``"zero"``, a ``.pt``/``.npy``/``.json`` path), or None with ``open_loop_slopes``.
         open_loop_slopes: (P, 60) [rad/s] per-period slopes instead of a controller.
         steps_per_period: plant steps per period (default the orbit's, else 100).
@@ -117,7 +117,11 @@ def build_closed_loop(
     builder.Connect(schedule.wing_deviation_output, plant.wing_deviation_input)
     controller = source = None
     if policy is not None:
-        pol = load_policy(policy, orbit=orbit, variant=model.variant) if isinstance(policy, str) else policy
+        pol = load_slope_policy(policy) if isinstance(policy, str) else policy
+        trained_for = getattr(pol, "variant", None)  # learned policies record their model variant
+        if isinstance(trained_for, str) and trained_for != model.variant:
+            raise ValueError(f"policy {policy_name(pol)} was trained for the {trained_for!r} model variant, "
+                             f"the plant is {model.variant!r}")
         controller = builder.AddNamedSystem(
             "controller", PeriodicPolicyController.from_orbit(orbit, policy=pol, steps_per_period=K, **controller_options))
         builder.Connect(plant.state_output, controller.state_input)

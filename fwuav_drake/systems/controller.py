@@ -8,7 +8,7 @@ import numpy as np
 from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
 
 from ..integrators import N_SEGMENTS
-from ..policies import N_SLOPES, Policy, policy_name, postprocess_slopes, slope_bound as default_slope_bound
+from ..slope_policies import N_SLOPES, SlopePolicy, policy_name, postprocess_slopes, slope_bound as default_slope_bound
 from ..state import STATE_SIZE
 from ..tracking import normalised_error, perturb_states, sample_unit_blocks
 from .schedule import step_index
@@ -62,7 +62,7 @@ class PeriodicPolicyController(LeafSystem):
     def __init__(
         self,
         *,
-        policy: Policy,
+        policy: SlopePolicy,
         reference_state: np.ndarray,
         scales: np.ndarray,
         period: float,
@@ -118,7 +118,7 @@ class PeriodicPolicyController(LeafSystem):
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.time_step, 0.0, self.DoCalcPolicyDecision)
 
     @classmethod
-    def from_orbit(cls, orbit: Any, *, policy: Policy, steps_per_period: int | None = None,
+    def from_orbit(cls, orbit: Any, *, policy: SlopePolicy, steps_per_period: int | None = None,
                    **options: Any) -> "PeriodicPolicyController":
         """A controller tracking ``orbit`` (its ``X0`` and ``scales``); ``options`` as in the constructor."""
         return cls(policy=policy, reference_state=orbit.X0, scales=orbit.scales, period=orbit.period,

@@ -26,7 +26,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem
 
 from ..integrators import N_SEGMENTS
-from ..policies import N_CHANNELS, N_SLOPES
+from ..slope_policies import N_CHANNELS, N_SLOPES
 from .plant import WING_DEVIATION_SIZE
 
 __all__ = ["WingDeviationSchedule", "SlopeSequenceSource", "step_index"]

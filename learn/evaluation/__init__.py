@@ -6,7 +6,7 @@
 * :mod:`.metrics`: ultimate bound ``b``, ``t_T``, the envelope ``e0 exp(-gamma k)``, divergence
   fraction, noise-test distribution; pure functions of the error matrix.
 * :mod:`.noise`: measurement noise on the policy input.
-* :mod:`.control`: policies (zero, linear); the slope post-processing is :mod:`fwuav_drake.policies`'.
+* :mod:`.control`: policies (zero, linear); the slope post-processing is :mod:`fwuav_drake.slope_policies`'.
 """
 from .closed_loop import (
     STATUS_NAMES,

@@ -6,7 +6,7 @@ Each period ``k`` (time ``t = kT``), for every run still alive:
    state (the true state, or ``X (+) noise``) against the orbit's phase-0 state ``X_d`` (or the
    measured state itself for a policy with ``wants_state = True``);
 2. its 60 slopes are post-processed exactly as the Drake ``PeriodicPolicyController`` does
-   (:func:`fwuav_drake.policies.postprocess_slopes`: zero-sum projection and the bound
+   (:func:`fwuav_drake.slope_policies.postprocess_slopes`: zero-sum projection and the bound
    ``|slope| <= 0.5 f``, both switchable) and integrated over one period with the carried deviation ``Delta``
    (100 Crouch-Grossman steps by default, :func:`fwuav_drake.integrators.integrate`);
 3. ``Delta <- Delta + (T/10) sum_s slope_s`` (zero up to round-off with the projection);

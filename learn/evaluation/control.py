@@ -1,5 +1,5 @@
 """Policies for the closed loop. The slope post-processing (zero-sum projection, clipping to
-``|slope| <= 0.5 f``) and the standard policies live in :mod:`fwuav_drake.policies`, shared with
+``|slope| <= 0.5 f``) and the standard policies live in :mod:`fwuav_drake.slope_policies`, shared with
 the Drake ``PeriodicPolicyController``; this module re-exports them and adds a linear policy.
 
 A *policy* maps a batch of normalised 12-dim errors (B,12) to a batch of 60 slopes (B,60)
@@ -10,22 +10,22 @@ from __future__ import annotations
 
 import numpy as np
 
-from fwuav_drake.policies import (
+from fwuav_drake.slope_policies import (
     N_CHANNELS,
     N_SLOPES,
     ConstantSchedulePolicy,
-    Policy,
+    SlopePolicy,
     ZeroPolicy,
     clip_slopes,
-    load_policy,
+    load_slope_policy,
     policy_name,
     postprocess_slopes,
     project_zero_sum,
     slope_bound,
 )
 
-__all__ = ["Policy", "ZeroPolicy", "ConstantSchedulePolicy", "LinearPolicy", "project_zero_sum", "clip_slopes",
-           "postprocess_slopes", "slope_bound", "load_policy", "policy_name", "N_CHANNELS", "N_SLOPES"]  # fmt: skip
+__all__ = ["SlopePolicy", "ZeroPolicy", "ConstantSchedulePolicy", "LinearPolicy", "project_zero_sum", "clip_slopes",
+           "postprocess_slopes", "slope_bound", "load_slope_policy", "policy_name", "N_CHANNELS", "N_SLOPES"]  # fmt: skip
 
 
 class LinearPolicy:

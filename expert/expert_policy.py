@@ -1,6 +1,6 @@
 """The MPC expert as a policy: period-start states (or normalised errors) -> 60 slopes.
 
-It follows the policy convention of :mod:`fwuav_drake.policies`: ``wants_state = True``, so the
+It follows the policy convention of :mod:`fwuav_drake.slope_policies`: ``wants_state = True``, so the
 Drake ``PeriodicPolicyController`` and the evaluators pass measured 18-vector states (B,18) at the
 period start. Normalised 12-dim errors (B,12) are accepted too; they are turned into the state at
 phase 0 they describe (``x = x_d + PV e_x``, ``R = R_d exp(hat(phi))`` with

@@ -26,9 +26,9 @@ import torch
 from fwuav_drake.fileio import atomic_write_bytes
 
 from .network import Architecture, CascadeForwardNet
-from .policy import Policy
+from .learned_policy import LearnedPolicy
 
-__all__ = ["save_policy", "load_policy", "read_policy_metadata", "POLICY_FORMAT", "POLICY_FORMAT_VERSION"]
+__all__ = ["save_policy", "load_policy", "load_any_policy", "read_policy_metadata", "POLICY_FORMAT", "POLICY_FORMAT_VERSION"]
 
 POLICY_FORMAT = "fwuav-policy"
 POLICY_FORMAT_VERSION = 1
@@ -45,7 +45,7 @@ def _checksum(state_dict: dict[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
-def save_policy(policy: Policy, path: str | os.PathLike[str]) -> Path:
+def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
     """Write ``policy`` atomically (temporary file in the same folder, then rename)."""
     from fwuav_drake import __version__
 
@@ -139,8 +139,8 @@ def _compare_orbits(stored: dict[str, Any] | None, given: dict[str, Any], path: 
             raise ValueError(f"policy file {path} belongs to another orbit: its orbit {key} is {a!r}, the given orbit's is {b!r}")
 
 
-def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str | None = None) -> Policy:
-    """Read a checkpoint into a :class:`~learn.policy.Policy`.
+def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str | None = None) -> LearnedPolicy:
+    """Read a checkpoint into a :class:`~learn.learned_policy.LearnedPolicy`.
 
     Args:
         path: the ``.pt`` file.
@@ -167,6 +167,18 @@ def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str
     except (KeyError, TypeError, ValueError, RuntimeError) as err:
         raise ValueError(f"policy file {p} has weights that do not fit its architecture: {err}") from None
     meta = _metadata(payload)
-    return Policy(net, scales=payload["scales"], variant=payload["variant"], orbit=stored_orbit,
+    return LearnedPolicy(net, scales=payload["scales"], variant=payload["variant"], orbit=stored_orbit,
                   algorithm=payload["algorithm"], hyperparameters=meta["hyperparameters"],
                   dataset_fingerprint=payload.get("dataset_fingerprint"), history=meta["history"])
+
+
+def load_any_policy(spec: str | os.PathLike[str], *, orbit: Any = None, variant: str | None = None) -> Any:
+    """A policy from a command-line style specification: a ``.pt`` checkpoint through
+    :func:`load_policy` (checked against ``orbit`` and ``variant`` when given), anything else
+    (``"zero"``, ``.npy``/``.json`` slopes) through ``fwuav_drake.slope_policies.load_slope_policy``."""
+    from fwuav_drake.slope_policies import load_slope_policy
+
+    if Path(str(spec)).suffix == ".pt":
+        kwargs = {k: v for k, v in (("orbit", orbit), ("variant", variant)) if v is not None}
+        return load_policy(spec, **kwargs)
+    return load_slope_policy(spec)

@@ -1,29 +1,27 @@
 """A learned policy: the trained network plus what it belongs to (orbit, variant, scales).
 
-:class:`Policy` is the callable the Drake ``PeriodicPolicyController`` and the batched evaluators
-take (``fwuav_drake.policies``): normalised errors ``(B,12)`` -> raw slopes ``(B,60)`` [rad/s],
+:class:`LearnedPolicy` is the callable the Drake ``PeriodicPolicyController`` and the batched evaluators
+take (``fwuav_drake.slope_policies``): normalised errors ``(B,12)`` -> raw slopes ``(B,60)`` [rad/s],
 NumPy in and out. The controller applies the zero-sum projection and clipping of
-``decisions.md``; :meth:`Policy.applied_slopes` does the same for code that integrates directly.
+``decisions.md``; :meth:`LearnedPolicy.applied_slopes` does the same for code that integrates directly.
 """
 from __future__ import annotations
 
-import os
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from fwuav_drake.policies import postprocess_slopes
+from fwuav_drake.slope_policies import postprocess_slopes
 from fwuav_drake.tracking import normalised_error
 
 from .network import CascadeForwardNet
 from .trainers import DEFAULT_THREADS, torch_threads
 
-__all__ = ["Policy"]
+__all__ = ["LearnedPolicy"]
 
 
-class Policy:
+class LearnedPolicy:
     """A trained cascade network with its metadata.
 
     Args:
@@ -63,7 +61,7 @@ class Policy:
         return f"{self.algorithm}-H{self.network.hidden}"
 
     def __repr__(self) -> str:
-        return f"Policy(algorithm={self.algorithm!r}, hidden={self.network.hidden}, variant={self.variant!r})"
+        return f"LearnedPolicy(algorithm={self.algorithm!r}, hidden={self.network.hidden}, variant={self.variant!r})"
 
     def __call__(self, errors: np.ndarray) -> np.ndarray:
         """Raw slopes (B,60) [rad/s] for normalised errors (B,12) (``tracking_error / PV``)."""
@@ -124,10 +122,4 @@ class Policy:
             "f0_norm": self.f0_norm(),
             "package_version": __version__,
         }
-
-    def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the checkpoint (see :func:`learn.policy_io.save_policy`)."""
-        from .policy_io import save_policy
-
-        return save_policy(self, path)
 

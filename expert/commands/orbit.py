@@ -73,7 +73,7 @@ def run_solve(args: argparse.Namespace) -> int:
     from expert.orbit_finder import OrbitSolveError, OrbitSolveOptions, solve_orbit
     from expert.orbit_problem import VARIABLE_NAMES, default_bounds, variables_from_orbit
 
-    from ..orbit import default_orbit, load_orbit, save_orbit
+    from fwuav_drake.orbit import default_orbit, load_orbit, save_orbit
 
     init = load_orbit(args.init) if args.init else default_orbit("reference")
     extra = {}
@@ -121,7 +121,7 @@ def run_solve(args: argparse.Namespace) -> int:
 
 
 def _with_info(orbit, **info):
-    from ..orbit import HoverOrbit
+    from fwuav_drake.orbit import HoverOrbit
 
     merged = dict(orbit.info)
     merged.update(info)
@@ -133,7 +133,7 @@ def _with_info(orbit, **info):
 def run_show(args: argparse.Namespace) -> int:
     from expert.orbit_plot import plot_orbit
 
-    from ..orbit import load_orbit
+    from fwuav_drake.orbit import load_orbit
 
     orbit = load_orbit(args.path)
     out = Path(args.out) if args.out else Path(args.path).with_suffix(".png")
@@ -145,7 +145,7 @@ def run_show(args: argparse.Namespace) -> int:
 def run_floquet(args: argparse.Namespace) -> int:
     from expert.floquet import floquet_analysis
 
-    from ..orbit import load_orbit, save_orbit
+    from fwuav_drake.orbit import load_orbit, save_orbit
 
     orbit = load_orbit(args.path)
     res = floquet_analysis(orbit, steps_per_period=args.steps_per_period)

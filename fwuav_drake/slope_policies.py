@@ -29,7 +29,7 @@ from .integrators import N_SEGMENTS
 __all__ = [
     "N_CHANNELS",
     "N_SLOPES",
-    "Policy",
+    "SlopePolicy",
     "ZeroPolicy",
     "ConstantSchedulePolicy",
     "slope_bound",
@@ -37,14 +37,14 @@ __all__ = [
     "clip_slopes",
     "postprocess_slopes",
     "policy_name",
-    "load_policy",
+    "load_slope_policy",
 ]
 
 #: Deviation channels and slopes per period (``model.md`` section 8).
 N_CHANNELS = 6
 N_SLOPES = N_SEGMENTS * N_CHANNELS
 
-Policy = Callable[[np.ndarray], np.ndarray]
+SlopePolicy = Callable[[np.ndarray], np.ndarray]
 
 
 def slope_bound(frequency: float) -> float:
@@ -193,38 +193,34 @@ class ConstantSchedulePolicy:
         return f"ConstantSchedulePolicy(name={self.name!r})"
 
 
-def load_policy(spec: str | Path, *, orbit: Any = None, variant: str | None = None) -> Policy:
-    """A policy from a command-line style specification.
+def load_slope_policy(spec: str | Path) -> SlopePolicy:
+    """A fixed (not learned) policy from a command-line style specification.
 
     * ``"zero"``: :class:`ZeroPolicy`.
-    * ``PATH.pt``: a learned-policy checkpoint, read by ``learn.policy_io.load_policy``, which
-      refuses a checkpoint made for another ``orbit`` or model ``variant`` (when given).
     * ``PATH.npy`` or ``PATH.json`` holding 60 numbers: a :class:`ConstantSchedulePolicy`.
+
+    A learned checkpoint (``PATH.pt``) belongs to the learning layer: load it with
+    ``learn.checkpoints.load_policy`` (or ``learn.checkpoints.load_any_policy`` for any of these
+    specifications), which also checks its orbit and model variant.
     """
     text = str(spec)
     if text == "zero":
         return ZeroPolicy()
     p = Path(text)
+    if p.suffix == ".pt":
+        raise ValueError(f"{p} is a learned-policy checkpoint: load it with learn.checkpoints.load_policy")
     if not p.exists():
         raise FileNotFoundError(f"policy file not found: {p} (use 'zero' or a .pt/.npy/.json file)")
-    if p.suffix == ".pt":
-        try:
-            from learn import policy_io  # type: ignore[import-not-found]
-        except ImportError as err:
-            raise RuntimeError(
-                f"cannot load the checkpoint {p}: learn.policy_io is not available ({err})"
-            ) from None
-        if not hasattr(policy_io, "load_policy"):
-            raise RuntimeError(f"cannot load the checkpoint {p}: learn.policy_io has no load_policy()")
-        kwargs = {k: v for k, v in (("orbit", orbit), ("variant", variant)) if v is not None}
-        return policy_io.load_policy(p, **kwargs)
     if p.suffix in (".npy", ".json"):
         if p.suffix == ".npy":
             data = np.load(p)
         else:
             import json
 
-            data = json.loads(p.read_text())
+            try:
+                data = json.loads(p.read_text())
+            except json.JSONDecodeError as err:
+                raise ValueError(f"policy file {p} is not valid JSON: {err}") from None
             if isinstance(data, dict):
                 data = data.get("slopes")
         arr = np.asarray(data, dtype=float).reshape(-1)

@@ -7,7 +7,7 @@ import json
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("policy", help="inspect learned-policy checkpoints",
-                       description="Learned-policy checkpoints (learn/policy_io).")
+                       description="Learned-policy checkpoints (learn/checkpoints.py).")
     psub = p.add_subparsers(dest="policy_command", metavar="ACTION")
     psub.required = True
     info = psub.add_parser("info", help="print the checkpoint metadata as JSON")
@@ -17,7 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    from learn.policy_io import read_policy_metadata
+    from learn.checkpoints import read_policy_metadata
 
     meta = read_policy_metadata(args.path)
     if args.no_history:

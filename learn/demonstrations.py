@@ -20,8 +20,8 @@ import numpy as np
 
 from fwuav_drake.fileio import atomic_savez
 
-__all__ = ["Demonstrations", "load_demonstrations", "save_demonstrations", "synthetic_demonstrations",
-           "DEMONSTRATIONS_FORMAT"]
+__all__ = ["Demonstrations", "load_demonstrations", "load_training_set", "save_demonstrations",
+           "synthetic_demonstrations", "DEMONSTRATIONS_FORMAT"]
 
 DEMONSTRATIONS_FORMAT = "fwuav-demonstrations"
 
@@ -116,10 +116,38 @@ def save_demonstrations(demos: Demonstrations, path: str | os.PathLike[str]) -> 
 def load_demonstrations(path: str | os.PathLike[str]) -> Demonstrations:
     """Read a data set: a ``.npz`` written by :func:`save_demonstrations`, or a directory holding
     one (``demonstrations.npz``), or the expert package's data-set directory when its loader is
-    installed (see :mod:`learn.datasets`)."""
-    from .datasets import load_training_set
-
+    installed; see :func:`load_training_set`)."""
     return load_training_set(path)
+
+
+def load_training_set(path: str | os.PathLike[str]) -> Demonstrations:
+    """The demonstrations stored at ``path``; ``ValueError`` naming the problem when nothing
+    readable is there. Accepted layouts, tried in order: a ``.npz`` written by
+    :func:`save_demonstrations`; a directory holding ``demonstrations.npz``; a directory written
+    by the MPC expert (``expert.mpc_dataset``, with a ``manifest.json``), read through its loader,
+    which verifies every shard."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"data set not found: {p}")
+    if p.is_file():
+        return _read_npz(p)
+    if (p / "demonstrations.npz").exists():
+        return _read_npz(p / "demonstrations.npz")
+    if (p / "manifest.json").exists():
+        return _from_expert_dataset(p)
+    raise ValueError(f"{p} holds no data set this package can read (expected demonstrations.npz or an expert data-set directory)")
+
+
+def _from_expert_dataset(p: Path) -> Demonstrations:
+    from expert.mpc_dataset import load_dataset
+
+    ds = load_dataset(p)
+    m = ds.manifest
+    orbit = m.get("orbit")
+    meta = {"variant": m.get("variant"), "orbit": orbit, "scales": None if orbit is None else orbit.get("scales"),
+            "source": str(p), "expert_dataset": {k: m.get(k) for k in ("format", "format_version", "seed", "n_ics",
+                                                                       "periods", "target_pairs", "complete")}}
+    return Demonstrations(inputs=ds.inputs, targets=ds.targets, is_zero_pair=ds.is_zero, metadata=meta)
 
 
 def _read_npz(p: Path) -> Demonstrations:

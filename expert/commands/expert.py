@@ -56,7 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _orbit(args: argparse.Namespace):
-    from ..orbit import default_orbit, load_orbit
+    from fwuav_drake.orbit import default_orbit, load_orbit
 
     return load_orbit(args.orbit) if args.orbit else default_orbit(args.variant)
 
@@ -75,7 +75,7 @@ def _config(args: argparse.Namespace, **kw):
 
 
 def run_dataset(args: argparse.Namespace) -> int:
-    from expert.dataset import dataset_info, generate_dataset
+    from expert.mpc_dataset import dataset_info, generate_dataset
 
     if args.n_ics < 1 or args.workers < 1 or args.periods < 1:
         raise ValueError("--n-ics, --workers and --periods must be positive")
@@ -88,7 +88,7 @@ def run_dataset(args: argparse.Namespace) -> int:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    from expert.dataset import dataset_info
+    from expert.mpc_dataset import dataset_info
 
     print(json.dumps(dataset_info(args.dir)))
     return 0
@@ -96,7 +96,7 @@ def run_info(args: argparse.Namespace) -> int:
 
 def run_single(args: argparse.Namespace) -> int:
     from expert.mpc import REFERENCE_OLD_WEIGHTS, run_mpc
-    from ..tracking import perturb_states, sample_unit_blocks
+    from fwuav_drake.tracking import perturb_states, sample_unit_blocks
 
     orbit = _orbit(args)
     if args.state:

@@ -57,9 +57,9 @@ def run(args: argparse.Namespace) -> int:
 
     from fwuav_drake.orbit import default_orbit, load_orbit
     from learn.algorithms import ALGORITHMS
-    from learn.data import Demonstrations
-    from learn.datasets import load_training_set
-    from learn.policy_io import _compare_orbits
+    from learn.demonstrations import Demonstrations
+    from learn.demonstrations import load_training_set
+    from learn.checkpoints import _compare_orbits, save_policy
 
     import sys
 
@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         from dataclasses import replace
 
         from expert.mpc import MPCConfig
-        from expert.policy import ExpertPolicy
+        from expert.expert_policy import ExpertPolicy
 
         config = MPCConfig()
         if args.mpc_steps_per_period is not None:
@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if executor is not None:
             executor.shutdown()
-    path = policy.save(args.out)
+    path = save_policy(policy, args.out)
     final = history.final
     summary = {
         "algorithm": args.algorithm, "out": str(path), "seed": args.seed,

@@ -107,7 +107,7 @@ def run_report(args: argparse.Namespace) -> int:
 
 
 def _orbit(args: argparse.Namespace):
-    from ..orbit import default_orbit, load_orbit
+    from fwuav_drake.orbit import default_orbit, load_orbit
 
     return load_orbit(args.orbit) if args.orbit else default_orbit(args.variant or "consistent")
 
@@ -131,19 +131,17 @@ def run_ics(args: argparse.Namespace) -> int:
 
 def resolve_policy(spec: str, orbit: Any) -> tuple[Any, dict[str, Any]]:
     """The policy callable and its identity (spec, file hash) for ``spec``."""
-    from ..policies import load_policy
+    from learn.checkpoints import load_any_policy
 
     p = Path(spec)
     ident: dict[str, Any] = {"spec": spec}
     if spec != "zero" and p.exists():
         ident["sha256"] = hashlib.sha256(p.read_bytes()).hexdigest()
     if p.suffix == ".pt" and p.exists():
-        from learn.policy_io import load_policy as load_checkpoint
-
-        policy = load_checkpoint(p, orbit=orbit)  # refuses another orbit or variant by name
+        policy = load_any_policy(p, orbit=orbit)  # refuses another orbit or variant by name
         ident["algorithm"] = getattr(policy, "algorithm", None)
         return policy, ident
-    return load_policy(spec), ident
+    return load_any_policy(spec), ident
 
 
 def run_policy(args: argparse.Namespace) -> int:

@@ -1,0 +1,1 @@
+"""``fwuav`` subcommands of the expert layer (orbit finder, MPC expert); registered as entry points."""

@@ -1,0 +1,1 @@
+"""``fwuav`` subcommands of the learning layer (training, evaluation, pipeline, report); registered as entry points."""
