@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from .evaluate_proxy import register_proxy
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="closed-loop Monte-Carlo evaluation of a policy",
@@ -56,6 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--workers", type=int, default=1, help="worker processes (default 1; 2 uses both cores)")
     q.add_argument("--no-progress", action="store_true", help="no progress bar")
     q.set_defaults(func=run_policy)
+
+    register_proxy(esub, orbit_args)
 
     q = esub.add_parser("report", help="figures and the comparison table from saved results")
     q.add_argument("--eval", dest="evals", action="append", default=[], metavar="NAME=RESULT.npz", required=True,

@@ -1,0 +1,85 @@
+"""``fwuav evaluate proxy``: the fast proxy of the full evaluation (``learn.evaluation.proxy``).
+
+Prints, per method, the diverged count and the bound ``b`` on the proxy subset (JSON on standard
+output, a table on standard error).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Callable
+
+#: Method names of the pipeline's stage folders ``train-<method>``.
+METHOD_LABELS = {"bc": "BC", "dagger": "DAgger", "dart": "DART", "coil": "COIL"}
+
+
+def register_proxy(esub: argparse._SubParsersAction, orbit_args: Callable[[argparse.ArgumentParser], None]) -> None:
+    from learn.evaluation.proxy import ProxySettings
+
+    d = ProxySettings()
+    q = esub.add_parser("proxy", help="the fast proxy: diverged runs and bound per method on a fixed subset",
+                        description="Evaluate policies on the proxy subset of the evaluation set: the N hardest "
+                                    "kept initial conditions (largest initial W-error) plus M spread over the rest.")
+    orbit_args(q)
+    q.add_argument("--policy", dest="policies", action="append", default=[], metavar="NAME=PATH.pt",
+                   help="a policy checkpoint to evaluate (repeat)")
+    q.add_argument("--policies-dir", default=None,
+                   help="a pipeline's training folder (e.g. data/policies/consistent): evaluates every "
+                        "train-<method>/policy.pt in it")
+    q.add_argument("--n-hardest", type=int, default=d.n_hardest, help=f"hardest conditions (default {d.n_hardest})")
+    q.add_argument("--n-spread", type=int, default=d.n_spread, help=f"conditions spread over the rest (default {d.n_spread})")
+    q.add_argument("--periods", type=int, default=d.periods, help=f"periods per run (default {d.periods})")
+    q.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    q.add_argument("--out", default=None, help="also write the JSON here")
+    q.set_defaults(func=run_proxy_command)
+
+
+def _policy_paths(args: argparse.Namespace) -> dict[str, Path]:
+    paths: dict[str, Path] = {}
+    for item in args.policies:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--policy expects NAME=PATH, got {item!r}")
+        paths[name] = Path(path)
+    if args.policies_dir is not None:
+        root = Path(args.policies_dir)
+        if not root.is_dir():
+            raise FileNotFoundError(f"--policies-dir {root} is not a folder")
+        for key, label in METHOD_LABELS.items():
+            p = root / f"train-{key}" / "policy.pt"
+            if p.exists():
+                paths.setdefault(label, p)
+        if not paths:
+            raise ValueError(f"--policies-dir {root} holds no train-<method>/policy.pt")
+    if not paths:
+        raise ValueError("give --policy NAME=PATH (repeat) or --policies-dir DIR")
+    return paths
+
+
+def run_proxy_command(args: argparse.Namespace) -> int:
+    from fwuav_drake.orbit import default_orbit, load_orbit
+    from learn.checkpoints import load_policy
+    from learn.evaluation import evaluation_initial_conditions, json_ready
+    from learn.evaluation.proxy import ProxySettings, run_proxy
+
+    settings = ProxySettings(n_hardest=args.n_hardest, n_spread=args.n_spread, periods=args.periods)
+    if args.workers < 1:
+        raise ValueError(f"--workers must be positive, got {args.workers}")
+    paths = _policy_paths(args)
+    orbit = load_orbit(args.orbit) if args.orbit else default_orbit(args.variant or "consistent")
+    policies = {name: load_policy(p, orbit=orbit) for name, p in paths.items()}  # refuses another orbit/variant
+    kept = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed).kept_only()
+    result = run_proxy(policies, orbit, kept, settings=settings, workers=args.workers)
+    result["variant"] = orbit.variant
+    result["policies"] = {name: str(p) for name, p in paths.items()}
+    text = json.dumps(json_ready(result))
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    print(f"proxy: {result['n_runs']} runs x {result['periods']} periods ({orbit.variant})", file=sys.stderr)
+    for name, m in result["methods"].items():
+        b = "none" if m["bound"] is None else f"{m['bound']:.4g}"
+        print(f"  {name:8s} diverged {m['diverged']:5d}   b {b:>8s}   ({m['wall_s']:.0f} s)", file=sys.stderr)
+    print(text)
+    return 0
