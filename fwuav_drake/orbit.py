@@ -25,7 +25,8 @@ from .morphology import VARIANTS, Morphology
 from .state import validate_state
 from .tracking import perturbation_scales
 
-__all__ = ["HoverOrbit", "load_orbit", "save_orbit", "default_orbit", "ORBIT_FORMAT", "packaged_orbit_path"]
+__all__ = ["HoverOrbit", "load_orbit", "save_orbit", "default_orbit", "shipped_orbit", "SHIPPED_ORBITS", "ORBIT_FORMAT",
+           "packaged_orbit_path"]
 
 ORBIT_FORMAT = "fwuav-orbit"
 ORBIT_FORMAT_VERSION = 1
@@ -222,6 +223,20 @@ def packaged_orbit_path(variant: str) -> Path:
     if variant not in VARIANTS:
         raise ValueError(f"unknown model variant {variant!r}; expected one of {VARIANTS}")
     return Path(str(resources.files("fwuav_drake.data").joinpath("orbits", f"{variant}.json")))
+
+
+#: Every orbit shipped with the package, by name: the default orbit of each variant, plus
+#: ``reference-cg4``, the periodic orbit of the ``reference`` model nearest the verbatim reference
+#: orbit under this project's 100-step CG4 (``docs/orbits.md``; the verbatim one closes only to the
+#: reference's ode45 accuracy).
+SHIPPED_ORBITS = {"consistent": "consistent.json", "reference": "reference.json", "reference-cg4": "reference_cg4.json"}
+
+
+def shipped_orbit(name: str) -> HoverOrbit:
+    """A shipped orbit by name (:data:`SHIPPED_ORBITS`)."""
+    if name not in SHIPPED_ORBITS:
+        raise ValueError(f"no shipped orbit is named {name!r}; expected one of {sorted(SHIPPED_ORBITS)}")
+    return load_orbit(Path(str(resources.files("fwuav_drake.data").joinpath("orbits", SHIPPED_ORBITS[name]))))
 
 
 def default_orbit(variant: str = "consistent") -> HoverOrbit:
