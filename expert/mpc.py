@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from fwuav_drake.integrators import N_SEGMENTS, crouch_grossman_step, deviation_from_slopes, simulate
+from fwuav_drake.integrators import N_SEGMENTS, crouch_grossman_step, deviation_from_slopes, simulate, validate_steps_per_period
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.so3 import expm_so3, hat, vee
 from fwuav_drake.state import pack_state, unpack_state, validate_state
@@ -178,8 +178,7 @@ class MPCConfig:
             if w.shape != (18,) or not np.all(np.isfinite(w)) or np.any(w < 0):
                 raise ValueError(f"MPC weights must be 18 non-negative finite numbers, got {self.weights!r}")
             object.__setattr__(self, "weights", tuple(float(v) for v in w))
-        if self.steps_per_period <= 0 or self.steps_per_period % N_SEGMENTS:
-            raise ValueError(f"steps_per_period must be a positive multiple of {N_SEGMENTS}")
+        validate_steps_per_period(self.steps_per_period)
         for name in ("slope_bound_factor", "major_optimality_tolerance", "major_feasibility_tolerance",
                      "fd_step_node", "fd_step_slope", "cost_threshold", "max_defect"):
             v = getattr(self, name)

@@ -82,7 +82,8 @@ else:
     array_sin = np.sin
     array_cos = np.cos
 
-__all__ = ["SCALAR", "ARRAY", "TRANSCENDENTALS", "array_sin", "array_cos", "cross", "dot", "mv", "mtv", "mm", "symv", "sym_sandwich"]
+__all__ = ["SCALAR", "ARRAY", "TRANSCENDENTALS", "array_sin", "array_cos", "cross", "dot", "mv", "mtv", "mm", "symv", "sym_sandwich",
+           "stack_rows", "to_batch"]
 
 
 class _ScalarOps:
@@ -214,3 +215,19 @@ def sym_sandwich(Q: Mat, J: Sequence[Any]) -> tuple:
         r1[0] * q6 + r1[1] * q7 + r1[2] * q8,
         r2[0] * q6 + r2[1] * q7 + r2[2] * q8,
     )
+
+
+def stack_rows(comps: Sequence[Any], B: int) -> np.ndarray:
+    """Components -> one array: (k,) when every component is a float (one state), else (k, B)."""
+    if all(type(c) is float for c in comps):
+        return np.array(comps, dtype=float)
+    out = np.empty((len(comps), B))
+    for j, c in enumerate(comps):
+        out[j] = c
+    return out
+
+
+def to_batch(comps: Sequence[Any], B: int) -> np.ndarray:
+    """Components (floats or (B,) rows) -> a (B, k) array (batch leading)."""
+    rows = stack_rows(comps, B)
+    return rows[None, :] if rows.ndim == 1 else rows.T

@@ -16,7 +16,7 @@ from .morphology import Morphology
 
 __all__ = [
     "BladeStations", "WingLoads", "blade_stations", "blade_element_loads", "lift_drag_coefficients",
-    "station_weights",
+    "station_weights", "load_signs", "blade_element_sums",
 ]
 
 N_STATIONS = 50
@@ -84,7 +84,7 @@ def blade_element_loads(
     u_root, omega = np.asarray(u_root, dtype=float), np.asarray(omega, dtype=float)
     S = np.broadcast_shapes(u_root.shape[:-1], omega.shape[:-1], np.shape(side_sign))
     sgn = np.broadcast_to(np.asarray(side_sign, dtype=float), S)
-    L = _loads(sgn[..., None] * stations.r, station_weights(stations), load_signs(sgn),
+    L = blade_element_sums(sgn[..., None] * stations.r, station_weights(stations), load_signs(sgn),
                np.broadcast_to(u_root[..., 0], S), np.broadcast_to(u_root[..., 2], S),
                np.broadcast_to(omega[..., 0], S), np.broadcast_to(omega[..., 2], S))  # fmt: skip
     L = np.moveaxis(L, -1, 1)  # (component pair, (force, moment)) + S
@@ -98,14 +98,14 @@ def station_weights(stations: BladeStations) -> np.ndarray:
 
 
 def load_signs(sgn: np.ndarray) -> np.ndarray:
-    """Signs (2,) + shape(sgn) + (2,) that turn the station sums of :func:`_loads` into
+    """Signs (2,) + shape(sgn) + (2,) that turn the station sums of :func:`blade_element_sums` into
     ``[[F_x, M_z], [F_z, M_x]]`` for wings of side signs ``sgn``."""
     sgn = np.asarray(sgn, dtype=float)
     one = np.ones_like(sgn)
     return np.stack([np.stack([one, -sgn], -1), np.stack([-one, -sgn], -1)])
 
 
-def _loads(r_signed, WM, signs, u0, u2, w0, w2, work: tuple | None = None) -> np.ndarray:
+def blade_element_sums(r_signed, WM, signs, u0, u2, w0, w2, work: tuple | None = None) -> np.ndarray:
     """Blade-element loads of wings stacked on the leading axes S of ``u0 .. w2``.
 
     ``u0, u2`` are the root velocity's e1 and e3 components and ``w0, w2`` the angular

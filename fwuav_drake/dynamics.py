@@ -36,11 +36,16 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ._fast_ops import ARRAY, SCALAR, cross, mtv, mv, sym_sandwich, symv
-from .aerodynamics import _loads, load_signs, station_weights
-from .kinematics import _abdomen, _stroke_shapes, _wing_side
+from ._fast_ops import ARRAY, SCALAR, cross, mtv, mv, sym_sandwich, symv, to_batch
+from .aerodynamics import blade_element_sums, load_signs, station_weights
+from .kinematics import (KINEMATICS_PARAMETERS, abdomen_components, deviated_wing_parameters, stroke_shapes,
+                         wing_side_components)
+from .state import attitude_components
 
-__all__ = ["DynamicsTerms", "evaluate_acceleration", "evaluate_dynamics", "evaluate_dynamics_parts"]
+__all__ = [
+    "DynamicsTerms", "evaluate_acceleration", "evaluate_dynamics", "evaluate_dynamics_parts",
+    "acceleration_components", "core_constants", "state_components", "time_component", "deviation_components",
+]  # fmt: skip
 
 
 class DynamicsTerms(NamedTuple):
@@ -65,12 +70,6 @@ class DynamicsTerms(NamedTuple):
     f_g: np.ndarray
     euler_R: np.ndarray
     euler_L: np.ndarray
-
-
-_KIN_FIELDS = (
-    "f", "beta", "phi_m", "phi_K", "phi_0", "theta_m", "theta_C", "theta_0", "theta_a",
-    "psi_m", "psi_a", "psi_0", "psi_N", "theta_A_m", "theta_A_0", "theta_A_a",
-)  # fmt: skip
 
 
 def _sym6(J: np.ndarray) -> tuple:
@@ -102,11 +101,11 @@ def _warm_allocator() -> None:
         del block
 
 
-def fast_constants(model) -> SimpleNamespace:
+def core_constants(model) -> SimpleNamespace:
     """Per-model constants of the component core (built from ``model._constants`` once).
 
     ``.scalar`` (one state, floats; None if a kinematics parameter is an array of size > 1) and
-    ``.array`` (batches) each carry the namespace ``ops``, the kinematics parameters ``P``, the
+    ``.array`` (batches) each carry the namespace ``ops``, the kinematics parameters ``kinematics``, the
     appendage constants and the blade-station tables laid out for that path.
     """
     fast = _FAST.get(model)
@@ -132,9 +131,9 @@ def fast_constants(model) -> SimpleNamespace:
     st = c.stations
     WM = station_weights(st)
     sgn = np.array([1.0, -1.0])
-    kin = model.kinematics
-    P_arr = SimpleNamespace(**{k: np.asarray(getattr(kin, k), dtype=float) for k in _KIN_FIELDS})
-    scalar_ok = all(getattr(P_arr, k).size == 1 for k in _KIN_FIELDS)
+    wing_kinematics = model.kinematics
+    kin_arrays = SimpleNamespace(**{k: np.asarray(getattr(wing_kinematics, k), dtype=float) for k in KINEMATICS_PARAMETERS})
+    scalar_ok = all(getattr(kin_arrays, k).size == 1 for k in KINEMATICS_PARAMETERS)
     wind = model.wind
     common = dict(
         n=n, has_abdomen=c.has_abdomen, abdomen_fixed=c.abdomen_fixed,
@@ -156,13 +155,13 @@ def fast_constants(model) -> SimpleNamespace:
     )
     scalar = None
     if scalar_ok:
-        P_s = SimpleNamespace(**{k: float(getattr(P_arr, k).reshape(-1)[0]) for k in _KIN_FIELDS})
+        kin_floats = SimpleNamespace(**{k: float(getattr(kin_arrays, k).reshape(-1)[0]) for k in KINEMATICS_PARAMETERS})
         scalar = SimpleNamespace(
-            ops=SCALAR, P=P_s, groups=apps, wing_mu=[apps[0][1], apps[1][1]],
+            ops=SCALAR, kinematics=kin_floats, groups=apps, wing_mu=[apps[0][1], apps[1][1]],
             r_signed=sgn[:, None] * st.r, signs=load_signs(sgn), **common,
         )  # fmt: skip
     array = SimpleNamespace(
-        ops=ARRAY, P=P_arr, groups=[arr_apps],
+        ops=ARRAY, kinematics=kin_arrays, groups=[arr_apps],
         wing_mu=[tuple(x[:2] for x in arr_apps[1])],
         r_signed=(sgn[:, None] * st.r)[:, None, :], signs=load_signs(sgn)[:, :, None, :], sgn=sgn[:, None], **common,
     )  # fmt: skip
@@ -286,7 +285,7 @@ _SCRATCH = threading.local()
 
 
 def _scratch(shape: tuple) -> tuple:
-    """Per-thread scratch buffers of :func:`aerodynamics._loads` for wing inputs of ``shape``
+    """Per-thread scratch buffers of :func:`aerodynamics.blade_element_sums` for wing inputs of ``shape``
     (stations last)."""
     cache = getattr(_SCRATCH, "work", None)
     if cache is None:
@@ -297,77 +296,75 @@ def _scratch(shape: tuple) -> tuple:
     return work
 
 
-def _chunked_loads(K, u0, u2, w0, w2) -> np.ndarray:
-    """:func:`aerodynamics._loads` over (2, B) wing inputs, ``AERO_CHUNK`` states at a time,
+def _chunked_loads(consts, u0, u2, w0, w2) -> np.ndarray:
+    """:func:`aerodynamics.blade_element_sums` over (2, B) wing inputs, ``AERO_CHUNK`` states at a time,
     in reused scratch buffers."""
     B = u0.shape[-1]
-    work = _scratch((2, AERO_CHUNK, K.WM.shape[0]))
+    work = _scratch((2, AERO_CHUNK, consts.WM.shape[0]))
     out = np.empty((2, 2, B, 2))
     for i in range(0, B, AERO_CHUNK):
         s = slice(i, i + AERO_CHUNK)
         n = min(B, i + AERO_CHUNK) - i
         w = tuple(x[:, :n] for x in work[:7]) + (work[7][:, :, :n],)
-        out[:, :, s] = _loads(K.r_signed, K.WM, K.signs, u0[:, s], u2[:, s], w0[:, s], w2[:, s], w)
+        out[:, :, s] = blade_element_sums(consts.r_signed, consts.WM, consts.signs, u0[:, s], u2[:, s], w0[:, s], w2[:, s], w)
     return out
 
 
-def _full_constants(K, B: int) -> tuple:
-    """The stacked appendage constants of ``K.groups[0]`` broadcast to full (n, B) rows (cached)."""
-    cache = K.__dict__.setdefault("_full", {})
+def _full_constants(consts, B: int) -> tuple:
+    """The stacked appendage constants of ``consts.groups[0]`` broadcast to full (n, B) rows (cached)."""
+    cache = consts.__dict__.setdefault("_full", {})
     full = cache.get(B)
     if full is None:
         if len(cache) > 8:
             cache.clear()
-        m, mu, nu, J = K.groups[0]
-        row = lambda x: np.broadcast_to(x, (K.n, B)).copy()  # noqa: E731
+        m, mu, nu, J = consts.groups[0]
+        row = lambda x: np.broadcast_to(x, (consts.n, B)).copy()  # noqa: E731
         full = cache[B] = (row(m), tuple(map(row, mu)), tuple(map(row, nu)), tuple(map(row, J)))
     return full
 
 
-def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool = False):
+def acceleration_components(consts: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool = False):
     """Thorax acceleration ``(xddot, Omegadot)`` (6-tuple of components) at one time/state set.
 
-    ``K`` is ``fast_constants(model).scalar`` or ``.array``; ``R`` a row-major 9-tuple, ``xdot``
+    ``consts`` is ``core_constants(model).scalar`` or ``.array``; ``R`` a row-major 9-tuple, ``xdot``
     and ``Omega`` 3-tuples, ``d`` the six deviations (tuple) or None. With ``want`` the
     intermediates for :class:`DynamicsTerms` are returned too.
     """
-    ops, P = K.ops, K.P
+    ops, kin = consts.ops, consts.kinematics
     scalar = ops is SCALAR
     v = mtv(R, xdot)
     s_g = (R[6], R[7], R[8])  # R^T e3
-    if K.wind is None:
+    if consts.wind is None:
         v_air = v
     else:
-        wv = K.wind_const
+        wv = consts.wind_const
         if wv is None:
-            wv = np.asarray(K.model().wind_velocity(np.broadcast_to(np.asarray(t, float), np.shape(xdot[0]) or (1,))))
+            wv = np.asarray(consts.model().wind_velocity(np.broadcast_to(np.asarray(t, float), np.shape(xdot[0]) or (1,))))
             wv = tuple(wv[0].tolist()) if scalar else (wv[..., 0], wv[..., 1], wv[..., 2])
         v_air = mtv(R, (xdot[0] - wv[0], xdot[1] - wv[1], xdot[2] - wv[2]))
 
     # ---------------------------------------------------------------- appendage motion
-    sh = _stroke_shapes(ops, P.f, P.beta, P.phi_K, P.theta_m, P.theta_C, P.theta_a, P.psi_N, P.psi_a, t)
+    sh = stroke_shapes(ops, kin.f, kin.beta, kin.phi_K, kin.theta_m, kin.theta_C, kin.theta_a, kin.psi_N, kin.psi_a, t)
     if d is None:
-        right = left = (P.phi_m, P.phi_0, P.theta_0, P.psi_m)
+        right = left = (kin.phi_m, kin.phi_0, kin.theta_0, kin.psi_m)
     else:
-        d1, d2, d3, d4, d5, d6 = d
-        right = (P.phi_m + d1 + d3, P.phi_0 + d4, P.theta_0 + d2 + d5, P.psi_m + d6)
-        left = (P.phi_m + d1 - d3, P.phi_0 + d4, P.theta_0 + d2 - d5, P.psi_m - d6)
+        right, left = deviated_wing_parameters(kin.phi_m, kin.phi_0, kin.theta_0, kin.psi_m, d)
     if scalar:
-        sides = [_wing_side(ops, sh, *right[:3], right[3], P.psi_0, 1.0),
-                 _wing_side(ops, sh, *left[:3], left[3], P.psi_0, -1.0)]  # fmt: skip
+        sides = [wing_side_components(ops, sh, *right[:3], right[3], kin.psi_0, 1.0),
+                 wing_side_components(ops, sh, *left[:3], left[3], kin.psi_0, -1.0)]  # fmt: skip
     else:
         both = right if d is None else tuple(np.stack((a, b)) for a, b in zip(right, left))
-        sides = [_wing_side(ops, sh, both[0], both[1], both[2], both[3], P.psi_0, K.sgn)]
+        sides = [wing_side_components(ops, sh, both[0], both[1], both[2], both[3], kin.psi_0, consts.sgn)]
     ab = None
-    if K.has_abdomen:
-        amp = 0.0 if K.abdomen_fixed else P.theta_A_m
-        ab = _abdomen(ops, P.f, amp, P.theta_A_0, P.theta_A_a, t)
+    if consts.has_abdomen:
+        amp = 0.0 if consts.abdomen_fixed else kin.theta_A_m
+        ab = abdomen_components(ops, kin.f, amp, kin.theta_A_0, kin.theta_A_a, t)
     if scalar:
         groups = [(s[3], s[4], s[5]) for s in sides] + ([] if ab is None else [ab[1:]])
         wing_groups = groups[:2]
     else:
         B = np.shape(xdot[0])[0]
-        n = K.n
+        n = consts.n
         parts = [sides[0][3:]] + ([] if ab is None else [ab[1:]])
         stacked = []
         for kind in range(3):  # Q, W, W_dot, each component an (n, B) row block
@@ -384,13 +381,13 @@ def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool
 
     # ---------------------------------------------------------------- aerodynamics (wing frames)
     u0s, u2s, w0s, w2s = [], [], [], []
-    for (Q, W, _), mu in zip(wing_groups, K.wing_mu):
+    for (Q, W, _), mu in zip(wing_groups, consts.wing_mu):
         Oxm = cross(Om, mu)
         ua = (v_air[0] + Oxm[0], v_air[1] + Oxm[1], v_air[2] + Oxm[2])
         # only the e1 and e3 components enter the blade velocity
         u0s.append(Q[0] * ua[0] + Q[3] * ua[1] + Q[6] * ua[2])
         u2s.append(Q[2] * ua[0] + Q[5] * ua[1] + Q[8] * ua[2])
-        if K.consistent:  # Q^T Omega
+        if consts.consistent:  # Q^T Omega
             w0 = Q[0] * Om[0] + Q[3] * Om[1] + Q[6] * Om[2]
             w2 = Q[2] * Om[0] + Q[5] * Om[1] + Q[8] * Om[2]
         else:  # the reference's Q Omega
@@ -400,15 +397,15 @@ def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool
         w2s.append(w2 + W[2])
     if scalar:
         u = np.array((u0s, u2s, w0s, w2s))
-        L = _loads(K.r_signed, K.WM, K.signs, u[0], u[1], u[2], u[3], _scratch(K.r_signed.shape)).tolist()
+        L = blade_element_sums(consts.r_signed, consts.WM, consts.signs, u[0], u[1], u[2], u[3], _scratch(consts.r_signed.shape)).tolist()
         wing_loads = [(L[0][w][0], L[1][w][0], L[1][w][1], L[0][w][1]) for w in range(2)]
     else:
         B = np.shape(xdot[0])[0]
         u = [np.broadcast_to(x, (2, B)) for x in (u0s[0], u2s[0], w0s[0], w2s[0])]
-        L = _chunked_loads(K, *u)
+        L = _chunked_loads(consts, *u)
         wing_loads = [(L[0, :, :, 0], L[1, :, :, 0], L[1, :, :, 1], L[0, :, :, 1])]
     wing_parts = []
-    for (Q, _, _), mu, (fx, fz, mx, mz) in zip(wing_groups, K.wing_mu, wing_loads):
+    for (Q, _, _), mu, (fx, fz, mx, mz) in zip(wing_groups, consts.wing_mu, wing_loads):
         QF = (Q[0] * fx + Q[2] * fz, Q[3] * fx + Q[5] * fz, Q[6] * fx + Q[8] * fz)
         QM = (Q[0] * mx + Q[2] * mz, Q[3] * mx + Q[5] * mz, Q[6] * mx + Q[8] * mz)
         mQ = cross(mu, QF)
@@ -417,25 +414,25 @@ def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool
     F_b, aero_W, muQF = wsum[0:3], wsum[3:6], wsum[6:9]
 
     # ---------------------------------------------------------------- inertial terms
-    kgroups, OmG = K.groups, Om
+    kgroups, OmG = consts.groups, Om
     if not scalar:  # full (n, B) rows: same-shape NumPy operations are faster than broadcasting
-        kgroups = [_full_constants(K, B)]
-        OmG = tuple(np.broadcast_to(o, (K.n, B)).copy() for o in Om)
+        kgroups = [_full_constants(consts, B)]
+        OmG = tuple(np.broadcast_to(o, (consts.n, B)).copy() for o in Om)
     Om2 = (2.0 * OmG[0], 2.0 * OmG[1], 2.0 * OmG[2])
     parts, extras = [], []
     for k, (Q, W, Wd) in zip(kgroups, groups):
-        contrib, p, nb = (_appendage_multibody if K.multibody else _appendage)(k, OmG, Om2, Q, W, Wd)
+        contrib, p, nb = (_appendage_multibody if consts.multibody else _appendage)(k, OmG, Om2, Q, W, Wd)
         parts.append(contrib)
         if want:
             extras.append((p, nb))
     tot = _group_sum(ops, parts)
     inner, ang, s1, snb = tot[0:3], tot[3:6], tot[6:9], tot[9:12]
-    A22 = [a + b for a, b in zip(K.A0, tot[12:21])]
+    A22 = [a + b for a, b in zip(consts.A0, tot[12:21])]
     # published form: row 1 - C row 2 couples through s1 + sum m nu_b; multibody: s1 only
-    s12 = s1 if K.multibody else (s1[0] + snb[0], s1[1] + snb[1], s1[2] + snb[2])
-    g = K.g
+    s12 = s1 if consts.multibody else (s1[0] + snb[0], s1[1] + snb[1], s1[2] + snb[2])
+    g = consts.g
     gs = cross(s_g, s12)
-    JO = cross(Om, symv(K.J_B, Om))
+    JO = cross(Om, symv(consts.J_B, Om))
     rhs_W = (
         ang[0] + aero_W[0] - g * gs[0] - JO[0],
         ang[1] + aero_W[1] - g * gs[1] - JO[1],
@@ -443,10 +440,10 @@ def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool
     )
     y = (F_b[0] - inner[0], F_b[1] - inner[1], F_b[2] - inner[2])
     Ry = mv(R, y)
-    rhs_x = (Ry[0], Ry[1], Ry[2] + K.mg)
+    rhs_x = (Ry[0], Ry[1], Ry[2] + consts.mg)
 
     # ---------------------------------------------------------------- 3x3 Schur complement
-    m = K.m
+    m = consts.m
     # R^T R kept literal: stored reference states are orthogonal only to ~3e-7
     S00 = R[0] * R[0] + R[3] * R[3] + R[6] * R[6]
     S01 = R[0] * R[1] + R[3] * R[4] + R[6] * R[7]
@@ -489,45 +486,34 @@ def _core(K: SimpleNamespace, t, R: tuple, xdot: tuple, Om: tuple, d, want: bool
 
 
 def state_components(X: np.ndarray, model) -> tuple:
-    """Split (B,18) states for :func:`_core`: ``(K, x, R, xdot, Omega)`` as floats for B = 1
+    """Split (B,18) states for :func:`acceleration_components`: ``(consts, x, R, xdot, Omega)`` as floats for B = 1
     (when the kinematics allows it) and as contiguous (B,) rows otherwise."""
-    fast = fast_constants(model)
+    fast = core_constants(model)
     if X.shape[0] == 1 and fast.scalar is not None:
         c = X[0].tolist()
-        K = fast.scalar
+        consts = fast.scalar
     else:
         c = np.ascontiguousarray(X.T)
-        K = fast.array
-    return K, (c[0], c[1], c[2]), (c[3], c[6], c[9], c[4], c[7], c[10], c[5], c[8], c[11]), \
-        (c[12], c[13], c[14]), (c[15], c[16], c[17])  # fmt: skip
+        consts = fast.array
+    return consts, (c[0], c[1], c[2]), attitude_components(c), (c[12], c[13], c[14]), (c[15], c[16], c[17])
 
 
-def time_component(K, t, B: int):
+def time_component(consts, t, B: int):
     """``t`` as a float (scalar path, or one time for the whole batch) or a (B,) array."""
-    if K.ops is SCALAR or np.ndim(t) == 0:
+    if consts.ops is SCALAR or np.ndim(t) == 0:
         return float(np.asarray(t, dtype=float).reshape(-1)[0])
     return np.broadcast_to(np.asarray(t, dtype=float), (B,))
 
 
-def deviation_components(K, delta, B: int):
+def deviation_components(consts, delta, B: int):
     """``delta`` ((6,), (B,6) or None) as a 6-tuple of floats or (B,) rows, or None."""
     if delta is None:
         return None
     d = np.asarray(delta, dtype=float)
-    if K.ops is SCALAR:
+    if consts.ops is SCALAR:
         return tuple(d.reshape(-1)[:6].tolist())
     d = np.broadcast_to(d, (B, 6))
     return tuple(np.ascontiguousarray(d.T))
-
-
-def to_batch(comps, B: int) -> np.ndarray:
-    """Components (floats or (B,) rows) -> a (B, k) array."""
-    if all(type(c) is float for c in comps):
-        return np.array(comps, dtype=float)[None, :]
-    out = np.empty((len(comps), B))
-    for j, c in enumerate(comps):
-        out[j] = c
-    return out.T
 
 
 #: Larger batches are evaluated in slices of this many states (their rows stay in the L2 cache).
@@ -545,16 +531,16 @@ def evaluate_acceleration(model, t, X: np.ndarray, delta: np.ndarray | None = No
             s = slice(i, i + BATCH_CHUNK)
             out[s] = evaluate_acceleration(model, tb[s], X[s], None if db is None else db[s])
         return out
-    K, _, R, xdot, Om = state_components(X, model)
-    acc = _core(K, time_component(K, t, B), R, xdot, Om, deviation_components(K, delta, B))
+    consts, _, R, xdot, Om = state_components(X, model)
+    acc = acceleration_components(consts, time_component(consts, t, B), R, xdot, Om, deviation_components(consts, delta, B))
     return to_batch(acc, B)
 
 
 def evaluate_dynamics(model, t, X: np.ndarray, delta: np.ndarray | None = None) -> DynamicsTerms:
     """Right-hand side at states ``X`` (B,18), times ``t`` (scalar or (B,)) [s] and deviations
     ``delta`` ((6,), (B,6) or None) [rad]. No input validation (see ``FlappingWingModel``)."""
-    K, _, R, xdot, Om = state_components(X, model)
-    return _terms(K, X.shape[0], t, R, xdot, Om, delta)
+    consts, _, R, xdot, Om = state_components(X, model)
+    return _terms(consts, X.shape[0], t, R, xdot, Om, delta)
 
 
 def evaluate_dynamics_parts(model, t, R: np.ndarray, xdot: np.ndarray, Om: np.ndarray,
@@ -562,25 +548,25 @@ def evaluate_dynamics_parts(model, t, R: np.ndarray, xdot: np.ndarray, Om: np.nd
     """:func:`evaluate_dynamics` on an unpacked state: ``R`` (B,3,3), ``xdot`` and ``Omega``
     (B,3). The position does not enter the dynamics."""
     B = R.shape[0]
-    fast = fast_constants(model)
+    fast = core_constants(model)
     if B == 1 and fast.scalar is not None:
-        K = fast.scalar
+        consts = fast.scalar
         Rc, xd, om = tuple(R[0].ravel().tolist()), tuple(xdot[0].tolist()), tuple(Om[0].tolist())
     else:
-        K = fast.array
+        consts = fast.array
         Rc = tuple(np.ascontiguousarray(R.reshape(B, 9).T))
         xd, om = tuple(np.ascontiguousarray(xdot.T)), tuple(np.ascontiguousarray(Om.T))
-    return _terms(K, B, t, Rc, xd, om, delta)
+    return _terms(consts, B, t, Rc, xd, om, delta)
 
 
-def _terms(K, B: int, t, R, xdot, Om, delta) -> DynamicsTerms:
-    tc = time_component(K, t, B)
-    acc, T = _core(K, tc, R, xdot, Om, deviation_components(K, delta, B), want=True)
-    scalar = K.ops is SCALAR
-    g, n = K.g, K.n
+def _terms(consts, B: int, t, R, xdot, Om, delta) -> DynamicsTerms:
+    tc = time_component(consts, t, B)
+    acc, T = acceleration_components(consts, tc, R, xdot, Om, deviation_components(consts, delta, B), want=True)
+    scalar = consts.ops is SCALAR
+    g, n = consts.g, consts.n
     # per appendage: Q (9), W (3), W_dot (3) and the gravity moment -g m (Q^T s_g) x nu (3)
     per = []
-    for k, (Q, W, Wd) in zip(K.groups, T.groups):
+    for k, (Q, W, Wd) in zip(consts.groups, T.groups):
         m, _, nu, _ = k
         c = cross(mtv(Q, T.s_g), nu)
         gm = -g * m
@@ -604,7 +590,7 @@ def _terms(K, B: int, t, R, xdot, Om, delta) -> DynamicsTerms:
         *acc,  # 0:6
         FxR, z, FzR, FxL, z, FzL, MxR, z, MzR, MxL, z, MzL,  # 6:18 F_R, F_L, M_R, M_L
         *mv(R, T.F_b), *T.muQF, MxR, z, MzR, MxL, z, MzL, z, z, z,  # 18:33 f_a
-        z, z, K.mg, -g * fg_W[0], -g * fg_W[1], -g * fg_W[2], *fg_i, *([z] * (9 - 3 * n)),  # 33:48 f_g
+        z, z, consts.mg, -g * fg_W[0], -g * fg_W[1], -g * fg_W[2], *fg_i, *([z] * (9 - 3 * n)),  # 33:48 f_g
         *E_R, *E_L,  # 48:54
     ), B)  # fmt: skip
     return DynamicsTerms(

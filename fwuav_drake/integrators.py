@@ -17,11 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from ._fast_ops import SCALAR, cross, mm
-from .dynamics import _core, deviation_components, state_components, time_component
+from ._fast_ops import SCALAR, mm, stack_rows
+from .dynamics import acceleration_components, deviation_components, state_components, time_component
 from .model import FlappingWingModel
-from .so3 import _expm_components
-from .state import as_state_batch, validate_state
+from .so3 import expm_so3_components, rotation_derivative_components
+from .state import as_state_batch, attitude_components, pack_state_components, state_from_components, validate_state
 
 __all__ = [
     "CG4_A",
@@ -34,6 +34,7 @@ __all__ = [
     "integrate",
     "simulate",
     "deviation_from_slopes",
+    "validate_steps_per_period",
 ]
 
 CG4_A = np.array(
@@ -51,6 +52,18 @@ CG4_C = np.array([0.0, 0.8177227988124852, 0.3859740639032449, 0.324229052286693
 #: Control segments per flapping period (``model.md`` section 8).
 N_SEGMENTS = 10
 METHODS = ("cg4", "rk4")
+
+
+def validate_steps_per_period(steps_per_period: Any) -> int:
+    """``steps_per_period`` as an int; ``ValueError`` unless it is a positive multiple of
+    :data:`N_SEGMENTS` (every control segment holds whole integration steps)."""
+    try:
+        steps = int(steps_per_period)
+    except (TypeError, ValueError):
+        steps = None
+    if steps is None or steps != steps_per_period or steps <= 0 or steps % N_SEGMENTS:
+        raise ValueError(f"steps_per_period must be a positive multiple of {N_SEGMENTS}, got {steps_per_period!r}")
+    return steps
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,14 +122,14 @@ def _kinematics_copies(model) -> int:
     return max([int(np.size(getattr(k, f.name))) for f in dataclasses.fields(k)] + [1])
 
 
-def _step_length(K, h, B: int):
+def _step_length(consts, h, B: int):
     """``h`` [s] as a float (one length for the batch, or the one-state path) or a (B,) array."""
     if np.ndim(h) == 0:
         return float(h)
     h = np.asarray(h, dtype=float)
     if h.shape != (B,):
         raise ValueError(f"step lengths h must be a scalar or have shape ({B},), got {h.shape}")
-    return float(h[0]) if K.ops is SCALAR else h
+    return float(h[0]) if consts.ops is SCALAR else h
 
 
 def _stage_deviation(d, rate, tau):
@@ -131,22 +144,11 @@ def _stage_deviation(d, rate, tau):
 def _step_inputs(model, t0, X, delta, delta_rate):
     X = np.asarray(X, dtype=float)
     B = X.shape[0]
-    K, x, R, xdot, Om = state_components(X, model)
-    d = deviation_components(K, delta, B)
-    r = deviation_components(K, delta_rate, B)
-    t = float(t0) if np.ndim(t0) == 0 else time_component(K, t0, B)
-    return K, B, t, x, R, xdot, Om, d, r
-
-
-def _packed(K, B: int, x, R, xdot, Om) -> np.ndarray:
-    """State components -> (B,18) in the layout of :mod:`fwuav_drake.state` (``R`` column-major)."""
-    comps = (*x, R[0], R[3], R[6], R[1], R[4], R[7], R[2], R[5], R[8], *xdot, *Om)
-    if K.ops is SCALAR:
-        return np.array(comps, dtype=float)[None, :]
-    out = np.empty((18, B))
-    for j, c in enumerate(comps):
-        out[j] = c
-    return out.T.copy()
+    consts, x, R, xdot, Om = state_components(X, model)
+    d = deviation_components(consts, delta, B)
+    r = deviation_components(consts, delta_rate, B)
+    t = float(t0) if np.ndim(t0) == 0 else time_component(consts, t0, B)
+    return consts, B, t, x, R, xdot, Om, d, r
 
 
 def crouch_grossman_step(
@@ -166,9 +168,9 @@ def crouch_grossman_step(
     """
     if X.shape[0] > STEP_CHUNK:
         return _in_slices(crouch_grossman_step, model, t0, X, h, delta, delta_rate)
-    K, B, t0, x0, R0, xdot0, Om0, d, r = _step_inputs(model, t0, X, delta, delta_rate)
-    h = _step_length(K, h, B)
-    ops = K.ops
+    consts, B, t0, x0, R0, xdot0, Om0, d, r = _step_inputs(model, t0, X, delta, delta_rate)
+    h = _step_length(consts, h, B)
+    ops = consts.ops
     xi0 = (*xdot0, *Om0)
     xis, zetas = [], []
     for i in range(5):
@@ -180,18 +182,18 @@ def crouch_grossman_step(
             for j in range(i):  # R0 exp(h a_i0 Omega_0) ... exp(h a_i,i-1 Omega_i-1)
                 ha = h * _A[i][j]
                 Omj = xis[j]
-                R = mm(R, _expm_components(ops, ha * Omj[3], ha * Omj[4], ha * Omj[5]))
+                R = mm(R, expm_so3_components(ops, ha * Omj[3], ha * Omj[4], ha * Omj[5]))
         tau = _C[i] * h
-        zetas.append(_core(K, t0 + tau, R, xi[0:3], xi[3:6], _stage_deviation(d, r, tau)))
+        zetas.append(acceleration_components(consts, t0 + tau, R, xi[0:3], xi[3:6], _stage_deviation(d, r, tau)))
         xis.append(xi)
     x1 = _stage_sum(x0, h, _B, [q[0:3] for q in xis])
     R1 = R0
     for j in range(5):
         hb = h * _B[j]
         Omj = xis[j]
-        R1 = mm(R1, _expm_components(ops, hb * Omj[3], hb * Omj[4], hb * Omj[5]))
+        R1 = mm(R1, expm_so3_components(ops, hb * Omj[3], hb * Omj[4], hb * Omj[5]))
     xi1 = _stage_sum(xi0, h, _B, zetas)
-    return _packed(K, B, x1, R1, xi1[0:3], xi1[3:6])
+    return pack_state_components(x1, R1, xi1[0:3], xi1[3:6], B)
 
 
 # The tableau as Python floats (cheaper than NumPy scalars on the one-state path).
@@ -219,25 +221,17 @@ def rk4_step(
     arguments as :func:`crouch_grossman_step` (``t0`` and ``h`` scalars or (B,) arrays)."""
     if X.shape[0] > STEP_CHUNK:
         return _in_slices(rk4_step, model, t0, X, h, delta, delta_rate)
-    K, B, t0, _, _, _, _, d, r = _step_inputs(model, t0, X, delta, delta_rate)
-    h = _step_length(K, h, B)
-    scalar = K.ops is SCALAR
+    consts, B, t0, _, _, _, _, d, r = _step_inputs(model, t0, X, delta, delta_rate)
+    h = _step_length(consts, h, B)
+    scalar = consts.ops is SCALAR
     X0 = np.asarray(X, dtype=float)[0] if scalar else np.ascontiguousarray(np.asarray(X, dtype=float).T)
 
     def f(tau: float, Y: np.ndarray) -> np.ndarray:
         c = Y.tolist() if scalar else Y
-        R = (c[3], c[6], c[9], c[4], c[7], c[10], c[5], c[8], c[11])
-        Om = (c[15], c[16], c[17])
-        acc = _core(K, t0 + tau, R, (c[12], c[13], c[14]), Om, _stage_deviation(d, r, tau))
-        # rows of R hat(Omega) are (row of R) x Omega; stored column-major
-        r0, r1, r2 = cross(R[0:3], Om), cross(R[3:6], Om), cross(R[6:9], Om)
-        comps = (c[12], c[13], c[14], r0[0], r1[0], r2[0], r0[1], r1[1], r2[1], r0[2], r1[2], r2[2], *acc)
-        if scalar:
-            return np.array(comps, dtype=float)
-        out = np.empty((18, B))
-        for j, v in enumerate(comps):
-            out[j] = v
-        return out
+        R = attitude_components(c)
+        xdot, Om = (c[12], c[13], c[14]), (c[15], c[16], c[17])
+        acc = acceleration_components(consts, t0 + tau, R, xdot, Om, _stage_deviation(d, r, tau))
+        return stack_rows(state_from_components(xdot, rotation_derivative_components(R, Om), acc[0:3], acc[3:6]), B)
 
     k1 = f(0.0, X0)
     k2 = f(0.5 * h, X0 + 0.5 * h * k1)
@@ -343,8 +337,7 @@ def deviation_from_slopes(
         raise ValueError(f"slopes must have shape (P, 60) or (B, P, 60), got {np.shape(slopes)}")
     if not np.all(np.isfinite(s)):
         raise ValueError("slopes contain non-finite values")
-    if steps_per_period <= 0 or steps_per_period % N_SEGMENTS:
-        raise ValueError(f"steps_per_period must be a positive multiple of {N_SEGMENTS}, got {steps_per_period}")
+    steps_per_period = validate_steps_per_period(steps_per_period)
     B, P = s.shape[:2]
     per_seg = steps_per_period // N_SEGMENTS
     dt = period / steps_per_period

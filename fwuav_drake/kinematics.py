@@ -22,6 +22,12 @@ __all__ = [
     "WingMotion",
     "AbdomenMotion",
     "DEVIATION_CHANNELS",
+    "KINEMATICS_PARAMETERS",
+    "deviated_wing_parameters",
+    "StrokeShapes",
+    "stroke_shapes",
+    "wing_side_components",
+    "abdomen_components",
     "wing_angles",
     "wing_motion",
     "abdomen_motion",
@@ -37,7 +43,8 @@ DEVIATION_CHANNELS = (
     "d_psi_m_asym",
 )
 
-_FIELDS = (
+#: The parameters of :class:`WingKinematics`, in order.
+KINEMATICS_PARAMETERS = (
     "f", "beta", "phi_m", "phi_K", "phi_0", "theta_m", "theta_C", "theta_0", "theta_a",
     "psi_m", "psi_a", "psi_0", "psi_N", "theta_A_m", "theta_A_0", "theta_A_a",
 )  # fmt: skip
@@ -71,7 +78,7 @@ class WingKinematics:
     theta_A_a: Any = 0.0
 
     def __post_init__(self) -> None:
-        for name in _FIELDS:
+        for name in KINEMATICS_PARAMETERS:
             v = getattr(self, name)
             if not np.all(np.isfinite(v)):
                 raise ValueError(f"wing kinematics parameter {name} is not finite: {v!r}")
@@ -96,15 +103,15 @@ class WingKinematics:
 
     def to_dict(self) -> dict[str, float]:
         """JSON-ready mapping of scalar parameters."""
-        return {k: float(getattr(self, k)) for k in _FIELDS}
+        return {k: float(getattr(self, k)) for k in KINEMATICS_PARAMETERS}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "WingKinematics":
         """Read the reference JSON field names; unknown fields (labels, limits) are ignored."""
-        missing = [k for k in _FIELDS[:12] if k not in data]
+        missing = [k for k in KINEMATICS_PARAMETERS[:12] if k not in data]
         if missing:
             raise ValueError(f"wing kinematics is missing parameters: {', '.join(missing)}")
-        return cls(**{k: float(data[k]) for k in _FIELDS if k in data})
+        return cls(**{k: float(data[k]) for k in KINEMATICS_PARAMETERS if k in data})
 
     def deviated(self, delta: np.ndarray | None) -> tuple["WingKinematics", "WingKinematics"]:
         """Right- and left-wing parameters after the six deviations ``delta`` (..., 6) [rad].
@@ -117,16 +124,24 @@ class WingKinematics:
         d = np.asarray(delta, dtype=float)
         if d.shape[-1:] != (6,):
             raise ValueError(f"wing deviation must have 6 channels in its last axis, got shape {d.shape}")
-        d1, d2, d3, d4, d5, d6 = (d[..., k] for k in range(6))
-        right = dataclasses.replace(
-            self, phi_m=self.phi_m + d1 + d3, theta_0=self.theta_0 + d2 + d5,
-            phi_0=self.phi_0 + d4, psi_m=self.psi_m + d6,
-        )  # fmt: skip
-        left = dataclasses.replace(
-            self, phi_m=self.phi_m + d1 - d3, theta_0=self.theta_0 + d2 - d5,
-            phi_0=self.phi_0 + d4, psi_m=self.psi_m - d6,
-        )  # fmt: skip
-        return right, left
+        sides = deviated_wing_parameters(self.phi_m, self.phi_0, self.theta_0, self.psi_m, [d[..., k] for k in range(6)])
+        return tuple(
+            dataclasses.replace(self, phi_m=phi_m, phi_0=phi_0, theta_0=theta_0, psi_m=psi_m)
+            for phi_m, phi_0, theta_0, psi_m in sides
+        )
+
+
+def deviated_wing_parameters(phi_m, phi_0, theta_0, psi_m, delta) -> tuple[tuple, tuple]:
+    """The one home of the deviation mapping of ``model.md`` section 8, on components.
+
+    ``delta`` holds the six deviations ``D1..D6`` [rad] (floats or arrays); returns the right- and
+    left-wing ``(phi_m, phi_0, theta_0, psi_m)``: ``phi_m + D1 +- D3``, ``phi_0 + D4``,
+    ``theta_0 + D2 +- D5``, ``psi_m +- D6`` (+ right, - left).
+    """
+    d1, d2, d3, d4, d5, d6 = delta
+    right = (phi_m + d1 + d3, phi_0 + d4, theta_0 + d2 + d5, psi_m + d6)
+    left = (phi_m + d1 - d3, phi_0 + d4, theta_0 + d2 - d5, psi_m - d6)
+    return right, left
 
 
 class WingAngles(NamedTuple):
@@ -142,7 +157,7 @@ class WingAngles(NamedTuple):
 # shared by the public functions below and by the right-hand side in ``dynamics``.
 
 
-class _StrokeShapes(NamedTuple):
+class StrokeShapes(NamedTuple):
     """The parts of the wing angles shared by both wings at one time (deviations excluded)."""
 
     inv_asin_K: Any  # 1 / asin(phi_K)
@@ -159,15 +174,15 @@ class _StrokeShapes(NamedTuple):
     sin_beta: Any
 
 
-def _stroke_shapes(ops, f, beta, phi_K, theta_m, theta_C, theta_a, psi_N, psi_a, t) -> _StrokeShapes:
+def stroke_shapes(ops, f, beta, phi_K, theta_m, theta_C, theta_a, psi_N, psi_a, t) -> StrokeShapes:
+    """The wing-angle parts shared by both wings at time ``t`` [s] (components, ``ops`` of ``_fast_ops``)."""
     w = 2.0 * math.pi * f
     wt = w * t
     c, s = ops.cos(wt), ops.sin(wt)
-    K = phi_K
-    D = 1.0 - K * K * c * c
+    D = 1.0 - phi_K * phi_K * c * c
     sqD = ops.sqrt(D)
-    Pd = -K * w * s / sqD
-    Pdd = -K * w * w * c * (1.0 - K * K) / (D * sqD)
+    Pd = -phi_K * w * s / sqD
+    Pdd = -phi_K * w * w * c * (1.0 - phi_K * phi_K) / (D * sqD)
     ph = wt + theta_a
     sp, cp = ops.sin(ph), ops.cos(ph)
     th = ops.tanh(theta_C * sp)
@@ -177,14 +192,14 @@ def _stroke_shapes(ops, f, beta, phi_K, theta_m, theta_C, theta_a, psi_N, psi_a,
     pn = psi_N * w
     pa = pn * t + psi_a
     cpa, spa = ops.cos(pa), ops.sin(pa)
-    return _StrokeShapes(
-        1.0 / ops.asin(K), ops.asin(K * c), Pd, Pdd,
+    return StrokeShapes(
+        1.0 / ops.asin(phi_K), ops.asin(phi_K * c), Pd, Pdd,
         Bt * th, BCw * cp * sech2, BCw * w * sech2 * (-sp - 2.0 * theta_C * cp * cp * th),
         cpa, -pn * spa, -pn * pn * cpa, ops.cos(beta), ops.sin(beta),
     )  # fmt: skip
 
 
-def _wing_side(ops, sh: _StrokeShapes, phi_m, phi_0, theta_0, psi_m, psi_0, sgn) -> tuple:
+def wing_side_components(ops, sh: StrokeShapes, phi_m, phi_0, theta_0, psi_m, psi_0, sgn) -> tuple:
     """Angles, attitude and rates of one wing (``sgn`` = +1 right, -1 left; may be stacked).
 
     Returns ``(E, E_dot, E_ddot, Q, W, W_dot)``: 3-tuples, ``Q`` a row-major 9-tuple.
@@ -225,7 +240,7 @@ def _wing_side(ops, sh: _StrokeShapes, phi_m, phi_0, theta_0, psi_m, psi_0, sgn)
     return (phi, theta, psi), (pd, td, sd), (pdd, tdd, sdd), Q, W, W_dot
 
 
-def _abdomen(ops, f, theta_A_m, theta_A_0, theta_A_a, t) -> tuple:
+def abdomen_components(ops, f, theta_A_m, theta_A_0, theta_A_a, t) -> tuple:
     """Abdomen pitch ``theta_A``, attitude ``Q_A`` (9-tuple), ``W_A`` and ``W_A_dot`` (3-tuples)."""
     w = 2.0 * math.pi * f
     ph = w * t + theta_A_a
@@ -242,8 +257,8 @@ def _arr(x: Any) -> np.ndarray:
     return np.asarray(x, dtype=float)
 
 
-def _shapes_of(k: WingKinematics, t: np.ndarray) -> _StrokeShapes:
-    return _stroke_shapes(
+def _shapes_of(k: WingKinematics, t: np.ndarray) -> StrokeShapes:
+    return stroke_shapes(
         ARRAY, _arr(k.f), _arr(k.beta), _arr(k.phi_K), _arr(k.theta_m), _arr(k.theta_C),
         _arr(k.theta_a), _arr(k.psi_N), _arr(k.psi_a), t,
     )  # fmt: skip
@@ -256,7 +271,7 @@ def _stack(comps) -> np.ndarray:
 def wing_angles(k: WingKinematics, t: np.ndarray) -> WingAngles:
     """Flapping, pitch and deviation angles and their analytic derivatives at time ``t`` [s]."""
     t = _arr(t)
-    E, Ed, Edd, _, _, _ = _wing_side(
+    E, Ed, Edd, _, _, _ = wing_side_components(
         ARRAY, _shapes_of(k, t), _arr(k.phi_m), _arr(k.phi_0), _arr(k.theta_0), _arr(k.psi_m), _arr(k.psi_0), 1.0
     )
     return WingAngles(_stack(E), _stack(Ed), _stack(Edd))
@@ -282,7 +297,7 @@ def wing_motion(k: WingKinematics, t: np.ndarray, side: str) -> WingMotion:
         raise ValueError(f"side must be 'right' or 'left', got {side!r}")
     t = _arr(t)
     sgn = 1.0 if side == "right" else -1.0
-    E, Ed, Edd, Q, W, Wd = _wing_side(
+    E, Ed, Edd, Q, W, Wd = wing_side_components(
         ARRAY, _shapes_of(k, t), _arr(k.phi_m), _arr(k.phi_0), _arr(k.theta_0), _arr(k.psi_m), _arr(k.psi_0), sgn
     )
     Qa = _stack(Q)
@@ -306,7 +321,7 @@ def abdomen_motion(k: WingKinematics, t: np.ndarray, *, fixed: bool = False) -> 
     """
     t = _arr(t)
     amp = 0.0 if fixed else _arr(k.theta_A_m)
-    theta, Q, W, Wd = _abdomen(ARRAY, _arr(k.f), amp, _arr(k.theta_A_0), _arr(k.theta_A_a), t)
+    theta, Q, W, Wd = abdomen_components(ARRAY, _arr(k.f), amp, _arr(k.theta_A_0), _arr(k.theta_A_a), t)
     theta = np.broadcast_arrays(theta, *W, *Wd)[0]
     shape = theta.shape
     Qa = np.stack(np.broadcast_arrays(*Q, np.zeros(shape)), -1)[..., :9]

@@ -13,11 +13,13 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ._fast_ops import to_batch
 from .aerodynamics import blade_stations
 from .dynamics import DynamicsTerms, evaluate_acceleration, evaluate_dynamics
 from .kinematics import WingKinematics
 from .morphology import VARIANTS, Morphology, monarch_morphology
-from .state import as_state_batch, validate_state
+from .so3 import rotation_derivative_components
+from .state import as_state_batch, attitude_components, state_from_components, validate_state
 
 __all__ = ["FlappingWingModel", "ABDOMEN_MODES", "MECHANICS"]
 
@@ -139,12 +141,10 @@ class FlappingWingModel:
         """``dX/dt`` on the 18-vector: ``(xdot, vec(R hat(Omega)), xddot, Omegadot)``."""
         Xb, single = as_state_batch(X)
         acc = self.acceleration(t, Xb, delta, validate=validate)
-        B = Xb.shape[0]
-        R = Xb[:, 3:12].reshape(B, 3, 3).swapaxes(1, 2)
-        from .so3 import hat
-
-        Rdot = R @ hat(Xb[:, 15:18])
-        out = np.concatenate([Xb[:, 12:15], Rdot.swapaxes(1, 2).reshape(B, 9), acc], -1)
+        c = np.ascontiguousarray(Xb.T)
+        Om = (c[15], c[16], c[17])
+        Rdot = rotation_derivative_components(attitude_components(c), Om)
+        out = to_batch(state_from_components((c[12], c[13], c[14]), Rdot, acc.T[0:3], acc.T[3:6]), Xb.shape[0])
         return out[0] if single else out
 
     def _check(self, X: np.ndarray, delta: np.ndarray | None) -> np.ndarray:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _fast_ops
 from ._fast_ops import ARRAY
 
 __all__ = [
@@ -14,6 +15,8 @@ __all__ = [
     "vee",
     "cross",
     "expm_so3",
+    "expm_so3_components",
+    "rotation_derivative_components",
     "rot_x",
     "rot_y",
     "rot_z",
@@ -56,11 +59,11 @@ def expm_so3(w: np.ndarray) -> np.ndarray:
     accurate to round-off for every angle, zero included.
     """
     w = np.asarray(w, dtype=float)
-    E = _expm_components(ARRAY, w[..., 0], w[..., 1], w[..., 2])
+    E = expm_so3_components(ARRAY, w[..., 0], w[..., 1], w[..., 2])
     return np.stack(np.broadcast_arrays(*E), -1).reshape(w.shape[:-1] + (3, 3))
 
 
-def _expm_components(ops, w0, w1, w2) -> tuple:
+def expm_so3_components(ops, w0, w1, w2) -> tuple:
     """:func:`expm_so3` on components (floats or arrays, see ``_fast_ops``): row-major 9-tuple."""
     q00, q11, q22 = w0 * w0, w1 * w1, w2 * w2
     t2 = q00 + q11 + q22
@@ -76,6 +79,13 @@ def _expm_components(ops, w0, w1, w2) -> tuple:
         a2 + b01, 1.0 + b * -(q00 + q22), b12 - a0,
         b02 - a1, a0 + b12, 1.0 + b * -(q00 + q11),
     )  # fmt: skip
+
+
+def rotation_derivative_components(R, Om) -> tuple:
+    """``Rdot = R hat(Omega)`` on components: row-major 9-tuples ``R`` and ``Rdot``, ``Omega`` a
+    3-tuple (body frame); the rows of ``R hat(Omega)`` are the rows of ``R`` crossed with ``Omega``."""
+    r0, r1, r2 = _fast_ops.cross(R[0:3], Om), _fast_ops.cross(R[3:6], Om), _fast_ops.cross(R[6:9], Om)
+    return (*r0, *r1, *r2)
 
 
 def _elementary(angle: np.ndarray, i: int, j: int) -> np.ndarray:

@@ -10,9 +10,13 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ._fast_ops import to_batch
 from .so3 import validate_rotation
 
-__all__ = ["STATE_SIZE", "BodyState", "unpack_state", "pack_state", "validate_state", "as_state_batch"]
+__all__ = [
+    "STATE_SIZE", "BodyState", "unpack_state", "pack_state", "validate_state", "as_state_batch",
+    "attitude_components", "state_from_components", "pack_state_components",
+]  # fmt: skip
 
 STATE_SIZE = 18
 
@@ -38,6 +42,22 @@ def pack_state(x: np.ndarray, R: np.ndarray, xdot: np.ndarray, Omega: np.ndarray
     R = np.asarray(R, dtype=float)
     vecR = R.swapaxes(-1, -2).reshape(R.shape[:-2] + (9,))
     return np.concatenate([np.asarray(x, float), vecR, np.asarray(xdot, float), np.asarray(Omega, float)], -1)
+
+
+def attitude_components(c) -> tuple:
+    """``R`` as a row-major 9-tuple from the 18 components ``c`` of a state (floats or rows)."""
+    return (c[3], c[6], c[9], c[4], c[7], c[10], c[5], c[8], c[11])
+
+
+def state_from_components(x, R, xdot, Om) -> tuple:
+    """The 18 components in the state layout from 3-tuples ``x``, ``xdot``, ``Om`` and the
+    row-major 9-tuple ``R`` (stored column-major); also lays out a state derivative."""
+    return (*x, R[0], R[3], R[6], R[1], R[4], R[7], R[2], R[5], R[8], *xdot, *Om)
+
+
+def pack_state_components(x, R, xdot, Om, B: int) -> np.ndarray:
+    """:func:`state_from_components` stacked into a C-contiguous (B,18) array."""
+    return np.ascontiguousarray(to_batch(state_from_components(x, R, xdot, Om), B))
 
 
 def as_state_batch(X: np.ndarray, *, name: str = "state") -> tuple[np.ndarray, bool]:

@@ -125,6 +125,21 @@ def test_plant_outputs_match_the_core(reference_orbit, reference_model):
     np.testing.assert_allclose(poses.left_p[0], left.translation(), atol=1e-15)
 
 
+def test_plant_force_outputs_share_one_terms_evaluation(reference_orbit, reference_model, monkeypatch):
+    plant = FlappingWingPlant(reference_model, steps_per_period=K, initial_state=reference_orbit.X0)
+    ctx = plant.CreateDefaultContext()
+    calls = []
+    original = type(reference_model).terms
+    monkeypatch.setattr(type(reference_model), "terms", lambda self, *a, **k: calls.append(1) or original(self, *a, **k))
+    forces = plant.aerodynamic_forces_output.Eval(ctx)
+    plant.generalised_aerodynamic_forces_output.Eval(ctx)
+    plant.aerodynamic_forces_output.Eval(ctx)
+    assert len(calls) == 1  # one cache entry feeds both ports
+    ctx.SetTime(plant.time_step)  # a new time invalidates the cache
+    assert not np.array_equal(plant.aerodynamic_forces_output.Eval(ctx), forces)
+    assert len(calls) == 2
+
+
 def test_plant_rejects_bad_configuration(reference_model):
     with pytest.raises(ValueError, match="multiple of 10"):
         FlappingWingPlant(reference_model, steps_per_period=25)

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
 
-from ..integrators import N_SEGMENTS
+from ..integrators import validate_steps_per_period
 from ..slope_policies import N_SLOPES, SlopePolicy, policy_name, postprocess_slopes, slope_bound as default_slope_bound
 from ..state import STATE_SIZE
 from ..tracking import normalised_error, perturb_states, sample_unit_blocks
@@ -87,12 +87,10 @@ class PeriodicPolicyController(LeafSystem):
         normalised_error(X_d, X_d, scales)  # validates the scales
         self.scales = np.asarray(scales, dtype=float)
         T = float(period)
-        K = int(steps_per_period)
-        if not (np.isfinite(T) and T > 0) or K != steps_per_period or K <= 0 or K % N_SEGMENTS:
-            raise ValueError(f"need a positive period and steps_per_period a multiple of {N_SEGMENTS}, "
-                             f"got {period!r}, {steps_per_period!r}")
-        self.period, self.steps_per_period = T, K
-        self.time_step = T / K
+        if not (np.isfinite(T) and T > 0):
+            raise ValueError(f"period must be positive and finite, got {period!r}")
+        self.period, self.steps_per_period = T, validate_steps_per_period(steps_per_period)
+        self.time_step = T / self.steps_per_period
         self.zero_sum_projection = bool(zero_sum_projection)
         self.clip_slopes = bool(clip_slopes)
         self.slope_bound = default_slope_bound(1.0 / T) if slope_bound is None else float(slope_bound)

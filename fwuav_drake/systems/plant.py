@@ -10,12 +10,12 @@ from typing import Any, NamedTuple
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem
+from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem, ValueProducer
 
-from ..integrators import N_SEGMENTS, crouch_grossman_step
+from ..integrators import crouch_grossman_step, validate_steps_per_period
 from ..kinematics import abdomen_motion, wing_motion
 from ..model import FlappingWingModel
-from ..state import STATE_SIZE, validate_state
+from ..state import STATE_SIZE, unpack_state, validate_state
 
 __all__ = ["FlappingWingPlant", "AppendagePoses", "appendage_poses", "part_attitudes", "WING_DEVIATION_SIZE"]
 
@@ -65,8 +65,7 @@ def appendage_poses(model: FlappingWingModel, t: np.ndarray, X: np.ndarray,
     X = np.atleast_2d(np.asarray(X, dtype=float))
     N = X.shape[0]
     t = np.broadcast_to(np.atleast_1d(np.asarray(t, dtype=float)), (N,))
-    x = X[:, 0:3]
-    R = X[:, 3:12].reshape(N, 3, 3).swapaxes(1, 2)
+    x, R, _, _ = unpack_state(X)
     out = [R, x.copy()]
     for part in ("right", "left", "abdomen"):
         Q = np.broadcast_to(part_attitudes(model, part, t, None if part == "abdomen" else delta), (N, 3, 3))
@@ -107,6 +106,9 @@ class FlappingWingPlant(LeafSystem):
       aerodynamic force and moment about its root in its own wing frame.
     * output ``generalised_aerodynamic_forces`` (15): ``f_a`` of the model over
       ``(xdot, Omega, Omega_R, Omega_L, Omega_A)``.
+
+    Cache entry ``dynamics_terms_cache``: the model's terms at the current context, computed once
+    and shared by both force outputs.
     """
 
     def __init__(self, model: FlappingWingModel, *, steps_per_period: int = 100,
@@ -114,13 +116,10 @@ class FlappingWingPlant(LeafSystem):
         super().__init__()
         if not isinstance(model, FlappingWingModel):
             raise TypeError(f"model must be a FlappingWingModel, got {type(model).__name__}")
-        K = int(steps_per_period)
-        if K != steps_per_period or K <= 0 or K % N_SEGMENTS:
-            raise ValueError(f"steps_per_period must be a positive multiple of {N_SEGMENTS}, got {steps_per_period}")
         self.model = model
-        self.steps_per_period = K
+        self.steps_per_period = validate_steps_per_period(steps_per_period)
         self.period = model.period
-        self.time_step = model.period / K
+        self.time_step = model.period / self.steps_per_period
         if initial_state is None:
             X0 = np.zeros(STATE_SIZE)
             X0[3:12] = np.eye(3).reshape(9)
@@ -135,6 +134,11 @@ class FlappingWingPlant(LeafSystem):
             "body_pose", lambda: AbstractValue.Make(RigidTransform()), self.CalcBodyPose,
             prerequisites_of_calc=xd)
         everything = {self.all_sources_ticket()}
+        # One right-hand-side evaluation per context feeds every force output.
+        self.dynamics_terms_cache = self.DeclareCacheEntry(
+            "dynamics_terms", ValueProducer(allocate=lambda: AbstractValue.Make(None), calc=self.CalcDynamicsTerms),
+            prerequisites_of_calc=everything)
+        terms = {self.dynamics_terms_cache.ticket()}
         self.right_wing_pose_output = self.DeclareAbstractOutputPort(
             "right_wing_pose", lambda: AbstractValue.Make(RigidTransform()),
             self.CalcRightWingPose, prerequisites_of_calc=everything)
@@ -145,10 +149,10 @@ class FlappingWingPlant(LeafSystem):
             "abdomen_pose", lambda: AbstractValue.Make(RigidTransform()),
             self.CalcAbdomenPose, prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
         self.aerodynamic_forces_output = self.DeclareVectorOutputPort(
-            "aerodynamic_forces", 12, self.CalcAerodynamicForces, prerequisites_of_calc=everything)
+            "aerodynamic_forces", 12, self.CalcAerodynamicForces, prerequisites_of_calc=terms)
         self.generalised_aerodynamic_forces_output = self.DeclareVectorOutputPort(
             "generalised_aerodynamic_forces", 15, self.CalcGeneralisedAerodynamicForces,
-            prerequisites_of_calc=everything)
+            prerequisites_of_calc=terms)
         self.DeclarePeriodicDiscreteUpdateEvent(self.time_step, 0.0, self.DoCalcCrouchGrossmanStep)
 
     # ------------------------------------------------------------------ construction helpers
@@ -201,16 +205,15 @@ class FlappingWingPlant(LeafSystem):
         discrete_state.get_mutable_vector(self.state_index).SetFromVector(X1[0])
 
     def CalcBodyPose(self, context: Context, value: AbstractValue) -> None:
-        X = self._state(context)
-        value.set_value(_rigid_transform(X[3:12].reshape(3, 3).T, X[0:3]))
+        body = unpack_state(self._state(context))
+        value.set_value(_rigid_transform(body.R, body.x))
 
     def _calc_pose(self, context: Context, value: AbstractValue, part: str) -> None:
         delta = None if part == "abdomen" else self._deviation(context)[0]
-        X = self._state(context)
-        R = X[3:12].reshape(3, 3).T
+        x, R, _, _ = unpack_state(self._state(context))
         Q = part_attitudes(self.model, part, context.get_time(), delta)[0]
         mu = np.asarray(getattr(self.model.morphology, _JOINTS[part]))
-        value.set_value(_rigid_transform(R @ Q, X[0:3] + R @ mu))
+        value.set_value(_rigid_transform(R @ Q, x + R @ mu))
 
     def CalcRightWingPose(self, context: Context, value: AbstractValue) -> None:
         self._calc_pose(context, value, "right")
@@ -221,13 +224,15 @@ class FlappingWingPlant(LeafSystem):
     def CalcAbdomenPose(self, context: Context, value: AbstractValue) -> None:
         self._calc_pose(context, value, "abdomen")
 
-    def _terms(self, context: Context):
+    def CalcDynamicsTerms(self, context: Context, value: AbstractValue) -> None:
+        """The model's :class:`~fwuav_drake.dynamics.DynamicsTerms` at the context's time, state
+        and deviation (the ``dynamics_terms`` cache entry)."""
         delta, _ = self._deviation(context)
-        return self.model.terms(context.get_time(), self._state(context)[None], delta, validate=False)
+        value.set_value(self.model.terms(context.get_time(), self._state(context)[None], delta, validate=False))
 
     def CalcAerodynamicForces(self, context: Context, output: BasicVector) -> None:
-        tr = self._terms(context)
+        tr = self.dynamics_terms_cache.Eval(context)
         output.SetFromVector(np.concatenate([tr.F_R[0], tr.F_L[0], tr.M_R[0], tr.M_L[0]]))
 
     def CalcGeneralisedAerodynamicForces(self, context: Context, output: BasicVector) -> None:
-        output.SetFromVector(self._terms(context).f_a[0])
+        output.SetFromVector(self.dynamics_terms_cache.Eval(context).f_a[0])

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem
 
-from ..integrators import N_SEGMENTS
+from ..integrators import N_SEGMENTS, validate_steps_per_period
 from ..slope_policies import N_CHANNELS, N_SLOPES
 from .plant import WING_DEVIATION_SIZE
 
@@ -41,10 +41,7 @@ def _check_grid(period: float, steps_per_period: int) -> tuple[float, int]:
     T = float(period)
     if not (np.isfinite(T) and T > 0):
         raise ValueError(f"period must be positive and finite, got {period!r}")
-    K = int(steps_per_period)
-    if K != steps_per_period or K <= 0 or K % N_SEGMENTS:
-        raise ValueError(f"steps_per_period must be a positive multiple of {N_SEGMENTS}, got {steps_per_period}")
-    return T, K
+    return T, validate_steps_per_period(steps_per_period)
 
 
 class WingDeviationSchedule(LeafSystem):

@@ -36,7 +36,7 @@ from typing import Any, Callable
 import numpy as np
 
 from fwuav_drake.fileio import atomic_savez
-from fwuav_drake.integrators import deviation_from_slopes, integrate
+from fwuav_drake.integrators import deviation_from_slopes, integrate, validate_steps_per_period
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import normalised_error, tracking_error, weighted_error_norm
@@ -95,8 +95,7 @@ class ClosedLoopConfig:
     def __post_init__(self) -> None:
         if int(self.periods) != self.periods or self.periods < 0:
             raise ValueError(f"periods must be a non-negative integer, got {self.periods}")
-        if self.steps_per_period <= 0 or self.steps_per_period % 10:
-            raise ValueError(f"steps_per_period must be a positive multiple of 10, got {self.steps_per_period}")
+        validate_steps_per_period(self.steps_per_period)
         if self.slope_bound is not None and not (self.slope_bound > 0):
             raise ValueError(f"slope_bound must be positive, got {self.slope_bound}")
         if self.divergence_threshold is not None and not (self.divergence_threshold > 0):
