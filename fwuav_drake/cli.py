@@ -31,9 +31,17 @@ def _ordered(names: Sequence[str]) -> list[str]:
     return sorted(names, key=lambda n: (rank.get(n, len(rank)), n))
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose refusals are one line (``fwuav CMD: error: ...``) with exit
+    status 2, like the errors the commands raise; subcommand parsers inherit the class."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every registered subcommand."""
-    parser = argparse.ArgumentParser(prog="fwuav", description="fwuav-drake: the Monarch flapping-wing MAV on Drake")
+    parser = OneLineErrorParser(prog="fwuav", description="fwuav-drake: the Monarch flapping-wing MAV on Drake")
     from . import __version__
 
     parser.add_argument("--version", action="version", version=f"fwuav-drake {__version__}")
@@ -48,7 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``fwuav`` console script; returns the exit status."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as stop:  # --help, --version, or a refused flag (already printed)
+        return stop.code if isinstance(stop.code, int) else 2
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError, RuntimeError) as err:

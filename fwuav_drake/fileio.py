@@ -3,7 +3,10 @@
 Every artefact of the project (orbits, data-set shards and manifests, policy checkpoints,
 evaluation results) is written through :func:`atomic_write_bytes`: a temporary file in the same
 folder, flushed and fsynced, then renamed over the target, so a crash or SIGKILL at any moment
-leaves either the old file or the new one, never a truncated one.
+leaves either the old file or the new one, never a truncated one. The temporary file is made by
+``tempfile.mkstemp`` (``O_CREAT | O_EXCL | O_NOFOLLOW``: never an existing file or a link) and the
+rename replaces a link at the target by the file, never writing through it. :func:`json_ready` and
+:func:`strict_json` give strictly valid JSON (no bare ``NaN``) for every printed summary.
 """
 from __future__ import annotations
 
@@ -16,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_write_text", "atomic_savez"]
+__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_write_text", "atomic_savez", "json_ready", "strict_json"]
 
 
 def _read_umask() -> int:
@@ -61,3 +64,30 @@ def atomic_savez(path: str | os.PathLike[str], **arrays: Any) -> Path:
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+def json_ready(obj: Any) -> Any:
+    """``obj`` with numpy scalars made plain and non-finite floats written as strict JSON allows:
+    ``"inf"``/``"-inf"`` for infinities (a diverged run), ``None`` for NaN; arrays become lists."""
+    if isinstance(obj, dict):
+        return {str(k): json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_ready(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        if np.isnan(f):
+            return None
+        return f if np.isfinite(f) else ("inf" if f > 0 else "-inf")
+    return obj
+
+
+def strict_json(obj: Any, **kw: Any) -> str:
+    """``json.dumps`` of :func:`json_ready` ``(obj)`` with ``allow_nan=False``: strictly valid JSON
+    (never a bare ``NaN``/``Infinity``)."""
+    return json.dumps(json_ready(obj), allow_nan=False, **kw)

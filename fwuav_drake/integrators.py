@@ -22,6 +22,7 @@ from .dynamics import _core, deviation_components, state_components, time_compon
 from .model import FlappingWingModel
 from .so3 import _expm_components
 from .state import as_state_batch, validate_state
+from .validation import check_int
 
 __all__ = [
     "CG4_A",
@@ -381,9 +382,11 @@ def simulate(
     ``slopes`` (P, 60) or (B, P, 60) [rad/s] give the piecewise-linear deviation of each period
     (:func:`deviation_from_slopes`); None is the open-loop nominal kinematics.
     """
+    periods = check_int(periods, "periods", minimum=1)  # 2.5 periods is refused, not run as 2
+    steps_per_period = check_int(steps_per_period, "steps_per_period", minimum=1)
     T = model.period
     h = T / steps_per_period
-    n_steps = int(periods) * int(steps_per_period)
+    n_steps = periods * steps_per_period
     delta = rate = None
     if slopes is not None:
         s = np.asarray(slopes, dtype=float)

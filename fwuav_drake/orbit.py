@@ -24,11 +24,18 @@ from .model import ABDOMEN_MODES, MECHANICS, FlappingWingModel
 from .morphology import VARIANTS, Morphology
 from .state import validate_state
 from .tracking import perturbation_scales
+from .validation import check_int
 
 __all__ = ["HoverOrbit", "load_orbit", "save_orbit", "default_orbit", "ORBIT_FORMAT", "packaged_orbit_path"]
 
 ORBIT_FORMAT = "fwuav-orbit"
 ORBIT_FORMAT_VERSION = 1
+#: Flapping frequencies an orbit may have [Hz]: insects and flapping MAVs of the Monarch's size
+#: flap at about 5-50 Hz (the shipped orbits: 11.8 Hz); outside 1-100 Hz the file is a mistake
+#: (a unit error, a corrupt number), not a hover of this model (docs/orbits.md).
+FREQUENCY_RANGE_HZ = (1.0, 100.0)
+#: Largest ``steps_per_period`` of an orbit file (a period sampled at 1e5 steps is already 14 MB).
+MAX_STEPS_PER_PERIOD = 100_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,6 +68,12 @@ class HoverOrbit:
             raise ValueError(f"orbit variant {self.variant!r} is not one of {VARIANTS}")
         if self.abdomen not in ABDOMEN_MODES:
             raise ValueError(f"orbit abdomen mode {self.abdomen!r} is not one of {ABDOMEN_MODES}")
+        object.__setattr__(self, "steps_per_period", check_int(self.steps_per_period, "orbit steps_per_period",
+                                                               minimum=1, maximum=MAX_STEPS_PER_PERIOD))
+        f_low, f_high = FREQUENCY_RANGE_HZ
+        if not (np.ndim(self.kinematics.f) == 0 and f_low <= float(self.kinematics.f) <= f_high):
+            raise ValueError(f"orbit flapping frequency f = {self.kinematics.f!r} Hz is outside the accepted "
+                             f"{f_low:g}..{f_high:g} Hz")
         X0 = validate_state(np.asarray(self.X0, dtype=float), name="orbit X0")[0].copy()
         X0.setflags(write=False)
         object.__setattr__(self, "X0", X0)
@@ -110,7 +123,9 @@ class HoverOrbit:
 
     def reference_states(self, steps_per_period: int | None = None, periods: int = 1) -> np.ndarray:
         """The orbit tiled over ``periods``: (periods K + 1, 18), row ``K`` is ``X0`` again."""
-        K = steps_per_period or self.steps_per_period
+        K = self.steps_per_period if steps_per_period is None else check_int(steps_per_period, "steps_per_period",
+                                                                                minimum=1)
+        periods = check_int(periods, "periods", minimum=0)
         one = self.samples.X if K == self.steps_per_period else _sample(self, K)
         rows = [np.asarray(self.X0)[None]]
         for _ in range(periods):
@@ -180,8 +195,11 @@ def load_orbit(path: str | os.PathLike[str]) -> HoverOrbit:
             if int(data.get("format_version", 0)) > ORBIT_FORMAT_VERSION:
                 raise ValueError(f"format_version {data['format_version']} is newer than this package reads")
             m = data["model"]
+            if data["variant"] not in VARIANTS:
+                raise ValueError(f"variant {data['variant']!r} is not one of {', '.join(VARIANTS)}")
             if m["variant"] != data["variant"]:
                 raise ValueError("model.variant and variant disagree")
+            _check_still_air(m.get("wind", [0.0, 0.0, 0.0]))
             mech = m.get("mechanics")
             if mech != MECHANICS[data["variant"]]:
                 raise ValueError(
@@ -197,7 +215,7 @@ def load_orbit(path: str | os.PathLike[str]) -> HoverOrbit:
                 morphology=Morphology.from_dict(m["morphology"]),
                 abdomen=m.get("abdomen", "oscillating"),
                 scales=np.asarray(data["perturbation_scales"], dtype=float),
-                steps_per_period=int(data.get("steps_per_period", 100)),
+                steps_per_period=data.get("steps_per_period", 100),
                 info=info,
             )
         if "wing_kinematics" in data and "morphology" in data and "X0" in data:
@@ -206,6 +224,20 @@ def load_orbit(path: str | os.PathLike[str]) -> HoverOrbit:
     except (KeyError, TypeError, ValueError) as err:
         msg = f"missing field {err}" if isinstance(err, KeyError) else str(err)
         raise ValueError(f"orbit file {p} is invalid: {msg}") from None
+
+
+def _check_still_air(wind: Any) -> None:
+    """An orbit is periodic in still air: its file's ``model.wind`` must be three zeros (a model
+    with wind is made by ``orbit.model(wind=...)``, not stored in the orbit)."""
+    try:
+        w = np.asarray(wind, dtype=float)
+    except (TypeError, ValueError):
+        w = None
+    if w is None or w.shape != (3,) or not np.all(np.isfinite(w)):
+        raise ValueError(f"model.wind must be a finite 3-vector [m/s], got {wind!r}")
+    if np.any(w != 0):
+        raise ValueError(f"model.wind is {w.tolist()} m/s, but an orbit is a hover in still air (wind [0, 0, 0]); "
+                         "apply wind to the model instead (HoverOrbit.model(wind=...))")
 
 
 _CORE_KEYS = {"format", "format_version", "variant", "model", "kinematics", "frequency", "X0",

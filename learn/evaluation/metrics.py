@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 from scipy.optimize import linprog
 
+from fwuav_drake.fileio import json_ready  # noqa: F401  (re-exported: one home, the core)
+
 __all__ = ["UltimateBound", "Envelope", "ultimate_bound", "time_to_bound", "fit_envelope", "worst_case_curve",
            "mark_diverged", "divergence_fraction", "error_distribution", "summarise_errors", "json_ready", "BOUND_START_PERIOD"]  # fmt: skip
 
@@ -268,24 +270,3 @@ def summarise_errors(
         "worst_case_final": float(M[-1]),
         "final_error": error_distribution(E, start_period=E.shape[1] - 1, pooled=False),
     }
-
-
-def json_ready(obj: Any) -> Any:
-    """``obj`` with numpy scalars made plain and non-finite floats written as strict JSON allows:
-    ``"inf"``/``"-inf"`` for infinities (a diverged run), ``None`` for NaN; arrays become lists."""
-    if isinstance(obj, dict):
-        return {str(k): json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_ready(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return json_ready(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        f = float(obj)
-        if np.isnan(f):
-            return None
-        return f if np.isfinite(f) else ("inf" if f > 0 else "-inf")
-    return obj

@@ -1,0 +1,84 @@
+"""Checks of numbers given by a user (command-line flags and public API arguments).
+
+Bad input gets one clear line naming the problem before any work starts; nothing is silently
+clamped, rounded or replaced by a default. The same checks serve the API (:func:`check_int`,
+:func:`check_float`, which raise ``ValueError``) and the command line (:func:`int_flag`,
+:func:`float_flag`, ``argparse`` types whose refusal ``fwuav`` prints as one line with exit
+status 2, ``docs/decisions.md`` "Input checks").
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import numbers
+from typing import Callable
+
+__all__ = ["check_int", "check_float", "int_flag", "float_flag", "SEED_MAX", "seed_flag"]
+
+#: Largest seed accepted (``numpy.random.RandomState`` takes 0 .. 2**32 - 1; ``default_rng`` more).
+SEED_MAX = 2**32 - 1
+
+
+def _range_text(minimum: float | None, maximum: float | None, min_exclusive: bool) -> str:
+    low = None if minimum is None else f"{'>' if min_exclusive else '>='} {minimum:g}"
+    high = None if maximum is None else f"<= {maximum:g}"
+    return " and ".join(t for t in (low, high) if t)
+
+
+def check_int(value: object, name: str, *, minimum: int | None = None, maximum: int | None = None) -> int:
+    """``value`` as an ``int`` if it is an integer (``2.0`` is, ``2.5``, ``True`` and NaN are not)
+    within ``[minimum, maximum]``; else ``ValueError`` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if not isinstance(value, numbers.Integral):
+        if not math.isfinite(float(value)) or float(value) != int(value):
+            raise ValueError(f"{name} must be an integer, got {value!r}")
+    v = int(value)
+    if (minimum is not None and v < minimum) or (maximum is not None and v > maximum):
+        raise ValueError(f"{name} must be an integer {_range_text(minimum, maximum, False)}, got {value!r}")
+    return v
+
+
+def check_float(value: object, name: str, *, minimum: float | None = None, maximum: float | None = None,
+                min_exclusive: bool = False) -> float:
+    """``value`` as a finite ``float`` within the bounds (``min_exclusive``: strictly above
+    ``minimum``); else ``ValueError`` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(float(value)):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    v = float(value)
+    if minimum is not None and (v < minimum or (min_exclusive and v == minimum)) or (maximum is not None
+                                                                                     and v > maximum):
+        raise ValueError(f"{name} must be a number {_range_text(minimum, maximum, min_exclusive)}, got {value!r}")
+    return v
+
+
+def _flag(convert: Callable[[str], object], check: Callable[[object], object], what: str) -> Callable[[str], object]:
+    def parse(text: str) -> object:
+        try:
+            value = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        try:
+            return check(value)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err).replace("value must be", "expected", 1)) from None
+
+    parse.__name__ = what  # argparse names the type in its own messages
+    return parse
+
+
+def int_flag(*, minimum: int | None = None, maximum: int | None = None) -> Callable[[str], int]:
+    """An ``argparse`` type: an integer within ``[minimum, maximum]``."""
+    return _flag(int, lambda v: check_int(v, "value", minimum=minimum, maximum=maximum), "an integer")  # type: ignore[return-value]
+
+
+def float_flag(*, minimum: float | None = None, maximum: float | None = None,
+               min_exclusive: bool = False) -> Callable[[str], float]:
+    """An ``argparse`` type: a finite number within the bounds (``nan``/``inf`` refused)."""
+    return _flag(float, lambda v: check_float(v, "value", minimum=minimum, maximum=maximum,
+                                              min_exclusive=min_exclusive), "a number")  # type: ignore[return-value]
+
+
+def seed_flag() -> Callable[[str], int]:
+    """An ``argparse`` type for seeds: an integer in ``[0, SEED_MAX]``."""
+    return int_flag(minimum=0, maximum=SEED_MAX)
