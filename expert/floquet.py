@@ -20,6 +20,7 @@ import numpy as np
 from fwuav_drake.integrators import simulate
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import perturb_states, tracking_error
+from fwuav_drake.validation import check_int
 
 __all__ = ["FloquetResult", "monodromy_matrix", "floquet_analysis"]
 
@@ -101,6 +102,7 @@ def monodromy_matrix(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step
 
 def floquet_analysis(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step: float = 4e-3) -> FloquetResult:
     """Monodromy matrix and Floquet multipliers of ``orbit`` (see the module docstring)."""
+    steps_per_period = check_int(steps_per_period, "steps_per_period", minimum=1)
     M, M_check = monodromy_matrix(orbit, steps_per_period=steps_per_period, rel_step=rel_step)
 
     def eig_sorted(A: np.ndarray) -> np.ndarray:

@@ -6,6 +6,8 @@ import json
 
 import numpy as np
 
+from fwuav_drake.validation import float_flag, int_flag, seed_flag
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("expert", help="MPC expert: demonstration data sets and runs",
@@ -20,20 +22,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--orbit", default=None, help="orbit file (default: the shipped orbit of --variant)")
     d.add_argument("--variant", choices=("reference", "consistent"), default="consistent",
                    help="with no --orbit: which shipped orbit (default consistent)")
-    d.add_argument("--n-ics", type=int, required=True, help="initial conditions (upper bound with --target-pairs)")
-    d.add_argument("--seed", type=int, required=True, help="seed of the initial conditions and retries")
+    d.add_argument("--n-ics", type=int_flag(minimum=1, maximum=1_000_000), required=True, help="initial conditions (upper bound with --target-pairs)")
+    d.add_argument("--seed", type=seed_flag(), required=True, help="seed of the initial conditions and retries")
     d.add_argument("--out", required=True, help="data-set directory")
-    d.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    d.add_argument("--workers", type=int_flag(minimum=1, maximum=1024), default=1, help="local worker processes (default 1)")
     d.add_argument("--scheduler", default=None, help="Dask scheduler address (e.g. tcp://host:8786)")
-    d.add_argument("--periods", type=int, default=3, help="MPC periods per initial condition (default 3)")
-    d.add_argument("--target-pairs", type=int, default=None,
+    d.add_argument("--periods", type=int_flag(minimum=1, maximum=1000), default=3, help="MPC periods per initial condition (default 3)")
+    d.add_argument("--target-pairs", type=int_flag(minimum=1), default=None,
                    help="stop when the runs in IC order give this many expert pairs (the paper's 1287)")
-    d.add_argument("--n-zero", type=int, default=300, help="zero pairs appended (default 300)")
+    d.add_argument("--n-zero", type=int_flag(minimum=0), default=300, help="zero pairs appended (default 300)")
     d.add_argument("--solver", choices=("snopt", "ipopt", "sqp"), default="sqp",
                    help="sqp (default: the project's Gauss-Newton SQP), or snopt/ipopt started from the SQP point")
-    d.add_argument("--major-iterations", type=int, default=None, help="MPC iteration limit: SQP iterations (default solver) or SNOPT 'Major iterations limit' / IPOPT max_iter")
-    d.add_argument("--steps-per-period", type=int, default=100, help="CG4 steps per period (default 100)")
-    d.add_argument("--feasibility-tolerance", type=float, default=None,
+    d.add_argument("--major-iterations", type=int_flag(minimum=1), default=None, help="MPC iteration limit: SQP iterations (default solver) or SNOPT 'Major iterations limit' / IPOPT max_iter")
+    d.add_argument("--steps-per-period", type=int_flag(minimum=1, maximum=100_000), default=100, help="CG4 steps per period (default 100)")
+    d.add_argument("--feasibility-tolerance", type=float_flag(minimum=0.0, min_exclusive=True), default=None,
                    help="largest accepted shooting defect [units of PV] (default 1e-3)")
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.set_defaults(func=run_dataset)
@@ -45,14 +47,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = esub.add_parser("run", help="closed-loop MPC from one perturbed state; prints JSON")
     r.add_argument("--orbit", default=None)
     r.add_argument("--variant", choices=("reference", "consistent"), default="consistent")
-    r.add_argument("--state", default=None, help="18 comma-separated numbers (default: a seeded perturbation)")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--periods", type=int, default=3)
+    r.add_argument("--state", type=_state_flag, default=None,
+                   help="18 comma-separated numbers (default: a seeded perturbation)")
+    r.add_argument("--seed", type=seed_flag(), default=0)
+    r.add_argument("--periods", type=int_flag(minimum=1, maximum=1000), default=3)
     r.add_argument("--weights", choices=("default", "reference-old"), default="default",
                    help="W = 1/PV (default) or the reference's [15 x3, 1.5 x9, 5 x3, 1 x3]")
     r.add_argument("--solver", choices=("snopt", "ipopt", "sqp"), default="sqp",
                    help="sqp (default: the project's Gauss-Newton SQP), or snopt/ipopt started from the SQP point")
     r.set_defaults(func=run_single)
+
+
+def _state_flag(text: str) -> np.ndarray:
+    """``--state``: 18 finite comma-separated numbers."""
+    try:
+        x = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 18 comma-separated numbers, got {text!r}") from None
+    if x.shape != (18,) or not np.all(np.isfinite(x)):
+        raise argparse.ArgumentTypeError(f"expected 18 finite comma-separated numbers, got {x.size}: {text!r}")
+    return x
 
 
 def _orbit(args: argparse.Namespace):
@@ -64,12 +78,13 @@ def _orbit(args: argparse.Namespace):
 def _config(args: argparse.Namespace, **kw):
     from expert.mpc import MPCConfig
 
-    if getattr(args, "major_iterations", None):
+    # "is not None", never truthiness: a given 0 is refused by the flag's type, not replaced by the default
+    if getattr(args, "major_iterations", None) is not None:
         kw["major_iterations_limit"] = args.major_iterations
-    if getattr(args, "feasibility_tolerance", None):
+    if getattr(args, "feasibility_tolerance", None) is not None:
         kw["major_feasibility_tolerance"] = args.feasibility_tolerance
         kw["max_defect"] = max(args.feasibility_tolerance, 1e-2)
-    if getattr(args, "steps_per_period", None):
+    if getattr(args, "steps_per_period", None) is not None:
         kw["steps_per_period"] = args.steps_per_period
     return MPCConfig(solver=args.solver, **kw)
 
@@ -77,8 +92,6 @@ def _config(args: argparse.Namespace, **kw):
 def run_dataset(args: argparse.Namespace) -> int:
     from expert.mpc_dataset import dataset_info, generate_dataset
 
-    if args.n_ics < 1 or args.workers < 1 or args.periods < 1:
-        raise ValueError("--n-ics, --workers and --periods must be positive")
     out = generate_dataset(orbit=_orbit(args), n_ics=args.n_ics, seed=args.seed, out=args.out,
                            config=_config(args), periods=args.periods, target_pairs=args.target_pairs,
                            n_zero=args.n_zero, workers=args.workers, scheduler=args.scheduler,
@@ -99,8 +112,10 @@ def run_single(args: argparse.Namespace) -> int:
     from fwuav_drake.tracking import perturb_states, sample_unit_blocks
 
     orbit = _orbit(args)
-    if args.state:
-        x0 = np.array([float(v) for v in args.state.split(",")])
+    if args.state is not None:
+        from fwuav_drake.state import validate_state
+
+        x0 = validate_state(args.state, name="--state")[0]
     else:
         dX = sample_unit_blocks(np.random.default_rng(args.seed), 1) * orbit.scales
         x0 = perturb_states(orbit.X0, dX)[0]

@@ -6,6 +6,10 @@ import json
 import sys
 from pathlib import Path
 
+from fwuav_drake.validation import float_flag, int_flag, seed_flag
+
+POSITIVE = float_flag(minimum=0.0, min_exclusive=True)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("orbit", help="find, plot and analyse hover orbits",
@@ -22,28 +26,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", required=True, help="orbit file to write (JSON); written only on success")
     s.add_argument("--solver", choices=("snopt", "ipopt", "newton"), default="snopt")
     s.add_argument("--formulation", choices=("single", "multiple"), default="multiple")
-    s.add_argument("--nodes", type=int, default=10, help="shooting nodes per period for --formulation multiple")
+    s.add_argument("--nodes", type=int_flag(minimum=1), default=10, help="shooting nodes per period for --formulation multiple")
     s.add_argument("--objective", choices=("energy", "power", "none"), default="energy",
                    help="energy: the reference's 1e3 int|dE/dt| + 1e4 int|E| (default); power: mean "
                         "aerodynamic power of the wings")  # fmt: skip
-    s.add_argument("--steps-per-period", type=int, default=100)
-    s.add_argument("--tolerance", type=float, default=1e-8, help="max |scaled residual| (default 1e-8)")
-    s.add_argument("--max-iterations", type=int, default=60, help="major iteration limit")
-    s.add_argument("--optimality-tolerance", type=float, default=1e-3)
-    s.add_argument("--feasibility-tolerance", type=float, default=1e-5,
+    s.add_argument("--steps-per-period", type=int_flag(minimum=1, maximum=100_000), default=100)
+    s.add_argument("--tolerance", type=POSITIVE, default=1e-8, help="max |scaled residual| (default 1e-8)")
+    s.add_argument("--max-iterations", type=int_flag(minimum=1), default=60, help="major iteration limit")
+    s.add_argument("--optimality-tolerance", type=POSITIVE, default=1e-3)
+    s.add_argument("--feasibility-tolerance", type=POSITIVE, default=1e-5,
                    help="SNOPT 'Major feasibility tolerance' / IPOPT constr_viol_tol (default 1e-5, above the map's noise)")
-    s.add_argument("--stall-window", type=int, default=20,
+    s.add_argument("--stall-window", type=int_flag(minimum=0), default=20,
                    help="stall rule: evaluations without near-feasible improvement before stopping (0: off; default 20)")
-    s.add_argument("--stall-tolerance", type=float, default=1e-4, help="stall rule's relative improvement (default 1e-4)")
+    s.add_argument("--stall-tolerance", type=POSITIVE, default=1e-4, help="stall rule's relative improvement (default 1e-4)")
     s.add_argument("--no-warm-start", action="store_true", help="skip the Gauss-Newton warm start")
     s.add_argument("--no-polish", action="store_true", help="skip the Gauss-Newton polish after the optimiser")
-    s.add_argument("--perturb", type=float, default=0.0,
+    s.add_argument("--perturb", type=float_flag(minimum=0.0, maximum=1.0), default=0.0,
                    help="move every free variable of the guess by this fraction of its range (random sign)")
-    s.add_argument("--seed", type=int, default=0, help="seed of --perturb")
+    s.add_argument("--seed", type=seed_flag(), default=0, help="seed of --perturb")
     s.add_argument("--solver-option", action="append", default=[], metavar="NAME=VALUE",
                    help="extra solver option by the solver's own name, e.g. 'Major feasibility tolerance=1e-10'")
     s.add_argument("--floquet", action="store_true", help="also compute and store the Floquet multipliers")
-    s.add_argument("-v", "--verbose", type=int, default=1, help="0 silent, 1 progress lines, 2 solver output")
+    s.add_argument("-v", "--verbose", type=int_flag(minimum=0, maximum=2), default=1, help="0 silent, 1 progress lines, 2 solver output")
     s.set_defaults(func=run_solve)
 
     sh = osub.add_parser("show", help="plot the wing angles and body motion over one period (PNG)")
@@ -53,7 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     fl = osub.add_parser("floquet", help="Floquet multipliers of the one-period map")
     fl.add_argument("path", help="orbit file")
-    fl.add_argument("--steps-per-period", type=int, default=100)
+    fl.add_argument("--steps-per-period", type=int_flag(minimum=1, maximum=100_000), default=100)
     fl.add_argument("--write", action="store_true", help="store the multipliers in the orbit file")
     fl.set_defaults(func=run_floquet)
 
@@ -75,6 +79,8 @@ def run_solve(args: argparse.Namespace) -> int:
 
     from fwuav_drake.orbit import default_orbit, load_orbit, save_orbit
 
+    if args.formulation == "multiple" and args.steps_per_period % args.nodes:
+        raise ValueError(f"--nodes {args.nodes} must divide --steps-per-period {args.steps_per_period}")
     init = load_orbit(args.init) if args.init else default_orbit("reference")
     extra = {}
     for item in args.solver_option:
@@ -91,7 +97,7 @@ def run_solve(args: argparse.Namespace) -> int:
                              warm_start=not args.no_warm_start,
                              polish=not args.no_polish, solver_options=extra, verbose=args.verbose)  # fmt: skip
     guess = None
-    if args.perturb:
+    if args.perturb > 0:
         from expert.orbit_finder import perturbed_guess
 
         guess = perturbed_guess(variables_from_orbit(init.kinematics, init.X0), args.perturb,

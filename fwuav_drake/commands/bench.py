@@ -5,6 +5,7 @@ import argparse
 import json
 
 from ..cli import registered
+from ..validation import float_flag, int_flag
 
 #: Entry-point group of the benchmarks: name -> function(parsed args) -> JSON-ready dict.
 BENCHMARK_GROUP = "fwuav.benchmarks"
@@ -17,10 +18,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
     p.add_argument("--variant", choices=("reference", "consistent"), default=None,
                    help="model variant (default: the benchmark's own; consistent for coil, reference otherwise)")
-    p.add_argument("--problems", type=int, default=None, help="expert: MPC problems to solve (default 20)")
-    p.add_argument("--baseline-problems", type=int, default=None,
+    p.add_argument("--problems", type=int_flag(minimum=1), default=None, help="expert: MPC problems to solve (default 20)")
+    p.add_argument("--baseline-problems", type=int_flag(minimum=0), default=None,
                    help="expert: problems also solved by the baseline (default 1)")
-    p.add_argument("--baseline-cap-s", type=float, default=None,
+    p.add_argument("--baseline-cap-s", type=float_flag(minimum=0.0, min_exclusive=True), default=None,
                    help="expert: time cap per baseline solve [s] (default 900; a capped time is a lower bound)")
     p.set_defaults(func=run)
 

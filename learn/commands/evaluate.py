@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from fwuav_drake.validation import float_flag, int_flag, seed_flag
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="closed-loop Monte-Carlo evaluation of a policy",
@@ -28,8 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--orbit", default=None, help="orbit file (default: the shipped orbit of --variant)")
         q.add_argument("--variant", choices=("reference", "consistent"), default=None,
                        help="shipped orbit to use when --orbit is not given (default consistent)")
-        q.add_argument("--n-base", type=int, default=1500, help="base perturbation draws (default 1500)")
-        q.add_argument("--ic-seed", type=int, default=1, help="seed of the MATLAB-compatible stream (default 1)")
+        q.add_argument("--n-base", type=int_flag(minimum=1), default=1500,
+                       help="base perturbation draws (default 1500, at most 100000)")
+        q.add_argument("--ic-seed", type=seed_flag(), default=1, help="seed of the MATLAB-compatible stream (default 1)")
 
     q = esub.add_parser("ics", help="count the evaluation initial conditions")
     orbit_args(q)
@@ -40,20 +43,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--policy", required=True,
                    help="'zero', a learned-policy checkpoint (.pt) or a constant schedule (.npy/.json, 60 slopes)")
     q.add_argument("--out", required=True, help="result file (.npz); partial chunks go to OUT.parts/")
-    q.add_argument("--n-ics", type=int, default=None,
-                   help="evaluate only this many kept initial conditions, spread evenly over the set (reduced run)")
-    q.add_argument("--periods", type=int, default=200, help="flapping periods per run (default 200)")
-    q.add_argument("--steps-per-period", type=int, default=100, help="integration steps per period (default 100)")
+    q.add_argument("--n-ics", type=int_flag(minimum=1), default=None,
+                   help="evaluate only this many kept initial conditions, spread evenly over the set (reduced run; "
+                        "more than the set holds is refused)")
+    q.add_argument("--periods", type=int_flag(minimum=1, maximum=100_000), default=200, help="flapping periods per run (default 200)")
+    q.add_argument("--steps-per-period", type=int_flag(minimum=10, maximum=100_000), default=100,
+                   help="integration steps per period, a multiple of 10 (default 100)")
     q.add_argument("--no-projection", action="store_true", help="do not project slopes onto zero sum (reference behaviour)")
     q.add_argument("--no-clip", action="store_true", help="do not clip slopes to 0.5 f")
-    q.add_argument("--divergence-threshold", type=float, default=1e3,
+    q.add_argument("--divergence-threshold", type=float_flag(minimum=0.0), default=1e3,
                    help="weighted error above which a run counts as diverged and stops (default 1e3; 0 = none)")
     q.add_argument("--noise", choices=("radial", "gaussian"), default=None, help="measurement noise on the policy input")
-    q.add_argument("--noise-scale", type=float, default=1e-3, help="noise size in normalised units (default 1e-3)")
-    q.add_argument("--seed", type=int, default=0, help="seed of the measurement noise (default 0)")
-    q.add_argument("--chunk-size", type=int, default=None,
+    q.add_argument("--noise-scale", type=float_flag(minimum=0.0, min_exclusive=True), default=1e-3, help="noise size in normalised units (default 1e-3)")
+    q.add_argument("--seed", type=seed_flag(), default=0, help="seed of the measurement noise (default 0)")
+    q.add_argument("--chunk-size", type=int_flag(minimum=1), default=None,
                    help="runs per batch (default: at most 2048, about three chunks per worker)")
-    q.add_argument("--workers", type=int, default=1, help="worker processes (default 1; 2 uses both cores)")
+    q.add_argument("--workers", type=int_flag(minimum=1, maximum=1024), default=1, help="worker processes (default 1; 2 uses both cores)")
     q.add_argument("--no-progress", action="store_true", help="no progress bar")
     q.set_defaults(func=run_policy)
 
@@ -97,6 +102,8 @@ def run_report(args: argparse.Namespace) -> int:
     trajectory, orbit = None, None
     if args.trajectory:
         name, _, run = args.trajectory.partition(":")
+        if not name or (run and not run.isdigit()):
+            raise ValueError(f"--trajectory expects NAME or NAME:RUN with RUN a run index >= 0, got {args.trajectory!r}")
         trajectory = (name, int(run) if run else DEFAULT_TRAJECTORY_RUN)
         orbit = _orbit(args)
     paths = build_report(args.out, evaluations=_pairs(args.evals, "--eval"),
@@ -150,20 +157,19 @@ def run_policy(args: argparse.Namespace) -> int:
         run_evaluation, summarise_errors,
     )  # fmt: skip
 
-    if args.periods < 1:
-        raise ValueError("--periods must be positive")
-    if args.workers < 1 or (args.chunk_size is not None and args.chunk_size < 1):
-        raise ValueError("--workers and --chunk-size must be positive")
+    config = ClosedLoopConfig(  # first: refuses e.g. steps per period that are not a multiple of 10
+        periods=args.periods, steps_per_period=args.steps_per_period, zero_sum_projection=not args.no_projection,
+        clip=not args.no_clip, divergence_threshold=args.divergence_threshold if args.divergence_threshold > 0 else None,
+        noise=None if args.noise is None else MeasurementNoise(kind=args.noise, scale=args.noise_scale),
+    )  # fmt: skip
     orbit = _orbit(args)
     policy, ident = resolve_policy(args.policy, orbit)
     ics = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed).kept_only()
     if args.n_ics is not None:
+        if args.n_ics > len(ics):
+            raise ValueError(f"--n-ics {args.n_ics} is more than the {len(ics)} kept initial conditions of the "
+                             f"evaluation set (--n-base {args.n_base}); give at most {len(ics)}")
         ics = ics.subsample(args.n_ics)
-    config = ClosedLoopConfig(
-        periods=args.periods, steps_per_period=args.steps_per_period, zero_sum_projection=not args.no_projection,
-        clip=not args.no_clip, divergence_threshold=args.divergence_threshold or None,
-        noise=None if args.noise is None else MeasurementNoise(kind=args.noise, scale=args.noise_scale),
-    )  # fmt: skip
     out = Path(args.out)
     parts = out.with_name(out.name + ".parts")
     _terminate_as_interrupt()

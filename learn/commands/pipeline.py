@@ -11,6 +11,8 @@ import argparse
 import json
 from typing import Any
 
+from fwuav_drake.validation import int_flag, seed_flag
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("pipeline", help="run (or resume) the whole pipeline: data, training, evaluation, report",
@@ -24,8 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                       help="reduced budgets (partial data, reduced MPC, 300 ICs x 40 periods): about 15 minutes")
     mode.add_argument("--tiny", action="store_true",
                       help="smoke test: stand-in LQR expert, a few pairs, runs and periods (about a minute)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
-    p.add_argument("--workers", type=int, default=1, help="processes for the evaluation and the MPC labels (default 1)")
+    p.add_argument("--seed", type=seed_flag(), default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--workers", type=int_flag(minimum=1, maximum=1024), default=1, help="processes for the evaluation and the MPC labels (default 1)")
     p.add_argument("--solve-orbit", action="store_true", help="re-solve the orbit instead of using the shipped one")
     p.add_argument("--data-dir", default=None, help="expert data-set directory (default data/expert/<variant>)")
     p.add_argument("--data-source", choices=("auto", "lqr"), default=None,
@@ -45,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         ("--standin-ics", "initial conditions of the stand-in LQR data set"),
                         ("--min-partial-pairs", "fewest usable pairs of a partial data set before the stand-in is used"),
                         ("--orthogonality-periods", "open-loop periods of the CG4/RK4 orthogonality figure")):
-        budgets.add_argument(flag, type=int, default=None, help=help_)
+        budgets.add_argument(flag, type=int_flag(minimum=1), default=None, help=help_)
     p.add_argument("--no-trajectory", action="store_true", help="skip the closed-loop trajectory figure")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines are still printed)")
     p.set_defaults(func=run_pipeline_command)

@@ -11,6 +11,8 @@ import argparse
 import json
 import time
 
+from fwuav_drake.validation import float_flag, int_flag, seed_flag
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train a policy by BC, DAgger, DART or COIL",
@@ -18,24 +20,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("algorithm", choices=("bc", "dagger", "dart", "coil"))
     p.add_argument("--data", required=True, help="data set: an expert data-set directory or a demonstrations .npz")
     p.add_argument("--orbit", default=None, help="orbit file (default: the packaged orbit of the data set's variant)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--seed", type=seed_flag(), default=0, help="seed of every random choice (default 0)")
     p.add_argument("--out", required=True, help="policy checkpoint to write (.pt)")
-    p.add_argument("--hidden", type=int, default=None, help="hidden units (default 36; DAgger 60)")
-    p.add_argument("--epochs", type=int, default=25, help="trainer epochs per fit (default 25)")
+    p.add_argument("--hidden", type=int_flag(minimum=1), default=None, help="hidden units (default 36; DAgger 60)")
+    p.add_argument("--epochs", type=int_flag(minimum=1), default=25, help="trainer epochs per fit (default 25)")
     p.add_argument("--trainer", choices=("lm", "adam", "lbfgs"), default="lm",
                    help="lm: Bayesian-regularised Levenberg-Marquardt (trainbr, default); adam/lbfgs with weight decay")
-    p.add_argument("--iterations", type=int, default=5, help="algorithm iterations (COIL, DAgger, DART; default 5)")
-    p.add_argument("--alpha", type=float, default=0.75, help="COIL blending weight (default 0.75)")
+    p.add_argument("--iterations", type=int_flag(minimum=1), default=5, help="algorithm iterations (COIL, DAgger, DART; default 5)")
+    p.add_argument("--alpha", type=float_flag(minimum=0.0, maximum=1.0), default=0.75, help="COIL blending weight (default 0.75)")
     p.add_argument("--refit-init", choices=("projection", "random"), default="projection",
                    help="COIL step-8 re-fit starts from the projected network (default) or from fresh random "
                         "weights (the reference; its ||f(0)|| is then ~1e-2, see docs/learning.md)")
-    p.add_argument("--periods", type=int, default=5, help="DAgger/DART roll-out periods (default 5)")
-    p.add_argument("--directions", type=int, default=None, help="DAgger/DART initial directions (default 10 / 15)")
-    p.add_argument("--steps-per-period", type=int, default=None, help="roll-out integration steps per period")
-    p.add_argument("--workers", type=int, default=0, help="processes for expert labels (DAgger/DART; 0: in-process)")
-    p.add_argument("--mpc-steps-per-period", type=int, default=None,
+    p.add_argument("--periods", type=int_flag(minimum=1), default=5, help="DAgger/DART roll-out periods (default 5)")
+    p.add_argument("--directions", type=int_flag(minimum=1), default=None, help="DAgger/DART initial directions (default 10 / 15)")
+    p.add_argument("--steps-per-period", type=int_flag(minimum=1), default=None, help="roll-out integration steps per period")
+    p.add_argument("--workers", type=int_flag(minimum=0, maximum=1024), default=0, help="processes for expert labels (DAgger/DART; 0: in-process)")
+    p.add_argument("--mpc-steps-per-period", type=int_flag(minimum=1), default=None,
                    help="DAgger/DART: the MPC expert's integration steps per period (default: its own, 100)")
-    p.add_argument("--mpc-iterations", type=int, default=None,
+    p.add_argument("--mpc-iterations", type=int_flag(minimum=1), default=None,
                    help="DAgger/DART: the MPC expert's iteration limit (SQP iterations of its default solver; default: its own)")
     p.add_argument("--progress-dir", default=None,
                    help="DAgger/DART: directory for per-iteration progress; a rerun with the same arguments "

@@ -20,11 +20,14 @@ import numpy as np
 
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import perturb_states, sample_unit_blocks, weighted_error_norm
+from fwuav_drake.validation import SEED_MAX, check_int
 
-__all__ = ["InitialConditions", "evaluation_initial_conditions", "EVALUATION_SCALES", "N_BASE_DRAWS"]
+__all__ = ["InitialConditions", "evaluation_initial_conditions", "EVALUATION_SCALES", "N_BASE_DRAWS", "MAX_N_BASE"]
 
 #: Number of base perturbation draws of the reference evaluation.
 N_BASE_DRAWS = 1500
+#: Largest ``n_base``: 13 scales x 1e5 draws are 1.3 million candidate states (0.19 GB each copy).
+MAX_N_BASE = 100_000
 #: The 13 perturbation scales ``logspace(1, -2, 13)``.
 EVALUATION_SCALES = np.logspace(1.0, -2.0, 13)
 
@@ -73,11 +76,12 @@ class InitialConditions:
     def subsample(self, n: int) -> "InitialConditions":
         """``n`` conditions spread evenly over this (ordered) set, so every scale stays represented.
 
-        Used for reduced runs; ``n >= len(self)`` returns the set unchanged.
+        Used for reduced runs; ``n == len(self)`` returns the set unchanged, more is refused.
         """
-        if n <= 0:
-            raise ValueError(f"number of initial conditions must be positive, got {n}")
-        if n >= len(self):
+        n = check_int(n, "number of initial conditions", minimum=1)
+        if n > len(self):
+            raise ValueError(f"{n} initial conditions asked for, but the set holds only {len(self)}")
+        if n == len(self):
             return self
         idx = np.unique(np.round(np.linspace(0, len(self) - 1, n)).astype(int))
         return self.select(idx)
@@ -108,8 +112,8 @@ def evaluation_initial_conditions(
     Returns:
         Every candidate (use :meth:`InitialConditions.kept_only` for the evaluation set).
     """
-    if n_base <= 0 or int(n_base) != n_base:
-        raise ValueError(f"n_base must be a positive integer, got {n_base}")
+    n_base = check_int(n_base, "n_base (base perturbation draws)", minimum=1, maximum=MAX_N_BASE)
+    seed = check_int(seed, "seed of the evaluation set", minimum=0, maximum=SEED_MAX)
     s = np.asarray(scales, dtype=float).ravel()
     if s.size == 0 or not np.all(np.isfinite(s)) or np.any(s <= 0):
         raise ValueError(f"scales must be positive finite numbers, got {scales!r}")
