@@ -9,7 +9,9 @@ Layout of a data-set directory
 * ``shards/ic_NNNNNN.npz``: everything about initial condition ``NNNNNN`` (one closed-loop run of
   ``periods`` MPC periods): period-start states (P+1,18), normalised errors (P+1,12), weighted
   errors (P+1,), applied slopes (P,60), and per solve the acceptance, status, time, cost,
-  attempts. Written atomically, so a shard is either complete or absent.
+  attempts, and ``settings``: the JSON fingerprint of what the run depends on (variant, orbit,
+  model, MPC settings, seed, periods; shards written before it existed lack it). Written
+  atomically, so a shard is either complete or absent. File handling: ``expert/dataset_files.py``.
 * ``summary.json``: acceptance rate, median solve time, error reduction per period (rewritten after
   every shard; its ``complete`` flag is the manifest's).
 
@@ -17,8 +19,10 @@ Kill-safety and determinism: the work unit is one initial condition, its shard n
 and its retries are seeded from ``(seed, index)``; a run killed at any moment (SIGKILL included)
 and restarted with the same arguments keeps every finished shard, recomputes only missing ones and
 ends with the same data set. Shards present on disk but not yet in the manifest (killed between
-the two renames) are verified and adopted. A corrupt shard is reported by name and set aside
-(renamed ``*.corrupt``), never silently used.
+the two renames) are verified and adopted if their settings fingerprint is this run's; a shard of
+other settings, or one without a fingerprint that no valid manifest lists, is set aside
+(``*.foreign``) and recomputed. A corrupt shard is reported by name (on standard error) and set
+aside (``*.corrupt``), never silently used.
 
 Pairs (``decisions.md``): for each period of each run, (normalised 12-dim error at the period
 start, the 60 slopes applied in it), kept only if the solve was accepted and the weighted error
@@ -27,10 +31,9 @@ first ``target_pairs`` in IC order (runs are computed in index order until enoug
 """
 from __future__ import annotations
 
-import contextlib
-import hashlib
 import json
 import os
+import sys
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, wait, FIRST_COMPLETED
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,8 +43,14 @@ import numpy as np
 
 from fwuav_drake.fileio import atomic_write_bytes, atomic_write_json
 from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.processes import exit_with_parent
 from fwuav_drake.tracking import perturb_states, sample_unit_blocks
+from fwuav_drake.validation import check_int
 
+from .dataset_files import (
+    DATASET_FORMAT, DATASET_FORMAT_VERSION, check_same_run, npz_bytes, read_manifest, read_shard, settings_array,
+    sha256_hex, shard_mismatch, shard_name, shard_settings, writer_lock,
+)  # fmt: skip
 from .mpc import MPCConfig, MPCProblem, run_mpc
 
 __all__ = [
@@ -54,27 +63,7 @@ __all__ = [
     "run_initial_condition",
 ]
 
-DATASET_FORMAT = "fwuav-expert-dataset"
-DATASET_FORMAT_VERSION = 1
 N_ZERO_PAIRS = 300
-SHARD_KEYS = {
-    "ic_index": (), "period_states": ("P1", 18), "normalised_errors": ("P1", 12), "weighted_errors": ("P1",),
-    "slopes": ("P", 60), "accepted": ("P",), "status": ("P",), "solve_s": ("P",), "cost": ("P",),
-    "attempts": ("P",),
-}
-
-
-# --------------------------------------------------------------------------- shard bytes -----
-def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    import io
-
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    return buf.getvalue()
-
-
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
 
 
 # ------------------------------------------------------------------------------ sampling ----
@@ -82,10 +71,9 @@ def sample_initial_conditions(orbit: HoverOrbit, n_ics: int, seed: int) -> np.nd
     """The ``n_ics`` initial states (n_ics,18) of a data set: ``decisions.md`` sampling
     (radius-uniform unit blocks from ``numpy.random.default_rng(seed)``, scaled by ``PV``,
     ``R = R_d exp(hat(dtheta))``). IC ``i`` does not depend on ``n_ics``."""
-    if int(n_ics) != n_ics or n_ics < 1:
-        raise ValueError(f"n_ics must be a positive integer, got {n_ics}")
-    rng = np.random.default_rng(int(seed))
-    dX = sample_unit_blocks(rng, int(n_ics)) * np.asarray(orbit.scales)
+    n_ics = check_int(n_ics, "n_ics", minimum=1)
+    rng = np.random.default_rng(check_int(seed, "seed", minimum=0))
+    dX = sample_unit_blocks(rng, n_ics) * np.asarray(orbit.scales)
     return perturb_states(orbit.X0, dX)
 
 
@@ -149,64 +137,6 @@ def _manifest_header(orbit: HoverOrbit, config: MPCConfig, n_ics: int, seed: int
         "n_zero_pairs": int(n_zero),
         "sampling": "decisions.md: radius-uniform unit blocks (numpy default_rng(seed)), R = R_d exp(hat(dtheta))",
     }
-
-
-_IDENTITY_KEYS = ("format", "variant", "orbit", "mpc", "seed", "n_ics", "periods", "target_pairs", "n_zero_pairs")
-
-
-def _json_norm(obj: Any) -> Any:
-    return json.loads(json.dumps(obj))
-
-
-#: MPC settings added after data sets were made, with the value that every earlier run used.
-_MPC_SETTINGS_ADDED = {"fd_scheme": "central"}
-
-
-def _check_same_run(old: dict[str, Any], new: dict[str, Any], where: Path) -> None:
-    if isinstance(old.get("mpc"), dict):  # a manifest from before a setting existed ran its default
-        old = {**old, "mpc": {**_MPC_SETTINGS_ADDED, **old["mpc"]}}
-    for k in _IDENTITY_KEYS:
-        if _json_norm(old.get(k)) != _json_norm(new.get(k)):
-            if k == "variant":
-                raise ValueError(f"data set {where} was made with the {old.get(k)!r} variant, not {new.get(k)!r}")
-            raise ValueError(f"data set {where} was made with different {k!r}; use another --out directory "
-                             f"(existing: {json.dumps(old.get(k))[:200]}, requested: {json.dumps(new.get(k))[:200]})")
-
-
-def _shard_name(i: int) -> str:
-    return f"ic_{i:06d}.npz"
-
-
-def _validate_shard(arrays: dict[str, np.ndarray], periods: int, name: str) -> None:
-    for k, shape in SHARD_KEYS.items():
-        if k not in arrays:
-            raise ValueError(f"shard {name} is corrupt: missing array {k!r}")
-        want = tuple(periods + 1 if s == "P1" else periods if s == "P" else s for s in shape)
-        if arrays[k].shape != want:
-            raise ValueError(f"shard {name} is corrupt: {k} has shape {arrays[k].shape}, expected {want}")
-    diverged = bool(arrays.get("diverged", False))
-    if not diverged:
-        for k in ("period_states", "normalised_errors", "weighted_errors", "slopes", "solve_s"):
-            if not np.all(np.isfinite(arrays[k])):
-                raise ValueError(f"shard {name} is corrupt: {k} has non-finite values")
-
-
-def _read_shard(path: Path, periods: int, sha256: str | None = None) -> dict[str, np.ndarray]:
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise ValueError(f"shard {path} listed in the manifest is missing") from None
-    if sha256 is not None and _sha256(data) != sha256:
-        raise ValueError(f"shard {path} is corrupt: its SHA-256 does not match the manifest")
-    try:
-        import io
-
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except Exception as err:  # zipfile/npy errors of a truncated or overwritten file
-        raise ValueError(f"shard {path} is corrupt: {type(err).__name__}: {err}") from None
-    _validate_shard(arrays, periods, str(path))
-    return arrays
 
 
 # -------------------------------------------------------------------------------- pairs ------
@@ -285,69 +215,70 @@ def generate_dataset(
         on_shard: callback after each shard is written (used by tests).
     """
     config = config or MPCConfig()
+    n_ics = check_int(n_ics, "n_ics", minimum=1)
+    seed = check_int(seed, "seed", minimum=0)
+    periods = check_int(periods, "periods", minimum=1)
+    n_zero = check_int(n_zero, "n_zero", minimum=0)
+    workers = check_int(workers, "workers", minimum=1)
+    if target_pairs is not None:
+        target_pairs = check_int(target_pairs, "target_pairs", minimum=1)
     out = Path(out)
     shard_dir = out / "shards"
+    if shard_dir.is_symlink():
+        raise RuntimeError(f"refusing to write data set {out}: its shards folder is a symbolic link")
     shard_dir.mkdir(parents=True, exist_ok=True)
-    with _writer_lock(out):
+    with writer_lock(out):
         return _generate_locked(out, shard_dir, orbit=orbit, n_ics=n_ics, seed=seed, config=config,
                                 periods=periods, target_pairs=target_pairs, n_zero=n_zero, workers=workers,
                                 scheduler=scheduler, executor=executor, progress=progress, on_shard=on_shard)
 
 
-@contextlib.contextmanager
-def _writer_lock(out: Path):
-    """One writer per data-set directory: an advisory POSIX record lock (``lockf``) on
-    ``out/.lock``, released when the writer ends (also when it is killed), so two generators never
-    interleave shards. A record lock, unlike ``flock``, is not inherited by forked pool workers,
-    which may outlive an interrupted writer for a moment."""
-    import fcntl
+def _warn(text: str) -> None:
+    print(f"warning: {text}", file=sys.stderr)  # stdout carries the command's JSON only
 
-    fh = open(out / ".lock", "a+")
-    try:
-        try:
-            fcntl.lockf(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:  # EAGAIN/EACCES: held by another process
-            fh.seek(0)
-            owner = fh.read().strip() or "another process"
-            raise RuntimeError(f"data set {out} is being written by {owner}; wait for it or stop it") from None
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"pid {os.getpid()}\n")
-        fh.flush()
-        yield
-    finally:
-        fh.close()
+
+def _set_aside(path: Path, suffix: str, why: str) -> None:
+    _warn(f"shard {path} {why}; set aside as {path.name}{suffix} and recomputed")
+    os.replace(path, path.with_name(path.name + suffix))
 
 
 def _generate_locked(out: Path, shard_dir: Path, *, orbit, n_ics, seed, config, periods, target_pairs, n_zero,
                      workers, scheduler, executor, progress, on_shard) -> Path:
     header = _manifest_header(orbit, config, n_ics, seed, periods, target_pairs, n_zero)
+    settings = shard_settings(header)
     man_path = out / "manifest.json"
     manifest = dict(header, shards={}, complete=False)
-    if man_path.exists():
-        try:
-            old = json.loads(man_path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"manifest {man_path} is not valid JSON ({err}); it was not written by this tool") from None
-        _check_same_run(old, header, out)
-        manifest["shards"] = dict(old.get("shards", {}))
+    if man_path.exists() or man_path.is_symlink():
+        old = read_manifest(man_path)
+        check_same_run(old, header, out)
+        manifest["shards"] = dict(old["shards"])
     X0s = sample_initial_conditions(orbit, n_ics, seed)
-    # Verify listed shards and adopt unlisted complete ones (killed between shard and manifest writes).
+    # Verify listed shards; adopt unlisted ones (killed between shard and manifest writes) only when
+    # their settings fingerprint is this run's.
     done: dict[int, dict[str, np.ndarray]] = {}
     for path in sorted(shard_dir.glob("ic_*.npz")):
-        i = int(path.stem.split("_")[1])
+        try:
+            i = int(path.stem.split("_")[1])
+        except ValueError:
+            _warn(f"{path} is not a shard name of this tool; left alone")
+            continue
         rec = manifest["shards"].get(path.name)
         try:
-            arrays = _read_shard(path, periods, rec["sha256"] if rec else None)
+            arrays = read_shard(path, periods, rec["sha256"] if rec else None)
             if int(arrays["ic_index"]) != i or not np.allclose(arrays["period_states"][0], X0s[i], atol=0, rtol=0):
                 raise ValueError(f"shard {path} is corrupt: it does not belong to initial condition {i}")
         except (ValueError, IndexError) as err:
-            print(f"warning: {err}; set aside as {path.name}.corrupt and recomputed")
+            _warn(f"{err}; set aside as {path.name}.corrupt and recomputed")
             os.replace(path, path.with_name(path.name + ".corrupt"))
             manifest["shards"].pop(path.name, None)
             continue
+        foreign = shard_mismatch(arrays, settings, vouched=rec is not None)
+        if foreign is not None:
+            _set_aside(path, ".foreign", foreign)
+            manifest["shards"].pop(path.name, None)
+            continue
         if rec is None:
-            manifest["shards"][path.name] = {"ic_index": i, "sha256": _sha256(path.read_bytes())}
+            manifest["shards"][path.name] = {"ic_index": i, "sha256": sha256_hex(path.read_bytes())}
         done[i] = arrays
     for name in list(manifest["shards"]):
         if not (shard_dir / name).exists():
@@ -371,12 +302,15 @@ def _generate_locked(out: Path, shard_dir: Path, *, orbit, n_ics, seed, config, 
     client = None
     if executor is None:
         if scheduler:
-            from distributed import Client
-
+            try:
+                from distributed import Client
+            except ImportError:
+                raise RuntimeError("--scheduler needs Dask's distributed scheduler: pip install 'fwuav-drake[dask]' "
+                                   "(or dask[distributed])") from None
             client = Client(scheduler)
             executor = client.get_executor()
         else:
-            own_executor = executor = ProcessPoolExecutor(max_workers=max(1, int(workers)))
+            own_executor = executor = ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent)
     n_parallel = max(1, int(workers)) if scheduler is None else max(1, len(client.scheduler_info()["workers"]))
     cfg = config.to_dict()
     bar = None
@@ -399,11 +333,11 @@ def _generate_locked(out: Path, shard_dir: Path, *, orbit, n_ics, seed, config, 
             finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
             for f in sorted(finished, key=lambda f: pending[f]):
                 i = pending.pop(f)
-                arrays = f.result()
-                data = _npz_bytes(arrays)
-                name = _shard_name(i)
+                arrays = dict(f.result(), settings=settings_array(settings))
+                data = npz_bytes(arrays)
+                name = shard_name(i)
                 atomic_write_bytes(shard_dir / name, data)
-                manifest["shards"][name] = {"ic_index": i, "sha256": _sha256(data)}
+                manifest["shards"][name] = {"ic_index": i, "sha256": sha256_hex(data)}
                 atomic_write_json(man_path, manifest)
                 done[i] = arrays
                 atomic_write_json(out / "summary.json", load_dataset(out).summary())  # says complete: false
@@ -517,18 +451,11 @@ def load_dataset(path: str | os.PathLike[str], *, orbit: HoverOrbit | None = Non
     man_path = out / "manifest.json"
     if not man_path.exists():
         raise FileNotFoundError(f"no data set in {out} (manifest.json is missing)")
-    try:
-        m = json.loads(man_path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"manifest {man_path} is not valid JSON: {err}") from None
-    if m.get("format") != DATASET_FORMAT:
-        raise ValueError(f"{man_path} is not an fwuav expert data-set manifest (format {m.get('format')!r})")
-    if int(m.get("format_version", 0)) > DATASET_FORMAT_VERSION:
-        raise ValueError(f"{man_path} has format_version {m['format_version']}, newer than this package reads")
+    m = read_manifest(man_path)
     if variant is not None and m["variant"] != variant:
         raise ValueError(f"data set {out} was made with the {m['variant']!r} model variant, not {variant!r}")
     if orbit is not None:
-        fp = _json_norm(orbit.fingerprint())
+        fp = json.loads(json.dumps(orbit.fingerprint()))
         mine = m["orbit"]
         if fp["variant"] != mine["variant"]:
             raise ValueError(f"data set {out} was made on a {mine['variant']!r}-variant orbit, "
@@ -542,9 +469,12 @@ def load_dataset(path: str | os.PathLike[str], *, orbit: HoverOrbit | None = Non
     if not allow_incomplete and not m.get("complete", False):
         raise ValueError(f"data set {out} is not complete (resume it with the same arguments)")
     periods = int(m["periods"])
-    shards = []
+    shards, settings = [], shard_settings(m)
     for name, rec in sorted(m["shards"].items(), key=lambda kv: kv[1]["ic_index"]):
-        shards.append(_read_shard(out / "shards" / name, periods, rec["sha256"]))
+        shards.append(read_shard(out / "shards" / name, periods, rec["sha256"]))
+        foreign = shard_mismatch(shards[-1], settings, vouched=True)
+        if foreign is not None:
+            raise ValueError(f"shard {out / 'shards' / name} does not belong to its manifest: {foreign}")
     # IC order, contiguous prefix only when a target applies (the data set is the first pairs in IC order)
     idx = [int(s["ic_index"]) for s in shards]
     if m.get("target_pairs") is not None:

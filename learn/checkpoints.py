@@ -75,8 +75,9 @@ def _read(path: Path) -> dict[str, Any]:
         raise FileNotFoundError(f"policy file not found: {path}")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises RuntimeError/EOFError/UnpicklingError/zip errors
-        raise ValueError(f"policy file {path} is corrupt or truncated ({type(err).__name__}: {err})") from None
+    except Exception:  # torch raises RuntimeError/EOFError/UnpicklingError/zip errors, often many lines long
+        # weights_only=True refuses any pickle that is not plain tensors and containers (a crafted or foreign file)
+        raise ValueError(f"not a policy checkpoint (or corrupt): {path}") from None
     if not isinstance(payload, dict) or payload.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path} is not an fwuav policy checkpoint (format {payload.get('format') if isinstance(payload, dict) else None!r})")
     if int(payload.get("format_version", 0)) > POLICY_FORMAT_VERSION:

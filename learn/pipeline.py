@@ -510,7 +510,9 @@ class Pipeline:
         if c.workers > 1:
             from concurrent.futures import ProcessPoolExecutor
 
-            executor = ProcessPoolExecutor(max_workers=c.workers)
+            from fwuav_drake.processes import exit_with_parent
+
+            executor = ProcessPoolExecutor(max_workers=c.workers, initializer=exit_with_parent)
         return ExpertPolicy(orbit=orbit, config=mpc, executor=executor, seed=c.seed, strict=False), executor
 
     def _expert_label(self, kind: str) -> str:

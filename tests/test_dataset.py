@@ -225,7 +225,7 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_directory(referenc
 def test_manifest_from_before_a_new_mpc_setting_counts_as_the_same_run(tmp_path):
     """A manifest written before `fd_scheme` existed ran with its default (central), so
     resuming it with the default settings is allowed; another value is refused."""
-    from expert.mpc_dataset import _check_same_run
+    from expert.dataset_files import check_same_run as _check_same_run
     from expert.mpc import MPCConfig
 
     new = {"format": "x", "variant": "reference", "mpc": MPCConfig().to_dict(), "seed": 0}

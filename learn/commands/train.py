@@ -104,7 +104,9 @@ def run(args: argparse.Namespace) -> int:
         if args.mpc_iterations is not None:
             config = replace(config, major_iterations_limit=args.mpc_iterations)
         if args.workers > 0:
-            executor = ProcessPoolExecutor(max_workers=args.workers)
+            from fwuav_drake.processes import exit_with_parent
+
+            executor = ProcessPoolExecutor(max_workers=args.workers, initializer=exit_with_parent)
         kw.update(expert=ExpertPolicy(orbit=orbit, config=config, executor=executor, seed=args.seed, strict=False),
                   orbit=orbit,
                   iterations=args.iterations, periods=args.periods, steps_per_period=args.steps_per_period)

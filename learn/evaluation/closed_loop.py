@@ -39,6 +39,7 @@ from fwuav_drake.fileio import atomic_savez
 from fwuav_drake.integrators import deviation_from_slopes, integrate
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.processes import exit_with_parent
 from fwuav_drake.tracking import normalised_error, tracking_error, weighted_error_norm
 
 from .control import N_CHANNELS, N_SLOPES, policy_name, postprocess_slopes, project_zero_sum, slope_bound
@@ -396,6 +397,7 @@ def _chunk_worker(policy, orbit, model, X0, run_index, config, noise_seed, on_pe
 
 def _init_worker() -> None:
     # One process per core: keep torch (if a learned policy brings it) single-threaded.
+    exit_with_parent()
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
 
@@ -440,6 +442,8 @@ def run_evaluation(
     """
     if workers <= 0:
         raise ValueError(f"workers must be positive, got {workers}")
+    if len(initial_conditions) == 0:
+        raise ValueError("no initial conditions to evaluate: the set is empty")
     if chunk_size is None:
         chunk_size = auto_chunk_size(len(initial_conditions), workers)
     if chunk_size <= 0:
