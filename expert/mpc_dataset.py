@@ -222,6 +222,8 @@ def generate_dataset(
     workers = check_int(workers, "workers", minimum=1)
     if target_pairs is not None:
         target_pairs = check_int(target_pairs, "target_pairs", minimum=1)
+    if scheduler and executor is None:
+        _require_distributed()
     out = Path(out)
     shard_dir = out / "shards"
     if shard_dir.is_symlink():
@@ -231,6 +233,14 @@ def generate_dataset(
         return _generate_locked(out, shard_dir, orbit=orbit, n_ics=n_ics, seed=seed, config=config,
                                 periods=periods, target_pairs=target_pairs, n_zero=n_zero, workers=workers,
                                 scheduler=scheduler, executor=executor, progress=progress, on_shard=on_shard)
+
+
+def _require_distributed() -> None:
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        raise RuntimeError("a Dask scheduler needs the 'distributed' package, which is missing: "
+                           "pip install 'dask[distributed]' (a dependency of fwuav-drake)") from None
 
 
 def _warn(text: str) -> None:

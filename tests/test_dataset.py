@@ -3,6 +3,8 @@ corrupt shards and mismatched orbits. A reduced MPC (20 steps per period, 8 SQP 
 2 periods, 4 initial conditions) keeps the runs short; the machinery is the same."""
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -234,3 +236,230 @@ def test_manifest_from_before_a_new_mpc_setting_counts_as_the_same_run(tmp_path)
     other = {**new, "mpc": MPCConfig(fd_scheme="forward").to_dict()}
     with pytest.raises(ValueError, match="different 'mpc'"):
         _check_same_run({**new, "mpc": old_mpc}, other, tmp_path)
+
+
+# ------------------------------------------------- resume adopts only its own shards (issue 15) ----
+class _Stop(Exception):
+    pass
+
+
+class _RecordingExecutor:
+    """Records what a resume submits and stops it there (nothing is computed)."""
+
+    def __init__(self):
+        self.submitted = []
+
+    def submit(self, fn, *args):
+        self.submitted.append(args[4])  # run_initial_condition(orbit, config, x0, seed, ic_index, periods)
+        raise _Stop
+
+
+def _names(folder, pattern):
+    return sorted(p.name for p in folder.glob(pattern))
+
+
+def _strip_fingerprint(path):
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files if k != "settings"}
+    np.savez_compressed(path, **arrays)
+    return arrays
+
+
+def test_new_shards_carry_the_settings_fingerprint(made, reference_orbit):
+    with np.load(made / "shards" / "ic_000000.npz") as z:
+        settings = json.loads(str(z["settings"]))
+    man = json.loads((made / "manifest.json").read_text())
+    assert settings["mpc"] == FAST.to_dict() == man["mpc"] and settings["seed"] == 11 and settings["periods"] == 2
+    assert settings["orbit"] == json.loads(json.dumps(reference_orbit.fingerprint()))
+    assert settings["model"] == man["model"] and settings["variant"] == "reference"
+
+
+def test_resume_without_manifest_and_other_settings_adopts_no_shard(made, reference_orbit, tmp_path, capsys):
+    """The issue's case: delete manifest.json, rerun with other MPC settings: no old shard is adopted."""
+    out = tmp_path / "other"
+    shutil.copytree(made, out)
+    (out / "manifest.json").unlink()
+    other = MPCConfig(solver="sqp", major_iterations_limit=3, steps_per_period=10, major_feasibility_tolerance=0.05,
+                      max_defect=0.05)
+    ex = _RecordingExecutor()
+    with pytest.raises(_Stop):
+        generate_dataset(orbit=reference_orbit, out=out, config=other, executor=ex, **ARGS)
+    assert ex.submitted == [0]  # the first run is computed anew
+    assert _names(out / "shards", "ic_*.npz") == []
+    assert _names(out / "shards", "*.foreign") == [f"ic_{i:06d}.npz.foreign" for i in range(3)]
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["shards"] == {} and man["complete"] is False and man["mpc"] == other.to_dict()
+    out_text, err = capsys.readouterr()
+    assert out_text == ""  # warnings go to standard error only
+    assert err.count("made with other settings (mpc differ)") == 3
+
+
+def test_resume_without_manifest_and_the_same_settings_adopts_every_shard(made, reference_orbit, tmp_path):
+    out = tmp_path / "same"
+    shutil.copytree(made, out)
+    (out / "manifest.json").unlink()
+    ex = _RecordingExecutor()
+    generate_dataset(orbit=reference_orbit, out=out, config=FAST, executor=ex, **ARGS)
+    assert ex.submitted == []
+    _same(load_dataset(out, allow_incomplete=False), load_dataset(made))
+
+
+def test_a_shard_without_fingerprint_is_adopted_only_when_a_manifest_lists_it(made, reference_orbit, tmp_path,
+                                                                             capsys):
+    out = tmp_path / "old"
+    shutil.copytree(made, out)
+    old = out / "shards" / "ic_000001.npz"
+    _strip_fingerprint(old)  # a shard as written before fingerprints existed
+    man = json.loads((out / "manifest.json").read_text())
+    man["shards"][old.name]["sha256"] = hashlib.sha256(old.read_bytes()).hexdigest()
+    (out / "manifest.json").write_text(json.dumps(man))
+    # A valid manifest of this run vouches for it: adopted, nothing computed.
+    ex = _RecordingExecutor()
+    generate_dataset(orbit=reference_orbit, out=out, config=FAST, executor=ex, **ARGS)
+    assert ex.submitted == [] and _names(out / "shards", "*.foreign") == []
+    _same(load_dataset(out), load_dataset(made))
+    # Without a manifest nothing vouches for it: set aside and recomputed; the fingerprinted ones stay.
+    (out / "manifest.json").unlink()
+    with pytest.raises(_Stop):
+        generate_dataset(orbit=reference_orbit, out=out, config=FAST, executor=ex, **ARGS)
+    assert ex.submitted == [1]
+    assert _names(out / "shards", "ic_*.npz") == ["ic_000000.npz", "ic_000002.npz"]
+    assert _names(out / "shards", "*.foreign") == ["ic_000001.npz.foreign"]
+    assert "carries no settings fingerprint" in capsys.readouterr().err
+
+
+def test_a_listed_shard_of_other_settings_is_refused_on_load(made, reference_orbit, tmp_path):
+    out = tmp_path / "mixed"
+    shutil.copytree(made, out)
+    path = out / "shards" / "ic_000000.npz"
+    arrays = _strip_fingerprint(path)
+    settings = json.loads(str(np.load(made / "shards" / "ic_000000.npz")["settings"]))
+    np.savez_compressed(path, **arrays, settings=np.array(json.dumps(dict(settings, seed=99))))
+    man = json.loads((out / "manifest.json").read_text())
+    man["shards"][path.name]["sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    (out / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ValueError, match=r"ic_000000.npz does not belong to its manifest: .*\(seed differ\)"):
+        load_dataset(out)
+
+
+@pytest.mark.parametrize("content, message", [
+    (lambda text: text[: len(text) // 2], "is truncated or corrupt (invalid JSON at character"),
+    (lambda text: "null", "does not hold a JSON object (it holds NoneType null)"),
+    (lambda text: json.dumps(dict(json.loads(text), shards=list(json.loads(text)["shards"]))),
+     "'shards' must be a JSON object, got list"),
+    (lambda text: json.dumps(dict(json.loads(text), shards={"ic_000000.npz": None})), "shard entry 'ic_000000.npz'"),
+])  # fmt: skip
+def test_a_broken_manifest_is_refused_with_how_to_recover(made, reference_orbit, tmp_path, capsys, content, message):
+    from fwuav_drake.cli import main
+
+    out = tmp_path / "broken"
+    shutil.copytree(made, out)
+    man = out / "manifest.json"
+    man.write_text(content(man.read_text()))
+    for call in (lambda: load_dataset(out),
+                 lambda: generate_dataset(orbit=reference_orbit, out=out, config=FAST, executor=_RecordingExecutor(),
+                                          **ARGS)):  # fmt: skip
+        with pytest.raises(ValueError) as err:
+            call()
+        assert message in str(err.value) and "move it aside and rerun the same" in str(err.value)
+    assert main(["expert", "info", str(out)]) == 2
+    out_text, err_text = capsys.readouterr()
+    assert out_text == "" and err_text.count("\n") == 1 and message in err_text
+
+
+def test_the_committed_data_sets_still_load_and_resume(tmp_path):
+    """Shards written before fingerprints existed: a valid manifest vouches for them."""
+    from expert.mpc import MPCConfig as Config
+    from fwuav_drake.orbit import default_orbit
+
+    root = os.path.join(os.path.dirname(__file__), "..", "data", "expert")
+    for variant in ("consistent", "reference"):
+        ds = load_dataset(os.path.join(root, variant), orbit=default_orbit(variant), variant=variant,
+                          allow_incomplete=False)
+        assert ds.n_pairs == 1287 + 300
+    out = tmp_path / "consistent"
+    shutil.copytree(os.path.join(root, "consistent"), out)
+    m = json.loads((out / "manifest.json").read_text())
+    ex = _RecordingExecutor()
+    generate_dataset(orbit=default_orbit("consistent"), out=out, config=Config(**m["mpc"]), n_ics=m["n_ics"],
+                     seed=m["seed"], periods=m["periods"], target_pairs=m["target_pairs"], n_zero=m["n_zero_pairs"],
+                     executor=ex, progress=False)
+    assert ex.submitted == [] and not _names(out / "shards", "*.foreign")
+    assert json.loads((out / "manifest.json").read_text())["shards"] == m["shards"]
+
+
+# ------------------------------------------------------------------------ the writer lock ----
+def test_a_symlinked_lock_is_refused_and_its_target_untouched(reference_orbit, tmp_path, capsys):
+    from fwuav_drake.cli import main
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    out = tmp_path / "prepared"
+    out.mkdir()
+    (out / ".lock").symlink_to(victim)
+    with pytest.raises(RuntimeError, match=r"its lock file .*\.lock is a symbolic link"):
+        generate_dataset(orbit=reference_orbit, out=out, config=FAST, executor=_RecordingExecutor(), **ARGS)
+    assert main(["expert", "dataset", "--variant", "reference", "--n-ics", "1", "--seed", "0", "--out", str(out),
+                 "--no-progress"]) == 2
+    assert "is a symbolic link" in capsys.readouterr().err
+    assert victim.read_text() == "precious\n" and (out / ".lock").is_symlink()
+    assert not (out / "manifest.json").exists()
+    # a hard link to another file is refused the same way
+    (out / ".lock").unlink()
+    os.link(victim, out / ".lock")
+    with pytest.raises(RuntimeError, match="other hard links"):
+        generate_dataset(orbit=reference_orbit, out=out, config=FAST, executor=_RecordingExecutor(), **ARGS)
+    assert victim.read_text() == "precious\n"
+
+
+def test_atomic_writes_replace_a_link_instead_of_writing_through_it(tmp_path):
+    from fwuav_drake.fileio import atomic_write_text
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    link = tmp_path / "manifest.json"
+    link.symlink_to(victim)
+    atomic_write_text(link, "new\n")
+    assert victim.read_text() == "precious\n"
+    assert not link.is_symlink() and link.read_text() == "new\n"
+
+
+# ------------------------------------------------------------------ no orphans, no tracebacks ----
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process table through psutil on Linux")
+def test_pool_workers_end_when_the_generator_is_killed(tmp_path):
+    psutil = pytest.importorskip("psutil")
+    out = tmp_path / "orphans"
+    cmd = [sys.executable, "-m", "fwuav_drake.cli", "expert", "dataset", "--variant", "reference", "--n-ics", "2",
+           "--seed", "1", "--out", str(out), "--workers", "1", "--periods", "1", "--n-zero", "0", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    workers = []
+    try:
+        parent = psutil.Process(proc.pid)
+        deadline = time.monotonic() + 120
+        while not workers and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+            workers = parent.children()  # the pool's worker, busy with a full-size MPC run (tens of seconds)
+        assert workers, "the generator started no worker"
+        os.kill(proc.pid, signal.SIGKILL)  # the parent only: its worker must notice by itself
+        proc.wait()
+        gone, alive = psutil.wait_procs(workers, timeout=10)
+        assert alive == [], f"workers {[p.pid for p in alive]} outlived their parent"
+    finally:
+        for p in workers:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                p.kill()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_a_scheduler_without_distributed_fails_in_one_line(reference_orbit, tmp_path, monkeypatch, capsys):
+    from fwuav_drake.cli import main
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # `import distributed` raises ImportError
+    rc = main(["expert", "dataset", "--variant", "reference", "--n-ics", "1", "--seed", "0", "--out",
+               str(tmp_path / "ds"), "--scheduler", "tcp://127.0.0.1:1", "--no-progress"])
+    out, err = capsys.readouterr()
+    assert rc == 2 and out == "" and err.count("\n") == 1
+    assert "needs the 'distributed' package" in err and "pip install 'dask[distributed]'" in err
+    assert not (tmp_path / "ds").exists()
