@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
 
+from fwuav_drake.fileio import strict_json
 from fwuav_drake.validation import float_flag, int_flag, seed_flag
 
 
@@ -96,14 +96,14 @@ def run_dataset(args: argparse.Namespace) -> int:
                            config=_config(args), periods=args.periods, target_pairs=args.target_pairs,
                            n_zero=args.n_zero, workers=args.workers, scheduler=args.scheduler,
                            progress=not args.no_progress)
-    print(json.dumps(dataset_info(out)))
+    print(strict_json(dataset_info(out)))
     return 0
 
 
 def run_info(args: argparse.Namespace) -> int:
     from expert.mpc_dataset import dataset_info
 
-    print(json.dumps(dataset_info(args.dir)))
+    print(strict_json(dataset_info(args.dir)))
     return 0
 
 
@@ -121,7 +121,7 @@ def run_single(args: argparse.Namespace) -> int:
         x0 = perturb_states(orbit.X0, dX)[0]
     kw = {"weights": tuple(REFERENCE_OLD_WEIGHTS)} if args.weights == "reference-old" else {}
     run = run_mpc(x0, args.periods, orbit=orbit, config=_config(args, **kw), rng=np.random.default_rng(args.seed))
-    print(json.dumps({"variant": orbit.variant, "weights": args.weights,
+    print(strict_json({"variant": orbit.variant, "weights": args.weights,
                       "period_errors": run.period_errors.tolist(), "accepted": run.accepted.tolist(),
                       "status": run.statuses, "solve_s": run.solve_times.tolist(),
                       "cost": [s.cost for s in run.solutions]}))

@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
+from fwuav_drake.fileio import strict_json
 from fwuav_drake.validation import float_flag, int_flag, seed_flag
 
 POSITIVE = float_flag(minimum=0.0, min_exclusive=True)
@@ -106,7 +106,7 @@ def run_solve(args: argparse.Namespace) -> int:
         sol = solve_orbit(init, variant=args.variant, options=opts, guess=guess)
     except OrbitSolveError as err:
         s = err.solution
-        print(json.dumps({"success": False, "status": s.status, "violated": s.violated,
+        print(strict_json({"success": False, "status": s.status, "violated": s.violated,
                           "max_scaled_residual": float(np.max(np.abs(s.residual_scaled))),
                           "out": None}), flush=True)  # fmt: skip
         print(f"fwuav orbit solve: error: {err}", file=sys.stderr)
@@ -118,7 +118,7 @@ def run_solve(args: argparse.Namespace) -> int:
         orbit = _with_info(orbit, floquet=floquet_analysis(orbit).to_dict())
     out = save_orbit(orbit, args.out)
     z0 = variables_from_orbit(init.kinematics, init.X0)
-    print(json.dumps({"success": True, "out": str(out), "variant": sol.variant, "status": sol.status,
+    print(strict_json({"success": True, "out": str(out), "variant": sol.variant, "status": sol.status,
                       "objective": sol.objective, "wall_s": round(sol.wall_s, 2), "iterations": sol.iterations,
                       "max_scaled_residual": float(np.max(np.abs(sol.residual_scaled))),
                       "residuals": {k: v for k, v in sol.residuals.items() if k != "error_coordinates"},
@@ -144,7 +144,7 @@ def run_show(args: argparse.Namespace) -> int:
     orbit = load_orbit(args.path)
     out = Path(args.out) if args.out else Path(args.path).with_suffix(".png")
     plot_orbit(orbit, out)
-    print(json.dumps({"png": str(out), "variant": orbit.variant, "frequency_hz": orbit.frequency}))
+    print(strict_json({"png": str(out), "variant": orbit.variant, "frequency_hz": orbit.frequency}))
     return 0
 
 
@@ -158,5 +158,5 @@ def run_floquet(args: argparse.Namespace) -> int:
     d = res.to_dict()
     if args.write:
         save_orbit(_with_info(orbit, floquet=d), args.path)
-    print(json.dumps(d))
+    print(strict_json(d))
     return 0

@@ -2,9 +2,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 from ..cli import registered
+from ..fileio import strict_json
 from ..validation import float_flag, int_flag
 
 #: Entry-point group of the benchmarks: name -> function(parsed args) -> JSON-ready dict.
@@ -28,5 +28,5 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     result = registered(BENCHMARK_GROUP)[args.name].load()(args)
-    print(json.dumps(result))
+    print(strict_json(result))
     return 0

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fwuav_drake.fileio import strict_json
 from fwuav_drake.validation import float_flag, int_flag, seed_flag
 
 
@@ -96,7 +96,6 @@ def _pairs(items: list[str], flag: str) -> dict[str, str]:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from learn.evaluation import json_ready
     from learn.report import build_report
 
     trajectory, orbit = None, None
@@ -109,7 +108,7 @@ def run_report(args: argparse.Namespace) -> int:
     paths = build_report(args.out, evaluations=_pairs(args.evals, "--eval"),
                          policies=_pairs(args.policy_files, "--policy-file"),
                          noise=_pairs(args.noise_results, "--noise-result"), trajectory=trajectory, orbit=orbit)
-    print(json.dumps(json_ready({k: str(v) for k, v in paths.items()})))
+    print(strict_json({k: str(v) for k, v in paths.items()}))
     return 0
 
 
@@ -124,7 +123,7 @@ def run_ics(args: argparse.Namespace) -> int:
 
     orbit = _orbit(args)
     ics = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed)
-    print(json.dumps({
+    print(strict_json({
         "n_total": len(ics),
         "n_kept": int(ics.kept.sum()),
         "per_scale": ics.per_scale_counts(),
@@ -153,7 +152,7 @@ def resolve_policy(spec: str, orbit: Any) -> tuple[Any, dict[str, Any]]:
 
 def run_policy(args: argparse.Namespace) -> int:
     from learn.evaluation import (
-        ClosedLoopConfig, MeasurementNoise, error_distribution, evaluation_initial_conditions, json_ready,
+        ClosedLoopConfig, MeasurementNoise, error_distribution, evaluation_initial_conditions,
         run_evaluation, summarise_errors,
     )  # fmt: skip
 
@@ -184,7 +183,7 @@ def run_policy(args: argparse.Namespace) -> int:
                                divergence_threshold=config.divergence_threshold)  # fmt: skip
     meta = result.metadata
     n_period = int(result.errors.shape[0]) * config.periods
-    print(json.dumps(json_ready({
+    print(strict_json({
         "out": str(out), "policy": ident, "variant": meta["variant"], "n_runs": meta["n_runs"],
         "periods": config.periods, "wall_s": round(meta["wall_s"], 3), "workers": meta["workers"],
         "chunks_reused": meta["chunks_reused"],
@@ -194,23 +193,23 @@ def run_policy(args: argparse.Namespace) -> int:
         "metrics": summary,
         # the noise test's box plot: every e_i(k), k >= 10 (or the last period of a shorter run)
         "error_distribution_after_10": error_distribution(result.errors, start_period=min(10, config.periods)),
-    })))  # fmt: skip
+    }))  # fmt: skip
     return 0
 
 
 def run_summary(args: argparse.Namespace) -> int:
-    from learn.evaluation import EvaluationResult, json_ready, summarise_errors
+    from learn.evaluation import EvaluationResult, summarise_errors
 
     res = EvaluationResult.load(args.result)
     meta = res.metadata
     freq = meta.get("orbit", {}).get("frequency")
     thr = meta.get("config", {}).get("divergence_threshold")
-    print(json.dumps(json_ready({
+    print(strict_json({
         "result": args.result, "policy": meta.get("policy"), "variant": meta.get("variant"),
         "n_runs": meta.get("n_runs"), "wall_s": meta.get("wall_s"),
         "status_counts": _status_counts(res.status),
         "metrics": summarise_errors(res.errors, frequency=freq, divergence_threshold=thr),
-    })))  # fmt: skip
+    }))  # fmt: skip
     return 0
 
 

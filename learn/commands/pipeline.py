@@ -8,9 +8,9 @@ warnings). See ``docs/pipeline.md``.
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
+from fwuav_drake.fileio import strict_json
 from fwuav_drake.validation import int_flag, seed_flag
 
 
@@ -106,7 +106,6 @@ def _restore(previous: Any) -> None:
 
 
 def run_pipeline_command(args: argparse.Namespace) -> int:
-    from learn.evaluation import json_ready
     from learn.pipeline import run_pipeline
 
     config = config_from_args(args)
@@ -115,14 +114,13 @@ def run_pipeline_command(args: argparse.Namespace) -> int:
         summary = run_pipeline(config, args.workdir, progress=not args.no_progress)
     finally:
         _restore(previous)
-    print(json.dumps(json_ready(summary)))
+    print(strict_json(summary))
     return 0
 
 
 def run_report_command(args: argparse.Namespace) -> int:
-    from learn.evaluation import json_ready
     from learn.pipeline import regenerate_report
 
     summary = regenerate_report(args.workdir, progress=not args.no_progress)
-    print(json.dumps(json_ready(summary)))
+    print(strict_json(summary))
     return 0

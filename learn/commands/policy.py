@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import argparse
-import json
+from fwuav_drake.fileio import strict_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,5 +22,5 @@ def run_info(args: argparse.Namespace) -> int:
     meta = read_policy_metadata(args.path)
     if args.no_history:
         meta.pop("history", None)
-    print(json.dumps(meta, indent=1))
+    print(strict_json(meta, indent=1))
     return 0

@@ -8,9 +8,9 @@ iteration's expert labels. The last line of standard output is a JSON summary (`
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
+from fwuav_drake.fileio import strict_json
 from fwuav_drake.validation import float_flag, int_flag, seed_flag
 
 
@@ -130,5 +130,5 @@ def run(args: argparse.Namespace) -> int:
         "data_complete": bool(complete), "wall_s": time.perf_counter() - t0,
         **{k: v for k, v in history.totals.items() if k != "wall_s"},
     }
-    print(json.dumps(summary))
+    print(strict_json(summary))
     return 0
