@@ -396,8 +396,8 @@ def _chunk_worker(policy, orbit, model, X0, run_index, config, noise_seed, on_pe
 
 
 def _init_worker() -> None:
+    exit_with_parent()  # a killed evaluation leaves no worker behind
     # One process per core: keep torch (if a learned policy brings it) single-threaded.
-    exit_with_parent()
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
 
