@@ -13,83 +13,91 @@ from fwuav_drake.cli import main
 from fwuav_drake.orbit import HoverOrbit, default_orbit, load_orbit, packaged_orbit_path, save_orbit
 
 ORBIT = str(packaged_orbit_path("reference"))
-DATASET = ["expert", "dataset", "--n-ics", "3", "--seed", "1", "--out", "{tmp}/ds"]
-EVAL = ["evaluate", "policy", "--variant", "reference", "--policy", "zero", "--out", "{tmp}/e.npz", "--no-progress"]
-TRAIN = ["train", "bc", "--data", "{tmp}/nothing", "--out", "{tmp}/p.pt"]
-SOLVE = ["orbit", "solve", "--out", "{tmp}/o.json"]
-
-CASES = [
-    (["simulate", "--periods", "0"], "--periods: expected an integer >= 1, got 0"),
-    (["simulate", "--periods", "2.5"], "--periods: expected an integer, got '2.5'"),
-    (["simulate", "--steps-per-period", "-1"], "--steps-per-period: expected an integer >= 1"),
-    (["simulate", "--perturb-seed", "-1"], "--perturb-seed: expected an integer >= 0"),
-    (["simulate", "--perturb-scale", "nan"], "--perturb-scale: expected a finite number, got nan"),
-    (["simulate", "--slowdown", "0"], "--slowdown: expected a number > 0"),
-    (["simulate", "--slowdown", "inf"], "--slowdown: expected a finite number"),
-    (["simulate", "--out", "{tmp}/out/"], "--out must name a .npz file, not a directory"),
-    (["simulate", "--out", "{tmp}/run.txt"], "--out must name a .npz file (ending in .npz)"),
-    (["simulate", "--periods", "100000", "--steps-per-period", "1000"], "above the limit of 10000000 steps"),
-    (["bench", "dynamics", "--problems", "0"], "--problems: expected an integer >= 1"),
-    (["bench", "dynamics", "--baseline-cap-s", "-1"], "--baseline-cap-s: expected a number > 0"),
-    ([*SOLVE, "--nodes", "0"], "--nodes: expected an integer >= 1"),
-    ([*SOLVE, "--nodes", "7"], "--nodes 7 must divide --steps-per-period 100"),
-    ([*SOLVE, "--steps-per-period", "0"], "--steps-per-period: expected an integer >= 1"),
-    ([*SOLVE, "--tolerance", "0"], "--tolerance: expected a number > 0"),
-    ([*SOLVE, "--max-iterations", "0"], "--max-iterations: expected an integer >= 1"),
-    ([*SOLVE, "--optimality-tolerance", "-1"], "--optimality-tolerance: expected a number > 0"),
-    ([*SOLVE, "--feasibility-tolerance", "0"], "--feasibility-tolerance: expected a number > 0"),
-    ([*SOLVE, "--stall-window", "-1"], "--stall-window: expected an integer >= 0"),
-    ([*SOLVE, "--stall-tolerance", "0"], "--stall-tolerance: expected a number > 0"),
-    ([*SOLVE, "--perturb", "2"], "--perturb: expected a number >= 0 and <= 1"),
-    ([*SOLVE, "--seed", "-1"], "--seed: expected an integer >= 0"),
-    ([*SOLVE, "-v", "3"], "--verbose: expected an integer >= 0 and <= 2"),
-    (["orbit", "floquet", ORBIT, "--steps-per-period", "0"], "--steps-per-period: expected an integer >= 1"),
-    (["evaluate", "ics", "--n-base", "0"], "--n-base: expected an integer >= 1"),
-    (["evaluate", "ics", "--n-base", "100000000"], "n_base (base perturbation draws) must be an integer >= 1 and <= 100000"),
-    (["evaluate", "ics", "--ic-seed", "-1"], "--ic-seed: expected an integer >= 0"),
-    ([*EVAL, "--n-ics", "0"], "--n-ics: expected an integer >= 1"),
-    ([*EVAL, "--n-ics", "99999999"], "--n-ics 99999999 is more than the 12291 kept initial conditions"),
-    ([*EVAL, "--periods", "0"], "--periods: expected an integer >= 1"),
-    ([*EVAL, "--steps-per-period", "15"], "steps_per_period must be a positive multiple of 10"),
-    ([*EVAL, "--divergence-threshold", "-1"], "--divergence-threshold: expected a number >= 0"),
-    ([*EVAL, "--noise-scale", "0"], "--noise-scale: expected a number > 0"),
-    ([*EVAL, "--seed", "-1"], "--seed: expected an integer >= 0"),
-    ([*EVAL, "--chunk-size", "0"], "--chunk-size: expected an integer >= 1"),
-    ([*EVAL, "--workers", "0"], "--workers: expected an integer >= 1"),
-    (["evaluate", "report", "--eval", "A=x.npz", "--out", "{tmp}/r", "--trajectory", "A:-1"],
-     "--trajectory expects NAME or NAME:RUN"),
-    ([*DATASET, "--n-ics", "0"], "--n-ics: expected an integer >= 1"),
-    ([*DATASET, "--seed", "-1"], "--seed: expected an integer >= 0"),
-    ([*DATASET, "--workers", "0"], "--workers: expected an integer >= 1"),
-    ([*DATASET, "--periods", "0"], "--periods: expected an integer >= 1"),
-    ([*DATASET, "--target-pairs", "0"], "--target-pairs: expected an integer >= 1"),
-    ([*DATASET, "--target-pairs", "-3"], "--target-pairs: expected an integer >= 1"),
-    ([*DATASET, "--n-zero", "-5"], "--n-zero: expected an integer >= 0"),
-    ([*DATASET, "--major-iterations", "0"], "--major-iterations: expected an integer >= 1"),
-    ([*DATASET, "--steps-per-period", "0"], "--steps-per-period: expected an integer >= 1"),
-    ([*DATASET, "--steps-per-period", "15"], "steps_per_period must be a positive multiple of 10"),
-    ([*DATASET, "--feasibility-tolerance", "0"], "--feasibility-tolerance: expected a number > 0"),
-    (["expert", "run", "--periods", "0"], "--periods: expected an integer >= 1"),
-    (["expert", "run", "--seed", "-1"], "--seed: expected an integer >= 0"),
-    (["expert", "run", "--state", "1,2"], "--state: expected 18 finite comma-separated numbers, got 2"),
-    ([*TRAIN, "--seed", "-1"], "--seed: expected an integer >= 0"),
-    ([*TRAIN, "--hidden", "0"], "--hidden: expected an integer >= 1"),
-    ([*TRAIN, "--epochs", "0"], "--epochs: expected an integer >= 1"),
-    ([*TRAIN, "--iterations", "0"], "--iterations: expected an integer >= 1"),
-    ([*TRAIN, "--alpha", "1.5"], "--alpha: expected a number >= 0 and <= 1"),
-    ([*TRAIN, "--periods", "0"], "--periods: expected an integer >= 1"),
-    ([*TRAIN, "--directions", "0"], "--directions: expected an integer >= 1"),
-    ([*TRAIN, "--steps-per-period", "0"], "--steps-per-period: expected an integer >= 1"),
-    ([*TRAIN, "--workers", "-1"], "--workers: expected an integer >= 0"),
-    ([*TRAIN, "--mpc-steps-per-period", "0"], "--mpc-steps-per-period: expected an integer >= 1"),
-    ([*TRAIN, "--mpc-iterations", "0"], "--mpc-iterations: expected an integer >= 1"),
-    (["pipeline", "--seed", "-1"], "--seed: expected an integer >= 0"),
-    (["pipeline", "--workers", "0"], "--workers: expected an integer >= 1"),
-    *[(["pipeline", flag, "0"], f"{flag}: expected an integer >= 1")
-      for flag in ("--epochs", "--coil-iterations", "--dagger-iterations", "--dart-iterations", "--rollout-directions",
-                   "--rollout-periods", "--mpc-steps-per-period", "--mpc-iterations", "--eval-ics", "--eval-periods",
-                   "--noise-ics", "--noise-periods", "--standin-ics", "--min-partial-pairs", "--orthogonality-periods")],
-]  # fmt: skip
+#: Per command (its leading arguments), one refused case a line: ``FLAGS VALUES | message fragment``.
+REFUSED = {
+    "simulate": """
+        --periods 0                                | --periods: expected an integer >= 1, got 0
+        --periods 2.5                              | --periods: expected an integer, got '2.5'
+        --steps-per-period -1                      | --steps-per-period: expected an integer >= 1
+        --perturb-seed -1                          | --perturb-seed: expected an integer >= 0
+        --perturb-scale nan                        | --perturb-scale: expected a finite number, got nan
+        --slowdown 0                               | --slowdown: expected a number > 0
+        --slowdown inf                             | --slowdown: expected a finite number
+        --out {tmp}/out/                           | --out must name a .npz file, not a directory
+        --out {tmp}/run.txt                        | --out must name a .npz file (ending in .npz)
+        --periods 100000 --steps-per-period 1000   | above the limit of 10000000 steps""",
+    "bench dynamics": """
+        --problems 0                               | --problems: expected an integer >= 1
+        --baseline-cap-s -1                        | --baseline-cap-s: expected a number > 0""",
+    "orbit solve --out {tmp}/o.json": """
+        --nodes 0                                  | --nodes: expected an integer >= 1
+        --nodes 7                                  | --nodes 7 must divide --steps-per-period 100
+        --steps-per-period 0                       | --steps-per-period: expected an integer >= 1
+        --tolerance 0                              | --tolerance: expected a number > 0
+        --max-iterations 0                         | --max-iterations: expected an integer >= 1
+        --optimality-tolerance -1                  | --optimality-tolerance: expected a number > 0
+        --feasibility-tolerance 0                  | --feasibility-tolerance: expected a number > 0
+        --stall-window -1                          | --stall-window: expected an integer >= 0
+        --stall-tolerance 0                        | --stall-tolerance: expected a number > 0
+        --perturb 2                                | --perturb: expected a number >= 0 and <= 1
+        --seed -1                                  | --seed: expected an integer >= 0
+        -v 3                                       | --verbose: expected an integer >= 0 and <= 2""",
+    f"orbit floquet {ORBIT}": """
+        --steps-per-period 0                       | --steps-per-period: expected an integer >= 1""",
+    "evaluate ics": """
+        --n-base 0                                 | --n-base: expected an integer >= 1
+        --n-base 100000000                         | n_base (base perturbation draws) must be an integer >= 1 and <= 100000
+        --ic-seed -1                               | --ic-seed: expected an integer >= 0""",
+    "evaluate policy --variant reference --policy zero --out {tmp}/e.npz --no-progress": """
+        --n-ics 0                                  | --n-ics: expected an integer >= 1
+        --n-ics 99999999                           | --n-ics 99999999 is more than the 12291 kept initial conditions
+        --periods 0                                | --periods: expected an integer >= 1
+        --steps-per-period 15                      | steps_per_period must be a positive multiple of 10
+        --divergence-threshold -1                  | --divergence-threshold: expected a number >= 0
+        --noise-scale 0                            | --noise-scale: expected a number > 0
+        --seed -1                                  | --seed: expected an integer >= 0
+        --chunk-size 0                             | --chunk-size: expected an integer >= 1
+        --workers 0                                | --workers: expected an integer >= 1""",
+    "evaluate report --eval A=x.npz --out {tmp}/r": """
+        --trajectory A:-1                          | --trajectory expects NAME or NAME:RUN""",
+    "expert dataset --n-ics 3 --seed 1 --out {tmp}/ds": """
+        --n-ics 0                                  | --n-ics: expected an integer >= 1
+        --seed -1                                  | --seed: expected an integer >= 0
+        --workers 0                                | --workers: expected an integer >= 1
+        --periods 0                                | --periods: expected an integer >= 1
+        --target-pairs 0                           | --target-pairs: expected an integer >= 1
+        --target-pairs -3                          | --target-pairs: expected an integer >= 1
+        --n-zero -5                                | --n-zero: expected an integer >= 0
+        --major-iterations 0                       | --major-iterations: expected an integer >= 1
+        --steps-per-period 0                       | --steps-per-period: expected an integer >= 1
+        --steps-per-period 15                      | steps_per_period must be a positive multiple of 10
+        --feasibility-tolerance 0                  | --feasibility-tolerance: expected a number > 0""",
+    "expert run": """
+        --periods 0                                | --periods: expected an integer >= 1
+        --seed -1                                  | --seed: expected an integer >= 0
+        --state 1,2                                | --state: expected 18 finite comma-separated numbers, got 2""",
+    "train bc --data {tmp}/nothing --out {tmp}/p.pt": """
+        --seed -1                                  | --seed: expected an integer >= 0
+        --hidden 0                                 | --hidden: expected an integer >= 1
+        --epochs 0                                 | --epochs: expected an integer >= 1
+        --iterations 0                             | --iterations: expected an integer >= 1
+        --alpha 1.5                                | --alpha: expected a number >= 0 and <= 1
+        --periods 0                                | --periods: expected an integer >= 1
+        --directions 0                             | --directions: expected an integer >= 1
+        --steps-per-period 0                       | --steps-per-period: expected an integer >= 1
+        --workers -1                               | --workers: expected an integer >= 0
+        --mpc-steps-per-period 0                   | --mpc-steps-per-period: expected an integer >= 1
+        --mpc-iterations 0                         | --mpc-iterations: expected an integer >= 1""",
+    "pipeline": "\n".join(["--seed -1 | --seed: expected an integer >= 0", "--workers 0 | --workers: expected an integer >= 1"]
+                          + [f"{flag} 0 | {flag}: expected an integer >= 1" for flag in (
+                              "--epochs", "--coil-iterations", "--dagger-iterations", "--dart-iterations",
+                              "--rollout-directions", "--rollout-periods", "--mpc-steps-per-period",
+                              "--mpc-iterations", "--eval-ics", "--eval-periods", "--noise-ics", "--noise-periods",
+                              "--standin-ics", "--min-partial-pairs", "--orthogonality-periods")]),
+}  # fmt: skip
+CASES = [(command.split() + flags.split(), message.strip())
+         for command, table in REFUSED.items()
+         for flags, _, message in (line.partition("|") for line in table.strip().splitlines())]
 
 
 @pytest.mark.parametrize("argv, message", CASES, ids=[" ".join(a[:2] + a[-2:]) for a, _ in CASES])
