@@ -6,7 +6,6 @@ output, a table on standard error).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Callable
@@ -16,6 +15,7 @@ METHOD_LABELS = {"bc": "BC", "dagger": "DAgger", "dart": "DART", "coil": "COIL"}
 
 
 def register_proxy(esub: argparse._SubParsersAction, orbit_args: Callable[[argparse.ArgumentParser], None]) -> None:
+    from fwuav_drake.validation import int_flag
     from learn.evaluation.proxy import ProxySettings
 
     d = ProxySettings()
@@ -28,10 +28,10 @@ def register_proxy(esub: argparse._SubParsersAction, orbit_args: Callable[[argpa
     q.add_argument("--policies-dir", default=None,
                    help="a pipeline's training folder (e.g. data/policies/consistent): evaluates every "
                         "train-<method>/policy.pt in it")
-    q.add_argument("--n-hardest", type=int, default=d.n_hardest, help=f"hardest conditions (default {d.n_hardest})")
-    q.add_argument("--n-spread", type=int, default=d.n_spread, help=f"conditions spread over the rest (default {d.n_spread})")
-    q.add_argument("--periods", type=int, default=d.periods, help=f"periods per run (default {d.periods})")
-    q.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    q.add_argument("--n-hardest", type=int_flag(minimum=0), default=d.n_hardest, help=f"hardest conditions (default {d.n_hardest})")
+    q.add_argument("--n-spread", type=int_flag(minimum=0), default=d.n_spread, help=f"conditions spread over the rest (default {d.n_spread})")
+    q.add_argument("--periods", type=int_flag(minimum=1, maximum=100_000), default=d.periods, help=f"periods per run (default {d.periods})")
+    q.add_argument("--workers", type=int_flag(minimum=1, maximum=1024), default=1, help="worker processes (default 1)")
     q.add_argument("--out", default=None, help="also write the JSON here")
     q.set_defaults(func=run_proxy_command)
 
@@ -61,12 +61,11 @@ def _policy_paths(args: argparse.Namespace) -> dict[str, Path]:
 def run_proxy_command(args: argparse.Namespace) -> int:
     from fwuav_drake.orbit import default_orbit, load_orbit
     from learn.checkpoints import load_policy
-    from learn.evaluation import evaluation_initial_conditions, json_ready
+    from fwuav_drake.fileio import strict_json
+    from learn.evaluation import evaluation_initial_conditions
     from learn.evaluation.proxy import ProxySettings, run_proxy
 
     settings = ProxySettings(n_hardest=args.n_hardest, n_spread=args.n_spread, periods=args.periods)
-    if args.workers < 1:
-        raise ValueError(f"--workers must be positive, got {args.workers}")
     paths = _policy_paths(args)
     orbit = load_orbit(args.orbit) if args.orbit else default_orbit(args.variant or "consistent")
     policies = {name: load_policy(p, orbit=orbit) for name, p in paths.items()}  # refuses another orbit/variant
@@ -74,7 +73,7 @@ def run_proxy_command(args: argparse.Namespace) -> int:
     result = run_proxy(policies, orbit, kept, settings=settings, workers=args.workers)
     result["variant"] = orbit.variant
     result["policies"] = {name: str(p) for name, p in paths.items()}
-    text = json.dumps(json_ready(result))
+    text = strict_json(result)
     if args.out:
         Path(args.out).write_text(text + "\n")
     print(f"proxy: {result['n_runs']} runs x {result['periods']} periods ({orbit.variant})", file=sys.stderr)

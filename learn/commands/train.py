@@ -8,8 +8,10 @@ iteration's expert labels. The last line of standard output is a JSON summary (`
 from __future__ import annotations
 
 import argparse
-import json
 import time
+
+from fwuav_drake.fileio import strict_json
+from fwuav_drake.validation import float_flag, int_flag, seed_flag
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,24 +20,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("algorithm", choices=("bc", "dagger", "dart", "coil"))
     p.add_argument("--data", required=True, help="data set: an expert data-set directory or a demonstrations .npz")
     p.add_argument("--orbit", default=None, help="orbit file (default: the packaged orbit of the data set's variant)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--seed", type=seed_flag(), default=0, help="seed of every random choice (default 0)")
     p.add_argument("--out", required=True, help="policy checkpoint to write (.pt)")
-    p.add_argument("--hidden", type=int, default=None, help="hidden units (default 36; DAgger 60)")
-    p.add_argument("--epochs", type=int, default=25, help="trainer epochs per fit (default 25)")
+    p.add_argument("--hidden", type=int_flag(minimum=1), default=None, help="hidden units (default 36; DAgger 60)")
+    p.add_argument("--epochs", type=int_flag(minimum=1), default=25, help="trainer epochs per fit (default 25)")
     p.add_argument("--trainer", choices=("lm", "adam", "lbfgs"), default="lm",
                    help="lm: Bayesian-regularised Levenberg-Marquardt (trainbr, default); adam/lbfgs with weight decay")
-    p.add_argument("--iterations", type=int, default=5, help="algorithm iterations (COIL, DAgger, DART; default 5)")
-    p.add_argument("--alpha", type=float, default=0.75, help="COIL blending weight (default 0.75)")
+    p.add_argument("--iterations", type=int_flag(minimum=1), default=5, help="algorithm iterations (COIL, DAgger, DART; default 5)")
+    p.add_argument("--alpha", type=float_flag(minimum=0.0, maximum=1.0), default=0.75, help="COIL blending weight (default 0.75)")
     p.add_argument("--refit-init", choices=("projection", "random"), default="projection",
                    help="COIL step-8 re-fit starts from the projected network (default) or from fresh random "
                         "weights (the reference; its ||f(0)|| is then ~1e-2, see docs/learning.md)")
-    p.add_argument("--periods", type=int, default=5, help="DAgger/DART roll-out periods (default 5)")
-    p.add_argument("--directions", type=int, default=None, help="DAgger/DART initial directions (default 10 / 15)")
-    p.add_argument("--steps-per-period", type=int, default=None, help="roll-out integration steps per period")
-    p.add_argument("--workers", type=int, default=0, help="processes for expert labels (DAgger/DART; 0: in-process)")
-    p.add_argument("--mpc-steps-per-period", type=int, default=None,
+    p.add_argument("--periods", type=int_flag(minimum=1), default=5, help="DAgger/DART roll-out periods (default 5)")
+    p.add_argument("--directions", type=int_flag(minimum=1), default=None, help="DAgger/DART initial directions (default 10 / 15)")
+    p.add_argument("--steps-per-period", type=int_flag(minimum=1), default=None, help="roll-out integration steps per period")
+    p.add_argument("--workers", type=int_flag(minimum=0, maximum=1024), default=0, help="processes for expert labels (DAgger/DART; 0: in-process)")
+    p.add_argument("--mpc-steps-per-period", type=int_flag(minimum=1), default=None,
                    help="DAgger/DART: the MPC expert's integration steps per period (default: its own, 100)")
-    p.add_argument("--mpc-iterations", type=int, default=None,
+    p.add_argument("--mpc-iterations", type=int_flag(minimum=1), default=None,
                    help="DAgger/DART: the MPC expert's iteration limit (SQP iterations of its default solver; default: its own)")
     p.add_argument("--progress-dir", default=None,
                    help="DAgger/DART: directory for per-iteration progress; a rerun with the same arguments "
@@ -102,7 +104,9 @@ def run(args: argparse.Namespace) -> int:
         if args.mpc_iterations is not None:
             config = replace(config, major_iterations_limit=args.mpc_iterations)
         if args.workers > 0:
-            executor = ProcessPoolExecutor(max_workers=args.workers)
+            from fwuav_drake.processes import exit_with_parent
+
+            executor = ProcessPoolExecutor(max_workers=args.workers, initializer=exit_with_parent)
         kw.update(expert=ExpertPolicy(orbit=orbit, config=config, executor=executor, seed=args.seed, strict=False),
                   orbit=orbit,
                   iterations=args.iterations, periods=args.periods, steps_per_period=args.steps_per_period)
@@ -126,5 +130,5 @@ def run(args: argparse.Namespace) -> int:
         "data_complete": bool(complete), "wall_s": time.perf_counter() - t0,
         **{k: v for k, v in history.totals.items() if k != "wall_s"},
     }
-    print(json.dumps(summary))
+    print(strict_json(summary))
     return 0
