@@ -877,13 +877,18 @@ class MPCRun:
 
 
 def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None, config: MPCConfig | None = None,
-            problem: MPCProblem | None = None, rng: np.random.Generator | None = None) -> MPCRun:
+            problem: MPCProblem | None = None, rng: np.random.Generator) -> MPCRun:
     """Receding-horizon MPC from the period-start state ``x0`` (18,).
 
     Each period: solve the 2-period problem, apply its first 60 slopes open loop for one period
-    from the true state, warm-start the next solve by shifting the solution one period (second
-    half forward, zeros after; nodes likewise). ``rng`` seeds the retries (default seed 0).
+    from the true state (the core's closed-loop period,
+    :func:`fwuav_drake.closed_loop_period.advance_period`, with the slopes as given: the solver's are
+    already projected and clipped), warm-start the next solve by shifting the solution one period
+    (second half forward, zeros after; nodes likewise). ``rng`` draws the perturbed guesses of the
+    retries (:meth:`MPCProblem.solve`); pass ``np.random.default_rng(seed)``.
     """
+    from fwuav_drake.closed_loop_period import OK, PeriodSettings, advance_period
+
     if problem is None:
         if orbit is None:
             raise ValueError("run_mpc needs an orbit or a problem")
@@ -892,28 +897,29 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
     X = validate_state(np.asarray(x0, dtype=float), name="MPC initial state")[0]
     if int(periods) != periods or periods < 1:
         raise ValueError(f"periods must be a positive integer, got {periods}")
-    rng = np.random.default_rng(0) if rng is None else rng
-    T = p.T
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"run_mpc needs rng, a numpy Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
+    as_given = PeriodSettings(steps_per_period=p.K, zero_sum_projection=False, clip=False)
     guess_s = guess_n = guess_q = None
     states, starts, applied, sols = [X[None]], [X], [], []
     delta = np.zeros(N_CHANNELS)
     for P in range(int(periods)):
-        t0 = P * T
-        sol = p.solve(X, guess_slopes=guess_s, guess_nodes=guess_n, guess_integrals=guess_q, t0=t0, rng=rng,
+        sol = p.solve(X, guess_slopes=guess_s, guess_nodes=guess_n, guess_integrals=guess_q, t0=P * p.T, rng=rng,
                       first_period=(P == 0))
         sols.append(sol)
         u = sol.slopes[:60]
-        traj = simulate(p.model, X, periods=1, steps_per_period=p.K, slopes=u[None], delta0=delta, t0=t0)
-        delta = deviation_from_slopes(u[None], p.K, T, delta)[2][0]
-        X = traj.X[-1]
-        states.append(traj.X[1:])
+        out = advance_period(p.model, X[None], delta[None], period_index=P, settings=as_given,
+                             reference_state=p.orbit.X0, scales=p.scales, slopes=u[None], record_every=1)
+        delta = out.deviation[0]
+        X = out.X[0]
+        states.append(out.trajectory.X[0, 1:])
         starts.append(X)
         applied.append(u)
         guess_s = np.concatenate([sol.slopes[60:], np.zeros(60)])
         guess_n = np.concatenate([sol.nodes[N_SEGMENTS:], np.repeat(sol.nodes[-1:], N_SEGMENTS, 0)])
         q = sol.integrals[N_SEGMENTS:] - sol.integrals[N_SEGMENTS - 1]  # the integral restarts each window
         guess_q = np.concatenate([q, np.repeat(q[-1:], N_SEGMENTS, 0)])
-        if not np.all(np.isfinite(X)):
+        if out.status[0] != OK:
             raise RuntimeError(f"the applied simulation diverged in period {P + 1}")
     starts_a = np.asarray(starts)
     X_d0 = p.orbit.X0

@@ -113,8 +113,9 @@ def sample_unit_blocks(rng: RandomSource, n: int) -> np.ndarray:
 
 
 def perturb_states(X_d: np.ndarray, dX: np.ndarray) -> np.ndarray:
-    """Apply 12-dim perturbations ``dX`` (n,12) [m, rad, m/s, rad/s] to the state ``X_d`` (18,):
-    additive on ``x, xdot, Omega`` and ``R = R_d exp(hat(dtheta))`` on the attitude."""
+    """``X_d (+) dX``: apply 12-dim perturbations ``dX`` (n,12) [m, rad, m/s, rad/s] to the state
+    ``X_d`` (18,) (every row perturbs the same state) or to the states ``X_d`` (n,18) (row by row):
+    additive on ``x, xdot, Omega`` and ``R = R_d exp(hat(dtheta))`` on the attitude; (n,18)."""
     d = unpack_state(np.asarray(X_d, float))
     dX = np.atleast_2d(np.asarray(dX, dtype=float))
     if dX.shape[-1] != 12:

@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from fwuav_drake.closed_loop_period import PeriodSettings, advance_period
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import normalised_error, perturb_states
-
-from .rollout import simulate_period
 
 __all__ = ["LinearFeedbackExpert", "period_map_jacobians", "lqr_expert"]
 
@@ -57,7 +56,10 @@ def period_map_jacobians(orbit: HoverOrbit, *, model=None, steps_per_period: int
     S = np.concatenate([np.zeros((24, 60)), np.eye(60) * slope_step, -np.eye(60) * slope_step])
     X = np.concatenate([orbit.X0[None], X])
     S = np.concatenate([np.zeros((1, 60)), S])
-    X_end, _ = simulate_period(model, X, S, t0=0.0, delta0=np.zeros((X.shape[0], 6)), steps_per_period=K)
+    # the raw slopes (no projection or clipping: the difference steps are the point)
+    raw = PeriodSettings(steps_per_period=K, zero_sum_projection=False, clip=False)
+    X_end = advance_period(model, X, np.zeros((X.shape[0], 6)), period_index=0, settings=raw, reference_state=orbit.X0,
+                           scales=orbit.scales, slopes=S).X
     e = normalised_error(X_end, orbit.X0, orbit.scales)
     A = (e[1:13] - e[13:25]).T / (2 * state_step)
     B = (e[25:85] - e[85:145]).T / (2 * slope_step)

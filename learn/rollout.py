@@ -1,11 +1,11 @@
 """Batched closed-loop roll-outs for DAgger and DART, and the expert interface.
 
-A roll-out advances ``B`` runs one flapping period at a time through the batched integrator
-(``fwuav_drake.integrators.simulate``): at each period start ``t = p T`` the controller sees the
-states, returns 60 slopes per run, those are post-processed (``fwuav_drake.slope_policies.postprocess_slopes``:
-per-channel zero-sum projection and clipping to ``0.5 f``, ``decisions.md``) and integrated over
-the period, carrying the wing deviation across periods. A run that diverges (NaN) is frozen and
-reported; it never raises mid-batch.
+A roll-out advances ``B`` runs one flapping period at a time through the core's one closed-loop
+period (:func:`fwuav_drake.closed_loop_period.advance_period`): at each period start ``t = p T`` the
+controller sees the states, returns 60 slopes per run, those are post-processed
+(``fwuav_drake.slope_policies.postprocess_slopes``: per-channel zero-sum projection and clipping to
+``0.5 f``, ``decisions.md``) and integrated over the period, the wing deviation carried across
+periods by the core. A run that diverges (NaN) is frozen and reported; it never raises mid-batch.
 
 Experts. Anything callable works (see :func:`query_expert`): it is given the measured states
 (B,18) if it has ``wants_state = True`` (the MPC expert), else the normalised errors (B,12), and
@@ -21,12 +21,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from fwuav_drake.integrators import simulate
+from fwuav_drake.closed_loop_period import PeriodSettings, advance_period
 from fwuav_drake.orbit import HoverOrbit
-from fwuav_drake.slope_policies import postprocess_slopes, slope_bound
+from fwuav_drake.slope_policies import slope_bound
 from fwuav_drake.tracking import normalised_error, perturb_states, sample_unit_blocks
 
-__all__ = ["query_expert", "initial_states", "simulate_period", "RolloutResult", "rollout"]
+__all__ = ["query_expert", "initial_states", "RolloutResult", "rollout"]
 
 
 def query_expert(expert: Any, states: np.ndarray, errors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -70,15 +70,6 @@ def initial_states(orbit: HoverOrbit, rng: np.random.Generator | np.random.Rando
     return perturb_states(orbit.X0, dX)
 
 
-def simulate_period(model, X: np.ndarray, slopes: np.ndarray, *, t0: float, delta0: np.ndarray,
-                    steps_per_period: int) -> tuple[np.ndarray, np.ndarray]:
-    """Integrate one period from ``X`` (B,18) with slopes (B,60); returns ``(X_end, delta_end)``."""
-    traj = simulate(model, X, periods=1, steps_per_period=steps_per_period, slopes=slopes[:, None, :],
-                    delta0=delta0, t0=t0, record_every=steps_per_period, validate=False)
-    delta_end = delta0 + (model.period / 10) * slopes.reshape(-1, 10, 6).sum(1)
-    return traj.X[:, -1, :], delta_end
-
-
 @dataclass(frozen=True)
 class RolloutResult:
     """Closed-loop roll-outs.
@@ -107,6 +98,7 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
     ``periods`` periods from ``X0`` (B,18), batched over the runs still alive."""
     K = steps_per_period or orbit.steps_per_period
     b = slope_bound(model.frequency) if bound is None else float(bound)
+    settings = PeriodSettings(steps_per_period=K, zero_sum_projection=zero_sum_projection, clip=clip, slope_bound=b)
     X = np.array(X0, dtype=float).reshape(-1, 18)
     B = X.shape[0]
     states = np.full((B, periods + 1, 18), np.nan)
@@ -116,7 +108,6 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
     alive = np.zeros((B, periods + 1), bool)
     delta = np.zeros((B, 6))
     t_sim = t_ctl = 0.0
-    T = model.period
     for p in range(periods + 1):
         ok = np.all(np.isfinite(X), axis=1)
         alive[:, p] = ok
@@ -135,16 +126,15 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
             raise ValueError(f"controller returned shape {raw.shape}, expected ({int(ok.sum())}, 60)")
         if not np.all(np.isfinite(raw)):
             raise ValueError(f"the controller returned non-finite slopes in period {p}")
-        u = postprocess_slopes(raw, bound=b, zero_sum_projection=zero_sum_projection, clip=clip) \
-            if (zero_sum_projection or clip) else raw
-        decided[ok, p] = raw
-        applied[ok, p] = u
         tic = time.perf_counter()
-        X_end, d_end = simulate_period(model, X[ok], u, t0=p * T, delta0=delta[ok], steps_per_period=K)
+        out = advance_period(model, X[ok], delta[ok], period_index=p, settings=settings, reference_state=orbit.X0,
+                             scales=orbit.scales, slopes=raw)  # fmt: skip
         t_sim += time.perf_counter() - tic
+        decided[ok, p] = raw
+        applied[ok, p] = out.applied_slopes
         Xn = np.full_like(X, np.nan)
-        Xn[ok] = X_end
-        delta[ok] = d_end
+        Xn[ok] = out.X
+        delta[ok] = out.deviation
         X = Xn
     return RolloutResult(states=states, errors=errors, applied=applied, decided=decided, alive=alive,
                          wall_simulation_s=t_sim, wall_controller_s=t_ctl)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fwuav_drake.integrators import simulate
-from fwuav_drake.tracking import normalised_error, weighted_error_norm
+from fwuav_drake.tracking import normalised_error, perturb_states, weighted_error_norm
 from learn.evaluation import (
     ClosedLoopConfig,
     EvaluationResult,
@@ -22,7 +22,6 @@ from learn.evaluation import (
     postprocess_slopes,
 )
 from learn.evaluation.closed_loop import DIVERGED_NONFINITE, DIVERGED_THRESHOLD, OK, POLICY_NONFINITE
-from learn.evaluation.noise import oplus
 
 
 @pytest.fixture(scope="module")
@@ -185,7 +184,7 @@ def test_noise_is_on_the_policy_input_only(reference_orbit, few):
     assert not np.array_equal(other.inputs[0], pol.inputs[0])
 
 
-def test_noise_kinds_and_oplus():
+def test_noise_kinds_and_perturbed_states():
     rng = np.random.default_rng(0)
     u = MeasurementNoise(kind="radial", scale=1e-3).draw_normalised(rng, 4000).reshape(4000, 4, 3)
     assert np.all(np.linalg.norm(u, axis=-1) <= 1e-3)
@@ -197,7 +196,7 @@ def test_noise_kinds_and_oplus():
 
     X = np.concatenate([[1, 2, 3], np.eye(3).ravel(), [4, 5, 6], [7, 8, 9]])[None]
     dX = np.array([[0.1, 0, 0, 0, 0, 0.2, 0, 0.3, 0, 0, 0, 0.4]])
-    Y = oplus(X, dX)[0]
+    Y = perturb_states(X, dX)[0]
     np.testing.assert_allclose(Y[3:12].reshape(3, 3).T, expm_so3(np.array([0, 0, 0.2])))
     np.testing.assert_allclose(Y[[0, 13, 17]], [1.1, 5.3, 9.4])
 

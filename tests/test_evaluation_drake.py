@@ -7,7 +7,7 @@ import pytest
 
 from fwuav_drake.tracking import weighted_error_norm
 from learn.evaluation import ClosedLoopConfig, LinearPolicy, MeasurementNoise, evaluate_batch, evaluation_initial_conditions
-from learn.evaluation.noise import run_noise_seed
+from fwuav_drake.measurement_noise import run_noise_seed
 
 systems = pytest.importorskip("fwuav_drake.systems")
 

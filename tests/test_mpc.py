@@ -165,7 +165,7 @@ def test_bad_inputs_give_clear_errors(problem, reference_orbit):
     X = REFERENCE_CASE.copy()
     X[3:12] = 2 * X[3:12]
     with pytest.raises(ValueError, match="rotation"):
-        run_mpc(X, 1, problem=problem)
+        run_mpc(X, 1, problem=problem, rng=np.random.default_rng(0))
     with pytest.raises(ValueError, match="solver"):
         MPCConfig(solver="fmincon")
     with pytest.raises(ValueError, match="weights"):
@@ -205,7 +205,7 @@ def test_default_solve_converges_to_a_feasible_point_whose_simulation_has_its_co
 @pytest.mark.parametrize("weights", ["reference-old", "default"])
 def test_reference_case_error_falls_every_period(reference_orbit, weights):
     cfg = MPCConfig(weights=tuple(REFERENCE_OLD_WEIGHTS)) if weights == "reference-old" else MPCConfig()
-    run = run_mpc(REFERENCE_CASE, 3, orbit=reference_orbit, config=cfg)
+    run = run_mpc(REFERENCE_CASE, 3, orbit=reference_orbit, config=cfg, rng=np.random.default_rng(0))
     e = run.period_errors
     if weights == "reference-old":
         assert np.all(np.diff(e) < 0), e

@@ -8,15 +8,13 @@ import numpy as np
 from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
 
 from ..integrators import N_SEGMENTS
+from ..measurement_noise import NOISE_KINDS, MeasurementNoise, measured_states, period_noise
 from ..slope_policies import N_SLOPES, SlopePolicy, policy_name, postprocess_slopes, slope_bound as default_slope_bound
 from ..state import STATE_SIZE
-from ..tracking import normalised_error, perturb_states, sample_unit_blocks
+from ..tracking import normalised_error
 from .schedule import step_index
 
 __all__ = ["PeriodicPolicyController", "NOISE_KINDS"]
-
-#: Measurement-noise models on the policy input (``decisions.md``, "Evaluation").
-NOISE_KINDS = ("radial", "gaussian")
 
 
 def _seed_from(rng: np.random.Generator | int | None) -> int | None:
@@ -42,12 +40,15 @@ class PeriodicPolicyController(LeafSystem):
         clip_slopes: clip the applied slopes to ``|slope| <= slope_bound``.
         slope_bound: [rad/s]; ``0.5 f`` by default.
         noise: None, ``"radial"`` (bounded radial-uniform per 3-block, the reference's noise test)
-            or ``"gaussian"`` (independent normal per component); drawn in normalised units,
+            or ``"gaussian"`` (independent normal per component): the core's
+            :class:`~fwuav_drake.measurement_noise.MeasurementNoise`, drawn in normalised units,
             scaled by ``noise_scale * PV`` and applied to the *measured* state only
             (``x, xdot, Omega`` additively, ``R exp(hat(dtheta))``).
-        noise_scale: noise size in normalised units (1e-3 by default).
+        noise_scale: noise size in normalised units (positive; 1e-3 by default).
         rng: numpy ``Generator`` or int seed for the noise. The noise of period ``p`` is drawn from
-            ``default_rng((seed, p))``, so a run is reproducible and independent of restarts.
+            ``default_rng((seed, p))`` (:func:`~fwuav_drake.measurement_noise.period_noise`), so a run is
+            reproducible, independent of restarts, and sees the noise of the batched period
+            :func:`fwuav_drake.closed_loop_period.advance_period` with ``noise_seeds=[seed]``.
 
     Ports: input ``state`` (18); outputs ``slopes`` (60, applied, segment-major) [rad/s],
     ``raw_slopes`` (60, the policy's output) and ``policy_error`` (12, the normalised error the
@@ -100,8 +101,7 @@ class PeriodicPolicyController(LeafSystem):
             raise ValueError(f"slope_bound must be positive, got {slope_bound!r}")
         if noise is not None and noise not in NOISE_KINDS:
             raise ValueError(f"unknown noise model {noise!r}; expected None or one of {NOISE_KINDS}")
-        if noise is not None and not (np.isfinite(noise_scale) and noise_scale >= 0):
-            raise ValueError(f"noise_scale must be non-negative, got {noise_scale!r}")
+        self.noise_model = None if noise is None else MeasurementNoise(kind=noise, scale=float(noise_scale))
         self.noise, self.noise_scale = noise, float(noise_scale)
         self.noise_seed = _seed_from(rng)
         if noise is not None and self.noise_seed is None:
@@ -127,12 +127,9 @@ class PeriodicPolicyController(LeafSystem):
     # ------------------------------------------------------------------ the decision
     def measurement_noise(self, period_index: int) -> np.ndarray:
         """The normalised noise (12,) added to the measurement of period ``period_index``."""
-        if self.noise is None:
+        if self.noise_model is None:
             return np.zeros(12)
-        g = np.random.default_rng((self.noise_seed, int(period_index)))
-        if self.noise == "radial":
-            return self.noise_scale * sample_unit_blocks(g, 1)[0]
-        return self.noise_scale * g.standard_normal(12)
+        return period_noise(self.noise_model, self.noise_seed, period_index)
 
     def decide(self, X: np.ndarray, period_index: int, time: float = float("nan")) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(normalised error (12,), raw slopes (60,), applied slopes (60,))`` for the measured
@@ -142,8 +139,8 @@ class PeriodicPolicyController(LeafSystem):
         if not np.all(np.isfinite(X)):  # diverged: no decision; NaN propagates as in the integrator
             nan = np.full(N_SLOPES, np.nan)
             return np.full(12, np.nan), nan, nan
-        if self.noise is not None:
-            X = perturb_states(X, self.measurement_noise(period_index) * self.scales)[0]
+        if self.noise_model is not None:
+            X = measured_states(X[None], self.noise_model, [self.noise_seed], period_index, self.scales)[0]
         err = normalised_error(X, self.reference_state, self.scales)
         inp = X[None, :] if self.wants_state else err[None, :]
         where = f"at period {period_index} (t = {time:.6g} s)"

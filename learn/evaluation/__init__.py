@@ -5,7 +5,8 @@
   closed-loop trajectory.
 * :mod:`.metrics`: ultimate bound ``b``, ``t_T``, the envelope ``e0 exp(-gamma k)``, divergence
   fraction, noise-test distribution; pure functions of the error matrix.
-* :mod:`.noise`: measurement noise on the policy input.
+* measurement noise on the policy input: :mod:`fwuav_drake.measurement_noise` (re-exported here).
+* one closed-loop period: :mod:`fwuav_drake.closed_loop_period` (the evaluator's loop calls it).
 * :mod:`.control`: policies (zero, linear); the slope post-processing is :mod:`fwuav_drake.slope_policies`'.
 """
 from .closed_loop import (
@@ -31,7 +32,7 @@ from .metrics import (
     time_to_bound,
     ultimate_bound,
 )
-from .noise import MeasurementNoise, oplus
+from fwuav_drake.measurement_noise import MeasurementNoise
 
 __all__ = [
     "STATUS_NAMES", "BatchResult", "ClosedLoopConfig", "ClosedLoopTrajectory", "EvaluationResult",
@@ -40,5 +41,5 @@ __all__ = [
     "EVALUATION_SCALES", "InitialConditions", "evaluation_initial_conditions",
     "Envelope", "UltimateBound", "divergence_fraction", "error_distribution", "fit_envelope", "json_ready",
     "summarise_errors", "time_to_bound", "ultimate_bound",
-    "MeasurementNoise", "oplus",
+    "MeasurementNoise",
 ]  # fmt: skip

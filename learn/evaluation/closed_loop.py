@@ -1,6 +1,7 @@
 """Batched closed-loop Monte-Carlo evaluation of a policy (``reference_learning.md`` section 5.2).
 
-Each period ``k`` (time ``t = kT``), for every run still alive:
+Each period ``k`` (time ``t = kT``), every run still alive goes through the core's one closed-loop
+period, :func:`fwuav_drake.closed_loop_period.advance_period`:
 
 1. the policy sees the normalised error ``e = tracking_error(X_meas, X_d) / PV`` of the measured
    state (the true state, or ``X (+) noise``) against the orbit's phase-0 state ``X_d`` (or the
@@ -35,15 +36,24 @@ from typing import Any, Callable
 
 import numpy as np
 
+from fwuav_drake.closed_loop_period import (
+    DIVERGED_NONFINITE,
+    DIVERGED_THRESHOLD,
+    OK,
+    POLICY_NONFINITE,
+    STATUS_NAMES,
+    PeriodSettings,
+    advance_period,
+    divergence_status,
+)
 from fwuav_drake.fileio import atomic_savez
-from fwuav_drake.integrators import deviation_from_slopes, integrate
+from fwuav_drake.measurement_noise import MeasurementNoise, run_noise_seed
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
-from fwuav_drake.tracking import normalised_error, tracking_error, weighted_error_norm
+from fwuav_drake.tracking import tracking_error, weighted_error_norm
 
-from .control import N_CHANNELS, N_SLOPES, policy_name, postprocess_slopes, project_zero_sum, slope_bound
+from .control import N_CHANNELS, N_SLOPES
 from .initial_conditions import InitialConditions
-from .noise import MeasurementNoise, oplus, period_noise, run_noise_seed
 
 __all__ = [
     "ClosedLoopConfig",
@@ -55,14 +65,15 @@ __all__ = [
     "simulate_closed_loop",
     "STATUS_NAMES",
     "DEFAULT_DIVERGENCE_THRESHOLD",
+    "OK",
+    "DIVERGED_THRESHOLD",
+    "DIVERGED_NONFINITE",
+    "POLICY_NONFINITE",
 ]
 
 #: Weighted error above which a run counts as diverged and stops being integrated.
 DEFAULT_DIVERGENCE_THRESHOLD = 1e3
-#: Run status codes.
-OK, DIVERGED_THRESHOLD, DIVERGED_NONFINITE, POLICY_NONFINITE = 0, 1, 2, 3
-STATUS_NAMES = {OK: "ok", DIVERGED_THRESHOLD: "diverged (error above threshold)",
-                DIVERGED_NONFINITE: "diverged (non-finite state)", POLICY_NONFINITE: "policy returned non-finite slopes"}  # fmt: skip
+# Run status codes (OK, DIVERGED_*, POLICY_NONFINITE, STATUS_NAMES): fwuav_drake.closed_loop_period's.
 RESULT_FORMAT = "fwuav-evaluation"
 
 
@@ -95,18 +106,17 @@ class ClosedLoopConfig:
     def __post_init__(self) -> None:
         if int(self.periods) != self.periods or self.periods < 0:
             raise ValueError(f"periods must be a non-negative integer, got {self.periods}")
-        if self.steps_per_period <= 0 or self.steps_per_period % 10:
-            raise ValueError(f"steps_per_period must be a positive multiple of 10, got {self.steps_per_period}")
-        if self.slope_bound is not None and not (self.slope_bound > 0):
-            raise ValueError(f"slope_bound must be positive, got {self.slope_bound}")
-        if self.divergence_threshold is not None and not (self.divergence_threshold > 0):
-            raise ValueError(f"divergence_threshold must be positive, got {self.divergence_threshold}")
+        self.period_settings()  # checks the rest
+
+    def period_settings(self) -> PeriodSettings:
+        """The settings of one period for :func:`fwuav_drake.closed_loop_period.advance_period`."""
+        return PeriodSettings(steps_per_period=self.steps_per_period, zero_sum_projection=self.zero_sum_projection,
+                              clip=self.clip, slope_bound=self.slope_bound, method=self.method,
+                              divergence_threshold=self.divergence_threshold, noise=self.noise)  # fmt: skip
 
     def bound_for(self, model: FlappingWingModel) -> float | None:
         """The clipping bound used with ``model`` (None when clipping is off)."""
-        if not self.clip:
-            return None
-        return float(self.slope_bound) if self.slope_bound is not None else slope_bound(model.frequency)
+        return self.period_settings().bound_for(model)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -136,42 +146,6 @@ class BatchResult:
     status: np.ndarray
     diverged_period: np.ndarray
     clipped_periods: np.ndarray
-
-
-def _call_policy(policy: Any, X_meas: np.ndarray, X_d: np.ndarray, pv: np.ndarray, k: int) -> np.ndarray:
-    """The policy's raw slopes (n,60) for measured states (n,18) at the start of period ``k``."""
-    inp = X_meas if getattr(policy, "wants_state", False) else normalised_error(X_meas, X_d, pv)
-    out = policy(inp)
-    if hasattr(out, "detach"):  # a torch tensor
-        out = out.detach().cpu().numpy()
-    s = np.asarray(out, dtype=float)
-    n = X_meas.shape[0]
-    if s.shape != (n, N_SLOPES):
-        raise ValueError(f"policy {policy_name(policy)!r} returned shape {s.shape} at period {k}; "
-                         f"expected ({n}, {N_SLOPES})")
-    return s
-
-
-def _apply(raw: np.ndarray, config: "ClosedLoopConfig", bound: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """(applied slopes, whether the bound was active) for finite raw slopes (n,60)."""
-    applied = postprocess_slopes(raw, bound=bound, zero_sum_projection=config.zero_sum_projection,
-                                 clip=bound is not None)  # fmt: skip
-    if bound is None:
-        return applied, np.zeros(raw.shape[0], bool)
-    centred = project_zero_sum(raw) if config.zero_sum_projection else raw
-    return applied, np.any(np.abs(centred) > bound, axis=1)
-
-
-def _advance(model: FlappingWingModel, X: np.ndarray, delta: np.ndarray, slopes: np.ndarray, t0: float,
-             config: ClosedLoopConfig, record_every: int):
-    """Integrate one period of every row; returns (recorded states (B, n_rec, 18), times, per-step
-    deviation (K, B, 6), deviation at the period end (B, 6))."""
-    K = config.steps_per_period
-    T = model.period
-    d_steps, rates, d_end = deviation_from_slopes(slopes[:, None, :], K, T, delta)
-    traj = integrate(model, X, h=T / K, n_steps=K, t0=t0, delta=d_steps, delta_rate=rates,
-                     method=config.method, record_every=record_every, validate=False)  # fmt: skip
-    return traj, d_steps, d_end
 
 
 def evaluate_batch(
@@ -220,21 +194,14 @@ def evaluate_batch(
         if noise_seed is None:
             raise ValueError("measurement noise needs a noise_seed")
         run_seeds = [run_noise_seed(noise_seed, i) for i in run_index]
-    bound = config.bound_for(model)
-    thr = np.inf if config.divergence_threshold is None else float(config.divergence_threshold)
+    settings = config.period_settings()
 
     errors = np.full((B, P + 1), np.inf)
-    status = np.zeros(B, dtype=np.int8)
     diverged_period = np.full(B, -1, dtype=np.int32)
     clipped = np.zeros(B, dtype=np.int32)
     delta = np.zeros((B, N_CHANNELS))
-    e0 = weighted_error_norm(X, Xd, pv)
-    errors[:, 0] = np.where(np.isfinite(e0), e0, np.inf)
-    bad0 = ~np.isfinite(e0)
-    status[bad0], diverged_period[bad0] = DIVERGED_NONFINITE, 0
-    over0 = np.isfinite(e0) & (e0 > thr)
-    status[over0], diverged_period[over0] = DIVERGED_THRESHOLD, 0
-    T = model.period
+    errors[:, 0], status = divergence_status(X, Xd, pv, config.divergence_threshold)
+    diverged_period[status != OK] = 0
     start = 0
     if checkpoint is not None:
         if int(checkpoint_every) != checkpoint_every or checkpoint_every <= 0:
@@ -252,30 +219,17 @@ def evaluate_batch(
             alive = np.flatnonzero(status == OK)
             if alive.size == 0:
                 break
-            Xa = X[alive]
-            Xm = Xa
-            if run_seeds is not None:
-                dn = np.stack([period_noise(config.noise, run_seeds[i], k) for i in alive])
-                Xm = oplus(Xa, dn * pv)
-            raw = _call_policy(policy, Xm, Xd, pv, k)
-            finite = np.all(np.isfinite(raw), axis=1)
-            if not np.all(finite):
-                bad = alive[~finite]
-                status[bad], diverged_period[bad] = POLICY_NONFINITE, k
-                alive, Xa, raw = alive[finite], Xa[finite], raw[finite]
-                if alive.size == 0:
-                    break
-            applied, active = _apply(raw, config, bound)
-            clipped[alive] += active
-            traj, _, d_end = _advance(model, Xa, delta[alive], applied, k * T, config, config.steps_per_period)
-            Xn = traj.X[:, -1, :]
-            e = weighted_error_norm(Xn, Xd, pv)
-            X[alive], delta[alive] = Xn, d_end
-            nonfinite = ~(np.all(np.isfinite(Xn), axis=1) & np.isfinite(e))
-            errors[alive, k + 1] = np.where(nonfinite, np.inf, e)
-            over = ~nonfinite & (e > thr)
-            status[alive[nonfinite]], diverged_period[alive[nonfinite]] = DIVERGED_NONFINITE, k + 1
-            status[alive[over]], diverged_period[alive[over]] = DIVERGED_THRESHOLD, k + 1
+            seeds = None if run_seeds is None else [run_seeds[i] for i in alive]
+            out = advance_period(model, X[alive], delta[alive], period_index=k, settings=settings, reference_state=Xd,
+                                 scales=pv, policy=policy, noise_seeds=seeds)  # fmt: skip
+            status[alive] = out.status
+            ended = out.status != OK
+            diverged_period[alive[ended]] = np.where(out.status[ended] == POLICY_NONFINITE, k, k + 1)
+            if not np.any(out.integrated):
+                break
+            X[alive], delta[alive] = out.X, out.deviation
+            clipped[alive] += out.clipped
+            errors[alive, k + 1] = out.error
             if checkpoint is not None and (k + 1) % checkpoint_every == 0 and k + 1 < P:
                 atomic_savez(Path(checkpoint), fingerprint=np.array(fingerprint), periods_done=np.array(k + 1),
                              X=X, delta=delta, errors=errors, status=status, diverged_period=diverged_period,
@@ -614,7 +568,7 @@ def simulate_closed_loop(
     :func:`evaluate_batch` (stops early if the run diverges)."""
     model = orbit.model() if model is None else model
     X = np.asarray(X0, dtype=float).reshape(1, 18)
-    K, T = config.steps_per_period, model.period
+    K = config.steps_per_period
     Xd, pv = np.asarray(orbit.X0), np.asarray(orbit.scales)
     orbit_steps = orbit.reference_states(K, 1)[:-1]  # phase samples 0..K-1
     run_seed = None
@@ -622,25 +576,23 @@ def simulate_closed_loop(
         if rng is None:
             raise ValueError("measurement noise needs rng (a numpy Generator)")
         run_seed = int(rng.integers(0, 2**63 - 1))
-    bound = config.bound_for(model)
-    thr = np.inf if config.divergence_threshold is None else config.divergence_threshold
+    settings = config.period_settings()
     ts, Xs, Ds, S, E = [0.0], [X[0]], [np.zeros(N_CHANNELS)], [], [float(weighted_error_norm(X[0], Xd, pv))]
     delta = np.zeros((1, N_CHANNELS))
     with np.errstate(all="ignore"):
         for k in range(config.periods):
-            Xm = X if run_seed is None else oplus(X, period_noise(config.noise, run_seed, k)[None] * pv)
-            raw = _call_policy(policy, Xm, Xd, pv, k)
-            if not np.all(np.isfinite(raw)):
+            out = advance_period(model, X, delta, period_index=k, settings=settings, reference_state=Xd, scales=pv,
+                                 policy=policy, noise_seeds=None if run_seed is None else [run_seed], record_every=1)
+            if not out.integrated[0]:
                 break
-            applied, _ = _apply(raw, config, bound)
-            traj, d_steps, d_end = _advance(model, X, delta, applied, k * T, config, 1)
+            traj = out.trajectory
             ts.extend(traj.t[1:])
             Xs.extend(traj.X[0, 1:])
-            Ds.extend(list(d_steps[1:, 0]) + [d_end[0]])
-            S.append(applied[0])
-            X, delta = traj.X[:, -1], d_end
-            E.append(float(weighted_error_norm(X[0], Xd, pv)))
-            if not np.isfinite(E[-1]) or E[-1] > thr:
+            Ds.extend(list(out.step_deviations[1:, 0]) + [out.deviation[0]])
+            S.append(out.applied_slopes[0])
+            X, delta = out.X, out.deviation
+            E.append(float(weighted_error_norm(X[0], Xd, pv)))  # NaN, not inf, once diverged
+            if out.status[0] != OK:
                 break
     Xs = np.asarray(Xs)
     phase = np.arange(len(Xs)) % K
