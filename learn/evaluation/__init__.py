@@ -9,6 +9,8 @@
 * one closed-loop period: :mod:`fwuav_drake.closed_loop_period` (the evaluator's loop calls it).
 * :mod:`.control`: policies (zero, linear); the slope post-processing is :mod:`fwuav_drake.slope_policies`'.
 """
+from fwuav_drake.measurement_noise import MeasurementNoise
+
 from .closed_loop import (
     STATUS_NAMES,
     BatchResult,
@@ -32,7 +34,6 @@ from .metrics import (
     time_to_bound,
     ultimate_bound,
 )
-from fwuav_drake.measurement_noise import MeasurementNoise
 
 __all__ = [
     "STATUS_NAMES", "BatchResult", "ClosedLoopConfig", "ClosedLoopTrajectory", "EvaluationResult",
