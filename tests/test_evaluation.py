@@ -291,31 +291,31 @@ def test_checkpoint_restores_the_carried_deviation_and_names_its_batch(reference
     with pytest.raises(ValueError, match="noise seed"):
         evaluate_batch(policy, reference_orbit, X0, cfg, checkpoint=ck, run_index=kw["run_index"], noise_seed=3)
     # a checkpoint of the first version (fingerprint of the batch only) is still resumed
-    legacy = closed_loop._digest({"X0": closed_loop._array_sha256(X0), "run_index": [4, 5], "config": cfg.to_dict()})
+    legacy = closed_loop.settings_digest({"X0": closed_loop.array_sha256(X0), "run_index": [4, 5], "config": cfg.to_dict()})
     closed_loop.atomic_savez(ck, **(saved | {"fingerprint": np.array(legacy)}))
     again = evaluate_batch(policy, reference_orbit, X0, cfg, checkpoint=ck, **kw)
     np.testing.assert_array_equal(again.errors, whole.errors)
 
 
 def test_run_evaluation_resumes_a_chunk_in_progress(reference_orbit, few, tmp_path, monkeypatch):
-    from learn.evaluation import closed_loop
+    from learn.evaluation import runner
 
     cfg = ClosedLoopConfig(periods=4)
     policy = LinearPolicy(gain=np.random.default_rng(5).normal(0, 0.05, (60, 12)))
     fresh = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, progress=False)
     parts = tmp_path / "parts"
-    original = closed_loop._chunk_worker
+    original = runner._chunk_worker
 
     def interrupted_last_chunk(*args, **kwargs):
         if args[3].shape[0] == 1:  # chunk 2 (one run): stop it after 3 periods
             kwargs["on_period"] = _interrupt_at(3)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(closed_loop, "_chunk_worker", interrupted_last_chunk)
+    monkeypatch.setattr(runner, "_chunk_worker", interrupted_last_chunk)
     with pytest.raises(_Interrupt):
         run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, parts_dir=parts, checkpoint_every=1,
                        progress=False)
-    monkeypatch.setattr(closed_loop, "_chunk_worker", original)
+    monkeypatch.setattr(runner, "_chunk_worker", original)
     assert (parts / "chunk_000000.npz").exists() and (parts / "chunk_000002.partial.npz").exists()
     counting = RecordingPolicy(inner=policy)
     resumed = run_evaluation(counting, reference_orbit, few, cfg, chunk_size=2, parts_dir=parts, progress=False)

@@ -1,8 +1,9 @@
 """Closed-loop Monte-Carlo evaluation of hover policies (the paper's comparison).
 
 * :mod:`.initial_conditions`: the 19500-candidate / 12291-kept evaluation set.
-* :mod:`.closed_loop`: the batched evaluator, resumable chunked runs on a process pool, one recorded
-  closed-loop trajectory.
+* :mod:`.closed_loop`: the batched evaluator of one batch (``evaluate_batch``, resumable from a checkpoint).
+* :mod:`.runner`: whole evaluation sets (``run_evaluation``): chunks, a process pool, resume; ``EvaluationResult``.
+* :mod:`.trajectory`: one closed-loop run recorded at every step (``simulate_closed_loop``).
 * :mod:`.metrics`: ultimate bound ``b``, ``t_T``, the envelope ``e0 exp(-gamma k)``, divergence
   fraction, noise-test distribution; pure functions of the error matrix.
 * measurement noise on the policy input: :mod:`fwuav_drake.measurement_noise` (re-exported here).
@@ -11,16 +12,7 @@
 """
 from fwuav_drake.measurement_noise import MeasurementNoise
 
-from .closed_loop import (
-    STATUS_NAMES,
-    BatchResult,
-    ClosedLoopConfig,
-    ClosedLoopTrajectory,
-    EvaluationResult,
-    evaluate_batch,
-    run_evaluation,
-    simulate_closed_loop,
-)
+from .closed_loop import STATUS_NAMES, BatchResult, ClosedLoopConfig, evaluate_batch
 from .control import LinearPolicy, ZeroPolicy, clip_slopes, postprocess_slopes, project_zero_sum, slope_bound
 from .initial_conditions import EVALUATION_SCALES, InitialConditions, evaluation_initial_conditions
 from .metrics import (
@@ -34,6 +26,8 @@ from .metrics import (
     time_to_bound,
     ultimate_bound,
 )
+from .runner import EvaluationResult, run_evaluation
+from .trajectory import ClosedLoopTrajectory, simulate_closed_loop
 
 __all__ = [
     "STATUS_NAMES", "BatchResult", "ClosedLoopConfig", "ClosedLoopTrajectory", "EvaluationResult",

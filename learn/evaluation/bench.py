@@ -13,9 +13,10 @@ import numpy as np
 from fwuav_drake.benchmarks import machine_info
 from fwuav_drake.orbit import default_orbit
 
-from .closed_loop import ClosedLoopConfig, _chunk_worker, _init_worker, evaluate_batch
+from .closed_loop import ClosedLoopConfig, evaluate_batch
 from .control import ZeroPolicy
 from .initial_conditions import evaluation_initial_conditions
+from .runner import _chunk_worker, _init_worker
 
 FULL_RUN_TRAJECTORY_PERIODS = 12291 * 200
 
