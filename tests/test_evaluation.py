@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fwuav_drake.integrators import simulate
-from fwuav_drake.tracking import normalised_error, weighted_error_norm
+from fwuav_drake.tracking import normalised_error, perturb_states, weighted_error_norm
 from learn.evaluation import (
     ClosedLoopConfig,
     EvaluationResult,
@@ -22,7 +22,6 @@ from learn.evaluation import (
     postprocess_slopes,
 )
 from learn.evaluation.closed_loop import DIVERGED_NONFINITE, DIVERGED_THRESHOLD, OK, POLICY_NONFINITE
-from learn.evaluation.noise import oplus
 
 
 @pytest.fixture(scope="module")
@@ -185,7 +184,7 @@ def test_noise_is_on_the_policy_input_only(reference_orbit, few):
     assert not np.array_equal(other.inputs[0], pol.inputs[0])
 
 
-def test_noise_kinds_and_oplus():
+def test_noise_kinds_and_perturbed_states():
     rng = np.random.default_rng(0)
     u = MeasurementNoise(kind="radial", scale=1e-3).draw_normalised(rng, 4000).reshape(4000, 4, 3)
     assert np.all(np.linalg.norm(u, axis=-1) <= 1e-3)
@@ -197,7 +196,7 @@ def test_noise_kinds_and_oplus():
 
     X = np.concatenate([[1, 2, 3], np.eye(3).ravel(), [4, 5, 6], [7, 8, 9]])[None]
     dX = np.array([[0.1, 0, 0, 0, 0, 0.2, 0, 0.3, 0, 0, 0, 0.4]])
-    Y = oplus(X, dX)[0]
+    Y = perturb_states(X, dX)[0]
     np.testing.assert_allclose(Y[3:12].reshape(3, 3).T, expm_so3(np.array([0, 0, 0.2])))
     np.testing.assert_allclose(Y[[0, 13, 17]], [1.1, 5.3, 9.4])
 
@@ -292,31 +291,31 @@ def test_checkpoint_restores_the_carried_deviation_and_names_its_batch(reference
     with pytest.raises(ValueError, match="noise seed"):
         evaluate_batch(policy, reference_orbit, X0, cfg, checkpoint=ck, run_index=kw["run_index"], noise_seed=3)
     # a checkpoint of the first version (fingerprint of the batch only) is still resumed
-    legacy = closed_loop._digest({"X0": closed_loop._array_sha256(X0), "run_index": [4, 5], "config": cfg.to_dict()})
+    legacy = closed_loop.settings_digest({"X0": closed_loop.array_sha256(X0), "run_index": [4, 5], "config": cfg.to_dict()})
     closed_loop.atomic_savez(ck, **(saved | {"fingerprint": np.array(legacy)}))
     again = evaluate_batch(policy, reference_orbit, X0, cfg, checkpoint=ck, **kw)
     np.testing.assert_array_equal(again.errors, whole.errors)
 
 
 def test_run_evaluation_resumes_a_chunk_in_progress(reference_orbit, few, tmp_path, monkeypatch):
-    from learn.evaluation import closed_loop
+    from learn.evaluation import runner
 
     cfg = ClosedLoopConfig(periods=4)
     policy = LinearPolicy(gain=np.random.default_rng(5).normal(0, 0.05, (60, 12)))
     fresh = run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, progress=False)
     parts = tmp_path / "parts"
-    original = closed_loop._chunk_worker
+    original = runner._chunk_worker
 
     def interrupted_last_chunk(*args, **kwargs):
         if args[3].shape[0] == 1:  # chunk 2 (one run): stop it after 3 periods
             kwargs["on_period"] = _interrupt_at(3)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(closed_loop, "_chunk_worker", interrupted_last_chunk)
+    monkeypatch.setattr(runner, "_chunk_worker", interrupted_last_chunk)
     with pytest.raises(_Interrupt):
         run_evaluation(policy, reference_orbit, few, cfg, chunk_size=2, parts_dir=parts, checkpoint_every=1,
                        progress=False)
-    monkeypatch.setattr(closed_loop, "_chunk_worker", original)
+    monkeypatch.setattr(runner, "_chunk_worker", original)
     assert (parts / "chunk_000000.npz").exists() and (parts / "chunk_000002.partial.npz").exists()
     counting = RecordingPolicy(inner=policy)
     resumed = run_evaluation(counting, reference_orbit, few, cfg, chunk_size=2, parts_dir=parts, progress=False)

@@ -20,9 +20,10 @@ import numpy as np
 
 from fwuav_drake.orbit import HoverOrbit
 
-from .closed_loop import ClosedLoopConfig, run_evaluation
+from .closed_loop import ClosedLoopConfig
 from .initial_conditions import InitialConditions
 from .metrics import summarise_errors
+from .runner import run_evaluation
 
 __all__ = ["ProxySettings", "proxy_initial_conditions", "run_proxy"]
 
