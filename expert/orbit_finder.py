@@ -57,6 +57,7 @@ from .orbit_problem import (
     unscaled_residuals,
     variables_from_orbit,
 )
+from .supplied_derivatives import with_supplied_derivatives
 
 __all__ = ["OrbitSolveOptions", "OrbitSolution", "OrbitSolveError", "solve_orbit", "check_guess", "perturbed_guess",
            "orbit_diagnostics",
@@ -466,7 +467,6 @@ def _build_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray | No
     ``rows`` selects the defect rows put into the program (default all; see :func:`independent_rows`).
     ``scale`` (n,) makes the program's variables ``v = x / scale`` (default 1: ``v = x``).
     """
-    from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
     from pydrake.solvers import MathematicalProgram
 
     if lower is None or upper is None:
@@ -484,17 +484,18 @@ def _build_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray | No
 
     sel = np.arange(problem.n_residuals) if rows is None else np.asarray(rows, dtype=int)
 
-    def defects(vv: np.ndarray) -> np.ndarray:
-        if vv.dtype == object:  # AutoDiffXd: value and the project's Jacobian, chained to dv
-            ev = problem.evaluate(ExtractValue(vv).ravel() * s)
-            return InitializeAutoDiff(ev.residual[sel], (ev.jacobian[sel] * s) @ ExtractGradient(vv)).ravel()
-        return problem.evaluate(np.asarray(vv, float) * s, derivatives=False).residual[sel]
+    def defects_and_jacobian(vv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ev = problem.evaluate(vv * s)
+        return ev.residual[sel], ev.jacobian[sel] * s
 
-    def cost(vv: np.ndarray):
-        if vv.dtype == object:
-            ev = problem.evaluate(ExtractValue(vv).ravel() * s)
-            return InitializeAutoDiff(np.array([ev.objective]), (ev.objective_gradient * s)[None] @ ExtractGradient(vv))[0, 0]
-        return problem.evaluate(np.asarray(vv, float) * s, derivatives=False).objective
+    def cost_and_gradient(vv: np.ndarray) -> tuple[float, np.ndarray]:
+        ev = problem.evaluate(vv * s)
+        return ev.objective, ev.objective_gradient * s
+
+    defects = with_supplied_derivatives(
+        lambda vv: problem.evaluate(vv * s, derivatives=False).residual[sel], defects_and_jacobian)
+    cost = with_supplied_derivatives(
+        lambda vv: problem.evaluate(vv * s, derivatives=False).objective, cost_and_gradient)
 
     zeros = np.zeros(len(sel))
     defect_binding = prog.AddConstraint(defects, zeros, zeros, v,

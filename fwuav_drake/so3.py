@@ -14,6 +14,8 @@ __all__ = [
     "vee",
     "cross",
     "expm_so3",
+    "so3_log",
+    "right_jacobian_so3",
     "rot_x",
     "rot_y",
     "rot_z",
@@ -58,6 +60,32 @@ def expm_so3(w: np.ndarray) -> np.ndarray:
     w = np.asarray(w, dtype=float)
     E = _expm_components(ARRAY, w[..., 0], w[..., 1], w[..., 2])
     return np.stack(np.broadcast_arrays(*E), -1).reshape(w.shape[:-1] + (3, 3))
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """``vee(log R)`` [rad] for rotations ``R`` (..., 3, 3) with angle below pi (the inverse of
+    :func:`expm_so3` there); a Taylor series near the identity."""
+    R = np.asarray(R, dtype=float)
+    tr = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(tr)
+    small = th < 1e-4
+    ths = np.where(small, 1.0, th)
+    k = np.where(small, 0.5 + th * th / 12.0, ths / (2.0 * np.sin(ths)))
+    return k[..., None] * vee(R - np.swapaxes(R, -1, -2))
+
+
+def right_jacobian_so3(phi: np.ndarray) -> np.ndarray:
+    """Right Jacobian ``J_r`` (..., 3, 3) of ``phi`` (..., 3) [rad], with
+    ``exp(hat(phi + e)) = exp(hat(phi)) exp(hat(J_r(phi) e)) + O(e^2)``."""
+    phi = np.asarray(phi, dtype=float)
+    t2 = np.einsum("...i,...i->...", phi, phi)
+    t = np.sqrt(t2)
+    small = t2 < 1e-8
+    ts = np.where(small, 1.0, t)
+    a = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
+    b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - np.sin(ts)) / (ts ** 3))
+    P = hat(phi)
+    return np.eye(3) - a[..., None, None] * P + b[..., None, None] * (P @ P)
 
 
 def _expm_components(ops, w0, w1, w2) -> tuple:
