@@ -32,8 +32,10 @@ def solve_baseline(problem, X0: np.ndarray, *, cap_s: float, maxiter: int = 400)
     """Single-shooting SLSQP with solver-side forward differences (see module docstring)."""
     from scipy.optimize import minimize
 
+    from .mpc_shooting import N_HORIZON_SLOPES
+
     p = problem
-    A = p._zero_sum_matrix()[:, :120]
+    A = p.zero_sum_matrix[:, :N_HORIZON_SLOPES]
     t0 = time.perf_counter()
     n_eval = [0]
     best = {"x": np.zeros(120), "f": p.horizon_cost(X0, np.zeros(120))}

@@ -22,7 +22,7 @@ from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.so3 import expm_so3
 from fwuav_drake.state import pack_state, unpack_state, validate_state
 
-from .mpc import MPCConfig, MPCProblem, MPCSolution
+from .mpc import MPCConfig, MPCSolution, cached_problem
 
 __all__ = ["ExpertPolicy", "ExpertLabels", "states_from_errors", "solve_label"]
 
@@ -58,24 +58,10 @@ class ExpertLabels:
     cost: np.ndarray
 
 
-_PROBLEMS: dict[str, MPCProblem] = {}
-
-
-def _problem(orbit: HoverOrbit, config: dict[str, Any]) -> MPCProblem:
-    """One cached :class:`MPCProblem` per (orbit, config) in each worker process."""
-    import json
-
-    key = json.dumps([orbit.fingerprint(), config], sort_keys=True)
-    if key not in _PROBLEMS:
-        _PROBLEMS.clear()
-        _PROBLEMS[key] = MPCProblem(orbit, MPCConfig(**config))
-    return _PROBLEMS[key]
-
-
 def solve_label(orbit: HoverOrbit, config: dict[str, Any], state: np.ndarray, seed: int,
                 index: int) -> dict[str, Any]:
     """Solve one MPC problem from ``state`` (picklable worker function); retries seeded by (seed, index)."""
-    p = _problem(orbit, config)
+    p = cached_problem(orbit, config)
     sol: MPCSolution = p.solve(state, rng=np.random.default_rng([int(seed), int(index)]), first_period=True)
     return {"slopes": sol.slopes[:60], "accepted": sol.accepted, "status": sol.status, "solve_s": sol.solve_s,
             "cost": sol.cost}

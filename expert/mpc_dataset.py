@@ -42,7 +42,7 @@ from fwuav_drake.fileio import atomic_write_bytes, atomic_write_json
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import perturb_states, sample_unit_blocks
 
-from .mpc import MPCConfig, MPCProblem, run_mpc
+from .mpc import MPCConfig, cached_problem, run_mpc
 
 __all__ = [
     "DATASET_FORMAT",
@@ -90,21 +90,10 @@ def sample_initial_conditions(orbit: HoverOrbit, n_ics: int, seed: int) -> np.nd
 
 
 # ----------------------------------------------------------------------------- the worker ----
-_PROBLEM_CACHE: dict[str, MPCProblem] = {}
-
-
-def _cached_problem(orbit: HoverOrbit, config: dict[str, Any]) -> MPCProblem:
-    key = json.dumps([orbit.fingerprint(), config], sort_keys=True)
-    if key not in _PROBLEM_CACHE:
-        _PROBLEM_CACHE.clear()
-        _PROBLEM_CACHE[key] = MPCProblem(orbit, MPCConfig(**config))
-    return _PROBLEM_CACHE[key]
-
-
 def run_initial_condition(orbit: HoverOrbit, config: dict[str, Any], x0: np.ndarray, seed: int, ic_index: int,
                           periods: int) -> dict[str, np.ndarray]:
     """Run ``periods`` MPC periods from ``x0`` and return the shard arrays (worker function)."""
-    p = _cached_problem(orbit, config)
+    p = cached_problem(orbit, config)
     rng = np.random.default_rng([int(seed), int(ic_index)])
     try:
         run = run_mpc(x0, periods, problem=p, rng=rng)

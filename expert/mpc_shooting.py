@@ -1,0 +1,487 @@
+"""The multiple-shooting problem of the MPC horizon: charts, segment maps, defects, objective.
+
+Problem (``reference_expert.md`` sections 2-4, ``decisions.md`` "Expert")
+-------------------------------------------------------------------------
+* Decision variables ``u`` (120): the slopes [rad/s] of the piecewise-linear wing deviation on the
+  20 segments (10 per period) of the horizon, segment-major: ``u[6 s + c]`` is channel ``c`` on
+  segment ``s``. Per period and channel the slopes sum to zero (12 linear equalities), and
+  ``|u| <= 0.5 f`` (bounds). The deviation starts at 0 at the window start (prediction).
+* Objective ``sum_j w_j sqrt(||W (X(t_j) - X_ref(t_j))||^2 + ||W_x I(t_j)||^2)`` over the 20 segment
+  ends ``t_j``; ``w = logspace(-0.5, 1, 20)`` normalised, ``W`` the 18 state weights (default
+  ``1/PV``), ``I`` the position-error integral as a left Riemann sum on the integration grid,
+  restarted at the window start. The reference is the orbit tiled over two periods.
+
+Multiple shooting
+-----------------
+The shooting nodes are the 20 segment ends. Why segment ends: the slope is constant on a segment,
+so each segment map depends on only 24 numbers (12 node coordinates, the 6 deviations at the
+segment start, the 6 slopes); a central-difference Jacobian of all 20 segment maps then costs
+``(2*24+1) * 200`` state-steps in ONE batch of ~940 states (period nodes would need
+``(2*72+1) * 200``), and the objective, evaluated at exactly these instants, becomes an analytic
+function of the node variables. Node ``k`` holds 12 chart coordinates in units of ``PV``:
+``x = x_ref + PV_x n_x``, ``R = R_ref exp(hat(PV_theta n_theta))`` (so nodes live on SO(3)),
+``xdot = xdot_ref + PV_v n_v``, ``Omega = Omega_ref + PV_w n_w``, around the reference state at the
+node's time, and 3 integral coordinates ``q = W_x I``. Defects: ``n_{k+1} - chart(F_k(...))`` and
+``q_{k+1} - q_k - W_x dI_k`` (300 rows).
+
+Derivatives are supplied by the project: the defect Jacobian by batched central differences
+through the vectorised core (steps well above the size of the small jumps of the map, ``model.md``
+section 4), the objective gradient analytically; :meth:`ShootingProblem.mathematical_program`
+hands both to Drake through the custom-gradient pattern (:mod:`expert.supplied_derivatives`), so
+the solver never differences anything itself. The defects of the last evaluated points are kept,
+so the final check of a solve at its last trial point costs no simulation.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from fwuav_drake.integrators import N_SEGMENTS, crouch_grossman_step, simulate
+from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.slope_policies import N_CHANNELS, N_SLOPES, project_zero_sum
+from fwuav_drake.so3 import expm_so3, hat, right_jacobian_so3, so3_log
+from fwuav_drake.state import pack_state, unpack_state
+from fwuav_drake.tracking import state_weights
+
+from .sqp import SQPProblem
+from .supplied_derivatives import with_supplied_derivatives
+
+__all__ = [
+    "ShootingProblem",
+    "EvaluationCounter",
+    "time_weights",
+    "project_horizon_zero_sum",
+    "FD_SCHEMES",
+    "HORIZON_PERIODS",
+    "N_HORIZON_SLOPES",
+    "N_NODES",
+    "NODE_DIM",
+    "INTEGRAL_DIM",
+]
+
+FD_SCHEMES = ("central", "forward")
+HORIZON_PERIODS = 2
+#: Decision slopes of the horizon (two periods of ``slope_policies.N_SLOPES``): 120.
+N_HORIZON_SLOPES = HORIZON_PERIODS * N_SLOPES
+N_NODES = HORIZON_PERIODS * N_SEGMENTS  # 20
+NODE_DIM = 12
+INTEGRAL_DIM = 3
+
+
+def time_weights(n: int = N_NODES) -> np.ndarray:
+    """``logspace(-0.5, 1, n)`` normalised to sum to one."""
+    w = np.logspace(-0.5, 1.0, n)
+    return w / w.sum()
+
+
+def project_horizon_zero_sum(slopes: np.ndarray) -> np.ndarray:
+    """Horizon slopes (120,) with each channel's mean slope per period subtracted (each period
+    sums to zero): :func:`fwuav_drake.slope_policies.project_zero_sum` on each period."""
+    return project_zero_sum(np.asarray(slopes, float).reshape(HORIZON_PERIODS, N_SLOPES)).ravel()
+
+
+class EvaluationCounter:
+    """Counts the problem evaluations of one solve: batched simulations of segment maps (one per
+    defect evaluation, with or without Jacobian). The solver passes it to every evaluation it asks
+    for and reads :attr:`count` afterwards (the acceptance rule's ``min_evaluations``)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+
+class ShootingProblem:
+    """The multiple-shooting NLP of the two-period horizon around one orbit (the settings are
+    those of :class:`expert.mpc.MPCConfig`, which validates them).
+
+    Args:
+        orbit: the hover orbit (reference motion, model, ``PV``).
+        steps_per_period: CG4 steps per period (a positive multiple of 10).
+        weights: 18 state weights ``W`` on the raw state; None means ``1/PV`` of the orbit.
+        slope_bound_factor: bound ``|u| <= factor * f`` [rad/s].
+        fd_step_node: difference step on node coordinates [units of ``PV``].
+        fd_step_slope: difference step on a slope [rad/s].
+        fd_scheme: ``"central"`` or ``"forward"`` differences for the defect Jacobian.
+    """
+
+    def __init__(self, orbit: HoverOrbit, *, steps_per_period: int, weights: tuple[float, ...] | None,
+                 slope_bound_factor: float, fd_step_node: float, fd_step_slope: float, fd_scheme: str) -> None:
+        self.orbit = orbit
+        self.model = orbit.model()
+        K = int(steps_per_period)
+        self.K = K
+        self.per_seg = K // N_SEGMENTS
+        self.T = orbit.period
+        self.dt = self.T / K
+        self.h = self.T / N_SEGMENTS
+        self.fd_step_node = float(fd_step_node)
+        self.fd_step_slope = float(fd_step_slope)
+        self.fd_scheme = fd_scheme
+        self.X_ref = orbit.reference_states(K, periods=HORIZON_PERIODS)  # (2K+1, 18)
+        ref = unpack_state(self.X_ref)
+        self._ref_x, self._ref_R, self._ref_v, self._ref_w = ref
+        self.scales = np.asarray(orbit.scales, dtype=float)
+        self.weights = state_weights(self.scales) if weights is None else np.asarray(weights)
+        self.w_time = time_weights(N_NODES)
+        self.bound = slope_bound_factor * orbit.frequency
+        self.node_rows = self.per_seg * np.arange(1, N_NODES + 1)  # reference rows of the nodes
+        self.n_vars = N_HORIZON_SLOPES + N_NODES * (NODE_DIM + INTEGRAL_DIM)
+        self.zero_sum_matrix = self._zero_sum_matrix()
+        self._defect_cache: dict = {}
+
+    def _zero_sum_matrix(self) -> np.ndarray:
+        """``A`` (12, n_vars) with ``A v = 0`` iff each channel's slopes sum to zero per period."""
+        A = np.zeros((HORIZON_PERIODS * N_CHANNELS, self.n_vars))
+        for p in range(HORIZON_PERIODS):
+            for s in range(N_SEGMENTS):
+                A[6 * p: 6 * p + 6, 6 * (p * N_SEGMENTS + s): 6 * (p * N_SEGMENTS + s) + 6] = np.eye(6)
+        return A
+
+    # -- charts -------------------------------------------------------------------------------
+    def chart_to_state(self, n: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """States (B,18) from chart coordinates ``n`` (B,12) around reference rows ``rows`` (B,)."""
+        pv = self.scales
+        x = self._ref_x[rows] + pv[0:3] * n[:, 0:3]
+        R = self._ref_R[rows] @ expm_so3(pv[3:6] * n[:, 3:6])
+        v = self._ref_v[rows] + pv[6:9] * n[:, 6:9]
+        w = self._ref_w[rows] + pv[9:12] * n[:, 9:12]
+        return pack_state(x, R, v, w)
+
+    def state_to_chart(self, X: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Chart coordinates (B,12) of states ``X`` (B,18) around reference rows ``rows`` (B,)."""
+        s = unpack_state(X)
+        pv = self.scales
+        eta = so3_log(np.swapaxes(self._ref_R[rows], -1, -2) @ s.R)
+        return np.concatenate([(s.x - self._ref_x[rows]) / pv[0:3], eta / pv[3:6],
+                               (s.xdot - self._ref_v[rows]) / pv[6:9], (s.Omega - self._ref_w[rows]) / pv[9:12]], -1)
+
+    # -- segment maps with batched central differences -----------------------------------------
+    def _fd_steps(self, with_state: bool) -> np.ndarray:
+        # The deviation step is h times the slope step, so the chained Jacobian column of a slope
+        # equals the central difference of the whole defect vector in that slope exactly.
+        parts = ([np.full(NODE_DIM, self.fd_step_node), np.full(N_CHANNELS, self.h * self.fd_step_slope)]
+                 if with_state else [])
+        return np.concatenate(parts + [np.full(N_CHANNELS, self.fd_step_slope)])
+
+    def _integrate_segments(self, X: np.ndarray, d: np.ndarray, r: np.ndarray, seg: np.ndarray,
+                            t0: float, counter: EvaluationCounter | None) -> np.ndarray:
+        """One batched simulation (one evaluation on ``counter``) of segment starts ``X`` (B,18)
+        with start deviations ``d`` (B,6) and slopes ``r`` (B,6) over their segments ``seg`` (B,);
+        returns (B,15): the chart coordinates of each end state (around the next node's
+        reference) and ``W_x dI``."""
+        t_start = t0 + seg * self.h
+        row0 = seg * self.per_seg
+        integ = np.zeros((len(X), 3))
+        with np.errstate(all="ignore"):
+            for i in range(self.per_seg):
+                integ += self.dt * (X[:, 0:3] - self._ref_x[row0 + i])  # left Riemann sum
+                X = crouch_grossman_step(self.model, t_start + i * self.dt, X, self.dt, d + r * (i * self.dt), r)
+            Y = np.concatenate([self.state_to_chart(X, row0 + self.per_seg), integ * self.weights[0:3]], -1)
+        if counter is not None:
+            counter.count += 1
+        return Y
+
+    def nominal_segment_maps(self, X0: np.ndarray, t0: float, slopes: np.ndarray, nodes: np.ndarray, *,
+                             counter: EvaluationCounter | None = None) -> np.ndarray:
+        """The segment maps ``Y`` (m, 20, 15) of ``m`` decision points at once (one batched
+        simulation of ``20 m`` states): ``slopes`` (m, 120), ``nodes`` (m, 20, 12)."""
+        m = slopes.shape[0]
+        a = slopes.reshape(m, N_NODES, N_CHANNELS)
+        delta0 = self.h * np.concatenate([np.zeros((m, 1, N_CHANNELS)), np.cumsum(a, 1)[:, :-1]], 1)
+        seg = np.tile(np.arange(N_NODES), m)
+        starts = np.empty((m, N_NODES, 18))
+        starts[:, 0] = np.asarray(X0, float)
+        prev = nodes[:, :-1].reshape(-1, NODE_DIM)
+        starts[:, 1:] = self.chart_to_state(prev, np.tile(self.node_rows[:-1], m)).reshape(m, N_NODES - 1, 18)
+        Y = self._integrate_segments(starts.reshape(-1, 18), delta0.reshape(-1, N_CHANNELS),
+                                     a.reshape(-1, N_CHANNELS), seg, t0, counter)
+        return Y.reshape(m, N_NODES, -1)
+
+    def _fd_plan(self, n_cols: int) -> tuple[np.ndarray, np.ndarray]:
+        """The rows of one segment's difference batch: ``signs`` (n_rows, n_cols), row 0 the
+        nominal point and each other row one column perturbed by +-1 step; and ``weights``
+        (n_cols, n_rows) with ``column = weights @ rows / step``: ``(f+ - f-)/2`` (central) or
+        ``f+ - f0`` (forward)."""
+        two_sided = np.full(n_cols, self.fd_scheme == "central")
+        n_rows = 1 + n_cols + int(np.sum(two_sided))
+        signs = np.zeros((n_rows, n_cols))
+        weights = np.zeros((n_cols, n_rows))
+        r = 1
+        for j in range(n_cols):
+            signs[r, j] = 1.0
+            if two_sided[j]:
+                signs[r + 1, j] = -1.0
+                weights[j, r], weights[j, r + 1] = 0.5, -0.5
+                r += 2
+            else:
+                weights[j, r], weights[j, 0] = 1.0, -1.0
+                r += 1
+        return signs, weights
+
+    def segment_maps(self, X0: np.ndarray, t0: float, slopes: np.ndarray, nodes: np.ndarray,
+                     jacobian: bool = True, *, counter: EvaluationCounter | None = None
+                     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Evaluate the 20 segment maps (and their Jacobians) in one batched simulation.
+
+        Segment 0 starts at ``X0``; segment ``k >= 1`` at ``chart_to_state(nodes[k-1])``. The
+        deviation at segment ``k``'s start is ``h * sum_{j<k} slopes[j]``.
+
+        Returns ``(Y, J0, J)``: ``Y`` (20, 15) the chart coordinates of each segment's end state
+        (around the next node's reference) and ``W_x dI``; ``J0`` (15, 6) d Y_0 / d slopes_0;
+        ``J`` (19, 15, 24) d Y_k / d (node_{k-1}, delta_k, slopes_k) for k >= 1.
+        """
+        if not jacobian:
+            return self.nominal_segment_maps(X0, t0, slopes[None], nodes[None], counter=counter)[0], None, None
+        a = slopes.reshape(N_NODES, N_CHANNELS)
+        delta0 = self.h * np.concatenate([np.zeros((1, N_CHANNELS)), np.cumsum(a, 0)[:-1]], 0)
+        # Stack the inputs of every segment; row 0 of each block is the nominal point.
+        eye0 = self._fd_steps(False)
+        eye1 = self._fd_steps(True)
+        plan0, plan1 = self._fd_plan(len(eye0)), self._fd_plan(len(eye1))
+        n0, n1 = len(plan0[0]), len(plan1[0])
+        # segment 0: inputs (slopes_0) only
+        u0 = np.tile(a[0], (n0, 1)) + plan0[0] * eye0
+        starts = [np.repeat(np.asarray(X0, float)[None], n0, 0)]
+        dels = [np.zeros((n0, N_CHANNELS))]
+        rates = [u0]
+        seg_index = [np.zeros(n0, int)]
+        for k in range(1, N_NODES):
+            u = np.tile(np.concatenate([nodes[k - 1], delta0[k], a[k]]), (n1, 1)) + plan1[0] * eye1
+            starts.append(self.chart_to_state(u[:, :NODE_DIM], np.full(n1, self.node_rows[k - 1])))
+            dels.append(u[:, NODE_DIM:NODE_DIM + N_CHANNELS])
+            rates.append(u[:, NODE_DIM + N_CHANNELS:])
+            seg_index.append(np.full(n1, k))
+        Yall = self._integrate_segments(np.concatenate(starts), np.concatenate(dels), np.concatenate(rates),
+                                        np.concatenate(seg_index), t0, counter)
+        # Nominal rows (row 0 of each block) and the differences.
+        B0 = Yall[0:n0]
+        B1 = Yall[n0:].reshape(N_NODES - 1, n1, -1)
+        Y = np.concatenate([B0[:1], B1[:, 0]], 0)
+        J0 = (plan0[1] / eye0[:, None]) @ B0  # (6, 15)
+        J = np.swapaxes(np.einsum("cr,krm->kcm", plan1[1] / eye1[:, None], B1), 1, 2)  # (19, 15, 24)
+        J0 = J0.T
+        return Y, J0, J
+
+    # -- the NLP pieces -----------------------------------------------------------------------
+    def split(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Decision vector -> (slopes (120,), nodes (20,12), integrals (20,3))."""
+        s = v[:N_HORIZON_SLOPES]
+        n = v[N_HORIZON_SLOPES:N_HORIZON_SLOPES + N_NODES * NODE_DIM].reshape(N_NODES, NODE_DIM)
+        q = v[N_HORIZON_SLOPES + N_NODES * NODE_DIM:].reshape(N_NODES, INTEGRAL_DIM)
+        return s, n, q
+
+    def _defects_from_maps(self, v: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        """Defects (300,) of decision vector ``v`` from its segment maps ``Y`` (20, 15)."""
+        _, n, q = self.split(v)
+        q_prev = np.concatenate([np.zeros((1, 3)), q[:-1]], 0)
+        return np.concatenate([n - Y[:, :NODE_DIM], q - q_prev - Y[:, NODE_DIM:]], -1).ravel()
+
+    def defects_many(self, V: np.ndarray, X0: np.ndarray, t0: float, *,
+                     counter: EvaluationCounter | None = None) -> np.ndarray:
+        """Defects (m, 300) of ``m`` decision vectors ``V`` (m, n_vars) in one batched simulation."""
+        V = np.atleast_2d(np.asarray(V, float))
+        parts = [self.split(v) for v in V]
+        Y = self.nominal_segment_maps(X0, t0, np.stack([p[0] for p in parts]), np.stack([p[1] for p in parts]),
+                                      counter=counter)
+        C = np.stack([self._defects_from_maps(v, y) for v, y in zip(V, Y)])
+        self._remember_defects(V, C, X0, t0)
+        return C
+
+    def _remember_defects(self, V: np.ndarray, C: np.ndarray, X0: np.ndarray, t0: float) -> None:
+        """Keep the defects of the last evaluation's points (exact-match cache: the final check
+        of a solve re-asks for the SQP's last trial point)."""
+        ctx = (np.asarray(X0, float).tobytes(), float(t0))
+        self._defect_cache = {(ctx, v.tobytes()): c.copy() for v, c in zip(V, C)}
+
+    def defects(self, v: np.ndarray, X0: np.ndarray, t0: float, jacobian: bool = True, *,
+                counter: EvaluationCounter | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Defects (300,) and their Jacobian (300, n_vars) w.r.t. the decision vector."""
+        v = np.asarray(v, float)
+        if not jacobian:
+            key = ((np.asarray(X0, float).tobytes(), float(t0)), v.tobytes())
+            cached = self._defect_cache.get(key)
+            if cached is not None:
+                return cached.copy(), None
+            return self.defects_many(v[None], X0, t0, counter=counter)[0], None
+        s, n, q = self.split(v)
+        Y, J0, J = self.segment_maps(X0, t0, s, n, True, counter=counter)
+        c = self._defects_from_maps(v, Y)
+        self._remember_defects(v[None], c[None], X0, t0)
+        m = NODE_DIM + INTEGRAL_DIM
+        # Slope columns: segment k's map sees its own slopes directly and every earlier slope
+        # through its start deviation delta_k = h * sum_{j<k} slopes_j.
+        Jd = np.concatenate([np.zeros((1, m, N_CHANNELS)), J[:, :, NODE_DIM:NODE_DIM + N_CHANNELS]], 0)  # (20,15,6)
+        Ju = np.concatenate([J0[None], J[:, :, NODE_DIM + N_CHANNELS:]], 0)  # (20,15,6)
+        earlier = np.tril(np.ones((N_NODES, N_NODES)), -1)  # [k, j] = j < k
+        Ds = -self.h * Jd[:, :, None, :] * earlier[:, None, :, None]
+        Ds[np.arange(N_NODES), :, np.arange(N_NODES), :] -= Ju
+        # Node columns: +I on node k, -d chart / d node_{k-1} on the previous node.
+        Dn = np.zeros((N_NODES, m, N_NODES, NODE_DIM))
+        Dn[np.arange(N_NODES), :NODE_DIM, np.arange(N_NODES), :] = np.eye(NODE_DIM)
+        Dn[np.arange(1, N_NODES), :, np.arange(N_NODES - 1), :] -= J[:, :, :NODE_DIM]
+        # Integral columns: q_k - q_{k-1}.
+        Dq = np.zeros((N_NODES, m, N_NODES, INTEGRAL_DIM))
+        Dq[np.arange(N_NODES), NODE_DIM:, np.arange(N_NODES), :] = np.eye(INTEGRAL_DIM)
+        Dq[np.arange(1, N_NODES), NODE_DIM:, np.arange(N_NODES - 1), :] -= np.eye(INTEGRAL_DIM)
+        D = np.concatenate([Ds.reshape(N_NODES, m, -1), Dn.reshape(N_NODES, m, -1), Dq.reshape(N_NODES, m, -1)], -1)
+        return c.ravel(), D.reshape(N_NODES * (NODE_DIM + INTEGRAL_DIM), self.n_vars)
+
+    def _node_residuals(self, v: np.ndarray) -> tuple:
+        """The weighted error at each of the 20 nodes, in parts: the integral coordinates ``q``,
+        the scales and weights, the attitude chart (``phi``, ``E = exp(hat(phi))``, ``R_ref``),
+        the weighted residual blocks ``DR`` (3x3), ``Dx``, ``Dv``, ``Dw`` and their norms."""
+        _, n, q = self.split(v)
+        pv, W = self.scales, self.weights
+        phi = pv[3:6] * n[:, 3:6]
+        E = expm_so3(phi)
+        Rr = self._ref_R[self.node_rows]
+        WR = W[3:12].reshape(3, 3).T  # weights of R entries as a matrix (column-major storage)
+        DR = WR * (Rr @ E - Rr)  # (20,3,3)
+        Dx = W[0:3] * pv[0:3] * n[:, 0:3]
+        Dv = W[12:15] * pv[6:9] * n[:, 6:9]
+        Dw = W[15:18] * pv[9:12] * n[:, 9:12]
+        s2 = (Dx ** 2).sum(-1) + (DR ** 2).sum((-1, -2)) + (Dv ** 2).sum(-1) + (Dw ** 2).sum(-1) + (q ** 2).sum(-1)
+        return q, pv, W, phi, E, Rr, WR, DR, Dx, Dv, Dw, np.sqrt(s2 + 1e-300)
+
+    def objective(self, v: np.ndarray) -> tuple[float, np.ndarray]:
+        """Objective and its analytic gradient (n_vars,) in terms of the node variables."""
+        q, pv, W, phi, E, Rr, WR, DR, Dx, Dv, Dw, phi_j = self._node_residuals(v)
+        J = float(self.w_time @ phi_j)
+        g = np.zeros(self.n_vars)
+        c = self.w_time / phi_j  # d sqrt(s2)/d s2 * 2 = 1/phi ; times 1/2*2
+        gn = np.zeros((N_NODES, NODE_DIM))
+        gn[:, 0:3] = (c[:, None] * Dx * W[0:3] * pv[0:3])
+        gn[:, 6:9] = (c[:, None] * Dv * W[12:15] * pv[6:9])
+        gn[:, 9:12] = (c[:, None] * Dw * W[15:18] * pv[9:12])
+        Jr = right_jacobian_so3(phi)  # (20,3,3)
+        RE = Rr @ E
+        for k in range(3):
+            dRk = RE @ hat(Jr[:, :, k]) * pv[3 + k]  # d(R_ref E)/d n_theta_k
+            gn[:, 3 + k] = c * np.einsum("bij,bij->b", DR, WR * dRk)
+        g[N_HORIZON_SLOPES:N_HORIZON_SLOPES + N_NODES * NODE_DIM] = gn.ravel()
+        g[N_HORIZON_SLOPES + N_NODES * NODE_DIM:] = (c[:, None] * q).ravel()
+        return J, g
+
+    def objective_hessian(self, v: np.ndarray) -> np.ndarray:
+        """Convex majoriser Hessian of the objective at ``v`` (n_vars, n_vars): per node
+        ``w_j / ||r_j|| J_j^T J_j`` with ``J_j = d r_j / d (n_j, q_j)`` (the rotation part
+        linearised at the node), the Hessian of the quadratic upper bound
+        ``||r|| <= ||r_0|| / 2 + ||r||^2 / (2 ||r_0||)`` that is tight at ``v``."""
+        q, pv, W, phi, E, Rr, WR, DR, Dx, Dv, Dw, phi_j = self._node_residuals(v)
+        c = self.w_time / phi_j
+        Jr = right_jacobian_so3(phi)
+        RE = Rr @ E
+        H = np.zeros((self.n_vars, self.n_vars))
+        n0 = N_HORIZON_SLOPES
+        q0 = N_HORIZON_SLOPES + N_NODES * NODE_DIM
+        for j in range(N_NODES):
+            Jx = np.zeros((24, 12))  # residual rows: x(3), R(9), v(3), w(3), ... only 18 used
+            Jx[0:3, 0:3] = np.diag(W[0:3] * pv[0:3])
+            for k in range(3):
+                Jx[3:12, 3 + k] = (WR * (RE[j] @ hat(Jr[j][:, k]) * pv[3 + k])).T.ravel()
+            Jx[12:15, 6:9] = np.diag(W[12:15] * pv[6:9])
+            Jx[15:18, 9:12] = np.diag(W[15:18] * pv[9:12])
+            H[n0 + 12 * j: n0 + 12 * j + 12, n0 + 12 * j: n0 + 12 * j + 12] = c[j] * Jx.T @ Jx
+            H[q0 + 3 * j: q0 + 3 * j + 3, q0 + 3 * j: q0 + 3 * j + 3] = c[j] * np.eye(3)
+        return H
+
+    def horizon_cost(self, X0: np.ndarray, slopes: np.ndarray, t0: float = 0.0) -> float:
+        """The objective by single shooting: simulate the 2-period horizon from ``X0`` with
+        ``slopes`` (120,) (deviation 0 at the start) and evaluate it. Non-finite runs give inf."""
+        return float(self.horizon_costs(np.asarray(X0)[None], np.asarray(slopes)[None], t0)[0])
+
+    def horizon_costs(self, X0: np.ndarray, slopes: np.ndarray, t0: float = 0.0) -> np.ndarray:
+        """Batched :meth:`horizon_cost`: ``X0`` (B,18), ``slopes`` (B,120) -> (B,)."""
+        B = len(X0)
+        traj = simulate(self.model, X0, periods=HORIZON_PERIODS, steps_per_period=self.K,
+                        slopes=np.asarray(slopes, float).reshape(B, HORIZON_PERIODS, N_SLOPES), t0=t0, validate=False)
+        X = traj.X  # (B, 2K+1, 18)
+        pos_err = X[:, :-1, 0:3] - self._ref_x[None, :-1]
+        I = self.dt * np.cumsum(pos_err, 1)  # I at rows 1..2K (left sum)
+        rows = self.node_rows
+        D = (X[:, rows] - self.X_ref[rows][None]) * self.weights
+        Iq = I[:, rows - 1] * self.weights[0:3]
+        phi = np.sqrt((D ** 2).sum(-1) + (Iq ** 2).sum(-1))
+        J = phi @ self.w_time
+        return np.where(np.isfinite(J), J, np.inf)
+
+    # -- building and solving ------------------------------------------------------------------
+    def initial_guess(self, X0: np.ndarray, slopes: np.ndarray, nodes: np.ndarray | None = None,
+                      integrals: np.ndarray | None = None) -> np.ndarray:
+        """Decision vector from slopes (120,), nodes (20,12) and integrals (20,3); missing parts
+        are the reference (0)."""
+        v = np.zeros(self.n_vars)
+        v[:N_HORIZON_SLOPES] = slopes
+        if nodes is not None:
+            v[N_HORIZON_SLOPES:N_HORIZON_SLOPES + N_NODES * NODE_DIM] = np.asarray(nodes, float).ravel()
+        if integrals is not None:
+            v[N_HORIZON_SLOPES + N_NODES * NODE_DIM:] = np.asarray(integrals, float).ravel()
+        return v
+
+    def rollout_guess(self, X0: np.ndarray, slopes: np.ndarray, t0: float = 0.0) -> np.ndarray:
+        """Node and integral guess by simulating ``slopes`` from ``X0`` segment by segment
+        (reuses the batched segment maps, 20 sequential batch-of-one evaluations are avoided by
+        one horizon simulation)."""
+        traj = simulate(self.model, np.asarray(X0)[None], periods=HORIZON_PERIODS, steps_per_period=self.K,
+                        slopes=np.asarray(slopes, float).reshape(1, HORIZON_PERIODS, N_SLOPES), t0=t0, validate=False)
+        X = traj.X[0]
+        rows = self.node_rows
+        nodes = self.state_to_chart(X[rows], rows)
+        I = self.dt * np.cumsum(X[:-1, 0:3] - self._ref_x[:-1], 0)
+        q = I[rows - 1] * self.weights[0:3]
+        # Beyond an attitude error of 1 rad the chart's log map nears its singularity at pi (the
+        # open-loop roll-out of a poor guess can tumble): from there on, start at the reference.
+        far = ~np.all(np.isfinite(nodes), axis=1) | (np.linalg.norm(self.scales[3:6] * nodes[:, 3:6], axis=1) > 1.0)
+        if np.any(far):
+            k = int(np.flatnonzero(far)[0])
+            nodes[k:] = 0.0
+            q[k:] = q[k - 1] if k > 0 else 0.0
+        v = self.initial_guess(X0, slopes, nodes, q)
+        if not np.all(np.isfinite(v)):
+            return self.initial_guess(X0, slopes)
+        return v
+
+
+    # -- as a Drake program ------------------------------------------------------------------
+    def mathematical_program(self, X0: np.ndarray, t0: float, *, counter: EvaluationCounter | None = None):
+        """The NLP from the period-start state ``X0`` at time ``t0`` [s] as a ``MathematicalProgram``:
+        ``(prog, v)`` with the 300 defects (Jacobian supplied), the objective (gradient supplied),
+        the 12 zero-sum equalities and the slope bounds. Values and Jacobians are kept per ``x``,
+        so Drake asking for the value and then the gradient at one point costs one evaluation."""
+        from pydrake.solvers import MathematicalProgram
+
+        prog = MathematicalProgram()
+        v = prog.NewContinuousVariables(self.n_vars, "v")
+        last: dict = {"key": None}
+
+        def defects_and_jacobian(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            key = x.tobytes()
+            if last["key"] != key:
+                c, Dc = self.defects(x, X0, t0, jacobian=True, counter=counter)
+                last.update(key=key, c=c, Dc=Dc)
+            return last["c"], last["Dc"]
+
+        n_def = N_NODES * (NODE_DIM + INTEGRAL_DIM)
+        prog.AddConstraint(with_supplied_derivatives(lambda x: defects_and_jacobian(x)[0], defects_and_jacobian),
+                           np.zeros(n_def), np.zeros(n_def), v, description="shooting defects")
+        prog.AddCost(with_supplied_derivatives(lambda x: self.objective(x)[0], self.objective), v,
+                     description="MPC objective")
+        prog.AddLinearEqualityConstraint(self.zero_sum_matrix, np.zeros(len(self.zero_sum_matrix)), v)
+        prog.AddBoundingBoxConstraint(-self.bound * np.ones(N_HORIZON_SLOPES), self.bound * np.ones(N_HORIZON_SLOPES),
+                                      v[:N_HORIZON_SLOPES])
+        return prog, v
+
+    def sqp_problem(self, X0: np.ndarray, t0: float, *, counter: EvaluationCounter | None = None) -> SQPProblem:
+        """The NLP from ``X0`` at ``t0`` [s] for :func:`expert.sqp.solve_sqp`: the slopes are its
+        damped variables (bounded by ``bound``), the zero-sum rows its linear equalities."""
+        lower = np.full(self.n_vars, -np.inf)
+        upper = np.full(self.n_vars, np.inf)
+        lower[:N_HORIZON_SLOPES], upper[:N_HORIZON_SLOPES] = -self.bound, self.bound
+        return SQPProblem(
+            defects=lambda v: self.defects(v, X0, t0, jacobian=True, counter=counter),
+            defects_at=lambda V: self.defects_many(V, X0, t0, counter=counter),
+            objective=self.objective,
+            objective_hessian=self.objective_hessian,
+            equalities=self.zero_sum_matrix,
+            lower=lower,
+            upper=upper,
+            damped=slice(0, N_HORIZON_SLOPES),
+        )
