@@ -1,13 +1,13 @@
-"""The MPC expert: supplied derivatives vs central differences, objective vs single shooting,
+"""The MPC expert: supplied derivatives vs the extrapolated derivative, objective vs single shooting,
 time weights, bad input, the reference case (slow)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from expert.mpc import (N_SLOPES, MPCConfig, MPCProblem, REFERENCE_OLD_WEIGHTS, right_jacobian_so3, run_mpc,
-                        so3_log, time_weights)
-from fwuav_drake.so3 import expm_so3
+from expert.mpc import MPCConfig, MPCProblem, REFERENCE_OLD_WEIGHTS, run_mpc
+from expert.mpc_shooting import N_HORIZON_SLOPES, time_weights
+from fwuav_drake.so3 import expm_so3, right_jacobian_so3, so3_log
 
 REFERENCE_CASE = np.array([
     -3.1317992893656744e-04, 3.6775957009925865e-04, -3.9440628208955222e-04, 7.3646466905999430e-01,
@@ -26,9 +26,9 @@ def problem(reference_orbit):
 def point(problem):
     """A generic decision vector: random slopes, nodes from their roll-out plus noise."""
     rng = np.random.default_rng(3)
-    s = rng.uniform(-0.3, 0.3, N_SLOPES)
+    s = rng.uniform(-0.3, 0.3, N_HORIZON_SLOPES)
     v = problem.rollout_guess(REFERENCE_CASE, s)
-    v[N_SLOPES:] += 0.05 * rng.standard_normal(len(v) - N_SLOPES)
+    v[N_HORIZON_SLOPES:] += 0.05 * rng.standard_normal(len(v) - N_HORIZON_SLOPES)
     return v
 
 
@@ -51,47 +51,72 @@ def test_so3_log_inverts_exp_and_right_jacobian_matches_differences():
         np.testing.assert_allclose(lhs, right_jacobian_so3(phi)[:, :, k], atol=1e-6)
 
 
-def test_defect_jacobian_through_drake_matches_central_differences(problem, point):
-    """The Jacobian SNOPT receives (through the AutoDiffXd custom-gradient pattern) equals the
-    central difference of the defect function with the configured steps, to 1e-6 relative."""
+#: Columns checked: slopes of segment 0 (its own path), later segments and both periods; node
+#: coordinates of several nodes and blocks (position, attitude, velocity, rate); integrals.
+JACOBIAN_COLUMNS = [0, 5, 33, 59, 60, 65, 119] + [120, 127, 131, 250, 359] + [360, 400, 419]
+
+
+@pytest.fixture(scope="module")
+def true_jacobian_columns(problem, point):
+    """The defect Jacobian's columns by Richardson extrapolation of central differences of the
+    nominal defect function (the value path, not the Jacobian's batched assembly) at the steps
+    h, h/2, h/4 (h the configured step of the column): ``{col: (truth, spread)}`` with ``spread``
+    the relative change between the two first-order extrapolations (how well the truth is resolved).
+    Smaller steps would resolve the map's small jumps (``model.md`` section 4) instead of its slope."""
+    steps = []
+    for col in JACOBIAN_COLUMNS:
+        h0 = problem.fd_step_slope if col < N_HORIZON_SLOPES else problem.fd_step_node
+        steps += [(col, h0 * 0.5 ** k) for k in range(3)]
+    V = np.repeat(point[None], 2 * len(steps), 0)
+    for i, (col, h) in enumerate(steps):
+        V[2 * i, col] += h
+        V[2 * i + 1, col] -= h
+    C = problem.defects_many(V, REFERENCE_CASE, 0.0)
+    D = [(C[2 * i] - C[2 * i + 1]) / (2 * h) for i, (_, h) in enumerate(steps)]
+    out = {}
+    for j, col in enumerate(JACOBIAN_COLUMNS):
+        d0, d1, d2 = D[3 * j: 3 * j + 3]
+        r0, r1 = (4 * d1 - d0) / 3, (4 * d2 - d1) / 3  # cancel the h^2 term
+        truth = (16 * r1 - r0) / 15  # and the h^4 term
+        out[col] = truth, np.linalg.norm(r1 - r0) / np.linalg.norm(truth)
+    return out
+
+
+def _column_errors(J: np.ndarray, truth: dict) -> dict[int, float]:
+    return {col: float(np.linalg.norm(J[:, col] - t) / np.linalg.norm(t)) for col, (t, _) in truth.items()}
+
+
+def test_defect_jacobian_through_drake_matches_the_extrapolated_derivative(problem, point, true_jacobian_columns):
+    """The Jacobian SNOPT receives (through the AutoDiffXd custom-gradient pattern) is the
+    derivative of the defect function: within 1e-6 of the extrapolated truth on node and integral
+    columns (the map is smooth in the node coordinates), within 5 % on slope columns (the map's
+    small jumps in the slopes limit both the supplied central differences and the truth)."""
     from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 
-    prog, v = problem._build(REFERENCE_CASE, 0.0)
+    prog, v = problem.mathematical_program(REFERENCE_CASE, 0.0)
     binding = prog.generic_constraints()[0]
     ad = binding.evaluator().Eval(InitializeAutoDiff(point))
     value, J = ExtractValue(ad).ravel(), ExtractGradient(ad)
     c_ref, _ = problem.defects(point, REFERENCE_CASE, 0.0, jacobian=False)
     np.testing.assert_allclose(value, c_ref, rtol=0, atol=1e-12)
-    cfg = problem.config
-    cols = [0, 5, 33, 59, 60, 65, 119] + [120, 127, 131, 250, 359] + [360, 400, 419]
-    for col in cols:
-        eps = cfg.fd_step_slope if col < N_SLOPES else (cfg.fd_step_node if col < 360 else 1e-3)
-        vp, vm = point.copy(), point.copy()
-        vp[col] += eps
-        vm[col] -= eps
-        fd = (problem.defects(vp, REFERENCE_CASE, 0.0, False)[0] - problem.defects(vm, REFERENCE_CASE, 0.0, False)[0]) / (2 * eps)
-        scale = max(np.max(np.abs(fd)), 1e-12)
-        assert np.max(np.abs(J[:, col] - fd)) / scale < 1e-6, f"column {col}"
+    assert max(spread for _, spread in true_jacobian_columns.values()) < 2e-2  # the truth is resolved
+    for col, err in _column_errors(J, true_jacobian_columns).items():
+        assert err < (5e-2 if col < N_HORIZON_SLOPES else 1e-6), f"column {col}: relative error {err:.2e}"
 
 
-def test_forward_difference_jacobian_matches_one_sided_differences(reference_orbit, point):
-    """fd_scheme="forward": each supplied column equals the one-sided difference of the defect
-    function with the configured step, and it agrees with the central Jacobian to first order."""
+def test_forward_difference_jacobian_matches_the_extrapolated_derivative(reference_orbit, point,
+                                                                         true_jacobian_columns):
+    """fd_scheme="forward": the same nominal defects, and a Jacobian within first-order accuracy
+    of the extrapolated truth (5 % on slope columns, 1e-4 on node and integral columns), not the
+    central one's numbers."""
     fwd = MPCProblem(reference_orbit, MPCConfig(fd_scheme="forward"))
     cen = MPCProblem(reference_orbit, MPCConfig())
     c0, J = fwd.defects(point, REFERENCE_CASE, 0.0)
     c_cen, J_cen = cen.defects(point, REFERENCE_CASE, 0.0)
     np.testing.assert_allclose(c0, c_cen, rtol=0, atol=1e-12)  # same nominal defects
-    cfg = fwd.config
-    for col in [0, 7, 59, 64, 119, 120, 133, 250, 359]:
-        eps = cfg.fd_step_slope if col < N_SLOPES else cfg.fd_step_node
-        vp = point.copy()
-        vp[col] += eps
-        fd = (fwd.defects(vp, REFERENCE_CASE, 0.0, False)[0] - c0) / eps
-        scale = max(np.max(np.abs(fd)), 1e-12)
-        assert np.max(np.abs(J[:, col] - fd)) / scale < 1e-6, f"column {col}"
-    rel = np.linalg.norm(J - J_cen) / np.linalg.norm(J_cen)
-    assert 1e-6 < rel < 5e-2  # different schemes (not the same numbers), same derivative
+    for col, err in _column_errors(J, true_jacobian_columns).items():
+        assert err < (5e-2 if col < N_HORIZON_SLOPES else 1e-4), f"column {col}: relative error {err:.2e}"
+    assert np.linalg.norm(J - J_cen) / np.linalg.norm(J_cen) > 1e-6  # a different scheme
 
 
 def test_batched_nominal_defects_equal_single_point_evaluations(problem, point):
@@ -118,7 +143,7 @@ def test_defect_jacobian_is_stable_under_step_changes_near_the_orbit(reference_o
     a = MPCProblem(reference_orbit, MPCConfig())
     b = MPCProblem(reference_orbit, MPCConfig(fd_step_node=a.config.fd_step_node / 2,
                                               fd_step_slope=a.config.fd_step_slope / 2))
-    v = a.rollout_guess(X0, np.zeros(N_SLOPES))
+    v = a.rollout_guess(X0, np.zeros(N_HORIZON_SLOPES))
     Ja = a.defects(v, X0, 0.0)[1]
     Jb = b.defects(v, X0, 0.0)[1]
     rel = np.linalg.norm(Ja - Jb) / np.linalg.norm(Ja)
@@ -129,21 +154,21 @@ def test_objective_gradient_matches_central_differences(problem, point):
     J, g = problem.objective(point)
     rng = np.random.default_rng(1)
     scale = np.max(np.abs(g))
-    for col in list(rng.choice(np.arange(N_SLOPES, problem.n_vars), 25, replace=False)):
+    for col in list(rng.choice(np.arange(N_HORIZON_SLOPES, problem.n_vars), 25, replace=False)):
         e = 1e-5
         vp, vm = point.copy(), point.copy()
         vp[col] += e
         vm[col] -= e
         fd = (problem.objective(vp)[0] - problem.objective(vm)[0]) / (2 * e)
         assert abs(fd - g[col]) <= 1e-6 * scale, f"column {col}"
-    assert np.all(g[:N_SLOPES] == 0)  # slopes enter only through the defects
+    assert np.all(g[:N_HORIZON_SLOPES] == 0)  # slopes enter only through the defects
 
 
 def test_multiple_shooting_objective_equals_single_shooting_at_a_rollout(problem, reference_orbit):
     """At nodes taken from a roll-out (zero defects), the analytic node objective equals the cost
     computed independently by simulating the whole horizon (cumulative left Riemann integral)."""
     rng = np.random.default_rng(5)
-    s = rng.uniform(-0.05, 0.05, N_SLOPES)
+    s = rng.uniform(-0.05, 0.05, N_HORIZON_SLOPES)
     s = (s.reshape(2, 10, 6) - s.reshape(2, 10, 6).mean(1, keepdims=True)).ravel()
     X0 = reference_orbit.X0.copy()
     X0[15:18] += [0.01, -0.02, 0.01]  # small: the open-loop roll-out must stay within 1 rad
@@ -154,14 +179,14 @@ def test_multiple_shooting_objective_equals_single_shooting_at_a_rollout(problem
 
 
 def test_orbit_with_zero_slopes_has_a_small_cost(problem, reference_orbit):
-    assert problem.horizon_cost(reference_orbit.X0, np.zeros(N_SLOPES)) < 0.05
+    assert problem.horizon_cost(reference_orbit.X0, np.zeros(N_HORIZON_SLOPES)) < 0.05
 
 
 def test_bad_inputs_give_clear_errors(problem, reference_orbit):
     X = REFERENCE_CASE.copy()
     X[4] = np.nan
     with pytest.raises(ValueError, match="not finite"):
-        problem.solve(X)
+        problem.solve(X, rng=np.random.default_rng(0))
     X = REFERENCE_CASE.copy()
     X[3:12] = 2 * X[3:12]
     with pytest.raises(ValueError, match="rotation"):
@@ -171,16 +196,20 @@ def test_bad_inputs_give_clear_errors(problem, reference_orbit):
     with pytest.raises(ValueError, match="weights"):
         MPCConfig(weights=(1.0, 2.0))
     with pytest.raises(ValueError, match="guess_slopes"):
-        problem.solve(REFERENCE_CASE, guess_slopes=np.zeros(7))
+        problem.solve(REFERENCE_CASE, guess_slopes=np.zeros(7), rng=np.random.default_rng(0))
+    with pytest.raises(TypeError, match="rng"):
+        problem.solve(REFERENCE_CASE, rng=None)
+    with pytest.raises(ValueError, match="snopt_options"):
+        MPCConfig(snopt_options=(("Scale option",),))
 
 
 def test_one_solve_reduces_the_horizon_cost_and_respects_constraints(reference_orbit):
     p = MPCProblem(reference_orbit, MPCConfig(solver="sqp", major_iterations_limit=6))
-    sol = p.solve(REFERENCE_CASE)
+    sol = p.solve(REFERENCE_CASE, rng=np.random.default_rng(0))
     s = sol.slopes.reshape(2, 10, 6)
     assert np.max(np.abs(s.sum(1))) < 1e-9
     assert np.max(np.abs(sol.slopes)) <= p.bound + 1e-12
-    assert sol.cost < 0.1 * p.horizon_cost(REFERENCE_CASE, np.zeros(N_SLOPES))
+    assert sol.cost < 0.1 * p.horizon_cost(REFERENCE_CASE, np.zeros(N_HORIZON_SLOPES))
 
 
 @pytest.mark.slow
@@ -192,12 +221,13 @@ def test_default_solve_converges_to_a_feasible_point_whose_simulation_has_its_co
 
     cfg = MPCConfig()
     p = MPCProblem(reference_orbit, cfg)
-    sol = p.solve(REFERENCE_CASE)
+    sol = p.solve(REFERENCE_CASE, rng=np.random.default_rng(0))
     assert sol.accepted and sol.status == "sqp converged", sol.status
     assert sol.max_defect <= cfg.major_feasibility_tolerance
     v = p.initial_guess(REFERENCE_CASE, sol.slopes, sol.nodes, sol.integrals)
     assert abs(p.objective(v)[0] - sol.cost) <= 1e-2 * sol.cost
-    fresh = MPCProblem(reference_orbit, replace(cfg, sqp_chord_slope=0.0)).solve(REFERENCE_CASE)
+    fresh = MPCProblem(reference_orbit, replace(cfg, sqp_chord_slope=0.0)).solve(
+        REFERENCE_CASE, rng=np.random.default_rng(0))
     assert fresh.accepted and abs(fresh.cost - sol.cost) <= 2e-2 * fresh.cost, (fresh.cost, sol.cost)
 
 
