@@ -34,60 +34,64 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, kw_only=True)
 class SQPOptions:
-    """Settings of :func:`solve_sqp`.
+    """Settings of :func:`solve_sqp`, each documented below its field.
 
-    The first seven have no default: the caller's configuration owns them (the MPC's ``MPCConfig``
-    ``major_iterations_limit``, ``major_feasibility_tolerance`` and ``sqp_*`` settings).
-
-    Attributes:
-        iterations_limit: SQP iterations at most.
-        feasibility_tolerance: largest defect ``max |c|`` of a feasible point.
-        trust_radius: largest change of a damped variable per iteration.
-        step_tolerance: convergence: largest change of a damped variable in a lightly damped
-            full step.
-        initial_damping: Levenberg-Marquardt damping ``rho`` on the damped variables at the start.
-        cost_tolerance: convergence: relative change of the objective in a full step at a feasible
-            point.
-        chord_step: after a full step that moved no damped variable by more than this, the next
-            iteration keeps the defect Jacobian (a chord step); 0 recomputes it every time.
-        base_regularisation: diagonal added to the Hessian model on the undamped variables (keeps
-            the QP strictly convex where the model is singular).
-        qp_attempts: QP solves with a fresh Jacobian per iteration that find no descending trial
-            step before the iteration stops (each raises the damping by ``damping_increase``).
-        damping_increase: factor on ``rho`` after a QP step with no descending trial.
-        damping_after_short_step: factor on ``rho`` after the line search shortened the step.
-        damping_decrease: divisor of ``rho`` after a full step.
-        max_damping: ``rho`` never exceeds this.
-        min_damping: ``rho`` never falls below this.
-        light_damping: ``rho`` at or below this makes a step "lightly damped" (``step_tolerance``).
-        line_search_trials: trial step lengths ``1, f, f^2, ...`` of the backtracking line search,
-            all evaluated in one batched defect evaluation; the longest that descends is taken.
-        backtracking_factor: the ratio ``f`` of successive trial lengths.
-        initial_merit_weight: ``mu`` of the l1 merit at the start.
-        merit_weight_factor: ``mu`` is raised to at least this times the largest defect multiplier.
-        cost_tolerance_floor: the relative cost test divides by ``max(|J|, this)``.
+    The fields without a default are the caller's settings (for the MPC: ``MPCConfig``'s
+    ``major_iterations_limit``, ``major_feasibility_tolerance`` and ``sqp_*``, through
+    :meth:`expert.mpc.MPCConfig.sqp_options`); the defaults are the SQP's fixed constants.
     """
 
+    # Stopping.
     iterations_limit: int
+    """SQP iterations at most."""
     feasibility_tolerance: float
-    trust_radius: float
+    """Largest defect ``max |c|`` of a feasible point."""
     step_tolerance: float
-    initial_damping: float
-    cost_tolerance: float
-    chord_step: float
-    base_regularisation: float = 1e-8
-    qp_attempts: int = 4
-    damping_increase: float = 100.0
-    damping_after_short_step: float = 10.0
-    damping_decrease: float = 3.0
-    max_damping: float = 1e4
-    min_damping: float = 1e-7
+    """Convergence: largest change of a damped variable in a lightly damped full step."""
     light_damping: float = 1e-2
-    line_search_trials: int = 5
-    backtracking_factor: float = 0.5
-    initial_merit_weight: float = 1.0
-    merit_weight_factor: float = 2.0
+    """``rho`` at or below this makes a step "lightly damped" (``step_tolerance``)."""
+    cost_tolerance: float
+    """Convergence: relative change of the objective in a full step at a feasible point."""
     cost_tolerance_floor: float = 1e-12
+    """The relative cost test divides by ``max(|J|, this)``."""
+
+    # The l1 merit.
+    initial_merit_weight: float = 1.0
+    """``mu`` of the l1 merit at the start."""
+    merit_weight_factor: float = 2.0
+    """``mu`` is raised to at least this times the largest defect multiplier."""
+
+    # Levenberg-Marquardt damping of the damped variables.
+    initial_damping: float
+    """Levenberg-Marquardt damping ``rho`` on the damped variables at the start."""
+    damping_increase: float = 100.0
+    """Factor on ``rho`` after a QP step with no descending trial."""
+    damping_after_short_step: float = 10.0
+    """Factor on ``rho`` after the line search shortened the step."""
+    damping_decrease: float = 3.0
+    """Divisor of ``rho`` after a full step."""
+    max_damping: float = 1e4
+    """``rho`` never exceeds this."""
+    min_damping: float = 1e-7
+    """``rho`` never falls below this."""
+
+    # The QP step and the line search.
+    trust_radius: float
+    """Largest change of a damped variable per iteration."""
+    base_regularisation: float = 1e-8
+    """Diagonal added to the Hessian model on the undamped variables (keeps the QP strictly convex where
+    the model is singular)."""
+    qp_attempts: int = 4
+    """QP solves with a fresh Jacobian per iteration that find no descending trial step before the
+    iteration stops (each raises the damping by ``damping_increase``)."""
+    line_search_trials: int = 5
+    """Trial step lengths ``1, f, f^2, ...`` of the backtracking line search, all evaluated in one
+    batched defect evaluation; the longest that descends is taken."""
+    backtracking_factor: float = 0.5
+    """The ratio ``f`` of successive trial lengths."""
+    chord_step: float
+    """After a full step that moved no damped variable by more than this, the next iteration keeps the
+    defect Jacobian (a chord step); 0 recomputes it every time."""
 
     def __post_init__(self) -> None:
         if self.iterations_limit < 1 or self.qp_attempts < 1 or self.line_search_trials < 1:
