@@ -206,7 +206,6 @@ class MPCProblem(ShootingProblem):
                          slope_bound_factor=c.slope_bound_factor, fd_step_node=c.fd_step_node,
                          fd_step_slope=c.fd_step_slope, fd_scheme=c.fd_scheme)
 
-
     def _solver_and_options(self):
         from pydrake.solvers import IpoptSolver, SnoptSolver, SolverOptions
 
@@ -239,7 +238,6 @@ class MPCProblem(ShootingProblem):
         if not solver.available() or not solver.enabled():
             raise RuntimeError(f"the {c.solver} solver is not available in this Drake build")
         return solver, opts
-
 
     def solve_once(self, X0: np.ndarray, guess: np.ndarray, t0: float = 0.0) -> tuple[np.ndarray, str, bool, int]:
         """One solver run from the decision-vector ``guess``; returns (solution, status, ok,
