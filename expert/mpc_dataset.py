@@ -51,7 +51,7 @@ from .dataset_files import (
     DATASET_FORMAT, DATASET_FORMAT_VERSION, check_same_run, npz_bytes, read_manifest, read_shard, settings_array,
     sha256_hex, shard_mismatch, shard_name, shard_settings, writer_lock,
 )  # fmt: skip
-from .mpc import MPCConfig, MPCProblem, run_mpc
+from .mpc import MPCConfig, cached_problem, run_mpc
 
 __all__ = [
     "DATASET_FORMAT",
@@ -78,21 +78,10 @@ def sample_initial_conditions(orbit: HoverOrbit, n_ics: int, seed: int) -> np.nd
 
 
 # ----------------------------------------------------------------------------- the worker ----
-_PROBLEM_CACHE: dict[str, MPCProblem] = {}
-
-
-def _cached_problem(orbit: HoverOrbit, config: dict[str, Any]) -> MPCProblem:
-    key = json.dumps([orbit.fingerprint(), config], sort_keys=True)
-    if key not in _PROBLEM_CACHE:
-        _PROBLEM_CACHE.clear()
-        _PROBLEM_CACHE[key] = MPCProblem(orbit, MPCConfig(**config))
-    return _PROBLEM_CACHE[key]
-
-
 def run_initial_condition(orbit: HoverOrbit, config: dict[str, Any], x0: np.ndarray, seed: int, ic_index: int,
                           periods: int) -> dict[str, np.ndarray]:
     """Run ``periods`` MPC periods from ``x0`` and return the shard arrays (worker function)."""
-    p = _cached_problem(orbit, config)
+    p = cached_problem(orbit, config)
     rng = np.random.default_rng([int(seed), int(ic_index)])
     try:
         run = run_mpc(x0, periods, problem=p, rng=rng)
