@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -54,12 +55,20 @@ def test_tiny_pipeline_end_to_end_resumes_and_reruns_changed_stages(tmp_path: Pa
     assert not (work / "reference" / "eval-dagger" / "stage.json").exists()
     monkeypatch.setattr(learn.evaluation, "run_evaluation", real_run_evaluation)
 
+    tic = time.perf_counter()
     first = _run(capsys, *args)
+    elapsed = time.perf_counter() - tic
     before = {"orbit", "data", "train-bc", "train-dagger", "train-dart", "train-coil", "eval-bc"}
     assert {k for k, v in _status(first).items() if v == "skipped"} == before
     assert first["stages_run"] == STAGES_PER_VARIANT - len(before)
     assert first["mode"] == "tiny" and first["variants"] == ["reference"]
-    assert all(s["wall_s"] >= 0 for s in first["stages"])
+    # wall times: a reused stage costs nothing here; a stage that ran records its own (positive) time,
+    # and together they fit inside the run's total, which fits inside the call measured from outside
+    assert all(s["wall_s"] == 0 for s in first["stages"] if s["status"] == "skipped")
+    recorded = [json.loads((work / "reference" / s["name"] / "stage.json").read_text())["wall_s"]
+                for s in first["stages"] if s["status"] == "run"]
+    assert len(recorded) == first["stages_run"] and all(w > 0 for w in recorded)
+    assert sum(recorded) <= first["wall_s"] + 1e-3 and first["wall_s"] <= elapsed + 1e-3
     report_md = Path(first["report"]["reference"])
     assert report_md == work / "report" / "reference" / "report.md"
     rep = report_md.parent
@@ -243,3 +252,99 @@ def test_a_failed_orthogonality_stage_warns_and_the_report_is_still_written(tmp_
     text = Path(summary["report"]["reference"]).read_text()
     assert "| BC |" in text and "orthogonality.png" not in text
     assert "orthogonality stage failed" in text.split("| Method |")[0]  # said at the top of the report
+
+
+def _stage_digest(work: Path, stage: str, name: str) -> str:
+    return json.loads((work / "reference" / stage / "stage.json").read_text())["outputs"][name]
+
+
+def test_reuse_re_checks_the_recorded_digests(tmp_path: Path, capsys) -> None:
+    """issue 15 item 1: a reused stage whose outputs no longer match the SHA-256 of its ``stage.json``
+    is recomputed with a warning naming the file, and so is every stage that read it."""
+    import hashlib
+
+    import torch
+
+    from learn.checkpoints import load_policy, save_policy
+
+    work = tmp_path / "work"
+    args = ("pipeline", "--tiny", "--variant", "reference", "--methods", "bc", "--workdir", str(work), "--no-progress")
+    first = _run(capsys, *args)
+    assert first["stages_skipped"] == 0
+    sha = lambda p: hashlib.sha256(p.read_bytes()).hexdigest()  # noqa: E731
+
+    # a truncated evaluation result: eval-bc runs again, and the report that read it (the new result
+    # records its own wall time, so its digest differs); training and the noise test are reused
+    from learn.evaluation import EvaluationResult
+
+    ev = work / "reference" / "eval-bc" / "eval.npz"
+    ev.write_bytes(ev.read_bytes()[: ev.stat().st_size // 2])
+    second = _run(capsys, *args)
+    st = _status(second)
+    assert {k for k, v in st.items() if v == "run"} == {"eval-bc", "report"}, st
+    assert sha(ev) == _stage_digest(work, "eval-bc", "eval.npz")
+    assert EvaluationResult.load(ev).errors.shape == (6, 5)
+    assert any("eval-bc/eval.npz" in w and "SHA-256" in w for w in second["warnings"])
+
+    # another checkpoint in place of train-bc/policy.pt: train-bc and every stage that read it run again
+    pt = work / "reference" / "train-bc" / "policy.pt"
+    recorded = _stage_digest(work, "train-bc", "policy.pt")
+    other = load_policy(pt)
+    with torch.no_grad():
+        for p in other.network.parameters():
+            p.mul_(2.0)
+    save_policy(other, pt)
+    assert sha(pt) != recorded
+    rc = main(list(args))
+    cap = capsys.readouterr()
+    assert rc == 0
+    third = json.loads(cap.out.strip().splitlines()[-1])
+    assert "train-bc/policy.pt" in cap.err and "WARNING" in cap.err  # said on stderr, naming the file
+    st = _status(third)
+    assert {k for k, v in st.items() if v == "run"} == {"train-bc", "eval-bc", "noise-bc", "report"}, st
+    assert sha(pt) == _stage_digest(work, "train-bc", "policy.pt")
+
+    # a tampered report file is rebuilt by the next run
+    report_md = Path(third["report"]["reference"])
+    report_md.write_text("edited\n")
+    fourth = _run(capsys, *args)
+    assert {k for k, v in _status(fourth).items() if v == "run"} == {"report"}
+    assert report_md.read_text().startswith("# ")
+
+    # fwuav report leaves a stage with a mismatching output out, with a warning, instead of failing on it
+    noise = work / "reference" / "noise-bc" / "noise.npz"
+    noise.write_bytes(b"truncated")
+    regen = _run(capsys, "report", "--workdir", str(work), "--no-progress")
+    assert any("noise-bc/noise.npz" in w and "SHA-256" in w for w in regen["warnings"])
+    assert "| BC |" in report_md.read_text()
+
+
+@pytest.mark.parametrize("variant", ["consistent", "reference"])
+def test_committed_reports_pipeline_text_regenerates_byte_identically(variant: str, tmp_path: Path) -> None:
+    """The pipeline's parts of a committed full-budget report (the "Pipeline" section of ``report.md``
+    and ``pipeline_stages.json``) come back byte for byte from its stage records: the defaults in the
+    text are read from their owners, not retyped. (The rest of the report is ``learn.report``'s, from
+    the 20 MB evaluation results that are not committed.)"""
+    from fwuav_drake.orbit import default_orbit
+    from learn.evaluation.initial_conditions import DEFAULT_TRAJECTORY_RUN
+    from learn.pipeline import PipelineConfig
+    from learn.pipeline.driver import evaluation_set
+    from learn.pipeline.interactive_expert import expert_label
+    from learn.pipeline.report_text import annotate_report, pipeline_section, write_stages_summary
+
+    committed = Path(__file__).resolve().parents[1] / "docs" / "results" / variant
+    if not (committed / "pipeline_stages.json").exists():
+        pytest.skip("no committed report in this checkout")
+    ps = json.loads((committed / "pipeline_stages.json").read_text())
+    config = PipelineConfig.from_dict(ps["config"])
+    text = (committed / "report.md").read_text()
+    md = tmp_path / "report.md"
+    md.write_text(text[: text.index("\n## Pipeline\n")] + "\n")  # the report as learn.report writes it
+    section = pipeline_section(config, workdir=Path("runs/pipeline"), recs=ps["stages"], data_info=ps["data"],
+                               expert=expert_label(config.expert, config),
+                               evaluation_set_size=len(evaluation_set(default_orbit(variant), None)))
+    annotate_report(md, warnings=ps["warnings"], section=section)
+    assert md.read_text() == text
+    write_stages_summary(tmp_path / "pipeline_stages.json", config, warnings=ps["warnings"], data_info=ps["data"],
+                         recs=ps["stages"], trajectory=("COIL", DEFAULT_TRAJECTORY_RUN) if config.trajectory else None)
+    assert (tmp_path / "pipeline_stages.json").read_bytes() == (committed / "pipeline_stages.json").read_bytes()

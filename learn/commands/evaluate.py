@@ -65,7 +65,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--noise-result", dest="noise_results", action="append", default=[], metavar="NAME=RESULT.npz",
                    help="the method's noise-test result for the box plot (repeat)")
     q.add_argument("--trajectory", default=None, metavar="NAME[:RUN]",
-                   help=f"plot one closed-loop run of NAME's policy from evaluation run RUN (default {DEFAULT_TRAJECTORY_RUN})")
+                   help="plot one closed-loop run of NAME's policy from evaluation run RUN "
+                        "(default: the run of base draw 0 at scale 0.1)")
     q.add_argument("--orbit", default=None, help="orbit file for --trajectory (default: the shipped orbit of --variant)")
     q.add_argument("--variant", choices=("reference", "consistent"), default=None)
     q.add_argument("--out", required=True, help="report folder")
@@ -75,9 +76,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("result", help="result file written by 'fwuav evaluate policy'")
     q.set_defaults(func=run_summary)
 
-
-#: Evaluation run plotted by ``evaluate report --trajectory NAME``: base draw 0 at scale 0.1.
-DEFAULT_TRAJECTORY_RUN = 8 * 1500
 
 
 def _pairs(items: list[str], flag: str) -> dict[str, str]:
@@ -92,6 +90,7 @@ def _pairs(items: list[str], flag: str) -> dict[str, str]:
 
 def run_report(args: argparse.Namespace) -> int:
     from learn.evaluation import json_ready
+    from learn.evaluation.initial_conditions import DEFAULT_TRAJECTORY_RUN
     from learn.report import build_report
 
     trajectory, orbit = None, None

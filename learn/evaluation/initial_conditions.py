@@ -21,12 +21,15 @@ import numpy as np
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import perturb_states, sample_unit_blocks, weighted_error_norm
 
-__all__ = ["InitialConditions", "evaluation_initial_conditions", "EVALUATION_SCALES", "N_BASE_DRAWS"]
+__all__ = ["InitialConditions", "evaluation_initial_conditions", "EVALUATION_SCALES", "N_BASE_DRAWS",
+           "DEFAULT_TRAJECTORY_RUN"]
 
 #: Number of base perturbation draws of the reference evaluation.
 N_BASE_DRAWS = 1500
 #: The 13 perturbation scales ``logspace(1, -2, 13)``.
 EVALUATION_SCALES = np.logspace(1.0, -2.0, 13)
+#: The evaluation run of the closed-loop trajectory figure: base draw 0 at scale 0.1 (run index convention below).
+DEFAULT_TRAJECTORY_RUN = int(np.flatnonzero(np.isclose(EVALUATION_SCALES, 0.1))[0]) * N_BASE_DRAWS
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,62 @@
+"""The DAgger/DART expert of a pipeline run and the lifetime of the processes that label for it.
+
+The MPC expert (:class:`expert.expert_policy.ExpertPolicy`) labels on a process pool when
+``workers > 1``; :func:`interactive_expert` owns that pool and shuts it down (cancelling queued
+labels) when training ends, also on Ctrl-C or an error. The stand-in LQR expert needs none.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import replace
+from typing import Any, Iterator
+
+from .pipeline_config import PipelineConfig
+
+__all__ = ["interactive_expert", "expert_label", "mpc_config"]
+
+
+def mpc_config(config: PipelineConfig) -> Any:
+    """The MPC settings of the expert: :class:`expert.mpc.MPCConfig`'s defaults with the pipeline's
+    reductions (``mpc_steps_per_period``, ``mpc_iterations``) applied."""
+    from expert.mpc import MPCConfig
+
+    mpc = MPCConfig()
+    if config.mpc_steps_per_period is not None:
+        mpc = replace(mpc, steps_per_period=config.mpc_steps_per_period)
+    if config.mpc_iterations is not None:
+        mpc = replace(mpc, major_iterations_limit=config.mpc_iterations)
+    return mpc
+
+
+@contextlib.contextmanager
+def interactive_expert(orbit: Any, kind: str, config: PipelineConfig) -> Iterator[Any]:
+    """The expert of ``kind`` (``"lqr"`` or ``"mpc"``) on ``orbit``, with its labelling processes
+    (``config.workers > 1``) alive for the ``with`` block and shut down after it."""
+    if kind == "lqr":
+        from learn.experts import lqr_expert
+
+        yield lqr_expert(orbit)
+        return
+    from expert.expert_policy import ExpertPolicy
+
+    executor = None
+    if config.workers > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        executor = ProcessPoolExecutor(max_workers=config.workers)
+    try:
+        yield ExpertPolicy(orbit=orbit, config=mpc_config(config), executor=executor, seed=config.seed, strict=False)
+    finally:
+        if executor is not None:
+            executor.shutdown(cancel_futures=True)
+
+
+def expert_label(kind: str, config: PipelineConfig) -> str:
+    """How the report names the DAgger/DART expert of ``kind``."""
+    if kind == "lqr":
+        return "stand-in LQR expert (learn.experts.lqr_expert), NOT the MPC"
+    if config.mpc_steps_per_period is None and config.mpc_iterations is None:
+        return "MPC expert (default settings)"
+    mpc = mpc_config(config)
+    return (f"MPC expert at REDUCED settings ({mpc.steps_per_period} CG4 steps per period, "
+            f"{mpc.major_iterations_limit} SQP iterations)")

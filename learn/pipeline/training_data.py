@@ -1,0 +1,152 @@
+"""The pipeline's training data: which demonstrations a variant trains on, and where they came from.
+
+The committed data set ``data/expert/<variant>/`` is used when complete. When it is not: the full
+pipeline resumes generating it (:func:`expert.mpc_dataset.generate_dataset` with the arguments
+recorded in its manifest); ``--quick`` uses the expert pairs finished so far (with a loud warning in
+the output and the report) plus zero pairs in the set's own ratio (its manifest's ``n_zero_pairs``
+per ``target_pairs``: 300 per 1287 for the committed sets), or, if fewer than ``min_partial_pairs``
+usable pairs exist, a small data set labelled by the stand-in LQR expert
+(:func:`learn.experts.lqr_expert`), said explicitly in the report.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from .pipeline_config import PipelineConfig
+
+__all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin_demonstrations",
+           "expert_data_dir", "zero_pairs_for"]
+
+#: The committed expert data sets (``data/expert/<variant>``) of a source checkout.
+REPO_DATA = Path(__file__).resolve().parents[2] / "data" / "expert"
+
+#: Expert pairs of the paper's data set (``reference_learning.md``: N = 1287 expert + 300 zero pairs);
+#: the ``--target-pairs`` of the committed sets, and the ratio of a set with no manifest to say otherwise.
+PAPER_EXPERT_PAIRS = 1287
+
+
+def expert_data_dir(config: PipelineConfig, variant: str) -> Path:
+    """The expert data-set directory of ``variant`` (``config.data_dir`` or ``data/expert/<variant>``)."""
+    if config.data_dir is None:
+        return REPO_DATA / variant
+    p = Path(config.data_dir)
+    # one directory per variant when several run: DIR/<variant> if it exists, else DIR itself
+    return p / variant if (p / variant / "manifest.json").exists() else p
+
+
+def _set_size(manifest: Mapping[str, Any]) -> tuple[int, int]:
+    """(expert pairs, zero pairs) a complete set of ``manifest`` holds (the paper's when it does not say)."""
+    from expert.mpc_dataset import N_ZERO_PAIRS
+
+    return int(manifest.get("target_pairs") or PAPER_EXPERT_PAIRS), int(manifest.get("n_zero_pairs", N_ZERO_PAIRS))
+
+
+def zero_pairs_for(n_expert: int, manifest: Mapping[str, Any] | None = None) -> int:
+    """Zero pairs for ``n_expert`` expert pairs in the ratio of the complete set (``manifest``; None:
+    the paper's 300 per 1287), at least one."""
+    n_set, n_zero = _set_size(manifest or {})
+    return max(1, int(round(n_expert * n_zero / n_set)))
+
+
+def standin_demonstrations(orbit: Any, *, n_ics: int, periods: int, seed: int) -> tuple[Any, dict[str, Any]]:
+    """A small data set labelled by the stand-in LQR expert (adapter; the MPC data set is the real one).
+
+    The initial conditions follow the expert data-set rule (:func:`expert.mpc_dataset.sample_initial_conditions`);
+    each runs ``periods`` periods under the LQR feedback through :func:`learn.rollout.rollout`,
+    and a pair (normalised error at the period start, applied slopes) is kept when the error
+    norm fell over the period (the data-set rule); zero pairs are appended in the paper's ratio.
+    """
+    from expert.mpc_dataset import sample_initial_conditions
+    from learn.demonstrations import Demonstrations
+    from learn.experts import lqr_expert
+    from learn.rollout import rollout
+
+    expert = lqr_expert(orbit)
+    X0 = sample_initial_conditions(orbit, n_ics, seed)
+    ro = rollout(model=orbit.model(), orbit=orbit, controller=lambda X, e, p: expert(e), X0=X0, periods=periods)
+    norms = np.linalg.norm(np.nan_to_num(ro.errors, nan=np.inf), axis=2)  # (B, P+1)
+    keep = ro.alive[:, :-1] & ro.alive[:, 1:] & (norms[:, 1:] < norms[:, :-1])
+    x, y = ro.errors[:, :-1][keep], ro.applied[keep]
+    meta = {"variant": orbit.variant, "orbit": orbit.fingerprint(), "scales": orbit.scales.tolist(),
+            "source": f"stand-in LQR expert ({expert.name}), {n_ics} ICs x {periods} periods, seed {seed}"}
+    demos = Demonstrations(inputs=x, targets=y, metadata=meta)
+    nz = zero_pairs_for(len(x))
+    return demos.with_zero_pairs(nz), {"n_expert_pairs": int(len(x)), "n_zero_pairs": nz}
+
+
+def _usable(inputs: np.ndarray, min_pairs: int) -> bool:
+    """Enough pairs to train on, and some with ``||x|| > 1`` (COIL's Fisher set)."""
+    return len(inputs) >= min_pairs and bool(np.any(np.linalg.norm(inputs, axis=1) > 1.0))
+
+
+def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, data_dir: Path | None = None,
+                           progress: bool = True, log: Callable[[str], None] = print) -> tuple[Any, dict[str, Any]]:
+    """The training set of one variant and a JSON record of where it came from (``source``,
+    ``warnings``, pair counts). See the module docstring for the rules."""
+    from learn.demonstrations import load_training_set
+
+    variant = orbit.variant
+    data_dir = expert_data_dir(config, variant) if data_dir is None else Path(data_dir)
+    info: dict[str, Any] = {"data_dir": str(data_dir), "warnings": []}
+    standin = lambda: standin_demonstrations(orbit, n_ics=config.standin_ics, periods=config.standin_periods,  # noqa: E731
+                                             seed=config.seed)
+    if config.data_source == "lqr":
+        demos, counts = standin()
+        info.update(counts, source="lqr-standin")
+        info["warnings"].append(f"the training data were labelled by the stand-in LQR expert (learn.experts.lqr_expert), "
+                                f"NOT the MPC expert: {counts['n_expert_pairs']} expert pairs + {counts['n_zero_pairs']} zero pairs")
+        return demos, info
+    from expert.mpc import MPCConfig
+    from expert.mpc_dataset import generate_dataset, load_dataset
+
+    if not (data_dir / "manifest.json").exists():
+        if not config.allow_partial_data:
+            raise FileNotFoundError(f"no expert data set in {data_dir}; generate it with 'fwuav expert dataset "
+                                    f"--variant {variant} --n-ics 2000 --seed 0 --target-pairs {PAPER_EXPERT_PAIRS} "
+                                    f"--out {data_dir}'")
+        ds = None
+    else:
+        ds = load_dataset(data_dir, orbit=orbit, variant=variant)  # verifies every shard and the orbit
+    if ds is not None and not ds.manifest.get("complete", False) and not config.allow_partial_data:
+        m = ds.manifest
+        mpc = dict(m["mpc"])
+        if mpc.get("weights") is not None:
+            mpc["weights"] = tuple(mpc["weights"])
+        log(f"expert data set {data_dir} is incomplete ({ds.n_pairs} expert pairs of {m.get('target_pairs')}); "
+            f"resuming its generation (slow: about 100 s per initial condition per core)")
+        generate_dataset(orbit=orbit, n_ics=int(m["n_ics"]), seed=int(m["seed"]), out=data_dir,
+                         config=MPCConfig(**mpc), periods=int(m["periods"]), target_pairs=m.get("target_pairs"),
+                         n_zero=_set_size(m)[1], workers=config.workers, progress=progress)
+        ds = load_dataset(data_dir, orbit=orbit, variant=variant)
+        if not ds.manifest.get("complete", False):
+            raise RuntimeError(f"expert data set {data_dir} is still incomplete after generation: {ds.manifest.get('note')}")
+    if ds is not None and ds.manifest.get("complete", False):
+        demos = load_training_set(data_dir)
+        info.update(source="committed-complete", n_expert_pairs=int(np.sum(~ds.is_zero)),
+                    n_zero_pairs=int(np.sum(ds.is_zero)))
+        return demos, info
+    # quick/tiny with an incomplete (or absent) data set
+    m = ds.manifest if ds is not None else {}
+    n_set, n_zero = _set_size(m)
+    n_full = n_set + n_zero
+    n_have = 0 if ds is None else int(np.sum(~ds.is_zero))
+    incomplete = f"data set incomplete: {n_have} pairs of {n_full}"
+    if ds is not None and _usable(ds.inputs[~ds.is_zero], config.min_partial_pairs):
+        demos = load_training_set(data_dir)
+        nz = zero_pairs_for(demos.n_expert, m)
+        demos = demos.with_zero_pairs(nz)
+        info.update(source="committed-partial", n_expert_pairs=n_have, n_zero_pairs=nz, n_full=n_full)
+        info["warnings"].append(f"{incomplete} ({data_dir} is still being generated); trained on the {n_have} finished "
+                                f"MPC expert pairs plus {nz} zero pairs in the set's ratio ({n_zero} per {n_set}); with so "
+                                f"few pairs the policies are not expected to stabilise: this report checks the chain, it is "
+                                f"not a result")
+        return demos, info
+    demos, counts = standin()
+    info.update(counts, source="lqr-standin", n_full=n_full, n_committed_pairs=n_have)
+    info["warnings"].append(f"{incomplete} ({data_dir}; fewer than {config.min_partial_pairs} usable pairs): the quick "
+                            f"training data were labelled by the stand-in LQR expert (learn.experts.lqr_expert), NOT the "
+                            f"MPC expert: {counts['n_expert_pairs']} expert pairs + {counts['n_zero_pairs']} zero pairs")
+    return demos, info
