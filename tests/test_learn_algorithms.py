@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -183,16 +184,22 @@ def test_dagger_end_to_end_small_budget(demos, orbit, stand_in_expert):
     dagger = DAgger(expert=counting_expert, orbit=orbit, hidden=6, trainer=BayesianLMTrainer(epochs=3), iterations=2,
                     periods=2, n_directions=2, perturbation_scales=(0.05, 0.01), steps_per_period=20,
                     label_radius=50.0)  # the synthetic-data net is no controller: widen the label ball
+    tic = time.perf_counter()
     policy, hist = dagger.train(demos, rng=np.random.default_rng(0), progress=False)
+    elapsed = time.perf_counter() - tic
     assert [r["iteration"] for r in hist.records] == [1, 2]
     r1, r2 = hist.records
     assert r1["candidates"] == 8 and r1["labelled"] == r1["in_ball"] <= 8
     assert r2["n_pairs"] == len(demos) + r1["labelled"]
     assert calls["n"] == r1["labelled"] + r2["labelled"] and calls["n"] > 0
+    # the phase times are measured (positive), add up to the totals, and fit inside the call's own wall time
+    phases = ("wall_expert_s", "wall_rollout_s", "wall_train_s")
     for r in hist.records:
-        assert r["wall_expert_s"] >= 0 and r["wall_rollout_s"] > 0 and r["wall_train_s"] > 0
+        assert all(r[k] > 0 for k in phases), r
+    for k in phases:
+        assert hist.totals[k] == pytest.approx(sum(r.get(k, 0.0) for r in hist.records), rel=1e-12)
+    assert sum(hist.totals[k] for k in phases) <= hist.totals["wall_s"] <= elapsed
     assert policy.algorithm == "dagger" and policy.network.hidden == 6
-    assert "wall_expert_s" in hist.totals
 
 
 def test_dart_end_to_end_small_budget(demos, orbit, stand_in_expert):
