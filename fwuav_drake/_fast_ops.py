@@ -82,74 +82,120 @@ else:
     array_sin = np.sin
     array_cos = np.cos
 
-__all__ = ["SCALAR", "ARRAY", "TRANSCENDENTALS", "array_sin", "array_cos", "cross", "dot", "mv", "mtv", "mm", "symv", "sym_sandwich",
-           "stack_rows", "to_batch"]
+__all__ = [
+    "SCALAR", "ARRAY", "TRANSCENDENTALS", "array_sin", "array_cos", "cross", "dot", "mv", "mtv", "mm", "symv",
+    "sym_sandwich", "stack_rows", "to_batch", "sin", "cos", "sqrt", "asin", "tanh", "sin_any", "cos_any", "span_sin", "span_cos", "atan2", "sign", "where",
+    "recip", "ELEMENTWISE", "SHARED_KERNEL", "kernel_function",
+]  # fmt: skip
 
 
-class _ScalarOps:
-    """Operations on Python floats (one state)."""
+class _PathFlag:
+    """Which path a component core call takes: floats (one state) or NumPy rows (batches)."""
 
-    kind = "scalar"
-    sin = staticmethod(math.sin)
-    cos = staticmethod(math.cos)
-    sqrt = staticmethod(math.sqrt)
-    asin = staticmethod(math.asin)
-    tanh = staticmethod(math.tanh)
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
 
-    @staticmethod
-    def sin_any(x: float) -> float:
-        """``sin`` that returns NaN for non-finite input (``math.sin(inf)`` raises)."""
+    def __repr__(self) -> str:
+        return f"<{self.kind} components>"
+
+
+# --------------------------------------------------------------------------- elementwise functions
+# One name per function for every kind of component: a Python float goes to ``math``, anything else
+# (arrays, NumPy scalars) to NumPy (``sin``/``cos`` through ``array_sin``/``array_cos``). Inside
+# the compiled kernel (``compiled_kernel``) each of them is the ``math`` function on a float.
+
+
+def sin(x: Any) -> Any:
+    return math.sin(x) if type(x) is float else array_sin(x)
+
+
+def cos(x: Any) -> Any:
+    return math.cos(x) if type(x) is float else array_cos(x)
+
+
+def sqrt(x: Any) -> Any:
+    return math.sqrt(x) if type(x) is float else np.sqrt(x)
+
+
+def asin(x: Any) -> Any:
+    return math.asin(x) if type(x) is float else np.arcsin(x)
+
+
+def tanh(x: Any) -> Any:
+    return math.tanh(x) if type(x) is float else np.tanh(x)
+
+
+def sin_any(x: Any) -> Any:
+    """``sin`` that returns NaN for non-finite input (``math.sin(inf)`` raises)."""
+    if type(x) is float:
         return math.sin(x) if math.isfinite(x) else math.nan
+    return array_sin(x)
 
-    @staticmethod
-    def cos_any(x: float) -> float:
+
+def cos_any(x: Any) -> Any:
+    if type(x) is float:
         return math.cos(x) if math.isfinite(x) else math.nan
+    return array_cos(x)
 
-    @staticmethod
-    def where(cond: bool, a: float, b: float) -> float:
+
+def span_sin(x: Any) -> Any:
+    """``sin`` inside the blade elements' span-station loop (the compiled backend vectorises it)."""
+    return sin(x)
+
+
+def span_cos(x: Any) -> Any:
+    """``cos`` inside the blade elements' span-station loop (the compiled backend vectorises it)."""
+    return cos(x)
+
+
+def atan2(y: Any, x: Any) -> Any:
+    return math.atan2(y, x) if type(y) is float and type(x) is float else np.arctan2(y, x)
+
+
+def sign(x: Any) -> Any:
+    """-1, 0 or +1 (NaN for NaN), as ``np.sign``."""
+    if type(x) is float:
+        return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else (0.0 if x == 0.0 else math.nan))
+    return np.sign(x)
+
+
+def where(cond: Any, a: Any, b: Any) -> Any:
+    """``a`` where ``cond`` else ``b`` (a Python ``bool`` picks one; arrays go to ``np.where``)."""
+    if type(cond) is bool:
         return a if cond else b
+    return np.where(cond, a, b)
 
-    @staticmethod
-    def recip(x: float) -> float:
-        """``1/x`` with IEEE semantics at zero (a diverged state gives inf/NaN, never raises)."""
+
+def recip(x: Any) -> Any:
+    """``1/x`` with IEEE semantics at zero (a diverged state gives inf/NaN, never raises)."""
+    if type(x) is float:
         return 1.0 / x if x != 0.0 else math.copysign(math.inf, x)
-
-    @staticmethod
-    def red(x: float) -> float:
-        """Sum over the appendage axis: a float is one appendage already."""
-        return x
+    return 1.0 / x
 
 
-class _ArrayOps:
-    """Operations on NumPy arrays (batches, appendages stacked on a leading axis)."""
-
-    kind = "array"
-    sin = staticmethod(array_sin)
-    cos = staticmethod(array_cos)
-    sin_any = staticmethod(array_sin)
-    cos_any = staticmethod(array_cos)
-    sqrt = staticmethod(np.sqrt)
-    asin = staticmethod(np.arcsin)
-    tanh = staticmethod(np.tanh)
-    where = staticmethod(np.where)
-
-    @staticmethod
-    def recip(x: np.ndarray) -> np.ndarray:
-        return 1.0 / x
-
-    @staticmethod
-    def red(x: Any) -> Any:
-        """Sum over the leading (appendage) axis."""
-        return x.sum(0) if np.ndim(x) > 1 else x
+#: The elementwise functions above, which the compiled kernel replaces by their ``math`` forms.
+ELEMENTWISE = (sin, cos, sqrt, asin, tanh, sin_any, cos_any, span_sin, span_cos, atan2, sign, where, recip)
 
 
-SCALAR = _ScalarOps()
-ARRAY = _ArrayOps()
+SCALAR = _PathFlag("scalar")
+ARRAY = _PathFlag("array")
+
+#: Functions of the component core that the compiled backend compiles as they are (the one source).
+SHARED_KERNEL: list = []
+
+
+def kernel_function(fn):
+    """Mark ``fn`` as part of the component core shared by the NumPy and compiled backends (it
+    must stay plain arithmetic on components, tuples and the elementwise functions above)."""
+    SHARED_KERNEL.append(fn)
+    return fn
+
 
 Vec = Sequence[Any]
 Mat = Sequence[Any]
 
 
+@kernel_function
 def cross(a: Vec, b: Vec) -> tuple:
     """``a x b``."""
     a0, a1, a2 = a
@@ -157,11 +203,13 @@ def cross(a: Vec, b: Vec) -> tuple:
     return (a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0)
 
 
+@kernel_function
 def dot(a: Vec, b: Vec) -> Any:
     """``a . b``."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+@kernel_function
 def mv(M: Mat, v: Vec) -> tuple:
     """``M v`` for a row-major 9-tuple ``M``."""
     v0, v1, v2 = v
@@ -172,6 +220,7 @@ def mv(M: Mat, v: Vec) -> tuple:
     )
 
 
+@kernel_function
 def mtv(M: Mat, v: Vec) -> tuple:
     """``M^T v`` for a row-major 9-tuple ``M``."""
     v0, v1, v2 = v
@@ -182,6 +231,7 @@ def mtv(M: Mat, v: Vec) -> tuple:
     )
 
 
+@kernel_function
 def mm(A: Mat, B: Mat) -> tuple:
     """``A B`` for row-major 9-tuples."""
     a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
@@ -193,6 +243,7 @@ def mm(A: Mat, B: Mat) -> tuple:
     )  # fmt: skip
 
 
+@kernel_function
 def symv(S: Sequence[Any], v: Vec) -> tuple:
     """``S v`` for a symmetric matrix stored as ``(xx, xy, xz, yy, yz, zz)``."""
     sxx, sxy, sxz, syy, syz, szz = S
@@ -200,6 +251,7 @@ def symv(S: Sequence[Any], v: Vec) -> tuple:
     return (sxx * v0 + sxy * v1 + sxz * v2, sxy * v0 + syy * v1 + syz * v2, sxz * v0 + syz * v1 + szz * v2)
 
 
+@kernel_function
 def sym_sandwich(Q: Mat, J: Sequence[Any]) -> tuple:
     """``Q J Q^T`` (symmetric, 6-tuple) for row-major ``Q`` and symmetric 6-tuple ``J``."""
     q0, q1, q2, q3, q4, q5, q6, q7, q8 = Q

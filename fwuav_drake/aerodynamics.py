@@ -11,12 +11,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._fast_ops import array_cos, array_sin
+from ._fast_ops import atan2, kernel_function, sign, span_cos, span_sin, sqrt
 from .morphology import Morphology
 
 __all__ = [
     "BladeStations", "WingLoads", "blade_stations", "blade_element_loads", "lift_drag_coefficients",
-    "station_weights", "load_signs", "blade_element_sums",
+    "station_weights", "load_signs", "blade_element_sums", "blade_element_integrands", "lift_drag_components",
 ]
 
 N_STATIONS = 50
@@ -44,24 +44,38 @@ def blade_stations(morph: Morphology, n: int = N_STATIONS) -> BladeStations:
 
 def lift_drag_coefficients(alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``C_L, C_D`` at angle of attack ``alpha`` [rad] (fit in degrees of the reference)."""
-    CD = np.array(alpha, dtype=float)
-    CL = np.empty_like(CD)
-    _coefficients_into(CD, CL)
+    CL, CD = lift_drag_components(np.array(alpha, dtype=float))
+    return np.asarray(CL, dtype=float), np.asarray(CD, dtype=float)
+
+
+@kernel_function
+def lift_drag_components(alpha):
+    """The fit of :func:`lift_drag_coefficients` on components (floats or arrays)."""
+    CL = span_sin(alpha * 2.13 - _CL_PHASE) * 1.58 + 0.225
+    CD = span_cos(alpha * 2.04 - _CD_PHASE) * -1.55 + 1.92
     return CL, CD
 
 
-def _coefficients_into(alpha: np.ndarray, CL: np.ndarray) -> None:
-    """The fit of :func:`lift_drag_coefficients` in place: ``CL <- C_L``, ``alpha <- C_D``."""
-    np.multiply(alpha, 2.13, out=CL)
-    CL -= _CL_PHASE
-    array_sin(CL, out=CL)
-    CL *= 1.58
-    CL += 0.225
-    alpha *= 2.04
-    alpha -= _CD_PHASE
-    array_cos(alpha, out=alpha)
-    alpha *= -1.55
-    alpha += 1.92
+@kernel_function
+def blade_element_integrands(r_signed, u0, u2, w0, w2):
+    """The station integrands ``(g_x, -g_z)`` of one span station (or arrays of them).
+
+    ``u0, u2`` are the root velocity's e1 and e3 components and ``w0, w2`` the angular
+    velocity's (wing frame); ``r_signed = side_sign r``. The element velocity is
+    ``U1 = u0 - side_sign r w2``, ``U3 = u2 + side_sign r w0`` (U has no e2 component:
+    ``omega x e2 = (-omega_3, 0, omega_1)``); ``g = |U| (C_L sign(U1 U3) (U3, -U1) - C_D (U1, U3))``
+    with the angle of attack ``acos(|U1|/|U|)`` written as ``atan2(|U3|, |U1|)`` (exact at
+    ``|U| = 0``, where it gives 0).
+    """
+    U1 = u0 - w2 * r_signed
+    U3 = w0 * r_signed + u2
+    a1 = abs(U1)
+    a3 = abs(U3)
+    speed = sqrt(a1 * a1 + a3 * a3)
+    CL, CD = lift_drag_components(atan2(a3, a1))
+    CL = CL * sign(U1 * U3) * speed  # signed lift coefficient C_L sign(U1 U3), times |U|
+    CD = CD * speed
+    return CL * U3 - CD * U1, U1 * CL + U3 * CD
 
 
 class WingLoads(NamedTuple):
@@ -105,49 +119,21 @@ def load_signs(sgn: np.ndarray) -> np.ndarray:
     return np.stack([np.stack([one, -sgn], -1), np.stack([-one, -sgn], -1)])
 
 
-def blade_element_sums(r_signed, WM, signs, u0, u2, w0, w2, work: tuple | None = None) -> np.ndarray:
-    """Blade-element loads of wings stacked on the leading axes S of ``u0 .. w2``.
+def blade_element_sums(r_signed, WM, signs, u0, u2, w0, w2) -> np.ndarray:
+    """Blade-element loads of wings stacked on the leading axes S of ``u0 .. w2`` (NumPy).
 
-    ``u0, u2`` are the root velocity's e1 and e3 components and ``w0, w2`` the angular
-    velocity's (wing frame, shape S); the element velocity is ``U1 = u0 - side_sign r w2``,
-    ``U3 = u2 + side_sign r w0`` (U has no e2 component: ``omega x e2 = (-omega_3, 0, omega_1)``).
+    ``u0 .. w2`` as in :func:`blade_element_integrands` (wing frame, shape S);
     ``r_signed = side_sign r`` broadcastable to ``S + (N_r,)`` (stations last: the span is smooth,
     which keeps the branches of libm's ``sin``/``cos`` predictable); ``WM`` from
-    :func:`station_weights`; ``signs`` from :func:`load_signs`, broadcastable to ``(2,) + S + (2,)``;
-    ``work``: optional scratch, 7 arrays of shape ``S + (N_r,)`` and one of ``(2,) + S + (N_r,)``
-    (no allocation then: large temporaries cost page faults).
+    :func:`station_weights`; ``signs`` from :func:`load_signs`, broadcastable to ``(2,) + S + (2,)``.
 
     Returns ``L`` of shape ``(2,) + S + (2,)``: ``L[0] = (F_x, M_z)``, ``L[1] = (F_z, M_x)``,
     forces [N] and root moments [N m] in the wing frame (``F_y = M_y = 0``).
     """
-    if work is None:
-        shape = np.broadcast_shapes(np.shape(u0), np.shape(w2)) + (np.shape(r_signed)[-1],)
-        work = tuple(np.empty(shape) for _ in range(7)) + (np.empty((2,) + shape),)
-    U1, U3, a1, a3, speed, CL, CD, G = work
-    np.multiply(w2[..., None], r_signed, out=U1)
-    np.subtract(u0[..., None], U1, out=U1)
-    np.multiply(w0[..., None], r_signed, out=U3)
-    U3 += u2[..., None]
-    np.abs(U1, out=a1)
-    np.abs(U3, out=a3)
-    np.multiply(a1, a1, out=speed)
-    np.multiply(a3, a3, out=CL)
-    speed += CL
-    np.sqrt(speed, out=speed)
-    # acos(|U1|/|U|) written as atan2 (exact at |U| = 0, where it gives 0)
-    np.arctan2(a3, a1, out=CD)
-    _coefficients_into(CD, CL)  # CL <- C_L(alpha), CD <- C_D(alpha)
-    np.multiply(U1, U3, out=a1)
-    np.sign(a1, out=a1)
-    CL *= a1  # signed lift coefficient C_L sign(U1 U3)
-    CL *= speed  # |U| times both
-    CD *= speed
-    np.multiply(CL, U3, out=G[0])
-    np.multiply(CD, U1, out=a3)
-    G[0] -= a3  # g_x = |U| (lift U3 - C_D U1)
-    U1 *= CL
-    U3 *= CD
-    np.add(U1, U3, out=G[1])  # -g_z = |U| (lift U1 + C_D U3)
+    gx, gz = blade_element_integrands(r_signed, u0[..., None], u2[..., None], w0[..., None], w2[..., None])
+    G = np.empty((2,) + gx.shape)
+    G[0] = gx
+    G[1] = gz
     L = G @ WM  # sums over the stations
     L *= signs
     return L

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from ._fast_ops import SCALAR, mm, stack_rows
+from .backends import compiled_enabled
 from .dynamics import acceleration_components, deviation_components, state_components, time_component
 from .model import FlappingWingModel
 from .so3 import expm_so3_components, rotation_derivative_components
@@ -164,13 +165,17 @@ def crouch_grossman_step(
     ``t0`` and ``h`` are scalars or (B,) arrays (each state its own time and step length, e.g.
     copies with different flapping frequencies in one batch). ``delta`` (B,6) [rad] and
     ``delta_rate`` (B,6) [rad/s] give the deviation at the step start and its slope; the stage
-    ``i`` sees ``delta + delta_rate c_i h``. No input validation beyond the shapes.
+    ``i`` sees ``delta + delta_rate c_i h``. No input validation beyond the shapes. The compiled
+    backend (:mod:`fwuav_drake.backends`) runs the same step per state in compiled code.
     """
+    if compiled_enabled():
+        from .compiled_kernel import cg4_step
+
+        return cg4_step(model, t0, X, h, delta, delta_rate, (CG4_A, CG4_B, CG4_C))
     if X.shape[0] > STEP_CHUNK:
         return _in_slices(crouch_grossman_step, model, t0, X, h, delta, delta_rate)
     consts, B, t0, x0, R0, xdot0, Om0, d, r = _step_inputs(model, t0, X, delta, delta_rate)
     h = _step_length(consts, h, B)
-    ops = consts.ops
     xi0 = (*xdot0, *Om0)
     xis, zetas = [], []
     for i in range(5):
@@ -182,7 +187,7 @@ def crouch_grossman_step(
             for j in range(i):  # R0 exp(h a_i0 Omega_0) ... exp(h a_i,i-1 Omega_i-1)
                 ha = h * _A[i][j]
                 Omj = xis[j]
-                R = mm(R, expm_so3_components(ops, ha * Omj[3], ha * Omj[4], ha * Omj[5]))
+                R = mm(R, expm_so3_components(ha * Omj[3], ha * Omj[4], ha * Omj[5]))
         tau = _C[i] * h
         zetas.append(acceleration_components(consts, t0 + tau, R, xi[0:3], xi[3:6], _stage_deviation(d, r, tau)))
         xis.append(xi)
@@ -191,7 +196,7 @@ def crouch_grossman_step(
     for j in range(5):
         hb = h * _B[j]
         Omj = xis[j]
-        R1 = mm(R1, expm_so3_components(ops, hb * Omj[3], hb * Omj[4], hb * Omj[5]))
+        R1 = mm(R1, expm_so3_components(hb * Omj[3], hb * Omj[4], hb * Omj[5]))
     xi1 = _stage_sum(xi0, h, _B, zetas)
     return pack_state_components(x1, R1, xi1[0:3], xi1[3:6], B)
 
@@ -226,11 +231,20 @@ def rk4_step(
     scalar = consts.ops is SCALAR
     X0 = np.asarray(X, dtype=float)[0] if scalar else np.ascontiguousarray(np.asarray(X, dtype=float).T)
 
+    compiled = compiled_enabled()
+
     def f(tau: float, Y: np.ndarray) -> np.ndarray:
         c = Y.tolist() if scalar else Y
         R = attitude_components(c)
         xdot, Om = (c[12], c[13], c[14]), (c[15], c[16], c[17])
-        acc = acceleration_components(consts, t0 + tau, R, xdot, Om, _stage_deviation(d, r, tau))
+        if compiled:
+            from .compiled_kernel import batch_acceleration
+
+            dev = None if d is None else np.asarray(stack_rows(_stage_deviation(d, r, tau), B)).T
+            a = batch_acceleration(model, t0 + tau, Y[None, :] if scalar else Y.T, dev)
+            acc = tuple(a[0].tolist()) if scalar else tuple(a.T)
+        else:
+            acc = acceleration_components(consts, t0 + tau, R, xdot, Om, _stage_deviation(d, r, tau))
         return stack_rows(state_from_components(xdot, rotation_derivative_components(R, Om), acc[0:3], acc[3:6]), B)
 
     k1 = f(0.0, X0)

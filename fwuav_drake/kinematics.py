@@ -15,7 +15,7 @@ from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
-from ._fast_ops import ARRAY
+from ._fast_ops import asin, cos, kernel_function, sin, sqrt, tanh
 
 __all__ = [
     "WingKinematics",
@@ -131,6 +131,7 @@ class WingKinematics:
         )
 
 
+@kernel_function
 def deviated_wing_parameters(phi_m, phi_0, theta_0, psi_m, delta) -> tuple[tuple, tuple]:
     """The one home of the deviation mapping of ``model.md`` section 8, on components.
 
@@ -174,32 +175,34 @@ class StrokeShapes(NamedTuple):
     sin_beta: Any
 
 
-def stroke_shapes(ops, f, beta, phi_K, theta_m, theta_C, theta_a, psi_N, psi_a, t) -> StrokeShapes:
-    """The wing-angle parts shared by both wings at time ``t`` [s] (components, ``ops`` of ``_fast_ops``)."""
+@kernel_function
+def stroke_shapes(f, beta, phi_K, theta_m, theta_C, theta_a, psi_N, psi_a, t) -> StrokeShapes:
+    """The wing-angle parts shared by both wings at time ``t`` [s] (components, see ``_fast_ops``)."""
     w = 2.0 * math.pi * f
     wt = w * t
-    c, s = ops.cos(wt), ops.sin(wt)
+    c, s = cos(wt), sin(wt)
     D = 1.0 - phi_K * phi_K * c * c
-    sqD = ops.sqrt(D)
+    sqD = sqrt(D)
     Pd = -phi_K * w * s / sqD
     Pdd = -phi_K * w * w * c * (1.0 - phi_K * phi_K) / (D * sqD)
     ph = wt + theta_a
-    sp, cp = ops.sin(ph), ops.cos(ph)
-    th = ops.tanh(theta_C * sp)
+    sp, cp = sin(ph), cos(ph)
+    th = tanh(theta_C * sp)
     sech2 = 1.0 - th * th
-    Bt = theta_m / ops.tanh(theta_C)
+    Bt = theta_m / tanh(theta_C)
     BCw = Bt * theta_C * w
     pn = psi_N * w
     pa = pn * t + psi_a
-    cpa, spa = ops.cos(pa), ops.sin(pa)
+    cpa, spa = cos(pa), sin(pa)
     return StrokeShapes(
-        1.0 / ops.asin(phi_K), ops.asin(phi_K * c), Pd, Pdd,
+        1.0 / asin(phi_K), asin(phi_K * c), Pd, Pdd,
         Bt * th, BCw * cp * sech2, BCw * w * sech2 * (-sp - 2.0 * theta_C * cp * cp * th),
-        cpa, -pn * spa, -pn * pn * cpa, ops.cos(beta), ops.sin(beta),
+        cpa, -pn * spa, -pn * pn * cpa, cos(beta), sin(beta),
     )  # fmt: skip
 
 
-def wing_side_components(ops, sh: StrokeShapes, phi_m, phi_0, theta_0, psi_m, psi_0, sgn) -> tuple:
+@kernel_function
+def wing_side_components(sh: StrokeShapes, phi_m, phi_0, theta_0, psi_m, psi_0, sgn) -> tuple:
     """Angles, attitude and rates of one wing (``sgn`` = +1 right, -1 left; may be stacked).
 
     Returns ``(E, E_dot, E_ddot, Q, W, W_dot)``: 3-tuples, ``Q`` a row-major 9-tuple.
@@ -213,9 +216,9 @@ def wing_side_components(ops, sh: StrokeShapes, phi_m, phi_0, theta_0, psi_m, ps
     psi = psi_m * sh.psi_cos + psi_0
     sd = psi_m * sh.psi_sd
     sdd = psi_m * sh.psi_sdd
-    cf, sf = ops.cos(phi), ops.sin(phi)
-    ct, st = ops.cos(theta), ops.sin(theta)
-    cs, ss = ops.cos(psi), ops.sin(psi)
+    cf, sf = cos(phi), sin(phi)
+    ct, st = cos(theta), sin(theta)
+    cs, ss = cos(psi), sin(psi)
     # Q = exp(beta e2^) exp(sgn phi e1^) exp(-sgn psi e3^) exp(theta e2^)
     sa = sgn * sf
     sb = -sgn * ss
@@ -240,15 +243,16 @@ def wing_side_components(ops, sh: StrokeShapes, phi_m, phi_0, theta_0, psi_m, ps
     return (phi, theta, psi), (pd, td, sd), (pdd, tdd, sdd), Q, W, W_dot
 
 
-def abdomen_components(ops, f, theta_A_m, theta_A_0, theta_A_a, t) -> tuple:
+@kernel_function
+def abdomen_components(f, theta_A_m, theta_A_0, theta_A_a, t) -> tuple:
     """Abdomen pitch ``theta_A``, attitude ``Q_A`` (9-tuple), ``W_A`` and ``W_A_dot`` (3-tuples)."""
     w = 2.0 * math.pi * f
     ph = w * t + theta_A_a
-    c, s = ops.cos(ph), ops.sin(ph)
+    c, s = cos(ph), sin(ph)
     theta = theta_A_m * c + theta_A_0
     theta_d = -theta_A_m * w * s
     theta_dd = -theta_A_m * w * w * c
-    ca, sa = ops.cos(theta), ops.sin(theta)
+    ca, sa = cos(theta), sin(theta)
     Q = (ca, 0.0, sa, 0.0, 1.0, 0.0, -sa, 0.0, ca)
     return theta, Q, (0.0, theta_d, 0.0), (0.0, theta_dd, 0.0)
 
@@ -259,7 +263,7 @@ def _arr(x: Any) -> np.ndarray:
 
 def _shapes_of(k: WingKinematics, t: np.ndarray) -> StrokeShapes:
     return stroke_shapes(
-        ARRAY, _arr(k.f), _arr(k.beta), _arr(k.phi_K), _arr(k.theta_m), _arr(k.theta_C),
+        _arr(k.f), _arr(k.beta), _arr(k.phi_K), _arr(k.theta_m), _arr(k.theta_C),
         _arr(k.theta_a), _arr(k.psi_N), _arr(k.psi_a), t,
     )  # fmt: skip
 
@@ -272,7 +276,7 @@ def wing_angles(k: WingKinematics, t: np.ndarray) -> WingAngles:
     """Flapping, pitch and deviation angles and their analytic derivatives at time ``t`` [s]."""
     t = _arr(t)
     E, Ed, Edd, _, _, _ = wing_side_components(
-        ARRAY, _shapes_of(k, t), _arr(k.phi_m), _arr(k.phi_0), _arr(k.theta_0), _arr(k.psi_m), _arr(k.psi_0), 1.0
+        _shapes_of(k, t), _arr(k.phi_m), _arr(k.phi_0), _arr(k.theta_0), _arr(k.psi_m), _arr(k.psi_0), 1.0
     )
     return WingAngles(_stack(E), _stack(Ed), _stack(Edd))
 
@@ -298,7 +302,7 @@ def wing_motion(k: WingKinematics, t: np.ndarray, side: str) -> WingMotion:
     t = _arr(t)
     sgn = 1.0 if side == "right" else -1.0
     E, Ed, Edd, Q, W, Wd = wing_side_components(
-        ARRAY, _shapes_of(k, t), _arr(k.phi_m), _arr(k.phi_0), _arr(k.theta_0), _arr(k.psi_m), _arr(k.psi_0), sgn
+        _shapes_of(k, t), _arr(k.phi_m), _arr(k.phi_0), _arr(k.theta_0), _arr(k.psi_m), _arr(k.psi_0), sgn
     )
     Qa = _stack(Q)
     return WingMotion(Qa.reshape(Qa.shape[:-1] + (3, 3)), _stack(W), _stack(Wd),
@@ -321,7 +325,7 @@ def abdomen_motion(k: WingKinematics, t: np.ndarray, *, fixed: bool = False) -> 
     """
     t = _arr(t)
     amp = 0.0 if fixed else _arr(k.theta_A_m)
-    theta, Q, W, Wd = abdomen_components(ARRAY, _arr(k.f), amp, _arr(k.theta_A_0), _arr(k.theta_A_a), t)
+    theta, Q, W, Wd = abdomen_components(_arr(k.f), amp, _arr(k.theta_A_0), _arr(k.theta_A_a), t)
     theta = np.broadcast_arrays(theta, *W, *Wd)[0]
     shape = theta.shape
     Qa = np.stack(np.broadcast_arrays(*Q, np.zeros(shape)), -1)[..., :9]

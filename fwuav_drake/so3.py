@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _fast_ops
-from ._fast_ops import ARRAY
+from ._fast_ops import cos_any, kernel_function, sin_any, sqrt, where
+from ._fast_ops import cross as cross_components
 
 __all__ = [
     "hat",
@@ -59,18 +59,19 @@ def expm_so3(w: np.ndarray) -> np.ndarray:
     accurate to round-off for every angle, zero included.
     """
     w = np.asarray(w, dtype=float)
-    E = expm_so3_components(ARRAY, w[..., 0], w[..., 1], w[..., 2])
+    E = expm_so3_components(w[..., 0], w[..., 1], w[..., 2])
     return np.stack(np.broadcast_arrays(*E), -1).reshape(w.shape[:-1] + (3, 3))
 
 
-def expm_so3_components(ops, w0, w1, w2) -> tuple:
+@kernel_function
+def expm_so3_components(w0, w1, w2) -> tuple:
     """:func:`expm_so3` on components (floats or arrays, see ``_fast_ops``): row-major 9-tuple."""
     q00, q11, q22 = w0 * w0, w1 * w1, w2 * w2
     t2 = q00 + q11 + q22
     small = t2 < 1e-8
-    ts = ops.where(small, 1.0, ops.sqrt(t2))
-    a = ops.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, ops.sin_any(ts) / ts)
-    b = ops.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - ops.cos_any(ts)) / (ts * ts))
+    ts = where(small, 1.0, sqrt(t2))
+    a = where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, sin_any(ts) / ts)
+    b = where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - cos_any(ts)) / (ts * ts))
     # I + a hat(w) + b hat(w)^2, hat(w)^2 = w w^T - |w|^2 I
     b01, b02, b12 = b * (w0 * w1), b * (w0 * w2), b * (w1 * w2)
     a0, a1, a2 = a * w0, a * w1, a * w2
@@ -81,11 +82,14 @@ def expm_so3_components(ops, w0, w1, w2) -> tuple:
     )  # fmt: skip
 
 
+@kernel_function
 def rotation_derivative_components(R, Om) -> tuple:
     """``Rdot = R hat(Omega)`` on components: row-major 9-tuples ``R`` and ``Rdot``, ``Omega`` a
     3-tuple (body frame); the rows of ``R hat(Omega)`` are the rows of ``R`` crossed with ``Omega``."""
-    r0, r1, r2 = _fast_ops.cross(R[0:3], Om), _fast_ops.cross(R[3:6], Om), _fast_ops.cross(R[6:9], Om)
-    return (*r0, *r1, *r2)
+    r0 = cross_components((R[0], R[1], R[2]), Om)
+    r1 = cross_components((R[3], R[4], R[5]), Om)
+    r2 = cross_components((R[6], R[7], R[8]), Om)
+    return (r0[0], r0[1], r0[2], r1[0], r1[1], r1[2], r2[0], r2[1], r2[2])
 
 
 def _elementary(angle: np.ndarray, i: int, j: int) -> np.ndarray:

@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._fast_ops import to_batch
+from ._fast_ops import kernel_function, to_batch
 from .so3 import validate_rotation
 
 __all__ = [
@@ -44,15 +44,18 @@ def pack_state(x: np.ndarray, R: np.ndarray, xdot: np.ndarray, Omega: np.ndarray
     return np.concatenate([np.asarray(x, float), vecR, np.asarray(xdot, float), np.asarray(Omega, float)], -1)
 
 
+@kernel_function
 def attitude_components(c) -> tuple:
     """``R`` as a row-major 9-tuple from the 18 components ``c`` of a state (floats or rows)."""
     return (c[3], c[6], c[9], c[4], c[7], c[10], c[5], c[8], c[11])
 
 
+@kernel_function
 def state_from_components(x, R, xdot, Om) -> tuple:
     """The 18 components in the state layout from 3-tuples ``x``, ``xdot``, ``Om`` and the
     row-major 9-tuple ``R`` (stored column-major); also lays out a state derivative."""
-    return (*x, R[0], R[3], R[6], R[1], R[4], R[7], R[2], R[5], R[8], *xdot, *Om)
+    return (x[0], x[1], x[2], R[0], R[3], R[6], R[1], R[4], R[7], R[2], R[5], R[8],
+            xdot[0], xdot[1], xdot[2], Om[0], Om[1], Om[2])  # fmt: skip
 
 
 def pack_state_components(x, R, xdot, Om, B: int) -> np.ndarray:

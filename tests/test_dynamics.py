@@ -129,7 +129,7 @@ def test_both_transcendental_backends_give_the_same_batched_dynamics():
     )
     out = {}
     for backend in ("torch", "numpy"):
-        env = dict(os.environ, FWUAV_TRANSCENDENTALS=backend)
+        env = dict(os.environ, FWUAV_TRANSCENDENTALS=backend, FWUAV_BACKEND="numpy")  # the NumPy backend's sin/cos
         res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
         assert res.returncode == 0, res.stderr[-2000:]
         d = json.loads(res.stdout.strip().splitlines()[-1])
