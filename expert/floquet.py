@@ -13,7 +13,7 @@ well above the jump scale; a second batch at a 4x smaller step gives a consisten
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -22,7 +22,7 @@ from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import perturb_states, tracking_error
 from fwuav_drake.validation import check_int
 
-__all__ = ["FloquetResult", "monodromy_matrix", "floquet_analysis"]
+__all__ = ["FloquetResult", "monodromy_matrix", "floquet_analysis", "multipliers_sorted", "PeriodMap"]
 
 COORDINATES = ("x", "y", "z", "R_roll", "R_pitch", "R_yaw", "xdot_x", "xdot_y", "xdot_z",
                "Omega_x", "Omega_y", "Omega_z")  # fmt: skip
@@ -69,7 +69,17 @@ class FloquetResult:
         }
 
 
-def _columns(orbit: HoverOrbit, steps: list[np.ndarray], steps_per_period: int) -> list[np.ndarray]:
+PeriodMap = Callable[[np.ndarray], np.ndarray]
+
+
+def _open_loop_map(orbit: HoverOrbit, steps_per_period: int) -> PeriodMap:
+    def period_map(Xp: np.ndarray) -> np.ndarray:
+        return simulate(orbit.model(), Xp, periods=1, steps_per_period=steps_per_period).X[:, -1]
+
+    return period_map
+
+
+def _columns(orbit: HoverOrbit, steps: list[np.ndarray], period_map: PeriodMap) -> list[np.ndarray]:
     X0 = np.asarray(orbit.X0)
     dX = []
     for s in steps:
@@ -79,8 +89,7 @@ def _columns(orbit: HoverOrbit, steps: list[np.ndarray], steps_per_period: int) 
                 d[j] = sgn * s[j]
                 dX.append(d)
     Xp = perturb_states(X0, np.array(dX))
-    traj = simulate(orbit.model(), Xp, periods=1, steps_per_period=steps_per_period)
-    E_out = tracking_error(traj.X[:, -1], X0)
+    E_out = tracking_error(period_map(Xp), X0)
     # The perturbation is applied on the manifold (additive Omega), so measure it in the same
     # error coordinates as the image (e_Omega = Omega - R^T R0 Omega0) and map one to the other.
     E_in = tracking_error(Xp, X0)
@@ -93,21 +102,29 @@ def _columns(orbit: HoverOrbit, steps: list[np.ndarray], steps_per_period: int) 
     return mats
 
 
-def monodromy_matrix(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step: float = 4e-3) -> tuple[np.ndarray, np.ndarray]:
-    """Monodromy matrices at steps ``rel_step * PV`` and ``rel_step/4 * PV`` (one batch of 48)."""
+def monodromy_matrix(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step: float = 4e-3,
+                     period_map: PeriodMap | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Monodromy matrices at steps ``rel_step * PV`` and ``rel_step/4 * PV`` (one batch of 48).
+
+    ``period_map`` maps period-start states (n,18) to period-end states (n,18); by default the
+    open-loop map of ``orbit`` (nominal wing motion) at ``steps_per_period`` CG4 steps. A closed-loop
+    map (a policy deciding the slopes from each start state) gives the closed loop's multipliers.
+    """
     pv = np.asarray(orbit.scales)
-    M, M_check = _columns(orbit, [rel_step * pv, 0.25 * rel_step * pv], steps_per_period)
+    f = _open_loop_map(orbit, steps_per_period) if period_map is None else period_map
+    M, M_check = _columns(orbit, [rel_step * pv, 0.25 * rel_step * pv], f)
     return M, M_check
+
+
+def multipliers_sorted(A: np.ndarray) -> np.ndarray:
+    """Eigenvalues of ``A`` sorted by decreasing modulus."""
+    w = np.linalg.eigvals(A)
+    return w[np.argsort(-np.abs(w), kind="stable")]
 
 
 def floquet_analysis(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step: float = 4e-3) -> FloquetResult:
     """Monodromy matrix and Floquet multipliers of ``orbit`` (see the module docstring)."""
     steps_per_period = check_int(steps_per_period, "steps_per_period", minimum=1)
     M, M_check = monodromy_matrix(orbit, steps_per_period=steps_per_period, rel_step=rel_step)
-
-    def eig_sorted(A: np.ndarray) -> np.ndarray:
-        w = np.linalg.eigvals(A)
-        return w[np.argsort(-np.abs(w), kind="stable")]
-
-    return FloquetResult(monodromy=M, multipliers=eig_sorted(M), multipliers_check=eig_sorted(M_check),
+    return FloquetResult(monodromy=M, multipliers=multipliers_sorted(M), multipliers_check=multipliers_sorted(M_check),
                          period=orbit.period, steps_per_period=steps_per_period, rel_step=rel_step)  # fmt: skip

@@ -79,6 +79,7 @@ def run_proxy_command(args: argparse.Namespace) -> int:
     print(f"proxy: {result['n_runs']} runs x {result['periods']} periods ({orbit.variant})", file=sys.stderr)
     for name, m in result["methods"].items():
         b = "none" if m["bound"] is None else f"{m['bound']:.4g}"
-        print(f"  {name:8s} diverged {m['diverged']:5d}   b {b:>8s}   ({m['wall_s']:.0f} s)", file=sys.stderr)
+        print(f"  {name:8s} diverged {m['diverged']:5d}   b {b:>8s}   rho(X_d) {m['spectral_radius_at_orbit']:.3f}"
+              f"   ({m['wall_s']:.0f} s)", file=sys.stderr)
     print(text)
     return 0

@@ -13,7 +13,7 @@ what the proxy's validation (``docs/learning.md``) measures on the committed pol
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
 import numpy as np
@@ -22,6 +22,7 @@ from fwuav_drake.orbit import HoverOrbit
 
 from .closed_loop import ClosedLoopConfig
 from .initial_conditions import InitialConditions
+from .local_stability import closed_loop_stability
 from .metrics import summarise_errors
 from .runner import run_evaluation
 
@@ -93,7 +94,9 @@ def run_proxy(
 
     Returns, JSON-ready: the subset's description and, per name, the diverged count, the bound ``b``
     by the paper's rule (None when any run diverged), the bound over the runs that did not diverge,
-    the worst final error and the wall time [s].
+    the worst final error, the wall time [s], and the spectral radius of the closed-loop period map
+    at ``X_d`` (:func:`~learn.evaluation.local_stability.closed_loop_stability`; below 1: the orbit
+    attracts nearby states).
     """
     if not policies:
         raise ValueError("run_proxy needs at least one policy")
@@ -114,5 +117,6 @@ def run_proxy(
             "bound_without_diverged": s["without_diverged"]["bound"],
             "worst_final_error": s["worst_case_final"], "wall_s": wall,
             "diverged_initial_error_min": float(res.initial_error[res.diverged].min()) if diverged else None,
+            "spectral_radius_at_orbit": closed_loop_stability(policy, orbit, config=replace(cfg, periods=1))["spectral_radius"],
         }
     return out
