@@ -1,4 +1,4 @@
-"""Benchmarks of the physics core (``fwuav bench dynamics``).
+"""Benchmarks of the physics core (``fwuav bench dynamics``): the compiled and the NumPy backend.
 
 The measurement runs in a child process started with one BLAS/OpenMP thread (the variables are
 read when NumPy loads, so they must be set before its import), so the figures are single-core
@@ -21,6 +21,8 @@ import numpy as np
 
 #: Targets of issue 2 (one core).
 TARGETS = {"rhs_us_per_state_1024": 5.0, "rhs_us_per_state_1": 100.0, "cg4_period_s_1": 0.05}
+#: Issue 17: the compiled backend's speed-up over the NumPy backend per state (same run, CPU time).
+BACKEND_SPEEDUP_TARGETS = {"1": 3.0, "64": 8.0, "1024": 4.0}
 
 _THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 _CHILD_FLAG = "FWUAV_BENCH_CHILD"
@@ -61,8 +63,14 @@ def machine_info() -> dict[str, Any]:
         pools = "threadpoolctl not installed"
     from ._fast_ops import TRANSCENDENTALS
 
+    try:
+        import numba
+
+        numba_version = numba.__version__
+    except ImportError:
+        numba_version = None
     return {
-        "python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count(),
+        "python": platform.python_version(), "numpy": np.__version__, "numba": numba_version, "cpus": os.cpu_count(),
         "transcendentals": TRANSCENDENTALS,
         "machine": platform.machine(), "cpu_affinity": affinity,
         "thread_env": {k: os.environ.get(k) for k in _THREAD_VARS}, "threadpools": pools,
@@ -82,23 +90,23 @@ def bench_dynamics(args: Any) -> dict[str, Any]:
         f"print(json.dumps(_measure(variant={variant!r}, quick={quick!r})))"
     )
     result = _run_child(code, env)
-    # The batched right-hand side again under other settings (environment only): glibc's heap
-    # trimming off (the many short-lived (B,) temporaries otherwise keep returning pages to the
-    # OS and faulting them back in), and the sin/cos library the main run did not use.
+    # The NumPy backend's batched right-hand side again under other settings (environment only):
+    # glibc's heap trimming off (the many short-lived (B,) temporaries otherwise keep returning
+    # pages to the OS and faulting them back in), and the sin/cos library the main run did not use.
     from ._fast_ops import TRANSCENDENTALS
 
     other = "numpy" if TRANSCENDENTALS == "torch" else "torch"
     options = {"malloc_tuned": MALLOC_TUNING, f"{other}_transcendentals": {"FWUAV_TRANSCENDENTALS": other}}
-    result["rhs_cpu_us_per_state_options"] = {}
+    result["numpy_backend_rhs_cpu_us_per_state_options"] = {}
     for name, extra in options.items():
         tuned = _run_child(
             "import json; from fwuav_drake.benchmarks import _measure_rhs; "
             f"print(json.dumps(_measure_rhs(variant={variant!r}, quick={quick!r})))",
-            dict(env, **extra),
+            dict(env, FWUAV_BACKEND="numpy", **extra),
         )
-        result["rhs_cpu_us_per_state_options"][name] = {"env": extra, **tuned}
-        result["ratios"][f"rhs_1024_default_over_{name}"] = round(
-            result["rhs_cpu_us_per_state"]["1024"] / tuned["1024"], 3
+        result["numpy_backend_rhs_cpu_us_per_state_options"][name] = {"env": extra, **tuned}
+        result["ratios"][f"numpy_backend_rhs_1024_over_{name}"] = round(
+            result["numpy_backend"]["rhs_cpu_us_per_state"]["1024"] / tuned["1024"], 3
         )
     return result
 
@@ -139,30 +147,61 @@ def _measure_rhs(*, variant: str, quick: bool) -> dict[str, float]:
     return out
 
 
+def _compile_seconds(model, orbit) -> dict[str, Any]:
+    """First calls of the compiled kernel in this process: compiling, or loading numba's disk cache."""
+    from . import compiled_kernel
+    from .integrators import CG4_A, CG4_B, CG4_C
+
+    start = time.perf_counter()
+    compiled_kernel.warm_up(model, (CG4_A, CG4_B, CG4_C), orbit.X0)
+    return {"first_calls_s": round(time.perf_counter() - start, 3), "per_entry_point_s": dict(compiled_kernel.COMPILE_SECONDS),
+            "cache_dir": os.environ.get("NUMBA_CACHE_DIR")}
+
+
+def _thread_scaling(model, states, times, repeats: int, min_time: float) -> dict[str, Any]:
+    """Compiled right-hand side and CG4 period, wall time with numba's 1 and 2 threads."""
+    import numba
+
+    from .dynamics import evaluate_acceleration
+    from .integrators import simulate
+
+    out: dict[str, Any] = {"available_threads": numba.config.NUMBA_NUM_THREADS}
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        return out
+    wall: dict[int, dict[str, float]] = {}
+    for n in (1, 2):
+        numba.set_num_threads(n)
+        wall[n] = {}
+        for B in (1024, 8192):
+            X, t = states[:B], times[:B]
+            wall[n][f"rhs_{B}"] = _best_time(lambda: evaluate_acceleration(model, t, X), repeats=repeats, min_time=min_time)[0]
+        X = states[:1024]
+        wall[n]["cg4_period_1024"] = _best_time(
+            lambda: simulate(model, X, periods=1, steps_per_period=100, validate=False), repeats=2, min_time=0.0)[0]
+    numba.set_num_threads(1)
+    out["wall_s"] = {str(n): {k: round(v, 6) for k, v in w.items()} for n, w in wall.items()}
+    out["speedup_2_over_1_threads"] = {k: round(wall[1][k] / wall[2][k], 2) for k in wall[1]}
+    return out
+
+
 def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
-    """The measurements (run in the single-threaded child)."""
+    """The measurements (run in the single-threaded child): both backends, same process."""
+    import numba
+
+    from .backends import use_backend
     from .dynamics import evaluate_acceleration, evaluate_dynamics
     from .integrators import simulate
 
     load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     orbit, model, states, times = _bench_inputs(variant)
     repeats, min_time = (3, 0.1) if quick else (7, 0.3)
+    compile_info = _compile_seconds(model, orbit)
+    numba.set_num_threads(1)  # single-core figures; the thread scaling is measured separately
 
     def per_state(fn, B):
         X, t = states[:B], times[:B]
         wall, cpu = _best_time(lambda: fn(t, X), repeats=repeats, min_time=min_time)
         return round(wall / B * 1e6, 3), round(cpu / B * 1e6, 3)
-
-    rhs, rhs_cpu = {}, {}
-    for B in (1, 64, 1024, 8192):
-        rhs[str(B)], rhs_cpu[str(B)] = per_state(lambda t, X: evaluate_acceleration(model, t, X), B)
-    public = {}
-    for name, fn in {
-        "model_acceleration": lambda t, X: model.acceleration(t, X, validate=False),
-        "model_acceleration_validated": lambda t, X: model.acceleration(t, X),
-        "model_terms": lambda t, X: evaluate_dynamics(model, t, X),
-    }.items():
-        public[name] = {str(B): per_state(fn, B)[1] for B in (1, 1024)}  # CPU
 
     def period(method: str, B: int, reps: int) -> tuple[float, float]:
         X = states[:B]
@@ -174,17 +213,39 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
             best_cpu = min(best_cpu, time.process_time() - c0)
         return round(best_wall, 4), round(best_cpu, 4)
 
-    cg4, cg4_cpu, rk4, rk4_cpu = {}, {}, {}, {}
-    for B, reps in ((1, 3 if quick else 5), (1024, 1 if quick else 2)):
-        cg4[str(B)], cg4_cpu[str(B)] = period("cg4", B, reps)
-        rk4[str(B)], rk4_cpu[str(B)] = period("rk4", B, reps)
+    runs = {}
+    for backend in ("numpy", "compiled"):
+        with use_backend(backend):
+            rhs, rhs_cpu = {}, {}
+            for B in (1, 64, 1024, 8192):
+                rhs[str(B)], rhs_cpu[str(B)] = per_state(lambda t, X: evaluate_acceleration(model, t, X), B)
+            cg4, cg4_cpu, rk4, rk4_cpu = {}, {}, {}, {}
+            for B, reps in ((1, 3 if quick else 5), (1024, 1 if quick else 2)):
+                cg4[str(B)], cg4_cpu[str(B)] = period("cg4", B, reps)
+                rk4[str(B)], rk4_cpu[str(B)] = period("rk4", B, reps)
+            public = {}
+            for name, fn in {
+                "model_acceleration": lambda t, X: model.acceleration(t, X, validate=False),
+                "model_acceleration_validated": lambda t, X: model.acceleration(t, X),
+                "model_terms": lambda t, X: evaluate_dynamics(model, t, X),
+            }.items():
+                public[name] = {str(B): per_state(fn, B)[1] for B in (1, 1024)}  # CPU
+            runs[backend] = {
+                "rhs_us_per_state": rhs, "rhs_cpu_us_per_state": rhs_cpu, "cg4_period_s": cg4,
+                "cg4_period_cpu_s": cg4_cpu, "rk4_period_s": rk4, "rk4_period_cpu_s": rk4_cpu,
+                "public_api_cpu_us_per_state": public,
+            }  # fmt: skip
+    comp, base = runs["compiled"], runs["numpy"]
+    rhs, rhs_cpu, cg4, cg4_cpu = comp["rhs_us_per_state"], comp["rhs_cpu_us_per_state"], comp["cg4_period_s"], comp["cg4_period_cpu_s"]
+    public = comp["public_api_cpu_us_per_state"]
     # ratios from CPU times: on a shared machine they are steadier than wall-time ratios
+    backend_speedup = {B: round(base["rhs_cpu_us_per_state"][B] / rhs_cpu[B], 2) for B in ("1", "64", "1024")}
     ratios = {
         "rhs_batch_speedup_64_vs_1": round(rhs_cpu["1"] / rhs_cpu["64"], 2),
         "rhs_batch_speedup_1024_vs_1": round(rhs_cpu["1"] / rhs_cpu["1024"], 2),
         "rhs_batch_speedup_8192_vs_1": round(rhs_cpu["1"] / rhs_cpu["8192"], 2),
-        "rk4_over_cg4_period_1": round(rk4_cpu["1"] / cg4_cpu["1"], 3),
-        "rk4_over_cg4_period_1024": round(rk4_cpu["1024"] / cg4_cpu["1024"], 3),
+        "rk4_over_cg4_period_1": round(comp["rk4_period_cpu_s"]["1"] / cg4_cpu["1"], 3),
+        "rk4_over_cg4_period_1024": round(comp["rk4_period_cpu_s"]["1024"] / cg4_cpu["1024"], 3),
         # a CG4 step is 5 right-hand sides; the rest is exponentials, products and packing
         "cg4_step_over_5_rhs_1": round(cg4_cpu["1"] / 100 / (5 * rhs_cpu["1"] * 1e-6), 3),
         "cg4_step_over_5_rhs_1024": round(cg4_cpu["1024"] / 100 / (5 * 1024 * rhs_cpu["1024"] * 1e-6), 3),
@@ -192,6 +253,8 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
         "validated_over_unvalidated_1": round(
             public["model_acceleration_validated"]["1"] / public["model_acceleration"]["1"], 3
         ),
+        "cg4_period_speedup_over_numpy_backend": {
+            B: round(base["cg4_period_cpu_s"][B] / cg4_cpu[B], 2) for B in ("1", "1024")},
     }
     measured = {
         "rhs_us_per_state_1024": (rhs["1024"], rhs_cpu["1024"]),
@@ -203,24 +266,33 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
             "met_wall": bool(measured[k][0] <= v), "met_cpu": bool(measured[k][1] <= v)}
         for k, v in TARGETS.items()
     }  # fmt: skip
+    targets["backend_speedup"] = {
+        B: {"target": v, "measured": backend_speedup[B], "met": bool(backend_speedup[B] >= v)}
+        for B, v in BACKEND_SPEEDUP_TARGETS.items()
+    }
+    threads = _thread_scaling(model, states, times, repeats, min_time)
     info = machine_info()
     info["load_average_1min_before"] = round(load_before, 2) if load_before is not None else None
     return {
         "benchmark": "dynamics",
         "variant": model.variant,
         "quick": quick,
-        "rhs_us_per_state": rhs,
-        "rhs_cpu_us_per_state": rhs_cpu,
-        "cg4_period_s": cg4,
-        "cg4_period_cpu_s": cg4_cpu,
-        "rk4_period_s": rk4,
-        "rk4_period_cpu_s": rk4_cpu,
-        "public_api_cpu_us_per_state": public,
+        "backend": "compiled",
+        **{k: comp[k] for k in ("rhs_us_per_state", "rhs_cpu_us_per_state", "cg4_period_s", "cg4_period_cpu_s",
+                                 "rk4_period_s", "rk4_period_cpu_s", "public_api_cpu_us_per_state")},
+        "numpy_backend": base,
+        "backend_speedup": backend_speedup,
+        "thread_scaling": threads,
+        "compile": compile_info,
         "ratios": ratios,
         "targets": targets,
-        "notes": "rhs = fwuav_drake.dynamics.evaluate_acceleration, the right-hand side the integrators "
-                 "(and so the Drake plant) call; model.acceleration adds the DynamicsTerms assembly. "
-                 "Times are best-of-repeats wall time; *_cpu_* are process CPU times of the same runs "
-                 "(ratios use these). Compare the load average with the number of CPUs.",
+        "notes": "rhs = fwuav_drake.dynamics.evaluate_acceleration, the right-hand side of the integrators' "
+                 "NumPy backend (the compiled backend's CG4 step calls the same compiled per-state function); "
+                 "model.acceleration adds validation. The top-level figures are the compiled backend's, "
+                 "numpy_backend the same measurements with FWUAV_BACKEND=numpy in the same process; "
+                 "backend_speedup = numpy / compiled CPU time per state. Single-thread figures (numba set to 1 "
+                 "thread); thread_scaling: wall times with 1 and 2 numba threads. Times are best-of-repeats; "
+                 "*_cpu_* are process CPU times of the same runs (ratios use these). Compare the load average "
+                 "with the number of CPUs.",
         "machine": info,
     }  # fmt: skip

@@ -123,7 +123,7 @@ _attitude = state.attitude_components
 _layout = state.state_from_components
 
 # --------------------------------------------------------------------------- one state
-@njit(cache=True, fastmath={"reassoc"}, **_OPTIONS)  # reassoc: the station sums vectorise
+@njit(cache=True, fastmath={"reassoc", "contract"}, **_OPTIONS)  # the station sums vectorise, with FMAs
 def _wing_loads(w, u0, u2, w0, w2, r_signed, WM, signs):
     """Wing ``w``'s ``(F_x, F_z, M_x, M_z)``: its stations summed (NumPy: ``G @ WM``); ``r_signed``
     (2, N), ``WM`` (2, N) (weights, moment weights), ``signs`` (2, 2, 2) of ``load_signs``."""

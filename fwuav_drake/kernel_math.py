@@ -58,9 +58,10 @@ def vector_cos(x):
 def vector_atan2(y, x):
     ax, ay = abs(x), abs(y)
     lo, hi = min(ax, ay), max(ax, ay)
-    z = lo / (hi if hi > 0.0 else 1.0)  # in [0, 1]; 0 at the origin, as atan2(0, 0)
-    big = z > 0.66
-    u = (z - 1.0) / (z + 1.0) if big else z
+    # atan(lo/hi) with lo/hi in [0, 1]; above 0.66 as pi/4 + atan(u), u = (lo - hi)/(lo + hi): one division
+    big = lo > 0.66 * hi
+    den = lo + hi if big else hi
+    u = (lo - hi if big else lo) / (den if den > 0.0 else 1.0)  # 0 at the origin, as atan2(0, 0)
     uu = u * u
     p = (((_ATAN_P[0] * uu + _ATAN_P[1]) * uu + _ATAN_P[2]) * uu + _ATAN_P[3]) * uu + _ATAN_P[4]
     q = ((((uu + _ATAN_Q[0]) * uu + _ATAN_Q[1]) * uu + _ATAN_Q[2]) * uu + _ATAN_Q[3]) * uu + _ATAN_Q[4]

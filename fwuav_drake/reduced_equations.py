@@ -34,9 +34,27 @@ from __future__ import annotations
 from ._fast_ops import cross, kernel_function, mtv, mv, recip, sym_sandwich, symv
 
 __all__ = [
-    "appendage_terms_published", "appendage_terms_multibody", "blade_velocity_inputs", "wing_body_loads",
+    "appendage_motion", "appendage_terms_published", "appendage_terms_multibody", "blade_velocity_inputs", "wing_body_loads",
     "thorax_acceleration",
 ]  # fmt: skip
+
+
+@kernel_function
+def appendage_motion(mu, nu, J, Om, Om2, Q, W, Wd) -> tuple:
+    """An appendage's attitude-dependent quantities in the body frame: ``nu_b = Q nu`` (its centre
+    of mass from its joint), ``W_b = Q W``, ``Wd_b = Q W_dot``, ``J_b = Q J Q^T``, ``p = mu + nu_b``,
+    ``c = p x Omega`` and ``a = (2 Omega + W_b) x (nu_b x W_b) + nu_b x Wd_b`` (``Om2 = 2 Omega``)."""
+    nb = mv(Q, nu)
+    Wb = mv(Q, W)
+    Wdb = mv(Q, Wd)
+    Jb = sym_sandwich(Q, J)
+    p = (mu[0] + nb[0], mu[1] + nb[1], mu[2] + nb[2])
+    n = cross(nb, Wb)
+    c = cross(p, Om)
+    a1 = cross((Om2[0] + Wb[0], Om2[1] + Wb[1], Om2[2] + Wb[2]), n)
+    a2 = cross(nb, Wdb)
+    a = (a1[0] + a2[0], a1[1] + a2[1], a1[2] + a2[2])
+    return nb, Wb, Wdb, Jb, p, c, a
 
 
 @kernel_function
@@ -47,17 +65,8 @@ def appendage_terms_published(k, Om, Om2, Q, W, Wd) -> tuple:
     (3) and the Schur-block term (9, row-major); then ``p`` and ``nu_b`` (for the terms).
     """
     m, mu, nu, J = k
-    nb = mv(Q, nu)  # appendage CoM offset from its joint, body frame
-    Wb = mv(Q, W)
-    Wdb = mv(Q, Wd)
-    Jb = sym_sandwich(Q, J)
-    p = (mu[0] + nb[0], mu[1] + nb[1], mu[2] + nb[2])
-    n = cross(nb, Wb)
+    nb, Wb, Wdb, Jb, p, c, a = appendage_motion(mu, nu, J, Om, Om2, Q, W, Wd)
     muO = cross(mu, Om)
-    c = cross(p, Om)
-    a1 = cross((Om2[0] + Wb[0], Om2[1] + Wb[1], Om2[2] + Wb[2]), n)
-    a2 = cross(nb, Wdb)
-    a = (a1[0] + a2[0], a1[1] + a2[1], a1[2] + a2[2])
     cO = cross(c, Om)
     t1 = cross(mu, c)
     t2 = cross(nb, muO)
@@ -102,16 +111,7 @@ def appendage_terms_multibody(k, Om, Om2, Q, W, Wd) -> tuple:
     the joint torques do no work.
     """
     m, mu, nu, Jc = k
-    nb = mv(Q, nu)
-    Wb = mv(Q, W)
-    Wdb = mv(Q, Wd)
-    Jb = sym_sandwich(Q, Jc)
-    p = (mu[0] + nb[0], mu[1] + nb[1], mu[2] + nb[2])
-    n = cross(nb, Wb)
-    c = cross(p, Om)
-    a1 = cross((Om2[0] + Wb[0], Om2[1] + Wb[1], Om2[2] + Wb[2]), n)
-    a2 = cross(nb, Wdb)
-    a = (a1[0] + a2[0], a1[1] + a2[1], a1[2] + a2[2])
+    nb, Wb, Wdb, Jb, p, c, a = appendage_motion(mu, nu, Jc, Om, Om2, Q, W, Wd)
     cO = cross(c, Om)  # Omega x (Omega x p)
     w = (Om[0] + Wb[0], Om[1] + Wb[1], Om[2] + Wb[2])
     hw = cross(w, symv(Jb, w))
