@@ -22,7 +22,8 @@ __all__ = ["BACKENDS", "PARALLEL_MIN_BATCH", "get_backend", "set_backend", "use_
 BACKENDS = ("compiled", "numpy")
 
 #: Batches of at least this many states are split over numba's threads (smaller ones: one thread,
-#: the pool's wake-up costs more than it saves).
+#: the pool's wake-up costs more than it saves), in the main thread of the main process only: a
+#: worker of a process pool or a Python thread runs the loop on its own thread.
 PARALLEL_MIN_BATCH = 256
 
 

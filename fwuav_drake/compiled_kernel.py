@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import hashlib
 import math
+import multiprocessing
 import os
+import threading
 import time
 import weakref
 from pathlib import Path
@@ -329,6 +331,15 @@ def _wind(model, t: np.ndarray, B: int) -> np.ndarray:
     return np.ascontiguousarray(model.wind_velocity(np.broadcast_to(t, (B,))), dtype=float)
 
 
+def _threaded(B: int) -> bool:
+    """Split a batch over numba's threads: large batches, from the main thread of the main process
+    only (no oversubscription under a process pool, no concurrent launches from Python threads;
+    a forked worker must not touch the OpenMP pool it inherited). Checked per call: a forked
+    child inherits this module already imported."""
+    return (B >= PARALLEL_MIN_BATCH and threading.current_thread() is threading.main_thread()
+            and multiprocessing.parent_process() is None)
+
+
 def _timed(name: str, call) -> Any:
     if name in COMPILE_SECONDS:
         return call()
@@ -349,7 +360,7 @@ def batch_acceleration(model, t, X: np.ndarray, delta: np.ndarray | None = None)
     D = np.zeros((1, 6)) if delta is None else _per_state(delta, B, "delta", 6)
     V = _wind(model, tt, B)
     out = np.empty((B, 6))
-    run = _accelerations_parallel if B >= PARALLEL_MIN_BATCH else _accelerations_serial
+    run = _accelerations_parallel if _threaded(B) else _accelerations_serial
     _timed("acceleration", lambda: run(tt, X, D, delta is not None, K, V, apps, flags, A0, J_B, mass, r_signed, WM,
                                        signs, out))
     return out
@@ -371,7 +382,7 @@ def cg4_step(model, t0, X: np.ndarray, h, delta: np.ndarray | None, delta_rate: 
     else:
         V = np.ascontiguousarray(np.stack([_wind(model, tt + c * hh, B) for c in tableau[2]]))
     out = np.empty((B, 18))
-    run = _cg4_parallel if B >= PARALLEL_MIN_BATCH else _cg4_serial
+    run = _cg4_parallel if _threaded(B) else _cg4_serial
     _timed("cg4_step", lambda: run(tt, X, hh, D, rate, delta is not None, K, V, apps, flags, A0, J_B, mass, r_signed,
                                    WM, signs, tableau, out))
     return out
