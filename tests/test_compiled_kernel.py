@@ -136,3 +136,15 @@ def test_backend_switch_is_validated_and_restored():
         set_backend("fortran")
     assert get_backend() == before
     assert set(compiled_kernel.COMPILE_SECONDS) <= {"acceleration", "cg4_step"}
+
+
+def test_unknown_backend_in_the_environment_is_one_clear_error():
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, FWUAV_BACKEND="fortran")
+    res = subprocess.run([sys.executable, "-c", "import fwuav_drake.backends"], env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode != 0
+    assert "FWUAV_BACKEND must be one of ('compiled', 'numpy'), got 'fortran'" in res.stderr.strip().splitlines()[-1]
