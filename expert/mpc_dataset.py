@@ -281,7 +281,8 @@ def generate_dataset(
         workers: processes of the local pool (ignored with ``scheduler``/``executor``).
         scheduler: Dask scheduler address; work goes through ``Client(address).get_executor()``.
         executor: an explicit ``concurrent.futures`` executor (the caller owns it).
-        progress: show a tqdm progress bar with rate and ETA.
+        progress: show progress with rate and ETA (``fwuav_drake.progress.progress_bar``: a bar on a
+            terminal, a line per 10 % in a log).
         on_shard: callback after each shard is written (used by tests).
     """
     config = config or MPCConfig()
@@ -381,10 +382,10 @@ def _generate_locked(out: Path, shard_dir: Path, *, orbit, n_ics, seed, config, 
     cfg = config.to_dict()
     bar = None
     if progress:
-        from tqdm import tqdm
+        from fwuav_drake.progress import progress_bar
 
-        bar = tqdm(total=n_ics, initial=len(done), unit="IC", desc=f"expert data set ({orbit.variant})",
-                   dynamic_ncols=True)
+        bar = progress_bar(total=n_ics, initial=len(done), unit="IC", desc=f"expert data set ({orbit.variant})",
+                           dynamic_ncols=True)
     try:
         pending: dict[Future, int] = {}
         it = iter(todo)

@@ -19,6 +19,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .machine import processor_info
+
 #: Targets of issue 2 (one core).
 TARGETS = {"rhs_us_per_state_1024": 5.0, "rhs_us_per_state_1": 100.0, "cg4_period_s_1": 0.05}
 
@@ -45,7 +47,8 @@ def _best_time(fn: Callable[[], Any], *, repeats: int, min_time: float) -> tuple
 
 
 def machine_info() -> dict[str, Any]:
-    """What the numbers were measured on, including the thread settings and the machine load."""
+    """What the numbers were measured on: the processor (:func:`processor_info`), the thread
+    settings and the machine load."""
     try:
         affinity = sorted(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
@@ -62,6 +65,7 @@ def machine_info() -> dict[str, Any]:
     from ._fast_ops import TRANSCENDENTALS
 
     return {
+        "processor": processor_info(),
         "python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count(),
         "transcendentals": TRANSCENDENTALS,
         "machine": platform.machine(), "cpu_affinity": affinity,

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
+from fwuav_drake.progress import progress_bar
 
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.slope_policies import slope_bound
@@ -176,7 +176,7 @@ class BC(_Base):
         rng = _check_rng(rng)
         t0 = time.perf_counter()
         net = self._network(demonstrations)
-        bar = tqdm(total=self.trainer.epochs if hasattr(self.trainer, "epochs") else None, desc="bc", disable=not progress)
+        bar = progress_bar(total=getattr(self.trainer, "epochs", None), desc="bc", unit="epoch", enabled=progress)
         rep = self.trainer.fit(net, demonstrations.inputs, demonstrations.targets, rng=rng,
                                callback=lambda e, r: (bar.update(1), bar.set_postfix(mse=f"{r['mse']:.4g}")))
         bar.close()
@@ -246,7 +246,7 @@ class COIL(_Base):
         if len(S) == 0:
             raise ValueError(f"COIL needs expert samples with ||X|| > {self.fisher_radius} for the Fisher matrix; the data set has none")
         net = self._network(D)
-        bar = tqdm(total=1 + 2 * self.iterations, desc="coil", unit="fit", disable=not progress)
+        bar = progress_bar(total=1 + 2 * self.iterations, desc="coil", unit="fit", enabled=progress)
         rep = self.trainer.fit(net, X, Y, rng=rng)
         bar.update(1)
         records = [self._record(net, D, iteration=0, stage="bc", wall_train_s=rep.wall_s)]
@@ -377,8 +377,8 @@ class DAgger(_Interactive):
             D = D_saved
             if done == self.iterations:
                 _redo_fit(self.trainer, net, D, rng, last_fit)
-        bar = tqdm(range(done + 1, self.iterations + 1), desc="dagger", unit="iter", disable=not progress,
-                   initial=done, total=self.iterations)
+        bar = progress_bar(range(done + 1, self.iterations + 1), desc="dagger", unit="iter", enabled=progress,
+                           initial=done, total=self.iterations)
         for it in bar:
             last_fit = {"rng_state": rng.bit_generator.state, "n_pairs": len(D)}
             rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
@@ -462,8 +462,8 @@ class DART(_Interactive):
         else:  # the network of the last finished iteration: redo its fit
             D = D_saved
             _redo_fit(self.trainer, net, D, rng, last_fit)
-        bar = tqdm(range(done + 1, self.iterations + 1), desc="dart", unit="iter", disable=not progress,
-                   initial=done, total=self.iterations)
+        bar = progress_bar(range(done + 1, self.iterations + 1), desc="dart", unit="iter", enabled=progress,
+                           initial=done, total=self.iterations)
         for it in bar:
             tic = time.perf_counter()
             with torch.no_grad():

@@ -1,4 +1,5 @@
-"""``fwuav bench NAME``: benchmarks that print one JSON object on standard output."""
+"""``fwuav bench NAME``: benchmarks that print one JSON object on standard output, with the
+machine (processor model, vector extensions, load) under ``"machine"``."""
 from __future__ import annotations
 
 import argparse
@@ -26,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..benchmarks import machine_info
+
     result = registered(BENCHMARK_GROUP)[args.name].load()(args)
+    result.setdefault("machine", machine_info())  # every benchmark names the processor it ran on
     print(json.dumps(result))
     return 0

@@ -9,7 +9,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
+import time
 from typing import Any
+
+from fwuav_drake.machine import available_cpus
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,11 +26,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workdir", default="runs/pipeline", help="work directory (default runs/pipeline)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--quick", action="store_true",
-                      help="reduced budgets (partial data, reduced MPC, 300 ICs x 40 periods): about 15 minutes")
+                      help="reduced budgets (partial data, reduced MPC, 300 ICs x 40 periods): QUICK_TIME_PLACEHOLDER")
     mode.add_argument("--tiny", action="store_true",
                       help="smoke test: stand-in LQR expert, a few pairs, runs and periods (about a minute)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
-    p.add_argument("--workers", type=int, default=1, help="processes for the evaluation and the MPC labels (default 1)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes for the evaluation and the MPC labels (default: the CPUs this process may "
+                        f"use, os.sched_getaffinity or os.cpu_count: {available_cpus()} here)")
     p.add_argument("--solve-orbit", action="store_true", help="re-solve the orbit instead of using the shipped one")
     p.add_argument("--data-dir", default=None, help="expert data-set directory (default data/expert/<variant>)")
     p.add_argument("--data-source", choices=("auto", "lqr"), default=None,
@@ -64,7 +71,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
     mode = "tiny" if args.tiny else "quick" if args.quick else "full"
     kw: dict[str, Any] = dict(PRESETS[mode])
     kw["variants"] = ("consistent", "reference") if args.variant == "both" else (args.variant,)
-    kw.update(seed=args.seed, workers=args.workers, solve_orbit=args.solve_orbit, data_dir=args.data_dir)
+    kw.update(seed=args.seed, workers=available_cpus() if args.workers is None else args.workers, solve_orbit=args.solve_orbit, data_dir=args.data_dir)
     if args.data_source is not None:
         kw["data_source"] = args.data_source
     if args.expert is not None:
@@ -108,13 +115,29 @@ def run_pipeline_command(args: argparse.Namespace) -> int:
     from learn.pipeline import run_pipeline
 
     config = config_from_args(args)
+    wall0, cpu0 = time.perf_counter(), _cpu_seconds()
     previous = _terminate_as_interrupt()
     try:
         summary = run_pipeline(config, args.workdir, progress=not args.no_progress)
     finally:
         _restore(previous)
+    wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+    summary["wall_s"], summary["cpu_s"] = round(wall, 1), round(cpu, 1)
+    print(f"fwuav pipeline: {_minutes(wall)} wall, {cpu:.0f} s CPU (this process and its workers), "
+          f"{config.workers} worker(s)", file=sys.stderr, flush=True)
     print(json.dumps(json_ready(summary)))
     return 0
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU time [s] of this process and of its finished children (the worker processes)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def _minutes(seconds: float) -> str:
+    m, s = divmod(int(round(seconds)), 60)
+    return f"{m} min {s:02d} s" if m else f"{s} s"
 
 
 def run_report_command(args: argparse.Namespace) -> int:

@@ -558,21 +558,11 @@ def run_evaluation(
     )  # fmt: skip
 
 
-class _NoBar:
-    def update(self, n: int) -> None: ...
-
-    def close(self) -> None: ...
-
-
 def _progress(*, total: int, initial: int, enabled: bool):
-    if not enabled:
-        return _NoBar()
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        return _NoBar()
-    return tqdm(total=total, initial=initial, unit=" run-period", unit_scale=True, desc="evaluate", file=sys.stderr,
-                smoothing=0.1)
+    from fwuav_drake.progress import progress_bar
+
+    return progress_bar(total=total, initial=initial, unit=" run-period", desc="evaluate", enabled=enabled,
+                        unit_scale=True, smoothing=0.1)
 
 
 # --------------------------------------------------------------------------------------------
