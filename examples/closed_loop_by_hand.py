@@ -5,7 +5,7 @@
 This is the pattern to copy when you want your own diagram: swap the policy, add loggers or a
 visualiser, or replace the controller by any system that outputs 60 slopes at each period start.
 
-Run:  python examples/closed_loop_by_hand.py [--periods 2] [--steps-per-period 100]
+Run:  python examples/closed_loop_by_hand.py [--periods 2] [--steps-per-period 100] [--variant consistent]
 """
 from __future__ import annotations
 
@@ -19,17 +19,17 @@ from pydrake.systems.primitives import LogVectorOutput
 from fwuav_drake.orbit import default_orbit
 from fwuav_drake.slope_policies import ConstantSchedulePolicy
 from fwuav_drake.systems import FlappingWingPlant, PeriodicPolicyController, WingDeviationSchedule
-from fwuav_drake.tracking import weighted_error_norm
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--periods", type=int, default=2)
     parser.add_argument("--steps-per-period", type=int, default=100)
+    parser.add_argument("--variant", choices=("reference", "consistent"), default="consistent")
     args = parser.parse_args()
     K = args.steps_per_period
 
-    orbit = default_orbit("reference")  # the paper's hover orbit (reference variant)
+    orbit = default_orbit(args.variant)  # the shipped hover orbit of the variant
     model = orbit.model()
 
     # A policy is any callable (B, 12) normalised errors -> (B, 60) slopes [rad/s]. Here: a fixed
@@ -61,13 +61,15 @@ def main() -> None:
     simulator.AdvanceTo(float(args.periods * K) * plant.time_step)
 
     context = simulator.get_context()
-    X = state_log.FindLog(context).data().T
+    t, X = state_log.FindLog(context).sample_times(), state_log.FindLog(context).data().T
     delta = deviation_log.FindLog(context).data().T[:, :6]
     print(f"simulated {args.periods} periods ({len(X) - 1} CG4 steps of {plant.time_step * 1e3:.3f} ms)")
     print("max |Delta_1| (symmetric flapping amplitude) [rad]:", float(np.max(np.abs(delta[:, 0]))))
     print("Delta at the period ends [rad]:", np.abs(delta[::K]).max(axis=1).tolist())
-    print("weighted error to the orbit at the period ends:",
-          weighted_error_norm(X[::K], orbit.X0, orbit.scales).round(4).tolist())
+    error = orbit.trajectory_error(t, X, steps_per_period=K)  # against the orbit at the same phase, every step
+    print("weighted error to the orbit at the period ends:", error[::K].round(4).tolist())
+    print("largest weighted error within each period:",
+          [round(float(error[p * K:(p + 1) * K + 1].max()), 4) for p in range(args.periods)])
 
 
 if __name__ == "__main__":

@@ -6,14 +6,14 @@ Open the file in any browser (no server needed): the animation starts by itself 
 playback is slowed down (default 50x) so that each 11.8 Hz wing beat takes about 4 s.
 Meshcat's "Animations" panel (top right) has play/pause and a time slider.
 
-Run:  python examples/hover_replay.py [--out hover_replay.html] [--periods 3] [--slowdown 50]
+Run:  python examples/hover_replay.py [--out hover_replay.html] [--periods 3] [--slowdown 50] [--variant consistent]
 """
 from __future__ import annotations
 
 import argparse
 
 from fwuav_drake.orbit import default_orbit
-from fwuav_drake.systems import build_closed_loop, simulate
+from fwuav_drake.systems import build_closed_loop, simulate_diagram
 from fwuav_drake.visualization import make_meshcat, publish_recording, save_html
 
 
@@ -23,7 +23,7 @@ def main() -> None:
     parser.add_argument("--periods", type=int, default=3)
     parser.add_argument("--steps-per-period", type=int, default=100)
     parser.add_argument("--slowdown", type=float, default=50.0)
-    parser.add_argument("--variant", choices=("reference", "consistent"), default="reference")
+    parser.add_argument("--variant", choices=("reference", "consistent"), default="consistent")
     args = parser.parse_args()
 
     orbit = default_orbit(args.variant)
@@ -32,12 +32,15 @@ def main() -> None:
         orbit=orbit, policy="zero", steps_per_period=args.steps_per_period, meshcat=meshcat,
         visualizer_options={"playback_slowdown": args.slowdown})
     meshcat.StartRecording(frames_per_second=64.0, set_visualizations_while_recording=False)
-    traj = simulate(closed_loop, periods=args.periods)
+    traj = simulate_diagram(closed_loop, periods=args.periods)
     publish_recording(meshcat, loop=True)
-    path = save_html(meshcat, args.out)
+    path = save_html(meshcat, args.out, title=f"hover, zero policy (nominal kinematics), {orbit.variant} model, "
+                                             f"from the orbit's X0, {args.periods} periods")
     drift_mm = 1e3 * float(abs(traj.X[-1, 0:3] - orbit.X0[0:3]).max())
+    error = orbit.trajectory_error(traj.t, traj.X, steps_per_period=args.steps_per_period)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB): {args.periods} periods, "
-          f"{args.slowdown:g}x slower than real time; position drift {drift_mm:.2f} mm")
+          f"{args.slowdown:g}x slower than real time; position drift {drift_mm:.2f} mm, "
+          f"largest weighted error to the orbit {error.max():.3g}")
 
 
 if __name__ == "__main__":

@@ -1,12 +1,16 @@
 """Load a learned policy and fly it in the closed-loop Drake Diagram, with a Meshcat replay.
 
-With ``--policy PATH.pt`` the checkpoint is loaded (``learn.checkpoints.load_policy`` refuses one
-made for another orbit or model variant). Without it, a policy is trained on the spot so the
+With ``--policy PATH.pt`` (e.g. the shipped ``data/policies/consistent/train-coil/policy.pt``) the
+checkpoint is loaded and flown on the shipped orbit of the variant it was trained for (read from
+the checkpoint; ``--variant`` only checks it, and a mismatch or a bad file is one line of error).
+Without it, a policy is trained on the spot (on ``--variant``, default ``consistent``) so the
 script runs anywhere: demonstrations of the LQR period-map expert (``learn.experts.lqr_expert``,
 a cheap stand-in for the MPC) at random perturbations, cloned by COIL (or ``--algorithm bc``),
 saved, and loaded back. Then the same perturbed start is flown with the learned policy and with
 the nominal kinematics (zero policy) through ``fwuav_drake.systems.build_closed_loop``, and the
-weighted error ``||X - X_d||_W`` at each period start is printed for both. The learned run is
+weighted error ``||X(t) - X_d(t)||_W`` against the orbit at the same phase
+(``orbit.trajectory_error``) is printed for both: at each period start and its largest value
+within the period. The learned run is
 recorded in Meshcat and written as a standalone HTML replay.
 
 Run:  python examples/learned_policy_in_drake.py [--policy P.pt] [--periods 4] [--out learned_replay.html]
@@ -14,19 +18,20 @@ Run:  python examples/learned_policy_in_drake.py [--policy P.pt] [--periods 4] [
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from fwuav_drake.orbit import default_orbit
-from fwuav_drake.systems import build_closed_loop, simulate
-from fwuav_drake.tracking import perturb_states, sample_unit_blocks, weighted_error_norm
+from fwuav_drake.systems import build_closed_loop, simulate_diagram
+from fwuav_drake.tracking import perturb_states, sample_unit_blocks
 from fwuav_drake.visualization import make_meshcat, publish_recording, save_html
 from learn.algorithms import BC, COIL
 from learn.demonstrations import Demonstrations
 from learn.experts import lqr_expert
-from learn.checkpoints import load_policy, save_policy
+from learn.checkpoints import load_policy, read_policy_metadata, save_policy
 
 
 def train_stand_in_policy(orbit, algorithm: str, path: Path, seed: int) -> Path:
@@ -47,18 +52,29 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default=None, help="policy checkpoint (.pt); default: train a stand-in")
     parser.add_argument("--algorithm", choices=("coil", "bc"), default="coil")
-    parser.add_argument("--variant", choices=("reference", "consistent"), default="reference")
+    parser.add_argument("--variant", choices=("reference", "consistent"), default=None,
+                        help="model variant (default: the checkpoint's; consistent for a stand-in)")
     parser.add_argument("--periods", type=int, default=4)
     parser.add_argument("--perturbation", type=float, default=0.5, help="initial error size (normalised units)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="learned_replay.html")
     args = parser.parse_args()
 
-    orbit = default_orbit(args.variant)
-    path = Path(args.policy) if args.policy else train_stand_in_policy(
-        orbit, args.algorithm, Path(tempfile.mkdtemp()) / "policy.pt", args.seed)
-    policy = load_policy(path, orbit=orbit, variant=orbit.variant)
-    print(f"loaded {policy!r}: {policy.network.n_parameters} parameters, ||f(0)|| = {policy.f0_norm():.2e} rad/s")
+    try:
+        if args.policy:
+            variant = read_policy_metadata(args.policy)["variant"]
+            if args.variant not in (None, variant):
+                raise ValueError(f"{args.policy} was trained for the {variant!r} model variant, not {args.variant!r}")
+            orbit = default_orbit(variant)
+            path = Path(args.policy)
+        else:
+            orbit = default_orbit(args.variant or "consistent")
+            path = train_stand_in_policy(orbit, args.algorithm, Path(tempfile.mkdtemp()) / "policy.pt", args.seed)
+        policy = load_policy(path, orbit=orbit, variant=orbit.variant)
+    except (ValueError, FileNotFoundError) as err:
+        sys.exit(f"{parser.prog}: error: {err}")  # one line, no traceback
+    print(f"loaded {policy!r} ({orbit.variant} model): {policy.network.n_parameters} parameters, "
+          f"||f(0)|| = {policy.f0_norm():.2e} rad/s")
 
     rng = np.random.default_rng(args.seed + 1)
     X0 = perturb_states(orbit.X0, args.perturbation * sample_unit_blocks(rng, 1) * orbit.scales)[0]
@@ -66,16 +82,21 @@ def main() -> None:
     meshcat = make_meshcat()  # localhost only; watch live at meshcat.web_url()
     learned = build_closed_loop(orbit=orbit, policy=policy, meshcat=meshcat)
     meshcat.StartRecording(frames_per_second=64.0, set_visualizations_while_recording=False)
-    traj = simulate(learned, X0, periods=args.periods, record_every=K)
+    traj = simulate_diagram(learned, X0, periods=args.periods)
     publish_recording(meshcat, loop=True)
-    html = save_html(meshcat, args.out)
-    nominal = simulate(build_closed_loop(orbit=orbit, policy="zero"), X0, periods=args.periods, record_every=K)
+    html = save_html(meshcat, args.out, title=f"{policy.algorithm} policy, {orbit.variant} model, initial error "
+                                              f"{args.perturbation:g}, {args.periods} periods")
+    nominal = simulate_diagram(build_closed_loop(orbit=orbit, policy="zero"), X0, periods=args.periods)
 
-    err_learned = weighted_error_norm(traj.X, orbit.X0, orbit.scales)
-    err_zero = weighted_error_norm(nominal.X, orbit.X0, orbit.scales)
-    print("period  ||X - X_d||_W learned   nominal (zero policy)")
-    for p, (a, b) in enumerate(zip(err_learned, err_zero)):
-        print(f"{p:6d}  {a:20.4f}   {b:10.4f}")
+    # the error against the orbit at the same phase, at every step (not only at period starts)
+    err_learned = orbit.trajectory_error(traj.t, traj.X)
+    err_zero = orbit.trajectory_error(nominal.t, nominal.X)
+    print("period   ||X - X_d||_W at the start (largest in the period)")
+    print("         learned              nominal (zero policy)")
+    for p in range(args.periods + 1):
+        window = slice(p * K, min((p + 1) * K, len(err_learned) - 1) + 1)
+        a, b = err_learned[window], err_zero[window]
+        print(f"{p:6d}   {a[0]:8.4f} ({np.max(a):8.4f})   {b[0]:8.4f} ({np.max(b):8.4f})")
     print(f"wrote the Meshcat replay of the learned run to {html}")
 
 

@@ -5,11 +5,11 @@ geometric CG4 method (``R`` updated by exponentials, so it stays on SO(3)) and w
 flattened 18-vector (``R`` drifts off SO(3)), and ``||R^T R - I||_F`` is plotted against time on a
 log scale.
 
-The open-loop reference hover (the paper's orbit, the default) is unstable: from its ``X0`` it
-leaves the orbit after about 11 periods and the state overflows to NaN in period 14 (at 100 steps
-per period). The script integrates period by period, stops a trajectory at its first non-finite
-state, plots up to that point and records where it diverged. The packaged ``consistent`` orbit
-(``--variant consistent``) stays finite for the full 1000 periods.
+The packaged ``consistent`` orbit (the default, as everywhere in the project) stays finite for the
+full 1000 periods. The open-loop reference hover (the paper's orbit, ``--variant reference``) is
+unstable: from its ``X0`` it leaves the orbit after about 11 periods and the state overflows to NaN
+in period 14 (at 100 steps per period). The script integrates period by period, stops a trajectory
+at its first non-finite state, plots up to that point and records where it diverged.
 
 The computation is :func:`fwuav_drake.orthogonality.compare_orthogonality` and the drawing
 :func:`learn.report.plot_orthogonality` (the pipeline's report draws the same figure); this script
@@ -17,8 +17,8 @@ is their command-line front end.
 
 Outputs: the PNG at ``--out`` and a JSON summary next to it (same name, ``.json``).
 
-    python examples/orthogonality_error.py --out runs/orthogonality.png
-    python examples/orthogonality_error.py --variant consistent --out runs/orthogonality_consistent.png
+    python examples/orthogonality_error.py --out runs/orthogonality_consistent.png
+    python examples/orthogonality_error.py --variant reference --out runs/orthogonality_reference.png
 """
 from __future__ import annotations
 
@@ -40,8 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--orbit", type=Path, default=None,
                    help="orbit file (our format or the reference hover_orbit.json); default: the packaged orbit of --variant")
-    p.add_argument("--variant", choices=("reference", "consistent"), default="reference",
-                   help="packaged orbit to use when --orbit is not given (default: reference, the paper's)")
+    p.add_argument("--variant", choices=("reference", "consistent"), default="consistent",
+                   help="packaged orbit to use when --orbit is not given (default: consistent; reference is the paper's)")
     p.add_argument("--periods", type=int, default=1000, help="flapping periods to simulate (default 1000)")
     p.add_argument("--steps-per-period", type=int, default=100, help="fixed steps per period (default 100)")
     p.add_argument("--samples-per-period", type=int, default=10,

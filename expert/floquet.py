@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from fwuav_drake.integrators import simulate
+from fwuav_drake.integrators import simulate_model
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import perturb_states, tracking_error
 
@@ -78,7 +78,7 @@ def _columns(orbit: HoverOrbit, steps: list[np.ndarray], steps_per_period: int) 
                 d[j] = sgn * s[j]
                 dX.append(d)
     Xp = perturb_states(X0, np.array(dX))
-    traj = simulate(orbit.model(), Xp, periods=1, steps_per_period=steps_per_period)
+    traj = simulate_model(orbit.model(), Xp, periods=1, steps_per_period=steps_per_period)
     E_out = tracking_error(traj.X[:, -1], X0)
     # The perturbation is applied on the manifold (additive Omega), so measure it in the same
     # error coordinates as the image (e_Omega = Omega - R^T R0 Omega0) and map one to the other.

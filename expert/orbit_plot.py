@@ -18,11 +18,11 @@ def plot_orbit(orbit: HoverOrbit, path: str | Path, *, steps_per_period: int = 1
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from fwuav_drake.integrators import simulate
+    from fwuav_drake.integrators import simulate_model
     from fwuav_drake.kinematics import abdomen_motion
 
     model = orbit.model()
-    traj = simulate(model, orbit.X0, periods=1, steps_per_period=steps_per_period)
+    traj = simulate_model(model, orbit.X0, periods=1, steps_per_period=steps_per_period)
     t = traj.t
     terms = model.terms(t, traj.X, validate=False)
     s = unpack_state(traj.X)

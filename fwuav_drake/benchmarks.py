@@ -146,7 +146,7 @@ def _measure_rhs(*, variant: str, quick: bool) -> dict[str, float]:
 def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
     """The measurements (run in the single-threaded child)."""
     from .dynamics import evaluate_acceleration, evaluate_dynamics
-    from .integrators import simulate
+    from .integrators import simulate_model
 
     load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     orbit, model, states, times = _bench_inputs(variant)
@@ -173,7 +173,7 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
         best_wall = best_cpu = np.inf
         for _ in range(reps):
             w0, c0 = time.perf_counter(), time.process_time()
-            simulate(model, X, periods=1, steps_per_period=100, method=method, validate=False)
+            simulate_model(model, X, periods=1, steps_per_period=100, method=method, validate=False)
             best_wall = min(best_wall, time.perf_counter() - w0)
             best_cpu = min(best_cpu, time.process_time() - c0)
         return round(best_wall, 4), round(best_cpu, 4)

@@ -32,6 +32,7 @@ __all__ = [
     "crouch_grossman_step",
     "rk4_step",
     "integrate",
+    "simulate_model",
     "simulate",
     "deviation_from_slopes",
 ]
@@ -363,7 +364,7 @@ def deviation_from_slopes(
     return delta, rate, knots[:, -1, :]
 
 
-def simulate(
+def simulate_model(
     model: FlappingWingModel,
     X0: np.ndarray,
     *,
@@ -379,7 +380,9 @@ def simulate(
     """Simulate ``periods`` flapping periods from ``X0`` ((18,) or (B,18)).
 
     ``slopes`` (P, 60) or (B, P, 60) [rad/s] give the piecewise-linear deviation of each period
-    (:func:`deviation_from_slopes`); None is the open-loop nominal kinematics.
+    (:func:`deviation_from_slopes`); None is the open-loop nominal kinematics. The model's
+    equations integrated directly (batched NumPy); ``fwuav_drake.systems.simulate_diagram`` runs
+    a Drake closed loop instead.
     """
     T = model.period
     h = T / steps_per_period
@@ -401,3 +404,7 @@ def simulate(
     )  # fmt: skip
     traj.parameters.update({"periods": int(periods), "steps_per_period": int(steps_per_period)})
     return traj
+
+
+#: The former name of :func:`simulate_model` (kept as an alias).
+simulate = simulate_model

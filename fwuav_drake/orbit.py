@@ -104,9 +104,9 @@ class HoverOrbit:
     @cached_property
     def samples(self):
         """One period sampled at ``steps_per_period`` CG4 steps (a :class:`Trajectory`, K+1 rows)."""
-        from .integrators import simulate
+        from .integrators import simulate_model
 
-        return simulate(self.model(), self.X0, periods=1, steps_per_period=self.steps_per_period)
+        return simulate_model(self.model(), self.X0, periods=1, steps_per_period=self.steps_per_period)
 
     def reference_states(self, steps_per_period: int | None = None, periods: int = 1) -> np.ndarray:
         """The orbit tiled over ``periods``: (periods K + 1, 18), row ``K`` is ``X0`` again."""
@@ -117,6 +117,33 @@ class HoverOrbit:
             rows.append(one[1:-1])
             rows.append(np.asarray(self.X0)[None])
         return np.concatenate(rows, 0)
+
+    def trajectory_error(self, t: np.ndarray, X: np.ndarray, *, steps_per_period: int | None = None) -> np.ndarray:
+        """The weighted error ``||X(t) - X_d(t)||_W`` of a trajectory against this orbit at every
+        recorded time, with the orbit taken at the same phase (``X_d(t)`` is the orbit's state at
+        ``t mod T``, from :meth:`reference_states`), not only at period starts.
+
+        Args:
+            t: times [s] (N,) of a run that started at phase 0 at ``t = 0``, each on the CG4 grid
+                ``k T / steps_per_period`` (any sampling of it, e.g. ``record_every`` steps).
+            X: the states at those times (N, 18) (or (B, N, 18) for B runs on the same times).
+            steps_per_period: the run's CG4 steps per period (default: the orbit's).
+
+        Returns:
+            (N,) (or (B, N)) weighted errors (``W`` from the orbit's ``scales``), dimensionless.
+        """
+        from .tracking import weighted_error_norm
+
+        K = int(steps_per_period or self.steps_per_period)
+        steps = np.asarray(t, dtype=float) * K / self.period
+        k = np.rint(steps)
+        if steps.ndim != 1 or np.any(np.abs(steps - k) > 1e-6 * np.maximum(1.0, np.abs(steps))):
+            raise ValueError(f"trajectory_error needs times (N,) on the grid of {K} steps per period")
+        X = np.asarray(X, dtype=float)
+        if X.shape[-2:] != (steps.size, 18):
+            raise ValueError(f"trajectory_error: X must be (N, 18) with N = {steps.size} times, got shape {X.shape}")
+        reference = self.reference_states(K, periods=1)[k.astype(int) % K]
+        return weighted_error_norm(X, reference, self.scales)
 
     def fingerprint(self) -> dict[str, Any]:
         """What identifies the orbit in saved artefacts (variant, frequency, X0, PV)."""
@@ -146,9 +173,9 @@ class HoverOrbit:
 
 
 def _sample(orbit: HoverOrbit, K: int) -> np.ndarray:
-    from .integrators import simulate
+    from .integrators import simulate_model
 
-    return simulate(orbit.model(), orbit.X0, periods=1, steps_per_period=K).X
+    return simulate_model(orbit.model(), orbit.X0, periods=1, steps_per_period=K).X
 
 
 def _from_reference_json(data: dict[str, Any], path: str) -> HoverOrbit:

@@ -234,12 +234,15 @@ def publish_recording(meshcat: Meshcat, *, loop: bool = True) -> MeshcatAnimatio
     return anim
 
 
-def save_html(meshcat: Meshcat, path: str | os.PathLike[str]) -> Path:
+def save_html(meshcat: Meshcat, path: str | os.PathLike[str], *, title: str | None = None) -> Path:
     """Write ``meshcat.StaticHtml()`` (scene and recorded animation, viewable offline) to
-    ``path`` atomically and return the path."""
+    ``path`` atomically and return the path. ``title`` (e.g. "COIL policy, consistent model,
+    initial error 0.5, 4 periods") names the run: the page title and a caption over the view."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     html = meshcat.StaticHtml()
+    if title:
+        html = _with_caption(html, title)
     fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
@@ -250,3 +253,18 @@ def save_html(meshcat: Meshcat, path: str | os.PathLike[str]) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return p
+
+
+def _with_caption(html: str, title: str) -> str:
+    """``html`` with ``<title>`` set to ``title`` and a caption box at the top left of the view."""
+    import html as html_lib
+    import re
+
+    text = html_lib.escape(title)
+    if re.search(r"<title>.*?</title>", html, flags=re.S):
+        html = re.sub(r"<title>.*?</title>", lambda _: f"<title>{text}</title>", html, count=1, flags=re.S)
+    else:
+        html = html.replace("<head>", f"<head><title>{text}</title>", 1)
+    caption = (f'<div id="fwuav-caption" style="position:fixed;top:8px;left:8px;z-index:10;padding:4px 8px;'
+               f'background:rgba(255,255,255,0.85);font:14px sans-serif;color:#222;border-radius:3px">{text}</div>')
+    return re.sub(r"<body([^>]*)>", lambda m: f"<body{m.group(1)}>{caption}", html, count=1)

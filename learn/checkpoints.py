@@ -76,7 +76,8 @@ def _read(path: Path) -> dict[str, Any]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises RuntimeError/EOFError/UnpicklingError/zip errors
-        raise ValueError(f"policy file {path} is corrupt or truncated ({type(err).__name__}: {err})") from None
+        # torch's own text runs to ten lines and advises weights_only=False: one line instead
+        raise ValueError(f"not a policy checkpoint (or corrupt): {path}") from None
     if not isinstance(payload, dict) or payload.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path} is not an fwuav policy checkpoint (format {payload.get('format') if isinstance(payload, dict) else None!r})")
     if int(payload.get("format_version", 0)) > POLICY_FORMAT_VERSION:

@@ -29,7 +29,7 @@ def example():
 
 def test_two_periods_write_plot_and_summary(example, tmp_path):
     out = tmp_path / "plots" / "orth.png"
-    summary = example.main(["--periods", "2", "--batch", "2", "--out", str(out), "--quiet"])
+    summary = example.main(["--variant", "reference", "--periods", "2", "--batch", "2", "--out", str(out), "--quiet"])
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     on_disk = json.loads(out.with_suffix(".json").read_text())
     assert on_disk == json.loads(json.dumps(summary))

@@ -105,10 +105,10 @@ def test_policy_load_refuses_mismatch_and_corruption(demos, orbit, tmp_path):
         load_policy(path, orbit=other)
     data = path.read_bytes()
     (tmp_path / "trunc.pt").write_bytes(data[: len(data) // 2])
-    with pytest.raises(ValueError, match="corrupt or truncated"):
+    with pytest.raises(ValueError, match=r"^not a policy checkpoint \(or corrupt\): "):
         load_policy(tmp_path / "trunc.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="corrupt or truncated"):
+    with pytest.raises(ValueError, match=r"^not a policy checkpoint \(or corrupt\): "):
         load_policy(tmp_path / "junk.pt")
     with pytest.raises(FileNotFoundError):
         load_policy(tmp_path / "missing.pt")

@@ -5,11 +5,12 @@
 * :class:`WingDeviationSchedule`: 60 slopes per period -> ``[Delta(t), slope(t)]``.
 * :class:`PeriodicPolicyController`: once per period, measured state -> policy -> slopes.
 * :class:`SlopeSequenceSource`: open-loop per-period slopes.
-* :func:`build_closed_loop`, :func:`simulate`: the usual diagram, run for N periods.
+* :func:`build_closed_loop`, :func:`simulate_diagram` (alias ``simulate``): the usual diagram, run
+  for N periods.
 
 See ``docs/drake_systems.md`` for the timing semantics and an example.
 """
-from .builders import ClosedLoop, build_closed_loop, simulate
+from .builders import ClosedLoop, build_closed_loop, simulate, simulate_diagram
 from .controller import NOISE_KINDS, PeriodicPolicyController
 from .plant import WING_DEVIATION_SIZE, AppendagePoses, FlappingWingPlant, appendage_poses
 from .schedule import SlopeSequenceSource, WingDeviationSchedule, step_index
@@ -26,5 +27,6 @@ __all__ = [
     "appendage_poses",
     "build_closed_loop",
     "simulate",
+    "simulate_diagram",
     "step_index",
 ]

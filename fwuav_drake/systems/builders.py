@@ -19,7 +19,7 @@ from .controller import PeriodicPolicyController
 from .plant import FlappingWingPlant
 from .schedule import SlopeSequenceSource, WingDeviationSchedule
 
-__all__ = ["ClosedLoop", "build_closed_loop", "simulate"]
+__all__ = ["ClosedLoop", "build_closed_loop", "simulate_diagram", "simulate"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,7 +149,7 @@ def build_closed_loop(
     return ClosedLoop(diagram, plant, schedule, controller, source, state_logger, deviation_logger, visualizer, orbit)
 
 
-def simulate(
+def simulate_diagram(
     closed_loop: ClosedLoop,
     X0: np.ndarray | None = None,
     *,
@@ -164,7 +164,8 @@ def simulate(
     ``record_every`` steps (and at the end); ``parameters`` records the model, the engine, the
     policy and, with a controller, the per-period ``applied_slopes`` (P,60), ``raw_slopes`` and
     ``policy_errors`` (P,12). ``progress``: optional callable ``progress(period_done, periods)``.
-    A diverging run carries NaN from that point on; it never raises mid-run.
+    A diverging run carries NaN from that point on; it never raises mid-run. (The model's
+    equations without Drake: ``fwuav_drake.integrators.simulate_model``.)
     """
     cl = closed_loop
     P = int(periods)
@@ -225,3 +226,7 @@ def simulate(
     else:
         params["policy"] = "open-loop-slopes"
     return Trajectory(t=t[keep], X=X[keep], variant=cl.model.variant, parameters=params, delta=D[keep])
+
+
+#: The former name of :func:`simulate_diagram` (kept as an alias).
+simulate = simulate_diagram
