@@ -28,3 +28,26 @@ def test_hover_replay_example_writes_an_html_animation(tmp_path):
     assert "wrote" in text and page.exists()
     html = page.read_text()
     assert "<html" in html and html.count("data:application/octet-binary;base64,") >= 5
+
+
+SHIPPED_COIL = Path(__file__).resolve().parents[1] / "data" / "policies" / "consistent" / "train-coil" / "policy.pt"
+
+
+def test_learned_policy_example_flies_the_shipped_policy_on_its_own_variant(tmp_path):
+    text = run("learned_policy_in_drake.py", "--policy", str(SHIPPED_COIL), "--periods", "2", "--out", "r.html",
+               cwd=tmp_path)
+    assert "(consistent model)" in text
+    rows = [ln.split() for ln in text.splitlines() if ln.strip()[:1].isdigit()]
+    assert [r[0] for r in rows] == ["0", "1", "2"]
+    assert float(rows[2][1]) < float(rows[0][1])  # the learned policy reduces the error
+    assert "<title>coil policy, consistent model, initial error 0.5, 2 periods</title>" in (tmp_path / "r.html").read_text()
+
+
+def test_learned_policy_example_reports_a_mismatch_or_a_bad_file_in_one_line(tmp_path):
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    for args, needle in ((("--policy", str(SHIPPED_COIL), "--variant", "reference"), "'consistent' model variant, not 'reference'"),
+                         (("--policy", str(tmp_path / "bad.pt")), "not a policy checkpoint (or corrupt): ")):
+        out = subprocess.run([sys.executable, str(EXAMPLES / "learned_policy_in_drake.py"), *args], cwd=tmp_path,
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 1
+        assert out.stderr.count("\n") == 1 and needle in out.stderr, out.stderr
