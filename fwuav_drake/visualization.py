@@ -6,13 +6,16 @@ Scene tree (``prefix`` = ``"fwuav"`` by default)::
     /fwuav                 display transform: model inertial frame (e3 down) -> Meshcat (z up),
                            times a zoom factor (the insect is 12 cm across), lifted 8 cm
                            (model scale) above the ground grid
+    /fwuav_ground          the ground grid (thin boxes in the display's z = 0 plane, under the
+                           motion; Meshcat's own grid and axes are hidden), see frame_insect
     /fwuav/body            thorax pose; child "thorax": ellipsoid (h_B/2, w_B/2, w_B/2)
     /fwuav/right_wing      right-wing frame (origin at the root); child "planform": triangle mesh
     /fwuav/left_wing       left-wing frame;  child "planform"
     /fwuav/abdomen         abdomen frame (origin at its joint); child "shape": ellipsoid
                            (h_A/2, w_A/2, w_A/2) centred at nu_A
 
-Only the four frames move, so a recording holds one animated track per frame. Meshcat binds to
+Only the four frames move, so a recording holds one animated track per frame. The camera frames the
+insect and its motion (:func:`frame_insect`); :func:`save_html` can name the run in the page. Meshcat binds to
 ``localhost`` (:func:`make_meshcat`).
 """
 from __future__ import annotations
@@ -22,7 +25,7 @@ import tempfile
 from pathlib import Path
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.geometry import Ellipsoid, Meshcat, MeshcatAnimation, MeshcatParams, Rgba
+from pydrake.geometry import Box, Ellipsoid, Meshcat, MeshcatAnimation, MeshcatParams, Rgba
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import Context, DiagramBuilder, EventStatus, LeafSystem
 
@@ -39,6 +42,8 @@ __all__ = [
     "replay_trajectory",
     "publish_recording",
     "save_html",
+    "frame_insect",
+    "to_display",
     "FRAME_NAMES",
     "MODEL_TO_DISPLAY",
 ]
@@ -53,6 +58,7 @@ _COLOURS = {
     "thorax": Rgba(0.25, 0.15, 0.08, 1.0),
     "abdomen": Rgba(0.35, 0.22, 0.10, 1.0),
     "wing": Rgba(0.95, 0.50, 0.05, 0.85),
+    "ground": Rgba(0.10, 0.25, 0.55, 1.0),  # blue: apart from the insect's browns and oranges
 }
 
 
@@ -92,24 +98,81 @@ def wing_mesh(morphology: Morphology, side: str, *, stations: int = 40) -> tuple
     return verts, faces
 
 
-def add_flapping_wing_geometry(meshcat: Meshcat, model: FlappingWingModel, *, prefix: str = "fwuav",
-                               zoom: float = 10.0) -> None:
-    """Draw thorax, wings and (unless absent) abdomen under ``/prefix`` and set the display
-    transform (model frame -> z-up, scaled by ``zoom``) on ``/prefix``."""
-    m = model.morphology
-    root = f"/{prefix}"
+#: The insect hovers this high [m, model scale] above the ground grid.
+HOVER_HEIGHT = 0.08
+#: Ground grid: half-width [m, model scale] around the insect, line spacing, line width.
+GROUND_HALF_WIDTH, GROUND_SPACING, GROUND_LINE_WIDTH = 0.15, 0.025, 0.0005
+#: Camera: from behind, to the left and above the insect (display frame, x forward, z up), at
+#: this many wing reaches (wing length plus the half body) from the centre of the motion, which
+#: makes the insect about half the width of a 4:3 view.
+CAMERA_DIRECTION = np.array([-1.0, 0.75, 0.6])
+CAMERA_DISTANCE_IN_REACHES = 1.6
+
+
+def _display_matrix(zoom: float) -> np.ndarray:
     M = np.eye(4)
     M[:3, :3] = float(zoom) * MODEL_TO_DISPLAY
-    M[2, 3] = float(zoom) * 0.08  # hover 8 cm (model scale) above Meshcat's ground grid
-    meshcat.SetTransform(root, M)
+    M[2, 3] = float(zoom) * HOVER_HEIGHT
+    return M
+
+
+def to_display(positions: np.ndarray, *, zoom: float = 10.0) -> np.ndarray:
+    """Model-frame positions [m] (..., 3) (``e3`` down) -> Meshcat world positions (z up), as drawn."""
+    M = _display_matrix(zoom)
+    return np.asarray(positions, dtype=float) @ M[:3, :3].T + M[:3, 3]
+
+
+def frame_insect(meshcat: Meshcat, model: FlappingWingModel, positions: np.ndarray | None = None, *,
+                 prefix: str = "fwuav", zoom: float = 10.0) -> None:
+    """Point the camera at the insect and its motion, and lay the ground grid below it.
+
+    ``positions`` (N, 3) are body positions [m] in the model frame (``e3`` down) the insect passes
+    through (default: the origin, where the shipped orbits start). The camera looks at the centre of
+    their bounding box from :data:`CAMERA_DIRECTION`, far enough for the box plus one wing reach on
+    every side; the grid (``/{prefix}_ground``, thin boxes, so it draws in every WebGL
+    implementation; Meshcat's own line grid and axes are hidden) lies in the display's ``z = 0``
+    plane, :data:`HOVER_HEIGHT` below the start, centred under the motion."""
+    m = model.morphology
+    reach = float(m.l + 0.5 * m.h_B)
+    P = np.zeros((1, 3)) if positions is None else np.asarray(positions, dtype=float).reshape(-1, 3)
+    P = P[np.all(np.isfinite(P), axis=1)]
+    if P.size == 0:
+        P = np.zeros((1, 3))
+    D = to_display(P, zoom=zoom)
+    lo, hi = D.min(0), D.max(0)
+    centre = 0.5 * (lo + hi)
+    size = float(np.linalg.norm(hi - lo)) / float(zoom)  # model scale
+    distance = float(zoom) * (CAMERA_DISTANCE_IN_REACHES * reach + 0.8 * size)
+    direction = CAMERA_DIRECTION / np.linalg.norm(CAMERA_DIRECTION)
+    meshcat.SetCameraPose(centre + distance * direction, centre)
+    meshcat.SetProperty("/Grid", "visible", False)
+    meshcat.SetProperty("/Axes", "visible", False)
+    ground = f"/{prefix}_ground"
+    meshcat.Delete(ground)
+    half = float(zoom) * (GROUND_HALF_WIDTH + 0.5 * size)
+    n = int(np.ceil(half / (float(zoom) * GROUND_SPACING)))
+    w = float(zoom) * GROUND_LINE_WIDTH
+    grid = np.arange(-n, n + 1) * float(zoom) * GROUND_SPACING
+    for i, c in enumerate(grid):
+        meshcat.SetObject(f"{ground}/x{i}", Box(2 * half, w, w), _COLOURS["ground"])
+        meshcat.SetTransform(f"{ground}/x{i}", RigidTransform([centre[0], centre[1] + c, 0.0]))
+        meshcat.SetObject(f"{ground}/y{i}", Box(w, 2 * half, w), _COLOURS["ground"])
+        meshcat.SetTransform(f"{ground}/y{i}", RigidTransform([centre[0] + c, centre[1], 0.0]))
+
+
+def add_flapping_wing_geometry(meshcat: Meshcat, model: FlappingWingModel, *, prefix: str = "fwuav",
+                               zoom: float = 10.0, positions: np.ndarray | None = None) -> None:
+    """Draw thorax, wings and (unless absent) abdomen under ``/prefix``, set the display
+    transform (model frame -> z-up, scaled by ``zoom``) on ``/prefix``, and frame the view
+    (:func:`frame_insect` with ``positions``)."""
+    m = model.morphology
+    root = f"/{prefix}"
+    meshcat.SetTransform(root, _display_matrix(zoom))
     meshcat.SetObject(f"{root}/body/thorax", Ellipsoid(m.h_B / 2, m.w_B / 2, m.w_B / 2), _COLOURS["thorax"])
     for side in ("right", "left"):
         v, f = wing_mesh(m, side)
         meshcat.SetTriangleMesh(f"{root}/{side}_wing/planform", v, f, _COLOURS["wing"])
-    lift = M[2, 3]
-    # Look from behind, above and to the left, so both wings' strokes are visible.
-    meshcat.SetCameraPose(np.array([-1.2, 1.0, lift + 0.9]) * max(float(zoom) / 10.0, 1e-3),
-                          np.array([0.0, 0.0, lift]))
+    frame_insect(meshcat, model, positions, prefix=prefix, zoom=zoom)
     if model.abdomen != "absent":
         meshcat.SetObject(f"{root}/abdomen/shape", Ellipsoid(m.h_A / 2, m.w_A / 2, m.w_A / 2), _COLOURS["abdomen"])
         meshcat.SetTransform(f"{root}/abdomen/shape", RigidTransform(np.asarray(m.nu_A)))
@@ -205,7 +268,7 @@ def replay_trajectory(
     t = np.asarray(trajectory.t)[: len(X)]
     delta = None if trajectory.delta is None else np.asarray(trajectory.delta)[: len(X)]
     poses = appendage_poses(model, t, X, delta)
-    add_flapping_wing_geometry(meshcat, model, prefix=prefix, zoom=zoom)
+    add_flapping_wing_geometry(meshcat, model, prefix=prefix, zoom=zoom, positions=X[:, 0:3])
     meshcat.DeleteRecording()
     meshcat.StartRecording(frames_per_second=frames_per_second, set_visualizations_while_recording=False)
     tracks = {

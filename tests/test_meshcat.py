@@ -123,11 +123,53 @@ def _browser() -> str | None:
 def _screenshot(browser: str, page: Path, png: Path, virtual_ms: int) -> np.ndarray:
     import matplotlib.image as mpimg
 
-    subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader",
-                    "--enable-unsafe-swiftshader", f"--screenshot={png}", "--window-size=600,450",
-                    f"--virtual-time-budget={virtual_ms}", page.as_uri()],
+    profile = png.parent / f"profile-{png.stem}"  # a fresh profile: no state from other runs
+    subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                    "--no-first-run", "--disable-component-update", "--disable-sync", f"--user-data-dir={profile}",
+                    "--use-gl=swiftshader", "--enable-unsafe-swiftshader", f"--screenshot={png}",
+                    "--window-size=600,450", f"--virtual-time-budget={virtual_ms}", page.as_uri()],
                    check=True, timeout=120, capture_output=True)
     return mpimg.imread(png)[..., :3]
+
+
+def _insect_pixels(img: np.ndarray) -> np.ndarray:
+    """Wings (orange) and thorax/abdomen (dark brown) as a boolean mask."""
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    orange = (r > 0.7) & (g > 0.3) & (g < 0.75) & (b < 0.35)
+    brown = (r < 0.45) & (r > g + 0.05) & (g > b) & (b < 0.25)
+    return orange | brown
+
+
+def _ground_pixels(img: np.ndarray) -> np.ndarray:
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return (b > 0.35) & (b > r + 0.15) & (b > g + 0.1)
+
+
+def test_headless_chromium_replay_frames_the_insect_above_the_ground(tmp_path, meshcat, reference_orbit):
+    """The insect fills a good part of the view without leaving it, the ground grid lies below it
+    (the model's e3 points down, the scene is drawn z-up), and the page names the run."""
+    browser = _browser()
+    if browser is None:
+        pytest.skip("no headless Chromium on this machine")
+    cl = build_closed_loop(orbit=reference_orbit, steps_per_period=K)
+    replay_trajectory(meshcat, cl.model, simulate(cl, periods=1))
+    page = save_html(meshcat, tmp_path / "framed.html", title="zero policy, reference model, 1 period")
+    assert "<title>zero policy, reference model, 1 period</title>" in page.read_text()
+    assert 'id="fwuav-caption"' in page.read_text()
+    for ms in (1200, 2600):  # two phases of the wing beat
+        img = _screenshot(browser, page, tmp_path / f"framed_{ms}.png", ms)
+        insect, ground = _insect_pixels(img), _ground_pixels(img)
+        rows, cols = np.nonzero(insect)
+        height, width = insect.shape
+        assert rows.size > 2000, "the insect is not drawn"
+        # in the frame, with a margin, and a good fraction of the width
+        assert rows.min() > 0 and cols.min() > 0 and rows.max() < height - 1 and cols.max() < width - 1
+        assert (cols.max() - cols.min()) > 0.3 * width
+        # the ground grid is drawn and lies below the insect (not a ceiling)
+        g_rows = np.nonzero(ground)[0]
+        assert g_rows.size > 1000, "no ground grid in view"
+        assert np.mean(g_rows > np.median(rows)) > 0.7
+        assert np.any(ground[rows.max() + 1:])
 
 
 def test_headless_chromium_screenshot_shows_flapping_wings(tmp_path, meshcat, reference_orbit):

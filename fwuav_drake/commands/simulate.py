@@ -96,7 +96,10 @@ def run(args: argparse.Namespace) -> int:
 
         meshcat = make_meshcat()
         replay_trajectory(meshcat, model, traj, playback_slowdown=args.slowdown)
-        save_html(meshcat, args.html)
+        start = "from the orbit's X0" if args.perturb_seed is None else \
+            f"initial error {float(err[0]):.3g} (seed {args.perturb_seed}, scale {args.perturb_scale:g})"
+        run = f"{meta['policy']} policy" if meta["policy"] else "open loop (nominal kinematics)"
+        save_html(meshcat, args.html, title=f"{run}, {variant} model, {start}, {args.periods} periods")
     summary = dict(meta, wall_s=round(wall, 3),
                    period_end_weighted_error=[float(e) for e in err],
                    final_position_m=traj.X[-1, 0:3].tolist(),
