@@ -1,17 +1,24 @@
 """The comparison report: figures (matplotlib, Agg, PNG) and the Markdown table in the layout of the
-paper's Table 1.
+paper's Table 1, with a legend defining every column (:data:`TABLE_LEGEND`).
+
+One divergence rule everywhere: a run is diverged when an error is not finite or above the
+evaluation's divergence threshold (``learn.evaluation.metrics.mark_diverged``), in the table, the
+panel titles, the noise table and the figures alike; shares are printed by one formatter.
 
 * :func:`plot_performance`: per method, the errors ``||X(kT) - X_d||_W`` on a log scale: the
-  min-max band, median and worst case of the runs that did not diverge, the diverged runs one by
-  one in grey (at most ``MAX_DIVERGED_LINES``), the ultimate bound ``b`` dashed (without a bound,
-  the bound over the non-diverged runs dash-dotted) and the fitted envelope ``e0 exp(-gamma k)`` dotted.
-* :func:`plot_noise_boxes`: the noise test's box plot (min, quartiles, max per method).
-* :func:`plot_closed_loop`: one closed-loop run: position, velocity and attitude errors and the six
-  wing-deviation channels.
+  min-max band, median (bold) and worst case of the runs that did not diverge, the diverged runs
+  one by one in grey (at most ``MAX_DIVERGED_LINES``) with red triangles at the top edge where they
+  diverged, the ultimate bound ``b`` dashed (without a bound, the bound over the non-diverged runs
+  dash-dotted) and the fitted envelope ``e0 exp(-gamma k)`` dotted; legends under the panels.
+* :func:`plot_noise_boxes`: the noise test's box plot (min, quartiles, max per method; an infinite
+  max is a triangle at the top edge with the count of diverged runs).
+* :func:`plot_closed_loop`: one closed-loop run: the weighted error per period, position, velocity
+  and attitude errors and the six wing-deviation channels over the transient, the initial
+  perturbation in the title.
 * :func:`plot_orthogonality`: ``||R^T R - I||_F`` of CG4 and RK4 against time (the paper's
   orthogonality figure).
 * :func:`comparison_table`: the Markdown table (time split into training / expert / roll-out; ``b``;
-  ``b`` over the non-diverged runs; ``t_T``; decay ``e0``, ``gamma``; ``||f(0)||``; MSE; N; diverged fraction).
+  ``b`` over the non-diverged runs; ``t_T``; decay ``e0``, ``gamma``; ``||f(0)||``; MSE; N; diverged share).
 * :func:`write_report`: all of the above into a folder, with ``report.md`` and ``results.json``.
 * :func:`build_report`: the same from files (evaluation results, policy checkpoints, noise results,
   orthogonality histories); ``fwuav evaluate report`` on the command line.
@@ -26,22 +33,21 @@ computed from ``errors`` when absent); ``time_s`` = ``{"training", "expert", "ro
 """
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
-from fwuav_drake.fileio import atomic_write_bytes, atomic_write_text
+from fwuav_drake.fileio import atomic_write_text
 
-if TYPE_CHECKING:
-    from fwuav_drake.orthogonality import OrthogonalityHistory
+from .report_figures import (MAX_DIVERGED_LINES, diverged_runs_text, method_metrics, plot_closed_loop,  # noqa: F401
+                             plot_noise_boxes, plot_orthogonality, plot_performance, runs_text, share_text)
 
 __all__ = ["plot_performance", "plot_noise_boxes", "plot_closed_loop", "plot_orthogonality", "comparison_table", "write_report",
-           "build_report", "method_entry_from_policy", "PAPER_BOUNDS", "TABLE_COLUMNS"]  # fmt: skip
+           "build_report", "method_entry_from_policy", "PAPER_BOUNDS", "TABLE_COLUMNS", "TABLE_LEGEND"]  # fmt: skip
 
 #: Ultimate bounds reported in the paper (BC: no bound).
 PAPER_BOUNDS: dict[str, float | None] = {"BC": None, "DAgger": 0.0204, "DART": 0.0076, "COIL": 0.0074}
@@ -49,197 +55,38 @@ PAPER_BOUNDS: dict[str, float | None] = {"BC": None, "DAgger": 0.0204, "DART": 0
 TABLE_COLUMNS = ("Method", "Training [min]", "Expert [min]", "Roll-out [min]", "Total [min]", "b", "b (paper)",
                  "b (non-diverged runs)", "t_T [periods]", "e0", "gamma [1/period]", "gamma [1/s]", "‖f(0)‖", "MSE", "N", "Diverged")  # fmt: skip
 
-#: Diverged runs drawn one by one in the performance figure (evenly chosen when there are more).
-MAX_DIVERGED_LINES = 200
-
-_COLOURS = ("tab:red", "tab:orange", "tab:green", "tab:blue", "tab:purple", "tab:brown", "tab:gray")
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
-    buf = io.BytesIO()
-    try:
-        fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    finally:
-        _plt().close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
-
-
-def _metrics(entry: Mapping[str, Any], frequency: float | None) -> dict[str, Any]:
-    if entry.get("metrics") is not None:
-        return dict(entry["metrics"])
-    if entry.get("errors") is None:
-        return {}
-    from learn.evaluation import summarise_errors
-
-    return summarise_errors(np.asarray(entry["errors"]), frequency=frequency,
-                            divergence_threshold=entry.get("divergence_threshold"))  # fmt: skip
-
-
-def plot_performance(
-    methods: Mapping[str, Mapping[str, Any]],
-    path: str | os.PathLike[str],
-    *,
-    frequency: float | None = None,
-    title: str | None = None,
-) -> Path:
-    """The performance comparison: one panel per method (shared log axis) with the band of the runs
-    that did not diverge, their median and worst case, ``b`` dashed and the fitted envelope dotted.
-    Diverged runs are drawn one by one in grey up to their last finite error (at most
-    ``MAX_DIVERGED_LINES``, evenly chosen); the panel title gives the diverged fraction. Without a
-    bound, the bound over the non-diverged runs is drawn dash-dotted when it exists."""
-    plt = _plt()
-    names = [n for n in methods if methods[n].get("errors") is not None]
-    if not names:
-        raise ValueError("plot_performance needs at least one method with an error matrix")
-    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4), sharey=True, squeeze=False)
-    for ax, name, colour in zip(axes[0], names, _COLOURS * 3):
-        from learn.evaluation.metrics import mark_diverged
-
-        E = mark_diverged(methods[name]["errors"], methods[name].get("divergence_threshold"))
-        m = _metrics(methods[name], frequency)
-        k = np.arange(E.shape[1])
-        kept = np.all(np.isfinite(E), axis=1)
-        bad = np.flatnonzero(~kept)
-        if bad.size:
-            shown = bad[np.unique(np.linspace(0, bad.size - 1, min(bad.size, MAX_DIVERGED_LINES)).round().astype(int))]
-            for j, i in enumerate(shown):
-                ax.plot(k, np.where(np.isfinite(E[i]), E[i], np.nan), color="0.45", lw=0.4, alpha=0.6,
-                        label=f"diverged runs ({bad.size})" if j == 0 else None)  # fmt: skip
-        if kept.any():
-            with np.errstate(all="ignore"), _quiet():
-                lo, hi, med = E[kept].min(0), E[kept].max(0), np.median(E[kept], 0)
-            label = "all runs" if kept.all() else "runs that did not diverge"
-            ax.fill_between(k, lo, hi, color=colour, alpha=0.25, lw=0, label=label)
-            ax.plot(k, med, color=colour, lw=1.0, label="median")
-            ax.plot(k, hi, color="k", lw=0.8, label="worst case" if kept.all() else "worst case (non-diverged)")
-        b = m.get("bound")
-        b_kept = (m.get("without_diverged") or {}).get("bound")
-        if b is not None:
-            ax.axhline(b, color=colour, ls="--", lw=1.2, label=f"b = {b:.3g}")
-        elif b_kept is not None:
-            ax.axhline(b_kept, color=colour, ls="-.", lw=1.2, label=f"b, non-diverged = {b_kept:.3g}")
-        env = m.get("envelope") or {}
-        if env.get("gamma_per_period") is not None and env.get("e0") is not None:
-            kk = np.arange(0, int(env["fit_periods"]) + 1)
-            ax.plot(kk, env["e0"] * np.exp(-env["gamma_per_period"] * kk), color="k", ls=":", lw=1.2,
-                    label=f"{env['e0']:.2f} exp(-{env['gamma_per_period']:.3g} k)")
-        div = m.get("divergence_fraction", float(np.mean(~np.all(np.isfinite(E), axis=1))))
-        ax.set_yscale("log")
-        ax.set_title(f"{name}" + (f"  (diverged {100 * div:.1f}%)" if div else ""), fontsize=10)
-        ax.set_xlabel("flapping periods k")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7, loc="upper right")
-    axes[0][0].set_ylabel(r"$\|X(kT) - X_d\|_W$")
-    if title:
-        fig.suptitle(title, fontsize=11)
-    return _save(fig, path)
-
-
-class _quiet:
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
-        warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *exc):
-        self._w.__exit__(*exc)
-
-
-def _diverged(d: Mapping[str, Any]) -> bool:
-    return bool(d.get("diverged_runs", 0) or d.get("nonfinite_fraction", 0.0) > 0)
-
-
-def _diverged_runs(d: Mapping[str, Any], *, compact: bool = False) -> str:
-    """The runs with a non-finite error in the noise window as "k of N (p %)" ("k runs" when
-    ``compact``); the fraction of entries for distributions without the run counts."""
-    if "diverged_runs" not in d:
-        nf = float(d.get("nonfinite_fraction", 0.0))
-        return f"{100 * nf:.2g} % of entries"
-    k, n = int(d["diverged_runs"]), int(d["n_runs"])
-    if compact:
-        return f"{k} runs"
-    return f"{k} of {n} ({100 * k / n:.3g} %)" if k else f"0 of {n}"  # .3g: 100 %, not 1e+02
-
-
-def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str | os.PathLike[str], *,
-                     title: str | None = None) -> Path:
-    """Box plot of the noise test from summary statistics (``min, q1, median, q3, max`` per method,
-    as returned by :func:`learn.evaluation.error_distribution`); whiskers are min and max. With
-    diverged runs the upper whisker ends at the largest error of the other runs, a red triangle above it marks
-    the infinite max, and the label says how many runs diverged; infinite quartiles are drawn at
-    ten times the largest finite statistic."""
-    plt = _plt()
-    if not distributions:
-        raise ValueError("plot_noise_boxes needs at least one method")
-    stats, infinite_max = [], []
-    for name, d in distributions.items():
-        vals = [d["min"], d["q1"], d["median"], d["q3"], d["max"]]
-        finite = [v for v in vals if np.isfinite(v)]
-        cap = max(finite) if finite else 1.0
-        lo, q1, med, q3, hi = (v if np.isfinite(v) else 10 * cap for v in vals)  # diverged quartiles: off the top
-        if not np.isfinite(d["max"]) and np.isfinite(d.get("max_non_diverged", np.nan)):
-            hi = max(d["max_non_diverged"], q3)  # whisker: the runs that did not diverge; the others are marked
-        infinite_max.append(not np.isfinite(d["max"]))
-        label = f"{name}\n({_diverged_runs(d, compact=True)}\ndiverged)" if _diverged(d) else name
-        stats.append({"label": label, "whislo": lo, "q1": q1, "med": med, "q3": q3, "whishi": hi, "fliers": []})
-    fig, ax = plt.subplots(figsize=(1.4 * len(stats) + 2.0, 3.4))
-    ax.bxp(stats, showfliers=False)
-    ax.set_yscale("log")
-    marked = [i for i, inf in enumerate(infinite_max) if inf]
-    for j, i in enumerate(marked):  # diverged runs: a marker above the whisker, not a finite-looking end
-        ax.plot([i + 1], [3 * stats[i]["whishi"]], marker="^", color="tab:red", ls="none",
-                label="diverged runs (error inf)" if j == 0 else None)
-    if marked:
-        ax.legend(loc="lower left", fontsize=7)
-    ax.set_ylabel(r"$\|X(kT) - X_d\|_W$, $k \geq 10$")
-    ax.grid(True, axis="y", which="both", alpha=0.3)
-    ax.set_title(title or "measurement noise 1e-3 on the policy input", fontsize=10)
-    return _save(fig, path)
-
-
-def plot_orthogonality(histories: Mapping[str, "OrthogonalityHistory"], path: str | os.PathLike[str], *, period: float,
-                       title: str = "Orthogonality error") -> Path:
-    """``||R^T R - I||_F`` against time on a log axis, CG4 and RK4 (the paper's orthogonality
-    figure), flapping periods on the top axis; ``histories`` from
-    :func:`fwuav_drake.orthogonality.compare_orthogonality`. The first trajectory is drawn bold;
-    a trajectory that diverged is marked with the period."""
-    plt = _plt()
-    colours = {"cg4": "tab:blue", "rk4": "tab:red"}
-    labels = {"cg4": "Crouch-Grossman CG4 (on SO(3))", "rk4": "RK4 on the 18-vector"}
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
-    for m, h in histories.items():
-        for b in range(h.error.shape[0]):
-            e = h.error[b]
-            keep = np.isfinite(e) & (e > 0)  # log axis: the exact zeros of an orthogonal X0 are not drawn
-            ax.semilogy(h.t[keep], e[keep], color=colours.get(m, "tab:gray"), lw=1.6 if b == 0 else 0.6,
-                        alpha=1.0 if b == 0 else 0.5, label=labels.get(m, m) if b == 0 else None)  # fmt: skip
-        if h.diverged_in_period[0] is not None:
-            t_div = h.diverged_in_period[0] * period
-            ax.axvline(t_div, color=colours.get(m, "tab:gray"), ls="--", lw=0.8)
-            ax.annotate(f"{m.upper()}: state non-finite in period {h.diverged_in_period[0]} ",
-                        (t_div, 0.62 if m == "cg4" else 0.38), xycoords=("data", "axes fraction"),
-                        color=colours.get(m, "tab:gray"), fontsize=8, ha="right", va="center")  # fmt: skip
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel(r"$\|R^T R - I\|_F$")
-    ax.set_title(title, fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="lower right", fontsize=9)
-    top = ax.secondary_xaxis("top", functions=(lambda t: t / period, lambda k: k * period))
-    top.set_xlabel("flapping periods")
-    fig.tight_layout()
-    return _save(fig, path)
-
+#: The definition of every column of :data:`TABLE_COLUMNS`, written under the table in ``report.md``.
+TABLE_LEGEND: tuple[tuple[str, str], ...] = (
+    ("e_i(k)", "the weighted error ||X_i(kT) - X_d||_W of run i at the start of period k (W = 1/PV per "
+               "state component), the quantity every column below is computed from."),
+    ("Training [min]", "wall time of the network fits (every phase in the checkpoint's history except the "
+                       "expert labelling and the roll-outs; for COIL also the Fisher matrix, projection and covariance)."),
+    ("Expert [min]", "wall time of the MPC labels DAgger and DART asked for while training; the offline data set "
+                     "all four share is not counted, as in the paper."),
+    ("Roll-out [min]", "wall time of the DAgger/DART roll-outs of the learner's own policy."),
+    ("Total [min]", "the sum of the three."),
+    ("b", "the ultimate bound, the paper's rule: b = b0 * 1.01^n, b0 = the largest e_i(k) over all runs and "
+          "periods k >= 9, n the smallest count (>= 1) such that no one-period step with both ends above b "
+          "rises. \"none\" when a run diverged (see Diverged) or when b would not be below 1, the size of the "
+          "initial-condition set."),
+    ("b (paper)", "b in the paper's Table 1 (BC: none)."),
+    ("b (non-diverged runs)", "the same rule over the runs that did not diverge, with their number when that "
+                              "is not all runs: how the rest behave when one diverged run makes b \"none\"."),
+    ("t_T [periods]", "the first period from which every run stays below b (\"-\" without b)."),
+    ("e0, gamma [1/period]", "the envelope e0 exp(-gamma k) fitted above the worst case M(k) = max_i e_i(k) "
+                             "over k = 0..t_T (without b: up to the period with the smallest summed error), "
+                             "minimising the sum over k of [ln(e0 exp(-gamma k)) - ln M(k)] / (k + 1) with "
+                             "e0 >= 1 and gamma >= 0; gamma = 0 means the worst case does not decay over that range."),
+    ("gamma [1/s]", "gamma times the flapping frequency."),
+    ("‖f(0)‖", "the norm of the policy's 60 slopes [rad/s] at zero error, i.e. on the orbit itself "
+               "(0: the policy leaves the orbit alone; COIL projects onto f(0) = 0)."),
+    ("MSE", "the final fit's training error: the mean over pairs and outputs of (2 (y - t) / range_t)^2 "
+            "(MATLAB's \"standard\" normalisation, range_t the output range of the data)."),
+    ("N", "training pairs at the end (the data set plus the DAgger/DART labels)."),
+    ("Diverged", "the share of runs that diverged: an error that is not finite or above the evaluator's "
+                 "divergence threshold, at any period. The same rule counts diverged runs in the figures "
+                 "and in the noise table."),
+)
 
 def _orthogonality_table(summary: Mapping[str, Any]) -> list[str]:
     """Markdown lines: the nominal trajectory's error at periods 1, 10, 100, ... per method."""
@@ -256,32 +103,6 @@ def _orthogonality_table(summary: Mapping[str, Any]) -> list[str]:
     return lines
 
 
-def plot_closed_loop(traj: Any, path: str | os.PathLike[str], *, period: float,
-                     channel_names: tuple[str, ...] | None = None, title: str | None = None) -> Path:
-    """One closed-loop run (a :class:`learn.evaluation.ClosedLoopTrajectory`): position [mm],
-    velocity [mm/s] and attitude [deg] errors against the orbit, and the six deviations [deg]."""
-    plt = _plt()
-    if channel_names is None:
-        channel_names = ("d_phi_m_sym", "d_theta_0_sym", "d_phi_m_asym", "d_phi_0_sym", "d_theta_0_asym", "d_psi_m_asym")
-    t = np.asarray(traj.t) / period
-    e = np.asarray(traj.tracking_error)
-    fig, axes = plt.subplots(4, 1, figsize=(7.0, 8.0), sharex=True)
-    panels = ((e[:, 0:3] * 1e3, "position error [mm]", ("x", "y", "z")),
-              (e[:, 6:9] * 1e3, "velocity error [mm/s]", ("x", "y", "z")),
-              (np.degrees(e[:, 3:6]), "attitude error [deg]", ("1", "2", "3")),
-              (np.degrees(np.asarray(traj.delta)), "wing deviation [deg]", channel_names))  # fmt: skip
-    for ax, (y, label, names) in zip(axes, panels):
-        for j in range(y.shape[1]):
-            ax.plot(t, y[:, j], lw=0.8, label=names[j])
-        ax.set_ylabel(label, fontsize=9)
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=6 if y.shape[1] > 3 else 7, ncol=3, loc="upper right", framealpha=0.7)
-    axes[-1].set_xlabel("time [flapping periods]")
-    if title:
-        axes[0].set_title(title, fontsize=10)
-    return _save(fig, path)
-
-
 def _fmt(v: Any, spec: str = ".3g", none: str = "-") -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return none
@@ -295,7 +116,7 @@ def _kept_bound(m: Mapping[str, Any]) -> str:
         return "-"
     b = w.get("bound")
     text = "none" if b is None else f"{b:.4g}"
-    return text if w.get("n_runs") == m.get("n_runs") else f"{text} ({w['n_runs']} runs)"
+    return text if w.get("n_runs") == m.get("n_runs") else f"{text} ({runs_text(int(w['n_runs']))})"
 
 
 def comparison_table(methods: Mapping[str, Mapping[str, Any]], *, frequency: float | None = None,
@@ -307,7 +128,7 @@ def comparison_table(methods: Mapping[str, Mapping[str, Any]], *, frequency: flo
     diverge, with their number when that is not all of them."""
     rows = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "|".join("---" for _ in TABLE_COLUMNS) + "|"]
     for name, entry in methods.items():
-        m = _metrics(entry, frequency)
+        m = method_metrics(entry, frequency)
         ts = entry.get("time_s") or {}
         parts = [ts.get(k) for k in ("training", "expert", "rollout")]
         total = sum(p for p in parts if p is not None) if any(p is not None for p in parts) else None
@@ -329,7 +150,7 @@ def comparison_table(methods: Mapping[str, Mapping[str, Any]], *, frequency: flo
             _fmt(entry.get("f0_norm"), ".2e"),
             _fmt(entry.get("mse"), ".4g"),
             _fmt(entry.get("n_pairs"), "d"),
-            _fmt(None if "divergence_fraction" not in m else 100 * m["divergence_fraction"], ".1f") + ("%" if "divergence_fraction" in m else ""),
+            share_text(m["divergence_fraction"]) if "divergence_fraction" in m else "-",
         ]  # fmt: skip
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
@@ -351,6 +172,7 @@ def write_report(
     noise: Mapping[str, Mapping[str, float]] | None = None,
     trajectory: Any = None,
     trajectory_label: str = "COIL",
+    trajectory_run: int | None = None,
     frequency: float | None = None,
     variant: str | None = None,
     notes: str = "",
@@ -364,7 +186,7 @@ def write_report(
     whose inputs were not given are skipped)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    full = {n: dict(e, metrics=_metrics(e, frequency)) for n, e in methods.items()}
+    full = {n: dict(e, metrics=method_metrics(e, frequency)) for n, e in methods.items()}
     tag = f" ({variant} model)" if variant else ""
     paths: dict[str, Path] = {}
     if any(e.get("errors") is not None for e in full.values()):
@@ -376,15 +198,18 @@ def write_report(
         if frequency is None:
             raise ValueError("plotting a trajectory needs the flapping frequency")
         paths["trajectory"] = plot_closed_loop(trajectory, out / "closed_loop.png", period=1.0 / frequency,
-                                               title=f"{trajectory_label} closed loop{tag}")  # fmt: skip
-    lines = [f"# Comparison of the imitation-learning methods{tag}", "", comparison_table(full, frequency=frequency), ""]
+                                               title=f"{trajectory_label} closed loop"
+                                                     + (f", evaluation run {trajectory_run}" if trajectory_run is not None else "")
+                                                     + tag)  # fmt: skip
+    lines = [f"# Comparison of the imitation-learning methods{tag}", "", comparison_table(full, frequency=frequency), "",
+             "Columns:", "", *(f"- **{c}**: {text}" for c, text in TABLE_LEGEND), ""]
     if "performance" in paths:
         lines += ["![performance](performance.png)", ""]
     if noise:
         lines += ["## Noise test", "", "| Method | min | q1 | median | q3 | max | max (non-diverged runs) | diverged runs |",
                   "|---|---|---|---|---|---|---|---|"]
         lines += [f"| {n} | " + " | ".join(_fmt(d.get(k), ".3g") for k in ("min", "q1", "median", "q3", "max", "max_non_diverged"))
-                  + f" | {_diverged_runs(d)} |" for n, d in noise.items()]  # fmt: skip
+                  + f" | {diverged_runs_text(d)} |" for n, d in noise.items()]  # fmt: skip
         lines += ["", "![noise](noise_boxplot.png)", ""]
     if "trajectory" in paths:
         lines += ["## Closed-loop trajectory", "", "![closed loop](closed_loop.png)", ""]
@@ -467,8 +292,10 @@ def build_report(
             loaded[name] = load_policy(path, orbit=orbit)
     dists = {}
     for name, p in (noise or {}).items():
-        E = EvaluationResult.load(p).errors
-        dists[name] = error_distribution(E, start_period=min(noise_start_period, E.shape[1] - 1))
+        res = EvaluationResult.load(p)
+        E = res.errors
+        dists[name] = error_distribution(E, start_period=min(noise_start_period, E.shape[1] - 1),
+                                         divergence_threshold=res.metadata.get("config", {}).get("divergence_threshold"))
     traj = None
     if trajectory is not None:
         name, run = trajectory
@@ -476,6 +303,7 @@ def build_report(
             raise ValueError(f"the trajectory of {name!r} needs its policy checkpoint and the orbit")
         X0 = evaluation_initial_conditions(orbit).X0[int(run)]
         traj = simulate_closed_loop(loaded[name], orbit, X0, ClosedLoopConfig(periods=20))
+
         frequency = frequency or orbit.frequency
     orth = None
     if orthogonality is not None:
@@ -486,4 +314,5 @@ def build_report(
                                           samples_per_period=grid["samples_per_period"], periods=grid["periods"]))
     return write_report(out_dir, methods=methods, noise=dists or None, trajectory=traj,
                         trajectory_label=trajectory[0] if trajectory else "COIL", frequency=frequency,
+                        trajectory_run=int(trajectory[1]) if trajectory else None,
                         variant=variant, orthogonality=orth)  # fmt: skip

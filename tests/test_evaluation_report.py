@@ -108,3 +108,48 @@ def test_method_entry_times_of_a_resumed_run():
     bc = method_entry_from_policy({"algorithm": "bc", "history": {"records": [{"wall_train_s": 2.0}],
                                                                   "totals": {"wall_train_s": 2.0, "wall_s": 2.1}}})
     assert bc["time_s"] == {"training": 2.0, "expert": None, "rollout": None}
+
+
+def test_report_defines_every_column_and_counts_threshold_stops_as_diverged(tmp_path):
+    from learn.report import TABLE_LEGEND, diverged_runs_text, _kept_bound
+
+    defined = {name.strip() for names, _ in TABLE_LEGEND for name in names.split(",")}
+    for column in TABLE_COLUMNS[1:]:
+        assert column in defined or any(column.startswith(d) for d in defined), column
+    # a run stopped at the divergence threshold in the last period (its entry is finite, above it)
+    E = np.full((4, 21), 0.01)
+    E[1, -1] = 1.05e3
+    d = error_distribution(E, start_period=10, divergence_threshold=1e3)
+    assert d["diverged_runs"] == 1 and d["max"] == np.inf and d["max_non_diverged"] == pytest.approx(0.01)
+    assert diverged_runs_text(d) == "1 of 4 (25 %)" and diverged_runs_text(d, compact=True) == "1 run"
+    m = summarise_errors(E, divergence_threshold=1e3)
+    assert m["divergence_fraction"] == 0.25
+    assert _kept_bound(m).endswith("(3 runs)")
+    assert _kept_bound(dict(m, without_diverged=dict(m["without_diverged"], n_runs=1))).endswith("(1 run)")
+    methods = {"BC": {"errors": E, "divergence_threshold": 1e3}}
+    paths = write_report(tmp_path, methods=methods, noise={"BC": d}, frequency=F)
+    md = paths["report"].read_text()
+    row = next(ln for ln in md.splitlines() if ln.startswith("| BC |"))
+    assert row.rstrip(" |").endswith("25 %")
+    assert "Columns:" in md and "- **Diverged**:" in md and "- **t_T [periods]**:" in md
+
+
+def test_flat_envelope_is_not_labelled_as_a_decay(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    labels = []
+    real_plot = matplotlib.axes.Axes.plot
+
+    def spy(self, *args, **kwargs):
+        if kwargs.get("label"):
+            labels.append(kwargs["label"])
+        return real_plot(self, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", spy)
+    E = np.full((3, 15), 0.5)
+    E[:, 0], E[:, 3] = 0.1, 3.0  # the worst case rises before t_T: the fitted gamma is 0
+    from learn.report import plot_performance
+
+    plot_performance({"X": {"errors": E}}, tmp_path / "p.png", frequency=F)
+    env = [lab for lab in labels if lab.startswith("envelope")]
+    assert env and "exp(-0 k)" not in env[0] and env[0] == "envelope 3: no decay (gamma = 0)"

@@ -187,7 +187,8 @@ def run_policy(args: argparse.Namespace) -> int:
         "noise": config.to_dict()["noise"],
         "metrics": summary,
         # the noise test's box plot: every e_i(k), k >= 10 (or the last period of a shorter run)
-        "error_distribution_after_10": error_distribution(result.errors, start_period=min(10, config.periods)),
+        "error_distribution_after_10": error_distribution(result.errors, start_period=min(10, config.periods),
+                                                          divergence_threshold=config.divergence_threshold),
     })))  # fmt: skip
     return 0
 

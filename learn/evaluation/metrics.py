@@ -193,16 +193,19 @@ def divergence_fraction(errors: np.ndarray, *, threshold: float | None = None) -
     return float(np.mean(bad))
 
 
-def error_distribution(errors: np.ndarray, *, start_period: int = 10, pooled: bool = True) -> dict[str, float]:
+def error_distribution(errors: np.ndarray, *, start_period: int = 10, pooled: bool = True,
+                       divergence_threshold: float | None = None) -> dict[str, float]:
     """Distribution of the errors after ``start_period`` (the noise test's box plot): min, quartiles,
     max, mean of the finite values, the fraction of non-finite entries, ``n_runs`` and
     ``diverged_runs`` (runs with a non-finite entry from ``start_period`` on), and
     ``max_non_diverged``, the largest error of the other runs.
 
     ``pooled=True`` takes every ``E[i, k]`` with ``k >= start_period``; ``False`` only ``E[:, start_period]``.
-    Non-finite entries count as ``+inf`` in the quantiles.
+    Non-finite entries count as ``+inf`` in the quantiles. Entries above ``divergence_threshold``
+    (the evaluator's) count as diverged too (:func:`mark_diverged`), the rule of
+    :func:`summarise_errors`: a run stopped at the threshold in its last period is diverged here as well.
     """
-    E = _matrix(errors)
+    E = mark_diverged(errors, divergence_threshold)
     if start_period >= E.shape[1]:
         raise ValueError(f"start_period {start_period} is beyond the {E.shape[1] - 1} recorded periods")
     window = E[:, start_period:] if pooled else E[:, start_period:start_period + 1]
