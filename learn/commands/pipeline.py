@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
     p.add_argument("--workers", type=int, default=None,
                    help="processes for the evaluation and the MPC labels (default: the CPUs this process may "
-                        f"use, os.sched_getaffinity or os.cpu_count: {available_cpus()} here)")
+                        f"use, os.sched_getaffinity or os.cpu_count: {available_cpus()} here; 1 with --tiny)")
     p.add_argument("--solve-orbit", action="store_true", help="re-solve the orbit instead of using the shipped one")
     p.add_argument("--data-dir", default=None, help="expert data-set directory (default data/expert/<variant>)")
     p.add_argument("--data-source", choices=("auto", "lqr"), default=None,
@@ -71,7 +71,9 @@ def config_from_args(args: argparse.Namespace) -> Any:
     mode = "tiny" if args.tiny else "quick" if args.quick else "full"
     kw: dict[str, Any] = dict(PRESETS[mode])
     kw["variants"] = ("consistent", "reference") if args.variant == "both" else (args.variant,)
-    kw.update(seed=args.seed, workers=available_cpus() if args.workers is None else args.workers, solve_orbit=args.solve_orbit, data_dir=args.data_dir)
+    # every core by default; --tiny's runs are too small to pay for starting worker processes
+    workers = args.workers if args.workers is not None else 1 if args.tiny else available_cpus()
+    kw.update(seed=args.seed, workers=workers, solve_orbit=args.solve_orbit, data_dir=args.data_dir)
     if args.data_source is not None:
         kw["data_source"] = args.data_source
     if args.expert is not None:
