@@ -64,3 +64,28 @@ def test_processor_info_names_a_model_and_vector_flags_from_cpuinfo():
     if "avx2" in flags:
         assert "avx2" in info["vector_extensions"]
     assert 1 <= available_cpus()
+
+
+def test_pipeline_command_uses_every_cpu_and_reports_its_wall_and_cpu_time(monkeypatch, capsys):
+    import json
+
+    import learn.pipeline
+    from fwuav_drake.cli import build_parser
+    from learn.commands.pipeline import config_from_args, run_pipeline_command
+
+    parser = build_parser()
+    assert config_from_args(parser.parse_args(["pipeline", "--quick"])).workers == available_cpus()
+    assert config_from_args(parser.parse_args(["pipeline", "--tiny"])).workers == 1
+    assert config_from_args(parser.parse_args(["pipeline", "--quick", "--workers", "3"])).workers == 3
+
+    def fake_run(config, workdir, progress=True):
+        sum(i * i for i in range(200_000))  # some CPU time
+        return {"stages": []}
+
+    monkeypatch.setattr(learn.pipeline, "run_pipeline", fake_run)
+    assert run_pipeline_command(parser.parse_args(["pipeline", "--quick", "--workdir", "unused"])) == 0
+    out, err = capsys.readouterr()
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["wall_s"] >= 0 and summary["cpu_s"] >= 0
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("fwuav pipeline: ") and " wall, " in last and "s CPU (this process and its workers)" in last
