@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from fwuav_drake.integrators import simulate
+from fwuav_drake.integrators import simulate_model
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import perturb_states, tracking_error
 from fwuav_drake.validation import check_int
@@ -74,7 +74,7 @@ PeriodMap = Callable[[np.ndarray], np.ndarray]
 
 def _open_loop_map(orbit: HoverOrbit, steps_per_period: int) -> PeriodMap:
     def period_map(Xp: np.ndarray) -> np.ndarray:
-        return simulate(orbit.model(), Xp, periods=1, steps_per_period=steps_per_period).X[:, -1]
+        return simulate_model(orbit.model(), Xp, periods=1, steps_per_period=steps_per_period).X[:, -1]
 
     return period_map
 

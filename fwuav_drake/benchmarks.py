@@ -19,6 +19,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .machine import processor_info
+
 #: Targets of issue 2 (one core).
 TARGETS = {"rhs_us_per_state_1024": 5.0, "rhs_us_per_state_1": 100.0, "cg4_period_s_1": 0.05}
 #: Issue 17: the compiled backend's speed-up over the NumPy backend per state (same run, CPU time).
@@ -47,7 +49,8 @@ def _best_time(fn: Callable[[], Any], *, repeats: int, min_time: float) -> tuple
 
 
 def machine_info() -> dict[str, Any]:
-    """What the numbers were measured on, including the thread settings and the machine load."""
+    """What the numbers were measured on: the processor (:func:`processor_info`), the thread
+    settings and the machine load."""
     try:
         affinity = sorted(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
@@ -70,6 +73,7 @@ def machine_info() -> dict[str, Any]:
     except ImportError:
         numba_version = None
     return {
+        "processor": processor_info(),
         "python": platform.python_version(), "numpy": np.__version__, "numba": numba_version, "cpus": os.cpu_count(),
         "transcendentals": TRANSCENDENTALS,
         "machine": platform.machine(), "cpu_affinity": affinity,
@@ -190,7 +194,7 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
 
     from .backends import use_backend
     from .dynamics import evaluate_acceleration, evaluate_dynamics
-    from .integrators import simulate
+    from .integrators import simulate_model
 
     load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     orbit, model, states, times = _bench_inputs(variant)
@@ -208,7 +212,7 @@ def _measure(*, variant: str, quick: bool) -> dict[str, Any]:
         best_wall = best_cpu = np.inf
         for _ in range(reps):
             w0, c0 = time.perf_counter(), time.process_time()
-            simulate(model, X, periods=1, steps_per_period=100, method=method, validate=False)
+            simulate_model(model, X, periods=1, steps_per_period=100, method=method, validate=False)
             best_wall = min(best_wall, time.perf_counter() - w0)
             best_cpu = min(best_cpu, time.process_time() - c0)
         return round(best_wall, 4), round(best_cpu, 4)

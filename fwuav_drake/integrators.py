@@ -34,6 +34,7 @@ __all__ = [
     "crouch_grossman_step",
     "rk4_step",
     "integrate",
+    "simulate_model",
     "simulate",
     "deviation_from_slopes",
     "validate_steps_per_period",
@@ -371,7 +372,7 @@ def deviation_from_slopes(
     return delta, rate, knots[:, -1, :]
 
 
-def simulate(
+def simulate_model(
     model: FlappingWingModel,
     X0: np.ndarray,
     *,
@@ -387,7 +388,9 @@ def simulate(
     """Simulate ``periods`` flapping periods from ``X0`` ((18,) or (B,18)).
 
     ``slopes`` (P, 60) or (B, P, 60) [rad/s] give the piecewise-linear deviation of each period
-    (:func:`deviation_from_slopes`); None is the open-loop nominal kinematics.
+    (:func:`deviation_from_slopes`); None is the open-loop nominal kinematics. The model's
+    equations integrated directly (batched NumPy); ``fwuav_drake.systems.simulate_diagram`` runs
+    a Drake closed loop instead.
     """
     periods = check_int(periods, "periods", minimum=1)  # 2.5 periods is refused, not run as 2
     steps_per_period = check_int(steps_per_period, "steps_per_period", minimum=1)
@@ -411,3 +414,7 @@ def simulate(
     )  # fmt: skip
     traj.parameters.update({"periods": int(periods), "steps_per_period": int(steps_per_period)})
     return traj
+
+
+#: The former name of :func:`simulate_model` (kept as an alias).
+simulate = simulate_model

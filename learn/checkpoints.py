@@ -75,8 +75,8 @@ def _read(path: Path) -> dict[str, Any]:
         raise FileNotFoundError(f"policy file not found: {path}")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # torch raises RuntimeError/EOFError/UnpicklingError/zip errors, often many lines long
-        # weights_only=True refuses any pickle that is not plain tensors and containers (a crafted or foreign file)
+    except Exception:  # torch raises RuntimeError/EOFError/UnpicklingError/zip errors
+        # torch's own text runs to ten lines and advises weights_only=False: one line instead
         raise ValueError(f"not a policy checkpoint (or corrupt): {path}") from None
     if not isinstance(payload, dict) or payload.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path} is not an fwuav policy checkpoint (format {payload.get('format') if isinstance(payload, dict) else None!r})")
