@@ -57,6 +57,12 @@ from numba import njit, prange  # noqa: E402
 from numba.extending import overload, register_jitable  # noqa: E402
 
 numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+# numba's built-in work queue for the batch loops, unless the user chose a layer: the OpenMP layer
+# (picked by default where libgomp is present) aborts a process forked after it ran, which every
+# fork-based pool (the data-set workers, a test run) does. The work queue is fork-safe; it is not
+# safe for concurrent launches from several threads, which _threaded() excludes.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 
 __all__ = ["batch_acceleration", "cg4_step", "COMPILE_SECONDS", "warm_up"]
 

@@ -126,7 +126,7 @@ def run_pipeline_command(args: argparse.Namespace) -> int:
     finally:
         _restore(previous)
     wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
-    summary["wall_s"], summary["cpu_s"] = round(wall, 1), round(cpu, 1)
+    summary["wall_s"], summary["cpu_s"] = wall, cpu
     print(f"fwuav pipeline: {_minutes(wall)} wall, {cpu:.0f} s CPU (this process and its workers), "
           f"{config.workers} worker(s)", file=sys.stderr, flush=True)
     print(strict_json(summary))
