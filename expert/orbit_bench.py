@@ -16,7 +16,8 @@ def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
     from fwuav_drake.orbit import default_orbit
 
     from .orbit_finder import OrbitSolveError, OrbitSolveOptions, solve_orbit
-    from .orbit_problem import VARIABLE_NAMES, OrbitProblem, variables_from_orbit
+    from .orbit_problem import OrbitProblem
+    from .orbit_variables import VARIABLE_NAMES, variables_from_orbit
 
     init = default_orbit("reference")
     z0 = variables_from_orbit(init.kinematics, init.X0)

@@ -18,7 +18,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .orbit_problem import FD_STEPS, NODE_FD_STEPS, VARIABLE_NAMES, Evaluation, OrbitProblem
+from .orbit_problem import Evaluation, OrbitProblem
+from .orbit_variables import VARIABLE_NAMES, variable_scales
 
 __all__ = ["NewtonResult", "newton_solve", "NEWTON_FREE_VARIABLES"]
 
@@ -75,7 +76,7 @@ def newton_solve(
     mask = np.array([nm in names for nm in VARIABLE_NAMES] + [True] * (n - 20))
     for held in problem.fixed_variables():
         mask[VARIABLE_NAMES.index(held)] = False
-    scale = np.concatenate([FD_STEPS * 1e4, np.tile(NODE_FD_STEPS * 1e4, problem.nodes - 1)])
+    scale = variable_scales(problem.nodes)
     ev = problem.evaluate(x)
     history = [float(np.max(np.abs(ev.residual)))]
     say = log or (lambda s: None)

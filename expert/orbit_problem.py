@@ -1,10 +1,8 @@
-"""The hover-orbit problem: decision variables, the batched one-period map, periodicity defects,
-objectives, and their derivatives by batched central differences.
+"""The hover-orbit problem: the batched one-period map, periodicity defects, objectives, and their
+derivatives by batched central differences.
 
-Decision variables (the reference's 20, in this order; angles in rad, ``f`` in Hz):
-``beta, phi_m, phi_K, phi_0, theta_m, theta_C, theta_0, theta_a, psi_m, psi_a, psi_0,
-xdot0_x, xdot0_y, xdot0_z (m/s), theta_A_m, theta_A_0, theta_A_a, f, theta_B0, W (rad/s)``.
-The initial state is ``x0 = 0``, ``R0 = exp(theta_B0 hat(e2))``, ``xdot0``, ``Omega0 = [0, W, 0]``.
+Decision variables (the reference's 20 orbit variables; names, scales and conversions in
+:mod:`expert.orbit_variables`, bounds in :mod:`expert.orbit_bounds`).
 
 Multiple shooting adds, for each interior node ``k = 1..K-1`` at ``t_k = k T / K``, the 12 node
 variables ``(x_k, eta_k, xdot_k, Omega_k)`` with the node attitude ``R_k = R_ref,k exp(hat(eta_k))``.
@@ -35,175 +33,38 @@ from fwuav_drake.integrators import crouch_grossman_step
 from fwuav_drake.kinematics import WingKinematics
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.morphology import Morphology
-from fwuav_drake.so3 import expm_so3, rot_y
-from fwuav_drake.state import pack_state, unpack_state
+from fwuav_drake.state import unpack_state
 from fwuav_drake.tracking import tracking_error
 
-__all__ = [
-    "VARIABLE_NAMES",
-    "KINEMATIC_VARIABLES",
-    "NODE_VARIABLE_NAMES",
-    "RESIDUAL_NAMES",
-    "RESIDUAL_SCALES",
-    "F0",
-    "FD_STEPS",
-    "OBJECTIVES",
-    "default_bounds",
-    "variables_from_orbit",
-    "kinematics_from_variables",
-    "initial_state_from_variables",
-    "OrbitProblem",
-    "Evaluation",
-    "unscaled_residuals",
-    "aerodynamic_power",
-]
+from .orbit_bounds import SINGULAR_MARGIN, default_bounds, linear_inequalities  # noqa: F401 (re-exported)
+from .orbit_variables import (
+    F0,
+    F_COLUMN,
+    FD_STEPS,
+    KINEMATIC_COLUMNS,
+    KINEMATIC_VARIABLES,
+    NODE_FD_STEPS,
+    NODE_VARIABLE_NAMES,
+    RESIDUAL_NAMES,
+    RESIDUAL_SCALES,
+    START_COLUMNS,
+    VARIABLE_NAMES,
+    initial_state_from_variables,
+    kinematics_from_variables,
+    node_states,
+    unscaled_residuals,
+    variables_from_orbit,
+)
 
-#: Reference nominal frequency of the bound set [Hz] (the bounds on ``f`` are 0.85 and 1.15 of it).
-F0 = 10.2247
-
-VARIABLE_NAMES = (
-    "beta", "phi_m", "phi_K", "phi_0", "theta_m", "theta_C", "theta_0", "theta_a",
-    "psi_m", "psi_a", "psi_0", "xdot0_x", "xdot0_y", "xdot0_z",
-    "theta_A_m", "theta_A_0", "theta_A_a", "f", "theta_B0", "W",
-)  # fmt: skip
-_IDX = {n: i for i, n in enumerate(VARIABLE_NAMES)}
-
-#: Variables that are wing/abdomen kinematics parameters (WingKinematics field names).
-KINEMATIC_VARIABLES = (
-    "beta", "phi_m", "phi_K", "phi_0", "theta_m", "theta_C", "theta_0", "theta_a",
-    "psi_m", "psi_a", "psi_0", "theta_A_m", "theta_A_0", "theta_A_a", "f",
-)  # fmt: skip
-_KIN_IDX = np.array([_IDX[n] for n in KINEMATIC_VARIABLES])
-_START_IDX = np.array([_IDX[n] for n in ("xdot0_x", "xdot0_y", "xdot0_z", "theta_B0", "W")])
-_F_IDX = _IDX["f"]
-
-NODE_VARIABLE_NAMES = ("x_1", "x_2", "x_3", "eta_1", "eta_2", "eta_3",
-                       "xdot_1", "xdot_2", "xdot_3", "Omega_1", "Omega_2", "Omega_3")  # fmt: skip
-#: Names of the 12 periodicity / defect rows (decisions.md error coordinates).
-RESIDUAL_NAMES = ("x", "y", "z", "R_roll", "R_pitch", "R_yaw", "xdot_x", "xdot_y", "xdot_z",
-                  "Omega_x", "Omega_y", "Omega_z")  # fmt: skip
-
-#: Residual scaling [m, rad, m/s, rad/s]: the reference orbit's perturbation scales PV
-#: (decisions.md). A scaled residual of 1 is one perturbation scale.
-RESIDUAL_SCALES = np.repeat([8.0475e-4, 0.0499164, 0.0143063, 0.536427], 3)
-
-#: Central-difference half-steps per orbit variable (units of the variable). ~1e-4 of each
-#: variable's natural size: far above the jump scale of the map, far below its curvature scale.
-FD_STEPS = np.array([
-    1e-4, 1e-4, 2e-5, 1e-4, 1e-4, 2e-4, 1e-4, 1e-4,      # beta .. theta_a
-    2e-5, 1e-3, 2e-5,                                    # psi_m, psi_a, psi_0
-    3e-5, 3e-5, 3e-5,                                    # xdot0
-    1e-4, 1e-4, 1e-3,                                    # abdomen
-    1e-3, 1e-4, 1e-3,                                    # f [Hz], theta_B0, W
-])  # fmt: skip
-#: Central-difference half-steps of the 12 node variables (x, eta, xdot, Omega).
-NODE_FD_STEPS = np.repeat([1e-6, 1e-4, 3e-5, 1e-3], 3)
-
-#: Margins that keep the singular bound values out (WingKinematics refuses phi_K in {0, 1},
-#: theta_C <= 0): phi_K in [1e-3, 1 - 1e-3], theta_C >= 1e-3.
-SINGULAR_MARGIN = 1e-3
+# The variables' names and conversions live in expert.orbit_variables and the bounds in
+# expert.orbit_bounds; they stay importable from here, where they were before the split.
+__all__ = ["OBJECTIVES", "OrbitProblem", "Evaluation", "aerodynamic_power",
+           "VARIABLE_NAMES", "KINEMATIC_VARIABLES", "NODE_VARIABLE_NAMES", "RESIDUAL_NAMES", "RESIDUAL_SCALES",
+           "F0", "FD_STEPS", "NODE_FD_STEPS", "SINGULAR_MARGIN", "default_bounds", "linear_inequalities",
+           "variables_from_orbit", "kinematics_from_variables", "initial_state_from_variables", "node_states",
+           "unscaled_residuals"]  # fmt: skip
 
 OBJECTIVES = ("energy", "power", "none")
-
-
-def default_bounds(f0: float = F0, *, strict: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """The reference's bounds ``(lb, ub)`` on the 20 variables.
-
-    ``strict`` moves the singular ends of ``phi_K`` (0 and 1) and ``theta_C`` (0) inside by
-    :data:`SINGULAR_MARGIN`.
-    """
-    d = np.pi / 180.0
-    lb = np.array([-np.pi / 8, 0, 0, -np.pi / 2, 0, 0, -np.pi / 6, -np.pi / 2, 0, -np.pi, -5 * d,
-                   -2, -2, -2, 0, np.pi / 15, -np.pi, 0.85 * f0, 0, -5], dtype=float)  # fmt: skip
-    ub = np.array([np.pi / 5, np.pi / 2, 1, np.pi / 2, 40 * d, 3, np.pi / 6, np.pi / 2, 5 * d, np.pi, 5 * d,
-                   2, 2, 2, np.pi / 12, np.pi / 4, np.pi, 1.15 * f0, 45 * d, 5], dtype=float)  # fmt: skip
-    if strict:
-        lb[_IDX["phi_K"]] = SINGULAR_MARGIN
-        ub[_IDX["phi_K"]] = 1.0 - SINGULAR_MARGIN
-        lb[_IDX["theta_C"]] = SINGULAR_MARGIN
-    return lb, ub
-
-
-#: Linear inequalities ``A z <= b``: ``|phi_0| + phi_m <= 75 deg`` and ``|psi_0| + psi_m <= 5 deg``.
-def linear_inequalities() -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
-    """``(A, b, names)`` of the four linear inequalities ``A z <= b``."""
-    d = np.pi / 180.0
-    A = np.zeros((4, 20))
-    A[0, [_IDX["phi_m"], _IDX["phi_0"]]] = [1, 1]
-    A[1, [_IDX["phi_m"], _IDX["phi_0"]]] = [1, -1]
-    A[2, [_IDX["psi_m"], _IDX["psi_0"]]] = [1, 1]
-    A[3, [_IDX["psi_m"], _IDX["psi_0"]]] = [1, -1]
-    b = np.array([75 * d, 75 * d, 5 * d, 5 * d])
-    names = ("phi_m + phi_0 <= 75 deg", "phi_m - phi_0 <= 75 deg", "psi_m + psi_0 <= 5 deg", "psi_m - psi_0 <= 5 deg")
-    return A, b, names
-
-
-def variables_from_orbit(kinematics: WingKinematics, X0: np.ndarray, *, tol: float = 1e-9) -> np.ndarray:
-    """The 20 variables of an orbit's kinematics and phase-0 state.
-
-    Raises ``ValueError`` if ``X0`` is not of the orbit-finder form (``x0 = 0``, pure pitch
-    attitude, ``Omega0 = [0, W, 0]``) to ``tol``.
-    """
-    s = unpack_state(np.asarray(X0, float))
-    if np.max(np.abs(s.x)) > tol:
-        raise ValueError(f"orbit X0 position must be 0 for the orbit finder, got {s.x.tolist()}")
-    R = s.R
-    theta = float(np.arctan2(R[0, 2], R[0, 0]))
-    if np.max(np.abs(R - rot_y(theta))) > 1e-6:
-        raise ValueError("orbit X0 attitude is not a pure pitch rotation exp(theta hat e2)")
-    if abs(s.Omega[0]) > tol or abs(s.Omega[2]) > tol:
-        raise ValueError(f"orbit X0 angular velocity must be [0, W, 0], got {s.Omega.tolist()}")
-    k = kinematics.to_dict()
-    z = np.empty(20)
-    for n in KINEMATIC_VARIABLES:
-        z[_IDX[n]] = k[n]
-    z[_IDX["xdot0_x"] : _IDX["xdot0_z"] + 1] = s.xdot
-    z[_IDX["theta_B0"]] = theta
-    z[_IDX["W"]] = s.Omega[1]
-    return z
-
-
-def kinematics_from_variables(z: np.ndarray, psi_N: float = 2.0) -> WingKinematics:
-    """``WingKinematics`` of variables ``z`` (20,) or a batch (B,20) (array-valued fields)."""
-    z = np.asarray(z, dtype=float)
-    kw = {n: (float(z[_IDX[n]]) if z.ndim == 1 else z[:, _IDX[n]]) for n in KINEMATIC_VARIABLES}
-    return WingKinematics(psi_N=psi_N, **kw)
-
-
-def initial_state_from_variables(z: np.ndarray) -> np.ndarray:
-    """Phase-0 state (18,) or (B,18): ``x0 = 0``, ``R0 = exp(theta_B0 hat e2)``, ``xdot0``, ``[0, W, 0]``."""
-    z = np.asarray(z, dtype=float)
-    zb = np.atleast_2d(z)
-    B = zb.shape[0]
-    Om = np.zeros((B, 3))
-    Om[:, 1] = zb[:, _IDX["W"]]
-    X = pack_state(np.zeros((B, 3)), rot_y(zb[:, _IDX["theta_B0"]]), zb[:, _IDX["xdot0_x"] : _IDX["xdot0_z"] + 1], Om)
-    return X[0] if z.ndim == 1 else X
-
-
-def node_states(node_vars: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
-    """States (B,18) of node variables (B,12) with reference attitudes (B,3,3)."""
-    v = np.atleast_2d(node_vars)
-    return pack_state(v[:, 0:3], R_ref @ expm_so3(v[:, 3:6]), v[:, 6:9], v[:, 9:12])
-
-
-def unscaled_residuals(X_end: np.ndarray, X_target: np.ndarray) -> dict[str, float]:
-    """Per-block maxima of the one-period closure ``X(T)`` vs ``X0`` (JSON-ready, SI units).
-
-    Both the 12-dim error coordinates (``position_m``, ``attitude_rad``, ``velocity_m_s``,
-    ``angular_velocity_rad_s``) and the raw 18-vector difference (``state_max_abs``, ``R_max_abs``).
-    """
-    e = tracking_error(X_end, X_target)
-    d = np.asarray(X_end, float) - np.asarray(X_target, float)
-    return {
-        "position_m": float(np.max(np.abs(e[0:3]))),
-        "attitude_rad": float(np.max(np.abs(e[3:6]))),
-        "velocity_m_s": float(np.max(np.abs(e[6:9]))),
-        "angular_velocity_rad_s": float(np.max(np.abs(e[9:12]))),
-        "R_max_abs": float(np.max(np.abs(d[3:12]))),
-        "state_max_abs": float(np.max(np.abs(d))),
-        "error_coordinates": e.tolist(),
-    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -280,6 +141,11 @@ class OrbitProblem:
 
     # ------------------------------------------------------------------ sizes and names
     @property
+    def evaluation_count(self) -> int:
+        """Evaluations computed so far (cache hits not counted)."""
+        return self._count
+
+    @property
     def n_variables(self) -> int:
         return 20 + 12 * (self.nodes - 1)
 
@@ -330,7 +196,7 @@ class OrbitProblem:
         if self.nodes == 1:
             return z.copy()
         X0 = initial_state_from_variables(z)
-        traj = _simulate_copies(self._template, self.psi_N, z[None, _KIN_IDX], X0[None], np.zeros(1, int),
+        traj = _simulate_copies(self._template, self.psi_N, z[None, KINEMATIC_COLUMNS], X0[None], np.zeros(1, int),
                                 self.steps_per_period, self.steps_per_period)  # fmt: skip
         n_seg = self.steps_per_period // self.nodes
         parts = [z]
@@ -396,20 +262,20 @@ class OrbitProblem:
             add(k, z, starts[k], -1, 0)
             if not derivatives:
                 continue
-            for j in _KIN_IDX:
+            for j in KINEMATIC_COLUMNS:
                 for sgn in (1, -1):
                     zc = z.copy()
                     zc[j] += sgn * self.fd_steps[j]
                     add(k, zc, None, j, sgn)
             if k == 0:
                 zp = []
-                for j in _START_IDX:
+                for j in START_COLUMNS:
                     for sgn in (1, -1):
                         zc = z.copy()
                         zc[j] += sgn * self.fd_steps[j]
                         zp.append(zc)
                 Xp = initial_state_from_variables(np.array(zp))
-                for i, j in enumerate(_START_IDX):
+                for i, j in enumerate(START_COLUMNS):
                     add(k, zp[2 * i], Xp[2 * i], j, 1)
                     add(k, zp[2 * i + 1], Xp[2 * i + 1], j, -1)
             else:
@@ -424,7 +290,7 @@ class OrbitProblem:
         Z = np.array(zs)
         X0 = np.array(X0s)
         seg = np.array(segs)
-        traj = _simulate_copies(self._template, self.psi_N, Z[:, _KIN_IDX], X0, seg * n_seg, n_seg,
+        traj = _simulate_copies(self._template, self.psi_N, Z[:, KINEMATIC_COLUMNS], X0, seg * n_seg, n_seg,
                                 self.steps_per_period)  # fmt: skip
         obj = self._objective_of_copies(Z, traj, seg * n_seg)
         X_end = traj[:, -1]
@@ -465,7 +331,7 @@ class OrbitProblem:
         of the (smooth) error function only."""
         J = np.zeros((12, self.n_variables))
         if node == 0:
-            cols = list(_START_IDX)
+            cols = list(START_COLUMNS)
             steps = [1e-6] * len(cols)
         else:
             base = 20 + 12 * (node - 1)
@@ -491,7 +357,7 @@ class OrbitProblem:
         C, N1 = traj.shape[:2]
         if self.objective == "none":
             return np.zeros(C)
-        f = Z[:, _F_IDX]
+        f = Z[:, F_COLUMN]
         h = 1.0 / (f * self.steps_per_period)
         t = (start_step[:, None] + np.arange(N1)[None, :]) * h[:, None]  # (C, N1)
         kin = kinematics_from_variables(np.repeat(Z, N1, axis=0), self.psi_N)
@@ -550,7 +416,7 @@ def _simulate_copies(template: FlappingWingModel, psi_N: float, kin_vars: np.nda
         for lo in range(0, C, _CHUNK):
             idx = np.arange(lo, min(lo + _CHUNK, C))
             zk = np.zeros((len(idx), 20))
-            zk[:, _KIN_IDX] = kin_vars[idx]
+            zk[:, KINEMATIC_COLUMNS] = kin_vars[idx]
             model = template.replace(kinematics=kinematics_from_variables(zk, psi_N))
             h = 1.0 / (kin_vars[idx, f_col] * steps_per_period)
             X = X0[idx]

@@ -9,19 +9,14 @@ import sys
 import numpy as np
 import pytest
 
-from expert.orbit_finder import (
-    OrbitSolveOptions,
-    check_guess,
-    perturbed_guess,
-    solve_orbit,
-)
-from expert.orbit_problem import (
+from expert.orbit_bounds import check_guess, default_bounds, perturbed_guess
+from expert.orbit_finder import OrbitSolveOptions, solve_orbit
+from expert.orbit_problem import OrbitProblem
+from expert.orbit_variables import (
     FD_STEPS,
     NODE_FD_STEPS,
     RESIDUAL_SCALES,
     VARIABLE_NAMES,
-    OrbitProblem,
-    default_bounds,
     initial_state_from_variables,
     kinematics_from_variables,
     unscaled_residuals,
@@ -110,9 +105,9 @@ def _drake_jacobian(problem, x):
     """The Jacobians as SNOPT/IPOPT receive them: through the AutoDiff path of the program."""
     from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
 
-    from expert.orbit_finder import _build_program
+    from expert.orbit_program import build_orbit_program
 
-    prog, xvars, defect_binding, cost_binding = _build_program(problem, x)
+    prog, xvars, defect_binding, cost_binding = build_orbit_program(problem, x)
     x_ad = InitializeAutoDiff(x)
     cval = prog.EvalBinding(defect_binding, x_ad)
     J = ExtractGradient(cval)
@@ -167,7 +162,7 @@ def test_program_gets_linearly_independent_defect_rows(reference_orbit, nodes):
     """The symmetric hover's lateral rows depend on the lateral start state only through xdot0_y:
     exactly 5 rows are dependent (rank 12 K - 5). Those, and only those, are left out of the
     program; they are lateral and satisfied to round-off, and the kept rows have full rank."""
-    from expert.orbit_finder import independent_rows
+    from expert.orbit_program import independent_rows
 
     p = OrbitProblem(variant="reference", morphology=reference_orbit.morphology, nodes=nodes)
     x = p.initial_guess(variables_from_orbit(reference_orbit.kinematics, reference_orbit.X0))
@@ -189,7 +184,7 @@ def test_stall_rule_stops_only_when_near_feasible_points_stop_improving():
     """The stall monitor never stops a walk through infeasible points, stops once the recent
     near-feasible points no longer beat the earlier ones by the relative tolerance, and keeps the
     best near-feasible point it saw."""
-    from expert.orbit_finder import _Stalled, _StallMonitor
+    from expert.orbit_program import _Stalled, _StallMonitor
     from expert.orbit_problem import Evaluation
 
     def ev(objective, defect, tag):

@@ -74,8 +74,9 @@ def _parse_value(text: str):
 def run_solve(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from expert.orbit_bounds import default_bounds
     from expert.orbit_finder import OrbitSolveError, OrbitSolveOptions, solve_orbit
-    from expert.orbit_problem import VARIABLE_NAMES, default_bounds, variables_from_orbit
+    from expert.orbit_variables import VARIABLE_NAMES, variables_from_orbit
 
     from fwuav_drake.orbit import default_orbit, load_orbit, save_orbit
 
@@ -98,7 +99,7 @@ def run_solve(args: argparse.Namespace) -> int:
                              polish=not args.no_polish, solver_options=extra, verbose=args.verbose)  # fmt: skip
     guess = None
     if args.perturb > 0:
-        from expert.orbit_finder import perturbed_guess
+        from expert.orbit_bounds import perturbed_guess
 
         guess = perturbed_guess(variables_from_orbit(init.kinematics, init.X0), args.perturb,
                                 np.random.default_rng(args.seed), *default_bounds())  # fmt: skip
