@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from .fileio import atomic_savez
-from .integrators import simulate
+from .integrators import METHODS, simulate
 from .orbit import HoverOrbit
 from .so3 import orthogonality_error
 from .tracking import perturb_states, sample_unit_blocks
@@ -29,8 +29,7 @@ from .tracking import perturb_states, sample_unit_blocks
 __all__ = ["METHODS", "OrthogonalityHistory", "orthogonality_history", "orthogonality_initial_states",
            "summarise_orthogonality", "summarise_histories", "compare_orthogonality", "save_histories", "load_histories"]  # fmt: skip
 
-#: The two integrators compared.
-METHODS = ("cg4", "rk4")
+# METHODS (the two integrators compared) is the integrators' own tuple, re-exported.
 
 
 @dataclasses.dataclass(frozen=True)
