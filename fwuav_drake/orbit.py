@@ -27,7 +27,7 @@ from .tracking import perturbation_scales
 from .validation import check_int
 
 __all__ = ["HoverOrbit", "load_orbit", "save_orbit", "default_orbit", "shipped_orbit", "SHIPPED_ORBITS", "ORBIT_FORMAT",
-           "packaged_orbit_path"]
+           "packaged_orbit_path", "fingerprint_difference"]
 
 ORBIT_FORMAT = "fwuav-orbit"
 ORBIT_FORMAT_VERSION = 1
@@ -159,6 +159,23 @@ class HoverOrbit:
             "steps_per_period": int(self.steps_per_period),
             **self.info,
         }  # fmt: skip
+
+
+def fingerprint_difference(stored: dict[str, Any], given: dict[str, Any]) -> tuple[str, Any, Any] | None:
+    """The first entry (in sorted key order) in which two orbit fingerprints
+    (:meth:`HoverOrbit.fingerprint`, possibly read back from JSON) differ, as ``(key, stored value,
+    given value)``; ``None`` if they agree. Numbers and lists of numbers agree to a relative 1e-12
+    (a JSON round trip keeps them exact; the tolerance only forgives a re-solved orbit's last bit)."""
+    for key in sorted(set(stored) | set(given)):
+        a, b = stored.get(key), given.get(key)
+        if isinstance(a, (list, float, int)) and isinstance(b, (list, float, int)) and not isinstance(a, bool):
+            aa, bb = np.asarray(a, float), np.asarray(b, float)
+            same = aa.shape == bb.shape and np.allclose(aa, bb, rtol=1e-12, atol=0.0)
+        else:
+            same = a == b
+        if not same:
+            return key, a, b
+    return None
 
 
 def _sample(orbit: HoverOrbit, K: int) -> np.ndarray:

@@ -20,15 +20,16 @@ import os
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from fwuav_drake.fileio import atomic_write_bytes
+from fwuav_drake.orbit import fingerprint_difference
 
 from .network import Architecture, CascadeForwardNet
 from .learned_policy import LearnedPolicy
 
-__all__ = ["save_policy", "load_policy", "load_any_policy", "read_policy_metadata", "POLICY_FORMAT", "POLICY_FORMAT_VERSION"]
+__all__ = ["save_policy", "load_policy", "load_any_policy", "read_policy_metadata", "check_same_orbit", "POLICY_FORMAT",
+           "POLICY_FORMAT_VERSION"]
 
 POLICY_FORMAT = "fwuav-policy"
 POLICY_FORMAT_VERSION = 1
@@ -126,18 +127,15 @@ def _orbit_fingerprint(orbit: Any) -> dict[str, Any]:
     raise TypeError(f"orbit must be a HoverOrbit or its fingerprint dict, got {type(orbit).__name__}")
 
 
-def _compare_orbits(stored: dict[str, Any] | None, given: dict[str, Any], path: Path) -> None:
+def check_same_orbit(stored: dict[str, Any] | None, given: dict[str, Any], path: Path, *, what: str = "policy file") -> None:
+    """Raise ``ValueError`` unless the orbit fingerprint ``stored`` in the file ``path`` (a ``what``)
+    is the ``given`` orbit's (:func:`fwuav_drake.orbit.fingerprint_difference`)."""
     if stored is None:
-        raise ValueError(f"policy file {path} records no orbit, so it cannot be checked against the given orbit")
-    for key in sorted(set(stored) | set(given)):
-        a, b = stored.get(key), given.get(key)
-        if isinstance(a, (list, float, int)) and isinstance(b, (list, float, int)) and not isinstance(a, bool):
-            aa, bb = np.asarray(a, float), np.asarray(b, float)
-            same = aa.shape == bb.shape and np.allclose(aa, bb, rtol=1e-12, atol=0.0)
-        else:
-            same = a == b
-        if not same:
-            raise ValueError(f"policy file {path} belongs to another orbit: its orbit {key} is {a!r}, the given orbit's is {b!r}")
+        raise ValueError(f"{what} {path} records no orbit, so it cannot be checked against the given orbit")
+    diff = fingerprint_difference(stored, given)
+    if diff is not None:
+        key, a, b = diff
+        raise ValueError(f"{what} {path} belongs to another orbit: its orbit {key} is {a!r}, the given orbit's is {b!r}")
 
 
 def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str | None = None) -> LearnedPolicy:
@@ -161,7 +159,7 @@ def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str
         if variant is None and given.get("variant") is not None and payload["variant"] not in (None, given["variant"]):
             raise ValueError(f"policy file {p} was trained for the {payload['variant']!r} model variant, "
                              f"the given orbit is {given['variant']!r}")
-        _compare_orbits(stored_orbit, given, p)
+        check_same_orbit(stored_orbit, given, p)
     try:
         net = CascadeForwardNet(Architecture.from_dict(payload["architecture"]))
         net.load_state_dict(payload["state_dict"], strict=True)

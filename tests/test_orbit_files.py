@@ -60,3 +60,15 @@ def test_atomic_writes_make_ordinary_files(tmp_path):
     assert os.stat(path).st_mode & 0o777 == 0o666 & ~mask
     assert json.loads(path.read_text()) == {"a": 1}
     assert [p.name for p in path.parent.iterdir()] == ["a.json"]
+
+
+def test_fingerprint_difference_names_the_first_differing_entry():
+    from fwuav_drake.orbit import fingerprint_difference
+
+    fp = default_orbit("consistent").fingerprint()
+    assert fingerprint_difference(json.loads(json.dumps(fp)), fp) is None  # a JSON round trip agrees
+    moved = dict(fp, frequency=fp["frequency"] * (1 + 1e-9))
+    assert fingerprint_difference(fp, moved) == ("frequency", fp["frequency"], moved["frequency"])
+    key, a, b = fingerprint_difference(fp, dict(fp, variant="reference", X0=fp["X0"][:17]))
+    assert (key, a, b) == ("X0", fp["X0"], fp["X0"][:17])  # sorted order: "X0" before "variant"
+    assert fingerprint_difference(fp, {k: v for k, v in fp.items() if k != "scales"})[0] == "scales"

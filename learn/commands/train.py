@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     from learn.algorithms import ALGORITHMS
     from learn.demonstrations import Demonstrations
     from learn.demonstrations import load_training_set
-    from learn.checkpoints import _compare_orbits, save_policy
+    from learn.checkpoints import check_same_orbit, save_policy
 
     import sys
 
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     if demos.metadata.get("orbit") is not None:
         from pathlib import Path
 
-        _compare_orbits(demos.metadata["orbit"], orbit.fingerprint(), Path(args.data))
+        check_same_orbit(demos.metadata["orbit"], orbit.fingerprint(), Path(args.data), what="data set")
     meta = dict(demos.metadata, variant=orbit.variant, orbit=orbit.fingerprint(), scales=orbit.scales.tolist())
     demos = Demonstrations(inputs=demos.inputs, targets=demos.targets, is_zero_pair=demos.is_zero_pair, metadata=meta)
     cls = ALGORITHMS[args.algorithm]
