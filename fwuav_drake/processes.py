@@ -39,12 +39,18 @@ def _watch(parent: int) -> None:
     os._exit(1)  # no clean-up: the parent that owned the work is gone
 
 
-def exit_with_parent() -> None:
+def exit_with_parent(parent: int | None = None) -> None:
     """Make this process end when its parent process ends (a process-pool ``initializer``).
+
+    ``parent``: the pid of the process that started this one (``initargs=(os.getpid(),)``); a
+    spawned worker runs its initializer only after its start-up imports, and a parent gone by then
+    is noticed only when it is known (default: the parent at the time of the call).
 
     ``PR_SET_PDEATHSIG`` fires when the parent *thread* that started the worker ends; pools are
     started from the thread that submits their work and waits for it, so that is the same."""
-    parent = os.getppid()
+    parent = os.getppid() if parent is None else int(parent)
+    if os.getppid() != parent:  # gone already
+        os._exit(1)
     if _kernel_kills_us_with_parent():
         if os.getppid() != parent:  # the parent died before the request took effect
             os._exit(1)

@@ -184,13 +184,12 @@ def test_expert_policy_reconstructs_states_from_errors(reference_orbit):
 
 @pytest.mark.slow
 def test_expert_policy_labels_a_batch_in_parallel_like_serially(reference_orbit):
-    from concurrent.futures import ProcessPoolExecutor
-
     from expert.expert_policy import ExpertPolicy
+    from fwuav_drake.executors import open_executor
 
     X = sample_initial_conditions(reference_orbit, 2, 5)
     serial = ExpertPolicy(orbit=reference_orbit, config=FAST, seed=3).label(X)
-    with ProcessPoolExecutor(max_workers=2) as pool:
+    with open_executor(workers=2) as pool:  # spawned: a fork after the compiled kernel ran is unsafe
         parallel = ExpertPolicy(orbit=reference_orbit, config=FAST, seed=3, executor=pool).label(X)
     np.testing.assert_array_equal(serial.slopes, parallel.slopes)
     np.testing.assert_array_equal(serial.accepted, parallel.accepted)

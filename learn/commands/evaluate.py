@@ -61,6 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--chunk-size", type=int_flag(minimum=1), default=None,
                    help="runs per batch (default: at most 2048, about three chunks per worker)")
     q.add_argument("--workers", type=int_flag(minimum=1, maximum=1024), default=1, help="worker processes (default 1; 2 uses both cores)")
+    q.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the chunks on a Dask cluster (e.g. tcp://host:8786) instead of --workers")
     q.add_argument("--no-progress", action="store_true", help="no progress bar")
     q.set_defaults(func=run_policy)
 
@@ -176,7 +178,7 @@ def run_policy(args: argparse.Namespace) -> int:
     parts = out.with_name(out.name + ".parts")
     _terminate_as_interrupt()
     result = run_evaluation(policy, orbit, ics, config, policy_id=ident, chunk_size=args.chunk_size,
-                            workers=args.workers, parts_dir=parts, rng=np.random.default_rng(args.seed),
+                            workers=args.workers, scheduler=args.scheduler, parts_dir=parts, rng=np.random.default_rng(args.seed),
                             progress=not args.no_progress)  # fmt: skip
     result.metadata["seed"] = args.seed
     result.metadata["orbit_path"] = str(args.orbit or f"packaged:{orbit.variant}")

@@ -28,6 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                       help="smoke test: stand-in LQR expert, a few pairs, runs and periods (about a minute)")
     p.add_argument("--seed", type=seed_flag(), default=0, help="seed of every random choice (default 0)")
     p.add_argument("--workers", type=int_flag(minimum=1, maximum=1024), default=1, help="processes for the evaluation and the MPC labels (default 1)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the evaluations and the MPC labels on a Dask cluster (e.g. tcp://host:8786)")
     p.add_argument("--solve-orbit", action="store_true", help="re-solve the orbit instead of using the shipped one")
     p.add_argument("--data-dir", default=None, help="expert data-set directory (default data/expert/<variant>)")
     p.add_argument("--data-source", choices=("auto", "lqr"), default=None,
@@ -66,7 +68,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
     mode = "tiny" if args.tiny else "quick" if args.quick else "full"
     kw: dict[str, Any] = dict(PRESETS[mode])
     kw["variants"] = ("consistent", "reference") if args.variant == "both" else (args.variant,)
-    kw.update(seed=args.seed, workers=args.workers, solve_orbit=args.solve_orbit, data_dir=args.data_dir)
+    kw.update(seed=args.seed, workers=args.workers, scheduler=args.scheduler, solve_orbit=args.solve_orbit, data_dir=args.data_dir)
     if args.data_source is not None:
         kw["data_source"] = args.data_source
     if args.expert is not None:
@@ -109,6 +111,10 @@ def run_pipeline_command(args: argparse.Namespace) -> int:
     from learn.pipeline import run_pipeline
 
     config = config_from_args(args)
+    if config.scheduler:  # before any stage: the evaluations need it hours later
+        from fwuav_drake.executors import check_scheduler
+
+        check_scheduler(config.scheduler)
     previous = _terminate_as_interrupt()
     try:
         summary = run_pipeline(config, args.workdir, progress=not args.no_progress)

@@ -8,6 +8,7 @@ iteration's expert labels. The last line of standard output is a JSON summary (`
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 
 from fwuav_drake.fileio import strict_json
@@ -35,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--directions", type=int_flag(minimum=1), default=None, help="DAgger/DART initial directions (default 10 / 15)")
     p.add_argument("--steps-per-period", type=int_flag(minimum=1), default=None, help="roll-out integration steps per period")
     p.add_argument("--workers", type=int_flag(minimum=0, maximum=1024), default=0, help="processes for expert labels (DAgger/DART; 0: in-process)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="DAgger/DART: label on a Dask cluster (e.g. tcp://host:8786) instead of --workers")
     p.add_argument("--mpc-steps-per-period", type=int_flag(minimum=1), default=None,
                    help="DAgger/DART: the MPC expert's integration steps per period (default: its own, 100)")
     p.add_argument("--mpc-iterations", type=int_flag(minimum=1), default=None,
@@ -66,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     t0 = time.perf_counter()
+    if args.scheduler and args.algorithm not in ("dagger", "dart"):
+        raise ValueError(f"--scheduler places the expert labels of dagger/dart; {args.algorithm} has none")
     demos = load_training_set(args.data)
     complete = demos.metadata.get("expert_dataset", {}).get("complete", True)
     if not complete:
@@ -87,40 +92,33 @@ def run(args: argparse.Namespace) -> int:
     kw = {"trainer": _trainer(args)}
     if args.hidden is not None:
         kw["hidden"] = args.hidden
-    executor = None
-    if args.algorithm == "coil":
-        kw.update(iterations=args.iterations, alpha=args.alpha, refit_from_projection=args.refit_init == "projection")
-    elif args.algorithm in ("dagger", "dart"):
-        from concurrent.futures import ProcessPoolExecutor
+    with contextlib.ExitStack() as stack:
+        if args.algorithm == "coil":
+            kw.update(iterations=args.iterations, alpha=args.alpha, refit_from_projection=args.refit_init == "projection")
+        elif args.algorithm in ("dagger", "dart"):
+            from dataclasses import replace
 
-        from dataclasses import replace
+            from expert.expert_policy import ExpertPolicy
+            from expert.mpc import MPCConfig
+            from fwuav_drake.executors import open_executor
 
-        from expert.mpc import MPCConfig
-        from expert.expert_policy import ExpertPolicy
-
-        config = MPCConfig()
-        if args.mpc_steps_per_period is not None:
-            config = replace(config, steps_per_period=args.mpc_steps_per_period)
-        if args.mpc_iterations is not None:
-            config = replace(config, major_iterations_limit=args.mpc_iterations)
-        if args.workers > 0:
-            from fwuav_drake.processes import exit_with_parent
-
-            executor = ProcessPoolExecutor(max_workers=args.workers, initializer=exit_with_parent)
-        kw.update(expert=ExpertPolicy(orbit=orbit, config=config, executor=executor, seed=args.seed, strict=False),
-                  orbit=orbit,
-                  iterations=args.iterations, periods=args.periods, steps_per_period=args.steps_per_period)
-        if args.directions is not None:
-            kw["n_directions"] = args.directions
-    train_kw = {}
-    if args.algorithm in ("dagger", "dart"):
-        train_kw["checkpoint_dir"] = args.progress_dir or (str(args.out) + ".progress")
-    try:
+            config = MPCConfig()
+            if args.mpc_steps_per_period is not None:
+                config = replace(config, steps_per_period=args.mpc_steps_per_period)
+            if args.mpc_iterations is not None:
+                config = replace(config, major_iterations_limit=args.mpc_iterations)
+            executor = stack.enter_context(open_executor(workers=max(1, args.workers), scheduler=args.scheduler,
+                                                         pool_of_one=args.workers >= 1))
+            kw.update(expert=ExpertPolicy(orbit=orbit, config=config, executor=executor, seed=args.seed, strict=False),
+                      orbit=orbit,
+                      iterations=args.iterations, periods=args.periods, steps_per_period=args.steps_per_period)
+            if args.directions is not None:
+                kw["n_directions"] = args.directions
+        train_kw = {}
+        if args.algorithm in ("dagger", "dart"):
+            train_kw["checkpoint_dir"] = args.progress_dir or (str(args.out) + ".progress")
         policy, history = cls(**kw).train(demos, rng=np.random.default_rng(args.seed), progress=not args.no_progress,
                                           **train_kw)
-    finally:
-        if executor is not None:
-            executor.shutdown()
     path = save_policy(policy, args.out)
     final = history.final
     summary = {

@@ -3,7 +3,6 @@ size, against one trajectory through the Drake Diagram in the same run, and the 
 of the full 12291 x 200-period evaluation."""
 from __future__ import annotations
 
-import concurrent.futures as cf
 import multiprocessing
 import time
 from typing import Any
@@ -11,12 +10,13 @@ from typing import Any
 import numpy as np
 
 from fwuav_drake.benchmarks import machine_info
+from fwuav_drake.executors import open_executor
 from fwuav_drake.orbit import default_orbit
 
 from .closed_loop import ClosedLoopConfig, evaluate_batch
 from .control import ZeroPolicy
 from .initial_conditions import evaluation_initial_conditions
-from .runner import _chunk_worker, _init_worker
+from .runner import _chunk_worker
 
 FULL_RUN_TRAJECTORY_PERIODS = 12291 * 200
 
@@ -87,7 +87,7 @@ def bench_evaluate(args: Any) -> dict[str, Any]:
         ctx = multiprocessing.get_context("spawn")
         cfg = ClosedLoopConfig(periods=1, divergence_threshold=None)
         chunk = 1024  # compared with one process on one batch of 1024
-        with cf.ProcessPoolExecutor(max_workers=2, mp_context=ctx, initializer=_init_worker) as pool:
+        with open_executor(workers=2, mp_context=ctx) as pool:
             fresh = model.replace()  # see run_evaluation: do not pickle a used model
             warm = [pool.submit(_chunk_worker, policy, orbit, fresh, X[:1], np.arange(1), cfg, None) for _ in range(2)]
             for w in warm:

@@ -1,11 +1,11 @@
 """Whole evaluation sets: a policy evaluated from every initial condition of a set, in chunks of
-:func:`.closed_loop.evaluate_batch`, optionally on a ``spawn`` process pool, resumable from a parts
-folder (finished chunks and chunks in progress); the result file :class:`EvaluationResult`."""
+:func:`.closed_loop.evaluate_batch`, optionally on a ``spawn`` process pool or a Dask cluster
+(:func:`fwuav_drake.executors.open_executor`), resumable from a parts folder (finished chunks and,
+locally, chunks in progress); the result file :class:`EvaluationResult`."""
 from __future__ import annotations
 
 import concurrent.futures as cf
 import json
-import multiprocessing
 import os
 import sys
 import time
@@ -18,7 +18,7 @@ import numpy as np
 from fwuav_drake.closed_loop_period import OK
 from fwuav_drake.fileio import atomic_savez
 from fwuav_drake.model import FlappingWingModel
-from fwuav_drake.processes import exit_with_parent
+from fwuav_drake.executors import open_executor
 from fwuav_drake.orbit import HoverOrbit
 
 from .closed_loop import BatchResult, ClosedLoopConfig, array_sha256, evaluate_batch, settings_digest
@@ -100,13 +100,6 @@ def _chunk_worker(policy, orbit, model, X0, run_index, config, noise_seed, on_pe
     return res, time.perf_counter() - t0
 
 
-def _init_worker() -> None:
-    exit_with_parent()  # a killed evaluation leaves no worker behind
-    # One process per core: keep torch (if a learned policy brings it) single-threaded.
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
-
-
 def run_evaluation(
     policy: Callable[[np.ndarray], np.ndarray],
     orbit: HoverOrbit,
@@ -117,6 +110,7 @@ def run_evaluation(
     model: FlappingWingModel | None = None,
     chunk_size: int | None = None,
     workers: int = 1,
+    scheduler: str | None = None,
     parts_dir: str | os.PathLike[str] | None = None,
     rng: np.random.Generator | None = None,
     progress: bool = True,
@@ -133,10 +127,15 @@ def run_evaluation(
             checkpoint path and hash, ...).
         model: the plant (default ``orbit.model()``).
         chunk_size: runs per batch (memory about 10 kB per run; larger batches are faster per run up to
-            a few thousand). None: at most ``MAX_AUTO_CHUNK`` runs, and with several workers small
-            enough for about three chunks per worker.
+            a few thousand; the batch size changes the errors by round-off only). None: at most
+            ``MAX_AUTO_CHUNK`` runs, and with several workers (or a cluster's worker threads) small
+            enough for about three chunks per worker; when resuming, the parts folder's chunk size.
         workers: processes; 1 runs in this process, more use a ``spawn`` process pool (one chunk per
-            task).
+            task). Ignored with ``scheduler``.
+        scheduler: Dask scheduler address (``tcp://host:8786``): the chunks run on its workers through
+            ``Client.get_executor()``, with the same results as the local pool for the same chunk size.
+            The workers need the installed package only: the finished chunks come back here and are
+            written to ``parts_dir`` by this process; chunks in progress are not checkpointed there.
         parts_dir: if given, every finished chunk is written there atomically and a restarted call
             with the same settings reuses it (resume); a directory made with other settings is refused.
         rng: generator for the measurement-noise seed (required when ``config.noise`` is set).
@@ -149,16 +148,25 @@ def run_evaluation(
         raise ValueError(f"workers must be positive, got {workers}")
     if len(initial_conditions) == 0:
         raise ValueError("no initial conditions to evaluate: the set is empty")
-    if chunk_size is None:
-        chunk_size = auto_chunk_size(len(initial_conditions), workers)
-    if chunk_size <= 0:
+    if chunk_size is not None and chunk_size <= 0:
         raise ValueError(f"chunk_size must be positive, got {chunk_size}")
-    model = orbit.model() if model is None else model
     noise_seed = None
     if config.noise is not None:
         if rng is None:
             raise ValueError("measurement noise needs rng (a numpy Generator)")
         noise_seed = int(rng.integers(0, 2**63 - 1))
+    with open_executor(workers=workers, scheduler=scheduler) as executor:  # a local pool is spawned
+        return _run_chunks(policy, orbit, initial_conditions, config, executor=executor, policy_id=policy_id,
+                           model=model, chunk_size=chunk_size, workers=workers, scheduler=scheduler,
+                           parts_dir=parts_dir, noise_seed=noise_seed, progress=progress,
+                           checkpoint_every=checkpoint_every)
+
+
+def _run_chunks(policy, orbit, initial_conditions, config, *, executor, policy_id, model, chunk_size, workers,
+                scheduler, parts_dir, noise_seed, progress, checkpoint_every) -> EvaluationResult:
+    """:func:`run_evaluation` with its executor (None: this process)."""
+    n_parallel = workers if executor is None else executor.n_parallel
+    model = orbit.model() if model is None else model
     ics = initial_conditions
     n = len(ics)
     metadata = {
@@ -174,15 +182,19 @@ def run_evaluation(
     digest = settings_digest({k: metadata[k] for k in ("policy", "orbit", "model", "config", "noise_seed")}
                      | {"run_index": ics.run_index.tolist()})  # fmt: skip
     metadata["digest"] = digest
-    starts = list(range(0, n, chunk_size))
     results: dict[int, BatchResult] = {}
     parts = None if parts_dir is None else Path(parts_dir)
+    manifest = None if parts is None else parts / "manifest.json"
+    if chunk_size is None:
+        # a resumed run keeps its chunks, whatever the workers now (the chunk size decides round-off)
+        recorded = json.loads(manifest.read_text()).get("chunk_size") if manifest is not None and manifest.exists() else None
+        chunk_size = int(recorded) if recorded else auto_chunk_size(n, n_parallel)
+    starts = list(range(0, n, chunk_size))
     # A chunk in progress keeps its loop state next to the chunks, so an interrupted run loses at
     # most a few periods of it (a full chunk is ~20 min of a core at the paper's budgets).
     _partial = lambda s: None if parts is None else parts / f"chunk_{s:06d}.partial.npz"  # noqa: E731
     if parts is not None:
         parts.mkdir(parents=True, exist_ok=True)
-        manifest = parts / "manifest.json"
         x0_sha = array_sha256(ics.X0)
         if manifest.exists():
             old = json.loads(manifest.read_text())
@@ -219,12 +231,13 @@ def run_evaluation(
         bar.update(len(res.status) * P - shown["n"])
         shown["n"] = 0
 
+    in_process = executor is None or (scheduler is None and len(todo) <= 1)
     # Workers get a fresh copy of the model: caches the core adds lazily to a used model do not
     # survive pickling (seen with the core of 2026-12-12: a pickled, used model failed on B = 1).
-    sent_model = model.replace() if workers > 1 else model
+    sent_model = model if in_process else model.replace()
     args = lambda s: (policy, orbit, sent_model, ics.X0[s:s + chunk_size], ics.run_index[s:s + chunk_size], config, noise_seed)  # noqa: E731
     try:
-        if workers == 1 or len(todo) <= 1:
+        if in_process:
             for s in todo:
                 b = len(ics.X0[s:s + chunk_size])
 
@@ -237,29 +250,22 @@ def run_evaluation(
                 chunk_time += dt
                 finish(s, res)
         else:
-            ctx = multiprocessing.get_context("spawn")
-            pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker)
-            try:
-                futures = {pool.submit(_chunk_worker, *args(s), checkpoint=_partial(s),
+            # a Dask worker may be another machine: it checkpoints nowhere, this process writes the chunks
+            partial = (lambda s: None) if scheduler else _partial  # noqa: E731
+            futures = {executor.submit(_chunk_worker, *args(s), checkpoint=partial(s),
                                        checkpoint_every=checkpoint_every): s for s in todo}
-                for fut in cf.as_completed(futures):
-                    res, dt = fut.result()
-                    chunk_time += dt
-                    finish(futures[fut], res)
-            except BaseException:
-                # Interrupted or failed: stop our workers now instead of waiting for every queued
-                # chunk (finished chunks are already on disk when parts_dir is given).
-                for proc in list(getattr(pool, "_processes", {}).values()):
-                    proc.terminate()
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
-            pool.shutdown()
+            for fut in cf.as_completed(futures):
+                res, dt = fut.result()
+                chunk_time += dt
+                finish(futures[fut], res)
     finally:
         bar.close()
     wall = time.perf_counter() - t_wall
     cat = lambda name: np.concatenate([getattr(results[s], name) for s in starts], 0)  # noqa: E731
-    metadata.update({"wall_s": wall, "chunk_compute_s": chunk_time, "workers": workers, "chunk_size": chunk_size,
+    metadata.update({"wall_s": wall, "chunk_compute_s": chunk_time, "workers": n_parallel, "chunk_size": chunk_size,
                      "chunks_reused": len(starts) - len(todo)})  # fmt: skip
+    if scheduler:
+        metadata["scheduler"] = scheduler
     return EvaluationResult(
         errors=cat("errors"), status=cat("status"), diverged_period=cat("diverged_period"),
         clipped_periods=cat("clipped_periods"), run_index=ics.run_index.copy(), scale=ics.scale.copy(),

@@ -239,8 +239,8 @@ class Pipeline:
                                    noise=MeasurementNoise(kind="radial", scale=1e-3) if noise else None)
             ident = {"spec": str(policy_path), "sha256": file_digest(policy_path), "algorithm": method}
             res = run_evaluation(policy, orbit, evaluation_set(orbit, n_ics), cfg, policy_id=ident, workers=c.workers,
-                                 parts_dir=d / "parts", rng=np.random.default_rng(c.seed) if noise else None,
-                                 progress=self.progress)
+                                 scheduler=c.scheduler, parts_dir=d / "parts",
+                                 rng=np.random.default_rng(c.seed) if noise else None, progress=self.progress)
             res.metadata["seed"] = c.seed
             res.save(d / out)
             shutil.rmtree(d / "parts", ignore_errors=True)  # the result file holds every chunk

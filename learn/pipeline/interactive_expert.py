@@ -1,8 +1,9 @@
 """The DAgger/DART expert of a pipeline run and the lifetime of the processes that label for it.
 
 The MPC expert (:class:`expert.expert_policy.ExpertPolicy`) labels on a process pool when
-``workers > 1``; :func:`interactive_expert` owns that pool and shuts it down (cancelling queued
-labels) when training ends, also on Ctrl-C or an error. The stand-in LQR expert needs none.
+``workers > 1``, or on the Dask cluster of ``scheduler``; :func:`interactive_expert` owns that
+executor (:func:`fwuav_drake.executors.open_executor`) and shuts it down (cancelling queued labels)
+when training ends, also on Ctrl-C or an error. The stand-in LQR expert needs none.
 """
 from __future__ import annotations
 
@@ -31,26 +32,17 @@ def mpc_config(config: PipelineConfig) -> Any:
 @contextlib.contextmanager
 def interactive_expert(orbit: Any, kind: str, config: PipelineConfig) -> Iterator[Any]:
     """The expert of ``kind`` (``"lqr"`` or ``"mpc"``) on ``orbit``, with its labelling processes
-    (``config.workers > 1``) alive for the ``with`` block and shut down after it."""
+    (``config.workers > 1``) or Dask client (``config.scheduler``) alive for the ``with`` block."""
     if kind == "lqr":
         from learn.experts import lqr_expert
 
         yield lqr_expert(orbit)
         return
     from expert.expert_policy import ExpertPolicy
+    from fwuav_drake.executors import open_executor
 
-    executor = None
-    if config.workers > 1:
-        from concurrent.futures import ProcessPoolExecutor
-
-        from fwuav_drake.processes import exit_with_parent
-
-        executor = ProcessPoolExecutor(max_workers=config.workers, initializer=exit_with_parent)
-    try:
+    with open_executor(workers=config.workers, scheduler=config.scheduler) as executor:
         yield ExpertPolicy(orbit=orbit, config=mpc_config(config), executor=executor, seed=config.seed, strict=False)
-    finally:
-        if executor is not None:
-            executor.shutdown(cancel_futures=True)
 
 
 def expert_label(kind: str, config: PipelineConfig) -> str:

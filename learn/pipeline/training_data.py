@@ -119,7 +119,8 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, data_dir: Path
             f"resuming its generation (slow: about 100 s per initial condition per core)")
         generate_dataset(orbit=orbit, n_ics=int(m["n_ics"]), seed=int(m["seed"]), out=data_dir,
                          config=MPCConfig(**mpc), periods=int(m["periods"]), target_pairs=m.get("target_pairs"),
-                         n_zero=_set_size(m)[1], workers=config.workers, progress=progress)
+                         n_zero=_set_size(m)[1], workers=config.workers, scheduler=config.scheduler,
+                         progress=progress)
         ds = load_dataset(data_dir, orbit=orbit, variant=variant)
         if not ds.manifest.get("complete", False):
             raise RuntimeError(f"expert data set {data_dir} is still incomplete after generation: {ds.manifest.get('note')}")

@@ -1,0 +1,254 @@
+"""The interactive imitation learners, DAgger and DART (``reference_learning.md`` section 4): an
+expert (the MPC by default, :class:`expert.expert_policy.ExpertPolicy`, labelling through its
+executor when it has one) queried on batched roll-outs, with per-iteration progress that a rerun
+resumes (:mod:`learn.learning_progress`)."""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.slope_policies import slope_bound
+
+from .algorithm_base import History, LearnerBase, check_rng
+from .demonstrations import Demonstrations
+from .learned_policy import LearnedPolicy
+from .learning_progress import load_progress, redo_fit, save_progress
+from .rollout import initial_states, query_expert, rollout
+
+__all__ = ["DAgger", "DART"]
+
+
+class _Interactive(LearnerBase):
+    """Shared setup of DAgger and DART: an expert, an orbit and batched roll-outs."""
+
+    def __init__(self, *, expert: Any, orbit: HoverOrbit, hidden: int, trainer: Any, iterations: int,
+                 periods: int, n_directions: int, perturbation_scales: tuple[float, ...],
+                 zero_sum_projection: bool, clip: bool, steps_per_period: int | None, model: Any,
+                 input_pca: bool) -> None:
+        super().__init__(hidden=hidden, trainer=trainer, input_pca=input_pca)
+        if not isinstance(orbit, HoverOrbit):
+            raise TypeError(f"orbit must be a HoverOrbit, got {type(orbit).__name__}")
+        if expert is None:
+            expert = _default_expert(orbit)
+        if not (callable(expert) or hasattr(expert, "label")):
+            raise TypeError(f"the expert must be callable or have a label() method, got {type(expert).__name__}")
+        if int(iterations) < 1 or int(periods) < 1 or int(n_directions) < 1 or not perturbation_scales:
+            raise ValueError("iterations, periods and n_directions must be >= 1 and perturbation_scales non-empty")
+        self.expert, self.orbit = expert, orbit
+        self.iterations, self.periods, self.n_directions = int(iterations), int(periods), int(n_directions)
+        self.perturbation_scales = tuple(float(s) for s in perturbation_scales)
+        self.zero_sum_projection, self.clip = bool(zero_sum_projection), bool(clip)
+        self.steps_per_period = int(steps_per_period or orbit.steps_per_period)
+        self.model = orbit.model() if model is None else model
+        self.bound = slope_bound(self.model.frequency)
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return {**super().hyperparameters(), "iterations": self.iterations, "periods": self.periods,
+                "n_directions": self.n_directions, "perturbation_scales": list(self.perturbation_scales),
+                "zero_sum_projection": self.zero_sum_projection, "clip": self.clip,
+                "steps_per_period": self.steps_per_period, "expert": getattr(self.expert, "name", type(self.expert).__name__)}
+
+    def _check_data(self, demos: Demonstrations) -> None:
+        v = demos.metadata.get("variant")
+        if v is not None and v != self.orbit.variant:
+            raise ValueError(f"the data set was made with the {v!r} variant but the orbit is {self.orbit.variant!r}")
+        pv = demos.metadata.get("scales")
+        if pv is not None and not np.allclose(pv, self.orbit.scales, rtol=1e-9):
+            raise ValueError("the data set's perturbation scales differ from the orbit's")
+
+    def _metadata_demos(self, demos: Demonstrations) -> Demonstrations:
+        meta = dict(demos.metadata)
+        meta.setdefault("variant", self.orbit.variant)
+        meta.setdefault("orbit", self.orbit.fingerprint())
+        meta.setdefault("scales", self.orbit.scales.tolist())
+        return Demonstrations(inputs=demos.inputs, targets=demos.targets, is_zero_pair=demos.is_zero_pair, metadata=meta)
+
+
+class DAgger(_Interactive):
+    """DAgger (``reference_learning.md`` section 4.1): per iteration, a fresh fit on the current
+    data, roll-outs of the network from ``n_directions x perturbation_scales`` initial states for
+    ``periods`` periods, and expert labels for the visited period-end states with normalised
+    error ``<= label_radius``. As in the reference, the returned network is the one trained at
+    the start of the last iteration (its labels are in the returned data size but were not
+    trained on) unless ``final_fit=True``.
+    """
+
+    name = "dagger"
+
+    def __init__(self, *, expert: Any = None, orbit: HoverOrbit, hidden: int = 60, trainer: Any = None,
+                 iterations: int = 5, periods: int = 5, n_directions: int = 10,
+                 perturbation_scales: tuple[float, ...] = (1.0, 0.1, 0.01), label_radius: float = 1.0,
+                 final_fit: bool = False, zero_sum_projection: bool = True, clip: bool = True,
+                 steps_per_period: int | None = None, model: Any = None, input_pca: bool = True) -> None:
+        super().__init__(expert=expert, orbit=orbit, hidden=hidden, trainer=trainer, iterations=iterations,
+                         periods=periods, n_directions=n_directions, perturbation_scales=perturbation_scales,
+                         zero_sum_projection=zero_sum_projection, clip=clip, steps_per_period=steps_per_period,
+                         model=model, input_pca=input_pca)
+        self.label_radius, self.final_fit = float(label_radius), bool(final_fit)
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return {**super().hyperparameters(), "label_radius": self.label_radius, "final_fit": self.final_fit}
+
+    def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator, progress: bool = True,
+              checkpoint_dir: Any = None) -> tuple[LearnedPolicy, History]:
+        """Run DAgger. With ``checkpoint_dir``, the aggregated data, the records and the rng state
+        are written after every iteration, and a rerun with the same arguments resumes after the
+        last finished iteration (its expert labels are kept) and ends with the same policy."""
+        rng = check_rng(rng)
+        self._check_data(demonstrations)
+        t_start = time.perf_counter()
+        D = self._metadata_demos(demonstrations)
+        net = self._network(D)  # scalings from the initial data, also on resume
+        initial_fp = D.fingerprint
+        done, D_saved, records, last_fit, earlier_s = load_progress(checkpoint_dir, algorithm=self.name, rng=rng,
+                                                          hyperparameters=self.hyperparameters(), initial_fingerprint=initial_fp)
+        if D_saved is not None:
+            D = D_saved
+            if done == self.iterations:
+                redo_fit(self.trainer, net, D, rng, last_fit)
+        bar = tqdm(range(done + 1, self.iterations + 1), desc="dagger", unit="iter", disable=not progress,
+                   initial=done, total=self.iterations)
+        for it in bar:
+            last_fit = {"rng_state": rng.bit_generator.state, "n_pairs": len(D)}
+            rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
+            policy = LearnedPolicy(net, scales=self.orbit.scales, variant=self.orbit.variant)
+            X0 = initial_states(self.orbit, rng, n_directions=self.n_directions, scales=self.perturbation_scales)
+            tic = time.perf_counter()
+            ro = rollout(model=self.model, orbit=self.orbit, controller=lambda X, e, p: policy(e), X0=X0,
+                         periods=self.periods, steps_per_period=self.steps_per_period,
+                         zero_sum_projection=self.zero_sum_projection, clip=self.clip, bound=self.bound)
+            t_roll = time.perf_counter() - tic
+            # candidates: states at the ends of periods 1..P, finite and inside the label ball
+            states = ro.states[:, 1:].reshape(-1, 18)
+            errors = ro.errors[:, 1:].reshape(-1, 12)
+            finite = ro.alive[:, 1:].reshape(-1)
+            cand = finite & (np.linalg.norm(np.where(finite[:, None], errors, np.inf), axis=1) <= self.label_radius)
+            tic = time.perf_counter()
+            labels, accepted = query_expert(self.expert, states[cand], errors[cand])
+            t_expert = time.perf_counter() - tic
+            rec = self._record(net, D, iteration=it, stage="dagger", wall_train_s=rep.wall_s, wall_rollout_s=t_roll,
+                               wall_expert_s=t_expert, candidates=int(finite.size), in_ball=int(cand.sum()),
+                               labelled=int(accepted.sum()), diverged_rollouts=int((~ro.alive[:, -1]).sum()))
+            D = D.append(errors[cand][accepted], labels[accepted], source=f"dagger-{it}")
+            rec["n_pairs_after"] = len(D)
+            records.append(rec)
+            bar.set_postfix(n=len(D), mse=f"{rec['train_mse']:.4g}")
+            if checkpoint_dir is not None:
+                save_progress(checkpoint_dir, algorithm=self.name, hyperparameters=self.hyperparameters(), iteration=it,
+                               demos=D, records=records, rng=rng, initial_fingerprint=initial_fp, last_fit=last_fit,
+                               elapsed_s=earlier_s + time.perf_counter() - t_start)
+        if self.final_fit:
+            rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
+            records.append(self._record(net, D, iteration=self.iterations + 1, stage="final-fit", wall_train_s=rep.wall_s))
+        history = History(self.name, tuple(records), self._totals(records, t_start, earlier_s))
+        return self._policy(net, D, history), history
+
+
+class DART(_Interactive):
+    """DART (``reference_learning.md`` section 4.2): BC on the initial data, then per iteration
+    the noise covariance ``alpha_d Sigma_hat`` (``Sigma_hat`` the mean outer product of the
+    policy-expert discrepancy over all data), ``n_directions x perturbation_scales`` noisy-expert
+    closed-loop runs of ``periods`` periods, each period start labelled with the clean expert
+    slopes, aggregation and a fresh fit.
+
+    The applied noisy slopes go through the same post-processing as a learned policy's
+    (per-channel zero-sum projection and clipping); with ``zero_sum_projection=False`` the noise
+    draw is re-centred by its scalar mean as in the reference.
+    """
+
+    name = "dart"
+
+    def __init__(self, *, expert: Any = None, orbit: HoverOrbit, hidden: int = 36, trainer: Any = None,
+                 iterations: int = 5, periods: int = 5, n_directions: int = 15,
+                 perturbation_scales: tuple[float, ...] = (1.0, 0.01), noise_scale: float = 1e-4,
+                 zero_sum_projection: bool = True, clip: bool = True, steps_per_period: int | None = None,
+                 model: Any = None, input_pca: bool = True) -> None:
+        super().__init__(expert=expert, orbit=orbit, hidden=hidden, trainer=trainer, iterations=iterations,
+                         periods=periods, n_directions=n_directions, perturbation_scales=perturbation_scales,
+                         zero_sum_projection=zero_sum_projection, clip=clip, steps_per_period=steps_per_period,
+                         model=model, input_pca=input_pca)
+        if not noise_scale >= 0:
+            raise ValueError(f"noise_scale (alpha_d) must be >= 0, got {noise_scale}")
+        self.noise_scale = float(noise_scale)
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return {**super().hyperparameters(), "noise_scale": self.noise_scale}
+
+    def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator, progress: bool = True,
+              checkpoint_dir: Any = None) -> tuple[LearnedPolicy, History]:
+        """Run DART; ``checkpoint_dir`` makes it resumable after every iteration (see :meth:`DAgger.train`)."""
+        rng = check_rng(rng)
+        self._check_data(demonstrations)
+        t_start = time.perf_counter()
+        D = self._metadata_demos(demonstrations)
+        net = self._network(D)
+        initial_fp = D.fingerprint
+        done, D_saved, records, last_fit, earlier_s = load_progress(checkpoint_dir, algorithm=self.name, rng=rng,
+                                                          hyperparameters=self.hyperparameters(), initial_fingerprint=initial_fp)
+        if D_saved is None:
+            rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
+            records = [self._record(net, D, iteration=0, stage="bc", wall_train_s=rep.wall_s)]
+        else:  # the network of the last finished iteration: redo its fit
+            D = D_saved
+            redo_fit(self.trainer, net, D, rng, last_fit)
+        bar = tqdm(range(done + 1, self.iterations + 1), desc="dart", unit="iter", disable=not progress,
+                   initial=done, total=self.iterations)
+        for it in bar:
+            tic = time.perf_counter()
+            with torch.no_grad():
+                resid = net(torch.as_tensor(np.array(D.inputs))).numpy() - D.targets
+            sigma = self.noise_scale * (resid.T @ resid) / len(D)
+            w, v = np.linalg.eigh(sigma)
+            noise_factor = v * np.sqrt(np.clip(w, 0.0, None))
+            t_cov = time.perf_counter() - tic
+            X0 = initial_states(self.orbit, rng, n_directions=self.n_directions, scales=self.perturbation_scales)
+            pairs_x, pairs_y = [], []
+            expert_time = [0.0]
+
+            def noisy_expert(X, e, p):
+                tic = time.perf_counter()
+                u_star, ok = query_expert(self.expert, X, e)
+                expert_time[0] += time.perf_counter() - tic
+                pairs_x.append(e[ok])
+                pairs_y.append(u_star[ok])
+                s = u_star + rng.standard_normal((X.shape[0], 60)) @ noise_factor.T
+                if not self.zero_sum_projection:
+                    s = s - s.mean(axis=1, keepdims=True)  # the reference's scalar re-centring
+                return s
+
+            tic = time.perf_counter()
+            ro = rollout(model=self.model, orbit=self.orbit, controller=noisy_expert, X0=X0, periods=self.periods,
+                         steps_per_period=self.steps_per_period, zero_sum_projection=self.zero_sum_projection,
+                         clip=self.clip, bound=self.bound)
+            t_roll = time.perf_counter() - tic - expert_time[0]
+            new_x = np.concatenate(pairs_x) if pairs_x else np.zeros((0, 12))
+            new_y = np.concatenate(pairs_y) if pairs_y else np.zeros((0, 60))
+            D = D.append(new_x, new_y, source=f"dart-{it}")
+            last_fit = {"rng_state": rng.bit_generator.state, "n_pairs": len(D)}
+            rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
+            rec = self._record(net, D, iteration=it, stage="dart", wall_train_s=rep.wall_s, wall_rollout_s=t_roll,
+                               wall_expert_s=expert_time[0], wall_covariance_s=t_cov,
+                               candidates=int(self.periods * X0.shape[0]), labelled=int(len(new_x)),
+                               noise_trace=float(np.trace(sigma)), diverged_rollouts=int((~ro.alive[:, -1]).sum()))
+            records.append(rec)
+            bar.set_postfix(n=len(D), mse=f"{rec['train_mse']:.4g}")
+            if checkpoint_dir is not None:
+                save_progress(checkpoint_dir, algorithm=self.name, hyperparameters=self.hyperparameters(), iteration=it,
+                               demos=D, records=records, rng=rng, initial_fingerprint=initial_fp, last_fit=last_fit,
+                               elapsed_s=earlier_s + time.perf_counter() - t_start)
+        history = History(self.name, tuple(records), self._totals(records, t_start, earlier_s))
+        return self._policy(net, D, history), history
+
+
+def _default_expert(orbit: HoverOrbit) -> Any:
+    """The MPC expert of the ``expert`` package (``expert.expert_policy.ExpertPolicy``) for ``orbit``."""
+    try:
+        from expert.expert_policy import ExpertPolicy
+    except ImportError as err:
+        raise RuntimeError(f"no expert given and the MPC expert (expert.expert_policy.ExpertPolicy) is not importable ({err})") from None
+    return ExpertPolicy(orbit=orbit)

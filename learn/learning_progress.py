@@ -1,0 +1,80 @@
+"""The resumable state of an interactive learner (DAgger, DART) in its ``checkpoint_dir``:
+``aggregated.npz`` (the data so far) and ``progress.json`` (records, rng state, the last fit, elapsed
+wall time), written atomically after every finished iteration."""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .demonstrations import Demonstrations
+from .network import CascadeForwardNet
+
+__all__ = ["save_progress", "load_progress", "redo_fit"]
+
+
+def save_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, Any], iteration: int,
+                   demos: Demonstrations, records: list[dict[str, Any]], rng: np.random.Generator,
+                   initial_fingerprint: str, last_fit: dict[str, Any], elapsed_s: float) -> None:
+    """Atomically write the state after a finished iteration (aggregated data, records, rng, and
+    ``elapsed_s``, the wall time [s] of the run so far over all its processes)."""
+    import json
+    from pathlib import Path
+
+    from fwuav_drake.fileio import atomic_write_text
+
+    from .demonstrations import save_demonstrations
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    save_demonstrations(demos, d / "aggregated.npz")
+    state = {"format": "fwuav-learning-progress", "algorithm": algorithm, "hyperparameters": hyperparameters,
+             "initial_dataset_fingerprint": initial_fingerprint, "iteration": iteration,
+             "aggregated_fingerprint": demos.fingerprint, "records": records, "rng_state": rng.bit_generator.state,
+             "last_fit": last_fit, "elapsed_s": float(elapsed_s)}
+    atomic_write_text(d / "progress.json", json.dumps(state, default=float))
+
+
+def load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, Any], initial_fingerprint: str,
+                   rng: np.random.Generator) -> tuple[int, Demonstrations | None, list[dict[str, Any]], dict[str, Any], float]:
+    """Resume point: ``(iterations done, aggregated data, records, last fit, elapsed [s])``; ``rng``
+    is restored in place. ``last fit`` holds the rng state and data size of the last network fit, to
+    redo it; ``elapsed`` is the wall time of the finished iterations in earlier processes (a progress
+    file from before this field was recorded gives the sum of its records' phase times).
+    A progress file of another run (algorithm, settings or initial data) is refused by name."""
+    import json
+    from pathlib import Path
+
+    from .demonstrations import _read_npz
+
+    if directory is None or not (Path(directory) / "progress.json").exists():
+        return 0, None, [], {}, 0.0
+    p = Path(directory) / "progress.json"
+    try:
+        state = json.loads(p.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"progress file {p} is corrupt: {err}") from None
+    for key, mine in (("algorithm", algorithm), ("initial_dataset_fingerprint", initial_fingerprint),
+                      ("hyperparameters", json.loads(json.dumps(hyperparameters, default=float)))):
+        if state.get(key) != mine:
+            raise ValueError(f"progress in {directory} belongs to another run: its {key} differs "
+                             f"(use another directory or delete it)")
+    demos = _read_npz(Path(directory) / "aggregated.npz")
+    if demos.fingerprint != state["aggregated_fingerprint"]:
+        raise ValueError(f"progress in {directory} is inconsistent: aggregated.npz does not match progress.json")
+    rng.bit_generator.state = state["rng_state"]
+    records = list(state["records"])
+    elapsed = state.get("elapsed_s")
+    if elapsed is None:
+        elapsed = sum(v for r in records for k, v in r.items() if k.startswith("wall_"))
+    return int(state["iteration"]), demos, records, dict(state["last_fit"]), float(elapsed)
+
+
+def redo_fit(trainer: Any, net: CascadeForwardNet, demos: Demonstrations, rng: np.random.Generator,
+              last_fit: dict[str, Any]) -> None:
+    """Re-run a saved fit bit-exactly (same rng state, same data prefix), leaving ``rng`` as it is."""
+    after = rng.bit_generator.state
+    rng.bit_generator.state = last_fit["rng_state"]
+    n = int(last_fit["n_pairs"])
+    trainer.fit(net, demos.inputs[:n], demos.targets[:n], rng=rng)
+    rng.bit_generator.state = after
