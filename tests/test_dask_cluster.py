@@ -194,3 +194,47 @@ def test_scheduler_with_bc_is_refused_in_one_line(tmp_path, capsys):
                "--scheduler", "tcp://127.0.0.1:1"])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "--scheduler" in err and "bc has none" in err
+
+
+def test_pipeline_evaluation_stages_on_the_cluster_equal_the_local_ones(scheduler, tmp_path, capsys):
+    """``fwuav pipeline --scheduler``: evaluation and noise stages recomputed on the cluster give the
+    local run's errors; an unreachable scheduler is refused in one line before any stage."""
+    import dask
+
+    from fwuav_drake.cli import main
+    from learn.evaluation import EvaluationResult
+
+    work = tmp_path / "work"
+    args = ["pipeline", "--tiny", "--variant", "reference", "--methods", "bc", "--workdir", str(work), "--no-progress"]
+    assert main(args) == 0
+    capsys.readouterr()
+    local = {n: EvaluationResult.load(work / "reference" / f"{n}-bc" / f"{n}.npz") for n in ("eval", "noise")}
+    for n in local:
+        (work / "reference" / f"{n}-bc" / f"{n}.npz").unlink()  # these two stages run again
+    assert main([*args, "--scheduler", scheduler]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    ran = {s["name"] for s in summary["stages"] if s["status"] == "run"}
+    assert {"eval-bc", "noise-bc"} <= ran and "train-bc" not in ran
+    for n, res in local.items():
+        there = EvaluationResult.load(work / "reference" / f"{n}-bc" / f"{n}.npz")
+        assert there.metadata["scheduler"] == scheduler
+        _same(there, res)
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        rc = main([*args, "--workdir", str(tmp_path / "other"), "--scheduler", "tcp://127.0.0.1:1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "cannot connect to the Dask scheduler" in err
+    assert not (tmp_path / "other").exists()
+
+
+def test_evaluate_cli_takes_the_scheduler(scheduler, tmp_path, capsys):
+    from fwuav_drake.cli import main
+    from learn.evaluation import EvaluationResult
+
+    args = ["evaluate", "policy", "--policy", "zero", "--variant", "reference", "--n-ics", "3", "--periods", "1",
+            "--chunk-size", "2", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "here.npz")]) == 0
+    assert main([*args, "--out", str(tmp_path / "there.npz"), "--scheduler", scheduler]) == 0
+    capsys.readouterr()
+    here, there = (EvaluationResult.load(tmp_path / f"{n}.npz") for n in ("here", "there"))
+    _same(there, here)
+    assert there.metadata["scheduler"] == scheduler and "scheduler" not in here.metadata

@@ -178,8 +178,8 @@ def run_policy(args: argparse.Namespace) -> int:
     parts = out.with_name(out.name + ".parts")
     _terminate_as_interrupt()
     result = run_evaluation(policy, orbit, ics, config, policy_id=ident, chunk_size=args.chunk_size,
-                            workers=args.workers, scheduler=args.scheduler, parts_dir=parts, rng=np.random.default_rng(args.seed),
-                            progress=not args.no_progress)  # fmt: skip
+                            workers=args.workers, scheduler=args.scheduler, parts_dir=parts,
+                            rng=np.random.default_rng(args.seed), progress=not args.no_progress)  # fmt: skip
     result.metadata["seed"] = args.seed
     result.metadata["orbit_path"] = str(args.orbit or f"packaged:{orbit.variant}")
     result.save(out)
