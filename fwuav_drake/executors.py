@@ -57,7 +57,7 @@ def check_scheduler(scheduler: str) -> None:
     _connect(scheduler).close()
 
 
-def _one_torch_thread_call(submitter_pid: int, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+def _one_torch_thread_call(submitter_pid: int, fn: Callable[..., Any], args: tuple, kwargs: dict[str, Any]) -> Any:
     if os.getpid() != submitter_pid and "torch" in sys.modules:
         torch = sys.modules["torch"]
         if torch.get_num_threads() != 1:
@@ -83,7 +83,8 @@ class ParallelExecutor(Executor):
         self.where = where
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
-        return self._inner.submit(_one_torch_thread_call, self._pid, fn, *args, **kwargs)
+        # the task's own keywords travel inside: Dask's submit would take e.g. ``workers=`` or ``key=``
+        return self._inner.submit(_one_torch_thread_call, self._pid, fn, args, kwargs)
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         if isinstance(self._inner, ProcessPoolExecutor):
@@ -137,6 +138,7 @@ def open_executor(*, workers: int, scheduler: str | None = None,
 
 
 def _run(ex: ParallelExecutor) -> Iterator[ParallelExecutor]:
+    """Yield ``ex``; stop it at once on an exception, else shut it down cancelling what is queued."""
     try:
         yield ex
     except BaseException:

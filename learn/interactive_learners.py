@@ -53,6 +53,14 @@ class _Interactive(LearnerBase):
                 "zero_sum_projection": self.zero_sum_projection, "clip": self.clip,
                 "steps_per_period": self.steps_per_period, "expert": getattr(self.expert, "name", type(self.expert).__name__)}
 
+    def _save(self, checkpoint_dir: Any, iteration: int, demos: Demonstrations, records: list[dict[str, Any]],
+              rng: np.random.Generator, initial_fp: str, last_fit: dict[str, Any], elapsed_s: float) -> None:
+        """The progress after a finished iteration (nothing without ``checkpoint_dir``)."""
+        if checkpoint_dir is not None:
+            save_progress(checkpoint_dir, algorithm=self.name, hyperparameters=self.hyperparameters(),
+                          iteration=iteration, demos=demos, records=records, rng=rng, initial_fingerprint=initial_fp,
+                          last_fit=last_fit, elapsed_s=elapsed_s)
+
     def _check_data(self, demos: Demonstrations) -> None:
         v = demos.metadata.get("variant")
         if v is not None and v != self.orbit.variant:
@@ -138,10 +146,7 @@ class DAgger(_Interactive):
             rec["n_pairs_after"] = len(D)
             records.append(rec)
             bar.set_postfix(n=len(D), mse=f"{rec['train_mse']:.4g}")
-            if checkpoint_dir is not None:
-                save_progress(checkpoint_dir, algorithm=self.name, hyperparameters=self.hyperparameters(), iteration=it,
-                               demos=D, records=records, rng=rng, initial_fingerprint=initial_fp, last_fit=last_fit,
-                               elapsed_s=earlier_s + time.perf_counter() - t_start)
+            self._save(checkpoint_dir, it, D, records, rng, initial_fp, last_fit, earlier_s + time.perf_counter() - t_start)
         if self.final_fit:
             rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
             records.append(self._record(net, D, iteration=self.iterations + 1, stage="final-fit", wall_train_s=rep.wall_s))
@@ -237,10 +242,7 @@ class DART(_Interactive):
                                noise_trace=float(np.trace(sigma)), diverged_rollouts=int((~ro.alive[:, -1]).sum()))
             records.append(rec)
             bar.set_postfix(n=len(D), mse=f"{rec['train_mse']:.4g}")
-            if checkpoint_dir is not None:
-                save_progress(checkpoint_dir, algorithm=self.name, hyperparameters=self.hyperparameters(), iteration=it,
-                               demos=D, records=records, rng=rng, initial_fingerprint=initial_fp, last_fit=last_fit,
-                               elapsed_s=earlier_s + time.perf_counter() - t_start)
+            self._save(checkpoint_dir, it, D, records, rng, initial_fp, last_fit, earlier_s + time.perf_counter() - t_start)
         history = History(self.name, tuple(records), self._totals(records, t_start, earlier_s))
         return self._policy(net, D, history), history
 
