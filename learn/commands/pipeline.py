@@ -68,7 +68,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
     mode = "tiny" if args.tiny else "quick" if args.quick else "full"
     kw: dict[str, Any] = dict(PRESETS[mode])
     kw["variants"] = ("consistent", "reference") if args.variant == "both" else (args.variant,)
-    kw.update(seed=args.seed, workers=args.workers, scheduler=args.scheduler, solve_orbit=args.solve_orbit, data_dir=args.data_dir)
+    kw.update(seed=args.seed, workers=args.workers, solve_orbit=args.solve_orbit, data_dir=args.data_dir)
     if args.data_source is not None:
         kw["data_source"] = args.data_source
     if args.expert is not None:
@@ -111,13 +111,13 @@ def run_pipeline_command(args: argparse.Namespace) -> int:
     from learn.pipeline import run_pipeline
 
     config = config_from_args(args)
-    if config.scheduler:  # before any stage: the evaluations need it hours later
+    if args.scheduler:  # before any stage: the evaluations need it hours later
         from fwuav_drake.executors import check_scheduler
 
-        check_scheduler(config.scheduler)
+        check_scheduler(args.scheduler)
     previous = _terminate_as_interrupt()
     try:
-        summary = run_pipeline(config, args.workdir, progress=not args.no_progress)
+        summary = run_pipeline(config, args.workdir, progress=not args.no_progress, scheduler=args.scheduler)
     finally:
         _restore(previous)
     print(strict_json(summary))

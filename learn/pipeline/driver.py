@@ -40,13 +40,18 @@ def evaluation_set(orbit: Any, n_ics: int | None) -> Any:
 
 
 class Pipeline:
-    """Runs (or resumes) the pipeline of ``config`` in ``workdir``; see :mod:`learn.pipeline`."""
+    """Runs (or resumes) the pipeline of ``config`` in ``workdir``; see :mod:`learn.pipeline`.
+
+    ``scheduler``: a Dask scheduler address that runs the evaluations, the MPC labels and a resumed
+    data-set generation instead of the local processes (``config.workers``). Like ``progress`` it
+    decides where the work runs, not its results, so it is not part of the configuration."""
 
     def __init__(self, config: PipelineConfig, workdir: str | os.PathLike[str], *, progress: bool = True,
-                 stream: TextIO | None = None) -> None:
+                 stream: TextIO | None = None, scheduler: str | None = None) -> None:
         self.config = config
         self.workdir = Path(workdir)
         self.progress = progress
+        self.scheduler = scheduler
         self.stream = stream if stream is not None else sys.stderr
         self.warnings: list[str] = []
         self.cache = StageCache(log=self.log, warn=self._warn)
@@ -163,6 +168,7 @@ class Pipeline:
 
         def run(d: Path) -> dict[str, Any]:
             demos, info = prepare_demonstrations(self._orbit(variant), c, data_dir=data_dir, progress=self.progress,
+                                                 scheduler=self.scheduler,
                                                  log=self.log)
             save_demonstrations(demos, d / "demonstrations.npz")
             info.update(n_pairs=len(demos), fingerprint=demos.fingerprint)
@@ -209,7 +215,7 @@ class Pipeline:
                                     ("periods", c.rollout_periods)):
                     if value is not None:
                         kw[name] = value
-                with interactive_expert(orbit, kind, c) as expert:
+                with interactive_expert(orbit, kind, c, scheduler=self.scheduler) as expert:
                     policy, history = ALGORITHMS[method](expert=expert, orbit=orbit, **kw).train(
                         demos, rng=rng, progress=self.progress, checkpoint_dir=str(d / "progress"))
             save_policy(policy, d / "policy.pt")
@@ -239,7 +245,7 @@ class Pipeline:
                                    noise=MeasurementNoise(kind="radial", scale=1e-3) if noise else None)
             ident = {"spec": str(policy_path), "sha256": file_digest(policy_path), "algorithm": method}
             res = run_evaluation(policy, orbit, evaluation_set(orbit, n_ics), cfg, policy_id=ident, workers=c.workers,
-                                 scheduler=c.scheduler, parts_dir=d / "parts",
+                                 scheduler=self.scheduler, parts_dir=d / "parts",
                                  rng=np.random.default_rng(c.seed) if noise else None, progress=self.progress)
             res.metadata["seed"] = c.seed
             res.save(d / out)
@@ -372,9 +378,10 @@ class Pipeline:
 
 
 def run_pipeline(config: PipelineConfig, workdir: str | os.PathLike[str], *, progress: bool = True,
-                 stream: TextIO | None = None) -> dict[str, Any]:
-    """Run or resume the pipeline; returns the JSON summary (stages run/skipped, wall times, reports)."""
-    return Pipeline(config, workdir, progress=progress, stream=stream).run()
+                 stream: TextIO | None = None, scheduler: str | None = None) -> dict[str, Any]:
+    """Run or resume the pipeline (on the Dask cluster of ``scheduler`` when given); returns the
+    JSON summary (stages run/skipped, wall times, reports)."""
+    return Pipeline(config, workdir, progress=progress, stream=stream, scheduler=scheduler).run()
 
 
 def regenerate_report(workdir: str | os.PathLike[str], *, progress: bool = True,

@@ -30,9 +30,10 @@ def mpc_config(config: PipelineConfig) -> Any:
 
 
 @contextlib.contextmanager
-def interactive_expert(orbit: Any, kind: str, config: PipelineConfig) -> Iterator[Any]:
+def interactive_expert(orbit: Any, kind: str, config: PipelineConfig, *,
+                       scheduler: str | None = None) -> Iterator[Any]:
     """The expert of ``kind`` (``"lqr"`` or ``"mpc"``) on ``orbit``, with its labelling processes
-    (``config.workers > 1``) or Dask client (``config.scheduler``) alive for the ``with`` block."""
+    (``config.workers > 1``) or Dask client (``scheduler``) alive for the ``with`` block."""
     if kind == "lqr":
         from learn.experts import lqr_expert
 
@@ -41,7 +42,7 @@ def interactive_expert(orbit: Any, kind: str, config: PipelineConfig) -> Iterato
     from expert.expert_policy import ExpertPolicy
     from fwuav_drake.executors import open_executor
 
-    with open_executor(workers=config.workers, scheduler=config.scheduler) as executor:
+    with open_executor(workers=config.workers, scheduler=scheduler) as executor:
         yield ExpertPolicy(orbit=orbit, config=mpc_config(config), executor=executor, seed=config.seed, strict=False)
 
 

@@ -24,9 +24,6 @@ class PipelineConfig:
             below are what counts).
         seed: seed of every random choice (training, roll-outs, noise, stand-in labels).
         workers: processes for the evaluation and for MPC labels (1: in-process).
-        scheduler: Dask scheduler address (``tcp://host:8786``) that runs the evaluations, the
-            MPC labels and a resumed data-set generation instead of the local processes; like
-            ``workers`` it decides where the work runs, not its results (no stage key holds it).
         solve_orbit: re-solve the orbit (``expert.orbit_finder``, Newton, single shooting, from the
             shipped reference orbit) instead of using the shipped one.
         data_source: ``"auto"`` (the committed data set, see the module docstring) or ``"lqr"``
@@ -58,7 +55,6 @@ class PipelineConfig:
     mode: str = "full"
     seed: int = 0
     workers: int = 1
-    scheduler: str | None = None
     solve_orbit: bool = False
     data_source: str = "auto"
     data_dir: str | None = None

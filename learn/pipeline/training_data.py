@@ -83,9 +83,11 @@ def _usable(inputs: np.ndarray, min_pairs: int) -> bool:
 
 
 def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, data_dir: Path | None = None,
-                           progress: bool = True, log: Callable[[str], None] = print) -> tuple[Any, dict[str, Any]]:
+                           progress: bool = True, log: Callable[[str], None] = print,
+                           scheduler: str | None = None) -> tuple[Any, dict[str, Any]]:
     """The training set of one variant and a JSON record of where it came from (``source``,
-    ``warnings``, pair counts). See the module docstring for the rules."""
+    ``warnings``, pair counts). See the module docstring for the rules. ``scheduler``: a Dask
+    scheduler for a resumed generation (else ``config.workers`` local processes)."""
     from learn.demonstrations import load_training_set
 
     variant = orbit.variant
@@ -119,7 +121,7 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, data_dir: Path
             f"resuming its generation (slow: about 100 s per initial condition per core)")
         generate_dataset(orbit=orbit, n_ics=int(m["n_ics"]), seed=int(m["seed"]), out=data_dir,
                          config=MPCConfig(**mpc), periods=int(m["periods"]), target_pairs=m.get("target_pairs"),
-                         n_zero=_set_size(m)[1], workers=config.workers, scheduler=config.scheduler,
+                         n_zero=_set_size(m)[1], workers=config.workers, scheduler=scheduler,
                          progress=progress)
         ds = load_dataset(data_dir, orbit=orbit, variant=variant)
         if not ds.manifest.get("complete", False):
