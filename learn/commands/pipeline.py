@@ -36,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int_flag(minimum=1, maximum=1024), default=None,
                    help="processes for the evaluation and the MPC labels (default: the CPUs this process may "
                         f"use, os.sched_getaffinity or os.cpu_count: {available_cpus()} here; 1 with --tiny)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the evaluations and the MPC labels on a Dask cluster (e.g. tcp://host:8786)")
     p.add_argument("--solve-orbit", action="store_true", help="re-solve the orbit instead of using the shipped one")
     p.add_argument("--data-dir", default=None, help="expert data-set directory (default data/expert/<variant>)")
     p.add_argument("--data-source", choices=("auto", "lqr"), default=None,
@@ -120,9 +122,13 @@ def run_pipeline_command(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     wall0, cpu0 = time.perf_counter(), _cpu_seconds()
+    if args.scheduler:  # before any stage: the evaluations need it hours later
+        from fwuav_drake.executors import check_scheduler
+
+        check_scheduler(args.scheduler)
     previous = _terminate_as_interrupt()
     try:
-        summary = run_pipeline(config, args.workdir, progress=not args.no_progress)
+        summary = run_pipeline(config, args.workdir, progress=not args.no_progress, scheduler=args.scheduler)
     finally:
         _restore(previous)
     wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
