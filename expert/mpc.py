@@ -83,6 +83,12 @@ class MPCConfig:
             feasible point.
         sqp_chord_slope: after a full SQP step that moved no slope by more than this [rad/s], the
             next iteration keeps the defect Jacobian (a chord step); 0 recomputes it every time.
+        slope_effort_weight: ``lambda`` of a slope-effort term ``lambda/2 sum u^2`` over the
+            horizon's 120 slopes added to the objective [objective units per (rad/s)^2]. 0 (default)
+            is the paper's objective, whose minimisers are far from unique (slopes from different
+            starting guesses differ by 40-130 % at costs within 10-15 %, ``docs/learning.md``); a
+            small ``lambda`` makes the slopes a function of the state, which a network can imitate.
+            ``MPCSolution.cost`` stays the tracking objective without this term.
         snopt_options: further SNOPT options as ``(name, value)`` pairs with SNOPT's own names,
             e.g. ``(("Scale option", 0),)``, set after the ones above (solver "snopt" only).
 
@@ -112,6 +118,7 @@ class MPCConfig:
     sqp_cost_tolerance: float = 1e-4
     sqp_chord_slope: float = 0.3
     snopt_options: tuple[tuple[str, int | float | str], ...] = ()
+    slope_effort_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
@@ -129,6 +136,8 @@ class MPCConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"MPC setting {name} must be positive and finite, got {v}")
+        if not (np.isfinite(self.slope_effort_weight) and self.slope_effort_weight >= 0):
+            raise ValueError(f"MPC setting slope_effort_weight must be non-negative and finite, got {self.slope_effort_weight}")
         if self.attempts < 1 or self.major_iterations_limit < 1:
             raise ValueError("attempts and major_iterations_limit must be at least 1")
         pairs = []
@@ -142,14 +151,16 @@ class MPCConfig:
     def to_dict(self) -> dict[str, Any]:
         """The settings as JSON-ready values (a data set's manifest, the workers' messages).
 
-        ``snopt_options`` is written only when set: the committed data sets were made before it
-        existed, and their manifests must keep matching the defaults."""
+        ``snopt_options`` and ``slope_effort_weight`` are written only when set: the committed data
+        sets were made before they existed, and their manifests must keep matching the defaults."""
         d = dict(self.__dict__)
         d["weights"] = None if self.weights is None else list(self.weights)
         if self.snopt_options:
             d["snopt_options"] = [list(pair) for pair in self.snopt_options]
         else:
             del d["snopt_options"]
+        if not self.slope_effort_weight:
+            del d["slope_effort_weight"]
         return d
 
     def sqp_options(self) -> SQPOptions:
@@ -204,7 +215,8 @@ class MPCProblem(ShootingProblem):
         c = self.config
         super().__init__(orbit, steps_per_period=c.steps_per_period, weights=c.weights,
                          slope_bound_factor=c.slope_bound_factor, fd_step_node=c.fd_step_node,
-                         fd_step_slope=c.fd_step_slope, fd_scheme=c.fd_scheme)
+                         fd_step_slope=c.fd_step_slope, fd_scheme=c.fd_scheme,
+                         slope_effort_weight=c.slope_effort_weight)
 
     def _solver_and_options(self):
         from pydrake.solvers import IpoptSolver, SnoptSolver, SolverOptions

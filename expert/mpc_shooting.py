@@ -100,10 +100,14 @@ class ShootingProblem:
         fd_step_node: difference step on node coordinates [units of ``PV``].
         fd_step_slope: difference step on a slope [rad/s].
         fd_scheme: ``"central"`` or ``"forward"`` differences for the defect Jacobian.
+        slope_effort_weight: ``lambda`` of the slope-effort term ``lambda/2 sum u^2`` over the
+            horizon's 120 slopes [objective units per (rad/s)^2]; 0 is the paper's objective.
     """
 
     def __init__(self, orbit: HoverOrbit, *, steps_per_period: int, weights: tuple[float, ...] | None,
-                 slope_bound_factor: float, fd_step_node: float, fd_step_slope: float, fd_scheme: str) -> None:
+                 slope_bound_factor: float, fd_step_node: float, fd_step_slope: float, fd_scheme: str,
+                 slope_effort_weight: float = 0.0) -> None:
+        self.slope_effort_weight = float(slope_effort_weight)
         self.orbit = orbit
         self.model = orbit.model()
         K = int(steps_per_period)
@@ -358,6 +362,11 @@ class ShootingProblem:
             gn[:, 3 + k] = c * np.einsum("bij,bij->b", DR, WR * dRk)
         g[N_HORIZON_SLOPES:N_HORIZON_SLOPES + N_NODES * NODE_DIM] = gn.ravel()
         g[N_HORIZON_SLOPES + N_NODES * NODE_DIM:] = (c[:, None] * q).ravel()
+        lam = self.slope_effort_weight
+        if lam:
+            u = v[:N_HORIZON_SLOPES]
+            J += 0.5 * lam * float(u @ u)
+            g[:N_HORIZON_SLOPES] += lam * u
         return J, g
 
     def objective_hessian(self, v: np.ndarray) -> np.ndarray:
@@ -381,6 +390,9 @@ class ShootingProblem:
             Jx[15:18, 9:12] = np.diag(W[15:18] * pv[9:12])
             H[n0 + 12 * j: n0 + 12 * j + 12, n0 + 12 * j: n0 + 12 * j + 12] = c[j] * Jx.T @ Jx
             H[q0 + 3 * j: q0 + 3 * j + 3, q0 + 3 * j: q0 + 3 * j + 3] = c[j] * np.eye(3)
+        if self.slope_effort_weight:
+            i = np.arange(N_HORIZON_SLOPES)
+            H[i, i] += self.slope_effort_weight
         return H
 
     def horizon_cost(self, X0: np.ndarray, slopes: np.ndarray, t0: float = 0.0) -> float:

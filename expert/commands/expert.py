@@ -37,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--steps-per-period", type=int_flag(minimum=1, maximum=100_000), default=100, help="CG4 steps per period (default 100)")
     d.add_argument("--feasibility-tolerance", type=float_flag(minimum=0.0, min_exclusive=True), default=None,
                    help="largest accepted shooting defect [units of PV] (default 1e-3)")
+    d.add_argument("--slope-effort-weight", type=float_flag(minimum=0.0), default=None,
+                   help="lambda of a slope-effort term lambda/2 sum u^2 in the MPC objective (default 0: the "
+                        "paper's objective; the 'smooth-expert' recipe uses 1e-3, docs/learning.md)")
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.set_defaults(func=run_dataset)
 
@@ -86,6 +89,8 @@ def _config(args: argparse.Namespace, **kw):
         kw["max_defect"] = max(args.feasibility_tolerance, 1e-2)
     if getattr(args, "steps_per_period", None) is not None:
         kw["steps_per_period"] = args.steps_per_period
+    if getattr(args, "slope_effort_weight", None) is not None:
+        kw["slope_effort_weight"] = args.slope_effort_weight
     return MPCConfig(solver=args.solver, **kw)
 
 
