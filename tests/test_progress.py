@@ -78,7 +78,7 @@ def test_pipeline_command_uses_every_cpu_and_reports_its_wall_and_cpu_time(monke
     assert config_from_args(parser.parse_args(["pipeline", "--tiny"])).workers == 1
     assert config_from_args(parser.parse_args(["pipeline", "--quick", "--workers", "3"])).workers == 3
 
-    def fake_run(config, workdir, progress=True):
+    def fake_run(config, workdir, progress=True, scheduler=None):
         sum(i * i for i in range(200_000))  # some CPU time
         return {"stages": []}
 
@@ -86,6 +86,6 @@ def test_pipeline_command_uses_every_cpu_and_reports_its_wall_and_cpu_time(monke
     assert run_pipeline_command(parser.parse_args(["pipeline", "--quick", "--workdir", "unused"])) == 0
     out, err = capsys.readouterr()
     summary = json.loads(out.strip().splitlines()[-1])
-    assert summary["wall_s"] >= 0 and summary["cpu_s"] >= 0
+    assert summary["wall_s"] > 0 and summary["cpu_s"] > 0  # the fake run spends CPU time
     last = err.strip().splitlines()[-1]
     assert last.startswith("fwuav pipeline: ") and " wall, " in last and "s CPU (this process and its workers)" in last
