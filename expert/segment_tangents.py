@@ -1,0 +1,161 @@
+"""Segment maps with tangent (forward-sensitivity) Jacobians: the linearisation of the CG4 step.
+
+The MPC's segment map ``F_k`` (:mod:`expert.mpc_shooting`) runs ``per_seg`` CG4 steps from a node
+with a start deviation and constant slopes. Instead of differencing whole segments (49 simulations
+of 24 perturbed inputs each), the tangent ``S = d state / d inputs`` (12 x 24 per segment, the
+state's tangent as ``(dx, dtheta, dxdot, dOmega)`` with ``R -> R exp(hat(dtheta))``) is carried
+through every stage of :func:`fwuav_drake.integrators.crouch_grossman_step` (same tableau, same
+stage order): the stage sums are linear, each product of exponentials is differentiated with the
+right Jacobian of SO(3), and each stage acceleration's derivative is
+``d acc / d (theta, xdot, Omega, delta) @ S``. That 6 x 15 acceleration Jacobian is the only
+numerical part: central differences of the selected backend's acceleration
+(:func:`fwuav_drake.dynamics.evaluate_acceleration`) at tiny steps, ``1 + 2 * 15`` states per
+segment and stage, all segments and stages of a CG4 stage in one batch.
+
+The map's small jumps (``model.md`` section 4: a station's lift jumps where ``U_1 U_3`` changes
+sign) make a tiny difference step useless when it straddles a sign change. Of the forward and the
+backward difference at most one straddles it (a jump needs the step to cross it) and it is then far
+larger than the other, so each entry takes the central difference unless the two one-sided ones
+disagree (by more than ``JUMP_TOLERANCE`` of the larger, plus round-off), and then the smaller one:
+the derivative of the smooth piece, ``sgn`` held locally constant, which the spec names as a valid
+sensitivity. The nominal values are this module's own stage evaluation of the same tableau and
+acceleration, equal to the integrator's to round-off (tested).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from fwuav_drake.backends import PARALLEL_MIN_BATCH
+from fwuav_drake.dynamics import evaluate_acceleration
+from fwuav_drake.integrators import CG4_A, CG4_B, CG4_C
+from fwuav_drake.so3 import expm_so3, hat, right_jacobian_so3
+from fwuav_drake.state import pack_state
+
+__all__ = ["propagate_segment_tangents", "ACCELERATION_STEP", "JUMP_FACTOR"]
+
+#: Difference step of the acceleration Jacobian, relative to each input's scale (``PV`` for the
+#: attitude, velocity and rate; 1 rad for the deviation): far below the map's curvature, far above
+#: round-off (about 1e-10 relative error of a column).
+ACCELERATION_STEP = 1e-8
+#: A state whose forward difference in some input changes the acceleration by more than this
+#: factor times that input's median change over the batch straddled a jump (a jump's change does
+#: not shrink with the step: at these steps it is ~1e5 times a smooth one; smooth changes spread
+#: < 200x over the stroke, measured).
+JUMP_FACTOR = 1e3
+
+_N_ACC_INPUTS = 15  # dtheta (3), xdot (3), Omega (3), delta (6)
+
+
+def _accelerations(model, t: np.ndarray, X: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """:func:`fwuav_drake.dynamics.evaluate_acceleration` in slices below the compiled backend's
+    threading threshold: at these sizes (a few hundred states, 50 calls per Jacobian) waking the
+    thread pool cost more CPU than it saved (measured, ``docs/expert.md``)."""
+    n = PARALLEL_MIN_BATCH - 1
+    if len(X) <= n:
+        return evaluate_acceleration(model, t, X, d)
+    return np.concatenate([evaluate_acceleration(model, t[i:i + n], X[i:i + n], d[i:i + n])
+                           for i in range(0, len(X), n)])
+
+
+def _acceleration_jacobian(model, t: np.ndarray, R: np.ndarray, v: np.ndarray, w: np.ndarray, d: np.ndarray,
+                           steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Acceleration (S,6) and its Jacobian (S,6,15) w.r.t. ``(dtheta, xdot, Omega, delta)`` at ``S``
+    states (attitude ``R`` (S,3,3), velocity ``v``, rate ``w`` (S,3), deviation ``d`` (S,6), times
+    ``t`` (S,)): forward differences, one batch of ``16 S`` states (nominal, then +step per input);
+    the states with a straddled jump (module docstring) are redone by backward differences."""
+    S = len(t)
+    n = _N_ACC_INPUTS
+    E = np.concatenate([np.zeros((1, n)), np.diag(steps)])  # (16, 15): row 0 nominal
+    a0, Dp = _differences(model, t, R, v, w, d, E)
+    fwd = Dp / steps[None, :, None]  # (S,15,6)
+    size = np.max(np.abs(Dp), axis=2)  # (S,15): each input's largest change of an acceleration
+    bad = np.any(size > JUMP_FACTOR * np.median(size, axis=0) + 1e-300, axis=1)
+    if np.any(bad):
+        _, Dm = _differences(model, t[bad], R[bad], v[bad], w[bad], d[bad], -E)
+        bwd = -Dm / steps[None, :, None]
+        fwd[bad] = np.where(np.abs(fwd[bad]) <= np.abs(bwd), fwd[bad], bwd)
+    return a0, np.swapaxes(fwd, 1, 2)
+
+
+def _differences(model, t, R, v, w, d, E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Accelerations ``a0`` (S,6) at the states and their changes (S,15,6) under the input offsets
+    ``E[1:]`` (rows of ``E`` (16,15): ``(dtheta, dxdot, dOmega, ddelta)``, row 0 zero)."""
+    S, m = len(t), len(E)
+    Rp = R[:, None] @ expm_so3(E[:, 0:3])[None]  # (S,16,3,3)
+    vp = v[:, None] + E[None, :, 3:6]
+    wp = w[:, None] + E[None, :, 6:9]
+    dp = (d[:, None] + E[None, :, 9:15]).reshape(-1, 6)
+    X = pack_state(np.zeros((S, m, 3)), Rp, vp, wp).reshape(-1, 18)
+    acc = _accelerations(model, np.repeat(t, m), X, dp).reshape(S, m, 6)
+    return acc[:, 0], acc[:, 1:] - acc[:, :1]
+
+
+def _rotate_tangent(theta: np.ndarray, phi: np.ndarray, dphi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``R E`` with ``E = exp(hat(phi))``: the exponential ``E`` (S,3,3) and the new attitude tangent
+    ``E^T theta + J_r(phi) dphi`` (S,3,P) from the old one ``theta`` (S,3,P) and ``dphi`` (S,3,P)."""
+    E = expm_so3(phi)
+    return E, np.swapaxes(E, 1, 2) @ theta + right_jacobian_so3(phi) @ dphi
+
+
+def propagate_segment_tangents(model, t_start: np.ndarray, x: np.ndarray, R: np.ndarray, v: np.ndarray,
+                               w: np.ndarray, d: np.ndarray, rate: np.ndarray, tangent: np.ndarray,
+                               d_tangent: np.ndarray, rate_tangent: np.ndarray, *, dt: float, steps: int,
+                               ref_x: np.ndarray, acc_steps: np.ndarray) -> tuple:
+    """Integrate ``S`` segments ``steps`` CG4 steps of ``dt`` [s] with their tangents.
+
+    Args:
+        t_start: (S,) segment start times [s]; ``x, R, v, w`` the start states ((S,3), (S,3,3), ...).
+        d, rate: (S,6) start deviation [rad] and slopes [rad/s] (deviation ``d + rate tau``).
+        tangent: (S,12,P) the start state's tangent w.r.t. the ``P`` inputs; ``d_tangent``,
+            ``rate_tangent`` (S,6,P) those of ``d`` and ``rate``.
+        ref_x: (S, steps, 3) the reference positions of the left Riemann sum of the position error.
+        acc_steps: (15,) difference steps of :func:`_acceleration_jacobian`.
+
+    Returns ``(x, R, v, w, tangent, integral, integral_tangent)`` at the segment ends: the integral
+    ``sum dt (x - ref_x)`` (S,3) and its tangent (S,3,P).
+    """
+    S, _, P = tangent.shape
+    integ = np.zeros((S, 3))
+    dinteg = np.zeros((S, 3, P))
+    Tx, Tth, Tv, Tw = (tangent[:, 0:3], tangent[:, 3:6], tangent[:, 6:9], tangent[:, 9:12])
+    dd = d_tangent.copy()
+    for i in range(steps):
+        integ += dt * (x - ref_x[:, i])
+        dinteg += dt * Tx
+        t0 = t_start + i * dt
+        d_i = d + rate * (i * dt)
+        xi = []      # stage (v, w, dv, dw, R, dtheta)
+        zetas = []   # stage (acc, dacc) with acc (S,6), dacc (S,6,P)
+        for s in range(5):
+            if s == 0:
+                vs, ws, Tvs, Tws, Rs, Tths = v, w, Tv, Tw, R, Tth
+            else:
+                vs, ws, Tvs, Tws = v.copy(), w.copy(), Tv.copy(), Tw.copy()
+                Rs, Tths = R, Tth
+                for j in range(s):
+                    a = dt * CG4_A[s, j]
+                    vs = vs + a * zetas[j][0][:, 0:3]
+                    ws = ws + a * zetas[j][0][:, 3:6]
+                    Tvs = Tvs + a * zetas[j][1][:, 0:3]
+                    Tws = Tws + a * zetas[j][1][:, 3:6]
+                    E, Tths = _rotate_tangent(Tths, a * xi[j][1], a * xi[j][3])
+                    Rs = Rs @ E
+            tau = CG4_C[s] * dt
+            ds = d_i + rate * tau
+            Tds = dd + tau * rate_tangent
+            acc, A = _acceleration_jacobian(model, t0 + tau, Rs, vs, ws, ds, acc_steps)
+            dacc = A[:, :, 0:3] @ Tths + A[:, :, 3:6] @ Tvs + A[:, :, 6:9] @ Tws + A[:, :, 9:15] @ Tds
+            xi.append((vs, ws, Tvs, Tws, Rs, Tths))
+            zetas.append((acc, dacc))
+        x = x + dt * sum(CG4_B[j] * xi[j][0] for j in range(5))
+        Tx = Tx + dt * sum(CG4_B[j] * xi[j][2] for j in range(5))
+        for j in range(5):
+            b = dt * CG4_B[j]
+            E, Tth = _rotate_tangent(Tth, b * xi[j][1], b * xi[j][3])
+            R = R @ E
+        v = v + dt * sum(CG4_B[j] * zetas[j][0][:, 0:3] for j in range(5))
+        w = w + dt * sum(CG4_B[j] * zetas[j][0][:, 3:6] for j in range(5))
+        Tv = Tv + dt * sum(CG4_B[j] * zetas[j][1][:, 0:3] for j in range(5))
+        Tw = Tw + dt * sum(CG4_B[j] * zetas[j][1][:, 3:6] for j in range(5))
+        dd = dd + dt * rate_tangent
+    return x, R, v, w, np.concatenate([Tx, Tth, Tv, Tw], 1), integ, dinteg
