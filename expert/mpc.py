@@ -64,9 +64,12 @@ class MPCConfig:
             ``constr_viol_tol``); defects are in units of ``PV``.
         fd_step_node: central-difference step on node coordinates [units of ``PV``].
         fd_step_slope: central-difference step on a slope [rad/s].
-        fd_scheme: defect Jacobian by ``"central"`` differences (default: two simulations per
-            column) or ``"forward"`` ones (one; first-order error at these large steps: on 20 bench
-            problems ~10 % less time, more SQP iterations, costs +0.4 % median, up to +14 %).
+        fd_scheme: defect Jacobian by ``"central"`` differences of whole segments (default: two
+            simulations per column), ``"forward"`` ones (one; first-order error at these large
+            steps: on 20 bench problems ~10 % less time, more SQP iterations, costs +0.4 % median,
+            up to +14 %) or ``"tangent"`` sensitivities through the CG4 stages
+            (:mod:`expert.segment_tangents`: the derivative of the map's smooth pieces; on the
+            bench problems ~1.6x less CPU than central, other local optima, see ``docs/expert.md``).
         attempts: solves per MPC period before it is flagged as failed (first guess + retries).
         cost_threshold: acceptance requires a finite objective below this value.
         min_evaluations: acceptance requires at least this many problem evaluations (the analogue

@@ -100,7 +100,8 @@ class ShootingProblem:
         slope_bound_factor: bound ``|u| <= factor * f`` [rad/s].
         fd_step_node: difference step on node coordinates [units of ``PV``].
         fd_step_slope: difference step on a slope [rad/s].
-        fd_scheme: ``"central"`` or ``"forward"`` differences for the defect Jacobian.
+        fd_scheme: the defect Jacobian by ``"central"`` or ``"forward"`` differences of whole
+            segments, or ``"tangent"`` sensitivities (:mod:`expert.segment_tangents`).
     """
 
     def __init__(self, orbit: HoverOrbit, *, steps_per_period: int, weights: tuple[float, ...] | None,

@@ -8,18 +8,21 @@ through every stage of :func:`fwuav_drake.integrators.crouch_grossman_step` (sam
 stage order): the stage sums are linear, each product of exponentials is differentiated with the
 right Jacobian of SO(3), and each stage acceleration's derivative is
 ``d acc / d (theta, xdot, Omega, delta) @ S``. That 6 x 15 acceleration Jacobian is the only
-numerical part: central differences of the selected backend's acceleration
-(:func:`fwuav_drake.dynamics.evaluate_acceleration`) at tiny steps, ``1 + 2 * 15`` states per
-segment and stage, all segments and stages of a CG4 stage in one batch.
+numerical part: forward differences of the selected backend's acceleration
+(:func:`fwuav_drake.dynamics.evaluate_acceleration`) at tiny steps (``ACCELERATION_STEP`` of each
+input's scale), ``1 + 15`` states per segment and stage, all 20 segments of a CG4 stage in one batch:
+``16 * 20 * 50`` accelerations per Jacobian against ``49 * 20 * 50`` for central differences of
+whole segments.
 
 The map's small jumps (``model.md`` section 4: a station's lift jumps where ``U_1 U_3`` changes
-sign) make a tiny difference step useless when it straddles a sign change. Of the forward and the
-backward difference at most one straddles it (a jump needs the step to cross it) and it is then far
-larger than the other, so each entry takes the central difference unless the two one-sided ones
-disagree (by more than ``JUMP_TOLERANCE`` of the larger, plus round-off), and then the smaller one:
-the derivative of the smooth piece, ``sgn`` held locally constant, which the spec names as a valid
-sensitivity. The nominal values are this module's own stage evaluation of the same tableau and
-acceleration, equal to the integrator's to round-off (tested).
+sign) make a tiny difference step useless when it straddles a sign change: the change is then the
+jump, not ``step x slope``. A straddled jump does not shrink with the step, so at these steps it is
+~1e5 times a smooth change; a state whose change in some input exceeds ``JUMP_FACTOR`` times that
+input's median over the batch is redone by backward differences (which cannot straddle the same
+jump) and each entry takes the smaller of the two: the derivative of the smooth piece with ``sgn``
+held locally constant, the sensitivity ``model.md`` names as valid. The nominal values are this
+module's own stage evaluation of the same tableau and acceleration, equal to the integrator's to
+round-off (tested).
 """
 from __future__ import annotations
 

@@ -119,6 +119,56 @@ def test_forward_difference_jacobian_matches_the_extrapolated_derivative(referen
     assert np.linalg.norm(J - J_cen) / np.linalg.norm(J_cen) > 1e-6  # a different scheme
 
 
+def test_tangent_jacobian_matches_the_extrapolated_derivative(reference_orbit, point, true_jacobian_columns):
+    """fd_scheme="tangent" (forward sensitivities through the CG4 stages): the same nominal
+    defects as the integrator's, and the derivative of the defect function: within 1e-5 of the
+    extrapolated truth on node and integral columns (the map is smooth there) and within 1e-3 on
+    slope columns whose truth is resolved (spread < 1e-3). Where the map's jumps make the truth
+    itself spread by > 1e-3, the tangent (the derivative of the smooth pieces, ``sgn`` held) and the
+    large-step differences part by up to ~30 % (measured); only a gross error is caught there."""
+    tan = MPCProblem(reference_orbit, MPCConfig(fd_scheme="tangent"))
+    cen = MPCProblem(reference_orbit, MPCConfig())
+    c0, J = tan.defects(point, REFERENCE_CASE, 0.0)
+    np.testing.assert_allclose(c0, cen.defects(point, REFERENCE_CASE, 0.0, jacobian=False)[0], rtol=0, atol=1e-12)
+    resolved = 0
+    for col, err in _column_errors(J, true_jacobian_columns).items():
+        spread = true_jacobian_columns[col][1]
+        if col >= N_HORIZON_SLOPES:
+            assert err < 1e-5, f"column {col}: relative error {err:.2e}"
+        elif spread < 1e-3:
+            resolved += 1
+            assert err < 1e-3, f"slope column {col}: relative error {err:.2e} (truth spread {spread:.1e})"
+        else:
+            assert err < 0.5, f"slope column {col}: relative error {err:.2e} (truth spread {spread:.1e})"
+    assert resolved >= 1
+
+
+def test_tangent_acceleration_differences_step_around_a_jump(monkeypatch):
+    """A forward difference that straddles a jump of the acceleration is redone backwards: the
+    acceleration Jacobian is the smooth derivative (a jump in one input just above one state)."""
+    import expert.segment_tangents as st
+    from fwuav_drake.state import unpack_state
+
+    slope = np.arange(1.0, 7.0)
+
+    def fake_acceleration(model, t, X, d):
+        s = unpack_state(X)
+        smooth = np.outer(s.xdot[:, 0] + 2.0 * s.Omega[:, 1] + d[:, 0], slope)
+        return smooth + 1e-3 * (s.xdot[:, 0] > 0.1 + 0.5e-8)[:, None]  # the jump: just above state 0
+
+    monkeypatch.setattr(st, "evaluate_acceleration", fake_acceleration)
+    S = 8
+    R = np.repeat(np.eye(3)[None], S, 0)
+    v = np.zeros((S, 3))
+    v[:, 0] = np.linspace(0.1, 0.5, S)
+    steps = np.full(15, 1e-8)
+    a0, A = st._acceleration_jacobian(None, np.zeros(S), R, v, np.zeros((S, 3)), np.zeros((S, 6)), steps)
+    expected = np.zeros((6, 15))
+    expected[:, 3], expected[:, 7], expected[:, 9] = slope, 2.0 * slope, slope
+    for k in range(S):
+        np.testing.assert_allclose(A[k], expected, rtol=1e-6, atol=1e-6)
+
+
 def test_batched_nominal_defects_equal_single_point_evaluations(problem, point):
     """defects_many (the SQP's batched line search) gives, row by row, the defects that the
     Jacobian evaluation computes for each point on its own (a different batch composition)."""
