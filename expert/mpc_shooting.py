@@ -42,7 +42,7 @@ from fwuav_drake.so3 import expm_so3, hat, right_jacobian_so3, so3_log
 from fwuav_drake.state import pack_state, unpack_state
 from fwuav_drake.tracking import state_weights
 
-from .segment_tangents import ACCELERATION_STEP, propagate_segment_tangents
+from .segment_tangents import tangent_segment_maps
 from .sqp import SQPProblem
 from .supplied_derivatives import with_supplied_derivatives
 
@@ -233,7 +233,9 @@ class ShootingProblem:
         if not jacobian:
             return self.nominal_segment_maps(X0, t0, slopes[None], nodes[None], counter=counter)[0], None, None
         if self.fd_scheme == "tangent":
-            return self._tangent_segment_maps(X0, t0, slopes, nodes, counter)
+            if counter is not None:
+                counter.count += 1
+            return tangent_segment_maps(self, X0, t0, slopes, nodes)
         a = slopes.reshape(N_NODES, N_CHANNELS)
         delta0 = self.h * np.concatenate([np.zeros((1, N_CHANNELS)), np.cumsum(a, 0)[:-1]], 0)
         # Stack the inputs of every segment; row 0 of each block is the nominal point.
@@ -263,46 +265,6 @@ class ShootingProblem:
         J = np.swapaxes(np.einsum("cr,krm->kcm", plan1[1] / eye1[:, None], B1), 1, 2)  # (19, 15, 24)
         J0 = J0.T
         return Y, J0, J
-
-    def _tangent_segment_maps(self, X0: np.ndarray, t0: float, slopes: np.ndarray, nodes: np.ndarray,
-                              counter: EvaluationCounter | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`segment_maps` with the Jacobians by tangent propagation through the CG4 steps
-        (:mod:`expert.segment_tangents`); the 24 inputs of every segment in the order of ``J``."""
-        pv = self.scales
-        a = slopes.reshape(N_NODES, N_CHANNELS)
-        delta0 = self.h * np.concatenate([np.zeros((1, N_CHANNELS)), np.cumsum(a, 0)[:-1]], 0)
-        starts = np.empty((N_NODES, 18))
-        starts[0] = np.asarray(X0, float)
-        starts[1:] = self.chart_to_state(nodes[:-1], self.node_rows[:-1])
-        st = unpack_state(starts)
-        P = NODE_DIM + 2 * N_CHANNELS
-        T = np.zeros((N_NODES, NODE_DIM, P))  # d start state / d (node_{k-1}, delta_k, slopes_k)
-        T[1:, 0:3, 0:3] = np.diag(pv[0:3])
-        T[1:, 3:6, 3:6] = right_jacobian_so3(pv[3:6] * nodes[:-1, 3:6]) * pv[3:6]
-        T[1:, 6:9, 6:9] = np.diag(pv[6:9])
-        T[1:, 9:12, 9:12] = np.diag(pv[9:12])
-        Td = np.zeros((N_NODES, N_CHANNELS, P))
-        Td[1:, :, NODE_DIM:NODE_DIM + N_CHANNELS] = np.eye(N_CHANNELS)
-        Tr = np.zeros((N_NODES, N_CHANNELS, P))
-        Tr[:, :, NODE_DIM + N_CHANNELS:] = np.eye(N_CHANNELS)
-        seg = np.arange(N_NODES)
-        rows = seg[:, None] * self.per_seg + np.arange(self.per_seg)[None]
-        acc_steps = ACCELERATION_STEP * np.concatenate([pv[3:12], np.ones(N_CHANNELS)])
-        with np.errstate(all="ignore"):
-            x, R, v, w, Tend, integ, dinteg = propagate_segment_tangents(
-                self.model, t0 + seg * self.h, st.x, st.R, st.xdot, st.Omega, delta0, a, T, Td, Tr, dt=self.dt,
-                steps=self.per_seg, ref_x=self._ref_x[rows], acc_steps=acc_steps)
-            end_rows = (seg + 1) * self.per_seg
-            X_end = pack_state(x, R, v, w)
-            eta = so3_log(np.swapaxes(self._ref_R[end_rows], -1, -2) @ R)
-            Y = np.concatenate([self.state_to_chart(X_end, end_rows), integ * self.weights[0:3]], -1)
-            dY = np.concatenate([Tend[:, 0:3] / pv[0:3, None],
-                                 np.linalg.solve(right_jacobian_so3(eta), Tend[:, 3:6]) / pv[3:6, None],
-                                 Tend[:, 6:9] / pv[6:9, None], Tend[:, 9:12] / pv[9:12, None],
-                                 dinteg * self.weights[0:3, None]], 1)  # (20, 15, 24)
-        if counter is not None:
-            counter.count += 1
-        return Y, dY[0, :, NODE_DIM + N_CHANNELS:], dY[1:]
 
     # -- the NLP pieces -----------------------------------------------------------------------
     def split(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -31,10 +31,11 @@ import numpy as np
 from fwuav_drake.backends import PARALLEL_MIN_BATCH
 from fwuav_drake.dynamics import evaluate_acceleration
 from fwuav_drake.integrators import CG4_A, CG4_B, CG4_C
-from fwuav_drake.so3 import expm_so3, hat, right_jacobian_so3
-from fwuav_drake.state import pack_state
+from fwuav_drake.slope_policies import N_CHANNELS
+from fwuav_drake.so3 import expm_so3, right_jacobian_so3, so3_log
+from fwuav_drake.state import pack_state, unpack_state
 
-__all__ = ["propagate_segment_tangents", "ACCELERATION_STEP", "JUMP_FACTOR"]
+__all__ = ["tangent_segment_maps", "propagate_segment_tangents", "ACCELERATION_STEP", "JUMP_FACTOR"]
 
 #: Difference step of the acceleration Jacobian, relative to each input's scale (``PV`` for the
 #: attitude, velocity and rate; 1 rad for the deviation): far below the map's curvature, far above
@@ -46,7 +47,9 @@ ACCELERATION_STEP = 1e-8
 #: < 200x over the stroke, measured).
 JUMP_FACTOR = 1e3
 
-_N_ACC_INPUTS = 15  # dtheta (3), xdot (3), Omega (3), delta (6)
+_N_ACC_INPUTS = 15
+#: The state tangent ``(dx, dtheta, dxdot, dOmega)``: also the node chart's dimension.
+_TANGENT_DIM = 12  # dtheta (3), xdot (3), Omega (3), delta (6)
 
 
 def _accelerations(model, t: np.ndarray, X: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -162,3 +165,44 @@ def propagate_segment_tangents(model, t_start: np.ndarray, x: np.ndarray, R: np.
         Tw = Tw + dt * sum(CG4_B[j] * zetas[j][1][:, 3:6] for j in range(5))
         dd = dd + dt * rate_tangent
     return x, R, v, w, np.concatenate([Tx, Tth, Tv, Tw], 1), integ, dinteg
+
+
+def tangent_segment_maps(problem, X0: np.ndarray, t0: float, slopes: np.ndarray, nodes: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`expert.mpc_shooting.ShootingProblem.segment_maps` of ``problem`` (its charts,
+    reference and weights) with the Jacobians by tangent propagation: ``(Y, J0, J)``, the 24 inputs
+    of every segment in the order of ``J`` (node, start deviation, slopes)."""
+    pv = problem.scales
+    n_nodes = len(problem.node_rows)
+    a = slopes.reshape(n_nodes, N_CHANNELS)
+    delta0 = problem.h * np.concatenate([np.zeros((1, N_CHANNELS)), np.cumsum(a, 0)[:-1]], 0)
+    starts = np.empty((n_nodes, 18))
+    starts[0] = np.asarray(X0, float)
+    starts[1:] = problem.chart_to_state(nodes[:-1], problem.node_rows[:-1])
+    st = unpack_state(starts)
+    P = _TANGENT_DIM + 2 * N_CHANNELS
+    T = np.zeros((n_nodes, _TANGENT_DIM, P))  # d start state / d (node_{k-1}, delta_k, slopes_k)
+    T[1:, 0:3, 0:3] = np.diag(pv[0:3])
+    T[1:, 3:6, 3:6] = right_jacobian_so3(pv[3:6] * nodes[:-1, 3:6]) * pv[3:6]
+    T[1:, 6:9, 6:9] = np.diag(pv[6:9])
+    T[1:, 9:12, 9:12] = np.diag(pv[9:12])
+    Td = np.zeros((n_nodes, N_CHANNELS, P))
+    Td[1:, :, _TANGENT_DIM:_TANGENT_DIM + N_CHANNELS] = np.eye(N_CHANNELS)
+    Tr = np.zeros((n_nodes, N_CHANNELS, P))
+    Tr[:, :, _TANGENT_DIM + N_CHANNELS:] = np.eye(N_CHANNELS)
+    seg = np.arange(n_nodes)
+    rows = seg[:, None] * problem.per_seg + np.arange(problem.per_seg)[None]
+    acc_steps = ACCELERATION_STEP * np.concatenate([pv[3:12], np.ones(N_CHANNELS)])
+    with np.errstate(all="ignore"):
+        x, R, v, w, Tend, integ, dinteg = propagate_segment_tangents(
+            problem.model, t0 + seg * problem.h, st.x, st.R, st.xdot, st.Omega, delta0, a, T, Td, Tr, dt=problem.dt,
+            steps=problem.per_seg, ref_x=problem._ref_x[rows], acc_steps=acc_steps)
+        end_rows = (seg + 1) * problem.per_seg
+        X_end = pack_state(x, R, v, w)
+        eta = so3_log(np.swapaxes(problem._ref_R[end_rows], -1, -2) @ R)
+        Y = np.concatenate([problem.state_to_chart(X_end, end_rows), integ * problem.weights[0:3]], -1)
+        dY = np.concatenate([Tend[:, 0:3] / pv[0:3, None],
+                             np.linalg.solve(right_jacobian_so3(eta), Tend[:, 3:6]) / pv[3:6, None],
+                             Tend[:, 6:9] / pv[6:9, None], Tend[:, 9:12] / pv[9:12, None],
+                             dinteg * problem.weights[0:3, None]], 1)  # (20, 15, 24)
+    return Y, dY[0, :, _TANGENT_DIM + N_CHANNELS:], dY[1:]

@@ -297,3 +297,23 @@ def test_reference_case_error_falls_every_period(reference_orbit, weights):
     assert run.slopes.shape == (3, 60) and run.states.shape == (301, 18)
     # The deviation returns to zero every period: each applied period's slopes sum to zero.
     assert np.max(np.abs(run.slopes.reshape(3, 10, 6).sum(1))) < 1e-9
+
+
+@pytest.mark.slow
+def test_bench_expert_solves_the_same_problems_with_the_previous_default():
+    """`fwuav bench expert` holds the NumPy backend with central differences next to ours, on the
+    same problem: with the default scheme (central) the two backends reach the same cost."""
+    import argparse
+
+    from expert.bench import bench_expert
+    from fwuav_drake.backends import get_backend
+
+    before = get_backend()
+    out = bench_expert(argparse.Namespace(problems=1, baseline_problems=0, quick=True, variant="reference",
+                                          baseline_cap_s=None))
+    assert get_backend() == before
+    assert out["baseline_problems"] == 0 and out["numpy_backend_fd_scheme"] == "central"
+    assert len(out["ours"]) == len(out["numpy_backend_runs"]) == 1
+    assert out["numpy_backend_runs"][0]["accepted"] and out["ours"][0]["accepted"]
+    assert out["cost_ratio_vs_numpy_backend"] == pytest.approx(1.0, abs=1e-6)
+    assert out["numpy_backend_median_solve_s"] > 0 and out["cpu_speedup_vs_numpy_backend"] > 0
