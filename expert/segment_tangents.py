@@ -38,18 +38,18 @@ from fwuav_drake.state import pack_state, unpack_state
 __all__ = ["tangent_segment_maps", "propagate_segment_tangents", "ACCELERATION_STEP", "JUMP_FACTOR"]
 
 #: Difference step of the acceleration Jacobian, relative to each input's scale (``PV`` for the
-#: attitude, velocity and rate; 1 rad for the deviation): far below the map's curvature, far above
-#: round-off (about 1e-10 relative error of a column).
+#: attitude, velocity and rate; 1 rad for the deviation): truncation and round-off both ~1e-8
+#: (the node columns of the map come out within ~1e-7 of the Richardson truth, measured).
 ACCELERATION_STEP = 1e-8
 #: A state whose forward difference in some input changes the acceleration by more than this
-#: factor times that input's median change over the batch straddled a jump (a jump's change does
+#: factor times that input's median change over the batch (the 20 segments) straddled a jump (a jump's change does
 #: not shrink with the step: at these steps it is ~1e5 times a smooth one; smooth changes spread
 #: < 200x over the stroke, measured).
 JUMP_FACTOR = 1e3
 
-_N_ACC_INPUTS = 15
+_N_ACC_INPUTS = 15  # dtheta (3), xdot (3), Omega (3), delta (6)
 #: The state tangent ``(dx, dtheta, dxdot, dOmega)``: also the node chart's dimension.
-_TANGENT_DIM = 12  # dtheta (3), xdot (3), Omega (3), delta (6)
+_TANGENT_DIM = 12
 
 
 def _accelerations(model, t: np.ndarray, X: np.ndarray, d: np.ndarray) -> np.ndarray:
