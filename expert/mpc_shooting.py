@@ -42,6 +42,7 @@ from fwuav_drake.so3 import expm_so3, hat, right_jacobian_so3, so3_log
 from fwuav_drake.state import pack_state, unpack_state
 from fwuav_drake.tracking import state_weights
 
+from .segment_tangents import tangent_segment_maps
 from .sqp import SQPProblem
 from .supplied_derivatives import with_supplied_derivatives
 
@@ -58,7 +59,7 @@ __all__ = [
     "INTEGRAL_DIM",
 ]
 
-FD_SCHEMES = ("central", "forward")
+FD_SCHEMES = ("central", "forward", "tangent")
 HORIZON_PERIODS = 2
 #: Decision slopes of the horizon (two periods of ``slope_policies.N_SLOPES``): 120.
 N_HORIZON_SLOPES = HORIZON_PERIODS * N_SLOPES
@@ -99,7 +100,8 @@ class ShootingProblem:
         slope_bound_factor: bound ``|u| <= factor * f`` [rad/s].
         fd_step_node: difference step on node coordinates [units of ``PV``].
         fd_step_slope: difference step on a slope [rad/s].
-        fd_scheme: ``"central"`` or ``"forward"`` differences for the defect Jacobian.
+        fd_scheme: the defect Jacobian by ``"central"`` or ``"forward"`` differences of whole
+            segments, or ``"tangent"`` sensitivities (:mod:`expert.segment_tangents`).
         slope_effort_weight: ``lambda`` of the slope-effort term ``lambda/2 sum u^2`` over the
             horizon's 120 slopes [objective units per (rad/s)^2]; 0 is the paper's objective.
     """
@@ -234,6 +236,10 @@ class ShootingProblem:
         """
         if not jacobian:
             return self.nominal_segment_maps(X0, t0, slopes[None], nodes[None], counter=counter)[0], None, None
+        if self.fd_scheme == "tangent":
+            if counter is not None:
+                counter.count += 1
+            return tangent_segment_maps(self, X0, t0, slopes, nodes)
         a = slopes.reshape(N_NODES, N_CHANNELS)
         delta0 = self.h * np.concatenate([np.zeros((1, N_CHANNELS)), np.cumsum(a, 0)[:-1]], 0)
         # Stack the inputs of every segment; row 0 of each block is the nominal point.

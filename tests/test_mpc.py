@@ -119,6 +119,56 @@ def test_forward_difference_jacobian_matches_the_extrapolated_derivative(referen
     assert np.linalg.norm(J - J_cen) / np.linalg.norm(J_cen) > 1e-6  # a different scheme
 
 
+def test_tangent_jacobian_matches_the_extrapolated_derivative(reference_orbit, point, true_jacobian_columns):
+    """fd_scheme="tangent" (forward sensitivities through the CG4 stages): the same nominal
+    defects as the integrator's, and the derivative of the defect function: within 1e-5 of the
+    extrapolated truth on node and integral columns (the map is smooth there) and within 1e-3 on
+    slope columns whose truth is resolved (spread < 1e-3). Where the map's jumps make the truth
+    itself spread by > 1e-3, the tangent (the derivative of the smooth pieces, ``sgn`` held) and the
+    large-step differences part by up to ~30 % (measured); only a gross error is caught there."""
+    tan = MPCProblem(reference_orbit, MPCConfig(fd_scheme="tangent"))
+    cen = MPCProblem(reference_orbit, MPCConfig())
+    c0, J = tan.defects(point, REFERENCE_CASE, 0.0)
+    np.testing.assert_allclose(c0, cen.defects(point, REFERENCE_CASE, 0.0, jacobian=False)[0], rtol=0, atol=1e-12)
+    resolved = 0
+    for col, err in _column_errors(J, true_jacobian_columns).items():
+        spread = true_jacobian_columns[col][1]
+        if col >= N_HORIZON_SLOPES:
+            assert err < 1e-5, f"column {col}: relative error {err:.2e}"
+        elif spread < 1e-3:
+            resolved += 1
+            assert err < 1e-3, f"slope column {col}: relative error {err:.2e} (truth spread {spread:.1e})"
+        else:
+            assert err < 0.5, f"slope column {col}: relative error {err:.2e} (truth spread {spread:.1e})"
+    assert resolved >= 1
+
+
+def test_tangent_acceleration_differences_step_around_a_jump(monkeypatch):
+    """A forward difference that straddles a jump of the acceleration is redone backwards: the
+    acceleration Jacobian is the smooth derivative (a jump in one input just above one state)."""
+    import expert.segment_tangents as st
+    from fwuav_drake.state import unpack_state
+
+    slope = np.arange(1.0, 7.0)
+
+    def fake_acceleration(model, t, X, d):
+        s = unpack_state(X)
+        smooth = np.outer(s.xdot[:, 0] + 2.0 * s.Omega[:, 1] + d[:, 0], slope)
+        return smooth + 1e-3 * (s.xdot[:, 0] > 0.1 + 0.5e-8)[:, None]  # the jump: just above state 0
+
+    monkeypatch.setattr(st, "evaluate_acceleration", fake_acceleration)
+    S = 8
+    R = np.repeat(np.eye(3)[None], S, 0)
+    v = np.zeros((S, 3))
+    v[:, 0] = np.linspace(0.1, 0.5, S)
+    steps = np.full(15, 1e-8)
+    a0, A = st._acceleration_jacobian(None, np.zeros(S), R, v, np.zeros((S, 3)), np.zeros((S, 6)), steps)
+    expected = np.zeros((6, 15))
+    expected[:, 3], expected[:, 7], expected[:, 9] = slope, 2.0 * slope, slope
+    for k in range(S):
+        np.testing.assert_allclose(A[k], expected, rtol=1e-6, atol=1e-6)
+
+
 def test_batched_nominal_defects_equal_single_point_evaluations(problem, point):
     """defects_many (the SQP's batched line search) gives, row by row, the defects that the
     Jacobian evaluation computes for each point on its own (a different batch composition)."""
@@ -247,3 +297,23 @@ def test_reference_case_error_falls_every_period(reference_orbit, weights):
     assert run.slopes.shape == (3, 60) and run.states.shape == (301, 18)
     # The deviation returns to zero every period: each applied period's slopes sum to zero.
     assert np.max(np.abs(run.slopes.reshape(3, 10, 6).sum(1))) < 1e-9
+
+
+@pytest.mark.slow
+def test_bench_expert_solves_the_same_problems_with_the_previous_default():
+    """`fwuav bench expert` holds the NumPy backend with central differences next to ours, on the
+    same problem: with the default scheme (central) the two backends reach the same cost."""
+    import argparse
+
+    from expert.bench import bench_expert
+    from fwuav_drake.backends import get_backend
+
+    before = get_backend()
+    out = bench_expert(argparse.Namespace(problems=1, baseline_problems=0, quick=True, variant="reference",
+                                          baseline_cap_s=None))
+    assert get_backend() == before
+    assert out["baseline_problems"] == 0 and out["numpy_backend_fd_scheme"] == "central"
+    assert len(out["ours"]) == len(out["numpy_backend_runs"]) == 1
+    assert out["numpy_backend_runs"][0]["accepted"] and out["ours"][0]["accepted"]
+    assert out["cost_ratio_vs_numpy_backend"] == pytest.approx(1.0, abs=1e-6)
+    assert out["numpy_backend_median_solve_s"] > 0 and out["cpu_speedup_vs_numpy_backend"] > 0
