@@ -149,11 +149,11 @@ def _measure_rhs(*, variant: str, quick: bool) -> dict[str, float]:
 
 def _compile_seconds(model, orbit) -> dict[str, Any]:
     """First calls of the compiled kernel in this process: compiling, or loading numba's disk cache."""
-    from . import compiled_kernel
+    from . import compiled_integration, compiled_kernel
     from .integrators import CG4_A, CG4_B, CG4_C
 
     start = time.perf_counter()
-    compiled_kernel.warm_up(model, (CG4_A, CG4_B, CG4_C), orbit.X0)
+    compiled_integration.warm_up(model, (CG4_A, CG4_B, CG4_C), orbit.X0)
     return {"first_calls_s": round(time.perf_counter() - start, 3), "per_entry_point_s": dict(compiled_kernel.COMPILE_SECONDS),
             "cache_dir": os.environ.get("NUMBA_CACHE_DIR")}
 

@@ -6,7 +6,9 @@ as they are (``register_jitable``), and the elementwise functions of ``_fast_ops
 ``math`` forms on floats. What this module adds is the data movement of one state: unpack it,
 call those functions, sum the two wings' 50 stations and the appendages' contributions in
 loops, and write the result; then the loop over the batch (``prange`` over numba's threads from
-:data:`~fwuav_drake.backends.PARALLEL_MIN_BATCH` states on) and one Crouch-Grossman step per state.
+:data:`~fwuav_drake.backends.PARALLEL_MIN_BATCH` states on). The kinematics that depend on the time
+only are evaluated once for a batch that shares its time (a table), not once per state. The
+Crouch-Grossman steps built on this are :mod:`fwuav_drake.compiled_integration`'s.
 
 Compiled code is cached on disk (``cache=True``) in a folder named after a hash of the kernel's
 source files, so an edit of any of them compiles afresh (numba itself only watches the file of
@@ -35,7 +37,7 @@ from .kinematics import KINEMATICS_PARAMETERS
 
 #: The files whose functions are compiled (an edit of any of them compiles afresh).
 KERNEL_SOURCES = ("_fast_ops.py", "aerodynamics.py", "kernel_math.py", "kinematics.py", "reduced_equations.py",
-                  "so3.py", "state.py", "compiled_kernel.py")
+                  "so3.py", "state.py", "compiled_kernel.py", "compiled_integration.py")
 
 
 def _source_hash() -> str:
@@ -58,7 +60,7 @@ from numba.extending import overload, register_jitable  # noqa: E402
 
 numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
 
-__all__ = ["batch_acceleration", "cg4_step", "COMPILE_SECONDS", "warm_up"]
+__all__ = ["batch_acceleration", "COMPILE_SECONDS"]
 
 #: IEEE semantics (a diverged state gives inf/NaN, never raises), no fast-math reordering.
 _OPTIONS = {"error_model": "numpy"}
@@ -117,6 +119,7 @@ _integrands = aerodynamics.blade_element_integrands
 _stroke_shapes = kinematics.stroke_shapes
 _wing_side = kinematics.wing_side_components
 _abdomen = kinematics.abdomen_components
+_StrokeShapes = kinematics.StrokeShapes
 _deviated = kinematics.deviated_wing_parameters
 _expm = so3.expm_so3_components
 _mm = _fast_ops.mm
@@ -140,19 +143,65 @@ def _wing_loads(w, u0, u2, w0, w2, r_signed, WM, signs):
     return sx0 * signs[0, w, 0], sz0 * signs[1, w, 0], sz1 * signs[1, w, 1], sx1 * signs[0, w, 1]
 
 
+#: Width of a row of the time table: the stroke shapes (12) and the abdomen's ``(theta, Q, W, W_dot)`` (16).
+_TIME_WIDTH = 28
+
+
 @njit(cache=True, **_OPTIONS)
-def _state_acceleration(t, R, xdot, Om, d, has_d, kin, wind, apps, flags, A0, J_B, mass, r_signed, WM, signs):
-    """``(xddot, Omegadot)`` of one state: ``R`` row-major 9-tuple, ``xdot``/``Om``/``wind`` 3-tuples,
-    ``d`` the six deviations (``has_d``), ``kin`` the 16 kinematics parameters, ``apps`` (n, 13)
-    appendage constants ``(m, mu, nu, J)``, ``flags = (consistent, multibody, abdomen_fixed)``,
-    ``mass = (m, g, m g)``."""
-    consistent, multibody, abdomen_fixed = flags
-    f, beta, phi_m, phi_K, phi_0, theta_m, theta_C, theta_0 = kin[0], kin[1], kin[2], kin[3], kin[4], kin[5], kin[6], kin[7]
-    theta_a, psi_m, psi_a, psi_0, psi_N, theta_A_m, theta_A_0, theta_A_a = (
-        kin[8], kin[9], kin[10], kin[11], kin[12], kin[13], kin[14], kin[15])
+def _time_kinematics(t, kin, abdomen_fixed):
+    """The kinematics that depend on the time ``t`` only (not on the state or the deviations): the
+    stroke shapes of both wings and the abdomen's motion, for the 16 parameters ``kin``."""
+    sh = _stroke_shapes(kin[0], kin[1], kin[3], kin[5], kin[6], kin[8], kin[12], kin[10], t)
+    return sh, _abdomen(kin[0], 0.0 if abdomen_fixed else kin[13], kin[14], kin[15], t)
+
+
+@njit(cache=True, **_OPTIONS)
+def _time_table(times, kin, abdomen_fixed):
+    """:func:`_time_kinematics` at every time of ``times`` (n,), one row of :data:`_TIME_WIDTH` each:
+    computed once for a batch that shares its times and kinematics, instead of once per state."""
+    table = np.empty((times.shape[0], _TIME_WIDTH))
+    for j in range(times.shape[0]):
+        sh, ab = _time_kinematics(times[j], kin, abdomen_fixed)
+        row = table[j]
+        for k in range(12):
+            row[k] = sh[k]
+        row[12] = ab[0]
+        for k in range(9):
+            row[13 + k] = ab[1][k]
+        for k in range(3):
+            row[22 + k] = ab[2][k]
+            row[25 + k] = ab[3][k]
+    return table
+
+
+@njit(cache=True, **_OPTIONS)
+def _time_row(r):
+    """A row of :func:`_time_table` back as :func:`_time_kinematics`' values (the same floats)."""
+    sh = _StrokeShapes(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11])
+    ab = (r[12], (r[13], r[14], r[15], r[16], r[17], r[18], r[19], r[20], r[21]), (r[22], r[23], r[24]),
+          (r[25], r[26], r[27]))  # fmt: skip
+    return sh, ab
+
+
+@njit(cache=True, **_OPTIONS)
+def _kinematics_at(table, j, t, kin, abdomen_fixed):
+    """The time-only kinematics: row ``j`` of ``table``, or computed at ``t`` when the table is empty
+    (per-state times or kinematics)."""
+    if table.shape[0] > 0:
+        return _time_row(table[j])
+    return _time_kinematics(t, kin, abdomen_fixed)
+
+
+@njit(cache=True, **_OPTIONS)
+def _state_acceleration(sh, ab, R, xdot, Om, d, has_d, kin, wind, apps, flags, A0, J_B, mass, r_signed, WM, signs):
+    """``(xddot, Omegadot)`` of one state: ``sh, ab`` the time-only kinematics (:func:`_time_kinematics`),
+    ``R`` row-major 9-tuple, ``xdot``/``Om``/``wind`` 3-tuples, ``d`` the six deviations (``has_d``),
+    ``kin`` the 16 kinematics parameters, ``apps`` (n, 13) appendage constants ``(m, mu, nu, J)``,
+    ``flags = (consistent, multibody, abdomen_fixed)``, ``mass = (m, g, m g)``."""
+    consistent, multibody, _ = flags
+    phi_m, phi_0, theta_0, psi_m, psi_0 = kin[2], kin[4], kin[7], kin[9], kin[11]
     v_air = _mtv(R, (xdot[0] - wind[0], xdot[1] - wind[1], xdot[2] - wind[2]))
     s_g = (R[6], R[7], R[8])
-    sh = _stroke_shapes(f, beta, phi_K, theta_m, theta_C, theta_a, psi_N, psi_a, t)
     if has_d:
         right, left = _deviated(phi_m, phi_0, theta_0, psi_m, d)
     else:
@@ -168,8 +217,6 @@ def _state_acceleration(t, R, xdot, Om, d, has_d, kin, wind, apps, flags, A0, J_
         part = _wing_body_loads(Q, mu, fx, fz, mx, mz)
         for j in range(9):
             wing_sum[j] += part[j]
-    amp = 0.0 if abdomen_fixed else theta_A_m
-    ab = _abdomen(f, amp, theta_A_0, theta_A_a, t)
     Om2 = (2.0 * Om[0], 2.0 * Om[1], 2.0 * Om[2])
     tot = np.zeros(21)
     for k in range(apps.shape[0]):
@@ -203,87 +250,38 @@ def _row(a, i):
 
 
 @njit(cache=True, **_OPTIONS)
-def _acceleration_of(i, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, out):
+def _acceleration_of(i, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, table, out):
     c = X[i]
-    d, v = _row(D, i), _row(V, i)
+    d, v, kin = _row(D, i), _row(V, i), _row(K, i)
+    sh, ab = _kinematics_at(table, 0, _row(t, i), kin, flags[2])
     acc = _state_acceleration(
-        _row(t, i), _attitude(c), (c[12], c[13], c[14]), (c[15], c[16], c[17]), (d[0], d[1], d[2], d[3], d[4], d[5]),
-        has_d, _row(K, i), (v[0], v[1], v[2]), apps, flags, A0, J_B, mass, r_signed, WM, signs)
+        sh, ab, _attitude(c), (c[12], c[13], c[14]), (c[15], c[16], c[17]), (d[0], d[1], d[2], d[3], d[4], d[5]),
+        has_d, kin, (v[0], v[1], v[2]), apps, flags, A0, J_B, mass, r_signed, WM, signs)
     for j in range(6):
         out[i, j] = acc[j]
 
 
 @njit(cache=True, **_OPTIONS)
+def _shared_table(t, K, flags):
+    """The time table of one evaluation time ``t`` (1,) when the batch shares it and the kinematics
+    ``K`` (1, 16); otherwise empty (each state computes its own)."""
+    if t.shape[0] == 1 and K.shape[0] == 1:
+        return _time_table(t, K[0], flags[2])
+    return np.empty((0, _TIME_WIDTH))
+
+
+@njit(cache=True, **_OPTIONS)
 def _accelerations_serial(t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, out):
+    table = _shared_table(t, K, flags)
     for i in range(X.shape[0]):
-        _acceleration_of(i, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, out)
+        _acceleration_of(i, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, table, out)
 
 
 @njit(cache=True, parallel=True, **_OPTIONS)
 def _accelerations_parallel(t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, out):
+    table = _shared_table(t, K, flags)
     for i in prange(X.shape[0]):
-        _acceleration_of(i, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, out)
-
-
-@njit(cache=True, **_OPTIONS)
-def _stage_sum(y0, h, A, i, Z, k):
-    s = 0.0
-    for j in range(i):
-        s += A[j] * Z[j, k]
-    return y0 + h * s
-
-
-@njit(cache=True, **_OPTIONS)
-def _cg4_of(i, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, out):
-    """One Crouch-Grossman step of state ``i``: ``tableau = (A (5, 4), b (5,), c (5,))`` of
-    ``integrators``; the deviation is ``d + rate tau``; ``V`` the wind at the stage times (5 or 1, P, 3)."""
-    A, b, cc = tableau
-    c = X[i]
-    ti, hi, d0, r0, kin = _row(t0, i), _row(h, i), _row(D, i), _row(rate, i), _row(K, i)
-    R0 = _attitude(c)
-    xi0 = (c[12], c[13], c[14], c[15], c[16], c[17])
-    XI = np.empty((5, 6))
-    Z = np.empty((5, 6))
-    for s in range(5):
-        R = R0
-        for j in range(s):  # R0 exp(h a_s0 Omega_0) ... exp(h a_s,s-1 Omega_s-1)
-            ha = hi * A[s, j]
-            R = _mm(R, _expm(ha * XI[j, 3], ha * XI[j, 4], ha * XI[j, 5]))
-        for k in range(6):
-            XI[s, k] = _stage_sum(xi0[k], hi, A[s], s, Z, k)
-        tau = cc[s] * hi
-        d = (d0[0] + r0[0] * tau, d0[1] + r0[1] * tau, d0[2] + r0[2] * tau,
-             d0[3] + r0[3] * tau, d0[4] + r0[4] * tau, d0[5] + r0[5] * tau)  # fmt: skip
-        v = _row(_row(V, s), i)
-        acc = _state_acceleration(ti + tau, R, (XI[s, 0], XI[s, 1], XI[s, 2]), (XI[s, 3], XI[s, 4], XI[s, 5]), d, has_d,
-                                  kin, (v[0], v[1], v[2]), apps, flags, A0, J_B, mass, r_signed, WM, signs)
-        for k in range(6):
-            Z[s, k] = acc[k]
-    R1 = R0
-    for j in range(5):
-        hb = hi * b[j]
-        R1 = _mm(R1, _expm(hb * XI[j, 3], hb * XI[j, 4], hb * XI[j, 5]))
-    x1 = (_stage_sum(c[0], hi, b, 5, XI, 0), _stage_sum(c[1], hi, b, 5, XI, 1),
-          _stage_sum(c[2], hi, b, 5, XI, 2))  # fmt: skip
-    v1 = (_stage_sum(xi0[0], hi, b, 5, Z, 0), _stage_sum(xi0[1], hi, b, 5, Z, 1),
-          _stage_sum(xi0[2], hi, b, 5, Z, 2))  # fmt: skip
-    w1 = (_stage_sum(xi0[3], hi, b, 5, Z, 3), _stage_sum(xi0[4], hi, b, 5, Z, 4),
-          _stage_sum(xi0[5], hi, b, 5, Z, 5))  # fmt: skip
-    X1 = _layout(x1, R1, v1, w1)
-    for k in range(18):
-        out[i, k] = X1[k]
-
-
-@njit(cache=True, **_OPTIONS)
-def _cg4_serial(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, out):
-    for i in range(X.shape[0]):
-        _cg4_of(i, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, out)
-
-
-@njit(cache=True, parallel=True, **_OPTIONS)
-def _cg4_parallel(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, out):
-    for i in prange(X.shape[0]):
-        _cg4_of(i, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, out)
+        _acceleration_of(i, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, table, out)
 
 
 # --------------------------------------------------------------------------- Python entry points
@@ -364,37 +362,3 @@ def batch_acceleration(model, t, X: np.ndarray, delta: np.ndarray | None = None)
     _timed("acceleration", lambda: run(tt, X, D, delta is not None, K, V, apps, flags, A0, J_B, mass, r_signed, WM,
                                        signs, out))
     return out
-
-
-def cg4_step(model, t0, X: np.ndarray, h, delta: np.ndarray | None, delta_rate: np.ndarray | None,
-             tableau: tuple) -> np.ndarray:
-    """:func:`fwuav_drake.integrators.crouch_grossman_step` compiled: one CG4 step per state, with
-    that module's ``tableau = (CG4_A, CG4_B, CG4_C)``."""
-    X = np.ascontiguousarray(X, dtype=float)
-    B = X.shape[0]
-    K, apps, flags, A0, J_B, mass, r_signed, WM, signs = _tables(model)
-    tt, hh = _per_state(t0, B, "t0"), _per_state(h, B, "step lengths h")
-    D = np.zeros((1, 6)) if delta is None else _per_state(delta, B, "delta", 6)
-    rate = np.zeros((1, 6)) if delta_rate is None else _per_state(delta_rate, B, "delta_rate", 6)
-    tableau = tuple(np.ascontiguousarray(x, dtype=float) for x in tableau)
-    if model._wind_is_zero or not callable(model.wind):
-        V = _wind(model, tt, B)[None]
-    else:
-        V = np.ascontiguousarray(np.stack([_wind(model, tt + c * hh, B) for c in tableau[2]]))
-    out = np.empty((B, 18))
-    run = _cg4_parallel if _threaded(B) else _cg4_serial
-    _timed("cg4_step", lambda: run(tt, X, hh, D, rate, delta is not None, K, V, apps, flags, A0, J_B, mass, r_signed,
-                                   WM, signs, tableau, out))
-    return out
-
-
-def warm_up(model, tableau: tuple, state: np.ndarray) -> dict[str, float]:
-    """Compile (or load from the disk cache) every entry point for ``model`` at ``state`` (18,);
-    returns :data:`COMPILE_SECONDS`."""
-    X = np.repeat(np.asarray(state, dtype=float)[None], PARALLEL_MIN_BATCH, 0)
-    for B in (1, PARALLEL_MIN_BATCH):
-        batch_acceleration(model, 0.0, X[:B], np.zeros(6))
-        batch_acceleration(model, 0.0, X[:B])
-        cg4_step(model, 0.0, X[:B], 1e-4, np.zeros((B, 6)), np.zeros((B, 6)), tableau)
-        cg4_step(model, 0.0, X[:B], 1e-4, None, None, tableau)
-    return dict(COMPILE_SECONDS)

@@ -170,7 +170,7 @@ def crouch_grossman_step(
     backend (:mod:`fwuav_drake.backends`) runs the same step per state in compiled code.
     """
     if compiled_enabled():
-        from .compiled_kernel import cg4_step
+        from .compiled_integration import cg4_step
 
         return cg4_step(model, t0, X, h, delta, delta_rate, (CG4_A, CG4_B, CG4_C))
     if X.shape[0] > STEP_CHUNK:
@@ -310,16 +310,19 @@ def integrate(
     if delta is not None:
         Ds.append(delta[0])
     with np.errstate(all="ignore"):  # divergence shows as NaN, it never raises
-        for k in range(n_steps):
-            tk = t0 + k * h
-            d = None if delta is None else delta[k]
-            r = None if delta_rate is None else delta_rate[k]
-            X = step(model, tk, X, h, d, r)
-            if (k + 1) % record_every == 0 or k + 1 == n_steps:
-                ts.append(t0 + (k + 1) * h)
-                Xs.append(X)
-                if delta is not None:
-                    Ds.append(d if r is None else d + r * h)
+        if n_steps and method == "cg4" and _compiled_trajectories(model):
+            _record_compiled(model, X, h, n_steps, t0, delta, delta_rate, record_every, ts, Xs, Ds)
+        else:
+            for k in range(n_steps):
+                tk = t0 + k * h
+                d = None if delta is None else delta[k]
+                r = None if delta_rate is None else delta_rate[k]
+                X = step(model, tk, X, h, d, r)
+                if (k + 1) % record_every == 0 or k + 1 == n_steps:
+                    ts.append(t0 + (k + 1) * h)
+                    Xs.append(X)
+                    if delta is not None:
+                        Ds.append(d if r is None else d + r * h)
     Xt = np.stack(Xs, axis=1)
     Dt = None if delta is None else np.stack(Ds, axis=1)
     params = {"method": method, "h": h, "n_steps": int(n_steps), "t0": t0, "model": model.describe()}
@@ -327,6 +330,29 @@ def integrate(
         Xt = Xt[0]
         Dt = None if Dt is None else Dt[0]
     return Trajectory(t=np.asarray(ts), X=Xt, variant=model.variant, parameters=params, delta=Dt)
+
+
+def _compiled_trajectories(model) -> bool:
+    """Whether :func:`integrate` runs its CG4 steps in one compiled call (compiled backend, no callable wind)."""
+    if not compiled_enabled():
+        return False
+    from .compiled_integration import trajectory_supported
+
+    return trajectory_supported(model)
+
+
+def _record_compiled(model, X, h, n_steps, t0, delta, delta_rate, record_every, ts, Xs, Ds) -> None:
+    """:func:`integrate`'s CG4 step loop in one call of :func:`~fwuav_drake.compiled_integration.cg4_trajectory`
+    (bit for bit the loop's steps): appends the loop's records to ``ts``, ``Xs``, ``Ds``."""
+    from .compiled_integration import cg4_trajectory
+
+    rec = cg4_trajectory(model, t0, X, h, n_steps, delta, delta_rate, (CG4_A, CG4_B, CG4_C), record_every)
+    done = [k for k in range(n_steps) if (k + 1) % record_every == 0 or k + 1 == n_steps]
+    for j, k in enumerate(done):
+        ts.append(t0 + (k + 1) * h)
+        Xs.append(rec[:, j])
+        if delta is not None:
+            Ds.append(delta[k] if delta_rate is None else delta[k] + delta_rate[k] * h)
 
 
 def deviation_from_slopes(

@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("numba")
 
-from fwuav_drake import compiled_kernel, kernel_math  # noqa: E402
+from fwuav_drake import compiled_integration, compiled_kernel, kernel_math  # noqa: E402
 from fwuav_drake.backends import BACKENDS, get_backend, set_backend, use_backend  # noqa: E402
 from fwuav_drake.integrators import CG4_A, CG4_B, CG4_C, crouch_grossman_step, rk4_step, simulate  # noqa: E402
 from fwuav_drake.orbit import default_orbit  # noqa: E402
@@ -73,10 +73,10 @@ def test_compiled_batch_rows_equal_single_states():
     model = orbit.model()
     X, t, d, r = _inputs(orbit, 300)
     batch = compiled_kernel.batch_acceleration(model, t, X, d)
-    steps = compiled_kernel.cg4_step(model, t, X, 2e-4, d, r, TABLEAU)
+    steps = compiled_integration.cg4_step(model, t, X, 2e-4, d, r, TABLEAU)
     for i in (0, 17, 299):
         np.testing.assert_array_equal(compiled_kernel.batch_acceleration(model, t[i], X[i:i + 1], d[i]), batch[i:i + 1])
-        np.testing.assert_array_equal(compiled_kernel.cg4_step(model, t[i], X[i:i + 1], 2e-4, d[i], r[i], TABLEAU), steps[i:i + 1])
+        np.testing.assert_array_equal(compiled_integration.cg4_step(model, t[i], X[i:i + 1], 2e-4, d[i], r[i], TABLEAU), steps[i:i + 1])
 
 
 def test_compiled_per_state_kinematics_and_callable_wind_equal_numpy():
@@ -89,7 +89,7 @@ def test_compiled_per_state_kinematics_and_callable_wind_equal_numpy():
     for model in models:
         with use_backend("numpy"):
             ref = model.acceleration(t, X, d, validate=False), crouch_grossman_step(model, t, X, 1e-3, d, r)
-        got = compiled_kernel.batch_acceleration(model, t, X, d), compiled_kernel.cg4_step(model, t, X, 1e-3, d, r, TABLEAU)
+        got = compiled_kernel.batch_acceleration(model, t, X, d), compiled_integration.cg4_step(model, t, X, 1e-3, d, r, TABLEAU)
         assert _relative(got[0], ref[0], ACC_GROUPS) <= RTOL
         assert _relative(got[1], ref[1], STATE_GROUPS) <= RTOL
 
@@ -100,7 +100,7 @@ def test_compiled_divergence_gives_nan_not_an_exception():
     X[1, 15] = np.nan
     X[2, 12] = np.inf
     acc = compiled_kernel.batch_acceleration(orbit.model(), 0.0, X)
-    steps = compiled_kernel.cg4_step(orbit.model(), 0.0, X, 1e-3, None, None, TABLEAU)
+    steps = compiled_integration.cg4_step(orbit.model(), 0.0, X, 1e-3, None, None, TABLEAU)
     assert np.all(np.isfinite(acc[0])) and np.all(np.isfinite(steps[0]))
     assert np.isnan(acc[1]).any() and np.isnan(steps[1]).any() and not np.all(np.isfinite(steps[2]))
 
@@ -135,7 +135,7 @@ def test_backend_switch_is_validated_and_restored():
     with pytest.raises(ValueError, match="backend must be one of"):
         set_backend("fortran")
     assert get_backend() == before
-    assert set(compiled_kernel.COMPILE_SECONDS) <= {"acceleration", "cg4_step"}
+    assert set(compiled_kernel.COMPILE_SECONDS) <= {"acceleration", "cg4_step", "cg4_trajectory"}
 
 
 def test_unknown_backend_in_the_environment_is_one_clear_error():
