@@ -62,7 +62,9 @@ numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
 
 __all__ = ["batch_acceleration", "COMPILE_SECONDS"]
 
-#: IEEE semantics (a diverged state gives inf/NaN, never raises), no fast-math reordering.
+#: IEEE semantics (a diverged state gives inf/NaN, never raises), no fast-math reordering and no
+#: contraction outside the station loop (FMAs there depend on the inlining context, and a CG4 step
+#: would then differ in the last bit between :func:`cg4_step` and a whole run).
 _OPTIONS = {"error_model": "numpy"}
 
 
@@ -293,6 +295,20 @@ _TABLES: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()
 COMPILE_SECONDS: dict[str, float] = {}
 
 
+#: The station tables are padded to a multiple of this many stations (the vector width of the
+#: station loop in doubles, AVX2): no scalar remainder iterations (~7 % on a CG4 step at 50 stations).
+STATION_PADDING = 4
+
+
+def _padded_stations(a: np.ndarray) -> np.ndarray:
+    """Per-station rows (k, N) padded with zero columns to a multiple of :data:`STATION_PADDING`: a
+    padded station has ``r = 0`` and zero weights, so it adds exactly zero to the sums (of a finite state)."""
+    n = -(-a.shape[1] // STATION_PADDING) * STATION_PADDING
+    out = np.zeros((a.shape[0], n))
+    out[:, : a.shape[1]] = a
+    return out
+
+
 def _tables(model) -> tuple:
     """``(K, apps, flags, A0, J_B, mass, r_signed, WM, signs)`` of ``model`` (cached)."""
     tables = _TABLES.get(model)
@@ -306,7 +322,7 @@ def _tables(model) -> tuple:
     K = np.ascontiguousarray(np.stack(params, -1))  # (1 or P, 16)
     flags = (bool(arr.consistent), bool(arr.multibody), bool(arr.abdomen_fixed))
     tables = (K, apps, flags, np.array(arr.A0), np.array(arr.J_B), np.array([arr.m, arr.g, arr.mg]),
-              np.ascontiguousarray(arr.r_signed.reshape(2, -1)), np.ascontiguousarray(arr.WM.T),
+              _padded_stations(arr.r_signed.reshape(2, -1)), _padded_stations(arr.WM.T),
               np.ascontiguousarray(arr.signs[:, :, 0, :]))  # fmt: skip
     _TABLES[model] = tables
     return tables

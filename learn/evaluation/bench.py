@@ -1,6 +1,7 @@
 """``fwuav bench evaluate``: closed-loop evaluator throughput (trajectory-periods per second) by batch
-size, against one trajectory through the Drake Diagram in the same run, and the projected wall time
-of the full 12291 x 200-period evaluation."""
+size, with the backend in use and the NumPy backend in the same process, against one trajectory
+through the Drake Diagram in the same run, and the projected wall time of the full 12291 x 200-period
+evaluation."""
 from __future__ import annotations
 
 import concurrent.futures as cf
@@ -10,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from fwuav_drake.backends import get_backend, use_backend
 from fwuav_drake.benchmarks import machine_info
 from fwuav_drake.orbit import default_orbit
 
@@ -36,22 +38,43 @@ def _rate(fn, n_traj_periods: int) -> tuple[float, float, float]:
     return n_traj_periods / dt, dt, n_traj_periods / max(dc, 1e-9)
 
 
+#: Issue 17: the evaluator's speed-up over the NumPy backend at B = 1024 (same run, per CPU second).
+TARGET_BACKEND_SPEEDUP_1024 = 4.0
+
+_BATCHES = ((1, 2), (256, 1), (1024, 1), (4096, 1))  # (runs, periods)
+
+
+def _rates_by_batch(policy: Any, orbit: Any, model: Any, X: np.ndarray, batches) -> tuple[dict, dict, dict]:
+    """(wall rate, wall seconds, CPU rate) by batch size of :func:`evaluate_batch` with the backend in
+    use; B = 1024 is timed twice and the faster run kept (the same-run backend ratio's batch)."""
+    rates, seconds, cpu_rates = {}, {}, {}
+    for n in (1, 256):  # warm-up (loads the compiled kernel's serial and threaded loops)
+        evaluate_batch(policy, orbit, X[:n], ClosedLoopConfig(periods=1, steps_per_period=10), model=model)
+    for B, periods in batches:
+        cfg = ClosedLoopConfig(periods=periods, divergence_threshold=None)
+        runs = [_rate(lambda: evaluate_batch(policy, orbit, X[:B], cfg, model=model), B * periods)
+                for _ in range(2 if B == 1024 else 1)]  # fmt: skip
+        r, dt, rc = max(runs, key=lambda run: run[2])
+        rates[str(B)], seconds[str(B)], cpu_rates[str(B)] = round(r, 2), round(dt, 3), round(rc, 2)
+    return rates, seconds, cpu_rates
+
+
 def bench_evaluate(args: Any) -> dict[str, Any]:
     """Trajectory-periods per second of :func:`evaluate_batch` (zero policy, 100 CG4 steps per period,
-    projection and clipping on) for batches of 1, 256 and 4096 runs; one run through the Drake Diagram;
-    and (without ``--quick``) two worker processes on two chunks of 1024 against one process on one."""
+    projection and clipping on) for batches of 1, 256, 1024 and 4096 runs with the backend in use and
+    with the NumPy backend in the same run (``--quick``: up to 1024 for the NumPy backend); one run
+    through the Drake Diagram; and (without ``--quick``) two worker processes on two chunks of 1024
+    against one process on one."""
     quick = bool(getattr(args, "quick", False))
     orbit = default_orbit(getattr(args, "variant", None) or "reference")
     model = orbit.model()
     policy = ZeroPolicy()
     X = _states(orbit, 4096)
-    rates, seconds, cpu_rates = {}, {}, {}
-    for B, periods in ((1, 2), (256, 1), (1024, 1), (4096, 1)):
-        cfg = ClosedLoopConfig(periods=periods, divergence_threshold=None)
-        if B == 1:
-            evaluate_batch(policy, orbit, X[:1], ClosedLoopConfig(periods=1), model=model)  # warm-up
-        r, dt, rc = _rate(lambda: evaluate_batch(policy, orbit, X[:B], cfg, model=model), B * periods)
-        rates[str(B)], seconds[str(B)], cpu_rates[str(B)] = round(r, 2), round(dt, 3), round(rc, 2)
+    backend = get_backend()
+    rates, seconds, cpu_rates = _rates_by_batch(policy, orbit, model, X, _BATCHES)
+    with use_backend("numpy"):
+        np_rates, np_seconds, np_cpu = _rates_by_batch(policy, orbit, model, X, _BATCHES[:3] if quick else _BATCHES)
+    backend_speedup = {B: round(cpu_rates[B] / np_cpu[B], 2) for B in np_cpu}
     diagram, reason = None, None
     try:
         from fwuav_drake.systems import build_closed_loop, simulate as simulate_diagram
@@ -74,6 +97,14 @@ def bench_evaluate(args: Any) -> dict[str, Any]:
         "wall_s": seconds,
         # CPU time of this process only: robust to other jobs on the machine (wall rates are not)
         "trajectory_periods_per_cpu_s": cpu_rates,
+        "backend": backend,
+        "numpy_backend_trajectory_periods_per_s": np_rates,
+        "numpy_backend_wall_s": np_seconds,
+        "numpy_backend_trajectory_periods_per_cpu_s": np_cpu,
+        # same process, per CPU second: the backend in use over the NumPy backend
+        "backend_speedup": backend_speedup,
+        "target_backend_speedup_1024": {"target": TARGET_BACKEND_SPEEDUP_1024, "measured": backend_speedup["1024"],
+                                        "met": backend_speedup["1024"] >= TARGET_BACKEND_SPEEDUP_1024},
         "full_run_min_two_idle_cores_from_cpu_time": round(FULL_RUN_TRAJECTORY_PERIODS / (2 * max(cpu_rates.values())) / 60, 1),
         "diagram_periods_per_s": diagram,
         "diagram_unavailable_reason": reason,
