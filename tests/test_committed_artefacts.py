@@ -1,0 +1,40 @@
+"""Every committed data set and policy checkpoint loads, verifies and belongs to its shipped orbit."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from expert.mpc import MPCConfig
+from expert.mpc_dataset import load_dataset
+from fwuav_drake.orbit import default_orbit
+from learn.checkpoints import load_policy
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA_SETS = sorted(p for p in (ROOT / "data" / "expert").iterdir() if (p / "manifest.json").exists())
+POLICIES = sorted((ROOT / "data" / "policies").glob("*/train-*/policy.pt"))
+
+
+def _variant(folder_name: str) -> str:
+    return folder_name.split("-")[0]  # "consistent", "consistent-smooth-expert", "reference", ...
+
+
+@pytest.mark.parametrize("path", DATA_SETS, ids=lambda p: p.name)
+def test_committed_data_set_loads_complete(path):
+    ds = load_dataset(path)  # verifies every shard's hash
+    assert ds.manifest["variant"] == _variant(path.name)
+    assert int(np.sum(~ds.is_zero)) == 1287 and int(np.sum(ds.is_zero)) == 300
+    # the recorded MPC settings are a valid configuration of today's code, which reproduces every
+    # recorded value (settings added since then are absent from older manifests: their defaults)
+    recorded = ds.manifest["mpc"]
+    cfg = MPCConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in recorded.items()}).to_dict()
+    assert {k: cfg[k] for k in recorded} == recorded
+
+
+@pytest.mark.parametrize("path", POLICIES, ids=lambda p: f"{p.parent.parent.name}/{p.parent.name}")
+def test_committed_policy_loads_for_its_orbit(path):
+    variant = _variant(path.parent.parent.name)
+    policy = load_policy(path, orbit=default_orbit(variant), variant=variant)
+    out = policy(np.zeros((2, 12)))
+    assert out.shape == (2, 60) and np.all(np.isfinite(out))
