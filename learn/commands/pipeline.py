@@ -27,9 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workdir", default="runs/pipeline", help="work directory (default runs/pipeline)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--quick", action="store_true",
-                      help="reduced budgets (reduced MPC, 300 ICs x 40 periods): about 5 minutes on 2 idle cores "
-                           "of a Xeon with AVX-512, far longer on a busy or slower machine (28 min measured at a "
-                           "load of 7-9 on 2 cores); it prints its wall and CPU time at the end")
+                      help="reduced budgets (reduced MPC, 300 ICs x 40 periods): about 1.5 minutes on 2 idle cores "
+                           "of a Xeon with AVX-512 (plus a one-off kernel compile of about 30 s), longer on a busy "
+                           "or slower machine; it prints its wall and CPU time at the end")
     mode.add_argument("--tiny", action="store_true",
                       help="smoke test: stand-in LQR expert, a few pairs, runs and periods (about a minute)")
     p.add_argument("--seed", type=seed_flag(), default=0, help="seed of every random choice (default 0)")
