@@ -10,10 +10,6 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-#: Method names of the pipeline's stage folders ``train-<method>``.
-METHOD_LABELS = {"bc": "BC", "dagger": "DAgger", "dart": "DART", "coil": "COIL"}
-
-
 def register_proxy(esub: argparse._SubParsersAction, orbit_args: Callable[[argparse.ArgumentParser], None]) -> None:
     from fwuav_drake.validation import int_flag
     from learn.evaluation.proxy import ProxySettings
@@ -44,10 +40,12 @@ def _policy_paths(args: argparse.Namespace) -> dict[str, Path]:
             raise ValueError(f"--policy expects NAME=PATH, got {item!r}")
         paths[name] = Path(path)
     if args.policies_dir is not None:
+        from learn.pipeline.pipeline_config import METHODS  # the pipeline's (report name, stage key) table
+
         root = Path(args.policies_dir)
         if not root.is_dir():
             raise FileNotFoundError(f"--policies-dir {root} is not a folder")
-        for key, label in METHOD_LABELS.items():
+        for label, key in METHODS:
             p = root / f"train-{key}" / "policy.pt"
             if p.exists():
                 paths.setdefault(label, p)
