@@ -1,8 +1,9 @@
 """Load a learned policy and fly it in the closed-loop Drake Diagram, with a Meshcat replay.
 
 With ``--policy PATH.pt`` (e.g. the shipped ``data/policies/consistent/train-coil/policy.pt``) the
-checkpoint is loaded and flown on the shipped orbit of the variant it was trained for (read from
-the checkpoint; ``--variant`` only checks it, and a mismatch or a bad file is one line of error).
+checkpoint is loaded and flown on the shipped orbit it was trained on (read from the checkpoint:
+e.g. ``reference-verbatim`` for ``data/policies/reference-verbatim-orbit/``; ``--variant`` only
+checks its variant, and a mismatch or a bad file is one line of error).
 Without it, a policy is trained on the spot (on ``--variant``, default ``consistent``) so the
 script runs anywhere: demonstrations of the LQR period-map expert (``learn.experts.lqr_expert``,
 a cheap stand-in for the MPC) at random perturbations, cloned by COIL (or ``--algorithm bc``),
@@ -24,14 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
-from fwuav_drake.orbit import default_orbit
+from fwuav_drake.orbit import default_orbit, shipped_orbit_name
 from fwuav_drake.systems import build_closed_loop, simulate_diagram
 from fwuav_drake.tracking import perturb_states, sample_unit_blocks
 from fwuav_drake.visualization import make_meshcat, publish_recording, save_html
 from learn.algorithms import BC, COIL
 from learn.demonstrations import Demonstrations
 from learn.experts import lqr_expert
-from learn.checkpoints import load_policy, read_policy_metadata, save_policy
+from learn.checkpoints import load_policy, policy_orbit, save_policy
 
 
 def train_stand_in_policy(orbit, algorithm: str, path: Path, seed: int) -> Path:
@@ -62,10 +63,7 @@ def main() -> None:
 
     try:
         if args.policy:
-            variant = read_policy_metadata(args.policy)["variant"]
-            if args.variant not in (None, variant):
-                raise ValueError(f"{args.policy} was trained for the {variant!r} model variant, not {args.variant!r}")
-            orbit = default_orbit(variant)
+            orbit = policy_orbit(args.policy, variant=args.variant)  # the shipped orbit it was trained on
             path = Path(args.policy)
         else:
             orbit = default_orbit(args.variant or "consistent")
@@ -73,8 +71,8 @@ def main() -> None:
         policy = load_policy(path, orbit=orbit, variant=orbit.variant)
     except (ValueError, FileNotFoundError) as err:
         sys.exit(f"{parser.prog}: error: {err}")  # one line, no traceback
-    print(f"loaded {policy!r} ({orbit.variant} model): {policy.network.n_parameters} parameters, "
-          f"||f(0)|| = {policy.f0_norm():.2e} rad/s")
+    print(f"loaded {policy!r} ({orbit.variant} model) on the shipped orbit {shipped_orbit_name(orbit.fingerprint())!r}: "
+          f"{policy.network.n_parameters} parameters, ||f(0)|| = {policy.f0_norm():.2e} rad/s")
 
     rng = np.random.default_rng(args.seed + 1)
     X0 = perturb_states(orbit.X0, args.perturbation * sample_unit_blocks(rng, 1) * orbit.scales)[0]

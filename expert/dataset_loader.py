@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.orbit import HoverOrbit, describe_orbit_mismatch
 
 from .dataset_files import read_manifest, read_shard, shard_mismatch, shard_settings
 
@@ -162,10 +162,9 @@ def load_dataset(path: str | os.PathLike[str], *, orbit: HoverOrbit | None = Non
                              f"the given orbit is {fp['variant']!r}")
         if fp["abdomen"] != mine["abdomen"]:
             raise ValueError(f"data set {out} was made on an orbit with abdomen {mine['abdomen']!r}, not {fp['abdomen']!r}")
-        for k, label in (("frequency", "flapping frequency"), ("X0", "initial state X0"),
-                         ("scales", "perturbation scales (PV)")):
-            if not np.allclose(np.asarray(fp[k], float), np.asarray(mine[k], float), rtol=1e-12, atol=0):
-                raise ValueError(f"data set {out} was made on a different orbit: its {label} differ from the given orbit's")
+        mismatch = describe_orbit_mismatch(mine, fp)
+        if mismatch is not None:
+            raise ValueError(f"data set {out} was made on a different orbit: {mismatch}")
     if not allow_incomplete and not m.get("complete", False):
         raise ValueError(f"data set {out} is not complete (resume it with the same arguments)")
     periods = int(m["periods"])

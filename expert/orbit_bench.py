@@ -1,5 +1,5 @@
 """``fwuav bench orbit``: orbit-solve wall time per variant, formulation and solver, from the
-reference initial guess (the shipped reference orbit), with iteration counts."""
+reference initial guess (the shipped verbatim reference orbit ``reference-verbatim``), with iteration counts."""
 from __future__ import annotations
 
 import argparse
@@ -11,15 +11,15 @@ import numpy as np
 
 
 def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
-    """Solve from the reference orbit for each case; ``--quick`` runs only the ``--variant`` with
+    """Solve from the verbatim reference orbit for each case; ``--quick`` runs only the ``--variant`` with
     the Newton method and SNOPT on multiple shooting (10 major iterations)."""
-    from fwuav_drake.orbit import default_orbit
+    from fwuav_drake.orbit import shipped_orbit
 
     from .orbit_finder import OrbitSolveError, OrbitSolveOptions, solve_orbit
     from .orbit_problem import OrbitProblem
     from .orbit_variables import VARIABLE_NAMES, variables_from_orbit
 
-    init = default_orbit("reference")
+    init = shipped_orbit("reference-verbatim")  # not the reference default: that one is already periodic
     z0 = variables_from_orbit(init.kinematics, init.X0)
     quick = bool(getattr(args, "quick", False))
     variants = [getattr(args, "variant", None) or "reference"] if quick else ["reference", "consistent"]
@@ -34,7 +34,7 @@ def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
     p.evaluate(z0)
     t_eval = time.perf_counter() - t
     c_eval = time.process_time() - c
-    out: dict[str, Any] = {"benchmark": "orbit", "initial_guess": "shipped reference orbit",
+    out: dict[str, Any] = {"benchmark": "orbit", "initial_guess": "shipped verbatim reference orbit",
                            "steps_per_period": 100, "cpu_count": os.cpu_count(),
                            "load_average_1_5_15_min": [round(a, 2) for a in os.getloadavg()],
                            "baseline_single_shooting_value_and_jacobian_s": round(t_eval, 3),

@@ -26,8 +26,9 @@ from .state import validate_state
 from .tracking import perturbation_scales
 from .validation import check_int
 
-__all__ = ["HoverOrbit", "load_orbit", "save_orbit", "default_orbit", "shipped_orbit", "SHIPPED_ORBITS", "ORBIT_FORMAT",
-           "packaged_orbit_path", "fingerprint_difference"]
+__all__ = ["HoverOrbit", "load_orbit", "save_orbit", "default_orbit", "shipped_orbit", "SHIPPED_ORBITS", "DEFAULT_ORBITS",
+           "ORBIT_FORMAT", "packaged_orbit_path", "shipped_orbit_path", "shipped_orbit_name", "stored_orbit",
+           "fingerprint_difference", "describe_orbit_mismatch"]
 
 ORBIT_FORMAT = "fwuav-orbit"
 ORBIT_FORMAT_VERSION = 1
@@ -205,6 +206,26 @@ def fingerprint_difference(stored: dict[str, Any], given: dict[str, Any]) -> tup
     return None
 
 
+def describe_orbit_mismatch(stored: dict[str, Any], given: dict[str, Any]) -> str | None:
+    """One clause saying how two orbit fingerprints differ (``None`` if they agree): the first
+    differing entry (:func:`fingerprint_difference`; a vector by its largest difference) and, when
+    either is a shipped orbit, its name (e.g. an artefact made on ``reference-verbatim`` met with
+    the ``reference-cg4`` default)."""
+    diff = fingerprint_difference(stored, given)
+    if diff is None:
+        return None
+    key, a, b = diff
+    if isinstance(a, list) and isinstance(b, list) and np.shape(a) == np.shape(b):
+        text = f"its orbit {key} differs from the given orbit's by up to {np.max(np.abs(np.subtract(a, b))):.3g}"
+    else:
+        text = f"its orbit {key} is {a!r}, the given orbit's is {b!r}"
+    mine, theirs = shipped_orbit_name(stored), shipped_orbit_name(given)
+    if mine or theirs:
+        text += (f" (made on {f'the shipped orbit {mine!r}' if mine else 'an orbit that is not shipped'}; "
+                 f"the given orbit is {f'the shipped {theirs!r}' if theirs else 'not a shipped one'})")
+    return text
+
+
 def _sample(orbit: HoverOrbit, K: int) -> np.ndarray:
     from .integrators import simulate_model
 
@@ -294,30 +315,83 @@ def save_orbit(orbit: HoverOrbit, path: str | os.PathLike[str]) -> Path:
     return atomic_write_text(path, json.dumps(orbit.to_dict(), indent=1))
 
 
+#: Every orbit shipped with the package, by name (``docs/orbits.md``):
+#:
+#: * ``consistent``: the ``consistent`` variant's orbit (solved here), its default;
+#: * ``reference-cg4``: the periodic orbit of the ``reference`` model nearest the verbatim reference
+#:   orbit under this project's 100-step CG4, the ``reference`` variant's default (since issue 18);
+#: * ``reference-verbatim``: the reference implementation's stored orbit, converted verbatim; it
+#:   closes only to the reference's ode45 accuracy (weighted drift 0.0149 per CG4 period). The
+#:   conformance tests against ``../shared/reference``, the orbit finder's default initial guess and
+#:   the committed ``*-verbatim-orbit`` artefacts use it.
+SHIPPED_ORBITS = {"consistent": "consistent.json", "reference-cg4": "reference_cg4.json",
+                  "reference-verbatim": "reference.json"}
+#: The shipped orbit (a :data:`SHIPPED_ORBITS` name) each variant uses when no orbit is given.
+DEFAULT_ORBITS = {"consistent": "consistent", "reference": "reference-cg4"}
+
+
+def shipped_orbit_path(name: str) -> Path:
+    """Path of the shipped orbit ``name`` (:data:`SHIPPED_ORBITS`)."""
+    if name not in SHIPPED_ORBITS:
+        raise ValueError(f"no shipped orbit is named {name!r}; expected one of {sorted(SHIPPED_ORBITS)}")
+    return Path(str(resources.files("fwuav_drake.data").joinpath("orbits", SHIPPED_ORBITS[name])))
+
+
 def packaged_orbit_path(variant: str) -> Path:
-    """Path of the orbit shipped with the package for ``variant``."""
+    """Path of the default orbit shipped with the package for ``variant`` (:data:`DEFAULT_ORBITS`)."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown model variant {variant!r}; expected one of {VARIANTS}")
-    return Path(str(resources.files("fwuav_drake.data").joinpath("orbits", f"{variant}.json")))
-
-
-#: Every orbit shipped with the package, by name: the default orbit of each variant, plus
-#: ``reference-cg4``, the periodic orbit of the ``reference`` model nearest the verbatim reference
-#: orbit under this project's 100-step CG4 (``docs/orbits.md``; the verbatim one closes only to the
-#: reference's ode45 accuracy).
-SHIPPED_ORBITS = {"consistent": "consistent.json", "reference": "reference.json", "reference-cg4": "reference_cg4.json"}
+    return shipped_orbit_path(DEFAULT_ORBITS[variant])
 
 
 def shipped_orbit(name: str) -> HoverOrbit:
     """A shipped orbit by name (:data:`SHIPPED_ORBITS`)."""
-    if name not in SHIPPED_ORBITS:
-        raise ValueError(f"no shipped orbit is named {name!r}; expected one of {sorted(SHIPPED_ORBITS)}")
-    return load_orbit(Path(str(resources.files("fwuav_drake.data").joinpath("orbits", SHIPPED_ORBITS[name]))))
+    return load_orbit(shipped_orbit_path(name))
 
 
 def default_orbit(variant: str = "consistent") -> HoverOrbit:
-    """The shipped hover orbit of ``variant``."""
+    """The default shipped hover orbit of ``variant`` (:data:`DEFAULT_ORBITS`): ``consistent`` for
+    the consistent variant, ``reference-cg4`` (periodic under 100 CG4 steps) for the reference one."""
     p = packaged_orbit_path(variant)
     if not p.exists():
         raise FileNotFoundError(f"no orbit is shipped for the {variant!r} variant yet ({p})")
     return load_orbit(p)
+
+
+def shipped_orbit_name(fingerprint: dict[str, Any] | None) -> str | None:
+    """The name of the shipped orbit whose :meth:`HoverOrbit.fingerprint` is ``fingerprint`` (as
+    stored in a data set or checkpoint), or ``None`` if no shipped orbit has it."""
+    if not fingerprint:
+        return None
+    for name in SHIPPED_ORBITS:
+        if fingerprint_difference(fingerprint, shipped_orbit(name).fingerprint()) is None:
+            return name
+    return None
+
+
+def stored_orbit(fingerprint: dict[str, Any] | None, *, variant: str | None, what: str) -> HoverOrbit:
+    """The orbit an artefact was made on, for a caller that was given no orbit: the shipped orbit
+    whose fingerprint the artefact stores (``fingerprint``; e.g. ``reference-verbatim`` for a data set
+    or policy made before the reference default changed), never another orbit of the same variant.
+
+    Args:
+        fingerprint: the artefact's stored orbit fingerprint; ``None`` (an artefact that records no
+            orbit) gives the default orbit of ``variant``.
+        variant: the artefact's model variant (checked against the stored orbit's).
+        what: the artefact, for the error message (e.g. ``"data set data/expert/x"``).
+
+    Raises ``ValueError`` (one line) when the stored orbit is not a shipped one: the caller must
+    then be given the orbit file.
+    """
+    if fingerprint is None:
+        if variant is None:
+            raise ValueError(f"{what} records neither an orbit nor a model variant; give its orbit file (--orbit)")
+        return default_orbit(variant)
+    name = shipped_orbit_name(fingerprint)
+    if name is None:
+        raise ValueError(f"{what} was made on an orbit that is not shipped (variant {fingerprint.get('variant')!r}, "
+                         f"f = {fingerprint.get('frequency')!r} Hz); give its orbit file (--orbit)")
+    orbit = shipped_orbit(name)
+    if variant is not None and orbit.variant != variant:
+        raise ValueError(f"{what} is for the {variant!r} variant but stores the {orbit.variant!r} orbit {name!r}")
+    return orbit

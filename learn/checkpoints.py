@@ -23,13 +23,13 @@ from typing import Any
 import torch
 
 from fwuav_drake.fileio import atomic_write_bytes
-from fwuav_drake.orbit import fingerprint_difference
+from fwuav_drake.orbit import describe_orbit_mismatch
 
 from .network import Architecture, CascadeForwardNet
 from .learned_policy import LearnedPolicy
 
-__all__ = ["save_policy", "load_policy", "load_any_policy", "read_policy_metadata", "check_same_orbit", "POLICY_FORMAT",
-           "POLICY_FORMAT_VERSION"]
+__all__ = ["save_policy", "load_policy", "load_any_policy", "read_policy_metadata", "check_same_orbit", "policy_orbit",
+           "POLICY_FORMAT", "POLICY_FORMAT_VERSION"]
 
 POLICY_FORMAT = "fwuav-policy"
 POLICY_FORMAT_VERSION = 1
@@ -128,14 +128,13 @@ def _orbit_fingerprint(orbit: Any) -> dict[str, Any]:
 
 
 def check_same_orbit(stored: dict[str, Any] | None, given: dict[str, Any], path: Path, *, what: str = "policy file") -> None:
-    """Raise ``ValueError`` unless the orbit fingerprint ``stored`` in the file ``path`` (a ``what``)
-    is the ``given`` orbit's (:func:`fwuav_drake.orbit.fingerprint_difference`)."""
+    """Raise ``ValueError`` (one line) unless the orbit fingerprint ``stored`` in the file ``path``
+    (a ``what``) is the ``given`` orbit's (:func:`fwuav_drake.orbit.describe_orbit_mismatch`)."""
     if stored is None:
         raise ValueError(f"{what} {path} records no orbit, so it cannot be checked against the given orbit")
-    diff = fingerprint_difference(stored, given)
-    if diff is not None:
-        key, a, b = diff
-        raise ValueError(f"{what} {path} belongs to another orbit: its orbit {key} is {a!r}, the given orbit's is {b!r}")
+    mismatch = describe_orbit_mismatch(stored, given)
+    if mismatch is not None:
+        raise ValueError(f"{what} {path} belongs to another orbit: {mismatch}")
 
 
 def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str | None = None) -> LearnedPolicy:
@@ -181,3 +180,31 @@ def load_any_policy(spec: str | os.PathLike[str], *, orbit: Any = None, variant:
         kwargs = {k: v for k, v in (("orbit", orbit), ("variant", variant)) if v is not None}
         return load_policy(spec, **kwargs)
     return load_slope_policy(spec)
+
+
+def policy_orbit(paths: Any, *, variant: str | None = None) -> Any:
+    """The orbit the checkpoints ``paths`` (one path or several) were trained on, for a caller given
+    no orbit: the shipped orbit their metadata store (:func:`fwuav_drake.orbit.stored_orbit`), so a
+    policy trained on ``reference-verbatim`` is flown on it, not on the variant's newer default.
+
+    Raises ``ValueError`` (one line) when a checkpoint is for another model ``variant`` than the
+    given one, stores an orbit that is not shipped, or when the checkpoints disagree on the orbit.
+    """
+    from fwuav_drake.orbit import shipped_orbit_name, stored_orbit
+
+    paths = [Path(paths)] if isinstance(paths, (str, os.PathLike)) else [Path(p) for p in paths]
+    if not paths:
+        raise ValueError("policy_orbit needs at least one checkpoint")
+    first_path, first = None, None
+    for p in paths:
+        meta = read_policy_metadata(p)
+        if variant is not None and meta["variant"] != variant:
+            raise ValueError(f"policy file {p} was trained for the {meta['variant']!r} model variant, not {variant!r}")
+        orbit = stored_orbit(meta["orbit"], variant=meta["variant"], what=f"policy file {p}")
+        if first is None:
+            first_path, first = p, orbit
+        elif describe_orbit_mismatch(orbit.fingerprint(), first.fingerprint()) is not None:
+            raise ValueError(f"policy files {first_path} and {p} were trained on different orbits (the shipped "
+                             f"{shipped_orbit_name(first.fingerprint())!r} and {shipped_orbit_name(orbit.fingerprint())!r}); "
+                             "evaluate them separately")
+    return first

@@ -30,9 +30,11 @@ def reference_traj(reference_dir: Path):
 
 @pytest.fixture(scope="session")
 def reference_orbit():
-    from fwuav_drake.orbit import default_orbit
+    """The verbatim reference orbit (``reference-verbatim``), the one ``../shared/reference`` was made
+    on: conformance tests compare against it, not the reference variant's CG4-periodic default."""
+    from fwuav_drake.orbit import shipped_orbit
 
-    return default_orbit("reference")
+    return shipped_orbit("reference-verbatim")
 
 
 @pytest.fixture(scope="session")

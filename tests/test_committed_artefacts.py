@@ -1,4 +1,6 @@
-"""Every committed data set and policy checkpoint loads, verifies and belongs to its shipped orbit."""
+"""Every committed data set and policy checkpoint loads, verifies and belongs to its shipped orbit:
+the default orbit of its variant, or ``reference-verbatim`` for a ``*-verbatim-orbit`` folder (made
+before the reference variant's default became the CG4-periodic orbit)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,8 +10,8 @@ import pytest
 
 from expert.mpc import MPCConfig
 from expert.mpc_dataset import load_dataset
-from fwuav_drake.orbit import default_orbit
-from learn.checkpoints import load_policy
+from fwuav_drake.orbit import DEFAULT_ORBITS, shipped_orbit, shipped_orbit_name, stored_orbit
+from learn.checkpoints import load_policy, policy_orbit
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA_SETS = sorted(p for p in (ROOT / "data" / "expert").iterdir() if (p / "manifest.json").exists())
@@ -17,13 +19,23 @@ POLICIES = sorted((ROOT / "data" / "policies").glob("*/train-*/policy.pt"))
 
 
 def _variant(folder_name: str) -> str:
-    return folder_name.split("-")[0]  # "consistent", "consistent-smooth-expert", "reference", ...
+    return folder_name.split("-")[0]  # "consistent", "consistent-smooth-expert", "reference-verbatim-orbit", ...
+
+
+def _orbit_name(folder_name: str) -> str:
+    """The shipped orbit the folder's name says its artefacts were made on."""
+    return "reference-verbatim" if folder_name.endswith("-verbatim-orbit") else DEFAULT_ORBITS[_variant(folder_name)]
 
 
 @pytest.mark.parametrize("path", DATA_SETS, ids=lambda p: p.name)
 def test_committed_data_set_loads_complete(path):
     ds = load_dataset(path)  # verifies every shard's hash
     assert ds.manifest["variant"] == _variant(path.name)
+    assert shipped_orbit_name(ds.manifest["orbit"]) == _orbit_name(path.name)
+    # loading it without an orbit gives its own (stored) orbit, and loading it with that orbit verifies
+    orbit = stored_orbit(ds.manifest["orbit"], variant=ds.manifest["variant"], what=str(path))
+    assert orbit.fingerprint() == shipped_orbit(_orbit_name(path.name)).fingerprint()
+    load_dataset(path, orbit=orbit, variant=orbit.variant)
     assert int(np.sum(~ds.is_zero)) == 1287 and int(np.sum(ds.is_zero)) == 300
     # the recorded MPC settings are a valid configuration of today's code, which reproduces every
     # recorded value (settings added since then are absent from older manifests: their defaults)
@@ -35,6 +47,8 @@ def test_committed_data_set_loads_complete(path):
 @pytest.mark.parametrize("path", POLICIES, ids=lambda p: f"{p.parent.parent.name}/{p.parent.name}")
 def test_committed_policy_loads_for_its_orbit(path):
     variant = _variant(path.parent.parent.name)
-    policy = load_policy(path, orbit=default_orbit(variant), variant=variant)
+    orbit = policy_orbit(path, variant=variant)  # the orbit stored in the checkpoint, not the variant's default
+    assert orbit.fingerprint() == shipped_orbit(_orbit_name(path.parent.parent.name)).fingerprint()
+    policy = load_policy(path, orbit=orbit, variant=variant)
     out = policy(np.zeros((2, 12)))
     assert out.shape == (2, 60) and np.all(np.isfinite(out))

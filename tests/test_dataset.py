@@ -369,12 +369,12 @@ def test_a_broken_manifest_is_refused_with_how_to_recover(made, reference_orbit,
 def test_the_committed_data_sets_still_load_and_resume(tmp_path):
     """Shards written before fingerprints existed: a valid manifest vouches for them."""
     from expert.mpc import MPCConfig as Config
-    from fwuav_drake.orbit import default_orbit
+    from fwuav_drake.orbit import default_orbit, shipped_orbit
 
     root = os.path.join(os.path.dirname(__file__), "..", "data", "expert")
-    for variant in ("consistent", "reference"):
-        ds = load_dataset(os.path.join(root, variant), orbit=default_orbit(variant), variant=variant,
-                          allow_incomplete=False)
+    for folder, orbit_name in (("consistent", "consistent"), ("reference-verbatim-orbit", "reference-verbatim")):
+        orbit = shipped_orbit(orbit_name)
+        ds = load_dataset(os.path.join(root, folder), orbit=orbit, variant=orbit.variant, allow_incomplete=False)
         assert ds.n_pairs == 1287 + 300
     out = tmp_path / "consistent"
     shutil.copytree(os.path.join(root, "consistent"), out)

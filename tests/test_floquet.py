@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 
 from expert.floquet import floquet_analysis, monodromy_matrix
-from fwuav_drake.orbit import default_orbit
+from fwuav_drake.orbit import default_orbit, shipped_orbit
 
 
-@pytest.fixture(scope="module", params=["reference", "consistent"])
+@pytest.fixture(scope="module", params=["reference-verbatim", "reference-cg4", "consistent"])
 def analysed(request):
-    orbit = default_orbit(request.param)
+    orbit = shipped_orbit(request.param)
     return orbit, floquet_analysis(orbit)
 
 

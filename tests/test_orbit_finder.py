@@ -23,7 +23,7 @@ from expert.orbit_variables import (
     variables_from_orbit,
 )
 from fwuav_drake.integrators import simulate
-from fwuav_drake.orbit import default_orbit, load_orbit
+from fwuav_drake.orbit import default_orbit, load_orbit, shipped_orbit
 from fwuav_drake.tracking import perturbation_scales, tracking_error
 
 REFERENCE_OBJECTIVE = 0.0787  # the reference implementation's value for its orbit
@@ -88,7 +88,7 @@ def test_consistent_orbit_is_periodic_and_complete():
     assert info["solver"]["success"] is True
     assert len(info["floquet"]["multiplier_moduli"]) == 12
     # the orbit differs from the reference orbit (which does not close under this variant)
-    ref = default_orbit("reference")
+    ref = shipped_orbit("reference-verbatim")
     drift = simulate(orbit.model().replace(kinematics=ref.kinematics), ref.X0, periods=1).X[-1]
     assert np.linalg.norm(drift[0:3]) > 1e-3
 

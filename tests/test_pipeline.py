@@ -160,7 +160,7 @@ def _copy_dataset(src: Path, dst: Path) -> None:
 def partial_reference_set(tmp_path: Path) -> Path:
     from learn.pipeline import REPO_DATA
 
-    src = REPO_DATA / "reference"
+    src = REPO_DATA / "reference-verbatim-orbit"  # made on the verbatim reference orbit
     if not (src / "manifest.json").exists():
         pytest.skip("no committed reference data set in this checkout")
     dst = tmp_path / "reference_set"
@@ -180,10 +180,10 @@ def partial_reference_set(tmp_path: Path) -> Path:
 
 def test_quick_uses_the_finished_part_of_an_incomplete_data_set(partial_reference_set: Path) -> None:
     from expert.mpc_dataset import load_dataset
-    from fwuav_drake.orbit import default_orbit
+    from fwuav_drake.orbit import shipped_orbit
     from learn.pipeline import PRESETS, PipelineConfig, prepare_demonstrations
 
-    orbit = default_orbit("reference")
+    orbit = shipped_orbit("reference-verbatim")
     ds = load_dataset(partial_reference_set, orbit=orbit)
     n_expert = int(np.sum(~ds.is_zero))
     config = PipelineConfig(**dict(PRESETS["quick"], variants=("reference",), min_partial_pairs=1))
@@ -199,11 +199,11 @@ def test_quick_uses_the_finished_part_of_an_incomplete_data_set(partial_referenc
 
 
 def test_quick_falls_back_to_the_labelled_stand_in_when_too_few_pairs(partial_reference_set: Path) -> None:
-    from fwuav_drake.orbit import default_orbit
+    from fwuav_drake.orbit import shipped_orbit
     from learn.experts import lqr_expert
     from learn.pipeline import PRESETS, PipelineConfig, prepare_demonstrations
 
-    orbit = default_orbit("reference")
+    orbit = shipped_orbit("reference-verbatim")
     config = PipelineConfig(**dict(PRESETS["quick"], variants=("reference",), min_partial_pairs=10**6,
                                    standin_ics=4, standin_periods=2))
     demos, info = prepare_demonstrations(orbit, config, data_dir=partial_reference_set, log=lambda m: None)
@@ -223,6 +223,25 @@ def test_full_mode_without_a_data_set_names_the_generator_command(tmp_path: Path
     config = PipelineConfig(**dict(PRESETS["full"], variants=("reference",)))
     with pytest.raises(FileNotFoundError, match="fwuav expert dataset"):
         prepare_demonstrations(default_orbit("reference"), config, data_dir=tmp_path / "none", log=lambda m: None)
+
+
+@pytest.mark.parametrize("mode", ["full", "quick"])
+def test_a_data_set_of_another_orbit_is_refused_in_one_line(mode: str) -> None:
+    """The committed verbatim-orbit reference set met with the reference variant's default orbit
+    (reference-cg4), e.g. ``fwuav pipeline --variant reference --data-dir data/expert/reference-verbatim-orbit``:
+    refused by name, never trained on with the other orbit."""
+    from fwuav_drake.orbit import default_orbit
+    from learn.pipeline import PRESETS, REPO_DATA, PipelineConfig, prepare_demonstrations
+
+    data_dir = REPO_DATA / "reference-verbatim-orbit"
+    if not (data_dir / "manifest.json").exists():
+        pytest.skip("no committed verbatim-orbit reference data set in this checkout")
+    config = PipelineConfig(**dict(PRESETS[mode], variants=("reference",)))
+    with pytest.raises(ValueError) as err:
+        prepare_demonstrations(default_orbit("reference"), config, data_dir=data_dir, log=lambda m: None)
+    msg = str(err.value)
+    assert "\n" not in msg and "was made on a different orbit" in msg
+    assert "made on the shipped orbit 'reference-verbatim'; the given orbit is the shipped 'reference-cg4'" in msg
 
 
 def test_config_rejects_bad_settings() -> None:
@@ -319,20 +338,20 @@ def test_reuse_re_checks_the_recorded_digests(tmp_path: Path, capsys) -> None:
     assert "| BC |" in report_md.read_text()
 
 
-@pytest.mark.parametrize("variant", ["consistent", "reference"])
-def test_committed_reports_pipeline_text_regenerates_byte_identically(variant: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize("folder, orbit_name", [("consistent", "consistent"), ("reference-verbatim-orbit", "reference-verbatim")])
+def test_committed_reports_pipeline_text_regenerates_byte_identically(folder: str, orbit_name: str, tmp_path: Path) -> None:
     """The pipeline's parts of a committed full-budget report (the "Pipeline" section of ``report.md``
     and ``pipeline_stages.json``) come back byte for byte from its stage records: the defaults in the
     text are read from their owners, not retyped. (The rest of the report is ``learn.report``'s, from
     the 20 MB evaluation results that are not committed.)"""
-    from fwuav_drake.orbit import default_orbit
+    from fwuav_drake.orbit import shipped_orbit
     from learn.evaluation.initial_conditions import DEFAULT_TRAJECTORY_RUN
     from learn.pipeline import PipelineConfig
     from learn.pipeline.driver import evaluation_set
     from learn.pipeline.interactive_expert import expert_label
     from learn.pipeline.report_text import annotate_report, pipeline_section, write_stages_summary
 
-    committed = Path(__file__).resolve().parents[1] / "docs" / "results" / variant
+    committed = Path(__file__).resolve().parents[1] / "docs" / "results" / folder
     if not (committed / "pipeline_stages.json").exists():
         pytest.skip("no committed report in this checkout")
     ps = json.loads((committed / "pipeline_stages.json").read_text())
@@ -342,7 +361,7 @@ def test_committed_reports_pipeline_text_regenerates_byte_identically(variant: s
     md.write_text(text[: text.index("\n## Pipeline\n")] + "\n")  # the report as learn.report writes it
     section = pipeline_section(config, workdir=Path("runs/pipeline"), recs=ps["stages"], data_info=ps["data"],
                                expert=expert_label(config.expert, config),
-                               evaluation_set_size=len(evaluation_set(default_orbit(variant), None)))
+                               evaluation_set_size=len(evaluation_set(shipped_orbit(orbit_name), None)))
     annotate_report(md, warnings=ps["warnings"], section=section)
     assert md.read_text() == text
     write_stages_summary(tmp_path / "pipeline_stages.json", config, warnings=ps["warnings"], data_info=ps["data"],

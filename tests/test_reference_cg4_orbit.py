@@ -7,13 +7,24 @@ import numpy as np
 import pytest
 
 from fwuav_drake.integrators import simulate
-from fwuav_drake.orbit import default_orbit, shipped_orbit
+from fwuav_drake.orbit import DEFAULT_ORBITS, default_orbit, packaged_orbit_path, shipped_orbit, shipped_orbit_path
 from fwuav_drake.tracking import weighted_error_norm
 
 
 @pytest.fixture(scope="module")
 def orbits():
-    return shipped_orbit("reference-cg4"), default_orbit("reference")
+    return shipped_orbit("reference-cg4"), shipped_orbit("reference-verbatim")
+
+
+def test_it_is_the_reference_variants_default_and_the_verbatim_one_stays_shipped(orbits):
+    periodic, verbatim = orbits
+    assert DEFAULT_ORBITS["reference"] == "reference-cg4"
+    assert default_orbit("reference").fingerprint() == periodic.fingerprint()
+    assert packaged_orbit_path("reference") == shipped_orbit_path("reference-cg4")
+    assert shipped_orbit_path("reference-verbatim").name == "reference.json"  # the file the docs and reports name
+    assert verbatim.fingerprint() != periodic.fingerprint()
+    with pytest.raises(ValueError, match="no shipped orbit is named 'reference'"):
+        shipped_orbit("reference")  # ambiguous since the default changed: refused, not guessed
 
 
 def test_one_free_period_closes(orbits):

@@ -22,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--variant", choices=("reference", "consistent"), default=None,
                    help="model variant (default: the initial orbit's)")
     s.add_argument("--init", default=None,
-                   help="initial-guess orbit file (default: the shipped reference orbit)")
+                   help="initial-guess orbit file (default: the shipped verbatim reference orbit "
+                        "fwuav_drake/data/orbits/reference.json, the guess every shipped orbit was solved from)")
     s.add_argument("--out", required=True, help="orbit file to write (JSON); written only on success")
     s.add_argument("--solver", choices=("snopt", "ipopt", "newton"), default="snopt")
     s.add_argument("--formulation", choices=("single", "multiple"), default="multiple")
@@ -78,11 +79,11 @@ def run_solve(args: argparse.Namespace) -> int:
     from expert.orbit_finder import OrbitSolveError, OrbitSolveOptions, solve_orbit
     from expert.orbit_variables import VARIABLE_NAMES, variables_from_orbit
 
-    from fwuav_drake.orbit import default_orbit, load_orbit, save_orbit
+    from fwuav_drake.orbit import load_orbit, save_orbit, shipped_orbit
 
     if args.formulation == "multiple" and args.steps_per_period % args.nodes:
         raise ValueError(f"--nodes {args.nodes} must divide --steps-per-period {args.steps_per_period}")
-    init = load_orbit(args.init) if args.init else default_orbit("reference")
+    init = load_orbit(args.init) if args.init else shipped_orbit("reference-verbatim")
     extra = {}
     for item in args.solver_option:
         if "=" not in item:

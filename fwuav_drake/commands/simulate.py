@@ -50,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..fileio import atomic_savez, strict_json
-    from ..orbit import default_orbit, load_orbit
+    from ..orbit import default_orbit, load_orbit, shipped_orbit_name
     from ..integrators import simulate
     from ..tracking import perturb_states, sample_unit_blocks, weighted_error_norm
 
@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     diverged_step = int(bad[0]) if bad.size else None
     meta = {
         "variant": variant,
-        "orbit": str(args.orbit or f"packaged:{orbit.variant}"),
+        "orbit": str(args.orbit or f"shipped:{shipped_orbit_name(orbit.fingerprint())}"),
         "orbit_variant": orbit.variant,
         "periods": args.periods,
         "steps_per_period": K,

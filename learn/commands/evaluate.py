@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from fwuav_drake.fileio import strict_json
+from fwuav_drake.orbit import shipped_orbit_name
 from fwuav_drake.validation import float_flag, int_flag, seed_flag
 
 from .evaluate_proxy import register_proxy
@@ -29,9 +30,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     esub.required = True
 
     def orbit_args(q: argparse.ArgumentParser) -> None:
-        q.add_argument("--orbit", default=None, help="orbit file (default: the shipped orbit of --variant)")
+        q.add_argument("--orbit", default=None,
+                       help="orbit file (default: the shipped orbit the policy checkpoint was trained on, "
+                            "else the default orbit of --variant)")
         q.add_argument("--variant", choices=("reference", "consistent"), default=None,
-                       help="shipped orbit to use when --orbit is not given (default consistent)")
+                       help="model variant: checks a checkpoint's; picks the default orbit when neither --orbit "
+                            "nor a checkpoint is given (default consistent)")
         q.add_argument("--n-base", type=int_flag(minimum=1), default=1500,
                        help="base perturbation draws (default 1500, at most 100000)")
         q.add_argument("--ic-seed", type=seed_flag(), default=1, help="seed of the MATLAB-compatible stream (default 1)")
@@ -78,7 +82,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--trajectory", default=None, metavar="NAME[:RUN]",
                    help="plot one closed-loop run of NAME's policy from evaluation run RUN "
                         "(default: the run of base draw 0 at scale 0.1)")
-    q.add_argument("--orbit", default=None, help="orbit file for --trajectory (default: the shipped orbit of --variant)")
+    q.add_argument("--orbit", default=None,
+                   help="orbit file for --trajectory (default: the shipped orbit the --policy-file checkpoints were trained on)")
     q.add_argument("--variant", choices=("reference", "consistent"), default=None)
     q.add_argument("--out", required=True, help="report folder")
     q.set_defaults(func=run_report)
@@ -109,7 +114,7 @@ def run_report(args: argparse.Namespace) -> int:
         if not name or (run and not run.isdigit()):
             raise ValueError(f"--trajectory expects NAME or NAME:RUN with RUN a run index >= 0, got {args.trajectory!r}")
         trajectory = (name, int(run) if run else DEFAULT_TRAJECTORY_RUN)
-        orbit = _orbit(args)
+        orbit = command_orbit(args, _pairs(args.policy_files, "--policy-file").values())
     paths = build_report(args.out, evaluations=_pairs(args.evals, "--eval"),
                          policies=_pairs(args.policy_files, "--policy-file"),
                          noise=_pairs(args.noise_results, "--noise-result"), trajectory=trajectory, orbit=orbit)
@@ -117,16 +122,26 @@ def run_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _orbit(args: argparse.Namespace):
+def command_orbit(args: argparse.Namespace, checkpoints: Any = ()) -> Any:
+    """The orbit of an ``evaluate`` command: ``--orbit``; else the shipped orbit the given policy
+    ``checkpoints`` (``.pt`` paths; other policy specifications are skipped) were trained on, never
+    another orbit of their variant (:func:`learn.checkpoints.policy_orbit`); else the default orbit
+    of ``--variant`` (consistent)."""
     from fwuav_drake.orbit import default_orbit, load_orbit
+    from learn.checkpoints import policy_orbit
 
-    return load_orbit(args.orbit) if args.orbit else default_orbit(args.variant or "consistent")
+    if args.orbit:
+        return load_orbit(args.orbit)
+    pts = [Path(c) for c in checkpoints if Path(c).suffix == ".pt" and Path(c).exists()]
+    if pts:
+        return policy_orbit(pts, variant=args.variant)
+    return default_orbit(args.variant or "consistent")
 
 
 def run_ics(args: argparse.Namespace) -> int:
     from learn.evaluation import evaluation_initial_conditions
 
-    orbit = _orbit(args)
+    orbit = command_orbit(args)
     ics = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed)
     print(strict_json({
         "n_total": len(ics),
@@ -134,7 +149,7 @@ def run_ics(args: argparse.Namespace) -> int:
         "per_scale": ics.per_scale_counts(),
         "scales": ics.info["scales"],
         "keep_below": ics.info["keep_below"],
-        "orbit": str(args.orbit or f"packaged:{orbit.variant}"),
+        "orbit": str(args.orbit or f"shipped:{shipped_orbit_name(orbit.fingerprint())}"),
         "variant": orbit.variant,
     }))  # fmt: skip
     return 0
@@ -166,7 +181,7 @@ def run_policy(args: argparse.Namespace) -> int:
         clip=not args.no_clip, divergence_threshold=args.divergence_threshold if args.divergence_threshold > 0 else None,
         noise=None if args.noise is None else MeasurementNoise(kind=args.noise, scale=args.noise_scale),
     )  # fmt: skip
-    orbit = _orbit(args)
+    orbit = command_orbit(args, [args.policy])
     policy, ident = resolve_policy(args.policy, orbit)
     ics = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed).kept_only()
     if args.n_ics is not None:
@@ -181,7 +196,7 @@ def run_policy(args: argparse.Namespace) -> int:
                             workers=args.workers, scheduler=args.scheduler, parts_dir=parts,
                             rng=np.random.default_rng(args.seed), progress=not args.no_progress)  # fmt: skip
     result.metadata["seed"] = args.seed
-    result.metadata["orbit_path"] = str(args.orbit or f"packaged:{orbit.variant}")
+    result.metadata["orbit_path"] = str(args.orbit or f"shipped:{shipped_orbit_name(orbit.fingerprint())}")
     result.save(out)
     shutil.rmtree(parts, ignore_errors=True)  # the result file now holds every chunk
     summary = summarise_errors(result.errors, frequency=orbit.frequency,

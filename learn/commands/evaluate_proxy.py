@@ -57,16 +57,17 @@ def _policy_paths(args: argparse.Namespace) -> dict[str, Path]:
 
 
 def run_proxy_command(args: argparse.Namespace) -> int:
-    from fwuav_drake.orbit import default_orbit, load_orbit
-    from learn.checkpoints import load_policy
+    from fwuav_drake.orbit import load_orbit
+    from learn.checkpoints import load_policy, policy_orbit
     from fwuav_drake.fileio import strict_json
     from learn.evaluation import evaluation_initial_conditions
     from learn.evaluation.proxy import ProxySettings, run_proxy
 
     settings = ProxySettings(n_hardest=args.n_hardest, n_spread=args.n_spread, periods=args.periods)
     paths = _policy_paths(args)
-    orbit = load_orbit(args.orbit) if args.orbit else default_orbit(args.variant or "consistent")
-    policies = {name: load_policy(p, orbit=orbit) for name, p in paths.items()}  # refuses another orbit/variant
+    # no --orbit: the shipped orbit the checkpoints were trained on (one for all), not the variant's default
+    orbit = load_orbit(args.orbit) if args.orbit else policy_orbit(list(paths.values()), variant=args.variant)
+    policies = {name: load_policy(p, orbit=orbit, variant=args.variant) for name, p in paths.items()}
     kept = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed).kept_only()
     result = run_proxy(policies, orbit, kept, settings=settings, workers=args.workers)
     result["variant"] = orbit.variant

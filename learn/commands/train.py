@@ -3,7 +3,11 @@
 DAgger and DART write their progress after every iteration (``--progress-dir``, default
 ``OUT.progress``): an interrupted run restarted with the same arguments keeps every finished
 iteration's expert labels. The last line of standard output is a JSON summary (``f0_norm``, ``train_mse``, ``n_pairs``,
-``wall_s``, the wall-time split and the output path); progress bars go to standard error.
+``wall_s``, the wall-time split, the orbit and the output path); progress bars go to standard error.
+
+Without ``--orbit`` the policy is trained on the orbit the data set stores (a shipped orbit, e.g.
+``reference-verbatim`` for ``data/expert/reference-verbatim-orbit``), never on another orbit of its
+variant; an explicit ``--orbit`` that is not the data set's is refused in one line.
 """
 from __future__ import annotations
 
@@ -20,7 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Imitation learning of the wing-deviation policy (learn/).")
     p.add_argument("algorithm", choices=("bc", "dagger", "dart", "coil"))
     p.add_argument("--data", required=True, help="data set: an expert data-set directory or a demonstrations .npz")
-    p.add_argument("--orbit", default=None, help="orbit file (default: the packaged orbit of the data set's variant)")
+    p.add_argument("--orbit", default=None,
+                   help="orbit file (default: the shipped orbit the data set was made on, as stored in it; "
+                        "a data set that stores none: the default orbit of its variant)")
     p.add_argument("--seed", type=seed_flag(), default=0, help="seed of every random choice (default 0)")
     p.add_argument("--out", required=True, help="policy checkpoint to write (.pt)")
     p.add_argument("--hidden", type=int_flag(minimum=1), default=None, help="hidden units (default 36; DAgger 60)")
@@ -60,7 +66,7 @@ def _trainer(args):
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from fwuav_drake.orbit import default_orbit, load_orbit
+    from fwuav_drake.orbit import load_orbit, shipped_orbit_name, stored_orbit
     from learn.algorithms import ALGORITHMS
     from learn.demonstrations import Demonstrations
     from learn.demonstrations import load_training_set
@@ -78,8 +84,9 @@ def run(args: argparse.Namespace) -> int:
               "no zero pairs yet)", file=sys.stderr)
     if args.orbit is not None:
         orbit = load_orbit(args.orbit)
-    else:
-        orbit = default_orbit(demos.variant or "consistent")
+    else:  # the data set's own orbit, never the variant's default when that is another one
+        orbit = stored_orbit(demos.metadata.get("orbit"), variant=demos.variant or "consistent",
+                             what=f"the data set {args.data}")
     if demos.variant is not None and demos.variant != orbit.variant:
         raise ValueError(f"the data set {args.data} was made with the {demos.variant!r} variant, the orbit is {orbit.variant!r}")
     if demos.metadata.get("orbit") is not None:
@@ -123,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     final = history.final
     summary = {
         "algorithm": args.algorithm, "out": str(path), "seed": args.seed,
+        "orbit": str(args.orbit or f"shipped:{shipped_orbit_name(orbit.fingerprint())}"),
         "f0_norm": final["f0_norm"], "train_mse": final["train_mse"],
         "n_pairs": int(final.get("n_pairs_after", final["n_pairs"])), "n_parameters": policy.network.n_parameters,
         "data_complete": bool(complete), "wall_s": time.perf_counter() - t0,

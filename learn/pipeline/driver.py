@@ -107,26 +107,28 @@ class Pipeline:
 
     # ---------------------------------------------------------------------------- stages ----
     def _orbit_stage(self, variant: str) -> dict[str, Any]:
-        from fwuav_drake.orbit import default_orbit, packaged_orbit_path, save_orbit
+        from fwuav_drake.orbit import DEFAULT_ORBITS, SHIPPED_ORBITS, save_orbit, shipped_orbit, shipped_orbit_path
 
         c = self.config
-        settings = {"solve_orbit": c.solve_orbit, "packaged": None}
-        src = packaged_orbit_path("reference" if c.solve_orbit else variant)
-        settings["packaged"] = file_digest(src) if src.exists() else None
+        # the shipped default orbit of the variant, or (solve_orbit) the verbatim reference orbit as
+        # the finder's initial guess: the guess every shipped orbit was solved from (docs/orbits.md)
+        name = "reference-verbatim" if c.solve_orbit else DEFAULT_ORBITS[variant]
+        src = shipped_orbit_path(name)
+        settings = {"solve_orbit": c.solve_orbit, "packaged": file_digest(src) if src.exists() else None}
 
         def run(d: Path) -> dict[str, Any]:
             if not c.solve_orbit:
-                orbit = default_orbit(variant)
-                save_orbit(orbit, d / "orbit.json")
-                return {"source": f"shipped orbit fwuav_drake/data/orbits/{variant}.json"}
+                save_orbit(shipped_orbit(name), d / "orbit.json")
+                return {"source": f"shipped orbit fwuav_drake/data/orbits/{SHIPPED_ORBITS[name]}"}
             from expert.orbit_finder import OrbitSolveOptions, solve_orbit
 
-            sol = solve_orbit(default_orbit("reference"), variant=variant,
+            sol = solve_orbit(shipped_orbit(name), variant=variant,
                               options=OrbitSolveOptions(solver="newton", formulation="single"))
             if not sol.success:
                 raise RuntimeError(f"the {variant} orbit solve failed: {sol.status}")
             save_orbit(sol.orbit, d / "orbit.json")
-            return {"source": "re-solved (Newton, single shooting, from the shipped reference orbit)", "status": sol.status}
+            return {"source": "re-solved (Newton, single shooting, from the shipped verbatim reference orbit)",
+                    "status": sol.status}
 
         return self._stage(variant, "orbit", settings, {}, ("orbit.json",), run)
 
