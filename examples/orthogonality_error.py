@@ -6,9 +6,10 @@ flattened 18-vector (``R`` drifts off SO(3)), and ``||R^T R - I||_F`` is plotted
 log scale.
 
 The packaged ``consistent`` orbit (the default, as everywhere in the project) stays finite for the
-full 1000 periods. The open-loop reference hover (the paper's orbit, ``--variant reference``) is
-unstable: from its ``X0`` it leaves the orbit after about 11 periods and the state overflows to NaN
-in period 14 (at 100 steps per period). The script integrates period by period, stops a trajectory
+full 1000 periods. The open-loop reference hover (the paper's model, ``--variant reference``: its
+CG4-periodic orbit ``reference-cg4``) is unstable: from its ``X0`` the state overflows to NaN in
+period 18 (at 100 steps per period; in period 14 from the verbatim orbit,
+``--orbit fwuav_drake/data/orbits/reference.json``, which leaves the orbit after about 11 periods). The script integrates period by period, stops a trajectory
 at its first non-finite state, plots up to that point and records where it diverged.
 
 The computation is :func:`fwuav_drake.orthogonality.compare_orthogonality` and the drawing
@@ -41,7 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--orbit", type=Path, default=None,
                    help="orbit file (our format or the reference hover_orbit.json); default: the packaged orbit of --variant")
     p.add_argument("--variant", choices=("reference", "consistent"), default="consistent",
-                   help="packaged orbit to use when --orbit is not given (default: consistent; reference is the paper's)")
+                   help="default orbit to use when --orbit is not given (default: consistent; reference: reference-cg4, the "
+                        "paper's model on its CG4-periodic orbit; the verbatim one is fwuav_drake/data/orbits/reference.json)")
     p.add_argument("--periods", type=int, default=1000, help="flapping periods to simulate (default 1000)")
     p.add_argument("--steps-per-period", type=int, default=100, help="fixed steps per period (default 100)")
     p.add_argument("--samples-per-period", type=int, default=10,

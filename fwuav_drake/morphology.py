@@ -5,8 +5,8 @@ Two sources, one per model variant (``decisions.md``):
 * ``consistent``: everything is derived from the raw wing table of ``model.md`` section 2 with
   accurate Gauss-Legendre quadrature, the true wing centroid included;
 * ``reference``: the stored values of the reference implementation, verbatim (they carry the
-  halved centroid ``nu_R,y``). They ship inside the packaged reference orbit ``data/orbits/reference.json``,
-  converted from the reference hover orbit.
+  halved centroid ``nu_R,y``). They ship inside the packaged reference orbits (``data/orbits/reference.json``,
+  converted verbatim from the reference hover orbit, and ``reference_cg4.json``, solved from it).
 
 Units: kg, m, kg m^2. The planform polynomials are in centimetres (highest power first), as in
 the reference, and ``scale = 0.01`` converts centimetres to metres.

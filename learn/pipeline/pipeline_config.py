@@ -25,7 +25,8 @@ class PipelineConfig:
         seed: seed of every random choice (training, roll-outs, noise, stand-in labels).
         workers: processes for the evaluation and for MPC labels (1: in-process).
         solve_orbit: re-solve the orbit (``expert.orbit_finder``, Newton, single shooting, from the
-            shipped reference orbit) instead of using the shipped one.
+            shipped verbatim reference orbit ``reference-verbatim``) instead of using the variant's
+            shipped default orbit (``fwuav_drake.orbit.DEFAULT_ORBITS``).
         data_source: ``"auto"`` (the committed data set, see the module docstring) or ``"lqr"``
             (always the stand-in LQR-labelled set).
         data_dir: the expert data-set directory per variant; None: ``data/expert/<variant>``.
