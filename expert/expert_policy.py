@@ -77,6 +77,10 @@ class ExpertPolicy:
         seed: base seed of the retries.
         strict: raise ``RuntimeError`` from :meth:`__call__` when a solve fails every attempt
             (default); with ``strict=False`` the failed label is returned as zeros.
+
+    ``name`` (recorded in a learner's hyperparameters, its checkpoints and progress files) is
+    ``"mpc-expert"`` for the paper's objective and names a slope-effort weight when one is set,
+    so a learner's records say which objective labelled for it.
     """
 
     wants_state = True
@@ -90,6 +94,8 @@ class ExpertPolicy:
         self.seed = int(seed)
         self.strict = bool(strict)
         self._config_dict = self.config.to_dict()
+        if self.config.slope_effort_weight:
+            self.name = f"mpc-expert (slope_effort_weight {self.config.slope_effort_weight:g})"
         self._calls = 0
         #: The :class:`ExpertLabels` of the last ``__call__`` (acceptance flags of every label).
         self.last_labels: ExpertLabels | None = None

@@ -52,7 +52,7 @@ __all__ = ["plot_performance", "plot_noise_boxes", "plot_closed_loop", "plot_ort
 #: Ultimate bounds reported in the paper (BC: no bound).
 PAPER_BOUNDS: dict[str, float | None] = {"BC": None, "DAgger": 0.0204, "DART": 0.0076, "COIL": 0.0074}
 
-TABLE_COLUMNS = ("Method", "Training [min]", "Expert [min]", "Roll-out [min]", "Total [min]", "b", "b (paper)",
+TABLE_COLUMNS = ("Method", "Training [min]", "Expert [min]", "Roll-out [min]", "Total [min]", "Data-set expert [min]", "b", "b (paper)",
                  "b (non-diverged runs)", "t_T [periods]", "e0", "gamma [1/period]", "gamma [1/s]", "‖f(0)‖", "MSE", "N", "Diverged")  # fmt: skip
 
 #: The definition of every column of :data:`TABLE_COLUMNS`, written under the table in ``report.md``.
@@ -65,11 +65,17 @@ TABLE_LEGEND: tuple[tuple[str, str], ...] = (
                      "all four share is not counted, as in the paper."),
     ("Roll-out [min]", "wall time of the DAgger/DART roll-outs of the learner's own policy."),
     ("Total [min]", "the sum of the three."),
+    ("Data-set expert [min]", "the MPC time that made the offline data set the row trained on (for DAgger and "
+                              "DART the set they started from): the sum of the per-solve wall times recorded in "
+                              "the data set's shards, every solve of every finished run, also the rejected ones "
+                              "(single-core time; the generation ran several processes at once). \"-\" when no "
+                              "MPC made the data (the stand-in LQR set)."),
     ("b", "the ultimate bound, the paper's rule: b = b0 * 1.01^n, b0 = the largest e_i(k) over all runs and "
           "periods k >= 9, n the smallest count (>= 1) such that no one-period step with both ends above b "
           "rises. \"none\" when a run diverged (see Diverged) or when b would not be below 1, the size of the "
           "initial-condition set."),
-    ("b (paper)", "b in the paper's Table 1 (BC: none)."),
+    ("b (paper)", "b in the paper's Table 1 (BC: none), for the method of the row (also on a row of another "
+                  "recipe, \"<method> (<recipe>)\")."),
     ("b (non-diverged runs)", "the same rule over the runs that did not diverge, with their number when that "
                               "is not all runs: how the rest behave when one diverged run makes b \"none\"."),
     ("t_T [periods]", "the first period from which every run stays below b (\"-\" without b)."),
@@ -119,6 +125,11 @@ def _kept_bound(m: Mapping[str, Any]) -> str:
     return text if w.get("n_runs") == m.get("n_runs") else f"{text} ({runs_text(int(w['n_runs']))})"
 
 
+def method_of_row(name: str) -> str:
+    """The method of a report row: ``"COIL"`` for ``"COIL"`` and for ``"COIL (smooth-expert)"``."""
+    return name.split(" (", 1)[0]
+
+
 def comparison_table(methods: Mapping[str, Mapping[str, Any]], *, frequency: float | None = None,
                      paper_bounds: Mapping[str, float | None] = PAPER_BOUNDS) -> str:
     """The Markdown table of the comparison (columns :data:`TABLE_COLUMNS`, one row per method).
@@ -135,11 +146,13 @@ def comparison_table(methods: Mapping[str, Mapping[str, Any]], *, frequency: flo
         env = m.get("envelope") or {}
         has_errors = bool(m)
         b = m.get("bound") if has_errors else None
-        pb = paper_bounds.get(name, "n/a") if paper_bounds else "n/a"
+        pb = paper_bounds.get(method_of_row(name), "n/a") if paper_bounds else "n/a"
+        data_s = ts.get("dataset_expert")
         cells = [
             name,
             *(_fmt(None if p is None else p / 60, ".2f") for p in parts),
             _fmt(None if total is None else total / 60, ".2f"),
+            _fmt(None if data_s is None else data_s / 60, ".1f"),
             ("none" if b is None else f"{b:.4g}") if has_errors else "-",
             "-" if pb == "n/a" else ("none" if pb is None else f"{pb:g}"),
             _kept_bound(m) if has_errors else "-",
@@ -177,10 +190,12 @@ def write_report(
     variant: str | None = None,
     notes: str = "",
     orthogonality: tuple[Mapping[str, Any], Mapping[str, Any]] | None = None,
+    panel_columns: int | None = None,
 ) -> dict[str, Path]:
     """Write the figures, ``report.md`` (table + figures + notes) and ``results.json`` to ``out_dir``.
 
-    ``orthogonality`` is ``(histories, summary)`` of
+    ``panel_columns``: panels per line of the performance figure (None: one line; the pipeline
+    gives one line per recipe). ``orthogonality`` is ``(histories, summary)`` of
     :func:`fwuav_drake.orthogonality.compare_orthogonality`. Returns the paths written, keyed
     ``performance``, ``noise``, ``trajectory``, ``orthogonality``, ``report``, ``results`` (figures
     whose inputs were not given are skipped)."""
@@ -191,7 +206,7 @@ def write_report(
     paths: dict[str, Path] = {}
     if any(e.get("errors") is not None for e in full.values()):
         paths["performance"] = plot_performance(full, out / "performance.png", frequency=frequency,
-                                                title=f"Closed-loop errors{tag}")  # fmt: skip
+                                                title=f"Closed-loop errors{tag}", columns=panel_columns)  # fmt: skip
     if noise:
         paths["noise"] = plot_noise_boxes(noise, out / "noise_boxplot.png", title=f"Measurement noise test{tag}")
     if trajectory is not None:
@@ -266,12 +281,16 @@ def build_report(
     orbit: Any = None,
     noise_start_period: int = 10,
     orthogonality: str | os.PathLike[str] | None = None,
+    row_extras: Mapping[str, Mapping[str, Any]] | None = None,
+    panel_columns: int | None = None,
 ) -> dict[str, Path]:
     """The report from files: evaluation results (``fwuav evaluate policy`` outputs) per method,
     optional policy checkpoints (times, ``||f(0)||``, MSE, N) and noise-test results, and
     optionally one closed-loop trajectory ``(method, run_index)`` of that method's policy from the
     evaluation set's run ``run_index`` (needs ``policies[method]`` and ``orbit``), and the
-    orthogonality histories written by :func:`fwuav_drake.orthogonality.save_histories`."""
+    orthogonality histories written by :func:`fwuav_drake.orthogonality.save_histories`.
+    ``row_extras[row]`` may give ``dataset_expert_s`` (the MPC time of the row's data set [s]) and
+    ``recipe`` (the row's recipe name, kept in ``results.json``); rows without an evaluation are ignored."""
     from learn.evaluation import (ClosedLoopConfig, EvaluationResult, error_distribution,
                                   evaluation_initial_conditions, simulate_closed_loop)  # fmt: skip
 
@@ -290,6 +309,12 @@ def build_report(
         methods.setdefault(name, {}).update(method_entry_from_policy(read_policy_metadata(path)))
         if trajectory is not None and trajectory[0] == name:
             loaded[name] = load_policy(path, orbit=orbit)
+    for name, extra in (row_extras or {}).items():
+        if name in methods:
+            if "dataset_expert_s" in extra:
+                methods[name].setdefault("time_s", {})["dataset_expert"] = extra["dataset_expert_s"]
+            if "recipe" in extra:
+                methods[name]["recipe"] = extra["recipe"]
     dists = {}
     for name, p in (noise or {}).items():
         res = EvaluationResult.load(p)
@@ -315,4 +340,4 @@ def build_report(
     return write_report(out_dir, methods=methods, noise=dists or None, trajectory=traj,
                         trajectory_label=trajectory[0] if trajectory else "COIL", frequency=frequency,
                         trajectory_run=int(trajectory[1]) if trajectory else None,
-                        variant=variant, orthogonality=orth)  # fmt: skip
+                        variant=variant, orthogonality=orth, panel_columns=panel_columns)  # fmt: skip

@@ -88,8 +88,10 @@ def plot_performance(
     *,
     frequency: float | None = None,
     title: str | None = None,
+    columns: int | None = None,
 ) -> Path:
-    """The performance comparison: one panel per method (shared log axis) with the band of the runs
+    """The performance comparison: one panel per method (shared log axis; ``columns`` panels per
+    line, None: all on one line) with the band of the runs
     that did not diverge, their median (bold) and worst case, ``b`` dashed and the fitted envelope
     dotted. Diverged runs are drawn one by one in grey up to their last finite error (at most
     ``MAX_DIVERGED_LINES``, evenly chosen) and marked by a red triangle at the top edge at the
@@ -103,8 +105,15 @@ def plot_performance(
     names = [n for n in methods if methods[n].get("errors") is not None]
     if not names:
         raise ValueError("plot_performance needs at least one method with an error matrix")
-    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4), sharey=True, squeeze=False)
-    for ax, name, colour in zip(axes[0], names, _COLOURS * 3):
+    ncols = len(names) if columns is None else max(1, min(int(columns), len(names)))
+    nrows = -(-len(names) // ncols)
+    # several lines of panels: room under each line for its legends
+    grid = {"gridspec_kw": {"hspace": 0.95}} if nrows > 1 else {}
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 3.4 + 5.0 * (nrows - 1)), sharey=True, squeeze=False,
+                             **grid)
+    for ax in axes.ravel()[len(names):]:
+        ax.set_visible(False)
+    for ax, name, colour in zip(axes.ravel(), names, (_COLOURS * 3)[:ncols] * nrows):
         E = mark_diverged(methods[name]["errors"], methods[name].get("divergence_threshold"))
         m = method_metrics(methods[name], frequency)
         k = np.arange(E.shape[1])
@@ -148,7 +157,8 @@ def plot_performance(
         ax.set_xlabel("flapping periods k")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
-    axes[0][0].set_ylabel(r"$\|X(kT) - X_d\|_W$")
+    for row in axes:
+        row[0].set_ylabel(r"$\|X(kT) - X_d\|_W$")
     if title:
         fig.suptitle(title, fontsize=11, y=1.03)
     return _save(fig, path)

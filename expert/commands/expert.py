@@ -8,6 +8,10 @@ import numpy as np
 from fwuav_drake.fileio import strict_json
 from fwuav_drake.validation import float_flag, int_flag, seed_flag
 
+#: The help of ``--slope-effort-weight`` (``fwuav expert dataset``, ``fwuav train dagger|dart``).
+SLOPE_EFFORT_WEIGHT_HELP = ("lambda of a slope-effort term lambda/2 sum u^2 in the MPC objective (default 0: the "
+                            "paper's objective; the 'smooth-expert' recipe uses 1e-3, docs/learning.md)")
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("expert", help="MPC expert: demonstration data sets and runs",
@@ -37,9 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--steps-per-period", type=int_flag(minimum=1, maximum=100_000), default=100, help="CG4 steps per period (default 100)")
     d.add_argument("--feasibility-tolerance", type=float_flag(minimum=0.0, min_exclusive=True), default=None,
                    help="largest accepted shooting defect [units of PV] (default 1e-3)")
-    d.add_argument("--slope-effort-weight", type=float_flag(minimum=0.0), default=None,
-                   help="lambda of a slope-effort term lambda/2 sum u^2 in the MPC objective (default 0: the "
-                        "paper's objective; the 'smooth-expert' recipe uses 1e-3, docs/learning.md)")
+    d.add_argument("--slope-effort-weight", type=float_flag(minimum=0.0), default=None, help=SLOPE_EFFORT_WEIGHT_HELP)
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.set_defaults(func=run_dataset)
 

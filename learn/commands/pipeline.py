@@ -45,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--expert", choices=("mpc", "lqr", "auto"), default=None,
                    help="DAgger/DART expert: mpc, lqr (stand-in) or auto (the one that labelled the data; quick default)")
     p.add_argument("--methods", default=None, help="comma-separated subset of bc,dagger,dart,coil")
+    p.add_argument("--recipe", action="append", default=None, metavar="NAME",
+                   help="recipe(s) to run and report, repeatable or comma-separated, in the report's order: "
+                        f"{', '.join(_recipe_names())} (default paper; docs/pipeline.md, 'Recipes')")
     budgets = p.add_argument_group("budgets (override the preset of the mode)")
     for flag, help_ in (("--epochs", "trainbr epochs per fit"), ("--coil-iterations", "COIL iterations"),
                         ("--dagger-iterations", "DAgger iterations"), ("--dart-iterations", "DART iterations"),
@@ -69,6 +72,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(func=run_report_command)
 
 
+def _recipe_names() -> list[str]:
+    from learn.recipes import RECIPES
+
+    return list(RECIPES)
+
+
 def config_from_args(args: argparse.Namespace) -> Any:
     """The :class:`learn.pipeline.PipelineConfig` of the command-line arguments (preset + overrides)."""
     from learn.pipeline import PRESETS, PipelineConfig
@@ -85,6 +94,10 @@ def config_from_args(args: argparse.Namespace) -> Any:
         kw["expert"] = args.expert
     if args.methods is not None:
         kw["methods"] = tuple(m.strip().lower() for m in args.methods.split(",") if m.strip())
+    if args.recipe is not None:
+        from learn.recipes import parse_recipe_names
+
+        kw["recipes"] = parse_recipe_names(args.recipe)
     for name in ("epochs", "coil_iterations", "dagger_iterations", "dart_iterations", "rollout_directions",
                  "rollout_periods", "mpc_steps_per_period", "mpc_iterations", "eval_ics", "eval_periods", "noise_ics",
                  "noise_periods", "standin_ics", "min_partial_pairs", "orthogonality_periods"):

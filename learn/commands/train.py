@@ -11,8 +11,10 @@ import argparse
 import contextlib
 import time
 
+from expert.commands.expert import SLOPE_EFFORT_WEIGHT_HELP
 from fwuav_drake.fileio import strict_json
 from fwuav_drake.validation import float_flag, int_flag, seed_flag
+from learn.recipes import RECIPES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,6 +44,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="DAgger/DART: the MPC expert's integration steps per period (default: its own, 100)")
     p.add_argument("--mpc-iterations", type=int_flag(minimum=1), default=None,
                    help="DAgger/DART: the MPC expert's iteration limit (SQP iterations of its default solver; default: its own)")
+    objective = p.add_mutually_exclusive_group()
+    objective.add_argument("--slope-effort-weight", type=float_flag(minimum=0.0), default=None,
+                           help="DAgger/DART expert: " + SLOPE_EFFORT_WEIGHT_HELP)
+    objective.add_argument("--recipe", default=None, metavar="NAME",
+                           help=f"a named recipe ({', '.join(RECIPES)}; default paper): the DAgger/DART expert gets "
+                                "its MPC settings, an expert data set given as --data must have been made with them, "
+                                "and the checkpoint records its name (docs/pipeline.md, 'Recipes')")
     p.add_argument("--progress-dir", default=None,
                    help="DAgger/DART: directory for per-iteration progress; a rerun with the same arguments "
                         "resumes there (default: OUT.progress)")
@@ -68,9 +77,21 @@ def run(args: argparse.Namespace) -> int:
 
     import sys
 
+    from learn.recipes import PAPER, check_dataset_recipe, get_recipe, record_recipe
+
     t0 = time.perf_counter()
     if args.scheduler and args.algorithm not in ("dagger", "dart"):
         raise ValueError(f"--scheduler places the expert labels of dagger/dart; {args.algorithm} has none")
+    if args.slope_effort_weight is not None and args.algorithm not in ("dagger", "dart"):
+        raise ValueError(f"--slope-effort-weight sets the MPC expert of dagger/dart; {args.algorithm} has none "
+                         f"(its data set's expert was set when it was made)")
+    recipe = PAPER if args.recipe is None else get_recipe(args.recipe)
+    from pathlib import Path
+
+    if args.recipe is not None and (Path(args.data) / "manifest.json").exists():
+        import json
+
+        check_dataset_recipe(json.loads((Path(args.data) / "manifest.json").read_text()), recipe, args.data)
     demos = load_training_set(args.data)
     complete = demos.metadata.get("expert_dataset", {}).get("complete", True)
     if not complete:
@@ -83,8 +104,6 @@ def run(args: argparse.Namespace) -> int:
     if demos.variant is not None and demos.variant != orbit.variant:
         raise ValueError(f"the data set {args.data} was made with the {demos.variant!r} variant, the orbit is {orbit.variant!r}")
     if demos.metadata.get("orbit") is not None:
-        from pathlib import Path
-
         check_same_orbit(demos.metadata["orbit"], orbit.fingerprint(), Path(args.data), what="data set")
     meta = dict(demos.metadata, variant=orbit.variant, orbit=orbit.fingerprint(), scales=orbit.scales.tolist())
     demos = Demonstrations(inputs=demos.inputs, targets=demos.targets, is_zero_pair=demos.is_zero_pair, metadata=meta)
@@ -102,7 +121,9 @@ def run(args: argparse.Namespace) -> int:
             from expert.mpc import MPCConfig
             from fwuav_drake.executors import open_executor
 
-            config = MPCConfig()
+            config = recipe.mpc_config(MPCConfig())
+            if args.slope_effort_weight is not None:
+                config = replace(config, slope_effort_weight=args.slope_effort_weight)
             if args.mpc_steps_per_period is not None:
                 config = replace(config, steps_per_period=args.mpc_steps_per_period)
             if args.mpc_iterations is not None:
@@ -119,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
             train_kw["checkpoint_dir"] = args.progress_dir or (str(args.out) + ".progress")
         policy, history = cls(**kw).train(demos, rng=np.random.default_rng(args.seed), progress=not args.no_progress,
                                           **train_kw)
+    record_recipe(policy, recipe)
     path = save_policy(policy, args.out)
     final = history.final
     summary = {

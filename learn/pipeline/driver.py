@@ -16,11 +16,13 @@ import numpy as np
 from fwuav_drake.fileio import atomic_write_json
 from learn.checkpoints import load_policy, save_policy
 
+from learn.recipes import PAPER, Recipe, check_dataset_recipe, get_recipe, record_recipe
+
 from .interactive_expert import expert_label, interactive_expert
 from .pipeline_config import METHODS, PIPELINE_FORMAT, PipelineConfig
 from .report_text import annotate_report, pipeline_section, write_stages_summary
 from .stage_cache import StageCache, digest, file_digest
-from .training_data import expert_data_dir, prepare_demonstrations
+from .training_data import dataset_expert_time, expert_data_dir, prepare_demonstrations
 
 __all__ = ["Pipeline", "run_pipeline", "regenerate_report"]
 
@@ -55,9 +57,10 @@ class Pipeline:
         self.stream = stream if stream is not None else sys.stderr
         self.warnings: list[str] = []
         self.cache = StageCache(log=self.log, warn=self._warn)
-        self._n_stages = len(config.variants) * (4 + 3 * len(config.methods))
+        self.recipes: tuple[Recipe, ...] = tuple(get_recipe(r) for r in config.recipes)
+        self._n_stages = len(config.variants) * (3 + len(self.recipes) * (1 + 3 * len(config.methods)))
         self._orbits: dict[str, Any] = {}
-        self._data_sources: dict[str, str | None] = {}
+        self._data_sources: dict[tuple[str, str], str | None] = {}
 
     @property
     def records(self) -> list[Any]:
@@ -89,21 +92,39 @@ class Pipeline:
             self._orbits[variant] = load_orbit(self.workdir / variant / "orbit" / "orbit.json")
         return self._orbits[variant]
 
-    def _expert_kind(self, variant: str) -> str:
-        """``"mpc"`` or ``"lqr"``: the DAgger/DART expert of ``variant`` (``"auto"`` resolved by the data source)."""
+    def _expert_kind(self, variant: str, recipe: Recipe = PAPER) -> str:
+        """``"mpc"`` or ``"lqr"``: the DAgger/DART expert of ``variant`` under ``recipe`` (``"auto"``
+        resolved by the data source)."""
         if self.config.expert != "auto":
             return self.config.expert
-        return "lqr" if self._data_sources.get(variant) == "lqr-standin" else "mpc"
+        return "lqr" if self._data_sources.get((variant, recipe.name)) == "lqr-standin" else "mpc"
 
-    def _expert_warning(self, variant: str) -> None:
+    @staticmethod
+    def _prefix(variant: str, recipe: Recipe) -> str:
+        """``"variant: "`` (the paper's recipe) or ``"variant: [recipe] "``: how a warning starts."""
+        return f"{variant}: " if recipe.is_paper else f"{variant}: [{recipe.name}] "
+
+    def _expert_warning(self, variant: str, recipe: Recipe = PAPER) -> None:
         c = self.config
         if not any(m in c.methods for m in ("dagger", "dart")):
             return
-        kind = self._expert_kind(variant)
+        kind, head = self._expert_kind(variant, recipe), self._prefix(variant, recipe)
         if kind == "lqr":
-            self._warn(f"{variant}: DAgger and DART query the stand-in LQR expert (learn.experts.lqr_expert), NOT the MPC")
+            self._warn(f"{head}DAgger and DART query the stand-in LQR expert (learn.experts.lqr_expert), NOT the MPC"
+                       + ("" if not recipe.mpc else ": the recipe's MPC settings do not apply to it"))
         elif c.mpc_steps_per_period is not None or c.mpc_iterations is not None:
-            self._warn(f"{variant}: DAgger and DART query the {expert_label(kind, c)}")
+            self._warn(f"{head}DAgger and DART query the {expert_label(kind, c, recipe)}")
+
+    def _check_recipe_data(self) -> None:
+        """Before any stage: every recipe's committed data set must have been made with the recipe's
+        MPC settings (read from its manifest, not trusted from the directory name)."""
+        if self.config.data_source != "auto":
+            return
+        for variant in self.config.variants:
+            for recipe in self.recipes:
+                man = expert_data_dir(self.config, variant, recipe) / "manifest.json"
+                if man.exists():
+                    check_dataset_recipe(json.loads(man.read_text()), recipe, man.parent)
 
     # ---------------------------------------------------------------------------- stages ----
     def _orbit_stage(self, variant: str) -> dict[str, Any]:
@@ -150,11 +171,11 @@ class Pipeline:
         return self._stage(variant, "orthogonality", settings, {"orbit": orbit_rec},
                            ("orthogonality.npz", "orthogonality.json"), run)
 
-    def _data_stage(self, variant: str, orbit_rec: dict[str, Any]) -> dict[str, Any]:
+    def _data_stage(self, variant: str, recipe: Recipe, orbit_rec: dict[str, Any]) -> dict[str, Any]:
         from learn.demonstrations import save_demonstrations
 
         c = self.config
-        data_dir = expert_data_dir(c, variant)
+        data_dir = expert_data_dir(c, variant, recipe)
         man = data_dir / "manifest.json"
         committed = None
         if c.data_source == "auto" and man.exists():
@@ -165,37 +186,44 @@ class Pipeline:
                     "seed": c.seed}
         if c.data_source == "lqr" or committed is None or c.allow_partial_data:
             settings.update(standin_ics=c.standin_ics, standin_periods=c.standin_periods)
+        settings.update(recipe.key_settings())
 
         def run(d: Path) -> dict[str, Any]:
-            demos, info = prepare_demonstrations(self._orbit(variant), c, data_dir=data_dir, progress=self.progress,
-                                                 scheduler=self.scheduler,
-                                                 log=self.log)
+            demos, info = prepare_demonstrations(self._orbit(variant), c, recipe=recipe, data_dir=data_dir,
+                                                 progress=self.progress, scheduler=self.scheduler, log=self.log)
             save_demonstrations(demos, d / "demonstrations.npz")
             info.update(n_pairs=len(demos), fingerprint=demos.fingerprint)
             atomic_write_json(d / "data.json", _json_ready(info))
             return info
 
-        rec = self._stage(variant, "data", settings, {"orbit": orbit_rec}, ("demonstrations.npz", "data.json"), run)
-        self._note_data(variant, rec)
+        rec = self._stage(variant, recipe.stage("data"), settings, {"orbit": orbit_rec},
+                          ("demonstrations.npz", "data.json"), run)
+        self._note_data(variant, recipe, rec)
         return rec
 
-    def _note_data(self, variant: str, data_rec: Mapping[str, Any]) -> None:
-        """Remember the data source of ``variant`` (it decides the ``auto`` expert) and repeat its warnings."""
-        self._data_sources[variant] = data_rec.get("info", {}).get("source")
+    def _note_data(self, variant: str, recipe: Recipe, data_rec: Mapping[str, Any]) -> None:
+        """Remember the data source of ``variant`` under ``recipe`` (it decides the ``auto`` expert)
+        and repeat its warnings."""
+        self._data_sources[(variant, recipe.name)] = data_rec.get("info", {}).get("source")
         for w in data_rec.get("info", {}).get("warnings", []):
-            self._warn(f"{variant}: {w}")
+            self._warn(f"{self._prefix(variant, recipe)}{w}")
+        if recipe.mpc and data_rec.get("info", {}).get("source") == "lqr-standin":
+            self._warn(f"{self._prefix(variant, recipe)}the stand-in LQR expert labelled this recipe's training data: "
+                       f"its MPC settings do not apply to them")
 
-    def _train_stage(self, variant: str, method: str, orbit_rec: dict[str, Any], data_rec: dict[str, Any]) -> dict[str, Any]:
+    def _train_stage(self, variant: str, recipe: Recipe, method: str, orbit_rec: dict[str, Any],
+                     data_rec: dict[str, Any]) -> dict[str, Any]:
         c = self.config
         settings: dict[str, Any] = {"method": method, "seed": c.seed, "epochs": c.epochs}
         if method == "coil":
             settings["iterations"] = c.coil_iterations
         interactive = method in ("dagger", "dart")
         if interactive:
-            kind = self._expert_kind(variant)
+            kind = self._expert_kind(variant, recipe)
             settings.update(expert=kind, mpc_steps_per_period=c.mpc_steps_per_period, mpc_iterations=c.mpc_iterations,
                             iterations=c.dagger_iterations if method == "dagger" else c.dart_iterations,
                             directions=c.rollout_directions, periods=c.rollout_periods)
+        settings.update(recipe.key_settings())
 
         def run(d: Path) -> dict[str, Any]:
             from learn.algorithms import ALGORITHMS
@@ -215,24 +243,25 @@ class Pipeline:
                                     ("periods", c.rollout_periods)):
                     if value is not None:
                         kw[name] = value
-                with interactive_expert(orbit, kind, c, scheduler=self.scheduler) as expert:
+                with interactive_expert(orbit, kind, c, recipe=recipe, scheduler=self.scheduler) as expert:
                     policy, history = ALGORITHMS[method](expert=expert, orbit=orbit, **kw).train(
                         demos, rng=rng, progress=self.progress, checkpoint_dir=str(d / "progress"))
+            record_recipe(policy, recipe)
             save_policy(policy, d / "policy.pt")
             final = history.final
             return {"f0_norm": final["f0_norm"], "train_mse": final["train_mse"],
                     "n_pairs": int(final.get("n_pairs_after", final["n_pairs"])), "totals": history.totals,
-                    "expert": expert_label(kind, c) if interactive else None}
+                    "expert": expert_label(kind, c, recipe) if interactive else None}
 
-        return self._stage(variant, f"train-{method}", settings, {"orbit": orbit_rec, "data": data_rec},
+        return self._stage(variant, recipe.stage(f"train-{method}"), settings, {"orbit": orbit_rec, "data": data_rec},
                            ("policy.pt",), run)
 
-    def _eval_stage(self, variant: str, method: str, orbit_rec: dict[str, Any], train_rec: dict[str, Any], *,
-                    noise: bool) -> dict[str, Any]:
+    def _eval_stage(self, variant: str, recipe: Recipe, method: str, orbit_rec: dict[str, Any],
+                    train_rec: dict[str, Any], *, noise: bool) -> dict[str, Any]:
         c = self.config
         n_ics, periods = (c.noise_ics, c.noise_periods) if noise else (c.eval_ics, c.eval_periods)
         settings = {"n_ics": n_ics, "periods": periods, "noise": "radial 1e-3" if noise else None,
-                    "seed": c.seed if noise else None}
+                    "seed": c.seed if noise else None, **recipe.key_settings()}
         out = "noise.npz" if noise else "eval.npz"
 
         def run(d: Path) -> dict[str, Any]:
@@ -255,8 +284,21 @@ class Pipeline:
                     "bound": s.get("bound"), "t_T_periods": s.get("t_T_periods"),
                     "divergence_fraction": s.get("divergence_fraction")}
 
-        return self._stage(variant, f"{'noise' if noise else 'eval'}-{method}", settings,
+        return self._stage(variant, recipe.stage(f"{'noise' if noise else 'eval'}-{method}"), settings,
                            {"orbit": orbit_rec, "policy": train_rec}, (out,), run)
+
+    def _report_rows(self, variant: str, recs: Mapping[str, Any]) -> dict[str, dict[str, Path]]:
+        """The files of each report row (``"COIL"``, ``"COIL (smooth-expert)"``, in the order of the
+        recipes, then of :data:`METHODS`) whose stage finished, by kind (``eval``, ``train``, ``noise``)."""
+        base, c = self.workdir / variant, self.config
+        rows: dict[str, dict[str, Path]] = {"eval": {}, "train": {}, "noise": {}}
+        for recipe in self.recipes:
+            for label, k in METHODS:
+                for kind, fname in (("eval", "eval.npz"), ("train", "policy.pt"), ("noise", "noise.npz")):
+                    stage = recipe.stage(f"{kind}-{k}")
+                    if k in c.methods and stage in recs:
+                        rows[kind][recipe.row(label)] = base / stage / fname
+        return rows
 
     def _report_stage(self, variant: str, recs: dict[str, dict[str, Any]], *, force: bool) -> dict[str, Any]:
         """The report of one variant from the finished stages ``recs``: a stage like the others (its key
@@ -267,29 +309,34 @@ class Pipeline:
 
         c = self.config
         base = self.workdir / variant
-        picked = {kind: {n: base / f"{kind}-{k}" / fname for n, k in METHODS
-                         if k in c.methods and f"{kind}-{k}" in recs}
-                  for kind, fname in (("eval", "eval.npz"), ("train", "policy.pt"), ("noise", "noise.npz"))}
+        picked = self._report_rows(variant, recs)
         if not picked["eval"]:
             raise RuntimeError(f"no finished evaluation for the {variant} variant in {self.workdir}: run 'fwuav pipeline' first")
         orth = base / "orthogonality" / "orthogonality.npz" if "orthogonality" in recs else None
-        trajectory = ("COIL", DEFAULT_TRAJECTORY_RUN) if (c.trajectory and "COIL" in picked["train"]) else None
-        data_info = recs.get("data", {}).get("info", {})
+        coil = self.recipes[0].row("COIL")  # the closed-loop figure: COIL of the first recipe
+        trajectory = (coil, DEFAULT_TRAJECTORY_RUN) if (c.trajectory and coil in picked["train"]) else None
+        data = {r.name: recs.get(r.stage("data"), {}).get("info", {}) for r in self.recipes}
         warnings = [w for w in self.warnings if w.startswith(f"{variant}:")]
         settings = {"trajectory": c.trajectory, "warnings": warnings, "mode": c.mode}
 
         def run(out: Path) -> dict[str, Any]:
             orbit = self._orbit(variant)
+            times = {r.name: dataset_expert_time(data[r.name]) for r in self.recipes}
+            extras = {r.row(label): {"dataset_expert_s": (times[r.name] or {}).get("solve_s"), "recipe": r.name}
+                      for r in self.recipes for label, _ in METHODS}
             paths = build_report(out, evaluations={k: str(v) for k, v in picked["eval"].items()},
                                  policies={k: str(v) for k, v in picked["train"].items()},
                                  noise={k: str(v) for k, v in picked["noise"].items()} or None, trajectory=trajectory,
-                                 orbit=orbit, orthogonality=orth)
-            section = pipeline_section(c, workdir=self.workdir, recs=recs, data_info=data_info,
-                                       expert=expert_label(self._expert_kind(variant), c),
+                                 orbit=orbit, orthogonality=orth, row_extras=extras,
+                                 panel_columns=None if len(self.recipes) == 1 else len(c.methods))
+            recipes = [(r, dict(data[r.name], expert_time=times[r.name]),
+                        expert_label(self._expert_kind(variant, r), c, r)) for r in self.recipes]
+            section = pipeline_section(c, workdir=self.workdir, recs=recs, data_info=data[self.recipes[0].name],
+                                       expert=recipes[0][2], recipes=recipes,
                                        evaluation_set_size=len(evaluation_set(orbit, None)))
             annotate_report(paths["report"], warnings=warnings, section=section)
-            write_stages_summary(out / "pipeline_stages.json", c, warnings=warnings, data_info=data_info, recs=recs,
-                                 trajectory=trajectory)
+            write_stages_summary(out / "pipeline_stages.json", c, warnings=warnings, data_info=data[self.recipes[0].name],
+                                 recs=recs, trajectory=trajectory)
             return {"paths": {k: str(v) for k, v in paths.items()}}
 
         return self.cache.run(variant=variant, name="report", counter=self._counter(), record_dir=base / "report",
@@ -306,17 +353,20 @@ class Pipeline:
         reports: dict[str, str] = {}
         c = self.config
         methods = [k for _, k in METHODS if k in c.methods]
+        self._check_recipe_data()
         for variant in c.variants:
             recs: dict[str, dict[str, Any]] = {}
             recs["orbit"] = self._orbit_stage(variant)
-            recs["data"] = self._data_stage(variant, recs["orbit"])
-            self._expert_warning(variant)
-            for k in methods:
-                recs[f"train-{k}"] = self._train_stage(variant, k, recs["orbit"], recs["data"])
-            for noise in (False, True):
+            for r in self.recipes:  # each recipe: its own data set, policies and evaluations
+                recs[r.stage("data")] = self._data_stage(variant, r, recs["orbit"])
+                self._expert_warning(variant, r)
                 for k in methods:
-                    recs[f"{'noise' if noise else 'eval'}-{k}"] = self._eval_stage(variant, k, recs["orbit"],
-                                                                                   recs[f"train-{k}"], noise=noise)
+                    recs[r.stage(f"train-{k}")] = self._train_stage(variant, r, k, recs["orbit"], recs[r.stage("data")])
+                for noise in (False, True):
+                    for k in methods:
+                        name = r.stage(f"{'noise' if noise else 'eval'}-{k}")
+                        recs[name] = self._eval_stage(variant, r, k, recs["orbit"], recs[r.stage(f"train-{k}")],
+                                                      noise=noise)
             try:  # a side figure: its failure must not hold back the comparison report
                 recs["orthogonality"] = self._orthogonality_stage(variant, recs["orbit"])
             except Exception as exc:
@@ -336,8 +386,9 @@ class Pipeline:
         t0 = time.perf_counter()
         reports = {}
         self._n_stages = len(self.config.variants)
-        names = ["orbit", "data"] + [f"{s}-{k}" for s in ("train", "eval", "noise") for _, k in METHODS
-                                     if k in self.config.methods] + ["orthogonality"]
+        names = ["orbit"] + [r.stage(n) for r in self.recipes
+                             for n in ["data"] + [f"{s}-{k}" for s in ("train", "eval", "noise") for _, k in METHODS
+                                                  if k in self.config.methods]] + ["orthogonality"]
         for variant in self.config.variants:
             recs, unfinished = {}, []
             for name in names:
@@ -345,9 +396,9 @@ class Pipeline:
                 rec = self.cache.finished(d, consequence=f"the report leaves {variant}/{name} out (run 'fwuav pipeline')")
                 if rec is not None:
                     recs[name] = rec
-                elif name.startswith(("eval", "train")) or (d / "stage.json").exists():
+                elif name.split("/")[-1].startswith(("eval", "train")) or (d / "stage.json").exists():
                     unfinished.append(name)  # not run yet, or its outputs fail the check
-            if "orbit" not in recs or not any(k.startswith("eval-") for k in recs):
+            if "orbit" not in recs or not any(k.split("/")[-1].startswith("eval-") for k in recs):
                 # a study in progress: report the variants that have results, say which have none
                 # (one warning for the variant, not one per stage of a report that is not written)
                 self._warn(f"{variant}: no finished {'orbit' if 'orbit' not in recs else 'evaluation'} stage "
@@ -355,8 +406,9 @@ class Pipeline:
                 continue
             for name in unfinished:
                 self._warn(f"{variant}: stage {name} is not finished; the report leaves it out")
-            self._note_data(variant, recs.get("data", {}))
-            self._expert_warning(variant)
+            for r in self.recipes:
+                self._note_data(variant, r, recs.get(r.stage("data"), {}))
+                self._expert_warning(variant, r)
             self._report_stage(variant, recs, force=True)
             reports[variant] = self._report_path(variant)
         if not reports:

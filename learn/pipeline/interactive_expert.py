@@ -11,17 +11,17 @@ import contextlib
 from dataclasses import replace
 from typing import Any, Iterator
 
+from learn.recipes import PAPER, Recipe
+
 from .pipeline_config import PipelineConfig
 
 __all__ = ["interactive_expert", "expert_label", "mpc_config"]
 
 
-def mpc_config(config: PipelineConfig) -> Any:
-    """The MPC settings of the expert: :class:`expert.mpc.MPCConfig`'s defaults with the pipeline's
-    reductions (``mpc_steps_per_period``, ``mpc_iterations``) applied."""
-    from expert.mpc import MPCConfig
-
-    mpc = MPCConfig()
+def mpc_config(config: PipelineConfig, recipe: Recipe = PAPER) -> Any:
+    """The MPC settings of the expert: :class:`expert.mpc.MPCConfig`'s defaults with the recipe's
+    settings and the pipeline's reductions (``mpc_steps_per_period``, ``mpc_iterations``) applied."""
+    mpc = recipe.mpc_config()
     if config.mpc_steps_per_period is not None:
         mpc = replace(mpc, steps_per_period=config.mpc_steps_per_period)
     if config.mpc_iterations is not None:
@@ -30,10 +30,11 @@ def mpc_config(config: PipelineConfig) -> Any:
 
 
 @contextlib.contextmanager
-def interactive_expert(orbit: Any, kind: str, config: PipelineConfig, *,
+def interactive_expert(orbit: Any, kind: str, config: PipelineConfig, *, recipe: Recipe = PAPER,
                        scheduler: str | None = None) -> Iterator[Any]:
-    """The expert of ``kind`` (``"lqr"`` or ``"mpc"``) on ``orbit``, with its labelling processes
-    (``config.workers > 1``) or Dask client (``scheduler``) alive for the ``with`` block."""
+    """The expert of ``kind`` (``"lqr"`` or ``"mpc"``) on ``orbit`` under ``recipe``, with its labelling
+    processes (``config.workers > 1``) or Dask client (``scheduler``) alive for the ``with`` block.
+    The stand-in LQR expert has no MPC settings: a recipe's do not apply to it."""
     if kind == "lqr":
         from learn.experts import lqr_expert
 
@@ -43,15 +44,17 @@ def interactive_expert(orbit: Any, kind: str, config: PipelineConfig, *,
     from fwuav_drake.executors import open_executor
 
     with open_executor(workers=config.workers, scheduler=scheduler) as executor:
-        yield ExpertPolicy(orbit=orbit, config=mpc_config(config), executor=executor, seed=config.seed, strict=False)
+        yield ExpertPolicy(orbit=orbit, config=mpc_config(config, recipe), executor=executor, seed=config.seed,
+                           strict=False)
 
 
-def expert_label(kind: str, config: PipelineConfig) -> str:
-    """How the report names the DAgger/DART expert of ``kind``."""
+def expert_label(kind: str, config: PipelineConfig, recipe: Recipe = PAPER) -> str:
+    """How the report names the DAgger/DART expert of ``kind`` under ``recipe``."""
     if kind == "lqr":
         return "stand-in LQR expert (learn.experts.lqr_expert), NOT the MPC"
+    own = "".join(f", {k} {v:g}" for k, v in recipe.mpc)  # the recipe's settings
     if config.mpc_steps_per_period is None and config.mpc_iterations is None:
-        return "MPC expert (default settings)"
-    mpc = mpc_config(config)
+        return f"MPC expert (default settings{own})"
+    mpc = mpc_config(config, recipe)
     return (f"MPC expert at REDUCED settings ({mpc.steps_per_period} CG4 steps per period, "
-            f"{mpc.major_iterations_limit} SQP iterations)")
+            f"{mpc.major_iterations_limit} SQP iterations{own})")

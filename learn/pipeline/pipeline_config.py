@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any, Mapping
 
+from learn.recipes import PAPER, parse_recipe_names
+
 __all__ = ["PipelineConfig", "PRESETS", "METHODS", "PIPELINE_FORMAT"]
 
 #: Methods in the report's order: (report name, key of ``learn.algorithms.ALGORITHMS``).
@@ -49,6 +51,8 @@ class PipelineConfig:
         trajectory: draw the COIL closed-loop figure (20 periods of evaluation run 12000).
         orthogonality_periods: open-loop periods of the CG4-against-RK4 orthogonality figure (1000).
         methods: subset of ``("bc", "dagger", "dart", "coil")``.
+        recipes: the recipes to run, in the report's order (:data:`learn.recipes.RECIPES`; default
+            the paper's alone). Each (variant, recipe) has its own data set and stages.
     """
 
     variants: tuple[str, ...] = ("consistent",)
@@ -78,10 +82,12 @@ class PipelineConfig:
     trajectory: bool = True
     orthogonality_periods: int = 1000
     methods: tuple[str, ...] = ("bc", "dagger", "dart", "coil")
+    recipes: tuple[str, ...] = (PAPER.name,)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "variants", tuple(self.variants))
         object.__setattr__(self, "methods", tuple(self.methods))
+        object.__setattr__(self, "recipes", parse_recipe_names(tuple(self.recipes)))
         for v in self.variants:
             if v not in ("consistent", "reference"):
                 raise ValueError(f"unknown variant {v!r} (expected 'consistent' or 'reference')")
@@ -108,6 +114,10 @@ class PipelineConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["variants"], d["methods"] = list(self.variants), list(self.methods)
+        if self.recipes == (PAPER.name,):
+            del d["recipes"]  # the paper's alone: the record of a run from before recipes existed
+        else:
+            d["recipes"] = list(self.recipes)
         return d
 
     @classmethod

@@ -15,10 +15,12 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from learn.recipes import PAPER, Recipe, check_dataset_recipe
+
 from .pipeline_config import PipelineConfig
 
 __all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin_demonstrations",
-           "expert_data_dir", "zero_pairs_for"]
+           "expert_data_dir", "zero_pairs_for", "dataset_expert_time"]
 
 #: The committed expert data sets (``data/expert/<variant>``) of a source checkout.
 REPO_DATA = Path(__file__).resolve().parents[2] / "data" / "expert"
@@ -28,8 +30,12 @@ REPO_DATA = Path(__file__).resolve().parents[2] / "data" / "expert"
 PAPER_EXPERT_PAIRS = 1287
 
 
-def expert_data_dir(config: PipelineConfig, variant: str) -> Path:
-    """The expert data-set directory of ``variant`` (``config.data_dir`` or ``data/expert/<variant>``)."""
+def expert_data_dir(config: PipelineConfig, variant: str, recipe: Recipe = PAPER) -> Path:
+    """The expert data-set directory of ``variant`` under ``recipe``: for the paper's recipe
+    ``config.data_dir`` or ``data/expert/<variant>``; for another recipe
+    ``<config.data_dir or data/expert>/<variant>-<recipe>``."""
+    if not recipe.is_paper:
+        return (REPO_DATA if config.data_dir is None else Path(config.data_dir)) / recipe.data_name(variant)
     if config.data_dir is None:
         return REPO_DATA / variant
     p = Path(config.data_dir)
@@ -82,16 +88,16 @@ def _usable(inputs: np.ndarray, min_pairs: int) -> bool:
     return len(inputs) >= min_pairs and bool(np.any(np.linalg.norm(inputs, axis=1) > 1.0))
 
 
-def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, data_dir: Path | None = None,
+def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, recipe: Recipe = PAPER, data_dir: Path | None = None,
                            progress: bool = True, log: Callable[[str], None] = print,
                            scheduler: str | None = None) -> tuple[Any, dict[str, Any]]:
-    """The training set of one variant and a JSON record of where it came from (``source``,
-    ``warnings``, pair counts). See the module docstring for the rules. ``scheduler``: a Dask
-    scheduler for a resumed generation (else ``config.workers`` local processes)."""
+    """The training set of one variant under ``recipe`` and a JSON record of where it came from
+    (``source``, ``warnings``, pair counts). See the module docstring for the rules. ``scheduler``:
+    a Dask scheduler for a resumed generation (else ``config.workers`` local processes)."""
     from learn.demonstrations import load_training_set
 
     variant = orbit.variant
-    data_dir = expert_data_dir(config, variant) if data_dir is None else Path(data_dir)
+    data_dir = expert_data_dir(config, variant, recipe) if data_dir is None else Path(data_dir)
     info: dict[str, Any] = {"data_dir": str(data_dir), "warnings": []}
     standin = lambda: standin_demonstrations(orbit, n_ics=config.standin_ics, periods=config.standin_periods,  # noqa: E731
                                              seed=config.seed)
@@ -107,11 +113,12 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, data_dir: Path
     if not (data_dir / "manifest.json").exists():
         if not config.allow_partial_data:
             raise FileNotFoundError(f"no expert data set in {data_dir}; generate it with 'fwuav expert dataset "
-                                    f"--variant {variant} --n-ics 2000 --seed 0 --target-pairs {PAPER_EXPERT_PAIRS} "
-                                    f"--out {data_dir}'")
+                                    f"--variant {variant} --n-ics 2000 --seed 0 --target-pairs {PAPER_EXPERT_PAIRS}"
+                                    f"{recipe.dataset_flags()} --out {data_dir}'")
         ds = None
     else:
         ds = load_dataset(data_dir, orbit=orbit, variant=variant)  # verifies every shard and the orbit
+        check_dataset_recipe(ds.manifest, recipe, data_dir)
     if ds is not None and not ds.manifest.get("complete", False) and not config.allow_partial_data:
         m = ds.manifest
         mpc = dict(m["mpc"])
@@ -153,3 +160,18 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, data_dir: Path
                             f"training data were labelled by the stand-in LQR expert (learn.experts.lqr_expert), NOT the "
                             f"MPC expert: {counts['n_expert_pairs']} expert pairs + {counts['n_zero_pairs']} zero pairs")
     return demos, info
+
+
+def dataset_expert_time(data_info: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The MPC time that made a variant's training data (``data_info``: the data stage's record):
+    ``solve_s``, the sum of the per-solve wall times recorded in the data set's shards (every solve
+    of every finished run, also the rejected ones and the runs past the target; single-core
+    seconds: the generation runs them on several processes at once), and ``n_solves``. None for
+    the stand-in LQR data, which no MPC labelled. The shards record each solve's time; the
+    manifest and ``summary.json`` record only the median, so the sum is read from the shards."""
+    if not str(data_info.get("source", "")).startswith("committed"):
+        return None
+    from expert.mpc_dataset import load_dataset
+
+    ds = load_dataset(data_info["data_dir"])
+    return {"solve_s": float(np.sum(ds.run_solve_s)), "n_solves": int(ds.run_solve_s.size)}

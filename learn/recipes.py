@@ -1,0 +1,140 @@
+"""Named recipes: frozen sets of departures from the paper's recipe (``docs/pipeline.md``, "Recipes").
+
+The paper's recipe (``paper``) is the default everywhere and changes nothing. Any other recipe
+names what it changes; the pipeline runs each (variant, recipe) on its own data set
+(``data/expert/<variant>`` for ``paper``, ``data/expert/<variant>-<recipe>`` otherwise) and reports
+its rows as ``"<method> (<recipe>)"`` next to the paper's ``"<method>"``.
+
+* ``paper``: the paper's algorithms, budgets and MPC objective.
+* ``smooth-expert``: the MPC with a slope-effort term, ``MPCConfig.slope_effort_weight = 1e-3``,
+  for both the demonstration data set and the DAgger/DART interactive expert; nothing else
+  changes (``docs/learning.md``, "Why the learners fail").
+
+A recipe's MPC settings are checked against a data set's manifest (:func:`check_dataset_recipe`)
+rather than trusted from the directory name.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any, Mapping
+
+__all__ = ["Recipe", "RECIPES", "PAPER", "get_recipe", "parse_recipe_names", "governed_mpc_fields",
+           "check_dataset_recipe", "record_recipe"]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A named, frozen set of departures from the paper's recipe.
+
+    Attributes:
+        name: the recipe's name (``"paper"``, ``"smooth-expert"``); it names the report rows, the
+            data-set directory and the pipeline's stage folders.
+        summary: one line saying what the recipe changes (the report's "Pipeline" section).
+        mpc: ``expert.mpc.MPCConfig`` fields replaced, as ``(field, value)`` pairs, for both the
+            demonstration data set and the DAgger/DART expert (empty: the MPC's defaults).
+    """
+
+    name: str
+    summary: str
+    mpc: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        from expert.mpc import MPCConfig
+
+        known = {f.name for f in fields(MPCConfig)}
+        bad = [k for k, _ in self.mpc if k not in known]
+        if bad:
+            raise ValueError(f"recipe {self.name!r} sets unknown MPC settings {bad}")
+
+    @property
+    def is_paper(self) -> bool:
+        return self.name == "paper"
+
+    def mpc_config(self, base: Any = None) -> Any:
+        """``base`` (default :class:`expert.mpc.MPCConfig()`) with the recipe's MPC settings."""
+        from expert.mpc import MPCConfig
+
+        return replace(MPCConfig() if base is None else base, **dict(self.mpc))
+
+    def key_settings(self) -> dict[str, Any]:
+        """What the recipe adds to a stage key (the paper's adds nothing, so its keys are those of a
+        pipeline without recipes)."""
+        return {} if self.is_paper else {"recipe": {"name": self.name, "mpc": dict(self.mpc)}}
+
+    def row(self, method_label: str) -> str:
+        """The report row (``results.json`` key) of a method: ``"COIL"``, ``"COIL (smooth-expert)"``."""
+        return method_label if self.is_paper else f"{method_label} ({self.name})"
+
+    def stage(self, stage: str) -> str:
+        """The pipeline stage name (and folder under ``<workdir>/<variant>/``): ``train-coil``,
+        ``smooth-expert/train-coil``."""
+        return stage if self.is_paper else f"{self.name}/{stage}"
+
+    def data_name(self, variant: str) -> str:
+        """The data-set directory name: ``<variant>`` or ``<variant>-<recipe>``."""
+        return variant if self.is_paper else f"{variant}-{self.name}"
+
+    def dataset_flags(self) -> str:
+        """The ``fwuav expert dataset`` flags that make this recipe's data set (``""`` for the paper)."""
+        return "".join(f" --{k.replace('_', '-')} {v:g}" for k, v in self.mpc)
+
+
+PAPER = Recipe("paper", "the paper's recipe (algorithms, budgets, MPC objective)")
+
+#: Every recipe by name; ``paper`` is the default.
+RECIPES: dict[str, Recipe] = {r.name: r for r in (
+    PAPER,
+    Recipe("smooth-expert", "the MPC objective with a slope-effort term (slope_effort_weight = 0.001) for the "
+                            "data set and the DAgger/DART expert; everything else the paper's",
+           mpc=(("slope_effort_weight", 1e-3),)),
+)}
+
+
+def get_recipe(name: str) -> Recipe:
+    """The recipe called ``name``; an unknown name is refused in one line."""
+    try:
+        return RECIPES[name]
+    except KeyError:
+        raise ValueError(f"unknown recipe {name!r} (known: {', '.join(RECIPES)})") from None
+
+
+def parse_recipe_names(values: list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    """Recipe names from repeated and/or comma-separated flags, in order, each checked; a repeated
+    name is refused."""
+    names = [n.strip() for v in values for n in v.split(",") if n.strip()]
+    for n in names:
+        get_recipe(n)
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"recipe {dup[0]!r} given twice")
+    if not names:
+        raise ValueError("no recipe given")
+    return tuple(names)
+
+
+def governed_mpc_fields() -> tuple[str, ...]:
+    """The MPC settings some recipe sets: a data set must agree with its recipe on each of them."""
+    return tuple(sorted({k for r in RECIPES.values() for k, _ in r.mpc}))
+
+
+def check_dataset_recipe(manifest: Mapping[str, Any], recipe: Recipe, where: str | Path) -> None:
+    """Refuse (one line) an expert data set whose manifest's MPC settings disagree with ``recipe`` on
+    a recipe-governed setting (a setting the manifest does not record is the MPC's default, as for
+    the sets made before it existed)."""
+    from expert.mpc import MPCConfig
+
+    recorded = dict(manifest.get("mpc") or {})
+    wanted, default = recipe.mpc_config(), MPCConfig()
+    for k in governed_mpc_fields():
+        have, want = recorded.get(k, getattr(default, k)), getattr(wanted, k)
+        if have != want:
+            raise ValueError(f"expert data set {where} does not belong to the recipe {recipe.name!r}: its MPC "
+                             f"{k} is {have}, the recipe's is {want}")
+
+
+def record_recipe(policy: Any, recipe: Recipe) -> None:
+    """Write the recipe's name into a trained policy's hyperparameters (kept in its checkpoint);
+    nothing for the paper's recipe, so its checkpoints are those of a run without recipes."""
+    if not recipe.is_paper:
+        policy.hyperparameters["recipe"] = recipe.name

@@ -1,0 +1,215 @@
+"""Named recipes (``learn/recipes.py``) in ``fwuav pipeline`` and ``fwuav train``.
+
+The paper's recipe must leave every stage key as it was before recipes existed (the keys are
+pinned below, computed by the pipeline at commit 4bccba5, before this change), another recipe runs
+on its own data set (checked against the data set's manifest) and reports rows
+``"<method> (<recipe>)"``; the MPC settings a recipe gives the expert are checked on the objects
+the pipeline and ``fwuav train`` build.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from fwuav_drake.cli import main
+
+#: SHA-256 of the stage keys (and the data stages' settings, whose keys hold an absolute path) that the
+#: pipeline computed at commit 4bccba5 for the three presets (see ``_captured_keys``), the report excluded.
+PAPER_STAGE_KEYS_AT_4BCCBA5 = "9503e4c2de86e1b7a8696bc9ef07c5c2a903af05a7f487aca6fb8ac1761343ea"
+#: The report stage's keys at 4bccba5, per preset.
+PAPER_REPORT_KEYS_AT_4BCCBA5 = {
+    "full": {"consistent/report": "2540275152649c7b002434b07d16916d5fc30b50e668a845845f152c649cd118",
+             "reference/report": "6d43231f56237b825c77721584a48fdb8fb7207e4223651c0543930a1594510b"},
+    "quick": {"consistent/report": "b9e687b5b15293cf964e8b0457683fc64c584feeebe51714b18d3f132722462e"},
+    "tiny": {"reference/report": "7400059fbe21c21ac3b3ba9a1b0aa391ee019fcef60fc865187b9f86449b097a"},
+}
+SMOOTH = "smooth-expert"
+
+
+def _captured_keys(root: Path, monkeypatch) -> dict[str, dict[str, object]]:
+    """The key of every stage (for a data stage: its settings, the data root written ``<DATA>``) that
+    ``Pipeline.run`` computes for the full, quick and tiny presets of the paper's recipe. No stage
+    runs: the cache returns a record whose output digest names the stage, so each key depends only
+    on the pipeline's own settings. The data sets are fake manifests with one fixed shard record."""
+    from learn.pipeline import PRESETS, PipelineConfig, driver
+
+    for v in ("consistent", "reference"):
+        (root / v).mkdir(parents=True, exist_ok=True)
+        (root / v / "manifest.json").write_text(json.dumps(
+            {"shards": {"ic_000000.npz": {"ic_index": 0, "sha256": "0" * 64}}, "complete": True, "mpc": {}}))
+    monkeypatch.setattr(driver, "evaluation_set", lambda orbit, n: [0] * 12291)
+    configs = {"full": PipelineConfig(**PRESETS["full"], variants=("consistent", "reference"), data_dir=str(root)),
+               "quick": PipelineConfig(**PRESETS["quick"], data_dir=str(root)),
+               "tiny": PipelineConfig(**PRESETS["tiny"], variants=("reference",))}
+    out: dict[str, dict[str, object]] = {}
+    for mode, cfg in configs.items():
+        p, got = driver.Pipeline(cfg, root / "work", stream=io.StringIO()), {}
+
+        def fake_run(*, variant, name, counter, record_dir, key, settings, outputs, fn, out_dir=None, force=False,
+                     got=got):
+            s = json.loads(json.dumps(settings, default=str).replace(str(root), "<DATA>"))
+            got[f"{variant}/{name}"] = s if name.endswith("data") else key
+            return {"digests": {"out": f"digest-of-{variant}-{name}"}, "info": {"source": "committed-complete"}}
+
+        p.cache.run = fake_run
+        p._orbit = lambda v: None
+        p.run()
+        out[mode] = got
+    return out
+
+
+def test_paper_recipe_keeps_every_stage_key(tmp_path: Path, monkeypatch) -> None:
+    keys = _captured_keys(tmp_path, monkeypatch)
+    stages = {m: {s: v for s, v in k.items() if not s.endswith("/report")} for m, k in keys.items()}
+    assert hashlib.sha256(json.dumps(stages, sort_keys=True).encode()).hexdigest() == PAPER_STAGE_KEYS_AT_4BCCBA5
+    assert {m: {s: v for s, v in k.items() if s.endswith("/report")} for m, k in keys.items()} \
+        == PAPER_REPORT_KEYS_AT_4BCCBA5
+    assert len(keys["full"]) == 2 * 16  # orbit, data, 4 x train, eval, noise, orthogonality, report
+
+
+def test_unknown_or_repeated_recipe_is_refused_in_one_line(capsys) -> None:
+    from learn.pipeline import PipelineConfig
+
+    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert\)$"):
+        PipelineConfig(recipes=("paper", "edge-data"))
+    with pytest.raises(ValueError, match="recipe 'paper' given twice"):
+        PipelineConfig(recipes=("paper", "paper"))
+    assert main(["pipeline", "--tiny", "--recipe", "paper,edge-data", "--workdir", "/nonexistent/never-made"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert)"]
+    assert not Path("/nonexistent/never-made").exists()
+    # the configuration of a run with recipes round-trips; the paper's alone is not written (old records stay valid)
+    c = PipelineConfig(recipes=("paper", SMOOTH))
+    assert PipelineConfig.from_dict(json.loads(json.dumps(c.to_dict()))) == c
+    assert "recipes" not in PipelineConfig().to_dict()
+
+
+def test_the_recipe_gives_its_mpc_settings_to_the_data_set_and_the_interactive_expert() -> None:
+    from expert.expert_policy import ExpertPolicy
+    from expert.mpc import MPCConfig
+    from fwuav_drake.orbit import default_orbit
+    from learn.pipeline import PRESETS, PipelineConfig
+    from learn.pipeline.interactive_expert import expert_label, interactive_expert, mpc_config
+    from learn.recipes import PAPER, RECIPES
+
+    smooth = RECIPES[SMOOTH]
+    assert mpc_config(PipelineConfig(), PAPER) == MPCConfig()
+    assert mpc_config(PipelineConfig(), smooth) == MPCConfig(slope_effort_weight=1e-3)
+    quick = mpc_config(PipelineConfig(**PRESETS["quick"]), smooth)  # the quick reductions apply on top
+    assert (quick.slope_effort_weight, quick.steps_per_period, quick.major_iterations_limit) == (1e-3, 20, 5)
+    with interactive_expert(default_orbit("consistent"), "mpc", PipelineConfig(), recipe=smooth) as expert:
+        assert isinstance(expert, ExpertPolicy) and expert.config.slope_effort_weight == 1e-3
+        assert expert.name == "mpc-expert (slope_effort_weight 0.001)"  # recorded in the learner's hyperparameters
+    assert ExpertPolicy(orbit=default_orbit("consistent")).name == "mpc-expert"  # the paper's: as before
+    assert expert_label("mpc", PipelineConfig(), PAPER) == "MPC expert (default settings)"
+    assert expert_label("mpc", PipelineConfig(), smooth) == "MPC expert (default settings, slope_effort_weight 0.001)"
+    # the data set's generation command names the flag
+    assert smooth.dataset_flags() == " --slope-effort-weight 0.001" and PAPER.dataset_flags() == ""
+
+
+def test_a_data_set_must_match_its_recipe(tmp_path: Path, capsys) -> None:
+    from learn.pipeline import REPO_DATA, PipelineConfig
+    from learn.pipeline.driver import Pipeline
+    from learn.recipes import PAPER, RECIPES, check_dataset_recipe
+
+    smooth_set, paper_set = REPO_DATA / "consistent-smooth-expert", REPO_DATA / "consistent"
+    if not (smooth_set / "manifest.json").exists() or not (paper_set / "manifest.json").exists():
+        pytest.skip("no committed consistent data sets in this checkout")
+    read = lambda d: json.loads((d / "manifest.json").read_text())  # noqa: E731
+    check_dataset_recipe(read(smooth_set), RECIPES[SMOOTH], smooth_set)
+    check_dataset_recipe(read(paper_set), PAPER, paper_set)
+    with pytest.raises(ValueError, match="its MPC slope_effort_weight is 0.0, the recipe's is 0.001"):
+        check_dataset_recipe(read(paper_set), RECIPES[SMOOTH], paper_set)
+    with pytest.raises(ValueError, match="does not belong to the recipe 'paper'"):
+        check_dataset_recipe(read(smooth_set), PAPER, smooth_set)
+    # a data directory named for the recipe but made by the paper's expert: refused before any stage runs
+    fake = tmp_path / "data"
+    fake.mkdir()
+    (fake / "consistent-smooth-expert").mkdir()
+    shutil.copy(paper_set / "manifest.json", fake / "consistent-smooth-expert" / "manifest.json")
+    work = tmp_path / "work"
+    with pytest.raises(ValueError, match="consistent-smooth-expert does not belong to the recipe 'smooth-expert'"):
+        Pipeline(PipelineConfig(recipes=(SMOOTH,), data_dir=str(fake)), work).run()
+    assert not (work / "consistent").exists()
+    assert main(["pipeline", "--recipe", SMOOTH, "--data-dir", str(fake), "--workdir", str(work), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "its MPC slope_effort_weight is 0.0, the recipe's is 0.001" in err[0]
+
+
+def test_tiny_pipeline_with_two_recipes_reports_both_rows_on_their_own_data(tmp_path: Path, capsys) -> None:
+    from learn.checkpoints import read_policy_metadata
+
+    work = tmp_path / "work"
+    args = ["pipeline", "--tiny", "--variant", "reference", "--methods", "bc", "--workdir", str(work), "--no-progress"]
+    assert main(args + ["--recipe", "paper", "--recipe", SMOOTH]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    names = [s["name"] for s in summary["stages"]]
+    assert names == ["orbit", "data", "train-bc", "eval-bc", "noise-bc", f"{SMOOTH}/data", f"{SMOOTH}/train-bc",
+                     f"{SMOOTH}/eval-bc", f"{SMOOTH}/noise-bc", "orthogonality", "report"]
+    base = work / "reference"
+    # each recipe its own data directory: data/expert/<variant> and data/expert/<variant>-<recipe>
+    paper_data = json.loads((base / "data" / "data.json").read_text())
+    smooth_data = json.loads((base / SMOOTH / "data" / "data.json").read_text())
+    assert Path(paper_data["data_dir"]).name == "reference"
+    assert Path(smooth_data["data_dir"]).name == "reference-smooth-expert"
+    # the tiny preset labels with the stand-in LQR expert, which has no MPC settings: said so
+    assert any(w.startswith(f"reference: [{SMOOTH}] the stand-in LQR expert labelled") for w in summary["warnings"])
+    results = json.loads((work / "report" / "reference" / "results.json").read_text())
+    assert list(results["methods"]) == ["BC", f"BC ({SMOOTH})"]
+    assert results["methods"][f"BC ({SMOOTH})"]["recipe"] == SMOOTH
+    assert results["methods"]["BC"]["metrics"]["n_runs"] == results["methods"][f"BC ({SMOOTH})"]["metrics"]["n_runs"] == 6
+    text = (work / "report" / "reference" / "report.md").read_text()
+    assert "\n| BC | " in text and f"\n| BC ({SMOOTH}) | " in text and f"  - `{SMOOTH}`: " in text
+    # the checkpoint records the recipe; the paper's records none (as before recipes existed)
+    assert read_policy_metadata(base / SMOOTH / "train-bc" / "policy.pt")["hyperparameters"]["recipe"] == SMOOTH
+    assert "recipe" not in read_policy_metadata(base / "train-bc" / "policy.pt")["hyperparameters"]
+    # the paper's recipe alone afterwards: its stages are all reused, only the report is rebuilt
+    assert main(args) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {s["name"] for s in again["stages"] if s["status"] == "run"} == {"report"}
+    assert list(json.loads((work / "report" / "reference" / "results.json").read_text())["methods"]) == ["BC"]
+
+
+def test_train_takes_the_recipe_or_the_weight_for_its_expert(tmp_path: Path, capsys, monkeypatch) -> None:
+    import learn.algorithms
+    from learn.checkpoints import read_policy_metadata
+    from learn.pipeline import REPO_DATA
+
+    smooth_set, paper_set = REPO_DATA / "consistent-smooth-expert", REPO_DATA / "consistent"
+    if not (smooth_set / "manifest.json").exists() or not (paper_set / "manifest.json").exists():
+        pytest.skip("no committed consistent data sets in this checkout")
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def capture(**kw):
+        seen.append(kw["expert"])
+        raise Stop
+
+    monkeypatch.setitem(learn.algorithms.ALGORITHMS, "dagger", capture)
+    for flags in (["--recipe", SMOOTH], ["--slope-effort-weight", "1e-3"]):
+        with pytest.raises(Stop):
+            main(["train", "dagger", "--data", str(smooth_set), "--out", str(tmp_path / "d.pt")] + flags)
+    assert [e.config.slope_effort_weight for e in seen] == [1e-3, 1e-3]
+    monkeypatch.undo()
+    # refused in one line: the data set of another recipe, a weight for a learner without an expert, both flags
+    out = str(tmp_path / "p.pt")
+    assert main(["train", "bc", "--data", str(paper_set), "--out", out, "--recipe", SMOOTH]) == 2
+    assert "does not belong to the recipe 'smooth-expert'" in capsys.readouterr().err
+    assert main(["train", "bc", "--data", str(smooth_set), "--out", out, "--slope-effort-weight", "1e-3"]) == 2
+    assert "bc has none" in capsys.readouterr().err
+    assert main(["train", "dagger", "--data", str(smooth_set), "--out", out, "--recipe", SMOOTH,
+                 "--slope-effort-weight", "1e-3"]) == 2
+    assert "not allowed with argument" in capsys.readouterr().err
+    # BC on the recipe's data set: the checkpoint records the recipe
+    assert main(["train", "bc", "--data", str(smooth_set), "--out", out, "--recipe", SMOOTH, "--epochs", "2",
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    assert read_policy_metadata(out)["hyperparameters"]["recipe"] == SMOOTH
