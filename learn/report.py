@@ -21,15 +21,19 @@ panel titles, the noise table and the figures alike; shares are printed by one f
   ``b`` over the non-diverged runs; ``t_T``; decay ``e0``, ``gamma``; ``||f(0)||``; MSE; N; diverged share).
 * :func:`write_report`: all of the above into a folder, with ``report.md`` and ``results.json``.
 * :func:`build_report`: the same from files (evaluation results, policy checkpoints, noise results,
-  orthogonality histories); ``fwuav evaluate report`` on the command line.
+  orthogonality histories); ``fwuav evaluate report`` on the command line. The files are read into
+  a :class:`learn.report_data.ReportData` (error statistics instead of matrices), which
+  :func:`write_report_data` turns into the same report, also after a round trip through its folder.
 
 Inputs are plain dicts and arrays so the writer does not depend on how the results were produced.
 A method entry (``methods[name]``) may hold:
 
-``errors`` (runs, periods+1) array; ``divergence_threshold`` (entries above it count as diverged;
-the evaluation's setting); ``metrics`` (the dict of :func:`learn.evaluation.summarise_errors`,
-computed from ``errors`` when absent); ``time_s`` = ``{"training", "expert", "rollout"}`` [s];
-``f0_norm``; ``mse``; ``n_pairs``.
+``errors`` (runs, periods+1) array, or its ``statistics``
+(:class:`learn.evaluation.metrics.ErrorStatistics`, all the table and figures need of it);
+``divergence_threshold`` (entries above it count as diverged; the evaluation's setting);
+``metrics`` (the dict of :func:`learn.evaluation.summarise_errors`, computed when absent);
+``time_s`` = ``{"training", "expert", "rollout", "dataset_expert"}`` [s]; ``f0_norm``; ``mse``;
+``n_pairs``; ``recipe``.
 """
 from __future__ import annotations
 
@@ -43,11 +47,13 @@ import numpy as np
 
 from fwuav_drake.fileio import atomic_write_text
 
-from .report_figures import (MAX_DIVERGED_LINES, diverged_runs_text, method_metrics, plot_closed_loop,  # noqa: F401
-                             plot_noise_boxes, plot_orthogonality, plot_performance, runs_text, share_text)
+from .report_data import compile_report_data, method_entry_from_policy  # noqa: F401  (re-exported)
+from .report_figures import (MAX_DIVERGED_LINES, diverged_runs_text, method_metrics, method_statistics,  # noqa: F401
+                             plot_closed_loop, plot_noise_boxes, plot_orthogonality, plot_performance, runs_text,
+                             share_text)
 
 __all__ = ["plot_performance", "plot_noise_boxes", "plot_closed_loop", "plot_orthogonality", "comparison_table", "write_report",
-           "build_report", "method_entry_from_policy", "PAPER_BOUNDS", "TABLE_COLUMNS", "TABLE_LEGEND"]  # fmt: skip
+           "build_report", "write_report_data", "method_entry_from_policy", "PAPER_BOUNDS", "TABLE_COLUMNS", "TABLE_LEGEND"]  # fmt: skip
 
 #: Ultimate bounds reported in the paper (BC: no bound).
 PAPER_BOUNDS: dict[str, float | None] = {"BC": None, "DAgger": 0.0204, "DART": 0.0076, "COIL": 0.0074}
@@ -201,10 +207,16 @@ def write_report(
     whose inputs were not given are skipped)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    full = {n: dict(e, metrics=method_metrics(e, frequency)) for n, e in methods.items()}
+    full = {}
+    for n, e in methods.items():  # an error matrix is reduced to its statistics once, here
+        e = dict(e)
+        if e.get("statistics") is None and e.get("errors") is not None:
+            e["statistics"] = method_statistics(e)
+        e.pop("errors", None)
+        full[n] = dict(e, metrics=method_metrics(e, frequency))
     tag = f" ({variant} model)" if variant else ""
     paths: dict[str, Path] = {}
-    if any(e.get("errors") is not None for e in full.values()):
+    if any(e.get("statistics") is not None for e in full.values()):
         paths["performance"] = plot_performance(full, out / "performance.png", frequency=frequency,
                                                 title=f"Closed-loop errors{tag}", columns=panel_columns)  # fmt: skip
     if noise:
@@ -241,7 +253,7 @@ def write_report(
     paths["report"] = out / "report.md"
     atomic_write_text(paths["report"], "\n".join(lines))
     results = {"variant": variant, "frequency": frequency,
-               "methods": {n: {k: v for k, v in e.items() if k != "errors"} for n, e in full.items()},
+               "methods": {n: {k: v for k, v in e.items() if k != "statistics"} for n, e in full.items()},
                "noise": dict(noise or {}),
                "orthogonality": None if orthogonality is None else dict(orthogonality[1])}  # fmt: skip
     paths["results"] = out / "results.json"
@@ -249,95 +261,15 @@ def write_report(
     return paths
 
 
-def method_entry_from_policy(metadata: Mapping[str, Any]) -> dict[str, Any]:
-    """Table inputs from a policy checkpoint's metadata (``learn.checkpoints.read_policy_metadata``):
-    ``time_s`` (expert = ``wall_expert_s``, roll-out = ``wall_rollout_s``, training = the sum of
-    the other phase times: fits, Fisher matrix, projection, covariance), and the final record's
-    ``f0_norm``, ``train_mse`` (as ``mse``) and ``n_pairs``.
-
-    Training is summed from the phases, not taken as the total wall time minus the other two: a
-    run resumed in another process has a total that does not cover its earlier iterations (before
-    the progress file recorded them), and the difference went negative."""
-    hist = metadata.get("history") or {}
-    totals = hist.get("totals") or {}
-    records = hist.get("records") or [{}]
-    final = records[-1] if records else {}
-    expert = totals.get("wall_expert_s")
-    rollout = totals.get("wall_rollout_s")
-    phases = [v for k, v in totals.items() if k.startswith("wall_") and k not in ("wall_s", "wall_expert_s", "wall_rollout_s")]
-    training = float(sum(phases)) if phases else None
-    return {"time_s": {"training": training, "expert": expert, "rollout": rollout},
-            "f0_norm": final.get("f0_norm"), "mse": final.get("train_mse"), "n_pairs": final.get("n_pairs"),
-            "algorithm": metadata.get("algorithm")}  # fmt: skip
+def build_report(out_dir: str | os.PathLike[str], **inputs: Any) -> dict[str, Path]:
+    """The report from files: the keywords of :func:`learn.report_data.compile_report_data`
+    (evaluation results per method, policy checkpoints, noise-test results, a closed-loop
+    trajectory, orthogonality histories, row extras). The files are read into a
+    :class:`learn.report_data.ReportData` first, so :func:`write_report_data` writes the same report
+    from its saved folder."""
+    return write_report_data(out_dir, compile_report_data(**inputs))
 
 
-def build_report(
-    out_dir: str | os.PathLike[str],
-    *,
-    evaluations: Mapping[str, str | os.PathLike[str]],
-    policies: Mapping[str, str | os.PathLike[str]] | None = None,
-    noise: Mapping[str, str | os.PathLike[str]] | None = None,
-    trajectory: tuple[str, int] | None = None,
-    orbit: Any = None,
-    noise_start_period: int = 10,
-    orthogonality: str | os.PathLike[str] | None = None,
-    row_extras: Mapping[str, Mapping[str, Any]] | None = None,
-    panel_columns: int | None = None,
-) -> dict[str, Path]:
-    """The report from files: evaluation results (``fwuav evaluate policy`` outputs) per method,
-    optional policy checkpoints (times, ``||f(0)||``, MSE, N) and noise-test results, and
-    optionally one closed-loop trajectory ``(method, run_index)`` of that method's policy from the
-    evaluation set's run ``run_index`` (needs ``policies[method]`` and ``orbit``), and the
-    orthogonality histories written by :func:`fwuav_drake.orthogonality.save_histories`.
-    ``row_extras[row]`` may give ``dataset_expert_s`` (the MPC time of the row's data set [s]) and
-    ``recipe`` (the row's recipe name, kept in ``results.json``); rows without an evaluation are ignored."""
-    from learn.evaluation import (ClosedLoopConfig, EvaluationResult, error_distribution,
-                                  evaluation_initial_conditions, simulate_closed_loop)  # fmt: skip
-
-    methods: dict[str, dict[str, Any]] = {}
-    frequency = variant = None
-    for name, path in evaluations.items():
-        res = EvaluationResult.load(path)
-        frequency = res.metadata.get("orbit", {}).get("frequency", frequency)
-        variant = res.metadata.get("variant", variant)
-        methods[name] = {"errors": res.errors,
-                         "divergence_threshold": res.metadata.get("config", {}).get("divergence_threshold")}
-    loaded: dict[str, Any] = {}
-    for name, path in (policies or {}).items():
-        from learn.checkpoints import load_policy, read_policy_metadata
-
-        methods.setdefault(name, {}).update(method_entry_from_policy(read_policy_metadata(path)))
-        if trajectory is not None and trajectory[0] == name:
-            loaded[name] = load_policy(path, orbit=orbit)
-    for name, extra in (row_extras or {}).items():
-        if name in methods:
-            if "dataset_expert_s" in extra:
-                methods[name].setdefault("time_s", {})["dataset_expert"] = extra["dataset_expert_s"]
-            if "recipe" in extra:
-                methods[name]["recipe"] = extra["recipe"]
-    dists = {}
-    for name, p in (noise or {}).items():
-        res = EvaluationResult.load(p)
-        E = res.errors
-        dists[name] = error_distribution(E, start_period=min(noise_start_period, E.shape[1] - 1),
-                                         divergence_threshold=res.metadata.get("config", {}).get("divergence_threshold"))
-    traj = None
-    if trajectory is not None:
-        name, run = trajectory
-        if name not in loaded or orbit is None:
-            raise ValueError(f"the trajectory of {name!r} needs its policy checkpoint and the orbit")
-        X0 = evaluation_initial_conditions(orbit).X0[int(run)]
-        traj = simulate_closed_loop(loaded[name], orbit, X0, ClosedLoopConfig(periods=20))
-
-        frequency = frequency or orbit.frequency
-    orth = None
-    if orthogonality is not None:
-        from fwuav_drake.orthogonality import load_histories, summarise_histories
-
-        hist, grid = load_histories(orthogonality)
-        orth = (hist, summarise_histories(hist, period=grid["period_s"], steps_per_period=grid["steps_per_period"],
-                                          samples_per_period=grid["samples_per_period"], periods=grid["periods"]))
-    return write_report(out_dir, methods=methods, noise=dists or None, trajectory=traj,
-                        trajectory_label=trajectory[0] if trajectory else "COIL", frequency=frequency,
-                        trajectory_run=int(trajectory[1]) if trajectory else None,
-                        variant=variant, orthogonality=orth, panel_columns=panel_columns)  # fmt: skip
+def write_report_data(out_dir: str | os.PathLike[str], data: Any) -> dict[str, Path]:
+    """The report of a :class:`learn.report_data.ReportData` (figures, ``report.md``, ``results.json``)."""
+    return write_report(out_dir, **data.write_kwargs())

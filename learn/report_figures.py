@@ -14,16 +14,15 @@ from typing import TYPE_CHECKING, Any, Mapping
 import numpy as np
 
 from fwuav_drake.fileio import atomic_write_bytes
+from learn.evaluation.metrics import MAX_DIVERGED_LINES
 
 if TYPE_CHECKING:
     from fwuav_drake.orthogonality import OrthogonalityHistory
 
 __all__ = ["plot_performance", "plot_noise_boxes", "plot_closed_loop", "plot_orthogonality", "method_metrics",
-           "share_text", "runs_text", "diverged_runs_text", "MAX_DIVERGED_LINES", "POSITION_LABELS",
+           "share_text", "runs_text", "diverged_runs_text", "method_statistics", "MAX_DIVERGED_LINES", "POSITION_LABELS",
            "ATTITUDE_LABELS", "DEVIATION_LABELS"]  # fmt: skip
 
-#: Diverged runs drawn one by one in the performance figure (evenly chosen when there are more).
-MAX_DIVERGED_LINES = 200
 
 #: Legend names of the plotted components: position and velocity in the inertial frame (e3 down),
 #: attitude error about the body axes (b1 forward, b2 right, b3 down), and the six wing deviations
@@ -71,15 +70,28 @@ def share_text(fraction: float) -> str:
     return f"{100 * float(fraction):.3g} %"
 
 
+def method_statistics(entry: Mapping[str, Any]) -> Any:
+    """The :class:`learn.evaluation.metrics.ErrorStatistics` of a method entry: its ``statistics``, or
+    those of its ``errors`` under its ``divergence_threshold`` (None: neither given)."""
+    if entry.get("statistics") is not None:
+        return entry["statistics"]
+    if entry.get("errors") is None:
+        return None
+    from learn.evaluation.metrics import error_statistics
+
+    return error_statistics(np.asarray(entry["errors"]), divergence_threshold=entry.get("divergence_threshold"))
+
+
 def method_metrics(entry: Mapping[str, Any], frequency: float | None) -> dict[str, Any]:
+    """The metrics of a method entry: its ``metrics``, else those of its statistics or errors."""
     if entry.get("metrics") is not None:
         return dict(entry["metrics"])
-    if entry.get("errors") is None:
+    stats = method_statistics(entry)
+    if stats is None:
         return {}
-    from learn.evaluation import summarise_errors
+    from learn.evaluation.metrics import summarise_statistics
 
-    return summarise_errors(np.asarray(entry["errors"]), frequency=frequency,
-                            divergence_threshold=entry.get("divergence_threshold"))  # fmt: skip
+    return summarise_statistics(stats, frequency=frequency)
 
 
 def plot_performance(
@@ -100,11 +112,10 @@ def plot_performance(
     plt = _plt()
     from matplotlib.transforms import blended_transform_factory
 
-    from learn.evaluation.metrics import mark_diverged
-
-    names = [n for n in methods if methods[n].get("errors") is not None]
+    stats = {n: method_statistics(e) for n, e in methods.items()}
+    names = [n for n in methods if stats[n] is not None]
     if not names:
-        raise ValueError("plot_performance needs at least one method with an error matrix")
+        raise ValueError("plot_performance needs at least one method with an error matrix or its statistics")
     ncols = len(names) if columns is None else max(1, min(int(columns), len(names)))
     nrows = -(-len(names) // ncols)
     # several lines of panels: room under each line for its legends
@@ -114,26 +125,23 @@ def plot_performance(
     for ax in axes.ravel()[len(names):]:
         ax.set_visible(False)
     for ax, name, colour in zip(axes.ravel(), names, (_COLOURS * 3)[:ncols] * nrows):
-        E = mark_diverged(methods[name]["errors"], methods[name].get("divergence_threshold"))
-        m = method_metrics(methods[name], frequency)
-        k = np.arange(E.shape[1])
-        kept = np.all(np.isfinite(E), axis=1)
+        st = stats[name]
+        m = method_metrics(dict(methods[name], statistics=st), frequency)
+        k = np.arange(st.periods + 1)
+        kept = st.kept
         bad = np.flatnonzero(~kept)
         if bad.size:
-            shown = bad[np.unique(np.linspace(0, bad.size - 1, min(bad.size, MAX_DIVERGED_LINES)).round().astype(int))]
-            for j, i in enumerate(shown):
-                ax.plot(k, np.where(np.isfinite(E[i]), E[i], np.nan), color="0.6", lw=0.4, alpha=0.6,
+            for j, row in enumerate(st.shown_errors):
+                ax.plot(k, np.where(np.isfinite(row), row, np.nan), color="0.6", lw=0.4, alpha=0.6,
                         label=f"diverged ({runs_text(bad.size)}), to the last finite error" if j == 0 else None)
-            first_inf = np.argmax(~np.isfinite(E[bad]), axis=1)
-            at, count = np.unique(first_inf, return_counts=True)
+            at = np.unique(st.diverged_at[bad])
             top = blended_transform_factory(ax.transData, ax.transAxes)
             ax.plot(at, np.full(at.size, 0.97), transform=top, ls="none", marker="v", ms=5, color="tab:red",
                     clip_on=False, label="where runs diverged (top edge)")
             ax.annotate(f"{bad.size} diverged", (at[0], 0.97), xycoords=top, xytext=(-5, 0), textcoords="offset points",
                         fontsize=7, color="tab:red", ha="right", va="center")
         if kept.any():
-            with np.errstate(all="ignore"), _quiet():
-                lo, hi, med = E[kept].min(0), E[kept].max(0), np.median(E[kept], 0)
+            lo, hi, med = st.kept_min, st.kept_max, st.kept_median
             label = "all runs: min to max" if kept.all() else "runs that did not diverge: min to max"
             ax.fill_between(k, lo, hi, color=colour, alpha=0.18, lw=0, label=label)
             ax.plot(k, med, color=colour, lw=2.0, label="median")
@@ -162,18 +170,6 @@ def plot_performance(
     if title:
         fig.suptitle(title, fontsize=11, y=1.03)
     return _save(fig, path)
-
-
-class _quiet:
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
-        warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *exc):
-        self._w.__exit__(*exc)
 
 
 def _diverged(d: Mapping[str, Any]) -> bool:

@@ -153,3 +153,50 @@ def test_flat_envelope_is_not_labelled_as_a_decay(tmp_path, monkeypatch):
     plot_performance({"X": {"errors": E}}, tmp_path / "p.png", frequency=F)
     env = [lab for lab in labels if lab.startswith("envelope")]
     assert env and "exp(-0 k)" not in env[0] and env[0] == "envelope 3: no decay (gamma = 0)"
+
+
+def test_the_report_from_its_saved_report_data_is_the_report_from_the_matrices(tmp_path):
+    """``learn.report_data``: error statistics in place of the matrices, the noise distributions,
+    the trajectory and the table entries, saved and read back, give the same report files byte for
+    byte (also with more diverged runs than the figure draws one by one)."""
+    from learn.evaluation.metrics import error_statistics
+    from learn.report import write_report_data
+    from learn.report_data import ReportData, load_report_data, save_report_data
+
+    methods = synthetic_methods()
+    methods["BC"]["errors"] = np.vstack([methods["BC"]["errors"]] * 10)  # 300 diverged runs, 200 drawn
+    methods["COIL (smooth-expert)"] = dict(methods["COIL"], recipe="smooth-expert",
+                                           time_s=dict(methods["COIL"]["time_s"], dataset_expert=1185.7))
+    noise = {n: error_distribution(m["errors"], start_period=10) for n, m in methods.items()}
+    t = np.linspace(0, 3 / F, 301)
+    traj = SimpleNamespace(t=t, tracking_error=1e-3 * np.sin(np.outer(t, np.arange(1, 13))),
+                           delta=1e-2 * np.cos(np.outer(t, np.arange(1, 7))), period_errors=np.geomspace(0.9, 1e-6, 4))
+    kw = dict(noise=noise, trajectory=traj, trajectory_label="COIL", trajectory_run=12000, frequency=F,
+              variant="consistent", panel_columns=4)
+    direct = write_report(tmp_path / "direct", methods=methods, **kw)
+    data = ReportData(methods={n: dict({k: v for k, v in m.items() if k != "errors"},
+                                       statistics=error_statistics(m["errors"], divergence_threshold=m.get("divergence_threshold")))
+                               for n, m in methods.items()}, **kw)
+    saved = save_report_data(data, tmp_path / "data")
+    assert sorted(p.name for p in saved.iterdir()) == ["bc.npz", "coil-smooth-expert.npz", "coil.npz", "dagger.npz",
+                                                       "dart.npz", "report_data.json", "trajectory.npz"]
+    again = write_report_data(tmp_path / "again", load_report_data(saved))
+    assert set(again) == set(direct) == {"performance", "noise", "trajectory", "report", "results"}
+    for key, path in direct.items():
+        assert again[key].read_bytes() == path.read_bytes(), key
+    res = json.loads(direct["results"].read_text())
+    assert res["methods"]["COIL (smooth-expert)"]["time_s"]["dataset_expert"] == 1185.7
+    assert "statistics" not in res["methods"]["COIL"]
+    row = next(ln for ln in direct["report"].read_text().splitlines() if ln.startswith("| COIL (smooth-expert) |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[TABLE_COLUMNS.index("Data-set expert [min]")] == "19.8"
+    assert cells[TABLE_COLUMNS.index("b (paper)")] == "0.0074"  # the paper's b of the row's method
+
+
+def test_report_results_refuses_a_folder_without_report_data(tmp_path, capsys):
+    from fwuav_drake.cli import main
+
+    (tmp_path / "pipeline_stages.json").write_text("{}")
+    assert main(["report", "--results", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds no report data" in err[0]

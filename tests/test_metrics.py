@@ -224,3 +224,27 @@ def test_a_crossing_of_the_divergence_threshold_in_the_last_period_counts_as_div
     assert s["without_diverged"]["bound"] == pytest.approx(literal_bound(E)[0], rel=1e-12)
     assert np.isinf(mark_diverged(late, 1e3)[-1, -1]) and np.array_equal(mark_diverged(late, None), late)
     assert summarise_errors(late)["without_diverged"]["n_runs"] == 11  # no threshold: only non-finite entries
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_statistics_hold_all_the_rules_need(seed):
+    """The metrics from :class:`ErrorStatistics` (what a committed report keeps instead of the error
+    matrix) are those of the matrix, and the bound's worst log-decrement is the brute-force minimum
+    over every step with both ends above ``b``."""
+    from learn.evaluation.metrics import error_statistics, summarise_statistics
+    from learn.report_data import _statistics_arrays, _statistics_from
+
+    rng = np.random.default_rng(100 + seed)
+    E = decaying(80, 30, rng) * rng.uniform(0.95, 1.05, (80, 31))
+    E[:3, 12] = E[:3, 11] * 1.5  # late rising steps: the rule must find b above them
+    ub = ultimate_bound(E, cap=None)
+    assert (ub.value, ub.inflations) == literal_bound(E)
+    steps = [np.log(E[i, k]) - np.log(E[i, k + 1]) for i in range(80) for k in range(30)
+             if E[i, k] > ub.value and E[i, k + 1] > ub.value]
+    assert steps and ub.worst_log_decrement == pytest.approx(min(steps), rel=1e-14)
+    with_bad = np.vstack([E, np.full((2, 31), np.inf)])
+    with_bad[-1, :5] = 0.5
+    for M, thr in ((E, None), (with_bad, 1e3)):
+        stats = error_statistics(M, divergence_threshold=thr)
+        back = _statistics_from(_statistics_arrays(stats), thr)  # the saved arrays, read back
+        assert summarise_statistics(back, frequency=11.7) == summarise_errors(M, frequency=11.7, divergence_threshold=thr)

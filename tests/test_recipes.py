@@ -21,7 +21,9 @@ from fwuav_drake.cli import main
 #: SHA-256 of the stage keys (and the data stages' settings, whose keys hold an absolute path) that the
 #: pipeline computed at commit 4bccba5 for the three presets (see ``_captured_keys``), the report excluded.
 PAPER_STAGE_KEYS_AT_4BCCBA5 = "9503e4c2de86e1b7a8696bc9ef07c5c2a903af05a7f487aca6fb8ac1761343ea"
-#: The report stage's keys at 4bccba5, per preset.
+#: The report stage's keys at 4bccba5, per preset. Its settings have since gained ``"layout": 2`` (the report
+#: writes its data folder and has a data-set expert column, so an old report is rebuilt, in seconds); without
+#: that entry the key is the old one.
 PAPER_REPORT_KEYS_AT_4BCCBA5 = {
     "full": {"consistent/report": "2540275152649c7b002434b07d16916d5fc30b50e668a845845f152c649cd118",
              "reference/report": "6d43231f56237b825c77721584a48fdb8fb7207e4223651c0543930a1594510b"},
@@ -31,13 +33,22 @@ PAPER_REPORT_KEYS_AT_4BCCBA5 = {
 SMOOTH = "smooth-expert"
 
 
-def _captured_keys(root: Path, monkeypatch) -> dict[str, dict[str, object]]:
+def _captured_keys(root: Path, monkeypatch, report_args: dict | None = None) -> dict[str, dict[str, object]]:
     """The key of every stage (for a data stage: its settings, the data root written ``<DATA>``) that
     ``Pipeline.run`` computes for the full, quick and tiny presets of the paper's recipe. No stage
     runs: the cache returns a record whose output digest names the stage, so each key depends only
     on the pipeline's own settings. The data sets are fake manifests with one fixed shard record."""
     from learn.pipeline import PRESETS, PipelineConfig, driver
+    from learn.pipeline.stage_cache import StageCache
 
+    real_key, current = StageCache.key, {}
+
+    def key(name, variant, settings, inputs):  # the report's key arguments, to check what changed in it
+        if name == "report" and report_args is not None:
+            report_args[f"{current['mode']}:{variant}"] = (name, variant, dict(settings), inputs)
+        return real_key(name, variant, settings, inputs)
+
+    monkeypatch.setattr(StageCache, "key", staticmethod(key))
     for v in ("consistent", "reference"):
         (root / v).mkdir(parents=True, exist_ok=True)
         (root / v / "manifest.json").write_text(json.dumps(
@@ -48,6 +59,7 @@ def _captured_keys(root: Path, monkeypatch) -> dict[str, dict[str, object]]:
                "tiny": PipelineConfig(**PRESETS["tiny"], variants=("reference",))}
     out: dict[str, dict[str, object]] = {}
     for mode, cfg in configs.items():
+        current["mode"] = mode
         p, got = driver.Pipeline(cfg, root / "work", stream=io.StringIO()), {}
 
         def fake_run(*, variant, name, counter, record_dir, key, settings, outputs, fn, out_dir=None, force=False,
@@ -64,11 +76,18 @@ def _captured_keys(root: Path, monkeypatch) -> dict[str, dict[str, object]]:
 
 
 def test_paper_recipe_keeps_every_stage_key(tmp_path: Path, monkeypatch) -> None:
-    keys = _captured_keys(tmp_path, monkeypatch)
+    from learn.pipeline.stage_cache import StageCache
+
+    report_args: dict = {}
+    keys = _captured_keys(tmp_path, monkeypatch, report_args)
+    monkeypatch.undo()  # the real StageCache.key again
     stages = {m: {s: v for s, v in k.items() if not s.endswith("/report")} for m, k in keys.items()}
     assert hashlib.sha256(json.dumps(stages, sort_keys=True).encode()).hexdigest() == PAPER_STAGE_KEYS_AT_4BCCBA5
-    assert {m: {s: v for s, v in k.items() if s.endswith("/report")} for m, k in keys.items()} \
-        == PAPER_REPORT_KEYS_AT_4BCCBA5
+    for mode, reports in PAPER_REPORT_KEYS_AT_4BCCBA5.items():
+        for stage, old in reports.items():
+            name, variant, settings, inputs = report_args[f"{mode}:{stage.split('/')[0]}"]
+            assert settings.pop("layout") == 2 and keys[mode][stage] != old
+            assert StageCache.key(name, variant, settings, inputs) == old
     assert len(keys["full"]) == 2 * 16  # orbit, data, 4 x train, eval, noise, orthogonality, report
 
 
@@ -168,11 +187,24 @@ def test_tiny_pipeline_with_two_recipes_reports_both_rows_on_their_own_data(tmp_
     # the checkpoint records the recipe; the paper's records none (as before recipes existed)
     assert read_policy_metadata(base / SMOOTH / "train-bc" / "policy.pt")["hyperparameters"]["recipe"] == SMOOTH
     assert "recipe" not in read_policy_metadata(base / "train-bc" / "policy.pt")["hyperparameters"]
+    # the published folder as it is committed: the report data and the stage records, nothing else
+    published = work / "report" / "reference"
+    rendered = {f: (published / f).read_bytes() for f in ("report.md", "results.json", "performance.png",
+                                                          "noise_boxplot.png", "orthogonality.png")}
+    committed = tmp_path / "committed"
+    shutil.copytree(published / "report_data", committed / "report_data")
+    shutil.copy(published / "pipeline_stages.json", committed / "pipeline_stages.json")
     # the paper's recipe alone afterwards: its stages are all reused, only the report is rebuilt
     assert main(args) == 0
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {s["name"] for s in again["stages"] if s["status"] == "run"} == {"report"}
     assert list(json.loads((work / "report" / "reference" / "results.json").read_text())["methods"]) == ["BC"]
+    # the two-recipe report regenerates byte for byte from the committed-style files, without the stage cache
+    shutil.rmtree(work)
+    assert main(["report", "--results", str(committed)]) == 0
+    capsys.readouterr()
+    for f, content in rendered.items():
+        assert (committed / f).read_bytes() == content, f
 
 
 def test_train_takes_the_recipe_or_the_weight_for_its_expert(tmp_path: Path, capsys, monkeypatch) -> None:

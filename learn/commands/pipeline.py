@@ -65,9 +65,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines are still printed)")
     p.set_defaults(func=run_pipeline_command)
 
-    r = sub.add_parser("report", help="rebuild the pipeline's report from its finished stages",
-                       description="Regenerate <workdir>/report/<variant>/ (figures, report.md, results.json).")
-    r.add_argument("--workdir", default="runs/pipeline", help="work directory of a pipeline run (default runs/pipeline)")
+    r = sub.add_parser("report", help="rebuild the pipeline's report from its finished stages, or a published "
+                                      "report from its report data",
+                       description="Regenerate <workdir>/report/<variant>/ (figures, report.md, results.json) from "
+                                   "the finished stages, or with --results a published report folder (e.g. "
+                                   "docs/results/consistent) from its report_data/ and pipeline_stages.json alone.")
+    source = r.add_mutually_exclusive_group()
+    source.add_argument("--workdir", default=None, help="work directory of a pipeline run (default runs/pipeline)")
+    source.add_argument("--results", default=None, metavar="DIR",
+                        help="a published report folder: rewrite its report.md, results.json and figures from its "
+                             "report_data/ and pipeline_stages.json (no stage cache needed)")
+    r.add_argument("--out", default=None, metavar="DIR",
+                   help="with --results: write the regenerated files here instead (default: the folder itself)")
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(func=run_report_command)
 
@@ -164,8 +173,16 @@ def _minutes(seconds: float) -> str:
 
 
 def run_report_command(args: argparse.Namespace) -> int:
+    if args.results is not None:
+        from learn.pipeline.published_report import render_published_report
+
+        paths = render_published_report(args.results, args.out)
+        print(strict_json({"results": args.results, "written": {k: str(v) for k, v in paths.items()}}))
+        return 0
+    if args.out is not None:
+        raise ValueError("--out goes with --results (the work directory's report is written in <workdir>/report)")
     from learn.pipeline import regenerate_report
 
-    summary = regenerate_report(args.workdir, progress=not args.no_progress)
+    summary = regenerate_report(args.workdir or "runs/pipeline", progress=not args.no_progress)
     print(strict_json(summary))
     return 0

@@ -12,6 +12,8 @@ Nothing here re-implements any of them. One module per job:
 * :mod:`.training_data`: which demonstrations a variant trains on (committed, partial or stand-in).
 * :mod:`.interactive_expert`: the DAgger/DART expert and the lifetime of its labelling processes.
 * :mod:`.report_text`: the warnings, the "Pipeline" section and ``pipeline_stages.json`` of a report.
+* :mod:`.published_report`: the report rendered from its report data and stage records alone
+  (the report stage, ``fwuav report --results``).
 * :mod:`.driver`: :class:`Pipeline`, the stages in order (``fwuav pipeline``, ``fwuav report``).
 
 Work directory layout (``<workdir>``)::
@@ -25,7 +27,8 @@ Work directory layout (``<workdir>``)::
     <variant>/eval-<method>/eval.npz          (parts/ holds finished chunks while it runs)
     <variant>/noise-<method>/noise.npz
     <variant>/report/stage.json      the report stage's record (its outputs are the folder below)
-    report/<variant>/report.md, results.json, pipeline_stages.json, performance.png, noise_boxplot.png, ...
+    <variant>/<recipe>/<stage>/      the stages of a recipe other than the paper's (data, train-*, eval-*, noise-*)
+    report/<variant>/report.md, results.json, pipeline_stages.json, report_data/, performance.png, ...
 
 Resuming. A stage's key is the SHA-256 of its own settings and of the output digests of the
 stages it reads. A stage whose ``stage.json`` holds the same key and whose outputs still have the

@@ -20,7 +20,8 @@ from learn.recipes import PAPER, Recipe, check_dataset_recipe, get_recipe, recor
 
 from .interactive_expert import expert_label, interactive_expert
 from .pipeline_config import METHODS, PIPELINE_FORMAT, PipelineConfig
-from .report_text import annotate_report, pipeline_section, write_stages_summary
+from .published_report import STAGES_FILE, render_published_report
+from .report_text import write_stages_summary
 from .stage_cache import StageCache, digest, file_digest
 from .training_data import dataset_expert_time, expert_data_dir, prepare_demonstrations
 
@@ -305,7 +306,7 @@ class Pipeline:
         hashes the settings and the digests of every stage it reads), rebuilt always when ``force``.
         Its record is ``<workdir>/<variant>/report/stage.json``, its outputs ``<workdir>/report/<variant>/``."""
         from learn.evaluation.initial_conditions import DEFAULT_TRAJECTORY_RUN
-        from learn.report import build_report
+        from learn.report_data import REPORT_DATA_DIR, compile_report_data, save_report_data
 
         c = self.config
         base = self.workdir / variant
@@ -317,26 +318,27 @@ class Pipeline:
         trajectory = (coil, DEFAULT_TRAJECTORY_RUN) if (c.trajectory and coil in picked["train"]) else None
         data = {r.name: recs.get(r.stage("data"), {}).get("info", {}) for r in self.recipes}
         warnings = [w for w in self.warnings if w.startswith(f"{variant}:")]
-        settings = {"trajectory": c.trajectory, "warnings": warnings, "mode": c.mode}
+        # "layout": the report's files since the report data (report_data/) and the data-set expert column
+        settings = {"trajectory": c.trajectory, "warnings": warnings, "mode": c.mode, "layout": 2}
 
         def run(out: Path) -> dict[str, Any]:
             orbit = self._orbit(variant)
             times = {r.name: dataset_expert_time(data[r.name]) for r in self.recipes}
             extras = {r.row(label): {"dataset_expert_s": (times[r.name] or {}).get("solve_s"), "recipe": r.name}
                       for r in self.recipes for label, _ in METHODS}
-            paths = build_report(out, evaluations={k: str(v) for k, v in picked["eval"].items()},
-                                 policies={k: str(v) for k, v in picked["train"].items()},
-                                 noise={k: str(v) for k, v in picked["noise"].items()} or None, trajectory=trajectory,
-                                 orbit=orbit, orthogonality=orth, row_extras=extras,
-                                 panel_columns=None if len(self.recipes) == 1 else len(c.methods))
-            recipes = [(r, dict(data[r.name], expert_time=times[r.name]),
-                        expert_label(self._expert_kind(variant, r), c, r)) for r in self.recipes]
-            section = pipeline_section(c, workdir=self.workdir, recs=recs, data_info=data[self.recipes[0].name],
-                                       expert=recipes[0][2], recipes=recipes,
-                                       evaluation_set_size=len(evaluation_set(orbit, None)))
-            annotate_report(paths["report"], warnings=warnings, section=section)
-            write_stages_summary(out / "pipeline_stages.json", c, warnings=warnings, data_info=data[self.recipes[0].name],
+            section_inputs = {"workdir": str(self.workdir), "evaluation_set_size": len(evaluation_set(orbit, None)),
+                              "recipes": [{"name": r.name, "expert": expert_label(self._expert_kind(variant, r), c, r),
+                                           "expert_time": times[r.name]} for r in self.recipes]}
+            report_data = compile_report_data(
+                evaluations={k: str(v) for k, v in picked["eval"].items()},
+                policies={k: str(v) for k, v in picked["train"].items()},
+                noise={k: str(v) for k, v in picked["noise"].items()} or None, trajectory=trajectory, orbit=orbit,
+                orthogonality=orth, row_extras=extras, panel_columns=None if len(self.recipes) == 1 else len(c.methods),
+                extra={"pipeline": section_inputs})
+            save_report_data(report_data, out / REPORT_DATA_DIR)
+            write_stages_summary(out / STAGES_FILE, c, warnings=warnings, data_info=data[self.recipes[0].name],
                                  recs=recs, trajectory=trajectory)
+            paths = render_published_report(out)  # from the saved files alone, as `fwuav report --results` does
             return {"paths": {k: str(v) for k, v in paths.items()}}
 
         return self.cache.run(variant=variant, name="report", counter=self._counter(), record_dir=base / "report",
