@@ -158,6 +158,10 @@ def test_a_data_set_must_match_its_recipe(tmp_path: Path, capsys) -> None:
     assert main(["pipeline", "--recipe", SMOOTH, "--data-dir", str(fake), "--workdir", str(work), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "its MPC slope_effort_weight is 0.0, the recipe's is 0.001" in err[0]
+    # a full run without a recipe's data set names the command that makes it, also before any stage
+    with pytest.raises(FileNotFoundError, match="--slope-effort-weight 0.001 --out .*reference-smooth-expert'$"):
+        Pipeline(PipelineConfig(variants=("reference",), recipes=(SMOOTH,), data_dir=str(fake)), work).run()
+    assert not (work / "reference").exists()
 
 
 def test_tiny_pipeline_with_two_recipes_reports_both_rows_on_their_own_data(tmp_path: Path, capsys) -> None:

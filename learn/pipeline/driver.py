@@ -23,7 +23,7 @@ from .pipeline_config import METHODS, PIPELINE_FORMAT, PipelineConfig
 from .published_report import STAGES_FILE, render_published_report
 from .report_text import write_stages_summary
 from .stage_cache import StageCache, digest, file_digest
-from .training_data import dataset_expert_time, expert_data_dir, prepare_demonstrations
+from .training_data import dataset_expert_time, expert_data_dir, missing_dataset, prepare_demonstrations
 
 __all__ = ["Pipeline", "run_pipeline", "regenerate_report"]
 
@@ -118,7 +118,8 @@ class Pipeline:
 
     def _check_recipe_data(self) -> None:
         """Before any stage: every recipe's committed data set must have been made with the recipe's
-        MPC settings (read from its manifest, not trusted from the directory name)."""
+        MPC settings (read from its manifest, not trusted from the directory name), and a full run
+        needs every data set it trains on."""
         if self.config.data_source != "auto":
             return
         for variant in self.config.variants:
@@ -126,6 +127,8 @@ class Pipeline:
                 man = expert_data_dir(self.config, variant, recipe) / "manifest.json"
                 if man.exists():
                     check_dataset_recipe(json.loads(man.read_text()), recipe, man.parent)
+                elif not self.config.allow_partial_data:
+                    raise missing_dataset(variant, recipe, man.parent)
 
     # ---------------------------------------------------------------------------- stages ----
     def _orbit_stage(self, variant: str) -> dict[str, Any]:

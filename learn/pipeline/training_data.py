@@ -20,7 +20,7 @@ from learn.recipes import PAPER, Recipe, check_dataset_recipe
 from .pipeline_config import PipelineConfig
 
 __all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin_demonstrations",
-           "expert_data_dir", "zero_pairs_for", "dataset_expert_time"]
+           "expert_data_dir", "zero_pairs_for", "dataset_expert_time", "missing_dataset"]
 
 #: The committed expert data sets (``data/expert/<variant>``) of a source checkout.
 REPO_DATA = Path(__file__).resolve().parents[2] / "data" / "expert"
@@ -88,6 +88,13 @@ def _usable(inputs: np.ndarray, min_pairs: int) -> bool:
     return len(inputs) >= min_pairs and bool(np.any(np.linalg.norm(inputs, axis=1) > 1.0))
 
 
+def missing_dataset(variant: str, recipe: Recipe, data_dir: Path) -> FileNotFoundError:
+    """The error of a full run without its data set: it names the command that makes it."""
+    return FileNotFoundError(f"no expert data set in {data_dir}; generate it with 'fwuav expert dataset "
+                             f"--variant {variant} --n-ics 2000 --seed 0 --target-pairs {PAPER_EXPERT_PAIRS}"
+                             f"{recipe.dataset_flags()} --out {data_dir}'")
+
+
 def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, recipe: Recipe = PAPER, data_dir: Path | None = None,
                            progress: bool = True, log: Callable[[str], None] = print,
                            scheduler: str | None = None) -> tuple[Any, dict[str, Any]]:
@@ -112,9 +119,7 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, recipe: Recipe
 
     if not (data_dir / "manifest.json").exists():
         if not config.allow_partial_data:
-            raise FileNotFoundError(f"no expert data set in {data_dir}; generate it with 'fwuav expert dataset "
-                                    f"--variant {variant} --n-ics 2000 --seed 0 --target-pairs {PAPER_EXPERT_PAIRS}"
-                                    f"{recipe.dataset_flags()} --out {data_dir}'")
+            raise missing_dataset(variant, recipe, data_dir)
         ds = None
     else:
         ds = load_dataset(data_dir, orbit=orbit, variant=variant)  # verifies every shard and the orbit
