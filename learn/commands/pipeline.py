@@ -45,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--expert", choices=("mpc", "lqr", "auto"), default=None,
                    help="DAgger/DART expert: mpc, lqr (stand-in) or auto (the one that labelled the data; quick default)")
     p.add_argument("--methods", default=None, help="comma-separated subset of bc,dagger,dart,coil")
+    p.add_argument("--recipe", action="append", default=None, metavar="NAME",
+                   help="recipe(s) to run and report, repeatable or comma-separated, in the report's order: "
+                        f"{', '.join(_recipe_names())} (default paper; docs/pipeline.md, 'Recipes')")
     budgets = p.add_argument_group("budgets (override the preset of the mode)")
     for flag, help_ in (("--epochs", "trainbr epochs per fit"), ("--coil-iterations", "COIL iterations"),
                         ("--dagger-iterations", "DAgger iterations"), ("--dart-iterations", "DART iterations"),
@@ -62,11 +65,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines are still printed)")
     p.set_defaults(func=run_pipeline_command)
 
-    r = sub.add_parser("report", help="rebuild the pipeline's report from its finished stages",
-                       description="Regenerate <workdir>/report/<variant>/ (figures, report.md, results.json).")
-    r.add_argument("--workdir", default="runs/pipeline", help="work directory of a pipeline run (default runs/pipeline)")
+    r = sub.add_parser("report", help="rebuild the pipeline's report from its finished stages, or a published "
+                                      "report from its report data",
+                       description="Regenerate <workdir>/report/<variant>/ (figures, report.md, results.json) from "
+                                   "the finished stages, or with --results a published report folder (e.g. "
+                                   "docs/results/consistent) from its report_data/ and pipeline_stages.json alone.")
+    source = r.add_mutually_exclusive_group()
+    source.add_argument("--workdir", default=None, help="work directory of a pipeline run (default runs/pipeline)")
+    source.add_argument("--results", default=None, metavar="DIR",
+                        help="a published report folder: rewrite its report.md, results.json and figures from its "
+                             "report_data/ and pipeline_stages.json (no stage cache needed)")
+    r.add_argument("--out", default=None, metavar="DIR",
+                   help="with --results: write the regenerated files here instead (default: the folder itself)")
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(func=run_report_command)
+
+
+def _recipe_names() -> list[str]:
+    from learn.recipes import RECIPES
+
+    return list(RECIPES)
 
 
 def config_from_args(args: argparse.Namespace) -> Any:
@@ -85,6 +103,10 @@ def config_from_args(args: argparse.Namespace) -> Any:
         kw["expert"] = args.expert
     if args.methods is not None:
         kw["methods"] = tuple(m.strip().lower() for m in args.methods.split(",") if m.strip())
+    if args.recipe is not None:
+        from learn.recipes import parse_recipe_names
+
+        kw["recipes"] = parse_recipe_names(args.recipe)
     for name in ("epochs", "coil_iterations", "dagger_iterations", "dart_iterations", "rollout_directions",
                  "rollout_periods", "mpc_steps_per_period", "mpc_iterations", "eval_ics", "eval_periods", "noise_ics",
                  "noise_periods", "standin_ics", "min_partial_pairs", "orthogonality_periods"):
@@ -151,8 +173,16 @@ def _minutes(seconds: float) -> str:
 
 
 def run_report_command(args: argparse.Namespace) -> int:
+    if args.results is not None:
+        from learn.pipeline.published_report import render_published_report
+
+        paths = render_published_report(args.results, args.out)
+        print(strict_json({"results": args.results, "written": {k: str(v) for k, v in paths.items()}}))
+        return 0
+    if args.out is not None:
+        raise ValueError("--out goes with --results (the work directory's report is written in <workdir>/report)")
     from learn.pipeline import regenerate_report
 
-    summary = regenerate_report(args.workdir, progress=not args.no_progress)
+    summary = regenerate_report(args.workdir or "runs/pipeline", progress=not args.no_progress)
     print(strict_json(summary))
     return 0
