@@ -32,11 +32,11 @@ __all__ = [
     "run_mpc",
     "cached_problem",
     "REFERENCE_OLD_WEIGHTS",
-    "SOLVERS",
+    "MPC_SOLVERS",
     "SNOPT_ACCEPTED_INFO",
 ]
 
-SOLVERS = ("snopt", "ipopt", "sqp")
+MPC_SOLVERS = ("snopt", "ipopt", "sqp")
 
 #: The reference's hand-tuned weights of the stored run: 15 (x), 1.5 (R entries), 5 (xdot), 1 (Omega).
 REFERENCE_OLD_WEIGHTS = np.concatenate([np.full(3, 15.0), np.full(9, 1.5), np.full(3, 5.0), np.full(3, 1.0)])
@@ -124,8 +124,8 @@ class MPCConfig:
     slope_effort_weight: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.solver not in SOLVERS:
-            raise ValueError(f"unknown MPC solver {self.solver!r}; expected one of {SOLVERS}")
+        if self.solver not in MPC_SOLVERS:
+            raise ValueError(f"unknown MPC solver {self.solver!r}; expected one of {MPC_SOLVERS}")
         if self.fd_scheme not in FD_SCHEMES:
             raise ValueError(f"unknown finite-difference scheme {self.fd_scheme!r}; expected one of {FD_SCHEMES}")
         if self.weights is not None:

@@ -41,14 +41,14 @@ from .orbit_bounds import check_guess, default_bounds, linear_inequalities, pert
 from .orbit_newton import newton_solve
 from .orbit_problem import Evaluation, OrbitProblem
 from .orbit_program import SNOPT_INFO, solve_orbit_program
-from .orbit_solve_options import FORMULATIONS, SOLVERS, OrbitSolveOptions
+from .orbit_solve_options import FORMULATIONS, ORBIT_SOLVERS, OrbitSolveOptions
 from .orbit_variables import F0, RESIDUAL_SCALES, VARIABLE_NAMES, unscaled_residuals, variables_from_orbit
 from .orbit_variables import initial_state_from_variables, kinematics_from_variables
 
 # The orbit finder's public names, wherever they live (the command line and the pipeline import them here).
 __all__ = ["OrbitSolveOptions", "OrbitSolution", "OrbitSolveError", "solve_orbit", "check_guess", "perturbed_guess",
            "orbit_diagnostics",
-           "SOLVERS", "FORMULATIONS", "SNOPT_INFO"]  # fmt: skip
+           "ORBIT_SOLVERS", "FORMULATIONS", "SNOPT_INFO"]  # fmt: skip
 
 
 class OrbitSolveError(RuntimeError):

@@ -9,9 +9,9 @@ import numpy as np
 
 from .orbit_newton import NEWTON_FREE_VARIABLES
 
-__all__ = ["SOLVERS", "FORMULATIONS", "OrbitSolveOptions"]
+__all__ = ["ORBIT_SOLVERS", "FORMULATIONS", "OrbitSolveOptions"]
 
-SOLVERS = ("snopt", "ipopt", "newton")
+ORBIT_SOLVERS = ("snopt", "ipopt", "newton")
 FORMULATIONS = ("single", "multiple")
 
 
@@ -77,8 +77,8 @@ class OrbitSolveOptions:
     verbose: int = 1
 
     def __post_init__(self) -> None:
-        if self.solver not in SOLVERS:
-            raise ValueError(f"unknown solver {self.solver!r}; expected one of {SOLVERS}")
+        if self.solver not in ORBIT_SOLVERS:
+            raise ValueError(f"unknown solver {self.solver!r}; expected one of {ORBIT_SOLVERS}")
         if self.formulation not in FORMULATIONS:
             raise ValueError(f"unknown formulation {self.formulation!r}; expected one of {FORMULATIONS}")
         if not (self.tolerance > 0):
