@@ -18,9 +18,13 @@ import pytest
 
 from fwuav_drake.cli import main
 
-#: SHA-256 of the stage keys (and the data stages' settings, whose keys hold an absolute path) that the
-#: pipeline computed at commit 4bccba5 for the three presets (see ``_captured_keys``), the report excluded.
-PAPER_STAGE_KEYS_AT_4BCCBA5 = "9503e4c2de86e1b7a8696bc9ef07c5c2a903af05a7f487aca6fb8ac1761343ea"
+#: SHA-256 of the stage keys (and the data stages' settings, whose keys hold an absolute path, written
+#: ``<DATA>``) that the pipeline computed at commit 4bccba5 for the three presets (see ``_captured_keys``),
+#: the report and the reference orbit stage excluded: the reference variant's default orbit became
+#: ``reference-cg4`` on purpose (docs/decisions.md), so its orbit stage re-runs once.
+PAPER_STAGE_KEYS_AT_4BCCBA5 = "762bec5975dc88c86ad1c578a29bbc62833196f59d335fc8ae7b0f193755cb6d"
+#: The reference orbit stage's key at 4bccba5 (the verbatim orbit), which must no longer match.
+REFERENCE_ORBIT_KEY_AT_4BCCBA5 = "6d56fa38e6a213619dad3a83ae4a25bdd685e596a285c140c4b8d4bfcfabd993"
 #: The report stage's keys at 4bccba5, per preset. Its settings have since gained ``"layout": 2`` (the report
 #: writes its data folder and has a data-set expert column, so an old report is rebuilt, in seconds); without
 #: that entry the key is the old one.
@@ -56,7 +60,7 @@ def _captured_keys(root: Path, monkeypatch, report_args: dict | None = None) -> 
     monkeypatch.setattr(driver, "evaluation_set", lambda orbit, n: [0] * 12291)
     configs = {"full": PipelineConfig(**PRESETS["full"], variants=("consistent", "reference"), data_dir=str(root)),
                "quick": PipelineConfig(**PRESETS["quick"], data_dir=str(root)),
-               "tiny": PipelineConfig(**PRESETS["tiny"], variants=("reference",))}
+               "tiny": PipelineConfig(**PRESETS["tiny"], variants=("reference",), data_dir=str(root))}
     out: dict[str, dict[str, object]] = {}
     for mode, cfg in configs.items():
         current["mode"] = mode
@@ -81,7 +85,9 @@ def test_paper_recipe_keeps_every_stage_key(tmp_path: Path, monkeypatch) -> None
     report_args: dict = {}
     keys = _captured_keys(tmp_path, monkeypatch, report_args)
     monkeypatch.undo()  # the real StageCache.key again
-    stages = {m: {s: v for s, v in k.items() if not s.endswith("/report")} for m, k in keys.items()}
+    stages = {m: {s: v for s, v in k.items() if not s.endswith("/report") and s != "reference/orbit"}
+              for m, k in keys.items()}
+    assert all(k["reference/orbit"] != REFERENCE_ORBIT_KEY_AT_4BCCBA5 for k in keys.values() if "reference/orbit" in k)
     assert hashlib.sha256(json.dumps(stages, sort_keys=True).encode()).hexdigest() == PAPER_STAGE_KEYS_AT_4BCCBA5
     for mode, reports in PAPER_REPORT_KEYS_AT_4BCCBA5.items():
         for stage, old in reports.items():
