@@ -111,7 +111,7 @@ class FlappingWingModel:
             "variant": self.variant,
             "abdomen": self.abdomen,
             "mechanics": self.mechanics,
-            "wind": "callable" if callable(self.wind) else np.asarray(self.wind).tolist(),
+            "wind": _describe_wind(self.wind),
             "morphology": self.morphology.to_dict(),
             "kinematics": self.kinematics.to_dict(),
         }
@@ -156,6 +156,15 @@ class FlappingWingModel:
             if not np.all(np.isfinite(d)):
                 raise ValueError("wing deviation contains non-finite values")
         return Xb
+
+
+def _describe_wind(wind: Any) -> Any:
+    """The wind in ``describe()``: the 3-vector, a callable's own ``to_dict()`` when it has one (a
+    :class:`fwuav_drake.disturbances.WindField`, so fingerprints tell two gusts apart), else ``"callable"``."""
+    if not callable(wind):
+        return np.asarray(wind).tolist()
+    to_dict = getattr(wind, "to_dict", None)
+    return to_dict() if callable(to_dict) else "callable"
 
 
 def _constants(morph: Morphology, abdomen: str) -> SimpleNamespace:

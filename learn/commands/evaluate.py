@@ -2,7 +2,9 @@
 
 * ``fwuav evaluate ics --orbit PATH``: the evaluation set (JSON: ``n_total``, ``n_kept``, ``per_scale``).
 * ``fwuav evaluate policy --policy zero|PATH --out RESULT.npz``: run the Monte Carlo (resumable:
-  finished chunks are kept in ``RESULT.npz.parts/`` until the result is written), print the metrics.
+  finished chunks are kept in ``RESULT.npz.parts/`` until the result is written), print the metrics;
+  ``--wind``, ``--gust``, ``--mass-scale``, ... disturb the plant (:mod:`.disturbance_flags`).
+* ``fwuav evaluate robustness``: every condition of a disturbance set (:mod:`.evaluate_robustness`).
 * ``fwuav evaluate report --eval NAME=RESULT.npz ... --out DIR``: figures and the comparison table.
 * ``fwuav evaluate summary RESULT.npz``: the metrics of a saved result.
 """
@@ -19,7 +21,9 @@ import numpy as np
 from fwuav_drake.fileio import strict_json
 from fwuav_drake.validation import float_flag, int_flag, seed_flag
 
+from .disturbance_flags import add_disturbance_args, disturbance_from_args
 from .evaluate_proxy import register_proxy
+from .evaluate_robustness import register_robustness
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -64,9 +68,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the chunks on a Dask cluster (e.g. tcp://host:8786) instead of --workers")
     q.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_disturbance_args(q)
     q.set_defaults(func=run_policy)
 
     register_proxy(esub, orbit_args)
+    register_robustness(esub, orbit_args)
 
     q = esub.add_parser("report", help="figures and the comparison table from saved results")
     q.add_argument("--eval", dest="evals", action="append", default=[], metavar="NAME=RESULT.npz", required=True,
@@ -166,6 +172,7 @@ def run_policy(args: argparse.Namespace) -> int:
         clip=not args.no_clip, divergence_threshold=args.divergence_threshold if args.divergence_threshold > 0 else None,
         noise=None if args.noise is None else MeasurementNoise(kind=args.noise, scale=args.noise_scale),
     )  # fmt: skip
+    disturbance = disturbance_from_args(args)
     orbit = _orbit(args)
     policy, ident = resolve_policy(args.policy, orbit)
     ics = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed).kept_only()
@@ -178,7 +185,7 @@ def run_policy(args: argparse.Namespace) -> int:
     parts = out.with_name(out.name + ".parts")
     _terminate_as_interrupt()
     result = run_evaluation(policy, orbit, ics, config, policy_id=ident, chunk_size=args.chunk_size,
-                            workers=args.workers, scheduler=args.scheduler, parts_dir=parts,
+                            workers=args.workers, scheduler=args.scheduler, parts_dir=parts, disturbance=disturbance,
                             rng=np.random.default_rng(args.seed), progress=not args.no_progress)  # fmt: skip
     result.metadata["seed"] = args.seed
     result.metadata["orbit_path"] = str(args.orbit or f"packaged:{orbit.variant}")
@@ -195,6 +202,7 @@ def run_policy(args: argparse.Namespace) -> int:
         "trajectory_periods_per_s_upper": round(n_period / meta["wall_s"], 2) if meta["wall_s"] > 0 else None,
         "status_counts": _status_counts(result.status),
         "noise": config.to_dict()["noise"],
+        "disturbance": meta.get("disturbance"), "disturbance_label": disturbance.describe(),
         "metrics": summary,
         # the noise test's box plot: every e_i(k), k >= 10 (or the last period of a shorter run)
         "error_distribution_after_10": error_distribution(result.errors, start_period=min(10, config.periods),

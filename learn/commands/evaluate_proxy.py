@@ -32,7 +32,7 @@ def register_proxy(esub: argparse._SubParsersAction, orbit_args: Callable[[argpa
     q.set_defaults(func=run_proxy_command)
 
 
-def _policy_paths(args: argparse.Namespace) -> dict[str, Path]:
+def policy_paths(args: argparse.Namespace) -> dict[str, Path]:
     paths: dict[str, Path] = {}
     for item in args.policies:
         name, sep, path = item.partition("=")
@@ -64,7 +64,7 @@ def run_proxy_command(args: argparse.Namespace) -> int:
     from learn.evaluation.proxy import ProxySettings, run_proxy
 
     settings = ProxySettings(n_hardest=args.n_hardest, n_spread=args.n_spread, periods=args.periods)
-    paths = _policy_paths(args)
+    paths = policy_paths(args)
     orbit = load_orbit(args.orbit) if args.orbit else default_orbit(args.variant or "consistent")
     policies = {name: load_policy(p, orbit=orbit) for name, p in paths.items()}  # refuses another orbit/variant
     kept = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed).kept_only()

@@ -29,7 +29,7 @@ import hashlib
 import json
 import os
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -45,10 +45,12 @@ from fwuav_drake.closed_loop_period import (
     advance_period,
     divergence_status,
 )
+from fwuav_drake.disturbances import Disturbance
 from fwuav_drake.fileio import atomic_savez
 from fwuav_drake.measurement_noise import MeasurementNoise, run_noise_seed
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.slope_policies import slope_bound as default_slope_bound
 
 from .control import N_CHANNELS
 
@@ -56,6 +58,7 @@ __all__ = [
     "ClosedLoopConfig",
     "BatchResult",
     "evaluate_batch",
+    "plant_model",
     "array_sha256",
     "settings_digest",
     "STATUS_NAMES",
@@ -112,6 +115,15 @@ class ClosedLoopConfig:
         """The clipping bound used with ``model`` (None when clipping is off)."""
         return self.period_settings().bound_for(model)
 
+    def controller_settings(self, orbit: HoverOrbit) -> PeriodSettings:
+        """:meth:`period_settings` with the slope bound the controller uses: ``slope_bound``, or
+        ``0.5 f`` of the orbit it was built on, not of the plant (whose wing-beat frequency a
+        disturbance may change; ``fwuav_drake.disturbances``). Equal to the plant's in still air."""
+        s = self.period_settings()
+        if s.clip and s.slope_bound is None:
+            s = replace(s, slope_bound=default_slope_bound(orbit.frequency))
+        return s
+
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["noise"] = None if self.noise is None else self.noise.to_dict()
@@ -163,7 +175,8 @@ def evaluate_batch(
         orbit: the reference orbit (``X_d`` = its phase-0 state, ``PV`` = its scales).
         X0: initial states (B,18).
         config: closed-loop settings.
-        model: the plant (default ``orbit.model()``).
+        model: the plant (default ``orbit.model()``; a disturbed plant from
+            :meth:`fwuav_drake.disturbances.Disturbance.plant_model`); the slope bound stays the orbit's.
         run_index: global index of each run (B,), which seeds its measurement noise.
         noise_seed: base seed of the measurement noise (needed when ``config.noise`` is set).
         on_period: called with the number of periods done after each period (progress reporting).
@@ -176,7 +189,7 @@ def evaluate_batch(
             result is saved.
         checkpoint_every: periods between two checkpoint writes.
     """
-    model = orbit.model() if model is None else model
+    model = orbit.model() if model is None else model  # the plant; the policy and the orbit stay nominal
     X = np.array(X0, dtype=float, copy=True)
     if X.ndim != 2 or X.shape[1] != 18:
         raise ValueError(f"initial states must have shape (B, 18), got {X.shape}")
@@ -188,7 +201,7 @@ def evaluate_batch(
         if noise_seed is None:
             raise ValueError("measurement noise needs a noise_seed")
         run_seeds = [run_noise_seed(noise_seed, i) for i in run_index]
-    settings = config.period_settings()
+    settings = config.controller_settings(orbit)
 
     errors = np.full((B, P + 1), np.inf)
     diverged_period = np.full(B, -1, dtype=np.int32)
@@ -231,6 +244,14 @@ def evaluate_batch(
             if on_period is not None:
                 on_period(k + 1)
     return BatchResult(errors=errors, status=status, diverged_period=diverged_period, clipped_periods=clipped)
+
+
+def plant_model(orbit: HoverOrbit, model: FlappingWingModel | None, disturbance: Disturbance | None) -> FlappingWingModel:
+    """The plant of an evaluation: ``model`` (default ``orbit.model()``) with ``disturbance`` applied."""
+    if disturbance is not None and not isinstance(disturbance, Disturbance):
+        raise TypeError(f"disturbance must be a fwuav_drake.disturbances.Disturbance, got {type(disturbance).__name__}")
+    model = orbit.model() if model is None else model
+    return model if disturbance is None else disturbance.plant_model(model)
 
 
 _CHECKPOINT_FIELDS = ("X", "delta", "errors", "status", "diverged_period", "clipped")

@@ -16,12 +16,13 @@ from typing import Any, Callable
 import numpy as np
 
 from fwuav_drake.closed_loop_period import OK
+from fwuav_drake.disturbances import Disturbance
 from fwuav_drake.fileio import atomic_savez
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.executors import open_executor
 from fwuav_drake.orbit import HoverOrbit
 
-from .closed_loop import BatchResult, ClosedLoopConfig, array_sha256, evaluate_batch, settings_digest
+from .closed_loop import BatchResult, ClosedLoopConfig, array_sha256, evaluate_batch, plant_model, settings_digest
 from .initial_conditions import InitialConditions
 
 __all__ = ["EvaluationResult", "run_evaluation", "auto_chunk_size", "MAX_AUTO_CHUNK", "RESULT_FORMAT"]
@@ -108,6 +109,7 @@ def run_evaluation(
     *,
     policy_id: str | dict[str, Any] = "unnamed",
     model: FlappingWingModel | None = None,
+    disturbance: Disturbance | None = None,
     chunk_size: int | None = None,
     workers: int = 1,
     scheduler: str | None = None,
@@ -125,7 +127,11 @@ def run_evaluation(
         config: closed-loop settings.
         policy_id: what identifies the policy in the metadata and in the resume check (a name, a
             checkpoint path and hash, ...).
-        model: the plant (default ``orbit.model()``).
+        model: the plant before ``disturbance`` (default ``orbit.model()``).
+        disturbance: wind, gusts and parameter errors applied to the plant only
+            (:meth:`fwuav_drake.disturbances.Disturbance.plant_model`); the policy and the orbit stay
+            nominal. Recorded in the metadata (``disturbance``) unless it is zero: a zero disturbance
+            is the nominal evaluation, metadata and resume digest included.
         chunk_size: runs per batch (memory about 10 kB per run; larger batches are faster per run up to
             a few thousand; the batch size changes the errors by round-off only). None: at most
             ``MAX_AUTO_CHUNK`` runs, and with several workers (or a cluster's worker threads) small
@@ -157,16 +163,15 @@ def run_evaluation(
         noise_seed = int(rng.integers(0, 2**63 - 1))
     with open_executor(workers=workers, scheduler=scheduler) as executor:  # a local pool is spawned
         return _run_chunks(policy, orbit, initial_conditions, config, executor=executor, policy_id=policy_id,
-                           model=model, chunk_size=chunk_size, workers=workers, scheduler=scheduler,
+                           model=plant_model(orbit, model, disturbance), disturbance=disturbance, chunk_size=chunk_size, workers=workers, scheduler=scheduler,
                            parts_dir=parts_dir, noise_seed=noise_seed, progress=progress,
                            checkpoint_every=checkpoint_every)
 
 
-def _run_chunks(policy, orbit, initial_conditions, config, *, executor, policy_id, model, chunk_size, workers,
-                scheduler, parts_dir, noise_seed, progress, checkpoint_every) -> EvaluationResult:
-    """:func:`run_evaluation` with its executor (None: this process)."""
+def _run_chunks(policy, orbit, initial_conditions, config, *, executor, policy_id, model, disturbance, chunk_size,
+                workers, scheduler, parts_dir, noise_seed, progress, checkpoint_every) -> EvaluationResult:
+    """:func:`run_evaluation` with its executor (None: this process) and the plant ``model``."""
     n_parallel = workers if executor is None else executor.n_parallel
-    model = orbit.model() if model is None else model
     ics = initial_conditions
     n = len(ics)
     metadata = {
@@ -179,6 +184,8 @@ def _run_chunks(policy, orbit, initial_conditions, config, *, executor, policy_i
         "initial_conditions": ics.info,
         "n_runs": n,
     }
+    if disturbance is not None and not disturbance.is_zero:  # (the plant's description names it too)
+        metadata["disturbance"] = disturbance.to_dict()
     digest = settings_digest({k: metadata[k] for k in ("policy", "orbit", "model", "config", "noise_seed")}
                      | {"run_index": ics.run_index.tolist()})  # fmt: skip
     metadata["digest"] = digest

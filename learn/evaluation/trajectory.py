@@ -8,11 +8,12 @@ from typing import Callable
 import numpy as np
 
 from fwuav_drake.closed_loop_period import OK, advance_period
+from fwuav_drake.disturbances import Disturbance
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import tracking_error, weighted_error_norm
 
-from .closed_loop import ClosedLoopConfig
+from .closed_loop import ClosedLoopConfig, plant_model
 from .control import N_CHANNELS, N_SLOPES
 
 __all__ = ["ClosedLoopTrajectory", "simulate_closed_loop"]
@@ -47,11 +48,13 @@ def simulate_closed_loop(
     config: ClosedLoopConfig = ClosedLoopConfig(),
     *,
     model: FlappingWingModel | None = None,
+    disturbance: Disturbance | None = None,
     rng: np.random.Generator | None = None,
 ) -> ClosedLoopTrajectory:
     """One closed-loop run from ``X0`` (18,), recorded at every step, with the same loop as
-    :func:`evaluate_batch` (stops early if the run diverges)."""
-    model = orbit.model() if model is None else model
+    :func:`evaluate_batch` (stops early if the run diverges). ``model`` is the plant before
+    ``disturbance`` (default ``orbit.model()``); the policy and the orbit stay nominal."""
+    model = plant_model(orbit, model, disturbance)
     X = np.asarray(X0, dtype=float).reshape(1, 18)
     K = config.steps_per_period
     Xd, pv = np.asarray(orbit.X0), np.asarray(orbit.scales)
@@ -61,7 +64,7 @@ def simulate_closed_loop(
         if rng is None:
             raise ValueError("measurement noise needs rng (a numpy Generator)")
         run_seed = int(rng.integers(0, 2**63 - 1))
-    settings = config.period_settings()
+    settings = config.controller_settings(orbit)
     ts, Xs, Ds, S, E = [0.0], [X[0]], [np.zeros(N_CHANNELS)], [], [float(weighted_error_norm(X[0], Xd, pv))]
     delta = np.zeros((1, N_CHANNELS))
     with np.errstate(all="ignore"):
