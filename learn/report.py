@@ -177,11 +177,13 @@ def write_report(
     variant: str | None = None,
     notes: str = "",
     orthogonality: tuple[Mapping[str, Any], Mapping[str, Any]] | None = None,
+    robustness: Mapping[str, Any] | None = None,
 ) -> dict[str, Path]:
     """Write the figures, ``report.md`` (table + figures + notes) and ``results.json`` to ``out_dir``.
 
     ``orthogonality`` is ``(histories, summary)`` of
-    :func:`fwuav_drake.orthogonality.compare_orthogonality`. Returns the paths written, keyed
+    :func:`fwuav_drake.orthogonality.compare_orthogonality`; ``robustness`` a result of
+    :func:`learn.evaluation.robustness.run_robustness` (its table is added). Returns the paths written, keyed
     ``performance``, ``noise``, ``trajectory``, ``orthogonality``, ``report``, ``results`` (figures
     whose inputs were not given are skipped)."""
     out = Path(out_dir)
@@ -221,6 +223,10 @@ def write_report(
         lines += ["## Orthogonality error (CG4 against RK4)", "",
                   f"`||R^T R - I||_F` from the orbit's `X0`, open loop, {summ['periods_requested']} periods requested.", "",
                   *_orthogonality_table(summ), "", "![orthogonality](orthogonality.png)", ""]  # fmt: skip
+    if robustness is not None:
+        from learn.evaluation.robustness import robustness_table
+
+        lines += ["## Robustness (disturbed plant, nominal controllers)", "", robustness_table(robustness), ""]
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     paths["report"] = out / "report.md"
@@ -228,7 +234,8 @@ def write_report(
     results = {"variant": variant, "frequency": frequency,
                "methods": {n: {k: v for k, v in e.items() if k != "errors"} for n, e in full.items()},
                "noise": dict(noise or {}),
-               "orthogonality": None if orthogonality is None else dict(orthogonality[1])}  # fmt: skip
+               "orthogonality": None if orthogonality is None else dict(orthogonality[1]),
+               "robustness": None if robustness is None else dict(robustness)}  # fmt: skip
     paths["results"] = out / "results.json"
     atomic_write_text(paths["results"], json.dumps(_jsonable(results), indent=1))
     return paths
@@ -266,14 +273,20 @@ def build_report(
     orbit: Any = None,
     noise_start_period: int = 10,
     orthogonality: str | os.PathLike[str] | None = None,
+    robustness: str | os.PathLike[str] | None = None,
 ) -> dict[str, Path]:
     """The report from files: evaluation results (``fwuav evaluate policy`` outputs) per method,
     optional policy checkpoints (times, ``||f(0)||``, MSE, N) and noise-test results, and
     optionally one closed-loop trajectory ``(method, run_index)`` of that method's policy from the
-    evaluation set's run ``run_index`` (needs ``policies[method]`` and ``orbit``), and the
-    orthogonality histories written by :func:`fwuav_drake.orthogonality.save_histories`."""
+    evaluation set's run ``run_index`` (needs ``policies[method]`` and ``orbit``), the
+    orthogonality histories written by :func:`fwuav_drake.orthogonality.save_histories`, and a
+    robustness result of ``fwuav evaluate robustness``."""
     from learn.evaluation import (ClosedLoopConfig, EvaluationResult, error_distribution,
                                   evaluation_initial_conditions, simulate_closed_loop)  # fmt: skip
+    from learn.evaluation.robustness import load_robustness
+
+    if robustness is not None:
+        load_robustness(robustness)  # a wrong file is refused before the figures are drawn
 
     methods: dict[str, dict[str, Any]] = {}
     frequency = variant = None
@@ -315,4 +328,5 @@ def build_report(
     return write_report(out_dir, methods=methods, noise=dists or None, trajectory=traj,
                         trajectory_label=trajectory[0] if trajectory else "COIL", frequency=frequency,
                         trajectory_run=int(trajectory[1]) if trajectory else None,
-                        variant=variant, orthogonality=orth)  # fmt: skip
+                        variant=variant, orthogonality=orth,
+                        robustness=None if robustness is None else load_robustness(robustness))  # fmt: skip

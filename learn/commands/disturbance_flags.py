@@ -71,7 +71,7 @@ def add_disturbance_args(q: argparse.ArgumentParser) -> None:
     g.add_argument("--wind-speed", type=float, default=None, metavar="M_S",
                    help="steady wind speed [m/s], along --wind-direction (instead of --wind)")
     g.add_argument("--wind-direction", type=_direction, default=None, metavar="DIR",
-                   help="direction of --wind-speed: x, y, z, -x, ... or DX,DY,DZ (normalised)")
+                   help="direction of --wind-speed: x, y, z, -x, ... (write --wind-direction=-x) or DX,DY,DZ (normalised)")
     g.add_argument("--gust", dest="gusts", type=_gust, action="append", default=[], metavar="START,DURATION,VX,VY,VZ",
                    help="a 1-cosine gust: start [s], duration [s], peak air velocity [m/s] (repeat to add gusts)")
     g.add_argument("--turbulence", type=vector_flag("RX,RY,RZ (rms air speed per axis, m/s)"), default=None,

@@ -86,6 +86,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default: the run of base draw 0 at scale 0.1)")
     q.add_argument("--orbit", default=None, help="orbit file for --trajectory (default: the shipped orbit of --variant)")
     q.add_argument("--variant", choices=("reference", "consistent"), default=None)
+    q.add_argument("--robustness", default=None, metavar="RESULT.json",
+                   help="add the robustness table of 'fwuav evaluate robustness --out RESULT.json'")
     q.add_argument("--out", required=True, help="report folder")
     q.set_defaults(func=run_report)
 
@@ -118,7 +120,8 @@ def run_report(args: argparse.Namespace) -> int:
         orbit = _orbit(args)
     paths = build_report(args.out, evaluations=_pairs(args.evals, "--eval"),
                          policies=_pairs(args.policy_files, "--policy-file"),
-                         noise=_pairs(args.noise_results, "--noise-result"), trajectory=trajectory, orbit=orbit)
+                         noise=_pairs(args.noise_results, "--noise-result"), trajectory=trajectory, orbit=orbit,
+                         robustness=args.robustness)
     print(strict_json({k: str(v) for k, v in paths.items()}))
     return 0
 

@@ -124,7 +124,7 @@ def load_disturbance_set(spec: str | os.PathLike[str]) -> tuple[DisturbanceCondi
         raise ValueError(f"disturbance set {text!r} is neither a shipped set {sorted(DISTURBANCE_SETS)} nor a file")
     try:
         data = json.loads(p.read_text())
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"disturbance set {p} is not valid JSON: {err}") from None
     if not isinstance(data, dict) or data.get("format") != DISTURBANCE_SET_FORMAT:
         raise ValueError(f"{p} is not a disturbance set (expected \"format\": {DISTURBANCE_SET_FORMAT!r})")

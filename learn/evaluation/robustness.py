@@ -16,8 +16,11 @@ error of the runs that did not diverge.
 """
 from __future__ import annotations
 
+import json
+import os
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -32,7 +35,7 @@ from .proxy import ProxySettings, proxy_initial_conditions
 from .runner import run_evaluation
 
 __all__ = ["RobustnessSettings", "robustness_initial_conditions", "final_error_summary", "run_robustness",
-           "robustness_table", "ROBUSTNESS_FORMAT", "LabelRejectionCounter"]
+           "robustness_table", "load_robustness", "ROBUSTNESS_FORMAT", "LabelRejectionCounter"]
 
 ROBUSTNESS_FORMAT = "fwuav-robustness"
 
@@ -231,3 +234,17 @@ def robustness_table(result: Mapping[str, Any]) -> str:
     lines += ["", "Conditions (inertial axes: x forward, y right, z down):", ""]
     lines += [f"- {c['name']}: {c.get('label', c['name'])}" for c in result["conditions"]]
     return "\n".join(lines) + "\n"
+
+
+def load_robustness(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A result written by ``fwuav evaluate robustness --out`` (``ValueError`` for another file)."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"robustness result not found: {p}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"robustness result {p} is not valid JSON: {err}") from None
+    if not isinstance(data, dict) or data.get("format") != ROBUSTNESS_FORMAT:
+        raise ValueError(f"{p} is not a robustness result (expected \"format\": {ROBUSTNESS_FORMAT!r})")
+    return data

@@ -277,13 +277,16 @@ class Pipeline:
         data_info = recs.get("data", {}).get("info", {})
         warnings = [w for w in self.warnings if w.startswith(f"{variant}:")]
         settings = {"trajectory": c.trajectory, "warnings": warnings, "mode": c.mode}
+        robust = base / "robustness" / "robustness.json"  # from `fwuav evaluate robustness --out` (issue 19)
+        if robust.is_file():
+            settings["robustness"] = file_digest(robust)
 
         def run(out: Path) -> dict[str, Any]:
             orbit = self._orbit(variant)
             paths = build_report(out, evaluations={k: str(v) for k, v in picked["eval"].items()},
                                  policies={k: str(v) for k, v in picked["train"].items()},
                                  noise={k: str(v) for k, v in picked["noise"].items()} or None, trajectory=trajectory,
-                                 orbit=orbit, orthogonality=orth)
+                                 orbit=orbit, orthogonality=orth, robustness=robust if "robustness" in settings else None)
             section = pipeline_section(c, workdir=self.workdir, recs=recs, data_info=data_info,
                                        expert=expert_label(self._expert_kind(variant), c),
                                        evaluation_set_size=len(evaluation_set(orbit, None)))
