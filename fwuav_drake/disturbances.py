@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
@@ -142,6 +142,7 @@ class SineTurbulence:
     f_max: float = 5.0
     n_sines: int = 20
     seed: int = 0
+    _table: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         rms = _vector(self.rms, "turbulence rms")
@@ -157,19 +158,22 @@ class SineTurbulence:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise ValueError(f"turbulence {name} must be an integer >= {low}, got {v!r}")
             object.__setattr__(self, name, int(v))
+        freqs = np.geomspace(self.f_min, self.f_max, self.n_sines)
+        phases = np.random.default_rng(self.seed).uniform(0.0, 2.0 * np.pi, (self.n_sines, 3))
+        object.__setattr__(self, "_table", (2.0 * np.pi * freqs[:, None], phases, np.sqrt(2.0 / self.n_sines)
+                                            * np.asarray(self.rms)))
 
     def components(self) -> tuple[np.ndarray, np.ndarray]:
         """``(frequencies (n,) [Hz], phases (n, 3) [rad])``."""
-        freqs = np.geomspace(self.f_min, self.f_max, self.n_sines)
-        phases = np.random.default_rng(self.seed).uniform(0.0, 2.0 * np.pi, (self.n_sines, 3))
-        return freqs, phases
+        omega, phases, _ = self._table
+        return omega[:, 0] / (2.0 * np.pi), phases.copy()
 
     def velocity(self, t: np.ndarray) -> np.ndarray:
         """Air velocity [m/s] at times ``t`` [s], shape ``t.shape + (3,)``."""
         t = np.asarray(t, dtype=float)
-        freqs, phases = self.components()
-        s = np.sin(2.0 * np.pi * t[..., None, None] * freqs[:, None] + phases)  # t.shape + (n, 3)
-        return np.sqrt(2.0 / self.n_sines) * s.sum(-2) * np.asarray(self.rms)
+        omega, phases, amplitude = self._table
+        s = np.sin(t[..., None, None] * omega + phases)  # t.shape + (n, 3)
+        return s.sum(-2) * amplitude
 
     def to_dict(self) -> dict[str, Any]:
         return {"rms": list(self.rms), "f_min": self.f_min, "f_max": self.f_max, "n_sines": self.n_sines,
@@ -195,6 +199,8 @@ class WindField:
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)
+        if t.size > 1 and t.ndim == 1 and t[0] == t.min() == t.max():  # a batch at one time (the evaluator's)
+            return np.broadcast_to(self(t[:1]), t.shape + (3,))
         v = np.broadcast_to(np.asarray(self.steady), t.shape + (3,)).copy()
         for g in self.gusts:
             v += g.velocity(t)
@@ -216,14 +222,14 @@ class PlantPerturbation:
     """Model-parameter errors of the plant as scale factors (1 = nominal; see the module docstring
     for what each one changes). Every factor must be finite and positive."""
 
-    thorax_mass: float = 1.0
-    abdomen_mass: float = 1.0
-    wing_mass: float = 1.0
-    thorax_inertia: float = 1.0
-    abdomen_inertia: float = 1.0
-    wing_inertia: float = 1.0
-    wing_size: float = 1.0
-    frequency: float = 1.0
+    thorax_mass: float = 1.0  #: thorax mass and inertia (a denser thorax)
+    abdomen_mass: float = 1.0  #: abdomen mass and inertia
+    wing_mass: float = 1.0  #: both wings' mass and inertia
+    thorax_inertia: float = 1.0  #: thorax inertia about its centre of mass
+    abdomen_inertia: float = 1.0  #: abdomen inertia about its centre of mass
+    wing_inertia: float = 1.0  #: both wings' inertia about their centres of mass
+    wing_size: float = 1.0  #: both wings scaled geometrically, at fixed mass
+    frequency: float = 1.0  #: wing-beat frequency
 
     def __post_init__(self) -> None:
         for name in _SCALE_FIELDS:

@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_write_text", "atomic_savez", "json_ready", "strict_json"]
+__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_write_text", "atomic_savez", "json_ready", "strict_json",
+           "read_json_file"]
 
 
 def _read_umask() -> int:
@@ -91,3 +92,15 @@ def strict_json(obj: Any, **kw: Any) -> str:
     """``json.dumps`` of :func:`json_ready` ``(obj)`` with ``allow_nan=False``: strictly valid JSON
     (never a bare ``NaN``/``Infinity``)."""
     return json.dumps(json_ready(obj), allow_nan=False, **kw)
+
+
+def read_json_file(path: str | os.PathLike[str], what: str) -> Any:
+    """The JSON content of ``path``: ``FileNotFoundError`` ("WHAT not found: PATH") or ``ValueError``
+    ("WHAT PATH is not valid JSON: ...") naming ``what`` (e.g. ``"orbit file"``) and the file."""
+    p = Path(path)
+    try:
+        return json.loads(p.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{what} not found: {p}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{what} {p} is not valid JSON: {err}") from None

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .fileio import atomic_write_text
+from .fileio import atomic_write_text, read_json_file
 from .kinematics import WingKinematics
 from .model import ABDOMEN_MODES, MECHANICS, FlappingWingModel
 from .morphology import VARIANTS, Morphology
@@ -227,12 +227,7 @@ def load_orbit(path: str | os.PathLike[str]) -> HoverOrbit:
     Raises ``ValueError`` naming the file for unreadable, corrupt or incomplete content.
     """
     p = Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"orbit file not found: {p}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"orbit file {p} is not valid JSON: {err}") from None
+    data = read_json_file(p, "orbit file")
     if not isinstance(data, dict):
         raise ValueError(f"orbit file {p} does not hold a JSON object")
     try:

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from fwuav_drake.disturbances import Disturbance, OneCosineGust, PlantPerturbation
-from fwuav_drake.fileio import atomic_write_text
+from fwuav_drake.fileio import atomic_write_text, read_json_file
 
 __all__ = ["DisturbanceCondition", "DISTURBANCE_SETS", "DISTURBANCE_SET_FORMAT", "disturbance_set",
            "load_disturbance_set", "save_disturbance_set", "disturbance_set_to_dict"]
@@ -122,10 +122,7 @@ def load_disturbance_set(spec: str | os.PathLike[str]) -> tuple[DisturbanceCondi
     p = Path(text)
     if not p.is_file():
         raise ValueError(f"disturbance set {text!r} is neither a shipped set {sorted(DISTURBANCE_SETS)} nor a file")
-    try:
-        data = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"disturbance set {p} is not valid JSON: {err}") from None
+    data = read_json_file(p, "disturbance set")
     if not isinstance(data, dict) or data.get("format") != DISTURBANCE_SET_FORMAT:
         raise ValueError(f"{p} is not a disturbance set (expected \"format\": {DISTURBANCE_SET_FORMAT!r})")
     items = data.get("conditions")

@@ -16,7 +16,6 @@ error of the runs that did not diverge.
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass, replace
@@ -25,6 +24,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from fwuav_drake.fileio import read_json_file
 from fwuav_drake.orbit import HoverOrbit
 
 from .closed_loop import ClosedLoopConfig
@@ -239,12 +239,7 @@ def robustness_table(result: Mapping[str, Any]) -> str:
 def load_robustness(path: str | os.PathLike[str]) -> dict[str, Any]:
     """A result written by ``fwuav evaluate robustness --out`` (``ValueError`` for another file)."""
     p = Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"robustness result not found: {p}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"robustness result {p} is not valid JSON: {err}") from None
+    data = read_json_file(p, "robustness result")
     if not isinstance(data, dict) or data.get("format") != ROBUSTNESS_FORMAT:
         raise ValueError(f"{p} is not a robustness result (expected \"format\": {ROBUSTNESS_FORMAT!r})")
     return data
