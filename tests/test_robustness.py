@@ -79,6 +79,19 @@ def test_the_plant_is_disturbed_and_the_policy_sees_the_nominal_orbit(orbit, kep
     assert meta["disturbance"]["wind"] == [0.05, 0.0, 0.0] and meta["model"]["wind"] == [0.05, 0.0, 0.0]
 
 
+def test_one_recorded_run_flies_the_same_disturbed_plant(orbit, kept, lqr):
+    from learn.evaluation import simulate_closed_loop
+
+    X0 = kept.subsample(3).X0[1]
+    cfg = ClosedLoopConfig(periods=2)
+    for d in (Disturbance(gusts=(OneCosineGust(start=0.05, duration=0.1, peak=(0.0, 0.05, 0.0)),)),
+              Disturbance(parameters=PlantPerturbation(frequency=1.02, wing_mass=1.1))):
+        run = simulate_closed_loop(lqr, orbit, X0, cfg, disturbance=d)
+        batch = evaluate_batch(lqr, orbit, X0[None], cfg, model=d.plant_model(orbit.model()))
+        np.testing.assert_allclose(run.period_errors, batch.errors[0], rtol=1e-12)
+        assert run.t[-1] == pytest.approx(2 / d.plant_model(orbit.model()).frequency)
+
+
 def test_a_frequency_error_keeps_the_controllers_slope_bound(orbit):
     plant = Disturbance(parameters=PlantPerturbation(frequency=1.1)).plant_model(orbit.model())
     settings = ClosedLoopConfig().controller_settings(orbit)
