@@ -161,10 +161,11 @@ def run_evaluation(
         if rng is None:
             raise ValueError("measurement noise needs rng (a numpy Generator)")
         noise_seed = int(rng.integers(0, 2**63 - 1))
+    plant = plant_model(orbit, model, disturbance)
     with open_executor(workers=workers, scheduler=scheduler) as executor:  # a local pool is spawned
         return _run_chunks(policy, orbit, initial_conditions, config, executor=executor, policy_id=policy_id,
-                           model=plant_model(orbit, model, disturbance), disturbance=disturbance, chunk_size=chunk_size, workers=workers, scheduler=scheduler,
-                           parts_dir=parts_dir, noise_seed=noise_seed, progress=progress,
+                           model=plant, disturbance=disturbance, chunk_size=chunk_size, workers=workers,
+                           scheduler=scheduler, parts_dir=parts_dir, noise_seed=noise_seed, progress=progress,
                            checkpoint_every=checkpoint_every)
 
 
