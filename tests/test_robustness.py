@@ -226,3 +226,17 @@ def test_the_report_adds_the_robustness_table(orbit, kept, tmp_path, capsys):
     assert "is not valid JSON" in capsys.readouterr().err
     assert main(["evaluate", "report", "--eval", f"zero={ev}", "--robustness", str(path), "--out", str(tmp_path / "r2")]) == 0
     assert "| thorax mass +5 % | zero |" in (tmp_path / "r2" / "report.md").read_text()
+    # the report data keep the result (copied as it is): the report from the saved folder is the same, byte for byte
+    from learn.report import write_report_data
+    from learn.report_data import compile_report_data, load_report_data, save_report_data
+
+    data = compile_report_data(evaluations={"zero": ev}, robustness=path)
+    saved = save_report_data(data, tmp_path / "report_data")
+    assert (saved / "robustness.json").read_bytes() == path.read_bytes()
+    direct = write_report_data(tmp_path / "direct", data)
+    again = write_report_data(tmp_path / "again", load_report_data(saved))
+    for key in ("report", "results", "performance"):
+        assert again[key].read_bytes() == direct[key].read_bytes() == (tmp_path / "r2" / direct[key].name).read_bytes(), key
+    without = save_report_data(compile_report_data(evaluations={"zero": ev}), tmp_path / "plain")
+    assert "robustness" not in json.loads((without / "report_data.json").read_text())
+    assert "robustness" not in json.loads(write_report_data(tmp_path / "plain-report", load_report_data(without))["results"].read_text())

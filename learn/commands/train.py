@@ -3,7 +3,11 @@
 DAgger and DART write their progress after every iteration (``--progress-dir``, default
 ``OUT.progress``): an interrupted run restarted with the same arguments keeps every finished
 iteration's expert labels. The last line of standard output is a JSON summary (``f0_norm``, ``train_mse``, ``n_pairs``,
-``wall_s``, the wall-time split and the output path); progress bars go to standard error.
+``wall_s``, the wall-time split, the orbit and the output path); progress bars go to standard error.
+
+Without ``--orbit`` the policy is trained on the orbit the data set stores (a shipped orbit, e.g.
+``reference-verbatim`` for ``data/expert/reference-verbatim-orbit``), never on another orbit of its
+variant; an explicit ``--orbit`` that is not the data set's is refused in one line.
 """
 from __future__ import annotations
 
@@ -11,8 +15,10 @@ import argparse
 import contextlib
 import time
 
+from expert.commands.expert import SLOPE_EFFORT_WEIGHT_HELP
 from fwuav_drake.fileio import strict_json
 from fwuav_drake.validation import float_flag, int_flag, seed_flag
+from learn.recipes import RECIPES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,7 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Imitation learning of the wing-deviation policy (learn/).")
     p.add_argument("algorithm", choices=("bc", "dagger", "dart", "coil"))
     p.add_argument("--data", required=True, help="data set: an expert data-set directory or a demonstrations .npz")
-    p.add_argument("--orbit", default=None, help="orbit file (default: the packaged orbit of the data set's variant)")
+    p.add_argument("--orbit", default=None,
+                   help="orbit file (default: the shipped orbit the data set was made on, as stored in it; "
+                        "a data set that stores none: the default orbit of its variant)")
     p.add_argument("--seed", type=seed_flag(), default=0, help="seed of every random choice (default 0)")
     p.add_argument("--out", required=True, help="policy checkpoint to write (.pt)")
     p.add_argument("--hidden", type=int_flag(minimum=1), default=None, help="hidden units (default 36; DAgger 60)")
@@ -42,6 +50,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="DAgger/DART: the MPC expert's integration steps per period (default: its own, 100)")
     p.add_argument("--mpc-iterations", type=int_flag(minimum=1), default=None,
                    help="DAgger/DART: the MPC expert's iteration limit (SQP iterations of its default solver; default: its own)")
+    objective = p.add_mutually_exclusive_group()
+    objective.add_argument("--slope-effort-weight", type=float_flag(minimum=0.0), default=None,
+                           help="DAgger/DART expert: " + SLOPE_EFFORT_WEIGHT_HELP)
+    objective.add_argument("--recipe", default=None, metavar="NAME",
+                           help=f"a named recipe ({', '.join(RECIPES)}; default paper): the DAgger/DART expert gets "
+                                "its MPC settings, an expert data set given as --data must have been made with them, "
+                                "and the checkpoint records its name (docs/pipeline.md, 'Recipes')")
     p.add_argument("--progress-dir", default=None,
                    help="DAgger/DART: directory for per-iteration progress; a rerun with the same arguments "
                         "resumes there (default: OUT.progress)")
@@ -60,7 +75,7 @@ def _trainer(args):
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from fwuav_drake.orbit import default_orbit, load_orbit
+    from fwuav_drake.orbit import load_orbit, shipped_orbit_name, stored_orbit
     from learn.algorithms import ALGORITHMS
     from learn.demonstrations import Demonstrations
     from learn.demonstrations import load_training_set
@@ -68,9 +83,21 @@ def run(args: argparse.Namespace) -> int:
 
     import sys
 
+    from learn.recipes import PAPER, check_dataset_recipe, get_recipe, record_recipe
+
     t0 = time.perf_counter()
     if args.scheduler and args.algorithm not in ("dagger", "dart"):
         raise ValueError(f"--scheduler places the expert labels of dagger/dart; {args.algorithm} has none")
+    if args.slope_effort_weight is not None and args.algorithm not in ("dagger", "dart"):
+        raise ValueError(f"--slope-effort-weight sets the MPC expert of dagger/dart; {args.algorithm} has none "
+                         f"(its data set's expert was set when it was made)")
+    recipe = PAPER if args.recipe is None else get_recipe(args.recipe)
+    from pathlib import Path
+
+    if args.recipe is not None and (Path(args.data) / "manifest.json").exists():
+        import json
+
+        check_dataset_recipe(json.loads((Path(args.data) / "manifest.json").read_text()), recipe, args.data)
     demos = load_training_set(args.data)
     complete = demos.metadata.get("expert_dataset", {}).get("complete", True)
     if not complete:
@@ -78,13 +105,12 @@ def run(args: argparse.Namespace) -> int:
               "no zero pairs yet)", file=sys.stderr)
     if args.orbit is not None:
         orbit = load_orbit(args.orbit)
-    else:
-        orbit = default_orbit(demos.variant or "consistent")
+    else:  # the data set's own orbit, never the variant's default when that is another one
+        orbit = stored_orbit(demos.metadata.get("orbit"), variant=demos.variant or "consistent",
+                             what=f"the data set {args.data}")
     if demos.variant is not None and demos.variant != orbit.variant:
         raise ValueError(f"the data set {args.data} was made with the {demos.variant!r} variant, the orbit is {orbit.variant!r}")
     if demos.metadata.get("orbit") is not None:
-        from pathlib import Path
-
         check_same_orbit(demos.metadata["orbit"], orbit.fingerprint(), Path(args.data), what="data set")
     meta = dict(demos.metadata, variant=orbit.variant, orbit=orbit.fingerprint(), scales=orbit.scales.tolist())
     demos = Demonstrations(inputs=demos.inputs, targets=demos.targets, is_zero_pair=demos.is_zero_pair, metadata=meta)
@@ -102,7 +128,9 @@ def run(args: argparse.Namespace) -> int:
             from expert.mpc import MPCConfig
             from fwuav_drake.executors import open_executor
 
-            config = MPCConfig()
+            config = recipe.mpc_config(MPCConfig())
+            if args.slope_effort_weight is not None:
+                config = replace(config, slope_effort_weight=args.slope_effort_weight)
             if args.mpc_steps_per_period is not None:
                 config = replace(config, steps_per_period=args.mpc_steps_per_period)
             if args.mpc_iterations is not None:
@@ -119,10 +147,12 @@ def run(args: argparse.Namespace) -> int:
             train_kw["checkpoint_dir"] = args.progress_dir or (str(args.out) + ".progress")
         policy, history = cls(**kw).train(demos, rng=np.random.default_rng(args.seed), progress=not args.no_progress,
                                           **train_kw)
+    record_recipe(policy, recipe)
     path = save_policy(policy, args.out)
     final = history.final
     summary = {
         "algorithm": args.algorithm, "out": str(path), "seed": args.seed,
+        "orbit": str(args.orbit or f"shipped:{shipped_orbit_name(orbit.fingerprint())}"),
         "f0_norm": final["f0_norm"], "train_mse": final["train_mse"],
         "n_pairs": int(final.get("n_pairs_after", final["n_pairs"])), "n_parameters": policy.network.n_parameters,
         "data_complete": bool(complete), "wall_s": time.perf_counter() - t0,
