@@ -112,7 +112,7 @@ def read_manifest(path: Path) -> dict[str, Any]:
 def check_same_run(old: dict[str, Any], new: dict[str, Any], where: Path) -> None:
     """Refuse to resume ``where`` (manifest ``old``) with another run's header ``new``."""
     old = _with_added_settings(old)
-    for k in IDENTITY_KEYS:
+    for k in IDENTITY_KEYS + ("plant_disturbance",):
         if _json_norm(old.get(k)) != _json_norm(new.get(k)):
             if k == "variant":
                 raise ValueError(f"data set {where} was made with the {old.get(k)!r} variant, not {new.get(k)!r}")
@@ -122,8 +122,12 @@ def check_same_run(old: dict[str, Any], new: dict[str, Any], where: Path) -> Non
 
 # ------------------------------------------------------------------------ shard settings ----
 def shard_settings(header: dict[str, Any]) -> dict[str, Any]:
-    """The settings fingerprint of the shards of a run with manifest header ``header``."""
-    return {k: header.get(k) for k in SHARD_SETTINGS_KEYS}
+    """The settings fingerprint of the shards of a run with manifest header ``header`` (a disturbed
+    plant's ``plant_disturbance`` too, only when there is one: nominal shards keep theirs)."""
+    out = {k: header.get(k) for k in SHARD_SETTINGS_KEYS}
+    if header.get("plant_disturbance") is not None:
+        out["plant_disturbance"] = header["plant_disturbance"]
+    return out
 
 
 def settings_array(settings: dict[str, Any]) -> np.ndarray:

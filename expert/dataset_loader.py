@@ -85,6 +85,9 @@ class ExpertDataset:
         is_zero: (N,) marks the zero pairs.
         manifest: the manifest content.
         runs: per finished run, the accepted flags (n_runs, P) and solve times (n_runs, P).
+        run_ic_index, run_normalised_errors: per finished run, its initial condition (n_runs,)
+            and its normalised errors at the period boundaries (n_runs, P+1, 12): what a
+            quantity accumulated along the run (an error integral) is computed from.
     """
 
     inputs: np.ndarray
@@ -102,6 +105,8 @@ class ExpertDataset:
     run_accepted: np.ndarray
     run_solve_s: np.ndarray
     run_errors: np.ndarray
+    run_ic_index: np.ndarray
+    run_normalised_errors: np.ndarray
 
     @property
     def n_pairs(self) -> int:
@@ -201,6 +206,8 @@ def load_dataset(path: str | os.PathLike[str], *, orbit: HoverOrbit | None = Non
         run_accepted=np.array([s["accepted"] for s in shards], bool).reshape(len(shards), periods),
         run_solve_s=np.array([s["solve_s"] for s in shards], float).reshape(len(shards), periods),
         run_errors=np.array([s["weighted_errors"] for s in shards], float).reshape(len(shards), periods + 1),
+        run_ic_index=np.array(idx, int),
+        run_normalised_errors=np.array([s["normalised_errors"] for s in shards], float).reshape(len(shards), periods + 1, 12),
     )
 
 

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from fwuav_drake.disturbances import Disturbance
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.so3 import expm_so3
 from fwuav_drake.state import pack_state, unpack_state, validate_state
@@ -59,9 +60,10 @@ class ExpertLabels:
 
 
 def solve_label(orbit: HoverOrbit, config: dict[str, Any], state: np.ndarray, seed: int,
-                index: int) -> dict[str, Any]:
-    """Solve one MPC problem from ``state`` (picklable worker function); retries seeded by (seed, index)."""
-    p = cached_problem(orbit, config)
+                index: int, model_disturbance: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Solve one MPC problem from ``state`` (picklable worker function); retries seeded by (seed, index).
+    ``model_disturbance``: the disturbance the prediction model has (None: the nominal model)."""
+    p = cached_problem(orbit, config, model_disturbance)
     sol: MPCSolution = p.solve(state, rng=np.random.default_rng([int(seed), int(index)]), first_period=True)
     return {"slopes": sol.slopes[:60], "accepted": sol.accepted, "status": sol.status, "solve_s": sol.solve_s,
             "cost": sol.cost}
@@ -77,6 +79,9 @@ class ExpertPolicy:
         seed: base seed of the retries.
         strict: raise ``RuntimeError`` from :meth:`__call__` when a solve fails every attempt
             (default); with ``strict=False`` the failed label is returned as zeros.
+        model_disturbance: a :class:`fwuav_drake.disturbances.Disturbance` the MPC's prediction
+            model has (an expert that knows the plant it labels for: the teacher of a policy with
+            an error integral, issue 19); None (default) is the paper's nominal model.
 
     ``name`` (recorded in a learner's hyperparameters, its checkpoints and progress files) is
     ``"mpc-expert"`` for the paper's objective and names a slope-effort weight when one is set,
@@ -87,7 +92,7 @@ class ExpertPolicy:
     name = "mpc-expert"
 
     def __init__(self, *, orbit: HoverOrbit, config: MPCConfig | None = None, executor: Executor | None = None,
-                 seed: int = 0, strict: bool = True) -> None:
+                 seed: int = 0, strict: bool = True, model_disturbance: Any = None) -> None:
         self.orbit = orbit
         self.config = config or MPCConfig()
         self.executor = executor
@@ -96,9 +101,22 @@ class ExpertPolicy:
         self._config_dict = self.config.to_dict()
         if self.config.slope_effort_weight:
             self.name = f"mpc-expert (slope_effort_weight {self.config.slope_effort_weight:g})"
+        self.model_disturbance = None
+        if model_disturbance is not None and not isinstance(model_disturbance, Disturbance):
+            raise TypeError(f"model_disturbance must be a Disturbance or None, got {type(model_disturbance).__name__}")
+        if model_disturbance is not None and not model_disturbance.is_zero:
+            self.model_disturbance = model_disturbance.to_dict()
+            self.name += f" knowing {model_disturbance.describe()}"
+            cached_problem(orbit, self._config_dict, self.model_disturbance)  # a bad model is refused here, once
         self._calls = 0
         #: The :class:`ExpertLabels` of the last ``__call__`` (acceptance flags of every label).
         self.last_labels: ExpertLabels | None = None
+
+    def knowing(self, disturbance: Disturbance) -> "ExpertPolicy":
+        """This expert (orbit, settings, executor, seed, strictness) with ``disturbance`` in its
+        prediction model: the teacher for states of that disturbed plant."""
+        return ExpertPolicy(orbit=self.orbit, config=self.config, executor=self.executor, seed=self.seed,
+                            strict=self.strict, model_disturbance=disturbance)
 
     def label(self, states: np.ndarray, *, seed: int | None = None) -> ExpertLabels:
         """Solve the MPC from each period-start state (B,18) (or normalised errors (B,12))."""
@@ -107,7 +125,7 @@ class ExpertPolicy:
             X = states_from_errors(X, self.orbit)
         X = validate_state(X, name="expert input state")
         seed = self.seed if seed is None else int(seed)
-        args = [(self.orbit, self._config_dict, X[i], seed, i) for i in range(len(X))]
+        args = [(self.orbit, self._config_dict, X[i], seed, i, self.model_disturbance) for i in range(len(X))]
         if self.executor is None:
             out = [solve_label(*a) for a in args]
         else:

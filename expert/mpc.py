@@ -16,6 +16,7 @@ import numpy as np
 
 from fwuav_drake.closed_loop_period import OK, PeriodSettings, advance_period
 from fwuav_drake.integrators import N_SEGMENTS, validate_steps_per_period
+from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.slope_policies import N_CHANNELS
 from fwuav_drake.state import validate_state
@@ -211,15 +212,17 @@ class MPCProblem(ShootingProblem):
     Args:
         orbit: the hover orbit (reference motion, model, ``PV``).
         config: solver and problem settings.
+        model: the prediction model (default ``orbit.model()``; see
+            :class:`expert.mpc_shooting.ShootingProblem`).
     """
 
-    def __init__(self, orbit: HoverOrbit, config: MPCConfig | None = None) -> None:
+    def __init__(self, orbit: HoverOrbit, config: MPCConfig | None = None, *, model: FlappingWingModel | None = None) -> None:
         self.config = config or MPCConfig()
         c = self.config
         super().__init__(orbit, steps_per_period=c.steps_per_period, weights=c.weights,
                          slope_bound_factor=c.slope_bound_factor, fd_step_node=c.fd_step_node,
                          fd_step_slope=c.fd_step_slope, fd_scheme=c.fd_scheme,
-                         slope_effort_weight=c.slope_effort_weight)
+                         slope_effort_weight=c.slope_effort_weight, model=model)
 
     def _solver_and_options(self):
         from pydrake.solvers import IpoptSolver, SnoptSolver, SolverOptions
@@ -368,8 +371,11 @@ class MPCRun:
 
 
 def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None, config: MPCConfig | None = None,
-            problem: MPCProblem | None = None, rng: np.random.Generator) -> MPCRun:
+            problem: MPCProblem | None = None, rng: np.random.Generator, plant: FlappingWingModel | None = None) -> MPCRun:
     """Receding-horizon MPC from the period-start state ``x0`` (18,).
+
+    ``plant`` is the model the applied periods are integrated with (default the problem's own
+    prediction model): a disturbed plant (``fwuav_drake.disturbances``) flown by the nominal MPC.
 
     Each period: solve the 2-period problem, apply its first 60 slopes open loop for one period
     from the true state (the core's closed-loop period,
@@ -389,6 +395,7 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"run_mpc needs rng, a numpy Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
     as_given = PeriodSettings(steps_per_period=p.K, zero_sum_projection=False, clip=False)
+    plant = p.model if plant is None else plant
     guess_s = guess_n = guess_q = None
     states, starts, applied, sols = [X[None]], [X], [], []
     delta = np.zeros(N_CHANNELS)
@@ -397,7 +404,7 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
                       first_period=(P == 0))
         sols.append(sol)
         u = sol.slopes[:60]
-        out = advance_period(p.model, X[None], delta[None], period_index=P, settings=as_given,
+        out = advance_period(plant, X[None], delta[None], period_index=P, settings=as_given,
                              reference_state=p.orbit.X0, scales=p.scales, slopes=u[None], record_every=1)
         delta = out.deviation[0]
         X = out.X[0]
@@ -421,12 +428,20 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
 _PROBLEM_CACHE: dict[str, MPCProblem] = {}
 
 
-def cached_problem(orbit: HoverOrbit, config: dict[str, Any]) -> MPCProblem:
+def cached_problem(orbit: HoverOrbit, config: dict[str, Any], model_disturbance: dict[str, Any] | None = None) -> MPCProblem:
     """The :class:`MPCProblem` of ``orbit`` and the settings ``config`` (an :meth:`MPCConfig.to_dict`),
     kept per process: worker functions receive the settings as a dict with every task and reuse
-    the problem (reference states, weights) while they stay the same."""
-    key = json.dumps([orbit.fingerprint(), config], sort_keys=True)
+    the problem (reference states, weights) while they stay the same. ``model_disturbance`` (a
+    :meth:`fwuav_drake.disturbances.Disturbance.to_dict`) makes the prediction model the disturbed
+    plant (an expert that knows the disturbance); None is the paper's nominal model."""
+    key = json.dumps([orbit.fingerprint(), config] + ([] if model_disturbance is None else [model_disturbance]),
+                     sort_keys=True)
     if key not in _PROBLEM_CACHE:
         _PROBLEM_CACHE.clear()
-        _PROBLEM_CACHE[key] = MPCProblem(orbit, MPCConfig(**config))
+        model = None
+        if model_disturbance is not None:
+            from fwuav_drake.disturbances import Disturbance
+
+            model = Disturbance.from_dict(model_disturbance).plant_model(orbit.model())
+        _PROBLEM_CACHE[key] = MPCProblem(orbit, MPCConfig(**config), model=model)
     return _PROBLEM_CACHE[key]

@@ -76,12 +76,18 @@ def sample_initial_conditions(orbit: HoverOrbit, n_ics: int, seed: int) -> np.nd
 
 # ----------------------------------------------------------------------------- the worker ----
 def run_initial_condition(orbit: HoverOrbit, config: dict[str, Any], x0: np.ndarray, seed: int, ic_index: int,
-                          periods: int) -> dict[str, np.ndarray]:
-    """Run ``periods`` MPC periods from ``x0`` and return the shard arrays (worker function)."""
+                          periods: int, plant_disturbance: dict[str, Any] | None = None) -> dict[str, np.ndarray]:
+    """Run ``periods`` MPC periods from ``x0`` and return the shard arrays (worker function); the
+    nominal MPC flies the plant with ``plant_disturbance`` (a ``Disturbance.to_dict()``) when given."""
     p = cached_problem(orbit, config)
     rng = np.random.default_rng([int(seed), int(ic_index)])
+    plant = None
+    if plant_disturbance is not None:
+        from fwuav_drake.disturbances import Disturbance
+
+        plant = Disturbance.from_dict(plant_disturbance).plant_model(p.model)
     try:
-        run = run_mpc(x0, periods, problem=p, rng=rng)
+        run = run_mpc(x0, periods, problem=p, rng=rng, plant=plant)
     except RuntimeError as err:  # the applied simulation diverged: the whole run is unusable
         P = int(periods)
         nan = np.full((P + 1, 18), np.nan)
@@ -108,7 +114,8 @@ def run_initial_condition(orbit: HoverOrbit, config: dict[str, Any], x0: np.ndar
 
 # --------------------------------------------------------------------------- the manifest ----
 def _manifest_header(orbit: HoverOrbit, config: MPCConfig, n_ics: int, seed: int, periods: int,
-                     target_pairs: int | None, n_zero: int) -> dict[str, Any]:
+                     target_pairs: int | None, n_zero: int, plant_disturbance: Any = None) -> dict[str, Any]:
+    more = {} if plant_disturbance is None else {"plant_disturbance": plant_disturbance.to_dict()}
     return {
         "format": DATASET_FORMAT,
         "format_version": DATASET_FORMAT_VERSION,
@@ -122,6 +129,7 @@ def _manifest_header(orbit: HoverOrbit, config: MPCConfig, n_ics: int, seed: int
         "target_pairs": None if target_pairs is None else int(target_pairs),
         "n_zero_pairs": int(n_zero),
         "sampling": "decisions.md: radius-uniform unit blocks (numpy default_rng(seed)), R = R_d exp(hat(dtheta))",
+        **more,  # only a disturbed plant adds a key: nominal manifests are what they were
     }
 
 
@@ -141,6 +149,7 @@ def generate_dataset(
     executor: Executor | None = None,
     progress: bool = True,
     on_shard: Callable[[int], None] | None = None,
+    plant_disturbance: Any = None,
 ) -> Path:
     """Generate (or resume) a data set in ``out``; returns the directory.
 
@@ -159,6 +168,9 @@ def generate_dataset(
         progress: show progress with rate and ETA (``fwuav_drake.progress.progress_bar``: a bar on a
             terminal, a line per 10 % in a log).
         on_shard: callback after each shard is written (used by tests).
+        plant_disturbance: a :class:`fwuav_drake.disturbances.Disturbance` of the plant the
+            (nominal) MPC flies; recorded in the manifest as ``plant_disturbance`` and part of
+            the shards' settings. None (default): the nominal plant, the paper's data.
     """
     config = config or MPCConfig()
     n_ics = check_int(n_ics, "n_ics", minimum=1)
@@ -170,6 +182,15 @@ def generate_dataset(
         target_pairs = check_int(target_pairs, "target_pairs", minimum=1)
     if scheduler and executor is None:
         require_distributed()  # one line before any work
+    if plant_disturbance is not None:
+        from fwuav_drake.disturbances import Disturbance
+
+        if not isinstance(plant_disturbance, Disturbance):
+            raise TypeError(f"plant_disturbance must be a Disturbance, got {type(plant_disturbance).__name__}")
+        if plant_disturbance.is_zero:
+            plant_disturbance = None  # the nominal plant: the data set is the nominal one
+        else:
+            plant_disturbance.plant_model(orbit.model())  # refused in one line before any work
     out = Path(out)
     shard_dir = out / "shards"
     if shard_dir.is_symlink():
@@ -178,7 +199,8 @@ def generate_dataset(
     with writer_lock(out):
         return _generate_locked(out, shard_dir, orbit=orbit, n_ics=n_ics, seed=seed, config=config,
                                 periods=periods, target_pairs=target_pairs, n_zero=n_zero, workers=workers,
-                                scheduler=scheduler, executor=executor, progress=progress, on_shard=on_shard)
+                                scheduler=scheduler, executor=executor, progress=progress, on_shard=on_shard,
+                                plant_disturbance=plant_disturbance)
 
 
 def _warn(text: str) -> None:
@@ -191,8 +213,8 @@ def _set_aside(path: Path, suffix: str, why: str) -> None:
 
 
 def _generate_locked(out: Path, shard_dir: Path, *, orbit, n_ics, seed, config, periods, target_pairs, n_zero,
-                     workers, scheduler, executor, progress, on_shard) -> Path:
-    header = _manifest_header(orbit, config, n_ics, seed, periods, target_pairs, n_zero)
+                     workers, scheduler, executor, progress, on_shard, plant_disturbance) -> Path:
+    header = _manifest_header(orbit, config, n_ics, seed, periods, target_pairs, n_zero, plant_disturbance)
     settings = shard_settings(header)
     man_path = out / "manifest.json"
     manifest = dict(header, shards={}, complete=False)
@@ -288,7 +310,8 @@ def _run_shards(executor: Executor, n_parallel: int, todo: list[int], enough: Ca
                 i = next(it, None)
                 if i is None:
                     break
-                pending[executor.submit(run_initial_condition, orbit, cfg, X0s[i], seed, i, periods)] = i
+                pending[executor.submit(run_initial_condition, orbit, cfg, X0s[i], seed, i, periods,
+                                        manifest.get("plant_disturbance"))] = i
             if not pending:
                 break
             finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)

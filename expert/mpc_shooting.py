@@ -36,6 +36,7 @@ from __future__ import annotations
 import numpy as np
 
 from fwuav_drake.integrators import N_SEGMENTS, crouch_grossman_step, simulate
+from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.slope_policies import N_CHANNELS, N_SLOPES, project_zero_sum
 from fwuav_drake.so3 import expm_so3, hat, right_jacobian_so3, so3_log
@@ -104,14 +105,20 @@ class ShootingProblem:
             segments, or ``"tangent"`` sensitivities (:mod:`expert.segment_tangents`).
         slope_effort_weight: ``lambda`` of the slope-effort term ``lambda/2 sum u^2`` over the
             horizon's 120 slopes [objective units per (rad/s)^2]; 0 is the paper's objective.
+        model: the prediction model (default ``orbit.model()``, the paper's expert); another one,
+            e.g. a disturbed plant (``fwuav_drake.disturbances``), makes an expert that knows the
+            disturbance. It must beat at the orbit's frequency (the horizon is the orbit's periods).
     """
 
     def __init__(self, orbit: HoverOrbit, *, steps_per_period: int, weights: tuple[float, ...] | None,
                  slope_bound_factor: float, fd_step_node: float, fd_step_slope: float, fd_scheme: str,
-                 slope_effort_weight: float = 0.0) -> None:
+                 slope_effort_weight: float = 0.0, model: FlappingWingModel | None = None) -> None:
         self.slope_effort_weight = float(slope_effort_weight)
         self.orbit = orbit
-        self.model = orbit.model()
+        self.model = orbit.model() if model is None else model
+        if abs(self.model.period - orbit.period) > 1e-12 * orbit.period:
+            raise ValueError(f"the MPC's prediction model beats at {self.model.frequency:g} Hz, the orbit at "
+                             f"{orbit.frequency:g} Hz: the horizon must be the orbit's periods")
         K = int(steps_per_period)
         self.K = K
         self.per_seg = K // N_SEGMENTS

@@ -53,7 +53,7 @@ class LearnerBase:
         self.input_pca = bool(input_pca)
 
     def _network(self, demos: Demonstrations) -> CascadeForwardNet:
-        net = CascadeForwardNet(Architecture(hidden=self.hidden, input_pca=self.input_pca))
+        net = CascadeForwardNet(Architecture(hidden=self.hidden, input_pca=self.input_pca, n_inputs=demos.n_inputs))
         return net.configure(demos.inputs, demos.targets)  # frozen from the initial data set
 
     def hyperparameters(self) -> dict[str, Any]:
@@ -70,7 +70,8 @@ class LearnerBase:
         meta = demos.metadata
         return LearnedPolicy(net, scales=meta.get("scales"), variant=meta.get("variant"), orbit=meta.get("orbit"),
                       algorithm=self.name, hyperparameters=self.hyperparameters(),
-                      dataset_fingerprint=demos.fingerprint, history=history.to_dict())
+                      dataset_fingerprint=demos.fingerprint, history=history.to_dict(),
+                      error_integral=demos.error_integral)
 
     @staticmethod
     def _totals(records: list[dict[str, Any]], t0: float, earlier_s: float = 0.0) -> dict[str, float]:

@@ -8,6 +8,11 @@ code runs on load)::
     architecture, algorithm, hyperparameters, variant, orbit (fingerprint), scales (PV),
     dataset_fingerprint, package_version, history, checksum (SHA-256 of the state_dict bytes).
 
+A policy with an error integral (issue 19, ``fwuav_drake.error_integral``) is the second kind:
+``format_version: 2`` and ``error_integral: {"channels": [...], "leak": x}`` (JSON text), its
+network with ``12 + n`` inputs. State-feedback policies are still written as version 1, byte for
+byte as before; a reader of version 1 only refuses a version-2 file in one line.
+
 :func:`load_policy` verifies the format, the checksum and, when asked, that the policy belongs
 to the given orbit and model variant, and names what does not match.
 """
@@ -32,7 +37,8 @@ __all__ = ["save_policy", "load_policy", "load_any_policy", "read_policy_metadat
            "POLICY_FORMAT", "POLICY_FORMAT_VERSION"]
 
 POLICY_FORMAT = "fwuav-policy"
-POLICY_FORMAT_VERSION = 1
+#: The newest version read and written (2: with an error integral); state-feedback policies are written as 1.
+POLICY_FORMAT_VERSION = 2
 
 
 def _checksum(state_dict: dict[str, torch.Tensor]) -> str:
@@ -53,7 +59,7 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
     sd = {k: v.detach().clone() for k, v in policy.network.state_dict().items()}
     payload = {
         "format": POLICY_FORMAT,
-        "format_version": POLICY_FORMAT_VERSION,
+        "format_version": 1 if policy.error_integral is None else 2,
         "state_dict": sd,
         "architecture": policy.network.architecture.to_dict(),
         "algorithm": policy.algorithm,
@@ -66,6 +72,8 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
         "history": json.dumps(policy.history),
         "checksum": _checksum(sd),
     }
+    if policy.error_integral is not None:
+        payload["error_integral"] = json.dumps(policy.error_integral.to_dict())
     buf = io.BytesIO()
     torch.save(payload, buf)
     return atomic_write_bytes(path, buf.getvalue())
@@ -88,6 +96,8 @@ def _read(path: Path) -> dict[str, Any]:
         raise ValueError(f"policy file {path} is incomplete: missing {', '.join(missing)}")
     if _checksum(payload["state_dict"]) != payload["checksum"]:
         raise ValueError(f"policy file {path} is corrupt: the weights do not match the stored checksum")
+    if int(payload["format_version"]) >= 2 and "error_integral" not in payload:
+        raise ValueError(f"policy file {path} is incomplete: a version-2 checkpoint without its error_integral")
     return payload
 
 
@@ -111,6 +121,7 @@ def _metadata(payload: dict[str, Any]) -> dict[str, Any]:
         "variant": payload["variant"],
         "orbit": json.loads(payload["orbit"]),
         "scales": payload["scales"],
+        **({"error_integral": json.loads(payload["error_integral"])} if "error_integral" in payload else {}),
         "hyperparameters": json.loads(payload.get("hyperparameters", "{}")),
         "dataset_fingerprint": payload.get("dataset_fingerprint"),
         "package_version": payload.get("package_version"),
@@ -165,9 +176,21 @@ def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str
     except (KeyError, TypeError, ValueError, RuntimeError) as err:
         raise ValueError(f"policy file {p} has weights that do not fit its architecture: {err}") from None
     meta = _metadata(payload)
-    return LearnedPolicy(net, scales=payload["scales"], variant=payload["variant"], orbit=stored_orbit,
-                  algorithm=payload["algorithm"], hyperparameters=meta["hyperparameters"],
-                  dataset_fingerprint=payload.get("dataset_fingerprint"), history=meta["history"])
+    spec = None
+    if "error_integral" in meta:
+        from fwuav_drake.error_integral import ErrorIntegral
+
+        try:
+            spec = ErrorIntegral.from_dict(meta["error_integral"])
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"policy file {p} has an unreadable error_integral: {err}") from None
+    try:
+        return LearnedPolicy(net, scales=payload["scales"], variant=payload["variant"], orbit=stored_orbit,
+                             algorithm=payload["algorithm"], hyperparameters=meta["hyperparameters"],
+                             dataset_fingerprint=payload.get("dataset_fingerprint"), history=meta["history"],
+                             error_integral=spec)
+    except ValueError as err:
+        raise ValueError(f"policy file {p}: {err}") from None
 
 
 def load_any_policy(spec: str | os.PathLike[str], *, orbit: Any = None, variant: str | None = None) -> Any:

@@ -5,7 +5,9 @@ errors at a period start (``e / PV``, dimensionless), targets the 60 slopes the 
 that period [rad/s], segment-major (entry ``6 s + j`` is channel ``j`` on segment ``s``).
 ``is_zero_pair`` marks the appended zero-input/zero-target pairs (``decisions.md``: ``N_0 = 300``).
 ``metadata`` records what the set belongs to (model variant, orbit fingerprint, scales,
-provenance); :attr:`Demonstrations.fingerprint` is a SHA-256 of the arrays.
+provenance); :attr:`Demonstrations.fingerprint` is a SHA-256 of the arrays. A set for a policy with
+an error integral (issue 19, :mod:`fwuav_drake.error_integral`) records it in
+``metadata["error_integral"]`` and its inputs are ``[e, z]`` (N, 12 + n).
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from fwuav_drake.error_integral import ErrorIntegral
 from fwuav_drake.fileio import atomic_savez
 
 __all__ = ["Demonstrations", "load_demonstrations", "load_training_set", "save_demonstrations",
@@ -37,7 +40,8 @@ class Demonstrations:
     """Imitation-learning pairs.
 
     Attributes:
-        inputs: (N,12) normalised errors (``tracking_error / PV``).
+        inputs: (N,12) normalised errors (``tracking_error / PV``); (N,12+n) ``[e, z]`` with an
+            error integral in the metadata.
         targets: (N,60) slopes [rad/s].
         is_zero_pair: (N,) bool, True for the appended zero pairs.
         metadata: JSON-ready: ``variant``, ``orbit`` (orbit fingerprint), ``scales`` (PV), ``source``.
@@ -51,8 +55,9 @@ class Demonstrations:
     def __post_init__(self) -> None:
         x = np.asarray(self.inputs, dtype=float)
         y = np.asarray(self.targets, dtype=float)
-        if x.ndim != 2 or x.shape[1] != 12:
-            raise ValueError(f"demonstration inputs must have shape (N, 12), got {x.shape}")
+        width = self.n_inputs
+        if x.ndim != 2 or x.shape[1] != width:
+            raise ValueError(f"demonstration inputs must have shape (N, {width}), got {x.shape}")
         if y.shape != (x.shape[0], 60):
             raise ValueError(f"demonstration targets must have shape ({x.shape[0]}, 60), got {y.shape}")
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
@@ -69,6 +74,18 @@ class Demonstrations:
 
     def __len__(self) -> int:
         return int(self.inputs.shape[0])
+
+    @property
+    def error_integral(self) -> ErrorIntegral | None:
+        """The error integral whose ``z`` the inputs hold after the 12 errors (None: errors only)."""
+        spec = self.metadata.get("error_integral")
+        return None if spec is None else ErrorIntegral.from_dict(spec)
+
+    @property
+    def n_inputs(self) -> int:
+        """The input width: 12, or ``12 + n`` with an error integral."""
+        spec = self.error_integral
+        return 12 if spec is None else spec.n_inputs
 
     @property
     def n_expert(self) -> int:
@@ -90,7 +107,7 @@ class Demonstrations:
 
     def append(self, inputs: np.ndarray, targets: np.ndarray, *, source: str | None = None) -> "Demonstrations":
         """A new set with extra expert pairs at the end (the aggregation of DAgger and DART)."""
-        x = np.concatenate([self.inputs, np.asarray(inputs, float).reshape(-1, 12)])
+        x = np.concatenate([self.inputs, np.asarray(inputs, float).reshape(-1, self.n_inputs)])
         y = np.concatenate([self.targets, np.asarray(targets, float).reshape(-1, 60)])
         z = np.concatenate([self.is_zero_pair, np.zeros(len(x) - len(self), bool)])
         meta = dict(self.metadata)
@@ -100,7 +117,7 @@ class Demonstrations:
 
     def with_zero_pairs(self, n_zero: int = 300) -> "Demonstrations":
         """This set with ``n_zero`` zero pairs appended."""
-        x = np.concatenate([self.inputs, np.zeros((n_zero, 12))])
+        x = np.concatenate([self.inputs, np.zeros((n_zero, self.n_inputs))])
         y = np.concatenate([self.targets, np.zeros((n_zero, 60))])
         z = np.concatenate([self.is_zero_pair, np.ones(n_zero, bool)])
         return Demonstrations(inputs=x, targets=y, is_zero_pair=z, metadata=self.metadata)
@@ -142,12 +159,18 @@ def _from_expert_dataset(p: Path) -> Demonstrations:
     from expert.mpc_dataset import load_dataset
 
     ds = load_dataset(p)
-    m = ds.manifest
+    return Demonstrations(inputs=ds.inputs, targets=ds.targets, is_zero_pair=ds.is_zero,
+                          metadata=expert_dataset_metadata(ds.manifest, p))
+
+
+def expert_dataset_metadata(manifest: dict[str, Any], path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The demonstrations' metadata of the expert data set at ``path`` with ``manifest``."""
+    m = manifest
     orbit = m.get("orbit")
-    meta = {"variant": m.get("variant"), "orbit": orbit, "scales": None if orbit is None else orbit.get("scales"),
-            "source": str(p), "expert_dataset": {k: m.get(k) for k in ("format", "format_version", "seed", "n_ics",
-                                                                       "periods", "target_pairs", "complete")}}
-    return Demonstrations(inputs=ds.inputs, targets=ds.targets, is_zero_pair=ds.is_zero, metadata=meta)
+    keys = ("format", "format_version", "seed", "n_ics", "periods", "target_pairs", "complete")
+    keys += ("plant_disturbance",) if m.get("plant_disturbance") is not None else ()
+    return {"variant": m.get("variant"), "orbit": orbit, "scales": None if orbit is None else orbit.get("scales"),
+            "source": str(path), "expert_dataset": {k: m.get(k) for k in keys}}
 
 
 def _read_npz(p: Path) -> Demonstrations:

@@ -84,6 +84,15 @@ class DAgger(_Interactive):
     error ``<= label_radius``. As in the reference, the returned network is the one trained at
     the start of the last iteration (its labels are in the returned data size but were not
     trained on) unless ``final_fit=True``.
+
+    On disturbed plants (issue 19; the paper's DAgger without): ``disturbances``, a
+    :class:`learn.integral_policy.SteadyDisturbanceBox`, draws ``n_disturbances`` plants per
+    iteration (after the initial states, from the same ``rng``); the roll-outs are dealt to them in
+    turn (run ``i`` flies plant ``i mod n_disturbances``) and each plant's visited states are
+    labelled by ``expert``, or with ``expert_knows_disturbance=True`` by ``expert.knowing(d)``
+    (the MPC whose prediction model is that plant, :meth:`expert.expert_policy.ExpertPolicy.knowing`). With data of
+    an error integral (``demonstrations.error_integral``) the network sees ``[e, z]``, ``z``
+    carried along each roll-out, and the new pairs are ``([e, z], label)``.
     """
 
     name = "dagger"
@@ -92,15 +101,68 @@ class DAgger(_Interactive):
                  iterations: int = 5, periods: int = 5, n_directions: int = 10,
                  perturbation_scales: tuple[float, ...] = (1.0, 0.1, 0.01), label_radius: float = 1.0,
                  final_fit: bool = False, zero_sum_projection: bool = True, clip: bool = True,
-                 steps_per_period: int | None = None, model: Any = None, input_pca: bool = True) -> None:
+                 steps_per_period: int | None = None, model: Any = None, input_pca: bool = True,
+                 disturbances: Any = None, n_disturbances: int = 1, expert_knows_disturbance: bool = False) -> None:
         super().__init__(expert=expert, orbit=orbit, hidden=hidden, trainer=trainer, iterations=iterations,
                          periods=periods, n_directions=n_directions, perturbation_scales=perturbation_scales,
                          zero_sum_projection=zero_sum_projection, clip=clip, steps_per_period=steps_per_period,
                          model=model, input_pca=input_pca)
         self.label_radius, self.final_fit = float(label_radius), bool(final_fit)
+        if disturbances is None and (expert_knows_disturbance or n_disturbances != 1):
+            raise ValueError("expert_knows_disturbance and n_disturbances belong to disturbances (a SteadyDisturbanceBox)")
+        if expert_knows_disturbance and not hasattr(self.expert, "knowing"):
+            raise TypeError(f"expert_knows_disturbance needs an expert with a knowing(disturbance) method "
+                            f"(the MPC expert), got {type(self.expert).__name__}")
+        if disturbances is not None and not hasattr(disturbances, "draw"):
+            raise TypeError(f"disturbances must be a SteadyDisturbanceBox, got {type(disturbances).__name__}")
+        if int(n_disturbances) != n_disturbances or n_disturbances < 1:
+            raise ValueError(f"n_disturbances must be a positive integer, got {n_disturbances!r}")
+        self.disturbances, self.n_disturbances = disturbances, int(n_disturbances)
+        self.expert_knows_disturbance = bool(expert_knows_disturbance)
 
     def hyperparameters(self) -> dict[str, Any]:
-        return {**super().hyperparameters(), "label_radius": self.label_radius, "final_fit": self.final_fit}
+        out = {**super().hyperparameters(), "label_radius": self.label_radius, "final_fit": self.final_fit}
+        if self.disturbances is not None:  # only then: the paper's DAgger keeps its records
+            out.update(disturbances=self.disturbances.to_dict(), n_disturbances=self.n_disturbances,
+                       expert_knows_disturbance=self.expert_knows_disturbance)
+        return out
+
+    def _visit(self, policy: LearnedPolicy, X0: np.ndarray, rng: np.random.Generator
+               ) -> tuple[list[tuple[Any, np.ndarray, np.ndarray, np.ndarray]], int, int, float]:
+        """Roll the ``policy`` out from ``X0`` on the iteration's plants; per plant ``(expert, states,
+        errors, inputs)`` of the candidate period-end states, then ``(candidates, diverged roll-outs,
+        roll-out wall time)``."""
+        plants = [(self.model, self.expert, np.arange(len(X0)))]
+        if self.disturbances is not None:
+            draws = self.disturbances.draw(rng, self.n_disturbances)
+            runs = np.arange(len(X0))
+            plants = [(d.plant_model(self.model), self.expert.knowing(d) if self.expert_knows_disturbance else self.expert,
+                       runs[j::len(draws)]) for j, d in enumerate(draws)]
+        spec = policy.error_integral
+        groups, candidates, diverged, t_roll = [], 0, 0, 0.0
+        for plant, expert, rows in plants:
+            if rows.size == 0:
+                continue
+            tic = time.perf_counter()
+            if spec is None:
+                ro = rollout(model=plant, orbit=self.orbit, controller=lambda X, e, p: policy(e), X0=X0[rows],
+                             periods=self.periods, steps_per_period=self.steps_per_period,
+                             zero_sum_projection=self.zero_sum_projection, clip=self.clip, bound=self.bound)
+            else:
+                ro = rollout(model=plant, orbit=self.orbit, policy=policy, X0=X0[rows], periods=self.periods,
+                             steps_per_period=self.steps_per_period, zero_sum_projection=self.zero_sum_projection,
+                             clip=self.clip, bound=self.bound)
+            t_roll += time.perf_counter() - tic
+            # candidates: states at the ends of periods 1..P, finite and inside the label ball
+            states = ro.states[:, 1:].reshape(-1, 18)
+            errors = ro.errors[:, 1:].reshape(-1, 12)
+            finite = ro.alive[:, 1:].reshape(-1)
+            cand = finite & (np.linalg.norm(np.where(finite[:, None], errors, np.inf), axis=1) <= self.label_radius)
+            inputs = errors if spec is None else spec.policy_input(errors, ro.integrals[:, 1:].reshape(-1, spec.size))
+            groups.append((expert, states[cand], errors[cand], inputs[cand]))
+            candidates += int(finite.size)
+            diverged += int((~ro.alive[:, -1]).sum())
+        return groups, candidates, diverged, t_roll
 
     def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator, progress: bool = True,
               checkpoint_dir: Any = None) -> tuple[LearnedPolicy, History]:
@@ -124,25 +186,24 @@ class DAgger(_Interactive):
         for it in bar:
             last_fit = {"rng_state": rng.bit_generator.state, "n_pairs": len(D)}
             rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
-            policy = LearnedPolicy(net, scales=self.orbit.scales, variant=self.orbit.variant)
+            policy = LearnedPolicy(net, scales=self.orbit.scales, variant=self.orbit.variant,
+                                   error_integral=D.error_integral)
             X0 = initial_states(self.orbit, rng, n_directions=self.n_directions, scales=self.perturbation_scales)
+            groups, n_candidates, n_diverged, t_roll = self._visit(policy, X0, rng)
             tic = time.perf_counter()
-            ro = rollout(model=self.model, orbit=self.orbit, controller=lambda X, e, p: policy(e), X0=X0,
-                         periods=self.periods, steps_per_period=self.steps_per_period,
-                         zero_sum_projection=self.zero_sum_projection, clip=self.clip, bound=self.bound)
-            t_roll = time.perf_counter() - tic
-            # candidates: states at the ends of periods 1..P, finite and inside the label ball
-            states = ro.states[:, 1:].reshape(-1, 18)
-            errors = ro.errors[:, 1:].reshape(-1, 12)
-            finite = ro.alive[:, 1:].reshape(-1)
-            cand = finite & (np.linalg.norm(np.where(finite[:, None], errors, np.inf), axis=1) <= self.label_radius)
-            tic = time.perf_counter()
-            labels, accepted = query_expert(self.expert, states[cand], errors[cand])
+            new_x, new_y, in_ball = [], [], 0
+            for expert, states, errors, inputs in groups:
+                labels, accepted = query_expert(expert, states, errors)
+                new_x.append(inputs[accepted])
+                new_y.append(labels[accepted])
+                in_ball += len(states)
             t_expert = time.perf_counter() - tic
+            new_x = np.concatenate(new_x) if new_x else np.zeros((0, D.n_inputs))
+            new_y = np.concatenate(new_y) if new_y else np.zeros((0, 60))
             rec = self._record(net, D, iteration=it, stage="dagger", wall_train_s=rep.wall_s, wall_rollout_s=t_roll,
-                               wall_expert_s=t_expert, candidates=int(finite.size), in_ball=int(cand.sum()),
-                               labelled=int(accepted.sum()), diverged_rollouts=int((~ro.alive[:, -1]).sum()))
-            D = D.append(errors[cand][accepted], labels[accepted], source=f"dagger-{it}")
+                               wall_expert_s=t_expert, candidates=n_candidates, in_ball=in_ball,
+                               labelled=int(len(new_x)), diverged_rollouts=n_diverged)
+            D = D.append(new_x, new_y, source=f"dagger-{it}")
             rec["n_pairs_after"] = len(D)
             records.append(rec)
             bar.set_postfix(n=len(D), mse=f"{rec['train_mse']:.4g}")
@@ -188,6 +249,9 @@ class DART(_Interactive):
               checkpoint_dir: Any = None) -> tuple[LearnedPolicy, History]:
         """Run DART; ``checkpoint_dir`` makes it resumable after every iteration (see :meth:`DAgger.train`)."""
         rng = check_rng(rng)
+        if demonstrations.error_integral is not None:
+            raise ValueError("DART labels the expert's own noisy runs, which carry no error integral; "
+                             "train a policy with an error integral by DAgger")
         self._check_data(demonstrations)
         t_start = time.perf_counter()
         D = self._metadata_demos(demonstrations)

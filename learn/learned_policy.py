@@ -2,7 +2,8 @@
 
 :class:`LearnedPolicy` is the callable the Drake ``PeriodicPolicyController`` and the batched evaluators
 take (``fwuav_drake.slope_policies``): normalised errors ``(B,12)`` -> raw slopes ``(B,60)`` [rad/s],
-NumPy in and out. The controller applies the zero-sum projection and clipping of
+NumPy in and out. A policy with an ``error_integral`` (:mod:`fwuav_drake.error_integral`, issue 19)
+takes ``[e, z]`` ``(B,12+n)``; the closed loops carry its state ``z``. The controller applies the zero-sum projection and clipping of
 ``decisions.md``; :meth:`LearnedPolicy.applied_slopes` does the same for code that integrates directly.
 """
 from __future__ import annotations
@@ -12,6 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from fwuav_drake.error_integral import ErrorIntegral
 from fwuav_drake.slope_policies import postprocess_slopes
 from fwuav_drake.tracking import normalised_error
 
@@ -33,6 +35,8 @@ class LearnedPolicy:
         hyperparameters: JSON-ready settings of the algorithm and trainer.
         dataset_fingerprint: SHA-256 of the final training set.
         history: JSON-ready training history.
+        error_integral: the summed error channels of a policy with an integral input (the
+            network then has ``12 + n`` inputs), or None (the paper's state feedback).
     """
 
     wants_state = False
@@ -40,11 +44,18 @@ class LearnedPolicy:
     def __init__(self, network: CascadeForwardNet, *, scales: np.ndarray | None, variant: str | None,
                  orbit: dict[str, Any] | None = None, algorithm: str = "bc",
                  hyperparameters: dict[str, Any] | None = None, dataset_fingerprint: str | None = None,
-                 history: dict[str, Any] | None = None) -> None:
+                 history: dict[str, Any] | None = None, error_integral: ErrorIntegral | None = None) -> None:
         if not isinstance(network, CascadeForwardNet):
             raise TypeError(f"network must be a CascadeForwardNet, got {type(network).__name__}")
         if not bool(network.configured):
             raise ValueError("the network's scalings are not configured")
+        if error_integral is not None and not isinstance(error_integral, ErrorIntegral):
+            raise TypeError(f"error_integral must be an ErrorIntegral or None, got {type(error_integral).__name__}")
+        self.error_integral = error_integral
+        self.n_inputs = 12 if error_integral is None else error_integral.n_inputs
+        if network.architecture.n_inputs != self.n_inputs:
+            raise ValueError(f"the network has {network.architecture.n_inputs} inputs, the policy needs {self.n_inputs} "
+                             f"({'12 errors' if error_integral is None else f'12 errors + {error_integral.size} integrals'})")
         self.network = network.eval()
         self.scales = None if scales is None else np.array(scales, dtype=float)
         if self.scales is not None and (self.scales.shape != (12,) or np.any(self.scales <= 0)):
@@ -64,12 +75,15 @@ class LearnedPolicy:
         return f"LearnedPolicy(algorithm={self.algorithm!r}, hidden={self.network.hidden}, variant={self.variant!r})"
 
     def __call__(self, errors: np.ndarray) -> np.ndarray:
-        """Raw slopes (B,60) [rad/s] for normalised errors (B,12) (``tracking_error / PV``)."""
+        """Raw slopes (B,60) [rad/s] for normalised errors (B,12) (``tracking_error / PV``), or
+        ``[e, z]`` (B,12+n) for a policy with an error integral."""
         e = np.asarray(errors, dtype=float)
         single = e.ndim == 1
         e = np.atleast_2d(e)
-        if e.shape[-1] != 12:
-            raise ValueError(f"policy input must be normalised errors with 12 entries, got shape {np.shape(errors)}")
+        if e.shape[-1] != self.n_inputs:
+            what = "normalised errors with 12 entries" if self.error_integral is None else \
+                f"[normalised errors, error integral] with {self.n_inputs} entries"
+            raise ValueError(f"policy input must be {what}, got shape {np.shape(errors)}")
         if not np.all(np.isfinite(e)):
             raise ValueError("policy input contains non-finite errors")
         with torch.no_grad(), torch_threads(DEFAULT_THREADS):
@@ -78,12 +92,14 @@ class LearnedPolicy:
 
     def from_tracking_error(self, errors: np.ndarray) -> np.ndarray:
         """Raw slopes for physical 12-dim errors [m, rad, m/s, rad/s] (divided by ``PV`` here)."""
+        self._state_feedback_only("from_tracking_error")
         if self.scales is None:
             raise ValueError("this policy has no perturbation scales; pass normalised errors")
         return self(np.asarray(errors, dtype=float) / self.scales)
 
     def from_states(self, X: np.ndarray, X_d: np.ndarray) -> np.ndarray:
         """Raw slopes for states (B,18) against the desired state ``X_d`` (18,)."""
+        self._state_feedback_only("from_states")
         if self.scales is None:
             raise ValueError("this policy has no perturbation scales")
         return self(normalised_error(X, X_d, self.scales))
@@ -93,9 +109,13 @@ class LearnedPolicy:
         """The slopes actually applied: raw output, then the zero-sum projection and clipping."""
         return postprocess_slopes(self(errors), bound=bound, zero_sum_projection=zero_sum_projection, clip=clip)
 
+    def _state_feedback_only(self, what: str) -> None:
+        if self.error_integral is not None:
+            raise ValueError(f"{what} needs the error integral too for this policy: call it on [e, z]")
+
     def f0_norm(self) -> float:
-        """``||f(0; theta)||_2`` [rad/s], the raw output at zero error."""
-        return float(np.linalg.norm(self(np.zeros((1, 12)))))
+        """``||f(0; theta)||_2`` [rad/s], the raw output at zero error (and zero integral)."""
+        return float(np.linalg.norm(self(np.zeros((1, self.n_inputs)))))
 
     def as_controller(self, orbit: Any, **controller_options: Any) -> Any:
         """This policy in a Drake ``PeriodicPolicyController`` for ``orbit`` (options: ``steps_per_period``,
@@ -117,6 +137,7 @@ class LearnedPolicy:
             "variant": self.variant,
             "orbit": self.orbit,
             "scales": None if self.scales is None else self.scales.tolist(),
+            **({} if self.error_integral is None else {"error_integral": self.error_integral.to_dict()}),
             "hyperparameters": self.hyperparameters,
             "dataset_fingerprint": self.dataset_fingerprint,
             "f0_norm": self.f0_norm(),

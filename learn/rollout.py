@@ -22,6 +22,7 @@ from typing import Any, Callable
 import numpy as np
 
 from fwuav_drake.closed_loop_period import PeriodSettings, advance_period
+from fwuav_drake.error_integral import policy_error_integral
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.slope_policies import slope_bound
 from fwuav_drake.tracking import normalised_error, perturb_states, sample_unit_blocks
@@ -80,6 +81,8 @@ class RolloutResult:
         applied: (B, P, 60) slopes applied [rad/s]. decided: (B, P, 60) the controller's output.
         alive: (B, P+1) bool, finite state at that period start.
         wall_simulation_s, wall_controller_s: wall times [s].
+        integrals: (B, P+1, n) a policy's error integral ``z_p`` at each period start (the one it
+            decided with; at ``P`` the update with the last error), n = 0 without one.
     """
 
     states: np.ndarray
@@ -89,13 +92,19 @@ class RolloutResult:
     alive: np.ndarray
     wall_simulation_s: float
     wall_controller_s: float
+    integrals: np.ndarray
 
 
-def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.ndarray, int], np.ndarray],
-            X0: np.ndarray, periods: int, steps_per_period: int | None = None, zero_sum_projection: bool = True,
-            clip: bool = True, bound: float | None = None) -> RolloutResult:
-    """Run ``controller(states (b,18), errors (b,12), period) -> slopes (b,60)`` in closed loop for
-    ``periods`` periods from ``X0`` (B,18), batched over the runs still alive."""
+def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.ndarray, int], np.ndarray] | None = None,
+            policy: Any = None, X0: np.ndarray, periods: int, steps_per_period: int | None = None,
+            zero_sum_projection: bool = True, clip: bool = True, bound: float | None = None) -> RolloutResult:
+    """Run ``controller(states (b,18), errors (b,12), period) -> slopes (b,60)``, or a slope
+    ``policy`` through the core's period (a policy with an error integral carries its ``z`` per
+    run), in closed loop for ``periods`` periods from ``X0`` (B,18), batched over the runs still
+    alive; ``model`` is the plant."""
+    if (controller is None) == (policy is None):
+        raise ValueError("give exactly one of controller and policy")
+    spec = None if policy is None else policy_error_integral(policy)
     K = steps_per_period or orbit.steps_per_period
     b = slope_bound(model.frequency) if bound is None else float(bound)
     settings = PeriodSettings(steps_per_period=K, zero_sum_projection=zero_sum_projection, clip=clip, slope_bound=b)
@@ -107,6 +116,9 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
     decided = np.zeros((B, periods, 60))
     alive = np.zeros((B, periods + 1), bool)
     delta = np.zeros((B, 6))
+    n_z = 0 if spec is None else spec.size
+    integrals = np.full((B, periods + 1, n_z), np.nan)
+    z = np.zeros((B, n_z))
     t_sim = t_ctl = 0.0
     for p in range(periods + 1):
         ok = np.all(np.isfinite(X), axis=1)
@@ -117,24 +129,33 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
         # a run whose error is not finite is frozen
         ok &= np.all(np.isfinite(errors[:, p]), axis=1)
         alive[:, p] = ok
+        if spec is not None and p == periods and np.any(ok):  # the z the policy would see there
+            integrals[ok, p] = spec.update(z[ok], errors[ok, p])
         if p == periods or not np.any(ok):
             break
         tic = time.perf_counter()
-        raw = np.asarray(controller(X[ok], errors[ok, p], p), dtype=float)
-        t_ctl += time.perf_counter() - tic
-        if raw.shape != (int(ok.sum()), 60):
-            raise ValueError(f"controller returned shape {raw.shape}, expected ({int(ok.sum())}, 60)")
-        if not np.all(np.isfinite(raw)):
-            raise ValueError(f"the controller returned non-finite slopes in period {p}")
-        tic = time.perf_counter()
-        out = advance_period(model, X[ok], delta[ok], period_index=p, settings=settings, reference_state=orbit.X0,
-                             scales=orbit.scales, slopes=raw)  # fmt: skip
+        if policy is not None:  # the policy's decision is inside the core's period (timed as simulation)
+            out = advance_period(model, X[ok], delta[ok], period_index=p, settings=settings, reference_state=orbit.X0,
+                                 scales=orbit.scales, policy=policy, integral=None if spec is None else z[ok])
+            if not np.all(out.integrated):
+                raise ValueError(f"the policy returned non-finite slopes in period {p}")
+            integrals[ok, p] = z[ok] = out.integral
+        else:
+            raw = np.asarray(controller(X[ok], errors[ok, p], p), dtype=float)
+            t_ctl += time.perf_counter() - tic
+            if raw.shape != (int(ok.sum()), 60):
+                raise ValueError(f"controller returned shape {raw.shape}, expected ({int(ok.sum())}, 60)")
+            if not np.all(np.isfinite(raw)):
+                raise ValueError(f"the controller returned non-finite slopes in period {p}")
+            tic = time.perf_counter()
+            out = advance_period(model, X[ok], delta[ok], period_index=p, settings=settings, reference_state=orbit.X0,
+                                 scales=orbit.scales, slopes=raw)  # fmt: skip
         t_sim += time.perf_counter() - tic
-        decided[ok, p] = raw
+        decided[ok, p] = out.raw_slopes
         applied[ok, p] = out.applied_slopes
         Xn = np.full_like(X, np.nan)
         Xn[ok] = out.X
         delta[ok] = out.deviation
         X = Xn
     return RolloutResult(states=states, errors=errors, applied=applied, decided=decided, alive=alive,
-                         wall_simulation_s=t_sim, wall_controller_s=t_ctl)
+                         wall_simulation_s=t_sim, wall_controller_s=t_ctl, integrals=integrals)

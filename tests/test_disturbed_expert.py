@@ -1,0 +1,61 @@
+"""The MPC expert and a disturbed plant (issue 19): the data-set generator flies a disturbed plant
+with the nominal MPC, and an expert can predict with the disturbed plant (the teacher of a policy
+with an error integral)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from expert.expert_policy import ExpertPolicy
+from expert.mpc import MPCConfig, MPCProblem, cached_problem
+from expert.mpc_dataset import generate_dataset, load_dataset
+from fwuav_drake.closed_loop_period import PeriodSettings, advance_period
+from fwuav_drake.disturbances import Disturbance, PlantPerturbation
+
+FAST = MPCConfig(solver="sqp", major_iterations_limit=8, steps_per_period=20, major_feasibility_tolerance=0.05,
+                 max_defect=0.05)
+WIND = Disturbance(wind=(0.1, 0.0, 0.0), parameters=PlantPerturbation(thorax_mass=1.03))
+
+
+def test_the_data_set_of_a_disturbed_plant_is_flown_on_it(reference_orbit, tmp_path):
+    out = tmp_path / "windy"
+    generate_dataset(orbit=reference_orbit, out=out, config=FAST, n_ics=2, seed=3, periods=1, n_zero=2,
+                     progress=False, plant_disturbance=WIND)
+    ds = load_dataset(out)
+    assert ds.manifest["plant_disturbance"] == WIND.to_dict()
+    plant, nominal = WIND.plant_model(reference_orbit.model()), reference_orbit.model()
+    as_given = PeriodSettings(steps_per_period=FAST.steps_per_period, zero_sum_projection=False, clip=False)
+    loop = {"reference_state": reference_orbit.X0, "scales": reference_orbit.scales}
+    for i in range(2):
+        sh = np.load(out / "shards" / f"ic_{i:06d}.npz")
+        X0, u = sh["period_states"][:1], sh["slopes"][:1]
+        on_plant = advance_period(plant, X0, np.zeros((1, 6)), period_index=0, settings=as_given, slopes=u, **loop).X
+        on_nominal = advance_period(nominal, X0, np.zeros((1, 6)), period_index=0, settings=as_given, slopes=u, **loop).X
+        np.testing.assert_array_equal(sh["period_states"][1], on_plant[0])
+        assert np.max(np.abs(on_plant - on_nominal)) > 1e-6
+        assert json.loads(str(sh["settings"]))["plant_disturbance"] == WIND.to_dict()
+    # the same directory with the nominal plant is another run: refused by name
+    with pytest.raises(ValueError, match="different 'plant_disturbance'"):
+        generate_dataset(orbit=reference_orbit, out=out, config=FAST, n_ics=2, seed=3, periods=1, n_zero=2,
+                         progress=False)
+    from learn.demonstrations import load_training_set
+
+    assert load_training_set(out).metadata["expert_dataset"]["plant_disturbance"] == WIND.to_dict()
+
+
+def test_an_expert_knowing_the_disturbance_predicts_with_the_disturbed_plant(reference_orbit):
+    nominal = ExpertPolicy(orbit=reference_orbit, config=FAST)
+    knowing = nominal.knowing(WIND)
+    assert knowing.name == "mpc-expert knowing " + WIND.describe() and knowing.config == FAST
+    p = cached_problem(reference_orbit, FAST.to_dict(), knowing.model_disturbance)
+    assert p.model.describe() == WIND.plant_model(reference_orbit.model()).describe()
+    assert nominal.knowing(Disturbance()).model_disturbance is None  # a zero disturbance is the nominal expert
+    # the horizon cost of the same slopes is the disturbed plant's: the prediction really uses it
+    s = np.zeros(120)
+    assert p.horizon_cost(reference_orbit.X0, s) != MPCProblem(reference_orbit, FAST).horizon_cost(reference_orbit.X0, s)
+    with pytest.raises(ValueError, match="beats at .* the orbit at"):
+        nominal.knowing(Disturbance(parameters=PlantPerturbation(frequency=1.02)))
+    with pytest.raises(TypeError, match="model_disturbance must be a Disturbance"):
+        ExpertPolicy(orbit=reference_orbit, model_disturbance={"wind": [0.1, 0, 0]})
