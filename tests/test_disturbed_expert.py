@@ -19,10 +19,16 @@ FAST = MPCConfig(solver="sqp", major_iterations_limit=8, steps_per_period=20, ma
 WIND = Disturbance(wind=(0.1, 0.0, 0.0), parameters=PlantPerturbation(thorax_mass=1.03))
 
 
-def test_the_data_set_of_a_disturbed_plant_is_flown_on_it(reference_orbit, tmp_path):
-    out = tmp_path / "windy"
-    generate_dataset(orbit=reference_orbit, out=out, config=FAST, n_ics=2, seed=3, periods=1, n_zero=2,
+@pytest.fixture(scope="module")
+def windy(reference_orbit, tmp_path_factory):
+    out = tmp_path_factory.mktemp("windy") / "ds"
+    generate_dataset(orbit=reference_orbit, out=out, config=FAST, n_ics=3, seed=3, periods=2, n_zero=2,
                      progress=False, plant_disturbance=WIND)
+    return out
+
+
+def test_the_data_set_of_a_disturbed_plant_is_flown_on_it(reference_orbit, windy):
+    out = windy
     ds = load_dataset(out)
     assert ds.manifest["plant_disturbance"] == WIND.to_dict()
     plant, nominal = WIND.plant_model(reference_orbit.model()), reference_orbit.model()
@@ -38,7 +44,7 @@ def test_the_data_set_of_a_disturbed_plant_is_flown_on_it(reference_orbit, tmp_p
         assert json.loads(str(sh["settings"]))["plant_disturbance"] == WIND.to_dict()
     # the same directory with the nominal plant is another run: refused by name
     with pytest.raises(ValueError, match="different 'plant_disturbance'"):
-        generate_dataset(orbit=reference_orbit, out=out, config=FAST, n_ics=2, seed=3, periods=1, n_zero=2,
+        generate_dataset(orbit=reference_orbit, out=out, config=FAST, n_ics=3, seed=3, periods=2, n_zero=2,
                          progress=False)
     from learn.demonstrations import load_training_set
 
@@ -59,3 +65,25 @@ def test_an_expert_knowing_the_disturbance_predicts_with_the_disturbed_plant(ref
         nominal.knowing(Disturbance(parameters=PlantPerturbation(frequency=1.02)))
     with pytest.raises(TypeError, match="model_disturbance must be a Disturbance"):
         ExpertPolicy(orbit=reference_orbit, model_disturbance={"wind": [0.1, 0, 0]})
+
+
+def test_train_and_evaluate_a_policy_with_an_error_integral_from_the_command_line(windy, tmp_path, capsys):
+    from fwuav_drake.cli import main
+    from learn.checkpoints import read_policy_metadata
+
+    out = tmp_path / "p.pt"
+    base = ["train", "bc", "--data", str(windy), "--hidden", "3", "--epochs", "2", "--no-progress", "--out", str(out)]
+    assert main(base + ["--error-integral", "position"]) == 0
+    meta = read_policy_metadata(out)
+    assert meta["error_integral"] == {"channels": [0, 1, 2], "leak": 0.0} and meta["architecture"]["n_inputs"] == 15
+    capsys.readouterr()
+    ev = tmp_path / "e.npz"
+    assert main(["evaluate", "policy", "--policy", str(out), "--out", str(ev), "--n-ics", "2", "--periods", "2",
+                 "--no-progress", "--wind", "0.05,0,0"]) == 0
+    capsys.readouterr()
+    for flags, words in [(["--disturbed-plants", "2"], "--disturbed-plants sets DAgger's roll-out plants"),
+                         (["--error-integral", "0,12"], "entries 0..11"),
+                         (["--error-integral", "position", "--integral-leak", "1"], "leak must be in [0, 1)")]:
+        assert main(base + flags) == 2
+        err = capsys.readouterr().err
+        assert words in err and err.count("\n") == 1, err

@@ -154,7 +154,7 @@ class KnowingExpert(LinearFeedbackExpert):
         return super().__call__(errors) + self.offset
 
 
-def test_dagger_on_disturbed_plants_labels_each_plant_with_its_own_teacher(reference_orbit):
+def test_dagger_on_disturbed_plants_labels_each_plant_with_its_own_teacher(reference_orbit, tmp_path):
     gain = np.random.default_rng(4).normal(size=(60, 12)) * 0.05
     gain = (gain.reshape(10, 6, 12) - gain.reshape(10, 6, 12).mean(0)).reshape(60, 12)
     asked: list[Disturbance] = []
@@ -163,8 +163,13 @@ def test_dagger_on_disturbed_plants_labels_each_plant_with_its_own_teacher(refer
     learner = DAgger(expert=KnowingExpert(gain, asked), orbit=reference_orbit, hidden=4, iterations=1, periods=2,
                      n_directions=2, perturbation_scales=(0.1,), trainer=BayesianLMTrainer(epochs=2),
                      steps_per_period=20, disturbances=box, n_disturbances=2, expert_knows_disturbance=True)
-    policy, hist = learner.train(demos, rng=np.random.default_rng(7), progress=False)
+    policy, hist = learner.train(demos, rng=np.random.default_rng(7), progress=False, checkpoint_dir=tmp_path / "pr")
     assert len(asked) == 2 and asked[0] != asked[1]
+    # a rerun resumes from the progress (the aggregated [e, z] pairs and the rng) to the same policy
+    again, _ = learner.train(demos, rng=np.random.default_rng(7), progress=False, checkpoint_dir=tmp_path / "pr")
+    assert len(asked) == 2  # no new labels
+    x = np.random.default_rng(0).normal(size=(5, 15))
+    np.testing.assert_array_equal(again(x), policy(x))
     rec = hist.final
     assert rec["candidates"] == 2 * 2 and rec["labelled"] == rec["in_ball"] > 0
     assert rec["n_pairs_after"] == len(demos) + rec["labelled"]

@@ -42,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--feasibility-tolerance", type=float_flag(minimum=0.0, min_exclusive=True), default=None,
                    help="largest accepted shooting defect [units of PV] (default 1e-3)")
     d.add_argument("--slope-effort-weight", type=float_flag(minimum=0.0), default=None, help=SLOPE_EFFORT_WEIGHT_HELP)
+    d.add_argument("--plant-disturbance", type=_disturbance_file, default=None, metavar="FILE.json",
+                   help="fly the nominal MPC on a disturbed plant: a JSON file of a disturbance "
+                        "(fwuav_drake.disturbances, e.g. {\"wind\": [0.1, 0, 0]}); recorded in the manifest")
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.set_defaults(func=run_dataset)
 
@@ -61,6 +64,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--solver", choices=("snopt", "ipopt", "sqp"), default="sqp",
                    help="sqp (default: the project's Gauss-Newton SQP), or snopt/ipopt started from the SQP point")
     r.set_defaults(func=run_single)
+
+
+def _disturbance_file(text: str):
+    from fwuav_drake.disturbances import Disturbance
+    from fwuav_drake.fileio import read_json_file
+
+    try:
+        data = read_json_file(text, "disturbance file")
+        if not isinstance(data, dict):
+            raise ValueError(f"disturbance file {text} does not hold a JSON object")
+        return Disturbance.from_dict(data)
+    except (OSError, ValueError) as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def _state_flag(text: str) -> np.ndarray:
@@ -102,7 +118,7 @@ def run_dataset(args: argparse.Namespace) -> int:
     out = generate_dataset(orbit=_orbit(args), n_ics=args.n_ics, seed=args.seed, out=args.out,
                            config=_config(args), periods=args.periods, target_pairs=args.target_pairs,
                            n_zero=args.n_zero, workers=args.workers, scheduler=args.scheduler,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, plant_disturbance=args.plant_disturbance)
     print(strict_json(dataset_info(out)))
     return 0
 

@@ -57,11 +57,41 @@ def register(sub: argparse._SubParsersAction) -> None:
                            help=f"a named recipe ({', '.join(RECIPES)}; default paper): the DAgger/DART expert gets "
                                 "its MPC settings, an expert data set given as --data must have been made with them, "
                                 "and the checkpoint records its name (docs/pipeline.md, 'Recipes')")
+    g = p.add_argument_group("error integral and disturbed plants (issue 19; none of it: the paper's recipe)")
+    g.add_argument("--error-integral", type=_channels_flag, default=None, metavar="CH[,CH...]",
+                   help="train a policy with an error-integral input over these entries of the normalised error "
+                        "('position' = 0,1,2; docs/learning.md, 'Robustness'); an expert data set gets z summed "
+                        "along each expert run")
+    g.add_argument("--integral-leak", type=float_flag(minimum=0.0, maximum=1.0), default=0.0,
+                   help="z_k = (1 - leak) z_(k-1) + e_k (default 0: the plain sum)")
+    g.add_argument("--disturbed-plants", type=int_flag(minimum=0), default=0, metavar="N",
+                   help="DAgger: each iteration draws N plants with a random steady wind and thorax mass and deals "
+                        "the roll-outs to them (default 0: the nominal plant)")
+    g.add_argument("--wind-max", type=float_flag(minimum=0.0), default=0.15,
+                   help="with --disturbed-plants: largest horizontal wind speed [m/s] (default 0.15)")
+    g.add_argument("--mass-range", type=float_flag(minimum=0.0, maximum=1.0), default=0.04,
+                   help="with --disturbed-plants: thorax mass factor in 1 +- this (default 0.04)")
+    g.add_argument("--teacher", choices=("knowing", "nominal"), default="knowing",
+                   help="with --disturbed-plants: the MPC expert predicts with the disturbed plant (knowing, default) "
+                        "or with the nominal model")
     p.add_argument("--progress-dir", default=None,
                    help="DAgger/DART: directory for per-iteration progress; a rerun with the same arguments "
                         "resumes there (default: OUT.progress)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def _channels_flag(text: str) -> tuple[int, ...]:
+    if text == "position":
+        return (0, 1, 2)
+    try:
+        channels = tuple(int(c) for c in text.split(","))
+        from fwuav_drake.error_integral import ErrorIntegral
+
+        ErrorIntegral(channels=channels)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected 'position' or entries 0..11 separated by commas: {err}") from None
+    return channels
 
 
 def _trainer(args):
@@ -91,6 +121,16 @@ def run(args: argparse.Namespace) -> int:
     if args.slope_effort_weight is not None and args.algorithm not in ("dagger", "dart"):
         raise ValueError(f"--slope-effort-weight sets the MPC expert of dagger/dart; {args.algorithm} has none "
                          f"(its data set's expert was set when it was made)")
+    if args.disturbed_plants and args.algorithm != "dagger":
+        raise ValueError(f"--disturbed-plants sets DAgger's roll-out plants; {args.algorithm} has no roll-outs on them")
+    if args.error_integral is not None and args.algorithm == "dart":
+        raise ValueError("--error-integral: DART labels the expert's own noisy runs, which carry no integral; use dagger")
+    if args.error_integral is not None or args.disturbed_plants:  # bad values refused before any work
+        from fwuav_drake.error_integral import ErrorIntegral
+        from learn.integral_policy import SteadyDisturbanceBox
+
+        ErrorIntegral(channels=args.error_integral or (0,), leak=args.integral_leak)
+        SteadyDisturbanceBox(horizontal_wind_max=args.wind_max, thorax_mass_range=args.mass_range)
     recipe = PAPER if args.recipe is None else get_recipe(args.recipe)
     from pathlib import Path
 
@@ -112,6 +152,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"the data set {args.data} was made with the {demos.variant!r} variant, the orbit is {orbit.variant!r}")
     if demos.metadata.get("orbit") is not None:
         check_same_orbit(demos.metadata["orbit"], orbit.fingerprint(), Path(args.data), what="data set")
+    if args.error_integral is not None:
+        demos = _with_integral(demos, args)
     meta = dict(demos.metadata, variant=orbit.variant, orbit=orbit.fingerprint(), scales=orbit.scales.tolist())
     demos = Demonstrations(inputs=demos.inputs, targets=demos.targets, is_zero_pair=demos.is_zero_pair, metadata=meta)
     cls = ALGORITHMS[args.algorithm]
@@ -142,6 +184,12 @@ def run(args: argparse.Namespace) -> int:
                       iterations=args.iterations, periods=args.periods, steps_per_period=args.steps_per_period)
             if args.directions is not None:
                 kw["n_directions"] = args.directions
+            if args.disturbed_plants:
+                from learn.integral_policy import SteadyDisturbanceBox
+
+                kw.update(disturbances=SteadyDisturbanceBox(horizontal_wind_max=args.wind_max,
+                                                            thorax_mass_range=args.mass_range),
+                          n_disturbances=args.disturbed_plants, expert_knows_disturbance=args.teacher == "knowing")
         train_kw = {}
         if args.algorithm in ("dagger", "dart"):
             train_kw["checkpoint_dir"] = args.progress_dir or (str(args.out) + ".progress")
@@ -160,3 +208,23 @@ def run(args: argparse.Namespace) -> int:
     }
     print(strict_json(summary))
     return 0
+
+
+def _with_integral(demos, args):
+    """The training set with ``[e, z]`` inputs: an expert data set's pairs with ``z`` along each
+    run; a demonstrations file that already holds the same integral as it is."""
+    from pathlib import Path
+
+    from fwuav_drake.error_integral import ErrorIntegral
+    from learn.integral_policy import integral_demonstrations
+
+    spec = ErrorIntegral(channels=args.error_integral, leak=args.integral_leak)
+    if demos.error_integral is not None:
+        if demos.error_integral != spec:
+            raise ValueError(f"the data set {args.data} holds the error integral {demos.error_integral.to_dict()}, "
+                             f"not the requested {spec.to_dict()}")
+        return demos
+    if not (Path(args.data) / "manifest.json").exists():
+        raise ValueError(f"--error-integral needs an expert data-set directory (z is summed along its runs), "
+                         f"{args.data} is a demonstrations file without one")
+    return integral_demonstrations(args.data, spec)
