@@ -30,6 +30,7 @@ import torch
 
 from fwuav_drake.disturbances import Disturbance, PlantPerturbation
 from fwuav_drake.error_integral import ErrorIntegral
+from fwuav_drake.validation import check_float
 
 from .demonstrations import Demonstrations, expert_dataset_metadata
 from .learned_policy import LearnedPolicy
@@ -115,11 +116,8 @@ class SteadyDisturbanceBox:
 
     def __post_init__(self) -> None:
         for name in ("horizontal_wind_max", "vertical_wind_max", "thorax_mass_range"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-            object.__setattr__(self, name, float(v))
-        if self.thorax_mass_range >= 1:
+            object.__setattr__(self, name, check_float(getattr(self, name), name, minimum=0.0))
+        if self.thorax_mass_range >= 1:  # the mass factor stays positive
             raise ValueError(f"thorax_mass_range must be below 1, got {self.thorax_mass_range}")
 
     def draw(self, rng: np.random.Generator, n: int) -> tuple[Disturbance, ...]:

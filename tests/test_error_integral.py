@@ -10,25 +10,22 @@ from fwuav_drake.closed_loop_period import PeriodSettings, advance_period
 from fwuav_drake.error_integral import ErrorIntegral, policy_error_integral
 from fwuav_drake.measurement_noise import MeasurementNoise
 from fwuav_drake.tracking import normalised_error, perturb_states, sample_unit_blocks
+from test_closed_loop_period import GainPolicy  # the recording gain policy of the period's own tests
 
 K = 20  # steps per period: small, so the tests stay quick
 
 
-class IntegralGainPolicy:
+class IntegralGainPolicy(GainPolicy):
     """``slopes = [e, z] @ gain.T`` with an error integral (records every input it sees)."""
 
     def __init__(self, gain, spec):
-        self.gain, self.error_integral, self.inputs = gain, spec, []
-
-    def __call__(self, inputs):
-        self.inputs.append(np.array(inputs))
-        return inputs @ self.gain.T
+        super().__init__(gain)
+        self.error_integral = spec
 
 
 @pytest.fixture(scope="module")
 def starts(reference_orbit):
-    u = sample_unit_blocks(np.random.default_rng(0), 3)
-    return perturb_states(reference_orbit.X0, 0.1 * u * reference_orbit.scales)
+    return perturb_states(reference_orbit.X0, 0.1 * sample_unit_blocks(np.random.default_rng(0), 3) * reference_orbit.scales)
 
 
 def test_the_update_rule_and_its_checks():

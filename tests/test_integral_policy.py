@@ -17,15 +17,9 @@ from learn.demonstrations import Demonstrations, load_demonstrations, save_demon
 from learn.evaluation import ClosedLoopConfig, evaluate_batch, evaluation_initial_conditions
 from learn.experts import LinearFeedbackExpert
 from learn.integral_policy import SteadyDisturbanceBox, integral_demonstrations, with_error_integral
-from learn.trainers import BayesianLMTrainer, torch_threads
+from learn.trainers import BayesianLMTrainer
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "expert" / "consistent"
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    with torch_threads(1):
-        yield
 
 
 @pytest.fixture(scope="module")
