@@ -197,12 +197,14 @@ def write_report(
     notes: str = "",
     orthogonality: tuple[Mapping[str, Any], Mapping[str, Any]] | None = None,
     panel_columns: int | None = None,
+    robustness: Mapping[str, Any] | None = None,
 ) -> dict[str, Path]:
     """Write the figures, ``report.md`` (table + figures + notes) and ``results.json`` to ``out_dir``.
 
     ``panel_columns``: panels per line of the performance figure (None: one line; the pipeline
     gives one line per recipe). ``orthogonality`` is ``(histories, summary)`` of
-    :func:`fwuav_drake.orthogonality.compare_orthogonality`. Returns the paths written, keyed
+    :func:`fwuav_drake.orthogonality.compare_orthogonality`; ``robustness`` a result of
+    :func:`learn.evaluation.robustness.run_robustness` (its table is added). Returns the paths written, keyed
     ``performance``, ``noise``, ``trajectory``, ``orthogonality``, ``report``, ``results`` (figures
     whose inputs were not given are skipped)."""
     out = Path(out_dir)
@@ -248,6 +250,10 @@ def write_report(
         lines += ["## Orthogonality error (CG4 against RK4)", "",
                   f"`||R^T R - I||_F` from the orbit's `X0`, open loop, {summ['periods_requested']} periods requested.", "",
                   *_orthogonality_table(summ), "", "![orthogonality](orthogonality.png)", ""]  # fmt: skip
+    if robustness is not None:
+        from learn.evaluation.robustness import robustness_table
+
+        lines += ["## Robustness (disturbed plant, nominal controllers)", "", robustness_table(robustness), ""]
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     paths["report"] = out / "report.md"
@@ -256,6 +262,8 @@ def write_report(
                "methods": {n: {k: v for k, v in e.items() if k != "statistics"} for n, e in full.items()},
                "noise": dict(noise or {}),
                "orthogonality": None if orthogonality is None else dict(orthogonality[1])}  # fmt: skip
+    if robustness is not None:  # the key only when given: reports without one keep their bytes
+        results["robustness"] = dict(robustness)
     paths["results"] = out / "results.json"
     atomic_write_text(paths["results"], json.dumps(_jsonable(results), indent=1))
     return paths
@@ -264,7 +272,7 @@ def write_report(
 def build_report(out_dir: str | os.PathLike[str], **inputs: Any) -> dict[str, Path]:
     """The report from files: the keywords of :func:`learn.report_data.compile_report_data`
     (evaluation results per method, policy checkpoints, noise-test results, a closed-loop
-    trajectory, orthogonality histories, row extras). The files are read into a
+    trajectory, orthogonality histories, a robustness result, row extras). The files are read into a
     :class:`learn.report_data.ReportData` first, so :func:`write_report_data` writes the same report
     from its saved folder."""
     return write_report_data(out_dir, compile_report_data(**inputs))

@@ -15,6 +15,7 @@ closed-loop figure's trajectory and the orthogonality histories. They are writte
     <row>.npz             per row: its ErrorStatistics and/or its noise distribution (compressed)
     trajectory.npz        t, tracking_error, delta, period_errors of the closed-loop figure's run
     orthogonality.npz     the orthogonality histories (``fwuav_drake.orthogonality.save_histories``)
+    robustness.json       the robustness result (``fwuav evaluate robustness --out``), copied as it is
 
 Every number is stored exactly (float64 arrays, JSON floats in shortest round-trip form), so the
 report written from the folder is the one written from the evaluation results.
@@ -57,6 +58,7 @@ class ReportData:
         trajectory: the closed-loop figure's run (``t``, ``tracking_error``, ``delta``,
             ``period_errors``), or None; ``trajectory_label``, ``trajectory_run``: its title.
         orthogonality: the orthogonality histories file, or None.
+        robustness: the robustness result file (``learn.evaluation.robustness.load_robustness``), or None.
         frequency [Hz], variant, panel_columns: as ``write_report`` takes them.
         extra: JSON-ready notes of the producer (the pipeline keeps its section's inputs here).
     """
@@ -67,6 +69,7 @@ class ReportData:
     trajectory_label: str = "COIL"
     trajectory_run: int | None = None
     orthogonality: Path | None = None
+    robustness: Path | None = None
     frequency: float | None = None
     variant: str | None = None
     panel_columns: int | None = None
@@ -84,7 +87,14 @@ class ReportData:
         return {"methods": self.methods, "noise": self.noise, "trajectory": self.trajectory,
                 "trajectory_label": self.trajectory_label, "trajectory_run": self.trajectory_run,
                 "frequency": self.frequency, "variant": self.variant, "orthogonality": orth,
-                "panel_columns": self.panel_columns}
+                "panel_columns": self.panel_columns, **self._robustness_kwargs()}
+
+    def _robustness_kwargs(self) -> dict[str, Any]:
+        if self.robustness is None:
+            return {}
+        from learn.evaluation.robustness import load_robustness
+
+        return {"robustness": load_robustness(self.robustness)}
 
 
 def compile_report_data(
@@ -96,6 +106,7 @@ def compile_report_data(
     orbit: Any = None,
     noise_start_period: int = 10,
     orthogonality: str | os.PathLike[str] | None = None,
+    robustness: str | os.PathLike[str] | None = None,
     row_extras: Mapping[str, Mapping[str, Any]] | None = None,
     panel_columns: int | None = None,
     extra: Mapping[str, Any] | None = None,
@@ -105,7 +116,8 @@ def compile_report_data(
     distribution of the errors from period ``noise_start_period`` on), optionally one closed-loop
     trajectory ``(row, run_index)`` of that row's policy from the evaluation set's run
     ``run_index`` (needs ``policies[row]`` and ``orbit``), and the orthogonality histories written
-    by :func:`fwuav_drake.orthogonality.save_histories`. ``row_extras[row]`` may give
+    by :func:`fwuav_drake.orthogonality.save_histories`, and a robustness result of ``fwuav evaluate
+    robustness --out``. ``row_extras[row]`` may give
     ``dataset_expert_s`` (the MPC time of the row's data set [s]) and ``recipe`` (the row's recipe,
     kept in ``results.json``); rows without an entry are ignored. The error matrices are read and
     reduced to their statistics."""
@@ -113,6 +125,10 @@ def compile_report_data(
     from learn.evaluation import (ClosedLoopConfig, EvaluationResult, error_distribution,
                                   evaluation_initial_conditions, simulate_closed_loop)  # fmt: skip
     from learn.evaluation.metrics import error_statistics
+    from learn.evaluation.robustness import load_robustness
+
+    if robustness is not None:
+        load_robustness(robustness)  # a wrong file is refused before the error matrices are read
     methods: dict[str, dict[str, Any]] = {}
     frequency = variant = None
     for name, path in evaluations.items():
@@ -151,7 +167,8 @@ def compile_report_data(
     return ReportData(methods=methods, noise=dists or None, trajectory=traj,
                       trajectory_label=trajectory[0] if trajectory else "COIL",
                       trajectory_run=int(trajectory[1]) if trajectory else None,
-                      orthogonality=None if orthogonality is None else Path(orthogonality), frequency=frequency,
+                      orthogonality=None if orthogonality is None else Path(orthogonality),
+                      robustness=None if robustness is None else Path(robustness), frequency=frequency,
                       variant=variant, panel_columns=panel_columns, extra=dict(extra or {}))
 
 
@@ -273,6 +290,9 @@ def save_report_data(data: ReportData, directory: str | os.PathLike[str]) -> Pat
     if data.orthogonality is not None:
         shutil.copyfile(data.orthogonality, d / "orthogonality.npz")
         meta["orthogonality"] = "orthogonality.npz"
+    if data.robustness is not None:
+        shutil.copyfile(data.robustness, d / "robustness.json")
+        meta["robustness"] = "robustness.json"
     atomic_write_text(d / "report_data.json", json.dumps(meta, indent=1, allow_nan=False) + "\n")
     return d
 
@@ -310,5 +330,6 @@ def load_report_data(directory: str | os.PathLike[str]) -> ReportData:
     return ReportData(methods=methods, noise={n: noise[n] for n in meta["noise_order"]} or None, trajectory=traj,
                       trajectory_label=t["label"] if t else "COIL", trajectory_run=t["run"] if t else None,
                       orthogonality=None if meta.get("orthogonality") is None else d / meta["orthogonality"],
+                      robustness=None if meta.get("robustness") is None else d / meta["robustness"],
                       frequency=meta.get("frequency"), variant=meta.get("variant"),
                       panel_columns=meta.get("panel_columns"), extra=meta.get("extra") or {})

@@ -175,6 +175,14 @@ def test_tiny_pipeline_with_two_recipes_reports_both_rows_on_their_own_data(tmp_
 
     work = tmp_path / "work"
     args = ["pipeline", "--tiny", "--variant", "reference", "--methods", "bc", "--workdir", str(work), "--no-progress"]
+    # a robustness result where `fwuav evaluate robustness --out` puts it: the report adds its table
+    robust = {"format": "fwuav-robustness", "variant": "reference", "divergence_threshold": None, "expert": None,
+              "settings": {"n_hardest": 1, "n_spread": 1, "periods": 3, "expert_n_ics": 0, "expert_periods": 1},
+              "conditions": [{"name": "wind x", "label": "wind (0.1, 0, 0) m/s", "results": {"BC": {
+                  "n_runs": 2, "periods": 3, "diverged": 0, "first_divergence_period": None,
+                  "median_final_error": 0.25, "worst_final_error_non_diverged": 0.5}}}]}
+    (work / "reference" / "robustness").mkdir(parents=True)
+    (work / "reference" / "robustness" / "robustness.json").write_text(json.dumps(robust))
     assert main(args + ["--recipe", "paper", "--recipe", SMOOTH]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     names = [s["name"] for s in summary["stages"]]
@@ -194,6 +202,7 @@ def test_tiny_pipeline_with_two_recipes_reports_both_rows_on_their_own_data(tmp_
     assert results["methods"]["BC"]["metrics"]["n_runs"] == results["methods"][f"BC ({SMOOTH})"]["metrics"]["n_runs"] == 6
     text = (work / "report" / "reference" / "report.md").read_text()
     assert "\n| BC | " in text and f"\n| BC ({SMOOTH}) | " in text and f"  - `{SMOOTH}`: " in text
+    assert "| wind x | BC | 2 x 3 | 0 | - | 0.25 | 0.5 |" in text and results["robustness"] == robust
     # the checkpoint records the recipe; the paper's records none (as before recipes existed)
     assert read_policy_metadata(base / SMOOTH / "train-bc" / "policy.pt")["hyperparameters"]["recipe"] == SMOOTH
     assert "recipe" not in read_policy_metadata(base / "train-bc" / "policy.pt")["hyperparameters"]

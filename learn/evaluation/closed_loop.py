@@ -29,7 +29,7 @@ import hashlib
 import json
 import os
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -45,10 +45,13 @@ from fwuav_drake.closed_loop_period import (
     advance_period,
     divergence_status,
 )
+from fwuav_drake.disturbances import Disturbance
+from fwuav_drake.error_integral import policy_error_integral
 from fwuav_drake.fileio import atomic_savez
 from fwuav_drake.measurement_noise import MeasurementNoise, run_noise_seed
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.slope_policies import slope_bound as default_slope_bound
 
 from .control import N_CHANNELS
 
@@ -56,6 +59,7 @@ __all__ = [
     "ClosedLoopConfig",
     "BatchResult",
     "evaluate_batch",
+    "plant_model",
     "array_sha256",
     "settings_digest",
     "STATUS_NAMES",
@@ -112,6 +116,15 @@ class ClosedLoopConfig:
         """The clipping bound used with ``model`` (None when clipping is off)."""
         return self.period_settings().bound_for(model)
 
+    def controller_settings(self, orbit: HoverOrbit) -> PeriodSettings:
+        """:meth:`period_settings` with the slope bound the controller uses: ``slope_bound``, or
+        ``0.5 f`` of the orbit it was built on, not of the plant (whose wing-beat frequency a
+        disturbance may change; ``fwuav_drake.disturbances``). Equal to the plant's in still air."""
+        s = self.period_settings()
+        if s.clip and s.slope_bound is None:
+            s = replace(s, slope_bound=default_slope_bound(orbit.frequency))
+        return s
+
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["noise"] = None if self.noise is None else self.noise.to_dict()
@@ -159,11 +172,13 @@ def evaluate_batch(
 
     Args:
         policy: (b,12) normalised errors -> (b,60) slopes [rad/s]; called once per period with the
-            rows still alive.
+            rows still alive (a policy with an ``error_integral`` gets ``[e, z]``, its state ``z``
+            carried per run, :mod:`fwuav_drake.error_integral`).
         orbit: the reference orbit (``X_d`` = its phase-0 state, ``PV`` = its scales).
         X0: initial states (B,18).
         config: closed-loop settings.
-        model: the plant (default ``orbit.model()``).
+        model: the plant (default ``orbit.model()``; a disturbed plant from
+            :meth:`fwuav_drake.disturbances.Disturbance.plant_model`); the slope bound stays the orbit's.
         run_index: global index of each run (B,), which seeds its measurement noise.
         noise_seed: base seed of the measurement noise (needed when ``config.noise`` is set).
         on_period: called with the number of periods done after each period (progress reporting).
@@ -176,7 +191,7 @@ def evaluate_batch(
             result is saved.
         checkpoint_every: periods between two checkpoint writes.
     """
-    model = orbit.model() if model is None else model
+    model = orbit.model() if model is None else model  # the plant; the policy and the orbit stay nominal
     X = np.array(X0, dtype=float, copy=True)
     if X.ndim != 2 or X.shape[1] != 18:
         raise ValueError(f"initial states must have shape (B, 18), got {X.shape}")
@@ -188,12 +203,14 @@ def evaluate_batch(
         if noise_seed is None:
             raise ValueError("measurement noise needs a noise_seed")
         run_seeds = [run_noise_seed(noise_seed, i) for i in run_index]
-    settings = config.period_settings()
+    settings = config.controller_settings(orbit)
 
     errors = np.full((B, P + 1), np.inf)
     diverged_period = np.full(B, -1, dtype=np.int32)
     clipped = np.zeros(B, dtype=np.int32)
     delta = np.zeros((B, N_CHANNELS))
+    spec = policy_error_integral(policy)  # its state z is carried like delta (none: None)
+    integral = None if spec is None else spec.initial(B)
     errors[:, 0], status = divergence_status(X, Xd, pv, config.divergence_threshold)
     diverged_period[status != OK] = 0
     start = 0
@@ -208,6 +225,11 @@ def evaluate_batch(
             start = state.pop("periods_done")
             X, delta, errors = state["X"], state["delta"], state["errors"]
             status, diverged_period, clipped = state["status"], state["diverged_period"], state["clipped"]
+            if spec is not None:
+                if state.get("integral") is None or state["integral"].shape != integral.shape:
+                    raise ValueError(f"evaluation checkpoint {checkpoint} holds no error integral of this policy's "
+                                     "size: it was made for another policy; remove it to start the batch over")
+                integral = state["integral"]
     with np.errstate(all="ignore"):
         for k in range(start, P):
             alive = np.flatnonzero(status == OK)
@@ -215,22 +237,34 @@ def evaluate_batch(
                 break
             seeds = None if run_seeds is None else [run_seeds[i] for i in alive]
             out = advance_period(model, X[alive], delta[alive], period_index=k, settings=settings, reference_state=Xd,
-                                 scales=pv, policy=policy, noise_seeds=seeds)  # fmt: skip
+                                 scales=pv, policy=policy, noise_seeds=seeds,
+                                 integral=None if integral is None else integral[alive])  # fmt: skip
             status[alive] = out.status
             ended = out.status != OK
             diverged_period[alive[ended]] = np.where(out.status[ended] == POLICY_NONFINITE, k, k + 1)
             if not np.any(out.integrated):
                 break
             X[alive], delta[alive] = out.X, out.deviation
+            if integral is not None:
+                integral[alive] = out.integral
             clipped[alive] += out.clipped
             errors[alive, k + 1] = out.error
             if checkpoint is not None and (k + 1) % checkpoint_every == 0 and k + 1 < P:
+                more = {} if integral is None else {"integral": integral}
                 atomic_savez(Path(checkpoint), fingerprint=np.array(fingerprint), periods_done=np.array(k + 1),
                              X=X, delta=delta, errors=errors, status=status, diverged_period=diverged_period,
-                             clipped=clipped)  # fmt: skip
+                             clipped=clipped, **more)  # fmt: skip
             if on_period is not None:
                 on_period(k + 1)
     return BatchResult(errors=errors, status=status, diverged_period=diverged_period, clipped_periods=clipped)
+
+
+def plant_model(orbit: HoverOrbit, model: FlappingWingModel | None, disturbance: Disturbance | None) -> FlappingWingModel:
+    """The plant of an evaluation: ``model`` (default ``orbit.model()``) with ``disturbance`` applied."""
+    if disturbance is not None and not isinstance(disturbance, Disturbance):
+        raise TypeError(f"disturbance must be a fwuav_drake.disturbances.Disturbance, got {type(disturbance).__name__}")
+    model = orbit.model() if model is None else model
+    return model if disturbance is None else disturbance.plant_model(model)
 
 
 _CHECKPOINT_FIELDS = ("X", "delta", "errors", "status", "diverged_period", "clipped")
@@ -250,6 +284,7 @@ def _read_batch_checkpoint(path: Path, accepted: tuple[str, ...], B: int, P: int
     try:
         with np.load(path) as z:
             state = {k: z[k].copy() for k in _CHECKPOINT_FIELDS}
+            state["integral"] = z["integral"].copy() if "integral" in z.files else None
             stored, done = str(z["fingerprint"]), int(z["periods_done"])
     except Exception as exc:  # an interrupted write (atomic writes make this unlikely)
         warnings.warn(f"unreadable evaluation checkpoint {path} ({exc}); the batch starts over")

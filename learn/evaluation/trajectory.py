@@ -8,11 +8,13 @@ from typing import Callable
 import numpy as np
 
 from fwuav_drake.closed_loop_period import OK, advance_period
+from fwuav_drake.disturbances import Disturbance
+from fwuav_drake.error_integral import policy_error_integral
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.tracking import tracking_error, weighted_error_norm
 
-from .closed_loop import ClosedLoopConfig
+from .closed_loop import ClosedLoopConfig, plant_model
 from .control import N_CHANNELS, N_SLOPES
 
 __all__ = ["ClosedLoopTrajectory", "simulate_closed_loop"]
@@ -47,11 +49,13 @@ def simulate_closed_loop(
     config: ClosedLoopConfig = ClosedLoopConfig(),
     *,
     model: FlappingWingModel | None = None,
+    disturbance: Disturbance | None = None,
     rng: np.random.Generator | None = None,
 ) -> ClosedLoopTrajectory:
     """One closed-loop run from ``X0`` (18,), recorded at every step, with the same loop as
-    :func:`evaluate_batch` (stops early if the run diverges)."""
-    model = orbit.model() if model is None else model
+    :func:`evaluate_batch` (stops early if the run diverges). ``model`` is the plant before
+    ``disturbance`` (default ``orbit.model()``); the policy and the orbit stay nominal."""
+    model = plant_model(orbit, model, disturbance)
     X = np.asarray(X0, dtype=float).reshape(1, 18)
     K = config.steps_per_period
     Xd, pv = np.asarray(orbit.X0), np.asarray(orbit.scales)
@@ -61,13 +65,16 @@ def simulate_closed_loop(
         if rng is None:
             raise ValueError("measurement noise needs rng (a numpy Generator)")
         run_seed = int(rng.integers(0, 2**63 - 1))
-    settings = config.period_settings()
+    settings = config.controller_settings(orbit)
     ts, Xs, Ds, S, E = [0.0], [X[0]], [np.zeros(N_CHANNELS)], [], [float(weighted_error_norm(X[0], Xd, pv))]
     delta = np.zeros((1, N_CHANNELS))
+    spec = policy_error_integral(policy)
+    integral = None if spec is None else spec.initial(1)
     with np.errstate(all="ignore"):
         for k in range(config.periods):
             out = advance_period(model, X, delta, period_index=k, settings=settings, reference_state=Xd, scales=pv,
-                                 policy=policy, noise_seeds=None if run_seed is None else [run_seed], record_every=1)
+                                 policy=policy, noise_seeds=None if run_seed is None else [run_seed], record_every=1,
+                                 integral=integral)
             if not out.integrated[0]:
                 break
             traj = out.trajectory
@@ -76,6 +83,7 @@ def simulate_closed_loop(
             Ds.extend(list(out.step_deviations[1:, 0]) + [out.deviation[0]])
             S.append(out.applied_slopes[0])
             X, delta = out.X, out.deviation
+            integral = None if spec is None else out.integral
             E.append(float(weighted_error_norm(X[0], Xd, pv)))  # NaN, not inf, once diverged
             if out.status[0] != OK:
                 break

@@ -325,6 +325,9 @@ class Pipeline:
         warnings = [w for w in self.warnings if w.startswith(f"{variant}:")]
         # "layout": the report's files since the report data (report_data/) and the data-set expert column
         settings = {"trajectory": c.trajectory, "warnings": warnings, "mode": c.mode, "layout": 2}
+        robust = base / "robustness" / "robustness.json"  # from `fwuav evaluate robustness --out` (issue 19)
+        if robust.is_file():
+            settings["robustness"] = file_digest(robust)
 
         def run(out: Path) -> dict[str, Any]:
             orbit = self._orbit(variant)
@@ -338,8 +341,8 @@ class Pipeline:
                 evaluations={k: str(v) for k, v in picked["eval"].items()},
                 policies={k: str(v) for k, v in picked["train"].items()},
                 noise={k: str(v) for k, v in picked["noise"].items()} or None, trajectory=trajectory, orbit=orbit,
-                orthogonality=orth, row_extras=extras, panel_columns=None if len(self.recipes) == 1 else len(c.methods),
-                extra={"pipeline": section_inputs})
+                orthogonality=orth, robustness=robust if "robustness" in settings else None, row_extras=extras,
+                panel_columns=None if len(self.recipes) == 1 else len(c.methods), extra={"pipeline": section_inputs})
             save_report_data(report_data, out / REPORT_DATA_DIR)
             write_stages_summary(out / STAGES_FILE, c, warnings=warnings, data_info=data[self.recipes[0].name],
                                  recs=recs, trajectory=trajectory)
