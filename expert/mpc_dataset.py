@@ -41,7 +41,7 @@ import numpy as np
 from fwuav_drake.fileio import atomic_write_bytes, atomic_write_json
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.executors import open_executor, require_distributed
-from fwuav_drake.tracking import perturb_states, sample_unit_blocks
+from fwuav_drake.tracking import perturb_states, sample_unit_blocks, weighted_error_norm
 from fwuav_drake.validation import check_int
 
 from .dataset_files import (
@@ -64,14 +64,38 @@ __all__ = [
 
 
 # ------------------------------------------------------------------------------ sampling ----
-def sample_initial_conditions(orbit: HoverOrbit, n_ics: int, seed: int) -> np.ndarray:
+def sample_initial_conditions(orbit: HoverOrbit, n_ics: int, seed: int, *,
+                              max_initial_error: float | None = None) -> np.ndarray:
     """The ``n_ics`` initial states (n_ics,18) of a data set: ``decisions.md`` sampling
     (radius-uniform unit blocks from ``numpy.random.default_rng(seed)``, scaled by ``PV``,
-    ``R = R_d exp(hat(dtheta))``). IC ``i`` does not depend on ``n_ics``."""
+    ``R = R_d exp(hat(dtheta))``). IC ``i`` does not depend on ``n_ics``.
+
+    ``max_initial_error``: keep only draws with ``||X0 - X_d||_W`` below it (rejection, in draw
+    order, so IC ``i`` is the ``i``-th kept draw; the evaluation set's rule is ``< 1``). None: every
+    draw (the paper's data), the stream being then exactly the unfiltered one.
+    """
     n_ics = check_int(n_ics, "n_ics", minimum=1)
     rng = np.random.default_rng(check_int(seed, "seed", minimum=0))
-    dX = sample_unit_blocks(rng, n_ics) * np.asarray(orbit.scales)
-    return perturb_states(orbit.X0, dX)
+    pv = np.asarray(orbit.scales)
+    if max_initial_error is None:
+        return perturb_states(orbit.X0, sample_unit_blocks(rng, n_ics) * pv)
+    limit = float(max_initial_error)
+    if not (np.isfinite(limit) and limit > 0):
+        raise ValueError(f"max_initial_error must be a positive number, got {max_initial_error!r}")
+    kept: list[np.ndarray] = []
+    n_kept = 0
+    while n_kept < n_ics:
+        if len(kept) * _REJECTION_CHUNK >= 10_000_000:
+            raise ValueError(f"fewer than {n_ics} of 1e7 draws have a weighted initial error below {limit}")
+        dX = sample_unit_blocks(rng, _REJECTION_CHUNK) * pv  # fixed chunks: IC i independent of n_ics
+        ok = weighted_error_norm(perturb_states(orbit.X0, dX), orbit.X0, pv) < limit
+        kept.append(dX[ok])
+        n_kept += int(ok.sum())
+    return perturb_states(orbit.X0, np.concatenate(kept)[:n_ics])
+
+
+#: Draws per rejection round of :func:`sample_initial_conditions` (fixed, so IC ``i`` never depends on ``n_ics``).
+_REJECTION_CHUNK = 256
 
 
 # ----------------------------------------------------------------------------- the worker ----
@@ -114,8 +138,11 @@ def run_initial_condition(orbit: HoverOrbit, config: dict[str, Any], x0: np.ndar
 
 # --------------------------------------------------------------------------- the manifest ----
 def _manifest_header(orbit: HoverOrbit, config: MPCConfig, n_ics: int, seed: int, periods: int,
-                     target_pairs: int | None, n_zero: int, plant_disturbance: Any = None) -> dict[str, Any]:
+                     target_pairs: int | None, n_zero: int, plant_disturbance: Any = None,
+                     max_initial_error: float | None = None) -> dict[str, Any]:
     more = {} if plant_disturbance is None else {"plant_disturbance": plant_disturbance.to_dict()}
+    if max_initial_error is not None:
+        more["max_initial_error"] = float(max_initial_error)
     return {
         "format": DATASET_FORMAT,
         "format_version": DATASET_FORMAT_VERSION,
@@ -150,6 +177,7 @@ def generate_dataset(
     progress: bool = True,
     on_shard: Callable[[int], None] | None = None,
     plant_disturbance: Any = None,
+    max_initial_error: float | None = None,
 ) -> Path:
     """Generate (or resume) a data set in ``out``; returns the directory.
 
@@ -171,6 +199,9 @@ def generate_dataset(
         plant_disturbance: a :class:`fwuav_drake.disturbances.Disturbance` of the plant the
             (nominal) MPC flies; recorded in the manifest as ``plant_disturbance`` and part of
             the shards' settings. None (default): the nominal plant, the paper's data.
+        max_initial_error: keep only initial conditions with ``||X0 - X_d||_W`` below it (the
+            evaluation set's region is ``< 1``); recorded in the manifest as ``max_initial_error``.
+            None (default): every draw, the paper's data.
     """
     config = config or MPCConfig()
     n_ics = check_int(n_ics, "n_ics", minimum=1)
@@ -180,6 +211,8 @@ def generate_dataset(
     workers = check_int(workers, "workers", minimum=1)
     if target_pairs is not None:
         target_pairs = check_int(target_pairs, "target_pairs", minimum=1)
+    if max_initial_error is not None and not (np.isfinite(float(max_initial_error)) and float(max_initial_error) > 0):
+        raise ValueError(f"max_initial_error must be a positive number, got {max_initial_error!r}")
     if scheduler and executor is None:
         require_distributed()  # one line before any work
     if plant_disturbance is not None:
@@ -200,7 +233,7 @@ def generate_dataset(
         return _generate_locked(out, shard_dir, orbit=orbit, n_ics=n_ics, seed=seed, config=config,
                                 periods=periods, target_pairs=target_pairs, n_zero=n_zero, workers=workers,
                                 scheduler=scheduler, executor=executor, progress=progress, on_shard=on_shard,
-                                plant_disturbance=plant_disturbance)
+                                plant_disturbance=plant_disturbance, max_initial_error=max_initial_error)
 
 
 def _warn(text: str) -> None:
@@ -213,8 +246,10 @@ def _set_aside(path: Path, suffix: str, why: str) -> None:
 
 
 def _generate_locked(out: Path, shard_dir: Path, *, orbit, n_ics, seed, config, periods, target_pairs, n_zero,
-                     workers, scheduler, executor, progress, on_shard, plant_disturbance) -> Path:
-    header = _manifest_header(orbit, config, n_ics, seed, periods, target_pairs, n_zero, plant_disturbance)
+                     workers, scheduler, executor, progress, on_shard, plant_disturbance,
+                     max_initial_error) -> Path:
+    header = _manifest_header(orbit, config, n_ics, seed, periods, target_pairs, n_zero, plant_disturbance,
+                              max_initial_error)
     settings = shard_settings(header)
     man_path = out / "manifest.json"
     manifest = dict(header, shards={}, complete=False)
@@ -222,7 +257,7 @@ def _generate_locked(out: Path, shard_dir: Path, *, orbit, n_ics, seed, config, 
         old = read_manifest(man_path)
         check_same_run(old, header, out)
         manifest["shards"] = dict(old["shards"])
-    X0s = sample_initial_conditions(orbit, n_ics, seed)
+    X0s = sample_initial_conditions(orbit, n_ics, seed, max_initial_error=max_initial_error)
     # Verify listed shards; adopt unlisted ones (killed between shard and manifest writes) only when
     # their settings fingerprint is this run's.
     done: dict[int, dict[str, np.ndarray]] = {}

@@ -462,3 +462,19 @@ def test_a_scheduler_without_distributed_fails_in_one_line(reference_orbit, tmp_
     assert rc == 2 and out == "" and err.count("\n") == 1
     assert "needs the 'distributed' package" in err and "pip install 'dask[distributed]'" in err
     assert not (tmp_path / "ds").exists()
+
+
+def test_sampling_within_an_initial_error_keeps_the_draw_order(reference_orbit):
+    from fwuav_drake.tracking import weighted_error_norm
+
+    pv = np.asarray(reference_orbit.scales)
+    every = sample_initial_conditions(reference_orbit, 400, 3)
+    err = weighted_error_norm(every, reference_orbit.X0, pv)
+    inside = sample_initial_conditions(reference_orbit, 40, 3, max_initial_error=1.0)
+    assert np.all(weighted_error_norm(inside, reference_orbit.X0, pv) < 1.0)
+    # the kept draws are the unfiltered stream's draws below the limit, in order (independent truth:
+    # the unfiltered sampler, filtered here); the first rejection chunk (256 draws) holds more than 40
+    np.testing.assert_array_equal(inside, every[:256][err[:256] < 1.0][:40])
+    np.testing.assert_array_equal(sample_initial_conditions(reference_orbit, 10, 3, max_initial_error=1.0), inside[:10])
+    with pytest.raises(ValueError, match="max_initial_error must be a positive number"):
+        sample_initial_conditions(reference_orbit, 4, 3, max_initial_error=0.0)

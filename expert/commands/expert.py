@@ -45,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--plant-disturbance", type=_disturbance_file, default=None, metavar="FILE.json",
                    help="fly the nominal MPC on a disturbed plant: a JSON file of a disturbance "
                         "(fwuav_drake.disturbances, e.g. {\"wind\": [0.1, 0, 0]}); recorded in the manifest")
+    d.add_argument("--max-initial-error", type=float_flag(minimum=0.0, min_exclusive=True), default=None,
+                   help="keep only initial conditions with weighted error ||X0 - X_d||_W below this (the "
+                        "evaluation set's region is < 1; default: every draw, the paper's data)")
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.set_defaults(func=run_dataset)
 
@@ -118,7 +121,8 @@ def run_dataset(args: argparse.Namespace) -> int:
     out = generate_dataset(orbit=_orbit(args), n_ics=args.n_ics, seed=args.seed, out=args.out,
                            config=_config(args), periods=args.periods, target_pairs=args.target_pairs,
                            n_zero=args.n_zero, workers=args.workers, scheduler=args.scheduler,
-                           progress=not args.no_progress, plant_disturbance=args.plant_disturbance)
+                           progress=not args.no_progress, plant_disturbance=args.plant_disturbance,
+                           max_initial_error=args.max_initial_error)
     print(strict_json(dataset_info(out)))
     return 0
 
