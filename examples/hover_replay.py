@@ -13,8 +13,8 @@ from __future__ import annotations
 import argparse
 
 from fwuav_drake.orbit import default_orbit
-from fwuav_drake.systems import build_closed_loop, simulate_diagram
-from fwuav_drake.visualization import make_meshcat, publish_recording, save_html
+from fwuav_drake.systems import build_closed_loop, simulate_with_replay
+from fwuav_drake.visualization import make_meshcat
 
 
 def main() -> None:
@@ -31,13 +31,11 @@ def main() -> None:
     closed_loop = build_closed_loop(
         orbit=orbit, policy="zero", steps_per_period=args.steps_per_period, meshcat=meshcat,
         visualizer_options={"playback_slowdown": args.slowdown})
-    meshcat.StartRecording(frames_per_second=64.0, set_visualizations_while_recording=False)
-    traj = simulate_diagram(closed_loop, periods=args.periods)
-    publish_recording(meshcat, loop=True)
-    path = save_html(meshcat, args.out, title=f"hover, zero policy (nominal kinematics), {orbit.variant} model, "
-                                             f"from the orbit's X0, {args.periods} periods")
+    traj, path = simulate_with_replay(
+        closed_loop, periods=args.periods, out=args.out,
+        title=f"hover, zero policy (nominal kinematics), {orbit.variant} model, from the orbit's X0, {args.periods} periods")
     drift_mm = 1e3 * float(abs(traj.X[-1, 0:3] - orbit.X0[0:3]).max())
-    error = orbit.trajectory_error(traj.t, traj.X, steps_per_period=args.steps_per_period)
+    error = closed_loop.weighted_errors(traj)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB): {args.periods} periods, "
           f"{args.slowdown:g}x slower than real time; position drift {drift_mm:.2f} mm, "
           f"largest weighted error to the orbit {error.max():.3g}")

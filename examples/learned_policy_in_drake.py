@@ -10,7 +10,7 @@ a cheap stand-in for the MPC) at random perturbations, cloned by COIL (or ``--al
 saved, and loaded back. Then the same perturbed start is flown with the learned policy and with
 the nominal kinematics (zero policy) through ``fwuav_drake.systems.build_closed_loop``, and the
 weighted error ``||X(t) - X_d(t)||_W`` against the orbit at the same phase
-(``orbit.trajectory_error``) is printed for both: at each period start and its largest value
+(``ClosedLoop.period_errors``) is printed for both: at each period start and its largest value
 within the period. The learned run is
 recorded in Meshcat and written as a standalone HTML replay.
 
@@ -26,13 +26,13 @@ from pathlib import Path
 import numpy as np
 
 from fwuav_drake.orbit import default_orbit, shipped_orbit_name
-from fwuav_drake.systems import build_closed_loop, simulate_diagram
+from fwuav_drake.systems import build_closed_loop, simulate_diagram, simulate_with_replay
 from fwuav_drake.tracking import perturb_states, sample_unit_blocks
-from fwuav_drake.visualization import make_meshcat, publish_recording, save_html
+from fwuav_drake.visualization import make_meshcat
 from learn.algorithms import BC, COIL
 from learn.demonstrations import Demonstrations
 from learn.experts import lqr_expert
-from learn.checkpoints import load_policy, policy_orbit, save_policy
+from learn.checkpoints import load_policy, load_policy_on_its_orbit, save_policy
 
 
 def train_stand_in_policy(orbit, algorithm: str, path: Path, seed: int) -> Path:
@@ -62,13 +62,12 @@ def main() -> None:
     args = parser.parse_args()
 
     try:
-        if args.policy:
-            orbit = policy_orbit(args.policy, variant=args.variant)  # the shipped orbit it was trained on
-            path = Path(args.policy)
+        if args.policy:  # flown on the shipped orbit it was trained on
+            policy, orbit = load_policy_on_its_orbit(args.policy, variant=args.variant)
         else:
             orbit = default_orbit(args.variant or "consistent")
             path = train_stand_in_policy(orbit, args.algorithm, Path(tempfile.mkdtemp()) / "policy.pt", args.seed)
-        policy = load_policy(path, orbit=orbit, variant=orbit.variant)
+            policy = load_policy(path, orbit=orbit, variant=orbit.variant)
     except (ValueError, FileNotFoundError) as err:
         sys.exit(f"{parser.prog}: error: {err}")  # one line, no traceback
     print(f"loaded {policy!r} ({orbit.variant} model) on the shipped orbit {shipped_orbit_name(orbit.fingerprint())!r}: "
@@ -76,25 +75,21 @@ def main() -> None:
 
     rng = np.random.default_rng(args.seed + 1)
     X0 = perturb_states(orbit.X0, args.perturbation * sample_unit_blocks(rng, 1) * orbit.scales)[0]
-    K = orbit.steps_per_period
     meshcat = make_meshcat()  # localhost only; watch live at meshcat.web_url()
     learned = build_closed_loop(orbit=orbit, policy=policy, meshcat=meshcat)
-    meshcat.StartRecording(frames_per_second=64.0, set_visualizations_while_recording=False)
-    traj = simulate_diagram(learned, X0, periods=args.periods)
-    publish_recording(meshcat, loop=True)
-    html = save_html(meshcat, args.out, title=f"{policy.algorithm} policy, {orbit.variant} model, initial error "
-                                              f"{args.perturbation:g}, {args.periods} periods")
-    nominal = simulate_diagram(build_closed_loop(orbit=orbit, policy="zero"), X0, periods=args.periods)
+    traj, html = simulate_with_replay(learned, X0, periods=args.periods, out=args.out,
+                                      title=f"{policy.algorithm} policy, {orbit.variant} model, initial error "
+                                            f"{args.perturbation:g}, {args.periods} periods")
+    zero = build_closed_loop(orbit=orbit, policy="zero")
+    nominal = simulate_diagram(zero, X0, periods=args.periods)
 
     # the error against the orbit at the same phase, at every step (not only at period starts)
-    err_learned = orbit.trajectory_error(traj.t, traj.X)
-    err_zero = orbit.trajectory_error(nominal.t, nominal.X)
+    start_learned, peak_learned = learned.period_errors(traj)
+    start_zero, peak_zero = zero.period_errors(nominal)
     print("period   ||X - X_d||_W at the start (largest in the period)")
     print("         learned              nominal (zero policy)")
     for p in range(args.periods + 1):
-        window = slice(p * K, min((p + 1) * K, len(err_learned) - 1) + 1)
-        a, b = err_learned[window], err_zero[window]
-        print(f"{p:6d}   {a[0]:8.4f} ({np.max(a):8.4f})   {b[0]:8.4f} ({np.max(b):8.4f})")
+        print(f"{p:6d}   {start_learned[p]:8.4f} ({peak_learned[p]:8.4f})   {start_zero[p]:8.4f} ({peak_zero[p]:8.4f})")
     print(f"wrote the Meshcat replay of the learned run to {html}")
 
 

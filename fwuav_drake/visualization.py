@@ -211,6 +211,7 @@ class FlappingWingVisualizer(LeafSystem):
             raise ValueError(f"playback_slowdown must be positive, got {playback_slowdown}")
         self.meshcat = meshcat
         self.prefix = prefix
+        self.zoom = float(zoom)
         self.playback_slowdown = float(playback_slowdown)
         self.has_abdomen = model.abdomen != "absent"
         add_flapping_wing_geometry(meshcat, model, prefix=prefix, zoom=zoom)

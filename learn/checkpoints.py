@@ -33,7 +33,8 @@ from fwuav_drake.orbit import describe_orbit_mismatch
 from .network import Architecture, CascadeForwardNet
 from .learned_policy import LearnedPolicy
 
-__all__ = ["save_policy", "load_policy", "load_any_policy", "read_policy_metadata", "check_same_orbit", "policy_orbit",
+__all__ = ["save_policy", "load_policy", "load_any_policy", "load_policy_on_its_orbit", "read_policy_metadata",
+           "check_same_orbit", "policy_orbit",
            "POLICY_FORMAT", "POLICY_FORMAT_VERSION"]
 
 POLICY_FORMAT = "fwuav-policy"
@@ -203,6 +204,14 @@ def load_any_policy(spec: str | os.PathLike[str], *, orbit: Any = None, variant:
         kwargs = {k: v for k, v in (("orbit", orbit), ("variant", variant)) if v is not None}
         return load_policy(spec, **kwargs)
     return load_slope_policy(spec)
+
+
+def load_policy_on_its_orbit(path: str | os.PathLike[str], *, variant: str | None = None) -> tuple[LearnedPolicy, Any]:
+    """``(policy, orbit)``: the checkpoint ``path`` (:func:`load_policy`) and the shipped orbit it was
+    trained on (:func:`policy_orbit`), which the checkpoint is checked against; ``variant``, when
+    given, must be the checkpoint's. Raises ``ValueError`` / ``FileNotFoundError`` (one line)."""
+    orbit = policy_orbit(path, variant=variant)
+    return load_policy(path, orbit=orbit, variant=orbit.variant), orbit
 
 
 def policy_orbit(paths: Any, *, variant: str | None = None) -> Any:

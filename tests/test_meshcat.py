@@ -1,16 +1,13 @@
 """Meshcat geometry, recording and the standalone HTML replay."""
 from __future__ import annotations
 
-import base64
 import json
-import re
-import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from _meshcat_pages import animation_tracks, browser_path, check_insect_framed, html_commands, screenshot
 from fwuav_drake.systems import build_closed_loop, simulate
 from fwuav_drake.visualization import (
     FRAME_NAMES,
@@ -27,22 +24,6 @@ K = 20
 @pytest.fixture(scope="module")
 def meshcat():
     return make_meshcat()
-
-
-def html_commands(path: Path) -> list[dict]:
-    """The msgpack commands embedded in a Meshcat static HTML page."""
-    msgpack = pytest.importorskip("msgpack")
-    blobs = re.findall(r"data:application/octet-binary;base64,([A-Za-z0-9+/=]+)", path.read_text())
-    return [msgpack.unpackb(base64.b64decode(b), strict_map_key=False) for b in blobs]
-
-
-def animation_tracks(commands: list[dict]) -> dict[str, dict[str, list]]:
-    anims = [c for c in commands if c.get("type") == "set_animation"]
-    assert len(anims) == 1, "the page must hold exactly one animation"
-    out: dict[str, dict[str, list]] = {}
-    for a in anims[0]["animations"]:
-        out[a["path"]] = {t["name"]: t["keys"] for t in a["clip"]["tracks"]}
-    return out
 
 
 def test_meshcat_binds_to_localhost(meshcat):
@@ -115,40 +96,10 @@ def test_cli_simulate_with_policy_writes_html_and_npz(tmp_path):
     assert len(animation_tracks(html_commands(page))["/fwuav/right_wing"][".quaternion"]) == K + 1
 
 
-def _browser() -> str | None:
-    names = ("chromium-headless-shell", "chromium", "chromium-browser", "google-chrome")
-    return next((shutil.which(b) for b in names if shutil.which(b)), None)
-
-
-def _screenshot(browser: str, page: Path, png: Path, virtual_ms: int) -> np.ndarray:
-    import matplotlib.image as mpimg
-
-    profile = png.parent / f"profile-{png.stem}"  # a fresh profile: no state from other runs
-    subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                    "--no-first-run", "--disable-component-update", "--disable-sync", f"--user-data-dir={profile}",
-                    "--use-gl=swiftshader", "--enable-unsafe-swiftshader", f"--screenshot={png}",
-                    "--window-size=600,450", f"--virtual-time-budget={virtual_ms}", page.as_uri()],
-                   check=True, timeout=120, capture_output=True)
-    return mpimg.imread(png)[..., :3]
-
-
-def _insect_pixels(img: np.ndarray) -> np.ndarray:
-    """Wings (orange) and thorax/abdomen (dark brown) as a boolean mask."""
-    r, g, b = img[..., 0], img[..., 1], img[..., 2]
-    orange = (r > 0.7) & (g > 0.3) & (g < 0.75) & (b < 0.35)
-    brown = (r < 0.45) & (r > g + 0.05) & (g > b) & (b < 0.25)
-    return orange | brown
-
-
-def _ground_pixels(img: np.ndarray) -> np.ndarray:
-    r, g, b = img[..., 0], img[..., 1], img[..., 2]
-    return (b > 0.35) & (b > r + 0.15) & (b > g + 0.1)
-
-
 def test_headless_chromium_replay_frames_the_insect_above_the_ground(tmp_path, meshcat, reference_orbit):
     """The insect fills a good part of the view without leaving it, the ground grid lies below it
     (the model's e3 points down, the scene is drawn z-up), and the page names the run."""
-    browser = _browser()
+    browser = browser_path()
     if browser is None:
         pytest.skip("no headless Chromium on this machine")
     cl = build_closed_loop(orbit=reference_orbit, steps_per_period=K)
@@ -157,30 +108,18 @@ def test_headless_chromium_replay_frames_the_insect_above_the_ground(tmp_path, m
     assert "<title>zero policy, reference model, 1 period</title>" in page.read_text()
     assert 'id="fwuav-caption"' in page.read_text()
     for ms in (1200, 2600):  # two phases of the wing beat
-        img = _screenshot(browser, page, tmp_path / f"framed_{ms}.png", ms)
-        insect, ground = _insect_pixels(img), _ground_pixels(img)
-        rows, cols = np.nonzero(insect)
-        height, width = insect.shape
-        assert rows.size > 2000, "the insect is not drawn"
-        # in the frame, with a margin, and a good fraction of the width
-        assert rows.min() > 0 and cols.min() > 0 and rows.max() < height - 1 and cols.max() < width - 1
-        assert (cols.max() - cols.min()) > 0.3 * width
-        # the ground grid is drawn and lies below the insect (not a ceiling)
-        g_rows = np.nonzero(ground)[0]
-        assert g_rows.size > 1000, "no ground grid in view"
-        assert np.mean(g_rows > np.median(rows)) > 0.7
-        assert np.any(ground[rows.max() + 1:])
+        check_insect_framed(screenshot(browser, page, tmp_path / f"framed_{ms}.png", ms))
 
 
 def test_headless_chromium_screenshot_shows_flapping_wings(tmp_path, meshcat, reference_orbit):
-    browser = _browser()
+    browser = browser_path()
     if browser is None:
         pytest.skip("no headless Chromium on this machine")
     cl = build_closed_loop(orbit=reference_orbit, steps_per_period=K)
     replay_trajectory(meshcat, cl.model, simulate(cl, periods=1))
     page = save_html(meshcat, tmp_path / "shot.html")
-    early = _screenshot(browser, page, tmp_path / "early.png", 1200)
-    late = _screenshot(browser, page, tmp_path / "late.png", 3300)
+    early = screenshot(browser, page, tmp_path / "early.png", 1200)
+    late = screenshot(browser, page, tmp_path / "late.png", 3300)
 
     def wing_pixels(img):  # the wings are drawn orange
         r, g, b = img[..., 0], img[..., 1], img[..., 2]

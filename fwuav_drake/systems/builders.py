@@ -1,9 +1,12 @@
 """Builders for the usual diagrams: plant + deviation schedule + (policy controller | open-loop
-slopes), with loggers and an optional Meshcat visualiser; and :func:`simulate`, which runs one for
-N periods and returns the physics core's :class:`~fwuav_drake.integrators.Trajectory`."""
+slopes), with loggers and an optional Meshcat visualiser; :func:`simulate`, which runs one for
+N periods and returns the physics core's :class:`~fwuav_drake.integrators.Trajectory`; and
+:func:`simulate_with_replay`, the same run recorded into a standalone Meshcat page."""
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -11,6 +14,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder, TriggerType
 from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
 
+from ..disturbances import Disturbance
 from ..integrators import Trajectory
 from ..model import FlappingWingModel
 from ..slope_policies import SlopePolicy, load_slope_policy, policy_name
@@ -19,7 +23,7 @@ from .controller import PeriodicPolicyController
 from .plant import FlappingWingPlant
 from .schedule import SlopeSequenceSource, WingDeviationSchedule
 
-__all__ = ["ClosedLoop", "build_closed_loop", "simulate_diagram", "simulate"]
+__all__ = ["ClosedLoop", "build_closed_loop", "simulate_diagram", "simulate", "simulate_with_replay"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -35,6 +39,8 @@ class ClosedLoop:
             schedule's ``[Delta, slope]`` (12), or None.
         visualizer: the Meshcat visualiser, or None.
         orbit: the orbit tracked (None for an orbit-less open loop).
+        disturbance: how the plant differs from the nominal model (``fwuav_drake.disturbances``),
+            or None; the controller and the orbit stay nominal.
     """
 
     diagram: Diagram
@@ -46,6 +52,7 @@ class ClosedLoop:
     deviation_logger: VectorLogSink | None = None
     visualizer: Any = None
     orbit: Any = None
+    disturbance: Disturbance | None = None
 
     @property
     def model(self) -> FlappingWingModel:
@@ -54,6 +61,29 @@ class ClosedLoop:
     @property
     def steps_per_period(self) -> int:
         return self.plant.steps_per_period
+
+    def weighted_errors(self, trajectory: Trajectory) -> np.ndarray:
+        """``||X - X_d||_W`` (N,) at every sample of a run of this diagram from ``t = 0``, against
+        the orbit at the same phase of the *plant's* stroke (step ``i`` of a period is compared with
+        the orbit's step ``i``, also when a disturbance changes the wing-beat frequency)."""
+        if self.orbit is None:
+            raise ValueError("an orbit-less closed loop has no orbit to measure the error against")
+        phase_times = np.asarray(trajectory.t, dtype=float) * (self.orbit.period / self.model.period)
+        return self.orbit.trajectory_error(phase_times, trajectory.X, steps_per_period=self.steps_per_period)
+
+    def period_errors(self, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+        """``(at_start, largest)`` (P+1,) each, of a run of P periods recorded at every step:
+        :meth:`weighted_errors` at each period start ``k = 0..P`` and its largest value over the
+        period from there, start and end included (the last entry: the final sample's)."""
+        errors = self.weighted_errors(trajectory)
+        K = self.steps_per_period
+        P, rest = divmod(len(errors) - 1, K)
+        if rest or P < 1:
+            raise ValueError(f"period_errors needs a run recorded at every step ({len(errors)} samples "
+                             f"is not P x {K} + 1)")
+        at_start = errors[::K]
+        largest = np.array([np.max(errors[k * K:min((k + 1) * K, P * K) + 1]) for k in range(P + 1)])
+        return at_start, largest
 
 
 def build_closed_loop(
@@ -66,6 +96,7 @@ def build_closed_loop(
     variant: str | None = None,
     abdomen: str | None = None,
     wind: Any = None,
+    disturbance: Disturbance | None = None,
     delta0: np.ndarray | None = None,
     meshcat: Any = None,
     visualizer_options: dict[str, Any] | None = None,
@@ -76,8 +107,14 @@ def build_closed_loop(
 
     Args:
         orbit: the hover orbit (reference state, scales, model); needed for a policy.
-        model: the plant's model; by default the orbit's (with ``variant``/``abdomen``/``wind``
+        model: the plant's nominal model; by default the orbit's (with ``variant``/``abdomen``/``wind``
             overrides).
+        disturbance: a :class:`~fwuav_drake.disturbances.Disturbance` applied to the plant only
+            (``disturbance.plant_model(model)``: wind, gusts, turbulence, parameter errors); the
+            controller and the orbit stay nominal. With a wing-beat frequency error the controller
+            decides once per *actual* stroke (its update period is the plant's), and its slope
+            bound stays ``0.5 f`` of the orbit, as in the batched evaluator
+            (``docs/evaluation.md``, "Frequency error").
         policy: a policy callable, a spec for :func:`fwuav_drake.slope_policies.load_slope_policy`
             (``"zero"``, a ``.pt``/``.npy``/``.json`` path), or None with ``open_loop_slopes``.
         open_loop_slopes: (P, 60) [rad/s] per-period slopes instead of a controller.
@@ -107,7 +144,12 @@ def build_closed_loop(
         raise ValueError("a policy controller needs the orbit (its phase-0 state and scales)")
     K = int(steps_per_period or (orbit.steps_per_period if orbit is not None else 100))
     if orbit is not None and abs(orbit.period - model.period) > 1e-15 * orbit.period:
-        raise ValueError(f"model period {model.period} s differs from the orbit's {orbit.period} s")
+        raise ValueError(f"model period {model.period} s differs from the orbit's {orbit.period} s "
+                         "(a wing-beat frequency error is a disturbance: give disturbance=)")
+    if disturbance is not None:
+        if not isinstance(disturbance, Disturbance):
+            raise TypeError(f"disturbance must be a fwuav_drake.disturbances.Disturbance, got {type(disturbance).__name__}")
+        model = disturbance.plant_model(model)
 
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem(
@@ -123,7 +165,8 @@ def build_closed_loop(
             raise ValueError(f"policy {policy_name(pol)} was trained for the {trained_for!r} model variant, "
                              f"the plant is {model.variant!r}")
         controller = builder.AddNamedSystem(
-            "controller", PeriodicPolicyController.from_orbit(orbit, policy=pol, steps_per_period=K, **controller_options))
+            "controller", PeriodicPolicyController.from_orbit(orbit, policy=pol, steps_per_period=K,
+                                                              period=model.period, **controller_options))
         builder.Connect(plant.state_output, controller.state_input)
         builder.Connect(controller.slopes_output, schedule.slopes_input)
     else:
@@ -146,7 +189,8 @@ def build_closed_loop(
         visualizer.connect_to(builder, plant)
     diagram = builder.Build()
     diagram.set_name("flapping_wing_closed_loop")
-    return ClosedLoop(diagram, plant, schedule, controller, source, state_logger, deviation_logger, visualizer, orbit)
+    return ClosedLoop(diagram, plant, schedule, controller, source, state_logger, deviation_logger, visualizer, orbit,
+                      disturbance)
 
 
 def simulate_diagram(
@@ -163,7 +207,9 @@ def simulate_diagram(
     The returned :class:`Trajectory` has ``t`` (N,), ``X`` (N,18), ``delta`` (N,6) sampled every
     ``record_every`` steps (and at the end); ``parameters`` records the model, the engine, the
     policy and, with a controller, the per-period ``applied_slopes`` (P,60), ``raw_slopes`` and
-    ``policy_errors`` (P,12), and for a policy with an error integral ``error_integrals`` (P,n). ``progress``: optional callable ``progress(period_done, periods)``.
+    ``policy_errors`` (P,12), for a policy with an error integral ``error_integrals`` (P,n), and
+    for a disturbed plant ``disturbance`` (its JSON mapping). ``progress``: optional callable
+    ``progress(period_done, periods)``.
     A diverging run carries NaN from that point on; it never raises mid-run. (The model's
     equations without Drake: ``fwuav_drake.integrators.simulate_model``.)
     """
@@ -217,6 +263,8 @@ def simulate_diagram(
         "steps_per_period": K,
         "model": cl.model.describe(),
     }
+    if cl.disturbance is not None:
+        params["disturbance"] = cl.disturbance.to_dict()
     if cl.controller is not None:
         c = cl.controller
         params.update(
@@ -230,6 +278,33 @@ def simulate_diagram(
     else:
         params["policy"] = "open-loop-slopes"
     return Trajectory(t=t[keep], X=X[keep], variant=cl.model.variant, parameters=params, delta=D[keep])
+
+
+def simulate_with_replay(
+    closed_loop: ClosedLoop,
+    X0: np.ndarray | None = None,
+    *,
+    periods: int,
+    out: str | os.PathLike[str],
+    title: str | None = None,
+    frames_per_second: float = 64.0,
+) -> tuple[Trajectory, Path]:
+    """:func:`simulate_diagram` with the diagram's Meshcat visualiser recording, then the camera
+    framed on the motion flown (:func:`~fwuav_drake.visualization.frame_insect`), the animation
+    published (looping) and written as a standalone page ``out`` naming the run ``title``
+    (:func:`~fwuav_drake.visualization.save_html`). The closed loop must be built with ``meshcat=``.
+    Returns ``(trajectory, path of the page)``."""
+    from ..visualization import frame_insect, publish_recording, save_html
+
+    vis = closed_loop.visualizer
+    if vis is None:
+        raise ValueError("a replay needs a closed loop built with meshcat= (it has no visualiser)")
+    vis.meshcat.DeleteRecording()
+    vis.meshcat.StartRecording(frames_per_second=frames_per_second, set_visualizations_while_recording=False)
+    trajectory = simulate_diagram(closed_loop, X0, periods=periods)
+    frame_insect(vis.meshcat, closed_loop.model, trajectory.X[:, 0:3], prefix=vis.prefix, zoom=vis.zoom)
+    publish_recording(vis.meshcat, loop=True)
+    return trajectory, save_html(vis.meshcat, out, title=title)
 
 
 #: The former name of :func:`simulate_diagram` (kept as an alias).

@@ -38,7 +38,8 @@ class PeriodicPolicyController(LeafSystem):
             held as discrete state (zeros at the start) and updated at each decision.
         reference_state: the orbit's phase-0 state ``X_d`` (18,).
         scales: perturbation scales ``PV`` (12,) [m, rad, m/s, rad/s].
-        period: flapping period ``T`` [s]; steps_per_period: the plant's steps per period.
+        period: the plant's flapping period ``T`` [s], the decision clock (once per stroke);
+            steps_per_period: the plant's steps per period.
         zero_sum_projection: project the slopes onto per-channel zero sum before applying.
         clip_slopes: clip the applied slopes to ``|slope| <= slope_bound``.
         slope_bound: [rad/s]; ``0.5 f`` by default.
@@ -127,9 +128,16 @@ class PeriodicPolicyController(LeafSystem):
 
     @classmethod
     def from_orbit(cls, orbit: Any, *, policy: SlopePolicy, steps_per_period: int | None = None,
-                   **options: Any) -> "PeriodicPolicyController":
-        """A controller tracking ``orbit`` (its ``X0`` and ``scales``); ``options`` as in the constructor."""
-        return cls(policy=policy, reference_state=orbit.X0, scales=orbit.scales, period=orbit.period,
+                   period: float | None = None, **options: Any) -> "PeriodicPolicyController":
+        """A controller tracking ``orbit`` (its ``X0`` and ``scales``); ``options`` as in the constructor.
+
+        ``period``: the plant's actual stroke [s] (default the orbit's), for a plant whose wings beat
+        at another frequency (``fwuav_drake.disturbances``): the controller then decides once per
+        actual stroke, while its slope bound stays ``0.5 f`` of the orbit unless ``slope_bound`` is given."""
+        T = orbit.period if period is None else float(period)
+        if T != orbit.period and options.get("slope_bound") is None:
+            options = {**options, "slope_bound": default_slope_bound(orbit.frequency)}
+        return cls(policy=policy, reference_state=orbit.X0, scales=orbit.scales, period=T,
                    steps_per_period=steps_per_period or orbit.steps_per_period, **options)
 
     # ------------------------------------------------------------------ the decision
