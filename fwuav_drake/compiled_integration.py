@@ -1,37 +1,42 @@
-"""The compiled backend's integration steps: Crouch-Grossman steps of the compiled per-state
-right-hand side (:mod:`fwuav_drake.compiled_kernel`), one step per call or a whole run of steps
-per call.
+"""The compiled backend's integration steps: Crouch-Grossman steps of the compiled right-hand side
+(:mod:`fwuav_drake.compiled_kernel`), one step per call or a whole run of steps per call.
 
-:func:`cg4_step` is :func:`fwuav_drake.integrators.crouch_grossman_step` compiled: the five
-stages of one step per state. :func:`cg4_trajectory` runs ``n`` such steps per state in one
-compiled call, each state's steps in a loop (no Python, no batch array round trip and no thread
-launch per step): bit for bit ``n`` calls of :func:`cg4_step`. ``integrators.integrate`` uses
-it for CG4 on the compiled backend (the evaluator's, DAgger/DART's and the MPC's periods through
-``closed_loop_period.advance_period``). When the batch shares its times, step length and
-kinematics, the time-only kinematics of all stage times are computed once for the batch (a
-table) instead of once per state. Nothing here restates an equation.
+:func:`cg4_step` is :func:`fwuav_drake.integrators.crouch_grossman_step` compiled, and
+:func:`cg4_trajectory` runs ``n`` such steps in one compiled call (no Python, no batch array
+round trip and no thread launch per step): bit for bit ``n`` calls of :func:`cg4_step`.
+``integrators.integrate`` uses it for CG4 on the compiled backend (the evaluator's, DAgger/DART's
+and the MPC's periods through ``closed_loop_period.advance_period``). The states are stepped in
+chunks of ``LANES`` side by side, every stage as passes over the chunk's lanes (as the right-hand
+side is), each chunk through all its steps before the next. When the batch shares its times, step
+length and kinematics, the time-only kinematics of all stage times are computed once for the
+batch (a table) instead of once per state. Nothing here restates an equation.
 """
 from __future__ import annotations
 
-from typing import Any
 
 import numpy as np
 
 from .compiled_kernel import (
-    _OPTIONS, _TIME_WIDTH, _attitude, _expm, _kinematics_at, _layout, _mm, _per_state, _row, _state_acceleration,
-    _tables, _threaded, _time_table, _timed, _wind, batch_acceleration, COMPILE_SECONDS, njit, prange,
+    _S_ACC, _S_D, _S_R, _S_WIND, _S_XD, LANES, RHS_ROWS, _get3, _get6, _get9, _lanes_acceleration, _lane_state,
+    _open_chunk, _per_state, _put, _put_kinematics_parameters, _put_time_lane, _put_time_row, _row, _tables, _threaded,
+    _timed, _wind, batch_acceleration, COMPILE_SECONDS,
 )
+from .compiled_source import _OPTIONS, _TIME_WIDTH, _attitude, _expm, _layout, _mm, _time_table, njit, prange
 from .backends import PARALLEL_MIN_BATCH
 
 __all__ = ["cg4_step", "cg4_trajectory", "trajectory_supported", "warm_up"]
 
-
-@njit(cache=True, **_OPTIONS)
-def _stage_sum(y0, h, A, i, Z, k):
-    s = 0.0
-    for j in range(i):
-        s += A[j] * Z[j, k]
-    return y0 + h * s
+# Rows of a chunk's scratch buffer after the right-hand side's (compiled_kernel): row r of lane l
+# is buf[r * LANES + l].
+_S_T = RHS_ROWS  # the time of the step's start
+_S_H = RHS_ROWS + 1  # the step length
+_S_X = RHS_ROWS + 2  # the state (18, the layout of state.py)
+_S_D0 = RHS_ROWS + 20  # the deviation at the step's start (6)
+_S_DR = RHS_ROWS + 26  # its slope (6)
+_S_XI = RHS_ROWS + 32  # the stage velocities (5 x 6)
+_S_Z = RHS_ROWS + 62  # the stage accelerations (5 x 6)
+_S_SUM = RHS_ROWS + 92  # the final sums (x, xdot, Omega: 9)
+ROWS = RHS_ROWS + 101
 
 
 @njit(cache=True, **_OPTIONS)
@@ -50,104 +55,157 @@ def _stage_table(t0, h, K, flags, tableau, n_steps):
 
 
 @njit(cache=True, **_OPTIONS)
-def _cg4_state(c, i, ti, hi, d0, r0, has_d, kin, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, table, j0,
-               out):
-    """One Crouch-Grossman step of the state ``c`` (18,) (batch row ``i``) from ``ti`` by ``hi`` into
-    ``out`` (18,): ``tableau = (A (5, 4), b (5,), c (5,))`` of ``integrators``; the deviation is
-    ``d0 + r0 tau``; ``V`` the wind at the stage times (5 or 1, P, 3); the stage kinematics are rows
-    ``j0 .. j0 + 4`` of ``table`` (or computed, when it is empty)."""
+def _set_rows(buf, dst, src, n_rows):
+    """Rows ``dst ..`` := rows ``src ..`` (``n_rows``), every lane."""
+    for k in range(n_rows):
+        for l in range(LANES):
+            buf[(dst + k) * LANES + l] = buf[(src + k) * LANES + l]
+
+
+@njit(cache=True, **_OPTIONS)
+def _zero_rows(buf, dst, n_rows):
+    for k in range(n_rows):
+        for l in range(LANES):
+            buf[(dst + k) * LANES + l] = 0.0
+
+
+@njit(cache=True, **_OPTIONS)
+def _accumulate(buf, dst, src, coef, n_rows):
+    """Rows ``dst ..`` += ``coef`` rows ``src ..``: one term of a stage sum (in the order of ``j``)."""
+    for k in range(n_rows):
+        for l in range(LANES):
+            buf[(dst + k) * LANES + l] += coef * buf[(src + k) * LANES + l]
+
+
+@njit(cache=True, **_OPTIONS)
+def _finish_sum(buf, dst, y0, n_rows):
+    """Rows ``dst ..`` := rows ``y0 ..`` + h rows ``dst ..``: ``y0 + h sum_j a_j z_j``."""
+    for k in range(n_rows):
+        for l in range(LANES):
+            buf[(dst + k) * LANES + l] = buf[(y0 + k) * LANES + l] + buf[_S_H * LANES + l] * buf[(dst + k) * LANES + l]
+
+
+@njit(cache=True, **_OPTIONS)
+def _rotate(buf, xi, coef):
+    """The attitude rows ``R`` := ``R exp(h coef Omega)``, ``Omega`` the rows ``xi + 3 ..`` of a stage."""
+    for l in range(LANES):
+        ha = buf[_S_H * LANES + l] * coef
+        w = _get3(buf, xi + 3, l)
+        _put(buf, _S_R, l, _mm(_get9(buf, _S_R, l), _expm(ha * w[0], ha * w[1], ha * w[2])))
+
+
+@njit(cache=True, **_OPTIONS)
+def _start_attitude(buf):
+    """The attitude rows := the state's ``R`` (row-major from its column-major layout)."""
+    for l in range(LANES):
+        _put(buf, _S_R, l, _attitude(_get9(buf, _S_X, l) + _get3(buf, _S_X + 9, l)))
+
+
+@njit(cache=True, **_OPTIONS)
+def _stage_inputs(buf, xi, c):
+    """The right-hand side's velocity rows := the stage's ``xi``, deviations := ``d0 + r0 c h``."""
+    for l in range(LANES):
+        tau = c * buf[_S_H * LANES + l]
+        d0, r0 = _get6(buf, _S_D0, l), _get6(buf, _S_DR, l)
+        _put(buf, _S_D, l, (d0[0] + r0[0] * tau, d0[1] + r0[1] * tau, d0[2] + r0[2] * tau,
+                            d0[3] + r0[3] * tau, d0[4] + r0[4] * tau, d0[5] + r0[5] * tau))  # fmt: skip
+        _put(buf, _S_XD, l, _get6(buf, xi, l))
+
+
+@njit(cache=True, **_OPTIONS)
+def _new_state(buf):
+    """The state rows := ``(x1, R1, xdot1, Omega1)`` from the attitude and sum rows."""
+    for l in range(LANES):
+        _put(buf, _S_X, l, _layout(_get3(buf, _S_SUM, l), _get9(buf, _S_R, l), _get3(buf, _S_SUM + 3, l),
+                                   _get3(buf, _S_SUM + 6, l)))
+
+
+@njit(cache=True, **_OPTIONS)
+def _lanes_step(buf, k, i0, n, has_d, K, V, consts, tableau, table, j0):
+    """One Crouch-Grossman step (step ``k`` of the run) of the chunk's lanes (their state, time, step
+    length, deviation and slope rows), ``tableau = (A (5, 4), b (5,), c (5,))`` of ``integrators``;
+    the stage kinematics are rows ``j0 .. j0 + 4`` of ``table`` (or computed per lane when it is
+    empty); ``V`` the wind at the stage times (5 or 1, 1 or B, 3)."""
     A, b, cc = tableau
-    R0 = _attitude(c)
-    xi0 = (c[12], c[13], c[14], c[15], c[16], c[17])
-    XI = np.empty((5, 6))
-    Z = np.empty((5, 6))
     for s in range(5):
-        R = R0
-        for j in range(s):  # R0 exp(h a_s0 Omega_0) ... exp(h a_s,s-1 Omega_s-1)
-            ha = hi * A[s, j]
-            R = _mm(R, _expm(ha * XI[j, 3], ha * XI[j, 4], ha * XI[j, 5]))
-        for k in range(6):
-            XI[s, k] = _stage_sum(xi0[k], hi, A[s], s, Z, k)
-        tau = cc[s] * hi
-        d = (d0[0] + r0[0] * tau, d0[1] + r0[1] * tau, d0[2] + r0[2] * tau,
-             d0[3] + r0[3] * tau, d0[4] + r0[4] * tau, d0[5] + r0[5] * tau)  # fmt: skip
-        v = _row(_row(V, s), i)
-        sh, ab = _kinematics_at(table, j0 + s, ti + tau, kin, flags[2])
-        acc = _state_acceleration(sh, ab, R, (XI[s, 0], XI[s, 1], XI[s, 2]), (XI[s, 3], XI[s, 4], XI[s, 5]), d,
-                                  has_d, kin, (v[0], v[1], v[2]), apps, flags, A0, J_B, mass, r_signed, WM, signs)
-        for k in range(6):
-            Z[s, k] = acc[k]
-    R1 = R0
+        _start_attitude(buf)  # R0 exp(h a_s0 Omega_0) ... exp(h a_s,s-1 Omega_s-1)
+        for j in range(s):
+            _rotate(buf, _S_XI + 6 * j, A[s, j])
+        xi = _S_XI + 6 * s  # xi0 + h sum_j a_sj z_j
+        _zero_rows(buf, xi, 6)
+        for j in range(s):
+            _accumulate(buf, xi, _S_Z + 6 * j, A[s, j], 6)
+        _finish_sum(buf, xi, _S_X + 12, 6)
+        _stage_inputs(buf, xi, cc[s])
+        if table.shape[0] > 0:
+            _put_time_row(buf, table[j0 + s])
+        for l in range(LANES):
+            i = _lane_state(i0, l, n)
+            if table.shape[0] == 0:
+                tk = buf[_S_T * LANES + l] + k * buf[_S_H * LANES + l]
+                _put_time_lane(buf, l, tk + cc[s] * buf[_S_H * LANES + l], _row(K, i), consts[2][2])
+            if V.shape[0] > 1:
+                v = _row(V[s], i)
+                _put(buf, _S_WIND, l, (v[0], v[1], v[2]))
+        _lanes_acceleration(buf, n, has_d, consts)
+        _set_rows(buf, _S_Z + 6 * s, _S_ACC, 6)
+    _start_attitude(buf)
     for j in range(5):
-        hb = hi * b[j]
-        R1 = _mm(R1, _expm(hb * XI[j, 3], hb * XI[j, 4], hb * XI[j, 5]))
-    x1 = (_stage_sum(c[0], hi, b, 5, XI, 0), _stage_sum(c[1], hi, b, 5, XI, 1),
-          _stage_sum(c[2], hi, b, 5, XI, 2))  # fmt: skip
-    v1 = (_stage_sum(xi0[0], hi, b, 5, Z, 0), _stage_sum(xi0[1], hi, b, 5, Z, 1),
-          _stage_sum(xi0[2], hi, b, 5, Z, 2))  # fmt: skip
-    w1 = (_stage_sum(xi0[3], hi, b, 5, Z, 3), _stage_sum(xi0[4], hi, b, 5, Z, 4),
-          _stage_sum(xi0[5], hi, b, 5, Z, 5))  # fmt: skip
-    X1 = _layout(x1, R1, v1, w1)
-    for k in range(18):
-        out[k] = X1[k]
+        _rotate(buf, _S_XI + 6 * j, b[j])
+    _zero_rows(buf, _S_SUM, 9)
+    for j in range(5):
+        _accumulate(buf, _S_SUM, _S_XI + 6 * j, b[j], 3)
+        _accumulate(buf, _S_SUM + 3, _S_Z + 6 * j, b[j], 6)
+    _finish_sum(buf, _S_SUM, _S_X, 3)
+    _finish_sum(buf, _S_SUM + 3, _S_X + 12, 6)
+    _new_state(buf)
 
 
 @njit(cache=True, **_OPTIONS)
-def _cg4_of(i, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, table, out):
-    _cg4_state(X[i], i, _row(t0, i), _row(h, i), _row(D, i), _row(rate, i), has_d, _row(K, i), V, apps, flags, A0, J_B,
-               mass, r_signed, WM, signs, tableau, table, 0, out[i])
-
-
-@njit(cache=True, **_OPTIONS)
-def _cg4_serial(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, out):
-    table = _stage_table(t0, h, K, flags, tableau, 1)
-    for i in range(X.shape[0]):
-        _cg4_of(i, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, table, out)
-
-
-@njit(cache=True, parallel=True, **_OPTIONS)
-def _cg4_parallel(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, out):
-    table = _stage_table(t0, h, K, flags, tableau, 1)
-    for i in prange(X.shape[0]):
-        _cg4_of(i, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, table, out)
-
-
-@njit(cache=True, **_OPTIONS)
-def _trajectory_of(i, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, table,
-                   every, out):
-    """``n_steps = D.shape[0]`` CG4 steps of state ``i`` (the steps of :func:`_cg4_state`, as
-    ``integrators.integrate`` takes them one call per step), recording every ``every`` steps and
+def _chunk_steps(i0, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, table,
+                 every, out):
+    """``n_steps = D.shape[0]`` CG4 steps of the states ``i0 .. i0 + LANES - 1`` (those that exist),
+    as ``integrators.integrate`` takes them one call per step, recording every ``every`` steps and
     at the end into ``out[i]`` (n_rec, 18)."""
-    n_steps = D.shape[0]
-    cur = X[i].copy()
-    nxt = np.empty(18)
-    ti, hi, kin = _row(t0, i), _row(h, i), _row(K, i)
+    consts, n, buf = _open_chunk(i0, X.shape[0], ROWS, apps, flags, A0, J_B, mass, r_signed, WM, signs)
+    for l in range(LANES):
+        i = _lane_state(i0, l, n)
+        for k in range(18):
+            buf[(_S_X + k) * LANES + l] = X[i, k]
+        buf[_S_T * LANES + l] = _row(t0, i)
+        buf[_S_H * LANES + l] = _row(h, i)
+        _put_kinematics_parameters(buf, l, _row(K, i))
+        v = _row(V[0], i)
+        _put(buf, _S_WIND, l, (v[0], v[1], v[2]))
     r = 0
-    for k in range(n_steps):
-        _cg4_state(cur, i, ti + k * hi, hi, _row(D[k], i), _row(rate[k], i), has_d, kin, V, apps, flags, A0, J_B, mass,
-                   r_signed, WM, signs, tableau, table, 5 * k, nxt)
-        cur, nxt = nxt, cur
-        if (k + 1) % every == 0 or k + 1 == n_steps:
-            out[i, r, :] = cur
+    for k in range(D.shape[0]):
+        for l in range(LANES):
+            i = _lane_state(i0, l, n)
+            d0, r0 = _row(D[k], i), _row(rate[k], i)
+            _put(buf, _S_D0, l, (d0[0], d0[1], d0[2], d0[3], d0[4], d0[5]))
+            _put(buf, _S_DR, l, (r0[0], r0[1], r0[2], r0[3], r0[4], r0[5]))
+        _lanes_step(buf, k, i0, n, has_d, K, V, consts, tableau, table, 5 * k)
+        if (k + 1) % every == 0 or k + 1 == D.shape[0]:
+            for l in range(n):
+                for j in range(18):
+                    out[i0 + l, r, j] = buf[(_S_X + j) * LANES + l]
             r += 1
 
 
 @njit(cache=True, **_OPTIONS)
-def _trajectory_serial(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, every, out):
+def _steps_serial(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, every, out):
     table = _stage_table(t0, h, K, flags, tableau, D.shape[0])
-    for i in range(X.shape[0]):
-        _trajectory_of(i, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, table,
-                       every, out)
+    for c in range((X.shape[0] + LANES - 1) // LANES):
+        _chunk_steps(c * LANES, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau,
+                     table, every, out)
 
 
 @njit(cache=True, parallel=True, **_OPTIONS)
-def _trajectory_parallel(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, every,
-                         out):
+def _steps_parallel(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, every, out):
     table = _stage_table(t0, h, K, flags, tableau, D.shape[0])
-    for i in prange(X.shape[0]):
-        _trajectory_of(i, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, table,
-                       every, out)
-
+    for c in prange((X.shape[0] + LANES - 1) // LANES):  # (np.int64: prange indices are unsigned)
+        _chunk_steps(np.int64(c) * LANES, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM,
+                     signs, tableau, table, every, out)
 
 
 # --------------------------------------------------------------------------- Python entry points
@@ -159,18 +217,18 @@ def cg4_step(model, t0, X: np.ndarray, h, delta: np.ndarray | None, delta_rate: 
     B = X.shape[0]
     K, apps, flags, A0, J_B, mass, r_signed, WM, signs = _tables(model)
     tt, hh = _per_state(t0, B, "t0"), _per_state(h, B, "step lengths h")
-    D = np.zeros((1, 6)) if delta is None else _per_state(delta, B, "delta", 6)
-    rate = np.zeros((1, 6)) if delta_rate is None else _per_state(delta_rate, B, "delta_rate", 6)
+    D = np.zeros((1, 1, 6)) if delta is None else _per_state(delta, B, "delta", 6)[None]
+    rate = np.zeros((1, 1, 6)) if delta_rate is None else _per_state(delta_rate, B, "delta_rate", 6)[None]
     tableau = tuple(np.ascontiguousarray(x, dtype=float) for x in tableau)
     if model._wind_is_zero or not callable(model.wind):
         V = _wind(model, tt, B)[None]
     else:
         V = np.ascontiguousarray(np.stack([_wind(model, tt + c * hh, B) for c in tableau[2]]))
-    out = np.empty((B, 18))
-    run = _cg4_parallel if _threaded(B) else _cg4_serial
+    out = np.empty((B, 1, 18))
+    run = _steps_parallel if _threaded(B) else _steps_serial
     _timed("cg4_step", lambda: run(tt, X, hh, D, rate, delta is not None, K, V, apps, flags, A0, J_B, mass, r_signed,
-                                   WM, signs, tableau, out))
-    return out
+                                   WM, signs, tableau, 1, out))
+    return out[:, 0]
 
 
 def trajectory_supported(model) -> bool:
@@ -193,7 +251,7 @@ def _per_step(a, n_steps: int, B: int, name: str) -> np.ndarray:
 def cg4_trajectory(model, t0: float, X: np.ndarray, h: float, n_steps: int, delta: np.ndarray | None,
                    delta_rate: np.ndarray | None, tableau: tuple, record_every: int) -> np.ndarray:
     """``n_steps`` CG4 steps of ``h`` [s] from states ``X`` (B,18) at ``t0`` [s] in one compiled call,
-    each state's steps in a loop (no Python per step): bit for bit what ``n_steps`` calls of
+    each chunk of states through all its steps (no Python per step): bit for bit what ``n_steps`` calls of
     :func:`cg4_step` at ``t0 + k h`` give. ``delta``/``delta_rate`` are the per-step deviations and
     slopes ((n_steps, 6) or (n_steps, B, 6), or None). Returns the states after every
     ``record_every``-th step and after the last, (B, n_rec, 18). A callable wind is not supported
@@ -211,7 +269,7 @@ def cg4_trajectory(model, t0: float, X: np.ndarray, h: float, n_steps: int, delt
     tableau = tuple(np.ascontiguousarray(x, dtype=float) for x in tableau)
     V = _wind(model, tt, B)[None]
     out = np.empty((B, n_steps // every + (1 if n_steps % every else 0), 18))
-    run = _trajectory_parallel if _threaded(B) else _trajectory_serial
+    run = _steps_parallel if _threaded(B) else _steps_serial
     _timed("cg4_trajectory", lambda: run(tt, X, hh, D, rate, delta is not None, K, V, apps, flags, A0, J_B, mass,
                                          r_signed, WM, signs, tableau, every, out))
     return out

@@ -1,254 +1,109 @@
-"""The compiled backend: the component core compiled by numba into a per-state loop.
+"""The compiled backend's right-hand side: the component core (:mod:`fwuav_drake.compiled_source`)
+run on chunks of states side by side.
 
-Nothing here restates an equation. The functions marked ``@kernel_function`` (the reduced
-equations, kinematics, blade elements, SO(3) exponential, state layout) are registered with numba
-as they are (``register_jitable``), and the elementwise functions of ``_fast_ops`` become their
-``math`` forms on floats. What this module adds is the data movement of one state: unpack it,
-call those functions, sum the two wings' 50 stations and the appendages' contributions in
-loops, and write the result; then the loop over the batch (``prange`` over numba's threads from
-:data:`~fwuav_drake.backends.PARALLEL_MIN_BATCH` states on). The kinematics that depend on the time
-only are evaluated once for a batch that shares its time (a table), not once per state. The
-Crouch-Grossman steps built on this are :mod:`fwuav_drake.compiled_integration`'s.
-
-Compiled code is cached on disk (``cache=True``) in a folder named after a hash of the kernel's
-source files, so an edit of any of them compiles afresh (numba itself only watches the file of
-the jitted function). The folder is ``$FWUAV_KERNEL_CACHE`` or ``~/.cache/fwuav_drake/numba``.
+Nothing here restates an equation. What this module adds is the data movement: a batch is cut
+into chunks of :data:`LANES` states whose quantities are rows of one scratch buffer (row ``r`` of
+lane ``l`` at ``r * LANES + l``), and every stage of the right-hand side is a pass over the
+chunk's lanes that calls the kernel functions (inlined), so LLVM vectorises it across the
+states, as NumPy's batch-last rows do: the wings' attitudes and blade inputs, the blade elements
+(the loop over the lanes innermost, the two wings' 50 stations summed in order), the wing loads,
+appendage terms and the thorax's 3x3 solve. The chunks are split over numba's threads
+(``prange``) from :data:`~fwuav_drake.backends.PARALLEL_MIN_BATCH` states on. The
+Crouch-Grossman steps built on the same passes are :mod:`fwuav_drake.compiled_integration`'s.
 :data:`COMPILE_SECONDS` holds what this process spent compiling or loading each entry point.
 """
 from __future__ import annotations
 
-import hashlib
-import math
 import multiprocessing
-import os
 import threading
 import time
 import weakref
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from . import _fast_ops, aerodynamics, kernel_math, kinematics, reduced_equations, so3, state
 from .backends import PARALLEL_MIN_BATCH
+from .compiled_source import (
+    _INLINE, _OPTIONS, _TIME_WIDTH, VECTOR_512, _appendage_multibody, _appendage_published, _attitude, _blade_inputs,
+    _deviated, _integrands, _mtv, _StrokeShapes, _thorax_acceleration, _time_kinematics, _time_table, _wing_body_loads,
+    _wing_side, njit, prange, register_jitable,
+)
 from .component_constants import core_constants
-from .kernel_math import vector_atan2, vector_cos, vector_sin
 from .kinematics import KINEMATICS_PARAMETERS
 
-#: The files whose functions are compiled (an edit of any of them compiles afresh).
-KERNEL_SOURCES = ("_fast_ops.py", "aerodynamics.py", "kernel_math.py", "kinematics.py", "reduced_equations.py",
-                  "so3.py", "state.py", "compiled_kernel.py", "compiled_integration.py")
+__all__ = ["batch_acceleration", "COMPILE_SECONDS", "LANES"]
 
 
-def _source_hash() -> str:
-    h = hashlib.sha256()
-    for name in KERNEL_SOURCES:
-        h.update((Path(__file__).parent / name).read_bytes())
-    return h.hexdigest()[:16]
+# --------------------------------------------------------------------------- lanes
+#: States evaluated side by side: each pass below is a loop over the lanes of a chunk whose body
+#: (the kernel functions, inlined) LLVM vectorises across the states, as NumPy's rows do.
+LANES = 16
+
+# Rows of a chunk's scratch buffer: row ``r`` of lane ``l`` is ``buf[r * LANES + l]`` (one flat
+# array with a constant row length, so LLVM sees that the rows do not overlap: no runtime checks).
+_S_R = 0  # attitude R (9, row-major)
+_S_XD = 9  # xdot (3)
+_S_OM = 12  # Omega (3)
+_S_D = 15  # deviations (6)
+_S_WIND = 21  # wind (3)
+_S_KIN = 24  # phi_m, phi_0, theta_0, psi_m, psi_0 (5)
+_S_TAB = 29  # the time-only kinematics, a row of the time table (_TIME_WIDTH)
+_S_WING = 57  # per wing (right, left): Q (9), W (3), W_dot (3)
+_S_BLADE = 87  # per wing: u0, u2, w0, w2 of the blade elements
+_S_LOAD = 95  # per wing: F_x, F_z, M_x, M_z
+_S_ACC = 103  # (xddot, Omegadot) (6)
+RHS_ROWS = 109
+
+#: Doubles per vector register (the station pass computes whole vectors of lanes).
+_VECTOR = 8 if VECTOR_512 else 4
 
 
-def _cache_dir() -> str:
-    root = os.environ.get("FWUAV_KERNEL_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "fwuav_drake", "numba")
-    return os.path.join(root, _source_hash())
+@register_jitable(**_INLINE)
+def _get3(buf, r, l):
+    return buf[r * LANES + l], buf[(r + 1) * LANES + l], buf[(r + 2) * LANES + l]
 
 
-os.environ.setdefault("NUMBA_CACHE_DIR", _cache_dir())
-
-import numba  # noqa: E402  (the cache folder must be set first)
-from numba import njit, prange  # noqa: E402
-from numba.extending import overload, register_jitable  # noqa: E402
-
-numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
-# numba's built-in work queue for the batch loops, unless the user chose a layer: the OpenMP layer
-# (picked by default where libgomp is present) aborts a process forked after it ran, which every
-# fork-based pool (the data-set workers, a test run) does. The work queue is fork-safe; it is not
-# safe for concurrent launches from several threads, which _threaded() excludes.
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    numba.config.THREADING_LAYER = "workqueue"
-
-__all__ = ["batch_acceleration", "COMPILE_SECONDS"]
-
-#: IEEE semantics (a diverged state gives inf/NaN, never raises), no fast-math reordering and no
-#: contraction outside the station loop (FMAs there depend on the inlining context, and a CG4 step
-#: would then differ in the last bit between :func:`cg4_step` and a whole run).
-_OPTIONS = {"error_model": "numpy"}
+@register_jitable(**_INLINE)
+def _get4(buf, r, l):
+    return buf[r * LANES + l], buf[(r + 1) * LANES + l], buf[(r + 2) * LANES + l], buf[(r + 3) * LANES + l]
 
 
-# --------------------------------------------------------------------------- the one source, compiled
-def _math_forms() -> None:
-    """``_fast_ops``' elementwise functions on floats inside compiled code: ``math``'s, but the
-    span-station loop's ``span_sin``, ``span_cos`` and ``atan2`` are the vectorisable forms of
-    :mod:`fwuav_drake.kernel_math`, inlined with the small ones so that LLVM vectorises that loop."""
-    calls = {  # libm calls
-        _fast_ops.sin: lambda x: math.sin(x),
-        _fast_ops.cos: lambda x: math.cos(x),
-        _fast_ops.asin: lambda x: math.asin(x),
-        _fast_ops.tanh: lambda x: math.tanh(x),
-        _fast_ops.sin_any: lambda x: math.sin(x),  # NaN for inf in compiled code
-        _fast_ops.cos_any: lambda x: math.cos(x),
-        _fast_ops.where: lambda cond, a, b: a if cond else b,
-        _fast_ops.recip: lambda x: 1.0 / x,
-    }
-    inlined = {
-        _fast_ops.span_sin: vector_sin,
-        _fast_ops.span_cos: vector_cos,
-        _fast_ops.atan2: vector_atan2,
-        _fast_ops.sqrt: lambda x: math.sqrt(x),
-        _fast_ops.sign: lambda x: 1.0 if x > 0.0 else (-1.0 if x < 0.0 else (0.0 if x == 0.0 else math.nan)),
-    }
-    missing = set(_fast_ops.ELEMENTWISE) - set(calls) - set(inlined)
-    if missing:
-        raise RuntimeError(f"no compiled form for {sorted(f.__name__ for f in missing)}")
-    for fn, impl in calls.items():
-        overload(fn, jit_options=_OPTIONS, strict=False)(_typer(impl))
-    for fn, impl in inlined.items():
-        overload(fn, jit_options=_OPTIONS, strict=False, inline="always")(_typer(impl))
+@register_jitable(**_INLINE)
+def _get6(buf, r, l):
+    a, b = _get3(buf, r, l), _get3(buf, r + 3, l)
+    return a[0], a[1], a[2], b[0], b[1], b[2]
 
 
-def _typer(impl):
-    return lambda *args: impl
+@register_jitable(**_INLINE)
+def _get9(buf, r, l):
+    a, b, c = _get3(buf, r, l), _get3(buf, r + 3, l), _get3(buf, r + 6, l)
+    return a[0], a[1], a[2], b[0], b[1], b[2], c[0], c[1], c[2]
 
 
-# Inlined in numba's IR (LLVM does not inline across numba's functions): the station loop then
-# is straight-line code, and LLVM vectorises it.
-for _fn in (kernel_math._octant, kernel_math.vector_sin, kernel_math.vector_cos, kernel_math.vector_atan2):
-    register_jitable(inline="always", **_OPTIONS)(_fn)
-_math_forms()
-_INLINED = (aerodynamics.blade_element_integrands, aerodynamics.lift_drag_components)
-for _fn in _fast_ops.SHARED_KERNEL:
-    register_jitable(**({"inline": "always"} if _fn in _INLINED else {}), **_OPTIONS)(_fn)
-
-_appendage_published = reduced_equations.appendage_terms_published
-_appendage_multibody = reduced_equations.appendage_terms_multibody
-_blade_inputs = reduced_equations.blade_velocity_inputs
-_wing_body_loads = reduced_equations.wing_body_loads
-_thorax_acceleration = reduced_equations.thorax_acceleration
-_integrands = aerodynamics.blade_element_integrands
-_stroke_shapes = kinematics.stroke_shapes
-_wing_side = kinematics.wing_side_components
-_abdomen = kinematics.abdomen_components
-_StrokeShapes = kinematics.StrokeShapes
-_deviated = kinematics.deviated_wing_parameters
-_expm = so3.expm_so3_components
-_mm = _fast_ops.mm
-_mtv = _fast_ops.mtv
-_attitude = state.attitude_components
-_layout = state.state_from_components
-
-# --------------------------------------------------------------------------- one state
-@njit(cache=True, fastmath={"reassoc", "contract"}, **_OPTIONS)  # the station sums vectorise, with FMAs
-def _wing_loads(w, u0, u2, w0, w2, r_signed, WM, signs):
-    """Wing ``w``'s ``(F_x, F_z, M_x, M_z)``: its stations summed (NumPy: ``G @ WM``); ``r_signed``
-    (2, N), ``WM`` (2, N) (weights, moment weights), ``signs`` (2, 2, 2) of ``load_signs``."""
-    r, weight, moment_weight = r_signed[w], WM[0], WM[1]
-    sx0 = sx1 = sz0 = sz1 = 0.0
-    for j in range(r.shape[0]):
-        gx, gz = _integrands(r[j], u0, u2, w0, w2)
-        sx0 += gx * weight[j]
-        sx1 += gx * moment_weight[j]
-        sz0 += gz * weight[j]
-        sz1 += gz * moment_weight[j]
-    return sx0 * signs[0, w, 0], sz0 * signs[1, w, 0], sz1 * signs[1, w, 1], sx1 * signs[0, w, 1]
+@register_jitable(**_INLINE)
+def _put(buf, r, l, values):
+    """Rows ``r, r + 1, ...`` of lane ``l`` := the float tuple ``values`` (the loop unrolls)."""
+    for k in range(len(values)):
+        buf[(r + k) * LANES + l] = values[k]
 
 
-#: Width of a row of the time table: the stroke shapes (12) and the abdomen's ``(theta, Q, W, W_dot)`` (16).
-_TIME_WIDTH = 28
+@register_jitable(**_INLINE)
+def _lane_shapes(buf, l):
+    """The stroke shapes of lane ``l`` (the first 12 entries of its time-table row)."""
+    a, b = _get6(buf, _S_TAB, l), _get6(buf, _S_TAB + 6, l)
+    return _StrokeShapes(a[0], a[1], a[2], a[3], a[4], a[5], b[0], b[1], b[2], b[3], b[4], b[5])
 
 
-@njit(cache=True, **_OPTIONS)
-def _time_kinematics(t, kin, abdomen_fixed):
-    """The kinematics that depend on the time ``t`` only (not on the state or the deviations): the
-    stroke shapes of both wings and the abdomen's motion, for the 16 parameters ``kin``."""
-    sh = _stroke_shapes(kin[0], kin[1], kin[3], kin[5], kin[6], kin[8], kin[12], kin[10], t)
-    return sh, _abdomen(kin[0], 0.0 if abdomen_fixed else kin[13], kin[14], kin[15], t)
+@register_jitable(**_INLINE)
+def _add9(a, b):
+    return a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3], a[4] + b[4], a[5] + b[5], a[6] + b[6], a[7] + b[7], a[8] + b[8]
 
 
-@njit(cache=True, **_OPTIONS)
-def _time_table(times, kin, abdomen_fixed):
-    """:func:`_time_kinematics` at every time of ``times`` (n,), one row of :data:`_TIME_WIDTH` each:
-    computed once for a batch that shares its times and kinematics, instead of once per state."""
-    table = np.empty((times.shape[0], _TIME_WIDTH))
-    for j in range(times.shape[0]):
-        sh, ab = _time_kinematics(times[j], kin, abdomen_fixed)
-        row = table[j]
-        for k in range(12):
-            row[k] = sh[k]
-        row[12] = ab[0]
-        for k in range(9):
-            row[13 + k] = ab[1][k]
-        for k in range(3):
-            row[22 + k] = ab[2][k]
-            row[25 + k] = ab[3][k]
-    return table
-
-
-@njit(cache=True, **_OPTIONS)
-def _time_row(r):
-    """A row of :func:`_time_table` back as :func:`_time_kinematics`' values (the same floats)."""
-    sh = _StrokeShapes(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11])
-    ab = (r[12], (r[13], r[14], r[15], r[16], r[17], r[18], r[19], r[20], r[21]), (r[22], r[23], r[24]),
-          (r[25], r[26], r[27]))  # fmt: skip
-    return sh, ab
-
-
-@njit(cache=True, **_OPTIONS)
-def _kinematics_at(table, j, t, kin, abdomen_fixed):
-    """The time-only kinematics: row ``j`` of ``table``, or computed at ``t`` when the table is empty
-    (per-state times or kinematics)."""
-    if table.shape[0] > 0:
-        return _time_row(table[j])
-    return _time_kinematics(t, kin, abdomen_fixed)
-
-
-@njit(cache=True, **_OPTIONS)
-def _state_acceleration(sh, ab, R, xdot, Om, d, has_d, kin, wind, apps, flags, A0, J_B, mass, r_signed, WM, signs):
-    """``(xddot, Omegadot)`` of one state: ``sh, ab`` the time-only kinematics (:func:`_time_kinematics`),
-    ``R`` row-major 9-tuple, ``xdot``/``Om``/``wind`` 3-tuples, ``d`` the six deviations (``has_d``),
-    ``kin`` the 16 kinematics parameters, ``apps`` (n, 13) appendage constants ``(m, mu, nu, J)``,
-    ``flags = (consistent, multibody, abdomen_fixed)``, ``mass = (m, g, m g)``."""
-    consistent, multibody, _ = flags
-    phi_m, phi_0, theta_0, psi_m, psi_0 = kin[2], kin[4], kin[7], kin[9], kin[11]
-    v_air = _mtv(R, (xdot[0] - wind[0], xdot[1] - wind[1], xdot[2] - wind[2]))
-    s_g = (R[6], R[7], R[8])
-    if has_d:
-        right, left = _deviated(phi_m, phi_0, theta_0, psi_m, d)
-    else:
-        right = left = (phi_m, phi_0, theta_0, psi_m)
-    sR = _wing_side(sh, right[0], right[1], right[2], right[3], psi_0, 1.0)
-    sL = _wing_side(sh, left[0], left[1], left[2], left[3], psi_0, -1.0)
-    wing_sum = np.zeros(9)
-    for w in range(2):
-        Q, W = (sR[3], sR[4]) if w == 0 else (sL[3], sL[4])
-        mu = (apps[w, 1], apps[w, 2], apps[w, 3])
-        u0, u2, w0, w2 = _blade_inputs(Q, W, v_air, Om, mu, consistent)
-        fx, fz, mx, mz = _wing_loads(w, u0, u2, w0, w2, r_signed, WM, signs)
-        part = _wing_body_loads(Q, mu, fx, fz, mx, mz)
-        for j in range(9):
-            wing_sum[j] += part[j]
-    Om2 = (2.0 * Om[0], 2.0 * Om[1], 2.0 * Om[2])
-    tot = np.zeros(21)
-    for k in range(apps.shape[0]):
-        if k == 0:
-            Q, W, Wd = sR[3], sR[4], sR[5]
-        elif k == 1:
-            Q, W, Wd = sL[3], sL[4], sL[5]
-        else:
-            Q, W, Wd = ab[1], ab[2], ab[3]
-        a = apps[k]
-        consts = (a[0], (a[1], a[2], a[3]), (a[4], a[5], a[6]), (a[7], a[8], a[9], a[10], a[11], a[12]))
-        if multibody:
-            contrib = _appendage_multibody(consts, Om, Om2, Q, W, Wd)[0]
-        else:
-            contrib = _appendage_published(consts, Om, Om2, Q, W, Wd)[0]
-        for j in range(21):
-            tot[j] += contrib[j]
-    return _thorax_acceleration(
-        R, Om, s_g, (wing_sum[0], wing_sum[1], wing_sum[2]), (wing_sum[3], wing_sum[4], wing_sum[5]),
-        (tot[0], tot[1], tot[2]), (tot[3], tot[4], tot[5]), (tot[6], tot[7], tot[8]), (tot[9], tot[10], tot[11]),
-        (tot[12], tot[13], tot[14], tot[15], tot[16], tot[17], tot[18], tot[19], tot[20]),
-        (A0[0], A0[1], A0[2], A0[3], A0[4], A0[5], A0[6], A0[7], A0[8]),
-        (J_B[0], J_B[1], J_B[2], J_B[3], J_B[4], J_B[5]), mass[0], mass[1], mass[2], multibody,
-    )  # fmt: skip
+@register_jitable(**_INLINE)
+def _add21(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3], a[4] + b[4], a[5] + b[5], a[6] + b[6],
+            a[7] + b[7], a[8] + b[8], a[9] + b[9], a[10] + b[10], a[11] + b[11], a[12] + b[12], a[13] + b[13],
+            a[14] + b[14], a[15] + b[15], a[16] + b[16], a[17] + b[17], a[18] + b[18], a[19] + b[19], a[20] + b[20])
 
 
 @njit(cache=True, **_OPTIONS)
@@ -258,15 +113,136 @@ def _row(a, i):
 
 
 @njit(cache=True, **_OPTIONS)
-def _acceleration_of(i, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, table, out):
-    c = X[i]
-    d, v, kin = _row(D, i), _row(V, i), _row(K, i)
-    sh, ab = _kinematics_at(table, 0, _row(t, i), kin, flags[2])
-    acc = _state_acceleration(
-        sh, ab, _attitude(c), (c[12], c[13], c[14]), (c[15], c[16], c[17]), (d[0], d[1], d[2], d[3], d[4], d[5]),
-        has_d, kin, (v[0], v[1], v[2]), apps, flags, A0, J_B, mass, r_signed, WM, signs)
-    for j in range(6):
-        out[i, j] = acc[j]
+def _put_time_row(buf, row):
+    """Every lane's time-only kinematics := ``row`` (a batch that shares its time)."""
+    for k in range(_TIME_WIDTH):
+        v = row[k]
+        for l in range(LANES):
+            buf[(_S_TAB + k) * LANES + l] = v
+
+
+@njit(cache=True, **_OPTIONS)
+def _put_time_lane(buf, l, t, kin, abdomen_fixed):
+    """Lane ``l``'s time-only kinematics at its own time ``t`` and parameters ``kin`` (libm; not vectorised)."""
+    sh, ab = _time_kinematics(t, kin, abdomen_fixed)
+    _put(buf, _S_TAB, l, sh)
+    buf[(_S_TAB + 12) * LANES + l] = ab[0]
+    _put(buf, _S_TAB + 13, l, ab[1])
+    _put(buf, _S_TAB + 22, l, ab[2])
+    _put(buf, _S_TAB + 25, l, ab[3])
+
+
+@njit(cache=True, **_OPTIONS)
+def _put_kinematics_parameters(buf, l, kin):
+    _put(buf, _S_KIN, l, (kin[2], kin[4], kin[7], kin[9], kin[11]))  # phi_m, phi_0, theta_0, psi_m, psi_0
+
+
+@njit(cache=True, **_OPTIONS)
+def _wing_pass(buf, has_d, consistent, mu_R, mu_L):
+    """Both wings' attitudes and rates (deviated) and their blade-element inputs, every lane."""
+    for l in range(LANES):
+        R, xd, Om, v = _get9(buf, _S_R, l), _get3(buf, _S_XD, l), _get3(buf, _S_OM, l), _get3(buf, _S_WIND, l)
+        kin, psi_0 = _get4(buf, _S_KIN, l), buf[(_S_KIN + 4) * LANES + l]
+        sh = _lane_shapes(buf, l)
+        v_air = _mtv(R, (xd[0] - v[0], xd[1] - v[1], xd[2] - v[2]))
+        if has_d:
+            right, left = _deviated(kin[0], kin[1], kin[2], kin[3], _get6(buf, _S_D, l))
+        else:
+            right = left = (kin[0], kin[1], kin[2], kin[3])
+        sR = _wing_side(sh, right[0], right[1], right[2], right[3], psi_0, 1.0)
+        sL = _wing_side(sh, left[0], left[1], left[2], left[3], psi_0, -1.0)
+        _put(buf, _S_WING, l, sR[3])
+        _put(buf, _S_WING + 9, l, sR[4])
+        _put(buf, _S_WING + 12, l, sR[5])
+        _put(buf, _S_WING + 15, l, sL[3])
+        _put(buf, _S_WING + 24, l, sL[4])
+        _put(buf, _S_WING + 27, l, sL[5])
+        _put(buf, _S_BLADE, l, _blade_inputs(sR[3], sR[4], v_air, Om, mu_R, consistent))
+        _put(buf, _S_BLADE + 4, l, _blade_inputs(sL[3], sL[4], v_air, Om, mu_L, consistent))
+
+
+@njit(cache=True, **_OPTIONS)
+def _station_pass(buf, n, r_signed, WM, signs):
+    """The blade elements of both wings, every lane: each wing's ``(F_x, F_z, M_x, M_z)``, its
+    stations summed in order (NumPy: ``G @ WM``); ``r_signed`` (2, N), ``WM`` (2, N) (weights,
+    moment weights), ``signs`` (2, 2, 2) of ``load_signs``. The loop over the lanes is innermost (it
+    vectorises); only the first ``n`` lanes, rounded up to a vector, are computed (padded lanes get 0)."""
+    live = min(LANES, -(-n // _VECTOR) * _VECTOR)
+    for w in range(2):
+        b, o = _S_BLADE + 4 * w, _S_LOAD + 4 * w
+        for k in range(4):
+            for l in range(LANES):
+                buf[(o + k) * LANES + l] = 0.0
+        for j in range(r_signed.shape[1]):
+            r, weight, moment_weight = r_signed[w, j], WM[0, j], WM[1, j]
+            for l in range(live):
+                gx, gz = _integrands(r, buf[b * LANES + l], buf[(b + 1) * LANES + l], buf[(b + 2) * LANES + l],
+                                     buf[(b + 3) * LANES + l])
+                buf[o * LANES + l] += gx * weight
+                buf[(o + 1) * LANES + l] += gx * moment_weight
+                buf[(o + 2) * LANES + l] += gz * weight
+                buf[(o + 3) * LANES + l] += gz * moment_weight
+        sg = (signs[0, w, 0], signs[0, w, 1], signs[1, w, 0], signs[1, w, 1])
+        for l in range(LANES):
+            sx0, sx1, sz0, sz1 = _get4(buf, o, l)
+            _put(buf, o, l, (sx0 * sg[0], sz0 * sg[2], sz1 * sg[3], sx1 * sg[1]))
+
+
+@register_jitable(**_INLINE)
+def _appendage(multibody, consts, Om, Om2, Q, W, Wd):
+    if multibody:
+        return _appendage_multibody(consts, Om, Om2, Q, W, Wd)[0]
+    return _appendage_published(consts, Om, Om2, Q, W, Wd)[0]
+
+
+@njit(cache=True, **_OPTIONS)
+def _body_pass(buf, apps, n_apps, multibody, A0, J_B, mass):
+    """``(xddot, Omegadot)`` of every lane from its wing loads and the appendages' terms
+    (``apps``: the three appendages' ``(m, mu, nu, J)``, the abdomen's used when ``n_apps == 3``)."""
+    c0, c1, c2 = apps
+    for l in range(LANES):
+        R, Om = _get9(buf, _S_R, l), _get3(buf, _S_OM, l)
+        QR, WR, WdR = _get9(buf, _S_WING, l), _get3(buf, _S_WING + 9, l), _get3(buf, _S_WING + 12, l)
+        QL, WL, WdL = _get9(buf, _S_WING + 15, l), _get3(buf, _S_WING + 24, l), _get3(buf, _S_WING + 27, l)
+        fR, fL = _get4(buf, _S_LOAD, l), _get4(buf, _S_LOAD + 4, l)
+        wing_sum = _add9(_wing_body_loads(QR, c0[1], fR[0], fR[1], fR[2], fR[3]),
+                         _wing_body_loads(QL, c1[1], fL[0], fL[1], fL[2], fL[3]))
+        Om2 = (2.0 * Om[0], 2.0 * Om[1], 2.0 * Om[2])
+        tot = _add21(_appendage(multibody, c0, Om, Om2, QR, WR, WdR), _appendage(multibody, c1, Om, Om2, QL, WL, WdL))
+        if n_apps > 2:
+            QA, WA, WdA = _get9(buf, _S_TAB + 13, l), _get3(buf, _S_TAB + 22, l), _get3(buf, _S_TAB + 25, l)
+            tot = _add21(tot, _appendage(multibody, c2, Om, Om2, QA, WA, WdA))
+        acc = _thorax_acceleration(
+            R, Om, (R[6], R[7], R[8]), (wing_sum[0], wing_sum[1], wing_sum[2]), (wing_sum[3], wing_sum[4], wing_sum[5]),
+            (tot[0], tot[1], tot[2]), (tot[3], tot[4], tot[5]), (tot[6], tot[7], tot[8]), (tot[9], tot[10], tot[11]),
+            (tot[12], tot[13], tot[14], tot[15], tot[16], tot[17], tot[18], tot[19], tot[20]),
+            A0, J_B, mass[0], mass[1], mass[2], multibody,
+        )  # fmt: skip
+        _put(buf, _S_ACC, l, acc)
+
+
+@njit(cache=True, **_OPTIONS)
+def _lanes_acceleration(buf, n, has_d, consts):
+    """``(xddot, Omegadot)`` into rows ``_S_ACC`` of the lanes' inputs (rows ``_S_R`` .. ``_S_TAB``),
+    ``n`` of them live; ``consts`` from :func:`_lane_constants`."""
+    apps, n_apps, flags, A0, J_B, mass, r_signed, WM, signs = consts
+    _wing_pass(buf, has_d, flags[0], apps[0][1], apps[1][1])
+    _station_pass(buf, n, r_signed, WM, signs)
+    _body_pass(buf, apps, n_apps, flags[1], A0, J_B, mass)
+
+
+@njit(cache=True, **_OPTIONS)
+def _app_tuple(a):
+    return a[0], (a[1], a[2], a[3]), (a[4], a[5], a[6]), (a[7], a[8], a[9], a[10], a[11], a[12])
+
+
+@njit(cache=True, **_OPTIONS)
+def _lane_constants(apps, flags, A0, J_B, mass, r_signed, WM, signs):
+    """The model's constants as the passes take them (tuples: loop invariants, no memory accesses)."""
+    n = apps.shape[0]
+    a = (_app_tuple(apps[0]), _app_tuple(apps[1]), _app_tuple(apps[min(2, n - 1)]))
+    return (a, n, flags, (A0[0], A0[1], A0[2], A0[3], A0[4], A0[5], A0[6], A0[7], A0[8]),
+            (J_B[0], J_B[1], J_B[2], J_B[3], J_B[4], J_B[5]), (mass[0], mass[1], mass[2]), r_signed, WM, signs)
 
 
 @njit(cache=True, **_OPTIONS)
@@ -279,17 +255,55 @@ def _shared_table(t, K, flags):
 
 
 @njit(cache=True, **_OPTIONS)
+def _open_chunk(i0, B, rows, apps, flags, A0, J_B, mass, r_signed, WM, signs):
+    """``(consts, n, buf)`` of the chunk of states ``i0 ..``: the constants of :func:`_lane_constants`,
+    its number of states (at most ``LANES``) and a scratch buffer of ``rows``."""
+    return (_lane_constants(apps, flags, A0, J_B, mass, r_signed, WM, signs), min(LANES, B - i0),
+            np.empty(rows * LANES))
+
+
+@register_jitable(**_INLINE)
+def _lane_state(i0, l, n):
+    """The state of lane ``l`` of a chunk of ``n`` states from ``i0``: padded lanes repeat the last."""
+    return i0 + min(l, n - 1)
+
+
+@njit(cache=True, **_OPTIONS)
+def _chunk_acceleration(i0, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, table, out):
+    """The accelerations of states ``i0 .. i0 + LANES - 1`` (those that exist) into ``out``."""
+    consts, n, buf = _open_chunk(i0, X.shape[0], RHS_ROWS, apps, flags, A0, J_B, mass, r_signed, WM, signs)
+    for l in range(LANES):
+        i = _lane_state(i0, l, n)
+        c = X[i]
+        _put(buf, _S_R, l, _attitude(c))
+        _put(buf, _S_XD, l, (c[12], c[13], c[14], c[15], c[16], c[17]))  # xdot, Omega
+        d, v, kin = _row(D, i), _row(V, i), _row(K, i)
+        _put(buf, _S_D, l, (d[0], d[1], d[2], d[3], d[4], d[5]))
+        _put(buf, _S_WIND, l, (v[0], v[1], v[2]))
+        _put_kinematics_parameters(buf, l, kin)
+        if table.shape[0] == 0:
+            _put_time_lane(buf, l, _row(t, i), kin, consts[2][2])
+    if table.shape[0] > 0:
+        _put_time_row(buf, table[0])
+    _lanes_acceleration(buf, n, has_d, consts)
+    for l in range(n):
+        for k in range(6):
+            out[i0 + l, k] = buf[(_S_ACC + k) * LANES + l]
+
+
+@njit(cache=True, **_OPTIONS)
 def _accelerations_serial(t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, out):
     table = _shared_table(t, K, flags)
-    for i in range(X.shape[0]):
-        _acceleration_of(i, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, table, out)
+    for c in range((X.shape[0] + LANES - 1) // LANES):
+        _chunk_acceleration(c * LANES, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, table, out)
 
 
 @njit(cache=True, parallel=True, **_OPTIONS)
 def _accelerations_parallel(t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, out):
     table = _shared_table(t, K, flags)
-    for i in prange(X.shape[0]):
-        _acceleration_of(i, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, table, out)
+    for c in prange((X.shape[0] + LANES - 1) // LANES):  # (np.int64: prange indices are unsigned)
+        _chunk_acceleration(np.int64(c) * LANES, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs,
+                            table, out)
 
 
 # --------------------------------------------------------------------------- Python entry points
@@ -299,20 +313,6 @@ _TABLES: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()
 #: Seconds this process spent on the first call of each entry point (compiling, or loading the
 #: disk cache), e.g. ``{"acceleration": 2.1}``.
 COMPILE_SECONDS: dict[str, float] = {}
-
-
-#: The station tables are padded to a multiple of this many stations (the vector width of the
-#: station loop in doubles, AVX2): no scalar remainder iterations (~7 % on a CG4 step at 50 stations).
-STATION_PADDING = 4
-
-
-def _padded_stations(a: np.ndarray) -> np.ndarray:
-    """Per-station rows (k, N) padded with zero columns to a multiple of :data:`STATION_PADDING`: a
-    padded station has ``r = 0`` and zero weights, so it adds exactly zero to the sums (of a finite state)."""
-    n = -(-a.shape[1] // STATION_PADDING) * STATION_PADDING
-    out = np.zeros((a.shape[0], n))
-    out[:, : a.shape[1]] = a
-    return out
 
 
 def _tables(model) -> tuple:
@@ -328,7 +328,7 @@ def _tables(model) -> tuple:
     K = np.ascontiguousarray(np.stack(params, -1))  # (1 or P, 16)
     flags = (bool(arr.consistent), bool(arr.multibody), bool(arr.abdomen_fixed))
     tables = (K, apps, flags, np.array(arr.A0), np.array(arr.J_B), np.array([arr.m, arr.g, arr.mg]),
-              _padded_stations(arr.r_signed.reshape(2, -1)), _padded_stations(arr.WM.T),
+              np.ascontiguousarray(arr.r_signed.reshape(2, -1)), np.ascontiguousarray(arr.WM.T),
               np.ascontiguousarray(arr.signs[:, :, 0, :]))  # fmt: skip
     _TABLES[model] = tables
     return tables
