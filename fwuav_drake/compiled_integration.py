@@ -17,9 +17,9 @@ from __future__ import annotations
 import numpy as np
 
 from .compiled_kernel import (
-    _S_ACC, _S_D, _S_R, _S_WIND, _S_XD, LANES, RHS_ROWS, _get3, _get6, _get9, _lanes_acceleration, _lane_state,
-    _open_chunk, _per_state, _put, _put_kinematics_parameters, _put_time_lane, _put_time_row, _row, _tables, _threaded,
-    _timed, _wind, batch_acceleration, COMPILE_SECONDS,
+    _S_ACC, _S_D, _S_R, _S_TIME, _S_WIND, _S_XD, LANES, RHS_ROWS, _get3, _get6, _get9, _lane_parameters, _lane_state,
+    _lanes_acceleration, _open_chunk, _per_state, _put, _put_kinematics_parameters, _put_time_row, _row, _tables,
+    _threaded, _time_pass, _timed, _wind, batch_acceleration, COMPILE_SECONDS,
 )
 from .compiled_source import _OPTIONS, _TIME_WIDTH, _attitude, _expm, _layout, _mm, _time_table, njit, prange
 from .backends import PARALLEL_MIN_BATCH
@@ -113,6 +113,14 @@ def _stage_inputs(buf, xi, c):
 
 
 @njit(cache=True, **_OPTIONS)
+def _stage_times(buf, k, c):
+    """The time rows := the stage time ``(t + k h) + c h`` of step ``k`` of a run from ``t``."""
+    for l in range(LANES):
+        h = buf[_S_H * LANES + l]
+        buf[_S_TIME * LANES + l] = (buf[_S_T * LANES + l] + k * h) + c * h
+
+
+@njit(cache=True, **_OPTIONS)
 def _new_state(buf):
     """The state rows := ``(x1, R1, xdot1, Omega1)`` from the attitude and sum rows."""
     for l in range(LANES):
@@ -124,8 +132,9 @@ def _new_state(buf):
 def _lanes_step(buf, k, i0, n, has_d, K, V, consts, tableau, table, j0):
     """One Crouch-Grossman step (step ``k`` of the run) of the chunk's lanes (their state, time, step
     length, deviation and slope rows), ``tableau = (A (5, 4), b (5,), c (5,))`` of ``integrators``;
-    the stage kinematics are rows ``j0 .. j0 + 4`` of ``table`` (or computed per lane when it is
-    empty); ``V`` the wind at the stage times (5 or 1, 1 or B, 3)."""
+    the stage kinematics are rows ``j0 .. j0 + 4`` of ``table`` (or computed per lane for the
+    parameters ``K`` of :func:`_lane_parameters` when it is empty); ``V`` the wind at the stage
+    times (5 or 1, 1 or B, 3)."""
     A, b, cc = tableau
     for s in range(5):
         _start_attitude(buf)  # R0 exp(h a_s0 Omega_0) ... exp(h a_s,s-1 Omega_s-1)
@@ -139,13 +148,12 @@ def _lanes_step(buf, k, i0, n, has_d, K, V, consts, tableau, table, j0):
         _stage_inputs(buf, xi, cc[s])
         if table.shape[0] > 0:
             _put_time_row(buf, table[j0 + s])
-        for l in range(LANES):
-            i = _lane_state(i0, l, n)
-            if table.shape[0] == 0:
-                tk = buf[_S_T * LANES + l] + k * buf[_S_H * LANES + l]
-                _put_time_lane(buf, l, tk + cc[s] * buf[_S_H * LANES + l], _row(K, i), consts[2][2])
-            if V.shape[0] > 1:
-                v = _row(V[s], i)
+        else:
+            _stage_times(buf, k, cc[s])
+            _time_pass(buf, K, consts[2][2])
+        if V.shape[0] > 1:
+            for l in range(LANES):
+                v = _row(V[s], _lane_state(i0, l, n))
                 _put(buf, _S_WIND, l, (v[0], v[1], v[2]))
         _lanes_acceleration(buf, n, has_d, consts)
         _set_rows(buf, _S_Z + 6 * s, _S_ACC, 6)
@@ -177,6 +185,7 @@ def _chunk_steps(i0, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass,
         _put_kinematics_parameters(buf, l, _row(K, i))
         v = _row(V[0], i)
         _put(buf, _S_WIND, l, (v[0], v[1], v[2]))
+    Kl = _lane_parameters(i0, n, K)
     r = 0
     for k in range(D.shape[0]):
         for l in range(LANES):
@@ -184,7 +193,7 @@ def _chunk_steps(i0, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass,
             d0, r0 = _row(D[k], i), _row(rate[k], i)
             _put(buf, _S_D0, l, (d0[0], d0[1], d0[2], d0[3], d0[4], d0[5]))
             _put(buf, _S_DR, l, (r0[0], r0[1], r0[2], r0[3], r0[4], r0[5]))
-        _lanes_step(buf, k, i0, n, has_d, K, V, consts, tableau, table, 5 * k)
+        _lanes_step(buf, k, i0, n, has_d, Kl, V, consts, tableau, table, 5 * k)
         if (k + 1) % every == 0 or k + 1 == D.shape[0]:
             for l in range(n):
                 for j in range(18):

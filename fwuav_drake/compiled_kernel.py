@@ -52,7 +52,8 @@ _S_WING = 57  # per wing (right, left): Q (9), W (3), W_dot (3)
 _S_BLADE = 87  # per wing: u0, u2, w0, w2 of the blade elements
 _S_LOAD = 95  # per wing: F_x, F_z, M_x, M_z
 _S_ACC = 103  # (xddot, Omegadot) (6)
-RHS_ROWS = 109
+_S_TIME = 109  # the time of the evaluation (per lane, when the batch does not share one)
+RHS_ROWS = 110
 
 #: Doubles per vector register (the station pass computes whole vectors of lanes).
 _VECTOR = 8 if VECTOR_512 else 4
@@ -112,6 +113,12 @@ def _row(a, i):
     return a[min(np.int64(i), a.shape[0] - 1)]  # (prange indices are unsigned)
 
 
+@register_jitable(**_INLINE)
+def _lane_state(i0, l, n):
+    """The state of lane ``l`` of a chunk of ``n`` states from ``i0``: padded lanes repeat the last."""
+    return i0 + min(l, n - 1)
+
+
 @njit(cache=True, **_OPTIONS)
 def _put_time_row(buf, row):
     """Every lane's time-only kinematics := ``row`` (a batch that shares its time)."""
@@ -121,15 +128,41 @@ def _put_time_row(buf, row):
             buf[(_S_TAB + k) * LANES + l] = v
 
 
-@njit(cache=True, **_OPTIONS)
-def _put_time_lane(buf, l, t, kin, abdomen_fixed):
-    """Lane ``l``'s time-only kinematics at its own time ``t`` and parameters ``kin`` (libm; not vectorised)."""
+@register_jitable(**_INLINE)
+def _put_time(buf, l, t, kin, abdomen_fixed):
+    """Lane ``l``'s time-only kinematics at its own time ``t`` [s] for the 16 parameters ``kin``."""
     sh, ab = _time_kinematics(t, kin, abdomen_fixed)
     _put(buf, _S_TAB, l, sh)
     buf[(_S_TAB + 12) * LANES + l] = ab[0]
     _put(buf, _S_TAB + 13, l, ab[1])
     _put(buf, _S_TAB + 22, l, ab[2])
     _put(buf, _S_TAB + 25, l, ab[3])
+
+
+@njit(cache=True, **_OPTIONS)
+def _time_pass(buf, K, abdomen_fixed):
+    """Every lane's time-only kinematics at its own time (rows ``_S_TIME``): one pass over the lanes
+    when they share the parameters ``K`` (1, 16), else lane by lane (``K`` (LANES, 16) rows)."""
+    if K.shape[0] == 1:
+        k = K[0]
+        kin = (k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8], k[9], k[10], k[11], k[12], k[13], k[14],
+               k[15])  # a tuple: loop invariants, no memory accesses in the loop
+        for l in range(LANES):
+            _put_time(buf, l, buf[_S_TIME * LANES + l], kin, abdomen_fixed)
+    else:
+        for l in range(LANES):
+            _put_time(buf, l, buf[_S_TIME * LANES + l], K[l], abdomen_fixed)
+
+
+@njit(cache=True, **_OPTIONS)
+def _lane_parameters(i0, n, K):
+    """The kinematics parameters of the chunk's lanes: ``K`` (1, 16) when shared, else (LANES, 16)."""
+    if K.shape[0] == 1:
+        return K
+    out = np.empty((LANES, K.shape[1]))
+    for l in range(LANES):
+        out[l] = K[_lane_state(i0, l, n)]
+    return out
 
 
 @njit(cache=True, **_OPTIONS)
@@ -262,12 +295,6 @@ def _open_chunk(i0, B, rows, apps, flags, A0, J_B, mass, r_signed, WM, signs):
             np.empty(rows * LANES))
 
 
-@register_jitable(**_INLINE)
-def _lane_state(i0, l, n):
-    """The state of lane ``l`` of a chunk of ``n`` states from ``i0``: padded lanes repeat the last."""
-    return i0 + min(l, n - 1)
-
-
 @njit(cache=True, **_OPTIONS)
 def _chunk_acceleration(i0, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, table, out):
     """The accelerations of states ``i0 .. i0 + LANES - 1`` (those that exist) into ``out``."""
@@ -281,10 +308,11 @@ def _chunk_acceleration(i0, t, X, D, has_d, K, V, apps, flags, A0, J_B, mass, r_
         _put(buf, _S_D, l, (d[0], d[1], d[2], d[3], d[4], d[5]))
         _put(buf, _S_WIND, l, (v[0], v[1], v[2]))
         _put_kinematics_parameters(buf, l, kin)
-        if table.shape[0] == 0:
-            _put_time_lane(buf, l, _row(t, i), kin, consts[2][2])
+        buf[_S_TIME * LANES + l] = _row(t, i)
     if table.shape[0] > 0:
         _put_time_row(buf, table[0])
+    else:
+        _time_pass(buf, _lane_parameters(i0, n, K), consts[2][2])
     _lanes_acceleration(buf, n, has_d, consts)
     for l in range(n):
         for k in range(6):

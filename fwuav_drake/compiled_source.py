@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _fast_ops, aerodynamics, kernel_math, kinematics, reduced_equations, so3, state
-from .kernel_math import vector_atan2, vector_cos, vector_sin
+from .kernel_math import vector_asin, vector_atan2, vector_cos, vector_sin, vector_tanh
 
 #: The files whose functions are compiled (an edit of any of them compiles afresh).
 KERNEL_SOURCES = ("_fast_ops.py", "aerodynamics.py", "kernel_math.py", "kinematics.py", "reduced_equations.py",
@@ -101,13 +101,9 @@ _INLINE_FMA = {**_INLINE, "fastmath": {"contract"}}
 
 # --------------------------------------------------------------------------- the one source, compiled
 def _math_forms() -> None:
-    """``_fast_ops``' elementwise functions on floats inside compiled code: ``sin``, ``cos`` and
-    ``atan2`` are the branch-free forms of :mod:`fwuav_drake.kernel_math` (vectorisable), the small
-    ones plain arithmetic, all inlined; ``asin`` and ``tanh`` (time-only kinematics) call libm."""
-    calls = {  # libm calls
-        _fast_ops.asin: lambda x: math.asin(x),
-        _fast_ops.tanh: lambda x: math.tanh(x),
-    }
+    """``_fast_ops``' elementwise functions on floats inside compiled code: the transcendental ones
+    are the branch-free forms of :mod:`fwuav_drake.kernel_math` (no libm call, so every loop that
+    uses them vectorises), the small ones plain arithmetic, all inlined."""
     inlined = {
         _fast_ops.sin: vector_sin,
         _fast_ops.cos: vector_cos,
@@ -116,16 +112,16 @@ def _math_forms() -> None:
         _fast_ops.span_sin: vector_sin,
         _fast_ops.span_cos: vector_cos,
         _fast_ops.atan2: vector_atan2,
+        _fast_ops.asin: vector_asin,
+        _fast_ops.tanh: vector_tanh,
         _fast_ops.sqrt: lambda x: math.sqrt(x),
         _fast_ops.sign: lambda x: 1.0 if x > 0.0 else (-1.0 if x < 0.0 else (0.0 if x == 0.0 else math.nan)),
         _fast_ops.where: lambda cond, a, b: a if cond else b,
         _fast_ops.recip: lambda x: 1.0 / x,
     }
-    missing = set(_fast_ops.ELEMENTWISE) - set(calls) - set(inlined)
+    missing = set(_fast_ops.ELEMENTWISE) - set(inlined)
     if missing:
         raise RuntimeError(f"no compiled form for {sorted(f.__name__ for f in missing)}")
-    for fn, impl in calls.items():
-        overload(fn, jit_options=_OPTIONS, strict=False)(_typer(impl))
     for fn, impl in inlined.items():
         overload(fn, jit_options=_INLINE_FMA, strict=False)(_typer(impl))
 
@@ -134,7 +130,8 @@ def _typer(impl):
     return lambda *args: impl
 
 
-for _fn in (kernel_math._octant, kernel_math.vector_sin, kernel_math.vector_cos, kernel_math.vector_atan2):
+for _fn in (kernel_math._octant, kernel_math._exp_below_64_ln2, kernel_math.vector_sin, kernel_math.vector_cos,
+            kernel_math.vector_atan2, kernel_math.vector_asin, kernel_math.vector_tanh):
     register_jitable(**_INLINE_FMA)(_fn)
 _math_forms()
 _STATION_FUNCTIONS = (aerodynamics.blade_element_integrands, aerodynamics.lift_drag_components)
@@ -163,7 +160,7 @@ _layout = state.state_from_components
 _TIME_WIDTH = 28
 
 
-@njit(cache=True, **_OPTIONS)
+@njit(cache=True, **_INLINE)
 def _time_kinematics(t, kin, abdomen_fixed):
     """The kinematics that depend on the time ``t`` only (not on the state or the deviations): the
     stroke shapes of both wings and the abdomen's motion, for the 16 parameters ``kin``."""

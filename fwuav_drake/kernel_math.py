@@ -1,12 +1,15 @@
-"""``sin``, ``cos`` and ``atan2`` for the compiled backend, written without branches or calls.
+"""``sin``, ``cos``, ``atan2``, ``asin`` and ``tanh`` for the compiled backend, written without
+branches or calls.
 
 libm's functions are opaque calls that LLVM cannot vectorise, and the blade elements (three
 transcendentals at each of the 100 span stations of a state) would then cost about 3 µs per
 state. These are the Cephes double-precision algorithms (S. L. Moshier, Cephes Math Library:
-``sin.c``, ``atan.c``) with their coefficients, written as arithmetic and selects so that the
-station loop vectorises: within 2 ulp of libm (``tests/test_compiled_kernel.py``). They are
-the compiled backend's forms of ``_fast_ops.sin``/``cos``/``atan2``, as SLEEF's are NumPy's.
-Non-finite input gives NaN (``sin(inf)``), as ``_fast_ops.sin_any`` wants.
+``sin.c``, ``atan.c``, ``asin.c``, ``tanh.c``, ``exp.c``) with their coefficients, written as
+arithmetic and selects so that the loops over a chunk's states vectorise: within 2 ulp of libm
+(``tests/test_compiled_kernel.py``). They are the compiled backend's forms of
+``_fast_ops.sin``/``cos``/``atan2``/``asin``/``tanh``, as SLEEF's are NumPy's. Non-finite input
+gives NaN (``sin(inf)``), as ``_fast_ops.sin_any`` wants; ``asin`` of ``|x| > 1`` is NaN in
+compiled code (Python's ``math.sqrt`` raises there).
 """
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ import math
 
 import numpy as np
 
-__all__ = ["vector_sin", "vector_cos", "vector_atan2"]
+__all__ = ["vector_sin", "vector_cos", "vector_atan2", "vector_asin", "vector_tanh"]
 
 _SIN = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
         -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)  # fmt: skip
@@ -71,3 +74,65 @@ def vector_atan2(y, x):
     a = math.pi - a if x < 0.0 else a
     a = a if (x == x and y == y) else x + y  # NaN in, NaN out
     return math.copysign(a, y)
+
+
+_ASIN_P = (4.253011369004428248960e-3, -6.019598008014123785661e-1, 5.444622390564711410273e0,
+           -1.626247967210700244449e1, 1.956261983317594739197e1, -8.198089802484824371615e0)  # fmt: skip
+_ASIN_Q = (-1.474091372988853791896e1, 7.049610280856842141659e1, -1.471791292232726029859e2,
+           1.395105614657485689735e2, -4.918853881490881290097e1)  # fmt: skip
+_ASIN_R = (2.967721961301243206100e-3, -5.634242780008963776856e-1, 6.968710824104713396794e0,
+           -2.556901049652824852289e1, 2.853665548261061424989e1)  # fmt: skip
+_ASIN_S = (-2.194779531642920639778e1, 1.470656354026814941758e2, -3.838770957603691357202e2,
+           3.424398657913078477438e2)  # fmt: skip
+_PIO4 = 7.85398163397448309616e-1
+
+
+def vector_asin(x):
+    a = abs(x)
+    # |x| > 0.625: pi/2 - sqrt(2z) (1 + z R(z)/S(z)) with z = 1 - |x| (NaN beyond 1)
+    z = 1.0 - a
+    p = z * ((((_ASIN_R[0] * z + _ASIN_R[1]) * z + _ASIN_R[2]) * z + _ASIN_R[3]) * z + _ASIN_R[4]) / (
+        (((z + _ASIN_S[0]) * z + _ASIN_S[1]) * z + _ASIN_S[2]) * z + _ASIN_S[3])
+    r = math.sqrt(z + z)
+    big = ((_PIO4 - r) - (r * p - _MOREBITS)) + _PIO4
+    # else |x| + |x| z P(z)/Q(z) with z = x^2
+    z = a * a
+    p = (((((_ASIN_P[0] * z + _ASIN_P[1]) * z + _ASIN_P[2]) * z + _ASIN_P[3]) * z + _ASIN_P[4]) * z + _ASIN_P[5]) / (
+        ((((z + _ASIN_Q[0]) * z + _ASIN_Q[1]) * z + _ASIN_Q[2]) * z + _ASIN_Q[3]) * z + _ASIN_Q[4])
+    small = a * (z * p) + a
+    return math.copysign(big if a > 0.625 else small, x)
+
+
+_TANH_P = (-9.64399179425052238628e-1, -9.92877231001918586564e1, -1.61468768441708447952e3)
+_TANH_Q = (1.12811678491632931402e2, 2.23548839060100448583e3, 4.84406305325125486048e3)
+_EXP_P = (1.26177193074810590878e-4, 3.02994407707441961300e-2, 9.99999999999999999910e-1)
+_EXP_Q = (3.00198505138664455042e-6, 2.52448340349684104192e-3, 2.27265548208155028766e-1, 2.00000000000000000009e0)
+_LN2_HI, _LN2_LO = 6.93145751953125e-1, 1.42860682030941723212e-6
+_LOG2E = 1.4426950408889634073599
+
+
+def _exp_below_64_ln2(y):
+    """``exp(y)`` for ``0 <= y < 63.5 ln 2`` (Cephes ``exp.c``; the power of two as a product of
+    exact factors instead of ``ldexp``)."""
+    n = np.floor(_LOG2E * y + 0.5)
+    g = (y - n * _LN2_HI) - n * _LN2_LO
+    gg = g * g
+    px = g * ((_EXP_P[0] * gg + _EXP_P[1]) * gg + _EXP_P[2])
+    e = 1.0 + 2.0 * (px / ((((_EXP_Q[0] * gg + _EXP_Q[1]) * gg + _EXP_Q[2]) * gg + _EXP_Q[3]) - px))
+    for factor in (2.0, 4.0, 16.0, 256.0, 65536.0, 4294967296.0):  # n's six bits
+        half = np.floor(0.5 * n)
+        e = e * factor if n - 2.0 * half > 0.0 else e
+        n = half
+    return e
+
+
+def vector_tanh(x):
+    a = min(abs(x), 20.0)  # tanh(20) is 1 in double precision
+    # |x| >= 0.625: 1 - 2 / (exp(2|x|) + 1)
+    big = 1.0 - 2.0 / (_exp_below_64_ln2(a + a) + 1.0)
+    # else x + x z P(z)/Q(z) with z = x^2
+    z = x * x
+    small = x * z * (((_TANH_P[0] * z + _TANH_P[1]) * z + _TANH_P[2]) / (((z + _TANH_Q[0]) * z + _TANH_Q[1]) * z
+                                                                        + _TANH_Q[2])) + x
+    r = math.copysign(big, x) if a >= 0.625 else small
+    return r if (x == x and x != 0.0) else x  # NaN in, NaN out; tanh(-0) = -0

@@ -105,7 +105,7 @@ def test_compiled_divergence_gives_nan_not_an_exception():
     assert np.isnan(acc[1]).any() and np.isnan(steps[1]).any() and not np.all(np.isfinite(steps[2]))
 
 
-def test_vector_math_is_within_two_ulp_of_libm():
+def test_vector_math_is_within_two_ulp_of_libm():  # sin, cos, asin, tanh, atan2
     rng = np.random.default_rng(0)
     x = np.concatenate([rng.uniform(-0.5, 3.5, 20000), rng.uniform(-1e4, 1e4, 20000), [0.0, -0.0, math.pi, 1e-300]])
     for fn, ref in ((kernel_math.vector_sin, math.sin), (kernel_math.vector_cos, math.cos)):
@@ -113,6 +113,14 @@ def test_vector_math_is_within_two_ulp_of_libm():
         want = np.array([ref(float(v)) for v in x])
         assert np.all(np.abs(got - want) <= 2 * np.spacing(np.maximum(np.abs(want), 0.5 * np.finfo(float).tiny))) or \
             np.max(np.abs(got - want)) <= 2.3e-16
+    x_asin = np.concatenate([rng.uniform(-1, 1, 20000), [0.0, 1.0, -1.0, 0.625]])
+    x_tanh = np.concatenate([rng.uniform(-3, 3, 20000), rng.uniform(-40, 40, 5000), [0.0, 0.625, -0.625, 20.0, 1e-300]])
+    for fn, ref, x in ((kernel_math.vector_asin, math.asin, x_asin), (kernel_math.vector_tanh, math.tanh, x_tanh)):
+        got = np.array([fn(float(v)) for v in x])
+        want = np.array([ref(float(v)) for v in x])
+        assert np.all(np.abs(got - want) <= 2 * np.spacing(np.abs(want)) + 1e-300), fn.__name__
+    assert math.copysign(1.0, kernel_math.vector_tanh(-0.0)) == -1.0
+    assert math.copysign(1.0, kernel_math.vector_asin(-0.0)) == -1.0
     pts = np.concatenate([rng.normal(0, 1, (20000, 2)), [[0.0, 0.0], [0.0, -1.0], [-0.0, -1.0], [1.0, 0.0], [-1.0, 0.0]]])
     got = np.array([kernel_math.vector_atan2(float(a), float(b)) for a, b in pts])
     want = np.array([math.atan2(float(a), float(b)) for a, b in pts])
@@ -122,7 +130,10 @@ def test_vector_math_is_within_two_ulp_of_libm():
 
     sin_c, cos_c = numba.njit(lambda x: kernel_math.vector_sin(x)), numba.njit(lambda x: kernel_math.vector_cos(x))
     atan2_c = numba.njit(lambda y, x: kernel_math.vector_atan2(y, x))
+    asin_c, tanh_c = numba.njit(lambda x: kernel_math.vector_asin(x)), numba.njit(lambda x: kernel_math.vector_tanh(x))
     assert math.isnan(sin_c(math.inf)) and math.isnan(cos_c(math.nan)) and math.isnan(atan2_c(math.nan, 1.0))
+    assert math.isnan(asin_c(1.5)) and math.isnan(tanh_c(math.nan))
+    assert tanh_c(math.inf) == 1.0 and tanh_c(-math.inf) == -1.0
     assert sin_c(0.5) == kernel_math.vector_sin(0.5) and atan2_c(0.3, -0.2) == kernel_math.vector_atan2(0.3, -0.2)
 
 
