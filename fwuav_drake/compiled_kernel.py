@@ -194,31 +194,65 @@ def _wing_pass(buf, has_d, consistent, mu_R, mu_L):
         _put(buf, _S_BLADE + 4, l, _blade_inputs(sL[3], sL[4], v_air, Om, mu_L, consistent))
 
 
+#: Chunks of at most this many states evaluate each state's blade elements along its span (as
+#: vectors of stations), larger ones along the lanes (as vectors of states): same sums, same order.
+_FEW_STATES = 4
+
+
 @njit(cache=True, **_OPTIONS)
 def _station_pass(buf, n, r_signed, WM, signs):
-    """The blade elements of both wings, every lane: each wing's ``(F_x, F_z, M_x, M_z)``, its
-    stations summed in order (NumPy: ``G @ WM``); ``r_signed`` (2, N), ``WM`` (2, N) (weights,
-    moment weights), ``signs`` (2, 2, 2) of ``load_signs``. The loop over the lanes is innermost (it
-    vectorises); only the first ``n`` lanes, rounded up to a vector, are computed (padded lanes get 0)."""
-    live = min(LANES, -(-n // _VECTOR) * _VECTOR)
+    """The blade elements of both wings of the ``n`` live lanes: each wing's ``(F_x, F_z, M_x, M_z)``,
+    its stations summed in order (NumPy: ``G @ WM``); ``r_signed`` (2, N), ``WM`` (2, N) (weights,
+    moment weights), ``signs`` (2, 2, 2) of ``load_signs``. Padded lanes get zero loads."""
     for w in range(2):
-        b, o = _S_BLADE + 4 * w, _S_LOAD + 4 * w
+        o = _S_LOAD + 4 * w
         for k in range(4):
             for l in range(LANES):
                 buf[(o + k) * LANES + l] = 0.0
-        for j in range(r_signed.shape[1]):
-            r, weight, moment_weight = r_signed[w, j], WM[0, j], WM[1, j]
-            for l in range(live):
-                gx, gz = _integrands(r, buf[b * LANES + l], buf[(b + 1) * LANES + l], buf[(b + 2) * LANES + l],
-                                     buf[(b + 3) * LANES + l])
-                buf[o * LANES + l] += gx * weight
-                buf[(o + 1) * LANES + l] += gx * moment_weight
-                buf[(o + 2) * LANES + l] += gz * weight
-                buf[(o + 3) * LANES + l] += gz * moment_weight
+        if n <= _FEW_STATES:
+            _span_sums(buf, n, w, r_signed, WM)
+        else:
+            _lane_sums(buf, n, w, r_signed, WM)
         sg = (signs[0, w, 0], signs[0, w, 1], signs[1, w, 0], signs[1, w, 1])
         for l in range(LANES):
             sx0, sx1, sz0, sz1 = _get4(buf, o, l)
             _put(buf, o, l, (sx0 * sg[0], sz0 * sg[2], sz1 * sg[3], sx1 * sg[1]))
+
+
+@njit(cache=True, **_OPTIONS)
+def _lane_sums(buf, n, w, r_signed, WM):
+    """Wing ``w``'s station sums ``(g_x w, g_x w_M, g_z w, g_z w_M)`` of the first ``n`` lanes (rounded
+    up to a vector) into its load rows: the loop over the lanes innermost (it vectorises)."""
+    b, o = _S_BLADE + 4 * w, _S_LOAD + 4 * w
+    live = min(LANES, -(-n // _VECTOR) * _VECTOR)
+    for j in range(r_signed.shape[1]):
+        r, weight, moment_weight = r_signed[w, j], WM[0, j], WM[1, j]
+        for l in range(live):
+            gx, gz = _integrands(r, buf[b * LANES + l], buf[(b + 1) * LANES + l], buf[(b + 2) * LANES + l],
+                                 buf[(b + 3) * LANES + l])
+            buf[o * LANES + l] += gx * weight
+            buf[(o + 1) * LANES + l] += gx * moment_weight
+            buf[(o + 2) * LANES + l] += gz * weight
+            buf[(o + 3) * LANES + l] += gz * moment_weight
+
+
+@njit(cache=True, **_OPTIONS)
+def _span_sums(buf, n, w, r_signed, WM):
+    """The sums of :func:`_lane_sums` for a few lanes: each lane's integrands along the span (the
+    loop over the stations vectorises), then summed in the same order."""
+    b, o = _S_BLADE + 4 * w, _S_LOAD + 4 * w
+    g = np.empty((2, r_signed.shape[1]))
+    for l in range(n):
+        u0, u2, w0, w2 = _get4(buf, b, l)
+        for j in range(r_signed.shape[1]):
+            g[0, j], g[1, j] = _integrands(r_signed[w, j], u0, u2, w0, w2)
+        sx0 = sx1 = sz0 = sz1 = 0.0
+        for j in range(r_signed.shape[1]):
+            sx0 += g[0, j] * WM[0, j]
+            sx1 += g[0, j] * WM[1, j]
+            sz0 += g[1, j] * WM[0, j]
+            sz1 += g[1, j] * WM[1, j]
+        _put(buf, o, l, (sx0, sx1, sz0, sz1))
 
 
 @register_jitable(**_INLINE)
