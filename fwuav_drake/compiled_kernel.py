@@ -24,7 +24,7 @@ import numpy as np
 
 from .backends import PARALLEL_MIN_BATCH
 from .compiled_source import (
-    _INLINE, _OPTIONS, _TIME_WIDTH, VECTOR_512, _appendage_multibody, _appendage_published, _attitude, _blade_inputs,
+    _INLINE, _OPTIONS, _TIME_WIDTH, _appendage_multibody, _appendage_published, _attitude, _blade_inputs,
     _deviated, _integrands, _mtv, _StrokeShapes, _thorax_acceleration, _time_kinematics, _time_table, _wing_body_loads,
     _wing_side, njit, prange, register_jitable,
 )
@@ -54,9 +54,6 @@ _S_LOAD = 95  # per wing: F_x, F_z, M_x, M_z
 _S_ACC = 103  # (xddot, Omegadot) (6)
 _S_TIME = 109  # the time of the evaluation (per lane, when the batch does not share one)
 RHS_ROWS = 110
-
-#: Doubles per vector register (the station pass computes whole vectors of lanes).
-_VECTOR = 8 if VECTOR_512 else 4
 
 
 @register_jitable(**_INLINE)
@@ -212,22 +209,21 @@ def _station_pass(buf, n, r_signed, WM, signs):
         if n <= _FEW_STATES:
             _span_sums(buf, n, w, r_signed, WM)
         else:
-            _lane_sums(buf, n, w, r_signed, WM)
+            _lane_sums(buf, w, r_signed, WM)
         sg = (signs[0, w, 0], signs[0, w, 1], signs[1, w, 0], signs[1, w, 1])
         for l in range(LANES):
             sx0, sx1, sz0, sz1 = _get4(buf, o, l)
             _put(buf, o, l, (sx0 * sg[0], sz0 * sg[2], sz1 * sg[3], sx1 * sg[1]))
 
 
-@njit(cache=True, **_OPTIONS)
-def _lane_sums(buf, n, w, r_signed, WM):
-    """Wing ``w``'s station sums ``(g_x w, g_x w_M, g_z w, g_z w_M)`` of the first ``n`` lanes (rounded
-    up to a vector) into its load rows: the loop over the lanes innermost (it vectorises)."""
+@register_jitable(**_INLINE)  # (inlined: with the wing a constant its rows' offsets are, and the loop vectorises)
+def _lane_sums(buf, w, r_signed, WM):
+    """Wing ``w``'s station sums ``(g_x w, g_x w_M, g_z w, g_z w_M)`` of every lane into its load rows:
+    the loop over the lanes innermost (it vectorises)."""
     b, o = _S_BLADE + 4 * w, _S_LOAD + 4 * w
-    live = min(LANES, -(-n // _VECTOR) * _VECTOR)
     for j in range(r_signed.shape[1]):
         r, weight, moment_weight = r_signed[w, j], WM[0, j], WM[1, j]
-        for l in range(live):
+        for l in range(LANES):  # (a constant trip count: LLVM then never leaves lanes to a scalar remainder)
             gx, gz = _integrands(r, buf[b * LANES + l], buf[(b + 1) * LANES + l], buf[(b + 2) * LANES + l],
                                  buf[(b + 3) * LANES + l])
             buf[o * LANES + l] += gx * weight
@@ -236,7 +232,7 @@ def _lane_sums(buf, n, w, r_signed, WM):
             buf[(o + 3) * LANES + l] += gz * moment_weight
 
 
-@njit(cache=True, **_OPTIONS)
+@register_jitable(**_INLINE)
 def _span_sums(buf, n, w, r_signed, WM):
     """The sums of :func:`_lane_sums` for a few lanes: each lane's integrands along the span (the
     loop over the stations vectorises), then summed in the same order."""
