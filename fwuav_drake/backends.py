@@ -1,7 +1,8 @@
 """Which backend evaluates the right-hand side and the integration steps.
 
 * ``"compiled"`` (default): the component core compiled by numba (:mod:`fwuav_drake.compiled_kernel`),
-  a per-state loop, over the batch in parallel threads from :data:`PARALLEL_MIN_BATCH` states on.
+  chunks of states evaluated side by side as vector lanes, the chunks in parallel threads from
+  :data:`PARALLEL_MIN_BATCH` states on.
 * ``"numpy"``: the same functions run as Python on floats (one state) and as NumPy on batch-last
   rows: the baseline, bit for bit the results of the artefacts made before the compiled kernel.
 

@@ -5,9 +5,13 @@ Nothing here restates an equation. What this module adds is the data movement: a
 into chunks of :data:`LANES` states whose quantities are rows of one scratch buffer (row ``r`` of
 lane ``l`` at ``r * LANES + l``), and every stage of the right-hand side is a pass over the
 chunk's lanes that calls the kernel functions (inlined), so LLVM vectorises it across the
-states, as NumPy's batch-last rows do: the wings' attitudes and blade inputs, the blade elements
-(the loop over the lanes innermost, the two wings' 50 stations summed in order), the wing loads,
-appendage terms and the thorax's 3x3 solve. The chunks are split over numba's threads
+states, as NumPy's batch-last rows do: the time-only kinematics (when the states do not share
+their time), the wings' attitudes and blade inputs, the blade elements (the loop over the lanes
+innermost, each wing's 50 stations summed in order; a chunk of at most 4 states runs each state's
+stations as the vector instead, the same sums in the same order), the wing loads, appendage
+terms and the thorax's 3x3 solve. A partial chunk repeats its last state in the spare lanes.
+Every lane runs the same code, so a state's result does not depend on its batch (bit for bit).
+The chunks are split over numba's threads
 (``prange``) from :data:`~fwuav_drake.backends.PARALLEL_MIN_BATCH` states on. The
 Crouch-Grossman steps built on the same passes are :mod:`fwuav_drake.compiled_integration`'s.
 :data:`COMPILE_SECONDS` holds what this process spent compiling or loading each entry point.

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _fast_ops, aerodynamics, kernel_math, kinematics, reduced_equations, so3, state
-from .kernel_math import vector_asin, vector_atan2, vector_cos, vector_sin, vector_tanh
+from .kernel_math import halfperiod_cos, halfperiod_sin, vector_asin, vector_atan2, vector_cos, vector_sin, vector_tanh
 
 #: The files whose functions are compiled (an edit of any of them compiles afresh).
 KERNEL_SOURCES = ("_fast_ops.py", "aerodynamics.py", "kernel_math.py", "kinematics.py", "reduced_equations.py",
@@ -109,8 +109,8 @@ def _math_forms() -> None:
         _fast_ops.cos: vector_cos,
         _fast_ops.sin_any: vector_sin,  # NaN for inf, as math.sin in compiled code
         _fast_ops.cos_any: vector_cos,
-        _fast_ops.span_sin: vector_sin,
-        _fast_ops.span_cos: vector_cos,
+        _fast_ops.span_sin: halfperiod_sin,  # one polynomial each: the station loop's cost
+        _fast_ops.span_cos: halfperiod_cos,
         _fast_ops.atan2: vector_atan2,
         _fast_ops.asin: vector_asin,
         _fast_ops.tanh: vector_tanh,
@@ -130,8 +130,9 @@ def _typer(impl):
     return lambda *args: impl
 
 
-for _fn in (kernel_math._octant, kernel_math._exp_below_64_ln2, kernel_math.vector_sin, kernel_math.vector_cos,
-            kernel_math.vector_atan2, kernel_math.vector_asin, kernel_math.vector_tanh):
+for _fn in (kernel_math._octant, kernel_math._exp_below_64_ln2, kernel_math._sin_halfturn, kernel_math.vector_sin,
+            kernel_math.vector_cos, kernel_math.halfperiod_sin, kernel_math.halfperiod_cos, kernel_math.vector_atan2,
+            kernel_math.vector_asin, kernel_math.vector_tanh):
     register_jitable(**_INLINE_FMA)(_fn)
 _math_forms()
 _STATION_FUNCTIONS = (aerodynamics.blade_element_integrands, aerodynamics.lift_drag_components)

@@ -7,7 +7,9 @@ state. These are the Cephes double-precision algorithms (S. L. Moshier, Cephes M
 ``sin.c``, ``atan.c``, ``asin.c``, ``tanh.c``, ``exp.c``) with their coefficients, written as
 arithmetic and selects so that the loops over a chunk's states vectorise: within 2 ulp of libm
 (``tests/test_compiled_kernel.py``). They are the compiled backend's forms of
-``_fast_ops.sin``/``cos``/``atan2``/``asin``/``tanh``, as SLEEF's are NumPy's. Non-finite input
+``_fast_ops.sin``/``cos``/``atan2``/``asin``/``tanh``, as SLEEF's are NumPy's; the blade elements'
+``span_sin``/``span_cos`` are :func:`halfperiod_sin`/:func:`halfperiod_cos` (reduced by multiples
+of pi, one polynomial of the sine series instead of Cephes' two: ~20 % of a right-hand side). Non-finite input
 gives NaN (``sin(inf)``), as ``_fast_ops.sin_any`` wants; ``asin`` of ``|x| > 1`` is NaN in
 compiled code (Python's ``math.sqrt`` raises there).
 """
@@ -17,7 +19,7 @@ import math
 
 import numpy as np
 
-__all__ = ["vector_sin", "vector_cos", "vector_atan2", "vector_asin", "vector_tanh"]
+__all__ = ["vector_sin", "vector_cos", "halfperiod_sin", "halfperiod_cos", "vector_atan2", "vector_asin", "vector_tanh"]
 
 _SIN = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
         -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)  # fmt: skip
@@ -56,6 +58,38 @@ def vector_sin(x):
 def vector_cos(x):
     j, s, c = _octant(abs(x))
     return c if j == 0.0 else (-s if j == 2.0 else (-c if j == 4.0 else s))
+
+
+# pi in three parts (the pi/4 parts times 4, exact), and the Taylor coefficients of sin z / z - 1 in z^2:
+# on |z| <= pi/2 the series to z^21 is exact to 1.2e-18 (its next term)
+_PI1, _PI2, _PI3 = 4.0 * _DP1, 4.0 * _DP2, 4.0 * _DP3
+_INV_PI = 1.0 / math.pi
+_SIN_SERIES = tuple((-1.0) ** k / math.factorial(2 * k + 1) for k in range(10, 0, -1))  # z^21 .. z^3
+
+
+def _sin_halfturn(z):
+    """``sin z`` for ``|z| <= pi/2`` (one polynomial)."""
+    zz = z * z
+    p = _SIN_SERIES[0]
+    for c in _SIN_SERIES[1:]:
+        p = p * zz + c
+    return z + z * (zz * p)
+
+
+def halfperiod_sin(x):
+    """``sin x`` reduced by the nearest multiple ``q pi``: ``(-1)^q sin(x - q pi)``, one polynomial
+    (:func:`vector_sin` evaluates two and picks by octant); for the blade elements' station loop."""
+    q = np.floor(x * _INV_PI + 0.5)
+    s = _sin_halfturn(((x - q * _PI1) - q * _PI2) - q * _PI3)
+    return -s if q - 2.0 * np.floor(0.5 * q) != 0.0 else s
+
+
+def halfperiod_cos(x):
+    """``cos x = -(-1)^q sin(x - (q + 1/2) pi)`` with ``q = floor(x / pi)``, one polynomial."""
+    q = np.floor(x * _INV_PI)
+    h = q + 0.5
+    s = _sin_halfturn(((x - h * _PI1) - h * _PI2) - h * _PI3)
+    return s if q - 2.0 * np.floor(0.5 * q) != 0.0 else -s
 
 
 def vector_atan2(y, x):

@@ -105,10 +105,11 @@ def test_compiled_divergence_gives_nan_not_an_exception():
     assert np.isnan(acc[1]).any() and np.isnan(steps[1]).any() and not np.all(np.isfinite(steps[2]))
 
 
-def test_vector_math_is_within_two_ulp_of_libm():  # sin, cos, asin, tanh, atan2
+def test_vector_math_is_within_two_ulp_of_libm():
     rng = np.random.default_rng(0)
     x = np.concatenate([rng.uniform(-0.5, 3.5, 20000), rng.uniform(-1e4, 1e4, 20000), [0.0, -0.0, math.pi, 1e-300]])
-    for fn, ref in ((kernel_math.vector_sin, math.sin), (kernel_math.vector_cos, math.cos)):
+    for fn, ref in ((kernel_math.vector_sin, math.sin), (kernel_math.vector_cos, math.cos),
+                    (kernel_math.halfperiod_sin, math.sin), (kernel_math.halfperiod_cos, math.cos)):
         got = np.array([fn(float(v)) for v in x])
         want = np.array([ref(float(v)) for v in x])
         assert np.all(np.abs(got - want) <= 2 * np.spacing(np.maximum(np.abs(want), 0.5 * np.finfo(float).tiny))) or \
@@ -132,7 +133,8 @@ def test_vector_math_is_within_two_ulp_of_libm():  # sin, cos, asin, tanh, atan2
     atan2_c = numba.njit(lambda y, x: kernel_math.vector_atan2(y, x))
     asin_c, tanh_c = numba.njit(lambda x: kernel_math.vector_asin(x)), numba.njit(lambda x: kernel_math.vector_tanh(x))
     assert math.isnan(sin_c(math.inf)) and math.isnan(cos_c(math.nan)) and math.isnan(atan2_c(math.nan, 1.0))
-    assert math.isnan(asin_c(1.5)) and math.isnan(tanh_c(math.nan))
+    half_c = numba.njit(lambda x: kernel_math.halfperiod_sin(x) + kernel_math.halfperiod_cos(x))
+    assert math.isnan(asin_c(1.5)) and math.isnan(tanh_c(math.nan)) and math.isnan(half_c(math.inf))
     assert tanh_c(math.inf) == 1.0 and tanh_c(-math.inf) == -1.0
     assert sin_c(0.5) == kernel_math.vector_sin(0.5) and atan2_c(0.3, -0.2) == kernel_math.vector_atan2(0.3, -0.2)
 
