@@ -210,7 +210,8 @@ def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str
             hi = max(d["max_non_diverged"], q3)  # whisker: the runs that did not diverge; the others are marked
         infinite_max.append(not np.isfinite(d["max"]))
         counts.append(diverged_runs_text(d, compact=True))
-        label = f"{name}\n({diverged_runs_text(d, compact=True)}\ndiverged)" if _diverged(d) else name
+        shown = name.replace(" (", "\n(", 1)  # "COIL (smooth-expert)": the recipe on its own line, so labels never overlap
+        label = f"{shown}\n({diverged_runs_text(d, compact=True)}\ndiverged)" if _diverged(d) else shown
         stats.append({"label": label, "whislo": lo, "q1": q1, "med": med, "q3": q3, "whishi": hi, "fliers": []})
     fig, ax = plt.subplots(figsize=(1.4 * len(stats) + 2.0, 3.4))
     ax.bxp(stats, showfliers=False)
