@@ -9,6 +9,10 @@ its rows as ``"<method> (<recipe>)"`` next to the paper's ``"<method>"``.
 * ``smooth-expert``: the MPC with a slope-effort term, ``MPCConfig.slope_effort_weight = 1e-3``,
   for both the demonstration data set and the DAgger/DART interactive expert; nothing else
   changes (``docs/learning.md``, "Why the learners fail").
+* ``smooth-4x-data``: ``smooth-expert`` with four times the paper's demonstrations (5148 expert
+  pairs + 1200 zero pairs, the paper's ratio, draws and seed), for the reference variant, where the
+  learners' first-period slopes must be about twice as accurate as 1287 pairs make them
+  (``docs/learning.md``, "Reference variant").
 
 A recipe's MPC settings are checked against a data set's manifest (:func:`check_dataset_recipe`)
 rather than trusted from the directory name.
@@ -20,7 +24,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 __all__ = ["Recipe", "RECIPES", "PAPER", "get_recipe", "parse_recipe_names", "governed_mpc_fields",
-           "check_dataset_recipe", "record_recipe"]
+           "DATASET_SETTINGS", "check_dataset_recipe", "record_recipe"]
 
 
 @dataclass(frozen=True)
@@ -33,11 +37,15 @@ class Recipe:
         summary: one line saying what the recipe changes (the report's "Pipeline" section).
         mpc: ``expert.mpc.MPCConfig`` fields replaced, as ``(field, value)`` pairs, for both the
             demonstration data set and the DAgger/DART expert (empty: the MPC's defaults).
+        dataset: settings of the demonstration data set's generation that differ from the paper's
+            (``expert.mpc_dataset.generate_dataset`` keywords named in :data:`DATASET_SETTINGS`),
+            as ``(keyword, value)`` pairs (empty: the paper's 1287 expert + 300 zero pairs).
     """
 
     name: str
     summary: str
     mpc: tuple[tuple[str, Any], ...] = ()
+    dataset: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         from expert.mpc import MPCConfig
@@ -46,6 +54,10 @@ class Recipe:
         bad = [k for k, _ in self.mpc if k not in known]
         if bad:
             raise ValueError(f"recipe {self.name!r} sets unknown MPC settings {bad}")
+        bad = [k for k, v in self.dataset if k not in DATASET_SETTINGS or isinstance(v, bool) or not isinstance(v, int) or v < 0]
+        if bad:
+            raise ValueError(f"recipe {self.name!r} sets unknown or invalid data-set settings {bad} "
+                             f"(known: {', '.join(DATASET_SETTINGS)}, each a count >= 0)")
 
     @property
     def is_paper(self) -> bool:
@@ -60,7 +72,12 @@ class Recipe:
     def key_settings(self) -> dict[str, Any]:
         """What the recipe adds to a stage key (the paper's adds nothing, so its keys are those of a
         pipeline without recipes)."""
-        return {} if self.is_paper else {"recipe": {"name": self.name, "mpc": dict(self.mpc)}}
+        if self.is_paper:
+            return {}
+        own: dict[str, Any] = {"name": self.name, "mpc": dict(self.mpc)}
+        if self.dataset:  # only when set, so the keys of the recipes made before it stay as they were
+            own["dataset"] = dict(self.dataset)
+        return {"recipe": own}
 
     def row(self, method_label: str) -> str:
         """The report row (``results.json`` key) of a method: ``"COIL"``, ``"COIL (smooth-expert)"``."""
@@ -79,6 +96,16 @@ class Recipe:
         """The ``fwuav expert dataset`` flags that make this recipe's data set (``""`` for the paper)."""
         return "".join(f" --{k.replace('_', '-')} {v:g}" for k, v in self.mpc)
 
+    def dataset_value(self, keyword: str, paper_value: Any) -> Any:
+        """The recipe's value of a ``generate_dataset`` keyword of :data:`DATASET_SETTINGS`
+        (``paper_value`` where the recipe keeps the paper's)."""
+        return dict(self.dataset).get(keyword, paper_value)
+
+
+#: The data-set generation settings a recipe may set: ``generate_dataset`` keyword -> the manifest
+#: key that records it. A data set is checked against the settings its recipe sets (only those: a
+#: smaller set of the paper's draws, as the tests and quick runs make, is still the paper's kind).
+DATASET_SETTINGS: dict[str, str] = {"target_pairs": "target_pairs", "n_zero": "n_zero_pairs"}
 
 PAPER = Recipe("paper", "the paper's recipe (algorithms, budgets, MPC objective)")
 
@@ -88,6 +115,10 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe("smooth-expert", "the MPC objective with a slope-effort term (slope_effort_weight = 0.001) for the "
                             "data set and the DAgger/DART expert; everything else the paper's",
            mpc=(("slope_effort_weight", 1e-3),)),
+    Recipe("smooth-4x-data", "the smooth-expert recipe with four times the paper's demonstrations (5148 expert + "
+                             "1200 zero pairs, the paper's draws and seed: its first 1287 pairs are the smooth-expert "
+                             "set's); algorithms and budgets the paper's",
+           mpc=(("slope_effort_weight", 1e-3),), dataset=(("target_pairs", 5148), ("n_zero", 1200))),
 )}
 
 
@@ -119,9 +150,9 @@ def governed_mpc_fields() -> tuple[str, ...]:
 
 
 def check_dataset_recipe(manifest: Mapping[str, Any], recipe: Recipe, where: str | Path) -> None:
-    """Refuse (one line) an expert data set whose manifest's MPC settings disagree with ``recipe`` on
-    a recipe-governed setting (a setting the manifest does not record is the MPC's default, as for
-    the sets made before it existed)."""
+    """Refuse (one line) an expert data set whose manifest disagrees with ``recipe`` on a
+    recipe-governed MPC setting (a setting the manifest does not record is the MPC's default, as for
+    the sets made before it existed) or on a generation setting the recipe sets (its size)."""
     from expert.mpc import MPCConfig
 
     recorded = dict(manifest.get("mpc") or {})
@@ -131,6 +162,11 @@ def check_dataset_recipe(manifest: Mapping[str, Any], recipe: Recipe, where: str
         if have != want:
             raise ValueError(f"expert data set {where} does not belong to the recipe {recipe.name!r}: its MPC "
                              f"{k} is {have}, the recipe's is {want}")
+    for k, want in recipe.dataset:
+        have = manifest.get(DATASET_SETTINGS[k])
+        if have != want:
+            raise ValueError(f"expert data set {where} does not belong to the recipe {recipe.name!r}: its "
+                             f"{DATASET_SETTINGS[k]} is {have}, the recipe's is {want}")
 
 
 def record_recipe(policy: Any, recipe: Recipe) -> None:

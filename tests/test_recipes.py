@@ -100,13 +100,13 @@ def test_paper_recipe_keeps_every_stage_key(tmp_path: Path, monkeypatch) -> None
 def test_unknown_or_repeated_recipe_is_refused_in_one_line(capsys) -> None:
     from learn.pipeline import PipelineConfig
 
-    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert\)$"):
+    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert, smooth-4x-data\)$"):
         PipelineConfig(recipes=("paper", "edge-data"))
     with pytest.raises(ValueError, match="recipe 'paper' given twice"):
         PipelineConfig(recipes=("paper", "paper"))
     assert main(["pipeline", "--tiny", "--recipe", "paper,edge-data", "--workdir", "/nonexistent/never-made"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert)"]
+    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert, smooth-4x-data)"]
     assert not Path("/nonexistent/never-made").exists()
     # the configuration of a run with recipes round-trips; the paper's alone is not written (old records stay valid)
     c = PipelineConfig(recipes=("paper", SMOOTH))
@@ -168,6 +168,35 @@ def test_a_data_set_must_match_its_recipe(tmp_path: Path, capsys) -> None:
     with pytest.raises(FileNotFoundError, match="--slope-effort-weight 0.001 --out .*reference-smooth-expert'$"):
         Pipeline(PipelineConfig(variants=("reference",), recipes=(SMOOTH,), data_dir=str(fake)), work).run()
     assert not (work / "reference").exists()
+
+
+def test_a_recipe_with_more_data_names_its_size_in_the_key_the_command_and_the_check(tmp_path: Path) -> None:
+    from learn.pipeline import PipelineConfig
+    from learn.pipeline.driver import Pipeline
+    from learn.recipes import RECIPES, Recipe, check_dataset_recipe
+
+    big, smooth = RECIPES["smooth-4x-data"], RECIPES[SMOOTH]
+    # the size enters the stage keys (so its stages never reuse the smooth-expert ones); smooth-expert's
+    # key settings are as they were before recipes could set a size
+    assert big.key_settings()["recipe"]["dataset"] == {"target_pairs": 5148, "n_zero": 1200}
+    assert smooth.key_settings() == {"recipe": {"name": SMOOTH, "mpc": {"slope_effort_weight": 1e-3}}}
+    assert big.mpc_config() == smooth.mpc_config()
+    header = {"mpc": {"slope_effort_weight": 1e-3}, "target_pairs": 5148, "n_zero_pairs": 1200}
+    check_dataset_recipe(header, big, "x")
+    check_dataset_recipe(header, smooth, "x")  # smooth-expert sets no size: a larger set of its draws is its kind
+    with pytest.raises(ValueError, match=r"^expert data set x does not belong to the recipe 'smooth-4x-data': its "
+                                         r"target_pairs is 1287, the recipe's is 5148$"):
+        check_dataset_recipe(dict(header, target_pairs=1287), big, "x")
+    with pytest.raises(ValueError, match="its n_zero_pairs is 300, the recipe's is 1200"):
+        check_dataset_recipe(dict(header, n_zero_pairs=300), big, "x")
+    for bad in ((("target_pairs", -1),), (("target_pairs", 2.5),), (("n_ics", 10),), (("n_zero", True),)):
+        with pytest.raises(ValueError, match="unknown or invalid data-set settings"):
+            Recipe("bad", "bad", dataset=bad)
+    # a full run without its data set names the whole generation command, size included
+    with pytest.raises(FileNotFoundError, match=r"--seed 0 --target-pairs 5148 --n-zero 1200 --slope-effort-weight "
+                                                r"0.001 --out .*reference-smooth-4x-data'$"):
+        Pipeline(PipelineConfig(variants=("reference",), recipes=("smooth-4x-data",), data_dir=str(tmp_path)),
+                 tmp_path / "work").run()
 
 
 def test_tiny_pipeline_with_two_recipes_reports_both_rows_on_their_own_data(tmp_path: Path, capsys) -> None:

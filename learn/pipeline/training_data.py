@@ -90,9 +90,13 @@ def _usable(inputs: np.ndarray, min_pairs: int) -> bool:
 
 def missing_dataset(variant: str, recipe: Recipe, data_dir: Path) -> FileNotFoundError:
     """The error of a full run without its data set: it names the command that makes it."""
+    from expert.mpc_dataset import N_ZERO_PAIRS
+
+    size = f" --target-pairs {recipe.dataset_value('target_pairs', PAPER_EXPERT_PAIRS)}"
+    if recipe.dataset_value("n_zero", N_ZERO_PAIRS) != N_ZERO_PAIRS:
+        size += f" --n-zero {recipe.dataset_value('n_zero', N_ZERO_PAIRS)}"
     return FileNotFoundError(f"no expert data set in {data_dir}; generate it with 'fwuav expert dataset "
-                             f"--variant {variant} --n-ics 2000 --seed 0 --target-pairs {PAPER_EXPERT_PAIRS}"
-                             f"{recipe.dataset_flags()} --out {data_dir}'")
+                             f"--variant {variant} --n-ics 2000 --seed 0{size}{recipe.dataset_flags()} --out {data_dir}'")
 
 
 def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, recipe: Recipe = PAPER, data_dir: Path | None = None,
@@ -134,7 +138,7 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, recipe: Recipe
         generate_dataset(orbit=orbit, n_ics=int(m["n_ics"]), seed=int(m["seed"]), out=data_dir,
                          config=MPCConfig(**mpc), periods=int(m["periods"]), target_pairs=m.get("target_pairs"),
                          n_zero=_set_size(m)[1], workers=config.workers, scheduler=scheduler,
-                         progress=progress)
+                         progress=progress, max_initial_error=m.get("max_initial_error"))
         ds = load_dataset(data_dir, orbit=orbit, variant=variant)
         if not ds.manifest.get("complete", False):
             raise RuntimeError(f"expert data set {data_dir} is still incomplete after generation: {ds.manifest.get('note')}")
