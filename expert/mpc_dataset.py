@@ -42,7 +42,7 @@ from fwuav_drake.fileio import atomic_write_bytes, atomic_write_json
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.executors import open_executor, require_distributed
 from fwuav_drake.tracking import perturb_states, sample_unit_blocks, weighted_error_norm
-from fwuav_drake.validation import check_int
+from fwuav_drake.validation import check_float, check_int
 
 from .dataset_files import (
     DATASET_FORMAT, DATASET_FORMAT_VERSION, check_same_run, npz_bytes, read_manifest, read_shard, settings_array,
@@ -79,9 +79,7 @@ def sample_initial_conditions(orbit: HoverOrbit, n_ics: int, seed: int, *,
     pv = np.asarray(orbit.scales)
     if max_initial_error is None:
         return perturb_states(orbit.X0, sample_unit_blocks(rng, n_ics) * pv)
-    limit = float(max_initial_error)
-    if not (np.isfinite(limit) and limit > 0):
-        raise ValueError(f"max_initial_error must be a positive number, got {max_initial_error!r}")
+    limit = check_float(max_initial_error, "max_initial_error", minimum=0.0, min_exclusive=True)
     kept: list[np.ndarray] = []
     n_kept = 0
     while n_kept < n_ics:
@@ -211,8 +209,8 @@ def generate_dataset(
     workers = check_int(workers, "workers", minimum=1)
     if target_pairs is not None:
         target_pairs = check_int(target_pairs, "target_pairs", minimum=1)
-    if max_initial_error is not None and not (np.isfinite(float(max_initial_error)) and float(max_initial_error) > 0):
-        raise ValueError(f"max_initial_error must be a positive number, got {max_initial_error!r}")
+    if max_initial_error is not None:
+        max_initial_error = check_float(max_initial_error, "max_initial_error", minimum=0.0, min_exclusive=True)
     if scheduler and executor is None:
         require_distributed()  # one line before any work
     if plant_disturbance is not None:

@@ -476,5 +476,7 @@ def test_sampling_within_an_initial_error_keeps_the_draw_order(reference_orbit):
     # the unfiltered sampler, filtered here); the first rejection chunk (256 draws) holds more than 40
     np.testing.assert_array_equal(inside, every[:256][err[:256] < 1.0][:40])
     np.testing.assert_array_equal(sample_initial_conditions(reference_orbit, 10, 3, max_initial_error=1.0), inside[:10])
-    with pytest.raises(ValueError, match="max_initial_error must be a positive number"):
+    with pytest.raises(ValueError, match=r"^max_initial_error must be a number > 0, got 0.0$"):
         sample_initial_conditions(reference_orbit, 4, 3, max_initial_error=0.0)
+    with pytest.raises(ValueError, match=r"^max_initial_error must be a finite number, got nan$"):
+        sample_initial_conditions(reference_orbit, 4, 3, max_initial_error=float("nan"))
