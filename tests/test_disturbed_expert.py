@@ -83,7 +83,17 @@ def test_train_and_evaluate_a_policy_with_an_error_integral_from_the_command_lin
     capsys.readouterr()
     for flags, words in [(["--disturbed-plants", "2"], "--disturbed-plants sets DAgger's roll-out plants"),
                          (["--error-integral", "0,12"], "entries 0..11"),
-                         (["--error-integral", "position", "--integral-leak", "1"], "leak must be in [0, 1)")]:
+                         (["--error-integral", "position", "--integral-leak", "1"], "leak must be in [0, 1)"),
+                         (["--label-radius", "3"], "--label-radius selects the DAgger roll-out states"),
+                         (["--label-radius", "0"], "--label-radius")]:
         assert main(base + flags) == 2
         err = capsys.readouterr().err
         assert words in err and err.count("\n") == 1, err
+    dagger = ["train", "dagger", "--data", str(windy), "--no-progress", "--out", str(tmp_path / "never.pt"),
+              "--disturbed-plants", "2"]
+    for flags, words in [(["--frequency-range", "1"], "frequency_range must be below 1"),
+                         (["--frequency-range", "0.02"], "train frequency errors with --teacher nominal")]:
+        assert main(dagger + flags) == 2  # refused before any label
+        err = capsys.readouterr().err
+        assert words in err and err.count("\n") == 1, err
+    assert not (tmp_path / "never.pt").exists()

@@ -129,6 +129,19 @@ def test_training_disturbances_are_drawn_from_the_box():
     assert SteadyDisturbanceBox.from_dict(box.to_dict()) == box
     with pytest.raises(ValueError, match="thorax_mass_range must be below 1"):
         SteadyDisturbanceBox(thorax_mass_range=1.5)
+    assert all(d.parameters.frequency == 1.0 for d in draws) and "frequency_range" not in box.to_dict()
+
+
+def test_a_box_with_a_frequency_range_draws_the_wing_beat_frequency_too():
+    box = SteadyDisturbanceBox(horizontal_wind_max=0.1, thorax_mass_range=0.03, frequency_range=0.02)
+    draws = box.draw(np.random.default_rng(0), 200)
+    u = np.random.default_rng(0).uniform(size=(200, 5))  # the documented order: speed, angle, vertical, mass, frequency
+    np.testing.assert_allclose([d.parameters.frequency for d in draws], 1.0 + 0.02 * (2 * u[:, 4] - 1), rtol=0, atol=1e-15)
+    np.testing.assert_allclose([d.parameters.thorax_mass for d in draws], 1.0 + 0.03 * (2 * u[:, 3] - 1), rtol=0, atol=1e-15)
+    np.testing.assert_allclose([np.hypot(*d.wind[:2]) for d in draws], 0.1 * u[:, 0], rtol=0, atol=1e-15)
+    assert box.to_dict()["frequency_range"] == 0.02 and SteadyDisturbanceBox.from_dict(box.to_dict()) == box
+    with pytest.raises(ValueError, match="frequency_range must be below 1"):
+        SteadyDisturbanceBox(frequency_range=1.0)
 
 
 class KnowingExpert(LinearFeedbackExpert):

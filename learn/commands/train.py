@@ -42,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "weights (the reference; its ||f(0)|| is then ~1e-2, see docs/learning.md)")
     p.add_argument("--periods", type=int_flag(minimum=1), default=5, help="DAgger/DART roll-out periods (default 5)")
     p.add_argument("--directions", type=int_flag(minimum=1), default=None, help="DAgger/DART initial directions (default 10 / 15)")
+    p.add_argument("--label-radius", type=float_flag(minimum=0.0, min_exclusive=True), default=None, metavar="R",
+                   help="DAgger: label the visited period-end states with normalised error <= R (default 1, the "
+                        "paper's; a disturbed plant's states lie farther out, docs/learning.md 'Robustness')")
     p.add_argument("--steps-per-period", type=int_flag(minimum=1), default=None, help="roll-out integration steps per period")
     p.add_argument("--workers", type=int_flag(minimum=0, maximum=1024), default=0, help="processes for expert labels (DAgger/DART; 0: in-process)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
@@ -71,6 +74,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --disturbed-plants: largest horizontal wind speed [m/s] (default 0.15)")
     g.add_argument("--mass-range", type=float_flag(minimum=0.0, maximum=1.0), default=0.04,
                    help="with --disturbed-plants: thorax mass factor in 1 +- this (default 0.04)")
+    g.add_argument("--frequency-range", type=float_flag(minimum=0.0, maximum=1.0), default=0.0,
+                   help="with --disturbed-plants --teacher nominal: wing-beat frequency factor in 1 +- this "
+                        "(default 0: the nominal frequency)")
     g.add_argument("--teacher", choices=("knowing", "nominal"), default="knowing",
                    help="with --disturbed-plants: the MPC expert predicts with the disturbed plant (knowing, default) "
                         "or with the nominal model")
@@ -121,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
     if args.slope_effort_weight is not None and args.algorithm not in ("dagger", "dart"):
         raise ValueError(f"--slope-effort-weight sets the MPC expert of dagger/dart; {args.algorithm} has none "
                          f"(its data set's expert was set when it was made)")
+    if args.label_radius is not None and args.algorithm != "dagger":
+        raise ValueError(f"--label-radius selects the DAgger roll-out states to label; {args.algorithm} has none")
     if args.disturbed_plants and args.algorithm != "dagger":
         raise ValueError(f"--disturbed-plants sets DAgger's roll-out plants; {args.algorithm} has no roll-outs on them")
     if args.error_integral is not None and args.algorithm == "dart":
@@ -130,7 +138,11 @@ def run(args: argparse.Namespace) -> int:
         from learn.integral_policy import SteadyDisturbanceBox
 
         ErrorIntegral(channels=args.error_integral or (0,), leak=args.integral_leak)
-        SteadyDisturbanceBox(horizontal_wind_max=args.wind_max, thorax_mass_range=args.mass_range)
+        SteadyDisturbanceBox(horizontal_wind_max=args.wind_max, thorax_mass_range=args.mass_range,
+                             frequency_range=args.frequency_range)
+        if args.frequency_range and args.teacher == "knowing":
+            raise ValueError("--frequency-range: the knowing teacher's MPC predicts with the nominal stroke clock; "
+                             "train frequency errors with --teacher nominal")
     recipe = PAPER if args.recipe is None else get_recipe(args.recipe)
     from pathlib import Path
 
@@ -184,11 +196,14 @@ def run(args: argparse.Namespace) -> int:
                       iterations=args.iterations, periods=args.periods, steps_per_period=args.steps_per_period)
             if args.directions is not None:
                 kw["n_directions"] = args.directions
+            if args.label_radius is not None:
+                kw["label_radius"] = args.label_radius
             if args.disturbed_plants:
                 from learn.integral_policy import SteadyDisturbanceBox
 
                 kw.update(disturbances=SteadyDisturbanceBox(horizontal_wind_max=args.wind_max,
-                                                            thorax_mass_range=args.mass_range),
+                                                            thorax_mass_range=args.mass_range,
+                                                            frequency_range=args.frequency_range),
                           n_disturbances=args.disturbed_plants, expert_knows_disturbance=args.teacher == "knowing")
         train_kw = {}
         if args.algorithm in ("dagger", "dart"):
