@@ -29,6 +29,8 @@ def _orbit_name(folder_name: str) -> str:
 
 @pytest.mark.parametrize("path", DATA_SETS, ids=lambda p: p.name)
 def test_committed_data_set_loads_complete(path):
+    from learn.recipes import PAPER, RECIPES
+
     ds = load_dataset(path)  # verifies every shard's hash
     assert ds.manifest["variant"] == _variant(path.name)
     assert shipped_orbit_name(ds.manifest["orbit"]) == _orbit_name(path.name)
@@ -36,7 +38,11 @@ def test_committed_data_set_loads_complete(path):
     orbit = stored_orbit(ds.manifest["orbit"], variant=ds.manifest["variant"], what=str(path))
     assert orbit.fingerprint() == shipped_orbit(_orbit_name(path.name)).fingerprint()
     load_dataset(path, orbit=orbit, variant=orbit.variant)
-    assert int(np.sum(~ds.is_zero)) == 1287 and int(np.sum(ds.is_zero)) == 300
+    # complete at its own target: the paper's 1287 + 300, or the size its recipe names
+    recipe = next((r for n, r in RECIPES.items() if path.name.endswith("-" + n)), PAPER)
+    want = (recipe.dataset_value("target_pairs", 1287), recipe.dataset_value("n_zero", 300))
+    assert (ds.manifest["target_pairs"], ds.manifest["n_zero_pairs"]) == want
+    assert int(np.sum(~ds.is_zero)) == want[0] and int(np.sum(ds.is_zero)) == want[1]
     # the recorded MPC settings are a valid configuration of today's code, which reproduces every
     # recorded value (settings added since then are absent from older manifests: their defaults)
     recorded = ds.manifest["mpc"]
