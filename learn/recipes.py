@@ -10,9 +10,10 @@ its rows as ``"<method> (<recipe>)"`` next to the paper's ``"<method>"``.
   for both the demonstration data set and the DAgger/DART interactive expert; nothing else
   changes (``docs/learning.md``, "Why the learners fail").
 * ``smooth-4x-data``: ``smooth-expert`` with four times the paper's demonstrations (5148 expert
-  pairs + 1200 zero pairs, the paper's ratio, draws and seed), for the reference variant, where the
-  learners' first-period slopes must be about twice as accurate as 1287 pairs make them
-  (``docs/learning.md``, "Reference variant").
+  pairs + 1200 zero pairs, the paper's ratio, draws and seed), tried for the reference variant,
+  where the learners' first-period slopes must be about twice as accurate as 1287 pairs make them;
+  measured worse there (``docs/learning.md``, "Why the reference learners rise"), kept as a named,
+  measured option.
 
 A recipe's MPC settings are checked against a data set's manifest (:func:`check_dataset_recipe`)
 rather than trusted from the directory name.
