@@ -79,7 +79,11 @@ def test_pipeline_command_uses_every_cpu_and_reports_its_wall_and_cpu_time(monke
     assert config_from_args(parser.parse_args(["pipeline", "--quick", "--workers", "3"])).workers == 3
 
     def fake_run(config, workdir, progress=True, scheduler=None):
-        sum(i * i for i in range(200_000))  # some CPU time
+        import time
+
+        start = time.process_time()
+        while time.process_time() - start < 0.3:  # CPU time, whatever the load (a fixed loop may be rounded to 0.0 s)
+            sum(i * i for i in range(10_000))
         return {"stages": []}
 
     monkeypatch.setattr(learn.pipeline, "run_pipeline", fake_run)
