@@ -133,13 +133,14 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--disturbed-plants sets DAgger's roll-out plants; {args.algorithm} has no roll-outs on them")
     if args.error_integral is not None and args.algorithm == "dart":
         raise ValueError("--error-integral: DART labels the expert's own noisy runs, which carry no integral; use dagger")
+    training_box = None  # DAgger's random training plants, built (and so checked) once, before any work
     if args.error_integral is not None or args.disturbed_plants:  # bad values refused before any work
         from fwuav_drake.error_integral import ErrorIntegral
         from learn.integral_policy import SteadyDisturbanceBox
 
         ErrorIntegral(channels=args.error_integral or (0,), leak=args.integral_leak)
-        SteadyDisturbanceBox(horizontal_wind_max=args.wind_max, thorax_mass_range=args.mass_range,
-                             frequency_range=args.frequency_range)
+        training_box = SteadyDisturbanceBox(horizontal_wind_max=args.wind_max, thorax_mass_range=args.mass_range,
+                                            frequency_range=args.frequency_range)
         if args.frequency_range and args.teacher == "knowing":
             raise ValueError("--frequency-range: the knowing teacher's MPC predicts with the nominal stroke clock; "
                              "train frequency errors with --teacher nominal")
@@ -199,12 +200,8 @@ def run(args: argparse.Namespace) -> int:
             if args.label_radius is not None:
                 kw["label_radius"] = args.label_radius
             if args.disturbed_plants:
-                from learn.integral_policy import SteadyDisturbanceBox
-
-                kw.update(disturbances=SteadyDisturbanceBox(horizontal_wind_max=args.wind_max,
-                                                            thorax_mass_range=args.mass_range,
-                                                            frequency_range=args.frequency_range),
-                          n_disturbances=args.disturbed_plants, expert_knows_disturbance=args.teacher == "knowing")
+                kw.update(disturbances=training_box, n_disturbances=args.disturbed_plants,
+                          expert_knows_disturbance=args.teacher == "knowing")
         train_kw = {}
         if args.algorithm in ("dagger", "dart"):
             train_kw["checkpoint_dir"] = args.progress_dir or (str(args.out) + ".progress")

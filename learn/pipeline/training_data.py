@@ -93,8 +93,9 @@ def missing_dataset(variant: str, recipe: Recipe, data_dir: Path) -> FileNotFoun
     from expert.mpc_dataset import N_ZERO_PAIRS
 
     size = f" --target-pairs {recipe.dataset_value('target_pairs', PAPER_EXPERT_PAIRS)}"
-    if recipe.dataset_value("n_zero", N_ZERO_PAIRS) != N_ZERO_PAIRS:
-        size += f" --n-zero {recipe.dataset_value('n_zero', N_ZERO_PAIRS)}"
+    n_zero = recipe.dataset_value("n_zero", N_ZERO_PAIRS)
+    if n_zero != N_ZERO_PAIRS:
+        size += f" --n-zero {n_zero}"
     return FileNotFoundError(f"no expert data set in {data_dir}; generate it with 'fwuav expert dataset "
                              f"--variant {variant} --n-ics 2000 --seed 0{size}{recipe.dataset_flags()} --out {data_dir}'")
 
