@@ -43,9 +43,8 @@ from fwuav_drake.so3 import expm_so3, hat, right_jacobian_so3, so3_log
 from fwuav_drake.state import pack_state, unpack_state
 from fwuav_drake.tracking import state_weights
 
+from .mpc_programs import EvaluationCounter, ShootingSolverAdapters
 from .segment_tangents import tangent_segment_maps
-from .sqp import SQPProblem
-from .supplied_derivatives import with_supplied_derivatives
 
 __all__ = [
     "ShootingProblem",
@@ -81,16 +80,7 @@ def project_horizon_zero_sum(slopes: np.ndarray) -> np.ndarray:
     return project_zero_sum(np.asarray(slopes, float).reshape(HORIZON_PERIODS, N_SLOPES)).ravel()
 
 
-class EvaluationCounter:
-    """Counts the problem evaluations of one solve: batched simulations of segment maps (one per
-    defect evaluation, with or without Jacobian). The solver passes it to every evaluation it asks
-    for and reads :attr:`count` afterwards (the acceptance rule's ``min_evaluations``)."""
-
-    def __init__(self) -> None:
-        self.count = 0
-
-
-class ShootingProblem:
+class ShootingProblem(ShootingSolverAdapters):
     """The multiple-shooting NLP of the two-period horizon around one orbit (the settings are
     those of :class:`expert.mpc.MPCConfig`, which validates them).
 
@@ -136,7 +126,9 @@ class ShootingProblem:
         self.w_time = time_weights(N_NODES)
         self.bound = slope_bound_factor * orbit.frequency
         self.node_rows = self.per_seg * np.arange(1, N_NODES + 1)  # reference rows of the nodes
-        self.n_vars = N_HORIZON_SLOPES + N_NODES * (NODE_DIM + INTEGRAL_DIM)
+        self.n_slopes = N_HORIZON_SLOPES
+        self.n_defects = N_NODES * (NODE_DIM + INTEGRAL_DIM)
+        self.n_vars = self.n_slopes + self.n_defects
         self.zero_sum_matrix = self._zero_sum_matrix()
         self._defect_cache: dict = {}
 
@@ -463,50 +455,3 @@ class ShootingProblem:
         if not np.all(np.isfinite(v)):
             return self.initial_guess(X0, slopes)
         return v
-
-
-    # -- as a Drake program ------------------------------------------------------------------
-    def mathematical_program(self, X0: np.ndarray, t0: float, *, counter: EvaluationCounter | None = None):
-        """The NLP from the period-start state ``X0`` at time ``t0`` [s] as a ``MathematicalProgram``:
-        ``(prog, v)`` with the 300 defects (Jacobian supplied), the objective (gradient supplied),
-        the 12 zero-sum equalities and the slope bounds. Values and Jacobians are kept per ``x``,
-        so Drake asking for the value and then the gradient at one point costs one evaluation."""
-        from pydrake.solvers import MathematicalProgram
-
-        prog = MathematicalProgram()
-        v = prog.NewContinuousVariables(self.n_vars, "v")
-        last: dict = {"key": None}
-
-        def defects_and_jacobian(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            key = x.tobytes()
-            if last["key"] != key:
-                c, Dc = self.defects(x, X0, t0, jacobian=True, counter=counter)
-                last.update(key=key, c=c, Dc=Dc)
-            return last["c"], last["Dc"]
-
-        n_def = N_NODES * (NODE_DIM + INTEGRAL_DIM)
-        prog.AddConstraint(with_supplied_derivatives(lambda x: defects_and_jacobian(x)[0], defects_and_jacobian),
-                           np.zeros(n_def), np.zeros(n_def), v, description="shooting defects")
-        prog.AddCost(with_supplied_derivatives(lambda x: self.objective(x)[0], self.objective), v,
-                     description="MPC objective")
-        prog.AddLinearEqualityConstraint(self.zero_sum_matrix, np.zeros(len(self.zero_sum_matrix)), v)
-        prog.AddBoundingBoxConstraint(-self.bound * np.ones(N_HORIZON_SLOPES), self.bound * np.ones(N_HORIZON_SLOPES),
-                                      v[:N_HORIZON_SLOPES])
-        return prog, v
-
-    def sqp_problem(self, X0: np.ndarray, t0: float, *, counter: EvaluationCounter | None = None) -> SQPProblem:
-        """The NLP from ``X0`` at ``t0`` [s] for :func:`expert.sqp.solve_sqp`: the slopes are its
-        damped variables (bounded by ``bound``), the zero-sum rows its linear equalities."""
-        lower = np.full(self.n_vars, -np.inf)
-        upper = np.full(self.n_vars, np.inf)
-        lower[:N_HORIZON_SLOPES], upper[:N_HORIZON_SLOPES] = -self.bound, self.bound
-        return SQPProblem(
-            defects=lambda v: self.defects(v, X0, t0, jacobian=True, counter=counter),
-            defects_at=lambda V: self.defects_many(V, X0, t0, counter=counter),
-            objective=self.objective,
-            objective_hessian=self.objective_hessian,
-            equalities=self.zero_sum_matrix,
-            lower=lower,
-            upper=upper,
-            damped=slice(0, N_HORIZON_SLOPES),
-        )
