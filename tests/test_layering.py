@@ -91,3 +91,12 @@ def test_the_walker_sees_lazy_and_relative_imports(tmp_path):
     src = tmp_path / "a.py"
     src.write_text("from .b import thing\n\ndef f():\n    from learn import x\n")
     assert _imports("fwuav_drake.a", src, modules) == {"fwuav_drake.b", "learn", "learn.x"}
+
+
+MAX_MODULE_LINES = 500  # issue 14: modules stay small, split by job
+
+
+def test_every_module_is_small():
+    long = {name: n for name, path in _project_modules().items()
+            if (n := len(path.read_text().splitlines())) >= MAX_MODULE_LINES}
+    assert not long, f"modules of {MAX_MODULE_LINES} lines or more (split them by job): {long}"
