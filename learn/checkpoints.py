@@ -12,6 +12,9 @@ A policy with an error integral (issue 19, ``fwuav_drake.error_integral``) is th
 ``format_version: 2`` and ``error_integral: {"channels": [...], "leak": x}`` (JSON text), its
 network with ``12 + n`` inputs. State-feedback policies are still written as version 1, byte for
 byte as before; a reader of version 1 only refuses a version-2 file in one line.
+An ensemble policy (:mod:`learn.ensemble`, the mean of several networks) is the third kind:
+``format_version: 3`` and ``ensemble_members: N``, its ``state_dict`` the members' weights
+(``members.<i>.<name>``), ``architecture`` the members' one.
 
 :func:`load_policy` verifies the format, the checksum and, when asked, that the policy belongs
 to the given orbit and model variant, and names what does not match.
@@ -30,6 +33,7 @@ import torch
 from fwuav_drake.fileio import atomic_write_bytes
 from fwuav_drake.orbit import describe_orbit_mismatch
 
+from .ensemble_net import EnsembleNet
 from .network import Architecture, CascadeForwardNet
 from .learned_policy import LearnedPolicy
 
@@ -38,8 +42,9 @@ __all__ = ["save_policy", "load_policy", "load_any_policy", "load_policy_on_its_
            "POLICY_FORMAT", "POLICY_FORMAT_VERSION"]
 
 POLICY_FORMAT = "fwuav-policy"
-#: The newest version read and written (2: with an error integral); state-feedback policies are written as 1.
-POLICY_FORMAT_VERSION = 2
+#: The newest version read and written (2: with an error integral, 3: an ensemble); single-network
+#: state-feedback policies are written as 1.
+POLICY_FORMAT_VERSION = 3
 
 
 def _checksum(state_dict: dict[str, torch.Tensor]) -> str:
@@ -58,9 +63,10 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
     from fwuav_drake import __version__
 
     sd = {k: v.detach().clone() for k, v in policy.network.state_dict().items()}
+    members = policy.ensemble_members
     payload = {
         "format": POLICY_FORMAT,
-        "format_version": 1 if policy.error_integral is None else 2,
+        "format_version": 3 if members > 1 else (1 if policy.error_integral is None else 2),
         "state_dict": sd,
         "architecture": policy.network.architecture.to_dict(),
         "algorithm": policy.algorithm,
@@ -75,6 +81,8 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
     }
     if policy.error_integral is not None:
         payload["error_integral"] = json.dumps(policy.error_integral.to_dict())
+    if members > 1:
+        payload["ensemble_members"] = members
     buf = io.BytesIO()
     torch.save(payload, buf)
     return atomic_write_bytes(path, buf.getvalue())
@@ -97,8 +105,16 @@ def _read(path: Path) -> dict[str, Any]:
         raise ValueError(f"policy file {path} is incomplete: missing {', '.join(missing)}")
     if _checksum(payload["state_dict"]) != payload["checksum"]:
         raise ValueError(f"policy file {path} is corrupt: the weights do not match the stored checksum")
-    if int(payload["format_version"]) >= 2 and "error_integral" not in payload:
+    version = int(payload["format_version"])
+    if version == 2 and "error_integral" not in payload:
         raise ValueError(f"policy file {path} is incomplete: a version-2 checkpoint without its error_integral")
+    if version != 3 and "ensemble_members" in payload:
+        raise ValueError(f"policy file {path} is corrupt: ensemble_members in a version-{version} checkpoint")
+    if version == 3:
+        n = payload.get("ensemble_members")
+        if isinstance(n, bool) or not isinstance(n, int) or n < 2 or "error_integral" in payload:
+            raise ValueError(f"policy file {path} is corrupt: a version-3 (ensemble) checkpoint needs ensemble_members >= 2 "
+                             f"and no error_integral, got ensemble_members={n!r}")
     return payload
 
 
@@ -118,7 +134,8 @@ def _metadata(payload: dict[str, Any]) -> dict[str, Any]:
         "format_version": payload["format_version"],
         "algorithm": payload["algorithm"],
         "architecture": arch,
-        "n_parameters": parameter_count(net_size.hidden, net_size.n_inputs, net_size.n_outputs),
+        "n_parameters": payload.get("ensemble_members", 1) * parameter_count(net_size.hidden, net_size.n_inputs, net_size.n_outputs),
+        **({"ensemble_members": payload["ensemble_members"]} if "ensemble_members" in payload else {}),
         "variant": payload["variant"],
         "orbit": json.loads(payload["orbit"]),
         "scales": payload["scales"],
@@ -172,7 +189,8 @@ def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str
                              f"the given orbit is {given['variant']!r}")
         check_same_orbit(stored_orbit, given, p)
     try:
-        net = CascadeForwardNet(Architecture.from_dict(payload["architecture"]))
+        arch = Architecture.from_dict(payload["architecture"])
+        net = EnsembleNet.empty(arch, payload["ensemble_members"]) if "ensemble_members" in payload else CascadeForwardNet(arch)
         net.load_state_dict(payload["state_dict"], strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError) as err:
         raise ValueError(f"policy file {p} has weights that do not fit its architecture: {err}") from None

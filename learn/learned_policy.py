@@ -17,6 +17,7 @@ from fwuav_drake.error_integral import ErrorIntegral
 from fwuav_drake.slope_policies import postprocess_slopes
 from fwuav_drake.tracking import normalised_error
 
+from .ensemble_net import EnsembleNet
 from .network import CascadeForwardNet
 from .trainers import DEFAULT_THREADS, torch_threads
 
@@ -27,7 +28,8 @@ class LearnedPolicy:
     """A trained cascade network with its metadata.
 
     Args:
-        network: the trained, configured network (it is put in eval mode and not copied).
+        network: the trained, configured network (it is put in eval mode and not copied), or an
+            :class:`~learn.ensemble_net.EnsembleNet` of several (the policy is then their mean).
         scales: perturbation scales ``PV`` (12,) [m, rad, m/s, rad/s] of the training data.
         variant: model variant of the expert data.
         orbit: orbit fingerprint (``HoverOrbit.fingerprint()``) of the expert data, or None.
@@ -45,8 +47,10 @@ class LearnedPolicy:
                  orbit: dict[str, Any] | None = None, algorithm: str = "bc",
                  hyperparameters: dict[str, Any] | None = None, dataset_fingerprint: str | None = None,
                  history: dict[str, Any] | None = None, error_integral: ErrorIntegral | None = None) -> None:
-        if not isinstance(network, CascadeForwardNet):
-            raise TypeError(f"network must be a CascadeForwardNet, got {type(network).__name__}")
+        if not isinstance(network, (CascadeForwardNet, EnsembleNet)):
+            raise TypeError(f"network must be a CascadeForwardNet or an EnsembleNet, got {type(network).__name__}")
+        if isinstance(network, EnsembleNet) and error_integral is not None:
+            raise ValueError("an ensemble policy takes the 12 errors only (no error integral)")
         if not bool(network.configured):
             raise ValueError("the network's scalings are not configured")
         if error_integral is not None and not isinstance(error_integral, ErrorIntegral):
@@ -68,11 +72,18 @@ class LearnedPolicy:
         self.history = history
 
     @property
+    def ensemble_members(self) -> int:
+        """How many networks the policy averages (1: a single network, the paper's)."""
+        return self.network.n_members if isinstance(self.network, EnsembleNet) else 1
+
+    @property
     def name(self) -> str:
-        return f"{self.algorithm}-H{self.network.hidden}"
+        members = self.ensemble_members
+        return f"{self.algorithm}-H{self.network.hidden}" + (f"x{members}" if members > 1 else "")
 
     def __repr__(self) -> str:
-        return f"LearnedPolicy(algorithm={self.algorithm!r}, hidden={self.network.hidden}, variant={self.variant!r})"
+        members = "" if self.ensemble_members == 1 else f", ensemble_members={self.ensemble_members}"
+        return f"LearnedPolicy(algorithm={self.algorithm!r}, hidden={self.network.hidden}{members}, variant={self.variant!r})"
 
     def __call__(self, errors: np.ndarray) -> np.ndarray:
         """Raw slopes (B,60) [rad/s] for normalised errors (B,12) (``tracking_error / PV``), or
@@ -134,6 +145,7 @@ class LearnedPolicy:
             "algorithm": self.algorithm,
             "architecture": self.network.architecture.to_dict(),
             "n_parameters": self.network.n_parameters,
+            **({} if self.ensemble_members == 1 else {"ensemble_members": self.ensemble_members}),
             "variant": self.variant,
             "orbit": self.orbit,
             "scales": None if self.scales is None else self.scales.tolist(),

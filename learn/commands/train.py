@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--refit-init", choices=("projection", "random"), default="projection",
                    help="COIL step-8 re-fit starts from the projected network (default) or from fresh random "
                         "weights (the reference; its ||f(0)|| is then ~1e-2, see docs/learning.md)")
+    p.add_argument("--ensemble", type=int_flag(minimum=2), default=None, metavar="N",
+                   help="bc/coil: train N members (each with its own generator spawned from --seed) and fly their "
+                        "mean (not the paper's: it flies one network; docs/learning.md 'Ensembles')")
     p.add_argument("--periods", type=int_flag(minimum=1), default=5, help="DAgger/DART roll-out periods (default 5)")
     p.add_argument("--directions", type=int_flag(minimum=1), default=None, help="DAgger/DART initial directions (default 10 / 15)")
     p.add_argument("--label-radius", type=float_flag(minimum=0.0, min_exclusive=True), default=None, metavar="R",
@@ -133,6 +136,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--disturbed-plants sets DAgger's roll-out plants; {args.algorithm} has no roll-outs on them")
     if args.error_integral is not None and args.algorithm == "dart":
         raise ValueError("--error-integral: DART labels the expert's own noisy runs, which carry no integral; use dagger")
+    if args.ensemble is not None and args.algorithm not in ("bc", "coil"):
+        raise ValueError(f"--ensemble trains bc or coil members on a fixed data set; {args.algorithm} aggregates "
+                         "labels with one network in the loop")
+    if args.ensemble is not None and args.error_integral is not None:
+        raise ValueError("--ensemble: an ensemble policy takes the 12 errors only (no --error-integral)")
     training_box = None  # DAgger's random training plants, built (and so checked) once, before any work
     if args.error_integral is not None or args.disturbed_plants:  # bad values refused before any work
         from fwuav_drake.error_integral import ErrorIntegral
@@ -205,7 +213,12 @@ def run(args: argparse.Namespace) -> int:
         train_kw = {}
         if args.algorithm in ("dagger", "dart"):
             train_kw["checkpoint_dir"] = args.progress_dir or (str(args.out) + ".progress")
-        policy, history = cls(**kw).train(demos, rng=np.random.default_rng(args.seed), progress=not args.no_progress,
+        learner = cls(**kw)
+        if args.ensemble is not None:
+            from learn.ensemble import EnsembleLearner
+
+            learner = EnsembleLearner(learner=learner, members=args.ensemble)
+        policy, history = learner.train(demos, rng=np.random.default_rng(args.seed), progress=not args.no_progress,
                                           **train_kw)
     record_recipe(policy, recipe)
     path = save_policy(policy, args.out)
@@ -215,6 +228,7 @@ def run(args: argparse.Namespace) -> int:
         "orbit": str(args.orbit or f"shipped:{shipped_orbit_name(orbit.fingerprint())}"),
         "f0_norm": final["f0_norm"], "train_mse": final["train_mse"],
         "n_pairs": int(final.get("n_pairs_after", final["n_pairs"])), "n_parameters": policy.network.n_parameters,
+        **({"ensemble_members": policy.ensemble_members} if policy.ensemble_members > 1 else {}),
         "data_complete": bool(complete), "wall_s": time.perf_counter() - t0,
         **{k: v for k, v in history.totals.items() if k != "wall_s"},
     }
