@@ -11,8 +11,11 @@ averages those guesses out (measured in ``docs/learning.md``). The mean of netwo
   networks (same architecture) whose output is the mean of theirs; a
   :class:`~learn.learned_policy.LearnedPolicy` takes it in place of a single network, so every
   consumer (the evaluators, the Drake ``PeriodicPolicyController``, checkpoints) flies it unchanged.
-* :class:`EnsembleLearner`: trains ``members`` copies of a learner (BC or COIL) on the same
-  demonstrations, member ``i`` with its own generator spawned from the caller's ``rng``.
+* :class:`EnsembleLearner`: BC or COIL: trains ``members`` copies of the learner on the same
+  demonstrations, member ``i`` with its own generator spawned from the caller's ``rng``. DAgger or
+  DART: runs the algorithm as the paper does (one network in the loop, the same labels as without
+  an ensemble, so its progress directory is shared with a plain run), then fits ``members`` BC
+  networks of its size and trainer on the aggregated data, each with a spawned generator.
 """
 from __future__ import annotations
 
@@ -29,9 +32,9 @@ from .learned_policy import LearnedPolicy
 
 __all__ = ["EnsembleNet", "EnsembleLearner", "ENSEMBLE_ALGORITHMS", "check_members"]
 
-#: The learners an ensemble is made of: those that train on a fixed data set. DAgger and DART
-#: aggregate labels with one network in the loop (the paper's), so they are not ensembled here.
-ENSEMBLE_ALGORITHMS = ("bc", "coil")
+#: The learners an ensemble is made of (DAgger and DART: their aggregated data's fits).
+ENSEMBLE_ALGORITHMS = ("bc", "coil", "dagger", "dart")
+INTERACTIVE = ("dagger", "dart")
 
 
 class EnsembleLearner:
@@ -39,10 +42,11 @@ class EnsembleLearner:
     and fly their mean.
 
     Member ``i`` trains with the ``i``-th generator of ``rng.spawn(members)``, so one seed gives one
-    ensemble, and its members differ only by their generators (weights, data split).
+    ensemble, and its members differ only by their generators (weights, data split). DAgger and
+    DART first run with ``rng`` itself, exactly as without an ensemble (see the module docstring).
 
     Args:
-        learner: the member learner (its settings are every member's).
+        learner: the member learner (its settings are every member's), or the DAgger/DART run.
         members: how many (>= 2).
     """
 
@@ -57,15 +61,31 @@ class EnsembleLearner:
     def hyperparameters(self) -> dict[str, Any]:
         return {**self.learner.hyperparameters(), "ensemble_members": self.members}
 
-    def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator,
-              progress: bool = True) -> tuple[LearnedPolicy, History]:
+    def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator, progress: bool = True,
+              checkpoint_dir: Any = None) -> tuple[LearnedPolicy, History]:
         """``(policy, history)``: the ensemble policy and one history whose records are the
-        members' final records (``member`` numbered from 0) and whose totals sum theirs."""
+        members' final records (``member`` numbered from 0) and whose totals sum theirs (DAgger/DART:
+        the run's records first, then the members'). ``checkpoint_dir`` is DAgger's/DART's progress
+        directory (required for them: the members are fitted on the aggregated data it holds)."""
         rng = check_rng(rng)
         t0 = time.perf_counter()
         policies, records, member_totals = [], [], []
+        member_learner, data = self.learner, demonstrations
+        if self.name in INTERACTIVE:
+            if checkpoint_dir is None:
+                raise ValueError(f"an ensemble {self.name} needs the run's checkpoint_dir (its aggregated data)")
+            from .algorithms import BC
+            from .learning_progress import aggregated_demonstrations
+
+            _, run_history = self.learner.train(demonstrations, rng=rng, progress=progress, checkpoint_dir=checkpoint_dir)
+            records.extend({**r, "member": "run"} for r in run_history.records)
+            member_totals.append(run_history.totals)
+            data = aggregated_demonstrations(checkpoint_dir)
+            member_learner = BC(hidden=self.learner.hidden, trainer=self.learner.trainer, input_pca=self.learner.input_pca)
+        elif checkpoint_dir is not None:
+            raise ValueError(f"{self.name} has no progress directory (checkpoint_dir is for dagger/dart)")
         for i, member_rng in enumerate(rng.spawn(self.members)):
-            policy, history = self.learner.train(demonstrations, rng=member_rng, progress=progress)
+            policy, history = member_learner.train(data, rng=member_rng, progress=progress)
             policies.append(policy)
             records.append({**history.final, "member": i})
             member_totals.append(history.totals)
@@ -73,8 +93,7 @@ class EnsembleLearner:
         ensemble = EnsembleNet(nets)
         with torch.no_grad():
             f0 = float(torch.linalg.norm(ensemble(torch.zeros(1, ensemble.architecture.n_inputs, dtype=torch.float64))))
-        summary = {"n_pairs": len(demonstrations), "f0_norm": f0, "member": "mean",
-                   "train_mse": _ensemble_mse(ensemble, demonstrations)}
+        summary = {"n_pairs": len(data), "f0_norm": f0, "member": "mean", "train_mse": _ensemble_mse(ensemble, data)}
         keys = sorted({k for t in member_totals for k in t if k.startswith("wall_") and k != "wall_s"})
         totals = {k: float(sum(t.get(k, 0.0) for t in member_totals)) for k in keys}
         totals["wall_s"] = time.perf_counter() - t0
@@ -82,7 +101,7 @@ class EnsembleLearner:
         first = policies[0]
         return LearnedPolicy(ensemble, scales=first.scales, variant=first.variant, orbit=first.orbit,
                              algorithm=self.name, hyperparameters=self.hyperparameters(),
-                             dataset_fingerprint=first.dataset_fingerprint, history=history.to_dict(),
+                             dataset_fingerprint=data.fingerprint, history=history.to_dict(),
                              error_integral=first.error_integral), history
 
 

@@ -10,7 +10,7 @@ import numpy as np
 from .demonstrations import Demonstrations
 from .network import CascadeForwardNet
 
-__all__ = ["save_progress", "load_progress", "redo_fit"]
+__all__ = ["save_progress", "load_progress", "aggregated_demonstrations", "redo_fit"]
 
 
 def save_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, Any], iteration: int,
@@ -59,15 +59,34 @@ def load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, 
         if state.get(key) != mine:
             raise ValueError(f"progress in {directory} belongs to another run: its {key} differs "
                              f"(use another directory or delete it)")
-    demos = _read_npz(Path(directory) / "aggregated.npz")
-    if demos.fingerprint != state["aggregated_fingerprint"]:
-        raise ValueError(f"progress in {directory} is inconsistent: aggregated.npz does not match progress.json")
+    demos = aggregated_demonstrations(directory)
     rng.bit_generator.state = state["rng_state"]
     records = list(state["records"])
     elapsed = state.get("elapsed_s")
     if elapsed is None:
         elapsed = sum(v for r in records for k, v in r.items() if k.startswith("wall_"))
     return int(state["iteration"]), demos, records, dict(state["last_fit"]), float(elapsed)
+
+
+def aggregated_demonstrations(directory: Any) -> "Demonstrations":
+    """The aggregated data a DAgger/DART run left in its progress ``directory``, checked against the
+    fingerprint its ``progress.json`` records (one-line ``ValueError`` otherwise)."""
+    import json
+    from pathlib import Path
+
+    from .demonstrations import _read_npz
+
+    p = Path(directory) / "progress.json"
+    if not p.exists():
+        raise ValueError(f"no DAgger/DART progress in {directory} (progress.json is missing)")
+    try:
+        state = json.loads(p.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"progress file {p} is corrupt: {err}") from None
+    demos = _read_npz(Path(directory) / "aggregated.npz")
+    if demos.fingerprint != state.get("aggregated_fingerprint"):
+        raise ValueError(f"progress in {directory} is inconsistent: aggregated.npz does not match progress.json")
+    return demos
 
 
 def redo_fit(trainer: Any, net: CascadeForwardNet, demos: Demonstrations, rng: np.random.Generator,

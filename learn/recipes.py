@@ -14,6 +14,10 @@ its rows as ``"<method> (<recipe>)"`` next to the paper's ``"<method>"``.
   where the learners' first-period slopes must be about twice as accurate as 1287 pairs make them;
   measured worse there (``docs/learning.md``, "Why the reference learners rise"), kept as a named,
   measured option.
+* ``smooth-ensemble``: ``smooth-expert``'s data set and expert, and every method flies the mean of 10
+  networks (:mod:`learn.ensemble`; DAgger/DART: their run as in ``smooth-expert``, then 10 fits on
+  its aggregated data), made for the reference variant, where one fit's closed loop near the orbit
+  contracts or not with the trainer's seed (``docs/learning.md``, "Ensembles").
 
 A recipe's MPC settings are checked against a data set's manifest (:func:`check_dataset_recipe`)
 rather than trusted from the directory name.
@@ -41,12 +45,17 @@ class Recipe:
         dataset: settings of the demonstration data set's generation that differ from the paper's
             (``expert.mpc_dataset.generate_dataset`` keywords named in :data:`DATASET_SETTINGS`),
             as ``(keyword, value)`` pairs (empty: the paper's 1287 expert + 300 zero pairs).
+        ensemble: networks each method's policy averages (1: one, the paper's; :mod:`learn.ensemble`).
+        data_from: the recipe whose data set this one trains on (None: its own,
+            ``data/expert/<variant>-<name>``); it must have the same MPC and data-set settings.
     """
 
     name: str
     summary: str
     mpc: tuple[tuple[str, Any], ...] = ()
     dataset: tuple[tuple[str, Any], ...] = ()
+    ensemble: int = 1
+    data_from: str | None = None
 
     def __post_init__(self) -> None:
         from expert.mpc import MPCConfig
@@ -59,6 +68,8 @@ class Recipe:
         if bad:
             raise ValueError(f"recipe {self.name!r} sets unknown or invalid data-set settings {bad} "
                              f"(known: {', '.join(DATASET_SETTINGS)}, each a count >= 0)")
+        if isinstance(self.ensemble, bool) or not isinstance(self.ensemble, int) or self.ensemble < 1:
+            raise ValueError(f"recipe {self.name!r}: ensemble must be an integer >= 1, got {self.ensemble!r}")
 
     @property
     def is_paper(self) -> bool:
@@ -78,6 +89,10 @@ class Recipe:
         own: dict[str, Any] = {"name": self.name, "mpc": dict(self.mpc)}
         if self.dataset:  # only when set, so the keys of the recipes made before it stay as they were
             own["dataset"] = dict(self.dataset)
+        if self.ensemble > 1:
+            own["ensemble"] = self.ensemble
+        if self.data_from is not None:
+            own["data_from"] = self.data_from
         return {"recipe": own}
 
     def row(self, method_label: str) -> str:
@@ -90,7 +105,10 @@ class Recipe:
         return stage if self.is_paper else f"{self.name}/{stage}"
 
     def data_name(self, variant: str) -> str:
-        """The data-set directory name: ``<variant>`` or ``<variant>-<recipe>``."""
+        """The data-set directory name: ``<variant>`` or ``<variant>-<recipe>`` (of ``data_from``'s
+        recipe when set)."""
+        if self.data_from is not None:
+            return get_recipe(self.data_from).data_name(variant)
         return variant if self.is_paper else f"{variant}-{self.name}"
 
     def dataset_flags(self) -> str:
@@ -120,7 +138,24 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
                              "1200 zero pairs, the paper's draws and seed: its first 1287 pairs are the smooth-expert "
                              "set's); algorithms and budgets the paper's",
            mpc=(("slope_effort_weight", 1e-3),), dataset=(("target_pairs", 5148), ("n_zero", 1200))),
+    Recipe("smooth-ensemble", "the smooth-expert recipe (its data set and expert), every method flying the mean of 10 "
+                              "networks (DAgger/DART: their smooth-expert run, then 10 fits on its aggregated data)",
+           mpc=(("slope_effort_weight", 1e-3),), ensemble=10, data_from="smooth-expert"),
 )}
+
+
+def _check_data_from() -> None:
+    """Each ``data_from`` names a recipe with the same MPC and data-set settings (import-time check)."""
+    for r in RECIPES.values():
+        if r.data_from is None:
+            continue
+        other = RECIPES.get(r.data_from)
+        if other is None or other.mpc != r.mpc or other.dataset != r.dataset or other.data_from is not None:
+            raise ValueError(f"recipe {r.name!r} takes its data from {r.data_from!r}, which is no recipe with its "
+                             "MPC and data-set settings")
+
+
+_check_data_from()
 
 
 def get_recipe(name: str) -> Recipe:

@@ -92,8 +92,10 @@ def test_a_mangled_ensemble_checkpoint_is_refused_in_one_line(coil_ensemble, tmp
 def test_bad_ensembles_are_refused(demos):
     with pytest.raises(ValueError, match="members >= 2"):
         EnsembleLearner(learner=BC(hidden=4), members=1)
-    with pytest.raises(ValueError, match="bc or coil"):
+    with pytest.raises(ValueError, match="bc or coil or dagger or dart"):
         EnsembleLearner(learner=object(), members=2)
+    with pytest.raises(ValueError, match="checkpoint_dir is for dagger/dart"):
+        EnsembleLearner(learner=BC(hidden=4), members=2).train(demos, rng=np.random.default_rng(0), checkpoint_dir="x")
     net = BC(hidden=4)._network(demos)
     with pytest.raises(ValueError, match="one architecture"):
         EnsembleNet([net, BC(hidden=5)._network(demos)])
@@ -120,6 +122,40 @@ def test_train_cli_ensemble(demos, tmp_path, capsys):
     capsys.readouterr()
     assert main(["train", "bc", "--data", str(data), "--ensemble", "1", "--out", str(out)]) == 2
     assert "--ensemble: expected an integer >= 2, got 1" in capsys.readouterr().err
-    assert main(["train", "dagger", "--data", str(data), "--ensemble", "3", "--out", str(out)]) == 2
+    assert main(["train", "coil", "--data", str(data), "--ensemble", "3", "--error-integral", "0", "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert "one network in the loop" in err and len(err.strip().splitlines()) == 1
+    assert "no --error-integral" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_dagger_ensemble_reuses_the_plain_runs_labels_and_fits_the_aggregated_data(demos, reference_orbit, tmp_path):
+    from learn.experts import LinearFeedbackExpert
+    from learn.interactive_learners import DAgger
+    from learn.learning_progress import aggregated_demonstrations
+
+    K = np.random.default_rng(4).normal(size=(60, 12)) * 0.05
+    K = (K.reshape(10, 6, 12) - K.reshape(10, 6, 12).mean(0)).reshape(60, 12)
+    calls = []
+
+    class Counting(LinearFeedbackExpert):
+        def __call__(self, *a, **k):
+            calls.append(1)
+            return super().__call__(*a, **k)
+
+    def dagger():
+        return DAgger(expert=Counting(K, name="stand-in"), orbit=reference_orbit, hidden=5,
+                      trainer=BayesianLMTrainer(epochs=2), iterations=2, periods=1, n_directions=2,
+                      perturbation_scales=(0.05,), steps_per_period=20, label_radius=50.0)
+
+    plain, _ = dagger().train(demos, rng=np.random.default_rng(3), progress=False, checkpoint_dir=tmp_path / "p")
+    n_calls = len(calls)
+    assert n_calls > 0
+    with pytest.raises(ValueError, match="needs the run's checkpoint_dir"):
+        EnsembleLearner(learner=dagger(), members=2).train(demos, rng=np.random.default_rng(3), progress=False)
+    ens, history = EnsembleLearner(learner=dagger(), members=2).train(demos, rng=np.random.default_rng(3), progress=False,
+                                                                       checkpoint_dir=tmp_path / "p")
+    assert len(calls) == n_calls  # the finished run is resumed: no new expert label
+    aggregated = aggregated_demonstrations(tmp_path / "p")
+    assert len(aggregated) > len(demos) and ens.dataset_fingerprint == aggregated.fingerprint
+    assert ens.algorithm == "dagger" and ens.ensemble_members == 2 and ens.network.hidden == 5
+    assert [r["member"] for r in history.records][-3:] == [0, 1, "mean"] and history.records[0]["member"] == "run"
+    assert history.final["n_pairs"] == len(aggregated)

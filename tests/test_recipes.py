@@ -100,13 +100,13 @@ def test_paper_recipe_keeps_every_stage_key(tmp_path: Path, monkeypatch) -> None
 def test_unknown_or_repeated_recipe_is_refused_in_one_line(capsys) -> None:
     from learn.pipeline import PipelineConfig
 
-    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert, smooth-4x-data\)$"):
+    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert, smooth-4x-data, smooth-ensemble\)$"):
         PipelineConfig(recipes=("paper", "edge-data"))
     with pytest.raises(ValueError, match="recipe 'paper' given twice"):
         PipelineConfig(recipes=("paper", "paper"))
     assert main(["pipeline", "--tiny", "--recipe", "paper,edge-data", "--workdir", "/nonexistent/never-made"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert, smooth-4x-data)"]
+    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert, smooth-4x-data, smooth-ensemble)"]
     assert not Path("/nonexistent/never-made").exists()
     # the configuration of a run with recipes round-trips; the paper's alone is not written (old records stay valid)
     c = PipelineConfig(recipes=("paper", SMOOTH))
@@ -293,3 +293,36 @@ def test_train_takes_the_recipe_or_the_weight_for_its_expert(tmp_path: Path, cap
                  "--no-progress"]) == 0
     capsys.readouterr()
     assert read_policy_metadata(out)["hyperparameters"]["recipe"] == SMOOTH
+
+
+def test_the_ensemble_recipe_trains_ten_members_on_smooth_experts_data_and_reuses_its_dagger_labels(
+        tmp_path: Path, capsys) -> None:
+    from learn.checkpoints import read_policy_metadata
+    from learn.learning_progress import aggregated_demonstrations
+    from learn.recipes import get_recipe
+
+    ensemble = get_recipe("smooth-ensemble")
+    assert ensemble.ensemble == 10 and ensemble.data_name("reference") == "reference-smooth-expert"
+    work = tmp_path / "work"
+    args = ["pipeline", "--tiny", "--variant", "reference", "--methods", "bc,dagger", "--workdir", str(work),
+            "--no-progress", "--recipe", f"{SMOOTH},smooth-ensemble"]
+    assert main(args) == 0
+    captured = capsys.readouterr()
+    out = captured.out + captured.err
+    base = work / "reference"
+    assert Path(json.loads((base / "smooth-ensemble" / "data" / "data.json").read_text())["data_dir"]).name == \
+        "reference-smooth-expert"
+    bc = read_policy_metadata(base / "smooth-ensemble" / "train-bc" / "policy.pt")
+    assert bc["ensemble_members"] == 10 and bc["hyperparameters"]["recipe"] == "smooth-ensemble"
+    assert "ensemble_members" not in read_policy_metadata(base / SMOOTH / "train-bc" / "policy.pt")
+    # DAgger: the smooth-expert run's labels, verified and reused, then ten fits on its aggregated data
+    assert f"dagger: starting from the labels of {base / SMOOTH / 'train-dagger' / 'progress'}" in out
+    dagger = read_policy_metadata(base / "smooth-ensemble" / "train-dagger" / "policy.pt")
+    assert dagger["ensemble_members"] == 10
+    shared = aggregated_demonstrations(base / SMOOTH / "train-dagger" / "progress")
+    assert dagger["dataset_fingerprint"] == shared.fingerprint
+    stage = json.loads((base / "smooth-ensemble" / "train-dagger" / "stage.json").read_text())
+    assert stage["info"]["totals"]["wall_expert_s"] == pytest.approx(json.loads(
+        (base / SMOOTH / "train-dagger" / "stage.json").read_text())["info"]["totals"]["wall_expert_s"], rel=0.2)
+    results = json.loads((work / "report" / "reference" / "results.json").read_text())
+    assert "DAgger (smooth-ensemble)" in results["methods"]

@@ -41,8 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="COIL step-8 re-fit starts from the projected network (default) or from fresh random "
                         "weights (the reference; its ||f(0)|| is then ~1e-2, see docs/learning.md)")
     p.add_argument("--ensemble", type=int_flag(minimum=2), default=None, metavar="N",
-                   help="bc/coil: train N members (each with its own generator spawned from --seed) and fly their "
-                        "mean (not the paper's: it flies one network; docs/learning.md 'Ensembles')")
+                   help="train N members (each with its own generator spawned from --seed) and fly their mean; dagger/"
+                        "dart: the run as without it, then N fits on its aggregated data (not the paper's: it "
+                        "flies one network; docs/learning.md 'Ensembles')")
     p.add_argument("--periods", type=int_flag(minimum=1), default=5, help="DAgger/DART roll-out periods (default 5)")
     p.add_argument("--directions", type=int_flag(minimum=1), default=None, help="DAgger/DART initial directions (default 10 / 15)")
     p.add_argument("--label-radius", type=float_flag(minimum=0.0, min_exclusive=True), default=None, metavar="R",
@@ -136,9 +137,6 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--disturbed-plants sets DAgger's roll-out plants; {args.algorithm} has no roll-outs on them")
     if args.error_integral is not None and args.algorithm == "dart":
         raise ValueError("--error-integral: DART labels the expert's own noisy runs, which carry no integral; use dagger")
-    if args.ensemble is not None and args.algorithm not in ("bc", "coil"):
-        raise ValueError(f"--ensemble trains bc or coil members on a fixed data set; {args.algorithm} aggregates "
-                         "labels with one network in the loop")
     if args.ensemble is not None and args.error_integral is not None:
         raise ValueError("--ensemble: an ensemble policy takes the 12 errors only (no --error-integral)")
     training_box = None  # DAgger's random training plants, built (and so checked) once, before any work
@@ -219,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
 
             learner = EnsembleLearner(learner=learner, members=args.ensemble)
         policy, history = learner.train(demos, rng=np.random.default_rng(args.seed), progress=not args.no_progress,
-                                          **train_kw)
+                                        **train_kw)
     record_recipe(policy, recipe)
     path = save_policy(policy, args.out)
     final = history.final

@@ -234,6 +234,7 @@ class Pipeline:
         def run(d: Path) -> dict[str, Any]:
             from learn.algorithms import ALGORITHMS
             from learn.demonstrations import load_demonstrations
+            from learn.ensemble import EnsembleLearner
             from learn.trainers import BayesianLMTrainer
 
             orbit = self._orbit(variant)
@@ -242,15 +243,21 @@ class Pipeline:
             if method == "coil":
                 kw["iterations"] = c.coil_iterations
             rng = np.random.default_rng(c.seed)
+
+            def learner(**extra: Any) -> Any:  # the recipe's ensemble wraps the method's learner
+                plain = ALGORITHMS[method](**kw, **extra)
+                return plain if recipe.ensemble == 1 else EnsembleLearner(learner=plain, members=recipe.ensemble)
+
             if not interactive:
-                policy, history = ALGORITHMS[method](**kw).train(demos, rng=rng, progress=self.progress)
+                policy, history = learner().train(demos, rng=rng, progress=self.progress)
             else:
                 for name, value in (("iterations", settings["iterations"]), ("n_directions", c.rollout_directions),
                                     ("periods", c.rollout_periods)):
                     if value is not None:
                         kw[name] = value
+                self._share_labels(variant, recipe, method, d / "progress")
                 with interactive_expert(orbit, kind, c, recipe=recipe, scheduler=self.scheduler) as expert:
-                    policy, history = ALGORITHMS[method](expert=expert, orbit=orbit, **kw).train(
+                    policy, history = learner(expert=expert, orbit=orbit).train(
                         demos, rng=rng, progress=self.progress, checkpoint_dir=str(d / "progress"))
             record_recipe(policy, recipe)
             save_policy(policy, d / "policy.pt")
@@ -261,6 +268,17 @@ class Pipeline:
 
         return self._stage(variant, recipe.stage(f"train-{method}"), settings, {"orbit": orbit_rec, "data": data_rec},
                            ("policy.pt",), run)
+
+    def _share_labels(self, variant: str, recipe: Recipe, method: str, progress_dir: Path) -> None:
+        """An ensemble recipe's DAgger/DART runs as its ``data_from`` recipe's run does (same expert,
+        data and settings): start from that run's progress, if any, so no label is made twice. The
+        learner re-verifies it (algorithm, settings, initial data, aggregated-data digest)."""
+        if recipe.ensemble == 1 or recipe.data_from is None or progress_dir.exists():
+            return
+        source = self.workdir / variant / get_recipe(recipe.data_from).stage(f"train-{method}") / "progress"
+        if (source / "progress.json").is_file() and not source.is_symlink():
+            shutil.copytree(source, progress_dir, symlinks=True)
+            self.log(f"{self._prefix(variant, recipe)}{method}: starting from the labels of {source}")
 
     def _eval_stage(self, variant: str, recipe: Recipe, method: str, orbit_rec: dict[str, Any],
                     train_rec: dict[str, Any], *, noise: bool) -> dict[str, Any]:
