@@ -138,8 +138,9 @@ def plot_performance(
             top = blended_transform_factory(ax.transData, ax.transAxes)
             ax.plot(at, np.full(at.size, 0.97), transform=top, ls="none", marker="v", ms=5, color="tab:red",
                     clip_on=False, label="where runs diverged (top edge)")
-            ax.annotate(f"{bad.size} diverged", (at[0], 0.97), xycoords=top, xytext=(-5, 0), textcoords="offset points",
-                        fontsize=7, color="tab:red", ha="right", va="center")
+            # right of the last marker, inside the axes (left of the first it ran into the tick labels)
+            ax.annotate(f"{bad.size} diverged", (at[-1], 0.97), xycoords=top, xytext=(5, 0), textcoords="offset points",
+                        fontsize=7, color="tab:red", ha="left", va="center")
         if kept.any():
             lo, hi, med = st.kept_min, st.kept_max, st.kept_median
             label = "all runs: min to max" if kept.all() else "runs that did not diverge: min to max"

@@ -1,0 +1,31 @@
+"""Every committed report with its ``report_data/`` regenerates byte for byte (issue 14): ``fwuav
+report --results`` on a copy of its data and stage records rewrites the same text, table data and
+figures, without the pipeline's stage cache."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from fwuav_drake.cli import main
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+REPORTS = sorted(p.parent.parent for p in RESULTS.glob("*/report_data/report_data.json"))
+FILES = ("report.md", "results.json", "performance.png", "noise_boxplot.png", "closed_loop.png", "orthogonality.png")
+
+
+def test_the_published_reports_with_data_are_found():
+    assert {p.name for p in REPORTS} >= {"consistent", "consistent-smooth-expert"}
+
+
+@pytest.mark.parametrize("folder", REPORTS, ids=[p.name for p in REPORTS])
+def test_a_committed_report_regenerates_byte_for_byte(folder: Path, tmp_path: Path, capsys):
+    work = tmp_path / folder.name
+    shutil.copytree(folder / "report_data", work / "report_data")
+    shutil.copy(folder / "pipeline_stages.json", work / "pipeline_stages.json")
+    assert main(["report", "--results", str(work)]) == 0
+    capsys.readouterr()
+    for name in FILES:
+        if (folder / name).exists():
+            assert (work / name).read_bytes() == (folder / name).read_bytes(), f"{folder.name}/{name} differs"
