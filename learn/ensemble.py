@@ -48,18 +48,27 @@ class EnsembleLearner:
     Args:
         learner: the member learner (its settings are every member's), or the DAgger/DART run.
         members: how many (>= 2).
+        member_hidden: DAgger/DART: the members' hidden units (None: the run's own).
     """
 
-    def __init__(self, *, learner: Any, members: int) -> None:
+    def __init__(self, *, learner: Any, members: int, member_hidden: int | None = None) -> None:
         if getattr(learner, "name", None) not in ENSEMBLE_ALGORITHMS:
             raise ValueError(f"an ensemble is made of {' or '.join(ENSEMBLE_ALGORITHMS)} learners, "
                              f"got {getattr(learner, 'name', type(learner).__name__)!r}")
         self.learner = learner
         self.members = check_members(members)
         self.name = learner.name
+        if member_hidden is not None and (self.name not in INTERACTIVE or isinstance(member_hidden, bool)
+                                          or not isinstance(member_hidden, int) or member_hidden < 1):
+            raise ValueError(f"member_hidden is a positive size for DAgger/DART members (BC/COIL members take the "
+                             f"learner's), got {member_hidden!r} for {self.name}")
+        self.member_hidden = member_hidden
 
     def hyperparameters(self) -> dict[str, Any]:
-        return {**self.learner.hyperparameters(), "ensemble_members": self.members}
+        out = {**self.learner.hyperparameters(), "ensemble_members": self.members}
+        if self.member_hidden is not None:
+            out["member_hidden"] = self.member_hidden
+        return out
 
     def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator, progress: bool = True,
               checkpoint_dir: Any = None) -> tuple[LearnedPolicy, History]:
@@ -81,7 +90,8 @@ class EnsembleLearner:
             records.extend({**r, "member": "run"} for r in run_history.records)
             member_totals.append(run_history.totals)
             data = aggregated_demonstrations(checkpoint_dir)
-            member_learner = BC(hidden=self.learner.hidden, trainer=self.learner.trainer, input_pca=self.learner.input_pca)
+            member_learner = BC(hidden=self.member_hidden or self.learner.hidden, trainer=self.learner.trainer,
+                                input_pca=self.learner.input_pca)
         elif checkpoint_dir is not None:
             raise ValueError(f"{self.name} has no progress directory (checkpoint_dir is for dagger/dart)")
         for i, member_rng in enumerate(rng.spawn(self.members)):

@@ -15,8 +15,8 @@ its rows as ``"<method> (<recipe>)"`` next to the paper's ``"<method>"``.
   measured worse there (``docs/learning.md``, "Why the reference learners rise"), kept as a named,
   measured option.
 * ``smooth-ensemble``: ``smooth-expert``'s data set and expert, and every method flies the mean of 10
-  networks (:mod:`learn.ensemble`; DAgger/DART: their run as in ``smooth-expert``, then 10 fits on
-  its aggregated data), made for the reference variant, where one fit's closed loop near the orbit
+  networks of 60 hidden units (:mod:`learn.ensemble`; DAgger/DART: their run as in ``smooth-expert``,
+  then 10 fits of 60 units on its aggregated data), made for the reference variant, where one fit's closed loop near the orbit
   contracts or not with the trainer's seed (``docs/learning.md``, "Ensembles").
 
 A recipe's MPC settings are checked against a data set's manifest (:func:`check_dataset_recipe`)
@@ -46,6 +46,9 @@ class Recipe:
             (``expert.mpc_dataset.generate_dataset`` keywords named in :data:`DATASET_SETTINGS`),
             as ``(keyword, value)`` pairs (empty: the paper's 1287 expert + 300 zero pairs).
         ensemble: networks each method's policy averages (1: one, the paper's; :mod:`learn.ensemble`).
+        hidden: hidden units of the networks every method's policy flies (None: each method's own
+            default, the paper's 36 for BC/COIL/DART and 60 for DAgger); with an ensemble, DAgger's and
+            DART's runs keep their own size (their labels are shared) and only the members take it.
         data_from: the recipe whose data set this one trains on (None: its own,
             ``data/expert/<variant>-<name>``); it must have the same MPC and data-set settings.
     """
@@ -55,6 +58,7 @@ class Recipe:
     mpc: tuple[tuple[str, Any], ...] = ()
     dataset: tuple[tuple[str, Any], ...] = ()
     ensemble: int = 1
+    hidden: int | None = None
     data_from: str | None = None
 
     def __post_init__(self) -> None:
@@ -70,6 +74,8 @@ class Recipe:
                              f"(known: {', '.join(DATASET_SETTINGS)}, each a count >= 0)")
         if isinstance(self.ensemble, bool) or not isinstance(self.ensemble, int) or self.ensemble < 1:
             raise ValueError(f"recipe {self.name!r}: ensemble must be an integer >= 1, got {self.ensemble!r}")
+        if self.hidden is not None and (isinstance(self.hidden, bool) or not isinstance(self.hidden, int) or self.hidden < 1):
+            raise ValueError(f"recipe {self.name!r}: hidden must be a positive integer or None, got {self.hidden!r}")
 
     @property
     def is_paper(self) -> bool:
@@ -91,6 +97,8 @@ class Recipe:
             own["dataset"] = dict(self.dataset)
         if self.ensemble > 1:
             own["ensemble"] = self.ensemble
+        if self.hidden is not None:
+            own["hidden"] = self.hidden
         if self.data_from is not None:
             own["data_from"] = self.data_from
         return {"recipe": own}
@@ -139,8 +147,9 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
                              "set's); algorithms and budgets the paper's",
            mpc=(("slope_effort_weight", 1e-3),), dataset=(("target_pairs", 5148), ("n_zero", 1200))),
     Recipe("smooth-ensemble", "the smooth-expert recipe (its data set and expert), every method flying the mean of 10 "
-                              "networks (DAgger/DART: their smooth-expert run, then 10 fits on its aggregated data)",
-           mpc=(("slope_effort_weight", 1e-3),), ensemble=10, data_from="smooth-expert"),
+                              "networks of 60 hidden units (DAgger/DART: their smooth-expert run, then 10 fits on its "
+                              "aggregated data)",
+           mpc=(("slope_effort_weight", 1e-3),), ensemble=10, hidden=60, data_from="smooth-expert"),
 )}
 
 

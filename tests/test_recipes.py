@@ -302,7 +302,7 @@ def test_the_ensemble_recipe_trains_ten_members_on_smooth_experts_data_and_reuse
     from learn.recipes import get_recipe
 
     ensemble = get_recipe("smooth-ensemble")
-    assert ensemble.ensemble == 10 and ensemble.data_name("reference") == "reference-smooth-expert"
+    assert ensemble.ensemble == 10 and ensemble.hidden == 60 and ensemble.data_name("reference") == "reference-smooth-expert"
     work = tmp_path / "work"
     args = ["pipeline", "--tiny", "--variant", "reference", "--methods", "bc,dagger", "--workdir", str(work),
             "--no-progress", "--recipe", f"{SMOOTH},smooth-ensemble"]
@@ -314,11 +314,13 @@ def test_the_ensemble_recipe_trains_ten_members_on_smooth_experts_data_and_reuse
         "reference-smooth-expert"
     bc = read_policy_metadata(base / "smooth-ensemble" / "train-bc" / "policy.pt")
     assert bc["ensemble_members"] == 10 and bc["hyperparameters"]["recipe"] == "smooth-ensemble"
+    assert bc["architecture"]["hidden"] == 60
     assert "ensemble_members" not in read_policy_metadata(base / SMOOTH / "train-bc" / "policy.pt")
     # DAgger: the smooth-expert run's labels, verified and reused, then ten fits on its aggregated data
     assert f"dagger: starting from the labels of {base / SMOOTH / 'train-dagger' / 'progress'}" in out
     dagger = read_policy_metadata(base / "smooth-ensemble" / "train-dagger" / "policy.pt")
-    assert dagger["ensemble_members"] == 10
+    assert dagger["ensemble_members"] == 10 and dagger["architecture"]["hidden"] == 60
+    assert dagger["hyperparameters"]["member_hidden"] == 60 and dagger["hyperparameters"]["hidden"] == 60
     shared = aggregated_demonstrations(base / SMOOTH / "train-dagger" / "progress")
     assert dagger["dataset_fingerprint"] == shared.fingerprint
     stage = json.loads((base / "smooth-ensemble" / "train-dagger" / "stage.json").read_text())

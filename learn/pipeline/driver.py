@@ -245,8 +245,12 @@ class Pipeline:
             rng = np.random.default_rng(c.seed)
 
             def learner(**extra: Any) -> Any:  # the recipe's ensemble wraps the method's learner
-                plain = ALGORITHMS[method](**kw, **extra)
-                return plain if recipe.ensemble == 1 else EnsembleLearner(learner=plain, members=recipe.ensemble)
+                size = {} if recipe.hidden is None or (interactive and recipe.ensemble > 1) else {"hidden": recipe.hidden}
+                plain = ALGORITHMS[method](**kw, **size, **extra)
+                if recipe.ensemble == 1:
+                    return plain
+                return EnsembleLearner(learner=plain, members=recipe.ensemble,
+                                       member_hidden=recipe.hidden if interactive else None)
 
             if not interactive:
                 policy, history = learner().train(demos, rng=rng, progress=self.progress)
