@@ -54,7 +54,7 @@ from fwuav_drake.visualization import make_meshcat
 from learn.checkpoints import load_policy_on_its_orbit
 
 #: The best committed policy: COIL trained on the smooth expert's demonstrations (docs/learning.md).
-DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "data" / "policies" / "consistent-smooth-expert" / "train-coil" / "policy.pt"
+DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "data" / "policies" / "consistent" / "train-coil" / "policy.pt"
 
 
 def parse_peak(text: str) -> tuple[float, float, float]:
@@ -97,7 +97,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     meshcat = make_meshcat()  # localhost only; watch live at meshcat.web_url()
     closed_loop = build_closed_loop(orbit=orbit, policy=policy, disturbance=disturbance, meshcat=meshcat,
                                     visualizer_options={"playback_slowdown": args.slowdown})
-    name = "/".join(Path(args.policy).resolve().parts[-3:])  # e.g. consistent-smooth-expert/train-coil/policy.pt
+    name = "/".join(Path(args.policy).resolve().parts[-3:])  # e.g. consistent/train-coil/policy.pt
     title = f"{policy.algorithm} policy {name}, {orbit.variant} model, {disturbance.describe()}, {args.periods} periods"
     trajectory, page = simulate_with_replay(closed_loop, periods=args.periods, out=args.out, title=title)
     at_start, largest = closed_loop.period_errors(trajectory)

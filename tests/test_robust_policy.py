@@ -16,7 +16,7 @@ from learn.integral_policy import SteadyDisturbanceBox
 
 POLICIES = Path(__file__).resolve().parents[1] / "data" / "policies"
 ROBUST = POLICIES / "consistent-robust" / "train-dagger" / "policy.pt"
-SMOOTH_COIL = POLICIES / "consistent-smooth-expert" / "train-coil" / "policy.pt"
+SMOOTH_COIL = POLICIES / "consistent" / "train-coil" / "policy.pt"
 WIND_X = Disturbance(wind=(0.1, 0.0, 0.0))  # forward, m/s
 
 
