@@ -338,12 +338,13 @@ def test_reuse_re_checks_the_recorded_digests(tmp_path: Path, capsys) -> None:
     assert "| BC |" in report_md.read_text()
 
 
-@pytest.mark.parametrize("folder, orbit_name", [("consistent", "consistent"), ("reference-verbatim-orbit", "reference-verbatim")])
+@pytest.mark.parametrize("folder, orbit_name", [("reference-verbatim-orbit", "reference-verbatim")])
 def test_committed_reports_pipeline_text_regenerates_byte_identically(folder: str, orbit_name: str, tmp_path: Path) -> None:
-    """The pipeline's parts of a committed full-budget report (the "Pipeline" section of ``report.md``
-    and ``pipeline_stages.json``) come back byte for byte from its stage records: the defaults in the
-    text are read from their owners, not retyped. (The rest of the report is ``learn.report``'s, from
-    the 20 MB evaluation results that are not committed.)"""
+    """The pipeline's parts of a committed full-budget report without ``report_data/`` (the "Pipeline"
+    section of ``report.md`` and ``pipeline_stages.json``) come back byte for byte from its stage
+    records: the defaults in the text are read from their owners, not retyped. (The rest of such a
+    report is ``learn.report``'s, from the 20 MB evaluation results that are not committed; a report
+    with ``report_data/`` regenerates whole, ``tests/test_committed_reports.py``.)"""
     from fwuav_drake.orbit import shipped_orbit
     from learn.evaluation.initial_conditions import DEFAULT_TRAJECTORY_RUN
     from learn.pipeline import PipelineConfig
