@@ -162,14 +162,17 @@ def plot_performance(
             ax.plot(kk, env["e0"] * np.exp(-g * kk), color="k", ls=":", lw=1.2, label=label)
         div = m.get("divergence_fraction", float(np.mean(~kept)))
         ax.set_yscale("log")
-        ax.set_title(f"{name}  (diverged {share_text(div)})", fontsize=10)
+        # a recipe's row name is long: the share on its own line, or neighbouring titles collide
+        sep = "\n" if "(" in name else "  "
+        ax.set_title(f"{name}{sep}(diverged {share_text(div)})", fontsize=10)
         ax.set_xlabel("flapping periods k")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
     for row in axes:
         row[0].set_ylabel(r"$\|X(kT) - X_d\|_W$")
     if title:
-        fig.suptitle(title, fontsize=11, y=1.03)
+        two_lines = any("(" in n for n in names[:ncols])  # the top titles take a second line (see above)
+        fig.suptitle(title, fontsize=11, y=1.03 + (0.07 / nrows if two_lines else 0.0))
     return _save(fig, path)
 
 
