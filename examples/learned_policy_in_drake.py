@@ -49,6 +49,12 @@ def train_stand_in_policy(orbit, algorithm: str, path: Path, seed: int) -> Path:
     return save_policy(policy, path)
 
 
+
+def _members(policy) -> str:
+    """" (mean of N networks)" for an ensemble checkpoint, "" for one network."""
+    n = getattr(policy, "ensemble_members", 1)
+    return f" (mean of {n} networks)" if n > 1 else ""
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default=None, help="policy checkpoint (.pt); default: train a stand-in")
@@ -78,7 +84,7 @@ def main() -> None:
     meshcat = make_meshcat()  # localhost only; watch live at meshcat.web_url()
     learned = build_closed_loop(orbit=orbit, policy=policy, meshcat=meshcat)
     traj, html = simulate_with_replay(learned, X0, periods=args.periods, out=args.out,
-                                      title=f"{policy.algorithm} policy, {orbit.variant} model, initial error "
+                                      title=f"{policy.algorithm} policy{_members(policy)}, {orbit.variant} model, initial error "
                                             f"{args.perturbation:g}, {args.periods} periods")
     zero = build_closed_loop(orbit=orbit, policy="zero")
     nominal = simulate_diagram(zero, X0, periods=args.periods)

@@ -1,6 +1,7 @@
 """The Drake-systems examples run and produce what they promise."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -41,6 +42,22 @@ def test_learned_policy_example_flies_the_shipped_policy_on_its_own_variant(tmp_
     assert [r[0] for r in rows] == ["0", "1", "2"]
     assert float(rows[2][1]) < float(rows[0][1])  # the learned policy reduces the error
     assert "<title>coil policy, consistent model, initial error 0.5, 2 periods</title>" in (tmp_path / "r.html").read_text()
+
+
+SHIPPED_ENSEMBLE = SHIPPED_COIL.parents[2] / "reference" / "train-dart" / "policy.pt"
+
+
+def test_learned_policy_example_flies_a_shipped_ensemble_on_the_reference_model(tmp_path):
+    text = run("learned_policy_in_drake.py", "--policy", str(SHIPPED_ENSEMBLE), "--periods", "2", "--out", "r.html",
+               cwd=tmp_path)
+    assert "(reference model)" in text
+    # per period: k, learned start (largest), nominal start (largest)
+    rows = [[float(v) for v in re.findall(r"nan|[0-9.]+(?:e[-+]?[0-9]+)?", ln)] for ln in text.splitlines()
+            if ln.strip()[:1].isdigit()]
+    assert [r[0] for r in rows] == [0, 1, 2]
+    assert rows[2][1] < 0.5 * rows[0][1]  # the mean of ten DART fits pulls the error in
+    assert not rows[2][3] <= rows[0][3]  # where the zero policy does not (it grows, or is nan)
+    assert "<title>dart policy (mean of 10 networks), reference model," in (tmp_path / "r.html").read_text()
 
 
 def test_learned_policy_example_reports_a_mismatch_or_a_bad_file_in_one_line(tmp_path):
