@@ -49,11 +49,11 @@ def train_stand_in_policy(orbit, algorithm: str, path: Path, seed: int) -> Path:
     return save_policy(policy, path)
 
 
-
 def _members(policy) -> str:
     """" (mean of N networks)" for an ensemble checkpoint, "" for one network."""
-    n = getattr(policy, "ensemble_members", 1)
+    n = policy.ensemble_members
     return f" (mean of {n} networks)" if n > 1 else ""
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

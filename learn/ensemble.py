@@ -26,9 +26,11 @@ import numpy as np
 import torch
 
 from .algorithm_base import History, check_rng
+from .coil import constraint_value
 from .demonstrations import Demonstrations
 from .ensemble_net import EnsembleNet, check_members
 from .learned_policy import LearnedPolicy
+from .trainers import normalised_mse
 
 __all__ = ["EnsembleNet", "EnsembleLearner", "ENSEMBLE_ALGORITHMS", "check_members"]
 
@@ -99,11 +101,9 @@ class EnsembleLearner:
             policies.append(policy)
             records.append({**history.final, "member": i})
             member_totals.append(history.totals)
-        nets = [p.network for p in policies]
-        ensemble = EnsembleNet(nets)
-        with torch.no_grad():
-            f0 = float(torch.linalg.norm(ensemble(torch.zeros(1, ensemble.architecture.n_inputs, dtype=torch.float64))))
-        summary = {"n_pairs": len(data), "f0_norm": f0, "member": "mean", "train_mse": _ensemble_mse(ensemble, data)}
+        ensemble = EnsembleNet([p.network for p in policies])
+        summary = {"n_pairs": len(data), "f0_norm": float(torch.linalg.norm(constraint_value(ensemble))),
+                   "member": "mean", "train_mse": normalised_mse(ensemble, data.inputs, data.targets)}
         keys = sorted({k for t in member_totals for k in t if k.startswith("wall_") and k != "wall_s"})
         totals = {k: float(sum(t.get(k, 0.0) for t in member_totals)) for k in keys}
         totals["wall_s"] = time.perf_counter() - t0
@@ -114,12 +114,3 @@ class EnsembleLearner:
                              dataset_fingerprint=data.fingerprint, history=history.to_dict(),
                              error_integral=first.error_integral), history
 
-
-def _ensemble_mse(ensemble: EnsembleNet, demos: Demonstrations) -> float:
-    """:func:`learn.trainers.normalised_mse` of the ensemble's mean output (the members share the
-    data set, hence the output scaling)."""
-    with torch.no_grad():
-        x = torch.as_tensor(np.array(demos.inputs, dtype=float))
-        y = torch.as_tensor(np.array(demos.targets, dtype=float))
-        err = (ensemble(x) - y) * ensemble.members[0].output_gain
-    return float((err ** 2).mean())

@@ -62,6 +62,12 @@ class EnsembleNet(nn.Module):
         return sum(m.n_parameters for m in self.members)
 
     @property
+    def output_gain(self) -> torch.Tensor:
+        """The output scaling (``mapminmax`` gain) of the first member: the members are configured on
+        one data set, so it is theirs (what ``learn.trainers.normalised_mse`` normalises by)."""
+        return self.members[0].output_gain
+
+    @property
     def configured(self) -> torch.Tensor:
         """True when every member's scalings are configured."""
         return torch.tensor(all(bool(m.configured) for m in self.members))

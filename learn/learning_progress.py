@@ -45,21 +45,15 @@ def load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, 
     import json
     from pathlib import Path
 
-    from .demonstrations import _read_npz
-
     if directory is None or not (Path(directory) / "progress.json").exists():
         return 0, None, [], {}, 0.0
-    p = Path(directory) / "progress.json"
-    try:
-        state = json.loads(p.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"progress file {p} is corrupt: {err}") from None
+    state = _read_state(Path(directory))
     for key, mine in (("algorithm", algorithm), ("initial_dataset_fingerprint", initial_fingerprint),
                       ("hyperparameters", json.loads(json.dumps(hyperparameters, default=float)))):
         if state.get(key) != mine:
             raise ValueError(f"progress in {directory} belongs to another run: its {key} differs "
                              f"(use another directory or delete it)")
-    demos = aggregated_demonstrations(directory)
+    demos = _verified_aggregate(Path(directory), state)
     rng.bit_generator.state = state["rng_state"]
     records = list(state["records"])
     elapsed = state.get("elapsed_s")
@@ -71,19 +65,30 @@ def load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, 
 def aggregated_demonstrations(directory: Any) -> "Demonstrations":
     """The aggregated data a DAgger/DART run left in its progress ``directory``, checked against the
     fingerprint its ``progress.json`` records (one-line ``ValueError`` otherwise)."""
-    import json
     from pathlib import Path
 
-    from .demonstrations import _read_npz
-
-    p = Path(directory) / "progress.json"
-    if not p.exists():
+    d = Path(directory)
+    if not (d / "progress.json").exists():
         raise ValueError(f"no DAgger/DART progress in {directory} (progress.json is missing)")
+    return _verified_aggregate(d, _read_state(d))
+
+
+def _read_state(directory: Any) -> dict[str, Any]:
+    """``progress.json`` of ``directory`` (a ``Path``), or a one-line ``ValueError`` if corrupt."""
+    import json
+
+    p = directory / "progress.json"
     try:
-        state = json.loads(p.read_text())
+        return json.loads(p.read_text())
     except json.JSONDecodeError as err:
         raise ValueError(f"progress file {p} is corrupt: {err}") from None
-    demos = _read_npz(Path(directory) / "aggregated.npz")
+
+
+def _verified_aggregate(directory: Any, state: dict[str, Any]) -> "Demonstrations":
+    """``aggregated.npz`` of ``directory`` (a ``Path``), checked against the digest ``state`` records."""
+    from .demonstrations import _read_npz
+
+    demos = _read_npz(directory / "aggregated.npz")
     if demos.fingerprint != state.get("aggregated_fingerprint"):
         raise ValueError(f"progress in {directory} is inconsistent: aggregated.npz does not match progress.json")
     return demos
