@@ -28,8 +28,8 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-__all__ = ["Recipe", "RECIPES", "PAPER", "get_recipe", "parse_recipe_names", "governed_mpc_fields",
-           "DATASET_SETTINGS", "check_dataset_recipe", "record_recipe"]
+__all__ = ["Recipe", "RECIPES", "PAPER", "COIL_DATA_SOURCES", "EDGE_MAX_INITIAL_ERROR", "get_recipe", "parse_recipe_names", "governed_mpc_fields",
+           "DATASET_SETTINGS", "check_dataset_recipe", "check_edge_dataset", "record_recipe"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,13 @@ class Recipe:
             DART's runs keep their own size (their labels are shared) and only the members take it.
         data_from: the recipe whose data set this one trains on (None: its own,
             ``data/expert/<variant>-<name>``); it must have the same MPC and data-set settings.
+        coil_data: what COIL trains on besides or instead of the data set, names of
+            :data:`COIL_DATA_SOURCES` (empty: the data set, the paper's): ``"dagger-aggregate"``, the
+            recipe's DAgger run's aggregated data (the data set plus the expert's labels of the
+            states DAgger's roll-outs visited) instead of the data set; ``"edge-draws"``, also the
+            expert pairs of the recipe's edge data set (:meth:`edge_data_name`), made by the same
+            expert from initial conditions drawn inside the evaluation region. Zero pairs follow
+            the data set's ratio (300 per 1287 expert pairs).
     """
 
     name: str
@@ -60,6 +67,7 @@ class Recipe:
     ensemble: int = 1
     hidden: int | None = None
     data_from: str | None = None
+    coil_data: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         from expert.mpc import MPCConfig
@@ -76,6 +84,10 @@ class Recipe:
             raise ValueError(f"recipe {self.name!r}: ensemble must be an integer >= 1, got {self.ensemble!r}")
         if self.hidden is not None and (isinstance(self.hidden, bool) or not isinstance(self.hidden, int) or self.hidden < 1):
             raise ValueError(f"recipe {self.name!r}: hidden must be a positive integer or None, got {self.hidden!r}")
+        bad = [k for k in self.coil_data if k not in COIL_DATA_SOURCES]
+        if bad or len(set(self.coil_data)) != len(self.coil_data):
+            raise ValueError(f"recipe {self.name!r}: coil_data {list(self.coil_data)} must name distinct sources of "
+                             f"{', '.join(COIL_DATA_SOURCES)}")
 
     @property
     def is_paper(self) -> bool:
@@ -101,6 +113,8 @@ class Recipe:
             own["hidden"] = self.hidden
         if self.data_from is not None:
             own["data_from"] = self.data_from
+        if self.coil_data:
+            own["coil_data"] = list(self.coil_data)
         return {"recipe": own}
 
     def row(self, method_label: str) -> str:
@@ -119,6 +133,11 @@ class Recipe:
             return get_recipe(self.data_from).data_name(variant)
         return variant if self.is_paper else f"{variant}-{self.name}"
 
+    def edge_data_name(self, variant: str) -> str:
+        """The edge data set's directory name, ``<data set>-edge`` (``reference-smooth-expert-edge``):
+        the recipe's data set's generation with ``--max-initial-error`` :data:`EDGE_MAX_INITIAL_ERROR`."""
+        return f"{self.data_name(variant)}-edge"
+
     def dataset_flags(self) -> str:
         """The ``fwuav expert dataset`` flags that make this recipe's data set (``""`` for the paper)."""
         return "".join(f" --{k.replace('_', '-')} {v:g}" for k, v in self.mpc)
@@ -133,6 +152,15 @@ class Recipe:
 #: key that records it. A data set is checked against the settings its recipe sets (only those: a
 #: smaller set of the paper's draws, as the tests and quick runs make, is still the paper's kind).
 DATASET_SETTINGS: dict[str, str] = {"target_pairs": "target_pairs", "n_zero": "n_zero_pairs"}
+
+#: What COIL may train on besides or instead of the data set (:attr:`Recipe.coil_data`).
+COIL_DATA_SOURCES: dict[str, str] = {
+    "dagger-aggregate": "the recipe's DAgger run's aggregated data instead of the data set",
+    "edge-draws": "the expert pairs of the recipe's edge data set (initial conditions inside the evaluation region)",
+}
+#: The edge data set's rule: initial conditions drawn as the data set's, kept when ``||X0 - X_d||_W``
+#: is below this (the evaluation set's own rule).
+EDGE_MAX_INITIAL_ERROR = 1.0
 
 PAPER = Recipe("paper", "the paper's recipe (algorithms, budgets, MPC objective)")
 
@@ -150,6 +178,11 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
                               "networks of 60 hidden units (DAgger/DART: their smooth-expert run, then 10 fits on its "
                               "aggregated data)",
            mpc=(("slope_effort_weight", 1e-3),), ensemble=10, hidden=60, data_from="smooth-expert"),
+    Recipe("smooth-ensemble-edge", "the smooth-ensemble recipe with 20 members, and COIL trained on the DAgger run's "
+                                   "aggregated data plus the expert pairs of 436 more draws inside the evaluation "
+                                   "region (the edge data set)",
+           mpc=(("slope_effort_weight", 1e-3),), ensemble=20, hidden=60, data_from="smooth-expert",
+           coil_data=("dagger-aggregate", "edge-draws")),
 )}
 
 
@@ -212,6 +245,15 @@ def check_dataset_recipe(manifest: Mapping[str, Any], recipe: Recipe, where: str
         if have != want:
             raise ValueError(f"expert data set {where} does not belong to the recipe {recipe.name!r}: its "
                              f"{DATASET_SETTINGS[k]} is {have}, the recipe's is {want}")
+
+
+def check_edge_dataset(manifest: Mapping[str, Any], where: str | Path) -> None:
+    """Refuse (one line) an edge data set (``"edge-draws"``) not drawn inside the evaluation region:
+    its manifest's ``max_initial_error`` must be :data:`EDGE_MAX_INITIAL_ERROR`."""
+    have = manifest.get("max_initial_error")
+    if have != EDGE_MAX_INITIAL_ERROR:
+        raise ValueError(f"expert data set {where} is no edge data set: its max_initial_error is {have}, "
+                         f"the edge rule's is {EDGE_MAX_INITIAL_ERROR:g}")
 
 
 def record_recipe(policy: Any, recipe: Recipe) -> None:

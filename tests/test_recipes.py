@@ -35,6 +35,7 @@ PAPER_REPORT_KEYS_AT_4BCCBA5 = {
     "tiny": {"reference/report": "7400059fbe21c21ac3b3ba9a1b0aa391ee019fcef60fc865187b9f86449b097a"},
 }
 SMOOTH = "smooth-expert"
+EDGE_RECIPE = "smooth-ensemble-edge"
 
 
 def _captured_keys(root: Path, monkeypatch, report_args: dict | None = None) -> dict[str, dict[str, object]]:
@@ -100,13 +101,13 @@ def test_paper_recipe_keeps_every_stage_key(tmp_path: Path, monkeypatch) -> None
 def test_unknown_or_repeated_recipe_is_refused_in_one_line(capsys) -> None:
     from learn.pipeline import PipelineConfig
 
-    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert, smooth-4x-data, smooth-ensemble\)$"):
+    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert, smooth-4x-data, smooth-ensemble, smooth-ensemble-edge\)$"):
         PipelineConfig(recipes=("paper", "edge-data"))
     with pytest.raises(ValueError, match="recipe 'paper' given twice"):
         PipelineConfig(recipes=("paper", "paper"))
     assert main(["pipeline", "--tiny", "--recipe", "paper,edge-data", "--workdir", "/nonexistent/never-made"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert, smooth-4x-data, smooth-ensemble)"]
+    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert, smooth-4x-data, smooth-ensemble, smooth-ensemble-edge)"]
     assert not Path("/nonexistent/never-made").exists()
     # the configuration of a run with recipes round-trips; the paper's alone is not written (old records stay valid)
     c = PipelineConfig(recipes=("paper", SMOOTH))
@@ -328,3 +329,65 @@ def test_the_ensemble_recipe_trains_ten_members_on_smooth_experts_data_and_reuse
         (base / SMOOTH / "train-dagger" / "stage.json").read_text())["info"]["totals"]["wall_expert_s"], rel=0.2)
     results = json.loads((work / "report" / "reference" / "results.json").read_text())
     assert "DAgger (smooth-ensemble)" in results["methods"]
+
+
+def test_coil_of_the_edge_recipe_trains_on_daggers_aggregate_and_the_edge_draws(tmp_path: Path, capsys) -> None:
+    import numpy as np
+
+    from learn.checkpoints import read_policy_metadata
+    from learn.demonstrations import load_demonstrations
+    from learn.learning_progress import aggregated_demonstrations
+    from learn.pipeline.stage_cache import StageCache
+    from learn.recipes import get_recipe
+
+    edge = get_recipe(EDGE_RECIPE)
+    assert edge.coil_data == ("dagger-aggregate", "edge-draws") and edge.edge_data_name("reference") == \
+        "reference-smooth-expert-edge"
+    work = tmp_path / "work"
+    args = ["pipeline", "--tiny", "--variant", "reference", "--methods", "dagger,coil", "--workdir", str(work),
+            "--no-progress", "--recipe", f"{SMOOTH},{EDGE_RECIPE}"]
+    assert main(args) == 0
+    out = "".join(capsys.readouterr())
+    base = work / "reference" / EDGE_RECIPE
+    assert Path(json.loads((base / "edge-data" / "data.json").read_text())["data_dir"]).name == "reference-smooth-expert-edge"
+    assert "edge data: " in out  # the tiny preset has no edge set either: its stand-in is said
+    # the expected set, built here from its two parts: DAgger's expert pairs, the edge pairs, zeros 300 per 1287
+    agg = aggregated_demonstrations(base / "train-dagger" / "progress")
+    extra = load_demonstrations(base / "edge-data" / "demonstrations.npz")
+    x = np.vstack([agg.inputs[~agg.is_zero_pair], extra.inputs[~extra.is_zero_pair]])
+    n_zero = max(1, round(len(x) * 300 / 1287))
+    coil = read_policy_metadata(base / "train-coil" / "policy.pt")
+    assert json.loads((base / "train-coil" / "stage.json").read_text())["info"]["n_pairs"] == len(x) + n_zero
+    rebuilt = type(agg)(inputs=np.vstack([x, np.zeros((n_zero, x.shape[1]))]),
+                        targets=np.vstack([agg.targets[~agg.is_zero_pair], extra.targets[~extra.is_zero_pair],
+                                           np.zeros((n_zero, 60))]),
+                        is_zero_pair=np.r_[np.zeros(len(x), bool), np.ones(n_zero, bool)])
+    assert coil["dataset_fingerprint"] == rebuilt.fingerprint
+    # its stage key holds DAgger's and the edge data's outputs: a change in either retrains COIL
+    read = lambda name: json.loads((work / "reference" / name / "stage.json").read_text())  # noqa: E731
+    stage = read(f"{EDGE_RECIPE}/train-coil")
+    inputs = {"orbit": read("orbit"), "data": read(f"{EDGE_RECIPE}/data"), "train-dagger": read(f"{EDGE_RECIPE}/train-dagger"),
+              "edge-data": read(f"{EDGE_RECIPE}/edge-data")}
+    assert stage["key"] == StageCache.key(f"{EDGE_RECIPE}/train-coil", "reference", stage["settings"], inputs)
+    # a recipe whose COIL reads DAgger's data refuses a run without DAgger, in one line, before any stage
+    bad = ["pipeline", "--tiny", "--variant", "reference", "--methods", "coil", "--workdir", str(tmp_path / "w2"),
+           "--no-progress", "--recipe", EDGE_RECIPE]
+    assert main(bad) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"fwuav pipeline: error: recipe '{EDGE_RECIPE}' trains COIL on the DAgger run's aggregated data: "
+                   "--methods must include dagger"]
+    assert not (tmp_path / "w2").exists()
+
+
+def test_edge_data_set_and_coil_sources_are_checked(tmp_path: Path) -> None:
+    from learn.recipes import Recipe, check_edge_dataset
+
+    with pytest.raises(ValueError, match=r"^recipe 'x': coil_data \['edge'\] must name distinct sources of "
+                                         r"dagger-aggregate, edge-draws$"):
+        Recipe("x", "bad", coil_data=("edge",))
+    with pytest.raises(ValueError, match="must name distinct sources"):
+        Recipe("x", "bad", coil_data=("edge-draws", "edge-draws"))
+    with pytest.raises(ValueError, match=r"^expert data set D is no edge data set: its max_initial_error is None, "
+                                         r"the edge rule's is 1$"):
+        check_edge_dataset({"max_initial_error": None}, "D")
+    check_edge_dataset({"max_initial_error": 1.0}, "D")

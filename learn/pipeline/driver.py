@@ -16,14 +16,15 @@ import numpy as np
 from fwuav_drake.fileio import atomic_write_json
 from learn.checkpoints import load_policy, save_policy
 
-from learn.recipes import PAPER, Recipe, check_dataset_recipe, get_recipe, record_recipe
+from learn.recipes import PAPER, Recipe, check_dataset_recipe, check_edge_dataset, get_recipe, record_recipe
 
 from .interactive_expert import expert_label, interactive_expert
 from .pipeline_config import METHODS, PIPELINE_FORMAT, PipelineConfig
 from .published_report import STAGES_FILE, render_published_report
 from .report_text import write_stages_summary
 from .stage_cache import StageCache, digest, file_digest
-from .training_data import dataset_expert_time, expert_data_dir, missing_dataset, prepare_demonstrations
+from .training_data import (coil_training_set, dataset_expert_time, expert_data_dir, missing_dataset,
+                            prepare_demonstrations)
 
 __all__ = ["Pipeline", "run_pipeline", "regenerate_report"]
 
@@ -59,8 +60,13 @@ class Pipeline:
         self.warnings: list[str] = []
         self.cache = StageCache(log=self.log, warn=self._warn)
         self.recipes: tuple[Recipe, ...] = tuple(get_recipe(r) for r in config.recipes)
-        self._n_stages = len(config.variants) * (3 + len(self.recipes) * (1 + 3 * len(config.methods)))
+        self._n_stages = len(config.variants) * (3 + sum(1 + ("edge-draws" in r.coil_data) + 3 * len(config.methods)
+                                                         for r in self.recipes))
         self._orbits: dict[str, Any] = {}
+        for recipe in self.recipes:  # before any work: COIL's data may be DAgger's
+            if "dagger-aggregate" in recipe.coil_data and "coil" in config.methods and "dagger" not in config.methods:
+                raise ValueError(f"recipe {recipe.name!r} trains COIL on the DAgger run's aggregated data: "
+                                 f"--methods must include dagger")
         self._data_sources: dict[tuple[str, str], str | None] = {}
 
     @property
@@ -124,11 +130,15 @@ class Pipeline:
             return
         for variant in self.config.variants:
             for recipe in self.recipes:
-                man = expert_data_dir(self.config, variant, recipe) / "manifest.json"
-                if man.exists():
-                    check_dataset_recipe(json.loads(man.read_text()), recipe, man.parent)
-                elif not self.config.allow_partial_data:
-                    raise missing_dataset(variant, recipe, man.parent)
+                for edge in (False, True) if "edge-draws" in recipe.coil_data else (False,):
+                    man = expert_data_dir(self.config, variant, recipe, edge=edge) / "manifest.json"
+                    if man.exists():
+                        m = json.loads(man.read_text())
+                        check_dataset_recipe(m, recipe, man.parent)
+                        if edge:
+                            check_edge_dataset(m, man.parent)
+                    elif not self.config.allow_partial_data:
+                        raise missing_dataset(variant, recipe, man.parent, edge=edge)
 
     # ---------------------------------------------------------------------------- stages ----
     def _orbit_stage(self, variant: str) -> dict[str, Any]:
@@ -177,11 +187,13 @@ class Pipeline:
         return self._stage(variant, "orthogonality", settings, {"orbit": orbit_rec},
                            ("orthogonality.npz", "orthogonality.json"), run)
 
-    def _data_stage(self, variant: str, recipe: Recipe, orbit_rec: dict[str, Any]) -> dict[str, Any]:
+    def _data_stage(self, variant: str, recipe: Recipe, orbit_rec: dict[str, Any], *, edge: bool = False) -> dict[str, Any]:
+        """The training data of ``variant`` under ``recipe`` (stage ``data``), or with ``edge`` the
+        recipe's edge data set (stage ``edge-data``, the extra COIL data of ``"edge-draws"``)."""
         from learn.demonstrations import save_demonstrations
 
         c = self.config
-        data_dir = expert_data_dir(c, variant, recipe)
+        data_dir = expert_data_dir(c, variant, recipe, edge=edge)
         man = data_dir / "manifest.json"
         committed = None
         if c.data_source == "auto" and man.exists():
@@ -202,9 +214,13 @@ class Pipeline:
             atomic_write_json(d / "data.json", _json_ready(info))
             return info
 
-        rec = self._stage(variant, recipe.stage("data"), settings, {"orbit": orbit_rec},
+        rec = self._stage(variant, recipe.stage("edge-data" if edge else "data"), settings, {"orbit": orbit_rec},
                           ("demonstrations.npz", "data.json"), run)
-        self._note_data(variant, recipe, rec)
+        if edge:
+            for w in rec.get("info", {}).get("warnings", []):
+                self._warn(f"{self._prefix(variant, recipe)}edge data: {w}")
+        else:
+            self._note_data(variant, recipe, rec)
         return rec
 
     def _note_data(self, variant: str, recipe: Recipe, data_rec: Mapping[str, Any]) -> None:
@@ -218,7 +234,9 @@ class Pipeline:
                        f"its MPC settings do not apply to them")
 
     def _train_stage(self, variant: str, recipe: Recipe, method: str, orbit_rec: dict[str, Any],
-                     data_rec: dict[str, Any]) -> dict[str, Any]:
+                     data_rec: dict[str, Any], coil_inputs: Mapping[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+        """One method's policy; ``coil_inputs``: the records of the stages COIL's ``recipe.coil_data``
+        reads (``train-dagger``, ``edge-data``)."""
         c = self.config
         settings: dict[str, Any] = {"method": method, "seed": c.seed, "epochs": c.epochs}
         if method == "coil":
@@ -239,6 +257,8 @@ class Pipeline:
 
             orbit = self._orbit(variant)
             demos = load_demonstrations(d.parent / "data" / "demonstrations.npz")
+            if method == "coil" and recipe.coil_data:
+                demos = coil_training_set(d.parent, recipe, demos, data_rec.get("info", {}))
             kw: dict[str, Any] = {"trainer": BayesianLMTrainer(epochs=c.epochs)}
             if method == "coil":
                 kw["iterations"] = c.coil_iterations
@@ -270,8 +290,15 @@ class Pipeline:
                     "n_pairs": int(final.get("n_pairs_after", final["n_pairs"])), "totals": history.totals,
                     "expert": expert_label(kind, c, recipe) if interactive else None}
 
-        return self._stage(variant, recipe.stage(f"train-{method}"), settings, {"orbit": orbit_rec, "data": data_rec},
-                           ("policy.pt",), run)
+        inputs = {"orbit": orbit_rec, "data": data_rec, **(coil_inputs or {})}
+        return self._stage(variant, recipe.stage(f"train-{method}"), settings, inputs, ("policy.pt",), run)
+
+    @staticmethod
+    def _coil_inputs(recipe: Recipe, recs: Mapping[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+        """The records of the stages COIL reads under ``recipe.coil_data`` (DAgger trains before COIL)."""
+        wanted = (("train-dagger",) if "dagger-aggregate" in recipe.coil_data else ()) + \
+                 (("edge-data",) if "edge-draws" in recipe.coil_data else ())
+        return {s: recs[recipe.stage(s)] for s in wanted}
 
     def _share_labels(self, variant: str, recipe: Recipe, method: str, progress_dir: Path) -> None:
         """An ensemble recipe's DAgger/DART runs as its ``data_from`` recipe's run does (same expert,
@@ -391,9 +418,12 @@ class Pipeline:
             recs["orbit"] = self._orbit_stage(variant)
             for r in self.recipes:  # each recipe: its own data set, policies and evaluations
                 recs[r.stage("data")] = self._data_stage(variant, r, recs["orbit"])
+                if "edge-draws" in r.coil_data:
+                    recs[r.stage("edge-data")] = self._data_stage(variant, r, recs["orbit"], edge=True)
                 self._expert_warning(variant, r)
                 for k in methods:
-                    recs[r.stage(f"train-{k}")] = self._train_stage(variant, r, k, recs["orbit"], recs[r.stage("data")])
+                    recs[r.stage(f"train-{k}")] = self._train_stage(variant, r, k, recs["orbit"], recs[r.stage("data")],
+                                                                    coil_inputs=self._coil_inputs(r, recs) if k == "coil" else None)
                 for noise in (False, True):
                     for k in methods:
                         name = r.stage(f"{'noise' if noise else 'eval'}-{k}")

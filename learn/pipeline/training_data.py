@@ -10,6 +10,7 @@ usable pairs exist, a small data set labelled by the stand-in LQR expert
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -19,7 +20,7 @@ from learn.recipes import PAPER, Recipe, check_dataset_recipe
 
 from .pipeline_config import PipelineConfig
 
-__all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin_demonstrations",
+__all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin_demonstrations", "coil_training_set",
            "expert_data_dir", "zero_pairs_for", "dataset_expert_time", "missing_dataset"]
 
 #: The committed expert data sets (``data/expert/<variant>``) of a source checkout.
@@ -30,12 +31,14 @@ REPO_DATA = Path(__file__).resolve().parents[2] / "data" / "expert"
 PAPER_EXPERT_PAIRS = 1287
 
 
-def expert_data_dir(config: PipelineConfig, variant: str, recipe: Recipe = PAPER) -> Path:
+def expert_data_dir(config: PipelineConfig, variant: str, recipe: Recipe = PAPER, *, edge: bool = False) -> Path:
     """The expert data-set directory of ``variant`` under ``recipe``: for the paper's recipe
     ``config.data_dir`` or ``data/expert/<variant>``; for another recipe
-    ``<config.data_dir or data/expert>/<variant>-<recipe>``."""
-    if not recipe.is_paper:
-        return (REPO_DATA if config.data_dir is None else Path(config.data_dir)) / recipe.data_name(variant)
+    ``<config.data_dir or data/expert>/<variant>-<recipe>``; with ``edge`` the recipe's edge data set
+    ``<...>/<data set>-edge`` (:meth:`learn.recipes.Recipe.edge_data_name`)."""
+    if edge or not recipe.is_paper:
+        name = recipe.edge_data_name(variant) if edge else recipe.data_name(variant)
+        return (REPO_DATA if config.data_dir is None else Path(config.data_dir)) / name
     if config.data_dir is None:
         return REPO_DATA / variant
     p = Path(config.data_dir)
@@ -88,14 +91,18 @@ def _usable(inputs: np.ndarray, min_pairs: int) -> bool:
     return len(inputs) >= min_pairs and bool(np.any(np.linalg.norm(inputs, axis=1) > 1.0))
 
 
-def missing_dataset(variant: str, recipe: Recipe, data_dir: Path) -> FileNotFoundError:
-    """The error of a full run without its data set: it names the command that makes it."""
+def missing_dataset(variant: str, recipe: Recipe, data_dir: Path, *, edge: bool = False) -> FileNotFoundError:
+    """The error of a full run without its data set (``edge``: its edge data set): it names the
+    command that makes it."""
     from expert.mpc_dataset import N_ZERO_PAIRS
+    from learn.recipes import EDGE_MAX_INITIAL_ERROR
 
     size = f" --target-pairs {recipe.dataset_value('target_pairs', PAPER_EXPERT_PAIRS)}"
     n_zero = recipe.dataset_value("n_zero", N_ZERO_PAIRS)
     if n_zero != N_ZERO_PAIRS:
         size += f" --n-zero {n_zero}"
+    if edge:
+        size += f" --max-initial-error {EDGE_MAX_INITIAL_ERROR:g}"
     return FileNotFoundError(f"no expert data set in {data_dir}; generate it with 'fwuav expert dataset "
                              f"--variant {variant} --n-ics 2000 --seed 0{size}{recipe.dataset_flags()} --out {data_dir}'")
 
@@ -170,6 +177,32 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, recipe: Recipe
                             f"training data were labelled by the stand-in LQR expert (learn.experts.lqr_expert), NOT the "
                             f"MPC expert: {counts['n_expert_pairs']} expert pairs + {counts['n_zero_pairs']} zero pairs")
     return demos, info
+
+
+def coil_training_set(recipe_dir: Path, recipe: Recipe, demos: Any, data_info: Mapping[str, Any]) -> Any:
+    """COIL's training set under ``recipe.coil_data`` (``recipe_dir``: the recipe's stage folder of
+    one variant): the data set ``demos`` or, with ``"dagger-aggregate"``, the DAgger run's
+    aggregated data (re-verified against its ``progress.json``), then with ``"edge-draws"`` the
+    expert pairs of the ``edge-data`` stage; expert pairs in that order, then zero pairs in the data
+    set's ratio (``data_info``: the data stage's record; its manifest's, else 300 per 1287)."""
+    from learn.demonstrations import Demonstrations, load_demonstrations
+    from learn.learning_progress import aggregated_demonstrations
+
+    parts, names = [demos], ["data set"]
+    if "dagger-aggregate" in recipe.coil_data:
+        parts, names = [aggregated_demonstrations(recipe_dir / "train-dagger" / "progress")], ["DAgger aggregate"]
+    if "edge-draws" in recipe.coil_data:
+        parts.append(load_demonstrations(recipe_dir / "edge-data" / "demonstrations.npz"))
+        names.append("edge draws")
+    if len({p.n_inputs for p in parts}) != 1:
+        raise ValueError(f"COIL's training sets ({', '.join(names)}) have different input sizes")
+    keep = [~p.is_zero_pair for p in parts]
+    x = np.concatenate([p.inputs[k] for p, k in zip(parts, keep)])
+    y = np.concatenate([p.targets[k] for p, k in zip(parts, keep)])
+    man_path = Path(str(data_info.get("data_dir", ""))) / "manifest.json"
+    manifest = json.loads(man_path.read_text()) if data_info.get("data_dir") and man_path.is_file() else None
+    meta = dict(parts[0].metadata, union_of=names)
+    return Demonstrations(inputs=x, targets=y, metadata=meta).with_zero_pairs(zero_pairs_for(len(x), manifest))
 
 
 def dataset_expert_time(data_info: Mapping[str, Any]) -> dict[str, Any] | None:
