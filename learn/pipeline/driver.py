@@ -16,15 +16,15 @@ import numpy as np
 from fwuav_drake.fileio import atomic_write_json
 from learn.checkpoints import load_policy, save_policy
 
-from learn.recipes import PAPER, Recipe, check_dataset_recipe, check_edge_dataset, get_recipe, record_recipe
+from learn.recipes import PAPER, Recipe, get_recipe, record_recipe
 
 from .interactive_expert import expert_label, interactive_expert
 from .pipeline_config import METHODS, PIPELINE_FORMAT, PipelineConfig
 from .published_report import STAGES_FILE, render_published_report
 from .report_text import write_stages_summary
 from .stage_cache import StageCache, digest, file_digest
-from .training_data import (coil_training_set, dataset_expert_time, expert_data_dir, missing_dataset,
-                            prepare_demonstrations)
+from .training_data import (check_recipe_data, check_recipe_methods, coil_training_set, dataset_expert_time,
+                            expert_data_dir, prepare_demonstrations)
 
 __all__ = ["Pipeline", "run_pipeline", "regenerate_report"]
 
@@ -63,10 +63,7 @@ class Pipeline:
         self._n_stages = len(config.variants) * (3 + sum(1 + ("edge-draws" in r.coil_data) + 3 * len(config.methods)
                                                          for r in self.recipes))
         self._orbits: dict[str, Any] = {}
-        for recipe in self.recipes:  # before any work: COIL's data may be DAgger's
-            if "dagger-aggregate" in recipe.coil_data and "coil" in config.methods and "dagger" not in config.methods:
-                raise ValueError(f"recipe {recipe.name!r} trains COIL on the DAgger run's aggregated data: "
-                                 f"--methods must include dagger")
+        check_recipe_methods(config, self.recipes)  # before any work: COIL's data may be DAgger's
         self._data_sources: dict[tuple[str, str], str | None] = {}
 
     @property
@@ -121,24 +118,6 @@ class Pipeline:
                        + ("" if not recipe.mpc else ": the recipe's MPC settings do not apply to it"))
         elif c.mpc_steps_per_period is not None or c.mpc_iterations is not None:
             self._warn(f"{head}DAgger and DART query the {expert_label(kind, c, recipe)}")
-
-    def _check_recipe_data(self) -> None:
-        """Before any stage: every recipe's committed data set must have been made with the recipe's
-        MPC settings (read from its manifest, not trusted from the directory name), and a full run
-        needs every data set it trains on."""
-        if self.config.data_source != "auto":
-            return
-        for variant in self.config.variants:
-            for recipe in self.recipes:
-                for edge in (False, True) if "edge-draws" in recipe.coil_data else (False,):
-                    man = expert_data_dir(self.config, variant, recipe, edge=edge) / "manifest.json"
-                    if man.exists():
-                        m = json.loads(man.read_text())
-                        check_dataset_recipe(m, recipe, man.parent)
-                        if edge:
-                            check_edge_dataset(m, man.parent)
-                    elif not self.config.allow_partial_data:
-                        raise missing_dataset(variant, recipe, man.parent, edge=edge)
 
     # ---------------------------------------------------------------------------- stages ----
     def _orbit_stage(self, variant: str) -> dict[str, Any]:
@@ -412,7 +391,7 @@ class Pipeline:
         reports: dict[str, str] = {}
         c = self.config
         methods = [k for _, k in METHODS if k in c.methods]
-        self._check_recipe_data()
+        check_recipe_data(self.config, self.recipes)
         for variant in c.variants:
             recs: dict[str, dict[str, Any]] = {}
             recs["orbit"] = self._orbit_stage(variant)

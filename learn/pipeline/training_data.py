@@ -16,11 +16,12 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from learn.recipes import PAPER, Recipe, check_dataset_recipe
+from learn.recipes import PAPER, Recipe, check_dataset_recipe, check_edge_dataset
 
 from .pipeline_config import PipelineConfig
 
 __all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin_demonstrations", "coil_training_set",
+           "check_recipe_data", "check_recipe_methods",
            "expert_data_dir", "zero_pairs_for", "dataset_expert_time", "missing_dataset"]
 
 #: The committed expert data sets (``data/expert/<variant>``) of a source checkout.
@@ -177,6 +178,33 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, recipe: Recipe
                             f"training data were labelled by the stand-in LQR expert (learn.experts.lqr_expert), NOT the "
                             f"MPC expert: {counts['n_expert_pairs']} expert pairs + {counts['n_zero_pairs']} zero pairs")
     return demos, info
+
+
+def check_recipe_methods(config: PipelineConfig, recipes: tuple[Recipe, ...]) -> None:
+    """Refuse (one line) a recipe whose COIL trains on DAgger's data in a run without DAgger."""
+    for recipe in recipes:
+        if "dagger-aggregate" in recipe.coil_data and "coil" in config.methods and "dagger" not in config.methods:
+            raise ValueError(f"recipe {recipe.name!r} trains COIL on the DAgger run's aggregated data: "
+                             f"--methods must include dagger")
+
+
+def check_recipe_data(config: PipelineConfig, recipes: tuple[Recipe, ...]) -> None:
+    """Before any stage: every recipe's committed data set (and edge data set) must have been made
+    with the recipe's MPC settings (read from its manifest, not trusted from the directory name),
+    and a full run needs every data set it trains on."""
+    if config.data_source != "auto":
+        return
+    for variant in config.variants:
+        for recipe in recipes:
+            for edge in (False, True) if "edge-draws" in recipe.coil_data else (False,):
+                man = expert_data_dir(config, variant, recipe, edge=edge) / "manifest.json"
+                if man.exists():
+                    m = json.loads(man.read_text())
+                    check_dataset_recipe(m, recipe, man.parent)
+                    if edge:
+                        check_edge_dataset(m, man.parent)
+                elif not config.allow_partial_data:
+                    raise missing_dataset(variant, recipe, man.parent, edge=edge)
 
 
 def coil_training_set(recipe_dir: Path, recipe: Recipe, demos: Any, data_info: Mapping[str, Any]) -> Any:
