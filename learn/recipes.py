@@ -18,6 +18,10 @@ its rows as ``"<method> (<recipe>)"`` next to the paper's ``"<method>"``.
   networks of 60 hidden units (:mod:`learn.ensemble`; DAgger/DART: their run as in ``smooth-expert``,
   then 10 fits of 60 units on its aggregated data), made for the reference variant, where one fit's closed loop near the orbit
   contracts or not with the trainer's seed (``docs/learning.md``, "Ensembles").
+* ``smooth-ensemble-edge``: ``smooth-ensemble`` with 20 members, and COIL trained on the DAgger run's
+  aggregated data plus the expert pairs of the edge data set (the data set's draws kept inside the
+  evaluation region), chosen on held-out draws of initial conditions (``docs/learning.md``, "The
+  edge rises screened on held-out draws").
 
 A recipe's MPC settings are checked against a data set's manifest (:func:`check_dataset_recipe`)
 rather than trusted from the directory name.
