@@ -55,9 +55,9 @@ def test_learned_policy_example_flies_a_shipped_ensemble_on_the_reference_model(
     rows = [[float(v) for v in re.findall(r"nan|[0-9.]+(?:e[-+]?[0-9]+)?", ln)] for ln in text.splitlines()
             if ln.strip()[:1].isdigit()]
     assert [r[0] for r in rows] == [0, 1, 2]
-    assert rows[2][1] < 0.5 * rows[0][1]  # the mean of ten DART fits pulls the error in
+    assert rows[2][1] < 0.5 * rows[0][1]  # the mean of twenty DART fits pulls the error in
     assert not rows[2][3] <= rows[0][3]  # where the zero policy does not (it grows, or is nan)
-    assert "<title>dart policy (mean of 10 networks), reference model," in (tmp_path / "r.html").read_text()
+    assert "<title>dart policy (mean of 20 networks), reference model," in (tmp_path / "r.html").read_text()
 
 
 def test_learned_policy_example_reports_a_mismatch_or_a_bad_file_in_one_line(tmp_path):
