@@ -192,6 +192,21 @@ def diverged_runs_text(d: Mapping[str, Any], *, compact: bool = False) -> str:
     return f"{k} of {n} ({share_text(k / n)})" if k else f"0 of {n}"
 
 
+def _box_label(name: str, width: int = 15) -> str:
+    """A box's label: the recipe of ``"COIL (smooth-expert)"`` on its own line, a longer one broken
+    after its hyphens into lines of at most ``width`` characters, so neighbouring labels never overlap."""
+    method, sep, recipe = name.partition(" (")
+    if not sep:
+        return name
+    lines, line = [], ""
+    for part in f"({recipe}".replace("-", "-\0").split("\0"):
+        if line and len(line) + len(part) > width:
+            lines.append(line)
+            line = ""
+        line += part
+    return "\n".join([method, *lines, line])
+
+
 def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str | os.PathLike[str], *,
                      title: str | None = None) -> Path:
     """Box plot of the noise test from summary statistics (``min, q1, median, q3, max`` per method,
@@ -214,7 +229,7 @@ def plot_noise_boxes(distributions: Mapping[str, Mapping[str, float]], path: str
             hi = max(d["max_non_diverged"], q3)  # whisker: the runs that did not diverge; the others are marked
         infinite_max.append(not np.isfinite(d["max"]))
         counts.append(diverged_runs_text(d, compact=True))
-        shown = name.replace(" (", "\n(", 1)  # "COIL (smooth-expert)": the recipe on its own line, so labels never overlap
+        shown = _box_label(name)
         label = f"{shown}\n({diverged_runs_text(d, compact=True)}\ndiverged)" if _diverged(d) else shown
         stats.append({"label": label, "whislo": lo, "q1": q1, "med": med, "q3": q3, "whishi": hi, "fliers": []})
     fig, ax = plt.subplots(figsize=(1.4 * len(stats) + 2.0, 3.4))

@@ -24,7 +24,7 @@ from .published_report import STAGES_FILE, render_published_report
 from .report_text import write_stages_summary
 from .stage_cache import StageCache, digest, file_digest
 from .training_data import (check_recipe_data, check_recipe_methods, coil_training_set, dataset_expert_time,
-                            expert_data_dir, prepare_demonstrations)
+                            expert_data_dir, prepare_demonstrations, summed_solve_s)
 
 __all__ = ["Pipeline", "run_pipeline", "regenerate_report"]
 
@@ -360,11 +360,16 @@ class Pipeline:
         def run(out: Path) -> dict[str, Any]:
             orbit = self._orbit(variant)
             times = {r.name: dataset_expert_time(data[r.name]) for r in self.recipes}
-            extras = {r.row(label): {"dataset_expert_s": (times[r.name] or {}).get("solve_s"), "recipe": r.name}
+            edge_times = {r.name: dataset_expert_time(recs[r.stage("edge-data")].get("info", {}))
+                          for r in self.recipes if r.stage("edge-data") in recs}
+            extras = {r.row(label): {"dataset_expert_s": summed_solve_s(times[r.name], edge_times.get(r.name)
+                                                                         if label == "COIL" else None), "recipe": r.name}
                       for r in self.recipes for label, _ in METHODS}
             section_inputs = {"workdir": str(self.workdir), "evaluation_set_size": len(evaluation_set(orbit, None)),
                               "recipes": [{"name": r.name, "expert": expert_label(self._expert_kind(variant, r), c, r),
-                                           "expert_time": times[r.name]} for r in self.recipes]}
+                                           "expert_time": times[r.name],
+                                           **({"edge_expert_time": edge_times[r.name]} if r.name in edge_times else {})}
+                                          for r in self.recipes]}
             report_data = compile_report_data(
                 evaluations={k: str(v) for k, v in picked["eval"].items()},
                 policies={k: str(v) for k, v in picked["train"].items()},
@@ -428,8 +433,9 @@ class Pipeline:
         reports = {}
         self._n_stages = len(self.config.variants)
         names = ["orbit"] + [r.stage(n) for r in self.recipes
-                             for n in ["data"] + [f"{s}-{k}" for s in ("train", "eval", "noise") for _, k in METHODS
-                                                  if k in self.config.methods]] + ["orthogonality"]
+                             for n in ["data"] + (["edge-data"] if "edge-draws" in r.coil_data else [])
+                             + [f"{s}-{k}" for s in ("train", "eval", "noise") for _, k in METHODS
+                                if k in self.config.methods]] + ["orthogonality"]
         for variant in self.config.variants:
             recs, unfinished = {}, []
             for name in names:

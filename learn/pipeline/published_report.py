@@ -54,7 +54,11 @@ def render_published_report(results_dir: str | os.PathLike[str], out_dir: str | 
     for r in section_inputs["recipes"]:
         recipe = get_recipe(r["name"])
         info = dict(stages["stages"].get(recipe.stage("data"), {}).get("info", {}))
-        recipes.append((recipe, dict(info, expert_time=r["expert_time"]), r["expert"]))
+        info = dict(info, expert_time=r["expert_time"])
+        if "edge_expert_time" in r:  # COIL's extra data set (recipe.coil_data "edge-draws")
+            info["edge"] = dict(stages["stages"].get(recipe.stage("edge-data"), {}).get("info", {}),
+                                expert_time=r["edge_expert_time"])
+        recipes.append((recipe, info, r["expert"]))
     first_data = stages["stages"].get(recipes[0][0].stage("data"), {}).get("info", {})
     section = pipeline_section(config, workdir=section_inputs["workdir"], recs=stages["stages"], data_info=first_data,
                                expert=recipes[0][2], recipes=recipes,

@@ -59,7 +59,13 @@ def _recipe_lines(recipes: list[tuple[Any, Mapping[str, Any], str]]) -> list[str
         made = "" if not t else f"; the MPC solves that made it: {t['n_solves']} in {t['solve_s'] / 60:.1f} min"
         committed = str(info.get("source", "")).startswith("committed")
         where = f" from `{info['data_dir']}`" if committed and info.get("data_dir") else ""
-        lines.append(f"  - `{recipe.name}`: {recipe.summary}. Training data: {_data_text(info)}{where}{made}. "
+        edge = ""
+        if "edge" in info:  # COIL's edge data set: its pairs and MPC time (in COIL's data-set expert column)
+            e, et = info["edge"], info["edge"].get("expert_time")
+            edge = (f" COIL also trains on the edge data set: {_data_text(e)} from `{e.get('data_dir', '?')}`"
+                    + ("" if not et else f"; its MPC solves: {et['n_solves']} in {et['solve_s'] / 60:.1f} min, "
+                                         f"counted in COIL's data-set expert time") + ".")
+        lines.append(f"  - `{recipe.name}`: {recipe.summary}. Training data: {_data_text(info)}{where}{made}.{edge} "
                      f"DAgger/DART expert: {expert}.")
     return lines
 

@@ -21,7 +21,7 @@ from learn.recipes import PAPER, Recipe, check_dataset_recipe, check_edge_datase
 from .pipeline_config import PipelineConfig
 
 __all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin_demonstrations", "coil_training_set",
-           "check_recipe_data", "check_recipe_methods",
+           "check_recipe_data", "check_recipe_methods", "summed_solve_s",
            "expert_data_dir", "zero_pairs_for", "dataset_expert_time", "missing_dataset"]
 
 #: The committed expert data sets (``data/expert/<variant>``) of a source checkout.
@@ -246,3 +246,11 @@ def dataset_expert_time(data_info: Mapping[str, Any]) -> dict[str, Any] | None:
 
     ds = load_dataset(data_info["data_dir"])
     return {"solve_s": float(np.sum(ds.run_solve_s)), "n_solves": int(ds.run_solve_s.size)}
+
+
+def summed_solve_s(*times: Mapping[str, Any] | None) -> float | None:
+    """The summed MPC solve time [s] of the data sets a row trained on (:func:`dataset_expert_time`
+    records; None when no MPC made the first)."""
+    if not times or times[0] is None:
+        return None
+    return float(sum(t["solve_s"] for t in times if t is not None))
