@@ -138,9 +138,9 @@ def plot_performance(
             top = blended_transform_factory(ax.transData, ax.transAxes)
             ax.plot(at, np.full(at.size, 0.97), transform=top, ls="none", marker="v", ms=5, color="tab:red",
                     clip_on=False, label="where runs diverged (top edge)")
-            # right of the last marker, inside the axes (left of the first it ran into the tick labels)
-            ax.annotate(f"{bad.size} diverged", (at[-1], 0.97), xycoords=top, xytext=(5, 0), textcoords="offset points",
-                        fontsize=7, color="tab:red", ha="left", va="center")
+            # in the panel's top-right corner, under the markers: next to them it ran into the next panel
+            ax.text(0.98, 0.9, f"{bad.size} diverged", transform=ax.transAxes, fontsize=7, color="tab:red", ha="right",
+                    va="top", bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.0})
         if kept.any():
             lo, hi, med = st.kept_min, st.kept_max, st.kept_median
             label = "all runs: min to max" if kept.all() else "runs that did not diverge: min to max"
@@ -297,13 +297,20 @@ def _transient_periods(period_errors: np.ndarray | None, periods: float, *, frac
     return float(min(periods, max(2, below[0] + 2)))
 
 
+#: The closed-loop figure's state panels end at the first period start whose weighted error exceeds
+#: this (ten times the evaluation set's size): past it a diverging run's values (1e9 mm and more)
+#: would flatten everything before them.
+READABLE_ERROR = 10.0
+
+
 def plot_closed_loop(traj: Any, path: str | os.PathLike[str], *, period: float,
                      channel_names: tuple[str, ...] | None = None, title: str | None = None) -> Path:
     """One closed-loop run (a :class:`learn.evaluation.ClosedLoopTrajectory`): with
     ``traj.period_errors``, the weighted error at every period start on a log axis over the whole
     run (the transient window shaded); then position [mm], velocity [mm/s] and attitude [deg]
     errors against the orbit at the same phase, and the six wing deviations [deg], over the
-    transient (:func:`_transient_periods`). The title states the initial perturbation."""
+    transient (:func:`_transient_periods`; for a diverging run up to the first period start above
+    :data:`READABLE_ERROR`). The title states the initial perturbation."""
     plt = _plt()
     if channel_names is None:
         channel_names = ("d_phi_m_sym", "d_theta_0_sym", "d_phi_m_asym", "d_phi_0_sym", "d_theta_0_asym", "d_psi_m_asym")
@@ -312,6 +319,10 @@ def plot_closed_loop(traj: Any, path: str | os.PathLike[str], *, period: float,
     pe = getattr(traj, "period_errors", None)
     pe = None if pe is None else np.asarray(pe, dtype=float)
     shown = _transient_periods(pe, float(t[-1]))
+    if pe is not None:  # a diverging run: the state panels stop before its values flatten the rest
+        big = np.flatnonzero(~(pe <= READABLE_ERROR))
+        if big.size and big[0] >= 1:
+            shown = min(shown, float(big[0]))
     window = t <= shown + 1e-9
     panels = ((e[:, 0:3] * 1e3, "position\nerror [mm]", POSITION_LABELS),
               (e[:, 6:9] * 1e3, "velocity\nerror [mm/s]", POSITION_LABELS),
