@@ -172,7 +172,8 @@ def plot_performance(
         row[0].set_ylabel(r"$\|X(kT) - X_d\|_W$")
     if title:
         two_lines = any("(" in n for n in names[:ncols])  # the top titles take a second line (see above)
-        fig.suptitle(title, fontsize=11, y=1.03 + (0.07 / nrows if two_lines else 0.0))
+        top = max(ax.get_position().y1 for ax in axes[0])  # just above the top panels' titles, any row count
+        fig.suptitle(title, fontsize=11, y=top + (0.62 if two_lines else 0.42) / fig.get_figheight(), va="bottom")
     return _save(fig, path)
 
 
