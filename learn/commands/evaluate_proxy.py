@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, Mapping
 
 def register_proxy(esub: argparse._SubParsersAction, orbit_args: Callable[[argparse.ArgumentParser], None]) -> None:
     from fwuav_drake.validation import int_flag
@@ -19,17 +19,46 @@ def register_proxy(esub: argparse._SubParsersAction, orbit_args: Callable[[argpa
                         description="Evaluate policies on the proxy subset of the evaluation set: the N hardest "
                                     "kept initial conditions (largest initial W-error) plus M spread over the rest.")
     orbit_args(q)
-    q.add_argument("--policy", dest="policies", action="append", default=[], metavar="NAME=PATH.pt",
-                   help="a policy checkpoint to evaluate (repeat)")
-    q.add_argument("--policies-dir", default=None,
-                   help="a pipeline's training folder (e.g. data/policies/consistent): evaluates every "
-                        "train-<method>/policy.pt in it")
+    add_policy_args(q)
     q.add_argument("--n-hardest", type=int_flag(minimum=0), default=d.n_hardest, help=f"hardest conditions (default {d.n_hardest})")
     q.add_argument("--n-spread", type=int_flag(minimum=0), default=d.n_spread, help=f"conditions spread over the rest (default {d.n_spread})")
     q.add_argument("--periods", type=int_flag(minimum=1, maximum=100_000), default=d.periods, help=f"periods per run (default {d.periods})")
     q.add_argument("--workers", type=int_flag(minimum=1, maximum=1024), default=1, help="worker processes (default 1)")
     q.add_argument("--out", default=None, help="also write the JSON here")
     q.set_defaults(func=run_proxy_command)
+
+
+def add_policy_args(q: argparse.ArgumentParser) -> None:
+    """``--policy NAME=PATH`` (repeat) and ``--policies-dir``: the policies a multi-policy command
+    (``proxy``, ``screen``) runs; read back by :func:`load_named_policies`."""
+    q.add_argument("--policy", dest="policies", action="append", default=[], metavar="NAME=PATH.pt",
+                   help="a policy checkpoint to evaluate (repeat)")
+    q.add_argument("--policies-dir", default=None,
+                   help="a pipeline's training folder (e.g. data/policies/consistent): evaluates every "
+                        "train-<method>/policy.pt in it")
+
+
+def load_named_policies(args: argparse.Namespace) -> tuple[dict[str, Path], Any, dict[str, Any]]:
+    """``(paths, orbit, policies)`` of :func:`add_policy_args`' flags. With no ``--orbit``: the
+    shipped orbit the checkpoints were trained on (one for all), not the variant's default."""
+    from fwuav_drake.orbit import load_orbit
+    from learn.checkpoints import load_policy, policy_orbit
+
+    paths = policy_paths(args)
+    orbit = load_orbit(args.orbit) if args.orbit else policy_orbit(list(paths.values()), variant=args.variant)
+    return paths, orbit, {name: load_policy(p, orbit=orbit, variant=args.variant) for name, p in paths.items()}
+
+
+def write_result(result: dict[str, Any], args: argparse.Namespace, orbit: Any, paths: Mapping[str, Path]) -> str:
+    """``result`` with the variant and the policy paths, as strict JSON, also written to ``--out``."""
+    from fwuav_drake.fileio import strict_json
+
+    result["variant"] = orbit.variant
+    result["policies"] = {name: str(p) for name, p in paths.items()}
+    text = strict_json(result)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return text
 
 
 def policy_paths(args: argparse.Namespace) -> dict[str, Path]:
@@ -57,24 +86,14 @@ def policy_paths(args: argparse.Namespace) -> dict[str, Path]:
 
 
 def run_proxy_command(args: argparse.Namespace) -> int:
-    from fwuav_drake.orbit import load_orbit
-    from learn.checkpoints import load_policy, policy_orbit
-    from fwuav_drake.fileio import strict_json
     from learn.evaluation import evaluation_initial_conditions
     from learn.evaluation.proxy import ProxySettings, run_proxy
 
     settings = ProxySettings(n_hardest=args.n_hardest, n_spread=args.n_spread, periods=args.periods)
-    paths = policy_paths(args)
-    # no --orbit: the shipped orbit the checkpoints were trained on (one for all), not the variant's default
-    orbit = load_orbit(args.orbit) if args.orbit else policy_orbit(list(paths.values()), variant=args.variant)
-    policies = {name: load_policy(p, orbit=orbit, variant=args.variant) for name, p in paths.items()}
+    paths, orbit, policies = load_named_policies(args)
     kept = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed).kept_only()
     result = run_proxy(policies, orbit, kept, settings=settings, workers=args.workers)
-    result["variant"] = orbit.variant
-    result["policies"] = {name: str(p) for name, p in paths.items()}
-    text = strict_json(result)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    text = write_result(result, args, orbit, paths)
     print(f"proxy: {result['n_runs']} runs x {result['periods']} periods ({orbit.variant})", file=sys.stderr)
     for name, m in result["methods"].items():
         b = "none" if m["bound"] is None else f"{m['bound']:.4g}"

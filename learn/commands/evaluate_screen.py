@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 
 def _seeds(text: str) -> tuple[int, ...]:
@@ -26,15 +25,15 @@ def register_screen(esub: argparse._SubParsersAction) -> None:
     from fwuav_drake.validation import float_flag, int_flag
     from learn.evaluation.contraction_screen import ScreenSettings
 
+    from .evaluate_proxy import add_policy_args
+
     d = ScreenSettings()
     q = esub.add_parser("screen", help="first-period error ratios on held-out draws of initial conditions",
                         description="Count, per policy, the runs whose W-error rises in the first period (and the "
                                     "near-rises) on held-out draws: the evaluation set's rule with other seeds.")
     q.add_argument("--orbit", default=None, help="orbit file (default: the shipped orbit the checkpoints were trained on)")
     q.add_argument("--variant", choices=("reference", "consistent"), default=None, help="checks the checkpoints' variant")
-    q.add_argument("--policy", dest="policies", action="append", default=[], metavar="NAME=PATH.pt",
-                   help="a policy checkpoint to screen (repeat)")
-    q.add_argument("--policies-dir", default=None, help="a pipeline's training folder: every train-<method>/policy.pt in it")
+    add_policy_args(q)
     q.add_argument("--ic-seeds", type=_seeds, default=d.seeds,
                    help=f"stream seeds of the held-out draws (default {','.join(map(str, d.seeds))}; 1 is the evaluation set)")
     q.add_argument("--periods", type=int_flag(minimum=2, maximum=100_000), default=d.periods,
@@ -47,26 +46,17 @@ def register_screen(esub: argparse._SubParsersAction) -> None:
 
 
 def run_screen_command(args: argparse.Namespace) -> int:
-    from fwuav_drake.fileio import strict_json
-    from fwuav_drake.orbit import load_orbit
-    from learn.checkpoints import load_policy, policy_orbit
     from learn.evaluation.contraction_screen import EVALUATION_SET_SEED, ScreenSettings, contraction_screen
 
-    from .evaluate_proxy import policy_paths
+    from .evaluate_proxy import load_named_policies, write_result
 
     settings = ScreenSettings(seeds=args.ic_seeds, periods=args.periods, min_initial_error=args.min_initial_error)
-    paths = policy_paths(args)
-    orbit = load_orbit(args.orbit) if args.orbit else policy_orbit(list(paths.values()), variant=args.variant)
-    policies = {name: load_policy(p, orbit=orbit, variant=args.variant) for name, p in paths.items()}
+    paths, orbit, policies = load_named_policies(args)
     if EVALUATION_SET_SEED in settings.seeds:
         print(f"fwuav evaluate screen: warning: seed {EVALUATION_SET_SEED} is the evaluation set's own; choosing on it "
               f"tunes to it", file=sys.stderr)
     result = contraction_screen(policies, orbit, settings, workers=args.workers)
-    result["variant"] = orbit.variant
-    result["policies"] = {name: str(p) for name, p in paths.items()}
-    text = strict_json(result)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    text = write_result(result, args, orbit, paths)
     n = sum(result["conditions"].values())
     print(f"screen: {n} conditions (seeds {','.join(map(str, settings.seeds))}) x {settings.periods} periods "
           f"({orbit.variant}); runs with E0 > {settings.min_initial_error:g}", file=sys.stderr)
