@@ -32,7 +32,7 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-__all__ = ["Recipe", "RECIPES", "PAPER", "COIL_DATA_SOURCES", "EDGE_MAX_INITIAL_ERROR", "get_recipe", "parse_recipe_names", "governed_mpc_fields",
+__all__ = ["Recipe", "RECIPES", "PAPER", "COIL_DATA_SOURCES", "COIL_DATA_STAGES", "EDGE_MAX_INITIAL_ERROR", "get_recipe", "parse_recipe_names", "governed_mpc_fields",
            "DATASET_SETTINGS", "check_dataset_recipe", "check_edge_dataset", "record_recipe"]
 
 
@@ -137,6 +137,16 @@ class Recipe:
             return get_recipe(self.data_from).data_name(variant)
         return variant if self.is_paper else f"{variant}-{self.name}"
 
+    @property
+    def uses_edge_data(self) -> bool:
+        """COIL also trains on the edge data set (``"edge-draws"``): the pipeline runs an ``edge-data`` stage."""
+        return "edge-draws" in self.coil_data
+
+    @property
+    def coil_input_stages(self) -> tuple[str, ...]:
+        """The stages (within the recipe) whose outputs COIL's training set reads (:data:`COIL_DATA_STAGES`)."""
+        return tuple(COIL_DATA_STAGES[k] for k in self.coil_data)
+
     def edge_data_name(self, variant: str) -> str:
         """The edge data set's directory name, ``<data set>-edge`` (``reference-smooth-expert-edge``):
         the recipe's data set's generation with ``--max-initial-error`` :data:`EDGE_MAX_INITIAL_ERROR`."""
@@ -162,6 +172,9 @@ COIL_DATA_SOURCES: dict[str, str] = {
     "dagger-aggregate": "the recipe's DAgger run's aggregated data instead of the data set",
     "edge-draws": "the expert pairs of the recipe's edge data set (initial conditions inside the evaluation region)",
 }
+#: The pipeline stage each COIL data source is read from.
+COIL_DATA_STAGES: dict[str, str] = {"dagger-aggregate": "train-dagger", "edge-draws": "edge-data"}
+assert COIL_DATA_STAGES.keys() == COIL_DATA_SOURCES.keys()
 #: The edge data set's rule: initial conditions drawn as the data set's, kept when ``||X0 - X_d||_W``
 #: is below this (the evaluation set's own rule).
 EDGE_MAX_INITIAL_ERROR = 1.0

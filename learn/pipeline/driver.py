@@ -60,7 +60,7 @@ class Pipeline:
         self.warnings: list[str] = []
         self.cache = StageCache(log=self.log, warn=self._warn)
         self.recipes: tuple[Recipe, ...] = tuple(get_recipe(r) for r in config.recipes)
-        self._n_stages = len(config.variants) * (3 + sum(1 + ("edge-draws" in r.coil_data) + 3 * len(config.methods)
+        self._n_stages = len(config.variants) * (3 + sum(1 + r.uses_edge_data + 3 * len(config.methods)
                                                          for r in self.recipes))
         self._orbits: dict[str, Any] = {}
         check_recipe_methods(config, self.recipes)  # before any work: COIL's data may be DAgger's
@@ -275,9 +275,7 @@ class Pipeline:
     @staticmethod
     def _coil_inputs(recipe: Recipe, recs: Mapping[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
         """The records of the stages COIL reads under ``recipe.coil_data`` (DAgger trains before COIL)."""
-        wanted = (("train-dagger",) if "dagger-aggregate" in recipe.coil_data else ()) + \
-                 (("edge-data",) if "edge-draws" in recipe.coil_data else ())
-        return {s: recs[recipe.stage(s)] for s in wanted}
+        return {s: recs[recipe.stage(s)] for s in recipe.coil_input_stages}
 
     def _share_labels(self, variant: str, recipe: Recipe, method: str, progress_dir: Path) -> None:
         """An ensemble recipe's DAgger/DART runs as its ``data_from`` recipe's run does (same expert,
@@ -402,7 +400,7 @@ class Pipeline:
             recs["orbit"] = self._orbit_stage(variant)
             for r in self.recipes:  # each recipe: its own data set, policies and evaluations
                 recs[r.stage("data")] = self._data_stage(variant, r, recs["orbit"])
-                if "edge-draws" in r.coil_data:
+                if r.uses_edge_data:
                     recs[r.stage("edge-data")] = self._data_stage(variant, r, recs["orbit"], edge=True)
                 self._expert_warning(variant, r)
                 for k in methods:
@@ -433,7 +431,7 @@ class Pipeline:
         reports = {}
         self._n_stages = len(self.config.variants)
         names = ["orbit"] + [r.stage(n) for r in self.recipes
-                             for n in ["data"] + (["edge-data"] if "edge-draws" in r.coil_data else [])
+                             for n in ["data"] + (["edge-data"] if r.uses_edge_data else [])
                              + [f"{s}-{k}" for s in ("train", "eval", "noise") for _, k in METHODS
                                 if k in self.config.methods]] + ["orthogonality"]
         for variant in self.config.variants:

@@ -16,7 +16,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from learn.recipes import PAPER, Recipe, check_dataset_recipe, check_edge_dataset
+from learn.recipes import COIL_DATA_STAGES, PAPER, Recipe, check_dataset_recipe, check_edge_dataset
 
 from .pipeline_config import PipelineConfig
 
@@ -196,7 +196,7 @@ def check_recipe_data(config: PipelineConfig, recipes: tuple[Recipe, ...]) -> No
         return
     for variant in config.variants:
         for recipe in recipes:
-            for edge in (False, True) if "edge-draws" in recipe.coil_data else (False,):
+            for edge in (False, True) if recipe.uses_edge_data else (False,):
                 man = expert_data_dir(config, variant, recipe, edge=edge) / "manifest.json"
                 if man.exists():
                     m = json.loads(man.read_text())
@@ -218,9 +218,10 @@ def coil_training_set(recipe_dir: Path, recipe: Recipe, demos: Any, data_info: M
 
     parts, names = [demos], ["data set"]
     if "dagger-aggregate" in recipe.coil_data:
-        parts, names = [aggregated_demonstrations(recipe_dir / "train-dagger" / "progress")], ["DAgger aggregate"]
-    if "edge-draws" in recipe.coil_data:
-        parts.append(load_demonstrations(recipe_dir / "edge-data" / "demonstrations.npz"))
+        dagger_dir = recipe_dir / COIL_DATA_STAGES["dagger-aggregate"]
+        parts, names = [aggregated_demonstrations(dagger_dir / "progress")], ["DAgger aggregate"]
+    if recipe.uses_edge_data:
+        parts.append(load_demonstrations(recipe_dir / COIL_DATA_STAGES["edge-draws"] / "demonstrations.npz"))
         names.append("edge draws")
     if len({p.n_inputs for p in parts}) != 1:
         raise ValueError(f"COIL's training sets ({', '.join(names)}) have different input sizes")
