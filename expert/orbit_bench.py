@@ -30,6 +30,7 @@ def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
         cases += [("snopt", "single", 1), ("snopt", "multiple", 10), ("ipopt", "single", 1), ("ipopt", "multiple", 10)]
     # Baseline measured in the same run: one value + Jacobian evaluation of single shooting.
     p = OrbitProblem(variant="reference", morphology=init.morphology)
+    p.evaluate(z0 + 1e-9)  # untimed, at another point (evaluations are memoised): the first call loads the compiled kernel (~1 s)
     t, c = time.perf_counter(), time.process_time()
     p.evaluate(z0)
     t_eval = time.perf_counter() - t
