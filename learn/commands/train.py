@@ -44,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="train N members (each with its own generator spawned from --seed) and fly their mean; dagger/"
                         "dart: the run as without it, then N fits on its aggregated data (not the paper's: it "
                         "flies one network; docs/learning.md 'Ensembles')")
+    p.add_argument("--consequence-weight", type=float_flag(minimum=1.0, min_exclusive=True), default=None, metavar="KAPPA",
+                   help="bc/coil: fit the slopes in the one-period consequence metric at the orbit, its leading "
+                        "direction weighted KAPPA times (not the paper's; docs/learning.md 'Consequence-weighted fits')")
     p.add_argument("--periods", type=int_flag(minimum=1), default=5, help="DAgger/DART roll-out periods (default 5)")
     p.add_argument("--directions", type=int_flag(minimum=1), default=None, help="DAgger/DART initial directions (default 10 / 15)")
     p.add_argument("--label-radius", type=float_flag(minimum=0.0, min_exclusive=True), default=None, metavar="R",
@@ -137,6 +140,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--disturbed-plants sets DAgger's roll-out plants; {args.algorithm} has no roll-outs on them")
     if args.error_integral is not None and args.algorithm == "dart":
         raise ValueError("--error-integral: DART labels the expert's own noisy runs, which carry no integral; use dagger")
+    if args.consequence_weight is not None and args.algorithm not in ("bc", "coil"):
+        raise ValueError(f"--consequence-weight weights the offline fits of bc/coil; {args.algorithm} is not one")
     if args.ensemble is not None and args.error_integral is not None:
         raise ValueError("--ensemble: an ensemble policy takes the 12 errors only (no --error-integral)")
     training_box = None  # DAgger's random training plants, built (and so checked) once, before any work
@@ -212,6 +217,10 @@ def run(args: argparse.Namespace) -> int:
         if args.algorithm in ("dagger", "dart"):
             train_kw["checkpoint_dir"] = args.progress_dir or (str(args.out) + ".progress")
         learner = cls(**kw)
+        if args.consequence_weight is not None:
+            from learn.consequence_metric import ConsequenceWeightedLearner, consequence_metric
+
+            learner = ConsequenceWeightedLearner(learner=learner, metric=consequence_metric(orbit, kappa=args.consequence_weight))
         if args.ensemble is not None:
             from learn.ensemble import EnsembleLearner
 
