@@ -36,7 +36,7 @@ from .demonstrations import Demonstrations
 from .ensemble_net import EnsembleNet
 from .experts import period_map_jacobians
 from .learned_policy import LearnedPolicy
-from .network import Architecture, CascadeForwardNet
+from .network import CascadeForwardNet, mapminmax_settings
 from .trainers import normalised_mse
 
 __all__ = ["ConsequenceMetric", "one_period_sensitivity", "consequence_metric", "fold_output_transform",
@@ -144,7 +144,6 @@ class ConsequenceWeightedLearner:
             raise TypeError(f"metric must be a ConsequenceMetric, got {type(metric).__name__}")
         self.learner, self.metric = learner, metric
         self.name = learner.name
-        self.hidden = learner.hidden
 
     def hyperparameters(self) -> dict[str, Any]:
         return {**self.learner.hyperparameters(),
@@ -162,15 +161,13 @@ class ConsequenceWeightedLearner:
         t0 = time.perf_counter()
         weighted = replace(demonstrations, targets=self.metric.weighted_targets(demonstrations.targets))
         policy, history = self.learner.train(weighted, rng=rng, progress=progress)
-        plain = CascadeForwardNet(Architecture(hidden=1, n_inputs=demonstrations.n_inputs))
-        plain.configure(demonstrations.inputs, demonstrations.targets)  # the unweighted targets' scaling
-        fold_output_transform(policy.network, self.metric.inverse, output_min=plain.output_min,
-                              output_gain=plain.output_gain)
+        lo, gain = mapminmax_settings(torch.as_tensor(np.array(demonstrations.targets, dtype=float)))  # unweighted
+        fold_output_transform(policy.network, self.metric.inverse, output_min=lo, output_gain=gain)
         policy.hyperparameters = self.hyperparameters()
         policy.dataset_fingerprint = demonstrations.fingerprint
         record = {"stage": "consequence fold", "n_pairs": len(demonstrations),
                   "train_mse": normalised_mse(policy.network, demonstrations.inputs, demonstrations.targets),
-                  "f0_norm": float(np.linalg.norm(policy(np.zeros((1, demonstrations.n_inputs)))[0]))}
+                  "f0_norm": policy.f0_norm()}
         totals = {**history.totals, "wall_s": time.perf_counter() - t0}
         history = History(history.algorithm, (*history.records, record), totals)
         policy.history = history.to_dict()

@@ -31,6 +31,7 @@ __all__ = [
     "CascadeForwardNet",
     "Architecture",
     "parameter_count",
+    "mapminmax_settings",
     "N_INPUTS",
     "N_OUTPUTS",
     "LEAKY_SLOPE",
@@ -69,7 +70,7 @@ class Architecture:
                    leaky_slope=float(d["leaky_slope"]), input_pca=bool(d.get("input_pca", True)))
 
 
-def _mapminmax_settings(data: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def mapminmax_settings(data: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(min, gain)`` per column for ``mapminmax`` onto [-1, 1]; a constant column gets gain 1
     (it is then mapped to ``-1``, as MATLAB's ``removeconstantrows`` would drop it)."""
     lo = data.min(0).values
@@ -147,12 +148,12 @@ class CascadeForwardNet(nn.Module):
         if x.shape[0] != y.shape[0] or x.shape[0] < 2:
             raise ValueError(f"configure needs >= 2 matching rows, got {x.shape[0]} inputs and {y.shape[0]} targets")
         with torch.no_grad():
-            lo, gain = _mapminmax_settings(x)
+            lo, gain = mapminmax_settings(x)
             self.input_min.copy_(lo)
             self.input_gain.copy_(gain)
             if self.architecture.input_pca:
                 self.input_rotation.copy_(_pca_rotation(gain * (x - lo) - 1.0))
-            lo, gain = _mapminmax_settings(y)
+            lo, gain = mapminmax_settings(y)
             self.output_min.copy_(lo)
             self.output_gain.copy_(gain)
             self.configured.fill_(True)

@@ -15,6 +15,7 @@ from learn.checkpoints import load_policy, save_policy
 from learn.consequence_metric import ConsequenceWeightedLearner, consequence_metric, fold_output_transform
 from learn.demonstrations import synthetic_demonstrations
 from learn.ensemble import EnsembleLearner
+from learn.ensemble_net import EnsembleNet
 from learn.network import Architecture, CascadeForwardNet
 from learn.trainers import BayesianLMTrainer, normalised_mse, torch_threads
 
@@ -87,8 +88,6 @@ def test_the_fold_is_exact_for_a_network_and_an_ensemble(demos):
         for i in range(n_members):
             net = CascadeForwardNet(Architecture(hidden=7, n_inputs=12)).configure(demos.inputs, demos.targets)
             nets.append(net.initialise(torch.Generator().manual_seed(i)))
-        from learn.ensemble_net import EnsembleNet
-
         network = nets[0] if n_members == 1 else EnsembleNet(nets)
         with torch.no_grad():
             before = network(torch.as_tensor(x)).numpy() @ np.linalg.inv(T).T
