@@ -22,6 +22,10 @@ its rows as ``"<method> (<recipe>)"`` next to the paper's ``"<method>"``.
   aggregated data plus the expert pairs of the edge data set (the data set's draws kept inside the
   evaluation region), chosen on held-out draws of initial conditions (``docs/learning.md``, "The
   edge rises screened on held-out draws").
+* ``lead-head``: ``smooth-ensemble-edge``'s COIL completed by a second 20-member COIL fitted to the
+  slopes' component along the leading consequence direction of the orbit (:mod:`learn.lead_direction`);
+  it builds on that recipe's trained COIL and trains and reports COIL only (``docs/learning.md``, "A
+  dedicated network for the leading consequence direction").
 
 A recipe's MPC settings are checked against a data set's manifest (:func:`check_dataset_recipe`)
 rather than trusted from the directory name.
@@ -62,6 +66,11 @@ class Recipe:
             expert pairs of the recipe's edge data set (:meth:`edge_data_name`), made by the same
             expert from initial conditions drawn inside the evaluation region. Zero pairs follow
             the data set's ratio (300 per 1287 expert pairs).
+        lead_head: COIL's fit is completed by a head for the leading consequence direction
+            (:class:`learn.lead_direction.LeadDirectionHeadLearner`, the same learner and settings).
+        builds_on: the recipe whose trained COIL is this one's main fit (None: its own); the recipe
+            then trains and reports COIL only, on that recipe's COIL training set, and must have its
+            settings but for ``lead_head`` (checked at import); the pipeline must run it first.
     """
 
     name: str
@@ -72,6 +81,8 @@ class Recipe:
     hidden: int | None = None
     data_from: str | None = None
     coil_data: tuple[str, ...] = ()
+    lead_head: bool = False
+    builds_on: str | None = None
 
     def __post_init__(self) -> None:
         from expert.mpc import MPCConfig
@@ -92,6 +103,16 @@ class Recipe:
         if bad or len(set(self.coil_data)) != len(self.coil_data):
             raise ValueError(f"recipe {self.name!r}: coil_data {list(self.coil_data)} must name distinct sources of "
                              f"{', '.join(COIL_DATA_SOURCES)}")
+        if not isinstance(self.lead_head, bool):
+            raise ValueError(f"recipe {self.name!r}: lead_head must be True or False, got {self.lead_head!r}")
+        if self.builds_on is not None and not self.lead_head:
+            raise ValueError(f"recipe {self.name!r} builds on {self.builds_on!r}'s COIL and must add what it changes "
+                             f"(lead_head)")
+
+    def trains(self, method: str) -> bool:
+        """Whether the recipe trains (and reports) ``method`` (``"bc"``, ...): every method, or COIL
+        alone for a recipe that builds on another's COIL."""
+        return self.builds_on is None or method == "coil"
 
     @property
     def is_paper(self) -> bool:
@@ -119,6 +140,10 @@ class Recipe:
             own["data_from"] = self.data_from
         if self.coil_data:
             own["coil_data"] = list(self.coil_data)
+        if self.lead_head:
+            own["lead_head"] = True
+        if self.builds_on is not None:
+            own["builds_on"] = self.builds_on
         return {"recipe": own}
 
     def row(self, method_label: str) -> str:
@@ -200,6 +225,11 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
                                    "region (the edge data set)",
            mpc=(("slope_effort_weight", 1e-3),), ensemble=20, hidden=60, data_from="smooth-expert",
            coil_data=("dagger-aggregate", "edge-draws")),
+    Recipe("lead-head", "the smooth-ensemble-edge recipe's COIL (its 20 networks, kept for every slope direction but "
+                        "one) completed by 20 more COIL networks of 60 units fitted, on the same data, to the slopes' "
+                        "component along the orbit's leading consequence direction, flown on that direction",
+           mpc=(("slope_effort_weight", 1e-3),), ensemble=20, hidden=60, data_from="smooth-expert",
+           coil_data=("dagger-aggregate", "edge-draws"), lead_head=True, builds_on="smooth-ensemble-edge"),
 )}
 
 
@@ -215,6 +245,21 @@ def _check_data_from() -> None:
 
 
 _check_data_from()
+
+
+def _check_builds_on() -> None:
+    """Each ``builds_on`` names a recipe with the same settings but ``lead_head`` (import-time check)."""
+    for r in RECIPES.values():
+        if r.builds_on is None:
+            continue
+        base = RECIPES.get(r.builds_on)
+        if base is None or base.builds_on is not None or replace(r, name=base.name, summary=base.summary, lead_head=base.lead_head,
+                                                                   builds_on=None) != base:
+            raise ValueError(f"recipe {r.name!r} builds on {r.builds_on!r}, which is no recipe with its settings but "
+                             f"lead_head")
+
+
+_check_builds_on()
 
 
 def get_recipe(name: str) -> Recipe:

@@ -36,6 +36,7 @@ PAPER_REPORT_KEYS_AT_4BCCBA5 = {
 }
 SMOOTH = "smooth-expert"
 EDGE_RECIPE = "smooth-ensemble-edge"
+LEAD_RECIPE = "lead-head"
 
 
 def _captured_keys(root: Path, monkeypatch, report_args: dict | None = None) -> dict[str, dict[str, object]]:
@@ -101,13 +102,13 @@ def test_paper_recipe_keeps_every_stage_key(tmp_path: Path, monkeypatch) -> None
 def test_unknown_or_repeated_recipe_is_refused_in_one_line(capsys) -> None:
     from learn.pipeline import PipelineConfig
 
-    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert, smooth-4x-data, smooth-ensemble, smooth-ensemble-edge\)$"):
+    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert, smooth-4x-data, smooth-ensemble, smooth-ensemble-edge, lead-head\)$"):
         PipelineConfig(recipes=("paper", "edge-data"))
     with pytest.raises(ValueError, match="recipe 'paper' given twice"):
         PipelineConfig(recipes=("paper", "paper"))
     assert main(["pipeline", "--tiny", "--recipe", "paper,edge-data", "--workdir", "/nonexistent/never-made"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert, smooth-4x-data, smooth-ensemble, smooth-ensemble-edge)"]
+    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert, smooth-4x-data, smooth-ensemble, smooth-ensemble-edge, lead-head)"]
     assert not Path("/nonexistent/never-made").exists()
     # the configuration of a run with recipes round-trips; the paper's alone is not written (old records stay valid)
     c = PipelineConfig(recipes=("paper", SMOOTH))
@@ -345,7 +346,7 @@ def test_coil_of_the_edge_recipe_trains_on_daggers_aggregate_and_the_edge_draws(
         "reference-smooth-expert-edge"
     work = tmp_path / "work"
     args = ["pipeline", "--tiny", "--variant", "reference", "--methods", "dagger,coil", "--workdir", str(work),
-            "--no-progress", "--recipe", f"{SMOOTH},{EDGE_RECIPE}"]
+            "--no-progress", "--recipe", f"{SMOOTH},{EDGE_RECIPE},{LEAD_RECIPE}"]
     assert main(args) == 0
     out = "".join(capsys.readouterr())
     base = work / "reference" / EDGE_RECIPE
@@ -377,6 +378,44 @@ def test_coil_of_the_edge_recipe_trains_on_daggers_aggregate_and_the_edge_draws(
     assert err == [f"fwuav pipeline: error: recipe '{EDGE_RECIPE}' trains COIL on the DAgger run's aggregated data: "
                    "--methods must include dagger"]
     assert not (tmp_path / "w2").exists()
+    _check_the_lead_head_recipe(work, base, capsys, tmp_path)
+
+
+def _check_the_lead_head_recipe(work: Path, edge_dir: Path, capsys, tmp_path: Path) -> None:
+    """The lead-head recipe of the run above: COIL only, the edge recipe's COIL off the leading direction."""
+    import numpy as np
+
+    from fwuav_drake.orbit import load_orbit
+    from learn.checkpoints import load_policy
+    from learn.lead_direction import leading_consequence_direction
+    from learn.pipeline.stage_cache import StageCache
+
+    lead_dir = work / "reference" / LEAD_RECIPE
+    assert sorted(p.name for p in lead_dir.iterdir()) == ["data", "edge-data", "eval-coil", "noise-coil", "train-coil"]
+    edge, lead = load_policy(edge_dir / "train-coil" / "policy.pt"), load_policy(lead_dir / "train-coil" / "policy.pt")
+    v = leading_consequence_direction(load_orbit(work / "reference" / "orbit" / "orbit.json")).direction
+    e = np.random.default_rng(0).normal(size=(40, 12))
+    off = np.eye(60) - np.outer(v, v)
+    np.testing.assert_allclose(lead(e) @ off, edge(e) @ off, atol=1e-9 * np.abs(edge(e)).max())
+    assert lead.network.hidden == 2 * edge.network.hidden and lead.hyperparameters["recipe"] == LEAD_RECIPE
+    assert lead.f0_norm() < 1e-8
+    results = json.loads((work / "report" / "reference" / "results.json").read_text())["methods"]
+    assert f"COIL ({LEAD_RECIPE})" in results and f"DAgger ({LEAD_RECIPE})" not in results
+    # its COIL stage reads the edge recipe's COIL, DAgger run and edge data: a change there retrains it
+    read = lambda name: json.loads((work / "reference" / name / "stage.json").read_text())  # noqa: E731
+    stage = read(f"{LEAD_RECIPE}/train-coil")
+    inputs = {"orbit": read("orbit"), "data": read(f"{LEAD_RECIPE}/data"), "train-dagger": read(f"{EDGE_RECIPE}/train-dagger"),
+              "edge-data": read(f"{EDGE_RECIPE}/edge-data"), "main": read(f"{EDGE_RECIPE}/train-coil")}
+    assert stage["key"] == StageCache.key(f"{LEAD_RECIPE}/train-coil", "reference", stage["settings"], inputs)
+    for recipes, methods, msg in (
+            (f"{SMOOTH},{LEAD_RECIPE},{EDGE_RECIPE}", "dagger,coil",
+             f"recipe '{LEAD_RECIPE}' builds on the COIL of '{EDGE_RECIPE}': --recipe must list '{EDGE_RECIPE}' before it"),
+            (f"{EDGE_RECIPE},{LEAD_RECIPE}", "dagger", f"recipe '{LEAD_RECIPE}' trains COIL only: --methods must include coil")):
+        bad = ["pipeline", "--tiny", "--variant", "reference", "--methods", methods, "--workdir", str(tmp_path / "w3"),
+               "--no-progress", "--recipe", recipes]
+        assert main(bad) == 2
+        assert capsys.readouterr().err.strip().splitlines() == [f"fwuav pipeline: error: {msg}"]
+        assert not (tmp_path / "w3").exists()
 
 
 def test_edge_data_set_and_coil_sources_are_checked(tmp_path: Path) -> None:

@@ -23,6 +23,7 @@ from .pipeline_config import METHODS, PIPELINE_FORMAT, PipelineConfig
 from .published_report import STAGES_FILE, render_published_report
 from .report_text import write_stages_summary
 from .stage_cache import StageCache, digest, file_digest
+from .lead_head_stage import built_on_policy, train_lead_head
 from .training_data import (check_recipe_data, check_recipe_methods, coil_training_set, dataset_expert_time,
                             expert_data_dir, prepare_demonstrations, summed_solve_s)
 
@@ -236,8 +237,10 @@ class Pipeline:
 
             orbit = self._orbit(variant)
             demos = load_demonstrations(d.parent / "data" / "demonstrations.npz")
-            if method == "coil" and recipe.coil_data:
-                demos = coil_training_set(d.parent, recipe, demos, data_rec.get("info", {}))
+            if method == "coil" and recipe.coil_data:  # a recipe built on another's COIL: that one's set
+                source = get_recipe(recipe.builds_on) if recipe.builds_on else recipe
+                demos = coil_training_set(self.workdir / variant / source.name if recipe.builds_on else d.parent,
+                                          source, demos, data_rec.get("info", {}))
             kw: dict[str, Any] = {"trainer": BayesianLMTrainer(epochs=c.epochs)}
             if method == "coil":
                 kw["iterations"] = c.coil_iterations
@@ -251,7 +254,10 @@ class Pipeline:
                 return EnsembleLearner(learner=plain, members=recipe.ensemble,
                                        member_hidden=recipe.hidden if interactive else None)
 
-            if not interactive:
+            if recipe.lead_head:
+                policy, history = train_lead_head(learner(), orbit, demos, rng=rng, progress=self.progress,
+                                                  main=built_on_policy(self.workdir / variant, recipe, coil_inputs))
+            elif not interactive:
                 policy, history = learner().train(demos, rng=rng, progress=self.progress)
             else:
                 for name, value in (("iterations", settings["iterations"]), ("n_directions", c.rollout_directions),
@@ -274,8 +280,12 @@ class Pipeline:
 
     @staticmethod
     def _coil_inputs(recipe: Recipe, recs: Mapping[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
-        """The records of the stages COIL reads under ``recipe.coil_data`` (DAgger trains before COIL)."""
-        return {s: recs[recipe.stage(s)] for s in recipe.coil_input_stages}
+        """The records of the stages COIL reads under ``recipe.coil_data`` (DAgger trains before COIL);
+        for a recipe built on another's COIL, that recipe's and its COIL (``main``)."""
+        if recipe.builds_on is None:
+            return {s: recs[recipe.stage(s)] for s in recipe.coil_input_stages}
+        base = get_recipe(recipe.builds_on)
+        return {**{s: recs[base.stage(s)] for s in base.coil_input_stages}, "main": recs[base.stage("train-coil")]}
 
     def _share_labels(self, variant: str, recipe: Recipe, method: str, progress_dir: Path) -> None:
         """An ensemble recipe's DAgger/DART runs as its ``data_from`` recipe's run does (same expert,
@@ -403,11 +413,11 @@ class Pipeline:
                 if r.uses_edge_data:
                     recs[r.stage("edge-data")] = self._data_stage(variant, r, recs["orbit"], edge=True)
                 self._expert_warning(variant, r)
-                for k in methods:
+                for k in filter(r.trains, methods):
                     recs[r.stage(f"train-{k}")] = self._train_stage(variant, r, k, recs["orbit"], recs[r.stage("data")],
                                                                     coil_inputs=self._coil_inputs(r, recs) if k == "coil" else None)
                 for noise in (False, True):
-                    for k in methods:
+                    for k in filter(r.trains, methods):
                         name = r.stage(f"{'noise' if noise else 'eval'}-{k}")
                         recs[name] = self._eval_stage(variant, r, k, recs["orbit"], recs[r.stage(f"train-{k}")],
                                                       noise=noise)
@@ -433,7 +443,7 @@ class Pipeline:
         names = ["orbit"] + [r.stage(n) for r in self.recipes
                              for n in ["data"] + (["edge-data"] if r.uses_edge_data else [])
                              + [f"{s}-{k}" for s in ("train", "eval", "noise") for _, k in METHODS
-                                if k in self.config.methods]] + ["orthogonality"]
+                                if k in self.config.methods and r.trains(k)]] + ["orthogonality"]
         for variant in self.config.variants:
             recs, unfinished = {}, []
             for name in names:

@@ -181,8 +181,15 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, recipe: Recipe
 
 
 def check_recipe_methods(config: PipelineConfig, recipes: tuple[Recipe, ...]) -> None:
-    """Refuse (one line) a recipe whose COIL trains on DAgger's data in a run without DAgger."""
-    for recipe in recipes:
+    """Refuse (one line) a recipe whose COIL trains on DAgger's data in a run without DAgger, and a
+    recipe built on another's COIL in a run without COIL or without that recipe before it."""
+    for i, recipe in enumerate(recipes):
+        if recipe.builds_on is not None:
+            if "coil" not in config.methods:
+                raise ValueError(f"recipe {recipe.name!r} trains COIL only: --methods must include coil")
+            if recipe.builds_on not in [r.name for r in recipes[:i]]:
+                raise ValueError(f"recipe {recipe.name!r} builds on the COIL of {recipe.builds_on!r}: "
+                                 f"--recipe must list {recipe.builds_on!r} before it")
         if "dagger-aggregate" in recipe.coil_data and "coil" in config.methods and "dagger" not in config.methods:
             raise ValueError(f"recipe {recipe.name!r} trains COIL on the DAgger run's aggregated data: "
                              f"--methods must include dagger")
