@@ -4,7 +4,7 @@ every slope alike; ``docs/learning.md``, "A dedicated network for the leading co
 A slope error ``du`` (60,) [rad/s] at the start of a period moves the normalised error at the period's
 end by about ``J du`` (:func:`learn.consequence_metric.one_period_sensitivity`, ``J = B P``). On the
 reference variant's orbit ``J`` has one dominant direction: its leading right singular vector ``v``
-(singular values 28.6, 3.3, 1.9, ...), so an error along ``v`` costs about nine times one along any
+(singular values about 29, 3.3, 1.9, ...), so an error along ``v`` costs about nine times one along any
 other direction, and a fit of all 60 slopes does not give that one direction the accuracy it needs
 (measured: the run that set COIL's bound rose through its error along ``v``).
 

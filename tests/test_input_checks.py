@@ -90,7 +90,8 @@ REFUSED = {
         --mpc-iterations 0                         | --mpc-iterations: expected an integer >= 1
         --consequence-weight 1                     | --consequence-weight: expected a number > 1""",
     "train dagger --data {tmp}/nothing --out {tmp}/p.pt": """
-        --consequence-weight 10                    | --consequence-weight weights the offline fits of bc/coil; dagger is not one""",
+        --consequence-weight 10                    | --consequence-weight weights the offline fits of bc/coil; dagger is not one
+        --lead-head                                | --lead-head completes the state-feedback fits of bc/coil; dagger is not one""",
     "pipeline": "\n".join(["--seed -1 | --seed: expected an integer >= 0", "--workers 0 | --workers: expected an integer >= 1"]
                           + [f"{flag} 0 | {flag}: expected an integer >= 1" for flag in (
                               "--epochs", "--coil-iterations", "--dagger-iterations", "--dart-iterations",

@@ -146,3 +146,25 @@ def test_the_head_refuses_other_learners_orbits_and_data(orbit, lead, demos):
     fewer = replace(demos, inputs=demos.inputs[:100], targets=demos.targets[:100], is_zero_pair=demos.is_zero_pair[:100])
     with pytest.raises(ValueError, match=r"^the main policy was trained on other demonstrations"):
         head.attach(main, fewer, rng=np.random.default_rng(0), progress=False)
+
+
+def test_train_lead_head_flag_makes_the_merged_policy(orbit, lead, demos, tmp_path, capsys):
+    import json
+
+    from fwuav_drake.cli import main
+    from learn.demonstrations import save_demonstrations
+
+    save_demonstrations(demos, tmp_path / "d.npz")
+    out = tmp_path / "p.pt"
+    args = ["train", "bc", "--data", str(tmp_path / "d.npz"), "--hidden", "4", "--epochs", "2", "--seed", "3", "--no-progress"]
+    assert main(args + ["--out", str(out), "--lead-head"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    policy = load_policy(out)
+    assert policy.network.hidden == 8 and summary["n_parameters"] == policy.network.n_parameters
+    assert policy.hyperparameters["lead_direction_head"]["direction_sha256"] == lead.sha256
+    plain = tmp_path / "plain.pt"
+    assert main(args + ["--out", str(plain)]) == 0
+    capsys.readouterr()
+    e = np.random.default_rng(1).normal(size=(20, 12))
+    off = np.eye(60) - lead.projector  # off the leading direction it flies the plain fit of the same seed
+    np.testing.assert_allclose(policy(e) @ off, load_policy(plain)(e) @ off, atol=1e-10)

@@ -47,6 +47,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--consequence-weight", type=float_flag(minimum=1.0, min_exclusive=True), default=None, metavar="KAPPA",
                    help="bc/coil: fit the slopes in the one-period consequence metric at the orbit, its leading "
                         "direction weighted KAPPA times (not the paper's; docs/learning.md 'Consequence-weighted fits')")
+    p.add_argument("--lead-head", action="store_true",
+                   help="bc/coil: complete the fit by a second one (the same settings and seed) of the slopes' component "
+                        "along the orbit's leading consequence direction, flown on that direction (not the paper's; "
+                        "docs/learning.md 'A dedicated network for the leading consequence direction')")
     p.add_argument("--periods", type=int_flag(minimum=1), default=5, help="DAgger/DART roll-out periods (default 5)")
     p.add_argument("--directions", type=int_flag(minimum=1), default=None, help="DAgger/DART initial directions (default 10 / 15)")
     p.add_argument("--label-radius", type=float_flag(minimum=0.0, min_exclusive=True), default=None, metavar="R",
@@ -142,6 +146,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--error-integral: DART labels the expert's own noisy runs, which carry no integral; use dagger")
     if args.consequence_weight is not None and args.algorithm not in ("bc", "coil"):
         raise ValueError(f"--consequence-weight weights the offline fits of bc/coil; {args.algorithm} is not one")
+    if args.lead_head and (args.algorithm not in ("bc", "coil") or args.error_integral is not None):
+        raise ValueError(f"--lead-head completes the state-feedback fits of bc/coil; {args.algorithm}"
+                         f"{' with --error-integral' if args.error_integral is not None else ''} is not one")
     if args.ensemble is not None and args.error_integral is not None:
         raise ValueError("--ensemble: an ensemble policy takes the 12 errors only (no --error-integral)")
     training_box = None  # DAgger's random training plants, built (and so checked) once, before any work
@@ -225,6 +232,10 @@ def run(args: argparse.Namespace) -> int:
             from learn.ensemble import EnsembleLearner
 
             learner = EnsembleLearner(learner=learner, members=args.ensemble)
+        if args.lead_head:
+            from learn.lead_direction import LeadDirectionHeadLearner, leading_consequence_direction
+
+            learner = LeadDirectionHeadLearner(learner=learner, lead=leading_consequence_direction(orbit))
         policy, history = learner.train(demos, rng=np.random.default_rng(args.seed), progress=not args.no_progress,
                                         **train_kw)
     record_recipe(policy, recipe)

@@ -61,7 +61,7 @@ class Pipeline:
         self.warnings: list[str] = []
         self.cache = StageCache(log=self.log, warn=self._warn)
         self.recipes: tuple[Recipe, ...] = tuple(get_recipe(r) for r in config.recipes)
-        self._n_stages = len(config.variants) * (3 + sum(1 + r.uses_edge_data + 3 * len(config.methods)
+        self._n_stages = len(config.variants) * (3 + sum(1 + r.uses_edge_data + 3 * sum(map(r.trains, config.methods))
                                                          for r in self.recipes))
         self._orbits: dict[str, Any] = {}
         check_recipe_methods(config, self.recipes)  # before any work: COIL's data may be DAgger's
