@@ -24,8 +24,8 @@ from .published_report import STAGES_FILE, render_published_report
 from .report_text import write_stages_summary
 from .stage_cache import StageCache, digest, file_digest
 from .lead_head_stage import built_on_policy, train_lead_head
-from .training_data import (check_recipe_data, check_recipe_methods, coil_training_set, dataset_expert_time,
-                            expert_data_dir, prepare_demonstrations, summed_solve_s)
+from .training_data import (check_recipe_data, check_recipe_methods, coil_stage_inputs, coil_training_set,
+                            dataset_expert_time, expert_data_dir, prepare_demonstrations, summed_solve_s)
 
 __all__ = ["Pipeline", "run_pipeline", "regenerate_report"]
 
@@ -237,10 +237,8 @@ class Pipeline:
 
             orbit = self._orbit(variant)
             demos = load_demonstrations(d.parent / "data" / "demonstrations.npz")
-            if method == "coil" and recipe.coil_data:  # a recipe built on another's COIL: that one's set
-                source = get_recipe(recipe.builds_on) if recipe.builds_on else recipe
-                demos = coil_training_set(self.workdir / variant / source.name if recipe.builds_on else d.parent,
-                                          source, demos, data_rec.get("info", {}))
+            if method == "coil" and recipe.coil_data:
+                demos = coil_training_set(self.workdir / variant, recipe, demos, data_rec.get("info", {}))
             kw: dict[str, Any] = {"trainer": BayesianLMTrainer(epochs=c.epochs)}
             if method == "coil":
                 kw["iterations"] = c.coil_iterations
@@ -277,15 +275,6 @@ class Pipeline:
 
         inputs = {"orbit": orbit_rec, "data": data_rec, **(coil_inputs or {})}
         return self._stage(variant, recipe.stage(f"train-{method}"), settings, inputs, ("policy.pt",), run)
-
-    @staticmethod
-    def _coil_inputs(recipe: Recipe, recs: Mapping[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
-        """The records of the stages COIL reads under ``recipe.coil_data`` (DAgger trains before COIL);
-        for a recipe built on another's COIL, that recipe's and its COIL (``main``)."""
-        if recipe.builds_on is None:
-            return {s: recs[recipe.stage(s)] for s in recipe.coil_input_stages}
-        base = get_recipe(recipe.builds_on)
-        return {**{s: recs[base.stage(s)] for s in base.coil_input_stages}, "main": recs[base.stage("train-coil")]}
 
     def _share_labels(self, variant: str, recipe: Recipe, method: str, progress_dir: Path) -> None:
         """An ensemble recipe's DAgger/DART runs as its ``data_from`` recipe's run does (same expert,
@@ -415,7 +404,7 @@ class Pipeline:
                 self._expert_warning(variant, r)
                 for k in filter(r.trains, methods):
                     recs[r.stage(f"train-{k}")] = self._train_stage(variant, r, k, recs["orbit"], recs[r.stage("data")],
-                                                                    coil_inputs=self._coil_inputs(r, recs) if k == "coil" else None)
+                                                                    coil_inputs=coil_stage_inputs(r, recs) if k == "coil" else None)
                 for noise in (False, True):
                     for k in filter(r.trains, methods):
                         name = r.stage(f"{'noise' if noise else 'eval'}-{k}")

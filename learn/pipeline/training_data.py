@@ -16,11 +16,12 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from learn.recipes import COIL_DATA_STAGES, PAPER, Recipe, check_dataset_recipe, check_edge_dataset
+from learn.recipes import COIL_DATA_STAGES, PAPER, Recipe, check_dataset_recipe, check_edge_dataset, get_recipe
 
 from .pipeline_config import PipelineConfig
 
-__all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin_demonstrations", "coil_training_set",
+__all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin_demonstrations", "coil_stage_inputs",
+           "coil_training_set",
            "check_recipe_data", "check_recipe_methods", "summed_solve_s",
            "expert_data_dir", "zero_pairs_for", "dataset_expert_time", "missing_dataset"]
 
@@ -214,15 +215,28 @@ def check_recipe_data(config: PipelineConfig, recipes: tuple[Recipe, ...]) -> No
                     raise missing_dataset(variant, recipe, man.parent, edge=edge)
 
 
-def coil_training_set(recipe_dir: Path, recipe: Recipe, demos: Any, data_info: Mapping[str, Any]) -> Any:
-    """COIL's training set under ``recipe.coil_data`` (``recipe_dir``: the recipe's stage folder of
-    one variant): the data set ``demos`` or, with ``"dagger-aggregate"``, the DAgger run's
+def coil_stage_inputs(recipe: Recipe, recs: Mapping[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The records of the stages COIL reads under ``recipe.coil_data`` (DAgger trains before COIL);
+    for a recipe built on another's COIL, that recipe's and its COIL (``main``)."""
+    if recipe.builds_on is None:
+        return {s: recs[recipe.stage(s)] for s in recipe.coil_input_stages}
+    base = get_recipe(recipe.builds_on)
+    return {**{s: recs[base.stage(s)] for s in base.coil_input_stages}, "main": recs[base.stage("train-coil")]}
+
+
+def coil_training_set(variant_dir: Path, recipe: Recipe, demos: Any, data_info: Mapping[str, Any]) -> Any:
+    """COIL's training set under ``recipe.coil_data`` (``variant_dir``: the pipeline's folder of one
+    variant; a recipe built on another's COIL takes that recipe's set, from its stages): the data
+    set ``demos`` or, with ``"dagger-aggregate"``, the DAgger run's
     aggregated data (re-verified against its ``progress.json``), then with ``"edge-draws"`` the
     expert pairs of the ``edge-data`` stage; expert pairs in that order, then zero pairs in the data
     set's ratio (``data_info``: the data stage's record; its manifest's, else 300 per 1287)."""
     from learn.demonstrations import Demonstrations, load_demonstrations
     from learn.learning_progress import aggregated_demonstrations
 
+    if recipe.builds_on is not None:
+        recipe = get_recipe(recipe.builds_on)
+    recipe_dir = (variant_dir / recipe.stage("train-coil")).parent
     parts, names = [demos], ["data set"]
     if "dagger-aggregate" in recipe.coil_data:
         dagger_dir = recipe_dir / COIL_DATA_STAGES["dagger-aggregate"]
