@@ -430,3 +430,33 @@ def test_edge_data_set_and_coil_sources_are_checked(tmp_path: Path) -> None:
                                          r"the edge rule's is 1$"):
         check_edge_dataset({"max_initial_error": None}, "D")
     check_edge_dataset({"max_initial_error": 1.0}, "D")
+
+
+def test_a_shipped_orbit_option_flies_that_orbit_with_its_old_stage_key(tmp_path: Path, monkeypatch, capsys) -> None:
+    """``--orbit reference-verbatim``: the orbit stage of the runs made when it was the default (the
+    key pinned at 4bccba5), so their committed stages are reused; a wrong name or variant is refused."""
+    from learn.pipeline import PRESETS, PipelineConfig, driver
+
+    cfg = PipelineConfig(**PRESETS["full"], variants=("reference",), orbit="reference-verbatim", data_dir=str(tmp_path))
+    p, got = driver.Pipeline(cfg, tmp_path / "work", stream=io.StringIO()), {}
+
+    def fake_run(*, variant, name, counter, record_dir, key, settings, outputs, fn, out_dir=None, force=False):
+        got[name] = key
+        raise StopIteration  # the orbit stage is the first: nothing runs
+
+    p.cache.run = fake_run
+    with pytest.raises(StopIteration):
+        p._orbit_stage("reference")
+    assert got == {"orbit": REFERENCE_ORBIT_KEY_AT_4BCCBA5}
+    assert "orbit" not in PipelineConfig().to_dict() and cfg.to_dict()["orbit"] == "reference-verbatim"
+    for argv, msg in (
+            (["--variant", "reference", "--orbit", "verbatim"], "no shipped orbit is named 'verbatim'; expected one of "
+                                                                 "consistent, reference-cg4, reference-verbatim"),
+            (["--variant", "both", "--orbit", "reference-verbatim"],
+             "the orbit 'reference-verbatim' belongs to the reference variant: run that variant alone with it, not "
+             "consistent, reference"),
+            (["--variant", "reference", "--orbit", "reference-cg4", "--solve-orbit"],
+             "give either a shipped orbit or solve_orbit, not both")):
+        assert main(["pipeline", "--tiny", *argv, "--workdir", str(tmp_path / "w"), "--no-progress"]) == 2
+        assert capsys.readouterr().err.strip().splitlines() == [f"fwuav pipeline: error: {msg}"]
+    assert not (tmp_path / "w").exists()

@@ -39,6 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the evaluations and the MPC labels on a Dask cluster (e.g. tcp://host:8786)")
     p.add_argument("--solve-orbit", action="store_true", help="re-solve the orbit instead of using the shipped one")
+    p.add_argument("--orbit", default=None, metavar="NAME",
+                   help="fly the shipped orbit NAME instead of the variant's default (e.g. reference-verbatim, with "
+                        "--variant reference and its data set: --data-dir data/expert/reference-verbatim-orbit)")
     p.add_argument("--data-dir", default=None, help="expert data-set directory (default data/expert/<variant>)")
     p.add_argument("--data-source", choices=("auto", "lqr"), default=None,
                    help="auto: the committed MPC data set; lqr: a set labelled by the stand-in LQR expert")
@@ -96,7 +99,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
     kw["variants"] = ("consistent", "reference") if args.variant == "both" else (args.variant,)
     # every core by default; --tiny's runs are too small to pay for starting worker processes
     workers = args.workers if args.workers is not None else 1 if args.tiny else available_cpus()
-    kw.update(seed=args.seed, workers=workers, solve_orbit=args.solve_orbit, data_dir=args.data_dir)
+    kw.update(seed=args.seed, workers=workers, solve_orbit=args.solve_orbit, orbit=args.orbit, data_dir=args.data_dir)
     if args.data_source is not None:
         kw["data_source"] = args.data_source
     if args.expert is not None:

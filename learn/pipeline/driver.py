@@ -125,9 +125,9 @@ class Pipeline:
         from fwuav_drake.orbit import DEFAULT_ORBITS, SHIPPED_ORBITS, save_orbit, shipped_orbit, shipped_orbit_path
 
         c = self.config
-        # the shipped default orbit of the variant, or (solve_orbit) the verbatim reference orbit as
+        # the shipped default orbit of the variant (or the one given), or (solve_orbit) the verbatim reference orbit as
         # the finder's initial guess: the guess every shipped orbit was solved from (docs/orbits.md)
-        name = "reference-verbatim" if c.solve_orbit else DEFAULT_ORBITS[variant]
+        name = "reference-verbatim" if c.solve_orbit else c.orbit or DEFAULT_ORBITS[variant]
         src = shipped_orbit_path(name)
         settings = {"solve_orbit": c.solve_orbit, "packaged": file_digest(src) if src.exists() else None}
 

@@ -29,6 +29,9 @@ class PipelineConfig:
         solve_orbit: re-solve the orbit (``expert.orbit_finder``, Newton, single shooting, from the
             shipped verbatim reference orbit ``reference-verbatim``) instead of using the variant's
             shipped default orbit (``fwuav_drake.orbit.DEFAULT_ORBITS``).
+        orbit: the shipped orbit (a ``fwuav_drake.orbit.SHIPPED_ORBITS`` name, e.g. ``"reference-verbatim"``)
+            that the one variant of the run flies instead of its default (None: the default); not with
+            ``solve_orbit``.
         data_source: ``"auto"`` (the committed data set, see the module docstring) or ``"lqr"``
             (always the stand-in LQR-labelled set).
         data_dir: the expert data-set directory per variant; None: ``data/expert/<variant>``.
@@ -61,6 +64,7 @@ class PipelineConfig:
     seed: int = 0
     workers: int = 1
     solve_orbit: bool = False
+    orbit: str | None = None
     data_source: str = "auto"
     data_dir: str | None = None
     allow_partial_data: bool = False
@@ -94,6 +98,8 @@ class PipelineConfig:
                 raise ValueError(f"unknown variant {v!r} (expected 'consistent' or 'reference')")
         if not self.variants:
             raise ValueError("no variant to run")
+        if self.orbit is not None:
+            self._check_orbit()
         known = {k for _, k in METHODS}
         bad = [m for m in self.methods if m not in known]
         if bad or not self.methods:
@@ -112,8 +118,22 @@ class PipelineConfig:
             if v is not None and int(v) < 1:
                 raise ValueError(f"{name} must be a positive integer or unset, got {v}")
 
+    def _check_orbit(self) -> None:
+        from fwuav_drake.orbit import SHIPPED_ORBITS, shipped_orbit
+
+        if self.orbit not in SHIPPED_ORBITS:
+            raise ValueError(f"no shipped orbit is named {self.orbit!r}; expected one of {', '.join(SHIPPED_ORBITS)}")
+        if self.solve_orbit:
+            raise ValueError("give either a shipped orbit or solve_orbit, not both")
+        own = shipped_orbit(self.orbit).variant
+        if self.variants != (own,):
+            raise ValueError(f"the orbit {self.orbit!r} belongs to the {own} variant: run that variant alone with it, "
+                             f"not {', '.join(self.variants)}")
+
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
+        if self.orbit is None:
+            del d["orbit"]  # the variant's default: the record of a run from before the option existed
         d["variants"], d["methods"] = list(self.variants), list(self.methods)
         if self.recipes == (PAPER.name,):
             del d["recipes"]  # the paper's alone: the record of a run from before recipes existed
