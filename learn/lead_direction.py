@@ -208,7 +208,8 @@ class LeadDirectionHeadLearner:
         """``(policy, history)``: fit the head on ``demonstrations`` (the main fit's training set) with
         ``rng`` and merge it with ``main``. The history holds the main fit's records and totals (from
         its checkpoint), the head's records (``part: "head"``), and a final record of the merged
-        policy on the original targets; its totals add the head's to the main fit's."""
+        policy on the original targets (with the head's wall time ``head_wall_s``); its totals add
+        the head's phases to the main fit's, and ``wall_s`` the head's wall time to the main fit's."""
         rng = check_rng(rng)
         self._check(demonstrations)
         if main.dataset_fingerprint is not None and main.dataset_fingerprint != demonstrations.fingerprint:
@@ -219,13 +220,15 @@ class LeadDirectionHeadLearner:
         records = [*({**r, "part": "main"} for r in before.get("records", [])),
                    *({**r, "part": "head"} for r in head_history.records)]
         policy = merge_lead_direction_head(main, head, self.lead)
+        head_wall = time.perf_counter() - t0
         records.append({"stage": "lead-direction merge", "n_pairs": len(demonstrations), "f0_norm": policy.f0_norm(),
-                        "train_mse": normalised_mse(policy.network, demonstrations.inputs, demonstrations.targets)})
+                        "train_mse": normalised_mse(policy.network, demonstrations.inputs, demonstrations.targets),
+                        "head_wall_s": head_wall})
         main_totals = dict(before.get("totals", {}))
+        # each phase (wall_train_s, ...) summed over both fits; no extra wall_* key: the report sums the phases
         keys = sorted(set(main_totals) | set(head_history.totals))
         totals = {k: float(main_totals.get(k, 0.0)) + float(head_history.totals.get(k, 0.0)) for k in keys if k != "wall_s"}
-        totals["wall_head_s"] = time.perf_counter() - t0
-        totals["wall_s"] = float(main_totals.get("wall_s", 0.0)) + totals["wall_head_s"]
+        totals["wall_s"] = float(main_totals.get("wall_s", 0.0)) + head_wall
         history = History(main.algorithm, tuple(records), totals)
         policy.history = history.to_dict()
         return policy, history

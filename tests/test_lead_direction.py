@@ -120,7 +120,9 @@ def test_coil_with_a_head_keeps_f0_and_one_seed_gives_one_policy(orbit, lead, de
     policy, history = head.train(demos, rng=np.random.default_rng(4), progress=False)
     assert policy.ensemble_members == 2 and policy.network.hidden == 24
     assert policy.f0_norm() < 1e-9  # COIL's constraint carries over
-    assert history.final["stage"] == "lead-direction merge" and history.totals["wall_s"] > history.totals["wall_head_s"]
+    assert history.final["stage"] == "lead-direction merge" and history.final["head_wall_s"] > 0
+    phases = [v for k, v in history.totals.items() if k.startswith("wall_") and k != "wall_s"]
+    assert phases and sum(phases) <= history.totals["wall_s"]  # both fits' phases, none counted twice
     again, _ = head.train(demos, rng=np.random.default_rng(4), progress=False)
     e = np.random.default_rng(6).normal(size=(50, 12))
     np.testing.assert_array_equal(again(e), policy(e))
