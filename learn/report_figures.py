@@ -42,6 +42,13 @@ DEVIATION_LABELS = {
 _COLOURS = ("tab:red", "tab:orange", "tab:green", "tab:blue", "tab:purple", "tab:brown", "tab:gray")
 
 
+def _method_colour(name: str, names: list[str]) -> str:
+    """One colour per method, whatever its recipe: ``"COIL (lead-head)"`` is drawn as ``"COIL"``
+    (methods numbered in the order they first appear among ``names``)."""
+    methods = list(dict.fromkeys(n.split(" (")[0] for n in names))
+    return _COLOURS[methods.index(name.split(" (")[0]) % len(_COLOURS)]
+
+
 def _plt():
     import matplotlib
 
@@ -124,7 +131,8 @@ def plot_performance(
                              **grid)
     for ax in axes.ravel()[len(names):]:
         ax.set_visible(False)
-    for ax, name, colour in zip(axes.ravel(), names, (_COLOURS * 3)[:ncols] * nrows):
+    for ax, name in zip(axes.ravel(), names):
+        colour = _method_colour(name, names)
         st = stats[name]
         m = method_metrics(dict(methods[name], statistics=st), frequency)
         k = np.arange(st.periods + 1)
