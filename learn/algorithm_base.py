@@ -1,6 +1,7 @@
 """What every imitation-learning algorithm of :mod:`learn.algorithms` shares: the per-iteration
-:class:`History`, the network set-up, records and resulting policy (:class:`LearnerBase`), and the
-check of the explicit ``rng``."""
+:class:`History`, the network set-up, records and resulting policy (:class:`LearnerBase`), the
+check of the explicit ``rng``, and the checks the learner wrappers (consequence metric,
+lead-direction head) share."""
 from __future__ import annotations
 
 import time
@@ -16,7 +17,7 @@ from .learned_policy import LearnedPolicy
 from .network import Architecture, CascadeForwardNet
 from .trainers import BayesianLMTrainer, normalised_mse
 
-__all__ = ["History", "LearnerBase", "check_rng"]
+__all__ = ["History", "LearnerBase", "check_rng", "check_wrapped_learner", "check_demonstrations_orbit"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,24 @@ def check_rng(rng: Any) -> np.random.Generator:
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator (e.g. numpy.random.default_rng(seed)), got {type(rng).__name__}")
     return rng
+
+
+def check_wrapped_learner(learner: Any, allowed: tuple[str, ...], wrapper: str) -> None:
+    """Refuse (one line) a learner a wrapper cannot take: ``wrapper`` says what it does with one of
+    ``allowed`` (``"a consequence-weighted fit wraps"``)."""
+    if getattr(learner, "name", None) not in allowed or not callable(getattr(learner, "train", None)):
+        raise ValueError(f"{wrapper} {' or '.join(allowed)}, got {getattr(learner, 'name', type(learner).__name__)!r}")
+
+
+def check_demonstrations_orbit(demonstrations: Any, orbit: dict[str, Any], what: str) -> None:
+    """Refuse (one line) demonstrations that record another orbit than ``orbit`` (a fingerprint) of
+    ``what`` (``"the consequence metric"``); demonstrations that record none pass."""
+    from fwuav_drake.orbit import describe_orbit_mismatch
+
+    stored = demonstrations.metadata.get("orbit")
+    mismatch = None if stored is None else describe_orbit_mismatch(stored, orbit)
+    if mismatch is not None:
+        raise ValueError(f"{what} belongs to another orbit than the demonstrations: {mismatch}")
 
 
 class LearnerBase:

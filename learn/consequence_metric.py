@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from fwuav_drake.orbit import HoverOrbit, describe_orbit_mismatch
+from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.slope_policies import N_SLOPES, project_zero_sum
 from fwuav_drake.validation import check_float
 
-from .algorithm_base import History, check_rng
+from .algorithm_base import History, check_demonstrations_orbit, check_rng, check_wrapped_learner
 from .demonstrations import Demonstrations
 from .ensemble_net import EnsembleNet
 from .experts import period_map_jacobians
@@ -137,9 +137,7 @@ class ConsequenceWeightedLearner:
     """
 
     def __init__(self, *, learner: Any, metric: ConsequenceMetric) -> None:
-        if getattr(learner, "name", None) not in CONSEQUENCE_ALGORITHMS:
-            raise ValueError(f"a consequence-weighted fit wraps {' or '.join(CONSEQUENCE_ALGORITHMS)}, "
-                             f"got {getattr(learner, 'name', type(learner).__name__)!r}")
+        check_wrapped_learner(learner, CONSEQUENCE_ALGORITHMS, "a consequence-weighted fit wraps")
         if not isinstance(metric, ConsequenceMetric):
             raise TypeError(f"metric must be a ConsequenceMetric, got {type(metric).__name__}")
         self.learner, self.metric = learner, metric
@@ -154,10 +152,7 @@ class ConsequenceWeightedLearner:
         """``(policy, history)``: the folded policy, and the learner's history (its records in the
         weighted units) followed by one record of the folded policy on the original targets."""
         rng = check_rng(rng)
-        stored = demonstrations.metadata.get("orbit")
-        mismatch = None if stored is None else describe_orbit_mismatch(stored, self.metric.orbit)
-        if mismatch is not None:
-            raise ValueError(f"the consequence metric belongs to another orbit than the demonstrations: {mismatch}")
+        check_demonstrations_orbit(demonstrations, self.metric.orbit, "the consequence metric")
         t0 = time.perf_counter()
         weighted = replace(demonstrations, targets=self.metric.weighted_targets(demonstrations.targets))
         policy, history = self.learner.train(weighted, rng=rng, progress=progress)

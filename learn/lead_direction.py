@@ -33,7 +33,7 @@ import torch
 from fwuav_drake.orbit import HoverOrbit, describe_orbit_mismatch
 from fwuav_drake.slope_policies import N_SLOPES
 
-from .algorithm_base import History, check_rng
+from .algorithm_base import History, check_demonstrations_orbit, check_rng, check_wrapped_learner
 from .consequence_metric import one_period_sensitivity
 from .demonstrations import Demonstrations
 from .ensemble_net import EnsembleNet
@@ -175,9 +175,7 @@ class LeadDirectionHeadLearner:
     """
 
     def __init__(self, *, learner: Any, lead: LeadDirection) -> None:
-        if getattr(learner, "name", None) not in LEAD_HEAD_ALGORITHMS or not hasattr(learner, "train"):
-            raise ValueError(f"a lead-direction head completes {' or '.join(LEAD_HEAD_ALGORITHMS)} fits, "
-                             f"got {getattr(learner, 'name', type(learner).__name__)!r}")
+        check_wrapped_learner(learner, LEAD_HEAD_ALGORITHMS, "a lead-direction head completes the fits of")
         if not isinstance(lead, LeadDirection):
             raise TypeError(f"lead must be a LeadDirection, got {type(lead).__name__}")
         self.learner, self.lead = learner, lead
@@ -188,10 +186,7 @@ class LeadDirectionHeadLearner:
                                                                          "head": self.learner.hyperparameters()}}
 
     def _check(self, demonstrations: Demonstrations) -> None:
-        stored = demonstrations.metadata.get("orbit")
-        mismatch = None if stored is None else describe_orbit_mismatch(stored, self.lead.orbit)
-        if mismatch is not None:
-            raise ValueError(f"the leading direction belongs to another orbit than the demonstrations: {mismatch}")
+        check_demonstrations_orbit(demonstrations, self.lead.orbit, "the leading direction")
         if demonstrations.n_inputs != 12:
             raise ValueError(f"a lead-direction head takes the 12 errors as inputs, the demonstrations have {demonstrations.n_inputs}")
 

@@ -13,22 +13,17 @@ from fwuav_drake.tracking import normalised_error
 from learn.algorithms import BC, COIL
 from learn.checkpoints import load_policy, save_policy
 from learn.consequence_metric import ConsequenceWeightedLearner, consequence_metric, fold_output_transform
-from learn.demonstrations import synthetic_demonstrations
 from learn.ensemble import EnsembleLearner
 from learn.ensemble_net import EnsembleNet
 from learn.network import Architecture, CascadeForwardNet
-from learn.trainers import BayesianLMTrainer, normalised_mse, torch_threads
+from learn.trainers import BayesianLMTrainer, normalised_mse
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    with torch_threads(1):
-        yield
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def orbit():
-    return shipped_orbit("reference-cg4")
+def orbit(cg4_orbit):
+    return cg4_orbit
 
 
 @pytest.fixture(scope="module")
@@ -37,9 +32,8 @@ def metric(orbit):
 
 
 @pytest.fixture(scope="module")
-def demos(orbit):
-    meta = {"variant": orbit.variant, "orbit": orbit.fingerprint(), "scales": orbit.scales.tolist()}
-    return synthetic_demonstrations(np.random.default_rng(0), n_expert=240, n_zero=30, metadata=meta)
+def demos(cg4_synthetic_demos):
+    return cg4_synthetic_demos
 
 
 def _one_period_errors(orbit, slopes):

@@ -14,24 +14,19 @@ from fwuav_drake.slope_policies import project_zero_sum
 from fwuav_drake.tracking import normalised_error
 from learn.algorithms import BC, COIL
 from learn.checkpoints import load_policy, save_policy
-from learn.demonstrations import synthetic_demonstrations
 from learn.ensemble import EnsembleLearner
 from learn.lead_direction import (LeadDirection, LeadDirectionHeadLearner, lead_direction_targets,
                                   leading_consequence_direction, merge_lead_direction_head)
 from learn.learned_policy import LearnedPolicy
 from learn.network import Architecture, CascadeForwardNet
-from learn.trainers import BayesianLMTrainer, torch_threads
+from learn.trainers import BayesianLMTrainer
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    with torch_threads(1):
-        yield
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def orbit():
-    return shipped_orbit("reference-cg4")
+def orbit(cg4_orbit):
+    return cg4_orbit
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +35,8 @@ def lead(orbit):
 
 
 @pytest.fixture(scope="module")
-def demos(orbit):
-    meta = {"variant": orbit.variant, "orbit": orbit.fingerprint(), "scales": orbit.scales.tolist()}
-    return synthetic_demonstrations(np.random.default_rng(0), n_expert=200, n_zero=30, metadata=meta)
+def demos(cg4_synthetic_demos):
+    return cg4_synthetic_demos
 
 
 def _period_error_norms(orbit, slopes):
@@ -138,8 +132,8 @@ def test_coil_with_a_head_keeps_f0_and_one_seed_gives_one_policy(orbit, lead, de
 
 
 def test_the_head_refuses_other_learners_orbits_and_data(orbit, lead, demos):
-    with pytest.raises(ValueError, match=r"^a lead-direction head completes bc or coil fits, got 'dagger'"):
-        LeadDirectionHeadLearner(learner=type("L", (), {"name": "dagger", "train": None})(), lead=lead)
+    with pytest.raises(ValueError, match=r"^a lead-direction head completes the fits of bc or coil, got 'dagger'"):
+        LeadDirectionHeadLearner(learner=type("L", (), {"name": "dagger", "train": lambda self: None})(), lead=lead)
     head = LeadDirectionHeadLearner(learner=BC(hidden=3, trainer=BayesianLMTrainer(epochs=1)), lead=lead)
     foreign = replace(demos, metadata={**demos.metadata, "orbit": shipped_orbit("consistent").fingerprint()})
     with pytest.raises(ValueError, match=r"^the leading direction belongs to another orbit than the demonstrations"):
