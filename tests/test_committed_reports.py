@@ -15,8 +15,12 @@ REPORTS = sorted(p.parent.parent for p in RESULTS.glob("*/report_data/report_dat
 FILES = ("report.md", "results.json", "performance.png", "noise_boxplot.png", "closed_loop.png", "orthogonality.png")
 
 
-def test_the_published_reports_with_data_are_found():
-    assert {p.name for p in REPORTS} >= {"consistent", "consistent-smooth-expert"}
+def test_every_published_pipeline_report_has_its_data():
+    """Every committed pipeline report (a folder with ``pipeline_stages.json``) can be regenerated:
+    none is left without ``report_data/`` (the verbatim-orbit one was re-run with ``--orbit``)."""
+    published = {p.parent.name for p in RESULTS.glob("*/pipeline_stages.json")}
+    assert {p.name for p in REPORTS} == published
+    assert published >= {"consistent", "consistent-smooth-expert", "reference", "reference-verbatim-orbit"}
 
 
 @pytest.mark.parametrize("folder", REPORTS, ids=[p.name for p in REPORTS])

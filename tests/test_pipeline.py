@@ -336,35 +336,3 @@ def test_reuse_re_checks_the_recorded_digests(tmp_path: Path, capsys) -> None:
     regen = _run(capsys, "report", "--workdir", str(work), "--no-progress")
     assert any("noise-bc/noise.npz" in w and "SHA-256" in w for w in regen["warnings"])
     assert "| BC |" in report_md.read_text()
-
-
-@pytest.mark.parametrize("folder, orbit_name", [("reference-verbatim-orbit", "reference-verbatim")])
-def test_committed_reports_pipeline_text_regenerates_byte_identically(folder: str, orbit_name: str, tmp_path: Path) -> None:
-    """The pipeline's parts of a committed full-budget report without ``report_data/`` (the "Pipeline"
-    section of ``report.md`` and ``pipeline_stages.json``) come back byte for byte from its stage
-    records: the defaults in the text are read from their owners, not retyped. (The rest of such a
-    report is ``learn.report``'s, from the 20 MB evaluation results that are not committed; a report
-    with ``report_data/`` regenerates whole, ``tests/test_committed_reports.py``.)"""
-    from fwuav_drake.orbit import shipped_orbit
-    from learn.evaluation.initial_conditions import DEFAULT_TRAJECTORY_RUN
-    from learn.pipeline import PipelineConfig
-    from learn.pipeline.driver import evaluation_set
-    from learn.pipeline.interactive_expert import expert_label
-    from learn.pipeline.report_text import annotate_report, pipeline_section, write_stages_summary
-
-    committed = Path(__file__).resolve().parents[1] / "docs" / "results" / folder
-    if not (committed / "pipeline_stages.json").exists():
-        pytest.skip("no committed report in this checkout")
-    ps = json.loads((committed / "pipeline_stages.json").read_text())
-    config = PipelineConfig.from_dict(ps["config"])
-    text = (committed / "report.md").read_text()
-    md = tmp_path / "report.md"
-    md.write_text(text[: text.index("\n## Pipeline\n")] + "\n")  # the report as learn.report writes it
-    section = pipeline_section(config, workdir=Path("runs/pipeline"), recs=ps["stages"], data_info=ps["data"],
-                               expert=expert_label(config.expert, config),
-                               evaluation_set_size=len(evaluation_set(shipped_orbit(orbit_name), None)))
-    annotate_report(md, warnings=ps["warnings"], section=section)
-    assert md.read_text() == text
-    write_stages_summary(tmp_path / "pipeline_stages.json", config, warnings=ps["warnings"], data_info=ps["data"],
-                         recs=ps["stages"], trajectory=("COIL", DEFAULT_TRAJECTORY_RUN) if config.trajectory else None)
-    assert (tmp_path / "pipeline_stages.json").read_bytes() == (committed / "pipeline_stages.json").read_bytes()
