@@ -17,7 +17,8 @@ from .learned_policy import LearnedPolicy
 from .network import Architecture, CascadeForwardNet
 from .trainers import BayesianLMTrainer, normalised_mse
 
-__all__ = ["History", "LearnerBase", "check_rng", "check_wrapped_learner", "check_demonstrations_orbit"]
+__all__ = ["History", "LearnerBase", "check_rng", "check_wrapped_learner", "check_recorded_orbit",
+           "check_demonstrations_orbit"]
 
 
 @dataclass(frozen=True)
@@ -50,15 +51,20 @@ def check_wrapped_learner(learner: Any, allowed: tuple[str, ...], wrapper: str) 
         raise ValueError(f"{wrapper} {' or '.join(allowed)}, got {getattr(learner, 'name', type(learner).__name__)!r}")
 
 
+def check_recorded_orbit(stored: dict[str, Any] | None, orbit: dict[str, Any], *, what: str, than: str) -> None:
+    """Refuse (one line) an artefact whose ``stored`` orbit fingerprint is not ``orbit``, the one
+    ``what`` belongs to: "``what`` belongs to another orbit than ``than``"; one that records none passes."""
+    from fwuav_drake.orbit import describe_orbit_mismatch
+
+    mismatch = None if stored is None else describe_orbit_mismatch(stored, orbit)
+    if mismatch is not None:
+        raise ValueError(f"{what} belongs to another orbit than {than}: {mismatch}")
+
+
 def check_demonstrations_orbit(demonstrations: Any, orbit: dict[str, Any], what: str) -> None:
     """Refuse (one line) demonstrations that record another orbit than ``orbit`` (a fingerprint) of
     ``what`` (``"the consequence metric"``); demonstrations that record none pass."""
-    from fwuav_drake.orbit import describe_orbit_mismatch
-
-    stored = demonstrations.metadata.get("orbit")
-    mismatch = None if stored is None else describe_orbit_mismatch(stored, orbit)
-    if mismatch is not None:
-        raise ValueError(f"{what} belongs to another orbit than the demonstrations: {mismatch}")
+    check_recorded_orbit(demonstrations.metadata.get("orbit"), orbit, what=what, than="the demonstrations")
 
 
 class LearnerBase:

@@ -48,8 +48,11 @@ CONSEQUENCE_ALGORITHMS = ("bc", "coil")
 
 def one_period_sensitivity(orbit: HoverOrbit, *, steps_per_period: int | None = None) -> np.ndarray:
     """``J = B P`` (12, 60): the normalised error one period later per rad/s of the slopes at the orbit,
-    on the zero-sum subspace (``P``: :func:`~fwuav_drake.slope_policies.project_zero_sum`)."""
+    on the zero-sum subspace (``P``: :func:`~fwuav_drake.slope_policies.project_zero_sum`); refused in
+    one line when the period map's slope Jacobian is not finite."""
     _, B = period_map_jacobians(orbit, steps_per_period=steps_per_period)
+    if not np.all(np.isfinite(B)):
+        raise ValueError("the one-period sensitivity at the orbit is not finite")
     return B @ project_zero_sum(np.eye(N_SLOPES))
 
 
@@ -88,8 +91,6 @@ def consequence_metric(orbit: HoverOrbit, *, kappa: float, steps_per_period: int
     """The :class:`ConsequenceMetric` of ``orbit`` with weight ``kappa`` (> 1) on the leading direction."""
     k = check_float(kappa, "kappa (consequence weight)", minimum=1.0, min_exclusive=True)
     J = one_period_sensitivity(orbit, steps_per_period=steps_per_period)
-    if not np.all(np.isfinite(J)):
-        raise ValueError("the one-period sensitivity at the orbit is not finite")
     s1 = float(np.linalg.svd(J, compute_uv=False)[0])
     if not s1 > 0:
         raise ValueError("the one-period sensitivity at the orbit is zero: nothing to weight")

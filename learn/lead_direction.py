@@ -30,10 +30,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from fwuav_drake.orbit import HoverOrbit, describe_orbit_mismatch
+from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.slope_policies import N_SLOPES
 
-from .algorithm_base import History, check_demonstrations_orbit, check_rng, check_wrapped_learner
+from .algorithm_base import History, check_demonstrations_orbit, check_recorded_orbit, check_rng, check_wrapped_learner
 from .consequence_metric import one_period_sensitivity
 from .demonstrations import Demonstrations
 from .ensemble_net import EnsembleNet
@@ -80,10 +80,7 @@ class LeadDirection:
 
 def leading_consequence_direction(orbit: HoverOrbit, *, steps_per_period: int | None = None) -> LeadDirection:
     """The :class:`LeadDirection` of ``orbit`` (its one-period sensitivity ``J`` at the orbit)."""
-    J = one_period_sensitivity(orbit, steps_per_period=steps_per_period)
-    if not np.all(np.isfinite(J)):
-        raise ValueError("the one-period sensitivity at the orbit is not finite")
-    _, s, vh = np.linalg.svd(J)
+    _, s, vh = np.linalg.svd(one_period_sensitivity(orbit, steps_per_period=steps_per_period))
     if not s[0] > 0:
         raise ValueError("the one-period sensitivity at the orbit is zero: it has no leading direction")
     v = vh[0] * np.sign(vh[0][np.argmax(np.abs(vh[0]))])
@@ -128,8 +125,7 @@ def _merge_networks(main: CascadeForwardNet, head: CascadeForwardNet, projector:
     return out
 
 
-def merge_lead_direction_head(main: LearnedPolicy, head: LearnedPolicy, lead: LeadDirection, *,
-                              history: dict[str, Any] | None = None) -> LearnedPolicy:
+def merge_lead_direction_head(main: LearnedPolicy, head: LearnedPolicy, lead: LeadDirection) -> LearnedPolicy:
     """The policy ``(I - v v^T) main + v v^T head`` as one network (see the module docstring): the
     main policy's metadata, its hyperparameters plus ``lead_direction_head`` (the direction's
     digest and the head's settings). Ensembles merge member by member (equal member counts)."""
@@ -141,9 +137,7 @@ def merge_lead_direction_head(main: LearnedPolicy, head: LearnedPolicy, lead: Le
     if main.variant != head.variant:
         raise ValueError(f"the head was trained for the {head.variant!r} variant, the main policy for {main.variant!r}")
     for p, what in ((main, "main policy"), (head, "head")):
-        mismatch = None if p.orbit is None else describe_orbit_mismatch(p.orbit, lead.orbit)
-        if mismatch is not None:
-            raise ValueError(f"the leading direction belongs to another orbit than the {what}: {mismatch}")
+        check_recorded_orbit(p.orbit, lead.orbit, what="the leading direction", than=f"the {what}")
     if (main.scales is None) != (head.scales is None) or (main.scales is not None and not np.array_equal(main.scales, head.scales)):
         raise ValueError("the head and the main policy have different perturbation scales")
     if main.ensemble_members != head.ensemble_members:
@@ -157,7 +151,7 @@ def merge_lead_direction_head(main: LearnedPolicy, head: LearnedPolicy, lead: Le
     hyper = {**main.hyperparameters, "lead_direction_head": {**lead.to_dict(), "head": dict(head.hyperparameters)}}
     return LearnedPolicy(network, scales=main.scales, variant=main.variant, orbit=main.orbit, algorithm=main.algorithm,
                          hyperparameters=hyper, dataset_fingerprint=main.dataset_fingerprint,
-                         history=main.history if history is None else history)
+                         history=main.history)
 
 
 class LeadDirectionHeadLearner:
