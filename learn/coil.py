@@ -26,6 +26,14 @@ minimiser of the Fisher distance (among all moves of least Fisher cost, the shor
 (``C_j`` the analytic 60 x N_theta constraint Jacobian), then a backtracking step from
 ``theta_j`` towards ``theta_0 + d`` that must reduce ``||c||`` (the damping of the Gauss-Newton
 step), until ``||c(theta_z)||_2 <= tol`` (1e-10).
+
+Closed-form fallback. ``f(0; theta)`` is affine in the output layer ``V = [Wd, W2, b2]`` once the
+hidden layer ``U = [W1, b1]`` is fixed (``f(0) = unscale(V phi_0(U))``), so when the SQP stalls (on
+small data sets its linearised steps can overshoot the bilinear ``W2 h(0)`` term on every retry)
+the projection solves, in closed form, the same metric problem over ``V`` alone with ``U`` held
+(at ``theta_0`` and at the SQP's last point; the cheaper of the two in ``M`` wins), then removes
+the round-off with minimum-norm ``V`` corrections. Exact up to rounding, whatever the processor;
+it runs only when the SQP and its polishing missed ``tol``, so converged projections are unchanged.
 """
 from __future__ import annotations
 
@@ -96,6 +104,8 @@ class ProjectionResult:
         iterations: SQP iterations. converged: ``constraint_norm <= tol``.
         damping: the absolute ``lambda`` added to the metric. wall_s: wall time [s].
         metric: ``"fisher"`` or ``"euclidean"``.
+        output_layer_step: the SQP missed ``tol`` and the closed-form output-layer projection
+            (module docstring) gave ``theta_z``.
     """
 
     theta: torch.Tensor
@@ -108,11 +118,15 @@ class ProjectionResult:
     wall_s: float
     metric: str
     history: tuple[float, ...] = ()
+    output_layer_step: bool = False
 
     def summary(self) -> dict[str, Any]:
-        return {"constraint_norm": self.constraint_norm, "fisher_distance": self.fisher_distance,
-                "euclidean_distance": self.euclidean_distance, "iterations": self.iterations,
-                "converged": self.converged, "damping": self.damping, "wall_s": self.wall_s, "metric": self.metric}
+        out = {"constraint_norm": self.constraint_norm, "fisher_distance": self.fisher_distance,
+               "euclidean_distance": self.euclidean_distance, "iterations": self.iterations,
+               "converged": self.converged, "damping": self.damping, "wall_s": self.wall_s, "metric": self.metric}
+        if self.output_layer_step:  # only then: a converged SQP's record stays as it was
+            out["output_layer_step"] = True
+        return out
 
 
 class ProjectionError(RuntimeError):
@@ -200,7 +214,7 @@ def fisher_factor(network: CascadeForwardNet, inputs: np.ndarray | torch.Tensor,
 def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None = None, *,
                       fisher_factor: torch.Tensor | None = None, metric: str = "fisher",
                       damping: float = 1e-6, tol: float = 1e-10, max_iterations: int = 100,
-                      polish_iterations: int = 10) -> ProjectionResult:
+                      polish_iterations: int = 10, output_layer_fallback: bool = True) -> ProjectionResult:
     """Project the network's weights onto ``f(0; theta) = 0`` (see the module docstring).
 
     Args:
@@ -211,6 +225,8 @@ def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None = 
             alternative of the reference, kept for comparison).
         damping: ``lambda`` relative to the mean eigenvalue ``tr(F) / N_theta``.
         tol: required ``||f(0; theta_z)||_2`` [rad/s].
+        output_layer_fallback: when the SQP misses ``tol``, finish with the closed-form
+            output-layer projection (module docstring); False keeps the SQP's result (tests).
 
     Globalisation: SQP steps on the exact penalty ``1/2 d^T M d + rho ||c||`` (``rho`` above twice
     the multiplier norm); a rejected step is retried with a proximal term ``mu ||theta - theta_j||^2``
@@ -225,11 +241,12 @@ def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None = 
 
     with torch_threads(DEFAULT_THREADS):
         return _fisher_projection(network, fisher, fisher_factor=fisher_factor, metric=metric, damping=damping,
-                                  tol=tol, max_iterations=max_iterations, polish_iterations=polish_iterations)
+                                  tol=tol, max_iterations=max_iterations, polish_iterations=polish_iterations,
+                                  output_layer_fallback=output_layer_fallback)
 
 
 def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, max_iterations,
-                       polish_iterations) -> ProjectionResult:
+                       polish_iterations, output_layer_fallback) -> ProjectionResult:
     if metric not in ("fisher", "euclidean"):
         raise ValueError(f"metric must be 'fisher' or 'euclidean', got {metric!r}")
     if metric == "fisher" and not (damping > 0):
@@ -309,14 +326,63 @@ def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, 
         theta, c, cn = theta + d, c_t, cn_t
         history.append(cn)
         C = constraint_jacobian(network)
+    fallback = False
+    if cn > tol and output_layer_fallback:
+        best = _output_layer_projection(network, Mx, theta0, [theta0] if torch.equal(theta, theta0) else [theta0, theta], tol)
+        if best is not None:
+            theta, cn, fallback = best[0], best[1], True
+            history.append(cn)
     network.set_theta(theta)
     d = theta - theta0
     fd = float(np.sqrt(max(Fm.fisher_quad(d), 0.0))) if Fm is not None else float("nan")
     result = ProjectionResult(theta=theta, constraint_norm=cn, fisher_distance=fd,
                               euclidean_distance=float(torch.linalg.norm(d)), iterations=it,
                               converged=cn <= tol, damping=Mx.lam if metric == "fisher" else 0.0,
-                              wall_s=time.perf_counter() - t0, metric=metric, history=tuple(history))
+                              wall_s=time.perf_counter() - t0, metric=metric, history=tuple(history),
+                              output_layer_step=fallback)
     if not result.converged:
         raise ProjectionError(f"the COIL projection reached ||f(0)|| = {cn:.3e} after {it} iterations, "
                               f"not the required {tol:.1e}", result)
     return result
+
+
+def _output_layer_projection(network: CascadeForwardNet, Mx: _SpectralMetric, theta0: torch.Tensor,
+                             starts: list[torch.Tensor], tol: float,
+                             corrections: int = 5) -> tuple[torch.Tensor, float] | None:
+    """The closed-form fallback (module docstring): for each start, hold its hidden layer ``U``
+    and solve ``min 1/2 e^T M e`` (``e = theta - theta_0``) s.t. ``f(0) = 0`` over the output layer
+    (exact: the constraint is affine in it), as a KKT system with the held ``U`` as extra equality
+    rows; then minimum-Euclidean-norm output-layer corrections remove the round-off. Returns the
+    feasible ``(theta, ||f(0)||)`` of least ``M`` cost, or None when no start reaches ``tol``."""
+    n_u = network.n_hidden_block
+    P = theta0.numel()
+    best: tuple[float, torch.Tensor, float] | None = None
+    for start in starts:
+        constraint_value(network, start)
+        C_v = constraint_jacobian(network)[:, n_u:]
+        # KKT rows: e_U = start_U - theta0_U (held), C_v e_V = C_v (start_V - theta0_V) - c(start)
+        A = torch.zeros(n_u + C_v.shape[0], P, dtype=DTYPE)
+        A[:n_u, :n_u] = torch.eye(n_u, dtype=DTYPE)
+        A[n_u:, n_u:] = C_v
+        e_start = start - theta0
+        rhs = torch.cat([e_start[:n_u], C_v @ e_start[n_u:] - constraint_value(network, start)])
+        Z = Mx.solve(A.T.contiguous())
+        try:
+            e = Z @ torch.linalg.solve(A @ Z, rhs[:, None])[:, 0]
+        except RuntimeError:  # a singular KKT matrix: this start gives nothing
+            continue
+        theta = torch.cat([start[:n_u], theta0[n_u:] + e[n_u:]])
+        if not torch.all(torch.isfinite(theta)):
+            continue
+        c = constraint_value(network, theta)
+        for _ in range(corrections):  # C_v C_v^T is diagonal and >= 1/gain^2: well conditioned
+            if float(torch.linalg.norm(c)) <= tol:
+                break
+            C_v = constraint_jacobian(network)[:, n_u:]
+            theta = torch.cat([theta[:n_u], theta[n_u:] - C_v.T @ torch.linalg.solve(C_v @ C_v.T, c[:, None])[:, 0]])
+            c = constraint_value(network, theta)
+        cn = float(torch.linalg.norm(c))
+        cost = 0.5 * Mx.quad(theta - theta0)
+        if cn <= tol and np.isfinite(cost) and (best is None or cost < best[0]):
+            best = (cost, theta, cn)
+    return None if best is None else (best[1], best[2])

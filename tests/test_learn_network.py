@@ -229,7 +229,8 @@ def test_projection_failure_is_reported(trained_for_projection):
     data, net, F, G = trained_for_projection
     theta0 = net.get_theta()
     with pytest.raises(ProjectionError, match="not the required"):
-        fisher_projection(net, fisher_factor=G, tol=1e-10, max_iterations=0, polish_iterations=0)
+        fisher_projection(net, fisher_factor=G, tol=1e-10, max_iterations=0, polish_iterations=0,
+                          output_layer_fallback=False)
     net.set_theta(theta0)
     with pytest.raises(ValueError, match="damping"):
         fisher_projection(net, fisher_factor=G, damping=0.0)
