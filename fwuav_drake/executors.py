@@ -21,15 +21,18 @@ policy brings torch along with it. A task run in the submitting process itself (
 """
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import multiprocessing
 import multiprocessing.context
 import os
+import socket
 import sys
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from typing import Any, Callable, Iterator
 
-__all__ = ["ParallelExecutor", "open_executor", "require_distributed", "check_scheduler"]
+__all__ = ["ParallelExecutor", "open_executor", "require_distributed", "check_scheduler", "check_scheduler_address",
+           "scheduler_flag", "add_scheduler_args", "check_scheduler_args", "SCHEDULER_CONNECT_TIMEOUT_S"]
 
 
 def require_distributed() -> None:
@@ -41,20 +44,115 @@ def require_distributed() -> None:
                            "pip install 'dask[distributed]' (a dependency of fwuav-drake)") from None
 
 
-def _connect(scheduler: str) -> Any:
-    require_distributed()
+#: seconds a scheduler has to answer Dask's handshake (``--connect-timeout``)
+SCHEDULER_CONNECT_TIMEOUT_S = 30.0
+
+
+def check_scheduler_address(address: object) -> str:
+    """``address`` if it is a ``tcp://HOST:PORT`` Dask address, else one ``ValueError`` line.
+
+    Only ``tcp://`` is taken: ``tls://`` needs certificates this project does not configure
+    (tunnel a plain scheduler over SSH instead), and an empty address is refused rather than read
+    as "no scheduler"."""
+    text = address if isinstance(address, str) else ""
+    if not text.strip():
+        raise ValueError(f"the Dask scheduler address is empty: give tcp://HOST:PORT, or leave --scheduler out "
+                         f"to work locally")
+    scheme, sep, rest = text.partition("://")
+    if not sep:
+        raise ValueError(f"the Dask scheduler address {text!r} has no scheme: give tcp://HOST:PORT")
+    if scheme == "tls":
+        raise ValueError(f"the Dask scheduler address {text!r} is tls://, which needs TLS certificates that fwuav "
+                         "does not configure: give tcp://HOST:PORT (over an SSH tunnel for a remote cluster)")
+    if scheme != "tcp":
+        raise ValueError(f"the Dask scheduler address {text!r} is not tcp://HOST:PORT (scheme {scheme!r})")
+    host, colon, port = rest.rpartition(":")
+    if not colon or not host or not port.isdigit() or not 1 <= int(port) <= 65535 or "/" in rest or any(
+            ch.isspace() for ch in rest):
+        raise ValueError(f"the Dask scheduler address {text!r} is not tcp://HOST:PORT with a port in 1 .. 65535")
+    return text
+
+
+def scheduler_flag(text: str) -> str:
+    """``argparse`` type of ``--scheduler``: :func:`check_scheduler_address`."""
+    import argparse
+
+    try:
+        return check_scheduler_address(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def add_scheduler_args(parser: Any, help: str) -> None:
+    """``--scheduler ADDRESS`` and ``--connect-timeout SECONDS`` on a command's parser."""
+    from .validation import float_flag
+
+    parser.add_argument("--scheduler", type=scheduler_flag, default=None, metavar="ADDRESS", help=help)
+    parser.add_argument("--connect-timeout", type=float_flag(minimum=0.0, maximum=3600.0, min_exclusive=True),
+                        default=SCHEDULER_CONNECT_TIMEOUT_S, metavar="SECONDS",
+                        help=f"with --scheduler: seconds the scheduler has to answer Dask's handshake before the run "
+                             f"is refused (default {SCHEDULER_CONNECT_TIMEOUT_S:g})")
+
+
+def check_scheduler_args(args: Any) -> None:
+    """A command's up-front scheduler check (:func:`check_scheduler`), before any work."""
+    if getattr(args, "scheduler", None) is not None:
+        check_scheduler(args.scheduler, timeout=args.connect_timeout)
+
+
+async def _handshake(scheduler: str, timeout: float) -> None:
+    from distributed import Client
+
+    client = Client(scheduler, asynchronous=True, timeout=timeout)
+    try:
+        await asyncio.wait_for(client, timeout)  # the whole handshake, not only the TCP connect
+    finally:
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(client.close(), 5.0)
+
+
+def _probe(scheduler: str, timeout: float) -> None:
+    """Shake hands with ``scheduler`` under a hard deadline: one ``RuntimeError`` line for a silent
+    server (an HTTP server waits for a request that never comes), one that answers in another
+    protocol (Dask then reads a frame length out of foreign bytes), or a refused connection."""
+    host, _, port = scheduler.partition("://")[2].rpartition(":")
+    try:  # a plain TCP connect first: a refused or unroutable address is named as such, at once
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as err:
+        reason = "no answer" if isinstance(err, TimeoutError) else (err.strerror or type(err).__name__)
+        raise RuntimeError(f"cannot connect to the Dask scheduler at {scheduler!r}: {reason}") from None
+    try:
+        asyncio.run(_handshake(scheduler, timeout))
+    except (TimeoutError, asyncio.TimeoutError):
+        raise RuntimeError(f"no Dask scheduler answered at {scheduler!r} within {timeout:g} s "
+                           "(--connect-timeout; is it a Dask scheduler?)") from None
+    except (MemoryError, ValueError, TypeError, KeyError, UnicodeDecodeError, EOFError) as err:
+        raise RuntimeError(f"{scheduler!r} did not answer as a Dask scheduler (another service on that port?): "
+                           f"{type(err).__name__}") from None
+    except OSError as err:
+        raise RuntimeError(f"cannot connect to the Dask scheduler at {scheduler!r}: "
+                           f"{' '.join(str(err).split()) or type(err).__name__}") from None
+
+
+def _connect(scheduler: str, timeout: float = SCHEDULER_CONNECT_TIMEOUT_S) -> Any:
+    check_scheduler(scheduler, timeout=timeout)
     from distributed import Client
 
     try:
-        return Client(scheduler)
-    except (OSError, TimeoutError, ValueError) as err:
+        return Client(scheduler, timeout=timeout)
+    except (OSError, TimeoutError, ValueError, MemoryError) as err:
         raise RuntimeError(f"cannot connect to the Dask scheduler at {scheduler!r}: {err}") from None
 
 
-def check_scheduler(scheduler: str) -> None:
-    """Connect to ``scheduler`` once and disconnect: one clear line (``RuntimeError``) now, when the
-    address is unreachable or ``distributed`` is missing, instead of in the middle of a long run."""
-    _connect(scheduler).close()
+def check_scheduler(scheduler: str, *, timeout: float = SCHEDULER_CONNECT_TIMEOUT_S) -> None:
+    """Shake hands with ``scheduler`` once (at most ``timeout`` s): one clear line (``RuntimeError``,
+    ``ValueError`` for a malformed address) now, when the address is unreachable, is not a Dask
+    scheduler or ``distributed`` is missing, instead of in the middle of a long run."""
+    check_scheduler_address(scheduler)
+    require_distributed()
+    if not (isinstance(timeout, (int, float)) and 0 < timeout < float("inf")):
+        raise ValueError(f"the scheduler connect timeout must be a positive number of seconds, got {timeout!r}")
+    _probe(scheduler, float(timeout))
 
 
 def _one_torch_thread_call(submitter_pid: int, fn: Callable[..., Any], args: tuple, kwargs: dict[str, Any]) -> Any:
@@ -102,7 +200,8 @@ class ParallelExecutor(Executor):
 @contextlib.contextmanager
 def open_executor(*, workers: int, scheduler: str | None = None,
                   mp_context: multiprocessing.context.BaseContext | None = None,
-                  pool_of_one: bool = False) -> Iterator[ParallelExecutor | None]:
+                  pool_of_one: bool = False,
+                  connect_timeout: float = SCHEDULER_CONNECT_TIMEOUT_S) -> Iterator[ParallelExecutor | None]:
     """The executor of ``(workers, scheduler)`` for a ``with`` block (None: work in this process).
 
     On leaving the block normally, queued tasks are cancelled and the executor is shut down
@@ -115,14 +214,17 @@ def open_executor(*, workers: int, scheduler: str | None = None,
         mp_context: start method of the local pool (default ``spawn``, see the module docstring).
         pool_of_one: with ``workers=1`` and no scheduler, still a pool of one process instead of
             None (work apart from the process that writes the results).
+        connect_timeout: seconds the scheduler has to answer the handshake (:func:`check_scheduler`).
     """
     if int(workers) < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
-    if not scheduler and int(workers) == 1 and not pool_of_one:
+    if scheduler is not None:
+        check_scheduler_address(scheduler)  # '' is refused, not read as "work locally"
+    if scheduler is None and int(workers) == 1 and not pool_of_one:
         yield None
         return
-    if scheduler:
-        client = _connect(scheduler)
+    if scheduler is not None:
+        client = _connect(scheduler, connect_timeout)
         try:
             threads = sum(client.nthreads().values())
             yield from _run(ParallelExecutor(client.get_executor(), n_parallel=max(1, threads), where=scheduler))

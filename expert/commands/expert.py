@@ -5,6 +5,7 @@ import argparse
 
 import numpy as np
 
+from fwuav_drake.executors import add_scheduler_args, check_scheduler_args
 from fwuav_drake.fileio import strict_json
 from fwuav_drake.validation import float_flag, int_flag, seed_flag
 
@@ -30,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--seed", type=seed_flag(), required=True, help="seed of the initial conditions and retries")
     d.add_argument("--out", required=True, help="data-set directory")
     d.add_argument("--workers", type=int_flag(minimum=1, maximum=1024), default=1, help="local worker processes (default 1)")
-    d.add_argument("--scheduler", default=None, help="Dask scheduler address (e.g. tcp://host:8786)")
+    add_scheduler_args(d, "Dask scheduler address (e.g. tcp://host:8786)")
     d.add_argument("--periods", type=int_flag(minimum=1, maximum=1000), default=3, help="MPC periods per initial condition (default 3)")
     d.add_argument("--target-pairs", type=int_flag(minimum=1), default=None,
                    help="stop when the runs in IC order give this many expert pairs (the paper's 1287)")
@@ -118,6 +119,7 @@ def _config(args: argparse.Namespace, **kw):
 def run_dataset(args: argparse.Namespace) -> int:
     from expert.mpc_dataset import dataset_info, generate_dataset
 
+    check_scheduler_args(args)
     out = generate_dataset(orbit=_orbit(args), n_ics=args.n_ics, seed=args.seed, out=args.out,
                            config=_config(args), periods=args.periods, target_pairs=args.target_pairs,
                            n_zero=args.n_zero, workers=args.workers, scheduler=args.scheduler,

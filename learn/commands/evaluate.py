@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from fwuav_drake.executors import add_scheduler_args, check_scheduler_args
 from fwuav_drake.fileio import strict_json
 from fwuav_drake.orbit import shipped_orbit_name
 from fwuav_drake.validation import float_flag, int_flag, seed_flag
@@ -70,8 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--chunk-size", type=int_flag(minimum=1), default=None,
                    help="runs per batch (default: at most 2048, about three chunks per worker)")
     q.add_argument("--workers", type=int_flag(minimum=1, maximum=1024), default=1, help="worker processes (default 1; 2 uses both cores)")
-    q.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="run the chunks on a Dask cluster (e.g. tcp://host:8786) instead of --workers")
+    add_scheduler_args(q, "run the chunks on a Dask cluster (e.g. tcp://host:8786) instead of --workers")
     q.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_disturbance_args(q)
     q.set_defaults(func=run_policy)
@@ -203,6 +203,7 @@ def run_policy(args: argparse.Namespace) -> int:
         ics = ics.subsample(args.n_ics)
     out = Path(args.out)
     parts = out.with_name(out.name + ".parts")
+    check_scheduler_args(args)
     _terminate_as_interrupt()
     result = run_evaluation(policy, orbit, ics, config, policy_id=ident, chunk_size=args.chunk_size,
                             workers=args.workers, scheduler=args.scheduler, parts_dir=parts, disturbance=disturbance,

@@ -13,6 +13,7 @@ import sys
 import time
 from typing import Any
 
+from fwuav_drake.executors import add_scheduler_args, check_scheduler_args
 from fwuav_drake.fileio import strict_json
 from fwuav_drake.machine import available_cpus
 from fwuav_drake.validation import int_flag, seed_flag
@@ -36,8 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int_flag(minimum=1, maximum=1024), default=None,
                    help="processes for the evaluation and the MPC labels (default: the CPUs this process may "
                         f"use, os.sched_getaffinity or os.cpu_count: {available_cpus()} here; 1 with --tiny)")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="run the evaluations and the MPC labels on a Dask cluster (e.g. tcp://host:8786)")
+    add_scheduler_args(p, "run the evaluations and the MPC labels on a Dask cluster (e.g. tcp://host:8786)")
     p.add_argument("--solve-orbit", action="store_true", help="re-solve the orbit instead of using the shipped one")
     p.add_argument("--orbit", default=None, metavar="NAME",
                    help="fly the shipped orbit NAME instead of the variant's default (e.g. reference-verbatim, with "
@@ -147,10 +147,7 @@ def run_pipeline_command(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     wall0, cpu0 = time.perf_counter(), _cpu_seconds()
-    if args.scheduler:  # before any stage: the evaluations need it hours later
-        from fwuav_drake.executors import check_scheduler
-
-        check_scheduler(args.scheduler)
+    check_scheduler_args(args)  # before any stage: the evaluations need it hours later
     previous = _terminate_as_interrupt()
     try:
         summary = run_pipeline(config, args.workdir, progress=not args.no_progress, scheduler=args.scheduler)
