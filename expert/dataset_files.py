@@ -12,16 +12,16 @@
 from __future__ import annotations
 
 import contextlib
-import errno
 import hashlib
 import io
 import json
 import os
-import stat
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+
+from fwuav_drake.fileio import exclusive_lock
 
 __all__ = ["DATASET_FORMAT", "DATASET_FORMAT_VERSION", "SHARD_KEYS", "npz_bytes", "sha256_hex", "shard_name",
            "read_manifest", "check_same_run", "shard_settings", "settings_array", "shard_mismatch", "read_shard",
@@ -187,37 +187,7 @@ def read_shard(path: Path, periods: int, sha256: str | None = None) -> dict[str,
 # ----------------------------------------------------------------------------------- lock ----
 @contextlib.contextmanager
 def writer_lock(out: Path) -> Iterator[None]:
-    """One writer per data-set directory: an advisory POSIX record lock (``lockf``) on
-    ``out/.lock``, released when the writer ends (also when it is killed), so two generators never
-    interleave shards. A record lock, unlike ``flock``, is not inherited by forked pool workers,
-    which may outlive an interrupted writer for a moment. The lock file is opened with
-    ``O_NOFOLLOW`` and must be a regular file: a ``.lock`` that is a symbolic link (a prepared
-    directory pointing it at another file) is refused, and nothing is written through it."""
-    import fcntl
-
-    path = out / ".lock"
-    if path.is_symlink():  # also where O_NOFOLLOW does not exist
-        raise RuntimeError(f"refusing to write data set {out}: its lock file {path} is a symbolic link; remove it")
-    flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
-    try:
-        fd = os.open(path, flags, 0o644)
-    except OSError as err:
-        if err.errno == errno.ELOOP:
-            raise RuntimeError(f"refusing to write data set {out}: its lock file {path} is a symbolic link; "
-                               "remove it") from None
-        raise
-    with os.fdopen(fd, "r+") as fh:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
-            raise RuntimeError(f"refusing to write data set {out}: its lock file {path} is not a plain file "
-                               "(a special file or one with other hard links); remove it")
-        try:
-            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:  # EAGAIN/EACCES: held by another process
-            owner = fh.read().strip() or "another process"
-            raise RuntimeError(f"data set {out} is being written by {owner}; wait for it or stop it") from None
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"pid {os.getpid()}\n")
-        fh.flush()
+    """One writer per data-set directory (:func:`fwuav_drake.fileio.exclusive_lock` on ``out/.lock``):
+    two generators never interleave shards; a ``.lock`` that is a link or not a plain file is refused."""
+    with exclusive_lock(out / ".lock", refusing=f"refusing to write data set {out}", busy=f"data set {out}"):
         yield

@@ -1,10 +1,12 @@
 """One period of a hover orbit as a PNG: wing angles, abdomen angle and the body motion."""
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
 
+from fwuav_drake.fileio import atomic_write_bytes
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.state import unpack_state
 
@@ -55,7 +57,7 @@ def plot_orbit(orbit: HoverOrbit, path: str | Path, *, steps_per_period: int = 1
                  f"{steps_per_period} CG4 steps per period")  # fmt: skip
     fig.tight_layout()
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    buf = io.BytesIO()  # rendered in memory, then written atomically (never through a link)
+    fig.savefig(buf, format=out.suffix.lstrip(".").lower() or "png", dpi=110)
     plt.close(fig)
-    return out
+    return atomic_write_bytes(out, buf.getvalue())

@@ -9,9 +9,10 @@ above it. A command module imports its heavy dependencies inside its handlers, s
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from importlib.metadata import EntryPoint, entry_points
-from typing import Sequence
+from typing import Any, Sequence
 
 COMMAND_GROUP = "fwuav.commands"
 #: ``--help`` order of the commands this distribution registers; others follow by name.
@@ -31,11 +32,24 @@ def _ordered(names: Sequence[str]) -> list[str]:
     return sorted(names, key=lambda n: (rank.get(n, len(rank)), n))
 
 
+#: a value that starts with "-" and is a number or a comma-separated list of numbers (``-0.1,0,0``):
+#: a flag's value, not an unknown option (argparse alone knows only single numbers)
+_NUMBER = r"(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?"
+NEGATIVE_NUMBERS = re.compile(rf"^-{_NUMBER}(,[-+]?{_NUMBER})*$")
+
+
 class OneLineErrorParser(argparse.ArgumentParser):
     """An ``ArgumentParser`` whose refusals are one line (``fwuav CMD: error: ...``) with exit
-    status 2, like the errors the commands raise; subcommand parsers inherit the class."""
+    status 2, like the errors the commands raise; subcommand parsers inherit the class. A value
+    like ``-0.1,0,0`` is taken as a flag's value (``--wind -0.1,0,0``), as ``-0.1`` is."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_NUMBERS
 
     def error(self, message: str) -> None:  # type: ignore[override]
+        if message.endswith("expected one argument"):
+            message += " (a value that starts with '-' goes after '=', e.g. --wind-direction=-x)"
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 

@@ -54,6 +54,22 @@ DISTURBANCE_FORMAT = "fwuav-disturbance"
 BODIES = ("thorax", "abdomen", "wing")
 
 
+#: the largest air speed a disturbance may give [m/s] (a steady wind, a gust peak, a turbulence
+#: rms per axis): a storm's, far beyond what a hovering flapping MAV of ~0.5 m span can meet; a
+#: larger value is a unit error, not an experiment
+MAX_AIR_SPEED = 100.0
+#: the most turbulence sines: the air velocity is a sum over them at every integration step
+MAX_SINES = 10_000
+
+
+def _air_speed(value: Any, name: str) -> tuple[float, float, float]:
+    """A finite 3-vector whose norm is at most :data:`MAX_AIR_SPEED` [m/s]."""
+    v = _vector(value, name)
+    if float(np.linalg.norm(np.asarray(v) / MAX_AIR_SPEED)) > 1.0:
+        raise ValueError(f"{name} must be at most {MAX_AIR_SPEED:g} m/s in magnitude, got {list(v)}")
+    return v
+
+
 def _vector(value: Any, name: str) -> tuple[float, float, float]:
     try:
         v = np.asarray(value, dtype=float)
@@ -104,7 +120,7 @@ class OneCosineGust:
     def __post_init__(self) -> None:
         object.__setattr__(self, "start", _number(self.start, "gust start [s]", non_negative=True))
         object.__setattr__(self, "duration", _number(self.duration, "gust duration [s]", positive=True))
-        object.__setattr__(self, "peak", _vector(self.peak, "gust peak"))
+        object.__setattr__(self, "peak", _air_speed(self.peak, "gust peak"))
 
     def velocity(self, t: np.ndarray) -> np.ndarray:
         """Air velocity [m/s] at times ``t`` [s], shape ``t.shape + (3,)``."""
@@ -145,7 +161,7 @@ class SineTurbulence:
     _table: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        rms = _vector(self.rms, "turbulence rms")
+        rms = _air_speed(self.rms, "turbulence rms")
         if min(rms) < 0 or max(rms) == 0:
             raise ValueError(f"turbulence rms must be non-negative and not all zero [m/s], got {self.rms!r}")
         object.__setattr__(self, "rms", rms)
@@ -153,10 +169,10 @@ class SineTurbulence:
         object.__setattr__(self, "f_max", _number(self.f_max, "turbulence f_max [Hz]", positive=True))
         if self.f_max < self.f_min:
             raise ValueError(f"turbulence f_max {self.f_max} Hz is below f_min {self.f_min} Hz")
-        for name, low in (("n_sines", 1), ("seed", 0)):
+        for name, low, high in (("n_sines", 1, MAX_SINES), ("seed", 0, 2**32 - 1)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
-                raise ValueError(f"turbulence {name} must be an integer >= {low}, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not low <= v <= high:
+                raise ValueError(f"turbulence {name} must be an integer in {low} .. {high}, got {v!r}")
             object.__setattr__(self, name, int(v))
         freqs = np.geomspace(self.f_min, self.f_max, self.n_sines)
         phases = np.random.default_rng(self.seed).uniform(0.0, 2.0 * np.pi, (self.n_sines, 3))
@@ -299,7 +315,7 @@ class Disturbance:
     parameters: PlantPerturbation = PlantPerturbation()
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "wind", _vector(self.wind, "steady wind"))
+        object.__setattr__(self, "wind", _air_speed(self.wind, "steady wind"))
         gusts = tuple(self.gusts) if isinstance(self.gusts, (list, tuple)) else None
         if gusts is None or not all(isinstance(g, OneCosineGust) for g in gusts):
             raise ValueError(f"gusts must be a sequence of OneCosineGust, got {self.gusts!r}")
@@ -313,11 +329,14 @@ class Disturbance:
     def steady_wind(cls, speed: float, direction: Any, **others: Any) -> "Disturbance":
         """A steady wind of ``speed`` [m/s] along ``direction`` (a non-zero inertial 3-vector, normalised here)."""
         speed = _number(speed, "wind speed [m/s]", non_negative=True)
+        if speed > MAX_AIR_SPEED:
+            raise ValueError(f"wind speed must be at most {MAX_AIR_SPEED:g} m/s, got {speed:g}")
         d = np.asarray(_vector(direction, "wind direction"))
-        n = float(np.linalg.norm(d))
-        if n == 0:
+        big = float(np.max(np.abs(d)))
+        if big == 0:
             raise ValueError("wind direction must be a non-zero 3-vector")
-        return cls(wind=tuple(speed * d / n), **others)
+        d = d / big  # first: the norm of 1e200 components overflows (it made a zero wind)
+        return cls(wind=tuple(speed * d / float(np.linalg.norm(d))), **others)
 
     @property
     def is_zero(self) -> bool:

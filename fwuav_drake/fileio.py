@@ -10,17 +10,20 @@ rename replaces a link at the target by the file, never writing through it. :fun
 """
 from __future__ import annotations
 
+import contextlib
+import errno
 import io
 import json
 import os
+import stat
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
 __all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_write_text", "atomic_savez", "json_ready", "strict_json",
-           "read_json_file"]
+           "read_json_file", "read_json_object", "exclusive_lock"]
 
 
 def _read_umask() -> int:
@@ -104,3 +107,51 @@ def read_json_file(path: str | os.PathLike[str], what: str) -> Any:
         raise FileNotFoundError(f"{what} not found: {p}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{what} {p} is not valid JSON: {err}") from None
+
+
+def read_json_object(path: str | os.PathLike[str], what: str) -> dict[str, Any]:
+    """:func:`read_json_file`, which must hold a JSON object (else one ``ValueError`` line)."""
+    obj = read_json_file(path, what)
+    if not isinstance(obj, dict):
+        raise ValueError(f"{what} {path} does not hold a JSON object (it holds a {type(obj).__name__})")
+    return obj
+
+
+@contextlib.contextmanager
+def exclusive_lock(path: str | os.PathLike[str], *, refusing: str, busy: str) -> Iterator[None]:
+    """One holder at a time: an advisory POSIX record lock (``lockf``) on the file ``path``,
+    released when the holder ends (also when it is killed). A record lock, unlike ``flock``, is not
+    inherited by forked pool workers, which may outlive an interrupted holder for a moment. The
+    file is opened with ``O_NOFOLLOW`` and must be a plain file: a link (a prepared folder pointing
+    it at another file) or a special file is refused, and nothing is written through it. The
+    holder's pid is written in it and named in the refusal of a second holder.
+
+    Messages (``RuntimeError``, one line): ``"{refusing}: its lock file PATH is a symbolic link;
+    remove it"`` and ``"{busy} is being written by pid N; wait for it or stop it"``."""
+    import fcntl
+
+    p = Path(path)
+    if p.is_symlink():  # also where O_NOFOLLOW does not exist
+        raise RuntimeError(f"{refusing}: its lock file {p} is a symbolic link; remove it")
+    flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(p, flags, 0o644)
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise RuntimeError(f"{refusing}: its lock file {p} is a symbolic link; remove it") from None
+        raise
+    with os.fdopen(fd, "r+") as fh:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+            raise RuntimeError(f"{refusing}: its lock file {p} is not a plain file "
+                               "(a special file or one with other hard links); remove it")
+        try:
+            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # EAGAIN/EACCES: held by another process
+            owner = fh.read().strip() or "another process"
+            raise RuntimeError(f"{busy} is being written by {owner}; wait for it or stop it") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}\n")
+        fh.flush()
+        yield

@@ -11,9 +11,11 @@ from __future__ import annotations
 import argparse
 import math
 import numbers
+import os
+from pathlib import Path
 from typing import Callable
 
-__all__ = ["check_int", "check_float", "int_flag", "float_flag", "SEED_MAX", "seed_flag"]
+__all__ = ["check_int", "check_float", "int_flag", "float_flag", "SEED_MAX", "seed_flag", "npz_out_path"]
 
 #: Largest seed accepted (``numpy.random.RandomState`` takes 0 .. 2**32 - 1; ``default_rng`` more).
 SEED_MAX = 2**32 - 1
@@ -82,3 +84,14 @@ def float_flag(*, minimum: float | None = None, maximum: float | None = None,
 def seed_flag() -> Callable[[str], int]:
     """An ``argparse`` type for seeds: an integer in ``[0, SEED_MAX]``."""
     return int_flag(minimum=0, maximum=SEED_MAX)
+
+
+def npz_out_path(text: str, flag: str = "--out") -> Path:
+    """A result file flag's path: ending in ``.npz`` and not a directory (numpy would otherwise
+    append ``.npz`` to ``out/`` and write ``./out.npz``); one ``ValueError`` line otherwise."""
+    path = Path(text)
+    if text.endswith(("/", os.sep)) or path.is_dir():
+        raise ValueError(f"{flag} must name a .npz file, not a directory: {text!r}")
+    if path.suffix != ".npz":
+        raise ValueError(f"{flag} must name a .npz file (ending in .npz), got {text!r}")
+    return path

@@ -21,7 +21,6 @@ insect and its motion (:func:`frame_insect`); :func:`save_html` can name the run
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -29,6 +28,7 @@ from pydrake.geometry import Box, Ellipsoid, Meshcat, MeshcatAnimation, MeshcatP
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import Context, DiagramBuilder, EventStatus, LeafSystem
 
+from .fileio import atomic_write_text
 from .integrators import Trajectory
 from .model import FlappingWingModel
 from .morphology import Morphology
@@ -302,21 +302,10 @@ def save_html(meshcat: Meshcat, path: str | os.PathLike[str], *, title: str | No
     """Write ``meshcat.StaticHtml()`` (scene and recorded animation, viewable offline) to
     ``path`` atomically and return the path. ``title`` (e.g. "COIL policy, consistent model,
     initial error 0.5, 4 periods") names the run: the page title and a caption over the view."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
     html = meshcat.StaticHtml()
     if title:
         html = _with_caption(html, title)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(html)
-        os.chmod(tmp, 0o644)  # a page for people to open, not a private temporary
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+    return atomic_write_text(path, html)
 
 
 def _with_caption(html: str, title: str) -> str:

@@ -33,6 +33,7 @@ import torch
 from fwuav_drake.fileio import atomic_write_bytes
 from fwuav_drake.orbit import describe_orbit_mismatch
 
+from .checkpoint_schema import check_content, check_fields, metadata_checksum
 from .ensemble_net import EnsembleNet
 from .network import Architecture, CascadeForwardNet
 from .learned_policy import LearnedPolicy
@@ -83,6 +84,7 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
         payload["error_integral"] = json.dumps(policy.error_integral.to_dict())
     if members > 1:
         payload["ensemble_members"] = members
+    payload["metadata_checksum"] = metadata_checksum(payload)  # last: it covers every other field
     buf = io.BytesIO()
     torch.save(payload, buf)
     return atomic_write_bytes(path, buf.getvalue())
@@ -98,6 +100,7 @@ def _read(path: Path) -> dict[str, Any]:
         raise ValueError(f"not a policy checkpoint (or corrupt): {path}") from None
     if not isinstance(payload, dict) or payload.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path} is not an fwuav policy checkpoint (format {payload.get('format') if isinstance(payload, dict) else None!r})")
+    check_fields(payload, path)  # every field's type, before any is read
     if int(payload.get("format_version", 0)) > POLICY_FORMAT_VERSION:
         raise ValueError(f"policy file {path} has format_version {payload['format_version']}, newer than this package reads ({POLICY_FORMAT_VERSION})")
     missing = [k for k in ("state_dict", "architecture", "algorithm", "variant", "orbit", "scales", "checksum") if k not in payload]
@@ -115,6 +118,7 @@ def _read(path: Path) -> dict[str, Any]:
         if isinstance(n, bool) or not isinstance(n, int) or n < 2 or "error_integral" in payload:
             raise ValueError(f"policy file {path} is corrupt: a version-3 (ensemble) checkpoint needs ensemble_members >= 2 "
                              f"and no error_integral, got ensemble_members={n!r}")
+    check_content(payload, path)  # weights fit and finite, metadata checksum
     return payload
 
 

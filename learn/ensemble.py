@@ -72,6 +72,10 @@ class EnsembleLearner:
             out["member_hidden"] = self.member_hidden
         return out
 
+    def progress_identity(self, demonstrations: Demonstrations) -> dict[str, Any]:
+        """DAgger/DART: the identity of the run's progress folder (its learner's, which writes it)."""
+        return self.learner.progress_identity(demonstrations)
+
     def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator, progress: bool = True,
               checkpoint_dir: Any = None) -> tuple[LearnedPolicy, History]:
         """``(policy, history)``: the ensemble policy and one history whose records are the

@@ -69,6 +69,11 @@ class _Interactive(LearnerBase):
         if pv is not None and not np.allclose(pv, self.orbit.scales, rtol=1e-9):
             raise ValueError("the data set's perturbation scales differ from the orbit's")
 
+    def progress_identity(self, demonstrations: Demonstrations) -> dict[str, Any]:
+        """What a progress folder of this run records (:func:`~learn.learning_progress.check_progress_owner`)."""
+        return {"algorithm": self.name, "hyperparameters": self.hyperparameters(),
+                "initial_fingerprint": self._metadata_demos(demonstrations).fingerprint}
+
     def _metadata_demos(self, demos: Demonstrations) -> Demonstrations:
         meta = dict(demos.metadata)
         meta.setdefault("variant", self.orbit.variant)

@@ -10,7 +10,7 @@ import numpy as np
 from .demonstrations import Demonstrations
 from .network import CascadeForwardNet
 
-__all__ = ["save_progress", "load_progress", "aggregated_demonstrations", "redo_fit"]
+__all__ = ["save_progress", "load_progress", "check_progress_owner", "aggregated_demonstrations", "redo_fit"]
 
 
 def save_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, Any], iteration: int,
@@ -47,12 +47,8 @@ def load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, 
 
     if directory is None or not (Path(directory) / "progress.json").exists():
         return 0, None, [], {}, 0.0
-    state = _read_state(Path(directory))
-    for key, mine in (("algorithm", algorithm), ("initial_dataset_fingerprint", initial_fingerprint),
-                      ("hyperparameters", json.loads(json.dumps(hyperparameters, default=float)))):
-        if state.get(key) != mine:
-            raise ValueError(f"progress in {directory} belongs to another run: its {key} differs "
-                             f"(use another directory or delete it)")
+    state = check_progress_owner(directory, algorithm=algorithm, hyperparameters=hyperparameters,
+                                 initial_fingerprint=initial_fingerprint)
     demos = _verified_aggregate(Path(directory), state)
     rng.bit_generator.state = state["rng_state"]
     records = list(state["records"])
@@ -60,6 +56,22 @@ def load_progress(directory: Any, *, algorithm: str, hyperparameters: dict[str, 
     if elapsed is None:
         elapsed = sum(v for r in records for k, v in r.items() if k.startswith("wall_"))
     return int(state["iteration"]), demos, records, dict(state["last_fit"]), float(elapsed)
+
+
+def check_progress_owner(directory: Any, *, algorithm: str, hyperparameters: dict[str, Any],
+                         initial_fingerprint: str) -> dict[str, Any]:
+    """The ``progress.json`` state of ``directory`` if it is this run's (algorithm, settings and
+    initial data), else a one-line ``ValueError`` naming what differs (or a corrupt file)."""
+    import json
+    from pathlib import Path
+
+    state = _read_state(Path(directory))
+    for key, mine in (("algorithm", algorithm), ("initial_dataset_fingerprint", initial_fingerprint),
+                      ("hyperparameters", json.loads(json.dumps(hyperparameters, default=float)))):
+        if state.get(key) != mine:
+            raise ValueError(f"progress in {directory} belongs to another run: its {key} differs "
+                             f"(use another directory or delete it)")
+    return state
 
 
 def aggregated_demonstrations(directory: Any) -> "Demonstrations":
@@ -79,9 +91,12 @@ def _read_state(directory: Any) -> dict[str, Any]:
 
     p = directory / "progress.json"
     try:
-        return json.loads(p.read_text())
-    except json.JSONDecodeError as err:
+        state = json.loads(p.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"progress file {p} is corrupt: {err}") from None
+    if not isinstance(state, dict):
+        raise ValueError(f"progress file {p} is corrupt: not a JSON object")
+    return state
 
 
 def _verified_aggregate(directory: Any, state: dict[str, Any]) -> "Demonstrations":

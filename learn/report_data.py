@@ -34,7 +34,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from fwuav_drake.fileio import atomic_write_bytes, atomic_write_text, json_ready
+from fwuav_drake.fileio import atomic_write_bytes, atomic_write_text, json_ready, read_json_object
 
 __all__ = ["ReportData", "compile_report_data", "method_entry_from_policy", "save_report_data", "load_report_data", "REPORT_DATA_DIR",
            "REPORT_DATA_FORMAT"]
@@ -288,33 +288,59 @@ def save_report_data(data: ReportData, directory: str | os.PathLike[str]) -> Pat
         _savez(d / "trajectory.npz", {k: np.asarray(getattr(data.trajectory, k)) for k in _TRAJECTORY_FIELDS})
         meta["trajectory"] = {"file": "trajectory.npz", "label": data.trajectory_label, "run": data.trajectory_run}
     if data.orthogonality is not None:
-        shutil.copyfile(data.orthogonality, d / "orthogonality.npz")
+        atomic_write_bytes(d / "orthogonality.npz", Path(data.orthogonality).read_bytes())
         meta["orthogonality"] = "orthogonality.npz"
     if data.robustness is not None:
-        shutil.copyfile(data.robustness, d / "robustness.json")
+        atomic_write_bytes(d / "robustness.json", Path(data.robustness).read_bytes())
         meta["robustness"] = "robustness.json"
     atomic_write_text(d / "report_data.json", json.dumps(meta, indent=1, allow_nan=False) + "\n")
     return d
 
 
 def load_report_data(directory: str | os.PathLike[str]) -> ReportData:
-    """The :class:`ReportData` written by :func:`save_report_data`; a missing or foreign folder is
-    refused in one line."""
+    """The :class:`ReportData` written by :func:`save_report_data`; a missing, foreign, truncated or
+    malformed folder is refused in one line naming the file. Every file it names must be a plain
+    file name in ``directory`` (no path, no link): report data never reads outside its folder."""
     d = Path(directory)
     p = d / "report_data.json"
     if not p.is_file():
         raise FileNotFoundError(f"{d} holds no report data ({p.name} is missing)")
-    try:
-        meta = json.loads(p.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{p} is corrupt: {err}") from None
+    meta = read_json_object(p, "report data file")
     if meta.get("format") != REPORT_DATA_FORMAT or meta.get("format_version") != REPORT_DATA_VERSION:
         raise ValueError(f"{p} is not fwuav report data of version {REPORT_DATA_VERSION}")
+    try:
+        return _report_data_from(d, meta)
+    except (KeyError, TypeError, AttributeError, IndexError) as err:
+        raise ValueError(f"{p} is malformed ({type(err).__name__}: {err})") from None
+
+
+def _inside(d: Path, name: Any) -> Path:
+    """``d / name`` for a plain file name written by :func:`save_report_data`, else ``ValueError``."""
+    if not isinstance(name, str) or not name or name in (".", "..") or "/" in name or "\\" in name \
+            or "\x00" in name or Path(name).is_absolute():
+        raise ValueError(f"{d / 'report_data.json'} names {name!r}, which is not a file name in {d}")
+    f = d / name
+    if f.is_symlink():
+        raise ValueError(f"report data file {f} is a symbolic link")
+    return f
+
+
+def _arrays(d: Path, name: Any) -> dict[str, np.ndarray]:
+    f = _inside(d, name)
+    try:
+        with np.load(f, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise FileNotFoundError(f"report data file {f} is missing") from None
+    except Exception as err:  # a truncated zip, a pickled array, a foreign file
+        raise ValueError(f"report data file {f} is unreadable or corrupt ({type(err).__name__})") from None
+
+
+def _report_data_from(d: Path, meta: dict[str, Any]) -> ReportData:
     methods: dict[str, dict[str, Any]] = {}
     noise: dict[str, dict[str, Any]] = {}
     for row in meta["rows"]:
-        with np.load(d / row["file"]) as z:
-            arrays = {k: z[k] for k in z.files}
+        arrays = _arrays(d, row["file"])
         if row.get("noise_keys"):
             noise[row["name"]] = {k: _plain(arrays[f"noise_{k}"]) for k in row["noise_keys"]}
         if row["in_table"]:
@@ -325,11 +351,11 @@ def load_report_data(directory: str | os.PathLike[str]) -> ReportData:
     traj = None
     t = meta.get("trajectory")
     if t is not None:
-        with np.load(d / t["file"]) as z:
-            traj = SimpleNamespace(**{k: z[k] for k in _TRAJECTORY_FIELDS})
+        arrays = _arrays(d, t["file"])
+        traj = SimpleNamespace(**{k: arrays[k] for k in _TRAJECTORY_FIELDS})
     return ReportData(methods=methods, noise={n: noise[n] for n in meta["noise_order"]} or None, trajectory=traj,
                       trajectory_label=t["label"] if t else "COIL", trajectory_run=t["run"] if t else None,
-                      orthogonality=None if meta.get("orthogonality") is None else d / meta["orthogonality"],
-                      robustness=None if meta.get("robustness") is None else d / meta["robustness"],
+                      orthogonality=None if meta.get("orthogonality") is None else _inside(d, meta["orthogonality"]),
+                      robustness=None if meta.get("robustness") is None else _inside(d, meta["robustness"]),
                       frequency=meta.get("frequency"), variant=meta.get("variant"),
                       panel_columns=meta.get("panel_columns"), extra=meta.get("extra") or {})

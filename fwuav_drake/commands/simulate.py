@@ -2,14 +2,13 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from ..validation import float_flag, int_flag, seed_flag
+from ..validation import float_flag, int_flag, npz_out_path, seed_flag
 
 #: Exit status of a run whose state went non-finite (its JSON says ``"status": "diverged"``).
 EXIT_DIVERGED = 3
@@ -57,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     if args.periods * args.steps_per_period > MAX_STEPS:
         raise ValueError(f"--periods x --steps-per-period is {args.periods * args.steps_per_period}, above the "
                          f"limit of {MAX_STEPS} steps")
-    out = _npz_path(args.out) if args.out else None
+    out = npz_out_path(args.out) if args.out else None
     orbit = load_orbit(args.orbit) if args.orbit else default_orbit(args.variant or "consistent")
     variant = args.variant or orbit.variant
     model = orbit.model(variant=variant)
@@ -130,13 +129,3 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_DIVERGED
     return 0
 
-
-def _npz_path(text: str) -> Path:
-    """The ``--out`` file: a path ending in ``.npz`` that is not a directory (numpy would otherwise
-    append ``.npz`` to ``out/`` and write ``./out.npz``)."""
-    path = Path(text)
-    if text.endswith(("/", os.sep)) or path.is_dir():
-        raise ValueError(f"--out must name a .npz file, not a directory: {text!r}")
-    if path.suffix != ".npz":
-        raise ValueError(f"--out must name a .npz file (ending in .npz), got {text!r}")
-    return path

@@ -1,7 +1,10 @@
 """The plant-disturbance flags of ``fwuav evaluate policy`` (and the ``--disturbance-set`` of
 ``fwuav evaluate robustness``): one :class:`fwuav_drake.disturbances.Disturbance` from the command line.
 
-Units: m/s, s, Hz; the inertial frame is x forward, y right, z down. Malformed values are refused
+Units: m/s, s, Hz; the inertial frame is x forward, y right, z down. Negative values are written
+as they are (``--wind -0.1,0,0``); an axis name with a sign after ``=`` (``--wind-direction=-x``).
+Air speeds are at most ``MAX_AIR_SPEED`` (100 m/s) and turbulence at most ``MAX_SINES`` sines.
+Malformed values are refused
 by ``argparse`` (one line, exit status 2); values that parse but are wrong (a NaN, a non-positive
 scale) by the ``Disturbance`` itself, before any work starts.
 """
@@ -9,6 +12,9 @@ from __future__ import annotations
 
 import argparse
 from typing import Any
+
+from fwuav_drake.disturbances import MAX_SINES
+from fwuav_drake.validation import int_flag, seed_flag
 
 __all__ = ["add_disturbance_args", "disturbance_from_args", "vector_flag"]
 
@@ -78,8 +84,9 @@ def add_disturbance_args(q: argparse.ArgumentParser) -> None:
                    metavar="RX,RY,RZ", help="sum-of-sines turbulence with this rms air speed per axis [m/s]")
     g.add_argument("--turbulence-band", type=_band, default=None, metavar="F_MIN,F_MAX",
                    help="turbulence frequency band [Hz] (default 0.2,5; with --turbulence)")
-    g.add_argument("--turbulence-sines", type=int, default=None, metavar="N", help="turbulence sines (default 20)")
-    g.add_argument("--turbulence-seed", type=int, default=None, metavar="SEED",
+    g.add_argument("--turbulence-sines", type=int_flag(minimum=1, maximum=MAX_SINES), default=None, metavar="N",
+                   help=f"turbulence sines (default 20, at most {MAX_SINES})")
+    g.add_argument("--turbulence-seed", type=seed_flag(), default=None, metavar="SEED",
                    help="seed of the turbulence phases (default 0)")
     g.add_argument("--mass-scale", dest="mass_scales", type=_body_scale, action="append", default=[],
                    metavar="[BODY=]FACTOR",

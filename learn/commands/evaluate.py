@@ -21,7 +21,7 @@ import numpy as np
 from fwuav_drake.executors import add_scheduler_args, check_scheduler_args
 from fwuav_drake.fileio import strict_json
 from fwuav_drake.orbit import shipped_orbit_name
-from fwuav_drake.validation import float_flag, int_flag, seed_flag
+from fwuav_drake.validation import float_flag, int_flag, npz_out_path, seed_flag
 
 from .disturbance_flags import add_disturbance_args, disturbance_from_args
 from .evaluate_proxy import register_proxy
@@ -187,6 +187,7 @@ def run_policy(args: argparse.Namespace) -> int:
         run_evaluation, summarise_errors,
     )  # fmt: skip
 
+    out = npz_out_path(args.out)  # as simulate's: EvaluationResult.save writes a .npz
     config = ClosedLoopConfig(  # first: refuses e.g. steps per period that are not a multiple of 10
         periods=args.periods, steps_per_period=args.steps_per_period, zero_sum_projection=not args.no_projection,
         clip=not args.no_clip, divergence_threshold=args.divergence_threshold if args.divergence_threshold > 0 else None,
@@ -201,7 +202,6 @@ def run_policy(args: argparse.Namespace) -> int:
             raise ValueError(f"--n-ics {args.n_ics} is more than the {len(ics)} kept initial conditions of the "
                              f"evaluation set (--n-base {args.n_base}); give at most {len(ics)}")
         ics = ics.subsample(args.n_ics)
-    out = Path(args.out)
     parts = out.with_name(out.name + ".parts")
     check_scheduler_args(args)
     _terminate_as_interrupt()

@@ -51,13 +51,13 @@ def load_named_policies(args: argparse.Namespace) -> tuple[dict[str, Path], Any,
 
 def write_result(result: dict[str, Any], args: argparse.Namespace, orbit: Any, paths: Mapping[str, Path]) -> str:
     """``result`` with the variant and the policy paths, as strict JSON, also written to ``--out``."""
-    from fwuav_drake.fileio import strict_json
+    from fwuav_drake.fileio import atomic_write_text, strict_json
 
     result["variant"] = orbit.variant
     result["policies"] = {name: str(p) for name, p in paths.items()}
     text = strict_json(result)
     if args.out:
-        Path(args.out).write_text(text + "\n")
+        atomic_write_text(args.out, text + "\n")
     return text
 
 
@@ -67,6 +67,8 @@ def policy_paths(args: argparse.Namespace) -> dict[str, Path]:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
             raise ValueError(f"--policy expects NAME=PATH, got {item!r}")
+        if name in paths:  # never a silent drop of the first
+            raise ValueError(f"--policy names {name!r} twice ({paths[name]} and {path}): give each policy its own name")
         paths[name] = Path(path)
     if args.policies_dir is not None:
         from learn.pipeline.pipeline_config import METHODS  # the pipeline's (report name, stage key) table

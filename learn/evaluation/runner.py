@@ -17,7 +17,7 @@ import numpy as np
 
 from fwuav_drake.closed_loop_period import OK
 from fwuav_drake.disturbances import Disturbance
-from fwuav_drake.fileio import atomic_savez
+from fwuav_drake.fileio import atomic_savez, atomic_write_text
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.executors import open_executor
 from fwuav_drake.orbit import HoverOrbit
@@ -202,6 +202,8 @@ def _run_chunks(policy, orbit, initial_conditions, config, *, executor, policy_i
     # most a few periods of it (a full chunk is ~20 min of a core at the paper's budgets).
     _partial = lambda s: None if parts is None else parts / f"chunk_{s:06d}.partial.npz"  # noqa: E731
     if parts is not None:
+        if parts.is_symlink():
+            raise ValueError(f"refusing to keep partial results in {parts}: it is a symbolic link")
         parts.mkdir(parents=True, exist_ok=True)
         x0_sha = array_sha256(ics.X0)
         if manifest.exists():
@@ -212,8 +214,8 @@ def _run_chunks(policy, orbit, initial_conditions, config, *, executor, policy_i
                 raise ValueError(f"{parts} holds partial results made with other settings (policy, orbit, config, "
                                  f"runs, initial states or chunk size differ); remove it or choose another output")
         else:
-            manifest.write_text(json.dumps({"digest": digest, "chunk_size": chunk_size, "n_runs": n,
-                                            "initial_states_sha256": x0_sha}))  # fmt: skip
+            atomic_write_text(manifest, json.dumps({"digest": digest, "chunk_size": chunk_size, "n_runs": n,
+                                                    "initial_states_sha256": x0_sha}))  # fmt: skip
         for s in starts:
             f = parts / f"chunk_{s:06d}.npz"
             if f.exists():

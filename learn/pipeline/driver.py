@@ -13,7 +13,7 @@ from typing import Any, Mapping, TextIO
 
 import numpy as np
 
-from fwuav_drake.fileio import atomic_write_json
+from fwuav_drake.fileio import atomic_write_json, read_json_object
 from learn.checkpoints import load_policy, save_policy
 
 from learn.recipes import PAPER, Recipe, get_recipe, record_recipe
@@ -22,6 +22,7 @@ from .interactive_expert import expert_label, interactive_expert
 from .pipeline_config import METHODS, PIPELINE_FORMAT, PipelineConfig
 from .published_report import STAGES_FILE, render_published_report
 from .report_text import write_stages_summary
+from .progress_checks import prepare_progress, workdir_lock
 from .stage_cache import StageCache, digest, file_digest
 from .lead_head_stage import built_on_policy, train_lead_head
 from .training_data import (check_recipe_data, check_recipe_methods, coil_stage_inputs, coil_training_set,
@@ -59,7 +60,7 @@ class Pipeline:
         self.scheduler = scheduler
         self.stream = stream if stream is not None else sys.stderr
         self.warnings: list[str] = []
-        self.cache = StageCache(log=self.log, warn=self._warn)
+        self.cache = StageCache(log=self.log, warn=self._warn, root=self.workdir)
         self.recipes: tuple[Recipe, ...] = tuple(get_recipe(r) for r in config.recipes)
         self._n_stages = len(config.variants) * (3 + sum(1 + r.uses_edge_data + 3 * sum(map(r.trains, config.methods))
                                                          for r in self.recipes))
@@ -177,7 +178,7 @@ class Pipeline:
         man = data_dir / "manifest.json"
         committed = None
         if c.data_source == "auto" and man.exists():
-            m = json.loads(man.read_text())  # the finished shards decide the data; the loader verifies them
+            m = read_json_object(man, "data-set manifest")  # the finished shards decide the data; the loader verifies them
             committed = digest({"shards": m.get("shards"), "complete": m.get("complete")})
         settings = {"data_source": c.data_source, "data_dir": str(data_dir), "committed": committed,
                     "allow_partial_data": c.allow_partial_data, "min_partial_pairs": c.min_partial_pairs,
@@ -262,9 +263,10 @@ class Pipeline:
                                     ("periods", c.rollout_periods)):
                     if value is not None:
                         kw[name] = value
-                self._share_labels(variant, recipe, method, d / "progress")
                 with interactive_expert(orbit, kind, c, recipe=recipe, scheduler=self.scheduler) as expert:
-                    policy, history = learner(expert=expert, orbit=orbit).train(
+                    run_learner = learner(expert=expert, orbit=orbit)
+                    self._share_labels(variant, recipe, method, d / "progress", run_learner.progress_identity(demos))
+                    policy, history = run_learner.train(
                         demos, rng=rng, progress=self.progress, checkpoint_dir=str(d / "progress"))
             record_recipe(policy, recipe)
             save_policy(policy, d / "policy.pt")
@@ -276,16 +278,16 @@ class Pipeline:
         inputs = {"orbit": orbit_rec, "data": data_rec, **(coil_inputs or {})}
         return self._stage(variant, recipe.stage(f"train-{method}"), settings, inputs, ("policy.pt",), run)
 
-    def _share_labels(self, variant: str, recipe: Recipe, method: str, progress_dir: Path) -> None:
+    def _share_labels(self, variant: str, recipe: Recipe, method: str, progress_dir: Path,
+                      identity: dict[str, Any]) -> None:
         """An ensemble recipe's DAgger/DART runs as its ``data_from`` recipe's run does (same expert,
-        data and settings): start from that run's progress, if any, so no label is made twice. The
-        learner re-verifies it (algorithm, settings, initial data, aggregated-data digest)."""
-        if recipe.ensemble == 1 or recipe.data_from is None or progress_dir.exists():
-            return
-        source = self.workdir / variant / get_recipe(recipe.data_from).stage(f"train-{method}") / "progress"
-        if (source / "progress.json").is_file() and not source.is_symlink():
-            shutil.copytree(source, progress_dir, symlinks=True)
-            self.log(f"{self._prefix(variant, recipe)}{method}: starting from the labels of {source}")
+        data and settings): start from that run's progress when it is this run's, so no label is made
+        twice; a damaged or foreign progress of its own is dropped (``progress_checks.prepare_progress``)."""
+        source = None
+        if recipe.ensemble > 1 and recipe.data_from is not None:
+            source = self.workdir / variant / get_recipe(recipe.data_from).stage(f"train-{method}") / "progress"
+        prepare_progress(progress_dir, identity, source=source, warn=self._warn,
+                         log=lambda m: self.log(f"{self._prefix(variant, recipe)}{method}: {m}"))
 
     def _eval_stage(self, variant: str, recipe: Recipe, method: str, orbit_rec: dict[str, Any],
                     train_rec: dict[str, Any], *, noise: bool) -> dict[str, Any]:
@@ -477,7 +479,9 @@ def run_pipeline(config: PipelineConfig, workdir: str | os.PathLike[str], *, pro
                  stream: TextIO | None = None, scheduler: str | None = None) -> dict[str, Any]:
     """Run or resume the pipeline (on the Dask cluster of ``scheduler`` when given); returns the
     JSON summary (stages run/skipped, wall times, reports)."""
-    return Pipeline(config, workdir, progress=progress, stream=stream, scheduler=scheduler).run()
+    pipeline = Pipeline(config, workdir, progress=progress, stream=stream, scheduler=scheduler)
+    with workdir_lock(pipeline.workdir):
+        return pipeline.run()
 
 
 def regenerate_report(workdir: str | os.PathLike[str], *, progress: bool = True,
@@ -490,4 +494,6 @@ def regenerate_report(workdir: str | os.PathLike[str], *, progress: bool = True,
         cfg = PipelineConfig.from_dict(json.loads(p.read_text())["config"])
     except (json.JSONDecodeError, KeyError, TypeError) as err:
         raise ValueError(f"{p} is corrupt: {err}") from None
-    return Pipeline(cfg, workdir, progress=progress, stream=stream).report()
+    pipeline = Pipeline(cfg, workdir, progress=progress, stream=stream)
+    with workdir_lock(pipeline.workdir):
+        return pipeline.report()

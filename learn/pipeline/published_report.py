@@ -45,11 +45,22 @@ def render_published_report(results_dir: str | os.PathLike[str], out_dir: str | 
     if section_inputs is None:
         raise ValueError(f"{results / REPORT_DATA_DIR} was not written by the pipeline (no section inputs)")
     try:
-        stages = json.loads(stages_file.read_text())
+        stages = json.loads(stages_file.read_text(encoding="utf-8"))
         config = PipelineConfig.from_dict(stages["config"])
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, AttributeError) as err:
         raise ValueError(f"{stages_file} is corrupt: {err}") from None
+    try:  # every input checked before anything is written
+        section, warnings = _section(config, stages, section_inputs)
+    except (KeyError, TypeError, AttributeError, IndexError) as err:
+        raise ValueError(f"{stages_file} or {results / REPORT_DATA_DIR} is malformed "
+                         f"({type(err).__name__}: {err})") from None
     paths = write_report_data(out, data)
+    annotate_report(paths["report"], warnings=warnings, section=section)
+    return paths
+
+
+def _section(config: PipelineConfig, stages: dict[str, Any], section_inputs: dict[str, Any]) -> tuple[Any, list[str]]:
+    """The report's "Pipeline" section and warnings from the stage records and the section inputs."""
     recipes = []
     for r in section_inputs["recipes"]:
         recipe = get_recipe(r["name"])
@@ -63,5 +74,4 @@ def render_published_report(results_dir: str | os.PathLike[str], out_dir: str | 
     section = pipeline_section(config, workdir=section_inputs["workdir"], recs=stages["stages"], data_info=first_data,
                                expert=recipes[0][2], recipes=recipes,
                                evaluation_set_size=int(section_inputs["evaluation_set_size"]))
-    annotate_report(paths["report"], warnings=list(stages["warnings"]), section=section)
-    return paths
+    return section, [str(w) for w in stages["warnings"]]

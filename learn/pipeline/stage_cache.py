@@ -10,7 +10,11 @@ A stage's key is the SHA-256 of its name, variant and settings and of the output
 stages it reads, so a stage whose input changed gets a new key, and so does every stage after it.
 A finished stage is reused only when its key is the same **and** every output still has the
 SHA-256 recorded in its ``stage.json``; an output that is missing or was changed is named in a
-warning and the stage runs again (and, through the keys, every stage that read it).
+warning and the stage runs again (and, through the keys, every stage that read it). What later
+stages read besides the outputs is verified too (``progress_checks.aggregate_problem``: a DAgger/DART
+stage's aggregate must be the data its verified policy was trained on). A ``stage.json`` that is
+not UTF-8 JSON, or records no ``outputs`` or ``digests``, counts as a truncated one; a stage folder
+that is a symbolic link is refused.
 """
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ from typing import Any, Callable, Mapping
 from fwuav_drake.fileio import atomic_write_json
 
 from .pipeline_config import PIPELINE_FORMAT
+from .progress_checks import aggregate_problem
 
 __all__ = ["StageCache", "StageRecord", "digest", "file_digest", "utc_now"]
 
@@ -75,9 +80,21 @@ class StageCache:
         warn: reports one warning (said on standard error and kept in the run's summary).
     """
 
-    def __init__(self, *, log: Callable[[str], None], warn: Callable[[str], None]) -> None:
+    def __init__(self, *, log: Callable[[str], None], warn: Callable[[str], None], root: Path | None = None) -> None:
         self.log, self.warn = log, warn
+        self.root = None if root is None else Path(root)
         self.records: list[StageRecord] = []
+
+    def _refuse_links(self, *dirs: Path) -> None:
+        """One ``ValueError`` line when a stage folder (or a folder between ``root`` and it) is a
+        symbolic link: the cache removes and rewrites these folders, never through a link."""
+        for d in dirs:
+            chain = [d]
+            if self.root is not None and self.root in d.parents:
+                chain += [p for p in d.parents if self.root in p.parents]
+            for p in chain:
+                if p.is_symlink():
+                    raise ValueError(f"refusing to use the stage folder {p}: it is a symbolic link")
 
     @staticmethod
     def key(name: str, variant: str, settings: Mapping[str, Any], inputs: Mapping[str, Mapping[str, Any]]) -> str:
@@ -94,12 +111,15 @@ class StageCache:
         if not p.exists():
             return None
         try:
-            rec = json.loads(p.read_text())
-        except json.JSONDecodeError:
+            rec = json.loads(p.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError):
             self.warn(f"{p} is corrupt; {consequence}")
             return None
         if not isinstance(rec, dict) or not isinstance(rec.get("outputs"), dict):
             self.warn(f"{p} records no outputs; {consequence}")
+            return None
+        if not isinstance(rec.get("digests"), dict) or rec["digests"] != rec["outputs"]:
+            self.warn(f"{p} records no digests of its outputs (or other ones); {consequence}")
             return None
         if key is not None and rec.get("key") != key:
             return None  # other settings or inputs: the stage runs again anyway
@@ -112,6 +132,10 @@ class StageCache:
             if file_digest(f) != sha:
                 self.warn(f"{f} no longer matches the SHA-256 recorded in {p}; {consequence}")
                 return None
+        problem = aggregate_problem(rec, out_dir)
+        if problem is not None:
+            self.warn(f"{problem}; {consequence}")
+            return None
         return rec
 
     def run(self, *, variant: str, name: str, counter: str, record_dir: Path, key: str, settings: Mapping[str, Any],
@@ -128,6 +152,7 @@ class StageCache:
         """
         label = f"{variant}/{name}"
         out_dir = record_dir if out_dir is None else out_dir
+        self._refuse_links(record_dir, out_dir)
         old = None if force else self.finished(record_dir, out_dir, key=key, consequence=f"recomputing {label}")
         if old is not None:
             self.log(f"({counter}) {label}: up to date, skipped")
@@ -136,8 +161,8 @@ class StageCache:
             return old
         pending = record_dir / PENDING_FILE
         try:
-            same = pending.exists() and json.loads(pending.read_text()).get("key") == key
-        except (json.JSONDecodeError, AttributeError):
+            same = pending.exists() and json.loads(pending.read_text(encoding="utf-8")).get("key") == key
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
             same = False
         if force or not same:  # results or partial work of other settings, or outputs that fail the check
             for d in {record_dir, out_dir}:

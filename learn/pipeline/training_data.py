@@ -10,12 +10,12 @@ usable pairs exist, a small data set labelled by the stand-in LQR expert
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from fwuav_drake.fileio import read_json_object
 from learn.recipes import COIL_DATA_STAGES, PAPER, Recipe, check_dataset_recipe, check_edge_dataset, get_recipe
 
 from .pipeline_config import PipelineConfig
@@ -207,7 +207,7 @@ def check_recipe_data(config: PipelineConfig, recipes: tuple[Recipe, ...]) -> No
             for edge in (False, True) if recipe.uses_edge_data else (False,):
                 man = expert_data_dir(config, variant, recipe, edge=edge) / "manifest.json"
                 if man.exists():
-                    m = json.loads(man.read_text())
+                    m = read_json_object(man, "data-set manifest")
                     check_dataset_recipe(m, recipe, man.parent)
                     if edge:
                         check_edge_dataset(m, man.parent)
@@ -250,7 +250,7 @@ def coil_training_set(variant_dir: Path, recipe: Recipe, demos: Any, data_info: 
     x = np.concatenate([p.inputs[k] for p, k in zip(parts, keep)])
     y = np.concatenate([p.targets[k] for p, k in zip(parts, keep)])
     man_path = Path(str(data_info.get("data_dir", ""))) / "manifest.json"
-    manifest = json.loads(man_path.read_text()) if data_info.get("data_dir") and man_path.is_file() else None
+    manifest = read_json_object(man_path, "data-set manifest") if data_info.get("data_dir") and man_path.is_file() else None
     meta = dict(parts[0].metadata, union_of=names)
     return Demonstrations(inputs=x, targets=y, metadata=meta).with_zero_pairs(zero_pairs_for(len(x), manifest))
 
