@@ -81,6 +81,10 @@ def test_damaged_progress_and_stage_files_recompute_and_links_are_refused(tmp_pa
             assert all(status[f"smooth-expert/{s}"] == "run" for s in ("train-dagger", "eval-dagger", "noise-dagger"))
         else:
             assert set(status.values()) == {"skipped"}
+    # a stage kept without its progress (as the committed snapshots): reused, nothing reads it here
+    shutil.rmtree(base / "train-dagger" / "progress")
+    rc, err, summary = _run(capsys, work, "--recipe", "smooth-expert", "--methods", "dagger")
+    assert rc == 0 and set(_status(summary).values()) == {"skipped"}, err
     # a stage folder that is a link
     stage = base / "eval-dagger"
     moved = tmp_path / "moved-eval"

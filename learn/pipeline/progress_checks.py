@@ -4,7 +4,8 @@ DAgger starting from its data recipe's labels): verified before every reuse, and
 a run it belongs to.
 
 * :func:`aggregate_problem`: why a finished train stage's progress cannot be reused (None: it
-  can). The chain is checked all the way down: ``stage.json`` pins ``policy.pt`` by SHA-256, the
+  can). A stage kept without any progress folder (a committed snapshot) is reused unless its
+  recipe's COIL trains on that aggregate. The chain is checked all the way down: ``stage.json`` pins ``policy.pt`` by SHA-256, the
   policy records the fingerprint of the data it was trained on (the final aggregate), and
   ``aggregated.npz`` must have that fingerprint and the one ``progress.json`` records.
 * :func:`prepare_progress`: before an interactive train stage runs, drop a progress folder that
@@ -62,6 +63,21 @@ def progress_problem(directory: Path, identity: Mapping[str, Any] | None = None)
     return None
 
 
+def _read_later(settings: Mapping[str, Any]) -> bool:
+    """Whether a later stage reads this train stage's aggregate: its recipe's COIL trains on it."""
+    from learn.recipes import get_recipe
+
+    own = settings.get("recipe")
+    name = own.get("name") if isinstance(own, dict) else None
+    if name is None:
+        return False  # the paper's recipe: COIL trains on the data set
+    try:
+        recipe = get_recipe(name)
+    except ValueError:
+        return True  # an unknown recipe: be strict
+    return f"train-{settings.get('method')}" in recipe.coil_input_stages
+
+
 def aggregate_problem(record: Mapping[str, Any], out_dir: Path) -> str | None:
     """For a finished DAgger/DART train stage (``record`` its ``stage.json``): why the progress
     that later stages read does not belong to the stage's verified ``policy.pt`` (None: it does;
@@ -74,6 +90,8 @@ def aggregate_problem(record: Mapping[str, Any], out_dir: Path) -> str | None:
     directory = out_dir / PROGRESS_DIR
     if directory.is_symlink():
         return f"{directory} is a symbolic link"
+    if not directory.exists() and not _read_later(settings):
+        return None  # a snapshot kept without its progress (data/policies/...): nothing reads it
     try:
         _, demos = _aggregate(directory)
     except ValueError as err:
