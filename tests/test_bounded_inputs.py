@@ -71,3 +71,17 @@ def test_a_policy_name_given_twice_is_refused(tmp_path, capsys) -> None:
     code = main(["evaluate", "robustness", "--policy", f"c={a}", "--policy", f"c={b}", "--out", str(tmp_path / "r.json")])
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and "--policy names 'c' twice" in err and str(a) in err
+
+
+@pytest.mark.parametrize("text, words", [('{"format": "fwuav-expert-dataset",\n "shards": ', "is not valid JSON"),
+                                         ("[1, 2]", "does not hold a JSON object (it holds a list)")])
+def test_the_pipeline_reads_a_data_set_manifest_as_a_json_object(text, words, tmp_path, capsys) -> None:
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "manifest.json").write_text(text)
+    rc = main(["pipeline", "--tiny", "--data-source", "auto", "--variant", "reference", "--data-dir", str(data),
+               "--workdir", str(tmp_path / "w"), "--no-progress", "--methods", "bc"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1, err
+    assert f"data-set manifest {data / 'manifest.json'} {words}" in err
+    assert not any((tmp_path / "w" / "reference").glob("*/stage.json"))
