@@ -65,7 +65,7 @@ MAX_SINES = 10_000
 def _air_speed(value: Any, name: str) -> tuple[float, float, float]:
     """A finite 3-vector whose norm is at most :data:`MAX_AIR_SPEED` [m/s]."""
     v = _vector(value, name)
-    if float(np.linalg.norm(np.asarray(v) / MAX_AIR_SPEED)) > 1.0:
+    if math.hypot(*v) > MAX_AIR_SPEED:  # hypot scales: no overflow for 1e200 components
         raise ValueError(f"{name} must be at most {MAX_AIR_SPEED:g} m/s in magnitude, got {list(v)}")
     return v
 
