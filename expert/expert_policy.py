@@ -95,6 +95,9 @@ class ExpertPolicy:
                  seed: int = 0, strict: bool = True, model_disturbance: Any = None) -> None:
         self.orbit = orbit
         self.config = config or MPCConfig()
+        if self.config.mode != "full":
+            raise ValueError(f"the expert's labels are converged solves: MPC mode {self.config.mode!r} is not allowed "
+                             "(the real-time iteration is expert.rti_system.RTIExpertController)")
         self.executor = executor
         self.seed = int(seed)
         self.strict = bool(strict)

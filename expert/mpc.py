@@ -15,15 +15,17 @@ from typing import Any
 import numpy as np
 
 from fwuav_drake.closed_loop_period import OK, PeriodSettings, advance_period
-from fwuav_drake.integrators import N_SEGMENTS, validate_steps_per_period
+from fwuav_drake.integrators import validate_steps_per_period
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.slope_policies import N_CHANNELS
 from fwuav_drake.state import validate_state
 from fwuav_drake.tracking import normalised_error, weighted_error_norm
 
+from .mpc_programs import drake_solver
 from .mpc_shooting import FD_SCHEMES, N_HORIZON_SLOPES, EvaluationCounter, ShootingProblem, project_horizon_zero_sum
-from .sqp import SQPOptions, solve_sqp
+from .mpc_rti import RealTimeIteration, RTIPreparation
+from .sqp import QP_METHODS, SQPOptions, solve_sqp
 
 __all__ = [
     "MPCConfig",
@@ -34,10 +36,12 @@ __all__ = [
     "cached_problem",
     "REFERENCE_OLD_WEIGHTS",
     "MPC_SOLVERS",
+    "MPC_MODES",
     "SNOPT_ACCEPTED_INFO",
 ]
 
 MPC_SOLVERS = ("snopt", "ipopt", "sqp")
+MPC_MODES = ("full", "rti")
 
 #: The reference's hand-tuned weights of the stored run: 15 (x), 1.5 (R entries), 5 (xdot), 1 (Omega).
 REFERENCE_OLD_WEIGHTS = np.concatenate([np.full(3, 15.0), np.full(9, 1.5), np.full(3, 5.0), np.full(3, 1.0)])
@@ -93,6 +97,16 @@ class MPCConfig:
             starting guesses differ by 40-130 % at costs within 10-15 %, ``docs/learning.md``); a
             small ``lambda`` makes the slopes a function of the state, which a network can imitate.
             ``MPCSolution.cost`` stays the tracking objective without this term.
+        mode: ``"full"`` (default): every period of :func:`run_mpc` a full solve (:meth:`MPCProblem.solve`,
+            converged: the labels); ``"rti"``: the real-time iteration (:mod:`expert.mpc_rti`), after a
+            full solve in the first period one prepared Gauss-Newton step per period (not a label:
+            data sets refuse it).
+        rti_fd_scheme: the real-time iteration's defect Jacobian (``fd_scheme``'s choices; forward
+            differences by default: half the simulations of central ones, measured in
+            ``docs/expert.md``); the first period's full solve keeps ``fd_scheme``.
+        sqp_qp: the SQP's QP: ``"condensed"`` over the shooting nodes and solved densely (default,
+            :mod:`expert.condensed_qp`) or ``"sparse"`` (all 420 variables by Clarabel, the previous
+            default): the same QP, so the same steps to the QP solvers' tolerance.
         snopt_options: further SNOPT options as ``(name, value)`` pairs with SNOPT's own names,
             e.g. ``(("Scale option", 0),)``, set after the ones above (solver "snopt" only).
 
@@ -123,12 +137,21 @@ class MPCConfig:
     sqp_chord_slope: float = 0.3
     snopt_options: tuple[tuple[str, int | float | str], ...] = ()
     slope_effort_weight: float = 0.0
+    sqp_qp: str = "condensed"
+    mode: str = "full"
+    rti_fd_scheme: str = "forward"
 
     def __post_init__(self) -> None:
         if self.solver not in MPC_SOLVERS:
             raise ValueError(f"unknown MPC solver {self.solver!r}; expected one of {MPC_SOLVERS}")
+        if self.rti_fd_scheme not in FD_SCHEMES:
+            raise ValueError(f"unknown RTI difference scheme {self.rti_fd_scheme!r}; expected one of {FD_SCHEMES}")
         if self.fd_scheme not in FD_SCHEMES:
             raise ValueError(f"unknown finite-difference scheme {self.fd_scheme!r}; expected one of {FD_SCHEMES}")
+        if self.mode not in MPC_MODES:
+            raise ValueError(f"unknown MPC mode {self.mode!r}; expected one of {MPC_MODES}")
+        if self.sqp_qp not in QP_METHODS:
+            raise ValueError(f"unknown SQP QP method {self.sqp_qp!r}; expected one of {QP_METHODS}")
         if self.weights is not None:
             w = np.asarray(self.weights, dtype=float)
             if w.shape != (18,) or not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -156,7 +179,9 @@ class MPCConfig:
         """The settings as JSON-ready values (a data set's manifest, the workers' messages).
 
         ``snopt_options`` and ``slope_effort_weight`` are written only when set: the committed data
-        sets were made before they existed, and their manifests must keep matching the defaults."""
+        sets were made before they existed, and their manifests must keep matching the defaults.
+        ``mode`` and ``rti_fd_scheme`` are written only in mode ``"rti"``, ``sqp_qp`` only when ``"sparse"``: it says how the SQP's QP is solved, not what the
+        QP is (the same step either way), like the backend, which no manifest records either."""
         d = dict(self.__dict__)
         d["weights"] = None if self.weights is None else list(self.weights)
         if self.snopt_options:
@@ -165,6 +190,11 @@ class MPCConfig:
             del d["snopt_options"]
         if not self.slope_effort_weight:
             del d["slope_effort_weight"]
+        if self.sqp_qp == "condensed":  # how the QP is solved, not which: like the backend, unrecorded
+            del d["sqp_qp"]
+        if self.mode == "full":
+            del d["mode"]
+            del d["rti_fd_scheme"]
         return d
 
     def sqp_options(self) -> SQPOptions:
@@ -173,7 +203,7 @@ class MPCConfig:
                           feasibility_tolerance=self.major_feasibility_tolerance,
                           trust_radius=self.sqp_trust_slope, step_tolerance=self.sqp_step_tolerance,
                           initial_damping=self.sqp_regularisation, cost_tolerance=self.sqp_cost_tolerance,
-                          chord_step=self.sqp_chord_slope)
+                          chord_step=self.sqp_chord_slope, qp_method=self.sqp_qp)
 
 
 @dataclass(frozen=True, eq=False)
@@ -191,6 +221,8 @@ class MPCSolution:
         attempts: attempts made.
         evaluations: problem evaluations (batched simulations) of the accepted/last attempt.
         max_defect: largest defect at the solution [units of PV].
+        feedback_s: a real-time iteration's feedback phase alone [s] (``solve_s`` is its preparation
+            plus feedback); None for a full solve.
     """
 
     slopes: np.ndarray
@@ -203,6 +235,7 @@ class MPCSolution:
     attempts: int
     evaluations: int
     max_defect: float
+    feedback_s: float | None = None
 
 
 class MPCProblem(ShootingProblem):
@@ -224,39 +257,6 @@ class MPCProblem(ShootingProblem):
                          fd_step_slope=c.fd_step_slope, fd_scheme=c.fd_scheme,
                          slope_effort_weight=c.slope_effort_weight, model=model)
 
-    def _solver_and_options(self):
-        from pydrake.solvers import IpoptSolver, SnoptSolver, SolverOptions
-
-        c = self.config
-        opts = SolverOptions()
-        if c.solver == "snopt":
-            solver = SnoptSolver()
-            sid = solver.solver_id()
-            opts.SetOption(sid, "Major iterations limit", int(c.major_iterations_limit))
-            opts.SetOption(sid, "Major optimality tolerance", float(c.major_optimality_tolerance))
-            opts.SetOption(sid, "Major feasibility tolerance", float(c.major_feasibility_tolerance))
-            opts.SetOption(sid, "Minor feasibility tolerance", float(c.major_feasibility_tolerance))
-            opts.SetOption(sid, "Iterations limit", 100000)
-            opts.SetOption(sid, "Verify level", -1)  # no derivative check by differences in the solver
-            for name, val in c.snopt_options:
-                opts.SetOption(sid, name, val)
-        else:
-            solver = IpoptSolver()
-            sid = solver.solver_id()
-            opts.SetOption(sid, "max_iter", int(c.major_iterations_limit))
-            opts.SetOption(sid, "tol", float(c.major_optimality_tolerance))
-            opts.SetOption(sid, "constr_viol_tol", float(c.major_feasibility_tolerance))
-            opts.SetOption(sid, "hessian_approximation", "limited-memory")
-            opts.SetOption(sid, "print_level", 0)
-            if c.sqp_warm_start_iterations > 0:  # start close to the SQP point, not far inside the bounds
-                opts.SetOption(sid, "mu_init", 1e-6)
-                opts.SetOption(sid, "warm_start_init_point", "yes")
-                opts.SetOption(sid, "bound_push", 1e-8)
-                opts.SetOption(sid, "bound_frac", 1e-8)
-        if not solver.available() or not solver.enabled():
-            raise RuntimeError(f"the {c.solver} solver is not available in this Drake build")
-        return solver, opts
-
     def solve_once(self, X0: np.ndarray, guess: np.ndarray, t0: float = 0.0) -> tuple[np.ndarray, str, bool, int]:
         """One solver run from the decision-vector ``guess``; returns (solution, status, ok,
         problem evaluations)."""
@@ -272,7 +272,7 @@ class MPCProblem(ShootingProblem):
             warm = replace(c.sqp_options(), iterations_limit=c.sqp_warm_start_iterations)
             guess = solve_sqp(self.sqp_problem(X0, t0, counter=counter), guess, warm).x
         prog, v = self.mathematical_program(X0, t0, counter=counter)
-        solver, opts = self._solver_and_options()
+        solver, opts = drake_solver(c)
         res = solver.Solve(prog, guess, opts)
         x = res.GetSolution(v)
         if c.solver == "snopt":
@@ -370,6 +370,20 @@ class MPCRun:
         return [s.status for s in self.solutions]
 
 
+def rti_solution(rti: RealTimeIteration, prep: RTIPreparation, X0: np.ndarray) -> MPCSolution:
+    """The feedback phase of the real-time iteration from the measured ``X0`` (18,) with the
+    preparation ``prep``, as an :class:`MPCSolution`: ``solve_s`` the period's work (preparation plus
+    feedback), ``feedback_s`` the feedback alone, ``max_defect`` the linearisation point's, ``cost``
+    the simulated cost of the new slopes (a diagnostic, not part of the timed work)."""
+    step = rti.feedback(prep, X0)
+    p = rti.problem
+    _, nodes, integrals = p.split(step.v)
+    return MPCSolution(slopes=step.slopes, nodes=nodes, integrals=integrals,
+                       cost=p.horizon_cost(X0, step.slopes, prep.t0), accepted=step.ok, status=step.status,
+                       solve_s=prep.prepare_s + step.feedback_s, attempts=1, evaluations=1,
+                       max_defect=prep.max_defect, feedback_s=step.feedback_s)
+
+
 def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None, config: MPCConfig | None = None,
             problem: MPCProblem | None = None, rng: np.random.Generator, plant: FlappingWingModel | None = None) -> MPCRun:
     """Receding-horizon MPC from the period-start state ``x0`` (18,).
@@ -383,6 +397,10 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
     already projected and clipped), warm-start the next solve by shifting the solution one period
     (second half forward, zeros after; nodes likewise). ``rng`` draws the perturbed guesses of the
     retries (:meth:`MPCProblem.solve`); pass ``np.random.default_rng(seed)``.
+
+    With ``mode="rti"`` the first period is solved as above and every later one by the real-time
+    iteration (:mod:`expert.mpc_rti`): prepared from the period before (its start state and applied
+    slopes), then one QP from the new state (:func:`rti_solution`).
     """
     if problem is None:
         if orbit is None:
@@ -397,13 +415,20 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
     as_given = PeriodSettings(steps_per_period=p.K, zero_sum_projection=False, clip=False)
     plant = p.model if plant is None else plant
     guess_s = guess_n = guess_q = None
+    rti = RealTimeIteration(p) if p.config.mode == "rti" else None
+    prep = None
     states, starts, applied, sols = [X[None]], [X], [], []
     delta = np.zeros(N_CHANNELS)
     for P in range(int(periods)):
-        sol = p.solve(X, guess_slopes=guess_s, guess_nodes=guess_n, guess_integrals=guess_q, t0=P * p.T, rng=rng,
-                      first_period=(P == 0))
+        if prep is None:
+            sol = p.solve(X, guess_slopes=guess_s, guess_nodes=guess_n, guess_integrals=guess_q, t0=P * p.T, rng=rng,
+                          first_period=(P == 0))
+        else:
+            sol = rti_solution(rti, prep, X)
         sols.append(sol)
         u = sol.slopes[:60]
+        if rti is not None and P + 1 < periods:  # prepared while period P is flown
+            prep = rti.prepare_next(p.initial_guess(X, sol.slopes, sol.nodes, sol.integrals), X, u, P * p.T)
         out = advance_period(plant, X[None], delta[None], period_index=P, settings=as_given,
                              reference_state=p.orbit.X0, scales=p.scales, slopes=u[None], record_every=1)
         delta = out.deviation[0]
@@ -411,10 +436,7 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
         states.append(out.trajectory.X[0, 1:])
         starts.append(X)
         applied.append(u)
-        guess_s = np.concatenate([sol.slopes[60:], np.zeros(60)])
-        guess_n = np.concatenate([sol.nodes[N_SEGMENTS:], np.repeat(sol.nodes[-1:], N_SEGMENTS, 0)])
-        q = sol.integrals[N_SEGMENTS:] - sol.integrals[N_SEGMENTS - 1]  # the integral restarts each window
-        guess_q = np.concatenate([q, np.repeat(q[-1:], N_SEGMENTS, 0)])
+        guess_s, guess_n, guess_q = p.split(p.shift(p.initial_guess(X, sol.slopes, sol.nodes, sol.integrals)))
         if out.status[0] != OK:
             raise RuntimeError(f"the applied simulation diverged in period {P + 1}")
     starts_a = np.asarray(starts)

@@ -202,6 +202,8 @@ def generate_dataset(
             None (default): every draw, the paper's data.
     """
     config = config or MPCConfig()
+    if config.mode != "full":
+        raise ValueError(f"expert data sets need converged labels: MPC mode {config.mode!r} is not allowed, use 'full'")
     n_ics = check_int(n_ics, "n_ics", minimum=1)
     seed = check_int(seed, "seed", minimum=0)
     periods = check_int(periods, "periods", minimum=1)

@@ -13,7 +13,7 @@ import numpy as np
 from .sqp import SQPProblem
 from .supplied_derivatives import with_supplied_derivatives
 
-__all__ = ["ShootingSolverAdapters", "EvaluationCounter"]
+__all__ = ["ShootingSolverAdapters", "EvaluationCounter", "drake_solver"]
 
 
 class EvaluationCounter:
@@ -56,9 +56,20 @@ class ShootingSolverAdapters:
                                       v[:self.n_slopes])
         return prog, v
 
+    def defect_ordered_states(self) -> np.ndarray:
+        """Indices of the node and integral coordinates in the order of the defect rows (node ``k``'s
+        12 coordinates, then its 3 integrals, for k = 0..19): the defect Jacobian's block on them is
+        lower triangular with unit diagonal."""
+        n_nodes = self.n_defects // 15
+        nodes = self.n_slopes + 12 * np.arange(n_nodes)[:, None] + np.arange(12)
+        integrals = self.n_slopes + 12 * n_nodes + 3 * np.arange(n_nodes)[:, None] + np.arange(3)
+        return np.concatenate([nodes, integrals], 1).ravel()
+
     def sqp_problem(self, X0: np.ndarray, t0: float, *, counter: EvaluationCounter | None = None) -> SQPProblem:
         """The NLP from ``X0`` at ``t0`` [s] for :func:`expert.sqp.solve_sqp`: the slopes are its
-        damped variables (bounded by ``bound``), the zero-sum rows its linear equalities."""
+        damped variables (bounded by ``bound``), the zero-sum rows its linear equalities, and the
+        node and integral coordinates the variables its QP is condensed over (node ``k``'s defects
+        hold ``+I`` on node ``k`` and the map's Jacobian on node ``k - 1``: lower triangular)."""
         lower = np.full(self.n_vars, -np.inf)
         upper = np.full(self.n_vars, np.inf)
         lower[:self.n_slopes], upper[:self.n_slopes] = -self.bound, self.bound
@@ -71,4 +82,40 @@ class ShootingSolverAdapters:
             lower=lower,
             upper=upper,
             damped=slice(0, self.n_slopes),
+            eliminated=self.defect_ordered_states(),
         )
+
+
+def drake_solver(c):
+    """The Drake solver of ``c.solver`` (``"snopt"`` or ``"ipopt"``) and its ``SolverOptions`` under the
+    settings ``c`` (an :class:`expert.mpc.MPCConfig`)."""
+    from pydrake.solvers import IpoptSolver, SnoptSolver, SolverOptions
+
+    opts = SolverOptions()
+    if c.solver == "snopt":
+        solver = SnoptSolver()
+        sid = solver.solver_id()
+        opts.SetOption(sid, "Major iterations limit", int(c.major_iterations_limit))
+        opts.SetOption(sid, "Major optimality tolerance", float(c.major_optimality_tolerance))
+        opts.SetOption(sid, "Major feasibility tolerance", float(c.major_feasibility_tolerance))
+        opts.SetOption(sid, "Minor feasibility tolerance", float(c.major_feasibility_tolerance))
+        opts.SetOption(sid, "Iterations limit", 100000)
+        opts.SetOption(sid, "Verify level", -1)  # no derivative check by differences in the solver
+        for name, val in c.snopt_options:
+            opts.SetOption(sid, name, val)
+    else:
+        solver = IpoptSolver()
+        sid = solver.solver_id()
+        opts.SetOption(sid, "max_iter", int(c.major_iterations_limit))
+        opts.SetOption(sid, "tol", float(c.major_optimality_tolerance))
+        opts.SetOption(sid, "constr_viol_tol", float(c.major_feasibility_tolerance))
+        opts.SetOption(sid, "hessian_approximation", "limited-memory")
+        opts.SetOption(sid, "print_level", 0)
+        if c.sqp_warm_start_iterations > 0:  # start close to the SQP point, not far inside the bounds
+            opts.SetOption(sid, "mu_init", 1e-6)
+            opts.SetOption(sid, "warm_start_init_point", "yes")
+            opts.SetOption(sid, "bound_push", 1e-8)
+            opts.SetOption(sid, "bound_frac", 1e-8)
+    if not solver.available() or not solver.enabled():
+        raise RuntimeError(f"the {c.solver} solver is not available in this Drake build")
+    return solver, opts

@@ -44,6 +44,7 @@ from fwuav_drake.state import pack_state, unpack_state
 from fwuav_drake.tracking import state_weights
 
 from .mpc_programs import EvaluationCounter, ShootingSolverAdapters
+from .initial_sensitivity import initial_chart, initial_state_segment_maps
 from .segment_tangents import tangent_segment_maps
 
 __all__ = [
@@ -222,7 +223,8 @@ class ShootingProblem(ShootingSolverAdapters):
         return signs, weights
 
     def segment_maps(self, X0: np.ndarray, t0: float, slopes: np.ndarray, nodes: np.ndarray,
-                     jacobian: bool = True, *, counter: EvaluationCounter | None = None
+                     jacobian: bool = True, *, counter: EvaluationCounter | None = None,
+                     initial_state_jacobian: bool = False
                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Evaluate the 20 segment maps (and their Jacobians) in one batched simulation.
 
@@ -231,14 +233,21 @@ class ShootingProblem(ShootingSolverAdapters):
 
         Returns ``(Y, J0, J)``: ``Y`` (20, 15) the chart coordinates of each segment's end state
         (around the next node's reference) and ``W_x dI``; ``J0`` (15, 6) d Y_0 / d slopes_0;
-        ``J`` (19, 15, 24) d Y_k / d (node_{k-1}, delta_k, slopes_k) for k >= 1.
+        ``J`` (19, 15, 24) d Y_k / d (node_{k-1}, delta_k, slopes_k) for k >= 1. With
+        ``initial_state_jacobian`` (the real-time iteration's), ``J0`` is (15, 24): segment 0 is
+        differenced like the others, in the chart of ``X0`` around the reference at the window start
+        (:func:`expert.initial_sensitivity.initial_chart`), its start deviation and its slopes.
         """
         if not jacobian:
             return self.nominal_segment_maps(X0, t0, slopes[None], nodes[None], counter=counter)[0], None, None
         if self.fd_scheme == "tangent":
             if counter is not None:
                 counter.count += 1
-            return tangent_segment_maps(self, X0, t0, slopes, nodes)
+            Y, J0, J = tangent_segment_maps(self, X0, t0, slopes, nodes,
+                                            initial_chart=initial_chart(self, X0) if initial_state_jacobian else None)
+            return Y, J0, J
+        if initial_state_jacobian:
+            return initial_state_segment_maps(self, X0, t0, slopes, nodes, counter)
         a = slopes.reshape(N_NODES, N_CHANNELS)
         delta0 = self.h * np.concatenate([np.zeros((1, N_CHANNELS)), np.cumsum(a, 0)[:-1]], 0)
         # Stack the inputs of every segment; row 0 of each block is the nominal point.
@@ -314,6 +323,10 @@ class ShootingProblem(ShootingSolverAdapters):
         Y, J0, J = self.segment_maps(X0, t0, s, n, True, counter=counter)
         c = self._defects_from_maps(v, Y)
         self._remember_defects(v[None], c[None], X0, t0)
+        return c, self._defect_jacobian(J0, J)
+
+    def _defect_jacobian(self, J0: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """The defect Jacobian (300, n_vars) from the segment Jacobians of :meth:`segment_maps`."""
         m = NODE_DIM + INTEGRAL_DIM
         # Slope columns: segment k's map sees its own slopes directly and every earlier slope
         # through its start deviation delta_k = h * sum_{j<k} slopes_j.
@@ -331,7 +344,7 @@ class ShootingProblem(ShootingSolverAdapters):
         Dq[np.arange(N_NODES), NODE_DIM:, np.arange(N_NODES), :] = np.eye(INTEGRAL_DIM)
         Dq[np.arange(1, N_NODES), NODE_DIM:, np.arange(N_NODES - 1), :] -= np.eye(INTEGRAL_DIM)
         D = np.concatenate([Ds.reshape(N_NODES, m, -1), Dn.reshape(N_NODES, m, -1), Dq.reshape(N_NODES, m, -1)], -1)
-        return c.ravel(), D.reshape(N_NODES * (NODE_DIM + INTEGRAL_DIM), self.n_vars)
+        return D.reshape(N_NODES * (NODE_DIM + INTEGRAL_DIM), self.n_vars)
 
     def _node_residuals(self, v: np.ndarray) -> tuple:
         """The weighted error at each of the 20 nodes, in parts: the integral coordinates ``q``,
@@ -386,14 +399,14 @@ class ShootingProblem(ShootingSolverAdapters):
         H = np.zeros((self.n_vars, self.n_vars))
         n0 = N_HORIZON_SLOPES
         q0 = N_HORIZON_SLOPES + N_NODES * NODE_DIM
+        Jx = np.zeros((N_NODES, 24, 12))  # residual rows: x(3), R(9), v(3), w(3), ... only 18 used
+        Jx[:, 0:3, 0:3] = np.diag(W[0:3] * pv[0:3])
+        for k in range(3):
+            Jx[:, 3:12, 3 + k] = np.swapaxes(WR * (RE @ hat(Jr[:, :, k]) * pv[3 + k]), 1, 2).reshape(N_NODES, 9)
+        Jx[:, 12:15, 6:9] = np.diag(W[12:15] * pv[6:9])
+        Jx[:, 15:18, 9:12] = np.diag(W[15:18] * pv[9:12])
         for j in range(N_NODES):
-            Jx = np.zeros((24, 12))  # residual rows: x(3), R(9), v(3), w(3), ... only 18 used
-            Jx[0:3, 0:3] = np.diag(W[0:3] * pv[0:3])
-            for k in range(3):
-                Jx[3:12, 3 + k] = (WR * (RE[j] @ hat(Jr[j][:, k]) * pv[3 + k])).T.ravel()
-            Jx[12:15, 6:9] = np.diag(W[12:15] * pv[6:9])
-            Jx[15:18, 9:12] = np.diag(W[15:18] * pv[9:12])
-            H[n0 + 12 * j: n0 + 12 * j + 12, n0 + 12 * j: n0 + 12 * j + 12] = c[j] * Jx.T @ Jx
+            H[n0 + 12 * j: n0 + 12 * j + 12, n0 + 12 * j: n0 + 12 * j + 12] = c[j] * Jx[j].T @ Jx[j]
             H[q0 + 3 * j: q0 + 3 * j + 3, q0 + 3 * j: q0 + 3 * j + 3] = c[j] * np.eye(3)
         if self.slope_effort_weight:
             i = np.arange(N_HORIZON_SLOPES)
@@ -421,6 +434,17 @@ class ShootingProblem(ShootingSolverAdapters):
         return np.where(np.isfinite(J), J, np.inf)
 
     # -- building and solving ------------------------------------------------------------------
+    def shift(self, v: np.ndarray) -> np.ndarray:
+        """The decision vector ``v`` moved on by one period, the warm start of the next window:
+        the second period's slopes and nodes first, then zero slopes and the last node repeated;
+        the integrals restart at the new window's start and the last one is repeated."""
+        s, n, q = self.split(np.asarray(v, float))
+        half = N_SEGMENTS
+        slopes = np.concatenate([s[N_SLOPES:], np.zeros(N_SLOPES)])
+        nodes = np.concatenate([n[half:], np.repeat(n[-1:], half, 0)])
+        q = q[half:] - q[half - 1]
+        return self.initial_guess(None, slopes, nodes, np.concatenate([q, np.repeat(q[-1:], half, 0)]))
+
     def initial_guess(self, X0: np.ndarray, slopes: np.ndarray, nodes: np.ndarray | None = None,
                       integrals: np.ndarray | None = None) -> np.ndarray:
         """Decision vector from slopes (120,), nodes (20,12) and integrals (20,3); missing parts

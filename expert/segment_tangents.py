@@ -167,11 +167,12 @@ def propagate_segment_tangents(model, t_start: np.ndarray, x: np.ndarray, R: np.
     return x, R, v, w, np.concatenate([Tx, Tth, Tv, Tw], 1), integ, dinteg
 
 
-def tangent_segment_maps(problem, X0: np.ndarray, t0: float, slopes: np.ndarray, nodes: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def tangent_segment_maps(problem, X0: np.ndarray, t0: float, slopes: np.ndarray, nodes: np.ndarray,
+                         initial_chart: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:meth:`expert.mpc_shooting.ShootingProblem.segment_maps` of ``problem`` (its charts,
     reference and weights) with the Jacobians by tangent propagation: ``(Y, J0, J)``, the 24 inputs
-    of every segment in the order of ``J`` (node, start deviation, slopes)."""
+    of every segment in the order of ``J`` (node, start deviation, slopes). With ``initial_chart``
+    (12,), the chart of ``X0`` around reference row 0, ``J0`` is (15, 24) in the same inputs."""
     pv = problem.scales
     n_nodes = len(problem.node_rows)
     a = slopes.reshape(n_nodes, N_CHANNELS)
@@ -186,6 +187,11 @@ def tangent_segment_maps(problem, X0: np.ndarray, t0: float, slopes: np.ndarray,
     T[1:, 3:6, 3:6] = right_jacobian_so3(pv[3:6] * nodes[:-1, 3:6]) * pv[3:6]
     T[1:, 6:9, 6:9] = np.diag(pv[6:9])
     T[1:, 9:12, 9:12] = np.diag(pv[9:12])
+    if initial_chart is not None:  # segment 0's start X0 = chart_to_state(initial_chart) at row 0
+        T[0, 0:3, 0:3] = np.diag(pv[0:3])
+        T[0, 3:6, 3:6] = right_jacobian_so3(pv[3:6] * np.asarray(initial_chart)[None, 3:6])[0] * pv[3:6]
+        T[0, 6:9, 6:9] = np.diag(pv[6:9])
+        T[0, 9:12, 9:12] = np.diag(pv[9:12])
     Td = np.zeros((n_nodes, N_CHANNELS, P))
     Td[1:, :, _TANGENT_DIM:_TANGENT_DIM + N_CHANNELS] = np.eye(N_CHANNELS)
     Tr = np.zeros((n_nodes, N_CHANNELS, P))
@@ -205,4 +211,4 @@ def tangent_segment_maps(problem, X0: np.ndarray, t0: float, slopes: np.ndarray,
                              np.linalg.solve(right_jacobian_so3(eta), Tend[:, 3:6]) / pv[3:6, None],
                              Tend[:, 6:9] / pv[6:9, None], Tend[:, 9:12] / pv[9:12, None],
                              dinteg * problem.weights[0:3, None]], 1)  # (20, 15, 24)
-    return Y, dY[0, :, _TANGENT_DIM + N_CHANNELS:], dY[1:]
+    return Y, (dY[0] if initial_chart is not None else dY[0, :, _TANGENT_DIM + N_CHANNELS:]), dY[1:]

@@ -27,7 +27,11 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["SQPOptions", "SQPProblem", "SQPResult", "solve_sqp"]
+from .condensed_qp import condense, one_blas_thread
+
+__all__ = ["SQPOptions", "SQPProblem", "SQPResult", "solve_sqp", "QP_METHODS"]
+
+QP_METHODS = ("condensed", "sparse")
 
 log = logging.getLogger(__name__)
 
@@ -92,10 +96,16 @@ class SQPOptions:
     chord_step: float
     """After a full step that moved no damped variable by more than this, the next iteration keeps the
     defect Jacobian (a chord step); 0 recomputes it every time."""
+    qp_method: str = "condensed"
+    """``"condensed"``: for a problem with ``eliminated`` variables, the QP condensed over them and
+    solved densely (:mod:`expert.condensed_qp`); ``"sparse"``: the whole QP by Clarabel through
+    Drake's ``MathematicalProgram`` (the same QP; what every problem without ``eliminated`` gets)."""
 
     def __post_init__(self) -> None:
         if self.iterations_limit < 1 or self.qp_attempts < 1 or self.line_search_trials < 1:
             raise ValueError("SQP iterations_limit, qp_attempts and line_search_trials must be at least 1")
+        if self.qp_method not in QP_METHODS:
+            raise ValueError(f"unknown SQP qp_method {self.qp_method!r}; expected one of {QP_METHODS}")
         if not 0.0 < self.backtracking_factor < 1.0:
             raise ValueError(f"SQP backtracking_factor must be in (0, 1), got {self.backtracking_factor}")
 
@@ -113,6 +123,9 @@ class SQPProblem:
         equalities: ``A`` (p, n) of the linear equalities ``A v = 0``.
         lower, upper: (n,) bounds (``-inf`` / ``inf`` where none).
         damped: the damped variables (the damping, the trust region and the step tests act on them).
+        eliminated: indices of the variables the linearised defects determine, in the order that
+            makes their defect block (rows in order, columns these) square and lower triangular with a nonzero diagonal, no bounds, not in ``equalities``): the QP is
+            condensed over them (:mod:`expert.condensed_qp`); None: no condensing.
     """
 
     defects: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -123,6 +136,7 @@ class SQPProblem:
     lower: np.ndarray
     upper: np.ndarray
     damped: slice
+    eliminated: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,7 +238,8 @@ def _line_search(problem: SQPProblem, o: SQPOptions, qp_solver, v: np.ndarray, J
     while qp_solves < o.qp_attempts:
         reg = np.full(n, o.base_regularisation)
         reg[d] = rho
-        step, lam, qp_status = _solve_qp(problem, H0 + np.diag(reg), g, lin, v, o.trust_radius, qp_solver)
+        step, lam, qp_status = _solve_qp(problem, H0 + np.diag(reg), g, lin, v, o.trust_radius, qp_solver,
+                                         o.qp_method)
         if step is None:
             return None, lin, rho, mu, f"sqp QP failed ({qp_status})"
         mu = max(mu, o.merit_weight_factor * float(np.max(np.abs(lam))) if lam.size else mu)
@@ -253,22 +268,27 @@ def _line_search(problem: SQPProblem, o: SQPOptions, qp_solver, v: np.ndarray, J
 
 
 def _solve_qp(problem: SQPProblem, H: np.ndarray, g: np.ndarray, lin: _Linearisation, v: np.ndarray,
-              trust: float, qp_solver) -> tuple[np.ndarray | None, np.ndarray | None, str]:
-    """The QP step ``d`` with its defect multipliers, or ``(None, None, solver status)``."""
+              trust: float, qp_solver, method: str) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+    """The QP step ``d`` with its defect multipliers, or ``(None, None, solver status)``: condensed
+    (``method="condensed"`` and a problem with ``eliminated`` variables) or by Clarabel."""
     from pydrake.solvers import MathematicalProgram
 
     n = len(v)
     damped = problem.damped
     A = problem.equalities
+    lb = problem.lower - v
+    ub = problem.upper - v
+    lb[damped] = np.maximum(lb[damped], -trust)
+    ub[damped] = np.minimum(ub[damped], trust)
+    if method == "condensed" and problem.eliminated is not None:
+        with one_blas_thread():
+            qp = condense(H, g, lin.C, lin.c, problem.eliminated)
+            return qp.solve(A[:, qp.kept], -A @ v, lb[qp.kept], ub[qp.kept])
     prog = MathematicalProgram()
     x = prog.NewContinuousVariables(n, "d")
     prog.AddQuadraticCost(H, g, x, is_convex=True)
     defect_rows = prog.AddLinearEqualityConstraint(lin.C, -lin.c, x)
     prog.AddLinearEqualityConstraint(A, -A @ v, x)
-    lb = problem.lower - v
-    ub = problem.upper - v
-    lb[damped] = np.maximum(lb[damped], -trust)
-    ub[damped] = np.minimum(ub[damped], trust)
     prog.AddBoundingBoxConstraint(lb, ub, x)
     res = qp_solver.Solve(prog)
     if not res.is_success():

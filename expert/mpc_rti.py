@@ -1,0 +1,153 @@
+"""The real-time iteration of the MPC expert (``MPCConfig(mode="rti")``): one prepared
+Gauss-Newton step per flapping period.
+
+Each period has two phases, as in the real-time iteration of acados and its relatives:
+
+* **Preparation** (during the period before, while the slopes decided at its start are flown):
+  predict the next period-start state by simulating the prediction model over the applied period
+  (one state, one period), shift the last solution one period
+  (:meth:`expert.mpc_shooting.ShootingProblem.shift`), and linearise there: the defects, their
+  Jacobian (one batched simulation of the difference rows, by ``rti_fd_scheme``: forward
+  differences by default, half the rows of central ones,
+  :func:`expert.initial_sensitivity.defects_with_initial_sensitivity`, which also gives the
+  defects' sensitivity to the chart of the initial state), the objective's gradient and its
+  Gauss-Newton Hessian model; then condense the QP over the 300 node and integral coordinates
+  (:mod:`expert.condensed_qp`) with the initial state's chart as its parameter.
+* **Feedback** (when the measured state arrives): the chart deviation of the measured state from
+  the predicted one, then one dense QP in the 120 slopes (interior point, a few milliseconds). The
+  full step is taken (no line search: one iteration per period); its first 60 slopes are applied.
+
+The first period has no previous solution: it is a full solve (:meth:`expert.mpc.MPCProblem.solve`,
+converged), as a controller started on the ground would have. The QP keeps the full solve's slope
+bounds and trust region (``sqp_trust_slope``) and the Levenberg-Marquardt damping
+``sqp_regularisation`` on the slopes. If the QP fails, the shifted slopes are applied (status
+``"rti QP failed ..."``) and the next period linearises there again.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from fwuav_drake.integrators import simulate
+from fwuav_drake.slope_policies import N_SLOPES
+
+from .condensed_qp import CondensedQP, condense, one_blas_thread
+from .initial_sensitivity import defects_with_initial_sensitivity, initial_chart
+from .mpc_shooting import N_HORIZON_SLOPES, project_horizon_zero_sum
+
+__all__ = ["RTIPreparation", "RealTimeIteration"]
+
+
+@dataclass(frozen=True, eq=False)
+class RTIPreparation:
+    """The prepared linearisation of one window.
+
+    Attributes:
+        v: (n_vars,) the linearisation point (the shifted solution).
+        X0_pred: (18,) the predicted window-start state the defects were linearised at.
+        chart_pred: (12,) its chart (:func:`expert.initial_sensitivity.initial_chart`).
+        t0: window start time [s].
+        qp: the condensed QP, parameter the deviation of the measured state's chart from ``chart_pred``.
+        lower, upper: (120,) bounds of the slope step (slope bounds and trust region).
+        max_defect: largest defect at the linearisation point [units of PV].
+        prepare_s: wall time of the preparation [s] (with the prediction and the shift when made
+            by :meth:`RealTimeIteration.prepare_next`).
+    """
+
+    v: np.ndarray
+    X0_pred: np.ndarray
+    chart_pred: np.ndarray
+    t0: float
+    qp: CondensedQP
+    lower: np.ndarray
+    upper: np.ndarray
+    max_defect: float
+    prepare_s: float
+
+
+@dataclass(frozen=True, eq=False)
+class RTIStep:
+    """The outcome of one feedback phase: the new solution ``v`` (n_vars,), its horizon ``slopes``
+    (120,) (zero sum per period, within the bounds), ``ok`` (the QP converged), ``status`` text and
+    the feedback's wall time ``feedback_s`` [s]."""
+
+    v: np.ndarray
+    slopes: np.ndarray
+    ok: bool
+    status: str
+    feedback_s: float
+
+
+class RealTimeIteration:
+    """Preparation and feedback of the real-time iteration on one :class:`expert.mpc.MPCProblem`
+    (its settings, charts, weights and prediction model); stateless between calls: the caller
+    keeps the :class:`RTIPreparation` (the Drake system keeps it in its context)."""
+
+    def __init__(self, problem) -> None:
+        self.problem = problem
+        self.eliminated = problem.defect_ordered_states()
+        c = problem.config
+        # The linearisation's own difference scheme (``rti_fd_scheme``): the same problem otherwise.
+        self.linearised = problem if c.rti_fd_scheme == c.fd_scheme else type(problem)(
+            problem.orbit, replace(c, fd_scheme=c.rti_fd_scheme), model=problem.model)
+
+    def predict(self, X: np.ndarray, slopes: np.ndarray, t0: float) -> np.ndarray:
+        """The prediction model's state (18,) one period after ``X`` (18,) at ``t0`` [s] under the
+        applied ``slopes`` (60,) (deviation 0 at the start: the zero-sum slopes bring it back)."""
+        p = self.problem
+        traj = simulate(p.model, np.asarray(X, float)[None], periods=1, steps_per_period=p.K,
+                        slopes=np.asarray(slopes, float).reshape(1, 1, N_SLOPES), t0=t0, validate=False, record_every=p.K)
+        return traj.X[0, -1]
+
+    def prepare(self, v: np.ndarray, X0_pred: np.ndarray, t0: float) -> RTIPreparation:
+        """Linearise and condense at the decision vector ``v`` (n_vars,) from the predicted
+        window-start state ``X0_pred`` (18,) at ``t0`` [s] (module docstring)."""
+        start = time.perf_counter()
+        p = self.problem
+        c = p.config
+        v = np.asarray(v, float).copy()
+        X0_pred = np.asarray(X0_pred, float)
+        defects, D, Dx = defects_with_initial_sensitivity(self.linearised, v, X0_pred, t0)
+        _, g = p.objective(v)
+        reg = np.full(p.n_vars, 1e-8)
+        reg[:p.n_slopes] = c.sqp_regularisation
+        H = p.objective_hessian(v) + np.diag(reg)
+        with one_blas_thread():
+            qp = condense(H, g, D, defects, self.eliminated, C_param=Dx)
+        s = v[:p.n_slopes]
+        lower = np.maximum(-p.bound - s, -c.sqp_trust_slope)
+        upper = np.minimum(p.bound - s, c.sqp_trust_slope)
+        return RTIPreparation(v=v, X0_pred=X0_pred, chart_pred=initial_chart(p, X0_pred), t0=float(t0), qp=qp,
+                              lower=lower, upper=upper, max_defect=float(np.max(np.abs(defects))),
+                              prepare_s=time.perf_counter() - start)
+
+    def prepare_next(self, v: np.ndarray, X: np.ndarray, applied: np.ndarray, t0: float) -> RTIPreparation:
+        """The preparation for the window after the one that starts at ``t0`` [s] from ``X`` (18,)
+        with the solution ``v`` and the ``applied`` slopes (60,): predict, shift, :meth:`prepare`."""
+        start = time.perf_counter()
+        p = self.problem
+        X_pred = self.predict(X, applied, t0)
+        prep = self.prepare(p.shift(v), X_pred, t0 + p.T)
+        return replace(prep, prepare_s=time.perf_counter() - start)
+
+    def feedback(self, prep: RTIPreparation, X0: np.ndarray) -> RTIStep:
+        """One QP from the measured window-start state ``X0`` (18,) with the prepared linearisation."""
+        start = time.perf_counter()
+        p = self.problem
+        delta = initial_chart(p, X0) - prep.chart_pred
+        A = p.zero_sum_matrix
+        ok = bool(np.all(np.isfinite(delta)))
+        status = "rti non-finite initial state"
+        step = None
+        if ok:
+            with one_blas_thread():
+                step, _, qp_status = prep.qp.solve(A[:, prep.qp.kept], -A @ prep.v, prep.lower, prep.upper, param=delta)
+            ok = step is not None
+            status = "rti step" if ok else f"rti QP failed ({qp_status})"
+        v = prep.v + step if ok else prep.v.copy()
+        slopes = project_horizon_zero_sum(np.clip(v[:N_HORIZON_SLOPES], -p.bound, p.bound))
+        v[:N_HORIZON_SLOPES] = slopes
+        return RTIStep(v=v, slopes=slopes, ok=ok, status=status, feedback_s=time.perf_counter() - start)
+
