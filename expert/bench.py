@@ -19,11 +19,26 @@ solved right after ours on each problem (interleaved, so load changes hit both a
 ``numpy_backend_median_solve_s`` next to ``median_solve_s``, the CPU times of both
 (``time.process_time``, all threads), their ratios and ``cost_ratio_vs_numpy_backend`` (median cost
 of ours over the previous default's). Both are warmed up first (one Jacobian each, not timed: the
-compiled kernel's first call loads its disk cache).
+compiled kernel's first call loads its disk cache). The long-run baseline keeps its meaning: it
+solves its QPs by Clarabel (``sqp_qp="sparse"``), as it did then.
+
+Both QP methods of the SQP (``MPCConfig.sqp_qp``), in the same run and interleaved the same way:
+ours with the default method and the same settings with the other one (``condensed_qp_*``,
+``sparse_qp_*``, ``speedup_condensed_vs_sparse_qp``, ``cost_ratio_condensed_vs_sparse_qp`` (median
+cost over median cost), ``median_per_problem_cost_ratio_condensed_vs_sparse_qp``; ``sparse`` is the
+default before the condensed QP existed).
+
+The real-time iteration (``MPCConfig(mode="rti")``, :mod:`expert.mpc_rti`), right after ours on each
+problem: from ours' converged solve, ``RTI_PERIODS`` closed-loop periods each with one prepared
+Gauss-Newton step; ``rti_period_s`` is the median wall time of a period's work (preparation plus
+feedback) over all of them, next to ``median_solve_s``; ``rti_feedback_s`` the feedback phase alone;
+``rti_speedup_vs_full_solve`` their same-run ratio. ``load_average_1min_start`` and the
+``machine`` block (at the end) give the load the figures were measured under.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from dataclasses import replace
 from typing import Any
@@ -72,11 +87,39 @@ def solve_baseline(problem, X0: np.ndarray, *, cap_s: float, maxiter: int = 400)
             "status": status}
 
 
-def _timed_solve(problem, X0: np.ndarray, i: int) -> dict[str, Any]:
+def _timed_solve(problem, X0: np.ndarray, i: int) -> tuple[dict[str, Any], Any]:
     cpu = time.process_time()
     sol = problem.solve(X0, rng=np.random.default_rng([2026, i]))
     return {"solve_s": sol.solve_s, "solve_cpu_s": time.process_time() - cpu, "cost": sol.cost,
-            "accepted": sol.accepted, "status": sol.status, "evaluations": sol.evaluations}
+            "accepted": sol.accepted, "status": sol.status, "evaluations": sol.evaluations}, sol
+
+
+def _rti_run(problem, X0: np.ndarray, i: int, first) -> dict[str, Any]:
+    """The real-time iteration's periods after the converged first solve ``first`` from ``X0``."""
+    from .mpc import run_mpc
+
+    cpu = time.process_time()
+    try:
+        run = run_mpc(X0, RTI_PERIODS + 1, problem=problem, rng=np.random.default_rng([2026, i]), initial=first)
+    except RuntimeError as err:
+        return {"diverged": True, "status": str(err)}
+    rti = run.solutions[1:]
+    return {"diverged": False, "period_s": [s.solve_s for s in rti], "feedback_s": [s.feedback_s for s in rti],
+            "cpu_s_per_period": (time.process_time() - cpu) / RTI_PERIODS, "accepted": [s.accepted for s in rti],
+            "weighted_errors": run.period_errors.tolist()}
+
+
+#: Real-time-iteration periods flown after each bench problem's first (full) solve.
+RTI_PERIODS = 3
+
+
+def _rti_warm_up(problem, X0: np.ndarray, guess: np.ndarray) -> None:
+    """One preparation and feedback of the real-time iteration, not timed (the first loads the
+    compiled kernel's entry points at the difference batch's size)."""
+    from .mpc_rti import RealTimeIteration
+
+    rti = RealTimeIteration(problem)
+    rti.feedback(rti.prepare_next(guess, X0, guess[:60], 0.0), X0)
 
 
 def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
@@ -92,20 +135,30 @@ def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
     n_base = 1 if n_base is None else int(n_base)
     cap = float(getattr(args, "baseline_cap_s", None) or (120.0 if quick else 900.0))
     orbit = default_orbit(getattr(args, "variant", "reference") or "reference")
+    load_start = round(os.getloadavg()[0], 2)
     config = MPCConfig()
     p = MPCProblem(orbit, config)
-    previous = MPCProblem(orbit, replace(config, fd_scheme="central"))
+    # The long-run baseline: issue 17's starting point (NumPy backend, central differences, the QP
+    # by Clarabel); and the default before the condensed QP (compiled backend, same otherwise).
+    previous = MPCProblem(orbit, replace(config, fd_scheme="central", sqp_qp="sparse"))
+    other_qp = "sparse" if config.sqp_qp == "condensed" else "condensed"
+    other = MPCProblem(orbit, replace(config, sqp_qp=other_qp))
+    p_rti = MPCProblem(orbit, replace(config, mode="rti"))
     X0s = sample_initial_conditions(orbit, n, 2026)
     backend = get_backend()
     guess = p.rollout_guess(X0s[0], np.zeros(120))
     p.defects(guess, X0s[0], 0.0)
     with use_backend("numpy"):
         previous.defects(guess, X0s[0], 0.0)
-    ours, old = [], []
-    for i, X0 in enumerate(X0s):
-        ours.append(_timed_solve(p, X0, i))
+    _rti_warm_up(p_rti, X0s[0], guess)
+    ours, old, other_runs, rti_runs = [], [], [], []
+    for i, X0 in enumerate(X0s):  # interleaved, so that load changes hit every candidate alike
+        res, sol = _timed_solve(p, X0, i)
+        ours.append(res)
+        rti_runs.append(_rti_run(p_rti, X0, i, sol))
+        other_runs.append(_timed_solve(other, X0, i)[0])
         with use_backend("numpy"):
-            old.append(_timed_solve(previous, X0, i))
+            old.append(_timed_solve(previous, X0, i)[0])
     base = [solve_baseline(p, X0s[i], cap_s=cap) for i in range(min(n_base, n))]
     t_ours = np.array([o["solve_s"] for o in ours])
     t_base = np.array([b["solve_s"] for b in base])
@@ -114,6 +167,14 @@ def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
     med_ours_subset = float(np.median(t_ours[: len(base)])) if base else float("nan")
     med = {k: float(np.median([o[k] for o in ours])) for k in ("solve_s", "solve_cpu_s", "cost")}
     med_old = {k: float(np.median([o[k] for o in old])) for k in ("solve_s", "solve_cpu_s", "cost")}
+    by_qp = {config.sqp_qp: ours, other_qp: other_runs}
+    med_qp = {m: {k: float(np.median([o[k] for o in runs])) for k in ("solve_s", "solve_cpu_s", "cost")}
+              for m, runs in by_qp.items()}
+    cond, spar = med_qp["condensed"], med_qp["sparse"]
+    flown = [r for r in rti_runs if not r["diverged"]]
+    periods = np.concatenate([r["period_s"] for r in flown]) if flown else np.array([np.nan])
+    feedback = np.concatenate([r["feedback_s"] for r in flown]) if flown else np.array([np.nan])
+    rti_period = float(np.median(periods))
     return {
         "benchmark": "expert",
         "variant": orbit.variant,
@@ -132,6 +193,35 @@ def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
         "median_per_problem_cost_ratio_vs_numpy_backend": float(np.median([o["cost"] / b["cost"]
                                                                            for o, b in zip(ours, old)])),
         "numpy_backend_acceptance_rate": float(np.mean([o["accepted"] for o in old])),
+        "sqp_qp": config.sqp_qp,
+        "qp_methods": "condensed: the QP over the 120 slopes (expert.condensed_qp); sparse: all 420 variables by "
+                      "Clarabel (the default before); both with the compiled backend and central differences",
+        "condensed_qp_median_solve_s": cond["solve_s"],
+        "sparse_qp_median_solve_s": spar["solve_s"],
+        "condensed_qp_median_solve_cpu_s": cond["solve_cpu_s"],
+        "sparse_qp_median_solve_cpu_s": spar["solve_cpu_s"],
+        "speedup_condensed_vs_sparse_qp": spar["solve_s"] / cond["solve_s"],
+        "cpu_speedup_condensed_vs_sparse_qp": spar["solve_cpu_s"] / cond["solve_cpu_s"],
+        "condensed_qp_median_cost": cond["cost"],
+        "sparse_qp_median_cost": spar["cost"],
+        "cost_ratio_condensed_vs_sparse_qp": cond["cost"] / spar["cost"],
+        "median_per_problem_cost_ratio_condensed_vs_sparse_qp": float(np.median(
+            [a["cost"] / b["cost"] for a, b in zip(by_qp["condensed"], by_qp["sparse"])])),
+        "condensed_qp_acceptance_rate": float(np.mean([o["accepted"] for o in by_qp["condensed"]])),
+        "sparse_qp_acceptance_rate": float(np.mean([o["accepted"] for o in by_qp["sparse"]])),
+        "rti_period_s": rti_period,
+        "rti_p90_period_s": float(np.percentile(periods, 90)),
+        "rti_max_period_s": float(np.max(periods)),
+        "rti_feedback_s": float(np.median(feedback)),
+        "rti_speedup_vs_full_solve": med["solve_s"] / rti_period,
+        "rti_periods_per_problem": RTI_PERIODS,
+        "rti_fd_scheme": p_rti.config.rti_fd_scheme,
+        "rti_diverged": int(sum(r["diverged"] for r in rti_runs)),
+        "rti_qp_failures": int(sum(not a for r in flown for a in r["accepted"])),
+        "rti_median_weighted_error_final": float(np.median([r["weighted_errors"][-1] for r in flown])) if flown else float("nan"),
+        "rti_runs": rti_runs,
+        f"{other_qp}_qp_runs": other_runs,
+        "load_average_1min_start": load_start,
         "p90_solve_s": float(np.percentile(t_ours, 90)),
         "acceptance_rate": float(np.mean([o["accepted"] for o in ours])),
         "median_cost": float(np.median([o["cost"] for o in ours])),

@@ -104,9 +104,14 @@ class MPCConfig:
         rti_fd_scheme: the real-time iteration's defect Jacobian (``fd_scheme``'s choices; forward
             differences by default: half the simulations of central ones, measured in
             ``docs/expert.md``); the first period's full solve keeps ``fd_scheme``.
-        sqp_qp: the SQP's QP: ``"condensed"`` over the shooting nodes and solved densely (default,
-            :mod:`expert.condensed_qp`) or ``"sparse"`` (all 420 variables by Clarabel, the previous
-            default): the same QP, so the same steps to the QP solvers' tolerance.
+        rti_damping: the real-time iteration's Levenberg-Marquardt damping on the slopes (fixed: one
+            step per period leaves nothing to adapt it on). 0.1: on 6 bench problems the median
+            period-3 error is 1.5e-5 against 2.2e-4 at 1e-3 and 3.0e-5 at 1 (``docs/expert.md``).
+        sqp_qp: the SQP's QP: ``"sparse"`` (default: all 420 variables by Clarabel) or
+            ``"condensed"`` over the shooting nodes and solved densely (:mod:`expert.condensed_qp`):
+            the same QP, the same step to the solvers' tolerances (~1e-6), but the SQP's path is
+            sensitive enough that the iterates part and other local optima follow (median cost
+            +1.9 % on the 20 bench problems, so not the default: ``docs/expert.md``).
         snopt_options: further SNOPT options as ``(name, value)`` pairs with SNOPT's own names,
             e.g. ``(("Scale option", 0),)``, set after the ones above (solver "snopt" only).
 
@@ -137,9 +142,10 @@ class MPCConfig:
     sqp_chord_slope: float = 0.3
     snopt_options: tuple[tuple[str, int | float | str], ...] = ()
     slope_effort_weight: float = 0.0
-    sqp_qp: str = "condensed"
+    sqp_qp: str = "sparse"
     mode: str = "full"
     rti_fd_scheme: str = "forward"
+    rti_damping: float = 0.1
 
     def __post_init__(self) -> None:
         if self.solver not in MPC_SOLVERS:
@@ -159,7 +165,7 @@ class MPCConfig:
             object.__setattr__(self, "weights", tuple(float(v) for v in w))
         validate_steps_per_period(self.steps_per_period)
         for name in ("slope_bound_factor", "major_optimality_tolerance", "major_feasibility_tolerance",
-                     "fd_step_node", "fd_step_slope", "cost_threshold", "max_defect"):
+                     "fd_step_node", "fd_step_slope", "cost_threshold", "max_defect", "rti_damping"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"MPC setting {name} must be positive and finite, got {v}")
@@ -180,8 +186,8 @@ class MPCConfig:
 
         ``snopt_options`` and ``slope_effort_weight`` are written only when set: the committed data
         sets were made before they existed, and their manifests must keep matching the defaults.
-        ``mode`` and ``rti_fd_scheme`` are written only in mode ``"rti"``, ``sqp_qp`` only when ``"sparse"``: it says how the SQP's QP is solved, not what the
-        QP is (the same step either way), like the backend, which no manifest records either."""
+        ``mode`` and the ``rti_*`` settings are written only in mode ``"rti"``, ``sqp_qp`` only when
+        ``"condensed"``."""
         d = dict(self.__dict__)
         d["weights"] = None if self.weights is None else list(self.weights)
         if self.snopt_options:
@@ -190,11 +196,11 @@ class MPCConfig:
             del d["snopt_options"]
         if not self.slope_effort_weight:
             del d["slope_effort_weight"]
-        if self.sqp_qp == "condensed":  # how the QP is solved, not which: like the backend, unrecorded
+        if self.sqp_qp == "sparse":
             del d["sqp_qp"]
         if self.mode == "full":
             del d["mode"]
-            del d["rti_fd_scheme"]
+            del d["rti_fd_scheme"], d["rti_damping"]
         return d
 
     def sqp_options(self) -> SQPOptions:
@@ -385,7 +391,8 @@ def rti_solution(rti: RealTimeIteration, prep: RTIPreparation, X0: np.ndarray) -
 
 
 def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None, config: MPCConfig | None = None,
-            problem: MPCProblem | None = None, rng: np.random.Generator, plant: FlappingWingModel | None = None) -> MPCRun:
+            problem: MPCProblem | None = None, rng: np.random.Generator, plant: FlappingWingModel | None = None,
+            initial: MPCSolution | None = None) -> MPCRun:
     """Receding-horizon MPC from the period-start state ``x0`` (18,).
 
     ``plant`` is the model the applied periods are integrated with (default the problem's own
@@ -401,6 +408,9 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
     With ``mode="rti"`` the first period is solved as above and every later one by the real-time
     iteration (:mod:`expert.mpc_rti`): prepared from the period before (its start state and applied
     slopes), then one QP from the new state (:func:`rti_solution`).
+
+    ``initial``: the first period's solve from ``x0``, made before (a benchmark's), used instead of
+    solving it again.
     """
     if problem is None:
         if orbit is None:
@@ -420,7 +430,9 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
     states, starts, applied, sols = [X[None]], [X], [], []
     delta = np.zeros(N_CHANNELS)
     for P in range(int(periods)):
-        if prep is None:
+        if P == 0 and initial is not None:
+            sol = initial
+        elif prep is None:
             sol = p.solve(X, guess_slopes=guess_s, guess_nodes=guess_n, guess_integrals=guess_q, t0=P * p.T, rng=rng,
                           first_period=(P == 0))
         else:

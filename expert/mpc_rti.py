@@ -19,8 +19,8 @@ Each period has two phases, as in the real-time iteration of acados and its rela
 
 The first period has no previous solution: it is a full solve (:meth:`expert.mpc.MPCProblem.solve`,
 converged), as a controller started on the ground would have. The QP keeps the full solve's slope
-bounds and trust region (``sqp_trust_slope``) and the Levenberg-Marquardt damping
-``sqp_regularisation`` on the slopes. If the QP fails, the shifted slopes are applied (status
+bounds and trust region (``sqp_trust_slope``) and a fixed Levenberg-Marquardt damping
+``rti_damping`` on the slopes. If the QP fails, the shifted slopes are applied (status
 ``"rti QP failed ..."``) and the next period linearises there again.
 """
 from __future__ import annotations
@@ -112,7 +112,7 @@ class RealTimeIteration:
         defects, D, Dx = defects_with_initial_sensitivity(self.linearised, v, X0_pred, t0)
         _, g = p.objective(v)
         reg = np.full(p.n_vars, 1e-8)
-        reg[:p.n_slopes] = c.sqp_regularisation
+        reg[:p.n_slopes] = c.rti_damping
         H = p.objective_hessian(v) + np.diag(reg)
         with one_blas_thread():
             qp = condense(H, g, D, defects, self.eliminated, C_param=Dx)

@@ -2,8 +2,9 @@
 
 The NLP: ``min J(v)`` subject to ``c(v) = 0`` (the defects, with a supplied Jacobian), the linear
 equalities ``A v = 0`` and the bounds ``lower <= v <= upper``. Each iteration takes a convex model
-of the objective's Hessian, solves the QP (Clarabel through Drake's ``MathematicalProgram``) with
-the linearised defects, the linear equalities and the bounds, and backtracks on the l1 merit
+of the objective's Hessian, solves the QP (Clarabel through Drake's ``MathematicalProgram``, or
+condensed over the variables the defects determine, :mod:`expert.condensed_qp`) with the
+linearised defects, the linear equalities and the bounds, and backtracks on the l1 merit
 ``J + mu ||c||_1``. A Levenberg-Marquardt damping ``rho`` and a trust region act on a block of
 "damped" variables (the MPC's slopes): the variables whose steps move the simulation a lot.
 
@@ -96,10 +97,10 @@ class SQPOptions:
     chord_step: float
     """After a full step that moved no damped variable by more than this, the next iteration keeps the
     defect Jacobian (a chord step); 0 recomputes it every time."""
-    qp_method: str = "condensed"
-    """``"condensed"``: for a problem with ``eliminated`` variables, the QP condensed over them and
-    solved densely (:mod:`expert.condensed_qp`); ``"sparse"``: the whole QP by Clarabel through
-    Drake's ``MathematicalProgram`` (the same QP; what every problem without ``eliminated`` gets)."""
+    qp_method: str = "sparse"
+    """``"sparse"``: the whole QP by Clarabel through Drake's ``MathematicalProgram``;
+    ``"condensed"``: for a problem with ``eliminated`` variables, the same QP condensed over them and
+    solved densely (:mod:`expert.condensed_qp`; a problem without them gets ``"sparse"``)."""
 
     def __post_init__(self) -> None:
         if self.iterations_limit < 1 or self.qp_attempts < 1 or self.line_search_trials < 1:

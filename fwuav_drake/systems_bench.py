@@ -3,7 +3,9 @@
 Simulates the same periods of one trajectory (a constant slope schedule given explicitly, so
 the deviation path of the core is exercised) through the closed-loop Diagram (plant, schedule,
 policy controller, two per-step loggers) and through the plain integrator, interleaved in the
-same run, and reports the ratio and the absolute times per period.
+same run, and reports the ratio and the absolute times per period. Figures of diagrams that
+higher layers build (the expert's real-time MPC controller) are added under ``"extensions"``
+(entry points of :data:`DIAGRAM_EXTENSION_GROUP`).
 """
 from __future__ import annotations
 
@@ -81,7 +83,20 @@ def bench_diagram(args: Any) -> dict[str, Any]:
         "max_abs_state": float(np.max(np.abs(ref.X))),
         "targets": {"ratio_max": 1.5, "s_per_period_max": 0.05},
         "machine": machine_info(),
+        "extensions": _extensions(args),
     }
+
+
+#: Entry-point group of further diagram figures (name -> function(args) -> JSON-ready dict), which
+#: higher layers register (e.g. the expert's real-time controller): the core never imports them.
+DIAGRAM_EXTENSION_GROUP = "fwuav.diagram_benchmarks"
+
+
+def _extensions(args: Any) -> dict[str, Any]:
+    """The figures of every installed :data:`DIAGRAM_EXTENSION_GROUP` entry point, by name."""
+    from importlib.metadata import entry_points
+
+    return {ep.name: ep.load()(args) for ep in sorted(entry_points(group=DIAGRAM_EXTENSION_GROUP), key=lambda e: e.name)}
 
 
 def _framework_overhead_per_step(closed_loop: Any, periods: int) -> float:

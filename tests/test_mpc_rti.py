@@ -1,0 +1,93 @@
+"""The real-time iteration: its initial-state sensitivity against differences of the defects, the
+closed loop by run_mpc and as a Drake controller (the same slopes), and the committed bench's
+initial conditions in closed loop (slow)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from expert.initial_sensitivity import defects_with_initial_sensitivity, initial_chart
+from expert.mpc import MPCConfig, MPCProblem, run_mpc
+from expert.mpc_dataset import sample_initial_conditions
+from expert.mpc_shooting import N_HORIZON_SLOPES
+
+
+@pytest.fixture(scope="module")
+def start(reference_orbit):
+    """A bench initial condition and a generic decision vector from it."""
+    X0 = sample_initial_conditions(reference_orbit, 1, 2026)[0]
+    rng = np.random.default_rng(5)
+    p = MPCProblem(reference_orbit, MPCConfig())
+    v = p.rollout_guess(X0, rng.uniform(-0.3, 0.3, N_HORIZON_SLOPES))
+    v[N_HORIZON_SLOPES:] += 0.02 * rng.standard_normal(len(v) - N_HORIZON_SLOPES)
+    return X0, v
+
+
+@pytest.mark.parametrize("scheme", ["central", "forward", "tangent"])
+def test_initial_state_sensitivity_matches_differences_of_the_defects(reference_orbit, start, scheme):
+    """d defects / d chart(X0) against central differences of the nominal defects in the chart of
+    X0 (the map is smooth in the node coordinates); the other columns are those of the solve's
+    Jacobian; only node 0's rows depend on X0."""
+    X0, v = start
+    p = MPCProblem(reference_orbit, MPCConfig(fd_scheme=scheme))
+    c, D, Dx = defects_with_initial_sensitivity(p, v, X0, 0.0)
+    c_ref, D_ref = p.defects(v, X0, 0.0)
+    np.testing.assert_allclose(c, c_ref, atol=1e-12)
+    np.testing.assert_allclose(D, D_ref, atol=1e-7 * np.max(np.abs(D_ref)))
+    assert not np.any(Dx[15:])
+    chart = initial_chart(p, X0)
+    np.testing.assert_allclose(p.chart_to_state(chart[None], np.zeros(1, int))[0], X0, atol=1e-14)
+    eps = 1e-4
+    tol = 1e-4 if scheme != "forward" else 2e-2  # forward: first order in its 1e-2 step
+    for j in range(12):
+        e = np.zeros(12)
+        e[j] = eps
+        plus, minus = (p.chart_to_state((chart + s * e)[None], np.zeros(1, int))[0] for s in (1, -1))
+        col = (p.defects(v, plus, 0.0, jacobian=False)[0] - p.defects(v, minus, 0.0, jacobian=False)[0]) / (2 * eps)
+        err = np.linalg.norm(Dx[:, j] - col) / np.linalg.norm(col)
+        assert err < tol, f"chart column {j}: relative error {err:.2e}"
+
+
+@pytest.fixture(scope="module")
+def bench_orbit():
+    """The bench's orbit (the reference variant's default, CG4-periodic: the real-time iteration's
+    shift assumes a periodic reference)."""
+    from fwuav_drake.orbit import default_orbit
+
+    return default_orbit("reference")
+
+
+def test_rti_closed_loop_and_its_drake_controller(bench_orbit):
+    """Mode "rti": a full solve, then one prepared step per period; the error falls every period;
+    the Drake controller (a Diagram with the plant) applies the same slopes."""
+    from fwuav_drake.systems import simulate_diagram
+    from expert.rti_system import build_rti_closed_loop
+
+    reference_orbit = bench_orbit
+    X0 = sample_initial_conditions(reference_orbit, 1, 2026)[0]
+    config = MPCConfig(mode="rti")
+    run = run_mpc(X0, 3, problem=MPCProblem(reference_orbit, config), rng=np.random.default_rng([0, 0]))
+    assert run.statuses[0].startswith("sqp") and run.statuses[1:] == ["rti step", "rti step"]
+    assert np.all(run.accepted)
+    assert np.all(np.diff(run.period_errors) < 0) and run.period_errors[-1] < 1e-3 * run.period_errors[0]
+    for sol in run.solutions[1:]:
+        assert 0 < sol.feedback_s < sol.solve_s and sol.evaluations == 1
+        assert np.max(np.abs(sol.slopes)) <= 0.5 * reference_orbit.frequency + 1e-12
+        np.testing.assert_allclose(sol.slopes.reshape(2, 10, 6).sum(1), 0.0, atol=1e-9)
+    closed_loop = build_rti_closed_loop(orbit=reference_orbit, config=config, seed=0)
+    traj = simulate_diagram(closed_loop, X0, periods=3)
+    np.testing.assert_allclose(np.array(traj.parameters["applied_slopes"]), run.slopes, atol=1e-5)
+    assert [d[0] for d in closed_loop.controller.decisions] == [0, 1, 2]
+    assert traj.parameters["policy"] == "mpc-expert-rti"
+
+
+@pytest.mark.slow
+def test_rti_closed_loop_from_the_bench_initial_conditions(bench_orbit):
+    """The first 8 bench initial conditions (data-set rule, seed 2026), 3 periods: the real-time
+    iteration never diverges, every QP converges and the error falls by 1e3 in 3 periods. (The full
+    solve's period-3 error is 1e-7-1e-5, the RTI's 1e-4: docs/expert.md, "Real-time iteration".)"""
+    p = MPCProblem(bench_orbit, MPCConfig(mode="rti"))
+    for i, X0 in enumerate(sample_initial_conditions(bench_orbit, 8, 2026)):
+        run = run_mpc(X0, 3, problem=p, rng=np.random.default_rng([7, i]))
+        assert np.all(run.accepted), run.statuses
+        assert run.period_errors[3] < 1e-3 * run.period_errors[0], run.period_errors
