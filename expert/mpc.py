@@ -107,6 +107,9 @@ class MPCConfig:
         rti_damping: the real-time iteration's Levenberg-Marquardt damping on the slopes (fixed: one
             step per period leaves nothing to adapt it on). 0.1: on 6 bench problems the median
             period-3 error is 1.5e-5 against 2.2e-4 at 1e-3 and 3.0e-5 at 1 (``docs/expert.md``).
+        rti_reweightings: QPs after the first in the feedback phase, each with the node weights
+            ``w_j / ||r_j||`` at the previous QP's linearised residuals (iteratively reweighted least
+            squares on the linearised sum of norms, the objective's own form); 0: one QP.
         sqp_qp: the SQP's QP: ``"sparse"`` (default: all 420 variables by Clarabel) or
             ``"condensed"`` over the shooting nodes and solved densely (:mod:`expert.condensed_qp`):
             the same QP, the same step to the solvers' tolerances (~1e-6), but the SQP's path is
@@ -146,6 +149,7 @@ class MPCConfig:
     mode: str = "full"
     rti_fd_scheme: str = "forward"
     rti_damping: float = 0.1
+    rti_reweightings: int = 0
 
     def __post_init__(self) -> None:
         if self.solver not in MPC_SOLVERS:
@@ -171,6 +175,8 @@ class MPCConfig:
                 raise ValueError(f"MPC setting {name} must be positive and finite, got {v}")
         if not (np.isfinite(self.slope_effort_weight) and self.slope_effort_weight >= 0):
             raise ValueError(f"MPC setting slope_effort_weight must be non-negative and finite, got {self.slope_effort_weight}")
+        if int(self.rti_reweightings) != self.rti_reweightings or self.rti_reweightings < 0:
+            raise ValueError(f"rti_reweightings must be a non-negative integer, got {self.rti_reweightings}")
         if self.attempts < 1 or self.major_iterations_limit < 1:
             raise ValueError("attempts and major_iterations_limit must be at least 1")
         pairs = []
@@ -200,7 +206,7 @@ class MPCConfig:
             del d["sqp_qp"]
         if self.mode == "full":
             del d["mode"]
-            del d["rti_fd_scheme"], d["rti_damping"]
+            del d["rti_fd_scheme"], d["rti_damping"], d["rti_reweightings"]
         return d
 
     def sqp_options(self) -> SQPOptions:

@@ -52,6 +52,10 @@ class RTIPreparation:
         qp: the condensed QP, parameter the deviation of the measured state's chart from ``chart_pred``.
         lower, upper: (120,) bounds of the slope step (slope bounds and trust region).
         max_defect: largest defect at the linearisation point [units of PV].
+        residuals: the linearised node residuals for the feedback's reweightings:
+            ``(w (20,), r0 (20, 21), r_param (20, 21, 12), G (20, 21, 120), H_kk, g_k)``: node ``j``'s
+            weighted residual after the slope step ``d`` at parameter ``p`` is
+            ``r0_j + r_param_j p + G_j d``; ``H_kk``, ``g_k`` the slopes' own Hessian and gradient.
         prepare_s: wall time of the preparation [s] (with the prediction and the shift when made
             by :meth:`RealTimeIteration.prepare_next`).
     """
@@ -64,6 +68,7 @@ class RTIPreparation:
     lower: np.ndarray
     upper: np.ndarray
     max_defect: float
+    residuals: tuple
     prepare_s: float
 
 
@@ -116,12 +121,27 @@ class RealTimeIteration:
         H = p.objective_hessian(v) + np.diag(reg)
         with one_blas_thread():
             qp = condense(H, g, D, defects, self.eliminated, C_param=Dx)
+            residuals = self._linearised_residuals(v, qp, H, g)
         s = v[:p.n_slopes]
         lower = np.maximum(-p.bound - s, -c.sqp_trust_slope)
         upper = np.minimum(p.bound - s, c.sqp_trust_slope)
         return RTIPreparation(v=v, X0_pred=X0_pred, chart_pred=initial_chart(p, X0_pred), t0=float(t0), qp=qp,
                               lower=lower, upper=upper, max_defect=float(np.max(np.abs(defects))),
+                              residuals=residuals,
                               prepare_s=time.perf_counter() - start)
+
+    def _linearised_residuals(self, v: np.ndarray, qp: CondensedQP, H: np.ndarray, g: np.ndarray) -> tuple:
+        """The node residuals as affine functions of the slope step and the parameter (the
+        :attr:`RTIPreparation.residuals`), through the condensed node steps ``a + B d``."""
+        p = self.problem
+        w, r, Jx = p.node_residual_jacobians(v)
+        n_nodes = len(w)
+        J = np.zeros((n_nodes, 21, 15))  # d r_j / d (n_j, q_j)
+        J[:, :18, :12] = Jx[:, :18]
+        J[:, 18:, 12:] = np.eye(3)
+        blocks = lambda M: M.reshape(n_nodes, 15, -1)  # noqa: E731 (rows of a, B: node j's 15, in order)
+        return (p.w_time, r + (J @ blocks(qp.a[:, None]))[..., 0], J @ blocks(qp.a_param), J @ blocks(qp.B),
+                H[np.ix_(qp.kept, qp.kept)], g[qp.kept])
 
     def prepare_next(self, v: np.ndarray, X: np.ndarray, applied: np.ndarray, t0: float) -> RTIPreparation:
         """The preparation for the window after the one that starts at ``t0`` [s] from ``X`` (18,)
@@ -131,6 +151,30 @@ class RealTimeIteration:
         X_pred = self.predict(X, applied, t0)
         prep = self.prepare(p.shift(v), X_pred, t0 + p.T)
         return replace(prep, prepare_s=time.perf_counter() - start)
+
+    def _reweighted(self, prep: RTIPreparation, delta: np.ndarray, step: np.ndarray, A: np.ndarray) -> np.ndarray | None:
+        """``rti_reweightings`` more QPs with the node weights ``w_j / ||r_j||`` at the last step's
+        linearised residuals (iteratively reweighted least squares on the linearised sum of norms,
+        the objective's own form); the full step (n_vars,), or None if a QP failed."""
+        from .condensed_qp import solve_box_qp
+
+        w, r0, r_param, G, H_kk, g_k = prep.residuals
+        qp = prep.qp
+        rho = r0 + r_param @ delta
+        E, e = A[:, qp.kept], -A @ prep.v
+        ds = step[qp.kept]
+        for _ in range(self.problem.config.rti_reweightings):
+            c = w / np.maximum(np.linalg.norm(rho + G @ ds, axis=1), 1e-12)
+            H = H_kk + np.einsum("j,jki,jkl->il", c, G, G)
+            g = g_k + np.einsum("j,jki,jk->i", c, G, rho)
+            res = solve_box_qp(0.5 * (H + H.T), g, E, e, prep.lower, prep.upper)
+            if not res.ok:
+                return None
+            ds = res.x
+        out = np.empty_like(step)
+        out[qp.kept] = ds
+        out[qp.eliminated] = qp.a + qp.a_param @ delta + qp.B @ ds
+        return out
 
     def feedback(self, prep: RTIPreparation, X0: np.ndarray) -> RTIStep:
         """One QP from the measured window-start state ``X0`` (18,) with the prepared linearisation."""
@@ -144,6 +188,8 @@ class RealTimeIteration:
         if ok:
             with one_blas_thread():
                 step, _, qp_status = prep.qp.solve(A[:, prep.qp.kept], -A @ prep.v, prep.lower, prep.upper, param=delta)
+                if step is not None and p.config.rti_reweightings:
+                    step = self._reweighted(prep, delta, step, A)
             ok = step is not None
             status = "rti step" if ok else f"rti QP failed ({qp_status})"
         v = prep.v + step if ok else prep.v.copy()

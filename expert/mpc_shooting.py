@@ -387,24 +387,33 @@ class ShootingProblem(ShootingSolverAdapters):
             g[:N_HORIZON_SLOPES] += lam * u
         return J, g
 
-    def objective_hessian(self, v: np.ndarray) -> np.ndarray:
-        """Convex majoriser Hessian of the objective at ``v`` (n_vars, n_vars): per node
-        ``w_j / ||r_j|| J_j^T J_j`` with ``J_j = d r_j / d (n_j, q_j)`` (the rotation part
-        linearised at the node), the Hessian of the quadratic upper bound
-        ``||r|| <= ||r_0|| / 2 + ||r||^2 / (2 ||r_0||)`` that is tight at ``v``."""
+    def node_residual_jacobians(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per node ``j``: ``w_j / ||r_j||`` (20,), the weighted residual ``r_j`` (20, 21: position,
+        the attitude matrix's 9 entries column by column, velocity, rate, integral) and its Jacobian
+        (20, 24, 12) w.r.t. the node's chart coordinates (rows 18-23 zero: the integral rows are the
+        identity on ``q_j``), the rotation linearised at the node."""
         q, pv, W, phi, E, Rr, WR, DR, Dx, Dv, Dw, phi_j = self._node_residuals(v)
         c = self.w_time / phi_j
         Jr = right_jacobian_so3(phi)
         RE = Rr @ E
-        H = np.zeros((self.n_vars, self.n_vars))
-        n0 = N_HORIZON_SLOPES
-        q0 = N_HORIZON_SLOPES + N_NODES * NODE_DIM
         Jx = np.zeros((N_NODES, 24, 12))  # residual rows: x(3), R(9), v(3), w(3), ... only 18 used
         Jx[:, 0:3, 0:3] = np.diag(W[0:3] * pv[0:3])
         for k in range(3):
             Jx[:, 3:12, 3 + k] = np.swapaxes(WR * (RE @ hat(Jr[:, :, k]) * pv[3 + k]), 1, 2).reshape(N_NODES, 9)
         Jx[:, 12:15, 6:9] = np.diag(W[12:15] * pv[6:9])
         Jx[:, 15:18, 9:12] = np.diag(W[15:18] * pv[9:12])
+        r = np.concatenate([Dx, np.swapaxes(DR, 1, 2).reshape(N_NODES, 9), Dv, Dw, q], 1)
+        return c, r, Jx
+
+    def objective_hessian(self, v: np.ndarray) -> np.ndarray:
+        """Convex majoriser Hessian of the objective at ``v`` (n_vars, n_vars): per node
+        ``w_j / ||r_j|| J_j^T J_j`` with ``J_j = d r_j / d (n_j, q_j)`` (the rotation part
+        linearised at the node), the Hessian of the quadratic upper bound
+        ``||r|| <= ||r_0|| / 2 + ||r||^2 / (2 ||r_0||)`` that is tight at ``v``."""
+        c, _, Jx = self.node_residual_jacobians(v)
+        H = np.zeros((self.n_vars, self.n_vars))
+        n0 = N_HORIZON_SLOPES
+        q0 = N_HORIZON_SLOPES + N_NODES * NODE_DIM
         for j in range(N_NODES):
             H[n0 + 12 * j: n0 + 12 * j + 12, n0 + 12 * j: n0 + 12 * j + 12] = c[j] * Jx[j].T @ Jx[j]
             H[q0 + 3 * j: q0 + 3 * j + 3, q0 + 3 * j: q0 + 3 * j + 3] = c[j] * np.eye(3)

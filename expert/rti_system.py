@@ -148,13 +148,11 @@ def build_rti_closed_loop(*, orbit: HoverOrbit, config: MPCConfig | None = None,
         orbit=orbit, config=config, seed=seed, steps_per_period=K, **controller_options))
     builder.Connect(plant.state_output, controller.state_input)
     builder.Connect(controller.slopes_output, schedule.slopes_input)
-    state_logger = deviation_logger = None
-    if log:
-        per_step = {TriggerType.kPerStep}
-        state_logger = LogVectorOutput(plant.state_output, builder, publish_triggers=per_step)
-        state_logger.set_name("state_logger")
-        deviation_logger = LogVectorOutput(schedule.wing_deviation_output, builder, publish_triggers=per_step)
-        deviation_logger.set_name("deviation_logger")
+    loggers = [None, None]  # the per-step state and deviation loggers simulate_diagram reads
+    for i, (port, name) in enumerate(((plant.state_output, "state_logger"),
+                                      (schedule.wing_deviation_output, "deviation_logger")) if log else ()):
+        loggers[i] = LogVectorOutput(port, builder, publish_triggers={TriggerType.kPerStep})
+        loggers[i].set_name(name)
     diagram = builder.Build()
     diagram.set_name("flapping_wing_rti_closed_loop")
-    return ClosedLoop(diagram, plant, schedule, controller, None, state_logger, deviation_logger, None, orbit, None)
+    return ClosedLoop(diagram, plant, schedule, controller, None, *loggers, None, orbit, None)

@@ -91,3 +91,32 @@ def test_rti_closed_loop_from_the_bench_initial_conditions(bench_orbit):
         run = run_mpc(X0, 3, problem=p, rng=np.random.default_rng([7, i]))
         assert np.all(run.accepted), run.statuses
         assert run.period_errors[3] < 1e-3 * run.period_errors[0], run.period_errors
+
+
+def test_reweighted_feedback_lowers_the_linearised_sum_of_norms(bench_orbit):
+    """rti_reweightings: each QP reweighted at the last step's residuals is a majorise-minimise
+    step on the linearised objective (a sum of norms plus the slopes' quadratic), so that objective
+    does not rise; the node residuals it uses are those of the objective (checked at the point)."""
+    from expert.mpc_rti import RealTimeIteration
+
+    X0 = sample_initial_conditions(bench_orbit, 1, 2026)[0]
+    one = MPCProblem(bench_orbit, MPCConfig(mode="rti"))
+    p = MPCProblem(bench_orbit, MPCConfig(mode="rti", rti_reweightings=3))
+    w, r, _ = p.node_residual_jacobians(np.linspace(-0.1, 0.1, p.n_vars))
+    assert p.objective(np.linspace(-0.1, 0.1, p.n_vars))[0] == pytest.approx(float(np.linalg.norm(r, axis=1) @ p.w_time))
+    v = p.rollout_guess(X0, np.zeros(N_HORIZON_SLOPES))
+    prep = RealTimeIteration(p).prepare_next(v, X0, np.zeros(60), 0.0)
+    X1 = RealTimeIteration(p).predict(X0, np.zeros(60), 0.0) + 1e-4 * np.r_[np.ones(3), np.zeros(15)]
+    w, r0, r_param, G, H_kk, g_k = prep.residuals
+    delta = p.state_to_chart(X1[None], np.zeros(1, int))[0] - prep.chart_pred
+
+    def model(step):
+        d = step[prep.qp.kept]
+        return float(w @ np.linalg.norm(r0 + r_param @ delta + G @ d, axis=1) + 0.5 * d @ H_kk @ d + g_k @ d)
+
+    single = RealTimeIteration(one).feedback(prep, X1)
+    again = RealTimeIteration(p).feedback(prep, X1)
+    assert single.ok and again.ok
+    assert model(again.v - prep.v) <= model(single.v - prep.v) + 1e-12
+    with pytest.raises(ValueError, match="rti_reweightings"):
+        MPCConfig(mode="rti", rti_reweightings=-1)
