@@ -317,3 +317,7 @@ def test_bench_expert_solves_the_same_problems_with_the_previous_default():
     assert out["numpy_backend_runs"][0]["accepted"] and out["ours"][0]["accepted"]
     assert out["cost_ratio_vs_numpy_backend"] == pytest.approx(1.0, abs=1e-6)
     assert out["numpy_backend_median_solve_s"] > 0 and out["cpu_speedup_vs_numpy_backend"] > 0
+    # both QP methods and the real-time iteration on the same problem, in the same run
+    assert out["condensed_qp_acceptance_rate"] == out["sparse_qp_acceptance_rate"] == 1.0
+    assert out["rti_diverged"] == 0 and out["rti_qp_failures"] == 0 and len(out["rti_runs"][0]["period_s"]) == 3
+    assert 0 < out["rti_feedback_s"] < out["rti_period_s"] < out["median_solve_s"]

@@ -66,6 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="W = 1/PV (default) or the reference's [15 x3, 1.5 x9, 5 x3, 1 x3]")
     r.add_argument("--solver", choices=("snopt", "ipopt", "sqp"), default="sqp",
                    help="sqp (default: the project's Gauss-Newton SQP), or snopt/ipopt started from the SQP point")
+    r.add_argument("--mode", choices=("full", "rti"), default="full",
+                   help="full (default: a converged solve every period) or rti (after the first period one "
+                        "prepared Gauss-Newton step per period: the real-time iteration)")
     r.set_defaults(func=run_single)
 
 
@@ -112,6 +115,8 @@ def _config(args: argparse.Namespace, **kw):
         kw["steps_per_period"] = args.steps_per_period
     if getattr(args, "slope_effort_weight", None) is not None:
         kw["slope_effort_weight"] = args.slope_effort_weight
+    if getattr(args, "mode", None) is not None:
+        kw["mode"] = args.mode
     return MPCConfig(solver=args.solver, **kw)
 
 
