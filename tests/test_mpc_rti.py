@@ -1,7 +1,9 @@
 """The real-time iteration: its initial-state sensitivity against differences of the defects, the
-closed loop by run_mpc and as a Drake controller (the same slopes), and the committed bench's
-initial conditions in closed loop (slow)."""
+closed loop by run_mpc and as a Drake controller (the same slopes), the reweighted feedback, and
+the committed data set's initial conditions in closed loop (slow)."""
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -81,15 +83,26 @@ def test_rti_closed_loop_and_its_drake_controller(bench_orbit):
     assert traj.parameters["policy"] == "mpc-expert-rti"
 
 
+COMMITTED_SET = Path(__file__).resolve().parents[1] / "data" / "expert" / "reference"
+
+
 @pytest.mark.slow
-def test_rti_closed_loop_from_the_bench_initial_conditions(bench_orbit):
-    """The first 8 bench initial conditions (data-set rule, seed 2026), 3 periods: the real-time
-    iteration never diverges, every QP converges and the error falls by 1e3 in 3 periods. (The full
-    solve's period-3 error is 1e-7-1e-5, the RTI's 1e-4: docs/expert.md, "Real-time iteration".)"""
+def test_rti_closed_loop_from_the_committed_initial_conditions(bench_orbit):
+    """The first 10 initial conditions of the committed reference data set (its shards hold them
+    with the full solve's closed-loop errors), 3 periods: the real-time iteration never diverges,
+    every QP converges, its first period is the committed label's (the same full solve) and the error
+    falls by 1e3 in 3 periods. (Its period-3 error is 4-380x the full solve's 1e-8-1e-6 there:
+    docs/expert.md, "Real-time iteration".)"""
+    shards = sorted((COMMITTED_SET / "shards").glob("ic_*.npz"))[:10]
+    if not shards:
+        pytest.skip("no committed reference data set")
     p = MPCProblem(bench_orbit, MPCConfig(mode="rti"))
-    for i, X0 in enumerate(sample_initial_conditions(bench_orbit, 8, 2026)):
-        run = run_mpc(X0, 3, problem=p, rng=np.random.default_rng([7, i]))
+    for path in shards:
+        with np.load(path) as shard:
+            X0, full, index = shard["period_states"][0], shard["weighted_errors"], int(shard["ic_index"])
+        run = run_mpc(X0, 3, problem=p, rng=np.random.default_rng([0, index]))
         assert np.all(run.accepted), run.statuses
+        assert run.period_errors[1] == pytest.approx(full[1], rel=1e-6)
         assert run.period_errors[3] < 1e-3 * run.period_errors[0], run.period_errors
 
 
