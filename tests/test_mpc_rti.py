@@ -11,7 +11,7 @@ import pytest
 from expert.initial_sensitivity import defects_with_initial_sensitivity, initial_chart
 from expert.mpc import MPCConfig, MPCProblem, run_mpc
 from expert.mpc_dataset import sample_initial_conditions
-from expert.mpc_shooting import N_HORIZON_SLOPES
+from expert.mpc_shooting import N_HORIZON_SLOPES, project_horizon_zero_sum
 
 
 @pytest.fixture(scope="module")
@@ -133,3 +133,23 @@ def test_reweighted_feedback_lowers_the_linearised_sum_of_norms(bench_orbit):
     assert model(again.v - prep.v) <= model(single.v - prep.v) + 1e-12
     with pytest.raises(ValueError, match="rti_reweightings"):
         MPCConfig(mode="rti", rti_reweightings=-1)
+
+
+def test_rti_feedback_from_a_non_finite_state_keeps_the_shifted_plan(bench_orbit):
+    """A NaN measurement gives no QP: the status says so and the slopes are the prepared (shifted)
+    plan's, projected and within the bounds; the run goes on from there."""
+    from expert.mpc_rti import RealTimeIteration
+
+    p = MPCProblem(bench_orbit, MPCConfig(mode="rti"))
+    X0 = bench_orbit.X0
+    rti = RealTimeIteration(p)
+    v = p.rollout_guess(X0, np.zeros(N_HORIZON_SLOPES))
+    prep = rti.prepare_next(v, X0, np.zeros(60), 0.0)
+    step = rti.feedback(prep, np.full(18, np.nan))
+    assert not step.ok and step.status == "rti non-finite initial state"
+    v[:N_HORIZON_SLOPES] = np.linspace(-1.0, 1.0, N_HORIZON_SLOPES)  # the plan after shifting: the second half
+    prep = rti.prepare_next(v, X0, np.zeros(60), 0.0)
+    step = rti.feedback(prep, np.full(18, np.nan))
+    planned = np.r_[v[60:N_HORIZON_SLOPES], np.zeros(60)]
+    np.testing.assert_allclose(step.slopes, project_horizon_zero_sum(planned), atol=1e-12)
+    np.testing.assert_allclose(step.v, np.r_[step.slopes, prep.v[N_HORIZON_SLOPES:]], atol=0)
