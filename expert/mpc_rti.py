@@ -33,7 +33,7 @@ import numpy as np
 from fwuav_drake.integrators import simulate
 from fwuav_drake.slope_policies import N_SLOPES
 
-from .condensed_qp import CondensedQP, condense, one_blas_thread
+from .condensed_qp import CondensedQP, condense, one_blas_thread, solve_box_qp
 from .initial_sensitivity import defects_with_initial_sensitivity, initial_chart
 from .mpc_shooting import N_HORIZON_SLOPES, project_horizon_zero_sum
 
@@ -52,7 +52,7 @@ class RTIPreparation:
         qp: the condensed QP, parameter the deviation of the measured state's chart from ``chart_pred``.
         lower, upper: (120,) bounds of the slope step (slope bounds and trust region).
         max_defect: largest defect at the linearisation point [units of PV].
-        residuals: the linearised node residuals for the feedback's reweightings:
+        residuals: the linearised node residuals for the feedback's reweightings (None without):
             ``(w (20,), r0 (20, 21), r_param (20, 21, 12), G (20, 21, 120), H_kk, g_k)``: node ``j``'s
             weighted residual after the slope step ``d`` at parameter ``p`` is
             ``r0_j + r_param_j p + G_j d``; ``H_kk``, ``g_k`` the slopes' own Hessian and gradient.
@@ -68,7 +68,7 @@ class RTIPreparation:
     lower: np.ndarray
     upper: np.ndarray
     max_defect: float
-    residuals: tuple
+    residuals: tuple | None
     prepare_s: float
 
 
@@ -121,7 +121,7 @@ class RealTimeIteration:
         H = p.objective_hessian(v) + np.diag(reg)
         with one_blas_thread():
             qp = condense(H, g, D, defects, self.eliminated, C_param=Dx)
-            residuals = self._linearised_residuals(v, qp, H, g)
+            residuals = self._linearised_residuals(v, qp, H, g) if c.rti_reweightings else None
         s = v[:p.n_slopes]
         lower = np.maximum(-p.bound - s, -c.sqp_trust_slope)
         upper = np.minimum(p.bound - s, c.sqp_trust_slope)
@@ -156,8 +156,6 @@ class RealTimeIteration:
         """``rti_reweightings`` more QPs with the node weights ``w_j / ||r_j||`` at the last step's
         linearised residuals (iteratively reweighted least squares on the linearised sum of norms,
         the objective's own form); the full step (n_vars,), or None if a QP failed."""
-        from .condensed_qp import solve_box_qp
-
         w, r0, r_param, G, H_kk, g_k = prep.residuals
         qp = prep.qp
         rho = r0 + r_param @ delta
@@ -190,6 +188,7 @@ class RealTimeIteration:
                 step, _, qp_status = prep.qp.solve(A[:, prep.qp.kept], -A @ prep.v, prep.lower, prep.upper, param=delta)
                 if step is not None and p.config.rti_reweightings:
                     step = self._reweighted(prep, delta, step, A)
+                    qp_status = "a reweighted QP did not converge"
             ok = step is not None
             status = "rti step" if ok else f"rti QP failed ({qp_status})"
         v = prep.v + step if ok else prep.v.copy()
