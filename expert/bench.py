@@ -113,21 +113,13 @@ def _rti_run(problem, X0: np.ndarray, i: int, first) -> dict[str, Any]:
 RTI_PERIODS = 3
 
 
-def _rti_warm_up(problem, X0: np.ndarray, guess: np.ndarray) -> None:
-    """One preparation and feedback of the real-time iteration, not timed (the first loads the
-    compiled kernel's entry points at the difference batch's size)."""
-    from .mpc_rti import RealTimeIteration
-
-    rti = RealTimeIteration(problem)
-    rti.feedback(rti.prepare_next(guess, X0, guess[:60], 0.0), X0)
-
-
 def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
     from fwuav_drake.backends import get_backend, use_backend
     from fwuav_drake.orbit import default_orbit
 
     from .mpc_dataset import sample_initial_conditions
     from .mpc import MPCConfig, MPCProblem
+    from .mpc_rti import RealTimeIteration
 
     quick = bool(getattr(args, "quick", False))
     n = int(getattr(args, "problems", None) or (3 if quick else 20))
@@ -150,7 +142,7 @@ def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
     p.defects(guess, X0s[0], 0.0)
     with use_backend("numpy"):
         previous.defects(guess, X0s[0], 0.0)
-    _rti_warm_up(p_rti, X0s[0], guess)
+    RealTimeIteration(p_rti).warm_up()  # not timed
     ours, old, other_runs, rti_runs = [], [], [], []
     for i, X0 in enumerate(X0s):  # interleaved, so that load changes hit every candidate alike
         res, sol = _timed_solve(p, X0, i)

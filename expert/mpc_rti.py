@@ -98,6 +98,16 @@ class RealTimeIteration:
         self.linearised = problem if c.rti_fd_scheme == c.fd_scheme else type(problem)(
             problem.orbit, replace(c, fd_scheme=c.rti_fd_scheme), model=problem.model)
 
+    def warm_up(self) -> None:
+        """One preparation and feedback at the orbit's phase-0 state, not used: the first ones of a
+        process load the compiled kernel's entry points at the difference batch's size and the
+        array transcendentals' library (seconds), which a controller must not pay in its first
+        period."""
+        p = self.problem
+        X = p.orbit.X0
+        v = p.rollout_guess(X, np.zeros(N_HORIZON_SLOPES))
+        self.feedback(self.prepare_next(v, X, v[:N_SLOPES], 0.0), X)
+
     def predict(self, X: np.ndarray, slopes: np.ndarray, t0: float) -> np.ndarray:
         """The prediction model's state (18,) one period after ``X`` (18,) at ``t0`` [s] under the
         applied ``slopes`` (60,) (deviation 0 at the start: the zero-sum slopes bring it back)."""

@@ -24,7 +24,6 @@ def bench_rti_diagram(args: Any) -> dict[str, Any]:
     from fwuav_drake.orbit import default_orbit
     from fwuav_drake.systems import simulate_diagram
 
-    from .bench import _rti_warm_up
     from .mpc import MPCConfig, MPCProblem, run_mpc
     from .mpc_dataset import sample_initial_conditions
     from .rti_system import build_rti_closed_loop
@@ -34,7 +33,6 @@ def bench_rti_diagram(args: Any) -> dict[str, Any]:
     X0 = sample_initial_conditions(orbit, 1, 2026)[0]
     config = MPCConfig(mode="rti")
     problem = MPCProblem(orbit, config)
-    _rti_warm_up(problem, X0, problem.rollout_guess(X0, np.zeros(120)))
     closed_loop = build_rti_closed_loop(orbit=orbit, config=config, seed=0)
     w0 = time.perf_counter()
     traj = simulate_diagram(closed_loop, X0, periods=periods)

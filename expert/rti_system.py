@@ -12,7 +12,9 @@ period, the same measurement noise) whose decision is the real-time iteration
 * then, in the same update, the preparation for the next period (prediction, shift,
   linearisation, condensing) from the measured state and the slopes just decided.
 
-Everything the iteration carries lives in the context: the preparation as abstract state
+The constructor warms the iteration up (:meth:`expert.mpc_rti.RealTimeIteration.warm_up`: the
+first preparation of a process loads compiled code and libraries for seconds), so the periods
+after the first take their usual time. Everything the iteration carries lives in the context: the preparation as abstract state
 (:class:`expert.mpc_rti.RTIPreparation`, None before the first period), and the last decision's
 wall times ``[period work, feedback]`` [s] and QP status (1 ok, 0 failed) as discrete state on the
 output port ``rti_timing`` (and, for benchmarks, appended to :attr:`RTIExpertController.decisions`). :func:`build_rti_closed_loop` assembles plant, schedule, this
@@ -80,6 +82,7 @@ class RTIExpertController(PeriodicPolicyController):
         self.policy_label = "mpc-expert-rti"
         self.problem = MPCProblem(orbit, config)
         self.rti = RealTimeIteration(self.problem)
+        self.rti.warm_up()  # here, not in the first period (module docstring)
         self.seed = int(seed)
         self.preparation_index = self.DeclareAbstractState(AbstractValue.Make(_Holder()))
         self.timing_index = self.DeclareDiscreteState(3)
