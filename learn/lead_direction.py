@@ -2,7 +2,7 @@
 every slope alike; ``docs/learning.md``, "A dedicated network for the leading consequence direction").
 
 A slope error ``du`` (60,) [rad/s] at the start of a period moves the normalised error at the period's
-end by about ``J du`` (:func:`learn.consequence_metric.one_period_sensitivity`, ``J = B P``). On the
+end by about ``J du`` (:func:`one_period_sensitivity`, ``J = B P``). On the
 reference variant's orbit ``J`` has one dominant direction: its leading right singular vector ``v``
 (singular values about 29, 3.3, 1.9, ...), so an error along ``v`` costs about nine times one along any
 other direction, and a fit of all 60 slopes does not give that one direction the accuracy it needs
@@ -31,21 +31,31 @@ import numpy as np
 import torch
 
 from fwuav_drake.orbit import HoverOrbit
-from fwuav_drake.slope_policies import N_SLOPES
+from fwuav_drake.slope_policies import N_SLOPES, project_zero_sum
 
 from .algorithm_base import History, check_demonstrations_orbit, check_recorded_orbit, check_rng, check_wrapped_learner
-from .consequence_metric import one_period_sensitivity
 from .demonstrations import Demonstrations
 from .ensemble_net import EnsembleNet
+from .experts import period_map_jacobians
 from .learned_policy import LearnedPolicy
 from .network import Architecture, CascadeForwardNet
 from .trainers import normalised_mse
 
-__all__ = ["LeadDirection", "leading_consequence_direction", "lead_direction_targets", "merge_lead_direction_head",
+__all__ = ["one_period_sensitivity", "LeadDirection", "leading_consequence_direction", "lead_direction_targets", "merge_lead_direction_head",
            "LeadDirectionHeadLearner", "LEAD_HEAD_ALGORITHMS"]
 
 #: The learners whose fit a lead-direction head completes (the offline fits, also as ensembles).
 LEAD_HEAD_ALGORITHMS = ("bc", "coil")
+
+
+def one_period_sensitivity(orbit: HoverOrbit, *, steps_per_period: int | None = None) -> np.ndarray:
+    """``J = B P`` (12, 60): the normalised error one period later per rad/s of the slopes at the orbit,
+    on the zero-sum subspace (``P``: :func:`~fwuav_drake.slope_policies.project_zero_sum`); refused in
+    one line when the period map's slope Jacobian is not finite."""
+    _, B = period_map_jacobians(orbit, steps_per_period=steps_per_period)
+    if not np.all(np.isfinite(B)):
+        raise ValueError("the one-period sensitivity at the orbit is not finite")
+    return B @ project_zero_sum(np.eye(N_SLOPES))
 
 
 @dataclass(frozen=True)

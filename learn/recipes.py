@@ -9,11 +9,6 @@ its rows as ``"<method> (<recipe>)"`` next to the paper's ``"<method>"``.
 * ``smooth-expert``: the MPC with a slope-effort term, ``MPCConfig.slope_effort_weight = 1e-3``,
   for both the demonstration data set and the DAgger/DART interactive expert; nothing else
   changes (``docs/learning.md``, "Why the learners fail").
-* ``smooth-4x-data``: ``smooth-expert`` with four times the paper's demonstrations (5148 expert
-  pairs + 1200 zero pairs, the paper's ratio, draws and seed), tried for the reference variant,
-  where the learners' first-period slopes must be about twice as accurate as 1287 pairs make them;
-  measured worse there (``docs/learning.md``, "Why the reference learners rise"), kept as a named,
-  measured option.
 * ``smooth-ensemble``: ``smooth-expert``'s data set and expert, and every method flies the mean of 10
   networks of 60 hidden units (:mod:`learn.ensemble`; DAgger/DART: their run as in ``smooth-expert``,
   then 10 fits of 60 units on its aggregated data), made for the reference variant, where one fit's closed loop near the orbit
@@ -27,6 +22,11 @@ its rows as ``"<method> (<recipe>)"`` next to the paper's ``"<method>"``.
   it builds on that recipe's trained COIL and trains and reports COIL only (``docs/learning.md``, "A
   dedicated network for the leading consequence direction").
 
+A recipe is one definition: its settings are read by one builder, :meth:`Recipe.learner` and
+:meth:`Recipe.training_set` (:mod:`learn.recipe_learner`), which the pipeline and ``fwuav train
+--recipe`` both call, and :meth:`Recipe.stages` says which pipeline stages it runs. A new recipe is
+a :class:`Recipe` given to :func:`register_recipe`; the unadopted ones are in ``lab/recipes.py``.
+
 A recipe's MPC settings are checked against a data set's manifest (:func:`check_dataset_recipe`)
 rather than trusted from the directory name.
 """
@@ -36,7 +36,8 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-__all__ = ["Recipe", "RECIPES", "PAPER", "COIL_DATA_SOURCES", "COIL_DATA_STAGES", "EDGE_MAX_INITIAL_ERROR", "get_recipe", "parse_recipe_names", "governed_mpc_fields",
+__all__ = ["Recipe", "RECIPES", "PAPER", "SMOOTH_EXPERT", "SMOOTH_ENSEMBLE", "SMOOTH_ENSEMBLE_EDGE", "LEAD_HEAD",
+           "register_recipe", "COIL_DATA_SOURCES", "COIL_DATA_STAGES", "EDGE_MAX_INITIAL_ERROR", "get_recipe", "parse_recipe_names", "governed_mpc_fields",
            "DATASET_SETTINGS", "check_dataset_recipe", "check_edge_dataset", "record_recipe"]
 
 
@@ -186,6 +187,64 @@ class Recipe:
         (``paper_value`` where the recipe keeps the paper's)."""
         return dict(self.dataset).get(keyword, paper_value)
 
+    # ------------------------------------------------- what the recipe trains (one builder) ----
+    def trained_on(self) -> "Recipe":
+        """The recipe whose COIL training set (and its stages) this one's COIL reads: the one it
+        builds on, else itself."""
+        return self if self.builds_on is None else get_recipe(self.builds_on)
+
+    def stages(self, methods: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+        """The recipe's pipeline stages in the order they run, for ``methods`` (in the pipeline's
+        order): ``data``, ``edge-data`` (when COIL reads the edge draws), then ``train-``, ``eval-``
+        and ``noise-`` of every method it trains."""
+        own = ["data"] + (["edge-data"] if self.uses_edge_data else [])
+        trained = [m for m in methods if self.trains(m)]
+        own += [f"{kind}-{m}" for kind in ("train", "eval", "noise") for m in trained]
+        return tuple(self.stage(s) for s in own)
+
+    def check_methods(self, methods: tuple[str, ...] | list[str], before: tuple[str, ...] | list[str] = ()) -> None:
+        """Refuse (one line) a run of ``methods`` in which this recipe cannot train: COIL on DAgger's
+        data without DAgger, or a COIL built on another recipe's without COIL or without that recipe
+        among the recipes run ``before`` it."""
+        if self.builds_on is not None:
+            if "coil" not in methods:
+                raise ValueError(f"recipe {self.name!r} trains COIL only: --methods must include coil")
+            if self.builds_on not in before:
+                raise ValueError(f"recipe {self.name!r} builds on the COIL of {self.builds_on!r}: "
+                                 f"--recipe must list {self.builds_on!r} before it")
+        if "dagger-aggregate" in self.coil_data and "coil" in methods and "dagger" not in methods:
+            raise ValueError(f"recipe {self.name!r} trains COIL on the DAgger run's aggregated data: "
+                             f"--methods must include dagger")
+
+    def learner(self, method: str, *, orbit: Any, main: Any = None, adapt: Any = None, **settings: Any) -> Any:
+        """The learner of ``method`` under this recipe, the one both the pipeline and ``fwuav train``
+        fly: ``learn.algorithms.ALGORITHMS[method](**settings)`` (the method's own settings: trainer,
+        iterations, expert, ...) with the recipe's hidden size, passed through ``adapt`` (a wrapper of
+        the plain learner, or None), averaged over the recipe's ensemble and completed by its
+        lead-direction head at ``orbit``. ``main``: the trained policy of the recipe it builds on
+        (then only the head is fitted, :meth:`learn.lead_direction.LeadDirectionHeadLearner.attach`)."""
+        from learn.recipe_learner import recipe_learner
+
+        return recipe_learner(self, method, orbit=orbit, main=main, adapt=adapt, settings=settings)
+
+    def training_set(self, method: str, demonstrations: Any, *, sources: Mapping[str, Any],
+                     manifest: Mapping[str, Any] | None = None) -> Any:
+        """What ``method`` trains on under this recipe: ``demonstrations`` (the data set), or for COIL
+        with :attr:`coil_data` the union its sources name (``sources``: source name ->
+        path, :func:`learn.recipe_learner.coil_training_set`); a source not given is refused in one line.
+        ``manifest``: the data set's manifest (its ratio of zero pairs)."""
+        from learn.recipe_learner import coil_training_set
+
+        if method != "coil" or not self.coil_data:
+            return demonstrations
+        missing = [k for k in self.coil_data if k not in sources]
+        if missing:
+            run = self.name if self.builds_on is None else f"{self.builds_on},{self.name}"
+            raise ValueError(f"recipe {self.name!r}: COIL also trains on {'; '.join(COIL_DATA_SOURCES[k] for k in missing)}"
+                             f": 'fwuav pipeline --recipe {run}' makes "
+                             f"{'them' if len(missing) > 1 else 'it'}")
+        return coil_training_set(self, demonstrations, sources=sources, manifest=manifest)
+
 
 #: The data-set generation settings a recipe may set: ``generate_dataset`` keyword -> the manifest
 #: key that records it. A data set is checked against the settings its recipe sets (only those: a
@@ -206,60 +265,60 @@ EDGE_MAX_INITIAL_ERROR = 1.0
 
 PAPER = Recipe("paper", "the paper's recipe (algorithms, budgets, MPC objective)")
 
-#: Every recipe by name; ``paper`` is the default.
-RECIPES: dict[str, Recipe] = {r.name: r for r in (
-    PAPER,
-    Recipe("smooth-expert", "the MPC objective with a slope-effort term (slope_effort_weight = 0.001) for the "
-                            "data set and the DAgger/DART expert; everything else the paper's",
-           mpc=(("slope_effort_weight", 1e-3),)),
-    Recipe("smooth-4x-data", "the smooth-expert recipe with four times the paper's demonstrations (5148 expert + "
-                             "1200 zero pairs, the paper's draws and seed: its first 1287 pairs are the smooth-expert "
-                             "set's); algorithms and budgets the paper's",
-           mpc=(("slope_effort_weight", 1e-3),), dataset=(("target_pairs", 5148), ("n_zero", 1200))),
-    Recipe("smooth-ensemble", "the smooth-expert recipe (its data set and expert), every method flying the mean of 10 "
-                              "networks of 60 hidden units (DAgger/DART: their smooth-expert run, then 10 fits on its "
-                              "aggregated data)",
-           mpc=(("slope_effort_weight", 1e-3),), ensemble=10, hidden=60, data_from="smooth-expert"),
-    Recipe("smooth-ensemble-edge", "the smooth-ensemble recipe with 20 members, and COIL trained on the DAgger run's "
-                                   "aggregated data plus the expert pairs of 436 more draws inside the evaluation "
-                                   "region (the edge data set)",
-           mpc=(("slope_effort_weight", 1e-3),), ensemble=20, hidden=60, data_from="smooth-expert",
-           coil_data=("dagger-aggregate", "edge-draws")),
-    Recipe("lead-head", "the smooth-ensemble-edge recipe's COIL (its 20 networks, kept for every slope direction but "
-                        "one) completed by 20 more COIL networks of 60 units fitted, on the same data, to the slopes' "
-                        "component along the orbit's leading consequence direction, flown on that direction",
-           mpc=(("slope_effort_weight", 1e-3),), ensemble=20, hidden=60, data_from="smooth-expert",
-           coil_data=("dagger-aggregate", "edge-draws"), lead_head=True, builds_on="smooth-ensemble-edge"),
-)}
+#: The smooth expert: the MPC objective with a slope-effort term, the base of every recipe after the paper's.
+SMOOTH_EXPERT = Recipe("smooth-expert", "the MPC objective with a slope-effort term (slope_effort_weight = 0.001) "
+                                        "for the data set and the DAgger/DART expert; everything else the paper's",
+                       mpc=(("slope_effort_weight", 1e-3),))
+SMOOTH_ENSEMBLE = replace(
+    SMOOTH_EXPERT, name="smooth-ensemble", ensemble=10, hidden=60, data_from=SMOOTH_EXPERT.name,
+    summary="the smooth-expert recipe (its data set and expert), every method flying the mean of 10 networks of 60 "
+            "hidden units (DAgger/DART: their smooth-expert run, then 10 fits on its aggregated data)")
+SMOOTH_ENSEMBLE_EDGE = replace(
+    SMOOTH_ENSEMBLE, name="smooth-ensemble-edge", ensemble=20, coil_data=("dagger-aggregate", "edge-draws"),
+    summary="the smooth-ensemble recipe with 20 members, and COIL trained on the DAgger run's aggregated data plus the "
+            "expert pairs of 436 more draws inside the evaluation region (the edge data set)")
+LEAD_HEAD = replace(
+    SMOOTH_ENSEMBLE_EDGE, name="lead-head", lead_head=True, builds_on=SMOOTH_ENSEMBLE_EDGE.name,
+    summary="the smooth-ensemble-edge recipe's COIL (its 20 networks, kept for every slope direction but one) "
+            "completed by 20 more COIL networks of 60 units fitted, on the same data, to the slopes' component along "
+            "the orbit's leading consequence direction, flown on that direction")
+
+#: Every recipe by name; ``paper`` is the default. Unadopted recipes live in ``lab/`` and join with
+#: :func:`register_recipe`.
+RECIPES: dict[str, Recipe] = {r.name: r for r in (PAPER, SMOOTH_EXPERT, SMOOTH_ENSEMBLE, SMOOTH_ENSEMBLE_EDGE, LEAD_HEAD)}
 
 
-def _check_data_from() -> None:
-    """Each ``data_from`` names a recipe with the same MPC and data-set settings (import-time check)."""
-    for r in RECIPES.values():
-        if r.data_from is None:
-            continue
-        other = RECIPES.get(r.data_from)
+def _check_relations(r: Recipe, known: Mapping[str, Recipe]) -> None:
+    """``data_from`` names a recipe of ``known`` with the same MPC and data-set settings; ``builds_on``
+    one with the same settings but ``lead_head``."""
+    if r.data_from is not None:
+        other = known.get(r.data_from)
         if other is None or other.mpc != r.mpc or other.dataset != r.dataset or other.data_from is not None:
             raise ValueError(f"recipe {r.name!r} takes its data from {r.data_from!r}, which is no recipe with its "
                              "MPC and data-set settings")
-
-
-_check_data_from()
-
-
-def _check_builds_on() -> None:
-    """Each ``builds_on`` names a recipe with the same settings but ``lead_head`` (import-time check)."""
-    for r in RECIPES.values():
-        if r.builds_on is None:
-            continue
-        base = RECIPES.get(r.builds_on)
-        if base is None or base.builds_on is not None or replace(r, name=base.name, summary=base.summary, lead_head=base.lead_head,
-                                                                   builds_on=None) != base:
+    if r.builds_on is not None:
+        base = known.get(r.builds_on)
+        if base is None or base.builds_on is not None or replace(r, name=base.name, summary=base.summary,
+                                                                   lead_head=base.lead_head, builds_on=None) != base:
             raise ValueError(f"recipe {r.name!r} builds on {r.builds_on!r}, which is no recipe with its settings but "
                              f"lead_head")
 
 
-_check_builds_on()
+for _r in RECIPES.values():  # import-time check of the shipped recipes
+    _check_relations(_r, RECIPES)
+
+
+def register_recipe(recipe: Recipe) -> Recipe:
+    """Add ``recipe`` to :data:`RECIPES` (its ``data_from``/``builds_on`` checked against the recipes
+    known), so that the pipeline and ``fwuav train --recipe`` take it by name; a name already taken
+    by another recipe is refused. Returns the recipe."""
+    if not isinstance(recipe, Recipe):
+        raise TypeError(f"register_recipe takes a Recipe, got {type(recipe).__name__}")
+    if RECIPES.get(recipe.name, recipe) != recipe:
+        raise ValueError(f"recipe {recipe.name!r} is already another recipe")
+    _check_relations(recipe, RECIPES)
+    RECIPES[recipe.name] = recipe
+    return recipe
 
 
 def get_recipe(name: str) -> Recipe:

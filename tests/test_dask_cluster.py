@@ -175,7 +175,7 @@ def test_train_cli_takes_the_scheduler(reference_orbit, scheduler, tmp_path, cap
 
     data = save_demonstrations(_demos(reference_orbit), tmp_path / "demos.npz")
     args = ["train", "dart", "--data", str(data), "--hidden", "4", "--epochs", "2", "--iterations", "1",
-            "--periods", "1", "--directions", "1", "--steps-per-period", "20", "--mpc-steps-per-period", "20",
+            "--periods", "1", "--directions", "1", "--mpc-steps-per-period", "20",
             "--mpc-iterations", "3", "--no-progress"]
     nets = []
     for name, flags in (("here", []), ("there", ["--scheduler", scheduler])):

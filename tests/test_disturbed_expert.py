@@ -72,7 +72,7 @@ def test_train_and_evaluate_a_policy_with_an_error_integral_from_the_command_lin
     from learn.checkpoints import read_policy_metadata
 
     out = tmp_path / "p.pt"
-    base = ["train", "bc", "--data", str(windy), "--hidden", "3", "--epochs", "2", "--no-progress", "--out", str(out)]
+    base = ["lab", "train", "bc", "--data", str(windy), "--hidden", "3", "--epochs", "2", "--no-progress", "--out", str(out)]
     assert main(base + ["--error-integral", "position"]) == 0
     meta = read_policy_metadata(out)
     assert meta["error_integral"] == {"channels": [0, 1, 2], "leak": 0.0} and meta["architecture"]["n_inputs"] == 15
@@ -89,10 +89,10 @@ def test_train_and_evaluate_a_policy_with_an_error_integral_from_the_command_lin
         assert main(base + flags) == 2
         err = capsys.readouterr().err
         assert words in err and err.count("\n") == 1, err
-    dagger = ["train", "dagger", "--data", str(windy), "--no-progress", "--out", str(tmp_path / "never.pt"),
+    dagger = ["lab", "train", "dagger", "--data", str(windy), "--no-progress", "--out", str(tmp_path / "never.pt"),
               "--disturbed-plants", "2"]
     for flags, words in [(["--frequency-range", "1"], "frequency_range must be below 1"),
-                         (["--frequency-range", "0.02"], "train frequency errors with --teacher nominal")]:
+                         (["--frequency-range", "0.02", "--teacher", "knowing"], "train frequency errors with --teacher nominal")]:
         assert main(dagger + flags) == 2  # refused before any label
         err = capsys.readouterr().err
         assert words in err and err.count("\n") == 1, err

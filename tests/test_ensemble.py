@@ -115,14 +115,14 @@ def test_train_cli_ensemble(demos, tmp_path, capsys):
 
     data = save_demonstrations(demos, tmp_path / "d.npz")
     out = tmp_path / "e.pt"
-    assert main(["train", "bc", "--data", str(data), "--hidden", "4", "--epochs", "2", "--ensemble", "2",
+    assert main(["lab", "train", "bc", "--data", str(data), "--hidden", "4", "--epochs", "2", "--ensemble", "2",
                  "--out", str(out), "--no-progress"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["ensemble_members"] == 2 and read_policy_metadata(out)["ensemble_members"] == 2
     capsys.readouterr()
-    assert main(["train", "bc", "--data", str(data), "--ensemble", "1", "--out", str(out)]) == 2
+    assert main(["lab", "train", "bc", "--data", str(data), "--ensemble", "1", "--out", str(out)]) == 2
     assert "--ensemble: expected an integer >= 2, got 1" in capsys.readouterr().err
-    assert main(["train", "coil", "--data", str(data), "--ensemble", "3", "--error-integral", "0", "--out", str(out)]) == 2
+    assert main(["lab", "train", "coil", "--data", str(data), "--ensemble", "3", "--error-integral", "0", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "no --error-integral" in err and len(err.strip().splitlines()) == 1
 

@@ -81,15 +81,29 @@ REFUSED = {
         --hidden 0                                 | --hidden: expected an integer >= 1
         --epochs 0                                 | --epochs: expected an integer >= 1
         --iterations 0                             | --iterations: expected an integer >= 1
-        --alpha 1.5                                | --alpha: expected a number >= 0 and <= 1
         --periods 0                                | --periods: expected an integer >= 1
         --directions 0                             | --directions: expected an integer >= 1
-        --steps-per-period 0                       | --steps-per-period: expected an integer >= 1
         --workers -1                               | --workers: expected an integer >= 0
         --mpc-steps-per-period 0                   | --mpc-steps-per-period: expected an integer >= 1
         --mpc-iterations 0                         | --mpc-iterations: expected an integer >= 1
-        --consequence-weight 1                     | --consequence-weight: expected a number > 1""",
+        --periods 3                                | --periods sets the roll-outs of dagger/dart; bc has none
+        --iterations 3                             | --iterations sets COIL's, DAgger's or DART's iterations; bc has none
+        --workers 2                                | --workers runs expert labels of dagger/dart; bc has none
+        --mpc-iterations 3                         | --mpc-iterations sets the expert or roll-outs of dagger/dart; bc has none""",
     "train dagger --data {tmp}/nothing --out {tmp}/p.pt": """
+        --wind-max 0.1                             | --wind-max sets the disturbed plants: it needs --disturbed-plants
+        --mass-range 0.1                           | --mass-range sets the disturbed plants: it needs --disturbed-plants
+        --teacher knowing                          | --teacher sets the disturbed plants: it needs --disturbed-plants
+        --disturbed-plants 0                       | --disturbed-plants: expected an integer >= 1""",
+    "lab train coil --data {tmp}/nothing --out {tmp}/p.pt": """
+        --alpha 1.5                                | --alpha: expected a number >= 0 and <= 1
+        --steps-per-period 0                       | --steps-per-period: expected an integer >= 1
+        --consequence-weight 1                     | --consequence-weight: expected a number > 1
+        --integral-leak 0.1                        | --integral-leak sets the error integral: it needs --error-integral
+        --steps-per-period 20                      | --steps-per-period sets the roll-outs or expert of dagger/dart; coil has none""",
+    "lab train dagger --data {tmp}/nothing --out {tmp}/p.pt": """
+        --alpha 0.5                                | --alpha is COIL's blending weight; dagger has none
+        --frequency-range 0.02                     | --frequency-range sets the disturbed plants: it needs --disturbed-plants
         --consequence-weight 10                    | --consequence-weight weights the offline fits of bc/coil; dagger is not one
         --lead-head                                | --lead-head completes the state-feedback fits of bc/coil; dagger is not one""",
     "pipeline": "\n".join(["--seed -1 | --seed: expected an integer >= 0", "--workers 0 | --workers: expected an integer >= 1"]

@@ -1,4 +1,5 @@
-"""The packages' imports point one way: fwuav_drake <- expert <- learn, with no import circle.
+"""The packages' imports point one way: fwuav_drake <- expert <- learn <- lab, with no import circle;
+nothing imports ``lab`` (the unadopted work), and no test of the shipped layers needs it.
 
 Every ``import``/``from`` statement of every module is read with ``ast``, at any depth (lazy imports
 inside functions count too), and resolved to a module of this project.
@@ -9,7 +10,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = ("fwuav_drake", "expert", "learn")  # each may import only those before it
+LAYERS = ("fwuav_drake", "expert", "learn", "lab")  # each may import only those before it
 
 
 def _module_name(path: Path) -> str:
@@ -91,6 +92,15 @@ def test_the_walker_sees_lazy_and_relative_imports(tmp_path):
     src = tmp_path / "a.py"
     src.write_text("from .b import thing\n\ndef f():\n    from learn import x\n")
     assert _imports("fwuav_drake.a", src, modules) == {"fwuav_drake.b", "learn", "learn.x"}
+
+
+def test_nothing_imports_lab():
+    bad = sorted(f"{a} imports {b}" for a, deps in _graph().items() if not a.startswith("lab")
+                 for b in deps if b.split(".")[0] == "lab")
+    assert not bad, "imports of lab:\n" + "\n".join(bad)
+    # lab is found by the command line only through its entry point, like every command module
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    assert 'lab = "lab.commands.lab:register"' in pyproject and '"lab*"' in pyproject
 
 
 MAX_MODULE_LINES = 500  # issue 14: modules stay small, split by job

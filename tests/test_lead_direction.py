@@ -152,7 +152,7 @@ def test_train_lead_head_flag_makes_the_merged_policy(orbit, lead, demos, tmp_pa
 
     save_demonstrations(demos, tmp_path / "d.npz")
     out = tmp_path / "p.pt"
-    args = ["train", "bc", "--data", str(tmp_path / "d.npz"), "--hidden", "4", "--epochs", "2", "--seed", "3", "--no-progress"]
+    args = ["lab", "train", "bc", "--data", str(tmp_path / "d.npz"), "--hidden", "4", "--epochs", "2", "--seed", "3", "--no-progress"]
     assert main(args + ["--out", str(out), "--lead-head"]) == 0
     summary = json.loads(capsys.readouterr().out)
     policy = load_policy(out)

@@ -9,7 +9,8 @@ from learn.coil import (ProjectionError, constraint_value, fisher_factor, fisher
                         fisher_samples)
 from learn.demonstrations import Demonstrations, synthetic_demonstrations
 from learn.network import CascadeForwardNet, parameter_count
-from learn.trainers import BayesianLMTrainer, FirstOrderTrainer, _GaussNewtonSystem, random_split
+from lab.trainers import FirstOrderTrainer
+from learn.trainers import BayesianLMTrainer, _GaussNewtonSystem, random_split
 
 D64 = torch.float64
 

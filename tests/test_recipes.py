@@ -102,13 +102,13 @@ def test_paper_recipe_keeps_every_stage_key(tmp_path: Path, monkeypatch) -> None
 def test_unknown_or_repeated_recipe_is_refused_in_one_line(capsys) -> None:
     from learn.pipeline import PipelineConfig
 
-    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert, smooth-4x-data, smooth-ensemble, smooth-ensemble-edge, lead-head\)$"):
+    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert, smooth-ensemble, smooth-ensemble-edge, lead-head\)$"):
         PipelineConfig(recipes=("paper", "edge-data"))
     with pytest.raises(ValueError, match="recipe 'paper' given twice"):
         PipelineConfig(recipes=("paper", "paper"))
     assert main(["pipeline", "--tiny", "--recipe", "paper,edge-data", "--workdir", "/nonexistent/never-made"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert, smooth-4x-data, smooth-ensemble, smooth-ensemble-edge, lead-head)"]
+    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert, smooth-ensemble, smooth-ensemble-edge, lead-head)"]
     assert not Path("/nonexistent/never-made").exists()
     # the configuration of a run with recipes round-trips; the paper's alone is not written (old records stay valid)
     c = PipelineConfig(recipes=("paper", SMOOTH))
@@ -172,12 +172,16 @@ def test_a_data_set_must_match_its_recipe(tmp_path: Path, capsys) -> None:
     assert not (work / "reference").exists()
 
 
-def test_a_recipe_with_more_data_names_its_size_in_the_key_the_command_and_the_check(tmp_path: Path) -> None:
+def test_a_recipe_with_more_data_names_its_size_in_the_key_the_command_and_the_check(tmp_path: Path, monkeypatch) -> None:
     from learn.pipeline import PipelineConfig
     from learn.pipeline.driver import Pipeline
+    import learn.recipes
+    from lab.recipes import SMOOTH_4X_DATA, register_lab_recipes
     from learn.recipes import RECIPES, Recipe, check_dataset_recipe
 
-    big, smooth = RECIPES["smooth-4x-data"], RECIPES[SMOOTH]
+    monkeypatch.setattr(learn.recipes, "RECIPES", dict(RECIPES))  # the lab's recipes join for this test only
+    register_lab_recipes()
+    big, smooth = SMOOTH_4X_DATA, RECIPES[SMOOTH]
     # the size enters the stage keys (so its stages never reuse the smooth-expert ones); smooth-expert's
     # key settings are as they were before recipes could set a size
     assert big.key_settings()["recipe"]["dataset"] == {"target_pairs": 5148, "n_zero": 1200}
@@ -276,20 +280,20 @@ def test_train_takes_the_recipe_or_the_weight_for_its_expert(tmp_path: Path, cap
         raise Stop
 
     monkeypatch.setitem(learn.algorithms.ALGORITHMS, "dagger", capture)
-    for flags in (["--recipe", SMOOTH], ["--slope-effort-weight", "1e-3"]):
+    for flags in (["train", "dagger", "--recipe", SMOOTH], ["lab", "train", "dagger", "--slope-effort-weight", "1e-3"]):
         with pytest.raises(Stop):
-            main(["train", "dagger", "--data", str(smooth_set), "--out", str(tmp_path / "d.pt")] + flags)
+            main(flags + ["--data", str(smooth_set), "--out", str(tmp_path / "d.pt")])
     assert [e.config.slope_effort_weight for e in seen] == [1e-3, 1e-3]
     monkeypatch.undo()
     # refused in one line: the data set of another recipe, a weight for a learner without an expert, both flags
     out = str(tmp_path / "p.pt")
     assert main(["train", "bc", "--data", str(paper_set), "--out", out, "--recipe", SMOOTH]) == 2
     assert "does not belong to the recipe 'smooth-expert'" in capsys.readouterr().err
-    assert main(["train", "bc", "--data", str(smooth_set), "--out", out, "--slope-effort-weight", "1e-3"]) == 2
+    assert main(["lab", "train", "bc", "--data", str(smooth_set), "--out", out, "--slope-effort-weight", "1e-3"]) == 2
     assert "bc has none" in capsys.readouterr().err
-    assert main(["train", "dagger", "--data", str(smooth_set), "--out", out, "--recipe", SMOOTH,
+    assert main(["lab", "train", "dagger", "--data", str(smooth_set), "--out", out, "--recipe", SMOOTH,
                  "--slope-effort-weight", "1e-3"]) == 2
-    assert "not allowed with argument" in capsys.readouterr().err
+    assert "give one of them" in capsys.readouterr().err
     # BC on the recipe's data set: the checkpoint records the recipe
     assert main(["train", "bc", "--data", str(smooth_set), "--out", out, "--recipe", SMOOTH, "--epochs", "2",
                  "--no-progress"]) == 0

@@ -25,7 +25,6 @@ from fwuav_drake.validation import float_flag, int_flag, seed_flag
 from .disturbance_flags import add_disturbance_args, disturbance_from_args
 from .evaluate_proxy import register_proxy
 from .evaluate_robustness import register_robustness
-from .evaluate_screen import register_screen
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -78,7 +77,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     register_proxy(esub, orbit_args)
     register_robustness(esub, orbit_args)
-    register_screen(esub)
 
     q = esub.add_parser("report", help="figures and the comparison table from saved results")
     q.add_argument("--eval", dest="evals", action="append", default=[], metavar="NAME=RESULT.npz", required=True,

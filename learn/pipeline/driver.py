@@ -23,9 +23,8 @@ from .pipeline_config import METHODS, PIPELINE_FORMAT, PipelineConfig
 from .published_report import STAGES_FILE, render_published_report
 from .report_text import write_stages_summary
 from .stage_cache import StageCache, digest, file_digest
-from .lead_head_stage import built_on_policy, train_lead_head
-from .training_data import (check_recipe_data, check_recipe_methods, coil_stage_inputs, coil_training_set,
-                            dataset_expert_time, expert_data_dir, prepare_demonstrations, summed_solve_s)
+from .training_data import (built_on_policy, check_recipe_data, check_recipe_methods, coil_sources, coil_stage_inputs,
+                            data_manifest, dataset_expert_time, expert_data_dir, prepare_demonstrations, summed_solve_s)
 
 __all__ = ["Pipeline", "run_pipeline", "regenerate_report"]
 
@@ -61,8 +60,8 @@ class Pipeline:
         self.warnings: list[str] = []
         self.cache = StageCache(log=self.log, warn=self._warn)
         self.recipes: tuple[Recipe, ...] = tuple(get_recipe(r) for r in config.recipes)
-        self._n_stages = len(config.variants) * (3 + sum(1 + r.uses_edge_data + 3 * sum(map(r.trains, config.methods))
-                                                         for r in self.recipes))
+        self._methods = [k for _, k in METHODS if k in config.methods]
+        self._n_stages = len(config.variants) * (3 + sum(len(r.stages(self._methods)) for r in self.recipes))
         self._orbits: dict[str, Any] = {}
         check_recipe_methods(config, self.recipes)  # before any work: COIL's data may be DAgger's
         self._data_sources: dict[tuple[str, str], str | None] = {}
@@ -230,33 +229,20 @@ class Pipeline:
         settings.update(recipe.key_settings())
 
         def run(d: Path) -> dict[str, Any]:
-            from learn.algorithms import ALGORITHMS
             from learn.demonstrations import load_demonstrations
-            from learn.ensemble import EnsembleLearner
             from learn.trainers import BayesianLMTrainer
 
-            orbit = self._orbit(variant)
-            demos = load_demonstrations(d.parent / "data" / "demonstrations.npz")
-            if method == "coil" and recipe.coil_data:
-                demos = coil_training_set(self.workdir / variant, recipe, demos, data_rec.get("info", {}))
+            orbit, variant_dir = self._orbit(variant), self.workdir / variant
+            demos = recipe.training_set(method, load_demonstrations(d.parent / "data" / "demonstrations.npz"),
+                                        sources=coil_sources(variant_dir, recipe), manifest=data_manifest(data_rec))
             kw: dict[str, Any] = {"trainer": BayesianLMTrainer(epochs=c.epochs)}
             if method == "coil":
                 kw["iterations"] = c.coil_iterations
             rng = np.random.default_rng(c.seed)
-
-            def learner(**extra: Any) -> Any:  # the recipe's ensemble wraps the method's learner
-                size = {} if recipe.hidden is None or (interactive and recipe.ensemble > 1) else {"hidden": recipe.hidden}
-                plain = ALGORITHMS[method](**kw, **size, **extra)
-                if recipe.ensemble == 1:
-                    return plain
-                return EnsembleLearner(learner=plain, members=recipe.ensemble,
-                                       member_hidden=recipe.hidden if interactive else None)
-
-            if recipe.lead_head:
-                policy, history = train_lead_head(learner(), orbit, demos, rng=rng, progress=self.progress,
-                                                  main=built_on_policy(self.workdir / variant, recipe, coil_inputs))
-            elif not interactive:
-                policy, history = learner().train(demos, rng=rng, progress=self.progress)
+            main = built_on_policy(variant_dir, recipe, coil_inputs) if method == "coil" else None
+            if not interactive:
+                policy, history = recipe.learner(method, orbit=orbit, main=main, **kw).train(
+                    demos, rng=rng, progress=self.progress)
             else:
                 for name, value in (("iterations", settings["iterations"]), ("n_directions", c.rollout_directions),
                                     ("periods", c.rollout_periods)):
@@ -264,7 +250,7 @@ class Pipeline:
                         kw[name] = value
                 self._share_labels(variant, recipe, method, d / "progress")
                 with interactive_expert(orbit, kind, c, recipe=recipe, scheduler=self.scheduler) as expert:
-                    policy, history = learner(expert=expert, orbit=orbit).train(
+                    policy, history = recipe.learner(method, orbit=orbit, expert=expert, **kw).train(
                         demos, rng=rng, progress=self.progress, checkpoint_dir=str(d / "progress"))
             record_recipe(policy, recipe)
             save_policy(policy, d / "policy.pt")
@@ -392,24 +378,24 @@ class Pipeline:
         atomic_write_json(self.workdir / "pipeline.json", {"format": PIPELINE_FORMAT, "config": self.config.to_dict()})
         reports: dict[str, str] = {}
         c = self.config
-        methods = [k for _, k in METHODS if k in c.methods]
         check_recipe_data(self.config, self.recipes)
         for variant in c.variants:
             recs: dict[str, dict[str, Any]] = {}
             recs["orbit"] = self._orbit_stage(variant)
-            for r in self.recipes:  # each recipe: its own data set, policies and evaluations
-                recs[r.stage("data")] = self._data_stage(variant, r, recs["orbit"])
-                if r.uses_edge_data:
-                    recs[r.stage("edge-data")] = self._data_stage(variant, r, recs["orbit"], edge=True)
-                self._expert_warning(variant, r)
-                for k in filter(r.trains, methods):
-                    recs[r.stage(f"train-{k}")] = self._train_stage(variant, r, k, recs["orbit"], recs[r.stage("data")],
-                                                                    coil_inputs=coil_stage_inputs(r, recs) if k == "coil" else None)
-                for noise in (False, True):
-                    for k in filter(r.trains, methods):
-                        name = r.stage(f"{'noise' if noise else 'eval'}-{k}")
+            for r in self.recipes:  # each recipe: its own data set, policies and evaluations, in r.stages order
+                names = r.stages(self._methods)
+                for i, name in enumerate(names):
+                    kind, _, k = name.split("/")[-1].partition("-")
+                    if kind in ("data", "edge"):
+                        recs[name] = self._data_stage(variant, r, recs["orbit"], edge=kind == "edge")
+                        if not names[min(i + 1, len(names) - 1)].split("/")[-1].startswith(("data", "edge-")):
+                            self._expert_warning(variant, r)  # after the recipe's data stages
+                    elif kind == "train":
+                        recs[name] = self._train_stage(variant, r, k, recs["orbit"], recs[r.stage("data")],
+                                                       coil_inputs=coil_stage_inputs(r, recs) if k == "coil" else None)
+                    else:
                         recs[name] = self._eval_stage(variant, r, k, recs["orbit"], recs[r.stage(f"train-{k}")],
-                                                      noise=noise)
+                                                      noise=kind == "noise")
             try:  # a side figure: its failure must not hold back the comparison report
                 recs["orthogonality"] = self._orthogonality_stage(variant, recs["orbit"])
             except Exception as exc:
@@ -429,10 +415,7 @@ class Pipeline:
         t0 = time.perf_counter()
         reports = {}
         self._n_stages = len(self.config.variants)
-        names = ["orbit"] + [r.stage(n) for r in self.recipes
-                             for n in ["data"] + (["edge-data"] if r.uses_edge_data else [])
-                             + [f"{s}-{k}" for s in ("train", "eval", "noise") for _, k in METHODS
-                                if k in self.config.methods and r.trains(k)]] + ["orthogonality"]
+        names = ["orbit"] + [n for r in self.recipes for n in r.stages(self._methods)] + ["orthogonality"]
         for variant in self.config.variants:
             recs, unfinished = {}, []
             for name in names:

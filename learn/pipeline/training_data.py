@@ -18,20 +18,17 @@ import numpy as np
 
 from learn.recipes import COIL_DATA_STAGES, PAPER, Recipe, check_dataset_recipe, check_edge_dataset, get_recipe
 
+from learn.recipe_learner import PAPER_EXPERT_PAIRS, dataset_size as _set_size, zero_pairs_for
+
 from .pipeline_config import PipelineConfig
 
 __all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin_demonstrations", "coil_stage_inputs",
-           "coil_training_set",
+           "coil_sources", "data_manifest", "built_on_policy",
            "check_recipe_data", "check_recipe_methods", "summed_solve_s",
            "expert_data_dir", "zero_pairs_for", "dataset_expert_time", "missing_dataset"]
 
 #: The committed expert data sets (``data/expert/<variant>``) of a source checkout.
 REPO_DATA = Path(__file__).resolve().parents[2] / "data" / "expert"
-
-#: Expert pairs of the paper's data set (``reference_learning.md``: N = 1287 expert + 300 zero pairs);
-#: the ``--target-pairs`` of the committed sets, and the ratio of a set with no manifest to say otherwise.
-PAPER_EXPERT_PAIRS = 1287
-
 
 def expert_data_dir(config: PipelineConfig, variant: str, recipe: Recipe = PAPER, *, edge: bool = False) -> Path:
     """The expert data-set directory of ``variant`` under ``recipe``: for the paper's recipe
@@ -46,20 +43,6 @@ def expert_data_dir(config: PipelineConfig, variant: str, recipe: Recipe = PAPER
     p = Path(config.data_dir)
     # one directory per variant when several run: DIR/<variant> if it exists, else DIR itself
     return p / variant if (p / variant / "manifest.json").exists() else p
-
-
-def _set_size(manifest: Mapping[str, Any]) -> tuple[int, int]:
-    """(expert pairs, zero pairs) a complete set of ``manifest`` holds (the paper's when it does not say)."""
-    from expert.mpc_dataset import N_ZERO_PAIRS
-
-    return int(manifest.get("target_pairs") or PAPER_EXPERT_PAIRS), int(manifest.get("n_zero_pairs", N_ZERO_PAIRS))
-
-
-def zero_pairs_for(n_expert: int, manifest: Mapping[str, Any] | None = None) -> int:
-    """Zero pairs for ``n_expert`` expert pairs in the ratio of the complete set (``manifest``; None:
-    the paper's 300 per 1287), at least one."""
-    n_set, n_zero = _set_size(manifest or {})
-    return max(1, int(round(n_expert * n_zero / n_set)))
 
 
 def standin_demonstrations(orbit: Any, *, n_ics: int, periods: int, seed: int) -> tuple[Any, dict[str, Any]]:
@@ -182,18 +165,9 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, recipe: Recipe
 
 
 def check_recipe_methods(config: PipelineConfig, recipes: tuple[Recipe, ...]) -> None:
-    """Refuse (one line) a recipe whose COIL trains on DAgger's data in a run without DAgger, and a
-    recipe built on another's COIL in a run without COIL or without that recipe before it."""
+    """Refuse (one line) a recipe that cannot train in this run (:meth:`learn.recipes.Recipe.check_methods`)."""
     for i, recipe in enumerate(recipes):
-        if recipe.builds_on is not None:
-            if "coil" not in config.methods:
-                raise ValueError(f"recipe {recipe.name!r} trains COIL only: --methods must include coil")
-            if recipe.builds_on not in [r.name for r in recipes[:i]]:
-                raise ValueError(f"recipe {recipe.name!r} builds on the COIL of {recipe.builds_on!r}: "
-                                 f"--recipe must list {recipe.builds_on!r} before it")
-        if "dagger-aggregate" in recipe.coil_data and "coil" in config.methods and "dagger" not in config.methods:
-            raise ValueError(f"recipe {recipe.name!r} trains COIL on the DAgger run's aggregated data: "
-                             f"--methods must include dagger")
+        recipe.check_methods(config.methods, [r.name for r in recipes[:i]])
 
 
 def check_recipe_data(config: PipelineConfig, recipes: tuple[Recipe, ...]) -> None:
@@ -224,35 +198,41 @@ def coil_stage_inputs(recipe: Recipe, recs: Mapping[str, dict[str, Any]]) -> dic
     return {**{s: recs[base.stage(s)] for s in base.coil_input_stages}, "main": recs[base.stage("train-coil")]}
 
 
-def coil_training_set(variant_dir: Path, recipe: Recipe, demos: Any, data_info: Mapping[str, Any]) -> Any:
-    """COIL's training set under ``recipe.coil_data`` (``variant_dir``: the pipeline's folder of one
-    variant; a recipe built on another's COIL takes that recipe's set, from its stages): the data
-    set ``demos`` or, with ``"dagger-aggregate"``, the DAgger run's
-    aggregated data (re-verified against its ``progress.json``), then with ``"edge-draws"`` the
-    expert pairs of the ``edge-data`` stage; expert pairs in that order, then zero pairs in the data
-    set's ratio (``data_info``: the data stage's record; its manifest's, else 300 per 1287)."""
-    from learn.demonstrations import Demonstrations, load_demonstrations
-    from learn.learning_progress import aggregated_demonstrations
+#: The file (or folder) of each COIL data source's stage (:data:`learn.recipes.COIL_DATA_STAGES`).
+COIL_SOURCE_FILES: dict[str, str] = {"dagger-aggregate": "progress", "edge-draws": "demonstrations.npz"}
 
-    if recipe.builds_on is not None:
-        recipe = get_recipe(recipe.builds_on)
-    recipe_dir = (variant_dir / recipe.stage("train-coil")).parent
-    parts, names = [demos], ["data set"]
-    if "dagger-aggregate" in recipe.coil_data:
-        dagger_dir = recipe_dir / COIL_DATA_STAGES["dagger-aggregate"]
-        parts, names = [aggregated_demonstrations(dagger_dir / "progress")], ["DAgger aggregate"]
-    if recipe.uses_edge_data:
-        parts.append(load_demonstrations(recipe_dir / COIL_DATA_STAGES["edge-draws"] / "demonstrations.npz"))
-        names.append("edge draws")
-    if len({p.n_inputs for p in parts}) != 1:
-        raise ValueError(f"COIL's training sets ({', '.join(names)}) have different input sizes")
-    keep = [~p.is_zero_pair for p in parts]
-    x = np.concatenate([p.inputs[k] for p, k in zip(parts, keep)])
-    y = np.concatenate([p.targets[k] for p, k in zip(parts, keep)])
-    man_path = Path(str(data_info.get("data_dir", ""))) / "manifest.json"
-    manifest = json.loads(man_path.read_text()) if data_info.get("data_dir") and man_path.is_file() else None
-    meta = dict(parts[0].metadata, union_of=names)
-    return Demonstrations(inputs=x, targets=y, metadata=meta).with_zero_pairs(zero_pairs_for(len(x), manifest))
+
+def coil_sources(variant_dir: Path, recipe: Recipe) -> dict[str, Path]:
+    """Where the pipeline keeps each source of ``recipe``'s COIL training set (``variant_dir``: the
+    pipeline's folder of one variant): the stages of the recipe it builds on, else its own."""
+    base = recipe.trained_on()
+    return {k: variant_dir / base.stage(COIL_DATA_STAGES[k]) / COIL_SOURCE_FILES[k] for k in base.coil_data}
+
+
+def data_manifest(data_rec: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The manifest of the expert data set a data stage read (its record ``data_rec``), or None."""
+    data_dir = data_rec.get("info", {}).get("data_dir")
+    man_path = Path(str(data_dir or "")) / "manifest.json"
+    return json.loads(man_path.read_text()) if data_dir and man_path.is_file() else None
+
+
+def built_on_policy(variant_dir: Path, recipe: Recipe, coil_inputs: Mapping[str, Mapping[str, Any]] | None) -> Any:
+    """The trained COIL policy of the recipe ``recipe`` builds on (None when it builds on none):
+    ``<variant_dir>/<base>/train-coil/policy.pt``, refused in one line if it is a link or its SHA-256
+    is not the one its stage recorded (``coil_inputs["main"]``)."""
+    if recipe.builds_on is None:
+        return None
+    from learn.checkpoints import load_policy
+
+    from .stage_cache import file_digest
+
+    path = variant_dir / get_recipe(recipe.builds_on).stage("train-coil") / "policy.pt"
+    recorded = ((coil_inputs or {}).get("main") or {}).get("outputs", {}).get("policy.pt")
+    if path.is_symlink() or not path.is_file():
+        raise FileNotFoundError(f"{path}: the COIL that recipe {recipe.name!r} builds on is missing or a link")
+    if recorded is None or file_digest(path) != recorded:
+        raise ValueError(f"{path} is not the policy its stage recorded (SHA-256 differs): run 'fwuav pipeline' again")
+    return load_policy(path)
 
 
 def dataset_expert_time(data_info: Mapping[str, Any]) -> dict[str, Any] | None:

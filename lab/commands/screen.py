@@ -1,4 +1,4 @@
-"""``fwuav evaluate screen``: the contraction screen on held-out draws (``learn.evaluation.contraction_screen``).
+"""``fwuav lab screen``: the contraction screen on held-out draws (``lab.contraction_screen``).
 
 Prints, per policy, the first-period rises, near-rises and largest error ratio over the held-out
 draws (JSON on standard output, a table on standard error).
@@ -23,9 +23,8 @@ def _seeds(text: str) -> tuple[int, ...]:
 
 def register_screen(esub: argparse._SubParsersAction) -> None:
     from fwuav_drake.validation import float_flag, int_flag
-    from learn.evaluation.contraction_screen import ScreenSettings
-
-    from .evaluate_proxy import add_policy_args
+    from lab.contraction_screen import ScreenSettings
+    from learn.commands.evaluate_proxy import add_policy_args
 
     d = ScreenSettings()
     q = esub.add_parser("screen", help="first-period error ratios on held-out draws of initial conditions",
@@ -46,14 +45,13 @@ def register_screen(esub: argparse._SubParsersAction) -> None:
 
 
 def run_screen_command(args: argparse.Namespace) -> int:
-    from learn.evaluation.contraction_screen import EVALUATION_SET_SEED, ScreenSettings, contraction_screen
-
-    from .evaluate_proxy import load_named_policies, write_result
+    from lab.contraction_screen import EVALUATION_SET_SEED, ScreenSettings, contraction_screen
+    from learn.commands.evaluate_proxy import load_named_policies, write_result
 
     settings = ScreenSettings(seeds=args.ic_seeds, periods=args.periods, min_initial_error=args.min_initial_error)
     paths, orbit, policies = load_named_policies(args)
     if EVALUATION_SET_SEED in settings.seeds:
-        print(f"fwuav evaluate screen: warning: seed {EVALUATION_SET_SEED} is the evaluation set's own; choosing on it "
+        print(f"fwuav lab screen: warning: seed {EVALUATION_SET_SEED} is the evaluation set's own; choosing on it "
               f"tunes to it", file=sys.stderr)
     result = contraction_screen(policies, orbit, settings, workers=args.workers)
     text = write_result(result, args, orbit, paths)

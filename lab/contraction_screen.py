@@ -4,10 +4,10 @@ The paper's bound rule turns any rising step of any run into the bound (``metric
 every rising step needs an end at or below ``b``), so a policy's ``b`` on the 12291 evaluation
 conditions is decided by rare events, a few runs in 10^4 whose error grows in the first period.
 Choosing a remedy by counting them on the evaluation set would tune to it. The screen counts them
-instead on *held-out* draws: the evaluation set's own rule (:func:`.initial_conditions.evaluation_initial_conditions`,
+instead on *held-out* draws: the evaluation set's own rule (:func:`learn.evaluation.initial_conditions.evaluation_initial_conditions`,
 the same 1500 draws x 13 scales kept below W-error 1) with other seeds of its stream, many of them
 (three seeds: about 37 000 conditions), over a few periods (2 by default: 20 s per policy on two
-cores). ``docs/learning.md`` ("The edge rises screened on held-out draws") records what it chose.
+cores). ``docs/learning.md`` ("Recipes") and ``lab/NOTES.md`` record what it chose.
 
 Per policy it reports, over the runs with ``E0 > min_initial_error`` (the rule's floor region is
 not the question here): the first-period rises (``E1 > E0``), the near-rises (``E1/E0`` above each
@@ -24,9 +24,9 @@ import numpy as np
 
 from fwuav_drake.orbit import HoverOrbit
 
-from .closed_loop import ClosedLoopConfig
-from .initial_conditions import N_BASE_DRAWS, evaluation_initial_conditions
-from .runner import run_evaluation
+from learn.evaluation.closed_loop import ClosedLoopConfig
+from learn.evaluation.initial_conditions import N_BASE_DRAWS, evaluation_initial_conditions
+from learn.evaluation.runner import run_evaluation
 
 __all__ = ["ScreenSettings", "EVALUATION_SET_SEED", "contraction_screen"]
 

@@ -1,4 +1,4 @@
-"""The contraction screen (``learn.evaluation.contraction_screen``, ``fwuav evaluate screen``): its
+"""The contraction screen (``lab.contraction_screen``, ``fwuav lab screen``): its
 counts on a hand-made error matrix, its draws and run indices against single recorded runs, its
 settings refused in one line."""
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fwuav_drake.cli import main
-from learn.evaluation.contraction_screen import ScreenSettings, _ratio_summary, contraction_screen
+from lab.contraction_screen import ScreenSettings, _ratio_summary, contraction_screen
 
 
 def test_counts_of_a_hand_made_error_matrix() -> None:
@@ -58,13 +58,13 @@ def test_bad_settings_are_refused_in_one_line(kw, message) -> None:
 
 
 def test_the_command_refuses_bad_seeds_and_warns_on_the_evaluation_seed(capsys, tmp_path) -> None:
-    assert main(["evaluate", "screen", "--policy", "a=b.pt", "--ic-seeds", "2,2"]) == 2
-    assert capsys.readouterr().err.strip() == ("fwuav evaluate screen: error: argument --ic-seeds: expected distinct "
-                                               "seeds in [0, 4294967295], got '2,2' (see 'fwuav evaluate screen --help')")
+    assert main(["lab", "screen", "--policy", "a=b.pt", "--ic-seeds", "2,2"]) == 2
+    assert capsys.readouterr().err.strip() == ("fwuav lab screen: error: argument --ic-seeds: expected distinct "
+                                               "seeds in [0, 4294967295], got '2,2' (see 'fwuav lab screen --help')")
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "data" / "policies" / "reference" / "train-bc" / "policy.pt"
-    assert main(["evaluate", "screen", "--policy", f"bc={path}", "--ic-seeds", "1",
+    assert main(["lab", "screen", "--policy", f"bc={path}", "--ic-seeds", "1",
                  "--out", str(tmp_path / "s.json")]) == 0
     err = capsys.readouterr().err
     assert "seed 1 is the evaluation set's own; choosing on it tunes to it" in err

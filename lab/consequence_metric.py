@@ -3,7 +3,7 @@
 
 A policy's slope error ``du`` (60,) [rad/s] at the start of a period changes the normalised error at the
 period's end by about ``J du``, with ``J = B P`` (12, 60): ``B`` the period map's slope Jacobian at the
-orbit (:func:`learn.experts.period_map_jacobians`, normalised error per rad/s) and ``P`` the zero-sum
+orbit (:func:`learn.lead_direction.one_period_sensitivity`, normalised error per rad/s) and ``P`` the zero-sum
 projection the evaluator applies to every policy output. On the reference variant's orbit ``J`` has one
 dominant direction (singular values 28.6, 3.3, 1.9, 1.0, ...; the same leading direction at the edge of
 the evaluation set), so a fit whose error has 0.2-0.7 % of its square along that direction gets ~99 % of
@@ -28,32 +28,22 @@ import numpy as np
 import torch
 
 from fwuav_drake.orbit import HoverOrbit
-from fwuav_drake.slope_policies import N_SLOPES, project_zero_sum
+from fwuav_drake.slope_policies import N_SLOPES
 from fwuav_drake.validation import check_float
 
-from .algorithm_base import History, check_demonstrations_orbit, check_rng, check_wrapped_learner
-from .demonstrations import Demonstrations
-from .ensemble_net import EnsembleNet
-from .experts import period_map_jacobians
-from .learned_policy import LearnedPolicy
-from .network import CascadeForwardNet, mapminmax_settings
-from .trainers import normalised_mse
+from learn.algorithm_base import History, check_demonstrations_orbit, check_rng, check_wrapped_learner
+from learn.demonstrations import Demonstrations
+from learn.ensemble_net import EnsembleNet
+from learn.lead_direction import one_period_sensitivity
+from learn.learned_policy import LearnedPolicy
+from learn.network import CascadeForwardNet, mapminmax_settings
+from learn.trainers import normalised_mse
 
 __all__ = ["ConsequenceMetric", "one_period_sensitivity", "consequence_metric", "fold_output_transform",
            "ConsequenceWeightedLearner", "CONSEQUENCE_ALGORITHMS"]
 
 #: The learners a consequence-weighted fit wraps (the offline fits; DAgger/DART query their policy mid-run).
 CONSEQUENCE_ALGORITHMS = ("bc", "coil")
-
-
-def one_period_sensitivity(orbit: HoverOrbit, *, steps_per_period: int | None = None) -> np.ndarray:
-    """``J = B P`` (12, 60): the normalised error one period later per rad/s of the slopes at the orbit,
-    on the zero-sum subspace (``P``: :func:`~fwuav_drake.slope_policies.project_zero_sum`); refused in
-    one line when the period map's slope Jacobian is not finite."""
-    _, B = period_map_jacobians(orbit, steps_per_period=steps_per_period)
-    if not np.all(np.isfinite(B)):
-        raise ValueError("the one-period sensitivity at the orbit is not finite")
-    return B @ project_zero_sum(np.eye(N_SLOPES))
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Consequence-weighted fits (learn.consequence_metric): the metric against a simulated period, the
+"""Consequence-weighted fits (lab.consequence_metric): the metric against a simulated period, the
 exact fold of the transform into the network, and what the weighting does to a fit."""
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from fwuav_drake.slope_policies import project_zero_sum
 from fwuav_drake.tracking import normalised_error
 from learn.algorithms import BC, COIL
 from learn.checkpoints import load_policy, save_policy
-from learn.consequence_metric import ConsequenceWeightedLearner, consequence_metric, fold_output_transform
+from lab.consequence_metric import ConsequenceWeightedLearner, consequence_metric, fold_output_transform
 from learn.ensemble import EnsembleLearner
 from learn.ensemble_net import EnsembleNet
 from learn.network import Architecture, CascadeForwardNet
