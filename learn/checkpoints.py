@@ -16,6 +16,11 @@ An ensemble policy (:mod:`learn.ensemble`, the mean of several networks) is the 
 ``format_version: 3`` and ``ensemble_members: N``, its ``state_dict`` the members' weights
 (``members.<i>.<name>``), ``architecture`` the members' one.
 
+Since ``format_version: 4`` the version says only the file's layout and a ``kind`` field says what
+the policy is (:data:`POLICY_KINDS`: ``"network"``, ``"integral"``, ``"ensemble"``); a file of
+versions 1-3 (every committed checkpoint made before it) is read with the kind its version meant,
+and :func:`read_policy_metadata` reports ``kind`` for every file.
+
 :func:`load_policy` verifies the format, the checksum and, when asked, that the policy belongs
 to the given orbit and model variant, and names what does not match.
 """
@@ -39,12 +44,15 @@ from .learned_policy import LearnedPolicy
 
 __all__ = ["save_policy", "load_policy", "load_any_policy", "load_policy_on_its_orbit", "read_policy_metadata",
            "check_same_orbit", "policy_orbit",
-           "POLICY_FORMAT", "POLICY_FORMAT_VERSION"]
+           "POLICY_FORMAT", "POLICY_FORMAT_VERSION", "POLICY_KINDS", "policy_kind"]
 
 POLICY_FORMAT = "fwuav-policy"
-#: The newest version read and written (2: with an error integral, 3: an ensemble); single-network
-#: state-feedback policies are written as 1.
-POLICY_FORMAT_VERSION = 3
+#: The version written (4: the layout of 1-3 plus ``kind``); 1, 2 and 3 (kinds network, integral,
+#: ensemble, told by the version) are still read.
+POLICY_FORMAT_VERSION = 4
+#: What a checkpoint holds: one state-feedback network, a network with an error-integral input, an ensemble.
+POLICY_KINDS = ("network", "integral", "ensemble")
+_KIND_OF_VERSION = {1: "network", 2: "integral", 3: "ensemble"}
 
 
 def _checksum(state_dict: dict[str, torch.Tensor]) -> str:
@@ -66,7 +74,8 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
     members = policy.ensemble_members
     payload = {
         "format": POLICY_FORMAT,
-        "format_version": 3 if members > 1 else (1 if policy.error_integral is None else 2),
+        "format_version": POLICY_FORMAT_VERSION,
+        "kind": "ensemble" if members > 1 else ("network" if policy.error_integral is None else "integral"),
         "state_dict": sd,
         "architecture": policy.network.architecture.to_dict(),
         "algorithm": policy.algorithm,
@@ -105,17 +114,32 @@ def _read(path: Path) -> dict[str, Any]:
         raise ValueError(f"policy file {path} is incomplete: missing {', '.join(missing)}")
     if _checksum(payload["state_dict"]) != payload["checksum"]:
         raise ValueError(f"policy file {path} is corrupt: the weights do not match the stored checksum")
-    version = int(payload["format_version"])
-    if version == 2 and "error_integral" not in payload:
-        raise ValueError(f"policy file {path} is incomplete: a version-2 checkpoint without its error_integral")
-    if version != 3 and "ensemble_members" in payload:
-        raise ValueError(f"policy file {path} is corrupt: ensemble_members in a version-{version} checkpoint")
-    if version == 3:
+    kind = policy_kind(payload, path)
+    if kind == "integral" and "error_integral" not in payload:
+        raise ValueError(f"policy file {path} is incomplete: an error-integral checkpoint without its error_integral")
+    if kind != "ensemble" and "ensemble_members" in payload:
+        raise ValueError(f"policy file {path} is corrupt: ensemble_members in a {kind} checkpoint")
+    if kind == "network" and "error_integral" in payload:
+        raise ValueError(f"policy file {path} is corrupt: error_integral in a {kind} checkpoint")
+    if kind == "ensemble":
         n = payload.get("ensemble_members")
         if isinstance(n, bool) or not isinstance(n, int) or n < 2 or "error_integral" in payload:
-            raise ValueError(f"policy file {path} is corrupt: a version-3 (ensemble) checkpoint needs ensemble_members >= 2 "
+            raise ValueError(f"policy file {path} is corrupt: an ensemble checkpoint needs ensemble_members >= 2 "
                              f"and no error_integral, got ensemble_members={n!r}")
     return payload
+
+
+def policy_kind(payload: dict[str, Any], path: Path | str = "") -> str:
+    """The kind of a checkpoint's payload (:data:`POLICY_KINDS`): its ``kind`` field (version 4 on),
+    or the kind its version meant (1-3); refused in one line when neither says a known kind."""
+    version = int(payload.get("format_version", 0))
+    if version in _KIND_OF_VERSION and "kind" not in payload:
+        return _KIND_OF_VERSION[version]
+    kind = payload.get("kind")
+    if version < 4 or kind not in POLICY_KINDS:
+        raise ValueError(f"policy file {path} has format_version {version} and kind {kind!r} (known kinds: "
+                         f"{', '.join(POLICY_KINDS)}, from version 4)")
+    return kind
 
 
 def read_policy_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -132,6 +156,7 @@ def _metadata(payload: dict[str, Any]) -> dict[str, Any]:
     return {
         "format": payload["format"],
         "format_version": payload["format_version"],
+        "kind": policy_kind(payload),
         "algorithm": payload["algorithm"],
         "architecture": arch,
         "n_parameters": payload.get("ensemble_members", 1) * parameter_count(net_size.hidden, net_size.n_inputs, net_size.n_outputs),

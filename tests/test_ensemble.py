@@ -64,18 +64,21 @@ def test_checkpoint_round_trip_and_version(coil_ensemble, demos, reference_orbit
     back = load_policy(path, orbit=reference_orbit)
     np.testing.assert_array_equal(back(demos.inputs[:11]), policy(demos.inputs[:11]))
     meta = read_policy_metadata(path)
-    assert meta["format_version"] == 3 and meta["ensemble_members"] == 3
+    assert meta["format_version"] == 4 and meta["kind"] == "ensemble" and meta["ensemble_members"] == 3
     assert meta["n_parameters"] == policy.network.n_parameters == 3 * policy.network.members[0].n_parameters
-    # a single network is still written as version 1, with no ensemble key
+    # a single network: kind network, with no ensemble key
     single, _ = BC(hidden=5, trainer=BayesianLMTrainer(epochs=2)).train(demos, rng=np.random.default_rng(0), progress=False)
     meta1 = read_policy_metadata(save_policy(single, tmp_path / "one.pt"))
-    assert meta1["format_version"] == 1 and "ensemble_members" not in meta1
+    assert meta1["kind"] == "network" and "ensemble_members" not in meta1
 
 
 @pytest.mark.parametrize("edit, message", [
     (lambda p: p.pop("ensemble_members"), "needs ensemble_members >= 2"),
     (lambda p: p.update(ensemble_members=1), "needs ensemble_members >= 2"),
-    (lambda p: p.update(format_version=1), "ensemble_members in a version-1 checkpoint"),
+    (lambda p: p.update(kind="network"), "ensemble_members in a network checkpoint"),
+    (lambda p: (p.pop("kind"), p.update(format_version=1)), "ensemble_members in a network checkpoint"),
+    (lambda p: p.update(kind="forest"), "has format_version 4 and kind 'forest'"),
+    (lambda p: p.pop("kind"), "has format_version 4 and kind None"),
 ])
 def test_a_mangled_ensemble_checkpoint_is_refused_in_one_line(coil_ensemble, tmp_path, edit, message):
     path = save_policy(coil_ensemble[0], tmp_path / "ens.pt")

@@ -81,7 +81,7 @@ def test_an_error_integral_checkpoint_flies_with_z_as_controller_state(example, 
     with torch.no_grad():  # non-zero integral weights, so z changes the slopes
         wide.network.W1[:, 12:] = 0.05
     path = save_policy(wide, tmp_path / "integral" / "policy.pt")
-    assert read_policy_metadata(path)["format_version"] == 2
+    assert read_policy_metadata(path)["kind"] == "integral"
     run = example.main(["--policy", str(path), *SHORT, "--out", str(tmp_path / "integral.html")])
     controller = run["closed_loop"].controller
     assert controller.error_integral == spec and controller.error_integral_index is not None

@@ -67,20 +67,20 @@ def test_the_integral_checkpoint_round_trips_with_its_metadata(state_policy, tmp
         wide.network.Wd[:, 12:] = -0.2
     path = save_policy(wide, tmp_path / "p.pt")
     meta = read_policy_metadata(path)
-    assert meta["format_version"] == 2 and meta["error_integral"] == {"channels": [0, 1, 2, 5], "leak": 0.1}
+    assert meta["kind"] == "integral" and meta["error_integral"] == {"channels": [0, 1, 2, 5], "leak": 0.1}
     assert meta["architecture"]["n_inputs"] == 16
     back = load_policy(path)
     assert back.error_integral == spec and back.n_inputs == 16
     x = np.random.default_rng(0).normal(size=(9, 16))
     np.testing.assert_array_equal(back(x), wide(x))
     assert back.metadata()["error_integral"] == spec.to_dict()
-    # a state-feedback policy is written as before: version 1, no error_integral key
+    # a state-feedback policy: kind network, no error_integral key
     plain = read_policy_metadata(save_policy(state_policy, tmp_path / "s.pt"))
-    assert plain["format_version"] == 1 and "error_integral" not in plain
+    assert plain["kind"] == "network" and "error_integral" not in plain
     payload = torch.load(path, weights_only=True)
     del payload["error_integral"]
     torch.save(payload, tmp_path / "bad.pt")
-    with pytest.raises(ValueError, match="version-2 checkpoint without its error_integral"):
+    with pytest.raises(ValueError, match="an error-integral checkpoint without its error_integral"):
         load_policy(tmp_path / "bad.pt")
 
 

@@ -1,0 +1,32 @@
+"""Every committed policy checkpoint (``data/policies/**/policy.pt``) still loads, with the kind its
+format says (``learn.checkpoints``: ``kind`` from version 4, the version's meaning before), on the
+orbit it stores; and a file written now round-trips with its ``kind``."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CHECKPOINTS = sorted((ROOT / "data" / "policies").rglob("policy.pt"))
+
+
+def test_there_are_committed_checkpoints() -> None:
+    assert len(CHECKPOINTS) >= 20
+
+
+@pytest.mark.parametrize("path", CHECKPOINTS, ids=[p.parent.relative_to(ROOT / "data" / "policies").as_posix()
+                                                   for p in CHECKPOINTS])
+def test_every_committed_checkpoint_loads_with_its_kind(path: Path) -> None:
+    from learn.checkpoints import POLICY_KINDS, load_policy_on_its_orbit, read_policy_metadata
+
+    meta = read_policy_metadata(path)
+    assert meta["kind"] in POLICY_KINDS
+    expected = {1: "network", 2: "integral", 3: "ensemble"}.get(meta["format_version"], meta["kind"])
+    assert meta["kind"] == expected
+    assert (meta["kind"] == "ensemble") == ("ensemble_members" in meta)
+    policy, orbit = load_policy_on_its_orbit(path)
+    assert policy.variant == orbit.variant == meta["variant"]
+    out = policy(np.zeros((1, policy.n_inputs)))
+    assert out.shape == (1, 60) and np.all(np.isfinite(out))
