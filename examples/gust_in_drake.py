@@ -28,7 +28,7 @@ m/s: 8.2, still back on the orbit by period 11), and 0.5 m/s makes it diverge (e
 survived (peak 1.7), one of 0.04 m/s diverges (error 1e3 at period 22), and so does a *vertical*
 (z) gust of 0.1 m/s (0.05 m/s is survived), as a steady forward wind of 0.05 m/s does
 (``docs/learning.md``, "Robustness (issue 19)"). The robust policy of issue 19
-(``--policy data/policies/consistent-robust/train-dagger/policy.pt``, DAgger on randomised windy
+(``--policy data/policies/consistent/robust/train-dagger/policy.pt``, DAgger on randomised windy
 plants) survives a forward gust of 0.1 m/s (``--gust-peak 0.1,0,0``: error peak 5.5, back at its
 nominal error 0.0082 by period 8) and of 0.2 m/s, a lateral one of 0.5 m/s and a vertical one of
 0.1 m/s (30 periods). The Diagram has no divergence threshold: a
@@ -51,10 +51,10 @@ from fwuav_drake.disturbances import Disturbance, OneCosineGust
 from fwuav_drake.orbit import shipped_orbit_name
 from fwuav_drake.systems import build_closed_loop, simulate_with_replay
 from fwuav_drake.visualization import make_meshcat
-from learn.checkpoints import load_policy_on_its_orbit
+from learn.checkpoints import load_policy_on_its_orbit, recommended_policy
 
-#: The best committed policy: COIL trained on the smooth expert's demonstrations (docs/learning.md).
-DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "data" / "policies" / "consistent" / "train-coil" / "policy.pt"
+#: The recommended committed COIL of the consistent variant (data/policies/recommended.json).
+DEFAULT_POLICY = recommended_policy("consistent", "coil")
 
 
 def parse_peak(text: str) -> tuple[float, float, float]:
@@ -97,7 +97,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     meshcat = make_meshcat()  # localhost only; watch live at meshcat.web_url()
     closed_loop = build_closed_loop(orbit=orbit, policy=policy, disturbance=disturbance, meshcat=meshcat,
                                     visualizer_options={"playback_slowdown": args.slowdown})
-    name = "/".join(Path(args.policy).resolve().parts[-3:])  # e.g. consistent/train-coil/policy.pt
+    name = "/".join(Path(args.policy).resolve().parts[-4:])  # e.g. consistent/smooth-expert/train-coil/policy.pt
     title = f"{policy.algorithm} policy {name}, {orbit.variant} model, {disturbance.describe()}, {args.periods} periods"
     trajectory, page = simulate_with_replay(closed_loop, periods=args.periods, out=args.out, title=title)
     at_start, largest = closed_loop.period_errors(trajectory)

@@ -1,8 +1,9 @@
 """Load a learned policy and fly it in the closed-loop Drake Diagram, with a Meshcat replay.
 
-With ``--policy PATH.pt`` (e.g. the shipped ``data/policies/consistent/train-coil/policy.pt``) the
+With ``--policy PATH.pt`` (or ``--recommended``: the committed policy ``data/policies/recommended.json``
+names for ``--variant`` and ``--algorithm``, :func:`learn.checkpoints.recommended_policy`) the
 checkpoint is loaded and flown on the shipped orbit it was trained on (read from the checkpoint:
-e.g. ``reference-verbatim`` for ``data/policies/reference-verbatim-orbit/``; ``--variant`` only
+e.g. ``reference-verbatim`` for ``data/policies/reference/paper-verbatim-orbit/``; ``--variant`` only
 checks its variant, and a mismatch or a bad file is one line of error).
 Without it, a policy is trained on the spot (on ``--variant``, default ``consistent``) so the
 script runs anywhere: demonstrations of the LQR period-map expert (``learn.experts.lqr_expert``,
@@ -32,7 +33,7 @@ from fwuav_drake.visualization import make_meshcat
 from learn.algorithms import BC, COIL
 from learn.demonstrations import Demonstrations
 from learn.experts import lqr_expert
-from learn.checkpoints import load_policy, load_policy_on_its_orbit, save_policy
+from learn.checkpoints import load_policy, load_policy_on_its_orbit, recommended_policy, save_policy
 
 
 def train_stand_in_policy(orbit, algorithm: str, path: Path, seed: int) -> Path:
@@ -58,7 +59,10 @@ def _members(policy) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default=None, help="policy checkpoint (.pt); default: train a stand-in")
-    parser.add_argument("--algorithm", choices=("coil", "bc"), default="coil")
+    parser.add_argument("--recommended", action="store_true",
+                        help="fly the recommended committed policy of --variant and --algorithm (data/policies/recommended.json)")
+    parser.add_argument("--algorithm", choices=("coil", "bc", "dagger", "dart"), default="coil",
+                        help="the stand-in's learner (coil or bc), or the recommended policy's method")
     parser.add_argument("--variant", choices=("reference", "consistent"), default=None,
                         help="model variant (default: the checkpoint's; consistent for a stand-in)")
     parser.add_argument("--periods", type=int, default=4)
@@ -68,8 +72,12 @@ def main() -> None:
     args = parser.parse_args()
 
     try:
+        if args.recommended:
+            args.policy = str(recommended_policy(args.variant or "consistent", args.algorithm))
         if args.policy:  # flown on the shipped orbit it was trained on
             policy, orbit = load_policy_on_its_orbit(args.policy, variant=args.variant)
+        elif args.algorithm not in ("coil", "bc"):
+            raise ValueError(f"a stand-in policy is trained by coil or bc, not {args.algorithm}: give --recommended")
         else:
             orbit = default_orbit(args.variant or "consistent")
             path = train_stand_in_policy(orbit, args.algorithm, Path(tempfile.mkdtemp()) / "policy.pt", args.seed)

@@ -44,7 +44,7 @@ from .learned_policy import LearnedPolicy
 
 __all__ = ["save_policy", "load_policy", "load_any_policy", "load_policy_on_its_orbit", "read_policy_metadata",
            "check_same_orbit", "policy_orbit",
-           "POLICY_FORMAT", "POLICY_FORMAT_VERSION", "POLICY_KINDS", "policy_kind"]
+           "POLICY_FORMAT", "POLICY_FORMAT_VERSION", "POLICY_KINDS", "policy_kind", "recommended_policy", "RECOMMENDED_FILE"]
 
 POLICY_FORMAT = "fwuav-policy"
 #: The version written (4: the layout of 1-3 plus ``kind``); 1, 2 and 3 (kinds network, integral,
@@ -283,3 +283,26 @@ def policy_orbit(paths: Any, *, variant: str | None = None) -> Any:
                              f"{shipped_orbit_name(first.fingerprint())!r} and {shipped_orbit_name(orbit.fingerprint())!r}); "
                              "evaluate them separately")
     return first
+
+
+#: The file that says which committed policy to use per variant and method (``{variant: {method: path}}``,
+#: paths relative to the repository root); read by :func:`recommended_policy`, the examples and the docs.
+RECOMMENDED_FILE = Path(__file__).resolve().parents[1] / "data" / "policies" / "recommended.json"
+
+
+def recommended_policy(variant: str, method: str) -> Path:
+    """The committed policy checkpoint to use for ``variant`` and ``method`` (``"bc"``, ``"dagger"``,
+    ``"dart"``, ``"coil"``), as :data:`RECOMMENDED_FILE` names it; an unknown pair or a missing file
+    is refused in one line."""
+    if not RECOMMENDED_FILE.is_file():
+        raise FileNotFoundError(f"{RECOMMENDED_FILE} is missing (the committed policies come with a source checkout)")
+    table = json.loads(RECOMMENDED_FILE.read_text())
+    try:
+        rel = table[variant][method]
+    except (KeyError, TypeError):
+        known = ", ".join(f"{v}/{m}" for v, ms in table.items() for m in ms)
+        raise ValueError(f"no recommended policy for variant {variant!r} and method {method!r} (known: {known})") from None
+    path = RECOMMENDED_FILE.parents[2] / rel
+    if Path(rel).is_absolute() or ".." in Path(rel).parts or not path.is_file():
+        raise ValueError(f"{RECOMMENDED_FILE}: {variant}/{method} names {rel!r}, which is no committed checkpoint")
+    return path

@@ -15,7 +15,7 @@ from learn.checkpoints import load_policy, policy_orbit
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA_SETS = sorted(p for p in (ROOT / "data" / "expert").iterdir() if (p / "manifest.json").exists())
-POLICIES = sorted((ROOT / "data" / "policies").glob("*/train-*/policy.pt"))
+POLICIES = sorted((ROOT / "data" / "policies").glob("*/*/train-*/policy.pt"))
 
 
 def _variant(folder_name: str) -> str:
@@ -50,11 +50,21 @@ def test_committed_data_set_loads_complete(path):
     assert {k: cfg[k] for k in recorded} == recorded
 
 
-@pytest.mark.parametrize("path", POLICIES, ids=lambda p: f"{p.parent.parent.name}/{p.parent.name}")
+@pytest.mark.parametrize("path", POLICIES, ids=lambda p: f"{p.parent.parent.parent.name}/{p.parent.parent.name}/{p.parent.name}")
 def test_committed_policy_loads_for_its_orbit(path):
-    variant = _variant(path.parent.parent.name)
+    from learn.checkpoints import read_policy_metadata
+    from learn.recipes import RECIPES
+
+    # the folder says the recipe: a recipe's name, or one followed by what else differs (-verbatim-orbit), or robust
+    folder = path.parent.parent.name
+    # (checkpoints that `fwuav train` made on a recipe's data set before it took --recipe record none)
+    recipe = read_policy_metadata(path)["hyperparameters"].get("recipe")
+    if recipe is not None and folder != "robust":
+        assert folder.startswith(recipe) and (folder == recipe or folder not in RECIPES), (folder, recipe)
+    variant, folder = path.parent.parent.parent.name, path.parent.parent.name  # <variant>/<recipe>/train-<method>
     orbit = policy_orbit(path, variant=variant)  # the orbit stored in the checkpoint, not the variant's default
-    assert orbit.fingerprint() == shipped_orbit(_orbit_name(path.parent.parent.name)).fingerprint()
+    name = "reference-verbatim" if folder.endswith("-verbatim-orbit") else DEFAULT_ORBITS[variant]
+    assert orbit.fingerprint() == shipped_orbit(name).fingerprint()
     policy = load_policy(path, orbit=orbit, variant=variant)
     out = policy(np.zeros((2, 12)))
     assert out.shape == (2, 60) and np.all(np.isfinite(out))

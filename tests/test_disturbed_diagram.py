@@ -16,7 +16,7 @@ from fwuav_drake.tracking import normalised_error, perturb_states, sample_unit_b
 from learn.checkpoints import load_policy_on_its_orbit
 from learn.evaluation import ClosedLoopConfig, simulate_closed_loop
 
-SMOOTH_COIL = Path(__file__).resolve().parents[1] / "data" / "policies" / "consistent" / "train-coil" / "policy.pt"
+SMOOTH_COIL = Path(__file__).resolve().parents[1] / "data" / "policies" / "consistent" / "smooth-expert" / "train-coil" / "policy.pt"
 PERIODS = 3
 
 

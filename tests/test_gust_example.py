@@ -60,7 +60,7 @@ def test_the_shipped_policy_through_a_gust_matches_the_evaluator_and_the_page_fr
     assert max(float(r[2]) for r in rows) == pytest.approx(0.05, abs=1e-3)  # the largest air speed: the peak
 
     page = run["page"]
-    title = ("coil policy consistent/train-coil/policy.pt, consistent model, "
+    title = ("coil policy consistent/smooth-expert/train-coil/policy.pt, consistent model, "
              f"1-cosine gust (0, 0.05, 0) m/s at 0.02 s for 0.12 s, {PERIODS} periods")
     assert run["title"] == title and f"<title>{title}</title>" in page.read_text()
     keys = animation_tracks(html_commands(page))["/fwuav/body"][".position"]

@@ -63,7 +63,7 @@ def test_the_command_refuses_bad_seeds_and_warns_on_the_evaluation_seed(capsys, 
                                                "seeds in [0, 4294967295], got '2,2' (see 'fwuav lab screen --help')")
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "data" / "policies" / "reference" / "train-bc" / "policy.pt"
+    path = Path(__file__).resolve().parents[1] / "data" / "policies" / "reference" / "smooth-ensemble-edge" / "train-bc" / "policy.pt"
     assert main(["lab", "screen", "--policy", f"bc={path}", "--ic-seeds", "1",
                  "--out", str(tmp_path / "s.json")]) == 0
     err = capsys.readouterr().err

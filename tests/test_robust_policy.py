@@ -1,4 +1,4 @@
-"""The committed robust policy (``data/policies/consistent-robust/``, issue 19): it loads for its
+"""The committed robust policy (``data/policies/consistent/robust/``, issue 19): it loads for its
 orbit, records how it was trained, flies a windy period in the Drake Diagram as the batched
 evaluator does, and holds a forward wind in which the smooth-expert COIL diverges."""
 from __future__ import annotations
@@ -15,8 +15,8 @@ from learn.evaluation import ClosedLoopConfig, simulate_closed_loop
 from learn.integral_policy import SteadyDisturbanceBox
 
 POLICIES = Path(__file__).resolve().parents[1] / "data" / "policies"
-ROBUST = POLICIES / "consistent-robust" / "train-dagger" / "policy.pt"
-SMOOTH_COIL = POLICIES / "consistent" / "train-coil" / "policy.pt"
+ROBUST = POLICIES / "consistent" / "robust" / "train-dagger" / "policy.pt"
+SMOOTH_COIL = POLICIES / "consistent" / "smooth-expert" / "train-coil" / "policy.pt"
 WIND_X = Disturbance(wind=(0.1, 0.0, 0.0))  # forward, m/s
 
 

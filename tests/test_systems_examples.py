@@ -31,7 +31,7 @@ def test_hover_replay_example_writes_an_html_animation(tmp_path):
     assert "<html" in html and html.count("data:application/octet-binary;base64,") >= 5
 
 
-SHIPPED_COIL = Path(__file__).resolve().parents[1] / "data" / "policies" / "consistent" / "train-coil" / "policy.pt"
+SHIPPED_COIL = Path(__file__).resolve().parents[1] / "data" / "policies" / "consistent" / "smooth-expert" / "train-coil" / "policy.pt"
 
 
 def test_learned_policy_example_flies_the_shipped_policy_on_its_own_variant(tmp_path):
@@ -44,12 +44,15 @@ def test_learned_policy_example_flies_the_shipped_policy_on_its_own_variant(tmp_
     assert "<title>coil policy, consistent model, initial error 0.5, 2 periods</title>" in (tmp_path / "r.html").read_text()
 
 
-SHIPPED_ENSEMBLE = SHIPPED_COIL.parents[2] / "reference" / "train-dart" / "policy.pt"
+SHIPPED_ENSEMBLE = SHIPPED_COIL.parents[3] / "reference" / "smooth-ensemble-edge" / "train-dart" / "policy.pt"
 
 
 def test_learned_policy_example_flies_a_shipped_ensemble_on_the_reference_model(tmp_path):
-    text = run("learned_policy_in_drake.py", "--policy", str(SHIPPED_ENSEMBLE), "--periods", "2", "--out", "r.html",
-               cwd=tmp_path)
+    from learn.checkpoints import recommended_policy
+
+    assert recommended_policy("reference", "dart") == SHIPPED_ENSEMBLE  # the example flies what recommended.json names
+    text = run("learned_policy_in_drake.py", "--recommended", "--variant", "reference", "--algorithm", "dart",
+               "--periods", "2", "--out", "r.html", cwd=tmp_path)
     assert "(reference model)" in text
     # per period: k, learned start (largest), nominal start (largest)
     rows = [[float(v) for v in re.findall(r"nan|[0-9.]+(?:e[-+]?[0-9]+)?", ln)] for ln in text.splitlines()

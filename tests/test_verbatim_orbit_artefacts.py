@@ -13,7 +13,7 @@ from fwuav_drake.orbit import shipped_orbit, shipped_orbit_path
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data" / "expert" / "reference-verbatim-orbit"
-POLICIES = ROOT / "data" / "policies" / "reference-verbatim-orbit"
+POLICIES = ROOT / "data" / "policies" / "reference" / "paper-verbatim-orbit"
 CG4_FILE = str(shipped_orbit_path("reference-cg4"))
 
 #: Spectral radius of the closed-loop period map at X_d, docs/learning.md ("reference (verbatim orbit)" row).
