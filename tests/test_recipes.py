@@ -18,8 +18,8 @@ import pytest
 
 from fwuav_drake.cli import main
 
-#: SHA-256 of the stage keys (and the data stages' settings, whose keys hold an absolute path, written
-#: ``<DATA>``) that the pipeline computed at commit 4bccba5 for the three presets (see ``_captured_keys``),
+#: SHA-256 of the stage keys (and the data stages' settings, whose keys held an absolute path, written
+#: ``<DATA>``; since issue 28 they hold no path, and the test puts the old entry back to compare the rest) that the pipeline computed at commit 4bccba5 for the three presets (see ``_captured_keys``),
 #: the report and the reference orbit stage excluded: the reference variant's default orbit became
 #: ``reference-cg4`` on purpose (docs/decisions.md), so its orbit stage re-runs once.
 PAPER_STAGE_KEYS_AT_4BCCBA5 = "762bec5975dc88c86ad1c578a29bbc62833196f59d335fc8ae7b0f193755cb6d"
@@ -71,6 +71,9 @@ def _captured_keys(root: Path, monkeypatch, report_args: dict | None = None) -> 
         def fake_run(*, variant, name, counter, record_dir, key, settings, outputs, fn, out_dir=None, force=False,
                      got=got):
             s = json.loads(json.dumps(settings, default=str).replace(str(root), "<DATA>"))
+            if name.endswith("data"):  # keyed by content since issue 28: the directory left the settings
+                assert "data_dir" not in s and str(root) not in json.dumps(settings, default=str)
+                s["data_dir"] = f"<DATA>/{variant}"  # what the pinned settings held; nothing else changed
             got[f"{variant}/{name}"] = s if name.endswith("data") else key
             return {"digests": {"out": f"digest-of-{variant}-{name}"}, "info": {"source": "committed-complete"}}
 

@@ -24,7 +24,8 @@ from .published_report import STAGES_FILE, render_published_report
 from .report_text import write_stages_summary
 from .stage_cache import StageCache, digest, file_digest
 from .training_data import (built_on_policy, check_recipe_data, check_recipe_methods, coil_sources, coil_stage_inputs,
-                            data_manifest, dataset_expert_time, expert_data_dir, prepare_demonstrations, summed_solve_s)
+                            data_manifest, dataset_expert_time, expert_data_dir, prepare_demonstrations, project_path,
+                            summed_solve_s)
 
 __all__ = ["Pipeline", "run_pipeline", "regenerate_report"]
 
@@ -178,7 +179,8 @@ class Pipeline:
         if c.data_source == "auto" and man.exists():
             m = json.loads(man.read_text())  # the finished shards decide the data; the loader verifies them
             committed = digest({"shards": m.get("shards"), "complete": m.get("complete")})
-        settings = {"data_source": c.data_source, "data_dir": str(data_dir), "committed": committed,
+        # keyed by content (the finished shards' digest), never by where the data set lies
+        settings = {"data_source": c.data_source, "committed": committed,
                     "allow_partial_data": c.allow_partial_data, "min_partial_pairs": c.min_partial_pairs,
                     "seed": c.seed}
         if c.data_source == "lqr" or committed is None or c.allow_partial_data:
@@ -289,7 +291,8 @@ class Pipeline:
             policy = load_policy(policy_path, orbit=orbit)
             cfg = ClosedLoopConfig(periods=periods,
                                    noise=MeasurementNoise(kind="radial", scale=1e-3) if noise else None)
-            ident = {"spec": str(policy_path), "sha256": file_digest(policy_path), "algorithm": method}
+            ident = {"spec": policy_path.relative_to(self.workdir).as_posix(), "sha256": file_digest(policy_path),
+                     "algorithm": method}  # the work directory's own path is no part of the result
             res = run_evaluation(policy, orbit, evaluation_set(orbit, n_ics), cfg, policy_id=ident, workers=c.workers,
                                  scheduler=self.scheduler, parts_dir=d / "parts",
                                  rng=np.random.default_rng(c.seed) if noise else None, progress=self.progress)
@@ -348,7 +351,7 @@ class Pipeline:
             extras = {r.row(label): {"dataset_expert_s": summed_solve_s(times[r.name], edge_times.get(r.name)
                                                                          if label == "COIL" else None), "recipe": r.name}
                       for r in self.recipes for label, _ in METHODS}
-            section_inputs = {"workdir": str(self.workdir), "evaluation_set_size": len(evaluation_set(orbit, None)),
+            section_inputs = {"workdir": project_path(self.workdir), "evaluation_set_size": len(evaluation_set(orbit, None)),
                               "recipes": [{"name": r.name, "expert": expert_label(self._expert_kind(variant, r), c, r),
                                            "expert_time": times[r.name],
                                            **({"edge_expert_time": edge_times[r.name]} if r.name in edge_times else {})}
@@ -363,7 +366,7 @@ class Pipeline:
             write_stages_summary(out / STAGES_FILE, c, warnings=warnings, data_info=data[self.recipes[0].name],
                                  recs=recs, trajectory=trajectory)
             paths = render_published_report(out)  # from the saved files alone, as `fwuav report --results` does
-            return {"paths": {k: str(v) for k, v in paths.items()}}
+            return {"paths": {k: Path(v).relative_to(self.workdir).as_posix() for k, v in paths.items()}}
 
         return self.cache.run(variant=variant, name="report", counter=self._counter(), record_dir=base / "report",
                               out_dir=self.workdir / "report" / variant,

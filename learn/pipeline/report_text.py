@@ -110,9 +110,14 @@ def stages_summary(config: PipelineConfig, *, warnings: list[str], data_info: Ma
     each stage's key, wall time, finish time and summary)."""
     from learn.evaluation import json_ready
 
-    settings = {"trajectory": trajectory, "config": config.to_dict(), "warnings": warnings}
+    from .training_data import project_path
+
+    config_dict = config.to_dict()
+    if config_dict.get("data_dir") is not None:  # a path inside the project is recorded relative to it
+        config_dict["data_dir"] = project_path(config_dict["data_dir"])
+    settings = {"trajectory": trajectory, "config": config_dict, "warnings": warnings}
     return json_ready({
-        "config": config.to_dict(), "warnings": warnings, "data": dict(data_info),
+        "config": config_dict, "warnings": warnings, "data": dict(data_info),
         "stages": {k: {f: v.get(f) for f in ("key", "wall_s", "finished_utc", "info")} for k, v in recs.items()},
         "settings_digest": digest(settings)})
 

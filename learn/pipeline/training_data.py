@@ -23,12 +23,29 @@ from learn.recipe_learner import PAPER_EXPERT_PAIRS, dataset_size as _set_size, 
 from .pipeline_config import PipelineConfig
 
 __all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin_demonstrations", "coil_stage_inputs",
-           "coil_sources", "data_manifest", "built_on_policy",
+           "coil_sources", "data_manifest", "built_on_policy", "project_path", "resolve_project_path",
            "check_recipe_data", "check_recipe_methods", "summed_solve_s",
            "expert_data_dir", "zero_pairs_for", "dataset_expert_time", "missing_dataset"]
 
 #: The committed expert data sets (``data/expert/<variant>``) of a source checkout.
 REPO_DATA = Path(__file__).resolve().parents[2] / "data" / "expert"
+
+
+def project_path(path: str | Path) -> str:
+    """How records name ``path``: relative to the project (``data/expert/consistent``) when it lies
+    inside it, so that a copy of the repository at another path writes the same records and reuses
+    the same stages; else the absolute path the user gave (a directory outside the project)."""
+    p, root = Path(path).absolute(), REPO_DATA.parents[1].absolute()
+    try:
+        return p.relative_to(root).as_posix()
+    except ValueError:
+        return str(p)
+
+
+def resolve_project_path(text: str | Path) -> Path:
+    """The path a record names (:func:`project_path`): a relative one is the project's."""
+    p = Path(text)
+    return p if p.is_absolute() else REPO_DATA.parents[1] / p
 
 def expert_data_dir(config: PipelineConfig, variant: str, recipe: Recipe = PAPER, *, edge: bool = False) -> Path:
     """The expert data-set directory of ``variant`` under ``recipe``: for the paper's recipe
@@ -102,7 +119,7 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, recipe: Recipe
 
     variant = orbit.variant
     data_dir = expert_data_dir(config, variant, recipe) if data_dir is None else Path(data_dir)
-    info: dict[str, Any] = {"data_dir": str(data_dir), "warnings": []}
+    info: dict[str, Any] = {"data_dir": project_path(data_dir), "warnings": []}
     standin = lambda: standin_demonstrations(orbit, n_ics=config.standin_ics, periods=config.standin_periods,  # noqa: E731
                                              seed=config.seed)
     if config.data_source == "lqr":
@@ -151,14 +168,14 @@ def prepare_demonstrations(orbit: Any, config: PipelineConfig, *, recipe: Recipe
         nz = zero_pairs_for(demos.n_expert, m)
         demos = demos.with_zero_pairs(nz)
         info.update(source="committed-partial", n_expert_pairs=n_have, n_zero_pairs=nz, n_full=n_full)
-        info["warnings"].append(f"{incomplete} ({data_dir} is still being generated); trained on the {n_have} finished "
+        info["warnings"].append(f"{incomplete} ({info['data_dir']} is still being generated); trained on the {n_have} finished "
                                 f"MPC expert pairs plus {nz} zero pairs in the set's ratio ({n_zero} per {n_set}); with so "
                                 f"few pairs the policies are not expected to stabilise: this report checks the chain, it is "
                                 f"not a result")
         return demos, info
     demos, counts = standin()
     info.update(counts, source="lqr-standin", n_full=n_full, n_committed_pairs=n_have)
-    info["warnings"].append(f"{incomplete} ({data_dir}; fewer than {config.min_partial_pairs} usable pairs): the quick "
+    info["warnings"].append(f"{incomplete} ({info['data_dir']}; fewer than {config.min_partial_pairs} usable pairs): the quick "
                             f"training data were labelled by the stand-in LQR expert (learn.experts.lqr_expert), NOT the "
                             f"MPC expert: {counts['n_expert_pairs']} expert pairs + {counts['n_zero_pairs']} zero pairs")
     return demos, info
@@ -212,7 +229,7 @@ def coil_sources(variant_dir: Path, recipe: Recipe) -> dict[str, Path]:
 def data_manifest(data_rec: Mapping[str, Any]) -> dict[str, Any] | None:
     """The manifest of the expert data set a data stage read (its record ``data_rec``), or None."""
     data_dir = data_rec.get("info", {}).get("data_dir")
-    man_path = Path(str(data_dir or "")) / "manifest.json"
+    man_path = resolve_project_path(str(data_dir or "")) / "manifest.json"
     return json.loads(man_path.read_text()) if data_dir and man_path.is_file() else None
 
 
@@ -246,7 +263,7 @@ def dataset_expert_time(data_info: Mapping[str, Any]) -> dict[str, Any] | None:
         return None
     from expert.mpc_dataset import load_dataset
 
-    ds = load_dataset(data_info["data_dir"])
+    ds = load_dataset(resolve_project_path(data_info["data_dir"]))
     return {"solve_s": float(np.sum(ds.run_solve_s)), "n_solves": int(ds.run_solve_s.size)}
 
 
