@@ -110,7 +110,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         window = air[p * K:min((p + 1) * K, args.periods * K) + 1]
         print(f"{p:6d}  {p * T:5.3f}   {np.max(window):15.4f}   {at_start[p]:.6e} ({largest[p]:.6e})")
     if integral is not None:
-        z = trajectory.parameters["error_integrals"][-1]
+        z = trajectory.parameters["policy_states"][-1]
         print(f"error integral z at the last decision: [{', '.join(f'{v:.4g}' for v in z)}]")
     print(f"wrote the Meshcat replay to {page} ({page.stat().st_size / 1e6:.1f} MB, {args.slowdown:g}x slower than real time)")
     return {"closed_loop": closed_loop, "trajectory": trajectory, "period_errors": at_start, "largest_errors": largest,

@@ -11,8 +11,8 @@ deviation ``Delta`` (B,6) [rad] carried from the previous period, and for every 
    (:mod:`fwuav_drake.measurement_noise`), or ``X`` without noise;
 2. *decides*: the policy's slopes from the normalised error ``e = tracking_error(X_meas, X_d) / PV``
    (from ``X_meas`` itself for a policy with ``wants_state = True``; from ``[e, z]`` for a policy
-   with an ``error_integral``, whose state ``z`` is updated first and carried like ``Delta``,
-   :mod:`fwuav_drake.error_integral`), or the slopes given;
+   with a controller state, which is updated first and carried like ``Delta``,
+   :func:`fwuav_drake.slope_policies.policy_state`), or the slopes given;
    a row whose slopes are not finite gets status ``POLICY_NONFINITE`` and is not integrated;
 3. *post-processes* them (:func:`fwuav_drake.slope_policies.postprocess_slopes`: zero-sum
    projection and clipping to the bound, each switchable);
@@ -35,11 +35,10 @@ from typing import Sequence
 
 import numpy as np
 
-from .error_integral import policy_error_integral
 from .integrators import METHODS, Trajectory, deviation_from_slopes, integrate, validate_steps_per_period
 from .measurement_noise import MeasurementNoise, measured_states
 from .model import FlappingWingModel
-from .slope_policies import N_CHANNELS, N_SLOPES, SlopePolicy, policy_name, postprocess_slopes, project_zero_sum
+from .slope_policies import N_CHANNELS, N_SLOPES, SlopePolicy, policy_name, policy_state, postprocess_slopes, project_zero_sum
 from .slope_policies import slope_bound as default_slope_bound
 from .tracking import normalised_error, weighted_error_norm
 
@@ -121,8 +120,8 @@ class PeriodOutcome:
             ``X`` (b, n_rec, 18), recorded every ``record_every`` steps), b = rows integrated.
         step_deviations: ``Delta`` at every step start of the integrated rows (K, b, 6) [rad].
         integrated: which rows were integrated (B,) bool.
-        integral: the policy's error integral ``z`` after this period's update (B, n), to carry
-            into the next period; (B, 0) for a policy without one or for given slopes.
+        state: the policy's controller state after this period's update (B, n), to carry into
+            the next period; (B, 0) for a state-feedback policy or for given slopes.
     """
 
     X: np.ndarray
@@ -135,30 +134,30 @@ class PeriodOutcome:
     trajectory: Trajectory | None
     step_deviations: np.ndarray
     integrated: np.ndarray
-    integral: np.ndarray
+    state: np.ndarray
 
 
 def policy_slopes(policy: SlopePolicy, X_meas: np.ndarray, reference_state: np.ndarray, scales: np.ndarray,
-                  period_index: int, integral: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``(raw slopes (n,60) [rad/s], error integral (n,m))`` of the policy for measured states
+                  period_index: int, state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(raw slopes (n,60) [rad/s], controller state (n,m))`` of the policy for measured states
     ``X_meas`` (n,18) at the start of period ``period_index``: it sees the normalised error ``e``
     against ``reference_state`` (18,) with scales ``PV`` (12,), or the states themselves when it
-    has ``wants_state = True``, or ``[e, z]`` with ``z`` updated from ``integral`` (its value
-    before the period, (n,m)) when it has an ``error_integral`` (m = 0 without one). A torch
+    has ``wants_state = True``, or its ``policy_input(e, z)`` with ``z`` its controller state updated
+    from ``state`` (its value before the period, (n,m)) when it has one (m = 0 without one). A torch
     tensor output is converted; a wrong shape raises ``ValueError`` naming the policy and period."""
     n = X_meas.shape[0]
-    spec = policy_error_integral(policy)
+    spec = policy_state(policy)
     if spec is None:
-        if integral is not None and np.size(integral):
-            raise ValueError(f"policy {policy_name(policy)!r} has no error integral, but one was given")
+        if state is not None and np.size(state):
+            raise ValueError(f"policy {policy_name(policy)!r} has no controller state, but one was given")
         inp = X_meas if getattr(policy, "wants_state", False) else normalised_error(X_meas, reference_state, scales)
         z = np.zeros((n, 0))
     else:
-        if integral is None:
-            raise ValueError(f"policy {policy_name(policy)!r} has an error integral: give its state "
-                             "(ErrorIntegral.initial(B) at t = 0)")
+        if state is None:
+            raise ValueError(f"policy {policy_name(policy)!r} has a controller state: give it "
+                             "(its initial(B) at t = 0)")
         e = normalised_error(X_meas, reference_state, scales)
-        z = spec.update(integral, e)
+        z = spec.update(state, e)
         inp = spec.policy_input(e, z)
     out = policy(inp)
     if hasattr(out, "detach"):  # a torch tensor
@@ -208,7 +207,7 @@ def advance_period(
     policy: SlopePolicy | None = None,
     noise_seeds: Sequence[int] | None = None,
     record_every: int | None = None,
-    integral: np.ndarray | None = None,
+    state: np.ndarray | None = None,
 ) -> PeriodOutcome:
     """Advance the states ``X`` (B,18) by one flapping period (see the module docstring).
 
@@ -223,9 +222,9 @@ def advance_period(
         policy: a slope policy, called once on the batch of measured inputs.
         noise_seeds: one noise stream seed per row (needed when ``settings.noise`` is set).
         record_every: record the trajectory every this many steps (default: the period end only).
-        integral: for a policy with an ``error_integral``: its state ``z`` before this period
-            (B, n), zeros at ``t = 0`` (:meth:`~fwuav_drake.error_integral.ErrorIntegral.initial`);
-            the updated one is the outcome's ``integral``.
+        state: for a policy with a controller state (:func:`~fwuav_drake.slope_policies.policy_state`):
+            its value before this period (B, n), its ``initial(B)`` at ``t = 0``; the updated one
+            is the outcome's ``state``.
     """
     X = np.asarray(X, dtype=float)
     B = X.shape[0]
@@ -244,10 +243,10 @@ def advance_period(
         raise ValueError("measurement noise needs noise_seeds (one per state)")
     if policy is not None:
         Xm = X if settings.noise is None else measured_states(X, settings.noise, noise_seeds, k, scales)
-        raw, z = policy_slopes(policy, Xm, reference_state, scales, k, integral)
+        raw, z = policy_slopes(policy, Xm, reference_state, scales, k, state)
     else:
-        if integral is not None:
-            raise ValueError("an error integral belongs to a policy, not to given slopes")
+        if state is not None:
+            raise ValueError("a controller state belongs to a policy, not to given slopes")
         raw = np.asarray(slopes, dtype=float)
         if raw.shape != (B, N_SLOPES):
             raise ValueError(f"slopes must have shape ({B}, {N_SLOPES}), got {raw.shape}")
@@ -261,7 +260,7 @@ def advance_period(
     if not np.any(integrated):
         return PeriodOutcome(X=X_end, deviation=d_end, raw_slopes=raw, applied_slopes=applied, clipped=clipped,
                              error=error, status=status, trajectory=None, step_deviations=np.zeros((K, 0, N_CHANNELS)),
-                             integrated=integrated, integral=z)  # fmt: skip
+                             integrated=integrated, state=z)  # fmt: skip
     rows = None if np.all(integrated) else np.flatnonzero(integrated)
     take = (lambda a: a) if rows is None else (lambda a: a[rows])  # noqa: E731
     u, active = _apply(take(raw), settings, settings.bound_for(model))
@@ -276,4 +275,4 @@ def advance_period(
     X_end[sel], d_end[sel], applied[sel], clipped[sel], error[sel], status[sel] = Xn, d_next, u, active, e, st
     return PeriodOutcome(X=X_end, deviation=d_end, raw_slopes=raw, applied_slopes=applied, clipped=clipped,
                          error=error, status=status, trajectory=traj, step_deviations=d_steps, integrated=integrated,
-                         integral=z)
+                         state=z)

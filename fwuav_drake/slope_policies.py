@@ -27,6 +27,7 @@ import numpy as np
 from .integrators import N_SEGMENTS
 
 __all__ = [
+    "policy_state",
     "N_CHANNELS",
     "N_SLOPES",
     "SlopePolicy",
@@ -141,6 +142,26 @@ def postprocess_slopes(
     if clip:
         return np.clip(s, -b, b)
     return s.copy()
+
+
+def policy_state(policy: Any) -> Any:
+    """The controller state of a stateful policy, or None for a state-feedback one.
+
+    A policy opts in by an attribute ``controller_state``: an object with ``size`` (n, entries of
+    the state), ``initial(B)`` (the state before the first period, (B, n)), ``update(state,
+    errors)`` (the state after this period's normalised errors (B, 12), called once per period at
+    its start, before the decision) and ``policy_input(errors, state)`` (what the policy is called
+    on). The core carries the state like ``Delta`` and knows nothing else of it. A policy that
+    wants the states (``wants_state``) and a controller state at once is refused (``TypeError``)."""
+    spec = getattr(policy, "controller_state", None)
+    if spec is None:
+        return None
+    missing = [m for m in ("size", "initial", "update", "policy_input") if not hasattr(spec, m)]
+    if missing:
+        raise TypeError(f"a policy's controller_state needs {', '.join(missing)} ({type(spec).__name__} has not)")
+    if getattr(policy, "wants_state", False):
+        raise TypeError("a policy cannot want the state (wants_state) and carry a controller state at once")
+    return spec
 
 
 def policy_name(policy: Any) -> str:

@@ -8,7 +8,7 @@ code runs on load)::
     architecture, algorithm, hyperparameters, variant, orbit (fingerprint), scales (PV),
     dataset_fingerprint, package_version, history, checksum (SHA-256 of the state_dict bytes).
 
-A policy with an error integral (issue 19, ``fwuav_drake.error_integral``) is the second kind:
+A policy with an error integral (issue 19, ``learn.error_integral``) is the second kind:
 ``format_version: 2`` and ``error_integral: {"channels": [...], "leak": x}`` (JSON text), its
 network with ``12 + n`` inputs. State-feedback policies are still written as version 1, byte for
 byte as before; a reader of version 1 only refuses a version-2 file in one line.
@@ -222,7 +222,7 @@ def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str
     meta = _metadata(payload)
     spec = None
     if "error_integral" in meta:
-        from fwuav_drake.error_integral import ErrorIntegral
+        from learn.error_integral import ErrorIntegral
 
         try:
             spec = ErrorIntegral.from_dict(meta["error_integral"])

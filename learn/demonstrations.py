@@ -6,7 +6,7 @@ that period [rad/s], segment-major (entry ``6 s + j`` is channel ``j`` on segmen
 ``is_zero_pair`` marks the appended zero-input/zero-target pairs (``decisions.md``: ``N_0 = 300``).
 ``metadata`` records what the set belongs to (model variant, orbit fingerprint, scales,
 provenance); :attr:`Demonstrations.fingerprint` is a SHA-256 of the arrays. A set for a policy with
-an error integral (issue 19, :mod:`fwuav_drake.error_integral`) records it in
+an error integral (issue 19, :mod:`learn.error_integral`) records it in
 ``metadata["error_integral"]`` and its inputs are ``[e, z]`` (N, 12 + n).
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from fwuav_drake.error_integral import ErrorIntegral
+from learn.error_integral import ErrorIntegral
 from fwuav_drake.fileio import atomic_savez
 
 __all__ = ["Demonstrations", "load_demonstrations", "load_training_set", "save_demonstrations",

@@ -2,7 +2,7 @@
 disturbances it is trained under.
 
 A learned policy whose input is ``[e, z]`` (the 12 normalised errors and ``n`` error integrals,
-:mod:`fwuav_drake.error_integral`) is a :class:`~learn.learned_policy.LearnedPolicy` with an
+:mod:`learn.error_integral`) is a :class:`~learn.learned_policy.LearnedPolicy` with an
 ``error_integral``; the closed loops (the core's period, the Drake controller) carry ``z``.
 
 Why the training needs more than the paper's data: an expert demonstration gives ``(e, u)`` and
@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from fwuav_drake.disturbances import Disturbance, PlantPerturbation
-from fwuav_drake.error_integral import ErrorIntegral
+from learn.error_integral import ErrorIntegral
 from fwuav_drake.validation import check_float
 
 from .demonstrations import Demonstrations, expert_dataset_metadata

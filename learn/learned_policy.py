@@ -2,7 +2,7 @@
 
 :class:`LearnedPolicy` is the callable the Drake ``PeriodicPolicyController`` and the batched evaluators
 take (``fwuav_drake.slope_policies``): normalised errors ``(B,12)`` -> raw slopes ``(B,60)`` [rad/s],
-NumPy in and out. A policy with an ``error_integral`` (:mod:`fwuav_drake.error_integral`, issue 19)
+NumPy in and out. A policy with an ``error_integral`` (:mod:`learn.error_integral`, issue 19)
 takes ``[e, z]`` ``(B,12+n)``; the closed loops carry its state ``z``. The controller applies the zero-sum projection and clipping of
 ``decisions.md``; :meth:`LearnedPolicy.applied_slopes` does the same for code that integrates directly.
 """
@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from fwuav_drake.error_integral import ErrorIntegral
+from learn.error_integral import ErrorIntegral
 from fwuav_drake.slope_policies import postprocess_slopes
 from fwuav_drake.tracking import normalised_error
 
@@ -70,6 +70,12 @@ class LearnedPolicy:
         self.hyperparameters = dict(hyperparameters or {})
         self.dataset_fingerprint = dataset_fingerprint
         self.history = history
+
+    @property
+    def controller_state(self) -> ErrorIntegral | None:
+        """The core's hook for a stateful policy (:func:`fwuav_drake.slope_policies.policy_state`):
+        the error integral, or None for state feedback."""
+        return self.error_integral
 
     @property
     def ensemble_members(self) -> int:

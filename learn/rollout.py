@@ -22,7 +22,7 @@ from typing import Any, Callable
 import numpy as np
 
 from fwuav_drake.closed_loop_period import PeriodSettings, advance_period
-from fwuav_drake.error_integral import policy_error_integral
+from fwuav_drake.slope_policies import policy_state
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.slope_policies import slope_bound
 from fwuav_drake.tracking import normalised_error, perturb_states, sample_unit_blocks
@@ -104,7 +104,7 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
     alive; ``model`` is the plant."""
     if (controller is None) == (policy is None):
         raise ValueError("give exactly one of controller and policy")
-    spec = None if policy is None else policy_error_integral(policy)
+    spec = None if policy is None else policy_state(policy)
     K = steps_per_period or orbit.steps_per_period
     b = slope_bound(model.frequency) if bound is None else float(bound)
     settings = PeriodSettings(steps_per_period=K, zero_sum_projection=zero_sum_projection, clip=clip, slope_bound=b)
@@ -136,10 +136,10 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
         tic = time.perf_counter()
         if policy is not None:  # the policy's decision is inside the core's period (timed as simulation)
             out = advance_period(model, X[ok], delta[ok], period_index=p, settings=settings, reference_state=orbit.X0,
-                                 scales=orbit.scales, policy=policy, integral=None if spec is None else z[ok])
+                                 scales=orbit.scales, policy=policy, state=None if spec is None else z[ok])
             if not np.all(out.integrated):
                 raise ValueError(f"the policy returned non-finite slopes in period {p}")
-            integrals[ok, p] = z[ok] = out.integral
+            integrals[ok, p] = z[ok] = out.state
         else:
             raw = np.asarray(controller(X[ok], errors[ok, p], p), dtype=float)
             t_ctl += time.perf_counter() - tic

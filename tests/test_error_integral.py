@@ -1,5 +1,5 @@
-"""The integral-of-error controller state (issue 19): the update rule, the core's closed-loop period
-carrying it, the Drake controller holding it as discrete state (pinned against the period), the
+"""The integral-of-error controller state (issue 19, ``learn.error_integral``): the update rule, the
+core's closed-loop period carrying it through its one hook for a stateful policy, the Drake controller holding it as discrete state (pinned against the period), the
 evaluator and the roll-outs."""
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from fwuav_drake.closed_loop_period import PeriodSettings, advance_period
-from fwuav_drake.error_integral import ErrorIntegral, policy_error_integral
+from fwuav_drake.slope_policies import policy_state
+from learn.error_integral import ErrorIntegral
 from fwuav_drake.measurement_noise import MeasurementNoise
 from fwuav_drake.tracking import normalised_error, perturb_states, sample_unit_blocks
 from test_closed_loop_period import GainPolicy  # the recording gain policy of the period's own tests
@@ -20,7 +21,7 @@ class IntegralGainPolicy(GainPolicy):
 
     def __init__(self, gain, spec):
         super().__init__(gain)
-        self.error_integral = spec
+        self.controller_state = spec  # the core's hook for a stateful policy
 
 
 @pytest.fixture(scope="module")
@@ -47,10 +48,10 @@ def test_the_update_rule_and_its_checks():
         spec.update(np.zeros((5, 2)), e)
 
     class Both:
-        wants_state, error_integral = True, spec
+        wants_state, controller_state = True, spec
 
     with pytest.raises(TypeError, match="wants_state"):
-        policy_error_integral(Both())
+        policy_state(Both())
 
 
 def test_the_period_sums_the_measured_error_and_the_policy_sees_it(reference_orbit, starts):
@@ -71,22 +72,22 @@ def test_the_period_sums_the_measured_error_and_the_policy_sees_it(reference_orb
         measured.append(normalised_error(measured_states(X, noise, seeds, k, reference_orbit.scales),
                                          reference_orbit.X0, reference_orbit.scales))
         out = advance_period(model, X, delta, period_index=k, settings=settings, policy=pol, noise_seeds=seeds,
-                             integral=z, reference_state=reference_orbit.X0, scales=reference_orbit.scales)
-        X, delta, z = out.X, out.deviation, out.integral
+                             state=z, reference_state=reference_orbit.X0, scales=reference_orbit.scales)
+        X, delta, z = out.X, out.deviation, out.state
     seen = np.stack(pol.inputs)  # (periods, B, 15)
     np.testing.assert_array_equal(seen[:, :, :12], np.stack(measured))
     np.testing.assert_allclose(seen[:, :, 12:], np.cumsum(np.stack(measured)[:, :, :3], axis=0), rtol=1e-14, atol=1e-15)
     np.testing.assert_array_equal(z, seen[-1, :, 12:])
     loop = {"reference_state": reference_orbit.X0, "scales": reference_orbit.scales}
-    with pytest.raises(ValueError, match="has an error integral: give its state"):
+    with pytest.raises(ValueError, match="has a controller state: give it"):
         advance_period(model, starts, np.zeros((3, 6)), period_index=0, settings=PeriodSettings(steps_per_period=K),
                        policy=pol, **loop)
-    with pytest.raises(ValueError, match="has no error integral"):
+    with pytest.raises(ValueError, match="has no controller state"):
         advance_period(model, starts, np.zeros((3, 6)), period_index=0, settings=PeriodSettings(steps_per_period=K),
-                       policy=lambda e: np.zeros((len(e), 60)), integral=np.zeros((3, 3)), **loop)
+                       policy=lambda e: np.zeros((len(e), 60)), state=np.zeros((3, 3)), **loop)
     with pytest.raises(ValueError, match="belongs to a policy"):
         advance_period(model, starts, np.zeros((3, 6)), period_index=0, settings=PeriodSettings(steps_per_period=K),
-                       slopes=np.zeros((3, 60)), integral=np.zeros((3, 3)), **loop)
+                       slopes=np.zeros((3, 60)), state=np.zeros((3, 3)), **loop)
 
 
 @pytest.mark.parametrize("noisy", [False, True])
@@ -101,19 +102,19 @@ def test_the_drake_controller_holds_z_as_discrete_state_like_the_period(referenc
     settings = PeriodSettings(steps_per_period=K, noise=MeasurementNoise(kind="radial", scale=1e-2) if noisy else None)
     cl = systems.build_closed_loop(orbit=reference_orbit, policy=IntegralGainPolicy(gain, spec), steps_per_period=K,
                                    **options)
-    assert cl.controller.error_integral_output.size() == 4
+    assert cl.controller.policy_state_output.size() == 4
     traj = systems.simulate(cl, starts[0], periods=periods, record_every=K)
     e_diagram = np.array(traj.parameters["policy_errors"])
-    z_diagram = np.array(traj.parameters["error_integrals"])
+    z_diagram = np.array(traj.parameters["policy_states"])
     np.testing.assert_array_equal(z_diagram, spec.along(e_diagram))  # the one rule, bit for bit
     pol = IntegralGainPolicy(gain, spec)
     X, delta, z = starts[0][None], np.zeros((1, 6)), spec.initial(1)
     states, zs = [X[0]], []
     for k in range(periods):
         out = advance_period(reference_orbit.model(), X, delta, period_index=k, settings=settings, policy=pol,
-                             noise_seeds=[seed] if noisy else None, integral=z, reference_state=reference_orbit.X0,
+                             noise_seeds=[seed] if noisy else None, state=z, reference_state=reference_orbit.X0,
                              scales=reference_orbit.scales)
-        X, delta, z = out.X, out.deviation, out.integral
+        X, delta, z = out.X, out.deviation, out.state
         states.append(X[0])
         zs.append(z[0])
     np.testing.assert_array_equal(np.array(zs), spec.along(np.vstack(pol.inputs)[:, :12]))

@@ -14,7 +14,7 @@ import torch
 
 from _meshcat_pages import animation_tracks, browser_path, check_insect_framed, html_commands, screenshot
 from fwuav_drake.disturbances import OneCosineGust
-from fwuav_drake.error_integral import ErrorIntegral
+from learn.error_integral import ErrorIntegral
 from learn.checkpoints import load_policy, load_policy_on_its_orbit, read_policy_metadata, save_policy
 from learn.evaluation import ClosedLoopConfig, simulate_closed_loop
 from learn.integral_policy import with_error_integral
@@ -84,9 +84,9 @@ def test_an_error_integral_checkpoint_flies_with_z_as_controller_state(example, 
     assert read_policy_metadata(path)["kind"] == "integral"
     run = example.main(["--policy", str(path), *SHORT, "--out", str(tmp_path / "integral.html")])
     controller = run["closed_loop"].controller
-    assert controller.error_integral == spec and controller.error_integral_index is not None
+    assert controller.policy_state == spec and controller.policy_state_index is not None
     params = run["trajectory"].parameters
-    z = np.array(params["error_integrals"])
+    z = np.array(params["policy_states"])
     np.testing.assert_allclose(z, spec.along(np.array(params["policy_errors"])), rtol=0, atol=1e-12)
     assert np.max(np.abs(z)) > 0.1
     loaded = load_policy(path, orbit=orbit)

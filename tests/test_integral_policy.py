@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from fwuav_drake.disturbances import Disturbance
-from fwuav_drake.error_integral import ErrorIntegral
+from learn.error_integral import ErrorIntegral
 from learn.algorithms import BC, DART, DAgger
 from learn.checkpoints import load_policy, read_policy_metadata, save_policy
 from learn.demonstrations import Demonstrations, load_demonstrations, save_demonstrations, synthetic_demonstrations

@@ -207,7 +207,7 @@ def simulate_diagram(
     The returned :class:`Trajectory` has ``t`` (N,), ``X`` (N,18), ``delta`` (N,6) sampled every
     ``record_every`` steps (and at the end); ``parameters`` records the model, the engine, the
     policy and, with a controller, the per-period ``applied_slopes`` (P,60), ``raw_slopes`` and
-    ``policy_errors`` (P,12), for a policy with an error integral ``error_integrals`` (P,n), and
+    ``policy_errors`` (P,12), for a policy with a controller state ``policy_states`` (P,n), and
     for a disturbed plant ``disturbance`` (its JSON mapping). ``progress``: optional callable
     ``progress(period_done, periods)``.
     A diverging run carries NaN from that point on; it never raises mid-run. (The model's
@@ -230,7 +230,7 @@ def simulate_diagram(
     cl.plant.SetState(cl.plant.GetMyContextFromRoot(context), X0)
     simulator.Initialize()
     K, h = cl.plant.steps_per_period, cl.plant.time_step
-    applied, raw, errors, integrals = [], [], [], []
+    applied, raw, errors, states = [], [], [], []
     ctrl_context = None if cl.controller is None else cl.controller.GetMyContextFromRoot(context)
     for p in range(P):
         # Event times are (step index) * h exactly; stop at the next period start before its events.
@@ -239,8 +239,8 @@ def simulate_diagram(
             applied.append(np.array(ctrl_context.get_discrete_state(cl.controller.slopes_index).get_value()))
             raw.append(np.array(ctrl_context.get_discrete_state(cl.controller.raw_slopes_index).get_value()))
             errors.append(np.array(ctrl_context.get_discrete_state(cl.controller.policy_error_index).get_value()))
-            if cl.controller.error_integral_index is not None:
-                integrals.append(np.array(ctrl_context.get_discrete_state(cl.controller.error_integral_index).get_value()))
+            if cl.controller.policy_state_index is not None:
+                states.append(np.array(ctrl_context.get_discrete_state(cl.controller.policy_state_index).get_value()))
         if progress is not None:
             progress(p + 1, P)
     slog = cl.state_logger.FindLog(context)
@@ -273,8 +273,9 @@ def simulate_diagram(
             noise_seed=c.noise_seed, applied_slopes=np.array(applied).tolist(),
             raw_slopes=np.array(raw).tolist(), policy_errors=np.array(errors).tolist(),
         )  # fmt: skip
-        if c.error_integral is not None:
-            params.update(error_integral=c.error_integral.to_dict(), error_integrals=np.array(integrals).tolist())
+        if c.policy_state is not None:
+            spec = c.policy_state.to_dict() if hasattr(c.policy_state, "to_dict") else type(c.policy_state).__name__
+            params.update(policy_state=spec, policy_states=np.array(states).tolist())
     else:
         params["policy"] = "open-loop-slopes"
     return Trajectory(t=t[keep], X=X[keep], variant=cl.model.variant, parameters=params, delta=D[keep])

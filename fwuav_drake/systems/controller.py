@@ -7,10 +7,9 @@ from typing import Any
 import numpy as np
 from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
 
-from ..error_integral import policy_error_integral
 from ..integrators import N_SEGMENTS, validate_steps_per_period
 from ..measurement_noise import NOISE_KINDS, MeasurementNoise, measured_states, period_noise
-from ..slope_policies import N_SLOPES, SlopePolicy, policy_name, postprocess_slopes, slope_bound as default_slope_bound
+from ..slope_policies import N_SLOPES, SlopePolicy, policy_name, policy_state, postprocess_slopes, slope_bound as default_slope_bound
 from ..state import STATE_SIZE
 from ..tracking import normalised_error
 from .schedule import step_index
@@ -33,9 +32,9 @@ class PeriodicPolicyController(LeafSystem):
 
     Args:
         policy: callable mapping normalised errors (B,12) to slopes (B,60) [rad/s]; a policy
-            with ``wants_state = True`` receives measured states (B,18) instead, one with an
-            ``error_integral`` (:mod:`fwuav_drake.error_integral`) ``[e, z]`` (B,12+n), ``z``
-            held as discrete state (zeros at the start) and updated at each decision.
+            with ``wants_state = True`` receives measured states (B,18) instead, one with a
+            controller state (:func:`~fwuav_drake.slope_policies.policy_state`) its
+            ``policy_input(e, z)``, ``z`` held as discrete state and updated at each decision.
         reference_state: the orbit's phase-0 state ``X_d`` (18,).
         scales: perturbation scales ``PV`` (12,) [m, rad, m/s, rad/s].
         period: the plant's flapping period ``T`` [s], the decision clock (once per stroke);
@@ -56,8 +55,8 @@ class PeriodicPolicyController(LeafSystem):
 
     Ports: input ``state`` (18); outputs ``slopes`` (60, applied, segment-major) [rad/s],
     ``raw_slopes`` (60, the policy's output), ``policy_error`` (12, the normalised error the
-    decision was made from, noise included) and, for a policy with an error integral only,
-    ``error_integral`` (n, the ``z`` the decision saw). All outputs come from discrete state.
+    decision was made from, noise included) and, for a policy with a controller state only,
+    ``policy_state`` (n, the ``z`` the decision saw). All outputs come from discrete state.
 
     The decision is an *unrestricted* periodic update at the plant's step times (gated to the
     first step of each period). Drake's simulator runs unrestricted updates before the discrete
@@ -86,7 +85,7 @@ class PeriodicPolicyController(LeafSystem):
         self.policy = policy
         self.policy_label = policy_name(policy)
         self.wants_state = bool(getattr(policy, "wants_state", False))
-        self.error_integral = policy_error_integral(policy)
+        self.policy_state = policy_state(policy)
         X_d = np.asarray(reference_state, dtype=float)
         if X_d.shape != (STATE_SIZE,) or not np.all(np.isfinite(X_d)):
             raise ValueError(f"reference_state must be a finite 18-vector, got shape {X_d.shape}")
@@ -114,16 +113,16 @@ class PeriodicPolicyController(LeafSystem):
         self.slopes_index = self.DeclareDiscreteState(N_SLOPES)
         self.raw_slopes_index = self.DeclareDiscreteState(N_SLOPES)
         self.policy_error_index = self.DeclareDiscreteState(12)
-        self.error_integral_index = self.error_integral_output = None
-        if self.error_integral is not None:
-            self.error_integral_index = self.DeclareDiscreteState(self.error_integral.size)
+        self.policy_state_index = self.policy_state_output = None
+        if self.policy_state is not None:
+            self.policy_state_index = self.DeclareDiscreteState(self.policy_state.initial(1)[0])
         self.state_input = self.DeclareVectorInputPort("state", STATE_SIZE)
         # State output ports are computed in C++ (no Python callback per evaluation).
         self.slopes_output = self.DeclareStateOutputPort("slopes", self.slopes_index)
         self.raw_slopes_output = self.DeclareStateOutputPort("raw_slopes", self.raw_slopes_index)
         self.policy_error_output = self.DeclareStateOutputPort("policy_error", self.policy_error_index)
-        if self.error_integral is not None:
-            self.error_integral_output = self.DeclareStateOutputPort("error_integral", self.error_integral_index)
+        if self.policy_state is not None:
+            self.policy_state_output = self.DeclareStateOutputPort("policy_state", self.policy_state_index)
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.time_step, 0.0, self.DoCalcPolicyDecision)
 
     @classmethod
@@ -156,11 +155,11 @@ class PeriodicPolicyController(LeafSystem):
         return measured_states(X[None], self.noise_model, [self.noise_seed], period_index, self.scales)[0]
 
     def decide(self, X: np.ndarray, period_index: int, time: float = float("nan"),
-               integral: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               policy_state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(normalised error (12,), raw slopes (60,), applied slopes (60,))`` for the measured
         state ``X`` (18,) at the start of period ``period_index``; raises ``ValueError`` naming the
-        period and the policy if the policy's output is malformed. A policy with an error
-        integral needs ``integral``, its ``z`` already updated with this period's error (the
+        period and the policy if the policy's output is malformed. A policy with a
+        controller state needs ``policy_state``, already updated with this period's error (the
         periodic update does that first)."""
         X = np.asarray(X, dtype=float)
         if not np.all(np.isfinite(X)):  # diverged: no decision; NaN propagates as in the integrator
@@ -168,10 +167,10 @@ class PeriodicPolicyController(LeafSystem):
             return np.full(12, np.nan), nan, nan
         X = self.measured_state(X, period_index)
         err = normalised_error(X, self.reference_state, self.scales)
-        if self.error_integral is not None:
-            if integral is None:
-                raise ValueError(f"policy {self.policy_label!r} has an error integral: decide needs its state")
-            inp = self.error_integral.policy_input(err[None, :], np.asarray(integral, dtype=float).reshape(1, -1))
+        if self.policy_state is not None:
+            if policy_state is None:
+                raise ValueError(f"policy {self.policy_label!r} has a controller state: decide needs it")
+            inp = self.policy_state.policy_input(err[None, :], np.asarray(policy_state, dtype=float).reshape(1, -1))
         else:
             inp = X[None, :] if self.wants_state else err[None, :]
         where = f"at period {period_index} (t = {time:.6g} s)"
@@ -205,12 +204,12 @@ class PeriodicPolicyController(LeafSystem):
         X = self.state_input.Eval(context)
         p = k // self.steps_per_period
         z = None
-        if self.error_integral is not None:  # z_k from z_{k-1} and this period's (measured) error
-            z_prev = context.get_discrete_state(self.error_integral_index).get_value()
+        if self.policy_state is not None:  # z_k from z_{k-1} and this period's (measured) error
+            z_prev = context.get_discrete_state(self.policy_state_index).get_value()
             err = normalised_error(self.measured_state(X, p), self.reference_state, self.scales)
-            z = self.error_integral.update(z_prev[None, :], err[None, :])[0]
-            state.get_mutable_discrete_state(self.error_integral_index).SetFromVector(z)
-        err, raw, applied = self.decide(X, p, context.get_time(), integral=z)
+            z = self.policy_state.update(z_prev[None, :], err[None, :])[0]
+            state.get_mutable_discrete_state(self.policy_state_index).SetFromVector(z)
+        err, raw, applied = self.decide(X, p, context.get_time(), policy_state=z)
         state.get_mutable_discrete_state(self.policy_error_index).SetFromVector(err)
         state.get_mutable_discrete_state(self.raw_slopes_index).SetFromVector(raw)
         state.get_mutable_discrete_state(self.slopes_index).SetFromVector(applied)

@@ -55,7 +55,7 @@ def _channels_flag(text: str) -> tuple[int, ...]:
         return (0, 1, 2)
     try:
         channels = tuple(int(c) for c in text.split(","))
-        from fwuav_drake.error_integral import ErrorIntegral
+        from learn.error_integral import ErrorIntegral
 
         ErrorIntegral(channels=channels)
     except ValueError as err:
@@ -90,7 +90,7 @@ def _check(args: argparse.Namespace) -> None:
     if args.ensemble is not None and args.error_integral is not None:
         raise ValueError("--ensemble: an ensemble policy takes the 12 errors only (no --error-integral)")
     if args.error_integral is not None:
-        from fwuav_drake.error_integral import ErrorIntegral
+        from learn.error_integral import ErrorIntegral
 
         ErrorIntegral(channels=args.error_integral, leak=args.integral_leak or 0.0)
 
@@ -141,7 +141,7 @@ def _demonstrations(demos: Any, args: argparse.Namespace) -> Any:
     demonstrations file that already holds the same integral as it is."""
     if args.error_integral is None:
         return demos
-    from fwuav_drake.error_integral import ErrorIntegral
+    from learn.error_integral import ErrorIntegral
     from learn.integral_policy import integral_demonstrations
 
     spec = ErrorIntegral(channels=args.error_integral, leak=args.integral_leak or 0.0)

@@ -46,7 +46,7 @@ from fwuav_drake.closed_loop_period import (
     divergence_status,
 )
 from fwuav_drake.disturbances import Disturbance
-from fwuav_drake.error_integral import policy_error_integral
+from fwuav_drake.slope_policies import policy_state
 from fwuav_drake.fileio import atomic_savez
 from fwuav_drake.measurement_noise import MeasurementNoise, run_noise_seed
 from fwuav_drake.model import FlappingWingModel
@@ -173,7 +173,7 @@ def evaluate_batch(
     Args:
         policy: (b,12) normalised errors -> (b,60) slopes [rad/s]; called once per period with the
             rows still alive (a policy with an ``error_integral`` gets ``[e, z]``, its state ``z``
-            carried per run, :mod:`fwuav_drake.error_integral`).
+            carried per run, :mod:`learn.error_integral`).
         orbit: the reference orbit (``X_d`` = its phase-0 state, ``PV`` = its scales).
         X0: initial states (B,18).
         config: closed-loop settings.
@@ -209,7 +209,7 @@ def evaluate_batch(
     diverged_period = np.full(B, -1, dtype=np.int32)
     clipped = np.zeros(B, dtype=np.int32)
     delta = np.zeros((B, N_CHANNELS))
-    spec = policy_error_integral(policy)  # its state z is carried like delta (none: None)
+    spec = policy_state(policy)  # its controller state z is carried like delta (none: None)
     integral = None if spec is None else spec.initial(B)
     errors[:, 0], status = divergence_status(X, Xd, pv, config.divergence_threshold)
     diverged_period[status != OK] = 0
@@ -238,7 +238,7 @@ def evaluate_batch(
             seeds = None if run_seeds is None else [run_seeds[i] for i in alive]
             out = advance_period(model, X[alive], delta[alive], period_index=k, settings=settings, reference_state=Xd,
                                  scales=pv, policy=policy, noise_seeds=seeds,
-                                 integral=None if integral is None else integral[alive])  # fmt: skip
+                                 state=None if integral is None else integral[alive])  # fmt: skip
             status[alive] = out.status
             ended = out.status != OK
             diverged_period[alive[ended]] = np.where(out.status[ended] == POLICY_NONFINITE, k, k + 1)
@@ -246,7 +246,7 @@ def evaluate_batch(
                 break
             X[alive], delta[alive] = out.X, out.deviation
             if integral is not None:
-                integral[alive] = out.integral
+                integral[alive] = out.state
             clipped[alive] += out.clipped
             errors[alive, k + 1] = out.error
             if checkpoint is not None and (k + 1) % checkpoint_every == 0 and k + 1 < P:

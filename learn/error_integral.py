@@ -20,10 +20,13 @@ offset is exactly what a steady force leaves behind a state feedback (the same c
 position-integral term of the MPC's objective). Yaw (channel 5) is not needed for the force
 balance and can be added for a steady yaw moment.
 
-A policy opts in by an attribute ``error_integral`` (an :class:`ErrorIntegral`). The core's
-closed-loop period (:func:`fwuav_drake.closed_loop_period.advance_period`) and the Drake
-``PeriodicPolicyController`` (``z`` as discrete state) both update ``z`` with :meth:`ErrorIntegral.update`,
-the one implementation.
+An :class:`ErrorIntegral` is a controller state in the core's sense
+(:func:`fwuav_drake.slope_policies.policy_state`: ``size``, ``initial``, ``update``,
+``policy_input``): a :class:`learn.learned_policy.LearnedPolicy` with one offers it as its
+``controller_state``, and the core's closed-loop period and the Drake ``PeriodicPolicyController``
+(``z`` as discrete state) carry it without knowing what it is, through :meth:`ErrorIntegral.update`,
+the one implementation. No shipped policy uses it (``lab/NOTES.md``, "Error integral"); its
+training options are ``fwuav lab train --error-integral``.
 """
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["ErrorIntegral", "POSITION_CHANNELS", "policy_error_integral", "N_ERRORS"]
+__all__ = ["ErrorIntegral", "POSITION_CHANNELS", "N_ERRORS"]
 
 #: Entries of the normalised tracking error (``fwuav_drake.tracking.normalised_error``).
 N_ERRORS = 12
@@ -117,18 +120,3 @@ class ErrorIntegral:
         if not isinstance(data, Mapping) or set(data) - {"channels", "leak"} or "channels" not in data:
             raise ValueError(f"an error integral is {{'channels': [...], 'leak': x}}, got {data!r}")
         return cls(channels=tuple(data["channels"]), leak=data.get("leak", 0.0))
-
-
-def policy_error_integral(policy: Any) -> ErrorIntegral | None:
-    """The policy's :class:`ErrorIntegral` (its ``error_integral`` attribute), or None for a
-    state-feedback policy; a policy that wants states and an integral, or a wrong attribute, is
-    refused (``TypeError``)."""
-    spec = getattr(policy, "error_integral", None)
-    if spec is None:
-        return None
-    if not isinstance(spec, ErrorIntegral):
-        raise TypeError(f"a policy's error_integral must be a fwuav_drake.error_integral.ErrorIntegral, "
-                        f"got {type(spec).__name__}")
-    if getattr(policy, "wants_state", False):
-        raise TypeError("a policy cannot want the state (wants_state) and an error integral at once")
-    return spec
