@@ -71,7 +71,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="DAgger/DART: the MPC expert's integration steps per period (default: its own, 100)")
     p.add_argument("--mpc-iterations", type=int_flag(minimum=1), default=None,
                    help="DAgger/DART: the MPC expert's iteration limit (SQP iterations of its default solver; default: its own)")
-    g = p.add_argument_group("disturbed plants (DAgger; the robust policy, docs/learning.md 'Robustness')")
+    g = p.add_argument_group("disturbed plants (DAgger; the robust policy, lab/NOTES.md 'Robustness')")
     g.add_argument("--disturbed-plants", type=int_flag(minimum=1), default=None, metavar="N",
                    help="each iteration draws N plants with a random steady wind and thorax mass and deals the "
                         "roll-outs to them (default: the nominal plant)")
