@@ -61,8 +61,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hidden", type=int_flag(minimum=1), default=None,
                    help="hidden units (default 36; DAgger 60; a recipe's own size)")
     p.add_argument("--epochs", type=int_flag(minimum=1), default=25, help="trainer epochs per fit (default 25)")
-    p.add_argument("--iterations", type=int_flag(minimum=1), default=5, help="algorithm iterations (COIL, DAgger, DART; default 5)")
-    p.add_argument("--periods", type=int_flag(minimum=1), default=5, help="DAgger/DART roll-out periods (default 5)")
+    p.add_argument("--iterations", type=int_flag(minimum=1), default=None, help="algorithm iterations (COIL, DAgger, DART; default 5)")
+    p.add_argument("--periods", type=int_flag(minimum=1), default=None, help="DAgger/DART roll-out periods (default 5)")
     p.add_argument("--directions", type=int_flag(minimum=1), default=None, help="DAgger/DART initial directions (default 10 / 15)")
     p.add_argument("--workers", type=int_flag(minimum=0, maximum=1024), default=0, help="processes for expert labels (DAgger/DART; 0: in-process)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
@@ -116,9 +116,9 @@ def _refuse_senseless(args: argparse.Namespace) -> None:
                         ("--mpc-iterations", args.mpc_iterations), ("--directions", args.directions)):
         if value is not None and not interactive:
             raise ValueError(f"{flag} sets the expert or roll-outs of dagger/dart; {args.algorithm} has none")
-    if args.periods != 5 and not interactive:
+    if args.periods is not None and not interactive:
         raise ValueError(f"--periods sets the roll-outs of dagger/dart; {args.algorithm} has none")
-    if args.iterations != 5 and args.algorithm == "bc":
+    if args.iterations is not None and args.algorithm == "bc":
         raise ValueError("--iterations sets COIL's, DAgger's or DART's iterations; bc has none")
     if args.workers and not interactive:
         raise ValueError(f"--workers runs expert labels of dagger/dart; {args.algorithm} has none")
@@ -204,11 +204,12 @@ def run(args: argparse.Namespace, hooks: TrainHooks = TrainHooks()) -> int:
         kw.update(hooks.settings(args))
     train_kw: dict[str, Any] = {}
     with contextlib.ExitStack() as stack:
-        if args.algorithm == "coil":
+        if args.iterations is not None:
             kw["iterations"] = args.iterations
-        elif args.algorithm in ("dagger", "dart"):
-            kw.update(expert=_expert(args, recipe, orbit, stack, hooks, box), iterations=args.iterations,
-                      periods=args.periods)
+        if args.algorithm in ("dagger", "dart"):
+            kw["expert"] = _expert(args, recipe, orbit, stack, hooks, box)
+            if args.periods is not None:
+                kw["periods"] = args.periods
             if args.directions is not None:
                 kw["n_directions"] = args.directions
             if args.label_radius is not None:
