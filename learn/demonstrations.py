@@ -163,6 +163,27 @@ def _from_expert_dataset(p: Path) -> Demonstrations:
                           metadata=expert_dataset_metadata(ds.manifest, p))
 
 
+#: The project's root in a source checkout: records name paths inside it relative to it.
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+def project_path(path: str | os.PathLike[str]) -> str:
+    """How records name ``path``: relative to the project (``data/expert/consistent``) when it lies
+    inside it, so that a copy of the repository at another path writes the same records and reuses
+    the same stages; else the absolute path (a directory outside the project)."""
+    p, root = Path(path).absolute(), Path(PROJECT_ROOT).absolute()
+    try:
+        return p.relative_to(root).as_posix()
+    except ValueError:
+        return str(p)
+
+
+def resolve_project_path(text: str | os.PathLike[str]) -> Path:
+    """The path a record names (:func:`project_path`): a relative one is the project's."""
+    p = Path(text)
+    return p if p.is_absolute() else Path(PROJECT_ROOT) / p
+
+
 def expert_dataset_metadata(manifest: dict[str, Any], path: str | os.PathLike[str]) -> dict[str, Any]:
     """The demonstrations' metadata of the expert data set at ``path`` with ``manifest``."""
     m = manifest
@@ -170,7 +191,7 @@ def expert_dataset_metadata(manifest: dict[str, Any], path: str | os.PathLike[st
     keys = ("format", "format_version", "seed", "n_ics", "periods", "target_pairs", "complete")
     keys += ("plant_disturbance",) if m.get("plant_disturbance") is not None else ()
     return {"variant": m.get("variant"), "orbit": orbit, "scales": None if orbit is None else orbit.get("scales"),
-            "source": str(path), "expert_dataset": {k: m.get(k) for k in keys}}
+            "source": project_path(path), "expert_dataset": {k: m.get(k) for k in keys}}
 
 
 def _read_npz(p: Path) -> Demonstrations:

@@ -16,9 +16,11 @@ DATA = ROOT / "data" / "expert" / "reference"
 
 
 def _run(project: Path, monkeypatch) -> dict:
+    import learn.demonstrations
     from learn.pipeline import PRESETS, PipelineConfig, driver, training_data
 
-    monkeypatch.setattr(training_data, "REPO_DATA", project / "data" / "expert")
+    monkeypatch.setattr(training_data, "REPO_DATA", project / "data" / "expert")  # the copy is the project
+    monkeypatch.setattr(learn.demonstrations, "PROJECT_ROOT", project)
     tiny = dict(PRESETS["tiny"], data_source="auto", variants=("reference",), methods=("bc",))
     return driver.Pipeline(PipelineConfig(**tiny), project / "runs" / "pipeline", progress=False,
                            stream=io.StringIO()).run()
@@ -38,6 +40,13 @@ def test_a_copy_of_the_project_at_another_path_reuses_every_stage(tmp_path: Path
     shutil.copytree(first, second)
     again = _run(second, monkeypatch)
     assert again["stages_run"] == 0 and again["stages_skipped"] == len(done["stages"])
+    # made afresh at the other path, the data stage writes the same bytes, so nothing after it reruns
+    shutil.rmtree(second / "runs" / "pipeline" / "reference" / "data")
+    third = _run(second, monkeypatch)
+    assert [s["name"] for s in third["stages"] if s["status"] == "run"] == ["data"]
+    for f in ("data.json", "demonstrations.npz"):
+        assert (second / "runs" / "pipeline" / "reference" / "data" / f).read_bytes() == \
+            (first / "runs" / "pipeline" / "reference" / "data" / f).read_bytes()
     for f in (second / "runs" / "pipeline").rglob("*"):
         if f.suffix in (".json", ".md"):
             assert str(tmp_path) not in f.read_text(), f"{f} names an absolute path"

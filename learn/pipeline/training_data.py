@@ -18,6 +18,7 @@ import numpy as np
 
 from learn.recipes import COIL_DATA_STAGES, PAPER, Recipe, check_dataset_recipe, check_edge_dataset, get_recipe
 
+from learn.demonstrations import project_path, resolve_project_path
 from learn.recipe_learner import PAPER_EXPERT_PAIRS, dataset_size as _set_size, zero_pairs_for
 
 from .pipeline_config import PipelineConfig
@@ -30,22 +31,6 @@ __all__ = ["REPO_DATA", "PAPER_EXPERT_PAIRS", "prepare_demonstrations", "standin
 #: The committed expert data sets (``data/expert/<variant>``) of a source checkout.
 REPO_DATA = Path(__file__).resolve().parents[2] / "data" / "expert"
 
-
-def project_path(path: str | Path) -> str:
-    """How records name ``path``: relative to the project (``data/expert/consistent``) when it lies
-    inside it, so that a copy of the repository at another path writes the same records and reuses
-    the same stages; else the absolute path the user gave (a directory outside the project)."""
-    p, root = Path(path).absolute(), REPO_DATA.parents[1].absolute()
-    try:
-        return p.relative_to(root).as_posix()
-    except ValueError:
-        return str(p)
-
-
-def resolve_project_path(text: str | Path) -> Path:
-    """The path a record names (:func:`project_path`): a relative one is the project's."""
-    p = Path(text)
-    return p if p.is_absolute() else REPO_DATA.parents[1] / p
 
 def expert_data_dir(config: PipelineConfig, variant: str, recipe: Recipe = PAPER, *, edge: bool = False) -> Path:
     """The expert data-set directory of ``variant`` under ``recipe``: for the paper's recipe
