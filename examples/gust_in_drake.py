@@ -89,10 +89,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     except (ValueError, FileNotFoundError) as err:
         sys.exit(f"{parser.prog}: error: {err}")  # no traceback
     disturbance = Disturbance(gusts=(gust,))
-    integral = policy.error_integral
+    integral = policy.controller_state  # a stateful policy's state (lab's error integral), None: state feedback
     print(f"loaded {policy!r} ({orbit.variant} model) on the shipped orbit {shipped_orbit_name(orbit.fingerprint())!r}: "
           f"{policy.network.n_parameters} parameters, "
-          + ("state feedback" if integral is None else f"error integral of channels {list(integral.channels)}"))
+          + ("state feedback" if integral is None else f"controller state {integral.kind} {integral.to_dict()}"))
 
     meshcat = make_meshcat()  # localhost only; watch live at meshcat.web_url()
     closed_loop = build_closed_loop(orbit=orbit, policy=policy, disturbance=disturbance, meshcat=meshcat,

@@ -96,7 +96,7 @@ class LearnerBase:
         return LearnedPolicy(net, scales=meta.get("scales"), variant=meta.get("variant"), orbit=meta.get("orbit"),
                       algorithm=self.name, hyperparameters=self.hyperparameters(),
                       dataset_fingerprint=demos.fingerprint, history=history.to_dict(),
-                      error_integral=demos.error_integral)
+                      controller_state=demos.controller_state)
 
     @staticmethod
     def _totals(records: list[dict[str, Any]], t0: float, earlier_s: float = 0.0) -> dict[str, float]:

@@ -8,16 +8,17 @@ code runs on load)::
     architecture, algorithm, hyperparameters, variant, orbit (fingerprint), scales (PV),
     dataset_fingerprint, package_version, history, checksum (SHA-256 of the state_dict bytes).
 
-A policy with an error integral (issue 19, ``learn.error_integral``) is the second kind:
-``format_version: 2`` and ``error_integral: {"channels": [...], "leak": x}`` (JSON text), its
-network with ``12 + n`` inputs. State-feedback policies are still written as version 1, byte for
-byte as before; a reader of version 1 only refuses a version-2 file in one line.
+A policy with a controller state (the second kind, ``format_version: 2`` before version 4: lab's
+error integral) is of a kind another package registers (:mod:`learn.checkpoint_kinds`, entry points
+``fwuav.policy_kinds``): its settings are the field the kind names (``record_key``, JSON text), its
+network has ``12 + n`` inputs. Without the package that provides the kind such a file is refused in
+one line.
 An ensemble policy (:mod:`learn.ensemble`, the mean of several networks) is the third kind:
 ``format_version: 3`` and ``ensemble_members: N``, its ``state_dict`` the members' weights
 (``members.<i>.<name>``), ``architecture`` the members' one.
 
 Since ``format_version: 4`` the version says only the file's layout and a ``kind`` field says what
-the policy is (:data:`POLICY_KINDS`: ``"network"``, ``"integral"``, ``"ensemble"``); a file of
+the policy is (``"network"``, ``"ensemble"`` or a registered kind, :func:`policy_kinds`); a file of
 versions 1-3 (every committed checkpoint made before it) is read with the kind its version meant,
 and :func:`read_policy_metadata` reports ``kind`` for every file.
 
@@ -38,21 +39,27 @@ import torch
 from fwuav_drake.fileio import atomic_write_bytes
 from fwuav_drake.orbit import describe_orbit_mismatch
 
+from .checkpoint_kinds import BUILTIN_KINDS, state_kind, state_kind_of, state_kinds
 from .ensemble_net import EnsembleNet
 from .network import Architecture, CascadeForwardNet
 from .learned_policy import LearnedPolicy
 
 __all__ = ["save_policy", "load_policy", "load_any_policy", "load_policy_on_its_orbit", "read_policy_metadata",
            "check_same_orbit", "policy_orbit",
-           "POLICY_FORMAT", "POLICY_FORMAT_VERSION", "POLICY_KINDS", "policy_kind", "recommended_policy", "RECOMMENDED_FILE"]
+           "POLICY_FORMAT", "POLICY_FORMAT_VERSION", "policy_kinds", "policy_kind", "recommended_policy", "RECOMMENDED_FILE"]
 
 POLICY_FORMAT = "fwuav-policy"
 #: The version written (4: the layout of 1-3 plus ``kind``); 1, 2 and 3 (kinds network, integral,
 #: ensemble, told by the version) are still read.
 POLICY_FORMAT_VERSION = 4
-#: What a checkpoint holds: one state-feedback network, a network with an error-integral input, an ensemble.
-POLICY_KINDS = ("network", "integral", "ensemble")
+#: The kinds versions 1-3 meant (2: the error integral's, registered by ``lab``).
 _KIND_OF_VERSION = {1: "network", 2: "integral", 3: "ensemble"}
+
+
+def policy_kinds() -> tuple[str, ...]:
+    """What a checkpoint can hold here: one state-feedback network, an ensemble, and the installed
+    controller-state kinds (:func:`learn.checkpoint_kinds.state_kinds`)."""
+    return (*BUILTIN_KINDS, *state_kinds())
 
 
 def _checksum(state_dict: dict[str, torch.Tensor]) -> str:
@@ -72,10 +79,11 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
 
     sd = {k: v.detach().clone() for k, v in policy.network.state_dict().items()}
     members = policy.ensemble_members
+    state = policy.controller_state
     payload = {
         "format": POLICY_FORMAT,
         "format_version": POLICY_FORMAT_VERSION,
-        "kind": "ensemble" if members > 1 else ("network" if policy.error_integral is None else "integral"),
+        "kind": "ensemble" if members > 1 else ("network" if state is None else state_kind_of(state).kind),
         "state_dict": sd,
         "architecture": policy.network.architecture.to_dict(),
         "algorithm": policy.algorithm,
@@ -88,8 +96,8 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
         "history": json.dumps(policy.history),
         "checksum": _checksum(sd),
     }
-    if policy.error_integral is not None:
-        payload["error_integral"] = json.dumps(policy.error_integral.to_dict())
+    if state is not None:
+        payload[state.record_key] = json.dumps(state.to_dict())
     if members > 1:
         payload["ensemble_members"] = members
     buf = io.BytesIO()
@@ -115,31 +123,43 @@ def _read(path: Path) -> dict[str, Any]:
     if _checksum(payload["state_dict"]) != payload["checksum"]:
         raise ValueError(f"policy file {path} is corrupt: the weights do not match the stored checksum")
     kind = policy_kind(payload, path)
-    if kind == "integral" and "error_integral" not in payload:
-        raise ValueError(f"policy file {path} is incomplete: an error-integral checkpoint without its error_integral")
+    if kind not in BUILTIN_KINDS:
+        key = state_kind(kind, what=f"policy file {path}").record_key
+        if key not in payload:
+            raise ValueError(f"policy file {path} is incomplete: a checkpoint of kind {kind!r} without its {key}")
     if kind != "ensemble" and "ensemble_members" in payload:
         raise ValueError(f"policy file {path} is corrupt: ensemble_members in a {kind} checkpoint")
-    if kind == "network" and "error_integral" in payload:
-        raise ValueError(f"policy file {path} is corrupt: error_integral in a {kind} checkpoint")
+    foreign = [cls.record_key for other, cls in state_kinds().items() if other != kind and cls.record_key in payload]
+    if kind == "network" and foreign:
+        raise ValueError(f"policy file {path} is corrupt: {', '.join(foreign)} in a {kind} checkpoint")
     if kind == "ensemble":
         n = payload.get("ensemble_members")
-        if isinstance(n, bool) or not isinstance(n, int) or n < 2 or "error_integral" in payload:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 2 or foreign:
             raise ValueError(f"policy file {path} is corrupt: an ensemble checkpoint needs ensemble_members >= 2 "
-                             f"and no error_integral, got ensemble_members={n!r}")
+                             f"and no controller state, got ensemble_members={n!r}{''.join(', ' + k for k in foreign)}")
     return payload
 
 
 def policy_kind(payload: dict[str, Any], path: Path | str = "") -> str:
-    """The kind of a checkpoint's payload (:data:`POLICY_KINDS`): its ``kind`` field (version 4 on),
-    or the kind its version meant (1-3); refused in one line when neither says a known kind."""
+    """The kind of a checkpoint's payload (:func:`policy_kinds`): its ``kind`` field (version 4 on),
+    or the kind its version meant (1-3); refused in one line when neither says a known kind (a
+    registered kind whose package is not installed is refused by :func:`learn.checkpoint_kinds.state_kind`)."""
     version = int(payload.get("format_version", 0))
     if version in _KIND_OF_VERSION and "kind" not in payload:
         return _KIND_OF_VERSION[version]
     kind = payload.get("kind")
-    if version < 4 or kind not in POLICY_KINDS:
+    if version < 4 or not isinstance(kind, str):
         raise ValueError(f"policy file {path} has format_version {version} and kind {kind!r} (known kinds: "
-                         f"{', '.join(POLICY_KINDS)}, from version 4)")
+                         f"{', '.join(policy_kinds())}, from version 4)")
+    if kind not in BUILTIN_KINDS:
+        state_kind(kind, what=f"policy file {path}")
     return kind
+
+
+def _state_key(payload: dict[str, Any]) -> str | None:
+    """The field of a (checked) payload that holds its controller state's settings, or None."""
+    kind = policy_kind(payload)
+    return None if kind in BUILTIN_KINDS else state_kind(kind, what="policy file").record_key
 
 
 def read_policy_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -164,7 +184,7 @@ def _metadata(payload: dict[str, Any]) -> dict[str, Any]:
         "variant": payload["variant"],
         "orbit": json.loads(payload["orbit"]),
         "scales": payload["scales"],
-        **({"error_integral": json.loads(payload["error_integral"])} if "error_integral" in payload else {}),
+        **({key: json.loads(payload[key])} if (key := _state_key(payload)) else {}),
         "hyperparameters": json.loads(payload.get("hyperparameters", "{}")),
         "dataset_fingerprint": payload.get("dataset_fingerprint"),
         "package_version": payload.get("package_version"),
@@ -221,18 +241,16 @@ def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str
         raise ValueError(f"policy file {p} has weights that do not fit its architecture: {err}") from None
     meta = _metadata(payload)
     spec = None
-    if "error_integral" in meta:
-        from learn.error_integral import ErrorIntegral
-
+    if (key := _state_key(payload)) is not None:
         try:
-            spec = ErrorIntegral.from_dict(meta["error_integral"])
+            spec = state_kind(meta["kind"], what=f"policy file {p}").from_dict(meta[key])
         except (TypeError, ValueError) as err:
-            raise ValueError(f"policy file {p} has an unreadable error_integral: {err}") from None
+            raise ValueError(f"policy file {p} has an unreadable {key}: {err}") from None
     try:
         return LearnedPolicy(net, scales=payload["scales"], variant=payload["variant"], orbit=stored_orbit,
                              algorithm=payload["algorithm"], hyperparameters=meta["hyperparameters"],
                              dataset_fingerprint=payload.get("dataset_fingerprint"), history=meta["history"],
-                             error_integral=spec)
+                             controller_state=spec)
     except ValueError as err:
         raise ValueError(f"policy file {p}: {err}") from None
 

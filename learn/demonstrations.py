@@ -6,8 +6,8 @@ that period [rad/s], segment-major (entry ``6 s + j`` is channel ``j`` on segmen
 ``is_zero_pair`` marks the appended zero-input/zero-target pairs (``decisions.md``: ``N_0 = 300``).
 ``metadata`` records what the set belongs to (model variant, orbit fingerprint, scales,
 provenance); :attr:`Demonstrations.fingerprint` is a SHA-256 of the arrays. A set for a policy with
-an error integral (issue 19, :mod:`learn.error_integral`) records it in
-``metadata["error_integral"]`` and its inputs are ``[e, z]`` (N, 12 + n).
+a controller state ``z`` of ``n`` entries (a kind registered in :mod:`learn.checkpoint_kinds`) records
+it in ``metadata["controller_state"]`` (``{"kind", "settings"}``) and its inputs are ``[e, z]`` (N, 12 + n).
 """
 from __future__ import annotations
 
@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from learn.error_integral import ErrorIntegral
 from fwuav_drake.fileio import atomic_savez
 
 __all__ = ["Demonstrations", "load_demonstrations", "load_training_set", "save_demonstrations",
@@ -40,8 +39,8 @@ class Demonstrations:
     """Imitation-learning pairs.
 
     Attributes:
-        inputs: (N,12) normalised errors (``tracking_error / PV``); (N,12+n) ``[e, z]`` with an
-            error integral in the metadata.
+        inputs: (N,12) normalised errors (``tracking_error / PV``); (N,12+n) ``[e, z]`` with a
+            controller state in the metadata.
         targets: (N,60) slopes [rad/s].
         is_zero_pair: (N,) bool, True for the appended zero pairs.
         metadata: JSON-ready: ``variant``, ``orbit`` (orbit fingerprint), ``scales`` (PV), ``source``.
@@ -76,16 +75,20 @@ class Demonstrations:
         return int(self.inputs.shape[0])
 
     @property
-    def error_integral(self) -> ErrorIntegral | None:
-        """The error integral whose ``z`` the inputs hold after the 12 errors (None: errors only)."""
-        spec = self.metadata.get("error_integral")
-        return None if spec is None else ErrorIntegral.from_dict(spec)
+    def controller_state(self) -> Any:
+        """The controller state whose ``z`` the inputs hold after the 12 errors (None: errors only)."""
+        record = self.metadata.get("controller_state")
+        if record is None:
+            return None
+        from .checkpoint_kinds import state_from_record
+
+        return state_from_record(record, what="the demonstrations")
 
     @property
     def n_inputs(self) -> int:
-        """The input width: 12, or ``12 + n`` with an error integral."""
-        spec = self.error_integral
-        return 12 if spec is None else spec.n_inputs
+        """The input width: 12, or ``12 + n`` with a controller state of ``n`` entries."""
+        spec = self.controller_state
+        return 12 if spec is None else 12 + spec.size
 
     @property
     def n_expert(self) -> int:

@@ -112,5 +112,5 @@ class EnsembleLearner:
         return LearnedPolicy(ensemble, scales=first.scales, variant=first.variant, orbit=first.orbit,
                              algorithm=self.name, hyperparameters=self.hyperparameters(),
                              dataset_fingerprint=data.fingerprint, history=history.to_dict(),
-                             error_integral=first.error_integral), history
+                             controller_state=first.controller_state), history
 

@@ -86,12 +86,12 @@ class DAgger(_Interactive):
     trained on) unless ``final_fit=True``.
 
     On disturbed plants (issue 19; the paper's DAgger without): ``disturbances``, a
-    :class:`learn.integral_policy.SteadyDisturbanceBox`, draws ``n_disturbances`` plants per
+    :class:`learn.training_disturbances.SteadyDisturbanceBox`, draws ``n_disturbances`` plants per
     iteration (after the initial states, from the same ``rng``); the roll-outs are dealt to them in
     turn (run ``i`` flies plant ``i mod n_disturbances``) and each plant's visited states are
     labelled by ``expert``, or with ``expert_knows_disturbance=True`` by ``expert.knowing(d)``
     (the MPC whose prediction model is that plant, :meth:`expert.expert_policy.ExpertPolicy.knowing`). With data of
-    an error integral (``demonstrations.error_integral``) the network sees ``[e, z]``, ``z``
+    a controller state (``demonstrations.controller_state``) the network sees ``[e, z]``, ``z``
     carried along each roll-out, and the new pairs are ``([e, z], label)``.
     """
 
@@ -138,7 +138,7 @@ class DAgger(_Interactive):
             runs = np.arange(len(X0))
             plants = [(d.plant_model(self.model), self.expert.knowing(d) if self.expert_knows_disturbance else self.expert,
                        runs[j::len(draws)]) for j, d in enumerate(draws)]
-        spec = policy.error_integral
+        spec = policy.controller_state
         groups, candidates, diverged, t_roll = [], 0, 0, 0.0
         for plant, expert, rows in plants:
             if rows.size == 0:
@@ -158,7 +158,7 @@ class DAgger(_Interactive):
             errors = ro.errors[:, 1:].reshape(-1, 12)
             finite = ro.alive[:, 1:].reshape(-1)
             cand = finite & (np.linalg.norm(np.where(finite[:, None], errors, np.inf), axis=1) <= self.label_radius)
-            inputs = errors if spec is None else spec.policy_input(errors, ro.integrals[:, 1:].reshape(-1, spec.size))
+            inputs = errors if spec is None else spec.policy_input(errors, ro.controller_states[:, 1:].reshape(-1, spec.size))
             groups.append((expert, states[cand], errors[cand], inputs[cand]))
             candidates += int(finite.size)
             diverged += int((~ro.alive[:, -1]).sum())
@@ -187,7 +187,7 @@ class DAgger(_Interactive):
             last_fit = {"rng_state": rng.bit_generator.state, "n_pairs": len(D)}
             rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
             policy = LearnedPolicy(net, scales=self.orbit.scales, variant=self.orbit.variant,
-                                   error_integral=D.error_integral)
+                                   controller_state=D.controller_state)
             X0 = initial_states(self.orbit, rng, n_directions=self.n_directions, scales=self.perturbation_scales)
             groups, n_candidates, n_diverged, t_roll = self._visit(policy, X0, rng)
             tic = time.perf_counter()
@@ -249,9 +249,9 @@ class DART(_Interactive):
               checkpoint_dir: Any = None) -> tuple[LearnedPolicy, History]:
         """Run DART; ``checkpoint_dir`` makes it resumable after every iteration (see :meth:`DAgger.train`)."""
         rng = check_rng(rng)
-        if demonstrations.error_integral is not None:
-            raise ValueError("DART labels the expert's own noisy runs, which carry no error integral; "
-                             "train a policy with an error integral by DAgger")
+        if demonstrations.controller_state is not None:
+            raise ValueError("DART labels the expert's own noisy runs, which carry no controller state; "
+                             "train a policy with a controller state by DAgger")
         self._check_data(demonstrations)
         t_start = time.perf_counter()
         D = self._metadata_demos(demonstrations)

@@ -142,8 +142,8 @@ def merge_lead_direction_head(main: LearnedPolicy, head: LearnedPolicy, lead: Le
     for p, what in ((main, "main"), (head, "head")):
         if not isinstance(p, LearnedPolicy):
             raise TypeError(f"the {what} policy must be a LearnedPolicy, got {type(p).__name__}")
-        if p.error_integral is not None:
-            raise ValueError(f"the {what} policy has an error integral; a lead-direction head takes state feedback only")
+        if p.controller_state is not None:
+            raise ValueError(f"the {what} policy has a controller state; a lead-direction head takes state feedback only")
     if main.variant != head.variant:
         raise ValueError(f"the head was trained for the {head.variant!r} variant, the main policy for {main.variant!r}")
     for p, what in ((main, "main policy"), (head, "head")):

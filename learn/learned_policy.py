@@ -2,7 +2,8 @@
 
 :class:`LearnedPolicy` is the callable the Drake ``PeriodicPolicyController`` and the batched evaluators
 take (``fwuav_drake.slope_policies``): normalised errors ``(B,12)`` -> raw slopes ``(B,60)`` [rad/s],
-NumPy in and out. A policy with an ``error_integral`` (:mod:`learn.error_integral`, issue 19)
+NumPy in and out. A policy with a ``controller_state`` (the core's hook for a stateful policy,
+``fwuav_drake.slope_policies.policy_state``; a kind registered in :mod:`learn.checkpoint_kinds`)
 takes ``[e, z]`` ``(B,12+n)``; the closed loops carry its state ``z``. The controller applies the zero-sum projection and clipping of
 ``decisions.md``; :meth:`LearnedPolicy.applied_slopes` does the same for code that integrates directly.
 """
@@ -13,10 +14,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from learn.error_integral import ErrorIntegral
-from fwuav_drake.slope_policies import postprocess_slopes
+from fwuav_drake.slope_policies import policy_state, postprocess_slopes
 from fwuav_drake.tracking import normalised_error
 
+from .checkpoint_kinds import state_kind_of
 from .ensemble_net import EnsembleNet
 from .network import CascadeForwardNet
 from .trainers import DEFAULT_THREADS, torch_threads
@@ -37,8 +38,9 @@ class LearnedPolicy:
         hyperparameters: JSON-ready settings of the algorithm and trainer.
         dataset_fingerprint: SHA-256 of the final training set.
         history: JSON-ready training history.
-        error_integral: the summed error channels of a policy with an integral input (the
-            network then has ``12 + n`` inputs), or None (the paper's state feedback).
+        controller_state: the state ``z`` (``n`` entries) of a stateful policy, an instance of a
+            kind registered in :mod:`learn.checkpoint_kinds` (the network then has ``12 + n``
+            inputs ``[e, z]``), or None (the paper's state feedback).
     """
 
     wants_state = False
@@ -46,20 +48,21 @@ class LearnedPolicy:
     def __init__(self, network: CascadeForwardNet, *, scales: np.ndarray | None, variant: str | None,
                  orbit: dict[str, Any] | None = None, algorithm: str = "bc",
                  hyperparameters: dict[str, Any] | None = None, dataset_fingerprint: str | None = None,
-                 history: dict[str, Any] | None = None, error_integral: ErrorIntegral | None = None) -> None:
+                 history: dict[str, Any] | None = None, controller_state: Any = None) -> None:
         if not isinstance(network, (CascadeForwardNet, EnsembleNet)):
             raise TypeError(f"network must be a CascadeForwardNet or an EnsembleNet, got {type(network).__name__}")
-        if isinstance(network, EnsembleNet) and error_integral is not None:
-            raise ValueError("an ensemble policy takes the 12 errors only (no error integral)")
+        if isinstance(network, EnsembleNet) and controller_state is not None:
+            raise ValueError("an ensemble policy takes the 12 errors only (no controller state)")
         if not bool(network.configured):
             raise ValueError("the network's scalings are not configured")
-        if error_integral is not None and not isinstance(error_integral, ErrorIntegral):
-            raise TypeError(f"error_integral must be an ErrorIntegral or None, got {type(error_integral).__name__}")
-        self.error_integral = error_integral
-        self.n_inputs = 12 if error_integral is None else error_integral.n_inputs
+        if controller_state is not None:
+            state_kind_of(controller_state)  # a kind a checkpoint can say, so a saved policy loads
+        self._controller_state = controller_state
+        policy_state(self)  # the core's checks of the hook
+        self.n_inputs = 12 if controller_state is None else 12 + int(controller_state.size)
         if network.architecture.n_inputs != self.n_inputs:
             raise ValueError(f"the network has {network.architecture.n_inputs} inputs, the policy needs {self.n_inputs} "
-                             f"({'12 errors' if error_integral is None else f'12 errors + {error_integral.size} integrals'})")
+                             f"({'12 errors' if controller_state is None else f'12 errors + {controller_state.size} state entries'})")
         self.network = network.eval()
         self.scales = None if scales is None else np.array(scales, dtype=float)
         if self.scales is not None and (self.scales.shape != (12,) or np.any(self.scales <= 0)):
@@ -72,10 +75,10 @@ class LearnedPolicy:
         self.history = history
 
     @property
-    def controller_state(self) -> ErrorIntegral | None:
+    def controller_state(self) -> Any:
         """The core's hook for a stateful policy (:func:`fwuav_drake.slope_policies.policy_state`):
-        the error integral, or None for state feedback."""
-        return self.error_integral
+        the state ``z`` of the policy's kind, or None for state feedback."""
+        return self._controller_state
 
     @property
     def ensemble_members(self) -> int:
@@ -93,13 +96,13 @@ class LearnedPolicy:
 
     def __call__(self, errors: np.ndarray) -> np.ndarray:
         """Raw slopes (B,60) [rad/s] for normalised errors (B,12) (``tracking_error / PV``), or
-        ``[e, z]`` (B,12+n) for a policy with an error integral."""
+        ``[e, z]`` (B,12+n) for a policy with a controller state."""
         e = np.asarray(errors, dtype=float)
         single = e.ndim == 1
         e = np.atleast_2d(e)
         if e.shape[-1] != self.n_inputs:
-            what = "normalised errors with 12 entries" if self.error_integral is None else \
-                f"[normalised errors, error integral] with {self.n_inputs} entries"
+            what = "normalised errors with 12 entries" if self.controller_state is None else \
+                f"[normalised errors, controller state] with {self.n_inputs} entries"
             raise ValueError(f"policy input must be {what}, got shape {np.shape(errors)}")
         if not np.all(np.isfinite(e)):
             raise ValueError("policy input contains non-finite errors")
@@ -127,11 +130,11 @@ class LearnedPolicy:
         return postprocess_slopes(self(errors), bound=bound, zero_sum_projection=zero_sum_projection, clip=clip)
 
     def _state_feedback_only(self, what: str) -> None:
-        if self.error_integral is not None:
-            raise ValueError(f"{what} needs the error integral too for this policy: call it on [e, z]")
+        if self.controller_state is not None:
+            raise ValueError(f"{what} needs the controller state too for this policy: call it on [e, z]")
 
     def f0_norm(self) -> float:
-        """``||f(0; theta)||_2`` [rad/s], the raw output at zero error (and zero integral)."""
+        """``||f(0; theta)||_2`` [rad/s], the raw output at zero error (and zero controller state)."""
         return float(np.linalg.norm(self(np.zeros((1, self.n_inputs)))))
 
     def as_controller(self, orbit: Any, **controller_options: Any) -> Any:
@@ -155,7 +158,8 @@ class LearnedPolicy:
             "variant": self.variant,
             "orbit": self.orbit,
             "scales": None if self.scales is None else self.scales.tolist(),
-            **({} if self.error_integral is None else {"error_integral": self.error_integral.to_dict()}),
+            **({} if self.controller_state is None else
+               {self.controller_state.record_key: self.controller_state.to_dict()}),
             "hyperparameters": self.hyperparameters,
             "dataset_fingerprint": self.dataset_fingerprint,
             "f0_norm": self.f0_norm(),

@@ -81,8 +81,8 @@ class RolloutResult:
         applied: (B, P, 60) slopes applied [rad/s]. decided: (B, P, 60) the controller's output.
         alive: (B, P+1) bool, finite state at that period start.
         wall_simulation_s, wall_controller_s: wall times [s].
-        integrals: (B, P+1, n) a policy's error integral ``z_p`` at each period start (the one it
-            decided with; at ``P`` the update with the last error), n = 0 without one.
+        controller_states: (B, P+1, n) a stateful policy's controller state ``z_p`` at each period
+            start (the one it decided with; at ``P`` the update with the last error), n = 0 without one.
     """
 
     states: np.ndarray
@@ -92,14 +92,14 @@ class RolloutResult:
     alive: np.ndarray
     wall_simulation_s: float
     wall_controller_s: float
-    integrals: np.ndarray
+    controller_states: np.ndarray
 
 
 def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.ndarray, int], np.ndarray] | None = None,
             policy: Any = None, X0: np.ndarray, periods: int, steps_per_period: int | None = None,
             zero_sum_projection: bool = True, clip: bool = True, bound: float | None = None) -> RolloutResult:
     """Run ``controller(states (b,18), errors (b,12), period) -> slopes (b,60)``, or a slope
-    ``policy`` through the core's period (a policy with an error integral carries its ``z`` per
+    ``policy`` through the core's period (a policy with a controller state carries its ``z`` per
     run), in closed loop for ``periods`` periods from ``X0`` (B,18), batched over the runs still
     alive; ``model`` is the plant."""
     if (controller is None) == (policy is None):
@@ -117,7 +117,7 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
     alive = np.zeros((B, periods + 1), bool)
     delta = np.zeros((B, 6))
     n_z = 0 if spec is None else spec.size
-    integrals = np.full((B, periods + 1, n_z), np.nan)
+    z_record = np.full((B, periods + 1, n_z), np.nan)
     z = np.zeros((B, n_z))
     t_sim = t_ctl = 0.0
     for p in range(periods + 1):
@@ -130,7 +130,7 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
         ok &= np.all(np.isfinite(errors[:, p]), axis=1)
         alive[:, p] = ok
         if spec is not None and p == periods and np.any(ok):  # the z the policy would see there
-            integrals[ok, p] = spec.update(z[ok], errors[ok, p])
+            z_record[ok, p] = spec.update(z[ok], errors[ok, p])
         if p == periods or not np.any(ok):
             break
         tic = time.perf_counter()
@@ -139,7 +139,7 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
                                  scales=orbit.scales, policy=policy, state=None if spec is None else z[ok])
             if not np.all(out.integrated):
                 raise ValueError(f"the policy returned non-finite slopes in period {p}")
-            integrals[ok, p] = z[ok] = out.state
+            z_record[ok, p] = z[ok] = out.state
         else:
             raw = np.asarray(controller(X[ok], errors[ok, p], p), dtype=float)
             t_ctl += time.perf_counter() - tic
@@ -158,4 +158,4 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
         delta[ok] = out.deviation
         X = Xn
     return RolloutResult(states=states, errors=errors, applied=applied, decided=decided, alive=alive,
-                         wall_simulation_s=t_sim, wall_controller_s=t_ctl, integrals=integrals)
+                         wall_simulation_s=t_sim, wall_controller_s=t_ctl, controller_states=z_record)

@@ -19,10 +19,10 @@ def test_there_are_committed_checkpoints() -> None:
 @pytest.mark.parametrize("path", CHECKPOINTS, ids=[p.parent.relative_to(ROOT / "data" / "policies").as_posix()
                                                    for p in CHECKPOINTS])
 def test_every_committed_checkpoint_loads_with_its_kind(path: Path) -> None:
-    from learn.checkpoints import POLICY_KINDS, load_policy_on_its_orbit, read_policy_metadata
+    from learn.checkpoints import load_policy_on_its_orbit, policy_kinds, read_policy_metadata
 
     meta = read_policy_metadata(path)
-    assert meta["kind"] in POLICY_KINDS
+    assert meta["kind"] in policy_kinds()
     expected = {1: "network", 2: "integral", 3: "ensemble"}.get(meta["format_version"], meta["kind"])
     assert meta["kind"] == expected
     assert (meta["kind"] == "ensemble") == ("ensemble_members" in meta)

@@ -77,7 +77,7 @@ def test_checkpoint_round_trip_and_version(coil_ensemble, demos, reference_orbit
     (lambda p: p.update(ensemble_members=1), "needs ensemble_members >= 2"),
     (lambda p: p.update(kind="network"), "ensemble_members in a network checkpoint"),
     (lambda p: (p.pop("kind"), p.update(format_version=1)), "ensemble_members in a network checkpoint"),
-    (lambda p: p.update(kind="forest"), "has format_version 4 and kind 'forest'"),
+    (lambda p: p.update(kind="forest"), "is a policy of kind 'forest', which no installed package provides"),
     (lambda p: p.pop("kind"), "has format_version 4 and kind None"),
 ])
 def test_a_mangled_ensemble_checkpoint_is_refused_in_one_line(coil_ensemble, tmp_path, edit, message):

@@ -1,4 +1,4 @@
-"""The integral-of-error controller state (issue 19, ``learn.error_integral``): the update rule, the
+"""The integral-of-error controller state (issue 19, ``lab.error_integral``): the update rule, the
 core's closed-loop period carrying it through its one hook for a stateful policy, the Drake controller holding it as discrete state (pinned against the period), the
 evaluator and the roll-outs."""
 from __future__ import annotations
@@ -8,7 +8,7 @@ import pytest
 
 from fwuav_drake.closed_loop_period import PeriodSettings, advance_period
 from fwuav_drake.slope_policies import policy_state
-from learn.error_integral import ErrorIntegral
+from lab.error_integral import ErrorIntegral
 from fwuav_drake.measurement_noise import MeasurementNoise
 from fwuav_drake.tracking import normalised_error, perturb_states, sample_unit_blocks
 from test_closed_loop_period import GainPolicy  # the recording gain policy of the period's own tests
@@ -141,7 +141,7 @@ def test_the_evaluator_trajectory_and_rollout_carry_z_per_run(reference_orbit, s
     again = evaluate_batch(IntegralGainPolicy(gain, spec), reference_orbit, starts, cfg, checkpoint=ck, checkpoint_every=2)
     np.testing.assert_array_equal(again.errors, part.errors)
     np.testing.assert_array_equal(again.errors, full.errors)
-    with pytest.raises(ValueError, match="no error integral of this policy's size"):
+    with pytest.raises(ValueError, match="no controller state of this policy's size"):
         evaluate_batch(IntegralGainPolicy(np.zeros((60, 16)), ErrorIntegral(channels=(0, 1, 2, 5))), reference_orbit,
                        starts, cfg, checkpoint=ck)
     tr = simulate_closed_loop(IntegralGainPolicy(gain, spec), reference_orbit, starts[1], cfg)
@@ -150,6 +150,6 @@ def test_the_evaluator_trajectory_and_rollout_carry_z_per_run(reference_orbit, s
     ro = rollout(model=reference_orbit.model(), orbit=reference_orbit, policy=pol, X0=starts, periods=3,
                  steps_per_period=K)
     for i in range(len(starts)):
-        np.testing.assert_array_equal(ro.integrals[i], spec.along(ro.errors[i]))
+        np.testing.assert_array_equal(ro.controller_states[i], spec.along(ro.errors[i]))
     with pytest.raises(ValueError, match="exactly one of controller and policy"):
         rollout(model=reference_orbit.model(), orbit=reference_orbit, X0=starts, periods=1)

@@ -14,10 +14,10 @@ import torch
 
 from _meshcat_pages import animation_tracks, browser_path, check_insect_framed, html_commands, screenshot
 from fwuav_drake.disturbances import OneCosineGust
-from learn.error_integral import ErrorIntegral
+from lab.error_integral import ErrorIntegral
 from learn.checkpoints import load_policy, load_policy_on_its_orbit, read_policy_metadata, save_policy
 from learn.evaluation import ClosedLoopConfig, simulate_closed_loop
-from learn.integral_policy import with_error_integral
+from lab.integral_policy import with_error_integral
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "gust_in_drake.py"
 PERIODS = 3

@@ -10,13 +10,15 @@ import pytest
 import torch
 
 from fwuav_drake.disturbances import Disturbance
-from learn.error_integral import ErrorIntegral
+from lab.error_integral import ErrorIntegral
 from learn.algorithms import BC, DART, DAgger
 from learn.checkpoints import load_policy, read_policy_metadata, save_policy
 from learn.demonstrations import Demonstrations, load_demonstrations, save_demonstrations, synthetic_demonstrations
 from learn.evaluation import ClosedLoopConfig, evaluate_batch, evaluation_initial_conditions
 from learn.experts import LinearFeedbackExpert
-from learn.integral_policy import SteadyDisturbanceBox, integral_demonstrations, with_error_integral
+from lab.integral_policy import integral_demonstrations, with_error_integral
+from learn.checkpoint_kinds import state_record
+from learn.training_disturbances import SteadyDisturbanceBox
 from learn.trainers import BayesianLMTrainer
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "expert" / "consistent"
@@ -35,7 +37,7 @@ def _integral_demos(orbit, n=120, spec=ErrorIntegral()):
     x = rng.uniform(-1, 1, (n, spec.n_inputs))
     y = x @ rng.normal(0, 0.05, (spec.n_inputs, 60))
     meta = {"variant": orbit.variant, "orbit": orbit.fingerprint(), "scales": orbit.scales.tolist(),
-            "error_integral": spec.to_dict()}
+            "controller_state": state_record(spec)}
     return Demonstrations(inputs=x, targets=y, metadata=meta).with_zero_pairs(10)
 
 
@@ -51,11 +53,11 @@ def test_zero_integral_weights_give_the_state_feedback_policy(state_policy, refe
     cfg = ClosedLoopConfig(periods=4, steps_per_period=20)
     np.testing.assert_allclose(evaluate_batch(wide, reference_orbit, X0, cfg).errors,
                                evaluate_batch(state_policy, reference_orbit, X0, cfg).errors, rtol=1e-10)
-    with pytest.raises(ValueError, match=r"\[normalised errors, error integral\] with 15 entries"):
+    with pytest.raises(ValueError, match=r"\[normalised errors, controller state\] with 15 entries"):
         wide(e)
-    with pytest.raises(ValueError, match="needs the error integral too"):
+    with pytest.raises(ValueError, match="needs the controller state too"):
         wide.from_states(X0, reference_orbit.X0)
-    with pytest.raises(ValueError, match="already has an error integral"):
+    with pytest.raises(ValueError, match="already has a controller state"):
         with_error_integral(wide, spec)
 
 
@@ -70,7 +72,7 @@ def test_the_integral_checkpoint_round_trips_with_its_metadata(state_policy, tmp
     assert meta["kind"] == "integral" and meta["error_integral"] == {"channels": [0, 1, 2, 5], "leak": 0.1}
     assert meta["architecture"]["n_inputs"] == 16
     back = load_policy(path)
-    assert back.error_integral == spec and back.n_inputs == 16
+    assert back.controller_state == spec and back.n_inputs == 16
     x = np.random.default_rng(0).normal(size=(9, 16))
     np.testing.assert_array_equal(back(x), wide(x))
     assert back.metadata()["error_integral"] == spec.to_dict()
@@ -80,22 +82,22 @@ def test_the_integral_checkpoint_round_trips_with_its_metadata(state_policy, tmp
     payload = torch.load(path, weights_only=True)
     del payload["error_integral"]
     torch.save(payload, tmp_path / "bad.pt")
-    with pytest.raises(ValueError, match="an error-integral checkpoint without its error_integral"):
+    with pytest.raises(ValueError, match="a checkpoint of kind 'integral' without its error_integral"):
         load_policy(tmp_path / "bad.pt")
 
 
 def test_demonstrations_with_an_integral_and_bc_on_them(reference_orbit, tmp_path):
     demos = _integral_demos(reference_orbit)
-    assert demos.n_inputs == 15 and demos.error_integral == ErrorIntegral()
+    assert demos.n_inputs == 15 and demos.controller_state == ErrorIntegral()
     more = demos.append(np.ones((2, 15)), np.zeros((2, 60)))
     assert more.inputs.shape == (len(demos) + 2, 15)
     with pytest.raises(ValueError, match=r"shape \(N, 15\)"):
         Demonstrations(inputs=np.zeros((3, 12)), targets=np.zeros((3, 60)), metadata=demos.metadata)
     back = load_demonstrations(save_demonstrations(demos, tmp_path / "d.npz"))
-    assert back.fingerprint == demos.fingerprint and back.error_integral == demos.error_integral
+    assert back.fingerprint == demos.fingerprint and back.controller_state == demos.controller_state
     policy, _ = BC(hidden=4, trainer=BayesianLMTrainer(epochs=2)).train(demos, rng=np.random.default_rng(0), progress=False)
-    assert policy.error_integral == ErrorIntegral() and policy.network.architecture.n_inputs == 15
-    with pytest.raises(ValueError, match="train a policy with an error integral by DAgger"):
+    assert policy.controller_state == ErrorIntegral() and policy.network.architecture.n_inputs == 15
+    with pytest.raises(ValueError, match="train a policy with a controller state by DAgger"):
         DART(orbit=reference_orbit, expert=lambda e: np.zeros((len(e), 60)), iterations=1).train(
             demos, rng=np.random.default_rng(0), progress=False)
 
@@ -107,7 +109,7 @@ def test_z_of_the_expert_data_is_accumulated_along_each_run():
     spec = ErrorIntegral()
     demos = integral_demonstrations(DATA, spec)
     ds = load_dataset(DATA)
-    assert len(demos) == ds.n_pairs and demos.n_inputs == 15 and demos.metadata["error_integral"] == spec.to_dict()
+    assert len(demos) == ds.n_pairs and demos.n_inputs == 15 and demos.metadata["controller_state"] == {"kind": "integral", "settings": spec.to_dict()}
     np.testing.assert_array_equal(demos.inputs[:, :12], ds.inputs)
     np.testing.assert_array_equal(demos.targets, ds.targets)
     assert not np.any(demos.inputs[ds.is_zero])
@@ -180,7 +182,7 @@ def test_dagger_on_disturbed_plants_labels_each_plant_with_its_own_teacher(refer
     rec = hist.final
     assert rec["candidates"] == 2 * 2 and rec["labelled"] == rec["in_ball"] > 0
     assert rec["n_pairs_after"] == len(demos) + rec["labelled"]
-    assert policy.error_integral == ErrorIntegral()
+    assert policy.controller_state == ErrorIntegral()
     hp = policy.hyperparameters
     assert hp["disturbances"] == box.to_dict() and hp["expert_knows_disturbance"] is True
     # the paper's DAgger records none of it

@@ -110,3 +110,17 @@ def test_every_module_is_small():
     long = {name: n for name, path in _project_modules().items()
             if (n := len(path.read_text().splitlines())) >= MAX_MODULE_LINES}
     assert not long, f"modules of {MAX_MODULE_LINES} lines or more (split them by job): {long}"
+
+
+def test_learn_reaches_lab_s_checkpoint_kinds_only_through_entry_points():
+    """A policy with a controller state is a checkpoint kind that the package above registers
+    (``fwuav.policy_kinds``, read by ``learn.checkpoint_kinds``): each entry point names a class in
+    ``lab``, never one of the shipped layers, and no module of the shipped layers names the error
+    integral's module or class (they know only the core's generic ``controller_state``)."""
+    import tomllib
+
+    kinds = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]["fwuav.policy_kinds"]
+    assert kinds == {"integral": "lab.error_integral:ErrorIntegral"}
+    named = sorted(name for name, path in _project_modules().items() if name.split(".")[0] in LAYERS[:3]
+                   for word in ("ErrorIntegral", "error_integral") if word in path.read_text())
+    assert not named, f"shipped modules naming the error integral: {named}"

@@ -12,7 +12,7 @@ from fwuav_drake.disturbances import Disturbance
 from fwuav_drake.systems import build_closed_loop, simulate_diagram
 from learn.checkpoints import load_policy_on_its_orbit, read_policy_metadata
 from learn.evaluation import ClosedLoopConfig, simulate_closed_loop
-from learn.integral_policy import SteadyDisturbanceBox
+from learn.training_disturbances import SteadyDisturbanceBox
 
 POLICIES = Path(__file__).resolve().parents[1] / "data" / "policies"
 ROBUST = POLICIES / "consistent" / "robust" / "train-dagger" / "policy.pt"
@@ -33,7 +33,7 @@ def test_the_robust_checkpoint_records_its_training_plants(robust):
     box = SteadyDisturbanceBox.from_dict(hp["disturbances"])
     assert box == SteadyDisturbanceBox(horizontal_wind_max=0.15, thorax_mass_range=0.04)
     assert hp["expert_knows_disturbance"] is False and hp["label_radius"] == 8.0
-    assert policy.error_integral is None  # state feedback: the nominal teacher's labels depend on the state alone
+    assert policy.controller_state is None  # state feedback: the nominal teacher's labels depend on the state alone
 
 
 def test_the_robust_policy_flies_a_windy_period_in_the_diagram_as_the_evaluator(robust):

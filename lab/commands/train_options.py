@@ -55,7 +55,7 @@ def _channels_flag(text: str) -> tuple[int, ...]:
         return (0, 1, 2)
     try:
         channels = tuple(int(c) for c in text.split(","))
-        from learn.error_integral import ErrorIntegral
+        from lab.error_integral import ErrorIntegral
 
         ErrorIntegral(channels=channels)
     except ValueError as err:
@@ -90,7 +90,7 @@ def _check(args: argparse.Namespace) -> None:
     if args.ensemble is not None and args.error_integral is not None:
         raise ValueError("--ensemble: an ensemble policy takes the 12 errors only (no --error-integral)")
     if args.error_integral is not None:
-        from learn.error_integral import ErrorIntegral
+        from lab.error_integral import ErrorIntegral
 
         ErrorIntegral(channels=args.error_integral, leak=args.integral_leak or 0.0)
 
@@ -141,14 +141,14 @@ def _demonstrations(demos: Any, args: argparse.Namespace) -> Any:
     demonstrations file that already holds the same integral as it is."""
     if args.error_integral is None:
         return demos
-    from learn.error_integral import ErrorIntegral
-    from learn.integral_policy import integral_demonstrations
+    from lab.error_integral import ErrorIntegral
+    from lab.integral_policy import integral_demonstrations
 
     spec = ErrorIntegral(channels=args.error_integral, leak=args.integral_leak or 0.0)
-    if demos.error_integral is not None:
-        if demos.error_integral != spec:
-            raise ValueError(f"the data set {args.data} holds the error integral {demos.error_integral.to_dict()}, "
-                             f"not the requested {spec.to_dict()}")
+    if demos.controller_state is not None:
+        if demos.controller_state != spec:
+            raise ValueError(f"the data set {args.data} holds the controller state {demos.controller_state!r}, "
+                             f"not the requested error integral {spec.to_dict()}")
         return demos
     if not (Path(args.data) / "manifest.json").exists():
         raise ValueError(f"--error-integral needs an expert data-set directory (z is summed along its runs), "

@@ -135,7 +135,7 @@ def _training_box(args: argparse.Namespace) -> Any:
     """DAgger's random training plants, built (and so checked) once, before any work (None: nominal)."""
     if args.disturbed_plants is None:
         return None
-    from learn.integral_policy import SteadyDisturbanceBox
+    from learn.training_disturbances import SteadyDisturbanceBox
 
     pick = {k: DEFAULTS[k] if getattr(args, k) is None else getattr(args, k) for k in DEFAULTS}
     freq = getattr(args, "frequency_range", None)  # ``fwuav lab train`` only

@@ -172,8 +172,8 @@ def evaluate_batch(
 
     Args:
         policy: (b,12) normalised errors -> (b,60) slopes [rad/s]; called once per period with the
-            rows still alive (a policy with an ``error_integral`` gets ``[e, z]``, its state ``z``
-            carried per run, :mod:`learn.error_integral`).
+            rows still alive (a policy with a ``controller_state`` gets ``[e, z]``, its state ``z``
+            carried per run, :func:`fwuav_drake.slope_policies.policy_state`).
         orbit: the reference orbit (``X_d`` = its phase-0 state, ``PV`` = its scales).
         X0: initial states (B,18).
         config: closed-loop settings.
@@ -210,7 +210,7 @@ def evaluate_batch(
     clipped = np.zeros(B, dtype=np.int32)
     delta = np.zeros((B, N_CHANNELS))
     spec = policy_state(policy)  # its controller state z is carried like delta (none: None)
-    integral = None if spec is None else spec.initial(B)
+    z_state = None if spec is None else spec.initial(B)
     errors[:, 0], status = divergence_status(X, Xd, pv, config.divergence_threshold)
     diverged_period[status != OK] = 0
     start = 0
@@ -226,10 +226,10 @@ def evaluate_batch(
             X, delta, errors = state["X"], state["delta"], state["errors"]
             status, diverged_period, clipped = state["status"], state["diverged_period"], state["clipped"]
             if spec is not None:
-                if state.get("integral") is None or state["integral"].shape != integral.shape:
-                    raise ValueError(f"evaluation checkpoint {checkpoint} holds no error integral of this policy's "
+                if state.get("controller_state") is None or state["controller_state"].shape != z_state.shape:
+                    raise ValueError(f"evaluation checkpoint {checkpoint} holds no controller state of this policy's "
                                      "size: it was made for another policy; remove it to start the batch over")
-                integral = state["integral"]
+                z_state = state["controller_state"]
     with np.errstate(all="ignore"):
         for k in range(start, P):
             alive = np.flatnonzero(status == OK)
@@ -238,19 +238,19 @@ def evaluate_batch(
             seeds = None if run_seeds is None else [run_seeds[i] for i in alive]
             out = advance_period(model, X[alive], delta[alive], period_index=k, settings=settings, reference_state=Xd,
                                  scales=pv, policy=policy, noise_seeds=seeds,
-                                 state=None if integral is None else integral[alive])  # fmt: skip
+                                 state=None if z_state is None else z_state[alive])  # fmt: skip
             status[alive] = out.status
             ended = out.status != OK
             diverged_period[alive[ended]] = np.where(out.status[ended] == POLICY_NONFINITE, k, k + 1)
             if not np.any(out.integrated):
                 break
             X[alive], delta[alive] = out.X, out.deviation
-            if integral is not None:
-                integral[alive] = out.state
+            if z_state is not None:
+                z_state[alive] = out.state
             clipped[alive] += out.clipped
             errors[alive, k + 1] = out.error
             if checkpoint is not None and (k + 1) % checkpoint_every == 0 and k + 1 < P:
-                more = {} if integral is None else {"integral": integral}
+                more = {} if z_state is None else {"controller_state": z_state}
                 atomic_savez(Path(checkpoint), fingerprint=np.array(fingerprint), periods_done=np.array(k + 1),
                              X=X, delta=delta, errors=errors, status=status, diverged_period=diverged_period,
                              clipped=clipped, **more)  # fmt: skip
@@ -284,7 +284,7 @@ def _read_batch_checkpoint(path: Path, accepted: tuple[str, ...], B: int, P: int
     try:
         with np.load(path) as z:
             state = {k: z[k].copy() for k in _CHECKPOINT_FIELDS}
-            state["integral"] = z["integral"].copy() if "integral" in z.files else None
+            state["controller_state"] = z["controller_state"].copy() if "controller_state" in z.files else None
             stored, done = str(z["fingerprint"]), int(z["periods_done"])
     except Exception as exc:  # an interrupted write (atomic writes make this unlikely)
         warnings.warn(f"unreadable evaluation checkpoint {path} ({exc}); the batch starts over")

@@ -69,12 +69,12 @@ def simulate_closed_loop(
     ts, Xs, Ds, S, E = [0.0], [X[0]], [np.zeros(N_CHANNELS)], [], [float(weighted_error_norm(X[0], Xd, pv))]
     delta = np.zeros((1, N_CHANNELS))
     spec = policy_state(policy)
-    integral = None if spec is None else spec.initial(1)
+    z_state = None if spec is None else spec.initial(1)
     with np.errstate(all="ignore"):
         for k in range(config.periods):
             out = advance_period(model, X, delta, period_index=k, settings=settings, reference_state=Xd, scales=pv,
                                  policy=policy, noise_seeds=None if run_seed is None else [run_seed], record_every=1,
-                                 state=integral)
+                                 state=z_state)
             if not out.integrated[0]:
                 break
             traj = out.trajectory
@@ -83,7 +83,7 @@ def simulate_closed_loop(
             Ds.extend(list(out.step_deviations[1:, 0]) + [out.deviation[0]])
             S.append(out.applied_slopes[0])
             X, delta = out.X, out.deviation
-            integral = None if spec is None else out.state
+            z_state = None if spec is None else out.state
             E.append(float(weighted_error_norm(X[0], Xd, pv)))  # NaN, not inf, once diverged
             if out.status[0] != OK:
                 break

@@ -1,15 +1,16 @@
-"""Policies with an error-integral input (issue 19, items 2-3): the network, its first data and the
-disturbances it is trained under.
+"""Policies with an error-integral input: the network and its first data.
 
 A learned policy whose input is ``[e, z]`` (the 12 normalised errors and ``n`` error integrals,
-:mod:`learn.error_integral`) is a :class:`~learn.learned_policy.LearnedPolicy` with an
-``error_integral``; the closed loops (the core's period, the Drake controller) carry ``z``.
+:mod:`lab.error_integral`) is a :class:`~learn.learned_policy.LearnedPolicy` whose
+``controller_state`` is an :class:`~lab.error_integral.ErrorIntegral`; the closed loops (the core's
+period, the Drake controller) carry ``z``, and its checkpoint is of kind ``integral`` (registered for
+``learn.checkpoint_kinds`` through the ``fwuav.policy_kinds`` entry point).
 
 Why the training needs more than the paper's data: an expert demonstration gives ``(e, u)`` and
 no ``z``, and a label that depends on the state alone teaches the network to ignore ``z``. The
 integral pays off only where the right slopes depend on a disturbance the state does not show,
 so the data come from DAgger on disturbed plants (:class:`learn.interactive_learners.DAgger` with
-``disturbances=`` a :class:`SteadyDisturbanceBox`): the learner flies plants with a randomised
+``disturbances=`` a :class:`learn.training_disturbances.SteadyDisturbanceBox`): the learner flies plants with a randomised
 steady wind and thorax mass, its ``z`` accumulates the errors the disturbance causes, and the
 expert labels the visited states. The teacher is the MPC *knowing the disturbance* (its
 prediction model is the disturbed plant, ``ExpertPolicy(model_disturbance=)``), so the label at
@@ -20,23 +21,20 @@ each expert run (:func:`integral_demonstrations`).
 """
 from __future__ import annotations
 
-import math
 import os
-from dataclasses import dataclass, replace
-from typing import Any, Mapping
+from dataclasses import replace
 
 import numpy as np
 import torch
 
-from fwuav_drake.disturbances import Disturbance, PlantPerturbation
-from learn.error_integral import ErrorIntegral
-from fwuav_drake.validation import check_float
+from learn.checkpoint_kinds import state_record
+from learn.demonstrations import Demonstrations, expert_dataset_metadata
+from learn.learned_policy import LearnedPolicy
+from learn.network import CascadeForwardNet
 
-from .demonstrations import Demonstrations, expert_dataset_metadata
-from .learned_policy import LearnedPolicy
-from .network import CascadeForwardNet
+from .error_integral import ErrorIntegral
 
-__all__ = ["extend_network_inputs", "with_error_integral", "integral_demonstrations", "SteadyDisturbanceBox"]
+__all__ = ["extend_network_inputs", "with_error_integral", "integral_demonstrations"]
 
 
 def extend_network_inputs(network: CascadeForwardNet, n_extra: int) -> CascadeForwardNet:
@@ -67,13 +65,13 @@ def with_error_integral(policy: LearnedPolicy, error_integral: ErrorIntegral) ->
     """``policy`` (state feedback) as a policy with ``error_integral`` whose integral weights are
     zero: the same slopes for any ``z`` (a start for training, and the check that the machinery
     leaves a state-feedback policy alone)."""
-    if policy.error_integral is not None:
-        raise ValueError("the policy already has an error integral")
+    if policy.controller_state is not None:
+        raise ValueError("the policy already has a controller state")
     return LearnedPolicy(extend_network_inputs(policy.network, error_integral.size), scales=policy.scales,
                          variant=policy.variant, orbit=policy.orbit, algorithm=policy.algorithm,
                          hyperparameters=dict(policy.hyperparameters, error_integral_weights="zero"),
                          dataset_fingerprint=policy.dataset_fingerprint, history=policy.history,
-                         error_integral=error_integral)
+                         controller_state=error_integral)
 
 
 def integral_demonstrations(path: str | os.PathLike[str], error_integral: ErrorIntegral) -> Demonstrations:
@@ -94,63 +92,6 @@ def integral_demonstrations(path: str | os.PathLike[str], error_integral: ErrorI
         if not np.array_equal(ds.run_normalised_errors[r, k], ds.inputs[j]):
             raise AssertionError(f"pair {j} is not period {k} of its run")
         z[j] = along[r][k]
-    meta = dict(expert_dataset_metadata(ds.manifest, path), error_integral=error_integral.to_dict())
+    meta = dict(expert_dataset_metadata(ds.manifest, path), controller_state=state_record(error_integral))
     return Demonstrations(inputs=error_integral.policy_input(ds.inputs, z), targets=ds.targets,
                           is_zero_pair=ds.is_zero, metadata=meta)
-
-
-_BOX_FIELDS = ("horizontal_wind_max", "vertical_wind_max", "thorax_mass_range", "frequency_range")
-
-
-@dataclass(frozen=True)
-class SteadyDisturbanceBox:
-    """Random steady disturbances for training (not the evaluation's conditions): a horizontal
-    wind of speed uniform in ``[0, horizontal_wind_max]`` [m/s] in a uniform direction, a vertical
-    wind uniform in ``[-vertical_wind_max, vertical_wind_max]`` [m/s] (z down), a thorax mass
-    factor uniform in ``[1 - thorax_mass_range, 1 + thorax_mass_range]``, and a wing-beat frequency
-    factor uniform in ``[1 - frequency_range, 1 + frequency_range]`` (``frequency_range > 0`` only:
-    the draw of a box without it is unchanged).
-
-    The default (0.15 m/s, still vertical air, +-4 %, nominal frequency) covers the evaluation's
-    0.05 and 0.1 m/s winds inside and leaves its 0.2 m/s and +-5 % as extrapolation.
-    """
-
-    horizontal_wind_max: float = 0.15
-    vertical_wind_max: float = 0.0
-    thorax_mass_range: float = 0.04
-    frequency_range: float = 0.0
-
-    def __post_init__(self) -> None:
-        for name in _BOX_FIELDS:
-            object.__setattr__(self, name, check_float(getattr(self, name), name, minimum=0.0))
-        for name in ("thorax_mass_range", "frequency_range"):  # the factors stay positive
-            if getattr(self, name) >= 1:
-                raise ValueError(f"{name} must be below 1, got {getattr(self, name)}")
-
-    def draw(self, rng: np.random.Generator, n: int) -> tuple[Disturbance, ...]:
-        """``n`` disturbances drawn from ``rng`` (per draw: speed, angle, vertical wind, mass factor,
-        and with a ``frequency_range`` the frequency factor)."""
-        if not isinstance(rng, np.random.Generator):
-            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-        u = rng.uniform(size=(int(n), 5 if self.frequency_range else 4))
-        speed, angle = self.horizontal_wind_max * u[:, 0], 2.0 * math.pi * u[:, 1]
-        vertical = self.vertical_wind_max * (2.0 * u[:, 2] - 1.0)
-        mass = 1.0 + self.thorax_mass_range * (2.0 * u[:, 3] - 1.0)
-        frequency = 1.0 + self.frequency_range * (2.0 * u[:, 4] - 1.0) if self.frequency_range else np.ones(len(u))
-        return tuple(Disturbance(wind=(s * math.cos(a), s * math.sin(a), w),
-                                 parameters=PlantPerturbation(thorax_mass=m, frequency=f))
-                     for s, a, w, m, f in zip(speed, angle, vertical, mass, frequency))
-
-    def to_dict(self) -> dict[str, float]:
-        out = {"horizontal_wind_max": self.horizontal_wind_max, "vertical_wind_max": self.vertical_wind_max,
-               "thorax_mass_range": self.thorax_mass_range}
-        if self.frequency_range:  # only then: a box without it keeps its records (and DAgger's resume key)
-            out["frequency_range"] = self.frequency_range
-        return out
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "SteadyDisturbanceBox":
-        unknown = set(data) - set(_BOX_FIELDS)
-        if unknown:
-            raise ValueError(f"unknown training-disturbance fields {sorted(unknown)}")
-        return cls(**data)

@@ -1,4 +1,4 @@
-"""The integral-of-error controller state (issue 19): a policy input that can cancel a constant
+"""The integral-of-error controller state: a policy input that can cancel a constant
 disturbance without a steady error.
 
 A state-feedback policy ``u = f(e)`` meets a constant disturbance (a steady wind, a heavier
@@ -25,13 +25,16 @@ An :class:`ErrorIntegral` is a controller state in the core's sense
 ``policy_input``): a :class:`learn.learned_policy.LearnedPolicy` with one offers it as its
 ``controller_state``, and the core's closed-loop period and the Drake ``PeriodicPolicyController``
 (``z`` as discrete state) carry it without knowing what it is, through :meth:`ErrorIntegral.update`,
-the one implementation. No shipped policy uses it (``lab/NOTES.md``, "Error integral"); its
-training options are ``fwuav lab train --error-integral``.
+the one implementation. Its checkpoints are of kind ``integral`` (settings in the field
+``error_integral``), which this class provides to ``learn.checkpoint_kinds`` through the
+``fwuav.policy_kinds`` entry point, so ``learn`` loads them without importing ``lab``. No shipped
+policy uses it (``lab/NOTES.md``, "Error integral"); its training options are
+``fwuav lab train --error-integral``.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
@@ -55,6 +58,9 @@ class ErrorIntegral:
 
     channels: tuple[int, ...] = POSITION_CHANNELS
     leak: float = 0.0
+    #: The checkpoint kind (``learn.checkpoint_kinds``) and the checkpoint field of the settings.
+    kind: ClassVar[str] = "integral"
+    record_key: ClassVar[str] = "error_integral"
 
     def __post_init__(self) -> None:
         ch = tuple(self.channels)
