@@ -28,7 +28,7 @@ m/s: 8.2, still back on the orbit by period 11), and 0.5 m/s makes it diverge (e
 survived (peak 1.7), one of 0.04 m/s diverges (error 1e3 at period 22), and so does a *vertical*
 (z) gust of 0.1 m/s (0.05 m/s is survived), as a steady forward wind of 0.05 m/s does
 (``docs/learning.md``, "Robustness (issue 19)"). The robust policy of issue 19
-(``--policy data/policies/consistent-robust/train-dagger/policy.pt``, DAgger on randomised windy
+(``--policy data/policies/consistent/robust/train-dagger/policy.pt``, DAgger on randomised windy
 plants) survives a forward gust of 0.1 m/s (``--gust-peak 0.1,0,0``: error peak 5.5, back at its
 nominal error 0.0082 by period 8) and of 0.2 m/s, a lateral one of 0.5 m/s and a vertical one of
 0.1 m/s (30 periods). The Diagram has no divergence threshold: a
@@ -51,10 +51,10 @@ from fwuav_drake.disturbances import Disturbance, OneCosineGust
 from fwuav_drake.orbit import shipped_orbit_name
 from fwuav_drake.systems import build_closed_loop, simulate_with_replay
 from fwuav_drake.visualization import make_meshcat
-from learn.checkpoints import load_policy_on_its_orbit
+from learn.checkpoints import load_policy_on_its_orbit, recommended_policy
 
-#: The best committed policy: COIL trained on the smooth expert's demonstrations (docs/learning.md).
-DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "data" / "policies" / "consistent" / "train-coil" / "policy.pt"
+#: The recommended committed COIL of the consistent variant (data/policies/recommended.json).
+DEFAULT_POLICY = recommended_policy("consistent", "coil")
 
 
 def parse_peak(text: str) -> tuple[float, float, float]:
@@ -89,15 +89,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     except (ValueError, FileNotFoundError) as err:
         sys.exit(f"{parser.prog}: error: {err}")  # no traceback
     disturbance = Disturbance(gusts=(gust,))
-    integral = policy.error_integral
+    integral = policy.controller_state  # a stateful policy's state (lab's error integral), None: state feedback
     print(f"loaded {policy!r} ({orbit.variant} model) on the shipped orbit {shipped_orbit_name(orbit.fingerprint())!r}: "
           f"{policy.network.n_parameters} parameters, "
-          + ("state feedback" if integral is None else f"error integral of channels {list(integral.channels)}"))
+          + ("state feedback" if integral is None else f"controller state {integral.kind} {integral.to_dict()}"))
 
     meshcat = make_meshcat()  # localhost only; watch live at meshcat.web_url()
     closed_loop = build_closed_loop(orbit=orbit, policy=policy, disturbance=disturbance, meshcat=meshcat,
                                     visualizer_options={"playback_slowdown": args.slowdown})
-    name = "/".join(Path(args.policy).resolve().parts[-3:])  # e.g. consistent/train-coil/policy.pt
+    name = "/".join(Path(args.policy).resolve().parts[-4:])  # e.g. consistent/smooth-expert/train-coil/policy.pt
     title = f"{policy.algorithm} policy {name}, {orbit.variant} model, {disturbance.describe()}, {args.periods} periods"
     trajectory, page = simulate_with_replay(closed_loop, periods=args.periods, out=args.out, title=title)
     at_start, largest = closed_loop.period_errors(trajectory)
@@ -110,7 +110,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         window = air[p * K:min((p + 1) * K, args.periods * K) + 1]
         print(f"{p:6d}  {p * T:5.3f}   {np.max(window):15.4f}   {at_start[p]:.6e} ({largest[p]:.6e})")
     if integral is not None:
-        z = trajectory.parameters["error_integrals"][-1]
+        z = trajectory.parameters["policy_states"][-1]
         print(f"error integral z at the last decision: [{', '.join(f'{v:.4g}' for v in z)}]")
     print(f"wrote the Meshcat replay to {page} ({page.stat().st_size / 1e6:.1f} MB, {args.slowdown:g}x slower than real time)")
     return {"closed_loop": closed_loop, "trajectory": trajectory, "period_errors": at_start, "largest_errors": largest,

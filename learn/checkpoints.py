@@ -8,13 +8,19 @@ code runs on load)::
     architecture, algorithm, hyperparameters, variant, orbit (fingerprint), scales (PV),
     dataset_fingerprint, package_version, history, checksum (SHA-256 of the state_dict bytes).
 
-A policy with an error integral (issue 19, ``fwuav_drake.error_integral``) is the second kind:
-``format_version: 2`` and ``error_integral: {"channels": [...], "leak": x}`` (JSON text), its
-network with ``12 + n`` inputs. State-feedback policies are still written as version 1, byte for
-byte as before; a reader of version 1 only refuses a version-2 file in one line.
+A policy with a controller state (the second kind, ``format_version: 2`` before version 4: lab's
+error integral) is of a kind another package registers (:mod:`learn.checkpoint_kinds`, entry points
+``fwuav.policy_kinds``): its settings are the field the kind names (``record_key``, JSON text), its
+network has ``12 + n`` inputs. Without the package that provides the kind such a file is refused in
+one line.
 An ensemble policy (:mod:`learn.ensemble`, the mean of several networks) is the third kind:
 ``format_version: 3`` and ``ensemble_members: N``, its ``state_dict`` the members' weights
 (``members.<i>.<name>``), ``architecture`` the members' one.
+
+Since ``format_version: 4`` the version says only the file's layout and a ``kind`` field says what
+the policy is (``"network"``, ``"ensemble"`` or a registered kind, :func:`policy_kinds`); a file of
+versions 1-3 (every committed checkpoint made before it) is read with the kind its version meant,
+and :func:`read_policy_metadata` reports ``kind`` for every file.
 
 :func:`load_policy` verifies the format, the checksum and, when asked, that the policy belongs
 to the given orbit and model variant, and names what does not match.
@@ -33,6 +39,7 @@ import torch
 from fwuav_drake.fileio import atomic_write_bytes
 from fwuav_drake.orbit import describe_orbit_mismatch
 
+from .checkpoint_kinds import BUILTIN_KINDS, state_kind, state_kind_of, state_kinds
 from .checkpoint_schema import check_content, check_fields, metadata_checksum
 from .ensemble_net import EnsembleNet
 from .network import Architecture, CascadeForwardNet
@@ -40,12 +47,20 @@ from .learned_policy import LearnedPolicy
 
 __all__ = ["save_policy", "load_policy", "load_any_policy", "load_policy_on_its_orbit", "read_policy_metadata",
            "check_same_orbit", "policy_orbit",
-           "POLICY_FORMAT", "POLICY_FORMAT_VERSION"]
+           "POLICY_FORMAT", "POLICY_FORMAT_VERSION", "policy_kinds", "policy_kind", "recommended_policy", "RECOMMENDED_FILE"]
 
 POLICY_FORMAT = "fwuav-policy"
-#: The newest version read and written (2: with an error integral, 3: an ensemble); single-network
-#: state-feedback policies are written as 1.
-POLICY_FORMAT_VERSION = 3
+#: The version written (4: the layout of 1-3 plus ``kind``); 1, 2 and 3 (kinds network, integral,
+#: ensemble, told by the version) are still read.
+POLICY_FORMAT_VERSION = 4
+#: The kinds versions 1-3 meant (2: the error integral's, registered by ``lab``).
+_KIND_OF_VERSION = {1: "network", 2: "integral", 3: "ensemble"}
+
+
+def policy_kinds() -> tuple[str, ...]:
+    """What a checkpoint can hold here: one state-feedback network, an ensemble, and the installed
+    controller-state kinds (:func:`learn.checkpoint_kinds.state_kinds`)."""
+    return (*BUILTIN_KINDS, *state_kinds())
 
 
 def _checksum(state_dict: dict[str, torch.Tensor]) -> str:
@@ -65,9 +80,11 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
 
     sd = {k: v.detach().clone() for k, v in policy.network.state_dict().items()}
     members = policy.ensemble_members
+    state = policy.controller_state
     payload = {
         "format": POLICY_FORMAT,
-        "format_version": 3 if members > 1 else (1 if policy.error_integral is None else 2),
+        "format_version": POLICY_FORMAT_VERSION,
+        "kind": "ensemble" if members > 1 else ("network" if state is None else state_kind_of(state).kind),
         "state_dict": sd,
         "architecture": policy.network.architecture.to_dict(),
         "algorithm": policy.algorithm,
@@ -80,8 +97,8 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
         "history": json.dumps(policy.history),
         "checksum": _checksum(sd),
     }
-    if policy.error_integral is not None:
-        payload["error_integral"] = json.dumps(policy.error_integral.to_dict())
+    if state is not None:
+        payload[state.record_key] = json.dumps(state.to_dict())
     if members > 1:
         payload["ensemble_members"] = members
     payload["metadata_checksum"] = metadata_checksum(payload)  # last: it covers every other field
@@ -108,18 +125,45 @@ def _read(path: Path) -> dict[str, Any]:
         raise ValueError(f"policy file {path} is incomplete: missing {', '.join(missing)}")
     if _checksum(payload["state_dict"]) != payload["checksum"]:
         raise ValueError(f"policy file {path} is corrupt: the weights do not match the stored checksum")
-    version = int(payload["format_version"])
-    if version == 2 and "error_integral" not in payload:
-        raise ValueError(f"policy file {path} is incomplete: a version-2 checkpoint without its error_integral")
-    if version != 3 and "ensemble_members" in payload:
-        raise ValueError(f"policy file {path} is corrupt: ensemble_members in a version-{version} checkpoint")
-    if version == 3:
+    kind = policy_kind(payload, path)
+    if kind not in BUILTIN_KINDS:
+        key = state_kind(kind, what=f"policy file {path}").record_key
+        if key not in payload:
+            raise ValueError(f"policy file {path} is incomplete: a checkpoint of kind {kind!r} without its {key}")
+    if kind != "ensemble" and "ensemble_members" in payload:
+        raise ValueError(f"policy file {path} is corrupt: ensemble_members in a {kind} checkpoint")
+    foreign = [cls.record_key for other, cls in state_kinds().items() if other != kind and cls.record_key in payload]
+    if kind == "network" and foreign:
+        raise ValueError(f"policy file {path} is corrupt: {', '.join(foreign)} in a {kind} checkpoint")
+    if kind == "ensemble":
         n = payload.get("ensemble_members")
-        if isinstance(n, bool) or not isinstance(n, int) or n < 2 or "error_integral" in payload:
-            raise ValueError(f"policy file {path} is corrupt: a version-3 (ensemble) checkpoint needs ensemble_members >= 2 "
-                             f"and no error_integral, got ensemble_members={n!r}")
+        if isinstance(n, bool) or not isinstance(n, int) or n < 2 or foreign:
+            raise ValueError(f"policy file {path} is corrupt: an ensemble checkpoint needs ensemble_members >= 2 "
+                             f"and no controller state, got ensemble_members={n!r}{''.join(', ' + k for k in foreign)}")
     check_content(payload, path)  # weights fit and finite, metadata checksum
     return payload
+
+
+def policy_kind(payload: dict[str, Any], path: Path | str = "") -> str:
+    """The kind of a checkpoint's payload (:func:`policy_kinds`): its ``kind`` field (version 4 on),
+    or the kind its version meant (1-3); refused in one line when neither says a known kind (a
+    registered kind whose package is not installed is refused by :func:`learn.checkpoint_kinds.state_kind`)."""
+    version = int(payload.get("format_version", 0))
+    if version in _KIND_OF_VERSION and "kind" not in payload:
+        return _KIND_OF_VERSION[version]
+    kind = payload.get("kind")
+    if version < 4 or not isinstance(kind, str):
+        raise ValueError(f"policy file {path} has format_version {version} and kind {kind!r} (known kinds: "
+                         f"{', '.join(policy_kinds())}, from version 4)")
+    if kind not in BUILTIN_KINDS:
+        state_kind(kind, what=f"policy file {path}")
+    return kind
+
+
+def _state_key(payload: dict[str, Any]) -> str | None:
+    """The field of a (checked) payload that holds its controller state's settings, or None."""
+    kind = policy_kind(payload)
+    return None if kind in BUILTIN_KINDS else state_kind(kind, what="policy file").record_key
 
 
 def read_policy_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -136,6 +180,7 @@ def _metadata(payload: dict[str, Any]) -> dict[str, Any]:
     return {
         "format": payload["format"],
         "format_version": payload["format_version"],
+        "kind": policy_kind(payload),
         "algorithm": payload["algorithm"],
         "architecture": arch,
         "n_parameters": payload.get("ensemble_members", 1) * parameter_count(net_size.hidden, net_size.n_inputs, net_size.n_outputs),
@@ -143,7 +188,7 @@ def _metadata(payload: dict[str, Any]) -> dict[str, Any]:
         "variant": payload["variant"],
         "orbit": json.loads(payload["orbit"]),
         "scales": payload["scales"],
-        **({"error_integral": json.loads(payload["error_integral"])} if "error_integral" in payload else {}),
+        **({key: json.loads(payload[key])} if (key := _state_key(payload)) else {}),
         "hyperparameters": json.loads(payload.get("hyperparameters", "{}")),
         "dataset_fingerprint": payload.get("dataset_fingerprint"),
         "package_version": payload.get("package_version"),
@@ -200,18 +245,16 @@ def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str
         raise ValueError(f"policy file {p} has weights that do not fit its architecture: {err}") from None
     meta = _metadata(payload)
     spec = None
-    if "error_integral" in meta:
-        from fwuav_drake.error_integral import ErrorIntegral
-
+    if (key := _state_key(payload)) is not None:
         try:
-            spec = ErrorIntegral.from_dict(meta["error_integral"])
+            spec = state_kind(meta["kind"], what=f"policy file {p}").from_dict(meta[key])
         except (TypeError, ValueError) as err:
-            raise ValueError(f"policy file {p} has an unreadable error_integral: {err}") from None
+            raise ValueError(f"policy file {p} has an unreadable {key}: {err}") from None
     try:
         return LearnedPolicy(net, scales=payload["scales"], variant=payload["variant"], orbit=stored_orbit,
                              algorithm=payload["algorithm"], hyperparameters=meta["hyperparameters"],
                              dataset_fingerprint=payload.get("dataset_fingerprint"), history=meta["history"],
-                             error_integral=spec)
+                             controller_state=spec)
     except ValueError as err:
         raise ValueError(f"policy file {p}: {err}") from None
 
@@ -262,3 +305,26 @@ def policy_orbit(paths: Any, *, variant: str | None = None) -> Any:
                              f"{shipped_orbit_name(first.fingerprint())!r} and {shipped_orbit_name(orbit.fingerprint())!r}); "
                              "evaluate them separately")
     return first
+
+
+#: The file that says which committed policy to use per variant and method (``{variant: {method: path}}``,
+#: paths relative to the repository root); read by :func:`recommended_policy`, the examples and the docs.
+RECOMMENDED_FILE = Path(__file__).resolve().parents[1] / "data" / "policies" / "recommended.json"
+
+
+def recommended_policy(variant: str, method: str) -> Path:
+    """The committed policy checkpoint to use for ``variant`` and ``method`` (``"bc"``, ``"dagger"``,
+    ``"dart"``, ``"coil"``), as :data:`RECOMMENDED_FILE` names it; an unknown pair or a missing file
+    is refused in one line."""
+    if not RECOMMENDED_FILE.is_file():
+        raise FileNotFoundError(f"{RECOMMENDED_FILE} is missing (the committed policies come with a source checkout)")
+    table = json.loads(RECOMMENDED_FILE.read_text())
+    try:
+        rel = table[variant][method]
+    except (KeyError, TypeError):
+        known = ", ".join(f"{v}/{m}" for v, ms in table.items() for m in ms)
+        raise ValueError(f"no recommended policy for variant {variant!r} and method {method!r} (known: {known})") from None
+    path = RECOMMENDED_FILE.parents[2] / rel
+    if Path(rel).is_absolute() or ".." in Path(rel).parts or not path.is_file():
+        raise ValueError(f"{RECOMMENDED_FILE}: {variant}/{method} names {rel!r}, which is no committed checkpoint")
+    return path

@@ -6,8 +6,8 @@ that period [rad/s], segment-major (entry ``6 s + j`` is channel ``j`` on segmen
 ``is_zero_pair`` marks the appended zero-input/zero-target pairs (``decisions.md``: ``N_0 = 300``).
 ``metadata`` records what the set belongs to (model variant, orbit fingerprint, scales,
 provenance); :attr:`Demonstrations.fingerprint` is a SHA-256 of the arrays. A set for a policy with
-an error integral (issue 19, :mod:`fwuav_drake.error_integral`) records it in
-``metadata["error_integral"]`` and its inputs are ``[e, z]`` (N, 12 + n).
+a controller state ``z`` of ``n`` entries (a kind registered in :mod:`learn.checkpoint_kinds`) records
+it in ``metadata["controller_state"]`` (``{"kind", "settings"}``) and its inputs are ``[e, z]`` (N, 12 + n).
 """
 from __future__ import annotations
 
@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from fwuav_drake.error_integral import ErrorIntegral
 from fwuav_drake.fileio import atomic_savez
 
 __all__ = ["Demonstrations", "load_demonstrations", "load_training_set", "save_demonstrations",
@@ -40,8 +39,8 @@ class Demonstrations:
     """Imitation-learning pairs.
 
     Attributes:
-        inputs: (N,12) normalised errors (``tracking_error / PV``); (N,12+n) ``[e, z]`` with an
-            error integral in the metadata.
+        inputs: (N,12) normalised errors (``tracking_error / PV``); (N,12+n) ``[e, z]`` with a
+            controller state in the metadata.
         targets: (N,60) slopes [rad/s].
         is_zero_pair: (N,) bool, True for the appended zero pairs.
         metadata: JSON-ready: ``variant``, ``orbit`` (orbit fingerprint), ``scales`` (PV), ``source``.
@@ -76,16 +75,20 @@ class Demonstrations:
         return int(self.inputs.shape[0])
 
     @property
-    def error_integral(self) -> ErrorIntegral | None:
-        """The error integral whose ``z`` the inputs hold after the 12 errors (None: errors only)."""
-        spec = self.metadata.get("error_integral")
-        return None if spec is None else ErrorIntegral.from_dict(spec)
+    def controller_state(self) -> Any:
+        """The controller state whose ``z`` the inputs hold after the 12 errors (None: errors only)."""
+        record = self.metadata.get("controller_state")
+        if record is None:
+            return None
+        from .checkpoint_kinds import state_from_record
+
+        return state_from_record(record, what="the demonstrations")
 
     @property
     def n_inputs(self) -> int:
-        """The input width: 12, or ``12 + n`` with an error integral."""
-        spec = self.error_integral
-        return 12 if spec is None else spec.n_inputs
+        """The input width: 12, or ``12 + n`` with a controller state of ``n`` entries."""
+        spec = self.controller_state
+        return 12 if spec is None else 12 + spec.size
 
     @property
     def n_expert(self) -> int:
@@ -163,6 +166,27 @@ def _from_expert_dataset(p: Path) -> Demonstrations:
                           metadata=expert_dataset_metadata(ds.manifest, p))
 
 
+#: The project's root in a source checkout: records name paths inside it relative to it.
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+def project_path(path: str | os.PathLike[str]) -> str:
+    """How records name ``path``: relative to the project (``data/expert/consistent``) when it lies
+    inside it, so that a copy of the repository at another path writes the same records and reuses
+    the same stages; else the absolute path (a directory outside the project)."""
+    p, root = Path(path).absolute(), Path(PROJECT_ROOT).absolute()
+    try:
+        return p.relative_to(root).as_posix()
+    except ValueError:
+        return str(p)
+
+
+def resolve_project_path(text: str | os.PathLike[str]) -> Path:
+    """The path a record names (:func:`project_path`): a relative one is the project's."""
+    p = Path(text)
+    return p if p.is_absolute() else Path(PROJECT_ROOT) / p
+
+
 def expert_dataset_metadata(manifest: dict[str, Any], path: str | os.PathLike[str]) -> dict[str, Any]:
     """The demonstrations' metadata of the expert data set at ``path`` with ``manifest``."""
     m = manifest
@@ -170,7 +194,7 @@ def expert_dataset_metadata(manifest: dict[str, Any], path: str | os.PathLike[st
     keys = ("format", "format_version", "seed", "n_ics", "periods", "target_pairs", "complete")
     keys += ("plant_disturbance",) if m.get("plant_disturbance") is not None else ()
     return {"variant": m.get("variant"), "orbit": orbit, "scales": None if orbit is None else orbit.get("scales"),
-            "source": str(path), "expert_dataset": {k: m.get(k) for k in keys}}
+            "source": project_path(path), "expert_dataset": {k: m.get(k) for k in keys}}
 
 
 def _read_npz(p: Path) -> Demonstrations:

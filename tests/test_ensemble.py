@@ -64,18 +64,21 @@ def test_checkpoint_round_trip_and_version(coil_ensemble, demos, reference_orbit
     back = load_policy(path, orbit=reference_orbit)
     np.testing.assert_array_equal(back(demos.inputs[:11]), policy(demos.inputs[:11]))
     meta = read_policy_metadata(path)
-    assert meta["format_version"] == 3 and meta["ensemble_members"] == 3
+    assert meta["format_version"] == 4 and meta["kind"] == "ensemble" and meta["ensemble_members"] == 3
     assert meta["n_parameters"] == policy.network.n_parameters == 3 * policy.network.members[0].n_parameters
-    # a single network is still written as version 1, with no ensemble key
+    # a single network: kind network, with no ensemble key
     single, _ = BC(hidden=5, trainer=BayesianLMTrainer(epochs=2)).train(demos, rng=np.random.default_rng(0), progress=False)
     meta1 = read_policy_metadata(save_policy(single, tmp_path / "one.pt"))
-    assert meta1["format_version"] == 1 and "ensemble_members" not in meta1
+    assert meta1["kind"] == "network" and "ensemble_members" not in meta1
 
 
 @pytest.mark.parametrize("edit, message", [
     (lambda p: p.pop("ensemble_members"), "needs ensemble_members >= 2"),
     (lambda p: p.update(ensemble_members=1), "needs ensemble_members >= 2"),
-    (lambda p: p.update(format_version=1), "ensemble_members in a version-1 checkpoint"),
+    (lambda p: p.update(kind="network"), "ensemble_members in a network checkpoint"),
+    (lambda p: (p.pop("kind"), p.update(format_version=1)), "ensemble_members in a network checkpoint"),
+    (lambda p: p.update(kind="forest"), "is a policy of kind 'forest', which no installed package provides"),
+    (lambda p: p.pop("kind"), "has format_version 4 and kind None"),
 ])
 def test_a_mangled_ensemble_checkpoint_is_refused_in_one_line(coil_ensemble, tmp_path, edit, message):
     path = save_policy(coil_ensemble[0], tmp_path / "ens.pt")
@@ -115,14 +118,14 @@ def test_train_cli_ensemble(demos, tmp_path, capsys):
 
     data = save_demonstrations(demos, tmp_path / "d.npz")
     out = tmp_path / "e.pt"
-    assert main(["train", "bc", "--data", str(data), "--hidden", "4", "--epochs", "2", "--ensemble", "2",
+    assert main(["lab", "train", "bc", "--data", str(data), "--hidden", "4", "--epochs", "2", "--ensemble", "2",
                  "--out", str(out), "--no-progress"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["ensemble_members"] == 2 and read_policy_metadata(out)["ensemble_members"] == 2
     capsys.readouterr()
-    assert main(["train", "bc", "--data", str(data), "--ensemble", "1", "--out", str(out)]) == 2
+    assert main(["lab", "train", "bc", "--data", str(data), "--ensemble", "1", "--out", str(out)]) == 2
     assert "--ensemble: expected an integer >= 2, got 1" in capsys.readouterr().err
-    assert main(["train", "coil", "--data", str(data), "--ensemble", "3", "--error-integral", "0", "--out", str(out)]) == 2
+    assert main(["lab", "train", "coil", "--data", str(data), "--ensemble", "3", "--error-integral", "0", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "no --error-integral" in err and len(err.strip().splitlines()) == 1
 

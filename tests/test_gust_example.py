@@ -14,10 +14,10 @@ import torch
 
 from _meshcat_pages import animation_tracks, browser_path, check_insect_framed, html_commands, screenshot
 from fwuav_drake.disturbances import OneCosineGust
-from fwuav_drake.error_integral import ErrorIntegral
+from lab.error_integral import ErrorIntegral
 from learn.checkpoints import load_policy, load_policy_on_its_orbit, read_policy_metadata, save_policy
 from learn.evaluation import ClosedLoopConfig, simulate_closed_loop
-from learn.integral_policy import with_error_integral
+from lab.integral_policy import with_error_integral
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "gust_in_drake.py"
 PERIODS = 3
@@ -60,7 +60,7 @@ def test_the_shipped_policy_through_a_gust_matches_the_evaluator_and_the_page_fr
     assert max(float(r[2]) for r in rows) == pytest.approx(0.05, abs=1e-3)  # the largest air speed: the peak
 
     page = run["page"]
-    title = ("coil policy consistent/train-coil/policy.pt, consistent model, "
+    title = ("coil policy consistent/smooth-expert/train-coil/policy.pt, consistent model, "
              f"1-cosine gust (0, 0.05, 0) m/s at 0.02 s for 0.12 s, {PERIODS} periods")
     assert run["title"] == title and f"<title>{title}</title>" in page.read_text()
     keys = animation_tracks(html_commands(page))["/fwuav/body"][".position"]
@@ -81,12 +81,12 @@ def test_an_error_integral_checkpoint_flies_with_z_as_controller_state(example, 
     with torch.no_grad():  # non-zero integral weights, so z changes the slopes
         wide.network.W1[:, 12:] = 0.05
     path = save_policy(wide, tmp_path / "integral" / "policy.pt")
-    assert read_policy_metadata(path)["format_version"] == 2
+    assert read_policy_metadata(path)["kind"] == "integral"
     run = example.main(["--policy", str(path), *SHORT, "--out", str(tmp_path / "integral.html")])
     controller = run["closed_loop"].controller
-    assert controller.error_integral == spec and controller.error_integral_index is not None
+    assert controller.policy_state == spec and controller.policy_state_index is not None
     params = run["trajectory"].parameters
-    z = np.array(params["error_integrals"])
+    z = np.array(params["policy_states"])
     np.testing.assert_allclose(z, spec.along(np.array(params["policy_errors"])), rtol=0, atol=1e-12)
     assert np.max(np.abs(z)) > 0.1
     loaded = load_policy(path, orbit=orbit)

@@ -1,4 +1,5 @@
-"""The packages' imports point one way: fwuav_drake <- expert <- learn, with no import circle.
+"""The packages' imports point one way: fwuav_drake <- expert <- learn <- lab, with no import circle;
+nothing imports ``lab`` (the unadopted work), and no test of the shipped layers needs it.
 
 Every ``import``/``from`` statement of every module is read with ``ast``, at any depth (lazy imports
 inside functions count too), and resolved to a module of this project.
@@ -9,7 +10,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = ("fwuav_drake", "expert", "learn")  # each may import only those before it
+LAYERS = ("fwuav_drake", "expert", "learn", "lab")  # each may import only those before it
 
 
 def _module_name(path: Path) -> str:
@@ -93,6 +94,15 @@ def test_the_walker_sees_lazy_and_relative_imports(tmp_path):
     assert _imports("fwuav_drake.a", src, modules) == {"fwuav_drake.b", "learn", "learn.x"}
 
 
+def test_nothing_imports_lab():
+    bad = sorted(f"{a} imports {b}" for a, deps in _graph().items() if not a.startswith("lab")
+                 for b in deps if b.split(".")[0] == "lab")
+    assert not bad, "imports of lab:\n" + "\n".join(bad)
+    # lab is found by the command line only through its entry point, like every command module
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    assert 'lab = "lab.commands.lab:register"' in pyproject and '"lab*"' in pyproject
+
+
 MAX_MODULE_LINES = 500  # issue 14: modules stay small, split by job
 
 
@@ -100,3 +110,17 @@ def test_every_module_is_small():
     long = {name: n for name, path in _project_modules().items()
             if (n := len(path.read_text().splitlines())) >= MAX_MODULE_LINES}
     assert not long, f"modules of {MAX_MODULE_LINES} lines or more (split them by job): {long}"
+
+
+def test_learn_reaches_lab_s_checkpoint_kinds_only_through_entry_points():
+    """A policy with a controller state is a checkpoint kind that the package above registers
+    (``fwuav.policy_kinds``, read by ``learn.checkpoint_kinds``): each entry point names a class in
+    ``lab``, never one of the shipped layers, and no module of the shipped layers names the error
+    integral's module or class (they know only the core's generic ``controller_state``)."""
+    import tomllib
+
+    kinds = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]["fwuav.policy_kinds"]
+    assert kinds == {"integral": "lab.error_integral:ErrorIntegral"}
+    named = sorted(name for name, path in _project_modules().items() if name.split(".")[0] in LAYERS[:3]
+                   for word in ("ErrorIntegral", "error_integral") if word in path.read_text())
+    assert not named, f"shipped modules naming the error integral: {named}"

@@ -24,9 +24,9 @@ from .published_report import STAGES_FILE, render_published_report
 from .report_text import write_stages_summary
 from .progress_checks import prepare_progress, workdir_lock
 from .stage_cache import StageCache, digest, file_digest
-from .lead_head_stage import built_on_policy, train_lead_head
-from .training_data import (check_recipe_data, check_recipe_methods, coil_stage_inputs, coil_training_set,
-                            dataset_expert_time, expert_data_dir, prepare_demonstrations, summed_solve_s)
+from .training_data import (built_on_policy, check_recipe_data, check_recipe_methods, coil_sources, coil_stage_inputs,
+                            data_manifest, dataset_expert_time, expert_data_dir, prepare_demonstrations, project_path,
+                            summed_solve_s)
 
 __all__ = ["Pipeline", "run_pipeline", "regenerate_report"]
 
@@ -62,8 +62,8 @@ class Pipeline:
         self.warnings: list[str] = []
         self.cache = StageCache(log=self.log, warn=self._warn, root=self.workdir)
         self.recipes: tuple[Recipe, ...] = tuple(get_recipe(r) for r in config.recipes)
-        self._n_stages = len(config.variants) * (3 + sum(1 + r.uses_edge_data + 3 * sum(map(r.trains, config.methods))
-                                                         for r in self.recipes))
+        self._methods = [k for _, k in METHODS if k in config.methods]
+        self._n_stages = len(config.variants) * (3 + sum(len(r.stages(self._methods)) for r in self.recipes))
         self._orbits: dict[str, Any] = {}
         check_recipe_methods(config, self.recipes)  # before any work: COIL's data may be DAgger's
         self._data_sources: dict[tuple[str, str], str | None] = {}
@@ -180,7 +180,8 @@ class Pipeline:
         if c.data_source == "auto" and man.exists():
             m = read_json_object(man, "data-set manifest")  # the finished shards decide the data; the loader verifies them
             committed = digest({"shards": m.get("shards"), "complete": m.get("complete")})
-        settings = {"data_source": c.data_source, "data_dir": str(data_dir), "committed": committed,
+        # keyed by content (the finished shards' digest), never by where the data set lies
+        settings = {"data_source": c.data_source, "committed": committed,
                     "allow_partial_data": c.allow_partial_data, "min_partial_pairs": c.min_partial_pairs,
                     "seed": c.seed}
         if c.data_source == "lqr" or committed is None or c.allow_partial_data:
@@ -231,40 +232,27 @@ class Pipeline:
         settings.update(recipe.key_settings())
 
         def run(d: Path) -> dict[str, Any]:
-            from learn.algorithms import ALGORITHMS
             from learn.demonstrations import load_demonstrations
-            from learn.ensemble import EnsembleLearner
             from learn.trainers import BayesianLMTrainer
 
-            orbit = self._orbit(variant)
-            demos = load_demonstrations(d.parent / "data" / "demonstrations.npz")
-            if method == "coil" and recipe.coil_data:
-                demos = coil_training_set(self.workdir / variant, recipe, demos, data_rec.get("info", {}))
+            orbit, variant_dir = self._orbit(variant), self.workdir / variant
+            demos = recipe.training_set(method, load_demonstrations(d.parent / "data" / "demonstrations.npz"),
+                                        sources=coil_sources(variant_dir, recipe), manifest=data_manifest(data_rec))
             kw: dict[str, Any] = {"trainer": BayesianLMTrainer(epochs=c.epochs)}
             if method == "coil":
                 kw["iterations"] = c.coil_iterations
             rng = np.random.default_rng(c.seed)
-
-            def learner(**extra: Any) -> Any:  # the recipe's ensemble wraps the method's learner
-                size = {} if recipe.hidden is None or (interactive and recipe.ensemble > 1) else {"hidden": recipe.hidden}
-                plain = ALGORITHMS[method](**kw, **size, **extra)
-                if recipe.ensemble == 1:
-                    return plain
-                return EnsembleLearner(learner=plain, members=recipe.ensemble,
-                                       member_hidden=recipe.hidden if interactive else None)
-
-            if recipe.lead_head:
-                policy, history = train_lead_head(learner(), orbit, demos, rng=rng, progress=self.progress,
-                                                  main=built_on_policy(self.workdir / variant, recipe, coil_inputs))
-            elif not interactive:
-                policy, history = learner().train(demos, rng=rng, progress=self.progress)
+            main = built_on_policy(variant_dir, recipe, coil_inputs) if method == "coil" else None
+            if not interactive:
+                policy, history = recipe.learner(method, orbit=orbit, main=main, **kw).train(
+                    demos, rng=rng, progress=self.progress)
             else:
                 for name, value in (("iterations", settings["iterations"]), ("n_directions", c.rollout_directions),
                                     ("periods", c.rollout_periods)):
                     if value is not None:
                         kw[name] = value
                 with interactive_expert(orbit, kind, c, recipe=recipe, scheduler=self.scheduler) as expert:
-                    run_learner = learner(expert=expert, orbit=orbit)
+                    run_learner = recipe.learner(method, orbit=orbit, expert=expert, **kw)
                     self._share_labels(variant, recipe, method, d / "progress", run_learner.progress_identity(demos))
                     policy, history = run_learner.train(
                         demos, rng=rng, progress=self.progress, checkpoint_dir=str(d / "progress"))
@@ -305,7 +293,8 @@ class Pipeline:
             policy = load_policy(policy_path, orbit=orbit)
             cfg = ClosedLoopConfig(periods=periods,
                                    noise=MeasurementNoise(kind="radial", scale=1e-3) if noise else None)
-            ident = {"spec": str(policy_path), "sha256": file_digest(policy_path), "algorithm": method}
+            ident = {"spec": policy_path.relative_to(self.workdir).as_posix(), "sha256": file_digest(policy_path),
+                     "algorithm": method}  # the work directory's own path is no part of the result
             res = run_evaluation(policy, orbit, evaluation_set(orbit, n_ics), cfg, policy_id=ident, workers=c.workers,
                                  scheduler=self.scheduler, parts_dir=d / "parts",
                                  rng=np.random.default_rng(c.seed) if noise else None, progress=self.progress)
@@ -364,7 +353,7 @@ class Pipeline:
             extras = {r.row(label): {"dataset_expert_s": summed_solve_s(times[r.name], edge_times.get(r.name)
                                                                          if label == "COIL" else None), "recipe": r.name}
                       for r in self.recipes for label, _ in METHODS}
-            section_inputs = {"workdir": str(self.workdir), "evaluation_set_size": len(evaluation_set(orbit, None)),
+            section_inputs = {"workdir": project_path(self.workdir), "evaluation_set_size": len(evaluation_set(orbit, None)),
                               "recipes": [{"name": r.name, "expert": expert_label(self._expert_kind(variant, r), c, r),
                                            "expert_time": times[r.name],
                                            **({"edge_expert_time": edge_times[r.name]} if r.name in edge_times else {})}
@@ -379,7 +368,7 @@ class Pipeline:
             write_stages_summary(out / STAGES_FILE, c, warnings=warnings, data_info=data[self.recipes[0].name],
                                  recs=recs, trajectory=trajectory)
             paths = render_published_report(out)  # from the saved files alone, as `fwuav report --results` does
-            return {"paths": {k: str(v) for k, v in paths.items()}}
+            return {"paths": {k: Path(v).relative_to(self.workdir).as_posix() for k, v in paths.items()}}
 
         return self.cache.run(variant=variant, name="report", counter=self._counter(), record_dir=base / "report",
                               out_dir=self.workdir / "report" / variant,
@@ -394,24 +383,24 @@ class Pipeline:
         atomic_write_json(self.workdir / "pipeline.json", {"format": PIPELINE_FORMAT, "config": self.config.to_dict()})
         reports: dict[str, str] = {}
         c = self.config
-        methods = [k for _, k in METHODS if k in c.methods]
         check_recipe_data(self.config, self.recipes)
         for variant in c.variants:
             recs: dict[str, dict[str, Any]] = {}
             recs["orbit"] = self._orbit_stage(variant)
-            for r in self.recipes:  # each recipe: its own data set, policies and evaluations
-                recs[r.stage("data")] = self._data_stage(variant, r, recs["orbit"])
-                if r.uses_edge_data:
-                    recs[r.stage("edge-data")] = self._data_stage(variant, r, recs["orbit"], edge=True)
-                self._expert_warning(variant, r)
-                for k in filter(r.trains, methods):
-                    recs[r.stage(f"train-{k}")] = self._train_stage(variant, r, k, recs["orbit"], recs[r.stage("data")],
-                                                                    coil_inputs=coil_stage_inputs(r, recs) if k == "coil" else None)
-                for noise in (False, True):
-                    for k in filter(r.trains, methods):
-                        name = r.stage(f"{'noise' if noise else 'eval'}-{k}")
+            for r in self.recipes:  # each recipe: its own data set, policies and evaluations, in r.stages order
+                names = r.stages(self._methods)
+                for i, name in enumerate(names):
+                    kind, _, k = name.split("/")[-1].partition("-")
+                    if kind in ("data", "edge"):
+                        recs[name] = self._data_stage(variant, r, recs["orbit"], edge=kind == "edge")
+                        if not names[min(i + 1, len(names) - 1)].split("/")[-1].startswith(("data", "edge-")):
+                            self._expert_warning(variant, r)  # after the recipe's data stages
+                    elif kind == "train":
+                        recs[name] = self._train_stage(variant, r, k, recs["orbit"], recs[r.stage("data")],
+                                                       coil_inputs=coil_stage_inputs(r, recs) if k == "coil" else None)
+                    else:
                         recs[name] = self._eval_stage(variant, r, k, recs["orbit"], recs[r.stage(f"train-{k}")],
-                                                      noise=noise)
+                                                      noise=kind == "noise")
             try:  # a side figure: its failure must not hold back the comparison report
                 recs["orthogonality"] = self._orthogonality_stage(variant, recs["orbit"])
             except Exception as exc:
@@ -431,10 +420,7 @@ class Pipeline:
         t0 = time.perf_counter()
         reports = {}
         self._n_stages = len(self.config.variants)
-        names = ["orbit"] + [r.stage(n) for r in self.recipes
-                             for n in ["data"] + (["edge-data"] if r.uses_edge_data else [])
-                             + [f"{s}-{k}" for s in ("train", "eval", "noise") for _, k in METHODS
-                                if k in self.config.methods and r.trains(k)]] + ["orthogonality"]
+        names = ["orbit"] + [n for r in self.recipes for n in r.stages(self._methods)] + ["orthogonality"]
         for variant in self.config.variants:
             recs, unfinished = {}, []
             for name in names:
