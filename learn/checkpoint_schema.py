@@ -2,8 +2,8 @@
 
 :func:`check_fields` runs on every loaded payload, before anything reads a field: each field has
 its type (``format_version`` an integer, ``state_dict`` tensors by name, ``architecture`` an
-object the network accepts, ``orbit``/``hyperparameters``/``history``/``error_integral`` JSON text
-of the right kind, ``scales`` positive finite numbers). :func:`check_content` runs once the
+object the network accepts, ``orbit``/``hyperparameters``/``history`` and each registered controller-state kind's
+settings field (:mod:`learn.checkpoint_kinds`) JSON text of the right kind, ``scales`` positive finite numbers). :func:`check_content` runs once the
 version's own rules have passed: every weight tensor has its architecture's name and shape and is
 finite, and the ``metadata_checksum`` (SHA-256 of every field but the weights and the two
 checksums, :func:`metadata_checksum`) matches when the file has one (files written before it was
@@ -22,8 +22,7 @@ import torch
 __all__ = ["check_fields", "check_content", "metadata_checksum"]
 
 #: the fields stored as JSON text, and the JSON kinds each may hold
-_JSON_FIELDS = {"orbit": (dict, type(None)), "hyperparameters": (dict,), "history": (dict, list, type(None)),
-                "error_integral": (dict,)}
+_JSON_FIELDS = {"orbit": (dict, type(None)), "hyperparameters": (dict,), "history": (dict, list, type(None))}
 _TEXT_OR_NONE = ("variant", "dataset_fingerprint", "package_version")
 _NOT_METADATA = ("state_dict", "checksum", "metadata_checksum")
 
@@ -67,7 +66,10 @@ def check_fields(payload: dict[str, Any], path: Path) -> None:
     for name in _TEXT_OR_NONE:
         if payload.get(name) is not None and not isinstance(payload[name], str):
             raise ValueError(f"{where} is corrupt: {name} must be text or null, got {_kind(payload[name])}")
-    for name, kinds in _JSON_FIELDS.items():
+    from .checkpoint_kinds import state_kinds
+
+    json_fields = {**_JSON_FIELDS, **{cls.record_key: (dict,) for cls in state_kinds().values()}}
+    for name, kinds in json_fields.items():
         if name not in payload:
             continue
         text = payload[name]
