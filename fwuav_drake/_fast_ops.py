@@ -8,6 +8,12 @@ three components and 3x3 matrices as 9-tuples in row-major order. A component is
 * a NumPy array whose shape is the batch shape, e.g. ``(B,)`` or ``(n_appendages, B)``
   (:data:`ARRAY`; batch-last, so every operation streams over a contiguous row).
 
+A third kind, for Drake's scalar conversion only (``fwuav_drake.systems``): a Drake scalar
+(``AutoDiffXd``, ``symbolic.Expression``) or an object array of them. Floats and float arrays
+never take that branch; the elementwise functions below send such components to NumPy's object
+loops (which call the scalar's own ``sin``, ``sqrt``, ...), and ``sign``/``where`` on a symbolic
+condition to ``if_then_else``.
+
 Both give the same IEEE-754 double results for ``+ - * /`` and ``sqrt``; the transcendental
 functions (``math`` versus NumPy) may differ in the last bit.
 
@@ -85,7 +91,7 @@ else:
 __all__ = [
     "SCALAR", "ARRAY", "TRANSCENDENTALS", "array_sin", "array_cos", "cross", "dot", "mv", "mtv", "mm", "symv",
     "sym_sandwich", "stack_rows", "to_batch", "sin", "cos", "sqrt", "asin", "tanh", "sin_any", "cos_any", "span_sin", "span_cos", "atan2", "sign", "where",
-    "recip", "ELEMENTWISE", "SHARED_KERNEL", "kernel_function",
+    "recip", "drake_scalar", "float_or_object", "ELEMENTWISE", "SHARED_KERNEL", "kernel_function",
 ]  # fmt: skip
 
 
@@ -105,12 +111,21 @@ class _PathFlag:
 # the compiled kernel (``compiled_kernel``) each of them is the ``math`` function on a float.
 
 
+def drake_scalar(x: Any) -> bool:
+    """Whether ``x`` is a Drake scalar or an object array (no float dtype): NumPy's object loops."""
+    return getattr(x, "dtype", None) is None and not isinstance(x, (int, float)) or getattr(x, "dtype", None) == object
+
+
 def sin(x: Any) -> Any:
-    return math.sin(x) if type(x) is float else array_sin(x)
+    if type(x) is float:
+        return math.sin(x)
+    return np.sin(x) if drake_scalar(x) else array_sin(x)
 
 
 def cos(x: Any) -> Any:
-    return math.cos(x) if type(x) is float else array_cos(x)
+    if type(x) is float:
+        return math.cos(x)
+    return np.cos(x) if drake_scalar(x) else array_cos(x)
 
 
 def sqrt(x: Any) -> Any:
@@ -129,13 +144,13 @@ def sin_any(x: Any) -> Any:
     """``sin`` that returns NaN for non-finite input (``math.sin(inf)`` raises)."""
     if type(x) is float:
         return math.sin(x) if math.isfinite(x) else math.nan
-    return array_sin(x)
+    return sin(x)
 
 
 def cos_any(x: Any) -> Any:
     if type(x) is float:
         return math.cos(x) if math.isfinite(x) else math.nan
-    return array_cos(x)
+    return cos(x)
 
 
 def span_sin(x: Any) -> Any:
@@ -156,6 +171,8 @@ def sign(x: Any) -> Any:
     """-1, 0 or +1 (NaN for NaN), as ``np.sign``."""
     if type(x) is float:
         return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else (0.0 if x == 0.0 else math.nan))
+    if drake_scalar(x):
+        return _object_sign(x)
     return np.sign(x)
 
 
@@ -163,7 +180,40 @@ def where(cond: Any, a: Any, b: Any) -> Any:
     """``a`` where ``cond`` else ``b`` (a Python ``bool`` picks one; arrays go to ``np.where``)."""
     if type(cond) is bool:
         return a if cond else b
+    if drake_scalar(cond):
+        return _object_where(cond, a, b)
     return np.where(cond, a, b)
+
+
+def _symbolic_if(cond: Any, a: Any, b: Any) -> Any:
+    from pydrake.symbolic import Expression, if_then_else
+
+    return if_then_else(cond, Expression(a), Expression(b))
+
+
+def _object_sign(x: Any) -> Any:
+    """``sign`` of a Drake scalar or object array: a float (zero derivative) for ``AutoDiffXd``,
+    ``if_then_else`` for an ``Expression``."""
+    from pydrake.symbolic import Expression
+
+    def one(v: Any) -> Any:
+        if isinstance(v, Expression):
+            return _symbolic_if(v > 0.0, 1.0, _symbolic_if(v < 0.0, -1.0, 0.0))
+        return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else (0.0 if v == 0.0 else math.nan))
+
+    if isinstance(x, np.ndarray):
+        return np.frompyfunc(one, 1, 1)(x)
+    return one(x)
+
+
+def _object_where(cond: Any, a: Any, b: Any) -> Any:
+    """``where`` on a symbolic ``Formula`` (or an object array of conditions)."""
+    if isinstance(cond, np.ndarray):
+        a, b = np.broadcast_to(a, cond.shape), np.broadcast_to(b, cond.shape)
+        return np.frompyfunc(lambda c, x, y: where(c, x, y), 3, 1)(cond, a, b)
+    if isinstance(cond, (bool, np.bool_)):
+        return a if cond else b
+    return _symbolic_if(cond, a, b)
 
 
 def recip(x: Any) -> Any:
@@ -269,10 +319,18 @@ def sym_sandwich(Q: Mat, J: Sequence[Any]) -> tuple:
     )
 
 
+def float_or_object(a: Any) -> np.ndarray:
+    """``a`` as a float array, or as it is when it is an object array (Drake scalars)."""
+    a = np.asarray(a)
+    return a if a.dtype == object else a.astype(float, copy=False)
+
+
 def stack_rows(comps: Sequence[Any], B: int) -> np.ndarray:
     """Components -> one array: (k,) when every component is a float (one state), else (k, B)."""
     if all(type(c) is float for c in comps):
         return np.array(comps, dtype=float)
+    if any(drake_scalar(c) for c in comps):  # one state of Drake scalars (scalar conversion)
+        return np.array(comps, dtype=object)
     out = np.empty((len(comps), B))
     for j, c in enumerate(comps):
         out[j] = c

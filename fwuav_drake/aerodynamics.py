@@ -131,7 +131,7 @@ def blade_element_sums(r_signed, WM, signs, u0, u2, w0, w2) -> np.ndarray:
     forces [N] and root moments [N m] in the wing frame (``F_y = M_y = 0``).
     """
     gx, gz = blade_element_integrands(r_signed, u0[..., None], u2[..., None], w0[..., None], w2[..., None])
-    G = np.empty((2,) + gx.shape)
+    G = np.empty((2,) + gx.shape, dtype=object if gx.dtype == object or gz.dtype == object else float)
     G[0] = gx
     G[1] = gz
     L = G @ WM  # sums over the stations

@@ -219,9 +219,9 @@ def _steps_parallel(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, 
 
 # --------------------------------------------------------------------------- Python entry points
 def cg4_step(model, t0, X: np.ndarray, h, delta: np.ndarray | None, delta_rate: np.ndarray | None,
-             tableau: tuple) -> np.ndarray:
+             tableau: tuple, wind: np.ndarray | None = None) -> np.ndarray:
     """:func:`fwuav_drake.integrators.crouch_grossman_step` compiled: one CG4 step per state, with
-    that module's ``tableau = (CG4_A, CG4_B, CG4_C)``."""
+    that module's ``tableau = (CG4_A, CG4_B, CG4_C)``; ``wind`` (3,) a held wind replacing the model's."""
     X = np.ascontiguousarray(X, dtype=float)
     B = X.shape[0]
     K, apps, flags, A0, J_B, mass, r_signed, WM, signs = _tables(model)
@@ -229,7 +229,9 @@ def cg4_step(model, t0, X: np.ndarray, h, delta: np.ndarray | None, delta_rate: 
     D = np.zeros((1, 1, 6)) if delta is None else _per_state(delta, B, "delta", 6)[None]
     rate = np.zeros((1, 1, 6)) if delta_rate is None else _per_state(delta_rate, B, "delta_rate", 6)[None]
     tableau = tuple(np.ascontiguousarray(x, dtype=float) for x in tableau)
-    if model._wind_is_zero or not callable(model.wind):
+    if wind is not None:
+        V = np.ascontiguousarray(wind, dtype=float).reshape(1, 1, 3)
+    elif model._wind_is_zero or not callable(model.wind):
         V = _wind(model, tt, B)[None]
     else:
         V = np.ascontiguousarray(np.stack([_wind(model, tt + c * hh, B) for c in tableau[2]]))

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._fast_ops import SCALAR, cross, mtv, mv, to_batch
+from ._fast_ops import SCALAR, cross, drake_scalar, mtv, mv, to_batch
 from .aerodynamics import blade_element_sums
 from .backends import compiled_enabled
 from .component_constants import core_constants
@@ -25,7 +25,7 @@ from .state import attitude_components
 
 __all__ = [
     "DynamicsTerms", "evaluate_acceleration", "evaluate_dynamics", "evaluate_dynamics_parts",
-    "acceleration_components", "core_constants", "state_components", "time_component", "deviation_components",
+    "acceleration_components", "core_constants", "with_wind", "state_components", "time_component", "deviation_components",
 ]  # fmt: skip
 
 
@@ -219,7 +219,9 @@ def deviation_components(consts, delta, B: int):
     """``delta`` ((6,), (B,6) or None) as a 6-tuple of floats or (B,) rows, or None."""
     if delta is None:
         return None
-    d = np.asarray(delta, dtype=float)
+    d = np.asarray(delta)
+    if d.dtype != object:  # an object array: Drake scalars (scalar conversion), one state
+        d = d.astype(float, copy=False)
     if consts.ops is SCALAR:
         return tuple(d.reshape(-1)[:6].tolist())
     d = np.broadcast_to(d, (B, 6))
@@ -251,11 +253,22 @@ def evaluate_acceleration(model, t, X: np.ndarray, delta: np.ndarray | None = No
     return to_batch(acc, B)
 
 
-def evaluate_dynamics(model, t, X: np.ndarray, delta: np.ndarray | None = None) -> DynamicsTerms:
+def evaluate_dynamics(model, t, X: np.ndarray, delta: np.ndarray | None = None, *,
+                      wind: tuple | None = None) -> DynamicsTerms:
     """Right-hand side at states ``X`` (B,18), times ``t`` (scalar or (B,)) [s] and deviations
-    ``delta`` ((6,), (B,6) or None) [rad]. No input validation (see ``FlappingWingModel``)."""
+    ``delta`` ((6,), (B,6) or None) [rad]. No input validation (see ``FlappingWingModel``).
+    ``wind``: 3 components [m/s, inertial] replacing the model's wind (:func:`with_wind`). One
+    state (B = 1) may hold Drake scalars (an object array), for scalar conversion."""
     consts, _, R, xdot, Om = state_components(X, model)
-    return _terms(consts, X.shape[0], t, R, xdot, Om, delta)
+    return _terms(with_wind(consts, wind), X.shape[0], t, R, xdot, Om, delta)
+
+
+def with_wind(consts: SimpleNamespace, wind) -> SimpleNamespace:
+    """``consts`` with the air velocity held at ``wind`` (3 components [m/s], inertial; floats or
+    Drake scalars) instead of the model's wind; ``consts`` itself when ``wind`` is None."""
+    if wind is None:
+        return consts
+    return SimpleNamespace(**{**vars(consts), "wind": tuple(wind), "wind_const": tuple(wind)})
 
 
 def evaluate_dynamics_parts(model, t, R: np.ndarray, xdot: np.ndarray, Om: np.ndarray,
@@ -287,7 +300,7 @@ def _terms(consts, B: int, t, R, xdot, Om, delta) -> DynamicsTerms:
         gm = -g * m
         per.append((*Q, *W, *Wd, gm * c[0], gm * c[1], gm * c[2]))
     if scalar:
-        A = np.array(per, dtype=float)[:, None, :]
+        A = np.array(per, dtype=object if any(map(drake_scalar, (v for grp in per for v in grp))) else float)[:, None, :]
         (FxR, FzR, MxR, MzR), (FxL, FzL, MxL, MzL) = T.wing_loads
         E_R, E_L = T.sides[0][0], T.sides[1][0]
         fg_i = [x for grp in per for x in grp[15:18]]

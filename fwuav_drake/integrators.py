@@ -19,7 +19,8 @@ import numpy as np
 
 from ._fast_ops import SCALAR, mm, stack_rows
 from .backends import compiled_enabled
-from .dynamics import acceleration_components, deviation_components, state_components, time_component
+from .component_constants import core_constants
+from .dynamics import acceleration_components, deviation_components, state_components, time_component, with_wind
 from .model import FlappingWingModel
 from .so3 import expm_so3_components, rotation_derivative_components
 from .state import as_state_batch, attitude_components, pack_state_components, state_from_components, validate_state
@@ -32,6 +33,7 @@ __all__ = [
     "N_SEGMENTS",
     "Trajectory",
     "crouch_grossman_step",
+    "crouch_grossman_step_scalar",
     "rk4_step",
     "integrate",
     "simulate_model",
@@ -161,6 +163,8 @@ def crouch_grossman_step(
     h: float | np.ndarray,
     delta: np.ndarray | None = None,
     delta_rate: np.ndarray | None = None,
+    *,
+    wind: np.ndarray | None = None,
 ) -> np.ndarray:
     """One CG4 step of length ``h`` [s] from states ``X`` (B,18) at time ``t0`` [s].
 
@@ -169,15 +173,48 @@ def crouch_grossman_step(
     ``delta_rate`` (B,6) [rad/s] give the deviation at the step start and its slope; the stage
     ``i`` sees ``delta + delta_rate c_i h``. No input validation beyond the shapes. The compiled
     backend (:mod:`fwuav_drake.backends`) runs the same step per state in compiled code.
+    ``wind`` (3,) [m/s, inertial]: an air velocity held over the step, replacing the model's wind
+    (the plant's ``wind`` input port).
     """
+    if wind is not None:
+        wind = np.asarray(wind, dtype=float)
+        if wind.shape != (3,) or not np.all(np.isfinite(wind)):
+            raise ValueError(f"the held wind must be a finite 3-vector [m/s], got {wind!r}")
     if compiled_enabled():
         from .compiled_integration import cg4_step
 
-        return cg4_step(model, t0, X, h, delta, delta_rate, (CG4_A, CG4_B, CG4_C))
+        return cg4_step(model, t0, X, h, delta, delta_rate, (CG4_A, CG4_B, CG4_C), wind=wind)
     if X.shape[0] > STEP_CHUNK:
-        return _in_slices(crouch_grossman_step, model, t0, X, h, delta, delta_rate)
+        return _in_slices(lambda *a: crouch_grossman_step(*a, wind=wind), model, t0, X, h, delta, delta_rate)
     consts, B, t0, x0, R0, xdot0, Om0, d, r = _step_inputs(model, t0, X, delta, delta_rate)
     h = _step_length(consts, h, B)
+    x1, R1, xi1 = _cg4_components(with_wind(consts, wind), t0, x0, R0, xdot0, Om0, d, r, h)
+    return pack_state_components(x1, R1, xi1[0:3], xi1[3:6], B)
+
+
+def crouch_grossman_step_scalar(model: FlappingWingModel, t0: float, X: np.ndarray, h: float,
+                                delta: np.ndarray | None = None, delta_rate: np.ndarray | None = None,
+                                wind: np.ndarray | None = None) -> np.ndarray:
+    """:func:`crouch_grossman_step` of one state ``X`` (18,) whose entries may be Drake scalars
+    (``AutoDiffXd``, ``symbolic.Expression``), as may ``delta``, ``delta_rate`` (6,) and ``wind``:
+    the same equations (the component core on one state, whatever the backend), for Drake's
+    scalar conversion (``fwuav_drake.systems``). ``t0`` and ``h`` [s] are floats. Returns (18,)
+    (an object array unless every entry is a float)."""
+    consts = core_constants(model).scalar
+    if consts is None:
+        raise ValueError("a model with per-state kinematics has no one-state path")
+    c = list(np.asarray(X).reshape(-1))
+    comps = [float(v) if isinstance(v, (float, np.floating)) else v for v in c]
+    one = lambda a: None if a is None else tuple(float(v) if isinstance(v, (float, np.floating)) else v  # noqa: E731
+                                                for v in np.asarray(a).reshape(-1))
+    x1, R1, xi1 = _cg4_components(with_wind(consts, one(wind)), float(t0), tuple(comps[0:3]),
+                                  attitude_components(comps), tuple(comps[12:15]), tuple(comps[15:18]),
+                                  one(delta), one(delta_rate), float(h))
+    return stack_rows(state_from_components(x1, R1, xi1[0:3], xi1[3:6]), 1)
+
+
+def _cg4_components(consts, t0, x0, R0, xdot0, Om0, d, r, h) -> tuple:
+    """The five CG4 stages on components: ``(x1, R1, xi1)`` after one step of ``h`` from ``t0``."""
     xi0 = (*xdot0, *Om0)
     xis, zetas = [], []
     for i in range(5):
@@ -200,7 +237,7 @@ def crouch_grossman_step(
         Omj = xis[j]
         R1 = mm(R1, expm_so3_components(hb * Omj[3], hb * Omj[4], hb * Omj[5]))
     xi1 = _stage_sum(xi0, h, _B, zetas)
-    return pack_state_components(x1, R1, xi1[0:3], xi1[3:6], B)
+    return x1, R1, xi1
 
 
 # The tableau as Python floats (cheaper than NumPy scalars on the one-state path).

@@ -117,10 +117,12 @@ class FlappingWingModel:
         }
 
     # ------------------------------------------------------------------ physics
-    def terms(self, t: Any, X: np.ndarray, delta: np.ndarray | None = None, *, validate: bool = True) -> DynamicsTerms:
-        """All intermediate quantities of the right-hand side (see :class:`DynamicsTerms`)."""
+    def terms(self, t: Any, X: np.ndarray, delta: np.ndarray | None = None, *, validate: bool = True,
+              wind: np.ndarray | None = None) -> DynamicsTerms:
+        """All intermediate quantities of the right-hand side (see :class:`DynamicsTerms`);
+        ``wind`` (3,) [m/s, inertial] replaces the model's wind when given."""
         Xb = self._check(X, delta) if validate else as_state_batch(X)[0]
-        return evaluate_dynamics(self, t, Xb, delta)
+        return evaluate_dynamics(self, t, Xb, delta, wind=None if wind is None else tuple(np.asarray(wind, float)))
 
     def acceleration(self, t: Any, X: np.ndarray, delta: np.ndarray | None = None, *, validate: bool = True) -> np.ndarray:
         """Thorax acceleration ``(xddot [m/s^2], Omegadot [rad/s^2])``: (6,) or (B,6).

@@ -158,6 +158,8 @@ class ZeroPolicy:
 
     name = "zero"
     wants_state = False
+    #: The output does not depend on the input (a scalar-converted controller calls it on values).
+    input_independent = True
 
     def __call__(self, errors: np.ndarray) -> np.ndarray:
         e = np.asarray(errors, dtype=float)
@@ -176,6 +178,7 @@ class ConstantSchedulePolicy:
     """
 
     wants_state = False
+    input_independent = True
 
     def __init__(self, slopes: np.ndarray, *, name: str = "constant-schedule") -> None:
         s = np.array(slopes, dtype=float)

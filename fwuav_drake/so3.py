@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._fast_ops import cos_any, kernel_function, sin_any, sqrt, where
+from ._fast_ops import cos_any, float_or_object, kernel_function, sin_any, sqrt, where
 from ._fast_ops import cross as cross_components
 
 __all__ = [
@@ -43,7 +43,7 @@ def hat(v: np.ndarray) -> np.ndarray:
 
 def vee(M: np.ndarray) -> np.ndarray:
     """Inverse of :func:`hat` (reads the skew part's lower-left entries); ``M`` is (..., 3, 3)."""
-    M = np.asarray(M, dtype=float)
+    M = float_or_object(M)
     return np.stack([M[..., 2, 1], M[..., 0, 2], M[..., 1, 0]], -1)
 
 

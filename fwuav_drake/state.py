@@ -10,15 +10,21 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._fast_ops import kernel_function, to_batch
+from ._fast_ops import float_or_object, kernel_function, to_batch
 from .so3 import validate_rotation
 
 __all__ = [
-    "STATE_SIZE", "BodyState", "unpack_state", "pack_state", "validate_state", "as_state_batch",
+    "STATE_SIZE", "STATE_NAMES", "BodyState", "unpack_state", "pack_state", "validate_state", "as_state_batch",
     "attitude_components", "state_from_components", "pack_state_components",
 ]  # fmt: skip
 
 STATE_SIZE = 18
+
+#: Names of the 18 entries, in the layout's order: position ``x, y, z`` [m]; ``R_ij`` the entry in
+#: row ``i``, column ``j`` of ``R`` (column-major); velocity ``xdot, ydot, zdot`` [m/s]; body rate
+#: ``Omega_1..3`` [rad/s] (``pydrake.common.containers.namedview`` of the plant's state uses them).
+STATE_NAMES = ("x", "y", "z", *(f"R_{i}{j}" for j in range(1, 4) for i in range(1, 4)),
+               "xdot", "ydot", "zdot", "Omega_1", "Omega_2", "Omega_3")
 
 
 class BodyState(NamedTuple):
@@ -32,7 +38,7 @@ class BodyState(NamedTuple):
 
 def unpack_state(X: np.ndarray) -> BodyState:
     """Split (B,18) states; ``R`` is read column-major from entries 3..11."""
-    X = np.asarray(X, dtype=float)
+    X = float_or_object(X)  # object arrays (Drake scalars) stay as they are
     R = X[..., 3:12].reshape(X.shape[:-1] + (3, 3)).swapaxes(-1, -2)
     return BodyState(X[..., 0:3], R, X[..., 12:15], X[..., 15:18])
 

@@ -46,7 +46,7 @@ def attitude_error(R: np.ndarray, R_d: np.ndarray) -> np.ndarray:
 
 def tracking_error(X: np.ndarray, X_d: np.ndarray) -> np.ndarray:
     """The 12-dim error of states ``X`` ((18,) or (B,18)) against ``X_d`` ((18,) or (B,18))."""
-    s, d = unpack_state(np.asarray(X, float)), unpack_state(np.asarray(X_d, float))
+    s, d = unpack_state(X), unpack_state(X_d)  # float arrays, or object arrays of Drake scalars
     e_R = attitude_error(s.R, d.R)
     RtRd = np.swapaxes(s.R, -1, -2) @ d.R
     e_W = s.Omega - (RtRd @ d.Omega[..., None])[..., 0]

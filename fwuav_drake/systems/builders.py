@@ -17,9 +17,9 @@ from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
 from ..disturbances import Disturbance
 from ..integrators import Trajectory
 from ..model import FlappingWingModel
-from ..slope_policies import SlopePolicy, load_slope_policy, policy_name
+from ..slope_policies import SlopePolicy, load_slope_policy
 from ..state import validate_state
-from .controller import PeriodicPolicyController
+from .controller import PeriodicPolicyController, check_policy_belongs
 from .plant import FlappingWingPlant
 from .schedule import SlopeSequenceSource, WingDeviationSchedule
 
@@ -160,10 +160,7 @@ def build_closed_loop(
     controller = source = None
     if policy is not None:
         pol = load_slope_policy(policy) if isinstance(policy, str) else policy
-        trained_for = getattr(pol, "variant", None)  # learned policies record their model variant
-        if isinstance(trained_for, str) and trained_for != model.variant:
-            raise ValueError(f"policy {policy_name(pol)} was trained for the {trained_for!r} model variant, "
-                             f"the plant is {model.variant!r}")
+        check_policy_belongs(pol, variant=model.variant, orbit=orbit)  # learned policies record variant and orbit
         controller = builder.AddNamedSystem(
             "controller", PeriodicPolicyController.from_orbit(orbit, policy=pol, steps_per_period=K,
                                                               period=model.period, **controller_options))

@@ -5,7 +5,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
+from pydrake.systems.framework import Context, EventStatus, LeafSystem_, State
+from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ..error_integral import policy_error_integral
 from ..integrators import N_SEGMENTS, validate_steps_per_period
@@ -13,9 +14,27 @@ from ..measurement_noise import NOISE_KINDS, MeasurementNoise, measured_states, 
 from ..slope_policies import N_SLOPES, SlopePolicy, policy_name, postprocess_slopes, slope_bound as default_slope_bound
 from ..state import STATE_SIZE
 from ..tracking import normalised_error
-from .schedule import step_index
+from .plant import SCALAR_TYPES
+from .schedule import check_period_start, step_index, time_value
 
-__all__ = ["PeriodicPolicyController", "NOISE_KINDS"]
+__all__ = ["PeriodicPolicyController", "PeriodicPolicyController_", "NOISE_KINDS", "check_policy_belongs"]
+
+
+def check_policy_belongs(policy: Any, *, variant: str, orbit: Any = None) -> None:
+    """Refuse, in one line, a policy recorded for another model variant or orbit than the one it
+    would fly (a learned policy records its ``variant`` and its orbit's fingerprint ``orbit``):
+    the one check of :func:`~fwuav_drake.systems.build_closed_loop` and of the controller."""
+    trained_for = getattr(policy, "variant", None)
+    if isinstance(trained_for, str) and trained_for != variant:
+        raise ValueError(f"policy {policy_name(policy)} was trained for the {trained_for!r} model variant, "
+                         f"the plant is {variant!r}")
+    stored = getattr(policy, "orbit", None)
+    if orbit is not None and isinstance(stored, dict) and stored:
+        from ..orbit import describe_orbit_mismatch
+
+        mismatch = describe_orbit_mismatch(stored, orbit.fingerprint())
+        if mismatch is not None:
+            raise ValueError(f"policy {policy_name(policy)} was trained on another orbit than the one given: {mismatch}")
 
 
 def _seed_from(rng: np.random.Generator | int | None) -> int | None:
@@ -28,7 +47,7 @@ def _seed_from(rng: np.random.Generator | int | None) -> int | None:
     raise TypeError(f"rng must be a numpy Generator, an int seed or None, got {type(rng).__name__}")
 
 
-class PeriodicPolicyController(LeafSystem):
+class _PeriodicPolicyControllerBody:
     """Once per period, at its first step, measures the state and calls a policy for 60 slopes.
 
     Args:
@@ -63,6 +82,10 @@ class PeriodicPolicyController(LeafSystem):
     first step of each period). Drake's simulator runs unrestricted updates before the discrete
     updates of the same instant, so the slopes decided from ``X(t_pK)`` drive the step from
     ``t_pK`` itself: no one-period delay.
+
+    A ``TemplateSystem`` (``PeriodicPolicyController_[T]``, float and ``AutoDiffXd``;
+    :meth:`_decide_on_scalars`); a simulation must start at a period boundary (an initialization
+    event refuses any other start in one line).
     """
 
     def __init__(
@@ -79,8 +102,9 @@ class PeriodicPolicyController(LeafSystem):
         noise: str | None = None,
         noise_scale: float = 1e-3,
         rng: np.random.Generator | int | None = None,
+        converter: Any = None,
     ) -> None:
-        super().__init__()
+        super().__init__(converter)  # LeafSystem_[T] (the template's Impl below)
         if not callable(policy):
             raise TypeError(f"policy must be callable, got {type(policy).__name__}")
         self.policy = policy
@@ -125,6 +149,15 @@ class PeriodicPolicyController(LeafSystem):
         if self.error_integral is not None:
             self.error_integral_output = self.DeclareStateOutputPort("error_integral", self.error_integral_index)
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.time_step, 0.0, self.DoCalcPolicyDecision)
+        self.DeclareInitializationPublishEvent(
+            lambda context: check_period_start("PeriodicPolicyController", context, self.period))
+        if self.scalar_type is not float and (self.noise_model is not None or self.error_integral is not None):
+            raise ValueError("PeriodicPolicyController: only a controller without measurement noise or error "
+                             "integral converts to AutoDiffXd")
+        self._options = dict(policy=policy, reference_state=X_d, scales=self.scales, period=self.period,
+                             steps_per_period=self.steps_per_period, zero_sum_projection=self.zero_sum_projection,
+                             clip_slopes=self.clip_slopes, slope_bound=self.slope_bound, noise=noise,
+                             noise_scale=noise_scale, rng=self.noise_seed)
 
     @classmethod
     def from_orbit(cls, orbit: Any, *, policy: SlopePolicy, steps_per_period: int | None = None,
@@ -134,6 +167,7 @@ class PeriodicPolicyController(LeafSystem):
         ``period``: the plant's actual stroke [s] (default the orbit's), for a plant whose wings beat
         at another frequency (``fwuav_drake.disturbances``): the controller then decides once per
         actual stroke, while its slope bound stays ``0.5 f`` of the orbit unless ``slope_bound`` is given."""
+        check_policy_belongs(policy, variant=orbit.variant, orbit=orbit)
         T = orbit.period if period is None else float(period)
         if T != orbit.period and options.get("slope_bound") is None:
             options = {**options, "slope_bound": default_slope_bound(orbit.frequency)}
@@ -199,11 +233,17 @@ class PeriodicPolicyController(LeafSystem):
 
     def DoCalcPolicyDecision(self, context: Context, state: State) -> EventStatus:
         """At the first step of each period: measure, call the policy, store the slopes."""
-        k = step_index(context.get_time(), self.time_step)
+        k = step_index(time_value(context), self.time_step)
         if k % self.steps_per_period:
             return EventStatus.DidNothing()
         X = self.state_input.Eval(context)
         p = k // self.steps_per_period
+        if self.scalar_type is not float:
+            err, raw, applied = self._decide_on_scalars(X, p)
+            state.get_mutable_discrete_state(self.policy_error_index).SetFromVector(err)
+            state.get_mutable_discrete_state(self.raw_slopes_index).SetFromVector(raw)
+            state.get_mutable_discrete_state(self.slopes_index).SetFromVector(applied)
+            return EventStatus.Succeeded()
         z = None
         if self.error_integral is not None:  # z_k from z_{k-1} and this period's (measured) error
             z_prev = context.get_discrete_state(self.error_integral_index).get_value()
@@ -215,3 +255,54 @@ class PeriodicPolicyController(LeafSystem):
         state.get_mutable_discrete_state(self.raw_slopes_index).SetFromVector(raw)
         state.get_mutable_discrete_state(self.slopes_index).SetFromVector(applied)
         return EventStatus.Succeeded()
+
+    def _decide_on_scalars(self, X: np.ndarray, period_index: int) -> tuple:
+        """:meth:`decide` on Drake scalars (``AutoDiffXd``): the error and the
+        applied slopes carry the derivatives of the policy, which must take an object array (e.g. a
+        NumPy gain ``e @ K.T``); a policy marked ``input_independent`` (the zero and constant
+        schedules) is called on the values, its slopes constants."""
+        values = np.array([float(v.value()) if hasattr(v, "value") else float(v.Evaluate()) for v in X])
+        err_v, raw_v, applied_v = self.decide(values, period_index)
+        err = normalised_error(np.asarray(X, dtype=object), self.reference_state, self.scales)
+        if getattr(self.policy, "input_independent", False):
+            return err, raw_v, applied_v
+        try:
+            raw = np.asarray(self.policy(err[None, :]), dtype=object).reshape(N_SLOPES)
+        except Exception as exc:
+            raise ValueError(f"policy {self.policy_label!r} does not take {self.scalar_type.__name__} inputs at period "
+                             f"{period_index} ({type(exc).__name__}: {exc})") from None
+        return err, raw, _applied_on_scalars(raw, raw_v, applied_v, self)
+
+
+def _applied_on_scalars(raw: np.ndarray, raw_values: np.ndarray, applied_values: np.ndarray, c: Any) -> np.ndarray:
+    """The applied slopes of ``raw`` (Drake scalars) where the post-processing is linear: the
+    zero-sum projection (or the identity) inside the slope bound; at the bound it is refused."""
+    if c.zero_sum_projection:
+        seg, seg_v = raw.reshape(N_SEGMENTS, -1), raw_values.reshape(N_SEGMENTS, -1)
+        linear = (seg - seg.mean(axis=0, keepdims=True)).reshape(N_SLOPES)
+        linear_values = (seg_v - seg_v.mean(axis=0, keepdims=True)).reshape(N_SLOPES)
+    else:
+        linear, linear_values = raw, raw_values
+    if c.clip_slopes and np.max(np.abs(linear_values)) >= c.slope_bound:
+        raise ValueError(f"policy {c.policy_label!r}: the slopes reach the bound {c.slope_bound:.6g} rad/s, where the "
+                         "clipped projection has no derivative; convert a controller with clip_slopes=False")
+    return linear
+
+
+@TemplateSystem.define("PeriodicPolicyController_", T_list=SCALAR_TYPES)
+def PeriodicPolicyController_(T):  # noqa: N802 (Drake's template naming)
+    class Impl(_PeriodicPolicyControllerBody, LeafSystem_[T]):
+        __doc__ = _PeriodicPolicyControllerBody.__doc__
+        scalar_type = T
+
+        def _construct(self, converter: Any = None, **options: Any) -> None:
+            _PeriodicPolicyControllerBody.__init__(self, converter=converter, **options)
+
+        def _construct_copy(self, other: Any, converter: Any = None) -> None:
+            _PeriodicPolicyControllerBody.__init__(self, converter=converter, **other._options)
+
+    return Impl
+
+
+#: The double controller (``PeriodicPolicyController_[float]``).
+PeriodicPolicyController = PeriodicPolicyController_[None]

@@ -1,26 +1,47 @@
 """``FlappingWingPlant``: the flapping-wing model as a discrete-time Drake ``LeafSystem``.
 
 One periodic discrete update per integration step performs one Crouch-Grossman step of
-:func:`fwuav_drake.integrators.crouch_grossman_step`; no equation lives here.
+:func:`fwuav_drake.integrators.crouch_grossman_step`; no equation lives here. The plant is a
+``TemplateSystem`` (``FlappingWingPlant_[T]``, ``FlappingWingPlant = FlappingWingPlant_[float]``)
+for ``T`` in float and ``AutoDiffXd`` (:data:`SCALAR_TYPES`): ``ToAutoDiffXd``, ``Clone``, ``Linearize`` and ``DirectTranscription`` work. The double plant steps with the
+selected backend (the compiled kernel by default); the others with
+:func:`~fwuav_drake.integrators.crouch_grossman_step_scalar`, the same component core on one
+state of Drake scalars.
 """
 from __future__ import annotations
 
 from typing import Any, NamedTuple
 
 import numpy as np
+from pydrake.autodiffutils import AutoDiffXd
+from pydrake.common.containers import namedview
 from pydrake.common.value import AbstractValue
-from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem, ValueProducer
+from pydrake.math import RigidTransform, RigidTransform_, RotationMatrix, RotationMatrix_
+from pydrake.systems.framework import BasicVector_, Context, DiscreteValues, LeafSystem_, ValueProducer
+from pydrake.systems.scalar_conversion import TemplateSystem
 
-from ..integrators import crouch_grossman_step, validate_steps_per_period
+from ..component_constants import core_constants
+from ..dynamics import acceleration_components, evaluate_dynamics
+from ..integrators import crouch_grossman_step, crouch_grossman_step_scalar, validate_steps_per_period
 from ..kinematics import abdomen_motion, wing_motion
 from ..model import FlappingWingModel
-from ..state import STATE_SIZE, unpack_state, validate_state
+from ..state import STATE_NAMES, STATE_SIZE, attitude_components, unpack_state, validate_state
 
-__all__ = ["FlappingWingPlant", "AppendagePoses", "appendage_poses", "part_attitudes", "WING_DEVIATION_SIZE"]
+__all__ = ["FlappingWingPlant", "FlappingWingPlant_", "SCALAR_TYPES", "FlappingWingState", "AppendagePoses", "appendage_poses", "part_attitudes", "WING_DEVIATION_SIZE"]
 
 #: Size of the ``wing_deviation`` input: six deviations [rad] then their six slopes [rad/s].
 WING_DEVIATION_SIZE = 12
+
+#: The scalar types of the systems' templates. Not ``symbolic.Expression``: a step, the schedule
+#: and the decisions depend on the concrete event time (the kinematics' phase, the step index),
+#: and Drake's ``DiagramBuilder.Build`` evaluates every symbolic-capable system's outputs with a
+#: symbolic time for its sparsity analysis. (The equations themselves take Expressions:
+#: ``fwuav_drake.dynamics.evaluate_dynamics`` on one state of them at a numeric time.)
+SCALAR_TYPES = (float, AutoDiffXd)
+
+#: A named view of the plant's 18-vector state (``FlappingWingState(x).Omega_1``, ...;
+#: :data:`fwuav_drake.state.STATE_NAMES`).
+FlappingWingState = namedview("FlappingWingState", STATE_NAMES)
 
 
 class AppendagePoses(NamedTuple):
@@ -73,166 +94,244 @@ def appendage_poses(model: FlappingWingModel, t: np.ndarray, X: np.ndarray,
     return AppendagePoses(*out)
 
 
-def _rigid_transform(R: np.ndarray, p: np.ndarray) -> RigidTransform:
+def _rigid_transform(R: np.ndarray, p: np.ndarray, T: type = float) -> RigidTransform:
     # The core keeps R orthogonal to round-off; skip Drake's (debug-build) validity check.
-    return RigidTransform(RotationMatrix.MakeUnchecked(np.asarray(R)), np.asarray(p))
+    if T is float:
+        return RigidTransform(RotationMatrix.MakeUnchecked(np.asarray(R)), np.asarray(p))
+    return RigidTransform_[T](RotationMatrix_[T].MakeUnchecked(np.asarray(R, dtype=object)), np.asarray(p, dtype=object))
 
 
-class FlappingWingPlant(LeafSystem):
-    """The flapping-wing MAV as a discrete-time system stepped by the Crouch-Grossman method.
+def _scalar(v: Any) -> Any:
+    """A Drake scalar or float as the component core takes it (NumPy float scalars as floats)."""
+    return float(v) if isinstance(v, (float, np.floating)) else v
 
-    Args:
-        model: the physics (variant, abdomen mode, wind, morphology, nominal kinematics).
-        steps_per_period: integration steps per flapping period, a multiple of 10
-            (``dt = T / steps_per_period``).
-        initial_state: default discrete state (18,); the identity attitude at rest by default.
 
-    Discrete state: the 18-vector ``[x, vec(R), xdot, Omega]`` of :mod:`fwuav_drake.state`.
-    Updates occur at ``t_k = k dt`` (Drake's periodic event times); the step from ``t_k`` reads
-    the ``wing_deviation`` input at ``t_k`` as ``(Delta(t_k), slope)`` and every stage ``i`` sees
-    ``Delta + slope c_i dt``.
+@TemplateSystem.define("FlappingWingPlant_", T_list=SCALAR_TYPES)
+def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
+    class Impl(LeafSystem_[T]):
+        """The flapping-wing MAV as a discrete-time system stepped by the Crouch-Grossman method.
 
-    Ports (handles kept as attributes):
+        Args:
+            model: the physics (variant, abdomen mode, wind, morphology, nominal kinematics).
+            steps_per_period: integration steps per flapping period, a multiple of 10
+                (``dt = T / steps_per_period``).
+            initial_state: default discrete state (18,); the identity attitude at rest by default.
 
-    * input ``wing_deviation`` (12): six deviations [rad] at the step start, then six slopes
-      [rad/s]. Unconnected means zero deviation (the nominal kinematics).
-    * output ``state`` (18): the discrete state (no feedthrough).
-    * output ``body_pose``: ``RigidTransform`` of the thorax in the inertial frame (``e3`` down).
-    * outputs ``right_wing_pose``, ``left_wing_pose``: ``RigidTransform`` of each wing frame (origin
-      at the wing root) in the inertial frame, with the deviated kinematics at the current time.
-    * output ``abdomen_pose``: ``RigidTransform`` of the abdomen frame (origin at its joint); the
-      body's joint frame when the model has no abdomen.
-    * output ``aerodynamic_forces`` (12): ``[F_R, F_L, M_R, M_L]`` [N, N m], each wing's
-      aerodynamic force and moment about its root in its own wing frame.
-    * output ``generalised_aerodynamic_forces`` (15): ``f_a`` of the model over
-      ``(xdot, Omega, Omega_R, Omega_L, Omega_A)``.
+        Discrete state: the 18-vector ``[x, vec(R), xdot, Omega]`` of :mod:`fwuav_drake.state`
+        (names: :data:`FlappingWingState`). Updates occur at ``t_k = k dt`` (Drake's periodic event
+        times); the step from ``t_k`` reads the ``wing_deviation`` input at ``t_k`` as
+        ``(Delta(t_k), slope)`` and every stage ``i`` sees ``Delta + slope c_i dt``. A simulation must
+        start on the step grid (``t0 = k dt``): an initialization event refuses any other start.
 
-    Cache entry ``dynamics_terms_cache``: the model's terms at the current context, computed once
-    and shared by both force outputs.
-    """
+        Ports (handles kept as attributes):
 
-    def __init__(self, model: FlappingWingModel, *, steps_per_period: int = 100,
-                 initial_state: np.ndarray | None = None) -> None:
-        super().__init__()
-        if not isinstance(model, FlappingWingModel):
-            raise TypeError(f"model must be a FlappingWingModel, got {type(model).__name__}")
-        self.model = model
-        self.steps_per_period = validate_steps_per_period(steps_per_period)
-        self.period = model.period
-        self.time_step = model.period / self.steps_per_period
-        if initial_state is None:
-            X0 = np.zeros(STATE_SIZE)
-            X0[3:12] = np.eye(3).reshape(9)
-        else:
-            X0 = validate_state(initial_state, name="initial state")[0]
-        self.state_index = self.DeclareDiscreteState(BasicVector(np.array(X0, dtype=float)))
-        self.wing_deviation_input = self.DeclareVectorInputPort("wing_deviation", WING_DEVIATION_SIZE)
-        xd = {self.xd_ticket()}
-        # A state output port is computed in C++ (no Python callback per evaluation).
-        self.state_output = self.DeclareStateOutputPort("state", self.state_index)
-        self.body_pose_output = self.DeclareAbstractOutputPort(
-            "body_pose", lambda: AbstractValue.Make(RigidTransform()), self.CalcBodyPose,
-            prerequisites_of_calc=xd)
-        everything = {self.all_sources_ticket()}
-        # One right-hand-side evaluation per context feeds every force output.
-        self.dynamics_terms_cache = self.DeclareCacheEntry(
-            "dynamics_terms", ValueProducer(allocate=lambda: AbstractValue.Make(None), calc=self.CalcDynamicsTerms),
-            prerequisites_of_calc=everything)
-        terms = {self.dynamics_terms_cache.ticket()}
-        self.right_wing_pose_output = self.DeclareAbstractOutputPort(
-            "right_wing_pose", lambda: AbstractValue.Make(RigidTransform()),
-            self.CalcRightWingPose, prerequisites_of_calc=everything)
-        self.left_wing_pose_output = self.DeclareAbstractOutputPort(
-            "left_wing_pose", lambda: AbstractValue.Make(RigidTransform()),
-            self.CalcLeftWingPose, prerequisites_of_calc=everything)
-        self.abdomen_pose_output = self.DeclareAbstractOutputPort(
-            "abdomen_pose", lambda: AbstractValue.Make(RigidTransform()),
-            self.CalcAbdomenPose, prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
-        self.aerodynamic_forces_output = self.DeclareVectorOutputPort(
-            "aerodynamic_forces", 12, self.CalcAerodynamicForces, prerequisites_of_calc=terms)
-        self.generalised_aerodynamic_forces_output = self.DeclareVectorOutputPort(
-            "generalised_aerodynamic_forces", 15, self.CalcGeneralisedAerodynamicForces,
-            prerequisites_of_calc=terms)
-        self.DeclarePeriodicDiscreteUpdateEvent(self.time_step, 0.0, self.DoCalcCrouchGrossmanStep)
+        * input ``wing_deviation`` (12): six deviations [rad] at the step start, then six slopes
+          [rad/s]. Unconnected means zero deviation (the nominal kinematics).
+        * input ``wind`` (3) [m/s, inertial frame, ``e3`` down], optional: the air velocity, sampled
+          at each step start and held over the step (as the deviation). Unconnected means the
+          model's own wind (steady, gusts and turbulence evaluated at every stage time, as today).
+        * output ``state`` (18): the discrete state (no feedthrough).
+        * output ``body_pose``: ``RigidTransform`` of the thorax in the inertial frame (``e3`` down).
+        * outputs ``right_wing_pose``, ``left_wing_pose``: ``RigidTransform`` of each wing frame
+          (origin at the wing root) in the inertial frame, with the deviated kinematics at the
+          current time.
+        * output ``abdomen_pose``: ``RigidTransform`` of the abdomen frame (origin at its joint);
+          the body's joint frame when the model has no abdomen.
+        * output ``aerodynamic_forces`` (12): ``[F_R, F_L, M_R, M_L]`` [N, N m], each wing's
+          aerodynamic force and moment about its root in its own wing frame.
+        * output ``generalised_aerodynamic_forces`` (15): ``f_a`` of the model over
+          ``(xdot, Omega, Omega_R, Omega_L, Omega_A)``.
 
-    # ------------------------------------------------------------------ construction helpers
-    @classmethod
-    def from_orbit(cls, orbit: Any, *, steps_per_period: int | None = None, variant: str | None = None,
-                   abdomen: str | None = None, wind: Any = None) -> "FlappingWingPlant":
-        """The plant of a :class:`~fwuav_drake.orbit.HoverOrbit`, starting at its ``X0``.
-
-        ``variant`` other than the orbit's uses that variant's default morphology; ``abdomen``
-        and ``wind`` override the orbit's model; ``steps_per_period`` defaults to the orbit's.
+        Cache entry ``dynamics_terms_cache``: the model's terms at the current context, computed
+        once and shared by both force outputs.
         """
-        return cls(orbit.model(variant=variant, abdomen=abdomen, wind=wind), steps_per_period=steps_per_period or orbit.steps_per_period,
-                   initial_state=orbit.X0)
 
-    @classmethod
-    def from_configuration(cls, *, variant: str = "consistent", abdomen: str | None = None, wind: Any = None,
-                           steps_per_period: int = 100) -> "FlappingWingPlant":
-        """The plant of the shipped hover orbit of ``variant`` (see ``default_orbit``), with
-        optional abdomen mode and wind [m/s] overrides, starting at the orbit's ``X0``."""
-        from ..orbit import default_orbit
+        def _construct(self, model: FlappingWingModel, *, steps_per_period: int = 100,
+                       initial_state: np.ndarray | None = None, converter: Any = None) -> None:
+            LeafSystem_[T].__init__(self, converter)
+            if not isinstance(model, FlappingWingModel):
+                raise TypeError(f"model must be a FlappingWingModel, got {type(model).__name__}")
+            self.model = model
+            self.steps_per_period = validate_steps_per_period(steps_per_period)
+            self.period = model.period
+            self.time_step = model.period / self.steps_per_period
+            if initial_state is None:
+                X0 = np.zeros(STATE_SIZE)
+                X0[3:12] = np.eye(3).reshape(9)
+            else:
+                X0 = validate_state(initial_state, name="initial state")[0]
+            self.default_state = np.array(X0, dtype=float)
+            self.state_index = self.DeclareDiscreteState(BasicVector_[T](self.default_state.tolist()))
+            self.wing_deviation_input = self.DeclareVectorInputPort("wing_deviation", WING_DEVIATION_SIZE)
+            self.wind_input = self.DeclareVectorInputPort("wind", 3)
+            xd = {self.xd_ticket()}
+            # A state output port is computed in C++ (no Python callback per evaluation).
+            self.state_output = self.DeclareStateOutputPort("state", self.state_index)
+            pose = lambda: AbstractValue.Make(RigidTransform_[T]())  # noqa: E731
+            self.body_pose_output = self.DeclareAbstractOutputPort(
+                "body_pose", pose, self.CalcBodyPose, prerequisites_of_calc=xd)
+            everything = {self.all_sources_ticket()}
+            # One right-hand-side evaluation per context feeds every force output.
+            self.dynamics_terms_cache = self.DeclareCacheEntry(
+                "dynamics_terms", ValueProducer(allocate=lambda: AbstractValue.Make(None), calc=self.CalcDynamicsTerms),
+                prerequisites_of_calc=everything)
+            terms = {self.dynamics_terms_cache.ticket()}
+            self.right_wing_pose_output = self.DeclareAbstractOutputPort(
+                "right_wing_pose", pose, self.CalcRightWingPose, prerequisites_of_calc=everything)
+            self.left_wing_pose_output = self.DeclareAbstractOutputPort(
+                "left_wing_pose", pose, self.CalcLeftWingPose, prerequisites_of_calc=everything)
+            self.abdomen_pose_output = self.DeclareAbstractOutputPort(
+                "abdomen_pose", pose, self.CalcAbdomenPose,
+                prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
+            self.aerodynamic_forces_output = self.DeclareVectorOutputPort(
+                "aerodynamic_forces", 12, self.CalcAerodynamicForces, prerequisites_of_calc=terms)
+            self.generalised_aerodynamic_forces_output = self.DeclareVectorOutputPort(
+                "generalised_aerodynamic_forces", 15, self.CalcGeneralisedAerodynamicForces,
+                prerequisites_of_calc=terms)
+            self.DeclarePeriodicDiscreteUpdateEvent(self.time_step, 0.0, self.DoCalcCrouchGrossmanStep)
+            self.DeclareInitializationPublishEvent(self.CheckStartTime)
 
-        return cls.from_orbit(default_orbit(variant), steps_per_period=steps_per_period, abdomen=abdomen, wind=wind)
+        def _construct_copy(self, other: Any, converter: Any = None) -> None:
+            Impl._construct(self, other.model, steps_per_period=other.steps_per_period,
+                            initial_state=other.default_state, converter=converter)
 
-    def SetState(self, context: Context, X: np.ndarray) -> None:
-        """Set the plant's 18-vector state in its ``context`` (validated: finite, R a rotation)."""
-        Xv = validate_state(X, name="plant state")[0]
-        context.SetDiscreteState(self.state_index, Xv)
+        # -------------------------------------------------------------- construction helpers
+        @classmethod
+        def from_orbit(cls, orbit: Any, *, steps_per_period: int | None = None, variant: str | None = None,
+                       abdomen: str | None = None, wind: Any = None) -> Any:
+            """The plant of a :class:`~fwuav_drake.orbit.HoverOrbit`, starting at its ``X0``.
 
-    def GetState(self, context: Context) -> np.ndarray:
-        """The plant's 18-vector state (a copy)."""
-        return np.array(context.get_discrete_state(self.state_index).get_value())
+            ``variant`` other than the orbit's uses that variant's default morphology; ``abdomen``
+            and ``wind`` override the orbit's model; ``steps_per_period`` defaults to the orbit's.
+            """
+            return cls(orbit.model(variant=variant, abdomen=abdomen, wind=wind),
+                       steps_per_period=steps_per_period or orbit.steps_per_period, initial_state=orbit.X0)
 
-    # ------------------------------------------------------------------ helpers
-    def _deviation(self, context: Context) -> tuple[np.ndarray | None, np.ndarray | None]:
-        if not self.wing_deviation_input.HasValue(context):
-            return None, None
-        u = self.wing_deviation_input.Eval(context)
-        return u[None, 0:6], u[None, 6:12]
+        @classmethod
+        def from_configuration(cls, *, variant: str = "consistent", abdomen: str | None = None, wind: Any = None,
+                               steps_per_period: int = 100) -> Any:
+            """The plant of the shipped hover orbit of ``variant`` (see ``default_orbit``), with
+            optional abdomen mode and wind [m/s] overrides, starting at the orbit's ``X0``."""
+            from ..orbit import default_orbit
 
-    def _state(self, context: Context) -> np.ndarray:
-        return context.get_discrete_state(self.state_index).get_value()
+            return cls.from_orbit(default_orbit(variant), steps_per_period=steps_per_period, abdomen=abdomen,
+                                  wind=wind)
 
-    # ------------------------------------------------------------------ callbacks
-    def DoCalcCrouchGrossmanStep(self, context: Context, discrete_state: DiscreteValues) -> None:
-        """One CG4 step from ``t_k = context time`` with the deviation read at ``t_k``."""
-        X = self._state(context)[None, :]
-        delta, rate = self._deviation(context)
-        with np.errstate(all="ignore"):  # divergence shows as NaN, as in the plain integrator
-            X1 = crouch_grossman_step(self.model, context.get_time(), X, self.time_step, delta, rate)
-        discrete_state.get_mutable_vector(self.state_index).SetFromVector(X1[0])
+        def SetState(self, context: Context, X: np.ndarray) -> None:
+            """Set the plant's 18-vector state in its ``context`` (validated: finite, R a rotation)."""
+            if T is float:
+                X = validate_state(X, name="plant state")[0]
+            context.SetDiscreteState(self.state_index, X)
 
-    def CalcBodyPose(self, context: Context, value: AbstractValue) -> None:
-        body = unpack_state(self._state(context))
-        value.set_value(_rigid_transform(body.R, body.x))
+        def GetState(self, context: Context) -> np.ndarray:
+            """The plant's 18-vector state (a copy)."""
+            return np.array(self._state(context))
 
-    def _calc_pose(self, context: Context, value: AbstractValue, part: str) -> None:
-        delta = None if part == "abdomen" else self._deviation(context)[0]
-        x, R, _, _ = unpack_state(self._state(context))
-        Q = part_attitudes(self.model, part, context.get_time(), delta)[0]
-        mu = np.asarray(getattr(self.model.morphology, _JOINTS[part]))
-        value.set_value(_rigid_transform(R @ Q, x + R @ mu))
+        def GetStateView(self, context: Context) -> Any:
+            """The state as a :data:`FlappingWingState` (a copy, entries by name)."""
+            return FlappingWingState(self.GetState(context))
 
-    def CalcRightWingPose(self, context: Context, value: AbstractValue) -> None:
-        self._calc_pose(context, value, "right")
+        # -------------------------------------------------------------- helpers
+        def _deviation(self, context: Context) -> tuple[np.ndarray | None, np.ndarray | None]:
+            if not self.wing_deviation_input.HasValue(context):
+                return None, None
+            u = self.wing_deviation_input.Eval(context)
+            return u[None, 0:6], u[None, 6:12]
 
-    def CalcLeftWingPose(self, context: Context, value: AbstractValue) -> None:
-        self._calc_pose(context, value, "left")
+        def _wind(self, context: Context) -> np.ndarray | None:
+            return self.wind_input.Eval(context) if self.wind_input.HasValue(context) else None
 
-    def CalcAbdomenPose(self, context: Context, value: AbstractValue) -> None:
-        self._calc_pose(context, value, "abdomen")
+        def _state(self, context: Context) -> np.ndarray:
+            v = context.get_discrete_state(self.state_index)
+            return v.get_value() if T is float else v.CopyToVector()  # object arrays cannot be referenced
 
-    def CalcDynamicsTerms(self, context: Context, value: AbstractValue) -> None:
-        """The model's :class:`~fwuav_drake.dynamics.DynamicsTerms` at the context's time, state
-        and deviation (the ``dynamics_terms`` cache entry)."""
-        delta, _ = self._deviation(context)
-        value.set_value(self.model.terms(context.get_time(), self._state(context)[None], delta, validate=False))
+        def _time(self, context: Context) -> float:
+            t = context.get_time()
+            return float(t) if T is float else float(t.value() if hasattr(t, "value") else t.Evaluate())
 
-    def CalcAerodynamicForces(self, context: Context, output: BasicVector) -> None:
-        tr = self.dynamics_terms_cache.Eval(context)
-        output.SetFromVector(np.concatenate([tr.F_R[0], tr.F_L[0], tr.M_R[0], tr.M_L[0]]))
+        # -------------------------------------------------------------- callbacks
+        def CheckStartTime(self, context: Context) -> None:
+            """Refuse a simulation that starts off the step grid (its first step would be shifted)."""
+            t = self._time(context)
+            k = round(t / self.time_step)
+            if abs(t - k * self.time_step) > 1e-9 * self.time_step:
+                raise ValueError(f"FlappingWingPlant: start time {t:.9g} s is not on the step grid k dt "
+                                 f"(dt = {self.time_step:.9g} s)")
 
-    def CalcGeneralisedAerodynamicForces(self, context: Context, output: BasicVector) -> None:
-        output.SetFromVector(self.dynamics_terms_cache.Eval(context).f_a[0])
+        def DoCalcCrouchGrossmanStep(self, context: Context, discrete_state: DiscreteValues) -> None:
+            """One CG4 step from ``t_k = context time`` with the deviation (and wind) read at ``t_k``."""
+            delta, rate = self._deviation(context)
+            wind = self._wind(context)
+            if T is float:
+                X = self._state(context)[None, :]
+                with np.errstate(all="ignore"):  # divergence shows as NaN, as in the plain integrator
+                    X1 = crouch_grossman_step(self.model, context.get_time(), X, self.time_step, delta, rate,
+                                              wind=wind)[0]
+            else:
+                X1 = crouch_grossman_step_scalar(self.model, self._time(context), self._state(context), self.time_step,
+                                                 None if delta is None else delta[0], None if rate is None else rate[0],
+                                                 wind)
+            discrete_state.get_mutable_vector(self.state_index).SetFromVector(X1)
+
+        def CalcBodyPose(self, context: Context, value: AbstractValue) -> None:
+            X = self._state(context)
+            value.set_value(_rigid_transform(np.reshape(X[3:12], (3, 3)).T, X[0:3], T))
+
+        def _calc_pose(self, context: Context, value: AbstractValue, part: str) -> None:
+            delta = None if part == "abdomen" else self._deviation(context)[0]
+            X = self._state(context)
+            x, R = X[0:3], np.reshape(X[3:12], (3, 3)).T
+            mu = np.asarray(getattr(self.model.morphology, _JOINTS[part]))
+            if T is float:
+                Q = part_attitudes(self.model, part, context.get_time(), delta)[0]
+            else:
+                Q = _attitude_of(self.model, part, self._time(context), X, None if delta is None else delta[0])
+            value.set_value(_rigid_transform(R @ Q, x + R @ mu, T))
+
+        def CalcRightWingPose(self, context: Context, value: AbstractValue) -> None:
+            self._calc_pose(context, value, "right")
+
+        def CalcLeftWingPose(self, context: Context, value: AbstractValue) -> None:
+            self._calc_pose(context, value, "left")
+
+        def CalcAbdomenPose(self, context: Context, value: AbstractValue) -> None:
+            self._calc_pose(context, value, "abdomen")
+
+        def CalcDynamicsTerms(self, context: Context, value: AbstractValue) -> None:
+            """The model's :class:`~fwuav_drake.dynamics.DynamicsTerms` at the context's time, state,
+            deviation and wind (the ``dynamics_terms`` cache entry)."""
+            delta, _ = self._deviation(context)
+            wind = self._wind(context)
+            X = self._state(context)[None]
+            if T is float:
+                value.set_value(self.model.terms(context.get_time(), X, delta, validate=False, wind=wind))
+                return
+            X = np.array([[_scalar(v) for v in X[0]]], dtype=object)
+            wind = None if wind is None else [_scalar(v) for v in wind]
+            value.set_value(evaluate_dynamics(self.model, self._time(context), X, delta, wind=wind))
+
+        def CalcAerodynamicForces(self, context: Context, output: Any) -> None:
+            tr = self.dynamics_terms_cache.Eval(context)
+            output.SetFromVector(np.concatenate([tr.F_R[0], tr.F_L[0], tr.M_R[0], tr.M_L[0]]))
+
+        def CalcGeneralisedAerodynamicForces(self, context: Context, output: Any) -> None:
+            output.SetFromVector(self.dynamics_terms_cache.Eval(context).f_a[0])
+
+    return Impl
+
+
+def _attitude_of(model: FlappingWingModel, part: str, t: float, X: np.ndarray, delta: np.ndarray | None) -> np.ndarray:
+    """``Q`` (3,3) of ``part`` on Drake scalars (the deviations may carry derivatives): the
+    component core's own kinematics, as the dynamics evaluates them."""
+    consts = core_constants(model).scalar
+    c = [_scalar(v) for v in X]
+    d = None if delta is None else tuple(_scalar(v) for v in delta)
+    _, parts = acceleration_components(consts, t, attitude_components(c), tuple(c[12:15]), tuple(c[15:18]), d, want=True)
+    if part == "abdomen" and not consts.has_abdomen:
+        return np.eye(3)
+    Q = parts.groups[{"right": 0, "left": 1, "abdomen": 2}[part]][0]
+    return np.array(Q, dtype=object).reshape(3, 3)
+
+
+#: The double plant (``FlappingWingPlant_[float]``).
+FlappingWingPlant = FlappingWingPlant_[None]

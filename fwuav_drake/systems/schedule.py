@@ -23,18 +23,38 @@ step within the segment: exactly the arithmetic of
 from __future__ import annotations
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem
+from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem, LeafSystem_
+from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ..integrators import N_SEGMENTS, validate_steps_per_period
 from ..slope_policies import N_CHANNELS, N_SLOPES
-from .plant import WING_DEVIATION_SIZE
+from .plant import SCALAR_TYPES, WING_DEVIATION_SIZE
 
-__all__ = ["WingDeviationSchedule", "SlopeSequenceSource", "step_index"]
+__all__ = ["WingDeviationSchedule", "WingDeviationSchedule_", "SlopeSequenceSource", "step_index", "time_value",
+           "check_period_start"]
 
 
 def step_index(time: float, time_step: float) -> int:
     """The integration step ``k`` of an event time ``t_k = k dt`` (robust to round-off)."""
     return int(round(time / time_step))
+
+
+def time_value(context: Context) -> float:
+    """The context's time [s] as a float, for contexts of any scalar type (the event clock)."""
+    t = context.get_time()
+    if isinstance(t, float):
+        return t
+    return float(t.value()) if hasattr(t, "value") else float(t.Evaluate())
+
+
+def check_period_start(system: str, context: Context, period: float) -> None:
+    """Refuse, in one line, a simulation of ``system`` that starts off a period boundary: its
+    per-period state (latched slopes, decisions) is defined only from a period start."""
+    t = time_value(context)
+    p = round(t / period)
+    if abs(t - p * period) > 1e-9 * period:
+        raise ValueError(f"{system}: start time {t:.9g} s is not a period boundary p T (T = {period:.9g} s); "
+                         "start a simulation at a multiple of the period")
 
 
 def _check_grid(period: float, steps_per_period: int) -> tuple[float, int]:
@@ -44,68 +64,85 @@ def _check_grid(period: float, steps_per_period: int) -> tuple[float, int]:
     return T, validate_steps_per_period(steps_per_period)
 
 
-class WingDeviationSchedule(LeafSystem):
-    """Holds the 60 slopes of the current period and outputs ``[Delta(t), slope(t)]``.
+@TemplateSystem.define("WingDeviationSchedule_", T_list=SCALAR_TYPES)
+def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
+    class Impl(LeafSystem_[T]):
+        """Holds the 60 slopes of the current period and outputs ``[Delta(t), slope(t)]``.
 
-    Args:
-        period: flapping period ``T`` [s] (the plant's ``model.period``).
-        steps_per_period: the plant's steps per period ``K`` (a multiple of 10).
-        delta0: deviation at ``t = 0`` [rad] (6,), zero by default.
+        Args:
+            period: flapping period ``T`` [s] (the plant's ``model.period``).
+            steps_per_period: the plant's steps per period ``K`` (a multiple of 10).
+            delta0: deviation at ``t = 0`` [rad] (6,), zero by default.
 
-    Ports:
+        Ports:
 
-    * input ``slopes`` (60) [rad/s], segment-major; sampled at each period's first step and held
-      for the period. Unconnected means zero slopes.
-    * output ``wing_deviation`` (12): ``Delta(t_k)`` [rad] (6) and the slope of the segment
-      containing ``t_k`` [rad/s] (6); connect it to the plant's ``wing_deviation`` input.
+        * input ``slopes`` (60) [rad/s], segment-major; sampled at each period's first step and held
+          for the period. Unconnected means zero slopes.
+        * output ``wing_deviation`` (12): ``Delta(t_k)`` [rad] (6) and the slope of the segment
+          containing ``t_k`` [rad/s] (6); connect it to the plant's ``wing_deviation`` input.
 
-    With zero-sum slopes per channel, ``Delta`` returns to ``delta0`` at every period end.
-    """
+        With zero-sum slopes per channel, ``Delta`` returns to ``delta0`` at every period end. A
+        ``TemplateSystem`` (float, ``AutoDiffXd``); a simulation must start at a
+        period boundary (an initialization event refuses any other start in one line).
+        """
 
-    def __init__(self, *, period: float, steps_per_period: int = 100, delta0: np.ndarray | None = None) -> None:
-        super().__init__()
-        self.period, self.steps_per_period = _check_grid(period, steps_per_period)
-        self.time_step = self.period / self.steps_per_period
-        self.segment_duration = self.period / N_SEGMENTS
-        self.steps_per_segment = self.steps_per_period // N_SEGMENTS
-        d0 = np.zeros(N_CHANNELS) if delta0 is None else np.array(delta0, dtype=float)
-        if d0.shape != (N_CHANNELS,) or not np.all(np.isfinite(d0)):
-            raise ValueError(f"delta0 must be {N_CHANNELS} finite deviations [rad], got {delta0!r}")
-        self.delta0 = d0
-        self.slope_sum_index = self.DeclareDiscreteState(N_CHANNELS)
-        self.held_slopes_index = self.DeclareDiscreteState(N_SLOPES)
-        self.slopes_input = self.DeclareVectorInputPort("slopes", N_SLOPES)
-        self.wing_deviation_output = self.DeclareVectorOutputPort(
-            "wing_deviation", WING_DEVIATION_SIZE, self.CalcWingDeviation,
-            prerequisites_of_calc={self.time_ticket(), self.xd_ticket(), self.all_input_ports_ticket()})
-        self.DeclarePeriodicDiscreteUpdateEvent(self.time_step, 0.0, self.DoCalcScheduleUpdate)
+        def _construct(self, *, period: float, steps_per_period: int = 100, delta0: np.ndarray | None = None,
+                       converter=None) -> None:
+            LeafSystem_[T].__init__(self, converter)
+            self.period, self.steps_per_period = _check_grid(period, steps_per_period)
+            self.time_step = self.period / self.steps_per_period
+            self.segment_duration = self.period / N_SEGMENTS
+            self.steps_per_segment = self.steps_per_period // N_SEGMENTS
+            d0 = np.zeros(N_CHANNELS) if delta0 is None else np.array(delta0, dtype=float)
+            if d0.shape != (N_CHANNELS,) or not np.all(np.isfinite(d0)):
+                raise ValueError(f"delta0 must be {N_CHANNELS} finite deviations [rad], got {delta0!r}")
+            self.delta0 = d0
+            self.slope_sum_index = self.DeclareDiscreteState(N_CHANNELS)
+            self.held_slopes_index = self.DeclareDiscreteState(N_SLOPES)
+            self.slopes_input = self.DeclareVectorInputPort("slopes", N_SLOPES)
+            self.wing_deviation_output = self.DeclareVectorOutputPort(
+                "wing_deviation", WING_DEVIATION_SIZE, self.CalcWingDeviation,
+                prerequisites_of_calc={self.time_ticket(), self.xd_ticket(), self.all_input_ports_ticket()})
+            self.DeclarePeriodicDiscreteUpdateEvent(self.time_step, 0.0, self.DoCalcScheduleUpdate)
+            self.DeclareInitializationPublishEvent(
+                lambda context: check_period_start("WingDeviationSchedule", context, self.period))
 
-    def _current(self, context: Context) -> tuple[int, np.ndarray]:
-        """(step index k, slopes (10,6) of the period containing t_k)."""
-        k = step_index(context.get_time(), self.time_step)
-        if k % self.steps_per_period == 0:
-            s = self.slopes_input.Eval(context) if self.slopes_input.HasValue(context) else np.zeros(N_SLOPES)
-        else:
-            s = context.get_discrete_state(self.held_slopes_index).get_value()
-        return k, np.asarray(s).reshape(N_SEGMENTS, N_CHANNELS)
+        def _construct_copy(self, other, converter=None) -> None:
+            Impl._construct(self, period=other.period, steps_per_period=other.steps_per_period, delta0=other.delta0,
+                            converter=converter)
 
-    def CalcWingDeviation(self, context: Context, output: BasicVector) -> None:
-        k, s = self._current(context)
-        kk = k % self.steps_per_period
-        seg, j = divmod(kk, self.steps_per_segment)
-        rate = s[seg]
-        knot = self.delta0 + self.segment_duration * context.get_discrete_state(self.slope_sum_index).get_value()
-        output.SetFromVector(np.concatenate([knot + rate * (j * self.time_step), rate]))
+        def _current(self, context: Context) -> tuple[int, np.ndarray]:
+            """(step index k, slopes (10,6) of the period containing t_k)."""
+            k = step_index(time_value(context), self.time_step)
+            if k % self.steps_per_period == 0:
+                s = self.slopes_input.Eval(context) if self.slopes_input.HasValue(context) else np.zeros(N_SLOPES)
+            else:
+                s = context.get_discrete_state(self.held_slopes_index).CopyToVector()
+            return k, np.asarray(s).reshape(N_SEGMENTS, N_CHANNELS)
 
-    def DoCalcScheduleUpdate(self, context: Context, discrete_state: DiscreteValues) -> None:
-        k, s = self._current(context)
-        kk = k % self.steps_per_period
-        seg, j = divmod(kk, self.steps_per_segment)
-        if kk == 0:
-            discrete_state.get_mutable_vector(self.held_slopes_index).SetFromVector(s.reshape(N_SLOPES))
-        if j == self.steps_per_segment - 1:  # the step ends the segment: its slope joins the sum
-            S = context.get_discrete_state(self.slope_sum_index).get_value()
-            discrete_state.get_mutable_vector(self.slope_sum_index).SetFromVector(S + s[seg])
+        def CalcWingDeviation(self, context: Context, output: BasicVector) -> None:
+            k, s = self._current(context)
+            kk = k % self.steps_per_period
+            seg, j = divmod(kk, self.steps_per_segment)
+            rate = s[seg]
+            knot = self.delta0 + self.segment_duration * context.get_discrete_state(self.slope_sum_index).CopyToVector()
+            output.SetFromVector(np.concatenate([knot + rate * (j * self.time_step), rate]))
+
+        def DoCalcScheduleUpdate(self, context: Context, discrete_state: DiscreteValues) -> None:
+            k, s = self._current(context)
+            kk = k % self.steps_per_period
+            seg, j = divmod(kk, self.steps_per_segment)
+            if kk == 0:
+                discrete_state.get_mutable_vector(self.held_slopes_index).SetFromVector(s.reshape(N_SLOPES))
+            if j == self.steps_per_segment - 1:  # the step ends the segment: its slope joins the sum
+                S = context.get_discrete_state(self.slope_sum_index).CopyToVector()
+                discrete_state.get_mutable_vector(self.slope_sum_index).SetFromVector(S + s[seg])
+
+    return Impl
+
+
+#: The double schedule (``WingDeviationSchedule_[float]``).
+WingDeviationSchedule = WingDeviationSchedule_[None]
 
 
 class SlopeSequenceSource(LeafSystem):
