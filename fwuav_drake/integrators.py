@@ -207,9 +207,10 @@ def crouch_grossman_step_scalar(model: FlappingWingModel, t0: float, X: np.ndarr
     comps = [float(v) if isinstance(v, (float, np.floating)) else v for v in c]
     one = lambda a: None if a is None else tuple(float(v) if isinstance(v, (float, np.floating)) else v  # noqa: E731
                                                 for v in np.asarray(a).reshape(-1))
-    x1, R1, xi1 = _cg4_components(with_wind(consts, one(wind)), float(t0), tuple(comps[0:3]),
-                                  attitude_components(comps), tuple(comps[12:15]), tuple(comps[15:18]),
-                                  one(delta), one(delta_rate), float(h))
+    with np.errstate(divide="ignore", invalid="ignore"):  # sqrt(0)'s derivative in an unused branch (so3)
+        x1, R1, xi1 = _cg4_components(with_wind(consts, one(wind)), float(t0), tuple(comps[0:3]),
+                                      attitude_components(comps), tuple(comps[12:15]), tuple(comps[15:18]),
+                                      one(delta), one(delta_rate), float(h))
     return stack_rows(state_from_components(x1, R1, xi1[0:3], xi1[3:6]), 1)
 
 

@@ -18,6 +18,7 @@ from typing import Union
 import numpy as np
 
 from .so3 import expm_so3, vee
+from ._fast_ops import float_or_object
 from .state import as_state_batch, pack_state, unpack_state
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "weighted_error_norm",
     "sample_unit_blocks",
     "perturb_states",
+    "state_from_normalised_error",
     "DTHETA_REFERENCE",
 ]
 
@@ -110,6 +112,33 @@ def sample_unit_blocks(rng: RandomSource, n: int) -> np.ndarray:
     c = 2.0 * u[..., :3] - 1.0
     r = u[..., 3:4]
     return (r * c / np.linalg.norm(c, axis=-1, keepdims=True)).reshape(n, 12)
+
+
+def state_from_normalised_error(X_d: np.ndarray, e: np.ndarray, scales: np.ndarray) -> np.ndarray:
+    """The state (18,) whose :func:`normalised_error` against ``X_d`` (18,) is ``e`` (12,): the
+    inverse chart of the orbit's own coordinates (exact; ``|e_R PV_R| < 1``). ``x = x_d + PV e_x``,
+    ``R = R_d exp(hat(phi))`` with ``phi = asin(|s|) s/|s|``, ``s = PV e_R`` (so that
+    ``vee(E - E^T)/2 = s``, ``E = R_d^T R``), ``xdot = xdot_d + PV e_v`` and
+    ``Omega = PV e_W + E^T Omega_d``. ``e`` may hold Drake scalars (an object array)."""
+    from ._fast_ops import asin, sqrt, where
+    from .so3 import expm_so3_components
+
+    pv = _check_scales(scales)
+    d = unpack_state(np.asarray(X_d, dtype=float))
+    v = float_or_object(e) * pv
+    s = v[3:6]
+    q = s[0] * s[0] + s[1] * s[1] + s[2] * s[2]
+    small = q < 1e-10
+    root = sqrt(where(small, 1.0, q))
+    k = where(small, 1.0 + q / 6.0 + 0.075 * q * q, asin(root) / root)  # asin(|s|)/|s|, its series near 0
+    E = np.array(expm_so3_components(k * s[0], k * s[1], k * s[2]), dtype=v.dtype).reshape(3, 3)
+    R = d.R @ E
+    X = np.empty(18, dtype=v.dtype)
+    X[0:3] = d.x + v[0:3]
+    X[3:12] = R.T.reshape(9)  # column-major
+    X[12:15] = d.xdot + v[6:9]
+    X[15:18] = v[9:12] + E.T @ d.Omega
+    return X
 
 
 def perturb_states(X_d: np.ndarray, dX: np.ndarray) -> np.ndarray:

@@ -4,8 +4,9 @@ a baseline; the MPC expert of ``expert/`` is the real one.
 
 Period map: with ``e_p`` the normalised error at the start of period ``p`` and ``u_p`` the 60
 slopes of that period, ``e_{p+1} ~ A e_p + B u_p`` around the orbit. ``A`` (12x12) and ``B``
-(12x60) come from one batch of central differences through the integrator (attitude perturbed
-by ``R_d exp(hat(dtheta))``). ``B`` is taken on the zero-sum subspace, so the gain's slopes sum
+(12x60) are the period-map Jacobians of their one home,
+:func:`fwuav_drake.systems.period_map.period_map_jacobians` (exact, by ``AutoDiffXd`` through the
+Drake plant, in the orbit's own coordinates). ``B`` is taken on the zero-sum subspace, so the gain's slopes sum
 to zero per channel; the LQR gain ``K`` solves the discrete Riccati equation with
 ``Q = I_12``, ``R = input_weight I_60``. The expert returns ``u = -K e``.
 """
@@ -13,9 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fwuav_drake.closed_loop_period import PeriodSettings, advance_period
 from fwuav_drake.orbit import HoverOrbit
-from fwuav_drake.tracking import normalised_error, perturb_states
 
 __all__ = ["LinearFeedbackExpert", "period_map_jacobians", "lqr_expert"]
 
@@ -44,26 +43,14 @@ def _zero_sum_basis() -> np.ndarray:
     return v[:, w > 0.5]
 
 
-def period_map_jacobians(orbit: HoverOrbit, *, model=None, steps_per_period: int | None = None,
-                         state_step: float = 1e-3, slope_step: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
-    """``(A (12,12), B (12,60))`` of the period map in normalised errors, by central differences
-    (one batched simulation of ``2 (12 + 60)`` states plus the nominal)."""
-    model = orbit.model() if model is None else model
-    K = steps_per_period or orbit.steps_per_period
-    E = np.eye(12)
-    dX = np.concatenate([E * state_step, -E * state_step, np.zeros((120, 12))]) * orbit.scales
-    X = perturb_states(orbit.X0, dX)
-    S = np.concatenate([np.zeros((24, 60)), np.eye(60) * slope_step, -np.eye(60) * slope_step])
-    X = np.concatenate([orbit.X0[None], X])
-    S = np.concatenate([np.zeros((1, 60)), S])
-    # the raw slopes (no projection or clipping: the difference steps are the point)
-    raw = PeriodSettings(steps_per_period=K, zero_sum_projection=False, clip=False)
-    X_end = advance_period(model, X, np.zeros((X.shape[0], 6)), period_index=0, settings=raw, reference_state=orbit.X0,
-                           scales=orbit.scales, slopes=S).X
-    e = normalised_error(X_end, orbit.X0, orbit.scales)
-    A = (e[1:13] - e[13:25]).T / (2 * state_step)
-    B = (e[25:85] - e[85:145]).T / (2 * slope_step)
-    return A, B
+def period_map_jacobians(orbit: HoverOrbit, *, model=None, steps_per_period: int | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """``(A (12,12), B (12,60))`` of the period map in normalised errors: those of
+    :func:`fwuav_drake.systems.period_map.period_map_jacobians` (raw slopes, no projection)."""
+    from fwuav_drake.systems.period_map import period_map_jacobians as one_home
+
+    J = one_home(orbit, model=model, steps_per_period=steps_per_period)
+    return J.A, J.B
 
 
 def lqr_expert(orbit: HoverOrbit, *, model=None, steps_per_period: int | None = None,

@@ -100,12 +100,12 @@ def test_an_unconnected_wind_port_is_the_models_wind(orbit):
     plant = FlappingWingPlant.from_orbit(orbit, wind=np.array([0.1, 0.0, 0.0]))
     ctx = plant.CreateDefaultContext()
     assert plant.wind_input.size() == 3 and not plant.wind_input.HasValue(ctx)
-    nxt = plant.AllocateDiscreteVariables()
-    plant.CalcForcedDiscreteVariableUpdate(ctx, nxt)
+    own = plant.EvalUniquePeriodicDiscreteUpdate(ctx).get_vector(0).CopyToVector()
     plant.wind_input.FixValue(ctx, np.array([0.1, 0.0, 0.0]))
-    nxt2 = plant.AllocateDiscreteVariables()
-    plant.CalcForcedDiscreteVariableUpdate(ctx, nxt2)
-    np.testing.assert_allclose(nxt.get_vector(0).CopyToVector(), nxt2.get_vector(0).CopyToVector(), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(plant.EvalUniquePeriodicDiscreteUpdate(ctx).get_vector(0).CopyToVector(), own)
+    plant.wind_input.FixValue(ctx, np.zeros(3))
+    assert np.max(np.abs(plant.EvalUniquePeriodicDiscreteUpdate(ctx).get_vector(0).CopyToVector() - own)) > 1e-9
+    plant.wind_input.FixValue(ctx, np.array([0.1, 0.0, 0.0]))
     forces = plant.aerodynamic_forces_output.Eval(ctx)
     plant.wind_input.FixValue(ctx, np.zeros(3))
     assert np.max(np.abs(plant.aerodynamic_forces_output.Eval(ctx) - forces)) > 1e-9  # the port feeds the outputs

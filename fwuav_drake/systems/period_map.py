@@ -1,0 +1,113 @@
+"""The linearised period map of an orbit, for Drake: ``period_map_jacobians`` (the one home of the
+period-map Jacobian) and ``period_map_system``, a discrete ``AffineSystem`` with ``dt = T``.
+
+Coordinates: the orbit's own, the normalised error ``e = tracking_error(X, X_d) / PV`` at a
+period start (12), both at the start and at the end of the period, and the 60 slopes ``u`` of
+the period [rad/s] (raw: no zero-sum projection or clipping). The start state of ``e`` is the
+exact inverse chart :func:`fwuav_drake.tracking.state_from_normalised_error`, so that
+``e(X(e)) = e``: the Jacobian ``A = d e_end / d e_start`` is then a map of the 12-space into
+itself, whose eigenvalues are the orbit's Floquet multipliers. (A start state built by
+``perturb_states(X0, e PV)`` is not that chart: its ``e_Omega`` picks up ``dtheta x Omega0``,
+``max |D_in - I| = 0.17`` on the consistent orbit, and the eigenvalues of ``D_out`` alone are
+not the multipliers.)
+
+The derivatives are exact (to round-off): one period of the plant and its schedule, scalar
+converted to ``AutoDiffXd`` (:mod:`fwuav_drake.systems`), seeded with the 72 inputs. The map has
+small jumps where a blade station's lift switches sign (``model.md`` section 4); the derivative
+is that of the smooth piece the orbit lies on.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.systems.analysis import Simulator_
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import AffineSystem
+
+from ..slope_policies import N_SLOPES
+from ..tracking import normalised_error, state_from_normalised_error
+from .plant import FlappingWingPlant
+from .schedule import WingDeviationSchedule
+
+__all__ = ["PeriodMapJacobians", "period_map_jacobians", "period_map_system", "period_map_diagram"]
+
+_E = 12
+
+
+@dataclass(frozen=True)
+class PeriodMapJacobians:
+    """``e_end ~ residual + A e_start + B u`` over one period of an orbit (module docstring).
+
+    Attributes:
+        A: (12,12) in normalised errors; its eigenvalues are the Floquet multipliers.
+        B: (12,60) normalised error per rad/s of each raw slope (segment-major).
+        residual: (12,) the normalised error after one period from the orbit's ``X0`` with zero
+            slopes (the orbit's closure at this step count).
+        period: T [s]; steps_per_period: the plant's steps per period.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    residual: np.ndarray
+    period: float
+    steps_per_period: int
+
+    @property
+    def multipliers(self) -> np.ndarray:
+        """Eigenvalues of ``A``, by decreasing modulus."""
+        w = np.linalg.eigvals(self.A)
+        return w[np.argsort(-np.abs(w), kind="stable")]
+
+
+def period_map_diagram(model: Any, steps_per_period: int) -> tuple[Any, Any]:
+    """The open-loop period of ``model``: plant and schedule, the schedule's ``slopes`` exported as
+    the diagram's input 0; ``(diagram, plant)``."""
+    builder = DiagramBuilder()
+    plant = builder.AddNamedSystem("plant", FlappingWingPlant(model, steps_per_period=steps_per_period))
+    schedule = builder.AddNamedSystem("schedule", WingDeviationSchedule(period=model.period,
+                                                                        steps_per_period=steps_per_period))
+    builder.Connect(schedule.wing_deviation_output, plant.wing_deviation_input)
+    builder.ExportInput(schedule.slopes_input, "slopes")
+    builder.ExportOutput(plant.state_output, "state")
+    return builder.Build(), plant
+
+
+def period_map_jacobians(orbit: Any, *, model: Any = None, steps_per_period: int | None = None) -> PeriodMapJacobians:
+    """The Jacobians of ``orbit``'s period map in its own coordinates, by ``AutoDiffXd`` through
+    one period of the Drake plant (``model``: the orbit's by default; ``steps_per_period``: the
+    orbit's by default). About 10 s for the 72 derivatives of a 100-step period."""
+    model = orbit.model() if model is None else model
+    K = int(steps_per_period or orbit.steps_per_period)
+    diagram, plant = period_map_diagram(model, K)
+    ad = diagram.ToAutoDiffXd()
+    ad_plant = ad.GetSubsystemByName("plant")
+    z = InitializeAutoDiff(np.zeros(_E + N_SLOPES))[:, 0]
+    simulator = Simulator_[AutoDiffXd](ad)
+    context = simulator.get_mutable_context()
+    ad.get_input_port(0).FixValue(context, z[_E:])
+    with np.errstate(divide="ignore", invalid="ignore"):  # sqrt(0)'s derivative in an unused branch
+        X0 = state_from_normalised_error(orbit.X0, z[:_E], orbit.scales)
+        ad_plant.GetMyMutableContextFromRoot(context).SetDiscreteState(plant.state_index, X0)
+        simulator.Initialize()
+        simulator.AdvanceTo(K * plant.time_step)
+        X_end = ad_plant.GetMyContextFromRoot(context).get_discrete_state(plant.state_index).CopyToVector()
+        e = normalised_error(X_end, orbit.X0, orbit.scales)
+    D = ExtractGradient(e)
+    if not np.all(np.isfinite(D)):
+        raise RuntimeError("the period map's derivatives are not finite (the period diverged)")
+    return PeriodMapJacobians(A=D[:, :_E], B=D[:, _E:], residual=ExtractValue(e)[:, 0], period=model.period,
+                              steps_per_period=K)
+
+
+def period_map_system(orbit: Any, *, model: Any = None, steps_per_period: int | None = None,
+                      jacobians: PeriodMapJacobians | None = None) -> AffineSystem:
+    """``orbit``'s linearised period map as a discrete Drake ``AffineSystem`` with ``dt = T``:
+    state the normalised error at a period start (12), input the period's 60 raw slopes [rad/s],
+    ``e[p+1] = A e[p] + B u[p] + residual``, output the state. ``DiscreteTimeLinearQuadraticRegulator``
+    takes its ``A()``, ``B()``. ``jacobians``: reuse a :func:`period_map_jacobians` result."""
+    J = jacobians if jacobians is not None else period_map_jacobians(orbit, model=model, steps_per_period=steps_per_period)
+    return AffineSystem(A=J.A, B=J.B, f0=J.residual, C=np.eye(_E), D=np.zeros((_E, N_SLOPES)), y0=np.zeros(_E),
+                        time_period=J.period)
