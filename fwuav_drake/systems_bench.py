@@ -20,7 +20,8 @@ from .slope_policies import ConstantSchedulePolicy
 
 def bench_diagram(args: Any) -> dict[str, Any]:
     """Diagram vs plain single-trajectory integrator, 10 periods at 100 steps, 5 interleaved
-    repeats (2 periods, 1 repeat with --quick); best times and the median ratio of the pairs."""
+    repeats (2 periods, 1 repeat with --quick), after one warm-up period of each; best times and
+    the median ratio of the pairs."""
     from .systems import build_closed_loop, simulate
 
     quick = bool(getattr(args, "quick", False))
@@ -44,6 +45,12 @@ def bench_diagram(args: Any) -> dict[str, Any]:
         "diagram": lambda: simulate(closed_loop, periods=periods),
         "plain": lambda: integrate_periods(model, orbit.X0, periods=periods, steps_per_period=K, slopes=tiled),
     }
+    # Warm both engines first (the compiled kernel loads or compiles on its first call, the
+    # diagram's Python callbacks are imported and cached): only steady-state runs are timed.
+    t0 = time.perf_counter()
+    simulate(closed_loop, periods=1)
+    integrate_periods(model, orbit.X0, periods=1, steps_per_period=K, slopes=tiled[:1])
+    warm_s = time.perf_counter() - t0
     for rep in range(repeats):
         out = {}
         order = ("diagram", "plain") if rep % 2 == 0 else ("plain", "diagram")  # cancel order effects
@@ -77,6 +84,7 @@ def bench_diagram(args: Any) -> dict[str, Any]:
         "plain_cpu_us_per_step": round(p / (periods * K) * 1e6, 2),
         "ratio_from_framework_overhead": round(1.0 + overhead / (p / (periods * K)), 4),
         "diagram_build_s": round(build_s, 4),
+        "warm_up_s": round(warm_s, 4),
         "max_abs_state_difference": max_diff,
         "max_abs_state": float(np.max(np.abs(ref.X))),
         "targets": {"ratio_max": 1.5, "s_per_period_max": 0.05},
@@ -90,7 +98,7 @@ def _framework_overhead_per_step(closed_loop: Any, periods: int) -> float:
     from .systems import plant as plant_module, simulate
 
     real_step = plant_module.crouch_grossman_step
-    plant_module.crouch_grossman_step = lambda model, t0, X, h, delta=None, rate=None: X.copy()
+    plant_module.crouch_grossman_step = lambda model, t0, X, h, delta=None, rate=None, **_: X.copy()
     try:
         simulate(closed_loop, periods=1)
         c0 = time.process_time()

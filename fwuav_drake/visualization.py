@@ -14,6 +14,9 @@ Scene tree (``prefix`` = ``"fwuav"`` by default)::
     /fwuav/abdomen         abdomen frame (origin at its joint); child "shape": ellipsoid
                            (h_A/2, w_A/2, w_A/2) centred at nu_A
 
+The shapes are :func:`fwuav_drake.systems.geometry.insect_shapes`, the same that
+``FlappingWingGeometry`` registers with a ``SceneGraph`` for Drake's ``MeshcatVisualizer``.
+
 Only the four frames move, so a recording holds one animated track per frame. The camera frames the
 insect and its motion (:func:`frame_insect`); :func:`save_html` can name the run in the page. Meshcat binds to
 ``localhost`` (:func:`make_meshcat`).
@@ -25,13 +28,14 @@ import tempfile
 from pathlib import Path
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.geometry import Box, Ellipsoid, Meshcat, MeshcatAnimation, MeshcatParams, Rgba
+from pydrake.geometry import Box, Meshcat, MeshcatAnimation, MeshcatParams, Rgba
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import Context, DiagramBuilder, EventStatus, LeafSystem
 
 from .integrators import Trajectory
 from .model import FlappingWingModel
 from .morphology import Morphology
+from .systems.geometry import MODEL_TO_WORLD, insect_shapes, wing_mesh
 from .systems.plant import FlappingWingPlant, appendage_poses
 
 __all__ = [
@@ -52,14 +56,9 @@ __all__ = [
 FRAME_NAMES = ("body", "right_wing", "left_wing", "abdomen")
 
 #: Model inertial frame (x forward, y right, z down) -> Meshcat world (z up): rotation by pi about x.
-MODEL_TO_DISPLAY = np.diag([1.0, -1.0, -1.0])
+MODEL_TO_DISPLAY = MODEL_TO_WORLD
 
-_COLOURS = {
-    "thorax": Rgba(0.25, 0.15, 0.08, 1.0),
-    "abdomen": Rgba(0.35, 0.22, 0.10, 1.0),
-    "wing": Rgba(0.95, 0.50, 0.05, 0.85),
-    "ground": Rgba(0.10, 0.25, 0.55, 1.0),  # blue: apart from the insect's browns and oranges
-}
+_COLOURS = {"ground": Rgba(0.10, 0.25, 0.55, 1.0)}  # blue: apart from the insect's browns and oranges
 
 
 def make_meshcat(port: int | None = None) -> Meshcat:
@@ -69,33 +68,6 @@ def make_meshcat(port: int | None = None) -> Meshcat:
     if port is not None:
         params.port = int(port)
     return Meshcat(params)
-
-
-def wing_mesh(morphology: Morphology, side: str, *, stations: int = 40) -> tuple[np.ndarray, np.ndarray]:
-    """The wing planform as a triangle mesh in its wing frame [m].
-
-    The outline is the leading- and trailing-edge polynomials ``c_LE(r)``, ``c_TE(r)`` (cm units,
-    highest power first, times ``morphology.scale``) over the span ``0 <= r <= l``: chordwise along
-    the wing ``x``, spanwise along ``+y`` (right wing) or ``-y`` (left wing), flat in ``z = 0``.
-
-    Returns ``(vertices (3, 2 n), faces (3, 2 (n - 1)))`` for ``n = stations``.
-    """
-    if side not in ("right", "left"):
-        raise ValueError(f"side must be 'right' or 'left', got {side!r}")
-    if stations < 2:
-        raise ValueError("a wing mesh needs at least 2 stations")
-    sc = morphology.scale
-    r_cm = np.linspace(0.0, morphology.l / sc, stations)
-    le = np.polyval(morphology.cr_LE_poly, r_cm) * sc
-    te = np.polyval(morphology.cr_TE_poly, r_cm) * sc
-    y = (1.0 if side == "right" else -1.0) * r_cm * sc
-    verts = np.zeros((3, 2 * stations))
-    verts[0, 0::2], verts[1, 0::2] = le, y
-    verts[0, 1::2], verts[1, 1::2] = te, y
-    i = np.arange(stations - 1)
-    a, b, c, d = 2 * i, 2 * i + 1, 2 * i + 2, 2 * i + 3
-    faces = np.concatenate([np.stack([a, b, c]), np.stack([b, d, c])], axis=1).astype(np.int32)
-    return verts, faces
 
 
 #: The insect hovers this high [m, model scale] above the ground grid.
@@ -165,17 +137,17 @@ def add_flapping_wing_geometry(meshcat: Meshcat, model: FlappingWingModel, *, pr
     """Draw thorax, wings and (unless absent) abdomen under ``/prefix``, set the display
     transform (model frame -> z-up, scaled by ``zoom``) on ``/prefix``, and frame the view
     (:func:`frame_insect` with ``positions``)."""
-    m = model.morphology
     root = f"/{prefix}"
     meshcat.SetTransform(root, _display_matrix(zoom))
-    meshcat.SetObject(f"{root}/body/thorax", Ellipsoid(m.h_B / 2, m.w_B / 2, m.w_B / 2), _COLOURS["thorax"])
-    for side in ("right", "left"):
-        v, f = wing_mesh(m, side)
-        meshcat.SetTriangleMesh(f"{root}/{side}_wing/planform", v, f, _COLOURS["wing"])
+    for s in insect_shapes(model):  # the shapes' one home, also the SceneGraph's (FlappingWingGeometry)
+        path = f"{root}/{s.frame}/{s.name}"
+        if s.mesh is None:
+            meshcat.SetObject(path, s.shape, s.colour)
+        else:
+            meshcat.SetTriangleMesh(path, *s.mesh, s.colour)
+        if not s.pose.IsExactlyIdentity():
+            meshcat.SetTransform(path, s.pose)
     frame_insect(meshcat, model, positions, prefix=prefix, zoom=zoom)
-    if model.abdomen != "absent":
-        meshcat.SetObject(f"{root}/abdomen/shape", Ellipsoid(m.h_A / 2, m.w_A / 2, m.w_A / 2), _COLOURS["abdomen"])
-        meshcat.SetTransform(f"{root}/abdomen/shape", RigidTransform(np.asarray(m.nu_A)))
 
 
 def _transform(R: np.ndarray, p: np.ndarray) -> RigidTransform:
