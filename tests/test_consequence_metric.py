@@ -52,10 +52,11 @@ def test_the_sensitivity_predicts_a_simulated_period(orbit, metric):
     u = rng.normal(size=(4, 60)) * 0.01
     e = _one_period_errors(orbit, np.concatenate([np.zeros((1, 60)), u, -u]))
     linear = 0.5 * (e[1:5] - e[5:9])  # the odd part: the linear term up to third order
-    # J is central differences at 1e-2 rad/s (period_map_jacobians); the stations' lift switches make
-    # the response only piecewise smooth, so J predicts small slopes' effect to 1-2.5 % of its size
-    # (2.1 % here; the same at a fifth of these slopes): plenty for a weighting
-    np.testing.assert_allclose(linear, u @ metric.sensitivity.T, rtol=0, atol=4e-2 * np.abs(linear).max())
+    # J is the exact derivative of the smooth piece the orbit lies on (period_map_jacobians' one home,
+    # fwuav_drake.systems.period_map); the stations' lift switches make the response only piecewise
+    # smooth, so J predicts small slopes' effect to ~4 % of its size (3.9 % here, 5.2 % at a fifth of
+    # these slopes; the former 1e-2 rad/s secant did 2.1 %): plenty for a weighting
+    np.testing.assert_allclose(linear, u @ metric.sensitivity.T, rtol=0, atol=5e-2 * np.abs(linear).max())
     # the slopes' per-channel means do nothing: the evaluator projects them away
     np.testing.assert_allclose(metric.sensitivity @ (np.eye(60) - project_zero_sum(np.eye(60))), 0, atol=1e-12)
 
