@@ -188,7 +188,8 @@ def where(cond: Any, a: Any, b: Any) -> Any:
 def _symbolic_if(cond: Any, a: Any, b: Any) -> Any:
     from pydrake.symbolic import Expression, if_then_else
 
-    return if_then_else(cond, Expression(a), Expression(b))
+    as_expression = lambda v: v if isinstance(v, Expression) else Expression(float(v))  # noqa: E731
+    return if_then_else(cond, as_expression(a), as_expression(b))
 
 
 def _object_sign(x: Any) -> Any:

@@ -250,3 +250,28 @@ def test_linearize_taylor_and_direct_transcription_run_on_the_plant(orbit):
     assert result.is_success()
     X = np.array([result.GetSolution(dt.state(k)) for k in range(N)])
     np.testing.assert_allclose(X, nominal, rtol=0, atol=1e-10)
+
+
+def test_the_equations_take_symbolic_expressions(orbit):
+    """``symbolic.Expression`` through the same component core (not a system scalar, see
+    ``docs/drake_systems.md``): the acceleration with a symbolic body rate, and the SO(3)
+    exponential's small-angle switch (``where`` on a ``Formula``), evaluate to the doubles."""
+    from pydrake.symbolic import Expression, Variable
+
+    from fwuav_drake.dynamics import evaluate_dynamics
+
+    w = [Variable(f"w{i}") for i in range(3)]
+    X = orbit.X0.astype(object)
+    X[15:18] = [Expression(v) for v in w]
+    with np.errstate(invalid="ignore"):  # NumPy's object loops read stale FP flags after Drake's symbolic ops
+        acc = evaluate_dynamics(orbit.model(), 0.003, X[None]).acceleration[0]
+    env = {w[i]: orbit.X0[15 + i] for i in range(3)}
+    value = np.array([a.Evaluate(env) if isinstance(a, Expression) else a for a in acc], dtype=float)
+    expected = orbit.model().acceleration(0.003, orbit.X0)
+    np.testing.assert_allclose(value, expected, rtol=0, atol=1e-12 * np.max(np.abs(expected)))
+    for point in ([0.3, -0.2, 0.1], [1e-6, 0.0, 2e-6]):  # both branches of the small-angle switch
+        with np.errstate(invalid="ignore"):
+            E = expm_so3_components(*[Expression(v) for v in w])
+        at = {w[i]: point[i] for i in range(3)}
+        got = np.array([e.Evaluate(at) if isinstance(e, Expression) else e for e in E], dtype=float)
+        np.testing.assert_allclose(got, expm_so3_components(*map(float, point)), rtol=0, atol=1e-15)
