@@ -34,7 +34,6 @@ from pydrake.systems.framework import Context, DiagramBuilder, EventStatus, Leaf
 
 from .integrators import Trajectory
 from .model import FlappingWingModel
-from .morphology import Morphology
 from .systems.geometry import MODEL_TO_WORLD, insect_shapes, wing_mesh
 from .systems.plant import FlappingWingPlant, appendage_poses
 
