@@ -275,3 +275,37 @@ def test_the_equations_take_symbolic_expressions(orbit):
         at = {w[i]: point[i] for i in range(3)}
         got = np.array([e.Evaluate(at) if isinstance(e, Expression) else e for e in E], dtype=float)
         np.testing.assert_allclose(got, expm_so3_components(*map(float, point)), rtol=0, atol=1e-15)
+
+
+def test_the_period_map_equals_the_supplied_tangents_chained_over_a_period(orbit, jacobians):
+    """The MPC's tangent propagation (``expert.segment_tangents``) carried through the ten segments
+    of a period from the inverse chart's start tangent, and measured by the end's normalised error:
+    the AutoDiffXd Jacobians to the tangents' own accuracy (2.2e-7 for A, 3.1e-7 for B measured)."""
+    from expert.segment_tangents import ACCELERATION_STEP, propagate_segment_tangents
+    from fwuav_drake.so3 import hat
+    from fwuav_drake.state import pack_state
+
+    m, K, pv = orbit.model(), orbit.steps_per_period, orbit.scales
+    h, per = orbit.period / K, K // 10
+    s = unpack_state(orbit.X0[None])
+    # d state / d e at e = 0 of state_from_normalised_error: PV, and Omega = E^T Omega0 + ... adds hat(Omega0)
+    T = np.zeros((1, 12, 72))
+    for b in range(4):
+        T[0, 3 * b:3 * b + 3, 3 * b:3 * b + 3] = np.diag(pv[3 * b:3 * b + 3])
+    T[0, 9:12, 3:6] = hat(s.Omega[0]) @ np.diag(pv[3:6])
+    Td = np.zeros((1, 6, 72))
+    x, R, v, w = s.x, s.R, s.xdot, s.Omega
+    acc_steps = ACCELERATION_STEP * np.concatenate([pv[3:12], np.ones(6)])
+    with np.errstate(all="ignore"):
+        for seg in range(10):
+            Tr = np.zeros((1, 6, 72))
+            Tr[0, :, 12 + 6 * seg:18 + 6 * seg] = np.eye(6)
+            x, R, v, w, T, _, _ = propagate_segment_tangents(
+                m, np.array([seg * per * h]), x, R, v, w, np.zeros((1, 6)), np.zeros((1, 6)), T, Td, Tr, dt=h,
+                steps=per, ref_x=np.zeros((1, per, 3)), acc_steps=acc_steps)
+            Td = Td + per * h * Tr
+        z = InitializeAutoDiff(np.zeros(12))[:, 0]  # d e_end / d (chart at the end state)
+        e = normalised_error(_chart(pack_state(x, R, v, w)[0], z), orbit.X0, orbit.scales)
+    J = ExtractGradient(e) @ T[0]
+    assert np.max(np.abs(J[:, :12] - jacobians.A)) < 2e-6 * np.max(np.abs(jacobians.A))
+    assert np.max(np.abs(J[:, 12:] - jacobians.B)) < 2e-6 * np.max(np.abs(jacobians.B))
