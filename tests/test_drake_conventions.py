@@ -125,6 +125,10 @@ def test_the_state_has_names_and_the_plant_clones(orbit):
     cl = build_closed_loop(orbit=orbit, policy="zero")
     copy = cl.diagram.Clone()
     assert len(copy.GetSystems()) == len(cl.diagram.GetSystems())
+    noisy = PeriodicPolicyController.from_orbit(orbit, policy=ZeroPolicy(), noise="radial", rng=np.random.default_rng(3))
+    twin = noisy.Clone().unwrap()  # through AutoDiffXd and back: the options survive
+    assert (twin.noise, twin.noise_seed, twin.slope_bound) == (noisy.noise, noisy.noise_seed, noisy.slope_bound)
+    np.testing.assert_array_equal(twin.measurement_noise(4), noisy.measurement_noise(4))
 
 
 def test_a_start_off_a_period_boundary_is_refused_in_one_line(orbit):

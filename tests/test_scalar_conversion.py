@@ -309,3 +309,20 @@ def test_the_period_map_equals_the_supplied_tangents_chained_over_a_period(orbit
     J = ExtractGradient(e) @ T[0]
     assert np.max(np.abs(J[:, :12] - jacobians.A)) < 2e-6 * np.max(np.abs(jacobians.A))
     assert np.max(np.abs(J[:, 12:] - jacobians.B)) < 2e-6 * np.max(np.abs(jacobians.B))
+
+
+def test_the_autodiff_controller_refuses_what_has_no_derivative_in_one_line(orbit):
+    def decide(policy, **options):
+        c = PeriodicPolicyController.from_orbit(orbit, policy=policy, **options).ToAutoDiffXd()
+        ctx = c.CreateDefaultContext()
+        c.state_input.FixValue(ctx, InitializeAutoDiff(orbit.X0)[:, 0])
+        return c.DoCalcPolicyDecision(ctx, c.CreateDefaultContext().get_mutable_state())
+
+    floats_only = lambda e: np.asarray(e, dtype=float) @ np.zeros((12, 60))  # noqa: E731 (like a torch network)
+    with pytest.raises(ValueError, match="does not take AutoDiffXd inputs at period 0"):
+        decide(floats_only)
+    with pytest.raises(ValueError, match="without measurement noise"):
+        decide(lambda e: e @ np.zeros((12, 60)), noise="radial", rng=1)
+    with pytest.raises(ValueError, match="reach the bound"):
+        decide(lambda e: e @ np.zeros((12, 60)) + np.tile(np.r_[np.full(6, 100.0), np.full(6, -100.0)], 5))
+    decide(lambda e: e @ np.zeros((12, 60)))  # a NumPy policy of the errors converts

@@ -151,13 +151,6 @@ class _PeriodicPolicyControllerBody:
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.time_step, 0.0, self.DoCalcPolicyDecision)
         self.DeclareInitializationPublishEvent(
             lambda context: check_period_start("PeriodicPolicyController", context, self.period))
-        if self.scalar_type is not float and (self.noise_model is not None or self.error_integral is not None):
-            raise ValueError("PeriodicPolicyController: only a controller without measurement noise or error "
-                             "integral converts to AutoDiffXd")
-        self._options = dict(policy=policy, reference_state=X_d, scales=self.scales, period=self.period,
-                             steps_per_period=self.steps_per_period, zero_sum_projection=self.zero_sum_projection,
-                             clip_slopes=self.clip_slopes, slope_bound=self.slope_bound, noise=noise,
-                             noise_scale=noise_scale, rng=self.noise_seed)
 
     @classmethod
     def from_orbit(cls, orbit: Any, *, policy: SlopePolicy, steps_per_period: int | None = None,
@@ -261,6 +254,9 @@ class _PeriodicPolicyControllerBody:
         applied slopes carry the derivatives of the policy, which must take an object array (e.g. a
         NumPy gain ``e @ K.T``); a policy marked ``input_independent`` (the zero and constant
         schedules) is called on the values, its slopes constants."""
+        if self.noise_model is not None or getattr(self, "error_integral", None) is not None:
+            raise ValueError(f"PeriodicPolicyController: a decision on {self.scalar_type.__name__} needs a controller "
+                             "without measurement noise or error integral")
         values = np.array([float(v.value()) if hasattr(v, "value") else float(v.Evaluate()) for v in X])
         err_v, raw_v, applied_v = self.decide(values, period_index)
         err = normalised_error(np.asarray(X, dtype=object), self.reference_state, self.scales)
@@ -296,10 +292,14 @@ def PeriodicPolicyController_(T):  # noqa: N802 (Drake's template naming)
         scalar_type = T
 
         def _construct(self, converter: Any = None, **options: Any) -> None:
+            if isinstance(options.get("rng"), np.random.Generator):  # a copy must draw the same noise
+                options["rng"] = _seed_from(options["rng"])
             _PeriodicPolicyControllerBody.__init__(self, converter=converter, **options)
+            self._options = options  # the constructor's arguments, for Clone and scalar conversion
 
         def _construct_copy(self, other: Any, converter: Any = None) -> None:
             _PeriodicPolicyControllerBody.__init__(self, converter=converter, **other._options)
+            self._options = other._options
 
     return Impl
 
