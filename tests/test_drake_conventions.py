@@ -13,7 +13,8 @@ from fwuav_drake.disturbances import Disturbance, OneCosineGust
 from fwuav_drake.orbit import default_orbit
 from fwuav_drake.slope_policies import ZeroPolicy
 from fwuav_drake.state import STATE_NAMES
-from fwuav_drake.systems import FlappingWingPlant, PeriodicPolicyController, build_closed_loop, simulate_diagram
+from fwuav_drake.systems import (FlappingWingPlant, PeriodicPolicyController, WingDeviationSchedule, build_closed_loop,
+                                 simulate_diagram)
 from fwuav_drake.systems.plant import FlappingWingState
 
 PERIODS = 2
@@ -48,12 +49,9 @@ class _HeldGust:
 def _run_with_wind_source(orbit, source: LeafSystem, periods: int = PERIODS) -> np.ndarray:
     """The zero-policy closed loop with ``source`` wired to the plant's wind port; states (n+1, 18)."""
     builder = DiagramBuilder()
-    cl_parts = build_closed_loop(orbit=orbit, policy="zero", log=False)
-    K = cl_parts.steps_per_period
-    # the same systems wired by hand, plus the wind source
+    K = orbit.steps_per_period
+    # build_closed_loop's systems wired by hand, plus the wind source
     plant = builder.AddSystem(FlappingWingPlant.from_orbit(orbit))
-    from fwuav_drake.systems import WingDeviationSchedule
-
     schedule = builder.AddSystem(WingDeviationSchedule(period=orbit.period, steps_per_period=K))
     controller = builder.AddSystem(PeriodicPolicyController.from_orbit(orbit, policy=ZeroPolicy()))
     wind = builder.AddSystem(source)
