@@ -260,14 +260,16 @@ def _per_step(a, n_steps: int, B: int, name: str) -> np.ndarray:
 
 
 def cg4_trajectory(model, t0: float, X: np.ndarray, h: float, n_steps: int, delta: np.ndarray | None,
-                   delta_rate: np.ndarray | None, tableau: tuple, record_every: int) -> np.ndarray:
+                   delta_rate: np.ndarray | None, tableau: tuple, record_every: int,
+                   wind: np.ndarray | None = None) -> np.ndarray:
     """``n_steps`` CG4 steps of ``h`` [s] from states ``X`` (B,18) at ``t0`` [s] in one compiled call,
     each chunk of states through all its steps (no Python per step): bit for bit what ``n_steps`` calls of
     :func:`cg4_step` at ``t0 + k h`` give. ``delta``/``delta_rate`` are the per-step deviations and
     slopes ((n_steps, 6) or (n_steps, B, 6), or None). Returns the states after every
-    ``record_every``-th step and after the last, (B, n_rec, 18). A callable wind is not supported
+    ``record_every``-th step and after the last, (B, n_rec, 18). ``wind`` (3,): a held wind replacing
+    the model's (as in :func:`cg4_step`); without it a callable model wind is not supported
     (:func:`trajectory_supported`)."""
-    if not trajectory_supported(model):
+    if wind is None and not trajectory_supported(model):
         raise ValueError("cg4_trajectory does not take a time-dependent (callable) wind; step with cg4_step")
     X = np.ascontiguousarray(X, dtype=float)
     B, n_steps, every = X.shape[0], int(n_steps), int(record_every)
@@ -278,7 +280,7 @@ def cg4_trajectory(model, t0: float, X: np.ndarray, h: float, n_steps: int, delt
     D = np.zeros((n_steps, 1, 6)) if delta is None else _per_step(delta, n_steps, B, "delta")
     rate = np.zeros((n_steps, 1, 6)) if delta_rate is None else _per_step(delta_rate, n_steps, B, "delta_rate")
     tableau = tuple(np.ascontiguousarray(x, dtype=float) for x in tableau)
-    V = _wind(model, tt, B)[None]
+    V = _wind(model, tt, B)[None] if wind is None else np.ascontiguousarray(wind, dtype=float).reshape(1, 1, 3)
     out = np.empty((B, n_steps // every + (1 if n_steps % every else 0), 18))
     run = _steps_parallel if _threaded(B) else _steps_serial
     _timed("cg4_trajectory", lambda: run(tt, X, hh, D, rate, delta is not None, K, V, apps, flags, A0, J_B, mass,

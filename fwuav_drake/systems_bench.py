@@ -2,8 +2,9 @@
 
 Simulates the same periods of one trajectory (a constant slope schedule given explicitly, so
 the deviation path of the core is exercised) through the closed-loop Diagram (plant, schedule,
-policy controller, two per-step loggers) and through the plain integrator, interleaved in the
-same run, and reports the ratio and the absolute times per period.
+policy controller, two per-step loggers) with one Drake event per CG4 step, through the same
+Diagram with one event per control segment (``steps_per_event = K / 10``), and through the plain
+integrator, interleaved in the same run, and reports the ratios and the absolute times per period.
 """
 from __future__ import annotations
 
@@ -34,26 +35,30 @@ def bench_diagram(args: Any) -> dict[str, Any]:
     t0 = time.perf_counter()
     closed_loop = build_closed_loop(orbit=orbit, policy=ConstantSchedulePolicy(slopes), steps_per_period=K)
     build_s = time.perf_counter() - t0
+    segment_loop = build_closed_loop(orbit=orbit, policy=ConstantSchedulePolicy(slopes), steps_per_period=K,
+                                     steps_per_event=K // 10)
     model = closed_loop.model
     tiled = np.tile(slopes, (periods, 1))
     # Interleaved, so that load from other processes hits both engines alike; CPU time of this
     # process is the primary figure (robust on a shared machine), wall time is reported too.
-    cpu = {"diagram": [], "plain": []}
-    wall = {"diagram": [], "plain": []}
-    max_diff = 0.0
+    cpu = {"diagram": [], "segment": [], "plain": []}
+    wall = {"diagram": [], "segment": [], "plain": []}
+    max_diff = max_segment_diff = 0.0
     runs = {
         "diagram": lambda: simulate(closed_loop, periods=periods),
+        "segment": lambda: simulate(segment_loop, periods=periods),
         "plain": lambda: integrate_periods(model, orbit.X0, periods=periods, steps_per_period=K, slopes=tiled),
     }
     # Warm both engines first (the compiled kernel loads or compiles on its first call, the
     # diagram's Python callbacks are imported and cached): only steady-state runs are timed.
     t0 = time.perf_counter()
     simulate(closed_loop, periods=1)
+    simulate(segment_loop, periods=1)
     integrate_periods(model, orbit.X0, periods=1, steps_per_period=K, slopes=tiled[:1])
     warm_s = time.perf_counter() - t0
     for rep in range(repeats):
         out = {}
-        order = ("diagram", "plain") if rep % 2 == 0 else ("plain", "diagram")  # cancel order effects
+        order = ("diagram", "segment", "plain") if rep % 2 == 0 else ("plain", "segment", "diagram")  # cancel order effects
         for name in order:
             fn = runs[name]
             c0, w0 = time.process_time(), time.perf_counter()
@@ -61,10 +66,11 @@ def bench_diagram(args: Any) -> dict[str, Any]:
             cpu[name].append(time.process_time() - c0)
             wall[name].append(time.perf_counter() - w0)
         max_diff = max(max_diff, float(np.max(np.abs(out["diagram"].X - out["plain"].X))))
+        max_segment_diff = max(max_segment_diff, float(np.max(np.abs(out["segment"].X - out["diagram"].X))))
     ref = out["plain"]
     overhead = _framework_overhead_per_step(closed_loop, periods)
-    d, p = min(cpu["diagram"]), min(cpu["plain"])
-    dw, pw = min(wall["diagram"]), min(wall["plain"])
+    d, p, g = min(cpu["diagram"]), min(cpu["plain"]), min(cpu["segment"])
+    dw, pw, gw = min(wall["diagram"]), min(wall["plain"]), min(wall["segment"])
     return {
         "benchmark": "diagram",
         "variant": model.variant,
@@ -79,6 +85,14 @@ def bench_diagram(args: Any) -> dict[str, Any]:
         "plain_integrator_wall_s_per_period": round(pw / periods, 5),
         "ratio_diagram_over_plain_wall": round(dw / pw, 4),
         "ratio_wall_median_of_pairs": round(float(np.median(np.divide(wall["diagram"], wall["plain"]))), 4),
+        "segment_diagram_cpu_s_per_period": round(g / periods, 5),
+        "ratio_segment_over_plain_cpu": round(g / p, 4),
+        "ratio_segment_cpu_median_of_pairs": round(float(np.median(np.divide(cpu["segment"], cpu["plain"]))), 4),
+        "segment_diagram_wall_s_per_period": round(gw / periods, 5),
+        "ratio_segment_over_plain_wall": round(gw / pw, 4),
+        "ratio_segment_wall_median_of_pairs": round(float(np.median(np.divide(wall["segment"], wall["plain"]))), 4),
+        "segment_overhead_cpu_us_per_step": round((g - p) / (periods * K) * 1e6, 2),
+        "max_abs_segment_minus_per_step": max_segment_diff,
         "overhead_cpu_us_per_step": round((d - p) / (periods * K) * 1e6, 2),
         "framework_cpu_us_per_step_noop_physics": round(overhead * 1e6, 2),
         "plain_cpu_us_per_step": round(p / (periods * K) * 1e6, 2),

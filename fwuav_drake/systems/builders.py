@@ -101,6 +101,7 @@ def build_closed_loop(
     meshcat: Any = None,
     visualizer_options: dict[str, Any] | None = None,
     log: bool = True,
+    steps_per_event: int = 1,
     **controller_options: Any,
 ) -> ClosedLoop:
     """Build plant -> (controller | open-loop slopes) -> schedule -> plant.
@@ -123,6 +124,12 @@ def build_closed_loop(
         meshcat: a ``pydrake.geometry.Meshcat`` to draw into (adds a ``FlappingWingVisualizer``).
         visualizer_options: keyword arguments of the visualiser.
         log: add per-step loggers of the state and the deviation.
+        steps_per_event: CG4 steps per Drake event of plant, schedule and controller: 1 (the
+            default), or ``K / 10`` (one event per control segment: the plant runs the segment's
+            steps in one call of the compiled kernel, and holds a connected ``wind`` input over the
+            segment; see ``docs/drake_systems.md``, "Speed"). The loggers then record once per
+            segment (the plant's ``step_states``, every step's state) and :func:`simulate_diagram`
+            returns the same per-step trajectory.
         **controller_options: passed to :class:`PeriodicPolicyController` (``zero_sum_projection``,
             ``clip_slopes``, ``slope_bound``, ``noise``, ``noise_scale``, ``rng``).
     """
@@ -153,9 +160,11 @@ def build_closed_loop(
 
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem(
-        "plant", FlappingWingPlant(model, steps_per_period=K, initial_state=None if orbit is None else orbit.X0))
+        "plant", FlappingWingPlant(model, steps_per_period=K, initial_state=None if orbit is None else orbit.X0,
+                                   steps_per_event=steps_per_event))
     schedule = builder.AddNamedSystem(
-        "schedule", WingDeviationSchedule(period=model.period, steps_per_period=K, delta0=delta0))
+        "schedule", WingDeviationSchedule(period=model.period, steps_per_period=K, delta0=delta0,
+                                          steps_per_event=steps_per_event))
     builder.Connect(schedule.wing_deviation_output, plant.wing_deviation_input)
     controller = source = None
     if policy is not None:
@@ -163,7 +172,8 @@ def build_closed_loop(
         check_policy_belongs(pol, variant=model.variant, orbit=orbit)  # learned policies record variant and orbit
         controller = builder.AddNamedSystem(
             "controller", PeriodicPolicyController.from_orbit(orbit, policy=pol, steps_per_period=K,
-                                                              period=model.period, **controller_options))
+                                                              period=model.period, steps_per_event=steps_per_event,
+                                                              **controller_options))
         builder.Connect(plant.state_output, controller.state_input)
         builder.Connect(controller.slopes_output, schedule.slopes_input)
     else:
@@ -173,7 +183,8 @@ def build_closed_loop(
     state_logger = deviation_logger = None
     if log:
         per_step = {TriggerType.kPerStep}
-        state_logger = LogVectorOutput(plant.state_output, builder, publish_triggers=per_step)
+        logged = plant.state_output if plant.step_states_output is None else plant.step_states_output
+        state_logger = LogVectorOutput(logged, builder, publish_triggers=per_step)
         state_logger.set_name("state_logger")
         deviation_logger = LogVectorOutput(schedule.wing_deviation_output, builder, publish_triggers=per_step)
         deviation_logger.set_name("deviation_logger")
@@ -227,11 +238,12 @@ def simulate_diagram(
     cl.plant.SetState(cl.plant.GetMyContextFromRoot(context), X0)
     simulator.Initialize()
     K, h = cl.plant.steps_per_period, cl.plant.time_step
+    events_per_period = K // cl.plant.steps_per_event
     applied, raw, errors, integrals = [], [], [], []
     ctrl_context = None if cl.controller is None else cl.controller.GetMyContextFromRoot(context)
     for p in range(P):
-        # Event times are (step index) * h exactly; stop at the next period start before its events.
-        simulator.AdvanceTo(float((p + 1) * K) * h)
+        # Event times are (event index) * (M h) exactly; stop at the next period start before its events.
+        simulator.AdvanceTo(float((p + 1) * events_per_period) * cl.plant.event_interval)
         if ctrl_context is not None:
             applied.append(np.array(ctrl_context.get_discrete_state(cl.controller.slopes_index).get_value()))
             raw.append(np.array(ctrl_context.get_discrete_state(cl.controller.raw_slopes_index).get_value()))
@@ -240,11 +252,7 @@ def simulate_diagram(
                 integrals.append(np.array(ctrl_context.get_discrete_state(cl.controller.error_integral_index).get_value()))
         if progress is not None:
             progress(p + 1, P)
-    slog = cl.state_logger.FindLog(context)
-    dlog = cl.deviation_logger.FindLog(context)
-    t = slog.sample_times()
-    X = slog.data().T
-    D = dlog.data().T[:, 0:6]
+    t, X, D = _per_step_logs(cl, context, X0, applied)
     n = P * K
     if len(t) != n + 1 or np.max(np.abs(t - h * np.arange(n + 1))) > 1e-9 * max(h, 1.0):
         raise RuntimeError(f"the state log has {len(t)} samples, expected {n + 1} on the step grid")
@@ -275,6 +283,29 @@ def simulate_diagram(
     else:
         params["policy"] = "open-loop-slopes"
     return Trajectory(t=t[keep], X=X[keep], variant=cl.model.variant, parameters=params, delta=D[keep])
+
+
+def _per_step_logs(cl: ClosedLoop, context: Any, X0: np.ndarray,
+                   applied: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(t, X, Delta)`` at every step from the loggers: as logged with one event per step; with a
+    segment per event, the plant's ``step_states`` unpacked and ``Delta + slope j dt`` within each
+    segment (the schedule's own arithmetic, so both modes give the same numbers). A sample at a
+    period start is published before that instant's decision: the first segment's slope is then
+    the controller's ``applied`` slopes of the period (its knot does not depend on the slope)."""
+    slog = cl.state_logger.FindLog(context)
+    dlog = cl.deviation_logger.FindLog(context)
+    M, h = cl.plant.steps_per_event, cl.plant.time_step
+    if M == 1:
+        return slog.sample_times(), slog.data().T, dlog.data().T[:, 0:6]
+    n_events = slog.num_samples() - 1  # the first sample is the initialization publish
+    X = np.concatenate([X0[None], slog.data().T[1:].reshape(n_events * M, 18)])
+    dev = dlog.data().T.copy()
+    per_period = cl.plant.steps_per_period // M
+    for p, s in enumerate(applied):
+        dev[p * per_period, 6:12] = s[0:6]
+    D = (dev[:-1, None, 0:6] + dev[:-1, None, 6:12] * (np.arange(M) * h)[None, :, None]).reshape(n_events * M, 6)
+    t = np.r_[np.repeat(slog.sample_times()[:-1], M) + np.tile(np.arange(M) * h, n_events), slog.sample_times()[-1]]
+    return t, X, np.concatenate([D, dev[-1:, 0:6]])
 
 
 def simulate_with_replay(

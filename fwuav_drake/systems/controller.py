@@ -14,7 +14,7 @@ from ..measurement_noise import NOISE_KINDS, MeasurementNoise, measured_states, 
 from ..slope_policies import N_SLOPES, SlopePolicy, policy_name, postprocess_slopes, slope_bound as default_slope_bound
 from ..state import STATE_SIZE
 from ..tracking import normalised_error
-from .plant import SCALAR_TYPES
+from .plant import SCALAR_TYPES, event_interval, validate_steps_per_event
 from .schedule import check_period_start, step_index, time_value
 
 __all__ = ["PeriodicPolicyController", "PeriodicPolicyController_", "NOISE_KINDS", "check_policy_belongs"]
@@ -59,6 +59,8 @@ class _PeriodicPolicyControllerBody:
         scales: perturbation scales ``PV`` (12,) [m, rad, m/s, rad/s].
         period: the plant's flapping period ``T`` [s], the decision clock (once per stroke);
             steps_per_period: the plant's steps per period.
+        steps_per_event: the plant's steps per event (1, or ``K / 10``: the decision is then checked
+            once per control segment instead of once per step).
         zero_sum_projection: project the slopes onto per-channel zero sum before applying.
         clip_slopes: clip the applied slopes to ``|slope| <= slope_bound``.
         slope_bound: [rad/s]; ``0.5 f`` by default.
@@ -102,6 +104,7 @@ class _PeriodicPolicyControllerBody:
         noise: str | None = None,
         noise_scale: float = 1e-3,
         rng: np.random.Generator | int | None = None,
+        steps_per_event: int = 1,
         converter: Any = None,
     ) -> None:
         super().__init__(converter)  # LeafSystem_[T] (the template's Impl below)
@@ -122,6 +125,7 @@ class _PeriodicPolicyControllerBody:
             raise ValueError(f"period must be positive and finite, got {period!r}")
         self.period, self.steps_per_period = T, validate_steps_per_period(steps_per_period)
         self.time_step = T / self.steps_per_period
+        self.steps_per_event = validate_steps_per_event(steps_per_event, self.steps_per_period)
         self.zero_sum_projection = bool(zero_sum_projection)
         self.clip_slopes = bool(clip_slopes)
         self.slope_bound = default_slope_bound(1.0 / T) if slope_bound is None else float(slope_bound)
@@ -148,7 +152,8 @@ class _PeriodicPolicyControllerBody:
         self.policy_error_output = self.DeclareStateOutputPort("policy_error", self.policy_error_index)
         if self.error_integral is not None:
             self.error_integral_output = self.DeclareStateOutputPort("error_integral", self.error_integral_index)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self.time_step, 0.0, self.DoCalcPolicyDecision)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(event_interval(T, self.steps_per_period, self.steps_per_event), 0.0,
+                                                    self.DoCalcPolicyDecision)
         self.DeclareInitializationPublishEvent(
             lambda context: check_period_start("PeriodicPolicyController", context, self.period))
 

@@ -22,12 +22,14 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ..component_constants import core_constants
 from ..dynamics import acceleration_components, evaluate_dynamics
-from ..integrators import crouch_grossman_step, crouch_grossman_step_scalar, validate_steps_per_period
+from ..integrators import (N_SEGMENTS, crouch_grossman_step, crouch_grossman_step_scalar, crouch_grossman_steps,
+                           validate_steps_per_period)
 from ..kinematics import abdomen_motion, wing_motion
 from ..model import FlappingWingModel
 from ..state import STATE_NAMES, STATE_SIZE, attitude_components, unpack_state, validate_state
 
-__all__ = ["FlappingWingPlant", "FlappingWingPlant_", "SCALAR_TYPES", "FlappingWingState", "AppendagePoses", "appendage_poses", "part_attitudes", "WING_DEVIATION_SIZE"]
+__all__ = ["FlappingWingPlant", "FlappingWingPlant_", "SCALAR_TYPES", "FlappingWingState", "AppendagePoses", "appendage_poses", "part_attitudes", "WING_DEVIATION_SIZE",
+           "validate_steps_per_event", "event_interval"]
 
 #: Size of the ``wing_deviation`` input: six deviations [rad] then their six slopes [rad/s].
 WING_DEVIATION_SIZE = 12
@@ -42,6 +44,23 @@ SCALAR_TYPES = (float, AutoDiffXd)
 #: A named view of the plant's 18-vector state (``FlappingWingState(x).Omega_1``, ...;
 #: :data:`fwuav_drake.state.STATE_NAMES`).
 FlappingWingState = namedview("FlappingWingState", STATE_NAMES)
+
+
+def validate_steps_per_event(steps_per_event: Any, steps_per_period: int) -> int:
+    """The CG4 steps per Drake event: 1 (one event per step) or ``steps_per_period / 10`` (one
+    event per control segment, in which the deviation is linear); anything else is refused."""
+    per_segment = int(steps_per_period) // N_SEGMENTS
+    if isinstance(steps_per_event, bool) or not isinstance(steps_per_event, (int, np.integer)) \
+            or int(steps_per_event) not in (1, per_segment):
+        raise ValueError(f"steps_per_event must be 1 or the steps of one control segment ({per_segment}), "
+                         f"got {steps_per_event!r}")
+    return int(steps_per_event)
+
+
+def event_interval(period: float, steps_per_period: int, steps_per_event: int) -> float:
+    """The period [s] of the systems' periodic events: ``(T / K) M``, the same float in the plant,
+    the schedule and the controller, so that their events fall on the same instants."""
+    return (float(period) / int(steps_per_period)) * int(steps_per_event)
 
 
 class AppendagePoses(NamedTuple):
@@ -116,10 +135,18 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
             steps_per_period: integration steps per flapping period, a multiple of 10
                 (``dt = T / steps_per_period``).
             initial_state: default discrete state (18,); the identity attitude at rest by default.
+            steps_per_event: CG4 steps per Drake event (:func:`validate_steps_per_event`): 1 (the
+                default) or one control segment ``K / 10``. With a segment per event the update
+                reads ``wing_deviation`` at the segment start as ``(Delta, slope)`` and steps
+                ``Delta + slope j dt`` for ``j = 0..M-1`` (what the schedule outputs step by step),
+                all ``M`` steps in one call of the compiled kernel; the ``wind`` input is then
+                sampled at the segment start and held over the segment; the states after every step
+                of the last segment are the discrete state ``step_states`` (``M x 18``, output port
+                ``step_states_output``). Results equal the per-step plant's to round-off.
 
         Discrete state: the 18-vector ``[x, vec(R), xdot, Omega]`` of :mod:`fwuav_drake.state`
         (names: :data:`FlappingWingState`). Updates occur at ``t_k = k dt`` (Drake's periodic event
-        times); the step from ``t_k`` reads the ``wing_deviation`` input at ``t_k`` as
+        times; ``t_k = k M dt`` with ``steps_per_event`` M); the step from ``t_k`` reads the ``wing_deviation`` input at ``t_k`` as
         ``(Delta(t_k), slope)`` and every stage ``i`` sees ``Delta + slope c_i dt``. A simulation must
         start on the step grid (``t0 = k dt``): an initialization event refuses any other start.
 
@@ -147,7 +174,8 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
         """
 
         def _construct(self, model: FlappingWingModel, *, steps_per_period: int = 100,
-                       initial_state: np.ndarray | None = None, converter: Any = None) -> None:
+                       initial_state: np.ndarray | None = None, steps_per_event: int = 1,
+                       converter: Any = None) -> None:
             LeafSystem_[T].__init__(self, converter)
             if not isinstance(model, FlappingWingModel):
                 raise TypeError(f"model must be a FlappingWingModel, got {type(model).__name__}")
@@ -155,6 +183,8 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
             self.steps_per_period = validate_steps_per_period(steps_per_period)
             self.period = model.period
             self.time_step = model.period / self.steps_per_period
+            self.steps_per_event = validate_steps_per_event(steps_per_event, self.steps_per_period)
+            self.event_interval = event_interval(model.period, self.steps_per_period, self.steps_per_event)
             if initial_state is None:
                 X0 = np.zeros(STATE_SIZE)
                 X0[3:12] = np.eye(3).reshape(9)
@@ -164,9 +194,15 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
             self.state_index = self.DeclareDiscreteState(BasicVector_[T](self.default_state.tolist()))
             self.wing_deviation_input = self.DeclareVectorInputPort("wing_deviation", WING_DEVIATION_SIZE)
             self.wind_input = self.DeclareVectorInputPort("wind", 3)
+            self.step_states_index = self.step_states_output = None
+            if self.steps_per_event > 1:
+                self.step_states_index = self.DeclareDiscreteState(
+                    BasicVector_[T](np.tile(self.default_state, self.steps_per_event).tolist()))
             xd = {self.xd_ticket()}
             # A state output port is computed in C++ (no Python callback per evaluation).
             self.state_output = self.DeclareStateOutputPort("state", self.state_index)
+            if self.step_states_index is not None:
+                self.step_states_output = self.DeclareStateOutputPort("step_states", self.step_states_index)
             pose = lambda: AbstractValue.Make(RigidTransform_[T]())  # noqa: E731
             self.body_pose_output = self.DeclareAbstractOutputPort(
                 "body_pose", pose, self.CalcBodyPose, prerequisites_of_calc=xd)
@@ -188,24 +224,29 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
             self.generalised_aerodynamic_forces_output = self.DeclareVectorOutputPort(
                 "generalised_aerodynamic_forces", 15, self.CalcGeneralisedAerodynamicForces,
                 prerequisites_of_calc=terms)
-            self.DeclarePeriodicDiscreteUpdateEvent(self.time_step, 0.0, self.DoCalcCrouchGrossmanStep)
+            if self.steps_per_event == 1:
+                self.DeclarePeriodicDiscreteUpdateEvent(self.time_step, 0.0, self.DoCalcCrouchGrossmanStep)
+            else:
+                self.DeclarePeriodicDiscreteUpdateEvent(self.event_interval, 0.0, self.DoCalcCrouchGrossmanSegment)
             self.DeclareInitializationPublishEvent(self.CheckStartTime)
 
         def _construct_copy(self, other: Any, converter: Any = None) -> None:
             Impl._construct(self, other.model, steps_per_period=other.steps_per_period,
-                            initial_state=other.default_state, converter=converter)
+                            initial_state=other.default_state, steps_per_event=other.steps_per_event,
+                            converter=converter)
 
         # -------------------------------------------------------------- construction helpers
         @classmethod
         def from_orbit(cls, orbit: Any, *, steps_per_period: int | None = None, variant: str | None = None,
-                       abdomen: str | None = None, wind: Any = None) -> Any:
+                       abdomen: str | None = None, wind: Any = None, steps_per_event: int = 1) -> Any:
             """The plant of a :class:`~fwuav_drake.orbit.HoverOrbit`, starting at its ``X0``.
 
             ``variant`` other than the orbit's uses that variant's default morphology; ``abdomen``
             and ``wind`` override the orbit's model; ``steps_per_period`` defaults to the orbit's.
             """
             return cls(orbit.model(variant=variant, abdomen=abdomen, wind=wind),
-                       steps_per_period=steps_per_period or orbit.steps_per_period, initial_state=orbit.X0)
+                       steps_per_period=steps_per_period or orbit.steps_per_period, initial_state=orbit.X0,
+                       steps_per_event=steps_per_event)
 
         @classmethod
         def from_configuration(cls, *, variant: str = "consistent", abdomen: str | None = None, wind: Any = None,
@@ -251,11 +292,12 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
 
         # -------------------------------------------------------------- callbacks
         def CheckStartTime(self, context: Context) -> None:
-            """Refuse a simulation that starts off the step grid (its first step would be shifted)."""
+            """Refuse a simulation that starts off the event grid (its first step would be shifted)."""
             t = self._time(context)
-            k = round(t / self.time_step)
-            if abs(t - k * self.time_step) > 1e-9 * self.time_step:
-                raise ValueError(f"FlappingWingPlant: start time {t:.9g} s is not on the step grid k dt "
+            k = round(t / self.event_interval)
+            if abs(t - k * self.event_interval) > 1e-9 * self.event_interval:
+                grid = "step grid k dt" if self.steps_per_event == 1 else f"event grid k {self.steps_per_event} dt"
+                raise ValueError(f"FlappingWingPlant: start time {t:.9g} s is not on the {grid} "
                                  f"(dt = {self.time_step:.9g} s)")
 
         def DoCalcCrouchGrossmanStep(self, context: Context, discrete_state: DiscreteValues) -> None:
@@ -272,6 +314,30 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
                                                  None if delta is None else delta[0], None if rate is None else rate[0],
                                                  wind)
             discrete_state.get_mutable_vector(self.state_index).SetFromVector(X1)
+
+        def DoCalcCrouchGrossmanSegment(self, context: Context, discrete_state: DiscreteValues) -> None:
+            """``steps_per_event`` CG4 steps from ``t_k``: ``(Delta, slope)`` and the wind read at
+            ``t_k``, step ``j`` with ``Delta + slope j dt`` (the schedule's arithmetic)."""
+            delta, rate = self._deviation(context)
+            wind = self._wind(context)
+            M, h = self.steps_per_event, self.time_step
+            offsets = np.arange(M) * h
+            if T is float:
+                D = None if delta is None else delta + rate * offsets[:, None]
+                R = None if rate is None else np.repeat(rate, M, axis=0)
+                with np.errstate(all="ignore"):  # divergence shows as NaN, as in the plain integrator
+                    Xs = crouch_grossman_steps(self.model, context.get_time(), self._state(context)[None, :], h, M,
+                                               D, R, wind=None if wind is None else np.asarray(wind))[0]
+            else:
+                t0, X, Xs = self._time(context), self._state(context), []
+                for j in range(M):
+                    X = crouch_grossman_step_scalar(self.model, t0 + j * h, X, h,
+                                                    None if delta is None else delta[0] + rate[0] * offsets[j],
+                                                    None if rate is None else rate[0], wind)
+                    Xs.append(X)
+                Xs = np.array(Xs, dtype=object)
+            discrete_state.get_mutable_vector(self.state_index).SetFromVector(Xs[-1])
+            discrete_state.get_mutable_vector(self.step_states_index).SetFromVector(np.reshape(Xs, -1))
 
         def CalcBodyPose(self, context: Context, value: AbstractValue) -> None:
             X = self._state(context)

@@ -28,7 +28,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ..integrators import N_SEGMENTS, validate_steps_per_period
 from ..slope_policies import N_CHANNELS, N_SLOPES
-from .plant import SCALAR_TYPES, WING_DEVIATION_SIZE
+from .plant import SCALAR_TYPES, WING_DEVIATION_SIZE, event_interval, validate_steps_per_event
 
 __all__ = ["WingDeviationSchedule", "WingDeviationSchedule_", "SlopeSequenceSource", "step_index", "time_value",
            "check_period_start"]
@@ -73,6 +73,9 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             period: flapping period ``T`` [s] (the plant's ``model.period``).
             steps_per_period: the plant's steps per period ``K`` (a multiple of 10).
             delta0: deviation at ``t = 0`` [rad] (6,), zero by default.
+            steps_per_event: the plant's steps per event, 1 or ``K / 10``
+                (:func:`~fwuav_drake.systems.plant.validate_steps_per_event`); with a segment per
+                event the schedule updates once per segment, at its start.
 
         Ports:
 
@@ -87,12 +90,13 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
         """
 
         def _construct(self, *, period: float, steps_per_period: int = 100, delta0: np.ndarray | None = None,
-                       converter=None) -> None:
+                       steps_per_event: int = 1, converter=None) -> None:
             LeafSystem_[T].__init__(self, converter)
             self.period, self.steps_per_period = _check_grid(period, steps_per_period)
             self.time_step = self.period / self.steps_per_period
             self.segment_duration = self.period / N_SEGMENTS
             self.steps_per_segment = self.steps_per_period // N_SEGMENTS
+            self.steps_per_event = validate_steps_per_event(steps_per_event, self.steps_per_period)
             d0 = np.zeros(N_CHANNELS) if delta0 is None else np.array(delta0, dtype=float)
             if d0.shape != (N_CHANNELS,) or not np.all(np.isfinite(d0)):
                 raise ValueError(f"delta0 must be {N_CHANNELS} finite deviations [rad], got {delta0!r}")
@@ -103,13 +107,14 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             self.wing_deviation_output = self.DeclareVectorOutputPort(
                 "wing_deviation", WING_DEVIATION_SIZE, self.CalcWingDeviation,
                 prerequisites_of_calc={self.time_ticket(), self.xd_ticket(), self.all_input_ports_ticket()})
-            self.DeclarePeriodicDiscreteUpdateEvent(self.time_step, 0.0, self.DoCalcScheduleUpdate)
+            self.DeclarePeriodicDiscreteUpdateEvent(
+                event_interval(self.period, self.steps_per_period, self.steps_per_event), 0.0, self.DoCalcScheduleUpdate)
             self.DeclareInitializationPublishEvent(
                 lambda context: check_period_start("WingDeviationSchedule", context, self.period))
 
         def _construct_copy(self, other, converter=None) -> None:
             Impl._construct(self, period=other.period, steps_per_period=other.steps_per_period, delta0=other.delta0,
-                            converter=converter)
+                            steps_per_event=other.steps_per_event, converter=converter)
 
         def _current(self, context: Context) -> tuple[int, np.ndarray]:
             """(step index k, slopes (10,6) of the period containing t_k)."""
@@ -134,7 +139,7 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             seg, j = divmod(kk, self.steps_per_segment)
             if kk == 0:
                 discrete_state.get_mutable_vector(self.held_slopes_index).SetFromVector(s.reshape(N_SLOPES))
-            if j == self.steps_per_segment - 1:  # the step ends the segment: its slope joins the sum
+            if j + self.steps_per_event == self.steps_per_segment:  # the event ends the segment: its slope joins the sum
                 S = context.get_discrete_state(self.slope_sum_index).CopyToVector()
                 discrete_state.get_mutable_vector(self.slope_sum_index).SetFromVector(S + s[seg])
 
