@@ -35,7 +35,7 @@ def orbit():
 
 @pytest.fixture(scope="module")
 def jacobians(orbit):
-    return period_map_jacobians(orbit)
+    return period_map_jacobians(orbit, cache=False)  # computed here, whatever another test cached
 
 
 def _chart(X0: np.ndarray, z: np.ndarray) -> np.ndarray:

@@ -15,9 +15,17 @@ The derivatives are exact (to round-off): one period of the plant and its schedu
 converted to ``AutoDiffXd`` (:mod:`fwuav_drake.systems`), seeded with the 72 inputs. The map has
 small jumps where a blade station's lift switches sign (``model.md`` section 4); the derivative
 is that of the smooth piece the orbit lies on.
+
+One period with 72 derivatives takes about 10 s, so results are kept in memory for the process,
+keyed by a SHA-256 of what determines them (the orbit's fingerprint, ``model.describe()``, the
+step count) and re-verified (a SHA-256 of the stored arrays) before each reuse; the arrays are
+read-only. A model whose wind is a callable without ``to_dict`` has no content description and is
+never cached. ``cache=False`` recomputes.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -75,12 +83,49 @@ def period_map_diagram(model: Any, steps_per_period: int) -> tuple[Any, Any]:
     return builder.Build(), plant
 
 
-def period_map_jacobians(orbit: Any, *, model: Any = None, steps_per_period: int | None = None) -> PeriodMapJacobians:
+#: Computed Jacobians of this process: key -> (Jacobians, SHA-256 of their arrays).
+_COMPUTED: dict[str, tuple[PeriodMapJacobians, str]] = {}
+
+
+def _inputs_key(orbit: Any, model: Any, K: int) -> str | None:
+    """SHA-256 of what determines the Jacobians, or None when the model cannot be described."""
+    description = model.describe()
+    if description.get("wind") == "callable":
+        return None
+    text = json.dumps({"orbit": orbit.fingerprint(), "model": description, "steps_per_period": K}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _arrays_digest(J: PeriodMapJacobians) -> str:
+    h = hashlib.sha256()
+    for a in (J.A, J.B, J.residual, np.array([J.period, J.steps_per_period], dtype=float)):
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    return h.hexdigest()
+
+
+def period_map_jacobians(orbit: Any, *, model: Any = None, steps_per_period: int | None = None,
+                         cache: bool = True) -> PeriodMapJacobians:
     """The Jacobians of ``orbit``'s period map in its own coordinates, by ``AutoDiffXd`` through
     one period of the Drake plant (``model``: the orbit's by default; ``steps_per_period``: the
-    orbit's by default). About 10 s for the 72 derivatives of a 100-step period."""
+    orbit's by default). About 10 s for the 72 derivatives of a 100-step period; a repeated call
+    with the same orbit, model and step count reuses the verified result (module docstring) unless
+    ``cache=False``."""
     model = orbit.model() if model is None else model
     K = int(steps_per_period or orbit.steps_per_period)
+    key = _inputs_key(orbit, model, K) if cache else None
+    if key is not None and key in _COMPUTED:
+        J, digest = _COMPUTED[key]
+        if _arrays_digest(J) == digest:
+            return J
+        del _COMPUTED[key]  # changed in memory (it cannot be by the read-only arrays): recompute
+    J = _compute_jacobians(orbit, model, K)
+    if key is not None:
+        _COMPUTED[key] = (J, _arrays_digest(J))
+    return J
+
+
+def _compute_jacobians(orbit: Any, model: Any, K: int) -> PeriodMapJacobians:
+    """:func:`period_map_jacobians` without the cache."""
     diagram, plant = period_map_diagram(model, K)
     ad = diagram.ToAutoDiffXd()
     ad_plant = ad.GetSubsystemByName("plant")
@@ -98,8 +143,10 @@ def period_map_jacobians(orbit: Any, *, model: Any = None, steps_per_period: int
     D = ExtractGradient(e)
     if not np.all(np.isfinite(D)):
         raise RuntimeError("the period map's derivatives are not finite (the period diverged)")
-    return PeriodMapJacobians(A=D[:, :_E], B=D[:, _E:], residual=ExtractValue(e)[:, 0], period=model.period,
-                              steps_per_period=K)
+    A, B, r = np.array(D[:, :_E]), np.array(D[:, _E:]), np.array(ExtractValue(e)[:, 0], dtype=float)
+    for a in (A, B, r):
+        a.setflags(write=False)
+    return PeriodMapJacobians(A=A, B=B, residual=r, period=model.period, steps_per_period=K)
 
 
 def period_map_system(orbit: Any, *, model: Any = None, steps_per_period: int | None = None,
