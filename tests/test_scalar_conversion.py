@@ -82,11 +82,12 @@ def test_the_systems_convert_to_autodiff_and_the_double_plant_stays_compiled(orb
     np.testing.assert_array_equal(stepped, expected)
 
 
-def test_the_gradient_of_one_cg4_step_equals_independent_and_supplied_derivatives(orbit):
+def test_the_gradient_of_one_cg4_step_equals_independent_and_supplied_derivatives(orbit, monkeypatch):
     """d (step) / d (state chart, deviation, slopes) of the AutoDiffXd plant, against Richardson
     differences of the compiled double step (1e-8 relative) and the MPC's tangent propagation
-    (``expert.segment_tangents``, whose acceleration Jacobian is forward differences at 1e-8 of
-    each scale: its own accuracy, ~5e-7 here)."""
+    (``expert.segment_tangents``): with its default acceleration Jacobian (forward differences at
+    1e-8 of each scale: its own accuracy, ~5e-7 here), and with the exact one
+    (``expert.exact_acceleration``): 1e-8 relative."""
     from expert.segment_tangents import ACCELERATION_STEP, propagate_segment_tangents
 
     plant = FlappingWingPlant.from_orbit(orbit)
@@ -121,12 +122,48 @@ def test_the_gradient_of_one_cg4_step_equals_independent_and_supplied_derivative
     Td, Tr = np.zeros((1, 6, 24)), np.zeros((1, 6, 24))
     Td[0, :, 12:18], Tr[0, :, 18:24] = np.eye(6), np.eye(6)
     acc_steps = ACCELERATION_STEP * np.concatenate([pv[3:12], np.ones(6)])
-    *_, J_t, _, _ = propagate_segment_tangents(
-        plant.model, np.array([t0]), s.x, s.R, s.xdot, s.Omega, D0[None], R0[None], T, Td, Tr, dt=h, steps=1,
-        ref_x=np.zeros((1, 1, 3)), acc_steps=acc_steps)
-    gap = np.max(np.abs(J_t[0] - J_ad) / scale)
+
+    def tangent_step():
+        *_, J_t, _, _ = propagate_segment_tangents(
+            plant.model, np.array([t0]), s.x, s.R, s.xdot, s.Omega, D0[None], R0[None], T, Td, Tr, dt=h, steps=1,
+            ref_x=np.zeros((1, 1, 3)), acc_steps=acc_steps)
+        return J_t[0]
+
+    J_t = tangent_step()
+    gap = np.max(np.abs(J_t - J_ad) / scale)
     assert gap < 2e-6  # the tangents' forward differences
-    assert gap == pytest.approx(np.max(np.abs(J_t[0] - J_r) / scale), rel=1e-3)  # the gap is the tangents'
+    assert gap == pytest.approx(np.max(np.abs(J_t - J_r) / scale), rel=1e-3)  # the gap is the tangents'
+    _use_exact_acceleration_jacobian(monkeypatch)
+    assert np.max(np.abs(tangent_step() - J_ad) / scale) < 1e-8  # exact: the hand-written chain rule
+
+
+def _use_exact_acceleration_jacobian(monkeypatch) -> None:
+    """The tangent propagation with the exact acceleration Jacobian (``expert.exact_acceleration``)
+    in place of its forward differences, for this test only."""
+    import expert.segment_tangents as tangents
+    from expert.exact_acceleration import exact_acceleration_jacobian
+
+    monkeypatch.setattr(tangents, "_acceleration_jacobian", exact_acceleration_jacobian)
+
+
+def test_the_exact_acceleration_jacobian_equals_richardson_differences(orbit):
+    from expert.exact_acceleration import exact_acceleration_jacobian
+    from fwuav_drake.dynamics import evaluate_acceleration
+    from fwuav_drake.so3 import expm_so3
+
+    m, pv = orbit.model(), orbit.scales
+    s = unpack_state(orbit.X0[None])
+    t = np.array([13 * orbit.period / orbit.steps_per_period])
+    a0, J = exact_acceleration_jacobian(m, t, s.R, s.xdot, s.Omega, D0[None])
+
+    def acc(z):
+        X = np.concatenate([s.x[0], (s.R[0] @ expm_so3(z[0:3])).T.reshape(9), s.xdot[0] + z[3:6], s.Omega[0] + z[6:9]])
+        return evaluate_acceleration(m, t, X[None], (D0 + z[9:15])[None])[0]
+
+    np.testing.assert_allclose(a0[0], acc(np.zeros(15)), rtol=0, atol=1e-10 * np.max(np.abs(a0)))
+    J_r = _richardson(acc, 15, np.concatenate([pv[3:12], np.full(6, 1e-2)]) * 1e-3)
+    scale = np.max(np.abs(J[0]), axis=1, keepdims=True)
+    assert np.max(np.abs(J_r - J[0]) / scale) < 1e-8
 
 
 def test_the_period_map_is_exact_and_its_multiplier_is_the_floquet_one(orbit, jacobians):
@@ -277,10 +314,15 @@ def test_the_equations_take_symbolic_expressions(orbit):
         np.testing.assert_allclose(got, expm_so3_components(*map(float, point)), rtol=0, atol=1e-15)
 
 
-def test_the_period_map_equals_the_supplied_tangents_chained_over_a_period(orbit, jacobians):
+@pytest.mark.parametrize("acceleration_jacobian", ["differences", "exact"])
+def test_the_period_map_equals_the_supplied_tangents_chained_over_a_period(orbit, jacobians, acceleration_jacobian,
+                                                                         monkeypatch):
     """The MPC's tangent propagation (``expert.segment_tangents``) carried through the ten segments
     of a period from the inverse chart's start tangent, and measured by the end's normalised error:
-    the AutoDiffXd Jacobians to the tangents' own accuracy (2.2e-7 for A, 3.1e-7 for B measured)."""
+    the AutoDiffXd Jacobians to the tangents' own accuracy with their default difference Jacobian
+    of the acceleration (2.2e-7 for A, 3.1e-7 for B measured), and to 1e-8 with the exact one."""
+    if acceleration_jacobian == "exact":
+        _use_exact_acceleration_jacobian(monkeypatch)
     from expert.segment_tangents import ACCELERATION_STEP, propagate_segment_tangents
     from fwuav_drake.so3 import hat
     from fwuav_drake.state import pack_state
@@ -307,8 +349,9 @@ def test_the_period_map_equals_the_supplied_tangents_chained_over_a_period(orbit
         z = InitializeAutoDiff(np.zeros(12))[:, 0]  # d e_end / d (chart at the end state)
         e = normalised_error(_chart(pack_state(x, R, v, w)[0], z), orbit.X0, orbit.scales)
     J = ExtractGradient(e) @ T[0]
-    assert np.max(np.abs(J[:, :12] - jacobians.A)) < 2e-6 * np.max(np.abs(jacobians.A))
-    assert np.max(np.abs(J[:, 12:] - jacobians.B)) < 2e-6 * np.max(np.abs(jacobians.B))
+    tol = 1e-8 if acceleration_jacobian == "exact" else 2e-6
+    assert np.max(np.abs(J[:, :12] - jacobians.A)) < tol * np.max(np.abs(jacobians.A))
+    assert np.max(np.abs(J[:, 12:] - jacobians.B)) < tol * np.max(np.abs(jacobians.B))
 
 
 def test_the_autodiff_controller_refuses_what_has_no_derivative_in_one_line(orbit):
