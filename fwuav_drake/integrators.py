@@ -34,7 +34,6 @@ __all__ = [
     "Trajectory",
     "crouch_grossman_step",
     "crouch_grossman_step_scalar",
-    "crouch_grossman_steps",
     "rk4_step",
     "integrate",
     "simulate_model",
@@ -191,29 +190,6 @@ def crouch_grossman_step(
     h = _step_length(consts, h, B)
     x1, R1, xi1 = _cg4_components(with_wind(consts, wind), t0, x0, R0, xdot0, Om0, d, r, h)
     return pack_state_components(x1, R1, xi1[0:3], xi1[3:6], B)
-
-
-def crouch_grossman_steps(model: FlappingWingModel, t0: float, X: np.ndarray, h: float, n_steps: int,
-                          delta: np.ndarray | None = None, delta_rate: np.ndarray | None = None, *,
-                          wind: np.ndarray | None = None) -> np.ndarray:
-    """``n_steps`` CG4 steps of :func:`crouch_grossman_step` from states ``X`` (B,18) at ``t0`` [s],
-    step ``j`` at ``t0 + j h`` with ``delta[j]``, ``delta_rate[j]`` ((n_steps, 6) [rad], [rad/s], or
-    None) and the held ``wind`` (3,) [m/s] (or the model's). Returns the states after every step,
-    (B, n_steps, 18). The compiled backend runs them in one call
-    (:func:`~fwuav_drake.compiled_integration.cg4_trajectory`, bit for bit the single steps);
-    otherwise (or with a time-dependent model wind and no held wind) one step at a time."""
-    n = int(n_steps)
-    if compiled_enabled():
-        from .compiled_integration import cg4_trajectory, trajectory_supported
-
-        if wind is not None or trajectory_supported(model):
-            return cg4_trajectory(model, t0, X, h, n, delta, delta_rate, (CG4_A, CG4_B, CG4_C), 1, wind=wind)
-    out = np.empty((X.shape[0], n, 18))
-    for j in range(n):
-        X = crouch_grossman_step(model, t0 + j * h, X, h, None if delta is None else delta[j][None],
-                                 None if delta_rate is None else delta_rate[j][None], wind=wind)
-        out[:, j] = X
-    return out
 
 
 def crouch_grossman_step_scalar(model: FlappingWingModel, t0: float, X: np.ndarray, h: float,

@@ -26,8 +26,8 @@ def orbit():
 
 @pytest.fixture(scope="module")
 def slopes(orbit):
-    rng = np.random.default_rng(3)
-    return project_zero_sum(rng.uniform(-0.05, 0.05, 60) / orbit.period * 1e-2)
+    """Small zero-sum slopes [rad/s], seeded: the deviation moves while the hover stays near the orbit."""
+    return project_zero_sum(np.random.default_rng(3).uniform(-5e-4, 5e-4, 60) / orbit.period)
 
 
 def test_a_segment_per_event_equals_a_step_per_event_in_closed_loop(orbit, slopes):

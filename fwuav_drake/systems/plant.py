@@ -22,14 +22,14 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ..component_constants import core_constants
 from ..dynamics import acceleration_components, evaluate_dynamics
-from ..integrators import (N_SEGMENTS, crouch_grossman_step, crouch_grossman_step_scalar, crouch_grossman_steps,
-                           validate_steps_per_period)
+from ..backends import compiled_enabled
+from ..integrators import CG4_A, CG4_B, CG4_C, N_SEGMENTS, crouch_grossman_step, crouch_grossman_step_scalar, validate_steps_per_period
 from ..kinematics import abdomen_motion, wing_motion
 from ..model import FlappingWingModel
 from ..state import STATE_NAMES, STATE_SIZE, attitude_components, unpack_state, validate_state
 
 __all__ = ["FlappingWingPlant", "FlappingWingPlant_", "SCALAR_TYPES", "FlappingWingState", "AppendagePoses", "appendage_poses", "part_attitudes", "WING_DEVIATION_SIZE",
-           "validate_steps_per_event", "event_interval"]
+           "validate_steps_per_event", "event_interval", "crouch_grossman_steps"]
 
 #: Size of the ``wing_deviation`` input: six deviations [rad] then their six slopes [rad/s].
 WING_DEVIATION_SIZE = 12
@@ -61,6 +61,29 @@ def event_interval(period: float, steps_per_period: int, steps_per_event: int) -
     """The period [s] of the systems' periodic events: ``(T / K) M``, the same float in the plant,
     the schedule and the controller, so that their events fall on the same instants."""
     return (float(period) / int(steps_per_period)) * int(steps_per_event)
+
+
+def crouch_grossman_steps(model: FlappingWingModel, t0: float, X: np.ndarray, h: float, n_steps: int,
+                          delta: np.ndarray | None = None, delta_rate: np.ndarray | None = None, *,
+                          wind: np.ndarray | None = None) -> np.ndarray:
+    """``n_steps`` CG4 steps of :func:`~fwuav_drake.integrators.crouch_grossman_step` from states
+    ``X`` (B,18) at ``t0`` [s], step ``j`` at ``t0 + j h`` with ``delta[j]``, ``delta_rate[j]`` ((n_steps, 6) [rad], [rad/s], or
+    None) and the held ``wind`` (3,) [m/s] (or the model's). Returns the states after every step,
+    (B, n_steps, 18). The compiled backend runs them in one call
+    (:func:`~fwuav_drake.compiled_integration.cg4_trajectory`, bit for bit the single steps);
+    otherwise (or with a time-dependent model wind and no held wind) one step at a time."""
+    n = int(n_steps)
+    if compiled_enabled():
+        from ..compiled_integration import cg4_trajectory, trajectory_supported
+
+        if wind is not None or trajectory_supported(model):
+            return cg4_trajectory(model, t0, X, h, n, delta, delta_rate, (CG4_A, CG4_B, CG4_C), 1, wind=wind)
+    out = np.empty((X.shape[0], n, 18))
+    for j in range(n):
+        X = crouch_grossman_step(model, t0 + j * h, X, h, None if delta is None else delta[j][None],
+                                 None if delta_rate is None else delta_rate[j][None], wind=wind)
+        out[:, j] = X
+    return out
 
 
 class AppendagePoses(NamedTuple):
