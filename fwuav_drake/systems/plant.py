@@ -351,14 +351,17 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
                 with np.errstate(all="ignore"):  # divergence shows as NaN, as in the plain integrator
                     Xs = crouch_grossman_steps(self.model, context.get_time(), self._state(context)[None, :], h, M,
                                                D, R, wind=None if wind is None else np.asarray(wind))[0]
-            else:
-                t0, X, Xs = self._time(context), self._state(context), []
-                for j in range(M):
-                    X = crouch_grossman_step_scalar(self.model, t0 + j * h, X, h,
-                                                    None if delta is None else delta[0] + rate[0] * offsets[j],
-                                                    None if rate is None else rate[0], wind)
-                    Xs.append(X)
-                Xs = np.array(Xs, dtype=object)
+                # write through the vectors' NumPy views (cheaper than SetFromVector, once per event)
+                discrete_state.get_mutable_vector(self.state_index).get_mutable_value()[:] = Xs[-1]
+                discrete_state.get_mutable_vector(self.step_states_index).get_mutable_value()[:] = Xs.reshape(-1)
+                return
+            t0, X, Xs = self._time(context), self._state(context), []
+            for j in range(M):
+                X = crouch_grossman_step_scalar(self.model, t0 + j * h, X, h,
+                                                None if delta is None else delta[0] + rate[0] * offsets[j],
+                                                None if rate is None else rate[0], wind)
+                Xs.append(X)
+            Xs = np.array(Xs, dtype=object)
             discrete_state.get_mutable_vector(self.state_index).SetFromVector(Xs[-1])
             discrete_state.get_mutable_vector(self.step_states_index).SetFromVector(np.reshape(Xs, -1))
 

@@ -141,7 +141,10 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
                 discrete_state.get_mutable_vector(self.held_slopes_index).SetFromVector(s.reshape(N_SLOPES))
             if j + self.steps_per_event == self.steps_per_segment:  # the event ends the segment: its slope joins the sum
                 S = context.get_discrete_state(self.slope_sum_index).CopyToVector()
-                discrete_state.get_mutable_vector(self.slope_sum_index).SetFromVector(S + s[seg])
+                if T is float:  # through the NumPy view (cheaper than SetFromVector)
+                    discrete_state.get_mutable_vector(self.slope_sum_index).get_mutable_value()[:] = S + s[seg]
+                else:
+                    discrete_state.get_mutable_vector(self.slope_sum_index).SetFromVector(S + s[seg])
 
     return Impl
 
