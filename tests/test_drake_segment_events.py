@@ -142,3 +142,19 @@ def test_clone_keeps_the_event_size_and_bad_sizes_or_starts_are_refused(orbit):
     sim.get_mutable_context().SetTime(3 * plant.time_step)  # on the step grid, not on the event grid
     with pytest.raises(ValueError, match="is not on the event grid"):
         sim.Initialize()
+
+
+@pytest.mark.parametrize("wind", [None, np.array([0.2, -0.1, 0.05])])
+def test_the_segment_steps_are_the_single_steps_bit_for_bit(orbit, slopes, wind):
+    from fwuav_drake.integrators import crouch_grossman_step
+    from fwuav_drake.systems.plant import crouch_grossman_steps
+
+    m, M = orbit.model(), orbit.steps_per_period // 10
+    h, t0 = orbit.period / orbit.steps_per_period, 3 * orbit.period / 10
+    rate = np.repeat(slopes[None, 6:12], M, axis=0)
+    D = 1e-3 + rate * (np.arange(M) * h)[:, None]
+    Xs = crouch_grossman_steps(m, t0, orbit.X0[None], h, M, D, rate, wind=wind)[0]
+    X = orbit.X0[None]
+    for j in range(M):
+        X = crouch_grossman_step(m, t0 + j * h, X, h, D[j][None], rate[j][None], wind=wind)
+        np.testing.assert_array_equal(Xs[j], X[0])
