@@ -5,16 +5,35 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from pydrake.systems.framework import Context, EventStatus, LeafSystem, State
+from pydrake.systems.framework import Context, EventStatus, LeafSystem_, State
+from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ..integrators import N_SEGMENTS, validate_steps_per_period
 from ..measurement_noise import NOISE_KINDS, MeasurementNoise, measured_states, period_noise
 from ..slope_policies import N_SLOPES, SlopePolicy, policy_name, policy_state, postprocess_slopes, slope_bound as default_slope_bound
 from ..state import STATE_SIZE
 from ..tracking import normalised_error
-from .schedule import step_index
+from .plant import SCALAR_TYPES, event_interval, validate_steps_per_event
+from .schedule import check_period_start, step_index, time_value
 
-__all__ = ["PeriodicPolicyController", "NOISE_KINDS"]
+__all__ = ["PeriodicPolicyController", "PeriodicPolicyController_", "NOISE_KINDS", "check_policy_belongs"]
+
+
+def check_policy_belongs(policy: Any, *, variant: str, orbit: Any = None) -> None:
+    """Refuse, in one line, a policy recorded for another model variant or orbit than the one it
+    would fly (a learned policy records its ``variant`` and its orbit's fingerprint ``orbit``):
+    the one check of :func:`~fwuav_drake.systems.build_closed_loop` and of the controller."""
+    trained_for = getattr(policy, "variant", None)
+    if isinstance(trained_for, str) and trained_for != variant:
+        raise ValueError(f"policy {policy_name(policy)} was trained for the {trained_for!r} model variant, "
+                         f"the plant is {variant!r}")
+    stored = getattr(policy, "orbit", None)
+    if orbit is not None and isinstance(stored, dict) and stored:
+        from ..orbit import describe_orbit_mismatch
+
+        mismatch = describe_orbit_mismatch(stored, orbit.fingerprint())
+        if mismatch is not None:
+            raise ValueError(f"policy {policy_name(policy)} was trained on another orbit than the one given: {mismatch}")
 
 
 def _seed_from(rng: np.random.Generator | int | None) -> int | None:
@@ -27,7 +46,7 @@ def _seed_from(rng: np.random.Generator | int | None) -> int | None:
     raise TypeError(f"rng must be a numpy Generator, an int seed or None, got {type(rng).__name__}")
 
 
-class PeriodicPolicyController(LeafSystem):
+class _PeriodicPolicyControllerBody:
     """Once per period, at its first step, measures the state and calls a policy for 60 slopes.
 
     Args:
@@ -39,6 +58,8 @@ class PeriodicPolicyController(LeafSystem):
         scales: perturbation scales ``PV`` (12,) [m, rad, m/s, rad/s].
         period: the plant's flapping period ``T`` [s], the decision clock (once per stroke);
             steps_per_period: the plant's steps per period.
+        steps_per_event: the plant's steps per event (1, or ``K / 10``: the decision is then checked
+            once per control segment instead of once per step).
         zero_sum_projection: project the slopes onto per-channel zero sum before applying.
         clip_slopes: clip the applied slopes to ``|slope| <= slope_bound``.
         slope_bound: [rad/s]; ``0.5 f`` by default.
@@ -62,6 +83,10 @@ class PeriodicPolicyController(LeafSystem):
     first step of each period). Drake's simulator runs unrestricted updates before the discrete
     updates of the same instant, so the slopes decided from ``X(t_pK)`` drive the step from
     ``t_pK`` itself: no one-period delay.
+
+    A ``TemplateSystem`` (``PeriodicPolicyController_[T]``, float and ``AutoDiffXd``;
+    :meth:`_decide_on_scalars`); a simulation must start at a period boundary (an initialization
+    event refuses any other start in one line).
     """
 
     def __init__(
@@ -78,8 +103,10 @@ class PeriodicPolicyController(LeafSystem):
         noise: str | None = None,
         noise_scale: float = 1e-3,
         rng: np.random.Generator | int | None = None,
+        steps_per_event: int = 1,
+        converter: Any = None,
     ) -> None:
-        super().__init__()
+        super().__init__(converter)  # LeafSystem_[T] (the template's Impl below)
         if not callable(policy):
             raise TypeError(f"policy must be callable, got {type(policy).__name__}")
         self.policy = policy
@@ -97,6 +124,7 @@ class PeriodicPolicyController(LeafSystem):
             raise ValueError(f"period must be positive and finite, got {period!r}")
         self.period, self.steps_per_period = T, validate_steps_per_period(steps_per_period)
         self.time_step = T / self.steps_per_period
+        self.steps_per_event = validate_steps_per_event(steps_per_event, self.steps_per_period)
         self.zero_sum_projection = bool(zero_sum_projection)
         self.clip_slopes = bool(clip_slopes)
         self.slope_bound = default_slope_bound(1.0 / T) if slope_bound is None else float(slope_bound)
@@ -123,7 +151,10 @@ class PeriodicPolicyController(LeafSystem):
         self.policy_error_output = self.DeclareStateOutputPort("policy_error", self.policy_error_index)
         if self.policy_state is not None:
             self.policy_state_output = self.DeclareStateOutputPort("policy_state", self.policy_state_index)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self.time_step, 0.0, self.DoCalcPolicyDecision)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(event_interval(T, self.steps_per_period, self.steps_per_event), 0.0,
+                                                    self.DoCalcPolicyDecision)
+        self.DeclareInitializationPublishEvent(
+            lambda context: check_period_start("PeriodicPolicyController", context, self.period))
 
     @classmethod
     def from_orbit(cls, orbit: Any, *, policy: SlopePolicy, steps_per_period: int | None = None,
@@ -133,6 +164,7 @@ class PeriodicPolicyController(LeafSystem):
         ``period``: the plant's actual stroke [s] (default the orbit's), for a plant whose wings beat
         at another frequency (``fwuav_drake.disturbances``): the controller then decides once per
         actual stroke, while its slope bound stays ``0.5 f`` of the orbit unless ``slope_bound`` is given."""
+        check_policy_belongs(policy, variant=orbit.variant, orbit=orbit)
         T = orbit.period if period is None else float(period)
         if T != orbit.period and options.get("slope_bound") is None:
             options = {**options, "slope_bound": default_slope_bound(orbit.frequency)}
@@ -198,11 +230,17 @@ class PeriodicPolicyController(LeafSystem):
 
     def DoCalcPolicyDecision(self, context: Context, state: State) -> EventStatus:
         """At the first step of each period: measure, call the policy, store the slopes."""
-        k = step_index(context.get_time(), self.time_step)
+        k = step_index(time_value(context), self.time_step)
         if k % self.steps_per_period:
             return EventStatus.DidNothing()
         X = self.state_input.Eval(context)
         p = k // self.steps_per_period
+        if self.scalar_type is not float:
+            err, raw, applied = self._decide_on_scalars(X, p)
+            state.get_mutable_discrete_state(self.policy_error_index).SetFromVector(err)
+            state.get_mutable_discrete_state(self.raw_slopes_index).SetFromVector(raw)
+            state.get_mutable_discrete_state(self.slopes_index).SetFromVector(applied)
+            return EventStatus.Succeeded()
         z = None
         if self.policy_state is not None:  # z_k from z_{k-1} and this period's (measured) error
             z_prev = context.get_discrete_state(self.policy_state_index).get_value()
@@ -214,3 +252,61 @@ class PeriodicPolicyController(LeafSystem):
         state.get_mutable_discrete_state(self.raw_slopes_index).SetFromVector(raw)
         state.get_mutable_discrete_state(self.slopes_index).SetFromVector(applied)
         return EventStatus.Succeeded()
+
+    def _decide_on_scalars(self, X: np.ndarray, period_index: int) -> tuple:
+        """:meth:`decide` on Drake scalars (``AutoDiffXd``): the error and the
+        applied slopes carry the derivatives of the policy, which must take an object array (e.g. a
+        NumPy gain ``e @ K.T``); a policy marked ``input_independent`` (the zero and constant
+        schedules) is called on the values, its slopes constants."""
+        if self.noise_model is not None or getattr(self, "error_integral", None) is not None:
+            raise ValueError(f"PeriodicPolicyController: a decision on {self.scalar_type.__name__} needs a controller "
+                             "without measurement noise or error integral")
+        values = np.array([float(v.value()) if hasattr(v, "value") else float(v.Evaluate()) for v in X])
+        err_v, raw_v, applied_v = self.decide(values, period_index)
+        err = normalised_error(np.asarray(X, dtype=object), self.reference_state, self.scales)
+        if getattr(self.policy, "input_independent", False):
+            return err, raw_v, applied_v
+        try:
+            raw = np.asarray(self.policy(err[None, :]), dtype=object).reshape(N_SLOPES)
+        except Exception as exc:
+            raise ValueError(f"policy {self.policy_label!r} does not take {self.scalar_type.__name__} inputs at period "
+                             f"{period_index} ({type(exc).__name__}: {exc})") from None
+        return err, raw, _applied_on_scalars(raw, raw_v, applied_v, self)
+
+
+def _applied_on_scalars(raw: np.ndarray, raw_values: np.ndarray, applied_values: np.ndarray, c: Any) -> np.ndarray:
+    """The applied slopes of ``raw`` (Drake scalars) where the post-processing is linear: the
+    zero-sum projection (or the identity) inside the slope bound; at the bound it is refused."""
+    if c.zero_sum_projection:
+        seg, seg_v = raw.reshape(N_SEGMENTS, -1), raw_values.reshape(N_SEGMENTS, -1)
+        linear = (seg - seg.mean(axis=0, keepdims=True)).reshape(N_SLOPES)
+        linear_values = (seg_v - seg_v.mean(axis=0, keepdims=True)).reshape(N_SLOPES)
+    else:
+        linear, linear_values = raw, raw_values
+    if c.clip_slopes and np.max(np.abs(linear_values)) >= c.slope_bound:
+        raise ValueError(f"policy {c.policy_label!r}: the slopes reach the bound {c.slope_bound:.6g} rad/s, where the "
+                         "clipped projection has no derivative; convert a controller with clip_slopes=False")
+    return linear
+
+
+@TemplateSystem.define("PeriodicPolicyController_", T_list=SCALAR_TYPES)
+def PeriodicPolicyController_(T):  # noqa: N802 (Drake's template naming)
+    class Impl(_PeriodicPolicyControllerBody, LeafSystem_[T]):
+        __doc__ = _PeriodicPolicyControllerBody.__doc__
+        scalar_type = T
+
+        def _construct(self, converter: Any = None, **options: Any) -> None:
+            if isinstance(options.get("rng"), np.random.Generator):  # a copy must draw the same noise
+                options["rng"] = _seed_from(options["rng"])
+            _PeriodicPolicyControllerBody.__init__(self, converter=converter, **options)
+            self._options = options  # the constructor's arguments, for Clone and scalar conversion
+
+        def _construct_copy(self, other: Any, converter: Any = None) -> None:
+            _PeriodicPolicyControllerBody.__init__(self, converter=converter, **other._options)
+            self._options = other._options
+
+    return Impl
+
+
+#: The double controller (``PeriodicPolicyController_[float]``).
+PeriodicPolicyController = PeriodicPolicyController_[None]
