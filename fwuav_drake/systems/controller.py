@@ -258,9 +258,9 @@ class _PeriodicPolicyControllerBody:
         applied slopes carry the derivatives of the policy, which must take an object array (e.g. a
         NumPy gain ``e @ K.T``); a policy marked ``input_independent`` (the zero and constant
         schedules) is called on the values, its slopes constants."""
-        if self.noise_model is not None or getattr(self, "error_integral", None) is not None:
+        if self.noise_model is not None or self.policy_state is not None:
             raise ValueError(f"PeriodicPolicyController: a decision on {self.scalar_type.__name__} needs a controller "
-                             "without measurement noise or error integral")
+                             "without measurement noise or a policy state")
         values = np.array([float(v.value()) if hasattr(v, "value") else float(v.Evaluate()) for v in X])
         err_v, raw_v, applied_v = self.decide(values, period_index)
         err = normalised_error(np.asarray(X, dtype=object), self.reference_state, self.scales)
