@@ -167,7 +167,7 @@ def _thread_scaling(model, states, times, repeats: int, min_time: float) -> dict
     import numba
 
     from .dynamics import evaluate_acceleration
-    from .integrators import simulate
+    from .integrators import simulate_model
 
     out: dict[str, Any] = {"available_threads": numba.config.NUMBA_NUM_THREADS}
     if numba.config.NUMBA_NUM_THREADS < 2:
@@ -181,7 +181,7 @@ def _thread_scaling(model, states, times, repeats: int, min_time: float) -> dict
             wall[n][f"rhs_{B}"] = _best_time(lambda: evaluate_acceleration(model, t, X), repeats=repeats, min_time=min_time)[0]
         X = states[:1024]
         wall[n]["cg4_period_1024"] = _best_time(
-            lambda: simulate(model, X, periods=1, steps_per_period=100, validate=False), repeats=2, min_time=0.0)[0]
+            lambda: simulate_model(model, X, periods=1, steps_per_period=100, validate=False), repeats=2, min_time=0.0)[0]
     numba.set_num_threads(1)
     out["wall_s"] = {str(n): {k: round(v, 6) for k, v in w.items()} for n, w in wall.items()}
     out["speedup_2_over_1_threads"] = {k: round(wall[1][k] / wall[2][k], 2) for k in wall[1]}

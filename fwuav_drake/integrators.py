@@ -6,7 +6,7 @@
 * :func:`rk4_step`: classical RK4 on the flattened 18-vector, for comparison only (``R`` drifts).
 
 Wing deviations are piecewise linear in time: within a step starting at ``t0`` the deviation is
-``delta + delta_rate * (t - t0)``, evaluated at every stage time. :func:`simulate` integrates
+``delta + delta_rate * (t - t0)``, evaluated at every stage time. :func:`simulate_model` integrates
 whole periods from the 60 slopes per period of ``model.md`` section 8.
 """
 from __future__ import annotations
@@ -35,7 +35,6 @@ __all__ = [
     "rk4_step",
     "integrate",
     "simulate_model",
-    "simulate",
     "deviation_from_slopes",
     "validate_steps_per_period",
 ]
@@ -442,5 +441,7 @@ def simulate_model(
     return traj
 
 
-#: The former name of :func:`simulate_model` (kept as an alias).
+# Not public (not in __all__, not documented): ``expert/mpc_shooting.py`` still imports this old name
+# (another branch edits expert/); tests/test_trajectory_error.py allows no other user. The Drake
+# closed loop's old alias of that name is gone, so no two things share it.
 simulate = simulate_model

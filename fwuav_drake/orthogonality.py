@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from .fileio import atomic_savez
-from .integrators import METHODS, simulate
+from .integrators import METHODS, simulate_model
 from .orbit import HoverOrbit
 from .so3 import orthogonality_error
 from .tracking import perturb_states, sample_unit_blocks
@@ -107,7 +107,7 @@ def _one_period(model: Any, X: np.ndarray, t0: float, method: str, steps: int, e
     """One period for a batch. The core can raise on an overflowed state (a 3x3 solve), so the
     period is then re-run one trajectory at a time and only the failing one is marked."""
     try:
-        traj = simulate(model, X, periods=1, steps_per_period=steps, t0=t0, method=method,
+        traj = simulate_model(model, X, periods=1, steps_per_period=steps, t0=t0, method=method,
                         record_every=every, validate=False)  # fmt: skip
         Xs = traj.X[:, 1:]  # (B, samples, 18)
         return list(traj.X[:, -1]), orthogonality_error(Xs[..., 3:12].reshape(*Xs.shape[:2], 3, 3))

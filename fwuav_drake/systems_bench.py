@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from .benchmarks import machine_info
-from .integrators import simulate as integrate_periods
+from .integrators import simulate_model as integrate_periods
 from .orbit import default_orbit
 from .slope_policies import ConstantSchedulePolicy
 
@@ -21,7 +21,7 @@ from .slope_policies import ConstantSchedulePolicy
 def bench_diagram(args: Any) -> dict[str, Any]:
     """Diagram vs plain single-trajectory integrator, 10 periods at 100 steps, 5 interleaved
     repeats (2 periods, 1 repeat with --quick); best times and the median ratio of the pairs."""
-    from .systems import build_closed_loop, simulate
+    from .systems import build_closed_loop, simulate_diagram
 
     quick = bool(getattr(args, "quick", False))
     periods, K, repeats = (2, 100, 1) if quick else (10, 100, 5)
@@ -41,7 +41,7 @@ def bench_diagram(args: Any) -> dict[str, Any]:
     wall = {"diagram": [], "plain": []}
     max_diff = 0.0
     runs = {
-        "diagram": lambda: simulate(closed_loop, periods=periods),
+        "diagram": lambda: simulate_diagram(closed_loop, periods=periods),
         "plain": lambda: integrate_periods(model, orbit.X0, periods=periods, steps_per_period=K, slopes=tiled),
     }
     for rep in range(repeats):
@@ -87,14 +87,14 @@ def bench_diagram(args: Any) -> dict[str, Any]:
 def _framework_overhead_per_step(closed_loop: Any, periods: int) -> float:
     """CPU time per step [s] of the Diagram with the CG4 step replaced by a copy: what Drake,
     the schedule, the controller and the loggers cost on top of the physics (noise-robust)."""
-    from .systems import plant as plant_module, simulate
+    from .systems import plant as plant_module, simulate_diagram
 
     real_step = plant_module.crouch_grossman_step
     plant_module.crouch_grossman_step = lambda model, t0, X, h, delta=None, rate=None: X.copy()
     try:
-        simulate(closed_loop, periods=1)
+        simulate_diagram(closed_loop, periods=1)
         c0 = time.process_time()
-        simulate(closed_loop, periods=periods)
+        simulate_diagram(closed_loop, periods=periods)
         return (time.process_time() - c0) / (periods * closed_loop.steps_per_period)
     finally:
         plant_module.crouch_grossman_step = real_step

@@ -229,7 +229,7 @@ def test_period_function_equals_the_drake_diagram(reference_orbit, starts, case)
         X0 = starts[1]
     model = reference_orbit.model()
     cl = systems.build_closed_loop(orbit=reference_orbit, policy=GainPolicy(gain), steps_per_period=K, **options)
-    traj = systems.simulate(cl, X0, periods=periods, record_every=K)
+    traj = systems.simulate_diagram(cl, X0, periods=periods, record_every=K)
     pol = GainPolicy(gain)
     X, delta = X0[None], np.zeros((1, 6))
     states, applied, clipped = [X[0]], [], []

@@ -10,7 +10,7 @@ pytest.importorskip("numba")
 
 from fwuav_drake import compiled_integration, compiled_kernel, kernel_math  # noqa: E402
 from fwuav_drake.backends import BACKENDS, get_backend, set_backend, use_backend  # noqa: E402
-from fwuav_drake.integrators import CG4_A, CG4_B, CG4_C, crouch_grossman_step, rk4_step, simulate  # noqa: E402
+from fwuav_drake.integrators import CG4_A, CG4_B, CG4_C, crouch_grossman_step, rk4_step, simulate_model  # noqa: E402
 from fwuav_drake.orbit import default_orbit  # noqa: E402
 
 RTOL = 1e-12
@@ -55,11 +55,11 @@ def test_compiled_cg4_step_and_period_equal_numpy(variant, B):
     with use_backend("numpy"):
         ref = crouch_grossman_step(model, t, X, 1e-3, d, r)
         ref_rk4 = rk4_step(model, t, X, 1e-3, d, r)
-        ref_period = simulate(model, X, periods=1, steps_per_period=20, validate=False).final_state
+        ref_period = simulate_model(model, X, periods=1, steps_per_period=20, validate=False).final_state
     with use_backend("compiled"):
         got = crouch_grossman_step(model, t, X, 1e-3, d, r)
         got_rk4 = rk4_step(model, t, X, 1e-3, d, r)
-        got_period = simulate(model, X, periods=1, steps_per_period=20, validate=False).final_state
+        got_period = simulate_model(model, X, periods=1, steps_per_period=20, validate=False).final_state
     assert _relative(got, ref, STATE_GROUPS) <= RTOL
     assert _relative(got_rk4, ref_rk4, STATE_GROUPS) <= RTOL
     # 20 steps: the round-off of each step is carried along, not amplified beyond 1e-12 here

@@ -122,9 +122,9 @@ def test_both_transcendental_backends_give_the_same_batched_dynamics():
 
     code = (
         "import json, numpy as np; from fwuav_drake import _fast_ops; from fwuav_drake.orbit import default_orbit; "
-        "from fwuav_drake.integrators import simulate; o = default_orbit('reference'); "
+        "from fwuav_drake.integrators import simulate_model; o = default_orbit('reference'); "
         "rng = np.random.default_rng(4); X = np.repeat(o.X0[None], 300, 0); X[:, 12:18] += 0.05 * rng.standard_normal((300, 6)); "
-        "t = simulate(o.model(), X, periods=1, steps_per_period=100); "
+        "t = simulate_model(o.model(), X, periods=1, steps_per_period=100); "
         "print(json.dumps({'backend': _fast_ops.TRANSCENDENTALS, 'X': t.X[:, -1].tolist()}))"
     )
     out = {}

@@ -103,7 +103,7 @@ def test_the_drake_controller_holds_z_as_discrete_state_like_the_period(referenc
     cl = systems.build_closed_loop(orbit=reference_orbit, policy=IntegralGainPolicy(gain, spec), steps_per_period=K,
                                    **options)
     assert cl.controller.policy_state_output.size() == 4
-    traj = systems.simulate(cl, starts[0], periods=periods, record_every=K)
+    traj = systems.simulate_diagram(cl, starts[0], periods=periods, record_every=K)
     e_diagram = np.array(traj.parameters["policy_errors"])
     z_diagram = np.array(traj.parameters["policy_states"])
     np.testing.assert_array_equal(z_diagram, spec.along(e_diagram))  # the one rule, bit for bit

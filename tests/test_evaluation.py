@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from fwuav_drake.integrators import simulate
+from fwuav_drake.integrators import simulate_model
 from fwuav_drake.tracking import normalised_error, perturb_states, weighted_error_norm
 from learn.evaluation import (
     ClosedLoopConfig,
@@ -75,7 +75,7 @@ def test_subsample_spreads_over_scales(ics):
 def test_zero_policy_loop_equals_open_loop_integration(reference_orbit, reference_model, few):
     cfg = ClosedLoopConfig(periods=2)
     res = evaluate_batch(ZeroPolicy(), reference_orbit, few.X0, cfg)
-    traj = simulate(reference_model, few.X0, periods=2, record_every=100)
+    traj = simulate_model(reference_model, few.X0, periods=2, record_every=100)
     expected = weighted_error_norm(traj.X, reference_orbit.X0, reference_orbit.scales)
     np.testing.assert_allclose(res.errors, expected, rtol=1e-12, atol=0)
     assert np.all(res.status == OK) and np.all(res.diverged_period == -1)
@@ -86,7 +86,7 @@ def test_deviation_carries_over_without_projection_and_resets_with_it(reference_
     offset = np.tile([0.8, -0.5, 0.3, 0.0, 0.2, -0.4], 10)  # constant, non-zero-sum slopes
     policy = LinearPolicy(gain=np.zeros((60, 12)), offset=offset)
     raw = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=2, zero_sum_projection=False))
-    plain = simulate(reference_model, X0, periods=2, slopes=np.tile(offset, (1, 2, 1)), record_every=100)
+    plain = simulate_model(reference_model, X0, periods=2, slopes=np.tile(offset, (1, 2, 1)), record_every=100)
     np.testing.assert_allclose(raw.errors[0], weighted_error_norm(plain.X[0], reference_orbit.X0,
                                                                   reference_orbit.scales), rtol=1e-11)
     proj = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=2))
@@ -103,7 +103,7 @@ def test_clipping_to_half_the_frequency(reference_orbit, reference_model, few):
     f = reference_model.frequency
     assert np.any(np.abs(offset) > 0.5 * f)
     res = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=1, zero_sum_projection=False))
-    plain = simulate(reference_model, X0, periods=1, slopes=np.clip(offset, -0.5 * f, 0.5 * f)[None, None, :],
+    plain = simulate_model(reference_model, X0, periods=1, slopes=np.clip(offset, -0.5 * f, 0.5 * f)[None, None, :],
                      record_every=100)
     np.testing.assert_allclose(res.errors[0], weighted_error_norm(plain.X[0], reference_orbit.X0,
                                                                   reference_orbit.scales), rtol=1e-11)
@@ -113,7 +113,7 @@ def test_clipping_to_half_the_frequency(reference_orbit, reference_model, few):
     assert np.all(np.abs(both) <= 0.5 * f + 1e-12)
     np.testing.assert_allclose(both.reshape(10, 6).sum(0), 0.0, atol=1e-12)
     res2 = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=1))
-    plain2 = simulate(reference_model, X0, periods=1, slopes=both[None, None, :], record_every=100)
+    plain2 = simulate_model(reference_model, X0, periods=1, slopes=both[None, None, :], record_every=100)
     np.testing.assert_allclose(res2.errors[0], weighted_error_norm(plain2.X[0], reference_orbit.X0,
                                                                    reference_orbit.scales), rtol=1e-11)
     unclipped = evaluate_batch(policy, reference_orbit, X0, ClosedLoopConfig(periods=1, clip=False,

@@ -19,7 +19,7 @@ def few(reference_orbit):
 
 def diagram_errors(orbit, policy, X0, periods, **options):
     cl = systems.build_closed_loop(orbit=orbit, policy=policy, **options)
-    traj = systems.simulate(cl, X0, periods=periods, record_every=cl.steps_per_period)
+    traj = systems.simulate_diagram(cl, X0, periods=periods, record_every=cl.steps_per_period)
     return weighted_error_norm(traj.X, orbit.X0, orbit.scales), traj
 
 

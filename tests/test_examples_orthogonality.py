@@ -64,14 +64,14 @@ def test_bad_arguments_are_refused(example, tmp_path):
 def test_a_core_exception_isolates_the_failing_trajectory(example, monkeypatch):
     """The core can raise LinAlgError on an overflowed batch member (seen with RK4 near blow-up);
     the example then re-runs that period one trajectory at a time and marks only that one."""
-    real = orthogonality.simulate
+    real = orthogonality.simulate_model
 
     def flaky(model, X, **kw):
         if np.any(np.abs(X[:, 15:18]) > 1e100):
             raise np.linalg.LinAlgError("Singular matrix")
         return real(model, X, **kw)
 
-    monkeypatch.setattr(orthogonality, "simulate", flaky)
+    monkeypatch.setattr(orthogonality, "simulate_model", flaky)
     orbit = example.default_orbit("reference")
     X0 = np.array(orbit.X0, dtype=float)[None].repeat(3, 0)
     X0[2, 15] = 1e150

@@ -178,13 +178,13 @@ def test_the_shipped_orbits_are_inside_the_accepted_range():
 
 
 def test_periods_and_steps_must_be_whole_numbers_in_the_api(reference_orbit):
-    from fwuav_drake.integrators import simulate
+    from fwuav_drake.integrators import simulate_model
 
     model = reference_orbit.model()
     with pytest.raises(ValueError, match="periods must be an integer, got 2.5"):
-        simulate(model, reference_orbit.X0, periods=2.5, steps_per_period=10)
+        simulate_model(model, reference_orbit.X0, periods=2.5, steps_per_period=10)
     with pytest.raises(ValueError, match="steps_per_period must be an integer >= 1"):
-        simulate(model, reference_orbit.X0, periods=1, steps_per_period=0)
+        simulate_model(model, reference_orbit.X0, periods=1, steps_per_period=0)
     with pytest.raises(ValueError, match="steps_per_period must be an integer >= 1"):
         reference_orbit.reference_states(steps_per_period=0)
     from expert.floquet import floquet_analysis

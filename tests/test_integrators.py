@@ -9,7 +9,7 @@ from fwuav_drake.integrators import (
     deviation_from_slopes,
     integrate,
     rk4_step,
-    simulate,
+    simulate_model,
 )
 from fwuav_drake.so3 import orthogonality_error
 from fwuav_drake.state import unpack_state
@@ -23,13 +23,13 @@ def test_three_periods_follow_the_stored_trajectory(reference_model, reference_t
 
 
 def test_one_period_closes_under_reference(reference_orbit):
-    traj = simulate(reference_orbit.model(), reference_orbit.X0, periods=1, steps_per_period=200)
+    traj = simulate_model(reference_orbit.model(), reference_orbit.X0, periods=1, steps_per_period=200)
     assert np.linalg.norm(traj.X[-1, 0:3] - reference_orbit.X0[0:3]) < 1e-6
     assert traj.X.shape == (201, 18) and traj.t[-1] == pytest.approx(reference_orbit.period)
 
 
 def test_trajectory_metadata(reference_orbit):
-    traj = simulate(reference_orbit.model(), reference_orbit.X0, periods=1, steps_per_period=10)
+    traj = simulate_model(reference_orbit.model(), reference_orbit.X0, periods=1, steps_per_period=10)
     assert traj.variant == "reference"
     assert traj.parameters["method"] == "cg4" and traj.parameters["steps_per_period"] == 10
     with pytest.raises(Exception):
@@ -53,7 +53,7 @@ def test_cg4_is_fourth_order_on_a_smooth_stretch(reference_orbit):
     T = reference_orbit.period
     # mid-downstroke: flapping angle phi ~ cos(w t) has its reversals at t = 0 and T/2
     t0 = 0.15 * T
-    X0 = simulate(model, reference_orbit.X0, periods=1, steps_per_period=200).X[30]
+    X0 = simulate_model(model, reference_orbit.X0, periods=1, steps_per_period=200).X[30]
     errs = _smooth_stretch_errors(model, X0, t0, 0.2 * T, [4, 8, 16])
     order = np.log2(errs[:-1] / errs[1:])
     assert np.all(order > 3.5), f"observed orders {order}, errors {errs}"
@@ -62,8 +62,8 @@ def test_cg4_is_fourth_order_on_a_smooth_stretch(reference_orbit):
 def test_rotation_stays_orthogonal_cg4_vs_rk4(reference_orbit):
     model = reference_orbit.model()
     X0 = reference_orbit.X0
-    cg = simulate(model, X0, periods=5, steps_per_period=100)
-    rk = simulate(model, X0, periods=5, steps_per_period=100, method="rk4")
+    cg = simulate_model(model, X0, periods=5, steps_per_period=100)
+    rk = simulate_model(model, X0, periods=5, steps_per_period=100, method="rk4")
     e_cg = orthogonality_error(unpack_state(cg.X).R)
     e_rk = orthogonality_error(unpack_state(rk.X).R)
     assert e_cg.max() <= 1e-13
@@ -154,7 +154,7 @@ def test_zero_sum_slopes_return_deviation_to_zero(reference_orbit):
 def test_divergence_gives_nan_not_an_exception(reference_orbit):
     X0 = reference_orbit.X0.copy()
     X0[15:18] = [0.0, 1e9, 0.0]
-    traj = simulate(reference_orbit.model(), X0, periods=1, steps_per_period=10)
+    traj = simulate_model(reference_orbit.model(), X0, periods=1, steps_per_period=10)
     assert not np.all(np.isfinite(traj.X[-1]))
 
 
@@ -165,8 +165,8 @@ def test_bad_integrator_input(reference_orbit):
     with pytest.raises(ValueError, match="step h"):
         integrate(m, reference_orbit.X0, h=-1.0, n_steps=1)
     with pytest.raises(ValueError, match="multiple of 10"):
-        simulate(m, reference_orbit.X0, periods=1, steps_per_period=25, slopes=np.zeros((1, 60)))
+        simulate_model(m, reference_orbit.X0, periods=1, steps_per_period=25, slopes=np.zeros((1, 60)))
     bad = reference_orbit.X0.copy()
     bad[0] = np.inf
     with pytest.raises(ValueError, match="initial state 0 is not finite"):
-        simulate(m, bad, periods=1)
+        simulate_model(m, bad, periods=1)

@@ -324,14 +324,14 @@ def test_interrupted_run_resumes_to_the_same_policy(cls, demos, orbit, stand_in_
 def test_saved_policy_flies_in_the_drake_diagram_like_the_batched_rollout(demos, orbit, tmp_path):
     """The checkpoint plugs into PeriodicPolicyController unchanged, and the Drake closed loop
     applies the same slopes and reaches the same states as the batched roll-out."""
-    from fwuav_drake.systems import build_closed_loop, simulate
+    from fwuav_drake.systems import build_closed_loop, simulate_diagram
 
     policy, _ = BC(hidden=5, trainer=BayesianLMTrainer(epochs=3)).train(demos, rng=np.random.default_rng(8), progress=False)
     path = save_policy(policy, tmp_path / "bc.pt")
     X0 = initial_states(orbit, np.random.default_rng(1), n_directions=1, scales=(0.05,))
     K, P = 20, 2
     loaded = load_policy(path, orbit=orbit)
-    traj = simulate(build_closed_loop(orbit=orbit, policy=loaded, steps_per_period=K), X0[0], periods=P,
+    traj = simulate_diagram(build_closed_loop(orbit=orbit, policy=loaded, steps_per_period=K), X0[0], periods=P,
                     record_every=K)
     ro = rollout(model=orbit.model(), orbit=orbit, controller=lambda X, e, p: loaded(e), X0=X0, periods=P,
                  steps_per_period=K)

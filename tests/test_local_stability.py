@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from expert.floquet import floquet_analysis
-from fwuav_drake.integrators import simulate
+from fwuav_drake.integrators import simulate_model
 from fwuav_drake.orbit import default_orbit
 from fwuav_drake.slope_policies import ZeroPolicy, project_zero_sum
 from fwuav_drake.tracking import tracking_error
@@ -31,7 +31,7 @@ def test_zero_policy_gives_the_open_loop_multipliers(orbit):
 
 def test_linear_policy_matches_the_chain_rule(orbit):
     """M_cl = A + B G diag(1/PV): A the open-loop monodromy, B = dE_end/du from open-loop runs with
-    perturbed slopes (integrators.simulate, not the closed-loop code), G the policy's gain."""
+    perturbed slopes (integrators.simulate_model, not the closed-loop code), G the policy's gain."""
     rng = np.random.default_rng(4)
     G = project_zero_sum(rng.normal(size=(12, 60)) * 0.02).T  # (60,12), zero-sum per channel
     pol = LinearPolicy(gain=G)
@@ -40,7 +40,7 @@ def test_linear_policy_matches_the_chain_rule(orbit):
     A = floquet_analysis(orbit, steps_per_period=K, rel_step=1e-3).monodromy
     h = 1e-4
     U = np.concatenate([np.eye(60) * h, -np.eye(60) * h])[:, None, :]  # (120, 1 period, 60)
-    X_end = simulate(orbit.model(), np.tile(orbit.X0, (120, 1)), periods=1, steps_per_period=K, slopes=U).X[:, -1]
+    X_end = simulate_model(orbit.model(), np.tile(orbit.X0, (120, 1)), periods=1, steps_per_period=K, slopes=U).X[:, -1]
     E = tracking_error(X_end, orbit.X0)
     B = ((E[:60] - E[60:]) / (2 * h)).T  # (12, 60)
     expected = A + B @ G @ np.diag(1.0 / np.asarray(orbit.scales))

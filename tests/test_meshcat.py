@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from _meshcat_pages import animation_tracks, browser_path, check_insect_framed, html_commands, screenshot
-from fwuav_drake.systems import build_closed_loop, simulate
+from fwuav_drake.systems import build_closed_loop, simulate_diagram
 from fwuav_drake.visualization import (
     FRAME_NAMES,
     make_meshcat,
@@ -45,7 +45,7 @@ def test_wing_mesh_area_matches_the_morphology(reference_model):
 
 def test_html_replay_holds_the_animation_of_body_and_wings(tmp_path, meshcat, reference_orbit):
     cl = build_closed_loop(orbit=reference_orbit, steps_per_period=K)
-    traj = simulate(cl, periods=1)
+    traj = simulate_diagram(cl, periods=1)
     replay_trajectory(meshcat, cl.model, traj, playback_slowdown=50.0)
     page = save_html(meshcat, tmp_path / "replay.html")
     commands = html_commands(page)
@@ -75,7 +75,7 @@ def test_visualizer_in_the_diagram_records_frames(tmp_path, meshcat, reference_o
     cl = build_closed_loop(orbit=reference_orbit, steps_per_period=K, meshcat=meshcat,
                            visualizer_options={"playback_slowdown": 50.0, "prefix": "live"})
     meshcat.StartRecording(frames_per_second=64.0, set_visualizations_while_recording=False)
-    simulate(cl, periods=1)
+    simulate_diagram(cl, periods=1)
     publish_recording(meshcat)
     tracks = animation_tracks(html_commands(save_html(meshcat, tmp_path / "live.html")))
     for name in ("body", "right_wing", "left_wing"):
@@ -103,7 +103,7 @@ def test_headless_chromium_replay_frames_the_insect_above_the_ground(tmp_path, m
     if browser is None:
         pytest.skip("no headless Chromium on this machine")
     cl = build_closed_loop(orbit=reference_orbit, steps_per_period=K)
-    replay_trajectory(meshcat, cl.model, simulate(cl, periods=1))
+    replay_trajectory(meshcat, cl.model, simulate_diagram(cl, periods=1))
     page = save_html(meshcat, tmp_path / "framed.html", title="zero policy, reference model, 1 period")
     assert "<title>zero policy, reference model, 1 period</title>" in page.read_text()
     assert 'id="fwuav-caption"' in page.read_text()
@@ -116,7 +116,7 @@ def test_headless_chromium_screenshot_shows_flapping_wings(tmp_path, meshcat, re
     if browser is None:
         pytest.skip("no headless Chromium on this machine")
     cl = build_closed_loop(orbit=reference_orbit, steps_per_period=K)
-    replay_trajectory(meshcat, cl.model, simulate(cl, periods=1))
+    replay_trajectory(meshcat, cl.model, simulate_diagram(cl, periods=1))
     page = save_html(meshcat, tmp_path / "shot.html")
     early = screenshot(browser, page, tmp_path / "early.png", 1200)
     late = screenshot(browser, page, tmp_path / "late.png", 3300)

@@ -191,10 +191,10 @@ def test_core_conserves_angular_momentum_without_external_loads(reference_orbit,
     system's angular momentum about its centre of mass (computed by Drake from the core's states)
     must stay constant up to the CG4 error (about 1e-5 relative per period at 100 steps) with the
     multibody mechanics; the published equations (``reference``) change it by O(1)."""
-    from fwuav_drake.integrators import simulate
+    from fwuav_drake.integrators import simulate_model
 
     model = _vacuum_model(reference_orbit, variant)
-    traj = simulate(model, reference_orbit.X0, periods=1, steps_per_period=100, record_every=10)
+    traj = simulate_model(model, reference_orbit.X0, periods=1, steps_per_period=100, record_every=10)
     oracle = MultibodyOracle(morphology=model.morphology, with_abdomen=True)
     L = []
     for t, X in zip(traj.t, traj.X):

@@ -22,7 +22,7 @@ from expert.orbit_variables import (
     unscaled_residuals,
     variables_from_orbit,
 )
-from fwuav_drake.integrators import simulate
+from fwuav_drake.integrators import simulate_model
 from fwuav_drake.orbit import default_orbit, load_orbit, shipped_orbit
 from fwuav_drake.tracking import perturbation_scales, tracking_error
 
@@ -47,14 +47,14 @@ def test_reference_orbit_closure_matches_stored_trajectory(reference_orbit, refe
     XT = ((2 * s**3 - 3 * s**2 + 1) * X[i] + (s**3 - 2 * s**2 + s) * hh * Xd[i]
           + (-2 * s**3 + 3 * s**2) * X[i + 1] + (s**3 - s**2) * hh * Xd[i + 1])  # fmt: skip
     stored = _blocks(tracking_error(XT, X[0]))
-    fine = simulate(reference_orbit.model(), reference_orbit.X0, periods=1, steps_per_period=1600)
+    fine = simulate_model(reference_orbit.model(), reference_orbit.X0, periods=1, steps_per_period=1600)
     ours = _blocks(tracking_error(fine.X[-1], reference_orbit.X0))
     ratio = ours / stored
     assert np.all((ratio > 0.5) & (ratio < 2.0)), (ours, stored)
     # the file reports the project-default (100-step) residuals, and they are what we get
     res = reference_orbit.info["residuals"]
     assert res["steps_per_period"] == 100
-    coarse = simulate(reference_orbit.model(), reference_orbit.X0, periods=1, steps_per_period=100)
+    coarse = simulate_model(reference_orbit.model(), reference_orbit.X0, periods=1, steps_per_period=100)
     again = unscaled_residuals(coarse.X[-1], reference_orbit.X0)
     for k in ("position_m", "attitude_rad", "velocity_m_s", "angular_velocity_rad_s"):
         assert res[k] == pytest.approx(again[k], rel=1e-9)
@@ -67,7 +67,7 @@ def test_reference_objective_matches_the_reference_value(reference_orbit):
     p = OrbitProblem(variant="reference", morphology=reference_orbit.morphology)
     ev = p.evaluate(variables_from_orbit(reference_orbit.kinematics, reference_orbit.X0), derivatives=False)
     assert ev.objective == pytest.approx(REFERENCE_OBJECTIVE, rel=2e-3)
-    closure = simulate(reference_orbit.model(), reference_orbit.X0, periods=1, steps_per_period=100).X[-1]
+    closure = simulate_model(reference_orbit.model(), reference_orbit.X0, periods=1, steps_per_period=100).X[-1]
     np.testing.assert_allclose(ev.residual * RESIDUAL_SCALES, tracking_error(closure, reference_orbit.X0), atol=1e-15)
 
 
@@ -75,7 +75,7 @@ def test_reference_objective_matches_the_reference_value(reference_orbit):
 def test_consistent_orbit_is_periodic_and_complete():
     orbit = default_orbit("consistent")
     assert orbit.variant == "consistent" and orbit.model().variant == "consistent"
-    traj = simulate(orbit.model(), orbit.X0, periods=1, steps_per_period=100)
+    traj = simulate_model(orbit.model(), orbit.X0, periods=1, steps_per_period=100)
     res = unscaled_residuals(traj.X[-1], orbit.X0)
     for k in ("position_m", "attitude_rad", "velocity_m_s", "angular_velocity_rad_s", "state_max_abs"):
         assert res[k] <= 1e-8, (k, res[k])
@@ -89,7 +89,7 @@ def test_consistent_orbit_is_periodic_and_complete():
     assert len(info["floquet"]["multiplier_moduli"]) == 12
     # the orbit differs from the reference orbit (which does not close under this variant)
     ref = shipped_orbit("reference-verbatim")
-    drift = simulate(orbit.model().replace(kinematics=ref.kinematics), ref.X0, periods=1).X[-1]
+    drift = simulate_model(orbit.model().replace(kinematics=ref.kinematics), ref.X0, periods=1).X[-1]
     assert np.linalg.norm(drift[0:3]) > 1e-3
 
 
@@ -290,7 +290,7 @@ def test_reference_solve_from_reference_orbit(reference_orbit, solver, formulati
     assert sol.objective <= 1.01 * REFERENCE_OBJECTIVE
     if solver == "newton":
         assert np.max(np.abs(sol.z - z0)) < 1e-3
-    traj = simulate(sol.orbit.model(), sol.orbit.X0, periods=1)
+    traj = simulate_model(sol.orbit.model(), sol.orbit.X0, periods=1)
     assert np.max(np.abs(traj.X[-1] - sol.orbit.X0)) <= 1e-8
 
 
@@ -357,7 +357,7 @@ def test_power_objective_is_dissipation(reference_orbit):
     from fwuav_drake.state import unpack_state
 
     orbit = default_orbit("consistent")
-    traj = simulate(orbit.model(), orbit.X0, periods=1)
+    traj = simulate_model(orbit.model(), orbit.X0, periods=1)
     terms = orbit.model().terms(traj.t, traj.X, validate=False)
     s = unpack_state(traj.X)
     P = aerodynamic_power(terms, s.xdot, s.Omega)

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fwuav_drake.integrators import simulate
+from fwuav_drake.integrators import simulate_model
 from fwuav_drake.orbit import DEFAULT_ORBITS, default_orbit, packaged_orbit_path, shipped_orbit, shipped_orbit_path
 from fwuav_drake.tracking import weighted_error_norm
 
@@ -30,7 +30,7 @@ def test_it_is_the_reference_variants_default_and_the_verbatim_one_stays_shipped
 def test_one_free_period_closes(orbits):
     periodic, verbatim = orbits
     for orbit, at_most, at_least in ((periodic, 1e-9, 0.0), (verbatim, np.inf, 1e-3)):
-        X = simulate(orbit.model(), orbit.X0, periods=1).X[-1]
+        X = simulate_model(orbit.model(), orbit.X0, periods=1).X[-1]
         closure = weighted_error_norm(X, orbit.X0, orbit.scales)
         assert at_least <= closure <= at_most, closure  # the verbatim orbit drifts (ode45-periodic only)
 

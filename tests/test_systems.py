@@ -7,7 +7,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, TriggerType
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
-from fwuav_drake.integrators import simulate as integrate_periods
+from fwuav_drake.integrators import simulate_model as integrate_periods
 from fwuav_drake.slope_policies import ConstantSchedulePolicy, ZeroPolicy, postprocess_slopes, slope_bound
 from fwuav_drake.systems import (
     FlappingWingPlant,
@@ -16,7 +16,7 @@ from fwuav_drake.systems import (
     WingDeviationSchedule,
     appendage_poses,
     build_closed_loop,
-    simulate,
+    simulate_diagram,
 )
 from fwuav_drake.tracking import normalised_error
 
@@ -54,7 +54,7 @@ def test_open_loop_diagram_equals_plain_integrator(reference_orbit, variant):
     cl = build_closed_loop(orbit=reference_orbit, variant=variant, policy=None, open_loop_slopes=slopes,
                            steps_per_period=K, delta0=delta0)
     assert cl.model.variant == variant
-    diagram = simulate(cl, periods=P)
+    diagram = simulate_diagram(cl, periods=P)
     plain = integrate_periods(cl.model, reference_orbit.X0, periods=P, steps_per_period=K,
                               slopes=slopes, delta0=delta0)
     assert diagram.X.shape == plain.X.shape == (P * K + 1, 18)
@@ -75,7 +75,7 @@ def test_closed_loop_constant_policy_equals_plain_integrator(reference_orbit, va
     s = zero_sum_slopes(np.random.default_rng(5), 1, 0.5)[0]
     cl = build_closed_loop(orbit=reference_orbit, variant=variant, policy=ConstantSchedulePolicy(s),
                            steps_per_period=K)
-    diagram = simulate(cl, periods=P)
+    diagram = simulate_diagram(cl, periods=P)
     plain = integrate_periods(cl.model, reference_orbit.X0, periods=P, steps_per_period=K, slopes=np.tile(s, (P, 1)))
     np.testing.assert_allclose(diagram.X, plain.X, rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.array(diagram.parameters["applied_slopes"]), np.tile(s, (P, 1)), atol=1e-15)
@@ -254,7 +254,7 @@ def test_controller_applies_post_processing_only_when_asked(reference_orbit, swi
     policy = RecordingPolicy(raw)
     cl = build_closed_loop(orbit=reference_orbit, policy=policy, steps_per_period=K,
                            zero_sum_projection=zero_sum, clip_slopes=clip)
-    traj = simulate(cl, periods=1)
+    traj = simulate_diagram(cl, periods=1)
     applied = np.array(traj.parameters["applied_slopes"][0])
     np.testing.assert_array_equal(np.array(traj.parameters["raw_slopes"][0]), raw)
     if zero_sum:
@@ -275,7 +275,7 @@ def test_controller_calls_policy_once_per_period_at_the_start_with_the_right_err
     X0[16] += dw
     policy = RecordingPolicy(zero_sum_slopes(np.random.default_rng(1), 1, 1.0)[0])
     cl = build_closed_loop(orbit=o, policy=policy, steps_per_period=K)
-    traj = simulate(cl, X0, periods=P)
+    traj = simulate_diagram(cl, X0, periods=P)
     assert len(policy.inputs) == P
     assert all(inp.shape == (1, 12) for inp in policy.inputs)
     # period 0, by hand: only the x and Omega_y entries differ from zero, divided by PV
@@ -295,7 +295,7 @@ def test_controller_calls_policy_once_per_period_at_the_start_with_the_right_err
 def test_policy_wanting_the_state_receives_the_measured_state(reference_orbit):
     policy = RecordingPolicy(wants_state=True)
     cl = build_closed_loop(orbit=reference_orbit, policy=policy, steps_per_period=K)
-    traj = simulate(cl, periods=2)
+    traj = simulate_diagram(cl, periods=2)
     assert [inp.shape for inp in policy.inputs] == [(1, 18), (1, 18)]
     np.testing.assert_array_equal(policy.inputs[1][0], traj.X[K])
 
@@ -317,7 +317,7 @@ class NaNPolicy:
 def test_policy_returning_nan_raises_naming_period_and_policy(reference_orbit):
     cl = build_closed_loop(orbit=reference_orbit, policy=NaNPolicy(), steps_per_period=K)
     with pytest.raises(ValueError, match=r"policy 'nan-in-period-1' returned non-finite slopes at period 1"):
-        simulate(cl, periods=3)
+        simulate_diagram(cl, periods=3)
 
 
 @pytest.mark.parametrize("bad", [lambda e: np.zeros((1, 59)), lambda e: np.zeros((60, 1)), lambda e: "slopes"])
@@ -325,7 +325,7 @@ def test_policy_returning_wrong_shape_raises_naming_period_and_policy(reference_
     bad.name = "malformed"
     cl = build_closed_loop(orbit=reference_orbit, policy=bad, steps_per_period=K)
     with pytest.raises(ValueError, match=r"policy 'malformed' returned .* at period 0"):
-        simulate(cl, periods=1)
+        simulate_diagram(cl, periods=1)
 
 
 def test_measurement_noise_is_seeded_bounded_and_only_on_the_policy_input(reference_orbit):
@@ -334,7 +334,7 @@ def test_measurement_noise_is_seeded_bounded_and_only_on_the_policy_input(refere
     def run(seed, noise="radial"):
         policy = RecordingPolicy()
         cl = build_closed_loop(orbit=o, policy=policy, steps_per_period=K, noise=noise, rng=seed)
-        traj = simulate(cl, periods=2)
+        traj = simulate_diagram(cl, periods=2)
         return np.vstack(policy.inputs), traj
 
     a, traj_a = run(4)
@@ -356,7 +356,7 @@ def test_measurement_noise_is_seeded_bounded_and_only_on_the_policy_input(refere
 
 def test_zero_policy_diagram_is_the_nominal_run(reference_orbit):
     cl = build_closed_loop(orbit=reference_orbit, policy="zero", steps_per_period=K)
-    traj = simulate(cl, periods=1, record_every=5)
+    traj = simulate_diagram(cl, periods=1, record_every=5)
     plain = integrate_periods(cl.model, reference_orbit.X0, periods=1, steps_per_period=K, record_every=5)
     np.testing.assert_array_equal(traj.t, plain.t)
     np.testing.assert_allclose(traj.X, plain.X, atol=1e-12)
@@ -394,7 +394,7 @@ def test_model_configuration_passes_through_the_builder(reference_orbit):
     wind = np.array([0.2, 0.0, -0.1])
     cl = build_closed_loop(orbit=reference_orbit, policy="zero", steps_per_period=K, abdomen="absent", wind=wind)
     assert cl.model.abdomen == "absent" and np.array_equal(cl.model.wind, wind)
-    traj = simulate(cl, periods=1)
+    traj = simulate_diagram(cl, periods=1)
     plain = integrate_periods(reference_orbit.model(abdomen="absent", wind=wind), reference_orbit.X0,
                               periods=1, steps_per_period=K)
     np.testing.assert_allclose(traj.X, plain.X, atol=1e-12)
@@ -412,7 +412,7 @@ def test_open_loop_equivalence_at_the_default_100_steps(reference_orbit, variant
     slopes = zero_sum_slopes(np.random.default_rng(21), P, 0.3)
     cl = build_closed_loop(orbit=reference_orbit, variant=variant, policy=None, open_loop_slopes=slopes,
                            steps_per_period=100)
-    diagram = simulate(cl, periods=P)
+    diagram = simulate_diagram(cl, periods=P)
     plain = integrate_periods(cl.model, reference_orbit.X0, periods=P, steps_per_period=100, slopes=slopes)
     assert np.all(np.isfinite(plain.X))
     np.testing.assert_allclose(diagram.X, plain.X, rtol=0, atol=1e-12)
@@ -425,4 +425,4 @@ def test_policy_raising_is_reported_with_period_and_policy(reference_orbit):
     failing.name = "failing-policy"
     cl = build_closed_loop(orbit=reference_orbit, policy=failing, steps_per_period=K)
     with pytest.raises(RuntimeError, match=r"policy 'failing-policy' failed at period 0 .*no such gain"):
-        simulate(cl, periods=1)
+        simulate_diagram(cl, periods=1)

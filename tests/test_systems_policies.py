@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fwuav_drake.slope_policies import ConstantSchedulePolicy, ZeroPolicy, load_slope_policy, postprocess_slopes
-from fwuav_drake.systems import build_closed_loop, simulate
+from fwuav_drake.systems import build_closed_loop, simulate_diagram
 from fwuav_drake.tracking import normalised_error
 
 K = 20
@@ -60,7 +60,7 @@ def test_learned_checkpoint_plugs_into_the_closed_loop(tmp_path, reference_orbit
                            steps_per_period=K)
     X0 = reference_orbit.X0.copy()
     X0[0] += 1e-4
-    traj = simulate(cl, X0, periods=1)
+    traj = simulate_diagram(cl, X0, periods=1)
     e0 = normalised_error(X0, reference_orbit.X0, reference_orbit.scales)
     raw = pol(e0[None])
     np.testing.assert_allclose(np.array(traj.parameters["raw_slopes"][0]), raw[0], rtol=1e-12, atol=1e-12)

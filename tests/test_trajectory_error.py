@@ -2,9 +2,11 @@
 import numpy as np
 import pytest
 
-from fwuav_drake.integrators import simulate, simulate_model
+import re
+from pathlib import Path
+
+from fwuav_drake.integrators import simulate_model
 from fwuav_drake.orbit import default_orbit
-from fwuav_drake.systems import simulate as simulate_alias, simulate_diagram
 from fwuav_drake.tracking import weighted_error_norm
 
 
@@ -35,5 +37,20 @@ def test_trajectory_error_refuses_times_off_the_grid_and_bad_shapes():
         orbit.trajectory_error(np.zeros(1), np.tile(orbit.X0, (2, 1)))
 
 
-def test_the_old_simulate_names_are_aliases():
-    assert simulate is simulate_model and simulate_alias is simulate_diagram
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_no_two_functions_are_called_simulate():
+    """``simulate_model`` (the equations, batched) and ``simulate_diagram`` (a Drake closed loop) were
+    both called ``simulate``: the Drake one's alias is gone and the model's old name is not public;
+    its one remaining importer is ``expert/mpc_shooting.py`` (to move to ``simulate_model``)."""
+    from fwuav_drake import integrators, systems
+
+    assert "simulate" not in integrators.__all__ and "simulate" not in systems.__all__
+    assert not hasattr(systems, "simulate") and not hasattr(systems.builders, "simulate")
+    old = re.compile(r"(?:import[^\n]*\bsimulate\b(?!_)|\b(?:integrators|systems)\.simulate\b(?!_))")
+    users = sorted(p.relative_to(ROOT).as_posix() for d in ("fwuav_drake", "expert", "learn", "lab", "examples", "tests", "docs")
+                   for p in (ROOT / d).rglob("*") if p.suffix in (".py", ".md") and p.name != "test_trajectory_error.py"
+                   and old.search(p.read_text()))
+    users += ["README.md"] if old.search((ROOT / "README.md").read_text()) else []
+    assert users == ["expert/mpc_shooting.py"], users

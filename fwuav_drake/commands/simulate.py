@@ -51,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..fileio import atomic_savez, strict_json
     from ..orbit import default_orbit, load_orbit, shipped_orbit_name
-    from ..integrators import simulate
+    from ..integrators import simulate_model
     from ..tracking import perturb_states, sample_unit_blocks, weighted_error_norm
 
     if args.periods * args.steps_per_period > MAX_STEPS:
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     if args.policy is not None:
         if args.method != "cg4":
             raise ValueError("--policy runs the Drake diagram, which integrates with cg4 only")
-        from ..systems import build_closed_loop, simulate as simulate_diagram
+        from ..systems import build_closed_loop, simulate_diagram
 
         model_kw = {"variant": variant} if variant != orbit.variant else {}
         closed_loop = build_closed_loop(orbit=orbit, policy=args.policy, steps_per_period=args.steps_per_period,
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         model = closed_loop.model
         traj = simulate_diagram(closed_loop, X0, periods=args.periods)
     else:
-        traj = simulate(model, X0, periods=args.periods, steps_per_period=args.steps_per_period, method=args.method)
+        traj = simulate_model(model, X0, periods=args.periods, steps_per_period=args.steps_per_period, method=args.method)
     wall = time.perf_counter() - t0
     K = args.steps_per_period
     period_ends = traj.X[::K]

@@ -1,5 +1,5 @@
 """Builders for the usual diagrams: plant + deviation schedule + (policy controller | open-loop
-slopes), with loggers and an optional Meshcat visualiser; :func:`simulate`, which runs one for
+slopes), with loggers and an optional Meshcat visualiser; :func:`simulate_diagram`, which runs one for
 N periods and returns the physics core's :class:`~fwuav_drake.integrators.Trajectory`; and
 :func:`simulate_with_replay`, the same run recorded into a standalone Meshcat page."""
 from __future__ import annotations
@@ -23,7 +23,7 @@ from .controller import PeriodicPolicyController
 from .plant import FlappingWingPlant
 from .schedule import SlopeSequenceSource, WingDeviationSchedule
 
-__all__ = ["ClosedLoop", "build_closed_loop", "simulate_diagram", "simulate", "simulate_with_replay"]
+__all__ = ["ClosedLoop", "build_closed_loop", "simulate_diagram", "simulate_with_replay"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -218,7 +218,7 @@ def simulate_diagram(
     if P != periods or P < 1:
         raise ValueError(f"periods must be a positive integer, got {periods}")
     if cl.state_logger is None:
-        raise ValueError("simulate needs a closed loop built with log=True")
+        raise ValueError("simulate_diagram needs a closed loop built with log=True")
     if X0 is None:
         if cl.orbit is None:
             raise ValueError("give X0 (there is no orbit to start from)")
@@ -307,6 +307,3 @@ def simulate_with_replay(
     publish_recording(vis.meshcat, loop=True)
     return trajectory, save_html(vis.meshcat, out, title=title)
 
-
-#: The former name of :func:`simulate_diagram` (kept as an alias).
-simulate = simulate_diagram

@@ -77,7 +77,7 @@ def bench_evaluate(args: Any) -> dict[str, Any]:
     backend_speedup = {B: round(cpu_rates[B] / np_cpu[B], 2) for B in np_cpu}
     diagram, reason = None, None
     try:
-        from fwuav_drake.systems import build_closed_loop, simulate as simulate_diagram
+        from fwuav_drake.systems import build_closed_loop, simulate_diagram
 
         cl = build_closed_loop(orbit=orbit, policy=policy)
         simulate_diagram(cl, X[0], periods=1, record_every=100)  # warm-up (also builds caches)
