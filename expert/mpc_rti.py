@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from fwuav_drake.integrators import simulate
+from fwuav_drake.integrators import simulate_model
 from fwuav_drake.slope_policies import N_SLOPES
 
 from .condensed_qp import CondensedQP, condense, one_blas_thread, solve_box_qp
@@ -112,7 +112,7 @@ class RealTimeIteration:
         """The prediction model's state (18,) one period after ``X`` (18,) at ``t0`` [s] under the
         applied ``slopes`` (60,) (deviation 0 at the start: the zero-sum slopes bring it back)."""
         p = self.problem
-        traj = simulate(p.model, np.asarray(X, float)[None], periods=1, steps_per_period=p.K,
+        traj = simulate_model(p.model, np.asarray(X, float)[None], periods=1, steps_per_period=p.K,
                         slopes=np.asarray(slopes, float).reshape(1, 1, N_SLOPES), t0=t0, validate=False, record_every=p.K)
         return traj.X[0, -1]
 

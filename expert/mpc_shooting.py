@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fwuav_drake.integrators import N_SEGMENTS, crouch_grossman_step, simulate
+from fwuav_drake.integrators import N_SEGMENTS, crouch_grossman_step, simulate_model
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import HoverOrbit
 from fwuav_drake.slope_policies import N_CHANNELS, N_SLOPES, project_zero_sum
@@ -430,7 +430,7 @@ class ShootingProblem(ShootingSolverAdapters):
     def horizon_costs(self, X0: np.ndarray, slopes: np.ndarray, t0: float = 0.0) -> np.ndarray:
         """Batched :meth:`horizon_cost`: ``X0`` (B,18), ``slopes`` (B,120) -> (B,)."""
         B = len(X0)
-        traj = simulate(self.model, X0, periods=HORIZON_PERIODS, steps_per_period=self.K,
+        traj = simulate_model(self.model, X0, periods=HORIZON_PERIODS, steps_per_period=self.K,
                         slopes=np.asarray(slopes, float).reshape(B, HORIZON_PERIODS, N_SLOPES), t0=t0, validate=False)
         X = traj.X  # (B, 2K+1, 18)
         pos_err = X[:, :-1, 0:3] - self._ref_x[None, :-1]
@@ -470,7 +470,7 @@ class ShootingProblem(ShootingSolverAdapters):
         """Node and integral guess by simulating ``slopes`` from ``X0`` segment by segment
         (reuses the batched segment maps, 20 sequential batch-of-one evaluations are avoided by
         one horizon simulation)."""
-        traj = simulate(self.model, np.asarray(X0)[None], periods=HORIZON_PERIODS, steps_per_period=self.K,
+        traj = simulate_model(self.model, np.asarray(X0)[None], periods=HORIZON_PERIODS, steps_per_period=self.K,
                         slopes=np.asarray(slopes, float).reshape(1, HORIZON_PERIODS, N_SLOPES), t0=t0, validate=False)
         X = traj.X[0]
         rows = self.node_rows

@@ -6,7 +6,7 @@
 * :func:`rk4_step`: classical RK4 on the flattened 18-vector, for comparison only (``R`` drifts).
 
 Wing deviations are piecewise linear in time: within a step starting at ``t0`` the deviation is
-``delta + delta_rate * (t - t0)``, evaluated at every stage time. :func:`simulate` integrates
+``delta + delta_rate * (t - t0)``, evaluated at every stage time. :func:`simulate_model` integrates
 whole periods from the 60 slopes per period of ``model.md`` section 8.
 """
 from __future__ import annotations
@@ -37,7 +37,6 @@ __all__ = [
     "rk4_step",
     "integrate",
     "simulate_model",
-    "simulate",
     "deviation_from_slopes",
     "validate_steps_per_period",
 ]
@@ -478,7 +477,3 @@ def simulate_model(
     )  # fmt: skip
     traj.parameters.update({"periods": int(periods), "steps_per_period": int(steps_per_period)})
     return traj
-
-
-#: The former name of :func:`simulate_model` (kept as an alias).
-simulate = simulate_model

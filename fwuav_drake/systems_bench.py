@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from .benchmarks import machine_info
-from .integrators import simulate as integrate_periods
+from .integrators import simulate_model as integrate_periods
 from .orbit import default_orbit
 from .slope_policies import ConstantSchedulePolicy
 
@@ -25,7 +25,7 @@ def bench_diagram(args: Any) -> dict[str, Any]:
     """Diagram vs plain single-trajectory integrator, 10 periods at 100 steps, 5 interleaved
     repeats (2 periods, 1 repeat with --quick), after one warm-up period of each; best times and
     the median ratio of the pairs."""
-    from .systems import build_closed_loop, simulate
+    from .systems import build_closed_loop, simulate_diagram
 
     quick = bool(getattr(args, "quick", False))
     periods, K, repeats = (2, 100, 1) if quick else (10, 100, 5)
@@ -47,15 +47,15 @@ def bench_diagram(args: Any) -> dict[str, Any]:
     wall = {"diagram": [], "segment": [], "plain": []}
     max_diff = max_segment_diff = 0.0
     runs = {
-        "diagram": lambda: simulate(closed_loop, periods=periods),
-        "segment": lambda: simulate(segment_loop, periods=periods),
+        "diagram": lambda: simulate_diagram(closed_loop, periods=periods),
+        "segment": lambda: simulate_diagram(segment_loop, periods=periods),
         "plain": lambda: integrate_periods(model, orbit.X0, periods=periods, steps_per_period=K, slopes=tiled),
     }
     # Warm both engines first (the compiled kernel loads or compiles on its first call, the
     # diagram's Python callbacks are imported and cached): only steady-state runs are timed.
     t0 = time.perf_counter()
-    simulate(closed_loop, periods=1)
-    simulate(segment_loop, periods=1)
+    simulate_diagram(closed_loop, periods=1)
+    simulate_diagram(segment_loop, periods=1)
     integrate_periods(model, orbit.X0, periods=1, steps_per_period=K, slopes=tiled[:1])
     warm_s = time.perf_counter() - t0
     for rep in range(repeats):
@@ -124,14 +124,14 @@ def _extensions(args: Any) -> dict[str, Any]:
 def _framework_overhead_per_step(closed_loop: Any, periods: int) -> float:
     """CPU time per step [s] of the Diagram with the CG4 step replaced by a copy: what Drake,
     the schedule, the controller and the loggers cost on top of the physics (noise-robust)."""
-    from .systems import plant as plant_module, simulate
+    from .systems import plant as plant_module, simulate_diagram
 
     real_step = plant_module.crouch_grossman_step
     plant_module.crouch_grossman_step = lambda model, t0, X, h, delta=None, rate=None, **_: X.copy()
     try:
-        simulate(closed_loop, periods=1)
+        simulate_diagram(closed_loop, periods=1)
         c0 = time.process_time()
-        simulate(closed_loop, periods=periods)
+        simulate_diagram(closed_loop, periods=periods)
         return (time.process_time() - c0) / (periods * closed_loop.steps_per_period)
     finally:
         plant_module.crouch_grossman_step = real_step

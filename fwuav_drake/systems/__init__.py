@@ -9,13 +9,13 @@
 * :func:`period_map_system`, :func:`period_map_jacobians`: an orbit's linearised period map.
 * The plant, the schedule and the controller are ``TemplateSystem``s (float, ``AutoDiffXd``):
   ``FlappingWingPlant_[T]``, ... (``ToAutoDiffXd``, ``Linearize``, ``DirectTranscription``, ``Clone``).
-* :func:`build_closed_loop`, :func:`simulate_diagram` (alias ``simulate``): the usual diagram
+* :func:`build_closed_loop`, :func:`simulate_diagram`: the usual diagram
   (optionally on a disturbed plant), run for N periods; :func:`simulate_with_replay`: the same,
   recorded into a standalone Meshcat page.
 
 See ``docs/drake_systems.md`` for the timing semantics and an example.
 """
-from .builders import ClosedLoop, build_closed_loop, simulate, simulate_diagram, simulate_with_replay
+from .builders import ClosedLoop, build_closed_loop, simulate_diagram, simulate_with_replay
 from .controller import NOISE_KINDS, PeriodicPolicyController, PeriodicPolicyController_, check_policy_belongs
 from .geometry import FlappingWingGeometry
 from .period_map import PeriodMapJacobians, period_map_jacobians, period_map_system
@@ -44,7 +44,6 @@ __all__ = [
     "period_map_jacobians",
     "period_map_system",
     "build_closed_loop",
-    "simulate",
     "simulate_diagram",
     "simulate_with_replay",
     "step_index",
