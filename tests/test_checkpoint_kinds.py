@@ -51,6 +51,7 @@ def test_an_integral_checkpoint_loads_and_a_version_2_file_too(integral_file, tm
     assert load_policy(integral_file).controller_state == ErrorIntegral(channels=(0, 1))
     payload = torch.load(integral_file, weights_only=True)  # as the version-2 writer made it: no kind field
     payload.pop("kind")
+    payload.pop("metadata_checksum")  # the version-2 writer recorded none either
     payload["format_version"] = 2
     buf = io.BytesIO()
     torch.save(payload, buf)
