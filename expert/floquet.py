@@ -89,7 +89,8 @@ def _columns(orbit: HoverOrbit, steps: list[np.ndarray], period_map: PeriodMap) 
                 d[j] = sgn * s[j]
                 dX.append(d)
     Xp = perturb_states(X0, np.array(dX))
-    E_out = tracking_error(period_map(Xp), X0)
+    # The image is measured against the desired state one period on (X0, translated by v T).
+    E_out = tracking_error(period_map(Xp), orbit.desired_state(orbit.period))
     # The perturbation is applied on the manifold (additive Omega), so measure it in the same
     # error coordinates as the image (e_Omega = Omega - R^T R0 Omega0) and map one to the other.
     E_in = tracking_error(Xp, X0)

@@ -1,5 +1,9 @@
-"""The hover-orbit problem: the batched one-period map, periodicity defects, objectives, and their
+"""The orbit problem: the batched one-period map, periodicity defects, objectives, and their
 derivatives by batched central differences.
+
+An orbit at a mean inertial velocity ``v`` is periodic up to a translation: the periodicity defect
+compares ``X(T)`` with ``X0`` shifted by ``v T`` (``T = 1/f`` moves with ``f``); a steady wind ``w``
+enters the model (air-relative velocity ``xdot - w``). ``v = 0`` and ``w = 0`` is the hover problem.
 
 Decision variables (the reference's 20 orbit variables; names, scales and conversions in
 :mod:`expert.orbit_variables`, bounds in :mod:`expert.orbit_bounds`).
@@ -33,6 +37,7 @@ from fwuav_drake.integrators import crouch_grossman_step
 from fwuav_drake.kinematics import WingKinematics
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.morphology import Morphology
+from fwuav_drake.orbit import three_numbers
 from fwuav_drake.state import unpack_state
 from fwuav_drake.tracking import tracking_error
 
@@ -109,6 +114,9 @@ class OrbitProblem:
         R_ref: (K,3,3) node reference attitudes (row 0 unused); set by :meth:`initial_guess`.
         fd_steps: central-difference half-steps of the 20 orbit variables (default
             :data:`FD_STEPS`).
+        velocity: mean inertial velocity ``v`` [m/s] (3,): the periodicity target is ``X0`` with
+            ``x + v T`` (default 0, a hover).
+        wind: steady inertial wind ``w`` [m/s] (3,) of the model (default 0, still air).
     """
 
     variant: str = "consistent"
@@ -120,6 +128,8 @@ class OrbitProblem:
     R_ref: np.ndarray | None = None
     fd_steps: np.ndarray | None = None
     psi_N: float = 2.0
+    velocity: Any = None
+    wind: Any = None
     progress: Callable[[Evaluation, int], None] | None = None
     _cache: dict = field(default_factory=dict, repr=False)
     _count: int = field(default=0, repr=False)
@@ -131,10 +141,13 @@ class OrbitProblem:
         if self.nodes < 1 or self.steps_per_period % self.nodes:
             raise ValueError(f"steps_per_period {self.steps_per_period} must be a multiple of nodes {self.nodes}")
         self.fd_steps = FD_STEPS.copy() if self.fd_steps is None else np.asarray(self.fd_steps, float)
+        self.velocity = three_numbers(self.velocity, "orbit velocity")
+        self.wind = three_numbers(self.wind, "wind")
         ref = WingKinematics(f=F0, beta=0, phi_m=1, phi_K=0.5, phi_0=0, theta_m=0.5, theta_C=1, theta_0=0,
                              theta_a=0, psi_m=0, psi_a=0, psi_0=0)  # fmt: skip
+        windy = {"wind": self.wind} if np.any(self.wind != 0) else {}
         self._template = FlappingWingModel(kinematics=ref, variant=self.variant, abdomen=self.abdomen,
-                                           morphology=self.morphology)  # fmt: skip
+                                           morphology=self.morphology, **windy)  # fmt: skip
         self.morphology = self._template.morphology
         if self.R_ref is None:
             self.R_ref = np.tile(np.eye(3), (self.nodes, 1, 1))
@@ -295,21 +308,22 @@ class OrbitProblem:
         obj = self._objective_of_copies(Z, traj, seg * n_seg)
         X_end = traj[:, -1]
 
-        # Targets of each segment: next node (or node 0 for the periodicity defect).
+        # Targets of each segment: next node (or node 0, advanced by v T, for the periodicity defect).
         target_idx = [(k + 1) % K for k in range(K)]
+        starts_end = self.translated(starts[:1], z[None])[0]
         residual = np.empty(12 * K)
         J = np.zeros((12 * K, n)) if derivatives else None
         g = np.zeros(n) if derivatives else None
         nominal = {k: i for i, (k, c) in enumerate(zip(segs, cols)) if c == -1}
         for k in range(K):
-            tgt = starts[target_idx[k]]
+            tgt = starts_end if k == K - 1 else starts[target_idx[k]]
             rows = slice(12 * k, 12 * k + 12)
             residual[rows] = tracking_error(X_end[nominal[k]], tgt) / RESIDUAL_SCALES
         objective = float(sum(obj[nominal[k]] for k in range(K)))
         if derivatives:
             col_arr, sign_arr = np.array(cols), np.array(signs)
             for k in range(K):
-                tgt = starts[target_idx[k]]
+                tgt = starts_end if k == K - 1 else starts[target_idx[k]]
                 rows = slice(12 * k, 12 * k + 12)
                 mine = seg == k
                 for c in np.unique(col_arr[mine & (col_arr >= 0)]):
@@ -330,9 +344,9 @@ class OrbitProblem:
         """d (scaled error of ``X_end`` against node ``node``'s state) / dx, central differences
         of the (smooth) error function only."""
         J = np.zeros((12, self.n_variables))
-        if node == 0:
-            cols = list(START_COLUMNS)
-            steps = [1e-6] * len(cols)
+        if node == 0:  # the periodicity target X0 + v T also moves with f when v is not 0
+            cols = list(START_COLUMNS) + ([F_COLUMN] if self.is_moving else [])
+            steps = [1e-6] * len(START_COLUMNS) + ([1e-4] if self.is_moving else [])
         else:
             base = 20 + 12 * (node - 1)
             cols = list(range(base, base + 12))
@@ -342,7 +356,7 @@ class OrbitProblem:
             xs[2 * i, c] += h
             xs[2 * i + 1, c] -= h
         if node == 0:
-            tg = initial_state_from_variables(xs[:, :20])
+            tg = self.translated(initial_state_from_variables(xs[:, :20]), xs[:, :20])
         else:
             base = 20 + 12 * (node - 1)
             tg = node_states(xs[:, base : base + 12], np.broadcast_to(self.R_ref[node], (len(xs), 3, 3)))
@@ -350,6 +364,19 @@ class OrbitProblem:
         for i, (c, h) in enumerate(zip(cols, steps)):
             J[:, c] = (E[2 * i] - E[2 * i + 1]) / (2 * h)
         return J
+
+    @property
+    def is_moving(self) -> bool:
+        """Whether the mean velocity is not zero (the periodicity target translates)."""
+        return bool(np.any(self.velocity != 0))
+
+    def translated(self, X: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """States (B,18) with the position advanced by ``v T`` (``T = 1 / f`` of each row of ``z``)."""
+        if not self.is_moving:
+            return X
+        out = np.array(X, dtype=float)
+        out[:, 0:3] += self.velocity[None] / z[:, F_COLUMN][:, None]
+        return out
 
     # ------------------------------------------------------------------ objectives
     def _objective_of_copies(self, Z: np.ndarray, traj: np.ndarray, start_step: np.ndarray) -> np.ndarray:

@@ -28,7 +28,8 @@ from .orbit_solve_options import OrbitSolveOptions
 from .orbit_variables import F0, variable_scales
 from .supplied_derivatives import with_supplied_derivatives
 
-__all__ = ["SNOPT_INFO", "independent_rows", "build_orbit_program", "solve_orbit_program"]
+__all__ = ["SNOPT_INFO", "independent_rows", "build_orbit_program", "solve_orbit_program", "finder_program",
+           "run_orbit_program"]
 
 SNOPT_INFO = {
     1: "optimality conditions satisfied", 2: "feasible point found", 3: "requested accuracy could not be achieved",
@@ -137,10 +138,18 @@ def solve_orbit_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray
     Returns ``(x, status, solver_converged, iterations record)``; ``x`` is the solver's answer, or
     the best near-feasible point it evaluated when that is better (the status says so).
     """
-    from pydrake.solvers import CommonSolverOption, IpoptSolver, SnoptSolver, SolverOptions
-
-    rows = None
     its: dict[str, Any] = {}
+    prog, pvars, vs = finder_program(problem, x0, lower, upper, opts, say, its)
+    return run_orbit_program(problem, prog, pvars, vs, x0, opts, say, its)
+
+
+def finder_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                   opts: OrbitSolveOptions, say: Callable[[str], None], its: dict[str, Any]):
+    """The finder's program at the (warm-started) ``x0``: the independent defect rows only (when
+    ``opts.independent_defects``; recorded in ``its``) and the variable scaling of
+    ``opts.scale_variables``. Returns ``(prog, program variables, scales)`` (orbit variable ``i`` is
+    ``scales[i] * variables[i]``)."""
+    rows = None
     if opts.independent_defects:
         ev0 = problem.evaluate(x0)
         rows = independent_rows(ev0.jacobian, ev0.residual)
@@ -150,7 +159,18 @@ def solve_orbit_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray
             say(f"{len(dropped)} dependent, satisfied defect rows left out of the program: {', '.join(dropped)}")
     scale = variable_scales(problem.nodes) if opts.scale_variables else None
     prog, pvars, _, _ = build_orbit_program(problem, x0, lower, upper, rows, scale)
-    vs = np.ones(problem.n_variables) if scale is None else scale
+    return prog, pvars, (np.ones(problem.n_variables) if scale is None else scale)
+
+
+def run_orbit_program(problem: OrbitProblem, prog: Any, pvars: np.ndarray, vs: np.ndarray, x0: np.ndarray,
+                      opts: OrbitSolveOptions, say: Callable[[str], None], its: dict[str, Any],
+                      admissible: Callable[[np.ndarray], bool] | None = None) -> tuple[np.ndarray, str, bool, dict]:
+    """Solve ``prog`` (from :func:`finder_program`, possibly with a user's costs and constraints
+    added) from ``x0`` under the stall rule; see :func:`solve_orbit_program`. ``admissible(x)``
+    (the user's constraints at the decision vector ``x``) must also hold for a point to count as
+    near-feasible for the stall rule's best point."""
+    from pydrake.solvers import CommonSolverOption, IpoptSolver, SnoptSolver, SolverOptions
+
     extra = dict(opts.solver_options)
     if opts.solver == "snopt":
         solver = SnoptSolver()
@@ -190,7 +210,7 @@ def solve_orbit_program(problem: OrbitProblem, x0: np.ndarray, lower: np.ndarray
     so.SetOption(sid, limit_name, budget)
     monitor = _StallMonitor(window=opts.stall_window, tolerance=opts.stall_tolerance,
                             near_feasible=10 * opts.feasibility_tolerance,
-                            start=problem.evaluate(x0, derivatives=False))  # fmt: skip
+                            start=problem.evaluate(x0, derivatives=False), admissible=admissible)  # fmt: skip
     printer = problem.progress
     problem.progress = monitor.chain(printer)
     n_before = problem.evaluation_count
@@ -255,8 +275,10 @@ class _StallMonitor:
     ``tolerance`` (relative). ``best_x`` is the best near-feasible point evaluated (the start
     point, periodic after the warm start, counts)."""
 
-    def __init__(self, *, window: int | None, tolerance: float, near_feasible: float, start: Evaluation) -> None:
+    def __init__(self, *, window: int | None, tolerance: float, near_feasible: float, start: Evaluation,
+                 admissible: Callable[[np.ndarray], bool] | None = None) -> None:
         self.window, self.tolerance, self.near_feasible = window, tolerance, near_feasible
+        self.admissible = admissible
         self.history: list[tuple[float, bool]] = []  # (objective, near-feasible) per evaluation
         self.best_x: np.ndarray | None = None
         self.best_objective = np.inf
@@ -265,6 +287,8 @@ class _StallMonitor:
 
     def _observe(self, ev: Evaluation) -> None:
         feasible = bool(np.max(np.abs(ev.residual)) <= self.near_feasible)
+        if feasible and self.admissible is not None:
+            feasible = bool(self.admissible(ev.x))
         self.history.append((float(ev.objective), feasible))
         if feasible and ev.objective < self.best_objective:
             self.best_objective, self.best_x = float(ev.objective), ev.x.copy()

@@ -1,10 +1,18 @@
-"""Hover orbits: the periodic reference motion every controller tracks, and its files.
+"""Orbits: the periodic reference motion every controller tracks, and its files.
+
+An orbit is periodic up to a translation: ``X(T) = X0`` but for the position, which advances by
+``v T`` (``v`` the mean inertial velocity; ``v = 0`` is a hover), in a steady wind ``w`` (zero in
+still air). The desired state at time ``t`` is ``x_d(t) = x_periodic(t mod T) + v t`` with the
+rest periodic (:meth:`HoverOrbit.desired_state`, the one place every error against the orbit is
+measured from).
 
 An orbit file is JSON (``format: "fwuav-orbit"``) holding the model variant, the full model
-parameters (morphology, abdomen mode, wind), the wing and abdomen kinematics, the frequency, the
-initial state ``X0`` (18-vector, phase 0), the perturbation scales ``PV`` and, when it was
-solved, the residuals, objective, solver, status and wall time. :func:`load_orbit` also reads the
-reference implementation's hover-orbit JSON (``../shared/reference/hover_orbit.json``).
+parameters (morphology, abdomen mode, wind), the mean velocity ``velocity`` [m/s], the wing and
+abdomen kinematics, the frequency, the initial state ``X0`` (18-vector, phase 0), the perturbation
+scales ``PV`` and, when it was solved, the residuals, objective, solver, status and wall time. A file
+without ``velocity`` (written before orbits could move) is a hover in still air: ``v = 0``, and its
+``model.wind`` must be zero. :func:`load_orbit` also reads the reference implementation's
+hover-orbit JSON (``../shared/reference/hover_orbit.json``).
 """
 from __future__ import annotations
 
@@ -26,8 +34,8 @@ from .state import validate_state
 from .tracking import perturbation_scales
 from .validation import check_int
 
-__all__ = ["HoverOrbit", "load_orbit", "save_orbit", "default_orbit", "shipped_orbit", "SHIPPED_ORBITS", "DEFAULT_ORBITS",
-           "ORBIT_FORMAT", "packaged_orbit_path", "shipped_orbit_path", "shipped_orbit_name", "stored_orbit",
+__all__ = ["HoverOrbit", "Orbit", "load_orbit", "save_orbit", "default_orbit", "shipped_orbit", "SHIPPED_ORBITS", "DEFAULT_ORBITS",
+           "ORBIT_FORMAT", "orbit_from_dict", "three_numbers", "packaged_orbit_path", "shipped_orbit_path", "shipped_orbit_name", "stored_orbit",
            "fingerprint_difference", "describe_orbit_mismatch"]
 
 ORBIT_FORMAT = "fwuav-orbit"
@@ -42,7 +50,7 @@ MAX_STEPS_PER_PERIOD = 100_000
 
 @dataclass(frozen=True, eq=False)
 class HoverOrbit:
-    """A periodic hover orbit of the flapping-wing model.
+    """A periodic orbit of the flapping-wing model: a hover, or flight at a mean velocity.
 
     Attributes:
         variant: model variant the orbit is periodic under.
@@ -54,6 +62,9 @@ class HoverOrbit:
             sampled period by the reference rule when not given.
         steps_per_period: CG4 steps per period used to sample the orbit and compute ``PV``.
         info: provenance, residuals, objective, solver and status, wall time (JSON-ready).
+        velocity: mean inertial velocity ``v`` [m/s] (3,): ``x(T) = x(0) + v T``; None is 0 (a hover).
+        wind: the steady inertial wind ``w`` [m/s] (3,) the orbit is periodic in; None is still air.
+            The air-relative mean velocity is ``v - w``.
     """
 
     variant: str
@@ -64,6 +75,8 @@ class HoverOrbit:
     scales: np.ndarray | None = None
     steps_per_period: int = 100
     info: dict[str, Any] = field(default_factory=dict)
+    velocity: Any = None
+    wind: Any = None
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -79,8 +92,11 @@ class HoverOrbit:
         X0 = validate_state(np.asarray(self.X0, dtype=float), name="orbit X0")[0].copy()
         X0.setflags(write=False)
         object.__setattr__(self, "X0", X0)
-        if self.scales is None:
-            object.__setattr__(self, "scales", perturbation_scales(self.samples.X))
+        for name in ("velocity", "wind"):
+            object.__setattr__(self, name, three_numbers(getattr(self, name), f"orbit {name}"))
+        if self.scales is None:  # in the air's frame, translation removed: neither is a perturbation scale
+            air = self.periodic_samples - np.concatenate([np.zeros(12), self.wind, np.zeros(3)])
+            object.__setattr__(self, "scales", perturbation_scales(air))
         pv = np.array(self.scales, dtype=float)
         if pv.shape != (12,) or np.any(~np.isfinite(pv)) or np.any(pv <= 0):
             raise ValueError(f"orbit perturbation scales must be 12 positive numbers, got {self.scales!r}")
@@ -97,6 +113,16 @@ class HoverOrbit:
         """Flapping period [s]."""
         return 1.0 / self.frequency
 
+    @property
+    def is_moving(self) -> bool:
+        """Whether the mean velocity is not zero (``False``: a hover, ``x(T) = x(0)``)."""
+        return bool(np.any(self.velocity != 0))
+
+    @property
+    def air_velocity(self) -> np.ndarray:
+        """Mean air-relative velocity ``v - w`` [m/s] (3,)."""
+        return self.velocity - self.wind
+
     def model(self, *, variant: str | None = None, abdomen: str | None = None, wind: Any = None,
               **overrides: Any) -> FlappingWingModel:
         """The model this orbit belongs to, with optional changes.
@@ -111,8 +137,10 @@ class HoverOrbit:
             kw.update(variant=variant, morphology=None)
         if abdomen is not None:
             kw["abdomen"] = abdomen
-        if wind is not None:
+        if wind is not None:  # the whole inertial wind: it replaces the orbit's own
             kw["wind"] = wind
+        elif np.any(self.wind != 0):
+            kw["wind"] = self.wind
         kw.update(overrides)
         return FlappingWingModel(**kw)
 
@@ -123,22 +151,56 @@ class HoverOrbit:
 
         return simulate_model(self.model(), self.X0, periods=1, steps_per_period=self.steps_per_period)
 
+    @cached_property
+    def periodic_samples(self) -> np.ndarray:
+        """One period at ``steps_per_period`` CG4 steps with the translation removed, (K+1, 18):
+        row ``k`` is the state at ``t_k = k T / K`` with ``x - v t_k``; row 0 is ``X0``."""
+        return _periodic_part(self, self.samples.X, self.steps_per_period)
+
     def reference_states(self, steps_per_period: int | None = None, periods: int = 1) -> np.ndarray:
-        """The orbit tiled over ``periods``: (periods K + 1, 18), row ``K`` is ``X0`` again."""
+        """The desired states (:meth:`desired_state`) at every step of ``periods`` periods:
+        (periods K + 1, 18); row ``K`` is ``X0`` again, translated by ``v T``."""
         K = self.steps_per_period if steps_per_period is None else check_int(steps_per_period, "steps_per_period",
                                                                                 minimum=1)
         periods = check_int(periods, "periods", minimum=0)
-        one = self.samples.X if K == self.steps_per_period else _sample(self, K)
-        rows = [np.asarray(self.X0)[None]]
-        for _ in range(periods):
-            rows.append(one[1:-1])
-            rows.append(np.asarray(self.X0)[None])
-        return np.concatenate(rows, 0)
+        return self._desired_at_steps(np.arange(periods * K + 1), K)
+
+    def desired_state(self, t: Any, *, steps_per_period: int | None = None) -> np.ndarray:
+        """The desired state ``X_d(t)`` [(18,) for a scalar ``t``, else (N, 18)]: the orbit's state at
+        phase ``t mod T``, its position advanced by ``v t`` (``x_d(t) = x_periodic(t) + v t``).
+
+        Args:
+            t: times [s] of a run that started at phase 0 at ``t = 0``, each on the CG4 grid
+                ``k T / steps_per_period`` (period starts ``k T`` are on every grid).
+            steps_per_period: the grid's CG4 steps per period (default: the orbit's).
+        """
+        K = int(steps_per_period or self.steps_per_period)
+        tt = np.asarray(t, dtype=float)
+        steps = tt.ravel() * K / self.period
+        k = np.rint(steps)
+        if np.any(np.abs(steps - k) > 1e-6 * np.maximum(1.0, np.abs(steps))):
+            raise ValueError(f"desired_state needs times on the grid of {K} steps per period")
+        X = self._desired_at_steps(k.astype(np.int64), K, tt.ravel())
+        return X[0] if tt.ndim == 0 else X
+
+    def _desired_at_steps(self, k: np.ndarray, K: int, t: np.ndarray | None = None) -> np.ndarray:
+        phase = k % K
+        if np.any(phase):
+            one = self.periodic_samples if K == self.steps_per_period else _periodic_part(self, _sample(self, K), K)
+            periodic = one[:-1].copy()
+            periodic[0] = self.X0
+            X = periodic[phase]
+        else:  # period starts only: no sampling needed
+            X = np.tile(self.X0, (k.size, 1))
+        if self.is_moving:
+            times = k * (self.period / K) if t is None else t
+            X[:, 0:3] += self.velocity * times[:, None]
+        return X
 
     def trajectory_error(self, t: np.ndarray, X: np.ndarray, *, steps_per_period: int | None = None) -> np.ndarray:
         """The weighted error ``||X(t) - X_d(t)||_W`` of a trajectory against this orbit at every
-        recorded time, with the orbit taken at the same phase (``X_d(t)`` is the orbit's state at
-        ``t mod T``, from :meth:`reference_states`), not only at period starts.
+        recorded time, with the orbit taken at the same phase and translation (``X_d(t)`` from
+        :meth:`desired_state`), not only at period starts.
 
         Args:
             t: times [s] (N,) of a run that started at phase 0 at ``t = 0``, each on the CG4 grid
@@ -152,25 +214,48 @@ class HoverOrbit:
         from .tracking import weighted_error_norm
 
         K = int(steps_per_period or self.steps_per_period)
-        steps = np.asarray(t, dtype=float) * K / self.period
-        k = np.rint(steps)
-        if steps.ndim != 1 or np.any(np.abs(steps - k) > 1e-6 * np.maximum(1.0, np.abs(steps))):
+        t = np.asarray(t, dtype=float)
+        if t.ndim != 1:
             raise ValueError(f"trajectory_error needs times (N,) on the grid of {K} steps per period")
         X = np.asarray(X, dtype=float)
-        if X.shape[-2:] != (steps.size, 18):
-            raise ValueError(f"trajectory_error: X must be (N, 18) with N = {steps.size} times, got shape {X.shape}")
-        reference = self.reference_states(K, periods=1)[k.astype(int) % K]
+        if X.shape[-2:] != (t.size, 18):
+            raise ValueError(f"trajectory_error: X must be (N, 18) with N = {t.size} times, got shape {X.shape}")
+        try:
+            reference = self.desired_state(t, steps_per_period=K)
+        except ValueError:
+            raise ValueError(f"trajectory_error needs times (N,) on the grid of {K} steps per period") from None
         return weighted_error_norm(X, reference, self.scales)
 
+    def normalised_error(self, t: Any, X: np.ndarray, *, steps_per_period: int | None = None) -> np.ndarray:
+        """The policy input ``tracking_error(X, X_d(t)) / PV`` (..., 12) of states ``X`` at times ``t``
+        (:meth:`desired_state`)."""
+        from .tracking import normalised_error
+
+        return normalised_error(X, self.desired_state(t, steps_per_period=steps_per_period), self.scales)
+
+    def closure(self, steps_per_period: int | None = None) -> float:
+        """Weighted closure ``||X(T) - X_d(T)||_W`` of one period simulated from ``X0`` at
+        ``steps_per_period`` CG4 steps (default the orbit's), the translation ``v T`` removed."""
+        from .tracking import weighted_error_norm
+
+        K = int(steps_per_period or self.steps_per_period)
+        X_T = self.samples.X[-1] if K == self.steps_per_period else _sample(self, K)[-1]
+        return float(weighted_error_norm(X_T, self._desired_at_steps(np.array([K]), K)[0], self.scales))
+
     def fingerprint(self) -> dict[str, Any]:
-        """What identifies the orbit in saved artefacts (variant, frequency, X0, PV)."""
-        return {
+        """What identifies the orbit in saved artefacts (variant, frequency, X0, PV; the velocity and
+        wind when not zero, so a hover's fingerprint is the one artefacts stored before orbits moved)."""
+        out = {
             "variant": self.variant,
             "abdomen": self.abdomen,
             "frequency": self.frequency,
             "X0": self.X0.tolist(),
             "scales": self.scales.tolist(),
         }
+        for name in ("velocity", "wind"):
+            if np.any(getattr(self, name) != 0):
+                out[name] = getattr(self, name).tolist()
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         """The orbit file content."""
@@ -179,7 +264,8 @@ class HoverOrbit:
             "format_version": ORBIT_FORMAT_VERSION,
             "variant": self.variant,
             "model": {"variant": self.variant, "mechanics": MECHANICS[self.variant], "abdomen": self.abdomen,
-                      "wind": [0.0, 0.0, 0.0], "morphology": self.morphology.to_dict()},
+                      "wind": self.wind.tolist(), "morphology": self.morphology.to_dict()},
+            "velocity": self.velocity.tolist(),
             "kinematics": self.kinematics.to_dict(),
             "frequency": self.frequency,
             "X0": self.X0.tolist(),
@@ -226,6 +312,36 @@ def describe_orbit_mismatch(stored: dict[str, Any], given: dict[str, Any]) -> st
     return text
 
 
+#: The name of the orbit class now that orbits move; ``HoverOrbit`` stays its name in the code base.
+Orbit = HoverOrbit
+
+
+def three_numbers(value: Any, name: str) -> np.ndarray:
+    """``value`` as a read-only 3-vector [m/s] (None is zeros); ``ValueError`` (one line) unless it is
+    three finite numbers."""
+    if value is None:
+        out = np.zeros(3)
+    else:
+        try:
+            out = np.array(value, dtype=float)
+        except (TypeError, ValueError):
+            out = None
+        if out is None or out.shape != (3,) or not np.all(np.isfinite(out)):
+            raise ValueError(f"{name} must be three finite numbers [m/s], got {value!r}")
+    out = out + 0.0  # no negative zeros
+    out.setflags(write=False)
+    return out
+
+
+def _periodic_part(orbit: HoverOrbit, X: np.ndarray, K: int) -> np.ndarray:
+    """Sampled states (K+1, 18) on the grid ``k T / K`` with the translation ``v t_k`` removed."""
+    if not orbit.is_moving:
+        return X
+    out = np.array(X, dtype=float)
+    out[:, 0:3] -= orbit.velocity * (np.arange(out.shape[0]) * (orbit.period / K))[:, None]
+    return out
+
+
 def _sample(orbit: HoverOrbit, K: int) -> np.ndarray:
     from .integrators import simulate_model
 
@@ -248,9 +364,14 @@ def load_orbit(path: str | os.PathLike[str]) -> HoverOrbit:
     Raises ``ValueError`` naming the file for unreadable, corrupt or incomplete content.
     """
     p = Path(path)
-    data = read_json_file(p, "orbit file")
+    return orbit_from_dict(read_json_file(p, "orbit file"), f"orbit file {p}", str(p))
+
+
+def orbit_from_dict(data: Any, what: str, source: str = "") -> HoverOrbit:
+    """The orbit of an orbit file's content ``data`` (this project's format or the reference
+    hover-orbit JSON); ``ValueError`` ``"{what} is invalid: ..."`` for bad content."""
     if not isinstance(data, dict):
-        raise ValueError(f"orbit file {p} does not hold a JSON object")
+        raise ValueError(f"{what} does not hold a JSON object")
     try:
         if data.get("format") == ORBIT_FORMAT:
             if int(data.get("format_version", 0)) > ORBIT_FORMAT_VERSION:
@@ -260,7 +381,9 @@ def load_orbit(path: str | os.PathLike[str]) -> HoverOrbit:
                 raise ValueError(f"variant {data['variant']!r} is not one of {', '.join(VARIANTS)}")
             if m["variant"] != data["variant"]:
                 raise ValueError("model.variant and variant disagree")
-            _check_still_air(m.get("wind", [0.0, 0.0, 0.0]))
+            wind = m.get("wind", [0.0, 0.0, 0.0])
+            if "velocity" not in data:  # written before orbits moved: a hover in still air
+                _check_still_air(wind)
             mech = m.get("mechanics")
             if mech != MECHANICS[data["variant"]]:
                 raise ValueError(
@@ -278,18 +401,20 @@ def load_orbit(path: str | os.PathLike[str]) -> HoverOrbit:
                 scales=np.asarray(data["perturbation_scales"], dtype=float),
                 steps_per_period=data.get("steps_per_period", 100),
                 info=info,
+                velocity=data.get("velocity"),
+                wind=wind,
             )
         if "wing_kinematics" in data and "morphology" in data and "X0" in data:
-            return _from_reference_json(data, str(p))
+            return _from_reference_json(data, source)
         raise ValueError("it is neither an fwuav orbit file nor a reference hover-orbit JSON")
     except (KeyError, TypeError, ValueError) as err:
         msg = f"missing field {err}" if isinstance(err, KeyError) else str(err)
-        raise ValueError(f"orbit file {p} is invalid: {msg}") from None
+        raise ValueError(f"{what} is invalid: {msg}") from None
 
 
 def _check_still_air(wind: Any) -> None:
-    """An orbit is periodic in still air: its file's ``model.wind`` must be three zeros (a model
-    with wind is made by ``orbit.model(wind=...)``, not stored in the orbit)."""
+    """A file without ``velocity`` holds a hover in still air: its ``model.wind`` must be three zeros
+    (a model with wind is made by ``orbit.model(wind=...)``; an orbit in wind records its velocity)."""
     try:
         w = np.asarray(wind, dtype=float)
     except (TypeError, ValueError):
@@ -302,7 +427,7 @@ def _check_still_air(wind: Any) -> None:
 
 
 _CORE_KEYS = {"format", "format_version", "variant", "model", "kinematics", "frequency", "X0",
-              "perturbation_scales", "steps_per_period"}  # fmt: skip
+              "perturbation_scales", "steps_per_period", "velocity"}  # fmt: skip
 
 
 def save_orbit(orbit: HoverOrbit, path: str | os.PathLike[str]) -> Path:
@@ -339,9 +464,15 @@ def packaged_orbit_path(variant: str) -> Path:
     return shipped_orbit_path(DEFAULT_ORBITS[variant])
 
 
-def shipped_orbit(name: str) -> HoverOrbit:
-    """A shipped orbit by name (:data:`SHIPPED_ORBITS`)."""
-    return load_orbit(shipped_orbit_path(name))
+def shipped_orbit(name: str, *, velocity: Any = None, wind: Any = None) -> HoverOrbit:
+    """A shipped orbit by name (:data:`SHIPPED_ORBITS`); with ``velocity`` and/or ``wind`` [m/s], the
+    member of its shipped families flying at that mean velocity in that steady wind
+    (:func:`fwuav_drake.orbit_families.family_orbit`; ``name`` may then also be a variant)."""
+    if velocity is None and wind is None:
+        return load_orbit(shipped_orbit_path(name))
+    from .orbit_families import family_orbit
+
+    return family_orbit(name, velocity=(0.0, 0.0, 0.0) if velocity is None else velocity, wind=wind)
 
 
 def default_orbit(variant: str = "consistent") -> HoverOrbit:

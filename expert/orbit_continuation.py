@@ -1,0 +1,257 @@
+"""Families of orbits by continuation in the mean velocity: each orbit starts from its neighbour.
+
+One member is one damped Gauss-Newton solve (:func:`expert.orbit_newton.newton_solve`, single
+shooting, the finder's box and linear inequalities) of the orbit problem at the member's velocity
+(:class:`expert.orbit_problem.OrbitProblem` ``velocity=``), started from the secant predictor
+``2 z_k - z_{k-1}`` of the two members before it (the neighbour itself for the first step). A
+step that does not converge is halved, down to ``min_step``; the family ends where even that
+fails. Its end record names what binds there (the variables at a bound and the active linear
+inequalities, at the last member and at the failed attempt) and re-tries the failed speed with
+those bounds widened, to say whether the bounds or the model end the family.
+
+A member is the periodic orbit nearest its neighbour (minimum-norm Newton steps in the variables
+scaled by their natural sizes), not the energy- or power-optimal one at that speed.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from fwuav_drake.orbit import HoverOrbit, three_numbers
+
+from .orbit_bounds import AMPLITUDE_LIMITS_DEG, default_bounds, linear_inequalities
+from .orbit_newton import NEWTON_FREE_VARIABLES, NewtonResult, newton_solve
+from .orbit_problem import OrbitProblem
+from .orbit_variables import VARIABLE_NAMES, initial_state_from_variables, kinematics_from_variables
+from .orbit_variables import variables_from_orbit
+
+__all__ = ["FamilyMember", "FamilyEnd", "OrbitFamily", "solve_member", "continue_family", "member_record",
+           "CONTINUATION_TOLERANCE"]
+
+#: Newton's target on the max |scaled residual| of a member: far below the 1e-9 weighted closure
+#: every shipped member must meet.
+CONTINUATION_TOLERANCE = 1e-11
+
+
+@dataclass
+class FamilyMember:
+    """One converged orbit of a family and how it was found."""
+
+    orbit: HoverOrbit
+    speed: float
+    newton: NewtonResult
+    cpu_s: float
+    at_bounds: list[str]
+    active_inequalities: list[str]
+
+
+@dataclass
+class FamilyEnd:
+    """Why a family stopped before its last requested speed (``None`` fields when it did not)."""
+
+    speed_failed: float
+    residual: float
+    at_bounds_last: list[str]
+    at_bounds_failed: list[str]
+    inequalities_failed: list[str]
+    widened: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"speed_failed_m_s": self.speed_failed, "max_scaled_residual": self.residual,
+                "at_bounds_last_member": self.at_bounds_last, "at_bounds_failed_attempt": self.at_bounds_failed,
+                "active_inequalities_failed_attempt": self.inequalities_failed, "widened_bounds": self.widened}
+
+
+@dataclass
+class OrbitFamily:
+    """Members in order of speed along ``direction`` and, if it ended early, its end record."""
+
+    variant: str
+    direction: np.ndarray
+    members: list[FamilyMember]
+    end: FamilyEnd | None
+
+
+def _binding(z: np.ndarray, lower: np.ndarray, upper: np.ndarray, b: np.ndarray) -> tuple[list[str], list[str]]:
+    at = [VARIABLE_NAMES[i] + ("=lower" if z[i] <= lower[i] + 1e-9 else "=upper")
+          for i in range(20) if z[i] <= lower[i] + 1e-9 or z[i] >= upper[i] - 1e-9]
+    A, _, names = linear_inequalities()
+    act = [names[i] for i in np.flatnonzero(A @ z - b > -1e-9)]
+    return at, act
+
+
+def solve_member(start: HoverOrbit, z_guess: np.ndarray, velocity: Any, *, wind: Any = None,
+                 bounds: tuple[np.ndarray, np.ndarray] | None = None, inequality_b: np.ndarray | None = None,
+                 tol: float = CONTINUATION_TOLERANCE, max_iterations: int = 30,
+                 free: Sequence[str] | None = NEWTON_FREE_VARIABLES, log: Callable[[str], None] | None = None,
+                 ) -> tuple[NewtonResult, OrbitProblem]:
+    """Newton on the orbit problem of ``start``'s variant/morphology at ``velocity`` (and ``wind``)
+    from the 20 variables ``z_guess``; ``bounds`` default to the finder's box, ``inequality_b`` to
+    the finder's limits."""
+    problem = OrbitProblem(variant=start.variant, abdomen=start.abdomen, morphology=start.morphology, nodes=1,
+                           objective="none", psi_N=float(start.kinematics.psi_N), velocity=velocity, wind=wind)
+    lower, upper = default_bounds() if bounds is None else bounds
+    A, b, _ = linear_inequalities()
+    b = b if inequality_b is None else inequality_b
+    for held in problem.fixed_variables():
+        i = VARIABLE_NAMES.index(held)
+        lower, upper = lower.copy(), upper.copy()
+        lower[i] = upper[i] = z_guess[i]
+    guess = np.clip(z_guess, lower, upper)
+    res = newton_solve(problem, guess, lower=lower, upper=upper, free=free, tol=tol, max_iterations=max_iterations,
+                       inequalities=(A, b), log=log)
+    return res, problem
+
+
+def _orbit_from(start: HoverOrbit, z: np.ndarray, velocity: np.ndarray, wind: np.ndarray,
+                info: dict[str, Any]) -> HoverOrbit:
+    return HoverOrbit(variant=start.variant, kinematics=kinematics_from_variables(z, float(start.kinematics.psi_N)),
+                      X0=initial_state_from_variables(z), morphology=start.morphology, abdomen=start.abdomen,
+                      steps_per_period=start.steps_per_period, info=info, velocity=velocity, wind=wind)
+
+
+def continue_family(start: HoverOrbit, direction: Any, speeds: Sequence[float], *, wind: Any = None,
+                    origin: Any = None, max_step: float = 0.1, min_step: float = 0.0125, widen_fraction: float = 0.25,
+                    log: Callable[[str], None] | None = None) -> OrbitFamily:
+    """Continue ``start`` (an orbit at speed ``speeds[0]`` along ``direction``) through ``speeds``.
+
+    Args:
+        start: the first member (e.g. the shipped hover orbit, speed 0).
+        direction: unit 3-vector of the mean velocity (e.g. ``(1, 0, 0)`` forward, ``(0, 0, -1)``
+            climb: the inertial z axis points down).
+        speeds: increasing speeds [m/s] to reach, ``speeds[0]`` the start's; consecutive ones more than
+            ``max_step`` apart are bridged by intermediate members (kept in the family).
+        wind: steady wind of every member (default still air).
+        origin: the velocity at speed 0 [m/s] (default 0): member velocities are ``origin + s direction``.
+        min_step: the smallest step tried before the family is declared ended.
+        widen_fraction: at the end, the bounds active there are widened by this fraction of their
+            range (an active amplitude inequality by ``widen_fraction`` of its limit) and the failed
+            speed tried once more.
+    """
+    d = three_numbers(direction, "family direction")
+    if not np.isclose(np.linalg.norm(d), 1.0):
+        raise ValueError(f"family direction must be a unit vector, got {d.tolist()}")
+    w = three_numbers(wind, "wind")
+    o = three_numbers(origin, "family origin velocity")
+    say = log or (lambda s: None)
+    lower, upper = default_bounds()
+    _, b, _ = linear_inequalities()
+    z = variables_from_orbit(start.kinematics, start.X0)
+    members = [FamilyMember(orbit=start, speed=float(speeds[0]), newton=None, cpu_s=0.0,  # type: ignore[arg-type]
+                            at_bounds=_binding(z, lower, upper, b)[0], active_inequalities=_binding(z, lower, upper, b)[1])]
+    zs, s_now, end = [(float(speeds[0]), z)], float(speeds[0]), None
+    for target in speeds[1:]:
+        step = min(max_step, target - s_now)
+        while s_now < target - 1e-12:
+            s_try = min(s_now + step, target)
+            (s1, z1), (s0, z0) = zs[-1], zs[-2] if len(zs) > 1 else zs[-1]
+            guess = z1 if len(zs) == 1 else z1 + (z1 - z0) * (s_try - s1) / (s1 - s0)
+            t0 = time.process_time()
+            res, _ = solve_member(start, guess, o + s_try * d, wind=w)
+            if not res.converged and s_try - s_now <= 2 * min_step + 1e-12:  # last resort: free all 20
+                res, _ = solve_member(start, guess, o + s_try * d, wind=w, free=None)
+            cpu = time.process_time() - t0
+            if not res.converged:
+                at_f, ineq_f = _binding(res.x, lower, upper, b)
+                say(f"speed {s_try:.4f}: {res.message} ({cpu:.1f} s CPU); bounds {at_f}, inequalities {ineq_f}")
+                if (s_try - s_now) / 2 >= min_step - 1e-12:
+                    step = (s_try - s_now) / 2
+                    continue
+                end = FamilyEnd(speed_failed=s_try, residual=float(res.history[-1]), at_bounds_last=members[-1].at_bounds,
+                                at_bounds_failed=at_f, inequalities_failed=ineq_f)
+                end.widened = _widened_retry(start, guess, o + s_try * d, w, res, widen_fraction, say)
+                return OrbitFamily(variant=start.variant, direction=d, members=members, end=end)
+            at, ineq = _binding(res.x, lower, upper, b)
+            orbit = _orbit_from(start, res.x, o + s_try * d, w, {"provenance": (
+                f"continuation from the {start.variant} orbit at {s1:.4f} m/s along {d.tolist()} (expert.orbit_continuation)")})
+            members.append(FamilyMember(orbit=orbit, speed=s_try, newton=res, cpu_s=cpu, at_bounds=at,
+                                        active_inequalities=ineq))
+            say(f"speed {s_try:.4f}: converged in {res.iterations} iterations, max|r| {res.history[-1]:.1e}, "
+                f"{cpu:.2f} s CPU; f {res.x[17]:.3f} Hz; at bounds {at}; inequalities {ineq}")
+            zs.append((s_try, res.x))
+            s_now = s_try
+            step = min(max_step, 2 * step)
+    return OrbitFamily(variant=start.variant, direction=d, members=members, end=end)
+
+
+def _widened_retry(start: HoverOrbit, guess: np.ndarray, velocity: np.ndarray, wind: np.ndarray, failed: NewtonResult,
+                   fraction: float, say: Callable[[str], None]) -> dict[str, Any]:
+    """Try the failed speed again with the bounds and inequalities active at the failed attempt widened."""
+    lower, upper = default_bounds()
+    A, b, names = linear_inequalities()
+    at, ineq = _binding(failed.x, lower, upper, b)
+    lo, up, bw = lower.copy(), upper.copy(), b.copy()
+    for item in at:
+        name, side = item.split("=")
+        i = VARIABLE_NAMES.index(name)
+        span = fraction * (upper[i] - lower[i])
+        if side == "lower":
+            lo[i] -= span
+        else:
+            up[i] += span
+    for item in ineq:
+        bw[names.index(item)] *= 1.0 + fraction
+    if not at and not ineq:
+        return {"widened": [], "converged": None,
+                "note": "nothing was at a bound or limit at the failed attempt: widening has nothing to move"}
+    res, _ = solve_member(start, guess, velocity, wind=wind, bounds=(lo, up), inequality_b=bw)
+    out = {"widened": at + ineq, "fraction_of_range": fraction, "converged": bool(res.converged),
+           "max_scaled_residual": float(res.history[-1])}
+    say(f"widened {at + ineq} by {fraction:g}: {res.message}")
+    return out
+
+
+def member_record(member: FamilyMember) -> dict[str, Any]:
+    """What a family file keeps of a member beside its orbit: closure, Floquet multipliers, mean
+    aerodynamic power, body pitch, the solve's CPU time and what binds."""
+    from .floquet import floquet_analysis
+
+    orbit = member.orbit
+    fl = floquet_analysis(orbit).to_dict()
+    fl.pop("monodromy")
+    z = variables_from_orbit(orbit.kinematics, orbit.X0)
+    power = OrbitProblem(variant=orbit.variant, abdomen=orbit.abdomen, morphology=orbit.morphology, nodes=1,
+                         objective="power", psi_N=float(orbit.kinematics.psi_N), velocity=orbit.velocity,
+                         wind=orbit.wind).evaluate(z, derivatives=False)
+    return {
+        "speed_m_s": member.speed,
+        "closure_weighted": orbit.closure(100),
+        "max_scaled_residual": float(np.max(np.abs(power.residual))),
+        "mean_aerodynamic_power_W": float(power.objective),
+        "body_pitch_deg": float(np.degrees(z[VARIABLE_NAMES.index("theta_B0")])),
+        "floquet": fl,
+        "cpu_s": round(member.cpu_s, 3),
+        "newton_iterations": None if member.newton is None else member.newton.iterations,
+        "at_bounds": member.at_bounds,
+        "active_inequalities": member.active_inequalities,
+        "amplitude_limits_deg": {f"|{o}| + {a}": lim for a, o, lim in AMPLITUDE_LIMITS_DEG},
+    }
+
+
+def family_content(family: OrbitFamily, name: str) -> dict[str, Any]:
+    """The family file's content (:mod:`fwuav_drake.orbit_families`), hashes included."""
+    from fwuav_drake.orbit_families import FAMILY_FORMAT, content_hash
+
+    members = []
+    for m in family.members:
+        entry = {"orbit": m.orbit.to_dict(), "record": member_record(m)}
+        entry["sha256"] = content_hash(entry)
+        members.append(entry)
+    end = None
+    if family.end is not None:
+        e = family.end
+        binds = e.at_bounds_failed + e.inequalities_failed
+        wid = e.widened
+        moved = ("nothing to widen" if wid.get("converged") is None else
+                 f"widened by {wid['fraction_of_range']:g} of their range it {'converges' if wid['converged'] else 'still fails'}")
+        end = {**e.to_dict(), "summary": (f"Newton fails at {e.speed_failed:.4g} m/s (max |scaled residual| {e.residual:.1e}) "
+                                          f"with {', '.join(binds) if binds else 'no bound or limit active'}; {moved}")}
+    body = {"format": FAMILY_FORMAT, "format_version": 1, "name": name, "variant": family.variant,
+            "direction": family.direction.tolist(), "wind": [0.0, 0.0, 0.0],
+            "method": "continuation by damped Gauss-Newton (expert.orbit_continuation), secant predictor, steps <= 0.1 m/s",
+            "members": members, "end": end}
+    body["sha256"] = content_hash(body)
+    return body
