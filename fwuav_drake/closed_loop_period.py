@@ -31,7 +31,7 @@ result does not depend on the others.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -202,8 +202,9 @@ def advance_period(
     *,
     period_index: int,
     settings: PeriodSettings,
-    reference_state: np.ndarray,
-    scales: np.ndarray,
+    reference_state: np.ndarray | None = None,
+    scales: np.ndarray | None = None,
+    orbit: Any = None,
     slopes: np.ndarray | None = None,
     policy: SlopePolicy | None = None,
     noise_seeds: Sequence[int] | None = None,
@@ -218,7 +219,11 @@ def advance_period(
         deviation: ``Delta`` at the period start (B,6) [rad] (zeros at ``t = 0``).
         period_index: ``k``, the period's index since ``t = 0`` (selects the noise of the period).
         settings: post-processing, integration, divergence and noise settings.
-        reference_state: ``X_d`` (18,), the orbit's phase-0 state; scales: ``PV`` (12,).
+        reference_state: ``X_d`` (18,), a hover orbit's phase-0 state; scales: ``PV`` (12,).
+        orbit: instead of ``reference_state`` and ``scales``: the orbit tracked (a
+            :class:`~fwuav_drake.orbit.HoverOrbit`); the policy sees the error against its desired
+            state at the period start, ``orbit.desired_state(k T)``, and divergence is judged against
+            ``orbit.desired_state((k + 1) T)`` (the position advancing at the orbit's velocity).
         slopes: the raw slopes (B,60) [rad/s]; give exactly one of ``slopes`` and ``policy``.
         policy: a slope policy, called once on the batch of measured inputs.
         noise_seeds: one noise stream seed per row (needed when ``settings.noise`` is set).
@@ -238,6 +243,15 @@ def advance_period(
         raise ValueError("give exactly one of slopes and policy")
     K = int(settings.steps_per_period)
     k = int(period_index)
+    if orbit is not None:
+        if reference_state is not None or scales is not None:
+            raise ValueError("give either orbit or reference_state and scales, not both")
+        reference_state, reference_end = orbit.desired_state(k * orbit.period), orbit.desired_state((k + 1) * orbit.period)
+        scales = orbit.scales
+    elif reference_state is None or scales is None:
+        raise ValueError("give the orbit tracked (orbit=) or its reference_state and scales")
+    else:
+        reference_end = reference_state
     if settings.noise is not None and policy is None:
         raise ValueError("measurement noise acts on the policy input: it needs a policy, not given slopes")
     if settings.noise is not None and noise_seeds is None:
@@ -271,7 +285,7 @@ def advance_period(
                      method=settings.method, record_every=K if record_every is None else int(record_every),
                      validate=False)  # fmt: skip
     Xn = traj.X[:, -1, :]
-    e, st = divergence_status(Xn, reference_state, scales, settings.divergence_threshold)
+    e, st = divergence_status(Xn, reference_end, scales, settings.divergence_threshold)
     sel = slice(None) if rows is None else rows
     X_end[sel], d_end[sel], applied[sel], clipped[sel], error[sel], status[sel] = Xn, d_next, u, active, e, st
     return PeriodOutcome(X=X_end, deviation=d_end, raw_slopes=raw, applied_slopes=applied, clipped=clipped,

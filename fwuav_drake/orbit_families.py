@@ -35,7 +35,7 @@ from .so3 import rot_z
 from .state import pack_state, unpack_state
 
 __all__ = ["FAMILY_FORMAT", "FAMILY_DIRECTIONS", "family_path", "load_family", "family_orbit", "content_hash",
-           "turned_orbit", "in_wind", "SPEED_TOLERANCE"]
+           "turned_orbit", "in_wind", "SPEED_TOLERANCE", "start_orbit_name"]
 
 FAMILY_FORMAT = "fwuav-orbit-family"
 #: The shipped families and the unit direction of their (still-air) mean velocity.
@@ -49,7 +49,7 @@ def content_hash(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
-def _start_name(name: str) -> str:
+def start_orbit_name(name: str) -> str:
     """The shipped hover orbit a family starts from: a :data:`SHIPPED_ORBITS` name, or a variant
     (its default orbit)."""
     name = DEFAULT_ORBITS.get(name, name)
@@ -63,7 +63,7 @@ def family_path(name: str, family: str) -> Path:
     """Path of the shipped family ``family`` (:data:`FAMILY_DIRECTIONS`) of the shipped orbit (or variant) ``name``."""
     if family not in FAMILY_DIRECTIONS:
         raise ValueError(f"no orbit family is named {family!r}; expected one of {sorted(FAMILY_DIRECTIONS)}")
-    start = _start_name(name)
+    start = start_orbit_name(name)
     return Path(str(resources.files("fwuav_drake.data").joinpath("orbits", "families", f"{start}_{family}.json")))
 
 
@@ -76,12 +76,12 @@ def load_family(path: str | Path) -> dict[str, Any]:
     if not isinstance(data, dict) or data.get("format") != FAMILY_FORMAT:
         raise ValueError(f"{what} is not an {FAMILY_FORMAT} file")
     try:
-        body = {k: v for k, v in data.items() if k != "sha256"}
-        if content_hash(body) != data["sha256"]:
-            raise ValueError("its content does not match its sha256 (tampered or corrupt)")
         for i, m in enumerate(data["members"]):
             if content_hash({"orbit": m["orbit"], "record": m["record"]}) != m["sha256"]:
                 raise ValueError(f"member {i} does not match its sha256 (tampered or corrupt)")
+        body = {k: v for k, v in data.items() if k != "sha256"}
+        if content_hash(body) != data["sha256"]:
+            raise ValueError("its content does not match its sha256 (tampered or corrupt)")
     except (KeyError, TypeError) as err:
         raise ValueError(f"{what} is invalid: missing field {err}") from None
     except ValueError as err:
@@ -123,7 +123,7 @@ def family_orbit(name: str, *, velocity: Any, wind: Any = None) -> HoverOrbit:
     the shipped family, or a family file that fails its hash check."""
     v = three_numbers(velocity, "velocity")
     w = three_numbers(wind, "wind")
-    start = _start_name(name)
+    start = start_orbit_name(name)
     a = v - w
     horizontal, vertical = float(np.hypot(a[0], a[1])), float(a[2])
     if horizontal <= SPEED_TOLERANCE and abs(vertical) <= SPEED_TOLERANCE:
@@ -145,4 +145,5 @@ def family_orbit(name: str, *, velocity: Any, wind: Any = None) -> HoverOrbit:
     orbit = orbit_from_dict(data["members"][i]["orbit"], f"member {i} of orbit family file {path}")
     orbit = _changed(orbit, orbit.X0, orbit.velocity, orbit.wind, family=f"{start}_{family}", family_member=i)
     heading = float(np.arctan2(a[1], a[0])) if family == "forward" else 0.0
-    return in_wind(turned_orbit(orbit, heading), w)
+    moved = in_wind(turned_orbit(orbit, heading), w)
+    return _changed(moved, moved.X0, v, w)  # v and w as asked, not their rotated round-off

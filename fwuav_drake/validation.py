@@ -82,3 +82,20 @@ def float_flag(*, minimum: float | None = None, maximum: float | None = None,
 def seed_flag() -> Callable[[str], int]:
     """An ``argparse`` type for seeds: an integer in ``[0, SEED_MAX]``."""
     return int_flag(minimum=0, maximum=SEED_MAX)
+
+
+def vector3_flag() -> Callable[[str], tuple[float, float, float]]:
+    """An ``argparse`` type: three finite numbers ``X,Y,Z`` (e.g. a velocity or wind [m/s])."""
+
+    def parse(text: str) -> tuple[float, float, float]:
+        parts = text.split(",")
+        try:
+            values = tuple(float(p) for p in parts)
+        except ValueError:
+            values = ()
+        if len(values) != 3 or not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"expected three finite numbers X,Y,Z, got {text!r}")
+        return values  # type: ignore[return-value]
+
+    parse.__name__ = "three numbers X,Y,Z"
+    return parse

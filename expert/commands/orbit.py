@@ -1,4 +1,4 @@
-"""``fwuav orbit solve|show|floquet``: find, plot and analyse periodic hover orbits."""
+"""``fwuav orbit solve|pick|family|show|floquet``: find, pick, continue, plot and analyse periodic orbits."""
 from __future__ import annotations
 
 import argparse
@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from fwuav_drake.fileio import strict_json
-from fwuav_drake.validation import float_flag, int_flag, seed_flag
+from fwuav_drake.validation import float_flag, int_flag, seed_flag, vector3_flag
 
 POSITIVE = float_flag(minimum=0.0, min_exclusive=True)
 
@@ -28,9 +28,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--solver", choices=("snopt", "ipopt", "newton"), default="snopt")
     s.add_argument("--formulation", choices=("single", "multiple"), default="multiple")
     s.add_argument("--nodes", type=int_flag(minimum=1), default=10, help="shooting nodes per period for --formulation multiple")
-    s.add_argument("--objective", choices=("energy", "power", "none"), default="energy",
-                   help="energy: the reference's 1e3 int|dE/dt| + 1e4 int|E| (default); power: mean "
-                        "aerodynamic power of the wings")  # fmt: skip
+    s.add_argument("--objective", choices=("energy", "power", "none"), default=None,
+                   help="energy: the reference's 1e3 int|dE/dt| + 1e4 int|E| (default for a hover); power: mean "
+                        "aerodynamic power of the wings (default when --velocity or --wind is given)")  # fmt: skip
+    s.add_argument("--velocity", type=vector3_flag(), default=None, metavar="VX,VY,VZ",
+                   help="mean inertial velocity [m/s]: x(T) = x(0) + v T (default 0, a hover; e3 points down)")
+    s.add_argument("--wind", type=vector3_flag(), default=None, metavar="WX,WY,WZ",
+                   help="steady inertial wind [m/s] the orbit is periodic in (default still air)")
     s.add_argument("--steps-per-period", type=int_flag(minimum=1, maximum=100_000), default=100)
     s.add_argument("--tolerance", type=POSITIVE, default=1e-8, help="max |scaled residual| (default 1e-8)")
     s.add_argument("--max-iterations", type=int_flag(minimum=1), default=60, help="major iteration limit")
@@ -55,6 +59,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     sh.add_argument("path", help="orbit file")
     sh.add_argument("--out", default=None, help="PNG path (default: next to the orbit file)")
     sh.set_defaults(func=run_show)
+
+    pk = osub.add_parser("pick", help="write the shipped orbit flying at a velocity in a wind (shipped families)")
+    pk.add_argument("name", help="shipped orbit or variant: consistent, reference (= reference-cg4), reference-cg4")
+    pk.add_argument("--velocity", type=vector3_flag(), required=True, metavar="VX,VY,VZ", help="mean inertial velocity [m/s]")
+    pk.add_argument("--wind", type=vector3_flag(), default=None, metavar="WX,WY,WZ", help="steady wind [m/s] (default 0)")
+    pk.add_argument("--out", required=True, help="orbit file to write (JSON)")
+    pk.set_defaults(func=run_pick)
+
+    fa = osub.add_parser("family", help="continue an orbit in speed and write a family file (docs/orbits.md)")
+    fa.add_argument("name", help="shipped orbit or variant to start from (its hover orbit)")
+    fa.add_argument("--direction", choices=("forward", "climb", "descent"), required=True)
+    fa.add_argument("--max-speed", type=float_flag(minimum=0.0, maximum=5.0, min_exclusive=True), required=True,
+                    help="last speed [m/s]; members every 0.1 m/s (and smaller steps where needed)")
+    fa.add_argument("--out", required=True, help="family file to write (JSON)")
+    fa.set_defaults(func=run_family)
 
     fl = osub.add_parser("floquet", help="Floquet multipliers of the one-period map")
     fl.add_argument("path", help="orbit file")
@@ -90,8 +109,10 @@ def run_solve(args: argparse.Namespace) -> int:
             raise ValueError(f"--solver-option needs NAME=VALUE, got {item!r}")
         k, v = item.split("=", 1)
         extra[k.strip()] = _parse_value(v.strip())
+    moving = args.velocity is not None or args.wind is not None
+    objective = args.objective or ("power" if moving else "energy")
     opts = OrbitSolveOptions(solver=args.solver, formulation=args.formulation, nodes=args.nodes,
-                             objective=args.objective, steps_per_period=args.steps_per_period,
+                             objective=objective, steps_per_period=args.steps_per_period,
                              tolerance=args.tolerance, max_iterations=args.max_iterations,
                              optimality_tolerance=args.optimality_tolerance,
                              feasibility_tolerance=args.feasibility_tolerance,
@@ -105,7 +126,8 @@ def run_solve(args: argparse.Namespace) -> int:
         guess = perturbed_guess(variables_from_orbit(init.kinematics, init.X0), args.perturb,
                                 np.random.default_rng(args.seed), *default_bounds())  # fmt: skip
     try:
-        sol = solve_orbit(init, variant=args.variant, options=opts, guess=guess)
+        sol = solve_orbit(init, variant=args.variant, options=opts, guess=guess, velocity=args.velocity,
+                          wind=args.wind)
     except OrbitSolveError as err:
         s = err.solution
         print(strict_json({"success": False, "status": s.status, "violated": s.violated,
@@ -135,7 +157,43 @@ def _with_info(orbit, **info):
     merged.update(info)
     return HoverOrbit(variant=orbit.variant, kinematics=orbit.kinematics, X0=orbit.X0, morphology=orbit.morphology,
                       abdomen=orbit.abdomen, scales=orbit.scales, steps_per_period=orbit.steps_per_period,
-                      info=merged)  # fmt: skip
+                      info=merged, velocity=orbit.velocity, wind=orbit.wind)  # fmt: skip
+
+
+def run_pick(args: argparse.Namespace) -> int:
+    from fwuav_drake.orbit import save_orbit, shipped_orbit
+
+    orbit = shipped_orbit(args.name, velocity=args.velocity, wind=args.wind)
+    out = save_orbit(orbit, args.out)
+    print(strict_json({"out": str(out), "variant": orbit.variant, "velocity": orbit.velocity.tolist(),
+                       "wind": orbit.wind.tolist(), "frequency_hz": orbit.frequency,
+                       "family": orbit.info.get("family"), "heading_deg": orbit.info.get("heading_deg", 0.0)}))
+    return 0
+
+
+def run_family(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+
+    from expert.orbit_continuation import continue_family, family_content
+
+    from fwuav_drake.fileio import atomic_write_text
+    from fwuav_drake.orbit import shipped_orbit
+    from fwuav_drake.orbit_families import FAMILY_DIRECTIONS, start_orbit_name
+
+    start = start_orbit_name(args.name)
+    speeds = np.round(np.arange(0.0, args.max_speed + 1e-9, 0.1), 10)
+    if speeds[-1] < args.max_speed - 1e-9:
+        speeds = np.append(speeds, args.max_speed)
+    family = continue_family(shipped_orbit(start), FAMILY_DIRECTIONS[args.direction], speeds,
+                             log=lambda s: print(s, file=sys.stderr, flush=True))
+    content = family_content(family, f"{start}_{args.direction}")
+    out = atomic_write_text(args.out, json.dumps(content, indent=0))
+    print(strict_json({"out": str(out), "members": len(content["members"]),
+                       "speeds": [m["record"]["speed_m_s"] for m in content["members"]],
+                       "end": content["end"] and content["end"]["summary"]}))
+    return 0
 
 
 def run_show(args: argparse.Namespace) -> int:
