@@ -65,3 +65,52 @@ def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
             out["cases"].append(row)
     out["load_average_at_end"] = [round(a, 2) for a in os.getloadavg()]
     return out
+
+
+def bench_orbit_family(args: argparse.Namespace) -> dict[str, Any]:
+    """Every member of the shipped families re-solved from its neighbours (the family's own predictor
+    and Newton), timed in CPU seconds of this process; ``--quick``: the consistent forward family
+    up to 0.5 m/s only. The baseline is one single-shooting value + Jacobian evaluation."""
+    from fwuav_drake.orbit import orbit_from_dict, shipped_orbit
+    from fwuav_drake.orbit_families import FAMILY_DIRECTIONS, family_path, load_family
+
+    from .orbit_continuation import secant_guess, solve_member
+    from .orbit_problem import OrbitProblem
+    from .orbit_variables import variables_from_orbit
+
+    quick = bool(getattr(args, "quick", False))
+    hover = shipped_orbit("consistent")
+    z_h = variables_from_orbit(hover.kinematics, hover.X0)
+    p = OrbitProblem(variant="consistent", morphology=hover.morphology)
+    p.evaluate(z_h + 1e-9)  # untimed: loads the compiled kernel
+    c = time.process_time()
+    p.evaluate(z_h)
+    c_eval = time.process_time() - c
+    out: dict[str, Any] = {"benchmark": "orbit-family", "cpu_count": os.cpu_count(),
+                           "load_average_1_5_15_min": [round(a, 2) for a in os.getloadavg()],
+                           "baseline_cpu_s": round(c_eval, 3), "families": []}
+    starts = ("consistent",) if quick else ("consistent", "reference-cg4")
+    for start in starts:
+        for family in (("forward",) if quick else tuple(FAMILY_DIRECTIONS)):
+            members = load_family(family_path(start, family))["members"]
+            orbits = [orbit_from_dict(m["orbit"], f"member {i}") for i, m in enumerate(members)]
+            if quick:
+                orbits = [o for o in orbits if np.linalg.norm(o.velocity) <= 0.5 + 1e-9]
+            zs = [(float(np.linalg.norm(o.velocity)), variables_from_orbit(o.kinematics, o.X0)) for o in orbits]
+            cpu, failed = [], []
+            for k in range(1, len(orbits)):
+                c = time.process_time()
+                res, _ = solve_member(orbits[0], secant_guess(zs[max(0, k - 2):k], zs[k][0]), orbits[k].velocity)
+                if not res.converged:  # the family's fallbacks
+                    res, _ = solve_member(orbits[0], secant_guess(zs[max(0, k - 2):k], zs[k][0]), orbits[k].velocity,
+                                          nodes=10)
+                cpu.append(time.process_time() - c)
+                if not res.converged:
+                    failed.append(zs[k][0])
+            out["families"].append({"family": f"{start}_{family}", "members_re_solved": len(cpu),
+                                    "cpu_s_median": round(float(np.median(cpu)), 3), "cpu_s_max": round(max(cpu), 3),
+                                    "cpu_s_each": [round(x, 3) for x in cpu], "not_converged_at_m_s": failed,
+                                    "max_over_baseline_eval": round(max(cpu) / c_eval, 1),
+                                    "meets_10_s_cpu_target": bool(max(cpu) <= 10.0)})
+    out["load_average_at_end"] = [round(a, 2) for a in os.getloadavg()]
+    return out

@@ -3,9 +3,10 @@
 One member is one damped Gauss-Newton solve (:func:`expert.orbit_newton.newton_solve`, single
 shooting, the finder's box and linear inequalities) of the orbit problem at the member's velocity
 (:class:`expert.orbit_problem.OrbitProblem` ``velocity=``), started from the secant predictor
-``2 z_k - z_{k-1}`` of the two members before it (the neighbour itself for the first step). A
-step that does not converge is halved, down to ``min_step``; the family ends where even that
-fails. Its end record names what binds there (the variables at a bound and the active linear
+through the two members before it (the neighbour itself for the first step). A step that does not
+converge is halved, down to ``min_step``; at the smallest steps Newton is tried again on 10-node
+multiple shooting (its central differences cross fewer jumps of the map per segment), then with
+all 20 variables free; the family ends where even that fails. Its end record names what binds there (the variables at a bound and the active linear
 inequalities, at the last member and at the failed attempt) and re-tries the failed speed with
 those bounds widened, to say whether the bounds or the model end the family.
 
@@ -29,6 +30,7 @@ from .orbit_variables import VARIABLE_NAMES, initial_state_from_variables, kinem
 from .orbit_variables import variables_from_orbit
 
 __all__ = ["FamilyMember", "FamilyEnd", "OrbitFamily", "solve_member", "continue_family", "member_record",
+           "secant_guess", "family_content",
            "CONTINUATION_TOLERANCE"]
 
 #: Newton's target on the max |scaled residual| of a member: far below the 1e-9 weighted closure
@@ -73,6 +75,7 @@ class OrbitFamily:
     direction: np.ndarray
     members: list[FamilyMember]
     end: FamilyEnd | None
+    requested: float = 0.0
 
 
 def _binding(z: np.ndarray, lower: np.ndarray, upper: np.ndarray, b: np.ndarray) -> tuple[list[str], list[str]]:
@@ -86,12 +89,12 @@ def _binding(z: np.ndarray, lower: np.ndarray, upper: np.ndarray, b: np.ndarray)
 def solve_member(start: HoverOrbit, z_guess: np.ndarray, velocity: Any, *, wind: Any = None,
                  bounds: tuple[np.ndarray, np.ndarray] | None = None, inequality_b: np.ndarray | None = None,
                  tol: float = CONTINUATION_TOLERANCE, max_iterations: int = 30,
-                 free: Sequence[str] | None = NEWTON_FREE_VARIABLES, log: Callable[[str], None] | None = None,
-                 ) -> tuple[NewtonResult, OrbitProblem]:
+                 free: Sequence[str] | None = NEWTON_FREE_VARIABLES, nodes: int = 1,
+                 log: Callable[[str], None] | None = None) -> tuple[NewtonResult, OrbitProblem]:
     """Newton on the orbit problem of ``start``'s variant/morphology at ``velocity`` (and ``wind``)
-    from the 20 variables ``z_guess``; ``bounds`` default to the finder's box, ``inequality_b`` to
-    the finder's limits."""
-    problem = OrbitProblem(variant=start.variant, abdomen=start.abdomen, morphology=start.morphology, nodes=1,
+    from the 20 variables ``z_guess`` (``nodes`` shooting nodes; the result's ``x[:20]`` are the
+    orbit variables); ``bounds`` default to the finder's box, ``inequality_b`` to the finder's limits."""
+    problem = OrbitProblem(variant=start.variant, abdomen=start.abdomen, morphology=start.morphology, nodes=nodes,
                            objective="none", psi_N=float(start.kinematics.psi_N), velocity=velocity, wind=wind)
     lower, upper = default_bounds() if bounds is None else bounds
     A, b, _ = linear_inequalities()
@@ -100,9 +103,18 @@ def solve_member(start: HoverOrbit, z_guess: np.ndarray, velocity: Any, *, wind:
         i = VARIABLE_NAMES.index(held)
         lower, upper = lower.copy(), upper.copy()
         lower[i] = upper[i] = z_guess[i]
-    guess = np.clip(z_guess, lower, upper)
-    res = newton_solve(problem, guess, lower=lower, upper=upper, free=free, tol=tol, max_iterations=max_iterations,
+    guess = problem.initial_guess(np.clip(z_guess, lower, upper))
+    lo, up = problem.bounds()
+    lo[:20], up[:20] = lower, upper
+    res = newton_solve(problem, guess, lower=lo, upper=up, free=free, tol=tol, max_iterations=max_iterations,
                        inequalities=(A, b), log=log)
+    if nodes > 1:  # the member is its orbit variables: judged by their single-shooting closure
+        single = OrbitProblem(variant=start.variant, abdomen=start.abdomen, morphology=start.morphology, nodes=1,
+                              objective="none", psi_N=float(start.kinematics.psi_N), velocity=velocity, wind=wind)
+        r = float(np.max(np.abs(single.evaluate(res.x[:20], derivatives=False).residual)))
+        res.x, res.converged = res.x[:20].copy(), bool(res.converged and r <= 100 * tol)
+        res.history.append(r)
+        res.message += f"; {nodes} nodes, single-shooting max|r| {r:.1e}"
     return res, problem
 
 
@@ -111,6 +123,16 @@ def _orbit_from(start: HoverOrbit, z: np.ndarray, velocity: np.ndarray, wind: np
     return HoverOrbit(variant=start.variant, kinematics=kinematics_from_variables(z, float(start.kinematics.psi_N)),
                       X0=initial_state_from_variables(z), morphology=start.morphology, abdomen=start.abdomen,
                       steps_per_period=start.steps_per_period, info=info, velocity=velocity, wind=wind)
+
+
+def secant_guess(previous: Sequence[tuple[float, np.ndarray]], speed: float) -> np.ndarray:
+    """The predictor of the member at ``speed`` from the ``(speed, z)`` of the members before it: the
+    line through the last two (the last one alone when it is the only one)."""
+    s1, z1 = previous[-1]
+    if len(previous) == 1:
+        return np.array(z1, dtype=float)
+    s0, z0 = previous[-2]
+    return z1 + (z1 - z0) * (speed - s1) / (s1 - s0)
 
 
 def continue_family(start: HoverOrbit, direction: Any, speeds: Sequence[float], *, wind: Any = None,
@@ -147,12 +169,14 @@ def continue_family(start: HoverOrbit, direction: Any, speeds: Sequence[float], 
         step = min(max_step, target - s_now)
         while s_now < target - 1e-12:
             s_try = min(s_now + step, target)
-            (s1, z1), (s0, z0) = zs[-1], zs[-2] if len(zs) > 1 else zs[-1]
-            guess = z1 if len(zs) == 1 else z1 + (z1 - z0) * (s_try - s1) / (s1 - s0)
+            guess = secant_guess(zs, s_try)
+            s1 = zs[-1][0]
             t0 = time.process_time()
             res, _ = solve_member(start, guess, o + s_try * d, wind=w)
-            if not res.converged and s_try - s_now <= 2 * min_step + 1e-12:  # last resort: free all 20
-                res, _ = solve_member(start, guess, o + s_try * d, wind=w, free=None)
+            if not res.converged and s_try - s_now <= 2 * min_step + 1e-12:  # last resorts: 10 nodes, all 20 free
+                res, _ = solve_member(start, guess, o + s_try * d, wind=w, nodes=10)
+                if not res.converged:
+                    res, _ = solve_member(start, guess, o + s_try * d, wind=w, free=None)
             cpu = time.process_time() - t0
             if not res.converged:
                 at_f, ineq_f = _binding(res.x, lower, upper, b)
@@ -163,7 +187,7 @@ def continue_family(start: HoverOrbit, direction: Any, speeds: Sequence[float], 
                 end = FamilyEnd(speed_failed=s_try, residual=float(res.history[-1]), at_bounds_last=members[-1].at_bounds,
                                 at_bounds_failed=at_f, inequalities_failed=ineq_f)
                 end.widened = _widened_retry(start, guess, o + s_try * d, w, res, widen_fraction, say)
-                return OrbitFamily(variant=start.variant, direction=d, members=members, end=end)
+                return OrbitFamily(variant=start.variant, direction=d, members=members, end=end, requested=float(speeds[-1]))
             at, ineq = _binding(res.x, lower, upper, b)
             orbit = _orbit_from(start, res.x, o + s_try * d, w, {"provenance": (
                 f"continuation from the {start.variant} orbit at {s1:.4f} m/s along {d.tolist()} (expert.orbit_continuation)")})
@@ -174,7 +198,7 @@ def continue_family(start: HoverOrbit, direction: Any, speeds: Sequence[float], 
             zs.append((s_try, res.x))
             s_now = s_try
             step = min(max_step, 2 * step)
-    return OrbitFamily(variant=start.variant, direction=d, members=members, end=end)
+    return OrbitFamily(variant=start.variant, direction=d, members=members, end=end, requested=float(speeds[-1]))
 
 
 def _widened_retry(start: HoverOrbit, guess: np.ndarray, velocity: np.ndarray, wind: np.ndarray, failed: NewtonResult,
@@ -242,16 +266,26 @@ def family_content(family: OrbitFamily, name: str) -> dict[str, Any]:
         members.append(entry)
     end = None
     if family.end is not None:
-        e = family.end
-        binds = e.at_bounds_failed + e.inequalities_failed
-        wid = e.widened
-        moved = ("nothing to widen" if wid.get("converged") is None else
-                 f"widened by {wid['fraction_of_range']:g} of their range it {'converges' if wid['converged'] else 'still fails'}")
-        end = {**e.to_dict(), "summary": (f"Newton fails at {e.speed_failed:.4g} m/s (max |scaled residual| {e.residual:.1e}) "
-                                          f"with {', '.join(binds) if binds else 'no bound or limit active'}; {moved}")}
+        end = family.end.to_dict()
+        end["summary"] = end_summary(end, members[-1]["record"])
     body = {"format": FAMILY_FORMAT, "format_version": 1, "name": name, "variant": family.variant,
             "direction": family.direction.tolist(), "wind": [0.0, 0.0, 0.0],
             "method": "continuation by damped Gauss-Newton (expert.orbit_continuation), secant predictor, steps <= 0.1 m/s",
             "members": members, "end": end}
     body["sha256"] = content_hash(body)
     return body
+
+
+def end_summary(end: dict[str, Any], last: dict[str, Any]) -> str:
+    """One sentence on where and why a family ends: the last member and what binds there, the failed
+    speed, and whether widening the bounds active there moved the end."""
+    binds = last["at_bounds"] + last["active_inequalities"]
+    wid = end["widened_bounds"]
+    if wid.get("converged") is None:
+        moved = "nothing was at a bound at the failed attempt (not a bound: the solver or the model)"
+    else:
+        moved = (f"with the bounds active at the failed attempt ({', '.join(wid['widened'])}) widened by "
+                 f"{wid['fraction_of_range']:g} of their range (limits by {wid['fraction_of_range']:g} of themselves) "
+                 f"it {'converges: the bounds end the family' if wid['converged'] else 'still fails'}")
+    return (f"last member {last['speed_m_s']:.4g} m/s, at {', '.join(binds) if binds else 'no bound'}; Newton fails at "
+            f"{end['speed_failed_m_s']:.4g} m/s (max |scaled residual| {end['max_scaled_residual']:.1e}); {moved}")

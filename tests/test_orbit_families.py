@@ -37,11 +37,11 @@ def test_every_member_closes_on_the_model_and_records_what_it_is(start, family):
         assert closure <= 1e-9
         assert m["record"]["closure_weighted"] == pytest.approx(closure, rel=1e-6, abs=1e-13)
         assert len(m["record"]["floquet"]["multiplier_moduli"]) == 12
-    reached = speeds[-1]
-    goal = 1.5 if family == "forward" else 0.5
-    if reached < goal - 1e-9:  # an early end is named and measured
+    reached, requested = speeds[-1], data["requested_to_m_s"]
+    assert reached >= (1.5 if family == "forward" else 0.5) - 1e-9  # the envelope
+    if reached < requested - 1e-9:  # an early end is named and measured
         end = data["end"]
-        assert end is not None and end["speed_failed_m_s"] > reached and end["summary"]
+        assert end is not None and reached < end["speed_failed_m_s"] <= requested and end["summary"]
         assert end["widened_bounds"]  # whether widening moves it was tried
     else:
         assert data["end"] is None
@@ -51,7 +51,7 @@ def test_forward_reaches_1p5_and_climb_0p5_on_both_variants():
     for start in STARTS:
         for family, goal in (("forward", 1.5), ("climb", 0.5)):
             speeds = [m["record"]["speed_m_s"] for m in load_family(family_path(start, family))["members"]]
-            assert speeds[-1] == pytest.approx(goal)
+            assert speeds[-1] >= goal - 1e-9 and np.isclose(speeds, goal).any()
 
 
 def test_recorded_floquet_multipliers_are_the_orbits():
@@ -79,7 +79,7 @@ def test_heading_turns_into_the_air_and_the_turned_orbit_is_an_orbit():
 
 def test_requests_outside_the_families_are_refused_by_name():
     with pytest.raises(ValueError, match="outside the shipped 'consistent' forward family"):
-        shipped_orbit("consistent", velocity=(1.6, 0.0, 0.0))
+        shipped_orbit("consistent", velocity=(2.5, 0.0, 0.0))
     with pytest.raises(ValueError, match="outside the shipped 'consistent' forward family"):
         shipped_orbit("consistent", velocity=(0.55, 0.0, 0.0))
     with pytest.raises(ValueError, match="both horizontal and vertical"):
@@ -117,7 +117,7 @@ def test_cli_refusals_are_one_line_exit_2_before_any_work(tmp_path, capsys, monk
         (["orbit", "pick", "consistent", "--velocity", "0.5,0", "--out", str(out)], "three finite numbers"),
         (["orbit", "pick", "consistent", "--velocity", "0.5,0,0", "--wind", "inf,0,0", "--out", str(out)],
          "three finite numbers"),
-        (["orbit", "pick", "consistent", "--velocity", "2,0,0", "--out", str(out)], "outside the shipped"),
+        (["orbit", "pick", "consistent", "--velocity", "2.5,0,0", "--out", str(out)], "outside the shipped"),
         (["orbit", "solve", "--velocity", "1,x,0", "--out", str(out)], "three finite numbers"),
     ]
     for argv, message in cases:
