@@ -143,32 +143,24 @@ def _progress_printer(verbose: int, log: list[str], t0: float) -> Callable[[Eval
     return show
 
 
-def solve_orbit(
-    init: HoverOrbit,
-    *,
-    variant: str | None = None,
-    options: OrbitSolveOptions | None = None,
-    guess: np.ndarray | None = None,
-    velocity: Any = None,
-    wind: Any = None,
-) -> OrbitSolution:
-    """Solve for a periodic orbit of ``variant`` (default: the initial orbit's) from ``init``:
-    :func:`prepare_orbit_program`, then :meth:`OrbitProgramSetup.solve`.
+def solve_orbit(init: HoverOrbit, **settings: Any) -> OrbitSolution:
+    """Solve for a periodic orbit from ``init``: ``prepare_orbit_program(init, **settings).solve()``.
 
-    Args:
-        init: orbit giving the initial guess (kinematics and ``X0``), the abdomen mode and, when its
-            variant is the target variant, the morphology.
+    Keyword arguments (those of :func:`prepare_orbit_program`):
+        variant: the model variant (default: the initial orbit's).
+        options: :class:`OrbitSolveOptions` (default: its defaults).
         guess: overrides the 20 orbit variables of ``init`` as the initial guess.
         velocity: mean inertial velocity ``v`` [m/s] of the orbit, ``x(T) = x(0) + v T`` (default 0:
             a hover).
         wind: steady inertial wind ``w`` [m/s] (default still air); the orbit is the one whose
             air-relative mean velocity is ``v - w``.
 
-    Returns the solution record with ``orbit`` set. Raises ``ValueError`` for bad input and
-    :class:`OrbitSolveError` if the solve does not end on a periodic orbit within tolerance.
+    ``init`` gives the initial guess (kinematics and ``X0``), the abdomen mode and, when its variant
+    is the target variant, the morphology. Returns the solution record with ``orbit`` set. Raises
+    ``ValueError`` for bad input and :class:`OrbitSolveError` if the solve does not end on a periodic
+    orbit within tolerance.
     """
-    return prepare_orbit_program(init, variant=variant, options=options, guess=guess, velocity=velocity,
-                                 wind=wind).solve()
+    return prepare_orbit_program(init, **settings).solve()
 
 
 def prepare_orbit_program(

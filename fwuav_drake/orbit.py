@@ -416,11 +416,9 @@ def _check_still_air(wind: Any) -> None:
     """A file without ``velocity`` holds a hover in still air: its ``model.wind`` must be three zeros
     (a model with wind is made by ``orbit.model(wind=...)``; an orbit in wind records its velocity)."""
     try:
-        w = np.asarray(wind, dtype=float)
-    except (TypeError, ValueError):
-        w = None
-    if w is None or w.shape != (3,) or not np.all(np.isfinite(w)):
-        raise ValueError(f"model.wind must be a finite 3-vector [m/s], got {wind!r}")
+        w = three_numbers(wind, "model.wind")
+    except ValueError:
+        raise ValueError(f"model.wind must be a finite 3-vector [m/s], got {wind!r}") from None
     if np.any(w != 0):
         raise ValueError(f"model.wind is {w.tolist()} m/s, but an orbit is a hover in still air (wind [0, 0, 0]); "
                          "apply wind to the model instead (HoverOrbit.model(wind=...))")

@@ -2,8 +2,7 @@
 converges, keeps the constraint through the polish, and is an orbit at 0.5 m/s."""
 from __future__ import annotations
 
-import importlib.util
-import sys
+import runpy
 from pathlib import Path
 
 import numpy as np
@@ -15,15 +14,8 @@ from fwuav_drake.orbit import default_orbit, shipped_orbit
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "orbit_with_pitch_bound.py"
 
 
-def _example():
-    spec = importlib.util.spec_from_file_location("orbit_with_pitch_bound", EXAMPLE)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    try:
-        spec.loader.exec_module(module)
-    finally:
-        sys.modules.pop(spec.name, None)
-    return module
+def _example() -> dict:
+    return runpy.run_path(str(EXAMPLE), run_name="orbit_with_pitch_bound")  # the example's names
 
 
 def test_the_setup_is_warm_started_and_names_orbit_variables():
@@ -44,7 +36,7 @@ def test_the_setup_is_warm_started_and_names_orbit_variables():
 
 @pytest.mark.slow
 def test_forward_flight_with_a_body_pitch_bound():
-    sol = _example().solve_pitch_bounded(30.0)
+    sol = _example()["solve_pitch_bounded"](30.0)
     free = shipped_orbit("consistent", velocity=(0.5, 0.0, 0.0))
     from expert.orbit_variables import VARIABLE_INDEX, variables_from_orbit
 
