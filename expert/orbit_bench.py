@@ -69,12 +69,12 @@ def bench_orbit(args: argparse.Namespace) -> dict[str, Any]:
 
 def bench_orbit_family(args: argparse.Namespace) -> dict[str, Any]:
     """Every member of the shipped families re-solved from its neighbours (the family's own predictor
-    and Newton), timed in CPU seconds of this process; ``--quick``: the consistent forward family
+    and Newton with its fallbacks, :func:`expert.orbit_continuation.solve_step`), timed in CPU seconds of this process; ``--quick``: the consistent forward family
     up to 0.5 m/s only. The baseline is one single-shooting value + Jacobian evaluation."""
     from fwuav_drake.orbit import orbit_from_dict, shipped_orbit
     from fwuav_drake.orbit_families import FAMILY_DIRECTIONS, family_path, load_family
 
-    from .orbit_continuation import secant_guess, solve_member
+    from .orbit_continuation import secant_guess, solve_step
     from .orbit_problem import OrbitProblem
     from .orbit_variables import variables_from_orbit
 
@@ -100,10 +100,7 @@ def bench_orbit_family(args: argparse.Namespace) -> dict[str, Any]:
             cpu, failed = [], []
             for k in range(1, len(orbits)):
                 c = time.process_time()
-                res, _ = solve_member(orbits[0], secant_guess(zs[max(0, k - 2):k], zs[k][0]), orbits[k].velocity)
-                if not res.converged:  # the family's fallbacks
-                    res, _ = solve_member(orbits[0], secant_guess(zs[max(0, k - 2):k], zs[k][0]), orbits[k].velocity,
-                                          nodes=10)
+                res = solve_step(orbits[0], secant_guess(zs[max(0, k - 2):k], zs[k][0]), orbits[k].velocity)
                 cpu.append(time.process_time() - c)
                 if not res.converged:
                     failed.append(zs[k][0])

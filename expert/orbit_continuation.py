@@ -30,7 +30,7 @@ from .orbit_variables import VARIABLE_NAMES, initial_state_from_variables, kinem
 from .orbit_variables import variables_from_orbit
 
 __all__ = ["FamilyMember", "FamilyEnd", "OrbitFamily", "solve_member", "continue_family", "member_record",
-           "secant_guess", "family_content",
+           "secant_guess", "family_content", "solve_step",
            "CONTINUATION_TOLERANCE"]
 
 #: Newton's target on the max |scaled residual| of a member: far below the 1e-9 weighted closure
@@ -118,6 +118,19 @@ def solve_member(start: HoverOrbit, z_guess: np.ndarray, velocity: Any, *, wind:
     return res, problem
 
 
+def solve_step(start: HoverOrbit, guess: np.ndarray, velocity: Any, *, wind: Any = None,
+               fallbacks: bool = True) -> NewtonResult:
+    """One member from its predicted variables ``guess``: single-shooting Newton, then (with
+    ``fallbacks``, the continuation's last resorts at its smallest steps) 10-node multiple shooting,
+    then all 20 variables free."""
+    res, _ = solve_member(start, guess, velocity, wind=wind)
+    if not res.converged and fallbacks:
+        res, _ = solve_member(start, guess, velocity, wind=wind, nodes=10)
+        if not res.converged:
+            res, _ = solve_member(start, guess, velocity, wind=wind, free=None)
+    return res
+
+
 def _orbit_from(start: HoverOrbit, z: np.ndarray, velocity: np.ndarray, wind: np.ndarray,
                 info: dict[str, Any]) -> HoverOrbit:
     return HoverOrbit(variant=start.variant, kinematics=kinematics_from_variables(z, float(start.kinematics.psi_N)),
@@ -172,11 +185,7 @@ def continue_family(start: HoverOrbit, direction: Any, speeds: Sequence[float], 
             guess = secant_guess(zs, s_try)
             s1 = zs[-1][0]
             t0 = time.process_time()
-            res, _ = solve_member(start, guess, o + s_try * d, wind=w)
-            if not res.converged and s_try - s_now <= 2 * min_step + 1e-12:  # last resorts: 10 nodes, all 20 free
-                res, _ = solve_member(start, guess, o + s_try * d, wind=w, nodes=10)
-                if not res.converged:
-                    res, _ = solve_member(start, guess, o + s_try * d, wind=w, free=None)
+            res = solve_step(start, guess, o + s_try * d, wind=w, fallbacks=s_try - s_now <= 2 * min_step + 1e-12)
             cpu = time.process_time() - t0
             if not res.converged:
                 at_f, ineq_f = _binding(res.x, lower, upper, b)

@@ -107,15 +107,18 @@ def _residual_record(steps_per_period: int, scaled: np.ndarray, unscaled: dict[s
 
 # ---------------------------------------------------------------------------------------------
 def orbit_diagnostics(orbit: HoverOrbit, *, objective: str = "energy", steps_per_period: int | None = None) -> dict[str, Any]:
-    """One-period residuals (scaled and unscaled) and the objective of an existing orbit, as stored
-    in orbit files (``residuals`` and ``objective`` entries)."""
+    """One-period residuals (scaled and unscaled; the translation ``v T`` removed) and the objective
+    of an existing orbit, as stored in orbit files (``residuals`` and ``objective`` entries)."""
     K = steps_per_period or orbit.steps_per_period
     p = OrbitProblem(variant=orbit.variant, abdomen=orbit.abdomen, morphology=orbit.morphology, steps_per_period=K,
-                     objective=objective, psi_N=float(orbit.kinematics.psi_N))  # fmt: skip
-    ev = p.evaluate(variables_from_orbit(orbit.kinematics, orbit.X0), derivatives=False)
+                     objective=objective, psi_N=float(orbit.kinematics.psi_N), velocity=orbit.velocity,
+                     wind=orbit.wind)  # fmt: skip
+    z = variables_from_orbit(orbit.kinematics, orbit.X0)
+    ev = p.evaluate(z, derivatives=False)
+    target = p.translated(ev.X_start[:1], z[None])[0]  # X0 advanced by v T
     return {
         "objective": {"name": objective, "value": ev.objective},
-        "residuals": _residual_record(K, ev.residual, unscaled_residuals(ev.X_end[0], ev.X_start[0])),
+        "residuals": _residual_record(K, ev.residual, unscaled_residuals(ev.X_end[0], target)),
     }  # fmt: skip
 
 

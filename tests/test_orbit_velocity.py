@@ -121,3 +121,18 @@ def test_wind_is_the_same_problem_in_the_air_frame():
     # the windy orbit is periodic only with its wind: in still air it drifts off
     still = simulate_model(in_wind.model(wind=np.zeros(3)), in_wind.X0, periods=1).X[-1]
     assert weighted_error_norm(still, in_wind.X0, in_wind.scales) > 1.0
+
+
+def test_cli_solve_with_a_velocity_writes_a_moving_orbit(tmp_path, capsys):
+    from expert.orbit_finder import orbit_diagnostics
+    from fwuav_drake.cli import main
+    from fwuav_drake.orbit import shipped_orbit_path
+
+    out = tmp_path / "fwd.json"
+    argv = ["orbit", "solve", "--init", str(shipped_orbit_path("consistent")), "--velocity", "0.2,0,0",
+            "--solver", "newton", "--formulation", "single", "--out", str(out), "-v", "0"]
+    assert main(argv) == 0
+    orbit = load_orbit(out)
+    assert np.array_equal(orbit.velocity, [0.2, 0.0, 0.0]) and orbit.closure() <= 1e-9
+    assert orbit_diagnostics(orbit)["residuals"]["scaled_max_abs"] < 1e-8
+    assert json.loads(out.read_text())["objective"]["name"] == "power"  # the default for a moving orbit
