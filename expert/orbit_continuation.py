@@ -21,7 +21,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from fwuav_drake.orbit import HoverOrbit, three_numbers
+from fwuav_drake.orbit import HoverOrbit
+from fwuav_drake.validation import three_numbers
 
 from .orbit_bounds import AMPLITUDE_LIMITS_DEG, default_bounds, linear_inequalities
 from .orbit_newton import NEWTON_FREE_VARIABLES, NewtonResult, newton_solve

@@ -186,15 +186,15 @@ def prepare_orbit_program(
     from .orbit_continuation import continue_family
     from .orbit_program import finder_program
 
-    from fwuav_drake.orbit import three_numbers
-    from fwuav_drake.orbit_families import in_wind
+    from fwuav_drake.periodic_orbit import orbit_in_wind
+    from fwuav_drake.validation import three_numbers
 
     opts = options or OrbitSolveOptions()
     v = three_numbers(velocity, "velocity")
     w = three_numbers(wind, "wind")
     variant = variant or init.variant
     morphology = init.morphology if variant == init.variant else None
-    air_init = in_wind(init, -init.wind)  # the initial orbit in its air's frame
+    air_init = orbit_in_wind(init, -init.wind)  # the initial orbit in its air's frame
     z0 = variables_from_orbit(air_init.kinematics, air_init.X0) if guess is None else np.asarray(guess, float)
     lb20, ub20 = opts.bounds if opts.bounds is not None else default_bounds(F0)
     lb20, ub20 = np.asarray(lb20, float).copy(), np.asarray(ub20, float).copy()

@@ -37,7 +37,7 @@ from fwuav_drake.integrators import crouch_grossman_step
 from fwuav_drake.kinematics import WingKinematics
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.morphology import Morphology
-from fwuav_drake.orbit import three_numbers
+from fwuav_drake.validation import three_numbers
 from fwuav_drake.state import unpack_state
 from fwuav_drake.tracking import tracking_error
 

@@ -30,12 +30,11 @@ from typing import Any
 import numpy as np
 
 from .fileio import read_json_file
-from .orbit import DEFAULT_ORBITS, SHIPPED_ORBITS, HoverOrbit, orbit_from_dict, shipped_orbit, three_numbers
-from .so3 import rot_z
-from .state import pack_state, unpack_state
+from .periodic_orbit import HoverOrbit, changed_orbit, orbit_from_dict, orbit_in_wind, turned_orbit
+from .validation import three_numbers
 
 __all__ = ["FAMILY_FORMAT", "FAMILY_DIRECTIONS", "family_path", "load_family", "family_orbit", "content_hash",
-           "turned_orbit", "in_wind", "SPEED_TOLERANCE", "start_orbit_name"]
+           "SPEED_TOLERANCE"]
 
 FAMILY_FORMAT = "fwuav-orbit-family"
 #: The shipped families and the unit direction of their (still-air) mean velocity.
@@ -49,21 +48,11 @@ def content_hash(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
-def start_orbit_name(name: str) -> str:
-    """The shipped hover orbit a family starts from: a :data:`SHIPPED_ORBITS` name, or a variant
-    (its default orbit)."""
-    name = DEFAULT_ORBITS.get(name, name)
-    if name not in SHIPPED_ORBITS:
-        raise ValueError(f"no shipped orbit is named {name!r}; expected one of {sorted(SHIPPED_ORBITS)} "
-                         f"or a variant ({', '.join(DEFAULT_ORBITS)})")
-    return name
-
-
-def family_path(name: str, family: str) -> Path:
-    """Path of the shipped family ``family`` (:data:`FAMILY_DIRECTIONS`) of the shipped orbit (or variant) ``name``."""
+def family_path(start: str, family: str) -> Path:
+    """Path of the shipped family ``family`` (:data:`FAMILY_DIRECTIONS`) of the shipped orbit ``start``
+    (a :data:`fwuav_drake.orbit.SHIPPED_ORBITS` name)."""
     if family not in FAMILY_DIRECTIONS:
         raise ValueError(f"no orbit family is named {family!r}; expected one of {sorted(FAMILY_DIRECTIONS)}")
-    start = start_orbit_name(name)
     return Path(str(resources.files("fwuav_drake.data").joinpath("orbits", "families", f"{start}_{family}.json")))
 
 
@@ -89,45 +78,18 @@ def load_family(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def turned_orbit(orbit: HoverOrbit, heading: float) -> HoverOrbit:
-    """``orbit`` turned about the vertical ``e3`` by ``heading`` [rad] (``x``, ``R``, ``xdot``, ``v`` and
-    the wind rotated; ``Omega`` is in the body frame): an orbit too, with the same ``PV``."""
-    if heading == 0.0:
-        return orbit
-    Rz = rot_z(np.asarray(float(heading)))
-    s = unpack_state(orbit.X0)
-    X0 = pack_state(Rz @ s.x, Rz @ s.R, Rz @ s.xdot, s.Omega)
-    return _changed(orbit, X0, Rz @ orbit.velocity, Rz @ orbit.wind, heading_deg=float(np.degrees(heading)))
-
-
-def in_wind(orbit: HoverOrbit, wind: Any) -> HoverOrbit:
-    """The still-air ``orbit`` seen from the ground in a steady ``wind`` [m/s]: ``xdot + w``, ``v + w``."""
-    w = three_numbers(wind, "wind")
-    if not np.any(w != 0):
-        return orbit
-    X0 = np.array(orbit.X0)
-    X0[12:15] += w
-    return _changed(orbit, X0, orbit.velocity + w, orbit.wind + w)
-
-
-def _changed(orbit: HoverOrbit, X0: np.ndarray, velocity: np.ndarray, wind: np.ndarray, **info: Any) -> HoverOrbit:
-    return HoverOrbit(variant=orbit.variant, kinematics=orbit.kinematics, X0=X0, morphology=orbit.morphology,
-                      abdomen=orbit.abdomen, scales=orbit.scales, steps_per_period=orbit.steps_per_period,
-                      info={**orbit.info, **info}, velocity=velocity, wind=wind)
-
-
-def family_orbit(name: str, *, velocity: Any, wind: Any = None) -> HoverOrbit:
-    """The shipped orbit of ``name`` (a shipped orbit or a variant) flying at the mean inertial
-    ``velocity`` [m/s] in the steady ``wind`` [m/s] (default still air); see the module docstring.
-    ``ValueError`` (one line) for a velocity or wind that is not three finite numbers, a speed outside
-    the shipped family, or a family file that fails its hash check."""
+def family_orbit(start: str, *, velocity: Any, wind: Any = None) -> HoverOrbit:
+    """The member of the shipped families of the shipped orbit ``start`` flying at the mean inertial
+    ``velocity`` [m/s] in the steady ``wind`` [m/s] (default still air), the air-relative velocity
+    ``v - w`` not zero (:func:`fwuav_drake.orbit.shipped_orbit` is the entry point); see the module
+    docstring. ``ValueError`` (one line) for a velocity or wind that is not three finite numbers, a
+    speed outside the shipped family, or a family file that fails its hash check."""
     v = three_numbers(velocity, "velocity")
     w = three_numbers(wind, "wind")
-    start = start_orbit_name(name)
     a = v - w
     horizontal, vertical = float(np.hypot(a[0], a[1])), float(a[2])
     if horizontal <= SPEED_TOLERANCE and abs(vertical) <= SPEED_TOLERANCE:
-        return in_wind(shipped_orbit(start), w)
+        raise ValueError("the air-relative velocity is zero: that is the hover orbit (shipped_orbit)")
     if horizontal > SPEED_TOLERANCE and abs(vertical) > SPEED_TOLERANCE:
         raise ValueError(f"air-relative velocity {a.tolist()} m/s is both horizontal and vertical: no shipped family "
                          "holds it (solve it with `fwuav orbit solve --velocity`)")
@@ -143,7 +105,7 @@ def family_orbit(name: str, *, velocity: Any, wind: Any = None) -> HoverOrbit:
         raise ValueError(f"speed {speed:.6g} m/s is outside the shipped {start!r} {family} family (speeds "
                          f"{', '.join(f'{s:g}' for s in speeds)} m/s{ended})")
     orbit = orbit_from_dict(data["members"][i]["orbit"], f"member {i} of orbit family file {path}")
-    orbit = _changed(orbit, orbit.X0, orbit.velocity, orbit.wind, family=f"{start}_{family}", family_member=i)
+    orbit = changed_orbit(orbit, orbit.X0, orbit.velocity, orbit.wind, family=f"{start}_{family}", family_member=i)
     heading = float(np.arctan2(a[1], a[0])) if family == "forward" else 0.0
-    moved = in_wind(turned_orbit(orbit, heading), w)
-    return _changed(moved, moved.X0, v, w)  # v and w as asked, not their rotated round-off
+    moved = orbit_in_wind(turned_orbit(orbit, heading), w)
+    return changed_orbit(moved, moved.X0, v, w)  # v and w as asked, not their rotated round-off

@@ -99,3 +99,21 @@ def vector3_flag() -> Callable[[str], tuple[float, float, float]]:
 
     parse.__name__ = "three numbers X,Y,Z"
     return parse
+
+
+def three_numbers(value: object, name: str) -> "np.ndarray":
+    """``value`` as a read-only 3-vector [m/s] (None is zeros); ``ValueError`` (one line) unless it is
+    three finite numbers."""
+    import numpy as np  # here, not at the top: the command line imports this module to parse flags
+    if value is None:
+        out = np.zeros(3)
+    else:
+        try:
+            out = np.array(value, dtype=float)
+        except (TypeError, ValueError):
+            out = None
+        if out is None or out.shape != (3,) or not np.all(np.isfinite(out)):
+            raise ValueError(f"{name} must be three finite numbers [m/s], got {value!r}")
+    out = out + 0.0  # no negative zeros
+    out.setflags(write=False)
+    return out

@@ -56,7 +56,7 @@ def test_forward_reaches_1p5_and_climb_0p5_on_both_variants():
 
 def test_recorded_floquet_multipliers_are_the_orbits():
     orbit = shipped_orbit("reference", velocity=(1.0, 0.0, 0.0))
-    data = load_family(family_path("reference", "forward"))
+    data = load_family(family_path("reference-cg4", "forward"))
     rec = data["members"][orbit.info["family_member"]]["record"]["floquet"]
     np.testing.assert_allclose(floquet_analysis(orbit).to_dict()["multiplier_moduli"], rec["multiplier_moduli"],
                                rtol=1e-9)

@@ -179,8 +179,8 @@ def run_family(args: argparse.Namespace) -> int:
     from expert.orbit_continuation import continue_family, family_content
 
     from fwuav_drake.fileio import atomic_write_text
-    from fwuav_drake.orbit import shipped_orbit
-    from fwuav_drake.orbit_families import FAMILY_DIRECTIONS, start_orbit_name
+    from fwuav_drake.orbit import shipped_orbit, start_orbit_name
+    from fwuav_drake.orbit_families import FAMILY_DIRECTIONS
 
     start = start_orbit_name(args.name)
     speeds = np.round(np.arange(0.0, args.max_speed + 1e-9, 0.1), 10)
