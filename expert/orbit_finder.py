@@ -152,7 +152,8 @@ def solve_orbit(init: HoverOrbit, **settings: Any) -> OrbitSolution:
     Keyword arguments (those of :func:`prepare_orbit_program`):
         variant: the model variant (default: the initial orbit's).
         options: :class:`OrbitSolveOptions` (default: its defaults).
-        guess: overrides the 20 orbit variables of ``init`` as the initial guess.
+        guess: overrides the 20 orbit variables of ``init`` as the initial guess (in ``init``'s air frame:
+            its start velocity minus its wind).
         velocity: mean inertial velocity ``v`` [m/s] of the orbit, ``x(T) = x(0) + v T`` (default 0:
             a hover).
         wind: steady inertial wind ``w`` [m/s] (default still air); the orbit is the one whose
@@ -230,7 +231,8 @@ def prepare_orbit_program(
         status_parts.append(f"continuation in air velocity from {a_init.tolist()} m/s: "
                             + ("reached" if fam.end is None else f"ended at {np.linalg.norm(last.orbit.velocity - a_init):.4g} "
                                f"of {gap:.4g} m/s"))
-        z[VARIABLE_INDEX["xdot0_x"] : VARIABLE_INDEX["xdot0_z"] + 1] += w  # into the ground frame
+    if np.any(w != 0):  # from the air's frame into the ground frame
+        z[VARIABLE_INDEX["xdot0_x"] : VARIABLE_INDEX["xdot0_z"] + 1] += w
     if opts.warm_start and opts.solver != "newton":
         p1 = OrbitProblem(nodes=1, progress=problem.progress, **common)
         lb1, ub1 = p1.bounds()

@@ -136,3 +136,13 @@ def test_cli_solve_with_a_velocity_writes_a_moving_orbit(tmp_path, capsys):
     assert np.array_equal(orbit.velocity, [0.2, 0.0, 0.0]) and orbit.closure() <= 1e-9
     assert orbit_diagnostics(orbit)["residuals"]["scaled_max_abs"] < 1e-8
     assert json.loads(out.read_text())["objective"]["name"] == "power"  # the default for a moving orbit
+
+
+def test_a_forward_orbit_becomes_a_hover_in_the_head_wind_without_continuation():
+    forward = shipped_orbit("consistent", velocity=(0.3, 0.0, 0.0))
+    opts = OrbitSolveOptions(solver="newton", formulation="single", verbose=0, tolerance=1e-10)
+    sol = solve_orbit(forward, options=opts, velocity=(0.0, 0.0, 0.0), wind=(-0.3, 0.0, 0.0))
+    assert "continuation_members" not in sol.iterations  # the same air-relative velocity: nothing to continue
+    assert sol.orbit.closure() <= 1e-9 and not sol.orbit.is_moving
+    np.testing.assert_allclose(sol.orbit.X0[12:15], forward.X0[12:15] + [-0.3, 0.0, 0.0], atol=1e-9)
+    assert sol.orbit.kinematics.f == pytest.approx(forward.kinematics.f, abs=1e-9)
