@@ -140,3 +140,14 @@ def test_cli_pick_writes_the_orbit(tmp_path, capsys):
     orbit = load_orbit(out)
     assert np.array_equal(orbit.velocity, [0.0, 0.0, -0.3]) and orbit.variant == "reference"
     assert orbit.closure() <= 1e-9
+
+
+def test_a_turned_orbit_has_the_same_floquet_multipliers():
+    """Heading is a symmetry: the monodromy of the turned orbit is the original's conjugated by the
+    rotation, so the moduli agree to the central differences' noise: the steps are per inertial axis,
+    so the turned orbit is differenced along other directions (measured: 2e-4 relative)."""
+    ahead = shipped_orbit("consistent", velocity=(0.5, 0.0, 0.0))
+    side = shipped_orbit("consistent", velocity=(-0.3, 0.4, 0.0))
+    assert side.info["heading_deg"] == pytest.approx(np.degrees(np.arctan2(0.4, -0.3)))
+    np.testing.assert_allclose(np.abs(floquet_analysis(side).multipliers), np.abs(floquet_analysis(ahead).multipliers),
+                               rtol=1e-3, atol=1e-6)
