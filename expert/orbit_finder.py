@@ -245,11 +245,14 @@ def prepare_orbit_program(
     x0 = problem.initial_guess(np.clip(z, lb20, ub20))
     lower, upper = problem.bounds(F0)
     lower[:20], upper[:20] = lb20, ub20
-    prog, pvars, scale = finder_program(problem, x0, lower, upper, opts, say, iterations)
+    if opts.solver == "newton":  # no optimiser, no program: Newton works on the problem itself
+        prog, pvars, scale = None, np.empty(0, dtype=object), np.ones(problem.n_variables)
+    else:
+        prog, pvars, scale = finder_program(problem, x0, lower, upper, opts, say, iterations)
     return OrbitProgramSetup(prog=prog, variables=pvars, scale=scale, problem=problem, x0=x0, lower=lower,
                              upper=upper, options=opts, init=init, variant=variant, log=log, say=say,
                              iterations=iterations, status_parts=status_parts, t0=t0,
-                             n_finder_constraints=len(prog.GetAllConstraints()))
+                             n_finder_constraints=0 if prog is None else len(prog.GetAllConstraints()))
 
 
 @dataclass
@@ -259,7 +262,8 @@ class OrbitProgramSetup:
 
     Attributes:
         prog: the ``MathematicalProgram``; its variables are ``x / scale`` (``x`` the decision vector:
-            20 orbit variables, then the node variables).
+            20 orbit variables, then the node variables). None for ``solver="newton"``, which
+            solves the problem without a program.
         variables: the program's decision variables (n,).
         scale: (n,) the variables' scales (ones unless ``scale_variables``).
         problem: the :class:`OrbitProblem` whose batched simulation gives defects and cost.
@@ -289,12 +293,14 @@ class OrbitProgramSetup:
         units: rad, m/s, Hz, rad/s) as an expression of the program's variables."""
         if name not in VARIABLE_INDEX:
             raise ValueError(f"no orbit variable is named {name!r}; expected one of {', '.join(VARIABLE_NAMES)}")
+        if self.prog is None:
+            raise ValueError("solver 'newton' builds no program: choose snopt or ipopt to add costs or constraints")
         i = VARIABLE_INDEX[name]
         return float(self.scale[i]) * self.variables[i]
 
     def added_constraints(self) -> list[Any]:
-        """The constraint bindings added to ``prog`` after the finder built it."""
-        return list(self.prog.GetAllConstraints())[self.n_finder_constraints:]
+        """The constraint bindings added to ``prog`` after the finder built it (none without a program)."""
+        return [] if self.prog is None else list(self.prog.GetAllConstraints())[self.n_finder_constraints:]
 
     def added_violations(self, x: np.ndarray, tol: float = 1e-7) -> list[str]:
         """The added constraints violated by more than ``tol`` at the decision vector ``x``."""

@@ -19,13 +19,17 @@ def _example() -> dict:
 
 
 def test_the_setup_is_warm_started_and_names_orbit_variables():
-    opts = OrbitSolveOptions(solver="newton", formulation="single", verbose=0)
+    opts = OrbitSolveOptions(formulation="single", max_iterations=2, objective="power", verbose=0)
     setup = prepare_orbit_program(default_orbit("consistent"), options=opts, velocity=(0.2, 0.0, 0.0))
     ev = setup.problem.evaluate(setup.x0, derivatives=False)
     assert np.max(np.abs(ev.residual)) < 1e-6  # the continuation and warm start already made it periodic
     assert setup.iterations["continuation_members"] == 2
     with pytest.raises(ValueError, match="no orbit variable is named"):
         setup.orbit_variable("pitch")
+    newton = prepare_orbit_program(default_orbit("consistent"), velocity=(0.1, 0.0, 0.0),
+                                   options=OrbitSolveOptions(solver="newton", formulation="single", verbose=0))
+    with pytest.raises(ValueError, match="builds no program"):
+        newton.orbit_variable("f")
     # an added bound the answer cannot meet is reported by name, never silently dropped
     setup.prog.AddLinearConstraint(setup.orbit_variable("f") >= 12.5).evaluator().set_description("too fast")
     from expert.orbit_finder import OrbitSolveError
