@@ -306,7 +306,7 @@ class MPCProblem(ShootingProblem):
         guess drawn from ``rng`` (seeded by the caller for reproducibility). The returned solution
         has ``accepted=False`` if every attempt failed the acceptance rule.
         """
-        X0 = validate_state(np.asarray(X0, dtype=float), name="MPC initial state")[0]
+        X0 = self.window_state(validate_state(np.asarray(X0, dtype=float), name="MPC initial state")[0], t0)
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         c = self.config
@@ -391,7 +391,8 @@ def rti_solution(rti: RealTimeIteration, prep: RTIPreparation, X0: np.ndarray) -
     p = rti.problem
     _, nodes, integrals = p.split(step.v)
     return MPCSolution(slopes=step.slopes, nodes=nodes, integrals=integrals,
-                       cost=p.horizon_cost(X0, step.slopes, prep.t0), accepted=step.ok, status=step.status,
+                       cost=p.horizon_cost(p.window_state(X0, prep.t0), step.slopes, prep.t0), accepted=step.ok,
+                       status=step.status,
                        solve_s=prep.prepare_s + step.feedback_s, attempts=1, evaluations=1,
                        max_defect=prep.max_defect, feedback_s=step.feedback_s)
 
@@ -448,7 +449,7 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
         if rti is not None and P + 1 < periods:  # prepared while period P is flown
             prep = rti.prepare_next(p.initial_guess(X, sol.slopes, sol.nodes, sol.integrals), X, u, P * p.T)
         out = advance_period(plant, X[None], delta[None], period_index=P, settings=as_given,
-                             reference_state=p.orbit.X0, scales=p.scales, slopes=u[None], record_every=1)
+                             orbit=p.orbit, slopes=u[None], record_every=1)
         delta = out.deviation[0]
         X = out.X[0]
         states.append(out.trajectory.X[0, 1:])
@@ -458,10 +459,10 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
         if out.status[0] != OK:
             raise RuntimeError(f"the applied simulation diverged in period {P + 1}")
     starts_a = np.asarray(starts)
-    X_d0 = p.orbit.X0
-    errs = weighted_error_norm(starts_a, X_d0[None], weights=p.weights)
+    X_d = p.orbit.desired_state(np.arange(len(starts)) * p.T, steps_per_period=p.K)  # the position advancing at v
+    errs = weighted_error_norm(starts_a, X_d, weights=p.weights)
     return MPCRun(slopes=np.asarray(applied), states=np.concatenate(states), period_start_states=starts_a,
-                  period_errors=errs, normalised_errors=normalised_error(starts_a, X_d0[None], p.scales),
+                  period_errors=errs, normalised_errors=normalised_error(starts_a, X_d, p.scales),
                   solutions=tuple(sols))
 
 

@@ -123,7 +123,7 @@ class RealTimeIteration:
         p = self.problem
         c = p.config
         v = np.asarray(v, float).copy()
-        X0_pred = np.asarray(X0_pred, float)
+        X0_pred = p.window_state(np.asarray(X0_pred, float), t0)
         defects, D, Dx = defects_with_initial_sensitivity(self.linearised, v, X0_pred, t0)
         _, g = p.objective(v)
         reg = np.full(p.n_vars, 1e-8)
@@ -188,7 +188,7 @@ class RealTimeIteration:
         """One QP from the measured window-start state ``X0`` (18,) with the prepared linearisation."""
         start = time.perf_counter()
         p = self.problem
-        delta = initial_chart(p, X0) - prep.chart_pred
+        delta = initial_chart(p, p.window_state(X0, prep.t0)) - prep.chart_pred
         A = p.zero_sum_matrix
         ok = bool(np.all(np.isfinite(delta)))
         status = "rti non-finite initial state"

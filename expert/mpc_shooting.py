@@ -141,6 +141,18 @@ class ShootingProblem(ShootingSolverAdapters):
                 A[6 * p: 6 * p + 6, 6 * (p * N_SEGMENTS + s): 6 * (p * N_SEGMENTS + s) + 6] = np.eye(6)
         return A
 
+    def window_state(self, X: np.ndarray, t0: float) -> np.ndarray:
+        """A state ``X`` (18,) measured at the window start ``t0`` [s] (a period start) in the frame of
+        the horizon's reference: the reference rows are the orbit's desired states from phase 0
+        (:meth:`HoverOrbit.reference_states`), so the position is taken relative to the orbit's own
+        advance ``desired_state(t0) - desired_state(0)`` (``v t0``; the dynamics are invariant under
+        translation). A hover's ``X`` is returned as it is (bit-identical)."""
+        if not self.orbit.is_moving:
+            return X
+        out = np.array(X, dtype=float)
+        out[..., 0:3] -= self.orbit.desired_state(float(t0))[0:3] - self.X_ref[0, 0:3]
+        return out
+
     # -- charts -------------------------------------------------------------------------------
     def chart_to_state(self, n: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """States (B,18) from chart coordinates ``n`` (B,12) around reference rows ``rows`` (B,)."""

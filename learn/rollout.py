@@ -125,7 +125,7 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
         alive[:, p] = ok
         states[ok, p] = X[ok]
         if np.any(ok):
-            errors[ok, p] = normalised_error(X[ok], orbit.X0, orbit.scales)
+            errors[ok, p] = normalised_error(X[ok], orbit.desired_state(p * orbit.period), orbit.scales)
         # a run whose error is not finite is frozen
         ok &= np.all(np.isfinite(errors[:, p]), axis=1)
         alive[:, p] = ok
@@ -135,8 +135,8 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
             break
         tic = time.perf_counter()
         if policy is not None:  # the policy's decision is inside the core's period (timed as simulation)
-            out = advance_period(model, X[ok], delta[ok], period_index=p, settings=settings, reference_state=orbit.X0,
-                                 scales=orbit.scales, policy=policy, integral=None if spec is None else z[ok])
+            out = advance_period(model, X[ok], delta[ok], period_index=p, settings=settings, orbit=orbit,
+                                 policy=policy, integral=None if spec is None else z[ok])
             if not np.all(out.integrated):
                 raise ValueError(f"the policy returned non-finite slopes in period {p}")
             integrals[ok, p] = z[ok] = out.integral
@@ -148,8 +148,8 @@ def rollout(*, model, orbit: HoverOrbit, controller: Callable[[np.ndarray, np.nd
             if not np.all(np.isfinite(raw)):
                 raise ValueError(f"the controller returned non-finite slopes in period {p}")
             tic = time.perf_counter()
-            out = advance_period(model, X[ok], delta[ok], period_index=p, settings=settings, reference_state=orbit.X0,
-                                 scales=orbit.scales, slopes=raw)  # fmt: skip
+            out = advance_period(model, X[ok], delta[ok], period_index=p, settings=settings, orbit=orbit,
+                                 slopes=raw)  # fmt: skip
         t_sim += time.perf_counter() - tic
         decided[ok, p] = out.raw_slopes
         applied[ok, p] = out.applied_slopes

@@ -1,0 +1,253 @@
+"""The offset-free MPC expert: it estimates a steady wind from the state history and schedules the
+orbit it tracks on that estimate, the model inside the MPC staying nominal otherwise.
+
+Each period the estimator predicts the period-end state with the still-air model in the estimated
+wind ``w_hat`` from the measured period-start state and the slopes applied, and corrects ``w_hat``
+by the least-squares solution of ``S dw = r``: ``r`` the normalised 12-dim error of the measured
+period-end state against the prediction, ``S`` (12, 3) the sensitivity of the period map to the wind
+(forward differences). A steady wind is a translation of the air (:func:`period_map_in_wind`), so the
+prediction and its three differences are one batched still-air period.
+
+The scheduled wind ``w_s`` follows the estimate by at most ``schedule_step`` per period (the
+transition walks along the family instead of jumping to the wind's orbit). The tracked orbit is the
+shipped family member for the air-relative velocity ``v - w_s`` (:func:`fwuav_drake.orbit.shipped_orbit`;
+``schedule="nearest"``: the member nearest in speed, in the wind that makes its air speed exact), seen
+from the ground in that wind, its kinematics flown by the plant; the MPC's prediction model is that
+orbit's model (the nominal model in the scheduled wind). The orbit is re-anchored at every period: the
+MPC works in the frame translated to the reference point ``r``, which starts at the initial orbit's
+phase-0 position and advances by ``v T`` per period (``v`` the commanded inertial velocity; 0 holds
+the place).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fwuav_drake.closed_loop_period import OK, PeriodSettings, advance_period
+from fwuav_drake.disturbances import Disturbance
+from fwuav_drake.model import FlappingWingModel
+from fwuav_drake.orbit import shipped_orbit, start_orbit_name
+from fwuav_drake.orbit_families import FAMILY_DIRECTIONS, family_path, load_family
+from fwuav_drake.periodic_orbit import HoverOrbit
+from fwuav_drake.state import validate_state
+from fwuav_drake.tracking import normalised_error, weighted_error_norm
+from fwuav_drake.validation import three_numbers
+
+from .mpc import MPCConfig, MPCProblem, MPCSolution
+
+__all__ = ["OffsetFreeConfig", "OffsetFreeRun", "period_map_in_wind", "wind_correction", "scheduled_orbit",
+           "run_offset_free"]
+
+SCHEDULES = ("nearest",)
+
+
+@dataclass(frozen=True)
+class OffsetFreeConfig:
+    """Settings of the offset-free expert.
+
+    Attributes:
+        estimate: estimate the wind and schedule the orbit on it (False: the nominal expert, the orbit
+            scheduled on the commanded velocity alone, the MPC's model in still air).
+        gain: fraction of the least-squares wind correction applied per period, in (0, 1].
+        schedule_step: largest change of the scheduled wind per period [m/s] (> 0).
+        schedule: how the orbit is picked for the scheduled air-relative velocity (``"nearest"``
+            family member).
+        wind_step: forward-difference step of the wind sensitivity [m/s] (> 0).
+    """
+
+    estimate: bool = True
+    gain: float = 1.0
+    schedule_step: float = 0.1
+    schedule: str = "nearest"
+    wind_step: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.gain) and 0.0 < self.gain <= 1.0):
+            raise ValueError(f"offset-free gain must be in (0, 1], got {self.gain!r}")
+        if not (np.isfinite(self.schedule_step) and self.schedule_step > 0.0):
+            raise ValueError(f"offset-free schedule_step must be a positive speed [m/s], got {self.schedule_step!r}")
+        if not (np.isfinite(self.wind_step) and self.wind_step > 0.0):
+            raise ValueError(f"offset-free wind_step must be a positive speed [m/s], got {self.wind_step!r}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"offset-free schedule {self.schedule!r} is not one of {SCHEDULES}")
+
+
+def period_map_in_wind(model: FlappingWingModel, X: np.ndarray, slopes: np.ndarray, winds: np.ndarray,
+                       steps_per_period: int) -> np.ndarray:
+    """Period-end states (B, 18) of the still-air ``model`` flown from ``X`` (18,) with ``slopes`` (60,)
+    in each steady wind ``winds`` (B, 3) [m/s]: the air-relative motion is the still-air one from
+    ``xdot - w``, seen from the ground (position ``+ w T``, velocity ``+ w``)."""
+    W = np.asarray(winds, dtype=float)
+    start = np.repeat(np.asarray(X, float)[None], len(W), 0)
+    start[:, 12:15] -= W
+    out = advance_period(model, start, np.zeros((len(W), 6)), period_index=0,
+                         settings=PeriodSettings(steps_per_period=steps_per_period, zero_sum_projection=False, clip=False),
+                         reference_state=start[0], scales=np.ones(12), slopes=np.repeat(np.asarray(slopes, float)[None], len(W), 0))
+    end = np.array(out.X)
+    end[:, 0:3] += W * model.period
+    end[:, 12:15] += W
+    return end
+
+
+def wind_correction(model: FlappingWingModel, X_start: np.ndarray, slopes: np.ndarray, X_end: np.ndarray,
+                    wind: np.ndarray, scales: np.ndarray, *, steps_per_period: int,
+                    wind_step: float = 1e-3) -> tuple[np.ndarray, float]:
+    """The wind correction ``dw`` [m/s] (3,) that explains the measured period end ``X_end`` (18,) from
+    ``X_start`` (18,) under ``slopes`` (60,), given the estimate ``wind`` (3,) and the still-air
+    ``model`` (least squares on the normalised 12-dim error, ``scales`` the orbit's ``PV``), and the
+    norm of the prediction error before the correction."""
+    w = np.asarray(wind, dtype=float)
+    winds = np.vstack([w, w + wind_step * np.eye(3)])
+    pred = period_map_in_wind(model, X_start, slopes, winds, steps_per_period)
+    r = normalised_error(np.asarray(X_end, float)[None], pred[:1], scales)[0]
+    S = (normalised_error(pred[1:], np.repeat(pred[:1], 3, 0), scales) / wind_step).T  # (12, 3)
+    dw = np.linalg.lstsq(S, r, rcond=None)[0]
+    return dw, float(np.linalg.norm(r))
+
+
+def _member_speeds(start: str) -> np.ndarray:
+    return np.array([m["record"]["speed_m_s"] for m in load_family(family_path(start, "forward"))["members"]])
+
+
+def scheduled_orbit(start: str, velocity: Any, wind: Any) -> HoverOrbit:
+    """The orbit for the commanded inertial ``velocity`` in the scheduled steady ``wind`` [m/s] (horizontal
+    air-relative velocity): the forward family member of ``start`` (a shipped orbit or a variant)
+    nearest in air speed, turned into the air, in the wind along the same line that makes its air
+    speed exact (the hover orbit for air speeds nearer 0 than the first member)."""
+    v, w = three_numbers(velocity, "velocity"), three_numbers(wind, "scheduled wind")
+    a = v - w
+    if abs(a[2]) > 1e-12:
+        raise ValueError(f"the offset-free expert schedules horizontal air-relative velocities, got {a.tolist()} m/s")
+    speeds = _member_speeds(start)
+    speed = float(np.hypot(a[0], a[1]))
+    if speed > speeds[-1] + 0.5 * (speeds[-1] - speeds[-2]):
+        raise ValueError(f"air speed {speed:.3g} m/s is beyond the shipped forward family (ends at {speeds[-1]:.3g} m/s)")
+    member = float(speeds[int(np.argmin(np.abs(speeds - speed)))])
+    if member == 0.0:
+        return shipped_orbit(start, velocity=v, wind=v)
+    direction = a / speed if speed > 0 else np.asarray(FAMILY_DIRECTIONS["forward"])
+    return shipped_orbit(start, velocity=v, wind=v - member * direction)
+
+
+@dataclass(frozen=True, eq=False)
+class OffsetFreeRun:
+    """A run of the offset-free (or nominal) expert.
+
+    Attributes:
+        period_start_states: (P + 1, 18) states at the period boundaries.
+        reference_points: (P + 1, 3) the reference point ``r`` [m] at each period start.
+        period_errors: (P + 1,) weighted error against the orbit tracked in that period (anchored at
+            ``r``; the last one against the last period's orbit), with the MPC's weights.
+        position_errors: (P + 1,) ``|x - r|`` [m] at the period starts.
+        wind_estimates: (P + 1, 3) the estimate ``w_hat`` [m/s] at each period start.
+        scheduled_winds: (P, 3) the wind of the orbit tracked in each period [m/s].
+        solutions: the P :class:`MPCSolution`.
+        diverged: the applied simulation diverged (the run stops there).
+    """
+
+    period_start_states: np.ndarray
+    reference_points: np.ndarray
+    period_errors: np.ndarray
+    position_errors: np.ndarray
+    wind_estimates: np.ndarray
+    scheduled_winds: np.ndarray
+    solutions: tuple[MPCSolution, ...] = field(default_factory=tuple)
+    diverged: bool = False
+
+
+@dataclass(frozen=True)
+class _ShiftedWind:
+    """A plant's wind field seen from a period that starts at ``offset`` [s] of the run."""
+
+    field: Any
+    offset: float
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        return self.field(np.asarray(t, dtype=float) + self.offset)
+
+
+def _translated(X: np.ndarray, r: np.ndarray) -> np.ndarray:
+    out = np.array(X, dtype=float)
+    out[0:3] -= r
+    return out
+
+
+def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: Disturbance,
+                    config: MPCConfig | None = None, offset_free: OffsetFreeConfig | None = None,
+                    rng: np.random.Generator) -> OffsetFreeRun:
+    """Fly the offset-free expert (or, with ``offset_free.estimate=False``, the nominal one) from the
+    period-start state ``x0`` (18,) for ``len(commands)`` periods in the plant ``disturbance`` (any
+    :class:`~fwuav_drake.disturbances.Disturbance` with still-air parameters; gusts are flown at the
+    run's time). ``commands`` (P, 3): the commanded inertial velocity [m/s] of each period. ``start``: the
+    shipped orbit or variant whose families are scheduled on (see the module docstring)."""
+    X = validate_state(np.asarray(x0, dtype=float), name="offset-free initial state")[0]
+    cmd = np.asarray(commands, dtype=float)
+    if cmd.ndim != 2 or cmd.shape[1] != 3 or len(cmd) < 1 or not np.all(np.isfinite(cmd)):
+        raise ValueError(f"commands must be (P, 3) finite velocities [m/s] with P >= 1, got shape {cmd.shape}")
+    if not isinstance(disturbance, Disturbance):
+        raise TypeError(f"disturbance must be a Disturbance, got {type(disturbance).__name__}")
+    if not disturbance.parameters.is_nominal:
+        raise ValueError("the offset-free expert estimates wind; give a disturbance without parameter errors")
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng must be a numpy Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
+    of = offset_free or OffsetFreeConfig()
+    config = config or MPCConfig()
+    if config.mode != "full":
+        raise ValueError("the offset-free expert re-plans on a changing orbit: it needs MPCConfig(mode='full')")
+    r = shipped_orbit(start_orbit_name(start)).X0[0:3].copy()
+    w_hat, w_s = np.zeros(3), np.zeros(3)
+    field_ = disturbance.wind_field()
+    problems: dict[tuple, MPCProblem] = {}
+    starts, refs, errs, ests, sched, sols = [X], [r.copy()], [], [w_hat.copy()], [], []
+    guess = None
+    prev_key = None
+    diverged = False
+    t = 0.0
+    for P, v in enumerate(cmd):
+        if of.estimate:
+            horizontal = np.array([w_hat[0], w_hat[1], 0.0])  # the families hold horizontal air motion
+            w_s = w_s + np.clip(horizontal - w_s, -of.schedule_step, of.schedule_step)
+        orbit = scheduled_orbit(start, v, w_s if of.estimate else np.zeros(3))
+        key = (tuple(orbit.velocity), tuple(orbit.wind), tuple(orbit.X0[3:12]))
+        if key not in problems:
+            problems[key] = MPCProblem(orbit, config)
+        p = problems[key]
+        sched.append(orbit.wind.copy())
+        Xr = _translated(X, r)
+        errs.append(float(weighted_error_norm(Xr, orbit.X0, weights=p.weights)))
+        same = key == prev_key and guess is not None
+        sol = p.solve(Xr, rng=rng, t0=0.0, first_period=(P == 0), guess_slopes=None if guess is None else guess[0],
+                      guess_nodes=guess[1] if same else None, guess_integrals=guess[2] if same else None)
+        sols.append(sol)
+        u = sol.slopes[:60]
+        still = orbit.model(wind=np.zeros(3))
+        wind = field_ if not disturbance.time_varying else _ShiftedWind(field_, t)
+        plant = still.replace(wind=wind)
+        out = advance_period(plant, X[None], np.zeros((1, 6)), period_index=0,
+                             settings=PeriodSettings(steps_per_period=p.K, zero_sum_projection=False, clip=False),
+                             reference_state=orbit.X0 + np.concatenate([r, np.zeros(15)]), scales=orbit.scales,
+                             slopes=u[None])
+        X_end = out.X[0]
+        if out.status[0] != OK:
+            diverged = True
+            break
+        if of.estimate:
+            dw, _ = wind_correction(still, X, u, X_end, w_hat, orbit.scales, steps_per_period=p.K, wind_step=of.wind_step)
+            w_hat = w_hat + of.gain * dw
+        guess = p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals)))
+        prev_key = key
+        t += orbit.period
+        r = r + v * orbit.period
+        X = X_end
+        starts.append(X)
+        refs.append(r.copy())
+        ests.append(w_hat.copy())
+    if not diverged:
+        errs.append(float(weighted_error_norm(_translated(X, r), orbit.X0, weights=p.weights)))
+    starts_a, refs_a = np.asarray(starts), np.asarray(refs)
+    return OffsetFreeRun(period_start_states=starts_a, reference_points=refs_a, period_errors=np.asarray(errs),
+                         position_errors=np.linalg.norm(starts_a[:, 0:3] - refs_a, axis=1),
+                         wind_estimates=np.asarray(ests), scheduled_winds=np.asarray(sched), solutions=tuple(sols),
+                         diverged=diverged)
