@@ -20,6 +20,7 @@ the place).
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,7 +31,7 @@ from fwuav_drake.disturbances import Disturbance
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import shipped_orbit, start_orbit_name
 from fwuav_drake.orbit_families import FAMILY_DIRECTIONS, family_path, load_family
-from fwuav_drake.periodic_orbit import HoverOrbit
+from fwuav_drake.periodic_orbit import HoverOrbit, changed_orbit, orbit_in_wind, turned_orbit
 from fwuav_drake.state import validate_state
 from fwuav_drake.tracking import normalised_error, weighted_error_norm
 from fwuav_drake.validation import three_numbers
@@ -40,7 +41,11 @@ from .mpc import MPCConfig, MPCProblem, MPCSolution
 __all__ = ["OffsetFreeConfig", "OffsetFreeRun", "period_map_in_wind", "wind_correction", "scheduled_orbit",
            "run_offset_free"]
 
-SCHEDULES = ("nearest",)
+SCHEDULES = ("nearest", "newton")
+#: Resolution of the Newton schedule's air speeds [m/s]: estimates within it share one orbit.
+NEWTON_RESOLUTION = 0.01
+#: Largest speed step of one Newton continuation solve [m/s] (the shipped families' step).
+NEWTON_STEP = 0.1
 
 
 @dataclass(frozen=True)
@@ -52,8 +57,11 @@ class OffsetFreeConfig:
             scheduled on the commanded velocity alone, the MPC's model in still air).
         gain: fraction of the least-squares wind correction applied per period, in (0, 1].
         schedule_step: largest change of the scheduled wind per period [m/s] (> 0).
-        schedule: how the orbit is picked for the scheduled air-relative velocity (``"nearest"``
-            family member).
+        schedule: how the orbit is picked for the scheduled air-relative velocity: ``"nearest"``
+            shipped forward-family member, turned into the air (a tailwind turns the reference by
+            180 deg), or ``"newton"``: the orbit at that air speed (to ``NEWTON_RESOLUTION``) by
+            Newton continuation from the nearest one solved or shipped, flown forward or backward,
+            whichever keeps the reference's heading nearest the last one (:class:`NewtonSchedule`).
         wind_step: forward-difference step of the wind sensitivity [m/s] (> 0).
     """
 
@@ -108,7 +116,7 @@ def wind_correction(model: FlappingWingModel, X_start: np.ndarray, slopes: np.nd
 
 
 def _member_speeds(start: str) -> np.ndarray:
-    return np.array([m["record"]["speed_m_s"] for m in load_family(family_path(start, "forward"))["members"]])
+    return np.array([m["record"]["speed_m_s"] for m in load_family(family_path(start_orbit_name(start), "forward"))["members"]])
 
 
 def scheduled_orbit(start: str, velocity: Any, wind: Any) -> HoverOrbit:
@@ -129,6 +137,68 @@ def scheduled_orbit(start: str, velocity: Any, wind: Any) -> HoverOrbit:
         return shipped_orbit(start, velocity=v, wind=v)
     direction = a / speed if speed > 0 else np.asarray(FAMILY_DIRECTIONS["forward"])
     return shipped_orbit(start, velocity=v, wind=v - member * direction)
+
+
+class NewtonSchedule:
+    """Orbits at any horizontal air-relative velocity by Newton continuation (one home for the
+    offset-free expert's exact scheduling): still-air orbits at heading 0 with a signed body-``x`` air
+    speed ``s`` (``s < 0``: flying backward), solved by :func:`expert.orbit_continuation.solve_step`
+    from the nearest orbit known (the hover, the shipped forward members, and those solved before),
+    in steps of at most ``NEWTON_STEP``; then turned to the heading and seen in the wind."""
+
+    def __init__(self, start: str) -> None:
+        from .orbit_variables import variables_from_orbit
+
+        self._variables = variables_from_orbit
+        self.start = start_orbit_name(start)
+        self.hover = shipped_orbit(self.start)
+        self.known: dict[int, HoverOrbit] = {0: self.hover}
+        self._speeds = {}
+        for speed in _member_speeds(self.start)[1:]:  # the shipped members on the grid, loaded on demand
+            k = int(round(speed / NEWTON_RESOLUTION))
+            if abs(speed / NEWTON_RESOLUTION - k) < 1e-6:
+                self.known[k], self._speeds[k] = None, float(speed)
+        self.solves = 0
+        self.solve_s = 0.0
+
+    def _still(self, key: int) -> HoverOrbit:
+        if self.known.get(key) is None and key in self.known:
+            self.known[key] = shipped_orbit(self.start, velocity=self._speeds[key] * np.array([1.0, 0.0, 0.0]))
+        if key not in self.known:
+            near = min(self.known, key=lambda k: abs(k - key))
+            step = int(round(NEWTON_STEP / NEWTON_RESOLUTION))
+            nxt = near + int(np.clip(key - near, -step, step))
+            base = self._still(near)
+            tic = time.process_time()
+            from .orbit_continuation import _orbit_from, solve_step
+
+            speed = nxt * NEWTON_RESOLUTION
+            res = solve_step(self.hover, self._variables(base.kinematics, base.X0), (speed, 0.0, 0.0))
+            self.solves += 1
+            self.solve_s += time.process_time() - tic
+            if not res.converged:
+                raise RuntimeError(f"no orbit at air speed {speed:+.3g} m/s along b_x by Newton continuation "
+                                   f"from {near * NEWTON_RESOLUTION:+.3g} m/s ({res.message})")
+            self.known[nxt] = _orbit_from(self.hover, res.x[:20], np.array([speed, 0.0, 0.0]), np.zeros(3),
+                                          {"schedule": "newton", "newton": res.message})
+            return self._still(key)
+        return self.known[key]
+
+    def orbit(self, velocity: np.ndarray, wind: np.ndarray, heading: float) -> tuple[HoverOrbit, float]:
+        """The orbit for the inertial ``velocity`` in the ``wind`` [m/s] and its heading [rad], forward or
+        backward, whichever heading is nearer ``heading``."""
+        a = velocity - wind
+        if abs(a[2]) > 1e-12:
+            raise ValueError(f"the offset-free expert schedules horizontal air-relative velocities, got {a.tolist()} m/s")
+        key = int(round(float(np.hypot(a[0], a[1])) / NEWTON_RESOLUTION))
+        psi = float(np.arctan2(a[1], a[0])) if key else heading
+        if key and abs(np.angle(np.exp(1j * (psi + np.pi - heading)))) < abs(np.angle(np.exp(1j * (psi - heading)))):
+            key, psi = -key, float(np.angle(np.exp(1j * (psi + np.pi))))
+        still = self._still(key)
+        direction = np.array([np.cos(psi), np.sin(psi), 0.0])
+        w_exact = velocity - key * NEWTON_RESOLUTION * direction  # the scheduled wind on the resolution's grid
+        moved = orbit_in_wind(turned_orbit(still, psi), w_exact)
+        return changed_orbit(moved, moved.X0, velocity, w_exact), psi
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,6 +270,8 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
     w_hat, w_s = np.zeros(3), np.zeros(3)
     field_ = disturbance.wind_field()
     problems: dict[tuple, MPCProblem] = {}
+    newton = NewtonSchedule(start) if of.schedule == "newton" else None
+    heading = 0.0
     starts, refs, errs, ests, sched, sols = [X], [r.copy()], [], [w_hat.copy()], [], []
     guess = None
     prev_key = None
@@ -209,7 +281,11 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
         if of.estimate:
             horizontal = np.array([w_hat[0], w_hat[1], 0.0])  # the families hold horizontal air motion
             w_s = w_s + np.clip(horizontal - w_s, -of.schedule_step, of.schedule_step)
-        orbit = scheduled_orbit(start, v, w_s if of.estimate else np.zeros(3))
+        w_sched = w_s if of.estimate else np.zeros(3)
+        if newton is None:
+            orbit = scheduled_orbit(start, v, w_sched)
+        else:
+            orbit, heading = newton.orbit(v, w_sched, heading)
         key = (tuple(orbit.velocity), tuple(orbit.wind), tuple(orbit.X0[3:12]))
         if key not in problems:
             problems[key] = MPCProblem(orbit, config)

@@ -1,0 +1,130 @@
+"""The offset-free MPC expert against the nominal one in wind, gusts and a command step (docs/expert.md).
+
+Each row: one variant, one scenario, one expert mode, run from a fixed subset of the evaluation set
+(the first ``--ics`` kept conditions of :func:`learn.evaluation.initial_conditions.evaluation_initial_conditions`
+about the variant's hover orbit) for ``--periods`` periods with :func:`expert.offset_free.run_offset_free`.
+Results are written to ``--out`` (JSON) after every run and reused when the script is started again
+(resumable); ``--table`` prints the Markdown table from that file.
+
+    nice python examples/offset_free_wind_table.py --out results.json [--ics 2 --periods 10]
+    python examples/offset_free_wind_table.py --out results.json --table
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from expert.mpc import MPCConfig
+from expert.offset_free import OffsetFreeConfig, run_offset_free
+from fwuav_drake.disturbances import Disturbance, OneCosineGust
+from fwuav_drake.fileio import read_json_file, atomic_write_json
+from fwuav_drake.orbit import default_orbit
+from learn.evaluation.initial_conditions import evaluation_initial_conditions
+
+DIRECTIONS = {"+x": (1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0)}
+MODES = {"nominal": OffsetFreeConfig(estimate=False),
+         "offset-free": OffsetFreeConfig(estimate=True, schedule="newton", schedule_step=0.5)}
+
+
+def scenarios(variant: str, periods: int, T: float) -> list[tuple[str, Disturbance, np.ndarray]]:
+    """(name, plant disturbance, commanded velocities (periods, 3)) of one variant."""
+    hold = np.zeros((periods, 3))
+    out = []
+    speeds = [0.5, 0.1, 0.2, 0.3] + ([0.7, 1.0] if variant == "consistent" else [0.7])
+    for speed in speeds:
+        for axis, d in DIRECTIONS.items():
+            out.append((f"wind {speed:g} m/s {axis}", Disturbance.steady_wind(speed, d), hold))
+    gust = OneCosineGust(start=T, duration=3 * T, peak=(0.5, 0.0, 0.0))
+    out.append(("1-cos gust 0.5 m/s +x (3 periods from T)", Disturbance(gusts=(gust,)), hold))
+    step = hold.copy()
+    third = periods // 3
+    step[third:2 * third, 0] = 0.5
+    out.append((f"command hover -> 0.5 m/s +x (periods {third + 1}-{2 * third}) -> hover", Disturbance(), step))
+    order = [0, 1, len(out) - 2, len(out) - 1]  # the 0.5 m/s rows, the gust and the step first
+    return [out[i] for i in order] + [r for i, r in enumerate(out) if i not in order]
+
+
+def run_rows(out: Path, n_ics: int, periods: int, variants: list[str]) -> None:
+    results = read_json_file(out, "results") if out.exists() else {"runs": {}}
+    for variant in variants:
+        orbit = default_orbit(variant)
+        ics = evaluation_initial_conditions(orbit).kept_only().X0[:n_ics]
+        for name, dist, cmd in scenarios(variant, periods, orbit.period):
+            for mode, of in MODES.items():
+                for i, x0 in enumerate(ics):
+                    key = f"{variant}|{name}|{mode}|{i}|{periods}"
+                    if key in results["runs"]:
+                        continue
+                    tic = time.time()
+                    error = None
+                    try:
+                        run = run_offset_free(x0, cmd, start=variant, disturbance=dist, config=MPCConfig(attempts=1),
+                                              offset_free=of, rng=np.random.default_rng(i))
+                    except RuntimeError as err:  # a scheduled orbit not found: counted as diverged
+                        error, run = str(err), None
+                    row = {"variant": variant, "scenario": name, "mode": mode, "ic": i, "periods": periods,
+                           "wall_s": time.time() - tic, "error": error}
+                    if run is not None:
+                        row.update(diverged=run.diverged, period_errors=run.period_errors.tolist(),
+                                   position_errors_m=run.position_errors.tolist(),
+                                   wind_estimates=run.wind_estimates.tolist(),
+                                   accepted=[bool(s.accepted) for s in run.solutions])
+                    else:
+                        row.update(diverged=True)
+                    results["runs"][key] = row
+                    atomic_write_json(out, results)
+                    print(key, "diverged" if row["diverged"] else f"final {row['period_errors'][-1]:.3g}",
+                          f"{row['wall_s']:.0f} s", flush=True)
+
+
+def table(out: Path) -> str:
+    runs = read_json_file(out, "results")["runs"].values()
+    groups: dict[tuple, list] = {}
+    for r in runs:
+        groups.setdefault((r["variant"], r["scenario"]), {}).setdefault(r["mode"], []).append(r)
+    lines = ["| variant | scenario | mode | runs | diverged | max pos. error [mm] | final pos. error [mm] | "
+             "final weighted error (median, max) |", "|---|---|---|---|---|---|---|---|"]
+    for (variant, scenario), modes in groups.items():
+        for mode in MODES:
+            rs = modes.get(mode, [])
+            if not rs:
+                lines.append(f"| {variant} | {scenario} | {mode} | to run | | | | |")
+                continue
+            ok = [r for r in rs if not r["diverged"]]
+            div = len(rs) - len(ok)
+            if ok:
+                pmax = max(max(r["position_errors_m"]) for r in ok) * 1e3
+                pfin = max(r["position_errors_m"][-1] for r in ok) * 1e3
+                fin = [r["period_errors"][-1] for r in ok]
+                cells = f"{pmax:.1f} | {pfin:.1f} | {np.median(fin):.3g}, {max(fin):.3g}"
+            else:
+                cells = "- | - | -"
+            lines.append(f"| {variant} | {scenario} | {mode} | {len(rs)} | {div} | {cells} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--ics", type=int, default=2)
+    ap.add_argument("--periods", type=int, default=10)
+    ap.add_argument("--variants", default="consistent,reference")
+    ap.add_argument("--table", action="store_true")
+    a = ap.parse_args(argv)
+    if a.table:
+        print(table(a.out))
+        return 0
+    if a.ics < 1 or a.periods < 3:
+        print(f"error: --ics must be >= 1 and --periods >= 3, got {a.ics} and {a.periods}", file=sys.stderr)
+        return 2
+    run_rows(a.out, a.ics, a.periods, a.variants.split(","))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
