@@ -1,0 +1,127 @@
+"""The offset-free expert (expert/offset_free.py) and the MPC on a moving orbit: the wind period map
+against the model in wind, the estimator recovering a known steady wind, the scheduled orbits, the
+MPC's reference advancing at v, refusals."""
+from __future__ import annotations
+
+import runpy
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from expert.mpc import MPCConfig, MPCProblem, run_mpc
+from expert.offset_free import (NewtonSchedule, OffsetFreeConfig, period_map_in_wind, run_offset_free,
+                                scheduled_orbit, wind_correction)
+from fwuav_drake.disturbances import Disturbance, PlantPerturbation
+from fwuav_drake.integrators import simulate_model
+from fwuav_drake.orbit import shipped_orbit
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "offset_free_wind_table.py"
+
+
+@pytest.fixture(scope="module")
+def hover():
+    return shipped_orbit("consistent")
+
+
+def test_wind_period_map_is_the_model_in_wind(hover):
+    """The translated still-air period equals one period of the model given the wind (independent path)."""
+    rng = np.random.default_rng(0)
+    slopes = rng.uniform(-0.5, 0.5, 60)
+    slopes -= np.repeat(slopes.reshape(10, 6).mean(0)[None], 10, 0).ravel()
+    w = np.array([0.3, -0.2, 0.05])
+    still = hover.model()
+    got = period_map_in_wind(still, hover.X0, slopes, w[None], 100)[0]
+    want = simulate_model(hover.model(wind=w), hover.X0, periods=1, steps_per_period=100,
+                          slopes=slopes.reshape(1, 60)).X[-1]
+    assert np.max(np.abs(got - want)) < 1e-10
+
+
+def test_estimator_recovers_a_known_steady_wind(hover):
+    """Corrections from zero recover the plant's wind from one measured period (open loop); each
+    divides the prediction error by about 20 (the sensitivity is a forward difference)."""
+    w_true = np.array([0.25, -0.15, 0.0])
+    plant = Disturbance(wind=tuple(w_true)).plant_model(hover.model())
+    slopes = np.zeros(60)
+    X_end = simulate_model(plant, hover.X0, periods=1, steps_per_period=100).X[-1]
+    w = np.zeros(3)
+    for _ in range(3):
+        dw, _ = wind_correction(hover.model(), hover.X0, slopes, X_end, w, hover.scales, steps_per_period=100)
+        w = w + dw
+    assert np.max(np.abs(w - w_true)) < 1e-5
+    _, residual = wind_correction(hover.model(), hover.X0, slopes, X_end, w, hover.scales, steps_per_period=100)
+    assert residual < 1e-3
+
+
+@pytest.mark.slow
+def test_offset_free_run_estimates_the_wind_and_holds_its_place(hover):
+    """A short closed loop in a 0.3 m/s headwind: the estimate converges, the position error shrinks."""
+    w_true = np.array([-0.3, 0.0, 0.0])
+    run = run_offset_free(hover.X0, np.zeros((6, 3)), start="consistent", disturbance=Disturbance(wind=tuple(w_true)),
+                          config=MPCConfig(attempts=1), offset_free=OffsetFreeConfig(schedule="newton", schedule_step=0.5),
+                          rng=np.random.default_rng(0))
+    assert not run.diverged
+    assert np.max(np.abs(run.wind_estimates[-1] - w_true)) < 5e-3
+    assert run.position_errors[-1] < 0.2 * run.position_errors.max()
+
+
+def test_scheduled_orbits(hover):
+    """Nearest member: a headwind keeps the heading; the Newton schedule flies backward in a tailwind."""
+    o = scheduled_orbit("consistent", (0, 0, 0), (-0.48, 0, 0))
+    assert np.allclose(o.air_velocity, [0.5, 0, 0]) and np.allclose(o.velocity, 0)
+    ns = NewtonSchedule("consistent")
+    back, psi = ns.orbit(np.zeros(3), np.array([0.1, 0, 0]), 0.0)
+    assert abs(psi) < 1e-12 and np.allclose(back.air_velocity, [-0.1, 0, 0]) and np.allclose(back.velocity, 0)
+    assert back.closure() < 1e-9
+    same, _ = ns.orbit(np.zeros(3), np.array([0.102, 0, 0]), 0.0)  # within the resolution: the same orbit
+    assert same.kinematics == back.kinematics
+
+
+def test_mpc_reference_advances_with_a_moving_orbit():
+    """On a moving orbit the MPC's window frame is the orbit's desired state: the orbit's own state at
+    ``k T`` is at the reference, and the MPC started on the orbit stays on it over periods."""
+    orbit = shipped_orbit("consistent", velocity=(0.5, 0, 0))
+    p = MPCProblem(orbit, MPCConfig(attempts=1))
+    for k in (1, 3):
+        X = orbit.desired_state(k * orbit.period)
+        assert np.max(np.abs(X[0:3] - orbit.X0[0:3])) > 0.01  # it moved
+        assert np.max(np.abs(p.window_state(X, k * orbit.period) - orbit.X0)) < 1e-12
+    run = run_mpc(orbit.X0, 3, problem=p, rng=np.random.default_rng(0))
+    assert np.all(run.period_errors < 0.05)
+    assert np.linalg.norm(run.period_start_states[-1, 0:3] - 3 * orbit.period * orbit.velocity) < 1e-3
+
+
+def test_hover_window_state_is_the_state_itself(hover):
+    p = MPCProblem(hover, MPCConfig())
+    X = np.array(hover.X0)
+    assert p.window_state(X, 5 * hover.period) is X
+
+
+def test_refusals(hover):
+    for bad in (dict(gain=0.0), dict(gain=np.nan), dict(schedule_step=0.0), dict(wind_step=-1.0), dict(schedule="cubic")):
+        with pytest.raises(ValueError):
+            OffsetFreeConfig(**bad)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="commands"):
+        run_offset_free(hover.X0, np.zeros((0, 3)), start="consistent", disturbance=Disturbance(), rng=rng)
+    with pytest.raises(ValueError, match="commands"):
+        run_offset_free(hover.X0, [[0.0, np.nan, 0.0]], start="consistent", disturbance=Disturbance(), rng=rng)
+    with pytest.raises(ValueError, match="parameter errors"):
+        run_offset_free(hover.X0, np.zeros((2, 3)), start="consistent", rng=rng,
+                        disturbance=Disturbance(parameters=PlantPerturbation(thorax_mass=1.1)))
+    with pytest.raises(ValueError, match="mode"):
+        run_offset_free(hover.X0, np.zeros((2, 3)), start="consistent", disturbance=Disturbance(), rng=rng,
+                        config=MPCConfig(mode="rti"))
+    with pytest.raises(ValueError, match="initial state"):
+        run_offset_free(np.full(18, np.nan), np.zeros((2, 3)), start="consistent", disturbance=Disturbance(), rng=rng)
+    with pytest.raises(ValueError, match="beyond the shipped forward family"):
+        scheduled_orbit("consistent", (0, 0, 0), (-5.0, 0, 0))
+    with pytest.raises(ValueError, match="horizontal"):
+        scheduled_orbit("consistent", (0, 0, 0), (0, 0, 0.3))
+
+
+def test_table_script_refuses_bad_counts(tmp_path, capsys):
+    main = runpy.run_path(str(EXAMPLE))["main"]
+    assert main(["--out", str(tmp_path / "r.json"), "--ics", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--ics" in err[0]
