@@ -67,8 +67,8 @@ class OffsetFreeConfig:
 
     estimate: bool = True
     gain: float = 1.0
-    schedule_step: float = 0.1
-    schedule: str = "nearest"
+    schedule_step: float = 0.5
+    schedule: str = "newton"
     wind_step: float = 1e-3
 
     def __post_init__(self) -> None:
