@@ -125,3 +125,16 @@ def test_table_script_refuses_bad_counts(tmp_path, capsys):
     assert main(["--out", str(tmp_path / "r.json"), "--ics", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--ics" in err[0]
+
+
+def test_closed_loop_trajectory_on_a_moving_orbit():
+    """The recorded closed loop measures against the orbit's desired state: a zero policy from the
+    moving orbit's phase-0 state stays on it (error of the order of its closure), not v t away."""
+    from learn.evaluation.closed_loop import ClosedLoopConfig
+    from learn.evaluation.trajectory import simulate_closed_loop
+
+    orbit = shipped_orbit("consistent", velocity=(0.5, 0, 0))
+    run = simulate_closed_loop(lambda e: np.zeros((len(e), 60)), orbit, orbit.X0, ClosedLoopConfig(periods=2))
+    assert np.all(run.period_errors < 1e-3)
+    assert np.max(np.abs(run.tracking_error)) < 1e-3
+    assert run.X[-1, 0] > 0.5 * 2 * orbit.period * 0.9  # it did fly forward

@@ -59,7 +59,6 @@ def simulate_closed_loop(
     X = np.asarray(X0, dtype=float).reshape(1, 18)
     K = config.steps_per_period
     Xd, pv = np.asarray(orbit.X0), np.asarray(orbit.scales)
-    orbit_steps = orbit.reference_states(K, 1)[:-1]  # phase samples 0..K-1
     run_seed = None
     if config.noise is not None:
         if rng is None:
@@ -72,7 +71,7 @@ def simulate_closed_loop(
     integral = None if spec is None else spec.initial(1)
     with np.errstate(all="ignore"):
         for k in range(config.periods):
-            out = advance_period(model, X, delta, period_index=k, settings=settings, reference_state=Xd, scales=pv,
+            out = advance_period(model, X, delta, period_index=k, settings=settings, orbit=orbit,
                                  policy=policy, noise_seeds=None if run_seed is None else [run_seed], record_every=1,
                                  integral=integral)
             if not out.integrated[0]:
@@ -84,12 +83,12 @@ def simulate_closed_loop(
             S.append(out.applied_slopes[0])
             X, delta = out.X, out.deviation
             integral = None if spec is None else out.integral
-            E.append(float(weighted_error_norm(X[0], Xd, pv)))  # NaN, not inf, once diverged
+            E.append(float(weighted_error_norm(X[0], orbit.desired_state((k + 1) * orbit.period), pv)))  # NaN once diverged
             if out.status[0] != OK:
                 break
     Xs = np.asarray(Xs)
-    phase = np.arange(len(Xs)) % K
+    steps = np.arange(len(Xs))  # the orbit at the same step (phase) and translation
     return ClosedLoopTrajectory(
         t=np.asarray(ts), X=Xs, delta=np.asarray(Ds), slopes=np.asarray(S).reshape(-1, N_SLOPES),
-        tracking_error=tracking_error(Xs, orbit_steps[phase]), period_errors=np.asarray(E),
+        tracking_error=tracking_error(Xs, orbit.desired_state(steps * (orbit.period / K), steps_per_period=K)), period_errors=np.asarray(E),
     )  # fmt: skip
