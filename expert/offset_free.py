@@ -63,6 +63,9 @@ class OffsetFreeConfig:
             Newton continuation from the nearest one solved or shipped, flown forward or backward,
             whichever keeps the reference's heading nearest the last one (:class:`NewtonSchedule`).
         wind_step: forward-difference step of the wind sensitivity [m/s] (> 0).
+        max_turn_deg: largest change of the reference's heading per period [deg] (``"newton"``
+            schedule; 180: none): while it turns, the orbit flies the air-relative velocity's
+            component along its heading (the rest drifts until the turn ends).
     """
 
     estimate: bool = True
@@ -70,8 +73,11 @@ class OffsetFreeConfig:
     schedule_step: float = 0.5
     schedule: str = "newton"
     wind_step: float = 1e-3
+    max_turn_deg: float = 180.0
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.max_turn_deg) and 0.0 < self.max_turn_deg <= 180.0):
+            raise ValueError(f"offset-free max_turn_deg must be in (0, 180] deg, got {self.max_turn_deg!r}")
         if not (np.isfinite(self.gain) and 0.0 < self.gain <= 1.0):
             raise ValueError(f"offset-free gain must be in (0, 1], got {self.gain!r}")
         if not (np.isfinite(self.schedule_step) and self.schedule_step > 0.0):
@@ -184,18 +190,24 @@ class NewtonSchedule:
             return self._still(key)
         return self.known[key]
 
-    def orbit(self, velocity: np.ndarray, wind: np.ndarray, heading: float) -> tuple[HoverOrbit, float]:
+    def orbit(self, velocity: np.ndarray, wind: np.ndarray, heading: float,
+              max_turn: float = np.pi) -> tuple[HoverOrbit, float]:
         """The orbit for the inertial ``velocity`` in the ``wind`` [m/s] and its heading [rad], forward or
-        backward, whichever heading is nearer ``heading``."""
+        backward, whichever heading is nearer ``heading``, turned from ``heading`` by at most
+        ``max_turn`` [rad] (flying the air-relative velocity's component along it)."""
         a = velocity - wind
         if abs(a[2]) > 1e-12:
             raise ValueError(f"the offset-free expert schedules horizontal air-relative velocities, got {a.tolist()} m/s")
-        key = int(round(float(np.hypot(a[0], a[1])) / NEWTON_RESOLUTION))
-        psi = float(np.arctan2(a[1], a[0])) if key else heading
-        if key and abs(np.angle(np.exp(1j * (psi + np.pi - heading)))) < abs(np.angle(np.exp(1j * (psi - heading)))):
-            key, psi = -key, float(np.angle(np.exp(1j * (psi + np.pi))))
-        still = self._still(key)
+        speed = float(np.hypot(a[0], a[1]))
+        psi = float(np.arctan2(a[1], a[0])) if speed > 0.5 * NEWTON_RESOLUTION else heading
+        back = abs(np.angle(np.exp(1j * (psi + np.pi - heading)))) < abs(np.angle(np.exp(1j * (psi - heading))))
+        if back:
+            psi = float(np.angle(np.exp(1j * (psi + np.pi))))
+        turn = float(np.angle(np.exp(1j * (psi - heading))))
+        psi = heading + float(np.clip(turn, -max_turn, max_turn))
         direction = np.array([np.cos(psi), np.sin(psi), 0.0])
+        key = int(round(float(a @ direction) / NEWTON_RESOLUTION))
+        still = self._still(key)
         w_exact = velocity - key * NEWTON_RESOLUTION * direction  # the scheduled wind on the resolution's grid
         moved = orbit_in_wind(turned_orbit(still, psi), w_exact)
         return changed_orbit(moved, moved.X0, velocity, w_exact), psi
@@ -246,12 +258,14 @@ def _translated(X: np.ndarray, r: np.ndarray) -> np.ndarray:
 
 def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: Disturbance,
                     config: MPCConfig | None = None, offset_free: OffsetFreeConfig | None = None,
-                    rng: np.random.Generator) -> OffsetFreeRun:
+                    rng: np.random.Generator, divergence_threshold: float | None = None) -> OffsetFreeRun:
     """Fly the offset-free expert (or, with ``offset_free.estimate=False``, the nominal one) from the
     period-start state ``x0`` (18,) for ``len(commands)`` periods in the plant ``disturbance`` (any
     :class:`~fwuav_drake.disturbances.Disturbance` with still-air parameters; gusts are flown at the
     run's time). ``commands`` (P, 3): the commanded inertial velocity [m/s] of each period. ``start``: the
-    shipped orbit or variant whose families are scheduled on (see the module docstring)."""
+    shipped orbit or variant whose families are scheduled on (see the module docstring).
+    ``divergence_threshold``: a period ending above this weighted error (against the period's orbit,
+    the orbit's ``PV``) ends the run as diverged (None: only a non-finite state does)."""
     X = validate_state(np.asarray(x0, dtype=float), name="offset-free initial state")[0]
     cmd = np.asarray(commands, dtype=float)
     if cmd.ndim != 2 or cmd.shape[1] != 3 or len(cmd) < 1 or not np.all(np.isfinite(cmd)):
@@ -285,7 +299,7 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
         if newton is None:
             orbit = scheduled_orbit(start, v, w_sched)
         else:
-            orbit, heading = newton.orbit(v, w_sched, heading)
+            orbit, heading = newton.orbit(v, w_sched, heading, np.radians(of.max_turn_deg))
         key = (tuple(orbit.velocity), tuple(orbit.wind), tuple(orbit.X0[3:12]))
         if key not in problems:
             problems[key] = MPCProblem(orbit, config)
@@ -302,7 +316,8 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
         wind = field_ if not disturbance.time_varying else _ShiftedWind(field_, t)
         plant = still.replace(wind=wind)
         out = advance_period(plant, X[None], np.zeros((1, 6)), period_index=0,
-                             settings=PeriodSettings(steps_per_period=p.K, zero_sum_projection=False, clip=False),
+                             settings=PeriodSettings(steps_per_period=p.K, zero_sum_projection=False, clip=False,
+                                                     divergence_threshold=divergence_threshold),
                              reference_state=orbit.X0 + np.concatenate([r, np.zeros(15)]), scales=orbit.scales,
                              slopes=u[None])
         X_end = out.X[0]
