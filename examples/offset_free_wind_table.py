@@ -24,6 +24,7 @@ from expert.offset_free import OffsetFreeConfig, run_offset_free
 from fwuav_drake.disturbances import Disturbance, OneCosineGust
 from fwuav_drake.fileio import read_json_file, atomic_write_json
 from fwuav_drake.orbit import default_orbit
+from learn.evaluation.closed_loop import DEFAULT_DIVERGENCE_THRESHOLD
 from learn.evaluation.initial_conditions import evaluation_initial_conditions
 
 DIRECTIONS = {"+x": (1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0)}
@@ -64,7 +65,8 @@ def run_rows(out: Path, n_ics: int, periods: int, variants: list[str]) -> None:
                     error = None
                     try:
                         run = run_offset_free(x0, cmd, start=variant, disturbance=dist, config=MPCConfig(attempts=1),
-                                              offset_free=of, rng=np.random.default_rng(i))
+                                              offset_free=of, rng=np.random.default_rng(i),
+                                              divergence_threshold=DEFAULT_DIVERGENCE_THRESHOLD)
                     except RuntimeError as err:  # a scheduled orbit not found: counted as diverged
                         error, run = str(err), None
                     row = {"variant": variant, "scenario": name, "mode": mode, "ic": i, "periods": periods,
@@ -95,7 +97,9 @@ def table(out: Path) -> str:
             if not rs:
                 lines.append(f"| {variant} | {scenario} | {mode} | to run | | | | |")
                 continue
-            ok = [r for r in rs if not r["diverged"]]
+            # diverged: a non-finite state or an error above the evaluation's threshold (rows run
+            # before the threshold was passed to the run are judged on their recorded errors)
+            ok = [r for r in rs if not r["diverged"] and max(r["period_errors"]) <= DEFAULT_DIVERGENCE_THRESHOLD]
             div = len(rs) - len(ok)
             if ok:
                 pmax = max(max(r["position_errors_m"]) for r in ok) * 1e3

@@ -64,8 +64,9 @@ class OffsetFreeConfig:
             whichever keeps the reference's heading nearest the last one (:class:`NewtonSchedule`).
         wind_step: forward-difference step of the wind sensitivity [m/s] (> 0).
         max_turn_deg: largest change of the reference's heading per period [deg] (``"newton"``
-            schedule; 180: none): while it turns, the orbit flies the air-relative velocity's
-            component along its heading (the rest drifts until the turn ends).
+            schedule; 180: none; 0: the heading is kept): the orbit flies the air-relative
+            velocity's component along its heading; the MPC's model is given the whole scheduled
+            wind (the orbit's wind plus the component across the heading).
     """
 
     estimate: bool = True
@@ -76,8 +77,8 @@ class OffsetFreeConfig:
     max_turn_deg: float = 180.0
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.max_turn_deg) and 0.0 < self.max_turn_deg <= 180.0):
-            raise ValueError(f"offset-free max_turn_deg must be in (0, 180] deg, got {self.max_turn_deg!r}")
+        if not (np.isfinite(self.max_turn_deg) and 0.0 <= self.max_turn_deg <= 180.0):
+            raise ValueError(f"offset-free max_turn_deg must be in [0, 180] deg, got {self.max_turn_deg!r}")
         if not (np.isfinite(self.gain) and 0.0 < self.gain <= 1.0):
             raise ValueError(f"offset-free gain must be in (0, 1], got {self.gain!r}")
         if not (np.isfinite(self.schedule_step) and self.schedule_step > 0.0):
@@ -300,9 +301,11 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
             orbit = scheduled_orbit(start, v, w_sched)
         else:
             orbit, heading = newton.orbit(v, w_sched, heading, np.radians(of.max_turn_deg))
-        key = (tuple(orbit.velocity), tuple(orbit.wind), tuple(orbit.X0[3:12]))
+        told = np.round(w_sched, 3) if newton is not None else orbit.wind  # the MPC's model: the scheduled wind
+        key = (tuple(orbit.velocity), tuple(orbit.wind), tuple(orbit.X0[3:12]), tuple(told))
         if key not in problems:
-            problems[key] = MPCProblem(orbit, config)
+            same_wind = np.array_equal(told, orbit.wind)
+            problems[key] = MPCProblem(orbit, config, model=None if same_wind else orbit.model(wind=told))
         p = problems[key]
         sched.append(orbit.wind.copy())
         Xr = _translated(X, r)
