@@ -36,7 +36,7 @@ def scenarios(variant: str, periods: int, T: float) -> list[tuple[str, Disturban
     """(name, plant disturbance, commanded velocities (periods, 3)) of one variant."""
     hold = np.zeros((periods, 3))
     out = []
-    speeds = [0.5, 0.1, 0.2, 0.3] + ([0.7, 1.0] if variant == "consistent" else [0.7])
+    speeds = ([0.5, 1.0] if variant == "consistent" else [0.5]) + [0.1, 0.2, 0.3, 0.7]
     for speed in speeds:
         for axis, d in DIRECTIONS.items():
             out.append((f"wind {speed:g} m/s {axis}", Disturbance.steady_wind(speed, d), hold))
@@ -46,7 +46,8 @@ def scenarios(variant: str, periods: int, T: float) -> list[tuple[str, Disturban
     third = periods // 3
     step[third:2 * third, 0] = 0.5
     out.append((f"command hover -> 0.5 m/s +x (periods {third + 1}-{2 * third}) -> hover", Disturbance(), step))
-    order = [0, 1, len(out) - 2, len(out) - 1]  # the 0.5 m/s rows, the gust and the step first
+    first = 4 if variant == "consistent" else 2
+    order = list(range(first)) + [len(out) - 2, len(out) - 1]  # 0.5 (and 1.0) m/s, the gust and the step first
     return [out[i] for i in order] + [r for i, r in enumerate(out) if i not in order]
 
 

@@ -66,7 +66,10 @@ class OffsetFreeConfig:
         max_turn_deg: largest change of the reference's heading per period [deg] (``"newton"``
             schedule; 180: none; 0: the heading is kept): the orbit flies the air-relative
             velocity's component along its heading; the MPC's model is given the whole scheduled
-            wind (the orbit's wind plus the component across the heading).
+            wind (the orbit's wind plus the component across the heading). 0 (default): a
+            crosswind is told to the model, not turned into (``lab/NOTES.md``).
+        steady_tolerance: the schedule follows the estimate only while it changed by less than this
+            over the last period [m/s] (``inf``: always): a gust is not scheduled on.
     """
 
     estimate: bool = True
@@ -74,9 +77,12 @@ class OffsetFreeConfig:
     schedule_step: float = 0.5
     schedule: str = "newton"
     wind_step: float = 1e-3
-    max_turn_deg: float = 180.0
+    max_turn_deg: float = 0.0
+    steady_tolerance: float = 0.05
 
     def __post_init__(self) -> None:
+        if not (self.steady_tolerance > 0.0):
+            raise ValueError(f"offset-free steady_tolerance must be a positive speed [m/s], got {self.steady_tolerance!r}")
         if not (np.isfinite(self.max_turn_deg) and 0.0 <= self.max_turn_deg <= 180.0):
             raise ValueError(f"offset-free max_turn_deg must be in [0, 180] deg, got {self.max_turn_deg!r}")
         if not (np.isfinite(self.gain) and 0.0 < self.gain <= 1.0):
@@ -295,7 +301,8 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
     for P, v in enumerate(cmd):
         if of.estimate:
             horizontal = np.array([w_hat[0], w_hat[1], 0.0])  # the families hold horizontal air motion
-            w_s = w_s + np.clip(horizontal - w_s, -of.schedule_step, of.schedule_step)
+            if len(ests) > 1 and np.max(np.abs(ests[-1] - ests[-2])) < of.steady_tolerance:
+                w_s = w_s + np.clip(horizontal - w_s, -of.schedule_step, of.schedule_step)
         w_sched = w_s if of.estimate else np.zeros(3)
         if newton is None:
             orbit = scheduled_orbit(start, v, w_sched)
