@@ -98,7 +98,8 @@ def test_hover_window_state_is_the_state_itself(hover):
 
 
 def test_refusals(hover):
-    for bad in (dict(gain=0.0), dict(gain=np.nan), dict(schedule_step=0.0), dict(wind_step=-1.0), dict(schedule="cubic")):
+    for bad in (dict(gain=0.0), dict(gain=np.nan), dict(schedule_step=0.0), dict(wind_step=-1.0), dict(schedule="cubic"),
+                dict(max_turn_deg=-1.0), dict(max_turn_deg=270.0), dict(steady_tolerance=0.0)):
         with pytest.raises(ValueError):
             OffsetFreeConfig(**bad)
     rng = np.random.default_rng(0)
