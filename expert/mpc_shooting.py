@@ -142,11 +142,8 @@ class ShootingProblem(ShootingSolverAdapters):
         return A
 
     def window_state(self, X: np.ndarray, t0: float) -> np.ndarray:
-        """A state ``X`` (18,) measured at the window start ``t0`` [s] (a period start) in the frame of
-        the horizon's reference: the reference rows are the orbit's desired states from phase 0
-        (:meth:`HoverOrbit.reference_states`), so the position is taken relative to the orbit's own
-        advance ``desired_state(t0) - desired_state(0)`` (``v t0``; the dynamics are invariant under
-        translation). A hover's ``X`` is returned as it is (bit-identical)."""
+        """``X`` (18,) at the window start ``t0`` [s] in the frame of the reference (desired states from phase 0):
+        position less ``desired_state(t0) - desired_state(0)``; a hover's ``X`` as it is (bit-identical)."""
         if not self.orbit.is_moving:
             return X
         out = np.array(X, dtype=float)
