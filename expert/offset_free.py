@@ -68,8 +68,9 @@ class OffsetFreeConfig:
             velocity's component along its heading; the MPC's model is given the whole scheduled
             wind (the orbit's wind plus the component across the heading). 0 (default): a
             crosswind is told to the model, not turned into (``lab/NOTES.md``).
-        steady_tolerance: the schedule follows the estimate only while it changed by less than this
-            over the last period [m/s] (``inf``: always): a gust is not scheduled on.
+        steady_tolerance: the orbit follows the estimate only while it changed by less than this
+            over the last period [m/s] (``inf``: always): a gust is not scheduled on. The MPC's model
+            (``"newton"`` schedule) is told the estimate at once (by at most ``schedule_step``).
     """
 
     estimate: bool = True
@@ -288,7 +289,7 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
     if config.mode != "full":
         raise ValueError("the offset-free expert re-plans on a changing orbit: it needs MPCConfig(mode='full')")
     r = shipped_orbit(start_orbit_name(start)).X0[0:3].copy()
-    w_hat, w_s = np.zeros(3), np.zeros(3)
+    w_hat, w_s, w_told = np.zeros(3), np.zeros(3), np.zeros(3)
     field_ = disturbance.wind_field()
     problems: dict[tuple, MPCProblem] = {}
     newton = NewtonSchedule(start) if of.schedule == "newton" else None
@@ -301,6 +302,7 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
     for P, v in enumerate(cmd):
         if of.estimate:
             horizontal = np.array([w_hat[0], w_hat[1], 0.0])  # the families hold horizontal air motion
+            w_told = w_told + np.clip(horizontal - w_told, -of.schedule_step, of.schedule_step)
             if len(ests) > 1 and np.max(np.abs(ests[-1] - ests[-2])) < of.steady_tolerance:
                 w_s = w_s + np.clip(horizontal - w_s, -of.schedule_step, of.schedule_step)
         w_sched = w_s if of.estimate else np.zeros(3)
@@ -308,7 +310,7 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
             orbit = scheduled_orbit(start, v, w_sched)
         else:
             orbit, heading = newton.orbit(v, w_sched, heading, np.radians(of.max_turn_deg))
-        told = np.round(w_sched, 3) if newton is not None else orbit.wind  # the MPC's model: the scheduled wind
+        told = np.round(w_told, 3) if newton is not None else orbit.wind  # the MPC's model: the estimate at once
         key = (tuple(orbit.velocity), tuple(orbit.wind), tuple(orbit.X0[3:12]), tuple(told))
         if key not in problems:
             same_wind = np.array_equal(told, orbit.wind)
