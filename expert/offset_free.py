@@ -69,8 +69,9 @@ class OffsetFreeConfig:
             wind (the orbit's wind plus the component across the heading). 0 (default): a
             crosswind is told to the model, not turned into (``lab/NOTES.md``).
         steady_tolerance: the orbit follows the estimate only while it changed by less than this
-            over the last period [m/s] (``inf``: always): a gust is not scheduled on. The MPC's model
-            (``"newton"`` schedule) is told the estimate at once (by at most ``schedule_step``).
+            over the last period [m/s] (``inf``: always): a gust is not scheduled on.
+        model_at_once: tell the MPC's model (``"newton"`` schedule) the estimate at once (by at most
+            ``schedule_step``), not only when the orbit follows it (measured in ``lab/NOTES.md``).
     """
 
     estimate: bool = True
@@ -80,6 +81,7 @@ class OffsetFreeConfig:
     wind_step: float = 1e-3
     max_turn_deg: float = 0.0
     steady_tolerance: float = 0.05
+    model_at_once: bool = False
 
     def __post_init__(self) -> None:
         if not (self.steady_tolerance > 0.0):
@@ -302,9 +304,12 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
     for P, v in enumerate(cmd):
         if of.estimate:
             horizontal = np.array([w_hat[0], w_hat[1], 0.0])  # the families hold horizontal air motion
-            w_told = w_told + np.clip(horizontal - w_told, -of.schedule_step, of.schedule_step)
+            if of.model_at_once:
+                w_told = w_told + np.clip(horizontal - w_told, -of.schedule_step, of.schedule_step)
             if len(ests) > 1 and np.max(np.abs(ests[-1] - ests[-2])) < of.steady_tolerance:
                 w_s = w_s + np.clip(horizontal - w_s, -of.schedule_step, of.schedule_step)
+            if not of.model_at_once:
+                w_told = w_s
         w_sched = w_s if of.estimate else np.zeros(3)
         if newton is None:
             orbit = scheduled_orbit(start, v, w_sched)
