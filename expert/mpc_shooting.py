@@ -141,6 +141,15 @@ class ShootingProblem(ShootingSolverAdapters):
                 A[6 * p: 6 * p + 6, 6 * (p * N_SEGMENTS + s): 6 * (p * N_SEGMENTS + s) + 6] = np.eye(6)
         return A
 
+    def window_state(self, X: np.ndarray, t0: float) -> np.ndarray:
+        """``X`` (18,) at the window start ``t0`` [s] in the frame of the reference (desired states from phase 0):
+        position less ``desired_state(t0) - desired_state(0)``; a hover's ``X`` as it is (bit-identical)."""
+        if not self.orbit.is_moving:
+            return X
+        out = np.array(X, dtype=float)
+        out[..., 0:3] -= self.orbit.desired_state(float(t0))[0:3] - self.X_ref[0, 0:3]
+        return out
+
     # -- charts -------------------------------------------------------------------------------
     def chart_to_state(self, n: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """States (B,18) from chart coordinates ``n`` (B,12) around reference rows ``rows`` (B,)."""

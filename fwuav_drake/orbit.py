@@ -1,17 +1,20 @@
-"""Hover orbits: the periodic reference motion every controller tracks, and its files.
+"""Orbit files, the shipped orbits and the fingerprints artefacts store.
 
-An orbit file is JSON (``format: "fwuav-orbit"``) holding the model variant, the full model
-parameters (morphology, abdomen mode, wind), the wing and abdomen kinematics, the frequency, the
-initial state ``X0`` (18-vector, phase 0), the perturbation scales ``PV`` and, when it was
-solved, the residuals, objective, solver, status and wall time. :func:`load_orbit` also reads the
-reference implementation's hover-orbit JSON (``../shared/reference/hover_orbit.json``).
+The orbit itself (``HoverOrbit``, its desired state, velocity and wind) lives in
+:mod:`fwuav_drake.periodic_orbit`; its names stay importable from here. An orbit file is JSON
+(``format: "fwuav-orbit"``) holding the model variant, the full model parameters (morphology,
+abdomen mode, wind), the mean velocity ``velocity`` [m/s], the wing and abdomen kinematics, the
+frequency, the initial state ``X0`` (18-vector, phase 0), the perturbation scales ``PV`` and, when it
+was solved, the residuals, objective, solver, status and wall time. A file without ``velocity``
+(written before orbits could move) is a hover in still air: ``v = 0``, and its ``model.wind`` must
+be zero. :func:`load_orbit` also reads the reference implementation's hover-orbit JSON
+(``../shared/reference/hover_orbit.json``). Orbits at a velocity are picked from the shipped
+families by :func:`shipped_orbit` (:mod:`fwuav_drake.orbit_families`).
 """
 from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
-from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -19,174 +22,15 @@ from typing import Any
 import numpy as np
 
 from .fileio import atomic_write_text, read_json_file
-from .kinematics import WingKinematics
-from .model import ABDOMEN_MODES, MECHANICS, FlappingWingModel
-from .morphology import VARIANTS, Morphology
-from .state import validate_state
-from .tracking import perturbation_scales
-from .validation import check_int
+from .morphology import VARIANTS
+from .periodic_orbit import (FREQUENCY_RANGE_HZ, MAX_STEPS_PER_PERIOD, ORBIT_FORMAT, HoverOrbit, Orbit,  # noqa: F401
+                             orbit_from_dict, orbit_in_wind)
+from .validation import three_numbers  # noqa: F401 (importable from here)
 
-__all__ = ["HoverOrbit", "load_orbit", "save_orbit", "default_orbit", "shipped_orbit", "SHIPPED_ORBITS", "DEFAULT_ORBITS",
-           "ORBIT_FORMAT", "packaged_orbit_path", "shipped_orbit_path", "shipped_orbit_name", "stored_orbit",
+__all__ = ["HoverOrbit", "Orbit", "load_orbit", "save_orbit", "default_orbit", "shipped_orbit", "SHIPPED_ORBITS",
+           "DEFAULT_ORBITS", "ORBIT_FORMAT", "orbit_from_dict", "three_numbers", "packaged_orbit_path",
+           "shipped_orbit_path", "shipped_orbit_name", "stored_orbit", "start_orbit_name",
            "fingerprint_difference", "describe_orbit_mismatch"]
-
-ORBIT_FORMAT = "fwuav-orbit"
-ORBIT_FORMAT_VERSION = 1
-#: Flapping frequencies an orbit may have [Hz]: insects and flapping MAVs of the Monarch's size
-#: flap at about 5-50 Hz (the shipped orbits: 11.8 Hz); outside 1-100 Hz the file is a mistake
-#: (a unit error, a corrupt number), not a hover of this model (docs/orbits.md).
-FREQUENCY_RANGE_HZ = (1.0, 100.0)
-#: Largest ``steps_per_period`` of an orbit file (a period sampled at 1e5 steps is already 14 MB).
-MAX_STEPS_PER_PERIOD = 100_000
-
-
-@dataclass(frozen=True, eq=False)
-class HoverOrbit:
-    """A periodic hover orbit of the flapping-wing model.
-
-    Attributes:
-        variant: model variant the orbit is periodic under.
-        kinematics: nominal wing and abdomen kinematics (frequency included).
-        X0: state at phase 0 (18,).
-        morphology: the morphology the orbit was made with.
-        abdomen: abdomen mode of the model.
-        scales: perturbation scales ``PV`` (12,) [m, rad, m/s, rad/s]; computed from one
-            sampled period by the reference rule when not given.
-        steps_per_period: CG4 steps per period used to sample the orbit and compute ``PV``.
-        info: provenance, residuals, objective, solver and status, wall time (JSON-ready).
-    """
-
-    variant: str
-    kinematics: WingKinematics
-    X0: np.ndarray
-    morphology: Morphology
-    abdomen: str = "oscillating"
-    scales: np.ndarray | None = None
-    steps_per_period: int = 100
-    info: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if self.variant not in VARIANTS:
-            raise ValueError(f"orbit variant {self.variant!r} is not one of {VARIANTS}")
-        if self.abdomen not in ABDOMEN_MODES:
-            raise ValueError(f"orbit abdomen mode {self.abdomen!r} is not one of {ABDOMEN_MODES}")
-        object.__setattr__(self, "steps_per_period", check_int(self.steps_per_period, "orbit steps_per_period",
-                                                               minimum=1, maximum=MAX_STEPS_PER_PERIOD))
-        f_low, f_high = FREQUENCY_RANGE_HZ
-        if not (np.ndim(self.kinematics.f) == 0 and f_low <= float(self.kinematics.f) <= f_high):
-            raise ValueError(f"orbit flapping frequency f = {self.kinematics.f!r} Hz is outside the accepted "
-                             f"{f_low:g}..{f_high:g} Hz")
-        X0 = validate_state(np.asarray(self.X0, dtype=float), name="orbit X0")[0].copy()
-        X0.setflags(write=False)
-        object.__setattr__(self, "X0", X0)
-        if self.scales is None:
-            object.__setattr__(self, "scales", perturbation_scales(self.samples.X))
-        pv = np.array(self.scales, dtype=float)
-        if pv.shape != (12,) or np.any(~np.isfinite(pv)) or np.any(pv <= 0):
-            raise ValueError(f"orbit perturbation scales must be 12 positive numbers, got {self.scales!r}")
-        pv.setflags(write=False)
-        object.__setattr__(self, "scales", pv)
-
-    @property
-    def frequency(self) -> float:
-        """Flapping frequency [Hz]."""
-        return float(self.kinematics.f)
-
-    @property
-    def period(self) -> float:
-        """Flapping period [s]."""
-        return 1.0 / self.frequency
-
-    def model(self, *, variant: str | None = None, abdomen: str | None = None, wind: Any = None,
-              **overrides: Any) -> FlappingWingModel:
-        """The model this orbit belongs to, with optional changes.
-
-        ``variant`` other than the orbit's brings that variant's own morphology (unless
-        ``morphology=`` is given too); ``abdomen``, ``wind`` and any other ``FlappingWingModel``
-        field (``kinematics``, ``morphology``) override the orbit's. None means "the orbit's".
-        """
-        kw: dict[str, Any] = dict(kinematics=self.kinematics, variant=self.variant, abdomen=self.abdomen,
-                                  morphology=self.morphology)
-        if variant is not None and variant != self.variant:
-            kw.update(variant=variant, morphology=None)
-        if abdomen is not None:
-            kw["abdomen"] = abdomen
-        if wind is not None:
-            kw["wind"] = wind
-        kw.update(overrides)
-        return FlappingWingModel(**kw)
-
-    @cached_property
-    def samples(self):
-        """One period sampled at ``steps_per_period`` CG4 steps (a :class:`Trajectory`, K+1 rows)."""
-        from .integrators import simulate_model
-
-        return simulate_model(self.model(), self.X0, periods=1, steps_per_period=self.steps_per_period)
-
-    def reference_states(self, steps_per_period: int | None = None, periods: int = 1) -> np.ndarray:
-        """The orbit tiled over ``periods``: (periods K + 1, 18), row ``K`` is ``X0`` again."""
-        K = self.steps_per_period if steps_per_period is None else check_int(steps_per_period, "steps_per_period",
-                                                                                minimum=1)
-        periods = check_int(periods, "periods", minimum=0)
-        one = self.samples.X if K == self.steps_per_period else _sample(self, K)
-        rows = [np.asarray(self.X0)[None]]
-        for _ in range(periods):
-            rows.append(one[1:-1])
-            rows.append(np.asarray(self.X0)[None])
-        return np.concatenate(rows, 0)
-
-    def trajectory_error(self, t: np.ndarray, X: np.ndarray, *, steps_per_period: int | None = None) -> np.ndarray:
-        """The weighted error ``||X(t) - X_d(t)||_W`` of a trajectory against this orbit at every
-        recorded time, with the orbit taken at the same phase (``X_d(t)`` is the orbit's state at
-        ``t mod T``, from :meth:`reference_states`), not only at period starts.
-
-        Args:
-            t: times [s] (N,) of a run that started at phase 0 at ``t = 0``, each on the CG4 grid
-                ``k T / steps_per_period`` (any sampling of it, e.g. ``record_every`` steps).
-            X: the states at those times (N, 18) (or (B, N, 18) for B runs on the same times).
-            steps_per_period: the run's CG4 steps per period (default: the orbit's).
-
-        Returns:
-            (N,) (or (B, N)) weighted errors (``W`` from the orbit's ``scales``), dimensionless.
-        """
-        from .tracking import weighted_error_norm
-
-        K = int(steps_per_period or self.steps_per_period)
-        steps = np.asarray(t, dtype=float) * K / self.period
-        k = np.rint(steps)
-        if steps.ndim != 1 or np.any(np.abs(steps - k) > 1e-6 * np.maximum(1.0, np.abs(steps))):
-            raise ValueError(f"trajectory_error needs times (N,) on the grid of {K} steps per period")
-        X = np.asarray(X, dtype=float)
-        if X.shape[-2:] != (steps.size, 18):
-            raise ValueError(f"trajectory_error: X must be (N, 18) with N = {steps.size} times, got shape {X.shape}")
-        reference = self.reference_states(K, periods=1)[k.astype(int) % K]
-        return weighted_error_norm(X, reference, self.scales)
-
-    def fingerprint(self) -> dict[str, Any]:
-        """What identifies the orbit in saved artefacts (variant, frequency, X0, PV)."""
-        return {
-            "variant": self.variant,
-            "abdomen": self.abdomen,
-            "frequency": self.frequency,
-            "X0": self.X0.tolist(),
-            "scales": self.scales.tolist(),
-        }
-
-    def to_dict(self) -> dict[str, Any]:
-        """The orbit file content."""
-        return {
-            "format": ORBIT_FORMAT,
-            "format_version": ORBIT_FORMAT_VERSION,
-            "variant": self.variant,
-            "model": {"variant": self.variant, "mechanics": MECHANICS[self.variant], "abdomen": self.abdomen,
-                      "wind": [0.0, 0.0, 0.0], "morphology": self.morphology.to_dict()},
-            "kinematics": self.kinematics.to_dict(),
-            "frequency": self.frequency,
-            "X0": self.X0.tolist(),
-            "perturbation_scales": self.scales.tolist(),
-            "steps_per_period": int(self.steps_per_period),
-            **self.info,
-        }  # fmt: skip
 
 
 def fingerprint_difference(stored: dict[str, Any], given: dict[str, Any]) -> tuple[str, Any, Any] | None:
@@ -226,83 +70,13 @@ def describe_orbit_mismatch(stored: dict[str, Any], given: dict[str, Any]) -> st
     return text
 
 
-def _sample(orbit: HoverOrbit, K: int) -> np.ndarray:
-    from .integrators import simulate_model
-
-    return simulate_model(orbit.model(), orbit.X0, periods=1, steps_per_period=K).X
-
-
-def _from_reference_json(data: dict[str, Any], path: str) -> HoverOrbit:
-    return HoverOrbit(
-        variant="reference",
-        kinematics=WingKinematics.from_dict(data["wing_kinematics"]),
-        X0=np.asarray(data["X0"], dtype=float),
-        morphology=Morphology.from_dict(data["morphology"], source=str(data.get("source", path))),
-        info={"provenance": str(data.get("source", path)), "converted_from": str(path)},
-    )
-
-
 def load_orbit(path: str | os.PathLike[str]) -> HoverOrbit:
     """Read an orbit file (this project's format or the reference hover-orbit JSON).
 
     Raises ``ValueError`` naming the file for unreadable, corrupt or incomplete content.
     """
     p = Path(path)
-    data = read_json_file(p, "orbit file")
-    if not isinstance(data, dict):
-        raise ValueError(f"orbit file {p} does not hold a JSON object")
-    try:
-        if data.get("format") == ORBIT_FORMAT:
-            if int(data.get("format_version", 0)) > ORBIT_FORMAT_VERSION:
-                raise ValueError(f"format_version {data['format_version']} is newer than this package reads")
-            m = data["model"]
-            if data["variant"] not in VARIANTS:
-                raise ValueError(f"variant {data['variant']!r} is not one of {', '.join(VARIANTS)}")
-            if m["variant"] != data["variant"]:
-                raise ValueError("model.variant and variant disagree")
-            _check_still_air(m.get("wind", [0.0, 0.0, 0.0]))
-            mech = m.get("mechanics")
-            if mech != MECHANICS[data["variant"]]:
-                raise ValueError(
-                    f"it was made with {mech or 'unrecorded'} mechanics, but the {data['variant']!r} variant "
-                    f"now uses {MECHANICS[data['variant']]!r} mechanics (docs/decisions.md); re-solve it with "
-                    "`fwuav orbit solve`"
-                )
-            info = {k: v for k, v in data.items() if k not in _CORE_KEYS}
-            return HoverOrbit(
-                variant=data["variant"],
-                kinematics=WingKinematics.from_dict(data["kinematics"]),
-                X0=np.asarray(data["X0"], dtype=float),
-                morphology=Morphology.from_dict(m["morphology"]),
-                abdomen=m.get("abdomen", "oscillating"),
-                scales=np.asarray(data["perturbation_scales"], dtype=float),
-                steps_per_period=data.get("steps_per_period", 100),
-                info=info,
-            )
-        if "wing_kinematics" in data and "morphology" in data and "X0" in data:
-            return _from_reference_json(data, str(p))
-        raise ValueError("it is neither an fwuav orbit file nor a reference hover-orbit JSON")
-    except (KeyError, TypeError, ValueError) as err:
-        msg = f"missing field {err}" if isinstance(err, KeyError) else str(err)
-        raise ValueError(f"orbit file {p} is invalid: {msg}") from None
-
-
-def _check_still_air(wind: Any) -> None:
-    """An orbit is periodic in still air: its file's ``model.wind`` must be three zeros (a model
-    with wind is made by ``orbit.model(wind=...)``, not stored in the orbit)."""
-    try:
-        w = np.asarray(wind, dtype=float)
-    except (TypeError, ValueError):
-        w = None
-    if w is None or w.shape != (3,) or not np.all(np.isfinite(w)):
-        raise ValueError(f"model.wind must be a finite 3-vector [m/s], got {wind!r}")
-    if np.any(w != 0):
-        raise ValueError(f"model.wind is {w.tolist()} m/s, but an orbit is a hover in still air (wind [0, 0, 0]); "
-                         "apply wind to the model instead (HoverOrbit.model(wind=...))")
-
-
-_CORE_KEYS = {"format", "format_version", "variant", "model", "kinematics", "frequency", "X0",
-              "perturbation_scales", "steps_per_period"}  # fmt: skip
+    return orbit_from_dict(read_json_file(p, "orbit file"), f"orbit file {p}", str(p))
 
 
 def save_orbit(orbit: HoverOrbit, path: str | os.PathLike[str]) -> Path:
@@ -339,9 +113,32 @@ def packaged_orbit_path(variant: str) -> Path:
     return shipped_orbit_path(DEFAULT_ORBITS[variant])
 
 
-def shipped_orbit(name: str) -> HoverOrbit:
-    """A shipped orbit by name (:data:`SHIPPED_ORBITS`)."""
-    return load_orbit(shipped_orbit_path(name))
+def start_orbit_name(name: str) -> str:
+    """A :data:`SHIPPED_ORBITS` name, or a variant (its default orbit), as a shipped orbit's name."""
+    name = DEFAULT_ORBITS.get(name, name)
+    if name not in SHIPPED_ORBITS:
+        raise ValueError(f"no shipped orbit is named {name!r}; expected one of {sorted(SHIPPED_ORBITS)} "
+                         f"or a variant ({', '.join(DEFAULT_ORBITS)})")
+    return name
+
+
+def shipped_orbit(name: str, *, velocity: Any = None, wind: Any = None) -> HoverOrbit:
+    """A shipped orbit by name (:data:`SHIPPED_ORBITS`); with ``velocity`` and/or ``wind`` [m/s], the
+    orbit of its shipped families flying at that mean velocity in that steady wind (``name`` may then
+    also be a variant): the hover seen from the ground when the air-relative velocity ``v - w`` is 0,
+    else :func:`fwuav_drake.orbit_families.family_orbit`. ``ValueError`` (one line) for a velocity or
+    wind that is not three finite numbers, a speed outside the family or a family file that fails its
+    hash check."""
+    if velocity is None and wind is None:
+        return load_orbit(shipped_orbit_path(name))
+    from .orbit_families import SPEED_TOLERANCE, family_orbit
+
+    start = start_orbit_name(name)
+    v = three_numbers((0.0, 0.0, 0.0) if velocity is None else velocity, "velocity")
+    w = three_numbers(wind, "wind")
+    if np.all(np.abs(v - w) <= SPEED_TOLERANCE):
+        return orbit_in_wind(load_orbit(shipped_orbit_path(start)), w)
+    return family_orbit(start, velocity=v, wind=w)
 
 
 def default_orbit(variant: str = "consistent") -> HoverOrbit:

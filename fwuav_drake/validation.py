@@ -95,3 +95,38 @@ def npz_out_path(text: str, flag: str = "--out") -> Path:
     if path.suffix != ".npz":
         raise ValueError(f"{flag} must name a .npz file (ending in .npz), got {text!r}")
     return path
+
+
+def vector3_flag() -> Callable[[str], tuple[float, float, float]]:
+    """An ``argparse`` type: three finite numbers ``X,Y,Z`` (e.g. a velocity or wind [m/s])."""
+
+    def parse(text: str) -> tuple[float, float, float]:
+        parts = text.split(",")
+        try:
+            values = tuple(float(p) for p in parts)
+        except ValueError:
+            values = ()
+        if len(values) != 3 or not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"expected three finite numbers X,Y,Z, got {text!r}")
+        return values  # type: ignore[return-value]
+
+    parse.__name__ = "three numbers X,Y,Z"
+    return parse
+
+
+def three_numbers(value: object, name: str) -> "np.ndarray":
+    """``value`` as a read-only 3-vector [m/s] (None is zeros); ``ValueError`` (one line) unless it is
+    three finite numbers."""
+    import numpy as np  # here, not at the top: the command line imports this module to parse flags
+    if value is None:
+        out = np.zeros(3)
+    else:
+        try:
+            out = np.array(value, dtype=float)
+        except (TypeError, ValueError):
+            out = None
+        if out is None or out.shape != (3,) or not np.all(np.isfinite(out)):
+            raise ValueError(f"{name} must be three finite numbers [m/s], got {value!r}")
+    out = out + 0.0  # no negative zeros
+    out.setflags(write=False)
+    return out

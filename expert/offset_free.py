@@ -1,0 +1,361 @@
+"""The offset-free MPC expert: it estimates a steady wind from the state history and schedules the
+orbit it tracks on that estimate, the model inside the MPC staying nominal otherwise.
+
+Each period the estimator predicts the period-end state with the still-air model in the estimated
+wind ``w_hat`` from the measured period-start state and the slopes applied, and corrects ``w_hat``
+by the least-squares solution of ``S dw = r``: ``r`` the normalised 12-dim error of the measured
+period-end state against the prediction, ``S`` (12, 3) the sensitivity of the period map to the wind
+(forward differences). A steady wind is a translation of the air (:func:`period_map_in_wind`), so the
+prediction and its three differences are one batched still-air period.
+
+The scheduled wind ``w_s`` follows the estimate by at most ``schedule_step`` per period (the
+transition walks along the family instead of jumping to the wind's orbit). The tracked orbit is the
+shipped family member for the air-relative velocity ``v - w_s`` (:func:`fwuav_drake.orbit.shipped_orbit`;
+``schedule="nearest"``: the member nearest in speed, in the wind that makes its air speed exact), seen
+from the ground in that wind, its kinematics flown by the plant; the MPC's prediction model is that
+orbit's model (the nominal model in the scheduled wind). The orbit is re-anchored at every period: the
+MPC works in the frame translated to the reference point ``r``, which starts at the initial orbit's
+phase-0 position and advances by ``v T`` per period (``v`` the commanded inertial velocity; 0 holds
+the place).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fwuav_drake.closed_loop_period import OK, PeriodSettings, advance_period
+from fwuav_drake.disturbances import Disturbance
+from fwuav_drake.model import FlappingWingModel
+from fwuav_drake.orbit import shipped_orbit, start_orbit_name
+from fwuav_drake.orbit_families import FAMILY_DIRECTIONS, family_path, load_family
+from fwuav_drake.periodic_orbit import HoverOrbit, changed_orbit, orbit_in_wind, turned_orbit
+from fwuav_drake.state import validate_state
+from fwuav_drake.tracking import normalised_error, weighted_error_norm
+from fwuav_drake.validation import three_numbers
+
+from .mpc import MPCConfig, MPCProblem, MPCSolution
+
+__all__ = ["OffsetFreeConfig", "OffsetFreeRun", "period_map_in_wind", "wind_correction", "scheduled_orbit",
+           "run_offset_free"]
+
+SCHEDULES = ("nearest", "newton")
+#: Resolution of the Newton schedule's air speeds [m/s]: estimates within it share one orbit.
+NEWTON_RESOLUTION = 0.01
+#: Largest speed step of one Newton continuation solve [m/s] (the shipped families' step).
+NEWTON_STEP = 0.1
+
+
+@dataclass(frozen=True)
+class OffsetFreeConfig:
+    """Settings of the offset-free expert.
+
+    Attributes:
+        estimate: estimate the wind and schedule the orbit on it (False: the nominal expert, the orbit
+            scheduled on the commanded velocity alone, the MPC's model in still air).
+        gain: fraction of the least-squares wind correction applied per period, in (0, 1].
+        schedule_step: largest change of the scheduled wind per period [m/s] (> 0).
+        schedule: how the orbit is picked for the scheduled air-relative velocity: ``"nearest"``
+            shipped forward-family member, turned into the air (a tailwind turns the reference by
+            180 deg), or ``"newton"``: the orbit at that air speed (to ``NEWTON_RESOLUTION``) by
+            Newton continuation from the nearest one solved or shipped, flown forward or backward,
+            whichever keeps the reference's heading nearest the last one (:class:`NewtonSchedule`).
+        wind_step: forward-difference step of the wind sensitivity [m/s] (> 0).
+        max_turn_deg: largest change of the reference's heading per period [deg] (``"newton"``
+            schedule; 180: none; 0: the heading is kept): the orbit flies the air-relative
+            velocity's component along its heading; the MPC's model is given the whole scheduled
+            wind (the orbit's wind plus the component across the heading). 0 (default): a
+            crosswind is told to the model, not turned into (``lab/NOTES.md``).
+        steady_tolerance: the orbit follows the estimate only while it changed by less than this
+            over the last period [m/s] (``inf``: always): a gust is not scheduled on.
+        model_at_once: tell the MPC's model (``"newton"`` schedule) the estimate at once (by at most
+            ``schedule_step``), not only when the orbit follows it (measured in ``lab/NOTES.md``).
+    """
+
+    estimate: bool = True
+    gain: float = 1.0
+    schedule_step: float = 0.5
+    schedule: str = "newton"
+    wind_step: float = 1e-3
+    max_turn_deg: float = 0.0
+    steady_tolerance: float = 0.05
+    model_at_once: bool = False
+
+    def __post_init__(self) -> None:
+        if not (self.steady_tolerance > 0.0):
+            raise ValueError(f"offset-free steady_tolerance must be a positive speed [m/s], got {self.steady_tolerance!r}")
+        if not (np.isfinite(self.max_turn_deg) and 0.0 <= self.max_turn_deg <= 180.0):
+            raise ValueError(f"offset-free max_turn_deg must be in [0, 180] deg, got {self.max_turn_deg!r}")
+        if not (np.isfinite(self.gain) and 0.0 < self.gain <= 1.0):
+            raise ValueError(f"offset-free gain must be in (0, 1], got {self.gain!r}")
+        if not (np.isfinite(self.schedule_step) and self.schedule_step > 0.0):
+            raise ValueError(f"offset-free schedule_step must be a positive speed [m/s], got {self.schedule_step!r}")
+        if not (np.isfinite(self.wind_step) and self.wind_step > 0.0):
+            raise ValueError(f"offset-free wind_step must be a positive speed [m/s], got {self.wind_step!r}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"offset-free schedule {self.schedule!r} is not one of {SCHEDULES}")
+
+
+def period_map_in_wind(model: FlappingWingModel, X: np.ndarray, slopes: np.ndarray, winds: np.ndarray,
+                       steps_per_period: int) -> np.ndarray:
+    """Period-end states (B, 18) of the still-air ``model`` flown from ``X`` (18,) with ``slopes`` (60,)
+    in each steady wind ``winds`` (B, 3) [m/s]: the air-relative motion is the still-air one from
+    ``xdot - w``, seen from the ground (position ``+ w T``, velocity ``+ w``)."""
+    W = np.asarray(winds, dtype=float)
+    start = np.repeat(np.asarray(X, float)[None], len(W), 0)
+    start[:, 12:15] -= W
+    out = advance_period(model, start, np.zeros((len(W), 6)), period_index=0,
+                         settings=PeriodSettings(steps_per_period=steps_per_period, zero_sum_projection=False, clip=False),
+                         reference_state=start[0], scales=np.ones(12), slopes=np.repeat(np.asarray(slopes, float)[None], len(W), 0))
+    end = np.array(out.X)
+    end[:, 0:3] += W * model.period
+    end[:, 12:15] += W
+    return end
+
+
+def wind_correction(model: FlappingWingModel, X_start: np.ndarray, slopes: np.ndarray, X_end: np.ndarray,
+                    wind: np.ndarray, scales: np.ndarray, *, steps_per_period: int,
+                    wind_step: float = 1e-3) -> tuple[np.ndarray, float]:
+    """The wind correction ``dw`` [m/s] (3,) that explains the measured period end ``X_end`` (18,) from
+    ``X_start`` (18,) under ``slopes`` (60,), given the estimate ``wind`` (3,) and the still-air
+    ``model`` (least squares on the normalised 12-dim error, ``scales`` the orbit's ``PV``), and the
+    norm of the prediction error before the correction."""
+    w = np.asarray(wind, dtype=float)
+    winds = np.vstack([w, w + wind_step * np.eye(3)])
+    pred = period_map_in_wind(model, X_start, slopes, winds, steps_per_period)
+    r = normalised_error(np.asarray(X_end, float)[None], pred[:1], scales)[0]
+    S = (normalised_error(pred[1:], np.repeat(pred[:1], 3, 0), scales) / wind_step).T  # (12, 3)
+    dw = np.linalg.lstsq(S, r, rcond=None)[0]
+    return dw, float(np.linalg.norm(r))
+
+
+def _member_speeds(start: str) -> np.ndarray:
+    return np.array([m["record"]["speed_m_s"] for m in load_family(family_path(start_orbit_name(start), "forward"))["members"]])
+
+
+def scheduled_orbit(start: str, velocity: Any, wind: Any) -> HoverOrbit:
+    """The orbit for the commanded inertial ``velocity`` in the scheduled steady ``wind`` [m/s] (horizontal
+    air-relative velocity): the forward family member of ``start`` (a shipped orbit or a variant)
+    nearest in air speed, turned into the air, in the wind along the same line that makes its air
+    speed exact (the hover orbit for air speeds nearer 0 than the first member)."""
+    v, w = three_numbers(velocity, "velocity"), three_numbers(wind, "scheduled wind")
+    a = v - w
+    if abs(a[2]) > 1e-12:
+        raise ValueError(f"the offset-free expert schedules horizontal air-relative velocities, got {a.tolist()} m/s")
+    speeds = _member_speeds(start)
+    speed = float(np.hypot(a[0], a[1]))
+    if speed > speeds[-1] + 0.5 * (speeds[-1] - speeds[-2]):
+        raise ValueError(f"air speed {speed:.3g} m/s is beyond the shipped forward family (ends at {speeds[-1]:.3g} m/s)")
+    member = float(speeds[int(np.argmin(np.abs(speeds - speed)))])
+    if member == 0.0:
+        return shipped_orbit(start, velocity=v, wind=v)
+    direction = a / speed if speed > 0 else np.asarray(FAMILY_DIRECTIONS["forward"])
+    return shipped_orbit(start, velocity=v, wind=v - member * direction)
+
+
+class NewtonSchedule:
+    """Orbits at any horizontal air-relative velocity by Newton continuation (one home for the
+    offset-free expert's exact scheduling): still-air orbits at heading 0 with a signed body-``x`` air
+    speed ``s`` (``s < 0``: flying backward), solved by :func:`expert.orbit_continuation.solve_step`
+    from the nearest orbit known (the hover, the shipped forward members, and those solved before),
+    in steps of at most ``NEWTON_STEP``; then turned to the heading and seen in the wind."""
+
+    def __init__(self, start: str) -> None:
+        from .orbit_variables import variables_from_orbit
+
+        self._variables = variables_from_orbit
+        self.start = start_orbit_name(start)
+        self.hover = shipped_orbit(self.start)
+        self.known: dict[int, HoverOrbit] = {0: self.hover}
+        self._speeds = {}
+        for speed in _member_speeds(self.start)[1:]:  # the shipped members on the grid, loaded on demand
+            k = int(round(speed / NEWTON_RESOLUTION))
+            if abs(speed / NEWTON_RESOLUTION - k) < 1e-6:
+                self.known[k], self._speeds[k] = None, float(speed)
+        self.solves = 0
+        self.solve_s = 0.0
+
+    def _still(self, key: int) -> HoverOrbit:
+        if self.known.get(key) is None and key in self.known:
+            self.known[key] = shipped_orbit(self.start, velocity=self._speeds[key] * np.array([1.0, 0.0, 0.0]))
+        if key not in self.known:
+            near = min(self.known, key=lambda k: abs(k - key))
+            step = int(round(NEWTON_STEP / NEWTON_RESOLUTION))
+            nxt = near + int(np.clip(key - near, -step, step))
+            base = self._still(near)
+            tic = time.process_time()
+            from .orbit_continuation import _orbit_from, solve_step
+
+            speed = nxt * NEWTON_RESOLUTION
+            res = solve_step(self.hover, self._variables(base.kinematics, base.X0), (speed, 0.0, 0.0))
+            self.solves += 1
+            self.solve_s += time.process_time() - tic
+            if not res.converged:
+                raise RuntimeError(f"no orbit at air speed {speed:+.3g} m/s along b_x by Newton continuation "
+                                   f"from {near * NEWTON_RESOLUTION:+.3g} m/s ({res.message})")
+            self.known[nxt] = _orbit_from(self.hover, res.x[:20], np.array([speed, 0.0, 0.0]), np.zeros(3),
+                                          {"schedule": "newton", "newton": res.message})
+            return self._still(key)
+        return self.known[key]
+
+    def orbit(self, velocity: np.ndarray, wind: np.ndarray, heading: float,
+              max_turn: float = np.pi) -> tuple[HoverOrbit, float]:
+        """The orbit for the inertial ``velocity`` in the ``wind`` [m/s] and its heading [rad], forward or
+        backward, whichever heading is nearer ``heading``, turned from ``heading`` by at most
+        ``max_turn`` [rad] (flying the air-relative velocity's component along it)."""
+        a = velocity - wind
+        if abs(a[2]) > 1e-12:
+            raise ValueError(f"the offset-free expert schedules horizontal air-relative velocities, got {a.tolist()} m/s")
+        speed = float(np.hypot(a[0], a[1]))
+        psi = float(np.arctan2(a[1], a[0])) if speed > 0.5 * NEWTON_RESOLUTION else heading
+        back = abs(np.angle(np.exp(1j * (psi + np.pi - heading)))) < abs(np.angle(np.exp(1j * (psi - heading))))
+        if back:
+            psi = float(np.angle(np.exp(1j * (psi + np.pi))))
+        turn = float(np.angle(np.exp(1j * (psi - heading))))
+        psi = heading + float(np.clip(turn, -max_turn, max_turn))
+        direction = np.array([np.cos(psi), np.sin(psi), 0.0])
+        key = int(round(float(a @ direction) / NEWTON_RESOLUTION))
+        still = self._still(key)
+        w_exact = velocity - key * NEWTON_RESOLUTION * direction  # the scheduled wind on the resolution's grid
+        moved = orbit_in_wind(turned_orbit(still, psi), w_exact)
+        return changed_orbit(moved, moved.X0, velocity, w_exact), psi
+
+
+@dataclass(frozen=True, eq=False)
+class OffsetFreeRun:
+    """A run of the offset-free (or nominal) expert.
+
+    Attributes:
+        period_start_states: (P + 1, 18) states at the period boundaries.
+        reference_points: (P + 1, 3) the reference point ``r`` [m] at each period start.
+        period_errors: (P + 1,) weighted error against the orbit tracked in that period (anchored at
+            ``r``; the last one against the last period's orbit), with the MPC's weights.
+        position_errors: (P + 1,) ``|x - r|`` [m] at the period starts.
+        wind_estimates: (P + 1, 3) the estimate ``w_hat`` [m/s] at each period start.
+        scheduled_winds: (P, 3) the wind of the orbit tracked in each period [m/s].
+        solutions: the P :class:`MPCSolution`.
+        diverged: the applied simulation diverged (the run stops there).
+    """
+
+    period_start_states: np.ndarray
+    reference_points: np.ndarray
+    period_errors: np.ndarray
+    position_errors: np.ndarray
+    wind_estimates: np.ndarray
+    scheduled_winds: np.ndarray
+    solutions: tuple[MPCSolution, ...] = field(default_factory=tuple)
+    diverged: bool = False
+
+
+@dataclass(frozen=True)
+class _ShiftedWind:
+    """A plant's wind field seen from a period that starts at ``offset`` [s] of the run."""
+
+    field: Any
+    offset: float
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        return self.field(np.asarray(t, dtype=float) + self.offset)
+
+
+def _translated(X: np.ndarray, r: np.ndarray) -> np.ndarray:
+    out = np.array(X, dtype=float)
+    out[0:3] -= r
+    return out
+
+
+def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: Disturbance,
+                    config: MPCConfig | None = None, offset_free: OffsetFreeConfig | None = None,
+                    rng: np.random.Generator, divergence_threshold: float | None = None) -> OffsetFreeRun:
+    """Fly the offset-free expert (or, with ``offset_free.estimate=False``, the nominal one) from the
+    period-start state ``x0`` (18,) for ``len(commands)`` periods in the plant ``disturbance`` (any
+    :class:`~fwuav_drake.disturbances.Disturbance` with still-air parameters; gusts are flown at the
+    run's time). ``commands`` (P, 3): the commanded inertial velocity [m/s] of each period. ``start``: the
+    shipped orbit or variant whose families are scheduled on (see the module docstring).
+    ``divergence_threshold``: a period ending above this weighted error (against the period's orbit,
+    the orbit's ``PV``) ends the run as diverged (None: only a non-finite state does)."""
+    X = validate_state(np.asarray(x0, dtype=float), name="offset-free initial state")[0]
+    cmd = np.asarray(commands, dtype=float)
+    if cmd.ndim != 2 or cmd.shape[1] != 3 or len(cmd) < 1 or not np.all(np.isfinite(cmd)):
+        raise ValueError(f"commands must be (P, 3) finite velocities [m/s] with P >= 1, got shape {cmd.shape}")
+    if not isinstance(disturbance, Disturbance):
+        raise TypeError(f"disturbance must be a Disturbance, got {type(disturbance).__name__}")
+    if not disturbance.parameters.is_nominal:
+        raise ValueError("the offset-free expert estimates wind; give a disturbance without parameter errors")
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng must be a numpy Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
+    of = offset_free or OffsetFreeConfig()
+    config = config or MPCConfig()
+    if config.mode != "full":
+        raise ValueError("the offset-free expert re-plans on a changing orbit: it needs MPCConfig(mode='full')")
+    r = shipped_orbit(start_orbit_name(start)).X0[0:3].copy()
+    w_hat, w_s, w_told = np.zeros(3), np.zeros(3), np.zeros(3)
+    field_ = disturbance.wind_field()
+    problems: dict[tuple, MPCProblem] = {}
+    newton = NewtonSchedule(start) if of.schedule == "newton" else None
+    heading = 0.0
+    starts, refs, errs, ests, sched, sols = [X], [r.copy()], [], [w_hat.copy()], [], []
+    guess = None
+    prev_key = None
+    diverged = False
+    t = 0.0
+    for P, v in enumerate(cmd):
+        if of.estimate:
+            horizontal = np.array([w_hat[0], w_hat[1], 0.0])  # the families hold horizontal air motion
+            if of.model_at_once:
+                w_told = w_told + np.clip(horizontal - w_told, -of.schedule_step, of.schedule_step)
+            if len(ests) > 1 and np.max(np.abs(ests[-1] - ests[-2])) < of.steady_tolerance:
+                w_s = w_s + np.clip(horizontal - w_s, -of.schedule_step, of.schedule_step)
+            if not of.model_at_once:
+                w_told = w_s
+        w_sched = w_s if of.estimate else np.zeros(3)
+        if newton is None:
+            orbit = scheduled_orbit(start, v, w_sched)
+        else:
+            orbit, heading = newton.orbit(v, w_sched, heading, np.radians(of.max_turn_deg))
+        told = np.round(w_told, 3) if newton is not None else orbit.wind  # the MPC's model: the estimate at once
+        key = (tuple(orbit.velocity), tuple(orbit.wind), tuple(orbit.X0[3:12]), tuple(told))
+        if key not in problems:
+            same_wind = np.array_equal(told, orbit.wind)
+            problems[key] = MPCProblem(orbit, config, model=None if same_wind else orbit.model(wind=told))
+        p = problems[key]
+        sched.append(orbit.wind.copy())
+        Xr = _translated(X, r)
+        errs.append(float(weighted_error_norm(Xr, orbit.X0, weights=p.weights)))
+        same = key == prev_key and guess is not None
+        sol = p.solve(Xr, rng=rng, t0=0.0, first_period=(P == 0), guess_slopes=None if guess is None else guess[0],
+                      guess_nodes=guess[1] if same else None, guess_integrals=guess[2] if same else None)
+        sols.append(sol)
+        u = sol.slopes[:60]
+        still = orbit.model(wind=np.zeros(3))
+        wind = field_ if not disturbance.time_varying else _ShiftedWind(field_, t)
+        plant = still.replace(wind=wind)
+        out = advance_period(plant, X[None], np.zeros((1, 6)), period_index=0,
+                             settings=PeriodSettings(steps_per_period=p.K, zero_sum_projection=False, clip=False,
+                                                     divergence_threshold=divergence_threshold),
+                             reference_state=orbit.X0 + np.concatenate([r, np.zeros(15)]), scales=orbit.scales,
+                             slopes=u[None])
+        X_end = out.X[0]
+        if out.status[0] != OK:
+            diverged = True
+            break
+        if of.estimate:
+            dw, _ = wind_correction(still, X, u, X_end, w_hat, orbit.scales, steps_per_period=p.K, wind_step=of.wind_step)
+            w_hat = w_hat + of.gain * dw
+        guess = p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals)))
+        prev_key = key
+        t += orbit.period
+        r = r + v * orbit.period
+        X = X_end
+        starts.append(X)
+        refs.append(r.copy())
+        ests.append(w_hat.copy())
+    if not diverged:
+        errs.append(float(weighted_error_norm(_translated(X, r), orbit.X0, weights=p.weights)))
+    starts_a, refs_a = np.asarray(starts), np.asarray(refs)
+    return OffsetFreeRun(period_start_states=starts_a, reference_points=refs_a, period_errors=np.asarray(errs),
+                         position_errors=np.linalg.norm(starts_a[:, 0:3] - refs_a, axis=1),
+                         wind_estimates=np.asarray(ests), scheduled_winds=np.asarray(sched), solutions=tuple(sols),
+                         diverged=diverged)
