@@ -5,11 +5,13 @@
 from __future__ import annotations
 
 import argparse
+import io
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fwuav_drake.fileio import atomic_write_bytes
 from fwuav_drake.orbit_families import FAMILY_DIRECTIONS, family_path, load_family
 
 __all__ = ["family_rows", "plot_families", "family_table"]
@@ -61,8 +63,10 @@ def plot_families(path: str | Path) -> Path:
     fig.suptitle("Shipped orbit families (solid: consistent, dashed: reference-cg4); open loop, still air")
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=90)
+    buf = io.BytesIO()  # rendered in memory, then written atomically (never through a link)
+    fig.savefig(buf, format=p.suffix.lstrip(".").lower() or "png", dpi=90)
     plt.close(fig)
+    atomic_write_bytes(p, buf.getvalue())
     return p
 
 
