@@ -248,14 +248,17 @@ class HoverOrbit:
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        """The orbit file content."""
+        """The orbit file content. A hover in still air is written without ``velocity``, exactly as
+        before orbits moved, so its file (and every pipeline stage key made from it) is unchanged; a
+        moving orbit, or one in a steady wind, records ``velocity`` [m/s, inertial]."""
+        moving = {"velocity": self.velocity.tolist()} if np.any(self.velocity != 0) or np.any(self.wind != 0) else {}
         return {
             "format": ORBIT_FORMAT,
             "format_version": ORBIT_FORMAT_VERSION,
             "variant": self.variant,
             "model": {"variant": self.variant, "mechanics": MECHANICS[self.variant], "abdomen": self.abdomen,
                       "wind": self.wind.tolist(), "morphology": self.morphology.to_dict()},
-            "velocity": self.velocity.tolist(),
+            **moving,
             "kinematics": self.kinematics.to_dict(),
             "frequency": self.frequency,
             "X0": self.X0.tolist(),

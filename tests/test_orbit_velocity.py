@@ -83,11 +83,12 @@ def test_files_record_velocity_and_wind_and_old_files_mean_hover(forward, tmp_pa
         back = load_orbit(save_orbit(orbit, tmp_path / "o.json"))
         assert np.array_equal(back.velocity, orbit.velocity) and np.array_equal(back.wind, orbit.wind)
         assert back.fingerprint() == orbit.fingerprint()
-    data = json.loads(save_orbit(default_orbit("consistent"), tmp_path / "h.json").read_text())
-    assert data["velocity"] == [0.0, 0.0, 0.0]
-    del data["velocity"]
-    (tmp_path / "old.json").write_text(json.dumps(data))
-    old = load_orbit(tmp_path / "old.json")
+    hover = default_orbit("consistent")
+    data = json.loads(save_orbit(hover, tmp_path / "h.json").read_text())
+    assert "velocity" not in data  # a still-air hover's file is the one written before orbits moved
+    assert set(data) == {"format", "format_version", "variant", "model", "kinematics", "frequency", "X0",
+                         "perturbation_scales", "steps_per_period", *hover.info}
+    old = load_orbit(tmp_path / "h.json")
     assert not old.is_moving and not np.any(old.wind)
     assert forward.fingerprint()["velocity"] == [0.5, 0.0, 0.0]
 
