@@ -27,7 +27,7 @@ m/s: 8.2, still back on the orbit by period 11), and 0.5 m/s makes it diverge (e
 30). The policy is far less tolerant along the other axes: a *forward* (x) gust of 0.03 m/s is
 survived (peak 1.7), one of 0.04 m/s diverges (error 1e3 at period 22), and so does a *vertical*
 (z) gust of 0.1 m/s (0.05 m/s is survived), as a steady forward wind of 0.05 m/s does
-(``docs/learning.md``, "Robustness (issue 19)"). The robust policy of issue 19
+(``docs/learning.md``, "Robustness"). The robust policy
 (``--policy data/policies/consistent/robust/train-dagger/policy.pt``, DAgger on randomised windy
 plants) survives a forward gust of 0.1 m/s (``--gust-peak 0.1,0,0``: error peak 5.5, back at its
 nominal error 0.0082 by period 8) and of 0.2 m/s, a lateral one of 0.5 m/s and a vertical one of

@@ -13,7 +13,7 @@ iteration), so it runs on the first ``--baseline-problems`` problems only, each 
 ``--baseline-cap-s`` seconds; a capped run reports its time as a lower bound (``baseline_capped``)
 and the cost it had reached.
 
-The previous default, measured in the same run on the same problems (issue 17): the NumPy backend
+The previous default, measured in the same run on the same problems: the NumPy backend
 (:mod:`fwuav_drake.backends`) with the central-difference Jacobian (``fd_scheme="central"``),
 solved right after ours on each problem (interleaved, so load changes hit both alike):
 ``numpy_backend_median_solve_s`` next to ``median_solve_s``, the CPU times of both
@@ -130,7 +130,7 @@ def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
     load_start = round(os.getloadavg()[0], 2)
     config = MPCConfig()
     p = MPCProblem(orbit, config)
-    # The long-run baseline: issue 17's starting point (NumPy backend, central differences, the QP
+    # The long-run baseline: the starting point of the compiled kernel's work (NumPy backend, central differences, the QP
     # by Clarabel); and the default before the condensed QP (compiled backend, same otherwise).
     previous = MPCProblem(orbit, replace(config, fd_scheme="central", sqp_qp="sparse"))
     other_qp = "sparse" if config.sqp_qp == "condensed" else "condensed"

@@ -81,7 +81,7 @@ class ExpertPolicy:
             (default); with ``strict=False`` the failed label is returned as zeros.
         model_disturbance: a :class:`fwuav_drake.disturbances.Disturbance` the MPC's prediction
             model has (an expert that knows the plant it labels for: the teacher of a policy with
-            an error integral, issue 19); None (default) is the paper's nominal model.
+            an error integral); None (default) is the paper's nominal model.
 
     ``name`` (recorded in a learner's hyperparameters, its checkpoints and progress files) is
     ``"mpc-expert"`` for the paper's objective and names a slope-effort weight when one is set,

@@ -21,9 +21,9 @@ import numpy as np
 
 from .machine import processor_info
 
-#: Targets of issue 2 (one core).
+#: Speed targets (one core).
 TARGETS = {"rhs_us_per_state_1024": 5.0, "rhs_us_per_state_1": 100.0, "cg4_period_s_1": 0.05}
-#: Issue 17: the compiled backend's speed-up over the NumPy backend per state (same run, CPU time).
+#: The compiled backend's speed-up over the NumPy backend per state (same run, CPU time).
 BACKEND_SPEEDUP_TARGETS = {"1": 3.0, "64": 8.0, "1024": 4.0}
 
 _THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")

@@ -1,4 +1,4 @@
-"""Disturbances of the plant: wind, gusts, turbulence and model-parameter errors (issue 19).
+"""Disturbances of the plant: wind, gusts, turbulence and model-parameter errors.
 
 A :class:`Disturbance` is the one description of how the *plant* differs from the nominal model
 the controller and the orbit were made for. :meth:`Disturbance.plant_model` builds the perturbed

@@ -88,7 +88,7 @@ def save_orbit(orbit: HoverOrbit, path: str | os.PathLike[str]) -> Path:
 #:
 #: * ``consistent``: the ``consistent`` variant's orbit (solved here), its default;
 #: * ``reference-cg4``: the periodic orbit of the ``reference`` model nearest the verbatim reference
-#:   orbit under this project's 100-step CG4, the ``reference`` variant's default (since issue 18);
+#:   orbit under this project's 100-step CG4, the ``reference`` variant's default;
 #: * ``reference-verbatim``: the reference implementation's stored orbit, converted verbatim; it
 #:   closes only to the reference's ode45 accuracy (weighted drift 0.0149 per CG4 period). The
 #:   conformance tests against ``../shared/reference``, the orbit finder's default initial guess and

@@ -90,7 +90,7 @@ class DAgger(_Interactive):
     the start of the last iteration (its labels are in the returned data size but were not
     trained on) unless ``final_fit=True``.
 
-    On disturbed plants (issue 19; the paper's DAgger without): ``disturbances``, a
+    On disturbed plants (the paper's DAgger without): ``disturbances``, a
     :class:`learn.training_disturbances.SteadyDisturbanceBox`, draws ``n_disturbances`` plants per
     iteration (after the initial states, from the same ``rng``); the roll-outs are dealt to them in
     turn (run ``i`` flies plant ``i mod n_disturbances``) and each plant's visited states are

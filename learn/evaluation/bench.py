@@ -38,7 +38,7 @@ def _rate(fn, n_traj_periods: int) -> tuple[float, float, float]:
     return n_traj_periods / dt, dt, n_traj_periods / max(dc, 1e-9)
 
 
-#: Issue 17: the evaluator's speed-up over the NumPy backend at B = 1024 (same run, per CPU second).
+#: The evaluator's speed-up over the NumPy backend at B = 1024 (same run, per CPU second).
 TARGET_BACKEND_SPEEDUP_1024 = 4.0
 
 _BATCHES = ((1, 20), (256, 1), (1024, 1), (4096, 1))  # (runs, periods): one run of 2 periods took 3 ms, too short to time

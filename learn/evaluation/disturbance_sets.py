@@ -1,4 +1,4 @@
-"""Named lists of plant disturbances for the robustness test (issue 19).
+"""Named lists of plant disturbances for the robustness test.
 
 A *disturbance set* is an ordered list of :class:`DisturbanceCondition` (a name and a
 :class:`fwuav_drake.disturbances.Disturbance`). It is either one of the sets shipped here

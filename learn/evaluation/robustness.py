@@ -1,4 +1,4 @@
-"""The robustness test (issue 19): every condition of a disturbance set, every controller, a small
+"""The robustness test: every condition of a disturbance set, every controller, a small
 fixed subset of the evaluation set; the table per condition and controller.
 
 The learned policies fly from the proxy's kind of subset (:func:`.proxy.proxy_initial_conditions`:

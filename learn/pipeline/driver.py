@@ -341,7 +341,7 @@ class Pipeline:
         warnings = [w for w in self.warnings if w.startswith(f"{variant}:")]
         # "layout": the report's files since the report data (report_data/) and the data-set expert column
         settings = {"trajectory": c.trajectory, "warnings": warnings, "mode": c.mode, "layout": 2}
-        robust = base / "robustness" / "robustness.json"  # from `fwuav evaluate robustness --out` (issue 19)
+        robust = base / "robustness" / "robustness.json"  # from `fwuav evaluate robustness --out`
         if robust.is_file():
             settings["robustness"] = file_digest(robust)
 
