@@ -139,3 +139,15 @@ def test_closed_loop_trajectory_on_a_moving_orbit():
     assert np.all(run.period_errors < 1e-3)
     assert np.max(np.abs(run.tracking_error)) < 1e-3
     assert run.X[-1, 0] > 0.5 * 2 * orbit.period * 0.9  # it did fly forward
+
+
+@pytest.mark.slow
+def test_the_envelope_bench_times_hover_and_the_forward_orbit_on_the_same_problems():
+    import argparse
+
+    from expert.envelope_bench import bench_envelope_expert
+
+    out = bench_envelope_expert(argparse.Namespace(quick=True, problems=None, variant="consistent"))
+    row = out["consistent"]
+    assert out["problems"] == 2 and row["hover"]["accepted"] == 2 and row["forward"]["accepted"] == 2
+    assert row["ratio_forward_over_hover"] == row["forward"]["median_solve_s"] / row["hover"]["median_solve_s"]
