@@ -27,9 +27,10 @@ PROGRESS_FILES = ("progress.json", "aggregated.npz")
 INTERACTIVE_METHODS = ("dagger", "dart")
 
 
-def _aggregate(directory: Path) -> tuple[dict[str, Any], Any]:
-    """``(progress.json state, verified aggregate)`` or a one-line ``ValueError``."""
-    from learn.learning_progress import _read_state, _verified_aggregate
+def _aggregate(directory: Path) -> Any:
+    """The verified aggregate of ``directory`` (:func:`learn.learning_progress.aggregated_demonstrations`,
+    after refusing links and missing files), or a one-line ``ValueError``."""
+    from learn.learning_progress import aggregated_demonstrations
 
     for name in PROGRESS_FILES:
         f = directory / name
@@ -37,9 +38,8 @@ def _aggregate(directory: Path) -> tuple[dict[str, Any], Any]:
             raise ValueError(f"{f} is a symbolic link")
         if not f.is_file():
             raise ValueError(f"{f} is missing")
-    state = _read_state(directory)
     try:
-        return state, _verified_aggregate(directory, state)
+        return aggregated_demonstrations(directory)
     except ValueError:
         raise
     except Exception as err:  # a truncated zip and the like
@@ -93,7 +93,7 @@ def aggregate_problem(record: Mapping[str, Any], out_dir: Path) -> str | None:
     if not directory.exists() and not _read_later(settings):
         return None  # a snapshot kept without its progress (data/policies/...): nothing reads it
     try:
-        _, demos = _aggregate(directory)
+        demos = _aggregate(directory)
     except ValueError as err:
         return str(err)
     try:
