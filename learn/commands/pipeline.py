@@ -78,6 +78,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     source.add_argument("--results", default=None, metavar="DIR",
                         help="a published report folder: rewrite its report.md, results.json and figures from its "
                              "report_data/ and pipeline_stages.json (no stage cache needed)")
+    r.add_argument("--add-run", default=None, metavar="REPORT_DIR",
+                   help="with --results: add the rows of another run's report folder (<workdir>/report/<variant>, "
+                        "the same configuration but for its recipes) to the published one, then rewrite it")
     r.add_argument("--out", default=None, metavar="DIR",
                    help="with --results: write the regenerated files here instead (default: the folder itself)")
     r.add_argument("--no-progress", action="store_true")
@@ -173,6 +176,15 @@ def _minutes(seconds: float) -> str:
 
 
 def run_report_command(args: argparse.Namespace) -> int:
+    if args.add_run is not None and args.results is None:
+        raise ValueError("--add-run goes with --results (the published report the rows are added to)")
+    if args.add_run is not None:
+        from learn.pipeline.merge_reports import merge_published_reports
+
+        paths = merge_published_reports(args.results, args.add_run, args.out)
+        print(strict_json({"results": args.results, "added": args.add_run,
+                           "written": {k: str(v) for k, v in paths.items()}}))
+        return 0
     if args.results is not None:
         from learn.pipeline.published_report import render_published_report
 

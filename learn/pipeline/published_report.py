@@ -73,5 +73,6 @@ def _section(config: PipelineConfig, stages: dict[str, Any], section_inputs: dic
     first_data = stages["stages"].get(recipes[0][0].stage("data"), {}).get("info", {})
     section = pipeline_section(config, workdir=section_inputs["workdir"], recs=stages["stages"], data_info=first_data,
                                expert=recipes[0][2], recipes=recipes,
-                               evaluation_set_size=int(section_inputs["evaluation_set_size"]))
+                               evaluation_set_size=int(section_inputs["evaluation_set_size"]),
+                               runs=section_inputs.get("runs"))
     return section, [str(w) for w in stages["warnings"]]
