@@ -45,6 +45,7 @@ import numpy as np
 
 from .model import FlappingWingModel
 from .morphology import Morphology
+from .validation import three_numbers
 
 __all__ = ["OneCosineGust", "SineTurbulence", "WindField", "PlantPerturbation", "Disturbance", "BODIES",
            "DISTURBANCE_FORMAT"]
@@ -71,13 +72,9 @@ def _air_speed(value: Any, name: str) -> tuple[float, float, float]:
 
 
 def _vector(value: Any, name: str) -> tuple[float, float, float]:
-    try:
-        v = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite 3-vector [m/s], got {value!r}") from None
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} must be a finite 3-vector [m/s], got {value!r}")
-    return tuple(float(x) for x in v)
+    if value is None:  # three_numbers reads None as still air; a disturbance field must be given
+        raise ValueError(f"{name} must be three finite numbers [m/s], got None")
+    return tuple(float(x) for x in three_numbers(value, name))  # type: ignore[return-value]
 
 
 def _number(value: Any, name: str, *, positive: bool = False, non_negative: bool = False) -> float:

@@ -24,7 +24,7 @@ from .dynamics import acceleration_components, deviation_components, state_compo
 from .model import FlappingWingModel
 from .so3 import expm_so3_components, rotation_derivative_components
 from .state import as_state_batch, attitude_components, pack_state_components, state_from_components, validate_state
-from .validation import check_int
+from .validation import check_int, three_numbers
 
 __all__ = [
     "CG4_A",
@@ -176,9 +176,7 @@ def crouch_grossman_step(
     (the plant's ``wind`` input port).
     """
     if wind is not None:
-        wind = np.asarray(wind, dtype=float)
-        if wind.shape != (3,) or not np.all(np.isfinite(wind)):
-            raise ValueError(f"the held wind must be a finite 3-vector [m/s], got {wind!r}")
+        wind = three_numbers(wind, "the held wind")
     if compiled_enabled():
         from .compiled_integration import cg4_step
 

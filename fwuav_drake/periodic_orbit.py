@@ -345,10 +345,7 @@ def orbit_from_dict(data: Any, what: str, source: str = "") -> HoverOrbit:
 def _check_still_air(wind: Any) -> None:
     """A file without ``velocity`` holds a hover in still air: its ``model.wind`` must be three zeros
     (a model with wind is made by ``orbit.model(wind=...)``; an orbit in wind records its velocity)."""
-    try:
-        w = three_numbers(wind, "model.wind")
-    except ValueError:
-        raise ValueError(f"model.wind must be a finite 3-vector [m/s], got {wind!r}") from None
+    w = three_numbers(wind, "model.wind")
     if np.any(w != 0):
         raise ValueError(f"model.wind is {w.tolist()} m/s, but an orbit is a hover in still air (wind [0, 0, 0]); "
                          "apply wind to the model instead (HoverOrbit.model(wind=...))")

@@ -97,7 +97,7 @@ def test_an_error_integral_checkpoint_flies_with_z_as_controller_state(example, 
 
 @pytest.mark.parametrize("args, words", [
     (["--gust-peak", "0,a,0"], "--gust-peak must be three numbers VX,VY,VZ [m/s], got '0,a,0'"),
-    (["--gust-peak", "0,nan,0"], "gust peak must be a finite 3-vector"),
+    (["--gust-peak", "0,nan,0"], "gust peak must be three finite numbers"),
     (["--gust-duration", "0"], "gust duration [s] must be positive"),
     (["--gust-start", "-0.1"], "gust start [s] must be non-negative"),
     (["--periods", "0"], "--periods must be a positive integer"),

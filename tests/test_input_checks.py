@@ -162,7 +162,7 @@ def _orbit_file(tmp_path, **changes):
     ({"steps_per_period": 2.5}, "steps_per_period must be an integer, got 2.5"),
     ({"f": 1e9}, "flapping frequency f = 1000000000.0 Hz is outside the accepted 1..100 Hz"),
     ({"f": 0.01}, "outside the accepted 1..100 Hz"),
-    ({"wind": [float("nan"), 0, 0]}, "model.wind must be a finite 3-vector"),
+    ({"wind": [float("nan"), 0, 0]}, "model.wind must be three finite numbers"),
     ({"wind": [1.0, 0, 0]}, "an orbit is a hover in still air"),
     ({"variant": "foo"}, "variant 'foo' is not one of consistent, reference"),
 ])  # fmt: skip
