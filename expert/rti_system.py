@@ -62,7 +62,8 @@ class RTIExpertController(PeriodicPolicyController):
     """The real-time-iteration MPC expert as a periodic controller (module docstring).
 
     Args:
-        orbit: the hover orbit tracked (reference, scales, period, steps per period).
+        orbit: the orbit tracked (reference, scales, period, steps per period); on a moving orbit the
+            MPC's window and the recorded ``policy_error`` follow ``orbit.desired_state(k T)``.
         config: MPC settings; the mode is set to ``"rti"``.
         seed: seed of the first period's retries (``numpy.random.default_rng((seed, 0))``).
         steps_per_period: the plant's steps per period (default the orbit's); the MPC's own
@@ -77,7 +78,7 @@ class RTIExpertController(PeriodicPolicyController):
         # The controller's "policy" (its name in the run's records, the error convention) is the
         # converged expert; the decisions here are the real-time iteration's.
         super().__init__(policy=ExpertPolicy(orbit=orbit, config=replace(config, mode="full"), seed=seed),
-                         reference_state=orbit.X0, scales=orbit.scales, period=orbit.period,
+                         orbit=orbit, period=orbit.period,
                          steps_per_period=steps_per_period or orbit.steps_per_period, **options)
         self.policy_label = "mpc-expert-rti"
         self.problem = MPCProblem(orbit, config)
@@ -127,7 +128,7 @@ class RTIExpertController(PeriodicPolicyController):
                                      clip=self.clip_slopes)
         nxt = self.rti.prepare_next(v, X, applied, t)
         state.get_mutable_abstract_state(self.preparation_index).set_value(_Holder(nxt))
-        discrete(self.policy_error_index).SetFromVector(normalised_error(X, self.reference_state, self.scales))
+        discrete(self.policy_error_index).SetFromVector(normalised_error(X, self.reference_at(period), self.scales))
         discrete(self.raw_slopes_index).SetFromVector(raw)
         discrete(self.slopes_index).SetFromVector(applied)
         discrete(self.timing_index).SetFromVector([work_s, feedback_s, ok])

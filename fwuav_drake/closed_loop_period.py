@@ -53,6 +53,7 @@ __all__ = [
     "advance_period",
     "policy_slopes",
     "divergence_status",
+    "state_in_orbit_frame",
 ]
 
 #: Row status codes after a period.
@@ -169,6 +170,18 @@ def policy_slopes(policy: SlopePolicy, X_meas: np.ndarray, reference_state: np.n
     return s, z
 
 
+def state_in_orbit_frame(X: np.ndarray, orbit: Any, t: float) -> np.ndarray:
+    """States ``X`` (..., 18) at time ``t`` [s] (a period start ``k T``) in the frame of ``orbit``'s
+    phase-0 state: the position less ``desired_state(t) - X0`` (the translation ``v t``), so that a
+    policy fed states (``wants_state = True``) sees a moving orbit as it sees a hover. A hover's
+    states are returned as they are (the same array)."""
+    if not orbit.is_moving:
+        return X
+    out = np.array(X, dtype=float)
+    out[..., 0:3] -= orbit.desired_state(float(t))[0:3] - orbit.X0[0:3]
+    return out
+
+
 def divergence_status(X: np.ndarray, reference_state: np.ndarray, scales: np.ndarray,
                       threshold: float | None) -> tuple[np.ndarray, np.ndarray]:
     """``(error (B,), status (B,) int8)`` of states ``X`` (B,18): the weighted error
@@ -222,7 +235,9 @@ def advance_period(
         orbit: instead of ``reference_state`` and ``scales``: the orbit tracked (a
             :class:`~fwuav_drake.orbit.HoverOrbit`); the policy sees the error against its desired
             state at the period start, ``orbit.desired_state(k T)``, and divergence is judged against
-            ``orbit.desired_state((k + 1) T)`` (the position advancing at the orbit's velocity).
+            ``orbit.desired_state((k + 1) T)`` (the position advancing at the orbit's velocity); a
+            policy with ``wants_state = True`` sees the states in the orbit's phase-0 frame
+            (:func:`state_in_orbit_frame`).
         slopes: the raw slopes (B,60) [rad/s]; give exactly one of ``slopes`` and ``policy``.
         policy: a slope policy, called once on the batch of measured inputs.
         noise_seeds: one noise stream seed per row (needed when ``settings.noise`` is set).
@@ -257,6 +272,8 @@ def advance_period(
         raise ValueError("measurement noise needs noise_seeds (one per state)")
     if policy is not None:
         Xm = X if settings.noise is None else measured_states(X, settings.noise, noise_seeds, k, scales)
+        if orbit is not None and getattr(policy, "wants_state", False):  # a moving orbit seen from its phase 0
+            Xm = state_in_orbit_frame(Xm, orbit, k * orbit.period)
         raw, z = policy_slopes(policy, Xm, reference_state, scales, k, state)
     else:
         if state is not None:

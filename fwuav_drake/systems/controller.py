@@ -8,6 +8,7 @@ import numpy as np
 from pydrake.systems.framework import Context, EventStatus, LeafSystem_, State
 from pydrake.systems.scalar_conversion import TemplateSystem
 
+from ..closed_loop_period import state_in_orbit_frame
 from ..integrators import N_SEGMENTS, validate_steps_per_period
 from ..measurement_noise import NOISE_KINDS, MeasurementNoise, measured_states, period_noise
 from ..slope_policies import N_SLOPES, SlopePolicy, policy_name, policy_state, postprocess_slopes, slope_bound as default_slope_bound
@@ -54,8 +55,13 @@ class _PeriodicPolicyControllerBody:
             with ``wants_state = True`` receives measured states (B,18) instead, one with a
             controller state (:func:`~fwuav_drake.slope_policies.policy_state`) its
             ``policy_input(e, z)``, ``z`` held as discrete state and updated at each decision.
-        reference_state: the orbit's phase-0 state ``X_d`` (18,).
-        scales: perturbation scales ``PV`` (12,) [m, rad, m/s, rad/s].
+        reference_state: the orbit's phase-0 state ``X_d`` (18,) (default: ``orbit.X0``).
+        scales: perturbation scales ``PV`` (12,) [m, rad, m/s, rad/s] (default: ``orbit.scales``).
+        orbit: the orbit tracked, or None (a fixed ``reference_state``). On a moving orbit the
+            decision of period ``p`` compares against ``orbit.desired_state(p T_orbit)``, the
+            position advancing at the orbit's velocity (:meth:`reference_at`), and a policy with
+            ``wants_state = True`` sees the state in the orbit's phase-0 frame
+            (:func:`~fwuav_drake.closed_loop_period.state_in_orbit_frame`); a hover is unchanged.
         period: the plant's flapping period ``T`` [s], the decision clock (once per stroke);
             steps_per_period: the plant's steps per period.
         steps_per_event: the plant's steps per event (1, or ``K / 10``: the decision is then checked
@@ -93,9 +99,10 @@ class _PeriodicPolicyControllerBody:
         self,
         *,
         policy: SlopePolicy,
-        reference_state: np.ndarray,
-        scales: np.ndarray,
+        reference_state: np.ndarray | None = None,
+        scales: np.ndarray | None = None,
         period: float,
+        orbit: Any = None,
         steps_per_period: int = 100,
         zero_sum_projection: bool = True,
         clip_slopes: bool = True,
@@ -113,10 +120,16 @@ class _PeriodicPolicyControllerBody:
         self.policy_label = policy_name(policy)
         self.wants_state = bool(getattr(policy, "wants_state", False))
         self.policy_state = policy_state(policy)
-        X_d = np.asarray(reference_state, dtype=float)
+        if orbit is None and (reference_state is None or scales is None):
+            raise ValueError("give the orbit tracked (orbit=) or its reference_state and scales")
+        X_d = np.asarray(orbit.X0 if reference_state is None else reference_state, dtype=float)
         if X_d.shape != (STATE_SIZE,) or not np.all(np.isfinite(X_d)):
             raise ValueError(f"reference_state must be a finite 18-vector, got shape {X_d.shape}")
+        if orbit is not None and not np.array_equal(X_d, orbit.X0):
+            raise ValueError("reference_state differs from the orbit's X0: give one of them")
         self.reference_state = X_d
+        self.orbit = orbit
+        scales = orbit.scales if scales is None else scales
         normalised_error(X_d, X_d, scales)  # validates the scales
         self.scales = np.asarray(scales, dtype=float)
         T = float(period)
@@ -168,8 +181,23 @@ class _PeriodicPolicyControllerBody:
         T = orbit.period if period is None else float(period)
         if T != orbit.period and options.get("slope_bound") is None:
             options = {**options, "slope_bound": default_slope_bound(orbit.frequency)}
-        return cls(policy=policy, reference_state=orbit.X0, scales=orbit.scales, period=T,
-                   steps_per_period=steps_per_period or orbit.steps_per_period, **options)
+        return cls(policy=policy, orbit=orbit, period=T, steps_per_period=steps_per_period or orbit.steps_per_period,
+                   **options)
+
+    def reference_at(self, period_index: int) -> np.ndarray:
+        """The desired state ``X_d`` (18,) the decision of period ``period_index`` compares against:
+        ``orbit.desired_state(p T_orbit)`` on a moving orbit (the orbit's own method; at the orbit's
+        phase of the plant's stroke, as :meth:`ClosedLoop.weighted_errors`), ``reference_state`` else."""
+        if self.orbit is None or not self.orbit.is_moving:
+            return self.reference_state
+        return self.orbit.desired_state(int(period_index) * self.orbit.period)
+
+    def policy_state_input(self, X: np.ndarray, period_index: int) -> np.ndarray:
+        """What a policy with ``wants_state = True`` sees of the measured state ``X`` (18,) at the start
+        of period ``period_index``: the state in the orbit's phase-0 frame (``X`` itself on a hover)."""
+        if self.orbit is None:
+            return X
+        return state_in_orbit_frame(X, self.orbit, int(period_index) * self.orbit.period)
 
     # ------------------------------------------------------------------ the decision
     def measurement_noise(self, period_index: int) -> np.ndarray:
@@ -198,13 +226,13 @@ class _PeriodicPolicyControllerBody:
             nan = np.full(N_SLOPES, np.nan)
             return np.full(12, np.nan), nan, nan
         X = self.measured_state(X, period_index)
-        err = normalised_error(X, self.reference_state, self.scales)
+        err = normalised_error(X, self.reference_at(period_index), self.scales)
         if self.policy_state is not None:
             if policy_state is None:
                 raise ValueError(f"policy {self.policy_label!r} has a controller state: decide needs it")
             inp = self.policy_state.policy_input(err[None, :], np.asarray(policy_state, dtype=float).reshape(1, -1))
         else:
-            inp = X[None, :] if self.wants_state else err[None, :]
+            inp = self.policy_state_input(X, period_index)[None, :] if self.wants_state else err[None, :]
         where = f"at period {period_index} (t = {time:.6g} s)"
         try:
             out = self.policy(inp)
@@ -244,7 +272,7 @@ class _PeriodicPolicyControllerBody:
         z = None
         if self.policy_state is not None:  # z_k from z_{k-1} and this period's (measured) error
             z_prev = context.get_discrete_state(self.policy_state_index).get_value()
-            err = normalised_error(self.measured_state(X, p), self.reference_state, self.scales)
+            err = normalised_error(self.measured_state(X, p), self.reference_at(p), self.scales)
             z = self.policy_state.update(z_prev[None, :], err[None, :])[0]
             state.get_mutable_discrete_state(self.policy_state_index).SetFromVector(z)
         err, raw, applied = self.decide(X, p, context.get_time(), policy_state=z)
@@ -263,7 +291,7 @@ class _PeriodicPolicyControllerBody:
                              "without measurement noise or a policy state")
         values = np.array([float(v.value()) if hasattr(v, "value") else float(v.Evaluate()) for v in X])
         err_v, raw_v, applied_v = self.decide(values, period_index)
-        err = normalised_error(np.asarray(X, dtype=object), self.reference_state, self.scales)
+        err = normalised_error(np.asarray(X, dtype=object), self.reference_at(period_index), self.scales)
         if getattr(self.policy, "input_independent", False):
             return err, raw_v, applied_v
         try:
