@@ -17,7 +17,7 @@ from pydrake.autodiffutils import AutoDiffXd
 from pydrake.common.containers import namedview
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RigidTransform_, RotationMatrix, RotationMatrix_
-from pydrake.systems.framework import BasicVector_, Context, DiscreteValues, LeafSystem_, ValueProducer
+from pydrake.systems.framework import BasicVector_, Context, DiscreteValues, EventStatus, LeafSystem_, ValueProducer
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ..component_constants import core_constants
@@ -158,6 +158,10 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
             steps_per_period: integration steps per flapping period, a multiple of 10
                 (``dt = T / steps_per_period``).
             initial_state: default discrete state (18,); the identity attitude at rest by default.
+            plan: a :class:`~fwuav_drake.systems.flight_plan.FlightPlan` instead of ``model``: each
+                period flies its orbit's model at its own step ``T_p / K`` (one periodic event per
+                block of the plan; the wing kinematics from phase 0 at every period start); the
+                pose and force outputs use the period's model. One step per event; start at ``t = 0``.
             steps_per_event: CG4 steps per Drake event (:func:`validate_steps_per_event`): 1 (the
                 default) or one control segment ``K / 10``. With a segment per event the update
                 reads ``wing_deviation`` at the segment start as ``(Delta, slope)`` and steps
@@ -196,10 +200,16 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
         once and shared by both force outputs.
         """
 
-        def _construct(self, model: FlappingWingModel, *, steps_per_period: int = 100,
+        def _construct(self, model: FlappingWingModel | None = None, *, steps_per_period: int = 100,
                        initial_state: np.ndarray | None = None, steps_per_event: int = 1,
-                       converter: Any = None) -> None:
+                       plan: Any = None, converter: Any = None) -> None:
             LeafSystem_[T].__init__(self, converter)
+            self.plan = plan
+            if plan is not None:  # the first block's physics; each block's events step with its own
+                if model is not None or int(steps_per_period) != plan.steps_per_period or steps_per_event != 1:
+                    raise ValueError("a flight-plan plant takes its models and steps per period from the plan "
+                                     "(give no model, its steps_per_period, one step per event)")
+                model = plan.blocks[0].model
             if not isinstance(model, FlappingWingModel):
                 raise TypeError(f"model must be a FlappingWingModel, got {type(model).__name__}")
             self.model = model
@@ -247,16 +257,21 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
             self.generalised_aerodynamic_forces_output = self.DeclareVectorOutputPort(
                 "generalised_aerodynamic_forces", 15, self.CalcGeneralisedAerodynamicForces,
                 prerequisites_of_calc=terms)
-            if self.steps_per_event == 1:
+            if plan is not None:
+                for b, blk in enumerate(plan.blocks):
+                    self.DeclarePeriodicDiscreteUpdateEvent(
+                        blk.time_step, blk.start_time,
+                        lambda context, discrete_state, b=b: self.DoCalcPlannedStep(context, discrete_state, b))
+            elif self.steps_per_event == 1:
                 self.DeclarePeriodicDiscreteUpdateEvent(self.time_step, 0.0, self.DoCalcCrouchGrossmanStep)
             else:
                 self.DeclarePeriodicDiscreteUpdateEvent(self.event_interval, 0.0, self.DoCalcCrouchGrossmanSegment)
             self.DeclareInitializationPublishEvent(self.CheckStartTime)
 
         def _construct_copy(self, other: Any, converter: Any = None) -> None:
-            Impl._construct(self, other.model, steps_per_period=other.steps_per_period,
-                            initial_state=other.default_state, steps_per_event=other.steps_per_event,
-                            converter=converter)
+            Impl._construct(self, None if other.plan is not None else other.model,
+                            steps_per_period=other.steps_per_period, initial_state=other.default_state,
+                            steps_per_event=other.steps_per_event, plan=other.plan, converter=converter)
 
         # -------------------------------------------------------------- construction helpers
         @classmethod
@@ -314,9 +329,20 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
             return float(t) if T is float else float(t.value() if hasattr(t, "value") else t.Evaluate())
 
         # -------------------------------------------------------------- callbacks
+        def _physics(self, context: Context) -> tuple[FlappingWingModel, float]:
+            """(model, kinematics time [s]) at the context's time: the plan's block model and the
+            time from the period start, or the plant's model and the context time."""
+            if self.plan is None:
+                return self.model, self._time(context)
+            where = self.plan.locate(self._time(context))
+            return self.plan.blocks[where.block].model, where.phase_time
+
         def CheckStartTime(self, context: Context) -> None:
             """Refuse a simulation that starts off the event grid (its first step would be shifted)."""
             t = self._time(context)
+            if self.plan is not None:
+                self.plan.check_start("FlappingWingPlant", t)
+                return
             k = round(t / self.event_interval)
             if abs(t - k * self.event_interval) > 1e-9 * self.event_interval:
                 grid = "step grid k dt" if self.steps_per_event == 1 else f"event grid k {self.steps_per_event} dt"
@@ -337,6 +363,26 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
                                                  None if delta is None else delta[0], None if rate is None else rate[0],
                                                  wind)
             discrete_state.get_mutable_vector(self.state_index).SetFromVector(X1)
+
+        def DoCalcPlannedStep(self, context: Context, discrete_state: DiscreteValues, block: int) -> EventStatus:
+            """One CG4 step of a flight plan's ``block`` (nothing at an event time outside it): the
+            block's model and step, from the period's phase time ``j h`` (module ``flight_plan``)."""
+            where = self.plan.locate(self._time(context), block)
+            if where is None:
+                return EventStatus.DidNothing()
+            blk = self.plan.blocks[block]
+            delta, rate = self._deviation(context)
+            wind = self._wind(context)
+            if T is float:
+                with np.errstate(all="ignore"):  # divergence shows as NaN, as in the plain integrator
+                    X1 = crouch_grossman_step(blk.model, where.phase_time, self._state(context)[None, :], blk.time_step,
+                                              delta, rate, wind=wind)[0]
+            else:
+                X1 = crouch_grossman_step_scalar(blk.model, where.phase_time, self._state(context), blk.time_step,
+                                                 None if delta is None else delta[0], None if rate is None else rate[0],
+                                                 wind)
+            discrete_state.get_mutable_vector(self.state_index).SetFromVector(X1)
+            return EventStatus.Succeeded()
 
         def DoCalcCrouchGrossmanSegment(self, context: Context, discrete_state: DiscreteValues) -> None:
             """``steps_per_event`` CG4 steps from ``t_k``: ``(Delta, slope)`` and the wind read at
@@ -373,11 +419,12 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
             delta = None if part == "abdomen" else self._deviation(context)[0]
             X = self._state(context)
             x, R = X[0:3], np.reshape(X[3:12], (3, 3)).T
-            mu = np.asarray(getattr(self.model.morphology, _JOINTS[part]))
+            model, t = self._physics(context)
+            mu = np.asarray(getattr(model.morphology, _JOINTS[part]))
             if T is float:
-                Q = part_attitudes(self.model, part, context.get_time(), delta)[0]
+                Q = part_attitudes(model, part, t, delta)[0]
             else:
-                Q = _attitude_of(self.model, part, self._time(context), X, None if delta is None else delta[0])
+                Q = _attitude_of(model, part, t, X, None if delta is None else delta[0])
             value.set_value(_rigid_transform(R @ Q, x + R @ mu, T))
 
         def CalcRightWingPose(self, context: Context, value: AbstractValue) -> None:
@@ -395,12 +442,13 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
             delta, _ = self._deviation(context)
             wind = self._wind(context)
             X = self._state(context)[None]
+            model, t = self._physics(context)
             if T is float:
-                value.set_value(self.model.terms(context.get_time(), X, delta, validate=False, wind=wind))
+                value.set_value(model.terms(t, X, delta, validate=False, wind=wind))
                 return
             X = np.array([[_scalar(v) for v in X[0]]], dtype=object)
             wind = None if wind is None else [_scalar(v) for v in wind]
-            value.set_value(evaluate_dynamics(self.model, self._time(context), X, delta, wind=wind))
+            value.set_value(evaluate_dynamics(model, t, X, delta, wind=wind))
 
         def CalcAerodynamicForces(self, context: Context, output: Any) -> None:
             tr = self.dynamics_terms_cache.Eval(context)

@@ -23,7 +23,7 @@ step within the segment: exactly the arithmetic of
 from __future__ import annotations
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem, LeafSystem_
+from pydrake.systems.framework import BasicVector, BasicVector_, Context, DiscreteValues, LeafSystem, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ..integrators import N_SEGMENTS, validate_steps_per_period
@@ -73,6 +73,9 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             period: flapping period ``T`` [s] (the plant's ``model.period``).
             steps_per_period: the plant's steps per period ``K`` (a multiple of 10).
             delta0: deviation at ``t = 0`` [rad] (6,), zero by default.
+            plan: a :class:`~fwuav_drake.systems.flight_plan.FlightPlan` instead of ``period``: each
+                period at its own step ``T_p / K``, the knot ``Delta`` of the period start held as
+                discrete state (``knot``, folded at every period end; one step per event).
             steps_per_event: the plant's steps per event, 1 or ``K / 10``
                 (:func:`~fwuav_drake.systems.plant.validate_steps_per_event`); with a segment per
                 event the schedule updates once per segment, at its start.
@@ -89,9 +92,15 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
         period boundary (an initialization event refuses any other start in one line).
         """
 
-        def _construct(self, *, period: float, steps_per_period: int = 100, delta0: np.ndarray | None = None,
-                       steps_per_event: int = 1, converter=None) -> None:
+        def _construct(self, *, period: float | None = None, steps_per_period: int = 100,
+                       delta0: np.ndarray | None = None, steps_per_event: int = 1, plan=None, converter=None) -> None:
             LeafSystem_[T].__init__(self, converter)
+            self.plan = plan
+            if plan is not None:
+                if period is not None or int(steps_per_period) != plan.steps_per_period or steps_per_event != 1:
+                    raise ValueError("a flight-plan schedule takes its periods and steps per period from the plan "
+                                     "(give no period, its steps_per_period, one step per event)")
+                period = plan.blocks[0].period
             self.period, self.steps_per_period = _check_grid(period, steps_per_period)
             self.time_step = self.period / self.steps_per_period
             self.segment_duration = self.period / N_SEGMENTS
@@ -107,44 +116,73 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             self.wing_deviation_output = self.DeclareVectorOutputPort(
                 "wing_deviation", WING_DEVIATION_SIZE, self.CalcWingDeviation,
                 prerequisites_of_calc={self.time_ticket(), self.xd_ticket(), self.all_input_ports_ticket()})
-            self.DeclarePeriodicDiscreteUpdateEvent(
-                event_interval(self.period, self.steps_per_period, self.steps_per_event), 0.0, self.DoCalcScheduleUpdate)
-            self.DeclareInitializationPublishEvent(
-                lambda context: check_period_start("WingDeviationSchedule", context, self.period))
+            self.knot_index = None
+            if plan is None:
+                self.DeclarePeriodicDiscreteUpdateEvent(
+                    event_interval(self.period, self.steps_per_period, self.steps_per_event), 0.0,
+                    self.DoCalcScheduleUpdate)
+                self.DeclareInitializationPublishEvent(
+                    lambda context: check_period_start("WingDeviationSchedule", context, self.period))
+            else:  # periods of different lengths: the knot of the period start is state, folded at each period end
+                self.knot_index = self.DeclareDiscreteState(BasicVector_[T](self.delta0.tolist()))
+                for b, blk in enumerate(plan.blocks):
+                    self.DeclarePeriodicDiscreteUpdateEvent(
+                        blk.time_step, blk.start_time,
+                        lambda context, discrete_state, b=b: self.DoCalcScheduleUpdate(context, discrete_state, b))
+                self.DeclareInitializationPublishEvent(
+                    lambda context: plan.check_start("WingDeviationSchedule", time_value(context)))
 
         def _construct_copy(self, other, converter=None) -> None:
-            Impl._construct(self, period=other.period, steps_per_period=other.steps_per_period, delta0=other.delta0,
-                            steps_per_event=other.steps_per_event, converter=converter)
+            Impl._construct(self, period=None if other.plan is not None else other.period,
+                            steps_per_period=other.steps_per_period, delta0=other.delta0,
+                            steps_per_event=other.steps_per_event, plan=other.plan, converter=converter)
 
-        def _current(self, context: Context) -> tuple[int, np.ndarray]:
-            """(step index k, slopes (10,6) of the period containing t_k)."""
-            k = step_index(time_value(context), self.time_step)
-            if k % self.steps_per_period == 0:
+        def _current(self, context: Context, block: int | None = None) -> tuple[int, np.ndarray, float] | None:
+            """(step k within the period, slopes (10,6) of the period containing t_k, step [s], segment
+            duration [s]); None for an event time outside the plan's ``block``."""
+            if self.plan is None:
+                kk = step_index(time_value(context), self.time_step) % self.steps_per_period
+                h, h_seg = self.time_step, self.segment_duration
+            else:
+                where = self.plan.locate(time_value(context), block)
+                if where is None:
+                    return None
+                blk = self.plan.blocks[where.block]
+                kk, h, h_seg = where.step, blk.time_step, blk.period / N_SEGMENTS
+            if kk == 0:
                 s = self.slopes_input.Eval(context) if self.slopes_input.HasValue(context) else np.zeros(N_SLOPES)
             else:
                 s = context.get_discrete_state(self.held_slopes_index).CopyToVector()
-            return k, np.asarray(s).reshape(N_SEGMENTS, N_CHANNELS)
+            return kk, np.asarray(s).reshape(N_SEGMENTS, N_CHANNELS), h, h_seg
+
+        def _knot_base(self, context: Context) -> np.ndarray:
+            return self.delta0 if self.knot_index is None else context.get_discrete_state(self.knot_index).CopyToVector()
 
         def CalcWingDeviation(self, context: Context, output: BasicVector) -> None:
-            k, s = self._current(context)
-            kk = k % self.steps_per_period
+            kk, s, h, h_seg = self._current(context)
             seg, j = divmod(kk, self.steps_per_segment)
             rate = s[seg]
-            knot = self.delta0 + self.segment_duration * context.get_discrete_state(self.slope_sum_index).CopyToVector()
-            output.SetFromVector(np.concatenate([knot + rate * (j * self.time_step), rate]))
+            knot = self._knot_base(context) + h_seg * context.get_discrete_state(self.slope_sum_index).CopyToVector()
+            output.SetFromVector(np.concatenate([knot + rate * (j * h), rate]))
 
-        def DoCalcScheduleUpdate(self, context: Context, discrete_state: DiscreteValues) -> None:
-            k, s = self._current(context)
-            kk = k % self.steps_per_period
+        def DoCalcScheduleUpdate(self, context: Context, discrete_state: DiscreteValues, block: int | None = None) -> None:
+            current = self._current(context, block)
+            if current is None:
+                return
+            kk, s, h, h_seg = current
             seg, j = divmod(kk, self.steps_per_segment)
             if kk == 0:
                 discrete_state.get_mutable_vector(self.held_slopes_index).SetFromVector(s.reshape(N_SLOPES))
             if j + self.steps_per_event == self.steps_per_segment:  # the event ends the segment: its slope joins the sum
-                S = context.get_discrete_state(self.slope_sum_index).CopyToVector()
+                S = context.get_discrete_state(self.slope_sum_index).CopyToVector() + s[seg]
+                if self.plan is not None and seg == N_SEGMENTS - 1:  # the period ends: fold its sum into the knot
+                    knot = self._knot_base(context) + h_seg * S
+                    discrete_state.get_mutable_vector(self.knot_index).SetFromVector(knot)
+                    S = np.zeros(N_CHANNELS)
                 if T is float:  # through the NumPy view (cheaper than SetFromVector)
-                    discrete_state.get_mutable_vector(self.slope_sum_index).get_mutable_value()[:] = S + s[seg]
+                    discrete_state.get_mutable_vector(self.slope_sum_index).get_mutable_value()[:] = S
                 else:
-                    discrete_state.get_mutable_vector(self.slope_sum_index).SetFromVector(S + s[seg])
+                    discrete_state.get_mutable_vector(self.slope_sum_index).SetFromVector(S)
 
     return Impl
 
