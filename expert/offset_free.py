@@ -39,7 +39,7 @@ from fwuav_drake.validation import three_numbers
 from .mpc import MPCConfig, MPCProblem, MPCSolution
 
 __all__ = ["OffsetFreeConfig", "OffsetFreeRun", "period_map_in_wind", "wind_correction", "scheduled_orbit",
-           "run_offset_free"]
+           "run_offset_free", "commanded_orbit", "CommandedSolver", "translated_state"]
 
 SCHEDULES = ("nearest", "newton")
 #: Resolution of the Newton schedule's air speeds [m/s]: estimates within it share one orbit.
@@ -223,6 +223,51 @@ class NewtonSchedule:
         return changed_orbit(moved, moved.X0, velocity, w_exact), psi
 
 
+def commanded_orbit(start: str, newton: NewtonSchedule | None, velocity: np.ndarray, wind: np.ndarray,
+                    told: np.ndarray, heading: float, offset_free: "OffsetFreeConfig") -> tuple[HoverOrbit, np.ndarray, float]:
+    """``(orbit, model wind [m/s], heading [rad])`` of a period commanded ``velocity`` with the scheduled
+    ``wind`` and the wind ``told`` to the model (the Newton schedule's): the orbit tracked (by
+    ``offset_free.schedule``; ``newton`` the run's :class:`NewtonSchedule`, None for ``"nearest"``), the
+    wind of the MPC's prediction model, and the reference's heading. The one home of the scheduling,
+    for :func:`run_offset_free` and the Drake expert (:mod:`expert.command_system`)."""
+    if newton is None:
+        orbit = scheduled_orbit(start, velocity, wind)
+    else:
+        orbit, heading = newton.orbit(velocity, wind, heading, np.radians(offset_free.max_turn_deg))
+    model_wind = np.round(told, 3) if newton is not None else orbit.wind  # the MPC's model: the estimate at once
+    return orbit, model_wind, heading
+
+
+class CommandedSolver:
+    """The expert's MPC step on a scheduled orbit: one :class:`MPCProblem` per (orbit, model wind),
+    the solve from the state in the frame translated to the reference point, warm-started from the
+    last period's solution shifted by a period (its nodes and integrals only on the same orbit).
+    ``memory`` ``(guess, key)`` is what one period hands the next (None at the start)."""
+
+    def __init__(self, config: MPCConfig) -> None:
+        self.config = config
+        self.problems: dict[tuple, MPCProblem] = {}
+
+    def problem(self, orbit: HoverOrbit, model_wind: np.ndarray) -> tuple[tuple, MPCProblem]:
+        """``(key, problem)`` of the orbit tracked with the MPC's model in ``model_wind`` [m/s]."""
+        key = (tuple(orbit.velocity), tuple(orbit.wind), tuple(orbit.X0[3:12]), tuple(model_wind))
+        if key not in self.problems:
+            same_wind = np.array_equal(model_wind, orbit.wind)
+            self.problems[key] = MPCProblem(orbit, self.config, model=None if same_wind else orbit.model(wind=model_wind))
+        return key, self.problems[key]
+
+    def solve(self, key: tuple, X_translated: np.ndarray, *, rng: np.random.Generator, first_period: bool,
+              memory: tuple | None) -> tuple[MPCSolution, tuple]:
+        """The solution from the translated period-start state (18,) and the memory for the next period."""
+        p = self.problems[key]
+        guess, prev_key = (None, None) if memory is None else memory
+        same = key == prev_key and guess is not None
+        sol = p.solve(X_translated, rng=rng, t0=0.0, first_period=first_period,
+                      guess_slopes=None if guess is None else guess[0], guess_nodes=guess[1] if same else None,
+                      guess_integrals=guess[2] if same else None)
+        return sol, (p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals))), key)
+
+
 @dataclass(frozen=True, eq=False)
 class OffsetFreeRun:
     """A run of the offset-free (or nominal) expert.
@@ -260,7 +305,8 @@ class _ShiftedWind:
         return self.field(np.asarray(t, dtype=float) + self.offset)
 
 
-def _translated(X: np.ndarray, r: np.ndarray) -> np.ndarray:
+def translated_state(X: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """``X`` (18,) with the reference point ``r`` [m] (3,) subtracted from its position."""
     out = np.array(X, dtype=float)
     out[0:3] -= r
     return out
@@ -293,12 +339,11 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
     r = shipped_orbit(start_orbit_name(start)).X0[0:3].copy()
     w_hat, w_s, w_told = np.zeros(3), np.zeros(3), np.zeros(3)
     field_ = disturbance.wind_field()
-    problems: dict[tuple, MPCProblem] = {}
+    solver = CommandedSolver(config)
     newton = NewtonSchedule(start) if of.schedule == "newton" else None
     heading = 0.0
     starts, refs, errs, ests, sched, sols = [X], [r.copy()], [], [w_hat.copy()], [], []
-    guess = None
-    prev_key = None
+    memory = None
     diverged = False
     t = 0.0
     for P, v in enumerate(cmd):
@@ -311,22 +356,12 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
             if not of.model_at_once:
                 w_told = w_s
         w_sched = w_s if of.estimate else np.zeros(3)
-        if newton is None:
-            orbit = scheduled_orbit(start, v, w_sched)
-        else:
-            orbit, heading = newton.orbit(v, w_sched, heading, np.radians(of.max_turn_deg))
-        told = np.round(w_told, 3) if newton is not None else orbit.wind  # the MPC's model: the estimate at once
-        key = (tuple(orbit.velocity), tuple(orbit.wind), tuple(orbit.X0[3:12]), tuple(told))
-        if key not in problems:
-            same_wind = np.array_equal(told, orbit.wind)
-            problems[key] = MPCProblem(orbit, config, model=None if same_wind else orbit.model(wind=told))
-        p = problems[key]
+        orbit, told, heading = commanded_orbit(start, newton, v, w_sched, w_told, heading, of)
+        key, p = solver.problem(orbit, told)
         sched.append(orbit.wind.copy())
-        Xr = _translated(X, r)
+        Xr = translated_state(X, r)
         errs.append(float(weighted_error_norm(Xr, orbit.X0, weights=p.weights)))
-        same = key == prev_key and guess is not None
-        sol = p.solve(Xr, rng=rng, t0=0.0, first_period=(P == 0), guess_slopes=None if guess is None else guess[0],
-                      guess_nodes=guess[1] if same else None, guess_integrals=guess[2] if same else None)
+        sol, memory = solver.solve(key, Xr, rng=rng, first_period=(P == 0), memory=memory)
         sols.append(sol)
         u = sol.slopes[:60]
         still = orbit.model(wind=np.zeros(3))
@@ -344,8 +379,6 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
         if of.estimate:
             dw, _ = wind_correction(still, X, u, X_end, w_hat, orbit.scales, steps_per_period=p.K, wind_step=of.wind_step)
             w_hat = w_hat + of.gain * dw
-        guess = p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals)))
-        prev_key = key
         t += orbit.period
         r = r + v * orbit.period
         X = X_end
@@ -353,7 +386,7 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
         refs.append(r.copy())
         ests.append(w_hat.copy())
     if not diverged:
-        errs.append(float(weighted_error_norm(_translated(X, r), orbit.X0, weights=p.weights)))
+        errs.append(float(weighted_error_norm(translated_state(X, r), orbit.X0, weights=p.weights)))
     starts_a, refs_a = np.asarray(starts), np.asarray(refs)
     return OffsetFreeRun(period_start_states=starts_a, reference_points=refs_a, period_errors=np.asarray(errs),
                          position_errors=np.linalg.norm(starts_a[:, 0:3] - refs_a, axis=1),

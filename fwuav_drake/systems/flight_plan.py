@@ -118,9 +118,16 @@ class FlightPlan:
 
     def locate(self, time: float, block: int | None = None) -> PlanStep | None:
         """The step at event time ``time`` [s]: in ``block`` if given (None when the time is not one
-        of that block's steps), else in the block that holds it."""
-        if block is None:
-            block = max([i for i, blk in enumerate(self.blocks) if time >= blk.start_time - 1e-9 * blk.time_step] or [0])
+        of that block's steps), else in the latest block that holds it (the nearest step)."""
+        if block is not None:
+            return self._in_block(block, time)
+        for b in range(len(self.blocks) - 1, -1, -1):
+            where = self._in_block(b, time)
+            if where is not None:
+                return where
+        raise ValueError(f"time {time!r} s is before the flight plan's start")
+
+    def _in_block(self, block: int, time: float) -> PlanStep | None:
         blk = self.blocks[block]
         k = int(round((time - blk.start_time) / blk.time_step))
         if k < 0 or (blk.periods is not None and k >= blk.periods * self.steps_per_period):

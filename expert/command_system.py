@@ -1,0 +1,244 @@
+"""The command-scheduled MPC expert in a Drake ``Diagram``: :class:`CommandedExpertController` and
+:func:`build_commanded_flight` (a command step hover -> 0.5 m/s forward -> hover, say).
+
+The user gives the commanded inertial velocity of every period (a schedule, not an input port: the
+orbit a command selects fixes the wing kinematics and the length of its periods, and with them the
+event times of plant, schedule and controller, which Drake's Python systems must declare when the
+Diagram is built; :mod:`fwuav_drake.systems.flight_plan`). The orbit of each period is picked by the
+offset-free expert's own scheduling with the estimate off (:func:`expert.offset_free.commanded_orbit`,
+the Newton schedule by default), so the Diagram and :func:`expert.offset_free.run_offset_free` with
+``OffsetFreeConfig(estimate=False)`` track the same orbits; the plant flies them through a
+:class:`~fwuav_drake.systems.flight_plan.FlightPlan` (per-period models). After the last command
+the last one holds.
+
+The controller decides once per period, at its first step, with an unrestricted periodic update
+(one per block of the plan, gated to its period starts): the MPC's full solve
+(:class:`expert.offset_free.CommandedSolver`) from the measured state in the frame translated to the
+reference point ``r`` (the start orbit's phase-0 position, advancing by ``v_p T_p`` per period), warm
+started from the last period's solution. Its context holds the warm start, the solver's random
+generator (retries) and ``r`` as state; the applied slopes, ``r`` and the decision's record
+``[weighted error, solve wall time s, accepted]`` are output ports from discrete state. The real-time
+iteration is not used: it linearises about one orbit, and the orbit changes with the command
+(``docs/drake_systems.md``, "Moving orbits and command steps").
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import Context, Diagram, DiagramBuilder, EventStatus, LeafSystem, State, TriggerType
+from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
+
+from fwuav_drake.integrators import Trajectory
+from fwuav_drake.orbit import shipped_orbit, start_orbit_name
+from fwuav_drake.state import STATE_SIZE, validate_state
+from fwuav_drake.systems import FlappingWingPlant, WingDeviationSchedule
+from fwuav_drake.systems.flight_plan import FlightPlan
+from fwuav_drake.tracking import weighted_error_norm
+
+from .mpc import MPCConfig
+from .offset_free import CommandedSolver, NewtonSchedule, OffsetFreeConfig, commanded_orbit, translated_state
+
+__all__ = ["CommandedExpertController", "CommandedFlight", "build_commanded_flight", "commanded_flight_plan",
+           "simulate_commanded_flight"]
+
+N_SLOPES = 60
+
+
+def commanded_flight_plan(start: str, commands: Any, *, offset_free: OffsetFreeConfig | None = None,
+                          steps_per_period: int = 100) -> tuple[FlightPlan, tuple[np.ndarray, ...]]:
+    """``(plan, model winds)``: the orbit of each commanded period ``commands`` (P, 3) [m/s] by the
+    offset-free expert's scheduling with the estimate off, and the wind of each period's MPC model."""
+    cmd = np.asarray(commands, dtype=float)
+    if cmd.ndim != 2 or cmd.shape[1] != 3 or len(cmd) < 1 or not np.all(np.isfinite(cmd)):
+        raise ValueError(f"commands must be (P, 3) finite velocities [m/s] with P >= 1, got shape {cmd.shape}")
+    of = OffsetFreeConfig(estimate=False) if offset_free is None else offset_free
+    if of.estimate:
+        raise ValueError("a Diagram's periods are fixed when it is built: the command schedule needs "
+                         "OffsetFreeConfig(estimate=False) (the wind estimate would change the orbits while flying)")
+    newton = NewtonSchedule(start) if of.schedule == "newton" else None
+    heading, orbits, winds = 0.0, [], []
+    for v in cmd:
+        orbit, told, heading = commanded_orbit(start, newton, v, np.zeros(3), np.zeros(3), heading, of)
+        orbits.append(orbit)
+        winds.append(told)
+    return FlightPlan.of(orbits, steps_per_period=steps_per_period), tuple(winds)
+
+
+class CommandedExpertController(LeafSystem):
+    """The command-scheduled MPC expert (module docstring).
+
+    Args:
+        plan: the flight plan (the orbit of each period); model_winds: the MPC model's wind of each
+            period [m/s] (:func:`commanded_flight_plan`).
+        commands: (P, 3) commanded inertial velocities [m/s] (the reference point advances by
+            ``v_p T_p`` in period ``p``; the last one holds after the plan).
+        start: the shipped orbit or variant the run starts from (its phase-0 position is ``r_0``).
+        config: MPC settings (full solves).
+        seed: seed of the solver's retry generator ``numpy.random.default_rng(seed)`` (the same
+            sequence as :func:`~expert.offset_free.run_offset_free` given that generator).
+
+    Ports: input ``state`` (18); outputs ``slopes`` (60) [rad/s], ``reference_point`` (3) [m] and
+    ``decision`` (3): weighted error of the period-start state against the period's orbit (the MPC's
+    weights, in the frame of ``r``), the solve's wall time [s] and 1/0 accepted. :attr:`decisions`
+    appends ``(period, error, solve_s, accepted)`` of every decision (a diagnostic record).
+    """
+
+    def __init__(self, *, plan: FlightPlan, model_winds: Any, commands: Any, start: str,
+                 config: MPCConfig | None = None, seed: int = 0) -> None:
+        super().__init__()
+        self.plan = plan
+        self.commands = np.asarray(commands, dtype=float)
+        if len(self.commands) != plan.periods or len(model_winds) != plan.periods:
+            raise ValueError(f"{len(self.commands)} commands and {len(model_winds)} model winds for a plan of "
+                             f"{plan.periods} periods")
+        self.model_winds = tuple(np.asarray(w, dtype=float) for w in model_winds)
+        self.config = MPCConfig() if config is None else config
+        if self.config.mode != "full":
+            raise ValueError("the command-scheduled expert re-plans on a changing orbit: it needs MPCConfig(mode='full')")
+        if self.config.steps_per_period != plan.steps_per_period:
+            raise ValueError(f"the MPC's {self.config.steps_per_period} steps per period differ from the plan's "
+                             f"{plan.steps_per_period}")
+        self.seed = int(seed)
+        self.solver = CommandedSolver(self.config)  # problems are built once per orbit (a cache)
+        r0 = shipped_orbit(start_orbit_name(start)).X0[0:3]
+        self.state_input = self.DeclareVectorInputPort("state", STATE_SIZE)
+        self.slopes_index = self.DeclareDiscreteState(N_SLOPES)
+        self.reference_index = self.DeclareDiscreteState(np.array(r0, dtype=float))
+        self.decision_index = self.DeclareDiscreteState(3)
+        self.memory_index = self.DeclareAbstractState(AbstractValue.Make(_Memory(None, np.random.default_rng(self.seed))))
+        self.slopes_output = self.DeclareStateOutputPort("slopes", self.slopes_index)
+        self.reference_output = self.DeclareStateOutputPort("reference_point", self.reference_index)
+        self.decision_output = self.DeclareStateOutputPort("decision", self.decision_index)
+        for b, blk in enumerate(plan.blocks):
+            self.DeclarePeriodicUnrestrictedUpdateEvent(
+                blk.time_step, blk.start_time, lambda context, state, b=b: self.DoCalcDecision(context, state, b))
+        self.DeclareInitializationPublishEvent(
+            lambda context: plan.check_start("CommandedExpertController", context.get_time()))
+        self.decisions: list[tuple[int, float, float, bool]] = []
+
+    def command(self, period: int) -> np.ndarray:
+        return self.commands[min(int(period), len(self.commands) - 1)]
+
+    def DoCalcDecision(self, context: Context, state: State, block: int) -> EventStatus:
+        """At the first step of each period of ``block``: advance ``r``, solve, hold the slopes."""
+        where = self.plan.locate(context.get_time(), block)
+        if where is None or where.step:
+            return EventStatus.DidNothing()
+        p = where.period
+        r = np.array(context.get_discrete_state(self.reference_index).get_value())
+        if p > 0:  # the reference point of this period: the last one's advanced at its command
+            r = r + self.command(p - 1) * self.plan.orbit(p - 1).period
+        X = np.asarray(self.state_input.Eval(context), dtype=float)
+        discrete = state.get_mutable_discrete_state
+        discrete(self.reference_index).SetFromVector(r)
+        if not np.all(np.isfinite(X)):  # diverged: no decision, NaN propagates
+            discrete(self.slopes_index).SetFromVector(np.full(N_SLOPES, np.nan))
+            discrete(self.decision_index).SetFromVector([np.nan, 0.0, 0.0])
+            return EventStatus.Succeeded()
+        orbit = self.plan.orbit(p)
+        key, problem = self.solver.problem(orbit, self.model_winds[min(p, len(self.model_winds) - 1)])
+        memory = context.get_abstract_state(self.memory_index).get_value()
+        rng = _copied(memory.rng)  # the context's generator is not mutated (a re-run draws the same)
+        Xr = translated_state(X, r)
+        error = float(weighted_error_norm(Xr, orbit.X0, weights=problem.weights))
+        sol, carried = self.solver.solve(key, Xr, rng=rng, first_period=p == 0, memory=memory.carried)
+        state.get_mutable_abstract_state(self.memory_index).set_value(_Memory(carried, rng))
+        discrete(self.slopes_index).SetFromVector(sol.slopes[:N_SLOPES])
+        discrete(self.decision_index).SetFromVector([error, sol.solve_s, float(sol.accepted)])
+        self.decisions.append((p, error, float(sol.solve_s), bool(sol.accepted)))
+        return EventStatus.Succeeded()
+
+
+@dataclass(frozen=True)
+class _Memory:
+    """What a decision hands the next: the solver's warm start and the retry generator."""
+
+    carried: tuple | None
+    rng: np.random.Generator
+
+
+def _copied(rng: np.random.Generator) -> np.random.Generator:
+    out = np.random.default_rng()
+    out.bit_generator.state = rng.bit_generator.state
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class CommandedFlight:
+    """A built command-scheduled Diagram and handles to its parts."""
+
+    diagram: Diagram
+    plant: Any
+    schedule: Any
+    controller: CommandedExpertController
+    plan: FlightPlan
+    state_logger: VectorLogSink
+    deviation_logger: VectorLogSink
+
+
+def build_commanded_flight(*, start: str, commands: Any, config: MPCConfig | None = None, seed: int = 0,
+                           offset_free: OffsetFreeConfig | None = None) -> CommandedFlight:
+    """Plant (per-period orbits) -> schedule -> :class:`CommandedExpertController` -> plant for the
+    command schedule ``commands`` (P, 3) [m/s] from the shipped orbit or variant ``start``, with
+    per-step loggers of the state and the deviation; run it with :func:`simulate_commanded_flight`."""
+    config = MPCConfig() if config is None else config
+    plan, winds = commanded_flight_plan(start, commands, offset_free=offset_free, steps_per_period=config.steps_per_period)
+    builder = DiagramBuilder()
+    plant = builder.AddNamedSystem("plant", FlappingWingPlant(plan=plan, steps_per_period=plan.steps_per_period,
+                                                              initial_state=plan.orbit(0).X0))
+    schedule = builder.AddNamedSystem("schedule", WingDeviationSchedule(plan=plan, steps_per_period=plan.steps_per_period))
+    controller = builder.AddNamedSystem("controller", CommandedExpertController(
+        plan=plan, model_winds=winds, commands=commands, start=start, config=config, seed=seed))
+    builder.Connect(schedule.wing_deviation_output, plant.wing_deviation_input)
+    builder.Connect(plant.state_output, controller.state_input)
+    builder.Connect(controller.slopes_output, schedule.slopes_input)
+    loggers = []
+    for port, name in ((plant.state_output, "state_logger"), (schedule.wing_deviation_output, "deviation_logger")):
+        loggers.append(LogVectorOutput(port, builder, publish_triggers={TriggerType.kPerStep}))
+        loggers[-1].set_name(name)
+    diagram = builder.Build()
+    diagram.set_name("flapping_wing_command_step")
+    return CommandedFlight(diagram, plant, schedule, controller, plan, *loggers)
+
+
+def simulate_commanded_flight(flight: CommandedFlight, X0: np.ndarray | None = None, *,
+                              periods: int | None = None) -> Trajectory:
+    """Run ``flight`` from ``X0`` (18,) (the start orbit's ``X0`` by default) at ``t = 0`` for ``periods``
+    (default: the commands') and return the trajectory at every step of the plan (``t`` (N,), ``X``
+    (N, 18), ``delta`` (N, 6)); ``parameters`` records the per-period ``reference_points`` (P+1, 3),
+    ``errors``, ``solve_s``, ``accepted`` and ``applied_slopes`` (P, 60). The other blocks' events
+    (Drake's periodic events never end) are simulator steps too; the loggers' samples there are dropped."""
+    plan = flight.plan
+    P = plan.periods if periods is None else int(periods)
+    if P < 1:
+        raise ValueError(f"periods must be a positive integer, got {periods}")
+    X0 = validate_state(plan.orbit(0).X0 if X0 is None else X0, name="initial state")[0]
+    simulator = Simulator(flight.diagram)
+    context = simulator.get_mutable_context()
+    flight.plant.SetState(flight.plant.GetMyContextFromRoot(context), X0)
+    simulator.Initialize()
+    c, cc = flight.controller, flight.controller.GetMyContextFromRoot(context)
+    refs, records, slopes = [], [], []
+    for p in range(P):  # stop at the next period start before its events: period p's decision is the state
+        simulator.AdvanceTo(plan.period_start(p + 1))
+        refs.append(np.array(cc.get_discrete_state(c.reference_index).get_value()))
+        records.append(np.array(cc.get_discrete_state(c.decision_index).get_value()))
+        slopes.append(np.array(cc.get_discrete_state(c.slopes_index).get_value()))
+    refs.append(refs[-1] + c.command(P - 1) * plan.orbit(P - 1).period)
+    times = plan.step_times(P)
+    slog, dlog = flight.state_logger.FindLog(context), flight.deviation_logger.FindLog(context)
+    keep = np.isin(slog.sample_times(), times)
+    t, X, D = slog.sample_times()[keep], slog.data().T[keep], dlog.data().T[keep][:, 0:6]
+    if len(t) != len(times):
+        raise RuntimeError(f"the state log has {len(t)} samples on the plan's steps, expected {len(times)}")
+    rec = np.array(records)
+    params = {"engine": "drake-diagram", "method": "cg4", "periods": P, "steps_per_period": plan.steps_per_period,
+              "policy": "mpc-expert-commanded", "commands": c.commands.tolist(),
+              "reference_points": np.array(refs).tolist(), "errors": rec[:, 0].tolist(),
+              "solve_s": rec[:, 1].tolist(), "accepted": (rec[:, 2] > 0).tolist(),
+              "applied_slopes": np.array(slopes).tolist()}
+    return Trajectory(t=t, X=X, variant=plan.orbit(0).variant, parameters=params, delta=D)
