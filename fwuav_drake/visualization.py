@@ -35,7 +35,7 @@ from .fileio import atomic_write_text
 from .integrators import Trajectory
 from .model import FlappingWingModel
 from .systems.geometry import MODEL_TO_WORLD, insect_shapes, wing_mesh
-from .systems.plant import FlappingWingPlant, appendage_poses
+from .systems.plant import AppendagePoses, FlappingWingPlant, appendage_poses
 
 __all__ = [
     "make_meshcat",
@@ -46,6 +46,7 @@ __all__ = [
     "publish_recording",
     "save_html",
     "frame_insect",
+    "follow_insect",
     "to_display",
     "FRAME_NAMES",
     "MODEL_TO_DISPLAY",
@@ -94,7 +95,7 @@ def to_display(positions: np.ndarray, *, zoom: float = 10.0) -> np.ndarray:
 
 
 def frame_insect(meshcat: Meshcat, model: FlappingWingModel, positions: np.ndarray | None = None, *,
-                 prefix: str = "fwuav", zoom: float = 10.0) -> None:
+                 prefix: str = "fwuav", zoom: float = 10.0, follow: bool = False) -> None:
     """Point the camera at the insect and its motion, and lay the ground grid below it.
 
     ``positions`` (N, 3) are body positions [m] in the model frame (``e3`` down) the insect passes
@@ -102,7 +103,8 @@ def frame_insect(meshcat: Meshcat, model: FlappingWingModel, positions: np.ndarr
     their bounding box from :data:`CAMERA_DIRECTION`, far enough for the box plus one wing reach on
     every side; the grid (``/{prefix}_ground``, thin boxes, so it draws in every WebGL
     implementation; Meshcat's own line grid and axes are hidden) lies in the display's ``z = 0``
-    plane, :data:`HOVER_HEIGHT` below the start, centred under the motion."""
+    plane, :data:`HOVER_HEIGHT` below the start, centred under the motion. ``follow``: the camera
+    frames the first position only, for a replay whose scene follows the insect (:func:`follow_insect`)."""
     m = model.morphology
     reach = float(m.l + 0.5 * m.h_B)
     P = np.zeros((1, 3)) if positions is None else np.asarray(positions, dtype=float).reshape(-1, 3)
@@ -113,9 +115,10 @@ def frame_insect(meshcat: Meshcat, model: FlappingWingModel, positions: np.ndarr
     lo, hi = D.min(0), D.max(0)
     centre = 0.5 * (lo + hi)
     size = float(np.linalg.norm(hi - lo)) / float(zoom)  # model scale
-    distance = float(zoom) * (CAMERA_DISTANCE_IN_REACHES * reach + 0.8 * size)
+    distance = float(zoom) * (CAMERA_DISTANCE_IN_REACHES * reach + (0.0 if follow else 0.8 * size))
     direction = CAMERA_DIRECTION / np.linalg.norm(CAMERA_DIRECTION)
-    meshcat.SetCameraPose(centre + distance * direction, centre)
+    target = D[0] if follow else centre
+    meshcat.SetCameraPose(target + distance * direction, target)
     meshcat.SetProperty("/Grid", "visible", False)
     meshcat.SetProperty("/Axes", "visible", False)
     ground = f"/{prefix}_ground"
@@ -210,6 +213,31 @@ class FlappingWingVisualizer(LeafSystem):
         return EventStatus.Succeeded()
 
 
+def follow_insect(meshcat: Meshcat, times_in_recording: np.ndarray, positions: np.ndarray, *, window: int,
+                  prefix: str = "fwuav", zoom: float = 10.0) -> np.ndarray:
+    """Record a scene that follows the insect: at each recorded time (N,) the display transform of
+    ``/prefix`` and the ground ``/prefix_ground`` are moved back by the display offset of the
+    followed point from its start, so the insect stays where the camera looks (framed by
+    :func:`frame_insect` with ``follow=True``) while the ground passes under it. Meshcat's recorded
+    animation holds transforms, not the camera (``SetCameraPose`` is not recorded, and an animated
+    camera position keeps looking at a fixed target), hence a moving parent frame. The followed
+    point is the body position ``positions`` (N, 3) [m, model frame] averaged over ``window``
+    samples centred on each (one period: the wing beat's wobble stays visible). Returns it (N, 3)."""
+    P = np.asarray(positions, dtype=float)
+    w = max(1, int(window))
+    pad = np.concatenate([np.repeat(P[:1], w // 2, 0), P, np.repeat(P[-1:], w - 1 - w // 2, 0)])
+    kernel = np.ones(w) / w
+    followed = np.stack([np.convolve(pad[:, i], kernel, mode="valid") for i in range(3)], axis=1)
+    shift = to_display(followed, zoom=zoom) - to_display(followed[:1], zoom=zoom)
+    M = _display_matrix(zoom)
+    for t_rec, d in zip(np.asarray(times_in_recording, dtype=float), shift):
+        root = M.copy()
+        root[:3, 3] -= d
+        meshcat.SetTransform(f"/{prefix}", RigidTransform(root), time_in_recording=float(t_rec))
+        meshcat.SetTransform(f"/{prefix}_ground", RigidTransform(-d), time_in_recording=float(t_rec))
+    return followed
+
+
 def replay_trajectory(
     meshcat: Meshcat,
     model: FlappingWingModel,
@@ -220,11 +248,16 @@ def replay_trajectory(
     frames_per_second: float = 64.0,
     zoom: float = 10.0,
     loop: bool = True,
+    poses: AppendagePoses | None = None,
+    follow_window: int | None = None,
 ) -> MeshcatAnimation:
     """Record a finished single trajectory as a Meshcat animation (one keyframe per sample).
 
     ``trajectory.delta`` (if any) deviates the wings. The previous recording of ``meshcat`` is
-    replaced. Returns the published animation.
+    replaced. Returns the published animation. ``poses``: the parts' poses at the samples when
+    they are not ``model``'s (a flight plan's per-period kinematics,
+    :func:`fwuav_drake.systems.flight_plan.plan_poses`). ``follow_window``: the scene follows the
+    insect, averaged over this many samples (:func:`follow_insect`); None: a fixed view of the motion.
     """
     X = np.asarray(trajectory.X)
     if X.ndim != 2:
@@ -239,8 +272,15 @@ def replay_trajectory(
         X = X[:n_ok]
     t = np.asarray(trajectory.t)[: len(X)]
     delta = None if trajectory.delta is None else np.asarray(trajectory.delta)[: len(X)]
-    poses = appendage_poses(model, t, X, delta)
+    if poses is None:
+        poses = appendage_poses(model, t, X, delta)
+    elif len(poses.body_p) < len(X):
+        raise ValueError(f"{len(poses.body_p)} poses for {len(X)} samples")
+    else:
+        poses = AppendagePoses(*(a[: len(X)] for a in poses))
     add_flapping_wing_geometry(meshcat, model, prefix=prefix, zoom=zoom, positions=X[:, 0:3])
+    if follow_window is not None:
+        frame_insect(meshcat, model, X[:, 0:3], prefix=prefix, zoom=zoom, follow=True)
     meshcat.DeleteRecording()
     meshcat.StartRecording(frames_per_second=frames_per_second, set_visualizations_while_recording=False)
     tracks = {
@@ -251,6 +291,8 @@ def replay_trajectory(
     if model.abdomen != "absent":
         tracks["abdomen"] = (poses.abdomen_R, poses.abdomen_p)
     t_rec = (t - t[0]) * playback_slowdown
+    if follow_window is not None:
+        follow_insect(meshcat, t_rec, X[:, 0:3], window=follow_window, prefix=prefix, zoom=zoom)
     for i in range(len(t)):
         for name, (R, p) in tracks.items():
             meshcat.SetTransform(f"/{prefix}/{name}", _transform(R[i], p[i]), time_in_recording=float(t_rec[i]))

@@ -24,7 +24,7 @@ import numpy as np
 from ..integrators import validate_steps_per_period
 from ..model import FlappingWingModel
 
-__all__ = ["FlightPlan", "PlanBlock", "PlanStep"]
+__all__ = ["FlightPlan", "PlanBlock", "PlanStep", "plan_poses"]
 
 
 class PlanBlock(NamedTuple):
@@ -146,3 +146,23 @@ def _same_orbit(a: Any, b: Any) -> bool:
         return True
     return a.fingerprint() == b.fingerprint() and a.kinematics.to_dict() == b.kinematics.to_dict() \
         and a.morphology.to_dict() == b.morphology.to_dict()
+
+
+def plan_poses(plan: FlightPlan, t: np.ndarray, X: np.ndarray, delta: np.ndarray | None = None) -> Any:
+    """:func:`~fwuav_drake.systems.plant.appendage_poses` of a flight-plan run's samples at times ``t``
+    (N,) on the plan's steps, states ``X`` (N, 18) and deviations ``delta`` (N, 6): each sample with
+    its period's model at its phase time (the plant's own pose outputs, without a Diagram)."""
+    from .plant import AppendagePoses, appendage_poses
+
+    t = np.asarray(t, dtype=float)
+    X = np.asarray(X, dtype=float)
+    where = [plan.locate(float(ti)) for ti in t]
+    blocks = np.array([w.block for w in where])
+    phase = np.array([w.phase_time for w in where])
+    out = [np.empty((len(t), 3, 3)) if i % 2 == 0 else np.empty((len(t), 3)) for i in range(8)]
+    for b in np.unique(blocks):
+        rows = np.flatnonzero(blocks == b)
+        part = appendage_poses(plan.blocks[b].model, phase[rows], X[rows], None if delta is None else delta[rows])
+        for arr, value in zip(out, part):
+            arr[rows] = value
+    return AppendagePoses(*out)
