@@ -230,10 +230,9 @@ def follow_insect(meshcat: Meshcat, times_in_recording: np.ndarray, positions: n
     followed = np.stack([np.convolve(pad[:, i], kernel, mode="valid") for i in range(3)], axis=1)
     shift = to_display(followed, zoom=zoom) - to_display(followed[:1], zoom=zoom)
     M = _display_matrix(zoom)
+    turn = RotationMatrix(MODEL_TO_DISPLAY)  # the recorded track holds position and rotation; the zoom stays set
     for t_rec, d in zip(np.asarray(times_in_recording, dtype=float), shift):
-        root = M.copy()
-        root[:3, 3] -= d
-        meshcat.SetTransform(f"/{prefix}", RigidTransform(root), time_in_recording=float(t_rec))
+        meshcat.SetTransform(f"/{prefix}", RigidTransform(turn, M[:3, 3] - d), time_in_recording=float(t_rec))
         meshcat.SetTransform(f"/{prefix}_ground", RigidTransform(-d), time_in_recording=float(t_rec))
     return followed
 
