@@ -107,7 +107,8 @@ def build_closed_loop(
     """Build plant -> (controller | open-loop slopes) -> schedule -> plant.
 
     Args:
-        orbit: the hover orbit (reference state, scales, model); needed for a policy.
+        orbit: the orbit tracked (reference state, scales, model: a hover or any moving orbit of a family,
+            whose desired state the controller follows, docs/drake_systems.md "Moving orbits"); needed for a policy.
         model: the plant's nominal model; by default the orbit's (with ``variant``/``abdomen``/``wind``
             overrides).
         disturbance: a :class:`~fwuav_drake.disturbances.Disturbance` applied to the plant only
