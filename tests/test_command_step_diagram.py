@@ -4,8 +4,7 @@ a Drake controller) equals ``run_offset_free``'s NumPy command step and writes a
 the insect."""
 from __future__ import annotations
 
-import importlib.util
-import sys
+import runpy
 from pathlib import Path
 
 import numpy as np
@@ -110,21 +109,15 @@ def test_the_expert_needs_a_schedule_fixed_when_built():
 
 @pytest.fixture(scope="module")
 def example():
-    spec = importlib.util.spec_from_file_location("command_step_in_drake", EXAMPLE)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    try:
-        spec.loader.exec_module(module)
-        yield module
-    finally:
-        sys.modules.pop(spec.name, None)
+    """The example's globals (``main``, ...), run as a module that is not ``__main__``."""
+    return runpy.run_path(str(EXAMPLE), run_name="command_step_in_drake")
 
 
 @pytest.fixture(scope="module")
 def short_step(example, tmp_path_factory):
     """Forward one period, then hover one: the smallest step (2 periods), compared and replayed."""
     out = tmp_path_factory.mktemp("command_step") / "step.html"
-    return example.main(["--before", "0", "--forward", "1", "--after", "1", "--out", str(out)])
+    return example["main"](["--before", "0", "--forward", "1", "--after", "1", "--out", str(out)])
 
 
 def test_the_diagram_flies_the_numpy_command_step(short_step):
@@ -161,5 +154,5 @@ def test_the_insect_stays_in_view_along_the_replay(short_step, tmp_path):
 
 def test_bad_speed_is_one_line(example, capsys):
     with pytest.raises(SystemExit) as err:
-        example.main(["--speed", "nan"])
+        example["main"](["--speed", "nan"])
     assert err.value.code == 2 and "--speed" in capsys.readouterr().err
