@@ -219,8 +219,8 @@ def follow_insect(meshcat: Meshcat, times_in_recording: np.ndarray, positions: n
     ``/prefix`` and the ground ``/prefix_ground`` are moved back by the display offset of the
     followed point from its start, so the insect stays where the camera looks (framed by
     :func:`frame_insect` with ``follow=True``) while the ground passes under it. Meshcat's recorded
-    animation holds transforms, not the camera (``SetCameraPose`` is not recorded, and an animated
-    camera position keeps looking at a fixed target), hence a moving parent frame. The followed
+    animation holds transforms and properties, and the camera's view target is not one of them
+    (``SetCameraPose`` and ``SetCameraTarget`` take no ``time_in_recording``), hence a moving parent frame. The followed
     point is the body position ``positions`` (N, 3) [m, model frame] averaged over ``window``
     samples centred on each (one period: the wing beat's wobble stays visible). Returns it (N, 3)."""
     P = np.asarray(positions, dtype=float)
