@@ -16,7 +16,7 @@ periods. Within a period the kinematics' phase is the step's time from the perio
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Sequence
 
 import numpy as np
@@ -65,6 +65,8 @@ class FlightPlan:
 
     orbits: tuple
     steps_per_period: int = 100
+    #: The plan's blocks (:class:`PlanBlock`), derived from ``orbits``.
+    blocks: tuple = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         orbits = tuple(self.orbits)
@@ -85,6 +87,11 @@ class FlightPlan:
             start = start + float((p - first) * K) * h  # Drake's event time of the next block's first step
             first = p
         object.__setattr__(self, "blocks", tuple(blocks))
+
+    def __repr__(self) -> str:
+        parts = [f"{'...' if b.periods is None else b.periods} x {b.orbit.frequency:.4g} Hz v={b.orbit.velocity.tolist()}"
+                 for b in self.blocks]
+        return f"FlightPlan({self.periods} periods, K={self.steps_per_period}: {'; '.join(parts)})"
 
     @classmethod
     def of(cls, orbits: Sequence[Any], *, steps_per_period: int = 100) -> "FlightPlan":
