@@ -1,14 +1,18 @@
-"""Floquet analysis of a hover orbit: the monodromy matrix of the one-period map in the 12-dim error
+"""Floquet analysis of an orbit: the monodromy matrix of the one-period map in the 12-dim error
 coordinates of ``decisions.md`` and its multipliers.
 
-The map is ``X0 + dX -> X(T)`` at ``steps_per_period`` CG4 steps, with the perturbation applied on
-the manifold (``x + dx``, ``R0 exp(hat(d))``, ``xdot + dv``, ``Omega + dw``); both the perturbed
-start and its image are measured by :func:`fwuav_drake.tracking.tracking_error` against ``X0``, and
-the monodromy matrix is ``D_out D_in^-1`` (so it maps error coordinates to error coordinates; the
-input chart differs from them in ``e_Omega = dw + d x Omega0``). Columns are central differences with
-steps ``rel_step * PV`` (PV = the orbit's perturbation scales), all 24 perturbed copies integrated
-as one batch. The one-period map has small jumps (``model.md`` section 4), so the steps are kept
-well above the jump scale; a second batch at a 4x smaller step gives a consistency check.
+The open-loop map's Jacobian has one home, :func:`fwuav_drake.systems.period_map.period_map_jacobians`
+(exact, by ``AutoDiffXd`` through one period of the Drake plant and schedule, in the orbit's
+normalised coordinates ``e = tracking_error / PV``); the monodromy matrix here is that Jacobian in
+the unscaled error coordinates, ``M = diag(PV) A diag(PV)^-1`` (same eigenvalues). Its check is the
+independent estimate :func:`~fwuav_drake.systems.period_map.differenced_period_map`: Richardson-
+extrapolated central differences of the compiled integrator's period at steps ``rel_step * PV``.
+The map has small jumps where a blade station's lift switches (``model.md`` section 4); the exact
+derivative is that of the smooth piece the orbit lies on, which the differences reach only with
+steps below the switches' spacing (on the reference variant, steps of ``4e-3 PV`` straddle switches
+and gave a dominant modulus 14.96 against the derivative's 14.12; at ``3e-5 PV`` the two agree to
+1e-9). A closed-loop map (``monodromy_matrix(period_map=...)``) has no ``AutoDiffXd`` path (a
+torch policy): it is differenced by the same routine.
 """
 from __future__ import annotations
 
@@ -19,7 +23,7 @@ import numpy as np
 
 from fwuav_drake.integrators import simulate_model
 from fwuav_drake.orbit import HoverOrbit
-from fwuav_drake.tracking import perturb_states, tracking_error
+from fwuav_drake.systems.period_map import differenced_period_map, period_map_jacobians
 from fwuav_drake.validation import check_int
 
 __all__ = ["FloquetResult", "monodromy_matrix", "floquet_analysis", "multipliers_sorted", "PeriodMap"]
@@ -35,8 +39,9 @@ class FloquetResult:
     Attributes:
         monodromy: d e(X(T)) / d e(X0) in error coordinates [m, rad, m/s, rad/s].
         multipliers: eigenvalues, sorted by decreasing modulus (complex).
-        multipliers_check: the same from steps 4x smaller (agreement shows the jumps do not matter).
-        period: T [s]; steps_per_period; rel_step: steps as a fraction of PV.
+        multipliers_check: the same from the independent check (Richardson differences, module
+            docstring); their agreement shows the step is below the jumps.
+        period: T [s]; steps_per_period; rel_step: the check's steps as a fraction of PV.
     """
 
     monodromy: np.ndarray
@@ -57,6 +62,8 @@ class FloquetResult:
         return {
             "steps_per_period": self.steps_per_period,
             "coordinates": list(COORDINATES),
+            "source": "exact: fwuav_drake.systems.period_map.period_map_jacobians (AutoDiffXd); check: "
+                      "Richardson-extrapolated central differences (differenced_period_map)",
             "rel_step_of_PV": self.rel_step,
             "multiplier_moduli": mods.tolist(),
             "multipliers_re_im": [[float(m.real), float(m.imag)] for m in self.multipliers],
@@ -71,6 +78,9 @@ class FloquetResult:
 
 PeriodMap = Callable[[np.ndarray], np.ndarray]
 
+#: The open-loop check's steps [fraction of PV]: below the spacing of the lift switches (module docstring).
+CHECK_STEP = 3e-5
+
 
 def _open_loop_map(orbit: HoverOrbit, steps_per_period: int) -> PeriodMap:
     def period_map(Xp: np.ndarray) -> np.ndarray:
@@ -79,42 +89,29 @@ def _open_loop_map(orbit: HoverOrbit, steps_per_period: int) -> PeriodMap:
     return period_map
 
 
-def _columns(orbit: HoverOrbit, steps: list[np.ndarray], period_map: PeriodMap) -> list[np.ndarray]:
-    X0 = np.asarray(orbit.X0)
-    dX = []
-    for s in steps:
-        for j in range(12):
-            for sgn in (1.0, -1.0):
-                d = np.zeros(12)
-                d[j] = sgn * s[j]
-                dX.append(d)
-    Xp = perturb_states(X0, np.array(dX))
-    # The image is measured against the desired state one period on (X0, translated by v T).
-    E_out = tracking_error(period_map(Xp), orbit.desired_state(orbit.period))
-    # The perturbation is applied on the manifold (additive Omega), so measure it in the same
-    # error coordinates as the image (e_Omega = Omega - R^T R0 Omega0) and map one to the other.
-    E_in = tracking_error(Xp, X0)
-    mats = []
-    for b, s in enumerate(steps):
-        sl = slice(24 * b, 24 * (b + 1))
-        D_out = ((E_out[sl][0::2] - E_out[sl][1::2]) / (2.0 * s[:, None])).T
-        D_in = ((E_in[sl][0::2] - E_in[sl][1::2]) / (2.0 * s[:, None])).T
-        mats.append(np.linalg.solve(D_in.T, D_out.T).T)  # D_out D_in^-1
-    return mats
+def _unscaled(orbit: HoverOrbit, A: np.ndarray) -> np.ndarray:
+    """A Jacobian in normalised coordinates as one in the unscaled error coordinates."""
+    pv = np.asarray(orbit.scales, dtype=float)
+    return pv[:, None] * np.asarray(A) / pv[None, :]
 
 
-def monodromy_matrix(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step: float = 4e-3,
+def monodromy_matrix(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step: float = CHECK_STEP,
                      period_map: PeriodMap | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Monodromy matrices at steps ``rel_step * PV`` and ``rel_step/4 * PV`` (one batch of 48).
+    """``(M, M_check)`` in the unscaled error coordinates [m, rad, m/s, rad/s].
 
-    ``period_map`` maps period-start states (n,18) to period-end states (n,18); by default the
-    open-loop map of ``orbit`` (nominal wing motion) at ``steps_per_period`` CG4 steps. A closed-loop
-    map (a policy deciding the slopes from each start state) gives the closed loop's multipliers.
+    Open loop (``period_map`` None): ``M`` is the one home's exact Jacobian
+    (:func:`~fwuav_drake.systems.period_map.period_map_jacobians`, ``steps_per_period`` CG4 steps),
+    ``M_check`` the Richardson differences of the integrator's period at steps ``rel_step * PV``.
+    ``period_map`` (period-start states (n,18) -> period-end states (n,18), e.g. a closed loop): both
+    from :func:`~fwuav_drake.systems.period_map.differenced_period_map`, ``M`` at steps ``rel_step``
+    (and half), ``M_check`` at 4x smaller ones.
     """
-    pv = np.asarray(orbit.scales)
-    f = _open_loop_map(orbit, steps_per_period) if period_map is None else period_map
-    M, M_check = _columns(orbit, [rel_step * pv, 0.25 * rel_step * pv], f)
-    return M, M_check
+    if period_map is None:
+        f = _open_loop_map(orbit, steps_per_period)
+        exact = period_map_jacobians(orbit, steps_per_period=steps_per_period)
+        return _unscaled(orbit, exact.A), _unscaled(orbit, differenced_period_map(orbit, f, rel_step=rel_step).A)
+    d = differenced_period_map(orbit, period_map, rel_step=rel_step)
+    return _unscaled(orbit, d.A), _unscaled(orbit, d.A_check)
 
 
 def multipliers_sorted(A: np.ndarray) -> np.ndarray:
@@ -123,7 +120,7 @@ def multipliers_sorted(A: np.ndarray) -> np.ndarray:
     return w[np.argsort(-np.abs(w), kind="stable")]
 
 
-def floquet_analysis(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step: float = 4e-3) -> FloquetResult:
+def floquet_analysis(orbit: HoverOrbit, *, steps_per_period: int = 100, rel_step: float = CHECK_STEP) -> FloquetResult:
     """Monodromy matrix and Floquet multipliers of ``orbit`` (see the module docstring)."""
     steps_per_period = check_int(steps_per_period, "steps_per_period", minimum=1)
     M, M_check = monodromy_matrix(orbit, steps_per_period=steps_per_period, rel_step=rel_step)

@@ -241,11 +241,8 @@ def _widened_retry(start: HoverOrbit, guess: np.ndarray, velocity: np.ndarray, w
 def member_record(member: FamilyMember) -> dict[str, Any]:
     """What a family file keeps of a member beside its orbit: closure, Floquet multipliers, mean
     aerodynamic power, body pitch, the solve's CPU time and what binds."""
-    from .floquet import floquet_analysis
-
     orbit = member.orbit
-    fl = floquet_analysis(orbit).to_dict()
-    fl.pop("monodromy")
+    fl = floquet_record(orbit)
     z = variables_from_orbit(orbit.kinematics, orbit.X0)
     power = OrbitProblem(variant=orbit.variant, abdomen=orbit.abdomen, morphology=orbit.morphology, nodes=1,
                          objective="power", psi_N=float(orbit.kinematics.psi_N), velocity=orbit.velocity,
@@ -263,6 +260,35 @@ def member_record(member: FamilyMember) -> dict[str, Any]:
         "active_inequalities": member.active_inequalities,
         "amplitude_limits_deg": {f"|{o}| + {a}": lim for a, o, lim in AMPLITUDE_LIMITS_DEG},
     }
+
+
+def floquet_record(orbit: HoverOrbit) -> dict[str, Any]:
+    """What a family file keeps of an orbit's Floquet analysis (:mod:`expert.floquet`, no matrix)."""
+    from .floquet import floquet_analysis
+
+    fl = floquet_analysis(orbit).to_dict()
+    fl.pop("monodromy")
+    return fl
+
+
+def family_with_floquet(data: dict[str, Any], say: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
+    """A (hash-checked) family file's content with every member's ``record["floquet"]`` recomputed by
+    :func:`floquet_record`; the orbits and every other record entry untouched, the hashes renewed."""
+    from fwuav_drake.orbit import orbit_from_dict
+    from fwuav_drake.orbit_families import content_hash
+
+    members = []
+    for i, m in enumerate(data["members"]):
+        record = dict(m["record"])
+        record["floquet"] = floquet_record(orbit_from_dict(m["orbit"], f"member {i}"))
+        say(f"member {i} ({record['speed_m_s']:g} m/s): spectral radius {m['record']['floquet']['spectral_radius']:.6g} "
+            f"-> {record['floquet']['spectral_radius']:.6g}")
+        entry = {"orbit": m["orbit"], "record": record}
+        entry["sha256"] = content_hash(entry)
+        members.append(entry)
+    body = {k: (members if k == "members" else v) for k, v in data.items() if k != "sha256"}
+    body["sha256"] = content_hash(body)
+    return body
 
 
 def family_content(family: OrbitFamily, name: str) -> dict[str, Any]:

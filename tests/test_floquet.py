@@ -1,8 +1,12 @@
-"""Floquet multipliers of the shipped orbits: structure, step-size consistency, stored values."""
+"""Floquet multipliers of the shipped orbits: structure, the one home's exact Jacobian against an
+independent estimate (Richardson-extrapolated differences of the compiled integrator), stored values
+against that estimate."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from _floquet_estimate import richardson_moduli
 
 from expert.floquet import floquet_analysis, monodromy_matrix
 from fwuav_drake.orbit import default_orbit, shipped_orbit
@@ -22,13 +26,17 @@ def test_position_is_neutral(analysed):
     assert np.sum(np.abs(np.abs(res.multipliers) - 1.0) < 1e-6) >= 3
 
 
-def test_hover_is_open_loop_unstable_and_step_independent(analysed):
+def test_hover_is_open_loop_unstable_and_its_exact_multipliers_are_the_differences(analysed):
     orbit, res = analysed
     assert res.spectral_radius > 1.2
-    # the 4x smaller step gives the same dominant multipliers (the jumps do not matter at this step)
-    top = np.abs(res.multipliers[:3])
-    top_check = np.abs(res.multipliers_check[:3])
-    np.testing.assert_allclose(top, top_check, rtol=2e-2)
+    # the exact (AutoDiffXd) monodromy against Richardson differences at steps below the lift
+    # switches (measured 3.8e-10 .. 4.9e-9 of the dominant modulus)
+    rho = res.spectral_radius
+    np.testing.assert_allclose(np.abs(res.multipliers), np.abs(res.multipliers_check), rtol=0, atol=1e-7 * rho)
+    # steps of 4e-3 PV straddle switches: on the reference variant they overstate the dominant
+    # modulus by 6 % (14.96 instead of 14.12), on the consistent one they agree to 1e-5
+    coarse = richardson_moduli(orbit, rel_step=4e-3)[0]
+    assert abs(coarse / rho - 1) == pytest.approx(0.058 if orbit.variant == "reference" else 0.0, abs=0.01)
     d = res.to_dict()
     assert d["n_unstable"] >= 1 and d["e_folding_time_s"] > 0
 
@@ -42,13 +50,12 @@ def test_lateral_and_longitudinal_decouple(analysed):
     assert np.max(np.abs(res.monodromy[np.ix_(lat, lon)])) < 1e-6 * np.max(np.abs(res.monodromy))
 
 
-def test_stored_multipliers_match(analysed):
-    orbit, res = analysed
+def test_stored_multipliers_are_the_independent_estimate(analysed):
+    orbit, _ = analysed
     stored = orbit.info["floquet"]
     assert stored["steps_per_period"] == 100
-    # rtol 1e-6, or 1e-10 absolute for the smallest (~9e-8: the finite-difference monodromy fixes
-    # it only to roundoff, which moves with the last bit of sin/cos, see FWUAV_TRANSCENDENTALS)
-    np.testing.assert_allclose(stored["multiplier_moduli"], np.abs(res.multipliers), rtol=1e-6, atol=1e-10)
+    rho = stored["spectral_radius"]
+    np.testing.assert_allclose(stored["multiplier_moduli"], richardson_moduli(orbit), rtol=0, atol=1e-7 * rho)
 
 
 def test_monodromy_shapes_and_finite():

@@ -9,6 +9,7 @@ from expert.floquet import floquet_analysis
 from fwuav_drake.integrators import simulate_model
 from fwuav_drake.orbit import default_orbit
 from fwuav_drake.slope_policies import ZeroPolicy, project_zero_sum
+from fwuav_drake.systems.period_map import differenced_period_map
 from fwuav_drake.tracking import tracking_error
 from learn.evaluation import ClosedLoopConfig
 from learn.evaluation.control import LinearPolicy
@@ -23,10 +24,16 @@ def orbit():
 
 
 def test_zero_policy_gives_the_open_loop_multipliers(orbit):
+    """The closed loop is differenced by the one routine (``differenced_period_map``): with the zero
+    policy it is that routine on the integrator's period, and it approaches the exact Jacobian."""
     cl = closed_loop_stability(ZeroPolicy(), orbit, config=ClosedLoopConfig(steps_per_period=K))
     ol = floquet_analysis(orbit, steps_per_period=K)
-    np.testing.assert_allclose(cl["monodromy"], ol.monodromy, rtol=0, atol=1e-12)
-    assert cl["spectral_radius"] == pytest.approx(ol.spectral_radius, rel=1e-12)
+    pv = np.asarray(orbit.scales)
+    period = lambda X: simulate_model(orbit.model(), X, periods=1, steps_per_period=K).X[:, -1]  # noqa: E731
+    d = differenced_period_map(orbit, period, rel_step=cl["rel_step_of_PV"])
+    np.testing.assert_allclose(cl["monodromy"], pv[:, None] * d.A / pv[None, :], rtol=0, atol=1e-12)
+    assert np.max(np.abs(np.asarray(cl["monodromy"]) - ol.monodromy)) < 1e-4 * np.max(np.abs(ol.monodromy))
+    assert cl["spectral_radius"] == pytest.approx(ol.spectral_radius, rel=1e-4)
 
 
 def test_linear_policy_matches_the_chain_rule(orbit):

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from _floquet_estimate import richardson_moduli
 
 from expert.floquet import floquet_analysis
 from fwuav_drake import orbit_families
@@ -17,6 +18,7 @@ from fwuav_drake.state import unpack_state
 from fwuav_drake.tracking import weighted_error_norm
 
 STARTS = ("consistent", "reference-cg4")
+TOL = 1e-7  # recorded moduli against the Richardson estimate, relative to the largest
 
 
 @pytest.mark.parametrize("start", STARTS)
@@ -52,6 +54,18 @@ def test_forward_reaches_1p5_and_climb_0p5_on_both_variants():
         for family, goal in (("forward", 1.5), ("climb", 0.5)):
             speeds = [m["record"]["speed_m_s"] for m in load_family(family_path(start, family))["members"]]
             assert speeds[-1] >= goal - 1e-9 and np.isclose(speeds, goal).any()
+
+
+@pytest.mark.parametrize("start", STARTS)
+@pytest.mark.parametrize("family", sorted(FAMILY_DIRECTIONS))
+def test_recorded_floquet_multipliers_are_the_independent_estimate(start, family):
+    """Every member's recorded multipliers (the exact AutoDiffXd Jacobian's) against Richardson
+    differences of the integrator's period at steps below the lift switches."""
+    for m in load_family(family_path(start, family))["members"]:
+        orbit = orbit_from_dict(m["orbit"], "member")
+        rec = m["record"]["floquet"]
+        rho = rec["spectral_radius"]
+        np.testing.assert_allclose(rec["multiplier_moduli"], richardson_moduli(orbit), rtol=0, atol=TOL * rho)
 
 
 def test_recorded_floquet_multipliers_are_the_orbits():
@@ -144,10 +158,9 @@ def test_cli_pick_writes_the_orbit(tmp_path, capsys):
 
 def test_a_turned_orbit_has_the_same_floquet_multipliers():
     """Heading is a symmetry: the monodromy of the turned orbit is the original's conjugated by the
-    rotation, so the moduli agree to the central differences' noise: the steps are per inertial axis,
-    so the turned orbit is differenced along other directions (measured: 2e-4 relative)."""
+    rotation, so the moduli agree (exact Jacobians: to round-off)."""
     ahead = shipped_orbit("consistent", velocity=(0.5, 0.0, 0.0))
     side = shipped_orbit("consistent", velocity=(-0.3, 0.4, 0.0))
     assert side.info["heading_deg"] == pytest.approx(np.degrees(np.arctan2(0.4, -0.3)))
     np.testing.assert_allclose(np.abs(floquet_analysis(side).multipliers), np.abs(floquet_analysis(ahead).multipliers),
-                               rtol=1e-3, atol=1e-6)
+                               rtol=1e-8, atol=1e-9)

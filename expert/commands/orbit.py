@@ -76,9 +76,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     fa.set_defaults(func=run_family)
 
     fl = osub.add_parser("floquet", help="Floquet multipliers of the one-period map")
-    fl.add_argument("path", help="orbit file")
+    fl.add_argument("path", help="orbit file, or an orbit family file (every member's multipliers re-recorded)")
     fl.add_argument("--steps-per-period", type=int_flag(minimum=1, maximum=100_000), default=100)
-    fl.add_argument("--write", action="store_true", help="store the multipliers in the orbit file")
+    fl.add_argument("--write", action="store_true", help="store the multipliers in the orbit (or family) file")
     fl.set_defaults(func=run_floquet)
 
 
@@ -211,12 +211,37 @@ def run_show(args: argparse.Namespace) -> int:
 def run_floquet(args: argparse.Namespace) -> int:
     from expert.floquet import floquet_analysis
 
+    from fwuav_drake.fileio import read_json_file
     from fwuav_drake.orbit import load_orbit, save_orbit
+    from fwuav_drake.orbit_families import FAMILY_FORMAT
 
+    content = read_json_file(Path(args.path), "orbit or orbit family file")
+    if isinstance(content, dict) and content.get("format") == FAMILY_FORMAT:
+        return _run_family_floquet(args)
     orbit = load_orbit(args.path)
     res = floquet_analysis(orbit, steps_per_period=args.steps_per_period)
     d = res.to_dict()
     if args.write:
         save_orbit(_with_info(orbit, floquet=d), args.path)
     print(strict_json(d))
+    return 0
+
+
+def _run_family_floquet(args: argparse.Namespace) -> int:
+    """``fwuav orbit floquet FAMILY.json [--write]``: every member's Floquet record recomputed (the
+    family command's own record), the orbits untouched, the hashes renewed."""
+    import json
+
+    from expert.orbit_continuation import family_with_floquet
+
+    from fwuav_drake.fileio import atomic_write_text
+    from fwuav_drake.orbit_families import load_family
+
+    if args.steps_per_period != 100:
+        raise ValueError("a family file records the multipliers at 100 steps per period (--steps-per-period 100)")
+    content = family_with_floquet(load_family(args.path), say=lambda s: print(s, file=sys.stderr, flush=True))
+    if args.write:
+        atomic_write_text(args.path, json.dumps(content, indent=0))
+    print(strict_json({"path": str(args.path), "written": bool(args.write),
+                       "spectral_radius": [m["record"]["floquet"]["spectral_radius"] for m in content["members"]]}))
     return 0

@@ -40,7 +40,8 @@ from ..tracking import normalised_error, state_from_normalised_error
 from .plant import FlappingWingPlant
 from .schedule import WingDeviationSchedule
 
-__all__ = ["PeriodMapJacobians", "period_map_jacobians", "period_map_system", "period_map_diagram"]
+__all__ = ["PeriodMapJacobians", "period_map_jacobians", "period_map_system", "period_map_diagram",
+           "DifferencedPeriodMap", "differenced_period_map"]
 
 _E = 12
 
@@ -139,7 +140,7 @@ def _compute_jacobians(orbit: Any, model: Any, K: int) -> PeriodMapJacobians:
         simulator.Initialize()
         simulator.AdvanceTo(K * plant.time_step)
         X_end = ad_plant.GetMyContextFromRoot(context).get_discrete_state(plant.state_index).CopyToVector()
-        e = normalised_error(X_end, orbit.X0, orbit.scales)
+        e = normalised_error(X_end, _end_reference(orbit), orbit.scales)
     D = ExtractGradient(e)
     if not np.all(np.isfinite(D)):
         raise RuntimeError("the period map's derivatives are not finite (the period diverged)")
@@ -147,6 +148,47 @@ def _compute_jacobians(orbit: Any, model: Any, K: int) -> PeriodMapJacobians:
     for a in (A, B, r):
         a.setflags(write=False)
     return PeriodMapJacobians(A=A, B=B, residual=r, period=model.period, steps_per_period=K)
+
+
+def _end_reference(orbit: Any) -> np.ndarray:
+    """The desired state one period on: ``X0`` with its position advanced by ``v T``."""
+    return np.asarray(orbit.desired_state(orbit.period), dtype=float)
+
+
+@dataclass(frozen=True)
+class DifferencedPeriodMap:
+    """Richardson-extrapolated central differences of a period map in the orbit's own coordinates
+    (:func:`differenced_period_map`): an estimate independent of :func:`period_map_jacobians`.
+
+    Attributes:
+        A: (12,12) ``(4 D(h/2) - D(h)) / 3`` from central differences ``D`` at steps ``h``.
+        A_check: (12,12) the same extrapolation at 4x smaller steps (``h/4``, ``h/8``).
+        rel_step: ``h`` in normalised units (a fraction of each coordinate's ``PV``).
+    """
+
+    A: np.ndarray
+    A_check: np.ndarray
+    rel_step: float
+
+
+def differenced_period_map(orbit: Any, period_map: Any, *, rel_step: float = 4e-3) -> DifferencedPeriodMap:
+    """The Jacobian of ``period_map`` (states (n,18) at a period start ``t = 0`` -> states (n,18)
+    one period later) at ``orbit.X0``, in the orbit's own coordinates (the normalised error at the
+    start, through the exact inverse chart, and at the end against the desired state one period on),
+    by Richardson-extrapolated central differences at two pairs of steps (all 96 starts in one call
+    of ``period_map``). The open-loop map's exact Jacobian is :func:`period_map_jacobians`; this is
+    its independent check, and the one home of the Jacobian of any other period map (a closed loop:
+    a policy deciding each period's slopes from its start state)."""
+    h = float(rel_step)
+    if not (np.isfinite(h) and 0.0 < h < 0.5):
+        raise ValueError(f"rel_step must be in (0, 0.5) (a fraction of PV), got {rel_step!r}")
+    steps = h * np.array([1.0, 0.5, 0.25, 0.125])
+    E = np.concatenate([s * sign * np.eye(_E) for s in steps for sign in (1.0, -1.0)])  # (96, 12)
+    X = np.array([state_from_normalised_error(orbit.X0, e, orbit.scales) for e in E])
+    end = normalised_error(np.asarray(period_map(X), dtype=float), _end_reference(orbit), orbit.scales)
+    end = end.reshape(len(steps), 2, _E, _E)  # step, sign, column, row
+    D = [(end[i, 0] - end[i, 1]).T / (2.0 * s) for i, s in enumerate(steps)]
+    return DifferencedPeriodMap(A=(4.0 * D[1] - D[0]) / 3.0, A_check=(4.0 * D[3] - D[2]) / 3.0, rel_step=h)
 
 
 def period_map_system(orbit: Any, *, model: Any = None, steps_per_period: int | None = None,
