@@ -40,15 +40,16 @@ ROWS = RHS_ROWS + 101
 
 
 @njit(cache=True, **_OPTIONS)
-def _stage_table(t0, h, K, flags, tableau, n_steps):
-    """The time table of the ``5 n_steps`` stage times ``(t0 + k h) + c_s h`` of ``n_steps`` CG4
-    steps when the batch shares ``t0``, ``h`` (1,) and the kinematics ``K`` (1, 16); else empty."""
+def _stage_table(t0, h, K, flags, tableau, n_steps, k0):
+    """The time table of the ``5 n_steps`` stage times ``(t0 + k h) + c_s h`` of the CG4 steps
+    ``k = k0 .. k0 + n_steps - 1`` when the batch shares ``t0``, ``h`` (1,) and the kinematics
+    ``K`` (1, 16); else empty."""
     if t0.shape[0] != 1 or h.shape[0] != 1 or K.shape[0] != 1:
         return np.empty((0, _TIME_WIDTH))
     cc = tableau[2]
     times = np.empty(5 * n_steps)
     for k in range(n_steps):
-        tk = t0[0] + k * h[0]
+        tk = t0[0] + (k0 + k) * h[0]
         for s in range(5):
             times[5 * k + s] = tk + cc[s] * h[0]
     return _time_table(times, K[0], flags[2])
@@ -171,8 +172,8 @@ def _lanes_step(buf, k, i0, n, has_d, K, V, consts, tableau, table, j0):
 
 @njit(cache=True, **_OPTIONS)
 def _chunk_steps(i0, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, table,
-                 every, out):
-    """``n_steps = D.shape[0]`` CG4 steps of the states ``i0 .. i0 + LANES - 1`` (those that exist),
+                 every, out, k0):
+    """``n_steps = D.shape[0]`` CG4 steps (steps ``k0 ..`` of a run from ``t0``) of the states ``i0 .. i0 + LANES - 1`` (those that exist),
     as ``integrators.integrate`` takes them one call per step, recording every ``every`` steps and
     at the end into ``out[i]`` (n_rec, 18)."""
     consts, n, buf = _open_chunk(i0, X.shape[0], ROWS, apps, flags, A0, J_B, mass, r_signed, WM, signs)
@@ -193,7 +194,7 @@ def _chunk_steps(i0, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass,
             d0, r0 = _row(D[k], i), _row(rate[k], i)
             _put(buf, _S_D0, l, (d0[0], d0[1], d0[2], d0[3], d0[4], d0[5]))
             _put(buf, _S_DR, l, (r0[0], r0[1], r0[2], r0[3], r0[4], r0[5]))
-        _lanes_step(buf, k, i0, n, has_d, Kl, V, consts, tableau, table, 5 * k)
+        _lanes_step(buf, k0 + k, i0, n, has_d, Kl, V, consts, tableau, table, 5 * k)
         if (k + 1) % every == 0 or k + 1 == D.shape[0]:
             for l in range(n):
                 for j in range(18):
@@ -202,19 +203,21 @@ def _chunk_steps(i0, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass,
 
 
 @njit(cache=True, **_OPTIONS)
-def _steps_serial(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, every, out):
-    table = _stage_table(t0, h, K, flags, tableau, D.shape[0])
+def _steps_serial(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, every, out,
+                  k0):
+    table = _stage_table(t0, h, K, flags, tableau, D.shape[0], k0)
     for c in range((X.shape[0] + LANES - 1) // LANES):
         _chunk_steps(c * LANES, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau,
-                     table, every, out)
+                     table, every, out, k0)
 
 
 @njit(cache=True, parallel=True, **_OPTIONS)
-def _steps_parallel(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, every, out):
-    table = _stage_table(t0, h, K, flags, tableau, D.shape[0])
+def _steps_parallel(t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM, signs, tableau, every,
+                    out, k0):
+    table = _stage_table(t0, h, K, flags, tableau, D.shape[0], k0)
     for c in prange((X.shape[0] + LANES - 1) // LANES):  # (np.int64: prange indices are unsigned)
         _chunk_steps(np.int64(c) * LANES, t0, X, h, D, rate, has_d, K, V, apps, flags, A0, J_B, mass, r_signed, WM,
-                     signs, tableau, table, every, out)
+                     signs, tableau, table, every, out, k0)
 
 
 # --------------------------------------------------------------------------- Python entry points
@@ -238,7 +241,7 @@ def cg4_step(model, t0, X: np.ndarray, h, delta: np.ndarray | None, delta_rate: 
     out = np.empty((B, 1, 18))
     run = _steps_parallel if _threaded(B) else _steps_serial
     _timed("cg4_step", lambda: run(tt, X, hh, D, rate, delta is not None, K, V, apps, flags, A0, J_B, mass, r_signed,
-                                   WM, signs, tableau, 1, out))
+                                   WM, signs, tableau, 1, out, np.int64(0)))
     return out[:, 0]
 
 
@@ -261,10 +264,10 @@ def _per_step(a, n_steps: int, B: int, name: str) -> np.ndarray:
 
 def cg4_trajectory(model, t0: float, X: np.ndarray, h: float, n_steps: int, delta: np.ndarray | None,
                    delta_rate: np.ndarray | None, tableau: tuple, record_every: int,
-                   wind: np.ndarray | None = None) -> np.ndarray:
-    """``n_steps`` CG4 steps of ``h`` [s] from states ``X`` (B,18) at ``t0`` [s] in one compiled call,
-    each chunk of states through all its steps (no Python per step): bit for bit what ``n_steps`` calls of
-    :func:`cg4_step` at ``t0 + k h`` give. ``delta``/``delta_rate`` are the per-step deviations and
+                   wind: np.ndarray | None = None, first_step: int = 0) -> np.ndarray:
+    """``n_steps`` CG4 steps of ``h`` [s] from states ``X`` (B,18) in one compiled call, steps
+    ``k = first_step ..`` of a run from ``t0`` [s], each chunk of states through all its steps (no
+    Python per step): bit for bit what ``n_steps`` calls of :func:`cg4_step` at ``t0 + k h`` give. ``delta``/``delta_rate`` are the per-step deviations and
     slopes ((n_steps, 6) or (n_steps, B, 6), or None). Returns the states after every
     ``record_every``-th step and after the last, (B, n_rec, 18). ``wind`` (3,): a held wind replacing
     the model's (as in :func:`cg4_step`); without it a callable model wind is not supported
@@ -284,7 +287,7 @@ def cg4_trajectory(model, t0: float, X: np.ndarray, h: float, n_steps: int, delt
     out = np.empty((B, n_steps // every + (1 if n_steps % every else 0), 18))
     run = _steps_parallel if _threaded(B) else _steps_serial
     _timed("cg4_trajectory", lambda: run(tt, X, hh, D, rate, delta is not None, K, V, apps, flags, A0, J_B, mass,
-                                         r_signed, WM, signs, tableau, every, out))
+                                         r_signed, WM, signs, tableau, every, out, np.int64(first_step)))
     return out
 
 

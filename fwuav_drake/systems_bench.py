@@ -3,8 +3,10 @@
 Simulates the same periods of one trajectory (a constant slope schedule given explicitly, so
 the deviation path of the core is exercised) through the closed-loop Diagram (plant, schedule,
 policy controller, two per-step loggers) with one Drake event per CG4 step, through the same
-Diagram with one event per control segment (``steps_per_event = K / 10``), and through the plain
-integrator, interleaved in the same run, and reports the ratios and the absolute times per period.
+Diagram with one event per control segment (``steps_per_event = K / 10``, keys ``segment_*``) and
+with one event per period (``steps_per_event = K``, ``build_closed_loop``'s default without a
+visualiser, keys ``period_*``), and through the plain integrator, interleaved in the same run, and
+reports the ratios and the absolute times per period.
 Figures of diagrams that higher layers build (the expert's real-time MPC controller) are added
 under ``"extensions"`` (entry points of :data:`DIAGRAM_EXTENSION_GROUP`).
 """
@@ -35,20 +37,24 @@ def bench_diagram(args: Any) -> dict[str, Any]:
     # variant diverges within 10 periods under slopes of 0.01 rad/s).
     slopes = np.zeros(60)
     t0 = time.perf_counter()
-    closed_loop = build_closed_loop(orbit=orbit, policy=ConstantSchedulePolicy(slopes), steps_per_period=K)
+    closed_loop = build_closed_loop(orbit=orbit, policy=ConstantSchedulePolicy(slopes), steps_per_period=K,
+                                    steps_per_event=1)
     build_s = time.perf_counter() - t0
     segment_loop = build_closed_loop(orbit=orbit, policy=ConstantSchedulePolicy(slopes), steps_per_period=K,
                                      steps_per_event=K // 10)
+    period_loop = build_closed_loop(orbit=orbit, policy=ConstantSchedulePolicy(slopes), steps_per_period=K,
+                                    steps_per_event=K)
     model = closed_loop.model
     tiled = np.tile(slopes, (periods, 1))
     # Interleaved, so that load from other processes hits both engines alike; CPU time of this
     # process is the primary figure (robust on a shared machine), wall time is reported too.
-    cpu = {"diagram": [], "segment": [], "plain": []}
-    wall = {"diagram": [], "segment": [], "plain": []}
-    max_diff = max_segment_diff = 0.0
+    cpu = {"diagram": [], "segment": [], "period": [], "plain": []}
+    wall = {"diagram": [], "segment": [], "period": [], "plain": []}
+    max_diff = max_segment_diff = max_period_diff = 0.0
     runs = {
         "diagram": lambda: simulate_diagram(closed_loop, periods=periods),
         "segment": lambda: simulate_diagram(segment_loop, periods=periods),
+        "period": lambda: simulate_diagram(period_loop, periods=periods),
         "plain": lambda: integrate_periods(model, orbit.X0, periods=periods, steps_per_period=K, slopes=tiled),
     }
     # Warm both engines first (the compiled kernel loads or compiles on its first call, the
@@ -56,11 +62,12 @@ def bench_diagram(args: Any) -> dict[str, Any]:
     t0 = time.perf_counter()
     simulate_diagram(closed_loop, periods=1)
     simulate_diagram(segment_loop, periods=1)
+    simulate_diagram(period_loop, periods=1)
     integrate_periods(model, orbit.X0, periods=1, steps_per_period=K, slopes=tiled[:1])
     warm_s = time.perf_counter() - t0
     for rep in range(repeats):
         out = {}
-        order = ("diagram", "segment", "plain") if rep % 2 == 0 else ("plain", "segment", "diagram")  # cancel order effects
+        order = ("diagram", "segment", "period", "plain") if rep % 2 == 0 else ("plain", "period", "segment", "diagram")
         for name in order:
             fn = runs[name]
             c0, w0 = time.process_time(), time.perf_counter()
@@ -69,10 +76,11 @@ def bench_diagram(args: Any) -> dict[str, Any]:
             wall[name].append(time.perf_counter() - w0)
         max_diff = max(max_diff, float(np.max(np.abs(out["diagram"].X - out["plain"].X))))
         max_segment_diff = max(max_segment_diff, float(np.max(np.abs(out["segment"].X - out["diagram"].X))))
+        max_period_diff = max(max_period_diff, float(np.max(np.abs(out["period"].X - out["diagram"].X))))
     ref = out["plain"]
     overhead = _framework_overhead_per_step(closed_loop, periods)
-    d, p, g = min(cpu["diagram"]), min(cpu["plain"]), min(cpu["segment"])
-    dw, pw, gw = min(wall["diagram"]), min(wall["plain"]), min(wall["segment"])
+    d, p, g, q = min(cpu["diagram"]), min(cpu["plain"]), min(cpu["segment"]), min(cpu["period"])
+    dw, pw, gw, qw = min(wall["diagram"]), min(wall["plain"]), min(wall["segment"]), min(wall["period"])
     return {
         "benchmark": "diagram",
         "variant": model.variant,
@@ -95,6 +103,14 @@ def bench_diagram(args: Any) -> dict[str, Any]:
         "ratio_segment_wall_median_of_pairs": round(float(np.median(np.divide(wall["segment"], wall["plain"]))), 4),
         "segment_overhead_cpu_us_per_step": round((g - p) / (periods * K) * 1e6, 2),
         "max_abs_segment_minus_per_step": max_segment_diff,
+        "period_diagram_cpu_s_per_period": round(q / periods, 5),
+        "ratio_period_over_plain_cpu": round(q / p, 4),
+        "ratio_period_cpu_median_of_pairs": round(float(np.median(np.divide(cpu["period"], cpu["plain"]))), 4),
+        "period_diagram_wall_s_per_period": round(qw / periods, 5),
+        "ratio_period_over_plain_wall": round(qw / pw, 4),
+        "ratio_period_wall_median_of_pairs": round(float(np.median(np.divide(wall["period"], wall["plain"]))), 4),
+        "period_overhead_cpu_us_per_step": round((q - p) / (periods * K) * 1e6, 2),
+        "max_abs_period_minus_per_step": max_period_diff,
         "overhead_cpu_us_per_step": round((d - p) / (periods * K) * 1e6, 2),
         "framework_cpu_us_per_step_noop_physics": round(overhead * 1e6, 2),
         "plain_cpu_us_per_step": round(p / (periods * K) * 1e6, 2),

@@ -133,7 +133,7 @@ def test_clone_keeps_the_event_size_and_bad_sizes_or_starts_are_refused(orbit):
     M = orbit.steps_per_period // 10
     plant = FlappingWingPlant.from_orbit(orbit, steps_per_event=M)
     assert plant.Clone().unwrap().steps_per_event == M and plant.step_states_output.size() == 18 * M
-    for bad in (0, 3, M * 10, True, 2.0):
+    for bad in (0, 3, M * 5, M * 20, True, 2.0):
         with pytest.raises(ValueError, match="steps_per_event must be 1 or the steps of one control segment"):
             FlappingWingPlant.from_orbit(orbit, steps_per_event=bad)
         with pytest.raises(ValueError, match="steps_per_event"):

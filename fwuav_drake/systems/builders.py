@@ -23,7 +23,7 @@ from .controller import PeriodicPolicyController, check_policy_belongs
 from .plant import FlappingWingPlant
 from .schedule import SlopeSequenceSource, WingDeviationSchedule
 
-__all__ = ["ClosedLoop", "build_closed_loop", "simulate_diagram", "simulate_with_replay"]
+__all__ = ["ClosedLoop", "build_closed_loop", "simulate_diagram", "simulate_with_replay", "default_steps_per_event"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -35,8 +35,11 @@ class ClosedLoop:
         plant, schedule: the plant and its wing-deviation schedule.
         controller: the policy controller (closed loop), or None.
         slope_source: the open-loop slope source, or None.
-        state_logger, deviation_logger: per-step loggers of the plant state (18) and of the
-            schedule's ``[Delta, slope]`` (12), or None.
+        state_logger, deviation_logger: per-event loggers of the plant state (18; with several
+            steps per event the plant's ``step_states``) and of the schedule's ``wing_deviation``,
+            or None.
+        step_deviation_logger: with several steps per event, the logger of the plant's
+            ``step_deviations`` (the deviation at each step start), else None.
         visualizer: the Meshcat visualiser, or None.
         orbit: the orbit tracked (None for an orbit-less open loop).
         disturbance: how the plant differs from the nominal model (``fwuav_drake.disturbances``),
@@ -53,6 +56,7 @@ class ClosedLoop:
     visualizer: Any = None
     orbit: Any = None
     disturbance: Disturbance | None = None
+    step_deviation_logger: VectorLogSink | None = None
 
     @property
     def model(self) -> FlappingWingModel:
@@ -101,7 +105,7 @@ def build_closed_loop(
     meshcat: Any = None,
     visualizer_options: dict[str, Any] | None = None,
     log: bool = True,
-    steps_per_event: int = 1,
+    steps_per_event: int | None = None,
     **controller_options: Any,
 ) -> ClosedLoop:
     """Build plant -> (controller | open-loop slopes) -> schedule -> plant.
@@ -124,12 +128,13 @@ def build_closed_loop(
         meshcat: a ``pydrake.geometry.Meshcat`` to draw into (adds a ``FlappingWingVisualizer``).
         visualizer_options: keyword arguments of the visualiser.
         log: add per-step loggers of the state and the deviation.
-        steps_per_event: CG4 steps per Drake event of plant, schedule and controller: 1 (the
-            default), or ``K / 10`` (one event per control segment: the plant runs the segment's
-            steps in one call of the compiled kernel, and holds a connected ``wind`` input over the
-            segment; see ``docs/drake_systems.md``, "Speed"). The loggers then record once per
-            segment (the plant's ``step_states``, every step's state) and :func:`simulate_diagram`
-            returns the same per-step trajectory.
+        steps_per_event: CG4 steps per Drake event of plant, schedule and controller: 1 (one event
+            per step), ``K / 10`` (one per control segment) or ``K`` (one per period: the plant runs
+            the period's steps in one call of the compiled kernel). The loggers then record once
+            per event (the plant's ``step_states`` and ``step_deviations``) and
+            :func:`simulate_diagram` returns the same per-step trajectory, bit for bit. Default
+            (None): ``K`` (the fastest), or 1 when a Meshcat visualiser is added (it draws the
+            plant's poses, which move only at events). See ``docs/drake_systems.md``, "Cost of Drake".
         **controller_options: passed to :class:`PeriodicPolicyController` (``zero_sum_projection``,
             ``clip_slopes``, ``slope_bound``, ``noise``, ``noise_scale``, ``rng``).
     """
@@ -150,6 +155,8 @@ def build_closed_loop(
     if policy is not None and orbit is None:
         raise ValueError("a policy controller needs the orbit (its phase-0 state and scales)")
     K = int(steps_per_period or (orbit.steps_per_period if orbit is not None else 100))
+    if steps_per_event is None:
+        steps_per_event = default_steps_per_event(K, visualised=meshcat is not None)
     if orbit is not None and abs(orbit.period - model.period) > 1e-15 * orbit.period:
         raise ValueError(f"model period {model.period} s differs from the orbit's {orbit.period} s "
                          "(a wing-beat frequency error is a disturbance: give disturbance=)")
@@ -180,7 +187,7 @@ def build_closed_loop(
         source = builder.AddNamedSystem(
             "open_loop_slopes", SlopeSequenceSource(open_loop_slopes, period=model.period, steps_per_period=K))
         builder.Connect(source.slopes_output, schedule.slopes_input)
-    state_logger = deviation_logger = None
+    state_logger = deviation_logger = step_deviation_logger = None
     if log:
         per_step = {TriggerType.kPerStep}
         logged = plant.state_output if plant.step_states_output is None else plant.step_states_output
@@ -188,6 +195,9 @@ def build_closed_loop(
         state_logger.set_name("state_logger")
         deviation_logger = LogVectorOutput(schedule.wing_deviation_output, builder, publish_triggers=per_step)
         deviation_logger.set_name("deviation_logger")
+        if plant.step_deviations_output is not None:
+            step_deviation_logger = LogVectorOutput(plant.step_deviations_output, builder, publish_triggers=per_step)
+            step_deviation_logger.set_name("step_deviation_logger")
     visualizer = None
     if meshcat is not None:
         from ..visualization import FlappingWingVisualizer
@@ -198,7 +208,14 @@ def build_closed_loop(
     diagram = builder.Build()
     diagram.set_name("flapping_wing_closed_loop")
     return ClosedLoop(diagram, plant, schedule, controller, source, state_logger, deviation_logger, visualizer, orbit,
-                      disturbance)
+                      disturbance, step_deviation_logger)
+
+
+def default_steps_per_event(steps_per_period: int, *, visualised: bool) -> int:
+    """``build_closed_loop``'s event size when none is given: one event per period (``K``), the
+    fastest, whose per-step states and deviations the loggers still record; one per step when a
+    visualiser draws the plant's poses (they move only at events)."""
+    return 1 if visualised else int(steps_per_period)
 
 
 def simulate_diagram(
@@ -252,7 +269,7 @@ def simulate_diagram(
                 states.append(np.array(ctrl_context.get_discrete_state(cl.controller.policy_state_index).get_value()))
         if progress is not None:
             progress(p + 1, P)
-    t, X, D = _per_step_logs(cl, context, X0, applied)
+    t, X, D = _per_step_logs(cl, context, X0)
     n = P * K
     if len(t) != n + 1 or np.max(np.abs(t - h * np.arange(n + 1))) > 1e-9 * max(h, 1.0):
         raise RuntimeError(f"the state log has {len(t)} samples, expected {n + 1} on the step grid")
@@ -286,13 +303,10 @@ def simulate_diagram(
     return Trajectory(t=t[keep], X=X[keep], variant=cl.model.variant, parameters=params, delta=D[keep])
 
 
-def _per_step_logs(cl: ClosedLoop, context: Any, X0: np.ndarray,
-                   applied: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(t, X, Delta)`` at every step from the loggers: as logged with one event per step; with a
-    segment per event, the plant's ``step_states`` unpacked and ``Delta + slope j dt`` within each
-    segment (the schedule's own arithmetic, so both modes give the same numbers). A sample at a
-    period start is published before that instant's decision: the first segment's slope is then
-    the controller's ``applied`` slopes of the period (its knot does not depend on the slope)."""
+def _per_step_logs(cl: ClosedLoop, context: Any, X0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(t, X, Delta)`` at every step from the loggers: as logged with one event per step; with
+    several steps per event, the plant's ``step_states`` and ``step_deviations`` (what its steps
+    used) unpacked, the last deviation the schedule's at the end."""
     slog = cl.state_logger.FindLog(context)
     dlog = cl.deviation_logger.FindLog(context)
     M, h = cl.plant.steps_per_event, cl.plant.time_step
@@ -300,13 +314,9 @@ def _per_step_logs(cl: ClosedLoop, context: Any, X0: np.ndarray,
         return slog.sample_times(), slog.data().T, dlog.data().T[:, 0:6]
     n_events = slog.num_samples() - 1  # the first sample is the initialization publish
     X = np.concatenate([X0[None], slog.data().T[1:].reshape(n_events * M, 18)])
-    dev = dlog.data().T.copy()
-    per_period = cl.plant.steps_per_period // M
-    for p, s in enumerate(applied):
-        dev[p * per_period, 6:12] = s[0:6]
-    D = (dev[:-1, None, 0:6] + dev[:-1, None, 6:12] * (np.arange(M) * h)[None, :, None]).reshape(n_events * M, 6)
+    D = cl.step_deviation_logger.FindLog(context).data().T[1:].reshape(n_events * M, 6)
     t = np.r_[np.repeat(slog.sample_times()[:-1], M) + np.tile(np.arange(M) * h, n_events), slog.sample_times()[-1]]
-    return t, X, np.concatenate([D, dev[-1:, 0:6]])
+    return t, X, np.concatenate([D, dlog.data().T[-1:, 0:6]])
 
 
 def simulate_with_replay(

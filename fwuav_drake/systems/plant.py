@@ -29,7 +29,7 @@ from ..model import FlappingWingModel
 from ..state import STATE_NAMES, STATE_SIZE, attitude_components, unpack_state, validate_state
 
 __all__ = ["FlappingWingPlant", "FlappingWingPlant_", "SCALAR_TYPES", "FlappingWingState", "AppendagePoses", "appendage_poses", "part_attitudes", "WING_DEVIATION_SIZE",
-           "validate_steps_per_event", "event_interval", "crouch_grossman_steps"]
+           "validate_steps_per_event", "event_interval", "crouch_grossman_steps", "wing_deviation_size"]
 
 #: Size of the ``wing_deviation`` input: six deviations [rad] then their six slopes [rad/s].
 WING_DEVIATION_SIZE = 12
@@ -47,14 +47,22 @@ FlappingWingState = namedview("FlappingWingState", STATE_NAMES)
 
 
 def validate_steps_per_event(steps_per_event: Any, steps_per_period: int) -> int:
-    """The CG4 steps per Drake event: 1 (one event per step) or ``steps_per_period / 10`` (one
-    event per control segment, in which the deviation is linear); anything else is refused."""
+    """The CG4 steps per Drake event: 1 (one event per step), ``steps_per_period / 10`` (one event
+    per control segment, in which the deviation is linear) or ``steps_per_period`` (one event per
+    period); anything else is refused."""
     per_segment = int(steps_per_period) // N_SEGMENTS
     if isinstance(steps_per_event, bool) or not isinstance(steps_per_event, (int, np.integer)) \
-            or int(steps_per_event) not in (1, per_segment):
-        raise ValueError(f"steps_per_event must be 1 or the steps of one control segment ({per_segment}), "
-                         f"got {steps_per_event!r}")
+            or int(steps_per_event) not in (1, per_segment, int(steps_per_period)):
+        raise ValueError(f"steps_per_event must be 1 or the steps of one control segment ({per_segment}) or of one "
+                         f"period ({int(steps_per_period)}), got {steps_per_event!r}")
     return int(steps_per_event)
+
+
+def wing_deviation_size(steps_per_period: int, steps_per_event: int) -> int:
+    """Size of the plant's ``wing_deviation`` input (and the schedule's output): 12 (``[Delta,
+    slope]`` at the event's start), or ``12 K`` with one event per period (the rows ``[Delta_j,
+    slope_j]`` of the period's ``K`` steps, the schedule's arithmetic done once per period)."""
+    return WING_DEVIATION_SIZE * (int(steps_per_event) if int(steps_per_event) == int(steps_per_period) else 1)
 
 
 def event_interval(period: float, steps_per_period: int, steps_per_event: int) -> float:
@@ -65,22 +73,24 @@ def event_interval(period: float, steps_per_period: int, steps_per_event: int) -
 
 def crouch_grossman_steps(model: FlappingWingModel, t0: float, X: np.ndarray, h: float, n_steps: int,
                           delta: np.ndarray | None = None, delta_rate: np.ndarray | None = None, *,
-                          wind: np.ndarray | None = None) -> np.ndarray:
+                          wind: np.ndarray | None = None, first_step: int = 0) -> np.ndarray:
     """``n_steps`` CG4 steps of :func:`~fwuav_drake.integrators.crouch_grossman_step` from states
-    ``X`` (B,18) at ``t0`` [s], step ``j`` at ``t0 + j h`` with ``delta[j]``, ``delta_rate[j]`` ((n_steps, 6) [rad], [rad/s], or
-    None) and the held ``wind`` (3,) [m/s] (or the model's). Returns the states after every step,
-    (B, n_steps, 18). The compiled backend runs them in one call
-    (:func:`~fwuav_drake.compiled_integration.cg4_trajectory`, bit for bit the single steps);
-    otherwise (or with a time-dependent model wind and no held wind) one step at a time."""
-    n = int(n_steps)
+    ``X`` (B,18), step ``j`` at ``t0 + (first_step + j) h`` [s] (the time the plain integrator and
+    Drake's per-step events give step ``first_step + j`` of a run from ``t0``) with ``delta[j]``,
+    ``delta_rate[j]`` ((n_steps, 6) [rad], [rad/s], or None) and the held ``wind`` (3,) [m/s] (or
+    the model's). Returns the states after every step, (B, n_steps, 18). The compiled backend runs
+    them in one call (:func:`~fwuav_drake.compiled_integration.cg4_trajectory`, bit for bit the
+    single steps); otherwise (or with a time-dependent model wind and no held wind) one step at a time."""
+    n, k0 = int(n_steps), int(first_step)
     if compiled_enabled():
         from ..compiled_integration import cg4_trajectory, trajectory_supported
 
         if wind is not None or trajectory_supported(model):
-            return cg4_trajectory(model, t0, X, h, n, delta, delta_rate, (CG4_A, CG4_B, CG4_C), 1, wind=wind)
+            return cg4_trajectory(model, t0, X, h, n, delta, delta_rate, (CG4_A, CG4_B, CG4_C), 1, wind=wind,
+                                  first_step=k0)
     out = np.empty((X.shape[0], n, 18))
     for j in range(n):
-        X = crouch_grossman_step(model, t0 + j * h, X, h, None if delta is None else delta[j][None],
+        X = crouch_grossman_step(model, t0 + (k0 + j) * h, X, h, None if delta is None else delta[j][None],
                                  None if delta_rate is None else delta_rate[j][None], wind=wind)
         out[:, j] = X
     return out
@@ -159,13 +169,19 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
                 (``dt = T / steps_per_period``).
             initial_state: default discrete state (18,); the identity attitude at rest by default.
             steps_per_event: CG4 steps per Drake event (:func:`validate_steps_per_event`): 1 (the
-                default) or one control segment ``K / 10``. With a segment per event the update
+                default), one control segment ``K / 10`` or one period ``K``. With a period per
+                event the ``wing_deviation`` input holds the ``K`` steps' rows ``[Delta_j,
+                slope_j]`` (:func:`wing_deviation_size`; the schedule's output in the same mode),
+                the ``wind`` input is held over the period, and ``step_states`` holds the period's
+                states. With a segment per event the update
                 reads ``wing_deviation`` at the segment start as ``(Delta, slope)`` and steps
                 ``Delta + slope j dt`` for ``j = 0..M-1`` (what the schedule outputs step by step),
                 all ``M`` steps in one call of the compiled kernel; the ``wind`` input is then
                 sampled at the segment start and held over the segment; the states after every step
                 of the last segment are the discrete state ``step_states`` (``M x 18``, output port
-                ``step_states_output``). Results equal the per-step plant's to round-off.
+                ``step_states_output``) and their deviations ``step_deviations`` (``M x 6``).
+                Results equal the per-step plant's bit for bit (step ``j`` of an event at ``t_k``
+                is stepped at Drake's per-step time ``(k + j) dt``).
 
         Discrete state: the 18-vector ``[x, vec(R), xdot, Omega]`` of :mod:`fwuav_drake.state`
         (names: :data:`FlappingWingState`). Updates occur at ``t_k = k dt`` (Drake's periodic event
@@ -215,17 +231,21 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
                 X0 = validate_state(initial_state, name="initial state")[0]
             self.default_state = np.array(X0, dtype=float)
             self.state_index = self.DeclareDiscreteState(BasicVector_[T](self.default_state.tolist()))
-            self.wing_deviation_input = self.DeclareVectorInputPort("wing_deviation", WING_DEVIATION_SIZE)
+            self.wing_deviation_input = self.DeclareVectorInputPort(
+                "wing_deviation", wing_deviation_size(self.steps_per_period, self.steps_per_event))
             self.wind_input = self.DeclareVectorInputPort("wind", 3)
             self.step_states_index = self.step_states_output = None
+            self.step_deviations_index = self.step_deviations_output = None
             if self.steps_per_event > 1:
                 self.step_states_index = self.DeclareDiscreteState(
                     BasicVector_[T](np.tile(self.default_state, self.steps_per_event).tolist()))
+                self.step_deviations_index = self.DeclareDiscreteState(6 * self.steps_per_event)
             xd = {self.xd_ticket()}
             # A state output port is computed in C++ (no Python callback per evaluation).
             self.state_output = self.DeclareStateOutputPort("state", self.state_index)
             if self.step_states_index is not None:
                 self.step_states_output = self.DeclareStateOutputPort("step_states", self.step_states_index)
+                self.step_deviations_output = self.DeclareStateOutputPort("step_deviations", self.step_deviations_index)
             pose = lambda: AbstractValue.Make(RigidTransform_[T]())  # noqa: E731
             self.body_pose_output = self.DeclareAbstractOutputPort(
                 "body_pose", pose, self.CalcBodyPose, prerequisites_of_calc=xd)
@@ -338,32 +358,48 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
                                                  wind)
             discrete_state.get_mutable_vector(self.state_index).SetFromVector(X1)
 
+        def _event_deviations(self, context: Context) -> tuple[np.ndarray | None, np.ndarray | None]:
+            """``(Delta_j, slope_j)`` (M, 6) each of the event's ``M`` steps, or (None, None): the
+            input's rows with one event per period, else ``Delta + slope j dt`` from the input at
+            the event start (the schedule's arithmetic, linear within a segment)."""
+            if not self.wing_deviation_input.HasValue(context):
+                return None, None
+            u = self.wing_deviation_input.Eval(context)
+            M, h = self.steps_per_event, self.time_step
+            if M == self.steps_per_period:
+                rows = np.reshape(u, (M, WING_DEVIATION_SIZE))
+                return rows[:, 0:6], rows[:, 6:12]
+            delta, rate = u[None, 0:6], u[None, 6:12]
+            return delta + rate * (np.arange(M) * h)[:, None], np.repeat(rate, M, axis=0)
+
         def DoCalcCrouchGrossmanSegment(self, context: Context, discrete_state: DiscreteValues) -> None:
-            """``steps_per_event`` CG4 steps from ``t_k``: ``(Delta, slope)`` and the wind read at
-            ``t_k``, step ``j`` with ``Delta + slope j dt`` (the schedule's arithmetic)."""
-            delta, rate = self._deviation(context)
+            """``steps_per_event`` CG4 steps from ``t_k``, step ``j`` at Drake's per-step time
+            ``(k + j) dt`` with the event's deviations (:meth:`_event_deviations`) and the wind read
+            at ``t_k``."""
+            D, R = self._event_deviations(context)
             wind = self._wind(context)
             M, h = self.steps_per_event, self.time_step
-            offsets = np.arange(M) * h
+            k = round(self._time(context) / h)
             if T is float:
-                D = None if delta is None else delta + rate * offsets[:, None]
-                R = None if rate is None else np.repeat(rate, M, axis=0)
                 with np.errstate(all="ignore"):  # divergence shows as NaN, as in the plain integrator
-                    Xs = crouch_grossman_steps(self.model, context.get_time(), self._state(context)[None, :], h, M,
-                                               D, R, wind=None if wind is None else np.asarray(wind))[0]
+                    Xs = crouch_grossman_steps(self.model, 0.0, self._state(context)[None, :], h, M, D, R,
+                                               wind=None if wind is None else np.asarray(wind), first_step=k)[0]
                 # write through the vectors' NumPy views (cheaper than SetFromVector, once per event)
                 discrete_state.get_mutable_vector(self.state_index).get_mutable_value()[:] = Xs[-1]
                 discrete_state.get_mutable_vector(self.step_states_index).get_mutable_value()[:] = Xs.reshape(-1)
+                discrete_state.get_mutable_vector(self.step_deviations_index).get_mutable_value()[:] = (
+                    0.0 if D is None else D.reshape(-1))
                 return
-            t0, X, Xs = self._time(context), self._state(context), []
+            X, Xs = self._state(context), []
             for j in range(M):
-                X = crouch_grossman_step_scalar(self.model, t0 + j * h, X, h,
-                                                None if delta is None else delta[0] + rate[0] * offsets[j],
-                                                None if rate is None else rate[0], wind)
+                X = crouch_grossman_step_scalar(self.model, (k + j) * h, X, h, None if D is None else D[j],
+                                                None if R is None else R[j], wind)
                 Xs.append(X)
             Xs = np.array(Xs, dtype=object)
             discrete_state.get_mutable_vector(self.state_index).SetFromVector(Xs[-1])
             discrete_state.get_mutable_vector(self.step_states_index).SetFromVector(np.reshape(Xs, -1))
+            discrete_state.get_mutable_vector(self.step_deviations_index).SetFromVector(
+                np.zeros(6 * M) if D is None else np.reshape(D, -1))
 
         def CalcBodyPose(self, context: Context, value: AbstractValue) -> None:
             X = self._state(context)

@@ -28,7 +28,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ..integrators import N_SEGMENTS, validate_steps_per_period
 from ..slope_policies import N_CHANNELS, N_SLOPES
-from .plant import SCALAR_TYPES, WING_DEVIATION_SIZE, event_interval, validate_steps_per_event
+from .plant import SCALAR_TYPES, WING_DEVIATION_SIZE, event_interval, validate_steps_per_event, wing_deviation_size
 
 __all__ = ["WingDeviationSchedule", "WingDeviationSchedule_", "SlopeSequenceSource", "step_index", "time_value",
            "check_period_start"]
@@ -73,9 +73,11 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             period: flapping period ``T`` [s] (the plant's ``model.period``).
             steps_per_period: the plant's steps per period ``K`` (a multiple of 10).
             delta0: deviation at ``t = 0`` [rad] (6,), zero by default.
-            steps_per_event: the plant's steps per event, 1 or ``K / 10``
+            steps_per_event: the plant's steps per event, 1, ``K / 10`` or ``K``
                 (:func:`~fwuav_drake.systems.plant.validate_steps_per_event`); with a segment per
-                event the schedule updates once per segment, at its start.
+                event the schedule updates once per segment, at its start; with a period per event
+                once per period, and ``wing_deviation`` holds the period's ``K`` rows ``[Delta_j,
+                slope_j]`` (:meth:`period_rows`).
 
         Ports:
 
@@ -104,8 +106,10 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             self.slope_sum_index = self.DeclareDiscreteState(N_CHANNELS)
             self.held_slopes_index = self.DeclareDiscreteState(N_SLOPES)
             self.slopes_input = self.DeclareVectorInputPort("slopes", N_SLOPES)
+            self.per_period = self.steps_per_event == self.steps_per_period
             self.wing_deviation_output = self.DeclareVectorOutputPort(
-                "wing_deviation", WING_DEVIATION_SIZE, self.CalcWingDeviation,
+                "wing_deviation", wing_deviation_size(self.steps_per_period, self.steps_per_event),
+                self.CalcPeriodRows if self.per_period else self.CalcWingDeviation,
                 prerequisites_of_calc={self.time_ticket(), self.xd_ticket(), self.all_input_ports_ticket()})
             self.DeclarePeriodicDiscreteUpdateEvent(
                 event_interval(self.period, self.steps_per_period, self.steps_per_event), 0.0, self.DoCalcScheduleUpdate)
@@ -133,7 +137,41 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             knot = self.delta0 + self.segment_duration * context.get_discrete_state(self.slope_sum_index).CopyToVector()
             output.SetFromVector(np.concatenate([knot + rate * (j * self.time_step), rate]))
 
+        def period_rows(self, slope_sum: np.ndarray, slopes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """``(rows (K, 12), slope_sum at the period's end)`` of a period with the 60 ``slopes``
+            that starts with the running sum ``slope_sum`` (6): row ``k`` is ``[Delta(t_k), slope]``,
+            the per-step output's arithmetic (the sum grows segment by segment in the same order)."""
+            s = np.asarray(slopes).reshape(N_SEGMENTS, N_CHANNELS)
+            S = np.asarray(slope_sum)
+            offsets = (np.arange(self.steps_per_segment) * self.time_step)[:, None]
+            rows = []
+            for seg in range(N_SEGMENTS):
+                knot = self.delta0 + self.segment_duration * S
+                rows.append(np.concatenate([knot + s[seg] * offsets, np.broadcast_to(s[seg], (len(offsets), N_CHANNELS))],
+                                           axis=1))
+                S = S + s[seg]
+            return np.concatenate(rows), S
+
+        def _period_start(self, context: Context) -> tuple[np.ndarray, np.ndarray]:
+            """(slope sum before the current period (6), its slopes (60)). With a period per event the
+            update at ``t_pK`` stores the sum before period ``p`` and ``p``'s slopes; at the next period
+            start, before its update, those slopes are folded into the sum here."""
+            k, s = self._current(context)
+            S = context.get_discrete_state(self.slope_sum_index).CopyToVector()
+            held = context.get_discrete_state(self.held_slopes_index).CopyToVector()
+            if k % self.steps_per_period == 0:
+                S = self.period_rows(S, held)[1]
+            return S, s.reshape(N_SLOPES)
+
+        def CalcPeriodRows(self, context: Context, output: BasicVector) -> None:
+            output.SetFromVector(self.period_rows(*self._period_start(context))[0].reshape(-1))
+
         def DoCalcScheduleUpdate(self, context: Context, discrete_state: DiscreteValues) -> None:
+            if self.per_period:  # at t_pK: the sum before period p and p's slopes
+                S, s = self._period_start(context)
+                discrete_state.get_mutable_vector(self.slope_sum_index).SetFromVector(S)
+                discrete_state.get_mutable_vector(self.held_slopes_index).SetFromVector(s)
+                return
             k, s = self._current(context)
             kk = k % self.steps_per_period
             seg, j = divmod(kk, self.steps_per_segment)
