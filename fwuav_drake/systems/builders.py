@@ -35,11 +35,9 @@ class ClosedLoop:
         plant, schedule: the plant and its wing-deviation schedule.
         controller: the policy controller (closed loop), or None.
         slope_source: the open-loop slope source, or None.
-        state_logger, deviation_logger: per-event loggers of the plant state (18; with several
-            steps per event the plant's ``step_states``) and of the schedule's ``wing_deviation``,
-            or None.
-        step_deviation_logger: with several steps per event, the logger of the plant's
-            ``step_deviations`` (the deviation at each step start), else None.
+        state_logger, deviation_logger: per-event loggers of the plant state (18) and of the
+            schedule's ``[Delta, slope]`` (12); with several steps per event of the plant's
+            ``step_states`` and ``step_deviations`` (every step's state and deviation); or None.
         visualizer: the Meshcat visualiser, or None.
         orbit: the orbit tracked (None for an orbit-less open loop).
         disturbance: how the plant differs from the nominal model (``fwuav_drake.disturbances``),
@@ -56,7 +54,6 @@ class ClosedLoop:
     visualizer: Any = None
     orbit: Any = None
     disturbance: Disturbance | None = None
-    step_deviation_logger: VectorLogSink | None = None
 
     @property
     def model(self) -> FlappingWingModel:
@@ -187,17 +184,17 @@ def build_closed_loop(
         source = builder.AddNamedSystem(
             "open_loop_slopes", SlopeSequenceSource(open_loop_slopes, period=model.period, steps_per_period=K))
         builder.Connect(source.slopes_output, schedule.slopes_input)
-    state_logger = deviation_logger = step_deviation_logger = None
+    state_logger = deviation_logger = None
     if log:
+        # state output ports (C++): with several steps per event nothing is computed for the logs
         per_step = {TriggerType.kPerStep}
-        logged = plant.state_output if plant.step_states_output is None else plant.step_states_output
+        several = plant.step_states_output is not None
+        logged = plant.step_states_output if several else plant.state_output
         state_logger = LogVectorOutput(logged, builder, publish_triggers=per_step)
         state_logger.set_name("state_logger")
-        deviation_logger = LogVectorOutput(schedule.wing_deviation_output, builder, publish_triggers=per_step)
+        deviation = plant.step_deviations_output if several else schedule.wing_deviation_output
+        deviation_logger = LogVectorOutput(deviation, builder, publish_triggers=per_step)
         deviation_logger.set_name("deviation_logger")
-        if plant.step_deviations_output is not None:
-            step_deviation_logger = LogVectorOutput(plant.step_deviations_output, builder, publish_triggers=per_step)
-            step_deviation_logger.set_name("step_deviation_logger")
     visualizer = None
     if meshcat is not None:
         from ..visualization import FlappingWingVisualizer
@@ -208,7 +205,7 @@ def build_closed_loop(
     diagram = builder.Build()
     diagram.set_name("flapping_wing_closed_loop")
     return ClosedLoop(diagram, plant, schedule, controller, source, state_logger, deviation_logger, visualizer, orbit,
-                      disturbance, step_deviation_logger)
+                      disturbance)
 
 
 def default_steps_per_event(steps_per_period: int, *, visualised: bool) -> int:
@@ -274,7 +271,9 @@ def simulate_diagram(
     if len(t) != n + 1 or np.max(np.abs(t - h * np.arange(n + 1))) > 1e-9 * max(h, 1.0):
         raise RuntimeError(f"the state log has {len(t)} samples, expected {n + 1} on the step grid")
     t = h * np.arange(n + 1)  # the exact grid (the logged times equal it)
-    keep = np.unique(np.r_[np.arange(0, n + 1, int(record_every)), n])
+    keep = np.arange(0, n + 1, int(record_every))
+    if keep[-1] != n:
+        keep = np.r_[keep, n]
     params: dict[str, Any] = {
         "engine": "drake-diagram",
         "method": "cg4",
@@ -306,7 +305,8 @@ def simulate_diagram(
 def _per_step_logs(cl: ClosedLoop, context: Any, X0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(t, X, Delta)`` at every step from the loggers: as logged with one event per step; with
     several steps per event, the plant's ``step_states`` and ``step_deviations`` (what its steps
-    used) unpacked, the last deviation the schedule's at the end."""
+    used) unpacked, the last deviation the schedule's output at the end (what the per-step
+    logger's last sample holds)."""
     slog = cl.state_logger.FindLog(context)
     dlog = cl.deviation_logger.FindLog(context)
     M, h = cl.plant.steps_per_event, cl.plant.time_step
@@ -314,9 +314,10 @@ def _per_step_logs(cl: ClosedLoop, context: Any, X0: np.ndarray) -> tuple[np.nda
         return slog.sample_times(), slog.data().T, dlog.data().T[:, 0:6]
     n_events = slog.num_samples() - 1  # the first sample is the initialization publish
     X = np.concatenate([X0[None], slog.data().T[1:].reshape(n_events * M, 18)])
-    D = cl.step_deviation_logger.FindLog(context).data().T[1:].reshape(n_events * M, 6)
+    D = dlog.data().T[1:].reshape(n_events * M, 6)
+    end = cl.schedule.wing_deviation_output.Eval(cl.schedule.GetMyContextFromRoot(context))[None, 0:6]
     t = np.r_[np.repeat(slog.sample_times()[:-1], M) + np.tile(np.arange(M) * h, n_events), slog.sample_times()[-1]]
-    return t, X, np.concatenate([D, dlog.data().T[-1:, 0:6]])
+    return t, X, np.concatenate([D, end])
 
 
 def simulate_with_replay(

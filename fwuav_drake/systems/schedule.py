@@ -137,20 +137,23 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             knot = self.delta0 + self.segment_duration * context.get_discrete_state(self.slope_sum_index).CopyToVector()
             output.SetFromVector(np.concatenate([knot + rate * (j * self.time_step), rate]))
 
+        def _running_sums(self, slope_sum: np.ndarray, slopes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """(slopes (10, 6), the running sums (11, 6)): ``slope_sum``, then each segment's slope
+            added in turn, in the order of the per-step update (``np.add.accumulate`` is sequential)."""
+            s = np.asarray(slopes).reshape(N_SEGMENTS, N_CHANNELS)
+            return s, np.add.accumulate(np.concatenate([np.asarray(slope_sum)[None], s]), axis=0)
+
         def period_rows(self, slope_sum: np.ndarray, slopes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             """``(rows (K, 12), slope_sum at the period's end)`` of a period with the 60 ``slopes``
             that starts with the running sum ``slope_sum`` (6): row ``k`` is ``[Delta(t_k), slope]``,
-            the per-step output's arithmetic (the sum grows segment by segment in the same order)."""
-            s = np.asarray(slopes).reshape(N_SEGMENTS, N_CHANNELS)
-            S = np.asarray(slope_sum)
-            offsets = (np.arange(self.steps_per_segment) * self.time_step)[:, None]
-            rows = []
-            for seg in range(N_SEGMENTS):
-                knot = self.delta0 + self.segment_duration * S
-                rows.append(np.concatenate([knot + s[seg] * offsets, np.broadcast_to(s[seg], (len(offsets), N_CHANNELS))],
-                                           axis=1))
-                S = S + s[seg]
-            return np.concatenate(rows), S
+            the per-step output's arithmetic (the same sums, knots and offsets)."""
+            s, sums = self._running_sums(slope_sum, slopes)
+            knots = self.delta0 + self.segment_duration * sums[:-1]  # (10, 6)
+            offsets = np.arange(self.steps_per_segment) * self.time_step
+            rows = np.empty((N_SEGMENTS, self.steps_per_segment, 2 * N_CHANNELS), dtype=sums.dtype)
+            rows[:, :, :N_CHANNELS] = knots[:, None, :] + s[:, None, :] * offsets[None, :, None]
+            rows[:, :, N_CHANNELS:] = s[:, None, :]
+            return rows.reshape(self.steps_per_period, 2 * N_CHANNELS), sums[-1]
 
         def _period_start(self, context: Context) -> tuple[np.ndarray, np.ndarray]:
             """(slope sum before the current period (6), its slopes (60)). With a period per event the
@@ -158,13 +161,16 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             start, before its update, those slopes are folded into the sum here."""
             k, s = self._current(context)
             S = context.get_discrete_state(self.slope_sum_index).CopyToVector()
-            held = context.get_discrete_state(self.held_slopes_index).CopyToVector()
             if k % self.steps_per_period == 0:
-                S = self.period_rows(S, held)[1]
+                S = self._running_sums(S, context.get_discrete_state(self.held_slopes_index).CopyToVector())[1][-1]
             return S, s.reshape(N_SLOPES)
 
         def CalcPeriodRows(self, context: Context, output: BasicVector) -> None:
-            output.SetFromVector(self.period_rows(*self._period_start(context))[0].reshape(-1))
+            rows = self.period_rows(*self._period_start(context))[0].reshape(-1)
+            if T is float:  # through the NumPy view (cheaper than SetFromVector)
+                output.get_mutable_value()[:] = rows
+            else:
+                output.SetFromVector(rows)
 
         def DoCalcScheduleUpdate(self, context: Context, discrete_state: DiscreteValues) -> None:
             if self.per_period:  # at t_pK: the sum before period p and p's slopes
