@@ -96,6 +96,20 @@ def _wind_driven(orbit, wind, steps_per_event: int) -> np.ndarray:
     return np.concatenate([orbit.X0[None], data[1:].reshape(-1, 18)])
 
 
+def test_a_second_run_of_the_same_loop_is_the_first(orbit):
+    """simulate_diagram reuses the loop's Simulator, reset to the default context: nothing leaks."""
+    policy = _gain_policy(np.random.default_rng(2))
+    loop = build_closed_loop(orbit=orbit, policy=policy)
+    X0 = orbit.X0.copy()
+    X0[15] += 0.1 * orbit.scales[9]
+    first = simulate_diagram(loop, X0, periods=PERIODS)
+    simulate_diagram(loop, periods=1)  # another start and length in between
+    again = simulate_diagram(loop, X0, periods=PERIODS)
+    np.testing.assert_array_equal(again.X, first.X)
+    np.testing.assert_array_equal(again.delta, first.delta)
+    np.testing.assert_array_equal(again.parameters["applied_slopes"], first.parameters["applied_slopes"])
+
+
 def test_a_wind_source_by_hand_gives_the_per_step_result(orbit):
     w = np.array([0.2, -0.1, 0.05])
     K = orbit.steps_per_period

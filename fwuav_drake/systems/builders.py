@@ -5,7 +5,7 @@ N periods and returns the physics core's :class:`~fwuav_drake.integrators.Trajec
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +54,10 @@ class ClosedLoop:
     visualizer: Any = None
     orbit: Any = None
     disturbance: Disturbance | None = None
+    #: The Simulator of :func:`simulate_diagram`, made on its first run and reset to the diagram's
+    #: default context for each further run (building one costs about 2 ms: ~0.2 ms per period of
+    #: a 10-period run).
+    _simulator: dict = field(default_factory=dict, repr=False)
 
     @property
     def model(self) -> FlappingWingModel:
@@ -246,8 +250,15 @@ def simulate_diagram(
             raise ValueError("give X0 (there is no orbit to start from)")
         X0 = cl.orbit.X0
     X0 = validate_state(X0, name="initial state")[0]
-    simulator = Simulator(cl.diagram)
-    context = simulator.get_mutable_context()
+    simulator = cl._simulator.get("simulator")
+    if simulator is None:
+        simulator = cl._simulator["simulator"] = Simulator(cl.diagram)
+        context = simulator.get_mutable_context()
+    else:  # a fresh run: every state at its default, empty logs
+        context = simulator.get_mutable_context()
+        cl.diagram.SetDefaultContext(context)
+        for logger in (cl.state_logger, cl.deviation_logger):
+            logger.FindMutableLog(context).Clear()
     context.SetTime(0.0)
     cl.plant.SetState(cl.plant.GetMyContextFromRoot(context), X0)
     simulator.Initialize()
