@@ -130,3 +130,9 @@ def test_the_default_event_size_and_the_period_ports(orbit):
     sim.get_mutable_context().SetTime(10 * plant.time_step)  # a segment start, not a period start
     with pytest.raises(ValueError, match="is not on the event grid"):
         sim.Initialize()
+
+
+def test_symbolic_conversion_is_refused_in_one_line_naming_why(orbit):
+    for system in (FlappingWingPlant.from_orbit(orbit), WingDeviationSchedule(period=orbit.period)):
+        with pytest.raises(RuntimeError, match="does not support symbolic.Expression: its outputs need the concrete"):
+            system.ToSymbolic()

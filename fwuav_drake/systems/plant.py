@@ -29,17 +29,21 @@ from ..model import FlappingWingModel
 from ..state import STATE_NAMES, STATE_SIZE, attitude_components, unpack_state, validate_state
 
 __all__ = ["FlappingWingPlant", "FlappingWingPlant_", "SCALAR_TYPES", "FlappingWingState", "AppendagePoses", "appendage_poses", "part_attitudes", "WING_DEVIATION_SIZE",
-           "validate_steps_per_event", "event_interval", "crouch_grossman_steps", "wing_deviation_size"]
+           "validate_steps_per_event", "event_interval", "crouch_grossman_steps", "wing_deviation_size",
+           "SYMBOLIC_REFUSAL"]
 
 #: Size of the ``wing_deviation`` input: six deviations [rad] then their six slopes [rad/s].
 WING_DEVIATION_SIZE = 12
 
-#: The scalar types of the systems' templates. Not ``symbolic.Expression``: a step, the schedule
-#: and the decisions depend on the concrete event time (the kinematics' phase, the step index),
-#: and Drake's ``DiagramBuilder.Build`` evaluates every symbolic-capable system's outputs with a
-#: symbolic time for its sparsity analysis. (The equations themselves take Expressions:
-#: ``fwuav_drake.dynamics.evaluate_dynamics`` on one state of them at a numeric time.)
+#: The scalar types of the systems' templates. Not ``symbolic.Expression`` (:data:`SYMBOLIC_REFUSAL`).
 SCALAR_TYPES = (float, AutoDiffXd)
+
+#: Why the plant and the schedule refuse ``ToSymbolic`` (``docs/drake_systems.md``): both measured.
+SYMBOLIC_REFUSAL = (
+    "does not support symbolic.Expression: its outputs need the concrete event time (the kinematics' phase, "
+    "the step index), which DiagramBuilder.Build's symbolic sparsity pass replaces by a variable, and one "
+    "CG4 step's Expression is a graph Drake evaluates as a tree (one step, evaluated at a point, did not "
+    "finish in 10 minutes); use ToAutoDiffXd for derivatives")
 
 #: A named view of the plant's 18-vector state (``FlappingWingState(x).Omega_1``, ...;
 #: :data:`fwuav_drake.state.STATE_NAMES`).
@@ -460,6 +464,18 @@ def _attitude_of(model: FlappingWingModel, part: str, t: float, X: np.ndarray, d
     Q = parts.groups[{"right": 0, "left": 1, "abdomen": 2}[part]][0]
     return np.array(Q, dtype=object).reshape(3, 3)
 
+
+def refuse_symbolic(template: Any, name: str) -> None:
+    """Give every instantiation of ``template`` a ``ToSymbolic`` that refuses in one line naming why
+    (:data:`SYMBOLIC_REFUSAL`; ``TemplateSystem`` installs its own generic one when it instantiates)."""
+    def to_symbolic(self: Any) -> Any:
+        raise RuntimeError(f"{name} {SYMBOLIC_REFUSAL}")
+
+    for T in SCALAR_TYPES:
+        template[T].ToSymbolic = to_symbolic
+
+
+refuse_symbolic(FlappingWingPlant_, "FlappingWingPlant")
 
 #: The double plant (``FlappingWingPlant_[float]``).
 FlappingWingPlant = FlappingWingPlant_[None]

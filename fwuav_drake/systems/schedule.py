@@ -28,7 +28,8 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ..integrators import N_SEGMENTS, validate_steps_per_period
 from ..slope_policies import N_CHANNELS, N_SLOPES
-from .plant import SCALAR_TYPES, WING_DEVIATION_SIZE, event_interval, validate_steps_per_event, wing_deviation_size
+from .plant import (SCALAR_TYPES, WING_DEVIATION_SIZE, event_interval, refuse_symbolic, validate_steps_per_event,
+                    wing_deviation_size)
 
 __all__ = ["WingDeviationSchedule", "WingDeviationSchedule_", "SlopeSequenceSource", "step_index", "time_value",
            "check_period_start"]
@@ -192,6 +193,8 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
 
     return Impl
 
+
+refuse_symbolic(WingDeviationSchedule_, "WingDeviationSchedule")
 
 #: The double schedule (``WingDeviationSchedule_[float]``).
 WingDeviationSchedule = WingDeviationSchedule_[None]
