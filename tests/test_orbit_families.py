@@ -18,7 +18,10 @@ from fwuav_drake.state import unpack_state
 from fwuav_drake.tracking import weighted_error_norm
 
 STARTS = ("consistent", "reference-cg4")
-TOL = 1e-7  # recorded moduli against the Richardson estimate, relative to the largest
+# Recorded moduli against the Richardson estimate at 1e-6 PV, relative to the largest: steps this
+# small straddle no lift switch of any member (at the check's 3e-5 PV, 11 of the 122 members have a
+# switch that close to X0), and round-off keeps the estimate to 7e-6 (measured, consistent climb).
+RICHARDSON_STEP, TOL = 1e-6, 2e-5
 
 
 @pytest.mark.parametrize("start", STARTS)
@@ -65,7 +68,8 @@ def test_recorded_floquet_multipliers_are_the_independent_estimate(start, family
         orbit = orbit_from_dict(m["orbit"], "member")
         rec = m["record"]["floquet"]
         rho = rec["spectral_radius"]
-        np.testing.assert_allclose(rec["multiplier_moduli"], richardson_moduli(orbit), rtol=0, atol=TOL * rho)
+        np.testing.assert_allclose(rec["multiplier_moduli"], richardson_moduli(orbit, rel_step=RICHARDSON_STEP),
+                                   rtol=0, atol=TOL * rho)
 
 
 def test_recorded_floquet_multipliers_are_the_orbits():
