@@ -33,10 +33,12 @@ def test_hover_is_open_loop_unstable_and_its_exact_multipliers_are_the_differenc
     # switches (measured 3.8e-10 .. 4.9e-9 of the dominant modulus)
     rho = res.spectral_radius
     np.testing.assert_allclose(np.abs(res.multipliers), np.abs(res.multipliers_check), rtol=0, atol=1e-7 * rho)
-    # steps of 4e-3 PV straddle switches: on the reference variant they overstate the dominant
-    # modulus by 6 % (14.96 instead of 14.12), on the consistent one they agree to 1e-5
+    # steps of 4e-3 PV (the former differences') straddle lift switches on the reference variant:
+    # there they overstate the dominant modulus by 4 % (Richardson; plain central differences by
+    # 6 %: 14.96 instead of 14.12); on the consistent one they agree to 1e-5
     coarse = richardson_moduli(orbit, rel_step=4e-3)[0]
-    assert abs(coarse / rho - 1) == pytest.approx(0.058 if orbit.variant == "reference" else 0.0, abs=0.01)
+    assert (abs(coarse / rho - 1) > 0.02) == (orbit.variant == "reference")
+    assert orbit.variant == "reference" or abs(coarse / rho - 1) < 1e-5
     d = res.to_dict()
     assert d["n_unstable"] >= 1 and d["e_folding_time_s"] > 0
 
