@@ -79,8 +79,8 @@ def bench_diagram(args: Any) -> dict[str, Any]:
         max_period_diff = max(max_period_diff, float(np.max(np.abs(out["period"].X - out["diagram"].X))))
     ref = out["plain"]
     overhead = _framework_overhead_per_step(closed_loop, periods)
-    d, p, g, q = min(cpu["diagram"]), min(cpu["plain"]), min(cpu["segment"]), min(cpu["period"])
-    dw, pw, gw, qw = min(wall["diagram"]), min(wall["plain"]), min(wall["segment"]), min(wall["period"])
+    d, p = min(cpu["diagram"]), min(cpu["plain"])
+    dw, pw = min(wall["diagram"]), min(wall["plain"])
     return {
         "benchmark": "diagram",
         "variant": model.variant,
@@ -95,22 +95,8 @@ def bench_diagram(args: Any) -> dict[str, Any]:
         "plain_integrator_wall_s_per_period": round(pw / periods, 5),
         "ratio_diagram_over_plain_wall": round(dw / pw, 4),
         "ratio_wall_median_of_pairs": round(float(np.median(np.divide(wall["diagram"], wall["plain"]))), 4),
-        "segment_diagram_cpu_s_per_period": round(g / periods, 5),
-        "ratio_segment_over_plain_cpu": round(g / p, 4),
-        "ratio_segment_cpu_median_of_pairs": round(float(np.median(np.divide(cpu["segment"], cpu["plain"]))), 4),
-        "segment_diagram_wall_s_per_period": round(gw / periods, 5),
-        "ratio_segment_over_plain_wall": round(gw / pw, 4),
-        "ratio_segment_wall_median_of_pairs": round(float(np.median(np.divide(wall["segment"], wall["plain"]))), 4),
-        "segment_overhead_cpu_us_per_step": round((g - p) / (periods * K) * 1e6, 2),
-        "max_abs_segment_minus_per_step": max_segment_diff,
-        "period_diagram_cpu_s_per_period": round(q / periods, 5),
-        "ratio_period_over_plain_cpu": round(q / p, 4),
-        "ratio_period_cpu_median_of_pairs": round(float(np.median(np.divide(cpu["period"], cpu["plain"]))), 4),
-        "period_diagram_wall_s_per_period": round(qw / periods, 5),
-        "ratio_period_over_plain_wall": round(qw / pw, 4),
-        "ratio_period_wall_median_of_pairs": round(float(np.median(np.divide(wall["period"], wall["plain"]))), 4),
-        "period_overhead_cpu_us_per_step": round((q - p) / (periods * K) * 1e6, 2),
-        "max_abs_period_minus_per_step": max_period_diff,
+        **_mode_figures("segment", cpu, wall, periods, periods * K, max_segment_diff),
+        **_mode_figures("period", cpu, wall, periods, periods * K, max_period_diff),
         "overhead_cpu_us_per_step": round((d - p) / (periods * K) * 1e6, 2),
         "framework_cpu_us_per_step_noop_physics": round(overhead * 1e6, 2),
         "plain_cpu_us_per_step": round(p / (periods * K) * 1e6, 2),
@@ -123,6 +109,20 @@ def bench_diagram(args: Any) -> dict[str, Any]:
         "machine": machine_info(),
         "extensions": _extensions(args),
     }
+
+
+def _mode_figures(mode: str, cpu: dict, wall: dict, periods: int, steps: int, max_diff: float) -> dict[str, Any]:
+    """The keys ``MODE_*`` of one event mode's runs against the plain integrator's of the same run:
+    best times per period, ratios of the best times and medians of the interleaved pairs' ratios."""
+    out: dict[str, Any] = {}
+    for clock, times in (("cpu", cpu), ("wall", wall)):
+        best, plain = min(times[mode]), min(times["plain"])
+        out[f"{mode}_diagram_{clock}_s_per_period"] = round(best / periods, 5)
+        out[f"ratio_{mode}_over_plain_{clock}"] = round(best / plain, 4)
+        out[f"ratio_{mode}_{clock}_median_of_pairs"] = round(float(np.median(np.divide(times[mode], times["plain"]))), 4)
+    out[f"{mode}_overhead_cpu_us_per_step"] = round((min(cpu[mode]) - min(cpu["plain"])) / steps * 1e6, 2)
+    out[f"max_abs_{mode}_minus_per_step"] = max_diff
+    return out
 
 
 #: Entry-point group of further diagram figures (name -> function(args) -> JSON-ready dict), which

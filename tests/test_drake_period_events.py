@@ -8,13 +8,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
+from pydrake.systems.primitives import ConstantVectorSource
+from test_drake_segment_events import _wind_driven  # plant, schedule, zero controller, a wind source
 
 from fwuav_drake.integrators import simulate_model
 from fwuav_drake.orbit import default_orbit
 from fwuav_drake.slope_policies import ConstantSchedulePolicy, project_zero_sum
-from fwuav_drake.systems import FlappingWingPlant, PeriodicPolicyController, WingDeviationSchedule, build_closed_loop
+from fwuav_drake.systems import FlappingWingPlant, WingDeviationSchedule, build_closed_loop
 from fwuav_drake.systems import simulate_diagram
 from fwuav_drake.systems.builders import default_steps_per_event
 
@@ -75,27 +75,6 @@ def test_open_loop_non_zero_sum_slopes_equal_the_plain_integrator_bit_for_bit(or
     assert np.max(np.abs(drake.delta[-1] - delta0)) > 1e-4  # the deviation drifted
 
 
-def _wind_driven(orbit, wind, steps_per_event: int) -> np.ndarray:
-    K = orbit.steps_per_period
-    builder = DiagramBuilder()
-    plant = builder.AddSystem(FlappingWingPlant.from_orbit(orbit, steps_per_event=steps_per_event))
-    schedule = builder.AddSystem(WingDeviationSchedule(period=orbit.period, steps_per_period=K,
-                                                       steps_per_event=steps_per_event))
-    controller = builder.AddSystem(PeriodicPolicyController.from_orbit(
-        orbit, policy=ConstantSchedulePolicy(project_zero_sum(np.full(60, 1e-2))), steps_per_event=steps_per_event))
-    source = builder.AddSystem(ConstantVectorSource(wind))
-    builder.Connect(schedule.wing_deviation_output, plant.wing_deviation_input)
-    builder.Connect(plant.state_output, controller.state_input)
-    builder.Connect(controller.slopes_output, schedule.slopes_input)
-    builder.Connect(source.get_output_port(0), plant.wind_input)
-    log = LogVectorOutput(plant.step_states_output if steps_per_event > 1 else plant.state_output, builder)
-    sim = Simulator(builder.Build())
-    sim.Initialize()
-    sim.AdvanceTo(PERIODS * (K // steps_per_event) * plant.event_interval)
-    data = log.FindLog(sim.get_context()).data().T
-    return np.concatenate([orbit.X0[None], data[1:].reshape(-1, 18)])
-
-
 def test_a_second_run_of_the_same_loop_is_the_first(orbit):
     """simulate_diagram reuses the loop's Simulator, reset to the default context: nothing leaks."""
     policy = _gain_policy(np.random.default_rng(2))
@@ -113,7 +92,8 @@ def test_a_second_run_of_the_same_loop_is_the_first(orbit):
 def test_a_wind_source_by_hand_gives_the_per_step_result(orbit):
     w = np.array([0.2, -0.1, 0.05])
     K = orbit.steps_per_period
-    np.testing.assert_array_equal(_wind_driven(orbit, w, K), _wind_driven(orbit, w, 1))
+    np.testing.assert_array_equal(_wind_driven(orbit, ConstantVectorSource(w), K),
+                                  _wind_driven(orbit, ConstantVectorSource(w), 1))
 
 
 def test_the_default_event_size_and_the_period_ports(orbit):
