@@ -108,7 +108,7 @@ def test_the_default_event_size_and_the_period_ports(orbit):
     assert plant.Clone().unwrap().steps_per_event == K and plant.ToAutoDiffXd().steps_per_event == K
     sim = Simulator(plant)
     sim.get_mutable_context().SetTime(10 * plant.time_step)  # a segment start, not a period start
-    with pytest.raises(ValueError, match="is not on the event grid"):
+    with pytest.raises(ValueError, match="start time .* is not a period boundary p T"):
         sim.Initialize()
 
 

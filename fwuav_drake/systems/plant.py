@@ -343,6 +343,9 @@ def FlappingWingPlant_(T):  # noqa: N802 (Drake's template naming)
             t = self._time(context)
             k = round(t / self.event_interval)
             if abs(t - k * self.event_interval) > 1e-9 * self.event_interval:
+                if self.steps_per_event == self.steps_per_period:  # one event per period
+                    raise ValueError(f"FlappingWingPlant: start time {t:.9g} s is not a period boundary p T (T = "
+                                     f"{self.period:.9g} s; one event per period, steps_per_event = {self.steps_per_event})")
                 grid = "step grid k dt" if self.steps_per_event == 1 else f"event grid k {self.steps_per_event} dt"
                 raise ValueError(f"FlappingWingPlant: start time {t:.9g} s is not on the {grid} "
                                  f"(dt = {self.time_step:.9g} s)")
