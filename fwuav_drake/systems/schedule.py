@@ -28,7 +28,8 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ..integrators import N_SEGMENTS, validate_steps_per_period
 from ..slope_policies import N_CHANNELS, N_SLOPES
-from .plant import SCALAR_TYPES, WING_DEVIATION_SIZE, event_interval, validate_steps_per_event
+from .plant import (SCALAR_TYPES, WING_DEVIATION_SIZE, event_interval, refuse_symbolic, validate_steps_per_event,
+                    wing_deviation_size)
 
 __all__ = ["WingDeviationSchedule", "WingDeviationSchedule_", "SlopeSequenceSource", "step_index", "time_value",
            "check_period_start"]
@@ -76,9 +77,11 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             plan: a :class:`~fwuav_drake.systems.flight_plan.FlightPlan` instead of ``period``: each
                 period at its own step ``T_p / K``, the knot ``Delta`` of the period start held as
                 discrete state (``knot``, folded at every period end; one step per event).
-            steps_per_event: the plant's steps per event, 1 or ``K / 10``
+            steps_per_event: the plant's steps per event, 1, ``K / 10`` or ``K``
                 (:func:`~fwuav_drake.systems.plant.validate_steps_per_event`); with a segment per
-                event the schedule updates once per segment, at its start.
+                event the schedule updates once per segment, at its start; with a period per event
+                once per period, and ``wing_deviation`` holds the period's ``K`` rows ``[Delta_j,
+                slope_j]`` (:meth:`period_rows`).
 
         Ports:
 
@@ -113,8 +116,10 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             self.slope_sum_index = self.DeclareDiscreteState(N_CHANNELS)
             self.held_slopes_index = self.DeclareDiscreteState(N_SLOPES)
             self.slopes_input = self.DeclareVectorInputPort("slopes", N_SLOPES)
+            self.per_period = self.steps_per_event == self.steps_per_period
             self.wing_deviation_output = self.DeclareVectorOutputPort(
-                "wing_deviation", WING_DEVIATION_SIZE, self.CalcWingDeviation,
+                "wing_deviation", wing_deviation_size(self.steps_per_period, self.steps_per_event),
+                self.CalcPeriodRows if self.per_period else self.CalcWingDeviation,
                 prerequisites_of_calc={self.time_ticket(), self.xd_ticket(), self.all_input_ports_ticket()})
             self.knot_index = None
             if plan is None:
@@ -165,7 +170,47 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
             knot = self._knot_base(context) + h_seg * context.get_discrete_state(self.slope_sum_index).CopyToVector()
             output.SetFromVector(np.concatenate([knot + rate * (j * h), rate]))
 
+        def _running_sums(self, slope_sum: np.ndarray, slopes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """(slopes (10, 6), the running sums (11, 6)): ``slope_sum``, then each segment's slope
+            added in turn, in the order of the per-step update (``np.add.accumulate`` is sequential)."""
+            s = np.asarray(slopes).reshape(N_SEGMENTS, N_CHANNELS)
+            return s, np.add.accumulate(np.concatenate([np.asarray(slope_sum)[None], s]), axis=0)
+
+        def period_rows(self, slope_sum: np.ndarray, slopes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """``(rows (K, 12), slope_sum at the period's end)`` of a period with the 60 ``slopes``
+            that starts with the running sum ``slope_sum`` (6): row ``k`` is ``[Delta(t_k), slope]``,
+            the per-step output's arithmetic (the same sums, knots and offsets)."""
+            s, sums = self._running_sums(slope_sum, slopes)
+            knots = self.delta0 + self.segment_duration * sums[:-1]  # (10, 6)
+            offsets = np.arange(self.steps_per_segment) * self.time_step
+            rows = np.empty((N_SEGMENTS, self.steps_per_segment, 2 * N_CHANNELS), dtype=sums.dtype)
+            rows[:, :, :N_CHANNELS] = knots[:, None, :] + s[:, None, :] * offsets[None, :, None]
+            rows[:, :, N_CHANNELS:] = s[:, None, :]
+            return rows.reshape(self.steps_per_period, 2 * N_CHANNELS), sums[-1]
+
+        def _period_start(self, context: Context) -> tuple[np.ndarray, np.ndarray]:
+            """(slope sum before the current period (6), its slopes (60)). With a period per event the
+            update at ``t_pK`` stores the sum before period ``p`` and ``p``'s slopes; at the next period
+            start, before its update, those slopes are folded into the sum here."""
+            kk, s, _, _ = self._current(context)
+            S = context.get_discrete_state(self.slope_sum_index).CopyToVector()
+            if kk == 0:
+                S = self._running_sums(S, context.get_discrete_state(self.held_slopes_index).CopyToVector())[1][-1]
+            return S, s.reshape(N_SLOPES)
+
+        def CalcPeriodRows(self, context: Context, output: BasicVector) -> None:
+            rows = self.period_rows(*self._period_start(context))[0].reshape(-1)
+            if T is float:  # through the NumPy view (cheaper than SetFromVector)
+                output.get_mutable_value()[:] = rows
+            else:
+                output.SetFromVector(rows)
+
         def DoCalcScheduleUpdate(self, context: Context, discrete_state: DiscreteValues, block: int | None = None) -> None:
+            if self.per_period:  # at t_pK: the sum before period p and p's slopes
+                S, s = self._period_start(context)
+                discrete_state.get_mutable_vector(self.slope_sum_index).SetFromVector(S)
+                discrete_state.get_mutable_vector(self.held_slopes_index).SetFromVector(s)
+                return
             current = self._current(context, block)
             if current is None:
                 return
@@ -186,6 +231,8 @@ def WingDeviationSchedule_(T):  # noqa: N802 (Drake's template naming)
 
     return Impl
 
+
+refuse_symbolic(WingDeviationSchedule_, "WingDeviationSchedule")
 
 #: The double schedule (``WingDeviationSchedule_[float]``).
 WingDeviationSchedule = WingDeviationSchedule_[None]
