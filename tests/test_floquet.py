@@ -52,12 +52,23 @@ def test_lateral_and_longitudinal_decouple(analysed):
     assert np.max(np.abs(res.monodromy[np.ix_(lat, lon)])) < 1e-6 * np.max(np.abs(res.monodromy))
 
 
-def test_stored_multipliers_are_the_independent_estimate(analysed):
-    orbit, _ = analysed
+def test_a_hover_file_keeps_its_solve_time_record_which_the_one_home_corrects(analysed):
+    """The three shipped hover files keep the Floquet record written when they were solved (central
+    differences at 4e-3 PV), byte for byte: the pipeline's orbit stage hashes the file, and the
+    committed stage keys must not move (docs/orbits.md, "Floquet multipliers"). On the consistent
+    variant that record is the exact spectrum to 1e-5; on the reference variant its steps straddle
+    the lift switches and overstate the dominant modulus by 5-6 % (14.96 against 14.12), which
+    ``floquet_analysis`` (the one home) gives right."""
+    orbit, res = analysed
     stored = orbit.info["floquet"]
-    assert stored["steps_per_period"] == 100
-    rho = stored["spectral_radius"]
-    np.testing.assert_allclose(stored["multiplier_moduli"], richardson_moduli(orbit), rtol=0, atol=1e-7 * rho)
+    assert stored["steps_per_period"] == 100 and stored["rel_step_of_PV"] == 4e-3
+    exact = richardson_moduli(orbit)
+    np.testing.assert_allclose(np.abs(res.multipliers), exact, rtol=0, atol=1e-7 * res.spectral_radius)
+    ratio = stored["spectral_radius"] / exact[0]
+    if orbit.variant == "consistent":
+        assert abs(ratio - 1) < 1e-5
+    else:
+        assert 1.04 < ratio < 1.07
 
 
 def test_monodromy_shapes_and_finite():
