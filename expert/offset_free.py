@@ -21,7 +21,7 @@ the place).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -72,6 +72,16 @@ class OffsetFreeConfig:
             over the last period [m/s] (``inf``: always): a gust is not scheduled on.
         model_at_once: tell the MPC's model (``"newton"`` schedule) the estimate at once (by at most
             ``schedule_step``), not only when the orbit follows it (measured in ``lab/NOTES.md``).
+        lateral_at_once: tell the MPC's model (``"newton"`` schedule) the estimate's component across
+            the reference's heading at once (by at most ``schedule_step``), the component along it
+            only when the orbit follows it: a crosswind yaws the vehicle within a period or two
+            (the reference variant's unstable yaw-rate mode), a wind along the heading is met by the
+            orbit (``docs/expert.md``).
+        fallback_solver: when a full solve is not accepted and its cost is above ``fallback_cost``,
+            solve the same problem again from that solution with this solver (``"snopt"``,
+            ``"ipopt"``; None: never) and keep the lower cost: far from the orbit the Gauss-Newton
+            SQP stops without a descent step where SNOPT still moves (``lab/NOTES.md``).
+        fallback_cost: the solve cost above which the fallback solver is tried (> 0).
     """
 
     estimate: bool = True
@@ -82,8 +92,15 @@ class OffsetFreeConfig:
     max_turn_deg: float = 0.0
     steady_tolerance: float = 0.05
     model_at_once: bool = False
+    lateral_at_once: bool = True
+    fallback_solver: str | None = "snopt"
+    fallback_cost: float = 10.0
 
     def __post_init__(self) -> None:
+        if self.fallback_solver is not None and self.fallback_solver not in ("snopt", "ipopt"):
+            raise ValueError(f"offset-free fallback_solver must be 'snopt', 'ipopt' or None, got {self.fallback_solver!r}")
+        if not (self.fallback_cost > 0.0):
+            raise ValueError(f"offset-free fallback_cost must be positive, got {self.fallback_cost!r}")
         if not (self.steady_tolerance > 0.0):
             raise ValueError(f"offset-free steady_tolerance must be a positive speed [m/s], got {self.steady_tolerance!r}")
         if not (np.isfinite(self.max_turn_deg) and 0.0 <= self.max_turn_deg <= 180.0):
@@ -235,6 +252,8 @@ class OffsetFreeRun:
         position_errors: (P + 1,) ``|x - r|`` [m] at the period starts.
         wind_estimates: (P + 1, 3) the estimate ``w_hat`` [m/s] at each period start.
         scheduled_winds: (P, 3) the wind of the orbit tracked in each period [m/s].
+        model_winds: (P, 3) the steady wind the MPC's prediction model was given in each period [m/s]
+            (the orbit's wind, or more: ``lateral_at_once``, ``model_at_once``).
         solutions: the P :class:`MPCSolution`.
         diverged: the applied simulation diverged (the run stops there).
     """
@@ -245,6 +264,7 @@ class OffsetFreeRun:
     position_errors: np.ndarray
     wind_estimates: np.ndarray
     scheduled_winds: np.ndarray
+    model_winds: np.ndarray
     solutions: tuple[MPCSolution, ...] = field(default_factory=tuple)
     diverged: bool = False
 
@@ -292,11 +312,13 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
         raise ValueError("the offset-free expert re-plans on a changing orbit: it needs MPCConfig(mode='full')")
     r = shipped_orbit(start_orbit_name(start)).X0[0:3].copy()
     w_hat, w_s, w_told = np.zeros(3), np.zeros(3), np.zeros(3)
+    w_told_across = 0.0  # the lateral_at_once model's wind across the heading [m/s]
+    fallbacks: dict[tuple, MPCProblem] = {}
     field_ = disturbance.wind_field()
     problems: dict[tuple, MPCProblem] = {}
     newton = NewtonSchedule(start) if of.schedule == "newton" else None
     heading = 0.0
-    starts, refs, errs, ests, sched, sols = [X], [r.copy()], [], [w_hat.copy()], [], []
+    starts, refs, errs, ests, sched, told_winds, sols = [X], [r.copy()], [], [w_hat.copy()], [], [], []
     guess = None
     prev_key = None
     diverged = False
@@ -310,6 +332,12 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
                 w_s = w_s + np.clip(horizontal - w_s, -of.schedule_step, of.schedule_step)
             if not of.model_at_once:
                 w_told = w_s
+                if of.lateral_at_once and newton is not None:
+                    across = np.array([-np.sin(heading), np.cos(heading), 0.0])
+                    lateral = w_told_across + np.clip(float(horizontal @ across) - w_told_across,
+                                                      -of.schedule_step, of.schedule_step)
+                    w_told = w_s + (lateral - float(w_s @ across)) * across
+                    w_told_across = lateral
         w_sched = w_s if of.estimate else np.zeros(3)
         if newton is None:
             orbit = scheduled_orbit(start, v, w_sched)
@@ -322,11 +350,23 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
             problems[key] = MPCProblem(orbit, config, model=None if same_wind else orbit.model(wind=told))
         p = problems[key]
         sched.append(orbit.wind.copy())
+        told_winds.append(np.array(told, dtype=float))
         Xr = _translated(X, r)
         errs.append(float(weighted_error_norm(Xr, orbit.X0, weights=p.weights)))
         same = key == prev_key and guess is not None
         sol = p.solve(Xr, rng=rng, t0=0.0, first_period=(P == 0), guess_slopes=None if guess is None else guess[0],
                       guess_nodes=guess[1] if same else None, guess_integrals=guess[2] if same else None)
+        if of.fallback_solver is not None and not sol.accepted and not sol.cost < of.fallback_cost:
+            if key not in fallbacks:
+                fallbacks[key] = MPCProblem(orbit, replace(config, solver=of.fallback_solver, attempts=1,
+                                                           sqp_warm_start_iterations=0), model=p.model)
+            finite = np.all(np.isfinite(sol.slopes)) and np.all(np.isfinite(sol.nodes))
+            again = fallbacks[key].solve(Xr, rng=rng, t0=0.0, first_period=(P == 0),
+                                         guess_slopes=sol.slopes if finite else None,
+                                         guess_nodes=sol.nodes if finite else None,
+                                         guess_integrals=sol.integrals if finite else None)
+            if again.accepted or again.cost < sol.cost:
+                sol = again
         sols.append(sol)
         u = sol.slopes[:60]
         still = orbit.model(wind=np.zeros(3))
@@ -357,5 +397,6 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
     starts_a, refs_a = np.asarray(starts), np.asarray(refs)
     return OffsetFreeRun(period_start_states=starts_a, reference_points=refs_a, period_errors=np.asarray(errs),
                          position_errors=np.linalg.norm(starts_a[:, 0:3] - refs_a, axis=1),
-                         wind_estimates=np.asarray(ests), scheduled_winds=np.asarray(sched), solutions=tuple(sols),
+                         wind_estimates=np.asarray(ests), scheduled_winds=np.asarray(sched),
+                         model_winds=np.asarray(told_winds).reshape(-1, 3), solutions=tuple(sols),
                          diverged=diverged)
