@@ -13,7 +13,10 @@ transition walks along the family instead of jumping to the wind's orbit). The t
 shipped family member for the air-relative velocity ``v - w_s`` (:func:`fwuav_drake.orbit.shipped_orbit`;
 ``schedule="nearest"``: the member nearest in speed, in the wind that makes its air speed exact), seen
 from the ground in that wind, its kinematics flown by the plant; the MPC's prediction model is that
-orbit's model (the nominal model in the scheduled wind). The orbit is re-anchored at every period: the
+orbit's model (the nominal model in the scheduled wind), told the estimate's component across the heading
+at once (``lateral_at_once``: a crosswind is met by the model, not by an orbit). A solve the MPC's
+acceptance test rejects at a high cost is tried again by SNOPT from the SQP's point
+(``fallback_solver``). The orbit is re-anchored at every period: the
 MPC works in the frame translated to the reference point ``r``, which starts at the initial orbit's
 phase-0 position and advances by ``v T`` per period (``v`` the commanded inertial velocity; 0 holds
 the place).
