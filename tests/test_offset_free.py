@@ -99,7 +99,8 @@ def test_hover_window_state_is_the_state_itself(hover):
 
 def test_refusals(hover):
     for bad in (dict(gain=0.0), dict(gain=np.nan), dict(schedule_step=0.0), dict(wind_step=-1.0), dict(schedule="cubic"),
-                dict(max_turn_deg=-1.0), dict(max_turn_deg=270.0), dict(steady_tolerance=0.0)):
+                dict(max_turn_deg=-1.0), dict(max_turn_deg=270.0), dict(steady_tolerance=0.0),
+                dict(fallback_solver="sqp"), dict(fallback_cost=0.0), dict(fallback_cost=np.nan)):
         with pytest.raises(ValueError):
             OffsetFreeConfig(**bad)
     rng = np.random.default_rng(0)
@@ -126,6 +127,13 @@ def test_table_script_refuses_bad_counts(tmp_path, capsys):
     assert main(["--out", str(tmp_path / "r.json"), "--ics", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--ics" in err[0]
+    other = tmp_path / "other.json"  # made under other expert settings: not reused, nothing run
+    other.write_text('{"label": "x", "settings": {"offset-free": "OffsetFreeConfig(gain=0.5)"}, "runs": {}}')
+    assert main(["--out", str(other), "--ics", "1", "--variants", "reference"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "other expert settings" in err[0]
+    assert other.read_text().startswith('{"label": "x"')
+    assert main(["--out", str(other), "--variants", "reference,cubic"]) == 2
 
 
 def test_closed_loop_trajectory_on_a_moving_orbit():
@@ -151,3 +159,64 @@ def test_the_envelope_bench_times_hover_and_the_forward_orbit_on_the_same_proble
     row = out["consistent"]
     assert out["problems"] == 2 and row["hover"]["accepted"] == 2 and row["forward"]["accepted"] == 2
     assert row["ratio_forward_over_hover"] == row["forward"]["median_solve_s"] / row["hover"]["median_solve_s"]
+
+
+def test_crosswind_is_told_to_the_model_at_once_and_a_headwind_waits(hover):
+    """``lateral_at_once``: after one period in a steady crosswind the MPC's model is given the
+    estimate across the heading (the plant's wind, to the estimator's 1 %) while the orbit stays the
+    hover's; without it the model waits for a steady estimate (still air in period 2)."""
+    w_true = np.array([0.0, 0.2, 0.0])
+    runs = {lat: run_offset_free(hover.X0, np.zeros((2, 3)), start="consistent", disturbance=Disturbance(wind=tuple(w_true)),
+                                 config=MPCConfig(attempts=1), rng=np.random.default_rng(0),
+                                 offset_free=OffsetFreeConfig(lateral_at_once=lat, fallback_solver=None))
+            for lat in (True, False)}
+    told = runs[True]
+    assert np.all(told.model_winds[0] == 0) and np.all(told.scheduled_winds == 0)
+    assert np.max(np.abs(told.model_winds[1] - w_true)) < 0.01 * 0.2 + 1e-3
+    assert np.all(runs[False].model_winds == 0)
+    assert np.array_equal(told.period_start_states[1], runs[False].period_start_states[1])  # same first period
+
+
+def test_fallback_solver_keeps_the_lower_cost(hover):
+    """A solve the acceptance test rejects above ``fallback_cost`` is solved again by SNOPT from the
+    SQP's point; the kept solution costs no more than the SQP's alone (same start, same problem)."""
+    x0 = np.array(hover.X0)
+    x0[15:18] += np.array([3.0, -2.0, 4.0])  # a body-rate kick
+    strict = MPCConfig(attempts=1, cost_threshold=1e-9)
+    costs = {}
+    for solver in ("snopt", None):
+        run = run_offset_free(x0, np.zeros((1, 3)), start="consistent", disturbance=Disturbance(), config=strict,
+                              offset_free=OffsetFreeConfig(fallback_solver=solver, fallback_cost=1e-9),
+                              rng=np.random.default_rng(0))
+        costs[solver] = run.solutions[0].cost
+        assert not run.solutions[0].accepted
+    assert costs["snopt"] <= costs[None]
+
+
+@pytest.mark.slow
+def test_reference_variant_holds_a_crosswind_the_previous_expert_lost():
+    """Reference variant, 0.1 m/s crosswind from the first evaluation condition (docs/expert.md):
+    the present defaults bring the vehicle back to its place, the expert without ``lateral_at_once``
+    and the fallback loses it (the evaluation's divergence threshold)."""
+    from fwuav_drake.orbit import default_orbit
+    from learn.evaluation.closed_loop import DEFAULT_DIVERGENCE_THRESHOLD
+    from learn.evaluation.initial_conditions import evaluation_initial_conditions
+
+    orbit = default_orbit("reference")
+    x0 = evaluation_initial_conditions(orbit).kept_only().X0[0]
+    common = dict(start="reference", disturbance=Disturbance.steady_wind(0.1, (0, 1, 0)), config=MPCConfig(attempts=1),
+                  rng=np.random.default_rng(0), divergence_threshold=DEFAULT_DIVERGENCE_THRESHOLD)
+    now = run_offset_free(x0, np.zeros((5, 3)), offset_free=OffsetFreeConfig(), **common)
+    assert not now.diverged and now.position_errors[-1] < 2e-3 and now.period_errors[-1] < 2.0
+    before = run_offset_free(x0, np.zeros((5, 3)), offset_free=OffsetFreeConfig(lateral_at_once=False, fallback_solver=None),
+                             **common)
+    assert before.diverged
+
+
+def test_docs_wind_table_is_the_committed_runs():
+    """The table in docs/expert.md is the example's ``--table`` of the committed run files."""
+    root = Path(__file__).resolve().parents[1]
+    files = [root / "docs" / "data" / "offset_free_wind" / n for n in ("previous_two_conditions.json", "present.json")]
+    table = runpy.run_path(str(EXAMPLE))["table"](files)
+    assert len(table.splitlines()) > 50
+    assert table in (root / "docs" / "expert.md").read_text()
