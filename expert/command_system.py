@@ -80,6 +80,8 @@ class CommandedExpertController(LeafSystem):
         config: MPC settings (full solves).
         seed: seed of the solver's retry generator ``numpy.random.default_rng(seed)`` (the same
             sequence as :func:`~expert.offset_free.run_offset_free` given that generator).
+        offset_free: the scheduling settings (default ``OffsetFreeConfig(estimate=False)``); their
+            fallback solve applies here as in ``run_offset_free``.
 
     Ports: input ``state`` (18); outputs ``slopes`` (60) [rad/s], ``reference_point`` (3) [m] and
     ``decision`` (3): weighted error of the period-start state against the period's orbit (the MPC's
@@ -88,7 +90,7 @@ class CommandedExpertController(LeafSystem):
     """
 
     def __init__(self, *, plan: FlightPlan, model_winds: Any, commands: Any, start: str,
-                 config: MPCConfig | None = None, seed: int = 0) -> None:
+                 config: MPCConfig | None = None, seed: int = 0, offset_free: OffsetFreeConfig | None = None) -> None:
         super().__init__()
         self.plan = plan
         self.commands = np.asarray(commands, dtype=float)
@@ -103,7 +105,9 @@ class CommandedExpertController(LeafSystem):
             raise ValueError(f"the MPC's {self.config.steps_per_period} steps per period differ from the plan's "
                              f"{plan.steps_per_period}")
         self.seed = int(seed)
-        self.solver = CommandedSolver(self.config)  # problems are built once per orbit (a cache)
+        of = OffsetFreeConfig(estimate=False) if offset_free is None else offset_free
+        # problems are built once per orbit (a cache); the fallback solve as run_offset_free's
+        self.solver = CommandedSolver(self.config, fallback_solver=of.fallback_solver, fallback_cost=of.fallback_cost)
         r0 = shipped_orbit(start_orbit_name(start)).X0[0:3]
         self.state_input = self.DeclareVectorInputPort("state", STATE_SIZE)
         self.slopes_index = self.DeclareDiscreteState(N_SLOPES)
@@ -192,7 +196,8 @@ def build_commanded_flight(*, start: str, commands: Any, config: MPCConfig | Non
                                                               initial_state=plan.orbit(0).X0))
     schedule = builder.AddNamedSystem("schedule", WingDeviationSchedule(plan=plan, steps_per_period=plan.steps_per_period))
     controller = builder.AddNamedSystem("controller", CommandedExpertController(
-        plan=plan, model_winds=winds, commands=commands, start=start, config=config, seed=seed))
+        plan=plan, model_winds=winds, commands=commands, start=start, config=config, seed=seed,
+        offset_free=offset_free))
     builder.Connect(schedule.wing_deviation_output, plant.wing_deviation_input)
     builder.Connect(plant.state_output, controller.state_input)
     builder.Connect(controller.slopes_output, schedule.slopes_input)

@@ -13,7 +13,10 @@ transition walks along the family instead of jumping to the wind's orbit). The t
 shipped family member for the air-relative velocity ``v - w_s`` (:func:`fwuav_drake.orbit.shipped_orbit`;
 ``schedule="nearest"``: the member nearest in speed, in the wind that makes its air speed exact), seen
 from the ground in that wind, its kinematics flown by the plant; the MPC's prediction model is that
-orbit's model (the nominal model in the scheduled wind). The orbit is re-anchored at every period: the
+orbit's model (the nominal model in the scheduled wind), told the estimate's component across the heading
+at once (``lateral_at_once``: a crosswind is met by the model, not by an orbit). A solve the MPC's
+acceptance test rejects at a high cost is tried again by SNOPT from the SQP's point
+(``fallback_solver``). The orbit is re-anchored at every period: the
 MPC works in the frame translated to the reference point ``r``, which starts at the initial orbit's
 phase-0 position and advances by ``v T`` per period (``v`` the commanded inertial velocity; 0 holds
 the place).
@@ -21,7 +24,7 @@ the place).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -72,6 +75,16 @@ class OffsetFreeConfig:
             over the last period [m/s] (``inf``: always): a gust is not scheduled on.
         model_at_once: tell the MPC's model (``"newton"`` schedule) the estimate at once (by at most
             ``schedule_step``), not only when the orbit follows it (measured in ``lab/NOTES.md``).
+        lateral_at_once: tell the MPC's model (``"newton"`` schedule) the estimate's component across
+            the reference's heading at once (by at most ``schedule_step``), the component along it
+            only when the orbit follows it: a crosswind yaws the vehicle within a period or two
+            (the reference variant's unstable yaw-rate mode), a wind along the heading is met by the
+            orbit (``docs/expert.md``).
+        fallback_solver: when a full solve is not accepted and its cost is above ``fallback_cost``,
+            solve the same problem again from that solution with this solver (``"snopt"``,
+            ``"ipopt"``; None: never) and keep the lower cost: far from the orbit the Gauss-Newton
+            SQP stops without a descent step where SNOPT still moves (``lab/NOTES.md``).
+        fallback_cost: the solve cost above which the fallback solver is tried (> 0).
     """
 
     estimate: bool = True
@@ -82,8 +95,15 @@ class OffsetFreeConfig:
     max_turn_deg: float = 0.0
     steady_tolerance: float = 0.05
     model_at_once: bool = False
+    lateral_at_once: bool = True
+    fallback_solver: str | None = "snopt"
+    fallback_cost: float = 10.0
 
     def __post_init__(self) -> None:
+        if self.fallback_solver is not None and self.fallback_solver not in ("snopt", "ipopt"):
+            raise ValueError(f"offset-free fallback_solver must be 'snopt', 'ipopt' or None, got {self.fallback_solver!r}")
+        if not (self.fallback_cost > 0.0):
+            raise ValueError(f"offset-free fallback_cost must be positive, got {self.fallback_cost!r}")
         if not (self.steady_tolerance > 0.0):
             raise ValueError(f"offset-free steady_tolerance must be a positive speed [m/s], got {self.steady_tolerance!r}")
         if not (np.isfinite(self.max_turn_deg) and 0.0 <= self.max_turn_deg <= 180.0):
@@ -242,11 +262,16 @@ class CommandedSolver:
     """The expert's MPC step on a scheduled orbit: one :class:`MPCProblem` per (orbit, model wind),
     the solve from the state in the frame translated to the reference point, warm-started from the
     last period's solution shifted by a period (its nodes and integrals only on the same orbit).
-    ``memory`` ``(guess, key)`` is what one period hands the next (None at the start)."""
+    ``memory`` ``(guess, key)`` is what one period hands the next (None at the start). A solve that
+    fails the acceptance test with a cost of ``fallback_cost`` or more is solved again by
+    ``fallback_solver`` (``"snopt"``/``"ipopt"``; None: never) from the first solve's point, and the
+    cheaper of the two is kept (:class:`OffsetFreeConfig`)."""
 
-    def __init__(self, config: MPCConfig) -> None:
+    def __init__(self, config: MPCConfig, *, fallback_solver: str | None = None, fallback_cost: float = 10.0) -> None:
         self.config = config
+        self.fallback_solver, self.fallback_cost = fallback_solver, float(fallback_cost)
         self.problems: dict[tuple, MPCProblem] = {}
+        self.fallbacks: dict[tuple, MPCProblem] = {}
 
     def problem(self, orbit: HoverOrbit, model_wind: np.ndarray) -> tuple[tuple, MPCProblem]:
         """``(key, problem)`` of the orbit tracked with the MPC's model in ``model_wind`` [m/s]."""
@@ -265,7 +290,21 @@ class CommandedSolver:
         sol = p.solve(X_translated, rng=rng, t0=0.0, first_period=first_period,
                       guess_slopes=None if guess is None else guess[0], guess_nodes=guess[1] if same else None,
                       guess_integrals=guess[2] if same else None)
+        if self.fallback_solver is not None and not sol.accepted and not sol.cost < self.fallback_cost:
+            sol = self._fallback(key, p, X_translated, sol, rng=rng, first_period=first_period)
         return sol, (p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals))), key)
+
+    def _fallback(self, key: tuple, p: MPCProblem, X_translated: np.ndarray, sol: MPCSolution, *,
+                  rng: np.random.Generator, first_period: bool) -> MPCSolution:
+        if key not in self.fallbacks:
+            self.fallbacks[key] = MPCProblem(p.orbit, replace(self.config, solver=self.fallback_solver, attempts=1,
+                                                              sqp_warm_start_iterations=0), model=p.model)
+        finite = np.all(np.isfinite(sol.slopes)) and np.all(np.isfinite(sol.nodes))
+        again = self.fallbacks[key].solve(X_translated, rng=rng, t0=0.0, first_period=first_period,
+                                          guess_slopes=sol.slopes if finite else None,
+                                          guess_nodes=sol.nodes if finite else None,
+                                          guess_integrals=sol.integrals if finite else None)
+        return again if again.accepted or again.cost < sol.cost else sol
 
 
 @dataclass(frozen=True, eq=False)
@@ -280,6 +319,8 @@ class OffsetFreeRun:
         position_errors: (P + 1,) ``|x - r|`` [m] at the period starts.
         wind_estimates: (P + 1, 3) the estimate ``w_hat`` [m/s] at each period start.
         scheduled_winds: (P, 3) the wind of the orbit tracked in each period [m/s].
+        model_winds: (P, 3) the steady wind the MPC's prediction model was given in each period [m/s]
+            (the orbit's wind, or more: ``lateral_at_once``, ``model_at_once``).
         solutions: the P :class:`MPCSolution`.
         diverged: the applied simulation diverged (the run stops there).
     """
@@ -290,6 +331,7 @@ class OffsetFreeRun:
     position_errors: np.ndarray
     wind_estimates: np.ndarray
     scheduled_winds: np.ndarray
+    model_winds: np.ndarray
     solutions: tuple[MPCSolution, ...] = field(default_factory=tuple)
     diverged: bool = False
 
@@ -338,11 +380,12 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
         raise ValueError("the offset-free expert re-plans on a changing orbit: it needs MPCConfig(mode='full')")
     r = shipped_orbit(start_orbit_name(start)).X0[0:3].copy()
     w_hat, w_s, w_told = np.zeros(3), np.zeros(3), np.zeros(3)
+    w_told_across = 0.0  # the lateral_at_once model's wind across the heading [m/s]
     field_ = disturbance.wind_field()
-    solver = CommandedSolver(config)
+    solver = CommandedSolver(config, fallback_solver=of.fallback_solver, fallback_cost=of.fallback_cost)
     newton = NewtonSchedule(start) if of.schedule == "newton" else None
     heading = 0.0
-    starts, refs, errs, ests, sched, sols = [X], [r.copy()], [], [w_hat.copy()], [], []
+    starts, refs, errs, ests, sched, told_winds, sols = [X], [r.copy()], [], [w_hat.copy()], [], [], []
     memory = None
     diverged = False
     t = 0.0
@@ -355,10 +398,17 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
                 w_s = w_s + np.clip(horizontal - w_s, -of.schedule_step, of.schedule_step)
             if not of.model_at_once:
                 w_told = w_s
+                if of.lateral_at_once and newton is not None:
+                    across = np.array([-np.sin(heading), np.cos(heading), 0.0])
+                    lateral = w_told_across + np.clip(float(horizontal @ across) - w_told_across,
+                                                      -of.schedule_step, of.schedule_step)
+                    w_told = w_s + (lateral - float(w_s @ across)) * across
+                    w_told_across = lateral
         w_sched = w_s if of.estimate else np.zeros(3)
         orbit, told, heading = commanded_orbit(start, newton, v, w_sched, w_told, heading, of)
         key, p = solver.problem(orbit, told)
         sched.append(orbit.wind.copy())
+        told_winds.append(np.array(told, dtype=float))
         Xr = translated_state(X, r)
         errs.append(float(weighted_error_norm(Xr, orbit.X0, weights=p.weights)))
         sol, memory = solver.solve(key, Xr, rng=rng, first_period=(P == 0), memory=memory)
@@ -390,5 +440,6 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
     starts_a, refs_a = np.asarray(starts), np.asarray(refs)
     return OffsetFreeRun(period_start_states=starts_a, reference_points=refs_a, period_errors=np.asarray(errs),
                          position_errors=np.linalg.norm(starts_a[:, 0:3] - refs_a, axis=1),
-                         wind_estimates=np.asarray(ests), scheduled_winds=np.asarray(sched), solutions=tuple(sols),
+                         wind_estimates=np.asarray(ests), scheduled_winds=np.asarray(sched),
+                         model_winds=np.asarray(told_winds).reshape(-1, 3), solutions=tuple(sols),
                          diverged=diverged)
