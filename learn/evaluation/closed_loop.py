@@ -4,14 +4,18 @@ Each period ``k`` (time ``t = kT``), every run still alive goes through the core
 period, :func:`fwuav_drake.closed_loop_period.advance_period`:
 
 1. the policy sees the normalised error ``e = tracking_error(X_meas, X_d) / PV`` of the measured
-   state (the true state, or ``X (+) noise``) against the orbit's phase-0 state ``X_d`` (or the
-   measured state itself for a policy with ``wants_state = True``);
+   state (the true state, or ``X (+) noise``) against the orbit's desired state at the period start,
+   ``X_d(kT) = orbit.desired_state(kT)``: its phase-0 state, the position advanced by ``v kT`` on a
+   moving orbit (a hover's is its phase-0 state at every period), or the measured state itself for a
+   policy with ``wants_state = True``;
 2. its 60 slopes are post-processed exactly as the Drake ``PeriodicPolicyController`` does
    (:func:`fwuav_drake.slope_policies.postprocess_slopes`: zero-sum projection and the bound
    ``|slope| <= 0.5 f``, both switchable) and integrated over one period with the carried deviation ``Delta``
    (100 Crouch-Grossman steps by default, :func:`fwuav_drake.integrators.integrate`);
 3. ``Delta <- Delta + (T/10) sum_s slope_s`` (zero up to round-off with the projection);
-4. ``e_i(k+1) = ||X((k+1)T) - X_d||_W`` is recorded.
+4. ``e_i(k+1) = ||X((k+1)T) - X_d((k+1)T)||_W`` is recorded: the translation ``v t`` of a moving
+   orbit is removed by the advancing desired state, so ``b``, ``t_T`` and the envelope follow the
+   same rule on every orbit of a family.
 
 Whole evaluation sets (chunks, worker processes, resume) are :mod:`.runner`'s; one recorded run is
 :mod:`.trajectory`'s.
@@ -174,7 +178,8 @@ def evaluate_batch(
         policy: (b,12) normalised errors -> (b,60) slopes [rad/s]; called once per period with the
             rows still alive (a policy with a ``controller_state`` gets ``[e, z]``, its state ``z``
             carried per run, :func:`fwuav_drake.slope_policies.policy_state`).
-        orbit: the reference orbit (``X_d`` = its phase-0 state, ``PV`` = its scales).
+        orbit: the reference orbit (``X_d(kT)`` = :meth:`~fwuav_drake.orbit.HoverOrbit.desired_state`,
+            its phase-0 state with the position advanced at its velocity; ``PV`` = its scales).
         X0: initial states (B,18).
         config: closed-loop settings.
         model: the plant (default ``orbit.model()``; a disturbed plant from
@@ -236,8 +241,8 @@ def evaluate_batch(
             if alive.size == 0:
                 break
             seeds = None if run_seeds is None else [run_seeds[i] for i in alive]
-            out = advance_period(model, X[alive], delta[alive], period_index=k, settings=settings, reference_state=Xd,
-                                 scales=pv, policy=policy, noise_seeds=seeds,
+            out = advance_period(model, X[alive], delta[alive], period_index=k, settings=settings, orbit=orbit,
+                                 policy=policy, noise_seeds=seeds,
                                  state=None if z_state is None else z_state[alive])  # fmt: skip
             status[alive] = out.status
             ended = out.status != OK
