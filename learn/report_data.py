@@ -37,7 +37,7 @@ import numpy as np
 from fwuav_drake.fileio import atomic_write_bytes, atomic_write_text, json_ready, read_json_object
 
 __all__ = ["ReportData", "compile_report_data", "method_entry_from_policy", "save_report_data", "load_report_data", "REPORT_DATA_DIR",
-           "REPORT_DATA_FORMAT"]
+           "REPORT_DATA_FORMAT", "save_error_statistics", "load_error_statistics"]
 
 REPORT_DATA_FORMAT = "fwuav-report-data"
 REPORT_DATA_VERSION = 1
@@ -334,6 +334,19 @@ def _arrays(d: Path, name: Any) -> dict[str, np.ndarray]:
         raise FileNotFoundError(f"report data file {f} is missing") from None
     except Exception as err:  # a truncated zip, a pickled array, a foreign file
         raise ValueError(f"report data file {f} is unreadable or corrupt ({type(err).__name__})") from None
+
+
+def save_error_statistics(path: str | os.PathLike[str], stats: Any) -> None:
+    """Write one :class:`learn.evaluation.metrics.ErrorStatistics` to ``path`` (compressed, exact, atomic),
+    in the layout of a report row's file (its threshold is the caller's to keep)."""
+    _savez(Path(path), _statistics_arrays(stats))
+
+
+def load_error_statistics(directory: str | os.PathLike[str], name: str, threshold: float | None) -> Any:
+    """The :class:`~learn.evaluation.metrics.ErrorStatistics` that :func:`save_error_statistics` wrote
+    to the file ``name`` of ``directory`` (marked with ``threshold``); ``ValueError`` (one line) for a
+    name that is not a plain file name there, a symbolic link, or an unreadable or corrupt file."""
+    return _statistics_from(_arrays(Path(directory), name), threshold)
 
 
 def _report_data_from(d: Path, meta: dict[str, Any]) -> ReportData:

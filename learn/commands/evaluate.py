@@ -21,10 +21,11 @@ import numpy as np
 from fwuav_drake.executors import add_scheduler_args, check_scheduler_args
 from fwuav_drake.fileio import strict_json
 from fwuav_drake.orbit import shipped_orbit_name
-from fwuav_drake.validation import float_flag, int_flag, npz_out_path, seed_flag
+from fwuav_drake.validation import float_flag, int_flag, npz_out_path, seed_flag, vector3_flag
 
 from .disturbance_flags import add_disturbance_args, disturbance_from_args
 from .evaluate_proxy import register_proxy
+from .evaluate_envelope import register_envelope
 from .evaluate_robustness import register_robustness
 
 
@@ -41,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--variant", choices=("reference", "consistent"), default=None,
                        help="model variant: checks a checkpoint's; picks the default orbit when neither --orbit "
                             "nor a checkpoint is given (default consistent)")
+        q.add_argument("--velocity", type=vector3_flag(), default=None, metavar="VX,VY,VZ",
+                       help="fly the member of --variant's shipped orbit families at this mean velocity [m/s] "
+                            "(e.g. 0.5,0,0; 0,0,0 is the hover orbit) instead of --orbit")
         q.add_argument("--n-base", type=int_flag(minimum=1), default=1500,
                        help="base perturbation draws (default 1500, at most 100000)")
         q.add_argument("--ic-seed", type=seed_flag(), default=1, help="seed of the MATLAB-compatible stream (default 1)")
@@ -52,7 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q = esub.add_parser("policy", help="evaluate a policy from the evaluation set")
     orbit_args(q)
     q.add_argument("--policy", required=True,
-                   help="'zero', a learned-policy checkpoint (.pt) or a constant schedule (.npy/.json, 60 slopes)")
+                   help="'zero', 'lqr' (the discrete LQR of the orbit's period map, designed on the orbit flown), "
+                        "a learned-policy checkpoint (.pt) or a constant schedule (.npy/.json, 60 slopes)")
     q.add_argument("--out", required=True, help="result file (.npz); partial chunks go to OUT.parts/")
     q.add_argument("--n-ics", type=int_flag(minimum=1), default=None,
                    help="evaluate only this many kept initial conditions, spread evenly over the set (reduced run; "
@@ -77,6 +82,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     register_proxy(esub, orbit_args)
     register_robustness(esub, orbit_args)
+    register_envelope(esub)
 
     q = esub.add_parser("report", help="figures and the comparison table from saved results")
     q.add_argument("--eval", dest="evals", action="append", default=[], metavar="NAME=RESULT.npz", required=True,
@@ -132,19 +138,35 @@ def run_report(args: argparse.Namespace) -> int:
 
 
 def command_orbit(args: argparse.Namespace, checkpoints: Any = ()) -> Any:
-    """The orbit of an ``evaluate`` command: ``--orbit``; else the shipped orbit the given policy
+    """The orbit of an ``evaluate`` command: ``--velocity`` (the member of ``--variant``'s shipped
+    families flying at it, :func:`fwuav_drake.orbit.shipped_orbit`), or ``--orbit``; else the shipped orbit the given policy
     ``checkpoints`` (``.pt`` paths; other policy specifications are skipped) were trained on, never
     another orbit of their variant (:func:`learn.checkpoints.policy_orbit`); else the default orbit
     of ``--variant`` (consistent)."""
-    from fwuav_drake.orbit import default_orbit, load_orbit
+    from fwuav_drake.orbit import default_orbit, load_orbit, shipped_orbit
     from learn.checkpoints import policy_orbit
 
+    velocity = getattr(args, "velocity", None)
+    if velocity is not None:
+        if args.orbit:
+            raise ValueError("give either --orbit or --velocity (a member of a shipped family), not both")
+        return shipped_orbit(args.variant or "consistent", velocity=velocity)
     if args.orbit:
         return load_orbit(args.orbit)
     pts = [Path(c) for c in checkpoints if Path(c).suffix == ".pt" and Path(c).exists()]
     if pts:
         return policy_orbit(pts, variant=args.variant)
     return default_orbit(args.variant or "consistent")
+
+
+def orbit_label(args: argparse.Namespace, orbit: Any) -> str:
+    """How the command named its orbit: the ``--orbit`` file, a family member by ``--variant`` and
+    ``--velocity`` (``shipped:consistent velocity 0.5,0,0``), or the shipped orbit's name."""
+    if args.orbit:
+        return str(args.orbit)
+    if getattr(args, "velocity", None) is not None:
+        return f"shipped:{args.variant or 'consistent'} velocity {','.join(f'{v:g}' for v in args.velocity)}"
+    return f"shipped:{shipped_orbit_name(orbit.fingerprint())}"
 
 
 def run_ics(args: argparse.Namespace) -> int:
@@ -158,7 +180,7 @@ def run_ics(args: argparse.Namespace) -> int:
         "per_scale": ics.per_scale_counts(),
         "scales": ics.info["scales"],
         "keep_below": ics.info["keep_below"],
-        "orbit": str(args.orbit or f"shipped:{shipped_orbit_name(orbit.fingerprint())}"),
+        "orbit": orbit_label(args, orbit),
         "variant": orbit.variant,
     }))  # fmt: skip
     return 0
@@ -168,6 +190,12 @@ def resolve_policy(spec: str, orbit: Any) -> tuple[Any, dict[str, Any]]:
     """The policy callable and its identity (spec, file hash) for ``spec``."""
     from learn.checkpoints import load_any_policy
 
+    if spec == "lqr":  # the period map's discrete LQR, designed on this orbit
+        from expert.period_map_lqr import period_map_lqr
+
+        policy = period_map_lqr(orbit)
+        return policy, {"spec": "period-map-lqr", **{k: policy.design[k] for k in ("state_weight", "slope_effort",
+                                                                                    "zero_sum")}}
     p = Path(spec)
     ident: dict[str, Any] = {"spec": spec}
     if spec != "zero" and p.exists():
@@ -207,7 +235,7 @@ def run_policy(args: argparse.Namespace) -> int:
                             workers=args.workers, scheduler=args.scheduler, parts_dir=parts, disturbance=disturbance,
                             rng=np.random.default_rng(args.seed), progress=not args.no_progress)  # fmt: skip
     result.metadata["seed"] = args.seed
-    result.metadata["orbit_path"] = str(args.orbit or f"shipped:{shipped_orbit_name(orbit.fingerprint())}")
+    result.metadata["orbit_path"] = orbit_label(args, orbit)
     result.save(out)
     shutil.rmtree(parts, ignore_errors=True)  # the result file now holds every chunk
     summary = summarise_errors(result.errors, frequency=orbit.frequency,
