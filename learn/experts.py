@@ -8,7 +8,8 @@ slopes of that period, ``e_{p+1} ~ A e_p + B u_p`` around the orbit. ``A`` (12x1
 :func:`fwuav_drake.systems.period_map.period_map_jacobians` (exact, by ``AutoDiffXd`` through the
 Drake plant, in the orbit's own coordinates). ``B`` is taken on the zero-sum subspace, so the gain's slopes sum
 to zero per channel; the LQR gain ``K`` solves the discrete Riccati equation with
-``Q = I_12``, ``R = input_weight I_60``. The expert returns ``u = -K e``.
+``Q = I_12``, ``R = input_weight I`` (:func:`expert.period_map_lqr.period_map_lqr`, Drake's
+``DiscreteTimeLinearQuadraticRegulator``, is the one home of the design). The expert returns ``u = -K e``.
 """
 from __future__ import annotations
 
@@ -36,13 +37,6 @@ class LinearFeedbackExpert:
         return -np.atleast_2d(np.asarray(errors, dtype=float)) @ self.gain.T
 
 
-def _zero_sum_basis() -> np.ndarray:
-    """Orthonormal basis (60, 54) of the slopes whose 10 segments sum to zero per channel."""
-    P = np.eye(60) - np.kron(np.ones((10, 10)) / 10, np.eye(6))
-    w, v = np.linalg.eigh(P)
-    return v[:, w > 0.5]
-
-
 def period_map_jacobians(orbit: HoverOrbit, *, model=None, steps_per_period: int | None = None
                          ) -> tuple[np.ndarray, np.ndarray]:
     """``(A (12,12), B (12,60))`` of the period map in normalised errors: those of
@@ -55,13 +49,10 @@ def period_map_jacobians(orbit: HoverOrbit, *, model=None, steps_per_period: int
 
 def lqr_expert(orbit: HoverOrbit, *, model=None, steps_per_period: int | None = None,
                input_weight: float = 1.0) -> LinearFeedbackExpert:
-    """The LQR feedback on the period map (see the module docstring)."""
-    from scipy.linalg import solve_discrete_are
+    """The LQR feedback on the period map (see the module docstring): the gain of its one home,
+    :func:`expert.period_map_lqr.period_map_lqr` (Drake's discrete LQR on the zero-sum slopes), with
+    ``Q = I_12`` and ``R = input_weight I``."""
+    from expert.period_map_lqr import period_map_lqr
 
-    A, B = period_map_jacobians(orbit, model=model, steps_per_period=steps_per_period)
-    Z = _zero_sum_basis()
-    Bz = B @ Z
-    R = input_weight * np.eye(Bz.shape[1])
-    P = solve_discrete_are(A, Bz, np.eye(12), R)
-    Kz = np.linalg.solve(R + Bz.T @ P @ Bz, Bz.T @ P @ A)
-    return LinearFeedbackExpert(Z @ Kz, name="lqr-period-map")
+    lqr = period_map_lqr(orbit, model=model, steps_per_period=steps_per_period, slope_effort=input_weight)
+    return LinearFeedbackExpert(lqr.gain, name="lqr-period-map")

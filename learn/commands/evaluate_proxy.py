@@ -41,11 +41,12 @@ def add_policy_args(q: argparse.ArgumentParser) -> None:
 def load_named_policies(args: argparse.Namespace) -> tuple[dict[str, Path], Any, dict[str, Any]]:
     """``(paths, orbit, policies)`` of :func:`add_policy_args`' flags. With no ``--orbit``: the
     shipped orbit the checkpoints were trained on (one for all), not the variant's default."""
-    from fwuav_drake.orbit import load_orbit
-    from learn.checkpoints import load_policy, policy_orbit
+    from learn.checkpoints import load_policy
+
+    from .evaluate import command_orbit
 
     paths = policy_paths(args)
-    orbit = load_orbit(args.orbit) if args.orbit else policy_orbit(list(paths.values()), variant=args.variant)
+    orbit = command_orbit(args, list(paths.values()))  # --velocity, --orbit, else the checkpoints' orbit
     return paths, orbit, {name: load_policy(p, orbit=orbit, variant=args.variant) for name, p in paths.items()}
 
 

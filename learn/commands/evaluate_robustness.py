@@ -49,12 +49,12 @@ def run_robustness_command(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from fwuav_drake.fileio import atomic_write_text, strict_json
-    from fwuav_drake.orbit import default_orbit, load_orbit
-    from learn.checkpoints import load_policy, policy_orbit
+    from learn.checkpoints import load_policy
     from learn.evaluation import evaluation_initial_conditions
     from learn.evaluation.disturbance_sets import load_disturbance_set
     from learn.evaluation.robustness import RobustnessSettings, robustness_table, run_robustness
 
+    from .evaluate import command_orbit
     from .evaluate_proxy import policy_paths
 
     settings = RobustnessSettings(n_hardest=args.n_hardest, n_spread=args.n_spread, periods=args.periods,
@@ -72,13 +72,9 @@ def run_robustness_command(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix == ".md":
         raise ValueError(f"--out {out}: the JSON result cannot end in .md (the table is written to OUT.md)")
-    # no --orbit: the shipped orbit the checkpoints were trained on (as `evaluate proxy`); the expert alone: the default
-    if args.orbit:
-        orbit = load_orbit(args.orbit)
-    elif paths:
-        orbit = policy_orbit(list(paths.values()), variant=args.variant)
-    else:
-        orbit = default_orbit(args.variant or "consistent")
+    # --velocity or --orbit; else the shipped orbit the checkpoints were trained on (as `evaluate proxy`);
+    # the expert alone: the default
+    orbit = command_orbit(args, list(paths.values()))
     policies = {name: load_policy(p, orbit=orbit, variant=args.variant) for name, p in paths.items()}
     kept = evaluation_initial_conditions(orbit, n_base=args.n_base, seed=args.ic_seed).kept_only()
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731

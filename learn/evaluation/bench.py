@@ -1,7 +1,8 @@
 """``fwuav bench evaluate``: closed-loop evaluator throughput (trajectory-periods per second) by batch
 size, with the backend in use and the NumPy backend in the same process, against one trajectory
 through the Drake Diagram in the same run, and the projected wall time of the full 12291 x 200-period
-evaluation."""
+evaluation; ``fwuav bench evaluate-envelope``: the cost per trajectory-period on forward orbits of
+the shipped family against hover, same process."""
 from __future__ import annotations
 
 import multiprocessing
@@ -135,5 +136,61 @@ def bench_evaluate(args: Any) -> dict[str, Any]:
         out["two_workers_vs_one_process_1024"] = round(speedup, 2)
         # chunks of 2048 (the automatic size for the full run) at the measured pool speed-up
         out["full_run_min_two_workers"] = round(FULL_RUN_TRAJECTORY_PERIODS / (best * speedup) / 60, 1)
+    out["machine"] = machine_info()
+    return out
+
+
+#: The forward orbits timed against hover by ``fwuav bench evaluate-envelope`` [m/s].
+ENVELOPE_BENCH_SPEEDS = (0.5, 1.0)
+#: The issue's target: the cost per trajectory-period on a forward orbit within 20 % of hover's.
+ENVELOPE_COST_TOLERANCE = 0.2
+
+
+def bench_evaluate_envelope(args: Any) -> dict[str, Any]:
+    """The evaluator's cost per trajectory-period on the forward orbits of the shipped family
+    (:data:`ENVELOPE_BENCH_SPEEDS`) against the hover orbit, same process: :func:`evaluate_batch`
+    with the zero policy (projection and clipping on, 100 CG4 steps per period) on a batch of 1024
+    (256 with ``--quick``) small-scale evaluation states of each orbit for 2 periods, the orbits
+    interleaved round by round (3 rounds, 2 with ``--quick``) so that load hits them alike, the best
+    CPU rate of each kept. Also the time of the desired state per period (the only per-period work a
+    moving orbit adds) and each orbit's steps per period."""
+    import os
+
+    from fwuav_drake.orbit import shipped_orbit
+
+    quick = bool(getattr(args, "quick", False))
+    B, rounds, periods = (256, 2, 2) if quick else (1024, 3, 2)
+    variants = (args.variant,) if getattr(args, "variant", None) else ("consistent", "reference")
+    out: dict[str, Any] = {"benchmark": "evaluate-envelope", "policy": "zero (projection and clipping on)", "batch": B,
+                           "periods": periods, "rounds": rounds, "load_average_1min_start": os.getloadavg()[0],
+                           "target": f"forward cost per trajectory-period within {ENVELOPE_COST_TOLERANCE:.0%} of hover's"}
+    policy = ZeroPolicy()
+    cfg = ClosedLoopConfig(periods=periods, divergence_threshold=None)
+    for variant in variants:
+        orbits = {"hover": default_orbit(variant)}
+        orbits |= {f"forward {v:g} m/s": shipped_orbit(variant, velocity=(v, 0.0, 0.0)) for v in ENVELOPE_BENCH_SPEEDS}
+        states = {k: _states(o, B) for k, o in orbits.items()}
+        models = {k: o.model() for k, o in orbits.items()}
+        for k, o in orbits.items():  # warm-up
+            evaluate_batch(policy, o, states[k][:8], ClosedLoopConfig(periods=1), model=models[k])
+        cpu: dict[str, list[float]] = {k: [] for k in orbits}
+        for _ in range(rounds):
+            for k, o in orbits.items():
+                cpu[k].append(_rate(lambda: evaluate_batch(policy, o, states[k], cfg, model=models[k]), B * periods)[2])
+        row: dict[str, Any] = {}
+        for k, o in orbits.items():
+            t0 = time.perf_counter()
+            for p in range(200):
+                o.desired_state(p * o.period)
+            row[k] = {"trajectory_periods_per_cpu_s": round(max(cpu[k]), 1), "all_rounds": [round(c, 1) for c in cpu[k]],
+                      "steps_per_period": o.steps_per_period, "frequency_hz": round(o.frequency, 4),
+                      "desired_state_us_per_period": round((time.perf_counter() - t0) / 200 * 1e6, 2)}
+        for k in orbits:
+            if k != "hover":
+                ratio = row["hover"]["trajectory_periods_per_cpu_s"] / row[k]["trajectory_periods_per_cpu_s"]
+                row[k]["cost_ratio_over_hover"] = round(ratio, 3)
+                row[k]["within_target"] = abs(ratio - 1.0) <= ENVELOPE_COST_TOLERANCE
+        out[variant] = row
+    out["load_average_1min_end"] = os.getloadavg()[0]
     out["machine"] = machine_info()
     return out
