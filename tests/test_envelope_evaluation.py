@@ -136,21 +136,19 @@ def test_evaluate_policy_flies_a_family_member_by_its_velocity(tmp_path, capsys)
     (["--velocity", "nan,0,0"], "three finite numbers"),
 ])
 def test_evaluate_refuses_a_velocity_that_names_no_member(argv, message, tmp_path, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(["evaluate", "ics", "--variant", "consistent", *argv])
-    assert exc.value.code == 2
-    assert message in capsys.readouterr().err
+    assert main(["evaluate", "ics", "--variant", "consistent", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
 
 
 def test_a_hover_checkpoint_is_refused_on_a_forward_orbit(tmp_path, capsys):
     policy = Path(__file__).resolve().parents[1] / "data/policies/consistent/smooth-expert/train-coil/policy.pt"
     if not policy.exists():
         pytest.skip("no committed consistent COIL policy")
-    with pytest.raises(SystemExit) as exc:
-        main(["evaluate", "policy", "--policy", str(policy), "--velocity", "0.5,0,0", "--n-ics", "2", "--periods", "1",
-              "--out", str(tmp_path / "r.npz"), "--no-progress"])
-    assert exc.value.code == 2
+    assert main(["evaluate", "policy", "--policy", str(policy), "--velocity", "0.5,0,0", "--n-ics", "2",
+                 "--periods", "1", "--out", str(tmp_path / "r.npz"), "--no-progress"]) == 2
     assert "another orbit" in capsys.readouterr().err
+    assert not (tmp_path / "r.npz").exists()
 
 
 def test_the_envelope_study_reuses_verified_cells_and_reports_from_its_data(tmp_path, capsys, monkeypatch):
