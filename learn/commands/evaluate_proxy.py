@@ -43,7 +43,7 @@ def load_named_policies(args: argparse.Namespace) -> tuple[dict[str, Path], Any,
     shipped orbit the checkpoints were trained on (one for all), not the variant's default."""
     from learn.checkpoints import load_policy
 
-    from .evaluate import command_orbit
+    from .evaluation_orbit import command_orbit
 
     paths = policy_paths(args)
     orbit = command_orbit(args, list(paths.values()))  # --velocity, --orbit, else the checkpoints' orbit

@@ -54,7 +54,7 @@ def run_robustness_command(args: argparse.Namespace) -> int:
     from learn.evaluation.disturbance_sets import load_disturbance_set
     from learn.evaluation.robustness import RobustnessSettings, robustness_table, run_robustness
 
-    from .evaluate import command_orbit
+    from .evaluation_orbit import command_orbit
     from .evaluate_proxy import policy_paths
 
     settings = RobustnessSettings(n_hardest=args.n_hardest, n_spread=args.n_spread, periods=args.periods,

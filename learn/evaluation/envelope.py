@@ -192,7 +192,7 @@ def envelope_report(meta: Mapping[str, Any]) -> str:
         for r in (r for r in meta["rows"] if r["test"] == t["name"]):
             head = f"| {r['speed']:g} | {r['frequency']:.4g} | {r['controller']} |"
             if r["statistics"] is None:
-                lines.append(head + f" not run: {r['refused']} |" + " |" * (len(TABLE_COLUMNS) - 4))
+                lines.append(head + " not run (below) |" + " |" * (len(TABLE_COLUMNS) - 4))
                 continue
             st = r["statistics"]
             m = summarise_statistics(st, frequency=r["frequency"])
@@ -205,6 +205,15 @@ def envelope_report(meta: Mapping[str, Any]) -> str:
                 _g(env.get("e0")), _g(env.get("gamma_per_period")), _g(m["final_error"]["median"]),
                 _g(m["worst_case_final"])]) + " |")
         lines.append("")
+    refused: dict[tuple[str, str], list[str]] = {}
+    for r in meta["rows"]:
+        if r["statistics"] is None:
+            speeds = refused.setdefault((r["controller"], r["refused"]), [])
+            if f"{r['speed']:g}" not in speeds:
+                speeds.append(f"{r['speed']:g}")
+    if refused:
+        lines += ["## Not run", ""]
+        lines += [f"- `{name}` at {', '.join(v)} m/s: {why}" for (name, why), v in refused.items()] + [""]
     return "\n".join(lines)
 
 
