@@ -9,6 +9,8 @@
 * measurement noise on the policy input: :mod:`fwuav_drake.measurement_noise` (re-exported here).
 * one closed-loop period: :mod:`fwuav_drake.closed_loop_period` (the evaluator's loop calls it).
 * :mod:`.control`: policies (zero, linear); the slope post-processing is :mod:`fwuav_drake.slope_policies`'.
+* :mod:`.envelope`: the envelope study's orbits, tests, compact data and report (its stages:
+  :mod:`learn.pipeline.envelope_study`).
 """
 from fwuav_drake.measurement_noise import MeasurementNoise
 
