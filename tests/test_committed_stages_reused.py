@@ -59,4 +59,4 @@ def test_the_committed_training_stages_are_reused_by_a_copy_at_another_path(tmp_
         p._orthogonality_stage = lambda *a, **k: {}
         p._share_labels = lambda *a, **k: None
         p.run()
-    assert len(checked) == 28 and all(checked.values()), {k: v for k, v in checked.items() if not v}
+    assert len(checked) == 30 and all(checked.values()), {k: v for k, v in checked.items() if not v}

@@ -77,9 +77,21 @@ def _recipe_of_row(name: str) -> str:
     return name[name.index("(") + 1:-1] if name.endswith(")") and "(" in name else "paper"
 
 
+def _settings(config: PipelineConfig) -> dict[str, Any]:
+    """The run's settings with the data directory as the pipeline resolves it: none given is the
+    project's ``data/expert`` (:func:`learn.pipeline.training_data.expert_data_dir`)."""
+    from learn.demonstrations import project_path, resolve_project_path
+
+    from .training_data import REPO_DATA
+
+    d = config.to_dict()
+    d["data_dir"] = project_path(REPO_DATA if d.get("data_dir") is None else resolve_project_path(d["data_dir"]))
+    return d
+
+
 def _check_same_run(base: PipelineConfig, added: PipelineConfig, base_stages: Mapping[str, Any],
                     added_stages: Mapping[str, Any], where: tuple[Path, Path]) -> None:
-    a, b = base.to_dict(), added.to_dict()
+    a, b = _settings(base), _settings(added)
     keys = (set(a) | set(b)) - set(MERGE_IGNORED_SETTINGS)
     differ = sorted(k for k in keys if a.get(k) != b.get(k))
     if differ:
