@@ -64,8 +64,9 @@ class _PeriodicPolicyControllerBody:
             (:func:`~fwuav_drake.closed_loop_period.state_in_orbit_frame`); a hover is unchanged.
         period: the plant's flapping period ``T`` [s], the decision clock (once per stroke);
             steps_per_period: the plant's steps per period.
-        steps_per_event: the plant's steps per event (1, or ``K / 10``: the decision is then checked
-            once per control segment instead of once per step).
+        steps_per_event: the plant's steps per event (1, ``K / 10`` or ``K``: the decision is then
+            checked once per control segment, or made at every event, once per period, instead of
+            once per step).
         zero_sum_projection: project the slopes onto per-channel zero sum before applying.
         clip_slopes: clip the applied slopes to ``|slope| <= slope_bound``.
         slope_bound: [rad/s]; ``0.5 f`` by default.
