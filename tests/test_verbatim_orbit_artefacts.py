@@ -16,8 +16,9 @@ DATA = ROOT / "data" / "expert" / "reference-verbatim-orbit"
 POLICIES = ROOT / "data" / "policies" / "reference" / "paper-verbatim-orbit"
 CG4_FILE = str(shipped_orbit_path("reference-cg4"))
 
-#: Spectral radius of the closed-loop period map at X_d, docs/learning.md ("reference (verbatim orbit)" row).
-DOCUMENTED_RADIUS = {"bc": 5.75, "dagger": 0.78, "dart": 7.54, "coil": 5.83}
+#: Spectral radius of the closed-loop period map at X_d, lab/NOTES.md ("reference (verbatim orbit)" row;
+#: Richardson differences at 1e-4 PV, below the lift-switch scale).
+DOCUMENTED_RADIUS = {"bc": 5.64, "dagger": 1.15, "dart": 7.44, "coil": 5.66}
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +39,7 @@ def _one_line_error(capsys, argv: list[str]) -> str:
 
 def test_policies_fly_their_stored_orbit_and_reproduce_the_documented_local_stability(verbatim):
     """Picked without an orbit, each policy's orbit is the verbatim one; on it the closed loop's
-    spectral radius at X_d is the documented value (on reference-cg4 BC's would be 5.79, DAgger's
-    0.72), and COIL (f(0) = 0) leaves X_d by exactly the verbatim orbit's own drift, 0.0149."""
+    spectral radius at X_d is the documented value, and COIL (f(0) = 0) leaves X_d by exactly the verbatim orbit's own drift, 0.0149."""
     from learn.checkpoints import load_policy, policy_orbit
     from learn.evaluation.local_stability import closed_loop_stability
 

@@ -48,10 +48,15 @@ def closed_loop_period_map(policy: SlopePolicy, orbit: HoverOrbit, config: Close
 
 
 def closed_loop_stability(policy: SlopePolicy, orbit: HoverOrbit, *, config: ClosedLoopConfig = ClosedLoopConfig(),
-                          rel_step: float = 4e-3) -> dict[str, Any]:
+                          rel_step: float = 1e-4) -> dict[str, Any]:
     """Multipliers of the closed-loop period map at ``X_d`` (JSON-ready).
 
-    Returns the moduli sorted by decreasing size (and those of the 4x smaller check step), the
+    The map is differenced by the one home (:func:`expert.floquet.monodromy_matrix` with
+    ``period_map``: Richardson-extrapolated central differences at ``rel_step * PV`` and half, the
+    check at 4x smaller steps); the default ``1e-4`` lies below the reference variant's lift-switch
+    scale, where steps of ``4e-3`` straddle switches and miss the radius by up to 50 %.
+
+    Returns the moduli sorted by decreasing size (and those of the check step), the
     spectral radius, whether ``X_d`` is locally attracting (radius < 1), and ``offset``: the weighted
     error after one closed-loop period from exactly ``X_d`` (zero for a policy with ``f(0) = 0`` on a
     periodic orbit).
