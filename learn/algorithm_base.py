@@ -93,6 +93,13 @@ class LearnerBase:
 
     def _policy(self, net: CascadeForwardNet, demos: Demonstrations, history: History) -> LearnedPolicy:
         meta = demos.metadata
+        if meta.get("envelope") is not None:  # a conditioned set: the policy takes the flight condition too
+            from .conditioned_policy import ConditionedPolicy
+            from .flight_condition import FlightEnvelope
+
+            return ConditionedPolicy(net, envelope=FlightEnvelope.from_dict(meta["envelope"]), algorithm=self.name,
+                                     hyperparameters=self.hyperparameters(), dataset_fingerprint=demos.fingerprint,
+                                     history=history.to_dict())
         return LearnedPolicy(net, scales=meta.get("scales"), variant=meta.get("variant"), orbit=meta.get("orbit"),
                       algorithm=self.name, hyperparameters=self.hyperparameters(),
                       dataset_fingerprint=demos.fingerprint, history=history.to_dict(),

@@ -1,7 +1,8 @@
 """Checkpoint kinds that other packages add: a policy with a controller state.
 
-``learn`` itself writes two kinds of checkpoint (:mod:`learn.checkpoints`): ``network`` (one
-state-feedback network, the paper's) and ``ensemble``. A policy that carries a controller state
+``learn`` itself writes three kinds of checkpoint (:mod:`learn.checkpoints`): ``network`` (one
+state-feedback network, the paper's), ``ensemble`` and ``conditioned`` (a network that also takes
+the flight condition, :mod:`learn.conditioned_policy`). A policy that carries a controller state
 (the core's hook, :func:`fwuav_drake.slope_policies.policy_state`) is a third kind that ``learn``
 does not define: a package above it registers the state's class under the entry point group
 :data:`ENTRY_POINT_GROUP` (``pyproject.toml``; the name is the kind), the way the command line
@@ -28,7 +29,7 @@ __all__ = ["ENTRY_POINT_GROUP", "state_kinds", "state_kind", "state_kind_of", "s
 #: The entry point group of the controller-state kinds (``name = "package.module:Class"``).
 ENTRY_POINT_GROUP = "fwuav.policy_kinds"
 #: The kinds ``learn`` writes itself.
-BUILTIN_KINDS = ("network", "ensemble")
+BUILTIN_KINDS = ("network", "ensemble", "conditioned")
 _REQUIRED = ("kind", "record_key", "to_dict", "from_dict", "size", "initial", "update", "policy_input")
 
 

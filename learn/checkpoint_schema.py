@@ -22,7 +22,8 @@ import torch
 __all__ = ["check_fields", "check_content", "metadata_checksum"]
 
 #: the fields stored as JSON text, and the JSON kinds each may hold
-_JSON_FIELDS = {"orbit": (dict, type(None)), "hyperparameters": (dict,), "history": (dict, list, type(None))}
+_JSON_FIELDS = {"orbit": (dict, type(None)), "hyperparameters": (dict,), "history": (dict, list, type(None)),
+                "envelope": (dict,)}
 _TEXT_OR_NONE = ("variant", "dataset_fingerprint", "package_version")
 _NOT_METADATA = ("state_dict", "checksum", "metadata_checksum")
 

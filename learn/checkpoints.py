@@ -17,6 +17,10 @@ An ensemble policy (:mod:`learn.ensemble`, the mean of several networks) is the 
 ``format_version: 3`` and ``ensemble_members: N``, its ``state_dict`` the members' weights
 (``members.<i>.<name>``), ``architecture`` the members' one.
 
+A conditioned policy (:mod:`learn.conditioned_policy`: errors plus the flight condition) is the
+kind ``"conditioned"`` (version 4): ``orbit`` null and an ``envelope`` field (JSON text of its
+:class:`~learn.flight_condition.FlightEnvelope`) instead; its network has 18 inputs.
+
 Since ``format_version: 4`` the version says only the file's layout and a ``kind`` field says what
 the policy is (``"network"``, ``"ensemble"`` or a registered kind, :func:`policy_kinds`); a file of
 versions 1-3 (every committed checkpoint made before it) is read with the kind its version meant,
@@ -81,10 +85,12 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
     sd = {k: v.detach().clone() for k, v in policy.network.state_dict().items()}
     members = policy.ensemble_members
     state = policy.controller_state
+    envelope = getattr(policy, "envelope", None)
     payload = {
         "format": POLICY_FORMAT,
         "format_version": POLICY_FORMAT_VERSION,
-        "kind": "ensemble" if members > 1 else ("network" if state is None else state_kind_of(state).kind),
+        "kind": "ensemble" if members > 1 else ("conditioned" if envelope is not None else
+                                                ("network" if state is None else state_kind_of(state).kind)),
         "state_dict": sd,
         "architecture": policy.network.architecture.to_dict(),
         "algorithm": policy.algorithm,
@@ -99,6 +105,8 @@ def save_policy(policy: LearnedPolicy, path: str | os.PathLike[str]) -> Path:
     }
     if state is not None:
         payload[state.record_key] = json.dumps(state.to_dict())
+    if envelope is not None:
+        payload["envelope"] = json.dumps(envelope.to_dict())
     if members > 1:
         payload["ensemble_members"] = members
     payload["metadata_checksum"] = metadata_checksum(payload)  # last: it covers every other field
@@ -130,10 +138,13 @@ def _read(path: Path) -> dict[str, Any]:
         key = state_kind(kind, what=f"policy file {path}").record_key
         if key not in payload:
             raise ValueError(f"policy file {path} is incomplete: a checkpoint of kind {kind!r} without its {key}")
+    if (kind == "conditioned") != ("envelope" in payload):
+        raise ValueError(f"policy file {path} is {'incomplete' if kind == 'conditioned' else 'corrupt'}: "
+                         f"{'a conditioned checkpoint without its envelope' if kind == 'conditioned' else f'an envelope in a {kind} checkpoint'}")
     if kind != "ensemble" and "ensemble_members" in payload:
         raise ValueError(f"policy file {path} is corrupt: ensemble_members in a {kind} checkpoint")
     foreign = [cls.record_key for other, cls in state_kinds().items() if other != kind and cls.record_key in payload]
-    if kind == "network" and foreign:
+    if kind in ("network", "conditioned") and foreign:
         raise ValueError(f"policy file {path} is corrupt: {', '.join(foreign)} in a {kind} checkpoint")
     if kind == "ensemble":
         n = payload.get("ensemble_members")
@@ -189,6 +200,7 @@ def _metadata(payload: dict[str, Any]) -> dict[str, Any]:
         "orbit": json.loads(payload["orbit"]),
         "scales": payload["scales"],
         **({key: json.loads(payload[key])} if (key := _state_key(payload)) else {}),
+        **({"envelope": json.loads(payload["envelope"])} if "envelope" in payload else {}),
         "hyperparameters": json.loads(payload.get("hyperparameters", "{}")),
         "dataset_fingerprint": payload.get("dataset_fingerprint"),
         "package_version": payload.get("package_version"),
@@ -215,12 +227,16 @@ def check_same_orbit(stored: dict[str, Any] | None, given: dict[str, Any], path:
         raise ValueError(f"{what} {path} belongs to another orbit: {mismatch}")
 
 
-def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str | None = None) -> LearnedPolicy:
+def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str | None = None) -> Any:
     """Read a checkpoint into a :class:`~learn.learned_policy.LearnedPolicy`.
 
     Args:
         path: the ``.pt`` file.
         orbit: a ``HoverOrbit`` (or its fingerprint dict); when given, the policy's orbit must match.
+            A conditioned checkpoint (kind ``"conditioned"``) is then bound to it
+            (:meth:`learn.conditioned_policy.ConditionedPolicy.bound`: the orbit's velocity and wind as
+            the condition), an ordinary 12-input slope policy; the orbit must be inside its envelope.
+            Without ``orbit`` it is the unbound :class:`~learn.conditioned_policy.ConditionedPolicy`.
         variant: when given, the policy's model variant must equal it.
 
     Raises ``ValueError`` naming the problem for a corrupt/truncated file, a foreign format, a
@@ -231,6 +247,8 @@ def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str
     if variant is not None and payload["variant"] != variant:
         raise ValueError(f"policy file {p} was trained for the {payload['variant']!r} model variant, not {variant!r}")
     stored_orbit = json.loads(payload["orbit"])
+    if policy_kind(payload, p) == "conditioned":
+        return _load_conditioned(p, payload, orbit)
     if orbit is not None:
         given = _orbit_fingerprint(orbit)
         if variant is None and given.get("variant") is not None and payload["variant"] not in (None, given["variant"]):
@@ -255,6 +273,31 @@ def load_policy(path: str | os.PathLike[str], *, orbit: Any = None, variant: str
                              algorithm=payload["algorithm"], hyperparameters=meta["hyperparameters"],
                              dataset_fingerprint=payload.get("dataset_fingerprint"), history=meta["history"],
                              controller_state=spec)
+    except ValueError as err:
+        raise ValueError(f"policy file {p}: {err}") from None
+
+
+def _load_conditioned(p: Path, payload: dict[str, Any], orbit: Any) -> Any:
+    """The conditioned policy of a checked payload, bound to ``orbit`` when one is given."""
+    from .conditioned_policy import ConditionedPolicy
+    from .flight_condition import FlightEnvelope
+
+    meta = _metadata(payload)
+    try:
+        envelope = FlightEnvelope.from_dict(meta["envelope"])
+        net = CascadeForwardNet(Architecture.from_dict(payload["architecture"]))
+        net.load_state_dict(payload["state_dict"], strict=True)
+        policy = ConditionedPolicy(net, envelope=envelope, algorithm=payload["algorithm"],
+                                   hyperparameters=meta["hyperparameters"],
+                                   dataset_fingerprint=payload.get("dataset_fingerprint"), history=meta["history"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"policy file {p} is an unusable conditioned policy: {err}") from None
+    if orbit is None:
+        return policy
+    if not hasattr(orbit, "fingerprint"):
+        raise ValueError(f"policy file {p} is a conditioned policy: bind it to an orbit (a HoverOrbit), not a fingerprint")
+    try:
+        return policy.bound(orbit=orbit)
     except ValueError as err:
         raise ValueError(f"policy file {p}: {err}") from None
 

@@ -64,8 +64,8 @@ class Demonstrations:
         z = np.zeros(x.shape[0], bool) if self.is_zero_pair is None else np.asarray(self.is_zero_pair, dtype=bool)
         if z.shape != (x.shape[0],):
             raise ValueError(f"is_zero_pair must have shape ({x.shape[0]},), got {z.shape}")
-        if np.any(x[z]) or np.any(y[z]):
-            raise ValueError("rows marked as zero pairs must have zero inputs and zero targets")
+        if np.any(x[z][:, :width - self.condition_size]) or np.any(y[z]):
+            raise ValueError("rows marked as zero pairs must have zero inputs (but for a flight condition) and zero targets")
         object.__setattr__(self, "inputs", _frozen(x))
         object.__setattr__(self, "targets", _frozen(y))
         object.__setattr__(self, "is_zero_pair", _frozen(z))
@@ -85,10 +85,19 @@ class Demonstrations:
         return state_from_record(record, what="the demonstrations")
 
     @property
+    def condition_size(self) -> int:
+        """Entries of the flight condition after the errors: 6 when the metadata record the ``envelope``
+        of a conditioned set (inputs: the heading-frame features of :mod:`learn.flight_condition`), else 0."""
+        from .flight_condition import CONDITION_SIZE
+
+        return CONDITION_SIZE if self.metadata.get("envelope") is not None else 0
+
+    @property
     def n_inputs(self) -> int:
-        """The input width: 12, or ``12 + n`` with a controller state of ``n`` entries."""
+        """The input width: 12, or ``12 + n`` with a controller state of ``n`` entries, plus the
+        flight condition's entries for a conditioned set."""
         spec = self.controller_state
-        return 12 if spec is None else 12 + spec.size
+        return 12 + self.condition_size + (0 if spec is None else spec.size)
 
     @property
     def n_expert(self) -> int:

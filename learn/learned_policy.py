@@ -44,6 +44,8 @@ class LearnedPolicy:
     """
 
     wants_state = False
+    #: Entries of a flight condition after the errors (0: none; :class:`learn.conditioned_policy.ConditionedPolicy`).
+    condition_size = 0
 
     def __init__(self, network: CascadeForwardNet, *, scales: np.ndarray | None, variant: str | None,
                  orbit: dict[str, Any] | None = None, algorithm: str = "bc",
@@ -59,10 +61,11 @@ class LearnedPolicy:
             state_kind_of(controller_state)  # a kind a checkpoint can say, so a saved policy loads
         self._controller_state = controller_state
         policy_state(self)  # the core's checks of the hook
-        self.n_inputs = 12 if controller_state is None else 12 + int(controller_state.size)
+        self.n_inputs = 12 + self.condition_size + (0 if controller_state is None else int(controller_state.size))
         if network.architecture.n_inputs != self.n_inputs:
             raise ValueError(f"the network has {network.architecture.n_inputs} inputs, the policy needs {self.n_inputs} "
-                             f"({'12 errors' if controller_state is None else f'12 errors + {controller_state.size} state entries'})")
+                             f"({'12 errors' if controller_state is None else f'12 errors + {controller_state.size} state entries'}"
+                             f"{f' + {self.condition_size} condition entries' if self.condition_size else ''})")
         self.network = network.eval()
         self.scales = None if scales is None else np.array(scales, dtype=float)
         if self.scales is not None and (self.scales.shape != (12,) or np.any(self.scales <= 0)):

@@ -19,6 +19,7 @@ from ..integrators import Trajectory
 from ..model import FlappingWingModel
 from ..slope_policies import SlopePolicy, load_slope_policy
 from ..state import validate_state
+from .conditioned_controller import ConditionedPolicyController, condition_size
 from .controller import PeriodicPolicyController, check_policy_belongs
 from .plant import FlappingWingPlant
 from .schedule import SlopeSequenceSource, WingDeviationSchedule
@@ -132,6 +133,11 @@ def build_closed_loop(
             returns the same per-step trajectory.
         **controller_options: passed to :class:`PeriodicPolicyController` (``zero_sum_projection``,
             ``clip_slopes``, ``slope_bound``, ``noise``, ``noise_scale``, ``rng``).
+
+    A policy that takes a condition (``condition_size``, e.g. a conditioned learned policy) gets a
+    :class:`~fwuav_drake.systems.conditioned_controller.ConditionedPolicyController`, whose
+    ``condition`` port is the diagram's input port ``condition`` (fix it in the diagram's context, or
+    wire a source to the controller's port in a diagram of your own).
     """
     if open_loop_slopes is not None and policy not in (None, "zero"):
         raise ValueError("give either a policy or open_loop_slopes, not both")
@@ -170,11 +176,14 @@ def build_closed_loop(
     if policy is not None:
         pol = load_slope_policy(policy) if isinstance(policy, str) else policy
         check_policy_belongs(pol, variant=model.variant, orbit=orbit)  # learned policies record variant and orbit
+        conditioned = condition_size(pol) > 0  # a policy that takes a condition gets its input port
         controller = builder.AddNamedSystem(
-            "controller", PeriodicPolicyController.from_orbit(orbit, policy=pol, steps_per_period=K,
-                                                              period=model.period, steps_per_event=steps_per_event,
-                                                              **controller_options))
+            "controller", (ConditionedPolicyController if conditioned else PeriodicPolicyController).from_orbit(
+                orbit, policy=pol, steps_per_period=K, period=model.period, steps_per_event=steps_per_event,
+                **controller_options))
         builder.Connect(plant.state_output, controller.state_input)
+        if conditioned:
+            builder.ExportInput(controller.condition_input, "condition")
         builder.Connect(controller.slopes_output, schedule.slopes_input)
     else:
         source = builder.AddNamedSystem(
@@ -208,9 +217,13 @@ def simulate_diagram(
     periods: int,
     record_every: int = 1,
     progress: Any = None,
+    condition: Any = None,
 ) -> Trajectory:
     """Run ``closed_loop`` for ``periods`` flapping periods from ``X0`` (18,) (the orbit's ``X0``
     by default) at ``t = 0`` and return the trajectory.
+
+    ``condition``: the value held on the diagram's ``condition`` input port (a controller whose
+    policy takes a condition, :func:`build_closed_loop`); needed exactly when the diagram has that port.
 
     The returned :class:`Trajectory` has ``t`` (N,), ``X`` (N,18), ``delta`` (N,6) sampled every
     ``record_every`` steps (and at the end); ``parameters`` records the model, the engine, the
@@ -236,6 +249,15 @@ def simulate_diagram(
     context = simulator.get_mutable_context()
     context.SetTime(0.0)
     cl.plant.SetState(cl.plant.GetMyContextFromRoot(context), X0)
+    if cl.diagram.HasInputPort("condition") != (condition is not None):
+        raise ValueError("this diagram's controller takes a condition: give condition=" if condition is None else
+                         "condition= is for a diagram whose controller takes a condition; this one has no such port")
+    if condition is not None:
+        port = cl.diagram.GetInputPort("condition")
+        c = np.asarray(condition, dtype=float).reshape(-1)
+        if c.shape != (port.size(),) or not np.all(np.isfinite(c)):
+            raise ValueError(f"condition must be {port.size()} finite numbers, got {np.shape(condition)}")
+        port.FixValue(context, c)
     simulator.Initialize()
     K, h = cl.plant.steps_per_period, cl.plant.time_step
     events_per_period = K // cl.plant.steps_per_event

@@ -21,12 +21,19 @@ __all__ = ["PeriodicPolicyController", "PeriodicPolicyController_", "NOISE_KINDS
 
 def check_policy_belongs(policy: Any, *, variant: str, orbit: Any = None) -> None:
     """Refuse, in one line, a policy recorded for another model variant or orbit than the one it
-    would fly (a learned policy records its ``variant`` and its orbit's fingerprint ``orbit``):
-    the one check of :func:`~fwuav_drake.systems.build_closed_loop` and of the controller."""
+    would fly (a learned policy records its ``variant`` and its orbit's fingerprint ``orbit``, or
+    declares the orbits it flies by ``orbit_refusal(orbit)``: None, or why not, e.g. an orbit outside
+    a conditioned policy's envelope): the one check of :func:`~fwuav_drake.systems.build_closed_loop`
+    and of the controller."""
     trained_for = getattr(policy, "variant", None)
     if isinstance(trained_for, str) and trained_for != variant:
         raise ValueError(f"policy {policy_name(policy)} was trained for the {trained_for!r} model variant, "
                          f"the plant is {variant!r}")
+    refusal = getattr(policy, "orbit_refusal", None)
+    if orbit is not None and callable(refusal):
+        why = refusal(orbit)
+        if why is not None:
+            raise ValueError(f"policy {policy_name(policy)} does not fly the orbit given: {why}")
     stored = getattr(policy, "orbit", None)
     if orbit is not None and isinstance(stored, dict) and stored:
         from ..orbit import describe_orbit_mismatch
