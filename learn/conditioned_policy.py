@@ -118,6 +118,7 @@ class BoundConditionedPolicy:
 
     wants_state = False
     controller_state = None
+    n_inputs = 12
 
     def __init__(self, policy: ConditionedPolicy, *, orbit: Any, wind_estimate: Any = None) -> None:
         if not isinstance(policy, ConditionedPolicy):

@@ -80,7 +80,9 @@ def condition_features(errors: np.ndarray, condition: np.ndarray) -> np.ndarray:
 def orbit_heading(orbit: Any) -> float:
     """The heading [rad] of an orbit: the direction of its phase-0 body ``x`` axis projected on the
     horizontal plane (0 for every shipped orbit not turned, ``turned_orbit`` adds its angle)."""
-    R = np.asarray(orbit.X0[3:12], dtype=float).reshape(3, 3)
+    from fwuav_drake.state import unpack_state
+
+    R = unpack_state(np.asarray(orbit.X0, dtype=float)).R
     return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
@@ -153,11 +155,13 @@ class FlightEnvelope:
         for name, vec in (("wind", orbit.wind), ("wind estimate", c[3:])):
             if np.linalg.norm(vec) > self.wind_max + tol:
                 return f"its {name} {np.linalg.norm(vec):.4g} m/s is beyond the envelope's {self.wind_max:g} m/s"
-        want = float(condition_heading(np.concatenate([orbit.velocity, orbit.wind]))[0])
         have = orbit_heading(orbit)
-        if abs(np.angle(np.exp(1j * (have - want)))) > HEADING_TOLERANCE:
-            return (f"its heading {np.degrees(have):.4g} deg is not its air velocity's direction "
-                    f"{np.degrees(want):.4g} deg (the envelope's orbits fly forward)")
+        for name, cond in (("air velocity", np.concatenate([orbit.velocity, orbit.wind])),
+                           ("condition's air velocity (v - w_hat)", c)):
+            want = float(condition_heading(cond)[0])
+            if abs(np.angle(np.exp(1j * (have - want)))) > HEADING_TOLERANCE:
+                return (f"its heading {np.degrees(have):.4g} deg is not its {name}'s direction "
+                        f"{np.degrees(want):.4g} deg (the envelope's orbits fly forward)")
         return None
 
     def __contains__(self, orbit: Any) -> bool:

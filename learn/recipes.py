@@ -17,6 +17,8 @@ its rows as ``"<method> (<recipe>)"`` next to the paper's ``"<method>"``.
   aggregated data plus the expert pairs of the edge data set (the data set's draws kept inside the
   evaluation region), chosen on held-out draws of initial conditions (``docs/learning.md``, "The
   edge rises screened on held-out draws").
+* ``envelope``: conditioned policies across the flight envelope (:data:`ENVELOPE`; trained by
+  :mod:`learn.envelope_training`, not by the pipeline).
 * ``lead-head``: ``smooth-ensemble-edge``'s COIL completed by a second 20-member COIL fitted to the
   slopes' component along the leading consequence direction of the orbit (:mod:`learn.lead_direction`);
   it builds on that recipe's trained COIL and trains and reports COIL only (``docs/learning.md``, "A
@@ -36,7 +38,7 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-__all__ = ["Recipe", "RECIPES", "PAPER", "SMOOTH_EXPERT", "SMOOTH_ENSEMBLE", "SMOOTH_ENSEMBLE_EDGE", "LEAD_HEAD",
+__all__ = ["Recipe", "RECIPES", "PAPER", "SMOOTH_EXPERT", "SMOOTH_ENSEMBLE", "SMOOTH_ENSEMBLE_EDGE", "LEAD_HEAD", "ENVELOPE",
            "register_recipe", "COIL_DATA_SOURCES", "COIL_DATA_STAGES", "EDGE_MAX_INITIAL_ERROR", "get_recipe", "parse_recipe_names", "governed_mpc_fields",
            "DATASET_SETTINGS", "check_dataset_recipe", "check_edge_dataset", "record_recipe"]
 
@@ -84,6 +86,8 @@ class Recipe:
     coil_data: tuple[str, ...] = ()
     lead_head: bool = False
     builds_on: str | None = None
+    envelope: tuple[tuple[float, int], ...] = ()
+    wind_max: float = 0.0
 
     def __post_init__(self) -> None:
         from expert.mpc import MPCConfig
@@ -106,6 +110,13 @@ class Recipe:
                              f"{', '.join(COIL_DATA_SOURCES)}")
         if not isinstance(self.lead_head, bool):
             raise ValueError(f"recipe {self.name!r}: lead_head must be True or False, got {self.lead_head!r}")
+        speeds = [a for a, _ in self.envelope]
+        if self.envelope and (speeds != sorted(set(speeds)) or not all(a > 0 and isinstance(n, int) and n > 0
+                                                                       for a, n in self.envelope)):
+            raise ValueError(f"recipe {self.name!r}: envelope must be (air speed > 0 [m/s], expert pairs > 0) in "
+                             f"increasing speed, got {self.envelope!r}")
+        if not (self.wind_max >= 0) or (self.wind_max and not self.envelope):
+            raise ValueError(f"recipe {self.name!r}: wind_max must be a non-negative speed of an envelope recipe")
         if self.builds_on is not None and not self.lead_head:
             raise ValueError(f"recipe {self.name!r} builds on {self.builds_on!r}'s COIL and must add what it changes "
                              f"(lead_head)")
@@ -145,6 +156,9 @@ class Recipe:
             own["lead_head"] = True
         if self.builds_on is not None:
             own["builds_on"] = self.builds_on
+        if self.envelope:
+            own["envelope"] = [list(e) for e in self.envelope]
+            own["wind_max"] = self.wind_max
         return {"recipe": own}
 
     def row(self, method_label: str) -> str:
@@ -162,6 +176,24 @@ class Recipe:
         if self.data_from is not None:
             return get_recipe(self.data_from).data_name(variant)
         return variant if self.is_paper else f"{variant}-{self.name}"
+
+    def envelope_data_name(self, variant: str, air_speed: float) -> str:
+        """The data set of the still-air orbit at ``air_speed`` [m/s] of an envelope recipe: the
+        hover's is the recipe's own data set (:meth:`data_name`), a forward orbit's
+        ``<variant>-<recipe>-forward-<speed>`` (``consistent-envelope-forward-0.5``)."""
+        if not self.envelope:
+            raise ValueError(f"recipe {self.name!r} has no flight envelope")
+        if air_speed == 0:
+            return self.data_name(variant)
+        if air_speed not in [a for a, _ in self.envelope]:
+            raise ValueError(f"recipe {self.name!r} has no orbit at air speed {air_speed!r} m/s "
+                             f"(its envelope: {[a for a, _ in self.envelope]})")
+        return f"{variant}-{self.name}-forward-{air_speed:g}"
+
+    @property
+    def air_speeds(self) -> tuple[float, ...]:
+        """The air speeds [m/s] of an envelope recipe's orbits, the hover (0) first."""
+        return (0.0, *(a for a, _ in self.envelope)) if self.envelope else ()
 
     @property
     def uses_edge_data(self) -> bool:
@@ -206,6 +238,9 @@ class Recipe:
         """Refuse (one line) a run of ``methods`` in which this recipe cannot train: COIL on DAgger's
         data without DAgger, or a COIL built on another recipe's without COIL or without that recipe
         among the recipes run ``before`` it."""
+        if self.envelope:
+            raise ValueError(f"recipe {self.name!r} trains conditioned policies across its flight envelope: "
+                             "learn.envelope_training makes them, not the pipeline")
         if self.builds_on is not None:
             if "coil" not in methods:
                 raise ValueError(f"recipe {self.name!r} trains COIL only: --methods must include coil")
@@ -283,9 +318,20 @@ LEAD_HEAD = replace(
             "completed by 20 more COIL networks of 60 units fitted, on the same data, to the slopes' component along "
             "the orbit's leading consequence direction, flown on that direction")
 
+#: The flight envelope: the smooth expert's demonstrations on the hover (its data set) and on the forward
+#: orbits of the consistent variant at 0.3, 0.5 and 1.0 m/s air speed, each copied into steady winds up to
+#: 0.5 m/s (exact: a steady wind is a translation of the air); one conditioned network per method
+#: (``learn.envelope_training``, ``docs/learning.md``, "Across the flight envelope").
+ENVELOPE = replace(
+    SMOOTH_EXPERT, name="envelope", data_from=SMOOTH_EXPERT.name, envelope=((0.3, 300), (0.5, 645), (1.0, 300)),
+    wind_max=0.5,
+    summary="the smooth expert's demonstrations on the hover and on forward orbits at 0.3, 0.5 and 1.0 m/s, copied "
+            "into steady winds up to 0.5 m/s; a conditioned network (errors plus commanded velocity and wind estimate)")
+
 #: Every recipe by name; ``paper`` is the default. Unadopted recipes live in ``lab/`` and join with
 #: :func:`register_recipe`.
-RECIPES: dict[str, Recipe] = {r.name: r for r in (PAPER, SMOOTH_EXPERT, SMOOTH_ENSEMBLE, SMOOTH_ENSEMBLE_EDGE, LEAD_HEAD)}
+RECIPES: dict[str, Recipe] = {r.name: r for r in (PAPER, SMOOTH_EXPERT, SMOOTH_ENSEMBLE, SMOOTH_ENSEMBLE_EDGE, LEAD_HEAD,
+                                                   ENVELOPE)}
 
 
 def _check_relations(r: Recipe, known: Mapping[str, Recipe]) -> None:
