@@ -27,7 +27,29 @@ def _orbit_name(folder_name: str) -> str:
     return "reference-verbatim" if folder_name.endswith("-verbatim-orbit") else DEFAULT_ORBITS[_variant(folder_name)]
 
 
-@pytest.mark.parametrize("path", DATA_SETS, ids=lambda p: p.name)
+def _envelope_member(folder_name: str):
+    """``(recipe, air speed)`` of an envelope recipe's forward-orbit data set
+    (``<variant>-<recipe>-forward-<speed>``), or None."""
+    from learn.recipes import RECIPES
+
+    head, sep, speed = folder_name.rpartition("-forward-")
+    recipe = RECIPES.get(head.partition("-")[2]) if sep else None
+    return None if recipe is None or not recipe.envelope else (recipe, float(speed))
+
+
+@pytest.mark.parametrize("path", [p for p in DATA_SETS if _envelope_member(p.name)], ids=lambda p: p.name)
+def test_committed_envelope_data_set_loads_complete_on_its_orbit(path):
+    recipe, speed = _envelope_member(path.name)
+    variant = _variant(path.name)
+    assert path.name == recipe.envelope_data_name(variant, speed)
+    orbit = shipped_orbit(variant, velocity=(speed, 0.0, 0.0))
+    ds = load_dataset(path, orbit=orbit, variant=variant, allow_incomplete=False)  # every shard's hash, the orbit
+    want = dict(recipe.envelope)[speed]
+    assert ds.manifest["target_pairs"] == want and int(np.sum(~ds.is_zero)) == want
+    assert ds.manifest["mpc"] == recipe.mpc_config().to_dict()
+
+
+@pytest.mark.parametrize("path", [p for p in DATA_SETS if not _envelope_member(p.name)], ids=lambda p: p.name)
 def test_committed_data_set_loads_complete(path):
     from learn.recipes import PAPER, RECIPES
 
