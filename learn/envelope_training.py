@@ -12,8 +12,8 @@ MPC expert's labels of the visited states on that orbit). Command line::
 
     python -m learn.envelope_training --method bc --variant consistent --seed 0
 
-writes ``data/policies/<variant>/envelope/train-<method>/policy.pt``; DAgger keeps its aggregated data
-after each iteration in ``<out>/dagger-progress/`` and a rerun resumes after the last finished one.
+writes ``data/policies/<variant>/envelope/train-<method>/policy.pt``; DAgger keeps each iteration's
+labels in ``<out>/dagger-progress/`` and a rerun with the same seed resumes after the last finished one.
 """
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .demonstrations import Demonstrations, load_demonstrations, project_path, save_demonstrations
+from .demonstrations import Demonstrations, project_path
 from .flight_condition import CONDITION_SIZE, FlightEnvelope, condition_features, condition_of_orbit, galilean_copies
 from .recipes import Recipe, get_recipe
 
@@ -86,7 +86,7 @@ class EnvelopeDAgger:
 
     name = "dagger"
 
-    def __init__(self, *, recipe: Recipe, variant: str, hidden: int = 60, iterations: int = 2, periods: int = 3,
+    def __init__(self, *, recipe: Recipe, variant: str, hidden: int = 60, iterations: int = 3, periods: int = 3,
                  n_directions: int = 8, perturbation_scales: tuple[float, ...] = (1.0, 0.1),
                  label_radius: float = 1.0) -> None:
         from .algorithms import BC
@@ -137,10 +137,11 @@ class EnvelopeDAgger:
                 log(f"dagger iteration {it}, air speed {a:g} m/s: {rec['orbits'][-1]}")
             x, y = np.concatenate(new_x), np.concatenate(new_y)
             copies, rows = galilean_copies(x, wind_max=self.recipe.wind_max, rng=rng)
-            D = D.append(np.concatenate([x, copies]), np.concatenate([y, y[rows]]), source=f"dagger-{it}")
+            block_x, block_y = np.concatenate([x, copies]), np.concatenate([y, y[rows]])
+            D = D.append(block_x, block_y, source=f"dagger-{it}")
             records.append(rec)
             if progress_dir is not None:
-                _save_progress(progress_dir, it, D, records, rng, self.hyperparameters())
+                _save_progress(progress_dir, it, block_x, block_y, D, records, rng, self.hyperparameters())
         tic = time.perf_counter()
         policy, _ = self.bc.train(D, rng=rng, progress=False)  # the final fit, on every label (also on a resume)
         records.append({"iteration": self.iterations + 1, "stage": "final-fit", "n_pairs": len(D),
@@ -154,29 +155,36 @@ def _progress_file(progress_dir: Path) -> Path:
     return Path(progress_dir) / "progress.json"
 
 
-def _save_progress(progress_dir: Path, it: int, D: Demonstrations, records: list, rng: np.random.Generator,
-                   hyperparameters: dict[str, Any]) -> None:
-    from fwuav_drake.fileio import atomic_write_json
+def _save_progress(progress_dir: Path, it: int, block_x: np.ndarray, block_y: np.ndarray, D: Demonstrations,
+                   records: list, rng: np.random.Generator, hyperparameters: dict[str, Any]) -> None:
+    """After iteration ``it``: its labelled rows (with their copies) and the run's state; the initial
+    set is not stored (it is the recipe's, rebuilt from the same seed)."""
+    from fwuav_drake.fileio import atomic_savez, atomic_write_json
 
     Path(progress_dir).mkdir(parents=True, exist_ok=True)
-    save_demonstrations(D, Path(progress_dir) / f"aggregate-{it}.npz")
+    atomic_savez(Path(progress_dir) / f"labels-{it}.npz", inputs=block_x, targets=block_y)
     atomic_write_json(_progress_file(progress_dir), {"iteration": it, "records": records, "rng_state": rng.bit_generator.state,
                                                      "hyperparameters": hyperparameters, "fingerprint": D.fingerprint})
 
 
 def _resume(progress_dir: Path, D: Demonstrations, rng: np.random.Generator,
             hyperparameters: dict[str, Any]) -> tuple[Demonstrations, list, int]:
+    """``(aggregated data, records, iterations done)`` of an earlier run's progress (none: ``D``, [], 0);
+    the labels are checked against the recorded fingerprint of the aggregated data."""
     f = _progress_file(progress_dir)
     if not f.exists():
         return D, [], 0
     state = json.loads(f.read_text())
     if state["hyperparameters"] != json.loads(json.dumps(hyperparameters)):
         raise ValueError(f"{progress_dir} holds the progress of another DAgger run (other settings); remove it or use its settings")
-    saved = load_demonstrations(Path(progress_dir) / f"aggregate-{state['iteration']}.npz")
-    if saved.fingerprint != state["fingerprint"]:
-        raise ValueError(f"{progress_dir}: the aggregated data do not match the recorded fingerprint")
+    for it in range(1, int(state["iteration"]) + 1):
+        with np.load(Path(progress_dir) / f"labels-{it}.npz") as z:
+            D = D.append(z["inputs"], z["targets"], source=f"dagger-{it}")
+    if D.fingerprint != state["fingerprint"]:
+        raise ValueError(f"{progress_dir}: the saved labels and the initial set do not give the recorded aggregate "
+                         "(another data set or seed)")
     rng.bit_generator.state = state["rng_state"]
-    return saved, state["records"], int(state["iteration"])
+    return D, state["records"], int(state["iteration"])
 
 
 def train_envelope_policy(method: str, *, variant: str, seed: int, out: Path | None = None,

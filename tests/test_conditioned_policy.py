@@ -194,3 +194,34 @@ def test_same_seed_same_policy():
     a, b = _trained(3), _trained(3)
     for (k, u), (_, v) in zip(a.network.state_dict().items(), b.network.state_dict().items()):
         assert torch.equal(u, v), k
+
+
+def test_envelope_training_set_from_the_committed_data_sets():
+    """The recipe's set: each data set's pairs under its orbit's condition, zero pairs in the paper's ratio,
+    and the wind copies carrying their originals' labels; the same seed gives the same set."""
+    from learn.envelope_training import envelope_demonstrations
+    from learn.recipes import ENVELOPE
+
+    D = envelope_demonstrations(ENVELOPE, "consistent", rng=np.random.default_rng(0))
+    sources = D.metadata["sources"]
+    assert [s["air_speed"] for s in sources] == [0.0, 0.3, 0.5, 1.0]
+    assert [s["expert_pairs"] for s in sources] == [1287, 300, 645, 300]
+    assert [s["zero_pairs"] for s in sources] == [300, 70, 150, 70]
+    n = sum(s["expert_pairs"] + s["zero_pairs"] for s in sources)
+    x, y = D.inputs[:n], D.targets[:n]
+    assert np.all(x[:, 13:] == 0) and sorted(np.unique(x[:, 12]).tolist()) == [0.0, 0.3, 0.5, 1.0]
+    copies = D.inputs[n:]
+    assert len(copies) == D.metadata["galilean_copies"]["n_copies"] == len(D) - n
+    # every copy's label is the label of a still-air pair with the same errors and air velocity
+    key = lambda a: [tuple(np.round(r, 12)) for r in np.c_[a[:, :12], a[:, 12:15] - a[:, 15:18]]]  # noqa: E731
+    labels = dict(zip(key(x), map(tuple, y)))
+    for k, t in zip(key(copies[::97]), D.targets[n:][::97]):
+        assert labels[k] == tuple(t)
+    assert D.fingerprint == envelope_demonstrations(ENVELOPE, "consistent", rng=np.random.default_rng(0)).fingerprint
+
+
+def test_the_pipeline_refuses_the_envelope_recipe():
+    from learn.recipes import ENVELOPE
+
+    with pytest.raises(ValueError, match="learn.envelope_training makes them"):
+        ENVELOPE.check_methods(("bc",))
