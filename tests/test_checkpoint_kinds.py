@@ -40,7 +40,7 @@ def test_lab_registers_the_integral_kind_through_its_entry_point():
     from learn.checkpoints import policy_kinds
 
     assert state_kinds() == {"integral": ErrorIntegral}
-    assert policy_kinds() == ("network", "ensemble", "integral")
+    assert policy_kinds() == ("network", "ensemble", "conditioned", "integral")
 
 
 def test_an_integral_checkpoint_loads_and_a_version_2_file_too(integral_file, tmp_path):
@@ -87,7 +87,7 @@ import sys
 sys.modules["lab"] = None  # as if the lab package were not installed
 from pathlib import Path
 from learn.checkpoints import load_policy, policy_kinds, read_policy_metadata
-assert policy_kinds() == ("network", "ensemble"), policy_kinds()
+assert policy_kinds() == ("network", "ensemble", "conditioned"), policy_kinds()
 for p in sorted((Path(sys.argv[2]) / "data" / "policies").rglob("policy.pt")) + [Path(sys.argv[1]).with_name("plain.pt")]:
     load_policy(p)
 try:
@@ -102,4 +102,4 @@ def test_without_lab_an_integral_checkpoint_is_refused_in_one_line_and_the_rest_
                          text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert out.stdout.count("\n") == 1 and "is a policy of kind 'integral', which no installed package provides" in out.stdout
-    assert "known kinds: network, ensemble)" in out.stdout
+    assert "known kinds: network, ensemble, conditioned)" in out.stdout
