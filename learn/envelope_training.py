@@ -86,8 +86,8 @@ class EnvelopeDAgger:
 
     name = "dagger"
 
-    def __init__(self, *, recipe: Recipe, variant: str, hidden: int = 60, iterations: int = 3, periods: int = 3,
-                 n_directions: int = 8, perturbation_scales: tuple[float, ...] = (1.0, 0.1),
+    def __init__(self, *, recipe: Recipe, variant: str, hidden: int = 60, iterations: int = 2, periods: int = 3,
+                 n_directions: int = 5, perturbation_scales: tuple[float, ...] = (1.0, 0.1),
                  label_radius: float = 1.0) -> None:
         from .algorithms import BC
 
