@@ -13,7 +13,8 @@ MPC expert's labels of the visited states on that orbit). Command line::
     python -m learn.envelope_training --method bc --variant consistent --seed 0
 
 writes ``data/policies/<variant>/envelope/train-<method>/policy.pt``; DAgger keeps each iteration's
-labels in ``<out>/dagger-progress/`` and a rerun with the same seed resumes after the last finished one.
+labels in ``<out>/dagger-progress/`` and a rerun with the same seed resumes after the last finished one
+(with ``--iterations`` as many or more: the labels of the iterations done belong to any such run).
 """
 from __future__ import annotations
 
@@ -175,8 +176,12 @@ def _resume(progress_dir: Path, D: Demonstrations, rng: np.random.Generator,
     if not f.exists():
         return D, [], 0
     state = json.loads(f.read_text())
-    if state["hyperparameters"] != json.loads(json.dumps(hyperparameters)):
+    same = lambda h: {k: v for k, v in json.loads(json.dumps(h)).items() if k != "iterations"}  # noqa: E731
+    if same(state["hyperparameters"]) != same(hyperparameters):
         raise ValueError(f"{progress_dir} holds the progress of another DAgger run (other settings); remove it or use its settings")
+    if int(state["iteration"]) > int(hyperparameters["iterations"]):
+        raise ValueError(f"{progress_dir} holds {state['iteration']} DAgger iterations, more than the "
+                         f"{hyperparameters['iterations']} asked: ask at least as many")
     for it in range(1, int(state["iteration"]) + 1):
         with np.load(Path(progress_dir) / f"labels-{it}.npz") as z:
             D = D.append(z["inputs"], z["targets"], source=f"dagger-{it}")
@@ -218,9 +223,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--variant", default="consistent")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--hidden", type=int, default=None)
+    ap.add_argument("--iterations", type=int, default=None, help="DAgger iterations (a rerun with more continues the run)")
     ap.add_argument("--out", type=Path, default=None, help="policy folder (default: the house layout)")
     args = ap.parse_args(argv)
-    settings = {} if args.hidden is None else {"hidden": args.hidden}
+    settings = {k: v for k, v in (("hidden", args.hidden), ("iterations", args.iterations)) if v is not None}
     try:
         path = train_envelope_policy(args.method, variant=args.variant, seed=args.seed, out=args.out, **settings)
     except (ValueError, FileNotFoundError) as err:
