@@ -124,7 +124,11 @@ class EnvelopeDAgger:
                 bound = policy.bound(orbit=orbit)
                 X0 = initial_states(orbit, rng, n_directions=self.n_directions, scales=self.perturbation_scales)
                 ro = rollout(model=orbit.model(), orbit=orbit, policy=bound, X0=X0, periods=self.periods)
-                states, errors = ro.states[:, 1:].reshape(-1, 18), ro.errors[:, 1:].reshape(-1, 12)
+                # the expert solves from t = 0: a period-end state is labelled translated back by the
+                # distance the orbit has moved (the orbit and the model are invariant under it)
+                moved = orbit.desired_state(np.arange(1, self.periods + 1) * orbit.period)[:, 0:3] - orbit.X0[0:3]
+                shifted = ro.states[:, 1:] - np.concatenate([moved, np.zeros((self.periods, 15))], 1)
+                states, errors = shifted.reshape(-1, 18), ro.errors[:, 1:].reshape(-1, 12)
                 finite = ro.alive[:, 1:].reshape(-1)
                 cand = finite & (np.linalg.norm(np.where(finite[:, None], errors, np.inf), axis=1) <= self.label_radius)
                 tic = time.perf_counter()
