@@ -105,13 +105,13 @@ def test_paper_recipe_keeps_every_stage_key(tmp_path: Path, monkeypatch) -> None
 def test_unknown_or_repeated_recipe_is_refused_in_one_line(capsys) -> None:
     from learn.pipeline import PipelineConfig
 
-    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert, smooth-ensemble, smooth-ensemble-edge, lead-head\)$"):
+    with pytest.raises(ValueError, match=r"^unknown recipe 'edge-data' \(known: paper, smooth-expert, smooth-ensemble, smooth-ensemble-edge, lead-head, envelope\)$"):
         PipelineConfig(recipes=("paper", "edge-data"))
     with pytest.raises(ValueError, match="recipe 'paper' given twice"):
         PipelineConfig(recipes=("paper", "paper"))
     assert main(["pipeline", "--tiny", "--recipe", "paper,edge-data", "--workdir", "/nonexistent/never-made"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert, smooth-ensemble, smooth-ensemble-edge, lead-head)"]
+    assert err == ["fwuav pipeline: error: unknown recipe 'edge-data' (known: paper, smooth-expert, smooth-ensemble, smooth-ensemble-edge, lead-head, envelope)"]
     assert not Path("/nonexistent/never-made").exists()
     # the configuration of a run with recipes round-trips; the paper's alone is not written (old records stay valid)
     c = PipelineConfig(recipes=("paper", SMOOTH))
