@@ -30,7 +30,7 @@ from .demonstrations import Demonstrations, project_path
 from .flight_condition import CONDITION_SIZE, FlightEnvelope, condition_features, condition_of_orbit, galilean_copies
 from .recipes import Recipe, get_recipe
 
-__all__ = ["envelope_orbits", "envelope_demonstrations", "EnvelopeDAgger", "train_envelope_policy", "main"]
+__all__ = ["envelope_orbits", "envelope_demonstrations", "EnvelopeDAgger", "at_orbit_start", "train_envelope_policy", "main"]
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Zero pairs per expert pair of each orbit (the paper's 300 per 1287).
@@ -124,11 +124,7 @@ class EnvelopeDAgger:
                 bound = policy.bound(orbit=orbit)
                 X0 = initial_states(orbit, rng, n_directions=self.n_directions, scales=self.perturbation_scales)
                 ro = rollout(model=orbit.model(), orbit=orbit, policy=bound, X0=X0, periods=self.periods)
-                # the expert solves from t = 0: a period-end state is labelled translated back by the
-                # distance the orbit has moved (the orbit and the model are invariant under it)
-                moved = orbit.desired_state(np.arange(1, self.periods + 1) * orbit.period)[:, 0:3] - orbit.X0[0:3]
-                shifted = ro.states[:, 1:] - np.concatenate([moved, np.zeros((self.periods, 15))], 1)
-                states, errors = shifted.reshape(-1, 18), ro.errors[:, 1:].reshape(-1, 12)
+                states, errors = at_orbit_start(orbit, ro.states[:, 1:]).reshape(-1, 18), ro.errors[:, 1:].reshape(-1, 12)
                 finite = ro.alive[:, 1:].reshape(-1)
                 cand = finite & (np.linalg.norm(np.where(finite[:, None], errors, np.inf), axis=1) <= self.label_radius)
                 tic = time.perf_counter()
@@ -154,6 +150,15 @@ class EnvelopeDAgger:
         policy.hyperparameters = self.hyperparameters()
         policy.history = {"algorithm": self.name, "records": records}
         return policy
+
+
+def at_orbit_start(orbit: Any, states: np.ndarray) -> np.ndarray:
+    """Period-end states (B, P, 18) of periods 1..P translated back by the distance the orbit moved
+    by then: the states relative to the orbit's start, which the expert (solving from ``t = 0``)
+    labels; exact, the orbit and the model being invariant under the translation."""
+    P = states.shape[1]
+    moved = orbit.desired_state(np.arange(1, P + 1) * orbit.period)[:, 0:3] - orbit.X0[0:3]
+    return states - np.concatenate([moved, np.zeros((P, 15))], 1)
 
 
 def _progress_file(progress_dir: Path) -> Path:

@@ -225,3 +225,17 @@ def test_the_pipeline_refuses_the_envelope_recipe():
 
     with pytest.raises(ValueError, match="learn.envelope_training makes them"):
         ENVELOPE.check_methods(("bc",))
+
+
+def test_dagger_labels_states_relative_to_the_orbit_start(policy):
+    """A roll-out's period-end states on a moving orbit, translated back, have the errors the policy saw
+    against the orbit's start: what the expert (solving from t = 0) is asked to label."""
+    from learn.envelope_training import at_orbit_start
+    from learn.rollout import rollout
+
+    orbit = shipped_orbit("consistent", velocity=(0.5, 0, 0))
+    X0 = perturb_states(orbit.X0, 0.2 * sample_unit_blocks(np.random.default_rng(2), 3) * orbit.scales)
+    ro = rollout(model=orbit.model(), orbit=orbit, policy=policy.bound(orbit=orbit), X0=X0, periods=2)
+    back = at_orbit_start(orbit, ro.states[:, 1:])
+    np.testing.assert_allclose(normalised_error(back, orbit.X0, orbit.scales), ro.errors[:, 1:], atol=1e-9)
+    assert np.max(np.abs(ro.states[:, 2, 0] - X0[:, 0])) > 0.05  # it did move (0.5 m/s x 2 periods = 85 mm)
