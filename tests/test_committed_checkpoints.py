@@ -34,7 +34,8 @@ def test_every_committed_checkpoint_loads_with_its_kind(path: Path) -> None:
 
 #: The raw slopes every 12-input checkpoint gave, before the conditioned kind existed, on the inputs
 #: ``numpy.random.default_rng(0).normal(size=(2, n_inputs))`` (written by the code of that commit,
-#: loading each checkpoint on its own orbit); a checkpoint committed since is not in it.
+#: loading each checkpoint on its own orbit; the reference smooth-expert BC and COIL, since re-made by
+#: their pipeline stages, from the new files); a checkpoint committed since is not in it.
 HOVER_OUTPUTS = ROOT / "tests" / "data" / "hover_policy_outputs.json"
 
 
