@@ -170,15 +170,16 @@ def policy_slopes(policy: SlopePolicy, X_meas: np.ndarray, reference_state: np.n
     return s, z
 
 
-def state_in_orbit_frame(X: np.ndarray, orbit: Any, t: float) -> np.ndarray:
+def state_in_orbit_frame(X: np.ndarray, orbit: Any, t: Any) -> np.ndarray:
     """States ``X`` (..., 18) at time ``t`` [s] (a period start ``k T``) in the frame of ``orbit``'s
     phase-0 state: the position less ``desired_state(t) - X0`` (the translation ``v t``), so that a
-    policy fed states (``wants_state = True``) sees a moving orbit as it sees a hover. A hover's
-    states are returned as they are (the same array)."""
+    policy fed states (``wants_state = True``) sees a moving orbit as it sees a hover. ``t`` may also
+    be an array of period starts (P,), one per entry of the states' second-to-last axis (..., P, 18).
+    A hover's states are returned as they are (the same array)."""
     if not orbit.is_moving:
         return X
     out = np.array(X, dtype=float)
-    out[..., 0:3] -= orbit.desired_state(float(t))[0:3] - orbit.X0[0:3]
+    out[..., 0:3] -= orbit.desired_state(t if np.ndim(t) else float(t))[..., 0:3] - orbit.X0[0:3]
     return out
 
 

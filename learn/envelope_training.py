@@ -26,6 +26,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from fwuav_drake.closed_loop_period import state_in_orbit_frame
+
 from .demonstrations import Demonstrations, project_path
 from .flight_condition import CONDITION_SIZE, FlightEnvelope, condition_features, condition_of_orbit, galilean_copies
 from .recipes import Recipe, get_recipe
@@ -156,9 +158,7 @@ def at_orbit_start(orbit: Any, states: np.ndarray) -> np.ndarray:
     """Period-end states (B, P, 18) of periods 1..P translated back by the distance the orbit moved
     by then: the states relative to the orbit's start, which the expert (solving from ``t = 0``)
     labels; exact, the orbit and the model being invariant under the translation."""
-    P = states.shape[1]
-    moved = orbit.desired_state(np.arange(1, P + 1) * orbit.period)[:, 0:3] - orbit.X0[0:3]
-    return states - np.concatenate([moved, np.zeros((P, 15))], 1)
+    return state_in_orbit_frame(states, orbit, np.arange(1, states.shape[1] + 1) * orbit.period)
 
 
 def _progress_file(progress_dir: Path) -> Path:

@@ -22,7 +22,6 @@ are then rendered from the merged folder (:func:`render_published_report`).
 """
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 from dataclasses import replace
@@ -32,9 +31,10 @@ from typing import Any, Mapping
 from fwuav_drake.fileio import atomic_write_bytes, atomic_write_json
 
 from learn.recipes import RECIPES, get_recipe
+from learn.report import method_of_row
 
 from .pipeline_config import PipelineConfig
-from .published_report import STAGES_FILE, render_published_report
+from .published_report import STAGES_FILE, read_published_report, render_published_report
 from .report_text import stages_summary
 
 __all__ = ["merge_published_reports", "MERGE_IGNORED_SETTINGS"]
@@ -47,20 +47,9 @@ _SHARED_STAGES = ("orbit", "orthogonality")
 
 
 def _read(folder: Path) -> tuple[Any, dict[str, Any], PipelineConfig]:
-    from learn.report_data import REPORT_DATA_DIR, load_report_data
-
-    stages_file = folder / STAGES_FILE
-    if not stages_file.is_file():
-        raise FileNotFoundError(f"{folder} is no published pipeline report ({STAGES_FILE} is missing)")
-    data = load_report_data(folder / REPORT_DATA_DIR)
-    if "pipeline" not in data.extra:
-        raise ValueError(f"{folder / REPORT_DATA_DIR} was not written by the pipeline (no section inputs)")
-    try:
-        stages = json.loads(stages_file.read_text(encoding="utf-8"))
-        config = PipelineConfig.from_dict(stages["config"])
-        stages["stages"], stages["warnings"]  # noqa: B018  (both must be there)
-    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, AttributeError) as err:
-        raise ValueError(f"{stages_file} is corrupt: {err}") from None
+    data, stages, config = read_published_report(folder)
+    if not isinstance(stages.get("stages"), dict) or not isinstance(stages.get("warnings"), list):
+        raise ValueError(f"{folder / STAGES_FILE} is corrupt: it records no stages or warnings")
     return data, stages, config
 
 
@@ -73,8 +62,10 @@ def _recipe_of_stage(name: str) -> str | None:
 
 
 def _recipe_of_row(name: str) -> str:
-    """``"COIL (smooth-expert)"`` -> ``smooth-expert``; ``"COIL"`` -> ``paper``."""
-    return name[name.index("(") + 1:-1] if name.endswith(")") and "(" in name else "paper"
+    """``"COIL (smooth-expert)"`` -> ``smooth-expert``; ``"COIL"`` -> ``paper`` (the inverse of
+    :meth:`learn.recipes.Recipe.row`, whose method part is :func:`learn.report.method_of_row`)."""
+    rest = name[len(method_of_row(name)):]
+    return rest[2:-1] if rest.startswith(" (") and rest.endswith(")") else "paper"
 
 
 def _settings(config: PipelineConfig) -> dict[str, Any]:

@@ -21,10 +21,31 @@ from learn.recipes import get_recipe
 from .pipeline_config import PipelineConfig
 from .report_text import annotate_report, pipeline_section
 
-__all__ = ["render_published_report", "STAGES_FILE"]
+__all__ = ["render_published_report", "read_published_report", "STAGES_FILE"]
 
 #: The stage records next to a published report (:func:`learn.pipeline.report_text.stages_summary`).
 STAGES_FILE = "pipeline_stages.json"
+
+
+def read_published_report(results_dir: str | os.PathLike[str]) -> tuple[Any, dict[str, Any], PipelineConfig]:
+    """``(report data, stage records, configuration)`` of the published folder ``results_dir``; a
+    folder without ``pipeline_stages.json``, report data not written by the pipeline or a corrupt
+    stage file is refused in one line."""
+    from learn.report_data import REPORT_DATA_DIR, load_report_data
+
+    results = Path(results_dir)
+    stages_file = results / STAGES_FILE
+    if not stages_file.is_file():
+        raise FileNotFoundError(f"{results} is no published pipeline report ({STAGES_FILE} is missing)")
+    data = load_report_data(results / REPORT_DATA_DIR)
+    if data.extra.get("pipeline") is None:
+        raise ValueError(f"{results / REPORT_DATA_DIR} was not written by the pipeline (no section inputs)")
+    try:
+        stages = json.loads(stages_file.read_text(encoding="utf-8"))
+        config = PipelineConfig.from_dict(stages["config"])
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, AttributeError) as err:
+        raise ValueError(f"{stages_file} is corrupt: {err}") from None
+    return data, stages, config
 
 
 def render_published_report(results_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str] | None = None
@@ -33,26 +54,15 @@ def render_published_report(results_dir: str | os.PathLike[str], out_dir: str | 
     from its ``report_data/`` and ``pipeline_stages.json`` into ``out_dir`` (default: the folder
     itself); returns the paths written."""
     from learn.report import write_report_data
-    from learn.report_data import REPORT_DATA_DIR, load_report_data
+    from learn.report_data import REPORT_DATA_DIR
 
     results = Path(results_dir)
     out = results if out_dir is None else Path(out_dir)
-    stages_file = results / STAGES_FILE
-    if not stages_file.is_file():
-        raise FileNotFoundError(f"{results} is no published pipeline report ({STAGES_FILE} is missing)")
-    data = load_report_data(results / REPORT_DATA_DIR)
-    section_inputs: dict[str, Any] | None = data.extra.get("pipeline")
-    if section_inputs is None:
-        raise ValueError(f"{results / REPORT_DATA_DIR} was not written by the pipeline (no section inputs)")
-    try:
-        stages = json.loads(stages_file.read_text(encoding="utf-8"))
-        config = PipelineConfig.from_dict(stages["config"])
-    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, AttributeError) as err:
-        raise ValueError(f"{stages_file} is corrupt: {err}") from None
+    data, stages, config = read_published_report(results)
     try:  # every input checked before anything is written
-        section, warnings = _section(config, stages, section_inputs)
+        section, warnings = _section(config, stages, data.extra["pipeline"])
     except (KeyError, TypeError, AttributeError, IndexError) as err:
-        raise ValueError(f"{stages_file} or {results / REPORT_DATA_DIR} is malformed "
+        raise ValueError(f"{results / STAGES_FILE} or {results / REPORT_DATA_DIR} is malformed "
                          f"({type(err).__name__}: {err})") from None
     paths = write_report_data(out, data)
     annotate_report(paths["report"], warnings=warnings, section=section)
