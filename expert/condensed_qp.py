@@ -67,13 +67,16 @@ def solve_box_qp(H: np.ndarray, g: np.ndarray, E: np.ndarray, e: np.ndarray, low
 
     ``H`` (n, n) symmetric positive definite, ``E`` (m, n) of full row rank, the bounds finite with
     ``lower < upper`` (a variable with ``lower == upper`` is refused: fix it before). Converged when
-    the dual and primal residuals (relative to ``1 + max|g|`` and ``1 + max|e|``) and the mean
-    complementarity (relative to ``1 + max|g|``) are below ``tolerance``.
+    the dual residual and the mean complementarity (relative to ``1 +`` the largest of the dual
+    residual's terms ``|g|``, ``|H| |x|``, ``|E^T y|``, ``|z|``: a Hessian of 1e14, as the Gauss-Newton
+    model's at nearly zero node residuals, leaves round-off of ``eps |H| |x|`` in ``H x``) and the
+    primal residual (relative to ``1 + max|e|``) are below ``tolerance``.
     """
     n = len(g)
     if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)) and np.all(upper > lower)):
         raise ValueError("solve_box_qp needs finite bounds with lower < upper")
-    scale_d = 1.0 + float(np.max(np.abs(g)))
+    g_size = float(np.max(np.abs(g)))
+    H_abs = np.abs(H)
     scale_p = 1.0 + (float(np.max(np.abs(e))) if len(e) else 0.0)
     x = 0.5 * (lower + upper)
     y = np.zeros(len(e))
@@ -81,9 +84,12 @@ def solve_box_qp(H: np.ndarray, g: np.ndarray, E: np.ndarray, e: np.ndarray, low
     zu = np.ones(n)
     for it in range(max_iterations):
         sl, su = x - lower, upper - x
-        rd = H @ x + g + E.T @ y - zl + zu
+        Hx, Ey = H @ x, E.T @ y
+        rd = Hx + g + Ey - zl + zu
         rp = E @ x - e
         mu = float((sl @ zl + su @ zu) / (2 * n))
+        scale_d = 1.0 + max(g_size, float(np.max(H_abs @ np.abs(x))), float(np.max(np.abs(Ey), initial=0.0)),
+                            float(np.max(zl)), float(np.max(zu)))
         if (np.max(np.abs(rd)) <= tolerance * scale_d and (not len(e) or np.max(np.abs(rp)) <= tolerance * scale_p)
                 and mu <= tolerance * scale_d):
             return BoxQPResult(x, y, True, it, "converged")
@@ -177,26 +183,33 @@ class CondensedQP:
 
 
 def condense(H: np.ndarray, g: np.ndarray, C: np.ndarray, c: np.ndarray, eliminated: np.ndarray,
-             C_param: np.ndarray | None = None) -> CondensedQP:
+             C_param: np.ndarray | None = None, *, same_defect_jacobian: CondensedQP | None = None) -> CondensedQP:
     """Condense the QP ``min 1/2 d^T H d + g^T d`` s.t. ``C d = -(c + C_param p)`` over the
     variables ``eliminated`` (module docstring).
 
     ``H`` (n, n), ``g`` (n,), ``C`` (m, n) with ``m`` the number of eliminated variables (the
     index array ``eliminated``, in the order of the defect rows) and ``C[:, eliminated]`` lower triangular with a nonzero diagonal, ``c`` (m,), ``C_param`` (m, p) or
     None. Raises ``ValueError`` if the eliminated block is not of that form.
+    ``same_defect_jacobian``: an earlier condensing with the same ``C``, ``C_param`` and
+    ``eliminated`` (a chord step's): its ``B`` and ``a_param`` are kept, only ``a`` is solved for.
     """
     n = len(g)
     elim = np.asarray(eliminated, dtype=int)
-    kept = np.setdiff1d(np.arange(n), elim)
-    C_z = C[:, elim]
-    if C_z.shape[0] != C_z.shape[1] or np.any(np.triu(C_z, 1)) or np.any(np.diag(C_z) == 0):
-        raise ValueError("condensing needs a square lower-triangular defect block with a nonzero diagonal "
-                         "on the eliminated variables")
-    C_k = C[:, kept]
-    rhs = [c[:, None], C_k] + ([] if C_param is None else [C_param])
-    sol = -solve_triangular(C_z, np.concatenate(rhs, 1), lower=True, check_finite=False)
-    a, B = sol[:, 0], sol[:, 1:1 + len(kept)]
-    a_param = sol[:, 1 + len(kept):]
+    if same_defect_jacobian is not None:
+        prev = same_defect_jacobian
+        kept, C_z, B, a_param = prev.kept, prev.C_z, prev.B, prev.a_param
+        a = -solve_triangular(C_z, c, lower=True, check_finite=False)
+    else:
+        kept = np.setdiff1d(np.arange(n), elim)
+        C_z = C[:, elim]
+        if C_z.shape[0] != C_z.shape[1] or np.any(np.triu(C_z, 1)) or np.any(np.diag(C_z) == 0):
+            raise ValueError("condensing needs a square lower-triangular defect block with a nonzero diagonal "
+                             "on the eliminated variables")
+        C_k = C[:, kept]
+        rhs = [c[:, None], C_k] + ([] if C_param is None else [C_param])
+        sol = -solve_triangular(C_z, np.concatenate(rhs, 1), lower=True, check_finite=False)
+        a, B = sol[:, 0], sol[:, 1:1 + len(kept)]
+        a_param = sol[:, 1 + len(kept):]
     H_kk, H_kz, H_zz = H[np.ix_(kept, kept)], H[np.ix_(kept, elim)], H[np.ix_(elim, elim)]
     HzzB = H_zz @ B
     Hr = H_kk + H_kz @ B + (H_kz @ B).T + B.T @ HzzB

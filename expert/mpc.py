@@ -107,6 +107,10 @@ class MPCConfig:
         rti_damping: the real-time iteration's Levenberg-Marquardt damping on the slopes (fixed: one
             step per period leaves nothing to adapt it on). 0.1: on 6 bench problems the median
             period-3 error is 1.5e-5 against 2.2e-4 at 1e-3 and 3.0e-5 at 1 (``docs/expert.md``).
+        rti_preparation_iterations: Gauss-Newton steps taken in the preparation at the predicted
+            state before the final linearisation (the converging work done before the state arrives;
+            each on the preparation's one Jacobian, with fresh defects and objective model: chord
+            steps); 0: the shifted solution is linearised as it is.
         rti_reweightings: QPs after the first in the feedback phase, each with the node weights
             ``w_j / ||r_j||`` at the previous QP's linearised residuals (iteratively reweighted least
             squares on the linearised sum of norms, the objective's own form); 0: one QP.
@@ -150,6 +154,7 @@ class MPCConfig:
     rti_fd_scheme: str = "forward"
     rti_damping: float = 0.1
     rti_reweightings: int = 0
+    rti_preparation_iterations: int = 3
 
     def __post_init__(self) -> None:
         if self.solver not in MPC_SOLVERS:
@@ -175,8 +180,10 @@ class MPCConfig:
                 raise ValueError(f"MPC setting {name} must be positive and finite, got {v}")
         if not (np.isfinite(self.slope_effort_weight) and self.slope_effort_weight >= 0):
             raise ValueError(f"MPC setting slope_effort_weight must be non-negative and finite, got {self.slope_effort_weight}")
-        if int(self.rti_reweightings) != self.rti_reweightings or self.rti_reweightings < 0:
-            raise ValueError(f"rti_reweightings must be a non-negative integer, got {self.rti_reweightings}")
+        for name in ("rti_reweightings", "rti_preparation_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {v}")
         if self.attempts < 1 or self.major_iterations_limit < 1:
             raise ValueError("attempts and major_iterations_limit must be at least 1")
         pairs = []
@@ -206,7 +213,7 @@ class MPCConfig:
             del d["sqp_qp"]
         if self.mode == "full":
             del d["mode"]
-            del d["rti_fd_scheme"], d["rti_damping"], d["rti_reweightings"]
+            del d["rti_fd_scheme"], d["rti_damping"], d["rti_reweightings"], d["rti_preparation_iterations"]
         return d
 
     def sqp_options(self) -> SQPOptions:

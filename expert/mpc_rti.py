@@ -13,6 +13,11 @@ Each period has two phases, as in the real-time iteration of acados and its rela
   defects' sensitivity to the chart of the initial state), the objective's gradient and its
   Gauss-Newton Hessian model; then condense the QP over the 300 node and integral coordinates
   (:mod:`expert.condensed_qp`) with the initial state's chart as its parameter.
+  Then ``rti_preparation_iterations`` Gauss-Newton steps at the predicted state (the feedback's QP
+  with no deviation, full steps), each followed by a linearisation on the same Jacobian (a chord
+  step: fresh defects, objective gradient and Hessian model, one nominal simulation), so that the
+  converging work is done before the state arrives (the multi-level / advanced-step idea); the last
+  one is the feedback's.
 * **Feedback** (when the measured state arrives): the chart deviation of the measured state from
   the predicted one, then one dense QP in the 120 slopes (interior point, a few milliseconds). The
   full step is taken (no line search: one iteration per period); its first 60 slopes are applied.
@@ -58,6 +63,9 @@ class RTIPreparation:
             ``r0_j + r_param_j p + G_j d``; ``H_kk``, ``g_k`` the slopes' own Hessian and gradient.
         prepare_s: wall time of the preparation [s] (with the prediction and the shift when made
             by :meth:`RealTimeIteration.prepare_next`).
+        jacobian: ``(D (300, n_vars), Dx (300, 12))``, the defect Jacobian in use and its initial-state
+            part (computed at ``v``, or at an earlier point of the same preparation: chord steps).
+        iterations: Gauss-Newton steps taken at the predicted state before this linearisation.
     """
 
     v: np.ndarray
@@ -70,6 +78,8 @@ class RTIPreparation:
     max_defect: float
     residuals: tuple | None
     prepare_s: float
+    jacobian: tuple[np.ndarray, np.ndarray]
+    iterations: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,29 +126,36 @@ class RealTimeIteration:
                         slopes=np.asarray(slopes, float).reshape(1, 1, N_SLOPES), t0=t0, validate=False, record_every=p.K)
         return traj.X[0, -1]
 
-    def prepare(self, v: np.ndarray, X0_pred: np.ndarray, t0: float) -> RTIPreparation:
+    def prepare(self, v: np.ndarray, X0_pred: np.ndarray, t0: float, *,
+                chord: RTIPreparation | None = None) -> RTIPreparation:
         """Linearise and condense at the decision vector ``v`` (n_vars,) from the predicted
-        window-start state ``X0_pred`` (18,) at ``t0`` [s] (module docstring)."""
+        window-start state ``X0_pred`` (18,) at ``t0`` [s] (module docstring); with ``chord`` (an
+        earlier preparation of the same window) its Jacobian is kept and only the defects are
+        evaluated (one nominal simulation)."""
         start = time.perf_counter()
         p = self.problem
         c = p.config
         v = np.asarray(v, float).copy()
         X0_pred = p.window_state(np.asarray(X0_pred, float), t0)
-        defects, D, Dx = defects_with_initial_sensitivity(self.linearised, v, X0_pred, t0)
+        if chord is None:
+            defects, D, Dx = defects_with_initial_sensitivity(self.linearised, v, X0_pred, t0)
+        else:
+            D, Dx = chord.jacobian
+            defects = p.defects(v, X0_pred, t0, jacobian=False)[0]
         _, g = p.objective(v)
         reg = np.full(p.n_vars, 1e-8)
         reg[:p.n_slopes] = c.rti_damping
         H = p.objective_hessian(v) + np.diag(reg)
         with one_blas_thread():
-            qp = condense(H, g, D, defects, self.eliminated, C_param=Dx)
+            qp = condense(H, g, D, defects, self.eliminated, C_param=Dx, same_defect_jacobian=None if chord is None else chord.qp)
             residuals = self._linearised_residuals(v, qp, H, g) if c.rti_reweightings else None
         s = v[:p.n_slopes]
         lower = np.maximum(-p.bound - s, -c.sqp_trust_slope)
         upper = np.minimum(p.bound - s, c.sqp_trust_slope)
         return RTIPreparation(v=v, X0_pred=X0_pred, chart_pred=initial_chart(p, X0_pred), t0=float(t0), qp=qp,
                               lower=lower, upper=upper, max_defect=float(np.max(np.abs(defects))),
-                              residuals=residuals,
-                              prepare_s=time.perf_counter() - start)
+                              residuals=residuals, prepare_s=time.perf_counter() - start, jacobian=(D, Dx),
+                              iterations=0 if chord is None else chord.iterations + 1)
 
     def _linearised_residuals(self, v: np.ndarray, qp: CondensedQP, H: np.ndarray, g: np.ndarray) -> tuple:
         """The node residuals as affine functions of the slope step and the parameter (the
@@ -155,11 +172,18 @@ class RealTimeIteration:
 
     def prepare_next(self, v: np.ndarray, X: np.ndarray, applied: np.ndarray, t0: float) -> RTIPreparation:
         """The preparation for the window after the one that starts at ``t0`` [s] from ``X`` (18,)
-        with the solution ``v`` and the ``applied`` slopes (60,): predict, shift, :meth:`prepare`."""
+        with the solution ``v`` and the ``applied`` slopes (60,): predict, shift, :meth:`prepare`,
+        then ``rti_preparation_iterations`` chord steps at the predicted state (module docstring;
+        a failed QP ends them at the last linearisation)."""
         start = time.perf_counter()
         p = self.problem
         X_pred = self.predict(X, applied, t0)
         prep = self.prepare(p.shift(v), X_pred, t0 + p.T)
+        for _ in range(p.config.rti_preparation_iterations):
+            step = self.feedback(prep, X_pred)
+            if not step.ok:
+                break
+            prep = self.prepare(step.v, X_pred, t0 + p.T, chord=prep)
         return replace(prep, prepare_s=time.perf_counter() - start)
 
     def _reweighted(self, prep: RTIPreparation, delta: np.ndarray, step: np.ndarray, A: np.ndarray) -> np.ndarray | None:
