@@ -135,6 +135,21 @@ def _step_lengths(sl, su, zl, zu, dx, dzl, dzu, fraction: float) -> tuple[float,
     return a_p, a_d
 
 
+#: The size of the diagonal blocks :func:`condense` looks for in the eliminated variables' Hessian
+#: (the MPC's: one node's 12 chart and 3 integral coordinates).
+BLOCK = 15
+
+
+def _diagonal_blocks(M: np.ndarray, b: int) -> np.ndarray | None:
+    """The (m/b, b, b) diagonal blocks of ``M`` (m, m) if every entry outside them is zero, else None."""
+    m = len(M)
+    if m % b:
+        return None
+    k = m // b
+    blocks = M.reshape(k, b, k, b)[np.arange(k), :, np.arange(k), :]
+    return blocks if np.count_nonzero(M) == np.count_nonzero(blocks) else None
+
+
 @dataclass(frozen=True, eq=False)
 class CondensedQP:
     """The QP of one Gauss-Newton step in the kept variables alone (module docstring).
@@ -211,8 +226,15 @@ def condense(H: np.ndarray, g: np.ndarray, C: np.ndarray, c: np.ndarray, elimina
         a, B = sol[:, 0], sol[:, 1:1 + len(kept)]
         a_param = sol[:, 1 + len(kept):]
     H_kk, H_kz, H_zz = H[np.ix_(kept, kept)], H[np.ix_(kept, elim)], H[np.ix_(elim, elim)]
-    HzzB = H_zz @ B
-    Hr = H_kk + H_kz @ B + (H_kz @ B).T + B.T @ HzzB
+    blocks = _diagonal_blocks(H_zz, BLOCK)
+    if blocks is not None and not np.any(H_kz):
+        # The Gauss-Newton model's structure (no slope-node coupling, one block per node): the
+        # products by blocks, ~10x fewer operations than the dense ones below.
+        HzzB = np.einsum("jab,jbk->jak", blocks, B.reshape(len(blocks), BLOCK, -1)).reshape(B.shape)
+        Hr = H_kk + B.T @ HzzB
+    else:
+        HzzB = H_zz @ B
+        Hr = H_kk + H_kz @ B + (H_kz @ B).T + B.T @ HzzB
     Hr = 0.5 * (Hr + Hr.T)
     W = H_kz + HzzB.T  # (n_k, n_z): d (condensed gradient) / d a
     g_z = g[elim]

@@ -7,8 +7,8 @@ Each period has two phases, as in the real-time iteration of acados and its rela
   predict the next period-start state by simulating the prediction model over the applied period
   (one state, one period), shift the last solution one period
   (:meth:`expert.mpc_shooting.ShootingProblem.shift`), and linearise there: the defects, their
-  Jacobian (one batched simulation of the difference rows, by ``rti_fd_scheme``: forward
-  differences by default, half the rows of central ones,
+  Jacobian (by ``rti_fd_scheme``: tangent sensitivities by default, :mod:`expert.segment_tangents`;
+  or one batched simulation of difference rows,
   :func:`expert.initial_sensitivity.defects_with_initial_sensitivity`, which also gives the
   defects' sensitivity to the chart of the initial state), the objective's gradient and its
   Gauss-Newton Hessian model; then condense the QP over the 300 node and integral coordinates

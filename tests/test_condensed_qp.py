@@ -112,8 +112,12 @@ def test_mpc_settings_of_the_qp_and_the_mode(reference_orbit):
     assert "sqp_qp" not in MPCConfig().to_dict() and "mode" not in MPCConfig().to_dict()
     assert MPCConfig(sqp_qp="condensed").to_dict()["sqp_qp"] == "condensed"
     d = MPCConfig(mode="rti").to_dict()
-    assert d["mode"] == "rti" and d["rti_fd_scheme"] == "forward"
+    assert d["mode"] == "rti" and d["rti_fd_scheme"] == "tangent" and d["rti_preparation_iterations"] == 2
     assert MPCConfig(**d) == MPCConfig(mode="rti")
+    assert "rti_preparation_iterations" not in MPCConfig().to_dict()
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="rti_preparation_iterations"):
+            MPCConfig(mode="rti", rti_preparation_iterations=bad)
     with pytest.raises(ValueError, match="QP method"):
         MPCConfig(sqp_qp="dense")
     with pytest.raises(ValueError, match="mode"):

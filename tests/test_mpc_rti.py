@@ -135,12 +135,19 @@ def test_reweighted_feedback_lowers_the_linearised_sum_of_norms(bench_orbit):
         MPCConfig(mode="rti", rti_reweightings=-1)
 
 
-def test_rti_feedback_from_a_non_finite_state_keeps_the_shifted_plan(bench_orbit):
-    """A NaN measurement gives no QP: the status says so and the slopes are the prepared (shifted)
-    plan's, projected and within the bounds; the run goes on from there."""
+def test_rti_feedback_from_a_non_finite_state_keeps_the_prepared_plan(bench_orbit):
+    """A NaN measurement gives no QP: the status says so and the slopes are the prepared (shifted,
+    with no preparation iterations) plan's, projected and within the bounds; the run goes on from
+    there. With preparation iterations the prepared plan is the last of their points."""
     from expert.mpc_rti import RealTimeIteration
 
-    p = MPCProblem(bench_orbit, MPCConfig(mode="rti"))
+    default = RealTimeIteration(MPCProblem(bench_orbit, MPCConfig(mode="rti")))
+    prep = default.prepare_next(default.problem.rollout_guess(bench_orbit.X0, np.zeros(N_HORIZON_SLOPES)),
+                                bench_orbit.X0, np.zeros(60), 0.0)
+    step = default.feedback(prep, np.full(18, np.nan))
+    assert not step.ok and prep.iterations == 2
+    np.testing.assert_allclose(step.slopes, project_horizon_zero_sum(prep.v[:N_HORIZON_SLOPES]), atol=1e-12)
+    p = MPCProblem(bench_orbit, MPCConfig(mode="rti", rti_preparation_iterations=0))
     X0 = bench_orbit.X0
     rti = RealTimeIteration(p)
     v = p.rollout_guess(X0, np.zeros(N_HORIZON_SLOPES))
