@@ -67,16 +67,18 @@ def solve_box_qp(H: np.ndarray, g: np.ndarray, E: np.ndarray, e: np.ndarray, low
 
     ``H`` (n, n) symmetric positive definite, ``E`` (m, n) of full row rank, the bounds finite with
     ``lower < upper`` (a variable with ``lower == upper`` is refused: fix it before). Converged when
-    the dual residual and the mean complementarity (relative to ``1 +`` the largest of the dual
-    residual's terms ``|g|``, ``|H| |x|``, ``|E^T y|``, ``|z|``: a Hessian of 1e14, as the Gauss-Newton
-    model's at nearly zero node residuals, leaves round-off of ``eps |H| |x|`` in ``H x``) and the
-    primal residual (relative to ``1 + max|e|``) are below ``tolerance``.
+    the dual and primal residuals (relative to ``1 + max|g|`` and ``1 + max|e|``) and the mean
+    complementarity (relative to ``1 + max|g|``) are below ``tolerance``, the dual residual above
+    that by at most its round-off bound ``n eps (|H| |x| + |E|^T |y| + z)``: a Hessian of 1e14, as
+    the Gauss-Newton model's at nearly zero node residuals, leaves round-off far above 1e-10 of
+    ``|g|`` in ``H x``.
     """
     n = len(g)
     if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)) and np.all(upper > lower)):
         raise ValueError("solve_box_qp needs finite bounds with lower < upper")
-    g_size = float(np.max(np.abs(g)))
-    H_abs = np.abs(H)
+    scale_d = 1.0 + float(np.max(np.abs(g)))
+    H_abs, E_abs = np.abs(H), np.abs(E)
+    eps_n = n * np.finfo(float).eps
     scale_p = 1.0 + (float(np.max(np.abs(e))) if len(e) else 0.0)
     x = 0.5 * (lower + upper)
     y = np.zeros(len(e))
@@ -84,13 +86,11 @@ def solve_box_qp(H: np.ndarray, g: np.ndarray, E: np.ndarray, e: np.ndarray, low
     zu = np.ones(n)
     for it in range(max_iterations):
         sl, su = x - lower, upper - x
-        Hx, Ey = H @ x, E.T @ y
-        rd = Hx + g + Ey - zl + zu
+        rd = H @ x + g + E.T @ y - zl + zu
         rp = E @ x - e
         mu = float((sl @ zl + su @ zu) / (2 * n))
-        scale_d = 1.0 + max(g_size, float(np.max(H_abs @ np.abs(x))), float(np.max(np.abs(Ey), initial=0.0)),
-                            float(np.max(zl)), float(np.max(zu)))
-        if (np.max(np.abs(rd)) <= tolerance * scale_d and (not len(e) or np.max(np.abs(rp)) <= tolerance * scale_p)
+        round_off = eps_n * (H_abs @ np.abs(x) + E_abs.T @ np.abs(y) + zl + zu)
+        if (np.all(np.abs(rd) <= tolerance * scale_d + round_off) and (not len(e) or np.max(np.abs(rp)) <= tolerance * scale_p)
                 and mu <= tolerance * scale_d):
             return BoxQPResult(x, y, True, it, "converged")
         K = H + np.diag(zl / sl + zu / su)

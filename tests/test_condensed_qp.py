@@ -77,6 +77,81 @@ def test_condensing_gives_the_solution_of_the_full_equality_qp():
     np.testing.assert_allclose(lam, sol[n:n + nz], atol=1e-8)
 
 
+def _block_structured_qp(rng, n_blocks: int = 3, nk: int = 5):
+    """A QP with the MPC's structure: the eliminated variables in blocks of 15 (block-diagonal
+    Hessian, no coupling to the kept ones), a unit lower-triangular defect block, a parameter."""
+    from expert.condensed_qp import BLOCK
+
+    nz = n_blocks * BLOCK
+    n = nk + nz
+    elim = np.arange(nk, n)
+    C = np.zeros((nz, n))
+    C[:, elim] = 0.1 * np.tril(rng.normal(size=(nz, nz)), -1) + np.eye(nz)
+    C[:, :nk] = rng.normal(size=(nz, nk))
+    H = np.zeros((n, n))
+    H[:nk, :nk] = np.diag(rng.uniform(0.1, 1.0, nk))
+    for j in range(n_blocks):
+        M = rng.normal(size=(BLOCK, BLOCK))
+        i = nk + BLOCK * j + np.arange(BLOCK)
+        H[np.ix_(i, i)] = M @ M.T + 1e-3 * np.eye(BLOCK)
+    return H, C, elim, rng.normal(size=(nz, 2))
+
+
+def test_condensing_by_blocks_and_with_a_kept_jacobian_equals_the_dense_formulas():
+    """The block path (the Gauss-Newton model's structure) gives the dense formulas' Hessian and
+    gradients; a chord condensing (``same_defect_jacobian``) with new defects, Hessian and gradient
+    equals condensing afresh; and both give the full KKT system's step."""
+    rng = np.random.default_rng(7)
+    H, C, elim, C_p = _block_structured_qp(rng)
+    n, nk = len(H), len(H) - len(elim)
+    kept = np.arange(nk)
+    c, g = rng.normal(size=len(elim)), rng.normal(size=n)
+    qp = condense(H, g, C, c, elim, C_param=C_p)
+    B = -np.linalg.solve(C[:, elim], C[:, kept])
+    a = -np.linalg.solve(C[:, elim], c)
+    H_zz = H[np.ix_(elim, elim)]
+    np.testing.assert_allclose(qp.H, H[:nk, :nk] + B.T @ H_zz @ B, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(qp.g, g[kept] + B.T @ (H_zz @ a + g[elim]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(qp.g_param, B.T @ H_zz @ (-np.linalg.solve(C[:, elim], C_p)), rtol=1e-10, atol=1e-12)
+    H2, _, _, _ = _block_structured_qp(np.random.default_rng(8))
+    c2, g2 = rng.normal(size=len(elim)), rng.normal(size=n)
+    fresh = condense(H2, g2, C, c2, elim, C_param=C_p)
+    chord = condense(H2, g2, C, c2, elim, C_param=C_p, same_defect_jacobian=qp)
+    for name in ("H", "g", "g_param", "a", "a_param", "B"):
+        np.testing.assert_allclose(getattr(chord, name), getattr(fresh, name), rtol=1e-12, atol=1e-12)
+    K = np.block([[H2, C.T], [C, np.zeros((len(elim), len(elim)))]])
+    p = np.array([0.3, -0.2])
+    sol = np.linalg.solve(K, -np.concatenate([g2, c2 + C_p @ p]))
+    d, lam, status = chord.solve(np.zeros((0, nk)), np.zeros(0), -1e3 * np.ones(nk), 1e3 * np.ones(nk), param=p)
+    assert status == "ok"
+    np.testing.assert_allclose(d, sol[:n], atol=1e-8)
+    np.testing.assert_allclose(lam, sol[n:], atol=1e-8)
+
+
+def test_box_qp_converges_with_a_badly_scaled_hessian():
+    """Gauss-Newton weights ``w / ||r||`` at nearly zero node residuals make Hessian entries of
+    1e10-1e14 (the real-time iteration near the orbit): the round-off of ``H x`` is then far above
+    1e-10 of ``|g|``, and a tolerance relative to ``|g|`` alone never converged (the iteration
+    limit, for this QP too). The solution against the KKT system's (no active bound)."""
+    rng = np.random.default_rng(3)
+    n, m = 30, 2
+    Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    H = Q @ np.diag(np.logspace(0, 10, n)) @ Q.T
+    H = 0.5 * (H + H.T)
+    g = rng.normal(size=n)
+    E = rng.normal(size=(m, n))
+    e = np.zeros(m)
+    res = solve_box_qp(H, g, E, e, -1e3 * np.ones(n), 1e3 * np.ones(n))
+    K = np.block([[H, E.T], [E, np.zeros((m, m))]])
+    x = np.linalg.solve(K, np.concatenate([-g, e]))[:n]
+    assert res.ok, res.status
+    assert np.max(np.abs(x)) < 1e3  # no bound active
+    objective = lambda z: 0.5 * z @ H @ z + g @ z  # noqa: E731
+    assert objective(res.x) == pytest.approx(objective(x), rel=1e-7)  # cond(H) = 1e10
+    np.testing.assert_allclose(E @ res.x, e, atol=1e-12)
+    np.testing.assert_allclose(res.x, x, atol=1e-5 * np.max(np.abs(x)))
+
+
 def test_condense_refuses_a_non_triangular_block():
     C = np.ones((2, 3))
     with pytest.raises(ValueError, match="lower-triangular"):
