@@ -83,27 +83,69 @@ def test_rti_closed_loop_and_its_drake_controller(bench_orbit):
     assert traj.parameters["policy"] == "mpc-expert-rti"
 
 
+def test_preparation_iterations_approach_the_converged_solve(bench_orbit):
+    """The feedback after the preparation's chord steps at the predicted state decides nearly what
+    the converged solve of the same problem does (a full SQP solve from the predicted state,
+    warm-started from the shifted plan: the independent truth): its state error after the period
+    (measured 5.2e-5 against the solve's 1.4e-5) is within a tenth of the way from the solve's to
+    that of the feedback without them (8.7e-4), and its objective lies between the two. (The slopes
+    themselves are far from unique.)"""
+    from expert.mpc_rti import RealTimeIteration
+
+    X0 = sample_initial_conditions(bench_orbit, 1, 2026)[0]
+    p = MPCProblem(bench_orbit, MPCConfig(mode="rti"))
+    first = p.solve(X0, rng=np.random.default_rng(0))
+    v = p.initial_guess(X0, first.slopes, first.nodes, first.integrals)
+    rti = RealTimeIteration(p)
+    none = RealTimeIteration(MPCProblem(bench_orbit, MPCConfig(mode="rti", rti_preparation_iterations=0)))
+    prep0 = none.prepare_next(v, X0, first.slopes[:60], 0.0)
+    prep2 = rti.prepare_next(v, X0, first.slopes[:60], 0.0)
+    X1, t1 = prep2.X0_pred, p.T
+    np.testing.assert_allclose(prep0.X0_pred, X1, atol=0)
+    np.testing.assert_allclose(prep0.v, p.shift(v), atol=0)
+    assert prep2.iterations == 2 and prep2.jacobian[0] is not prep0.jacobian[0]
+    s, n, q = p.split(prep0.v)
+    truth = p.solve(X1, rng=np.random.default_rng(1), guess_slopes=s, guess_nodes=n, guess_integrals=q, t0=t1,
+                    first_period=False)
+    assert truth.accepted
+    truth_v = p.initial_guess(X1, truth.slopes, truth.nodes, truth.integrals)
+    from fwuav_drake.tracking import weighted_error_norm
+
+    def error_after_one_period(slopes):
+        X2 = rti.predict(X1, slopes[:60], t1)
+        return float(weighted_error_norm(X2[None], p.orbit.desired_state(np.array([2 * p.T]), steps_per_period=p.K),
+                                         weights=p.weights)[0])
+
+    step0, step2 = none.feedback(prep0, X1), rti.feedback(prep2, X1)
+    e0, e2, e_truth = (error_after_one_period(s) for s in (step0.v, step2.v, truth.slopes))
+    J0, J2, J_truth = (p.objective(x)[0] for x in (step0.v, step2.v, truth_v))
+    assert e2 - e_truth < 0.1 * (e0 - e_truth), (e0, e2, e_truth)
+    assert J_truth < J2 < J0, (J0, J2, J_truth)  # measured: 2.6e-4, 2.2e-4, 1.8e-4
+
+
 COMMITTED_SET = Path(__file__).resolve().parents[1] / "data" / "expert" / "reference"
 
 
 @pytest.mark.slow
 def test_rti_closed_loop_from_the_committed_initial_conditions(bench_orbit):
     """The first 10 initial conditions of the committed reference data set (its shards hold them
-    with the full solve's closed-loop errors), 3 periods: the real-time iteration never diverges,
-    every QP converges, its first period is the committed label's (the same full solve) and the error
-    falls by 1e3 in 3 periods. (Its period-3 error is 4-380x the full solve's 1e-8-1e-6 there:
-    docs/expert.md, "Real-time iteration".)"""
+    with the full solve's closed-loop errors, the independent truth), 3 periods: the real-time
+    iteration never diverges, every QP converges, its first period is the committed label's (the
+    same full solve), and its period-3 error is within 2x of the full solve's in the median and
+    3x on each (measured 0.00-2.3x, median 0.40x: docs/expert.md, "The real-time iteration")."""
     shards = sorted((COMMITTED_SET / "shards").glob("ic_*.npz"))[:10]
     if not shards:
         pytest.skip("no committed reference data set")
     p = MPCProblem(bench_orbit, MPCConfig(mode="rti"))
+    ratios = []
     for path in shards:
         with np.load(path) as shard:
             X0, full, index = shard["period_states"][0], shard["weighted_errors"], int(shard["ic_index"])
         run = run_mpc(X0, 3, problem=p, rng=np.random.default_rng([0, index]))
         assert np.all(run.accepted), run.statuses
         assert run.period_errors[1] == pytest.approx(full[1], rel=1e-6)
-        assert run.period_errors[3] < 1e-3 * run.period_errors[0], run.period_errors
+        ratios.append(run.period_errors[3] / full[3])
+    assert np.median(ratios) <= 2.0 and np.max(ratios) <= 3.0, ratios
 
 
 def test_reweighted_feedback_lowers_the_linearised_sum_of_norms(bench_orbit):
