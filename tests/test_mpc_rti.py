@@ -1,6 +1,7 @@
 """The real-time iteration: its initial-state sensitivity against differences of the defects, the
-closed loop by run_mpc and as a Drake controller (the same slopes), the reweighted feedback, and
-the committed data set's initial conditions in closed loop (slow)."""
+closed loop by run_mpc and as a Drake controller (the same slopes), the preparation's chord steps
+against a converged solve, the reweighted feedback, and the committed data set's initial
+conditions in closed loop against its full solves (slow)."""
 from __future__ import annotations
 
 from pathlib import Path
