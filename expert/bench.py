@@ -29,8 +29,8 @@ cost over median cost), ``median_per_problem_cost_ratio_condensed_vs_sparse_qp``
 default before the condensed QP existed).
 
 The real-time iteration (``MPCConfig(mode="rti")``, :mod:`expert.mpc_rti`), right after ours on each
-problem: from ours' converged solve, ``RTI_PERIODS`` closed-loop periods each with one prepared
-Gauss-Newton step; ``rti_period_s`` is the median wall time of a period's work (preparation plus
+problem: from ours' converged solve, ``RTI_PERIODS`` closed-loop periods each with its prepared
+Gauss-Newton steps and one feedback QP; ``rti_period_s`` is the median wall time of a period's work (preparation plus
 feedback) over all of them, next to ``median_solve_s``; ``rti_feedback_s`` the feedback phase alone;
 ``rti_speedup_vs_full_solve`` their same-run ratio. ``load_average_1min_start`` and the
 ``machine`` block (at the end) give the load the figures were measured under.

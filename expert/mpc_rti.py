@@ -1,5 +1,5 @@
-"""The real-time iteration of the MPC expert (``MPCConfig(mode="rti")``): one prepared
-Gauss-Newton step per flapping period.
+"""The real-time iteration of the MPC expert (``MPCConfig(mode="rti")``): prepared Gauss-Newton
+steps and one feedback QP per flapping period.
 
 Each period has two phases, as in the real-time iteration of acados and its relatives:
 
