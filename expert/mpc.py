@@ -102,20 +102,16 @@ class MPCConfig:
             full solve in the first period one prepared real-time iteration per period (not a label:
             data sets refuse it).
         rti_fd_scheme: the real-time iteration's defect Jacobian (``fd_scheme``'s choices; tangent
-            sensitivities by default: near the orbit, where the defects are at the scale of the map's
-            small jumps, the difference Jacobians' slope columns are too inaccurate for the steps to
-            converge: from the committed initial conditions the median period-3 error is 6x the full
-            solve's with forward differences and 0.4x with tangents, both with 2 preparation
-            iterations, ``docs/expert.md``); the first period's full solve keeps ``fd_scheme``.
+            sensitivities by default: near the orbit the difference Jacobians are too inaccurate for
+            the steps to converge, ``docs/expert.md``); the first period's solve keeps ``fd_scheme``.
         rti_damping: the real-time iteration's Levenberg-Marquardt damping on the slopes (fixed: one
             step per period leaves nothing to adapt it on). 0.1: on 6 bench problems the median
             period-3 error is 1.5e-5 against 2.2e-4 at 1e-3 and 3.0e-5 at 1 (``docs/expert.md``).
         rti_preparation_iterations: Gauss-Newton steps taken in the preparation at the predicted
             state before the final linearisation (the converging work done before the state arrives;
             each on the preparation's one Jacobian, with fresh defects and objective model: chord
-            steps); 0: the shifted solution is linearised as it is. 2 by default: from the committed
-            initial conditions the period-3 error is 0.00-2.3x the full solve's (median 0.40x)
-            against 0.01-35x with 1 and 2e2x with 0 (``docs/expert.md``).
+            steps); 0: the shifted solution is linearised as it is. 2: from the committed initial
+            conditions the period-3 error is 0.00-2.3x the full solve's (1: up to 35x; ``docs/expert.md``).
         rti_reweightings: QPs after the first in the feedback phase, each with the node weights
             ``w_j / ||r_j||`` at the previous QP's linearised residuals (iteratively reweighted least
             squares on the linearised sum of norms, the objective's own form); 0: one QP.
