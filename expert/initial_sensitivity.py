@@ -15,7 +15,8 @@ import numpy as np
 
 from fwuav_drake.slope_policies import N_CHANNELS
 
-__all__ = ["initial_chart", "initial_state_segment_maps", "defects_with_initial_sensitivity"]
+__all__ = ["initial_chart", "initial_state_segment_maps", "defects_with_initial_sensitivity",
+           "defect_jacobians_from_segments", "shifted_segment_jacobians"]
 
 _NODE_DIM = 12
 _INPUTS = 24  # node (12), start deviation (6), slopes (6)
@@ -48,17 +49,38 @@ def initial_state_segment_maps(problem, X0: np.ndarray, t0: float, slopes: np.nd
     return Yall[:, 0], J[0], J[1:]
 
 
-def defects_with_initial_sensitivity(problem, v: np.ndarray, X0: np.ndarray, t0: float, *, counter=None
-                                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def defects_with_initial_sensitivity(problem, v: np.ndarray, X0: np.ndarray, t0: float, *, counter=None,
+                                     segments: bool = False) -> tuple:
     """Defects (300,), their Jacobian (300, n_vars) and their Jacobian (300, 12) w.r.t. the chart
     coordinates of ``X0`` (:func:`initial_chart`), at the decision vector ``v`` from ``X0`` (18,) at
     ``t0`` [s]: the real-time iteration's linearisation. ``X0`` enters segment 0 only, so only node
-    0's defect rows depend on it (``-dY_0 / d chart``)."""
+    0's defect rows depend on it (``-dY_0 / d chart``). With ``segments`` the segment Jacobians
+    ``(J0 (15, 24), J (19, 15, 24))`` they are made of are returned too, as a fourth item."""
     v = np.asarray(v, float)
     s, n, _ = problem.split(v)
     Y, J0, J = problem.segment_maps(X0, t0, s, n, True, counter=counter, initial_state_jacobian=True)
     c = problem._defects_from_maps(v, Y)
-    rows = J0.shape[0]
+    D, Dx = defect_jacobians_from_segments(problem, J0, J)
+    return (c, D, Dx, (J0, J)) if segments else (c, D, Dx)
+
+
+def defect_jacobians_from_segments(problem, J0: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The defect Jacobian (300, n_vars) and its initial-chart part (300, 12) from the segment
+    Jacobians of ``problem.segment_maps(..., initial_state_jacobian=True)``: ``J0`` (15, 24) of
+    segment 0 (in the chart of the initial state) and ``J`` (19, 15, 24) of the others."""
     Dx = np.zeros((problem.n_defects, _NODE_DIM))
-    Dx[:rows] = -J0[:, :_NODE_DIM]
-    return c, problem._defect_jacobian(J0[:, _NODE_DIM + N_CHANNELS:], J), Dx
+    Dx[:J0.shape[0]] = -J0[:, :_NODE_DIM]
+    return problem._defect_jacobian(J0[:, _NODE_DIM + N_CHANNELS:], J), Dx
+
+
+def shifted_segment_jacobians(J0: np.ndarray, J: np.ndarray, n_per_period: int) -> tuple[np.ndarray, np.ndarray]:
+    """Segment Jacobians ``(J0, J)`` (as :func:`defect_jacobians_from_segments` takes them) moved on
+    by one period of ``n_per_period`` segments, as the solution is shifted: the second period's
+    segments become the first period's, and they stand in for the new second period too (the same
+    phase of a periodic orbit). Segment ``n_per_period``'s node columns, in the chart of its start
+    node around the period-end reference, become segment 0's initial-chart columns (around the
+    window-start reference, the same state of the periodic orbit)."""
+    old = [J0] + list(J)
+    second = old[n_per_period:]
+    new = second + second
+    return new[0].copy(), np.stack(new[1:])

@@ -98,9 +98,8 @@ class MPCConfig:
             small ``lambda`` makes the slopes a function of the state, which a network can imitate.
             ``MPCSolution.cost`` stays the tracking objective without this term.
         mode: ``"full"`` (default): every period of :func:`run_mpc` a full solve (:meth:`MPCProblem.solve`,
-            converged: the labels); ``"rti"``: the real-time iteration (:mod:`expert.mpc_rti`), after a
-            full solve in the first period one prepared real-time iteration per period (not a label:
-            data sets refuse it).
+            converged: the labels); ``"rti"``: the real-time iteration (:mod:`expert.mpc_rti`) after a
+            full solve in the first period (not a label: data sets refuse it).
         rti_fd_scheme: the real-time iteration's defect Jacobian (``fd_scheme``'s choices; tangent
             sensitivities by default: near the orbit the difference Jacobians are too inaccurate for
             the steps to converge, ``docs/expert.md``); the first period's solve keeps ``fd_scheme``.
@@ -112,6 +111,8 @@ class MPCConfig:
             each on the preparation's one Jacobian, with fresh defects and objective model: chord
             steps); 0: the shifted solution is linearised as it is. 2: from the committed initial
             conditions the period-3 error is 0.00-2.3x the full solve's (1: up to 35x; ``docs/expert.md``).
+        rti_jacobian_every: a fresh linearisation every this many periods, else the last one's
+            segment Jacobians shifted by a period (1: always fresh; ``docs/expert.md``).
         rti_reweightings: QPs after the first in the feedback phase, each with the node weights
             ``w_j / ||r_j||`` at the previous QP's linearised residuals (iteratively reweighted least
             squares on the linearised sum of norms, the objective's own form); 0: one QP.
@@ -156,6 +157,7 @@ class MPCConfig:
     rti_damping: float = 0.1
     rti_reweightings: int = 0
     rti_preparation_iterations: int = 2
+    rti_jacobian_every: int = 4
 
     def __post_init__(self) -> None:
         if self.solver not in MPC_SOLVERS:
@@ -181,10 +183,10 @@ class MPCConfig:
                 raise ValueError(f"MPC setting {name} must be positive and finite, got {v}")
         if not (np.isfinite(self.slope_effort_weight) and self.slope_effort_weight >= 0):
             raise ValueError(f"MPC setting slope_effort_weight must be non-negative and finite, got {self.slope_effort_weight}")
-        for name in ("rti_reweightings", "rti_preparation_iterations"):
+        for name, least in (("rti_reweightings", 0), ("rti_preparation_iterations", 0), ("rti_jacobian_every", 1)):
             v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or v < 0:
-                raise ValueError(f"{name} must be a non-negative integer, got {v}")
+            if isinstance(v, bool) or int(v) != v or v < least:
+                raise ValueError(f"{name} must be an integer of at least {least}, got {v}")
         if self.attempts < 1 or self.major_iterations_limit < 1:
             raise ValueError("attempts and major_iterations_limit must be at least 1")
         pairs = []
@@ -214,7 +216,7 @@ class MPCConfig:
             del d["sqp_qp"]
         if self.mode == "full":
             del d["mode"]
-            del d["rti_fd_scheme"], d["rti_damping"], d["rti_reweightings"], d["rti_preparation_iterations"]
+            del d["rti_fd_scheme"], d["rti_damping"], d["rti_reweightings"], d["rti_preparation_iterations"], d["rti_jacobian_every"]
         return d
 
     def sqp_options(self) -> SQPOptions:
@@ -455,7 +457,7 @@ def run_mpc(x0: np.ndarray, periods: int = 3, *, orbit: HoverOrbit | None = None
         sols.append(sol)
         u = sol.slopes[:60]
         if rti is not None and P + 1 < periods:  # prepared while period P is flown
-            prep = rti.prepare_next(p.initial_guess(X, sol.slopes, sol.nodes, sol.integrals), X, u, P * p.T)
+            prep = rti.prepare_next(p.initial_guess(X, sol.slopes, sol.nodes, sol.integrals), X, u, P * p.T, prep)
         out = advance_period(plant, X[None], delta[None], period_index=P, settings=as_given,
                              orbit=p.orbit, slopes=u[None], record_every=1)
         delta = out.deviation[0]

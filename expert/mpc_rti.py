@@ -36,10 +36,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from fwuav_drake.integrators import simulate_model
+from fwuav_drake.integrators import N_SEGMENTS
 from fwuav_drake.slope_policies import N_SLOPES
 
 from .condensed_qp import CondensedQP, condense, one_blas_thread, solve_box_qp
-from .initial_sensitivity import defects_with_initial_sensitivity, initial_chart
+from .initial_sensitivity import (defect_jacobians_from_segments, defects_with_initial_sensitivity, initial_chart,
+                                  shifted_segment_jacobians)
 from .mpc_shooting import N_HORIZON_SLOPES, project_horizon_zero_sum
 
 __all__ = ["RTIPreparation", "RealTimeIteration"]
@@ -64,7 +66,10 @@ class RTIPreparation:
         prepare_s: wall time of the preparation [s] (with the prediction and the shift when made
             by :meth:`RealTimeIteration.prepare_next`).
         jacobian: ``(D (300, n_vars), Dx (300, 12))``, the defect Jacobian in use and its initial-state
-            part (computed at ``v``, or at an earlier point of the same preparation: chord steps).
+            part (computed at ``v``, at an earlier point of the same preparation: chord steps, or
+            shifted from an earlier period's).
+        segment_jacobians: ``(J0 (15, 24), J (19, 15, 24))`` the segment Jacobians it is made of.
+        jacobian_age: periods since they were computed (0: in this preparation).
         iterations: Gauss-Newton steps taken at the predicted state before this linearisation.
     """
 
@@ -79,6 +84,8 @@ class RTIPreparation:
     residuals: tuple | None
     prepare_s: float
     jacobian: tuple[np.ndarray, np.ndarray]
+    segment_jacobians: tuple[np.ndarray, np.ndarray]
+    jacobian_age: int = 0
     iterations: int = 0
 
 
@@ -126,21 +133,28 @@ class RealTimeIteration:
                         slopes=np.asarray(slopes, float).reshape(1, 1, N_SLOPES), t0=t0, validate=False, record_every=p.K)
         return traj.X[0, -1]
 
-    def prepare(self, v: np.ndarray, X0_pred: np.ndarray, t0: float, *,
-                chord: RTIPreparation | None = None) -> RTIPreparation:
+    def prepare(self, v: np.ndarray, X0_pred: np.ndarray, t0: float, *, chord: RTIPreparation | None = None,
+                shifted_from: RTIPreparation | None = None) -> RTIPreparation:
         """Linearise and condense at the decision vector ``v`` (n_vars,) from the predicted
         window-start state ``X0_pred`` (18,) at ``t0`` [s] (module docstring); with ``chord`` (an
-        earlier preparation of the same window) its Jacobian is kept and only the defects are
-        evaluated (one nominal simulation)."""
+        earlier preparation of the same window) its Jacobian is kept, with ``shifted_from`` (the
+        previous window's) its segment Jacobians moved on by a period are used, and only the
+        defects are evaluated (one nominal simulation)."""
         start = time.perf_counter()
         p = self.problem
         c = p.config
         v = np.asarray(v, float).copy()
         X0_pred = p.window_state(np.asarray(X0_pred, float), t0)
-        if chord is None:
-            defects, D, Dx = defects_with_initial_sensitivity(self.linearised, v, X0_pred, t0)
+        age = 0
+        if chord is not None:
+            (D, Dx), segments, age = chord.jacobian, chord.segment_jacobians, chord.jacobian_age
+        elif shifted_from is not None:
+            segments = shifted_segment_jacobians(*shifted_from.segment_jacobians, N_SEGMENTS)
+            D, Dx = defect_jacobians_from_segments(p, *segments)
+            age = shifted_from.jacobian_age + 1
         else:
-            D, Dx = chord.jacobian
+            defects, D, Dx, segments = defects_with_initial_sensitivity(self.linearised, v, X0_pred, t0, segments=True)
+        if chord is not None or shifted_from is not None:
             defects = p.defects(v, X0_pred, t0, jacobian=False)[0]
         _, g = p.objective(v)
         reg = np.full(p.n_vars, 1e-8)
@@ -155,6 +169,7 @@ class RealTimeIteration:
         return RTIPreparation(v=v, X0_pred=X0_pred, chart_pred=initial_chart(p, X0_pred), t0=float(t0), qp=qp,
                               lower=lower, upper=upper, max_defect=float(np.max(np.abs(defects))),
                               residuals=residuals, prepare_s=time.perf_counter() - start, jacobian=(D, Dx),
+                              segment_jacobians=segments, jacobian_age=age,
                               iterations=0 if chord is None else chord.iterations + 1)
 
     def _linearised_residuals(self, v: np.ndarray, qp: CondensedQP, H: np.ndarray, g: np.ndarray) -> tuple:
@@ -170,15 +185,19 @@ class RealTimeIteration:
         return (p.w_time, r + (J @ blocks(qp.a[:, None]))[..., 0], J @ blocks(qp.a_param), J @ blocks(qp.B),
                 H[np.ix_(qp.kept, qp.kept)], g[qp.kept])
 
-    def prepare_next(self, v: np.ndarray, X: np.ndarray, applied: np.ndarray, t0: float) -> RTIPreparation:
+    def prepare_next(self, v: np.ndarray, X: np.ndarray, applied: np.ndarray, t0: float,
+                     previous: RTIPreparation | None = None) -> RTIPreparation:
         """The preparation for the window after the one that starts at ``t0`` [s] from ``X`` (18,)
-        with the solution ``v`` and the ``applied`` slopes (60,): predict, shift, :meth:`prepare`,
-        then ``rti_preparation_iterations`` chord steps at the predicted state (module docstring;
-        a failed QP ends them at the last linearisation)."""
+        with the solution ``v`` and the ``applied`` slopes (60,): predict, shift, :meth:`prepare`
+        (on ``previous``'s segment Jacobians shifted by a period, the window's preparation before,
+        unless they are ``rti_jacobian_every`` periods old or there is none), then
+        ``rti_preparation_iterations`` chord steps at the predicted state (module docstring; a
+        failed QP ends them at the last linearisation)."""
         start = time.perf_counter()
         p = self.problem
         X_pred = self.predict(X, applied, t0)
-        prep = self.prepare(p.shift(v), X_pred, t0 + p.T)
+        old = previous is not None and previous.jacobian_age + 1 >= p.config.rti_jacobian_every
+        prep = self.prepare(p.shift(v), X_pred, t0 + p.T, shifted_from=None if old else previous)
         for _ in range(p.config.rti_preparation_iterations):
             step = self.feedback(prep, X_pred)
             if not step.ok:

@@ -126,7 +126,7 @@ class RTIExpertController(PeriodicPolicyController):
         raw = slopes[:N_SLOPES]
         applied = postprocess_slopes(raw, bound=self.slope_bound, zero_sum_projection=self.zero_sum_projection,
                                      clip=self.clip_slopes)
-        nxt = self.rti.prepare_next(v, X, applied, t)
+        nxt = self.rti.prepare_next(v, X, applied, t, prep)
         state.get_mutable_abstract_state(self.preparation_index).set_value(_Holder(nxt))
         discrete(self.policy_error_index).SetFromVector(normalised_error(X, self.reference_at(period), self.scales))
         discrete(self.raw_slopes_index).SetFromVector(raw)

@@ -189,10 +189,13 @@ def test_mpc_settings_of_the_qp_and_the_mode(reference_orbit):
     d = MPCConfig(mode="rti").to_dict()
     assert d["mode"] == "rti" and d["rti_fd_scheme"] == "tangent" and d["rti_preparation_iterations"] == 2
     assert MPCConfig(**d) == MPCConfig(mode="rti")
-    assert "rti_preparation_iterations" not in MPCConfig().to_dict()
+    assert d["rti_jacobian_every"] == 4
+    assert "rti_preparation_iterations" not in MPCConfig().to_dict() and "rti_jacobian_every" not in MPCConfig().to_dict()
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="rti_preparation_iterations"):
             MPCConfig(mode="rti", rti_preparation_iterations=bad)
+    with pytest.raises(ValueError, match="rti_jacobian_every"):
+        MPCConfig(mode="rti", rti_jacobian_every=0)
     with pytest.raises(ValueError, match="QP method"):
         MPCConfig(sqp_qp="dense")
     with pytest.raises(ValueError, match="mode"):

@@ -124,6 +124,39 @@ def test_preparation_iterations_approach_the_converged_solve(bench_orbit):
     assert J_truth < J2 < J0, (J0, J2, J_truth)  # measured: 2.6e-4, 2.2e-4, 1.8e-4
 
 
+def test_shifted_jacobian_equals_a_fresh_one_on_the_first_period(bench_orbit):
+    """The previous window's tangent Jacobians shifted by a period (``rti_jacobian_every``): on the
+    new first period, whose segments are the old second period's (same points, same phase of the
+    periodic orbit, segment 0 from the old node 9's state), they are the fresh linearisation of
+    the shifted point, to the tangents' round-off; on the new second period they stand in for a
+    fresh one (different points). Near the orbit the run with a fresh one every period
+    (``rti_jacobian_every=1``) and the default decide nearly the same."""
+    from expert.mpc_rti import RealTimeIteration
+
+    p = MPCProblem(bench_orbit, MPCConfig(mode="rti"))
+    rti = RealTimeIteration(p)
+    rng = np.random.default_rng(2)
+    v = np.zeros(p.n_vars)
+    v[:N_HORIZON_SLOPES] = project_horizon_zero_sum(rng.uniform(-0.3, 0.3, N_HORIZON_SLOPES))
+    v[N_HORIZON_SLOPES:] = 0.05 * rng.standard_normal(p.n_vars - N_HORIZON_SLOPES)
+    first = rti.prepare(v, bench_orbit.X0, 0.0)
+    _, nodes, _ = p.split(v)
+    X1 = p.chart_to_state(nodes[9:10], p.node_rows[9:10])[0]  # where the old segment 10 starts
+    shifted = rti.prepare(p.shift(v), X1, p.T, shifted_from=first)
+    fresh = rti.prepare(p.shift(v), X1, p.T)
+    assert shifted.jacobian_age == 1 and fresh.jacobian_age == 0
+    half = 10 * 15  # the defect rows of the first period's 10 nodes
+    (D_s, Dx_s), (D_f, Dx_f) = shifted.jacobian, fresh.jacobian
+    np.testing.assert_allclose(D_s[:half], D_f[:half], atol=1e-6 * np.max(np.abs(D_f)))
+    np.testing.assert_allclose(Dx_s, Dx_f, atol=1e-6 * np.max(np.abs(Dx_f)))
+    assert np.max(np.abs(D_s[half:] - D_f[half:])) > 1e-3 * np.max(np.abs(D_f))  # a stand-in there
+    X1 = sample_initial_conditions(bench_orbit, 1, 2026)[0]
+    runs = [run_mpc(X1, 6, problem=MPCProblem(bench_orbit, MPCConfig(mode="rti", rti_jacobian_every=k)),
+                    rng=np.random.default_rng(0)) for k in (1, 4)]
+    assert all(np.all(r.accepted) for r in runs)
+    np.testing.assert_allclose(runs[1].period_errors, runs[0].period_errors, rtol=0.2, atol=1e-11)
+
+
 COMMITTED_SET = Path(__file__).resolve().parents[1] / "data" / "expert" / "reference"
 
 
