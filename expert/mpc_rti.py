@@ -12,7 +12,10 @@ Each period has two phases, as in the real-time iteration of acados and its rela
   :func:`expert.initial_sensitivity.defects_with_initial_sensitivity`, which also gives the
   defects' sensitivity to the chart of the initial state), the objective's gradient and its
   Gauss-Newton Hessian model; then condense the QP over the 300 node and integral coordinates
-  (:mod:`expert.condensed_qp`) with the initial state's chart as its parameter.
+  (:mod:`expert.condensed_qp`) with the initial state's chart as its parameter. The Jacobian is
+  fresh every ``rti_jacobian_every``-th period; in between the previous preparation's segment
+  Jacobians are shifted by a period like the solution
+  (:func:`expert.initial_sensitivity.shifted_segment_jacobians`).
   Then ``rti_preparation_iterations`` Gauss-Newton steps at the predicted state (the feedback's QP
   with no deviation, full steps), each followed by a linearisation on the same Jacobian (a chord
   step: fresh defects, objective gradient and Hessian model, one nominal simulation), so that the
@@ -25,7 +28,7 @@ Each period has two phases, as in the real-time iteration of acados and its rela
 The first period has no previous solution: it is a full solve (:meth:`expert.mpc.MPCProblem.solve`,
 converged), as a controller started on the ground would have. The QP keeps the full solve's slope
 bounds and trust region (``sqp_trust_slope``) and a fixed Levenberg-Marquardt damping
-``rti_damping`` on the slopes. If the QP fails, the shifted slopes are applied (status
+``rti_damping`` on the slopes. If the QP fails, the prepared plan's slopes are applied (status
 ``"rti QP failed ..."``) and the next period linearises there again.
 """
 from __future__ import annotations
@@ -35,8 +38,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from fwuav_drake.integrators import simulate_model
-from fwuav_drake.integrators import N_SEGMENTS
+from fwuav_drake.integrators import N_SEGMENTS, simulate_model
 from fwuav_drake.slope_policies import N_SLOPES
 
 from .condensed_qp import CondensedQP, condense, one_blas_thread, solve_box_qp
