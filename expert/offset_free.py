@@ -42,7 +42,8 @@ from fwuav_drake.validation import three_numbers
 from .mpc import MPCConfig, MPCProblem, MPCSolution
 
 __all__ = ["OffsetFreeConfig", "OffsetFreeRun", "period_map_in_wind", "wind_correction", "scheduled_orbit",
-           "run_offset_free", "commanded_orbit", "CommandedSolver", "translated_state"]
+           "run_offset_free", "commanded_orbit", "CommandedSolver", "translated_state", "PeriodDecision",
+           "MPCDecider", "fly_scheduled"]
 
 SCHEDULES = ("nearest", "newton")
 #: Resolution of the Newton schedule's air speeds [m/s]: estimates within it share one orbit.
@@ -180,13 +181,17 @@ class NewtonSchedule:
     offset-free expert's exact scheduling): still-air orbits at heading 0 with a signed body-``x`` air
     speed ``s`` (``s < 0``: flying backward), solved by :func:`expert.orbit_continuation.solve_step`
     from the nearest orbit known (the hover, the shipped forward members, and those solved before),
-    in steps of at most ``NEWTON_STEP``; then turned to the heading and seen in the wind."""
+    in steps of at most ``NEWTON_STEP``; then turned to the heading and seen in the wind.
+    ``forward_only``: never fly backward (a tailwind is turned into, at the rate ``max_turn`` allows;
+    while the air comes from behind the heading, the orbit is the hover turned to it): the orbits a
+    conditioned policy was trained on fly along their air velocity."""
 
-    def __init__(self, start: str) -> None:
+    def __init__(self, start: str, *, forward_only: bool = False) -> None:
         from .orbit_variables import variables_from_orbit
 
         self._variables = variables_from_orbit
         self.start = start_orbit_name(start)
+        self.forward_only = bool(forward_only)
         self.hover = shipped_orbit(self.start)
         self.known: dict[int, HoverOrbit] = {0: self.hover}
         self._speeds = {}
@@ -231,12 +236,14 @@ class NewtonSchedule:
         speed = float(np.hypot(a[0], a[1]))
         psi = float(np.arctan2(a[1], a[0])) if speed > 0.5 * NEWTON_RESOLUTION else heading
         back = abs(np.angle(np.exp(1j * (psi + np.pi - heading)))) < abs(np.angle(np.exp(1j * (psi - heading))))
-        if back:
+        if back and not self.forward_only:
             psi = float(np.angle(np.exp(1j * (psi + np.pi))))
         turn = float(np.angle(np.exp(1j * (psi - heading))))
         psi = heading + float(np.clip(turn, -max_turn, max_turn))
         direction = np.array([np.cos(psi), np.sin(psi), 0.0])
         key = int(round(float(a @ direction) / NEWTON_RESOLUTION))
+        if self.forward_only:
+            key = max(key, 0)
         still = self._still(key)
         w_exact = velocity - key * NEWTON_RESOLUTION * direction  # the scheduled wind on the resolution's grid
         moved = orbit_in_wind(turned_orbit(still, psi), w_exact)
@@ -354,6 +361,47 @@ def translated_state(X: np.ndarray, r: np.ndarray) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class PeriodDecision:
+    """What a decider (:func:`fly_scheduled`) returns for one period.
+
+    Attributes:
+        slopes: (60,) raw slopes [rad/s] (post-processed by the plant step as the decider says).
+        weights: (18,) the weights of the period's recorded weighted error.
+        record: the decider's record of the period (an :class:`MPCSolution` for the MPC).
+    """
+
+    slopes: np.ndarray
+    weights: np.ndarray
+    record: Any = None
+
+
+class MPCDecider:
+    """The offset-free expert's decision: the MPC's full solve on the scheduled orbit
+    (:class:`CommandedSolver`, its model in the wind told), warm-started period to period.
+
+    A decider of :func:`fly_scheduled` has ``steps_per_period`` (K), ``zero_sum_projection`` and ``clip``
+    (how the plant step post-processes its slopes) and ``decide(period, X_translated, orbit,
+    model_wind, velocity, wind_estimate, *, rng) -> PeriodDecision``: the slopes of the period from the
+    period-start state (18,) in the frame translated to the reference point, on the scheduled ``orbit``,
+    given the MPC model's wind, the commanded velocity and the estimate ``w_hat`` [m/s] (3,)."""
+
+    zero_sum_projection = False
+    clip = False
+
+    def __init__(self, config: MPCConfig, offset_free: "OffsetFreeConfig") -> None:
+        self.solver = CommandedSolver(config, fallback_solver=offset_free.fallback_solver,
+                                      fallback_cost=offset_free.fallback_cost)
+        self.steps_per_period = config.steps_per_period
+        self.memory: tuple | None = None
+
+    def decide(self, period: int, X_translated: np.ndarray, orbit: HoverOrbit, model_wind: np.ndarray,
+               velocity: np.ndarray, wind_estimate: np.ndarray, *, rng: np.random.Generator) -> PeriodDecision:
+        key, p = self.solver.problem(orbit, model_wind)
+        sol, self.memory = self.solver.solve(key, X_translated, rng=rng, first_period=(period == 0), memory=self.memory)
+        return PeriodDecision(slopes=sol.slopes[:60], weights=p.weights, record=sol)
+
+
 def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: Disturbance,
                     config: MPCConfig | None = None, offset_free: OffsetFreeConfig | None = None,
                     rng: np.random.Generator, divergence_threshold: float | None = None) -> OffsetFreeRun:
@@ -364,6 +412,23 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
     shipped orbit or variant whose families are scheduled on (see the module docstring).
     ``divergence_threshold``: a period ending above this weighted error (against the period's orbit,
     the orbit's ``PV``) ends the run as diverged (None: only a non-finite state does)."""
+    config = config or MPCConfig()
+    if config.mode != "full":
+        raise ValueError("the offset-free expert re-plans on a changing orbit: it needs MPCConfig(mode='full')")
+    of = offset_free or OffsetFreeConfig()
+    return fly_scheduled(x0, commands, start=start, disturbance=disturbance, decider=MPCDecider(config, of),
+                         offset_free=of, rng=rng, divergence_threshold=divergence_threshold)
+
+
+def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Disturbance, decider: Any,
+                  offset_free: OffsetFreeConfig | None = None, rng: np.random.Generator,
+                  divergence_threshold: float | None = None, newton: NewtonSchedule | None = None) -> OffsetFreeRun:
+    """The offset-free closed loop with any ``decider`` of a period's slopes (:class:`MPCDecider`, or a
+    learned policy's, ``learn.scheduled_policy``): each period the wind estimate schedules the orbit
+    (:func:`commanded_orbit`), the decider gives the slopes, the plant flies them, the estimator
+    corrects ``w_hat`` (:func:`wind_correction`, from the slopes applied). Arguments as
+    :func:`run_offset_free`; ``newton``: the Newton schedule to use (``schedule="newton"``; None: a new
+    one, a given one keeps its solved orbits across runs)."""
     X = validate_state(np.asarray(x0, dtype=float), name="offset-free initial state")[0]
     cmd = np.asarray(commands, dtype=float)
     if cmd.ndim != 2 or cmd.shape[1] != 3 or len(cmd) < 1 or not np.all(np.isfinite(cmd)):
@@ -375,20 +440,19 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
     of = offset_free or OffsetFreeConfig()
-    config = config or MPCConfig()
-    if config.mode != "full":
-        raise ValueError("the offset-free expert re-plans on a changing orbit: it needs MPCConfig(mode='full')")
     r = shipped_orbit(start_orbit_name(start)).X0[0:3].copy()
     w_hat, w_s, w_told = np.zeros(3), np.zeros(3), np.zeros(3)
     w_told_across = 0.0  # the lateral_at_once model's wind across the heading [m/s]
     field_ = disturbance.wind_field()
-    solver = CommandedSolver(config, fallback_solver=of.fallback_solver, fallback_cost=of.fallback_cost)
-    newton = NewtonSchedule(start) if of.schedule == "newton" else None
+    if of.schedule != "newton":
+        newton = None
+    elif newton is None:
+        newton = NewtonSchedule(start)
     heading = 0.0
     starts, refs, errs, ests, sched, told_winds, sols = [X], [r.copy()], [], [w_hat.copy()], [], [], []
-    memory = None
     diverged = False
     t = 0.0
+    K = decider.steps_per_period
     for P, v in enumerate(cmd):
         if of.estimate:
             horizontal = np.array([w_hat[0], w_hat[1], 0.0])  # the families hold horizontal air motion
@@ -406,28 +470,28 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
                     w_told_across = lateral
         w_sched = w_s if of.estimate else np.zeros(3)
         orbit, told, heading = commanded_orbit(start, newton, v, w_sched, w_told, heading, of)
-        key, p = solver.problem(orbit, told)
         sched.append(orbit.wind.copy())
         told_winds.append(np.array(told, dtype=float))
         Xr = translated_state(X, r)
-        errs.append(float(weighted_error_norm(Xr, orbit.X0, weights=p.weights)))
-        sol, memory = solver.solve(key, Xr, rng=rng, first_period=(P == 0), memory=memory)
-        sols.append(sol)
-        u = sol.slopes[:60]
+        decision = decider.decide(P, Xr, orbit, told, v, w_hat, rng=rng)
+        weights = decision.weights
+        errs.append(float(weighted_error_norm(Xr, orbit.X0, weights=weights)))
+        sols.append(decision.record)
         still = orbit.model(wind=np.zeros(3))
         wind = field_ if not disturbance.time_varying else _ShiftedWind(field_, t)
         plant = still.replace(wind=wind)
         out = advance_period(plant, X[None], np.zeros((1, 6)), period_index=0,
-                             settings=PeriodSettings(steps_per_period=p.K, zero_sum_projection=False, clip=False,
-                                                     divergence_threshold=divergence_threshold),
+                             settings=PeriodSettings(steps_per_period=K, zero_sum_projection=decider.zero_sum_projection,
+                                                     clip=decider.clip, divergence_threshold=divergence_threshold),
                              reference_state=orbit.X0 + np.concatenate([r, np.zeros(15)]), scales=orbit.scales,
-                             slopes=u[None])
+                             slopes=np.asarray(decision.slopes, dtype=float)[None])
         X_end = out.X[0]
         if out.status[0] != OK:
             diverged = True
             break
         if of.estimate:
-            dw, _ = wind_correction(still, X, u, X_end, w_hat, orbit.scales, steps_per_period=p.K, wind_step=of.wind_step)
+            dw, _ = wind_correction(still, X, out.applied_slopes[0], X_end, w_hat, orbit.scales, steps_per_period=K,
+                                    wind_step=of.wind_step)
             w_hat = w_hat + of.gain * dw
         t += orbit.period
         r = r + v * orbit.period
@@ -436,7 +500,7 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
         refs.append(r.copy())
         ests.append(w_hat.copy())
     if not diverged:
-        errs.append(float(weighted_error_norm(translated_state(X, r), orbit.X0, weights=p.weights)))
+        errs.append(float(weighted_error_norm(translated_state(X, r), orbit.X0, weights=weights)))
     starts_a, refs_a = np.asarray(starts), np.asarray(refs)
     return OffsetFreeRun(period_start_states=starts_a, reference_points=refs_a, period_errors=np.asarray(errs),
                          position_errors=np.linalg.norm(starts_a[:, 0:3] - refs_a, axis=1),

@@ -220,3 +220,19 @@ def test_docs_wind_table_is_the_committed_runs():
     table = runpy.run_path(str(EXAMPLE))["table"](files)
     assert len(table.splitlines()) > 50
     assert table in (root / "docs" / "expert.md").read_text()
+
+
+def test_forward_only_schedule_turns_into_a_tailwind_at_the_rate_given():
+    """``forward_only``: a tailwind is not flown backward but turned into by at most ``max_turn`` per
+    period (the hover turned while the air comes from behind); a crosswind is met by the component
+    along the turned heading. The default schedule flies backward (test_scheduled_orbits)."""
+    from fwuav_drake.periodic_orbit import turned_orbit
+
+    ns = NewtonSchedule("consistent", forward_only=True)
+    turn = np.radians(30.0)
+    o, psi = ns.orbit(np.zeros(3), np.array([0.1, 0, 0]), 0.0, turn)
+    assert abs(abs(psi) - turn) < 1e-12 and np.allclose(o.air_velocity, 0) and np.allclose(o.velocity, 0)
+    assert np.allclose(o.X0[3:12], turned_orbit(shipped_orbit("consistent"), psi).X0[3:12])
+    o, psi = ns.orbit(np.zeros(3), np.array([0.0, 0.2, 0.0]), 0.0, turn)
+    assert abs(psi + turn) < 1e-12
+    assert np.allclose(o.air_velocity, 0.1 * np.array([np.cos(psi), np.sin(psi), 0.0]), atol=1e-12)
