@@ -422,13 +422,16 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
 
 def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Disturbance, decider: Any,
                   offset_free: OffsetFreeConfig | None = None, rng: np.random.Generator,
-                  divergence_threshold: float | None = None, newton: NewtonSchedule | None = None) -> OffsetFreeRun:
+                  divergence_threshold: float | None = None, newton: NewtonSchedule | None = None,
+                  initial_estimate: Any = None, initial_heading: float = 0.0) -> OffsetFreeRun:
     """The offset-free closed loop with any ``decider`` of a period's slopes (:class:`MPCDecider`, or a
     learned policy's, ``learn.scheduled_policy``): each period the wind estimate schedules the orbit
     (:func:`commanded_orbit`), the decider gives the slopes, the plant flies them, the estimator
     corrects ``w_hat`` (:func:`wind_correction`, from the slopes applied). Arguments as
     :func:`run_offset_free`; ``newton``: the Newton schedule to use (``schedule="newton"``; None: a new
-    one, a given one keeps its solved orbits across runs)."""
+    one, a given one keeps its solved orbits across runs). ``initial_estimate`` [m/s] (3,): start with
+    this estimate, scheduled and told to the model (None: zero; e.g. the wind already estimated), and
+    the reference's heading ``initial_heading`` [rad]."""
     X = validate_state(np.asarray(x0, dtype=float), name="offset-free initial state")[0]
     cmd = np.asarray(commands, dtype=float)
     if cmd.ndim != 2 or cmd.shape[1] != 3 or len(cmd) < 1 or not np.all(np.isfinite(cmd)):
@@ -441,14 +444,19 @@ def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Dis
         raise TypeError(f"rng must be a numpy Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
     of = offset_free or OffsetFreeConfig()
     r = shipped_orbit(start_orbit_name(start)).X0[0:3].copy()
-    w_hat, w_s, w_told = np.zeros(3), np.zeros(3), np.zeros(3)
-    w_told_across = 0.0  # the lateral_at_once model's wind across the heading [m/s]
+    w_hat = np.zeros(3) if initial_estimate is None else three_numbers(initial_estimate, "initial wind estimate")
+    w_s = np.array([w_hat[0], w_hat[1], 0.0]) if of.estimate else np.zeros(3)
+    w_told = w_s.copy()
+    heading = float(initial_heading)
+    if not np.isfinite(heading):
+        raise ValueError(f"initial_heading must be a finite angle [rad], got {initial_heading!r}")
+    # the lateral_at_once model's wind across the heading [m/s]
+    w_told_across = float(w_s @ np.array([-np.sin(heading), np.cos(heading), 0.0]))
     field_ = disturbance.wind_field()
     if of.schedule != "newton":
         newton = None
     elif newton is None:
         newton = NewtonSchedule(start)
-    heading = 0.0
     starts, refs, errs, ests, sched, told_winds, sols = [X], [r.copy()], [], [w_hat.copy()], [], [], []
     diverged = False
     t = 0.0
