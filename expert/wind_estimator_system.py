@@ -145,6 +145,7 @@ class PlannedFlight:
     estimator: WindEstimator
     plan: FlightPlan
     state_logger: VectorLogSink
+    deviation_logger: VectorLogSink
 
 
 def build_planned_flight(*, plan: FlightPlan, policy: Any, initial_estimate: Any = (0.0, 0.0, 0.0),
@@ -152,7 +153,7 @@ def build_planned_flight(*, plan: FlightPlan, policy: Any, initial_estimate: Any
     """Plant (the plan's orbits, each period in its orbit's wind) -> schedule -> :class:`PlannedPolicyController`
     -> plant, with the :class:`WindEstimator` reading the plant's state and the controller's applied
     slopes and feeding the controller's ``condition``; a per-step state logger. Run it with
-    :func:`simulate_planned_flight`."""
+    :func:`simulate_planned_flight`. Loggers: the state and the wing deviation, per step."""
     K = plan.steps_per_period
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem("plant", FlappingWingPlant(plan=plan, steps_per_period=K, initial_state=plan.orbit(0).X0))
@@ -166,11 +167,13 @@ def build_planned_flight(*, plan: FlightPlan, policy: Any, initial_estimate: Any
     builder.Connect(controller.slopes_output, schedule.slopes_input)
     builder.Connect(controller.slopes_output, estimator.slopes_input)
     builder.Connect(estimator.condition_output, controller.condition_input)
-    logger = LogVectorOutput(plant.state_output, builder, publish_triggers={TriggerType.kPerStep})
-    logger.set_name("state_logger")
+    loggers = []
+    for port, name in ((plant.state_output, "state_logger"), (schedule.wing_deviation_output, "deviation_logger")):
+        loggers.append(LogVectorOutput(port, builder, publish_triggers={TriggerType.kPerStep}))
+        loggers[-1].set_name(name)
     diagram = builder.Build()
     diagram.set_name("flapping_wing_planned_policy")
-    return PlannedFlight(diagram, plant, schedule, controller, estimator, plan, logger)
+    return PlannedFlight(diagram, plant, schedule, controller, estimator, plan, *loggers)
 
 
 def simulate_planned_flight(flight: PlannedFlight, X0: np.ndarray | None = None, *, periods: int | None = None) -> Trajectory:
@@ -200,9 +203,9 @@ def simulate_planned_flight(flight: PlannedFlight, X0: np.ndarray | None = None,
     last = plan.orbit(P - 1)
     refs.append(refs[-1] + np.asarray(last.velocity) * last.period)
     times = plan.step_times(P)
-    log = flight.state_logger.FindLog(context)
+    log, dlog = flight.state_logger.FindLog(context), flight.deviation_logger.FindLog(context)
     keep = np.isin(log.sample_times(), times)
-    t, X = log.sample_times()[keep], log.data().T[keep]
+    t, X, D = log.sample_times()[keep], log.data().T[keep], dlog.data().T[keep][:, 0:6]
     if len(t) != len(times):
         raise RuntimeError(f"the state log has {len(t)} samples on the plan's steps, expected {len(times)}")
     starts = X[np.searchsorted(t, [plan.period_start(p) for p in range(P + 1)])]
@@ -210,4 +213,4 @@ def simulate_planned_flight(flight: PlannedFlight, X0: np.ndarray | None = None,
               "period_start_states": starts.tolist(), "reference_points": np.array(refs).tolist(),
               "wind_estimates": np.array(ests).tolist(), "conditions": np.array(conds).tolist(),
               "applied_slopes": np.array(slopes).tolist()}
-    return Trajectory(t=t, X=X, variant=plan.orbit(0).variant, parameters=params)
+    return Trajectory(t=t, X=X, variant=plan.orbit(0).variant, parameters=params, delta=D)
