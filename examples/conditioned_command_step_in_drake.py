@@ -23,6 +23,7 @@ Run:  python examples/conditioned_command_step_in_drake.py [--policy PATH.pt] [-
 from __future__ import annotations
 
 import argparse
+import runpy
 import sys
 import time
 from pathlib import Path
@@ -42,12 +43,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_POLICY = ROOT / "data" / "policies" / "consistent" / "envelope" / "train-dagger" / "policy.pt"
 
 
-def command_step(before: int, forward: int, after: int, speed: float) -> np.ndarray:
-    """(P, 3) commanded velocities [m/s]: ``before`` hover periods, ``forward`` at ``speed`` along +x,
-    ``after`` hover periods."""
-    cmd = np.zeros((before + forward + after, 3))
-    cmd[before:before + forward, 0] = speed
-    return cmd
+#: The expert example's command step (one home of the schedule of commands).
+command_step = runpy.run_path(str(Path(__file__).with_name("command_step_in_drake.py")))["command_step"]
 
 
 def numpy_twin(policy: Any, plan: Any, cmd: np.ndarray, X0: np.ndarray, *, estimate: bool) -> Any:
@@ -69,10 +66,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--slowdown", type=float, default=20.0)
     ap.add_argument("--out", type=Path, default=None, help="write the Meshcat replay page here")
     args = ap.parse_args(argv)
-    for name in ("before", "forward", "after"):
-        if getattr(args, name) < (1 if name == "forward" else 0):
-            ap.exit(2, f"error: --{name} must be a {'positive' if name == 'forward' else 'non-negative'} "
-                       f"number of periods, got {getattr(args, name)}\n")
+    if min(args.before, args.after) < 0 or args.forward < 1:
+        ap.exit(2, f"error: --before and --after must be >= 0 and --forward >= 1 periods, got {args.before}, "
+                   f"{args.after} and {args.forward}\n")
     if not (np.isfinite(args.speed) and args.speed > 0):
         ap.exit(2, f"error: --speed must be a positive speed [m/s], got {args.speed}\n")
     return args

@@ -28,15 +28,14 @@ from typing import Any
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import Context, Diagram, DiagramBuilder, EventStatus, LeafSystem, State, TriggerType
-from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
+from pydrake.systems.framework import Context, Diagram, DiagramBuilder, EventStatus, LeafSystem, State
+from pydrake.systems.primitives import VectorLogSink
 
 from fwuav_drake.integrators import Trajectory
 from fwuav_drake.orbit import shipped_orbit, start_orbit_name
-from fwuav_drake.state import STATE_SIZE, validate_state
+from fwuav_drake.state import STATE_SIZE
 from fwuav_drake.systems import FlappingWingPlant, WingDeviationSchedule
-from fwuav_drake.systems.flight_plan import FlightPlan
+from fwuav_drake.systems.flight_plan import FlightPlan, log_plan_steps, simulate_plan
 from fwuav_drake.tracking import weighted_error_norm
 
 from .mpc import MPCConfig
@@ -129,10 +128,9 @@ class CommandedExpertController(LeafSystem):
 
     def DoCalcDecision(self, context: Context, state: State, block: int) -> EventStatus:
         """At the first step of each period of ``block``: advance ``r``, solve, hold the slopes."""
-        where = self.plan.locate(context.get_time(), block)
-        if where is None or where.step:
+        p = self.plan.period_starting(context.get_time(), block)
+        if p is None:
             return EventStatus.DidNothing()
-        p = where.period
         r = np.array(context.get_discrete_state(self.reference_index).get_value())
         if p > 0:  # the reference point of this period: the last one's advanced at its command
             r = r + self.command(p - 1) * self.plan.orbit(p - 1).period
@@ -201,10 +199,7 @@ def build_commanded_flight(*, start: str, commands: Any, config: MPCConfig | Non
     builder.Connect(schedule.wing_deviation_output, plant.wing_deviation_input)
     builder.Connect(plant.state_output, controller.state_input)
     builder.Connect(controller.slopes_output, schedule.slopes_input)
-    loggers = []
-    for port, name in ((plant.state_output, "state_logger"), (schedule.wing_deviation_output, "deviation_logger")):
-        loggers.append(LogVectorOutput(port, builder, publish_triggers={TriggerType.kPerStep}))
-        loggers[-1].set_name(name)
+    loggers = log_plan_steps(builder, plant, schedule)
     diagram = builder.Build()
     diagram.set_name("flapping_wing_command_step")
     return CommandedFlight(diagram, plant, schedule, controller, plan, *loggers)
@@ -217,29 +212,18 @@ def simulate_commanded_flight(flight: CommandedFlight, X0: np.ndarray | None = N
     (N, 18), ``delta`` (N, 6)); ``parameters`` records the per-period ``reference_points`` (P+1, 3),
     ``errors``, ``solve_s``, ``accepted`` and ``applied_slopes`` (P, 60). The other blocks' events
     (Drake's periodic events never end) are simulator steps too; the loggers' samples there are dropped."""
-    plan = flight.plan
-    P = plan.periods if periods is None else int(periods)
-    if P < 1:
-        raise ValueError(f"periods must be a positive integer, got {periods}")
-    X0 = validate_state(plan.orbit(0).X0 if X0 is None else X0, name="initial state")[0]
-    simulator = Simulator(flight.diagram)
-    context = simulator.get_mutable_context()
-    flight.plant.SetState(flight.plant.GetMyContextFromRoot(context), X0)
-    simulator.Initialize()
-    c, cc = flight.controller, flight.controller.GetMyContextFromRoot(context)
+    plan, c = flight.plan, flight.controller
     refs, records, slopes = [], [], []
-    for p in range(P):  # stop at the next period start before its events: period p's decision is the state
-        simulator.AdvanceTo(plan.period_start(p + 1))
+
+    def at_period_end(context: Any) -> None:  # period p's decision is the controller's state
+        cc = c.GetMyContextFromRoot(context)
         refs.append(np.array(cc.get_discrete_state(c.reference_index).get_value()))
         records.append(np.array(cc.get_discrete_state(c.decision_index).get_value()))
         slopes.append(np.array(cc.get_discrete_state(c.slopes_index).get_value()))
+
+    P, _, t, X, D = simulate_plan(flight.diagram, flight.plant, plan, X0, periods, state_logger=flight.state_logger,
+                                  deviation_logger=flight.deviation_logger, at_period_end=at_period_end)
     refs.append(refs[-1] + c.command(P - 1) * plan.orbit(P - 1).period)
-    times = plan.step_times(P)
-    slog, dlog = flight.state_logger.FindLog(context), flight.deviation_logger.FindLog(context)
-    keep = np.isin(slog.sample_times(), times)
-    t, X, D = slog.sample_times()[keep], slog.data().T[keep], dlog.data().T[keep][:, 0:6]
-    if len(t) != len(times):
-        raise RuntimeError(f"the state log has {len(t)} samples on the plan's steps, expected {len(times)}")
     rec = np.array(records)
     params = {"engine": "drake-diagram", "method": "cg4", "periods": P, "steps_per_period": plan.steps_per_period,
               "policy": "mpc-expert-commanded", "commands": c.commands.tolist(),

@@ -182,9 +182,8 @@ class NewtonSchedule:
     speed ``s`` (``s < 0``: flying backward), solved by :func:`expert.orbit_continuation.solve_step`
     from the nearest orbit known (the hover, the shipped forward members, and those solved before),
     in steps of at most ``NEWTON_STEP``; then turned to the heading and seen in the wind.
-    ``forward_only``: never fly backward (a tailwind is turned into, at the rate ``max_turn`` allows;
-    while the air comes from behind the heading, the orbit is the hover turned to it): the orbits a
-    conditioned policy was trained on fly along their air velocity."""
+    ``forward_only``: never fly backward (turn into a tailwind at ``max_turn``, flying the hover turned while
+    the air comes from behind), as a conditioned policy's training orbits do."""
 
     def __init__(self, start: str, *, forward_only: bool = False) -> None:
         from .orbit_variables import variables_from_orbit
@@ -363,13 +362,8 @@ def translated_state(X: np.ndarray, r: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class PeriodDecision:
-    """What a decider (:func:`fly_scheduled`) returns for one period.
-
-    Attributes:
-        slopes: (60,) raw slopes [rad/s] (post-processed by the plant step as the decider says).
-        weights: (18,) the weights of the period's recorded weighted error.
-        record: the decider's record of the period (an :class:`MPCSolution` for the MPC).
-    """
+    """A decider's period (:func:`fly_scheduled`): raw ``slopes`` (60,) [rad/s], the ``weights`` (18,) of
+    the period's recorded weighted error, and its ``record`` (an :class:`MPCSolution` for the MPC)."""
 
     slopes: np.ndarray
     weights: np.ndarray
@@ -377,14 +371,10 @@ class PeriodDecision:
 
 
 class MPCDecider:
-    """The offset-free expert's decision: the MPC's full solve on the scheduled orbit
-    (:class:`CommandedSolver`, its model in the wind told), warm-started period to period.
-
-    A decider of :func:`fly_scheduled` has ``steps_per_period`` (K), ``zero_sum_projection`` and ``clip``
-    (how the plant step post-processes its slopes) and ``decide(period, X_translated, orbit,
-    model_wind, velocity, wind_estimate, *, rng) -> PeriodDecision``: the slopes of the period from the
-    period-start state (18,) in the frame translated to the reference point, on the scheduled ``orbit``,
-    given the MPC model's wind, the commanded velocity and the estimate ``w_hat`` [m/s] (3,)."""
+    """The MPC's full solve on the scheduled orbit (:class:`CommandedSolver`, warm-started). A decider of
+    :func:`fly_scheduled` has ``steps_per_period``, ``zero_sum_projection`` and ``clip`` (the plant step's
+    post-processing) and ``decide(period, X_translated, orbit, model_wind, velocity, wind_estimate, *,
+    rng) -> PeriodDecision`` from the period-start state (18,) translated to the reference point."""
 
     zero_sum_projection = False
     clip = False
@@ -424,14 +414,11 @@ def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Dis
                   offset_free: OffsetFreeConfig | None = None, rng: np.random.Generator,
                   divergence_threshold: float | None = None, newton: NewtonSchedule | None = None,
                   initial_estimate: Any = None, initial_heading: float = 0.0) -> OffsetFreeRun:
-    """The offset-free closed loop with any ``decider`` of a period's slopes (:class:`MPCDecider`, or a
-    learned policy's, ``learn.scheduled_policy``): each period the wind estimate schedules the orbit
-    (:func:`commanded_orbit`), the decider gives the slopes, the plant flies them, the estimator
-    corrects ``w_hat`` (:func:`wind_correction`, from the slopes applied). Arguments as
-    :func:`run_offset_free`; ``newton``: the Newton schedule to use (``schedule="newton"``; None: a new
-    one, a given one keeps its solved orbits across runs). ``initial_estimate`` [m/s] (3,): start with
-    this estimate, scheduled and told to the model (None: zero; e.g. the wind already estimated), and
-    the reference's heading ``initial_heading`` [rad]."""
+    """The offset-free loop with any ``decider`` (:class:`MPCDecider`, ``learn.scheduled_policy``): per period
+    ``w_hat`` schedules the orbit (:func:`commanded_orbit`), the decider's slopes are flown, and
+    :func:`wind_correction` corrects ``w_hat`` from the slopes applied. Arguments as :func:`run_offset_free`;
+    ``newton``: the schedule to use (None: a new one); ``initial_estimate`` [m/s] (None: zero) is scheduled
+    and told at once, ``initial_heading`` [rad] the reference's."""
     X = validate_state(np.asarray(x0, dtype=float), name="offset-free initial state")[0]
     cmd = np.asarray(commands, dtype=float)
     if cmd.ndim != 2 or cmd.shape[1] != 3 or len(cmd) < 1 or not np.all(np.isfinite(cmd)):
@@ -446,17 +433,12 @@ def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Dis
     r = shipped_orbit(start_orbit_name(start)).X0[0:3].copy()
     w_hat = np.zeros(3) if initial_estimate is None else three_numbers(initial_estimate, "initial wind estimate")
     w_s = np.array([w_hat[0], w_hat[1], 0.0]) if of.estimate else np.zeros(3)
-    w_told = w_s.copy()
-    heading = float(initial_heading)
+    w_told, heading = w_s.copy(), float(initial_heading)
     if not np.isfinite(heading):
         raise ValueError(f"initial_heading must be a finite angle [rad], got {initial_heading!r}")
-    # the lateral_at_once model's wind across the heading [m/s]
-    w_told_across = float(w_s @ np.array([-np.sin(heading), np.cos(heading), 0.0]))
+    w_told_across = float(w_s @ np.array([-np.sin(heading), np.cos(heading), 0.0]))  # lateral_at_once's [m/s]
     field_ = disturbance.wind_field()
-    if of.schedule != "newton":
-        newton = None
-    elif newton is None:
-        newton = NewtonSchedule(start)
+    newton = None if of.schedule != "newton" else (NewtonSchedule(start) if newton is None else newton)
     starts, refs, errs, ests, sched, told_winds, sols = [X], [r.copy()], [], [w_hat.copy()], [], [], []
     diverged = False
     t = 0.0
@@ -482,8 +464,7 @@ def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Dis
         told_winds.append(np.array(told, dtype=float))
         Xr = translated_state(X, r)
         decision = decider.decide(P, Xr, orbit, told, v, w_hat, rng=rng)
-        weights = decision.weights
-        errs.append(float(weighted_error_norm(Xr, orbit.X0, weights=weights)))
+        errs.append(float(weighted_error_norm(Xr, orbit.X0, weights=decision.weights)))
         sols.append(decision.record)
         still = orbit.model(wind=np.zeros(3))
         wind = field_ if not disturbance.time_varying else _ShiftedWind(field_, t)
@@ -508,7 +489,7 @@ def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Dis
         refs.append(r.copy())
         ests.append(w_hat.copy())
     if not diverged:
-        errs.append(float(weighted_error_norm(translated_state(X, r), orbit.X0, weights=weights)))
+        errs.append(float(weighted_error_norm(translated_state(X, r), orbit.X0, weights=decision.weights)))
     starts_a, refs_a = np.asarray(starts), np.asarray(refs)
     return OffsetFreeRun(period_start_states=starts_a, reference_points=refs_a, period_errors=np.asarray(errs),
                          position_errors=np.linalg.norm(starts_a[:, 0:3] - refs_a, axis=1),

@@ -25,15 +25,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import BasicVector, Context, Diagram, DiagramBuilder, EventStatus, LeafSystem, State
-from pydrake.systems.framework import TriggerType
-from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
+from pydrake.systems.primitives import VectorLogSink
 
 from fwuav_drake.integrators import Trajectory
-from fwuav_drake.state import STATE_SIZE, unpack_state, validate_state
+from fwuav_drake.state import STATE_SIZE, unpack_state
 from fwuav_drake.systems import FlappingWingPlant, WingDeviationSchedule
-from fwuav_drake.systems.flight_plan import FlightPlan
+from fwuav_drake.systems.flight_plan import FlightPlan, log_plan_steps, simulate_plan
 from fwuav_drake.systems.planned_controller import PlannedPolicyController
 from fwuav_drake.validation import three_numbers
 
@@ -105,14 +103,14 @@ class WindEstimator(LeafSystem):
 
     def DoCalcUpdate(self, context: Context, state: State, block: int) -> EventStatus:
         """At each period start of ``block``: store the corrected estimate and the period's start state."""
-        where = self.plan.locate(context.get_time(), block)
-        if where is None or where.step:
+        p = self.plan.period_starting(context.get_time(), block)
+        if p is None:
             return EventStatus.DidNothing()
         w = self.current_estimate(context)
         discrete = state.get_mutable_discrete_state
         discrete(self.estimate_index).SetFromVector(w)
         discrete(self.start_index).SetFromVector(np.asarray(self.state_input.Eval(context), dtype=float))
-        discrete(self.period_index).SetFromVector([float(where.period)])
+        discrete(self.period_index).SetFromVector([float(p)])
         return EventStatus.Succeeded()
 
 
@@ -167,10 +165,7 @@ def build_planned_flight(*, plan: FlightPlan, policy: Any, initial_estimate: Any
     builder.Connect(controller.slopes_output, schedule.slopes_input)
     builder.Connect(controller.slopes_output, estimator.slopes_input)
     builder.Connect(estimator.condition_output, controller.condition_input)
-    loggers = []
-    for port, name in ((plant.state_output, "state_logger"), (schedule.wing_deviation_output, "deviation_logger")):
-        loggers.append(LogVectorOutput(port, builder, publish_triggers={TriggerType.kPerStep}))
-        loggers[-1].set_name(name)
+    loggers = log_plan_steps(builder, plant, schedule)
     diagram = builder.Build()
     diagram.set_name("flapping_wing_planned_policy")
     return PlannedFlight(diagram, plant, schedule, controller, estimator, plan, *loggers)
@@ -181,33 +176,21 @@ def simulate_planned_flight(flight: PlannedFlight, X0: np.ndarray | None = None,
     plan's); the trajectory at every step of the plan, with ``parameters``: per period start the
     ``period_start_states`` (P+1, 18), ``reference_points`` (P+1, 3), ``wind_estimates`` (P+1, 3, the
     estimate each decision saw, then the last correction), ``conditions`` and ``applied_slopes`` (P, ...)."""
-    plan = flight.plan
-    P = plan.periods if periods is None else int(periods)
-    if P < 1:
-        raise ValueError(f"periods must be a positive integer, got {periods}")
-    X0 = validate_state(plan.orbit(0).X0 if X0 is None else X0, name="initial state")[0]
-    simulator = Simulator(flight.diagram)
-    context = simulator.get_mutable_context()
-    flight.plant.SetState(flight.plant.GetMyContextFromRoot(context), X0)
-    simulator.Initialize()
-    c, cc = flight.controller, flight.controller.GetMyContextFromRoot(context)
-    e, ec = flight.estimator, flight.estimator.GetMyContextFromRoot(context)
+    plan, c, e = flight.plan, flight.controller, flight.estimator
     refs, conds, slopes, ests = [], [], [], []
-    for p in range(P):  # stop at the next period start before its events: period p's decision is the state
-        simulator.AdvanceTo(plan.period_start(p + 1))
+
+    def at_period_end(context: Any) -> None:  # period p's decision is the controller's state
+        cc, ec = c.GetMyContextFromRoot(context), e.GetMyContextFromRoot(context)
         refs.append(np.array(cc.get_discrete_state(c.reference_index).get_value()))
         conds.append(np.array(cc.get_discrete_state(c.condition_index).get_value()))
         slopes.append(np.array(cc.get_discrete_state(c.slopes_index).get_value()))
         ests.append(np.array(ec.get_discrete_state(e.estimate_index).get_value()))
-    ests.append(e.current_estimate(ec))  # the correction by the last period
-    last = plan.orbit(P - 1)
-    refs.append(refs[-1] + np.asarray(last.velocity) * last.period)
-    times = plan.step_times(P)
-    log, dlog = flight.state_logger.FindLog(context), flight.deviation_logger.FindLog(context)
-    keep = np.isin(log.sample_times(), times)
-    t, X, D = log.sample_times()[keep], log.data().T[keep], dlog.data().T[keep][:, 0:6]
-    if len(t) != len(times):
-        raise RuntimeError(f"the state log has {len(t)} samples on the plan's steps, expected {len(times)}")
+
+    P, context, t, X, D = simulate_plan(flight.diagram, flight.plant, plan, X0, periods, state_logger=flight.state_logger,
+                                        deviation_logger=flight.deviation_logger, at_period_end=at_period_end)
+    ests.append(e.current_estimate(e.GetMyContextFromRoot(context)))  # the correction by the last period
+    end = plan.orbit(P - 1)
+    refs.append(refs[-1] + np.asarray(end.velocity) * end.period)
     starts = X[np.searchsorted(t, [plan.period_start(p) for p in range(P + 1)])]
     params = {"engine": "drake-diagram", "periods": P, "steps_per_period": plan.steps_per_period,
               "period_start_states": starts.tolist(), "reference_points": np.array(refs).tolist(),

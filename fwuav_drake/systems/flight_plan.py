@@ -24,7 +24,7 @@ import numpy as np
 from ..integrators import validate_steps_per_period
 from ..model import FlappingWingModel
 
-__all__ = ["FlightPlan", "PlanBlock", "PlanStep", "plan_poses"]
+__all__ = ["FlightPlan", "PlanBlock", "PlanStep", "plan_poses", "simulate_plan", "log_plan_steps"]
 
 
 class PlanBlock(NamedTuple):
@@ -134,6 +134,12 @@ class FlightPlan:
                 return where
         raise ValueError(f"time {time!r} s is before the flight plan's start")
 
+    def period_starting(self, time: float, block: int) -> int | None:
+        """The period whose first step is at event time ``time`` [s] of ``block``, or None (another step,
+        or not one of the block's): the gate of a once-per-period decision."""
+        where = self._in_block(block, time)
+        return None if where is None or where.step else where.period
+
     def _in_block(self, block: int, time: float) -> PlanStep | None:
         blk = self.blocks[block]
         k = int(round((time - blk.start_time) / blk.time_step))
@@ -153,6 +159,50 @@ def _same_orbit(a: Any, b: Any) -> bool:
         return True
     return a.fingerprint() == b.fingerprint() and a.kinematics.to_dict() == b.kinematics.to_dict() \
         and a.morphology.to_dict() == b.morphology.to_dict()
+
+
+def log_plan_steps(builder: Any, plant: Any, schedule: Any) -> tuple[Any, Any]:
+    """Per-step loggers ``(state_logger, deviation_logger)`` of a flight-plan Diagram's plant state and
+    schedule deviation, added to ``builder`` (what :func:`simulate_plan` reads)."""
+    from pydrake.systems.framework import TriggerType
+    from pydrake.systems.primitives import LogVectorOutput
+
+    loggers = []
+    for port, name in ((plant.state_output, "state_logger"), (schedule.wing_deviation_output, "deviation_logger")):
+        loggers.append(LogVectorOutput(port, builder, publish_triggers={TriggerType.kPerStep}))
+        loggers[-1].set_name(name)
+    return loggers[0], loggers[1]
+
+
+def simulate_plan(diagram: Any, plant: Any, plan: FlightPlan, X0: np.ndarray | None, periods: int | None, *,
+                  state_logger: Any, deviation_logger: Any, at_period_end: Any) -> tuple[int, Any, np.ndarray, np.ndarray, np.ndarray]:
+    """Run a flight-plan ``diagram`` from ``X0`` (18,) (the first orbit's ``X0`` by default) at ``t = 0`` for
+    ``periods`` (default: the plan's), calling ``at_period_end(context)`` at each period end, before that
+    instant's events (what the period's decision held). Returns ``(P, context, t, X (N, 18), delta (N, 6))``
+    at every step of the plan: the other blocks' events (Drake's periodic events never end) are simulator
+    steps too, and the per-step loggers' samples there are dropped."""
+    from pydrake.systems.analysis import Simulator
+
+    from ..state import validate_state
+
+    P = plan.periods if periods is None else int(periods)
+    if P < 1:
+        raise ValueError(f"periods must be a positive integer, got {periods}")
+    X0 = validate_state(plan.orbit(0).X0 if X0 is None else X0, name="initial state")[0]
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    plant.SetState(plant.GetMyContextFromRoot(context), X0)
+    simulator.Initialize()
+    for p in range(P):
+        simulator.AdvanceTo(plan.period_start(p + 1))
+        at_period_end(context)
+    times = plan.step_times(P)
+    slog, dlog = state_logger.FindLog(context), deviation_logger.FindLog(context)
+    keep = np.isin(slog.sample_times(), times)
+    t, X, D = slog.sample_times()[keep], slog.data().T[keep], dlog.data().T[keep][:, 0:6]
+    if len(t) != len(times):
+        raise RuntimeError(f"the state log has {len(t)} samples on the plan's steps, expected {len(times)}")
+    return P, context, t, X, D
 
 
 def plan_poses(plan: FlightPlan, t: np.ndarray, X: np.ndarray, delta: np.ndarray | None = None) -> Any:

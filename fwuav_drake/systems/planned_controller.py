@@ -86,10 +86,9 @@ class PlannedPolicyController(LeafSystem):
 
     def DoCalcDecision(self, context: Context, state: State, block: int) -> EventStatus:
         """At the first step of each period of ``block``: advance ``r``, read the condition, decide."""
-        where = self.plan.locate(context.get_time(), block)
-        if where is None or where.step:
+        p = self.plan.period_starting(context.get_time(), block)
+        if p is None:
             return EventStatus.DidNothing()
-        p = where.period
         r = np.array(context.get_discrete_state(self.reference_index).get_value())
         if p > 0:
             last = self.plan.orbit(p - 1)
