@@ -31,6 +31,7 @@ import numpy as np
 
 from fwuav_drake.closed_loop_period import OK, PeriodSettings, advance_period
 from fwuav_drake.disturbances import Disturbance
+from fwuav_drake.integrators import N_SEGMENTS
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import shipped_orbit, start_orbit_name
 from fwuav_drake.orbit_families import FAMILY_DIRECTIONS, family_path, load_family
@@ -42,7 +43,7 @@ from fwuav_drake.validation import three_numbers
 from .mpc import MPCConfig, MPCProblem, MPCSolution
 
 __all__ = ["OffsetFreeConfig", "OffsetFreeRun", "period_map_in_wind", "wind_correction", "scheduled_orbit",
-           "run_offset_free", "commanded_orbit", "CommandedSolver", "translated_state"]
+           "run_offset_free", "commanded_orbit", "CommandedSolver", "translated_state", "spliced_slopes"]
 
 SCHEDULES = ("nearest", "newton")
 #: Resolution of the Newton schedule's air speeds [m/s]: estimates within it share one orbit.
@@ -85,6 +86,16 @@ class OffsetFreeConfig:
             ``"ipopt"``; None: never) and keep the lower cost: far from the orbit the Gauss-Newton
             SQP stops without a descent step where SNOPT still moves (``lab/NOTES.md``).
         fallback_cost: the solve cost above which the fallback solver is tried (> 0).
+        lateral_gate: with ``lateral_at_once``, tell the model a new across-heading estimate at once
+            only while it changed more across the heading than along it over the last period (a
+            crosswind's first estimate), otherwise only with the steady estimate (a gust along the
+            heading gives a spurious lateral part; ``lab/NOTES.md``).
+        replan_segment: re-plan within the period (0: never): after this many of the period's 10
+            segments the wind is estimated again from the state measured there, and if its part
+            across the heading differs from the one the model was told by more than
+            ``steady_tolerance``, the MPC is solved again from the period start with the model told
+            it; the period's remaining segments fly the new solution's slopes, shifted to keep each
+            channel's slopes summing to zero over the period (the deviation still returns to zero).
     """
 
     estimate: bool = True
@@ -98,8 +109,14 @@ class OffsetFreeConfig:
     lateral_at_once: bool = True
     fallback_solver: str | None = "snopt"
     fallback_cost: float = 10.0
+    lateral_gate: bool = False
+    replan_segment: int = 0
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.replan_segment, (int, np.integer)) and not isinstance(self.replan_segment, bool)
+                and 0 <= self.replan_segment < N_SEGMENTS):
+            raise ValueError(f"offset-free replan_segment must be an integer segment count in [0, {N_SEGMENTS - 1}], "
+                             f"got {self.replan_segment!r}")
         if self.fallback_solver is not None and self.fallback_solver not in ("snopt", "ipopt"):
             raise ValueError(f"offset-free fallback_solver must be 'snopt', 'ipopt' or None, got {self.fallback_solver!r}")
         if not (self.fallback_cost > 0.0):
@@ -119,32 +136,35 @@ class OffsetFreeConfig:
 
 
 def period_map_in_wind(model: FlappingWingModel, X: np.ndarray, slopes: np.ndarray, winds: np.ndarray,
-                       steps_per_period: int) -> np.ndarray:
+                       steps_per_period: int, segments: int = N_SEGMENTS) -> np.ndarray:
     """Period-end states (B, 18) of the still-air ``model`` flown from ``X`` (18,) with ``slopes`` (60,)
     in each steady wind ``winds`` (B, 3) [m/s]: the air-relative motion is the still-air one from
-    ``xdot - w``, seen from the ground (position ``+ w T``, velocity ``+ w``)."""
+    ``xdot - w``, seen from the ground (position ``+ w t``, velocity ``+ w``); ``segments`` < 10: the
+    states after that many of the period's segments instead (``t = segments T / 10``)."""
     W = np.asarray(winds, dtype=float)
     start = np.repeat(np.asarray(X, float)[None], len(W), 0)
     start[:, 12:15] -= W
     out = advance_period(model, start, np.zeros((len(W), 6)), period_index=0,
                          settings=PeriodSettings(steps_per_period=steps_per_period, zero_sum_projection=False, clip=False),
-                         reference_state=start[0], scales=np.ones(12), slopes=np.repeat(np.asarray(slopes, float)[None], len(W), 0))
-    end = np.array(out.X)
-    end[:, 0:3] += W * model.period
+                         reference_state=start[0], scales=np.ones(12), slopes=np.repeat(np.asarray(slopes, float)[None], len(W), 0),
+                         record_every=None if segments == N_SEGMENTS else steps_per_period // N_SEGMENTS)
+    end = np.array(out.X) if segments == N_SEGMENTS else np.array(out.trajectory.X[:, segments])
+    end[:, 0:3] += W * model.period * segments / N_SEGMENTS
     end[:, 12:15] += W
     return end
 
 
 def wind_correction(model: FlappingWingModel, X_start: np.ndarray, slopes: np.ndarray, X_end: np.ndarray,
                     wind: np.ndarray, scales: np.ndarray, *, steps_per_period: int,
-                    wind_step: float = 1e-3) -> tuple[np.ndarray, float]:
+                    wind_step: float = 1e-3, segments: int = N_SEGMENTS) -> tuple[np.ndarray, float]:
     """The wind correction ``dw`` [m/s] (3,) that explains the measured period end ``X_end`` (18,) from
     ``X_start`` (18,) under ``slopes`` (60,), given the estimate ``wind`` (3,) and the still-air
     ``model`` (least squares on the normalised 12-dim error, ``scales`` the orbit's ``PV``), and the
-    norm of the prediction error before the correction."""
+    norm of the prediction error before the correction (``segments`` < 10: ``X_end`` measured after
+    that many of the period's segments)."""
     w = np.asarray(wind, dtype=float)
     winds = np.vstack([w, w + wind_step * np.eye(3)])
-    pred = period_map_in_wind(model, X_start, slopes, winds, steps_per_period)
+    pred = period_map_in_wind(model, X_start, slopes, winds, steps_per_period, segments)
     r = normalised_error(np.asarray(X_end, float)[None], pred[:1], scales)[0]
     S = (normalised_error(pred[1:], np.repeat(pred[:1], 3, 0), scales) / wind_step).T  # (12, 3)
     dw = np.linalg.lstsq(S, r, rcond=None)[0]
@@ -323,6 +343,8 @@ class OffsetFreeRun:
             (the orbit's wind, or more: ``lateral_at_once``, ``model_at_once``).
         solutions: the P :class:`MPCSolution`.
         diverged: the applied simulation diverged (the run stops there).
+        replanned_periods: the periods re-planned within the period (``replan_segment``; their
+            ``model_winds`` and ``solutions`` are the re-plan's).
     """
 
     period_start_states: np.ndarray
@@ -334,6 +356,7 @@ class OffsetFreeRun:
     model_winds: np.ndarray
     solutions: tuple[MPCSolution, ...] = field(default_factory=tuple)
     diverged: bool = False
+    replanned_periods: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -345,6 +368,16 @@ class _ShiftedWind:
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         return self.field(np.asarray(t, dtype=float) + self.offset)
+
+
+def spliced_slopes(first: np.ndarray, second: np.ndarray, segments: int) -> np.ndarray:
+    """A period's slopes (60,) [rad/s]: ``first``'s on its first ``segments`` segments, then ``second``'s,
+    each channel's remaining slopes shifted alike so that its slopes sum to zero over the period as
+    both inputs' do (the deviation returns to zero at the period end)."""
+    a, b = np.asarray(first, float).reshape(N_SEGMENTS, 6), np.asarray(second, float).reshape(N_SEGMENTS, 6)
+    out = np.vstack([a[:segments], b[segments:]])
+    out[segments:] -= out.sum(0) / (N_SEGMENTS - segments)
+    return out.ravel()
 
 
 def translated_state(X: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -385,7 +418,7 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
     solver = CommandedSolver(config, fallback_solver=of.fallback_solver, fallback_cost=of.fallback_cost)
     newton = NewtonSchedule(start) if of.schedule == "newton" else None
     heading = 0.0
-    starts, refs, errs, ests, sched, told_winds, sols = [X], [r.copy()], [], [w_hat.copy()], [], [], []
+    starts, refs, errs, ests, sched, told_winds, sols, replans = [X], [r.copy()], [], [w_hat.copy()], [], [], [], []
     memory = None
     diverged = False
     t = 0.0
@@ -400,10 +433,13 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
                 w_told = w_s
                 if of.lateral_at_once and newton is not None:
                     across = np.array([-np.sin(heading), np.cos(heading), 0.0])
-                    lateral = w_told_across + np.clip(float(horizontal @ across) - w_told_across,
-                                                      -of.schedule_step, of.schedule_step)
-                    w_told = w_s + (lateral - float(w_s @ across)) * across
-                    w_told_across = lateral
+                    change = ests[-1] - (ests[-2] if len(ests) > 1 else np.zeros(3))
+                    along = np.array([np.cos(heading), np.sin(heading), 0.0])
+                    if (not of.lateral_gate or abs(float(change @ across)) > abs(float(change @ along))
+                            or np.max(np.abs(change)) < of.steady_tolerance):
+                        w_told_across = w_told_across + np.clip(float(horizontal @ across) - w_told_across,
+                                                                -of.schedule_step, of.schedule_step)
+                    w_told = w_s + (w_told_across - float(w_s @ across)) * across
         w_sched = w_s if of.estimate else np.zeros(3)
         orbit, told, heading = commanded_orbit(start, newton, v, w_sched, w_told, heading, of)
         key, p = solver.problem(orbit, told)
@@ -412,23 +448,45 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
         Xr = translated_state(X, r)
         errs.append(float(weighted_error_norm(Xr, orbit.X0, weights=p.weights)))
         sol, memory = solver.solve(key, Xr, rng=rng, first_period=(P == 0), memory=memory)
-        sols.append(sol)
         u = sol.slopes[:60]
         still = orbit.model(wind=np.zeros(3))
         wind = field_ if not disturbance.time_varying else _ShiftedWind(field_, t)
         plant = still.replace(wind=wind)
-        out = advance_period(plant, X[None], np.zeros((1, 6)), period_index=0,
-                             settings=PeriodSettings(steps_per_period=p.K, zero_sum_projection=False, clip=False,
-                                                     divergence_threshold=divergence_threshold),
-                             reference_state=orbit.X0 + np.concatenate([r, np.zeros(15)]), scales=orbit.scales,
-                             slopes=u[None])
+
+        def fly(slopes: np.ndarray, record: bool = False):
+            return advance_period(plant, X[None], np.zeros((1, 6)), period_index=0,
+                                  settings=PeriodSettings(steps_per_period=p.K, zero_sum_projection=False, clip=False,
+                                                          divergence_threshold=divergence_threshold),
+                                  reference_state=orbit.X0 + np.concatenate([r, np.zeros(15)]), scales=orbit.scales,
+                                  slopes=slopes[None], record_every=p.K // N_SEGMENTS if record else None)
+        out = fly(u, record=of.estimate and of.replan_segment > 0)
+        w_start = w_hat
+        if of.estimate and of.replan_segment > 0 and np.all(np.isfinite(out.trajectory.X[0, of.replan_segment])):
+            m = of.replan_segment
+            dw, _ = wind_correction(still, X, u, out.trajectory.X[0, m], w_hat, orbit.scales, steps_per_period=p.K,
+                                    wind_step=of.wind_step, segments=m)
+            w_start = w_hat + of.gain * dw  # the period end's estimate starts from the mid-period one
+            across = np.array([-np.sin(heading), np.cos(heading), 0.0])
+            lateral = float(w_start @ across)
+            if abs(lateral - float(told @ across)) > of.steady_tolerance:
+                w_told_across = float(told @ across) + float(np.clip(lateral - float(told @ across),
+                                                                     -of.schedule_step, of.schedule_step))
+                told = np.round(told + (w_told_across - float(told @ across)) * across, 3)
+                key, p = solver.problem(orbit, told)
+                sol, memory = solver.solve(key, Xr, rng=rng, first_period=(P == 0),
+                                           memory=((sol.slopes, sol.nodes, sol.integrals), None))
+                u = spliced_slopes(u, sol.slopes[:60], m)
+                told_winds[-1] = np.array(told, dtype=float)
+                replans.append(P)
+                out = fly(u)
+        sols.append(sol)
         X_end = out.X[0]
         if out.status[0] != OK:
             diverged = True
             break
         if of.estimate:
-            dw, _ = wind_correction(still, X, u, X_end, w_hat, orbit.scales, steps_per_period=p.K, wind_step=of.wind_step)
-            w_hat = w_hat + of.gain * dw
+            dw, _ = wind_correction(still, X, u, X_end, w_start, orbit.scales, steps_per_period=p.K, wind_step=of.wind_step)
+            w_hat = w_start + of.gain * dw
         t += orbit.period
         r = r + v * orbit.period
         X = X_end
@@ -442,4 +500,4 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
                          position_errors=np.linalg.norm(starts_a[:, 0:3] - refs_a, axis=1),
                          wind_estimates=np.asarray(ests), scheduled_winds=np.asarray(sched),
                          model_winds=np.asarray(told_winds).reshape(-1, 3), solutions=tuple(sols),
-                         diverged=diverged)
+                         diverged=diverged, replanned_periods=tuple(replans))

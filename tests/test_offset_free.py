@@ -11,7 +11,7 @@ import pytest
 
 from expert.mpc import MPCConfig, MPCProblem, run_mpc
 from expert.offset_free import (NewtonSchedule, OffsetFreeConfig, period_map_in_wind, run_offset_free,
-                                scheduled_orbit, wind_correction)
+                                scheduled_orbit, spliced_slopes, wind_correction)
 from fwuav_drake.disturbances import Disturbance, PlantPerturbation
 from fwuav_drake.integrators import simulate_model
 from fwuav_drake.orbit import shipped_orbit
@@ -220,3 +220,49 @@ def test_docs_wind_table_is_the_committed_runs():
     table = runpy.run_path(str(EXAMPLE))["table"](files)
     assert len(table.splitlines()) > 50
     assert table in (root / "docs" / "expert.md").read_text()
+
+
+def test_part_period_map_in_wind_is_the_model_in_wind_at_that_segment(hover):
+    """``segments=m``: the state after m of the 10 segments equals the model given the wind, recorded
+    at that instant (independent path: ``simulate_model`` with a per-segment record)."""
+    rng = np.random.default_rng(1)
+    slopes = rng.uniform(-0.5, 0.5, 60)
+    slopes -= np.repeat(slopes.reshape(10, 6).mean(0)[None], 10, 0).ravel()
+    w = np.array([-0.1, 0.4, 0.0])
+    traj = simulate_model(hover.model(wind=w), hover.X0, periods=1, steps_per_period=100, slopes=slopes.reshape(1, 60),
+                          record_every=10)
+    for m in (3, 5):
+        got = period_map_in_wind(hover.model(), hover.X0, slopes, w[None], 100, segments=m)[0]
+        assert np.max(np.abs(got - traj.X[m])) < 1e-10
+
+
+def test_part_period_estimate_recovers_a_crosswind(hover):
+    """Half a period measured is enough to recover a steady wind (open loop, corrections from zero)."""
+    w_true = np.array([0.05, 0.5, 0.0])
+    traj = simulate_model(Disturbance(wind=tuple(w_true)).plant_model(hover.model()), hover.X0, periods=1,
+                          steps_per_period=100, record_every=10)
+    w = np.zeros(3)
+    for _ in range(3):
+        dw, _ = wind_correction(hover.model(), hover.X0, np.zeros(60), traj.X[5], w, hover.scales,
+                                steps_per_period=100, segments=5)
+        w = w + dw
+    assert np.max(np.abs(w - w_true)) < 1e-4
+
+
+def test_spliced_slopes_keep_the_first_segments_and_the_zero_sum():
+    rng = np.random.default_rng(2)
+    a, b = (rng.normal(size=(10, 6)) for _ in range(2))
+    a -= a.mean(0)
+    b -= b.mean(0)
+    out = spliced_slopes(a.ravel(), b.ravel(), 4).reshape(10, 6)
+    assert np.array_equal(out[:4], a[:4])
+    assert np.max(np.abs(out.sum(0))) < 1e-12
+    d = out[4:] - b[4:]  # the second part moved by one constant per channel
+    assert np.max(np.abs(d - d[0])) < 1e-12
+    assert np.max(np.abs(spliced_slopes(a.ravel(), b.ravel(), 0) - b.ravel())) < 1e-12
+
+
+def test_new_option_refusals():
+    for bad in (-1, 10, 2.5, True):
+        with pytest.raises(ValueError, match="replan_segment"):
+            OffsetFreeConfig(replan_segment=bad)
