@@ -32,7 +32,8 @@ from learn.evaluation.initial_conditions import evaluation_initial_conditions
 
 DIRECTIONS = {"+x": (1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0)}
 MODES = {"nominal": OffsetFreeConfig(estimate=False, fallback_solver=None),
-         "offset-free": OffsetFreeConfig(estimate=True, schedule="newton", schedule_step=0.5)}
+         "offset-free": OffsetFreeConfig(estimate=True, schedule="newton", schedule_step=0.5, lateral_gate=True,
+                                         replan_segment=2)}
 
 
 def scenarios(variant: str, periods: int, T: float) -> list[tuple[str, Disturbance, np.ndarray]]:
@@ -96,7 +97,8 @@ def run_rows(out: Path, n_ics: int, periods: int, variants: list[str], *, label:
                                    position_errors_m=run.position_errors.tolist(),
                                    wind_estimates=run.wind_estimates.tolist(),
                                    accepted=[bool(s.accepted) for s in run.solutions],
-                                   solvers=[s.status.split()[0] for s in run.solutions])
+                                   solvers=[s.status.split()[0] for s in run.solutions],
+                                   replanned=list(run.replanned_periods))
                     else:
                         row.update(diverged=True)
                     results["runs"][key] = row

@@ -93,9 +93,9 @@ class OffsetFreeConfig:
         replan_segment: re-plan within the period (0: never): after this many of the period's 10
             segments the wind is estimated again from the state measured there, and if its part
             across the heading differs from the one the model was told by more than
-            ``steady_tolerance``, the MPC is solved again from the period start with the model told
-            it; the period's remaining segments fly the new solution's slopes, shifted to keep each
-            channel's slopes summing to zero over the period (the deviation still returns to zero).
+            ``steady_tolerance`` (and, with ``lateral_gate``, changed more across than along), the MPC
+            is solved again from the period start with the model told it and the flown segments'
+            slopes held (:class:`PinnedStartProblem`); the remaining segments fly its slopes.
     """
 
     estimate: bool = True
@@ -327,6 +327,46 @@ class CommandedSolver:
         return again if again.accepted or again.cost < sol.cost else sol
 
 
+class PinnedStartProblem(MPCProblem):
+    """``base``'s horizon problem with its first ``len(pinned)`` slopes held at ``pinned`` [rad/s] (to
+    ``1e-9``): the re-plan of a period whose first segments have been flown (``replan_segment``)."""
+
+    def __init__(self, base: MPCProblem, pinned: np.ndarray, config: MPCConfig | None = None) -> None:
+        super().__init__(base.orbit, config or base.config, model=base.model)
+        self.pinned = np.asarray(pinned, dtype=float)
+
+    def sqp_problem(self, X0, t0, *, counter=None):
+        q = super().sqp_problem(X0, t0, counter=counter)
+        lower, upper = q.lower.copy(), q.upper.copy()
+        n = len(self.pinned)
+        lower[:n], upper[:n] = self.pinned - 1e-9, self.pinned + 1e-9
+        return replace(q, lower=lower, upper=upper)
+
+    def mathematical_program(self, X0, t0, *, counter=None):
+        prog, v = super().mathematical_program(X0, t0, counter=counter)
+        prog.AddBoundingBoxConstraint(self.pinned - 1e-9, self.pinned + 1e-9, v[:len(self.pinned)])
+        return prog, v
+
+
+def replanned_solution(solver: "CommandedSolver", key: tuple, X_translated: np.ndarray, flown: np.ndarray,
+                       guess: MPCSolution, *, rng: np.random.Generator, first_period: bool) -> MPCSolution:
+    """The solve of ``solver``'s problem ``key`` from the period-start state with the slopes ``flown``
+    (6 m,) of the segments already flown held, from ``guess``'s slopes (the fallback solver's as in
+    :class:`CommandedSolver`)."""
+    base = solver.problems[key]
+    slopes = np.array(guess.slopes)
+    slopes[:len(flown)] = flown
+    sol = PinnedStartProblem(base, flown).solve(X_translated, rng=rng, first_period=first_period, guess_slopes=slopes)
+    if solver.fallback_solver is not None and not sol.accepted and not sol.cost < solver.fallback_cost:
+        cfg = replace(solver.config, solver=solver.fallback_solver, attempts=1, sqp_warm_start_iterations=0)
+        finite = np.all(np.isfinite(sol.slopes)) and np.all(np.isfinite(sol.nodes))
+        again = PinnedStartProblem(base, flown, cfg).solve(
+            X_translated, rng=rng, first_period=first_period, guess_slopes=sol.slopes if finite else slopes,
+            guess_nodes=sol.nodes if finite else None, guess_integrals=sol.integrals if finite else None)
+        sol = again if again.accepted or again.cost < sol.cost else sol
+    return sol
+
+
 @dataclass(frozen=True, eq=False)
 class OffsetFreeRun:
     """A run of the offset-free (or nominal) expert.
@@ -468,13 +508,16 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
             w_start = w_hat + of.gain * dw  # the period end's estimate starts from the mid-period one
             across = np.array([-np.sin(heading), np.cos(heading), 0.0])
             lateral = float(w_start @ across)
-            if abs(lateral - float(told @ across)) > of.steady_tolerance:
+            change = w_start - w_hat
+            along = np.array([np.cos(heading), np.sin(heading), 0.0])
+            if (abs(lateral - float(told @ across)) > of.steady_tolerance
+                    and (not of.lateral_gate or abs(float(change @ across)) > abs(float(change @ along)))):
                 w_told_across = float(told @ across) + float(np.clip(lateral - float(told @ across),
                                                                      -of.schedule_step, of.schedule_step))
                 told = np.round(told + (w_told_across - float(told @ across)) * across, 3)
                 key, p = solver.problem(orbit, told)
-                sol, memory = solver.solve(key, Xr, rng=rng, first_period=(P == 0),
-                                           memory=((sol.slopes, sol.nodes, sol.integrals), None))
+                sol = replanned_solution(solver, key, Xr, u[:6 * m], sol, rng=rng, first_period=(P == 0))
+                memory = (p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals))), key)
                 u = spliced_slopes(u, sol.slopes[:60], m)
                 told_winds[-1] = np.array(told, dtype=float)
                 replans.append(P)

@@ -266,3 +266,34 @@ def test_new_option_refusals():
     for bad in (-1, 10, 2.5, True):
         with pytest.raises(ValueError, match="replan_segment"):
             OffsetFreeConfig(replan_segment=bad)
+
+
+def test_pinned_start_problem_holds_the_flown_slopes(hover):
+    """The re-plan's problem keeps the first segments' slopes as given (to 1e-8) and each period's
+    zero sum, and optimises the rest."""
+    from expert.offset_free import PinnedStartProblem
+
+    x0 = np.array(hover.X0)
+    x0[15:18] += np.array([0.5, -0.3, 0.2])
+    base = MPCProblem(hover, MPCConfig(attempts=1))
+    pinned = np.random.default_rng(3).uniform(-0.05, 0.05, 18) * base.bound
+    sol = PinnedStartProblem(base, pinned).solve(x0, rng=np.random.default_rng(0))
+    assert np.max(np.abs(sol.slopes[:18] - pinned)) < 1e-8
+    assert np.max(np.abs(sol.slopes.reshape(2, 10, 6).sum(1))) < 1e-8
+    assert np.max(np.abs(sol.slopes[18:])) > 1e-3 and np.isfinite(sol.cost)
+
+
+@pytest.mark.slow
+def test_replan_within_the_period_tells_the_model_a_crosswind_in_the_first_period(hover):
+    """``replan_segment=3``: the first period of a 0.3 m/s crosswind is re-planned with the wind
+    estimated from its first 3 segments (the plant's, to 2 %); it ends nearer its place than the
+    same period flown without the re-plan."""
+    w_true = np.array([0.0, 0.3, 0.0])
+    runs = {m: run_offset_free(hover.X0, np.zeros((1, 3)), start="consistent", disturbance=Disturbance(wind=tuple(w_true)),
+                               config=MPCConfig(attempts=1), rng=np.random.default_rng(0),
+                               offset_free=OffsetFreeConfig(replan_segment=m, lateral_gate=True))
+            for m in (0, 3)}
+    assert runs[3].replanned_periods == (0,) and runs[0].replanned_periods == ()
+    assert np.max(np.abs(runs[3].model_winds[0] - w_true)) < 0.02 * 0.3
+    assert np.all(runs[0].model_winds[0] == 0)
+    assert runs[3].period_errors[-1] < runs[0].period_errors[-1]
