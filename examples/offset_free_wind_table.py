@@ -31,9 +31,8 @@ from learn.evaluation.closed_loop import DEFAULT_DIVERGENCE_THRESHOLD
 from learn.evaluation.initial_conditions import evaluation_initial_conditions
 
 DIRECTIONS = {"+x": (1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0)}
-MODES = {"nominal": OffsetFreeConfig(estimate=False, fallback_solver=None),
-         "offset-free": OffsetFreeConfig(estimate=True, schedule="newton", schedule_step=0.5, lateral_gate=True,
-                                         replan_segment=2)}
+MODES = {"nominal": OffsetFreeConfig(estimate=False, fallback_solver=None, lateral_gate=False, replan_segment=0),
+         "offset-free": OffsetFreeConfig(estimate=True, schedule="newton", schedule_step=0.5)}
 
 
 def scenarios(variant: str, periods: int, T: float) -> list[tuple[str, Disturbance, np.ndarray]]:

@@ -14,7 +14,10 @@ shipped family member for the air-relative velocity ``v - w_s`` (:func:`fwuav_dr
 ``schedule="nearest"``: the member nearest in speed, in the wind that makes its air speed exact), seen
 from the ground in that wind, its kinematics flown by the plant; the MPC's prediction model is that
 orbit's model (the nominal model in the scheduled wind), told the estimate's component across the heading
-at once (``lateral_at_once``: a crosswind is met by the model, not by an orbit). A solve the MPC's
+at once (``lateral_at_once``: a crosswind is met by the model, not by an orbit; ``lateral_gate``: only
+while the estimate changed more across than along). Within a period the wind is estimated again after
+``replan_segment`` segments and, if its crosswind differs from the model's, the period is re-planned
+with the flown slopes held (:class:`PinnedStartProblem`). A solve the MPC's
 acceptance test rejects at a high cost is tried again by SNOPT from the SQP's point
 (``fallback_solver``). The orbit is re-anchored at every period: the
 MPC works in the frame translated to the reference point ``r``, which starts at the initial orbit's
@@ -41,9 +44,11 @@ from fwuav_drake.tracking import normalised_error, weighted_error_norm
 from fwuav_drake.validation import three_numbers
 
 from .mpc import MPCConfig, MPCProblem, MPCSolution
+from .offset_free_replan import PinnedStartProblem, replanned_solution, spliced_slopes
 
 __all__ = ["OffsetFreeConfig", "OffsetFreeRun", "period_map_in_wind", "wind_correction", "scheduled_orbit",
-           "run_offset_free", "commanded_orbit", "CommandedSolver", "translated_state", "spliced_slopes"]
+           "run_offset_free", "commanded_orbit", "CommandedSolver", "translated_state", "spliced_slopes",
+           "PinnedStartProblem", "replanned_solution"]
 
 SCHEDULES = ("nearest", "newton")
 #: Resolution of the Newton schedule's air speeds [m/s]: estimates within it share one orbit.
@@ -89,13 +94,14 @@ class OffsetFreeConfig:
         lateral_gate: with ``lateral_at_once``, tell the model a new across-heading estimate at once
             only while it changed more across the heading than along it over the last period (a
             crosswind's first estimate), otherwise only with the steady estimate (a gust along the
-            heading gives a spurious lateral part; ``lab/NOTES.md``).
+            heading gives a spurious lateral part; ``lab/NOTES.md``). Default True.
         replan_segment: re-plan within the period (0: never): after this many of the period's 10
             segments the wind is estimated again from the state measured there, and if its part
             across the heading differs from the one the model was told by more than
             ``steady_tolerance`` (and, with ``lateral_gate``, changed more across than along), the MPC
             is solved again from the period start with the model told it and the flown segments'
-            slopes held (:class:`PinnedStartProblem`); the remaining segments fly its slopes.
+            slopes held (:class:`PinnedStartProblem`); the remaining segments fly its slopes. Default 2
+            (the reference variant's unstable yaw mode grows too far in a period flown blind).
     """
 
     estimate: bool = True
@@ -109,8 +115,8 @@ class OffsetFreeConfig:
     lateral_at_once: bool = True
     fallback_solver: str | None = "snopt"
     fallback_cost: float = 10.0
-    lateral_gate: bool = False
-    replan_segment: int = 0
+    lateral_gate: bool = True
+    replan_segment: int = 2
 
     def __post_init__(self) -> None:
         if not (isinstance(self.replan_segment, (int, np.integer)) and not isinstance(self.replan_segment, bool)
@@ -327,46 +333,6 @@ class CommandedSolver:
         return again if again.accepted or again.cost < sol.cost else sol
 
 
-class PinnedStartProblem(MPCProblem):
-    """``base``'s horizon problem with its first ``len(pinned)`` slopes held at ``pinned`` [rad/s] (to
-    ``1e-9``): the re-plan of a period whose first segments have been flown (``replan_segment``)."""
-
-    def __init__(self, base: MPCProblem, pinned: np.ndarray, config: MPCConfig | None = None) -> None:
-        super().__init__(base.orbit, config or base.config, model=base.model)
-        self.pinned = np.asarray(pinned, dtype=float)
-
-    def sqp_problem(self, X0, t0, *, counter=None):
-        q = super().sqp_problem(X0, t0, counter=counter)
-        lower, upper = q.lower.copy(), q.upper.copy()
-        n = len(self.pinned)
-        lower[:n], upper[:n] = self.pinned - 1e-9, self.pinned + 1e-9
-        return replace(q, lower=lower, upper=upper)
-
-    def mathematical_program(self, X0, t0, *, counter=None):
-        prog, v = super().mathematical_program(X0, t0, counter=counter)
-        prog.AddBoundingBoxConstraint(self.pinned - 1e-9, self.pinned + 1e-9, v[:len(self.pinned)])
-        return prog, v
-
-
-def replanned_solution(solver: "CommandedSolver", key: tuple, X_translated: np.ndarray, flown: np.ndarray,
-                       guess: MPCSolution, *, rng: np.random.Generator, first_period: bool) -> MPCSolution:
-    """The solve of ``solver``'s problem ``key`` from the period-start state with the slopes ``flown``
-    (6 m,) of the segments already flown held, from ``guess``'s slopes (the fallback solver's as in
-    :class:`CommandedSolver`)."""
-    base = solver.problems[key]
-    slopes = np.array(guess.slopes)
-    slopes[:len(flown)] = flown
-    sol = PinnedStartProblem(base, flown).solve(X_translated, rng=rng, first_period=first_period, guess_slopes=slopes)
-    if solver.fallback_solver is not None and not sol.accepted and not sol.cost < solver.fallback_cost:
-        cfg = replace(solver.config, solver=solver.fallback_solver, attempts=1, sqp_warm_start_iterations=0)
-        finite = np.all(np.isfinite(sol.slopes)) and np.all(np.isfinite(sol.nodes))
-        again = PinnedStartProblem(base, flown, cfg).solve(
-            X_translated, rng=rng, first_period=first_period, guess_slopes=sol.slopes if finite else slopes,
-            guess_nodes=sol.nodes if finite else None, guess_integrals=sol.integrals if finite else None)
-        sol = again if again.accepted or again.cost < sol.cost else sol
-    return sol
-
-
 @dataclass(frozen=True, eq=False)
 class OffsetFreeRun:
     """A run of the offset-free (or nominal) expert.
@@ -408,16 +374,6 @@ class _ShiftedWind:
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         return self.field(np.asarray(t, dtype=float) + self.offset)
-
-
-def spliced_slopes(first: np.ndarray, second: np.ndarray, segments: int) -> np.ndarray:
-    """A period's slopes (60,) [rad/s]: ``first``'s on its first ``segments`` segments, then ``second``'s,
-    each channel's remaining slopes shifted alike so that its slopes sum to zero over the period as
-    both inputs' do (the deviation returns to zero at the period end)."""
-    a, b = np.asarray(first, float).reshape(N_SEGMENTS, 6), np.asarray(second, float).reshape(N_SEGMENTS, 6)
-    out = np.vstack([a[:segments], b[segments:]])
-    out[segments:] -= out.sum(0) / (N_SEGMENTS - segments)
-    return out.ravel()
 
 
 def translated_state(X: np.ndarray, r: np.ndarray) -> np.ndarray:

@@ -168,7 +168,7 @@ def test_crosswind_is_told_to_the_model_at_once_and_a_headwind_waits(hover):
     w_true = np.array([0.0, 0.2, 0.0])
     runs = {lat: run_offset_free(hover.X0, np.zeros((2, 3)), start="consistent", disturbance=Disturbance(wind=tuple(w_true)),
                                  config=MPCConfig(attempts=1), rng=np.random.default_rng(0),
-                                 offset_free=OffsetFreeConfig(lateral_at_once=lat, fallback_solver=None))
+                                 offset_free=OffsetFreeConfig(lateral_at_once=lat, fallback_solver=None, replan_segment=0))
             for lat in (True, False)}
     told = runs[True]
     assert np.all(told.model_winds[0] == 0) and np.all(told.scheduled_winds == 0)
@@ -186,7 +186,7 @@ def test_fallback_solver_keeps_the_lower_cost(hover):
     costs = {}
     for solver in ("snopt", None):
         run = run_offset_free(x0, np.zeros((1, 3)), start="consistent", disturbance=Disturbance(), config=strict,
-                              offset_free=OffsetFreeConfig(fallback_solver=solver, fallback_cost=1e-9),
+                              offset_free=OffsetFreeConfig(fallback_solver=solver, fallback_cost=1e-9, replan_segment=0),
                               rng=np.random.default_rng(0))
         costs[solver] = run.solutions[0].cost
         assert not run.solutions[0].accepted
@@ -196,8 +196,8 @@ def test_fallback_solver_keeps_the_lower_cost(hover):
 @pytest.mark.slow
 def test_reference_variant_holds_a_crosswind_the_previous_expert_lost():
     """Reference variant, 0.1 m/s crosswind from the first evaluation condition (docs/expert.md):
-    the present defaults bring the vehicle back to its place, the expert without ``lateral_at_once``
-    and the fallback loses it (the evaluation's divergence threshold)."""
+    the present defaults bring the vehicle back to its place, the expert without ``lateral_at_once``,
+    the fallback and the re-plan loses it (the evaluation's divergence threshold)."""
     from fwuav_drake.orbit import default_orbit
     from learn.evaluation.closed_loop import DEFAULT_DIVERGENCE_THRESHOLD
     from learn.evaluation.initial_conditions import evaluation_initial_conditions
@@ -208,7 +208,8 @@ def test_reference_variant_holds_a_crosswind_the_previous_expert_lost():
                   rng=np.random.default_rng(0), divergence_threshold=DEFAULT_DIVERGENCE_THRESHOLD)
     now = run_offset_free(x0, np.zeros((5, 3)), offset_free=OffsetFreeConfig(), **common)
     assert not now.diverged and now.position_errors[-1] < 2e-3 and now.period_errors[-1] < 2.0
-    before = run_offset_free(x0, np.zeros((5, 3)), offset_free=OffsetFreeConfig(lateral_at_once=False, fallback_solver=None),
+    before = run_offset_free(x0, np.zeros((5, 3)), offset_free=OffsetFreeConfig(lateral_at_once=False, fallback_solver=None,
+                                                                               lateral_gate=False, replan_segment=0),
                              **common)
     assert before.diverged
 
@@ -216,7 +217,8 @@ def test_reference_variant_holds_a_crosswind_the_previous_expert_lost():
 def test_docs_wind_table_is_the_committed_runs():
     """The table in docs/expert.md is the example's ``--table`` of the committed run files."""
     root = Path(__file__).resolve().parents[1]
-    files = [root / "docs" / "data" / "offset_free_wind" / n for n in ("previous_two_conditions.json", "present.json")]
+    files = [root / "docs" / "data" / "offset_free_wind" / n
+             for n in ("previous_two_conditions.json", "before_replanning.json", "present.json")]
     table = runpy.run_path(str(EXAMPLE))["table"](files)
     assert len(table.splitlines()) > 50
     assert table in (root / "docs" / "expert.md").read_text()
@@ -297,3 +299,18 @@ def test_replan_within_the_period_tells_the_model_a_crosswind_in_the_first_perio
     assert np.max(np.abs(runs[3].model_winds[0] - w_true)) < 0.02 * 0.3
     assert np.all(runs[0].model_winds[0] == 0)
     assert runs[3].period_errors[-1] < runs[0].period_errors[-1]
+
+
+@pytest.mark.slow
+def test_lateral_gate_tells_a_crosswind_at_once_and_holds_back_a_wind_along_the_heading(hover):
+    """``lateral_gate``: after one period the model is told the estimate's lateral part at once only
+    when it changed more across the heading than along it (a wind mostly across); a wind mostly along
+    the heading keeps the model in still air until the estimate is steady."""
+    told = {}
+    for w in ((0.1, 0.3, 0.0), (0.3, 0.1, 0.0)):
+        run = run_offset_free(hover.X0, np.zeros((2, 3)), start="consistent", disturbance=Disturbance(wind=w),
+                              config=MPCConfig(attempts=1), rng=np.random.default_rng(0),
+                              offset_free=OffsetFreeConfig(lateral_gate=True, replan_segment=0, fallback_solver=None))
+        told[w] = run.model_winds[1]
+    assert abs(told[(0.1, 0.3, 0.0)][1] - 0.3) < 0.01 and told[(0.1, 0.3, 0.0)][0] == 0
+    assert np.all(told[(0.3, 0.1, 0.0)] == 0)

@@ -1,0 +1,65 @@
+"""The offset-free expert's re-plan within a period (``OffsetFreeConfig.replan_segment``): the horizon
+problem with the slopes already flown held, its solve with the expert's fallback, and the period's
+slopes spliced from the first plan and the re-plan."""
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from fwuav_drake.integrators import N_SEGMENTS
+
+from .mpc import MPCConfig, MPCProblem, MPCSolution
+
+__all__ = ["PinnedStartProblem", "replanned_solution", "spliced_slopes"]
+
+
+class PinnedStartProblem(MPCProblem):
+    """``base``'s horizon problem with its first ``len(pinned)`` slopes held at ``pinned`` [rad/s] (to
+    ``1e-9``): the re-plan of a period whose first segments have been flown (``replan_segment``)."""
+
+    def __init__(self, base: MPCProblem, pinned: np.ndarray, config: MPCConfig | None = None) -> None:
+        super().__init__(base.orbit, config or base.config, model=base.model)
+        self.pinned = np.asarray(pinned, dtype=float)
+
+    def sqp_problem(self, X0: np.ndarray, t0: float, *, counter: Any = None) -> Any:
+        q = super().sqp_problem(X0, t0, counter=counter)
+        lower, upper = q.lower.copy(), q.upper.copy()
+        n = len(self.pinned)
+        lower[:n], upper[:n] = self.pinned - 1e-9, self.pinned + 1e-9
+        return replace(q, lower=lower, upper=upper)
+
+    def mathematical_program(self, X0: np.ndarray, t0: float, *, counter: Any = None) -> tuple[Any, Any]:
+        prog, v = super().mathematical_program(X0, t0, counter=counter)
+        prog.AddBoundingBoxConstraint(self.pinned - 1e-9, self.pinned + 1e-9, v[:len(self.pinned)])
+        return prog, v
+
+
+def replanned_solution(solver: Any, key: tuple, X_translated: np.ndarray, flown: np.ndarray,
+                       guess: MPCSolution, *, rng: np.random.Generator, first_period: bool) -> MPCSolution:
+    """The solve of ``solver``'s problem ``key`` from the period-start state with the slopes ``flown``
+    (6 m,) of the segments already flown held, from ``guess``'s slopes (the fallback solver's as in
+    :class:`expert.offset_free.CommandedSolver`)."""
+    base = solver.problems[key]
+    slopes = np.array(guess.slopes)
+    slopes[:len(flown)] = flown
+    sol = PinnedStartProblem(base, flown).solve(X_translated, rng=rng, first_period=first_period, guess_slopes=slopes)
+    if solver.fallback_solver is not None and not sol.accepted and not sol.cost < solver.fallback_cost:
+        cfg = replace(solver.config, solver=solver.fallback_solver, attempts=1, sqp_warm_start_iterations=0)
+        finite = np.all(np.isfinite(sol.slopes)) and np.all(np.isfinite(sol.nodes))
+        again = PinnedStartProblem(base, flown, cfg).solve(
+            X_translated, rng=rng, first_period=first_period, guess_slopes=sol.slopes if finite else slopes,
+            guess_nodes=sol.nodes if finite else None, guess_integrals=sol.integrals if finite else None)
+        sol = again if again.accepted or again.cost < sol.cost else sol
+    return sol
+
+
+def spliced_slopes(first: np.ndarray, second: np.ndarray, segments: int) -> np.ndarray:
+    """A period's slopes (60,) [rad/s]: ``first``'s on its first ``segments`` segments, then ``second``'s,
+    each channel's remaining slopes shifted alike so that its slopes sum to zero over the period as
+    both inputs' do (the deviation returns to zero at the period end)."""
+    a, b = np.asarray(first, float).reshape(N_SEGMENTS, 6), np.asarray(second, float).reshape(N_SEGMENTS, 6)
+    out = np.vstack([a[:segments], b[segments:]])
+    out[segments:] -= out.sum(0) / (N_SEGMENTS - segments)
+    return out.ravel()
