@@ -44,7 +44,8 @@ from fwuav_drake.tracking import normalised_error, weighted_error_norm
 from fwuav_drake.validation import three_numbers
 
 from .mpc import MPCConfig, MPCProblem, MPCSolution
-from .offset_free_replan import PinnedStartProblem, replanned_solution, spliced_slopes
+from .offset_free_replan import (PinnedStartProblem, heading_axes, mostly_across, replanned_model_wind, replanned_solution,
+                                 spliced_slopes)
 
 __all__ = ["OffsetFreeConfig", "OffsetFreeRun", "period_map_in_wind", "wind_correction", "scheduled_orbit",
            "run_offset_free", "commanded_orbit", "CommandedSolver", "translated_state", "spliced_slopes",
@@ -428,11 +429,9 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
             if not of.model_at_once:
                 w_told = w_s
                 if of.lateral_at_once and newton is not None:
-                    across = np.array([-np.sin(heading), np.cos(heading), 0.0])
+                    across = heading_axes(heading)[1]
                     change = ests[-1] - (ests[-2] if len(ests) > 1 else np.zeros(3))
-                    along = np.array([np.cos(heading), np.sin(heading), 0.0])
-                    if (not of.lateral_gate or abs(float(change @ across)) > abs(float(change @ along))
-                            or np.max(np.abs(change)) < of.steady_tolerance):
+                    if not of.lateral_gate or mostly_across(change, heading) or np.max(np.abs(change)) < of.steady_tolerance:
                         w_told_across = w_told_across + np.clip(float(horizontal @ across) - w_told_across,
                                                                 -of.schedule_step, of.schedule_step)
                     w_told = w_s + (w_told_across - float(w_s @ across)) * across
@@ -462,15 +461,9 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
             dw, _ = wind_correction(still, X, u, out.trajectory.X[0, m], w_hat, orbit.scales, steps_per_period=p.K,
                                     wind_step=of.wind_step, segments=m)
             w_start = w_hat + of.gain * dw  # the period end's estimate starts from the mid-period one
-            across = np.array([-np.sin(heading), np.cos(heading), 0.0])
-            lateral = float(w_start @ across)
-            change = w_start - w_hat
-            along = np.array([np.cos(heading), np.sin(heading), 0.0])
-            if (abs(lateral - float(told @ across)) > of.steady_tolerance
-                    and (not of.lateral_gate or abs(float(change @ across)) > abs(float(change @ along)))):
-                w_told_across = float(told @ across) + float(np.clip(lateral - float(told @ across),
-                                                                     -of.schedule_step, of.schedule_step))
-                told = np.round(told + (w_told_across - float(told @ across)) * across, 3)
+            replan_wind = replanned_model_wind(told, w_start, w_start - w_hat, heading, of)
+            if replan_wind is not None:
+                told, w_told_across = replan_wind
                 key, p = solver.problem(orbit, told)
                 sol = replanned_solution(solver, key, Xr, u[:6 * m], sol, rng=rng, first_period=(P == 0))
                 memory = (p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals))), key)

@@ -12,7 +12,8 @@ from fwuav_drake.integrators import N_SEGMENTS
 
 from .mpc import MPCConfig, MPCProblem, MPCSolution
 
-__all__ = ["PinnedStartProblem", "replanned_solution", "spliced_slopes"]
+__all__ = ["PinnedStartProblem", "replanned_solution", "spliced_slopes", "heading_axes", "mostly_across",
+           "replanned_model_wind"]
 
 
 class PinnedStartProblem(MPCProblem):
@@ -63,3 +64,31 @@ def spliced_slopes(first: np.ndarray, second: np.ndarray, segments: int) -> np.n
     out = np.vstack([a[:segments], b[segments:]])
     out[segments:] -= out.sum(0) / (N_SEGMENTS - segments)
     return out.ravel()
+
+
+def heading_axes(heading: float) -> tuple[np.ndarray, np.ndarray]:
+    """The horizontal unit vectors along and across the heading [rad] (3,) each."""
+    return np.array([np.cos(heading), np.sin(heading), 0.0]), np.array([-np.sin(heading), np.cos(heading), 0.0])
+
+
+def mostly_across(change: np.ndarray, heading: float) -> bool:
+    """Whether the estimate's ``change`` [m/s] (3,) is larger across the heading than along it
+    (``OffsetFreeConfig.lateral_gate``: a crosswind's first estimate, not a gust along the heading)."""
+    along, across = heading_axes(heading)
+    return abs(float(change @ across)) > abs(float(change @ along))
+
+
+def replanned_model_wind(told: np.ndarray, estimate: np.ndarray, change: np.ndarray, heading: float,
+                         offset_free: Any) -> tuple[np.ndarray, float] | None:
+    """``(model wind [m/s] (3,), its part across the heading before rounding)`` of a re-plan within
+    the period, or None for no re-plan: the wind ``told`` with its part across the heading moved to
+    the part-period ``estimate``'s (by at most ``schedule_step``, rounded to 1 mm/s as the period's),
+    when the two differ by more than ``steady_tolerance`` (and, with ``lateral_gate``, the estimate's
+    ``change`` is mostly across)."""
+    of = offset_free
+    across = heading_axes(heading)[1]
+    gap = float(estimate @ across) - float(told @ across)
+    if abs(gap) <= of.steady_tolerance or (of.lateral_gate and not mostly_across(change, heading)):
+        return None
+    lateral = float(told @ across) + float(np.clip(gap, -of.schedule_step, of.schedule_step))
+    return np.round(told + (lateral - float(told @ across)) * across, 3), lateral

@@ -314,3 +314,22 @@ def test_lateral_gate_tells_a_crosswind_at_once_and_holds_back_a_wind_along_the_
         told[w] = run.model_winds[1]
     assert abs(told[(0.1, 0.3, 0.0)][1] - 0.3) < 0.01 and told[(0.1, 0.3, 0.0)][0] == 0
     assert np.all(told[(0.3, 0.1, 0.0)] == 0)
+
+
+def test_replanned_model_wind_moves_only_the_crosswind_and_is_gated():
+    """The re-plan's model wind: the part across the heading moved to the estimate's (by at most
+    ``schedule_step``), none within ``steady_tolerance``, none for a change mostly along the heading."""
+    from expert.offset_free_replan import mostly_across, replanned_model_wind
+
+    of = OffsetFreeConfig(schedule_step=0.5)
+    told = np.array([0.2, 0.0, 0.0])
+    wind, lateral = replanned_model_wind(told, np.array([0.3, 0.4, 0.0]), np.array([0.1, 0.4, 0.0]), 0.0, of)
+    assert np.allclose(wind, [0.2, 0.4, 0.0]) and lateral == pytest.approx(0.4)
+    heading = np.pi / 2  # across is -x
+    wind, _ = replanned_model_wind(np.zeros(3), np.array([-0.9, 0.0, 0.0]), np.array([-0.9, 0.0, 0.0]), heading, of)
+    assert np.allclose(wind, [-0.5, 0.0, 0.0])  # clipped at schedule_step
+    assert replanned_model_wind(told, np.array([0.2, 0.04, 0.0]), np.array([0.0, 0.04, 0.0]), 0.0, of) is None
+    gust = np.array([0.3, 0.09, 0.0])  # a gust along the heading with a spurious lateral part
+    assert not mostly_across(gust, 0.0) and mostly_across(gust, np.pi / 2)
+    assert replanned_model_wind(np.zeros(3), gust, gust, 0.0, of) is None
+    assert replanned_model_wind(np.zeros(3), gust, gust, 0.0, OffsetFreeConfig(lateral_gate=False)) is not None
