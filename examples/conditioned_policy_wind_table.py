@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from expert.offset_free import NewtonSchedule
+from expert.orbit_schedule import NewtonSchedule
 from fwuav_drake.fileio import atomic_write_json, read_json_file
 from fwuav_drake.orbit import default_orbit, shipped_orbit
 from learn.checkpoints import load_policy

@@ -31,7 +31,7 @@ from learn.evaluation.closed_loop import DEFAULT_DIVERGENCE_THRESHOLD
 from learn.evaluation.initial_conditions import evaluation_initial_conditions
 
 DIRECTIONS = {"+x": (1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0)}
-MODES = {"nominal": OffsetFreeConfig(estimate=False, fallback_solver=None),
+MODES = {"nominal": OffsetFreeConfig(estimate=False, fallback_solver=None, lateral_gate=False, replan_segment=0),
          "offset-free": OffsetFreeConfig(estimate=True, schedule="newton", schedule_step=0.5)}
 
 
@@ -96,7 +96,8 @@ def run_rows(out: Path, n_ics: int, periods: int, variants: list[str], *, label:
                                    position_errors_m=run.position_errors.tolist(),
                                    wind_estimates=run.wind_estimates.tolist(),
                                    accepted=[bool(s.accepted) for s in run.solutions],
-                                   solvers=[s.status.split()[0] for s in run.solutions])
+                                   solvers=[s.status.split()[0] for s in run.solutions],
+                                   replanned=list(run.replanned_periods))
                     else:
                         row.update(diverged=True)
                     results["runs"][key] = row

@@ -5,7 +5,7 @@ The user gives the commanded inertial velocity of every period (a schedule, not 
 orbit a command selects fixes the wing kinematics and the length of its periods, and with them the
 event times of plant, schedule and controller, which Drake's Python systems must declare when the
 Diagram is built; :mod:`fwuav_drake.systems.flight_plan`). The orbit of each period is picked by the
-offset-free expert's own scheduling with the estimate off (:func:`expert.offset_free.commanded_orbit`,
+offset-free expert's own scheduling with the estimate off (:func:`expert.orbit_schedule.commanded_orbit`,
 the Newton schedule by default), so the Diagram and :func:`expert.offset_free.run_offset_free` with
 ``OffsetFreeConfig(estimate=False)`` track the same orbits; the plant flies them through a
 :class:`~fwuav_drake.systems.flight_plan.FlightPlan` (per-period models). After the last command
@@ -39,7 +39,8 @@ from fwuav_drake.systems.flight_plan import FlightPlan, log_plan_steps, simulate
 from fwuav_drake.tracking import weighted_error_norm
 
 from .mpc import MPCConfig
-from .offset_free import CommandedSolver, NewtonSchedule, OffsetFreeConfig, commanded_orbit, translated_state
+from .offset_free import CommandedSolver, OffsetFreeConfig, translated_state
+from .orbit_schedule import NewtonSchedule, commanded_orbit
 
 __all__ = ["CommandedExpertController", "CommandedFlight", "build_commanded_flight", "commanded_flight_plan",
            "simulate_commanded_flight"]

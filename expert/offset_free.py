@@ -14,7 +14,10 @@ shipped family member for the air-relative velocity ``v - w_s`` (:func:`fwuav_dr
 ``schedule="nearest"``: the member nearest in speed, in the wind that makes its air speed exact), seen
 from the ground in that wind, its kinematics flown by the plant; the MPC's prediction model is that
 orbit's model (the nominal model in the scheduled wind), told the estimate's component across the heading
-at once (``lateral_at_once``: a crosswind is met by the model, not by an orbit). A solve the MPC's
+at once (``lateral_at_once``: a crosswind is met by the model, not by an orbit; ``lateral_gate``: only
+while the estimate changed more across than along). Within a period the wind is estimated again after
+``replan_segment`` segments and, if its crosswind differs from the model's, the period is re-planned
+with the flown slopes held (:class:`PinnedStartProblem`). A solve the MPC's
 acceptance test rejects at a high cost is tried again by SNOPT from the SQP's point
 (``fallback_solver``). The orbit is re-anchored at every period: the
 MPC works in the frame translated to the reference point ``r``, which starts at the initial orbit's
@@ -23,7 +26,6 @@ the place).
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -31,25 +33,24 @@ import numpy as np
 
 from fwuav_drake.closed_loop_period import OK, PeriodSettings, advance_period
 from fwuav_drake.disturbances import Disturbance
+from fwuav_drake.integrators import N_SEGMENTS
 from fwuav_drake.model import FlappingWingModel
 from fwuav_drake.orbit import shipped_orbit, start_orbit_name
-from fwuav_drake.orbit_families import FAMILY_DIRECTIONS, family_path, load_family
-from fwuav_drake.periodic_orbit import HoverOrbit, changed_orbit, orbit_in_wind, turned_orbit
+from fwuav_drake.periodic_orbit import HoverOrbit
 from fwuav_drake.state import validate_state
 from fwuav_drake.tracking import normalised_error, weighted_error_norm
 from fwuav_drake.validation import three_numbers
 
 from .mpc import MPCConfig, MPCProblem, MPCSolution
+from .orbit_schedule import NewtonSchedule, commanded_orbit
+from .offset_free_replan import (PinnedStartProblem, heading_axes, mostly_across, replanned_model_wind, replanned_solution,
+                                 spliced_slopes)
 
-__all__ = ["OffsetFreeConfig", "OffsetFreeRun", "period_map_in_wind", "wind_correction", "scheduled_orbit",
-           "run_offset_free", "commanded_orbit", "CommandedSolver", "translated_state", "PeriodDecision",
-           "MPCDecider", "fly_scheduled"]
+__all__ = ["OffsetFreeConfig", "OffsetFreeRun", "period_map_in_wind", "wind_correction",
+           "run_offset_free", "CommandedSolver", "translated_state", "PeriodDecision",
+           "MPCDecider", "fly_scheduled", "spliced_slopes", "PinnedStartProblem", "replanned_solution"]
 
 SCHEDULES = ("nearest", "newton")
-#: Resolution of the Newton schedule's air speeds [m/s]: estimates within it share one orbit.
-NEWTON_RESOLUTION = 0.01
-#: Largest speed step of one Newton continuation solve [m/s] (the shipped families' step).
-NEWTON_STEP = 0.1
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,7 @@ class OffsetFreeConfig:
         schedule_step: largest change of the scheduled wind per period [m/s] (> 0).
         schedule: how the orbit is picked for the scheduled air-relative velocity: ``"nearest"``
             shipped forward-family member, turned into the air (a tailwind turns the reference by
-            180 deg), or ``"newton"``: the orbit at that air speed (to ``NEWTON_RESOLUTION``) by
+            180 deg), or ``"newton"``: the orbit at that air speed (to ``expert.orbit_schedule.NEWTON_RESOLUTION``) by
             Newton continuation from the nearest one solved or shipped, flown forward or backward,
             whichever keeps the reference's heading nearest the last one (:class:`NewtonSchedule`).
         wind_step: forward-difference step of the wind sensitivity [m/s] (> 0).
@@ -86,6 +87,17 @@ class OffsetFreeConfig:
             ``"ipopt"``; None: never) and keep the lower cost: far from the orbit the Gauss-Newton
             SQP stops without a descent step where SNOPT still moves (``lab/NOTES.md``).
         fallback_cost: the solve cost above which the fallback solver is tried (> 0).
+        lateral_gate: with ``lateral_at_once``, tell the model a new across-heading estimate at once
+            only while it changed more across the heading than along it over the last period (a
+            crosswind's first estimate), otherwise only with the steady estimate (a gust along the
+            heading gives a spurious lateral part; ``lab/NOTES.md``). Default True.
+        replan_segment: re-plan within the period (0: never): after this many of the period's 10
+            segments the wind is estimated again from the state measured there, and if its part
+            across the heading differs from the one the model was told by more than
+            ``steady_tolerance`` (and, with ``lateral_gate``, changed more across than along), the MPC
+            is solved again from the period start with the model told it and the flown segments'
+            slopes held (:class:`PinnedStartProblem`); the remaining segments fly its slopes. Default 2
+            (the reference variant's unstable yaw mode grows too far in a period flown blind).
     """
 
     estimate: bool = True
@@ -99,8 +111,14 @@ class OffsetFreeConfig:
     lateral_at_once: bool = True
     fallback_solver: str | None = "snopt"
     fallback_cost: float = 10.0
+    lateral_gate: bool = True
+    replan_segment: int = 2
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.replan_segment, (int, np.integer)) and not isinstance(self.replan_segment, bool)
+                and 0 <= self.replan_segment < N_SEGMENTS):
+            raise ValueError(f"offset-free replan_segment must be an integer segment count in [0, {N_SEGMENTS - 1}], "
+                             f"got {self.replan_segment!r}")
         if self.fallback_solver is not None and self.fallback_solver not in ("snopt", "ipopt"):
             raise ValueError(f"offset-free fallback_solver must be 'snopt', 'ipopt' or None, got {self.fallback_solver!r}")
         if not (self.fallback_cost > 0.0):
@@ -120,148 +138,39 @@ class OffsetFreeConfig:
 
 
 def period_map_in_wind(model: FlappingWingModel, X: np.ndarray, slopes: np.ndarray, winds: np.ndarray,
-                       steps_per_period: int) -> np.ndarray:
+                       steps_per_period: int, segments: int = N_SEGMENTS) -> np.ndarray:
     """Period-end states (B, 18) of the still-air ``model`` flown from ``X`` (18,) with ``slopes`` (60,)
     in each steady wind ``winds`` (B, 3) [m/s]: the air-relative motion is the still-air one from
-    ``xdot - w``, seen from the ground (position ``+ w T``, velocity ``+ w``)."""
+    ``xdot - w``, seen from the ground (position ``+ w t``, velocity ``+ w``); ``segments`` < 10: the
+    states after that many of the period's segments instead (``t = segments T / 10``)."""
     W = np.asarray(winds, dtype=float)
     start = np.repeat(np.asarray(X, float)[None], len(W), 0)
     start[:, 12:15] -= W
     out = advance_period(model, start, np.zeros((len(W), 6)), period_index=0,
                          settings=PeriodSettings(steps_per_period=steps_per_period, zero_sum_projection=False, clip=False),
-                         reference_state=start[0], scales=np.ones(12), slopes=np.repeat(np.asarray(slopes, float)[None], len(W), 0))
-    end = np.array(out.X)
-    end[:, 0:3] += W * model.period
+                         reference_state=start[0], scales=np.ones(12), slopes=np.repeat(np.asarray(slopes, float)[None], len(W), 0),
+                         record_every=None if segments == N_SEGMENTS else steps_per_period // N_SEGMENTS)
+    end = np.array(out.X) if segments == N_SEGMENTS else np.array(out.trajectory.X[:, segments])
+    end[:, 0:3] += W * model.period * segments / N_SEGMENTS
     end[:, 12:15] += W
     return end
 
 
 def wind_correction(model: FlappingWingModel, X_start: np.ndarray, slopes: np.ndarray, X_end: np.ndarray,
                     wind: np.ndarray, scales: np.ndarray, *, steps_per_period: int,
-                    wind_step: float = 1e-3) -> tuple[np.ndarray, float]:
+                    wind_step: float = 1e-3, segments: int = N_SEGMENTS) -> tuple[np.ndarray, float]:
     """The wind correction ``dw`` [m/s] (3,) that explains the measured period end ``X_end`` (18,) from
     ``X_start`` (18,) under ``slopes`` (60,), given the estimate ``wind`` (3,) and the still-air
     ``model`` (least squares on the normalised 12-dim error, ``scales`` the orbit's ``PV``), and the
-    norm of the prediction error before the correction."""
+    norm of the prediction error before the correction (``segments`` < 10: ``X_end`` measured after
+    that many of the period's segments)."""
     w = np.asarray(wind, dtype=float)
     winds = np.vstack([w, w + wind_step * np.eye(3)])
-    pred = period_map_in_wind(model, X_start, slopes, winds, steps_per_period)
+    pred = period_map_in_wind(model, X_start, slopes, winds, steps_per_period, segments)
     r = normalised_error(np.asarray(X_end, float)[None], pred[:1], scales)[0]
     S = (normalised_error(pred[1:], np.repeat(pred[:1], 3, 0), scales) / wind_step).T  # (12, 3)
     dw = np.linalg.lstsq(S, r, rcond=None)[0]
     return dw, float(np.linalg.norm(r))
-
-
-def _member_speeds(start: str) -> np.ndarray:
-    return np.array([m["record"]["speed_m_s"] for m in load_family(family_path(start_orbit_name(start), "forward"))["members"]])
-
-
-def scheduled_orbit(start: str, velocity: Any, wind: Any) -> HoverOrbit:
-    """The orbit for the commanded inertial ``velocity`` in the scheduled steady ``wind`` [m/s] (horizontal
-    air-relative velocity): the forward family member of ``start`` (a shipped orbit or a variant)
-    nearest in air speed, turned into the air, in the wind along the same line that makes its air
-    speed exact (the hover orbit for air speeds nearer 0 than the first member)."""
-    v, w = three_numbers(velocity, "velocity"), three_numbers(wind, "scheduled wind")
-    a = v - w
-    if abs(a[2]) > 1e-12:
-        raise ValueError(f"the offset-free expert schedules horizontal air-relative velocities, got {a.tolist()} m/s")
-    speeds = _member_speeds(start)
-    speed = float(np.hypot(a[0], a[1]))
-    if speed > speeds[-1] + 0.5 * (speeds[-1] - speeds[-2]):
-        raise ValueError(f"air speed {speed:.3g} m/s is beyond the shipped forward family (ends at {speeds[-1]:.3g} m/s)")
-    member = float(speeds[int(np.argmin(np.abs(speeds - speed)))])
-    if member == 0.0:
-        return shipped_orbit(start, velocity=v, wind=v)
-    direction = a / speed if speed > 0 else np.asarray(FAMILY_DIRECTIONS["forward"])
-    return shipped_orbit(start, velocity=v, wind=v - member * direction)
-
-
-class NewtonSchedule:
-    """Orbits at any horizontal air-relative velocity by Newton continuation (one home for the
-    offset-free expert's exact scheduling): still-air orbits at heading 0 with a signed body-``x`` air
-    speed ``s`` (``s < 0``: flying backward), solved by :func:`expert.orbit_continuation.solve_step`
-    from the nearest orbit known (the hover, the shipped forward members, and those solved before),
-    in steps of at most ``NEWTON_STEP``; then turned to the heading and seen in the wind.
-    ``forward_only``: never fly backward (turn into a tailwind at ``max_turn``, flying the hover turned while
-    the air comes from behind), as a conditioned policy's training orbits do."""
-
-    def __init__(self, start: str, *, forward_only: bool = False) -> None:
-        from .orbit_variables import variables_from_orbit
-
-        self._variables = variables_from_orbit
-        self.start = start_orbit_name(start)
-        self.forward_only = bool(forward_only)
-        self.hover = shipped_orbit(self.start)
-        self.known: dict[int, HoverOrbit] = {0: self.hover}
-        self._speeds = {}
-        for speed in _member_speeds(self.start)[1:]:  # the shipped members on the grid, loaded on demand
-            k = int(round(speed / NEWTON_RESOLUTION))
-            if abs(speed / NEWTON_RESOLUTION - k) < 1e-6:
-                self.known[k], self._speeds[k] = None, float(speed)
-        self.solves = 0
-        self.solve_s = 0.0
-
-    def _still(self, key: int) -> HoverOrbit:
-        if self.known.get(key) is None and key in self.known:
-            self.known[key] = shipped_orbit(self.start, velocity=self._speeds[key] * np.array([1.0, 0.0, 0.0]))
-        if key not in self.known:
-            near = min(self.known, key=lambda k: abs(k - key))
-            step = int(round(NEWTON_STEP / NEWTON_RESOLUTION))
-            nxt = near + int(np.clip(key - near, -step, step))
-            base = self._still(near)
-            tic = time.process_time()
-            from .orbit_continuation import _orbit_from, solve_step
-
-            speed = nxt * NEWTON_RESOLUTION
-            res = solve_step(self.hover, self._variables(base.kinematics, base.X0), (speed, 0.0, 0.0))
-            self.solves += 1
-            self.solve_s += time.process_time() - tic
-            if not res.converged:
-                raise RuntimeError(f"no orbit at air speed {speed:+.3g} m/s along b_x by Newton continuation "
-                                   f"from {near * NEWTON_RESOLUTION:+.3g} m/s ({res.message})")
-            self.known[nxt] = _orbit_from(self.hover, res.x[:20], np.array([speed, 0.0, 0.0]), np.zeros(3),
-                                          {"schedule": "newton", "newton": res.message})
-            return self._still(key)
-        return self.known[key]
-
-    def orbit(self, velocity: np.ndarray, wind: np.ndarray, heading: float,
-              max_turn: float = np.pi) -> tuple[HoverOrbit, float]:
-        """The orbit for the inertial ``velocity`` in the ``wind`` [m/s] and its heading [rad], forward or
-        backward, whichever heading is nearer ``heading``, turned from ``heading`` by at most
-        ``max_turn`` [rad] (flying the air-relative velocity's component along it)."""
-        a = velocity - wind
-        if abs(a[2]) > 1e-12:
-            raise ValueError(f"the offset-free expert schedules horizontal air-relative velocities, got {a.tolist()} m/s")
-        speed = float(np.hypot(a[0], a[1]))
-        psi = float(np.arctan2(a[1], a[0])) if speed > 0.5 * NEWTON_RESOLUTION else heading
-        back = abs(np.angle(np.exp(1j * (psi + np.pi - heading)))) < abs(np.angle(np.exp(1j * (psi - heading))))
-        if back and not self.forward_only:
-            psi = float(np.angle(np.exp(1j * (psi + np.pi))))
-        turn = float(np.angle(np.exp(1j * (psi - heading))))
-        psi = heading + float(np.clip(turn, -max_turn, max_turn))
-        direction = np.array([np.cos(psi), np.sin(psi), 0.0])
-        key = int(round(float(a @ direction) / NEWTON_RESOLUTION))
-        if self.forward_only:
-            key = max(key, 0)
-        still = self._still(key)
-        w_exact = velocity - key * NEWTON_RESOLUTION * direction  # the scheduled wind on the resolution's grid
-        moved = orbit_in_wind(turned_orbit(still, psi), w_exact)
-        return changed_orbit(moved, moved.X0, velocity, w_exact), psi
-
-
-def commanded_orbit(start: str, newton: NewtonSchedule | None, velocity: np.ndarray, wind: np.ndarray,
-                    told: np.ndarray, heading: float, offset_free: "OffsetFreeConfig") -> tuple[HoverOrbit, np.ndarray, float]:
-    """``(orbit, model wind [m/s], heading [rad])`` of a period commanded ``velocity`` with the scheduled
-    ``wind`` and the wind ``told`` to the model (the Newton schedule's): the orbit tracked (by
-    ``offset_free.schedule``; ``newton`` the run's :class:`NewtonSchedule`, None for ``"nearest"``), the
-    wind of the MPC's prediction model, and the reference's heading. The one home of the scheduling,
-    for :func:`run_offset_free` and the Drake expert (:mod:`expert.command_system`)."""
-    if newton is None:
-        orbit = scheduled_orbit(start, velocity, wind)
-    else:
-        orbit, heading = newton.orbit(velocity, wind, heading, np.radians(offset_free.max_turn_deg))
-    model_wind = np.round(told, 3) if newton is not None else orbit.wind  # the MPC's model: the estimate at once
-    return orbit, model_wind, heading
 
 
 class CommandedSolver:
@@ -329,6 +238,8 @@ class OffsetFreeRun:
             (the orbit's wind, or more: ``lateral_at_once``, ``model_at_once``).
         solutions: the P :class:`MPCSolution`.
         diverged: the applied simulation diverged (the run stops there).
+        replanned_periods: the periods re-planned within the period (``replan_segment``; their
+            ``model_winds`` and ``solutions`` are the re-plan's).
     """
 
     period_start_states: np.ndarray
@@ -340,6 +251,7 @@ class OffsetFreeRun:
     model_winds: np.ndarray
     solutions: tuple[MPCSolution, ...] = field(default_factory=tuple)
     diverged: bool = False
+    replanned_periods: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -374,7 +286,9 @@ class MPCDecider:
     """The MPC's full solve on the scheduled orbit (:class:`CommandedSolver`, warm-started). A decider of
     :func:`fly_scheduled` has ``steps_per_period``, ``zero_sum_projection`` and ``clip`` (the plant step's
     post-processing) and ``decide(period, X_translated, orbit, model_wind, velocity, wind_estimate, *,
-    rng) -> PeriodDecision`` from the period-start state (18,) translated to the reference point."""
+    rng) -> PeriodDecision`` from the period-start state (18,) translated to the reference point; one
+    with ``replan`` (this one) also re-plans within the period (``OffsetFreeConfig.replan_segment``),
+    and only then is the wind estimated part-way through the period."""
 
     zero_sum_projection = False
     clip = False
@@ -384,11 +298,24 @@ class MPCDecider:
                                       fallback_cost=offset_free.fallback_cost)
         self.steps_per_period = config.steps_per_period
         self.memory: tuple | None = None
+        self.memory_solution: MPCSolution | None = None  # this period's first solve (the re-plan's guess)
 
     def decide(self, period: int, X_translated: np.ndarray, orbit: HoverOrbit, model_wind: np.ndarray,
                velocity: np.ndarray, wind_estimate: np.ndarray, *, rng: np.random.Generator) -> PeriodDecision:
         key, p = self.solver.problem(orbit, model_wind)
         sol, self.memory = self.solver.solve(key, X_translated, rng=rng, first_period=(period == 0), memory=self.memory)
+        self.memory_solution = sol
+        return PeriodDecision(slopes=sol.slopes[:60], weights=p.weights, record=sol)
+
+    def replan(self, period: int, X_translated: np.ndarray, orbit: HoverOrbit, model_wind: np.ndarray,
+               flown: np.ndarray, *, rng: np.random.Generator) -> PeriodDecision:
+        """The period re-planned from its start with the model in ``model_wind`` and the slopes ``flown``
+        (6 m,) of the segments already flown held (``OffsetFreeConfig.replan_segment``), warm-started
+        from this period's decision; a decider without ``replan`` decides once per period."""
+        key, p = self.solver.problem(orbit, model_wind)
+        sol = replanned_solution(self.solver, key, X_translated, flown, self.memory_solution, rng=rng,
+                                 first_period=(period == 0))
+        self.memory = (p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals))), key)
         return PeriodDecision(slopes=sol.slopes[:60], weights=p.weights, record=sol)
 
 
@@ -439,7 +366,7 @@ def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Dis
     w_told_across = float(w_s @ np.array([-np.sin(heading), np.cos(heading), 0.0]))  # lateral_at_once's [m/s]
     field_ = disturbance.wind_field()
     newton = None if of.schedule != "newton" else (NewtonSchedule(start) if newton is None else newton)
-    starts, refs, errs, ests, sched, told_winds, sols = [X], [r.copy()], [], [w_hat.copy()], [], [], []
+    starts, refs, errs, ests, sched, told_winds, sols, replans = [X], [r.copy()], [], [w_hat.copy()], [], [], [], []
     diverged = False
     t = 0.0
     K = decider.steps_per_period
@@ -453,11 +380,12 @@ def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Dis
             if not of.model_at_once:
                 w_told = w_s
                 if of.lateral_at_once and newton is not None:
-                    across = np.array([-np.sin(heading), np.cos(heading), 0.0])
-                    lateral = w_told_across + np.clip(float(horizontal @ across) - w_told_across,
-                                                      -of.schedule_step, of.schedule_step)
-                    w_told = w_s + (lateral - float(w_s @ across)) * across
-                    w_told_across = lateral
+                    across = heading_axes(heading)[1]
+                    change = ests[-1] - (ests[-2] if len(ests) > 1 else np.zeros(3))
+                    if not of.lateral_gate or mostly_across(change, heading) or np.max(np.abs(change)) < of.steady_tolerance:
+                        w_told_across = w_told_across + np.clip(float(horizontal @ across) - w_told_across,
+                                                                -of.schedule_step, of.schedule_step)
+                    w_told = w_s + (w_told_across - float(w_s @ across)) * across
         w_sched = w_s if of.estimate else np.zeros(3)
         orbit, told, heading = commanded_orbit(start, newton, v, w_sched, w_told, heading, of)
         sched.append(orbit.wind.copy())
@@ -465,23 +393,42 @@ def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Dis
         Xr = translated_state(X, r)
         decision = decider.decide(P, Xr, orbit, told, v, w_hat, rng=rng)
         errs.append(float(weighted_error_norm(Xr, orbit.X0, weights=decision.weights)))
-        sols.append(decision.record)
+        u = np.asarray(decision.slopes, dtype=float)
         still = orbit.model(wind=np.zeros(3))
         wind = field_ if not disturbance.time_varying else _ShiftedWind(field_, t)
         plant = still.replace(wind=wind)
-        out = advance_period(plant, X[None], np.zeros((1, 6)), period_index=0,
-                             settings=PeriodSettings(steps_per_period=K, zero_sum_projection=decider.zero_sum_projection,
-                                                     clip=decider.clip, divergence_threshold=divergence_threshold),
-                             reference_state=orbit.X0 + np.concatenate([r, np.zeros(15)]), scales=orbit.scales,
-                             slopes=np.asarray(decision.slopes, dtype=float)[None])
+
+        def fly(slopes: np.ndarray, record: bool = False):
+            return advance_period(plant, X[None], np.zeros((1, 6)), period_index=0,
+                                  settings=PeriodSettings(steps_per_period=K, zero_sum_projection=decider.zero_sum_projection,
+                                                          clip=decider.clip, divergence_threshold=divergence_threshold),
+                                  reference_state=orbit.X0 + np.concatenate([r, np.zeros(15)]), scales=orbit.scales,
+                                  slopes=slopes[None], record_every=K // N_SEGMENTS if record else None)
+        replanning = of.estimate and of.replan_segment > 0 and hasattr(decider, "replan")  # a policy decides once
+        out = fly(u, record=replanning)
+        w_start = w_hat
+        if replanning and np.all(np.isfinite(out.trajectory.X[0, of.replan_segment])):
+            m = of.replan_segment
+            dw, _ = wind_correction(still, X, out.applied_slopes[0], out.trajectory.X[0, m], w_hat, orbit.scales,
+                                    steps_per_period=K, wind_step=of.wind_step, segments=m)
+            w_start = w_hat + of.gain * dw  # the period end's estimate starts from the mid-period one
+            replan_wind = replanned_model_wind(told, w_start, w_start - w_hat, heading, of)
+            if replan_wind is not None:
+                told, w_told_across = replan_wind
+                decision = decider.replan(P, Xr, orbit, told, u[:6 * m], rng=rng)
+                u = spliced_slopes(u, np.asarray(decision.slopes, dtype=float), m)
+                told_winds[-1] = np.array(told, dtype=float)
+                replans.append(P)
+                out = fly(u)
+        sols.append(decision.record)
         X_end = out.X[0]
         if out.status[0] != OK:
             diverged = True
             break
         if of.estimate:
-            dw, _ = wind_correction(still, X, out.applied_slopes[0], X_end, w_hat, orbit.scales, steps_per_period=K,
+            dw, _ = wind_correction(still, X, out.applied_slopes[0], X_end, w_start, orbit.scales, steps_per_period=K,
                                     wind_step=of.wind_step)
-            w_hat = w_hat + of.gain * dw
+            w_hat = w_start + of.gain * dw
         t += orbit.period
         r = r + v * orbit.period
         X = X_end
@@ -495,4 +442,4 @@ def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Dis
                          position_errors=np.linalg.norm(starts_a[:, 0:3] - refs_a, axis=1),
                          wind_estimates=np.asarray(ests), scheduled_winds=np.asarray(sched),
                          model_winds=np.asarray(told_winds).reshape(-1, 3), solutions=tuple(sols),
-                         diverged=diverged)
+                         diverged=diverged, replanned_periods=tuple(replans))

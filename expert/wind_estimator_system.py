@@ -115,8 +115,8 @@ class WindEstimator(LeafSystem):
 
 
 class PlanSchedule:
-    """The NumPy loop's schedule of a fixed plan: ``orbit(...)`` (the :class:`~expert.offset_free.NewtonSchedule`
-    call of :func:`~expert.offset_free.commanded_orbit`) returns the plan's orbit of each period in turn,
+    """The NumPy loop's schedule of a fixed plan: ``orbit(...)`` (the :class:`~expert.orbit_schedule.NewtonSchedule`
+    call of :func:`~expert.orbit_schedule.commanded_orbit`) returns the plan's orbit of each period in turn,
     whatever the estimate, and its heading (``fly_scheduled(..., newton=PlanSchedule(plan))``)."""
 
     def __init__(self, plan: FlightPlan) -> None:

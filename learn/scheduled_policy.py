@@ -2,7 +2,7 @@
 
 :class:`PolicyDecider` is a decider of :func:`expert.offset_free.fly_scheduled` (the loop the MPC
 expert's :class:`~expert.offset_free.MPCDecider` also runs in): each period the estimate ``w_hat``
-schedules the orbit (:func:`expert.offset_free.commanded_orbit`), the policy decides the slopes from
+schedules the orbit (:func:`expert.orbit_schedule.commanded_orbit`), the policy decides the slopes from
 the normalised errors ``e`` to that orbit (in the frame translated to the reference point) and the
 condition ``[v, w_c]`` (commanded velocity, a wind [m/s]), the plant flies them post-processed as the
 evaluator does (zero-sum projection and clipping), and the estimator corrects ``w_hat`` from the
@@ -31,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from expert.offset_free import NewtonSchedule, OffsetFreeConfig, OffsetFreeRun, PeriodDecision, fly_scheduled
+from expert.offset_free import OffsetFreeConfig, OffsetFreeRun, PeriodDecision, fly_scheduled
+from expert.orbit_schedule import NewtonSchedule
 from fwuav_drake.disturbances import Disturbance
 from fwuav_drake.orbit import shipped_orbit, start_orbit_name
 from fwuav_drake.tracking import normalised_error, state_weights
