@@ -24,7 +24,7 @@ import torch
 from fwuav_drake.progress import progress_bar
 
 from .algorithm_base import History, LearnerBase, check_rng
-from .coil import ProjectionError, fisher_factor, fisher_projection, fisher_samples
+from .coil import ProjectionError, constraint_value, fisher_factor, fisher_projection, fisher_samples, spanning_inputs
 from .demonstrations import Demonstrations
 from .interactive_learners import DART, DAgger
 from .learned_policy import LearnedPolicy
@@ -78,6 +78,13 @@ class COIL(LearnerBase):
             committed data: from random weights 25 LM epochs reproduce ``Z`` only to ~1e-3
             normalised MSE and the returned network loses the constraint (``||f(0)||`` 0.02-0.15);
             from ``theta_z`` the re-fit starts at zero residual and keeps ``f(0) = 0``.
+        constraint: ``"origin"`` (the paper's ``f(0) = 0``) or ``"training-conditions"`` (a
+            conditioned set, :mod:`learn.flight_condition`: ``f(0, c_k) = 0`` at zero error in every
+            distinct condition ``c_k`` of the data, the 18-input rows' last 6 features). The latter
+            projects the output layer with the hidden layer held (exact: ``f(0, c)`` is affine in
+            it for every ``c``), constrained at a spanning subset of the conditions
+            (:func:`learn.coil.spanning_inputs`), and the step-8 re-fit is projected once more
+            the same way, so the returned network meets every condition.
     """
 
     name = "coil"
@@ -85,8 +92,11 @@ class COIL(LearnerBase):
     def __init__(self, *, hidden: int = 36, alpha: float = 0.75, iterations: int = 5, trainer: Any = None,
                  fisher_radius: float = 1.0, projection_metric: str = "fisher", projection_damping: float = 1e-6,
                  projection_tol: float = 1e-10, projection_max_iterations: int = 100, input_pca: bool = True,
-                 refit_from_projection: bool = True) -> None:
+                 refit_from_projection: bool = True, constraint: str = "origin") -> None:
         super().__init__(hidden=hidden, trainer=trainer, input_pca=input_pca)
+        if constraint not in ("origin", "training-conditions"):
+            raise ValueError(f"constraint must be 'origin' or 'training-conditions', got {constraint!r}")
+        self.constraint = constraint
         self.refit_from_projection = bool(refit_from_projection)
         if not 0.0 <= alpha <= 1.0:
             raise ValueError(f"alpha must be in [0, 1], got {alpha}")
@@ -104,7 +114,8 @@ class COIL(LearnerBase):
                 "fisher_radius": self.fisher_radius, "projection_metric": self.projection_metric,
                 "projection_damping": self.projection_damping, "projection_tol": self.projection_tol,
                 "projection_max_iterations": self.projection_max_iterations,
-                "refit_from_projection": self.refit_from_projection}
+                "refit_from_projection": self.refit_from_projection,
+                **({} if self.constraint == "origin" else {"constraint": self.constraint})}
 
     def train(self, demonstrations: Demonstrations, *, rng: np.random.Generator,
               progress: bool = True) -> tuple[LearnedPolicy, History]:
@@ -115,6 +126,7 @@ class COIL(LearnerBase):
         S = fisher_samples(X, D.is_zero_pair, radius=self.fisher_radius)
         if len(S) == 0:
             raise ValueError(f"COIL needs expert samples with ||X|| > {self.fisher_radius} for the Fisher matrix; the data set has none")
+        at = None if self.constraint == "origin" else conditions_at_zero_error(X)
         net = self._network(D)
         bar = progress_bar(total=1 + 2 * self.iterations, desc="coil", unit="fit", enabled=progress)
         rep = self.trainer.fit(net, X, Y, rng=rng)
@@ -132,11 +144,7 @@ class COIL(LearnerBase):
                 G = fisher_factor(net, X[S], Y[S])  # F = G^T G, never formed densely
                 t_fisher = time.perf_counter() - tic
                 # (6) projection onto f(0) = 0
-                try:
-                    proj = fisher_projection(net, fisher_factor=G, metric=self.projection_metric, damping=self.projection_damping,
-                                             tol=self.projection_tol, max_iterations=self.projection_max_iterations)
-                except ProjectionError as err:
-                    raise RuntimeError(f"COIL iteration {i}: {err}") from None
+                proj = self._project(net, G, at, i)
             del G
             # (7) projected targets
             with torch.no_grad():
@@ -145,18 +153,53 @@ class COIL(LearnerBase):
             # (8) unconstrained re-fit on Z
             rep_fit = self.trainer.fit(net, X, Z, rng=rng, initialise=not self.refit_from_projection)
             bar.update(1)
+            extra = {}
+            if at is not None:  # the re-fit moved the hidden layer: project its output layer again
+                extra["f0_max_conditions_refit"] = _largest_output(net, at)
+                with torch_threads(DEFAULT_THREADS):
+                    again = self._project(net, fisher_factor(net, X[S], Y[S]), at, i)
+                extra.update(f0_max_conditions=_largest_output(net, at), final_projection=again.summary(),
+                             constrained_conditions=int(len(at)))
             with torch.no_grad():
                 Y_hat = net(torch.as_tensor(np.array(X))).numpy()
             rec = self._record(net, D, iteration=i, stage="coil",
                                wall_train_s=rep_adj.wall_s + rep_fit.wall_s, wall_fisher_s=t_fisher,
                                wall_projection_s=proj.wall_s, fisher_samples=int(len(S)),
                                f0_norm_projected=proj.constraint_norm, train_mse_projected=mse_z,
-                               mse_to_projected_targets=normalised_mse(net, X, Z), projection=proj.summary())
+                               mse_to_projected_targets=normalised_mse(net, X, Z), projection=proj.summary(), **extra)
             records.append(rec)
             bar.set_postfix(f0=f"{rec['f0_norm']:.2e}", mse=f"{rec['train_mse']:.4g}")
         bar.close()
         history = History(self.name, tuple(records), self._totals(records, t_start))
         return self._policy(net, D, history), history
+
+
+    def _project(self, net: Any, G: torch.Tensor, at: np.ndarray | None, iteration: int) -> Any:
+        """Step 6: the projection onto the constraint (origin; or the conditions ``at``, output layer)."""
+        try:
+            if at is None:
+                return fisher_projection(net, fisher_factor=G, metric=self.projection_metric, damping=self.projection_damping,
+                                         tol=self.projection_tol, max_iterations=self.projection_max_iterations)
+            span = at[spanning_inputs(net, at)]
+            return fisher_projection(net, fisher_factor=G, metric=self.projection_metric, damping=self.projection_damping,
+                                     tol=self.projection_tol, at=torch.as_tensor(span), output_layer_only=True)
+        except ProjectionError as err:
+            raise RuntimeError(f"COIL iteration {iteration}: {err}") from None
+
+
+def conditions_at_zero_error(inputs: np.ndarray) -> np.ndarray:
+    """The network inputs (K, 18) of zero error in every distinct condition (the last 6 of the
+    18 heading-frame features, :func:`learn.flight_condition.condition_features`) of ``inputs``."""
+    x = np.asarray(inputs, dtype=float)
+    if x.ndim != 2 or x.shape[1] != 18:
+        raise ValueError(f"the 'training-conditions' constraint needs conditioned inputs (N, 18), got shape {x.shape}")
+    c = np.unique(x[:, 12:], axis=0)
+    return np.concatenate([np.zeros((len(c), 12)), c], 1)
+
+
+def _largest_output(net: Any, at: np.ndarray) -> float:
+    """``max_k ||f(at_k)||_2`` [rad/s]."""
+    return float(constraint_value(net, at=torch.as_tensor(at)).reshape(len(at), -1).norm(dim=1).max())
 
 
 ALGORITHMS = {"bc": BC, "dagger": DAgger, "dart": DART, "coil": COIL}

@@ -46,7 +46,8 @@ import torch
 
 from .network import DTYPE, CascadeForwardNet
 
-__all__ = ["fisher_samples", "fisher_matrix", "fisher_factor", "constraint_value", "constraint_jacobian", "fisher_projection",
+__all__ = ["fisher_samples", "fisher_matrix", "fisher_factor", "constraint_value", "constraint_jacobian", "spanning_inputs",
+           "fisher_projection",
            "ProjectionResult", "ProjectionError"]
 
 
@@ -78,18 +79,45 @@ def fisher_matrix(network: CascadeForwardNet, inputs: np.ndarray | torch.Tensor,
     return F / x.shape[0]
 
 
+def _constraint_inputs(network: CascadeForwardNet, at: torch.Tensor | None) -> torch.Tensor:
+    """The network inputs (K, n_in) where the output must vanish (default: the origin, K = 1)."""
+    if at is None:
+        return torch.zeros(1, network.architecture.n_inputs, dtype=DTYPE)
+    return torch.as_tensor(at, dtype=DTYPE).reshape(-1, network.architecture.n_inputs)
+
+
 @torch.no_grad()
-def constraint_value(network: CascadeForwardNet, theta: torch.Tensor | None = None) -> torch.Tensor:
-    """``c(theta) = f(0; theta)`` (60,) [rad/s]: the raw output at zero tracking error."""
+def constraint_value(network: CascadeForwardNet, theta: torch.Tensor | None = None, *,
+                     at: torch.Tensor | None = None) -> torch.Tensor:
+    """``c(theta) = f(0; theta)`` (60,) [rad/s]: the raw output at zero tracking error; with ``at``
+    (K, n_in) network inputs, the outputs there stacked (60 K,) (a conditioned network: zero error
+    in K flight conditions)."""
     if theta is not None:
         network.set_theta(theta)
-    return network(torch.zeros(1, network.architecture.n_inputs, dtype=DTYPE))[0]
+    return network(_constraint_inputs(network, at)).reshape(-1)
 
 
 @torch.no_grad()
-def constraint_jacobian(network: CascadeForwardNet) -> torch.Tensor:
-    """``d f(0; theta) / d theta`` (60, N_theta) at the network's current weights."""
-    return network.jacobian(torch.zeros(1, network.architecture.n_inputs, dtype=DTYPE))[0]
+def constraint_jacobian(network: CascadeForwardNet, *, at: torch.Tensor | None = None) -> torch.Tensor:
+    """``d f(0; theta) / d theta`` (60, N_theta) at the network's current weights; with ``at``, the
+    Jacobians of the K outputs stacked (60 K, N_theta) in the order of :func:`constraint_value`."""
+    return network.jacobian(_constraint_inputs(network, at)).reshape(-1, network.n_parameters)
+
+
+@torch.no_grad()
+def spanning_inputs(network: CascadeForwardNet, inputs: np.ndarray | torch.Tensor, *, rtol: float = 1e-9) -> np.ndarray:
+    """Indices of a subset of ``inputs`` (K, n_in) whose output-layer features ``phi = [x~, h, 1]``
+    span those of all of them (pivoted QR, pivots above ``rtol`` times the largest): with the hidden
+    layer held, ``f`` is affine in the output layer with the features as coefficients, so ``f = 0``
+    at the subset gives ``f = 0`` at every input (to rounding). A piecewise-linear hidden layer over
+    a low-dimensional set of conditions has few independent features (the envelope's: 15 of 79)."""
+    from scipy.linalg import qr
+
+    x = _constraint_inputs(network, inputs)
+    phi = network.hidden_terms(network.scale_inputs(x))[2].numpy()
+    _, R, piv = qr(phi.T, mode="economic", pivoting=True)
+    d = np.abs(np.diag(R))
+    return np.sort(piv[:int(np.sum(d > rtol * d[0]))]) if d.size and d[0] > 0 else piv[:0]
 
 
 @dataclass(frozen=True)
@@ -214,7 +242,8 @@ def fisher_factor(network: CascadeForwardNet, inputs: np.ndarray | torch.Tensor,
 def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None = None, *,
                       fisher_factor: torch.Tensor | None = None, metric: str = "fisher",
                       damping: float = 1e-6, tol: float = 1e-10, max_iterations: int = 100,
-                      polish_iterations: int = 10, output_layer_fallback: bool = True) -> ProjectionResult:
+                      polish_iterations: int = 10, output_layer_fallback: bool = True,
+                      at: torch.Tensor | None = None, output_layer_only: bool = False) -> ProjectionResult:
     """Project the network's weights onto ``f(0; theta) = 0`` (see the module docstring).
 
     Args:
@@ -227,6 +256,12 @@ def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None = 
         tol: required ``||f(0; theta_z)||_2`` [rad/s].
         output_layer_fallback: when the SQP misses ``tol``, finish with the closed-form
             output-layer projection (module docstring); False keeps the SQP's result (tests).
+        at: network inputs (K, n_in) where the output must vanish (default: the origin); the
+            constraint is then the 60 K stacked outputs, ``||c||`` their 2-norm. They must give
+            independent constraint rows (:func:`spanning_inputs` picks such a subset).
+        output_layer_only: skip the SQP: the closed-form output-layer projection with the hidden
+            layer held at ``theta_0`` (exact for any number of inputs ``at``: the constraint is
+            affine there).
 
     Globalisation: SQP steps on the exact penalty ``1/2 d^T M d + rho ||c||`` (``rho`` above twice
     the multiplier norm); a rejected step is retried with a proximal term ``mu ||theta - theta_j||^2``
@@ -242,15 +277,21 @@ def fisher_projection(network: CascadeForwardNet, fisher: torch.Tensor | None = 
     with torch_threads(DEFAULT_THREADS):
         return _fisher_projection(network, fisher, fisher_factor=fisher_factor, metric=metric, damping=damping,
                                   tol=tol, max_iterations=max_iterations, polish_iterations=polish_iterations,
-                                  output_layer_fallback=output_layer_fallback)
+                                  output_layer_fallback=output_layer_fallback or output_layer_only, at=at,
+                                  output_layer_only=output_layer_only)
 
 
 def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, max_iterations,
-                       polish_iterations, output_layer_fallback) -> ProjectionResult:
+                       polish_iterations, output_layer_fallback, at, output_layer_only) -> ProjectionResult:
     if metric not in ("fisher", "euclidean"):
         raise ValueError(f"metric must be 'fisher' or 'euclidean', got {metric!r}")
     if metric == "fisher" and not (damping > 0):
         raise ValueError(f"damping must be positive (F is rank-deficient), got {damping}")
+    if at is not None:
+        a = torch.as_tensor(at, dtype=DTYPE)
+        if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] != network.architecture.n_inputs or not torch.all(torch.isfinite(a)):
+            raise ValueError(f"the constraint inputs must be finite, of shape (K >= 1, {network.architecture.n_inputs}), "
+                             f"got {tuple(a.shape)}")
     t0 = time.perf_counter()
     theta0 = network.get_theta()
     P = theta0.numel()
@@ -269,7 +310,7 @@ def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, 
         Fm = Mx if metric == "fisher" else (_SpectralMetric.from_dense(fisher, 1.0, "fisher") if fisher is not None else None)
 
     theta = theta0.clone()
-    c = constraint_value(network, theta)
+    c = constraint_value(network, theta, at=at)
     cn = float(torch.linalg.norm(c))
     J = 0.0
     rho = 0.0
@@ -278,9 +319,9 @@ def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, 
     history = [cn]
     it = 0
     rejected_when_feasible = 0
-    C = constraint_jacobian(network)
+    C = constraint_jacobian(network, at=at)
     WtC, CCt = Mx.W.T @ C.T, C @ C.T  # per Jacobian; each mu then costs matrix-vector products
-    while it < max_iterations:
+    while it < (0 if output_layer_only else max_iterations):
         it += 1
         r = theta - theta0
         q = Mx.solve(r, mu) if mu > 0 else torch.zeros_like(r)
@@ -288,7 +329,7 @@ def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, 
         d = -r + mu * q - Mx.apply_transpose(C, WtC, nu, mu)
         rho = max(rho, 2.0 * float(torch.linalg.norm(nu)))
         trial = theta + d
-        c_t = constraint_value(network, trial)
+        c_t = constraint_value(network, trial, at=at)
         cn_t = float(torch.linalg.norm(c_t))
         J_t = 0.5 * Mx.quad(trial - theta0)
         phi, phi_t = J + rho * cn, J_t + rho * cn_t
@@ -298,7 +339,7 @@ def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, 
             history.append(cn)
             pure = mu == 0.0
             mu = 0.0 if mu <= mu_floor else mu / 10.0
-            C = constraint_jacobian(network)
+            C = constraint_jacobian(network, at=at)
             WtC, CCt = Mx.W.T @ C.T, C @ C.T
             rejected_when_feasible = 0
             if cn <= tol and (small or (pure and abs(phi - phi_t) <= 1e-6 * max(phi, 1e-300))):
@@ -313,22 +354,23 @@ def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, 
             if mu > 1e12 * max(Mx.lam, 1.0) * max(float(Mx.s.max()) if Mx.s.numel() else 1.0, 1.0):
                 break
     # feasibility polishing: minimum-M-norm corrections
-    for _ in range(polish_iterations):
+    for _ in range(0 if output_layer_only else polish_iterations):
         if cn <= tol:
             break
         Z = Mx.solve(C.T.contiguous())
         d = -Z @ torch.linalg.solve(C @ Z, c[:, None])[:, 0]
-        c_t = constraint_value(network, theta + d)
+        c_t = constraint_value(network, theta + d, at=at)
         cn_t = float(torch.linalg.norm(c_t))
         if not cn_t < cn:
             network.set_theta(theta)
             break
         theta, c, cn = theta + d, c_t, cn_t
         history.append(cn)
-        C = constraint_jacobian(network)
+        C = constraint_jacobian(network, at=at)
     fallback = False
     if cn > tol and output_layer_fallback:
-        best = _output_layer_projection(network, Mx, theta0, [theta0] if torch.equal(theta, theta0) else [theta0, theta], tol)
+        best = _output_layer_projection(network, Mx, theta0, [theta0] if torch.equal(theta, theta0) else [theta0, theta], tol,
+                                        at=at)
         if best is not None:
             theta, cn, fallback = best[0], best[1], True
             history.append(cn)
@@ -347,8 +389,8 @@ def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, 
 
 
 def _output_layer_projection(network: CascadeForwardNet, Mx: _SpectralMetric, theta0: torch.Tensor,
-                             starts: list[torch.Tensor], tol: float,
-                             corrections: int = 5) -> tuple[torch.Tensor, float] | None:
+                             starts: list[torch.Tensor], tol: float, corrections: int = 5, *,
+                             at: torch.Tensor | None = None) -> tuple[torch.Tensor, float] | None:
     """The closed-form fallback (module docstring): for each start, hold its hidden layer ``U``
     and solve ``min 1/2 e^T M e`` (``e = theta - theta_0``) s.t. ``f(0) = 0`` over the output layer
     (exact: the constraint is affine in it), as a KKT system with the held ``U`` as extra equality
@@ -358,14 +400,14 @@ def _output_layer_projection(network: CascadeForwardNet, Mx: _SpectralMetric, th
     P = theta0.numel()
     best: tuple[float, torch.Tensor, float] | None = None
     for start in starts:
-        constraint_value(network, start)
-        C_v = constraint_jacobian(network)[:, n_u:]
+        constraint_value(network, start, at=at)
+        C_v = constraint_jacobian(network, at=at)[:, n_u:]
         # KKT rows: e_U = start_U - theta0_U (held), C_v e_V = C_v (start_V - theta0_V) - c(start)
         A = torch.zeros(n_u + C_v.shape[0], P, dtype=DTYPE)
         A[:n_u, :n_u] = torch.eye(n_u, dtype=DTYPE)
         A[n_u:, n_u:] = C_v
         e_start = start - theta0
-        rhs = torch.cat([e_start[:n_u], C_v @ e_start[n_u:] - constraint_value(network, start)])
+        rhs = torch.cat([e_start[:n_u], C_v @ e_start[n_u:] - constraint_value(network, start, at=at)])
         Z = Mx.solve(A.T.contiguous())
         try:
             e = Z @ torch.linalg.solve(A @ Z, rhs[:, None])[:, 0]
@@ -374,13 +416,13 @@ def _output_layer_projection(network: CascadeForwardNet, Mx: _SpectralMetric, th
         theta = torch.cat([start[:n_u], theta0[n_u:] + e[n_u:]])
         if not torch.all(torch.isfinite(theta)):
             continue
-        c = constraint_value(network, theta)
+        c = constraint_value(network, theta, at=at)
         for _ in range(corrections):  # C_v C_v^T is diagonal and >= 1/gain^2: well conditioned
             if float(torch.linalg.norm(c)) <= tol:
                 break
-            C_v = constraint_jacobian(network)[:, n_u:]
+            C_v = constraint_jacobian(network, at=at)[:, n_u:]
             theta = torch.cat([theta[:n_u], theta[n_u:] - C_v.T @ torch.linalg.solve(C_v @ C_v.T, c[:, None])[:, 0]])
-            c = constraint_value(network, theta)
+            c = constraint_value(network, theta, at=at)
         cn = float(torch.linalg.norm(c))
         cost = 0.5 * Mx.quad(theta - theta0)
         if cn <= tol and np.isfinite(cost) and (best is None or cost < best[0]):

@@ -20,7 +20,7 @@ from .learned_policy import LearnedPolicy
 from .learning_progress import load_progress, redo_fit, save_progress
 from .rollout import initial_states, query_expert, rollout
 
-__all__ = ["DAgger", "DART"]
+__all__ = ["DAgger", "DART", "dart_noise", "noisy_expert_rollout"]
 
 
 class _Interactive(LearnerBase):
@@ -274,39 +274,20 @@ class DART(_Interactive):
                        initial=done, total=self.iterations)
         for it in bar:
             tic = time.perf_counter()
-            with torch.no_grad():
-                resid = net(torch.as_tensor(np.array(D.inputs))).numpy() - D.targets
-            sigma = self.noise_scale * (resid.T @ resid) / len(D)
-            w, v = np.linalg.eigh(sigma)
-            noise_factor = v * np.sqrt(np.clip(w, 0.0, None))
+            noise_factor, sigma = dart_noise(net, D.inputs, D.targets, self.noise_scale)
             t_cov = time.perf_counter() - tic
             X0 = initial_states(self.orbit, rng, n_directions=self.n_directions, scales=self.perturbation_scales)
-            pairs_x, pairs_y = [], []
-            expert_time = [0.0]
-
-            def noisy_expert(X, e, p):
-                tic = time.perf_counter()
-                u_star, ok = query_expert(self.expert, X, e)
-                expert_time[0] += time.perf_counter() - tic
-                pairs_x.append(e[ok])
-                pairs_y.append(u_star[ok])
-                s = u_star + rng.standard_normal((X.shape[0], 60)) @ noise_factor.T
-                if not self.zero_sum_projection:
-                    s = s - s.mean(axis=1, keepdims=True)  # the reference's scalar re-centring
-                return s
-
             tic = time.perf_counter()
-            ro = rollout(model=self.model, orbit=self.orbit, controller=noisy_expert, X0=X0, periods=self.periods,
-                         steps_per_period=self.steps_per_period, zero_sum_projection=self.zero_sum_projection,
-                         clip=self.clip, bound=self.bound)
-            t_roll = time.perf_counter() - tic - expert_time[0]
-            new_x = np.concatenate(pairs_x) if pairs_x else np.zeros((0, 12))
-            new_y = np.concatenate(pairs_y) if pairs_y else np.zeros((0, 60))
+            new_x, new_y, ro, t_expert = noisy_expert_rollout(
+                expert=self.expert, model=self.model, orbit=self.orbit, X0=X0, noise_factor=noise_factor, rng=rng,
+                periods=self.periods, steps_per_period=self.steps_per_period,
+                zero_sum_projection=self.zero_sum_projection, clip=self.clip, bound=self.bound)
+            t_roll = time.perf_counter() - tic - t_expert
             D = D.append(new_x, new_y, source=f"dart-{it}")
             last_fit = {"rng_state": rng.bit_generator.state, "n_pairs": len(D)}
             rep = self.trainer.fit(net, D.inputs, D.targets, rng=rng)
             rec = self._record(net, D, iteration=it, stage="dart", wall_train_s=rep.wall_s, wall_rollout_s=t_roll,
-                               wall_expert_s=expert_time[0], wall_covariance_s=t_cov,
+                               wall_expert_s=t_expert, wall_covariance_s=t_cov,
                                candidates=int(self.periods * X0.shape[0]), labelled=int(len(new_x)),
                                noise_trace=float(np.trace(sigma)), diverged_rollouts=int((~ro.alive[:, -1]).sum()))
             records.append(rec)
@@ -314,6 +295,46 @@ class DART(_Interactive):
             self._save(checkpoint_dir, it, D, records, rng, initial_fp, last_fit, earlier_s + time.perf_counter() - t_start)
         history = History(self.name, tuple(records), self._totals(records, t_start, earlier_s))
         return self._policy(net, D, history), history
+
+
+def dart_noise(net: Any, inputs: np.ndarray, targets: np.ndarray, noise_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """DART's noise (``reference_learning.md`` section 4.2): ``(factor L (60, 60), Sigma)`` with
+    ``Sigma = noise_scale * mean (f(X) - Y)(f(X) - Y)^T`` over the data [rad^2/s^2] and ``L L^T = Sigma``."""
+    with torch.no_grad():
+        resid = net(torch.as_tensor(np.array(inputs))).numpy() - targets
+    sigma = noise_scale * (resid.T @ resid) / len(resid)
+    w, v = np.linalg.eigh(sigma)
+    return v * np.sqrt(np.clip(w, 0.0, None)), sigma
+
+
+def noisy_expert_rollout(*, expert: Any, model: Any, orbit: HoverOrbit, X0: np.ndarray, noise_factor: np.ndarray,
+                         rng: np.random.Generator, periods: int, steps_per_period: int, zero_sum_projection: bool,
+                         clip: bool, bound: float, expert_frame: Any = None
+                         ) -> tuple[np.ndarray, np.ndarray, Any, float]:
+    """DART's roll-outs: the expert flies ``orbit`` from ``X0`` for ``periods`` periods with the
+    noise ``L n`` (``n`` standard normal from ``rng``) added to its slopes, and each period start
+    is labelled with its clean slopes. ``expert_frame(states, period) -> states`` is what the
+    expert is given (default: the states; a moving orbit's expert solving from its start takes
+    them translated back, :func:`fwuav_drake.closed_loop_period.state_in_orbit_frame`). Returns
+    ``(errors (N, 12), labels (N, 60), the roll-out, expert wall time [s])``, the accepted labels."""
+    pairs_x, pairs_y, expert_time = [], [], [0.0]
+
+    def noisy_expert(X, e, p):
+        tic = time.perf_counter()
+        u_star, ok = query_expert(expert, X if expert_frame is None else expert_frame(X, p), e)
+        expert_time[0] += time.perf_counter() - tic
+        pairs_x.append(e[ok])
+        pairs_y.append(u_star[ok])
+        s = u_star + rng.standard_normal((X.shape[0], 60)) @ noise_factor.T
+        if not zero_sum_projection:
+            s = s - s.mean(axis=1, keepdims=True)  # the reference's scalar re-centring
+        return s
+
+    ro = rollout(model=model, orbit=orbit, controller=noisy_expert, X0=X0, periods=periods,
+                 steps_per_period=steps_per_period, zero_sum_projection=zero_sum_projection, clip=clip, bound=bound)
+    new_x = np.concatenate(pairs_x) if pairs_x else np.zeros((0, 12))
+    new_y = np.concatenate(pairs_y) if pairs_y else np.zeros((0, 60))
+    return new_x, new_y, ro, expert_time[0]
 
 
 def _default_expert(orbit: HoverOrbit) -> Any:
