@@ -24,7 +24,8 @@ import torch
 from fwuav_drake.progress import progress_bar
 
 from .algorithm_base import History, LearnerBase, check_rng
-from .coil import ProjectionError, constraint_value, fisher_factor, fisher_projection, fisher_samples, spanning_inputs
+from .coil import (ProjectionError, constraint_value, fisher_factor, fisher_projection, fisher_samples,
+                   gauss_newton_projection, spanning_inputs)
 from .demonstrations import Demonstrations
 from .interactive_learners import DART, DAgger
 from .learned_policy import LearnedPolicy
@@ -70,7 +71,9 @@ class COIL(LearnerBase):
         hidden: hidden units (36). alpha: blending weight (0.75). iterations: outer iterations (5).
         trainer: defaults to :class:`BayesianLMTrainer` (``trainbr``, 25 epochs).
         fisher_radius: the Fisher set is ``||X_k||_2 > fisher_radius`` (1).
-        projection_metric: ``"fisher"`` (default) or ``"euclidean"`` (the reference's commented-out variant).
+        projection_metric: ``"fisher"`` (default) or ``"euclidean"`` (the reference's commented-out variant),
+            or ``"gauss-newton"`` (the output layer in the metric of the training MSE,
+            :func:`learn.coil.gauss_newton_projection`; with ``constraint="training-conditions"``).
         projection_damping: relative damping of the rank-deficient Fisher metric (1e-6).
         projection_tol: ``||f(0; theta_z)||`` to reach [rad/s] (1e-10).
         refit_from_projection: start the step-8 re-fit from ``theta_z`` (default) instead of fresh
@@ -102,8 +105,10 @@ class COIL(LearnerBase):
             raise ValueError(f"alpha must be in [0, 1], got {alpha}")
         if int(iterations) < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
-        if projection_metric not in ("fisher", "euclidean"):
-            raise ValueError(f"projection_metric must be 'fisher' or 'euclidean', got {projection_metric!r}")
+        if projection_metric not in ("fisher", "euclidean", "gauss-newton"):
+            raise ValueError(f"projection_metric must be 'fisher', 'euclidean' or 'gauss-newton', got {projection_metric!r}")
+        if projection_metric == "gauss-newton" and constraint == "origin":
+            raise ValueError("the gauss-newton projection metric is the output layer's: use it with constraint='training-conditions'")
         self.alpha, self.iterations = float(alpha), int(iterations)
         self.fisher_radius = float(fisher_radius)
         self.projection_metric, self.projection_damping = projection_metric, float(projection_damping)
@@ -141,10 +146,10 @@ class COIL(LearnerBase):
             # (5) Fisher matrix at theta_z0 with the original targets
             tic = time.perf_counter()
             with torch_threads(DEFAULT_THREADS):
-                G = fisher_factor(net, X[S], Y[S])  # F = G^T G, never formed densely
+                G = None if self.projection_metric == "gauss-newton" else fisher_factor(net, X[S], Y[S])  # F = G^T G
                 t_fisher = time.perf_counter() - tic
                 # (6) projection onto f(0) = 0
-                proj = self._project(net, G, at, i)
+                proj = self._project(net, G, at, i, X)
             del G
             # (7) projected targets
             with torch.no_grad():
@@ -157,7 +162,8 @@ class COIL(LearnerBase):
             if at is not None:  # the re-fit moved the hidden layer: project its output layer again
                 extra["f0_max_conditions_refit"] = _largest_output(net, at)
                 with torch_threads(DEFAULT_THREADS):
-                    again = self._project(net, fisher_factor(net, X[S], Y[S]), at, i)
+                    G = None if self.projection_metric == "gauss-newton" else fisher_factor(net, X[S], Y[S])
+                    again = self._project(net, G, at, i, X)
                 extra.update(f0_max_conditions=_largest_output(net, at), final_projection=again.summary(),
                              constrained_conditions=int(len(at)))
             with torch.no_grad():
@@ -174,17 +180,28 @@ class COIL(LearnerBase):
         return self._policy(net, D, history), history
 
 
-    def _project(self, net: Any, G: torch.Tensor, at: np.ndarray | None, iteration: int) -> Any:
+    def _project(self, net: Any, G: torch.Tensor | None, at: np.ndarray | None, iteration: int, X: np.ndarray) -> Any:
         """Step 6: the projection onto the constraint (origin; or the conditions ``at``, output layer)."""
         try:
             if at is None:
                 return fisher_projection(net, fisher_factor=G, metric=self.projection_metric, damping=self.projection_damping,
                                          tol=self.projection_tol, max_iterations=self.projection_max_iterations)
+            if self.projection_metric == "gauss-newton":
+                return project_onto_conditions(net, X, at=at, damping=self.projection_damping, tol=self.projection_tol)
             span = at[spanning_inputs(net, at)]
             return fisher_projection(net, fisher_factor=G, metric=self.projection_metric, damping=self.projection_damping,
                                      tol=self.projection_tol, at=torch.as_tensor(span), output_layer_only=True)
         except ProjectionError as err:
             raise RuntimeError(f"COIL iteration {iteration}: {err}") from None
+
+
+def project_onto_conditions(net: Any, inputs: np.ndarray, *, at: np.ndarray | None = None, damping: float = 1e-6,
+                            tol: float = 1e-10) -> Any:
+    """Project a conditioned network's output layer onto ``f(0, c_k) = 0`` in every distinct condition
+    of ``inputs`` (or at the given zero-error inputs ``at``), in the Gauss-Newton metric of the MSE
+    over ``inputs`` (:func:`learn.coil.gauss_newton_projection`, at a spanning subset)."""
+    at = conditions_at_zero_error(inputs) if at is None else at
+    return gauss_newton_projection(net, inputs, at=torch.as_tensor(at[spanning_inputs(net, at)]), damping=damping, tol=tol)
 
 
 def conditions_at_zero_error(inputs: np.ndarray) -> np.ndarray:

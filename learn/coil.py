@@ -34,6 +34,15 @@ the projection solves, in closed form, the same metric problem over ``V`` alone 
 (at ``theta_0`` and at the SQP's last point; the cheaper of the two in ``M`` wins), then removes
 the round-off with minimum-norm ``V`` corrections. Exact up to rounding, whatever the processor;
 it runs only when the SQP and its polishing missed ``tol``, so converged projections are unchanged.
+
+Gauss-Newton metric (:func:`gauss_newton_projection`, a departure for conditioned networks). Over the
+output layer the normalised training MSE is exactly quadratic, ``sum_o ||Phi v_o - y~_o||^2 / N``
+(``Phi`` the data's features ``[x~, h, 1]``, ``v_o`` output row ``o``), so its Hessian
+``H = Phi^T Phi / N`` is the metric of least MSE increase; every output row then solves the same
+small problem, ``v_o = v0_o + (t_o 1 - P_c v0_o)^T (P_c H^-1 P_c^T)^-1 P_c H^-1`` (``P_c`` the
+constrained inputs' features, ``t_o`` the internal output of ``f_o = 0``). Across the envelope's 15
+independent conditions the empirical Fisher metric raised the training MSE 5-30x (and every run
+diverged); this one 1.3x (``lab/NOTES.md``).
 """
 from __future__ import annotations
 
@@ -47,7 +56,7 @@ import torch
 from .network import DTYPE, CascadeForwardNet
 
 __all__ = ["fisher_samples", "fisher_matrix", "fisher_factor", "constraint_value", "constraint_jacobian", "spanning_inputs",
-           "fisher_projection",
+           "fisher_projection", "gauss_newton_projection",
            "ProjectionResult", "ProjectionError"]
 
 
@@ -385,6 +394,52 @@ def _fisher_projection(network, fisher, *, fisher_factor, metric, damping, tol, 
     if not result.converged:
         raise ProjectionError(f"the COIL projection reached ||f(0)|| = {cn:.3e} after {it} iterations, "
                               f"not the required {tol:.1e}", result)
+    return result
+
+
+@torch.no_grad()
+def gauss_newton_projection(network: CascadeForwardNet, inputs: np.ndarray | torch.Tensor, *,
+                            at: torch.Tensor | None = None, damping: float = 1e-6, tol: float = 1e-10,
+                            corrections: int = 5) -> ProjectionResult:
+    """Project the output layer (hidden layer held) onto ``f(at) = 0`` in the Gauss-Newton metric of
+    the training MSE over ``inputs`` (N, n_in) (module docstring), ``H + lambda I`` with ``lambda =
+    damping * tr(H) / Q``. ``at`` must give independent constraints (:func:`spanning_inputs`).
+    Raises :class:`ProjectionError` when ``tol`` is not met."""
+    t0 = time.perf_counter()
+    if not damping > 0:
+        raise ValueError(f"damping must be positive, got {damping}")
+    a = _constraint_inputs(network, at)
+    if a.ndim != 2 or a.shape[0] < 1 or not torch.all(torch.isfinite(a)):
+        raise ValueError(f"the constraint inputs must be finite, of shape (K >= 1, {network.architecture.n_inputs}), "
+                         f"got {tuple(a.shape)}")
+    x = torch.as_tensor(np.array(inputs, dtype=float), dtype=DTYPE)
+    features = lambda z: network.hidden_terms(network.scale_inputs(z))[2]  # noqa: E731
+    phi, Pc = features(x), features(a)
+    H = phi.T @ phi / phi.shape[0]
+    lam = float(damping * torch.trace(H) / H.shape[0])
+    H = H + lam * torch.eye(H.shape[0], dtype=DTYPE)
+    theta0 = network.get_theta()
+    U, V0 = network.structured_from_theta(theta0)
+    target = -1.0 - network.output_gain * network.output_min  # internal output of f = 0, per output row
+    HiPt = torch.linalg.solve(H, Pc.T)
+    V = V0 + (target[:, None] - V0 @ Pc.T) @ torch.linalg.solve(Pc @ HiPt, HiPt.T)
+    for _ in range(corrections):  # round-off: minimum-norm corrections of the rows
+        network.set_theta(network.theta_from_structured(U, V))
+        c = constraint_value(network, at=a)
+        if float(torch.linalg.norm(c)) <= tol:
+            break
+        resid = (V @ Pc.T) - target[:, None]
+        V = V - resid @ torch.linalg.solve(Pc @ Pc.T, Pc)
+    theta = network.theta_from_structured(U, V)
+    network.set_theta(theta)
+    cn = float(torch.linalg.norm(constraint_value(network, at=a)))
+    dV = V - V0
+    result = ProjectionResult(theta=theta, constraint_norm=cn, fisher_distance=float("nan"),
+                              euclidean_distance=float(torch.linalg.norm(theta - theta0)), iterations=0,
+                              converged=cn <= tol, damping=lam, wall_s=time.perf_counter() - t0, metric="gauss-newton",
+                              history=(float(torch.sqrt(torch.sum((dV @ H) * dV))),), output_layer_step=True)
+    if not result.converged:
+        raise ProjectionError(f"the Gauss-Newton projection reached ||f|| = {cn:.3e}, not the required {tol:.1e}", result)
     return result
 
 

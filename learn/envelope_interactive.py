@@ -6,7 +6,9 @@ network on the current data, then on each orbit of the envelope (the hover first
 by the MPC expert on that orbit (``expert.expert_policy.ExpertPolicy`` with the recipe's MPC
 settings), given that orbit's still-air condition and copied into steady winds
 (:func:`learn.flight_condition.galilean_copies`); the run ends with a fit on all the aggregated data
-(so a resumed run ends with the same policy). What is labelled differs:
+(so a resumed run ends with the same policy). With ``project=True`` every fit is projected onto
+``f(0, c_k) = 0`` at the training conditions before it flies or is returned (COIL's constraint inside
+DAgger: its roll-outs then visit the orbit's neighbourhood, not a standing error's). What is labelled differs:
 
 * :class:`EnvelopeDAgger`: the period-end states of the policy's own roll-outs, bound to the orbit,
   inside the label ball;
@@ -45,7 +47,8 @@ class _EnvelopeInteractive:
     name = "base"
 
     def __init__(self, *, recipe: Any, variant: str, hidden: int, iterations: int, periods: int, n_directions: int,
-                 perturbation_scales: tuple[float, ...], expert_for: Any = None, orbits: Any = None) -> None:
+                 perturbation_scales: tuple[float, ...], expert_for: Any = None, orbits: Any = None,
+                 project: bool = False) -> None:
         from .algorithms import BC
 
         if min(iterations, periods, n_directions, hidden) < 1 or not perturbation_scales:
@@ -54,12 +57,27 @@ class _EnvelopeInteractive:
         self.bc = BC(hidden=hidden)
         self.iterations, self.periods, self.n_directions = int(iterations), int(periods), int(n_directions)
         self.perturbation_scales = tuple(float(s) for s in perturbation_scales)
-        self.expert_for, self._orbits = expert_for, orbits
+        self.expert_for, self._orbits, self.project = expert_for, orbits, bool(project)
 
     def hyperparameters(self) -> dict[str, Any]:
-        return {**self.bc.hyperparameters(), "algorithm": self.name, "iterations": self.iterations,
-                "periods": self.periods, "n_directions": self.n_directions,
-                "perturbation_scales": list(self.perturbation_scales)}
+        out = {**self.bc.hyperparameters(), "algorithm": self.name, "iterations": self.iterations,
+               "periods": self.periods, "n_directions": self.n_directions,
+               "perturbation_scales": list(self.perturbation_scales)}
+        if self.project:  # only then: the committed DAgger's progress keeps its settings
+            out["projection"] = "gauss-newton at the training conditions"
+        return out
+
+    def _fit(self, D: Demonstrations, rng: np.random.Generator) -> tuple[Any, dict[str, Any]]:
+        """A fresh fit on ``D``; with ``project``, projected onto ``f(0, c_k) = 0`` at every training
+        condition (:func:`learn.algorithms.project_onto_conditions`)."""
+        from .algorithms import project_onto_conditions
+
+        tic = time.perf_counter()
+        policy, _ = self.bc.train(D, rng=rng, progress=False)
+        rec = {"n_pairs": len(D), "wall_train_s": time.perf_counter() - tic}
+        if self.project:
+            rec["projection"] = project_onto_conditions(policy.network, D.inputs).summary()
+        return policy, rec
 
     def orbits(self) -> list[tuple[float, Any]]:
         """``(air speed, orbit)`` of the envelope (given ones for tests)."""
@@ -89,9 +107,8 @@ class _EnvelopeInteractive:
             D, records, done = _resume(progress_dir, demonstrations, rng, self.hyperparameters())
         orbits = self.orbits()
         for it in range(done + 1, self.iterations + 1):
-            tic = time.perf_counter()
-            policy, _ = self.bc.train(D, rng=rng, progress=False)
-            rec = {"iteration": it, "n_pairs": len(D), "wall_train_s": time.perf_counter() - tic, "orbits": []}
+            policy, fit = self._fit(D, rng)
+            rec = {"iteration": it, **fit, "orbits": []}
             new_x, new_y = [], []
             for a, orbit in orbits:
                 e, y, orbit_rec = self.label_orbit(policy, D, orbit, rng)
@@ -107,10 +124,8 @@ class _EnvelopeInteractive:
             records.append(rec)
             if progress_dir is not None:
                 _save_progress(progress_dir, it, block_x, block_y, D, records, rng, self.hyperparameters())
-        tic = time.perf_counter()
-        policy, _ = self.bc.train(D, rng=rng, progress=False)  # the final fit, on every label (also on a resume)
-        records.append({"iteration": self.iterations + 1, "stage": "final-fit", "n_pairs": len(D),
-                        "wall_train_s": time.perf_counter() - tic})
+        policy, fit = self._fit(D, rng)  # the final fit, on every label (also on a resume)
+        records.append({"iteration": self.iterations + 1, "stage": "final-fit", **fit})
         policy.algorithm = self.name
         policy.hyperparameters = self.hyperparameters()
         policy.history = {"algorithm": self.name, "records": records}
@@ -128,10 +143,10 @@ class EnvelopeDAgger(_EnvelopeInteractive):
 
     def __init__(self, *, recipe: Any, variant: str, hidden: int = 60, iterations: int = 2, periods: int = 3,
                  n_directions: int = 5, perturbation_scales: tuple[float, ...] = (1.0, 0.1),
-                 label_radius: float = 1.0, expert_for: Any = None, orbits: Any = None) -> None:
+                 label_radius: float = 1.0, expert_for: Any = None, orbits: Any = None, project: bool = False) -> None:
         super().__init__(recipe=recipe, variant=variant, hidden=hidden, iterations=iterations, periods=periods,
                          n_directions=n_directions, perturbation_scales=perturbation_scales, expert_for=expert_for,
-                         orbits=orbits)
+                         orbits=orbits, project=project)
         if not label_radius > 0:
             raise ValueError(f"label_radius must be positive, got {label_radius!r}")
         self.label_radius = float(label_radius)
@@ -165,10 +180,10 @@ class EnvelopeDART(_EnvelopeInteractive):
 
     def __init__(self, *, recipe: Any, variant: str, hidden: int = 60, iterations: int = 2, periods: int = 3,
                  n_directions: int = 5, perturbation_scales: tuple[float, ...] = (1.0, 0.01),
-                 noise_scale: float = 1e-4, expert_for: Any = None, orbits: Any = None) -> None:
+                 noise_scale: float = 1e-4, expert_for: Any = None, orbits: Any = None, project: bool = False) -> None:
         super().__init__(recipe=recipe, variant=variant, hidden=hidden, iterations=iterations, periods=periods,
                          n_directions=n_directions, perturbation_scales=perturbation_scales, expert_for=expert_for,
-                         orbits=orbits)
+                         orbits=orbits, project=project)
         if not (np.isfinite(noise_scale) and noise_scale >= 0):
             raise ValueError(f"noise_scale (alpha_d) must be a non-negative number, got {noise_scale!r}")
         self.noise_scale = float(noise_scale)

@@ -48,8 +48,9 @@ METHODS = ("bc", "dagger", "dart", "coil")
 COIL_DATA = ("recipe", "dagger-aggregate")
 #: COIL's settings across the envelope where they differ from the hover's (chosen on the proxy,
 #: ``lab/NOTES.md``): DAgger's 60 hidden units, 2 outer iterations (each fit costs ~100 s on ~7.4k
-#: pairs), the per-condition constraint.
-ENVELOPE_COIL = {"hidden": 60, "iterations": 2, "constraint": "training-conditions"}
+#: pairs), the per-condition constraint in the Gauss-Newton metric (the Fisher metric's projections
+#: raised the training MSE 5-30x and lost every run).
+ENVELOPE_COIL = {"hidden": 60, "iterations": 2, "constraint": "training-conditions", "projection_metric": "gauss-newton"}
 
 
 def envelope_orbits(recipe: Recipe, variant: str) -> list[tuple[float, Any]]:
@@ -112,6 +113,8 @@ def train_envelope_policy(method: str, *, variant: str, seed: int, out: Path | N
     if data == "dagger-aggregate":
         D = interactive_aggregate(home / "train-dagger" / "dagger-progress", D)
     name = method if data == "recipe" else f"{method}-dagger-data"
+    if settings.get("project"):
+        name += "-projected"
     folder = Path(out) if out is not None else home / f"train-{name}"
     tic, cpu = time.perf_counter(), time.process_time()
     if method == "bc":
@@ -139,15 +142,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--iterations", type=int, default=None,
                     help="DAgger/DART iterations (a rerun with more continues the run); COIL's outer iterations")
     ap.add_argument("--data", choices=COIL_DATA, default="recipe", help="COIL's training data")
-    ap.add_argument("--projection-damping", type=float, default=None, help="COIL's relative Fisher damping")
+    ap.add_argument("--projection-damping", type=float, default=None, help="COIL's relative metric damping")
+    ap.add_argument("--projection-metric", choices=("gauss-newton", "fisher", "euclidean"), default=None,
+                    help="COIL's projection metric (default gauss-newton across the envelope)")
     ap.add_argument("--noise-scale", type=float, default=None, help="DART's alpha_d")
+    ap.add_argument("--project", action="store_true",
+                    help="DAgger/DART: project every fit onto f(0, c_k) = 0 at the training conditions (train-<method>-projected)")
     ap.add_argument("--out", type=Path, default=None, help="policy folder (default: the house layout)")
     args = ap.parse_args(argv)
     settings = {k: v for k, v in (("hidden", args.hidden), ("iterations", args.iterations),
                                   ("projection_damping", args.projection_damping),
-                                  ("noise_scale", args.noise_scale)) if v is not None}
-    if "projection_damping" in settings and args.method != "coil" or "noise_scale" in settings and args.method != "dart":
-        print("error: --projection-damping is COIL's and --noise-scale DART's")
+                                  ("projection_metric", args.projection_metric),
+                                  ("noise_scale", args.noise_scale), ("project", args.project or None)) if v is not None}
+    coil_only = "projection_damping" in settings or "projection_metric" in settings
+    if (coil_only and args.method != "coil" or "noise_scale" in settings and args.method != "dart"
+            or args.project and args.method not in ("dagger", "dart")):
+        print("error: --projection-damping and --projection-metric are COIL's, --noise-scale DART's, --project DAgger's and DART's")
         return 2
     try:
         path = train_envelope_policy(args.method, variant=args.variant, seed=args.seed, out=args.out, data=args.data,

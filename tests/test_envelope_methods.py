@@ -228,3 +228,42 @@ def test_command_line_refusals(capsys):
     assert main(["--method", "bc", "--data", "dagger-aggregate"]) == 2
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 2 and all(line.startswith("error: ") for line in out)
+
+
+def test_gauss_newton_projection_against_a_dense_solve():
+    """The Gauss-Newton projection (output layer, metric of the training MSE) equals the dense KKT solve
+    in the flat parameter order, built from autograd's Jacobian of the internal outputs over the data,
+    and meets f = 0 at every condition, also those outside the spanning subset."""
+    from learn.algorithms import conditions_at_zero_error
+    from learn.coil import gauss_newton_projection, spanning_inputs
+    from learn.network import Architecture, CascadeForwardNet
+
+    D = _demos(2, n=24)
+    net = CascadeForwardNet(Architecture(hidden=3, n_inputs=18)).configure(D.inputs, D.targets)
+    net.initialise(torch.Generator().manual_seed(5))
+    at = conditions_at_zero_error(D.inputs)
+    idx = spanning_inputs(net, at)
+    theta0 = net.get_theta().numpy()
+    n_u = net.n_hidden_block
+
+    def internal(v, x):
+        W1, b1, Wd, W2, b2 = _split(net, torch.cat([torch.as_tensor(theta0[:n_u]), v]))
+        xt = net.scale_inputs(torch.as_tensor(x))
+        h = torch.nn.functional.leaky_relu(xt @ W1.T + b1, net.architecture.leaky_slope)
+        return (xt @ Wd.T + h @ W2.T + b2).reshape(-1)
+
+    v0 = torch.as_tensor(theta0[n_u:])
+    J = torch.autograd.functional.jacobian(lambda v: internal(v, D.inputs), v0, vectorize=True).numpy()
+    C = torch.autograd.functional.jacobian(lambda v: internal(v, at[idx]), v0, vectorize=True).numpy()
+    target = np.tile((-1.0 - net.output_gain * net.output_min).numpy(), len(idx))
+    H = J.T @ J / len(D.inputs)
+    Q = net.n_features
+    H += 1e-6 * np.trace(H) / (60 * Q) * np.eye(len(v0))  # the same relative damping per output row
+    r = target - internal(v0, at[idx]).detach().numpy()
+    K = np.block([[H, C.T], [C, np.zeros((len(C), len(C)))]])
+    dense_v = theta0[n_u:] + np.linalg.solve(K, np.concatenate([np.zeros(len(v0)), r]))[:len(v0)]
+    res = gauss_newton_projection(net, D.inputs, at=torch.as_tensor(at[idx]))
+    got = net.get_theta().numpy()
+    np.testing.assert_array_equal(got[:n_u], theta0[:n_u])
+    np.testing.assert_allclose(got[n_u:], dense_v, rtol=1e-7, atol=1e-9 * np.abs(dense_v).max())
+    assert res.converged and np.linalg.norm(_outputs_at(net, at), axis=1).max() <= 1e-9
