@@ -267,3 +267,22 @@ def test_gauss_newton_projection_against_a_dense_solve():
     np.testing.assert_array_equal(got[:n_u], theta0[:n_u])
     np.testing.assert_allclose(got[n_u:], dense_v, rtol=1e-7, atol=1e-9 * np.abs(dense_v).max())
     assert res.converged and np.linalg.norm(_outputs_at(net, at), axis=1).max() <= 1e-9
+
+
+def test_projected_dart_flies_and_returns_projected_fits(tmp_path):
+    """``project=True``: every fit meets f(0, c_k) = 0 at the training conditions of its data, the
+    returned one at every condition of the aggregate."""
+    from learn.algorithms import conditions_at_zero_error
+    from learn.demonstrations import Demonstrations
+
+    learner, _ = _dart(project=True, iterations=1)
+    assert learner.hyperparameters()["projection"].startswith("gauss-newton")
+    D = _demos()
+    policy = learner.train(D, rng=np.random.default_rng(0), progress_dir=tmp_path / "p", log=lambda s: None)
+    assert all(r["projection"]["converged"] for r in policy.history["records"])
+    from learn.envelope_interactive import interactive_aggregate
+
+    agg = interactive_aggregate(tmp_path / "p", Demonstrations(inputs=D.inputs, targets=D.targets,
+                                                               is_zero_pair=D.is_zero_pair, metadata=D.metadata))
+    at = conditions_at_zero_error(agg.inputs)
+    assert np.linalg.norm(_outputs_at(policy.network, at), axis=1).max() <= 1e-9
