@@ -286,3 +286,20 @@ def test_projected_dart_flies_and_returns_projected_fits(tmp_path):
                                                                is_zero_pair=D.is_zero_pair, metadata=D.metadata))
     at = conditions_at_zero_error(agg.inputs)
     assert np.linalg.norm(_outputs_at(policy.network, at), axis=1).max() <= 1e-9
+
+
+def test_committed_coil_dart_study_is_regenerated_from_its_data():
+    """``docs/results/consistent/envelope-coil-dart/report.md`` is its ``envelope_data`` rendered, and it
+    names the committed checkpoints by their SHA-256."""
+    import hashlib
+    from pathlib import Path
+
+    from learn.evaluation.envelope import DATA_DIR, envelope_report, load_envelope_data
+
+    root = Path(__file__).resolve().parents[1]
+    d = root / "docs" / "results" / "consistent" / "envelope-coil-dart"
+    text = (d / "report.md").read_text()
+    assert envelope_report(load_envelope_data(d / DATA_DIR)) == text
+    for method in ("coil", "dart"):
+        path = root / "data" / "policies" / "consistent" / "envelope" / f"train-{method}" / "policy.pt"
+        assert hashlib.sha256(path.read_bytes()).hexdigest()[:12] in text
