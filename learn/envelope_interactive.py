@@ -37,8 +37,16 @@ from fwuav_drake.closed_loop_period import state_in_orbit_frame
 from .demonstrations import Demonstrations
 from .flight_condition import CONDITION_SIZE, condition_features, condition_of_orbit, galilean_copies
 
-__all__ = ["EnvelopeDAgger", "EnvelopeDART", "at_orbit_start", "interactive_aggregate"]
+__all__ = ["EnvelopeDAgger", "EnvelopeDART", "at_orbit_start", "envelope_orbits", "interactive_aggregate"]
 
+
+
+def envelope_orbits(recipe: Any, variant: str) -> list[tuple[float, Any]]:
+    """``(air speed [m/s], still-air orbit)`` of the recipe's envelope, the hover first."""
+    from fwuav_drake.orbit import default_orbit, shipped_orbit
+
+    return [(a, default_orbit(variant) if a == 0 else shipped_orbit(variant, velocity=(a, 0.0, 0.0)))
+            for a in recipe.air_speeds]
 
 class _EnvelopeInteractive:
     """The shared loop (module docstring). ``expert_for(orbit)`` (default: the MPC expert on the orbit
@@ -81,8 +89,6 @@ class _EnvelopeInteractive:
 
     def orbits(self) -> list[tuple[float, Any]]:
         """``(air speed, orbit)`` of the envelope (given ones for tests)."""
-        from .envelope_training import envelope_orbits
-
         return list(self._orbits) if self._orbits is not None else envelope_orbits(self.recipe, self.variant)
 
     def expert(self, orbit: Any) -> Any:

@@ -32,7 +32,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .demonstrations import Demonstrations, project_path
-from .envelope_interactive import EnvelopeDAgger, EnvelopeDART, at_orbit_start, interactive_aggregate
+from .envelope_interactive import EnvelopeDAgger, EnvelopeDART, at_orbit_start, envelope_orbits, interactive_aggregate
 from .flight_condition import CONDITION_SIZE, FlightEnvelope, condition_features, condition_of_orbit, galilean_copies
 from .recipes import Recipe, get_recipe
 
@@ -51,14 +51,6 @@ COIL_DATA = ("recipe", "dagger-aggregate")
 #: pairs), the per-condition constraint in the Gauss-Newton metric (the Fisher metric's projections
 #: raised the training MSE 5-30x and lost every run).
 ENVELOPE_COIL = {"hidden": 60, "iterations": 2, "constraint": "training-conditions", "projection_metric": "gauss-newton"}
-
-
-def envelope_orbits(recipe: Recipe, variant: str) -> list[tuple[float, Any]]:
-    """``(air speed [m/s], still-air orbit)`` of the recipe's envelope, the hover first."""
-    from fwuav_drake.orbit import default_orbit, shipped_orbit
-
-    return [(a, default_orbit(variant) if a == 0 else shipped_orbit(variant, velocity=(a, 0.0, 0.0)))
-            for a in recipe.air_speeds]
 
 
 def envelope_of(recipe: Recipe, variant: str) -> FlightEnvelope:
