@@ -31,7 +31,7 @@ from .orbit_variables import VARIABLE_NAMES, initial_state_from_variables, kinem
 from .orbit_variables import variables_from_orbit
 
 __all__ = ["FamilyMember", "FamilyEnd", "OrbitFamily", "solve_member", "continue_family", "member_record",
-           "secant_guess", "family_content", "solve_step",
+           "secant_guess", "family_content", "family_with_member", "solve_step",
            "CONTINUATION_TOLERANCE"]
 
 #: Newton's target on the max |scaled residual| of a member: far below the 1e-9 weighted closure
@@ -286,6 +286,59 @@ def family_with_floquet(data: dict[str, Any], say: Callable[[str], None] = lambd
         entry = {"orbit": m["orbit"], "record": record}
         entry["sha256"] = content_hash(entry)
         members.append(entry)
+    return _with_members(data, members)
+
+
+def family_with_member(data: dict[str, Any], speed: float, *, min_step: float = 0.0125,
+                       say: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
+    """A (hash-checked) family file's content with a member at ``speed`` [m/s] inserted between two
+    members, continued as the family was: the secant predictor through the two members below it,
+    :func:`solve_step` (its fallbacks only for a step of at most ``2 min_step``, as in
+    :func:`continue_family`), the record of :func:`member_record`. Every other member and the end
+    record are kept as they are; the file's hash is renewed. ``ValueError`` (one line) for a speed
+    outside the family, already a member's, or a member that does not converge or close to 1e-9."""
+    from fwuav_drake.orbit import orbit_from_dict
+    from fwuav_drake.orbit_families import SPEED_TOLERANCE, content_hash
+
+    speed = float(speed)
+    speeds = [m["record"]["speed_m_s"] for m in data["members"]]
+    if not (np.isfinite(speed) and speeds[0] < speed < speeds[-1]):
+        raise ValueError(f"speed {speed:g} m/s is not between the family's first and last members "
+                         f"({speeds[0]:g}, {speeds[-1]:g} m/s): a member is inserted, not appended")
+    if np.min(np.abs(np.subtract(speeds, speed))) <= SPEED_TOLERANCE:
+        raise ValueError(f"speed {speed:g} m/s is already a member of the family")
+    k = int(np.searchsorted(speeds, speed))
+    below = [(speeds[i], orbit_from_dict(data["members"][i]["orbit"], f"member {i}")) for i in range(max(0, k - 2), k)]
+    neighbour = below[-1][1]
+    d, w = three_numbers(data["direction"], "family direction"), three_numbers(data["wind"], "family wind")
+    guess = secant_guess([(s, variables_from_orbit(o.kinematics, o.X0)) for s, o in below], speed)
+    t0 = time.process_time()
+    res = solve_step(neighbour, guess, speed * d, wind=w, fallbacks=speed - below[-1][0] <= 2 * min_step + 1e-12)
+    cpu = time.process_time() - t0
+    if not res.converged:
+        raise ValueError(f"the member at {speed:g} m/s did not converge from its neighbour at {below[-1][0]:g} m/s: "
+                         f"{res.message}")
+    lower, upper = default_bounds()
+    _, b, _ = linear_inequalities()
+    at, ineq = _binding(res.x, lower, upper, b)
+    orbit = _orbit_from(neighbour, res.x, speed * d, w, {"provenance": (
+        f"continuation from the {neighbour.variant} orbit at {below[-1][0]:.4f} m/s along {d.tolist()} "
+        "(expert.orbit_continuation; inserted between members)")})
+    entry = {"orbit": orbit.to_dict(), "record": member_record(FamilyMember(
+        orbit=orbit, speed=speed, newton=res, cpu_s=cpu, at_bounds=at, active_inequalities=ineq))}
+    if not entry["record"]["closure_weighted"] <= 1e-9:
+        raise ValueError(f"the member at {speed:g} m/s closes only to {entry['record']['closure_weighted']:.1e} "
+                         "(weighted, 100 CG4 steps): above 1e-9")
+    entry["sha256"] = content_hash(entry)
+    say(f"speed {speed:.4f}: converged in {res.iterations} iterations, max|r| {res.history[-1]:.1e}, {cpu:.2f} s CPU; "
+        f"closure {entry['record']['closure_weighted']:.1e}; at bounds {at}; inequalities {ineq}")
+    return _with_members(data, [*data["members"][:k], entry, *data["members"][k:]])
+
+
+def _with_members(data: dict[str, Any], members: list[dict[str, Any]]) -> dict[str, Any]:
+    """A family file's content with ``members`` in place of its own, the file's hash renewed."""
+    from fwuav_drake.orbit_families import content_hash
+
     body = {k: (members if k == "members" else v) for k, v in data.items() if k != "sha256"}
     body["sha256"] = content_hash(body)
     return body

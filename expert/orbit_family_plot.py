@@ -70,18 +70,28 @@ def plot_families(path: str | Path) -> Path:
     return p
 
 
-def family_table(start: str, family: str, *, every: float = 0.1) -> str:
-    """Markdown table of a family's members at multiples of ``every`` m/s."""
+#: Members shown in the tables beside the multiples of 0.1 m/s: the speeds the envelope study flies
+#: (the issue's Table 1 at 0.25 m/s), where a family has them.
+TABLE_EXTRA_SPEEDS = (0.25,)
+
+
+def family_table(start: str, family: str, *, every: float = 0.1, also: tuple[float, ...] = TABLE_EXTRA_SPEEDS) -> str:
+    """Markdown table of a family's members at multiples of ``every`` m/s and at the speeds ``also``."""
     head = ("| speed [m/s] | f [Hz] | phi_m | theta_m | theta_0 | beta | theta_B0 [deg] | power [mW] | "
             "max Floquet modulus | closure | CPU [s] | at a bound |\n|" + "---|" * 12)
     lines = [head]
     for r in family_rows(start, family):
-        if abs(r["speed"] / every - round(r["speed"] / every)) > 1e-6:
+        if abs(r["speed"] / every - round(r["speed"] / every)) > 1e-6 and not np.isclose(also, r["speed"]).any():
             continue
-        lines.append(f"| {r['speed']:.1f} | {r['f']:.3f} | {r['phi_m']:.1f} | {r['theta_m']:.1f} | {r['theta_0']:.1f} | "
+        lines.append(f"| {r['speed']:.{_decimals(r['speed'])}f} | {r['f']:.3f} | {r['phi_m']:.1f} | {r['theta_m']:.1f} | {r['theta_0']:.1f} | "
                      f"{r['beta']:.1f} | {r['theta_B0']:.1f} | {r['power_mW']:.2f} | {r['rho']:.3f} | "
                      f"{r['closure']:.0e} | {r['cpu_s']:.2f} | {', '.join(r['at_bounds']) or '-'} |")
     return "\n".join(lines)
+
+
+def _decimals(speed: float) -> int:
+    """Digits after the point that show ``speed`` [m/s] (0.1 m/s steps: 1; 0.25: 2)."""
+    return next(n for n in (1, 2, 3, 4) if abs(round(speed, n) - speed) < 1e-9)
 
 
 def main() -> None:

@@ -168,3 +168,62 @@ def test_a_turned_orbit_has_the_same_floquet_multipliers():
     assert side.info["heading_deg"] == pytest.approx(np.degrees(np.arctan2(0.4, -0.3)))
     np.testing.assert_allclose(np.abs(floquet_analysis(side).multipliers), np.abs(floquet_analysis(ahead).multipliers),
                                rtol=1e-8, atol=1e-9)
+
+
+def test_the_docs_tables_are_the_generated_ones():
+    from pathlib import Path
+
+    from expert.orbit_family_plot import family_table
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "orbits.md").read_text()
+    for start in STARTS:
+        for family in sorted(FAMILY_DIRECTIONS):
+            assert f"**{start}, {family}**\n\n{family_table(start, family)}\n\n" in doc
+
+
+def _without(data, speed):
+    from fwuav_drake.orbit_families import content_hash
+
+    body = {k: v for k, v in data.items() if k != "sha256"}
+    body["members"] = [m for m in data["members"] if not np.isclose(m["record"]["speed_m_s"], speed)]
+    body["sha256"] = content_hash(body)
+    return body
+
+
+@pytest.mark.parametrize("start", STARTS)
+def test_the_0p25_forward_member_is_the_continuation_from_its_neighbours(start):
+    """The inserted member is what the continuation gives again from the 0.1 and 0.2 m/s members
+    (Newton from the same secant predictor), its record is recomputed independently (closure by the
+    integrator, multipliers by the Floquet analysis), and inserting it kept every other member."""
+    from expert.orbit_continuation import family_with_member
+
+    data = load_family(family_path(start, "forward"))
+    orbit = shipped_orbit(start, velocity=(0.25, 0.0, 0.0))
+    entry = data["members"][orbit.info["family_member"]]
+    assert entry["record"]["speed_m_s"] == 0.25 and orbit.info["family_member"] == 3
+    X_T = simulate_model(orbit.model(), orbit.X0, periods=1, steps_per_period=100).X[-1]
+    target = orbit.X0.copy()
+    target[0:3] += orbit.velocity * orbit.period
+    closure = float(weighted_error_norm(X_T, target, orbit.scales))
+    assert closure <= 1e-9 and entry["record"]["closure_weighted"] == pytest.approx(closure, rel=1e-6, abs=1e-13)
+    np.testing.assert_allclose(floquet_analysis(orbit).to_dict()["multiplier_moduli"],
+                               entry["record"]["floquet"]["multiplier_moduli"], rtol=1e-9)
+
+    again = family_with_member(_without(data, 0.25), 0.25)
+    assert [m["sha256"] for i, m in enumerate(again["members"]) if i != 3] == \
+        [m["sha256"] for i, m in enumerate(data["members"]) if i != 3]
+    new = orbit_from_dict(again["members"][3]["orbit"], "re-made member")
+    np.testing.assert_allclose(new.X0, orbit.X0, rtol=0, atol=1e-9 * np.max(np.abs(orbit.X0)))
+    assert new.frequency == pytest.approx(orbit.frequency, rel=1e-10)
+    rec, want = again["members"][3]["record"], entry["record"]
+    np.testing.assert_allclose(rec["floquet"]["multiplier_moduli"], want["floquet"]["multiplier_moduli"], rtol=1e-6)
+    assert rec["at_bounds"] == want["at_bounds"] and rec["active_inequalities"] == want["active_inequalities"]
+    assert rec["mean_aerodynamic_power_W"] == pytest.approx(want["mean_aerodynamic_power_W"], rel=1e-8)
+
+
+def test_inserting_a_member_refuses_speeds_outside_or_taken_in_one_line(tmp_path, capsys):
+    out = tmp_path / "fam.json"
+    for speed, message in (("0.25", "already a member"), ("3", "not between the family's first and last members")):
+        assert main(["orbit", "family", "consistent", "--direction", "forward", "--insert", speed, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and not out.exists()

@@ -70,8 +70,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     fa = osub.add_parser("family", help="continue an orbit in speed and write a family file (docs/orbits.md)")
     fa.add_argument("name", help="shipped orbit or variant to start from (its hover orbit)")
     fa.add_argument("--direction", choices=("forward", "climb", "descent"), required=True)
-    fa.add_argument("--max-speed", type=float_flag(minimum=0.0, maximum=5.0, min_exclusive=True), required=True,
-                    help="last speed [m/s]; members every 0.1 m/s (and smaller steps where needed)")
+    how = fa.add_mutually_exclusive_group(required=True)
+    how.add_argument("--max-speed", type=float_flag(minimum=0.0, maximum=5.0, min_exclusive=True),
+                     help="last speed [m/s]; members every 0.1 m/s (and smaller steps where needed)")
+    how.add_argument("--insert", type=float_flag(minimum=0.0, maximum=5.0, min_exclusive=True), metavar="SPEED",
+                     help="add one member at SPEED [m/s] to the shipped family, continued from the members below "
+                          "it; every other member kept as it is")
     fa.add_argument("--out", required=True, help="family file to write (JSON)")
     fa.set_defaults(func=run_family)
 
@@ -183,6 +187,8 @@ def run_family(args: argparse.Namespace) -> int:
     from fwuav_drake.orbit_families import FAMILY_DIRECTIONS
 
     start = start_orbit_name(args.name)
+    if args.insert is not None:
+        return _run_family_insert(args, start)
     speeds = np.round(np.arange(0.0, args.max_speed + 1e-9, 0.1), 10)
     if speeds[-1] < args.max_speed - 1e-9:
         speeds = np.append(speeds, args.max_speed)
@@ -193,6 +199,24 @@ def run_family(args: argparse.Namespace) -> int:
     print(strict_json({"out": str(out), "members": len(content["members"]),
                        "speeds": [m["record"]["speed_m_s"] for m in content["members"]],
                        "end": content["end"] and content["end"]["summary"]}))
+    return 0
+
+
+def _run_family_insert(args: argparse.Namespace, start: str) -> int:
+    """``fwuav orbit family NAME --direction D --insert SPEED --out FILE``: the shipped family with one
+    member more (:func:`expert.orbit_continuation.family_with_member`)."""
+    import json
+
+    from expert.orbit_continuation import family_with_member
+
+    from fwuav_drake.fileio import atomic_write_text
+    from fwuav_drake.orbit_families import family_path, load_family
+
+    content = family_with_member(load_family(family_path(start, args.direction)), args.insert,
+                                 say=lambda s: print(s, file=sys.stderr, flush=True))
+    out = atomic_write_text(args.out, json.dumps(content, indent=0))
+    print(strict_json({"out": str(out), "members": len(content["members"]),
+                       "speeds": [m["record"]["speed_m_s"] for m in content["members"]]}))
     return 0
 
 
