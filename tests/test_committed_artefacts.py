@@ -90,3 +90,50 @@ def test_committed_policy_loads_for_its_orbit(path):
     policy = load_policy(path, orbit=orbit, variant=variant)
     out = policy(np.zeros((2, 12)))
     assert out.shape == (2, 60) and np.all(np.isfinite(out))
+
+
+def _same_machinery(manifest: dict) -> dict:
+    """A data set's settings apart from what names its model and orbit (and its shards)."""
+    return {k: v for k, v in manifest.items() if k not in ("variant", "orbit", "model", "shards", "complete")}
+
+
+@pytest.mark.parametrize("path", [p for p in DATA_SETS if _envelope_member(p.name) and _variant(p.name) != "consistent"],
+                         ids=lambda p: p.name)
+def test_envelope_data_sets_of_both_variants_are_made_alike(path):
+    """Each variant's envelope data set at a speed has the consistent one's settings (expert, seed,
+    periods, target pairs, zero pairs, sampling): only the model and the orbit differ."""
+    from expert.dataset_files import read_manifest
+
+    recipe, speed = _envelope_member(path.name)
+    twin = path.parent / recipe.envelope_data_name("consistent", speed)
+    if not (twin / "manifest.json").exists():
+        pytest.skip(f"no consistent twin {twin.name}")
+    mine, theirs = read_manifest(path / "manifest.json"), read_manifest(twin / "manifest.json")
+    assert _same_machinery(mine) == _same_machinery(theirs)
+    assert mine["complete"] and mine["variant"] == _variant(path.name) != theirs["variant"]
+
+
+CONDITIONED = [p for p in POLICIES if "envelope" in p.parent.parent.name]
+
+
+@pytest.mark.parametrize("path", CONDITIONED, ids=lambda p: f"{p.parent.parent.parent.name}/{p.parent.name}")
+def test_committed_conditioned_policy_flies_its_envelope_and_refuses_outside(path):
+    """A committed envelope policy loads bound to every forward orbit of its variant in its envelope
+    (the 0.25 m/s member, between its training speeds, included) with finite slopes, and refuses the
+    other variant's orbit and a speed beyond its envelope in one line."""
+    from learn.checkpoints import read_policy_metadata
+    from learn.flight_condition import FlightEnvelope
+
+    variant = path.parent.parent.parent.name
+    envelope = FlightEnvelope.from_dict(read_policy_metadata(path)["envelope"])
+    assert envelope.variant == variant and envelope.air_speeds == (0.0, 0.3, 0.5, 1.0)
+    for speed in (0.0, 0.25, 0.5, 1.0):
+        orbit = shipped_orbit(variant, velocity=(speed, 0.0, 0.0))
+        out = load_policy(path, orbit=orbit)(np.zeros((2, 12)))
+        assert out.shape == (2, 60) and np.all(np.isfinite(out))
+    other = "consistent" if variant == "reference" else "reference"
+    for orbit, why in ((shipped_orbit(other, velocity=(0.5, 0.0, 0.0)), f"of the {other!r} variant"),
+                       (shipped_orbit(variant, velocity=(1.5, 0.0, 0.0)), "beyond the envelope's 1 m/s")):
+        with pytest.raises(ValueError, match=why) as err:
+            load_policy(path, orbit=orbit)
+        assert "\n" not in str(err.value)
