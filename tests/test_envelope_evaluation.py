@@ -131,7 +131,7 @@ def test_evaluate_policy_flies_a_family_member_by_its_velocity(tmp_path, capsys)
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--velocity", "0.25,0,0"], "outside the shipped"),
+    (["--velocity", "0.35,0,0"], "outside the shipped"),
     (["--velocity", "0.5,0,0", "--orbit", "x.json"], "either --orbit or --velocity"),
     (["--velocity", "nan,0,0"], "three finite numbers"),
 ])
