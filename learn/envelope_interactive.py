@@ -40,13 +40,13 @@ from .flight_condition import CONDITION_SIZE, condition_features, condition_of_o
 __all__ = ["EnvelopeDAgger", "EnvelopeDART", "at_orbit_start", "envelope_orbits", "interactive_aggregate"]
 
 
-
 def envelope_orbits(recipe: Any, variant: str) -> list[tuple[float, Any]]:
     """``(air speed [m/s], still-air orbit)`` of the recipe's envelope, the hover first."""
     from fwuav_drake.orbit import default_orbit, shipped_orbit
 
     return [(a, default_orbit(variant) if a == 0 else shipped_orbit(variant, velocity=(a, 0.0, 0.0)))
             for a in recipe.air_speeds]
+
 
 class _EnvelopeInteractive:
     """The shared loop (module docstring). ``expert_for(orbit)`` (default: the MPC expert on the orbit
