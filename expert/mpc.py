@@ -121,6 +121,11 @@ class MPCConfig:
             the same QP, the same step to the solvers' tolerances (~1e-6), but the SQP's path is
             sensitive enough that the iterates part and other local optima follow (median cost
             +1.9 % on the 20 bench problems, so not the default: ``docs/expert.md``).
+        sqp_polish_cost_change: the SQP's polish phase (:class:`expert.sqp.SQPOptions`'s
+            ``polish_cost_change``): after a full step at ``max |c| <= 1e-2`` that changed the
+            objective by at most this (relative), the remaining iterations keep the defect Jacobian
+            (chord steps) and solve the QP by ``sqp_polish_qp``; 0 (default): no polish phase.
+        sqp_polish_qp: the polish phase's QP method (``sqp_qp``'s choices).
         snopt_options: further SNOPT options as ``(name, value)`` pairs with SNOPT's own names,
             e.g. ``(("Scale option", 0),)``, set after the ones above (solver "snopt" only).
 
@@ -152,6 +157,8 @@ class MPCConfig:
     snopt_options: tuple[tuple[str, int | float | str], ...] = ()
     slope_effort_weight: float = 0.0
     sqp_qp: str = "sparse"
+    sqp_polish_cost_change: float = 0.0
+    sqp_polish_qp: str = "condensed"
     mode: str = "full"
     rti_fd_scheme: str = "tangent"
     rti_damping: float = 0.1
@@ -168,8 +175,12 @@ class MPCConfig:
             raise ValueError(f"unknown finite-difference scheme {self.fd_scheme!r}; expected one of {FD_SCHEMES}")
         if self.mode not in MPC_MODES:
             raise ValueError(f"unknown MPC mode {self.mode!r}; expected one of {MPC_MODES}")
-        if self.sqp_qp not in QP_METHODS:
-            raise ValueError(f"unknown SQP QP method {self.sqp_qp!r}; expected one of {QP_METHODS}")
+        for name in ("sqp_qp", "sqp_polish_qp"):
+            if getattr(self, name) not in QP_METHODS:
+                raise ValueError(f"unknown SQP QP method {name}={getattr(self, name)!r}; expected one of {QP_METHODS}")
+        if not (np.isfinite(self.sqp_polish_cost_change) and self.sqp_polish_cost_change >= 0):
+            raise ValueError(f"MPC setting sqp_polish_cost_change must be non-negative and finite, "
+                             f"got {self.sqp_polish_cost_change}")
         if self.weights is not None:
             w = np.asarray(self.weights, dtype=float)
             if w.shape != (18,) or not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -203,7 +214,7 @@ class MPCConfig:
         ``snopt_options`` and ``slope_effort_weight`` are written only when set: the committed data
         sets were made before they existed, and their manifests must keep matching the defaults.
         ``mode`` and the ``rti_*`` settings are written only in mode ``"rti"``, ``sqp_qp`` only when
-        ``"condensed"``."""
+        ``"condensed"``, ``sqp_polish_*`` only with a polish phase."""
         d = dict(self.__dict__)
         d["weights"] = None if self.weights is None else list(self.weights)
         if self.snopt_options:
@@ -214,6 +225,8 @@ class MPCConfig:
             del d["slope_effort_weight"]
         if self.sqp_qp == "sparse":
             del d["sqp_qp"]
+        if not self.sqp_polish_cost_change:
+            del d["sqp_polish_cost_change"], d["sqp_polish_qp"]
         if self.mode == "full":
             del d["mode"]
             del d["rti_fd_scheme"], d["rti_damping"], d["rti_reweightings"], d["rti_preparation_iterations"], d["rti_jacobian_every"]
@@ -225,7 +238,8 @@ class MPCConfig:
                           feasibility_tolerance=self.major_feasibility_tolerance,
                           trust_radius=self.sqp_trust_slope, step_tolerance=self.sqp_step_tolerance,
                           initial_damping=self.sqp_regularisation, cost_tolerance=self.sqp_cost_tolerance,
-                          chord_step=self.sqp_chord_slope, qp_method=self.sqp_qp)
+                          chord_step=self.sqp_chord_slope, qp_method=self.sqp_qp,
+                          polish_cost_change=self.sqp_polish_cost_change, polish_qp_method=self.sqp_polish_qp)
 
 
 @dataclass(frozen=True, eq=False)

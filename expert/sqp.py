@@ -14,7 +14,11 @@ one cheap evaluation of the defects), and it is refreshed as soon as a chord ste
 
 Converged: feasible to the tolerance and the objective changed by less than ``cost_tolerance``
 (relative) in a full step, or a lightly damped full step moves no damped variable by more than
-``step_tolerance``, or no descent is left at a feasible point. The iteration-limit exit is usable if
+``step_tolerance``, or no descent is left at a feasible point.
+
+An optional polish phase (``SQPOptions.polish_cost_change``): once a full step near feasibility
+changed the objective by little, the rest of the iterations only restore feasibility, so they keep
+the Jacobian (chord steps) and may solve a cheaper QP; the path to that point is unchanged. The iteration-limit exit is usable if
 the last iterate is feasible (as SNOPT's): the caller judges the objective.
 
 Debug output (every trial of the line search, every accepted iterate) goes to the ``logging``
@@ -101,12 +105,25 @@ class SQPOptions:
     """``"sparse"``: the whole QP by Clarabel through Drake's ``MathematicalProgram``;
     ``"condensed"``: for a problem with ``eliminated`` variables, the same QP condensed over them and
     solved densely (:mod:`expert.condensed_qp`; a problem without them gets ``"sparse"``)."""
+    polish_cost_change: float = 0.0
+    """The polish phase: after the first full step at ``max |c| <= polish_defect`` that changed the
+    objective by at most this (relative), every later iteration keeps the defect Jacobian after a full
+    step whatever its length (chord steps with fresh defects; refreshed when one fails to descend) and
+    solves its QP by ``polish_qp_method``; 0: no polish phase."""
+    polish_defect: float = 1e-2
+    """The polish phase starts only at points with ``max |c|`` at or below this."""
+    polish_qp_method: str = "condensed"
+    """The QP method of the polish phase (``qp_method``'s choices)."""
 
     def __post_init__(self) -> None:
         if self.iterations_limit < 1 or self.qp_attempts < 1 or self.line_search_trials < 1:
             raise ValueError("SQP iterations_limit, qp_attempts and line_search_trials must be at least 1")
         if self.qp_method not in QP_METHODS:
             raise ValueError(f"unknown SQP qp_method {self.qp_method!r}; expected one of {QP_METHODS}")
+        if self.polish_qp_method not in QP_METHODS:
+            raise ValueError(f"unknown SQP polish_qp_method {self.polish_qp_method!r}; expected one of {QP_METHODS}")
+        if not (np.isfinite(self.polish_cost_change) and self.polish_cost_change >= 0):
+            raise ValueError(f"SQP polish_cost_change must be non-negative and finite, got {self.polish_cost_change}")
         if not 0.0 < self.backtracking_factor < 1.0:
             raise ValueError(f"SQP backtracking_factor must be in (0, 1), got {self.backtracking_factor}")
 
@@ -190,10 +207,12 @@ def solve_sqp(problem: SQPProblem, guess: np.ndarray, options: SQPOptions) -> SQ
     rho, mu = o.initial_damping, o.initial_merit_weight
     lin = _Linearisation(*problem.defects(v), fresh=True)
     J, g = problem.objective(v)
+    polish = False
     for it in range(o.iterations_limit):
         if not (np.all(np.isfinite(lin.c)) and np.all(np.isfinite(lin.C))):
             return SQPResult(v, "sqp non-finite defects", False, it)
-        trial, lin, rho, mu, qp_failure = _line_search(problem, o, qp_solver, v, J, g, lin, rho, mu, it)
+        trial, lin, rho, mu, qp_failure = _line_search(problem, o, qp_solver, v, J, g, lin, rho, mu, it,
+                                                       o.polish_qp_method if polish else o.qp_method)
         if qp_failure is not None:
             return SQPResult(v, qp_failure, False, it)
         if trial is None:
@@ -213,7 +232,11 @@ def solve_sqp(problem: SQPProblem, guess: np.ndarray, options: SQPOptions) -> SQ
         flat = full and feasible and abs(trial.J - J) <= o.cost_tolerance * max(abs(trial.J), o.cost_tolerance_floor)
         if small or flat:
             return SQPResult(v, "sqp converged", True, it + 1)
-        if full and da <= o.chord_step:
+        if (not polish and o.polish_cost_change > 0 and full and np.max(np.abs(trial.c)) <= o.polish_defect
+                and abs(trial.J - J) <= o.polish_cost_change * max(abs(trial.J), o.cost_tolerance_floor)):
+            polish = True
+            log.debug("  polish phase from it %d", it + 1)
+        if full and (polish or da <= o.chord_step):
             lin = _Linearisation(trial.c, lin.C, fresh=False)  # chord step next: keep C
         else:
             lin = _Linearisation(*problem.defects(v), fresh=True)
@@ -224,7 +247,7 @@ def solve_sqp(problem: SQPProblem, guess: np.ndarray, options: SQPOptions) -> SQ
 
 
 def _line_search(problem: SQPProblem, o: SQPOptions, qp_solver, v: np.ndarray, J: float, g: np.ndarray,
-                 lin: _Linearisation, rho: float, mu: float, it: int
+                 lin: _Linearisation, rho: float, mu: float, it: int, qp_method: str
                  ) -> tuple[_Trial | None, _Linearisation, float, float, str | None]:
     """One iteration's search for a descending step: QP step, then backtracking on the merit; with
     no descent, refresh a chord Jacobian or raise the damping and solve the QP again.
@@ -240,7 +263,7 @@ def _line_search(problem: SQPProblem, o: SQPOptions, qp_solver, v: np.ndarray, J
         reg = np.full(n, o.base_regularisation)
         reg[d] = rho
         step, lam, qp_status = _solve_qp(problem, H0 + np.diag(reg), g, lin, v, o.trust_radius, qp_solver,
-                                         o.qp_method)
+                                         qp_method)
         if step is None:
             return None, lin, rho, mu, f"sqp QP failed ({qp_status})"
         mu = max(mu, o.merit_weight_factor * float(np.max(np.abs(lam))) if lam.size else mu)
