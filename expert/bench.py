@@ -28,6 +28,11 @@ ours with the default method and the same settings with the other one (``condens
 cost over median cost), ``median_per_problem_cost_ratio_condensed_vs_sparse_qp``; ``sparse`` is the
 default before the condensed QP existed).
 
+The SQP's polish phase (``MPCConfig(sqp_polish_cost_change=POLISH_COST_CHANGE)``: chord steps and
+the condensed QP once the cost has settled, the path before it the default's), interleaved the same
+way: ``polish_median_solve_s``, ``speedup_polish_vs_default``, ``cost_ratio_polish_vs_default``
+(median over median), ``median_per_problem_cost_ratio_polish_vs_default``.
+
 The real-time iteration (``MPCConfig(mode="rti")``, :mod:`expert.mpc_rti`), right after ours on each
 problem: from ours' converged solve, ``RTI_PERIODS`` closed-loop periods each with its prepared
 Gauss-Newton steps and one feedback QP; ``rti_period_s`` is the median wall time of a period's work (preparation plus
@@ -112,6 +117,9 @@ def _rti_run(problem, X0: np.ndarray, i: int, first) -> dict[str, Any]:
 #: Real-time-iteration periods flown after each bench problem's first (full) solve.
 RTI_PERIODS = 3
 
+#: The polish candidate's ``MPCConfig.sqp_polish_cost_change``.
+POLISH_COST_CHANGE = 5e-3
+
 
 def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
     from fwuav_drake.backends import get_backend, use_backend
@@ -136,6 +144,7 @@ def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
     other_qp = "sparse" if config.sqp_qp == "condensed" else "condensed"
     other = MPCProblem(orbit, replace(config, sqp_qp=other_qp))
     p_rti = MPCProblem(orbit, replace(config, mode="rti"))
+    polish = MPCProblem(orbit, replace(config, sqp_polish_cost_change=POLISH_COST_CHANGE))
     X0s = sample_initial_conditions(orbit, n, 2026)
     backend = get_backend()
     guess = p.rollout_guess(X0s[0], np.zeros(120))
@@ -143,12 +152,13 @@ def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
     with use_backend("numpy"):
         previous.defects(guess, X0s[0], 0.0)
     RealTimeIteration(p_rti).warm_up()  # not timed
-    ours, old, other_runs, rti_runs = [], [], [], []
+    ours, old, other_runs, rti_runs, polish_runs = [], [], [], [], []
     for i, X0 in enumerate(X0s):  # interleaved, so that load changes hit every candidate alike
         res, sol = _timed_solve(p, X0, i)
         ours.append(res)
         rti_runs.append(_rti_run(p_rti, X0, i, sol))
         other_runs.append(_timed_solve(other, X0, i)[0])
+        polish_runs.append(_timed_solve(polish, X0, i)[0])
         with use_backend("numpy"):
             old.append(_timed_solve(previous, X0, i)[0])
     base = [solve_baseline(p, X0s[i], cap_s=cap) for i in range(min(n_base, n))]
@@ -163,6 +173,7 @@ def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
     med_qp = {m: {k: float(np.median([o[k] for o in runs])) for k in ("solve_s", "solve_cpu_s", "cost")}
               for m, runs in by_qp.items()}
     cond, spar = med_qp["condensed"], med_qp["sparse"]
+    med_pol = {k: float(np.median([o[k] for o in polish_runs])) for k in ("solve_s", "solve_cpu_s", "cost")}
     flown = [r for r in rti_runs if not r["diverged"]]
     periods = np.concatenate([r["period_s"] for r in flown]) if flown else np.array([np.nan])
     feedback = np.concatenate([r["feedback_s"] for r in flown]) if flown else np.array([np.nan])
@@ -201,6 +212,16 @@ def bench_expert(args: argparse.Namespace) -> dict[str, Any]:
             [a["cost"] / b["cost"] for a, b in zip(by_qp["condensed"], by_qp["sparse"])])),
         "condensed_qp_acceptance_rate": float(np.mean([o["accepted"] for o in by_qp["condensed"]])),
         "sparse_qp_acceptance_rate": float(np.mean([o["accepted"] for o in by_qp["sparse"]])),
+        "polish_cost_change": POLISH_COST_CHANGE,
+        "polish_median_solve_s": med_pol["solve_s"],
+        "polish_median_solve_cpu_s": med_pol["solve_cpu_s"],
+        "speedup_polish_vs_default": med["solve_s"] / med_pol["solve_s"],
+        "cpu_speedup_polish_vs_default": med["solve_cpu_s"] / med_pol["solve_cpu_s"],
+        "cost_ratio_polish_vs_default": med_pol["cost"] / med["cost"],
+        "median_per_problem_cost_ratio_polish_vs_default": float(np.median(
+            [a["cost"] / b["cost"] for a, b in zip(polish_runs, ours)])),
+        "polish_acceptance_rate": float(np.mean([o["accepted"] for o in polish_runs])),
+        "polish_runs": polish_runs,
         "rti_period_s": rti_period,
         "rti_p90_period_s": float(np.percentile(periods, 90)),
         "rti_max_period_s": float(np.max(periods)),

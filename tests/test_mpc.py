@@ -321,3 +321,6 @@ def test_bench_expert_solves_the_same_problems_with_the_previous_default():
     assert out["condensed_qp_acceptance_rate"] == out["sparse_qp_acceptance_rate"] == 1.0
     assert out["rti_diverged"] == 0 and out["rti_qp_failures"] == 0 and len(out["rti_runs"][0]["period_s"]) == 3
     assert 0 < out["rti_feedback_s"] < out["rti_period_s"] < out["median_solve_s"]
+    # the polish phase on the same problem: accepted, at the default's cost (bench problem 0: +1 %)
+    assert out["polish_acceptance_rate"] == 1.0 and len(out["polish_runs"]) == 1
+    assert out["cost_ratio_polish_vs_default"] == pytest.approx(1.0, abs=0.02)
