@@ -121,11 +121,9 @@ class MPCConfig:
             the same QP, the same step to the solvers' tolerances (~1e-6), but the SQP's path is
             sensitive enough that the iterates part and other local optima follow (median cost
             +1.9 % on the 20 bench problems, so not the default: ``docs/expert.md``).
-        sqp_polish_cost_change: the SQP's polish phase (:class:`expert.sqp.SQPOptions`'s
-            ``polish_cost_change``): after a full step at ``max |c| <= 1e-2`` that changed the
-            objective by at most this (relative), the remaining iterations keep the defect Jacobian
-            (chord steps) and solve the QP by ``sqp_polish_qp``; 0 (default): no polish phase.
-        sqp_polish_qp: the polish phase's QP method (``sqp_qp``'s choices).
+        sqp_polish_cost_change, sqp_polish_qp: the SQP's polish phase (``polish_cost_change`` and
+            ``polish_qp_method`` of :class:`expert.sqp.SQPOptions`: chord steps and this QP method
+            once a full step changed the objective by at most this); 0 (default): none.
         snopt_options: further SNOPT options as ``(name, value)`` pairs with SNOPT's own names,
             e.g. ``(("Scale option", 0),)``, set after the ones above (solver "snopt" only).
 
@@ -178,9 +176,6 @@ class MPCConfig:
         for name in ("sqp_qp", "sqp_polish_qp"):
             if getattr(self, name) not in QP_METHODS:
                 raise ValueError(f"unknown SQP QP method {name}={getattr(self, name)!r}; expected one of {QP_METHODS}")
-        if not (np.isfinite(self.sqp_polish_cost_change) and self.sqp_polish_cost_change >= 0):
-            raise ValueError(f"MPC setting sqp_polish_cost_change must be non-negative and finite, "
-                             f"got {self.sqp_polish_cost_change}")
         if self.weights is not None:
             w = np.asarray(self.weights, dtype=float)
             if w.shape != (18,) or not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -192,8 +187,9 @@ class MPCConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"MPC setting {name} must be positive and finite, got {v}")
-        if not (np.isfinite(self.slope_effort_weight) and self.slope_effort_weight >= 0):
-            raise ValueError(f"MPC setting slope_effort_weight must be non-negative and finite, got {self.slope_effort_weight}")
+        for name in ("slope_effort_weight", "sqp_polish_cost_change"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"MPC setting {name} must be non-negative and finite, got {getattr(self, name)}")
         for name, least in (("rti_reweightings", 0), ("rti_preparation_iterations", 0), ("rti_jacobian_every", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < least:
