@@ -70,11 +70,9 @@ class MPCConfig:
         fd_step_node: central-difference step on node coordinates [units of ``PV``].
         fd_step_slope: central-difference step on a slope [rad/s].
         fd_scheme: defect Jacobian by ``"central"`` differences of whole segments (default: two
-            simulations per column), ``"forward"`` ones (one; first-order error at these large
-            steps: on 20 bench problems ~10 % less time, more SQP iterations, costs +0.4 % median,
-            up to +14 %) or ``"tangent"`` sensitivities through the CG4 stages
-            (:mod:`expert.segment_tangents`: the derivative of the map's smooth pieces; on the
-            bench problems ~1.6x less CPU than central, other local optima, see ``docs/expert.md``).
+            simulations per column), ``"forward"`` ones (one; first-order error at these large steps)
+            or ``"tangent"`` sensitivities through the CG4 stages (:mod:`expert.segment_tangents`);
+            the last two reach other local optima on the bench problems (``docs/expert.md``).
         attempts: solves per MPC period before it is flagged as failed (first guess + retries).
         cost_threshold: acceptance requires a finite objective below this value.
         min_evaluations: acceptance requires at least this many problem evaluations (the analogue
@@ -91,21 +89,18 @@ class MPCConfig:
             feasible point.
         sqp_chord_slope: after a full SQP step that moved no slope by more than this [rad/s], the
             next iteration keeps the defect Jacobian (a chord step); 0 recomputes it every time.
-        slope_effort_weight: ``lambda`` of a slope-effort term ``lambda/2 sum u^2`` over the
-            horizon's 120 slopes added to the objective [objective units per (rad/s)^2]. 0 (default)
-            is the paper's objective, whose minimisers are far from unique (slopes from different
-            starting guesses differ by 40-130 % at costs within 10-15 %, ``docs/learning.md``); a
-            small ``lambda`` makes the slopes a function of the state, which a network can imitate.
-            ``MPCSolution.cost`` stays the tracking objective without this term.
+        slope_effort_weight: ``lambda`` of a slope-effort term ``lambda/2 sum u^2`` over the 120 slopes
+            [objective units per (rad/s)^2]; 0 (default): the paper's objective, whose minimisers are far
+            from unique (``docs/learning.md``); a small ``lambda`` makes the slopes a function of the state,
+            which a network can imitate. ``MPCSolution.cost`` stays the tracking objective without it.
         mode: ``"full"`` (default): every period of :func:`run_mpc` a full solve (:meth:`MPCProblem.solve`,
             converged: the labels); ``"rti"``: the real-time iteration (:mod:`expert.mpc_rti`) after a
             full solve in the first period (not a label: data sets refuse it).
         rti_fd_scheme: the real-time iteration's defect Jacobian (``fd_scheme``'s choices; tangent
             sensitivities by default: near the orbit the difference Jacobians are too inaccurate for
             the steps to converge, ``docs/expert.md``); the first period's solve keeps ``fd_scheme``.
-        rti_damping: the real-time iteration's Levenberg-Marquardt damping on the slopes (fixed: one
-            step per period leaves nothing to adapt it on). 0.1: on 6 bench problems the median
-            period-3 error is 1.5e-5 against 2.2e-4 at 1e-3 and 3.0e-5 at 1 (``docs/expert.md``).
+        rti_damping: the real-time iteration's fixed Levenberg-Marquardt damping on the slopes (0.1:
+            median period-3 error 1.5e-5 against 2.2e-4 at 1e-3 and 3.0e-5 at 1, ``docs/expert.md``).
         rti_preparation_iterations: Gauss-Newton steps taken in the preparation at the predicted
             state before the final linearisation (the converging work done before the state arrives;
             each on the preparation's one Jacobian, with fresh defects and objective model: chord
@@ -116,14 +111,11 @@ class MPCConfig:
         rti_reweightings: QPs after the first in the feedback phase, each with the node weights
             ``w_j / ||r_j||`` at the previous QP's linearised residuals (iteratively reweighted least
             squares on the linearised sum of norms, the objective's own form); 0: one QP.
-        sqp_qp: the SQP's QP: ``"sparse"`` (default: all 420 variables by Clarabel) or
-            ``"condensed"`` over the shooting nodes and solved densely (:mod:`expert.condensed_qp`):
-            the same QP, the same step to the solvers' tolerances (~1e-6), but the SQP's path is
-            sensitive enough that the iterates part and other local optima follow (median cost
-            +1.9 % on the 20 bench problems, so not the default: ``docs/expert.md``).
-        sqp_polish_cost_change, sqp_polish_qp: the SQP's polish phase (``polish_cost_change`` and
-            ``polish_qp_method`` of :class:`expert.sqp.SQPOptions`: chord steps and this QP method
-            once a full step changed the objective by at most this); 0 (default): none.
+        sqp_qp: the SQP's QP: ``"sparse"`` (default: all 420 variables by Clarabel) or ``"condensed"``
+            over the shooting nodes (:mod:`expert.condensed_qp`): the same step to ~1e-6, but the
+            iterates part and reach other local optima (median cost +1.9 % on the bench, ``docs/expert.md``).
+        sqp_polish_cost_change, sqp_polish_qp: :class:`expert.sqp.SQPOptions`'s ``polish_cost_change``
+            and ``polish_qp_method`` (the SQP's polish phase; 0, the default: none).
         snopt_options: further SNOPT options as ``(name, value)`` pairs with SNOPT's own names,
             e.g. ``(("Scale option", 0),)``, set after the ones above (solver "snopt" only).
 
@@ -173,9 +165,9 @@ class MPCConfig:
             raise ValueError(f"unknown finite-difference scheme {self.fd_scheme!r}; expected one of {FD_SCHEMES}")
         if self.mode not in MPC_MODES:
             raise ValueError(f"unknown MPC mode {self.mode!r}; expected one of {MPC_MODES}")
-        for name in ("sqp_qp", "sqp_polish_qp"):
-            if getattr(self, name) not in QP_METHODS:
-                raise ValueError(f"unknown SQP QP method {name}={getattr(self, name)!r}; expected one of {QP_METHODS}")
+        if self.sqp_qp not in QP_METHODS or self.sqp_polish_qp not in QP_METHODS:
+            raise ValueError(f"unknown SQP QP method (sqp_qp={self.sqp_qp!r}, sqp_polish_qp={self.sqp_polish_qp!r}); "
+                             f"expected one of {QP_METHODS}")
         if self.weights is not None:
             w = np.asarray(self.weights, dtype=float)
             if w.shape != (18,) or not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -230,12 +222,11 @@ class MPCConfig:
 
     def sqp_options(self) -> SQPOptions:
         """The options of :func:`expert.sqp.solve_sqp` under these settings."""
-        return SQPOptions(iterations_limit=self.major_iterations_limit,
-                          feasibility_tolerance=self.major_feasibility_tolerance,
+        return SQPOptions(iterations_limit=self.major_iterations_limit, feasibility_tolerance=self.major_feasibility_tolerance,
                           trust_radius=self.sqp_trust_slope, step_tolerance=self.sqp_step_tolerance,
                           initial_damping=self.sqp_regularisation, cost_tolerance=self.sqp_cost_tolerance,
-                          chord_step=self.sqp_chord_slope, qp_method=self.sqp_qp,
-                          polish_cost_change=self.sqp_polish_cost_change, polish_qp_method=self.sqp_polish_qp)
+                          chord_step=self.sqp_chord_slope, qp_method=self.sqp_qp, polish_qp_method=self.sqp_polish_qp,
+                          polish_cost_change=self.sqp_polish_cost_change)
 
 
 @dataclass(frozen=True, eq=False)
