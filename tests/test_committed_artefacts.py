@@ -37,7 +37,20 @@ def _envelope_member(folder_name: str):
     return None if recipe is None or not recipe.envelope else (recipe, float(speed))
 
 
-@pytest.mark.parametrize("path", [p for p in DATA_SETS if _envelope_member(p.name)], ids=lambda p: p.name)
+def _in_recipe(folder_name: str) -> bool:
+    """An envelope data set at one of its recipe's air speeds (else one made for a denser envelope)."""
+    recipe, speed = _envelope_member(folder_name)
+    return speed in dict(recipe.envelope)
+
+
+def _envelope_set_name(recipe, variant: str, speed: float) -> str:
+    """``<variant>-<recipe>-forward-<speed>``, also at a speed the recipe does not (yet) name."""
+    return recipe.envelope_data_name(variant, speed) if speed in dict(recipe.envelope) else \
+        f"{variant}-{recipe.name}-forward-{speed:g}"
+
+
+@pytest.mark.parametrize("path", [p for p in DATA_SETS if _envelope_member(p.name) and _in_recipe(p.name)],
+                         ids=lambda p: p.name)
 def test_committed_envelope_data_set_loads_complete_on_its_orbit(path):
     recipe, speed = _envelope_member(path.name)
     variant = _variant(path.name)
@@ -47,6 +60,28 @@ def test_committed_envelope_data_set_loads_complete_on_its_orbit(path):
     want = dict(recipe.envelope)[speed]
     assert ds.manifest["target_pairs"] == want and int(np.sum(~ds.is_zero)) == want
     assert ds.manifest["mpc"] == recipe.mpc_config().to_dict()
+
+
+@pytest.mark.parametrize("path", [p for p in DATA_SETS if _envelope_member(p.name) and not _in_recipe(p.name)],
+                         ids=lambda p: p.name)
+def test_committed_denser_envelope_data_set_is_made_as_its_recipes(path):
+    """A data set at an air speed inside its recipe's envelope that the recipe does not name (made for a
+    denser envelope, used by no recipe yet) loads complete on the forward orbit at that speed and has
+    the settings of the recipe's data set of that variant at its first forward speed: expert, seed,
+    periods, target and zero pairs, sampling."""
+    from expert.dataset_files import read_manifest
+
+    recipe, speed = _envelope_member(path.name)
+    variant = _variant(path.name)
+    assert path.name == _envelope_set_name(recipe, variant, speed)
+    assert 0 < speed < max(recipe.air_speeds), (speed, recipe.air_speeds)
+    orbit = shipped_orbit(variant, velocity=(speed, 0.0, 0.0))
+    ds = load_dataset(path, orbit=orbit, variant=variant, allow_incomplete=False)  # every shard's hash, the orbit
+    sibling = path.parent / recipe.envelope_data_name(variant, recipe.envelope[0][0])
+    mine, theirs = read_manifest(path / "manifest.json"), read_manifest(sibling / "manifest.json")
+    assert _same_machinery(mine) == _same_machinery(theirs)
+    assert mine["mpc"] == recipe.mpc_config().to_dict()
+    assert int(np.sum(~ds.is_zero)) == mine["target_pairs"] and int(np.sum(ds.is_zero)) == mine["n_zero_pairs"]
 
 
 @pytest.mark.parametrize("path", [p for p in DATA_SETS if not _envelope_member(p.name)], ids=lambda p: p.name)
@@ -105,7 +140,7 @@ def test_envelope_data_sets_of_both_variants_are_made_alike(path):
     from expert.dataset_files import read_manifest
 
     recipe, speed = _envelope_member(path.name)
-    twin = path.parent / recipe.envelope_data_name("consistent", speed)
+    twin = path.parent / _envelope_set_name(recipe, "consistent", speed)
     if not (twin / "manifest.json").exists():
         pytest.skip(f"no consistent twin {twin.name}")
     mine, theirs = read_manifest(path / "manifest.json"), read_manifest(twin / "manifest.json")
