@@ -39,7 +39,7 @@ def scenarios(variant: str, periods: int, T: float) -> list[tuple[str, Disturban
     """(name, plant disturbance, commanded velocities (periods, 3)) of one variant."""
     hold = np.zeros((periods, 3))
     out = []
-    speeds = ([0.5, 1.0] if variant == "consistent" else [0.5]) + [0.1, 0.2, 0.3, 0.7]
+    speeds = ([0.5, 1.0] if variant == "consistent" else [0.5]) + [0.1, 0.2, 0.3, 0.7] + ([1.5] if variant == "consistent" else [1.0])
     for speed in speeds:
         for axis, d in DIRECTIONS.items():
             out.append((f"wind {speed:g} m/s {axis}", Disturbance.steady_wind(speed, d), hold))
@@ -55,8 +55,10 @@ def scenarios(variant: str, periods: int, T: float) -> list[tuple[str, Disturban
 
 
 def settings_record() -> dict:
-    """The settings a run depends on (besides its key): a file made under others is not reused."""
-    return {mode: repr(of) for mode, of in MODES.items()} | {"mpc": repr(MPCConfig(attempts=1))}
+    """The settings a run depends on (besides its key): a file made under others is not reused. The MPC's
+    are its manifest record (``MPCConfig.to_dict``: options that are off are not written, so a new
+    option off by default does not orphan the runs made before it)."""
+    return {mode: repr(of) for mode, of in MODES.items()} | {"mpc": MPCConfig(attempts=1).to_dict()}
 
 
 def _picked(name: str, wanted: list[str] | None) -> bool:
@@ -66,7 +68,7 @@ def _picked(name: str, wanted: list[str] | None) -> bool:
 def run_rows(out: Path, n_ics: int, periods: int, variants: list[str], *, label: str,
              scenario_names: list[str] | None = None, mode_names: list[str] | None = None) -> None:
     results = read_json_file(out, "results") if out.exists() else {"label": label, "settings": settings_record(), "runs": {}}
-    if results.get("settings") != settings_record():
+    if results.get("settings") != json.loads(json.dumps(settings_record())):
         raise ValueError(f"results file {out} was made with other expert settings; give a new --out")
     for variant in variants:
         orbit = default_orbit(variant)
