@@ -205,20 +205,31 @@ class CommandedSolver:
         sol = p.solve(X_translated, rng=rng, t0=0.0, first_period=first_period,
                       guess_slopes=None if guess is None else guess[0], guess_nodes=guess[1] if same else None,
                       guess_integrals=guess[2] if same else None)
-        if self.fallback_solver is not None and not sol.accepted and not sol.cost < self.fallback_cost:
-            sol = self._fallback(key, p, X_translated, sol, rng=rng, first_period=first_period)
+        sol = self.with_fallback(lambda: self._fallback_problem(key, p), X_translated, sol, rng=rng,
+                                 first_period=first_period)
         return sol, (p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals))), key)
 
-    def _fallback(self, key: tuple, p: MPCProblem, X_translated: np.ndarray, sol: MPCSolution, *,
-                  rng: np.random.Generator, first_period: bool) -> MPCSolution:
+    def fallback_config(self) -> MPCConfig:
+        """The MPC settings of the fallback solve: ``fallback_solver``, one attempt, no warm-start phase."""
+        return replace(self.config, solver=self.fallback_solver, attempts=1, sqp_warm_start_iterations=0)
+
+    def _fallback_problem(self, key: tuple, p: MPCProblem) -> MPCProblem:
         if key not in self.fallbacks:
-            self.fallbacks[key] = MPCProblem(p.orbit, replace(self.config, solver=self.fallback_solver, attempts=1,
-                                                              sqp_warm_start_iterations=0), model=p.model)
+            self.fallbacks[key] = MPCProblem(p.orbit, self.fallback_config(), model=p.model)
+        return self.fallbacks[key]
+
+    def with_fallback(self, fallback_problem: Any, X_translated: np.ndarray, sol: MPCSolution, *,
+                      rng: np.random.Generator, first_period: bool, guess_slopes: np.ndarray | None = None) -> MPCSolution:
+        """``sol``, or, when it was rejected at a cost of ``fallback_cost`` or more, the cheaper of it and the
+        solve of ``fallback_problem()`` (made on demand, with :meth:`fallback_config`) from ``sol``'s point
+        (from ``guess_slopes`` when that point is not finite); the one rule for every solve of the expert."""
+        if self.fallback_solver is None or sol.accepted or sol.cost < self.fallback_cost:
+            return sol
         finite = np.all(np.isfinite(sol.slopes)) and np.all(np.isfinite(sol.nodes))
-        again = self.fallbacks[key].solve(X_translated, rng=rng, t0=0.0, first_period=first_period,
-                                          guess_slopes=sol.slopes if finite else None,
-                                          guess_nodes=sol.nodes if finite else None,
-                                          guess_integrals=sol.integrals if finite else None)
+        again = fallback_problem().solve(X_translated, rng=rng, t0=0.0, first_period=first_period,
+                                         guess_slopes=sol.slopes if finite else guess_slopes,
+                                         guess_nodes=sol.nodes if finite else None,
+                                         guess_integrals=sol.integrals if finite else None)
         return again if again.accepted or again.cost < sol.cost else sol
 
 

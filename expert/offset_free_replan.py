@@ -40,20 +40,14 @@ class PinnedStartProblem(MPCProblem):
 def replanned_solution(solver: Any, key: tuple, X_translated: np.ndarray, flown: np.ndarray,
                        guess: MPCSolution, *, rng: np.random.Generator, first_period: bool) -> MPCSolution:
     """The solve of ``solver``'s problem ``key`` from the period-start state with the slopes ``flown``
-    (6 m,) of the segments already flown held, from ``guess``'s slopes (the fallback solver's as in
-    :class:`expert.offset_free.CommandedSolver`)."""
+    (6 m,) of the segments already flown held, from ``guess``'s slopes, with the expert's fallback
+    (:meth:`expert.offset_free.CommandedSolver.with_fallback`)."""
     base = solver.problems[key]
     slopes = np.array(guess.slopes)
     slopes[:len(flown)] = flown
     sol = PinnedStartProblem(base, flown).solve(X_translated, rng=rng, first_period=first_period, guess_slopes=slopes)
-    if solver.fallback_solver is not None and not sol.accepted and not sol.cost < solver.fallback_cost:
-        cfg = replace(solver.config, solver=solver.fallback_solver, attempts=1, sqp_warm_start_iterations=0)
-        finite = np.all(np.isfinite(sol.slopes)) and np.all(np.isfinite(sol.nodes))
-        again = PinnedStartProblem(base, flown, cfg).solve(
-            X_translated, rng=rng, first_period=first_period, guess_slopes=sol.slopes if finite else slopes,
-            guess_nodes=sol.nodes if finite else None, guess_integrals=sol.integrals if finite else None)
-        sol = again if again.accepted or again.cost < sol.cost else sol
-    return sol
+    return solver.with_fallback(lambda: PinnedStartProblem(base, flown, solver.fallback_config()), X_translated, sol,
+                                rng=rng, first_period=first_period, guess_slopes=slopes)
 
 
 def spliced_slopes(first: np.ndarray, second: np.ndarray, segments: int) -> np.ndarray:
