@@ -25,7 +25,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, Context, Diagram, DiagramBuilder, EventStatus, LeafSystem, State
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import (BasicVector, Context, Diagram, DiagramBuilder, EventStatus, LeafSystem, State,
+                                       ValueProducer)
 from pydrake.systems.primitives import VectorLogSink
 
 from fwuav_drake.integrators import Trajectory
@@ -70,7 +72,13 @@ class WindEstimator(LeafSystem):
         self.estimate_index = self.DeclareDiscreteState(w0)
         self.start_index = self.DeclareDiscreteState(STATE_SIZE)
         self.period_index = self.DeclareDiscreteState(np.array([-1.0]))  # the period X_start began
-        self.condition_output = self.DeclareVectorOutputPort("condition", BasicVector(6), self.CalcCondition)
+        # One wind correction per period start feeds both the condition and the update.
+        self.estimate_cache = self.DeclareCacheEntry(
+            "current_estimate", ValueProducer(allocate=lambda: AbstractValue.Make(np.zeros(3)),
+                                              calc=lambda context, value: value.set_value(self.current_estimate(context))),
+            prerequisites_of_calc={self.all_sources_ticket()})
+        self.condition_output = self.DeclareVectorOutputPort("condition", BasicVector(6), self.CalcCondition,
+                                                             prerequisites_of_calc={self.estimate_cache.ticket()})
         self.estimate_output = self.DeclareStateOutputPort("wind_estimate", self.estimate_index)
         for b, blk in enumerate(plan.blocks):
             self.DeclarePeriodicUnrestrictedUpdateEvent(
@@ -97,7 +105,7 @@ class WindEstimator(LeafSystem):
         return w + self.gain * dw
 
     def CalcCondition(self, context: Context, output: BasicVector) -> None:
-        w = self.current_estimate(context)
+        w = self.estimate_cache.Eval(context)
         v = np.asarray(self.plan.orbit(self.plan.locate(context.get_time()).period).velocity, dtype=float)
         output.SetFromVector(np.concatenate([v, [w[0], w[1], 0.0]]))
 
@@ -106,7 +114,7 @@ class WindEstimator(LeafSystem):
         p = self.plan.period_starting(context.get_time(), block)
         if p is None:
             return EventStatus.DidNothing()
-        w = self.current_estimate(context)
+        w = self.estimate_cache.Eval(context)
         discrete = state.get_mutable_discrete_state
         discrete(self.estimate_index).SetFromVector(w)
         discrete(self.start_index).SetFromVector(np.asarray(self.state_input.Eval(context), dtype=float))
