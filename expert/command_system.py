@@ -39,7 +39,7 @@ from fwuav_drake.systems.flight_plan import FlightPlan, log_plan_steps, simulate
 from fwuav_drake.tracking import weighted_error_norm
 
 from .mpc import MPCConfig
-from .offset_free import CommandedSolver, OffsetFreeConfig, translated_state
+from .offset_free import CommandedSolver, OffsetFreeConfig, translated_state, validated_commands
 from .orbit_schedule import NewtonSchedule, commanded_orbit
 
 __all__ = ["CommandedExpertController", "CommandedFlight", "build_commanded_flight", "commanded_flight_plan",
@@ -52,9 +52,7 @@ def commanded_flight_plan(start: str, commands: Any, *, offset_free: OffsetFreeC
                           steps_per_period: int = 100) -> tuple[FlightPlan, tuple[np.ndarray, ...]]:
     """``(plan, model winds)``: the orbit of each commanded period ``commands`` (P, 3) [m/s] by the
     offset-free expert's scheduling with the estimate off, and the wind of each period's MPC model."""
-    cmd = np.asarray(commands, dtype=float)
-    if cmd.ndim != 2 or cmd.shape[1] != 3 or len(cmd) < 1 or not np.all(np.isfinite(cmd)):
-        raise ValueError(f"commands must be (P, 3) finite velocities [m/s] with P >= 1, got shape {cmd.shape}")
+    cmd = validated_commands(commands)
     of = OffsetFreeConfig(estimate=False) if offset_free is None else offset_free
     if of.estimate:
         raise ValueError("a Diagram's periods are fixed when it is built: the command schedule needs "

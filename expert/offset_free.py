@@ -48,7 +48,7 @@ from .offset_free_replan import (PinnedStartProblem, heading_axes, mostly_across
 
 __all__ = ["OffsetFreeConfig", "OffsetFreeRun", "period_map_in_wind", "wind_correction",
            "run_offset_free", "CommandedSolver", "translated_state", "PeriodDecision",
-           "MPCDecider", "fly_scheduled", "spliced_slopes", "PinnedStartProblem", "replanned_solution"]
+           "MPCDecider", "fly_scheduled", "validated_commands", "spliced_slopes", "PinnedStartProblem", "replanned_solution"]
 
 SCHEDULES = ("nearest", "newton")
 
@@ -207,7 +207,12 @@ class CommandedSolver:
                       guess_integrals=guess[2] if same else None)
         sol = self.with_fallback(lambda: self._fallback_problem(key, p), X_translated, sol, rng=rng,
                                  first_period=first_period)
-        return sol, (p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals))), key)
+        return sol, self.memory_after(key, sol)
+
+    def memory_after(self, key: tuple, sol: MPCSolution) -> tuple:
+        """What a period hands the next: ``sol`` of problem ``key`` shifted by a period, and the key."""
+        p = self.problems[key]
+        return p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals))), key
 
     def fallback_config(self) -> MPCConfig:
         """The MPC settings of the fallback solve: ``fallback_solver``, one attempt, no warm-start phase."""
@@ -326,7 +331,7 @@ class MPCDecider:
         key, p = self.solver.problem(orbit, model_wind)
         sol = replanned_solution(self.solver, key, X_translated, flown, self.memory_solution, rng=rng,
                                  first_period=(period == 0))
-        self.memory = (p.split(p.shift(p.initial_guess(None, sol.slopes, sol.nodes, sol.integrals))), key)
+        self.memory = self.solver.memory_after(key, sol)
         return PeriodDecision(slopes=sol.slopes[:60], weights=p.weights, record=sol)
 
 
@@ -348,6 +353,14 @@ def run_offset_free(x0: np.ndarray, commands: Any, *, start: str, disturbance: D
                          offset_free=of, rng=rng, divergence_threshold=divergence_threshold)
 
 
+def validated_commands(commands: Any) -> np.ndarray:
+    """``commands`` as a (P, 3) array of finite commanded velocities [m/s], P >= 1 (``ValueError``, one line)."""
+    cmd = np.asarray(commands, dtype=float)
+    if cmd.ndim != 2 or cmd.shape[1] != 3 or len(cmd) < 1 or not np.all(np.isfinite(cmd)):
+        raise ValueError(f"commands must be (P, 3) finite velocities [m/s] with P >= 1, got shape {cmd.shape}")
+    return cmd
+
+
 def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Disturbance, decider: Any,
                   offset_free: OffsetFreeConfig | None = None, rng: np.random.Generator,
                   divergence_threshold: float | None = None, newton: NewtonSchedule | None = None,
@@ -358,9 +371,7 @@ def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Dis
     ``newton``: the schedule to use (None: a new one); ``initial_estimate`` [m/s] (None: zero) is scheduled
     and told at once, ``initial_heading`` [rad] the reference's."""
     X = validate_state(np.asarray(x0, dtype=float), name="offset-free initial state")[0]
-    cmd = np.asarray(commands, dtype=float)
-    if cmd.ndim != 2 or cmd.shape[1] != 3 or len(cmd) < 1 or not np.all(np.isfinite(cmd)):
-        raise ValueError(f"commands must be (P, 3) finite velocities [m/s] with P >= 1, got shape {cmd.shape}")
+    cmd = validated_commands(commands)
     if not isinstance(disturbance, Disturbance):
         raise TypeError(f"disturbance must be a Disturbance, got {type(disturbance).__name__}")
     if not disturbance.parameters.is_nominal:
@@ -374,7 +385,7 @@ def fly_scheduled(x0: np.ndarray, commands: Any, *, start: str, disturbance: Dis
     w_told, heading = w_s.copy(), float(initial_heading)
     if not np.isfinite(heading):
         raise ValueError(f"initial_heading must be a finite angle [rad], got {initial_heading!r}")
-    w_told_across = float(w_s @ np.array([-np.sin(heading), np.cos(heading), 0.0]))  # lateral_at_once's [m/s]
+    w_told_across = float(w_s @ heading_axes(heading)[1])  # lateral_at_once's [m/s]
     field_ = disturbance.wind_field()
     newton = None if of.schedule != "newton" else (NewtonSchedule(start) if newton is None else newton)
     starts, refs, errs, ests, sched, told_winds, sols, replans = [X], [r.copy()], [], [w_hat.copy()], [], [], [], []
