@@ -42,10 +42,9 @@ __all__ = ["EnvelopeDAgger", "EnvelopeDART", "at_orbit_start", "envelope_orbits"
 
 def envelope_orbits(recipe: Any, variant: str) -> list[tuple[float, Any]]:
     """``(air speed [m/s], still-air orbit)`` of the recipe's envelope, the hover first."""
-    from fwuav_drake.orbit import default_orbit, shipped_orbit
+    from .evaluation.envelope import envelope_orbit
 
-    return [(a, default_orbit(variant) if a == 0 else shipped_orbit(variant, velocity=(a, 0.0, 0.0)))
-            for a in recipe.air_speeds]
+    return [(a, envelope_orbit(variant, a)) for a in recipe.air_speeds]
 
 
 class _EnvelopeInteractive:
