@@ -192,6 +192,7 @@ class EnvelopeDART(_EnvelopeInteractive):
         if not (np.isfinite(noise_scale) and noise_scale >= 0):
             raise ValueError(f"noise_scale (alpha_d) must be a non-negative number, got {noise_scale!r}")
         self.noise_scale = float(noise_scale)
+        self._noise: tuple | None = None  # (fit, data, dart_noise of them)
 
     def hyperparameters(self) -> dict[str, Any]:
         return {**super().hyperparameters(), "noise_scale": self.noise_scale}
@@ -202,7 +203,10 @@ class EnvelopeDART(_EnvelopeInteractive):
         from .interactive_learners import dart_noise, noisy_expert_rollout
         from .rollout import initial_states
 
-        noise_factor, sigma = dart_noise(policy.network, D.inputs, D.targets, self.noise_scale)
+        if self._noise is None or self._noise[0] is not policy or self._noise[1] is not D:
+            # the iteration's fit and data, the same on every orbit: one covariance per iteration
+            self._noise = (policy, D, dart_noise(policy.network, D.inputs, D.targets, self.noise_scale))
+        noise_factor, sigma = self._noise[2]
         X0 = initial_states(orbit, rng, n_directions=self.n_directions, scales=self.perturbation_scales)
         model = orbit.model()
         x, y, ro, t_expert = noisy_expert_rollout(
