@@ -148,14 +148,14 @@ def run_envelope_study(settings: EnvelopeStudySettings, controllers: list[str], 
         ics_id = {"n_ics": len(ics), "ic_seed": settings.ic_seed,
                   "run_index_sha256": hashlib.sha256(np.asarray(ics.run_index, np.int64).tobytes()).hexdigest()}
         for ctrl in ctrls:
-            policy: list[Any] = []  # built once per orbit, only when a cell runs
+            refused, loaded = _checkpoint_on(ctrl, orbit)
+            policy: list[Any] = [] if loaded is None else [loaded]  # zero and LQR built once, when a cell runs
 
             def get_policy(ctrl=ctrl, orbit=orbit, policy=policy) -> Any:
                 if not policy:
                     policy.append(_build(ctrl, orbit))
                 return policy[0]
 
-            refused = _refusal(ctrl, orbit)
             for t in tests:
                 i += 1
                 if refused is not None:
@@ -210,28 +210,25 @@ def _note(ctrl: _Controller) -> str:
     return f"checkpoint `{shown}` (SHA-256 {ctrl.identity['sha256'][:12]}...)"
 
 
-def _refusal(ctrl: _Controller, orbit: Any) -> str | None:
-    """Why a checkpoint cannot fly ``orbit`` (its loader's one line), or None."""
+def _checkpoint_on(ctrl: _Controller, orbit: Any) -> tuple[str | None, Any]:
+    """``(refusal, policy)`` of a checkpoint on ``orbit``: why it cannot fly it (its loader's one line)
+    and None, or None and the policy loaded bound to it; ``(None, None)`` for zero and LQR."""
     if ctrl.spec in ("zero", "lqr"):
-        return None
+        return None, None
     from learn.checkpoints import load_any_policy
 
     try:
-        load_any_policy(Path(ctrl.spec), orbit=orbit)
+        return None, load_any_policy(Path(ctrl.spec), orbit=orbit)
     except ValueError as err:
-        return str(err).splitlines()[0].replace(str(Path(ctrl.spec)), Path(ctrl.spec).name)
-    return None
+        return str(err).splitlines()[0].replace(str(Path(ctrl.spec)), Path(ctrl.spec).name), None
 
 
 def _build(ctrl: _Controller, orbit: Any) -> Any:
+    """The zero policy or the orbit's LQR (checkpoints are loaded by :func:`_checkpoint_on`)."""
     if ctrl.spec == "zero":
         from learn.evaluation import ZeroPolicy
 
         return ZeroPolicy()
-    if ctrl.spec == "lqr":
-        from expert.period_map_lqr import period_map_lqr
+    from expert.period_map_lqr import period_map_lqr
 
-        return period_map_lqr(orbit, slope_effort=ctrl.identity["slope_effort"])
-    from learn.checkpoints import load_any_policy
-
-    return load_any_policy(Path(ctrl.spec), orbit=orbit)
+    return period_map_lqr(orbit, slope_effort=ctrl.identity["slope_effort"])
