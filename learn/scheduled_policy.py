@@ -16,8 +16,10 @@ Which wind ``w_c`` the condition carries (``condition``):
   (its heading frame is the direction of ``v - w_hat``).
 * ``"orbit"``: the scheduled orbit's own wind, and the errors and condition turned into the orbit's
   heading frame (``R_z(-psi_orbit)``, exact by the heading symmetry): the policy sees the condition
-  of the orbit it tracks, as in training, also while that orbit is turning into the air (a turned
-  hover, a forward orbit whose heading lags the air's direction).
+  of the orbit it tracks, as in training. A scheduled forward orbit flies its air velocity along its
+  heading, so there the turn equals the policy's own heading frame (that of ``v - w``); it changes the
+  input only for a turned hover (no air speed, hence heading 0 in the policy's frame), which the
+  schedule flies while it turns into the air.
 
 The policy's training conditions fly along their air velocity; the offset-free expert keeps its
 heading and meets a crosswind through its model. The policy's schedule therefore turns the orbit into
