@@ -160,13 +160,13 @@ class EnvelopeDAgger(_EnvelopeInteractive):
         return {**super().hyperparameters(), "label_radius": self.label_radius}
 
     def label_orbit(self, policy, D, orbit, rng):
+        from .interactive_learners import label_candidates
         from .rollout import initial_states, query_expert, rollout
 
         X0 = initial_states(orbit, rng, n_directions=self.n_directions, scales=self.perturbation_scales)
         ro = rollout(model=orbit.model(), orbit=orbit, policy=policy.bound(orbit=orbit), X0=X0, periods=self.periods)
-        states, errors = at_orbit_start(orbit, ro.states[:, 1:]).reshape(-1, 18), ro.errors[:, 1:].reshape(-1, 12)
-        finite = ro.alive[:, 1:].reshape(-1)
-        cand = finite & (np.linalg.norm(np.where(finite[:, None], errors, np.inf), axis=1) <= self.label_radius)
+        states = at_orbit_start(orbit, ro.states[:, 1:]).reshape(-1, 18)
+        errors, _, cand = label_candidates(ro, self.label_radius)
         tic = time.perf_counter()
         labels, ok = query_expert(self.expert(orbit), states[cand], errors[cand])
         rec = {"diverged_rollouts": int((~ro.alive[:, -1]).sum()), "labelled": int(ok.sum()), "in_ball": int(cand.sum()),

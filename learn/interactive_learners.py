@@ -20,7 +20,7 @@ from .learned_policy import LearnedPolicy
 from .learning_progress import load_progress, redo_fit, save_progress
 from .rollout import initial_states, query_expert, rollout
 
-__all__ = ["DAgger", "DART", "dart_noise", "noisy_expert_rollout"]
+__all__ = ["DAgger", "DART", "dart_noise", "label_candidates", "noisy_expert_rollout"]
 
 
 class _Interactive(LearnerBase):
@@ -158,11 +158,8 @@ class DAgger(_Interactive):
                              steps_per_period=self.steps_per_period, zero_sum_projection=self.zero_sum_projection,
                              clip=self.clip, bound=self.bound)
             t_roll += time.perf_counter() - tic
-            # candidates: states at the ends of periods 1..P, finite and inside the label ball
             states = ro.states[:, 1:].reshape(-1, 18)
-            errors = ro.errors[:, 1:].reshape(-1, 12)
-            finite = ro.alive[:, 1:].reshape(-1)
-            cand = finite & (np.linalg.norm(np.where(finite[:, None], errors, np.inf), axis=1) <= self.label_radius)
+            errors, finite, cand = label_candidates(ro, self.label_radius)
             inputs = errors if spec is None else spec.policy_input(errors, ro.controller_states[:, 1:].reshape(-1, spec.size))
             groups.append((expert, states[cand], errors[cand], inputs[cand]))
             candidates += int(finite.size)
@@ -295,6 +292,16 @@ class DART(_Interactive):
             self._save(checkpoint_dir, it, D, records, rng, initial_fp, last_fit, earlier_s + time.perf_counter() - t_start)
         history = History(self.name, tuple(records), self._totals(records, t_start, earlier_s))
         return self._policy(net, D, history), history
+
+
+def label_candidates(ro: Any, label_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """DAgger's candidates in a roll-out ``ro``: the states at the ends of periods 1..P, as
+    ``(errors (N, 12), finite (N,), candidate (N,))``, a candidate finite and inside the label ball
+    (normalised error at most ``label_radius``); N = runs x P, run-major as ``ro.states[:, 1:]``."""
+    errors = ro.errors[:, 1:].reshape(-1, 12)
+    finite = ro.alive[:, 1:].reshape(-1)
+    cand = finite & (np.linalg.norm(np.where(finite[:, None], errors, np.inf), axis=1) <= label_radius)
+    return errors, finite, cand
 
 
 def dart_noise(net: Any, inputs: np.ndarray, targets: np.ndarray, noise_scale: float) -> tuple[np.ndarray, np.ndarray]:
