@@ -28,10 +28,10 @@ import numpy as np
 from expert.orbit_schedule import NewtonSchedule
 from fwuav_drake.fileio import atomic_write_json, read_json_file
 from fwuav_drake.orbit import default_orbit, shipped_orbit
+from fwuav_drake.periodic_orbit import orbit_heading
 from learn.checkpoints import load_policy
 from learn.evaluation.closed_loop import DEFAULT_DIVERGENCE_THRESHOLD
 from learn.evaluation.initial_conditions import evaluation_initial_conditions
-from learn.flight_condition import orbit_heading
 from learn.scheduled_policy import policy_offset_free_config, run_scheduled_policy
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -31,7 +31,8 @@ from pydrake.systems.framework import (BasicVector, Context, Diagram, DiagramBui
 from pydrake.systems.primitives import VectorLogSink
 
 from fwuav_drake.integrators import Trajectory
-from fwuav_drake.state import STATE_SIZE, unpack_state
+from fwuav_drake.periodic_orbit import orbit_heading
+from fwuav_drake.state import STATE_SIZE
 from fwuav_drake.systems import FlappingWingPlant, WingDeviationSchedule
 from fwuav_drake.systems.flight_plan import FlightPlan, log_plan_steps, simulate_plan
 from fwuav_drake.systems.planned_controller import PlannedPolicyController
@@ -136,8 +137,7 @@ class PlanSchedule:
         """The plan's orbit of the next period and its heading [rad] (the arguments are not used)."""
         o = self.plan.orbit(self.period)
         self.period += 1
-        R = unpack_state(np.asarray(o.X0, dtype=float)).R
-        return o, float(np.arctan2(R[1, 0], R[0, 0]))
+        return o, orbit_heading(o)
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,7 +25,7 @@ from .state import pack_state, unpack_state, validate_state
 from .tracking import perturbation_scales
 from .validation import check_int, three_numbers
 
-__all__ = ["HoverOrbit", "Orbit", "orbit_from_dict", "turned_orbit", "orbit_in_wind", "ORBIT_FORMAT",
+__all__ = ["HoverOrbit", "Orbit", "orbit_from_dict", "orbit_heading", "turned_orbit", "orbit_in_wind", "ORBIT_FORMAT",
            "ORBIT_FORMAT_VERSION", "FREQUENCY_RANGE_HZ", "MAX_STEPS_PER_PERIOD"]
 
 ORBIT_FORMAT = "fwuav-orbit"
@@ -353,6 +353,13 @@ def _check_still_air(wind: Any) -> None:
 
 _CORE_KEYS = {"format", "format_version", "variant", "model", "kinematics", "frequency", "X0",
               "perturbation_scales", "steps_per_period", "velocity"}  # fmt: skip
+
+
+def orbit_heading(orbit: HoverOrbit) -> float:
+    """The heading [rad] of an orbit: the direction of its phase-0 body ``x`` axis projected on the
+    horizontal plane (0 for every shipped orbit not turned, :func:`turned_orbit` adds its angle)."""
+    R = unpack_state(np.asarray(orbit.X0, dtype=float)).R
+    return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
 def turned_orbit(orbit: HoverOrbit, heading: float) -> HoverOrbit:

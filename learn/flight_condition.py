@@ -32,7 +32,7 @@ from typing import Any, Mapping
 import numpy as np
 
 __all__ = ["CONDITION_SIZE", "CONDITION_SPEED_SCALE", "HEADING_TOLERANCE", "SPEED_TOLERANCE", "FlightEnvelope",
-           "condition_of_orbit", "condition_heading", "orbit_heading", "condition_features", "galilean_copies"]
+           "condition_of_orbit", "condition_heading", "condition_features", "galilean_copies"]
 
 #: Entries of the condition ``[v, w_hat]`` [m/s].
 CONDITION_SIZE = 6
@@ -75,15 +75,6 @@ def condition_features(errors: np.ndarray, condition: np.ndarray) -> np.ndarray:
     out[:, 0:3], out[:, 6:9] = turn(e[:, 0:3]), turn(e[:, 6:9])
     cond = np.concatenate([turn(c[:, 0:3]), turn(c[:, 3:6])], 1) / CONDITION_SPEED_SCALE
     return np.concatenate([out, cond], 1)
-
-
-def orbit_heading(orbit: Any) -> float:
-    """The heading [rad] of an orbit: the direction of its phase-0 body ``x`` axis projected on the
-    horizontal plane (0 for every shipped orbit not turned, ``turned_orbit`` adds its angle)."""
-    from fwuav_drake.state import unpack_state
-
-    R = unpack_state(np.asarray(orbit.X0, dtype=float)).R
-    return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
 def condition_of_orbit(orbit: Any, wind_estimate: Any = None) -> np.ndarray:
@@ -155,6 +146,8 @@ class FlightEnvelope:
         for name, vec in (("wind", orbit.wind), ("wind estimate", c[3:])):
             if np.linalg.norm(vec) > self.wind_max + tol:
                 return f"its {name} {np.linalg.norm(vec):.4g} m/s is beyond the envelope's {self.wind_max:g} m/s"
+        from fwuav_drake.periodic_orbit import orbit_heading
+
         have = orbit_heading(orbit)
         for name, cond in (("air velocity", np.concatenate([orbit.velocity, orbit.wind])),
                            ("condition's air velocity (v - w_hat)", c)):

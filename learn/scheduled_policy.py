@@ -37,10 +37,11 @@ from expert.offset_free import OffsetFreeConfig, OffsetFreeRun, PeriodDecision, 
 from expert.orbit_schedule import NewtonSchedule
 from fwuav_drake.disturbances import Disturbance
 from fwuav_drake.orbit import shipped_orbit, start_orbit_name
+from fwuav_drake.periodic_orbit import orbit_heading
 from fwuav_drake.tracking import normalised_error, state_weights
 
 from .conditioned_policy import ConditionedPolicy
-from .flight_condition import _rot_z_t, orbit_heading
+from .flight_condition import _rot_z_t
 
 __all__ = ["CONDITIONS", "PolicyDecider", "policy_offset_free_config", "run_scheduled_policy"]
 
