@@ -35,7 +35,7 @@ import numpy as np
 from fwuav_drake.closed_loop_period import state_in_orbit_frame
 
 from .demonstrations import Demonstrations
-from .flight_condition import CONDITION_SIZE, condition_features, condition_of_orbit, galilean_copies
+from .flight_condition import galilean_copies, orbit_features
 
 __all__ = ["EnvelopeDAgger", "EnvelopeDART", "at_orbit_start", "envelope_orbits", "interactive_aggregate"]
 
@@ -117,8 +117,7 @@ class _EnvelopeInteractive:
             new_x, new_y = [], []
             for a, orbit in orbits:
                 e, y, orbit_rec = self.label_orbit(policy, D, orbit, rng)
-                c = np.broadcast_to(condition_of_orbit(orbit), (len(e), CONDITION_SIZE))
-                new_x.append(condition_features(e, c) if len(e) else np.zeros((0, 12 + CONDITION_SIZE)))
+                new_x.append(orbit_features(e, orbit))
                 new_y.append(y)
                 rec["orbits"].append({"air_speed": a, **orbit_rec})
                 log(f"{self.name} iteration {it}, air speed {a:g} m/s: {rec['orbits'][-1]}")

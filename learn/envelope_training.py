@@ -33,7 +33,7 @@ import numpy as np
 
 from .demonstrations import Demonstrations, project_path
 from .envelope_interactive import EnvelopeDAgger, EnvelopeDART, at_orbit_start, envelope_orbits, interactive_aggregate
-from .flight_condition import CONDITION_SIZE, FlightEnvelope, condition_features, condition_of_orbit, galilean_copies
+from .flight_condition import FlightEnvelope, galilean_copies, orbit_features
 from .recipes import Recipe, get_recipe
 
 __all__ = ["envelope_orbits", "envelope_demonstrations", "EnvelopeDAgger", "EnvelopeDART", "at_orbit_start",
@@ -70,8 +70,7 @@ def envelope_demonstrations(recipe: Recipe, variant: str, *, rng: np.random.Gene
         ds = load_dataset(path, orbit=orbit, variant=variant, allow_incomplete=False)
         e, y = ds.inputs[~ds.is_zero], ds.targets[~ds.is_zero]
         n_zero = int(round(ZERO_RATIO * len(e)))
-        c = np.broadcast_to(condition_of_orbit(orbit), (len(e) + n_zero, CONDITION_SIZE))
-        xs.append(condition_features(np.concatenate([e, np.zeros((n_zero, 12))]), c))
+        xs.append(orbit_features(np.concatenate([e, np.zeros((n_zero, 12))]), orbit))
         ys.append(np.concatenate([y, np.zeros((n_zero, 60))]))
         zs.append(np.r_[np.zeros(len(e), bool), np.ones(n_zero, bool)])
         sources.append({"air_speed": a, "data_set": project_path(path), "expert_pairs": int(len(e)), "zero_pairs": n_zero})

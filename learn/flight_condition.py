@@ -32,7 +32,7 @@ from typing import Any, Mapping
 import numpy as np
 
 __all__ = ["CONDITION_SIZE", "CONDITION_SPEED_SCALE", "HEADING_TOLERANCE", "SPEED_TOLERANCE", "FlightEnvelope",
-           "condition_of_orbit", "condition_heading", "condition_features", "galilean_copies"]
+           "condition_of_orbit", "orbit_features", "condition_heading", "condition_features", "galilean_copies"]
 
 #: Entries of the condition ``[v, w_hat]`` [m/s].
 CONDITION_SIZE = 6
@@ -85,6 +85,13 @@ def condition_of_orbit(orbit: Any, wind_estimate: Any = None) -> np.ndarray:
 
     w = orbit.wind if wind_estimate is None else three_numbers(wind_estimate, "wind estimate")
     return np.concatenate([np.asarray(orbit.velocity, float), w])
+
+
+def orbit_features(errors: np.ndarray, orbit: Any) -> np.ndarray:
+    """The network's inputs (B, 18) for normalised errors (B, 12) [B may be 0] to ``orbit``, flown in its
+    own condition (:func:`condition_of_orbit`, the wind it is scheduled on)."""
+    e = np.asarray(errors, dtype=float)
+    return condition_features(e, np.broadcast_to(condition_of_orbit(orbit), (len(e), CONDITION_SIZE)))
 
 
 @dataclass(frozen=True)
