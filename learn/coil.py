@@ -88,6 +88,12 @@ def fisher_matrix(network: CascadeForwardNet, inputs: np.ndarray | torch.Tensor,
     return F / x.shape[0]
 
 
+def _output_features(network: CascadeForwardNet, x: torch.Tensor) -> torch.Tensor:
+    """The output layer's features ``phi = [x~, h, 1]`` (B, Q) of network inputs ``x`` (B, n_in): ``f`` is
+    ``phi`` times the output layer's weights, the hidden layer held."""
+    return network.hidden_terms(network.scale_inputs(x))[2]
+
+
 def _constraint_inputs(network: CascadeForwardNet, at: torch.Tensor | None) -> torch.Tensor:
     """The network inputs (K, n_in) where the output must vanish (default: the origin, K = 1)."""
     if at is None:
@@ -123,7 +129,7 @@ def spanning_inputs(network: CascadeForwardNet, inputs: np.ndarray | torch.Tenso
     from scipy.linalg import qr
 
     x = _constraint_inputs(network, inputs)
-    phi = network.hidden_terms(network.scale_inputs(x))[2].numpy()
+    phi = _output_features(network, x).numpy()
     _, R, piv = qr(phi.T, mode="economic", pivoting=True)
     d = np.abs(np.diag(R))
     return np.sort(piv[:int(np.sum(d > rtol * d[0]))]) if d.size and d[0] > 0 else piv[:0]
@@ -413,8 +419,7 @@ def gauss_newton_projection(network: CascadeForwardNet, inputs: np.ndarray | tor
         raise ValueError(f"the constraint inputs must be finite, of shape (K >= 1, {network.architecture.n_inputs}), "
                          f"got {tuple(a.shape)}")
     x = torch.as_tensor(np.array(inputs, dtype=float), dtype=DTYPE)
-    features = lambda z: network.hidden_terms(network.scale_inputs(z))[2]  # noqa: E731
-    phi, Pc = features(x), features(a)
+    phi, Pc = _output_features(network, x), _output_features(network, a)
     H = phi.T @ phi / phi.shape[0]
     lam = float(damping * torch.trace(H) / H.shape[0])
     H = H + lam * torch.eye(H.shape[0], dtype=DTYPE)
